@@ -1,0 +1,218 @@
+"""The ``cbctcal`` command line: parses, calls the library, prints. Nothing else lives here."""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from contextlib import contextmanager
+from pathlib import Path
+
+import click
+
+from . import __version__
+from .errors import CbctcalError
+
+EXIT_USER_ERROR = 2
+
+
+def _stderr_console():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+@contextmanager
+def progress_bar(total: int, label: str, quiet: bool):
+    """A rich progress bar on a terminal; nothing in pipes, cron or with --quiet."""
+    if quiet or not sys.stderr.isatty():
+        yield lambda n: None
+        return
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                  console=_stderr_console(), transient=True) as prog:
+        task = prog.add_task(label, total=total)
+        yield lambda n: prog.advance(task, n)
+
+
+def common_options(f):
+    """-o/--output, --force, --quiet and --json, the same on every subcommand."""
+
+    @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
+                  help="Output file (written to a temporary name, then renamed into place).")
+    @click.option("--force", is_flag=True, help="Overwrite an existing output file.")
+    @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no summary on a terminal.")
+    @click.option("--json", "as_json", is_flag=True, help="Print a machine-readable summary on stdout.")
+    @functools.wraps(f)
+    def wrapper(*a, **kw):
+        return f(*a, **kw)
+
+    return wrapper
+
+
+def report(summary: dict, *, as_json: bool, quiet: bool, title: str) -> None:
+    """Print a summary: JSON on stdout with --json, else a short table unless --quiet."""
+    if as_json:
+        click.echo(json.dumps({"cbctcal_version": __version__, **summary}, indent=2, default=float))
+        return
+    if quiet:
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=title, show_header=False, box=None)
+    for k, v in summary.items():
+        if isinstance(v, dict):
+            continue
+        t.add_row(str(k), _fmt(v))
+    Console().print(t)
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, (list, tuple)):
+        return ", ".join(_fmt(x) for x in v)
+    return str(v)
+
+
+class _Group(click.Group):
+    """Turns user errors into one line on stderr and exit code 2; no traceback."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except CbctcalError as e:
+            click.echo(f"cbctcal: error: {e}", err=True)
+            ctx.exit(EXIT_USER_ERROR)
+        except OSError as e:  # a file we could not read or write
+            where = f": {e.filename}" if getattr(e, "filename", None) else ""
+            click.echo(f"cbctcal: error: {e.strerror or e}{where}", err=True)
+            ctx.exit(EXIT_USER_ERROR)
+        except KeyboardInterrupt:
+            click.echo("cbctcal: interrupted", err=True)
+            ctx.exit(130)
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(__version__, prog_name="cbctcal")
+def main():
+    """Geometric calibration of cone-beam CT from a two-ring BB phantom (after Cho et al. 2005).
+
+    Subcommands chain through HDF5 files:
+
+    \b
+      cbctcal simulate -o scan.h5           # render a phantom scan with known truth
+      cbctcal info scan.h5                  # what a file holds, its provenance and flexmap
+    """
+
+
+@main.command()
+@click.option("--phantom", default="cho24", show_default=True,
+              help="Phantom by name (a file in phantoms/) or path to a phantom .json file.")
+@click.option("--views", default=360, show_default=True, type=click.IntRange(1, 100000), help="Number of projections.")
+@click.option("--arc", default=360.0, show_default=True, type=float, help="Scan arc, degrees.")
+@click.option("--start", "start_deg", default=0.0, show_default=True, type=float, help="First gantry angle, degrees.")
+@click.option("--direction", type=click.Choice(["cw", "ccw"]), default="ccw", show_default=True,
+              help="ccw: gantry angle increasing (RTK sense); cw: decreasing.")
+@click.option("--sid", default=1000.0, show_default=True, type=click.FloatRange(min=1), help="Source to isocentre, mm.")
+@click.option("--sdd", default=1536.0, show_default=True, type=click.FloatRange(min=1), help="Source to detector, mm.")
+@click.option("--cols", default=512, show_default=True, type=click.IntRange(8, 8192), help="Detector columns (u).")
+@click.option("--rows", default=512, show_default=True, type=click.IntRange(8, 8192), help="Detector rows (v).")
+@click.option("--pitch", default=0.8, show_default=True, type=click.FloatRange(min=1e-3), help="Pixel pitch, mm.")
+@click.option("--lateral-offset", default=0.0, show_default=True, type=float,
+              help="Panel shift along u for a half-fan scan, mm (RTK ProjectionOffsetX).")
+@click.option("--flexmap", default="linac", show_default=True,
+              help="Flexmap preset ('linac', 'carm', 'none') or a JSON file of channel terms (docs/GEOMETRY.md).")
+@click.option("--flex-scale", default=1.0, show_default=True, type=float, help="Scale every flexmap amplitude.")
+@click.option("--phantom-offset", nargs=3, type=float, default=None, metavar="X Y Z",
+              help="Phantom centre in the fixed frame, mm (overrides the phantom file's pose).")
+@click.option("--phantom-tilt", nargs=3, type=float, default=None, metavar="TX TY TZ",
+              help="Phantom tilt about the fixed x, y, z axes, degrees (overrides the file's pose).")
+@click.option("--i0", default=1e5, show_default=True, type=click.FloatRange(min=1.0),
+              help="Bare-beam photons per pixel: intensity scale and dose.")
+@click.option("--no-noise", is_flag=True, help="Write expected values (no Poisson noise).")
+@click.option("--kind", type=click.Choice(["intensity", "line-integral"]), default="intensity", show_default=True,
+              help="Write intensities (counts) or line integrals -ln(I/I0).")
+@click.option("--blur", default=0.0, show_default=True, type=click.FloatRange(min=0),
+              help="Gaussian detector blur, standard deviation in pixels.")
+@click.option("--supersample", default=8, show_default=True, type=click.IntRange(1, 32),
+              help="Rays per pixel side over BB shadows.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Seed for noise and jitter.")
+@common_options
+def simulate(phantom, views, arc, start_deg, direction, sid, sdd, cols, rows, pitch, lateral_offset, flexmap,
+             flex_scale, phantom_offset, phantom_tilt, i0, no_noise, kind, blur, supersample, seed,
+             output, force, quiet, as_json):
+    """Render projections of a phantom with exact analytic line integrals and known truth.
+
+    The scan file holds the projections, the nominal (ideal) orbit and, under /truth, the true
+    orbit (nominal + flexmap) with every BB's exact projected centre. Same command, same file.
+
+    \b
+    Example:
+      cbctcal simulate --views 360 --flexmap linac --i0 1e5 -o scan.h5
+      cbctcal simulate --views 90 --cols 256 --rows 256 --pitch 1.6 --flexmap carm -o small.h5
+    """
+    from .geometry import Detector, FlexModel, circular_orbit
+    from .phantom import Pose, load_phantom
+    from .simulate import SimulationSettings, simulate_scan
+
+    ph = load_phantom(phantom)
+    if phantom_offset is not None or phantom_tilt is not None:
+        ph = ph.with_pose(Pose(tuple(phantom_offset or ph.pose.offset), tuple(phantom_tilt or ph.pose.tilt_deg)))
+    det = Detector(cols, rows, pitch, pitch)
+    nominal = circular_orbit(views, det, sid=sid, sdd=sdd, arc_deg=arc, start_deg=start_deg,
+                             lateral_offset=lateral_offset, direction=1 if direction == "ccw" else -1)
+    flex = _load_flex(flexmap)
+    if flex_scale != 1.0:
+        flex = flex.scaled(flex_scale)
+    settings = SimulationSettings(i0=i0, noise=not no_noise, kind=kind.replace("-", "_"), blur_sigma_px=blur,
+                                  seed=seed, ss_sphere=supersample)
+    with progress_bar(views, "simulate", quiet or as_json) as adv:
+        summary = simulate_scan(output, ph, nominal, flex, settings, force=force, progress=adv)
+    report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal simulate -> {output}")
+    if not as_json and not quiet:
+        from .summary import flexmap_table
+
+        flexmap_table(summary["flexmap_peak"], title=f"true flexmap '{summary['flexmap']}' (peak |deviation|)")
+
+
+@main.command()
+@click.argument("file", type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print a machine-readable summary on stdout.")
+@click.option("--quiet", "-q", is_flag=True, help="Check the file only; print nothing.")
+def info(file, as_json, quiet):
+    """Check a cbctcal file and summarise it: kind, provenance, orbit, phantom, true flexmap.
+
+    \b
+    Example:
+      cbctcal info sample_data/scan_small.h5
+      cbctcal info scan.h5 --json | jq .flexmap_peak
+    """
+    from .summary import flexmap_table, scan_summary
+
+    summary = scan_summary(file)
+    report(summary, as_json=as_json, quiet=quiet, title=f"{file}")
+    if not as_json and not quiet and "flexmap_peak" in summary:
+        flexmap_table(summary["flexmap_peak"], title="true flexmap (peak |deviation| over the orbit)")
+
+
+def _load_flex(spec: str):
+    from .geometry import FLEX_PRESETS, FlexModel
+
+    if spec == "none":
+        return FlexModel(name="none")
+    if spec in FLEX_PRESETS:
+        return FlexModel.preset(spec)
+    p = Path(spec)
+    if not p.is_file():
+        raise CbctcalError(f"flexmap {spec!r} is neither a preset ({', '.join(FLEX_PRESETS)}, none) nor a file")
+    try:
+        return FlexModel.from_dict(json.loads(p.read_text()))
+    except (json.JSONDecodeError, TypeError) as e:
+        raise CbctcalError(f"cannot read flexmap file {p}: {e}") from None
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

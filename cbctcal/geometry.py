@@ -1,0 +1,622 @@
+"""Projection geometry: the one place that knows how a world point lands on a pixel.
+
+Frame and parameters follow RTK's ``ThreeDCircularProjectionGeometry`` (the exchange form of open
+CBCT software) so that files and results can be handed to RTK, and checked against it:
+
+* Fixed frame (IEC 61217): isocentre at the origin, rotation axis along ``y``, ``x`` lateral,
+  ``z`` toward the source at gantry 0. Millimetres.
+* Nine parameters per view, in RTK's order: ``sid, sdd, gantry, proj_offset_x, proj_offset_y,
+  out_of_plane, in_plane, source_offset_x, source_offset_y``. Angles are radians inside cbctcal
+  (degrees only at the user interface and in files).
+* RTK rotates the object: ``R = Rz(-in_plane) @ Rx(-out_of_plane) @ Ry(-gantry)`` maps a world point
+  into the rotated frame, in which the source is at ``(source_offset_x, source_offset_y, sid)`` and
+  the detector plane is ``z = sid - sdd`` with its detector-coordinate origin (the point of detector
+  coordinates (0, 0) mm) at ``(proj_offset_x, proj_offset_y, sid - sdd)``; detector ``u`` is the
+  rotated ``+x`` axis and ``v`` the rotated ``+y`` axis.
+* Pixel indices: ``u`` = column, ``v`` = row, (0, 0) = centre of the first pixel. A
+  :class:`Detector` relates them to detector millimetres as RTK's projection image does, through an
+  origin (the detector coordinate of pixel (0, 0), in mm) and a pitch: ``u_mm = origin_u + u * pitch_u``.
+  By default the panel is centred on detector coordinate (0, 0).
+
+The physical form that users read (source position, detector centre, detector rotations
+``eta`` (in-plane, about the detector normal), ``theta`` (tilt about the detector's u axis) and
+``phi`` (tilt about its v axis), piercing point, SID, SDD, gantry angle) is derived here too; see
+``docs/GEOMETRY.md`` for the definitions.
+
+All per-view functions are vectorised over views: parameters are an ``(N, 9)`` array.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from .errors import CbctcalError
+
+#: Names of the nine parameters, in RTK's order (and the column order of ``Orbit.params``).
+PARAM_NAMES: tuple[str, ...] = (
+    "sid",
+    "sdd",
+    "gantry",
+    "proj_offset_x",
+    "proj_offset_y",
+    "out_of_plane",
+    "in_plane",
+    "source_offset_x",
+    "source_offset_y",
+)
+#: Units of each parameter inside cbctcal.
+PARAM_UNITS: tuple[str, ...] = ("mm", "mm", "rad", "mm", "mm", "rad", "rad", "mm", "mm")
+ANGLE_PARAMS = ("gantry", "out_of_plane", "in_plane")
+_IDX = {n: i for i, n in enumerate(PARAM_NAMES)}
+
+
+class GeometryError(CbctcalError, ValueError):
+    """A geometry that cannot be represented (not a pinhole camera of the expected kind)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Elementary rotations (vectorised: angle arrays of shape (N,) give (N, 3, 3)).
+# --------------------------------------------------------------------------------------------
+
+def rot_x(a) -> np.ndarray:
+    a = np.asarray(a, dtype=float)
+    c, s = np.cos(a), np.sin(a)
+    o, z = np.ones_like(a), np.zeros_like(a)
+    return np.stack([np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], -2)
+
+
+def rot_y(a) -> np.ndarray:
+    a = np.asarray(a, dtype=float)
+    c, s = np.cos(a), np.sin(a)
+    o, z = np.ones_like(a), np.zeros_like(a)
+    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
+
+
+def rot_z(a) -> np.ndarray:
+    a = np.asarray(a, dtype=float)
+    c, s = np.cos(a), np.sin(a)
+    o, z = np.ones_like(a), np.zeros_like(a)
+    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
+
+
+def wrap_angle(a):
+    """Wrap radians into [-pi, pi)."""
+    return (np.asarray(a, dtype=float) + np.pi) % (2 * np.pi) - np.pi
+
+
+# --------------------------------------------------------------------------------------------
+# Detector
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Detector:
+    """A flat panel: size in pixels, pitch and the detector coordinate of pixel (0, 0).
+
+    Parameters
+    ----------
+    n_u, n_v : int
+        Columns and rows.
+    pitch_u, pitch_v : float
+        Pixel pitch along u (columns) and v (rows), mm.
+    origin_u, origin_v : float or None
+        Detector coordinate (mm) of the centre of pixel (0, 0), RTK's projection-image origin.
+        ``None`` centres the panel on detector coordinate (0, 0): ``-(n - 1) / 2 * pitch``.
+    """
+
+    n_u: int
+    n_v: int
+    pitch_u: float
+    pitch_v: float
+    origin_u: float | None = None
+    origin_v: float | None = None
+
+    def __post_init__(self):
+        if int(self.n_u) < 1 or int(self.n_v) < 1:
+            raise GeometryError(f"detector size must be positive, got {self.n_u} x {self.n_v}")
+        if not (self.pitch_u > 0 and self.pitch_v > 0):
+            raise GeometryError(f"pixel pitch must be positive, got {self.pitch_u} x {self.pitch_v} mm")
+        object.__setattr__(self, "n_u", int(self.n_u))
+        object.__setattr__(self, "n_v", int(self.n_v))
+        if self.origin_u is None:
+            object.__setattr__(self, "origin_u", -(self.n_u - 1) / 2.0 * self.pitch_u)
+        if self.origin_v is None:
+            object.__setattr__(self, "origin_v", -(self.n_v - 1) / 2.0 * self.pitch_v)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(rows, cols) of one projection image."""
+        return (self.n_v, self.n_u)
+
+    @property
+    def index_to_mm(self) -> np.ndarray:
+        """3x3 homogeneous map from pixel indices (u, v, 1) to detector mm (u, v, 1)."""
+        return np.array([[self.pitch_u, 0.0, self.origin_u], [0.0, self.pitch_v, self.origin_v], [0.0, 0.0, 1.0]])
+
+    @property
+    def mm_to_index(self) -> np.ndarray:
+        """3x3 homogeneous map from detector mm to pixel indices."""
+        return np.array(
+            [
+                [1.0 / self.pitch_u, 0.0, -self.origin_u / self.pitch_u],
+                [0.0, 1.0 / self.pitch_v, -self.origin_v / self.pitch_v],
+                [0.0, 0.0, 1.0],
+            ]
+        )
+
+    @property
+    def center_mm(self) -> np.ndarray:
+        """Detector coordinates (mm) of the panel's physical centre."""
+        return np.array([self.origin_u + (self.n_u - 1) / 2.0 * self.pitch_u,
+                         self.origin_v + (self.n_v - 1) / 2.0 * self.pitch_v])
+
+    def to_dict(self) -> dict:
+        return dict(n_u=self.n_u, n_v=self.n_v, pitch_u=self.pitch_u, pitch_v=self.pitch_v,
+                    origin_u=self.origin_u, origin_v=self.origin_v)
+
+
+# --------------------------------------------------------------------------------------------
+# Parameters <-> matrices (vectorised core)
+# --------------------------------------------------------------------------------------------
+
+def _as_params(params) -> np.ndarray:
+    p = np.asarray(params, dtype=float)
+    if p.ndim == 1:
+        p = p[None, :]
+    if p.ndim != 2 or p.shape[1] != 9:
+        raise GeometryError(f"geometry parameters must have shape (N, 9), got {np.shape(params)}")
+    return p
+
+
+def rotation_matrices(params) -> np.ndarray:
+    """RTK's rotation ``Rz(-in) Rx(-out) Ry(-gantry)`` per view, (N, 3, 3): world -> rotated frame."""
+    p = _as_params(params)
+    return rot_z(-p[:, 6]) @ rot_x(-p[:, 5]) @ rot_y(-p[:, 2])
+
+
+def matrices_mm(params) -> np.ndarray:
+    """RTK's 3x4 projection matrices (world mm -> detector mm, homogeneous), (N, 3, 4).
+
+    Equal to ``ThreeDCircularProjectionGeometry.GetMatrix(i)``: the third row is the rotated
+    frame's ``z - sid`` (negative in front of the source), the first two rows give
+    ``-sdd * (x - sx)`` and ``-sdd * (y - sy)`` plus the offset of the source over the panel.
+    """
+    p = _as_params(params)
+    r = rotation_matrices(p)
+    sid, sdd = p[:, 0], p[:, 1]
+    px, py, sx, sy = p[:, 3], p[:, 4], p[:, 7], p[:, 8]
+    n = p.shape[0]
+    m = np.zeros((n, 3, 4))
+    m[:, 2, :3] = r[:, 2]
+    m[:, 2, 3] = -sid
+    for row, s_off, p_off in ((0, sx, px), (1, sy, py)):
+        m[:, row, :3] = -sdd[:, None] * r[:, row] + (s_off - p_off)[:, None] * r[:, 2]
+        m[:, row, 3] = sdd * s_off - (s_off - p_off) * sid
+    return m
+
+
+def matrices_pixel(params, detector: Detector) -> np.ndarray:
+    """3x4 projection matrices from world mm (homogeneous) to pixel indices (u = column, v = row)."""
+    return detector.mm_to_index @ matrices_mm(params)
+
+
+def euler_from_rotation(r) -> np.ndarray:
+    """Invert ``R = Rz(-in) Rx(-out) Ry(-gantry)``: returns (N, 3) ``gantry, out_of_plane, in_plane``.
+
+    Angles are wrapped to [-pi, pi); ``out_of_plane`` lies in [-pi/2, pi/2].
+    """
+    r = np.asarray(r, dtype=float).reshape(-1, 3, 3)
+    b = np.arcsin(np.clip(r[:, 2, 1], -1.0, 1.0))  # -out
+    c = np.arctan2(-r[:, 2, 0], r[:, 2, 2])  # -gantry
+    a = np.arctan2(-r[:, 0, 1], r[:, 1, 1])  # -in
+    return np.stack([wrap_angle(-c), wrap_angle(-b), wrap_angle(-a)], -1)
+
+
+def params_from_matrices_mm(m, *, tol: float = 1e-6) -> np.ndarray:
+    """Decompose RTK-style 3x4 matrices (world mm -> detector mm) into the 9 parameters, (N, 9).
+
+    The matrix may carry any non-zero scale. It must be a pinhole camera with square, unskewed
+    pixels in mm (equal focal lengths and no skew to within ``tol`` relative), as every
+    parameter set of the 9-parameter model gives; otherwise :class:`GeometryError` is raised.
+    """
+    m = np.asarray(m, dtype=float).reshape(-1, 3, 4)
+    out = np.empty((m.shape[0], 9))
+    for i, mi in enumerate(m):
+        nrm = np.linalg.norm(mi[2, :3])
+        if not np.isfinite(nrm) or nrm == 0:
+            raise GeometryError(f"view {i}: degenerate projection matrix")
+        mi = mi / nrm
+        if mi[2, 3] > 0:  # sid = -m[2, 3] must be positive
+            mi = -mi
+        r2 = mi[2, :3]
+        sid = -mi[2, 3]
+        d0 = mi[0, :3] @ r2  # sx - px
+        d1 = mi[1, :3] @ r2  # sy - py
+        a0 = mi[0, :3] - d0 * r2  # -sdd * r0
+        a1 = mi[1, :3] - d1 * r2  # -sdd * r1
+        f0, f1 = np.linalg.norm(a0), np.linalg.norm(a1)
+        if abs(f0 - f1) > tol * max(f0, f1) or abs(a0 @ a1) > tol * f0 * f1:
+            raise GeometryError(
+                f"view {i}: matrix has unequal focal lengths or skew "
+                f"({f0:.6g} vs {f1:.6g} mm, skew {a0 @ a1 / (f0 * f1):.3g}); not a 9-parameter geometry")
+        sdd = 0.5 * (f0 + f1)
+        r0, r1 = -a0 / f0, -a1 / f1
+        rot = np.stack([r0, r1, r2])
+        if np.linalg.det(rot) < 0:
+            raise GeometryError(f"view {i}: matrix implies a mirrored detector (u x v points away from the source)")
+        # Re-orthonormalise (polar decomposition) against round-off.
+        uu, _, vt = np.linalg.svd(rot)
+        rot = uu @ vt
+        sx = (mi[0, 3] + d0 * sid) / sdd
+        sy = (mi[1, 3] + d1 * sid) / sdd
+        g, out_, in_ = euler_from_rotation(rot)[0]
+        out[i] = (sid, sdd, g, sx - d0, sy - d1, out_, in_, sx, sy)
+    return out
+
+
+def params_from_matrices_pixel(m, detector: Detector, **kw) -> np.ndarray:
+    """Decompose pixel-index 3x4 matrices into the 9 parameters under the detector's known pitch."""
+    return params_from_matrices_mm(detector.index_to_mm @ np.asarray(m, dtype=float).reshape(-1, 3, 4), **kw)
+
+
+def params_from_source_detector(source, det_origin, u_axis, v_axis, *, tol: float = 1e-6) -> np.ndarray:
+    """9 parameters from world vectors, as RTK's ``AddProjection(source, detector, row, column)``.
+
+    Parameters
+    ----------
+    source : (N, 3) source positions, mm.
+    det_origin : (N, 3) world position of detector coordinate (0, 0) mm.
+    u_axis, v_axis : (N, 3) unit vectors of the detector's u (column) and v (row) directions.
+    """
+    s = np.asarray(source, float).reshape(-1, 3)
+    d = np.asarray(det_origin, float).reshape(-1, 3)
+    u = np.asarray(u_axis, float).reshape(-1, 3)
+    v = np.asarray(v_axis, float).reshape(-1, 3)
+    nu, nv = np.linalg.norm(u, axis=1), np.linalg.norm(v, axis=1)
+    if np.any(np.abs(nu - 1) > tol) or np.any(np.abs(nv - 1) > tol) or np.any(np.abs(np.sum(u * v, 1)) > tol):
+        raise GeometryError("detector u and v axes must be orthonormal")
+    w = np.cross(u, v)
+    rot = np.stack([u, v, w], axis=1)  # rows: world -> rotated
+    ang = euler_from_rotation(rot)
+    s_r = np.einsum("nij,nj->ni", rot, s)
+    d_r = np.einsum("nij,nj->ni", rot, d)
+    sid = s_r[:, 2]
+    sdd = sid - d_r[:, 2]
+    if np.any(sid <= 0) or np.any(sdd <= 0):
+        raise GeometryError("the source must be on the +normal side of the isocentre and of the detector")
+    return np.stack([sid, sdd, ang[:, 0], d_r[:, 0], d_r[:, 1], ang[:, 1], ang[:, 2], s_r[:, 0], s_r[:, 1]], -1)
+
+
+# --------------------------------------------------------------------------------------------
+# Orbit: N views sharing one detector
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class Orbit:
+    """The geometry of a scan: one row of 9 RTK parameters per view, and the detector.
+
+    ``params`` columns follow :data:`PARAM_NAMES` (mm and radians).
+    """
+
+    params: np.ndarray
+    detector: Detector
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def __post_init__(self):
+        self.params = _as_params(self.params).copy()
+        if not np.all(np.isfinite(self.params)):
+            raise GeometryError("geometry parameters contain NaN or infinity")
+        if np.any(self.params[:, 0] <= 0) or np.any(self.params[:, 1] <= 0):
+            raise GeometryError("SID and SDD must be positive")
+
+    # -- construction -------------------------------------------------------------------------
+    @classmethod
+    def from_matrices(cls, matrices, detector: Detector) -> "Orbit":
+        """From pixel-index 3x4 matrices (any scale), decomposed under the detector's pitch."""
+        return cls(params_from_matrices_pixel(matrices, detector), detector)
+
+    @classmethod
+    def from_source_detector(cls, source, det_origin, u_axis, v_axis, detector: Detector) -> "Orbit":
+        return cls(params_from_source_detector(source, det_origin, u_axis, v_axis), detector)
+
+    @classmethod
+    def from_rtk_degrees(cls, table: dict, detector: Detector) -> "Orbit":
+        """From a dict of RTK parameter arrays with angles in degrees (keys: :data:`PARAM_NAMES`)."""
+        n = max(np.size(v) for v in table.values())
+        p = np.zeros((n, 9))
+        for k, v in table.items():
+            if k not in _IDX:
+                raise GeometryError(f"unknown geometry parameter {k!r}")
+            p[:, _IDX[k]] = np.radians(v) if k in ANGLE_PARAMS else v
+        return cls(p, detector)
+
+    # -- basic access -------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return self.params.shape[0]
+
+    def __getitem__(self, idx) -> "Orbit":
+        p = self.params[idx]
+        return Orbit(np.atleast_2d(p), self.detector)
+
+    def __iter__(self) -> Iterator["Orbit"]:
+        for i in range(len(self)):
+            yield self[i]
+
+    def param(self, name: str) -> np.ndarray:
+        return self.params[:, _IDX[name]]
+
+    def rtk_degrees(self) -> dict[str, np.ndarray]:
+        """The 9 parameters as a dict with angles in degrees, RTK's file convention (mod 360 not applied)."""
+        return {n: (np.degrees(self.params[:, i]) if n in ANGLE_PARAMS else self.params[:, i].copy())
+                for i, n in enumerate(PARAM_NAMES)}
+
+    # -- matrices -----------------------------------------------------------------------------
+    def rotations(self) -> np.ndarray:
+        return rotation_matrices(self.params)
+
+    def matrices_mm(self) -> np.ndarray:
+        return matrices_mm(self.params)
+
+    def matrices(self) -> np.ndarray:
+        """(N, 3, 4) world mm -> pixel indices."""
+        return matrices_pixel(self.params, self.detector)
+
+    def project(self, points) -> np.ndarray:
+        """Project world points (M, 3) in every view: (N, M, 2) pixel indices (u, v)."""
+        pts = np.asarray(points, float).reshape(-1, 3)
+        h = np.concatenate([pts, np.ones((pts.shape[0], 1))], 1)
+        q = np.einsum("nij,mj->nmi", self.matrices(), h)
+        return q[..., :2] / q[..., 2:3]
+
+    # -- physical form ------------------------------------------------------------------------
+    def source_positions(self) -> np.ndarray:
+        """(N, 3) world source positions, mm."""
+        p = self.params
+        s_r = np.stack([p[:, 7], p[:, 8], p[:, 0]], -1)
+        return np.einsum("nji,nj->ni", self.rotations(), s_r)
+
+    def detector_axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """World unit vectors (u, v, normal toward the source), each (N, 3)."""
+        r = self.rotations()
+        return r[:, 0, :], r[:, 1, :], r[:, 2, :]
+
+    def detector_origins(self) -> np.ndarray:
+        """(N, 3) world position of detector coordinate (0, 0) mm."""
+        p = self.params
+        d_r = np.stack([p[:, 3], p[:, 4], p[:, 0] - p[:, 1]], -1)
+        return np.einsum("nji,nj->ni", self.rotations(), d_r)
+
+    def pixel_to_world(self, u, v) -> np.ndarray:
+        """World position of pixel indices (u, v) on each view's panel: (N, ..., 3)."""
+        u = np.asarray(u, float)
+        v = np.asarray(v, float)
+        du, dv, _ = self.detector_axes()
+        d = self.detector
+        um = d.origin_u + u * d.pitch_u
+        vm = d.origin_v + v * d.pitch_v
+        o = self.detector_origins()
+        ex = (Ellipsis,) + (None,) * u.ndim + (slice(None),)
+        return o[ex] + um[None, ..., None] * du[ex] + vm[None, ..., None] * dv[ex]
+
+    def detector_centers(self) -> np.ndarray:
+        """(N, 3) world position of the panel's physical centre."""
+        c = self.detector.center_mm
+        du, dv, _ = self.detector_axes()
+        return self.detector_origins() + c[0] * du + c[1] * dv
+
+    def piercing_points(self) -> np.ndarray:
+        """(N, 2) pixel indices (u0, v0) of the foot of the perpendicular from the source on the panel."""
+        p = self.params
+        mm = np.stack([p[:, 7] - p[:, 3], p[:, 8] - p[:, 4], np.ones(len(self))], -1)
+        return (mm @ self.detector.mm_to_index.T)[:, :2]
+
+    def source_gantry_angles(self) -> np.ndarray:
+        """(N,) azimuth of the source about the rotation axis (y), radians: ``atan2(x_s, z_s)``."""
+        s = self.source_positions()
+        return np.arctan2(s[:, 0], s[:, 2])
+
+    def detector_rotations(self) -> np.ndarray:
+        """(N, 3) detector rotations ``eta, theta, phi`` (radians) relative to the ideal panel.
+
+        The ideal panel at gantry angle ``g`` (the source azimuth) has axes ``Ry(g) (ex, ey, ez)``.
+        The actual axes are ``Ry(g) Ry(phi) Rx(theta) Rz(eta) (ex, ey, ez)``: ``eta`` is the
+        in-plane rotation about the detector normal, ``theta`` the tilt about the u (lateral)
+        axis and ``phi`` the tilt about the v (axial) axis. In RTK terms ``eta = in_plane``,
+        ``theta = out_of_plane`` and ``phi = gantry - source azimuth``.
+        """
+        p = self.params
+        phi = wrap_angle(p[:, 2] - self.source_gantry_angles())
+        return np.stack([p[:, 6], p[:, 5], phi], -1)
+
+    def physical(self) -> dict[str, np.ndarray]:
+        """Physical quantities per view, mm and radians (see :meth:`detector_rotations`)."""
+        src = self.source_positions()
+        det = self.detector_centers()
+        pp = self.piercing_points()
+        rot = self.detector_rotations()
+        return {
+            "source_position": src,
+            "detector_center": det,
+            "eta": rot[:, 0],
+            "theta": rot[:, 1],
+            "phi": rot[:, 2],
+            "piercing_u": pp[:, 0],
+            "piercing_v": pp[:, 1],
+            "sid": self.param("sid").copy(),
+            "sdd": self.param("sdd").copy(),
+            "source_isocentre_distance": np.linalg.norm(src, axis=1),
+            "gantry_angle": self.source_gantry_angles(),
+        }
+
+
+# --------------------------------------------------------------------------------------------
+# Orbit generators
+# --------------------------------------------------------------------------------------------
+
+def circular_orbit(
+    n_views: int,
+    detector: Detector,
+    *,
+    sid: float = 1000.0,
+    sdd: float = 1536.0,
+    arc_deg: float = 360.0,
+    start_deg: float = 0.0,
+    lateral_offset: float = 0.0,
+    direction: int = 1,
+) -> Orbit:
+    """The ideal circular orbit: ``n_views`` equally spaced over ``arc_deg`` (end excluded for 360).
+
+    ``lateral_offset`` (mm) shifts the panel along u for a half-fan scan (RTK's ProjectionOffsetX).
+    ``direction`` is +1 (gantry angle increasing) or -1.
+    """
+    if n_views < 1:
+        raise GeometryError("an orbit needs at least one view")
+    if direction not in (1, -1):
+        raise GeometryError("direction must be +1 or -1")
+    full = abs(abs(arc_deg) - 360.0) < 1e-9
+    step = arc_deg / n_views if (full or n_views == 1) else arc_deg / (n_views - 1)
+    ang = np.radians(start_deg + direction * step * np.arange(n_views))
+    p = np.zeros((n_views, 9))
+    p[:, 0], p[:, 1], p[:, 2], p[:, 3] = sid, sdd, ang, lateral_offset
+    return Orbit(p, detector)
+
+
+#: Physical perturbation channels of the flexmap model, in the frame that rotates with the gantry:
+#: source and detector displacements along u (lateral), v (axial) and w (along the beam, toward the
+#: source), mm; detector rotations eta, theta, phi (degrees in presets and files).
+FLEX_CHANNELS: tuple[str, ...] = (
+    "source_u", "source_v", "source_w", "detector_u", "detector_v", "detector_w", "eta", "theta", "phi",
+)
+FLEX_UNITS: dict[str, str] = {c: ("deg" if c in ("eta", "theta", "phi") else "mm") for c in FLEX_CHANNELS}
+
+
+@dataclass
+class FlexChannel:
+    """One channel: ``offset + sum_k (cos[k-1] cos(k g) + sin[k-1] sin(k g)) + N(0, jitter)``."""
+
+    offset: float = 0.0
+    cos: Sequence[float] = ()
+    sin: Sequence[float] = ()
+    jitter: float = 0.0
+
+    def evaluate(self, gantry: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+        g = np.asarray(gantry, float)
+        out = np.full(g.shape, float(self.offset))
+        for k, a in enumerate(self.cos, start=1):
+            out += a * np.cos(k * g)
+        for k, b in enumerate(self.sin, start=1):
+            out += b * np.sin(k * g)
+        if self.jitter and rng is not None:
+            out += rng.normal(0.0, self.jitter, g.shape)
+        return out
+
+    def to_dict(self) -> dict:
+        return dict(offset=float(self.offset), cos=[float(x) for x in self.cos],
+                    sin=[float(x) for x in self.sin], jitter=float(self.jitter))
+
+
+@dataclass
+class FlexModel:
+    """A smooth, gantry-angle-dependent perturbation of the ideal orbit (the flexmap), plus jitter.
+
+    Gravity acts along world -z; in the rotating frame its lateral component goes as sin(g) and
+    its along-beam component as cos(g), so sag appears as first harmonics, with second harmonics
+    for arm torsion and bearing run-out. Amplitudes in mm and degrees.
+    """
+
+    channels: dict[str, FlexChannel] = field(default_factory=dict)
+    name: str = "custom"
+
+    def __post_init__(self):
+        for k in self.channels:
+            if k not in FLEX_CHANNELS:
+                raise GeometryError(f"unknown flexmap channel {k!r}; expected one of {', '.join(FLEX_CHANNELS)}")
+
+    @classmethod
+    def preset(cls, name: str) -> "FlexModel":
+        if name not in FLEX_PRESETS:
+            raise GeometryError(f"unknown flexmap preset {name!r}; choose from {', '.join(FLEX_PRESETS)}")
+        return cls({k: FlexChannel(**v) for k, v in FLEX_PRESETS[name].items()}, name=name)
+
+    def scaled(self, factor: float) -> "FlexModel":
+        ch = {k: FlexChannel(c.offset * factor, [a * factor for a in c.cos], [b * factor for b in c.sin],
+                             c.jitter * factor) for k, c in self.channels.items()}
+        return FlexModel(ch, name=f"{self.name}x{factor:g}")
+
+    def set(self, channel: str, **kw) -> "FlexModel":
+        """Return a copy with one channel's terms replaced (``offset``, ``cos``, ``sin``, ``jitter``)."""
+        if channel not in FLEX_CHANNELS:
+            raise GeometryError(f"unknown flexmap channel {channel!r}")
+        ch = dict(self.channels)
+        base = ch.get(channel, FlexChannel())
+        ch[channel] = FlexChannel(**{**base.to_dict(), **kw})
+        return FlexModel(ch, name=self.name)
+
+    def evaluate(self, gantry: np.ndarray, seed: int | None = 0) -> dict[str, np.ndarray]:
+        """Channel values at the given gantry angles (radians): mm and degrees."""
+        rng = np.random.default_rng(seed)
+        g = np.asarray(gantry, float)
+        return {c: (self.channels[c].evaluate(g, rng) if c in self.channels else np.zeros(g.shape))
+                for c in FLEX_CHANNELS}
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "units": FLEX_UNITS, "channels": {k: c.to_dict() for k, c in self.channels.items()}}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FlexModel":
+        return cls({k: FlexChannel(**v) for k, v in d.get("channels", {}).items()}, name=d.get("name", "custom"))
+
+
+#: Presets (DOMAIN.md section 5). "linac": an Elekta XVI-like kV arm, flex up to ~2 mm, in-plane
+#: rotation ~0.3 deg, tilts ~0.5 deg. "carm": a mobile C-arm with Daly et al. 2008's magnitudes
+#: (piercing point up to ~16 mm in u and ~10 mm in v, source/detector 6-8 mm, angles 2.9/1.9/0.8 deg).
+FLEX_PRESETS: dict[str, dict[str, dict]] = {
+    "linac": {
+        "source_u": dict(offset=0.2, sin=[0.8, 0.1], jitter=0.02),
+        "source_v": dict(offset=0.1, cos=[0.5, 0.1], jitter=0.02),
+        "source_w": dict(cos=[0.8, 0.2], jitter=0.05),
+        "detector_u": dict(offset=0.3, sin=[1.6, 0.2], cos=[0.0, 0.15], jitter=0.02),
+        "detector_v": dict(offset=-0.4, cos=[1.2, 0.2], sin=[0.2], jitter=0.02),
+        "detector_w": dict(cos=[1.5, 0.3], jitter=0.05),
+        "eta": dict(offset=0.1, cos=[0.2], sin=[0.1], jitter=0.005),
+        "theta": dict(offset=0.2, cos=[0.3, 0.05], jitter=0.01),
+        "phi": dict(offset=-0.1, sin=[0.4, 0.05], jitter=0.01),
+    },
+    "carm": {
+        "source_u": dict(offset=1.0, sin=[6.0, 0.8], jitter=0.1),
+        "source_v": dict(offset=0.5, cos=[4.0, 0.6], jitter=0.1),
+        "source_w": dict(cos=[5.0, 1.0], jitter=0.2),
+        "detector_u": dict(offset=1.0, sin=[7.0, 1.0], jitter=0.1),
+        "detector_v": dict(offset=-0.8, cos=[5.0, 0.8], jitter=0.1),
+        "detector_w": dict(cos=[6.0, 1.0], jitter=0.2),
+        "eta": dict(offset=0.1, cos=[0.6], sin=[0.2], jitter=0.02),
+        "theta": dict(offset=0.3, cos=[1.6, 0.2], jitter=0.05),
+        "phi": dict(offset=-0.2, sin=[2.5, 0.3], jitter=0.05),
+    },
+}
+
+
+def perturb_orbit(nominal: Orbit, model: FlexModel, seed: int | None = 0) -> Orbit:
+    """Apply a flexmap model to an orbit and return the true orbit.
+
+    The channels act in each view's own frame (u lateral, v axial, w toward the source): the source
+    moves by ``(source_u, source_v, source_w)``; the panel moves by ``(detector_u, detector_v,
+    detector_w)`` and turns about its own centre by ``Ry(phi) Rx(theta) Rz(eta)``. The gantry angle
+    (the source's azimuth) is the nominal one plus the source's lateral shift.
+    """
+    vals = model.evaluate(nominal.param("gantry"), seed)
+    rot = nominal.rotations()  # rows: u, v, w of each view in world
+    u_ax, v_ax, w_ax = rot[:, 0], rot[:, 1], rot[:, 2]
+    frame = np.stack([u_ax, v_ax, w_ax], -1)  # columns: local -> world
+    src = nominal.source_positions() + np.einsum("nij,nj->ni", frame, np.stack(
+        [vals["source_u"], vals["source_v"], vals["source_w"]], -1))
+    centre = nominal.detector_centers() + np.einsum("nij,nj->ni", frame, np.stack(
+        [vals["detector_u"], vals["detector_v"], vals["detector_w"]], -1))
+    q = rot_y(np.radians(vals["phi"])) @ rot_x(np.radians(vals["theta"])) @ rot_z(np.radians(vals["eta"]))
+    new_frame = frame @ q  # columns: new u, v, w in world
+    nu, nv = new_frame[:, :, 0], new_frame[:, :, 1]
+    c = nominal.detector.center_mm
+    origin = centre - c[0] * nu - c[1] * nv
+    return Orbit.from_source_detector(src, origin, nu, nv, nominal.detector)

@@ -1,0 +1,311 @@
+"""HDF5 files: the only module that knows the file layout (documented in ``docs/FORMAT.md``).
+
+Every file carries, in its root attributes, ``schema`` (the kind of file, e.g. ``cbctcal-scan``),
+``schema_version``, ``cbctcal_version``, ``command`` (the command line that made it), ``created``
+(ISO 8601, UTC) and ``creator``. Every dataset has a ``units`` attribute. Readers check the schema
+name and refuse newer versions with a clear message.
+
+Writes go to a temporary file beside the target and are renamed into place only when complete,
+so a crash never leaves a half-written file; an existing output is refused unless ``force``.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import shlex
+import sys
+import tempfile
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import h5py
+import numpy as np
+
+from . import __version__
+from .errors import CbctcalError
+from .geometry import ANGLE_PARAMS, PARAM_NAMES, Detector, Orbit
+from .phantom import Phantom, phantom_from_json
+
+SCAN_SCHEMA = "cbctcal-scan"
+#: Newest version of each schema this cbctcal writes and reads.
+SCHEMA_VERSIONS = {SCAN_SCHEMA: 1}
+
+
+class FormatError(CbctcalError):
+    """A file that is missing, not HDF5, of the wrong kind or of an unsupported version."""
+
+
+def command_line() -> str:
+    """The command line of this process, as recorded in every file."""
+    argv = list(sys.argv)
+    if argv and argv[0].endswith(("cbctcal", "__main__.py")):
+        argv[0] = "cbctcal"
+    return " ".join(shlex.quote(a) for a in argv)
+
+
+# --------------------------------------------------------------------------------------------
+# Atomic writes
+# --------------------------------------------------------------------------------------------
+
+def check_output(path: str | Path, force: bool) -> Path:
+    """Refuse to clobber an existing output unless ``force``; the directory must exist."""
+    p = Path(path)
+    if p.exists() and not force:
+        raise FormatError(f"{p} exists; use --force to overwrite it")
+    if p.exists() and p.is_dir():
+        raise FormatError(f"{p} is a directory")
+    if not p.parent.exists():
+        raise FormatError(f"output directory {p.parent} does not exist")
+    return p
+
+
+@contextmanager
+def atomic_h5(path: str | Path, schema: str, *, force: bool = False, command: str | None = None) -> Iterator[h5py.File]:
+    """Open a new HDF5 file for writing at a temporary name; rename it onto ``path`` on success.
+
+    The root attributes (schema, versions, command, time) are written first. On any exception the
+    temporary file is removed and ``path`` is left as it was.
+    """
+    p = check_output(path, force)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    os.close(fd)
+    try:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["schema"] = schema
+            f.attrs["schema_version"] = SCHEMA_VERSIONS[schema]
+            f.attrs["cbctcal_version"] = __version__
+            f.attrs["command"] = command if command is not None else command_line()
+            f.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+            f.attrs["creator"] = f"cbctcal {__version__}"
+            yield f
+        if p.exists() and not force:  # appeared while we were writing
+            raise FormatError(f"{p} appeared while writing; use --force to overwrite it")
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def open_h5(path: str | Path, schema: str) -> h5py.File:
+    """Open a cbctcal file for reading, checking that it is the expected kind and version."""
+    p = Path(path)
+    if not p.exists():
+        raise FormatError(f"{p}: no such file")
+    if p.is_dir():
+        raise FormatError(f"{p} is a directory, not a {schema} file")
+    try:
+        f = h5py.File(p, "r")
+    except OSError:
+        raise FormatError(f"{p} is not an HDF5 file (or it is damaged)") from None
+    try:
+        got = f.attrs.get("schema")
+        if isinstance(got, bytes):
+            got = got.decode()
+        if got is None:
+            raise FormatError(f"{p} is an HDF5 file but not a cbctcal file (no 'schema' attribute)")
+        if got != schema:
+            raise FormatError(f"{p} is a {got} file; this step needs a {schema} file")
+        ver = int(f.attrs.get("schema_version", -1))
+        if ver > SCHEMA_VERSIONS[schema]:
+            raise FormatError(f"{p} has {schema} version {ver}, newer than this cbctcal ({__version__}) reads "
+                              f"(<= {SCHEMA_VERSIONS[schema]}); upgrade cbctcal")
+        if ver < 1:
+            raise FormatError(f"{p} has an invalid schema version {ver}")
+    except BaseException:
+        f.close()
+        raise
+    return f
+
+
+def provenance(f: h5py.File) -> dict:
+    """The root attributes of a cbctcal file as plain Python values."""
+    out = {}
+    for k, v in f.attrs.items():
+        out[k] = v.decode() if isinstance(v, bytes) else (v.item() if hasattr(v, "item") else v)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Datasets with units
+# --------------------------------------------------------------------------------------------
+
+def put(group: h5py.Group, name: str, data, units: str, **attrs) -> h5py.Dataset:
+    """Write a dataset with its ``units`` attribute (and any other attributes)."""
+    ds = group.create_dataset(name, data=data)
+    ds.attrs["units"] = units
+    for k, v in attrs.items():
+        ds.attrs[k] = v
+    return ds
+
+
+def _get(group: h5py.Group, name: str, path: str) -> np.ndarray:
+    if name not in group:
+        raise FormatError(f"{path}: missing dataset {group.name.rstrip('/')}/{name}")
+    return group[name][()]
+
+
+def write_orbit(group: h5py.Group, orbit: Orbit) -> None:
+    """An orbit: the 9 RTK parameters per view (mm, degrees), the detector and the pixel matrices."""
+    group.attrs["convention"] = "RTK ThreeDCircularProjectionGeometry; IEC 61217 fixed frame; see docs/GEOMETRY.md"
+    table = orbit.rtk_degrees()
+    for n in PARAM_NAMES:
+        put(group, n, table[n], "deg" if n in ANGLE_PARAMS else "mm")
+    put(group, "matrices", orbit.matrices(), "px per homogeneous mm",
+        description="world (x, y, z, 1) mm -> (u, v, 1) pixel indices; u = column, v = row, (0, 0) = first pixel centre")
+    d = group.create_group("detector")
+    put(d, "n_u", orbit.detector.n_u, "px", description="columns")
+    put(d, "n_v", orbit.detector.n_v, "px", description="rows")
+    for k in ("pitch_u", "pitch_v"):
+        put(d, k, getattr(orbit.detector, k), "mm")
+    for k in ("origin_u", "origin_v"):
+        put(d, k, getattr(orbit.detector, k), "mm", description="detector coordinate of pixel (0, 0)")
+
+
+def read_orbit(group: h5py.Group, path: str = "") -> Orbit:
+    d = group.get("detector")
+    if d is None:
+        raise FormatError(f"{path}: {group.name} has no detector")
+    det = Detector(int(_get(d, "n_u", path)), int(_get(d, "n_v", path)), float(_get(d, "pitch_u", path)),
+                   float(_get(d, "pitch_v", path)), float(_get(d, "origin_u", path)), float(_get(d, "origin_v", path)))
+    table = {n: np.atleast_1d(_get(group, n, path)).astype(float) for n in PARAM_NAMES}
+    return Orbit.from_rtk_degrees(table, det)
+
+
+def write_phantom(group: h5py.Group, phantom: Phantom) -> None:
+    group.attrs["phantom_json"] = phantom.to_json()
+    group.attrs["name"] = phantom.name
+    put(group, "bb_positions", phantom.world_bbs(), "mm", frame="fixed (world) frame, after the pose")
+    put(group, "bb_positions_phantom", phantom.bb_positions, "mm", frame="phantom frame")
+    put(group, "bb_diameters", phantom.bb_diameters, "mm")
+    put(group, "bb_labels", phantom.bb_labels, "1", columns="ring, index; ring -1 = marker")
+
+
+def read_phantom(group: h5py.Group, path: str = "") -> Phantom:
+    if "phantom_json" not in group.attrs:
+        raise FormatError(f"{path}: {group.name} holds no phantom description")
+    return phantom_from_json(group.attrs["phantom_json"])
+
+
+# --------------------------------------------------------------------------------------------
+# Scan files
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class Truth:
+    """What a simulated scan really was: the true orbit and every BB's projected centre."""
+
+    orbit: Orbit
+    bb_uv: np.ndarray  # (N, M, 2) px
+    flexmap: dict = field(default_factory=dict)  # channel -> (N,) values, mm / deg
+    flex_model: dict = field(default_factory=dict)
+
+
+@dataclass
+class ScanInfo:
+    """A scan file's metadata, without its projections."""
+
+    path: Path
+    kind: str  # "intensity" or "line_integral"
+    i0: float | None
+    nominal: Orbit
+    phantom: Phantom | None
+    truth: Truth | None
+    simulation: dict
+    provenance: dict
+
+    @property
+    def n_views(self) -> int:
+        return len(self.nominal)
+
+
+class ScanWriter:
+    """Writes a scan file view-chunk by view-chunk (projections are never held whole)."""
+
+    def __init__(self, f: h5py.File, nominal: Orbit, kind: str, i0: float | None):
+        if kind not in ("intensity", "line_integral"):
+            raise ValueError(f"unknown projection kind {kind!r}")
+        self.f = f
+        det = nominal.detector
+        self.ds = f.create_dataset(
+            "projections", shape=(len(nominal), det.n_v, det.n_u), dtype="float32",
+            chunks=(1, det.n_v, det.n_u), compression="gzip", compression_opts=1, shuffle=True)
+        self.ds.attrs["units"] = "counts" if kind == "intensity" else "1"
+        self.ds.attrs["kind"] = kind
+        self.ds.attrs["axes"] = "view, row (v), column (u)"
+        if i0 is not None:
+            self.ds.attrs["i0"] = float(i0)
+            self.ds.attrs["i0_units"] = "counts per pixel (bare beam)"
+        write_orbit(f.create_group("geometry"), nominal)
+
+    def write(self, start: int, block: np.ndarray) -> None:
+        if not np.all(np.isfinite(block)):
+            raise FormatError("projections contain NaN or infinity")
+        self.ds[start:start + block.shape[0]] = block
+
+    def phantom(self, phantom: Phantom) -> None:
+        write_phantom(self.f.create_group("phantom"), phantom)
+
+    def truth(self, truth: Truth) -> None:
+        g = self.f.create_group("truth")
+        write_orbit(g.create_group("geometry"), truth.orbit)
+        put(g, "bb_uv", truth.bb_uv, "px", description="exact projection of each BB centre (u, v), view x BB x 2")
+        fm = g.create_group("flexmap")
+        fm.attrs["model"] = json.dumps(truth.flex_model)
+        for k, v in truth.flexmap.items():
+            put(fm, k, v, "deg" if k in ("eta", "theta", "phi") else "mm")
+
+    def simulation(self, settings: dict) -> None:
+        g = self.f.create_group("simulation")
+        g.attrs["settings"] = json.dumps(settings)
+
+
+def read_scan_info(path: str | Path) -> ScanInfo:
+    with open_h5(path, SCAN_SCHEMA) as f:
+        p = str(path)
+        if "projections" not in f:
+            raise FormatError(f"{p}: no /projections dataset")
+        ds = f["projections"]
+        if ds.ndim != 3:
+            raise FormatError(f"{p}: /projections must be views x rows x cols, got shape {ds.shape}")
+        kind = ds.attrs.get("kind", "intensity")
+        kind = kind.decode() if isinstance(kind, bytes) else str(kind)
+        i0 = float(ds.attrs["i0"]) if "i0" in ds.attrs else None
+        if kind == "intensity" and i0 is None:
+            raise FormatError(f"{p}: intensity projections without an i0 attribute")
+        if "geometry" not in f:
+            raise FormatError(f"{p}: no /geometry (nominal orbit)")
+        nominal = read_orbit(f["geometry"], p)
+        if ds.shape != (len(nominal), nominal.detector.n_v, nominal.detector.n_u):
+            raise FormatError(f"{p}: projections {ds.shape} do not match the geometry "
+                              f"({len(nominal)} views of {nominal.detector.n_v} x {nominal.detector.n_u})")
+        phantom = read_phantom(f["phantom"], p) if "phantom" in f else None
+        truth = None
+        if "truth" in f:
+            t = f["truth"]
+            fm = t.get("flexmap")
+            truth = Truth(read_orbit(t["geometry"], p), _get(t, "bb_uv", p),
+                          {k: fm[k][()] for k in fm} if fm is not None else {},
+                          json.loads(fm.attrs.get("model", "{}")) if fm is not None else {})
+        sim = json.loads(f["simulation"].attrs["settings"]) if "simulation" in f else {}
+        return ScanInfo(Path(path), kind, i0, nominal, phantom, truth, sim, provenance(f))
+
+
+def iter_projections(path: str | Path, chunk: int = 16, start: int = 0, stop: int | None = None
+                     ) -> Iterator[tuple[int, np.ndarray]]:
+    """Yield ``(first_view, float32 block)`` chunks of a scan's projections, checking for NaNs."""
+    with open_h5(path, SCAN_SCHEMA) as f:
+        ds = f["projections"]
+        stop = ds.shape[0] if stop is None else min(stop, ds.shape[0])
+        for s in range(start, stop, chunk):
+            block = ds[s:min(stop, s + chunk)]
+            if not np.all(np.isfinite(block)):
+                bad = int(s + np.argwhere(~np.isfinite(block))[0][0])
+                raise FormatError(f"{path}: projection {bad} contains NaN or infinity")
+            yield s, block

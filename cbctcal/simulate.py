@@ -1,0 +1,336 @@
+"""Analytic cone-beam projector for the calibration phantom: exact line integrals, noise, blur.
+
+Every ray's line integral is the exact sum of ``mu * chord`` through each sphere (BB) and each
+finite cylinder (the tube's walls, the wires). Each pixel is the mean over ``ss x ss`` rays
+through its area (the pixel aperture), with ``ss`` chosen per object so that the thinnest object
+(a 0.2 mm wire) is crossed by several rays: spheres are always supersampled over their shadow's
+bounding box; cylinders only in pixels where an edge (the wall's silhouette or an end cap) passes
+near the pixel, elsewhere one central ray is exact to second order.
+
+Intensity is ``I0 exp(-L)``; optional Gaussian detector blur acts on the intensity (light spread in
+the scintillator), then Poisson noise at the bare-beam count ``I0``. Every random number is drawn
+from a generator seeded by ``(seed, view)``, so a scan is reproducible and independent of chunking.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Callable, Iterator
+
+import numba
+import numpy as np
+from scipy import ndimage
+
+from .errors import CbctcalError
+from .geometry import FLEX_CHANNELS, FLEX_UNITS, FlexModel, Orbit, perturb_orbit
+from .io import ScanWriter, Truth, atomic_h5, SCAN_SCHEMA
+from .phantom import Phantom
+
+
+class SimulationError(CbctcalError, ValueError):
+    """Settings the simulator cannot honour."""
+
+# --------------------------------------------------------------------------------------------
+# Kernels
+# --------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True, fastmath=False, inline="always")
+def _cyl_chord(sx, sy, sz, dx, dy, dz, cyl):
+    """Chord length of the line s + t d (|d| = 1) through a finite cylinder.
+
+    ``cyl`` = (cx, cy, cz, ax, ay, az, radius, half_length, mu, ss, margin).
+    Returns (chord, near_edge) where near_edge flags a silhouette or end cap within ``margin``.
+    """
+    wx, wy, wz = sx - cyl[0], sy - cyl[1], sz - cyl[2]
+    ax, ay, az = cyl[3], cyl[4], cyl[5]
+    r, h, margin = cyl[6], cyl[7], cyl[10]
+    da = dx * ax + dy * ay + dz * az
+    wa = wx * ax + wy * ay + wz * az
+    # components perpendicular to the axis
+    px, py, pz = dx - da * ax, dy - da * ay, dz - da * az
+    qx, qy, qz = wx - wa * ax, wy - wa * ay, wz - wa * az
+    a = px * px + py * py + pz * pz
+    if a < 1e-18:
+        return 0.0, False
+    b = px * qx + py * qy + pz * qz  # half of B
+    c = qx * qx + qy * qy + qz * qz
+    # squared distance of closest approach between line and axis
+    dist2 = c - b * b / a
+    if dist2 < 0.0:
+        dist2 = 0.0
+    dist = math.sqrt(dist2)
+    if dist >= r + margin:
+        return 0.0, False
+    near = abs(dist - r) < margin
+    if dist >= r:
+        return 0.0, near
+    disc = math.sqrt((r * r - dist2) * a)
+    t1 = (-b - disc) / a
+    t2 = (-b + disc) / a
+    # axial coordinate along the ray: wa + t da, clip to [-h, h]
+    z1 = wa + t1 * da
+    z2 = wa + t2 * da
+    if abs(abs(z1) - h) < margin or abs(abs(z2) - h) < margin:
+        near = True
+    if abs(da) < 1e-15:
+        if abs(wa) > h:
+            return 0.0, near
+        return t2 - t1, near
+    ta = (-h - wa) / da
+    tb = (h - wa) / da
+    if ta > tb:
+        ta, tb = tb, ta
+    lo = max(t1, ta)
+    hi = min(t2, tb)
+    if hi <= lo:
+        return 0.0, near
+    return hi - lo, near
+
+
+@numba.njit(cache=True)
+def _cyl_sum(sx, sy, sz, ox, oy, oz, cyls, start_k):
+    """Sum of mu * chord over cylinders for the ray from s to point o."""
+    dx, dy, dz = ox - sx, oy - sy, oz - sz
+    n = math.sqrt(dx * dx + dy * dy + dz * dz)
+    dx /= n
+    dy /= n
+    dz /= n
+    acc = 0.0
+    ss_need = 1.0
+    for k in range(start_k, cyls.shape[0]):
+        ch, near = _cyl_chord(sx, sy, sz, dx, dy, dz, cyls[k])
+        acc += cyls[k, 8] * ch
+        if near and cyls[k, 9] > ss_need:
+            ss_need = cyls[k, 9]
+    return acc, ss_need
+
+
+@numba.njit(cache=True, parallel=True)
+def _render_views(src, pix0, du, dv, n_u, n_v, spheres, sphere_boxes, cyls, ss_sphere, out):
+    """Line integrals for a batch of views.
+
+    src, pix0, du, dv : (B, 3) source, world position of pixel (0, 0), world step per column and row.
+    spheres : (M, 5) cx, cy, cz, radius, mu (world). sphere_boxes : (B, M, 4) u0, u1, v0, v1 (inclusive).
+    cyls : (K, 11) see _cyl_chord. out : (B, n_v, n_u) float64, overwritten.
+    """
+    nb = src.shape[0]
+    for b in numba.prange(nb):
+        sx, sy, sz = src[b, 0], src[b, 1], src[b, 2]
+        for iv in range(n_v):
+            for iu in range(n_u):
+                ox = pix0[b, 0] + iu * du[b, 0] + iv * dv[b, 0]
+                oy = pix0[b, 1] + iu * du[b, 1] + iv * dv[b, 1]
+                oz = pix0[b, 2] + iu * du[b, 2] + iv * dv[b, 2]
+                val = 0.0
+                if cyls.shape[0] > 0:
+                    val, ss_need = _cyl_sum(sx, sy, sz, ox, oy, oz, cyls, 0)
+                    ss = int(ss_need)
+                    if ss > 1:
+                        acc = 0.0
+                        for a in range(ss):
+                            fu = (a + 0.5) / ss - 0.5
+                            for c in range(ss):
+                                fv = (c + 0.5) / ss - 0.5
+                                v2, _ = _cyl_sum(sx, sy, sz,
+                                                 ox + fu * du[b, 0] + fv * dv[b, 0],
+                                                 oy + fu * du[b, 1] + fv * dv[b, 1],
+                                                 oz + fu * du[b, 2] + fv * dv[b, 2], cyls, 0)
+                                acc += v2
+                        val = acc / (ss * ss)
+                out[b, iv, iu] = val
+        # spheres: supersampled over each shadow's bounding box
+        inv = 1.0 / (ss_sphere * ss_sphere)
+        for m in range(spheres.shape[0]):
+            cx, cy, cz, r, mu = spheres[m, 0], spheres[m, 1], spheres[m, 2], spheres[m, 3], spheres[m, 4]
+            wx, wy, wz = cx - sx, cy - sy, cz - sz
+            w2 = wx * wx + wy * wy + wz * wz
+            u0, u1, v0, v1 = sphere_boxes[b, m, 0], sphere_boxes[b, m, 1], sphere_boxes[b, m, 2], sphere_boxes[b, m, 3]
+            for iv in range(v0, v1 + 1):
+                for iu in range(u0, u1 + 1):
+                    acc = 0.0
+                    for a in range(ss_sphere):
+                        fu = iu + (a + 0.5) / ss_sphere - 0.5
+                        for c in range(ss_sphere):
+                            fv = iv + (c + 0.5) / ss_sphere - 0.5
+                            dx = pix0[b, 0] + fu * du[b, 0] + fv * dv[b, 0] - sx
+                            dy = pix0[b, 1] + fu * du[b, 1] + fv * dv[b, 1] - sy
+                            dz = pix0[b, 2] + fu * du[b, 2] + fv * dv[b, 2] - sz
+                            dn = math.sqrt(dx * dx + dy * dy + dz * dz)
+                            proj = (wx * dx + wy * dy + wz * dz) / dn
+                            d2 = w2 - proj * proj
+                            if d2 < r * r:
+                                acc += 2.0 * math.sqrt(r * r - d2)
+                    out[b, iv, iu] += mu * acc * inv
+
+
+# --------------------------------------------------------------------------------------------
+# Python driver
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SimulationSettings:
+    """How projections are rendered.
+
+    i0 : bare-beam photons per pixel (the intensity scale, and the dose that sets the noise).
+    noise : draw Poisson counts at ``i0``; without it the expected value is written.
+    kind : ``"intensity"`` (counts, I0 exp(-L)) or ``"line_integral"`` (``-ln(I / I0)``).
+    blur_sigma_px : Gaussian detector blur (standard deviation, pixels), applied to the intensity.
+    ss_sphere : rays per pixel side over BB shadows. samples_across_wire : rays across the
+    thinnest cylinder's diameter where it is supersampled (sets that cylinder's ss, capped at 16).
+    """
+
+    i0: float = 1e5
+    noise: bool = True
+    kind: str = "intensity"
+    blur_sigma_px: float = 0.0
+    seed: int = 0
+    ss_sphere: int = 8
+    samples_across_wire: float = 4.0
+    ss_tube: int = 4
+
+    def __post_init__(self):
+        if self.kind not in ("intensity", "line_integral"):
+            raise SimulationError(f"kind must be 'intensity' or 'line_integral', got {self.kind!r}")
+        if not (self.i0 > 0 and np.isfinite(self.i0)):
+            raise SimulationError(f"I0 must be a positive number of photons, got {self.i0}")
+        if self.blur_sigma_px < 0:
+            raise SimulationError("blur must be >= 0 pixels")
+        if not 1 <= self.ss_sphere <= 32:
+            raise SimulationError("sphere supersampling must be 1..32")
+
+
+def _sphere_boxes(orbit: Orbit, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """(N, M, 4) inclusive pixel boxes (u0, u1, v0, v1) that contain every sphere's shadow."""
+    det = orbit.detector
+    corners = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], float)
+    # circumscribed cube corners, padded: the shadow of the sphere lies within the shadow of the cube
+    pts = centres[:, None, :] + corners[None] * radii[:, None, None] * 1.01
+    uv = orbit.project(pts.reshape(-1, 3)).reshape(len(orbit), len(centres), 8, 2)
+    lo = np.floor(uv.min(axis=2)) - 1
+    hi = np.ceil(uv.max(axis=2)) + 1
+    box = np.stack([lo[..., 0], hi[..., 0], lo[..., 1], hi[..., 1]], -1)
+    box[..., 0:2] = np.clip(box[..., 0:2], 0, det.n_u - 1)
+    box[..., 2:4] = np.clip(box[..., 2:4], 0, det.n_v - 1)
+    empty = (uv.max(axis=2)[..., 0] < 0) | (uv.min(axis=2)[..., 0] > det.n_u - 1) | \
+            (uv.max(axis=2)[..., 1] < 0) | (uv.min(axis=2)[..., 1] > det.n_v - 1)
+    box[empty] = (0, -1, 0, -1)  # empty range
+    return box.astype(np.int64)
+
+
+def _cylinder_table(orbit: Orbit, phantom: Phantom, settings: SimulationSettings) -> np.ndarray:
+    det = orbit.detector
+    # largest footprint of a pixel at the object: the magnification is > 1 for objects between
+    # source and panel, so one pitch is a safe margin on either side of an edge
+    margin = 1.0 * max(det.pitch_u, det.pitch_v)
+    p = orbit.params
+    footprint = max(det.pitch_u, det.pitch_v) * float(np.max(p[:, 0] + 200.0) / np.min(p[:, 1]))
+    rows = []
+    for c in phantom.world_cylinders():
+        if c.radius * 2 < 5.0:  # a wire: enough rays across its diameter
+            ss = int(np.clip(np.ceil(settings.samples_across_wire * footprint / (2 * c.radius)), 2, 16))
+        else:
+            ss = settings.ss_tube
+        rows.append([*c.center, *c.axis, c.radius, c.length / 2, c.mu, float(ss), margin])
+    return np.array(rows, float).reshape(-1, 11)
+
+
+def line_integrals(orbit: Orbit, phantom: Phantom, settings: SimulationSettings | None = None) -> np.ndarray:
+    """Noise-free, blur-free line integrals (dimensionless), (N, n_v, n_u) float64."""
+    settings = settings or SimulationSettings(noise=False, kind="line_integral")
+    det = orbit.detector
+    src = orbit.source_positions()
+    du_ax, dv_ax, _ = orbit.detector_axes()
+    pix0 = orbit.pixel_to_world(np.array(0.0), np.array(0.0)).reshape(-1, 3)
+    du = du_ax * det.pitch_u
+    dv = dv_ax * det.pitch_v
+    centres = phantom.world_bbs()
+    radii = phantom.bb_diameters / 2
+    spheres = np.concatenate([centres, radii[:, None], np.full((len(radii), 1), phantom.bb_mu)], 1)
+    boxes = _sphere_boxes(orbit, centres, radii)
+    cyls = _cylinder_table(orbit, phantom, settings)
+    out = np.empty((len(orbit), det.n_v, det.n_u))
+    _render_views(src, pix0, du, dv, det.n_u, det.n_v, spheres, boxes, cyls, int(settings.ss_sphere), out)
+    return out
+
+
+def render_chunks(orbit: Orbit, phantom: Phantom, settings: SimulationSettings, *, chunk: int = 8,
+                  progress: Callable[[int], None] | None = None) -> Iterator[tuple[int, np.ndarray]]:
+    """Yield ``(first_view, projections)`` chunks, float32 (views, rows, cols), in the settings' kind."""
+    n = len(orbit)
+    base = np.random.SeedSequence(settings.seed)
+    for start in range(0, n, chunk):
+        stop = min(n, start + chunk)
+        li = line_integrals(orbit[start:stop], phantom, settings)
+        out = np.empty(li.shape, np.float32)
+        for k in range(stop - start):
+            out[k] = _detector_response(li[k], settings, np.random.default_rng(
+                [settings.seed, start + k, base.entropy % (2**32)]))
+        if progress is not None:
+            progress(stop - start)
+        yield start, out
+
+
+def _detector_response(li: np.ndarray, s: SimulationSettings, rng: np.random.Generator) -> np.ndarray:
+    if s.blur_sigma_px == 0 and not s.noise and s.kind == "line_integral":
+        return li.astype(np.float32)
+    expected = s.i0 * np.exp(-li)
+    if s.blur_sigma_px > 0:
+        expected = ndimage.gaussian_filter(expected, s.blur_sigma_px, mode="nearest")
+    counts = rng.poisson(expected).astype(np.float64) if s.noise else expected
+    if s.kind == "intensity":
+        return counts.astype(np.float32)
+    # a pixel that counted no photon is kept finite: half a photon
+    return (-np.log(np.maximum(counts, 0.5) / s.i0)).astype(np.float32)
+
+
+def simulate_scan(
+    output,
+    phantom: Phantom,
+    nominal: Orbit,
+    flex: FlexModel | None,
+    settings: SimulationSettings,
+    *,
+    force: bool = False,
+    command: str | None = None,
+    progress: Callable[[int], None] | None = None,
+    chunk: int = 8,
+) -> dict:
+    """Render a scan of ``phantom`` on ``nominal`` perturbed by ``flex`` and write it to ``output``.
+
+    The file holds the projections, the nominal orbit (what the machine believes), and under
+    ``/truth`` the true orbit, its matrices, the flexmap channel values and every BB's exact
+    projected centre. Returns a summary (JSON-serialisable).
+    """
+    flex = flex or FlexModel(name="none")
+    flex_vals = flex.evaluate(nominal.param("gantry"), settings.seed)
+    true_orbit = perturb_orbit(nominal, flex, settings.seed)
+    bb_uv = true_orbit.project(phantom.world_bbs())
+    with atomic_h5(output, SCAN_SCHEMA, force=force, command=command) as f:
+        w = ScanWriter(f, nominal, settings.kind, settings.i0 if (settings.kind == "intensity" or settings.noise) else None)
+        w.phantom(phantom)
+        w.truth(Truth(true_orbit, bb_uv, flex_vals, flex.to_dict()))
+        w.simulation({**asdict(settings), "flexmap": flex.name, "n_views": len(nominal)})
+        lo, hi = np.inf, -np.inf
+        for start, block in render_chunks(true_orbit, phantom, settings, chunk=chunk, progress=progress):
+            w.write(start, block)
+            lo, hi = min(lo, float(block.min())), max(hi, float(block.max()))
+    det = nominal.detector
+    inside = ((bb_uv[..., 0] >= 0) & (bb_uv[..., 0] <= det.n_u - 1) & (bb_uv[..., 1] >= 0) & (bb_uv[..., 1] <= det.n_v - 1))
+    return {
+        "output": str(output),
+        "views": len(nominal),
+        "detector": {"cols": det.n_u, "rows": det.n_v, "pitch_mm": [det.pitch_u, det.pitch_v]},
+        "phantom": phantom.name,
+        "bbs": phantom.n_bbs,
+        "bbs_in_field_fraction": float(inside.mean()),
+        "kind": settings.kind,
+        "i0": settings.i0,
+        "noise": settings.noise,
+        "seed": settings.seed,
+        "flexmap": flex.name,
+        "flexmap_peak": {c: {"max_abs": float(np.max(np.abs(flex_vals[c]))), "units": FLEX_UNITS[c]} for c in FLEX_CHANNELS},
+        "value_range": [lo, hi],
+    }
