@@ -31,8 +31,9 @@ from .geometry import ANGLE_PARAMS, PARAM_NAMES, Detector, Orbit
 from .phantom import Phantom, phantom_from_json
 
 SCAN_SCHEMA = "cbctcal-scan"
+BBS_SCHEMA = "cbctcal-bbs"
 #: Newest version of each schema this cbctcal writes and reads.
-SCHEMA_VERSIONS = {SCAN_SCHEMA: 1}
+SCHEMA_VERSIONS = {SCAN_SCHEMA: 1, BBS_SCHEMA: 1}
 
 
 class FormatError(CbctcalError):
@@ -253,13 +254,7 @@ class ScanWriter:
         write_phantom(self.f.create_group("phantom"), phantom)
 
     def truth(self, truth: Truth) -> None:
-        g = self.f.create_group("truth")
-        write_orbit(g.create_group("geometry"), truth.orbit)
-        put(g, "bb_uv", truth.bb_uv, "px", description="exact projection of each BB centre (u, v), view x BB x 2")
-        fm = g.create_group("flexmap")
-        fm.attrs["model"] = json.dumps(truth.flex_model)
-        for k, v in truth.flexmap.items():
-            put(fm, k, v, "deg" if k in ("eta", "theta", "phi") else "mm")
+        _write_truth(self.f.create_group("truth"), truth)
 
     def simulation(self, settings: dict) -> None:
         g = self.f.create_group("simulation")
@@ -286,13 +281,7 @@ def read_scan_info(path: str | Path) -> ScanInfo:
             raise FormatError(f"{p}: projections {ds.shape} do not match the geometry "
                               f"({len(nominal)} views of {nominal.detector.n_v} x {nominal.detector.n_u})")
         phantom = read_phantom(f["phantom"], p) if "phantom" in f else None
-        truth = None
-        if "truth" in f:
-            t = f["truth"]
-            fm = t.get("flexmap")
-            truth = Truth(read_orbit(t["geometry"], p), _get(t, "bb_uv", p),
-                          {k: fm[k][()] for k in fm} if fm is not None else {},
-                          json.loads(fm.attrs.get("model", "{}")) if fm is not None else {})
+        truth = _read_truth(f["truth"], p) if "truth" in f else None
         sim = json.loads(f["simulation"].attrs["settings"]) if "simulation" in f else {}
         return ScanInfo(Path(path), kind, i0, nominal, phantom, truth, sim, provenance(f))
 
@@ -309,3 +298,109 @@ def iter_projections(path: str | Path, chunk: int = 16, start: int = 0, stop: in
                 bad = int(s + np.argwhere(~np.isfinite(block))[0][0])
                 raise FormatError(f"{path}: projection {bad} contains NaN or infinity")
             yield s, block
+
+
+def _write_truth(g: h5py.Group, truth: Truth) -> None:
+    write_orbit(g.create_group("geometry"), truth.orbit)
+    put(g, "bb_uv", truth.bb_uv, "px", description="exact projection of each BB centre (u, v), view x BB x 2")
+    fm = g.create_group("flexmap")
+    fm.attrs["model"] = json.dumps(truth.flex_model)
+    for k, v in truth.flexmap.items():
+        put(fm, k, v, "deg" if k in ("eta", "theta", "phi") else "mm")
+
+
+def _read_truth(t: h5py.Group, p: str) -> Truth:
+    fm = t.get("flexmap")
+    return Truth(read_orbit(t["geometry"], p), _get(t, "bb_uv", p),
+                 {k: fm[k][()] for k in fm} if fm is not None else {},
+                 json.loads(fm.attrs.get("model", "{}")) if fm is not None else {})
+
+
+# --------------------------------------------------------------------------------------------
+# BB detection files (detect -> calibrate)
+# --------------------------------------------------------------------------------------------
+
+#: Status codes of one BB in one view (``/bbs/status``).
+BB_STATUS = {
+    0: "found",
+    1: "not found",
+    2: "merged with another shadow (dropped)",
+    3: "outside the detector",
+    4: "rejected (shape or outlier)",
+}
+BB_FOUND, BB_MISSING, BB_MERGED, BB_OUTSIDE, BB_REJECTED = range(5)
+
+
+@dataclass
+class BBDetections:
+    """Labelled BB centres of every view.
+
+    uv : (N, M, 2) pixel indices (u = column, v = row), NaN where not found.
+    sigma : (N, M) one-sigma uncertainty of each coordinate, px (NaN where not found).
+    status : (N, M) int codes of :data:`BB_STATUS`.
+    labels : (M, 2) (ring, index) of each phantom BB, as in the phantom file.
+    view_ok : (N,) the view has enough BBs for calibration.
+    labelling : how the 12-fold symmetry was resolved ("marker" or "nominal-gantry").
+    notes : free-form JSON-serialisable details (method, thresholds, per-view reasons).
+    """
+
+    uv: np.ndarray
+    sigma: np.ndarray
+    status: np.ndarray
+    labels: np.ndarray
+    view_ok: np.ndarray
+    labelling: str = ""
+    notes: dict = field(default_factory=dict)
+
+
+@dataclass
+class BBFile:
+    """A BB file's content: the detections and what they were measured on."""
+
+    detections: BBDetections
+    nominal: Orbit
+    phantom: Phantom
+    truth: Truth | None
+    provenance: dict
+    scan_file: str
+
+
+def write_bbs(path: str | Path, det: BBDetections, scan: ScanInfo, *, force: bool = False,
+              command: str | None = None) -> None:
+    """Write a ``cbctcal-bbs`` file: detections plus the scan's nominal orbit, phantom and truth."""
+    if scan.phantom is None:
+        raise FormatError(f"{scan.path}: the scan names no phantom")
+    with atomic_h5(path, BBS_SCHEMA, force=force, command=command) as f:
+        f.attrs["scan_file"] = str(scan.path)
+        f.attrs["scan_created"] = str(scan.provenance.get("created", ""))
+        write_orbit(f.create_group("geometry"), scan.nominal)
+        write_phantom(f.create_group("phantom"), scan.phantom)
+        if scan.truth is not None:
+            _write_truth(f.create_group("truth"), scan.truth)
+        g = f.create_group("bbs")
+        g.attrs["labelling"] = det.labelling
+        g.attrs["notes"] = json.dumps(det.notes, default=float)
+        g.attrs["status_codes"] = json.dumps(BB_STATUS)
+        put(g, "uv", det.uv, "px", description="BB centre (u = column, v = row), NaN where not found")
+        put(g, "sigma", det.sigma, "px", description="one-sigma uncertainty per coordinate")
+        put(g, "status", det.status.astype(np.int8), "1", description="see attribute status_codes")
+        put(g, "labels", det.labels, "1", columns="ring, index; ring -1 = marker")
+        put(g, "view_ok", det.view_ok.astype(bool), "1", description="enough BBs for calibration")
+
+
+def read_bbs(path: str | Path) -> BBFile:
+    p = str(path)
+    with open_h5(path, BBS_SCHEMA) as f:
+        if "bbs" not in f:
+            raise FormatError(f"{p}: no /bbs group")
+        g = f["bbs"]
+        det = BBDetections(_get(g, "uv", p), _get(g, "sigma", p), _get(g, "status", p).astype(int),
+                           _get(g, "labels", p), _get(g, "view_ok", p).astype(bool),
+                           str(g.attrs.get("labelling", "")), json.loads(g.attrs.get("notes", "{}")))
+        nominal = read_orbit(f["geometry"], p)
+        if det.uv.shape[:2] != (len(nominal), det.labels.shape[0]):
+            raise FormatError(f"{p}: /bbs/uv shape {det.uv.shape} does not match {len(nominal)} views x "
+                              f"{det.labels.shape[0]} BBs")
+        truth = _read_truth(f["truth"], p) if "truth" in f else None
+        return BBFile(det, nominal, read_phantom(f["phantom"], p), truth, provenance(f),
+                      str(f.attrs.get("scan_file", "")))
