@@ -620,3 +620,138 @@ def perturb_orbit(nominal: Orbit, model: FlexModel, seed: int | None = 0) -> Orb
     c = nominal.detector.center_mm
     origin = centre - c[0] * nu - c[1] * nv
     return Orbit.from_source_detector(src, origin, nu, nv, nominal.detector)
+
+
+# --------------------------------------------------------------------------------------------
+# Calibration helpers: analytic Jacobian, projection of a general 3x4 onto the 9-parameter
+# model, rigid change of frame. (Appended for ``cbctcal.calib``; existing semantics unchanged.)
+# --------------------------------------------------------------------------------------------
+
+_GX = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+_GY = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+_GZ = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+
+
+def project_with_jacobian(params, detector: Detector, points, *, jacobian: bool = True):
+    """Project world points (M, 3) with per-view parameters (N, 9): pixels and their Jacobian.
+
+    Returns ``uv`` (N, M, 2) pixel indices (identical to :meth:`Orbit.project`) and, if
+    ``jacobian``, ``J`` (N, M, 2, 9): d(u, v) / d(params) in px per mm and px per radian, in
+    :data:`PARAM_NAMES` order. With ``X_r = R X``, ``D = X_r - (sx, sy, sid)`` and
+    ``depth = sid - z_r``, detector mm are ``u = sdd D_x / depth + sx - px`` (v alike).
+    """
+    p = _as_params(params)
+    pts = np.asarray(points, float).reshape(-1, 3)
+    rz, rx, ry = rot_z(-p[:, 6]), rot_x(-p[:, 5]), rot_y(-p[:, 2])
+    r = rz @ rx @ ry
+    xr = np.einsum("nij,mj->nmi", r, pts)
+    sid, sdd = p[:, 0, None], p[:, 1, None]
+    px, py, sx, sy = (p[:, k, None] for k in (3, 4, 7, 8))
+    dx, dy = xr[..., 0] - sx, xr[..., 1] - sy
+    depth = sid - xr[..., 2]
+    if np.any(depth <= 0):
+        raise GeometryError("a point lies behind the source")
+    inv = 1.0 / depth
+    um = sdd * dx * inv + sx - px
+    vm = sdd * dy * inv + sy - py
+    uv = np.stack([(um - detector.origin_u) / detector.pitch_u, (vm - detector.origin_v) / detector.pitch_v], -1)
+    if not jacobian:
+        return uv
+    n, m = um.shape
+    j = np.zeros((n, m, 2, 9))
+    # d(u_mm, v_mm)/d X_r : [[sdd/depth, 0, sdd dx/depth^2], [0, sdd/depth, sdd dy/depth^2]]
+    a = sdd * inv
+    du_dxr = np.stack([a, np.zeros_like(a), a * dx * inv], -1)
+    dv_dxr = np.stack([np.zeros_like(a), a, a * dy * inv], -1)
+    # dX_r / d angle
+    d_in = -np.einsum("ij,nmj->nmi", _GZ, xr)
+    d_out = np.einsum("nij,mj->nmi", rz @ (-_GX) @ rx @ ry, pts)
+    d_g = np.einsum("nij,mj->nmi", r @ (-_GY), pts)
+    for k, dxr in ((2, d_g), (5, d_out), (6, d_in)):
+        j[..., 0, k] = np.sum(du_dxr * dxr, -1)
+        j[..., 1, k] = np.sum(dv_dxr * dxr, -1)
+    j[..., 0, 0] = -a * dx * inv
+    j[..., 1, 0] = -a * dy * inv
+    j[..., 0, 1] = dx * inv
+    j[..., 1, 1] = dy * inv
+    j[..., 0, 3] = -1.0
+    j[..., 1, 4] = -1.0
+    j[..., 0, 7] = 1.0 - a
+    j[..., 1, 8] = 1.0 - a
+    j[..., 0, :] /= detector.pitch_u
+    j[..., 1, :] /= detector.pitch_v
+    return uv, j
+
+
+def rq3(a) -> tuple[np.ndarray, np.ndarray]:
+    """RQ decomposition of a 3x3 matrix: ``a = k @ q`` with ``k`` upper triangular, ``q`` orthogonal."""
+    a = np.asarray(a, float)
+    flip = np.eye(3)[::-1]
+    q_, r_ = np.linalg.qr((flip @ a).T)
+    k = flip @ r_.T @ flip
+    q = flip @ q_.T
+    return k, q
+
+
+def params_from_general_matrix_mm(m) -> np.ndarray:
+    """Nearest 9-parameter geometry to general 3x4 matrices (world mm -> detector mm), (N, 9).
+
+    A DLT matrix has 11 degrees of freedom (skew and unequal focal lengths included); the
+    9-parameter model has none of these. RQ-decompose ``M[:, :3] = K Q``, keep the rotation ``Q``
+    and the camera centre (the matrix's null vector, exact for any ``K``), and take ``sdd`` as the
+    mean of the two focal lengths and the piercing point from ``K``'s last column; skew is dropped.
+    Exact for a matrix of the model. Raises :class:`GeometryError` for a degenerate or mirrored
+    camera.
+    """
+    m = np.asarray(m, dtype=float).reshape(-1, 3, 4)
+    out = np.empty((m.shape[0], 9))
+    for i, mi in enumerate(m):
+        a = mi[:, :3]
+        if not np.all(np.isfinite(mi)) or abs(np.linalg.det(a)) < 1e-300:
+            raise GeometryError(f"view {i}: degenerate projection matrix")
+        c = -np.linalg.solve(a, mi[:, 3])  # camera centre, world
+        k, q = rq3(a)
+        # normalise: K[2,2] = 1 with q's third row = unit normal (toward the source: RTK's r2)
+        s = np.diag(np.sign(np.diag(k)))
+        k, q = k @ s, s @ q  # now diag(k) > 0
+        k = k / k[2, 2]
+        # RTK: M[:, :3] ~ [[-sdd, 0, u0], [0, -sdd, v0], [0, 0, 1]] R, so flip rows 0, 1 of q.
+        f2 = np.diag([-1.0, -1.0, 1.0])
+        k, q = k @ f2, f2 @ q
+        # sign of the overall scale: points in front have w = r2 . (X - C) < 0, i.e. the source
+        # lies on +r2 from the scene; det(q) must be +1 for a non-mirrored panel.
+        if np.linalg.det(q) < 0:
+            raise GeometryError(f"view {i}: matrix implies a mirrored detector")
+        sdd = -0.5 * (k[0, 0] + k[1, 1])
+        if sdd <= 0:
+            raise GeometryError(f"view {i}: matrix implies a negative source-detector distance")
+        s_r = q @ c
+        if s_r[2] <= 0:
+            # the overall sign of M is arbitrary: flip to the solution with the source in front
+            q = np.diag([-1.0, -1.0, 1.0]) @ q
+            raise GeometryError(f"view {i}: the scene lies behind the source")
+        u0, v0 = k[0, 2], k[1, 2]
+        g, out_, in_ = euler_from_rotation(q)[0]
+        out[i] = (s_r[2], sdd, g, s_r[0] - u0, s_r[1] - v0, out_, in_, s_r[0], s_r[1])
+    return out
+
+
+def transform_orbit(orbit: Orbit, rotation, translation) -> Orbit:
+    """The same physical orbit expressed in a new frame with ``x_new = rotation @ x_old + translation``."""
+    q = np.asarray(rotation, float).reshape(3, 3)
+    t = np.asarray(translation, float).reshape(3)
+    src = orbit.source_positions() @ q.T + t
+    org = orbit.detector_origins() @ q.T + t
+    u, v, _ = orbit.detector_axes()
+    return Orbit.from_source_detector(src, org, u @ q.T, v @ q.T, orbit.detector)
+
+
+def rotation_from_vector(w) -> np.ndarray:
+    """Rotation matrix of a rotation vector (axis * angle, radians), Rodrigues' formula."""
+    w = np.asarray(w, float).reshape(3)
+    th = np.linalg.norm(w)
+    if th < 1e-15:
+        return np.eye(3) + np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+    k = w / th
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * (kx @ kx)

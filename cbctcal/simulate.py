@@ -40,12 +40,12 @@ class SimulationError(CbctcalError, ValueError):
 def _cyl_chord(sx, sy, sz, dx, dy, dz, cyl):
     """Chord length of the line s + t d (|d| = 1) through a finite cylinder.
 
-    ``cyl`` = (cx, cy, cz, ax, ay, az, radius, half_length, mu, ss, margin).
+    ``cyl`` = (cx, cy, cz, ax, ay, az, radius, half_length, mu, ss_u, ss_v, margin).
     Returns (chord, near_edge) where near_edge flags a silhouette or end cap within ``margin``.
     """
     wx, wy, wz = sx - cyl[0], sy - cyl[1], sz - cyl[2]
     ax, ay, az = cyl[3], cyl[4], cyl[5]
-    r, h, margin = cyl[6], cyl[7], cyl[10]
+    r, h, margin = cyl[6], cyl[7], cyl[11]
     da = dx * ax + dy * ay + dz * az
     wa = wx * ax + wy * ay + wz * az
     # components perpendicular to the axis
@@ -98,13 +98,15 @@ def _cyl_sum(sx, sy, sz, ox, oy, oz, cyls, start_k):
     dy /= n
     dz /= n
     acc = 0.0
-    ss_need = 1.0
+    ss_u = 1.0
+    ss_v = 1.0
     for k in range(start_k, cyls.shape[0]):
         ch, near = _cyl_chord(sx, sy, sz, dx, dy, dz, cyls[k])
         acc += cyls[k, 8] * ch
-        if near and cyls[k, 9] > ss_need:
-            ss_need = cyls[k, 9]
-    return acc, ss_need
+        if near:
+            ss_u = max(ss_u, cyls[k, 9])
+            ss_v = max(ss_v, cyls[k, 10])
+    return acc, ss_u, ss_v
 
 
 @numba.njit(cache=True, parallel=True)
@@ -113,7 +115,7 @@ def _render_views(src, pix0, du, dv, n_u, n_v, spheres, sphere_boxes, cyls, ss_s
 
     src, pix0, du, dv : (B, 3) source, world position of pixel (0, 0), world step per column and row.
     spheres : (M, 5) cx, cy, cz, radius, mu (world). sphere_boxes : (B, M, 4) u0, u1, v0, v1 (inclusive).
-    cyls : (K, 11) see _cyl_chord. out : (B, n_v, n_u) float64, overwritten.
+    cyls : (K, 12) see _cyl_chord. out : (B, n_v, n_u) float64, overwritten.
     """
     nb = src.shape[0]
     for b in numba.prange(nb):
@@ -125,20 +127,21 @@ def _render_views(src, pix0, du, dv, n_u, n_v, spheres, sphere_boxes, cyls, ss_s
                 oz = pix0[b, 2] + iu * du[b, 2] + iv * dv[b, 2]
                 val = 0.0
                 if cyls.shape[0] > 0:
-                    val, ss_need = _cyl_sum(sx, sy, sz, ox, oy, oz, cyls, 0)
-                    ss = int(ss_need)
-                    if ss > 1:
+                    val, fu_need, fv_need = _cyl_sum(sx, sy, sz, ox, oy, oz, cyls, 0)
+                    nsu = int(fu_need)
+                    nsv = int(fv_need)
+                    if nsu * nsv > 1:
                         acc = 0.0
-                        for a in range(ss):
-                            fu = (a + 0.5) / ss - 0.5
-                            for c in range(ss):
-                                fv = (c + 0.5) / ss - 0.5
-                                v2, _ = _cyl_sum(sx, sy, sz,
-                                                 ox + fu * du[b, 0] + fv * dv[b, 0],
-                                                 oy + fu * du[b, 1] + fv * dv[b, 1],
-                                                 oz + fu * du[b, 2] + fv * dv[b, 2], cyls, 0)
+                        for a in range(nsu):
+                            fu = (a + 0.5) / nsu - 0.5
+                            for c in range(nsv):
+                                fv = (c + 0.5) / nsv - 0.5
+                                v2, _, _ = _cyl_sum(sx, sy, sz,
+                                                    ox + fu * du[b, 0] + fv * dv[b, 0],
+                                                    oy + fu * du[b, 1] + fv * dv[b, 1],
+                                                    oz + fu * du[b, 2] + fv * dv[b, 2], cyls, 0)
                                 acc += v2
-                        val = acc / (ss * ss)
+                        val = acc / (nsu * nsv)
                 out[b, iv, iu] = val
         # spheres: supersampled over each shadow's bounding box
         inv = 1.0 / (ss_sphere * ss_sphere)
@@ -188,7 +191,7 @@ class SimulationSettings:
     blur_sigma_px: float = 0.0
     seed: int = 0
     ss_sphere: int = 8
-    samples_across_wire: float = 4.0
+    samples_across_wire: float = 10.0
     ss_tube: int = 4
 
     def __post_init__(self):
@@ -221,20 +224,32 @@ def _sphere_boxes(orbit: Orbit, centres: np.ndarray, radii: np.ndarray) -> np.nd
 
 
 def _cylinder_table(orbit: Orbit, phantom: Phantom, settings: SimulationSettings) -> np.ndarray:
+    """Per-cylinder rows for the kernel, with the supersampling to use near its edges.
+
+    A thin cylinder (a wire) is sampled finely across its projected axis and coarsely along it
+    (``samples_across_wire`` rays across its diameter, up to 64 per pixel); a thick one ``ss_tube``
+    per side. The direction is taken from the batch's middle view (a batch spans a few degrees).
+    """
     det = orbit.detector
-    # largest footprint of a pixel at the object: the magnification is > 1 for objects between
-    # source and panel, so one pitch is a safe margin on either side of an edge
+    # an edge within one pitch of the pixel's central ray may cross the pixel: the footprint of a
+    # pixel at the object is smaller than the pitch (magnification > 1)
     margin = 1.0 * max(det.pitch_u, det.pitch_v)
-    p = orbit.params
-    footprint = max(det.pitch_u, det.pitch_v) * float(np.max(p[:, 0] + 200.0) / np.min(p[:, 1]))
+    mid = orbit[len(orbit) // 2]
+    src = mid.source_positions()[0]
     rows = []
     for c in phantom.world_cylinders():
-        if c.radius * 2 < 5.0:  # a wire: enough rays across its diameter
-            ss = int(np.clip(np.ceil(settings.samples_across_wire * footprint / (2 * c.radius)), 2, 16))
+        if c.radius * 2 < 5.0:
+            ctr = np.asarray(c.center, float)
+            dist = float(np.linalg.norm(ctr - src))
+            footprint = max(det.pitch_u, det.pitch_v) * dist / float(mid.param("sdd")[0])
+            fine = float(np.clip(np.ceil(settings.samples_across_wire * footprint / (2 * c.radius)), 2, 64))
+            ends = mid.project(np.stack([ctr - np.asarray(c.axis), ctr + np.asarray(c.axis)]))[0]
+            du, dv = np.abs(ends[1] - ends[0])
+            ss_u, ss_v = (fine, 2.0) if dv >= du else (2.0, fine)
         else:
-            ss = settings.ss_tube
-        rows.append([*c.center, *c.axis, c.radius, c.length / 2, c.mu, float(ss), margin])
-    return np.array(rows, float).reshape(-1, 11)
+            ss_u = ss_v = float(settings.ss_tube)
+        rows.append([*c.center, *c.axis, c.radius, c.length / 2, c.mu, ss_u, ss_v, margin])
+    return np.array(rows, float).reshape(-1, 12)
 
 
 def line_integrals(orbit: Orbit, phantom: Phantom, settings: SimulationSettings | None = None) -> np.ndarray:
