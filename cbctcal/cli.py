@@ -80,6 +80,12 @@ def _fmt(v) -> str:
 class _Group(click.Group):
     """Turns user errors into one line on stderr and exit code 2; no traceback."""
 
+    def parse_args(self, ctx, args):
+        from .io import set_command_line
+
+        set_command_line(["cbctcal", *args])
+        return super().parse_args(ctx, args)
+
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)

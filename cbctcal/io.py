@@ -40,9 +40,18 @@ class FormatError(CbctcalError):
     """A file that is missing, not HDF5, of the wrong kind or of an unsupported version."""
 
 
+_COMMAND_LINE: list[str] | None = None
+
+
+def set_command_line(argv: list[str]) -> None:
+    """Record the command line that files made in this process will carry (set by the CLI)."""
+    global _COMMAND_LINE
+    _COMMAND_LINE = list(argv)
+
+
 def command_line() -> str:
     """The command line of this process, as recorded in every file."""
-    argv = list(sys.argv)
+    argv = list(_COMMAND_LINE) if _COMMAND_LINE is not None else list(sys.argv)
     if argv and argv[0].endswith(("cbctcal", "__main__.py")):
         argv[0] = "cbctcal"
     return " ".join(shlex.quote(a) for a in argv)
@@ -286,15 +295,25 @@ def read_scan_info(path: str | Path) -> ScanInfo:
         return ScanInfo(Path(path), kind, i0, nominal, phantom, truth, sim, provenance(f))
 
 
-def iter_projections(path: str | Path, chunk: int = 16, start: int = 0, stop: int | None = None
-                     ) -> Iterator[tuple[int, np.ndarray]]:
-    """Yield ``(first_view, float32 block)`` chunks of a scan's projections, checking for NaNs."""
+def iter_projections(path: str | Path, chunk: int = 16, start: int = 0, stop: int | None = None, *,
+                     allow_nonfinite: bool = False) -> Iterator[tuple[int, np.ndarray]]:
+    """Yield ``(first_view, float32 block)`` chunks of a scan's projections, checking for NaNs.
+
+    With ``allow_nonfinite`` a block holding NaN or infinity is passed on (the caller flags the
+    view) instead of raising. A block that cannot be read (a truncated or damaged file) raises
+    :class:`FormatError`.
+    """
     with open_h5(path, SCAN_SCHEMA) as f:
         ds = f["projections"]
         stop = ds.shape[0] if stop is None else min(stop, ds.shape[0])
         for s in range(start, stop, chunk):
-            block = ds[s:min(stop, s + chunk)]
-            if not np.all(np.isfinite(block)):
+            e = min(stop, s + chunk)
+            try:
+                block = ds[s:e]
+            except (OSError, RuntimeError, ValueError) as err:
+                raise FormatError(f"{path}: cannot read projections {s}..{e - 1} (file truncated or damaged: "
+                                  f"{str(err).splitlines()[0] if str(err) else type(err).__name__})") from None
+            if not allow_nonfinite and not np.all(np.isfinite(block)):
                 bad = int(s + np.argwhere(~np.isfinite(block))[0][0])
                 raise FormatError(f"{path}: projection {bad} contains NaN or infinity")
             yield s, block

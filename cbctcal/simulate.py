@@ -15,6 +15,7 @@ from a generator seeded by ``(seed, view)``, so a scan is reproducible and indep
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from typing import Callable, Iterator
 
@@ -109,7 +110,7 @@ def _cyl_sum(sx, sy, sz, ox, oy, oz, cyls, start_k):
     return acc, ss_u, ss_v
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, parallel=True, nogil=True)
 def _render_views(src, pix0, du, dv, n_u, n_v, spheres, sphere_boxes, cyls, ss_sphere, out):
     """Line integrals for a batch of views.
 
@@ -274,15 +275,23 @@ def line_integrals(orbit: Orbit, phantom: Phantom, settings: SimulationSettings 
 def render_chunks(orbit: Orbit, phantom: Phantom, settings: SimulationSettings, *, chunk: int = 8,
                   progress: Callable[[int], None] | None = None) -> Iterator[tuple[int, np.ndarray]]:
     """Yield ``(first_view, projections)`` chunks, float32 (views, rows, cols), in the settings' kind."""
+    if settings.seed < 0:
+        raise SimulationError("the seed must be >= 0")
+    with ThreadPoolExecutor(max(1, numba.get_num_threads())) as pool:
+        yield from _render_chunks(orbit, phantom, settings, chunk, progress, pool)
+
+
+def _render_chunks(orbit, phantom, settings, chunk, progress, pool):
     n = len(orbit)
-    base = np.random.SeedSequence(settings.seed)
     for start in range(0, n, chunk):
         stop = min(n, start + chunk)
         li = line_integrals(orbit[start:stop], phantom, settings)
         out = np.empty(li.shape, np.float32)
-        for k in range(stop - start):
-            out[k] = _detector_response(li[k], settings, np.random.default_rng(
-                [settings.seed, start + k, base.entropy % (2**32)]))
+
+        def respond(k):
+            out[k] = _detector_response(li[k], settings, np.random.default_rng([settings.seed, start + k]))
+
+        list(pool.map(respond, range(stop - start)))  # numpy's Poisson sampler releases the GIL
         if progress is not None:
             progress(stop - start)
         yield start, out
@@ -329,9 +338,16 @@ def simulate_scan(
         w.truth(Truth(true_orbit, bb_uv, flex_vals, flex.to_dict()))
         w.simulation({**asdict(settings), "flexmap": flex.name, "n_views": len(nominal)})
         lo, hi = np.inf, -np.inf
-        for start, block in render_chunks(true_orbit, phantom, settings, chunk=chunk, progress=progress):
-            w.write(start, block)
-            lo, hi = min(lo, float(block.min())), max(hi, float(block.max()))
+        # compress and write chunk k in a thread while chunk k + 1 renders (both release the GIL)
+        with ThreadPoolExecutor(1) as pool:
+            pending = None
+            for start, block in render_chunks(true_orbit, phantom, settings, chunk=chunk, progress=progress):
+                if pending is not None:
+                    pending.result()
+                pending = pool.submit(w.write, start, block)
+                lo, hi = min(lo, float(block.min())), max(hi, float(block.max()))
+            if pending is not None:
+                pending.result()
     det = nominal.detector
     inside = ((bb_uv[..., 0] >= 0) & (bb_uv[..., 0] <= det.n_u - 1) & (bb_uv[..., 1] >= 0) & (bb_uv[..., 1] <= det.n_v - 1))
     return {

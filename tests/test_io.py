@@ -1,0 +1,196 @@
+"""HDF5 files and the CLI: round trip, schema checks, atomic writes, no clobbering, clear errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from cbctcal import __version__
+from cbctcal.cli import main
+from cbctcal.geometry import Detector, FlexModel, circular_orbit
+from cbctcal.io import (
+    SCAN_SCHEMA, FormatError, atomic_h5, iter_projections, read_scan_info,
+)
+from cbctcal.phantom import load_phantom
+from cbctcal.simulate import SimulationSettings, line_integrals, simulate_scan
+
+SMALL = ["--views", "6", "--cols", "96", "--rows", "80", "--pitch", "1.6"]
+
+
+@pytest.fixture(scope="module")
+def scan(tmp_path_factory):
+    path = tmp_path_factory.mktemp("scan") / "scan.h5"
+    det = Detector(96, 80, 1.6, 1.6)
+    nominal = circular_orbit(6, det, lateral_offset=10.0)
+    summary = simulate_scan(path, load_phantom("cho24"), nominal, FlexModel.preset("linac"),
+                            SimulationSettings(i0=1e5, noise=False, kind="line_integral", seed=4), command="test")
+    return path, nominal, summary
+
+
+def test_scan_round_trip(scan):
+    path, nominal, summary = scan
+    info = read_scan_info(path)
+    assert info.kind == "line_integral" and info.n_views == 6
+    np.testing.assert_allclose(info.nominal.params, nominal.params, atol=1e-12)
+    assert info.nominal.detector == nominal.detector
+    assert info.phantom.name == "cho24" and info.phantom.n_bbs == 25
+    np.testing.assert_allclose(info.phantom.world_bbs(), load_phantom("cho24").world_bbs())
+    # the truth: perturbed orbit, whose projections of the BBs are the stored centres
+    assert np.abs(info.truth.orbit.params - nominal.params).max() > 1e-3
+    np.testing.assert_allclose(info.truth.orbit.project(info.phantom.world_bbs()), info.truth.bb_uv, atol=1e-9)
+    with h5py.File(path) as f:
+        np.testing.assert_allclose(f["truth/geometry/matrices"][()], info.truth.orbit.matrices(), atol=1e-12)
+    # the projections are the noise-free line integrals of the true orbit
+    blocks = np.concatenate([b for _, b in iter_projections(path, chunk=4)])
+    np.testing.assert_allclose(blocks, line_integrals(info.truth.orbit, info.phantom), atol=1e-6)
+    assert info.provenance["cbctcal_version"] == __version__
+    assert info.provenance["command"] == "test"
+    assert info.provenance["schema"] == SCAN_SCHEMA
+
+
+def test_every_dataset_has_units(scan):
+    path = scan[0]
+    missing = []
+    with h5py.File(path) as f:
+        f.visititems(lambda name, obj: missing.append(name) if isinstance(obj, h5py.Dataset)
+                     and "units" not in obj.attrs else None)
+        for k in ("schema", "schema_version", "cbctcal_version", "command", "created"):
+            assert k in f.attrs
+    assert missing == []
+
+
+def test_schema_checks(tmp_path, scan):
+    with pytest.raises(FormatError, match="no such file"):
+        read_scan_info(tmp_path / "nope.h5")
+    txt = tmp_path / "not.h5"
+    txt.write_text("hello")
+    with pytest.raises(FormatError, match="not an HDF5 file"):
+        read_scan_info(txt)
+    foreign = tmp_path / "foreign.h5"
+    with h5py.File(foreign, "w") as f:
+        f["x"] = 1
+    with pytest.raises(FormatError, match="not a cbctcal file"):
+        read_scan_info(foreign)
+    newer = tmp_path / "newer.h5"
+    newer.write_bytes(scan[0].read_bytes())
+    with h5py.File(newer, "a") as f:
+        f.attrs["schema_version"] = 99
+    with pytest.raises(FormatError, match="newer than this cbctcal"):
+        read_scan_info(newer)
+    other = tmp_path / "other.h5"
+    other.write_bytes(scan[0].read_bytes())
+    with h5py.File(other, "a") as f:
+        f.attrs["schema"] = "cbctcal-volume"
+    with pytest.raises(FormatError, match="cbctcal-volume file"):
+        read_scan_info(other)
+
+
+def test_nan_projection_is_reported(tmp_path, scan):
+    bad = tmp_path / "nan.h5"
+    bad.write_bytes(scan[0].read_bytes())
+    with h5py.File(bad, "a") as f:
+        f["projections"][3, 10, 10] = np.nan
+    with pytest.raises(FormatError, match="projection 3 contains NaN"):
+        list(iter_projections(bad))
+
+
+def test_atomic_write_leaves_nothing_on_failure(tmp_path):
+    target = tmp_path / "out.h5"
+    with pytest.raises(RuntimeError):
+        with atomic_h5(target, SCAN_SCHEMA) as f:
+            f["x"] = 1
+            raise RuntimeError("crash mid-write")
+    assert list(tmp_path.iterdir()) == []
+    # an existing file survives a failed overwrite untouched
+    target.write_bytes(b"precious")
+    with pytest.raises(RuntimeError):
+        with atomic_h5(target, SCAN_SCHEMA, force=True) as f:
+            raise RuntimeError("crash")
+    assert target.read_bytes() == b"precious"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.h5"]
+
+
+def test_refuses_to_clobber_without_force(tmp_path):
+    target = tmp_path / "out.h5"
+    target.write_bytes(b"precious")
+    with pytest.raises(FormatError, match="--force"):
+        with atomic_h5(target, SCAN_SCHEMA):
+            pass
+    assert target.read_bytes() == b"precious"
+    with atomic_h5(target, SCAN_SCHEMA, force=True) as f:
+        f.attrs["x"] = 1
+    with h5py.File(target) as f:
+        assert f.attrs["schema"] == SCAN_SCHEMA
+
+
+# ---- CLI ----------------------------------------------------------------------------------
+
+def test_cli_simulate_then_info_json(tmp_path):
+    out = tmp_path / "s.h5"
+    r = CliRunner().invoke(main, ["simulate", *SMALL, "--seed", "2", "-o", str(out), "--json"])
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.output)
+    assert summary["views"] == 6 and summary["bbs"] == 25 and summary["cbctcal_version"] == __version__
+    r = CliRunner().invoke(main, ["info", str(out), "--json"])
+    assert r.exit_code == 0
+    info = json.loads(r.output)
+    assert info["schema"] == SCAN_SCHEMA and info["views"] == 6 and info["truth"] is True
+    assert "simulate" in info["command"]
+
+
+def test_cli_same_command_same_file(tmp_path):
+    a, b = tmp_path / "a.h5", tmp_path / "b.h5"
+    for p in (a, b):
+        assert CliRunner().invoke(main, ["simulate", *SMALL, "--i0", "1e4", "-o", str(p), "-q"]).exit_code == 0
+    with h5py.File(a) as fa, h5py.File(b) as fb:
+        np.testing.assert_array_equal(fa["projections"][()], fb["projections"][()])
+        np.testing.assert_array_equal(fa["truth/bb_uv"][()], fb["truth/bb_uv"][()])
+
+
+def _run(*args):
+    """Run the installed console entry point as a user would (real process, real stderr)."""
+    return subprocess.run([sys.executable, "-m", "cbctcal", *args], capture_output=True, text=True, timeout=120)
+
+
+def test_cli_user_errors_are_one_line_exit_2(tmp_path):
+    existing = tmp_path / "x.h5"
+    existing.write_bytes(b"precious")
+    cases = [
+        ["info", str(tmp_path / "missing.h5")],
+        ["info", str(existing)],  # not HDF5
+        ["simulate", *SMALL, "-o", str(existing)],  # exists, no --force
+        ["simulate", *SMALL, "--phantom", "no-such-phantom", "-o", str(tmp_path / "y.h5")],
+        ["simulate", *SMALL, "--flexmap", "wobbly", "-o", str(tmp_path / "y.h5")],
+        ["simulate", *SMALL, "-o", str(tmp_path / "no-dir" / "y.h5")],
+    ]
+    for args in cases:
+        r = _run(*args)
+        assert r.returncode == 2, (args, r.stderr)
+        assert "Traceback" not in r.stderr
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+        assert len(lines) == 1 and lines[0].startswith("cbctcal: error:"), (args, r.stderr)
+    assert existing.read_bytes() == b"precious"
+    assert not (tmp_path / "y.h5").exists()
+
+
+def test_cli_help_has_examples():
+    for cmd in ("simulate", "info"):
+        r = CliRunner().invoke(main, [cmd, "--help"])
+        assert r.exit_code == 0 and "Example" in r.output
+
+
+def test_bad_phantom_file_is_a_clear_error(tmp_path):
+    p = tmp_path / "p.json"
+    p.write_text(json.dumps({"schema": "cbctcal-phantom", "schema_version": 1, "kind": "two-ring",
+                             "rings": {"n_per_ring": 12}}))
+    r = _run("simulate", *SMALL, "--phantom", str(p), "-o", str(tmp_path / "o.h5"))
+    assert r.returncode == 2 and "ring_diameter" in r.stderr and "Traceback" not in r.stderr
+    p.write_text("{not json")
+    r = _run("simulate", *SMALL, "--phantom", str(p), "-o", str(tmp_path / "o.h5"))
+    assert r.returncode == 2 and "cannot read phantom file" in r.stderr
