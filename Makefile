@@ -1,0 +1,40 @@
+# cbctcal: two commands on a fresh machine (`make demo`, `make test`); both set themselves up.
+SHELL := /bin/bash
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.cbctcal-installed
+DEMO := demo_out
+
+.PHONY: demo test bench sample-data clean help
+
+help:
+	@echo "make demo         set up, then run the pipeline on the bundled phantom and print the summary"
+	@echo "make test         set up, then run the test suite"
+	@echo "make bench        set up, then run the benchmarks (bench/bench_*.py)"
+	@echo "make sample-data  regenerate sample_data/ with cbctcal simulate"
+
+$(STAMP): pyproject.toml
+	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "cbctcal needs Python >= 3.11"'
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+demo: $(STAMP)
+	@mkdir -p $(DEMO)
+	$(BIN)/cbctcal info sample_data/scan_small.h5
+	$(BIN)/cbctcal simulate --views 90 --cols 256 --rows 256 --pitch 1.6 --flexmap linac --seed 1 -o $(DEMO)/scan.h5 --force
+
+bench: $(STAMP)
+	@set -e; for f in bench/bench_*.py; do echo "== $$f"; $(BIN)/python $$f; done
+
+sample-data: $(STAMP)
+	$(BIN)/cbctcal simulate --views 36 --cols 320 --rows 320 --pitch 0.8 --flexmap linac --seed 0 \
+		-o sample_data/scan_small.h5 --force --quiet
+
+clean:
+	rm -rf $(DEMO) .pytest_cache
