@@ -33,7 +33,7 @@ from .phantom import Phantom, phantom_from_json
 SCAN_SCHEMA = "cbctcal-scan"
 BBS_SCHEMA = "cbctcal-bbs"
 #: Newest version of each schema this cbctcal writes and reads.
-SCHEMA_VERSIONS = {SCAN_SCHEMA: 1, BBS_SCHEMA: 1}
+SCHEMA_VERSIONS = {SCAN_SCHEMA: 1, BBS_SCHEMA: 1, "cbctcal-flexmap": 1}
 
 
 class FormatError(CbctcalError):
@@ -94,6 +94,9 @@ def atomic_h5(path: str | Path, schema: str, *, force: bool = False, command: st
             yield f
         if p.exists() and not force:  # appeared while we were writing
             raise FormatError(f"{p} appeared while writing; use --force to overwrite it")
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a finished file gets the usual mode
         os.replace(tmp, p)
     except BaseException:
         try:
@@ -423,3 +426,111 @@ def read_bbs(path: str | Path) -> BBFile:
         truth = _read_truth(f["truth"], p) if "truth" in f else None
         return BBFile(det, nominal, read_phantom(f["phantom"], p), truth, provenance(f),
                       str(f.attrs.get("scan_file", "")))
+
+
+# --------------------------------------------------------------------------------------------
+# Flexmap files (calibrate -> reconstruct / export / QA)
+# --------------------------------------------------------------------------------------------
+
+FLEXMAP_SCHEMA = "cbctcal-flexmap"
+
+
+@dataclass
+class FlexmapFile:
+    """A calibration result: the calibrated orbit and how well each view is known.
+
+    orbit : calibrated orbit (/geometry, readable by :func:`read_orbit` like any orbit).
+    nominal : the nominal orbit it was calibrated against (/nominal).
+    method : calibration method; std : (N, 9) standard errors (mm, deg for angles in the file,
+    radians in memory like the orbit); corr : (N, 9, 9); rms_px, max_px, chi2 : (N,);
+    n_bbs, flags : (N,) int; flag_names : bit -> meaning; summary : orbit summary (JSON);
+    per_view : extra per-view arrays (name -> (N,) array, units in ``per_view_units``);
+    accuracy : errors vs truth (JSON) or None.
+    """
+
+    orbit: Orbit
+    nominal: Orbit
+    method: str
+    std: np.ndarray
+    corr: np.ndarray
+    rms_px: np.ndarray
+    max_px: np.ndarray
+    chi2: np.ndarray
+    n_bbs: np.ndarray
+    flags: np.ndarray
+    flag_names: dict
+    summary: dict
+    per_view: dict = field(default_factory=dict)
+    per_view_units: dict = field(default_factory=dict)
+    accuracy: dict | None = None
+    details: dict = field(default_factory=dict)
+    phantom: Phantom | None = None
+    truth: Truth | None = None
+    bbs_file: str = ""
+    provenance: dict = field(default_factory=dict)
+
+
+def write_flexmap(path: str | Path, fm: FlexmapFile, *, force: bool = False, command: str | None = None) -> None:
+    """Write a ``cbctcal-flexmap`` file (layout in docs/FORMAT.md)."""
+    with atomic_h5(path, FLEXMAP_SCHEMA, force=force, command=command) as f:
+        f.attrs["method"] = fm.method
+        f.attrs["bbs_file"] = fm.bbs_file
+        write_orbit(f.create_group("geometry"), fm.orbit)
+        write_orbit(f.create_group("nominal"), fm.nominal)
+        if fm.phantom is not None:
+            write_phantom(f.create_group("phantom"), fm.phantom)
+        if fm.truth is not None:
+            _write_truth(f.create_group("truth"), fm.truth)
+        c = f.create_group("calibration")
+        c.attrs["flag_names"] = json.dumps({str(k): v for k, v in fm.flag_names.items()})
+        c.attrs["summary"] = json.dumps(fm.summary, default=float)
+        c.attrs["details"] = json.dumps(fm.details, default=float)
+        if fm.accuracy is not None:
+            c.attrs["accuracy"] = json.dumps(fm.accuracy, default=float)
+        std = fm.std.copy()
+        for i, n in enumerate(PARAM_NAMES):
+            if n in ANGLE_PARAMS:
+                std[:, i] = np.degrees(std[:, i])
+        put(c, "std", std, "mm or deg", columns=",".join(PARAM_NAMES),
+            description="one-sigma standard error of each RTK parameter (angles in deg)")
+        put(c, "corr", fm.corr, "1", description="parameter correlation matrix per view")
+        put(c, "residual_rms", fm.rms_px, "px", description="RMS BB reprojection residual")
+        put(c, "residual_max", fm.max_px, "px", description="largest BB reprojection residual")
+        put(c, "chi2", fm.chi2, "1", description="sum of squared sigma-normalised residuals")
+        put(c, "n_bbs", fm.n_bbs.astype(np.int32), "1", description="BBs used")
+        put(c, "flags", fm.flags.astype(np.int32), "1", description="bit mask, see attribute flag_names")
+        phys = fm.orbit.physical()
+        pg = c.create_group("physical")
+        for k, v in phys.items():
+            ang = k in ("eta", "theta", "phi", "gantry_angle")
+            put(pg, k, np.degrees(v) if ang else v,
+                "deg" if ang else ("px" if k.startswith("piercing") else "mm"))
+        vg = c.create_group("per_view")
+        for k, v in fm.per_view.items():
+            put(vg, k, np.asarray(v), fm.per_view_units.get(k, "mm"))
+
+
+def read_flexmap(path: str | Path) -> FlexmapFile:
+    p = str(path)
+    with open_h5(path, FLEXMAP_SCHEMA) as f:
+        if "calibration" not in f or "geometry" not in f:
+            raise FormatError(f"{p}: missing /calibration or /geometry")
+        c = f["calibration"]
+        orbit = read_orbit(f["geometry"], p)
+        nominal = read_orbit(f["nominal"], p)
+        std = _get(c, "std", p).astype(float)
+        for i, n in enumerate(PARAM_NAMES):
+            if n in ANGLE_PARAMS:
+                std[:, i] = np.radians(std[:, i])
+        vg = c.get("per_view")
+        per_view = {k: vg[k][()] for k in vg} if vg is not None else {}
+        units = {k: str(vg[k].attrs.get("units", "")) for k in vg} if vg is not None else {}
+        acc = json.loads(c.attrs["accuracy"]) if "accuracy" in c.attrs else None
+        return FlexmapFile(
+            orbit, nominal, str(f.attrs.get("method", "")), std, _get(c, "corr", p), _get(c, "residual_rms", p),
+            _get(c, "residual_max", p), _get(c, "chi2", p), _get(c, "n_bbs", p).astype(int),
+            _get(c, "flags", p).astype(int), {int(k): v for k, v in json.loads(c.attrs.get("flag_names", "{}")).items()},
+            json.loads(c.attrs.get("summary", "{}")), per_view, units, acc, json.loads(c.attrs.get("details", "{}")),
+            read_phantom(f["phantom"], p) if "phantom" in f else None,
+            _read_truth(f["truth"], p) if "truth" in f else None,
+            str(f.attrs.get("bbs_file", "")), provenance(f))

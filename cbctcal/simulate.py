@@ -91,8 +91,8 @@ def _cyl_chord(sx, sy, sz, dx, dy, dz, cyl):
 
 
 @numba.njit(cache=True)
-def _cyl_sum(sx, sy, sz, ox, oy, oz, cyls, start_k):
-    """Sum of mu * chord over cylinders for the ray from s to point o."""
+def _cyl_sum(sx, sy, sz, ox, oy, oz, cyls, boxes, iu, iv):
+    """Sum of mu * chord over the cylinders whose shadow box holds pixel (iu, iv), for the ray s -> o."""
     dx, dy, dz = ox - sx, oy - sy, oz - sz
     n = math.sqrt(dx * dx + dy * dy + dz * dz)
     dx /= n
@@ -101,7 +101,9 @@ def _cyl_sum(sx, sy, sz, ox, oy, oz, cyls, start_k):
     acc = 0.0
     ss_u = 1.0
     ss_v = 1.0
-    for k in range(start_k, cyls.shape[0]):
+    for k in range(cyls.shape[0]):
+        if iu < boxes[k, 0] or iu > boxes[k, 1] or iv < boxes[k, 2] or iv > boxes[k, 3]:
+            continue
         ch, near = _cyl_chord(sx, sy, sz, dx, dy, dz, cyls[k])
         acc += cyls[k, 8] * ch
         if near:
@@ -111,12 +113,12 @@ def _cyl_sum(sx, sy, sz, ox, oy, oz, cyls, start_k):
 
 
 @numba.njit(cache=True, parallel=True, nogil=True)
-def _render_views(src, pix0, du, dv, n_u, n_v, spheres, sphere_boxes, cyls, ss_sphere, out):
+def _render_views(src, pix0, du, dv, n_u, n_v, spheres, sphere_boxes, cyls, cyl_boxes, ss_sphere, out):
     """Line integrals for a batch of views.
 
     src, pix0, du, dv : (B, 3) source, world position of pixel (0, 0), world step per column and row.
     spheres : (M, 5) cx, cy, cz, radius, mu (world). sphere_boxes : (B, M, 4) u0, u1, v0, v1 (inclusive).
-    cyls : (K, 12) see _cyl_chord. out : (B, n_v, n_u) float64, overwritten.
+    cyls : (K, 12) see _cyl_chord. cyl_boxes : (B, K, 4) pixel boxes holding each cylinder's shadow. out : (B, n_v, n_u) float64, overwritten.
     """
     nb = src.shape[0]
     for b in numba.prange(nb):
@@ -128,7 +130,7 @@ def _render_views(src, pix0, du, dv, n_u, n_v, spheres, sphere_boxes, cyls, ss_s
                 oz = pix0[b, 2] + iu * du[b, 2] + iv * dv[b, 2]
                 val = 0.0
                 if cyls.shape[0] > 0:
-                    val, fu_need, fv_need = _cyl_sum(sx, sy, sz, ox, oy, oz, cyls, 0)
+                    val, fu_need, fv_need = _cyl_sum(sx, sy, sz, ox, oy, oz, cyls, cyl_boxes[b], iu, iv)
                     nsu = int(fu_need)
                     nsv = int(fv_need)
                     if nsu * nsv > 1:
@@ -140,7 +142,8 @@ def _render_views(src, pix0, du, dv, n_u, n_v, spheres, sphere_boxes, cyls, ss_s
                                 v2, _, _ = _cyl_sum(sx, sy, sz,
                                                     ox + fu * du[b, 0] + fv * dv[b, 0],
                                                     oy + fu * du[b, 1] + fv * dv[b, 1],
-                                                    oz + fu * du[b, 2] + fv * dv[b, 2], cyls, 0)
+                                                    oz + fu * du[b, 2] + fv * dv[b, 2], cyls, cyl_boxes[b],
+                                                    iu, iv)
                                 acc += v2
                         val = acc / (nsu * nsv)
                 out[b, iv, iu] = val
@@ -206,22 +209,42 @@ class SimulationSettings:
             raise SimulationError("sphere supersampling must be 1..32")
 
 
-def _sphere_boxes(orbit: Orbit, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
-    """(N, M, 4) inclusive pixel boxes (u0, u1, v0, v1) that contain every sphere's shadow."""
+def _shadow_boxes(orbit: Orbit, corners: np.ndarray) -> np.ndarray:
+    """(N, M, 4) inclusive pixel boxes (u0, u1, v0, v1) holding the shadow of each convex hull.
+
+    ``corners`` (M, C, 3): points whose convex hull contains object m (the shadow of a convex set
+    lies within the convex hull of its corners' shadows). Empty boxes are (0, -1, 0, -1).
+    """
     det = orbit.detector
-    corners = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], float)
-    # circumscribed cube corners, padded: the shadow of the sphere lies within the shadow of the cube
-    pts = centres[:, None, :] + corners[None] * radii[:, None, None] * 1.01
-    uv = orbit.project(pts.reshape(-1, 3)).reshape(len(orbit), len(centres), 8, 2)
+    m, c = corners.shape[:2]
+    uv = orbit.project(corners.reshape(-1, 3)).reshape(len(orbit), m, c, 2)
     lo = np.floor(uv.min(axis=2)) - 1
     hi = np.ceil(uv.max(axis=2)) + 1
     box = np.stack([lo[..., 0], hi[..., 0], lo[..., 1], hi[..., 1]], -1)
+    empty = (hi[..., 0] < 0) | (lo[..., 0] > det.n_u - 1) | (hi[..., 1] < 0) | (lo[..., 1] > det.n_v - 1)
     box[..., 0:2] = np.clip(box[..., 0:2], 0, det.n_u - 1)
     box[..., 2:4] = np.clip(box[..., 2:4], 0, det.n_v - 1)
-    empty = (uv.max(axis=2)[..., 0] < 0) | (uv.min(axis=2)[..., 0] > det.n_u - 1) | \
-            (uv.max(axis=2)[..., 1] < 0) | (uv.min(axis=2)[..., 1] > det.n_v - 1)
-    box[empty] = (0, -1, 0, -1)  # empty range
+    box[empty] = (0, -1, 0, -1)
     return box.astype(np.int64)
+
+
+_CUBE = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], float)
+
+
+def _sphere_corners(centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    return centres[:, None, :] + _CUBE[None] * radii[:, None, None] * 1.01
+
+
+def _cylinder_corners(cyls) -> np.ndarray:
+    out = []
+    for c in cyls:
+        a = np.asarray(c.axis, float)
+        e1 = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(a, e1)
+        frame = np.stack([e1 * c.radius * 1.01, e2 * c.radius * 1.01, a * c.length / 2 * 1.001])
+        out.append(np.asarray(c.center, float) + _CUBE @ frame)
+    return np.array(out).reshape(-1, 8, 3)
 
 
 def _cylinder_table(orbit: Orbit, phantom: Phantom, settings: SimulationSettings) -> np.ndarray:
@@ -265,10 +288,11 @@ def line_integrals(orbit: Orbit, phantom: Phantom, settings: SimulationSettings 
     centres = phantom.world_bbs()
     radii = phantom.bb_diameters / 2
     spheres = np.concatenate([centres, radii[:, None], np.full((len(radii), 1), phantom.bb_mu)], 1)
-    boxes = _sphere_boxes(orbit, centres, radii)
+    boxes = _shadow_boxes(orbit, _sphere_corners(centres, radii))
     cyls = _cylinder_table(orbit, phantom, settings)
+    cyl_boxes = _shadow_boxes(orbit, _cylinder_corners(phantom.world_cylinders()))
     out = np.empty((len(orbit), det.n_v, det.n_u))
-    _render_views(src, pix0, du, dv, det.n_u, det.n_v, spheres, boxes, cyls, int(settings.ss_sphere), out)
+    _render_views(src, pix0, du, dv, det.n_u, det.n_v, spheres, boxes, cyls, cyl_boxes, int(settings.ss_sphere), out)
     return out
 
 
