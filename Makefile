@@ -27,7 +27,6 @@ test: $(STAMP)
 demo: $(STAMP)
 	@mkdir -p $(DEMO)
 	$(BIN)/cbctcal info sample_data/scan_small.h5
-	$(BIN)/cbctcal simulate --views 90 --cols 256 --rows 256 --pitch 1.6 --flexmap linac --seed 1 -o $(DEMO)/scan.h5 --force
 
 bench: $(STAMP)
 	@set -e; for f in bench/bench_*.py; do echo "== $$f"; $(BIN)/python $$f; done
