@@ -204,6 +204,60 @@ def info(file, as_json, quiet):
         flexmap_table(summary["flexmap_peak"], title="true flexmap (peak |deviation| over the orbit)")
 
 
+@main.command()
+@click.argument("scan", type=click.Path(path_type=Path))
+@click.option("--phantom", default=None,
+              help="Phantom by name or .json path, overriding the one stored in the scan (e.g. for a real scan).")
+@click.option("--min-found", default=12, show_default=True, type=click.IntRange(0),
+              help="A view needs this many ring BBs to be usable for calibration (view_ok).")
+@click.option("--min-per-ring", default=5, show_default=True, type=click.IntRange(0),
+              help="... and at least this many in every ring.")
+@click.option("--max-shift", default=None, type=click.FloatRange(min=1),
+              help="Largest shift between the nominal and the actual projection searched, px "
+                   "[default: 25 % of the smaller detector side].")
+@common_options
+def detect(scan, phantom, min_found, min_per_ring, max_shift, output, force, quiet, as_json):
+    """Find, label and localise every BB of the phantom in every projection.
+
+    For each view: the tube's and wire's background is removed (opening along the phantom
+    axis), shadows are segmented, matched to the phantom projected with the scan's nominal
+    geometry, and labelled (ring, index) as the phantom file defines them; the n-fold symmetry
+    is resolved by the marker BB if the phantom has one, else by the nominal gantry angle (the
+    summary says which). Centres are intensity-weighted centroids of the line integrals with a
+    local background, with a one-sigma uncertainty. BBs that are merged with another shadow, off
+    the panel, missing or rejected are NaN with a status code; views with too few BBs are
+    flagged (view_ok = false) with the reason. The output (cbctcal-bbs) carries the nominal
+    geometry and the phantom, so `cbctcal calibrate` needs only it. See docs/DETECT.md.
+
+    \b
+    Example:
+      cbctcal detect scan.h5 -o bbs.h5
+      cbctcal detect scan.h5 -o bbs.h5 --json | jq .status_counts
+    """
+    from .detect import DetectSettings, detect_scan, summarise
+    from .io import check_output, read_scan_info, write_bbs
+    from .phantom import load_phantom
+
+    check_output(output, force)
+    info = read_scan_info(scan)
+    ph = load_phantom(phantom) if phantom else None
+    settings = DetectSettings(min_found=min_found, min_per_ring=min_per_ring, max_shift=max_shift)
+    with progress_bar(info.n_views, "detect", quiet or as_json) as adv:
+        det, info = detect_scan(info, phantom=ph, settings=settings, progress=adv)
+    write_bbs(output, det, info, force=force)
+    summary = {"output": str(output), **summarise(det)}
+    report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal detect -> {output}")
+    if not as_json and not quiet:
+        for k, v in summary["status_counts"].items():
+            click.echo(f"  {k}: {v}")
+        for k, v in summary["rejections"].items():
+            click.echo(f"  rejected/fallback - {k}: {v}")
+        bad = summary["views_not_ok_reasons"]
+        if bad:
+            click.echo(f"  {summary['views_not_ok']} views not usable, e.g. " +
+                       "; ".join(f"view {k}: {v}" for k, v in list(bad.items())[:3]), err=True)
+
+
 def _load_flex(spec: str):
     from .geometry import FLEX_PRESETS, FlexModel
 
