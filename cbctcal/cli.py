@@ -205,6 +205,73 @@ def info(file, as_json, quiet):
 
 
 @main.command()
+@click.argument("bbs", type=click.Path(path_type=Path))
+@click.option("--method", type=click.Choice(["refine", "cho", "dlt", "smooth", "single-bb"]), default="refine",
+              show_default=True,
+              help="refine: per-view Levenberg-Marquardt from Cho's closed form (DLT fallback), with standard "
+                   "errors; cho: closed form only; dlt: normalised DLT; smooth: whole orbit as Fourier series "
+                   "in gantry angle (order by cross-validation; steps and deviating views detected); "
+                   "single-bb: detector shifts from one BB (Fahrig & Holdsworth 2000), for comparison.")
+@click.option("--bb", type=int, default=None, help="BB index for single-bb (default: nearest the isocentre).")
+@click.option("--max-rms", default=1.0, show_default=True, type=click.FloatRange(min=0),
+              help="Flag a view whose BB residual RMS exceeds this, px.")
+@click.option("--max-chi2", default=25.0, show_default=True, type=click.FloatRange(min=0),
+              help="Flag a view whose reduced chi-square (residual/sigma) exceeds this.")
+@click.option("--no-robust", is_flag=True, help="Plain least squares (no Huber down-weighting of outlier BBs).")
+@common_options
+def calibrate(bbs, method, bb, max_rms, max_chi2, no_robust, output, force, quiet, as_json):
+    """Turn labelled BB positions (from `cbctcal detect`) into the 9-DOF geometry of every view.
+
+    Writes a cbctcal-flexmap file: the calibrated orbit (RTK parameters, physical form, 3x4
+    matrices) with per-view standard errors, residuals and flags, the orbit summary (rotation
+    axis, isocentre, SID/SDD, trajectories, piercing points, phantom pose), the nominal orbit,
+    and, for simulated input, the errors against the truth. Views that cannot be calibrated are
+    flagged and filled from their neighbours in gantry angle. See docs/CALIBRATE.md.
+
+    \b
+    Example:
+      cbctcal calibrate bbs.h5 -o flexmap.h5
+      cbctcal calibrate bbs.h5 --method smooth -o flexmap_smooth.h5 --json | jq .vs_truth
+    """
+    from .calibrate import calibrate_file
+
+    with progress_bar(0, "calibrate", True) as adv:
+        res, head = calibrate_file(bbs, output, method=method, force=force, bb=bb, max_rms_px=max_rms,
+                                   max_chi2_dof=max_chi2, robust=not no_robust, progress=adv)
+    report(head, as_json=as_json, quiet=quiet, title=f"cbctcal calibrate ({method}) -> {output}")
+    if not as_json and not quiet:
+        _calibration_table(res)
+
+
+def _calibration_table(res) -> None:
+    """Per-parameter range over views of the calibrated flexmap (deviation from nominal)."""
+    import numpy as np
+    from rich.console import Console
+    from rich.table import Table
+
+    from .geometry import ANGLE_PARAMS, PARAM_NAMES
+
+    d = res.orbit.params - res.nominal.params
+    t = Table(title="flexmap: calibrated - nominal over views (and median standard error)")
+    for c in ("parameter", "min", "max", "median std err", "units"):
+        t.add_column(c)
+    for i, n in enumerate(PARAM_NAMES):
+        k = np.degrees(1) if n in ANGLE_PARAMS else 1.0
+        dd = d[:, i] if n not in ANGLE_PARAMS else (d[:, i] + np.pi) % (2 * np.pi) - np.pi
+        se = np.nanmedian(res.fits.std[:, i]) * k if np.any(np.isfinite(res.fits.std[:, i])) else float("nan")
+        t.add_row(n, f"{dd.min() * k:.4g}", f"{dd.max() * k:.4g}", f"{se:.3g}", "deg" if n in ANGLE_PARAMS else "mm")
+    Console().print(t)
+    if res.accuracy is not None:
+        t2 = Table(title="against the simulated truth (after 6-DOF alignment)")
+        for c in ("quantity", "RMS", "max", "units"):
+            t2.add_column(c)
+        for k, v in res.accuracy.items():
+            if isinstance(v, dict) and "rms" in v:
+                t2.add_row(k, f"{v['rms']:.4g}", f"{v.get('max', float('nan')):.4g}", v.get("units", ""))
+        Console().print(t2)
+
+
+@main.command()
 @click.argument("scan", type=click.Path(path_type=Path))
 @click.option("--phantom", default=None,
               help="Phantom by name or .json path, overriding the one stored in the scan (e.g. for a real scan).")

@@ -718,18 +718,14 @@ def params_from_general_matrix_mm(m) -> np.ndarray:
         # RTK: M[:, :3] ~ [[-sdd, 0, u0], [0, -sdd, v0], [0, 0, 1]] R, so flip rows 0, 1 of q.
         f2 = np.diag([-1.0, -1.0, 1.0])
         k, q = k @ f2, f2 @ q
-        # sign of the overall scale: points in front have w = r2 . (X - C) < 0, i.e. the source
-        # lies on +r2 from the scene; det(q) must be +1 for a non-mirrored panel.
-        if np.linalg.det(q) < 0:
-            raise GeometryError(f"view {i}: matrix implies a mirrored detector")
+        if np.linalg.det(q) < 0:  # M's overall sign is arbitrary: -M = K (-Q)
+            q = -q
         sdd = -0.5 * (k[0, 0] + k[1, 1])
         if sdd <= 0:
             raise GeometryError(f"view {i}: matrix implies a negative source-detector distance")
         s_r = q @ c
         if s_r[2] <= 0:
-            # the overall sign of M is arbitrary: flip to the solution with the source in front
-            q = np.diag([-1.0, -1.0, 1.0]) @ q
-            raise GeometryError(f"view {i}: the scene lies behind the source")
+            raise GeometryError(f"view {i}: matrix implies a mirrored detector or an isocentre behind the source")
         u0, v0 = k[0, 2], k[1, 2]
         g, out_, in_ = euler_from_rotation(q)[0]
         out[i] = (s_r[2], sdd, g, s_r[0] - u0, s_r[1] - v0, out_, in_, s_r[0], s_r[1])

@@ -1,0 +1,249 @@
+"""Closed-form, non-iterative per-view geometry from the two rings (Cho et al. 2005).
+
+Projective route (derivation and sources in ``docs/CALIBRATE.md``), in detector millimetres:
+
+1. fit a conic to each ring's image points;
+2. projected ring centre = common point of the lines joining opposite BBs (j, j + n/2) - not the
+   ellipse centre;
+3. vanishing line ``l`` of the (parallel) ring planes = polar of the projected centre w.r.t. the
+   ring's conic (the polar of a circle's centre is the line at infinity); without opposite pairs,
+   ``l`` is fitted through the vanishing points of parallel chords of the two rings;
+4. images of the circular points = intersections of ``l`` with each conic (complex pair);
+5. vanishing point ``v`` of the phantom axis = common point of the lines joining same-azimuth BBs
+   of the two rings;
+6. image of the absolute conic ``w`` (zero skew, square mm pixels: 4 unknowns up to scale) from
+   ``I^T w I = 0`` (2 real equations per ring) and the pole-polar relation ``w v ~ l``; then
+   ``sdd``, ``u0``, ``v0``;
+7. rotation from the directions of the axis and of the BB diameters (back-projected vanishing
+   points, signs from the BB order) by orthogonal Procrustes;
+8. source position linearly from all points (each ray through the source).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry import Detector, euler_from_rotation
+
+
+class ChoFailure(Exception):
+    """The closed form is undefined for this view (too few BBs for a step, or degenerate)."""
+
+
+@dataclass
+class RingStructure:
+    """Index pairs derived from the phantom's BB positions (generic, not tied to 12 per ring)."""
+
+    rings: list[np.ndarray]             # BB indices of ring 0 and ring 1
+    opposite: list[list[tuple[int, int]]]  # per ring: (a, b) with azimuth(b) = azimuth(a) + 180
+    across: list[tuple[int, int]]       # (ring-0 BB, ring-1 BB) at the same azimuth
+    axis_world: np.ndarray              # unit phantom axis (ring 0 -> ring 1), calibration frame
+
+
+def ring_structure(points: np.ndarray, labels: np.ndarray) -> RingStructure:
+    rings = [np.flatnonzero(labels[:, 0] == r) for r in (0, 1)]
+    if min(len(r) for r in rings) < 5:
+        raise ChoFailure("the phantom needs two rings of >= 5 BBs")
+    c = [points[r].mean(0) for r in rings]
+    axis = c[1] - c[0]
+    axis /= np.linalg.norm(axis)
+    # in-plane reference for azimuths
+    e1 = points[rings[0][0]] - c[0]
+    e1 -= axis * (e1 @ axis)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    az = {}
+    for ri, r in enumerate(rings):
+        for b in r:
+            d = points[b] - c[ri]
+            az[b] = np.arctan2(d @ e2, d @ e1)
+    tol = 1e-3
+
+    def same(a, b):
+        return abs((a - b + np.pi) % (2 * np.pi) - np.pi) < tol
+
+    opposite = [[(a, b) for a in r for b in r if a < b and same(az[a] + np.pi, az[b])] for r in rings]
+    across = [(a, b) for a in rings[0] for b in rings[1] if same(az[a], az[b])]
+    return RingStructure(rings, opposite, across, axis)
+
+
+def _fit_conic(x: np.ndarray) -> np.ndarray:
+    """Algebraic conic through >= 5 normalised homogeneous points (x[:, 2] = 1): symmetric 3x3."""
+    u, v = x[:, 0], x[:, 1]
+    a = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], 1)
+    _, _, vt = np.linalg.svd(a)
+    c = vt[-1]
+    return np.array([[c[0], c[1] / 2, c[3] / 2], [c[1] / 2, c[2], c[4] / 2], [c[3] / 2, c[4] / 2, c[5]]])
+
+
+def _unit(h):
+    return h / np.linalg.norm(h)
+
+
+def _common_point(lines: list[np.ndarray]) -> np.ndarray:
+    """Least-squares common point (homogeneous) of >= 2 lines, each scaled to unit normal."""
+    a = np.array([l / np.linalg.norm(l[:2]) for l in lines])
+    _, _, vt = np.linalg.svd(a)
+    return vt[-1]
+
+
+def _direction_sign(vp: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Sign s such that s * vp is the image of the 3-D direction from point A to point B.
+
+    With depths z > 0, K (B - A) = z_B b - z_A a: the coefficient of b must be positive and that of a
+    negative (a, b homogeneous with third coordinate 1).
+    """
+    coef, *_ = np.linalg.lstsq(np.stack([b, a], 1), vp, rcond=None)
+    return 1.0 if coef[0] - coef[1] > 0 else -1.0
+
+
+def _circular_point_rows(c: np.ndarray, l: np.ndarray) -> list[np.ndarray]:
+    """Rows of the linear constraints on w = (w1, w2, w3, w4) from l ∩ conic c."""
+    _, _, vt = np.linalg.svd(l[None, :])
+    p, q = vt[1], vt[2]  # two points spanning l
+    a2, a1, a0 = q @ c @ q, 2 * p @ c @ q, p @ c @ p
+    roots = np.roots([a2, a1, a0]) if abs(a2) > 1e-300 else np.array([-a0 / a1])
+    rows = []
+    for t in roots[:1] if np.iscomplexobj(roots) and abs(roots[0].imag) > 0 else roots:
+        x = p + t * q
+        r = np.array([x[0] ** 2 + x[1] ** 2, 2 * x[0] * x[2], 2 * x[1] * x[2], x[2] ** 2])
+        if np.iscomplexobj(r):
+            rows += [r.real, r.imag]
+        else:
+            rows.append(r)
+    return [r / np.linalg.norm(r) for r in rows]
+
+
+def cho_view(uv_px: np.ndarray, mask: np.ndarray, points: np.ndarray, rs: RingStructure,
+             detector: Detector) -> np.ndarray:
+    """The 9 RTK parameters (mm, rad) of one view from its labelled BB images; raises :class:`ChoFailure`."""
+    xmm = np.empty((uv_px.shape[0], 3))
+    xmm[:, 0] = detector.origin_u + uv_px[:, 0] * detector.pitch_u
+    xmm[:, 1] = detector.origin_v + uv_px[:, 1] * detector.pitch_v
+    xmm[:, 2] = 1.0
+    ok = mask.copy()
+    # similarity normalisation (keeps the zero-skew, square-pixel form of w)
+    cen = xmm[ok, :2].mean(0)
+    s = np.sqrt(2) / np.mean(np.linalg.norm(xmm[ok, :2] - cen, axis=1))
+    t = np.array([[s, 0, -s * cen[0]], [0, s, -s * cen[1]], [0, 0, 1.0]])
+    y = xmm @ t.T
+
+    conics, polars = [], []
+    for ri, r in enumerate(rs.rings):
+        rr = r[ok[r]]
+        if len(rr) < 5:
+            raise ChoFailure(f"ring {ri}: {len(rr)} BBs, a conic needs 5")
+        c = _fit_conic(y[rr])
+        conics.append(c)
+        pairs = [(a, b) for a, b in rs.opposite[ri] if ok[a] and ok[b]]
+        if len(pairs) >= 2:
+            centre = _common_point([np.cross(y[a], y[b]) for a, b in pairs])
+            polars.append(_unit(c @ centre))
+    # vanishing line of the ring planes
+    if polars:
+        l = polars[0]
+        for p_ in polars[1:]:
+            l = l + (p_ if p_ @ l > 0 else -p_)
+        l = _unit(l)
+    else:  # vanishing points of parallel chords (same azimuths in both rings)
+        acr = [(a, b) for a, b in rs.across if ok[a] and ok[b]]
+        vps = []
+        for i in range(len(acr)):
+            for j in range(i + 1, len(acr)):
+                l0 = np.cross(y[acr[i][0]], y[acr[j][0]])
+                l1 = np.cross(y[acr[i][1]], y[acr[j][1]])
+                vps.append(_unit(np.cross(l0, l1)))
+        if len(vps) < 2:
+            raise ChoFailure("no opposite BB pairs and too few parallel chords for the vanishing line")
+        _, _, vt = np.linalg.svd(np.array(vps))
+        l = vt[-1]
+    # vanishing point of the axis
+    acr = [(a, b) for a, b in rs.across if ok[a] and ok[b]]
+    if len(acr) < 2:
+        raise ChoFailure("fewer than 2 same-azimuth BB pairs across the rings")
+    v = _common_point([np.cross(y[a], y[b]) for a, b in acr])
+    # image of the absolute conic w = [[w1, 0, w2], [0, w1, w3], [w2, w3, w4]]
+    rows = []
+    for c in conics:
+        rows += _circular_point_rows(c, l)
+    lx = np.array([[0, -l[2], l[1]], [l[2], 0, -l[0]], [-l[1], l[0], 0]])
+    av = np.array([[v[0], v[2], 0, 0], [v[1], 0, v[2], 0], [0, v[0], v[1], v[2]]])
+    for r in lx @ av:
+        rows.append(r / np.linalg.norm(r) if np.linalg.norm(r) > 0 else r)
+    _, sv, vt = np.linalg.svd(np.array(rows))
+    w = vt[-1]
+    if abs(w[0]) < 1e-12 * np.linalg.norm(w):
+        raise ChoFailure("degenerate image of the absolute conic")
+    w = w / w[0]
+    u0n, v0n = -w[1], -w[2]
+    f2 = w[3] - u0n ** 2 - v0n ** 2
+    if not f2 > 0:
+        raise ChoFailure("the image of the absolute conic is not positive definite (noise or degeneracy)")
+    sdd = np.sqrt(f2) / s
+    u0, v0 = u0n / s + cen[0], v0n / s + cen[1]
+    # back-projection to directions in RTK's rotated frame: D = (u - u0, v - v0, -sdd)
+    mback = np.array([[1.0, 0, -u0], [0, 1.0, -v0], [0, 0, -sdd]])
+    tinv = np.linalg.inv(t)
+    l_mm = t.T @ l  # line in mm coordinates
+    v_mm = tinv @ v
+    dirs_img, dirs_world, wts = [], [], []
+    # axis direction (ring 0 -> ring 1)
+    sg = np.mean([_direction_sign(v_mm, xmm[a], xmm[b]) for a, b in acr])
+    dirs_img.append(_unit(mback @ (np.sign(sg) * v_mm)))
+    dirs_world.append(rs.axis_world)
+    n_diam = 0
+    for ri in range(2):
+        for a, b in rs.opposite[ri]:
+            if not (ok[a] and ok[b]):
+                continue
+            vp = np.cross(l_mm, np.cross(xmm[a], xmm[b]))
+            vp = vp * _direction_sign(vp, xmm[a], xmm[b])
+            dirs_img.append(_unit(mback @ vp))
+            dirs_world.append(_unit(points[b] - points[a]))
+            n_diam += 1
+    if n_diam == 0:  # chords within a ring instead of diameters
+        for ri in range(2):
+            rr = rs.rings[ri][ok[rs.rings[ri]]]
+            for i in range(len(rr) - 1):
+                a, b = rr[i], rr[i + 1]
+                vp = np.cross(l_mm, np.cross(xmm[a], xmm[b]))
+                vp = vp * _direction_sign(vp, xmm[a], xmm[b])
+                dirs_img.append(_unit(mback @ vp))
+                dirs_world.append(_unit(points[b] - points[a]))
+                n_diam += 1
+    wts = np.array([max(n_diam, 1)] + [1.0] * n_diam)
+    h = np.einsum("k,ki,kj->ij", wts, np.array(dirs_img), np.array(dirs_world))
+    uu, _, vvt = np.linalg.svd(h)
+    rot = uu @ np.diag([1, 1, np.linalg.det(uu @ vvt)]) @ vvt  # world -> rotated frame
+    # source position S (rotated frame): ray (R X - S) parallel to m = mback @ x
+    a_rows, b_rows = [], []
+    for i in np.flatnonzero(ok):
+        m = mback @ xmm[i]
+        m = m / np.linalg.norm(m)
+        mx = np.array([[0, -m[2], m[1]], [m[2], 0, -m[0]], [-m[1], m[0], 0]])
+        a_rows.append(mx)
+        b_rows.append(np.cross(m, rot @ points[i]))
+    src, *_ = np.linalg.lstsq(np.concatenate(a_rows), np.concatenate(b_rows), rcond=None)
+    sx, sy, sid = src
+    if not sid > 0:
+        raise ChoFailure("the source came out behind the isocentre")
+    g, out_, in_ = euler_from_rotation(rot)[0]
+    return np.array([sid, sdd, g, sx - u0, sy - v0, out_, in_, sx, sy])
+
+
+def cho_fit(obs, progress=None):
+    """Closed form for every usable view: (params (N, 9) with NaN rows where it failed, reasons)."""
+    rs = ring_structure(obs.points, obs.labels)
+    out = np.full((obs.n_views, 9), np.nan)
+    why = {}
+    for i in range(obs.n_views):
+        if obs.usable[i]:
+            try:
+                out[i] = cho_view(obs.uv[i], obs.mask[i], obs.points, rs, obs.detector)
+            except (ChoFailure, np.linalg.LinAlgError) as e:
+                why[i] = str(e)
+        if progress:
+            progress(1)
+    return out, why

@@ -1,0 +1,178 @@
+"""Checked calibration inputs and the per-view result container."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import CbctcalError
+from ..geometry import Detector, Orbit, wrap_angle
+
+#: Per-view flag bits (``CalibrationResult.flags``).
+FLAG_TOO_FEW = 1        # too few BBs: not calibrated
+FLAG_FILLED = 2         # parameters filled from neighbouring views in gantry angle
+FLAG_FAILED = 4         # the fit failed (closed form or optimiser)
+FLAG_RESIDUAL = 8       # residuals above the threshold: do not trust
+FLAG_FALLBACK = 16      # started from / fell back to DLT instead of Cho
+FLAG_OUTLIERS = 32      # some BBs were down-weighted by the robust loss
+FLAG_DEVIATES = 64      # smooth: view deviates from the smooth orbit; its own estimate is kept
+FLAG_MISSING_BBS = 128  # some BBs missing (larger uncertainty; see std errors)
+FLAG_STEP = 256         # smooth: a step in the orbit was detected at this view
+FLAG_NAMES = {
+    FLAG_TOO_FEW: "too few BBs", FLAG_FILLED: "filled from neighbours", FLAG_FAILED: "fit failed",
+    FLAG_RESIDUAL: "residual above threshold", FLAG_FALLBACK: "DLT fallback",
+    FLAG_OUTLIERS: "outliers down-weighted", FLAG_DEVIATES: "deviates from smooth orbit",
+    FLAG_MISSING_BBS: "BBs missing", FLAG_STEP: "orbit step here",
+}
+#: Flags that mean "this view's geometry is not a good measurement".
+BAD_FLAGS = FLAG_TOO_FEW | FLAG_FILLED | FLAG_FAILED | FLAG_RESIDUAL
+
+
+def flag_words(bits: int) -> list[str]:
+    return [name for b, name in FLAG_NAMES.items() if bits & b]
+
+
+class CalibrationError(CbctcalError, ValueError):
+    """Input that cannot be calibrated (no usable view, malformed arrays)."""
+
+
+@dataclass
+class Observations:
+    """Checked per-view BB observations.
+
+    points : (M, 3) BB centres in the calibration frame (the phantom as placed by its pose), mm.
+    uv : (N, M, 2) measured pixel indices, NaN where missing.
+    sigma : (N, M) one-sigma per coordinate, px (NaN where missing).
+    mask : (N, M) usable observation.
+    labels : (M, 2) (ring, index); ring -1 = marker.
+    usable : (N,) enough BBs to calibrate (``min_per_ring`` in each ring, ``min_total`` overall).
+    """
+
+    points: np.ndarray
+    uv: np.ndarray
+    sigma: np.ndarray
+    mask: np.ndarray
+    labels: np.ndarray
+    usable: np.ndarray
+    detector: Detector
+    nominal: Orbit
+
+    @property
+    def n_views(self) -> int:
+        return self.uv.shape[0]
+
+
+def check_observations(uv, sigma, labels, points, nominal: Orbit, view_ok=None, *,
+                       min_per_ring: int = 4, min_total: int = 9, default_sigma: float = 0.1) -> Observations:
+    """Validate arrays and decide which views can be calibrated; raises :class:`CalibrationError`."""
+    uv = np.array(uv, dtype=float)
+    pts = np.asarray(points, float)
+    labels = np.asarray(labels)
+    if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
+        raise CalibrationError("phantom BB positions must be finite, shape (M, 3)")
+    m = pts.shape[0]
+    if uv.ndim != 3 or uv.shape[2] != 2 or uv.shape[1] != m:
+        raise CalibrationError(f"BB positions must have shape (views, {m}, 2), got {uv.shape}")
+    n = uv.shape[0]
+    if n != len(nominal):
+        raise CalibrationError(f"{n} views of BBs but the nominal orbit has {len(nominal)} views")
+    if labels.shape != (m, 2):
+        raise CalibrationError(f"BB labels must have shape ({m}, 2), got {labels.shape}")
+    if sigma is None:
+        sigma = np.full((n, m), default_sigma)
+    sigma = np.array(sigma, dtype=float)
+    if sigma.shape != (n, m):
+        raise CalibrationError(f"BB sigma must have shape ({n}, {m}), got {sigma.shape}")
+    mask = np.all(np.isfinite(uv), -1)
+    bad_sigma = mask & ~(np.isfinite(sigma) & (sigma > 0))
+    if np.any(bad_sigma):
+        v, b = np.argwhere(bad_sigma)[0]
+        raise CalibrationError(f"view {v}, BB {b}: a position without a positive finite uncertainty (sigma)")
+    if np.any(np.abs(uv[mask]) > 1e7):
+        raise CalibrationError("BB positions are absurdly large (not pixel indices?)")
+    uv[~mask] = np.nan
+    sigma = np.where(mask, sigma, np.nan)
+    per_ring = [np.sum(mask[:, labels[:, 0] == r], 1) for r in (0, 1)]
+    usable = (per_ring[0] >= min_per_ring) & (per_ring[1] >= min_per_ring) & (mask.sum(1) >= min_total)
+    if view_ok is not None:
+        usable &= np.asarray(view_ok, bool)
+    if not np.any(usable):
+        raise CalibrationError(
+            f"no view has enough BBs to calibrate (need >= {min_per_ring} in each ring and >= {min_total} in all; "
+            f"best view has {int(mask.sum(1).max())})")
+    return Observations(pts, uv, sigma, mask, labels, usable, nominal.detector, nominal)
+
+
+def unwrap_gantry(params: np.ndarray, nominal_params: np.ndarray) -> np.ndarray:
+    """Put each angle within pi of the nominal one (angles come back wrapped from decompositions)."""
+    p = np.array(params, float)
+    for k in (2, 5, 6):
+        p[:, k] = nominal_params[:, k] + wrap_angle(p[:, k] - nominal_params[:, k])
+    return p
+
+
+def fill_from_neighbours(params: np.ndarray, good: np.ndarray, nominal_params: np.ndarray) -> np.ndarray:
+    """Replace rows not ``good`` by interpolating the deviation from nominal in gantry angle (periodic)."""
+    p = np.array(params, float)
+    if np.all(good):
+        return p
+    g = nominal_params[:, 2]
+    dev = unwrap_gantry(p, nominal_params) - nominal_params
+    gg = g[good]
+    order = np.argsort(gg)
+    span = g.max() - g.min()
+    period = 2 * np.pi if span > 1.5 * np.pi else None
+    for k in range(9):
+        if period is not None:
+            p[~good, k] = nominal_params[~good, k] + np.interp(g[~good], gg[order], dev[good, k][order], period=period)
+        else:
+            p[~good, k] = nominal_params[~good, k] + np.interp(g[~good], gg[order], dev[good, k][order])
+    return p
+
+
+@dataclass
+class ViewFits:
+    """Per-view calibration results (all views; see ``flags``).
+
+    params : (N, 9) RTK parameters, mm and radians.
+    std : (N, 9) standard errors, same units (NaN where not computed).
+    corr : (N, 9, 9) correlation matrices (NaN where not computed).
+    rms_px, max_px : (N,) reprojection residual of the BBs used, px.
+    chi2 : (N,) sum of squared sigma-normalised residuals; ``dof`` (N,) its degrees of freedom.
+    n_bbs : (N,) BBs used.
+    flags : (N,) bit mask of ``FLAG_*``.
+    """
+
+    params: np.ndarray
+    std: np.ndarray
+    corr: np.ndarray
+    rms_px: np.ndarray
+    max_px: np.ndarray
+    chi2: np.ndarray
+    dof: np.ndarray
+    n_bbs: np.ndarray
+    flags: np.ndarray
+    info: dict = field(default_factory=dict)
+
+    @classmethod
+    def empty(cls, n: int) -> "ViewFits":
+        nan = np.full(n, np.nan)
+        return cls(np.full((n, 9), np.nan), np.full((n, 9), np.nan), np.full((n, 9, 9), np.nan), nan.copy(),
+                   nan.copy(), nan.copy(), np.zeros(n, int), np.zeros(n, int), np.zeros(n, int))
+
+
+def residual_stats(params: np.ndarray, obs: Observations, views=None):
+    """Reprojection residual RMS and max (px) and chi2 per view at ``params`` (all views or ``views``)."""
+    from ..geometry import project_with_jacobian
+
+    idx = np.arange(obs.n_views) if views is None else np.asarray(views)
+    uv = project_with_jacobian(params[idx], obs.detector, obs.points, jacobian=False)
+    d = uv - obs.uv[idx]
+    m = obs.mask[idx]
+    r2 = np.where(m, np.sum(d ** 2, -1), 0.0)
+    nb = m.sum(1)
+    rms = np.sqrt(r2.sum(1) / np.maximum(nb, 1))
+    mx = np.sqrt(r2.max(1))
+    chi2 = np.sum(np.where(m, r2 / np.where(m, obs.sigma[idx], 1.0) ** 2, 0.0), 1)
+    return rms, mx, chi2, nb

@@ -1,0 +1,196 @@
+"""Orbit summary, rigid alignment to a reference, accuracy against truth and the Cramer-Rao bound."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from ..geometry import Orbit, project_with_jacobian, rotation_from_vector, transform_orbit, wrap_angle
+
+#: Physical quantities scored per view, in the nominal view's frame (u lateral, v axial, w toward
+#: the source): mm and radians.
+PHYS_NAMES = ("source_u", "source_v", "source_w", "detector_u", "detector_v", "detector_w",
+              "eta", "theta", "phi", "gantry")
+PHYS_UNITS = ("mm",) * 6 + ("rad",) * 4
+
+
+def physical_local(orbit: Orbit, nominal: Orbit) -> np.ndarray:
+    """(N, 10) :data:`PHYS_NAMES`: positions in the nominal view's (u, v, w) frame, angles."""
+    rot = nominal.rotations()
+    s = np.einsum("nij,nj->ni", rot, orbit.source_positions())
+    d = np.einsum("nij,nj->ni", rot, orbit.detector_centers())
+    r = orbit.detector_rotations()
+    return np.concatenate([s, d, r, orbit.source_gantry_angles()[:, None]], 1)
+
+
+def phys_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    d = a - b
+    d[:, 6:] = wrap_angle(d[:, 6:])
+    return d
+
+
+def physical_jacobian(params: np.ndarray, nominal: Orbit, eps: float = 1e-6) -> np.ndarray:
+    """(N, 10, 9) d(physical_local)/d(params) by central differences."""
+    det = nominal.detector
+    out = np.empty((params.shape[0], 10, 9))
+    for k in range(9):
+        h = eps * (1.0 if k in (0, 1, 3, 4, 7, 8) else 1e-3)
+        p1, p2 = params.copy(), params.copy()
+        p1[:, k] += h
+        p2[:, k] -= h
+        out[:, :, k] = phys_difference(physical_local(Orbit(p1, det), nominal),
+                                       physical_local(Orbit(p2, det), nominal)) / (2 * h)
+    return out
+
+
+def fov_grid(nominal: Orbit, n: int = 5) -> np.ndarray:
+    """Held-out points filling the reconstruction FOV: a grid in the cylinder seen by every view."""
+    det = nominal.detector
+    mag = float(np.mean(nominal.param("sid") / nominal.param("sdd")))
+    r = 0.45 * min(det.n_u * det.pitch_u, det.n_v * det.pitch_v) * mag
+    ax = np.linspace(-r, r, n)
+    x, y, z = np.meshgrid(ax, 0.8 * ax, ax, indexing="ij")
+    pts = np.stack([x.ravel(), y.ravel(), z.ravel()], 1)
+    return pts[np.hypot(pts[:, 0], pts[:, 2]) <= r + 1e-9]
+
+
+def align_rigid(cal: Orbit, ref: Orbit, grid: np.ndarray, views=None):
+    """Rigid (Q, t) with ``x_ref = Q x_cal + t`` minimising the reprojection difference of ``grid``.
+
+    A phantom-based calibration lives in the phantom's frame; this finds the frame change over
+    all (selected) views. Returns (Q, t, rms_px).
+    """
+    idx = np.arange(len(cal)) if views is None else np.flatnonzero(views)
+    target = ref.project(grid)[idx]
+    pc = cal.params[idx]
+
+    def fun(x):
+        q = rotation_from_vector(x[:3])
+        pts = (grid - x[3:]) @ q  # Q^T (x - t)
+        return (project_with_jacobian(pc, cal.detector, pts, jacobian=False) - target).ravel()
+
+    res = least_squares(fun, np.zeros(6), x_scale=np.array([1e-3, 1e-3, 1e-3, 1, 1, 1]), method="lm")
+    q = rotation_from_vector(res.x[:3])
+    return q, res.x[3:], float(np.sqrt(np.mean(res.fun ** 2) * 2))
+
+
+def accuracy(cal: Orbit, truth: Orbit, nominal: Orbit, *, views=None, grid=None, pose=None) -> dict:
+    """Errors of a calibrated orbit against the true one, after a 6-DOF rigid alignment.
+
+    RMS and max over ``views`` of the physical quantities (mm, deg) and of the reprojection of a
+    held-out FOV grid (px, and mm at the isocentre). ``pose`` (the phantom's placement used by the
+    calibration) is turned into the recovered pose.
+    """
+    grid = fov_grid(nominal) if grid is None else grid
+    sel = np.ones(len(cal), bool) if views is None else np.asarray(views, bool)
+    q, t, _ = align_rigid(cal, truth, grid, sel)
+    aligned = transform_orbit(cal, q, t)
+    err = phys_difference(physical_local(aligned, nominal), physical_local(truth, nominal))[sel]
+    out = {}
+    for i, name in enumerate(PHYS_NAMES):
+        e = err[:, i] * (180 / np.pi if PHYS_UNITS[i] == "rad" else 1.0)
+        out[name] = {"rms": float(np.sqrt(np.mean(e ** 2))), "max": float(np.max(np.abs(e))),
+                     "units": "deg" if PHYS_UNITS[i] == "rad" else "mm"}
+    d = (aligned.project(grid) - truth.project(grid))[sel]
+    px = np.sqrt(np.mean(np.sum(d ** 2, -1)))
+    mag = float(np.mean(truth.param("sid") / truth.param("sdd")))
+    pitch = 0.5 * (nominal.detector.pitch_u + nominal.detector.pitch_v)
+    out["reprojection_px"] = {"rms": float(px), "max": float(np.sqrt(np.max(np.sum(d ** 2, -1)))), "units": "px"}
+    out["reprojection_mm_iso"] = {"rms": float(px * pitch * mag), "units": "mm"}
+    out["alignment"] = {"rotation_deg": float(np.degrees(np.arccos(np.clip((np.trace(q) - 1) / 2, -1, 1)))),
+                        "translation_mm": [float(x) for x in t]}
+    if pose is not None:
+        rp = q @ pose.rotation
+        op = q @ np.asarray(pose.offset, float) + t
+        out["recovered_pose"] = {"offset_mm": [float(x) for x in op], "axis": [float(x) for x in rp[:, 1]]}
+    return out
+
+
+def cramer_rao(truth: Orbit, points: np.ndarray, sigma, nominal: Orbit, mask=None) -> dict:
+    """Per-view Cramer-Rao standard deviations (RMS over views) of :data:`PHYS_NAMES`, mm/deg."""
+    _, j = project_with_jacobian(truth.params, truth.detector, points)
+    s = np.broadcast_to(np.asarray(sigma, float), j.shape[:2])
+    m = np.ones(j.shape[:2], bool) if mask is None else mask
+    w = np.where(m, 1.0 / s ** 2, 0.0)
+    f = np.einsum("nmai,nm,nmaj->nij", j, w, j)
+    c = np.linalg.inv(f)
+    g = physical_jacobian(truth.params, nominal)
+    cp = np.einsum("nai,nij,nbj->nab", g, c, g)
+    sd = np.sqrt(np.mean(np.diagonal(cp, axis1=1, axis2=2), 0))
+    return {n: float(sd[i] * (180 / np.pi if PHYS_UNITS[i] == "rad" else 1.0)) for i, n in enumerate(PHYS_NAMES)}
+
+
+def _fit_circle(pts: np.ndarray):
+    """Plane normal, centre and radius of points on a circle (SVD plane, algebraic in-plane fit)."""
+    c0 = pts.mean(0)
+    _, _, vt = np.linalg.svd(pts - c0)
+    e1, e2, n = vt
+    x, y = (pts - c0) @ e1, (pts - c0) @ e2
+    a = np.stack([x, y, np.ones_like(x)], 1)
+    sol = np.linalg.lstsq(a, x ** 2 + y ** 2, rcond=None)[0]
+    cx, cy = sol[0] / 2, sol[1] / 2
+    r = np.sqrt(sol[2] + cx ** 2 + cy ** 2)
+    return n, c0 + cx * e1 + cy * e2, r
+
+
+def orbit_summary(orbit: Orbit, nominal: Orbit, phantom=None, good=None) -> dict:
+    """Rotation axis, isocentre, mean SID/SDD, trajectories' deviation from circles, piercing points, pose.
+
+    Vector quantities are in the calibration frame (the phantom as placed by its pose), mm.
+    """
+    good = np.ones(len(orbit), bool) if good is None else np.asarray(good, bool)
+    src, dc = orbit.source_positions(), orbit.detector_centers()
+    n, cs, rs = _fit_circle(src[good]) if good.sum() >= 3 else (np.array([0, 1.0, 0]), np.zeros(3), np.nan)
+    # axis sign: the source must turn positively about it when the gantry angle increases
+    g = nominal.param("gantry")
+    i0, i1 = np.flatnonzero(good)[[0, -1]] if good.sum() >= 2 else (0, 0)
+    turn = np.cross(src[i0], src[min(i0 + 1, len(src) - 1)]) @ n
+    if turn * np.sign(g[min(i0 + 1, len(g) - 1)] - g[i0] or 1) < 0:
+        n = -n
+    nd, cd, rd = _fit_circle(dc[good]) if good.sum() >= 3 else (n, np.zeros(3), np.nan)
+    # isocentre: point closest to every central ray (source -> piercing point)
+    pp = orbit.piercing_points()
+    dirs = -orbit.detector_axes()[2]  # the central ray runs along the panel's normal
+    a = np.zeros((3, 3))
+    b = np.zeros(3)
+    for s_, d_ in zip(src[good], dirs[good]):
+        pr = np.eye(3) - np.outer(d_, d_)
+        a += pr
+        b += pr @ s_
+    iso = np.linalg.lstsq(a, b, rcond=None)[0]
+    ray_dist = np.linalg.norm(np.cross(iso - src, dirs), axis=1)
+    # deviation of each trajectory from its fitted circle: (radial, axial) mm
+    def dev(p, c, nn, r):
+        rel = p - c
+        ax = rel @ nn
+        rad = np.linalg.norm(rel - np.outer(ax, nn), axis=1) - r
+        return rad, ax
+    s_rad, s_ax = dev(src, cs, n, rs)
+    d_rad, d_ax = dev(dc, cd, n, rd)
+    out = {
+        "rotation_axis_direction": [float(x) for x in n],
+        "rotation_axis_point_mm": [float(x) for x in cs],
+        "isocentre_mm": [float(x) for x in iso],
+        "central_ray_miss_rms_mm": float(np.sqrt(np.mean(ray_dist[good] ** 2))),
+        "mean_sid_mm": float(np.mean(orbit.param("sid")[good])),
+        "mean_sdd_mm": float(np.mean(orbit.param("sdd")[good])),
+        "source_circle_radius_mm": float(rs),
+        "detector_circle_radius_mm": float(rd),
+        "detector_axis_tilt_deg": float(np.degrees(np.arccos(np.clip(abs(nd @ n), -1, 1)))),
+        "source_deviation_rms_mm": {"radial": float(np.sqrt(np.mean(s_rad[good] ** 2))),
+                                    "axial": float(np.sqrt(np.mean(s_ax[good] ** 2)))},
+        "detector_deviation_rms_mm": {"radial": float(np.sqrt(np.mean(d_rad[good] ** 2))),
+                                      "axial": float(np.sqrt(np.mean(d_ax[good] ** 2)))},
+        "piercing_point_mean_px": [float(x) for x in pp[good].mean(0)],
+    }
+    per_view = {"source_radial_dev_mm": s_rad, "source_axial_dev_mm": s_ax,
+                "detector_radial_dev_mm": d_rad, "detector_axial_dev_mm": d_ax,
+                "piercing_u_px": pp[:, 0], "piercing_v_px": pp[:, 1], "central_ray_miss_mm": ray_dist}
+    if phantom is not None:
+        pax = phantom.pose.apply_dir([0.0, 1.0, 0.0])
+        tilt = np.degrees(np.arccos(np.clip(abs(pax @ n), -1, 1)))
+        c = np.asarray(phantom.pose.offset, float) - iso
+        out["phantom_pose"] = {"axis_tilt_to_rotation_axis_deg": float(tilt),
+                               "centre_from_isocentre_mm": [float(x) for x in c],
+                               "centre_off_axis_mm": float(np.linalg.norm(c - (c @ n) * n))}
+    return out, per_view

@@ -1,0 +1,77 @@
+"""Per-view Levenberg-Marquardt on the sigma-weighted reprojection error over the 9 RTK parameters.
+
+Parameters are RTK's (mm, radians) with ``x_scale='jac'`` (MINPACK's column scaling), which
+equalises mm and radians. The robust loss is iteratively reweighted Huber (k = 4 sigma) on each
+BB's 2-D residual, so MINPACK's LM (which takes no loss function) stays the optimiser; a BB that
+is down-weighted flags the view. Standard errors and correlations come from ``(J^T W J)^-1`` at the
+solution with the stated BB sigmas (not rescaled by the residual: ``chi2`` is reported instead).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from ..geometry import GeometryError, project_with_jacobian
+from .common import FLAG_OUTLIERS, Observations
+
+HUBER_K = 4.0
+
+
+def _view_problem(params0, uv, sig, pts, detector, weights):
+    def fun(p):
+        try:
+            pred = project_with_jacobian(p, detector, pts, jacobian=False)[0]
+        except GeometryError:
+            return np.full(2 * len(pts), 1e6)
+        return (((pred - uv) / sig[:, None]) * weights[:, None]).ravel()
+
+    def jac(p):
+        try:
+            _, j = project_with_jacobian(p, detector, pts)
+        except GeometryError:
+            return np.zeros((2 * len(pts), 9))
+        return (j[0] / sig[:, None, None] * weights[:, None, None]).reshape(-1, 9)
+
+    return fun, jac
+
+
+def refine_view(params0: np.ndarray, uv: np.ndarray, sig: np.ndarray, pts: np.ndarray, detector,
+                *, robust: bool = True, max_nfev: int = 200):
+    """LM from ``params0`` for one view's valid BBs. Returns (params, cov (9, 9), chi2, flags, ok)."""
+    w = np.ones(len(pts))
+    flags = 0
+    p = np.asarray(params0, float)
+    res = None
+    for it in range(4):
+        fun, jac = _view_problem(p, uv, sig, pts, detector, w)
+        res = least_squares(fun, p, jac=jac, method="lm", x_scale="jac", max_nfev=max_nfev,
+                            xtol=1e-12, ftol=1e-12, gtol=1e-12)
+        p = res.x
+        if not robust:
+            break
+        fun1, _ = _view_problem(p, uv, sig, pts, detector, np.ones(len(pts)))
+        r = np.linalg.norm(fun1(p).reshape(-1, 2), axis=1)
+        w_new = np.sqrt(np.where(r > HUBER_K, HUBER_K / np.maximum(r, 1e-300), 1.0))  # sqrt of Huber weight
+        if np.allclose(w_new, w, atol=1e-3):
+            break
+        w = w_new
+    if np.any(w < 1):
+        flags |= FLAG_OUTLIERS
+    _, jac = _view_problem(p, uv, sig, pts, detector, w)
+    j = jac(p)
+    fun1, _ = _view_problem(p, uv, sig, pts, detector, w)
+    chi2 = float(np.sum(fun1(p) ** 2))
+    try:
+        cov = np.linalg.inv(j.T @ j)
+    except np.linalg.LinAlgError:
+        cov = np.full((9, 9), np.nan)
+    ok = bool(res is not None and res.status > 0 and np.all(np.isfinite(p)))
+    return p, cov, chi2, flags, ok
+
+
+def information(params: np.ndarray, obs: Observations) -> np.ndarray:
+    """Fisher information J^T W J of every view at ``params`` (N, 9, 9), with the BB sigmas."""
+    _, j = project_with_jacobian(params, obs.detector, obs.points)
+    w = np.where(obs.mask, 1.0 / np.where(obs.mask, obs.sigma, 1.0) ** 2, 0.0)
+    return np.einsum("nmai,nm,nmaj->nij", j, w, j)

@@ -1,0 +1,38 @@
+"""Fahrig & Holdsworth (Med Phys 27:30, 2000) comparator: per-view detector shifts from one BB.
+
+Everything but RTK's ProjectionOffsetX/Y stays nominal; the BB's position is the phantom's (as
+placed). A positive offset moves the panel, so the image moves by ``-offset``: the shift that
+puts the BB's nominal projection onto its measured centre is ``offset -= (measured - predicted) * pitch``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry import Orbit
+from .common import CalibrationError
+
+
+def pick_bb(points: np.ndarray, labels: np.ndarray, mask: np.ndarray, bb: int | None) -> int:
+    if bb is not None:
+        if not 0 <= bb < len(points):
+            raise CalibrationError(f"--bb {bb} is out of range (the phantom has {len(points)} BBs)")
+        return int(bb)
+    seen = mask.mean(0) > 0.5
+    if not np.any(seen):
+        raise CalibrationError("no BB is found in at least half of the views")
+    dist = np.where(seen, np.linalg.norm(points, axis=1), np.inf)
+    return int(np.argmin(dist))
+
+
+def single_bb(uv: np.ndarray, mask: np.ndarray, points: np.ndarray, nominal: Orbit, bb: int):
+    """(params (N, 9), ok (N,)): nominal geometry with detector shifts from BB ``bb``."""
+    det = nominal.detector
+    pred = nominal.project(points[bb:bb + 1])[:, 0]
+    ok = mask[:, bb]
+    p = nominal.params.copy()
+    du = np.where(ok, uv[:, bb, 0] - pred[:, 0], 0.0)
+    dv = np.where(ok, uv[:, bb, 1] - pred[:, 1], 0.0)
+    p[:, 3] -= du * det.pitch_u
+    p[:, 4] -= dv * det.pitch_v
+    return p, ok

@@ -1,0 +1,162 @@
+"""Joint orbit estimate: each parameter's deviation from nominal as a low-order Fourier series in
+gantry angle, fitted to the per-view estimates weighted by their full Fisher information.
+
+Minimising ``sum_v (d_v - Phi_v c)^T A_v (d_v - Phi_v c)`` (d_v: per-view LM estimate minus nominal,
+A_v: its 9x9 information ``J^T W J``) is the Gauss-Newton step of the joint reprojection problem
+linearised at the per-view optima, so the near-null directions of single views (along-beam
+positions, tilts) are averaged over all views with their proper weight. The order is chosen by
+K-fold cross-validation over views (interleaved folds, score = held-out Mahalanobis error). Real
+departures from smoothness are then looked for in the residuals: a step (an indicator column
+added where it lowers chi2 most, accepted above ``step_threshold``), and single deviating views
+(chi2 with 9 degrees of freedom above ``view_threshold``), which keep their own estimate.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def fourier_basis(g: np.ndarray, order: int) -> np.ndarray:
+    cols = [np.ones_like(g)]
+    for k in range(1, order + 1):
+        cols += [np.cos(k * g), np.sin(k * g)]
+    return np.stack(cols, 1)
+
+
+def _normal(phi, a, d):
+    nb = phi.shape[1]
+    g = np.einsum("vi,vj,vab->iajb", phi, phi, a).reshape(nb * 9, nb * 9)
+    b = np.einsum("vi,vab,vb->ia", phi, a, d).reshape(-1)
+    return g, b
+
+
+def _solve(g, b):
+    s = np.sqrt(np.maximum(np.diag(g), 1e-300))
+    gs = g / s[:, None] / s[None, :]
+    x = np.linalg.lstsq(gs, b / s, rcond=1e-12)[0]
+    return x / s
+
+
+def _chi2_per_view(phi, c, a, d):
+    r = d - phi @ c
+    return np.einsum("va,vab,vb->v", r, a, r)
+
+
+def gls_fit(phi, a, d, w):
+    g, b = _normal(phi[w], a[w], d[w])
+    c = _solve(g, b).reshape(phi.shape[1], 9)
+    return c, g
+
+
+def choose_order(g, a, d, w, extra, max_order, folds):
+    idx = np.flatnonzero(w)
+    n_ok = len(idx)
+    max_order = int(min(max_order, (n_ok // folds * (folds - 1) - 1) // 2 - 1)) if folds > 1 else max_order
+    scores = {}
+    for k in range(0, max(max_order, 0) + 1):
+        phi = np.concatenate([fourier_basis(g, k), extra], 1)
+        tot = 0.0
+        for f in range(folds):
+            test = np.zeros_like(w)
+            test[idx[f::folds]] = True
+            train = w & ~test
+            c, _ = gls_fit(phi, a, d, train)
+            tot += float(np.sum(_chi2_per_view(phi[test], c, a[test], d[test])))
+        scores[k] = tot / n_ok
+    best = min(scores, key=scores.get)
+    return best, scores
+
+
+def find_step(phi, a, d, w, order_idx, min_seg=3):
+    """Best single step column (indicator of views at or after each candidate in angle order)."""
+    g0, b0 = _normal(phi[w], a[w], d[w])
+    c0 = _solve(g0, b0).reshape(phi.shape[1], 9)
+    chi0 = float(np.sum(_chi2_per_view(phi[w], c0, a[w], d[w])))
+    nb = phi.shape[1]
+    ow = [v for v in order_idx if w[v]]
+    best = (0.0, None)
+    # cumulative sums from the end, in angle order
+    aw = np.array([a[v] for v in ow])
+    pw = np.array([phi[v] for v in ow])
+    dw = np.array([d[v] for v in ow])
+    cs_a = np.cumsum(aw[::-1], 0)[::-1]
+    cs_pa = np.cumsum(np.einsum("vi,vab->viab", pw, aw)[::-1], 0)[::-1]
+    cs_ad = np.cumsum(np.einsum("vab,vb->va", aw, dw)[::-1], 0)[::-1]
+    n = len(ow)
+    for k in range(min_seg, n - min_seg + 1):
+        gx = np.zeros(((nb + 1) * 9, (nb + 1) * 9))
+        gx[: nb * 9, : nb * 9] = g0
+        cross = cs_pa[k].reshape(nb * 9, 9)
+        gx[: nb * 9, nb * 9:] = cross
+        gx[nb * 9:, : nb * 9] = cross.T
+        gx[nb * 9:, nb * 9:] = cs_a[k]
+        bx = np.concatenate([b0, cs_ad[k]])
+        x = _solve(gx, bx)
+        # chi2 = const - x^T b at the optimum of a quadratic form
+        dchi = float(x @ bx - _solve(g0, b0) @ b0)
+        if dchi > best[0]:
+            best = (dchi, ow[k])
+    return best, chi0
+
+
+def smooth_orbit(params, info, good, nominal_params, *, max_order: int = 8, folds: int = 10,
+                 step_threshold: float = 80.0, view_threshold: float = 45.0, max_steps: int = 3):
+    """Smooth orbit. Returns (params (N, 9), cov (N, 9, 9), details dict, deviating (N,), steps list)."""
+    from .common import unwrap_gantry
+
+    nom = nominal_params
+    g = nom[:, 2]
+    d = np.where(good[:, None], unwrap_gantry(np.where(good[:, None], params, nom), nom) - nom, 0.0)
+    a = np.where(good[:, None, None], info, 0.0)
+    w = good.copy()
+    order_idx = np.argsort(g, kind="stable")
+    steps: list[int] = []
+    extra = np.zeros((len(g), 0))
+    k, scores = choose_order(g, a, d, w, extra, max_order, folds)
+    # isolated deviating views (runs of <= 2 in angle order) must not pass for steps
+    c0, _ = gls_fit(fourier_basis(g, k), a, d, w)
+    hi = good & (_chi2_per_view(fourier_basis(g, k), c0, a, d) > view_threshold)
+    run = hi[order_idx]
+    iso = np.zeros_like(run)
+    for i in np.flatnonzero(run):
+        lo_, hi_ = i, i
+        while lo_ > 0 and run[lo_ - 1]:
+            lo_ -= 1
+        while hi_ < len(run) - 1 and run[hi_ + 1]:
+            hi_ += 1
+        iso[i] = hi_ - lo_ + 1 <= 2
+    isolated = np.zeros_like(good)
+    isolated[order_idx[iso]] = True
+    w = good & ~isolated
+    for _ in range(max_steps):
+        phi = np.concatenate([fourier_basis(g, k), extra], 1)
+        (dchi, at), _ = find_step(phi, a, d, w, order_idx)
+        if at is None or dchi < step_threshold:
+            break
+        steps.append(int(at))
+        col = (g >= g[at]).astype(float)[:, None]
+        extra = np.concatenate([extra, col], 1)
+        k, scores = choose_order(g, a, d, w, extra, max_order, folds)
+    phi = np.concatenate([fourier_basis(g, k), extra], 1)
+    deviating = np.zeros_like(good)
+    w = good.copy()
+    for _ in range(3):
+        c, gm = gls_fit(phi, a, d, w & ~deviating)
+        chi = _chi2_per_view(phi, c, a, d)
+        new = good & (chi > view_threshold)
+        if np.array_equal(new, deviating):
+            break
+        deviating = new
+    c, gm = gls_fit(phi, a, d, w & ~deviating)
+    pred = nom + phi @ c
+    try:
+        cc = np.linalg.pinv(gm, rcond=1e-14, hermitian=True).reshape(phi.shape[1], 9, phi.shape[1], 9)
+        cov = np.einsum("vi,vj,iajb->vab", phi, phi, cc)
+    except np.linalg.LinAlgError:
+        cov = np.full((len(g), 9, 9), np.nan)
+    chi = _chi2_per_view(phi, c, a, d)
+    details = {"order": int(k), "cv_scores": {int(kk): float(v) for kk, v in scores.items()},
+               "steps_at_views": steps, "deviating_views": [int(i) for i in np.flatnonzero(deviating)],
+               "chi2_per_view_median": float(np.median(chi[good])) if np.any(good) else float("nan"),
+               "n_coefficients": int(phi.shape[1] * 9)}
+    return pred, cov, details, deviating, steps

@@ -1,0 +1,264 @@
+"""``cbctcal calibrate``: labelled BB positions -> the 9-DOF geometry of every view (the flexmap).
+
+Library entry point :func:`calibrate`; the methods live in :mod:`cbctcal.calib` and are described,
+with their derivations and sources, in ``docs/CALIBRATE.md``.
+
+Units: parameters in RTK order (:data:`cbctcal.geometry.PARAM_NAMES`), mm and radians; residuals
+in pixels. The calibrated orbit is expressed in the calibration frame: the fixed frame as implied
+by the phantom's placement (its pose in the BB file). The orbit summary gives the rotation axis and
+isocentre in that frame and the phantom's pose relative to them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .calib.common import (BAD_FLAGS, FLAG_FAILED, FLAG_FALLBACK, FLAG_FILLED, FLAG_MISSING_BBS,
+                           FLAG_RESIDUAL, FLAG_STEP, FLAG_TOO_FEW, FLAG_DEVIATES, CalibrationError,
+                           Observations, ViewFits, check_observations, fill_from_neighbours, flag_words,
+                           residual_stats, unwrap_gantry)
+from .geometry import Orbit
+
+METHODS = ("refine", "cho", "dlt", "smooth", "single-bb")
+
+
+@dataclass
+class CalibrationResult:
+    """Output of :func:`calibrate`.
+
+    orbit : the calibrated orbit (every view; flagged views filled from neighbours).
+    fits : per-view parameters, standard errors (mm, rad), correlations, residuals (px), flags.
+    summary : orbit summary (see :func:`cbctcal.calib.orbit.orbit_summary`), JSON-serialisable.
+    per_view : per-view orbit-summary arrays (deviations from the fitted circles, piercing points).
+    accuracy : errors against the truth when the input carried one (else None).
+    """
+
+    method: str
+    orbit: Orbit
+    nominal: Orbit
+    fits: ViewFits
+    summary: dict
+    per_view: dict
+    accuracy: dict | None = None
+    details: dict = field(default_factory=dict)
+
+    def headline(self) -> dict:
+        f = self.fits
+        good = (f.flags & BAD_FLAGS) == 0
+        out = {"method": self.method, "views": int(len(self.orbit)), "views_good": int(good.sum()),
+               "views_flagged": int((~good).sum()),
+               "residual_rms_px": float(np.sqrt(np.nanmean(f.rms_px[good] ** 2))) if good.any() else float("nan"),
+               "residual_max_px": float(np.nanmax(f.max_px[good])) if good.any() else float("nan"),
+               "mean_sid_mm": self.summary["mean_sid_mm"], "mean_sdd_mm": self.summary["mean_sdd_mm"],
+               "isocentre_mm": self.summary["isocentre_mm"],
+               "rotation_axis_direction": self.summary["rotation_axis_direction"]}
+        for k in ("order", "steps_at_views", "deviating_views", "bb"):
+            if k in self.details:
+                out[k] = self.details[k]
+        counts = {}
+        for b in f.flags:
+            for w in flag_words(int(b)):
+                counts[w] = counts.get(w, 0) + 1
+        out["flag_counts"] = counts
+        if self.accuracy is not None:
+            a = self.accuracy
+            out["vs_truth"] = {k: v["rms"] for k, v in a.items() if isinstance(v, dict) and "rms" in v}
+        return out
+
+
+def _per_view(obs: Observations, method: str, progress=None, robust: bool = True) -> ViewFits:
+    from .calib.cho import cho_fit
+    from .calib.dlt import dlt_fit
+    from .calib.refine import refine_view
+
+    n = obs.n_views
+    fits = ViewFits.empty(n)
+    fits.flags[~obs.usable] |= FLAG_TOO_FEW
+    fits.flags[obs.usable & ~np.all(obs.mask, 1)] |= FLAG_MISSING_BBS
+    if method in ("cho", "refine"):
+        pc, why_c = cho_fit(obs)
+    if method in ("dlt", "refine"):
+        pd, why_d = dlt_fit(obs)
+    if method == "cho":
+        fits.params = pc
+        fits.info["failures"] = why_c
+    elif method == "dlt":
+        fits.params = pd
+        fits.info["failures"] = why_d
+    else:
+        pc = unwrap_gantry(np.where(np.isfinite(pc), pc, obs.nominal.params), obs.nominal.params)
+        pd = unwrap_gantry(np.where(np.isfinite(pd), pd, obs.nominal.params), obs.nominal.params)
+        for i in np.flatnonzero(obs.usable):
+            m = obs.mask[i]
+            starts = []
+            for p0, fb in ((pc[i], 0), (pd[i], FLAG_FALLBACK)):
+                try:
+                    chi = residual_stats(p0[None], _one(obs, i))[2][0]
+                except Exception:
+                    chi = np.inf
+                starts.append((chi if np.isfinite(chi) else np.inf, fb, p0))
+            starts.sort(key=lambda s: s[0])
+            best = None
+            for chi0, fb, p0 in starts:
+                try:
+                    p, cov, chi2, fl, ok = refine_view(p0, obs.uv[i, m], obs.sigma[i, m], obs.points[m],
+                                                       obs.detector, robust=robust)
+                except Exception:
+                    continue
+                if ok and (best is None or chi2 < best[2] - 1e-9):
+                    best = (p, cov, chi2, fl | fb)
+                if ok and chi2 < 10 * max(2 * m.sum() - 9, 1):
+                    break
+            if best is None:
+                fits.flags[i] |= FLAG_FAILED
+                if progress:
+                    progress(1)
+                continue
+            p, cov, chi2, fl = best
+            fits.params[i] = p
+            fits.flags[i] |= fl
+            sd = np.sqrt(np.abs(np.diag(cov)))
+            fits.std[i] = sd
+            fits.corr[i] = cov / np.outer(sd, sd)
+            if progress:
+                progress(1)
+    failed = obs.usable & ~np.all(np.isfinite(fits.params), 1)
+    fits.flags[failed] |= FLAG_FAILED
+    return fits
+
+
+def _one(obs: Observations, i: int) -> Observations:
+    return Observations(obs.points, obs.uv[i:i + 1], obs.sigma[i:i + 1], obs.mask[i:i + 1], obs.labels,
+                        obs.usable[i:i + 1], obs.detector, obs.nominal[i])
+
+
+def _finish(obs: Observations, fits: ViewFits, max_rms_px: float, max_chi2_dof: float) -> np.ndarray:
+    """Residuals and flags for measured views; fill the rest from neighbours. Returns the params."""
+    nom = obs.nominal.params
+    measured = np.all(np.isfinite(fits.params), 1) & obs.usable
+    p = np.where(measured[:, None], fits.params, nom)
+    p = unwrap_gantry(p, nom)
+    idx = np.flatnonzero(measured)
+    if len(idx):
+        try:
+            rms, mx, chi2, nb = residual_stats(p, obs, idx)
+        except Exception:  # a wild closed-form result can put points behind the source
+            rms = mx = chi2 = np.full(len(idx), np.inf)
+            nb = obs.mask[idx].sum(1)
+        fits.rms_px[idx], fits.max_px[idx], fits.chi2[idx], fits.n_bbs[idx] = rms, mx, chi2, nb
+        fits.dof[idx] = np.maximum(2 * nb - 9, 1)
+        bad = (rms > max_rms_px) | (chi2 / fits.dof[idx] > max_chi2_dof) | ~np.isfinite(rms)
+        fits.flags[idx[bad]] |= FLAG_RESIDUAL
+    good = measured & ((fits.flags & BAD_FLAGS) == 0)
+    if not np.any(good):
+        raise CalibrationError("no view could be calibrated (every fit failed or had residuals above threshold)")
+    fill = ~good
+    fits.flags[fill] |= FLAG_FILLED
+    p = fill_from_neighbours(p, good, nom)
+    fits.params = p
+    return good
+
+
+def calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refine", view_ok=None,
+              phantom=None, truth_orbit: Orbit | None = None, bb: int | None = None, robust: bool = True,
+              max_rms_px: float = 1.0, max_chi2_dof: float = 25.0, min_per_ring: int = 4,
+              smooth_options: dict | None = None, progress=None) -> CalibrationResult:
+    """Calibrate every view.
+
+    Parameters
+    ----------
+    uv : (N, M, 2) measured BB centres, px (NaN where missing); sigma : (N, M) px or None (0.1 px).
+    labels : (M, 2) (ring, index); points : (M, 3) BB centres in the calibration frame, mm.
+    nominal : the nominal orbit (its detector gives the pixel pitch).
+    method : one of :data:`METHODS`.
+    truth_orbit : if given, the result carries :func:`cbctcal.calib.orbit.accuracy` against it.
+    bb : the BB index for ``single-bb`` (default: the one nearest the isocentre).
+    max_rms_px, max_chi2_dof : a view whose residual RMS or reduced chi2 exceeds these is flagged.
+    """
+    from .calib.orbit import accuracy, orbit_summary
+
+    if method not in METHODS:
+        raise CalibrationError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    obs = check_observations(uv, sigma, labels, points, nominal, view_ok, min_per_ring=min_per_ring)
+    details: dict = {}
+    if method == "single-bb":
+        from .calib.singlebb import pick_bb, single_bb
+
+        b = pick_bb(obs.points, obs.labels, obs.mask, bb)
+        p, ok = single_bb(obs.uv, obs.mask, obs.points, nominal, b)
+        fits = ViewFits.empty(len(nominal))
+        fits.params = np.where(ok[:, None], p, np.nan)
+        fits.flags[~ok] |= FLAG_TOO_FEW
+        obs.usable = ok
+        details["bb"] = b
+        # residuals of single-bb are those of all BBs under its geometry (it fits only one)
+        good = _finish(obs, fits, np.inf, np.inf)
+    else:
+        base = "refine" if method == "smooth" else method
+        if progress and method == "smooth":
+            prog = progress
+        else:
+            prog = progress
+        fits = _per_view(obs, base, prog, robust=robust)
+        good = _finish(obs, fits, max_rms_px, max_chi2_dof)
+        if method == "smooth":
+            from .calib.refine import information
+            from .calib.smooth import smooth_orbit
+
+            info = information(fits.params, obs)
+            ps, cov, det_, deviating, steps = smooth_orbit(fits.params, info, good, nominal.params,
+                                                           **(smooth_options or {}))
+            keep_own = good & deviating
+            p = np.where(keep_own[:, None], fits.params, ps)
+            fits.flags[keep_own] |= FLAG_DEVIATES
+            for s in steps:
+                fits.flags[s] |= FLAG_STEP
+            # filled views now come from the smooth model (still flagged as filled)
+            sd = np.sqrt(np.abs(np.diagonal(cov, axis1=1, axis2=2)))
+            fits.std = np.where(keep_own[:, None], fits.std, sd)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                fits.corr = np.where(keep_own[:, None, None], fits.corr, cov / (sd[:, :, None] * sd[:, None, :]))
+            fits.params = p
+            idx = np.flatnonzero(obs.usable)
+            rms, mx, chi2, nb = residual_stats(p, obs, idx)
+            fits.rms_px[idx], fits.max_px[idx], fits.chi2[idx] = rms, mx, chi2
+            details.update(det_)
+    orbit = Orbit(fits.params, nominal.detector)
+    summary, per_view = orbit_summary(orbit, nominal, phantom, good)
+    acc = None
+    if truth_orbit is not None:
+        acc = accuracy(orbit, truth_orbit, nominal, views=good, pose=phantom.pose if phantom is not None else None)
+        if phantom is not None and "recovered_pose" in acc:
+            acc["recovered_pose"]["true_offset_mm"] = None  # filled by the caller who knows the truth pose
+    return CalibrationResult(method, orbit, nominal, fits, summary, per_view, acc, details)
+
+
+def calibrate_detections(bbfile, method: str = "refine", **kw) -> CalibrationResult:
+    """:func:`calibrate` on a :class:`cbctcal.io.BBFile` (uses its truth, if any, for accuracy)."""
+    d = bbfile.detections
+    truth = bbfile.truth.orbit if bbfile.truth is not None else None
+    res = calibrate(d.uv, d.sigma, d.labels, bbfile.phantom.world_bbs(), bbfile.nominal, method=method,
+                    view_ok=d.view_ok, phantom=bbfile.phantom, truth_orbit=truth, **kw)
+    if res.accuracy is not None and "recovered_pose" in res.accuracy:
+        res.accuracy["recovered_pose"]["simulated_offset_mm"] = [float(x) for x in bbfile.phantom.pose.offset]
+        res.accuracy["recovered_pose"].pop("true_offset_mm", None)
+    return res
+
+
+def calibrate_file(bbs_path, output, *, method: str = "refine", force: bool = False, progress=None,
+                   **kw) -> tuple[CalibrationResult, dict]:
+    """Read a ``cbctcal-bbs`` file, calibrate, write a ``cbctcal-flexmap`` file; returns (result, headline)."""
+    from .calib.common import FLAG_NAMES
+    from .io import FlexmapFile, read_bbs, write_flexmap
+
+    bf = read_bbs(bbs_path)
+    res = calibrate_detections(bf, method, progress=progress, **kw)
+    units = {k: ("px" if k.startswith("piercing") else "mm") for k in res.per_view}
+    fm = FlexmapFile(res.orbit, res.nominal, method, res.fits.std, res.fits.corr, res.fits.rms_px,
+                     res.fits.max_px, res.fits.chi2, res.fits.n_bbs, res.fits.flags, FLAG_NAMES, res.summary,
+                     res.per_view, units, res.accuracy, res.details, bf.phantom, bf.truth, str(bbs_path))
+    write_flexmap(output, fm, force=force)
+    head = {"input": str(bbs_path), "output": str(output), **res.headline()}
+    return res, head

@@ -1,0 +1,267 @@
+"""calibrate: every method against known truth (no image rendering: BB centres + Gaussian noise)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from cbctcal.calib.common import FLAG_DEVIATES, FLAG_FILLED, FLAG_TOO_FEW, BAD_FLAGS, CalibrationError
+from cbctcal.calib.orbit import cramer_rao, physical_local, phys_difference
+from cbctcal.calibrate import calibrate
+from cbctcal.geometry import (Detector, FlexModel, Orbit, circular_orbit, params_from_general_matrix_mm,
+                              perturb_orbit, project_with_jacobian, wrap_angle)
+from cbctcal.phantom import load_phantom
+
+DET = Detector(512, 512, 0.8, 0.8)
+PH = load_phantom("cho24")
+X = PH.world_bbs()
+LAB = PH.bb_labels
+
+
+def scan(n=36, preset="linac", seed=1, noise=0.0, flex=None):
+    nom = circular_orbit(n, DET)
+    true = perturb_orbit(nom, flex or FlexModel.preset(preset), seed)
+    rng = np.random.default_rng(seed + 100)
+    uv = true.project(X) + rng.normal(0, noise, (n, len(X), 2)) if noise else true.project(X)
+    sig = np.full(uv.shape[:2], noise if noise else 0.1)
+    return nom, true, uv, sig
+
+
+def param_err(a: Orbit, b: Orbit) -> np.ndarray:
+    d = a.params - b.params
+    d[:, [2, 5, 6]] = wrap_angle(d[:, [2, 5, 6]])
+    return d
+
+
+# -- geometry helpers ------------------------------------------------------------------------
+
+def test_jacobian_matches_finite_differences():
+    _, true, _, _ = scan(4, "carm")
+    uv, j = project_with_jacobian(true.params, DET, X)
+    assert np.allclose(uv, true.project(X), atol=1e-9)
+    for k in range(9):
+        h = 1e-6 if k not in (2, 5, 6) else 1e-8
+        p1, p2 = true.params.copy(), true.params.copy()
+        p1[:, k] += h
+        p2[:, k] -= h
+        fd = (Orbit(p1, DET).project(X) - Orbit(p2, DET).project(X)) / (2 * h)
+        assert np.allclose(j[..., k], fd, rtol=1e-5, atol=1e-5 * np.abs(fd).max()), k
+
+
+def test_general_matrix_projection_exact_for_model_matrices():
+    _, true, _, _ = scan(8, "carm")
+    m = true.matrices_mm() * np.array([1, -2.5, 7, -0.1, 3, 1, -1, 2])[:, None, None]
+    assert np.allclose(param_err(Orbit(params_from_general_matrix_mm(m), DET), true), 0, atol=1e-8)
+
+
+# -- exactness on noise-free data ------------------------------------------------------------
+
+@pytest.mark.parametrize("method", ["cho", "dlt", "refine"])
+@pytest.mark.parametrize("preset", ["linac", "carm"])
+def test_noise_free_exact(method, preset):
+    nom, true, uv, sig = scan(24, preset)
+    r = calibrate(uv, sig, LAB, X, nom, method=method)
+    e = np.abs(param_err(r.orbit, true))
+    assert np.all((r.fits.flags & BAD_FLAGS) == 0)
+    assert e[:, [0, 1, 3, 4, 7, 8]].max() < 1e-6  # mm
+    assert np.degrees(e[:, [2, 5, 6]]).max() < 1e-6  # deg
+    assert r.fits.rms_px.max() < 1e-6
+
+
+def test_cho_with_missing_bbs_exact():
+    nom, true, uv, sig = scan(6)
+    uv = uv.copy()
+    uv[0, [0, 1, 2, 3, 4, 5, 6], :] = np.nan  # ring 0 keeps 5, no opposite pair
+    uv[1, [12, 14, 16, 18, 20, 22]] = np.nan  # ring 1 keeps 6, no opposite pair
+    uv[2, [0, 3, 6, 13, 17, 19, 21, 24]] = np.nan  # 8 missing, marker gone
+    r = calibrate(uv, sig, LAB, X, nom, method="cho")
+    assert np.abs(param_err(r.orbit, true)[:3]).max() < 1e-6
+
+
+# -- noise: refine vs cho/dlt, standard errors ----------------------------------------------
+
+@pytest.fixture(scope="module")
+def noisy():
+    nom, true, uv, sig = scan(120, "linac", seed=3, noise=0.1)
+    res = {m: calibrate(uv, sig, LAB, X, nom, method=m, truth_orbit=true) for m in ("dlt", "refine", "smooth")}
+    return nom, true, uv, sig, res
+
+
+def test_refine_beats_dlt_and_reaches_cramer_rao(noisy):
+    nom, true, uv, sig, res = noisy
+    ref, dlt = res["refine"].accuracy, res["dlt"].accuracy
+    assert ref["reprojection_px"]["rms"] <= dlt["reprojection_px"]["rms"]
+    crb = cramer_rao(true, X, 0.1, nom)
+    for k, bound in crb.items():
+        assert ref[k]["rms"] < 1.3 * bound, (k, ref[k]["rms"], bound)  # 120 views: sampling ~ +/-7 %
+    assert ref["eta"]["rms"] < 0.02 and ref["detector_u"]["rms"] < 0.25
+
+
+def test_refine_standard_errors_are_consistent(noisy):
+    nom, true, uv, sig, res = noisy
+    r = res["refine"]
+    z = param_err(r.orbit, true) / r.fits.std
+    sd = z.std(0)
+    assert np.all((sd > 0.75) & (sd < 1.3)), sd
+    assert np.all(np.abs(z.mean(0)) < 0.35)
+    # chi-square of the 9-vector with the full covariance, averaged over views ~ 9
+    cov = r.fits.corr * r.fits.std[:, :, None] * r.fits.std[:, None, :]
+    d = param_err(r.orbit, true)
+    chi = np.einsum("ni,nij,nj->n", d, np.linalg.inv(cov), d)
+    assert 7.0 < chi.mean() < 11.5
+    # reduced chi2 of the residuals ~ 1
+    assert 0.8 < np.median(r.fits.chi2 / r.fits.dof) < 1.2
+
+
+def test_smooth_beats_refine_on_along_beam_and_tilts(noisy):
+    _, _, _, _, res = noisy
+    sm, ref = res["smooth"].accuracy, res["refine"].accuracy
+    for k in ("source_w", "detector_w", "theta", "phi"):
+        assert sm[k]["rms"] * 3 < ref[k]["rms"], (k, sm[k]["rms"], ref[k]["rms"])
+    assert sm["reprojection_px"]["rms"] < ref["reprojection_px"]["rms"]
+    assert 1 <= res["smooth"].details["order"] <= 6
+
+
+def test_smooth_keeps_a_step():
+    flex = FlexModel.preset("linac")
+    nom, true0, _, _ = scan(120, flex=flex, seed=3)
+    # 1 mm step of the panel along u from gantry 180 deg on
+    p = true0.params.copy()
+    p[60:, 3] += 1.0
+    true = Orbit(p, DET)
+    rng = np.random.default_rng(5)
+    uv = true.project(X) + rng.normal(0, 0.1, (120, len(X), 2))
+    sig = np.full(uv.shape[:2], 0.1)
+    ref = calibrate(uv, sig, LAB, X, nom, method="refine", truth_orbit=true)
+    sm = calibrate(uv, sig, LAB, X, nom, method="smooth", truth_orbit=true)
+    assert 60 in sm.details["steps_at_views"]
+    assert sm.accuracy["reprojection_px"]["rms"] <= ref.accuracy["reprojection_px"]["rms"]
+    assert sm.accuracy["detector_u"]["rms"] <= ref.accuracy["detector_u"]["rms"]
+
+
+def test_smooth_keeps_a_deviating_view():
+    nom, true0, _, _ = scan(120, seed=3)
+    p = true0.params.copy()
+    p[40, 4] += 2.0  # one view's panel 2 mm off along v
+    true = Orbit(p, DET)
+    rng = np.random.default_rng(6)
+    uv = true.project(X) + rng.normal(0, 0.1, (120, len(X), 2))
+    sm = calibrate(uv, np.full(uv.shape[:2], 0.1), LAB, X, nom, method="smooth")
+    assert sm.fits.flags[40] & FLAG_DEVIATES
+    # the panel's physical position at that view is kept (RTK's offset alone trades off with the tilt)
+    e = phys_difference(physical_local(sm.orbit, nom), physical_local(true, nom))
+    assert abs(e[40, 4]) < 0.5
+
+
+# -- single BB ------------------------------------------------------------------------------
+
+def test_single_bb_recovers_pure_detector_shifts():
+    nom = circular_orbit(30, DET)
+    p = nom.params.copy()
+    rng = np.random.default_rng(2)
+    p[:, 3] += rng.normal(0, 2, 30)
+    p[:, 4] += rng.normal(0, 2, 30)
+    true = Orbit(p, DET)
+    r = calibrate(true.project(X), None, LAB, X, nom, method="single-bb")
+    assert r.details["bb"] == 24  # the marker is nearest the isocentre
+    assert np.abs(r.orbit.params - p).max() < 1e-9
+    r2 = calibrate(true.project(X), None, LAB, X, nom, method="single-bb", bb=3)
+    assert np.abs(r2.orbit.params - p).max() < 1e-9
+
+
+# -- missing BBs and bad input --------------------------------------------------------------
+
+def test_missing_bbs_and_unusable_views():
+    nom, true, uv, sig = scan(36, noise=0.1, seed=4)
+    uv = uv.copy()
+    uv[5, [0, 2, 4, 6, 13, 15, 17, 24]] = np.nan  # 8 missing, >= 5 per ring: still calibrates
+    uv[9, :10] = np.nan  # ring 0 has 2 left: cannot
+    r = calibrate(uv, sig, LAB, X, nom, method="refine")
+    assert not r.fits.flags[5] & BAD_FLAGS
+    assert np.all(np.isfinite(r.fits.std[5]))
+    assert np.median(r.fits.std[5] / np.nanmedian(r.fits.std, 0)) > 1.05  # its larger uncertainty is stated
+    assert r.fits.flags[9] & FLAG_TOO_FEW and r.fits.flags[9] & FLAG_FILLED
+    e = phys_difference(physical_local(r.orbit, nom), physical_local(true, nom))
+    assert np.abs(e[9, 3:5]).max() < 1.0  # filled from neighbours: panel within 1 mm
+
+
+@pytest.mark.parametrize("bad", ["all_nan", "too_few", "sigma_nan", "shape", "method"])
+def test_bad_input_is_a_clear_error(bad):
+    nom, true, uv, sig = scan(6)
+    kw = {}
+    if bad == "all_nan":
+        uv = np.full_like(uv, np.nan)
+    elif bad == "too_few":
+        uv = uv.copy()
+        uv[:, 3:] = np.nan
+    elif bad == "sigma_nan":
+        sig = sig.copy()
+        sig[2, 3] = np.nan
+    elif bad == "shape":
+        uv = uv[:, :10]
+    elif bad == "method":
+        kw["method"] = "magic"
+    with pytest.raises(CalibrationError) as e:
+        calibrate(uv, sig, LAB, X, nom, **kw)
+    assert "\n" not in str(e.value)
+
+
+def test_garbage_views_are_flagged_not_trusted():
+    nom, true, uv, sig = scan(24, noise=0.1, seed=7)
+    uv = uv.copy()
+    uv[3] = np.random.default_rng(0).uniform(0, 512, uv[3].shape)  # garbage view
+    r = calibrate(uv, sig, LAB, X, nom)
+    assert r.fits.flags[3] & BAD_FLAGS
+    assert np.sum((r.fits.flags & BAD_FLAGS) != 0) == 1
+
+
+# -- file round trip and CLI ----------------------------------------------------------------
+
+def read_orbit_of(path):
+    import h5py
+
+    from cbctcal.io import read_orbit
+
+    with h5py.File(path, "r") as f:
+        return read_orbit(f["geometry"])
+
+
+def _bbs_file(tmp_path, n=24):
+    from cbctcal.io import BBDetections, ScanInfo, Truth, write_bbs
+
+    nom, true, uv, sig = scan(n, noise=0.05, seed=8)
+    sig = np.full(sig.shape, 0.05)
+    det = BBDetections(uv, sig, np.zeros(sig.shape, int), LAB, np.ones(n, bool), "marker")
+    info = ScanInfo(tmp_path / "scan.h5", "intensity", 1e5, nom, PH, Truth(true, true.project(X)), {}, {})
+    p = tmp_path / "bbs.h5"
+    write_bbs(p, det, info, command="test")
+    return p, true
+
+
+def test_cli_calibrate_writes_a_readable_flexmap(tmp_path):
+    from cbctcal.cli import main
+    from cbctcal.io import read_flexmap
+
+    p, true = _bbs_file(tmp_path)
+    out = tmp_path / "flex.h5"
+    r = CliRunner().invoke(main, ["calibrate", str(p), "-o", str(out), "--json"])
+    assert r.exit_code == 0, r.output
+    head = json.loads(r.output)
+    assert head["method"] == "refine" and head["views_good"] == 24
+    assert head["vs_truth"]["reprojection_px"] < 0.1
+    fm = read_flexmap(out)
+    assert fm.method == "refine" and len(fm.orbit) == 24
+    e = phys_difference(physical_local(fm.orbit, fm.nominal), physical_local(true, fm.nominal))
+    assert np.abs(e[:, [0, 1, 3, 4]]).max() < 1.0  # transverse source/panel positions, mm
+    assert np.allclose(fm.orbit.matrices(), read_orbit_of(out).matrices())
+    assert np.all(np.isfinite(fm.std)) and fm.flags.shape == (24,)
+    # refuses to overwrite, and a wrong kind of file is a one-line error
+    r = CliRunner().invoke(main, ["calibrate", str(p), "-o", str(out)])
+    assert r.exit_code == 2 and "exists" in r.output
+    r = CliRunner().invoke(main, ["calibrate", str(out), "-o", str(tmp_path / "x.h5")])
+    assert r.exit_code == 2 and "cbctcal-flexmap" in r.output
+    r = CliRunner().invoke(main, ["calibrate", "--help"])
+    assert r.exit_code == 0 and "Example" in r.output
