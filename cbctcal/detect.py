@@ -418,14 +418,20 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
     status = np.full(M, BB_MISSING, int)
     rejects: dict[str, int] = {}
 
-    def fail(reason, extra=0):
-        return ViewResult(uv, sig, status, "", reason, rejects, extra, None)
-
     if L.shape != det.shape:
         raise DetectError(f"projection shape {L.shape} does not match the detector {det.shape}")
+    radii = _shadow_radii(view, model.world, model.diameters)
+    nom = view.project(model.world)[0]
+    nom_off = ((nom[:, 0] + radii < 0) | (nom[:, 0] - radii > det.n_u - 1) |
+               (nom[:, 1] + radii < 0) | (nom[:, 1] - radii > det.n_v - 1))
+
+    def fail(reason, extra=0):
+        # no reliable alignment: what the nominal geometry puts off the panel is 'outside', the rest missing
+        status[nom_off] = BB_OUTSIDE
+        return ViewResult(uv, sig, status, "", reason, rejects, extra, None)
+
     if not np.all(np.isfinite(L)):
         return fail("non-finite pixels")
-    radii = _shadow_radii(view, model.world, model.diameters)
     rmax = float(radii.max())
     length = max(5, int(math.ceil(s.background_length * 2 * rmax)) | 1)
     ax = view.project(model.phantom.pose.apply(np.array([[0.0, -50.0, 0.0], [0.0, 50.0, 0.0]])))[0]

@@ -1,0 +1,271 @@
+"""BB detection: accuracy against the simulator's truth, labels, overlaps, clutter, bad input."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from cbctcal.cli import main
+from cbctcal.detect import DetectSettings, PhantomModel, detect_projections, detect_scan, summarise
+from cbctcal.geometry import Detector, FlexModel, circular_orbit
+from cbctcal.io import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, read_bbs
+from cbctcal.phantom import Pose, load_phantom, phantom_from_dict
+from cbctcal.simulate import SimulationSettings, line_integrals, simulate_scan
+
+DEFAULT = Detector(512, 512, 0.8, 0.8)
+SMALL = Detector(256, 256, 1.6, 1.6)
+
+
+def _sim(path, phantom, n, det, flex="linac", **kw):
+    nominal = circular_orbit(n, det)
+    flex = FlexModel.preset(flex) if flex != "none" else FlexModel(name="none")
+    simulate_scan(path, phantom, nominal, flex, SimulationSettings(**kw))
+    return path
+
+
+def wrong_labels(uv, status, truth) -> int:
+    """Found BBs whose centre is > 1 px from their own truth or nearer another BB's truth."""
+    found = status == BB_FOUND
+    d = np.linalg.norm(uv[:, :, None] - truth[:, None], axis=-1)  # view, detected label, true BB
+    own = np.einsum("njj->nj", d)
+    other = np.where(np.eye(truth.shape[1], dtype=bool)[None], np.inf, d).min(2)
+    return int(np.sum(found & ((own > 1.0) | (other < own))))
+
+
+def errors(det, truth):
+    f = det.status == BB_FOUND
+    return (det.uv - truth)[f], det.sigma[f]
+
+
+@pytest.fixture(scope="module")
+def default_scan(tmp_path_factory):
+    """The default geometry (512^2 at 0.8 mm), linac flexmap, I0 = 1e5, 24 views."""
+    p = _sim(tmp_path_factory.mktemp("d") / "scan.h5", load_phantom("cho24"), 24, DEFAULT, i0=1e5, seed=1)
+    det, info = detect_scan(p)
+    return p, det, info
+
+
+def test_accuracy_default_dose(default_scan):
+    _, det, info = default_scan
+    e, s = errors(det, info.truth.bb_uv)
+    assert len(e) > 0.8 * 24 * 21
+    assert np.all(np.abs(e.mean(0)) <= 0.02), e.mean(0)
+    assert np.all(np.sqrt((e ** 2).mean(0)) <= 0.03), np.sqrt((e ** 2).mean(0))
+    # the uncertainty is honest: normalised errors have unit spread (within a factor ~1.6)
+    z = (e / s[:, None]).std(0)
+    assert np.all((z > 0.6) & (z < 1.6)), z
+    assert wrong_labels(det.uv, det.status, info.truth.bb_uv) == 0
+    assert det.labelling == "marker"
+    assert det.view_ok.all()
+
+
+def test_merged_shadows_are_dropped_never_blended(default_scan):
+    _, det, info = default_scan
+    truth = info.truth.bb_uv
+    model = PhantomModel.from_phantom(info.phantom)
+    from cbctcal.detect import _shadow_radii
+
+    n_overlap = 0
+    for i in range(len(truth)):
+        r = _shadow_radii(info.nominal[i], model.world, model.diameters)
+        d = np.linalg.norm(truth[i][:, None] - truth[i][None], axis=-1) + np.eye(len(r)) * 1e9
+        overlapping = (d < r[:, None] + r[None]).any(1)  # shadows that really overlap
+        n_overlap += overlapping.sum()
+        assert np.all(det.status[i][overlapping] == BB_MERGED)
+        assert np.all(np.isnan(det.uv[i][overlapping]))
+    assert n_overlap > 0  # the default geometry has overlaps near the ellipse ends
+    e, _ = errors(det, truth)
+    assert np.abs(e).max() < 0.1
+
+
+def test_bbs_file_round_trip_and_json(default_scan, tmp_path):
+    p, _, _ = default_scan
+    out = tmp_path / "bbs.h5"
+    r = CliRunner().invoke(main, ["detect", str(p), "-o", str(out), "--json"])
+    assert r.exit_code == 0, r.output
+    js = json.loads(r.stdout)
+    assert js["labelling"] == "marker" and js["views_ok"] == 24
+    assert js["found_per_view_min"] >= 12 and "status_counts" in js
+    bf = read_bbs(out)
+    assert bf.detections.uv.shape == (24, 25, 2)
+    assert bf.truth is not None and bf.phantom.name == "cho24" and len(bf.nominal) == 24
+    assert np.array_equal(bf.detections.labels, load_phantom("cho24").bb_labels)
+    r = CliRunner().invoke(main, ["detect", "--help"])
+    assert "Example" in r.output
+
+
+def test_low_dose_and_line_integral_input(tmp_path):
+    p = _sim(tmp_path / "lo.h5", load_phantom("cho24"), 8, DEFAULT, i0=1e4, seed=2, kind="line_integral")
+    det, info = detect_scan(p)
+    e, s = errors(det, info.truth.bb_uv)
+    assert np.all(np.sqrt((e ** 2).mean(0)) <= 0.1)
+    assert np.all(np.abs(e.mean(0)) <= 0.03)
+    assert wrong_labels(det.uv, det.status, info.truth.bb_uv) == 0
+
+
+def test_carm_and_offset_tilted_no_marker(tmp_path):
+    """Small geometry, large flex, the phantom off-centre and tilted, labels from the nominal gantry."""
+    ph = load_phantom("cho24-nomarker").with_pose(Pose((10.0, 0.0, 0.0), (2.0, 0.0, 0.0)))
+    p = _sim(tmp_path / "c.h5", ph, 48, SMALL, flex="carm", i0=1e5, seed=3)
+    det, info = detect_scan(p)
+    assert det.labelling == "nominal-gantry"
+    assert wrong_labels(det.uv, det.status, info.truth.bb_uv) == 0
+    # at some angles the tilted ring is nearly edge-on: all its BBs merge and the view is flagged
+    assert det.view_ok.mean() > 0.4
+    assert len(det.notes["views_not_ok"]) == int((~det.view_ok).sum())
+    e, _ = errors(det, info.truth.bb_uv)
+    assert np.sqrt((e ** 2).mean()) < 0.06  # BBs are only ~2 px wide here
+
+
+def test_marker_resolves_a_wrong_nominal_gantry():
+    """The nominal orbit is 40 deg off: the marker still gives the right labels; without it
+    (and within +/- 15 deg) the nominal gantry does."""
+    ph = load_phantom("cho24")
+    true = circular_orbit(6, SMALL, start_deg=40.0)
+    li = line_integrals(true, ph)
+    truth = true.project(ph.world_bbs())
+    wrong_nominal = circular_orbit(6, SMALL, start_deg=0.0)
+    det = detect_projections([(0, li)], wrong_nominal, ph, "line_integral", None)
+    assert np.sum(det.status == BB_FOUND) > 6 * 14
+    assert wrong_labels(det.uv, det.status, truth) == 0
+    assert det.notes["labelling_per_view"]["marker"] >= 4
+
+    nm = load_phantom("cho24-nomarker")
+    li2 = line_integrals(circular_orbit(6, SMALL, start_deg=10.0), nm)
+    truth2 = circular_orbit(6, SMALL, start_deg=10.0).project(nm.world_bbs())
+    det2 = detect_projections([(0, li2)], wrong_nominal, nm, "line_integral", None)
+    assert det2.labelling == "nominal-gantry"
+    assert np.sum(det2.status == BB_FOUND) > 6 * 14
+    assert wrong_labels(det2.uv, det2.status, truth2) == 0
+
+
+def _cho24_dict():
+    return json.loads(load_phantom("cho24").to_json())
+
+
+def test_clutter_is_never_labelled(tmp_path):
+    d = _cho24_dict()
+    d["wires"].append({"center": [-30.0, 0.0, 5.0], "axis": [0, 1, 0], "diameter": 0.5, "length": 140.0})
+    # a metal clip across the field, near ring 1 (not along the axis)
+    d["wires"].append({"center": [0.0, 42.0, 30.0], "axis": [1, 0.15, 0], "diameter": 1.0, "length": 40.0})
+    ph = phantom_from_dict(d)
+    p = _sim(tmp_path / "clutter.h5", ph, 24, DEFAULT, i0=1e5, seed=5)
+    det, info = detect_scan(p)
+    truth = info.truth.bb_uv
+    assert wrong_labels(det.uv, det.status, truth) == 0
+    e, _ = errors(det, truth)
+    assert np.abs(e).max() < 0.15
+    assert det.view_ok.mean() > 0.8
+
+
+def test_missing_bb_is_reported_missing(tmp_path):
+    full = load_phantom("cho24")
+    keep = [i for i in range(full.n_bbs) if tuple(full.bb_labels[i]) != (0, 3)]
+    bbs = [{"position": [float(x) for x in full.bb_positions[i]], "diameter": float(full.bb_diameters[i]),
+            "ring": int(full.bb_labels[i, 0]), "index": int(full.bb_labels[i, 1])} for i in keep]
+    d = _cho24_dict()
+    d.update(kind="bb-list", bbs=bbs, markers=[])
+    d.pop("rings")
+    p = _sim(tmp_path / "miss.h5", phantom_from_dict(d), 12, SMALL, i0=1e5, seed=6)
+    det, info = detect_scan(p, phantom=full)
+    j = int(np.flatnonzero((full.bb_labels[:, 0] == 0) & (full.bb_labels[:, 1] == 3))[0])
+    assert not np.any(det.status[:, j] == BB_FOUND)
+    assert np.all(np.isnan(det.uv[:, j]))
+    assert np.sum(det.status[:, j] == BB_MISSING) >= 2  # elsewhere it would have been merged anyway
+    others = np.delete(np.arange(full.n_bbs), j)
+    assert np.sum(det.status[:, others] == BB_FOUND) > 12 * 13
+
+
+def test_outside_the_panel(tmp_path):
+    ph = load_phantom("cho24").with_pose(Pose((0.0, 68.0, 0.0), (0.0, 0.0, 0.0)))
+    det_small = Detector(256, 200, 1.6, 1.6)
+    li = line_integrals(circular_orbit(4, det_small), ph)
+    res = detect_projections([(0, li)], circular_orbit(4, det_small), ph, "line_integral", None)
+    truth = circular_orbit(4, det_small).project(ph.world_bbs())
+    off = (truth[..., 1] < 0) | (truth[..., 1] > 199)
+    assert off.any() and np.all(res.status[off] == BB_OUTSIDE)
+    assert not res.view_ok.any()  # one ring is off the panel: not enough for calibration
+    assert all("too few" in v for v in res.notes["views_not_ok"].values())
+
+
+# ------------------------------------------------------------------------------------------
+# bad input: one line and exit 2, or the view flagged
+# ------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def small_scan(tmp_path_factory):
+    return _sim(tmp_path_factory.mktemp("s") / "small.h5", load_phantom("cho24"), 6, SMALL, i0=1e5, seed=7)
+
+
+def _cli_error(args):
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 2, (r.exit_code, r.output)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("cbctcal: error:"), r.stderr
+    assert "Traceback" not in r.output
+    return lines[0]
+
+
+def test_nan_and_blank_views_are_flagged(small_scan, tmp_path):
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(small_scan.read_bytes())
+    with h5py.File(bad, "a") as f:
+        f["projections"][2, 10:20, 10:20] = np.nan
+        f["projections"][4] = 0.0
+    out = tmp_path / "b.h5"
+    r = CliRunner().invoke(main, ["detect", str(bad), "-o", str(out), "--json"])
+    assert r.exit_code == 0, r.output
+    js = json.loads(r.stdout)
+    assert js["views_not_ok"] == 2
+    assert "NaN" in js["views_not_ok_reasons"]["2"]
+    assert "4" in js["views_not_ok_reasons"]
+    bf = read_bbs(out)
+    assert not bf.detections.view_ok[2] and not bf.detections.view_ok[4]
+    assert bf.detections.view_ok[[0, 1, 3, 5]].all()
+
+
+def test_bad_files_exit_2(small_scan, tmp_path):
+    out = str(tmp_path / "o.h5")
+    _cli_error(["detect", str(tmp_path / "nope.h5"), "-o", out])
+    junk = tmp_path / "junk.h5"
+    junk.write_bytes(b"not hdf5 at all" * 100)
+    _cli_error(["detect", str(junk), "-o", out])
+    trunc = tmp_path / "trunc.h5"
+    data = small_scan.read_bytes()
+    trunc.write_bytes(data[: int(len(data) * 0.6)])
+    _cli_error(["detect", str(trunc), "-o", out])
+    # a cbctcal file of the wrong kind
+    bbs = tmp_path / "bbs.h5"
+    assert CliRunner().invoke(main, ["detect", str(small_scan), "-o", str(bbs)]).exit_code == 0
+    assert "cbctcal-bbs" in _cli_error(["detect", str(bbs), "-o", out])
+
+
+def test_no_bbs_or_wrong_phantom_exit_2(small_scan, tmp_path):
+    out = str(tmp_path / "o.h5")
+    d = _cho24_dict()
+    d["rings"]["ring_diameter"] = 60.0
+    d["markers"] = []
+    wrong = tmp_path / "wrong.json"
+    wrong.write_text(json.dumps(d))
+    msg = _cli_error(["detect", str(small_scan), "--phantom", str(wrong), "-o", out])
+    assert "phantom" in msg
+    # a scan of an empty tube (no BBs on the panel)
+    e = _cho24_dict()
+    e.update(kind="bb-list", bbs=[{"position": [0.0, 500.0, 0.0], "diameter": 2.0}], markers=[])
+    e.pop("rings")
+    empty = _sim(tmp_path / "empty.h5", phantom_from_dict(e), 3, SMALL, i0=1e5, seed=8)
+    msg = _cli_error(["detect", str(empty), "--phantom", "cho24", "-o", out])
+    assert "no BBs" in msg
+
+
+def test_settings_and_incomplete_input_raise():
+    from cbctcal.detect import DetectError
+
+    with pytest.raises(DetectError):
+        DetectSettings(window_margin=0.1)
+    with pytest.raises(DetectError, match="only 0 of 1"):
+        detect_projections([], circular_orbit(1, SMALL), load_phantom("cho24"), "line_integral", None)
