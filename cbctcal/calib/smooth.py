@@ -33,7 +33,10 @@ def _normal(phi, a, d):
 def _solve(g, b):
     s = np.sqrt(np.maximum(np.diag(g), 1e-300))
     gs = g / s[:, None] / s[None, :]
-    x = np.linalg.lstsq(gs, b / s, rcond=1e-12)[0]
+    try:
+        x = np.linalg.solve(gs, b / s)
+    except np.linalg.LinAlgError:
+        x = np.linalg.lstsq(gs, b / s, rcond=1e-12)[0]
     return x / s
 
 
@@ -128,16 +131,27 @@ def smooth_orbit(params, info, good, nominal_params, *, max_order: int = 8, fold
     isolated = np.zeros_like(good)
     isolated[order_idx[iso]] = True
     w = good & ~isolated
+    # over-dispersion (per-view jitter beyond the measurement noise) scales the step threshold
+    overdisp = max(1.0, float(np.median(_chi2_per_view(fourier_basis(g, k), c0, a, d)[w])) / 8.34)
     for _ in range(max_steps):
         phi = np.concatenate([fourier_basis(g, k), extra], 1)
         (dchi, at), _ = find_step(phi, a, d, w, order_idx)
-        if at is None or dchi < step_threshold:
+        if at is None or dchi < step_threshold * overdisp:
             break
         steps.append(int(at))
         col = (g >= g[at]).astype(float)[:, None]
         extra = np.concatenate([extra, col], 1)
         k, scores = choose_order(g, a, d, w, extra, max_order, folds)
     phi = np.concatenate([fourier_basis(g, k), extra], 1)
+    # per-view jitter covariance Q (random effect): E[r r^T] = C_v + Q, r = own estimate - smooth
+    cv_ = np.linalg.inv(np.where(good[:, None, None], a, np.eye(9)))
+    c1, _ = gls_fit(phi, a, d, w)
+    r = d - phi @ c1
+    rr = np.einsum("va,vb->vab", r[w], r[w])
+    qm = np.mean(rr - cv_[w], 0)
+    ev, evec = np.linalg.eigh(0.5 * (qm + qm.T))
+    q = (evec * np.maximum(ev, 0)) @ evec.T
+    a = np.where(good[:, None, None], np.linalg.inv(cv_ + q), 0.0)  # weights including the jitter
     deviating = np.zeros_like(good)
     w = good.copy()
     for _ in range(3):
@@ -148,15 +162,20 @@ def smooth_orbit(params, info, good, nominal_params, *, max_order: int = 8, fold
             break
         deviating = new
     c, gm = gls_fit(phi, a, d, w & ~deviating)
-    pred = nom + phi @ c
+    # per-view estimate: smooth prediction plus the jitter the view's own data resolve
+    gain = q @ np.linalg.inv(q + cv_)
+    jit = np.einsum("vab,vb->va", gain, d - phi @ c)
+    pred = nom + phi @ c + np.where(good[:, None], jit, 0.0)
     try:
         cc = np.linalg.pinv(gm, rcond=1e-14, hermitian=True).reshape(phi.shape[1], 9, phi.shape[1], 9)
         cov = np.einsum("vi,vj,iajb->vab", phi, phi, cc)
+        cov = cov + np.where(good[:, None, None], q - gain @ q, q)
     except np.linalg.LinAlgError:
         cov = np.full((len(g), 9, 9), np.nan)
     chi = _chi2_per_view(phi, c, a, d)
     details = {"order": int(k), "cv_scores": {int(kk): float(v) for kk, v in scores.items()},
                "steps_at_views": steps, "deviating_views": [int(i) for i in np.flatnonzero(deviating)],
                "chi2_per_view_median": float(np.median(chi[good])) if np.any(good) else float("nan"),
-               "n_coefficients": int(phi.shape[1] * 9)}
+               "n_coefficients": int(phi.shape[1] * 9), "overdispersion": overdisp,
+               "jitter_rms": [float(x) for x in np.sqrt(np.maximum(np.diag(q), 0))]}
     return pred, cov, details, deviating, steps
