@@ -329,51 +329,71 @@ class _Meas:
 
 def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: float, others: np.ndarray,
              other_r: np.ndarray, i0_var: float | None, floor: float) -> _Meas:
-    """Windowed centroid of T around p0 with an annulus-median background, re-centred to convergence."""
+    """Windowed centroid of T around p0 with an annulus-median background, re-centred to convergence.
+
+    The disc has radius ``r + margin``; the annulus (``r + margin + 0.5`` to ``+ 2.5``) gives the
+    local background (median) and the noise, pixels near ``others`` (other BBs) excluded.
+    """
     R = r + margin
     ann_out = R + 2.0
-    h = int(math.ceil(ann_out + 2))
+    h = int(math.ceil(ann_out + 1.5))
     n_v, n_u = T.shape
-    p = np.array(p0, float)
-    for it in range(6):
-        cu, cv = int(round(p[0])), int(round(p[1]))
-        u0, u1, v0, v1 = cu - h, cu + h + 1, cv - h, cv + h + 1
-        if u0 < 0 or v0 < 0 or u1 > n_u or v1 > n_v:
-            return _Meas(p, 0.0, np.nan, np.inf, np.inf, False)
-        t = T[v0:v1, u0:u1]
-        vv, uu = np.mgrid[v0:v1, u0:u1].astype(float)
-        d = np.hypot(uu - p[0], vv - p[1])
+    cu, cv = int(round(p0[0])), int(round(p0[1]))
+    u0, u1, v0, v1 = cu - h, cu + h + 1, cv - h, cv + h + 1
+    bad = _Meas(np.array(p0, float), 0.0, np.nan, np.inf, np.inf, False)
+    if u0 < 0 or v0 < 0 or u1 > n_u or v1 > n_v:
+        return bad
+    t = T[v0:v1, u0:u1]
+    uu = np.arange(u0, u1, dtype=float)[None, :]
+    vv = np.arange(v0, v1, dtype=float)[:, None]
+    if len(others):
+        o = np.asarray(others, float)
+        keep = (np.abs(o[:, 0] - cu) < h + other_r + 2) & (np.abs(o[:, 1] - cv) < h + other_r + 2)
+        o, ro = o[keep], np.asarray(other_r, float)[keep]
         excl = np.zeros(t.shape, bool)
-        for o, ro in zip(others, other_r):
-            excl |= np.hypot(uu - o[0], vv - o[1]) < ro + 1.0
-        ann = (d >= R + 0.5) & (d < ann_out) & ~excl
-        win = d < R
+        for (ou, ov), rr in zip(o, ro):
+            excl |= (uu - ou) ** 2 + (vv - ov) ** 2 < (rr + 1.0) ** 2
+    else:
+        excl = np.zeros(t.shape, bool)
+    p = np.array(p0, float)
+    bg = None
+    for it in range(8):
+        d2 = (uu - p[0]) ** 2 + (vv - p[1]) ** 2
+        win = d2 < R * R
+        ann = (d2 >= (R + 0.5) ** 2) & (d2 < ann_out * ann_out) & ~excl
         if ann.sum() < 8 or win.sum() < 4:
-            return _Meas(p, 0.0, np.nan, np.inf, np.inf, False)
-        bg = float(np.median(t[ann]))
+            return bad
+        if bg is None or it >= 2:
+            bg = float(np.median(t[ann]))
         w = (t - bg) * win
-        s = w.sum()
-        if not s > 0:
-            return _Meas(p, 0.0, np.nan, np.inf, np.inf, False)
-        new = np.array([(w * uu).sum() / s, (w * vv).sum() / s])
-        step = np.hypot(*(new - p))
+        sw = w.sum()
+        if not sw > 0:
+            return bad
+        new = np.array([(w * uu).sum() / sw, (w * vv).sum() / sw])
+        step = math.hypot(*(new - p))
         p = new
-        if step < 1e-4:
+        if math.hypot(*(p - p0)) > 1.5:  # drifting away: not this BB's shadow
+            return _Meas(p, float(sw), np.nan, np.inf, float(math.hypot(*(p - p0))), True)
+        if step < 1e-4 and it >= 2:
             break
+    d2 = (uu - p[0]) ** 2 + (vv - p[1]) ** 2
+    win = d2 < R * R
+    ann = (d2 >= (R + 0.5) ** 2) & (d2 < ann_out * ann_out) & ~excl
     resid = t[ann] - bg
     ann_max = float(resid.max()) if resid.size else np.inf
-    # pixel noise: robust spread in the annulus (or Poisson from I0), times exp(L - L_bg) inside
+    # pixel noise: Poisson from I0, or the robust spread in the annulus, times exp(L - L_bg) inside
+    Lp = L[v0:v1, u0:u1]
     if i0_var is not None:
-        var = np.exp(L[v0:v1, u0:u1]) * i0_var
+        var = np.exp(Lp) * i0_var
     else:
         s_bg = 1.4826 * float(np.median(np.abs(resid - np.median(resid))))
-        lb = float(np.median(L[v0:v1, u0:u1][ann]))
-        var = s_bg ** 2 * np.exp(np.clip(L[v0:v1, u0:u1] - lb, 0, 20))
+        lb = float(np.median(Lp[ann]))
+        var = s_bg ** 2 * np.exp(np.clip(Lp - lb, 0, 20))
     du, dv = (uu - p[0]) * win, (vv - p[1]) * win
-    su = math.sqrt(float((var * du * du).sum())) / s
-    sv = math.sqrt(float((var * dv * dv).sum())) / s
+    su = math.sqrt(float((var * du * du).sum())) / sw
+    sv = math.sqrt(float((var * dv * dv).sum())) / sw
     sig = math.sqrt(0.5 * (su * su + sv * sv) + floor * floor)
-    return _Meas(p, float(s), sig, ann_max, float(np.hypot(*(p - p0))), True)
+    return _Meas(p, float(sw), sig, ann_max, float(math.hypot(*(p - p0))), True)
 
 
 # --------------------------------------------------------------------------------------------
@@ -538,6 +558,9 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
                         or dq.min() < s.merge_gap + 1.0):
                     ok_all = False
                     unknown += 1
+                    break
+                if np.min(np.hypot(*(C - q).T)) > 2.5:  # no shadow there at all
+                    ok_all = False
                     break
                 mq = _measure(T, L, q, radii[m_i], s.window_margin, pr, rr, None, 0.0)
                 ratio = mq.integral / radii[m_i] ** 3 / med_norm if mq.ok else 0.0
