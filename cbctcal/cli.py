@@ -325,6 +325,43 @@ def detect(scan, phantom, min_found, min_per_ring, max_shift, output, force, qui
                        "; ".join(f"view {k}: {v}" for k, v in list(bad.items())[:3]), err=True)
 
 
+@main.command()
+@click.argument("scan", type=click.Path(path_type=Path))
+@click.option("--geometry", default="nominal", show_default=True,
+              help="'nominal' (the scan's own orbit), 'true' (a simulated scan's truth) or a FLEXMAP.h5 from calibrate.")
+@click.option("--size", nargs=3, type=click.IntRange(1, 4096), default=None, metavar="NX NY NZ",
+              help="Volume size in voxels along x, y (rotation axis), z. Default: the field of view.")
+@click.option("--voxel", type=click.FloatRange(min=1e-3), default=None,
+              help="Voxel size, mm. Default: detector pitch at the isocentre.")
+@click.option("--center", nargs=3, type=float, default=(0.0, 0.0, 0.0), show_default=True, metavar="X Y Z",
+              help="Volume centre, mm.")
+@click.option("--window", type=click.Choice(["ram-lak", "shepp-logan", "cosine", "hann"]), default="ram-lak",
+              show_default=True, help="Apodisation window of the ramp filter.")
+@click.option("--chunk", type=click.IntRange(1, 1024), default=16, show_default=True,
+              help="Views read from the file and backprojected at a time.")
+@click.option("--tiff", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write the axial slices as a float32 TIFF stack.")
+@common_options
+def reconstruct(scan, geometry, size, voxel, center, window, chunk, tiff, output, force, quiet, as_json):
+    """FDK reconstruction of a scan with the geometry of every view as given.
+
+    The result is attenuation per mm in a cbctcal-volume file (array z, y, x; rotation axis y, so
+    an axial slice is volume[:, j, :]). Projections are streamed from the scan in chunks of views.
+
+    \b
+    Example:
+      cbctcal reconstruct scan.h5 --geometry nominal -o vol_nominal.h5
+      cbctcal reconstruct scan.h5 --geometry flexmap.h5 --size 256 256 256 --voxel 0.5 -o vol.h5
+    """
+    from .io import read_scan_info
+    from .reconstruct import reconstruct_to_file
+
+    with progress_bar(read_scan_info(scan).n_views, "reconstruct", quiet or as_json) as adv:
+        summary = reconstruct_to_file(scan, output, geometry=geometry, size=size, voxel=voxel, center=center,
+                                      window=window, chunk=chunk, tiff=tiff, force=force, progress=adv)
+    report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal reconstruct -> {output}")
+
+
 def _load_flex(spec: str):
     from .geometry import FLEX_PRESETS, FlexModel
 

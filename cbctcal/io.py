@@ -33,7 +33,7 @@ from .phantom import Phantom, phantom_from_json
 SCAN_SCHEMA = "cbctcal-scan"
 BBS_SCHEMA = "cbctcal-bbs"
 #: Newest version of each schema this cbctcal writes and reads.
-SCHEMA_VERSIONS = {SCAN_SCHEMA: 1, BBS_SCHEMA: 1, "cbctcal-flexmap": 1}
+SCHEMA_VERSIONS = {SCAN_SCHEMA: 1, BBS_SCHEMA: 1, "cbctcal-flexmap": 1, "cbctcal-volume": 1}
 
 
 class FormatError(CbctcalError):
@@ -534,3 +534,86 @@ def read_flexmap(path: str | Path) -> FlexmapFile:
             read_phantom(f["phantom"], p) if "phantom" in f else None,
             _read_truth(f["truth"], p) if "truth" in f else None,
             str(f.attrs.get("bbs_file", "")), provenance(f))
+
+
+# --------------------------------------------------------------------------------------------
+# Volume files (reconstruct -> qa)
+# --------------------------------------------------------------------------------------------
+
+VOLUME_SCHEMA = "cbctcal-volume"
+VOLUME_AXES = ("array [k, j, i] = world (x, y, z) = origin + (i, j, k) * spacing, mm (ITK/RTK order); "
+               "rotation axis y, so an axial slice is volume[:, j, :]")
+
+
+@dataclass
+class VolumeFile:
+    """A reconstructed volume: ``data`` (nz, ny, nx) in 1/mm, ``spacing`` and ``origin`` (x, y, z) mm."""
+
+    data: np.ndarray
+    spacing: np.ndarray
+    origin: np.ndarray
+    orbit: Orbit
+    geometry_source: str
+    settings: dict
+    phantom: Phantom | None = None
+    truth: Truth | None = None
+    scan_file: str = ""
+    provenance: dict = field(default_factory=dict)
+
+
+def write_volume(path: str | Path, vf: VolumeFile, *, force: bool = False, command: str | None = None) -> None:
+    with atomic_h5(path, VOLUME_SCHEMA, force=force, command=command) as f:
+        f.attrs["scan_file"] = vf.scan_file
+        f.attrs["geometry_source"] = vf.geometry_source
+        f.attrs["settings"] = json.dumps(vf.settings, default=float)
+        ds = f.create_dataset("volume", data=np.asarray(vf.data, np.float32), chunks=True, compression="gzip",
+                              compression_opts=1, shuffle=True)
+        ds.attrs["units"] = "1/mm"
+        ds.attrs["axes"] = VOLUME_AXES
+        put(f, "spacing", np.asarray(vf.spacing, float), "mm", axes="x, y, z")
+        put(f, "origin", np.asarray(vf.origin, float), "mm", axes="x, y, z",
+            description="world position of the centre of voxel [0, 0, 0]")
+        write_orbit(f.create_group("geometry"), vf.orbit)
+        if vf.phantom is not None:
+            write_phantom(f.create_group("phantom"), vf.phantom)
+        if vf.truth is not None:
+            _write_truth(f.create_group("truth"), vf.truth)
+
+
+def read_volume(path: str | Path) -> VolumeFile:
+    p = str(path)
+    with open_h5(path, VOLUME_SCHEMA) as f:
+        if "volume" not in f:
+            raise FormatError(f"{p}: no /volume dataset")
+        data = f["volume"][()]
+        if data.ndim != 3:
+            raise FormatError(f"{p}: /volume must be 3-D, got shape {data.shape}")
+        return VolumeFile(data, _get(f, "spacing", p), _get(f, "origin", p), read_orbit(f["geometry"], p),
+                          str(f.attrs.get("geometry_source", "")), json.loads(f.attrs.get("settings", "{}")),
+                          read_phantom(f["phantom"], p) if "phantom" in f else None,
+                          _read_truth(f["truth"], p) if "truth" in f else None,
+                          str(f.attrs.get("scan_file", "")), provenance(f))
+
+
+def write_tiff_stack(path: str | Path, data: np.ndarray, spacing, *, force: bool = False) -> None:
+    """Axial slices (constant y) as a float32 multi-page TIFF with ImageJ spacing metadata, atomically.
+
+    Page j is ``data[:, j, :]`` (rows z, columns x); resolution in pixels per mm.
+    """
+    import tifffile
+
+    p = check_output(path, force)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    os.close(fd)
+    try:
+        stack = np.ascontiguousarray(np.transpose(np.asarray(data, np.float32), (1, 0, 2)))
+        sx, sy, sz = (float(x) for x in spacing)
+        tifffile.imwrite(tmp, stack, imagej=True, resolution=(1.0 / sx, 1.0 / sz),
+                         metadata={"spacing": sy, "unit": "mm", "axes": "ZYX"})
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise

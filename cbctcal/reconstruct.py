@@ -1,0 +1,433 @@
+"""FDK reconstruction driven by per-view 3x4 projection matrices, streamed from the scan file.
+
+For every chunk of views: log-normalise (intensities with I0, or line integrals as they are),
+apply the Feldkamp cosine weight and the redundancy weight (1/2 for a full scan, Parker weights for
+a short scan, Wang's half-fan weights for a laterally offset panel), ramp-filter along detector rows
+with zero padding and an optional window, then backproject voxel by voxel through each view's 3x4
+matrix (from :mod:`cbctcal.geometry`) with bilinear interpolation and the 1/U^2 distance weight.
+
+Scale (so that the result is attenuation per mm): with a virtual detector through the isocentre,
+``f(x) = sum_k dbeta_k W_k SID_k SDD_k / U_k(x)^2 (cosine-weighted projection * h)(u_k(x), v_k(x))``,
+where ``h`` is the band-limited ramp sampled in detector millimetres and ``U`` is the distance from the
+source to the voxel along the detector normal; see docs/RECONSTRUCT.md.
+
+Volume layout follows ITK/RTK: the array is indexed ``[k, j, i]`` for world
+``(x, y, z) = origin + (i, j, k) * spacing`` (mm); the rotation axis is y, so an axial slice is
+``volume[:, j, :]``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numba
+import numpy as np
+import scipy.fft
+
+from .errors import CbctcalError
+from .geometry import Orbit
+
+WINDOWS = ("ram-lak", "shepp-logan", "cosine", "hann")
+
+
+class ReconstructionError(CbctcalError):
+    """A reconstruction request that cannot be honoured (geometry/scan mismatch, bad volume)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Volume
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Volume:
+    """A voxel grid: ``shape`` (nz, ny, nx) array order, ``spacing`` and ``origin`` (x, y, z) mm.
+
+    ``origin`` is the world position of the centre of voxel [0, 0, 0].
+    """
+
+    shape: tuple[int, int, int]
+    spacing: tuple[float, float, float]
+    origin: tuple[float, float, float]
+
+    def __post_init__(self):
+        if len(self.shape) != 3 or min(self.shape) < 1:
+            raise ReconstructionError(f"volume size must be 3 positive integers, got {self.shape}")
+        if min(self.spacing) <= 0:
+            raise ReconstructionError(f"voxel size must be positive, got {self.spacing}")
+
+    @classmethod
+    def centred(cls, size_xyz, voxel_mm, center=(0.0, 0.0, 0.0)) -> "Volume":
+        nx, ny, nz = (int(s) for s in size_xyz)
+        vs = tuple(float(v) for v in (voxel_mm if np.ndim(voxel_mm) else (voxel_mm,) * 3))
+        origin = tuple(float(c) - (n - 1) / 2.0 * v for c, n, v in zip(center, (nx, ny, nz), vs))
+        return cls((nz, ny, nx), vs, origin)
+
+    @property
+    def n_voxels(self) -> int:
+        return int(np.prod(self.shape))
+
+    def axis(self, i: int) -> np.ndarray:
+        """World coordinates (mm) along x (0), y (1) or z (2)."""
+        n = self.shape[2 - i]
+        return self.origin[i] + self.spacing[i] * np.arange(n)
+
+    def world_to_index(self, pts) -> np.ndarray:
+        """(M, 3) world mm -> (M, 3) fractional indices (i, j, k) along (x, y, z)."""
+        return (np.asarray(pts, float) - np.asarray(self.origin)) / np.asarray(self.spacing)
+
+
+def default_volume(orbit: Orbit, voxel: float | None = None, center=(0.0, 0.0, 0.0)) -> Volume:
+    """The field of view of the orbit: a cylinder about y seen by every view, at the detector's
+    resolution at the isocentre (pitch x SID / SDD) unless ``voxel`` is given."""
+    det = orbit.detector
+    sid = float(np.mean(orbit.param("sid")))
+    sdd = float(np.mean(orbit.param("sdd")))
+    mag = sdd / sid
+    vox = float(voxel) if voxel else min(det.pitch_u, det.pitch_v) / mag
+    pp = orbit.piercing_points()
+    u0 = det.origin_u + pp[:, 0] * det.pitch_u
+    lo, hi = det.origin_u - u0, det.origin_u + (det.n_u - 1) * det.pitch_u - u0
+    half = np.where(half_fan_overlap(orbit) is not None, np.maximum(-lo, hi), np.minimum(-lo, hi))
+    radius = sid * np.sin(np.arctan(float(np.min(half)) / sdd))
+    height = det.n_v * det.pitch_v / mag
+    nxz = max(8, int(np.ceil(2 * radius / vox)))
+    ny = max(8, int(np.ceil(height / vox)))
+    return Volume.centred((nxz, ny, nxz), vox, center)
+
+
+# --------------------------------------------------------------------------------------------
+# Weights
+# --------------------------------------------------------------------------------------------
+
+def angular_gaps(orbit: Orbit) -> tuple[np.ndarray, bool]:
+    """Per-view angular weight (rad) from the source azimuths, and whether the scan covers 360 deg.
+
+    Interior views get half the distance between their neighbours; on a full circle the gaps wrap.
+    """
+    beta = np.unwrap(orbit.source_gantry_angles())
+    n = len(beta)
+    if n < 2:
+        raise ReconstructionError("FDK needs at least two views")
+    order = np.argsort(beta)
+    b = beta[order]
+    step = np.median(np.diff(b))
+    span = b[-1] - b[0]
+    full = span + step >= 2 * np.pi - 0.5 * abs(step)
+    gaps = np.empty(n)
+    if full:
+        ext = np.concatenate([[b[-1] - 2 * np.pi], b, [b[0] + 2 * np.pi]])
+        gaps_sorted = (ext[2:] - ext[:-2]) / 2
+    else:
+        gaps_sorted = np.empty(n)
+        gaps_sorted[1:-1] = (b[2:] - b[:-2]) / 2
+        gaps_sorted[0] = b[1] - b[0]
+        gaps_sorted[-1] = b[-1] - b[-2]
+    gaps[order] = gaps_sorted
+    return np.abs(gaps), bool(full)
+
+
+def half_fan_overlap(orbit: Orbit, tol: float = 0.9) -> tuple[np.ndarray, int] | None:
+    """For a laterally offset panel: per view the overlap half-width (mm, detector) and the side
+    (+1 if the panel extends toward +u) - or None for a centred panel."""
+    det = orbit.detector
+    pp = orbit.piercing_points()
+    u0 = det.origin_u + pp[:, 0] * det.pitch_u
+    left = u0 - det.origin_u
+    right = det.origin_u + (det.n_u - 1) * det.pitch_u - u0
+    short = np.minimum(left, right)
+    if np.all(short >= tol * np.maximum(left, right)):
+        return None
+    side = 1 if np.median(right) > np.median(left) else -1
+    return np.maximum(short, det.pitch_u), side
+
+
+def redundancy_weights(orbit: Orbit, u_mm: np.ndarray, full: bool) -> np.ndarray:
+    """(N, n_u) weights W such that conjugate rays sum to one.
+
+    ``u_mm``: detector u coordinate of each column. Full scan, centred panel: 1/2. Full scan, offset
+    panel: Wang's smooth weight across the overlap. Short scan: Parker's weights with the
+    effective half-fan ``delta = (arc - pi) / 2``; the conjugate of ray (beta, gamma) is
+    (beta + pi - 2 gamma, -gamma) with gamma = atan(u / SDD) toward +u.
+    """
+    det = orbit.detector
+    pp = orbit.piercing_points()
+    u0 = det.origin_u + pp[:, 0] * det.pitch_u
+    sdd = orbit.param("sdd")
+    du = u_mm[None, :] - u0[:, None]
+    if full:
+        hf = half_fan_overlap(orbit)
+        if hf is None:
+            return np.full(du.shape, 0.5)
+        ov, side = hf
+        t = np.clip(side * du / ov[:, None], -1.0, 1.0)
+        return np.sin(np.pi / 4 * (1 + t)) ** 2
+    if half_fan_overlap(orbit) is not None:
+        raise ReconstructionError("a short scan with an offset (half-fan) panel cannot be reconstructed by FDK")
+    gamma = np.arctan(du / sdd[:, None])
+    beta = np.unwrap(orbit.source_gantry_angles())
+    direction = 1.0 if beta[-1] >= beta[0] else -1.0
+    b = direction * (beta - beta[0])
+    g = -direction * gamma  # Kak & Slaney's sign: the conjugate ray is at beta + pi + 2 g
+    arc = float(b.max() - b.min()) + float(np.median(np.abs(np.diff(b))))
+    delta = (arc - np.pi) / 2
+    gmax = float(np.max(np.abs(g)))
+    if delta < gmax - 1e-9:
+        raise ReconstructionError(
+            f"the arc ({np.degrees(arc):.1f} deg) is shorter than 180 deg plus the fan angle "
+            f"({np.degrees(np.pi + 2 * gmax):.1f} deg): not enough data for FDK")
+    return parker_weight(b[:, None] - b.min(), g, delta)
+
+
+def parker_weight(beta, g, delta):
+    """Parker's short-scan weight for a scan over [0, pi + 2 delta] (Kak & Slaney's convention:
+    the ray (beta, g) is the ray (beta + pi + 2 g, -g)). Weights of conjugate rays sum to one."""
+    beta, g = np.broadcast_arrays(np.asarray(beta, float), np.asarray(g, float))
+    w = np.ones(beta.shape)
+    r1 = beta < 2 * (delta - g)
+    w = np.where(r1, np.sin(np.pi / 4 * beta / np.maximum(delta - g, 1e-12)) ** 2, w)
+    r3 = beta > np.pi - 2 * g
+    w = np.where(r3, np.sin(np.pi / 4 * np.clip(np.pi + 2 * delta - beta, 0, None) / np.maximum(delta + g, 1e-12)) ** 2,
+                 w)
+    return np.where((beta < 0) | (beta > np.pi + 2 * delta), 0.0, w)
+
+
+def ramp_kernel_fft(n_u: int, pitch: float, window: str) -> tuple[np.ndarray, int]:
+    """Frequency response of the band-limited ramp (Kak & Slaney's spatial kernel, zero-padded to
+    a power of two >= 2 n_u) times the window; returns (rfft of the kernel x pitch, padded length)."""
+    if window not in WINDOWS:
+        raise ReconstructionError(f"unknown window {window!r}; choose from {', '.join(WINDOWS)}")
+    npad = 1 << int(math.ceil(math.log2(2 * n_u)))
+    k = np.zeros(npad)
+    n = np.arange(1, npad // 2 + 1)
+    h = np.where(n % 2 == 1, -1.0 / (np.pi * n * pitch) ** 2, 0.0)
+    k[0] = 1.0 / (4 * pitch * pitch)
+    k[1:npad // 2 + 1] = h
+    k[npad // 2 + 1:] = h[:npad - npad // 2 - 1][::-1]
+    resp = np.real(np.fft.rfft(k)) * pitch
+    f = np.fft.rfftfreq(npad)  # cycles per sample, 0 .. 0.5
+    x = f / 0.5
+    if window == "shepp-logan":
+        resp *= np.sinc(x / 2)
+    elif window == "cosine":
+        resp *= np.cos(np.pi * x / 2)
+    elif window == "hann":
+        resp *= 0.5 * (1 + np.cos(np.pi * x))
+    return resp.astype(np.float32), npad
+
+
+# --------------------------------------------------------------------------------------------
+# Backprojection kernel
+# --------------------------------------------------------------------------------------------
+
+@numba.njit(parallel=True, fastmath=True, cache=True, nogil=True)
+def _backproject(vol, proj, mats, origin, spacing):
+    """vol[k, j, i] += sum_views proj(u, v) / w^2, bilinear, (u, v, w) = M (x, y, z, 1).
+
+    ``mats`` rows are pixel-index matrices whose third row has a unit-norm rotation part, so that
+    ``-w`` is the distance from the source along the detector normal.
+    """
+    nz, ny, nx = vol.shape
+    nviews, nv, nu = proj.shape
+    umax = nu - 1.0
+    vmax = nv - 1.0
+    for iz in numba.prange(nz):
+        z = origin[2] + iz * spacing[2]
+        for k in range(nviews):
+            m = mats[k]
+            du = m[0, 0] * spacing[0]
+            dv = m[1, 0] * spacing[0]
+            dw = m[2, 0] * spacing[0]
+            for iy in range(ny):
+                y = origin[1] + iy * spacing[1]
+                bu = m[0, 0] * origin[0] + m[0, 1] * y + m[0, 2] * z + m[0, 3]
+                bv = m[1, 0] * origin[0] + m[1, 1] * y + m[1, 2] * z + m[1, 3]
+                bw = m[2, 0] * origin[0] + m[2, 1] * y + m[2, 2] * z + m[2, 3]
+                for ix in range(nx):
+                    w = bw + ix * dw
+                    iw = 1.0 / w
+                    u = (bu + ix * du) * iw
+                    v = (bv + ix * dv) * iw
+                    if u >= 0.0 and u <= umax and v >= 0.0 and v <= vmax:
+                        iu = min(int(u), nu - 2)
+                        jv = min(int(v), nv - 2)
+                        fu = u - iu
+                        fv = v - jv
+                        p0 = proj[k, jv, iu] + fu * (proj[k, jv, iu + 1] - proj[k, jv, iu])
+                        p1 = proj[k, jv + 1, iu] + fu * (proj[k, jv + 1, iu + 1] - proj[k, jv + 1, iu])
+                        vol[iz, iy, ix] += (p0 + fv * (p1 - p0)) * iw * iw
+
+
+def backproject_reference(vol: np.ndarray, proj: np.ndarray, mats: np.ndarray, volume: Volume) -> np.ndarray:
+    """Slow, plain-numpy reference of :func:`_backproject` (for tests on tiny volumes)."""
+    out = vol.astype(np.float64).copy()
+    nz, ny, nx = vol.shape
+    xs, ys, zs = volume.axis(0), volume.axis(1), volume.axis(2)
+    for k in range(proj.shape[0]):
+        for a in range(nz):
+            for b in range(ny):
+                for c in range(nx):
+                    h = mats[k] @ np.array([xs[c], ys[b], zs[a], 1.0])
+                    u, v = h[0] / h[2], h[1] / h[2]
+                    if 0 <= u <= proj.shape[2] - 1 and 0 <= v <= proj.shape[1] - 1:
+                        i0, j0 = min(int(u), proj.shape[2] - 2), min(int(v), proj.shape[1] - 2)
+                        fu, fv = u - i0, v - j0
+                        p = proj[k]
+                        val = ((1 - fv) * ((1 - fu) * p[j0, i0] + fu * p[j0, i0 + 1])
+                               + fv * ((1 - fu) * p[j0 + 1, i0] + fu * p[j0 + 1, i0 + 1]))
+                        out[a, b, c] += val / h[2] ** 2
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# FDK
+# --------------------------------------------------------------------------------------------
+
+class FDK:
+    """Accumulating FDK: feed chunks of projections (any order), read ``volume`` at the end."""
+
+    def __init__(self, orbit: Orbit, volume: Volume, *, kind: str, i0: float | None, window: str = "ram-lak"):
+        if kind not in ("intensity", "line_integral"):
+            raise ReconstructionError(f"unknown projection kind {kind!r}")
+        if kind == "intensity" and not (i0 and i0 > 0):
+            raise ReconstructionError("intensity projections need I0 to be log-normalised")
+        self.orbit, self.vol_spec, self.kind, self.i0 = orbit, volume, kind, i0
+        det = orbit.detector
+        self.gaps, self.full = angular_gaps(orbit)
+        self.u_mm = det.origin_u + det.pitch_u * np.arange(det.n_u)
+        v_mm = det.origin_v + det.pitch_v * np.arange(det.n_v)
+        self.redundancy = redundancy_weights(orbit, self.u_mm, self.full)
+        pp = orbit.piercing_points()
+        self.u0 = det.origin_u + pp[:, 0] * det.pitch_u
+        self.v0 = det.origin_v + pp[:, 1] * det.pitch_v
+        self.v_mm = v_mm
+        self.sdd = orbit.param("sdd")
+        self.sid = orbit.param("sid")
+        self.ramp, self.npad = ramp_kernel_fft(det.n_u, det.pitch_u, window)
+        m = orbit.matrices()
+        m = m / np.linalg.norm(m[:, 2, :3], axis=1)[:, None, None]
+        sign = np.where(m[:, 2, 3] < 0, 1.0, -1.0)  # w = z' - sid < 0 in front of the source
+        self.mats = m * sign[:, None, None]
+        self.volume = np.zeros(volume.shape, np.float32)
+        self._origin = np.array(volume.origin, float)
+        self._spacing = np.array(volume.spacing, float)
+        self.views_done = 0
+
+    def weighted_filtered(self, start: int, block: np.ndarray) -> np.ndarray:
+        """Log-normalised, cosine- and redundancy-weighted, ramp-filtered, scaled projections."""
+        block = np.asarray(block, np.float32)
+        if self.kind == "intensity":
+            li = -np.log(np.maximum(block, np.float32(1e-3)) / np.float32(self.i0))
+        else:
+            li = block.copy()
+        out = np.empty_like(li)
+        for k in range(li.shape[0]):
+            i = start + k
+            du = self.u_mm - self.u0[i]
+            dv = self.v_mm - self.v0[i]
+            cosw = self.sdd[i] / np.sqrt(self.sdd[i] ** 2 + du[None, :] ** 2 + dv[:, None] ** 2)
+            scale = self.gaps[i] * self.sid[i] * self.sdd[i]
+            row = (li[k] * cosw * self.redundancy[i][None, :]).astype(np.float32)
+            spec = scipy.fft.rfft(row, n=self.npad, axis=1, workers=-1)
+            spec *= self.ramp[None, :]
+            out[k] = scipy.fft.irfft(spec, n=self.npad, axis=1, workers=-1)[:, :li.shape[2]] * np.float32(scale)
+        return out
+
+    def add(self, start: int, block: np.ndarray) -> None:
+        filt = self.weighted_filtered(start, block)
+        _backproject(self.volume, filt, self.mats[start:start + block.shape[0]], self._origin, self._spacing)
+        self.views_done += block.shape[0]
+
+
+def check_geometry_matches(orbit: Orbit, n_views: int, det, what: str) -> None:
+    if len(orbit) != n_views:
+        raise ReconstructionError(f"{what} has {len(orbit)} views but the scan has {n_views}")
+    if (orbit.detector.n_u, orbit.detector.n_v) != (det.n_u, det.n_v) or \
+            not np.isclose(orbit.detector.pitch_u, det.pitch_u) or not np.isclose(orbit.detector.pitch_v, det.pitch_v):
+        raise ReconstructionError(
+            f"{what} is for a {orbit.detector.n_u} x {orbit.detector.n_v} panel at {orbit.detector.pitch_u:g} mm, "
+            f"the scan's is {det.n_u} x {det.n_v} at {det.pitch_u:g} mm")
+
+
+def reconstruct_scan(scan_path, orbit: Orbit, volume: Volume | None = None, *, window: str = "ram-lak",
+                     chunk: int = 16, progress: Callable[[int], None] | None = None) -> tuple[np.ndarray, Volume]:
+    """FDK of a scan file with the given per-view geometry; projections streamed in chunks."""
+    from .io import iter_projections, read_scan_info
+
+    info = read_scan_info(scan_path)
+    check_geometry_matches(orbit, info.n_views, info.nominal.detector, "the geometry")
+    volume = volume or default_volume(orbit)
+    fdk = FDK(orbit, volume, kind=info.kind, i0=info.i0, window=window)
+    for start, block in iter_projections(scan_path, chunk=chunk):
+        fdk.add(start, block)
+        if progress is not None:
+            progress(block.shape[0])
+    return fdk.volume, volume
+
+
+def fdk_arrays(projections: np.ndarray, orbit: Orbit, volume: Volume, *, kind: str = "line_integral",
+               i0: float | None = None, window: str = "ram-lak", chunk: int = 16) -> np.ndarray:
+    """FDK of in-memory projections (views x rows x cols)."""
+    fdk = FDK(orbit, volume, kind=kind, i0=i0, window=window)
+    for s in range(0, projections.shape[0], chunk):
+        fdk.add(s, projections[s:s + chunk])
+    return fdk.volume
+
+
+def resolve_geometry(spec: str, scan_info) -> tuple[Orbit, str]:
+    """``nominal`` (the scan's own), ``true`` (a simulated scan's truth) or a flexmap file."""
+    from pathlib import Path
+
+    from .io import read_flexmap
+
+    if spec == "nominal":
+        return scan_info.nominal, "nominal"
+    if spec == "true":
+        if scan_info.truth is None:
+            raise ReconstructionError(f"{scan_info.path} is not a simulated scan: it has no /truth geometry")
+        return scan_info.truth.orbit, "true"
+    if not Path(spec).exists():
+        raise ReconstructionError(f"--geometry {spec!r}: expected 'nominal', 'true' or a flexmap file")
+    fm = read_flexmap(spec)
+    return fm.orbit, f"flexmap:{spec} ({fm.method})"
+
+
+def reconstruct_to_file(scan_path, output, *, geometry: str = "nominal", volume: Volume | None = None,
+                        size=None, voxel: float | None = None, center=(0.0, 0.0, 0.0), window: str = "ram-lak", chunk: int = 16, tiff=None, force: bool = False,
+                        command: str | None = None, progress: Callable[[int], None] | None = None) -> dict:
+    """Reconstruct a scan file with the chosen geometry and write a ``cbctcal-volume`` file.
+
+    The volume is ``volume`` if given, else ``size`` (nx, ny, nz) voxels of ``voxel`` mm about
+    ``center``, each defaulting to the orbit's field of view (:func:`default_volume`).
+    """
+    import time
+
+    from .io import VolumeFile, check_output, read_scan_info, write_tiff_stack, write_volume
+
+    check_output(output, force)
+    if tiff is not None:
+        check_output(tiff, force)
+    info = read_scan_info(scan_path)
+    orbit, source = resolve_geometry(geometry, info)
+    check_geometry_matches(orbit, info.n_views, info.nominal.detector, f"geometry '{geometry}'")
+    if volume is None:
+        volume = default_volume(orbit, voxel, center)
+        if size is not None:
+            volume = Volume.centred(size, volume.spacing[0], center)
+    t = time.perf_counter()
+    data, volume = reconstruct_scan(scan_path, orbit, volume, window=window, chunk=chunk, progress=progress)
+    elapsed = time.perf_counter() - t
+    settings = {"window": window, "chunk": chunk, "filter": "ramp (Kak-Slaney spatial kernel, zero-padded)",
+                "weights": "full scan 1/2" if angular_gaps(orbit)[1] and half_fan_overlap(orbit) is None
+                else ("half-fan (Wang)" if angular_gaps(orbit)[1] else "Parker short scan")}
+    write_volume(output, VolumeFile(data, np.array(volume.spacing), np.array(volume.origin), orbit, source, settings,
+                                    info.phantom, info.truth, str(scan_path)), force=force, command=command)
+    if tiff is not None:
+        write_tiff_stack(tiff, data, volume.spacing, force=force)
+    return {"output": str(output), "geometry": source, "views": len(orbit),
+            "volume_xyz": [volume.shape[2], volume.shape[1], volume.shape[0]],
+            "voxel_mm": list(volume.spacing), "origin_mm": list(volume.origin), "window": window,
+            "weights": settings["weights"], "seconds": elapsed,
+            "mvoxel_view_per_s": volume.n_voxels * len(orbit) / 1e6 / max(elapsed, 1e-9),
+            "value_range_per_mm": [float(data.min()), float(data.max())], "tiff": str(tiff) if tiff else None}
