@@ -128,16 +128,21 @@ def angular_gaps(orbit: Orbit) -> tuple[np.ndarray, bool]:
     return np.abs(gaps), bool(full)
 
 
-def half_fan_overlap(orbit: Orbit, tol: float = 0.9) -> tuple[np.ndarray, int] | None:
+def half_fan_overlap(orbit: Orbit, tol: float = 0.75) -> tuple[np.ndarray, int] | None:
     """For a laterally offset panel: per view the overlap half-width (mm, detector) and the side
-    (+1 if the panel extends toward +u) - or None for a centred panel."""
+    (+1 if the panel extends toward +u) - or None for a centred panel.
+
+    A panel counts as offset when, over the views' median, its short side (piercing point to the
+    nearer edge) is less than ``tol`` of its long side: a few mm of flex or a calibrated piercing
+    point off centre do not turn a centred scan into a half-fan one (the few unpaired columns at the
+    long edge lie outside the fully sampled field of view)."""
     det = orbit.detector
     pp = orbit.piercing_points()
     u0 = det.origin_u + pp[:, 0] * det.pitch_u
     left = u0 - det.origin_u
     right = det.origin_u + (det.n_u - 1) * det.pitch_u - u0
     short = np.minimum(left, right)
-    if np.all(short >= tol * np.maximum(left, right)):
+    if np.median(short) >= tol * np.median(np.maximum(left, right)):
         return None
     side = 1 if np.median(right) > np.median(left) else -1
     return np.maximum(short, det.pitch_u), side
@@ -221,42 +226,101 @@ def ramp_kernel_fft(n_u: int, pitch: float, window: str) -> tuple[np.ndarray, in
 # Backprojection kernel
 # --------------------------------------------------------------------------------------------
 
-@numba.njit(parallel=True, fastmath=True, cache=True, nogil=True)
+@numba.njit(inline="always", fastmath=True, cache=True)
+def _valid_interval(bu, bv, bw, du, dv, dw, umax, vmax, nx):
+    """Indices ix in [0, nx) whose projection (u, v) = ((bu + ix du) / w, (bv + ix dv) / w),
+    w = bw + ix dw, lies on the detector [0, umax] x [0, vmax] and in front of the source (w < 0).
+    Along a voxel row u and v are monotonic, so with w < 0 each bound is one linear inequality
+    c + ix d <= 0 (multiplied through by w)."""
+    lo = 0.0
+    hi = nx - 1.0
+    for t in range(5):
+        if t == 0:    # w < 0 (strictly, by a hair)
+            c, d = bw + 1e-6, dw
+        elif t == 1:  # u >= 0
+            c, d = bu, du
+        elif t == 2:  # u <= umax
+            c, d = umax * bw - bu, umax * dw - du
+        elif t == 3:  # v >= 0
+            c, d = bv, dv
+        else:         # v <= vmax
+            c, d = vmax * bw - bv, vmax * dw - dv
+        if d > 0:
+            hi = min(hi, -c / d)
+        elif d < 0:
+            lo = max(lo, -c / d)
+        elif c > 0:
+            hi = -1.0
+    if hi < lo:
+        return 0, -1
+    return max(int(math.ceil(lo - 1e-7)), 0), min(int(math.floor(hi + 1e-7)), nx - 1)
+
+
+@numba.njit(parallel=True, fastmath=True, cache=True, nogil=True, error_model="numpy", boundscheck=False)
 def _backproject(vol, proj, mats, origin, spacing):
     """vol[k, j, i] += sum_views proj(u, v) / w^2, bilinear, (u, v, w) = M (x, y, z, 1).
 
     ``mats`` rows are pixel-index matrices whose third row has a unit-norm rotation part, so that
-    ``-w`` is the distance from the source along the detector normal.
+    ``-w`` is the distance from the source along the detector normal (w < 0 in front of the source).
+
+    Per voxel row (fixed z, y, view) the range of x that projects onto the detector is found
+    analytically, so the inner loops have no branches: the first computes (pixel index, fractions,
+    1/w^2) in float32 (SIMD), the second gathers the four neighbours and accumulates.
     """
     nz, ny, nx = vol.shape
     nviews, nv, nu = proj.shape
     umax = nu - 1.0
     vmax = nv - 1.0
+    uclamp = np.float32(umax - 1e-3)
+    vclamp = np.float32(vmax - 1e-3)
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    flat = proj.reshape(nviews, nv * nu)
     for iz in numba.prange(nz):
         z = origin[2] + iz * spacing[2]
+        fu_a = np.empty(nx, np.float32)
+        fv_a = np.empty(nx, np.float32)
+        ww_a = np.empty(nx, np.float32)
+        id_a = np.empty(nx, np.int32)
         for k in range(nviews):
             m = mats[k]
             du = m[0, 0] * spacing[0]
             dv = m[1, 0] * spacing[0]
             dw = m[2, 0] * spacing[0]
+            du32, dv32, dw32 = np.float32(du), np.float32(dv), np.float32(dw)
+            pk = flat[k]
             for iy in range(ny):
                 y = origin[1] + iy * spacing[1]
                 bu = m[0, 0] * origin[0] + m[0, 1] * y + m[0, 2] * z + m[0, 3]
                 bv = m[1, 0] * origin[0] + m[1, 1] * y + m[1, 2] * z + m[1, 3]
                 bw = m[2, 0] * origin[0] + m[2, 1] * y + m[2, 2] * z + m[2, 3]
-                for ix in range(nx):
-                    w = bw + ix * dw
-                    iw = 1.0 / w
-                    u = (bu + ix * du) * iw
-                    v = (bv + ix * dv) * iw
-                    if u >= 0.0 and u <= umax and v >= 0.0 and v <= vmax:
-                        iu = min(int(u), nu - 2)
-                        jv = min(int(v), nv - 2)
-                        fu = u - iu
-                        fv = v - jv
-                        p0 = proj[k, jv, iu] + fu * (proj[k, jv, iu + 1] - proj[k, jv, iu])
-                        p1 = proj[k, jv + 1, iu] + fu * (proj[k, jv + 1, iu + 1] - proj[k, jv + 1, iu])
-                        vol[iz, iy, ix] += (p0 + fv * (p1 - p0)) * iw * iw
+                i0, i1 = _valid_interval(bu, bv, bw, du, dv, dw, umax, vmax, nx)
+                n = i1 - i0 + 1
+                if n <= 0:
+                    continue
+                bu32 = np.float32(bu + i0 * du)
+                bv32 = np.float32(bv + i0 * dv)
+                bw32 = np.float32(bw + i0 * dw)
+                for j in range(n):
+                    x = np.float32(j)
+                    iw = one / (bw32 + x * dw32)
+                    u = min(max((bu32 + x * du32) * iw, zero), uclamp)
+                    v = min(max((bv32 + x * dv32) * iw, zero), vclamp)
+                    iu = np.int32(u)
+                    jv = np.int32(v)
+                    fu_a[j] = u - iu
+                    fv_a[j] = v - jv
+                    id_a[j] = jv * nu + iu
+                    ww_a[j] = iw * iw
+                row = vol[iz, iy]
+                for j in range(n):
+                    q = id_a[j]
+                    fu = fu_a[j]
+                    a0 = pk[q]
+                    b0 = pk[q + nu]
+                    p0 = a0 + fu * (pk[q + 1] - a0)
+                    p1 = b0 + fu * (pk[q + nu + 1] - b0)
+                    row[i0 + j] += (p0 + fv_a[j] * (p1 - p0)) * ww_a[j]
 
 
 def backproject_reference(vol: np.ndarray, proj: np.ndarray, mats: np.ndarray, volume: Volume) -> np.ndarray:
@@ -336,7 +400,8 @@ class FDK:
 
     def add(self, start: int, block: np.ndarray) -> None:
         filt = self.weighted_filtered(start, block)
-        _backproject(self.volume, filt, self.mats[start:start + block.shape[0]], self._origin, self._spacing)
+        _backproject(self.volume, np.ascontiguousarray(filt, np.float32), self.mats[start:start + block.shape[0]],
+                     self._origin, self._spacing)
         self.views_done += block.shape[0]
 
 

@@ -132,6 +132,18 @@ def test_half_fan_weights_sum_to_one_over_conjugate_rays():
     np.testing.assert_allclose(w, 0.5)  # centred panel: every line twice, 1/2 each
 
 
+def test_flex_of_a_centred_panel_is_not_half_fan():
+    """A few mm of flex (or a calibrated piercing point off centre) keeps the full-fan weight 1/2;
+    a real lateral offset switches to the half-fan weight."""
+    u_mm = DET.origin_u + DET.pitch_u * np.arange(DET.n_u)
+    flexed = perturb_orbit(circular_orbit(360, DET), FlexModel.preset("linac"), seed=1)
+    shift = np.abs(flexed.piercing_points()[:, 0] - (DET.n_u - 1) / 2).max() * DET.pitch_u
+    assert shift > 5.0  # the flex really moves the piercing point by several mm
+    np.testing.assert_allclose(redundancy_weights(flexed, u_mm, True), 0.5)
+    offset = redundancy_weights(circular_orbit(360, DET, lateral_offset=40.0), u_mm, True)
+    assert offset.min() < 0.01 and offset.max() > 0.99
+
+
 def test_short_arc_without_enough_data_is_refused():
     with pytest.raises(ReconstructionError, match="shorter than 180"):
         o = circular_orbit(100, DET, arc_deg=150)
