@@ -27,6 +27,9 @@ test: $(STAMP)
 demo: $(STAMP)
 	@mkdir -p $(DEMO)
 	$(BIN)/cbctcal info sample_data/scan_small.h5
+	$(BIN)/cbctcal detect sample_data/scan_small.h5 -o $(DEMO)/bbs.h5 --force
+	$(BIN)/cbctcal calibrate $(DEMO)/bbs.h5 -o $(DEMO)/flexmap.h5 --force
+	$(BIN)/cbctcal reconstruct sample_data/scan_small.h5 --geometry $(DEMO)/flexmap.h5 -o $(DEMO)/volume.h5 --force
 
 bench: $(STAMP)
 	@set -e; for f in bench/bench_*.py; do echo "== $$f"; $(BIN)/python $$f; done

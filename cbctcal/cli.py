@@ -109,8 +109,11 @@ def main():
     Subcommands chain through HDF5 files:
 
     \b
-      cbctcal simulate -o scan.h5           # render a phantom scan with known truth
-      cbctcal info scan.h5                  # what a file holds, its provenance and flexmap
+      cbctcal simulate -o scan.h5                       # render a phantom scan with known truth
+      cbctcal detect scan.h5 -o bbs.h5                  # find, label and centre the BBs
+      cbctcal calibrate bbs.h5 -o flexmap.h5            # 9-DOF geometry of every view
+      cbctcal reconstruct scan.h5 --geometry flexmap.h5 -o vol.h5   # FDK with that geometry
+      cbctcal info scan.h5                              # what a file holds, its provenance
     """
 
 
