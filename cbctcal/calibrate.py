@@ -54,7 +54,7 @@ class CalibrationResult:
                "mean_sid_mm": self.summary["mean_sid_mm"], "mean_sdd_mm": self.summary["mean_sdd_mm"],
                "isocentre_mm": self.summary["isocentre_mm"],
                "rotation_axis_direction": self.summary["rotation_axis_direction"]}
-        for k in ("order", "steps_at_views", "deviating_views", "bb"):
+        for k in ("order", "steps_at_views", "deviating_views", "bb", "refine_starts"):
             if k in self.details:
                 out[k] = self.details[k]
         counts = {}
@@ -79,6 +79,7 @@ def _per_view(obs: Observations, method: str, progress=None, robust: bool = True
     fits.flags[obs.usable & ~np.all(obs.mask, 1)] |= FLAG_MISSING_BBS
     if method in ("cho", "refine"):
         pc, why_c = cho_fit(obs)
+        cho_raw = pc
     if method in ("dlt", "refine"):
         pd, why_d = dlt_fit(obs)
     if method == "cho":
@@ -88,35 +89,37 @@ def _per_view(obs: Observations, method: str, progress=None, robust: bool = True
         fits.params = pd
         fits.info["failures"] = why_d
     else:
-        pc = unwrap_gantry(np.where(np.isfinite(pc), pc, obs.nominal.params), obs.nominal.params)
-        pd = unwrap_gantry(np.where(np.isfinite(pd), pd, obs.nominal.params), obs.nominal.params)
+        nomp = obs.nominal.params
+        pc = unwrap_gantry(np.where(np.isfinite(pc), pc, nomp), nomp)
+        pd = unwrap_gantry(np.where(np.isfinite(pd), pd, nomp), nomp)
+        cho_ok = np.all(np.isfinite(cho_raw), 1)
+        starts_used = {"cho": 0, "dlt": 0, "nominal": 0}
         for i in np.flatnonzero(obs.usable):
             m = obs.mask[i]
-            starts = []
-            for p0, fb in ((pc[i], 0), (pd[i], FLAG_FALLBACK)):
-                try:
-                    chi = residual_stats(p0[None], _one(obs, i))[2][0]
-                except Exception:
-                    chi = np.inf
-                starts.append((chi if np.isfinite(chi) else np.inf, fb, p0))
-            starts.sort(key=lambda s: s[0])
+            dof = max(2 * int(m.sum()) - 9, 1)
+            # Cho's closed form first; DLT and the nominal geometry only if it failed or did not
+            # reach a good minimum (a genuine fallback, flagged).
+            cands = ([("cho", pc[i])] if cho_ok[i] else []) + [("dlt", pd[i]), ("nominal", nomp[i])]
             best = None
-            for chi0, fb, p0 in starts:
+            for name, p0 in cands:
                 try:
                     p, cov, chi2, fl, ok = refine_view(p0, obs.uv[i, m], obs.sigma[i, m], obs.points[m],
                                                        obs.detector, robust=robust)
                 except Exception:
                     continue
-                if ok and (best is None or chi2 < best[2] - 1e-9):
-                    best = (p, cov, chi2, fl | fb)
-                if ok and chi2 < 10 * max(2 * m.sum() - 9, 1):
+                if ok and (best is None or chi2 < best[2] * (1 - 1e-9) - 1e-9):
+                    best = (p, cov, chi2, fl, name)
+                if ok and chi2 < 10 * dof:
                     break
             if best is None:
                 fits.flags[i] |= FLAG_FAILED
                 if progress:
                     progress(1)
                 continue
-            p, cov, chi2, fl = best
+            p, cov, chi2, fl, name = best
+            starts_used[name] += 1
+            if name != "cho":
+                fl |= FLAG_FALLBACK
             fits.params[i] = p
             fits.flags[i] |= fl
             sd = np.sqrt(np.abs(np.diag(cov)))
@@ -124,6 +127,8 @@ def _per_view(obs: Observations, method: str, progress=None, robust: bool = True
             fits.corr[i] = cov / np.outer(sd, sd)
             if progress:
                 progress(1)
+        fits.info["refine_starts"] = starts_used
+        fits.info["cho_failures"] = why_c
     failed = obs.usable & ~np.all(np.isfinite(fits.params), 1)
     fits.flags[failed] |= FLAG_FAILED
     return fits
@@ -202,6 +207,8 @@ def calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refin
         else:
             prog = progress
         fits = _per_view(obs, base, prog, robust=robust)
+        if "refine_starts" in fits.info:
+            details["refine_starts"] = fits.info["refine_starts"]
         good = _finish(obs, fits, max_rms_px, max_chi2_dof)
         if method == "smooth":
             from .calib.refine import information

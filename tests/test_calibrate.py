@@ -51,6 +51,23 @@ def test_jacobian_matches_finite_differences():
         assert np.allclose(j[..., k], fd, rtol=1e-5, atol=1e-5 * np.abs(fd).max()), k
 
 
+def test_compiled_projection_matches_reference():
+    from cbctcal.calib.fastproj import detector_vector, view_residuals
+
+    _, true, _, _ = scan(5, "carm")
+    uv, j = project_with_jacobian(true.params, DET, X)
+    obs = uv + 0.3
+    w = np.linspace(0.5, 2.0, len(X))
+    for i in range(5):
+        r, jj, ok = view_residuals(true.params[i], X, obs[i], w, detector_vector(DET), True)
+        assert ok
+        assert np.allclose(r, ((uv[i] - obs[i]) * w[:, None]).ravel(), atol=1e-9)
+        assert np.allclose(jj, (j[i] * w[:, None, None]).reshape(-1, 9), atol=1e-9)
+    behind = true.params[0].copy()
+    behind[0] = 10.0  # source inside the phantom: BBs behind it
+    assert not view_residuals(behind, X, obs[0], w, detector_vector(DET), False)[2]
+
+
 def test_general_matrix_projection_exact_for_model_matrices():
     _, true, _, _ = scan(8, "carm")
     m = true.matrices_mm() * np.array([1, -2.5, 7, -0.1, 3, 1, -1, 2])[:, None, None]
@@ -81,6 +98,21 @@ def test_cho_with_missing_bbs_exact():
     assert np.abs(param_err(r.orbit, true)[:3]).max() < 1e-6
 
 
+def test_cho_linear_step_makes_the_closed_form_usable_under_noise():
+    from cbctcal.calib.cho import cho_fit
+    from cbctcal.calib.common import check_observations
+
+    nom, true, uv, sig = scan(30, "linac", seed=9, noise=0.02)
+    obs = check_observations(uv, sig, LAB, X, nom)
+    e_pure = np.abs(param_err(Orbit(cho_fit(obs, n_linear=0)[0], DET), true))
+    e_lin = np.abs(param_err(Orbit(cho_fit(obs)[0], DET), true))
+    # the projective closed form alone puts SID/SDD off by tens to hundreds of mm at 0.02 px
+    assert np.median(e_pure[:, 1]) > 20
+    # with the linear step the closed form is within a few mm (a DLT-like start for refine)
+    assert np.median(e_lin[:, 1]) < 5 and np.median(e_lin[:, 0]) < 3
+    assert np.degrees(np.median(e_lin[:, [2, 5, 6]], 0)).max() < 0.2
+
+
 # -- noise: refine vs cho/dlt, standard errors ----------------------------------------------
 
 @pytest.fixture(scope="module")
@@ -88,6 +120,27 @@ def noisy():
     nom, true, uv, sig = scan(120, "linac", seed=3, noise=0.1)
     res = {m: calibrate(uv, sig, LAB, X, nom, method=m, truth_orbit=true) for m in ("dlt", "refine", "smooth")}
     return nom, true, uv, sig, res
+
+
+def test_refine_starts_from_cho_without_fallback(noisy):
+    from cbctcal.calib.common import FLAG_FALLBACK
+
+    r = noisy[4]["refine"]
+    assert r.details["refine_starts"]["cho"] == 120
+    assert not np.any(r.fits.flags & FLAG_FALLBACK)
+
+
+def test_refine_falls_back_when_cho_fails():
+    from cbctcal.calib.common import FLAG_FALLBACK
+
+    nom, true, uv, sig = scan(6, noise=0.05, seed=11)
+    uv = uv.copy()
+    uv[2, [0, 1, 2, 3, 4, 5, 6, 7]] = np.nan  # ring 0 keeps 4: no conic, Cho is undefined
+    r = calibrate(uv, sig, LAB, X, nom, method="refine", min_per_ring=4)
+    assert r.fits.flags[2] & FLAG_FALLBACK and not r.fits.flags[2] & BAD_FLAGS
+    assert r.details["refine_starts"]["cho"] == 5
+    z = param_err(r.orbit, true)[2] / r.fits.std[2]  # a real estimate, within its stated error
+    assert np.abs(z).max() < 4 and r.fits.rms_px[2] < 0.1
 
 
 def test_refine_beats_dlt_and_reaches_cramer_rao(noisy):

@@ -84,9 +84,17 @@ def _unit(h):
 
 def _common_point(lines: list[np.ndarray]) -> np.ndarray:
     """Least-squares common point (homogeneous) of >= 2 lines, each scaled to unit normal."""
-    a = np.array([l / np.linalg.norm(l[:2]) for l in lines])
+    a = np.asarray(lines, float)
+    a = a / np.linalg.norm(a[:, :2], axis=1, keepdims=True)
     _, _, vt = np.linalg.svd(a)
     return vt[-1]
+
+
+def _cross(a, b):
+    """Cross product of 3-vectors (or stacks of them, last axis), without numpy's generic overhead."""
+    a, b = np.asarray(a), np.asarray(b)
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], -1)
 
 
 def _direction_sign(vp: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
@@ -95,8 +103,12 @@ def _direction_sign(vp: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
     With depths z > 0, K (B - A) = z_B b - z_A a: the coefficient of b must be positive and that of a
     negative (a, b homogeneous with third coordinate 1).
     """
-    coef, *_ = np.linalg.lstsq(np.stack([b, a], 1), vp, rcond=None)
-    return 1.0 if coef[0] - coef[1] > 0 else -1.0
+    # least squares vp ~ c0 b + c1 a via the 2x2 normal equations (vectorised over rows)
+    bb, aa, ab = np.sum(b * b, -1), np.sum(a * a, -1), np.sum(a * b, -1)
+    vb, va = np.sum(vp * b, -1), np.sum(vp * a, -1)
+    det = bb * aa - ab * ab
+    c0, c1 = (vb * aa - va * ab) / det, (va * bb - vb * ab) / det
+    return np.where(c0 - c1 > 0, 1.0, -1.0)
 
 
 def _circular_point_rows(c: np.ndarray, l: np.ndarray) -> list[np.ndarray]:
@@ -117,7 +129,7 @@ def _circular_point_rows(c: np.ndarray, l: np.ndarray) -> list[np.ndarray]:
 
 
 def cho_view(uv_px: np.ndarray, mask: np.ndarray, points: np.ndarray, rs: RingStructure,
-             detector: Detector) -> np.ndarray:
+             detector: Detector, n_linear: int = 3) -> np.ndarray:
     """The 9 RTK parameters (mm, rad) of one view from its labelled BB images; raises :class:`ChoFailure`."""
     xmm = np.empty((uv_px.shape[0], 3))
     xmm[:, 0] = detector.origin_u + uv_px[:, 0] * detector.pitch_u
@@ -139,7 +151,8 @@ def cho_view(uv_px: np.ndarray, mask: np.ndarray, points: np.ndarray, rs: RingSt
         conics.append(c)
         pairs = [(a, b) for a, b in rs.opposite[ri] if ok[a] and ok[b]]
         if len(pairs) >= 2:
-            centre = _common_point([np.cross(y[a], y[b]) for a, b in pairs])
+            pa, pb = np.array(pairs).T
+            centre = _common_point(_cross(y[pa], y[pb]))
             polars.append(_unit(c @ centre))
     # vanishing line of the ring planes
     if polars:
@@ -152,9 +165,9 @@ def cho_view(uv_px: np.ndarray, mask: np.ndarray, points: np.ndarray, rs: RingSt
         vps = []
         for i in range(len(acr)):
             for j in range(i + 1, len(acr)):
-                l0 = np.cross(y[acr[i][0]], y[acr[j][0]])
-                l1 = np.cross(y[acr[i][1]], y[acr[j][1]])
-                vps.append(_unit(np.cross(l0, l1)))
+                l0 = _cross(y[acr[i][0]], y[acr[j][0]])
+                l1 = _cross(y[acr[i][1]], y[acr[j][1]])
+                vps.append(_unit(_cross(l0, l1)))
         if len(vps) < 2:
             raise ChoFailure("no opposite BB pairs and too few parallel chords for the vanishing line")
         _, _, vt = np.linalg.svd(np.array(vps))
@@ -163,7 +176,8 @@ def cho_view(uv_px: np.ndarray, mask: np.ndarray, points: np.ndarray, rs: RingSt
     acr = [(a, b) for a, b in rs.across if ok[a] and ok[b]]
     if len(acr) < 2:
         raise ChoFailure("fewer than 2 same-azimuth BB pairs across the rings")
-    v = _common_point([np.cross(y[a], y[b]) for a, b in acr])
+    aa_, ab_ = np.array(acr).T
+    v = _common_point(_cross(y[aa_], y[ab_]))
     # image of the absolute conic w = [[w1, 0, w2], [0, w1, w3], [w2, w3, w4]]
     rows = []
     for c in conics:
@@ -183,65 +197,106 @@ def cho_view(uv_px: np.ndarray, mask: np.ndarray, points: np.ndarray, rs: RingSt
         raise ChoFailure("the image of the absolute conic is not positive definite (noise or degeneracy)")
     sdd = np.sqrt(f2) / s
     u0, v0 = u0n / s + cen[0], v0n / s + cen[1]
-    # back-projection to directions in RTK's rotated frame: D = (u - u0, v - v0, -sdd)
-    mback = np.array([[1.0, 0, -u0], [0, 1.0, -v0], [0, 0, -sdd]])
     tinv = np.linalg.inv(t)
     l_mm = t.T @ l  # line in mm coordinates
     v_mm = tinv @ v
-    dirs_img, dirs_world, wts = [], [], []
-    # axis direction (ring 0 -> ring 1)
-    sg = np.mean([_direction_sign(v_mm, xmm[a], xmm[b]) for a, b in acr])
-    dirs_img.append(_unit(mback @ (np.sign(sg) * v_mm)))
-    dirs_world.append(rs.axis_world)
-    n_diam = 0
-    for ri in range(2):
-        for a, b in rs.opposite[ri]:
-            if not (ok[a] and ok[b]):
-                continue
-            vp = np.cross(l_mm, np.cross(xmm[a], xmm[b]))
-            vp = vp * _direction_sign(vp, xmm[a], xmm[b])
-            dirs_img.append(_unit(mback @ vp))
-            dirs_world.append(_unit(points[b] - points[a]))
-            n_diam += 1
-    if n_diam == 0:  # chords within a ring instead of diameters
+    # image directions whose 3-D counterparts are known: the axis and the BB diameters (or chords)
+    sg = np.mean(_direction_sign(v_mm[None], xmm[aa_], xmm[ab_]))
+    pairs = [(a, b) for ri in range(2) for a, b in rs.opposite[ri] if ok[a] and ok[b]]
+    if not pairs:  # chords within a ring instead of diameters
         for ri in range(2):
             rr = rs.rings[ri][ok[rs.rings[ri]]]
-            for i in range(len(rr) - 1):
-                a, b = rr[i], rr[i + 1]
-                vp = np.cross(l_mm, np.cross(xmm[a], xmm[b]))
-                vp = vp * _direction_sign(vp, xmm[a], xmm[b])
-                dirs_img.append(_unit(mback @ vp))
-                dirs_world.append(_unit(points[b] - points[a]))
-                n_diam += 1
-    wts = np.array([max(n_diam, 1)] + [1.0] * n_diam)
-    h = np.einsum("k,ki,kj->ij", wts, np.array(dirs_img), np.array(dirs_world))
-    uu, _, vvt = np.linalg.svd(h)
-    rot = uu @ np.diag([1, 1, np.linalg.det(uu @ vvt)]) @ vvt  # world -> rotated frame
-    # source position S (rotated frame): ray (R X - S) parallel to m = mback @ x
-    a_rows, b_rows = [], []
-    for i in np.flatnonzero(ok):
-        m = mback @ xmm[i]
-        m = m / np.linalg.norm(m)
-        mx = np.array([[0, -m[2], m[1]], [m[2], 0, -m[0]], [-m[1], m[0], 0]])
-        a_rows.append(mx)
-        b_rows.append(np.cross(m, rot @ points[i]))
-    src, *_ = np.linalg.lstsq(np.concatenate(a_rows), np.concatenate(b_rows), rcond=None)
+            pairs += [(rr[i], rr[i + 1]) for i in range(len(rr) - 1)]
+    pa, pb = np.array(pairs).T
+    vp = _cross(l_mm[None], _cross(xmm[pa], xmm[pb]))
+    vp = vp * _direction_sign(vp, xmm[pa], xmm[pb])[:, None]
+    dw = points[pb] - points[pa]
+    vps = np.concatenate([(np.sign(sg) * v_mm)[None], vp])
+    dirs_world = np.concatenate([rs.axis_world[None], dw / np.linalg.norm(dw, axis=1, keepdims=True)])
+    wts = np.array([max(len(pairs), 1)] + [1.0] * len(pairs))
+    idx = np.flatnonzero(ok)
+    rot = _rotation(vps, dirs_world, wts, u0, v0, sdd)
+    src = _source(xmm[idx], points[idx], rot, u0, v0, sdd)
+    for _ in range(n_linear):
+        # 9. linear re-estimation of (sid, sdd, u0, v0, source) given the rotation, then 7. again
+        lin = _linear_given_rotation(xmm[idx], points[idx], rot, src[2])
+        if lin is None:
+            break
+        src, sdd, u0, v0 = lin
+        rot = _rotation(vps, dirs_world, wts, u0, v0, sdd)
+    if n_linear:
+        lin = _linear_given_rotation(xmm[idx], points[idx], rot, src[2])
+        if lin is not None:
+            src, sdd, u0, v0 = lin
     sx, sy, sid = src
-    if not sid > 0:
-        raise ChoFailure("the source came out behind the isocentre")
+    if not (sid > 0 and sdd > 0):
+        raise ChoFailure("the source came out behind the isocentre or the detector")
     g, out_, in_ = euler_from_rotation(rot)[0]
     return np.array([sid, sdd, g, sx - u0, sy - v0, out_, in_, sx, sy])
 
 
-def cho_fit(obs, progress=None):
-    """Closed form for every usable view: (params (N, 9) with NaN rows where it failed, reasons)."""
+def _rotation(vps, dirs_world, wts, u0, v0, sdd):
+    """Step 7: back-project the vanishing points with (u0, v0, sdd); Procrustes onto the 3-D directions."""
+    mback = np.array([[1.0, 0, -u0], [0, 1.0, -v0], [0, 0, -sdd]])
+    d_img = vps @ mback.T
+    d_img /= np.linalg.norm(d_img, axis=1, keepdims=True)
+    h = np.einsum("k,ki,kj->ij", wts, d_img, dirs_world)
+    uu, _, vvt = np.linalg.svd(h)
+    return uu @ np.diag([1, 1, np.linalg.det(uu @ vvt)]) @ vvt  # world -> rotated frame
+
+
+def _source(xmm, pts, rot, u0, v0, sdd):
+    """Step 8: each ray (R X - S) is parallel to m = M x: ``[m]_x S = m x (R X)``, least squares in S."""
+    mback = np.array([[1.0, 0, -u0], [0, 1.0, -v0], [0, 0, -sdd]])
+    m = xmm @ mback.T
+    m /= np.linalg.norm(m, axis=1, keepdims=True)
+    z = np.zeros(len(m))
+    a = np.stack([np.stack([z, -m[:, 2], m[:, 1]], -1), np.stack([m[:, 2], z, -m[:, 0]], -1),
+                  np.stack([-m[:, 1], m[:, 0], z], -1)], 1).reshape(-1, 3)
+    b = _cross(m, pts @ rot.T).reshape(-1)
+    src = np.linalg.solve(a.T @ a, a.T @ b)
+    return src
+
+
+def _linear_given_rotation(xmm, pts, rot, sid0):
+    """Step 9: with the rotation known the camera is linear in (sid, sdd, u0, v0, cu, cv).
+
+    ``(u - u0)(sid - z_r) = sdd (x_r - sx)`` gives ``u sid + u0 z_r - sdd x_r + cu = u z_r`` with
+    ``cu = sdd sx - u0 sid`` (v alike). Each row is divided by the depth ``sid0 - z_r`` so that the
+    residuals are detector mm. Returns (source (3,), sdd, u0, v0) or None if degenerate.
+    """
+    xr = pts @ rot.T
+    n = len(pts)
+    a = np.zeros((2 * n, 6))
+    b = np.zeros(2 * n)
+    a[0::2, 0], a[0::2, 1], a[0::2, 2], a[0::2, 4] = xmm[:, 0], -xr[:, 0], xr[:, 2], 1.0
+    a[1::2, 0], a[1::2, 1], a[1::2, 3], a[1::2, 5] = xmm[:, 1], -xr[:, 1], xr[:, 2], 1.0
+    b[0::2], b[1::2] = xmm[:, 0] * xr[:, 2], xmm[:, 1] * xr[:, 2]
+    depth = sid0 - xr[:, 2]
+    w = np.repeat(1.0 / depth, 2) if np.all(depth > 0) else np.ones(2 * n)
+    sc = np.abs(a).max(0)
+    sc[sc == 0] = 1.0
+    sol, _, rank, _ = np.linalg.lstsq(a * w[:, None] / sc, b * w, rcond=None)
+    if rank < 6:
+        return None
+    sid, sdd, u0, v0, cu, cv = sol / sc
+    if not (sid > 0 and sdd > 0):
+        return None
+    return np.array([(cu + u0 * sid) / sdd, (cv + v0 * sid) / sdd, sid]), sdd, u0, v0
+
+
+def cho_fit(obs, progress=None, n_linear: int = 3):
+    """Closed form for every usable view: (params (N, 9) with NaN rows where it failed, reasons).
+
+    ``n_linear`` passes of step 9 (0: the pure projective closed form, steps 1-8).
+    """
     rs = ring_structure(obs.points, obs.labels)
     out = np.full((obs.n_views, 9), np.nan)
     why = {}
     for i in range(obs.n_views):
         if obs.usable[i]:
             try:
-                out[i] = cho_view(obs.uv[i], obs.mask[i], obs.points, rs, obs.detector)
+                out[i] = cho_view(obs.uv[i], obs.mask[i], obs.points, rs, obs.detector, n_linear)
             except (ChoFailure, np.linalg.LinAlgError) as e:
                 why[i] = str(e)
         if progress:

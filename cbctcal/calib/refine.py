@@ -12,26 +12,26 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import least_squares
 
-from ..geometry import GeometryError, project_with_jacobian
+from ..geometry import project_with_jacobian
 from .common import FLAG_OUTLIERS, Observations
+from .fastproj import detector_vector, view_residuals
 
 HUBER_K = 4.0
 
 
 def _view_problem(params0, uv, sig, pts, detector, weights):
+    dv = detector_vector(detector)
+    pts = np.ascontiguousarray(pts, float)
+    uv = np.ascontiguousarray(uv, float)
+    wsig = np.ascontiguousarray(weights / sig, float)
+
     def fun(p):
-        try:
-            pred = project_with_jacobian(p, detector, pts, jacobian=False)[0]
-        except GeometryError:
-            return np.full(2 * len(pts), 1e6)
-        return (((pred - uv) / sig[:, None]) * weights[:, None]).ravel()
+        r, _, ok = view_residuals(np.asarray(p, float), pts, uv, wsig, dv, False)
+        return r if ok else np.full(2 * len(pts), 1e6)
 
     def jac(p):
-        try:
-            _, j = project_with_jacobian(p, detector, pts)
-        except GeometryError:
-            return np.zeros((2 * len(pts), 9))
-        return (j[0] / sig[:, None, None] * weights[:, None, None]).reshape(-1, 9)
+        _, j, ok = view_residuals(np.asarray(p, float), pts, uv, wsig, dv, True)
+        return j if ok else np.zeros((2 * len(pts), 9))
 
     return fun, jac
 

@@ -24,9 +24,15 @@ def fourier_basis(g: np.ndarray, order: int) -> np.ndarray:
 
 
 def _normal(phi, a, d):
-    nb = phi.shape[1]
-    g = np.einsum("vi,vj,vab->iajb", phi, phi, a).reshape(nb * 9, nb * 9)
-    b = np.einsum("vi,vab,vb->ia", phi, a, d).reshape(-1)
+    """Normal equations of the GLS fit: G[(i,a),(j,b)] = sum_v phi_vi phi_vj A_v[a,b], b = sum_v phi_vi A_v d_v.
+
+    Written as one BLAS product over views (an einsum over four indices is ~30x slower here).
+    """
+    nv, nb = phi.shape
+    pp = (phi[:, :, None] * phi[:, None, :]).reshape(nv, nb * nb)
+    g = (pp.T @ a.reshape(nv, 81)).reshape(nb, nb, 9, 9).transpose(0, 2, 1, 3).reshape(nb * 9, nb * 9)
+    ad = np.einsum("vab,vb->va", a, d)
+    b = (phi.T @ ad).reshape(-1)
     return g, b
 
 
@@ -71,34 +77,47 @@ def choose_order(g, a, d, w, extra, max_order, folds):
 
 
 def find_step(phi, a, d, w, order_idx, min_seg=3):
-    """Best single step column (indicator of views at or after each candidate in angle order)."""
+    """Best single step column (indicator of views at or after each candidate in angle order).
+
+    For every candidate the step adds 9 unknowns (a constant offset of each parameter from there
+    on); the drop in chi2 is the Schur-complement form ``s^T S^-1 s`` with ``S = D - C^T G0^-1 C``,
+    ``s = e - C^T G0^-1 b0`` (``G0``, ``b0``: the normal equations without the step; ``C``, ``D``,
+    ``e``: its cross terms), so one factorisation of ``G0`` serves all candidates at once.
+    """
     g0, b0 = _normal(phi[w], a[w], d[w])
-    c0 = _solve(g0, b0).reshape(phi.shape[1], 9)
-    chi0 = float(np.sum(_chi2_per_view(phi[w], c0, a[w], d[w])))
     nb = phi.shape[1]
-    ow = [v for v in order_idx if w[v]]
+    ow = np.array([v for v in order_idx if w[v]], int)
+    n = len(ow)
     best = (0.0, None)
-    # cumulative sums from the end, in angle order
-    aw = np.array([a[v] for v in ow])
-    pw = np.array([phi[v] for v in ow])
-    dw = np.array([d[v] for v in ow])
+    if n < 2 * min_seg:
+        return best, 0.0
+    x0 = _solve(g0, b0)
+    c0 = x0.reshape(nb, 9)
+    chi0 = float(np.sum(_chi2_per_view(phi[w], c0, a[w], d[w])))
+    aw, pw, dw = a[ow], phi[ow], d[ow]
+    # suffix sums in angle order: views at or after position k
     cs_a = np.cumsum(aw[::-1], 0)[::-1]
     cs_pa = np.cumsum(np.einsum("vi,vab->viab", pw, aw)[::-1], 0)[::-1]
     cs_ad = np.cumsum(np.einsum("vab,vb->va", aw, dw)[::-1], 0)[::-1]
-    n = len(ow)
-    for k in range(min_seg, n - min_seg + 1):
-        gx = np.zeros(((nb + 1) * 9, (nb + 1) * 9))
-        gx[: nb * 9, : nb * 9] = g0
-        cross = cs_pa[k].reshape(nb * 9, 9)
-        gx[: nb * 9, nb * 9:] = cross
-        gx[nb * 9:, : nb * 9] = cross.T
-        gx[nb * 9:, nb * 9:] = cs_a[k]
-        bx = np.concatenate([b0, cs_ad[k]])
-        x = _solve(gx, bx)
-        # chi2 = const - x^T b at the optimum of a quadratic form
-        dchi = float(x @ bx - _solve(g0, b0) @ b0)
-        if dchi > best[0]:
-            best = (dchi, ow[k])
+    ks = np.arange(min_seg, n - min_seg + 1)
+    cross = cs_pa[ks].reshape(len(ks), nb * 9, 9)
+    s = np.sqrt(np.maximum(np.diag(g0), 1e-300))
+    gs = g0 / s[:, None] / s[None, :]
+    try:
+        h = np.linalg.solve(gs, (cross / s[None, :, None]).transpose(1, 0, 2).reshape(nb * 9, -1))
+    except np.linalg.LinAlgError:
+        h = np.linalg.lstsq(gs, (cross / s[None, :, None]).transpose(1, 0, 2).reshape(nb * 9, -1), rcond=1e-12)[0]
+    h = (h / s[:, None]).reshape(nb * 9, len(ks), 9).transpose(1, 0, 2)  # G0^-1 C per candidate
+    schur = cs_a[ks] - np.einsum("kia,kib->kab", cross, h)
+    rhs = cs_ad[ks] - np.einsum("kia,i->ka", h, b0)
+    try:
+        y = np.linalg.solve(schur, rhs[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        y = np.stack([np.linalg.lstsq(m_, r_, rcond=1e-12)[0] for m_, r_ in zip(schur, rhs)])
+    dchi = np.einsum("ka,ka->k", rhs, y)
+    j = int(np.argmax(dchi))
+    if dchi[j] > 0:
+        best = (float(dchi[j]), int(ow[ks[j]]))
     return best, chi0
 
 

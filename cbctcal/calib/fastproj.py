@@ -1,0 +1,92 @@
+"""Compiled single-view projection with its Jacobian, for the per-view and joint least squares.
+
+Same model and the same formulas as :func:`cbctcal.geometry.project_with_jacobian` (which stays the
+reference; ``tests/test_calibrate.py`` checks the two agree), written for one view with scalar
+trigonometry so that one call costs microseconds instead of the ~0.5 ms of the vectorised numpy
+version on 25 points (the optimiser calls it thousands of times).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, nogil=True)
+def _rotations(g, out_, in_):
+    cg, sg = math.cos(-g), math.sin(-g)
+    co, so = math.cos(-out_), math.sin(-out_)
+    ci, si = math.cos(-in_), math.sin(-in_)
+    ry = np.array([[cg, 0.0, sg], [0.0, 1.0, 0.0], [-sg, 0.0, cg]])
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, co, -so], [0.0, so, co]])
+    rz = np.array([[ci, -si, 0.0], [si, ci, 0.0], [0.0, 0.0, 1.0]])
+    return rz, rx, ry
+
+
+@numba.njit(cache=True, nogil=True)
+def view_residuals(p, pts, uv, wsig, det, jac):
+    """Weighted residuals ``(project(p, pts) - uv) * wsig`` (2M,) and, if ``jac``, d/dp (2M, 9).
+
+    ``det`` = (origin_u, origin_v, pitch_u, pitch_v). Returns (res, J, ok): ``ok`` is False when a
+    point lies at or behind the source (then res and J are not meaningful).
+    """
+    m = pts.shape[0]
+    res = np.empty(2 * m)
+    jm = np.zeros((2 * m, 9)) if jac else np.zeros((1, 9))
+    sid, sdd, px, py, sx, sy = p[0], p[1], p[3], p[4], p[7], p[8]
+    rz, rx, ry = _rotations(p[2], p[5], p[6])
+    rzx = rz @ rx
+    r = rzx @ ry
+    # derivative matrices: dR/dg = R (-GY); dR/dout = Rz (-GX) Rx Ry; dX_r/din = -GZ X_r
+    gy = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])  # -GY
+    gx = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # -GX
+    dg = r @ gy
+    dout = rz @ gx @ rx @ ry
+    ou, ov, pu, pv = det[0], det[1], det[2], det[3]
+    ok = True
+    for k in range(m):
+        x0, x1, x2 = pts[k, 0], pts[k, 1], pts[k, 2]
+        xr0 = r[0, 0] * x0 + r[0, 1] * x1 + r[0, 2] * x2
+        xr1 = r[1, 0] * x0 + r[1, 1] * x1 + r[1, 2] * x2
+        xr2 = r[2, 0] * x0 + r[2, 1] * x1 + r[2, 2] * x2
+        dx, dy = xr0 - sx, xr1 - sy
+        depth = sid - xr2
+        if depth <= 0.0:
+            ok = False
+            depth = 1e-9
+        inv = 1.0 / depth
+        a = sdd * inv
+        um = a * dx + sx - px
+        vm = a * dy + sy - py
+        w = wsig[k]
+        res[2 * k] = ((um - ou) / pu - uv[k, 0]) * w
+        res[2 * k + 1] = ((vm - ov) / pv - uv[k, 1]) * w
+        if jac:
+            wu, wv = w / pu, w / pv
+            du0, du2 = a, a * dx * inv
+            dv1, dv2 = a, a * dy * inv
+            # gantry, out-of-plane
+            for col, mat in ((2, dg), (5, dout)):
+                e0 = mat[0, 0] * x0 + mat[0, 1] * x1 + mat[0, 2] * x2
+                e1 = mat[1, 0] * x0 + mat[1, 1] * x1 + mat[1, 2] * x2
+                e2 = mat[2, 0] * x0 + mat[2, 1] * x1 + mat[2, 2] * x2
+                jm[2 * k, col] = (du0 * e0 + du2 * e2) * wu
+                jm[2 * k + 1, col] = (dv1 * e1 + dv2 * e2) * wv
+            # in-plane: dX_r = -GZ X_r = (xr1, -xr0, 0)
+            jm[2 * k, 6] = du0 * xr1 * wu
+            jm[2 * k + 1, 6] = -dv1 * xr0 * wv
+            jm[2 * k, 0] = -a * dx * inv * wu
+            jm[2 * k + 1, 0] = -a * dy * inv * wv
+            jm[2 * k, 1] = dx * inv * wu
+            jm[2 * k + 1, 1] = dy * inv * wv
+            jm[2 * k, 3] = -wu
+            jm[2 * k + 1, 4] = -wv
+            jm[2 * k, 7] = (1.0 - a) * wu
+            jm[2 * k + 1, 8] = (1.0 - a) * wv
+    return res, jm, ok
+
+
+def detector_vector(detector) -> np.ndarray:
+    return np.array([detector.origin_u, detector.origin_v, detector.pitch_u, detector.pitch_v], float)
