@@ -78,10 +78,10 @@ def _per_view(obs: Observations, method: str, progress=None, robust: bool = True
     fits.flags[~obs.usable] |= FLAG_TOO_FEW
     fits.flags[obs.usable & ~np.all(obs.mask, 1)] |= FLAG_MISSING_BBS
     if method in ("cho", "refine"):
-        pc, why_c = cho_fit(obs)
+        pc, why_c = cho_fit(obs, progress if method == "cho" else None)
         cho_raw = pc
     if method in ("dlt", "refine"):
-        pd, why_d = dlt_fit(obs)
+        pd, why_d = dlt_fit(obs, progress if method == "dlt" else None)
     if method == "cho":
         fits.params = pc
         fits.info["failures"] = why_c

@@ -211,7 +211,7 @@ def info(file, as_json, quiet):
 @click.argument("bbs", type=click.Path(path_type=Path))
 @click.option("--method", type=click.Choice(["refine", "cho", "dlt", "smooth", "single-bb"]), default="refine",
               show_default=True,
-              help="refine: per-view Levenberg-Marquardt from Cho's closed form (DLT fallback), with standard "
+              help="refine: per-view Levenberg-Marquardt from Cho's closed form (DLT if it fails), with standard "
                    "errors; cho: closed form only; dlt: normalised DLT; smooth: whole orbit as Fourier series "
                    "in gantry angle (order by cross-validation; steps and deviating views detected); "
                    "single-bb: detector shifts from one BB (Fahrig & Holdsworth 2000), for comparison.")
@@ -237,8 +237,11 @@ def calibrate(bbs, method, bb, max_rms, max_chi2, no_robust, output, force, quie
       cbctcal calibrate bbs.h5 --method smooth -o flexmap_smooth.h5 --json | jq .vs_truth
     """
     from .calibrate import calibrate_file
+    from .io import check_output, read_bbs
 
-    with progress_bar(0, "calibrate", True) as adv:
+    check_output(output, force)
+    n_views = read_bbs(bbs).detections.uv.shape[0]  # small file; read again by calibrate_file
+    with progress_bar(n_views, f"calibrate ({method})", quiet or as_json) as adv:
         res, head = calibrate_file(bbs, output, method=method, force=force, bb=bb, max_rms_px=max_rms,
                                    max_chi2_dof=max_chi2, robust=not no_robust, progress=adv)
     report(head, as_json=as_json, quiet=quiet, title=f"cbctcal calibrate ({method}) -> {output}")
@@ -379,6 +382,93 @@ def _load_flex(spec: str):
         return FlexModel.from_dict(json.loads(p.read_text()))
     except (json.JSONDecodeError, TypeError) as e:
         raise CbctcalError(f"cannot read flexmap file {p}: {e}") from None
+
+
+# -- interoperability: import / export / compare (issue 7) ---------------------------------
+
+@main.command(name="import")
+@click.argument("files", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--phantom", required=True, help="The phantom scanned: a name (file in phantoms/) or a .json path.")
+@click.option("--phantom-offset", nargs=3, type=float, default=None, metavar="X Y Z",
+              help="Phantom centre in the fixed frame, mm (overrides the phantom file's pose).")
+@click.option("--phantom-tilt", nargs=3, type=float, default=None, metavar="TX TY TZ",
+              help="Phantom tilt about the fixed x, y, z axes, degrees (overrides the file's pose).")
+@click.option("--format", "fmt", type=click.Choice(["auto", "tiff", "raw", "his"]), default="auto", show_default=True,
+              help="Input format; auto: by extension (.tif/.tiff, .his), else by content, else raw.")
+@click.option("--raw-shape", nargs=2, type=click.IntRange(1), default=None, metavar="ROWS COLS",
+              help="Raw files: frame size (rows x columns).")
+@click.option("--raw-dtype", type=click.Choice(["uint8", "uint16", "int16", "uint32", "int32", "float32", "float64"]),
+              default="uint16", show_default=True, help="Raw files: pixel type.")
+@click.option("--raw-endian", type=click.Choice(["little", "big"]), default="little", show_default=True,
+              help="Raw files: byte order.")
+@click.option("--raw-header", type=click.IntRange(0), default=0, show_default=True,
+              help="Raw files: bytes to skip at the start of each file.")
+@click.option("--kind", type=click.Choice(["intensity", "line-integral"]), default="intensity", show_default=True,
+              help="What the files hold: detector counts, or line integrals -ln(I/I0).")
+@click.option("--i0", type=float, default=None,
+              help="Bare-beam counts per pixel (intensity). Default with --flat: median(flat - dark).")
+@click.option("--dark", multiple=True, type=click.Path(path_type=Path),
+              help="Dark field file(s) or folder, same format; frames are averaged. Repeatable.")
+@click.option("--flat", multiple=True, type=click.Path(path_type=Path),
+              help="Flat (bare-beam) field file(s) or folder, same format; frames are averaged. Repeatable.")
+@click.option("--flip-rows", is_flag=True, help="Reverse the row order (so that row 0 is at the top, world +y down).")
+@click.option("--flip-cols", is_flag=True, help="Reverse the column order.")
+@click.option("--pitch", type=click.FloatRange(min=1e-4), required=True,
+              help="Pixel pitch (RTK projection spacing), mm.")
+@click.option("--pitch-v", type=click.FloatRange(min=1e-4), default=None, help="Row pitch if it differs, mm.")
+@click.option("--origin", nargs=2, type=float, default=None, metavar="U V",
+              help="RTK projection origin: detector coordinate of pixel (0, 0), mm. Default: panel centred on (0, 0).")
+@click.option("--rtk-geometry", type=click.Path(path_type=Path), default=None,
+              help="Nominal geometry from an RTK ThreeDCircularProjectionGeometry XML file (instead of the flags below).")
+@click.option("--sid", type=click.FloatRange(min=1), default=None, help="Source to isocentre, mm.")
+@click.option("--sdd", type=click.FloatRange(min=1), default=None, help="Source to detector, mm.")
+@click.option("--start", "start_deg", type=float, default=0.0, show_default=True, help="First gantry angle, degrees.")
+@click.option("--step", "step_deg", type=float, default=None, help="Gantry step per projection, degrees [default: 360/N].")
+@click.option("--angles", "angles_file", type=click.Path(path_type=Path), default=None,
+              help="Text file of gantry angles, degrees, one per projection (overrides --start/--step).")
+@click.option("--direction", type=click.Choice(["ccw", "cw"]), default="ccw", show_default=True,
+              help="ccw: gantry angle increasing (RTK sense); cw: decreasing.")
+@click.option("--detector-offset", nargs=2, type=float, default=(0.0, 0.0), show_default=True, metavar="DX DY",
+              help="Panel offset, mm (RTK ProjectionOffsetX/Y; DX for a half-fan scan).")
+@common_options
+def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dtype, raw_endian, raw_header, kind,
+            i0, dark, flat, flip_rows, flip_cols, pitch, pitch_v, origin, rtk_geometry, sid, sdd, start_deg, step_deg,
+            angles_file, direction, detector_offset, output, force, quiet, as_json):
+    """Make a scan file from a real imager's projections: TIFF, raw or HIS files.
+
+    FILES are files or folders (a folder's TIFF or HIS files are taken in natural order). The
+    nominal geometry comes from flags (a circular orbit) or from an RTK geometry XML file. The
+    scan file works with detect, calibrate and reconstruct like a simulated one. See docs/INTEROP.md.
+
+    \b
+    Example:
+      cbctcal import proj/ --phantom cho24 --pitch 0.8 --sid 1000 --sdd 1536 -o scan.h5
+      cbctcal import scan.raw --raw-shape 512 512 --raw-dtype float32 --kind line-integral \\
+          --pitch 0.8 --rtk-geometry geometry.xml --phantom cho24 -o scan.h5
+      cbctcal import frames/*.his --dark dark.his --flat flat.his --pitch 0.8 --sid 1000 --sdd 1536 \\
+          --angles angles.txt --phantom cho24 -o scan.h5
+    """
+    from .importers import GeometrySpec, RawSpec, import_scan
+    from .phantom import Pose, load_phantom
+
+    if rtk_geometry is not None and (sid is not None or sdd is not None or angles_file is not None
+                                     or step_deg is not None or start_deg != 0.0 or any(detector_offset)):
+        raise CbctcalError("--rtk-geometry gives the whole orbit; drop --sid/--sdd/--start/--step/--angles/--detector-offset")
+    ph = load_phantom(phantom)
+    if phantom_offset is not None or phantom_tilt is not None:
+        ph = ph.with_pose(Pose(tuple(phantom_offset or ph.pose.offset), tuple(phantom_tilt or ph.pose.tilt_deg)))
+    geo = GeometrySpec(pitch, pitch_v or pitch, tuple(origin) if origin else None,
+                       str(rtk_geometry) if rtk_geometry else None, sid, sdd, start_deg, step_deg,
+                       str(angles_file) if angles_file else None, 1 if direction == "ccw" else -1, tuple(detector_offset))
+    raw = RawSpec(raw_shape[0], raw_shape[1], raw_dtype, raw_endian, raw_header) if raw_shape else None
+    with progress_bar(0, "import", True) as adv:
+        summary = import_scan(files, output, ph, geo, fmt=fmt, raw=raw, kind=kind.replace("-", "_"), i0=i0,
+                              dark=list(dark) or None, flat=list(flat) or None, flip_rows=flip_rows,
+                              flip_cols=flip_cols, force=force, progress=adv)
+    report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal import -> {output}")
+    if not as_json:
+        for w in summary["warnings"]:
+            click.echo(f"cbctcal: warning: {w}", err=True)
 
 
 if __name__ == "__main__":  # pragma: no cover

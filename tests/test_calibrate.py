@@ -262,6 +262,14 @@ def test_bad_input_is_a_clear_error(bad):
     assert "\n" not in str(e.value)
 
 
+@pytest.mark.parametrize("method", ["refine", "smooth", "cho", "dlt"])
+def test_progress_is_reported_per_view(method):
+    nom, true, uv, sig = scan(12, noise=0.05, seed=12)
+    ticks = []
+    calibrate(uv, sig, LAB, X, nom, method=method, progress=ticks.append)
+    assert sum(ticks) == 12
+
+
 def test_garbage_views_are_flagged_not_trusted():
     nom, true, uv, sig = scan(24, noise=0.1, seed=7)
     uv = uv.copy()
