@@ -1,0 +1,672 @@
+"""``cbctcal import``: projections from a real imager, and its nominal geometry, into a scan file.
+
+Readers (each checks what it can and says in one line what it cannot read):
+
+* **TIFF**: a multi-page TIFF (one page per projection) or a folder of single- or multi-page TIFFs
+  (files in natural order: ``p2.tif`` before ``p10.tif``), read with tifffile. Pages must be 2-D,
+  one sample per pixel.
+* **raw**: headerless or fixed-header binary files of ``rows x cols`` frames of a given dtype and
+  endianness (C order: a frame is ``rows`` rows of ``cols`` values). The number of frames per
+  file follows from its size, which must be ``header + k * rows * cols * itemsize`` exactly.
+* **HIS** (Heimann / PerkinElmer, as exported by Elekta XVI): a 68-byte file header (marker
+  0x7000, header size 68), an image header whose size the file header gives (32 bytes in the
+  files we know, 100 bytes in all), then ``NrOfFrames`` frames of little-endian uint16. The
+  frame size comes from the bounding rectangle ``ULX, ULY, BRX, BRY``; as RTK's ``HisImageIO``
+  reads it, columns = ``BRY - ULY + 1`` and rows = ``BRX - ULX + 1``.
+
+Intensities are dark- and flat-corrected, ``I = (raw - dark) / (flat - dark) * I0`` with
+``I0 = median(flat - dark)`` (bare-beam counts per pixel) unless ``--i0`` is given; without a flat
+field, ``--i0`` is required. Line integrals are stored as read.
+
+The nominal geometry (what the machine believes) comes from flags (a circular orbit: SID, SDD,
+pixel pitch, detector origin and offset, start angle and step or an angles file, direction) or from
+an RTK ``ThreeDCircularProjectionGeometry`` XML file, with the projection image's origin and
+spacing given as flags as RTK needs them. All conventions are :mod:`cbctcal.geometry`'s.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator, Sequence
+
+import numpy as np
+
+from .errors import CbctcalError
+from .geometry import ANGLE_PARAMS, PARAM_NAMES, Detector, GeometryError, Orbit
+
+TIFF_SUFFIXES = (".tif", ".tiff")
+HIS_SUFFIXES = (".his",)
+FORMATS = ("auto", "tiff", "raw", "his")
+DTYPES = ("uint8", "uint16", "int16", "uint32", "int32", "float32", "float64")
+
+HIS_FILE_ID = 0x7000
+HIS_HEADER_INFO_SIZE = 68
+HIS_TYPE_UINT16 = 4
+
+
+class ImportFormatError(CbctcalError):
+    """Input files that cannot be read as the projections or geometry they claim to be."""
+
+
+# --------------------------------------------------------------------------------------------
+# Frame sources
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class RawSpec:
+    """How to read a raw file: frame shape (rows, cols), dtype, byte order and header size."""
+
+    rows: int
+    cols: int
+    dtype: str = "uint16"
+    endian: str = "little"
+    header: int = 0
+
+    def numpy_dtype(self) -> np.dtype:
+        if self.dtype not in DTYPES:
+            raise ImportFormatError(f"unsupported raw dtype {self.dtype!r}; choose from {', '.join(DTYPES)}")
+        if self.endian not in ("little", "big"):
+            raise ImportFormatError(f"raw endianness must be 'little' or 'big', got {self.endian!r}")
+        return np.dtype(self.dtype).newbyteorder("<" if self.endian == "little" else ">")
+
+
+@dataclass
+class FrameSource:
+    """One input file holding ``n_frames`` frames of ``shape`` (rows, cols)."""
+
+    path: Path
+    fmt: str
+    n_frames: int
+    shape: tuple[int, int]
+    dtype: np.dtype
+    offset: int = 0  # raw / HIS: byte offset of frame 0
+    meta: dict = field(default_factory=dict)
+
+    def frames(self) -> Iterator[np.ndarray]:
+        """Every frame in order, as float64 (rows, cols); the file stays open while iterating."""
+        if self.fmt == "tiff":
+            import tifffile
+
+            k = 0
+            try:
+                with tifffile.TiffFile(self.path) as tf:
+                    for k in range(self.n_frames):
+                        a = np.asarray(tf.pages[k].asarray())
+                        if a.shape != self.shape:
+                            raise ImportFormatError(f"{self.path}: page {k} is {a.shape}, page 0 was {self.shape}")
+                        yield a.astype(np.float64)
+            except ImportFormatError:
+                raise
+            except Exception as e:  # tifffile raises many kinds on damaged files
+                raise ImportFormatError(f"{self.path}: cannot read TIFF page {k}: {_one_line(e)}") from None
+            return
+        n = self.shape[0] * self.shape[1]
+        try:
+            with open(self.path, "rb") as f:
+                f.seek(self.offset)
+                for k in range(self.n_frames):
+                    buf = f.read(n * self.dtype.itemsize)
+                    if len(buf) != n * self.dtype.itemsize:
+                        raise ImportFormatError(f"{self.path}: frame {k} is truncated")
+                    yield np.frombuffer(buf, self.dtype).reshape(self.shape).astype(np.float64)
+        except OSError as e:
+            raise ImportFormatError(f"{self.path}: cannot read it ({_one_line(e)})") from None
+
+
+def _one_line(e: BaseException) -> str:
+    s = str(e).strip().splitlines()
+    return s[0] if s else type(e).__name__
+
+
+def _natural_key(p: Path):
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", p.name)]
+
+
+def expand_inputs(paths: Sequence[str | Path], fmt: str = "auto") -> list[Path]:
+    """Files in order: explicit files as given, a folder's files of the format in natural order."""
+    out: list[Path] = []
+    if not paths:
+        raise ImportFormatError("no input files given")
+    for s in paths:
+        p = Path(s)
+        if p.is_dir():
+            if fmt in ("auto", "tiff"):
+                sfx = TIFF_SUFFIXES
+            elif fmt == "his":
+                sfx = HIS_SUFFIXES
+            else:
+                sfx = None
+            files = [q for q in p.iterdir() if q.is_file() and not q.name.startswith(".")
+                     and (sfx is None or q.suffix.lower() in sfx)]
+            if fmt == "auto" and not files:
+                files = [q for q in p.iterdir() if q.is_file() and q.suffix.lower() in HIS_SUFFIXES]
+            if not files:
+                raise ImportFormatError(f"{p}: folder holds no {'TIFF or HIS' if fmt == 'auto' else fmt} files")
+            out.extend(sorted(files, key=_natural_key))
+        elif p.is_file():
+            out.append(p)
+        elif p.exists():
+            raise ImportFormatError(f"{p} is not a regular file")
+        else:
+            raise ImportFormatError(f"{p}: no such file or folder")
+    return out
+
+
+def detect_format(path: Path, fmt: str) -> str:
+    if fmt != "auto":
+        return fmt
+    sfx = path.suffix.lower()
+    if sfx in TIFF_SUFFIXES:
+        return "tiff"
+    if sfx in HIS_SUFFIXES:
+        return "his"
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if head[:4] in (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"):
+        return "tiff"
+    if len(head) >= 4 and int.from_bytes(head[:2], "little") == HIS_FILE_ID:
+        return "his"
+    return "raw"
+
+
+def open_tiff(path: Path) -> FrameSource:
+    import tifffile
+
+    try:
+        with tifffile.TiffFile(path) as tf:
+            n = len(tf.pages)
+            if n == 0:
+                raise ImportFormatError(f"{path}: not a readable TIFF file (no image pages: truncated or damaged?)")
+            page = tf.pages[0]
+            shape, dtype = tuple(int(s) for s in page.shape), np.dtype(page.dtype)
+    except ImportFormatError:
+        raise
+    except Exception as e:
+        raise ImportFormatError(f"{path}: not a readable TIFF file ({_one_line(e)})") from None
+    if len(shape) != 2:
+        raise ImportFormatError(f"{path}: TIFF pages must be 2-D greyscale images, page 0 has shape {shape}")
+    if dtype.kind not in "uif":
+        raise ImportFormatError(f"{path}: unsupported TIFF pixel type {dtype}")
+    return FrameSource(path, "tiff", n, shape, dtype)
+
+
+def open_raw(path: Path, spec: RawSpec | None) -> FrameSource:
+    if spec is None:
+        raise ImportFormatError(f"{path}: a raw file needs --raw-shape ROWS COLS (and --raw-dtype, --raw-endian, "
+                                "--raw-header if not uint16, little-endian, no header)")
+    if spec.rows < 1 or spec.cols < 1:
+        raise ImportFormatError(f"raw frame shape must be positive, got {spec.rows} x {spec.cols}")
+    if spec.header < 0:
+        raise ImportFormatError(f"raw header size must be >= 0, got {spec.header}")
+    dt = spec.numpy_dtype()
+    size = path.stat().st_size
+    frame = spec.rows * spec.cols * dt.itemsize
+    data = size - spec.header
+    if data <= 0 or data % frame:
+        raise ImportFormatError(
+            f"{path}: {size} bytes is not a {spec.header}-byte header plus whole frames of {spec.rows} x {spec.cols} "
+            f"{spec.dtype} ({frame} bytes each): check --raw-shape, --raw-dtype and --raw-header")
+    return FrameSource(path, "raw", data // frame, (spec.rows, spec.cols), dt, spec.header,
+                       {"dtype": spec.dtype, "endian": spec.endian, "header": spec.header})
+
+
+def read_his_header(path: Path) -> dict:
+    """The fields of a HIS file header that locate the frames (little-endian)."""
+    with open(path, "rb") as f:
+        h = f.read(HIS_HEADER_INFO_SIZE)
+    if len(h) < HIS_HEADER_INFO_SIZE:
+        raise ImportFormatError(f"{path}: too short for a HIS file ({len(h)} bytes, header is {HIS_HEADER_INFO_SIZE})")
+
+    def u16(o):
+        return int.from_bytes(h[o:o + 2], "little")
+
+    file_type, header_size = u16(0), u16(2)
+    if file_type != HIS_FILE_ID:
+        raise ImportFormatError(f"{path}: not a HIS file (file type marker 0x{file_type:04x}, expected 0x{HIS_FILE_ID:04x})")
+    if header_size != HIS_HEADER_INFO_SIZE:
+        raise ImportFormatError(f"{path}: unsupported HIS header size {header_size} (expected {HIS_HEADER_INFO_SIZE})")
+    return {
+        "file_type": file_type,
+        "header_size": header_size,
+        "header_version": u16(4),
+        "file_size": int.from_bytes(h[6:10], "little"),
+        "image_header_size": u16(10),
+        "ulx": u16(12), "uly": u16(14), "brx": u16(16), "bry": u16(18),
+        "n_frames": u16(20),
+        "correction": u16(22),
+        "integration_time_us": float(np.frombuffer(h[24:32], "<f8")[0]),
+        "type_of_numbers": u16(32),
+    }
+
+
+def open_his(path: Path) -> FrameSource:
+    hd = read_his_header(path)
+    cols = hd["bry"] - hd["uly"] + 1
+    rows = hd["brx"] - hd["ulx"] + 1
+    if cols < 1 or rows < 1:
+        raise ImportFormatError(f"{path}: HIS image rectangle ULX {hd['ulx']}, ULY {hd['uly']}, BRX {hd['brx']}, "
+                                f"BRY {hd['bry']} is empty")
+    if hd["type_of_numbers"] != HIS_TYPE_UINT16:
+        raise ImportFormatError(f"{path}: HIS pixel type code {hd['type_of_numbers']} is not supported "
+                                f"(only {HIS_TYPE_UINT16}: 16-bit unsigned)")
+    n = hd["n_frames"]
+    if n < 1:
+        raise ImportFormatError(f"{path}: HIS header says it holds {n} frames")
+    offset = HIS_HEADER_INFO_SIZE + hd["image_header_size"]
+    size = path.stat().st_size
+    need = offset + n * rows * cols * 2
+    if size != need:
+        raise ImportFormatError(f"{path}: HIS file is {size} bytes, its header ({n} frame(s) of {rows} x {cols} "
+                                f"uint16 after {offset} header bytes) needs {need}: file truncated or damaged")
+    meta = {k: hd[k] for k in ("header_version", "image_header_size", "n_frames", "correction",
+                               "integration_time_us")}
+    if hd["file_size"] not in (0, size):
+        meta["file_size_field_mismatch"] = hd["file_size"]
+    return FrameSource(path, "his", n, (rows, cols), np.dtype("<u2"), offset, meta)
+
+
+def open_source(path: Path, fmt: str = "auto", raw: RawSpec | None = None) -> FrameSource:
+    f = detect_format(path, fmt)
+    if f == "tiff":
+        return open_tiff(path)
+    if f == "his":
+        return open_his(path)
+    if f == "raw":
+        return open_raw(path, raw)
+    raise ImportFormatError(f"unknown input format {fmt!r}; choose from {', '.join(FORMATS)}")
+
+
+class FrameStack:
+    """Frames of several files, in order, all of one shape."""
+
+    def __init__(self, paths: Sequence[str | Path], fmt: str = "auto", raw: RawSpec | None = None, what: str = "input"):
+        self.files = expand_inputs(paths, fmt)
+        self.sources = [open_source(p, fmt, raw) for p in self.files]
+        shapes = {s.shape for s in self.sources}
+        if len(shapes) != 1:
+            first = self.sources[0]
+            odd = next(s for s in self.sources if s.shape != first.shape)
+            raise ImportFormatError(f"{what} frames differ in size: {first.path.name} is {first.shape[0]} x "
+                                    f"{first.shape[1]}, {odd.path.name} is {odd.shape[0]} x {odd.shape[1]} (rows x cols)")
+        self.shape = self.sources[0].shape
+        self.index = [(s, k) for s in self.sources for k in range(s.n_frames)]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def frames(self) -> Iterator[np.ndarray]:
+        for s in self.sources:
+            yield from s.frames()
+
+    def mean(self) -> np.ndarray:
+        acc = np.zeros(self.shape)
+        for a in self.frames():
+            acc += a
+        return acc / len(self)
+
+    def describe(self) -> dict:
+        fmts = sorted({s.fmt for s in self.sources})
+        d = {"format": fmts[0] if len(fmts) == 1 else fmts, "files": len(self.files), "frames": len(self),
+             "rows": self.shape[0], "cols": self.shape[1], "dtype": str(self.sources[0].dtype),
+             "first_file": str(self.files[0]), "last_file": str(self.files[-1])}
+        metas = [s.meta for s in self.sources if s.meta]
+        if metas:
+            d["header"] = metas[0]
+        return d
+
+
+# --------------------------------------------------------------------------------------------
+# Intensity corrections
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class Correction:
+    """Dark / flat correction and orientation applied to every frame."""
+
+    kind: str  # "intensity" or "line_integral"
+    i0: float | None
+    dark: np.ndarray | None = None
+    gain: np.ndarray | None = None  # flat - dark, bad pixels set to 1
+    bad: np.ndarray | None = None  # pixels whose flat - dark <= 0
+    flip_rows: bool = False
+    flip_cols: bool = False
+    clipped: int = 0
+
+    def apply(self, a: np.ndarray) -> np.ndarray:
+        if self.kind == "intensity":
+            if self.dark is not None:
+                a = a - self.dark
+            if self.gain is not None:
+                a = a / self.gain * self.i0
+                a[self.bad] = self.i0
+            neg = a < 0
+            if neg.any():
+                self.clipped += int(neg.sum())
+                a = np.where(neg, 0.0, a)
+        if self.flip_rows:
+            a = a[::-1, :]
+        if self.flip_cols:
+            a = a[:, ::-1]
+        return np.ascontiguousarray(a, dtype=np.float32)
+
+
+def make_correction(kind: str, shape: tuple[int, int], *, i0: float | None, dark: FrameStack | None,
+                    flat: FrameStack | None, flip_rows: bool, flip_cols: bool) -> tuple[Correction, dict]:
+    notes: dict = {}
+    if kind not in ("intensity", "line_integral"):
+        raise ImportFormatError(f"unknown projection kind {kind!r}")
+    if kind == "line_integral":
+        if dark is not None or flat is not None:
+            raise ImportFormatError("dark and flat fields apply to intensities, not to line integrals (--kind line-integral)")
+        return Correction(kind, None, flip_rows=flip_rows, flip_cols=flip_cols), notes
+    for name, st in (("dark", dark), ("flat", flat)):
+        if st is not None and st.shape != shape:
+            raise ImportFormatError(f"{name} field is {st.shape[0]} x {st.shape[1]}, projections are "
+                                    f"{shape[0]} x {shape[1]} (rows x cols)")
+    d = dark.mean() if dark is not None else None
+    gain = bad = None
+    if flat is not None:
+        f = flat.mean()
+        gain = f - d if d is not None else f
+        bad = ~(gain > 0)
+        if bad.all():
+            raise ImportFormatError("flat field is not brighter than the dark field anywhere")
+        med = float(np.median(gain[~bad]))
+        notes["flat_median_counts"] = med
+        notes["bad_pixels"] = int(bad.sum())
+        gain = np.where(bad, 1.0, gain)
+        if i0 is None:
+            i0 = med
+    if i0 is None:
+        raise ImportFormatError("intensity projections need the bare-beam counts: give --i0 or a --flat field")
+    if not i0 > 0:
+        raise ImportFormatError(f"--i0 must be positive, got {i0}")
+    if d is not None:
+        notes["dark_mean_counts"] = float(d.mean())
+    return Correction(kind, float(i0), d, gain, bad, flip_rows, flip_cols), notes
+
+
+# --------------------------------------------------------------------------------------------
+# Nominal geometry
+# --------------------------------------------------------------------------------------------
+
+def read_angles_file(path: str | Path) -> np.ndarray:
+    """Gantry angles in degrees, one per projection: whitespace/comma separated, '#' comments."""
+    p = Path(path)
+    if not p.is_file():
+        raise ImportFormatError(f"angles file {p}: no such file")
+    vals: list[float] = []
+    try:
+        text = p.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ImportFormatError(f"angles file {p}: cannot read it ({_one_line(e)})") from None
+    for ln, line in enumerate(text.splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        for tok in re.split(r"[\s,;]+", line):
+            if not tok:
+                continue
+            try:
+                v = float(tok)
+            except ValueError:
+                raise ImportFormatError(f"angles file {p}, line {ln}: {tok!r} is not a number") from None
+            if not np.isfinite(v):
+                raise ImportFormatError(f"angles file {p}, line {ln}: {tok!r} is not finite")
+            vals.append(v)
+    if not vals:
+        raise ImportFormatError(f"angles file {p} holds no angles")
+    return np.array(vals)
+
+
+def orbit_from_flags(n_views: int, detector: Detector, *, sid: float, sdd: float, start_deg: float = 0.0,
+                     step_deg: float | None = None, angles_deg=None, direction: int = 1,
+                     detector_offset=(0.0, 0.0)) -> Orbit:
+    """A circular nominal orbit: RTK parameters with the given gantry angles (degrees)."""
+    if angles_deg is not None:
+        g = np.asarray(angles_deg, float)
+        if g.size != n_views:
+            raise ImportFormatError(f"the angles file gives {g.size} angles for {n_views} projections")
+    else:
+        if direction not in (1, -1):
+            raise ImportFormatError("direction must be +1 (ccw) or -1 (cw)")
+        step = 360.0 / n_views if step_deg is None else float(step_deg)
+        g = start_deg + direction * step * np.arange(n_views)
+    if not (sid > 0 and sdd > sid):
+        raise ImportFormatError(f"need 0 < SID < SDD, got SID {sid} mm, SDD {sdd} mm")
+    table = {"sid": np.full(n_views, float(sid)), "sdd": np.full(n_views, float(sdd)), "gantry": g,
+             "proj_offset_x": np.full(n_views, float(detector_offset[0])),
+             "proj_offset_y": np.full(n_views, float(detector_offset[1]))}
+    return Orbit.from_rtk_degrees(table, detector)
+
+
+#: RTK XML element -> our parameter name (RTK's reader compares names case-insensitively).
+RTK_XML_PARAMS = {
+    "sourcetoisocenterdistance": "sid",
+    "sourcetodetectordistance": "sdd",
+    "gantryangle": "gantry",
+    "angle": "gantry",  # RTK's backward-compatible name
+    "projectionoffsetx": "proj_offset_x",
+    "projectionoffsety": "proj_offset_y",
+    "outofplaneangle": "out_of_plane",
+    "inplaneangle": "in_plane",
+    "sourceoffsetx": "source_offset_x",
+    "sourceoffsety": "source_offset_y",
+}
+RTK_XML_IGNORED = ("collimationuinf", "collimationusup", "collimationvinf", "collimationvsup")
+
+
+def _xml_float(el: ET.Element, where: str) -> float:
+    try:
+        v = float((el.text or "").strip())
+    except ValueError:
+        raise ImportFormatError(f"{where}: <{el.tag}> holds {el.text!r}, not a number") from None
+    if not np.isfinite(v):
+        raise ImportFormatError(f"{where}: <{el.tag}> is not finite")
+    return v
+
+
+def read_rtk_geometry(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, dict]:
+    """Read an RTK ``ThreeDCircularProjectionGeometry`` XML file (version 2 or 3).
+
+    Returns ``(table, matrices, notes)``: ``table`` (N, 9) in :data:`PARAM_NAMES` order with angles
+    in degrees, ``matrices`` (N, 3, 4) as written in the file (world mm -> detector mm; NaN where a
+    projection has none) and notes on what was ignored. As RTK's reader does, a parameter given at
+    the top applies to every projection and one given in a projection stays in force for the
+    following ones; parameters never given are 0.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ImportFormatError(f"RTK geometry {p}: no such file")
+    try:
+        root = ET.parse(p).getroot()
+    except ET.ParseError as e:
+        raise ImportFormatError(f"RTK geometry {p}: not well-formed XML ({e})") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ImportFormatError(f"RTK geometry {p}: cannot read it ({_one_line(e)})") from None
+    if root.tag != "RTKThreeDCircularGeometry":
+        raise ImportFormatError(f"RTK geometry {p}: root element is <{root.tag}>, expected <RTKThreeDCircularGeometry>")
+    try:
+        version = int(root.attrib.get("version", "0"))
+    except ValueError:
+        version = 0
+    if version not in (2, 3):
+        raise ImportFormatError(f"RTK geometry {p}: version {root.attrib.get('version')!r} not supported (2 or 3)")
+    state = {n: 0.0 for n in PARAM_NAMES}
+    rows, mats, ignored = [], [], set()
+
+    def take(el: ET.Element, where: str) -> None:
+        tag = el.tag.lower()
+        if tag in RTK_XML_PARAMS:
+            state[RTK_XML_PARAMS[tag]] = _xml_float(el, where)
+        elif tag == "radiuscylindricaldetector":
+            if _xml_float(el, where) != 0.0:
+                raise ImportFormatError(f"RTK geometry {p}: cylindrical detectors (RadiusCylindricalDetector) "
+                                        "are not supported; cbctcal models a flat panel")
+        elif tag in RTK_XML_IGNORED:
+            ignored.add(el.tag)
+        elif tag != "matrix":
+            ignored.add(el.tag)
+
+    for el in root:
+        if el.tag.lower() != "projection":
+            take(el, f"RTK geometry {p}")
+            continue
+        where = f"RTK geometry {p}, projection {len(rows)}"
+        m = None
+        for sub in el:
+            if sub.tag.lower() == "matrix":
+                try:
+                    vals = [float(t) for t in (sub.text or "").split()]
+                except ValueError:
+                    raise ImportFormatError(f"{where}: <Matrix> holds a non-number") from None
+                if len(vals) != 12:
+                    raise ImportFormatError(f"{where}: <Matrix> has {len(vals)} numbers, expected 12")
+                m = np.array(vals).reshape(3, 4)
+            else:
+                take(sub, where)
+        rows.append([state[n] for n in PARAM_NAMES])
+        mats.append(m if m is not None else np.full((3, 4), np.nan))
+    if not rows:
+        raise ImportFormatError(f"RTK geometry {p} holds no <Projection>")
+    table = np.array(rows)
+    if np.any(table[:, 1] == 0):
+        raise ImportFormatError(f"RTK geometry {p}: SourceToDetectorDistance 0 is RTK's parallel beam; "
+                                "cbctcal needs a cone-beam geometry")
+    notes = {"version": version, "projections": len(rows)}
+    if ignored:
+        notes["ignored_elements"] = sorted(ignored)
+    return table, np.array(mats), notes
+
+
+def orbit_from_rtk_xml(path: str | Path, detector: Detector) -> tuple[Orbit, dict]:
+    """The nominal orbit from an RTK XML file; each ``<Matrix>`` is checked against the parameters.
+
+    RTK's own reader refuses a file whose matrix differs from the one its parameters give by more
+    than 0.001 in any entry; so does this.
+    """
+    table, mats, notes = read_rtk_geometry(path)
+    deg = {n: table[:, i] for i, n in enumerate(PARAM_NAMES)}
+    try:
+        orbit = Orbit.from_rtk_degrees(deg, detector)
+    except GeometryError as e:
+        raise ImportFormatError(f"RTK geometry {path}: {e}") from None
+    ours = orbit.matrices_mm()
+    have = ~np.isnan(mats[:, 0, 0])
+    if have.any():
+        err = np.abs(mats[have] - ours[have]).max(axis=(1, 2))
+        if err.max() > 1e-3:
+            i = int(np.flatnonzero(have)[np.argmax(err)])
+            raise ImportFormatError(f"RTK geometry {path}: projection {i}'s <Matrix> does not match its parameters "
+                                    f"(largest difference {err.max():.3g}); the file is inconsistent")
+        notes["matrix_max_difference"] = float(err.max())
+    notes["projections_with_matrix"] = int(have.sum())
+    return orbit, notes
+
+
+# --------------------------------------------------------------------------------------------
+# The import
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class GeometrySpec:
+    """Where the nominal geometry comes from: flags (circular orbit) or an RTK XML file."""
+
+    pitch_u: float
+    pitch_v: float
+    origin: tuple[float, float] | None = None  # RTK projection-image origin (mm); None: centred
+    rtk_xml: str | None = None
+    sid: float | None = None
+    sdd: float | None = None
+    start_deg: float = 0.0
+    step_deg: float | None = None
+    angles_file: str | None = None
+    direction: int = 1
+    detector_offset: tuple[float, float] = (0.0, 0.0)
+
+    def build(self, n_views: int, rows: int, cols: int) -> tuple[Orbit, dict]:
+        o = self.origin or (None, None)
+        try:
+            det = Detector(cols, rows, self.pitch_u, self.pitch_v, o[0], o[1])
+        except GeometryError as e:
+            raise ImportFormatError(str(e)) from None
+        if self.rtk_xml is not None:
+            orbit, notes = orbit_from_rtk_xml(self.rtk_xml, det)
+            if len(orbit) != n_views:
+                raise ImportFormatError(f"RTK geometry {self.rtk_xml} has {len(orbit)} projections, "
+                                        f"the input has {n_views} frames")
+            return orbit, {"source": f"rtk-xml:{self.rtk_xml}", **notes}
+        if self.sid is None or self.sdd is None:
+            raise ImportFormatError("give the nominal geometry: --sid and --sdd (or --rtk-geometry G.xml)")
+        angles = read_angles_file(self.angles_file) if self.angles_file else None
+        orbit = orbit_from_flags(n_views, det, sid=self.sid, sdd=self.sdd, start_deg=self.start_deg,
+                                 step_deg=self.step_deg, angles_deg=angles, direction=self.direction,
+                                 detector_offset=self.detector_offset)
+        src = "flags" + (f" + angles file {self.angles_file}" if self.angles_file else "")
+        return orbit, {"source": src}
+
+
+def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geometry: GeometrySpec, *,
+                fmt: str = "auto", raw: RawSpec | None = None, kind: str = "intensity", i0: float | None = None,
+                dark: Sequence[str | Path] | None = None, flat: Sequence[str | Path] | None = None,
+                flip_rows: bool = False, flip_cols: bool = False, force: bool = False,
+                command: str | None = None, chunk: int = 8,
+                progress: Callable[[int], None] | None = None) -> dict:
+    """Read projections (and dark/flat fields), build the nominal orbit, write a ``cbctcal-scan``.
+
+    Frames are streamed: at most ``chunk`` projections are held at a time. Returns a summary.
+    """
+    from .io import SCAN_SCHEMA, ScanWriter, atomic_h5, check_output
+
+    check_output(output, force)
+    stack = FrameStack(inputs, fmt, raw, "projection")
+    rows, cols = stack.shape
+    dark_st = FrameStack(dark, fmt, raw, "dark") if dark else None
+    flat_st = FrameStack(flat, fmt, raw, "flat") if flat else None
+    corr, notes = make_correction(kind, stack.shape, i0=i0, dark=dark_st, flat=flat_st,
+                                  flip_rows=flip_rows, flip_cols=flip_cols)
+    orbit, gnotes = geometry.build(len(stack), rows, cols)
+    settings = {"input": stack.describe(), "kind": kind, "i0": corr.i0,
+                "dark": dark_st.describe() if dark_st else None, "flat": flat_st.describe() if flat_st else None,
+                "flip_rows": flip_rows, "flip_cols": flip_cols, "geometry": gnotes, "corrections": notes,
+                "files": [str(p) for p in stack.files][:10000]}
+    lo, hi = np.inf, -np.inf
+    above = 0
+    with atomic_h5(output, SCAN_SCHEMA, force=force, command=command) as f:
+        w = ScanWriter(f, orbit, kind, corr.i0)
+        w.phantom(phantom)
+        frames = stack.frames()
+        for s in range(0, len(stack), chunk):
+            e = min(len(stack), s + chunk)
+            block = np.stack([corr.apply(next(frames)) for _ in range(s, e)])
+            if not np.all(np.isfinite(block)):
+                bad = s + int(np.argwhere(~np.isfinite(block))[0][0])
+                raise ImportFormatError(f"projection {bad} ({stack.index[bad][0].path.name}) contains NaN or infinity")
+            w.write(s, block)
+            lo, hi = min(lo, float(block.min())), max(hi, float(block.max()))
+            if kind == "intensity":
+                above += int((block > 1.5 * corr.i0).sum())
+            if progress is not None:
+                progress(e - s)
+        settings["pixels_clipped_negative"] = corr.clipped
+        g = f.create_group("import")
+        g.attrs["settings"] = json.dumps(settings, default=str)
+    warnings = []
+    if kind == "intensity" and above > 0.01 * len(stack) * rows * cols:
+        warnings.append(f"{above} pixels exceed 1.5 x I0 ({corr.i0:g}): is I0 (or the flat field) right?")
+    if corr.clipped:
+        warnings.append(f"{corr.clipped} pixels were negative after dark subtraction and were set to 0")
+    if notes.get("bad_pixels"):
+        warnings.append(f"{notes['bad_pixels']} pixels have flat <= dark and were set to I0 (no attenuation)")
+    det = orbit.detector
+    g = orbit.rtk_degrees()["gantry"]
+    return {"output": str(output), "views": len(stack), "files": len(stack.files), "format": settings["input"]["format"],
+            "detector": {"cols": det.n_u, "rows": det.n_v, "pitch_mm": [det.pitch_u, det.pitch_v],
+                         "origin_mm": [det.origin_u, det.origin_v]},
+            "kind": kind, "i0": corr.i0, "gantry_deg": [float(g[0]), float(g[-1])],
+            "geometry": gnotes["source"], "phantom": phantom.name, "value_range": [lo, hi],
+            "warnings": warnings}

@@ -1,0 +1,23 @@
+"""Helpers shared by the import / export / compare / report tests (no itk here)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cbctcal.calib.common import FLAG_NAMES
+from cbctcal.geometry import Orbit
+from cbctcal.io import FlexmapFile, write_flexmap
+from cbctcal.phantom import load_phantom
+
+
+def write_test_flexmap(path, orbit: Orbit, nominal: Orbit, *, method: str = "refine", rms_px=None,
+                       flags=None, std=None) -> None:
+    """A cbctcal-flexmap file holding ``orbit`` as the calibration of ``nominal`` (no images needed)."""
+    n = len(orbit)
+    rms = np.full(n, 0.05) if rms_px is None else np.asarray(rms_px, float)
+    fm = FlexmapFile(
+        orbit, nominal, method,
+        np.full((n, 9), 0.01) if std is None else std, np.tile(np.eye(9), (n, 1, 1)), rms, 2 * rms,
+        np.ones(n), np.full(n, 24), np.zeros(n, int) if flags is None else np.asarray(flags, int), FLAG_NAMES,
+        {"mean_sid_mm": float(orbit.param("sid").mean())}, phantom=load_phantom("cho24"))
+    write_flexmap(path, fm, command="test")
