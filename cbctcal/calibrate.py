@@ -77,11 +77,12 @@ def _per_view(obs: Observations, method: str, progress=None, robust: bool = True
     fits = ViewFits.empty(n)
     fits.flags[~obs.usable] |= FLAG_TOO_FEW
     fits.flags[obs.usable & ~np.all(obs.mask, 1)] |= FLAG_MISSING_BBS
-    if method in ("cho", "refine"):
-        pc, why_c = cho_fit(obs, progress if method == "cho" else None)
-        cho_raw = pc
-    if method in ("dlt", "refine"):
-        pd, why_d = dlt_fit(obs, progress if method == "dlt" else None)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):  # degenerate views fail, flagged
+        if method in ("cho", "refine"):
+            pc, why_c = cho_fit(obs, progress if method == "cho" else None)
+            cho_raw = pc
+        if method in ("dlt", "refine"):
+            pd, why_d = dlt_fit(obs, progress if method == "dlt" else None)
     if method == "cho":
         fits.params = pc
         fits.info["failures"] = why_c
@@ -107,6 +108,7 @@ def _per_view(obs: Observations, method: str, progress=None, robust: bool = True
                                                        obs.detector, robust=robust)
                 except Exception:
                     continue
+                ok = ok and _physical(p, cov, obs.points[m])
                 if ok and (best is None or chi2 < best[2] * (1 - 1e-9) - 1e-9):
                     best = (p, cov, chi2, fl, name)
                 if ok and chi2 < 10 * dof:
@@ -132,6 +134,20 @@ def _per_view(obs: Observations, method: str, progress=None, robust: bool = True
     failed = obs.usable & ~np.all(np.isfinite(fits.params), 1)
     fits.flags[failed] |= FLAG_FAILED
     return fits
+
+
+def _physical(p: np.ndarray, cov: np.ndarray, pts: np.ndarray) -> bool:
+    """A usable solution: positive SID and SDD, every BB in front of the source and of the panel,
+    and a finite, non-singular covariance (the data determine all 9 parameters)."""
+    if not (np.all(np.isfinite(p)) and p[0] > 0 and p[1] > 0):
+        return False
+    from .geometry import rotation_matrices
+
+    z = pts @ rotation_matrices(p)[0][2]
+    if np.any(z >= p[0]) or np.any(z <= p[0] - p[1]):
+        return False
+    d = np.diag(cov)
+    return bool(np.all(np.isfinite(cov)) and np.all(d > 0))
 
 
 def _one(obs: Observations, i: int) -> Observations:

@@ -241,6 +241,41 @@ def test_missing_bbs_and_unusable_views():
     assert np.abs(e[9, 3:5]).max() < 1.0  # filled from neighbours: panel within 1 mm
 
 
+def test_any_pattern_of_up_to_8_missing_bbs_calibrates():
+    from cbctcal.calib.common import FLAG_FALLBACK
+
+    n = 40
+    nom, true, uv, sig = scan(n, "carm", noise=0.02, seed=13)
+    uv = uv.copy()
+    rng = np.random.default_rng(3)
+    rings = [np.flatnonzero(LAB[:, 0] == r) for r in (0, 1)]
+    for i in range(n):  # random patterns of 8 missing ring BBs, >= 5 left in each ring
+        k0 = rng.integers(0, 8)
+        drop = list(rng.choice(rings[0], min(k0, 7), replace=False))
+        drop += list(rng.choice(rings[1], min(8 - len(drop), 7), replace=False))
+        uv[i, drop] = np.nan
+    r = calibrate(uv, sig, LAB, X, nom, method="refine")
+    assert not np.any(r.fits.flags & BAD_FLAGS)
+    assert not np.any(r.fits.flags & FLAG_FALLBACK)  # Cho's closed form copes with every pattern
+    z = param_err(r.orbit, true) / r.fits.std
+    assert np.abs(z).max() < 5 and 0.6 < z.std() < 1.4
+
+
+def test_degenerate_phantom_and_collapsed_view():
+    nom, true, uv, sig = scan(6)
+    flat = X.copy()
+    flat[:, 1] = 0.0  # both rings in one plane (and on top of each other)
+    with pytest.raises(CalibrationError, match="coplanar"):
+        calibrate(uv, sig, LAB, flat, nom)
+    bad = uv.copy()
+    bad[2] = 250.0  # every BB of view 2 at one pixel: no geometry, not a confident result
+    r = calibrate(bad, sig, LAB, X, nom)
+    assert r.fits.flags[2] & BAD_FLAGS
+    assert np.sum((r.fits.flags & BAD_FLAGS) != 0) == 1
+    with pytest.raises(CalibrationError, match="no view could be calibrated"):
+        calibrate(np.full_like(uv, 250.0), sig, LAB, X, nom)
+
+
 @pytest.mark.parametrize("bad", ["all_nan", "too_few", "sigma_nan", "shape", "method"])
 def test_bad_input_is_a_clear_error(bad):
     nom, true, uv, sig = scan(6)

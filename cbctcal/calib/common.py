@@ -72,6 +72,16 @@ def check_observations(uv, sigma, labels, points, nominal: Orbit, view_ok=None, 
     if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
         raise CalibrationError("phantom BB positions must be finite, shape (M, 3)")
     m = pts.shape[0]
+    if m < 6:
+        raise CalibrationError(f"the phantom has {m} BBs; a view's 9 parameters need at least 6 (two rings)")
+    sv = np.linalg.svd(pts - pts.mean(0), compute_uv=False)
+    if not sv[0] > 0 or sv[2] < 1e-3 * sv[0]:
+        raise CalibrationError("the phantom's BBs are coplanar or collinear: they cannot determine a view's "
+                               "9 parameters")
+    dup = np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.eye(m) * 1e9
+    if dup.min() < 1e-6 * sv[0]:
+        i, j = np.unravel_index(np.argmin(dup), dup.shape)
+        raise CalibrationError(f"phantom BBs {min(i, j)} and {max(i, j)} are at the same position")
     if uv.ndim != 3 or uv.shape[2] != 2 or uv.shape[1] != m:
         raise CalibrationError(f"BB positions must have shape (views, {m}, 2), got {uv.shape}")
     n = uv.shape[0]

@@ -62,12 +62,25 @@ def refine_view(params0: np.ndarray, uv: np.ndarray, sig: np.ndarray, pts: np.nd
     j = jac(p)
     fun1, _ = _view_problem(p, uv, sig, pts, detector, w)
     chi2 = float(np.sum(fun1(p) ** 2))
-    try:
-        cov = np.linalg.inv(j.T @ j)
-    except np.linalg.LinAlgError:
-        cov = np.full((9, 9), np.nan)
+    cov = covariance(j)
     ok = bool(res is not None and res.status > 0 and np.all(np.isfinite(p)))
     return p, cov, chi2, flags, ok
+
+
+def covariance(j: np.ndarray, max_cond: float = 1e13) -> np.ndarray:
+    """``(J^T J)^-1``, or NaN when the data do not determine every parameter (the column-scaled
+    normal matrix is singular or its condition number exceeds ``max_cond``)."""
+    a = j.T @ j
+    s = np.sqrt(np.diag(a))
+    if not np.all(np.isfinite(a)) or np.any(s <= 0):
+        return np.full(a.shape, np.nan)
+    an = a / np.outer(s, s)
+    try:
+        if np.linalg.cond(an) > max_cond:
+            return np.full(a.shape, np.nan)
+        return np.linalg.inv(an) / np.outer(s, s)
+    except np.linalg.LinAlgError:
+        return np.full(a.shape, np.nan)
 
 
 def information(params: np.ndarray, obs: Observations) -> np.ndarray:
