@@ -471,5 +471,32 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
             click.echo(f"cbctcal: warning: {w}", err=True)
 
 
+@main.command(name="export")
+@click.argument("flexmap", type=click.Path(path_type=Path))
+@click.option("--format", "fmt", type=click.Choice(["rtk", "astra", "tigre", "matrices", "csv"]), required=True,
+              help="rtk: RTK geometry XML v3; astra: cone_vec vectors (.npy + .txt); tigre: per-angle arrays (.npz); "
+                   "matrices: 3x4 per view (.npy + .txt); csv: the 9 parameters and physical quantities per view.")
+@click.option("--matrix-units", type=click.Choice(["px", "mm"]), default="px", show_default=True,
+              help="matrices: to pixel indices (as in cbctcal files) or to detector mm (RTK's GetMatrix).")
+@common_options
+def export_(flexmap, fmt, matrix_units, output, force, quiet, as_json):
+    """Write a calibrated geometry (a flexmap file, or a scan's nominal one) for other software.
+
+    Two-file formats write OUT's stem with both suffixes (-o geo gives geo.npy and geo.txt).
+    Conventions (axes, units, image orientation) for each format: docs/INTEROP.md.
+
+    \b
+    Example:
+      cbctcal export flexmap.h5 --format rtk -o geometry.xml
+      rtkfdk -p . -r 'proj.*mha' -g geometry.xml -o vol.mha     # images' origin/spacing: see the XML comment
+      cbctcal export flexmap.h5 --format astra -o astra_vectors
+      cbctcal export flexmap.h5 --format csv -o flexmap.csv
+    """
+    from .export import export
+
+    summary = export(flexmap, fmt, output, force=force, matrix_units=matrix_units)
+    report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal export ({fmt})")
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()
