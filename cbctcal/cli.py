@@ -498,5 +498,70 @@ def export_(flexmap, fmt, matrix_units, output, force, quiet, as_json):
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal export ({fmt})")
 
 
+@main.command(name="compare")
+@click.argument("baseline", type=click.Path(path_type=Path))
+@click.argument("tonight", type=click.Path(path_type=Path))
+@click.option("--tol-mm", default=0.5, show_default=True, type=click.FloatRange(min=0, min_open=True),
+              help="Tolerance for positions and the reprojection shift at the isocentre, mm.")
+@click.option("--tol-deg", default=0.1, show_default=True, type=click.FloatRange(min=0, min_open=True),
+              help="Tolerance for angles, degrees.")
+@click.option("--smooth", "smooth_deg", default=15.0, show_default=True, type=click.FloatRange(min=0),
+              help="Moving-average window over gantry angle for the per-quantity drift, degrees (0: none).")
+@click.option("--no-align", is_flag=True,
+              help="Do not align tonight's orbit rigidly to the baseline (only if the phantom sits in a fixed mount).")
+@click.option("--strict", is_flag=True,
+              help="Let every quantity decide the verdict, the poorly determined along-beam ones and RTK parameters too.")
+@click.option("--table", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write the per-view drift (raw and smoothed) as CSV.")
+@click.option("--force", is_flag=True, help="Overwrite an existing --table file.")
+@click.option("--quiet", "-q", is_flag=True, help="Print nothing; the exit code says it.")
+@click.option("--json", "as_json", is_flag=True, help="Print the verdict and every check as JSON on stdout.")
+@click.pass_context
+def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, strict, table, force, quiet, as_json):
+    """Has the machine drifted? Compare tonight's flexmap with a baseline flexmap.
+
+    The baseline is interpolated at tonight's gantry angles, tonight's orbit is aligned rigidly
+    to it (phantom placement), then held-out points are reprojected with both (shift in mm at the
+    isocentre) and every quantity's drift is checked per gantry angle against the tolerances.
+
+    Exit status: 0 within tolerance, 1 drift, 2 error (unreadable or incomparable input).
+
+    \b
+    Example:
+      cbctcal compare baseline.h5 tonight.h5 || echo "machine drifted"
+      cbctcal compare baseline.h5 tonight.h5 --json --table drift.csv > verdict.json
+    """
+    from .compare import compare_flexmaps, write_drift_table
+    from .io import check_output
+
+    if table is not None:
+        check_output(table, force)
+    c = compare_flexmaps(baseline, tonight, tol_mm=tol_mm, tol_deg=tol_deg, smooth_deg=smooth_deg,
+                         align=not no_align, strict=strict)
+    if table is not None:
+        write_drift_table(table, c, force=force)
+    s = c.summary
+    if as_json:
+        click.echo(json.dumps({"cbctcal_version": __version__, **s}, indent=2, default=float))
+    elif not quiet:
+        from rich.console import Console
+        from rich.table import Table
+
+        t = Table(title=f"cbctcal compare: {baseline} -> {tonight} ({s['views_compared']} views)")
+        for col in ("check", "value", "tolerance", "at gantry", "verdict"):
+            t.add_column(col)
+        for ch in s["checks"]:
+            verdict = ("PASS" if ch["passed"] else "FAIL") if ch["gating"] else ("ok" if ch["passed"] else "over (info)")
+            t.add_row(ch["name"], f"{ch['value']:.3g} {ch['units']}", f"{ch['tolerance']:g} {ch['units']}",
+                      f"{ch['at_gantry_deg']:.1f} deg", verdict)
+        Console().print(t)
+        al = s["alignment"]
+        if al.get("applied"):
+            click.echo(f"  phantom placement (rigid alignment): {al['rotation_deg']:.3f} deg, translation "
+                       + ", ".join(f"{x:.2f}" for x in al["translation_mm"]) + " mm")
+        click.echo(f"  verdict: {s['verdict'].upper()}" + (f" ({', '.join(s['failed'])})" if s["failed"] else ""))
+    ctx.exit(0 if c.passed else 1)
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

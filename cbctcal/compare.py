@@ -1,0 +1,266 @@
+"""``cbctcal compare``: has the machine drifted? Tonight's flexmap against a baseline flexmap.
+
+For every view of tonight's calibration the baseline is interpolated at tonight's nominal gantry
+angle (periodically for a full-circle baseline; views outside a short baseline arc are left out),
+tonight's orbit is rigidly aligned to it (the phantom is never put back exactly where it was: a
+6-DOF frame change is not drift) and then compared:
+
+* **reprojection shift**: held-out points filling the field of view (not the BBs) are projected
+  with both geometries; the per-view RMS shift, in mm at the isocentre (detector mm x SID/SDD),
+  is what a reconstruction would smear by. This is the headline check.
+* **drift per quantity and gantry angle**: source and detector positions in the view's own frame
+  (u lateral, v axial, w along the beam), the detector rotations eta / theta / phi, the piercing
+  point, and the 9 RTK parameters. Per-view calibration noise is reduced by a moving average over
+  gantry angle (``smooth_deg``) before the maximum is taken.
+
+Tolerances: ``tol_mm`` for lengths, ``tol_deg`` for angles (0.5 mm and 0.1 deg by default). Along
+the beam (source_w, detector_w, SID, SDD), at the piercing point (it moves by SDD x the tilt error,
+correlation ~0.997) and in the RTK parameters (strongly correlated with each other) a per-view
+calibration is poorly determined, so those are reported but do not decide the verdict unless
+``strict``: two calibrations of the same scan by different methods differ there by up to ~1 mm. A rigid motion of the whole orbit (a constant gantry-angle offset, the
+isocentre moving as a whole) is indistinguishable from phantom placement and is reported as the
+alignment, not as drift (``align=False`` to judge it too).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .calib.common import BAD_FLAGS
+from .calib.orbit import align_rigid, fov_grid, phys_difference, physical_local
+from .errors import CbctcalError
+from .geometry import ANGLE_PARAMS, PARAM_NAMES, Orbit, transform_orbit, wrap_angle
+
+DEFAULT_TOL_MM = 0.5
+DEFAULT_TOL_DEG = 0.1
+DEFAULT_SMOOTH_DEG = 15.0
+
+#: (name, units, decides the verdict by default)
+QUANTITIES: tuple[tuple[str, str, bool], ...] = (
+    ("source_u", "mm", True), ("source_v", "mm", True), ("source_w", "mm", False),
+    ("detector_u", "mm", True), ("detector_v", "mm", True), ("detector_w", "mm", False),
+    ("eta", "deg", True), ("theta", "deg", True), ("phi", "deg", True), ("gantry", "deg", False),
+    ("piercing_u", "mm", False), ("piercing_v", "mm", False),
+) + tuple((f"rtk_{n}", "deg" if n in ANGLE_PARAMS else "mm", False) for n in PARAM_NAMES)
+
+
+class CompareError(CbctcalError):
+    """Two flexmaps that cannot be compared."""
+
+
+@dataclass
+class Comparison:
+    """Everything :func:`compare_flexmaps` measured; ``summary`` is the JSON-serialisable verdict."""
+
+    summary: dict
+    gantry_deg: np.ndarray  # (M,) tonight's nominal gantry angles of the compared views
+    views: np.ndarray  # (M,) their indices in tonight's file
+    drift: dict  # name -> (M,) raw drift (mm / deg)
+    smoothed: dict  # name -> (M,) moving average over gantry angle
+    shift_mm: np.ndarray  # (M,) RMS reprojection shift at the isocentre
+
+    @property
+    def passed(self) -> bool:
+        return bool(self.summary["passed"])
+
+
+# --------------------------------------------------------------------------------------------
+# Interpolation over gantry angle
+# --------------------------------------------------------------------------------------------
+
+def _coverage(g: np.ndarray) -> tuple[bool, float, float]:
+    """Is an orbit's set of angles (radians) a full circle? Returns (full, start, arc) with the
+    arc measured from ``start`` counter-clockwise."""
+    a = np.sort(np.mod(g, 2 * np.pi))
+    if a.size < 2:
+        return False, float(a[0]) if a.size else 0.0, 0.0
+    gaps = np.diff(np.concatenate([a, a[:1] + 2 * np.pi]))
+    k = int(np.argmax(gaps))
+    step = float(np.median(gaps))
+    full = gaps[k] <= 2.5 * step
+    start = float(a[(k + 1) % a.size])
+    return bool(full), start, float(2 * np.pi - gaps[k])
+
+
+def interpolate_over_gantry(g_src: np.ndarray, values: np.ndarray, g_dst: np.ndarray):
+    """Linear interpolation of ``values`` (N, K) given at angles ``g_src`` to ``g_dst`` (radians).
+
+    Periodic if the source angles cover the circle; otherwise angles outside the source arc are
+    not covered. Returns ``(out (M, K), covered (M,) bool)``.
+    """
+    full, start, arc = _coverage(g_src)
+    x = np.mod(np.asarray(g_src, float) - start, 2 * np.pi)
+    order = np.argsort(x, kind="stable")
+    x, v = x[order], np.asarray(values, float)[order]
+    xd = np.mod(np.asarray(g_dst, float) - start, 2 * np.pi)
+    if full:
+        x = np.concatenate([x - 2 * np.pi, x, x + 2 * np.pi])
+        v = np.concatenate([v, v, v])
+        covered = np.ones(xd.shape, bool)
+    else:
+        eps = 1e-9
+        xd = np.where(xd > 2 * np.pi - eps, xd - 2 * np.pi, xd)
+        covered = (xd >= -eps) & (xd <= arc + eps)
+    out = np.stack([np.interp(xd, x, v[:, k]) for k in range(v.shape[1])], 1)
+    return out, covered
+
+
+def moving_average(g: np.ndarray, values: np.ndarray, window_deg: float, periodic: bool) -> np.ndarray:
+    """Mean of ``values`` (M, K) over the views within +/- window/2 of each view's gantry angle."""
+    if window_deg <= 0 or len(g) < 2:
+        return np.asarray(values, float).copy()
+    d = g[:, None] - g[None, :]
+    d = np.abs(wrap_angle(d)) if periodic else np.abs(d)
+    w = (d <= np.radians(window_deg) / 2 + 1e-12).astype(float)
+    return (w @ values) / w.sum(1, keepdims=True)
+
+
+# --------------------------------------------------------------------------------------------
+# The comparison
+# --------------------------------------------------------------------------------------------
+
+def _good(fm) -> np.ndarray:
+    return (np.asarray(fm.flags, int) & BAD_FLAGS) == 0
+
+
+def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nominal: Orbit, *,
+                   base_good=None, tonight_good=None, tol_mm: float = DEFAULT_TOL_MM,
+                   tol_deg: float = DEFAULT_TOL_DEG, smooth_deg: float = DEFAULT_SMOOTH_DEG,
+                   align: bool = True, strict: bool = False) -> Comparison:
+    """Compare two calibrated orbits view by view at tonight's nominal gantry angles."""
+    if not (tol_mm > 0 and tol_deg > 0):
+        raise CompareError("tolerances must be positive")
+    if len(base) != len(base_nominal) or len(tonight) != len(tonight_nominal):
+        raise CompareError("each orbit needs its nominal orbit, view for view")
+    bg = np.ones(len(base), bool) if base_good is None else np.asarray(base_good, bool)
+    tg = np.ones(len(tonight), bool) if tonight_good is None else np.asarray(tonight_good, bool)
+    if bg.sum() < 2:
+        raise CompareError(f"the baseline has {int(bg.sum())} usable (unflagged) views; at least 2 are needed")
+    # baseline parameters at tonight's nominal angles: interpolate the deviation from nominal
+    gb = base_nominal.param("gantry")[bg]
+    dev = base.params[bg] - base_nominal.params[bg]
+    for n in ANGLE_PARAMS:
+        k = PARAM_NAMES.index(n)
+        dev[:, k] = wrap_angle(dev[:, k])
+    nom_b = base_nominal.params[bg].copy()
+    gt_all = tonight_nominal.param("gantry")
+    vals, covered = interpolate_over_gantry(gb, np.concatenate([dev, nom_b], 1), gt_all)
+    sel = covered & tg
+    if sel.sum() < 1:
+        raise CompareError("no view of tonight's calibration lies within the baseline's gantry arc"
+                           if not covered.any() else "every overlapping view of tonight's calibration is flagged")
+    gidx = PARAM_NAMES.index("gantry")
+    p_base = vals[:, 9:] + vals[:, :9]
+    p_base[:, gidx] = gt_all + vals[:, gidx]
+    views = np.flatnonzero(sel)
+    b_orbit = Orbit(p_base[sel], base.detector)
+    t_orbit = tonight[views]
+    t_nom = tonight_nominal[views]
+    grid = fov_grid(t_nom)
+    alignment = {"applied": bool(align)}
+    if align and len(views) >= 2:
+        q, t, rms = align_rigid(t_orbit, b_orbit, grid)
+        t_orbit = transform_orbit(t_orbit, q, t)
+        alignment.update(rotation_deg=float(np.degrees(np.arccos(np.clip((np.trace(q) - 1) / 2, -1, 1)))),
+                         translation_mm=[float(x) for x in t], residual_rms_px=rms)
+    elif align:
+        alignment["applied"] = False
+        alignment["note"] = "one view only: no alignment"
+    # drift of each quantity
+    drift: dict[str, np.ndarray] = {}
+    ph = phys_difference(physical_local(t_orbit, t_nom), physical_local(b_orbit, t_nom))
+    for i, name in enumerate(("source_u", "source_v", "source_w", "detector_u", "detector_v", "detector_w",
+                              "eta", "theta", "phi", "gantry")):
+        drift[name] = np.degrees(ph[:, i]) if i >= 6 else ph[:, i]
+    for k, (axis, pitch, origin) in enumerate(((0, "pitch_u", "origin_u"), (1, "pitch_v", "origin_v"))):
+        pt = getattr(t_orbit.detector, origin) + t_orbit.piercing_points()[:, axis] * getattr(t_orbit.detector, pitch)
+        pb = getattr(b_orbit.detector, origin) + b_orbit.piercing_points()[:, axis] * getattr(b_orbit.detector, pitch)
+        drift["piercing_u" if axis == 0 else "piercing_v"] = pt - pb
+    dp = t_orbit.params - b_orbit.params
+    for i, n in enumerate(PARAM_NAMES):
+        drift[f"rtk_{n}"] = np.degrees(wrap_angle(dp[:, i])) if n in ANGLE_PARAMS else dp[:, i]
+    gdeg = np.degrees(gt_all[views])
+    full_t = _coverage(gt_all[views])[0] if len(views) > 2 else False
+    names = [q[0] for q in QUANTITIES]
+    stacked = np.stack([drift[n] for n in names], 1)
+    sm = moving_average(gt_all[views], stacked, smooth_deg, full_t)
+    smoothed = {n: sm[:, i] for i, n in enumerate(names)}
+    # reprojection shift of held-out FOV points, mm at the isocentre
+    d = t_orbit.project(grid) - b_orbit.project(grid)
+    d_mm = np.stack([d[..., 0] * b_orbit.detector.pitch_u, d[..., 1] * b_orbit.detector.pitch_v], -1)
+    mag = (b_orbit.param("sid") / b_orbit.param("sdd"))[:, None]
+    s_pts = np.linalg.norm(d_mm, axis=-1) * mag  # (M, P)
+    shift = np.sqrt(np.mean(s_pts ** 2, axis=1))
+    checks = []
+    iw = int(np.argmax(shift))
+    checks.append({"name": "reprojection_shift", "value": float(shift[iw]), "tolerance": tol_mm, "units": "mm",
+                   "passed": bool(shift[iw] <= tol_mm), "gating": True, "at_gantry_deg": float(gdeg[iw]),
+                   "statistic": "max over views of the RMS over FOV points, at the isocentre"})
+    for name, units, gate in QUANTITIES:
+        tol = tol_deg if units == "deg" else tol_mm
+        a = np.abs(smoothed[name])
+        i = int(np.argmax(a))
+        checks.append({"name": name, "value": float(a[i]), "tolerance": tol, "units": units,
+                       "passed": bool(a[i] <= tol), "gating": bool(gate or strict), "at_gantry_deg": float(gdeg[i]),
+                       "raw_max": float(np.max(np.abs(drift[name]))), "mean": float(np.mean(drift[name]))})
+    failed = [c["name"] for c in checks if c["gating"] and not c["passed"]]
+    summary = {
+        "passed": not failed,
+        "verdict": "pass" if not failed else "drift",
+        "failed": failed,
+        "tolerances": {"mm": tol_mm, "deg": tol_deg},
+        "smoothing_deg": smooth_deg,
+        "strict": strict,
+        "views_compared": int(len(views)),
+        "views_not_covered": int((~covered).sum()),
+        "views_flagged_tonight": int((covered & ~tg).sum()),
+        "views_flagged_baseline": int((~bg).sum()),
+        "alignment": alignment,
+        "reprojection_shift_mm": {"max": float(shift.max()), "rms": float(np.sqrt(np.mean(shift ** 2))),
+                                  "worst_point_max": float(s_pts.max()), "at_gantry_deg": float(gdeg[iw]),
+                                  "points": int(grid.shape[0])},
+        "checks": checks,
+    }
+    return Comparison(summary, gdeg, views, drift, smoothed, shift)
+
+
+def compare_flexmaps(baseline, tonight, **kw) -> Comparison:
+    """Read two ``cbctcal-flexmap`` files and compare them (see :func:`compare_orbits`)."""
+    from .io import read_flexmap
+
+    b = read_flexmap(baseline)
+    t = read_flexmap(tonight)
+    if (b.orbit.detector.n_u, b.orbit.detector.n_v) != (t.orbit.detector.n_u, t.orbit.detector.n_v) or \
+            not np.isclose(b.orbit.detector.pitch_u, t.orbit.detector.pitch_u):
+        note = (f"detectors differ ({b.orbit.detector.n_u} x {b.orbit.detector.n_v} at {b.orbit.detector.pitch_u:g} mm "
+                f"vs {t.orbit.detector.n_u} x {t.orbit.detector.n_v} at {t.orbit.detector.pitch_u:g} mm)")
+    else:
+        note = None
+    c = compare_orbits(b.orbit, b.nominal, t.orbit, t.nominal, base_good=_good(b), tonight_good=_good(t), **kw)
+    for key, fm, path in (("baseline", b, baseline), ("tonight", t, tonight)):
+        c.summary[key] = {"file": str(path), "created": fm.provenance.get("created"), "method": fm.method,
+                          "views": len(fm.orbit), "command": fm.provenance.get("command"),
+                          "cbctcal_version": fm.provenance.get("cbctcal_version")}
+    if note:
+        c.summary["note"] = note
+    return c
+
+
+def write_drift_table(path, c: Comparison, *, force: bool = False) -> None:
+    """Per-view drift as CSV: view, gantry, reprojection shift, then raw and smoothed drift per quantity."""
+    import csv
+
+    from .export import atomic_outputs
+
+    names = [q[0] for q in QUANTITIES]
+    units = {q[0]: q[1] for q in QUANTITIES}
+    with atomic_outputs([path], force) as (tmp,):
+        with open(tmp, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["view", "nominal_gantry_deg", "reprojection_shift_mm"]
+                       + [f"{n}_{units[n]}" for n in names] + [f"{n}_smoothed_{units[n]}" for n in names])
+            for i in range(len(c.views)):
+                w.writerow([int(c.views[i]), f"{c.gantry_deg[i]:.6f}", f"{c.shift_mm[i]:.6g}"]
+                           + [f"{c.drift[n][i]:.6g}" for n in names] + [f"{c.smoothed[n][i]:.6g}" for n in names])
