@@ -563,5 +563,40 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
     ctx.exit(0 if c.passed else 1)
 
 
+@main.command(name="report")
+@click.argument("flexmap", type=click.Path(path_type=Path))
+@click.option("--baseline", type=click.Path(path_type=Path), default=None,
+              help="Baseline flexmap: adds the drift check (as cbctcal compare) and its plot.")
+@click.option("--scan", type=click.Path(path_type=Path), default=None, help="The scan calibrated (provenance).")
+@click.option("--volume", type=click.Path(path_type=Path), default=None,
+              help="A reconstruction (cbctcal-volume): slices through the wire and the BB rings.")
+@click.option("--qa", "qa_json", type=click.Path(path_type=Path), default=None,
+              help="The JSON written by cbctcal qa: its measurements and MTF.")
+@click.option("--png-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Folder for the PNG figures [default: <output stem>_figures beside the HTML].")
+@click.option("--tol-mm", default=0.5, show_default=True, type=click.FloatRange(min=0, min_open=True),
+              help="Drift tolerance for positions, mm (with --baseline).")
+@click.option("--tol-deg", default=0.1, show_default=True, type=click.FloatRange(min=0, min_open=True),
+              help="Drift tolerance for angles, degrees (with --baseline).")
+@common_options
+def report_(flexmap, baseline, scan, volume, qa_json, png_dir, tol_mm, tol_deg, output, force, quiet, as_json):
+    """Write a self-contained HTML report (figures embedded) and its PNG figures.
+
+    The flexmap against gantry angle, per-view residuals and flags, and, when given, the drift
+    against a baseline, slices of a reconstruction, the qa measurements; a pass/fail table of every
+    check and the provenance (path, SHA-256, command, time) of every input.
+
+    \b
+    Example:
+      cbctcal report flexmap.h5 -o report.html
+      cbctcal report tonight.h5 --baseline baseline.h5 --volume vol.h5 --qa qa.json --scan scan.h5 -o qa.html
+    """
+    from .report import write_report
+
+    summary = write_report(flexmap, output, baseline=baseline, scan=scan, volume=volume, qa=qa_json, png_dir=png_dir,
+                           force=force, compare_kw={"tol_mm": tol_mm, "tol_deg": tol_deg})
+    report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal report -> {output}")
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -1,0 +1,426 @@
+"""``cbctcal report``: one self-contained HTML page (PNG figures embedded) plus the PNG files.
+
+What it shows, from whatever inputs it is given (only the flexmap is required):
+
+* the flexmap against gantry angle: source and detector positions in the view's own frame
+  (u lateral, v axial, w along the beam), the detector rotations eta / theta / phi, the piercing
+  point and SID / SDD, each as the deviation from the nominal orbit after the rigid alignment that
+  takes out the phantom's placement; flagged views marked;
+* per-view BB residuals and flags;
+* with ``baseline``: the drift check of :mod:`cbctcal.compare` (reprojection shift and drift per
+  gantry angle against the tolerances);
+* with ``volume``: slices through the wire and through each BB ring, the phantom's model BB
+  positions overlaid;
+* with ``qa`` (the JSON of ``cbctcal qa``): its measurements and, if present, the wire MTF;
+* the pass / fail table of every check and the provenance of every input (path, size, SHA-256,
+  schema, creation time, the command that made it).
+
+matplotlib (Agg backend) draws the figures.
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as _dt
+import hashlib
+import html
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .errors import CbctcalError
+
+
+class ReportError(CbctcalError):
+    """An input the report cannot use."""
+
+
+@dataclass
+class Figure:
+    name: str  # file stem
+    title: str
+    caption: str
+    png: bytes
+
+
+@dataclass
+class ReportData:
+    figures: list = field(default_factory=list)
+    checks: list = field(default_factory=list)  # dicts: source, name, value, tolerance, units, passed, gating
+    provenance: list = field(default_factory=list)  # dicts per input
+    facts: list = field(default_factory=list)  # (label, value) rows
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _png(fig) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=80)
+    _plt().close(fig)
+    return buf.getvalue()
+
+
+def _file_info(path: str | Path, role: str, provenance: dict | None = None, hash_limit: int = 512 << 20) -> dict:
+    p = Path(path)
+    d = {"role": role, "path": str(p)}
+    try:
+        st = p.stat()
+        d["size_bytes"] = st.st_size
+        d["modified"] = _dt.datetime.fromtimestamp(st.st_mtime, _dt.timezone.utc).isoformat(timespec="seconds")
+        if st.st_size <= hash_limit:
+            h = hashlib.sha256()
+            with open(p, "rb") as f:
+                for chunk in iter(lambda: f.read(1 << 20), b""):
+                    h.update(chunk)
+            d["sha256"] = h.hexdigest()
+    except OSError:
+        d["note"] = "not readable now"
+    for k in ("schema", "schema_version", "created", "creator", "command", "method", "bbs_file", "scan_file"):
+        if provenance and provenance.get(k) not in (None, ""):
+            d[k] = provenance[k]
+    return d
+
+
+# --------------------------------------------------------------------------------------------
+# Figures
+# --------------------------------------------------------------------------------------------
+
+def flexmap_figures(fm) -> tuple[list[Figure], dict]:
+    from .calib.common import BAD_FLAGS, flag_words
+    from .calib.orbit import align_rigid, fov_grid, phys_difference, physical_local
+    from .geometry import transform_orbit
+
+    plt = _plt()
+    nom = fm.nominal
+    g = np.degrees(np.unwrap(nom.param("gantry")))
+    bad = (fm.flags & BAD_FLAGS) != 0
+    good = ~bad
+    grid = fov_grid(nom)
+    q, t, _ = align_rigid(fm.orbit, nom, grid, good if good.sum() >= 2 else None)
+    al = transform_orbit(fm.orbit, q, t)
+    dev = phys_difference(physical_local(al, nom), physical_local(nom, nom))
+    pp = al.piercing_points() - nom.piercing_points()
+    sid, sdd = al.param("sid"), al.param("sdd")
+    panels = [
+        ("source position", [("u (lateral)", dev[:, 0]), ("v (axial)", dev[:, 1]), ("w (along beam)", dev[:, 2])], "mm"),
+        ("detector centre", [("u (lateral)", dev[:, 3]), ("v (axial)", dev[:, 4]), ("w (along beam)", dev[:, 5])], "mm"),
+        ("detector rotations", [("eta (in-plane)", np.degrees(dev[:, 6])), ("theta (tilt about u)", np.degrees(dev[:, 7])),
+                                ("phi (tilt about v)", np.degrees(dev[:, 8]))], "deg"),
+        ("piercing point", [("u0", pp[:, 0]), ("v0", pp[:, 1])], "px"),
+        ("SID and SDD", [("SID - mean", sid - sid.mean()), ("SDD - mean", sdd - sdd.mean())], "mm"),
+        ("source azimuth", [("gantry angle - nominal", np.degrees(dev[:, 9]))], "deg"),
+    ]
+    fig, axes = plt.subplots(2, 3, figsize=(13, 6.5), sharex=True)
+    fig.subplots_adjust(left=0.06, right=0.99, bottom=0.08, top=0.9, wspace=0.25, hspace=0.2)
+    for ax, (title, series, unit) in zip(axes.ravel(), panels):
+        for lab, y in series:
+            ax.plot(g, y, ".-", ms=3, lw=0.8, label=lab)
+        if bad.any():
+            for _, y in series:
+                ax.plot(g[bad], y[bad], "x", color="red", ms=6)
+        ax.set_title(title, fontsize=10)
+        ax.set_ylabel(unit)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper right")
+    for ax in axes[-1]:
+        ax.set_xlabel("nominal gantry angle (deg)")
+    fig.suptitle(f"flexmap ({fm.method}): deviation from the nominal orbit", fontsize=11)
+    f1 = Figure("flexmap", "Flexmap against gantry angle",
+                "Deviation of the calibrated orbit from the nominal one, after the rigid alignment that takes out the "
+                "phantom's placement (rotation {:.3f} deg, translation {} mm). Positions in each view's own frame; "
+                "SID/SDD about their means. Red crosses: flagged views.".format(
+                    float(np.degrees(np.arccos(np.clip((np.trace(q) - 1) / 2, -1, 1)))),
+                    ", ".join(f"{x:.2f}" for x in t)), _png(fig))
+    # residuals and flags
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(13, 5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    fig.subplots_adjust(left=0.16, right=0.99, bottom=0.1, top=0.97, hspace=0.08)
+    a1.plot(g, fm.rms_px, ".-", ms=3, lw=0.8, label="RMS")
+    a1.plot(g, fm.max_px, ".", ms=3, label="max")
+    a1.set_ylabel("BB residual (px)")
+    a1.grid(alpha=0.3)
+    a1.legend(fontsize=8, loc="upper right")
+    bits = sorted(fm.flag_names)
+    for row, b in enumerate(bits):
+        on = (fm.flags & b) != 0
+        a2.plot(g[on], np.full(on.sum(), row), "s", ms=3, color="red" if b & BAD_FLAGS else "orange")
+    a2.set_yticks(range(len(bits)))
+    a2.set_yticklabels([fm.flag_names[b] for b in bits], fontsize=7)
+    a2.set_ylim(-0.5, len(bits) - 0.5)
+    a2.set_xlabel("nominal gantry angle (deg)")
+    a2.grid(alpha=0.3)
+    counts = {}
+    for b in fm.flags:
+        for w in flag_words(int(b)):
+            counts[w] = counts.get(w, 0) + 1
+    f2 = Figure("residuals", "Per-view residuals and flags",
+                "BB reprojection residual of each view's fit; below, which flags each view carries "
+                "(red: the view's geometry is not a good measurement).", _png(fig))
+    facts = {"views": len(fm.orbit), "views_flagged_bad": int(bad.sum()),
+             "residual_rms_px (good views)": float(np.sqrt(np.nanmean(fm.rms_px[good] ** 2))) if good.any() else None,
+             "flag_counts": counts, "mean_sid_mm": float(sid.mean()), "mean_sdd_mm": float(sdd.mean())}
+    return [f1, f2], facts
+
+
+def compare_figure(c) -> Figure:
+    plt = _plt()
+    s = c.summary
+    fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(13, 7.5), sharex=True)
+    fig.subplots_adjust(left=0.08, right=0.99, bottom=0.07, top=0.94, hspace=0.1)
+    tol_mm, tol_deg = s["tolerances"]["mm"], s["tolerances"]["deg"]
+    a1.plot(c.gantry_deg, c.shift_mm, ".-", ms=3, lw=0.8)
+    a1.axhline(tol_mm, color="red", ls="--", lw=1, label=f"tolerance {tol_mm:g} mm")
+    a1.set_ylabel("reprojection shift\nat isocentre (mm)")
+    a1.legend(fontsize=8, loc="upper right")
+    for ax, names, unit, tol in ((a2, ("source_u", "source_v", "detector_u", "detector_v"), "mm", tol_mm),
+                                 (a3, ("eta", "theta", "phi"), "deg", tol_deg)):
+        for n in names:
+            ax.plot(c.gantry_deg, c.smoothed[n], "-", lw=1, label=n)
+        ax.axhline(tol, color="red", ls="--", lw=1)
+        ax.axhline(-tol, color="red", ls="--", lw=1)
+        ax.set_ylabel(f"drift ({unit})")
+        ax.legend(fontsize=7, ncol=4, loc="upper right")
+    for ax in (a1, a2, a3):
+        ax.grid(alpha=0.3)
+    a3.set_xlabel("nominal gantry angle (deg)")
+    fig.suptitle(f"drift against the baseline: {s['verdict'].upper()}", fontsize=11)
+    return Figure("drift", "Drift against the baseline",
+                  f"Tonight against {s.get('baseline', {}).get('file', 'the baseline')}: reprojection shift of held-out "
+                  f"points at the isocentre and drift (moving average over {s['smoothing_deg']:g} deg) of the quantities "
+                  "that decide the verdict; dashed: tolerances.", _png(fig))
+
+
+def volume_figures(vf, phantom) -> list[Figure]:
+    """Axial slices (constant y) through the wire's middle and through each BB ring, BBs overlaid."""
+    plt = _plt()
+    data, sp, org = vf.data, np.asarray(vf.spacing, float), np.asarray(vf.origin, float)
+    ny = data.shape[1]
+    ys = org[1] + sp[1] * np.arange(ny)
+    extent = [org[0] - sp[0] / 2, org[0] + sp[0] * (data.shape[2] - 0.5),
+              org[2] + sp[2] * (data.shape[0] - 0.5), org[2] - sp[2] / 2]
+    targets = []
+    bbs = phantom.world_bbs() if phantom is not None else np.zeros((0, 3))
+    if phantom is not None and phantom.wires:
+        w = phantom.wires[0]
+        ring = bbs[phantom.bb_labels[:, 0] >= 0, 1] if len(bbs) else np.zeros(0)
+        mid = float(np.mean([ring.min(), ring.max()])) if ring.size else float(w.center[1])
+        cands = mid + np.array([0.0, 10.0, -10.0, 20.0, -20.0])
+        clear = [np.min(np.abs(bbs[:, 1] - y)) if len(bbs) else np.inf for y in cands]
+        y_w = float(cands[int(np.argmax(np.array(clear) >= 6.0))]) if max(clear) >= 6.0 else mid
+        targets.append(("wire", f"through the wire (y = {y_w:.1f} mm)", y_w))
+    if len(bbs):
+        ring_y = np.unique(np.round(bbs[phantom.bb_labels[:, 0] >= 0, 1], 3)) if phantom is not None else []
+        for k, y in enumerate(ring_y):
+            targets.append((f"ring{k}", f"through BB ring {k} (y = {y:.1f} mm)", float(y)))
+    if not targets:
+        targets.append(("centre", "central slice", float(ys[ny // 2])))
+    out = []
+    ok = [(n, t, y) for n, t, y in targets if ys[0] - sp[1] / 2 <= y <= ys[-1] + sp[1] / 2]
+    if not ok:
+        ok = [("centre", "central slice (the phantom lies outside the volume)", float(ys[ny // 2]))]
+    fig, axes = plt.subplots(1, len(ok), figsize=(5.0 * len(ok), 4.6), squeeze=False, layout="constrained")
+    for ax, (name, title, y) in zip(axes[0], ok):
+        j = int(np.clip(np.rint((y - org[1]) / sp[1]), 0, ny - 1))
+        im = ax.imshow(data[:, j, :], extent=extent, cmap="gray", origin="upper")
+        near = np.abs(bbs[:, 1] - ys[j]) <= max(2.0, sp[1]) if len(bbs) else np.zeros(0, bool)
+        if near.any():
+            ax.plot(bbs[near, 0], bbs[near, 2], "o", mfc="none", mec="tab:red", ms=9, mew=0.8)
+        if name == "wire" and phantom is not None and phantom.wires:
+            ax.plot(phantom.wires[0].center[0], phantom.wires[0].center[2], "+", color="tab:cyan", ms=12)
+        ax.set_title(f"{title}\nslice j = {j}", fontsize=9)
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("z (mm)")
+        fig.colorbar(im, ax=ax, fraction=0.046, label="1/mm")
+    out.append(Figure("slices", "Slices through the wire and the BB rings",
+                      f"Axial slices of {vf.provenance.get('command', 'the reconstruction')!s} (geometry: "
+                      f"{vf.geometry_source}); red circles: the phantom's model BB centres, cyan cross: the wire.",
+                      _png(fig)))
+    return out
+
+
+def qa_figure(qa: dict) -> Figure | None:
+    mtf = (qa.get("wire") or {}).get("mtf") or {}
+    f, m = mtf.get("freq_lp_mm"), mtf.get("mtf")
+    if not f or not m:
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 3.6), layout="constrained")
+    fv = np.array([np.nan if x is None else x for x in f], float)
+    mv = np.array([np.nan if x is None else x for x in m], float)
+    ax.plot(fv, mv, "-")
+    ax.axhline(0.5, color="gray", lw=0.6, ls=":")
+    ax.axhline(0.1, color="gray", lw=0.6, ls=":")
+    ax.set_xlabel("spatial frequency (lp/mm)")
+    ax.set_ylabel("MTF")
+    ax.set_ylim(0, 1.05)
+    ax.grid(alpha=0.3)
+    return Figure("mtf", "Wire MTF", "Modulation transfer function of the wire (from cbctcal qa).", _png(fig))
+
+
+# --------------------------------------------------------------------------------------------
+# Assembly
+# --------------------------------------------------------------------------------------------
+
+def _read_qa(qa) -> dict:
+    try:
+        qd = json.loads(Path(qa).read_text())
+    except FileNotFoundError:
+        raise ReportError(f"{qa}: no such file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ReportError(f"{qa}: not a cbctcal qa JSON file ({_one_line(e)})") from None
+    if not isinstance(qd, dict) or not isinstance(qd.get("measurements"), list):
+        raise ReportError(f"{qa}: not a cbctcal qa JSON file (no 'measurements' list)")
+    return qd
+
+
+def _one_line(e: BaseException) -> str:
+    s = str(e).strip().splitlines()
+    return s[0] if s else type(e).__name__
+
+
+def build_report(flexmap, *, baseline=None, scan=None, volume=None, qa=None, compare_kw: dict | None = None) -> ReportData:
+    """Read every input first (so that a bad one fails before any plotting), then draw."""
+    from .io import read_flexmap, read_scan_info, read_volume
+
+    fm = read_flexmap(flexmap)
+    base_fm = read_flexmap(baseline) if baseline is not None else None
+    info = read_scan_info(scan) if scan is not None else None
+    vf = read_volume(volume) if volume is not None else None
+    qd = _read_qa(qa) if qa is not None else None
+    c = None
+    if baseline is not None:
+        from .compare import compare_flexmaps
+
+        c = compare_flexmaps(baseline, flexmap, **(compare_kw or {}))
+
+    rd = ReportData()
+    rd.provenance.append(_file_info(flexmap, "flexmap (calibration)", fm.provenance))
+    figs, facts = flexmap_figures(fm)
+    rd.figures += figs
+    rd.facts += [("calibration method", fm.method), *[(k, v) for k, v in facts.items()]]
+    for k in ("isocentre_mm", "rotation_axis_direction", "source_circle_radius_mm", "detector_circle_radius_mm",
+              "central_ray_miss_rms_mm"):
+        if k in fm.summary:
+            rd.facts.append((k, fm.summary[k]))
+    good = facts["views"] - facts["views_flagged_bad"]
+    rd.checks.append({"source": "calibrate", "name": "usable views", "value": good, "tolerance": ">= 1",
+                      "units": "views", "passed": good >= 1, "gating": True})
+    if fm.accuracy and "reprojection_mm_iso" in fm.accuracy:
+        rd.facts.append(("vs simulated truth: reprojection RMS (mm at isocentre)", fm.accuracy["reprojection_mm_iso"].get("rms")))
+    if c is not None:
+        rd.provenance.append(_file_info(baseline, "baseline flexmap", base_fm.provenance))
+        rd.figures.append(compare_figure(c))
+        for ch in c.summary["checks"]:
+            rd.checks.append({"source": "compare", **{k: ch[k] for k in ("name", "value", "tolerance", "units",
+                                                                           "passed", "gating")}})
+        al = c.summary["alignment"]
+        if al.get("applied"):
+            rd.facts.append(("phantom placement vs baseline", f"{al['rotation_deg']:.3f} deg, "
+                             + ", ".join(f"{x:.2f}" for x in al["translation_mm"]) + " mm"))
+    if info is not None:
+        rd.provenance.append(_file_info(scan, "scan", info.provenance))
+        rd.facts.append(("scan", f"{info.n_views} views, {info.nominal.detector.n_u} x {info.nominal.detector.n_v} px, "
+                                 f"{info.kind}"))
+    if vf is not None:
+        rd.provenance.append(_file_info(volume, "reconstructed volume", vf.provenance))
+        rd.figures += volume_figures(vf, vf.phantom or fm.phantom)
+    if qd is not None:
+        rd.provenance.append(_file_info(qa, "qa results (JSON)", {"created": qd.get("date"), "command": qd.get("input")}))
+        for m in qd["measurements"]:
+            tol = m.get("tolerance")
+            rd.checks.append({"source": "qa", "name": m.get("name"), "value": m.get("value"),
+                              "tolerance": tol if tol is not None else "", "units": m.get("units", ""),
+                              "passed": m.get("passed"), "gating": m.get("passed") is not None})
+        f = qa_figure(qd)
+        if f is not None:
+            rd.figures.append(f)
+    return rd
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, dict):
+        return ", ".join(f"{k}: {_fmt(x)}" for k, x in v.items()) or "-"
+    if isinstance(v, (list, tuple)):
+        return ", ".join(_fmt(x) for x in v)
+    return str(v)
+
+
+def render_html(rd: ReportData, title: str) -> str:
+    e = html.escape
+    gating = [c for c in rd.checks if c["gating"] and c["passed"] is not None]
+    passed = all(c["passed"] for c in gating)
+    now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    out = ["<!DOCTYPE html>", "<html lang='en'><head><meta charset='utf-8'>", f"<title>{e(title)}</title>",
+           "<style>body{font-family:sans-serif;margin:2em;max-width:1400px}table{border-collapse:collapse;margin:1em 0}"
+           "td,th{border:1px solid #ccc;padding:3px 8px;font-size:13px;text-align:left}th{background:#eee}"
+           ".pass{color:#060;font-weight:bold}.fail{color:#b00;font-weight:bold}.info{color:#777}"
+           "img{max-width:100%;border:1px solid #ddd}figure{margin:1.5em 0}figcaption{font-size:13px;color:#333}"
+           "code{font-size:12px}</style></head><body>",
+           f"<h1>{e(title)}</h1>",
+           f"<p>Verdict: <span class='{'pass' if passed else 'fail'}'>{'PASS' if passed else 'FAIL'}</span> "
+           f"({len(gating)} checks decide it). Made {e(now)} by cbctcal {e(__version__)}.</p>",
+           "<h2>Checks</h2><table><tr><th>step</th><th>check</th><th>value</th><th>tolerance</th><th>verdict</th></tr>"]
+    for c in rd.checks:
+        if c["passed"] is None:
+            cls, word = "info", "not checked"
+        elif not c["gating"]:
+            cls, word = "info", "ok (info)" if c["passed"] else "over (info)"
+        else:
+            cls, word = ("pass", "PASS") if c["passed"] else ("fail", "FAIL")
+        out.append(f"<tr><td>{e(str(c['source']))}</td><td>{e(str(c['name']))}</td><td>{e(_fmt(c['value']))} "
+                   f"{e(str(c['units']))}</td><td>{e(_fmt(c['tolerance']))}</td><td class='{cls}'>{word}</td></tr>")
+    out.append("</table><h2>Summary</h2><table>")
+    for k, v in rd.facts:
+        out.append(f"<tr><th>{e(str(k))}</th><td>{e(_fmt(v))}</td></tr>")
+    out.append("</table><h2>Figures</h2>")
+    for f in rd.figures:
+        b64 = base64.b64encode(f.png).decode()
+        out.append(f"<figure><h3>{e(f.title)}</h3><img alt='{e(f.title)}' src='data:image/png;base64,{b64}'>"
+                   f"<figcaption>{e(f.caption)}</figcaption></figure>")
+    out.append("<h2>Provenance of the inputs</h2><table><tr><th>role</th><th>details</th></tr>")
+    for p in rd.provenance:
+        rows = "<br>".join(f"<b>{e(k)}</b>: <code>{e(str(v))}</code>" for k, v in p.items() if k != "role")
+        out.append(f"<tr><td>{e(p['role'])}</td><td>{rows}</td></tr>")
+    out.append("</table></body></html>")
+    return "\n".join(out) + "\n"
+
+
+def write_report(flexmap, output, *, baseline=None, scan=None, volume=None, qa=None, png_dir=None,
+                 force: bool = False, title: str | None = None, compare_kw: dict | None = None) -> dict:
+    """Build the report and write ``output`` (HTML) and the PNGs (in ``png_dir``, default
+    ``<output stem>_figures/`` beside it), atomically. Returns a summary."""
+    from .export import atomic_outputs
+    from .io import check_output
+
+    out = Path(output)
+    check_output(out, force)
+    pdir = Path(png_dir) if png_dir is not None else out.with_name(out.stem + "_figures")
+    rd = build_report(flexmap, baseline=baseline, scan=scan, volume=volume, qa=qa, compare_kw=compare_kw)
+    if pdir.exists() and not pdir.is_dir():
+        raise ReportError(f"{pdir} exists and is not a folder")
+    pdir.mkdir(parents=True, exist_ok=True)
+    pngs = [pdir / f"{f.name}.png" for f in rd.figures]
+    text = render_html(rd, title or f"cbctcal report: {Path(flexmap).name}")
+    with atomic_outputs([out, *pngs], force) as tmps:
+        tmps[0].write_text(text)
+        for tmp, f in zip(tmps[1:], rd.figures):
+            tmp.write_bytes(f.png)
+    gating = [c for c in rd.checks if c["gating"] and c["passed"] is not None]
+    return {"output": str(out), "figures": [str(p) for p in pngs], "checks": len(rd.checks),
+            "passed": all(c["passed"] for c in gating),
+            "failed": [f"{c['source']}:{c['name']}" for c in gating if not c["passed"]]}
