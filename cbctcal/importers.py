@@ -176,6 +176,20 @@ def detect_format(path: Path, fmt: str) -> str:
 def open_tiff(path: Path) -> FrameSource:
     import tifffile
 
+    import logging
+
+    class _Catch(logging.Handler):  # tifffile logs (not raises) a broken page chain and stops there
+        def __init__(self):
+            super().__init__(logging.WARNING)
+            self.messages: list[str] = []
+
+        def emit(self, record):
+            self.messages.append(record.getMessage())
+
+    catch = _Catch()
+    log = logging.getLogger("tifffile")
+    log.addHandler(catch)
+    size = path.stat().st_size
     try:
         with tifffile.TiffFile(path) as tf:
             n = len(tf.pages)
@@ -183,10 +197,26 @@ def open_tiff(path: Path) -> FrameSource:
                 raise ImportFormatError(f"{path}: not a readable TIFF file (no image pages: truncated or damaged?)")
             page = tf.pages[0]
             shape, dtype = tuple(int(s) for s in page.shape), np.dtype(page.dtype)
+            bad = [m for m in catch.messages if "invalid" in m.lower() or "corrupt" in m.lower()]
+            if bad:
+                raise ImportFormatError(f"{path}: damaged TIFF file after page {n - 1} ({bad[0].split('> ')[-1]})")
+            try:
+                declared = int(np.prod(tf.series[0].shape) // max(1, int(np.prod(page.shape))))
+            except Exception:
+                declared = n
+            if len(tf.series) == 1 and declared > n:
+                raise ImportFormatError(f"{path}: TIFF file declares {declared} images but holds {n}: truncated")
+            for k in range(n):
+                p = tf.pages[k]
+                ends = [o + c for o, c in zip(p.dataoffsets, p.databytecounts)]
+                if ends and max(ends) > size:
+                    raise ImportFormatError(f"{path}: TIFF page {k} runs past the end of the file: truncated")
     except ImportFormatError:
         raise
     except Exception as e:
         raise ImportFormatError(f"{path}: not a readable TIFF file ({_one_line(e)})") from None
+    finally:
+        log.removeHandler(catch)
     if len(shape) != 2:
         raise ImportFormatError(f"{path}: TIFF pages must be 2-D greyscale images, page 0 has shape {shape}")
     if dtype.kind not in "uif":

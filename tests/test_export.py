@@ -290,6 +290,21 @@ def test_output_names_and_no_clobbering(tmp_path, flexmap):
     assert list(tmp_path.glob(".*.tmp")) == []
 
 
+def test_a_scan_exports_its_nominal_geometry(tmp_path):
+    import tifffile
+
+    from cbctcal.importers import GeometrySpec, import_scan
+
+    tif = tmp_path / "p.tif"
+    tifffile.imwrite(tif, np.zeros((5, 16, 20), np.float32))
+    import_scan([tif], tmp_path / "scan.h5", load_phantom("cho24"), GeometrySpec(1.0, 1.0, sid=900.0, sdd=1400.0),
+                kind="line_integral")
+    r = run(["export", str(tmp_path / "scan.h5"), "--format", "matrices", "-o", str(tmp_path / "m"), "--json"])
+    assert r.exit_code == 0 and json.loads(r.output)["what"] == "scan nominal geometry"
+    nominal = circular_orbit(5, Detector(20, 16, 1.0, 1.0), sid=900.0, sdd=1400.0)
+    np.testing.assert_allclose(np.load(tmp_path / "m.npy"), nominal.matrices(), rtol=1e-12, atol=1e-9)
+
+
 def test_bad_inputs_are_one_line_errors(tmp_path):
     junk = tmp_path / "junk.h5"
     junk.write_text("not hdf5")

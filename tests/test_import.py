@@ -341,6 +341,20 @@ def test_bad_inputs_are_one_line_errors(tmp_path, li):
     assert not (tmp_path / "o.h5").exists()
 
 
+def test_truncated_multipage_tiff_is_refused_not_shortened(tmp_path, li):
+    data, _ = li
+    tif = tmp_path / "p.tif"
+    tifffile.imwrite(tif, data)
+    full = tif.read_bytes()
+    for cut in (len(full) // 2, len(full) - 100):
+        tif.write_bytes(full[:cut])
+        r = CliRunner().invoke(main, ["import", str(tif), "--phantom", "cho24", "--kind", "line-integral", "--pitch",
+                                      "2", "--sid", "1000", "--sdd", "1536", "-o", str(tmp_path / "o.h5")])
+        assert r.exit_code == 2 and ("damaged TIFF" in r.output or "truncated" in r.output), r.output
+        assert len(r.output.strip().splitlines()) == 1
+    assert not (tmp_path / "o.h5").exists()
+
+
 def test_angles_file_errors(tmp_path):
     p = tmp_path / "a.txt"
     p.write_text("0, 10\n20 x\n")
