@@ -1,0 +1,967 @@
+"""Image-quality QA on a reconstructed calibration phantom: wire FWHM, contrast, CNR, MTF, BB positions.
+
+The figures of merit of Cho et al. (Med Phys 32:968, 2005) - the full width at half maximum and the
+contrast of a thin steel wire - plus the wire's MTF and the reconstructed BB centres, each checked
+against an optional tolerance with its own ``passed`` flag. Exact definitions: ``docs/QA.md``.
+
+Library first: :func:`measure_wire` and :func:`measure_bbs` take an array and its grid
+(:class:`cbctcal.reconstruct.Volume`), :func:`evaluate` turns the results into a :class:`QAReport`
+with verdicts, :func:`qa_volume` does all of it for a ``cbctcal-volume`` file. The volume layout is
+the reconstruction's: ``data[k, j, i]`` at world ``origin + (i, j, k) * spacing`` (mm), rotation
+axis y, so an axial slice is ``data[:, j, :]`` (rows z, columns x).
+
+:func:`predict_wire_psf` gives what an ideal-orbit reconstruction of the wire should look like
+(pixel aperture, detector blur, ramp band limit and window, interpolation, voxel sampling): the
+check that the FWHM measures what it should.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage, special
+from scipy.optimize import least_squares
+
+from . import __version__
+from .errors import CbctcalError
+from .phantom import DEFAULT_MU, Cylinder, Phantom
+from .reconstruct import Volume
+
+#: 2 sqrt(2 ln 2): FWHM of a Gaussian of unit standard deviation.
+FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
+
+
+class QAError(CbctcalError, ValueError):
+    """A volume or a request that QA cannot work on (nothing to measure, bad tolerances)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Settings and tolerances
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class QASettings:
+    """How the measurements are made (mm unless stated); defaults documented in docs/QA.md.
+
+    patch_radius : the wire's 2-D Gaussian is fitted on the voxels of a disc of this radius.
+    noise_inner : background noise (for the CNR) from the annulus noise_inner <= r <= patch_radius.
+    search_radius : the wire is looked for within this distance of its model position.
+    bb_search_radius : a BB is looked for within this distance of its model position.
+    end_margin : slices closer than this to the wire's ends are not used.
+    bb_exclusion : slices within (BB radius + this) of a BB centre are not used for the wire.
+    contrast_reference : "auto" (the local background if it is material, else water), "local",
+        or an attenuation in 1/mm used as the denominator of the contrast.
+    material_background : "auto" calls a background material if it is above this, 1/mm.
+    """
+
+    patch_radius: float = 4.0
+    noise_inner: float = 2.5
+    search_radius: float = 8.0
+    bb_search_radius: float = 8.0
+    end_margin: float = 5.0
+    bb_exclusion: float = 2.0
+    contrast_reference: str | float = "auto"
+    material_background: float = 0.25 * DEFAULT_MU["water"]
+
+    def __post_init__(self):
+        for k in ("patch_radius", "noise_inner", "search_radius", "bb_search_radius"):
+            if not (getattr(self, k) > 0 and np.isfinite(getattr(self, k))):
+                raise QAError(f"{k.replace('_', ' ')} must be a positive number of mm, got {getattr(self, k)}")
+        if self.noise_inner >= self.patch_radius:
+            raise QAError("the noise annulus' inner radius must be smaller than the patch radius")
+        cr = self.contrast_reference
+        if not (cr in ("auto", "local") or (isinstance(cr, (int, float)) and cr > 0)):
+            raise QAError(f"contrast reference must be 'auto', 'local' or a positive attenuation (1/mm), got {cr!r}")
+
+
+#: Tolerance name -> (measurement it applies to, "max" or "min", units, help).
+TOLERANCES = {
+    "fwhm_max": ("wire_fwhm_mm", "max", "mm", "largest allowed mean wire FWHM"),
+    "contrast_min": ("wire_contrast", "min", "1", "smallest allowed mean wire contrast"),
+    "cnr_min": ("wire_cnr", "min", "1", "smallest allowed mean wire CNR"),
+    "mtf50_min": ("wire_mtf50_lp_mm", "min", "lp/mm", "smallest allowed MTF50"),
+    "mtf10_min": ("wire_mtf10_lp_mm", "min", "lp/mm", "smallest allowed MTF10"),
+    "bb_error_max": ("bb_error_max_mm", "max", "mm", "largest allowed BB position error after the rigid fit"),
+    "bb_rms_max": ("bb_error_rms_mm", "max", "mm", "largest allowed RMS BB position error after the rigid fit"),
+    "bb_size_tol": ("bb_size_error_mm", "max", "mm", "largest allowed |apparent - nominal| BB diameter"),
+}
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """Pass/fail limits; ``None`` = not checked (the measurement is reported, ``passed`` is null)."""
+
+    fwhm_max: float | None = None
+    contrast_min: float | None = None
+    cnr_min: float | None = None
+    mtf50_min: float | None = None
+    mtf10_min: float | None = None
+    bb_error_max: float | None = None
+    bb_rms_max: float | None = None
+    bb_size_tol: float | None = None
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if v is None:
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
+                raise QAError(f"tolerance {f.name} must be a non-negative number, got {v!r}")
+
+    @classmethod
+    def from_mapping(cls, d: dict, where: str = "tolerances") -> "Tolerances":
+        if not isinstance(d, dict):
+            raise QAError(f"{where}: expected a mapping of tolerance names to numbers")
+        d = {str(k).replace("-", "_"): v for k, v in d.items()}
+        unknown = sorted(set(d) - set(TOLERANCES))
+        if unknown:
+            raise QAError(f"{where}: unknown tolerance {unknown[0]!r}; known: {', '.join(TOLERANCES)}")
+        return cls(**d)
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> "Tolerances":
+        """A JSON or TOML file of ``name = value`` (names as in :data:`TOLERANCES`, ``-`` or ``_``)."""
+        p = Path(path)
+        if not p.is_file():
+            raise QAError(f"tolerance file {p}: no such file")
+        try:
+            text = p.read_text()
+            if p.suffix.lower() == ".toml":
+                import tomllib
+
+                d = tomllib.loads(text)
+            else:
+                d = json.loads(text)
+        except (OSError, UnicodeDecodeError, ValueError) as e:
+            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise QAError(f"cannot read tolerance file {p}: {msg}") from None
+        if isinstance(d, dict) and "tolerances" in d and isinstance(d["tolerances"], dict):
+            d = d["tolerances"]
+        return cls.from_mapping(d, str(p))
+
+    def merged(self, **overrides) -> "Tolerances":
+        """A copy with every override that is not None."""
+        return Tolerances(**{**asdict(self), **{k: v for k, v in overrides.items() if v is not None}})
+
+
+# --------------------------------------------------------------------------------------------
+# 2-D Gaussian with background
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class GaussFit:
+    """``B + A exp(-q/2)``, ``q`` the squared Mahalanobis distance from (x0, z0) with standard
+    deviations ``sigma_major >= sigma_minor`` (mm) along axes turned by ``angle`` (rad) from x."""
+
+    x0: float
+    z0: float
+    amplitude: float
+    background: float
+    sigma_major: float
+    sigma_minor: float
+    angle: float
+    ok: bool
+    reason: str = ""
+    rms_residual: float = float("nan")
+
+    @property
+    def fwhm(self) -> float:
+        """FWHM of the circle with the area of the half-maximum ellipse: 2 sqrt(2 ln 2) sqrt(s1 s2)."""
+        return FWHM_PER_SIGMA * math.sqrt(self.sigma_major * self.sigma_minor)
+
+    @property
+    def peak(self) -> float:
+        return self.background + self.amplitude
+
+
+def gaussian_2d(p, x, z):
+    """Model values at (x, z) for ``p = (x0, z0, A, B, ln s1, ln s2, angle)``."""
+    x0, z0, a, b, l1, l2, th = p
+    c, s = math.cos(th), math.sin(th)
+    dx, dz = x - x0, z - z0
+    r1 = (c * dx + s * dz) * math.exp(-l1)
+    r2 = (-s * dx + c * dz) * math.exp(-l2)
+    return b + a * np.exp(-0.5 * (r1 * r1 + r2 * r2))
+
+
+def _gauss_jac(p, x, z):
+    x0, z0, a, b, l1, l2, th = p
+    c, s = math.cos(th), math.sin(th)
+    dx, dz = x - x0, z - z0
+    e1, e2 = math.exp(-l1), math.exp(-l2)
+    p1 = c * dx + s * dz
+    p2 = -s * dx + c * dz
+    r1, r2 = p1 * e1, p2 * e2
+    g = np.exp(-0.5 * (r1 * r1 + r2 * r2))
+    ag = a * g
+    j = np.empty((x.size, 7))
+    # d q/2 / d x0 = -(r1 e1 c - r2 e2 s) ...
+    j[:, 0] = ag * (r1 * e1 * c - r2 * e2 * s)
+    j[:, 1] = ag * (r1 * e1 * s + r2 * e2 * c)
+    j[:, 2] = g
+    j[:, 3] = 1.0
+    j[:, 4] = ag * r1 * r1
+    j[:, 5] = ag * r2 * r2
+    # d p1/d th = p2, d p2/d th = -p1
+    j[:, 6] = -ag * (r1 * e1 * p2 - r2 * e2 * p1)
+    return j
+
+
+def fit_gaussian_2d(values, x, z, *, x_start: float, z_start: float, background: float | None = None,
+                    sigma_start: float | None = None, max_shift: float | None = None,
+                    max_sigma: float | None = None) -> GaussFit:
+    """Least-squares fit of an elliptical 2-D Gaussian plus a constant background.
+
+    ``values``, ``x``, ``z``: 1-D arrays of samples and their positions (mm). Starts at the given
+    centre; the background starts at the median of the outer third of the samples (by distance),
+    the width at the second moment of what stands above it. The fit fails (``ok`` False, with a
+    reason) if it does not converge, the amplitude is not positive, the centre moved more than
+    ``max_shift`` or the larger sigma exceeds ``max_sigma``.
+    """
+    v = np.asarray(values, float).ravel()
+    x = np.asarray(x, float).ravel()
+    z = np.asarray(z, float).ravel()
+    nan = float("nan")
+    if v.size < 10 or not np.all(np.isfinite(v)):
+        return GaussFit(nan, nan, nan, nan, nan, nan, nan, False, "too few or non-finite samples")
+    r = np.hypot(x - x_start, z - z_start)
+    outer = r >= np.quantile(r, 2.0 / 3.0)
+    b0 = float(np.median(v[outer])) if background is None else float(background)
+    a0 = float(v[np.argmin(r)] - b0)
+    if a0 <= 0:
+        a0 = float(np.max(v) - b0)
+    if sigma_start is None:
+        w = np.clip(v - b0, 0, None) * (r < np.quantile(r, 1.0 / 3.0))
+        sigma_start = math.sqrt(max(float((w * r * r).sum() / max(w.sum(), 1e-30)) / 2.0, 1e-6))
+    spacing = float(np.min(np.diff(np.unique(np.round(x, 9))))) if np.unique(x).size > 1 else 1.0
+    s0 = max(float(sigma_start), 0.3 * spacing)
+    p0 = np.array([x_start, z_start, a0 if a0 > 0 else 1e-6, b0, math.log(s0), math.log(s0 * 0.95), 0.0])
+
+    def fun(p):
+        return gaussian_2d(p, x, z) - v
+
+    try:
+        res = least_squares(fun, p0, jac=lambda p: _gauss_jac(p, x, z), method="lm", max_nfev=400,
+                            x_scale=np.array([s0, s0, abs(a0) + 1e-12, abs(a0) + 1e-12, 1.0, 1.0, 1.0]))
+    except (ValueError, np.linalg.LinAlgError) as e:
+        return GaussFit(nan, nan, nan, nan, nan, nan, nan, False, f"fit failed: {e}")
+    x0, z0, a, b, l1, l2, th = res.x
+    s1, s2 = math.exp(l1), math.exp(l2)
+    if s2 > s1:
+        s1, s2, th = s2, s1, th + math.pi / 2
+    th = (th + math.pi / 2) % math.pi - math.pi / 2
+    fit = GaussFit(float(x0), float(z0), float(a), float(b), s1, s2, th, True,
+                   rms_residual=float(np.sqrt(np.mean(res.fun ** 2))))
+    if not res.success:
+        fit.ok, fit.reason = False, f"fit did not converge ({res.message})"
+    elif not a > 0:
+        fit.ok, fit.reason = False, "no peak (amplitude <= 0)"
+    elif max_shift is not None and math.hypot(x0 - x_start, z0 - z_start) > max_shift:
+        fit.ok, fit.reason = False, "the fitted centre left the patch"
+    elif max_sigma is not None and s1 > max_sigma:
+        fit.ok, fit.reason = False, "wider than the patch allows"
+    return fit
+
+
+# --------------------------------------------------------------------------------------------
+# Wire
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class WireResult:
+    """Per-slice wire measurements and their summary.
+
+    Per slice (arrays over the slices used, ``y`` mm): fitted centre ``x``, ``z`` (mm), ``fwhm``,
+    ``fwhm_major``, ``fwhm_minor`` (mm), ``peak`` and ``background`` (1/mm), ``noise`` (1/mm, the
+    standard deviation in the background annulus), ``contrast`` and ``cnr`` (dimensionless), ``ok``.
+    ``mtf_freq`` (lp/mm) and ``mtf`` (dimensionless, corrected for the wire's own diameter) from
+    the averaged line spread functions; ``mtf50``, ``mtf10`` (lp/mm, NaN when the MTF does not fall
+    that low below the Nyquist frequency). ``contrast_reference`` (1/mm) and its kind.
+    """
+
+    y: np.ndarray
+    x: np.ndarray
+    z: np.ndarray
+    fwhm: np.ndarray
+    fwhm_major: np.ndarray
+    fwhm_minor: np.ndarray
+    peak: np.ndarray
+    background: np.ndarray
+    noise: np.ndarray
+    contrast: np.ndarray
+    cnr: np.ndarray
+    ok: np.ndarray
+    mtf_freq: np.ndarray
+    mtf: np.ndarray
+    mtf50: float
+    mtf10: float
+    nyquist: float
+    contrast_reference: float
+    contrast_reference_kind: str
+    reasons: dict = field(default_factory=dict)
+    notes: list = field(default_factory=list)
+
+    @property
+    def n_ok(self) -> int:
+        return int(np.sum(self.ok))
+
+    def stats(self, name: str) -> dict:
+        """mean, std (spread) and worst (max for widths, min otherwise) over good slices."""
+        v = getattr(self, name)[self.ok]
+        if v.size == 0:
+            return {"mean": float("nan"), "std": float("nan"), "worst": float("nan"), "n": 0}
+        worst = float(np.max(v)) if name.startswith("fwhm") else float(np.min(v))
+        return {"mean": float(np.mean(v)), "std": float(np.std(v, ddof=1)) if v.size > 1 else 0.0,
+                "worst": worst, "n": int(v.size)}
+
+
+def _wire_axis(wire: Cylinder):
+    c = np.asarray(wire.center, float)
+    a = np.asarray(wire.axis, float)
+    a = a / np.linalg.norm(a)
+    if abs(a[1]) < 0.7:
+        raise QAError("the wire is not roughly parallel to the rotation axis (y): axial slices cannot cut it")
+    return c, a
+
+
+def wire_slices(grid: Volume, wire: Cylinder, bb_centres=None, bb_radii=None,
+                settings: QASettings | None = None) -> tuple[list[int], dict]:
+    """Axial slices ``j`` on which the wire can be measured, and why the others cannot (counts)."""
+    s = settings or QASettings()
+    c, a = _wire_axis(wire)
+    ys = grid.axis(1)
+    xs, zs = grid.axis(0), grid.axis(2)
+    reach = s.patch_radius + s.search_radius
+    use, why = [], {}
+    for j, y in enumerate(ys):
+        t = (y - c[1]) / a[1]
+        p = c + t * a
+        if abs(t) > wire.length / 2 - s.end_margin:
+            why["outside the wire's length (or near its ends)"] = why.get("outside the wire's length (or near its ends)", 0) + 1
+            continue
+        if p[0] - reach < xs[0] or p[0] + reach > xs[-1] or p[2] - reach < zs[0] or p[2] + reach > zs[-1]:
+            why["search region leaves the volume"] = why.get("search region leaves the volume", 0) + 1
+            continue
+        if bb_centres is not None and len(bb_centres):
+            near = np.abs(np.asarray(bb_centres)[:, 1] - y) < np.asarray(bb_radii) + s.bb_exclusion
+            if np.any(near):
+                why["a BB in the slice"] = why.get("a BB in the slice", 0) + 1
+                continue
+        use.append(j)
+    return use, why
+
+
+def _slice_coords(grid: Volume):
+    xs, zs = grid.axis(0), grid.axis(2)
+    X, Z = np.meshgrid(xs, zs)  # slice[k, i]
+    return X, Z
+
+
+def measure_wire(data: np.ndarray, grid: Volume, wire: Cylinder, *, bb_centres=None, bb_radii=None,
+                 settings: QASettings | None = None) -> WireResult:
+    """Find and fit the wire in every usable axial slice; contrast, CNR and MTF (docs/QA.md)."""
+    s = settings or QASettings()
+    data = np.asarray(data)
+    if data.shape != tuple(grid.shape):
+        raise QAError(f"volume array {data.shape} does not match its grid {grid.shape}")
+    c, a = _wire_axis(wire)
+    use, why = wire_slices(grid, wire, bb_centres, bb_radii, s)
+    X, Z = _slice_coords(grid)
+    sx, sz = grid.spacing[0], grid.spacing[2]
+    ys = grid.axis(1)
+    n = len(use)
+    out = {k: np.full(n, np.nan) for k in ("y", "x", "z", "fwhm", "fwhm_major", "fwhm_minor", "peak",
+                                            "background", "noise", "contrast", "cnr")}
+    ok = np.zeros(n, bool)
+    reasons = dict(why)
+    # 1. the peak in each slice, within the search radius of the model position
+    peaks = np.full((n, 2), np.nan)
+    for q, j in enumerate(use):
+        y = ys[j]
+        p = c + (y - c[1]) / a[1] * a
+        sl = np.asarray(data[:, j, :], float)
+        sm = ndimage.gaussian_filter(sl, (max(0.5 * 0.25 / sz, 0.5), max(0.5 * 0.25 / sx, 0.5)))
+        inside = np.hypot(X - p[0], Z - p[2]) <= s.search_radius
+        if not np.any(inside):
+            continue
+        k = np.argmax(np.where(inside, sm, -np.inf))
+        peaks[q] = X.flat[k], Z.flat[k]
+        out["y"][q] = y
+    good_pk = np.all(np.isfinite(peaks), 1)
+    if not np.any(good_pk):
+        return _empty_wire(reasons, s, sx, sz, out, ok)
+    track = np.median(peaks[good_pk], axis=0)
+    # 2. fit each slice in a disc about its own peak (or the track, if the peak strays)
+    specs, offsets = [], []
+    for q, j in enumerate(use):
+        if not good_pk[q]:
+            continue
+        x0, z0 = peaks[q]
+        if math.hypot(x0 - track[0], z0 - track[1]) > min(1.5, s.search_radius):
+            x0, z0 = track
+        sl = np.asarray(data[:, j, :], float)
+        r = np.hypot(X - x0, Z - z0)
+        disc = r <= s.patch_radius
+        f = fit_gaussian_2d(sl[disc], X[disc], Z[disc], x_start=x0, z_start=z0, max_shift=s.patch_radius / 2,
+                            max_sigma=s.patch_radius / 2)
+        if not f.ok:
+            reasons[f.reason] = reasons.get(f.reason, 0) + 1
+            continue
+        rr = np.hypot(X - f.x0, Z - f.z0)
+        ann = (rr >= s.noise_inner) & (rr <= s.patch_radius) & disc
+        noise = float(np.std(sl[ann], ddof=1)) if ann.sum() > 5 else float("nan")
+        out["x"][q], out["z"][q] = f.x0, f.z0
+        out["fwhm"][q] = f.fwhm
+        out["fwhm_major"][q] = FWHM_PER_SIGMA * f.sigma_major
+        out["fwhm_minor"][q] = FWHM_PER_SIGMA * f.sigma_minor
+        out["peak"][q], out["background"][q] = f.peak, f.background
+        out["noise"][q] = noise
+        out["cnr"][q] = f.amplitude / noise if noise > 0 else float("nan")
+        ok[q] = True
+        specs.append((j, f))
+    # 3. contrast: (peak - bg) / reference
+    bg_med = float(np.median(out["background"][ok])) if ok.any() else float("nan")
+    ref_kind, ref = _contrast_reference(s, bg_med)
+    amp = out["peak"] - out["background"]
+    out["contrast"] = amp / (out["background"] if ref_kind == "local background" else ref)
+    if ref_kind == "local background":
+        out["contrast"][~(out["background"] > 0)] = np.nan
+    notes = []
+    if ref_kind.startswith("water"):
+        notes.append(f"the wire's background ({bg_med:.4g} /mm) is not material (air): contrast is relative "
+                     f"to water ({ref:g} /mm)")
+    # 4. MTF from the averaged, shift-corrected line spread functions
+    freq, mtf, nyq = wire_mtf(data, grid, specs, s.patch_radius, wire.radius)
+    m50, m10 = mtf_crossing(freq, mtf, 0.5), mtf_crossing(freq, mtf, 0.1)
+    return WireResult(**out, ok=ok, mtf_freq=freq, mtf=mtf, mtf50=m50, mtf10=m10, nyquist=nyq,
+                      contrast_reference=ref, contrast_reference_kind=ref_kind, reasons=reasons, notes=notes)
+
+
+def _contrast_reference(s: QASettings, bg: float) -> tuple[str, float]:
+    cr = s.contrast_reference
+    if isinstance(cr, (int, float)) and not isinstance(cr, bool):
+        return "given", float(cr)
+    if cr == "local" or (cr == "auto" and np.isfinite(bg) and bg >= s.material_background):
+        return "local background", bg
+    return "water (background is air)", DEFAULT_MU["water"]
+
+
+def _empty_wire(reasons, s, sx, sz, out, ok) -> WireResult:
+    nyq = 0.5 / max(sx, sz)
+    return WireResult(**out, ok=ok, mtf_freq=np.zeros(0), mtf=np.zeros(0), mtf50=float("nan"), mtf10=float("nan"),
+                      nyquist=nyq, contrast_reference=float("nan"), contrast_reference_kind="none",
+                      reasons=reasons, notes=["the wire was not found in any slice"])
+
+
+def wire_transfer(freq, radius: float) -> np.ndarray:
+    """Transfer function of the wire's own cross-section (a disc of ``radius`` mm): ``2 J1(x) / x``,
+    ``x = 2 pi f r``; along any direction it is the Fourier transform of the disc's projection."""
+    x = 2 * np.pi * np.asarray(freq, float) * radius
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = np.where(x > 1e-8, 2 * special.j1(x) / np.where(x > 1e-8, x, 1.0), 1.0)
+    return t
+
+
+def wire_mtf(data, grid: Volume, specs, half_width: float, wire_radius: float, n_fft: int = 1024):
+    """MTF (lp/mm) from the line spread functions of the fitted slices.
+
+    Per slice: the square patch of +/- ``half_width`` about the voxel nearest the fitted centre, minus
+    the fitted background, summed over z (LSF along x) and over x (LSF along z). Spectra are shifted
+    by the fitted sub-voxel centre, averaged (complex) over slices, normalised at zero frequency; the
+    x and z MTFs are averaged on a common grid up to the lower Nyquist frequency and divided by the
+    wire's own transfer (:func:`wire_transfer`, kept to where it is >= 0.2).
+    """
+    if not specs:
+        return np.zeros(0), np.zeros(0), 0.5 / max(grid.spacing[0], grid.spacing[2])
+    xs, zs = grid.axis(0), grid.axis(2)
+    sx, sz = grid.spacing[0], grid.spacing[2]
+    hx, hz = max(2, int(round(half_width / sx))), max(2, int(round(half_width / sz)))
+    acc = {"x": [], "z": []}
+    for j, f in specs:
+        i0 = int(round((f.x0 - xs[0]) / sx))
+        k0 = int(round((f.z0 - zs[0]) / sz))
+        if i0 - hx < 0 or k0 - hz < 0 or i0 + hx >= len(xs) or k0 + hz >= len(zs):
+            continue
+        patch = np.asarray(data[k0 - hz:k0 + hz + 1, j, i0 - hx:i0 + hx + 1], float) - f.background
+        for ax, lsf, d, sp in (("x", patch.sum(0) * sz, f.x0 - xs[i0], sx), ("z", patch.sum(1) * sx, f.z0 - zs[k0], sz)):
+            h = (len(lsf) - 1) // 2
+            pos = (np.arange(len(lsf)) - h) * sp  # relative to the patch's central voxel
+            fr = np.fft.rfftfreq(n_fft, sp)
+            spec = np.exp(-2j * np.pi * fr[:, None] * (pos - d)[None, :]) @ lsf
+            acc[ax].append((fr, spec))
+    if not acc["x"] or not acc["z"]:
+        return np.zeros(0), np.zeros(0), 0.5 / max(sx, sz)
+    nyq = 0.5 / max(sx, sz)
+    common = np.linspace(0, nyq, 201)
+    mt = []
+    for ax in ("x", "z"):
+        fr = acc[ax][0][0]
+        mean = np.mean([sp for _, sp in acc[ax]], axis=0)
+        m = np.abs(mean) / abs(mean[0]) if abs(mean[0]) > 0 else np.full(mean.shape, np.nan)
+        mt.append(np.interp(common, fr, m))
+    mtf = np.mean(mt, axis=0)
+    t = wire_transfer(common, wire_radius)
+    keep = t >= 0.2
+    return common[keep], mtf[keep] / t[keep], nyq
+
+
+def mtf_crossing(freq, mtf, level: float) -> float:
+    """First frequency (linear interpolation) at which the MTF falls to ``level``; NaN if it does not."""
+    freq, mtf = np.asarray(freq, float), np.asarray(mtf, float)
+    below = np.flatnonzero(mtf <= level)
+    if below.size == 0 or below[0] == 0:
+        return float("nan")
+    i = below[0]
+    f0, f1, m0, m1 = freq[i - 1], freq[i], mtf[i - 1], mtf[i]
+    return float(f0 + (m0 - level) / (m0 - m1) * (f1 - f0)) if m0 != m1 else float(f1)
+
+
+# --------------------------------------------------------------------------------------------
+# BBs
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class BBResult:
+    """Reconstructed BB centres against the phantom model after a rigid (6-DOF) fit.
+
+    model, measured : (M, 3) mm (fixed frame; NaN where not measured); found : (M,) bool;
+    error : (M,) mm, ``|R model + t - measured|`` after the least-squares rigid fit over the found
+    BBs; apparent_diameter, nominal_diameter : (M,) mm; labels : (M, 2);
+    rotation_deg, translation_mm : the fitted rigid motion (model -> image).
+    """
+
+    labels: np.ndarray
+    model: np.ndarray
+    measured: np.ndarray
+    found: np.ndarray
+    error: np.ndarray
+    apparent_diameter: np.ndarray
+    nominal_diameter: np.ndarray
+    rotation_deg: float
+    translation_mm: np.ndarray
+    rotation_matrix: np.ndarray
+    reasons: dict = field(default_factory=dict)
+
+    @property
+    def n_found(self) -> int:
+        return int(self.found.sum())
+
+    @property
+    def rms(self) -> float:
+        e = self.error[self.found & np.isfinite(self.error)]
+        return float(np.sqrt(np.mean(e ** 2))) if e.size else float("nan")
+
+    @property
+    def max(self) -> float:
+        e = self.error[self.found & np.isfinite(self.error)]
+        return float(np.max(e)) if e.size else float("nan")
+
+    @property
+    def size_error(self) -> float:
+        d = np.abs(self.apparent_diameter - self.nominal_diameter)[self.found]
+        d = d[np.isfinite(d)]
+        return float(np.max(d)) if d.size else float("nan")
+
+
+def rigid_fit(model: np.ndarray, measured: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares rotation R and translation t with ``measured ~ R model + t`` (Kabsch)."""
+    a = np.asarray(model, float)
+    b = np.asarray(measured, float)
+    ca, cb = a.mean(0), b.mean(0)
+    h = (a - ca).T @ (b - cb)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return r, cb - r @ ca
+
+
+def measure_bb(data: np.ndarray, grid: Volume, centre_guess, diameter: float, *,
+               search_radius: float = 8.0) -> tuple[np.ndarray, float, str]:
+    """Sub-voxel centre (mm) and apparent diameter (mm) of one BB near ``centre_guess``.
+
+    Returns ``(centre, apparent_diameter, reason)``; ``reason`` is empty on success, else the centre
+    is NaN. Method (docs/QA.md), all within the search ball ``|x - guess| <= search_radius``:
+    background ``bg`` = median of its outer 1 mm shell; ``peak`` = maximum of the volume smoothed by
+    a Gaussian of sigma d/4; centre = centroid of ``max(v - bg - (peak - bg) / 4, 0)``; apparent
+    diameter = diameter of the sphere with the volume of the connected region about the centre where
+    the trilinear interpolant exceeds half its value at the centre above ``bg``.
+    """
+    nan3 = np.full(3, np.nan)
+    sp = np.asarray(grid.spacing, float)
+    org = np.asarray(grid.origin, float)
+    shape_xyz = np.array([grid.shape[2], grid.shape[1], grid.shape[0]])
+    g = np.asarray(centre_guess, float)
+    if not np.all(np.isfinite(g)):
+        return nan3, float("nan"), "no position to search at"
+    lo = np.floor((g - search_radius - org) / sp).astype(int)
+    hi = np.ceil((g + search_radius - org) / sp).astype(int)
+    if np.any(lo < 0) or np.any(hi > shape_xyz - 1):
+        return nan3, float("nan"), "not in the volume"
+    sub = np.asarray(data[lo[2]:hi[2] + 1, lo[1]:hi[1] + 1, lo[0]:hi[0] + 1], float)
+    o = org + lo * sp  # world of sub[0, 0, 0]
+    kk, jj, ii = np.indices(sub.shape)
+    P = np.stack([o[0] + ii * sp[0], o[1] + jj * sp[1], o[2] + kk * sp[2]], -1)  # world (x, y, z)
+    r = np.linalg.norm(P - g, axis=-1)
+    ball = r <= search_radius
+    shell = ball & (r >= search_radius - max(1.0, 1.5 * sp.max()))
+    bg = float(np.median(sub[shell]))
+    sm = ndimage.gaussian_filter(sub, np.maximum(diameter / 4 / sp[::-1], 0.5))
+    peak = float(np.max(sm[ball]))
+    if not peak > bg:
+        return nan3, float("nan"), "no BB above the background"
+    w = np.clip(sub - bg - 0.25 * (peak - bg), 0, None) * ball
+    if w.sum() <= 0:
+        return nan3, float("nan"), "no BB above the background"
+    c = (P * w[..., None]).reshape(-1, 3).sum(0) / w.sum()
+    # apparent size: half-maximum volume on a grid 4x finer than the voxels (trilinear)
+    fine = sp / 4
+    half = min(diameter, search_radius)
+    ax = [np.arange(-half, half + 1e-9, fine[d]) + c[d] for d in range(3)]
+    FX, FY, FZ = np.meshgrid(*ax, indexing="ij")
+    idx = np.stack([(FZ - o[2]) / sp[2], (FY - o[1]) / sp[1], (FX - o[0]) / sp[0]])
+    vals = ndimage.map_coordinates(sub, idx.reshape(3, -1), order=1, mode="nearest").reshape(FX.shape)
+    ci = tuple(int(np.argmin(np.abs(a - cc))) for a, cc in zip(ax, c))
+    above = vals > bg + 0.5 * (vals[ci] - bg)
+    lab, _ = ndimage.label(above)
+    if lab[ci] == 0:
+        return c, float("nan"), ""
+    vol = float((lab == lab[ci]).sum()) * float(np.prod(fine))
+    return c, float((6 * vol / np.pi) ** (1 / 3)), ""
+
+
+def measure_bbs(data: np.ndarray | None, grid: Volume | None, phantom: Phantom, *, rois=None,
+                search_radius: float = 8.0, guesses=None) -> BBResult:
+    """Every phantom BB found in the volume (or in ``rois``: a list of ``(data, grid)`` of which the
+    first holding a BB's search region is used), compared with the model after a rigid fit.
+
+    ``guesses`` (M, 3): where to search for each BB (default: its model position);
+    ``search_radius``: mm, one value or one per BB."""
+    model = phantom.world_bbs()
+    start = model if guesses is None else np.asarray(guesses, float)
+    radius = np.broadcast_to(np.asarray(search_radius, float), (len(model),))
+    diam = np.asarray(phantom.bb_diameters, float)
+    m = len(model)
+    meas = np.full((m, 3), np.nan)
+    app = np.full(m, np.nan)
+    reasons: dict = {}
+    sources = list(rois) if rois is not None else [(data, grid)]
+    for b in range(m):
+        why = "not in the volume"
+        for d_arr, g in sources:
+            c, dapp, why = measure_bb(d_arr, g, start[b], diam[b], search_radius=float(radius[b]))
+            if why != "not in the volume":
+                break
+        if why:
+            reasons[why] = reasons.get(why, 0) + 1
+            continue
+        meas[b], app[b] = c, dapp
+    found = np.all(np.isfinite(meas), 1)
+    err = np.full(m, np.nan)
+    rot, t = np.eye(3), np.zeros(3)
+    if found.sum() >= 3 and np.linalg.matrix_rank(model[found] - model[found].mean(0), tol=1e-6) >= 2:
+        rot, t = rigid_fit(model[found], meas[found])
+        err[found] = np.linalg.norm(model[found] @ rot.T + t - meas[found], axis=1)
+    elif found.any():
+        reasons["(found, but fewer than 3 BBs or all on a line: no rigid fit)"] = int(found.sum())
+    ang = float(np.degrees(np.arccos(np.clip((np.trace(rot) - 1) / 2, -1, 1))))
+    return BBResult(phantom.bb_labels.copy(), model, meas, found, err, app, diam, ang, t, rot, reasons)
+
+
+# --------------------------------------------------------------------------------------------
+# Verdicts and report
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class Measurement:
+    """One reported quantity with its tolerance and verdict (``passed`` None: not checked)."""
+
+    name: str
+    value: float
+    units: str
+    description: str
+    spread: float | None = None
+    worst: float | None = None
+    n: int | None = None
+    tolerance: dict | None = None
+    passed: bool | None = None
+    note: str = ""
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        for k in ("value", "spread", "worst"):
+            if isinstance(d[k], float) and not np.isfinite(d[k]):
+                d[k] = None
+        return d
+
+
+@dataclass
+class QAReport:
+    """Everything ``cbctcal qa`` reports: measurements with verdicts, details, provenance."""
+
+    measurements: list
+    wire: WireResult | None
+    bbs: BBResult | None
+    input: str = ""
+    info: dict = field(default_factory=dict)
+    date: str = field(default_factory=lambda: _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
+
+    @property
+    def passed(self) -> bool:
+        """True unless a checked measurement failed."""
+        return all(m.passed is not False for m in self.measurements)
+
+    @property
+    def n_checked(self) -> int:
+        return sum(m.passed is not None for m in self.measurements)
+
+    def value(self, name: str) -> float:
+        for m in self.measurements:
+            if m.name == name:
+                return m.value
+        raise KeyError(name)
+
+    def to_dict(self) -> dict:
+        out = {"cbctcal_version": __version__, "date": self.date, "input": self.input, **self.info,
+               "passed": self.passed, "checked": self.n_checked,
+               "failed": [m.name for m in self.measurements if m.passed is False],
+               "measurements": [m.to_dict() for m in self.measurements]}
+        if self.wire is not None:
+            w = self.wire
+            out["wire"] = {
+                "slices_used": w.n_ok, "slices_rejected": {k: int(v) for k, v in w.reasons.items()},
+                "contrast_reference_per_mm": _num(w.contrast_reference), "contrast_reference": w.contrast_reference_kind,
+                "nyquist_lp_mm": _num(w.nyquist), "notes": w.notes,
+                "per_slice": {k: [_num(x) for x in getattr(w, k)[w.ok]] for k in
+                              ("y", "x", "z", "fwhm", "fwhm_major", "fwhm_minor", "peak", "background", "noise",
+                               "contrast", "cnr")},
+                "mtf": {"freq_lp_mm": [_num(x) for x in w.mtf_freq[::4]], "mtf": [_num(x) for x in w.mtf[::4]]},
+            }
+        if self.bbs is not None:
+            b = self.bbs
+            out["bbs"] = {
+                "found": b.n_found, "of": int(len(b.found)), "not_found": {k: int(v) for k, v in b.reasons.items()},
+                "rigid_fit": {"rotation_deg": _num(b.rotation_deg), "translation_mm": [_num(x) for x in b.translation_mm]},
+                "per_bb": [{"label": [int(x) for x in b.labels[i]], "model_mm": [_num(x) for x in b.model[i]],
+                            "measured_mm": [_num(x) for x in b.measured[i]], "error_mm": _num(b.error[i]),
+                            "apparent_diameter_mm": _num(b.apparent_diameter[i]),
+                            "nominal_diameter_mm": _num(b.nominal_diameter[i])} for i in range(len(b.found))],
+            }
+        return out
+
+
+def _num(x):
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+def evaluate(wire: WireResult | None, bbs: BBResult | None, tolerances: Tolerances | None = None, *,
+             input: str = "", info: dict | None = None) -> QAReport:
+    """Measurements with their verdicts. A checked measurement that could not be made fails."""
+    tol = tolerances or Tolerances()
+    ms: list[Measurement] = []
+
+    def add(name, value, units, desc, spread=None, worst=None, n=None, why=""):
+        ms.append(Measurement(name, float(value), units, desc, spread, worst, n, note=why))
+
+    if wire is not None:
+        why = "" if wire.n_ok else "wire not measured: " + (", ".join(wire.reasons) or "no usable slice")
+        st = wire.stats("fwhm")
+        add("wire_fwhm_mm", st["mean"], "mm", "wire FWHM (2-D Gaussian fit), mean over slices", st["std"],
+            st["worst"], st["n"], why)
+        st = wire.stats("contrast")
+        add("wire_contrast", st["mean"], "1", f"wire contrast (peak - bg) / {'bg' if wire.contrast_reference_kind == 'local background' else 'reference'}",
+            st["std"], st["worst"], st["n"], why)
+        st = wire.stats("cnr")
+        add("wire_cnr", st["mean"], "1", "wire CNR (peak - bg) / background noise", st["std"], st["worst"], st["n"], why)
+        nyq = f"does not fall to this level below Nyquist ({wire.nyquist:.3g} lp/mm)"
+        add("wire_mtf50_lp_mm", wire.mtf50, "lp/mm", "MTF50 from the wire's LSF", why=why or (nyq if not np.isfinite(wire.mtf50) else ""))
+        add("wire_mtf10_lp_mm", wire.mtf10, "lp/mm", "MTF10 from the wire's LSF", why=why or (nyq if not np.isfinite(wire.mtf10) else ""))
+    if bbs is not None:
+        why = "" if bbs.n_found >= 3 else f"only {bbs.n_found} BBs measured (need 3 for the rigid fit)"
+        add("bb_error_rms_mm", bbs.rms, "mm", "BB position error after the rigid fit, RMS", n=bbs.n_found, why=why)
+        add("bb_error_max_mm", bbs.max, "mm", "BB position error after the rigid fit, max", n=bbs.n_found, why=why)
+        d = bbs.apparent_diameter[bbs.found] / bbs.nominal_diameter[bbs.found]
+        add("bb_size_error_mm", bbs.size_error, "mm", "largest |apparent - nominal| BB diameter",
+            spread=None, n=bbs.n_found, why=why)
+        add("bb_apparent_size_ratio", float(np.nanmean(d)) if d.size and np.isfinite(d).any() else float("nan"), "1",
+            "apparent / nominal BB diameter, mean", float(np.nanstd(d)) if d.size > 1 else None, n=bbs.n_found, why=why)
+    by_name = {m.name: m for m in ms}
+    for tname, (mname, kind, units, _) in TOLERANCES.items():
+        limit = getattr(tol, tname)
+        if limit is None:
+            continue
+        m = by_name.get(mname)
+        if m is None:
+            m = Measurement(mname, float("nan"), units, "not measured (no " + ("wire" if mname.startswith("wire") else "BBs") + " in this report)")
+            ms.append(m)
+            by_name[mname] = m
+        m.tolerance = {kind: float(limit)}
+        if not np.isfinite(m.value):
+            m.passed = False
+            m.note = m.note or "not measured"
+        else:
+            m.passed = bool(m.value <= limit) if kind == "max" else bool(m.value >= limit)
+    return QAReport(ms, wire, bbs, input, info or {})
+
+
+def world_wire(phantom: Phantom, index: int = 0) -> Cylinder:
+    """Wire ``index`` of the phantom placed in the fixed frame (after the pose)."""
+    if not 0 <= index < len(phantom.wires):
+        raise QAError(f"wire {index} does not exist (phantom '{phantom.name}' has {len(phantom.wires)})")
+    return phantom.world_cylinders()[2 * len(phantom.tubes) + index]
+
+
+def moved_wire(wire: Cylinder, rotation, translation) -> Cylinder:
+    """The wire moved by a rigid motion ``x -> R x + t`` (e.g. the BBs' rigid fit, model -> image)."""
+    r = np.asarray(rotation, float)
+    c = r @ np.asarray(wire.center, float) + np.asarray(translation, float)
+    return Cylinder(tuple(float(x) for x in c), tuple(float(x) for x in r @ np.asarray(wire.axis, float)),
+                    wire.radius, wire.length, wire.mu)
+
+
+def qa_arrays(data: np.ndarray, grid: Volume, phantom: Phantom, tolerances: Tolerances | None = None, *,
+              settings: QASettings | None = None, wire_index: int = 0, input: str = "", info: dict | None = None) -> QAReport:
+    """Wire and BB measurements on one volume, with verdicts."""
+    s = settings or QASettings()
+    bbs = measure_bbs(data, grid, phantom, search_radius=s.bb_search_radius)
+    wire = None
+    if phantom.wires:
+        # the wire is looked for where the BBs' rigid fit puts it (the model position if no fit)
+        w = moved_wire(world_wire(phantom, wire_index), bbs.rotation_matrix, bbs.translation_mm)
+        centres = phantom.world_bbs() @ bbs.rotation_matrix.T + bbs.translation_mm
+        wire = measure_wire(data, grid, w, bb_centres=centres, bb_radii=phantom.bb_diameters / 2, settings=s)
+    if (wire is None or wire.n_ok == 0) and bbs.n_found == 0:
+        what = "the wire or any BB" if phantom.wires else "any BB (and the phantom has no wire)"
+        raise QAError(f"{input or 'the volume'}: found neither {what} of phantom '{phantom.name}' in the volume "
+                      f"(is it a reconstruction of this phantom, and does it cover it?)")
+    return evaluate(wire, bbs, tolerances, input=input, info=info)
+
+
+def qa_volume(path: str | Path, tolerances: Tolerances | None = None, *, phantom: Phantom | None = None,
+              settings: QASettings | None = None, wire_index: int = 0) -> QAReport:
+    """QA of a ``cbctcal-volume`` file (the phantom stored in it, unless ``phantom`` is given)."""
+    from .io import read_volume
+
+    vf = read_volume(path)
+    ph = phantom or vf.phantom
+    if ph is None:
+        raise QAError(f"{path}: the volume names no phantom; give one with --phantom")
+    if not np.all(np.isfinite(vf.data)):
+        raise QAError(f"{path}: the volume contains NaN or infinity")
+    sp = tuple(float(x) for x in vf.spacing)
+    org = tuple(float(x) for x in vf.origin)
+    try:
+        grid = Volume(tuple(int(x) for x in vf.data.shape), sp, org)
+    except CbctcalError as e:
+        raise QAError(f"{path}: {e}") from None
+    info = {"input_created": vf.provenance.get("created"), "input_command": vf.provenance.get("command"),
+            "geometry": vf.geometry_source, "phantom": ph.name, "voxel_mm": list(sp),
+            "volume_xyz": [grid.shape[2], grid.shape[1], grid.shape[0]]}
+    return qa_arrays(vf.data, grid, ph, tolerances, settings=settings, wire_index=wire_index, input=str(path), info=info)
+
+
+def write_report(path: str | Path, report: QAReport, *, force: bool = False) -> None:
+    """The JSON report, written to a temporary name and renamed into place."""
+    import os
+    import tempfile
+
+    from .io import check_output
+
+    p = check_output(path, force)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(report.to_dict(), f, indent=2)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+# --------------------------------------------------------------------------------------------
+# What an ideal orbit should give (the check of the FWHM measure)
+# --------------------------------------------------------------------------------------------
+
+def discrete_gaussian_response(nu, sigma_px: float) -> np.ndarray:
+    """Frequency response (``nu`` in cycles per pixel) of :func:`scipy.ndimage.gaussian_filter`'s
+    sampled kernel (truncated at 4 sigma, normalised): periodic in ``nu``, unlike a continuous blur."""
+    nu = np.asarray(nu, float)
+    if sigma_px <= 0:
+        return np.ones_like(nu)
+    rad = int(4.0 * sigma_px + 0.5)
+    n = np.arange(-rad, rad + 1)
+    w = np.exp(-0.5 * (n / sigma_px) ** 2)
+    w /= w.sum()
+    return np.cos(2 * np.pi * nu[..., None] * n).dot(w)
+
+
+def predicted_transfer(orbit, point, freq, *, wire_radius: float = 0.0, blur_px: float = 0.0,
+                       window: str = "ram-lak") -> np.ndarray:
+    """Radial transfer function (object space, lp/mm) of the mean FDK image at ``point`` on an
+    ideal orbit, averaged over views (docs/QA.md, "Trust in the measure").
+
+    Per view, with the detector pitch seen at the point ``a = pitch_u U / SDD`` (``U``: the point's
+    distance from the source along the detector normal) and ``nu = f a`` (cycles per pixel):
+    ``H = T_wire(f) sinc(nu) B(nu) R(nu) W(2 d(nu)) sinc^2(nu)`` - the wire's disc, the pixel
+    aperture, the sampled Gaussian blur (periodic), the discrete ramp relative to the ideal one
+    (``R = d(nu) / nu``, ``d`` the distance of ``nu`` to the nearest integer: the sampled ramp is
+    periodic) with its window, and the linear interpolation of the backprojection. Averaging over
+    the views' sub-pixel phases removes the aliased terms; what is above the detector's Nyquist
+    frequency is the interpolated periodic spectrum.
+    """
+    f = np.asarray(freq, float)
+    m = orbit.matrices()
+    m = m / np.linalg.norm(m[:, 2, :3], axis=1)[:, None, None]
+    U = np.abs(m[:, 2, :3] @ np.asarray(point, float) + m[:, 2, 3])
+    a = orbit.detector.pitch_u * U / orbit.param("sdd")
+    nu = f[None, :] * a[:, None]
+    dist = np.abs(nu - np.round(nu))
+    x = 2 * dist  # the window's argument: frequency over the detector Nyquist frequency, folded
+    w = {"ram-lak": np.ones_like(x), "shepp-logan": np.sinc(x / 2), "cosine": np.cos(np.pi * x / 2),
+         "hann": 0.5 * (1 + np.cos(np.pi * x))}
+    if window not in w:
+        raise QAError(f"unknown window {window!r}")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ramp = np.where(nu > 1e-12, dist / np.where(nu > 1e-12, nu, 1.0), 1.0)
+    h = np.sinc(nu) ** 3 * discrete_gaussian_response(nu, blur_px) * ramp * w[window]
+    return wire_transfer(f, wire_radius) * h.mean(0)
+
+
+def predict_wire_psf(orbit, wire: Cylinder, grid: Volume, y: float, *, blur_px: float = 0.0,
+                     window: str = "ram-lak", amplitude: float | None = None) -> np.ndarray:
+    """The axial slice (rows z, columns x of ``grid``) an ideal reconstruction of the wire should give:
+    the radial PSF ``2 pi int H(f) J0(2 pi f rho) f df`` of :func:`predicted_transfer`, scaled to the
+    wire's cross-section integral ``mu pi r^2`` (or ``amplitude``), sampled at the voxel centres."""
+    c, a = _wire_axis(wire)
+    p = c + (y - c[1]) / a[1] * a
+    fmax = 4.0 / (orbit.detector.pitch_u * 0.9 * float(np.min(orbit.param("sid") / orbit.param("sdd"))))
+    f = np.linspace(0, fmax, 8001)  # up to 4 cycles per detector pixel: sinc^3 has decayed
+    h = predicted_transfer(orbit, p, f, wire_radius=wire.radius, blur_px=blur_px, window=window)
+    X, Z = _slice_coords(grid)
+    rho = np.hypot(X - p[0], Z - p[2])
+    wts = np.full(f.size, f[1] - f[0])
+    wts[[0, -1]] *= 0.5
+    r1 = np.linspace(0.0, float(rho.max()) + 1e-6, 2001)  # radial profile, then interpolated
+    prof = 2 * np.pi * (special.j0(2 * np.pi * r1[:, None] * f[None, :]) @ (h * f * wts))
+    psf = np.interp(rho, r1, prof)
+    scale = (wire.mu * np.pi * wire.radius ** 2) if amplitude is None else amplitude
+    return psf * scale
+
+
+def predict_wire_measurement(orbit, wire: Cylinder, grid: Volume, *, blur_px: float = 0.0, window: str = "ram-lak",
+                             settings: QASettings | None = None) -> WireResult:
+    """:func:`measure_wire` on the predicted (noise-free, ideal-orbit) image of the wire on ``grid``:
+    what the measurement should give on a reconstruction of that grid, scan and blur."""
+    data = np.empty(grid.shape, np.float32)
+    for j, y in enumerate(grid.axis(1)):
+        data[:, j, :] = predict_wire_psf(orbit, wire, grid, float(y), blur_px=blur_px, window=window)
+    return measure_wire(data, grid, wire, settings=settings)
