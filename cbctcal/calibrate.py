@@ -43,6 +43,7 @@ class CalibrationResult:
     per_view: dict
     accuracy: dict | None = None
     details: dict = field(default_factory=dict)
+    phantom_measured: dict | None = None
 
     def headline(self) -> dict:
         f = self.fits
@@ -62,13 +63,21 @@ class CalibrationResult:
             for w in flag_words(int(b)):
                 counts[w] = counts.get(w, 0) + 1
         out["flag_counts"] = counts
+        if "phantom_refinement" in self.details:
+            d = self.details["phantom_refinement"]
+            out["phantom_refinement"] = {k: d[k] for k in ("gauge", "bb_shift_rms_mm", "bb_std_median_mm",
+                                                            "excluded_observations", "bbs_not_fitting",
+                                                            "views_not_fitting")}
         if self.accuracy is not None:
             a = self.accuracy
             out["vs_truth"] = {k: v["rms"] for k, v in a.items() if isinstance(v, dict) and "rms" in v}
+            if "phantom_bbs" in a:
+                out["phantom_bbs_vs_truth_rms_mm"] = {k: v["rms"] for k, v in a["phantom_bbs"].items()}
         return out
 
 
-def _per_view(obs: Observations, method: str, progress=None, robust: bool = True) -> ViewFits:
+def _per_view(obs: Observations, method: str, progress=None, robust: bool = True,
+              accept_chi2_dof: float = 10.0) -> ViewFits:
     from .calib.cho import cho_fit
     from .calib.dlt import dlt_fit
     from .calib.refine import refine_view
@@ -109,9 +118,9 @@ def _per_view(obs: Observations, method: str, progress=None, robust: bool = True
                 except Exception:
                     continue
                 ok = ok and _physical(p, cov, obs.points[m])
-                if ok and (best is None or chi2 < best[2] * (1 - 1e-9) - 1e-9):
+                if ok and (best is None or chi2 < best[2] * (1 - 1e-6) - 1e-6):
                     best = (p, cov, chi2, fl, name)
-                if ok and chi2 < 10 * dof:
+                if ok and chi2 < accept_chi2_dof * dof:
                     break
             if best is None:
                 fits.flags[i] |= FLAG_FAILED
@@ -185,7 +194,8 @@ def _finish(obs: Observations, fits: ViewFits, max_rms_px: float, max_chi2_dof: 
 def calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refine", view_ok=None,
               phantom=None, truth_orbit: Orbit | None = None, bb: int | None = None, robust: bool = True,
               max_rms_px: float = 1.0, max_chi2_dof: float = 25.0, min_per_ring: int = 4,
-              smooth_options: dict | None = None, progress=None) -> CalibrationResult:
+              smooth_options: dict | None = None, progress=None, refine_phantom: bool = False,
+              known_distance=None) -> CalibrationResult:
     """Calibrate every view.
 
     Parameters
@@ -197,11 +207,19 @@ def calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refin
     truth_orbit : if given, the result carries :func:`cbctcal.calib.orbit.accuracy` against it.
     bb : the BB index for ``single-bb`` (default: the one nearest the isocentre).
     max_rms_px, max_chi2_dof : a view whose residual RMS or reduced chi2 exceeds these is flagged.
+    refine_phantom : (refine, smooth) also estimate the BB positions jointly with every view
+        (:func:`cbctcal.calib.bundle.bundle_adjust`), the gauge fixed by the nominal phantom's
+        centroid and orientation and one known distance: the ring separation, or
+        ``known_distance = (i, j, mm)``. The result's ``phantom_measured`` holds the BBs.
     """
     from .calib.orbit import accuracy, orbit_summary
 
     if method not in METHODS:
         raise CalibrationError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    if refine_phantom and method not in ("refine", "smooth"):
+        raise CalibrationError(f"--refine-phantom works with --method refine or smooth, not {method}")
+    if known_distance is not None and not refine_phantom:
+        raise CalibrationError("--known-distance sets the scale of --refine-phantom; give both")
     obs = check_observations(uv, sigma, labels, points, nominal, view_ok, min_per_ring=min_per_ring)
     details: dict = {}
     if method == "single-bb":
@@ -222,9 +240,13 @@ def calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refin
             prog = progress
         else:
             prog = progress
-        fits = _per_view(obs, base, prog, robust=robust)
+        # with --refine-phantom the drawing is expected to be off: take each view's first good
+        # minimum whatever its chi2 (the residual thresholds apply after the joint fit)
+        fits = _per_view(obs, base, prog, robust=robust, accept_chi2_dof=np.inf if refine_phantom else 10.0)
         if "refine_starts" in fits.info:
             details["refine_starts"] = fits.info["refine_starts"]
+        if refine_phantom:
+            measured = _refine_phantom(obs, fits, known_distance, robust, details)
         good = _finish(obs, fits, max_rms_px, max_chi2_dof)
         if method == "smooth":
             from .calib.refine import information
@@ -255,19 +277,89 @@ def calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refin
         acc = accuracy(orbit, truth_orbit, nominal, views=good, pose=phantom.pose if phantom is not None else None)
         if phantom is not None and "recovered_pose" in acc:
             acc["recovered_pose"]["true_offset_mm"] = None  # filled by the caller who knows the truth pose
-    return CalibrationResult(method, orbit, nominal, fits, summary, per_view, acc, details)
+    res = CalibrationResult(method, orbit, nominal, fits, summary, per_view, acc, details)
+    if refine_phantom:
+        res.phantom_measured = measured
+    return res
 
 
-def calibrate_detections(bbfile, method: str = "refine", **kw) -> CalibrationResult:
-    """:func:`calibrate` on a :class:`cbctcal.io.BBFile` (uses its truth, if any, for accuracy)."""
+def _refine_phantom(obs: Observations, fits: ViewFits, known_distance, robust: bool, details: dict) -> dict:
+    """Joint bundle adjustment after the per-view fits; updates ``fits`` and ``obs`` in place."""
+    from .calib.bundle import bundle_adjust
+    from .calib.common import FLAG_OUTLIERS
+
+    ok = obs.usable & np.all(np.isfinite(fits.params), 1) & ((fits.flags & FLAG_FAILED) == 0)
+    p0 = np.where(ok[:, None], fits.params, obs.nominal.params)
+    nominal_points = obs.points.copy()
+    b = bundle_adjust(obs, p0, ok, known_distance=known_distance, robust=robust)
+    fits.params = np.where(ok[:, None], b.params, fits.params)
+    sd = np.sqrt(np.abs(np.diagonal(b.view_cov, axis1=1, axis2=2)))
+    fits.std = np.where(ok[:, None], sd, fits.std)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        fits.corr = np.where(ok[:, None, None], b.view_cov / (sd[:, :, None] * sd[:, None, :]), fits.corr)
+    # later steps (residuals, smooth) see the measured phantom and not the excluded observations
+    obs.points = b.points
+    obs.mask = obs.mask & ~b.excluded
+    fits.flags[b.excluded.any(1)] |= FLAG_OUTLIERS
+    details["phantom_refinement"] = {"gauge": b.gauge.describe(), **b.report, "optimiser": b.info,
+                                     "bb_std_median_mm": float(np.median(b.points_std)),
+                                     "bb_shift_rms_mm": float(np.sqrt(np.mean(np.sum((b.points - nominal_points) ** 2, 1))))}
+    return {"points": b.points, "cov": b.points_cov, "std": b.points_std, "nominal_points": nominal_points,
+            "gauge": b.gauge.describe(), "report": b.report, "labels": obs.labels.copy(),
+            "residual_px": b.residual_px, "excluded": b.excluded}
+
+
+def calibrate_detections(bbfile, method: str = "refine", phantom=None, **kw) -> CalibrationResult:
+    """:func:`calibrate` on a :class:`cbctcal.io.BBFile` (uses its truth, if any, for accuracy).
+
+    ``phantom`` (a :class:`cbctcal.phantom.Phantom`) replaces the BB file's phantom, e.g. a
+    drawing to be refined with ``refine_phantom=True`` or a phantom measured earlier by
+    ``cbctcal phantom measure``; it must have the same BBs and labels.
+    """
     d = bbfile.detections
     truth = bbfile.truth.orbit if bbfile.truth is not None else None
-    res = calibrate(d.uv, d.sigma, d.labels, bbfile.phantom.world_bbs(), bbfile.nominal, method=method,
-                    view_ok=d.view_ok, phantom=bbfile.phantom, truth_orbit=truth, **kw)
+    ph = bbfile.phantom if phantom is None else phantom
+    if phantom is not None:
+        lab = np.asarray(d.labels)
+        if phantom.n_bbs != lab.shape[0] or not np.array_equal(phantom.bb_labels, lab):
+            raise CalibrationError(f"phantom {phantom.name!r} has {phantom.n_bbs} BBs with other labels than the "
+                                   f"{lab.shape[0]} BBs of the detections; it must be the scanned phantom")
+    res = calibrate(d.uv, d.sigma, d.labels, ph.world_bbs(), bbfile.nominal, method=method,
+                    view_ok=d.view_ok, phantom=ph, truth_orbit=truth, **kw)
     if res.accuracy is not None and "recovered_pose" in res.accuracy:
         res.accuracy["recovered_pose"]["simulated_offset_mm"] = [float(x) for x in bbfile.phantom.pose.offset]
         res.accuracy["recovered_pose"].pop("true_offset_mm", None)
+    if res.accuracy is not None and res.phantom_measured is not None and bbfile.phantom is not None:
+        res.accuracy["phantom_bbs"] = phantom_accuracy(res.phantom_measured["points"], bbfile.phantom.world_bbs(),
+                                                       res.accuracy["alignment"].get("matrix"),
+                                                       res.accuracy["alignment"]["translation_mm"])
     return res
+
+
+def _procrustes(a: np.ndarray, b: np.ndarray, scale: bool = False) -> np.ndarray:
+    """``a`` moved onto ``b`` by the best rigid (or similarity) motion."""
+    ca, cb = a.mean(0), b.mean(0)
+    u, s, vt = np.linalg.svd((a - ca).T @ (b - cb))
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    q = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    k = float((s * [1.0, 1.0, d]).sum() / np.sum((a - ca) ** 2)) if scale else 1.0
+    return k * (a - ca) @ q.T + cb
+
+
+def phantom_accuracy(measured: np.ndarray, true: np.ndarray, q=None, t=None) -> dict:
+    """Errors of measured BB positions against the true ones, mm (RMS of the 3-D error, and max).
+
+    ``orbit_frame``: with the rigid motion (q, t) that aligned the calibrated orbit to the true one
+    (the phantom and the orbit move together); ``rigid`` / ``similarity``: the BBs alone, best
+    rigid / similarity fit (shape error without / also without the scale)."""
+    out = {}
+    cases = [("rigid", _procrustes(measured, true)), ("similarity", _procrustes(measured, true, True))]
+    if q is not None and t is not None:
+        cases.insert(0, ("orbit_frame", measured @ np.asarray(q).T + np.asarray(t)))
+    for name, a in cases:
+        e = np.linalg.norm(a - true, axis=1)
+        out[name] = {"rms": float(np.sqrt(np.mean(e ** 2))), "max": float(e.max()), "units": "mm"}
+    return out
 
 
 def calibrate_file(bbs_path, output, *, method: str = "refine", force: bool = False, progress=None,
@@ -281,7 +373,10 @@ def calibrate_file(bbs_path, output, *, method: str = "refine", force: bool = Fa
     units = {k: ("px" if k.startswith("piercing") else "mm") for k in res.per_view}
     fm = FlexmapFile(res.orbit, res.nominal, method, res.fits.std, res.fits.corr, res.fits.rms_px,
                      res.fits.max_px, res.fits.chi2, res.fits.n_bbs, res.fits.flags, FLAG_NAMES, res.summary,
-                     res.per_view, units, res.accuracy, res.details, bf.phantom, bf.truth, str(bbs_path))
+                     res.per_view, units, res.accuracy, res.details, kw.get("phantom") or bf.phantom, bf.truth,
+                     str(bbs_path))
+    if res.phantom_measured is not None:
+        fm.measured_phantom = res.phantom_measured
     write_flexmap(output, fm, force=force)
     head = {"input": str(bbs_path), "output": str(output), **res.headline()}
     return res, head

@@ -221,8 +221,19 @@ def info(file, as_json, quiet):
 @click.option("--max-chi2", default=25.0, show_default=True, type=click.FloatRange(min=0),
               help="Flag a view whose reduced chi-square (residual/sigma) exceeds this.")
 @click.option("--no-robust", is_flag=True, help="Plain least squares (no Huber down-weighting of outlier BBs).")
+@click.option("--phantom", default=None,
+              help="Phantom by name or .json path instead of the one in the BB file (e.g. one measured by "
+                   "`cbctcal phantom measure`); same BBs and labels.")
+@click.option("--refine-phantom", is_flag=True,
+              help="Also measure the phantom: joint bundle adjustment of every view and the 3-D BB positions "
+                   "(gauge: the phantom's centroid and orientation, scale from the ring separation or "
+                   "--known-distance). For home-made or knocked phantoms. See docs/CALIBRATE.md.")
+@click.option("--known-distance", nargs=3, type=(int, int, float), default=None, metavar="I J MM",
+              help="With --refine-phantom: the scale from the distance between BBs I and J, mm (e.g. measured "
+                   "with calipers) instead of the nominal ring separation.")
 @common_options
-def calibrate(bbs, method, bb, max_rms, max_chi2, no_robust, output, force, quiet, as_json):
+def calibrate(bbs, method, bb, max_rms, max_chi2, no_robust, phantom, refine_phantom, known_distance, output, force,
+              quiet, as_json):
     """Turn labelled BB positions (from `cbctcal detect`) into the 9-DOF geometry of every view.
 
     Writes a cbctcal-flexmap file: the calibrated orbit (RTK parameters, physical form, 3x4
@@ -235,15 +246,24 @@ def calibrate(bbs, method, bb, max_rms, max_chi2, no_robust, output, force, quie
     Example:
       cbctcal calibrate bbs.h5 -o flexmap.h5
       cbctcal calibrate bbs.h5 --method smooth -o flexmap_smooth.h5 --json | jq .vs_truth
+      cbctcal calibrate bbs.h5 --refine-phantom -o flexmap.h5 && cbctcal phantom measure flexmap.h5 -o mine.json
     """
     from .calibrate import calibrate_file
     from .io import check_output, read_bbs
+    from .phantom import load_phantom
 
     check_output(output, force)
+    extra = {}
+    if phantom:
+        extra["phantom"] = load_phantom(phantom)
+    if refine_phantom:
+        extra.update(refine_phantom=True, known_distance=known_distance)
+    elif known_distance is not None:
+        raise CbctcalError("--known-distance needs --refine-phantom")
     n_views = read_bbs(bbs).detections.uv.shape[0]  # small file; read again by calibrate_file
     with progress_bar(n_views, f"calibrate ({method})", quiet or as_json) as adv:
         res, head = calibrate_file(bbs, output, method=method, force=force, bb=bb, max_rms_px=max_rms,
-                                   max_chi2_dof=max_chi2, robust=not no_robust, progress=adv)
+                                   max_chi2_dof=max_chi2, robust=not no_robust, progress=adv, **extra)
     report(head, as_json=as_json, quiet=quiet, title=f"cbctcal calibrate ({method}) -> {output}")
     if not as_json and not quiet:
         _calibration_table(res)
@@ -596,6 +616,75 @@ def report_(flexmap, baseline, scan, volume, qa_json, png_dir, tol_mm, tol_deg, 
     summary = write_report(flexmap, output, baseline=baseline, scan=scan, volume=volume, qa=qa_json, png_dir=png_dir,
                            force=force, compare_kw={"tol_mm": tol_mm, "tol_deg": tol_deg})
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal report -> {output}")
+
+
+@main.group(name="phantom")
+def phantom_group():
+    """A phantom measured by `calibrate --refine-phantom`: write it as a phantom file, compare two.
+
+    \b
+    Example:
+      cbctcal calibrate bbs.h5 --refine-phantom -o flexmap.h5
+      cbctcal phantom measure flexmap.h5 -o my-phantom.json
+      cbctcal phantom diff my-phantom.json my-phantom-after-knock.json
+    """
+
+
+@phantom_group.command(name="measure")
+@click.argument("flexmap", type=click.Path(path_type=Path))
+@common_options
+def phantom_measure(flexmap, output, force, quiet, as_json):
+    """Write the BBs measured in FLEXMAP (from `calibrate --refine-phantom`) as a phantom file.
+
+    The file (schema cbctcal-phantom, kind bb-list, in the phantom's own frame) keeps the tube,
+    wires, materials and pose of the phantom it was measured from, adds each BB's one-sigma
+    uncertainty (std_mm), and can be given as --phantom to detect and calibrate later scans.
+
+    \b
+    Example:
+      cbctcal phantom measure flexmap.h5 -o my-phantom.json
+      cbctcal calibrate bbs_next_week.h5 --phantom my-phantom.json -o flexmap2.h5
+    """
+    from .phantom_measure import write_measured_phantom
+
+    summary = write_measured_phantom(flexmap, output, force=force)
+    report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal phantom measure -> {output}")
+
+
+@phantom_group.command(name="diff")
+@click.argument("a")
+@click.argument("b")
+@click.option("--tol", "tol_mm", default=0.05, show_default=True, type=float,
+              help="A BB moved if its displacement exceeds this (mm) and 3 sigma of the files' uncertainties.")
+@click.option("--json", "as_json", is_flag=True, help="Print a machine-readable summary on stdout.")
+@click.option("--quiet", "-q", is_flag=True, help="Print nothing; the exit status says (1 if a BB moved).")
+def phantom_diff(a, b, tol_mm, as_json, quiet):
+    """Show which BBs moved between phantom files A and B (after a robust rigid alignment).
+
+    Exit status 0 when no BB moved, 1 when some did, 2 on bad input.
+
+    \b
+    Example:
+      cbctcal phantom diff my-phantom.json my-phantom-after-knock.json
+      cbctcal phantom diff cho24 my-phantom.json --tol 0.1 --json | jq .moved
+    """
+    from .phantom import load_phantom
+    from .phantom_measure import phantom_diff as diff
+
+    d = diff(load_phantom(a), load_phantom(b), tol_mm=tol_mm)
+    if as_json:
+        click.echo(json.dumps({"cbctcal_version": __version__, **d}, indent=2, default=float))
+    elif not quiet:
+        click.echo(f"{d['a']} -> {d['b']}: aligned on {d['alignment']['reference_bbs']} BBs "
+                   f"(rotation {d['alignment']['rotation_deg']:.4f} deg); RMS of the others "
+                   f"{d['rms_distance_mm']:.4f} mm; tolerance {tol_mm:g} mm and 3 sigma")
+        click.echo(f"{'BB':>3} {'label':>7} {'dx':>8} {'dy':>8} {'dz':>8} {'|d| mm':>8} {'sigma':>7} {'moved':>6}")
+        for r in d["bbs"]:
+            dx, dy, dz = r["displacement_mm"]
+            click.echo(f"{r['bb']:>3} {str(tuple(r['label'])):>7} {dx:>8.4f} {dy:>8.4f} {dz:>8.4f} "
+                       f"{r['distance_mm']:>8.4f} {r['sigma_mm']:>7.4f} {'MOVED' if r['moved'] else '':>6}")
+        click.echo(f"moved: {', '.join(map(str, d['moved'])) or 'none'}")
+    sys.exit(1 if d["moved"] else 0)
 
 
 if __name__ == "__main__":  # pragma: no cover

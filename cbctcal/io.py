@@ -468,6 +468,10 @@ class FlexmapFile:
     truth: Truth | None = None
     bbs_file: str = ""
     provenance: dict = field(default_factory=dict)
+    #: ``calibrate --refine-phantom``: the measured BBs (keys ``points`` (M, 3) calibration frame,
+    #: ``cov`` (M, 3, 3), ``std`` (M, 3), ``nominal_points``, ``labels``, ``gauge``, ``report``,
+    #: ``residual_px`` and ``excluded`` (N, M)); None otherwise.
+    measured_phantom: dict | None = None
 
 
 def write_flexmap(path: str | Path, fm: FlexmapFile, *, force: bool = False, command: str | None = None) -> None:
@@ -508,6 +512,31 @@ def write_flexmap(path: str | Path, fm: FlexmapFile, *, force: bool = False, com
         vg = c.create_group("per_view")
         for k, v in fm.per_view.items():
             put(vg, k, np.asarray(v), fm.per_view_units.get(k, "mm"))
+        if fm.measured_phantom is not None:
+            _write_measured_phantom(f.create_group("phantom_measured"), fm.measured_phantom)
+
+
+def _write_measured_phantom(g: h5py.Group, mp: dict) -> None:
+    g.attrs["gauge"] = str(mp["gauge"])
+    g.attrs["report"] = json.dumps(mp["report"], default=float)
+    put(g, "bb_positions", np.asarray(mp["points"], float), "mm",
+        description="measured BB centres, calibration frame (the input phantom as placed)")
+    put(g, "bb_positions_nominal", np.asarray(mp["nominal_points"], float), "mm",
+        description="the input phantom's BB centres, same frame")
+    put(g, "bb_std", np.asarray(mp["std"], float), "mm", description="one-sigma per coordinate")
+    put(g, "bb_cov", np.asarray(mp["cov"], float), "mm^2", description="3x3 covariance per BB")
+    put(g, "bb_labels", np.asarray(mp["labels"], np.int32), "1")
+    put(g, "residual", np.asarray(mp["residual_px"], float), "px",
+        description="2-D reprojection residual of every observation (views x BBs), NaN where not observed")
+    put(g, "excluded", np.asarray(mp["excluded"], np.int8), "1",
+        description="1 where an observation did not fit and was excluded")
+
+
+def _read_measured_phantom(g: h5py.Group, p: str) -> dict:
+    return {"points": _get(g, "bb_positions", p), "nominal_points": _get(g, "bb_positions_nominal", p),
+            "std": _get(g, "bb_std", p), "cov": _get(g, "bb_cov", p), "labels": _get(g, "bb_labels", p).astype(int),
+            "residual_px": _get(g, "residual", p), "excluded": _get(g, "excluded", p).astype(bool),
+            "gauge": str(g.attrs.get("gauge", "")), "report": json.loads(g.attrs.get("report", "{}"))}
 
 
 def read_flexmap(path: str | Path) -> FlexmapFile:
@@ -533,7 +562,8 @@ def read_flexmap(path: str | Path) -> FlexmapFile:
             json.loads(c.attrs.get("summary", "{}")), per_view, units, acc, json.loads(c.attrs.get("details", "{}")),
             read_phantom(f["phantom"], p) if "phantom" in f else None,
             _read_truth(f["truth"], p) if "truth" in f else None,
-            str(f.attrs.get("bbs_file", "")), provenance(f))
+            str(f.attrs.get("bbs_file", "")), provenance(f),
+            _read_measured_phantom(f["phantom_measured"], p) if "phantom_measured" in f else None)
 
 
 # --------------------------------------------------------------------------------------------

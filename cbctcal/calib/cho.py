@@ -59,7 +59,7 @@ def ring_structure(points: np.ndarray, labels: np.ndarray) -> RingStructure:
         for b in r:
             d = points[b] - c[ri]
             az[b] = np.arctan2(d @ e2, d @ e1)
-    tol = 1e-3
+    tol = 0.02  # rad (1 mm at 50 mm): pairs survive a measured phantom whose BBs are a little off
 
     def same(a, b):
         return abs((a - b + np.pi) % (2 * np.pi) - np.pi) < tol

@@ -98,7 +98,7 @@ def accuracy(cal: Orbit, truth: Orbit, nominal: Orbit, *, views=None, grid=None,
     out["reprojection_px"] = {"rms": float(px), "max": float(np.sqrt(np.max(np.sum(d ** 2, -1)))), "units": "px"}
     out["reprojection_mm_iso"] = {"rms": float(px * pitch * mag), "units": "mm"}
     out["alignment"] = {"rotation_deg": float(np.degrees(np.arccos(np.clip((np.trace(q) - 1) / 2, -1, 1)))),
-                        "translation_mm": [float(x) for x in t]}
+                        "translation_mm": [float(x) for x in t], "matrix": q.tolist()}
     if pose is not None:
         rp = q @ pose.rotation
         op = q @ np.asarray(pose.offset, float) + t

@@ -1,0 +1,524 @@
+"""Phantom self-calibration: joint bundle adjustment of every view's 9 parameters and the BB positions.
+
+Unknowns: ``N x 9`` RTK parameters (mm, rad) and ``M x 3`` BB centres (mm, calibration frame).
+Residuals: each observed BB's sigma-normalised reprojection error (u, v). The problem has an exact
+7-DOF gauge freedom: a rigid motion of the whole scene (6) and a scale about the origin (1) -
+scaling every BB and every camera centre by ``s`` with the rotations, SDD and piercing point
+unchanged leaves every image identical, because the pinhole image ``K R (X - C)`` is invariant
+under ``X, C -> s X, s C``. The gauge is fixed explicitly by 7 constraint rows (weighted residuals,
+exactly satisfied at the optimum because the data have no gradient along the gauge):
+
+* centroid: the mean of the measured BBs equals the mean of the nominal BBs (3 rows);
+* orientation: the best-fit (Procrustes) rotation from the nominal to the measured BBs is the
+  identity, i.e. ``sum_b (X0_b - c0) x X_b = 0`` (3 rows, linear once the centroid is fixed);
+* scale: one known distance - by default the distance between the two ring centroids (the nominal
+  ring separation), or ``|X_I - X_J| = D`` for a pair of BBs measured by the user (1 row).
+
+The Jacobian is sparse (each observation touches its view's 9 parameters and its BB's 3
+coordinates); the optimiser is ``scipy.optimize.least_squares`` (trust region reflective, LSMR
+inner solver, Huber loss). Standard errors come from the normal matrix by the Schur complement on
+the BB block (block-diagonal 9x9 camera blocks), with the gauge rows at a large weight (their
+artificial uncertainty along the gauge is then ~1e-12 mm^2).
+
+Outliers: after the robust fit, observations whose 2-D normalised residual exceeds ``outlier_k``
+times the robust residual scale are excluded and the fit is repeated; excluded observations are
+reported per BB (a BB knocked loose part-way through the scan: a run of views) and per view (a
+wrong label), never absorbed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+import scipy.sparse as sp
+from scipy.optimize import least_squares
+
+from .common import CalibrationError, Observations
+from .fastproj import _rotations, detector_vector
+
+#: Weight of the gauge rows during the optimisation (per mm) and for the covariance.
+GAUGE_WEIGHT = 1e3
+GAUGE_WEIGHT_COV = 1e7
+
+
+@numba.njit(cache=True, nogil=True)
+def _bundle_eval(params, pts, vi, bi, uv, wsig, det, jac):
+    """Residuals (2K,) and, if ``jac``, Jacobian values (2K, 12): 9 camera then 3 BB columns."""
+    k_obs = vi.shape[0]
+    n = params.shape[0]
+    res = np.empty(2 * k_obs)
+    jv = np.zeros((2 * k_obs, 12)) if jac else np.zeros((1, 12))
+    gy = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    gx = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+    rs = np.empty((n, 3, 3))
+    dgs = np.empty((n, 3, 3))
+    douts = np.empty((n, 3, 3))
+    for v in range(n):
+        rz, rx, ry = _rotations(params[v, 2], params[v, 5], params[v, 6])
+        r = rz @ rx @ ry
+        rs[v] = r
+        dgs[v] = r @ gy
+        douts[v] = rz @ gx @ rx @ ry
+    ou, ov, pu, pv = det[0], det[1], det[2], det[3]
+    ok = True
+    for k in range(k_obs):
+        v = vi[k]
+        b = bi[k]
+        p = params[v]
+        sid, sdd, px, py, sx, sy = p[0], p[1], p[3], p[4], p[7], p[8]
+        r = rs[v]
+        x0, x1, x2 = pts[b, 0], pts[b, 1], pts[b, 2]
+        xr0 = r[0, 0] * x0 + r[0, 1] * x1 + r[0, 2] * x2
+        xr1 = r[1, 0] * x0 + r[1, 1] * x1 + r[1, 2] * x2
+        xr2 = r[2, 0] * x0 + r[2, 1] * x1 + r[2, 2] * x2
+        dx, dy = xr0 - sx, xr1 - sy
+        depth = sid - xr2
+        if depth <= 0.0:
+            ok = False
+            depth = 1e-9
+        inv = 1.0 / depth
+        a = sdd * inv
+        w = wsig[k]
+        res[2 * k] = ((a * dx + sx - px - ou) / pu - uv[k, 0]) * w
+        res[2 * k + 1] = ((a * dy + sy - py - ov) / pv - uv[k, 1]) * w
+        if jac:
+            wu, wv = w / pu, w / pv
+            du0, du2 = a, a * dx * inv
+            dv1, dv2 = a, a * dy * inv
+            for col in (2, 5):
+                mat = dgs[v] if col == 2 else douts[v]
+                e0 = mat[0, 0] * x0 + mat[0, 1] * x1 + mat[0, 2] * x2
+                e1 = mat[1, 0] * x0 + mat[1, 1] * x1 + mat[1, 2] * x2
+                e2 = mat[2, 0] * x0 + mat[2, 1] * x1 + mat[2, 2] * x2
+                jv[2 * k, col] = (du0 * e0 + du2 * e2) * wu
+                jv[2 * k + 1, col] = (dv1 * e1 + dv2 * e2) * wv
+            jv[2 * k, 6] = du0 * xr1 * wu
+            jv[2 * k + 1, 6] = -dv1 * xr0 * wv
+            jv[2 * k, 0] = -a * dx * inv * wu
+            jv[2 * k + 1, 0] = -a * dy * inv * wv
+            jv[2 * k, 1] = dx * inv * wu
+            jv[2 * k + 1, 1] = dy * inv * wv
+            jv[2 * k, 3] = -wu
+            jv[2 * k + 1, 4] = -wv
+            jv[2 * k, 7] = (1.0 - a) * wu
+            jv[2 * k + 1, 8] = (1.0 - a) * wv
+            # d(u, v)/dX = d(u, v)/dX_r @ R
+            for c in range(3):
+                jv[2 * k, 9 + c] = (du0 * r[0, c] + du2 * r[2, c]) * wu
+                jv[2 * k + 1, 9 + c] = (dv1 * r[1, c] + dv2 * r[2, c]) * wv
+    return res, jv, ok
+
+
+@dataclass
+class Gauge:
+    """The explicit gauge: nominal BB positions (centroid, orientation) and one known distance.
+
+    ``pair`` is ``None`` for the ring-centroid separation (``rings``: BB indices of ring 0 and
+    ring 1), else ``(i, j)``; ``distance`` in mm.
+    """
+
+    ref: np.ndarray
+    distance: float
+    pair: tuple[int, int] | None = None
+    rings: tuple[np.ndarray, np.ndarray] | None = None
+
+    @classmethod
+    def default(cls, ref: np.ndarray, labels: np.ndarray, known_distance=None) -> "Gauge":
+        ref = np.asarray(ref, float)
+        m = len(ref)
+        if known_distance is not None:
+            i, j, d = known_distance
+            i, j = int(i), int(j)
+            if not (0 <= i < m and 0 <= j < m) or i == j:
+                raise CalibrationError(f"--known-distance: BB indices must be two different BBs in 0..{m - 1}")
+            if not (np.isfinite(d) and d > 0):
+                raise CalibrationError(f"--known-distance: the distance must be positive, got {d}")
+            return cls(ref, float(d), (i, j))
+        r0, r1 = np.flatnonzero(labels[:, 0] == 0), np.flatnonzero(labels[:, 0] == 1)
+        if len(r0) < 2 or len(r1) < 2:
+            raise CalibrationError("the phantom has no two rings to take the scale from; give --known-distance I J MM")
+        sep = float(np.linalg.norm(ref[r1].mean(0) - ref[r0].mean(0)))
+        return cls(ref, sep, None, (r0, r1))
+
+    def describe(self) -> str:
+        if self.pair is None:
+            return f"centroid and orientation of the nominal BBs; scale: ring separation {self.distance:.4f} mm"
+        return (f"centroid and orientation of the nominal BBs; scale: |BB {self.pair[0]} - BB {self.pair[1]}| = "
+                f"{self.distance:.4f} mm")
+
+    def residuals(self, x: np.ndarray) -> np.ndarray:
+        """The 7 constraint values (mm, mm^2 / mm-scaled) at BB positions ``x`` (M, 3)."""
+        m = len(self.ref)
+        c0 = self.ref.mean(0)
+        cen = x.mean(0) - c0
+        rot = np.sum(np.cross(self.ref - c0, x), 0) / (m * self._spread())
+        return np.concatenate([cen, rot, [self._distance(x) - self.distance]])
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        """(7, 3M) derivatives of :meth:`residuals`."""
+        m = len(self.ref)
+        g = np.zeros((7, m, 3))
+        for a in range(3):
+            g[a, :, a] = 1.0 / m
+        d = (self.ref - self.ref.mean(0)) / (m * self._spread())
+        # d/dX_b of sum_b d_b x X_b: row a of [d_b]_x
+        for b in range(m):
+            dx = np.array([[0, -d[b, 2], d[b, 1]], [d[b, 2], 0, -d[b, 0]], [-d[b, 1], d[b, 0], 0]])
+            g[3:6, b, :] = dx
+        if self.pair is None:
+            r0, r1 = self.rings
+            e = x[r1].mean(0) - x[r0].mean(0)
+            e /= np.linalg.norm(e)
+            g[6, r1, :] += e / len(r1)
+            g[6, r0, :] -= e / len(r0)
+        else:
+            i, j = self.pair
+            e = x[i] - x[j]
+            e /= np.linalg.norm(e)
+            g[6, i, :] += e
+            g[6, j, :] -= e
+        return g.reshape(7, 3 * m)
+
+    def _spread(self) -> float:
+        return float(np.sqrt(np.mean(np.sum((self.ref - self.ref.mean(0)) ** 2, 1))))
+
+    def _distance(self, x: np.ndarray) -> float:
+        if self.pair is None:
+            r0, r1 = self.rings
+            return float(np.linalg.norm(x[r1].mean(0) - x[r0].mean(0)))
+        i, j = self.pair
+        return float(np.linalg.norm(x[i] - x[j]))
+
+
+@dataclass
+class BundleResult:
+    """Output of :func:`bundle_adjust`.
+
+    params : (N, 9) per-view parameters (views not calibrated keep ``params0``).
+    points : (M, 3) measured BB positions, calibration frame, mm; points_cov : (M, 3, 3) mm^2.
+    view_cov : (N, 9, 9) per-view covariance (marginal over the BB positions).
+    excluded : (N, M) observations excluded as not fitting; residual_px : (N, M) 2-D residual.
+    report : outliers per BB and per view (JSON-serialisable); info : optimiser figures.
+    """
+
+    params: np.ndarray
+    points: np.ndarray
+    points_cov: np.ndarray
+    view_cov: np.ndarray
+    excluded: np.ndarray
+    residual_px: np.ndarray
+    chi2: np.ndarray
+    n_used: np.ndarray
+    gauge: Gauge
+    report: dict = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
+
+    @property
+    def points_std(self) -> np.ndarray:
+        return np.sqrt(np.maximum(np.diagonal(self.points_cov, axis1=1, axis2=2), 0))
+
+
+class _Problem:
+    """Residual and sparse Jacobian of the joint problem over the views ``views`` and observations ``use``."""
+
+    def __init__(self, obs: Observations, views: np.ndarray, use: np.ndarray, gauge: Gauge, gauge_weight: float):
+        self.obs, self.gauge, self.gw = obs, gauge, gauge_weight
+        self.views = views
+        self.nv, self.m = len(views), obs.points.shape[0]
+        sel = use[views]
+        vloc, b = np.nonzero(sel)
+        self.vi, self.bi = vloc.astype(np.int64), b.astype(np.int64)
+        gv = views[vloc]
+        self.uv = np.ascontiguousarray(obs.uv[gv, b], float)
+        self.wsig = np.ascontiguousarray(1.0 / obs.sigma[gv, b], float)
+        self.det = detector_vector(obs.detector)
+        k = len(self.vi)
+        self.k = k
+        ncam = 9 * self.nv
+        self.n = ncam + 3 * self.m
+        cols = np.concatenate([9 * self.vi[:, None] + np.arange(9), ncam + 3 * self.bi[:, None] + np.arange(3)], 1)
+        data_cols = np.repeat(cols, 2, axis=0)  # (2K, 12)
+        gauge_cols = np.tile(np.arange(ncam, self.n), (7, 1))
+        self.indices = np.concatenate([data_cols.ravel(), gauge_cols.ravel()]).astype(np.int32)
+        nnz_rows = np.concatenate([np.full(2 * k, 12), np.full(7, 3 * self.m)])
+        self.indptr = np.concatenate([[0], np.cumsum(nnz_rows)]).astype(np.int32)
+        self.shape = (2 * k + 7, self.n)
+
+    def split(self, x):
+        return x[: 9 * self.nv].reshape(self.nv, 9), x[9 * self.nv:].reshape(self.m, 3)
+
+    def fun(self, x):
+        p, pts = self.split(x)
+        r, _, ok = _bundle_eval(p, pts, self.vi, self.bi, self.uv, self.wsig, self.det, False)
+        if not ok:
+            r = np.full_like(r, 1e6)
+        return np.concatenate([r, self.gw * self.gauge.residuals(pts)])
+
+    def jac(self, x, *_):
+        p, pts = self.split(x)
+        _, jv, _ = _bundle_eval(p, pts, self.vi, self.bi, self.uv, self.wsig, self.det, True)
+        data = np.concatenate([jv.ravel(), (self.gw * self.gauge.jacobian(pts)).ravel()])
+        return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)
+
+    def sparsity(self):
+        return sp.csr_matrix((np.ones(len(self.indices)), self.indices, self.indptr), shape=self.shape)
+
+    def blocks(self, x):
+        """Per-observation Jacobian values (2K, 12) at x (no robust weights)."""
+        p, pts = self.split(x)
+        return _bundle_eval(p, pts, self.vi, self.bi, self.uv, self.wsig, self.det, True)[1]
+
+
+def _covariance(prob: _Problem, x: np.ndarray):
+    """Schur complement on the BB block: (cov of BBs (M, 3, 3), per-view cov (nv, 9, 9))."""
+    jv = prob.blocks(x)
+    jc, jp = jv[:, :9], jv[:, 9:]
+    rows_v = np.repeat(prob.vi, 2)
+    rows_b = np.repeat(prob.bi, 2)
+    nv, m = prob.nv, prob.m
+    u = np.zeros((nv, 9, 9))
+    np.add.at(u, rows_v, jc[:, :, None] * jc[:, None, :])
+    # W_v: (nv, 9, 3M)
+    w = np.zeros((nv, 9, m, 3))
+    np.add.at(w, (rows_v, slice(None), rows_b), jc[:, :, None] * jp[:, None, :])
+    w = w.reshape(nv, 9, 3 * m)
+    vmat = np.zeros((m, 3, 3))
+    np.add.at(vmat, rows_b, jp[:, :, None] * jp[:, None, :])
+    big = np.zeros((3 * m, 3 * m))
+    for b in range(m):
+        big[3 * b:3 * b + 3, 3 * b:3 * b + 3] = vmat[b]
+    _, pts = prob.split(x)
+    g = GAUGE_WEIGHT_COV * prob.gauge.jacobian(pts)
+    big += g.T @ g
+    try:
+        uinv = np.linalg.inv(u)
+    except np.linalg.LinAlgError:
+        uinv = np.linalg.pinv(u)
+    uw = uinv @ w  # (nv, 9, 3M)
+    s = big - np.einsum("vai,vaj->ij", w, uw)
+    sc = np.sqrt(np.abs(np.diag(s)))
+    sc[sc == 0] = 1.0
+    s_inv = np.linalg.pinv(s / np.outer(sc, sc), rcond=1e-15, hermitian=True) / np.outer(sc, sc)
+    cov_pts = np.stack([s_inv[3 * b:3 * b + 3, 3 * b:3 * b + 3] for b in range(m)])
+    cov_v = uinv + np.einsum("vai,ij,vbj->vab", uw, s_inv, uw)
+    return cov_pts, cov_v
+
+
+def bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gauge | None = None,
+                  known_distance=None, robust: bool = True, outlier_k: float = 5.0, max_rounds: int = 3,
+                  huber: float = 3.0, polish: bool = True) -> BundleResult:
+    """Joint adjustment of the views ``views`` (bool (N,)) and the BB positions, from ``params0``
+    (per-view solutions) and the nominal phantom ``obs.points``. See the module docstring."""
+    views = np.flatnonzero(np.asarray(views, bool))
+    if len(views) < 3:
+        raise CalibrationError(f"phantom refinement needs at least 3 calibrated views, got {len(views)}")
+    gauge = gauge or Gauge.default(obs.points, obs.labels, known_distance)
+    n, m = obs.n_views, obs.points.shape[0]
+    seen = obs.mask[views].sum(0)
+    if np.any(seen < 3):
+        b = int(np.argmin(seen))
+        raise CalibrationError(f"BB {b} is seen in {int(seen[b])} calibrated views; phantom refinement needs >= 3 per BB")
+    use = obs.mask.copy()
+    use[~np.isin(np.arange(n), views)] = False
+    x = np.concatenate([np.asarray(params0, float)[views].ravel(), np.asarray(obs.points, float).ravel()])
+    info = {"rounds": [], "gauge": gauge.describe()}
+    excluded = np.zeros((n, m), bool)
+    moved: dict = {}
+    # Residual scale at the start (per-view solutions, nominal BBs), in units of the stated sigmas.
+    # Started from the drawing, every residual is large (the phantom is what is wrong); a gross
+    # outlier (a wrong label, a BB that moved) is large even against that scale.
+    norm0 = _norm_residuals(obs, views, np.asarray(params0, float)[views], np.asarray(obs.points, float), use)
+    scale = _robust_scale(norm0)
+    if robust:
+        excluded[views] = np.nan_to_num(norm0, nan=0.0) > 10 * outlier_k * max(scale, 1.0)
+    for rnd in range(max_rounds):
+        prob = _Problem(obs, views, use & ~excluded, gauge, GAUGE_WEIGHT)
+        # Huber loss at ``huber`` times the residual scale of the round before (the first round's
+        # scale is that of the drawing's misfit, so the phantom's error is not taken for outliers)
+        loss = "huber" if robust else "linear"
+        res = least_squares(prob.fun, x, jac=prob.jac, method="trf", tr_solver="lsmr", x_scale="jac",
+                            loss=loss, f_scale=huber * max(scale, 1.0), xtol=1e-10, ftol=1e-10, gtol=1e-10,
+                            max_nfev=100 if rnd == 0 else 30, tr_options={"atol": 1e-12, "btol": 1e-12})
+        x = res.x
+        p, pts = prob.split(x)
+        # residuals of every observation of the calibrated views (excluded ones included)
+        norm = _norm_residuals(obs, views, p, pts, use)
+        scale = _robust_scale(np.where(excluded[views], np.nan, norm))
+        thr = outlier_k * max(scale, 1.0)
+        new = np.zeros((n, m), bool)
+        new[views], moved = _exclusions(obs, views, p, pts, use, norm, thr, scale, prob.det) if robust else (
+            np.nan_to_num(norm, nan=0.0) > thr, {})
+        info["rounds"].append({"loss": loss, "nfev": int(res.nfev), "status": int(res.status),
+                               "cost": float(res.cost), "excluded": int(new.sum()), "residual_scale": scale})
+        if np.array_equal(new, excluded):
+            break
+        excluded = new
+    prob = _Problem(obs, views, use & ~excluded, gauge, GAUGE_WEIGHT)
+    p, pts = prob.split(x)
+    if polish:
+        # The inexact (LSMR) trust-region steps get the BB positions right but stop early along the
+        # views' near-null directions (along-beam positions, tilts: flat cost, ftol). With the BBs
+        # fixed, each view is an independent 9-parameter problem: finish it exactly (per-view LM).
+        from .refine import refine_view
+
+        keep = use & ~excluded
+        for k, v in enumerate(views):
+            mk = keep[v]
+            try:
+                pv, _, _, _, ok = refine_view(p[k], obs.uv[v, mk], obs.sigma[v, mk], pts[mk], obs.detector,
+                                              robust=robust)
+            except Exception:
+                ok = False
+            if ok:
+                p[k] = pv
+        x = np.concatenate([p.ravel(), pts.ravel()])
+    cov_pts, cov_v = _covariance(prob, x)
+    params = np.array(params0, float).copy()
+    params[views] = p
+    view_cov = np.full((n, 9, 9), np.nan)
+    view_cov[views] = cov_v
+    resid = np.full((n, m), np.nan)
+    r2 = _residuals_2d(obs, views, p, pts)
+    resid[views] = np.where(use[views], np.sqrt(np.sum(r2 ** 2, -1)), np.nan)
+    z2 = np.where(use & ~excluded, (resid / np.where(obs.mask, obs.sigma, 1.0)) ** 2, 0.0)
+    chi2 = np.where(np.isin(np.arange(n), views), np.nansum(z2, 1), np.nan)
+    n_used = (use & ~excluded).sum(1)
+    info["gauge_residuals"] = [float(v) for v in gauge.residuals(pts)]
+    info["chi2_per_dof"] = float(np.nansum(z2) / max(2 * n_used.sum() - 9 * len(views) - 3 * m + 7, 1))
+    report = outlier_report(excluded, views, obs.labels)
+    for d in report["bbs"]:
+        if d["bb"] in moved:
+            d.update(moved[d["bb"]])
+            d["does_not_fit"] = True
+    report["bbs_not_fitting"] = [d["bb"] for d in report["bbs"] if d["does_not_fit"]]
+    report["bbs_moved"] = {str(b): v for b, v in moved.items()}
+    return BundleResult(params, pts, cov_pts, view_cov, excluded, resid, chi2, n_used, gauge, report, info)
+
+
+def _exclusions(obs, views, p, pts, use, norm, thr, scale, det, *, min_seg: int = 3):
+    """Observations to exclude (len(views), M) and the BBs found to have moved during the scan.
+
+    Each observation above ``thr`` is excluded; but a BB with more than 20 % of its observations
+    above it is first tested for a change point (it was knocked to a new place part-way through
+    the scan, in acquisition = view order): the split that lowers its chi2 most, with each part's
+    position fitted (linearised, views fixed). If the split explains the misfit, the part with fewer
+    views is excluded as a whole and the move reported; otherwise at most half of the BB's
+    observations (the worst) are excluded, so that no BB loses its support.
+    """
+    bad = np.nan_to_num(norm, nan=0.0) > thr
+    out = bad.copy()
+    moved: dict = {}
+    used = use[views]
+    for b in range(norm.shape[1]):
+        nb = int(used[:, b].sum())
+        if nb == 0 or bad[:, b].sum() <= 0.2 * nb:
+            continue
+        cp = _change_point(obs, views, p, pts, b, used[:, b], det, min_seg)
+        if cp is not None and cp["chi2_all"] - cp["chi2_split"] > max(100 * max(scale, 1.0) ** 2,
+                                                                     0.5 * cp["chi2_all"]):
+            loc = np.flatnonzero(used[:, b])
+            before, after = loc[:cp["k"]], loc[cp["k"]:]
+            minority = after if len(after) <= len(before) else before
+            keep = before if minority is after else after
+            out[:, b] = False
+            out[minority, b] = True  # the kept part is judged again once its own position is fitted
+            moved[b] = {"moved_at_view": int(views[after[0]]), "moved_by_mm": cp["shift_mm"],
+                        "kept_views": [int(views[keep[0]]), int(views[keep[-1]])]}
+        elif bad[:, b].sum() > 0.5 * nb:
+            loc = np.flatnonzero(used[:, b])
+            worst = loc[np.argsort(-norm[loc, b])[: nb // 2]]
+            out[:, b] = False
+            out[worst, b] = True
+    return out, moved
+
+
+def _change_point(obs, views, p, pts, b, used_b, det, min_seg):
+    """Best single change point of BB ``b``'s position over its observed views (linearised)."""
+    loc = np.flatnonzero(used_b)
+    k_obs = len(loc)
+    if k_obs < 2 * min_seg:
+        return None
+    g_views = views[loc]
+    r, jv, ok = _bundle_eval(p, pts, loc.astype(np.int64), np.full(k_obs, b, np.int64),
+                             np.ascontiguousarray(obs.uv[g_views, b]), np.ascontiguousarray(1.0 / obs.sigma[g_views, b]),
+                             det, True)
+    if not ok:
+        return None
+    j = jv[:, 9:].reshape(k_obs, 2, 3)
+    r = r.reshape(k_obs, 2)
+    a = np.einsum("kai,kaj->kij", j, j)
+    g = np.einsum("kai,ka->ki", j, r)
+    rr = np.sum(r ** 2, 1)
+    ca = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(a, 0)])
+    cg = np.concatenate([np.zeros((1, 3)), np.cumsum(g, 0)])
+    cr = np.concatenate([[0.0], np.cumsum(rr)])
+
+    def seg(lo, hi):
+        aa, gg = ca[hi] - ca[lo], cg[hi] - cg[lo]
+        d = -np.linalg.solve(aa + 1e-12 * np.eye(3), gg)
+        return cr[hi] - cr[lo] + gg @ d, d
+
+    chi_all, _ = seg(0, k_obs)
+    best = None
+    for k in range(min_seg, k_obs - min_seg + 1):
+        c1, d1 = seg(0, k)
+        c2, d2 = seg(k, k_obs)
+        if best is None or c1 + c2 < best[0]:
+            best = (c1 + c2, k, d1, d2)
+    return {"chi2_all": float(chi_all), "chi2_split": float(best[0]), "k": int(best[1]),
+            "shift_mm": float(np.linalg.norm(best[3] - best[2]))}
+
+
+def _norm_residuals(obs, views, p, pts, use) -> np.ndarray:
+    """(len(views), M) 2-D residual norm / sigma; NaN where not observed."""
+    r2 = _residuals_2d(obs, views, p, pts)
+    norm = np.sqrt(np.sum(r2 ** 2, -1)) / np.where(obs.mask[views], obs.sigma[views], 1.0)
+    return np.where(use[views], norm, np.nan)
+
+
+def _robust_scale(norm: np.ndarray) -> float:
+    """Scale of 2-D normalised residuals from their median (median of chi2_2 is 2 ln 2)."""
+    v = norm[np.isfinite(norm)]
+    return float(np.sqrt(np.median(v ** 2) / (2 * np.log(2)))) if v.size else 1.0
+
+
+def _residuals_2d(obs: Observations, views: np.ndarray, p: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    from ..geometry import project_with_jacobian
+
+    pred = project_with_jacobian(p, obs.detector, pts, jacobian=False)
+    return pred - obs.uv[views]
+
+
+def _runs(idx: np.ndarray) -> list[list[int]]:
+    out: list[list[int]] = []
+    for i in idx:
+        if out and i == out[-1][1] + 1:
+            out[-1][1] = int(i)
+        else:
+            out.append([int(i), int(i)])
+    return out
+
+
+def outlier_report(excluded: np.ndarray, views: np.ndarray, labels: np.ndarray, *,
+                   bb_fraction: float = 0.05, min_view: int = 2) -> dict:
+    """Excluded observations per BB (with the runs of views) and per view (JSON-serialisable).
+
+    A BB with more than ``bb_fraction`` of its observations excluded is reported as not fitting
+    (it moved during the scan, or is mislabelled often); a view with ``min_view`` or more excluded
+    BBs is reported (a wrong label swaps two BBs; a shaken view moves all).
+    """
+    n_obs = max(len(views), 1)
+    bbs = []
+    for b in np.flatnonzero(excluded.any(0)):
+        e = np.flatnonzero(excluded[:, b])
+        frac = len(e) / n_obs
+        bbs.append({"bb": int(b), "label": [int(x) for x in labels[b]], "excluded_views": int(len(e)),
+                    "fraction": float(frac), "view_runs": _runs(e)[:20],
+                    "does_not_fit": bool(frac > bb_fraction)})
+    vws = [{"view": int(v), "excluded_bbs": [int(b) for b in np.flatnonzero(excluded[v])]}
+           for v in np.flatnonzero(excluded.sum(1) >= min_view)]
+    return {"excluded_observations": int(excluded.sum()), "bbs": bbs, "views": vws,
+            "bbs_not_fitting": [d["bb"] for d in bbs if d["does_not_fit"]],
+            "views_not_fitting": [d["view"] for d in vws]}

@@ -1,0 +1,243 @@
+"""Phantom self-calibration (calibrate --refine-phantom, phantom measure / diff) against known truth.
+
+BB centres are exact projections of a phantom whose BBs are displaced from the drawing, plus
+Gaussian noise; the calibration is given the drawing.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from cbctcal.calib.common import BAD_FLAGS, CalibrationError
+from cbctcal.calibrate import calibrate
+from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit, rotation_from_vector
+from cbctcal.phantom import load_phantom
+
+DET = Detector(512, 512, 0.8, 0.8)
+PH = load_phantom("cho24")
+X0 = PH.world_bbs()
+LAB = PH.bb_labels
+NOISE = 0.01
+
+
+def displaced(seed=5, rms=0.2):
+    rng = np.random.default_rng(seed)
+    return X0 + rng.normal(0, rms / np.sqrt(3), X0.shape)
+
+
+def scan(xt, n=48, seed=1, noise=NOISE, preset="linac"):
+    nom = circular_orbit(n, DET)
+    true = perturb_orbit(nom, FlexModel.preset(preset), seed)
+    uv = true.project(xt) + np.random.default_rng(seed + 50).normal(0, noise, (n, len(xt), 2))
+    return nom, true, uv, np.full(uv.shape[:2], noise)
+
+
+def in_gauge(xt, ref=X0, pair=None):
+    """The true BBs expressed in the gauge: centroid and Procrustes orientation of ``ref``; and the
+    scale of the known distance (ring separation of ``ref`` by default, or the pair's true one)."""
+    c0, ct = ref.mean(0), xt.mean(0)
+    u, _, vt = np.linalg.svd((xt - ct).T @ (ref - c0))
+    q = vt.T @ u.T
+    if pair is None:
+        sep = lambda x: np.linalg.norm(x[12:24].mean(0) - x[:12].mean(0))  # noqa: E731
+        k = sep(ref) / sep(xt)
+    else:
+        k = 1.0
+    return k * (xt - ct) @ q.T + c0
+
+
+@pytest.fixture(scope="module")
+def refined():
+    xt = displaced()
+    nom, true, uv, sig = scan(xt)
+    r = calibrate(uv, sig, LAB, X0, nom, refine_phantom=True, truth_orbit=true)
+    return xt, nom, true, uv, sig, r
+
+
+def test_recovers_known_displacements(refined):
+    xt, nom, true, uv, sig, r = refined
+    mp = r.phantom_measured
+    err = np.linalg.norm(mp["points"] - in_gauge(xt), axis=1)
+    assert np.linalg.norm(X0 - in_gauge(xt), axis=1).mean() > 0.1  # the drawing is 0.2 mm off
+    assert np.sqrt(np.mean(err ** 2)) < 0.01
+    z = (mp["points"] - in_gauge(xt)) / mp["std"]  # stated uncertainties are honest
+    assert 0.4 < z.std() < 1.8  # one realisation of 75 correlated values (5 runs: 1.15)
+    assert not np.any(r.fits.flags & BAD_FLAGS)
+    assert np.median(r.fits.chi2 / r.fits.dof) < 1.5  # residuals at the noise, not at 0.2 mm
+    # and the orbit is much better than with the drawing alone
+    plain = calibrate(uv, sig, LAB, X0, nom, truth_orbit=true, max_chi2_dof=np.inf, max_rms_px=np.inf)
+    for k in ("theta", "phi", "source_u", "detector_u"):
+        assert r.accuracy[k]["rms"] * 3 < plain.accuracy[k]["rms"], k
+    # (the default gauge takes the drawing's ring separation, which this phantom does not have:
+    # the scale error limits the held-out reprojection; see test_known_distance_sets_the_scale)
+    assert r.accuracy["reprojection_px"]["rms"] * 2 < plain.accuracy["reprojection_px"]["rms"]
+    rep = r.details["phantom_refinement"]
+    assert rep["bbs_not_fitting"] == [] and rep["excluded_observations"] <= 2
+
+
+def test_gauge_is_explicit_and_follows_a_rigid_motion_of_the_nominal(refined):
+    xt, nom, true, uv, sig, r = refined
+    pts = r.phantom_measured["points"]
+    # the constraints hold: centroid, orientation (sum of (X0 - c0) x X = 0) and the ring separation
+    assert np.allclose(pts.mean(0), X0.mean(0), atol=1e-6)
+    assert np.allclose(np.sum(np.cross(X0 - X0.mean(0), pts), 0), 0, atol=1e-4)
+    sep = np.linalg.norm(pts[12:24].mean(0) - pts[:12].mean(0))
+    assert abs(sep - 100.0) < 1e-6
+    # the nominal phantom moved rigidly: the same measured phantom, moved the same way
+    q = rotation_from_vector([0.02, -0.01, 0.015])
+    t = np.array([2.0, -1.0, 3.0])
+    moved = X0 @ q.T + t
+    r2 = calibrate(uv, sig, LAB, moved, nom, refine_phantom=True)
+    assert np.abs(r2.phantom_measured["points"] - (pts @ q.T + t)).max() < 2e-4
+
+
+def test_known_distance_sets_the_scale():
+    xt = displaced(seed=8)
+    nom, true, uv, sig = scan(xt, n=36, seed=2)
+    d_true = float(np.linalg.norm(xt[0] - xt[18]))
+    r = calibrate(uv, sig, LAB, X0, nom, refine_phantom=True, known_distance=(0, 18, d_true), truth_orbit=true)
+    pts = r.phantom_measured["points"]
+    assert abs(np.linalg.norm(pts[0] - pts[18]) - d_true) < 1e-6
+    assert np.sqrt(np.mean(np.sum((pts - in_gauge(xt, pair=(0, 18))) ** 2, 1))) < 0.01
+    # the default gauge assumes the drawing's ring separation; this phantom's differs, so its scale
+    # (and the along-beam positions of the orbit) are off by that ratio, the known distance is not
+    r_ring = calibrate(uv, sig, LAB, X0, nom, refine_phantom=True, truth_orbit=true)
+    sep_true = np.linalg.norm(xt[12:24].mean(0) - xt[:12].mean(0))
+    assert abs(sep_true - 100.0) > 0.01
+    assert r.accuracy["source_w"]["rms"] < r_ring.accuracy["source_w"]["rms"]
+    assert r.accuracy["reprojection_px"]["rms"] * 3 < r_ring.accuracy["reprojection_px"]["rms"]
+    perfect = calibrate(uv, sig, LAB, xt, nom, truth_orbit=true)
+    assert r.accuracy["reprojection_px"]["rms"] < 4 * perfect.accuracy["reprojection_px"]["rms"]  # 36 views
+    with pytest.raises(CalibrationError, match="known-distance"):
+        calibrate(uv, sig, LAB, X0, nom, refine_phantom=True, known_distance=(3, 3, 10.0))
+    with pytest.raises(CalibrationError, match="positive"):
+        calibrate(uv, sig, LAB, X0, nom, refine_phantom=True, known_distance=(0, 1, -1.0))
+
+
+def test_a_loose_bb_and_a_wrong_label_are_reported_not_absorbed():
+    xt = displaced(seed=9)
+    n = 48
+    nom = circular_orbit(n, DET)
+    true = perturb_orbit(nom, FlexModel.preset("linac"), 3)
+    uv = true.project(xt)
+    loose = xt.copy()
+    loose[5] += [0.0, 0.8, 0.6]  # BB 5 knocked 1 mm from view 30 on
+    uv[30:, 5] = true[30:].project(loose[5:6])[:, 0]
+    uv[12, [3, 4]] = uv[12, [4, 3]]  # view 12: two BBs' labels swapped
+    uv = uv + np.random.default_rng(4).normal(0, NOISE, uv.shape)
+    r = calibrate(uv, np.full(uv.shape[:2], NOISE), LAB, X0, nom, refine_phantom=True)
+    rep = r.details["phantom_refinement"]
+    assert 5 in rep["bbs_not_fitting"]
+    d5 = next(b for b in rep["bbs"] if b["bb"] == 5)
+    assert d5["view_runs"] == [[30, n - 1]]  # excluded from the knock on
+    assert d5["moved_at_view"] == 30 and abs(d5["moved_by_mm"] - 1.0) < 0.05
+    assert rep["bbs_not_fitting"] == [5]
+    assert 12 in rep["views_not_fitting"]
+    # not absorbed: BB 5 is measured where it was first, the others as if nothing happened
+    err = np.linalg.norm(r.phantom_measured["points"] - in_gauge(xt), axis=1)
+    assert err[5] < 0.02 and np.sqrt(np.mean(np.delete(err, 5) ** 2)) < 0.01
+    assert np.median(r.fits.chi2 / r.fits.dof) < 1.5
+
+
+def test_refine_phantom_bad_input():
+    nom, true, uv, sig = scan(displaced(), n=6)
+    with pytest.raises(CalibrationError, match="refine or smooth"):
+        calibrate(uv, sig, LAB, X0, nom, method="cho", refine_phantom=True)
+    with pytest.raises(CalibrationError, match="give both"):
+        calibrate(uv, sig, LAB, X0, nom, known_distance=(0, 1, 50.0))
+    uv2 = uv.copy()
+    uv2[:, 7] = np.nan  # a BB never seen cannot be measured
+    with pytest.raises(CalibrationError, match="BB 7"):
+        calibrate(uv2, sig, LAB, X0, nom, refine_phantom=True)
+
+
+# -- files and CLI ----------------------------------------------------------------------------
+
+def _bbs_file(tmp_path, xt, n=36):
+    from cbctcal.io import BBDetections, ScanInfo, Truth, write_bbs
+    from cbctcal.phantom import phantom_from_dict
+
+    nom, true, uv, sig = scan(xt, n=n, seed=6)
+    src = dict(PH.source)
+    src.pop("rings")
+    src.pop("markers")
+    src.update(kind="bb-list", name="cho24-displaced",
+               bbs=[{"position": list(p), "diameter": 2.0, "ring": int(l[0]), "index": int(l[1])}
+                    for p, l in zip(xt[:24], LAB[:24])],
+               markers=[{"position": list(xt[24]), "diameter": 3.0}])
+    truth_ph = phantom_from_dict(src)
+    det = BBDetections(uv, sig, np.zeros(sig.shape, int), LAB, np.ones(n, bool), "marker")
+    info = ScanInfo(tmp_path / "scan.h5", "intensity", 1e5, nom, truth_ph, Truth(true, true.project(xt)), {}, {})
+    p = tmp_path / "bbs.h5"
+    write_bbs(p, det, info, command="test")
+    return p
+
+
+def test_cli_refine_phantom_measure_and_diff(tmp_path):
+    from cbctcal.cli import main
+    from cbctcal.io import read_flexmap
+
+    xt = displaced(seed=11)
+    bbs = _bbs_file(tmp_path, xt)
+    run = CliRunner()
+    flex = tmp_path / "flex.h5"
+    # the BB file carries the true (displaced) phantom; calibrate against the drawing
+    r = run.invoke(main, ["calibrate", str(bbs), "--phantom", "cho24", "--refine-phantom", "-o", str(flex), "--json"])
+    assert r.exit_code == 0, r.output
+    head = json.loads(r.output)
+    assert head["phantom_refinement"]["bb_shift_rms_mm"] > 0.1
+    assert head["phantom_bbs_vs_truth_rms_mm"]["similarity"] < 0.01
+    fm = read_flexmap(flex)
+    assert fm.measured_phantom is not None and fm.measured_phantom["std"].shape == (25, 3)
+    assert fm.phantom.name == "cho24"
+    mine = tmp_path / "mine.json"
+    r = run.invoke(main, ["phantom", "measure", str(flex), "-o", str(mine), "--json"])
+    assert r.exit_code == 0, r.output
+    ph = load_phantom(mine)  # a phantom file like any other
+    assert ph.n_bbs == 25 and np.array_equal(ph.bb_labels, LAB)
+    assert np.sqrt(np.mean(np.sum((ph.world_bbs() - in_gauge(xt)) ** 2, 1))) < 0.01
+    d = json.loads(mine.read_text())
+    assert all(len(b["std_mm"]) == 3 and max(b["std_mm"]) < 0.01 for b in d["bbs"])
+    # the measured phantom serves a later scan: residuals at the noise without refining again
+    flex2 = tmp_path / "flex2.h5"
+    r = run.invoke(main, ["calibrate", str(bbs), "--phantom", str(mine), "-o", str(flex2), "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output)["views_good"] == 36
+    # diff: nothing moved against itself; a BB moved 0.3 mm is found
+    r = run.invoke(main, ["phantom", "diff", str(mine), str(mine)])
+    assert r.exit_code == 0 and "moved: none" in r.output
+    d["bbs"][7]["position"][2] += 0.3
+    knocked = tmp_path / "knocked.json"
+    knocked.write_text(json.dumps(d))
+    r = run.invoke(main, ["phantom", "diff", str(mine), str(knocked), "--json"])
+    assert r.exit_code == 1
+    out = json.loads(r.output)
+    assert out["moved"] == [7] and abs(out["bbs"][7]["distance_mm"] - 0.3) < 1e-3
+    # the drawing against the measured phantom: BBs a few tenths off (as simulated)
+    r = run.invoke(main, ["phantom", "diff", "cho24", str(mine), "--json", "--tol", "0.1"])
+    out = json.loads(r.output)
+    true_moved = np.flatnonzero(np.linalg.norm(X0 - in_gauge(xt), axis=1) > 0.15)
+    assert set(true_moved) <= set(out["moved"])
+
+
+def test_cli_phantom_bad_input(tmp_path):
+    from cbctcal.cli import main
+
+    xt = displaced(seed=12)
+    bbs = _bbs_file(tmp_path, xt, n=12)
+    run = CliRunner()
+    flex = tmp_path / "flex.h5"
+    r = run.invoke(main, ["calibrate", str(bbs), "-o", str(flex)])
+    assert r.exit_code == 0, r.output
+    r = run.invoke(main, ["phantom", "measure", str(flex), "-o", str(tmp_path / "x.json")])
+    assert r.exit_code == 2 and "--refine-phantom" in r.output and r.output.count("\n") == 1
+    r = run.invoke(main, ["calibrate", str(bbs), "--known-distance", "0", "1", "50", "-o", str(tmp_path / "y.h5")])
+    assert r.exit_code == 2 and "--refine-phantom" in r.output
+    r = run.invoke(main, ["calibrate", str(bbs), "--phantom", "example-bblist", "-o", str(tmp_path / "z.h5")])
+    assert r.exit_code == 2 and "other labels" in r.output
+    r = run.invoke(main, ["phantom", "diff", "cho24", "example-bblist"])
+    assert r.exit_code == 2 and "same BBs" in r.output
