@@ -687,5 +687,216 @@ def phantom_diff(a, b, tol_mm, as_json, quiet):
     sys.exit(1 if d["moved"] else 0)
 
 
+# --------------------------------------------------------------------------------------------
+# qa and experiment (docs/QA.md)
+# --------------------------------------------------------------------------------------------
+
+def _tolerance_options(f):
+    """One option per tolerance of :data:`cbctcal.qa.TOLERANCES` (--fwhm-max, --bb-error-max, ...)."""
+    from .qa import TOLERANCES
+
+    for name, (_, kind, units, what) in reversed(list(TOLERANCES.items())):
+        f = click.option(f"--{name.replace('_', '-')}", name, type=click.FloatRange(min=0), default=None,
+                         help=f"Fail if the {what} is {'above' if kind == 'max' else 'below'} this"
+                              f"{'' if units == '1' else ', ' + units}.")(f)
+    return f
+
+
+@main.command(name="qa")
+@click.argument("volume", type=click.Path(path_type=Path))
+@click.option("--tolerances", "tol_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="JSON or TOML file of tolerances named as the flags (fwhm_max = 0.8, ...); flags override it.")
+@_tolerance_options
+@click.option("--phantom", default=None, help="Phantom by name or .json path, instead of the one stored in the volume.")
+@click.option("--wire", "wire_index", default=0, show_default=True, type=click.IntRange(0),
+              help="Which wire of the phantom to measure.")
+@click.option("--patch-radius", default=4.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+              help="Radius of the disc the wire's 2-D Gaussian is fitted on, mm.")
+@click.option("--noise-inner", default=2.5, show_default=True, type=click.FloatRange(min=0, min_open=True),
+              help="Background noise (CNR) from the annulus between this radius and the patch radius, mm.")
+@click.option("--search-radius", default=8.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+              help="Look for the wire this far from where the phantom (after the BBs' rigid fit) puts it, mm.")
+@click.option("--bb-search-radius", default=8.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+              help="Look for each BB this far from its model position, mm.")
+@click.option("--contrast-reference", default="auto", show_default=True,
+              help="Denominator of the contrast: 'auto' (the local background, or water if the wire is in air), "
+                   "'local', or an attenuation in 1/mm.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write the JSON report to this file (atomically).")
+@click.option("--force", is_flag=True, help="Overwrite an existing output file.")
+@click.option("--quiet", "-q", is_flag=True, help="Print nothing; the exit status says.")
+@click.option("--json", "as_json", is_flag=True, help="Print the JSON report on stdout (for cron).")
+@click.pass_context
+def qa(ctx, volume, tol_file, phantom, wire_index, patch_radius, noise_inner, search_radius, bb_search_radius,
+       contrast_reference, output, force, quiet, as_json, **tol_flags):
+    """Image quality of a reconstructed phantom: wire FWHM, contrast, CNR, MTF; BB positions.
+
+    The wire is fitted slice by slice with a 2-D Gaussian plus background (FWHM, contrast
+    (peak - bg) / bg, CNR against the background noise; MTF50/MTF10 from its line spread function);
+    the BB centres are compared with the phantom model after a rigid fit (RMS and max error,
+    apparent size). Every measurement with a tolerance gets its own verdict. Exit status: 0 all
+    checked measurements pass, 1 one fails (or could not be measured), 2 an error. See docs/QA.md.
+
+    \b
+    Example:
+      cbctcal qa vol.h5
+      cbctcal qa vol.h5 --fwhm-max 0.8 --bb-error-max 0.5 --json > qa.json
+      cbctcal qa vol.h5 --tolerances nightly.toml -o qa.json -q || echo "QA failed"
+    """
+    from .io import check_output
+    from .phantom import load_phantom
+    from .qa import QAError, QASettings, Tolerances, qa_volume, write_report
+
+    if output is not None:
+        check_output(output, force)
+    tol = Tolerances.from_file(tol_file) if tol_file is not None else Tolerances()
+    tol = tol.merged(**tol_flags)
+    cref = contrast_reference
+    if cref not in ("auto", "local"):
+        try:
+            cref = float(cref)
+        except ValueError:
+            raise QAError(f"--contrast-reference must be 'auto', 'local' or a number (1/mm), got {cref!r}") from None
+    settings = QASettings(patch_radius=patch_radius, noise_inner=noise_inner, search_radius=search_radius,
+                          bb_search_radius=bb_search_radius, contrast_reference=cref)
+    rep = qa_volume(volume, tol, phantom=load_phantom(phantom) if phantom else None, settings=settings,
+                    wire_index=wire_index)
+    if output is not None:
+        write_report(output, rep, force=force)
+    if as_json:
+        click.echo(json.dumps(rep.to_dict(), indent=2))
+    elif not quiet:
+        _qa_table(rep)
+    ctx.exit(0 if rep.passed else 1)
+
+
+def _qa_table(rep) -> None:
+    import numpy as np
+    from rich.console import Console
+    from rich.table import Table
+
+    geo = rep.info.get("geometry", "")
+    t = Table(title=f"cbctcal qa {rep.input}" + (f" (geometry: {geo})" if geo else ""))
+    for c in ("measurement", "value", "spread", "worst", "n", "tolerance", "result"):
+        t.add_column(c, justify="left" if c in ("measurement", "result") else "right", no_wrap=True)
+    notes = []
+    for m in rep.measurements:
+        val = "-" if not np.isfinite(m.value) else f"{m.value:.4g} {'' if m.units == '1' else m.units}".strip()
+        tol = "" if not m.tolerance else ", ".join(f"{'<=' if k == 'max' else '>='} {v:g}" for k, v in m.tolerance.items())
+        res = {True: "[green]PASS[/green]", False: "[red]FAIL[/red]", None: "[dim]-[/dim]"}[m.passed]
+        if m.note:
+            notes.append(f"  {m.name}: {m.note}")
+        t.add_row(m.name, val, _fmt_opt(m.spread), _fmt_opt(m.worst), "" if m.n is None else str(m.n), tol, res)
+    con = Console()
+    con.print(t)
+    for n in notes:
+        con.print(n)
+    w = rep.wire
+    if w is not None:
+        con.print(f"wire: {w.n_ok} slices fitted" + (", skipped: " + "; ".join(f"{k} ({v})" for k, v in w.reasons.items())
+                                                     if w.reasons else "") + "".join(f"\n  {n}" for n in w.notes))
+    b = rep.bbs
+    if b is not None:
+        fit = (f"; rigid fit {b.rotation_deg:.3f} deg, [{', '.join(f'{x:.2f}' for x in b.translation_mm)}] mm"
+               if np.isfinite(b.error).any() else "")
+        con.print(f"BBs: {b.n_found} of {len(b.found)} found{fit}"
+                  + ("; " + "; ".join(f"{k} ({v})" for k, v in b.reasons.items()) if b.reasons else ""))
+    verdict = ("[green]PASSED[/green]" if rep.passed else "[red]FAILED[/red]") if rep.n_checked else \
+        "[dim]no tolerances given: nothing checked[/dim]"
+    con.print(f"{verdict} ({rep.n_checked} checked)")
+
+
+def _fmt_opt(v) -> str:
+    import math
+
+    return "" if v is None or not math.isfinite(v) else f"{v:.3g}"
+
+
+@main.command(name="experiment")
+@click.option("--views", default=360, show_default=True, type=click.IntRange(8, 100000), help="Number of projections.")
+@click.option("--cols", default=512, show_default=True, type=click.IntRange(8, 8192), help="Detector columns.")
+@click.option("--rows", default=512, show_default=True, type=click.IntRange(8, 8192), help="Detector rows.")
+@click.option("--pitch", default=0.8, show_default=True, type=click.FloatRange(min=1e-3), help="Pixel pitch, mm.")
+@click.option("--flexmap", default="linac", show_default=True,
+              help="How source and detector are perturbed during the rotation: a preset ('linac', 'carm') or a "
+                   "JSON file of channel terms.")
+@click.option("--flex-scale", default=1.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+              help="Scale every flexmap amplitude.")
+@click.option("--i0", default=1e5, show_default=True, type=click.FloatRange(min=1.0), help="Bare-beam photons per pixel.")
+@click.option("--blur", default=0.0, show_default=True, type=click.FloatRange(min=0), help="Detector blur, px (sigma).")
+@click.option("--seed", default=0, show_default=True, type=int, help="Seed of the scan (noise and flexmap jitter).")
+@click.option("--wire-voxel", default=0.15, show_default=True, type=click.FloatRange(min=0.01),
+              help="Voxel (x, z) of the wire's region, mm.")
+@click.option("--workdir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Keep the scan, BB file, flexmaps and wire volumes here (default: a temporary folder).")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write the results as JSON to this file (atomically).")
+@click.option("--force", is_flag=True, help="Overwrite an existing output file.")
+@click.option("--quiet", "-q", is_flag=True, help="No progress and no table; the exit status says.")
+@click.option("--json", "as_json", is_flag=True, help="Print the results as JSON on stdout.")
+@click.pass_context
+def experiment(ctx, views, cols, rows, pitch, flexmap, flex_scale, i0, blur, seed, wire_voxel, workdir, output, force,
+               quiet, as_json):
+    """The paper's comparison in simulation: full 9-DOF calibration against a single-BB correction.
+
+    One seeded scan of the cho24 phantom with source and detector perturbed during the rotation,
+    reconstructed five ways (nominal geometry, single-BB correction, full calibration by `refine`
+    and by `smooth`, true geometry) and measured as `cbctcal qa` does: wire FWHM, contrast, CNR,
+    BB position error; then the improvement of the full calibration over single-BB beside Cho et
+    al.'s 27.5 % (FWHM) and 52.8 % (contrast). Exit status 0 if the full calibration is within 3 %
+    of the true geometry in FWHM and contrast and true <= full < single-BB < nominal in FWHM, else 1.
+
+    \b
+    Example:
+      cbctcal experiment                       # the default scan (360 views, 512 x 512 at 0.8 mm)
+      cbctcal experiment --flexmap carm --json > experiment.json
+    """
+    import time
+
+    from .experiment import Scenario, format_table, run_experiment
+    from .io import check_output
+
+    if output is not None:
+        check_output(output, force)
+    sc = Scenario(views=views, cols=cols, rows=rows, pitch=pitch, flexmap=flexmap, flex_scale=flex_scale, i0=i0,
+                  blur_px=blur, seed=seed, wire_voxel=wire_voxel)
+    t0 = time.perf_counter()
+    log = None if quiet or as_json else (lambda s: click.echo(f"[{time.perf_counter() - t0:6.1f} s] {s}", err=True))
+    res = run_experiment(sc, workdir=workdir, log=log)
+    d = {"cbctcal_version": __version__, **res.to_dict()}
+    if output is not None:
+        _write_json_atomic(output, d, force)
+    if as_json:
+        click.echo(json.dumps(d, indent=2))
+    elif not quiet:
+        click.echo(format_table(res))
+        click.echo(f"\ncontrast relative to {res.reports['true'].wire.contrast_reference_kind}; "
+                   f"{res.timings['total']:.0f} s in all")
+        for k, v in res.checks().items():
+            click.echo(f"  {'ok  ' if v else 'FAIL'} {k}")
+    ctx.exit(0 if res.passed else 1)
+
+
+def _write_json_atomic(path: Path, data: dict, force: bool) -> None:
+    import os
+    import tempfile
+
+    from .io import check_output
+
+    p = check_output(path, force)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -156,11 +156,14 @@ def _js(v):
 # --------------------------------------------------------------------------------------------
 
 def wire_roi(w: Cylinder, sc: Scenario, settings: QASettings) -> Volume:
-    """The wire's neighbourhood at ``wire_voxel`` (x, z) and ``wire_slice_step`` (y), over its length."""
+    """The wire's neighbourhood at ``wire_voxel`` (x, z) and ``wire_slice_step`` (y), over its length
+    and within the axial field of view (the slab every view sees at the wire's distance from the axis)."""
     c = np.asarray(w.center, float)
     half = settings.search_radius + settings.patch_radius + 1.0
     n_xz = int(math.ceil(2 * half / sc.wire_voxel)) + 1
-    reach = w.length / 2 - settings.end_margin
+    r_out = float(np.hypot(c[0], c[2])) + half
+    fov = sc.rows * sc.pitch / 2 * (sc.sid - r_out) / sc.sdd - 1.0
+    reach = min(w.length / 2 - settings.end_margin, fov - abs(c[1]))
     n_y = int(math.floor(2 * reach / sc.wire_slice_step)) + 1
     return Volume.centred((n_xz, n_y, n_xz), (sc.wire_voxel, sc.wire_slice_step, sc.wire_voxel), (c[0], c[1], c[2]))
 

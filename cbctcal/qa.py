@@ -79,16 +79,16 @@ class QASettings:
             raise QAError(f"contrast reference must be 'auto', 'local' or a positive attenuation (1/mm), got {cr!r}")
 
 
-#: Tolerance name -> (measurement it applies to, "max" or "min", units, help).
+#: Tolerance name -> (measurement it applies to, "max" or "min", units, the quantity checked).
 TOLERANCES = {
-    "fwhm_max": ("wire_fwhm_mm", "max", "mm", "largest allowed mean wire FWHM"),
-    "contrast_min": ("wire_contrast", "min", "1", "smallest allowed mean wire contrast"),
-    "cnr_min": ("wire_cnr", "min", "1", "smallest allowed mean wire CNR"),
-    "mtf50_min": ("wire_mtf50_lp_mm", "min", "lp/mm", "smallest allowed MTF50"),
-    "mtf10_min": ("wire_mtf10_lp_mm", "min", "lp/mm", "smallest allowed MTF10"),
-    "bb_error_max": ("bb_error_max_mm", "max", "mm", "largest allowed BB position error after the rigid fit"),
-    "bb_rms_max": ("bb_error_rms_mm", "max", "mm", "largest allowed RMS BB position error after the rigid fit"),
-    "bb_size_tol": ("bb_size_error_mm", "max", "mm", "largest allowed |apparent - nominal| BB diameter"),
+    "fwhm_max": ("wire_fwhm_mm", "max", "mm", "mean wire FWHM"),
+    "contrast_min": ("wire_contrast", "min", "1", "mean wire contrast"),
+    "cnr_min": ("wire_cnr", "min", "1", "mean wire CNR"),
+    "mtf50_min": ("wire_mtf50_lp_mm", "min", "lp/mm", "wire MTF50"),
+    "mtf10_min": ("wire_mtf10_lp_mm", "min", "lp/mm", "wire MTF10"),
+    "bb_error_max": ("bb_error_max_mm", "max", "mm", "largest BB position error after the rigid fit"),
+    "bb_rms_max": ("bb_error_rms_mm", "max", "mm", "RMS BB position error after the rigid fit"),
+    "bb_size_tol": ("bb_size_error_mm", "max", "mm", "largest |apparent - nominal| BB diameter"),
 }
 
 
@@ -311,8 +311,9 @@ class WireResult:
         return int(np.sum(self.ok))
 
     def stats(self, name: str) -> dict:
-        """mean, std (spread) and worst (max for widths, min otherwise) over good slices."""
+        """mean, std (spread) and worst (max for widths, min otherwise) over good slices (finite values)."""
         v = getattr(self, name)[self.ok]
+        v = v[np.isfinite(v)]  # a CNR without noise (a noise-free image) is undefined
         if v.size == 0:
             return {"mean": float("nan"), "std": float("nan"), "worst": float("nan"), "n": 0}
         worst = float(np.max(v)) if name.startswith("fwhm") else float(np.min(v))
@@ -336,7 +337,7 @@ def wire_slices(grid: Volume, wire: Cylinder, bb_centres=None, bb_radii=None,
     c, a = _wire_axis(wire)
     ys = grid.axis(1)
     xs, zs = grid.axis(0), grid.axis(2)
-    reach = s.patch_radius + s.search_radius
+    reach = s.patch_radius  # the search is clipped to the part of the volume where a patch fits
     use, why = [], {}
     for j, y in enumerate(ys):
         t = (y - c[1]) / a[1]
@@ -345,7 +346,7 @@ def wire_slices(grid: Volume, wire: Cylinder, bb_centres=None, bb_radii=None,
             why["outside the wire's length (or near its ends)"] = why.get("outside the wire's length (or near its ends)", 0) + 1
             continue
         if p[0] - reach < xs[0] or p[0] + reach > xs[-1] or p[2] - reach < zs[0] or p[2] + reach > zs[-1]:
-            why["search region leaves the volume"] = why.get("search region leaves the volume", 0) + 1
+            why["wire too near the volume's edge"] = why.get("wire too near the volume's edge", 0) + 1
             continue
         if bb_centres is not None and len(bb_centres):
             near = np.abs(np.asarray(bb_centres)[:, 1] - y) < np.asarray(bb_radii) + s.bb_exclusion
@@ -380,13 +381,15 @@ def measure_wire(data: np.ndarray, grid: Volume, wire: Cylinder, *, bb_centres=N
     ok = np.zeros(n, bool)
     reasons = dict(why)
     # 1. the peak in each slice, within the search radius of the model position
+    R = s.patch_radius
+    fits = (X >= X[0, 0] + R) & (X <= X[0, -1] - R) & (Z >= Z[0, 0] + R) & (Z <= Z[-1, 0] - R)
     peaks = np.full((n, 2), np.nan)
     for q, j in enumerate(use):
         y = ys[j]
         p = c + (y - c[1]) / a[1] * a
         sl = np.asarray(data[:, j, :], float)
         sm = ndimage.gaussian_filter(sl, (max(0.5 * 0.25 / sz, 0.5), max(0.5 * 0.25 / sx, 0.5)))
-        inside = np.hypot(X - p[0], Z - p[2]) <= s.search_radius
+        inside = (np.hypot(X - p[0], Z - p[2]) <= s.search_radius) & fits
         if not np.any(inside):
             continue
         k = np.argmax(np.where(inside, sm, -np.inf))
@@ -407,6 +410,10 @@ def measure_wire(data: np.ndarray, grid: Volume, wire: Cylinder, *, bb_centres=N
         sl = np.asarray(data[:, j, :], float)
         r = np.hypot(X - x0, Z - z0)
         disc = r <= s.patch_radius
+        if np.ptp(sl[disc]) == 0:
+            why = "blank slice (outside the field of view?)"
+            reasons[why] = reasons.get(why, 0) + 1
+            continue
         f = fit_gaussian_2d(sl[disc], X[disc], Z[disc], x_start=x0, z_start=z0, max_shift=s.patch_radius / 2,
                             max_sigma=s.patch_radius / 2)
         if not f.ok:
@@ -768,8 +775,8 @@ def evaluate(wire: WireResult | None, bbs: BBResult | None, tolerances: Toleranc
     def add(name, value, units, desc, spread=None, worst=None, n=None, why=""):
         ms.append(Measurement(name, float(value), units, desc, spread, worst, n, note=why))
 
-    if wire is not None:
-        why = "" if wire.n_ok else "wire not measured: " + (", ".join(wire.reasons) or "no usable slice")
+    if wire is not None and wire.n_ok > 0:
+        why = ""
         st = wire.stats("fwhm")
         add("wire_fwhm_mm", st["mean"], "mm", "wire FWHM (2-D Gaussian fit), mean over slices", st["std"],
             st["worst"], st["n"], why)
@@ -781,8 +788,8 @@ def evaluate(wire: WireResult | None, bbs: BBResult | None, tolerances: Toleranc
         nyq = f"does not fall to this level below Nyquist ({wire.nyquist:.3g} lp/mm)"
         add("wire_mtf50_lp_mm", wire.mtf50, "lp/mm", "MTF50 from the wire's LSF", why=why or (nyq if not np.isfinite(wire.mtf50) else ""))
         add("wire_mtf10_lp_mm", wire.mtf10, "lp/mm", "MTF10 from the wire's LSF", why=why or (nyq if not np.isfinite(wire.mtf10) else ""))
-    if bbs is not None:
-        why = "" if bbs.n_found >= 3 else f"only {bbs.n_found} BBs measured (need 3 for the rigid fit)"
+    if bbs is not None and bbs.n_found > 0:
+        why = "" if bbs.n_found >= 3 else f"only {bbs.n_found} BBs found: no rigid fit"
         add("bb_error_rms_mm", bbs.rms, "mm", "BB position error after the rigid fit, RMS", n=bbs.n_found, why=why)
         add("bb_error_max_mm", bbs.max, "mm", "BB position error after the rigid fit, max", n=bbs.n_found, why=why)
         d = bbs.apparent_diameter[bbs.found] / bbs.nominal_diameter[bbs.found]
@@ -797,7 +804,9 @@ def evaluate(wire: WireResult | None, bbs: BBResult | None, tolerances: Toleranc
             continue
         m = by_name.get(mname)
         if m is None:
-            m = Measurement(mname, float("nan"), units, "not measured (no " + ("wire" if mname.startswith("wire") else "BBs") + " in this report)")
+            what = "the wire" if mname.startswith("wire") else "no BB"
+            m = Measurement(mname, float("nan"), units, f"not measured ({what} was not found in the volume)")
+            m.note = f"not measured: {'wire' if mname.startswith('wire') else 'BBs'} not found"
             ms.append(m)
             by_name[mname] = m
         m.tolerance = {kind: float(limit)}
@@ -836,9 +845,10 @@ def qa_arrays(data: np.ndarray, grid: Volume, phantom: Phantom, tolerances: Tole
         centres = phantom.world_bbs() @ bbs.rotation_matrix.T + bbs.translation_mm
         wire = measure_wire(data, grid, w, bb_centres=centres, bb_radii=phantom.bb_diameters / 2, settings=s)
     if (wire is None or wire.n_ok == 0) and bbs.n_found == 0:
-        what = "the wire or any BB" if phantom.wires else "any BB (and the phantom has no wire)"
-        raise QAError(f"{input or 'the volume'}: found neither {what} of phantom '{phantom.name}' in the volume "
-                      f"(is it a reconstruction of this phantom, and does it cover it?)")
+        what = "the wire nor any BB" if phantom.wires else "any BB (and the phantom has no wire)"
+        why = "; ".join(f"{k} ({v})" for k, v in ({**(wire.reasons if wire else {}), **bbs.reasons}).items())
+        raise QAError(f"{input or 'the volume'}: found neither {what} of phantom '{phantom.name}' "
+                      f"(is it a reconstruction of this phantom that covers it? {why})")
     return evaluate(wire, bbs, tolerances, input=input, info=info)
 
 
@@ -944,13 +954,13 @@ def predict_wire_psf(orbit, wire: Cylinder, grid: Volume, y: float, *, blur_px: 
     c, a = _wire_axis(wire)
     p = c + (y - c[1]) / a[1] * a
     fmax = 4.0 / (orbit.detector.pitch_u * 0.9 * float(np.min(orbit.param("sid") / orbit.param("sdd"))))
-    f = np.linspace(0, fmax, 8001)  # up to 4 cycles per detector pixel: sinc^3 has decayed
+    f = np.linspace(0, fmax, 3001)  # up to 4 cycles per detector pixel: sinc^3 has decayed
     h = predicted_transfer(orbit, p, f, wire_radius=wire.radius, blur_px=blur_px, window=window)
     X, Z = _slice_coords(grid)
     rho = np.hypot(X - p[0], Z - p[2])
     wts = np.full(f.size, f[1] - f[0])
     wts[[0, -1]] *= 0.5
-    r1 = np.linspace(0.0, float(rho.max()) + 1e-6, 2001)  # radial profile, then interpolated
+    r1 = np.linspace(0.0, float(rho.max()) + 1e-6, max(200, int(rho.max() / 0.01)))  # radial profile, interpolated
     prof = 2 * np.pi * (special.j0(2 * np.pi * r1[:, None] * f[None, :]) @ (h * f * wts))
     psf = np.interp(rho, r1, prof)
     scale = (wire.mu * np.pi * wire.radius ** 2) if amplitude is None else amplitude
