@@ -6,13 +6,14 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.cbctcal-installed
 DEMO := demo_out
 
-.PHONY: demo test bench sample-data clean help
+.PHONY: demo test bench sample-data experiment clean help
 
 help:
 	@echo "make demo         set up, then run the pipeline on the bundled phantom and print the summary"
 	@echo "make test         set up, then run the test suite"
 	@echo "make bench        set up, then run the benchmarks (bench/bench_*.py)"
 	@echo "make sample-data  regenerate sample_data/ with cbctcal simulate"
+	@echo "make experiment   set up, then reproduce the paper's single-BB comparison in simulation (a few minutes)"
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "cbctcal needs Python >= 3.11"'
@@ -37,6 +38,9 @@ bench: $(STAMP)
 sample-data: $(STAMP)
 	$(BIN)/cbctcal simulate --views 36 --cols 320 --rows 320 --pitch 0.8 --flexmap linac --seed 0 \
 		-o sample_data/scan_small.h5 --force --quiet
+
+experiment: $(STAMP)
+	$(BIN)/cbctcal experiment
 
 clean:
 	rm -rf $(DEMO) .pytest_cache
