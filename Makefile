@@ -31,6 +31,7 @@ demo: $(STAMP)
 	$(BIN)/cbctcal detect sample_data/scan_small.h5 -o $(DEMO)/bbs.h5 --force
 	$(BIN)/cbctcal calibrate $(DEMO)/bbs.h5 -o $(DEMO)/flexmap.h5 --force
 	$(BIN)/cbctcal reconstruct sample_data/scan_small.h5 --geometry $(DEMO)/flexmap.h5 -o $(DEMO)/volume.h5 --force
+	$(BIN)/cbctcal qa $(DEMO)/volume.h5 --fwhm-max 1.0 --bb-error-max 0.5 -o $(DEMO)/qa.json --force
 
 bench: $(STAMP)
 	@set -e; for f in bench/bench_*.py; do echo "== $$f"; $(BIN)/python $$f; done
