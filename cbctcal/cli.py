@@ -703,7 +703,7 @@ def _tolerance_options(f):
 
 
 @main.command(name="qa")
-@click.argument("volume", type=click.Path(path_type=Path))
+@click.argument("volumes", nargs=-1, required=True, type=click.Path(path_type=Path), metavar="VOLUME...")
 @click.option("--tolerances", "tol_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="JSON or TOML file of tolerances named as the flags (fwhm_max = 0.8, ...); flags override it.")
 @_tolerance_options
@@ -727,7 +727,7 @@ def _tolerance_options(f):
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing; the exit status says.")
 @click.option("--json", "as_json", is_flag=True, help="Print the JSON report on stdout (for cron).")
 @click.pass_context
-def qa(ctx, volume, tol_file, phantom, wire_index, patch_radius, noise_inner, search_radius, bb_search_radius,
+def qa(ctx, volumes, tol_file, phantom, wire_index, patch_radius, noise_inner, search_radius, bb_search_radius,
        contrast_reference, output, force, quiet, as_json, **tol_flags):
     """Image quality of a reconstructed phantom: wire FWHM, contrast, CNR, MTF; BB positions.
 
@@ -735,11 +735,14 @@ def qa(ctx, volume, tol_file, phantom, wire_index, patch_radius, noise_inner, se
     (peak - bg) / bg, CNR against the background noise; MTF50/MTF10 from its line spread function);
     the BB centres are compared with the phantom model after a rigid fit (RMS and max error,
     apparent size). Every measurement with a tolerance gets its own verdict. Exit status: 0 all
-    checked measurements pass, 1 one fails (or could not be measured), 2 an error. See docs/QA.md.
+    checked measurements pass, 1 one fails (or could not be measured), 2 an error. Several volumes
+    of one reconstruction may be given (say a fine one about the wire and a coarse one holding the
+    BBs): each object is measured in the finest that holds it. See docs/QA.md.
 
     \b
     Example:
       cbctcal qa vol.h5
+      cbctcal qa wire_roi.h5 vol.h5 --fwhm-max 0.8
       cbctcal qa vol.h5 --fwhm-max 0.8 --bb-error-max 0.5 --json > qa.json
       cbctcal qa vol.h5 --tolerances nightly.toml -o qa.json -q || echo "QA failed"
     """
@@ -759,7 +762,7 @@ def qa(ctx, volume, tol_file, phantom, wire_index, patch_radius, noise_inner, se
             raise QAError(f"--contrast-reference must be 'auto', 'local' or a number (1/mm), got {cref!r}") from None
     settings = QASettings(patch_radius=patch_radius, noise_inner=noise_inner, search_radius=search_radius,
                           bb_search_radius=bb_search_radius, contrast_reference=cref)
-    rep = qa_volume(volume, tol, phantom=load_phantom(phantom) if phantom else None, settings=settings,
+    rep = qa_volume(list(volumes), tol, phantom=load_phantom(phantom) if phantom else None, settings=settings,
                     wire_index=wire_index)
     if output is not None:
         write_report(output, rep, force=force)
@@ -788,6 +791,8 @@ def _qa_table(rep) -> None:
             notes.append(f"  {m.name}: {m.note}")
         t.add_row(m.name, val, _fmt_opt(m.spread), _fmt_opt(m.worst), "" if m.n is None else str(m.n), tol, res)
     con = Console()
+    if not con.is_terminal:
+        con = Console(width=max(con.width, 110))  # a pipe or a log: no need to squeeze the table
     con.print(t)
     for n in notes:
         con.print(n)

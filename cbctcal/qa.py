@@ -179,36 +179,35 @@ class GaussFit:
         return self.background + self.amplitude
 
 
+def _precision(la, lc, t):
+    a, c = math.exp(la), math.exp(lc)
+    return a, math.tanh(t) * math.sqrt(a * c), c
+
+
 def gaussian_2d(p, x, z):
-    """Model values at (x, z) for ``p = (x0, z0, A, B, ln s1, ln s2, angle)``."""
-    x0, z0, a, b, l1, l2, th = p
-    c, s = math.cos(th), math.sin(th)
+    """Model values at (x, z) for ``p = (x0, z0, A, B, la, lc, t)``: ``B + A exp(-q/2)`` with
+    ``q = a dx^2 + 2 b dx dz + c dz^2``, ``a = e^la``, ``c = e^lc``, ``b = tanh(t) sqrt(a c)``
+    (positive definite for every ``p``, and smooth through the isotropic case)."""
+    x0, z0, amp, bg, la, lc, t = p
+    a, b, c = _precision(la, lc, t)
     dx, dz = x - x0, z - z0
-    r1 = (c * dx + s * dz) * math.exp(-l1)
-    r2 = (-s * dx + c * dz) * math.exp(-l2)
-    return b + a * np.exp(-0.5 * (r1 * r1 + r2 * r2))
+    return bg + amp * np.exp(-0.5 * (a * dx * dx + 2 * b * dx * dz + c * dz * dz))
 
 
 def _gauss_jac(p, x, z):
-    x0, z0, a, b, l1, l2, th = p
-    c, s = math.cos(th), math.sin(th)
+    x0, z0, amp, bg, la, lc, t = p
+    a, b, c = _precision(la, lc, t)
     dx, dz = x - x0, z - z0
-    e1, e2 = math.exp(-l1), math.exp(-l2)
-    p1 = c * dx + s * dz
-    p2 = -s * dx + c * dz
-    r1, r2 = p1 * e1, p2 * e2
-    g = np.exp(-0.5 * (r1 * r1 + r2 * r2))
-    ag = a * g
+    g = np.exp(-0.5 * (a * dx * dx + 2 * b * dx * dz + c * dz * dz))
+    ag = amp * g
     j = np.empty((x.size, 7))
-    # d q/2 / d x0 = -(r1 e1 c - r2 e2 s) ...
-    j[:, 0] = ag * (r1 * e1 * c - r2 * e2 * s)
-    j[:, 1] = ag * (r1 * e1 * s + r2 * e2 * c)
+    j[:, 0] = ag * (a * dx + b * dz)
+    j[:, 1] = ag * (b * dx + c * dz)
     j[:, 2] = g
     j[:, 3] = 1.0
-    j[:, 4] = ag * r1 * r1
-    j[:, 5] = ag * r2 * r2
-    # d p1/d th = p2, d p2/d th = -p1
-    j[:, 6] = -ag * (r1 * e1 * p2 - r2 * e2 * p1)
+    j[:, 4] = -0.5 * ag * (a * dx * dx + b * dx * dz)
+    j[:, 5] = -0.5 * ag * (c * dz * dz + b * dx * dz)
+    j[:, 6] = -ag * (1 - math.tanh(t) ** 2) * math.sqrt(a * c) * dx * dz
     return j
 
 
@@ -238,27 +237,36 @@ def fit_gaussian_2d(values, x, z, *, x_start: float, z_start: float, background:
     if sigma_start is None:
         w = np.clip(v - b0, 0, None) * (r < np.quantile(r, 1.0 / 3.0))
         sigma_start = math.sqrt(max(float((w * r * r).sum() / max(w.sum(), 1e-30)) / 2.0, 1e-6))
-    spacing = float(np.min(np.diff(np.unique(np.round(x, 9))))) if np.unique(x).size > 1 else 1.0
-    s0 = max(float(sigma_start), 0.3 * spacing)
-    p0 = np.array([x_start, z_start, a0 if a0 > 0 else 1e-6, b0, math.log(s0), math.log(s0 * 0.95), 0.0])
+    spacing = min(_grid_step(x), _grid_step(z))
+    # point samples cannot tell a Gaussian narrower than about half a voxel from a spike between
+    # voxels: sigma is bounded below there, and a fit that ends on the bound fails
+    s_min = 0.5 * spacing
+    s0 = max(float(sigma_start), 1.2 * s_min)
+    p0 = np.array([x_start, z_start, a0 if a0 > 0 else 1e-6, b0, -2 * math.log(s0), -2 * math.log(s0), 0.0])
+    hi = np.full(7, np.inf)
+    hi[4] = hi[5] = -2 * math.log(s_min)
 
     def fun(p):
         return gaussian_2d(p, x, z) - v
 
     try:
-        res = least_squares(fun, p0, jac=lambda p: _gauss_jac(p, x, z), method="lm", max_nfev=400,
-                            x_scale=np.array([s0, s0, abs(a0) + 1e-12, abs(a0) + 1e-12, 1.0, 1.0, 1.0]))
+        res = least_squares(fun, p0, jac=lambda p: _gauss_jac(p, x, z), method="trf", max_nfev=400,
+                            bounds=(np.full(7, -np.inf), hi),
+                            x_scale=np.array([s0, s0, abs(a0) + 1e-12, abs(a0) + 1e-12, 0.5, 0.5, 0.5]))
     except (ValueError, np.linalg.LinAlgError) as e:
         return GaussFit(nan, nan, nan, nan, nan, nan, nan, False, f"fit failed: {e}")
-    x0, z0, a, b, l1, l2, th = res.x
-    s1, s2 = math.exp(l1), math.exp(l2)
-    if s2 > s1:
-        s1, s2, th = s2, s1, th + math.pi / 2
+    x0, z0, a, b = res.x[:4]
+    pa, pb, pc = _precision(*res.x[4:])
+    lam, vec = np.linalg.eigh(np.array([[pa, pb], [pb, pc]]))  # ascending: the major axis first
+    s1, s2 = 1 / math.sqrt(lam[0]), 1 / math.sqrt(lam[1])
+    th = math.atan2(vec[1, 0], vec[0, 0])
     th = (th + math.pi / 2) % math.pi - math.pi / 2
     fit = GaussFit(float(x0), float(z0), float(a), float(b), s1, s2, th, True,
                    rms_residual=float(np.sqrt(np.mean(res.fun ** 2))))
     if not res.success:
         fit.ok, fit.reason = False, f"fit did not converge ({res.message})"
+    elif res.x[4:6].max() >= hi[4] - 0.04:
+        fit.ok, fit.reason = False, "narrower than the voxels resolve (reconstruct the wire on a finer grid)"
     elif not a > 0:
         fit.ok, fit.reason = False, "no peak (amplitude <= 0)"
     elif max_shift is not None and math.hypot(x0 - x_start, z0 - z_start) > max_shift:
@@ -266,6 +274,11 @@ def fit_gaussian_2d(values, x, z, *, x_start: float, z_start: float, background:
     elif max_sigma is not None and s1 > max_sigma:
         fit.ok, fit.reason = False, "wider than the patch allows"
     return fit
+
+
+def _grid_step(x) -> float:
+    u = np.unique(np.round(np.asarray(x, float), 9))
+    return float(np.min(np.diff(u))) if u.size > 1 else 1.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -592,7 +605,8 @@ def measure_bb(data: np.ndarray, grid: Volume, centre_guess, diameter: float, *,
     """Sub-voxel centre (mm) and apparent diameter (mm) of one BB near ``centre_guess``.
 
     Returns ``(centre, apparent_diameter, reason)``; ``reason`` is empty on success, else the centre
-    is NaN. Method (docs/QA.md), all within the search ball ``|x - guess| <= search_radius``:
+    is NaN. The BB is "not in the volume" unless ``guess +/- (d + 0.5 mm)`` is. Method (docs/QA.md),
+    all within the search ball ``|x - guess| <= search_radius`` (clipped to the volume):
     background ``bg`` = median of its outer 1 mm shell; ``peak`` = maximum of the volume smoothed by
     a Gaussian of sigma d/4; centre = centroid of ``max(v - bg - (peak - bg) / 4, 0)``; apparent
     diameter = diameter of the sphere with the volume of the connected region about the centre where
@@ -605,10 +619,13 @@ def measure_bb(data: np.ndarray, grid: Volume, centre_guess, diameter: float, *,
     g = np.asarray(centre_guess, float)
     if not np.all(np.isfinite(g)):
         return nan3, float("nan"), "no position to search at"
-    lo = np.floor((g - search_radius - org) / sp).astype(int)
-    hi = np.ceil((g + search_radius - org) / sp).astype(int)
-    if np.any(lo < 0) or np.any(hi > shape_xyz - 1):
+    inner_lo = np.floor((g - diameter - 0.5 - org) / sp).astype(int)
+    inner_hi = np.ceil((g + diameter + 0.5 - org) / sp).astype(int)
+    if np.any(inner_lo < 0) or np.any(inner_hi > shape_xyz - 1):
         return nan3, float("nan"), "not in the volume"
+    # the search ball, clipped to the volume
+    lo = np.maximum(np.floor((g - search_radius - org) / sp).astype(int), 0)
+    hi = np.minimum(np.ceil((g + search_radius - org) / sp).astype(int), shape_xyz - 1)
     sub = np.asarray(data[lo[2]:hi[2] + 1, lo[1]:hi[1] + 1, lo[0]:hi[0] + 1], float)
     o = org + lo * sp  # world of sub[0, 0, 0]
     kk, jj, ii = np.indices(sub.shape)
@@ -794,9 +811,9 @@ def evaluate(wire: WireResult | None, bbs: BBResult | None, tolerances: Toleranc
         add("bb_error_max_mm", bbs.max, "mm", "BB position error after the rigid fit, max", n=bbs.n_found, why=why)
         d = bbs.apparent_diameter[bbs.found] / bbs.nominal_diameter[bbs.found]
         add("bb_size_error_mm", bbs.size_error, "mm", "largest |apparent - nominal| BB diameter",
-            spread=None, n=bbs.n_found, why=why)
+            spread=None, n=bbs.n_found)
         add("bb_apparent_size_ratio", float(np.nanmean(d)) if d.size and np.isfinite(d).any() else float("nan"), "1",
-            "apparent / nominal BB diameter, mean", float(np.nanstd(d)) if d.size > 1 else None, n=bbs.n_found, why=why)
+            "apparent / nominal BB diameter, mean", float(np.nanstd(d)) if d.size > 1 else None, n=bbs.n_found)
     by_name = {m.name: m for m in ms}
     for tname, (mname, kind, units, _) in TOLERANCES.items():
         limit = getattr(tol, tname)
@@ -836,43 +853,88 @@ def moved_wire(wire: Cylinder, rotation, translation) -> Cylinder:
 def qa_arrays(data: np.ndarray, grid: Volume, phantom: Phantom, tolerances: Tolerances | None = None, *,
               settings: QASettings | None = None, wire_index: int = 0, input: str = "", info: dict | None = None) -> QAReport:
     """Wire and BB measurements on one volume, with verdicts."""
+    return qa_regions([(data, grid)], phantom, tolerances, settings=settings, wire_index=wire_index, input=input,
+                      info=info)
+
+
+def qa_regions(regions, phantom: Phantom, tolerances: Tolerances | None = None, *, settings: QASettings | None = None,
+               wire_index: int = 0, input: str = "", info: dict | None = None, names=None) -> QAReport:
+    """Wire and BB measurements on one or more volumes of the same reconstruction, with verdicts.
+
+    ``regions``: list of ``(data, grid)``. Each BB, and the wire, is measured in the region of the
+    finest voxel that holds it. The wire is looked for where the BBs' rigid fit puts it (the model
+    position if there is no fit).
+    """
     s = settings or QASettings()
-    bbs = measure_bbs(data, grid, phantom, search_radius=s.bb_search_radius)
-    wire = None
+    order = sorted(range(len(regions)), key=lambda i: min(regions[i][1].spacing))
+    regs = [regions[i] for i in order]
+    names = [names[i] for i in order] if names is not None else [f"region {i}" for i in order]
+    bbs = measure_bbs(None, None, phantom, rois=regs, search_radius=s.bb_search_radius)
+    wire, wire_from = None, None
     if phantom.wires:
-        # the wire is looked for where the BBs' rigid fit puts it (the model position if no fit)
         w = moved_wire(world_wire(phantom, wire_index), bbs.rotation_matrix, bbs.translation_mm)
         centres = phantom.world_bbs() @ bbs.rotation_matrix.T + bbs.translation_mm
-        wire = measure_wire(data, grid, w, bb_centres=centres, bb_radii=phantom.bb_diameters / 2, settings=s)
+        for (data, grid), nm in zip(regs, names):  # finest first: the first that holds the wire
+            r = measure_wire(data, grid, w, bb_centres=centres, bb_radii=phantom.bb_diameters / 2, settings=s)
+            if wire is None or (wire.n_ok == 0 and r.n_ok > 0):
+                wire, wire_from = r, nm
+            if wire.n_ok:
+                break
     if (wire is None or wire.n_ok == 0) and bbs.n_found == 0:
         what = "the wire nor any BB" if phantom.wires else "any BB (and the phantom has no wire)"
         why = "; ".join(f"{k} ({v})" for k, v in ({**(wire.reasons if wire else {}), **bbs.reasons}).items())
         raise QAError(f"{input or 'the volume'}: found neither {what} of phantom '{phantom.name}' "
                       f"(is it a reconstruction of this phantom that covers it? {why})")
+    if wire is not None and wire.n_ok:
+        vox = min(min(g.spacing[0], g.spacing[2]) for (_, g), nm in zip(regs, names) if nm == wire_from)
+        if wire.stats("fwhm")["mean"] < 2 * vox:
+            wire.notes.append(f"the FWHM is less than 2 voxels ({vox:g} mm): reconstruct the wire on a finer grid "
+                              "for a reliable FWHM and MTF")
+        if len(regs) > 1:
+            wire.notes.append(f"wire measured in {wire_from}")
     return evaluate(wire, bbs, tolerances, input=input, info=info)
 
 
-def qa_volume(path: str | Path, tolerances: Tolerances | None = None, *, phantom: Phantom | None = None,
+def qa_volume(paths, tolerances: Tolerances | None = None, *, phantom: Phantom | None = None,
               settings: QASettings | None = None, wire_index: int = 0) -> QAReport:
-    """QA of a ``cbctcal-volume`` file (the phantom stored in it, unless ``phantom`` is given)."""
+    """QA of one or more ``cbctcal-volume`` files of one reconstruction (e.g. a fine region about the
+    wire and a coarser one holding the BBs); the phantom stored in the first, unless given."""
     from .io import read_volume
 
-    vf = read_volume(path)
-    ph = phantom or vf.phantom
+    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    if not paths:
+        raise QAError("no volume given")
+    regions, vols = [], []
+    for path in paths:
+        vf = read_volume(path)
+        if not np.all(np.isfinite(vf.data)):
+            raise QAError(f"{path}: the volume contains NaN or infinity")
+        try:
+            grid = Volume(tuple(int(x) for x in vf.data.shape), tuple(float(x) for x in vf.spacing),
+                          tuple(float(x) for x in vf.origin))
+        except CbctcalError as e:
+            raise QAError(f"{path}: {e}") from None
+        regions.append((vf.data, grid))
+        vols.append(vf)
+    ph = phantom or next((v.phantom for v in vols if v.phantom is not None), None)
     if ph is None:
-        raise QAError(f"{path}: the volume names no phantom; give one with --phantom")
-    if not np.all(np.isfinite(vf.data)):
-        raise QAError(f"{path}: the volume contains NaN or infinity")
-    sp = tuple(float(x) for x in vf.spacing)
-    org = tuple(float(x) for x in vf.origin)
-    try:
-        grid = Volume(tuple(int(x) for x in vf.data.shape), sp, org)
-    except CbctcalError as e:
-        raise QAError(f"{path}: {e}") from None
-    info = {"input_created": vf.provenance.get("created"), "input_command": vf.provenance.get("command"),
-            "geometry": vf.geometry_source, "phantom": ph.name, "voxel_mm": list(sp),
-            "volume_xyz": [grid.shape[2], grid.shape[1], grid.shape[0]]}
-    return qa_arrays(vf.data, grid, ph, tolerances, settings=settings, wire_index=wire_index, input=str(path), info=info)
+        raise QAError(f"{paths[0]}: the volume names no phantom; give one with --phantom")
+    geos = {v.geometry_source for v in vols}
+    if len(geos) > 1:
+        raise QAError(f"the volumes were reconstructed with different geometries ({', '.join(sorted(geos))})")
+    one = len(paths) == 1
+    info = {"input_created": vols[0].provenance.get("created") if one else [v.provenance.get("created") for v in vols],
+            "input_command": vols[0].provenance.get("command") if one else [v.provenance.get("command") for v in vols],
+            "geometry": vols[0].geometry_source, "phantom": ph.name,
+            "voxel_mm": list(regions[0][1].spacing) if one else [list(g.spacing) for _, g in regions],
+            "volume_xyz": ([regions[0][1].shape[2], regions[0][1].shape[1], regions[0][1].shape[0]] if one else
+                           [[g.shape[2], g.shape[1], g.shape[0]] for _, g in regions])}
+    label = str(paths[0]) if one else ", ".join(str(p) for p in paths)
+    rep = qa_regions(regions, ph, tolerances, settings=settings, wire_index=wire_index, input=label, info=info,
+                     names=[str(p) for p in paths])
+    if not one:
+        rep.info["inputs"] = [str(p) for p in paths]
+    return rep
 
 
 def write_report(path: str | Path, report: QAReport, *, force: bool = False) -> None:

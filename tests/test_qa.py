@@ -243,6 +243,22 @@ def test_cli_exit_codes_json_and_report(wire_file, tmp_path):
     assert r.exit_code == 2 and "exists" in r.output
 
 
+def test_cli_wire_and_bbs_from_two_volumes(wire_file, tmp_path):
+    """A fine region about the wire and a coarse volume holding the BBs: each measured where it is."""
+    data, grid = bb_volume(PH.world_bbs(), PH.bb_diameters, voxel=0.6, blur=0.4)
+    bbs = tmp_path / "bbs.h5"
+    write_volume(bbs, VolumeFile(data, np.array(grid.spacing), np.array(grid.origin),
+                                 circular_orbit(4, Detector(16, 16, 1.0, 1.0)), "true", {}, PH), command="test")
+    r = CliRunner().invoke(main, ["qa", str(bbs), str(wire_file), "--fwhm-max", "0.8", "--bb-error-max", "0.05",
+                                  "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.output)
+    m = {x["name"]: x for x in d["measurements"]}
+    assert m["wire_fwhm_mm"]["passed"] and abs(m["wire_fwhm_mm"]["value"] / 0.75 - 1) < 0.01  # the fine one
+    assert m["bb_error_max_mm"]["passed"] and d["bbs"]["found"] == 25
+    assert d["inputs"] == [str(bbs), str(wire_file)]
+
+
 def test_cli_errors_are_one_line_exit_2(wire_file, tmp_path):
     run = CliRunner().invoke
     bad = tmp_path / "bad.json"

@@ -1,0 +1,51 @@
+"""Trust in the QA measure: wire FWHM and MTF on ideal-orbit reconstructions against their prediction.
+
+Noise-free scans of the cho24 wire (tube removed, so nothing but the wire; BBs are off this panel)
+on an ideal orbit, default geometry (360 views, 0.8 mm pixels, SID 1000, SDD 1536; 48 rows are
+enough for a wire parallel to the axis), reconstructed by FDK at several voxel sizes, blurs and
+windows, measured by ``cbctcal.qa.measure_wire`` and compared with ``qa.predict_wire_measurement``
+(the same fit on the predicted image: pixel aperture, sampled blur, periodic ramp and window,
+linear interpolation, voxel sampling; docs/QA.md). Prints measured / predicted per case.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from cbctcal import qa
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.phantom import load_phantom
+from cbctcal.reconstruct import Volume, fdk_arrays
+from cbctcal.simulate import SimulationSettings, render_chunks
+
+
+def main() -> None:
+    ph = dataclasses.replace(load_phantom("cho24"), tubes=[])
+    orbit = circular_orbit(360, Detector(512, 48, 0.8, 0.8))
+    wire = qa.world_wire(ph)
+    s = qa.QASettings(search_radius=1.0)
+    print("| blur (px) | window | voxel (mm) | FWHM measured | predicted | ratio | MTF50 meas. / pred. | "
+          "MTF10 meas. / pred. (lp/mm) |")
+    print("|---|---|---|---|---|---|---|---|")
+    worst = 0.0
+    t0 = time.perf_counter()
+    for blur, window in ((0.0, "ram-lak"), (0.5, "ram-lak"), (1.0, "ram-lak"), (0.0, "hann")):
+        st = SimulationSettings(noise=False, kind="line_integral", blur_sigma_px=blur)
+        li = np.concatenate([b for _, b in render_chunks(orbit, ph, st, chunk=60)])
+        for vox in (0.05, 0.1, 0.2, 0.52):
+            n = int(2 * 6.5 / vox) + 1
+            g = Volume.centred((n, 3, n), (vox, 2.0, vox), (wire.center[0] + 0.013, 0.0, wire.center[2] - 0.021))
+            m = qa.measure_wire(fdk_arrays(li, orbit, g, window=window), g, wire, settings=s)
+            p = qa.predict_wire_measurement(orbit, wire, g, blur_px=blur, window=window, settings=s)
+            fm, fp = m.stats("fwhm")["mean"], p.stats("fwhm")["mean"]
+            worst = max(worst, abs(fm / fp - 1))
+            print(f"| {blur:g} | {window} | {vox:g} | {fm:.4f} | {fp:.4f} | {fm / fp:.4f} | "
+                  f"{m.mtf50:.3f} / {p.mtf50:.3f} | {m.mtf10:.3f} / {p.mtf10:.3f} |", flush=True)
+    print(f"\nlargest |measured / predicted - 1| of the FWHM: {100 * worst:.2f} %  ({time.perf_counter() - t0:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
