@@ -35,14 +35,17 @@ def main() -> None:
     for blur, window in ((0.0, "ram-lak"), (0.5, "ram-lak"), (1.0, "ram-lak"), (0.0, "hann")):
         st = SimulationSettings(noise=False, kind="line_integral", blur_sigma_px=blur)
         li = np.concatenate([b for _, b in render_chunks(orbit, ph, st, chunk=60)])
-        for vox in (0.05, 0.1, 0.2, 0.52):
-            n = int(2 * 6.5 / vox) + 1
-            g = Volume.centred((n, 3, n), (vox, 2.0, vox), (wire.center[0] + 0.013, 0.0, wire.center[2] - 0.021))
+        for vox, phase in ((0.05, 0.0), (0.1, 0.0), (0.2, 0.0), (0.52, 0.0), (0.52, 0.5)):
+            n = 2 * int(6.5 / vox) + 1  # odd: a voxel near the wire's centre, unless shifted by ``phase`` voxels
+            c = (wire.center[0] + 0.013 + phase * vox, 0.0, wire.center[2] - 0.021 + phase * vox)
+            g = Volume.centred((n, 3, n), (vox, 2.0, vox), c)
             m = qa.measure_wire(fdk_arrays(li, orbit, g, window=window), g, wire, settings=s)
             p = qa.predict_wire_measurement(orbit, wire, g, blur_px=blur, window=window, settings=s)
             fm, fp = m.stats("fwhm")["mean"], p.stats("fwhm")["mean"]
-            worst = max(worst, abs(fm / fp - 1))
-            print(f"| {blur:g} | {window} | {vox:g} | {fm:.4f} | {fp:.4f} | {fm / fp:.4f} | "
+            if np.isfinite(fm / fp):
+                worst = max(worst, abs(fm / fp - 1))
+            vx = f"{vox:g}" + (" (wire between voxels)" if phase else "")
+            print(f"| {blur:g} | {window} | {vx} | {fm:.4f} | {fp:.4f} | {fm / fp:.4f} | "
                   f"{m.mtf50:.3f} / {p.mtf50:.3f} | {m.mtf10:.3f} / {p.mtf10:.3f} |", flush=True)
     print(f"\nlargest |measured / predicted - 1| of the FWHM: {100 * worst:.2f} %  ({time.perf_counter() - t0:.0f} s)")
 
