@@ -836,7 +836,7 @@ def _fmt_opt(v) -> str:
               help="Keep the scan, BB file, flexmaps and wire volumes here (default: a temporary folder).")
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the results as JSON to this file (atomically).")
-@click.option("--force", is_flag=True, help="Overwrite an existing output file.")
+@click.option("--force", is_flag=True, help="Overwrite an existing output file (and the work directory's files).")
 @click.option("--quiet", "-q", is_flag=True, help="No progress and no table; the exit status says.")
 @click.option("--json", "as_json", is_flag=True, help="Print the results as JSON on stdout.")
 @click.pass_context
@@ -860,6 +860,7 @@ def experiment(ctx, views, cols, rows, pitch, flexmap, flex_scale, i0, blur, see
 
     from .experiment import Scenario, format_table, run_experiment
     from .io import check_output
+    from .qa import write_json
 
     if output is not None:
         check_output(output, force)
@@ -867,10 +868,10 @@ def experiment(ctx, views, cols, rows, pitch, flexmap, flex_scale, i0, blur, see
                   blur_px=blur, seed=seed, wire_voxel=wire_voxel)
     t0 = time.perf_counter()
     log = None if quiet or as_json else (lambda s: click.echo(f"[{time.perf_counter() - t0:6.1f} s] {s}", err=True))
-    res = run_experiment(sc, workdir=workdir, log=log)
+    res = run_experiment(sc, workdir=workdir, log=log, force=force)
     d = {"cbctcal_version": __version__, **res.to_dict()}
     if output is not None:
-        _write_json_atomic(output, d, force)
+        write_json(output, d, force=force)
     if as_json:
         click.echo(json.dumps(d, indent=2))
     elif not quiet:
@@ -880,27 +881,6 @@ def experiment(ctx, views, cols, rows, pitch, flexmap, flex_scale, i0, blur, see
         for k, v in res.checks().items():
             click.echo(f"  {'ok  ' if v else 'FAIL'} {k}")
     ctx.exit(0 if res.passed else 1)
-
-
-def _write_json_atomic(path: Path, data: dict, force: bool) -> None:
-    import os
-    import tempfile
-
-    from .io import check_output
-
-    p = check_output(path, force)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 if __name__ == "__main__":  # pragma: no cover

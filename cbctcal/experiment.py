@@ -252,13 +252,19 @@ def flex_model(spec: str) -> FlexModel:
         raise ExperimentError(f"cannot read flexmap file {p}: {e}") from None
 
 
+#: The files a kept work directory receives.
+WORK_FILES = ("scan.h5", "bbs.h5", *(f"flexmap_{m}.h5" for m in ("single-bb", "refine", "smooth")),
+              *(f"wire_{c}.h5" for c in CASES))
+
+
 def run_experiment(sc: Scenario | None = None, *, workdir: str | Path | None = None,
-                   settings: QASettings | None = None,
+                   settings: QASettings | None = None, force: bool = False,
                    log: Callable[[str], None] | None = None) -> ExperimentResult:
     """Simulate, detect, calibrate, reconstruct five ways and measure (see the module docstring).
 
-    ``workdir``: keep the intermediate files there (scan, BBs, flexmaps); default a temporary
-    directory, removed afterwards.
+    ``workdir``: keep the intermediate files there (:data:`WORK_FILES`: scan, BBs, flexmaps, wire
+    volumes; existing ones are refused unless ``force``); default a temporary directory, removed
+    afterwards.
     """
     sc = sc or Scenario()
     settings = settings or QASettings(search_radius=sc.wire_search)
@@ -269,6 +275,10 @@ def run_experiment(sc: Scenario | None = None, *, workdir: str | Path | None = N
     wd = Path(workdir)
     if not wd.is_dir():
         raise ExperimentError(f"work directory {wd} does not exist")
+    there = [n for n in WORK_FILES if (wd / n).exists()]
+    if there and not force:
+        raise ExperimentError(f"{wd} already holds {there[0]} (and {len(there) - 1} more experiment files); "
+                              "use --force to overwrite them")
     return _run(sc, wd, settings, say, keep=True)
 
 

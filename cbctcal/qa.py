@@ -179,24 +179,25 @@ class GaussFit:
         return self.background + self.amplitude
 
 
-def _precision(la, lc, t):
-    a, c = math.exp(la), math.exp(lc)
+def _precision(ua, uc, t, a_max):
+    a, c = a_max * special.expit(ua), a_max * special.expit(uc)
     return a, math.tanh(t) * math.sqrt(a * c), c
 
 
-def gaussian_2d(p, x, z):
-    """Model values at (x, z) for ``p = (x0, z0, A, B, la, lc, t)``: ``B + A exp(-q/2)`` with
-    ``q = a dx^2 + 2 b dx dz + c dz^2``, ``a = e^la``, ``c = e^lc``, ``b = tanh(t) sqrt(a c)``
-    (positive definite for every ``p``, and smooth through the isotropic case)."""
-    x0, z0, amp, bg, la, lc, t = p
-    a, b, c = _precision(la, lc, t)
+def gaussian_2d(p, x, z, a_max: float = 1e12):
+    """Model values at (x, z) for ``p = (x0, z0, A, B, ua, uc, t)``: ``B + A exp(-q/2)`` with
+    ``q = a dx^2 + 2 b dx dz + c dz^2``, ``a = a_max expit(ua)``, ``c = a_max expit(uc)``,
+    ``b = tanh(t) sqrt(a c)``: positive definite for every ``p``, smooth through the isotropic
+    case, and no narrower than ``sigma = 1 / sqrt(a_max)`` along x and z."""
+    x0, z0, amp, bg, ua, uc, t = p
+    a, b, c = _precision(ua, uc, t, a_max)
     dx, dz = x - x0, z - z0
     return bg + amp * np.exp(-0.5 * (a * dx * dx + 2 * b * dx * dz + c * dz * dz))
 
 
-def _gauss_jac(p, x, z):
-    x0, z0, amp, bg, la, lc, t = p
-    a, b, c = _precision(la, lc, t)
+def _gauss_jac(p, x, z, a_max):
+    x0, z0, amp, bg, ua, uc, t = p
+    a, b, c = _precision(ua, uc, t, a_max)
     dx, dz = x - x0, z - z0
     g = np.exp(-0.5 * (a * dx * dx + 2 * b * dx * dz + c * dz * dz))
     ag = amp * g
@@ -205,8 +206,8 @@ def _gauss_jac(p, x, z):
     j[:, 1] = ag * (b * dx + c * dz)
     j[:, 2] = g
     j[:, 3] = 1.0
-    j[:, 4] = -0.5 * ag * (a * dx * dx + b * dx * dz)
-    j[:, 5] = -0.5 * ag * (c * dz * dz + b * dx * dz)
+    j[:, 4] = -0.5 * ag * (a * dx * dx + b * dx * dz) * (1 - a / a_max)
+    j[:, 5] = -0.5 * ag * (c * dz * dz + b * dx * dz) * (1 - c / a_max)
     j[:, 6] = -ag * (1 - math.tanh(t) ** 2) * math.sqrt(a * c) * dx * dz
     return j
 
@@ -242,31 +243,30 @@ def fit_gaussian_2d(values, x, z, *, x_start: float, z_start: float, background:
     # voxels: sigma is bounded below there, and a fit that ends on the bound fails
     s_min = 0.5 * spacing
     s0 = max(float(sigma_start), 1.2 * s_min)
-    p0 = np.array([x_start, z_start, a0 if a0 > 0 else 1e-6, b0, -2 * math.log(s0), -2 * math.log(s0), 0.0])
-    hi = np.full(7, np.inf)
-    hi[4] = hi[5] = -2 * math.log(s_min)
+    a_max = 1.0 / s_min ** 2
+    u0 = float(special.logit((1.0 / s0 ** 2) / a_max))
+    p0 = np.array([x_start, z_start, a0 if a0 > 0 else 1e-6, b0, u0, u0, 0.0])
 
     def fun(p):
-        return gaussian_2d(p, x, z) - v
+        return gaussian_2d(p, x, z, a_max) - v
 
     try:
-        res = least_squares(fun, p0, jac=lambda p: _gauss_jac(p, x, z), method="trf", max_nfev=400,
-                            bounds=(np.full(7, -np.inf), hi),
-                            x_scale=np.array([s0, s0, abs(a0) + 1e-12, abs(a0) + 1e-12, 0.5, 0.5, 0.5]))
+        res = least_squares(fun, p0, jac=lambda p: _gauss_jac(p, x, z, a_max), method="lm", max_nfev=400,
+                            x_scale=np.array([s0, s0, abs(a0) + 1e-12, abs(a0) + 1e-12, 1.0, 1.0, 0.5]))
     except (ValueError, np.linalg.LinAlgError) as e:
         return GaussFit(nan, nan, nan, nan, nan, nan, nan, False, f"fit failed: {e}")
     x0, z0, a, b = res.x[:4]
-    pa, pb, pc = _precision(*res.x[4:])
+    pa, pb, pc = _precision(*res.x[4:], a_max)
     lam, vec = np.linalg.eigh(np.array([[pa, pb], [pb, pc]]))  # ascending: the major axis first
     s1, s2 = 1 / math.sqrt(lam[0]), 1 / math.sqrt(lam[1])
     th = math.atan2(vec[1, 0], vec[0, 0])
     th = (th + math.pi / 2) % math.pi - math.pi / 2
     fit = GaussFit(float(x0), float(z0), float(a), float(b), s1, s2, th, True,
                    rms_residual=float(np.sqrt(np.mean(res.fun ** 2))))
-    if not res.success:
-        fit.ok, fit.reason = False, f"fit did not converge ({res.message})"
-    elif res.x[4:6].max() >= hi[4] - 0.04:
+    if max(pa, pc) > 0.95 * a_max:  # on the bound (LM may stop there without converging)
         fit.ok, fit.reason = False, "narrower than the voxels resolve (reconstruct the wire on a finer grid)"
+    elif not res.success:
+        fit.ok, fit.reason = False, f"fit did not converge ({res.message})"
     elif not a > 0:
         fit.ok, fit.reason = False, "no peak (amplitude <= 0)"
     elif max_shift is not None and math.hypot(x0 - x_start, z0 - z_start) > max_shift:
@@ -938,7 +938,13 @@ def qa_volume(paths, tolerances: Tolerances | None = None, *, phantom: Phantom |
 
 
 def write_report(path: str | Path, report: QAReport, *, force: bool = False) -> None:
-    """The JSON report, written to a temporary name and renamed into place."""
+    """The JSON report (:meth:`QAReport.to_dict`), written atomically."""
+    write_json(path, report.to_dict(), force=force)
+
+
+def write_json(path: str | Path, data: dict, *, force: bool = False) -> None:
+    """JSON written to a temporary name beside ``path`` and renamed into place; an existing file is
+    refused unless ``force``."""
     import os
     import tempfile
 
@@ -948,7 +954,7 @@ def write_report(path: str | Path, report: QAReport, *, force: bool = False) -> 
     fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
     try:
         with os.fdopen(fd, "w") as f:
-            json.dump(report.to_dict(), f, indent=2)
+            json.dump(data, f, indent=2)
         os.chmod(tmp, 0o644)
         os.replace(tmp, p)
     except BaseException:

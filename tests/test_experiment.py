@@ -55,6 +55,9 @@ def test_kept_files_are_usable_by_qa(small):
     assert q.exit_code == 0, q.output
     m = {x["name"]: x["value"] for x in json.loads(q.output)["measurements"]}
     assert abs(m["wire_fwhm_mm"] - rows["true"]["fwhm_mm"]) < 1e-9
+    # the kept files are not overwritten without --force
+    r2 = CliRunner().invoke(main, ["experiment", *SMALL, "--workdir", str(wd)])
+    assert r2.exit_code == 2 and "already holds" in r2.output
 
 
 def test_triangulated_bbs_land_on_the_phantom_with_the_true_geometry():
