@@ -413,7 +413,7 @@ def measure_wire(data: np.ndarray, grid: Volume, wire: Cylinder, *, bb_centres=N
         return _empty_wire(reasons, s, sx, sz, out, ok)
     track = np.median(peaks[good_pk], axis=0)
     # 2. fit each slice in a disc about its own peak (or the track, if the peak strays)
-    specs, offsets = [], []
+    specs = []
     for q, j in enumerate(use):
         if not good_pk[q]:
             continue
