@@ -191,7 +191,15 @@ def _finish(obs: Observations, fits: ViewFits, max_rms_px: float, max_chi2_dof: 
     return good
 
 
-def calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refine", view_ok=None,
+def calibrate(*args, **kwargs) -> CalibrationResult:
+    """Calibrate every view: see :func:`_calibrate` (run with numpy's BLAS on one thread)."""
+    from .calib.common import single_threaded_blas
+
+    with single_threaded_blas():
+        return _calibrate(*args, **kwargs)
+
+
+def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refine", view_ok=None,
               phantom=None, truth_orbit: Orbit | None = None, bb: int | None = None, robust: bool = True,
               max_rms_px: float = 1.0, max_chi2_dof: float = 25.0, min_per_ring: int = 4,
               smooth_options: dict | None = None, progress=None, refine_phantom: bool = False,

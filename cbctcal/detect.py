@@ -73,6 +73,9 @@ class DetectSettings:
     threshold_sigma : ... and at least this many noise standard deviations.
     integral_range : a BB's integral relative to the view's median (magnification corrected).
     max_offset : largest distance (px) between a centroid and the DLT refit of the other BBs.
+    max_moved : largest distance (px) a centroid may move from the matched model's prediction
+        (raise both for a phantom whose BBs are known to be off its file, e.g. before
+        ``calibrate --refine-phantom`` measures it).
     sigma_floor : model error of the centroid for a shadow of radius 2 px, added in quadrature to
         every uncertainty; it scales as ``(2 / r)^2`` (pixel sampling, measured: docs/DETECT.md).
     """
@@ -89,6 +92,7 @@ class DetectSettings:
     integral_range: tuple[float, float] = (0.7, 1.35)
     annulus_fraction: float = 0.25
     max_offset: float = 0.6
+    max_moved: float = 1.0
     sigma_floor: float = 0.004
     background_length: float = 2.5
 
@@ -626,7 +630,7 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
             why = "integral too large (overlap)"
         elif m.annulus_max > s.annulus_fraction * peak:
             why = "clutter next to the shadow"
-        elif m.moved > 1.0:
+        elif m.moved > s.max_moved:
             why = "centre far from the model"
         if why:
             status[j] = BB_REJECTED

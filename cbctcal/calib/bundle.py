@@ -16,7 +16,8 @@ exactly satisfied at the optimum because the data have no gradient along the gau
 
 The Jacobian is sparse (each observation touches its view's 9 parameters and its BB's 3
 coordinates); the optimiser is ``scipy.optimize.least_squares`` (trust region reflective, LSMR
-inner solver, Huber loss). Standard errors come from the normal matrix by the Schur complement on
+inner solver, Huber loss) in block-whitened coordinates (see ``_Problem.set_whitening``), started
+from the per-view solutions and the nominal BBs. Standard errors come from the normal matrix by the Schur complement on
 the BB block (block-diagonal 9x9 camera blocks), with the gauge rows at a large weight (their
 artificial uncertainty along the gauge is then ~1e-12 mm^2).
 
@@ -35,7 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import least_squares
 
-from .common import CalibrationError, Observations
+from .common import CalibrationError, Observations, single_threaded_blas
 from .fastproj import _rotations, detector_vector
 
 #: Weight of the gauge rows during the optimisation (per mm) and for the covariance.
@@ -265,10 +266,59 @@ class _Problem:
     def sparsity(self):
         return sp.csr_matrix((np.ones(len(self.indices)), self.indices, self.indptr), shape=self.shape)
 
+    # -- block-Jacobi whitening: x = x_ref + T z -------------------------------------------------
+    # Within one view the 9 parameters are nearly degenerate (correlations 0.997-0.998 between SID
+    # and the along-beam positions, tilts and offsets), which makes the joint normal matrix very
+    # ill-conditioned and LSMR slow (~60 s for 360 views). In coordinates whitened by each view's
+    # and each BB's own 9x9 / 3x3 information block (T_v = R_v^-1 with U_v = R_v^T R_v), only the
+    # coupling between blocks is left for LSMR. Same sparsity; the solution is unchanged.
+    def set_whitening(self, x):
+        jv = self.blocks(x)
+        jc, jp = jv[:, :9], jv[:, 9:]
+        rows_v, rows_b = np.repeat(self.vi, 2), np.repeat(self.bi, 2)
+        u = np.zeros((self.nv, 9, 9))
+        np.add.at(u, rows_v, jc[:, :, None] * jc[:, None, :])
+        v = np.zeros((self.m, 3, 3))
+        np.add.at(v, rows_b, jp[:, :, None] * jp[:, None, :])
+        self.tc = np.stack([_inv_chol(a) for a in u])  # (nv, 9, 9)
+        self.tp = np.stack([_inv_chol(a) for a in v])  # (m, 3, 3)
+        self.x_ref = np.array(x, float)
+
+    def x_of(self, z):
+        zc, zp = z[: 9 * self.nv].reshape(self.nv, 9), z[9 * self.nv:].reshape(self.m, 3)
+        dx = np.concatenate([np.einsum("vij,vj->vi", self.tc, zc).ravel(), np.einsum("bij,bj->bi", self.tp, zp).ravel()])
+        return self.x_ref + dx
+
+    def fun_z(self, z):
+        return self.fun(self.x_of(z))
+
+    def jac_z(self, z, *_):
+        x = self.x_of(z)
+        p, pts = self.split(x)
+        _, jv, _ = _bundle_eval(p, pts, self.vi, self.bi, self.uv, self.wsig, self.det, True)
+        rows_v, rows_b = np.repeat(self.vi, 2), np.repeat(self.bi, 2)
+        jc = np.einsum("ki,kij->kj", jv[:, :9], self.tc[rows_v])
+        jp = np.einsum("ki,kij->kj", jv[:, 9:], self.tp[rows_b])
+        g = (self.gw * self.gauge.jacobian(pts)).reshape(7, self.m, 3)
+        g = np.einsum("rbi,bij->rbj", g, self.tp).reshape(7, 3 * self.m)
+        data = np.concatenate([np.concatenate([jc, jp], 1).ravel(), g.ravel()])
+        return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)
+
     def blocks(self, x):
         """Per-observation Jacobian values (2K, 12) at x (no robust weights)."""
         p, pts = self.split(x)
         return _bundle_eval(p, pts, self.vi, self.bi, self.uv, self.wsig, self.det, True)[1]
+
+
+def _inv_chol(a: np.ndarray) -> np.ndarray:
+    """``R^-1`` with ``a = R^T R`` (a small ridge keeps it defined for a nearly singular block)."""
+    k = a.shape[0]
+    ridge = 1e-12 * max(np.trace(a) / k, 1e-300)
+    try:
+        low = np.linalg.cholesky(a + ridge * np.eye(k))
+    except np.linalg.LinAlgError:
+        return np.eye(k) / np.sqrt(max(np.trace(a) / k, 1e-300))
+    return np.linalg.inv(low.T)
 
 
 def _covariance(prob: _Problem, x: np.ndarray):
@@ -306,7 +356,13 @@ def _covariance(prob: _Problem, x: np.ndarray):
     return cov_pts, cov_v
 
 
-def bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gauge | None = None,
+def bundle_adjust(*args, **kwargs) -> BundleResult:
+    """See :func:`_bundle_adjust` (run with numpy's BLAS on one thread: LSMR makes ~4e4 BLAS-1 calls)."""
+    with single_threaded_blas():
+        return _bundle_adjust(*args, **kwargs)
+
+
+def _bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gauge | None = None,
                   known_distance=None, robust: bool = True, outlier_k: float = 5.0, max_rounds: int = 3,
                   huber: float = 3.0, polish: bool = True) -> BundleResult:
     """Joint adjustment of the views ``views`` (bool (N,)) and the BB positions, from ``params0``
@@ -338,10 +394,12 @@ def bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gauge
         # Huber loss at ``huber`` times the residual scale of the round before (the first round's
         # scale is that of the drawing's misfit, so the phantom's error is not taken for outliers)
         loss = "huber" if robust else "linear"
-        res = least_squares(prob.fun, x, jac=prob.jac, method="trf", tr_solver="lsmr", x_scale="jac",
+        prob.set_whitening(x)
+        lsmr_tol = 1e-12  # looser inner solves in the first round were tried: more outer iterations, slower
+        res = least_squares(prob.fun_z, np.zeros_like(x), jac=prob.jac_z, method="trf", tr_solver="lsmr",
                             loss=loss, f_scale=huber * max(scale, 1.0), xtol=1e-10, ftol=1e-10, gtol=1e-10,
-                            max_nfev=100 if rnd == 0 else 30, tr_options={"atol": 1e-12, "btol": 1e-12})
-        x = res.x
+                            max_nfev=200, tr_options={"atol": lsmr_tol, "btol": lsmr_tol})
+        x = prob.x_of(res.x)
         p, pts = prob.split(x)
         # residuals of every observation of the calibrated views (excluded ones included)
         norm = _norm_residuals(obs, views, p, pts, use)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -186,3 +188,45 @@ def residual_stats(params: np.ndarray, obs: Observations, views=None):
     mx = np.sqrt(r2.max(1))
     chi2 = np.sum(np.where(m, r2 / np.where(m, obs.sigma[idx], 1.0) ** 2, 0.0), 1)
     return rms, mx, chi2, nb
+
+
+@contextmanager
+def single_threaded_blas():
+    """Run the block with numpy's OpenBLAS on one thread (restored afterwards).
+
+    Calibration makes many small BLAS calls (LSMR's ~4e4 vector norms in the joint adjustment,
+    9x9 and ~160x160 solves elsewhere). On a shared, oversubscribed machine OpenBLAS's worker
+    threads wait for a core on every call: measured here at load average ~3 on 2 cores, the norm
+    of a 15000-vector took 8 ms on 2 threads and 8 us on 1. Does nothing where numpy's BLAS is not
+    a recognisable OpenBLAS.
+    """
+    fns = _openblas_thread_fns()
+    if fns is None:
+        yield
+        return
+    get, set_ = fns
+    old = int(get())
+    set_(1)
+    try:
+        yield
+    finally:
+        set_(old)
+
+
+@functools.lru_cache(maxsize=1)
+def _openblas_thread_fns():
+    try:
+        import ctypes
+        import glob
+        import os
+
+        libdir = os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs")
+        for path in sorted(glob.glob(os.path.join(libdir, "*openblas*"))):
+            lib = ctypes.CDLL(path)
+            for get, set_ in (("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
+                              ("openblas_get_num_threads", "openblas_set_num_threads")):
+                if hasattr(lib, get) and hasattr(lib, set_):
+                    return getattr(lib, get), getattr(lib, set_)
+    except OSError:
+        pass
+    return None
