@@ -491,7 +491,8 @@ def wire_mtf(data, grid: Volume, specs, half_width: float, wire_radius: float, n
     """MTF (lp/mm) from the line spread functions of the fitted slices.
 
     Per slice: the square patch of +/- ``half_width`` about the voxel nearest the fitted centre, minus
-    the fitted background, summed over z (LSF along x) and over x (LSF along z). Spectra are shifted
+    the fitted background, summed over z (LSF along x) and over x (LSF along z), minus a straight line
+    fitted to the LSF where it is at least 0.75 ``half_width`` from the centre. Spectra are shifted
     by the fitted sub-voxel centre, averaged (complex) over slices, normalised at zero frequency; the
     x and z MTFs are averaged on a common grid up to the lower Nyquist frequency and divided by the
     wire's own transfer (:func:`wire_transfer`, kept to where it is >= 0.2).
@@ -511,6 +512,11 @@ def wire_mtf(data, grid: Volume, specs, half_width: float, wire_radius: float, n
         for ax, lsf, d, sp in (("x", patch.sum(0) * sz, f.x0 - xs[i0], sx), ("z", patch.sum(1) * sx, f.z0 - zs[k0], sz)):
             h = (len(lsf) - 1) // 2
             pos = (np.arange(len(lsf)) - h) * sp  # relative to the patch's central voxel
+            # what the constant background left (streaks, a slope) is summed over the whole patch
+            # and would swamp the wire at low frequency: remove a line fitted to the outer quarters
+            tails = np.abs(pos - d) >= 0.75 * half_width
+            if tails.sum() >= 4:
+                lsf = lsf - np.polyval(np.polyfit(pos[tails], lsf[tails], 1), pos)
             fr = np.fft.rfftfreq(n_fft, sp)
             spec = np.exp(-2j * np.pi * fr[:, None] * (pos - d)[None, :]) @ lsf
             acc[ax].append((fr, spec))

@@ -18,7 +18,7 @@ from cbctcal.geometry import Detector, circular_orbit, rotation_from_vector
 from cbctcal.io import VolumeFile, write_volume
 from cbctcal.phantom import DEFAULT_MU, Cylinder, load_phantom
 from cbctcal.qa import (FWHM_PER_SIGMA, QAError, QASettings, Tolerances, evaluate, measure_bbs, measure_wire,
-                        predict_wire_measurement, rigid_fit, world_wire)
+                        mtf_crossing, predict_wire_measurement, predicted_transfer, rigid_fit, world_wire)
 from cbctcal.reconstruct import Volume, fdk_arrays
 from cbctcal.simulate import SimulationSettings, render_chunks
 
@@ -117,6 +117,10 @@ def test_ideal_orbit_wire_fwhm_matches_prediction():
             assert abs(ratio - 1) < 0.02, (blur, voxel, ratio)
             if voxel == 0.1:
                 assert abs(got.mtf50 / want.mtf50 - 1) < 0.03, (blur, got.mtf50, want.mtf50)
+                # ... and the system's MTF itself (the transfer function, no image, no LSF)
+                f = np.linspace(0, 3, 3001)
+                h50 = mtf_crossing(f, predicted_transfer(orbit, WIRE.center, f, blur_px=blur), 0.5)
+                assert abs(got.mtf50 / h50 - 1) < 0.03, (blur, got.mtf50, h50)
 
 
 def test_wire_slices_near_bbs_and_ends_are_skipped_and_a_blank_volume_finds_nothing():
