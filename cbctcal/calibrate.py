@@ -337,11 +337,21 @@ def calibrate_detections(bbfile, method: str = "refine", phantom=None, **kw) -> 
     if res.accuracy is not None and "recovered_pose" in res.accuracy:
         res.accuracy["recovered_pose"]["simulated_offset_mm"] = [float(x) for x in bbfile.phantom.pose.offset]
         res.accuracy["recovered_pose"].pop("true_offset_mm", None)
-    if res.accuracy is not None and res.phantom_measured is not None and bbfile.phantom is not None:
+    if (res.accuracy is not None and res.phantom_measured is not None and bbfile.phantom is not None
+            and _is_true_phantom(bbfile)):
         res.accuracy["phantom_bbs"] = phantom_accuracy(res.phantom_measured["points"], bbfile.phantom.world_bbs(),
                                                        res.accuracy["alignment"].get("matrix"),
                                                        res.accuracy["alignment"]["translation_mm"])
     return res
+
+
+def _is_true_phantom(bbfile) -> bool:
+    """Whether the BB file's phantom is the one scanned: it projects onto /truth/bb_uv with the true
+    orbit (not so when `detect --phantom` gave a drawing of a phantom that differs from it)."""
+    t = bbfile.truth
+    if t is None or t.bb_uv is None or t.bb_uv.shape[1] != bbfile.phantom.n_bbs:
+        return False
+    return bool(np.nanmax(np.abs(t.orbit.project(bbfile.phantom.world_bbs()) - t.bb_uv)) < 1e-6)
 
 
 def _procrustes(a: np.ndarray, b: np.ndarray, scale: bool = False) -> np.ndarray:

@@ -308,8 +308,13 @@ def _calibration_table(res) -> None:
 @click.option("--max-shift", default=None, type=click.FloatRange(min=1),
               help="Largest shift between the nominal and the actual projection searched, px "
                    "[default: 25 % of the smaller detector side].")
+@click.option("--max-offset", default=0.6, show_default=True, type=click.FloatRange(min=0, min_open=True),
+              help="Reject a centre farther than this from a projection fitted to the other BBs, px. Raise it "
+                   "(e.g. 2.5) with --max-moved for a phantom whose BBs are off its file (before --refine-phantom).")
+@click.option("--max-moved", default=1.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+              help="Reject a centre that moved farther than this from the matched model's prediction, px.")
 @common_options
-def detect(scan, phantom, min_found, min_per_ring, max_shift, output, force, quiet, as_json):
+def detect(scan, phantom, min_found, min_per_ring, max_shift, max_offset, max_moved, output, force, quiet, as_json):
     """Find, label and localise every BB of the phantom in every projection.
 
     For each view: the tube's and wire's background is removed (opening along the phantom
@@ -334,7 +339,8 @@ def detect(scan, phantom, min_found, min_per_ring, max_shift, output, force, qui
     check_output(output, force)
     info = read_scan_info(scan)
     ph = load_phantom(phantom) if phantom else None
-    settings = DetectSettings(min_found=min_found, min_per_ring=min_per_ring, max_shift=max_shift)
+    settings = DetectSettings(min_found=min_found, min_per_ring=min_per_ring, max_shift=max_shift,
+                              max_offset=max_offset, max_moved=max_moved)
     with progress_bar(info.n_views, "detect", quiet or as_json) as adv:
         det, info = detect_scan(info, phantom=ph, settings=settings, progress=adv)
     write_bbs(output, det, info, force=force)

@@ -241,3 +241,39 @@ def test_cli_phantom_bad_input(tmp_path):
     assert r.exit_code == 2 and "other labels" in r.output
     r = run.invoke(main, ["phantom", "diff", "cho24", "example-bblist"])
     assert r.exit_code == 2 and "same BBs" in r.output
+
+
+def test_cli_end_to_end_with_a_displaced_phantom(tmp_path):
+    """simulate a 0.5 mm-off phantom -> detect with the drawing (wider checks) -> --refine-phantom."""
+    from cbctcal.cli import main
+
+    xt = displaced(seed=13, rms=0.5)
+    src = dict(PH.source)
+    src.pop("rings")
+    src.pop("markers")
+    src.update(kind="bb-list", name="displaced",
+               bbs=[{"position": list(p), "diameter": 2.0, "ring": int(l[0]), "index": int(l[1])}
+                    for p, l in zip(xt[:24], LAB[:24])], markers=[{"position": list(xt[24]), "diameter": 3.0}])
+    phf = tmp_path / "displaced.json"
+    phf.write_text(json.dumps(src))
+    run = CliRunner()
+    scan_f, bbs_f, flex_f = tmp_path / "scan.h5", tmp_path / "bbs.h5", tmp_path / "flex.h5"
+    r = run.invoke(main, ["simulate", "--phantom", str(phf), "--views", "24", "--cols", "320", "--rows", "320",
+                          "--flexmap", "linac", "--seed", "3", "-o", str(scan_f), "--quiet"])
+    assert r.exit_code == 0, r.output
+    r = run.invoke(main, ["detect", str(scan_f), "--phantom", "cho24", "--max-offset", "2.5", "--max-moved", "2.5",
+                          "-o", str(bbs_f), "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output)["views_ok"] == 24
+    r = run.invoke(main, ["calibrate", str(bbs_f), "--refine-phantom", "-o", str(flex_f), "--json"])
+    assert r.exit_code == 0, r.output
+    head = json.loads(r.output)
+    assert head["views_good"] == 24
+    # the BB file carries the drawing (detect's --phantom), not the true BBs: no BB score against it
+    assert "phantom_bbs_vs_truth_rms_mm" not in head
+    assert head["phantom_refinement"]["bb_shift_rms_mm"] > 0.3
+    assert head["vs_truth"]["reprojection_px"] < 0.1
+    mine = tmp_path / "mine.json"
+    assert run.invoke(main, ["phantom", "measure", str(flex_f), "-o", str(mine)]).exit_code == 0
+    err = load_phantom(mine).bb_positions - in_gauge(xt)
+    assert np.sqrt(np.mean(np.sum(err ** 2, 1))) < 0.03  # 24 views of a 320^2 panel
