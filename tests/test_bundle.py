@@ -143,6 +143,18 @@ def test_a_loose_bb_and_a_wrong_label_are_reported_not_absorbed():
     assert np.median(r.fits.chi2 / r.fits.dof) < 1.5
 
 
+def test_smooth_on_top_of_the_refined_phantom():
+    xt = displaced(seed=14)
+    nom, true, uv, sig = scan(xt, n=60, seed=7, noise=0.05)
+    d = float(np.linalg.norm(xt[0] - xt[18]))
+    ref = calibrate(uv, sig, LAB, X0, nom, refine_phantom=True, known_distance=(0, 18, d), truth_orbit=true)
+    sm = calibrate(uv, sig, LAB, X0, nom, method="smooth", refine_phantom=True, known_distance=(0, 18, d),
+                   truth_orbit=true)
+    assert np.allclose(sm.phantom_measured["points"], ref.phantom_measured["points"])
+    assert sm.accuracy["source_w"]["rms"] < ref.accuracy["source_w"]["rms"]
+    assert sm.accuracy["reprojection_px"]["rms"] < ref.accuracy["reprojection_px"]["rms"]
+
+
 def test_refine_phantom_bad_input():
     nom, true, uv, sig = scan(displaced(), n=6)
     with pytest.raises(CalibrationError, match="refine or smooth"):
