@@ -808,7 +808,10 @@ def evaluate(wire: WireResult | None, bbs: BBResult | None, tolerances: Toleranc
             st["std"], st["worst"], st["n"], why)
         st = wire.stats("cnr")
         add("wire_cnr", st["mean"], "1", "wire CNR (peak - bg) / background noise", st["std"], st["worst"], st["n"], why)
-        nyq = f"does not fall to this level below Nyquist ({wire.nyquist:.3g} lp/mm)"
+        if len(wire.mtf_freq) == 0:
+            nyq = "not measured: no fitted slice has the wire's whole LSF patch inside the volume"
+        else:
+            nyq = f"does not fall to this level below Nyquist ({wire.nyquist:.3g} lp/mm)"
         add("wire_mtf50_lp_mm", wire.mtf50, "lp/mm", "MTF50 from the wire's LSF", why=why or (nyq if not np.isfinite(wire.mtf50) else ""))
         add("wire_mtf10_lp_mm", wire.mtf10, "lp/mm", "MTF10 from the wire's LSF", why=why or (nyq if not np.isfinite(wire.mtf10) else ""))
     if bbs is not None and bbs.n_found > 0:

@@ -289,3 +289,14 @@ def test_cli_errors_are_one_line_exit_2(wire_file, tmp_path):
         assert r.exit_code == 2, (args, r.output)
         lines = r.output.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("cbctcal: error:") and msg in lines[0], (args, r.output)
+
+
+def test_mtf_not_measured_is_said_when_the_volume_is_narrower_than_the_lsf_patch():
+    """A wire region no wider than the fit's disc (the LSF patch does not fit) gives a FWHM but no MTF, and says why."""
+    data, grid = line_volume(0.7, 0.1, half=4.0)
+    w = measure_wire(data, grid, WIRE)
+    rep = evaluate(w, None)
+    m = {x.name: x for x in rep.measurements}
+    assert abs(m["wire_fwhm_mm"].value / 0.7 - 1) < 0.02
+    assert not np.isfinite(m["wire_mtf50_lp_mm"].value)
+    assert "not measured" in m["wire_mtf50_lp_mm"].note
