@@ -31,7 +31,13 @@ demo: $(STAMP)
 	$(BIN)/cbctcal detect sample_data/scan_small.h5 -o $(DEMO)/bbs.h5 --force
 	$(BIN)/cbctcal calibrate $(DEMO)/bbs.h5 -o $(DEMO)/flexmap.h5 --force
 	$(BIN)/cbctcal reconstruct sample_data/scan_small.h5 --geometry $(DEMO)/flexmap.h5 -o $(DEMO)/volume.h5 --force
-	$(BIN)/cbctcal qa $(DEMO)/volume.h5 --fwhm-max 1.0 --bb-error-max 0.5 -o $(DEMO)/qa.json --force
+	@# the 0.2 mm wire on a fine grid (0.15 mm voxels about x = z = 14.14 mm), calibrated and nominal
+	$(BIN)/cbctcal reconstruct sample_data/scan_small.h5 --geometry $(DEMO)/flexmap.h5 --size 96 160 96 \
+		--voxel 0.15 --center 14.14 0 14.14 -o $(DEMO)/wire.h5 --force --quiet
+	$(BIN)/cbctcal reconstruct sample_data/scan_small.h5 --geometry nominal --size 96 160 96 \
+		--voxel 0.15 --center 14.14 0 14.14 -o $(DEMO)/wire_nominal.h5 --force --quiet
+	$(BIN)/cbctcal qa $(DEMO)/wire_nominal.h5
+	$(BIN)/cbctcal qa $(DEMO)/volume.h5 $(DEMO)/wire.h5 --fwhm-max 1.0 --bb-error-max 0.5 -o $(DEMO)/qa.json --force
 
 bench: $(STAMP)
 	@set -e; for f in bench/bench_*.py; do echo "== $$f"; $(BIN)/python $$f; done
