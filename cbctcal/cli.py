@@ -163,7 +163,7 @@ def simulate(phantom, views, arc, start_deg, direction, sid, sdd, cols, rows, pi
       cbctcal simulate --views 360 --flexmap linac --i0 1e5 -o scan.h5
       cbctcal simulate --views 90 --cols 256 --rows 256 --pitch 1.6 --flexmap carm -o small.h5
     """
-    from .geometry import Detector, FlexModel, circular_orbit
+    from .geometry import Detector, circular_orbit
     from .phantom import Pose, load_phantom
     from .simulate import SimulationSettings, simulate_scan
 
@@ -395,19 +395,9 @@ def reconstruct(scan, geometry, size, voxel, center, window, chunk, tiff, output
 
 
 def _load_flex(spec: str):
-    from .geometry import FLEX_PRESETS, FlexModel
+    from .geometry import FlexModel
 
-    if spec == "none":
-        return FlexModel(name="none")
-    if spec in FLEX_PRESETS:
-        return FlexModel.preset(spec)
-    p = Path(spec)
-    if not p.is_file():
-        raise CbctcalError(f"flexmap {spec!r} is neither a preset ({', '.join(FLEX_PRESETS)}, none) nor a file")
-    try:
-        return FlexModel.from_dict(json.loads(p.read_text()))
-    except (json.JSONDecodeError, TypeError) as e:
-        raise CbctcalError(f"cannot read flexmap file {p}: {e}") from None
+    return FlexModel.from_spec(spec)
 
 
 # -- interoperability: import / export / compare (issue 7) ---------------------------------

@@ -252,7 +252,7 @@ def write_drift_table(path, c: Comparison, *, force: bool = False) -> None:
     """Per-view drift as CSV: view, gantry, reprojection shift, then raw and smoothed drift per quantity."""
     import csv
 
-    from .export import atomic_outputs
+    from .io import atomic_outputs
 
     names = [q[0] for q in QUANTITIES]
     units = {q[0]: q[1] for q in QUANTITIES}

@@ -235,21 +235,7 @@ def reconstruct_rois(scan_path, cases: dict, *, window: str = "ram-lak", chunk: 
 
 def flex_model(spec: str) -> FlexModel:
     """A flexmap preset name, ``none``, or a JSON file of channel terms (docs/GEOMETRY.md)."""
-    import json
-
-    from .geometry import FLEX_PRESETS
-
-    if spec == "none":
-        return FlexModel(name="none")
-    if spec in FLEX_PRESETS:
-        return FlexModel.preset(spec)
-    p = Path(spec)
-    if not p.is_file():
-        raise ExperimentError(f"flexmap {spec!r} is neither a preset ({', '.join(FLEX_PRESETS)}, none) nor a file")
-    try:
-        return FlexModel.from_dict(json.loads(p.read_text()))
-    except (OSError, ValueError, TypeError) as e:
-        raise ExperimentError(f"cannot read flexmap file {p}: {e}") from None
+    return FlexModel.from_spec(spec)
 
 
 #: The files a kept work directory receives.
@@ -285,7 +271,7 @@ def run_experiment(sc: Scenario | None = None, *, workdir: str | Path | None = N
 def _run(sc: Scenario, wd: Path, settings: QASettings, say, keep: bool) -> ExperimentResult:
     from .calibrate import calibrate_file
     from .detect import detect_scan
-    from .io import read_flexmap, read_scan_info, write_bbs
+    from .io import read_flexmap, write_bbs
     from .simulate import SimulationSettings, simulate_scan
 
     t = {}

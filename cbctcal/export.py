@@ -20,18 +20,15 @@ from __future__ import annotations
 import csv
 import io as _io
 import json
-import os
-import tempfile
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
 from . import __version__
 from .errors import CbctcalError
 from .geometry import ANGLE_PARAMS, PARAM_NAMES, Orbit, wrap_angle
+from .io import atomic_outputs
 
 FORMATS = ("rtk", "astra", "tigre", "matrices", "csv")
 
@@ -46,42 +43,6 @@ TIGRE_FROM_OURS = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 class ExportError(CbctcalError):
     """A geometry that cannot be exported as asked, or an output that cannot be written."""
-
-
-# --------------------------------------------------------------------------------------------
-# Atomic text / binary outputs
-# --------------------------------------------------------------------------------------------
-
-@contextmanager
-def atomic_outputs(paths: list[Path], force: bool) -> Iterator[list[Path]]:
-    """Temporary paths beside each target; all renamed into place only if the block succeeds."""
-    from .io import check_output
-
-    targets = [check_output(p, force) for p in paths]
-    if len(set(map(str, targets))) != len(targets):
-        raise ExportError(f"outputs collide: {', '.join(map(str, targets))}")
-    tmps = []
-    try:
-        for p in targets:
-            fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-            os.close(fd)
-            tmps.append(Path(tmp))
-        yield tmps
-        umask = os.umask(0)
-        os.umask(umask)
-        for tmp, p in zip(tmps, targets):
-            if p.exists() and not force:
-                raise ExportError(f"{p} appeared while writing; use --force to overwrite it")
-            os.chmod(tmp, 0o666 & ~umask)
-        for tmp, p in zip(tmps, targets):
-            os.replace(tmp, p)
-    except BaseException:
-        for tmp in tmps:
-            try:
-                tmp.unlink()
-            except FileNotFoundError:
-                pass
-        raise
 
 
 # --------------------------------------------------------------------------------------------

@@ -568,6 +568,24 @@ class FlexModel:
     def from_dict(cls, d: dict) -> "FlexModel":
         return cls({k: FlexChannel(**v) for k, v in d.get("channels", {}).items()}, name=d.get("name", "custom"))
 
+    @classmethod
+    def from_spec(cls, spec: str) -> "FlexModel":
+        """A preset name, ``none``, or the path of a JSON file of channel terms (docs/GEOMETRY.md)."""
+        import json
+        from pathlib import Path
+
+        if spec == "none":
+            return cls(name="none")
+        if spec in FLEX_PRESETS:
+            return cls.preset(spec)
+        p = Path(spec)
+        if not p.is_file():
+            raise GeometryError(f"flexmap {spec!r} is neither a preset ({', '.join(FLEX_PRESETS)}, none) nor a file")
+        try:
+            return cls.from_dict(json.loads(p.read_text()))
+        except (OSError, ValueError, TypeError) as e:
+            raise GeometryError(f"cannot read flexmap file {p}: {e}") from None
+
 
 #: Presets (DOMAIN.md section 5). "linac": an Elekta XVI-like kV arm, flex up to ~2 mm, in-plane
 #: rotation ~0.3 deg, tilts ~0.5 deg. "carm": a mobile C-arm with Daly et al. 2008's magnitudes

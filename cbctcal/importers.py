@@ -36,7 +36,7 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 
 from .errors import CbctcalError
-from .geometry import ANGLE_PARAMS, PARAM_NAMES, Detector, GeometryError, Orbit
+from .geometry import PARAM_NAMES, Detector, GeometryError, Orbit
 
 TIFF_SUFFIXES = (".tif", ".tiff")
 HIS_SUFFIXES = (".his",)

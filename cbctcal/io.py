@@ -74,16 +74,71 @@ def check_output(path: str | Path, force: bool) -> Path:
 
 
 @contextmanager
+def atomic_outputs(paths: list[str | Path], force: bool) -> Iterator[list[Path]]:
+    """Temporary paths beside each target; all renamed into place only if the block succeeds.
+
+    Every target is checked first (:func:`check_output`). On any exception the temporary files are
+    removed and the targets are left as they were. Finished files get the usual mode (umask).
+    """
+    targets = [check_output(p, force) for p in paths]
+    if len(set(map(str, targets))) != len(targets):
+        raise FormatError(f"outputs collide: {', '.join(map(str, targets))}")
+    tmps: list[Path] = []
+    try:
+        for p in targets:
+            fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+            os.close(fd)
+            tmps.append(Path(tmp))
+        yield tmps
+        umask = os.umask(0)
+        os.umask(umask)
+        for tmp, p in zip(tmps, targets):
+            if p.exists() and not force:  # appeared while we were writing
+                raise FormatError(f"{p} appeared while writing; use --force to overwrite it")
+            os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600
+        for tmp, p in zip(tmps, targets):
+            os.replace(tmp, p)
+    except BaseException:
+        for tmp in tmps:
+            try:
+                tmp.unlink()
+            except FileNotFoundError:
+                pass
+        raise
+
+
+@contextmanager
+def atomic_path(path: str | Path, force: bool) -> Iterator[Path]:
+    """One output: a temporary path beside ``path``, renamed onto it if the block succeeds."""
+    with atomic_outputs([path], force) as (tmp,):
+        yield tmp
+
+
+def write_json(path: str | Path, data, *, force: bool = False) -> Path:
+    """JSON (indented, newline-terminated) written atomically; an existing file needs ``force``."""
+    with atomic_path(path, force) as tmp:
+        tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+    return Path(path)
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
+
+
+@contextmanager
 def atomic_h5(path: str | Path, schema: str, *, force: bool = False, command: str | None = None) -> Iterator[h5py.File]:
     """Open a new HDF5 file for writing at a temporary name; rename it onto ``path`` on success.
 
     The root attributes (schema, versions, command, time) are written first. On any exception the
     temporary file is removed and ``path`` is left as it was.
     """
-    p = check_output(path, force)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path, force) as tmp:
         with h5py.File(tmp, "w") as f:
             f.attrs["schema"] = schema
             f.attrs["schema_version"] = SCHEMA_VERSIONS[schema]
@@ -92,18 +147,6 @@ def atomic_h5(path: str | Path, schema: str, *, force: bool = False, command: st
             f.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
             f.attrs["creator"] = f"cbctcal {__version__}"
             yield f
-        if p.exists() and not force:  # appeared while we were writing
-            raise FormatError(f"{p} appeared while writing; use --force to overwrite it")
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a finished file gets the usual mode
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 def open_h5(path: str | Path, schema: str) -> h5py.File:
@@ -632,18 +675,8 @@ def write_tiff_stack(path: str | Path, data: np.ndarray, spacing, *, force: bool
     """
     import tifffile
 
-    p = check_output(path, force)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path, force) as tmp:
         stack = np.ascontiguousarray(np.transpose(np.asarray(data, np.float32), (1, 0, 2)))
         sx, sy, sz = (float(x) for x in spacing)
         tifffile.imwrite(tmp, stack, imagej=True, resolution=(1.0 / sx, 1.0 / sz),
                          metadata={"spacing": sy, "unit": "mm", "axes": "ZYX"})
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise

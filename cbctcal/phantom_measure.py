@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import copy
 import datetime as _dt
-import json
 
 import numpy as np
 
@@ -78,13 +77,11 @@ def measured_phantom_dict(flexmap_path) -> dict:
 
 
 def write_measured_phantom(flexmap_path, output, *, force: bool = False) -> dict:
-    from .io import check_output
+    from .io import check_output, write_json
 
     out = check_output(output, force)
     d = measured_phantom_dict(flexmap_path)
-    tmp = out.with_name(f".{out.name}.tmp")
-    tmp.write_text(json.dumps(d, indent=2) + "\n")
-    tmp.replace(out)
+    write_json(out, d, force=force)
     std = np.array([b["std_mm"] for b in d["bbs"] + d["markers"]])
     return {"output": str(out), "phantom": d["name"], "bbs": len(d["bbs"]) + len(d["markers"]),
             "bb_std_median_mm": float(np.median(std)), "bb_std_max_mm": float(std.max()),

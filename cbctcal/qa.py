@@ -954,24 +954,9 @@ def write_report(path: str | Path, report: QAReport, *, force: bool = False) -> 
 def write_json(path: str | Path, data: dict, *, force: bool = False) -> None:
     """JSON written to a temporary name beside ``path`` and renamed into place; an existing file is
     refused unless ``force``."""
-    import os
-    import tempfile
+    from .io import write_json as _write
 
-    from .io import check_output
-
-    p = check_output(path, force)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    _write(path, data, force=force)
 
 
 # --------------------------------------------------------------------------------------------

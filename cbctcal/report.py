@@ -404,7 +404,7 @@ def write_report(flexmap, output, *, baseline=None, scan=None, volume=None, qa=N
                  force: bool = False, title: str | None = None, compare_kw: dict | None = None) -> dict:
     """Build the report and write ``output`` (HTML) and the PNGs (in ``png_dir``, default
     ``<output stem>_figures/`` beside it), atomically. Returns a summary."""
-    from .export import atomic_outputs
+    from .io import atomic_outputs
     from .io import check_output
 
     out = Path(output)

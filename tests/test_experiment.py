@@ -10,6 +10,7 @@ import pytest
 from click.testing import CliRunner
 
 from cbctcal.cli import main
+from cbctcal.errors import CbctcalError
 from cbctcal.experiment import CASES, Scenario, ExperimentError, flex_model, triangulate
 from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit
 
@@ -76,7 +77,7 @@ def test_triangulated_bbs_land_on_the_phantom_with_the_true_geometry():
 
 
 def test_bad_settings_are_one_line_errors(tmp_path):
-    with pytest.raises(ExperimentError, match="neither a preset"):
+    with pytest.raises(CbctcalError, match="neither a preset"):
         flex_model("wobbly")
     with pytest.raises(ExperimentError, match="at least 8 views"):
         Scenario(views=4)
