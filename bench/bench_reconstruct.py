@@ -24,41 +24,25 @@ from cbctcal.reconstruct import Volume, _backproject, reconstruct_scan
 from cbctcal.simulate import SimulationSettings, simulate_scan
 from cbctcal.io import iter_projections
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from tests.conftest import rtk_fdk as rtk_fdk_ref, rtk_geometry  # noqa: E402  (the suite's RTK reference)
+
 N_VIEWS = int(os.environ.get("BENCH_VIEWS", "360"))
 N_VOX = int(os.environ.get("BENCH_VOXELS", "256"))
 THREADS = int(os.environ.get("BENCH_THREADS", str(os.cpu_count() or 2)))
 
 
 def rtk_fdk(projections: np.ndarray, orbit, vol: Volume, threader: str) -> tuple[float, np.ndarray]:
+    """RTK's CPU FDK (the test suite's reference call) with the given threader; (seconds, volume)."""
     import itk
     from itk import RTK as rtk
 
-    enum = itk.MultiThreaderBaseEnums
-    itk.MultiThreaderBase.SetGlobalDefaultThreader(getattr(enum, f"Threader_{threader}"))
+    itk.MultiThreaderBase.SetGlobalDefaultThreader(getattr(itk.MultiThreaderBaseEnums, f"Threader_{threader}"))
     itk.MultiThreaderBase.SetGlobalDefaultNumberOfThreads(THREADS)
-    g = rtk.ThreeDCircularProjectionGeometry.New()
-    for p in orbit.params:
-        d = np.degrees
-        g.AddProjection(*(float(x) for x in (p[0], p[1], d(p[2]), p[3], p[4], d(p[5]), d(p[6]), p[7], p[8])))
-    det = orbit.detector
-    it = itk.Image[itk.F, 3]
-    pimg = itk.image_from_array(projections)
-    pimg.SetOrigin([det.origin_u, det.origin_v, 0.0])
-    pimg.SetSpacing([det.pitch_u, det.pitch_v, 1.0])
-    src = rtk.ConstantImageSource[it].New()
-    src.SetOrigin(list(vol.origin))
-    src.SetSpacing(list(vol.spacing))
-    src.SetSize([vol.shape[2], vol.shape[1], vol.shape[0]])
-    src.SetConstant(0.0)
-    f = rtk.FDKConeBeamReconstructionFilter[it].New()
-    f.SetInput(0, src.GetOutput())
-    f.SetInput(1, pimg)
-    f.SetGeometry(g)
-    f.GetRampFilter().SetTruncationCorrection(0.0)
-    f.GetRampFilter().SetHannCutFrequency(0.0)
+    g = rtk_geometry(rtk, orbit)
     t = time.perf_counter()
-    f.Update()
-    return time.perf_counter() - t, itk.array_from_image(f.GetOutput())
+    out = rtk_fdk_ref(rtk, itk, projections, orbit.detector, vol, g)
+    return time.perf_counter() - t, out
 
 
 def main() -> int:

@@ -30,3 +30,26 @@ def rtk_geometry(rtk, orbit):
         g.AddProjection(float(p[0]), float(p[1]), float(d(p[2])), float(p[3]), float(p[4]),
                         float(d(p[5])), float(d(p[6])), float(p[7]), float(p[8]))
     return g
+
+
+def rtk_fdk(rtk, itk, projections, detector, volume, geometry, *, hann: float = 0.0) -> np.ndarray:
+    """RTK's CPU FDK (FDKConeBeamReconstructionFilter) of line integrals (views, rows, cols) with an
+    RTK geometry, on our volume grid: the independent reference reconstruction. Detector origin and
+    spacing in RTK's sense (the detector coordinate of pixel (0, 0)); no truncation correction."""
+    it = itk.Image[itk.F, 3]
+    pimg = itk.image_from_array(np.ascontiguousarray(projections, np.float32))
+    pimg.SetOrigin([detector.origin_u, detector.origin_v, 0.0])
+    pimg.SetSpacing([detector.pitch_u, detector.pitch_v, 1.0])
+    src = rtk.ConstantImageSource[it].New()
+    src.SetOrigin(list(volume.origin))
+    src.SetSpacing(list(volume.spacing))
+    src.SetSize([volume.shape[2], volume.shape[1], volume.shape[0]])
+    src.SetConstant(0.0)
+    f = rtk.FDKConeBeamReconstructionFilter[it].New()
+    f.SetInput(0, src.GetOutput())
+    f.SetInput(1, pimg)
+    f.SetGeometry(geometry)
+    f.GetRampFilter().SetTruncationCorrection(0.0)
+    f.GetRampFilter().SetHannCutFrequency(hann)
+    f.Update()
+    return itk.array_from_image(f.GetOutput())

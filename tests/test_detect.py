@@ -10,7 +10,7 @@ import pytest
 from click.testing import CliRunner
 
 from cbctcal.cli import main
-from cbctcal.detect import DetectSettings, PhantomModel, detect_projections, detect_scan, summarise
+from cbctcal.detect import DetectSettings, PhantomModel, detect_projections, detect_scan
 from cbctcal.geometry import Detector, FlexModel, circular_orbit
 from cbctcal.io import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, read_bbs
 from cbctcal.phantom import Pose, load_phantom, phantom_from_dict

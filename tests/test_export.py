@@ -17,7 +17,7 @@ from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit,
 from cbctcal.importers import read_rtk_geometry
 from cbctcal.phantom import load_phantom
 
-from .conftest import rtk_geometry
+from .conftest import rtk_fdk as rtk_fdk_ref, rtk_geometry
 from .interop_util import write_test_flexmap
 
 DET = Detector(96, 64, 0.8, 0.6, origin_u=-30.0, origin_v=-20.5)  # non-square, off-centre, unequal pitch
@@ -93,24 +93,8 @@ def test_rtk_fdk_with_exported_geometry_is_as_sharp_as_ours(tmp_path, rtk, itk_m
     nom_xml = tmp_path / "nominal.xml"
     nom_xml.write_text(rtk_xml(nominal))
 
-    it = itk_mod.Image[itk_mod.F, 3]
-
     def rtk_fdk(geometry):
-        pimg = itk_mod.image_from_array(li)
-        pimg.SetOrigin([det.origin_u, det.origin_v, 0.0])
-        pimg.SetSpacing([det.pitch_u, det.pitch_v, 1.0])
-        src = rtk.ConstantImageSource[it].New()
-        src.SetOrigin(list(vol.origin))
-        src.SetSpacing(list(vol.spacing))
-        src.SetSize([vol.shape[2], vol.shape[1], vol.shape[0]])
-        src.SetConstant(0.0)
-        f = rtk.FDKConeBeamReconstructionFilter[it].New()
-        f.SetInput(0, src.GetOutput())
-        f.SetInput(1, pimg)
-        f.SetGeometry(geometry)
-        f.GetRampFilter().SetTruncationCorrection(0.0)
-        f.Update()
-        return itk_mod.array_from_image(f.GetOutput())
+        return rtk_fdk_ref(rtk, itk_mod, li, det, vol, geometry)
 
     def sharpness(rec):
         sl = rec[:, 2, :]

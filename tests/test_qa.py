@@ -16,7 +16,7 @@ from cbctcal import __version__
 from cbctcal.cli import main
 from cbctcal.geometry import Detector, circular_orbit, rotation_from_vector
 from cbctcal.io import VolumeFile, write_volume
-from cbctcal.phantom import DEFAULT_MU, Cylinder, load_phantom
+from cbctcal.phantom import DEFAULT_MU, load_phantom
 from cbctcal.qa import (FWHM_PER_SIGMA, QAError, QASettings, Tolerances, evaluate, measure_bbs, measure_wire,
                         mtf_crossing, predict_wire_measurement, predicted_transfer, rigid_fit, world_wire)
 from cbctcal.reconstruct import Volume, fdk_arrays

@@ -13,7 +13,7 @@ import tifffile
 from click.testing import CliRunner
 
 from cbctcal.cli import main
-from cbctcal.geometry import Detector, FlexModel, Orbit, circular_orbit, perturb_orbit
+from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit
 from cbctcal.io import read_volume
 from cbctcal.phantom import load_phantom
 from cbctcal.reconstruct import (
@@ -22,7 +22,7 @@ from cbctcal.reconstruct import (
 )
 from cbctcal.simulate import SimulationSettings, line_integrals, simulate_scan
 
-from .conftest import rtk_geometry
+from .conftest import rtk_fdk, rtk_geometry
 
 DET = Detector(128, 128, 1.6, 1.6)
 
@@ -175,23 +175,7 @@ def test_ideal_orbit_acrylic_within_1_percent_and_bbs_within_0_1_voxel(ideal):
 
 def test_fdk_agrees_with_rtk(rtk, itk_mod, ideal):
     orbit, ph, li, vol, ours = ideal
-    it = itk_mod.Image[itk_mod.F, 3]
-    pimg = itk_mod.image_from_array(li)
-    pimg.SetOrigin([DET.origin_u, DET.origin_v, 0.0])
-    pimg.SetSpacing([DET.pitch_u, DET.pitch_v, 1.0])
-    src = rtk.ConstantImageSource[it].New()
-    src.SetOrigin(list(vol.origin))
-    src.SetSpacing(list(vol.spacing))
-    src.SetSize([vol.shape[2], vol.shape[1], vol.shape[0]])
-    src.SetConstant(0.0)
-    f = rtk.FDKConeBeamReconstructionFilter[it].New()
-    f.SetInput(0, src.GetOutput())
-    f.SetInput(1, pimg)
-    f.SetGeometry(rtk_geometry(rtk, orbit))
-    f.GetRampFilter().SetTruncationCorrection(0.0)
-    f.GetRampFilter().SetHannCutFrequency(0.0)
-    f.Update()
-    ref = itk_mod.array_from_image(f.GetOutput())
+    ref = rtk_fdk(rtk, itk_mod, li, DET, vol, rtk_geometry(rtk, orbit))
     c = slice(10, 86)  # central 80 %
     rel = np.linalg.norm(ours[c, c, c] - ref[c, c, c]) / np.linalg.norm(ref[c, c, c])
     assert rel <= 0.02
