@@ -37,7 +37,7 @@ import scipy.sparse as sp
 from scipy.optimize import least_squares
 
 from .common import CalibrationError, Observations, single_threaded_blas
-from .fastproj import _rotations, detector_vector
+from .fastproj import detector_vector, point_residual, view_matrices
 
 #: Weight of the gauge rows during the optimisation (per mm) and for the covariance.
 GAUGE_WEIGHT = 1e3
@@ -51,64 +51,18 @@ def _bundle_eval(params, pts, vi, bi, uv, wsig, det, jac):
     n = params.shape[0]
     res = np.empty(2 * k_obs)
     jv = np.zeros((2 * k_obs, 12)) if jac else np.zeros((1, 12))
-    gy = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
-    gx = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
     rs = np.empty((n, 3, 3))
     dgs = np.empty((n, 3, 3))
     douts = np.empty((n, 3, 3))
     for v in range(n):
-        rz, rx, ry = _rotations(params[v, 2], params[v, 5], params[v, 6])
-        r = rz @ rx @ ry
-        rs[v] = r
-        dgs[v] = r @ gy
-        douts[v] = rz @ gx @ rx @ ry
-    ou, ov, pu, pv = det[0], det[1], det[2], det[3]
+        rs[v], dgs[v], douts[v] = view_matrices(params[v])
     ok = True
     for k in range(k_obs):
         v = vi[k]
         b = bi[k]
-        p = params[v]
-        sid, sdd, px, py, sx, sy = p[0], p[1], p[3], p[4], p[7], p[8]
-        r = rs[v]
-        x0, x1, x2 = pts[b, 0], pts[b, 1], pts[b, 2]
-        xr0 = r[0, 0] * x0 + r[0, 1] * x1 + r[0, 2] * x2
-        xr1 = r[1, 0] * x0 + r[1, 1] * x1 + r[1, 2] * x2
-        xr2 = r[2, 0] * x0 + r[2, 1] * x1 + r[2, 2] * x2
-        dx, dy = xr0 - sx, xr1 - sy
-        depth = sid - xr2
-        if depth <= 0.0:
+        if not point_residual(params[v], rs[v], dgs[v], douts[v], pts[b, 0], pts[b, 1], pts[b, 2], uv[k], wsig[k],
+                              det, res, jv, k, jac, True):
             ok = False
-            depth = 1e-9
-        inv = 1.0 / depth
-        a = sdd * inv
-        w = wsig[k]
-        res[2 * k] = ((a * dx + sx - px - ou) / pu - uv[k, 0]) * w
-        res[2 * k + 1] = ((a * dy + sy - py - ov) / pv - uv[k, 1]) * w
-        if jac:
-            wu, wv = w / pu, w / pv
-            du0, du2 = a, a * dx * inv
-            dv1, dv2 = a, a * dy * inv
-            for col in (2, 5):
-                mat = dgs[v] if col == 2 else douts[v]
-                e0 = mat[0, 0] * x0 + mat[0, 1] * x1 + mat[0, 2] * x2
-                e1 = mat[1, 0] * x0 + mat[1, 1] * x1 + mat[1, 2] * x2
-                e2 = mat[2, 0] * x0 + mat[2, 1] * x1 + mat[2, 2] * x2
-                jv[2 * k, col] = (du0 * e0 + du2 * e2) * wu
-                jv[2 * k + 1, col] = (dv1 * e1 + dv2 * e2) * wv
-            jv[2 * k, 6] = du0 * xr1 * wu
-            jv[2 * k + 1, 6] = -dv1 * xr0 * wv
-            jv[2 * k, 0] = -a * dx * inv * wu
-            jv[2 * k + 1, 0] = -a * dy * inv * wv
-            jv[2 * k, 1] = dx * inv * wu
-            jv[2 * k + 1, 1] = dy * inv * wv
-            jv[2 * k, 3] = -wu
-            jv[2 * k + 1, 4] = -wv
-            jv[2 * k, 7] = (1.0 - a) * wu
-            jv[2 * k + 1, 8] = (1.0 - a) * wv
-            # d(u, v)/dX = d(u, v)/dX_r @ R
-            for c in range(3):
-                jv[2 * k, 9 + c] = (du0 * r[0, c] + du2 * r[2, c]) * wu
-                jv[2 * k + 1, 9 + c] = (dv1 * r[1, c] + dv2 * r[2, c]) * wv
     return res, jv, ok
 
 

@@ -25,6 +25,68 @@ def _rotations(g, out_, in_):
     return rz, rx, ry
 
 
+#: -GY and -GX: dR/dgantry = R (-GY); dR/dout_of_plane = Rz (-GX) Rx Ry; dX_r/din_plane = -GZ X_r.
+_GY = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+_GX = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+
+
+@numba.njit(cache=True, nogil=True)
+def view_matrices(p):
+    """(R, dR/dgantry, dR/dout_of_plane) of one view's parameters."""
+    rz, rx, ry = _rotations(p[2], p[5], p[6])
+    r = rz @ rx @ ry
+    return r, r @ _GY, rz @ _GX @ rx @ ry
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def point_residual(p, r, dg, dout, x0, x1, x2, uvk, w, det, res, jm, k, jac, point_cols):
+    """Weighted residual of one point into ``res[2k:2k+2]`` and, if ``jac``, its derivatives by the
+    view's 9 parameters into ``jm[2k:2k+2, :9]`` (and by the point's 3 coordinates into columns
+    9-11 if ``point_cols``). Returns False when the point lies at or behind the source."""
+    sid, sdd, px, py, sx, sy = p[0], p[1], p[3], p[4], p[7], p[8]
+    ou, ov, pu, pv = det[0], det[1], det[2], det[3]
+    xr0 = r[0, 0] * x0 + r[0, 1] * x1 + r[0, 2] * x2
+    xr1 = r[1, 0] * x0 + r[1, 1] * x1 + r[1, 2] * x2
+    xr2 = r[2, 0] * x0 + r[2, 1] * x1 + r[2, 2] * x2
+    dx, dy = xr0 - sx, xr1 - sy
+    depth = sid - xr2
+    ok = True
+    if depth <= 0.0:
+        ok = False
+        depth = 1e-9
+    inv = 1.0 / depth
+    a = sdd * inv
+    res[2 * k] = ((a * dx + sx - px - ou) / pu - uvk[0]) * w
+    res[2 * k + 1] = ((a * dy + sy - py - ov) / pv - uvk[1]) * w
+    if jac:
+        wu, wv = w / pu, w / pv
+        du0, du2 = a, a * dx * inv
+        dv1, dv2 = a, a * dy * inv
+        for col in (2, 5):  # gantry, out-of-plane
+            mat = dg if col == 2 else dout
+            e0 = mat[0, 0] * x0 + mat[0, 1] * x1 + mat[0, 2] * x2
+            e1 = mat[1, 0] * x0 + mat[1, 1] * x1 + mat[1, 2] * x2
+            e2 = mat[2, 0] * x0 + mat[2, 1] * x1 + mat[2, 2] * x2
+            jm[2 * k, col] = (du0 * e0 + du2 * e2) * wu
+            jm[2 * k + 1, col] = (dv1 * e1 + dv2 * e2) * wv
+        # in-plane: dX_r = -GZ X_r = (xr1, -xr0, 0)
+        jm[2 * k, 6] = du0 * xr1 * wu
+        jm[2 * k + 1, 6] = -dv1 * xr0 * wv
+        jm[2 * k, 0] = -a * dx * inv * wu
+        jm[2 * k + 1, 0] = -a * dy * inv * wv
+        jm[2 * k, 1] = dx * inv * wu
+        jm[2 * k + 1, 1] = dy * inv * wv
+        jm[2 * k, 3] = -wu
+        jm[2 * k + 1, 4] = -wv
+        jm[2 * k, 7] = (1.0 - a) * wu
+        jm[2 * k + 1, 8] = (1.0 - a) * wv
+        if point_cols:  # d(u, v)/dX = d(u, v)/dX_r @ R
+            for c in range(3):
+                jm[2 * k, 9 + c] = (du0 * r[0, c] + du2 * r[2, c]) * wu
+                jm[2 * k + 1, 9 + c] = (dv1 * r[1, c] + dv2 * r[2, c]) * wv
+    return ok
+
+
 @numba.njit(cache=True, nogil=True)
 def view_residuals(p, pts, uv, wsig, det, jac):
     """Weighted residuals ``(project(p, pts) - uv) * wsig`` (2M,) and, if ``jac``, d/dp (2M, 9).
@@ -35,56 +97,12 @@ def view_residuals(p, pts, uv, wsig, det, jac):
     m = pts.shape[0]
     res = np.empty(2 * m)
     jm = np.zeros((2 * m, 9)) if jac else np.zeros((1, 9))
-    sid, sdd, px, py, sx, sy = p[0], p[1], p[3], p[4], p[7], p[8]
-    rz, rx, ry = _rotations(p[2], p[5], p[6])
-    rzx = rz @ rx
-    r = rzx @ ry
-    # derivative matrices: dR/dg = R (-GY); dR/dout = Rz (-GX) Rx Ry; dX_r/din = -GZ X_r
-    gy = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])  # -GY
-    gx = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # -GX
-    dg = r @ gy
-    dout = rz @ gx @ rx @ ry
-    ou, ov, pu, pv = det[0], det[1], det[2], det[3]
+    r, dg, dout = view_matrices(p)
     ok = True
     for k in range(m):
-        x0, x1, x2 = pts[k, 0], pts[k, 1], pts[k, 2]
-        xr0 = r[0, 0] * x0 + r[0, 1] * x1 + r[0, 2] * x2
-        xr1 = r[1, 0] * x0 + r[1, 1] * x1 + r[1, 2] * x2
-        xr2 = r[2, 0] * x0 + r[2, 1] * x1 + r[2, 2] * x2
-        dx, dy = xr0 - sx, xr1 - sy
-        depth = sid - xr2
-        if depth <= 0.0:
+        if not point_residual(p, r, dg, dout, pts[k, 0], pts[k, 1], pts[k, 2], uv[k], wsig[k], det, res, jm, k,
+                              jac, False):
             ok = False
-            depth = 1e-9
-        inv = 1.0 / depth
-        a = sdd * inv
-        um = a * dx + sx - px
-        vm = a * dy + sy - py
-        w = wsig[k]
-        res[2 * k] = ((um - ou) / pu - uv[k, 0]) * w
-        res[2 * k + 1] = ((vm - ov) / pv - uv[k, 1]) * w
-        if jac:
-            wu, wv = w / pu, w / pv
-            du0, du2 = a, a * dx * inv
-            dv1, dv2 = a, a * dy * inv
-            # gantry, out-of-plane
-            for col, mat in ((2, dg), (5, dout)):
-                e0 = mat[0, 0] * x0 + mat[0, 1] * x1 + mat[0, 2] * x2
-                e1 = mat[1, 0] * x0 + mat[1, 1] * x1 + mat[1, 2] * x2
-                e2 = mat[2, 0] * x0 + mat[2, 1] * x1 + mat[2, 2] * x2
-                jm[2 * k, col] = (du0 * e0 + du2 * e2) * wu
-                jm[2 * k + 1, col] = (dv1 * e1 + dv2 * e2) * wv
-            # in-plane: dX_r = -GZ X_r = (xr1, -xr0, 0)
-            jm[2 * k, 6] = du0 * xr1 * wu
-            jm[2 * k + 1, 6] = -dv1 * xr0 * wv
-            jm[2 * k, 0] = -a * dx * inv * wu
-            jm[2 * k + 1, 0] = -a * dy * inv * wv
-            jm[2 * k, 1] = dx * inv * wu
-            jm[2 * k + 1, 1] = dy * inv * wv
-            jm[2 * k, 3] = -wu
-            jm[2 * k + 1, 4] = -wv
-            jm[2 * k, 7] = (1.0 - a) * wu
-            jm[2 * k + 1, 8] = (1.0 - a) * wv
     return res, jm, ok
 
 
