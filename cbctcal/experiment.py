@@ -219,11 +219,10 @@ def reconstruct_rois(scan_path, cases: dict, *, window: str = "ram-lak", chunk: 
         rec.check_geometry_matches(orbit, info.n_views, info.nominal.detector, f"geometry '{name}'")
         fdks[name] = [FDK(orbit, v, kind=info.kind, i0=info.i0, window=window) for v in rois]
     for start, block in iter_projections(scan_path, chunk=chunk):
-        stop = start + block.shape[0]
         for name, group in fdks.items():
-            filt = np.ascontiguousarray(group[0].weighted_filtered(start, block), np.float32)
-            for f in group:  # the same filtered views into every region (FDK.add without re-filtering)
-                rec._backproject(f.volume, filt, f.mats[start:stop], f._origin, f._spacing)
+            filt = group[0].weighted_filtered(start, block)
+            for f in group:  # the same filtered views into every region
+                f.add_filtered(start, filt)
         if progress is not None:
             progress(block.shape[0])
     return {name: [f.volume for f in group] for name, group in fdks.items()}

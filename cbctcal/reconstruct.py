@@ -399,10 +399,15 @@ class FDK:
         return out
 
     def add(self, start: int, block: np.ndarray) -> None:
-        filt = self.weighted_filtered(start, block)
-        _backproject(self.volume, np.ascontiguousarray(filt, np.float32), self.mats[start:start + block.shape[0]],
-                     self._origin, self._spacing)
-        self.views_done += block.shape[0]
+        """Weight, filter and backproject the views ``start, start + 1, ...`` of ``block``."""
+        self.add_filtered(start, self.weighted_filtered(start, block))
+
+    def add_filtered(self, start: int, filtered: np.ndarray) -> None:
+        """Backproject views already weighted and filtered by :meth:`weighted_filtered` (of an FDK
+        with the same geometry), e.g. to fill several regions from one filtering."""
+        _backproject(self.volume, np.ascontiguousarray(filtered, np.float32),
+                     self.mats[start:start + filtered.shape[0]], self._origin, self._spacing)
+        self.views_done += filtered.shape[0]
 
 
 def check_geometry_matches(orbit: Orbit, n_views: int, det, what: str) -> None:
