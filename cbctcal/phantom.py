@@ -30,7 +30,20 @@ from .geometry import rot_x, rot_y, rot_z
 
 SCHEMA = "cbctcal-phantom"
 SCHEMA_VERSION = 1
-PHANTOM_DIR = Path(__file__).resolve().parent.parent / "phantoms"
+
+
+def _phantom_dir() -> Path:
+    """The bundled phantoms: ``phantoms/`` of the source tree (editable install, the Makefile's), else
+    ``<prefix>/share/cbctcal/phantoms`` where a wheel puts them (pyproject data-files)."""
+    import sys
+
+    here = Path(__file__).resolve().parent.parent / "phantoms"
+    if here.is_dir():
+        return here
+    return Path(sys.prefix) / "share" / "cbctcal" / "phantoms"
+
+
+PHANTOM_DIR = _phantom_dir()
 #: Label ring number of a marker BB (not part of a ring).
 MARKER_RING = -1
 
