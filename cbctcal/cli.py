@@ -113,6 +113,9 @@ def main():
       cbctcal detect scan.h5 -o bbs.h5                  # find, label and centre the BBs
       cbctcal calibrate bbs.h5 -o flexmap.h5            # 9-DOF geometry of every view
       cbctcal reconstruct scan.h5 --geometry flexmap.h5 -o vol.h5   # FDK with that geometry
+      cbctcal qa vol.h5 --fwhm-max 0.8                  # wire FWHM, contrast, MTF, BB positions
+      cbctcal compare baseline.h5 flexmap.h5            # drift since the baseline (exit 1)
+      cbctcal export flexmap.h5 --format rtk -o g.xml   # RTK, ASTRA, TIGRE, matrices, CSV
       cbctcal info scan.h5                              # what a file holds, its provenance
     """
 
