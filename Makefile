@@ -40,7 +40,8 @@ demo: $(STAMP)
 	$(BIN)/cbctcal qa $(DEMO)/volume.h5 $(DEMO)/wire.h5 --fwhm-max 1.0 --bb-error-max 0.5 -o $(DEMO)/qa.json --force
 
 bench: $(STAMP)
-	@set -e; for f in bench/bench_*.py; do echo "== $$f"; $(BIN)/python $$f; done
+	@failed=""; for f in bench/bench_*.py; do echo "== $$f"; $(BIN)/python $$f || failed="$$failed $$f"; done; \
+	if [ -n "$$failed" ]; then echo "benchmarks with a target not met:$$failed"; exit 1; fi
 
 sample-data: $(STAMP)
 	$(BIN)/cbctcal simulate --views 36 --cols 320 --rows 320 --pitch 0.8 --flexmap linac --seed 0 \
