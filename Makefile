@@ -48,7 +48,10 @@ sample-data: $(STAMP)
 		-o sample_data/scan_small.h5 --force --quiet
 
 experiment: $(STAMP)
+	@echo "== a linac with its usual flex (the default scenario)"
 	$(BIN)/cbctcal experiment
+	@echo "== a deliberately perturbed orbit, as on the paper's bench (C-arm flexmap x 3)"
+	$(BIN)/cbctcal experiment --flexmap carm --flex-scale 3
 
 clean:
 	rm -rf $(DEMO) .pytest_cache
