@@ -14,7 +14,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 
 from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit
 from cbctcal.phantom import load_phantom
@@ -22,6 +21,10 @@ from cbctcal.simulate import SimulationSettings, line_integrals, simulate_scan
 
 N_VIEWS = 360
 RTK_VIEWS = int(os.environ.get("BENCH_RTK_VIEWS", "36"))
+
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from tests.conftest import rtk_bb_projections, rtk_geometry  # noqa: E402  (the suite's RTK reference)
 
 
 def ours(tmp: Path) -> float:
@@ -41,29 +44,9 @@ def rtk_baseline() -> float:
     det = Detector(512, 512, 0.8, 0.8)
     orbit = perturb_orbit(circular_orbit(RTK_VIEWS, det), FlexModel.preset("linac"))
     ph = load_phantom("cho24")
-    g = rtk.ThreeDCircularProjectionGeometry.New()
-    for p in orbit.params:
-        d = np.degrees
-        g.AddProjection(*(float(x) for x in (p[0], p[1], d(p[2]), p[3], p[4], d(p[5]), d(p[6]), p[7], p[8])))
-    it = itk.Image[itk.F, 3]
+    g = rtk_geometry(rtk, orbit)
     t = time.perf_counter()
-    src = rtk.ConstantImageSource[it].New()
-    src.SetOrigin([det.origin_u, det.origin_v, 0.0])
-    src.SetSpacing([det.pitch_u, det.pitch_v, 1.0])
-    src.SetSize([det.n_u, det.n_v, len(orbit)])
-    src.SetConstant(0.0)
-    src.Update()
-    img = src.GetOutput()
-    for c, r in zip(ph.world_bbs(), ph.bb_diameters / 2):
-        f = rtk.RayEllipsoidIntersectionImageFilter[it, it].New()
-        f.SetInput(img)
-        f.SetGeometry(g)
-        f.SetDensity(ph.bb_mu)
-        f.SetAxis([float(r)] * 3)
-        f.SetCenter([float(x) for x in c])
-        f.Update()
-        img = f.GetOutput()
-        img.DisconnectPipeline()
+    rtk_bb_projections(rtk, itk, orbit, ph, g)
     return (time.perf_counter() - t) * N_VIEWS / RTK_VIEWS
 
 

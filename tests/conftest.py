@@ -53,3 +53,29 @@ def rtk_fdk(rtk, itk, projections, detector, volume, geometry, *, hann: float = 
     f.GetRampFilter().SetHannCutFrequency(hann)
     f.Update()
     return itk.array_from_image(f.GetOutput())
+
+
+def rtk_bb_projections(rtk, itk, orbit, phantom, geometry=None) -> np.ndarray:
+    """RTK's analytic projector (RayEllipsoidIntersectionImageFilter, one ray per pixel centre) of
+    the phantom's BBs as spheres: line integrals (views, rows, cols), the independent reference."""
+    det = orbit.detector
+    g = rtk_geometry(rtk, orbit) if geometry is None else geometry
+    it = itk.Image[itk.F, 3]
+    src = rtk.ConstantImageSource[it].New()
+    src.SetOrigin([det.origin_u, det.origin_v, 0.0])
+    src.SetSpacing([det.pitch_u, det.pitch_v, 1.0])
+    src.SetSize([det.n_u, det.n_v, len(orbit)])
+    src.SetConstant(0.0)
+    src.Update()
+    img = src.GetOutput()
+    for c, r in zip(phantom.world_bbs(), phantom.bb_diameters / 2):
+        f = rtk.RayEllipsoidIntersectionImageFilter[it, it].New()
+        f.SetInput(img)
+        f.SetGeometry(g)
+        f.SetDensity(phantom.bb_mu)
+        f.SetAxis([float(r)] * 3)
+        f.SetCenter([float(x) for x in c])
+        f.Update()
+        img = f.GetOutput()
+        img.DisconnectPipeline()
+    return itk.array_from_image(img)

@@ -11,7 +11,7 @@ from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit
 from cbctcal.phantom import load_phantom, phantom_from_dict
 from cbctcal.simulate import SimulationError, SimulationSettings, line_integrals, render_chunks
 
-from .conftest import rtk_geometry
+from .conftest import rtk_bb_projections
 
 NOISE_FREE = SimulationSettings(noise=False, kind="line_integral")
 
@@ -111,26 +111,7 @@ def test_sphere_line_integrals_equal_rtk_ray_ellipsoid(rtk, itk_mod, cho24_bbs_o
     orbit = perturb_orbit(circular_orbit(5, det, start_deg=17, lateral_offset=3), FlexModel.preset("carm"), seed=5)
     ph = cho24_bbs_only
     ours = line_integrals(orbit, ph, dataclasses.replace(NOISE_FREE, ss_sphere=1))
-    g = rtk_geometry(rtk, orbit)
-    image_type = itk_mod.Image[itk_mod.F, 3]
-    src = rtk.ConstantImageSource[image_type].New()
-    src.SetOrigin([det.origin_u, det.origin_v, 0.0])
-    src.SetSpacing([det.pitch_u, det.pitch_v, 1.0])
-    src.SetSize([det.n_u, det.n_v, len(orbit)])
-    src.SetConstant(0.0)
-    src.Update()
-    img = src.GetOutput()
-    for c, r in zip(ph.world_bbs(), ph.bb_diameters / 2):
-        f = rtk.RayEllipsoidIntersectionImageFilter[image_type, image_type].New()
-        f.SetInput(img)
-        f.SetGeometry(g)
-        f.SetDensity(ph.bb_mu)
-        f.SetAxis([float(r)] * 3)
-        f.SetCenter([float(x) for x in c])
-        f.Update()
-        img = f.GetOutput()
-        img.DisconnectPipeline()
-    theirs = itk_mod.array_from_image(img)
+    theirs = rtk_bb_projections(rtk, itk_mod, orbit, ph)
     assert theirs.max() > 0.5  # BBs are in the field
     np.testing.assert_allclose(ours, theirs, atol=2e-6)
 
