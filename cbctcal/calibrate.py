@@ -115,7 +115,7 @@ def _per_view(obs: Observations, method: str, progress=None, robust: bool = True
                 try:
                     p, cov, chi2, fl, ok = refine_view(p0, obs.uv[i, m], obs.sigma[i, m], obs.points[m],
                                                        obs.detector, robust=robust)
-                except Exception:
+                except (ValueError, ArithmeticError, np.linalg.LinAlgError):  # a start the solver cannot use
                     continue
                 ok = ok and _physical(p, cov, obs.points[m])
                 if ok and (best is None or chi2 < best[2] * (1 - 1e-6) - 1e-6):

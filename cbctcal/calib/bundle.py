@@ -381,7 +381,7 @@ def _bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gaug
             try:
                 pv, _, _, _, ok = refine_view(p[k], obs.uv[v, mk], obs.sigma[v, mk], pts[mk], obs.detector,
                                               robust=robust)
-            except Exception:
+            except (ValueError, ArithmeticError, np.linalg.LinAlgError):  # a start the solver cannot use
                 ok = False
             if ok:
                 p[k] = pv
