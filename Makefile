@@ -5,6 +5,8 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.cbctcal-installed
 DEMO := demo_out
+# the cho24 wire (0.2 mm, at x = z = 14.14 mm) on a fine grid: 0.15 mm voxels
+WIRE_REGION := --size 96 160 96 --voxel 0.15 --center 14.14 0 14.14
 
 .PHONY: demo test bench sample-data experiment clean help
 
@@ -31,11 +33,11 @@ demo: $(STAMP)
 	$(BIN)/cbctcal detect sample_data/scan_small.h5 -o $(DEMO)/bbs.h5 --force
 	$(BIN)/cbctcal calibrate $(DEMO)/bbs.h5 -o $(DEMO)/flexmap.h5 --force
 	$(BIN)/cbctcal reconstruct sample_data/scan_small.h5 --geometry $(DEMO)/flexmap.h5 -o $(DEMO)/volume.h5 --force
-	@# the 0.2 mm wire on a fine grid (0.15 mm voxels about x = z = 14.14 mm), calibrated and nominal
-	$(BIN)/cbctcal reconstruct sample_data/scan_small.h5 --geometry $(DEMO)/flexmap.h5 --size 96 160 96 \
-		--voxel 0.15 --center 14.14 0 14.14 -o $(DEMO)/wire.h5 --force --quiet
-	$(BIN)/cbctcal reconstruct sample_data/scan_small.h5 --geometry nominal --size 96 160 96 \
-		--voxel 0.15 --center 14.14 0 14.14 -o $(DEMO)/wire_nominal.h5 --force --quiet
+	@# the wire region, calibrated and nominal
+	$(BIN)/cbctcal reconstruct sample_data/scan_small.h5 --geometry $(DEMO)/flexmap.h5 $(WIRE_REGION) \
+		-o $(DEMO)/wire.h5 --force --quiet
+	$(BIN)/cbctcal reconstruct sample_data/scan_small.h5 --geometry nominal $(WIRE_REGION) \
+		-o $(DEMO)/wire_nominal.h5 --force --quiet
 	$(BIN)/cbctcal qa $(DEMO)/wire_nominal.h5
 	$(BIN)/cbctcal qa $(DEMO)/volume.h5 $(DEMO)/wire.h5 --fwhm-max 1.0 --bb-error-max 0.5 -o $(DEMO)/qa.json --force
 
