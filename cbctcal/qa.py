@@ -351,22 +351,21 @@ def wire_slices(grid: Volume, wire: Cylinder, bb_centres=None, bb_radii=None,
     ys = grid.axis(1)
     xs, zs = grid.axis(0), grid.axis(2)
     reach = s.patch_radius  # the search is clipped to the part of the volume where a patch fits
+    has_bbs = bb_centres is not None and len(bb_centres)
     use, why = [], {}
     for j, y in enumerate(ys):
         t = (y - c[1]) / a[1]
         p = c + t * a
         if abs(t) > wire.length / 2 - s.end_margin:
-            why["outside the wire's length (or near its ends)"] = why.get("outside the wire's length (or near its ends)", 0) + 1
+            reason = "outside the wire's length (or near its ends)"
+        elif p[0] - reach < xs[0] or p[0] + reach > xs[-1] or p[2] - reach < zs[0] or p[2] + reach > zs[-1]:
+            reason = "wire too near the volume's edge"
+        elif has_bbs and np.any(np.abs(np.asarray(bb_centres)[:, 1] - y) < np.asarray(bb_radii) + s.bb_exclusion):
+            reason = "a BB in the slice"
+        else:
+            use.append(j)
             continue
-        if p[0] - reach < xs[0] or p[0] + reach > xs[-1] or p[2] - reach < zs[0] or p[2] + reach > zs[-1]:
-            why["wire too near the volume's edge"] = why.get("wire too near the volume's edge", 0) + 1
-            continue
-        if bb_centres is not None and len(bb_centres):
-            near = np.abs(np.asarray(bb_centres)[:, 1] - y) < np.asarray(bb_radii) + s.bb_exclusion
-            if np.any(near):
-                why["a BB in the slice"] = why.get("a BB in the slice", 0) + 1
-                continue
-        use.append(j)
+        why[reason] = why.get(reason, 0) + 1
     return use, why
 
 
