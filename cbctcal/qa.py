@@ -798,21 +798,20 @@ def evaluate(wire: WireResult | None, bbs: BBResult | None, tolerances: Toleranc
         ms.append(Measurement(name, float(value), units, desc, spread, worst, n, note=why))
 
     if wire is not None and wire.n_ok > 0:
-        why = ""
         st = wire.stats("fwhm")
         add("wire_fwhm_mm", st["mean"], "mm", "wire FWHM (2-D Gaussian fit), mean over slices", st["std"],
-            st["worst"], st["n"], why)
+            st["worst"], st["n"])
         st = wire.stats("contrast")
         add("wire_contrast", st["mean"], "1", f"wire contrast (peak - bg) / {'bg' if wire.contrast_reference_kind == 'local background' else 'reference'}",
-            st["std"], st["worst"], st["n"], why)
+            st["std"], st["worst"], st["n"])
         st = wire.stats("cnr")
-        add("wire_cnr", st["mean"], "1", "wire CNR (peak - bg) / background noise", st["std"], st["worst"], st["n"], why)
+        add("wire_cnr", st["mean"], "1", "wire CNR (peak - bg) / background noise", st["std"], st["worst"], st["n"])
         if len(wire.mtf_freq) == 0:
             nyq = "not measured: no fitted slice has the wire's whole LSF patch inside the volume"
         else:
             nyq = f"does not fall to this level below Nyquist ({wire.nyquist:.3g} lp/mm)"
-        add("wire_mtf50_lp_mm", wire.mtf50, "lp/mm", "MTF50 from the wire's LSF", why=why or (nyq if not np.isfinite(wire.mtf50) else ""))
-        add("wire_mtf10_lp_mm", wire.mtf10, "lp/mm", "MTF10 from the wire's LSF", why=why or (nyq if not np.isfinite(wire.mtf10) else ""))
+        add("wire_mtf50_lp_mm", wire.mtf50, "lp/mm", "MTF50 from the wire's LSF", why=nyq if not np.isfinite(wire.mtf50) else "")
+        add("wire_mtf10_lp_mm", wire.mtf10, "lp/mm", "MTF10 from the wire's LSF", why=nyq if not np.isfinite(wire.mtf10) else "")
     if bbs is not None and bbs.n_found > 0:
         why = "" if bbs.n_found >= 3 else f"only {bbs.n_found} BBs found: no rigid fit"
         add("bb_error_rms_mm", bbs.rms, "mm", "BB position error after the rigid fit, RMS", n=bbs.n_found, why=why)
