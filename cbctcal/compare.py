@@ -230,8 +230,12 @@ def compare_flexmaps(baseline, tonight, **kw) -> Comparison:
     """Read two ``cbctcal-flexmap`` files and compare them (see :func:`compare_orbits`)."""
     from .io import read_flexmap
 
-    b = read_flexmap(baseline)
-    t = read_flexmap(tonight)
+    return compare_flexmap_files(read_flexmap(baseline), read_flexmap(tonight), baseline, tonight, **kw)
+
+
+def compare_flexmap_files(b, t, baseline, tonight, **kw) -> Comparison:
+    """Compare two flexmaps already read (:class:`cbctcal.io.FlexmapFile`), ``baseline`` and
+    ``tonight`` being their paths (for the summary); see :func:`compare_flexmaps`."""
     if (b.orbit.detector.n_u, b.orbit.detector.n_v) != (t.orbit.detector.n_u, t.orbit.detector.n_v) or \
             not np.isclose(b.orbit.detector.pitch_u, t.orbit.detector.pitch_u):
         note = (f"detectors differ ({b.orbit.detector.n_u} x {b.orbit.detector.n_v} at {b.orbit.detector.pitch_u:g} mm "

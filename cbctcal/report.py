@@ -300,9 +300,9 @@ def build_report(flexmap, *, baseline=None, scan=None, volume=None, qa=None, com
     qd = _read_qa(qa) if qa is not None else None
     c = None
     if baseline is not None:
-        from .compare import compare_flexmaps
+        from .compare import compare_flexmap_files
 
-        c = compare_flexmaps(baseline, flexmap, **(compare_kw or {}))
+        c = compare_flexmap_files(base_fm, fm, baseline, flexmap, **(compare_kw or {}))
 
     rd = ReportData()
     rd.provenance.append(_file_info(flexmap, "flexmap (calibration)", fm.provenance))
