@@ -877,14 +877,14 @@ def qa_regions(regions, phantom: Phantom, tolerances: Tolerances | None = None, 
     regs = [regions[i] for i in order]
     names = [names[i] for i in order] if names is not None else [f"region {i}" for i in order]
     bbs = measure_bbs(None, None, phantom, rois=regs, search_radius=s.bb_search_radius)
-    wire, wire_from = None, None
+    wire, wire_from, wire_grid = None, None, None
     if phantom.wires:
         w = moved_wire(world_wire(phantom, wire_index), bbs.rotation_matrix, bbs.translation_mm)
         centres = phantom.world_bbs() @ bbs.rotation_matrix.T + bbs.translation_mm
         for (data, grid), nm in zip(regs, names):  # finest first: the first that holds the wire
             r = measure_wire(data, grid, w, bb_centres=centres, bb_radii=phantom.bb_diameters / 2, settings=s)
             if wire is None or (wire.n_ok == 0 and r.n_ok > 0):
-                wire, wire_from = r, nm
+                wire, wire_from, wire_grid = r, nm, grid
             if wire.n_ok:
                 break
     if (wire is None or wire.n_ok == 0) and bbs.n_found == 0:
@@ -893,7 +893,7 @@ def qa_regions(regions, phantom: Phantom, tolerances: Tolerances | None = None, 
         raise QAError(f"{input or 'the volume'}: found neither {what} of phantom '{phantom.name}' "
                       f"(is it a reconstruction of this phantom that covers it? {why})")
     if wire is not None and wire.n_ok:
-        vox = min(min(g.spacing[0], g.spacing[2]) for (_, g), nm in zip(regs, names) if nm == wire_from)
+        vox = min(wire_grid.spacing[0], wire_grid.spacing[2])
         if wire.stats("fwhm")["mean"] < 2 * vox:
             wire.notes.append(f"the FWHM is less than 2 voxels ({vox:g} mm): reconstruct the wire on a finer grid "
                               "for a reliable FWHM and MTF")
