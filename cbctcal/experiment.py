@@ -232,11 +232,6 @@ def reconstruct_rois(scan_path, cases: dict, *, window: str = "ram-lak", chunk: 
 # The experiment
 # --------------------------------------------------------------------------------------------
 
-def flex_model(spec: str) -> FlexModel:
-    """A flexmap preset name, ``none``, or a JSON file of channel terms (docs/GEOMETRY.md)."""
-    return FlexModel.from_spec(spec)
-
-
 #: The files a kept work directory receives.
 WORK_FILES = ("scan.h5", "bbs.h5", *(f"flexmap_{m}.h5" for m in ("single-bb", "refine", "smooth")),
               *(f"wire_{c}.h5" for c in CASES))
@@ -280,7 +275,7 @@ def _run(sc: Scenario, wd: Path, settings: QASettings, say, keep: bool) -> Exper
         raise ExperimentError(f"phantom '{ph.name}' has no wire to measure")
     det = Detector(sc.cols, sc.rows, sc.pitch, sc.pitch)
     nominal = circular_orbit(sc.views, det, sid=sc.sid, sdd=sc.sdd)
-    flex = flex_model(sc.flexmap)
+    flex = FlexModel.from_spec(sc.flexmap)
     if sc.flex_scale != 1.0:
         flex = flex.scaled(sc.flex_scale)
     scan = wd / "scan.h5"

@@ -11,7 +11,7 @@ from click.testing import CliRunner
 
 from cbctcal.cli import main
 from cbctcal.errors import CbctcalError
-from cbctcal.experiment import CASES, Scenario, ExperimentError, flex_model, triangulate
+from cbctcal.experiment import CASES, Scenario, ExperimentError, triangulate
 from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit
 
 SMALL = ["--views", "60", "--cols", "256", "--rows", "256"]
@@ -78,7 +78,7 @@ def test_triangulated_bbs_land_on_the_phantom_with_the_true_geometry():
 
 def test_bad_settings_are_one_line_errors(tmp_path):
     with pytest.raises(CbctcalError, match="neither a preset"):
-        flex_model("wobbly")
+        FlexModel.from_spec("wobbly")
     with pytest.raises(ExperimentError, match="at least 8 views"):
         Scenario(views=4)
     r = CliRunner().invoke(main, ["experiment", "--flexmap", "wobbly"])
