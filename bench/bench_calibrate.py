@@ -75,9 +75,25 @@ def check(what: str, ok: bool) -> str:
     return "PASS" if ok else "FAIL"
 
 
+def finish(name: str, t_all: float) -> int:
+    """Print the total time and the requirements not met (every :func:`check`); the exit status."""
+    failed = [w for w, ok in CHECKS if not ok]
+    print(f"{name} total {time.perf_counter() - t_all:.1f} s; "
+          + ("all requirements met" if not failed else "NOT MET: " + "; ".join(failed)))
+    return 0 if not failed else 1
+
+
 def no_jitter(model: FlexModel) -> FlexModel:
     return FlexModel({k: type(c)(c.offset, c.cos, c.sin, 0.0) for k, c in model.channels.items()},
                      name=model.name + "-smooth")
+
+
+def smooth_gain(res) -> tuple[float, str]:
+    """RMS error ratio refine / smooth (``res`` by method) of the quantities smoothing should improve:
+    (the smallest ratio, the ratios as text)."""
+    ratio = {k: res["refine"].accuracy[k]["rms"] / res["smooth"].accuracy[k]["rms"]
+             for k in ("source_w", "detector_w", "theta", "phi")}
+    return min(ratio.values()), ", ".join(f"{k} {v:.1f}" for k, v in ratio.items())
 
 
 def crb_row(crb, label="CRB/view"):
@@ -113,11 +129,9 @@ def section_methods():
                       f"SDD {s['mean_sdd_mm']:.2f}; phantom axis tilt to rotation axis "
                       f"{s['phantom_pose']['axis_tilt_to_rotation_axis_deg']:.3f} deg")
         if preset == "linac":
-            ratio = {k: res["refine"].accuracy[k]["rms"] / res["smooth"].accuracy[k]["rms"]
-                     for k in ("source_w", "detector_w", "theta", "phi")}
-            ok = min(ratio.values()) >= 3
+            gain, text = smooth_gain(res)
             print(f"{'':<10} refine/smooth RMS ratio (target >= 3): "
-                  + ", ".join(f"{k} {v:.1f}" for k, v in ratio.items()) + f"  -> {check('smooth 3x (linac, 0.1 px)', ok)}")
+                  + text + f"  -> {check('smooth 3x (linac, 0.1 px)', gain >= 3)}")
         print()
 
 
@@ -152,10 +166,9 @@ def section_smooth_flexmap():
         res[m] = calibrate(uv, sig, ph.bb_labels, ph.world_bbs(), nom, method=m, phantom=ph, truth_orbit=true)
         print(row(m, res[m].accuracy, time.perf_counter() - t)
               + (f"   (order {res[m].details['order']})" if m == "smooth" else ""))
-    ratio = {k: res["refine"].accuracy[k]["rms"] / res["smooth"].accuracy[k]["rms"]
-             for k in ("source_w", "detector_w", "theta", "phi")}
-    print(f"{'':<10} refine/smooth RMS ratio (target >= 3): " + ", ".join(f"{k} {v:.1f}" for k, v in ratio.items())
-          + f"  -> {check('smooth 3x (jitter-free linac)', min(ratio.values()) >= 3)}")
+    gain, text = smooth_gain(res)
+    print(f"{'':<10} refine/smooth RMS ratio (target >= 3): " + text
+          + f"  -> {check('smooth 3x (jitter-free linac)', gain >= 3)}")
     print()
 
 
@@ -235,10 +248,8 @@ def section_e2e():
             print(f"{'':<10} recovered phantom offset {np.round(rp['offset_mm'], 3).tolist()} mm (simulated "
                   f"{list(POSE.offset)}), axis {np.round(rp['axis'], 5).tolist()} "
                   f"(simulated {np.round(POSE.apply_dir([0, 1, 0]), 5).tolist()})")
-            ratio = {k: r.accuracy[k]["rms"] / res["smooth"].accuracy[k]["rms"]
-                     for k in ("source_w", "detector_w", "theta", "phi")}
             print(f"{'':<10} refine/smooth RMS ratio (the flexmap has per-view jitter, which smoothing must keep): "
-                  + ", ".join(f"{k} {v:.1f}" for k, v in ratio.items()))
+                  + smooth_gain(res)[1])
     print()
 
 
@@ -271,10 +282,7 @@ def main():
     if not a.no_e2e:
         section_e2e()
     section_timing()
-    failed = [w for w, ok in CHECKS if not ok]
-    print(f"bench_calibrate total {time.perf_counter() - t_all:.1f} s; "
-          + ("all requirements met" if not failed else "NOT MET: " + "; ".join(failed)))
-    return 0 if not failed else 1
+    return finish("bench_calibrate", t_all)
 
 
 if __name__ == "__main__":

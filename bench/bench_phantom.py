@@ -31,21 +31,13 @@ import numpy as np
 from cbctcal.calib.orbit import PHYS_NAMES, PHYS_UNITS, physical_jacobian
 from cbctcal.calibrate import calibrate, phantom_accuracy
 from cbctcal.detect import DetectSettings, detect_scan
-from cbctcal.geometry import Detector, FlexModel, circular_orbit
-from cbctcal.phantom import Pose, load_phantom, phantom_from_dict
+from cbctcal.geometry import FlexModel, circular_orbit
+from cbctcal.phantom import load_phantom, phantom_from_dict
 from cbctcal.simulate import SimulationSettings, simulate_scan
 
-DET = Detector(512, 512, 0.8, 0.8)
-POSE = Pose((1.5, -2.0, 3.0), (0.4, 0.0, -0.3))
+from bench_calibrate import DET, POSE, SHORT, check, finish  # same scene and requirement bookkeeping
+
 COLS = PHYS_NAMES + ("reprojection_px",)
-SHORT = {"source_u": "src_u", "source_v": "src_v", "source_w": "src_w", "detector_u": "det_u",
-         "detector_v": "det_v", "detector_w": "det_w", "reprojection_px": "rep_px"}
-CHECKS: list[tuple[str, bool]] = []
-
-
-def check(what, ok):
-    CHECKS.append((what, bool(ok)))
-    return "PASS" if ok else "FAIL"
 
 
 def displaced_phantom(rms: float, seed: int):
@@ -154,10 +146,7 @@ def main():
                   f"{rep['bbs_not_fitting']}, views not fitting {rep['views_not_fitting'][:10]}; "
                   f"time {dt:.1f} s for {n} views x 25 BBs (target < 60 s) -> {check(f'speed ({rms:g} mm)', dt < 60)}")
             print()
-    failed = [w for w, ok in CHECKS if not ok]
-    print(f"bench_phantom total {time.perf_counter() - t_all:.1f} s; "
-          + ("all requirements met" if not failed else "NOT MET: " + "; ".join(failed)))
-    return 0 if not failed else 1
+    return finish("bench_phantom", t_all)
 
 
 if __name__ == "__main__":
