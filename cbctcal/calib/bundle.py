@@ -185,6 +185,7 @@ class _Problem:
         sel = use[views]
         vloc, b = np.nonzero(sel)
         self.vi, self.bi = vloc.astype(np.int64), b.astype(np.int64)
+        self.rows_v, self.rows_b = np.repeat(self.vi, 2), np.repeat(self.bi, 2)  # view / BB of each residual row
         gv = views[vloc]
         self.uv = np.ascontiguousarray(obs.uv[gv, b], float)
         self.wsig = np.ascontiguousarray(1.0 / obs.sigma[gv, b], float)
@@ -211,15 +212,6 @@ class _Problem:
             r = np.full_like(r, 1e6)
         return np.concatenate([r, self.gw * self.gauge.residuals(pts)])
 
-    def jac(self, x, *_):
-        p, pts = self.split(x)
-        _, jv, _ = _bundle_eval(p, pts, self.vi, self.bi, self.uv, self.wsig, self.det, True)
-        data = np.concatenate([jv.ravel(), (self.gw * self.gauge.jacobian(pts)).ravel()])
-        return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)
-
-    def sparsity(self):
-        return sp.csr_matrix((np.ones(len(self.indices)), self.indices, self.indptr), shape=self.shape)
-
     # -- block-Jacobi whitening: x = x_ref + T z -------------------------------------------------
     # Within one view the 9 parameters are nearly degenerate (correlations 0.997-0.998 between SID
     # and the along-beam positions, tilts and offsets), which makes the joint normal matrix very
@@ -227,13 +219,7 @@ class _Problem:
     # and each BB's own 9x9 / 3x3 information block (T_v = R_v^-1 with U_v = R_v^T R_v), only the
     # coupling between blocks is left for LSMR. Same sparsity; the solution is unchanged.
     def set_whitening(self, x):
-        jv = self.blocks(x)
-        jc, jp = jv[:, :9], jv[:, 9:]
-        rows_v, rows_b = np.repeat(self.vi, 2), np.repeat(self.bi, 2)
-        u = np.zeros((self.nv, 9, 9))
-        np.add.at(u, rows_v, jc[:, :, None] * jc[:, None, :])
-        v = np.zeros((self.m, 3, 3))
-        np.add.at(v, rows_b, jp[:, :, None] * jp[:, None, :])
+        _, _, u, v = self.information_blocks(x)
         self.tc = np.stack([_inv_chol(a) for a in u])  # (nv, 9, 9)
         self.tp = np.stack([_inv_chol(a) for a in v])  # (m, 3, 3)
         self.x_ref = np.array(x, float)
@@ -250,9 +236,8 @@ class _Problem:
         x = self.x_of(z)
         p, pts = self.split(x)
         _, jv, _ = _bundle_eval(p, pts, self.vi, self.bi, self.uv, self.wsig, self.det, True)
-        rows_v, rows_b = np.repeat(self.vi, 2), np.repeat(self.bi, 2)
-        jc = np.einsum("ki,kij->kj", jv[:, :9], self.tc[rows_v])
-        jp = np.einsum("ki,kij->kj", jv[:, 9:], self.tp[rows_b])
+        jc = np.einsum("ki,kij->kj", jv[:, :9], self.tc[self.rows_v])
+        jp = np.einsum("ki,kij->kj", jv[:, 9:], self.tp[self.rows_b])
         g = (self.gw * self.gauge.jacobian(pts)).reshape(7, self.m, 3)
         g = np.einsum("rbi,bij->rbj", g, self.tp).reshape(7, 3 * self.m)
         data = np.concatenate([np.concatenate([jc, jp], 1).ravel(), g.ravel()])
@@ -262,6 +247,17 @@ class _Problem:
         """Per-observation Jacobian values (2K, 12) at x (no robust weights)."""
         p, pts = self.split(x)
         return _bundle_eval(p, pts, self.vi, self.bi, self.uv, self.wsig, self.det, True)[1]
+
+    def information_blocks(self, x):
+        """Jacobian values at x by the camera (2K, 9) and BB (2K, 3) columns, and the diagonal blocks
+        of the normal matrix: per view (nv, 9, 9) and per BB (m, 3, 3) (gauge rows not included)."""
+        jv = self.blocks(x)
+        jc, jp = jv[:, :9], jv[:, 9:]
+        u = np.zeros((self.nv, 9, 9))
+        np.add.at(u, self.rows_v, jc[:, :, None] * jc[:, None, :])
+        v = np.zeros((self.m, 3, 3))
+        np.add.at(v, self.rows_b, jp[:, :, None] * jp[:, None, :])
+        return jc, jp, u, v
 
 
 def _inv_chol(a: np.ndarray) -> np.ndarray:
@@ -277,19 +273,12 @@ def _inv_chol(a: np.ndarray) -> np.ndarray:
 
 def _covariance(prob: _Problem, x: np.ndarray):
     """Schur complement on the BB block: (cov of BBs (M, 3, 3), per-view cov (nv, 9, 9))."""
-    jv = prob.blocks(x)
-    jc, jp = jv[:, :9], jv[:, 9:]
-    rows_v = np.repeat(prob.vi, 2)
-    rows_b = np.repeat(prob.bi, 2)
+    jc, jp, u, vmat = prob.information_blocks(x)
     nv, m = prob.nv, prob.m
-    u = np.zeros((nv, 9, 9))
-    np.add.at(u, rows_v, jc[:, :, None] * jc[:, None, :])
     # W_v: (nv, 9, 3M)
     w = np.zeros((nv, 9, m, 3))
-    np.add.at(w, (rows_v, slice(None), rows_b), jc[:, :, None] * jp[:, None, :])
+    np.add.at(w, (prob.rows_v, slice(None), prob.rows_b), jc[:, :, None] * jp[:, None, :])
     w = w.reshape(nv, 9, 3 * m)
-    vmat = np.zeros((m, 3, 3))
-    np.add.at(vmat, rows_b, jp[:, :, None] * jp[:, None, :])
     big = np.zeros((3 * m, 3 * m))
     for b in range(m):
         big[3 * b:3 * b + 3, 3 * b:3 * b + 3] = vmat[b]
