@@ -858,8 +858,7 @@ def experiment(ctx, views, cols, rows, pitch, flexmap, flex_scale, i0, blur, see
     import time
 
     from .experiment import Scenario, format_table, run_experiment
-    from .io import check_output
-    from .qa import write_json
+    from .io import check_output, write_json
 
     if output is not None:
         check_output(output, force)
