@@ -28,7 +28,7 @@ import numpy as np
 from .errors import CbctcalError
 from .geometry import Detector, FlexModel, circular_orbit
 from .phantom import Cylinder, load_phantom
-from .qa import QAReport, QASettings, evaluate, measure_bbs, measure_wire, moved_wire, rigid_fit, world_wire
+from .qa import QASettings, evaluate, measure_bbs, measure_wire, moved_wire, rigid_fit, world_wire
 from .reconstruct import FDK, Volume
 
 #: Cho et al. 2005 (abstract): improvement of the full calibration over a single-BB correction.
@@ -117,9 +117,10 @@ class ExperimentResult:
         f_true = self.value("true", "wire_fwhm_mm")
         for c in CASES:
             r = self.reports[c]
+            fw = r.measurement("wire_fwhm_mm")
             out.append({"case": c, "label": CASE_LABELS[c],
-                        "fwhm_mm": r.value("wire_fwhm_mm"), "fwhm_sd_mm": _spread(r, "wire_fwhm_mm"),
-                        "fwhm_vs_true_pct": 100 * (r.value("wire_fwhm_mm") / f_true - 1),
+                        "fwhm_mm": fw.value, "fwhm_sd_mm": float(fw.spread) if fw.spread is not None else float("nan"),
+                        "fwhm_vs_true_pct": 100 * (fw.value / f_true - 1),
                         "contrast": r.value("wire_contrast"), "cnr": r.value("wire_cnr"),
                         "mtf50_lp_mm": r.value("wire_mtf50_lp_mm"),
                         "bb_rms_mm": r.value("bb_error_rms_mm"), "bb_max_mm": r.value("bb_error_max_mm"),
@@ -136,13 +137,6 @@ class ExperimentResult:
                 "contrast_reference": self.reports["true"].wire.contrast_reference_kind,
                 "checks": self.checks(), "passed": self.passed, "calibration": self.calibration,
                 "timings_s": {k: round(v, 2) for k, v in self.timings.items()}, "workdir": self.workdir}
-
-
-def _spread(r: QAReport, name: str) -> float:
-    for m in r.measurements:
-        if m.name == name:
-            return float(m.spread) if m.spread is not None else float("nan")
-    return float("nan")
 
 
 def _js(v):

@@ -748,11 +748,14 @@ class QAReport:
     def n_checked(self) -> int:
         return sum(m.passed is not None for m in self.measurements)
 
-    def value(self, name: str) -> float:
+    def measurement(self, name: str) -> Measurement:
         for m in self.measurements:
             if m.name == name:
-                return m.value
+                return m
         raise KeyError(name)
+
+    def value(self, name: str) -> float:
+        return self.measurement(name).value
 
     def to_dict(self) -> dict:
         out = {"cbctcal_version": __version__, "date": self.date, "input": self.input, **self.info,
