@@ -496,10 +496,11 @@ def wire_mtf(data, grid: Volume, specs, half_width: float, wire_radius: float, n
     x and z MTFs are averaged on a common grid up to the lower Nyquist frequency and divided by the
     wire's own transfer (:func:`wire_transfer`, kept to where it is >= 0.2).
     """
-    if not specs:
-        return np.zeros(0), np.zeros(0), 0.5 / max(grid.spacing[0], grid.spacing[2])
-    xs, zs = grid.axis(0), grid.axis(2)
     sx, sz = grid.spacing[0], grid.spacing[2]
+    nyq = 0.5 / max(sx, sz)
+    if not specs:
+        return np.zeros(0), np.zeros(0), nyq
+    xs, zs = grid.axis(0), grid.axis(2)
     hx, hz = max(2, int(round(half_width / sx))), max(2, int(round(half_width / sz)))
     acc = {"x": [], "z": []}
     for j, f in specs:
@@ -520,8 +521,7 @@ def wire_mtf(data, grid: Volume, specs, half_width: float, wire_radius: float, n
             spec = np.exp(-2j * np.pi * fr[:, None] * (pos - d)[None, :]) @ lsf
             acc[ax].append((fr, spec))
     if not acc["x"] or not acc["z"]:
-        return np.zeros(0), np.zeros(0), 0.5 / max(sx, sz)
-    nyq = 0.5 / max(sx, sz)
+        return np.zeros(0), np.zeros(0), nyq
     common = np.linspace(0, nyq, 201)
     mt = []
     for ax in ("x", "z"):
