@@ -480,10 +480,9 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
                        str(rtk_geometry) if rtk_geometry else None, sid, sdd, start_deg, step_deg,
                        str(angles_file) if angles_file else None, 1 if direction == "ccw" else -1, tuple(detector_offset))
     raw = RawSpec(raw_shape[0], raw_shape[1], raw_dtype, raw_endian, raw_header) if raw_shape else None
-    with progress_bar(0, "import", True) as adv:
-        summary = import_scan(files, output, ph, geo, fmt=fmt, raw=raw, kind=kind.replace("-", "_"), i0=i0,
-                              dark=list(dark) or None, flat=list(flat) or None, flip_rows=flip_rows,
-                              flip_cols=flip_cols, force=force, progress=adv)
+    summary = import_scan(files, output, ph, geo, fmt=fmt, raw=raw, kind=kind.replace("-", "_"), i0=i0,
+                          dark=list(dark) or None, flat=list(flat) or None, flip_rows=flip_rows,
+                          flip_cols=flip_cols, force=force)
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal import -> {output}")
     if not as_json:
         for w in summary["warnings"]:
