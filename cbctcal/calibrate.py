@@ -159,11 +159,6 @@ def _physical(p: np.ndarray, cov: np.ndarray, pts: np.ndarray) -> bool:
     return bool(np.all(np.isfinite(cov)) and np.all(d > 0))
 
 
-def _one(obs: Observations, i: int) -> Observations:
-    return Observations(obs.points, obs.uv[i:i + 1], obs.sigma[i:i + 1], obs.mask[i:i + 1], obs.labels,
-                        obs.usable[i:i + 1], obs.detector, obs.nominal[i])
-
-
 def _finish(obs: Observations, fits: ViewFits, max_rms_px: float, max_chi2_dof: float) -> np.ndarray:
     """Residuals and flags for measured views; fill the rest from neighbours. Returns the params."""
     nom = obs.nominal.params
@@ -244,13 +239,9 @@ def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refi
         good = _finish(obs, fits, np.inf, np.inf)
     else:
         base = "refine" if method == "smooth" else method
-        if progress and method == "smooth":
-            prog = progress
-        else:
-            prog = progress
         # with --refine-phantom the drawing is expected to be off: take each view's first good
         # minimum whatever its chi2 (the residual thresholds apply after the joint fit)
-        fits = _per_view(obs, base, prog, robust=robust, accept_chi2_dof=np.inf if refine_phantom else 10.0)
+        fits = _per_view(obs, base, progress, robust=robust, accept_chi2_dof=np.inf if refine_phantom else 10.0)
         if "refine_starts" in fits.info:
             details["refine_starts"] = fits.info["refine_starts"]
         if refine_phantom:
@@ -269,10 +260,7 @@ def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refi
             for s in steps:
                 fits.flags[s] |= FLAG_STEP
             # filled views now come from the smooth model (still flagged as filled)
-            sd = np.sqrt(np.abs(np.diagonal(cov, axis1=1, axis2=2)))
-            fits.std = np.where(keep_own[:, None], fits.std, sd)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                fits.corr = np.where(keep_own[:, None, None], fits.corr, cov / (sd[:, :, None] * sd[:, None, :]))
+            fits.set_covariance(cov, ~keep_own)
             fits.params = p
             idx = np.flatnonzero(obs.usable)
             rms, mx, chi2, nb = residual_stats(p, obs, idx)
@@ -301,10 +289,7 @@ def _refine_phantom(obs: Observations, fits: ViewFits, known_distance, robust: b
     nominal_points = obs.points.copy()
     b = bundle_adjust(obs, p0, ok, known_distance=known_distance, robust=robust)
     fits.params = np.where(ok[:, None], b.params, fits.params)
-    sd = np.sqrt(np.abs(np.diagonal(b.view_cov, axis1=1, axis2=2)))
-    fits.std = np.where(ok[:, None], sd, fits.std)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        fits.corr = np.where(ok[:, None, None], b.view_cov / (sd[:, :, None] * sd[:, None, :]), fits.corr)
+    fits.set_covariance(b.view_cov, ok)
     # later steps (residuals, smooth) see the measured phantom and not the excluded observations
     obs.points = b.points
     obs.mask = obs.mask & ~b.excluded

@@ -173,6 +173,13 @@ class ViewFits:
         return cls(np.full((n, 9), np.nan), np.full((n, 9), np.nan), np.full((n, 9, 9), np.nan), nan.copy(),
                    nan.copy(), nan.copy(), np.zeros(n, int), np.zeros(n, int), np.zeros(n, int))
 
+    def set_covariance(self, cov: np.ndarray, take: np.ndarray) -> None:
+        """``std`` and ``corr`` of the views where ``take`` (N,) from the covariances ``cov`` (N, 9, 9)."""
+        sd = np.sqrt(np.abs(np.diagonal(cov, axis1=1, axis2=2)))
+        self.std = np.where(take[:, None], sd, self.std)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            self.corr = np.where(take[:, None, None], cov / (sd[:, :, None] * sd[:, None, :]), self.corr)
+
 
 def residual_stats(params: np.ndarray, obs: Observations, views=None):
     """Reprojection residual RMS and max (px) and chi2 per view at ``params`` (all views or ``views``)."""
