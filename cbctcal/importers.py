@@ -487,7 +487,6 @@ RTK_XML_PARAMS = {
     "sourceoffsetx": "source_offset_x",
     "sourceoffsety": "source_offset_y",
 }
-RTK_XML_IGNORED = ("collimationuinf", "collimationusup", "collimationvinf", "collimationvsup")
 
 
 def _xml_float(el: ET.Element, where: str) -> float:
@@ -537,9 +536,7 @@ def read_rtk_geometry(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, 
             if _xml_float(el, where) != 0.0:
                 raise ImportFormatError(f"RTK geometry {p}: cylindrical detectors (RadiusCylindricalDetector) "
                                         "are not supported; cbctcal models a flat panel")
-        elif tag in RTK_XML_IGNORED:
-            ignored.add(el.tag)
-        elif tag != "matrix":
+        elif tag != "matrix":  # collimation and anything else: noted as ignored
             ignored.add(el.tag)
 
     for el in root:
