@@ -106,17 +106,10 @@ def _stds(ph: Phantom) -> np.ndarray:
     return out
 
 
-def _rigid(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(Q, t) with b ~ Q a + t over the BBs where w is True."""
-    ca, cb = a[w].mean(0), b[w].mean(0)
-    u, _, vt = np.linalg.svd((a[w] - ca).T @ (b[w] - cb))
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    q = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    return q, cb - q @ ca
-
-
 def phantom_diff(a: Phantom, b: Phantom, *, tol_mm: float = 0.05, k_sigma: float = 3.0) -> dict:
     """Per-BB displacement from ``a`` to ``b`` (phantom frames) after a robust rigid alignment."""
+    from .qa import rigid_fit
+
     if a.n_bbs != b.n_bbs or not np.array_equal(a.bb_labels, b.bb_labels):
         raise PhantomMeasureError(f"phantoms {a.name!r} and {b.name!r} do not have the same BBs and labels")
     if a.n_bbs < 4:
@@ -128,7 +121,7 @@ def phantom_diff(a: Phantom, b: Phantom, *, tol_mm: float = 0.05, k_sigma: float
     sig_n = np.linalg.norm(sig, axis=1)
     inlier = np.ones(a.n_bbs, bool)
     for _ in range(10):
-        q, t = _rigid(pa, pb, inlier)
+        q, t = rigid_fit(pa[inlier], pb[inlier])
         d = pb - (pa @ q.T + t)
         dn = np.linalg.norm(d, axis=1)
         moved = (dn > tol_mm) & (dn > k_sigma * sig_n)
