@@ -174,10 +174,10 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
     for i, name in enumerate(("source_u", "source_v", "source_w", "detector_u", "detector_v", "detector_w",
                               "eta", "theta", "phi", "gantry")):
         drift[name] = np.degrees(ph[:, i]) if i >= 6 else ph[:, i]
-    for k, (axis, pitch, origin) in enumerate(((0, "pitch_u", "origin_u"), (1, "pitch_v", "origin_v"))):
-        pt = getattr(t_orbit.detector, origin) + t_orbit.piercing_points()[:, axis] * getattr(t_orbit.detector, pitch)
-        pb = getattr(b_orbit.detector, origin) + b_orbit.piercing_points()[:, axis] * getattr(b_orbit.detector, pitch)
-        drift["piercing_u" if axis == 0 else "piercing_v"] = pt - pb
+    pt, td = t_orbit.piercing_points(), t_orbit.detector  # piercing points (px) -> detector mm
+    pb, bd = b_orbit.piercing_points(), b_orbit.detector
+    drift["piercing_u"] = (td.origin_u + pt[:, 0] * td.pitch_u) - (bd.origin_u + pb[:, 0] * bd.pitch_u)
+    drift["piercing_v"] = (td.origin_v + pt[:, 1] * td.pitch_v) - (bd.origin_v + pb[:, 1] * bd.pitch_v)
     dp = t_orbit.params - b_orbit.params
     for i, n in enumerate(PARAM_NAMES):
         drift[f"rtk_{n}"] = np.degrees(wrap_angle(dp[:, i])) if n in ANGLE_PARAMS else dp[:, i]
