@@ -690,8 +690,8 @@ def phantom_diff(a, b, tol_mm, as_json, quiet):
 # --------------------------------------------------------------------------------------------
 
 def _tolerance_options(f):
-    """One option per tolerance of :data:`cbctcal.qa.TOLERANCES` (--fwhm-max, --bb-error-max, ...)."""
-    from .qa import TOLERANCES
+    """One option per tolerance of :data:`cbctcal.tolerances.TOLERANCES` (--fwhm-max, --bb-error-max, ...)."""
+    from .tolerances import TOLERANCES
 
     for name, (_, kind, units, what) in reversed(list(TOLERANCES.items())):
         f = click.option(f"--{name.replace('_', '-')}", name, type=click.FloatRange(min=0), default=None,

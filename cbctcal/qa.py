@@ -31,6 +31,7 @@ from . import __version__
 from .errors import CbctcalError
 from .phantom import DEFAULT_MU, Cylinder, Phantom
 from .reconstruct import Volume
+from .tolerances import TOLERANCES
 
 #: 2 sqrt(2 ln 2): FWHM of a Gaussian of unit standard deviation.
 FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
@@ -79,17 +80,6 @@ class QASettings:
             raise QAError(f"contrast reference must be 'auto', 'local' or a positive attenuation (1/mm), got {cr!r}")
 
 
-#: Tolerance name -> (measurement it applies to, "max" or "min", units, the quantity checked).
-TOLERANCES = {
-    "fwhm_max": ("wire_fwhm_mm", "max", "mm", "mean wire FWHM"),
-    "contrast_min": ("wire_contrast", "min", "1", "mean wire contrast"),
-    "cnr_min": ("wire_cnr", "min", "1", "mean wire CNR"),
-    "mtf50_min": ("wire_mtf50_lp_mm", "min", "lp/mm", "wire MTF50"),
-    "mtf10_min": ("wire_mtf10_lp_mm", "min", "lp/mm", "wire MTF10"),
-    "bb_error_max": ("bb_error_max_mm", "max", "mm", "largest BB position error after the rigid fit"),
-    "bb_rms_max": ("bb_error_rms_mm", "max", "mm", "RMS BB position error after the rigid fit"),
-    "bb_size_tol": ("bb_size_error_mm", "max", "mm", "largest |apparent - nominal| BB diameter"),
-}
 
 
 @dataclass(frozen=True)
