@@ -26,9 +26,9 @@ from typing import Callable
 import numpy as np
 
 from .errors import CbctcalError
-from .geometry import Detector, FlexModel, circular_orbit
+from .geometry import Detector, FlexModel, circular_orbit, rigid_fit
 from .phantom import Cylinder, load_phantom
-from .qa import QASettings, evaluate, measure_bbs, measure_wire, moved_wire, rigid_fit, world_wire
+from .qa import QASettings, evaluate, measure_bbs, measure_wire, moved_wire, world_wire
 from .reconstruct import FDK, Volume
 
 #: Cho et al. 2005 (abstract): improvement of the full calibration over a single-BB correction.

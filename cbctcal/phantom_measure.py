@@ -18,6 +18,7 @@ import datetime as _dt
 import numpy as np
 
 from .errors import CbctcalError
+from .geometry import rigid_fit
 from .phantom import MARKER_RING, Phantom, phantom_from_dict
 
 
@@ -108,8 +109,6 @@ def _stds(ph: Phantom) -> np.ndarray:
 
 def phantom_diff(a: Phantom, b: Phantom, *, tol_mm: float = 0.05, k_sigma: float = 3.0) -> dict:
     """Per-BB displacement from ``a`` to ``b`` (phantom frames) after a robust rigid alignment."""
-    from .qa import rigid_fit
-
     if a.n_bbs != b.n_bbs or not np.array_equal(a.bb_labels, b.bb_labels):
         raise PhantomMeasureError(f"phantoms {a.name!r} and {b.name!r} do not have the same BBs and labels")
     if a.n_bbs < 4:

@@ -30,6 +30,7 @@ from scipy.optimize import least_squares
 from . import __version__
 from .errors import CbctcalError
 from .phantom import DEFAULT_MU, Cylinder, Phantom
+from .geometry import rigid_fit
 from .reconstruct import Volume
 from .tolerances import TOLERANCES
 
@@ -581,18 +582,6 @@ class BBResult:
         d = np.abs(self.apparent_diameter - self.nominal_diameter)[self.found]
         d = d[np.isfinite(d)]
         return float(np.max(d)) if d.size else float("nan")
-
-
-def rigid_fit(model: np.ndarray, measured: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares rotation R and translation t with ``measured ~ R model + t`` (Kabsch)."""
-    a = np.asarray(model, float)
-    b = np.asarray(measured, float)
-    ca, cb = a.mean(0), b.mean(0)
-    h = (a - ca).T @ (b - cb)
-    u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    return r, cb - r @ ca
 
 
 def measure_bb(data: np.ndarray, grid: Volume, centre_guess, diameter: float, *,

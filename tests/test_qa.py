@@ -18,7 +18,8 @@ from cbctcal.geometry import Detector, circular_orbit, rotation_from_vector
 from cbctcal.io import VolumeFile, write_volume
 from cbctcal.phantom import DEFAULT_MU, load_phantom
 from cbctcal.qa import (FWHM_PER_SIGMA, QAError, QASettings, Tolerances, evaluate, measure_bbs, measure_wire,
-                        mtf_crossing, predict_wire_measurement, predicted_transfer, rigid_fit, world_wire)
+                        mtf_crossing, predict_wire_measurement, predicted_transfer, world_wire)
+from cbctcal.geometry import rigid_fit
 from cbctcal.reconstruct import Volume, fdk_arrays
 from cbctcal.simulate import SimulationSettings, render_chunks
 
