@@ -3,3 +3,10 @@
 
 class CbctcalError(Exception):
     """An error in the user's input (a file, a flag, a phantom): reported without a traceback."""
+
+
+def one_line(e: BaseException) -> str:
+    """The first line of an exception's message (its type name when it has none), for wrapping a
+    library's error into a one-line :class:`CbctcalError`."""
+    s = str(e).strip().splitlines()
+    return s[0] if s else type(e).__name__

@@ -35,7 +35,7 @@ from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
-from .errors import CbctcalError
+from .errors import CbctcalError, one_line
 from .geometry import PARAM_NAMES, Detector, GeometryError, Orbit
 
 TIFF_SUFFIXES = (".tif", ".tiff")
@@ -102,7 +102,7 @@ class FrameSource:
             except ImportFormatError:
                 raise
             except Exception as e:  # tifffile raises many kinds on damaged files
-                raise ImportFormatError(f"{self.path}: cannot read TIFF page {k}: {_one_line(e)}") from None
+                raise ImportFormatError(f"{self.path}: cannot read TIFF page {k}: {one_line(e)}") from None
             return
         n = self.shape[0] * self.shape[1]
         try:
@@ -114,12 +114,7 @@ class FrameSource:
                         raise ImportFormatError(f"{self.path}: frame {k} is truncated")
                     yield np.frombuffer(buf, self.dtype).reshape(self.shape).astype(np.float64)
         except OSError as e:
-            raise ImportFormatError(f"{self.path}: cannot read it ({_one_line(e)})") from None
-
-
-def _one_line(e: BaseException) -> str:
-    s = str(e).strip().splitlines()
-    return s[0] if s else type(e).__name__
+            raise ImportFormatError(f"{self.path}: cannot read it ({one_line(e)})") from None
 
 
 def _natural_key(p: Path):
@@ -214,7 +209,7 @@ def open_tiff(path: Path) -> FrameSource:
     except ImportFormatError:
         raise
     except Exception as e:
-        raise ImportFormatError(f"{path}: not a readable TIFF file ({_one_line(e)})") from None
+        raise ImportFormatError(f"{path}: not a readable TIFF file ({one_line(e)})") from None
     finally:
         log.removeHandler(catch)
     if len(shape) != 2:
@@ -433,7 +428,7 @@ def read_angles_file(path: str | Path) -> np.ndarray:
     try:
         text = p.read_text()
     except (OSError, UnicodeDecodeError) as e:
-        raise ImportFormatError(f"angles file {p}: cannot read it ({_one_line(e)})") from None
+        raise ImportFormatError(f"angles file {p}: cannot read it ({one_line(e)})") from None
     for ln, line in enumerate(text.splitlines(), 1):
         line = line.split("#", 1)[0].strip()
         if not line:
@@ -516,7 +511,7 @@ def read_rtk_geometry(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, 
     except ET.ParseError as e:
         raise ImportFormatError(f"RTK geometry {p}: not well-formed XML ({e})") from None
     except (OSError, UnicodeDecodeError) as e:
-        raise ImportFormatError(f"RTK geometry {p}: cannot read it ({_one_line(e)})") from None
+        raise ImportFormatError(f"RTK geometry {p}: cannot read it ({one_line(e)})") from None
     if root.tag != "RTKThreeDCircularGeometry":
         raise ImportFormatError(f"RTK geometry {p}: root element is <{root.tag}>, expected <RTKThreeDCircularGeometry>")
     try:

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .errors import CbctcalError
+from .errors import CbctcalError, one_line
 
 
 class ReportError(CbctcalError):
@@ -278,15 +278,10 @@ def _read_qa(qa) -> dict:
     except FileNotFoundError:
         raise ReportError(f"{qa}: no such file") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ReportError(f"{qa}: not a cbctcal qa JSON file ({_one_line(e)})") from None
+        raise ReportError(f"{qa}: not a cbctcal qa JSON file ({one_line(e)})") from None
     if not isinstance(qd, dict) or not isinstance(qd.get("measurements"), list):
         raise ReportError(f"{qa}: not a cbctcal qa JSON file (no 'measurements' list)")
     return qd
-
-
-def _one_line(e: BaseException) -> str:
-    s = str(e).strip().splitlines()
-    return s[0] if s else type(e).__name__
 
 
 def build_report(flexmap, *, baseline=None, scan=None, volume=None, qa=None, compare_kw: dict | None = None) -> ReportData:
