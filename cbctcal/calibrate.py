@@ -366,12 +366,15 @@ def phantom_accuracy(measured: np.ndarray, true: np.ndarray, q=None, t=None) -> 
 
 
 def calibrate_file(bbs_path, output, *, method: str = "refine", force: bool = False, progress=None,
-                   **kw) -> tuple[CalibrationResult, dict]:
-    """Read a ``cbctcal-bbs`` file, calibrate, write a ``cbctcal-flexmap`` file; returns (result, headline)."""
+                   bbfile=None, **kw) -> tuple[CalibrationResult, dict]:
+    """Read a ``cbctcal-bbs`` file, calibrate, write a ``cbctcal-flexmap`` file; returns (result, headline).
+
+    ``bbfile``: the file's content when the caller has already read it (:func:`cbctcal.io.read_bbs`).
+    """
     from .calib.common import FLAG_NAMES
     from .io import FlexmapFile, read_bbs, write_flexmap
 
-    bf = read_bbs(bbs_path)
+    bf = read_bbs(bbs_path) if bbfile is None else bbfile
     res = calibrate_detections(bf, method, progress=progress, **kw)
     units = {k: ("px" if k.startswith("piercing") else "mm") for k in res.per_view}
     fm = FlexmapFile(res.orbit, res.nominal, method, res.fits.std, res.fits.corr, res.fits.rms_px,

@@ -263,10 +263,11 @@ def calibrate(bbs, method, bb, max_rms, max_chi2, no_robust, phantom, refine_pha
         extra.update(refine_phantom=True, known_distance=known_distance)
     elif known_distance is not None:
         raise CbctcalError("--known-distance needs --refine-phantom")
-    n_views = read_bbs(bbs).detections.uv.shape[0]  # small file; read again by calibrate_file
-    with progress_bar(n_views, f"calibrate ({method})", quiet or as_json) as adv:
-        res, head = calibrate_file(bbs, output, method=method, force=force, bb=bb, max_rms_px=max_rms,
-                                   max_chi2_dof=max_chi2, robust=not no_robust, progress=adv, **extra)
+    bf = read_bbs(bbs)
+    with progress_bar(bf.detections.uv.shape[0], f"calibrate ({method})", quiet or as_json) as adv:
+        res, head = calibrate_file(bbs, output, bbfile=bf, method=method, force=force, bb=bb,
+                                   max_rms_px=max_rms, max_chi2_dof=max_chi2, robust=not no_robust,
+                                   progress=adv, **extra)
     report(head, as_json=as_json, quiet=quiet, title=f"cbctcal calibrate ({method}) -> {output}")
     if not as_json and not quiet:
         _calibration_table(res)
