@@ -297,7 +297,7 @@ def _refine_phantom(obs: Observations, fits: ViewFits, known_distance, robust: b
     details["phantom_refinement"] = {"gauge": b.gauge.describe(), **b.report, "optimiser": b.info,
                                      "bb_std_median_mm": float(np.median(b.points_std)),
                                      "bb_shift_rms_mm": float(np.sqrt(np.mean(np.sum((b.points - nominal_points) ** 2, 1))))}
-    return {"points": b.points, "cov": b.points_cov, "std": b.points_std, "nominal_points": nominal_points,
+    return {"points": b.points, "cov": b.points_cov, "cov_full": b.points_cov_full, "std": b.points_std, "nominal_points": nominal_points,
             "gauge": b.gauge.describe(), "report": b.report, "labels": obs.labels.copy(),
             "residual_px": b.residual_px, "excluded": b.excluded}
 

@@ -630,23 +630,34 @@ def phantom_group():
 
 
 @phantom_group.command(name="measure")
-@click.argument("flexmap", type=click.Path(path_type=Path))
+@click.argument("flexmaps", nargs=-1, required=True, type=click.Path(path_type=Path), metavar="FLEXMAP...")
+@click.option("--tol", "tol_mm", default=0.05, show_default=True, type=float,
+              help="With several FLEXMAPs: refuse if a BB of one scan is further than this (mm, and 4 sigma) "
+                   "from the pooled position (the phantom changed between the scans).")
 @common_options
-def phantom_measure(flexmap, output, force, quiet, as_json):
+def phantom_measure(flexmaps, tol_mm, output, force, quiet, as_json):
     """Write the BBs measured in FLEXMAP (from `calibrate --refine-phantom`) as a phantom file.
 
     The file (schema cbctcal-phantom, kind bb-list, in the phantom's own frame) keeps the tube,
     wires, materials and pose of the phantom it was measured from, adds each BB's one-sigma
     uncertainty (std_mm), and can be given as --phantom to detect and calibrate later scans.
 
+    Several FLEXMAPs (scans of the same phantom, each calibrated with --refine-phantom against the
+    same phantom file and gauge) are pooled with their joint covariances: one scan's measurement
+    costs the along-beam and tilt parameters of a later calibration about 1.7x their perfect-phantom
+    error; K scans bring that to about sqrt(1 + 2/K) (docs/CALIBRATE.md).
+
     \b
     Example:
       cbctcal phantom measure flexmap.h5 -o my-phantom.json
       cbctcal calibrate bbs_next_week.h5 --phantom my-phantom.json -o flexmap2.h5
+      cbctcal phantom measure night-*.h5 -o my-phantom.json   # pooled over the nightly scans
     """
     from .phantom_measure import write_measured_phantom
 
-    summary = write_measured_phantom(flexmap, output, force=force)
+    if not tol_mm > 0:
+        raise CbctcalError(f"--tol must be positive, got {tol_mm}")
+    summary = write_measured_phantom(list(flexmaps), output, force=force, tol_mm=tol_mm)
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal phantom measure -> {output}")
 
 

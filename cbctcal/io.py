@@ -568,6 +568,9 @@ def _write_measured_phantom(g: h5py.Group, mp: dict) -> None:
         description="the input phantom's BB centres, same frame")
     put(g, "bb_std", np.asarray(mp["std"], float), "mm", description="one-sigma per coordinate")
     put(g, "bb_cov", np.asarray(mp["cov"], float), "mm^2", description="3x3 covariance per BB")
+    if mp.get("cov_full") is not None:
+        put(g, "bb_cov_full", np.asarray(mp["cov_full"], float), "mm^2",
+            description="joint covariance of all BB coordinates (3M x 3M: x, y, z of BB 0, then BB 1, ...)")
     put(g, "bb_labels", np.asarray(mp["labels"], np.int32), "1")
     put(g, "residual", np.asarray(mp["residual_px"], float), "px",
         description="2-D reprojection residual of every observation (views x BBs), NaN where not observed")
@@ -577,7 +580,8 @@ def _write_measured_phantom(g: h5py.Group, mp: dict) -> None:
 
 def _read_measured_phantom(g: h5py.Group, p: str) -> dict:
     return {"points": _get(g, "bb_positions", p), "nominal_points": _get(g, "bb_positions_nominal", p),
-            "std": _get(g, "bb_std", p), "cov": _get(g, "bb_cov", p), "labels": _get(g, "bb_labels", p).astype(int),
+            "std": _get(g, "bb_std", p), "cov": _get(g, "bb_cov", p),
+            "cov_full": _get(g, "bb_cov_full", p) if "bb_cov_full" in g else None, "labels": _get(g, "bb_labels", p).astype(int),
             "residual_px": _get(g, "residual", p), "excluded": _get(g, "excluded", p).astype(bool),
             "gauge": str(g.attrs.get("gauge", "")), "report": json.loads(g.attrs.get("report", "{}"))}
 

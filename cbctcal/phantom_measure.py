@@ -1,6 +1,8 @@
 """``cbctcal phantom measure`` / ``phantom diff``: a phantom measured by ``calibrate --refine-phantom``.
 
-``measure`` turns the measured BBs stored in a flexmap file into a phantom file (schema
+``measure`` turns the measured BBs stored in one flexmap file, or pooled over several scans of the
+same phantom (their joint covariances combined: the error of one scan's measurement averages down
+as 1/K over K scans), into a phantom file (schema
 ``cbctcal-phantom``, kind ``bb-list``) in the phantom's own frame, with each BB's one-sigma
 uncertainty (``std_mm``, ignored by readers that do not know it) and the tube, wires, materials and
 pose of the phantom it was measured from, so it can be given as ``--phantom`` to later scans.
@@ -14,6 +16,8 @@ from __future__ import annotations
 
 import copy
 import datetime as _dt
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -26,31 +30,127 @@ class PhantomMeasureError(CbctcalError, ValueError):
     pass
 
 
-def measured_phantom_dict(flexmap_path) -> dict:
-    """The phantom-file dict of the BBs measured in ``flexmap_path`` (made with ``--refine-phantom``)."""
-    from . import __version__
+@dataclass
+class Measurement:
+    """One flexmap's measured BBs, in the frame of the phantom file it was measured from."""
+
+    path: str
+    base: Phantom
+    points: np.ndarray  # (M, 3) mm
+    cov: np.ndarray  # (3M, 3M) mm^2 (block-diagonal when the flexmap has no joint covariance)
+    nominal: np.ndarray  # (M, 3) the input phantom's BBs, mm
+    gauge: str
+    report: dict
+    correlated: bool
+
+
+def read_measurement(flexmap_path) -> Measurement:
+    """The BBs measured in ``flexmap_path`` (made with ``--refine-phantom``), in the phantom's own frame."""
     from .io import read_flexmap
 
     fm = read_flexmap(flexmap_path)
-    mp = fm.measured_phantom
-    if mp is None:
+    if fm.measured_phantom is None:
         raise PhantomMeasureError(f"{flexmap_path}: no measured phantom in this flexmap; "
                                   "calibrate with --refine-phantom first")
-    base: Phantom | None = fm.phantom
-    if base is None:
+    if fm.phantom is None:
         raise PhantomMeasureError(f"{flexmap_path}: the flexmap holds no phantom to take the tube and pose from")
+    return measurement(fm.measured_phantom, fm.phantom, str(flexmap_path))
+
+
+def measurement(mp: dict, base: Phantom, name: str = "") -> Measurement:
+    """A :class:`Measurement` from a calibration's ``phantom_measured`` (calibration frame, the
+    phantom ``base`` as placed by its pose) - as stored in a flexmap or held by a
+    :class:`cbctcal.calibrate.CalibrationResult`."""
     if base.n_bbs != len(mp["points"]) or not np.array_equal(base.bb_labels, mp["labels"]):
-        raise PhantomMeasureError(f"{flexmap_path}: the measured BBs do not match the stored phantom's labels")
+        raise PhantomMeasureError(f"{name}: the measured BBs do not match the stored phantom's labels")
+    m = base.n_bbs
     rot = base.pose.rotation
     off = np.asarray(base.pose.offset, float)
-    pos = (np.asarray(mp["points"], float) - off) @ rot  # R^T (x - offset), phantom frame
-    cov = np.einsum("ji,bjk,kl->bil", rot, np.asarray(mp["cov"], float), rot)
-    std = np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0))
+    to_ph = lambda x: (np.asarray(x, float) - off) @ rot  # noqa: E731  R^T (x - offset)
+    full = mp.get("cov_full")
+    if full is None:  # a flexmap written before the joint covariance was kept
+        full = np.zeros((3 * m, 3 * m))
+        for b in range(m):
+            full[3 * b:3 * b + 3, 3 * b:3 * b + 3] = mp["cov"][b]
+    c4 = np.asarray(full, float).reshape(m, 3, m, 3)
+    cov = np.einsum("ji,ajbk,kl->aibl", rot, c4, rot).reshape(3 * m, 3 * m)
+    return Measurement(name, base, to_ph(mp["points"]), 0.5 * (cov + cov.T), to_ph(mp["nominal_points"]),
+                       str(mp.get("gauge", "")), mp.get("report", {}), mp.get("cov_full") is not None)
+
+
+def pool_measurements(ms: list[Measurement], *, tol_mm: float = 0.05, k_sigma: float = 4.0):
+    """Combine several scans' measurements of one phantom: generalised least squares with their joint
+    covariances, ``X = (sum C_k^-1)^-1 sum C_k^-1 X_k``.
+
+    The BBs' errors from one scan are dominated by a few correlated modes (see docs/CALIBRATE.md,
+    "What self-calibration costs"), and independent scans average them down as ``1/K``. All scans
+    must share the input phantom (the same BBs, labels and nominal positions) and the gauge. A BB
+    whose measurement in one scan differs from the pooled one by more than ``tol_mm`` and
+    ``k_sigma`` standard deviations (the phantom changed between scans) is an error, not averaged.
+    Returns (points (M, 3), covariance (3M, 3M), per-scan deviations).
+    """
+    first = ms[0]
+    for mk in ms[1:]:
+        if mk.base.n_bbs != first.base.n_bbs or not np.array_equal(mk.base.bb_labels, first.base.bb_labels):
+            raise PhantomMeasureError(f"{mk.path} and {first.path} were measured from phantoms with different BBs "
+                                      "or labels")
+        if np.max(np.abs(mk.nominal - first.nominal)) > 1e-6:
+            raise PhantomMeasureError(f"{mk.path} and {first.path} were measured from different input phantoms "
+                                      "(their nominal BBs differ); pool measurements of one phantom file only")
+        if mk.gauge != first.gauge:
+            raise PhantomMeasureError(f"{mk.path} and {first.path} fix the gauge differently ({mk.gauge!r} vs "
+                                      f"{first.gauge!r}); calibrate both with the same --known-distance")
+    if len(ms) == 1:
+        return first.points.copy(), first.cov.copy(), []
+    m = first.base.n_bbs
+    # information form, each scan's covariance scaled to unit diagonal for the (pseudo-)inverse
+    info = np.zeros((3 * m, 3 * m))
+    rhs = np.zeros(3 * m)
+    for mk in ms:
+        sc = np.sqrt(np.maximum(np.diag(mk.cov), 1e-300))
+        ik = np.linalg.pinv(mk.cov / np.outer(sc, sc), rcond=1e-13, hermitian=True) / np.outer(sc, sc)
+        info += ik
+        rhs += ik @ mk.points.ravel()
+    sc = np.sqrt(np.maximum(np.diag(info), 1e-300))
+    cov = np.linalg.pinv(info / np.outer(sc, sc), rcond=1e-13, hermitian=True) / np.outer(sc, sc)
+    cov = 0.5 * (cov + cov.T)
+    pts = (cov @ rhs).reshape(m, 3)
+    devs = []
+    for mk in ms:
+        d = mk.points - pts
+        dn = np.linalg.norm(d, axis=1)
+        sd = np.sqrt(np.maximum([np.trace(mk.cov[3 * b:3 * b + 3, 3 * b:3 * b + 3] - cov[3 * b:3 * b + 3, 3 * b:3 * b + 3])
+                                 for b in range(m)], 0))
+        bad = np.flatnonzero((dn > tol_mm) & (dn > k_sigma * sd))
+        if bad.size:
+            b = int(bad[np.argmax(dn[bad])])
+            raise PhantomMeasureError(
+                f"BB {b} measured in {mk.path} is {dn[b]:.3f} mm from the pooled position ({len(bad)} BB(s) beyond "
+                f"{tol_mm:g} mm): the phantom changed between these scans; measure them one by one and compare "
+                "with `cbctcal phantom diff`")
+        devs.append({"flexmap": mk.path, "rms_deviation_mm": float(np.sqrt(np.mean(dn ** 2))),
+                     "max_deviation_mm": float(dn.max()), "joint_covariance": mk.correlated})
+    return pts, cov, devs
+
+
+def measured_phantom_dict(flexmap_paths, *, tol_mm: float = 0.05) -> dict:
+    """The phantom-file dict of the BBs measured in one flexmap, or pooled over several scans of the
+    same phantom (each made with ``--refine-phantom``; see :func:`pool_measurements`)."""
+    from . import __version__
+
+    paths = [flexmap_paths] if isinstance(flexmap_paths, (str, Path)) else list(flexmap_paths)
+    if not paths:
+        raise PhantomMeasureError("phantom measure needs at least one flexmap")
+    ms = [read_measurement(p) for p in paths]
+    pos, cov, devs = pool_measurements(ms, tol_mm=tol_mm)
+    first = ms[0]
+    base = first.base
+    m = base.n_bbs
+    std = np.sqrt(np.maximum(np.diagonal(cov).reshape(m, 3), 0))
     d = copy.deepcopy(base.source) if base.source else {}
     for k in ("rings", "bbs", "markers"):
         d.pop(k, None)
     bb_mat = (base.source.get("rings", {}) or {}).get("bb_material") or base.source.get("bb_material", "steel")
-    report = mp.get("report", {})
     bbs, markers = [], []
     for i, (p, s_, dia, lab) in enumerate(zip(pos, std, base.bb_diameters, base.bb_labels)):
         e = {"position": [round(float(x), 6) for x in p], "diameter": float(dia),
@@ -59,35 +159,41 @@ def measured_phantom_dict(flexmap_path) -> dict:
             markers.append(e)
         else:
             bbs.append({**e, "ring": int(lab[0]), "index": int(lab[1])})
+    src = paths[0] if len(paths) == 1 else f"{len(paths)} scans ({', '.join(str(p) for p in paths)})"
     d.update({
         "schema": "cbctcal-phantom", "schema_version": 1, "units": "mm",
         "name": f"{base.name}-measured",
-        "description": f"{base.name} as measured by cbctcal calibrate --refine-phantom from {flexmap_path} "
-                       f"(gauge: {mp.get('gauge', '')}); std_mm: one-sigma uncertainty per coordinate.",
+        "description": f"{base.name} as measured by cbctcal calibrate --refine-phantom from {src} "
+                       f"(gauge: {first.gauge}); std_mm: one-sigma uncertainty per coordinate.",
         "kind": "bb-list", "bb_material": bb_mat, "bbs": bbs, "markers": markers,
         "pose": base.pose.to_dict(),
-        "measured": {"from_flexmap": str(flexmap_path), "cbctcal_version": __version__,
+        "measured": {"from_flexmap": str(paths[0]) if len(paths) == 1 else [str(p) for p in paths],
+                     "scans": len(paths), "cbctcal_version": __version__,
                      "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-                     "gauge": mp.get("gauge", ""), "bbs_not_fitting": report.get("bbs_not_fitting", []),
-                     "excluded_observations": report.get("excluded_observations", 0),
-                     "bb_shift_from_input_rms_mm": float(np.sqrt(np.mean(np.sum(
-                         (np.asarray(mp["points"]) - np.asarray(mp["nominal_points"])) ** 2, 1))))},
+                     "gauge": first.gauge,
+                     "bbs_not_fitting": sorted({b for mk in ms for b in mk.report.get("bbs_not_fitting", [])}),
+                     "excluded_observations": int(sum(mk.report.get("excluded_observations", 0) for mk in ms)),
+                     "bb_shift_from_input_rms_mm": float(np.sqrt(np.mean(np.sum((pos - first.nominal) ** 2, 1)))),
+                     **({"scan_deviations": devs} if devs else {})},
     })
     phantom_from_dict(d)  # must read back as a phantom
     return d
 
 
-def write_measured_phantom(flexmap_path, output, *, force: bool = False) -> dict:
+def write_measured_phantom(flexmap_paths, output, *, force: bool = False, tol_mm: float = 0.05) -> dict:
     from .io import check_output, write_json
 
     out = check_output(output, force)
-    d = measured_phantom_dict(flexmap_path)
+    d = measured_phantom_dict(flexmap_paths, tol_mm=tol_mm)
     write_json(out, d, force=force)
     std = np.array([b["std_mm"] for b in d["bbs"] + d["markers"]])
-    return {"output": str(out), "phantom": d["name"], "bbs": len(d["bbs"]) + len(d["markers"]),
+    meas = d["measured"]
+    return {"output": str(out), "phantom": d["name"], "scans": meas["scans"], "bbs": len(d["bbs"]) + len(d["markers"]),
             "bb_std_median_mm": float(np.median(std)), "bb_std_max_mm": float(std.max()),
-            "bb_shift_from_input_rms_mm": d["measured"]["bb_shift_from_input_rms_mm"],
-            "bbs_not_fitting": d["measured"]["bbs_not_fitting"]}
+            "bb_shift_from_input_rms_mm": meas["bb_shift_from_input_rms_mm"],
+            "bbs_not_fitting": meas["bbs_not_fitting"],
+            **({"max_scan_deviation_mm": max(x["max_deviation_mm"] for x in meas["scan_deviations"])}
+               if "scan_deviations" in meas else {})}
 
 
 def _stds(ph: Phantom) -> np.ndarray:

@@ -169,11 +169,11 @@ def test_refine_phantom_bad_input():
 
 # -- files and CLI ----------------------------------------------------------------------------
 
-def _bbs_file(tmp_path, xt, n=36):
+def _bbs_file(tmp_path, xt, n=36, seed=6, name="bbs.h5"):
     from cbctcal.io import BBDetections, ScanInfo, Truth, write_bbs
     from cbctcal.phantom import phantom_from_dict
 
-    nom, true, uv, sig = scan(xt, n=n, seed=6)
+    nom, true, uv, sig = scan(xt, n=n, seed=seed)
     src = dict(PH.source)
     src.pop("rings")
     src.pop("markers")
@@ -184,7 +184,7 @@ def _bbs_file(tmp_path, xt, n=36):
     truth_ph = phantom_from_dict(src)
     det = BBDetections(uv, sig, np.zeros(sig.shape, int), LAB, np.ones(n, bool), "marker")
     info = ScanInfo(tmp_path / "scan.h5", "intensity", 1e5, nom, truth_ph, Truth(true, true.project(xt)), {}, {})
-    p = tmp_path / "bbs.h5"
+    p = tmp_path / name
     write_bbs(p, det, info, command="test")
     return p
 
@@ -234,6 +234,67 @@ def test_cli_refine_phantom_measure_and_diff(tmp_path):
     out = json.loads(r.output)
     true_moved = np.flatnonzero(np.linalg.norm(X0 - in_gauge(xt), axis=1) > 0.15)
     assert set(true_moved) <= set(out["moved"])
+
+
+def _similarity_rms(a, b):
+    """RMS 3-D distance of ``a`` to ``b`` after the best similarity (the gauge is then irrelevant)."""
+    ca, cb = a.mean(0), b.mean(0)
+    u, sv, vt = np.linalg.svd((a - ca).T @ (b - cb))
+    q = vt.T @ u.T
+    k = sv.sum() / np.sum((a - ca) ** 2)
+    return float(np.sqrt(np.mean(np.sum((k * (a - ca) @ q.T + cb - b) ** 2, 1))))
+
+
+def test_phantom_measure_pools_scans(tmp_path):
+    """Four scans of one phantom, each self-calibrated: the pooled measurement (joint covariances
+    combined) is about half as wrong as one scan's and says so; a BB knocked between scans is refused."""
+    from cbctcal.cli import main
+
+    xt = displaced(seed=21)
+    run = CliRunner()
+    flex, single_err, single_std = [], [], []
+    for k in range(4):
+        bbs = _bbs_file(tmp_path, xt, n=24, seed=40 + k, name=f"bbs{k}.h5")
+        f = tmp_path / f"flex{k}.h5"
+        r = run.invoke(main, ["calibrate", str(bbs), "--phantom", "cho24", "--refine-phantom", "-o", str(f)])
+        assert r.exit_code == 0, r.output
+        one = tmp_path / f"one{k}.json"
+        assert run.invoke(main, ["phantom", "measure", str(f), "-o", str(one)]).exit_code == 0
+        ph = load_phantom(one)
+        single_err.append(_similarity_rms(ph.bb_positions, xt))
+        single_std.append(np.median([b["std_mm"] for b in json.loads(one.read_text())["bbs"]]))
+        flex.append(str(f))
+    pooled = tmp_path / "pooled.json"
+    r = run.invoke(main, ["phantom", "measure", *flex, "-o", str(pooled), "--json"])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.output)
+    assert out["scans"] == 4
+    d = json.loads(pooled.read_text())
+    assert d["measured"]["scans"] == 4 and len(d["measured"]["scan_deviations"]) == 4
+    err = _similarity_rms(load_phantom(pooled).bb_positions, xt)
+    std = np.median([b["std_mm"] for b in d["bbs"]])
+    # independent scans: the error and the stated std fall as 1/sqrt(4)
+    assert 0.4 < std / np.mean(single_std) < 0.6
+    assert err < 0.8 * np.sqrt(np.mean(np.square(single_err)))
+    # and the stated std is the error's size (not a number pulled down by the pooling alone)
+    assert 0.3 < err / (std * np.sqrt(3)) < 3.0
+    # a BB knocked 0.3 mm between the scans: one readable line, exit 2, no file
+    xk = xt.copy()
+    xk[7, 2] += 0.3
+    bbs = _bbs_file(tmp_path, xk, n=24, seed=50, name="bbs_knocked.h5")
+    fk = tmp_path / "flex_knocked.h5"
+    assert run.invoke(main, ["calibrate", str(bbs), "--phantom", "cho24", "--refine-phantom", "-o", str(fk)]).exit_code == 0
+    bad = tmp_path / "bad.json"
+    r = run.invoke(main, ["phantom", "measure", *flex, str(fk), "-o", str(bad)])
+    assert r.exit_code == 2 and "BB 7" in r.output and "changed between" in r.output and r.output.count("\n") == 1
+    assert not bad.exists()
+    # different gauges are not pooled
+    fd = tmp_path / "flex_d.h5"
+    r = run.invoke(main, ["calibrate", str(tmp_path / "bbs0.h5"), "--phantom", "cho24", "--refine-phantom",
+                          "--known-distance", "0", "18", "101.0", "-o", str(fd)])
+    assert r.exit_code == 0, r.output
+    r = run.invoke(main, ["phantom", "measure", flex[1], str(fd), "-o", str(bad)])
+    assert r.exit_code == 2 and "gauge" in r.output
 
 
 def test_cli_phantom_bad_input(tmp_path):

@@ -153,6 +153,9 @@ class BundleResult:
 
     params : (N, 9) per-view parameters (views not calibrated keep ``params0``).
     points : (M, 3) measured BB positions, calibration frame, mm; points_cov : (M, 3, 3) mm^2.
+    points_cov_full : (3M, 3M) the joint covariance of all BB coordinates (x, y, z of BB 0, then BB
+        1, ...), mm^2: the BBs' errors are strongly correlated (see :func:`joint_bound`), which a
+        later combination of several scans' measurements (``phantom measure A B ...``) needs.
     view_cov : (N, 9, 9) per-view covariance (marginal over the BB positions).
     excluded : (N, M) observations excluded as not fitting; residual_px : (N, M) 2-D residual.
     report : outliers per BB and per view (JSON-serialisable); info : optimiser figures.
@@ -161,6 +164,7 @@ class BundleResult:
     params: np.ndarray
     points: np.ndarray
     points_cov: np.ndarray
+    points_cov_full: np.ndarray
     view_cov: np.ndarray
     excluded: np.ndarray
     residual_px: np.ndarray
@@ -271,8 +275,27 @@ def _inv_chol(a: np.ndarray) -> np.ndarray:
     return np.linalg.inv(low.T)
 
 
-def _covariance(prob: _Problem, x: np.ndarray):
-    """Schur complement on the BB block: (cov of BBs (M, 3, 3), per-view cov (nv, 9, 9))."""
+@dataclass
+class JointCovariance:
+    """Covariances of the joint problem at one point (from the Fisher information, see :func:`_covariance`).
+
+    points : (3M, 3M) all BB coordinates, mm^2 (gauge fixed by the constraint rows).
+    views : (nv, 9, 9) each view's parameters, marginal over the BB positions (BBs unknown).
+    views_known : (nv, 9, 9) each view's parameters were the BB positions known exactly
+        (the per-view Cramer-Rao bound of a perfect phantom file).
+    """
+
+    points: np.ndarray
+    views: np.ndarray
+    views_known: np.ndarray
+
+    def point_blocks(self) -> np.ndarray:
+        m = self.points.shape[0] // 3
+        return np.stack([self.points[3 * b:3 * b + 3, 3 * b:3 * b + 3] for b in range(m)])
+
+
+def _covariance(prob: _Problem, x: np.ndarray) -> JointCovariance:
+    """Schur complement on the BB block of the normal matrix (camera blocks are 9x9 block-diagonal)."""
     jc, jp, u, vmat = prob.information_blocks(x)
     nv, m = prob.nv, prob.m
     # W_v: (nv, 9, 3M)
@@ -294,9 +317,27 @@ def _covariance(prob: _Problem, x: np.ndarray):
     sc = np.sqrt(np.abs(np.diag(s)))
     sc[sc == 0] = 1.0
     s_inv = np.linalg.pinv(s / np.outer(sc, sc), rcond=1e-15, hermitian=True) / np.outer(sc, sc)
-    cov_pts = np.stack([s_inv[3 * b:3 * b + 3, 3 * b:3 * b + 3] for b in range(m)])
+    s_inv = 0.5 * (s_inv + s_inv.T)
     cov_v = uinv + np.einsum("vai,ij,vbj->vab", uw, s_inv, uw)
-    return cov_pts, cov_v
+    return JointCovariance(s_inv, cov_v, uinv)
+
+
+def joint_bound(obs: Observations, params: np.ndarray, points: np.ndarray, views, gauge: Gauge) -> JointCovariance:
+    """The Cramer-Rao bound of phantom self-calibration at a given geometry, independent of any estimator.
+
+    ``params`` (N, 9) and ``points`` (M, 3) are the geometry at which the Fisher information is
+    evaluated (the truth, in a simulation), ``obs`` gives which BBs are observed in which view and
+    their sigmas (its ``uv`` are not used), ``views`` (bool (N,)) the views in the problem. Returns
+    the covariances with the BBs unknown (joint) and known (a perfect phantom file); the ratio of
+    the two per-view bounds is the least price any unbiased estimator pays for not knowing the
+    phantom.
+    """
+    views = np.flatnonzero(np.asarray(views, bool))
+    use = obs.mask.copy()
+    use[~np.isin(np.arange(obs.n_views), views)] = False
+    prob = _Problem(obs, views, use, gauge, GAUGE_WEIGHT)
+    x = np.concatenate([np.asarray(params, float)[views].ravel(), np.asarray(points, float).ravel()])
+    return _covariance(prob, x)
 
 
 def bundle_adjust(*args, **kwargs) -> BundleResult:
@@ -375,11 +416,11 @@ def _bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gaug
             if ok:
                 p[k] = pv
         x = np.concatenate([p.ravel(), pts.ravel()])
-    cov_pts, cov_v = _covariance(prob, x)
+    cov = _covariance(prob, x)
     params = np.array(params0, float).copy()
     params[views] = p
     view_cov = np.full((n, 9, 9), np.nan)
-    view_cov[views] = cov_v
+    view_cov[views] = cov.views
     resid = np.full((n, m), np.nan)
     r2 = _residuals_2d(obs, views, p, pts)
     resid[views] = np.where(use[views], np.sqrt(np.sum(r2 ** 2, -1)), np.nan)
@@ -395,7 +436,7 @@ def _bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gaug
             d["does_not_fit"] = True
     report["bbs_not_fitting"] = [d["bb"] for d in report["bbs"] if d["does_not_fit"]]
     report["bbs_moved"] = {str(b): v for b, v in moved.items()}
-    return BundleResult(params, pts, cov_pts, view_cov, excluded, resid, chi2, n_used, gauge, report, info)
+    return BundleResult(params, pts, cov.point_blocks(), cov.points, view_cov, excluded, resid, chi2, n_used, gauge, report, info)
 
 
 def _exclusions(obs, views, p, pts, use, norm, thr, scale, det, *, min_seg: int = 3):
