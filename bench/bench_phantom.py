@@ -28,11 +28,14 @@ from pathlib import Path
 
 import numpy as np
 
+from cbctcal.calib.bundle import Gauge, joint_bound
+from cbctcal.calib.common import check_observations
 from cbctcal.calib.orbit import PHYS_NAMES, PHYS_UNITS, physical_jacobian
 from cbctcal.calibrate import calibrate, phantom_accuracy
+from cbctcal.phantom_measure import measurement, pool_measurements
 from cbctcal.detect import DetectSettings, detect_scan
 from cbctcal.geometry import FlexModel, circular_orbit
-from cbctcal.phantom import load_phantom, phantom_from_dict
+from cbctcal.phantom import Pose, load_phantom, phantom_from_dict
 from cbctcal.simulate import SimulationSettings, simulate_scan
 
 from bench_calibrate import DET, POSE, SHORT, check, finish  # same scene and requirement bookkeeping
@@ -57,14 +60,35 @@ def displaced_phantom(rms: float, seed: int):
     return phantom_from_dict(src)
 
 
-def stated(r, nominal) -> dict:
-    """RMS over good views of each physical quantity's stated standard error (mm, deg)."""
-    cov = r.fits.corr * r.fits.std[:, :, None] * r.fits.std[:, None, :]
-    g = physical_jacobian(r.orbit.params, nominal)
+def phys_std(cov: np.ndarray, params: np.ndarray, nominal) -> dict:
+    """RMS over views of each physical quantity's standard deviation (mm, deg) from (N, 9, 9) covariances."""
+    g = physical_jacobian(params, nominal)
     cp = np.einsum("nai,nij,nbj->nab", g, cov, g)
     ok = np.all(np.isfinite(cp.reshape(len(cp), -1)), 1)
     sd = np.sqrt(np.mean(np.diagonal(cp[ok], axis1=1, axis2=2), 0))
     return {n: float(sd[i] * (180 / np.pi if PHYS_UNITS[i] == "rad" else 1.0)) for i, n in enumerate(PHYS_NAMES)}
+
+
+def stated(r, nominal) -> dict:
+    """RMS over good views of each physical quantity's stated standard error (mm, deg)."""
+    return phys_std(r.fits.corr * r.fits.std[:, :, None] * r.fits.std[:, None, :], r.orbit.params, nominal)
+
+
+def bound_at_truth(det, info, true_world, pair, step: int = 1) -> dict:
+    """Price of not knowing the BBs by the Cramer-Rao bound at the TRUE geometry (every view's 9
+    parameters and the BBs unknown, against the BBs known), with the scan's own observation mask and
+    sigmas and the gauge of ``pair``: a property of the data, not of our estimator. Every
+    ``step``-th view."""
+    uv = np.where(np.isfinite(det.uv), info.truth.bb_uv, np.nan)
+    obs = check_observations(uv, det.sigma, det.labels, true_world, info.nominal, det.view_ok)
+    views = np.zeros(obs.n_views, bool)
+    views[::step] = True
+    views &= obs.usable
+    d = float(np.linalg.norm(true_world[pair[0]] - true_world[pair[1]]))
+    jb = joint_bound(obs, info.truth.orbit.params, true_world, views, Gauge(true_world, d, pair))
+    p, nom = info.truth.orbit.params[views], info.nominal[np.flatnonzero(views)]
+    joint, known = phys_std(jb.views, p, nom), phys_std(jb.views_known, p, nom)
+    return {"views": int(views.sum()), **{c: joint[c] / known[c] for c in PHYS_NAMES}}
 
 
 def header():
@@ -80,6 +104,7 @@ def row(name, r, t, bb=None):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--views", type=int, default=360)
+    ap.add_argument("--pool", type=int, default=10, help="scans to pool for the measured phantom (0: skip)")
     a = ap.parse_args()
     n = a.views
     t_all = time.perf_counter()
@@ -129,6 +154,18 @@ def main():
             sb_p, sb_r = stated(res["perfect"][0], info.nominal), stated(res["refined+d"][0], info.nominal)
             print(" ".join([f"{'bound r/p':<10}"] + [f"{sb_r[c] / sb_p[c]:>8.3f}" for c in PHYS_NAMES])
                   + "   (stated std, refined+d / perfect: the price of not knowing the BBs)")
+            bt = [bound_at_truth(det, info, true_world, (0, 18), step) for step in (4, 2, 1)]
+            for b in bt:
+                print(" ".join([f"{'CRB ' + str(b['views']) + 'v':<10}"] + [f"{b[c]:>8.3f}" for c in PHYS_NAMES])
+                      + f"   (Cramer-Rao at the truth, BBs unknown / known, {b['views']} views)")
+            # the excess variance falls as 1/views: views (or pooled scans) needed for 10 %
+            weak = max(PHYS_NAMES, key=lambda c: bt[-1][c])
+            excess = [(b[weak] ** 2 - 1) * b["views"] for b in bt]
+            need = excess[-1] / (1.1 ** 2 - 1)
+            print(f"{'':<10} the bound itself: {weak} {bt[-1][weak]:.2f}x with {bt[-1]['views']} views, for ANY unbiased "
+                  f"estimator; (ratio^2 - 1) x views = {', '.join(f'{e:.0f}' for e in excess)} at "
+                  f"{', '.join(str(b['views']) for b in bt)} views (constant: 1/views), so 10 % needs ~{need:.0f} views "
+                  f"(~{need / bt[-1]['views']:.1f} scans like this one pooled)")
             r, bb, dt = res["refined+d"]
             rep = r.details["phantom_refinement"]
             worst = max(res["refined+d"][0].accuracy[c]["rms"] / ref[c]["rms"] for c in COLS)
@@ -142,11 +179,70 @@ def main():
             print(f"{'':<10} default gauge (ring separation as drawn): BBs {rr['orbit_frame']['rms']:.4f} mm orbit frame, "
                   f"{rr['similarity']['rms']:.4f} similarity; the true ring separation is "
                   f"{np.linalg.norm(truth_ph.bb_positions[12:24].mean(0) - truth_ph.bb_positions[:12].mean(0)):.4f} mm")
+            if rms == 0.2:
+                pool_case = (truth_ph, det, info, ref, d018, (bt[-1][weak] ** 2 - 1), weak)
             print(f"{'':<10} refine-phantom: excluded {rep['excluded_observations']} observations, BBs not fitting "
                   f"{rep['bbs_not_fitting']}, views not fitting {rep['views_not_fitting'][:10]}; "
                   f"time {dt:.1f} s for {n} views x 25 BBs (target < 60 s) -> {check(f'speed ({rms:g} mm)', dt < 60)}")
             print()
+        if a.pool:
+            pooled(tmp, drawing, n, a.pool, *pool_case)
     return finish("bench_phantom", t_all)
+
+
+def pooled(tmp, drawing, n, k_max, truth_ph, det, info, ref, d018, excess, weak):
+    """The phantom measured from K other scans (each --refine-phantom with the known distance,
+    pooled by ``phantom_measure.pool_measurements``), then used as --phantom to calibrate the test
+    scan above (plain refine): its flexmap errors against the perfect phantom file's, K = 1 .. k_max.
+    The bound predicts ratio^2 - 1 = excess / K.
+
+    Each scan has the phantom set up again (offset +-2 mm, tilt +-0.5 deg about the first's), as on
+    successive days: detection's own deterministic error (~0.004 px RMS noise-free, a function of
+    each BB's sub-pixel position) repeats in scans with the very same placement (correlation 0.92
+    between two such scans; -0.45 after a 0.3 mm shift), and pooling such scans would not average it.
+    The same is repeated with synthetic centres (each scan's true projections plus Gaussian noise
+    at detect's stated sigmas, same masks): what pooling gives when the centres have no error but
+    their noise.
+    """
+    print("== the 0.2 mm phantom measured from K other scans (seeds 100.., set up again each time), pooled, "
+          "then used for the scan above")
+    ms, ms_syn = [], []
+    t0 = time.perf_counter()
+    kw = dict(phantom=drawing, refine_phantom=True, known_distance=(0, 18, d018))
+
+    def synthetic(d, i, seed):
+        noise = np.random.default_rng(seed).normal(0, 1, d.uv.shape) * np.nan_to_num(d.sigma)[..., None]
+        return np.where(np.isfinite(d.uv), i.truth.bb_uv + noise, np.nan)
+
+    for k in range(k_max):
+        path = Path(tmp) / f"pool_{k}.h5"
+        rng = np.random.default_rng(100 + k)
+        pose = Pose(tuple(np.add(POSE.offset, rng.uniform(-2, 2, 3))), tuple(np.add(POSE.tilt_deg, rng.uniform(-0.5, 0.5, 3))))
+        simulate_scan(path, truth_ph.with_pose(pose), circular_orbit(n, DET), FlexModel.preset("linac"),
+                      SimulationSettings(i0=1e5, seed=100 + k))
+        dk, ik = detect_scan(path, phantom=drawing, settings=DetectSettings(max_offset=2.5, max_moved=2.5))
+        path.unlink()
+        for uv, out in ((dk.uv, ms), (synthetic(dk, ik, 500 + k), ms_syn)):
+            r = calibrate(uv, dk.sigma, dk.labels, drawing.world_bbs(), ik.nominal, view_ok=dk.view_ok, **kw)
+            out.append(measurement(r.phantom_measured, drawing, f"scan {k}"))
+    print(f"{'':<10} {k_max} scans simulated, detected and self-calibrated (twice: detected and synthetic centres) "
+          f"in {time.perf_counter() - t0:.1f} s")
+    uv_syn = synthetic(det, info, 499)
+    ref_syn = calibrate(uv_syn, det.sigma, det.labels, truth_ph.world_bbs(), info.nominal, view_ok=det.view_ok,
+                        phantom=truth_ph, truth_orbit=info.truth.orbit).accuracy
+    print(" ".join([f"{'K':<10}"] + [f"{SHORT.get(c, c):>8}" for c in COLS] + [f"{'bb_sim':>8} {'predict':>8}"]))
+    for label, meas, uv, rf in (("detected", ms, det.uv, ref), ("synthetic", ms_syn, uv_syn, ref_syn)):
+        for k in sorted({1, 2, 4, k_max} & set(range(1, k_max + 1))):
+            pts, _, _ = pool_measurements(meas[:k])
+            r = calibrate(uv, det.sigma, det.labels, pts, info.nominal, view_ok=det.view_ok, phantom=drawing,
+                          truth_orbit=info.truth.orbit)
+            q = [r.accuracy[c]["rms"] / rf[c]["rms"] for c in COLS]
+            bb = phantom_accuracy(pts, truth_ph.bb_positions)["similarity"]["rms"]
+            print(" ".join([f"{label[:3] + ' K=' + str(k):<10}"] + [f"{x:>8.3f}" for x in q] + [f"{bb:>8.4f}",
+                           f"{np.sqrt(1 + excess / k):>8.3f}"]))
+    print(f"{'':<10} (ratios to the perfect phantom file on the same scan's centres; predict: the bound's {weak} "
+          f"ratio sqrt(1 + {excess:.2f}/K); bb_sim: pooled BBs vs truth after a similarity fit, mm)")
+    print()
 
 
 if __name__ == "__main__":

@@ -143,6 +143,49 @@ def test_a_loose_bb_and_a_wrong_label_are_reported_not_absorbed():
     assert np.median(r.fits.chi2 / r.fits.dof) < 1.5
 
 
+def test_joint_bound_against_a_dense_fisher_matrix():
+    """bundle.joint_bound (Schur complement, weighted gauge rows) against the textbook computation:
+    a dense Fisher matrix from finite differences of Orbit.project (not the numba kernel), the gauge
+    fixed by its 7 constraints through their null space, ``Z (Z^T F Z)^-1 Z^T``."""
+    from cbctcal.calib.bundle import Gauge, joint_bound
+    from cbctcal.calib.common import check_observations
+    from cbctcal.geometry import Orbit
+
+    xt = displaced(seed=3)
+    n, m = 10, len(xt)
+    nom, true, uv, sig = scan(xt, n=n, noise=0.02)
+    obs = check_observations(uv, sig, LAB, xt, nom)
+    gauge = Gauge(xt, float(np.linalg.norm(xt[0] - xt[18])), (0, 18))
+    jb = joint_bound(obs, true.params, xt, np.ones(n, bool), gauge)
+
+    def model(z):
+        p, x = z[:9 * n].reshape(n, 9), z[9 * n:].reshape(m, 3)
+        return (Orbit(p, DET).project(x) / 0.02).ravel()
+
+    z0 = np.concatenate([true.params.ravel(), xt.ravel()])
+    jac = np.empty((2 * n * m, len(z0)))
+    for k in range(len(z0)):
+        h = 1e-5 if k >= 9 * n or k % 9 in (0, 1, 3, 4, 7, 8) else 1e-8
+        zp, zm = z0.copy(), z0.copy()
+        zp[k] += h
+        zm[k] -= h
+        jac[:, k] = (model(zp) - model(zm)) / (2 * h)
+    fisher = jac.T @ jac
+    cons = np.zeros((7, len(z0)))
+    cons[:, 9 * n:] = gauge.jacobian(xt)
+    zn = np.linalg.svd(cons)[2][7:].T  # null space of the constraints
+    cov = zn @ np.linalg.inv(zn.T @ fisher @ zn) @ zn.T
+    rel = lambda a, b: np.linalg.norm(a - b) / np.linalg.norm(b)  # noqa: E731
+    assert rel(jb.points, cov[9 * n:, 9 * n:]) < 1e-3
+    for v in range(n):
+        blk = slice(9 * v, 9 * v + 9)
+        assert rel(jb.views[v], cov[blk, blk]) < 1e-3
+        assert rel(jb.views_known[v], np.linalg.inv(fisher[blk, blk])) < 1e-3
+    # not knowing the BBs never lowers a variance
+    var = lambda c: np.array([np.diag(a) for a in c])  # noqa: E731
+    assert np.all(var(jb.views) >= var(jb.views_known) * (1 - 1e-9))
+
+
 def test_smooth_on_top_of_the_refined_phantom():
     xt = displaced(seed=14)
     nom, true, uv, sig = scan(xt, n=60, seed=7, noise=0.05)
