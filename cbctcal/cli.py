@@ -23,17 +23,26 @@ def _stderr_console():
 
 
 @contextmanager
-def progress_bar(total: int, label: str, quiet: bool):
-    """A rich progress bar on a terminal; nothing in pipes, cron or with --quiet."""
+def progress_bar(total: int | None, label: str, quiet: bool):
+    """A rich progress bar on a terminal; nothing in pipes, cron or with --quiet.
+
+    Yields ``advance(n, total=None)``: ``total`` sets the length once the library knows it
+    (``total=None`` here: a bar without a length until then)."""
     if quiet or not sys.stderr.isatty():
-        yield lambda n: None
+        yield lambda n, total=None: None
         return
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                   console=_stderr_console(), transient=True) as prog:
         task = prog.add_task(label, total=total)
-        yield lambda n: prog.advance(task, n)
+
+        def advance(n, total=None):
+            if total is not None:
+                prog.update(task, total=total)
+            prog.advance(task, n)
+
+        yield advance
 
 
 def common_options(f):
@@ -423,6 +432,8 @@ def _load_flex(spec: str):
               help="Raw files: byte order.")
 @click.option("--raw-header", type=click.IntRange(0), default=0, show_default=True,
               help="Raw files: bytes to skip at the start of each file.")
+@click.option("--raw-frame-header", type=click.IntRange(0), default=0, show_default=True,
+              help="Raw files: bytes to skip before every frame (a per-frame header).")
 @click.option("--kind", type=click.Choice(["intensity", "line-integral"]), default="intensity", show_default=True,
               help="What the files hold: detector counts, or line integrals -ln(I/I0).")
 @click.option("--i0", type=float, default=None,
@@ -451,7 +462,8 @@ def _load_flex(spec: str):
 @click.option("--detector-offset", nargs=2, type=float, default=(0.0, 0.0), show_default=True, metavar="DX DY",
               help="Panel offset, mm (RTK ProjectionOffsetX/Y; DX for a half-fan scan).")
 @common_options
-def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dtype, raw_endian, raw_header, kind,
+def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dtype, raw_endian, raw_header,
+            raw_frame_header, kind,
             i0, dark, flat, flip_rows, flip_cols, pitch, pitch_v, origin, rtk_geometry, sid, sdd, start_deg, step_deg,
             angles_file, direction, detector_offset, output, force, quiet, as_json):
     """Make a scan file from a real imager's projections: TIFF, raw or HIS files.
@@ -480,10 +492,12 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
     geo = GeometrySpec(pitch, pitch_v or pitch, tuple(origin) if origin else None,
                        str(rtk_geometry) if rtk_geometry else None, sid, sdd, start_deg, step_deg,
                        str(angles_file) if angles_file else None, 1 if direction == "ccw" else -1, tuple(detector_offset))
-    raw = RawSpec(raw_shape[0], raw_shape[1], raw_dtype, raw_endian, raw_header) if raw_shape else None
-    summary = import_scan(files, output, ph, geo, fmt=fmt, raw=raw, kind=kind.replace("-", "_"), i0=i0,
-                          dark=list(dark) or None, flat=list(flat) or None, flip_rows=flip_rows,
-                          flip_cols=flip_cols, force=force)
+    raw = (RawSpec(raw_shape[0], raw_shape[1], raw_dtype, raw_endian, raw_header, raw_frame_header)
+           if raw_shape else None)
+    with progress_bar(None, "import", quiet or as_json) as adv:
+        summary = import_scan(files, output, ph, geo, fmt=fmt, raw=raw, kind=kind.replace("-", "_"), i0=i0,
+                              dark=list(dark) or None, flat=list(flat) or None, flip_rows=flip_rows,
+                              flip_cols=flip_cols, force=force, progress=adv)
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal import -> {output}")
     if not as_json:
         for w in summary["warnings"]:

@@ -6,8 +6,10 @@ Readers (each checks what it can and says in one line what it cannot read):
   (files in natural order: ``p2.tif`` before ``p10.tif``), read with tifffile. Pages must be 2-D,
   one sample per pixel.
 * **raw**: headerless or fixed-header binary files of ``rows x cols`` frames of a given dtype and
-  endianness (C order: a frame is ``rows`` rows of ``cols`` values). The number of frames per
-  file follows from its size, which must be ``header + k * rows * cols * itemsize`` exactly.
+  endianness (C order: a frame is ``rows`` rows of ``cols`` values), optionally each frame after a
+  header of its own (``--raw-frame-header``: a time stamp or gantry angle, as some imagers write).
+  The number of frames per file follows from its size, which must be
+  ``header + k * (frame_header + rows * cols * itemsize)`` exactly.
 * **HIS** (Heimann / PerkinElmer, as exported by Elekta XVI): a 68-byte file header (marker
   0x7000, header size 68), an image header whose size the file header gives (32 bytes in the
   files we know, 100 bytes in all), then ``NrOfFrames`` frames of little-endian uint16. The
@@ -58,13 +60,15 @@ class ImportFormatError(CbctcalError):
 
 @dataclass(frozen=True)
 class RawSpec:
-    """How to read a raw file: frame shape (rows, cols), dtype, byte order and header size."""
+    """How to read a raw file: frame shape (rows, cols), dtype, byte order, the file's header size
+    and the size of the header before each frame (bytes)."""
 
     rows: int
     cols: int
     dtype: str = "uint16"
     endian: str = "little"
     header: int = 0
+    frame_header: int = 0
 
     def numpy_dtype(self) -> np.dtype:
         if self.dtype not in DTYPES:
@@ -83,8 +87,9 @@ class FrameSource:
     n_frames: int
     shape: tuple[int, int]
     dtype: np.dtype
-    offset: int = 0  # raw / HIS: byte offset of frame 0
+    offset: int = 0  # raw / HIS: byte offset of frame 0 (after its own header, if any)
     meta: dict = field(default_factory=dict)
+    gap: int = 0  # raw: bytes between two frames (each frame's own header)
 
     def frames(self) -> Iterator[np.ndarray]:
         """Every frame in order, as float64 (rows, cols); the file stays open while iterating."""
@@ -109,6 +114,8 @@ class FrameSource:
             with open(self.path, "rb") as f:
                 f.seek(self.offset)
                 for k in range(self.n_frames):
+                    if k and self.gap:
+                        f.seek(self.gap, 1)
                     buf = f.read(n * self.dtype.itemsize)
                     if len(buf) != n * self.dtype.itemsize:
                         raise ImportFormatError(f"{self.path}: frame {k} is truncated")
@@ -225,18 +232,22 @@ def open_raw(path: Path, spec: RawSpec | None) -> FrameSource:
                                 "--raw-header if not uint16, little-endian, no header)")
     if spec.rows < 1 or spec.cols < 1:
         raise ImportFormatError(f"raw frame shape must be positive, got {spec.rows} x {spec.cols}")
-    if spec.header < 0:
-        raise ImportFormatError(f"raw header size must be >= 0, got {spec.header}")
+    if spec.header < 0 or spec.frame_header < 0:
+        raise ImportFormatError(f"raw header sizes must be >= 0, got {spec.header} and {spec.frame_header} per frame")
     dt = spec.numpy_dtype()
     size = path.stat().st_size
     frame = spec.rows * spec.cols * dt.itemsize
+    step = frame + spec.frame_header
     data = size - spec.header
-    if data <= 0 or data % frame:
+    if data <= 0 or data % step:
+        each = f"{spec.frame_header}-byte header and " if spec.frame_header else ""
         raise ImportFormatError(
-            f"{path}: {size} bytes is not a {spec.header}-byte header plus whole frames of {spec.rows} x {spec.cols} "
-            f"{spec.dtype} ({frame} bytes each): check --raw-shape, --raw-dtype and --raw-header")
-    return FrameSource(path, "raw", data // frame, (spec.rows, spec.cols), dt, spec.header,
-                       {"dtype": spec.dtype, "endian": spec.endian, "header": spec.header})
+            f"{path}: {size} bytes is not a {spec.header}-byte header plus whole frames ({each}{spec.rows} x "
+            f"{spec.cols} {spec.dtype}, {step} bytes each): check --raw-shape, --raw-dtype, --raw-header and "
+            "--raw-frame-header")
+    return FrameSource(path, "raw", data // step, (spec.rows, spec.cols), dt, spec.header + spec.frame_header,
+                       {"dtype": spec.dtype, "endian": spec.endian, "header": spec.header,
+                        "frame_header": spec.frame_header}, gap=spec.frame_header)
 
 
 def read_his_header(path: Path) -> dict:
@@ -637,10 +648,12 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
                 dark: Sequence[str | Path] | None = None, flat: Sequence[str | Path] | None = None,
                 flip_rows: bool = False, flip_cols: bool = False, force: bool = False,
                 command: str | None = None, chunk: int = 8,
-                progress: Callable[[int], None] | None = None) -> dict:
+                progress: Callable[..., None] | None = None) -> dict:
     """Read projections (and dark/flat fields), build the nominal orbit, write a ``cbctcal-scan``.
 
-    Frames are streamed: at most ``chunk`` projections are held at a time. Returns a summary.
+    Frames are streamed: at most ``chunk`` projections are held at a time. ``progress(n, total=None)``
+    is called with ``total`` (the number of projections) once the inputs are opened, then with the
+    number written after each chunk. Returns a summary.
     """
     from .io import SCAN_SCHEMA, ScanWriter, atomic_h5, check_output
 
@@ -658,6 +671,8 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
                 "files": [str(p) for p in stack.files][:10000]}
     lo, hi = np.inf, -np.inf
     above = 0
+    if progress is not None:
+        progress(0, total=len(stack))
     with atomic_h5(output, SCAN_SCHEMA, force=force, command=command) as f:
         w = ScanWriter(f, orbit, kind, corr.i0)
         w.phantom(phantom)

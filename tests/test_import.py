@@ -134,6 +134,59 @@ def test_raw_big_endian_float32_with_header_two_files(tmp_path, li):
     np.testing.assert_array_equal(projections(out), data)
 
 
+def test_raw_with_a_header_before_every_frame(tmp_path, li):
+    """File header, then each frame after a 64-byte header of its own (a time stamp, say)."""
+    data, _ = li
+    p = tmp_path / "scan.raw"
+    body = b"".join(k.to_bytes(8, "little") * 8 + frame.astype("<f4").tobytes() for k, frame in enumerate(data))
+    p.write_bytes(b"F" * 100 + body)
+    out = tmp_path / "scan.h5"
+    r = run(["import", str(p), "--phantom", "cho24", "--raw-shape", str(DET.n_v), str(DET.n_u), "--raw-dtype",
+             "float32", "--raw-header", "100", "--raw-frame-header", "64", "--kind", "line-integral", "--pitch", "2",
+             "--sid", "1000", "--sdd", "1536", "-o", str(out), "-q"])
+    assert r.exit_code == 0, r.output
+    assert read_scan_info(out).n_views == N
+    np.testing.assert_array_equal(projections(out), data.astype(np.float32))
+    # read without the per-frame header, the size does not add up: refused, one line, no file
+    r = run(["import", str(p), "--phantom", "cho24", "--raw-shape", str(DET.n_v), str(DET.n_u), "--raw-dtype",
+             "float32", "--raw-header", "100", "--kind", "line-integral", "--pitch", "2", "--sid", "1000", "--sdd",
+             "1536", "-o", str(tmp_path / "bad.h5")])
+    assert r.exit_code == 2 and "--raw-frame-header" in r.output and len(r.output.strip().splitlines()) == 1
+    assert not (tmp_path / "bad.h5").exists()
+
+
+def test_import_reports_progress(tmp_path, li, monkeypatch):
+    """The library says the total once the inputs are open, then each chunk; the CLI draws a bar
+    on a terminal (and nothing in a pipe, as every other test here runs)."""
+    import io
+
+    from cbctcal.cli import progress_bar
+
+    data, _ = li
+    tif = tmp_path / "p.tif"
+    tifffile.imwrite(tif, data)
+    calls = []
+    import_scan([tif], tmp_path / "scan.h5", PH, geo(), kind="line_integral", chunk=4,
+                progress=lambda n, total=None: calls.append((n, total)))
+    assert calls[0] == (0, N) and sum(n for n, _ in calls) == N and all(t is None for _, t in calls[1:])
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    err = Tty()
+    monkeypatch.setattr("sys.stderr", err)
+    with progress_bar(None, "import", False) as adv:
+        adv(0, total=N)
+        adv(N)
+    assert "import" in err.getvalue() and f"{N}/{N}" in err.getvalue()
+    quiet = Tty()
+    monkeypatch.setattr("sys.stderr", quiet)
+    with progress_bar(None, "import", True) as adv:
+        adv(0, total=N)
+    assert quiet.getvalue() == ""
+
+
 def test_raw_uint16_little_endian_intensity_with_i0(tmp_path, li):
     data, _ = li
     counts = np.rint(5e4 * np.exp(-data)).astype("<u2")
@@ -157,7 +210,7 @@ def test_raw_of_the_wrong_size_is_refused_in_one_line(tmp_path, li):
                                   "--raw-dtype", "float32", "--kind", "line-integral", "--pitch", "2", "--sid",
                                   "1000", "--sdd", "1536", "-o", str(out)])
     assert r.exit_code == 2
-    assert "is not a 0-byte header plus whole frames of 24 x 40 float32" in r.output
+    assert "is not a 0-byte header plus whole frames (24 x 40 float32" in r.output
     assert len(r.output.strip().splitlines()) == 1 and "Traceback" not in r.output
     assert not out.exists()
     with pytest.raises(ImportFormatError, match="needs --raw-shape"):
