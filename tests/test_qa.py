@@ -265,7 +265,6 @@ def test_cli_wire_and_bbs_from_two_volumes(wire_file, tmp_path):
 
 
 def test_cli_errors_are_one_line_exit_2(wire_file, tmp_path):
-    run = CliRunner().invoke
     bad = tmp_path / "bad.json"
     bad.write_text('{"fwhm_maximum": 1}')
     scan = tmp_path / "scan.h5"
