@@ -657,9 +657,10 @@ def phantom_measure(flexmaps, tol_mm, output, force, quiet, as_json):
     uncertainty (std_mm), and can be given as --phantom to detect and calibrate later scans.
 
     Several FLEXMAPs (scans of the same phantom, each calibrated with --refine-phantom against the
-    same phantom file and gauge) are pooled with their joint covariances: one scan's measurement
-    costs the along-beam and tilt parameters of a later calibration about 1.7x their perfect-phantom
-    error; K scans bring that to about sqrt(1 + 2/K) (docs/CALIBRATE.md).
+    same phantom file and gauge) are pooled with their joint covariances. One scan's measurement
+    costs a later calibration's along-beam and tilt parameters about 1.7x their perfect-phantom
+    error (the Cramer-Rao bound). K scans bring the bound to sqrt(1 + 2/K); with today's detect the
+    measured ratio stops near 1.3 (docs/CALIBRATE.md).
 
     \b
     Example:
