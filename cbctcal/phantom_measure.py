@@ -68,7 +68,7 @@ def measurement(mp: dict, base: Phantom, name: str = "") -> Measurement:
     off = np.asarray(base.pose.offset, float)
     to_ph = lambda x: (np.asarray(x, float) - off) @ rot  # noqa: E731  R^T (x - offset)
     full = mp.get("cov_full")
-    if full is None:  # a flexmap written before the joint covariance was kept
+    if full is None:  # a flexmap written before the joint covariance was kept: measured alone only
         full = np.zeros((3 * m, 3 * m))
         for b in range(m):
             full[3 * b:3 * b + 3, 3 * b:3 * b + 3] = mp["cov"][b]
@@ -102,6 +102,12 @@ def pool_measurements(ms: list[Measurement], *, tol_mm: float = 0.05, k_sigma: f
                                       f"{first.gauge!r}); calibrate both with the same --known-distance")
     if len(ms) == 1:
         return first.points.copy(), first.cov.copy(), []
+    for mk in ms:
+        if not mk.correlated:
+            # its 3x3 blocks alone would claim the correlated modes known ~6x better than they are,
+            # and that scan would dominate the pool along exactly those modes
+            raise PhantomMeasureError(f"{mk.path} holds no joint BB covariance (a flexmap from an older cbctcal): "
+                                      "calibrate its BB file again with --refine-phantom to pool it")
     m = first.base.n_bbs
     # information form, each scan's covariance scaled to unit diagonal for the (pseudo-)inverse
     info = np.zeros((3 * m, 3 * m))

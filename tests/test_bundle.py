@@ -7,6 +7,7 @@ Gaussian noise; the calibration is given the drawing.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -331,6 +332,19 @@ def test_phantom_measure_pools_scans(tmp_path):
     r = run.invoke(main, ["phantom", "measure", *flex, str(fk), "-o", str(bad)])
     assert r.exit_code == 2 and "BB 7" in r.output and "changed between" in r.output and r.output.count("\n") == 1
     assert not bad.exists()
+    # a flexmap written before the joint covariance was kept: measured alone, yes; pooled, no (its
+    # 3x3 blocks would overweight it along the correlated modes)
+    import h5py
+
+    old = tmp_path / "flex_old.h5"
+    old.write_bytes(Path(flex[0]).read_bytes())
+    with h5py.File(old, "r+") as h:
+        del h["phantom_measured/bb_cov_full"]
+    r = run.invoke(main, ["phantom", "measure", str(old), "-o", str(tmp_path / "old.json")])
+    assert r.exit_code == 0, r.output
+    np.testing.assert_allclose(load_phantom(tmp_path / "old.json").bb_positions, load_phantom(tmp_path / "one0.json").bb_positions)
+    r = run.invoke(main, ["phantom", "measure", str(old), *flex[1:], "-o", str(bad)])
+    assert r.exit_code == 2 and "no joint BB covariance" in r.output and not bad.exists()
     # different gauges are not pooled
     fd = tmp_path / "flex_d.h5"
     r = run.invoke(main, ["calibrate", str(tmp_path / "bbs0.h5"), "--phantom", "cho24", "--refine-phantom",
