@@ -198,7 +198,7 @@ def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refi
               phantom=None, truth_orbit: Orbit | None = None, bb: int | None = None, robust: bool = True,
               max_rms_px: float = 1.0, max_chi2_dof: float = 25.0, min_per_ring: int = 4,
               smooth_options: dict | None = None, progress=None, refine_phantom: bool = False,
-              known_distance=None) -> CalibrationResult:
+              known_distance=None, subpixel_bias: bool = True) -> CalibrationResult:
     """Calibrate every view.
 
     Parameters
@@ -214,6 +214,9 @@ def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refi
         (:func:`cbctcal.calib.bundle.bundle_adjust`), the gauge fixed by the nominal phantom's
         centroid and orientation and one known distance: the ring separation, or
         ``known_distance = (i, j, mm)``. The result's ``phantom_measured`` holds the BBs.
+    subpixel_bias : (refine, smooth) measure the detected centres' sub-pixel phase bias from the
+        fit's residuals, remove it and refit (:mod:`cbctcal.calib.phase`); ``details.subpixel_bias``
+        reports it. Nothing changes where the data show no significant bias.
     """
     from .calib.orbit import accuracy, orbit_summary
 
@@ -245,7 +248,9 @@ def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refi
         if "refine_starts" in fits.info:
             details["refine_starts"] = fits.info["refine_starts"]
         if refine_phantom:
-            measured = _refine_phantom(obs, fits, known_distance, robust, details)
+            measured = _refine_phantom(obs, fits, known_distance, robust, details, subpixel_bias)
+        elif subpixel_bias and method in ("refine", "smooth"):  # the closed forms take the centres as given
+            details["subpixel_bias"] = _subpixel_bias(obs, fits, robust)
         good = _finish(obs, fits, max_rms_px, max_chi2_dof)
         if method == "smooth":
             from .calib.refine import information
@@ -279,8 +284,38 @@ def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refi
     return res
 
 
-def _refine_phantom(obs: Observations, fits: ViewFits, known_distance, robust: bool, details: dict) -> dict:
-    """Joint bundle adjustment after the per-view fits; updates ``fits`` and ``obs`` in place."""
+def _subpixel_bias(obs: Observations, fits: ViewFits, robust: bool) -> dict:
+    """Phase-bias self-calibration on the per-view fits (:mod:`cbctcal.calib.phase`); each view is
+    refitted from its current solution after each correction. Updates ``obs`` and ``fits``."""
+    from .calib.phase import self_calibrate
+    from .calib.refine import refine_view
+
+    def state():
+        views = np.flatnonzero(obs.usable & np.all(np.isfinite(fits.params), 1))
+        return fits.params[views], views, obs.points, obs.mask[views]
+
+    def refit(o):
+        for i in state()[1]:
+            m = o.mask[i]
+            try:
+                p, cov, _, fl, ok = refine_view(fits.params[i], o.uv[i, m], o.sigma[i, m], o.points[m], o.detector,
+                                                robust=robust)
+            except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+                continue
+            if ok and _physical(p, cov, o.points[m]):
+                fits.params[i] = p
+                sd = np.sqrt(np.abs(np.diag(cov)))
+                fits.std[i], fits.corr[i] = sd, cov / np.outer(sd, sd)
+        return state()
+
+    return self_calibrate(obs, state(), refit)
+
+
+def _refine_phantom(obs: Observations, fits: ViewFits, known_distance, robust: bool, details: dict,
+                    subpixel_bias: bool = True) -> dict:
+    """Joint bundle adjustment after the per-view fits (and the phase-bias self-calibration on the
+    joint fit's residuals, each correction followed by a new joint fit with the same gauge); updates
+    ``fits`` and ``obs`` in place."""
     from .calib.bundle import bundle_adjust
     from .calib.common import FLAG_OUTLIERS
 
@@ -288,6 +323,20 @@ def _refine_phantom(obs: Observations, fits: ViewFits, known_distance, robust: b
     p0 = np.where(ok[:, None], fits.params, obs.nominal.params)
     nominal_points = obs.points.copy()
     b = bundle_adjust(obs, p0, ok, known_distance=known_distance, robust=robust)
+    if subpixel_bias:
+        from .calib.phase import self_calibrate
+
+        views = np.flatnonzero(ok)
+        last = [b]
+
+        def refit(o):
+            o.points = last[0].points  # start from the measured BBs; the gauge stays the nominal one's
+            last[0] = bundle_adjust(o, last[0].params, ok, gauge=b.gauge, robust=robust)
+            return last[0].params[views], views, last[0].points, (o.mask & ~last[0].excluded)[views]
+
+        details["subpixel_bias"] = self_calibrate(obs, (b.params[views], views, b.points,
+                                                        (obs.mask & ~b.excluded)[views]), refit)
+        b = last[0]
     fits.params = np.where(ok[:, None], b.params, fits.params)
     fits.set_covariance(b.view_cov, ok)
     # later steps (residuals, smooth) see the measured phantom and not the excluded observations

@@ -233,6 +233,9 @@ def info(file, as_json, quiet):
 @click.option("--max-chi2", default=25.0, show_default=True, type=click.FloatRange(min=0),
               help="Flag a view whose reduced chi-square (residual/sigma) exceeds this.")
 @click.option("--no-robust", is_flag=True, help="Plain least squares (no Huber down-weighting of outlier BBs).")
+@click.option("--no-subpixel-bias", is_flag=True,
+              help="refine/smooth: do not measure and remove the BB centres' sub-pixel phase bias from the fit's "
+                   "residuals (see docs/CALIBRATE.md).")
 @click.option("--phantom", default=None,
               help="Phantom by name or .json path instead of the one in the BB file (e.g. one measured by "
                    "`cbctcal phantom measure`); same BBs and labels.")
@@ -244,8 +247,8 @@ def info(file, as_json, quiet):
               help="With --refine-phantom: the scale from the distance between BBs I and J, mm (e.g. measured "
                    "with calipers) instead of the nominal ring separation.")
 @common_options
-def calibrate(bbs, method, bb, max_rms, max_chi2, no_robust, phantom, refine_phantom, known_distance, output, force,
-              quiet, as_json):
+def calibrate(bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bias, phantom, refine_phantom,
+              known_distance, output, force, quiet, as_json):
     """Turn labelled BB positions (from `cbctcal detect`) into the 9-DOF geometry of every view.
 
     Writes a cbctcal-flexmap file: the calibrated orbit (RTK parameters, physical form, 3x4
@@ -276,7 +279,7 @@ def calibrate(bbs, method, bb, max_rms, max_chi2, no_robust, phantom, refine_pha
     with progress_bar(bf.detections.uv.shape[0], f"calibrate ({method})", quiet or as_json) as adv:
         res, head = calibrate_file(bbs, output, bbfile=bf, method=method, force=force, bb=bb,
                                    max_rms_px=max_rms, max_chi2_dof=max_chi2, robust=not no_robust,
-                                   progress=adv, **extra)
+                                   subpixel_bias=not no_subpixel_bias, progress=adv, **extra)
     report(head, as_json=as_json, quiet=quiet, title=f"cbctcal calibrate ({method}) -> {output}")
     if not as_json and not quiet:
         _calibration_table(res)
