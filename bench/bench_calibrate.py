@@ -237,6 +237,15 @@ def section_e2e():
                 print(row(m, r.accuracy, time.perf_counter() - t)
                       + (f"   (order {r.details['order']})" if m == "smooth" else ""))
             r = res["refine"]
+            sb = r.details.get("subpixel_bias", {})
+            if sb.get("applied"):
+                # the bound for the centres refine actually fits: phase bias removed, sigmas reduced by it
+                from cbctcal.calib.phase import PhaseBias, corrected
+
+                _, sig_c = corrected(det.uv, det.sigma, f, det.labels, PhaseBias.from_report(sb))
+                crb = cramer_rao(truth.orbit, info.phantom.world_bbs(), np.where(f, sig_c, 1.0), info.nominal, mask=f)
+                print(crb_row(crb, "CRB corr") + f"   (sub-pixel bias removed: {sb['correction_rms_px']:.4f} px RMS; "
+                      f"median sigma {sb['sigma_median_before_px']:.4f} -> {sb['sigma_median_after_px']:.4f} px)")
             q = {c: r.accuracy[c]["rms"] / crb[c] for c in PHYS_NAMES}
             print(" ".join([f"{'ref/CRB':<10}"] + [f"{q[c]:>8.3f}" for c in PHYS_NAMES]))
             print(" ".join([f"{'ref max':<10}"] + [f"{r.accuracy[c]['max']:>8.4g}" for c in COLS[:-1]]))

@@ -38,7 +38,7 @@ def test_an_injected_s_curve_is_measured_and_removed():
     assert np.all(np.abs(coef[:, 0] / a - 1) < 0.05)  # the first harmonic, both coordinates
     assert np.all(np.abs(coef[:, 1]) < 0.1 * a)  # no second harmonic was put in
     # the corrected centres are at the noise, and the geometry follows
-    model = PhaseBias(np.array([d["coef_px"]["ring_bbs"], d["coef_px"]["markers"]]))
+    model = PhaseBias.from_report(d)
     e_on = (uv - model.bias(uv, LAB) - t)[:, :24]
     assert np.sqrt(np.mean(e_on ** 2)) < 1.15 * 0.005
     # (the noise falls from 0.0087 to 0.005 px; the along-beam and phi errors fall less, since the
@@ -81,7 +81,7 @@ def test_rendered_scan_centres_move_toward_the_truth():
                   truth_orbit=info.truth.orbit)
     d = r.details["subpixel_bias"]
     assert d["applied"]
-    model = PhaseBias(np.array([d["coef_px"]["ring_bbs"], d["coef_px"]["markers"]]))
+    model = PhaseBias.from_report(d)
     f = np.all(np.isfinite(det.uv), -1)
     before = np.sqrt(np.mean((det.uv - info.truth.bb_uv)[f] ** 2))
     after = np.sqrt(np.mean((det.uv - model.bias(det.uv, det.labels) - info.truth.bb_uv)[f] ** 2))

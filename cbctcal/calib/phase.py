@@ -57,6 +57,12 @@ class PhaseBias:
             out[..., c] = np.einsum("nmk,mk->nm", _design(phase[..., c]), self.coef[cls, c])
         return out
 
+    @classmethod
+    def from_report(cls, d: dict) -> "PhaseBias":
+        """The model from a calibration's ``details["subpixel_bias"]`` (as :meth:`to_dict` wrote it)."""
+        c = d["coef_px"]
+        return cls(np.array([c["ring_bbs"], c["markers"]], float))
+
     def to_dict(self) -> dict:
         return {"model": "sum_k a_k sin(2 pi k phase), phase = uv - round(uv), per class and coordinate",
                 "harmonics": list(HARMONICS), "coef_px": {"ring_bbs": self.coef[0].tolist(),
