@@ -662,8 +662,8 @@ def phantom_measure(flexmaps, tol_mm, output, force, quiet, as_json):
     Several FLEXMAPs (scans of the same phantom, each calibrated with --refine-phantom against the
     same phantom file and gauge) are pooled with their joint covariances. One scan's measurement
     costs a later calibration's along-beam and tilt parameters about 1.7x their perfect-phantom
-    error (the Cramer-Rao bound). K scans bring the bound to sqrt(1 + 2/K); with today's detect the
-    measured ratio stops near 1.3 (docs/CALIBRATE.md).
+    error (the Cramer-Rao bound). K scans bring the bound to sqrt(1 + 2/K); in the simulated bench,
+    with detected centres, the measured ratio stayed at 1.3-1.45 (docs/CALIBRATE.md).
 
     \b
     Example:
