@@ -64,6 +64,10 @@ class DetectSettings:
     min_found, min_per_ring : a view needs this many BBs (ring BBs) and this many in every ring
         to be ``view_ok`` (enough for a per-view calibration).
     window_margin : centroid disc radius = predicted shadow radius + this.
+    window_taper : the disc's edge is a raised-cosine ramp this wide (px), centred on that radius
+        (0: a hard disc). A hard edge on the pixel grid makes the centroid depend on the sub-pixel
+        phase wherever the shadow still has signal at the edge: 0.023 px RMS noise-free with a
+        1 px blur, 0.011 px with the ramp (docs/DETECT.md).
     merge_gap : two shadows closer than the sum of their radii plus this are ``merged``.
     gate : matching gate of the coarse alignment.
     max_shift : largest translation between the nominal and the actual projection searched;
@@ -83,6 +87,7 @@ class DetectSettings:
     min_found: int = 12
     min_per_ring: int = 5
     window_margin: float = 1.0
+    window_taper: float = 1.0
     merge_gap: float = 1.75
     gate: float = 4.0
     max_shift: float | None = None
@@ -101,6 +106,8 @@ class DetectSettings:
             raise DetectError("minimum BB counts must be >= 0")
         if not (self.window_margin > 0.5 and self.gate > 0 and self.rotation_steps >= 1):
             raise DetectError("window margin must be > 0.5 px, gate > 0, rotation steps >= 1")
+        if not 0 <= self.window_taper <= 2 * self.window_margin:
+            raise DetectError("window taper must be between 0 and twice the window margin (px)")
 
 
 # --------------------------------------------------------------------------------------------
@@ -332,14 +339,25 @@ class _Meas:
 
 
 def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: float, others: np.ndarray,
-             other_r: np.ndarray, i0_var: float | None, floor: float) -> _Meas:
+             other_r: np.ndarray, i0_var: float | None, floor: float, taper: float = 0.0) -> _Meas:
     """Windowed centroid of T around p0 with an annulus-median background, re-centred to convergence.
 
-    The disc has radius ``r + margin``; the annulus (``r + margin + 0.5`` to ``+ 2.5``) gives the
-    local background (median) and the noise, pixels near ``others`` (other BBs) excluded.
+    The window has radius ``r + margin``, its edge a raised-cosine ramp ``taper`` px wide centred
+    there (weight 1 inside ``r + margin - taper/2``, 0 beyond ``r + margin + taper/2``); the
+    annulus (from 0.5 px beyond the window to 1.5 px further) gives the local background (median) and
+    the noise, pixels near ``others`` (other BBs) excluded.
     """
     R = r + margin
-    ann_out = R + 2.0
+    r_out = R + 0.5 * taper  # weight 1 inside R - taper / 2, 0 beyond r_out
+    ann_in = r_out + 0.5
+    ann_out = ann_in + 1.5
+
+    def window(d2):
+        if taper <= 0:
+            return (d2 < R * R).astype(float)
+        x = np.clip((r_out - np.sqrt(d2)) / taper, 0.0, 1.0)
+        return 0.5 - 0.5 * np.cos(np.pi * x)
+
     h = int(math.ceil(ann_out + 1.5))
     n_v, n_u = T.shape
     cu, cv = int(round(p0[0])), int(round(p0[1]))
@@ -363,9 +381,9 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
     bg = None
     for it in range(8):
         d2 = (uu - p[0]) ** 2 + (vv - p[1]) ** 2
-        win = d2 < R * R
-        ann = (d2 >= (R + 0.5) ** 2) & (d2 < ann_out * ann_out) & ~excl
-        if ann.sum() < 8 or win.sum() < 4:
+        win = window(d2)
+        ann = (d2 >= ann_in * ann_in) & (d2 < ann_out * ann_out) & ~excl
+        if ann.sum() < 8 or (win > 0).sum() < 4:
             return bad
         if bg is None or it >= 2:
             bg = float(np.median(t[ann]))
@@ -381,8 +399,8 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
         if step < 1e-4 and it >= 2:
             break
     d2 = (uu - p[0]) ** 2 + (vv - p[1]) ** 2
-    win = d2 < R * R
-    ann = (d2 >= (R + 0.5) ** 2) & (d2 < ann_out * ann_out) & ~excl
+    win = window(d2)
+    ann = (d2 >= ann_in * ann_in) & (d2 < ann_out * ann_out) & ~excl
     resid = t[ann] - bg
     ann_max = float(resid.max()) if resid.size else np.inf
     # pixel noise: Poisson from I0, or the robust spread in the annulus, times exp(L - L_bg) inside
@@ -543,7 +561,7 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
         norms = []
         for j in iso[:: max(1, len(iso) // 8)]:
             near_j = dr[j] < 12 * rmax
-            mj = _measure(T, L, pr[j], rr[j], s.window_margin, pr[near_j], rr[near_j], None, 0.0)
+            mj = _measure(T, L, pr[j], rr[j], s.window_margin, pr[near_j], rr[near_j], None, 0.0, s.window_taper)
             if mj.ok:
                 norms.append(mj.integral / rr[j] ** 3)
         med_norm = float(np.median(norms)) if norms else 0.0
@@ -566,7 +584,7 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
                 if np.min(np.hypot(*(C - q).T)) > 2.5:  # no shadow there at all
                     ok_all = False
                     break
-                mq = _measure(T, L, q, radii[m_i], s.window_margin, pr, rr, None, 0.0)
+                mq = _measure(T, L, q, radii[m_i], s.window_margin, pr, rr, None, 0.0, s.window_taper)
                 ratio = mq.integral / radii[m_i] ** 3 / med_norm if mq.ok else 0.0
                 if not (mq.ok and mq.moved < 1.0 and s.integral_range[0] <= ratio <= s.integral_range[1]):
                     ok_all = False
@@ -603,9 +621,10 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
     # ---- sub-pixel centres --------------------------------------------------------------------
     meas: dict[int, _Meas] = {}
     for j in np.flatnonzero(on & ~merged):
-        near = dd[j] < radii[j] + s.window_margin + 2.0 + radii + 1.0
+        near = dd[j] < radii[j] + s.window_margin + 0.5 * s.window_taper + 2.5 + radii + 1.0
         floor = s.sigma_floor * (2.0 / radii[j]) ** 2
-        m = _measure(T, L, pred[j], radii[j], s.window_margin, pred[near], radii[near], i0_var, floor)
+        m = _measure(T, L, pred[j], radii[j], s.window_margin, pred[near], radii[near], i0_var, floor,
+                     s.window_taper)
         meas[j] = m
     # integral relative to the median of the view (magnification corrected: ~ r^3 for equal mu)
     norm = {j: m.integral / radii[j] ** 3 for j, m in meas.items() if m.ok}

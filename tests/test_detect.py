@@ -63,6 +63,23 @@ def test_accuracy_default_dose(default_scan):
     assert det.view_ok.all()
 
 
+def test_a_blurred_panel_is_measured_with_a_soft_window(tmp_path):
+    """A 1 px (sigma) blur spreads each shadow past the centroid window's edge. With a hard disc the
+    noise-free centre error is ~0.023 px (it depends on where the edge cuts the pixel grid); the
+    raised-cosine edge (the default) halves it."""
+    p = _sim(tmp_path / "blur.h5", load_phantom("cho24"), 12, DEFAULT, i0=1e5, seed=7, noise=False, blur_sigma_px=1.0)
+    rms = {}
+    for taper in (0.0, 1.0):
+        det, info = detect_scan(p, settings=DetectSettings(window_taper=taper))
+        e, _ = errors(det, info.truth.bb_uv)
+        assert len(e) > 0.8 * 12 * 21
+        rms[taper] = float(np.sqrt(np.mean(e ** 2)))
+    assert rms[0.0] > 0.018 and rms[1.0] < 0.6 * rms[0.0], rms
+    assert DetectSettings().window_taper == 1.0
+    with pytest.raises(Exception, match="taper"):
+        DetectSettings(window_taper=-1)
+
+
 def test_merged_shadows_are_dropped_never_blended(default_scan):
     _, det, info = default_scan
     truth = info.truth.bb_uv
