@@ -63,6 +63,10 @@ class CalibrationResult:
             for w in flag_words(int(b)):
                 counts[w] = counts.get(w, 0) + 1
         out["flag_counts"] = counts
+        if "subpixel_bias" in self.details:
+            d = self.details["subpixel_bias"]
+            out["subpixel_bias"] = {k: d[k] for k in ("applied", "correction_rms_px", "sigma_median_before_px",
+                                                      "sigma_median_after_px") if k in d}
         if "phantom_refinement" in self.details:
             d = self.details["phantom_refinement"]
             out["phantom_refinement"] = {k: d[k] for k in ("gauge", "bb_shift_rms_mm", "bb_std_median_mm",

@@ -348,7 +348,9 @@ def test_cli_calibrate_writes_a_readable_flexmap(tmp_path):
     head = json.loads(r.output)
     assert head["method"] == "refine" and head["views_good"] == 24
     assert head["vs_truth"]["reprojection_px"] < 0.1
+    assert head["subpixel_bias"] == {"applied": False}  # Gaussian noise: no phase bias to remove
     fm = read_flexmap(out)
+    assert fm.details["subpixel_bias"]["applied"] is False and fm.details["subpixel_bias"]["rounds"]
     assert fm.method == "refine" and len(fm.orbit) == 24
     e = phys_difference(physical_local(fm.orbit, fm.nominal), physical_local(true, fm.nominal))
     assert np.abs(e[:, [0, 1, 3, 4]]).max() < 1.0  # transverse source/panel positions, mm
