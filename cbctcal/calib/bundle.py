@@ -36,7 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import least_squares
 
-from .common import CalibrationError, Observations, single_threaded_blas
+from .common import CalibrationError, Observations, scaled_pinv, single_threaded_blas
 from .fastproj import detector_vector, point_residual, view_matrices
 
 #: Weight of the gauge rows during the optimisation (per mm) and for the covariance.
@@ -314,9 +314,7 @@ def _covariance(prob: _Problem, x: np.ndarray) -> JointCovariance:
         uinv = np.linalg.pinv(u)
     uw = uinv @ w  # (nv, 9, 3M)
     s = big - np.einsum("vai,vaj->ij", w, uw)
-    sc = np.sqrt(np.abs(np.diag(s)))
-    sc[sc == 0] = 1.0
-    s_inv = np.linalg.pinv(s / np.outer(sc, sc), rcond=1e-15, hermitian=True) / np.outer(sc, sc)
+    s_inv = scaled_pinv(s, 1e-15)
     s_inv = 0.5 * (s_inv + s_inv.T)
     cov_v = uinv + np.einsum("vai,ij,vbj->vab", uw, s_inv, uw)
     return JointCovariance(s_inv, cov_v, uinv)

@@ -181,6 +181,15 @@ class ViewFits:
             self.corr = np.where(take[:, None, None], cov / (sd[:, :, None] * sd[:, None, :]), self.corr)
 
 
+def scaled_pinv(a: np.ndarray, rcond: float) -> np.ndarray:
+    """Pseudo-inverse of a symmetric matrix whose diagonal spans many decades (a normal matrix in
+    mixed units, a covariance with near-gauge directions): inverted at unit diagonal, ``rcond``
+    relative to that scaled matrix's largest eigenvalue, then scaled back."""
+    sc = np.sqrt(np.abs(np.diag(a)))
+    sc[sc == 0] = 1.0
+    return np.linalg.pinv(a / np.outer(sc, sc), rcond=rcond, hermitian=True) / np.outer(sc, sc)
+
+
 def residual_stats(params: np.ndarray, obs: Observations, views=None):
     """Reprojection residual RMS and max (px) and chi2 per view at ``params`` (all views or ``views``)."""
     from ..geometry import project_with_jacobian
