@@ -30,7 +30,7 @@ import numpy as np
 
 from cbctcal.calib.bundle import Gauge, joint_bound
 from cbctcal.calib.common import check_observations
-from cbctcal.calib.orbit import PHYS_NAMES, PHYS_UNITS, physical_jacobian
+from cbctcal.calib.orbit import PHYS_NAMES, physical_std
 from cbctcal.calibrate import calibrate, phantom_accuracy
 from cbctcal.phantom_measure import measurement, pool_measurements
 from cbctcal.detect import DetectSettings, detect_scan
@@ -60,18 +60,9 @@ def displaced_phantom(rms: float, seed: int):
     return phantom_from_dict(src)
 
 
-def phys_std(cov: np.ndarray, params: np.ndarray, nominal) -> dict:
-    """RMS over views of each physical quantity's standard deviation (mm, deg) from (N, 9, 9) covariances."""
-    g = physical_jacobian(params, nominal)
-    cp = np.einsum("nai,nij,nbj->nab", g, cov, g)
-    ok = np.all(np.isfinite(cp.reshape(len(cp), -1)), 1)
-    sd = np.sqrt(np.mean(np.diagonal(cp[ok], axis1=1, axis2=2), 0))
-    return {n: float(sd[i] * (180 / np.pi if PHYS_UNITS[i] == "rad" else 1.0)) for i, n in enumerate(PHYS_NAMES)}
-
-
 def stated(r, nominal) -> dict:
     """RMS over good views of each physical quantity's stated standard error (mm, deg)."""
-    return phys_std(r.fits.corr * r.fits.std[:, :, None] * r.fits.std[:, None, :], r.orbit.params, nominal)
+    return physical_std(r.fits.corr * r.fits.std[:, :, None] * r.fits.std[:, None, :], r.orbit.params, nominal)
 
 
 def bound_at_truth(det, info, true_world, pair, step: int = 1) -> dict:
@@ -87,7 +78,7 @@ def bound_at_truth(det, info, true_world, pair, step: int = 1) -> dict:
     d = float(np.linalg.norm(true_world[pair[0]] - true_world[pair[1]]))
     jb = joint_bound(obs, info.truth.orbit.params, true_world, views, Gauge(true_world, d, pair))
     p, nom = info.truth.orbit.params[views], info.nominal[np.flatnonzero(views)]
-    joint, known = phys_std(jb.views, p, nom), phys_std(jb.views_known, p, nom)
+    joint, known = physical_std(jb.views, p, nom), physical_std(jb.views_known, p, nom)
     return {"views": int(views.sum()), **{c: joint[c] / known[c] for c in PHYS_NAMES}}
 
 

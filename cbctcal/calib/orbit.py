@@ -113,10 +113,17 @@ def cramer_rao(truth: Orbit, points: np.ndarray, sigma, nominal: Orbit, mask=Non
     m = np.ones(j.shape[:2], bool) if mask is None else mask
     w = np.where(m, 1.0 / s ** 2, 0.0)
     f = np.einsum("nmai,nm,nmaj->nij", j, w, j)
-    c = np.linalg.inv(f)
-    g = physical_jacobian(truth.params, nominal)
-    cp = np.einsum("nai,nij,nbj->nab", g, c, g)
-    sd = np.sqrt(np.mean(np.diagonal(cp, axis1=1, axis2=2), 0))
+    return physical_std(np.linalg.inv(f), truth.params, nominal)
+
+
+def physical_std(cov: np.ndarray, params: np.ndarray, nominal: Orbit) -> dict:
+    """RMS over views of the standard deviation of each of :data:`PHYS_NAMES` (mm, deg), from per-view
+    covariances ``cov`` (N, 9, 9) of the RTK parameters at ``params``; views with a non-finite
+    covariance are left out."""
+    g = physical_jacobian(params, nominal)
+    cp = np.einsum("nai,nij,nbj->nab", g, cov, g)
+    ok = np.all(np.isfinite(cp.reshape(len(cp), -1)), 1)
+    sd = np.sqrt(np.mean(np.diagonal(cp[ok], axis1=1, axis2=2), 0))
     return {n: float(sd[i] * (180 / np.pi if PHYS_UNITS[i] == "rad" else 1.0)) for i, n in enumerate(PHYS_NAMES)}
 
 
