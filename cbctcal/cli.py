@@ -673,8 +673,6 @@ def phantom_measure(flexmaps, tol_mm, output, force, quiet, as_json):
     """
     from .phantom_measure import write_measured_phantom
 
-    if not tol_mm > 0:
-        raise CbctcalError(f"--tol must be positive, got {tol_mm}")
     summary = write_measured_phantom(list(flexmaps), output, force=force, tol_mm=tol_mm)
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal phantom measure -> {output}")
 

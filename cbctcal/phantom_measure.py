@@ -20,7 +20,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.linalg import block_diag
 
+from .calib.common import scaled_pinv
 from .errors import CbctcalError
 from .geometry import rigid_fit
 from .phantom import MARKER_RING, Phantom, phantom_from_dict
@@ -69,9 +71,7 @@ def measurement(mp: dict, base: Phantom, name: str = "") -> Measurement:
     to_ph = lambda x: (np.asarray(x, float) - off) @ rot  # noqa: E731  R^T (x - offset)
     full = mp.get("cov_full")
     if full is None:  # a flexmap written before the joint covariance was kept: measured alone only
-        full = np.zeros((3 * m, 3 * m))
-        for b in range(m):
-            full[3 * b:3 * b + 3, 3 * b:3 * b + 3] = mp["cov"][b]
+        full = block_diag(*np.asarray(mp["cov"], float))
     c4 = np.asarray(full, float).reshape(m, 3, m, 3)
     cov = np.einsum("ji,ajbk,kl->aibl", rot, c4, rot).reshape(3 * m, 3 * m)
     return Measurement(name, base, to_ph(mp["points"]), 0.5 * (cov + cov.T), to_ph(mp["nominal_points"]),
@@ -82,11 +82,12 @@ def pool_measurements(ms: list[Measurement], *, tol_mm: float = 0.05, k_sigma: f
     """Combine several scans' measurements of one phantom: generalised least squares with their joint
     covariances, ``X = (sum C_k^-1)^-1 sum C_k^-1 X_k``.
 
-    The BBs' errors from one scan are dominated by a few correlated modes (see docs/CALIBRATE.md,
-    "What self-calibration costs"), and independent scans average them down as ``1/K``. All scans
-    must share the input phantom (the same BBs, labels and nominal positions) and the gauge. A BB
-    whose measurement in one scan differs from the pooled one by more than ``tol_mm`` and
-    ``k_sigma`` standard deviations (the phantom changed between scans) is an error, not averaged.
+    The BBs' errors from one scan are dominated by a few correlated modes (docs/CALIBRATE.md, "What
+    not knowing the BBs costs, and pooling scans"), and independent scans average them down as
+    ``1/K``. All scans must share the input phantom (the same BBs, labels and nominal positions)
+    and the gauge. A BB whose measurement in one scan differs from the pooled one by more than
+    ``tol_mm`` and ``k_sigma`` standard deviations (the phantom changed between scans) is an error,
+    not averaged.
     Returns (points (M, 3), covariance (3M, 3M), per-scan deviations).
     """
     first = ms[0]
@@ -109,16 +110,14 @@ def pool_measurements(ms: list[Measurement], *, tol_mm: float = 0.05, k_sigma: f
             raise PhantomMeasureError(f"{mk.path} holds no joint BB covariance (a flexmap from an older cbctcal): "
                                       "calibrate its BB file again with --refine-phantom to pool it")
     m = first.base.n_bbs
-    # information form, each scan's covariance scaled to unit diagonal for the (pseudo-)inverse
+    # information form
     info = np.zeros((3 * m, 3 * m))
     rhs = np.zeros(3 * m)
     for mk in ms:
-        sc = np.sqrt(np.maximum(np.diag(mk.cov), 1e-300))
-        ik = np.linalg.pinv(mk.cov / np.outer(sc, sc), rcond=1e-13, hermitian=True) / np.outer(sc, sc)
+        ik = scaled_pinv(mk.cov, 1e-13)
         info += ik
         rhs += ik @ mk.points.ravel()
-    sc = np.sqrt(np.maximum(np.diag(info), 1e-300))
-    cov = np.linalg.pinv(info / np.outer(sc, sc), rcond=1e-13, hermitian=True) / np.outer(sc, sc)
+    cov = scaled_pinv(info, 1e-13)
     cov = 0.5 * (cov + cov.T)
     pts = (cov @ rhs).reshape(m, 3)
     devs = []
@@ -135,7 +134,7 @@ def pool_measurements(ms: list[Measurement], *, tol_mm: float = 0.05, k_sigma: f
                 f"{tol_mm:g} mm): the phantom changed between these scans; measure them one by one and compare "
                 "with `cbctcal phantom diff`")
         devs.append({"flexmap": mk.path, "rms_deviation_mm": float(np.sqrt(np.mean(dn ** 2))),
-                     "max_deviation_mm": float(dn.max()), "joint_covariance": mk.correlated})
+                     "max_deviation_mm": float(dn.max())})
     return pts, cov, devs
 
 
@@ -147,6 +146,8 @@ def measured_phantom_dict(flexmap_paths, *, tol_mm: float = 0.05) -> dict:
     paths = [flexmap_paths] if isinstance(flexmap_paths, (str, Path)) else list(flexmap_paths)
     if not paths:
         raise PhantomMeasureError("phantom measure needs at least one flexmap")
+    if not tol_mm > 0:
+        raise PhantomMeasureError(f"--tol must be positive, got {tol_mm}")
     ms = [read_measurement(p) for p in paths]
     pos, cov, devs = pool_measurements(ms, tol_mm=tol_mm)
     first = ms[0]
