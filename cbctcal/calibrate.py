@@ -299,6 +299,7 @@ def _subpixel_bias(obs: Observations, fits: ViewFits, robust: bool) -> dict:
         return fits.params[views], views, obs.points, obs.mask[views]
 
     def refit(o):
+        covs = np.full((o.n_views, 9, 9), np.nan)
         for i in state()[1]:
             m = o.mask[i]
             try:
@@ -307,9 +308,8 @@ def _subpixel_bias(obs: Observations, fits: ViewFits, robust: bool) -> dict:
             except (ValueError, ArithmeticError, np.linalg.LinAlgError):
                 continue
             if ok and _physical(p, cov, o.points[m]):
-                fits.params[i] = p
-                sd = np.sqrt(np.abs(np.diag(cov)))
-                fits.std[i], fits.corr[i] = sd, cov / np.outer(sd, sd)
+                fits.params[i], covs[i] = p, cov
+        fits.set_covariance(covs, np.all(np.isfinite(covs.reshape(o.n_views, -1)), 1))
         return state()
 
     return self_calibrate(obs, state(), refit)
@@ -331,11 +331,12 @@ def _refine_phantom(obs: Observations, fits: ViewFits, known_distance, robust: b
         from .calib.phase import self_calibrate
 
         views = np.flatnonzero(ok)
+        gauge = b.gauge  # the nominal phantom's, kept through the refits
         last = [b]
 
         def refit(o):
-            o.points = last[0].points  # start from the measured BBs; the gauge stays the nominal one's
-            last[0] = bundle_adjust(o, last[0].params, ok, gauge=b.gauge, robust=robust)
+            o.points = last[0].points  # start from the measured BBs
+            last[0] = bundle_adjust(o, last[0].params, ok, gauge=gauge, robust=robust)
             return last[0].params[views], views, last[0].points, (o.mask & ~last[0].excluded)[views]
 
         details["subpixel_bias"] = self_calibrate(obs, (b.params[views], views, b.points,
