@@ -282,11 +282,9 @@ def test_cli_refine_phantom_measure_and_diff(tmp_path):
 
 def _similarity_rms(a, b):
     """RMS 3-D distance of ``a`` to ``b`` after the best similarity (the gauge is then irrelevant)."""
-    ca, cb = a.mean(0), b.mean(0)
-    u, sv, vt = np.linalg.svd((a - ca).T @ (b - cb))
-    q = vt.T @ u.T
-    k = sv.sum() / np.sum((a - ca) ** 2)
-    return float(np.sqrt(np.mean(np.sum((k * (a - ca) @ q.T + cb - b) ** 2, 1))))
+    from cbctcal.calibrate import phantom_accuracy
+
+    return phantom_accuracy(a, b)["similarity"]["rms"]
 
 
 def test_phantom_measure_pools_scans(tmp_path):
