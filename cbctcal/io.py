@@ -26,7 +26,7 @@ import h5py
 import numpy as np
 
 from . import __version__
-from .errors import CbctcalError
+from .errors import CbctcalError, one_line
 from .geometry import ANGLE_PARAMS, PARAM_NAMES, Detector, Orbit
 from .phantom import Phantom, phantom_from_json
 
@@ -358,7 +358,7 @@ def iter_projections(path: str | Path, chunk: int = 16, start: int = 0, stop: in
                 block = ds[s:e]
             except (OSError, RuntimeError, ValueError) as err:
                 raise FormatError(f"{path}: cannot read projections {s}..{e - 1} (file truncated or damaged: "
-                                  f"{str(err).splitlines()[0] if str(err) else type(err).__name__})") from None
+                                  f"{one_line(err)})") from None
             if not allow_nonfinite and not np.all(np.isfinite(block)):
                 bad = int(s + np.argwhere(~np.isfinite(block))[0][0])
                 raise FormatError(f"{path}: projection {bad} contains NaN or infinity")

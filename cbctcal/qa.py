@@ -28,7 +28,7 @@ from scipy import ndimage, special
 from scipy.optimize import least_squares
 
 from . import __version__
-from .errors import CbctcalError
+from .errors import CbctcalError, one_line
 from .phantom import DEFAULT_MU, Cylinder, Phantom
 from .geometry import rigid_fit
 from .reconstruct import Volume
@@ -129,8 +129,7 @@ class Tolerances:
             else:
                 d = json.loads(text)
         except (OSError, UnicodeDecodeError, ValueError) as e:
-            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-            raise QAError(f"cannot read tolerance file {p}: {msg}") from None
+            raise QAError(f"cannot read tolerance file {p}: {one_line(e)}") from None
         if isinstance(d, dict) and "tolerances" in d and isinstance(d["tolerances"], dict):
             d = d["tolerances"]
         return cls.from_mapping(d, str(p))
