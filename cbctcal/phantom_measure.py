@@ -70,12 +70,13 @@ def measurement(mp: dict, base: Phantom, name: str = "") -> Measurement:
     off = np.asarray(base.pose.offset, float)
     to_ph = lambda x: (np.asarray(x, float) - off) @ rot  # noqa: E731  R^T (x - offset)
     full = mp.get("cov_full")
-    if full is None:  # a flexmap written before the joint covariance was kept: measured alone only
+    correlated = full is not None
+    if not correlated:  # a flexmap written before the joint covariance was kept: measured alone only
         full = block_diag(*np.asarray(mp["cov"], float))
     c4 = np.asarray(full, float).reshape(m, 3, m, 3)
     cov = np.einsum("ji,ajbk,kl->aibl", rot, c4, rot).reshape(3 * m, 3 * m)
     return Measurement(name, base, to_ph(mp["points"]), 0.5 * (cov + cov.T), to_ph(mp["nominal_points"]),
-                       str(mp.get("gauge", "")), mp.get("report", {}), mp.get("cov_full") is not None)
+                       str(mp.get("gauge", "")), mp.get("report", {}), correlated)
 
 
 def pool_measurements(ms: list[Measurement], *, tol_mm: float = 0.05, k_sigma: float = 4.0):
