@@ -234,6 +234,59 @@ def read_orbit(group: h5py.Group, path: str = "") -> Orbit:
     return Orbit.from_rtk_degrees(table, det)
 
 
+class ScanMismatchError(FormatError):
+    """Two files that should describe one scan (a flexmap and the scan it is applied to, the
+    inputs of a report) describe different ones."""
+
+
+def check_same_scan(a: Orbit, b: Orbit, what_a: str, what_b: str, *, angle_tol_deg: float | None = None,
+                    length_tol_mm: float | None = 1.0) -> None:
+    """Refuse two orbits that are not the nominal orbit of one scan (or of one reproducible protocol).
+
+    Compared view by view: the number of views, the panel (columns, rows, pitch, origin), every
+    angle (gantry, out-of-plane, in-plane: wrapped, within ``angle_tol_deg``, default 0.5 deg or a
+    quarter of the gantry step if that is smaller) and, unless ``length_tol_mm`` is None, SID, SDD
+    and the source and panel offsets (within ``length_tol_mm``). A flexmap made from a 180 deg scan,
+    or from one that started at 0 deg, applied to a 360 deg scan or one starting at 90 deg, fails.
+    Pass a calibrated orbit (not a nominal one) with ``length_tol_mm=None`` and a loose angle
+    tolerance: it differs from its nominal orbit by the flex.
+
+    Raises :class:`ScanMismatchError` naming ``what_a`` and ``what_b`` and the first difference.
+    """
+    from .geometry import wrap_angle
+
+    head = f"{what_a} and {what_b} are not from one scan"
+    if len(a) != len(b):
+        raise ScanMismatchError(f"{head}: {len(a)} views against {len(b)}")
+    da, db = a.detector, b.detector
+    if (da.n_u, da.n_v) != (db.n_u, db.n_v) or not np.allclose([da.pitch_u, da.pitch_v], [db.pitch_u, db.pitch_v],
+                                                               rtol=1e-6, atol=0):
+        raise ScanMismatchError(f"{head}: panel {da.n_u} x {da.n_v} px at {da.pitch_u:g} x {da.pitch_v:g} mm against "
+                                f"{db.n_u} x {db.n_v} px at {db.pitch_u:g} x {db.pitch_v:g} mm")
+    if not np.allclose([da.origin_u, da.origin_v], [db.origin_u, db.origin_v], rtol=0, atol=1e-3 * da.pitch_u):
+        raise ScanMismatchError(f"{head}: panel origin ({da.origin_u:g}, {da.origin_v:g}) mm against "
+                                f"({db.origin_u:g}, {db.origin_v:g}) mm")
+    if angle_tol_deg is None:
+        g = np.sort(np.mod(b.param("gantry"), 2 * np.pi))
+        step = float(np.median(np.diff(g))) if len(g) > 1 else np.inf
+        angle_tol_deg = min(0.5, np.degrees(step) / 4) if step > 0 else 0.5
+    for name in ANGLE_PARAMS:
+        d = np.degrees(np.abs(wrap_angle(a.param(name) - b.param(name))))
+        if d.max() > angle_tol_deg:
+            i = int(np.argmax(d))
+            raise ScanMismatchError(f"{head}: view {i} {name} {np.degrees(a.param(name)[i]) % 360:.4g} deg against "
+                                    f"{np.degrees(b.param(name)[i]) % 360:.4g} deg (tolerance {angle_tol_deg:.3g} deg)")
+    if length_tol_mm is not None:
+        for name in PARAM_NAMES:
+            if name in ANGLE_PARAMS:
+                continue
+            d = np.abs(a.param(name) - b.param(name))
+            if d.max() > length_tol_mm:
+                i = int(np.argmax(d))
+                raise ScanMismatchError(f"{head}: view {i} {name} {a.param(name)[i]:.6g} mm against "
+                                        f"{b.param(name)[i]:.6g} mm (tolerance {length_tol_mm:g} mm)")
+
+
 def write_phantom(group: h5py.Group, phantom: Phantom) -> None:
     group.attrs["phantom_json"] = phantom.to_json()
     group.attrs["name"] = phantom.name
