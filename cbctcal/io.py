@@ -273,7 +273,7 @@ def check_same_scan(a: Orbit, b: Orbit, what_a: str, what_b: str, *, angle_tol_d
     for name in ANGLE_PARAMS:
         d = np.degrees(np.abs(wrap_angle(a.param(name) - b.param(name))))
         if d.max() > angle_tol_deg:
-            i = int(np.argmax(d))
+            i = int(np.flatnonzero(d > angle_tol_deg)[0])
             raise ScanMismatchError(f"{head}: view {i} {name} {np.degrees(a.param(name)[i]) % 360:.4g} deg against "
                                     f"{np.degrees(b.param(name)[i]) % 360:.4g} deg (tolerance {angle_tol_deg:.3g} deg)")
     if length_tol_mm is not None:
@@ -282,7 +282,7 @@ def check_same_scan(a: Orbit, b: Orbit, what_a: str, what_b: str, *, angle_tol_d
                 continue
             d = np.abs(a.param(name) - b.param(name))
             if d.max() > length_tol_mm:
-                i = int(np.argmax(d))
+                i = int(np.flatnonzero(d > length_tol_mm)[0])
                 raise ScanMismatchError(f"{head}: view {i} {name} {a.param(name)[i]:.6g} mm against "
                                         f"{b.param(name)[i]:.6g} mm (tolerance {length_tol_mm:g} mm)")
 
