@@ -69,6 +69,22 @@ def ring_structure(points: np.ndarray, labels: np.ndarray) -> RingStructure:
     return RingStructure(rings, opposite, across, axis)
 
 
+def two_ring_layout(points: np.ndarray, labels: np.ndarray) -> bool:
+    """Whether Cho's closed form applies to the phantom: rings 0 and 1 of >= 5 BBs each, each ring
+    (nearly) planar, and at least two BBs of ring 0 at the azimuth of one of ring 1 (step 5 needs
+    two such lines). A measured phantom whose BBs are a little off still qualifies."""
+    points, labels = np.asarray(points, float), np.asarray(labels)
+    try:
+        rs = ring_structure(points, labels)
+    except (ChoFailure, FloatingPointError, ZeroDivisionError):
+        return False
+    for r in rs.rings:
+        sv = np.linalg.svd(points[r] - points[r].mean(0), compute_uv=False)
+        if not (sv[0] > 0 and sv[2] < 0.1 * sv[1]):
+            return False
+    return len(rs.across) >= 2
+
+
 def _fit_conic(x: np.ndarray) -> np.ndarray:
     """Algebraic conic through >= 5 normalised homogeneous points (x[:, 2] = 1): symmetric 3x3."""
     u, v = x[:, 0], x[:, 1]

@@ -39,6 +39,112 @@ class CalibrationError(CbctcalError, ValueError):
     """Input that cannot be calibrated (no usable view, malformed arrays)."""
 
 
+#: A general (not two-ring) layout's default BBs per view; see :func:`view_rule`.
+MIN_TOTAL_GENERAL = 7
+#: The DLT start's minimum (11 unknowns, 2 equations per BB); no rule may ask for fewer.
+MIN_TOTAL_FLOOR = 6
+#: Found BBs are "off one plane" when the smallest principal extent of their positions is at least
+#: this fraction of the largest (the DLT and the 9 parameters are undetermined for a plane).
+MIN_THICKNESS = 0.05
+
+
+@dataclass(frozen=True)
+class ViewRule:
+    """How many BBs a view needs to be calibrated: the one home of that rule (detect and calibrate).
+
+    min_total : BBs found in the view, every labelled BB counted (markers included).
+    min_per_ring : BBs found in each ring of ``rings`` (0 when the layout has no rings).
+    rings : ring ids that must each hold ``min_per_ring`` (``()`` for a general layout).
+    points : (M, 3) BB positions, mm, or None; when given, a view's found BBs must also be off
+        one plane (smallest principal extent >= :data:`MIN_THICKNESS` of the largest).
+    """
+
+    min_total: int
+    min_per_ring: int
+    rings: tuple[int, ...]
+    points: np.ndarray | None = field(default=None, repr=False, compare=False)
+
+    def _counts(self, found: np.ndarray, labels: np.ndarray):
+        f = np.atleast_2d(np.asarray(found, bool))
+        lab = np.asarray(labels)
+        if f.shape[-1] != lab.shape[0]:
+            raise CalibrationError(f"found has {f.shape[-1]} BBs but the labels {lab.shape[0]}")
+        per_ring = np.stack([f[:, lab[:, 0] == r].sum(1) for r in self.rings], 1) if self.rings else \
+            np.zeros((f.shape[0], 0), int)
+        return f, f.sum(1), per_ring
+
+    def _thick(self, f: np.ndarray) -> np.ndarray:
+        """(N,) whether each row's found BBs are off one plane (True where no points are known)."""
+        if self.points is None:
+            return np.ones(f.shape[0], bool)
+        x = np.asarray(self.points, float)
+        w = f.astype(float)
+        n = np.maximum(w.sum(1), 1.0)
+        mean = w @ x / n[:, None]
+        d = x[None] - mean[:, None]
+        cov = np.einsum("nm,nmi,nmj->nij", w, d, d) / n[:, None, None]
+        ev = np.linalg.eigvalsh(cov)  # ascending
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.sqrt(np.maximum(ev[:, 0], 0) / ev[:, 2]) >= MIN_THICKNESS
+
+    def usable(self, found: np.ndarray, labels: np.ndarray) -> np.ndarray:
+        """found : (N, M) or (M,) bool, the BBs found in each view. Returns (N,) or scalar bool."""
+        f, total, per_ring = self._counts(found, labels)
+        ok = (total >= self.min_total) & np.all(per_ring >= self.min_per_ring, 1) & self._thick(f)
+        return ok if np.ndim(found) == 2 else bool(ok[0])
+
+    def why_not(self, found_row: np.ndarray, labels: np.ndarray) -> str:
+        """"" when the view is usable, else one readable reason."""
+        f, total, per_ring = self._counts(found_row, labels)
+        t, pr = int(total[0]), [int(c) for c in per_ring[0]]
+        if t < self.min_total or any(c < self.min_per_ring for c in pr):
+            ring = f"; per ring {pr}, need {self.min_per_ring}" if self.rings else ""
+            return f"too few BBs ({t} found, need {self.min_total}{ring})"
+        if not self._thick(f)[0]:
+            return (f"the {t} BBs found lie (nearly) in one plane; a view's 9 parameters need BBs off it "
+                    f"(smallest extent >= {MIN_THICKNESS:g} of the largest)")
+        return ""
+
+    def describe(self) -> str:
+        """The rule in words, e.g. ">= 4 BBs in each of rings (0, 1) and >= 9 in all"."""
+        ring = f">= {self.min_per_ring} BBs in each of rings {self.rings} and " if self.rings else ""
+        plane = ", not all in one plane" if self.points is not None else ""
+        return f"{ring}>= {self.min_total} BBs in all (markers included){plane}"
+
+
+def view_rule(labels, points, *, min_total: int | None = None, min_per_ring: int | None = None) -> ViewRule:
+    """The BBs a view needs, from the phantom's layout (labels (M, 2), points (M, 3) mm).
+
+    * Two-ring (Cho's closed form applies, :func:`cbctcal.calib.cho.two_ring_layout`): >= 4 in
+      each of rings 0 and 1 and >= 9 in all. Cho needs 5 per ring for its conics; a view with 4
+      starts from the DLT instead (flagged as a fallback).
+    * Any other layout (a ``bb-list`` helix or scattered BBs): >= 7 BBs off one plane, no ring
+      counted. The start is a normalised DLT: 11 unknowns, 2 equations per BB, so 6 non-coplanar
+      BBs determine it and leave 1 redundant equation; 7 leave 3 for the DLT and 2 * 7 - 9 = 5
+      residual degrees of freedom for the 9-parameter refine, enough for its chi-square and the
+      robust loss to see a wrong BB. The 9-BB helix (8 + marker) passes with 2 BBs merged or lost.
+
+    ``min_total`` / ``min_per_ring`` override the defaults; ``min_total`` below 6 (the DLT's
+    minimum) is refused.
+    """
+    from .cho import two_ring_layout
+
+    lab = np.asarray(labels)
+    pts = np.array(points, float)
+    pts.setflags(write=False)
+    if two_ring_layout(pts, lab):
+        rings, mt, mpr = (0, 1), 9, 4
+    else:
+        rings, mt, mpr = (), MIN_TOTAL_GENERAL, 0
+    mt = mt if min_total is None else int(min_total)
+    mpr = mpr if min_per_ring is None else int(min_per_ring)
+    if mt < MIN_TOTAL_FLOOR:
+        raise CalibrationError(f"a view needs at least {MIN_TOTAL_FLOOR} BBs (the DLT start), not {mt}")
+    if mpr < 0:
+        raise CalibrationError(f"BBs per ring must be >= 0, not {mpr}")
+    return ViewRule(mt, mpr if rings else 0, rings, pts)
+
+
 @dataclass
 class Observations:
     """Checked per-view BB observations.
@@ -48,7 +154,8 @@ class Observations:
     sigma : (N, M) one-sigma per coordinate, px (NaN where missing).
     mask : (N, M) usable observation.
     labels : (M, 2) (ring, index); ring -1 = marker.
-    usable : (N,) enough BBs to calibrate (``min_per_ring`` in each ring, ``min_total`` overall).
+    usable : (N,) enough BBs to calibrate (``rule``, and the caller's ``view_ok``).
+    rule : the :class:`ViewRule` that decided ``usable``.
     """
 
     points: np.ndarray
@@ -59,6 +166,7 @@ class Observations:
     usable: np.ndarray
     detector: Detector
     nominal: Orbit
+    rule: ViewRule | None = None
 
     @property
     def n_views(self) -> int:
@@ -66,20 +174,24 @@ class Observations:
 
 
 def check_observations(uv, sigma, labels, points, nominal: Orbit, view_ok=None, *,
-                       min_per_ring: int = 4, min_total: int = 9, default_sigma: float = 0.1) -> Observations:
-    """Validate arrays and decide which views can be calibrated; raises :class:`CalibrationError`."""
+                       min_per_ring: int | None = None, min_total: int | None = None,
+                       default_sigma: float = 0.1) -> Observations:
+    """Validate arrays and decide which views can be calibrated (:func:`view_rule`, its defaults
+    from the phantom's layout unless ``min_per_ring`` / ``min_total`` are given); raises
+    :class:`CalibrationError`."""
     uv = np.array(uv, dtype=float)
     pts = np.asarray(points, float)
     labels = np.asarray(labels)
     if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
         raise CalibrationError("phantom BB positions must be finite, shape (M, 3)")
     m = pts.shape[0]
-    if m < 6:
-        raise CalibrationError(f"the phantom has {m} BBs; a view's 9 parameters need at least 6 (two rings)")
+    if m < MIN_TOTAL_FLOOR:
+        raise CalibrationError(f"the phantom has {m} BBs; a view's 9 parameters need at least {MIN_TOTAL_FLOOR} "
+                               f"off one plane (the DLT start)")
     sv = np.linalg.svd(pts - pts.mean(0), compute_uv=False)
     if not sv[0] > 0 or sv[2] < 1e-3 * sv[0]:
-        raise CalibrationError("the phantom's BBs are coplanar or collinear: they cannot determine a view's "
-                               "9 parameters")
+        raise CalibrationError(f"the phantom's {m} BBs are coplanar or collinear: they cannot determine a view's "
+                               "9 parameters (BBs off one plane are needed)")
     dup = np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.eye(m) * 1e9
     if dup.min() < 1e-6 * sv[0]:
         i, j = np.unravel_index(np.argmin(dup), dup.shape)
@@ -91,6 +203,9 @@ def check_observations(uv, sigma, labels, points, nominal: Orbit, view_ok=None, 
         raise CalibrationError(f"{n} views of BBs but the nominal orbit has {len(nominal)} views")
     if labels.shape != (m, 2):
         raise CalibrationError(f"BB labels must have shape ({m}, 2), got {labels.shape}")
+    rule = view_rule(labels, pts, min_total=min_total, min_per_ring=min_per_ring)
+    if m < rule.min_total:
+        raise CalibrationError(f"the phantom has {m} BBs but a view needs {rule.describe()}")
     if sigma is None:
         sigma = np.full((n, m), default_sigma)
     sigma = np.array(sigma, dtype=float)
@@ -105,15 +220,18 @@ def check_observations(uv, sigma, labels, points, nominal: Orbit, view_ok=None, 
         raise CalibrationError("BB positions are absurdly large (not pixel indices?)")
     uv[~mask] = np.nan
     sigma = np.where(mask, sigma, np.nan)
-    per_ring = [np.sum(mask[:, labels[:, 0] == r], 1) for r in (0, 1)]
-    usable = (per_ring[0] >= min_per_ring) & (per_ring[1] >= min_per_ring) & (mask.sum(1) >= min_total)
+    enough = rule.usable(mask, labels)
+    usable = enough.copy()
     if view_ok is not None:
         usable &= np.asarray(view_ok, bool)
     if not np.any(usable):
-        raise CalibrationError(
-            f"no view has enough BBs to calibrate (need >= {min_per_ring} in each ring and >= {min_total} in all; "
-            f"best view has {int(mask.sum(1).max())})")
-    return Observations(pts, uv, sigma, mask, labels, usable, nominal.detector, nominal)
+        if np.any(enough):
+            raise CalibrationError(f"no view can be calibrated: the {int(enough.sum())} views with enough BBs are "
+                                   "all marked unusable by detect (view_ok)")
+        best = int(np.argmax(mask.sum(1)))
+        raise CalibrationError(f"no view has enough BBs to calibrate (need {rule.describe()}); "
+                               f"best view {best}: {rule.why_not(mask[best], labels)}")
+    return Observations(pts, uv, sigma, mask, labels, usable, nominal.detector, nominal, rule)
 
 
 def unwrap_gantry(params: np.ndarray, nominal_params: np.ndarray) -> np.ndarray:
