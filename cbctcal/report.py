@@ -15,7 +15,7 @@ What it shows, from whatever inputs it is given (only the flexmap is required):
 * the pass / fail table of every check and the provenance of every input (path, size, SHA-256,
   schema, creation time, the command that made it).
 
-matplotlib (Agg backend) draws the figures.
+matplotlib draws the figures, each on its own Agg canvas (pyplot and its global backend are not used).
 """
 
 from __future__ import annotations
@@ -32,6 +32,9 @@ import numpy as np
 
 from . import __version__
 from .errors import CbctcalError, one_line
+
+
+PNG_DPI = 80
 
 
 class ReportError(CbctcalError):
@@ -54,21 +57,22 @@ class ReportData:
     facts: list = field(default_factory=list)  # (label, value) rows
 
 
-def _plt():
-    import matplotlib
+def _subplots(nrows: int = 1, ncols: int = 1, *, figsize, layout=None, **kw):
+    """``pyplot.subplots`` without pyplot: a :class:`matplotlib.figure.Figure` on its own Agg canvas
+    (no global backend is set, so the report can run inside any program)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure as MplFigure
 
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    return plt
+    fig = MplFigure(figsize=figsize, dpi=PNG_DPI, layout=layout)
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(nrows, ncols, **kw)
 
 
 def _png(fig) -> bytes:
     import io
 
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=80)
-    _plt().close(fig)
+    fig.savefig(buf, format="png", dpi=PNG_DPI)
     return buf.getvalue()
 
 
@@ -102,7 +106,6 @@ def flexmap_figures(fm) -> tuple[list[Figure], dict]:
     from .calib.orbit import align_rigid, fov_grid, phys_difference, physical_local
     from .geometry import transform_orbit
 
-    plt = _plt()
     nom = fm.nominal
     g = np.degrees(np.unwrap(nom.param("gantry")))
     bad = (fm.flags & BAD_FLAGS) != 0
@@ -122,7 +125,7 @@ def flexmap_figures(fm) -> tuple[list[Figure], dict]:
         ("SID and SDD", [("SID - mean", sid - sid.mean()), ("SDD - mean", sdd - sdd.mean())], "mm"),
         ("source azimuth", [("gantry angle - nominal", np.degrees(dev[:, 9]))], "deg"),
     ]
-    fig, axes = plt.subplots(2, 3, figsize=(13, 6.5), sharex=True)
+    fig, axes = _subplots(2, 3, figsize=(13, 6.5), sharex=True)
     fig.subplots_adjust(left=0.06, right=0.99, bottom=0.08, top=0.9, wspace=0.25, hspace=0.2)
     for ax, (title, series, unit) in zip(axes.ravel(), panels):
         for lab, y in series:
@@ -144,7 +147,7 @@ def flexmap_figures(fm) -> tuple[list[Figure], dict]:
                     float(np.degrees(np.arccos(np.clip((np.trace(q) - 1) / 2, -1, 1)))),
                     ", ".join(f"{x:.2f}" for x in t)), _png(fig))
     # residuals and flags
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(13, 5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    fig, (a1, a2) = _subplots(2, 1, figsize=(13, 5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
     fig.subplots_adjust(left=0.16, right=0.99, bottom=0.1, top=0.97, hspace=0.08)
     a1.plot(g, fm.rms_px, ".-", ms=3, lw=0.8, label="RMS")
     a1.plot(g, fm.max_px, ".", ms=3, label="max")
@@ -174,9 +177,8 @@ def flexmap_figures(fm) -> tuple[list[Figure], dict]:
 
 
 def compare_figure(c) -> Figure:
-    plt = _plt()
     s = c.summary
-    fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(13, 7.5), sharex=True)
+    fig, (a1, a2, a3) = _subplots(3, 1, figsize=(13, 7.5), sharex=True)
     fig.subplots_adjust(left=0.08, right=0.99, bottom=0.07, top=0.94, hspace=0.1)
     tol_mm, tol_deg = s["tolerances"]["mm"], s["tolerances"]["deg"]
     a1.plot(c.gantry_deg, c.shift_mm, ".-", ms=3, lw=0.8)
@@ -203,7 +205,6 @@ def compare_figure(c) -> Figure:
 
 def volume_figures(vf, phantom) -> list[Figure]:
     """Axial slices (constant y) through the wire's middle and through each BB ring, BBs overlaid."""
-    plt = _plt()
     data, sp, org = vf.data, np.asarray(vf.spacing, float), np.asarray(vf.origin, float)
     ny = data.shape[1]
     ys = org[1] + sp[1] * np.arange(ny)
@@ -229,7 +230,7 @@ def volume_figures(vf, phantom) -> list[Figure]:
     ok = [(n, t, y) for n, t, y in targets if ys[0] - sp[1] / 2 <= y <= ys[-1] + sp[1] / 2]
     if not ok:
         ok = [("centre", "central slice (the phantom lies outside the volume)", float(ys[ny // 2]))]
-    fig, axes = plt.subplots(1, len(ok), figsize=(5.0 * len(ok), 4.6), squeeze=False, layout="constrained")
+    fig, axes = _subplots(1, len(ok), figsize=(5.0 * len(ok), 4.6), squeeze=False, layout="constrained")
     for ax, (name, title, y) in zip(axes[0], ok):
         j = int(np.clip(np.rint((y - org[1]) / sp[1]), 0, ny - 1))
         im = ax.imshow(data[:, j, :], extent=extent, cmap="gray", origin="upper")
@@ -254,8 +255,7 @@ def qa_figure(qa: dict) -> Figure | None:
     f, m = mtf.get("freq_lp_mm"), mtf.get("mtf")
     if not f or not m:
         return None
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(6, 3.6), layout="constrained")
+    fig, ax = _subplots(figsize=(6, 3.6), layout="constrained")
     fv = np.array([np.nan if x is None else x for x in f], float)
     mv = np.array([np.nan if x is None else x for x in m], float)
     ax.plot(fv, mv, "-")
