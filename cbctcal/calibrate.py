@@ -23,12 +23,19 @@ from .geometry import Orbit
 
 METHODS = ("refine", "cho", "dlt", "smooth", "single-bb")
 
+#: Policy on views filled from neighbours (docs/CALIBRATE.md, "Filled views"): a calibration is
+#: incomplete (``calibrate`` exits 1) when more than this fraction of its views ...
+DEFAULT_MAX_FILLED_FRACTION = 0.05
+#: ... or a gantry arc wider than this (deg) without a measured view, was filled.
+DEFAULT_MAX_GAP_DEG = 10.0
+
 
 @dataclass
 class CalibrationResult:
     """Output of :func:`calibrate`.
 
-    orbit : the calibrated orbit (every view; flagged views filled from neighbours).
+    orbit : the calibrated orbit (every view; flagged views filled from neighbours: an estimate,
+        never a measurement; :meth:`coverage` says how much of the orbit that is).
     fits : per-view parameters, standard errors (mm, rad), correlations, residuals (px), flags.
     summary : orbit summary (see :func:`cbctcal.calib.orbit.orbit_summary`), JSON-serialisable.
     per_view : per-view orbit-summary arrays (deviations from the fitted circles, piercing points).
@@ -45,11 +52,29 @@ class CalibrationResult:
     details: dict = field(default_factory=dict)
     phantom_measured: dict | None = None
 
+    def coverage(self, max_filled_fraction: float = DEFAULT_MAX_FILLED_FRACTION,
+                 max_gap_deg: float = DEFAULT_MAX_GAP_DEG) -> dict:
+        """Which views were filled from neighbours and whether that leaves the calibration complete
+        (:func:`coverage`); ``details["coverage"]`` when :func:`calibrate_file` set it."""
+        c = self.details.get("coverage")
+        if c is not None and c["max_filled_fraction"] == max_filled_fraction and c["max_gap_deg"] == max_gap_deg:
+            return c
+        return coverage(self.nominal, (self.fits.flags & FLAG_FILLED) == 0, max_filled_fraction=max_filled_fraction,
+                        max_gap_deg=max_gap_deg)
+
+    @property
+    def complete(self) -> bool:
+        """False when too many views, or too wide an arc, were filled from neighbours (:meth:`coverage`)."""
+        return bool(self.coverage()["complete"])
+
     def headline(self) -> dict:
         f = self.fits
         good = (f.flags & BAD_FLAGS) == 0
+        cov = self.coverage()
         out = {"method": self.method, "views": int(len(self.orbit)), "views_good": int(good.sum()),
-               "views_flagged": int((~good).sum()),
+               "views_flagged": int((~good).sum()), "complete": cov["complete"],
+               "views_filled": cov["views_filled"], "filled_views": view_ranges(cov["filled_views"]),
+               "largest_gap_deg": cov["largest_gap_deg"],
                "residual_rms_px": float(np.sqrt(np.nanmean(f.rms_px[good] ** 2))) if good.any() else float("nan"),
                "residual_max_px": float(np.nanmax(f.max_px[good])) if good.any() else float("nan"),
                "mean_sid_mm": self.summary["mean_sid_mm"], "mean_sdd_mm": self.summary["mean_sdd_mm"],
@@ -80,6 +105,15 @@ class CalibrationResult:
         return out
 
 
+def per_view_start(obs: Observations) -> str:
+    """The closed-form start of each view's refine: ``"cho"`` (Cho's closed form) for a two-ring
+    phantom (:func:`cbctcal.calib.cho.two_ring_layout`), else ``"dlt"`` (normalised DLT, projected
+    onto the 9 parameters by :func:`cbctcal.geometry.params_from_general_matrix_mm`)."""
+    from .calib.cho import two_ring_layout
+
+    return "cho" if two_ring_layout(obs.points, obs.labels) else "dlt"
+
+
 def _per_view(obs: Observations, method: str, progress=None, robust: bool = True,
               accept_chi2_dof: float = 10.0) -> ViewFits:
     from .calib.cho import cho_fit
@@ -90,10 +124,16 @@ def _per_view(obs: Observations, method: str, progress=None, robust: bool = True
     fits = ViewFits.empty(n)
     fits.flags[~obs.usable] |= FLAG_TOO_FEW
     fits.flags[obs.usable & ~np.all(obs.mask, 1)] |= FLAG_MISSING_BBS
+    first = per_view_start(obs)
+    if method == "cho" and first != "cho":
+        raise CalibrationError("--method cho (Cho's closed form) needs a two-ring phantom (rings 0 and 1 of >= 5 "
+                               "BBs with same-azimuth pairs); this phantom is not one: use refine (DLT start) or dlt")
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):  # degenerate views fail, flagged
-        if method in ("cho", "refine"):
+        if method == "cho" or (method == "refine" and first == "cho"):
             pc, why_c = cho_fit(obs, progress if method == "cho" else None)
-            cho_raw = pc
+        else:
+            pc, why_c = np.full((n, 9), np.nan), {}
+        cho_raw = pc
         if method in ("dlt", "refine"):
             pd, why_d = dlt_fit(obs, progress if method == "dlt" else None)
     if method == "cho":
@@ -111,8 +151,9 @@ def _per_view(obs: Observations, method: str, progress=None, robust: bool = True
         for i in np.flatnonzero(obs.usable):
             m = obs.mask[i]
             dof = max(2 * int(m.sum()) - 9, 1)
-            # Cho's closed form first; DLT and the nominal geometry only if it failed or did not
-            # reach a good minimum (a genuine fallback, flagged).
+            # Cho's closed form first (the DLT for a layout without two rings); the DLT and the
+            # nominal geometry only if it failed or did not reach a good minimum (a genuine
+            # fallback, flagged).
             cands = ([("cho", pc[i])] if cho_ok[i] else []) + [("dlt", pd[i]), ("nominal", nomp[i])]
             best = None
             for name, p0 in cands:
@@ -133,7 +174,7 @@ def _per_view(obs: Observations, method: str, progress=None, robust: bool = True
                 continue
             p, cov, chi2, fl, name = best
             starts_used[name] += 1
-            if name != "cho":
+            if name != first:
                 fl |= FLAG_FALLBACK
             fits.params[i] = p
             fits.flags[i] |= fl
@@ -144,6 +185,7 @@ def _per_view(obs: Observations, method: str, progress=None, robust: bool = True
                 progress(1)
         fits.info["refine_starts"] = starts_used
         fits.info["cho_failures"] = why_c
+        fits.info["designed_start"] = first
     failed = obs.usable & ~np.all(np.isfinite(fits.params), 1)
     fits.flags[failed] |= FLAG_FAILED
     return fits
@@ -190,6 +232,78 @@ def _finish(obs: Observations, fits: ViewFits, max_rms_px: float, max_chi2_dof: 
     return good
 
 
+def coverage(nominal: Orbit, measured, *, max_filled_fraction: float = DEFAULT_MAX_FILLED_FRACTION,
+             max_gap_deg: float = DEFAULT_MAX_GAP_DEG) -> dict:
+    """How much of an orbit was measured, and whether that is enough to call the calibration complete.
+
+    ``measured`` (N,) bool: the views with a geometry of their own (the others were filled from
+    their neighbours, ``FLAG_FILLED``). The largest gap is the gantry arc (deg) that no measured
+    view covers: between two measured views, their angular distance less one gantry step (one
+    missing view of a 10 deg-step scan is a 10 deg gap); at the ends of a short scan, the distance
+    from the end to the nearest measured view. Incomplete when the filled fraction exceeds
+    ``max_filled_fraction`` or the largest gap ``max_gap_deg``. JSON-serialisable.
+    """
+    _check_policy(max_filled_fraction, max_gap_deg)
+    ok = np.asarray(measured, bool)
+    g = np.asarray(nominal.param("gantry"), float)
+    n = len(g)
+    periodic = n > 2 and (g.max() - g.min()) > 1.5 * np.pi
+    a = np.mod(g, 2 * np.pi) if periodic else g
+    srt = np.sort(a)
+    step = float(np.median(np.diff(srt))) if n > 1 else 0.0
+    filled = np.flatnonzero(~ok)
+    gap, at = 0.0, None
+    m = np.sort(a[ok])
+    if filled.size and m.size == 0:
+        gap, at = (2 * np.pi if periodic else float(srt[-1] - srt[0]) + step), (float(srt[0]), float(srt[-1]))
+    elif filled.size:
+        if periodic:
+            ends = np.concatenate([m, m[:1] + 2 * np.pi])
+            d = np.diff(ends) - step
+            k = int(np.argmax(d))
+            gap, at = float(d[k]), (float(ends[k]), float(ends[k + 1]))
+        else:
+            cands = [(float(m[0] - srt[0]), (float(srt[0]), float(m[0]))),
+                     (float(srt[-1] - m[-1]), (float(m[-1]), float(srt[-1])))]
+            if m.size > 1:
+                d = np.diff(m) - step
+                k = int(np.argmax(d))
+                cands.append((float(d[k]), (float(m[k]), float(m[k + 1]))))
+            gap, at = max(cands, key=lambda c: c[0])
+    gap_deg = max(float(np.degrees(gap)), 0.0)
+    frac = filled.size / n if n else 0.0
+    why = []
+    if frac > max_filled_fraction + 1e-12:
+        why.append(f"{filled.size} of {n} views filled from neighbours ({100 * frac:.1f} % > "
+                   f"{100 * max_filled_fraction:g} %)")
+    if gap_deg > max_gap_deg + 1e-6:
+        why.append(f"{gap_deg:.1f} deg of gantry arc without a measured view (> {max_gap_deg:g} deg)")
+    return {"complete": not why, "why_incomplete": "; ".join(why), "views": int(n), "views_filled": int(filled.size),
+            "filled_views": [int(i) for i in filled], "filled_fraction": float(frac), "largest_gap_deg": gap_deg,
+            "largest_gap_between_deg": None if at is None else [float(np.degrees(x)) % 360 for x in at],
+            "max_filled_fraction": float(max_filled_fraction), "max_gap_deg": float(max_gap_deg)}
+
+
+def _check_policy(max_filled_fraction: float, max_gap_deg: float) -> None:
+    if not (0 <= max_filled_fraction <= 1):
+        raise CalibrationError(f"the largest filled fraction must be between 0 and 1, got {max_filled_fraction}")
+    if not (max_gap_deg >= 0 and np.isfinite(max_gap_deg)):
+        raise CalibrationError(f"the largest gap must be a finite number of degrees >= 0, got {max_gap_deg}")
+
+
+def view_ranges(views) -> str:
+    """View indices as ranges, e.g. ``"3-7, 12"`` (``"none"`` if empty)."""
+    v = sorted(int(x) for x in views)
+    if not v:
+        return "none"
+    out, start = [], v[0]
+    for a, b in zip(v, v[1:] + [None]):
+        if b != a + 1:
+            out.append(f"{start}-{a}" if a > start else f"{a}")
+            start = b
+    return ", ".join(out)
+
+
 def calibrate(*args, **kwargs) -> CalibrationResult:
     """Calibrate every view: see :func:`_calibrate` (run with numpy's BLAS on one thread)."""
     from .calib.common import single_threaded_blas
@@ -200,7 +314,7 @@ def calibrate(*args, **kwargs) -> CalibrationResult:
 
 def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refine", view_ok=None,
               phantom=None, truth_orbit: Orbit | None = None, bb: int | None = None, robust: bool = True,
-              max_rms_px: float = 1.0, max_chi2_dof: float = 25.0, min_per_ring: int = 4,
+              max_rms_px: float = 1.0, max_chi2_dof: float = 25.0, min_per_ring: int | None = None,
               smooth_options: dict | None = None, progress=None, refine_phantom: bool = False,
               known_distance=None, subpixel_bias: bool = True) -> CalibrationResult:
     """Calibrate every view.
@@ -213,6 +327,8 @@ def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refi
     method : one of :data:`METHODS`.
     truth_orbit : if given, the result carries :func:`cbctcal.calib.orbit.accuracy` against it.
     bb : the BB index for ``single-bb`` (default: the one nearest the isocentre).
+    min_per_ring : BBs a view needs in each ring (two-ring phantoms; default from the layout,
+        :func:`cbctcal.calib.common.view_rule`).
     max_rms_px, max_chi2_dof : a view whose residual RMS or reduced chi2 exceeds these is flagged.
     refine_phantom : (refine, smooth) also estimate the BB positions jointly with every view
         (:func:`cbctcal.calib.bundle.bundle_adjust`), the gauge fixed by the nominal phantom's
@@ -420,16 +536,23 @@ def phantom_accuracy(measured: np.ndarray, true: np.ndarray, q=None, t=None) -> 
 
 
 def calibrate_file(bbs_path, output, *, method: str = "refine", force: bool = False, progress=None,
-                   bbfile=None, **kw) -> tuple[CalibrationResult, dict]:
+                   bbfile=None, max_filled_fraction: float = DEFAULT_MAX_FILLED_FRACTION,
+                   max_gap_deg: float = DEFAULT_MAX_GAP_DEG, **kw) -> tuple[CalibrationResult, dict]:
     """Read a ``cbctcal-bbs`` file, calibrate, write a ``cbctcal-flexmap`` file; returns (result, headline).
 
     ``bbfile``: the file's content when the caller has already read it (:func:`cbctcal.io.read_bbs`).
+    ``max_filled_fraction``, ``max_gap_deg``: the policy on filled views (:func:`coverage`); the
+    verdict is stored in the flexmap (``details.coverage``) and in the headline (``complete``). An
+    incomplete calibration is still written: it is the answer, marked incomplete.
     """
     from .calib.common import FLAG_NAMES
     from .io import FlexmapFile, read_bbs, write_flexmap
 
+    _check_policy(max_filled_fraction, max_gap_deg)  # bad limits are refused before the work
     bf = read_bbs(bbs_path) if bbfile is None else bbfile
     res = calibrate_detections(bf, method, progress=progress, **kw)
+    res.details["coverage"] = coverage(res.nominal, (res.fits.flags & FLAG_FILLED) == 0,
+                                       max_filled_fraction=max_filled_fraction, max_gap_deg=max_gap_deg)
     units = {k: ("px" if k.startswith("piercing") else "mm") for k in res.per_view}
     fm = FlexmapFile(res.orbit, res.nominal, method, res.fits.std, res.fits.corr, res.fits.rms_px,
                      res.fits.max_px, res.fits.chi2, res.fits.n_bbs, res.fits.flags, FLAG_NAMES, res.summary,

@@ -16,14 +16,14 @@ FLAG_TOO_FEW = 1        # too few BBs: not calibrated
 FLAG_FILLED = 2         # parameters filled from neighbouring views in gantry angle
 FLAG_FAILED = 4         # the fit failed (closed form or optimiser)
 FLAG_RESIDUAL = 8       # residuals above the threshold: do not trust
-FLAG_FALLBACK = 16      # Cho failed or did not converge: refine started from DLT (or nominal)
+FLAG_FALLBACK = 16      # the closed-form start (Cho's; the DLT without two rings) failed: another start
 FLAG_OUTLIERS = 32      # some BBs were down-weighted by the robust loss
 FLAG_DEVIATES = 64      # smooth: view deviates from the smooth orbit; its own estimate is kept
 FLAG_MISSING_BBS = 128  # some BBs missing (larger uncertainty; see std errors)
 FLAG_STEP = 256         # smooth: a step in the orbit was detected at this view
 FLAG_NAMES = {
     FLAG_TOO_FEW: "too few BBs", FLAG_FILLED: "filled from neighbours", FLAG_FAILED: "fit failed",
-    FLAG_RESIDUAL: "residual above threshold", FLAG_FALLBACK: "Cho start failed (DLT or nominal start)",
+    FLAG_RESIDUAL: "residual above threshold", FLAG_FALLBACK: "closed-form start failed (DLT or nominal start)",
     FLAG_OUTLIERS: "outliers down-weighted", FLAG_DEVIATES: "deviates from smooth orbit",
     FLAG_MISSING_BBS: "BBs missing", FLAG_STEP: "orbit step here",
 }
