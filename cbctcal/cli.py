@@ -246,16 +246,26 @@ def info(file, as_json, quiet):
 @click.option("--known-distance", nargs=3, type=(int, int, float), default=None, metavar="I J MM",
               help="With --refine-phantom: the scale from the distance between BBs I and J, mm (e.g. measured "
                    "with calipers) instead of the nominal ring separation.")
+@click.option("--max-filled-fraction", default=0.05, show_default=True, type=click.FloatRange(0, 1),
+              help="The calibration is incomplete (exit 1) if more than this fraction of the views had to be "
+                   "filled from their neighbours.")
+@click.option("--max-gap", "max_gap_deg", default=10.0, show_default=True, type=click.FloatRange(min=0),
+              help="... or if a gantry arc wider than this (deg) has no measured view.")
 @common_options
-def calibrate(bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bias, phantom, refine_phantom,
-              known_distance, output, force, quiet, as_json):
+@click.pass_context
+def calibrate(ctx, bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bias, phantom, refine_phantom,
+              known_distance, max_filled_fraction, max_gap_deg, output, force, quiet, as_json):
     """Turn labelled BB positions (from `cbctcal detect`) into the 9-DOF geometry of every view.
 
     Writes a cbctcal-flexmap file: the calibrated orbit (RTK parameters, physical form, 3x4
     matrices) with per-view standard errors, residuals and flags, the orbit summary (rotation
     axis, isocentre, SID/SDD, trajectories, piercing points, phantom pose), the nominal orbit,
     and, for simulated input, the errors against the truth. Views that cannot be calibrated are
-    flagged and filled from their neighbours in gantry angle. See docs/CALIBRATE.md.
+    flagged and filled from their neighbours in gantry angle: an estimate, not a measurement.
+
+    Exit status: 0 calibrated; 1 incomplete (more than --max-filled-fraction of the views, or an
+    arc wider than --max-gap, filled from neighbours: the flexmap is written, marked incomplete,
+    and `export` refuses it without --allow-filled); 2 an error. See docs/CALIBRATE.md.
 
     \b
     Example:
@@ -279,10 +289,16 @@ def calibrate(bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bias, p
     with progress_bar(bf.detections.uv.shape[0], f"calibrate ({method})", quiet or as_json) as adv:
         res, head = calibrate_file(bbs, output, bbfile=bf, method=method, force=force, bb=bb,
                                    max_rms_px=max_rms, max_chi2_dof=max_chi2, robust=not no_robust,
-                                   subpixel_bias=not no_subpixel_bias, progress=adv, **extra)
+                                   subpixel_bias=not no_subpixel_bias, progress=adv,
+                                   max_filled_fraction=max_filled_fraction, max_gap_deg=max_gap_deg, **extra)
     report(head, as_json=as_json, quiet=quiet, title=f"cbctcal calibrate ({method}) -> {output}")
     if not as_json and not quiet:
         _calibration_table(res)
+    cov = res.details["coverage"]
+    if not cov["complete"]:
+        click.echo(f"cbctcal: warning: calibration incomplete: {cov['why_incomplete']}; {output} is written, "
+                   "marked incomplete (export needs --allow-filled)", err=True)
+        ctx.exit(1)
 
 
 def _calibration_table(res) -> None:
