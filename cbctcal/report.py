@@ -32,6 +32,7 @@ import numpy as np
 
 from . import __version__
 from .errors import CbctcalError, one_line
+from .io import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED, ScanInfo
 
 
 PNG_DPI = 80
@@ -55,6 +56,7 @@ class ReportData:
     checks: list = field(default_factory=list)  # dicts: source, name, value, tolerance, units, passed, gating
     provenance: list = field(default_factory=list)  # dicts per input
     facts: list = field(default_factory=list)  # (label, value) rows
+    tables: list = field(default_factory=list)  # dicts: title, header, rows, caption (e.g. the detection summary)
 
 
 def _subplots(nrows: int = 1, ncols: int = 1, *, figsize, layout=None, **kw):
@@ -269,6 +271,331 @@ def qa_figure(qa: dict) -> Figure | None:
 
 
 # --------------------------------------------------------------------------------------------
+# Detection (a cbctcal-bbs file): what detect found, drawn over the projections
+# --------------------------------------------------------------------------------------------
+
+#: How each BB status is drawn: code -> (legend text, colour, marker). A found BB sits at its
+#: measured centre; every other one where the view's fitted projection puts it.
+STATUS_STYLE = {
+    BB_FOUND: ("found", "#00d000", "o"),
+    BB_MERGED: ("merged (dropped)", "#ff9900", "s"),
+    BB_REJECTED: ("rejected", "#ff1a1a", "X"),
+    BB_MISSING: ("missing", "#ff33ff", "D"),
+    BB_OUTSIDE: ("off the panel", "#3399ff", "v"),
+}
+FIT_COLOUR = "#00ffff"
+#: Most projections drawn (best, worst usable, flagged ones).
+MAX_DETECTION_VIEWS = 12
+#: Grey window of a projection: these percentiles of its finite line integrals.
+WINDOW_PERCENTILES = (0.5, 99.8)
+
+
+@dataclass
+class ViewProjection:
+    """One view's fitted projection of the phantom.
+
+    matrix : (3, 4) world mm -> pixel indices (u, v, 1), or None where none could be had.
+    source : "detect" (the BB file's ``/bbs/view_matrix``), "dlt" (a normalised DLT fitted here to
+        the found BBs, :func:`cbctcal.calib.dlt.dlt_matrix_mm`), "nominal" (no fit: the nominal
+        orbit's matrix, where detection expected the phantom) or "".
+    rms_px : RMS distance of the found BBs from their fitted projection, px (NaN without a fit).
+    n_found : found BBs (the residual's sample).
+    """
+
+    matrix: np.ndarray | None
+    source: str
+    rms_px: float
+    n_found: int
+
+
+def project_matrix(p: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(M, 2) pixel positions of world points (M, 3) mm under a 3x4 matrix; NaN on the source plane."""
+    h = np.asarray(points, float) @ p[:, :3].T + p[:, 3]
+    w = h[:, 2:3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(np.abs(w) > 1e-12, h[:, :2] / w, np.nan)
+
+
+def fit_view_projections(det, points: np.ndarray, detector, nominal=None) -> list[ViewProjection]:
+    """Every view's fitted projection: the BB file's matrix where it has one, else a DLT to the found
+    BBs (at least 6), else the ``nominal`` orbit's matrix (not a fit: no residual), else none."""
+    from .calib.dlt import DLTFailure, dlt_matrix_mm
+
+    vm = getattr(det, "view_matrix", None)
+    out = []
+    for i in range(det.status.shape[0]):
+        m = (det.status[i] == BB_FOUND) & np.all(np.isfinite(det.uv[i]), axis=1)
+        p, src = None, ""
+        if vm is not None and np.all(np.isfinite(vm[i])):
+            p, src = np.asarray(vm[i], float), "detect"
+        elif m.sum() >= 6:
+            xmm = det.uv[i, m] @ detector.index_to_mm[:2, :2].T + detector.index_to_mm[:2, 2]
+            try:
+                p, src = detector.mm_to_index @ dlt_matrix_mm(xmm, points[m]), "dlt"
+            except (DLTFailure, np.linalg.LinAlgError):
+                pass
+        rms = float("nan")
+        if p is None and nominal is not None:
+            p, src = nominal.matrices()[i], "nominal"
+        elif p is not None and m.any():
+            r = project_matrix(p, points[m]) - det.uv[i, m]
+            rms = float(np.sqrt(np.mean(np.sum(r ** 2, axis=1))))
+        out.append(ViewProjection(p, src, rms, int(m.sum())))
+    return out
+
+
+def choose_views(found: np.ndarray, rms: np.ndarray, view_ok: np.ndarray,
+                 limit: int = MAX_DETECTION_VIEWS) -> tuple[list[tuple[int, str, str]], list[int]]:
+    """The views to draw: the best and the worst usable one, by the number of BBs found and, among
+    views with as many, the fitted projection's residual; then the flagged (not usable) views,
+    evenly spaced over the scan if there are more than ``limit`` allows.
+
+    Returns ``[(view, role, why), ...]`` (best, worst, then the flagged in view order) and the
+    flagged views left out.
+    """
+    found = np.asarray(found, int)
+    r = np.where(np.isfinite(rms), rms, np.inf)
+    usable = [int(i) for i in np.flatnonzero(view_ok)]
+    chosen = []
+
+    def res(i):
+        return f"{rms[i]:.3g} px RMS" if np.isfinite(rms[i]) else "none: no fitted projection"
+
+    if usable:
+        b = min(usable, key=lambda i: (-found[i], r[i], i))
+        tie = sum(found[i] == found[b] for i in usable)
+        why = f"best view: the most BBs found ({found[b]}) of the {len(usable)} usable views"
+        if tie > 1:
+            why += f"; of the {tie} with {found[b]}, the smallest residual ({res(b)})"
+        chosen.append((b, "best", why))
+        rest = [i for i in usable if i != b]
+        if rest:
+            w = min(rest, key=lambda i: (found[i], -r[i], i))
+            tie = sum(found[i] == found[w] for i in rest)
+            why = f"worst usable view: the fewest BBs found ({found[w]}) of the usable views"
+            if tie > 1:
+                why += f"; of the {tie} with {found[w]}, the largest residual ({res(w)})"
+            chosen.append((w, "worst usable", why))
+    flagged = [int(i) for i in np.flatnonzero(~np.asarray(view_ok, bool))]
+    room = max(0, limit - len(chosen))
+    if len(flagged) > room:
+        keep = sorted({flagged[k] for k in np.rint(np.linspace(0, len(flagged) - 1, room)).astype(int)}) if room else []
+    else:
+        keep = flagged
+    chosen += [(i, "flagged", "flagged view, not usable for calibration") for i in keep]
+    return chosen, [i for i in flagged if i not in keep]
+
+
+def _ring_curves(phantom) -> list[tuple[np.ndarray, bool]]:
+    """World polylines to draw the fitted projection of the phantom: a ring whose BBs lie on one
+    circle about the phantom's axis (y in its own frame) as that circle, any other BB group (a
+    helix) as a line through its BBs in index order. ``(points (K, 3), closed)``."""
+    out = []
+    lab = np.asarray(phantom.bb_labels, int)
+    for ring in np.unique(lab[lab[:, 0] >= 0, 0]):
+        sel = np.flatnonzero(lab[:, 0] == ring)
+        sel = sel[np.argsort(lab[sel, 1])]
+        p = np.asarray(phantom.bb_positions, float)[sel]
+        rad = np.hypot(p[:, 0], p[:, 2])
+        if len(sel) >= 3 and np.ptp(p[:, 1]) < 0.5 and np.ptp(rad) < 0.5:
+            t = np.linspace(0, 2 * np.pi, 181)
+            c = np.stack([rad.mean() * np.sin(t), np.full_like(t, p[:, 1].mean()), rad.mean() * np.cos(t)], 1)
+            out.append((phantom.pose.apply(c), True))
+        elif len(sel) >= 2:
+            out.append((phantom.pose.apply(p), False))
+    return out
+
+
+def _grey_window(img: np.ndarray) -> tuple[float, float]:
+    v = img[np.isfinite(img)]
+    if v.size == 0:
+        return 0.0, 1.0
+    lo, hi = (float(x) for x in np.percentile(v, WINDOW_PERCENTILES))
+    if not hi - lo > 1e-6:
+        lo, hi = lo - 0.5e-3, hi + 0.5e-3
+    return lo, hi
+
+
+def _bb_label(ring: int, index: int) -> str:
+    return f"m{index}" if ring < 0 else f"{ring},{index}"
+
+
+def draw_detection_view(image: np.ndarray, uv: np.ndarray, status: np.ndarray, labels: np.ndarray, detector,
+                        points: np.ndarray, proj: ViewProjection, *, phantom=None, title: str = ""):
+    """Draw one projection (line integrals, (rows, cols)) with its BBs marked and labelled (ring,
+    index) by status (:data:`STATUS_STYLE`) and the fitted projection of the phantom over it.
+
+    Returns ``(figure, axes, artists)``: ``artists`` maps each status code and ``"fit"`` to the
+    :class:`matplotlib.lines.Line2D` objects drawn (data coordinates = pixel indices u, v), and
+    ``"window"`` to the grey window (line-integral values of black and white).
+    """
+    from matplotlib import colormaps
+    from matplotlib import patheffects
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Rectangle
+
+    nv, nu = image.shape
+    aspect = nv / nu
+    import textwrap
+
+    fig, ax = _subplots(figsize=(8.6, max(3.8, 6.0 * aspect + 1.1)))
+    fig.subplots_adjust(left=0.08, right=0.71, bottom=0.1, top=0.9)
+    lo, hi = _grey_window(image)
+    cmap = colormaps["gray"].with_extremes(bad="#600000")
+    ax.imshow(np.ma.masked_invalid(image), cmap=cmap, vmin=lo, vmax=hi, interpolation="nearest")
+    mu, mv = 0.06 * nu, 0.06 * nv
+    ax.add_patch(Rectangle((-0.5, -0.5), nu, nv, fill=False, ec="#bbbbbb", lw=0.8, ls=":"))
+    ax.set_xlim(-0.5 - mu, nu - 0.5 + mu)
+    ax.set_ylim(nv - 0.5 + mv, -0.5 - mv)  # row 0 at the top
+    ax.set_facecolor("#303030")
+    ax.set_xlabel("u (column, px)")
+    ax.set_ylabel("v (row, px)")
+    if title:
+        ax.set_title(textwrap.fill(title, 70), fontsize=10)
+    artists = {"fit": [], "window": (lo, hi), **{c: [] for c in STATUS_STYLE}}
+    pred = project_matrix(proj.matrix, points) if proj.matrix is not None else np.full((len(points), 2), np.nan)
+    fit_ls = ":" if proj.source == "nominal" else "--"
+    if proj.matrix is not None:
+        for curve, closed in _ring_curves(phantom) if phantom is not None else []:
+            c = project_matrix(proj.matrix, curve)
+            artists["fit"] += ax.plot(c[:, 0], c[:, 1], fit_ls if closed else ":", color=FIT_COLOUR, lw=0.8, alpha=0.8)
+        artists["fit"] += ax.plot(pred[:, 0], pred[:, 1], "+", color=FIT_COLOUR, ms=6, mew=0.9, ls="none")
+    stroke = [patheffects.withStroke(linewidth=1.6, foreground="black")]
+    for code, (_, colour, marker) in STATUS_STYLE.items():
+        sel = np.flatnonzero(status == code)
+        if sel.size == 0:
+            continue
+        pos = pred[sel].copy()
+        if code in (BB_FOUND, BB_REJECTED):  # a measured centre where there is one
+            have = np.all(np.isfinite(uv[sel]), axis=1)
+            pos[have] = uv[sel][have]
+        if code == BB_OUTSIDE:  # off the panel: at the border of the margin drawn
+            pos[:, 0] = np.clip(pos[:, 0], -0.5 - 0.8 * mu, nu - 0.5 + 0.8 * mu)
+            pos[:, 1] = np.clip(pos[:, 1], -0.5 - 0.8 * mv, nv - 0.5 + 0.8 * mv)
+        artists[code] += ax.plot(pos[:, 0], pos[:, 1], marker, ls="none", ms=9, mfc="none", mec=colour, mew=1.3)
+        for j, (x, y) in zip(sel, pos):
+            if np.isfinite(x) and np.isfinite(y):
+                ax.annotate(_bb_label(*labels[j]), (x, y), xytext=(5, 4), textcoords="offset points", fontsize=6.5,
+                            color=colour, path_effects=stroke, annotation_clip=True)
+    handles = [Line2D([], [], marker=mk, ls="none", ms=8, mfc="none", mec=col, mew=1.3,
+                      label=f"{name} ({int(np.sum(status == code))})")
+               for code, (name, col, mk) in STATUS_STYLE.items()]
+    fit_label = {"nominal": "nominal projection (no fit)", "": "fitted projection (none)"}.get(proj.source,
+                                                                                             "fitted projection")
+    handles.append(Line2D([], [], marker="+", ls=fit_ls, color=FIT_COLOUR, ms=7, lw=0.8, label=fit_label))
+    fig.legend(handles=handles, loc="upper left", bbox_to_anchor=(0.73, 0.9), fontsize=8, title="BBs (ring, index)",
+               title_fontsize=8, facecolor="#f4f4f4")
+    return fig, ax, artists
+
+
+def _read_projection(scan: ScanInfo, i: int) -> np.ndarray:
+    from .detect import to_line_integral
+    from .io import iter_projections
+
+    for _, block in iter_projections(scan.path, chunk=1, start=i, stop=i + 1, allow_nonfinite=True):
+        with np.errstate(invalid="ignore"):
+            return to_line_integral(block[0], scan.kind, scan.i0)
+    raise ReportError(f"{scan.path}: no projection {i}")
+
+
+@dataclass
+class DetectionSection:
+    figures: list
+    table: dict  # title, header, rows, caption
+    facts: list
+    checks: list
+    chosen: list  # (view, role, why)
+    left_out: list  # flagged views not drawn
+
+
+def detection_section(bf, scan: ScanInfo, *, limit: int = MAX_DETECTION_VIEWS) -> DetectionSection:
+    """What detection found (a :class:`cbctcal.io.BBFile`) over the projections of its scan."""
+    from .detect import summarise
+
+    det, nom = bf.detections, bf.nominal
+    points = bf.phantom.world_bbs()
+    projs = fit_view_projections(det, points, nom.detector, nom)
+    found = np.sum(det.status == BB_FOUND, axis=1)
+    rms = np.array([p.rms_px for p in projs])
+    chosen, left_out = choose_views(found, rms, det.view_ok, limit)
+    reasons = det.notes.get("views_not_ok", {}) or {}
+    gantry = np.degrees(nom.param("gantry"))
+    width = len(str(max(0, len(nom) - 1)))
+    src_text = {"detect": "the view's matrix fitted by detect", "dlt": "a normalised DLT fitted here to the found BBs",
+                "nominal": "none (fewer than 6 BBs found and no fitted matrix in the BB file); drawn instead: the "
+                           "nominal geometry's projection, where detection expected the phantom",
+                "": "none (fewer than 6 BBs found and no fitted matrix in the BB file)"}
+    figs = []
+    for i, role, why in chosen:
+        img = _read_projection(scan, i)
+        p = projs[i]
+        title = f"view {i} (gantry {gantry[i] % 360:.1f} deg): {role}"
+        if not det.view_ok[i]:
+            title += " - " + reasons.get(str(i), "no reason recorded")
+        fig, _, art = draw_detection_view(img, det.uv[i], det.status[i], det.labels, nom.detector, points, p,
+                                          phantom=bf.phantom, title=title)
+        counts = ", ".join(f"{int(np.sum(det.status[i] == c))} {STATUS_STYLE[c][0]}" for c in STATUS_STYLE)
+        cap = f"{why[0].upper()}{why[1:]}"
+        if not det.view_ok[i]:
+            cap += f": {reasons.get(str(i), 'no reason recorded')}"
+        cap += f". BBs: {counts} (of {det.status.shape[1]}). Fitted projection: {src_text[p.source]}"
+        if p.source in ("detect", "dlt"):
+            cap += (f", residual {p.rms_px:.3g} px RMS over the {p.n_found} found BBs" if p.n_found else "")
+        cap += "."
+        lo, hi = art["window"]
+        cap += (f" Grey: line integrals -ln(I/I0) from {lo:.3g} (black) to {hi:.3g} (white), the "
+                f"{WINDOW_PERCENTILES[0]:g}-{WINDOW_PERCENTILES[1]:g} percentiles; dark red: non-finite pixels. "
+                "Found BBs at their measured centres, the others where the fitted projection puts them; "
+                "off-panel ones at the edge of the margin.")
+        figs.append(Figure(f"detect_view{i:0{width}d}", f"Detection: {title}", cap, _png(fig)))
+    s = summarise(det)
+    n = s["views"]
+    rows = [("views usable", f"{s['views_ok']} of {n}")]
+    total = det.status.size
+    for c in STATUS_STYLE:
+        k = int(np.sum(det.status == c))
+        rows.append((f"BBs {STATUS_STYLE[c][0]}", f"{k} ({100.0 * k / total:.1f} % of {total} BB-views)" if total else "0"))
+    for k, v in (s["rejections"] or {}).items():
+        rows.append((f"rejected or fallback: {k}", str(v)))
+    by_reason: dict[str, list[int]] = {}
+    for k, v in reasons.items():
+        by_reason.setdefault(str(v), []).append(int(k))
+    for why, views in sorted(by_reason.items(), key=lambda kv: -len(kv[1])):
+        shown = ", ".join(str(v) for v in sorted(views)[:12]) + (", ..." if len(views) > 12 else "")
+        rows.append((f"not usable: {why}", f"{len(views)} view{'s' if len(views) > 1 else ''} ({shown})"))
+    drawn = ", ".join(f"{i} ({role})" for i, role, _ in chosen)
+    caption = f"Views drawn: {drawn or 'none'}."
+    if left_out:
+        caption += (f" {len(left_out)} more flagged views not drawn (at most {limit} in all): "
+                    + ", ".join(str(v) for v in left_out[:30]) + (", ..." if len(left_out) > 30 else "") + ".")
+    table = {"title": "Detection", "header": ("quantity", "value"), "rows": rows, "caption": caption}
+    facts = [("detection: labelling", s["labelling"]),
+             ("detection: BBs found per view (min, median)", f"{s['found_per_view_min']}, {s['found_per_view_median']:g}"),
+             ("detection: centre uncertainty, median (px)", s["sigma_median_px"])]
+    fitted = rms[np.isfinite(rms) & det.view_ok]
+    if fitted.size:
+        facts.append(("detection: fitted-projection residual of usable views, median (px RMS)", float(np.median(fitted))))
+    checks = [{"source": "detect", "name": "usable views", "value": s["views_ok"], "tolerance": ">= 1",
+               "units": "views", "passed": s["views_ok"] >= 1, "gating": True}]
+    return DetectionSection(figs, table, facts, checks, chosen, left_out)
+
+
+def _scan_of_bbs(bf, bbs_path, scan) -> Path:
+    """The scan whose projections to draw: ``--scan`` or the one the BB file names (as written, or
+    beside the BB file)."""
+    if scan is not None:
+        return Path(scan)
+    if not bf.scan_file:
+        raise ReportError(f"{bbs_path}: names no scan file; give it with --scan")
+    p = Path(bf.scan_file)
+    if not p.exists() and not p.is_absolute() and (Path(bbs_path).parent / p.name).exists():
+        p = Path(bbs_path).parent / p.name
+    if not p.exists():
+        raise ReportError(f"{bbs_path}: its scan file {bf.scan_file} is not there; give the scan with --scan")
+    return p
+
+
+# --------------------------------------------------------------------------------------------
 # Assembly
 # --------------------------------------------------------------------------------------------
 
@@ -284,22 +611,7 @@ def _read_qa(qa) -> dict:
     return qd
 
 
-def build_report(flexmap, *, baseline=None, scan=None, volume=None, qa=None, compare_kw: dict | None = None) -> ReportData:
-    """Read every input first (so that a bad one fails before any plotting), then draw."""
-    from .io import read_flexmap, read_scan_info, read_volume
-
-    fm = read_flexmap(flexmap)
-    base_fm = read_flexmap(baseline) if baseline is not None else None
-    info = read_scan_info(scan) if scan is not None else None
-    vf = read_volume(volume) if volume is not None else None
-    qd = _read_qa(qa) if qa is not None else None
-    c = None
-    if baseline is not None:
-        from .compare import compare_flexmap_files
-
-        c = compare_flexmap_files(base_fm, fm, baseline, flexmap, **(compare_kw or {}))
-
-    rd = ReportData()
+def _flexmap_part(rd: ReportData, fm, flexmap) -> None:
     rd.provenance.append(_file_info(flexmap, "flexmap (calibration)", fm.provenance))
     figs, facts = flexmap_figures(fm)
     rd.figures += figs
@@ -313,6 +625,52 @@ def build_report(flexmap, *, baseline=None, scan=None, volume=None, qa=None, com
                       "units": "views", "passed": good >= 1, "gating": True})
     if fm.accuracy and "reprojection_mm_iso" in fm.accuracy:
         rd.facts.append(("vs simulated truth: reprojection RMS (mm at isocentre)", fm.accuracy["reprojection_mm_iso"].get("rms")))
+
+
+def _detection_part(rd: ReportData, bf, bbs, info) -> None:
+    sec = detection_section(bf, info)
+    rd.provenance.append(_file_info(bbs, "BB detections (cbctcal-bbs)", {**bf.provenance, "scan_file": bf.scan_file}))
+    rd.figures += sec.figures
+    rd.tables.append(sec.table)
+    rd.facts += sec.facts
+    rd.checks += sec.checks
+
+
+def build_report(flexmap=None, *, baseline=None, scan=None, volume=None, qa=None, bbs=None,
+                 compare_kw: dict | None = None) -> ReportData:
+    """Read every input first (so that a bad one fails before any plotting), then draw.
+
+    ``flexmap`` or ``bbs`` (a cbctcal-bbs file; its scan is ``scan`` or the one it names) or both;
+    a BB file and a flexmap must describe one scan (:func:`cbctcal.io.check_same_scan`)."""
+    from .io import check_same_scan, read_bbs, read_flexmap, read_scan_info, read_volume
+
+    if flexmap is None and bbs is None:
+        raise ReportError("nothing to report: give a flexmap, a BB file (--bbs) or both")
+    if flexmap is None and baseline is not None:
+        raise ReportError("--baseline compares two flexmaps: give the flexmap too")
+    fm = read_flexmap(flexmap) if flexmap is not None else None
+    base_fm = read_flexmap(baseline) if baseline is not None else None
+    bf = read_bbs(bbs) if bbs is not None else None
+    if bf is not None:
+        if fm is not None:
+            check_same_scan(fm.nominal, bf.nominal, str(flexmap), str(bbs))
+        scan = _scan_of_bbs(bf, bbs, scan)
+    info = read_scan_info(scan) if scan is not None else None
+    if bf is not None:
+        check_same_scan(info.nominal, bf.nominal, str(scan), str(bbs))
+    vf = read_volume(volume) if volume is not None else None
+    qd = _read_qa(qa) if qa is not None else None
+    c = None
+    if baseline is not None:
+        from .compare import compare_flexmap_files
+
+        c = compare_flexmap_files(base_fm, fm, baseline, flexmap, **(compare_kw or {}))
+
+    rd = ReportData()
+    if fm is not None:
+        _flexmap_part(rd, fm, flexmap)
+    if bf is not None:
+        _detection_part(rd, bf, bbs, info)
     if c is not None:
         rd.provenance.append(_file_info(baseline, "baseline flexmap", base_fm.provenance))
         rd.figures.append(compare_figure(c))
@@ -329,7 +687,8 @@ def build_report(flexmap, *, baseline=None, scan=None, volume=None, qa=None, com
                                  f"{info.kind}"))
     if vf is not None:
         rd.provenance.append(_file_info(volume, "reconstructed volume", vf.provenance))
-        rd.figures += volume_figures(vf, vf.phantom or fm.phantom)
+        rd.figures += volume_figures(vf, vf.phantom or (fm.phantom if fm is not None else None)
+                                     or (bf.phantom if bf is not None else None))
     if qd is not None:
         rd.provenance.append(_file_info(qa, "qa results (JSON)", {"created": qd.get("date"), "command": qd.get("input")}))
         for m in qd["measurements"]:
@@ -382,7 +741,12 @@ def render_html(rd: ReportData, title: str) -> str:
     out.append("</table><h2>Summary</h2><table>")
     for k, v in rd.facts:
         out.append(f"<tr><th>{e(str(k))}</th><td>{e(_fmt(v))}</td></tr>")
-    out.append("</table><h2>Figures</h2>")
+    out.append("</table>")
+    for t in rd.tables:
+        out.append(f"<h2>{e(t['title'])}</h2><table><tr>" + "".join(f"<th>{e(h)}</th>" for h in t["header"]) + "</tr>")
+        out += ["<tr>" + "".join(f"<td>{e(_fmt(v))}</td>" for v in row) + "</tr>" for row in t["rows"]]
+        out.append(f"</table><p>{e(t.get('caption', ''))}</p>")
+    out.append("<h2>Figures</h2>")
     for f in rd.figures:
         b64 = base64.b64encode(f.png).decode()
         out.append(f"<figure><h3>{e(f.title)}</h3><img alt='{e(f.title)}' src='data:image/png;base64,{b64}'>"
@@ -395,7 +759,7 @@ def render_html(rd: ReportData, title: str) -> str:
     return "\n".join(out) + "\n"
 
 
-def write_report(flexmap, output, *, baseline=None, scan=None, volume=None, qa=None, png_dir=None,
+def write_report(flexmap, output, *, baseline=None, scan=None, volume=None, qa=None, bbs=None, png_dir=None,
                  force: bool = False, title: str | None = None, compare_kw: dict | None = None) -> dict:
     """Build the report and write ``output`` (HTML) and the PNGs (in ``png_dir``, default
     ``<output stem>_figures/`` beside it), atomically. Returns a summary."""
@@ -405,12 +769,12 @@ def write_report(flexmap, output, *, baseline=None, scan=None, volume=None, qa=N
     out = Path(output)
     check_output(out, force)
     pdir = Path(png_dir) if png_dir is not None else out.with_name(out.stem + "_figures")
-    rd = build_report(flexmap, baseline=baseline, scan=scan, volume=volume, qa=qa, compare_kw=compare_kw)
+    rd = build_report(flexmap, baseline=baseline, scan=scan, volume=volume, qa=qa, bbs=bbs, compare_kw=compare_kw)
     if pdir.exists() and not pdir.is_dir():
         raise ReportError(f"{pdir} exists and is not a folder")
     pdir.mkdir(parents=True, exist_ok=True)
     pngs = [pdir / f"{f.name}.png" for f in rd.figures]
-    text = render_html(rd, title or f"cbctcal report: {Path(flexmap).name}")
+    text = render_html(rd, title or f"cbctcal report: {Path(flexmap if flexmap is not None else bbs).name}")
     with atomic_outputs([out, *pngs], force) as tmps:
         tmps[0].write_text(text)
         for tmp, f in zip(tmps[1:], rd.figures):
