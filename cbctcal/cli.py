@@ -11,8 +11,7 @@ from pathlib import Path
 import click
 
 from . import __version__
-from .errors import CbctcalError, Terminated
-from .validate import ANGLE_MAX_DEG, I0_MAX, LENGTH_MAX_MM, Finite, FiniteOr
+from .errors import CbctcalError
 
 EXIT_USER_ERROR = 2
 
@@ -88,36 +87,7 @@ def _fmt(v) -> str:
 
 
 class _Group(click.Group):
-    """Turns user errors into one line on stderr and exit code 2; no traceback.
-
-    Click's own usage errors (unknown option, missing argument, bad value) print the same
-    ``cbctcal: error: ...`` line, then the usage hint. SIGTERM and SIGHUP unwind the command like
-    Ctrl-C, so the temporary files of unfinished outputs are removed, then exit 128 + signal.
-    """
-
-    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
-        if not standalone_mode:
-            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
-        try:
-            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
-        except click.UsageError as e:
-            if type(e).__name__ == "NoArgsIsHelpError":  # `cbctcal` alone: the help, as click shows it
-                e.show()
-                sys.exit(EXIT_USER_ERROR)
-            click.echo(f"cbctcal: error: {e.format_message()}", err=True)
-            if e.ctx is not None:
-                click.echo(f"Try '{e.ctx.command_path} {e.ctx.help_option_names[0]}' for help.", err=True)
-            sys.exit(EXIT_USER_ERROR)
-        except click.ClickException as e:
-            click.echo(f"cbctcal: error: {e.format_message()}", err=True)
-            sys.exit(e.exit_code)
-        except click.Abort:
-            click.echo("cbctcal: interrupted", err=True)
-            sys.exit(130)
-        except BrokenPipeError:  # stdout closed early (| head): not an error of ours
-            sys.stderr.close()
-            sys.exit(1)
-        sys.exit(rv if isinstance(rv, int) else 0)
+    """Turns user errors into one line on stderr and exit code 2; no traceback."""
 
     def parse_args(self, ctx, args):
         from .io import set_command_line
@@ -126,54 +96,18 @@ class _Group(click.Group):
         return super().parse_args(ctx, args)
 
     def invoke(self, ctx):
-        with _terminate_on_signals():
-            try:
-                return super().invoke(ctx)
-            except CbctcalError as e:
-                click.echo(f"cbctcal: error: {_printable(e)}", err=True)
-                ctx.exit(EXIT_USER_ERROR)
-            except OSError as e:  # a file we could not read or write
-                where = f": {e.filename}" if getattr(e, "filename", None) else ""
-                click.echo(f"cbctcal: error: {_printable(e.strerror or e)}{_printable(where)}", err=True)
-                ctx.exit(EXIT_USER_ERROR)
-            except KeyboardInterrupt:
-                click.echo("cbctcal: interrupted", err=True)
-                ctx.exit(130)
-            except Terminated as e:
-                import signal
-
-                click.echo(f"cbctcal: terminated by {signal.Signals(e.signum).name}", err=True)
-                ctx.exit(128 + e.signum)
-
-
-def _printable(x) -> str:
-    """Text safe to print: characters that are not UTF-8 (from file names) shown as escapes."""
-    return str(x).encode("utf-8", "backslashreplace").decode("utf-8")
-
-
-@contextmanager
-def _terminate_on_signals():
-    """While a command runs, SIGTERM and SIGHUP raise :class:`Terminated` (in the main thread only;
-    elsewhere, as under a test runner's worker thread, nothing changes)."""
-    import signal
-    import threading
-
-    sigs = [s for s in (getattr(signal, "SIGTERM", None), getattr(signal, "SIGHUP", None)) if s is not None]
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        for s in sigs:  # one is enough: let the cleanup run undisturbed
-            signal.signal(s, signal.SIG_IGN)
-        raise Terminated(signum)
-
-    old = {s: signal.signal(s, handler) for s in sigs}
-    try:
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+        try:
+            return super().invoke(ctx)
+        except CbctcalError as e:
+            click.echo(f"cbctcal: error: {e}", err=True)
+            ctx.exit(EXIT_USER_ERROR)
+        except OSError as e:  # a file we could not read or write
+            where = f": {e.filename}" if getattr(e, "filename", None) else ""
+            click.echo(f"cbctcal: error: {e.strerror or e}{where}", err=True)
+            ctx.exit(EXIT_USER_ERROR)
+        except KeyboardInterrupt:
+            click.echo("cbctcal: interrupted", err=True)
+            ctx.exit(130)
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
@@ -198,36 +132,35 @@ def main():
 @main.command()
 @click.option("--phantom", default="cho24", show_default=True,
               help="Phantom by name (a file in phantoms/) or path to a phantom .json file.")
-@click.option("--views", default=360, show_default=True, type=Finite(1, 100000, integer=True), help="Number of projections.")
-@click.option("--arc", default=360.0, show_default=True, type=Finite(0, 720, lo_open=True), help="Scan arc, degrees.")
-@click.option("--start", "start_deg", default=0.0, show_default=True, type=Finite(-ANGLE_MAX_DEG, ANGLE_MAX_DEG),
-              help="First gantry angle, degrees.")
+@click.option("--views", default=360, show_default=True, type=click.IntRange(1, 100000), help="Number of projections.")
+@click.option("--arc", default=360.0, show_default=True, type=float, help="Scan arc, degrees.")
+@click.option("--start", "start_deg", default=0.0, show_default=True, type=float, help="First gantry angle, degrees.")
 @click.option("--direction", type=click.Choice(["cw", "ccw"]), default="ccw", show_default=True,
               help="ccw: gantry angle increasing (RTK sense); cw: decreasing.")
-@click.option("--sid", default=1000.0, show_default=True, type=Finite(1, LENGTH_MAX_MM), help="Source to isocentre, mm.")
-@click.option("--sdd", default=1536.0, show_default=True, type=Finite(1, LENGTH_MAX_MM), help="Source to detector, mm.")
-@click.option("--cols", default=512, show_default=True, type=Finite(8, 8192, integer=True), help="Detector columns (u).")
-@click.option("--rows", default=512, show_default=True, type=Finite(8, 8192, integer=True), help="Detector rows (v).")
-@click.option("--pitch", default=0.8, show_default=True, type=Finite(1e-3, 100), help="Pixel pitch, mm.")
-@click.option("--lateral-offset", default=0.0, show_default=True, type=Finite(-1e4, 1e4),
+@click.option("--sid", default=1000.0, show_default=True, type=click.FloatRange(min=1), help="Source to isocentre, mm.")
+@click.option("--sdd", default=1536.0, show_default=True, type=click.FloatRange(min=1), help="Source to detector, mm.")
+@click.option("--cols", default=512, show_default=True, type=click.IntRange(8, 8192), help="Detector columns (u).")
+@click.option("--rows", default=512, show_default=True, type=click.IntRange(8, 8192), help="Detector rows (v).")
+@click.option("--pitch", default=0.8, show_default=True, type=click.FloatRange(min=1e-3), help="Pixel pitch, mm.")
+@click.option("--lateral-offset", default=0.0, show_default=True, type=float,
               help="Panel shift along u for a half-fan scan, mm (RTK ProjectionOffsetX).")
 @click.option("--flexmap", default="linac", show_default=True,
               help="Flexmap preset ('linac', 'carm', 'none') or a JSON file of channel terms (docs/GEOMETRY.md).")
-@click.option("--flex-scale", default=1.0, show_default=True, type=Finite(0, 100), help="Scale every flexmap amplitude.")
-@click.option("--phantom-offset", nargs=3, type=Finite(-1e4, 1e4), default=None, metavar="X Y Z",
+@click.option("--flex-scale", default=1.0, show_default=True, type=float, help="Scale every flexmap amplitude.")
+@click.option("--phantom-offset", nargs=3, type=float, default=None, metavar="X Y Z",
               help="Phantom centre in the fixed frame, mm (overrides the phantom file's pose).")
-@click.option("--phantom-tilt", nargs=3, type=Finite(-360, 360), default=None, metavar="TX TY TZ",
+@click.option("--phantom-tilt", nargs=3, type=float, default=None, metavar="TX TY TZ",
               help="Phantom tilt about the fixed x, y, z axes, degrees (overrides the file's pose).")
-@click.option("--i0", default=1e5, show_default=True, type=Finite(1.0, I0_MAX),
+@click.option("--i0", default=1e5, show_default=True, type=click.FloatRange(min=1.0),
               help="Bare-beam photons per pixel: intensity scale and dose.")
 @click.option("--no-noise", is_flag=True, help="Write expected values (no Poisson noise).")
 @click.option("--kind", type=click.Choice(["intensity", "line-integral"]), default="intensity", show_default=True,
               help="Write intensities (counts) or line integrals -ln(I/I0).")
-@click.option("--blur", default=0.0, show_default=True, type=Finite(0),
+@click.option("--blur", default=0.0, show_default=True, type=click.FloatRange(min=0),
               help="Gaussian detector blur, standard deviation in pixels.")
-@click.option("--supersample", default=8, show_default=True, type=Finite(1, 32, integer=True),
+@click.option("--supersample", default=8, show_default=True, type=click.IntRange(1, 32),
               help="Rays per pixel side over BB shadows.")
-@click.option("--seed", default=0, show_default=True, type=Finite(0, 2 ** 63 - 1, integer=True), help="Seed for noise and jitter.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Seed for noise and jitter.")
 @common_options
 def simulate(phantom, views, arc, start_deg, direction, sid, sdd, cols, rows, pitch, lateral_offset, flexmap,
              flex_scale, phantom_offset, phantom_tilt, i0, no_noise, kind, blur, supersample, seed,
@@ -244,10 +177,8 @@ def simulate(phantom, views, arc, start_deg, direction, sid, sdd, cols, rows, pi
     """
     from .geometry import Detector, circular_orbit
     from .phantom import Pose, load_phantom
-    from .io import check_outputs
     from .simulate import SimulationSettings, simulate_scan
 
-    check_outputs([output], [phantom, flexmap], force)
     ph = load_phantom(phantom)
     if phantom_offset is not None or phantom_tilt is not None:
         ph = ph.with_pose(Pose(tuple(phantom_offset or ph.pose.offset), tuple(phantom_tilt or ph.pose.tilt_deg)))
@@ -296,10 +227,10 @@ def info(file, as_json, quiet):
                    "errors; cho: closed form only; dlt: normalised DLT; smooth: whole orbit as Fourier series "
                    "in gantry angle (order by cross-validation; steps and deviating views detected); "
                    "single-bb: detector shifts from one BB (Fahrig & Holdsworth 2000), for comparison.")
-@click.option("--bb", type=Finite(0, 100000, integer=True), default=None, help="BB index for single-bb (default: nearest the isocentre).")
-@click.option("--max-rms", default=1.0, show_default=True, type=Finite(0, 1e6),
+@click.option("--bb", type=int, default=None, help="BB index for single-bb (default: nearest the isocentre).")
+@click.option("--max-rms", default=1.0, show_default=True, type=click.FloatRange(min=0),
               help="Flag a view whose BB residual RMS exceeds this, px.")
-@click.option("--max-chi2", default=25.0, show_default=True, type=Finite(0, 1e12),
+@click.option("--max-chi2", default=25.0, show_default=True, type=click.FloatRange(min=0),
               help="Flag a view whose reduced chi-square (residual/sigma) exceeds this.")
 @click.option("--no-robust", is_flag=True, help="Plain least squares (no Huber down-weighting of outlier BBs).")
 @click.option("--no-subpixel-bias", is_flag=True,
@@ -312,15 +243,13 @@ def info(file, as_json, quiet):
               help="Also measure the phantom: joint bundle adjustment of every view and the 3-D BB positions "
                    "(gauge: the phantom's centroid and orientation, scale from the ring separation or "
                    "--known-distance). For home-made or knocked phantoms. See docs/CALIBRATE.md.")
-@click.option("--known-distance", nargs=3, default=None, metavar="I J MM",
-              type=(Finite(0, 100000, integer=True), Finite(0, 100000, integer=True),
-                    Finite(0, LENGTH_MAX_MM, lo_open=True)),
+@click.option("--known-distance", nargs=3, type=(int, int, float), default=None, metavar="I J MM",
               help="With --refine-phantom: the scale from the distance between BBs I and J, mm (e.g. measured "
                    "with calipers) instead of the nominal ring separation.")
-@click.option("--max-filled-fraction", default=0.05, show_default=True, type=Finite(0, 1),
+@click.option("--max-filled-fraction", default=0.05, show_default=True, type=click.FloatRange(0, 1),
               help="The calibration is incomplete (exit 1) if more than this fraction of the views had to be "
                    "filled from their neighbours.")
-@click.option("--max-gap", "max_gap_deg", default=10.0, show_default=True, type=Finite(0, 360),
+@click.option("--max-gap", "max_gap_deg", default=10.0, show_default=True, type=click.FloatRange(min=0),
               help="... or if a gantry arc wider than this (deg) has no measured view.")
 @common_options
 @click.pass_context
@@ -345,10 +274,10 @@ def calibrate(ctx, bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bi
       cbctcal calibrate bbs.h5 --refine-phantom -o flexmap.h5 && cbctcal phantom measure flexmap.h5 -o mine.json
     """
     from .calibrate import calibrate_file
-    from .io import check_outputs, read_bbs
+    from .io import check_output, read_bbs
     from .phantom import load_phantom
 
-    check_outputs([output], [bbs, phantom], force)
+    check_output(output, force)
     extra = {}
     if phantom:
         extra["phantom"] = load_phantom(phantom)
@@ -404,17 +333,17 @@ def _calibration_table(res) -> None:
 @click.argument("scan", type=click.Path(path_type=Path))
 @click.option("--phantom", default=None,
               help="Phantom by name or .json path, overriding the one stored in the scan (e.g. for a real scan).")
-@click.option("--min-found", default=12, show_default=True, type=Finite(0, 100000, integer=True),
+@click.option("--min-found", default=12, show_default=True, type=click.IntRange(0),
               help="A view needs this many ring BBs to be usable for calibration (view_ok).")
-@click.option("--min-per-ring", default=5, show_default=True, type=Finite(0, 100000, integer=True),
+@click.option("--min-per-ring", default=5, show_default=True, type=click.IntRange(0),
               help="... and at least this many in every ring.")
-@click.option("--max-shift", default=None, type=Finite(1, 1e5),
+@click.option("--max-shift", default=None, type=click.FloatRange(min=1),
               help="Largest shift between the nominal and the actual projection searched, px "
                    "[default: 25 % of the smaller detector side].")
-@click.option("--max-offset", default=0.6, show_default=True, type=Finite(0, 1e5, lo_open=True),
+@click.option("--max-offset", default=0.6, show_default=True, type=click.FloatRange(min=0, min_open=True),
               help="Reject a centre farther than this from a projection fitted to the other BBs, px. Raise it "
                    "(e.g. 2.5) with --max-moved for a phantom whose BBs are off its file (before --refine-phantom).")
-@click.option("--max-moved", default=1.0, show_default=True, type=Finite(0, 1e5, lo_open=True),
+@click.option("--max-moved", default=1.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
               help="Reject a centre that moved farther than this from the matched model's prediction, px.")
 @common_options
 def detect(scan, phantom, min_found, min_per_ring, max_shift, max_offset, max_moved, output, force, quiet, as_json):
@@ -436,10 +365,10 @@ def detect(scan, phantom, min_found, min_per_ring, max_shift, max_offset, max_mo
       cbctcal detect scan.h5 -o bbs.h5 --json | jq .status_counts
     """
     from .detect import DetectSettings, detect_scan, summarise
-    from .io import check_outputs, read_scan_info, write_bbs
+    from .io import check_output, read_scan_info, write_bbs
     from .phantom import load_phantom
 
-    check_outputs([output], [scan, phantom], force)
+    check_output(output, force)
     info = read_scan_info(scan)
     ph = load_phantom(phantom) if phantom else None
     settings = DetectSettings(min_found=min_found, min_per_ring=min_per_ring, max_shift=max_shift,
@@ -464,16 +393,15 @@ def detect(scan, phantom, min_found, min_per_ring, max_shift, max_offset, max_mo
 @click.argument("scan", type=click.Path(path_type=Path))
 @click.option("--geometry", default="nominal", show_default=True,
               help="'nominal' (the scan's own orbit), 'true' (a simulated scan's truth) or a FLEXMAP.h5 from calibrate.")
-@click.option("--size", nargs=3, type=Finite(1, 4096, integer=True), default=None, metavar="NX NY NZ",
+@click.option("--size", nargs=3, type=click.IntRange(1, 4096), default=None, metavar="NX NY NZ",
               help="Volume size in voxels along x, y (rotation axis), z. Default: the field of view.")
-@click.option("--voxel", type=Finite(1e-3, 1000), default=None,
+@click.option("--voxel", type=click.FloatRange(min=1e-3), default=None,
               help="Voxel size, mm. Default: detector pitch at the isocentre.")
-@click.option("--center", nargs=3, type=Finite(-1e10, 1e10), default=(0.0, 0.0, 0.0), show_default=True,
-              metavar="X Y Z",
+@click.option("--center", nargs=3, type=float, default=(0.0, 0.0, 0.0), show_default=True, metavar="X Y Z",
               help="Volume centre, mm.")
 @click.option("--window", type=click.Choice(["ram-lak", "shepp-logan", "cosine", "hann"]), default="ram-lak",
               show_default=True, help="Apodisation window of the ramp filter.")
-@click.option("--chunk", type=Finite(1, 1024, integer=True), default=16, show_default=True,
+@click.option("--chunk", type=click.IntRange(1, 1024), default=16, show_default=True,
               help="Views read from the file and backprojected at a time.")
 @click.option("--tiff", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the axial slices as a float32 TIFF stack.")
@@ -489,25 +417,13 @@ def reconstruct(scan, geometry, size, voxel, center, window, chunk, tiff, output
       cbctcal reconstruct scan.h5 --geometry nominal -o vol_nominal.h5
       cbctcal reconstruct scan.h5 --geometry flexmap.h5 --size 256 256 256 --voxel 0.5 -o vol.h5
     """
-    from .io import check_outputs, read_scan_info
+    from .io import read_scan_info
     from .reconstruct import reconstruct_to_file
 
-    check_outputs([output, tiff], [scan, geometry], force)
     with progress_bar(read_scan_info(scan).n_views, "reconstruct", quiet or as_json) as adv:
         summary = reconstruct_to_file(scan, output, geometry=geometry, size=size, voxel=voxel, center=center,
                                       window=window, chunk=chunk, tiff=tiff, force=force, progress=adv)
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal reconstruct -> {output}")
-
-
-def _import_inputs(paths, fmt: str) -> list:
-    """The files `import` will read from FILES (folders expanded), for the output check; as given
-    when they cannot be expanded (the importer then says why)."""
-    from .importers import expand_inputs
-
-    try:
-        return expand_inputs(list(paths), fmt) if paths else []
-    except CbctcalError:
-        return list(paths)
 
 
 def _load_flex(spec: str):
@@ -521,25 +437,25 @@ def _load_flex(spec: str):
 @main.command(name="import")
 @click.argument("files", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--phantom", required=True, help="The phantom scanned: a name (file in phantoms/) or a .json path.")
-@click.option("--phantom-offset", nargs=3, type=Finite(-1e4, 1e4), default=None, metavar="X Y Z",
+@click.option("--phantom-offset", nargs=3, type=float, default=None, metavar="X Y Z",
               help="Phantom centre in the fixed frame, mm (overrides the phantom file's pose).")
-@click.option("--phantom-tilt", nargs=3, type=Finite(-360, 360), default=None, metavar="TX TY TZ",
+@click.option("--phantom-tilt", nargs=3, type=float, default=None, metavar="TX TY TZ",
               help="Phantom tilt about the fixed x, y, z axes, degrees (overrides the file's pose).")
 @click.option("--format", "fmt", type=click.Choice(["auto", "tiff", "raw", "his"]), default="auto", show_default=True,
               help="Input format; auto: by extension (.tif/.tiff, .his), else by content, else raw.")
-@click.option("--raw-shape", nargs=2, type=Finite(1, 1 << 20, integer=True), default=None, metavar="ROWS COLS",
+@click.option("--raw-shape", nargs=2, type=click.IntRange(1), default=None, metavar="ROWS COLS",
               help="Raw files: frame size (rows x columns).")
 @click.option("--raw-dtype", type=click.Choice(["uint8", "uint16", "int16", "uint32", "int32", "float32", "float64"]),
               default="uint16", show_default=True, help="Raw files: pixel type.")
 @click.option("--raw-endian", type=click.Choice(["little", "big"]), default="little", show_default=True,
               help="Raw files: byte order.")
-@click.option("--raw-header", type=Finite(0, 1 << 62, integer=True), default=0, show_default=True,
+@click.option("--raw-header", type=click.IntRange(0), default=0, show_default=True,
               help="Raw files: bytes to skip at the start of each file.")
-@click.option("--raw-frame-header", type=Finite(0, 1 << 62, integer=True), default=0, show_default=True,
+@click.option("--raw-frame-header", type=click.IntRange(0), default=0, show_default=True,
               help="Raw files: bytes to skip before every frame (a per-frame header).")
 @click.option("--kind", type=click.Choice(["intensity", "line-integral"]), default="intensity", show_default=True,
               help="What the files hold: detector counts, or line integrals -ln(I/I0).")
-@click.option("--i0", type=Finite(0, I0_MAX, lo_open=True), default=None,
+@click.option("--i0", type=float, default=None,
               help="Bare-beam counts per pixel (intensity). Default with --flat: median(flat - dark).")
 @click.option("--dark", multiple=True, type=click.Path(path_type=Path),
               help="Dark field file(s) or folder, same format; frames are averaged. Repeatable.")
@@ -547,24 +463,22 @@ def _load_flex(spec: str):
               help="Flat (bare-beam) field file(s) or folder, same format; frames are averaged. Repeatable.")
 @click.option("--flip-rows", is_flag=True, help="Reverse the row order (so that row 0 is at the top, world +y down).")
 @click.option("--flip-cols", is_flag=True, help="Reverse the column order.")
-@click.option("--pitch", type=Finite(1e-4, 100), required=True,
+@click.option("--pitch", type=click.FloatRange(min=1e-4), required=True,
               help="Pixel pitch (RTK projection spacing), mm.")
-@click.option("--pitch-v", type=Finite(1e-4, 100), default=None, help="Row pitch if it differs, mm.")
-@click.option("--origin", nargs=2, type=Finite(-LENGTH_MAX_MM, LENGTH_MAX_MM), default=None, metavar="U V",
+@click.option("--pitch-v", type=click.FloatRange(min=1e-4), default=None, help="Row pitch if it differs, mm.")
+@click.option("--origin", nargs=2, type=float, default=None, metavar="U V",
               help="RTK projection origin: detector coordinate of pixel (0, 0), mm. Default: panel centred on (0, 0).")
 @click.option("--rtk-geometry", type=click.Path(path_type=Path), default=None,
               help="Nominal geometry from an RTK ThreeDCircularProjectionGeometry XML file (instead of the flags below).")
-@click.option("--sid", type=Finite(1, LENGTH_MAX_MM), default=None, help="Source to isocentre, mm.")
-@click.option("--sdd", type=Finite(1, LENGTH_MAX_MM), default=None, help="Source to detector, mm.")
-@click.option("--start", "start_deg", type=Finite(-ANGLE_MAX_DEG, ANGLE_MAX_DEG), default=0.0, show_default=True,
-              help="First gantry angle, degrees.")
-@click.option("--step", "step_deg", type=Finite(-360, 360), default=None, help="Gantry step per projection, degrees [default: 360/N].")
+@click.option("--sid", type=click.FloatRange(min=1), default=None, help="Source to isocentre, mm.")
+@click.option("--sdd", type=click.FloatRange(min=1), default=None, help="Source to detector, mm.")
+@click.option("--start", "start_deg", type=float, default=0.0, show_default=True, help="First gantry angle, degrees.")
+@click.option("--step", "step_deg", type=float, default=None, help="Gantry step per projection, degrees [default: 360/N].")
 @click.option("--angles", "angles_file", type=click.Path(path_type=Path), default=None,
               help="Text file of gantry angles, degrees, one per projection (overrides --start/--step).")
 @click.option("--direction", type=click.Choice(["ccw", "cw"]), default="ccw", show_default=True,
               help="ccw: gantry angle increasing (RTK sense); cw: decreasing.")
-@click.option("--detector-offset", nargs=2, type=Finite(-1e4, 1e4), default=(0.0, 0.0), show_default=True,
-              metavar="DX DY",
+@click.option("--detector-offset", nargs=2, type=float, default=(0.0, 0.0), show_default=True, metavar="DX DY",
               help="Panel offset, mm (RTK ProjectionOffsetX/Y; DX for a half-fan scan).")
 @common_options
 def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dtype, raw_endian, raw_header,
@@ -591,10 +505,6 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
     if rtk_geometry is not None and (sid is not None or sdd is not None or angles_file is not None
                                      or step_deg is not None or start_deg != 0.0 or any(detector_offset)):
         raise CbctcalError("--rtk-geometry gives the whole orbit; drop --sid/--sdd/--start/--step/--angles/--detector-offset")
-    from .io import check_outputs
-
-    check_outputs([output], [*_import_inputs(files, fmt), *_import_inputs(dark, fmt), *_import_inputs(flat, fmt),
-                             rtk_geometry, angles_file, phantom], force)
     ph = load_phantom(phantom)
     if phantom_offset is not None or phantom_tilt is not None:
         ph = ph.with_pose(Pose(tuple(phantom_offset or ph.pose.offset), tuple(phantom_tilt or ph.pose.tilt_deg)))
@@ -620,11 +530,8 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
                    "matrices: 3x4 per view (.npy + .txt); csv: the 9 parameters and physical quantities per view.")
 @click.option("--matrix-units", type=click.Choice(["px", "mm"]), default="px", show_default=True,
               help="matrices: to pixel indices (as in cbctcal files) or to detector mm (RTK's GetMatrix).")
-@click.option("--allow-filled", is_flag=True,
-              help="Export a flexmap with views filled from their neighbours (estimates, not measurements); "
-                   "CSV, matrices and ASTRA text, the RTK comment and TIGRE's meta then name them.")
 @common_options
-def export_(flexmap, fmt, matrix_units, allow_filled, output, force, quiet, as_json):
+def export_(flexmap, fmt, matrix_units, output, force, quiet, as_json):
     """Write a calibrated geometry (a flexmap file, or a scan's nominal one) for other software.
 
     Two-file formats write OUT's stem with both suffixes (-o geo gives geo.npy and geo.txt).
@@ -637,53 +544,39 @@ def export_(flexmap, fmt, matrix_units, allow_filled, output, force, quiet, as_j
       cbctcal export flexmap.h5 --format astra -o astra_vectors
       cbctcal export flexmap.h5 --format csv -o flexmap.csv
     """
-    from .export import export, output_paths
-    from .io import check_outputs
+    from .export import export
 
-    check_outputs(output_paths(fmt, output), [flexmap], force)
-    summary = export(flexmap, fmt, output, force=force, matrix_units=matrix_units, allow_filled=allow_filled)
+    summary = export(flexmap, fmt, output, force=force, matrix_units=matrix_units)
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal export ({fmt})")
-    if summary["views_filled"] and not as_json:
-        click.echo(f"cbctcal: warning: {summary['views_filled']} views filled from neighbours exported "
-                   f"(views {summary['filled_views']}): estimates, not measurements", err=True)
 
 
 @main.command(name="compare")
 @click.argument("baseline", type=click.Path(path_type=Path))
 @click.argument("tonight", type=click.Path(path_type=Path))
-@click.option("--tol-mm", default=0.5, show_default=True, type=Finite(0, 1e4, lo_open=True),
+@click.option("--tol-mm", default=0.5, show_default=True, type=click.FloatRange(min=0, min_open=True),
               help="Tolerance for positions and the reprojection shift at the isocentre, mm.")
-@click.option("--tol-deg", default=0.1, show_default=True, type=Finite(0, 360, lo_open=True),
+@click.option("--tol-deg", default=0.1, show_default=True, type=click.FloatRange(min=0, min_open=True),
               help="Tolerance for angles, degrees.")
-@click.option("--smooth", "smooth_deg", default=15.0, show_default=True, type=Finite(0, 360),
+@click.option("--smooth", "smooth_deg", default=15.0, show_default=True, type=click.FloatRange(min=0),
               help="Moving-average window over gantry angle for the per-quantity drift, degrees (0: none).")
 @click.option("--no-align", is_flag=True,
               help="Do not align tonight's orbit rigidly to the baseline (only if the phantom sits in a fixed mount).")
 @click.option("--strict", is_flag=True,
               help="Let every quantity decide the verdict, the poorly determined along-beam ones and RTK parameters too.")
-@click.option("--max-filled-fraction", default=0.05, show_default=True, type=click.FloatRange(0, 1),
-              help="Fail if more than this fraction of either flexmap's views was filled from neighbours "
-                   "(not measured: never compared).")
-@click.option("--max-gap", "max_gap_deg", default=10.0, show_default=True, type=click.FloatRange(min=0),
-              help="Fail if either flexmap has a gantry arc wider than this (deg) without a measured view.")
 @click.option("--table", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the per-view drift (raw and smoothed) as CSV.")
 @click.option("--force", is_flag=True, help="Overwrite an existing --table file.")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing; the exit code says it.")
 @click.option("--json", "as_json", is_flag=True, help="Print the verdict and every check as JSON on stdout.")
 @click.pass_context
-def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, strict, max_filled_fraction, max_gap_deg,
-             table, force, quiet, as_json):
+def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, strict, table, force, quiet, as_json):
     """Has the machine drifted? Compare tonight's flexmap with a baseline flexmap.
 
     The baseline is interpolated at tonight's gantry angles, tonight's orbit is aligned rigidly
     to it (phantom placement), then held-out points are reprojected with both (shift in mm at the
     isocentre) and every quantity's drift is checked per gantry angle against the tolerances.
-    Views filled from neighbours are not measured: never compared, and their share and largest
-    gap are checks of their own. Flexmaps from different panels (pitch, size) are compared in mm.
 
-    Exit status: 0 within tolerance, 1 drift (or too few views measured), 2 error (unreadable or
-    incomparable input).
+    Exit status: 0 within tolerance, 1 drift, 2 error (unreadable or incomparable input).
 
     \b
     Example:
@@ -691,12 +584,12 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
       cbctcal compare baseline.h5 tonight.h5 --json --table drift.csv > verdict.json
     """
     from .compare import compare_flexmaps, write_drift_table
-    from .io import check_outputs
+    from .io import check_output
 
-    check_outputs([table], [baseline, tonight], force)
+    if table is not None:
+        check_output(table, force)
     c = compare_flexmaps(baseline, tonight, tol_mm=tol_mm, tol_deg=tol_deg, smooth_deg=smooth_deg,
-                         align=not no_align, strict=strict, max_filled_fraction=max_filled_fraction,
-                         max_gap_deg=max_gap_deg)
+                         align=not no_align, strict=strict)
     if table is not None:
         write_drift_table(table, c, force=force)
     s = c.summary
@@ -711,9 +604,8 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
             t.add_column(col)
         for ch in s["checks"]:
             verdict = ("PASS" if ch["passed"] else "FAIL") if ch["gating"] else ("ok" if ch["passed"] else "over (info)")
-            at = ch["at_gantry_deg"]
             t.add_row(ch["name"], f"{ch['value']:.3g} {ch['units']}", f"{ch['tolerance']:g} {ch['units']}",
-                      f"{at:.1f} deg" if at is not None and at == at else "-", verdict)
+                      f"{ch['at_gantry_deg']:.1f} deg", verdict)
         Console().print(t)
         al = s["alignment"]
         if al.get("applied"):
@@ -739,9 +631,9 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
               help="The JSON written by cbctcal qa: its measurements and MTF.")
 @click.option("--png-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Folder for the PNG figures [default: <output stem>_figures beside the HTML].")
-@click.option("--tol-mm", default=0.5, show_default=True, type=Finite(0, 1e4, lo_open=True),
+@click.option("--tol-mm", default=0.5, show_default=True, type=click.FloatRange(min=0, min_open=True),
               help="Drift tolerance for positions, mm (with --baseline).")
-@click.option("--tol-deg", default=0.1, show_default=True, type=Finite(0, 360, lo_open=True),
+@click.option("--tol-deg", default=0.1, show_default=True, type=click.FloatRange(min=0, min_open=True),
               help="Drift tolerance for angles, degrees (with --baseline).")
 @common_options
 def report_(flexmap, bbs, baseline, scan, volume, qa_json, png_dir, tol_mm, tol_deg, output, force, quiet, as_json):
@@ -765,10 +657,8 @@ def report_(flexmap, bbs, baseline, scan, volume, qa_json, png_dir, tol_mm, tol_
       cbctcal report --bbs bbs.h5 -o detect.html
       cbctcal report tonight.h5 --bbs bbs.h5 --baseline baseline.h5 --volume vol.h5 --qa qa.json -o qa.html
     """
-    from .io import check_outputs
     from .report import write_report
 
-    check_outputs([output], [flexmap, bbs, baseline, scan, volume, qa_json], force)
     summary = write_report(flexmap, output, baseline=baseline, scan=scan, volume=volume, qa=qa_json, bbs=bbs,
                            png_dir=png_dir, force=force, compare_kw={"tol_mm": tol_mm, "tol_deg": tol_deg})
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal report -> {output}")
@@ -788,7 +678,7 @@ def phantom_group():
 
 @phantom_group.command(name="measure")
 @click.argument("flexmaps", nargs=-1, required=True, type=click.Path(path_type=Path), metavar="FLEXMAP...")
-@click.option("--tol", "tol_mm", default=0.05, show_default=True, type=Finite(0, 1000, lo_open=True),
+@click.option("--tol", "tol_mm", default=0.05, show_default=True, type=float,
               help="With several FLEXMAPs: refuse if a BB of one scan is further than this (mm, and 4 sigma) "
                    "from the pooled position (the phantom changed between the scans).")
 @common_options
@@ -811,10 +701,8 @@ def phantom_measure(flexmaps, tol_mm, output, force, quiet, as_json):
       cbctcal calibrate bbs_next_week.h5 --phantom my-phantom.json -o flexmap2.h5
       cbctcal phantom measure night-*.h5 -o my-phantom.json   # pooled over the nightly scans
     """
-    from .io import check_outputs
     from .phantom_measure import write_measured_phantom
 
-    check_outputs([output], flexmaps, force)
     summary = write_measured_phantom(list(flexmaps), output, force=force, tol_mm=tol_mm)
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal phantom measure -> {output}")
 
@@ -822,7 +710,7 @@ def phantom_measure(flexmaps, tol_mm, output, force, quiet, as_json):
 @phantom_group.command(name="diff")
 @click.argument("a")
 @click.argument("b")
-@click.option("--tol", "tol_mm", default=0.05, show_default=True, type=Finite(0, 1000, lo_open=True),
+@click.option("--tol", "tol_mm", default=0.05, show_default=True, type=float,
               help="A BB moved if its displacement exceeds this (mm) and 3 sigma of the files' uncertainties.")
 @click.option("--json", "as_json", is_flag=True, help="Print a machine-readable summary on stdout.")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing; the exit status says (1 if a BB moved).")
@@ -864,7 +752,7 @@ def _tolerance_options(f):
     from .tolerances import TOLERANCES
 
     for name, (_, kind, units, what) in reversed(list(TOLERANCES.items())):
-        f = click.option(f"--{name.replace('_', '-')}", name, type=Finite(0, 1e6), default=None,
+        f = click.option(f"--{name.replace('_', '-')}", name, type=click.FloatRange(min=0), default=None,
                          help=f"Fail if the {what} is {'above' if kind == 'max' else 'below'} this"
                               f"{'' if units == '1' else ', ' + units}.")(f)
     return f
@@ -876,18 +764,17 @@ def _tolerance_options(f):
               help="JSON or TOML file of tolerances named as the flags (fwhm_max = 0.8, ...); flags override it.")
 @_tolerance_options
 @click.option("--phantom", default=None, help="Phantom by name or .json path, instead of the one stored in the volume.")
-@click.option("--wire", "wire_index", default=0, show_default=True, type=Finite(0, 1000, integer=True),
+@click.option("--wire", "wire_index", default=0, show_default=True, type=click.IntRange(0),
               help="Which wire of the phantom to measure.")
-@click.option("--patch-radius", default=4.0, show_default=True, type=Finite(0, 1000, lo_open=True),
+@click.option("--patch-radius", default=4.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
               help="Radius of the disc the wire's 2-D Gaussian is fitted on, mm.")
-@click.option("--noise-inner", default=2.5, show_default=True, type=Finite(0, 1000, lo_open=True),
+@click.option("--noise-inner", default=2.5, show_default=True, type=click.FloatRange(min=0, min_open=True),
               help="Background noise (CNR) from the annulus between this radius and the patch radius, mm.")
-@click.option("--search-radius", default=8.0, show_default=True, type=Finite(0, 1000, lo_open=True),
+@click.option("--search-radius", default=8.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
               help="Look for the wire this far from where the phantom (after the BBs' rigid fit) puts it, mm.")
-@click.option("--bb-search-radius", default=8.0, show_default=True, type=Finite(0, 1000, lo_open=True),
+@click.option("--bb-search-radius", default=8.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
               help="Look for each BB this far from its model position, mm.")
 @click.option("--contrast-reference", default="auto", show_default=True,
-              type=FiniteOr(("auto", "local"), Finite(0, 100, lo_open=True)),
               help="Denominator of the contrast: 'auto' (the local background, or water if the wire is in air), "
                    "'local', or an attenuation in 1/mm.")
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), default=None,
@@ -915,11 +802,12 @@ def qa(ctx, volumes, tol_file, phantom, wire_index, patch_radius, noise_inner, s
       cbctcal qa vol.h5 --fwhm-max 0.8 --bb-error-max 0.5 --json > qa.json
       cbctcal qa vol.h5 --tolerances nightly.toml -o qa.json -q || echo "QA failed"
     """
-    from .io import check_outputs
+    from .io import check_output
     from .phantom import load_phantom
     from .qa import QAError, QASettings, Tolerances, qa_volume, write_report
 
-    check_outputs([output], [*volumes, tol_file, phantom], force)
+    if output is not None:
+        check_output(output, force)
     tol = Tolerances.from_file(tol_file) if tol_file is not None else Tolerances()
     tol = tol.merged(**tol_flags)
     cref = contrast_reference
@@ -986,19 +874,19 @@ def _fmt_opt(v) -> str:
 
 
 @main.command(name="experiment")
-@click.option("--views", default=360, show_default=True, type=Finite(8, 100000, integer=True), help="Number of projections.")
-@click.option("--cols", default=512, show_default=True, type=Finite(8, 8192, integer=True), help="Detector columns.")
-@click.option("--rows", default=512, show_default=True, type=Finite(8, 8192, integer=True), help="Detector rows.")
-@click.option("--pitch", default=0.8, show_default=True, type=Finite(1e-3, 100), help="Pixel pitch, mm.")
+@click.option("--views", default=360, show_default=True, type=click.IntRange(8, 100000), help="Number of projections.")
+@click.option("--cols", default=512, show_default=True, type=click.IntRange(8, 8192), help="Detector columns.")
+@click.option("--rows", default=512, show_default=True, type=click.IntRange(8, 8192), help="Detector rows.")
+@click.option("--pitch", default=0.8, show_default=True, type=click.FloatRange(min=1e-3), help="Pixel pitch, mm.")
 @click.option("--flexmap", default="linac", show_default=True,
               help="How source and detector are perturbed during the rotation: a preset ('linac', 'carm') or a "
                    "JSON file of channel terms.")
-@click.option("--flex-scale", default=1.0, show_default=True, type=Finite(0, 100, lo_open=True),
+@click.option("--flex-scale", default=1.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
               help="Scale every flexmap amplitude.")
-@click.option("--i0", default=1e5, show_default=True, type=Finite(1.0, I0_MAX), help="Bare-beam photons per pixel.")
-@click.option("--blur", default=0.0, show_default=True, type=Finite(0), help="Detector blur, px (sigma).")
-@click.option("--seed", default=0, show_default=True, type=Finite(0, 2 ** 63 - 1, integer=True), help="Seed of the scan (noise and flexmap jitter).")
-@click.option("--wire-voxel", default=0.15, show_default=True, type=Finite(0.01, 100),
+@click.option("--i0", default=1e5, show_default=True, type=click.FloatRange(min=1.0), help="Bare-beam photons per pixel.")
+@click.option("--blur", default=0.0, show_default=True, type=click.FloatRange(min=0), help="Detector blur, px (sigma).")
+@click.option("--seed", default=0, show_default=True, type=int, help="Seed of the scan (noise and flexmap jitter).")
+@click.option("--wire-voxel", default=0.15, show_default=True, type=click.FloatRange(min=0.01),
               help="Voxel (x, z) of the wire's region, mm.")
 @click.option("--workdir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Keep the scan, BB file, flexmaps and wire volumes here (default: a temporary folder).")
@@ -1027,9 +915,10 @@ def experiment(ctx, views, cols, rows, pitch, flexmap, flex_scale, i0, blur, see
     import time
 
     from .experiment import Scenario, format_table, run_experiment
-    from .io import check_outputs, write_json
+    from .io import check_output, write_json
 
-    check_outputs([output], [flexmap], force)
+    if output is not None:
+        check_output(output, force)
     sc = Scenario(views=views, cols=cols, rows=rows, pitch=pitch, flexmap=flexmap, flex_scale=flex_scale, i0=i0,
                   blur_px=blur, seed=seed, wire_voxel=wire_voxel)
     t0 = time.perf_counter()
