@@ -566,12 +566,23 @@ class FlexModel:
 
     @classmethod
     def from_dict(cls, d: dict) -> "FlexModel":
-        return cls({k: FlexChannel(**v) for k, v in d.get("channels", {}).items()}, name=d.get("name", "custom"))
+        """From the dict of a flexmap JSON file (or :meth:`to_dict`), checked strictly: unknown keys
+        (``"chanels"``, a misspelt channel) and values that are not finite numbers in range are
+        errors, and ``"channels"`` must be present (docs/GEOMETRY.md, "Flexmap files")."""
+        from .validate import ValidationError, check_schema
+
+        try:
+            check_schema(d, _flex_json_spec(), "flexmap")
+        except ValidationError as e:
+            raise GeometryError(str(e)) from None
+        for k, u in d.get("units", {}).items():
+            if k in FLEX_UNITS and u != FLEX_UNITS[k]:
+                raise GeometryError(f"flexmap.units.{k}: channel {k} is in {FLEX_UNITS[k]}, not {u!r}")
+        return cls({k: FlexChannel(**v) for k, v in d["channels"].items()}, name=d.get("name", "custom"))
 
     @classmethod
     def from_spec(cls, spec: str) -> "FlexModel":
         """A preset name, ``none``, or the path of a JSON file of channel terms (docs/GEOMETRY.md)."""
-        import json
         from pathlib import Path
 
         if spec == "none":
@@ -581,10 +592,31 @@ class FlexModel:
         p = Path(spec)
         if not p.is_file():
             raise GeometryError(f"flexmap {spec!r} is neither a preset ({', '.join(FLEX_PRESETS)}, none) nor a file")
+        from .validate import ValidationError, load_json
+
         try:
-            return cls.from_dict(json.loads(p.read_text()))
-        except (OSError, ValueError, TypeError) as e:
-            raise GeometryError(f"cannot read flexmap file {p}: {e}") from None
+            raw = p.read_bytes()
+        except OSError as e:
+            raise GeometryError(f"cannot read flexmap file {p}: {e.strerror or e}") from None
+        if len(raw) > 1 << 20:
+            raise GeometryError(f"{p}: {len(raw)} bytes is too large for a flexmap file (at most 1 MiB)")
+        try:
+            return cls.from_dict(load_json(raw, "flexmap file"))
+        except (GeometryError, ValidationError) as e:
+            raise GeometryError(f"{p}: {e}") from None
+
+
+def _flex_json_spec():
+    """The schema of a flexmap JSON file: ``name``, ``units`` (as :data:`FLEX_UNITS`) and
+    ``channels``, each channel's ``offset`` and ``jitter`` and up to 32 ``cos``/``sin`` harmonics,
+    mm or degrees, at most 1000 in magnitude (jitter >= 0)."""
+    from .validate import List, Map, Num, Obj, Str
+
+    amp = Num(-1000.0, 1000.0)
+    channel = Obj({"offset": amp, "cos": List(amp, max_len=32), "sin": List(amp, max_len=32),
+                   "jitter": Num(0.0, 1000.0)})
+    return Obj({"name": Str(max_len=500), "units": Map(Str(("mm", "deg")), keys=FLEX_CHANNELS),
+                "channels": Map(channel, keys=FLEX_CHANNELS)}, required=("channels",))
 
 
 #: Presets (DOMAIN.md section 5). "linac": an Elekta XVI-like kV arm, flex up to ~2 mm, in-plane

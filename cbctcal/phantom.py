@@ -25,8 +25,11 @@ from pathlib import Path
 import numpy as np
 
 from .errors import CbctcalError
-
 from .geometry import rot_x, rot_y, rot_z
+from .validate import (
+    ANGLE_MAX_DEG, LENGTH_MAX_MM, AnyJSON, Const, List, Map, Num, Obj, Str, ValidationError, Vec3, check_schema,
+    load_json,
+)
 
 SCHEMA = "cbctcal-phantom"
 SCHEMA_VERSION = 1
@@ -182,15 +185,114 @@ def _mu(materials: dict, name: str) -> float:
     return float(materials[name])
 
 
-def phantom_from_dict(d: dict) -> Phantom:
-    """Build a :class:`Phantom` from a parsed phantom file, checking the schema."""
-    if not isinstance(d, dict) or d.get("schema") != SCHEMA:
+# --------------------------------------------------------------------------------------------
+# The schema (docs/PHANTOM.md, "Schema"): every key known, every value typed and in range
+# --------------------------------------------------------------------------------------------
+
+#: Most BBs per ring, and in a phantom (the overlap check and every BB loop scale with it).
+MAX_PER_RING = 1000
+MAX_BBS = 10000
+_POS = Num(-LENGTH_MAX_MM, LENGTH_MAX_MM)
+_ANG = Num(-ANGLE_MAX_DEG, ANGLE_MAX_DEG)
+_DIAM = Num(0, 1000.0, lo_open=True)        # a BB or a wire, mm
+_SIZE = Num(0, LENGTH_MAX_MM, lo_open=True)  # a ring, tube or length, mm
+_STD = Vec3(0.0, 1000.0)
+_MATERIAL = Str(max_len=200)
+
+_RINGS = Obj({
+    "n_per_ring": Num(1, MAX_PER_RING, integer=True),
+    "ring_diameter": _SIZE,
+    "ring_y": List(_POS, min_len=1, max_len=100),
+    "start_azimuth_deg": _ANG,
+    "ring_azimuth_offset_deg": List(_ANG, max_len=100),
+    "bb_diameter": _DIAM,
+    "bb_material": _MATERIAL,
+}, required=("n_per_ring", "ring_diameter", "ring_y", "bb_diameter"))
+
+_BB = Obj({"position": Vec3(), "diameter": _DIAM, "ring": Num(0, 100000, integer=True),
+           "index": Num(0, 10 ** 9, integer=True), "std_mm": _STD},
+          required=("position", "diameter"))
+
+_MARKER = Obj({"position": Vec3(), "azimuth_deg": _ANG, "radius": Num(0, LENGTH_MAX_MM), "y": _POS,
+               "diameter": _DIAM, "std_mm": _STD}, required=("diameter",))
+
+_AXIS = Vec3(-1e6, 1e6)
+_TUBE = Obj({"outer_diameter": _SIZE, "wall": _SIZE, "length": _SIZE, "center": Vec3(), "axis": _AXIS,
+             "material": _MATERIAL}, required=("outer_diameter", "wall", "length"))
+_WIRE = Obj({"center": Vec3(), "axis": _AXIS, "diameter": _DIAM, "length": _SIZE, "material": _MATERIAL},
+            required=("diameter", "length"))
+
+#: The whole phantom file. ``measured`` is the provenance block ``cbctcal phantom measure`` writes.
+PHANTOM_SPEC = Obj({
+    "schema": Const(SCHEMA), "schema_version": Num(1, 10 ** 6, integer=True), "units": Const("mm"),
+    "name": Str(max_len=500), "description": Str(),
+    "kind": Str(("two-ring", "bb-list")),
+    "rings": _RINGS,
+    "bbs": List(_BB, min_len=1, max_len=MAX_BBS),
+    "bb_material": _MATERIAL,
+    "markers": List(_MARKER, max_len=1000),
+    "tubes": List(_TUBE, max_len=100),
+    "wires": List(_WIRE, max_len=100),
+    "materials": Map(Num(0, 100.0)),
+    "pose": Obj({"offset_mm": Vec3(), "tilt_deg": Vec3(-ANGLE_MAX_DEG, ANGLE_MAX_DEG)}),
+    "fabrication_tolerance_mm": Num(0, 1000.0),
+    "measured": AnyJSON(),
+}, required=("schema", "schema_version", "kind"))
+
+
+def check_phantom_dict(d) -> None:
+    """Validate a parsed phantom file against :data:`PHANTOM_SPEC` and its cross-field rules
+    (the kind's own block, one azimuth offset per ring, a marker's position or its azimuth, radius
+    and y, unique labels); raises :class:`PhantomError` with one line."""
+    if isinstance(d, dict) and d.get("schema") != SCHEMA:
         raise PhantomError(f"not a cbctcal phantom file (expected \"schema\": \"{SCHEMA}\")")
-    ver = d.get("schema_version")
-    if not isinstance(ver, int) or ver > SCHEMA_VERSION or ver < 1:
-        raise PhantomError(f"phantom schema version {ver!r} is not supported (this cbctcal reads 1..{SCHEMA_VERSION})")
-    if d.get("units", "mm") != "mm":
-        raise PhantomError("phantom files are in mm ('units': 'mm')")
+    if isinstance(d, dict) and isinstance(d.get("schema_version"), int) and not isinstance(d["schema_version"], bool) \
+            and d["schema_version"] > SCHEMA_VERSION:
+        raise PhantomError(f"phantom schema version {d['schema_version']!r} is not supported "
+                           f"(this cbctcal reads 1..{SCHEMA_VERSION})")
+    if isinstance(d, dict) and d.get("kind") not in ("two-ring", "bb-list"):
+        raise PhantomError(f"unknown phantom kind {d.get('kind')!r} (expected 'two-ring' or 'bb-list')")
+    try:
+        check_schema(d, PHANTOM_SPEC, "phantom")
+    except ValidationError as e:
+        raise PhantomError(str(e)) from None
+    kind = d["kind"]
+    if kind == "two-ring":
+        if "rings" not in d:
+            raise PhantomError("phantom: a two-ring phantom needs a 'rings' object")
+        if "bbs" in d:
+            raise PhantomError("phantom: 'bbs' belongs to a bb-list phantom, not a two-ring one")
+        r = d["rings"]
+        if "ring_azimuth_offset_deg" in r and len(r["ring_azimuth_offset_deg"]) != len(r["ring_y"]):
+            raise PhantomError("phantom.rings: 'ring_azimuth_offset_deg' needs one value per ring (as 'ring_y')")
+        if r["n_per_ring"] * len(r["ring_y"]) > MAX_BBS:
+            raise PhantomError(f"phantom.rings: {r['n_per_ring']} x {len(r['ring_y'])} BBs, more than {MAX_BBS}")
+        if "bb_material" in d:
+            raise PhantomError("phantom: a two-ring phantom's 'bb_material' goes under 'rings'")
+    else:
+        if "bbs" not in d:
+            raise PhantomError("phantom: a bb-list phantom needs a non-empty 'bbs' list")
+        if "rings" in d:
+            raise PhantomError("phantom: 'rings' belongs to a two-ring phantom, not a bb-list one")
+        seen: dict = {}
+        for i, b in enumerate(d["bbs"]):
+            lab = (b.get("ring", 0), b.get("index", i))
+            if lab in seen:
+                raise PhantomError(f"phantom.bbs[{i}]: label (ring {lab[0]}, index {lab[1]}) is also bbs[{seen[lab]}]'s")
+            seen[lab] = i
+    for i, m in enumerate(d.get("markers", [])):
+        polar = [k for k in ("azimuth_deg", "radius", "y") if k in m]
+        if "position" in m and polar:
+            raise PhantomError(f"phantom.markers[{i}]: give 'position' or 'azimuth_deg', 'radius', 'y', not both")
+        if "position" not in m and len(polar) != 3:
+            raise PhantomError(f"phantom.markers[{i}]: needs 'position', or 'azimuth_deg', 'radius' and 'y'")
+
+
+def phantom_from_dict(d: dict) -> Phantom:
+    """Build a :class:`Phantom` from a parsed phantom file, checking it (:func:`check_phantom_dict`)."""
+    if not isinstance(d, dict):
+        raise PhantomError(f"not a cbctcal phantom file: the document is {type(d).__name__}, not an object")
+    check_phantom_dict(d)
     materials = {**DEFAULT_MU, **d.get("materials", {})}
     kind = d.get("kind")
     pos, dia, lab = [], [], []
@@ -255,10 +357,14 @@ def phantom_from_dict(d: dict) -> Phantom:
                 _vec3(pd.get("tilt_deg", (0, 0, 0)), "pose.tilt_deg"))
     p = np.array(pos, float)
     dd = np.array(dia, float)
-    # Overlapping BBs in 3-D would make the chord model (a sum of spheres) wrong.
-    dist = np.linalg.norm(p[:, None] - p[None], axis=-1) + np.eye(len(p)) * 1e9
-    if np.any(dist < (dd[:, None] + dd[None]) / 2):
-        raise PhantomError("two BBs of the phantom overlap in space")
+    # Overlapping BBs in 3-D would make the chord model (a sum of spheres) wrong. A k-d tree keeps
+    # this O(N log N) in memory and time (a dense N x N distance matrix is not, at MAX_BBS).
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(p).query_pairs(float(dd.max()))
+    for i, j in sorted(pairs):
+        if np.linalg.norm(p[i] - p[j]) < (dd[i] + dd[j]) / 2:
+            raise PhantomError(f"BBs {i} and {j} of the phantom overlap in space")
     return Phantom(str(d.get("name", "unnamed")), p, dd, np.array(lab, int), _mu(materials, bb_mat),
                    tubes, wires, pose, str(d.get("description", "")), d)
 
@@ -278,7 +384,7 @@ def _unit(v, what):
 
 
 def load_phantom(name_or_path: str | Path) -> Phantom:
-    """Load a phantom by name (a file in ``phantoms/``) or by path."""
+    """Load a phantom by name (a file in ``phantoms/``) or by path, strictly (docs/PHANTOM.md, "Schema")."""
     s = str(name_or_path)
     path = Path(s)
     if not path.suffix and not path.exists():
@@ -287,14 +393,24 @@ def load_phantom(name_or_path: str | Path) -> Phantom:
         known = ", ".join(sorted(p.stem for p in PHANTOM_DIR.glob("*.json")))
         raise PhantomError(f"phantom {s!r} not found (a path to a .json file, or one of: {known})")
     try:
-        d = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise PhantomError(f"cannot read phantom file {path}: {e}") from None
-    return phantom_from_dict(d)
+        raw = path.read_bytes()
+    except OSError as e:
+        raise PhantomError(f"cannot read phantom file {path}: {e.strerror or e}") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise PhantomError(f"{path}: {len(raw)} bytes is too large for a phantom file (at most {MAX_FILE_BYTES})")
+    try:
+        return phantom_from_dict(load_json(raw, "phantom file"))
+    except (PhantomError, ValidationError) as e:
+        raise PhantomError(f"{path}: {e}") from None
+
+
+#: A phantom file larger than this is not one (MAX_BBS BBs take ~2 MB).
+MAX_FILE_BYTES = 16 * 1024 * 1024
 
 
 def phantom_from_json(text: str) -> Phantom:
+    """A phantom from its JSON text (as stored in cbctcal files), checked as a phantom file is."""
     try:
-        return phantom_from_dict(json.loads(text))
-    except json.JSONDecodeError as e:
-        raise PhantomError(f"stored phantom is not valid JSON: {e}") from None
+        return phantom_from_dict(load_json(text, "stored phantom"))
+    except ValidationError as e:
+        raise PhantomError(str(e)) from None

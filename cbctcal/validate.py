@@ -1,0 +1,444 @@
+"""Every number and every file a user gives, checked in one place (issue 17).
+
+* :class:`Finite` is the click parameter type of every numeric option: NaN and infinity are refused,
+  and so is a value outside the option's range, with one line naming the option.
+* :func:`check_number` is the same check for the settings dataclasses (library users), in the same
+  words.
+* :func:`load_json` parses a JSON document strictly (duplicate keys, NaN/Infinity, huge integers,
+  deep nesting are errors) and :func:`check_schema` validates it against a small declarative
+  schema (:class:`Obj`, :class:`Num`, ...): unknown keys are errors that name the key and suggest
+  the near miss. The phantom (docs/PHANTOM.md) and flexmap (docs/GEOMETRY.md) files use them.
+* :func:`available_memory` and :func:`check_fits` refuse a job that cannot fit in memory (or would
+  run for days) before anything is allocated, naming the estimate and the limit.
+"""
+
+from __future__ import annotations
+
+import difflib
+import json
+import math
+import numbers
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import click
+
+from .errors import CbctcalError
+
+
+class ValidationError(CbctcalError, ValueError):
+    """A number or a document that is not what it must be."""
+
+
+# --------------------------------------------------------------------------------------------
+# Numbers
+# --------------------------------------------------------------------------------------------
+
+def _g(x: float) -> str:
+    return f"{x:g}"
+
+
+def describe_range(lo=None, hi=None, *, lo_open: bool = False, hi_open: bool = False, integer: bool = False) -> str:
+    """``'a finite number > 0'``, ``'an integer in [1, 4096]'``, ..."""
+    what = "an integer" if integer else "a finite number"
+    if lo == 0 and lo_open:
+        what, lo = ("a positive integer" if integer else "a positive finite number"), None
+    if lo is not None and hi is not None:
+        return f"{what} in {'(' if lo_open else '['}{_g(lo)}, {_g(hi)}{')' if hi_open else ']'}"
+    if lo is not None:
+        return f"{what} {'>' if lo_open else '>='} {_g(lo)}"
+    if hi is not None:
+        return f"{what} {'<' if hi_open else '<='} {_g(hi)}"
+    return what
+
+
+def _range_ok(v: float, lo, hi, lo_open: bool, hi_open: bool) -> bool:
+    if lo is not None and (v <= lo if lo_open else v < lo):
+        return False
+    if hi is not None and (v >= hi if hi_open else v > hi):
+        return False
+    return True
+
+
+def check_number(value, name: str, lo=None, hi=None, *, lo_open: bool = False, hi_open: bool = False,
+                 integer: bool = False, error: type[Exception] = ValidationError):
+    """``value`` as a float (an int with ``integer``), finite and in range, else ``error`` with one
+    line: ``"<name> must be a finite number > 0, got nan"``. A bool is not a number."""
+    desc = describe_range(lo, hi, lo_open=lo_open, hi_open=hi_open, integer=integer)
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise error(f"{name} must be {desc}, got {value!r}")
+    if integer:
+        if isinstance(value, numbers.Integral):
+            v = int(value)
+        elif math.isfinite(float(value)) and float(value).is_integer():
+            v = int(value)
+        else:
+            raise error(f"{name} must be {desc}, got {value!r}")
+    else:
+        try:
+            v = float(value)
+        except OverflowError:
+            raise error(f"{name} must be {desc}, got a number too large") from None
+        if not math.isfinite(v):
+            raise error(f"{name} must be {desc}, got {v}")
+    if not _range_ok(v, lo, hi, lo_open, hi_open):
+        raise error(f"{name} must be {desc}, got {_g(v) if not integer else v}")
+    return v
+
+
+class Finite(click.ParamType):
+    """A finite number (or an integer) in a range: the type of every numeric CLI option.
+
+    ``click.FloatRange`` lets NaN through (every comparison with NaN is false) and infinity
+    through a one-sided range; this refuses both, with click's one-line message naming the option.
+    """
+
+    def __init__(self, lo=None, hi=None, *, lo_open: bool = False, hi_open: bool = False, integer: bool = False):
+        self.lo, self.hi, self.lo_open, self.hi_open, self.integer = lo, hi, lo_open, hi_open, integer
+        self.name = "integer" if integer else "number"
+
+    def get_metavar(self, param, *args, **kwargs):  # click >= 8.2 passes ctx
+        return "INTEGER" if self.integer else "FLOAT"
+
+    def convert(self, value, param, ctx):
+        desc = describe_range(self.lo, self.hi, lo_open=self.lo_open, hi_open=self.hi_open, integer=self.integer)
+        if isinstance(value, bool):
+            self.fail(f"must be {desc}, got {value!r}", param, ctx)
+        if isinstance(value, numbers.Real):
+            v = value
+        else:
+            s = str(value).strip()
+            try:
+                v = int(s, 10) if self.integer else float(s)
+            except ValueError:
+                self.fail(f"must be {desc}, got {value!r}", param, ctx)
+        if self.integer:
+            if not isinstance(v, numbers.Integral):
+                self.fail(f"must be {desc}, got {value!r}", param, ctx)
+            v = int(v)
+        else:
+            try:
+                v = float(v)
+            except OverflowError:
+                self.fail(f"must be {desc}, got a number too large", param, ctx)
+            if not math.isfinite(v):
+                self.fail(f"must be {desc}, got {value!r}", param, ctx)
+        if not _range_ok(v, self.lo, self.hi, self.lo_open, self.hi_open):
+            self.fail(f"must be {desc}, got {value!r}", param, ctx)
+        return v
+
+    def __repr__(self) -> str:
+        return f"Finite({self.lo}, {self.hi})"
+
+
+class FiniteOr(click.ParamType):
+    """One of a few words, or a number of type :class:`Finite` (``--contrast-reference auto|local|MU``)."""
+
+    name = "choice or number"
+
+    def __init__(self, words: tuple[str, ...], number: Finite):
+        self.words, self.number = tuple(words), number
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, str) and value in self.words:
+            return value
+        try:
+            return self.number.convert(value, param, ctx)
+        except click.BadParameter:
+            self.fail(f"must be {' or '.join(map(repr, self.words))} or "
+                      f"{describe_range(self.number.lo, self.number.hi, lo_open=self.number.lo_open, hi_open=self.number.hi_open)}, "
+                      f"got {value!r}", param, ctx)
+
+
+#: Ranges shared by the CLI options and the file schemas (mm, degrees).
+LENGTH_MAX_MM = 1e5       # 100 m: any position or distance in a file or an option
+ANGLE_MAX_DEG = 3600.0    # ten turns: any angle
+I0_MAX = 1e15             # photons per pixel; numpy's Poisson sampler stops near 9e18
+
+
+# --------------------------------------------------------------------------------------------
+# JSON documents
+# --------------------------------------------------------------------------------------------
+
+MAX_JSON_DEPTH = 32
+MAX_INT_DIGITS = 18
+
+
+def _no_duplicates(pairs):
+    d = {}
+    for k, v in pairs:
+        if k in d:
+            raise ValidationError(f"duplicate key {k!r} (each key may appear once)")
+        d[k] = v
+    return d
+
+
+def _parse_int(s: str):
+    if len(s.lstrip("-")) > MAX_INT_DIGITS:
+        raise ValidationError(f"integer {s[:12]}... has {len(s.lstrip('-'))} digits; too large")
+    return int(s)
+
+
+def _parse_constant(s: str):
+    raise ValidationError(f"{s} is not a number JSON allows (and never a valid value)")
+
+
+def _depth(x, d: int = 0) -> int:
+    if d > MAX_JSON_DEPTH:
+        return d
+    if isinstance(x, dict):
+        return max([_depth(v, d + 1) for v in x.values()], default=d + 1)
+    if isinstance(x, list):
+        return max([_depth(v, d + 1) for v in x], default=d + 1)
+    return d
+
+
+def load_json(text: str | bytes, what: str):
+    """Parse ``text`` strictly: duplicate keys, NaN/Infinity, integers of more than 18 digits and
+    nesting deeper than 32 are refused with one line starting with ``what``."""
+    try:
+        if isinstance(text, bytes):
+            text = text.decode("utf-8")
+        out = json.loads(text, object_pairs_hook=_no_duplicates, parse_int=_parse_int, parse_constant=_parse_constant)
+    except ValidationError as e:
+        raise ValidationError(f"{what}: {e}") from None
+    except UnicodeDecodeError as e:
+        raise ValidationError(f"{what}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+    except json.JSONDecodeError as e:
+        raise ValidationError(f"{what}: not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
+    except RecursionError:
+        raise ValidationError(f"{what}: nested too deeply") from None
+    except ValueError as e:  # e.g. Python's limit on integer digits
+        raise ValidationError(f"{what}: {str(e).splitlines()[0] if str(e) else 'unreadable'}") from None
+    if _depth(out) > MAX_JSON_DEPTH:
+        raise ValidationError(f"{what}: nested deeper than {MAX_JSON_DEPTH} levels")
+    return out
+
+
+# -- a small schema language ---------------------------------------------------------------
+
+class Spec:
+    """One node of a schema; :func:`check_schema` walks it."""
+
+    def check(self, x, where: str):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+def _tname(x) -> str:
+    if isinstance(x, bool):
+        return "a boolean"
+    if x is None:
+        return "null"
+    if isinstance(x, dict):
+        return "an object"
+    if isinstance(x, list):
+        return "a list"
+    if isinstance(x, str):
+        return "a string"
+    if isinstance(x, numbers.Real):
+        return f"the number {x!r}"
+    return type(x).__name__
+
+
+@dataclass
+class Num(Spec):
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    integer: bool = False
+
+    def check(self, x, where):
+        if isinstance(x, bool) or not isinstance(x, numbers.Real):
+            what = "an integer" if self.integer else "a number"
+            raise ValidationError(f"{where} must be {what}, got {_tname(x)}")
+        return check_number(x, where, self.lo, self.hi, lo_open=self.lo_open, hi_open=self.hi_open,
+                            integer=self.integer)
+
+
+@dataclass
+class Str(Spec):
+    choices: tuple[str, ...] | None = None
+    max_len: int = 10000
+
+    def check(self, x, where):
+        if not isinstance(x, str):
+            raise ValidationError(f"{where} must be a string, got {_tname(x)}")
+        if self.choices is not None and x not in self.choices:
+            near = difflib.get_close_matches(x, self.choices, n=1)
+            hint = f" (did you mean {near[0]!r}?)" if near else ""
+            raise ValidationError(f"{where} must be one of {', '.join(map(repr, self.choices))}, got {x!r}{hint}")
+        if len(x) > self.max_len:
+            raise ValidationError(f"{where} is longer than {self.max_len} characters")
+        return x
+
+
+@dataclass
+class Const(Spec):
+    value: Any
+
+    def check(self, x, where):
+        if type(x) is not type(self.value) or x != self.value:
+            raise ValidationError(f"{where} must be {self.value!r}, got {x!r}")
+        return x
+
+
+@dataclass
+class List(Spec):
+    item: Spec
+    min_len: int = 0
+    max_len: int = 10000
+    length: int | None = None
+
+    def check(self, x, where):
+        if not isinstance(x, list):
+            raise ValidationError(f"{where} must be a list, got {_tname(x)}")
+        if self.length is not None and len(x) != self.length:
+            raise ValidationError(f"{where} must list {self.length} values, got {len(x)}")
+        if not self.min_len <= len(x) <= self.max_len:
+            raise ValidationError(f"{where} must list {self.min_len} to {self.max_len} entries, got {len(x)}")
+        return [self.item.check(v, f"{where}[{i}]") for i, v in enumerate(x)]
+
+
+def Vec3(lo=-LENGTH_MAX_MM, hi=LENGTH_MAX_MM) -> List:
+    """Three finite numbers."""
+    return List(Num(lo, hi), length=3)
+
+
+@dataclass
+class Obj(Spec):
+    """An object with known keys; ``required`` must be present, any other key is an error."""
+
+    fields: dict[str, Spec]
+    required: tuple[str, ...] = ()
+
+    def check(self, x, where):
+        if not isinstance(x, dict):
+            raise ValidationError(f"{where} must be an object {{...}}, got {_tname(x)}")
+        for k in x:
+            if k not in self.fields:
+                near = difflib.get_close_matches(str(k), list(self.fields), n=1, cutoff=0.6)
+                hint = f"; did you mean {near[0]!r}?" if near else f"; known keys: {', '.join(self.fields)}"
+                raise ValidationError(f"{where}: unknown key {k!r}{hint}")
+        for k in self.required:
+            if k not in x:
+                raise ValidationError(f"{where}: missing key {k!r}")
+        return {k: self.fields[k].check(v, f"{where}.{k}" if where else k) for k, v in x.items()}
+
+
+@dataclass
+class Map(Spec):
+    """An object with free keys (names) and values of one kind."""
+
+    value: Spec
+    keys: tuple[str, ...] | None = None
+    max_len: int = 1000
+
+    def check(self, x, where):
+        if not isinstance(x, dict):
+            raise ValidationError(f"{where} must be an object {{...}}, got {_tname(x)}")
+        if len(x) > self.max_len:
+            raise ValidationError(f"{where} has more than {self.max_len} entries")
+        for k in x:
+            if self.keys is not None and k not in self.keys:
+                near = difflib.get_close_matches(str(k), list(self.keys), n=1, cutoff=0.6)
+                hint = f"; did you mean {near[0]!r}?" if near else f"; expected one of {', '.join(self.keys)}"
+                raise ValidationError(f"{where}: unknown key {k!r}{hint}")
+        return {k: self.value.check(v, f"{where}.{k}") for k, v in x.items()}
+
+
+@dataclass
+class AnyJSON(Spec):
+    """Free-form content (a provenance block): anything JSON holds."""
+
+    def check(self, x, where):
+        return x
+
+
+@dataclass
+class OneOf(Spec):
+    """The first alternative that accepts the value; the error of the first otherwise."""
+
+    options: list[Spec] = field(default_factory=list)
+
+    def check(self, x, where):
+        err = None
+        for o in self.options:
+            try:
+                return o.check(x, where)
+            except ValidationError as e:
+                err = err or e
+        raise err  # type: ignore[misc]
+
+
+def check_schema(doc, spec: Spec, where: str = ""):
+    """Validate ``doc`` against ``spec``; raises :class:`ValidationError` with one line."""
+    return spec.check(doc, where)
+
+
+# --------------------------------------------------------------------------------------------
+# Memory and time, before allocating
+# --------------------------------------------------------------------------------------------
+
+def _fmt_bytes(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB", "EiB"):
+        if abs(n) < 1024 or unit == "EiB":
+            return f"{n:.3g} {unit}"
+        n /= 1024
+    return f"{n:.3g} EiB"  # pragma: no cover
+
+
+def available_memory() -> int:
+    """Bytes this process may still allocate: MemAvailable of /proc/meminfo (else the free pages of
+    ``os.sysconf``), and no more than a cgroup's limit (``memory.max``) leaves.
+    ``CBCTCAL_MEMORY_LIMIT`` (bytes) overrides it."""
+    env = os.environ.get("CBCTCAL_MEMORY_LIMIT")
+    if env:
+        try:
+            return int(float(env))
+        except ValueError:
+            pass
+    avail = None
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    avail = int(line.split()[1]) * 1024
+                    break
+    except OSError:
+        pass
+    if avail is None:
+        try:
+            avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError, AttributeError):
+            avail = 1 << 62
+    try:
+        with open("/sys/fs/cgroup/memory.max") as f:
+            lim = f.read().strip()
+        with open("/sys/fs/cgroup/memory.current") as f:
+            cur = int(f.read().strip())
+        if lim != "max":
+            avail = min(avail, max(int(lim) - cur, 0))
+    except (OSError, ValueError):
+        pass
+    return int(avail)
+
+
+#: The longest job we start: an estimate past this (at an optimistic rate) is refused.
+WORK_LIMIT_S = 24 * 3600.0
+
+
+def check_fits(what: str, nbytes: float, *, ops: float = 0.0, ops_per_s: float = 1e9,
+               error: type[Exception] = ValidationError, hint: str = "") -> None:
+    """Refuse ``what`` if it needs more than the available memory, or if ``ops`` operations at
+    ``ops_per_s`` would take longer than :data:`WORK_LIMIT_S`; one line with the figure and the limit."""
+    avail = available_memory()
+    hint = f"; {hint}" if hint else ""
+    if nbytes > avail:
+        raise error(f"{what} needs about {_fmt_bytes(nbytes)} of memory, more than the {_fmt_bytes(avail)} "
+                    f"available{hint}")
+    if ops and ops / ops_per_s > WORK_LIMIT_S:
+        hours = ops / ops_per_s / 3600
+        raise error(f"{what} would take about {hours:.3g} h ({ops:.3g} operations at {ops_per_s:.0e}/s), "
+                    f"more than the {WORK_LIMIT_S / 3600:g} h limit{hint}")
