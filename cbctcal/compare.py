@@ -20,6 +20,16 @@ calibration is poorly determined, so those are reported but do not decide the ve
 ``strict``: two calibrations of the same scan by different methods differ there by up to ~1 mm. A rigid motion of the whole orbit (a constant gantry-angle offset, the
 isocentre moving as a whole) is indistinguishable from phantom placement and is reported as the
 alignment, not as drift (``align=False`` to judge it too).
+
+A view filled from its neighbours (flagged, not measured) is never compared and never passes:
+each file's coverage is a gating check, with the policy of ``calibrate`` (at most 5 % of the views
+filled, no arc wider than 10 deg without a measured view; :func:`cbctcal.calibrate.coverage`).
+
+Two flexmaps from different panels (another pitch, size or origin: a binned and an unbinned
+readout of the same machine) are compared in mm: the RTK parameters are in detector millimetres
+and the pixel grid only maps them to indices, so tonight's geometry is expressed on the baseline's
+panel (the same physical orbit, the baseline's pixel grid) before anything is projected; the
+positions, piercing points and reprojection shifts then refer to one detector frame.
 """
 
 from __future__ import annotations
@@ -128,12 +138,24 @@ def _good(fm) -> np.ndarray:
 def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nominal: Orbit, *,
                    base_good=None, tonight_good=None, tol_mm: float = DEFAULT_TOL_MM,
                    tol_deg: float = DEFAULT_TOL_DEG, smooth_deg: float = DEFAULT_SMOOTH_DEG,
-                   align: bool = True, strict: bool = False) -> Comparison:
-    """Compare two calibrated orbits view by view at tonight's nominal gantry angles."""
+                   align: bool = True, strict: bool = False, max_filled_fraction: float | None = None,
+                   max_gap_deg: float | None = None) -> Comparison:
+    """Compare two calibrated orbits view by view at tonight's nominal gantry angles.
+
+    ``base_good`` / ``tonight_good``: the measured views (the others are not compared, and their
+    share and largest gap are gating checks against ``max_filled_fraction`` and ``max_gap_deg``,
+    default calibrate's). Orbits on different panels are compared on the baseline's panel."""
+    from .calibrate import DEFAULT_MAX_FILLED_FRACTION, DEFAULT_MAX_GAP_DEG, coverage
+
+    max_filled_fraction = DEFAULT_MAX_FILLED_FRACTION if max_filled_fraction is None else max_filled_fraction
+    max_gap_deg = DEFAULT_MAX_GAP_DEG if max_gap_deg is None else max_gap_deg
     if not (tol_mm > 0 and tol_deg > 0):
         raise CompareError("tolerances must be positive")
     if len(base) != len(base_nominal) or len(tonight) != len(tonight_nominal):
         raise CompareError("each orbit needs its nominal orbit, view for view")
+    rebased = not _same_panel(base.detector, tonight.detector)
+    if rebased:  # the same physical geometry on the baseline's pixel grid (RTK parameters are in mm)
+        tonight, tonight_nominal = Orbit(tonight.params, base.detector), Orbit(tonight_nominal.params, base.detector)
     bg = np.ones(len(base), bool) if base_good is None else np.asarray(base_good, bool)
     tg = np.ones(len(tonight), bool) if tonight_good is None else np.asarray(tonight_good, bool)
     if bg.sum() < 2:
@@ -205,6 +227,19 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
         checks.append({"name": name, "value": float(a[i]), "tolerance": tol, "units": units,
                        "passed": bool(a[i] <= tol), "gating": bool(gate or strict), "at_gantry_deg": float(gdeg[i]),
                        "raw_max": float(np.max(np.abs(drift[name]))), "mean": float(np.mean(drift[name]))})
+    for who, nom, good in (("tonight", tonight_nominal, tg), ("baseline", base_nominal, bg)):
+        cov = coverage(nom, good, max_filled_fraction=max_filled_fraction, max_gap_deg=max_gap_deg)
+        at = cov["largest_gap_between_deg"]
+        first = float(np.degrees(nom.param("gantry")[cov["filled_views"][0]]) % 360) if cov["filled_views"] else float("nan")
+        checks.append({"name": f"views_not_measured_{who}", "value": 100 * cov["filled_fraction"],
+                       "tolerance": 100 * max_filled_fraction, "units": "%",
+                       "passed": bool(cov["filled_fraction"] <= max_filled_fraction + 1e-12), "gating": True,
+                       "at_gantry_deg": first, "views": cov["filled_views"],
+                       "statistic": f"views filled from neighbours (not measured, not compared) in the {who} flexmap"})
+        checks.append({"name": f"largest_gap_{who}", "value": cov["largest_gap_deg"], "tolerance": max_gap_deg,
+                       "units": "deg", "passed": bool(cov["largest_gap_deg"] <= max_gap_deg + 1e-6), "gating": True,
+                       "at_gantry_deg": float(at[0]) if at else float("nan"),
+                       "statistic": f"widest gantry arc without a measured view in the {who} flexmap"})
     failed = [c["name"] for c in checks if c["gating"] and not c["passed"]]
     summary = {
         "passed": not failed,
@@ -217,6 +252,8 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
         "views_not_covered": int((~covered).sum()),
         "views_flagged_tonight": int((covered & ~tg).sum()),
         "views_flagged_baseline": int((~bg).sum()),
+        "views_not_measured_tonight": [int(i) for i in np.flatnonzero(~tg)],
+        "compared_on": "the baseline's panel (tonight's is another)" if rebased else "the common panel",
         "alignment": alignment,
         "reprojection_shift_mm": {"max": float(shift.max()), "rms": float(np.sqrt(np.mean(shift ** 2))),
                                   "worst_point_max": float(s_pts.max()), "at_gantry_deg": float(gdeg[iw]),
@@ -236,10 +273,10 @@ def compare_flexmaps(baseline, tonight, **kw) -> Comparison:
 def compare_flexmap_files(b, t, baseline, tonight, **kw) -> Comparison:
     """Compare two flexmaps already read (:class:`cbctcal.io.FlexmapFile`), ``baseline`` and
     ``tonight`` being their paths (for the summary); see :func:`compare_flexmaps`."""
-    if (b.orbit.detector.n_u, b.orbit.detector.n_v) != (t.orbit.detector.n_u, t.orbit.detector.n_v) or \
-            not np.isclose(b.orbit.detector.pitch_u, t.orbit.detector.pitch_u):
-        note = (f"detectors differ ({b.orbit.detector.n_u} x {b.orbit.detector.n_v} at {b.orbit.detector.pitch_u:g} mm "
-                f"vs {t.orbit.detector.n_u} x {t.orbit.detector.n_v} at {t.orbit.detector.pitch_u:g} mm)")
+    bd, td = b.orbit.detector, t.orbit.detector
+    if not _same_panel(bd, td):
+        note = (f"detectors differ ({bd.n_u} x {bd.n_v} at {bd.pitch_u:g} mm vs {td.n_u} x {td.n_v} at {td.pitch_u:g} mm): "
+                "compared in mm, tonight's geometry expressed on the baseline's panel")
     else:
         note = None
     c = compare_orbits(b.orbit, b.nominal, t.orbit, t.nominal, base_good=_good(b), tonight_good=_good(t), **kw)
@@ -250,6 +287,12 @@ def compare_flexmap_files(b, t, baseline, tonight, **kw) -> Comparison:
     if note:
         c.summary["note"] = note
     return c
+
+
+def _same_panel(a, b) -> bool:
+    """Whether two detectors have the same pixel grid (size, pitch and origin)."""
+    return ((a.n_u, a.n_v) == (b.n_u, b.n_v) and np.allclose([a.pitch_u, a.pitch_v], [b.pitch_u, b.pitch_v], rtol=1e-9)
+            and np.allclose([a.origin_u, a.origin_v], [b.origin_u, b.origin_v], rtol=0, atol=1e-6))
 
 
 def write_drift_table(path, c: Comparison, *, force: bool = False) -> None:

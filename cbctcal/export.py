@@ -11,6 +11,11 @@ Formats (each convention is written out in ``docs/INTEROP.md``):
 * ``matrices``: the 3x4 projection matrix of every view (``.npy`` and ``.txt``).
 * ``csv``: the 9 RTK parameters and the physical quantities per view.
 
+A flexmap with views filled from their neighbours (``FLAG_FILLED``: an estimate, not a
+measurement) is refused unless ``allow_filled``; then every format that has room for it says which
+views were filled: a ``filled`` column in CSV, a ``FILLED`` mark per view in the matrices' and
+ASTRA's text files, the list in the RTK XML comment and in TIGRE's ``meta``.
+
 Every output is written to a temporary name beside the target and renamed into place; an existing
 output is refused unless ``force``. All geometry comes from :mod:`cbctcal.geometry`.
 """
@@ -28,7 +33,7 @@ import numpy as np
 from . import __version__
 from .errors import CbctcalError
 from .geometry import ANGLE_PARAMS, PARAM_NAMES, Orbit, wrap_angle
-from .io import atomic_outputs
+from .io import atomic_outputs, check_outputs
 
 FORMATS = ("rtk", "astra", "tigre", "matrices", "csv")
 
@@ -60,6 +65,11 @@ class ExportSource:
     nominal: Orbit | None = None
     per_view: dict = field(default_factory=dict)  # name -> (N,) arrays with units in per_view_units
     per_view_units: dict = field(default_factory=dict)
+    filled: np.ndarray | None = None  # (N,) bool: views filled from neighbours (None: a scan's nominal orbit)
+
+    @property
+    def filled_views(self) -> list[int]:
+        return [] if self.filled is None else [int(i) for i in np.flatnonzero(self.filled)]
 
 
 def load_source(path: str | Path) -> ExportSource:
@@ -79,9 +89,14 @@ def load_source(path: str | Path) -> ExportSource:
     schema = schema.decode() if isinstance(schema, bytes) else str(schema)
     if schema == FLEXMAP_SCHEMA:
         fm = read_flexmap(p)
-        extra = {"residual_rms_px": fm.rms_px, "residual_max_px": fm.max_px, "n_bbs": fm.n_bbs, "flags": fm.flags}
-        units = {"residual_rms_px": "px", "residual_max_px": "px", "n_bbs": "1", "flags": "1"}
-        return ExportSource(fm.orbit, f"flexmap ({fm.method})", str(p), fm.provenance, fm.nominal, extra, units)
+        from .calib.common import FLAG_FILLED
+
+        filled = (np.asarray(fm.flags, int) & FLAG_FILLED) != 0
+        extra = {"residual_rms_px": fm.rms_px, "residual_max_px": fm.max_px, "n_bbs": fm.n_bbs, "flags": fm.flags,
+                 "filled": filled.astype(int)}
+        units = {"residual_rms_px": "px", "residual_max_px": "px", "n_bbs": "1", "flags": "1", "filled": "1"}
+        return ExportSource(fm.orbit, f"flexmap ({fm.method})", str(p), fm.provenance, fm.nominal, extra, units,
+                            filled)
     if schema == SCAN_SCHEMA:
         info = read_scan_info(p)
         return ExportSource(info.nominal, "scan nominal geometry", str(p), info.provenance, info.nominal)
@@ -137,7 +152,15 @@ def _detector_comment(orbit: Orbit, src: ExportSource | None) -> str:
          f"origin {d.origin_u!r} {d.origin_v!r} mm (RTK image origin = detector coordinate of pixel 0,0)")
     if src is not None:
         s += f"; from {src.what} {src.path}"
+        if src.filled_views:
+            s += f"; views filled from neighbours (estimated, not measured): {_ranges(src.filled_views)}"
     return s
+
+
+def _ranges(views) -> str:
+    from .calibrate import view_ranges
+
+    return view_ranges(views)
 
 
 # --------------------------------------------------------------------------------------------
@@ -278,16 +301,26 @@ def _text_header(src: ExportSource, lines: list[str]) -> str:
     return "\n".join(head)
 
 
-def export(path: str | Path, fmt: str, out: str | Path, *, force: bool = False, matrix_units: str = "px") -> dict:
-    """Export the orbit of a flexmap (or scan) file in format ``fmt``; returns a summary."""
+def export(path: str | Path, fmt: str, out: str | Path, *, force: bool = False, matrix_units: str = "px",
+           allow_filled: bool = False) -> dict:
+    """Export the orbit of a flexmap (or scan) file in format ``fmt``; returns a summary.
+
+    A flexmap with views filled from neighbours is refused unless ``allow_filled`` (then the
+    formats that can say so mark them)."""
     src = load_source(path)
+    if src.filled_views and not allow_filled:
+        n = len(src.filled_views)
+        raise ExportError(f"{path}: {n} of {len(src.orbit)} views were filled from their neighbours, not measured "
+                          f"(views {_ranges(src.filled_views)}); export them as calibrated geometry only with "
+                          "--allow-filled")
     o = src.orbit
     d = o.detector
     targets = output_paths(fmt, out)
     detector = {"cols": d.n_u, "rows": d.n_v, "pitch_mm": [d.pitch_u, d.pitch_v], "origin_mm": [d.origin_u, d.origin_v]}
+    check_outputs(targets, [path], force)
     with atomic_outputs(targets, force) as tmps:
         if fmt == "rtk":
-            tmps[0].write_text(rtk_xml(o, _detector_comment(o, src)))
+            tmps[0].write_text(rtk_xml(o, _detector_comment(o, src)), encoding="utf-8")
         elif fmt == "astra":
             vec = astra_vectors(o)
             _save_npy(tmps[0], vec)
@@ -297,6 +330,9 @@ def export(path: str | Path, fmt: str, out: str | Path, *, force: bool = False, 
                 "(one column), v = (0,0)->(1,0) (one row)",
                 f"DetectorRowCount {d.n_v}  DetectorColCount {d.n_u}; projection data (rows, views, cols) = "
                 "transpose(cbctcal projections, (1, 0, 2))"])
+            if src.filled_views:
+                hdr += ("\nviews filled from neighbours (estimated, not measured), rows: "
+                        + _ranges(src.filled_views))
             np.savetxt(tmps[1], vec, fmt="%.12g", header=hdr)
         elif fmt == "tigre":
             g = tigre_geometry(o)
@@ -304,7 +340,8 @@ def export(path: str | Path, fmt: str, out: str | Path, *, force: bool = False, 
                     "what": src.what, "projections": "TIGRE projections (views, rows, cols) = cbctcal projections "
                     "with the rows reversed: proj[:, ::-1, :]",
                     "volume": "TIGRE image [z, y, x]_tigre = cbctcal volume [k=z, j=y, i=x] transposed (1, 2, 0)",
-                    "axes": "(x, y, z)_tigre = (z, x, y)_cbctcal; rotation axis z"}
+                    "axes": "(x, y, z)_tigre = (z, x, y)_cbctcal; rotation axis z",
+                    "filled_views": src.filled_views}
             with open(tmps[0], "wb") as f:
                 np.savez(f, **g, mode=np.array("cone"), units=np.array(json.dumps(TIGRE_UNITS)),
                          meta=np.array(json.dumps(meta)))
@@ -321,21 +358,27 @@ def export(path: str | Path, fmt: str, out: str | Path, *, force: bool = False, 
             buf.write("\n".join("# " + ln for ln in _text_header(src, [
                 f"3x4 projection matrices, {what}", "IEC 61217 fixed frame: rotation axis y, z toward the source at "
                 "gantry 0 (docs/GEOMETRY.md)", f"detector {d.n_u} x {d.n_v} px, pitch {d.pitch_u:g} x {d.pitch_v:g} mm, "
-                f"origin {d.origin_u:.6g} {d.origin_v:.6g} mm", f"{len(o)} views"]).splitlines()) + "\n")
+                f"origin {d.origin_u:.6g} {d.origin_v:.6g} mm", f"{len(o)} views"]
+                + ([f"views filled from neighbours (estimated, not measured): {_ranges(src.filled_views)}"]
+                   if src.filled_views else [])).splitlines()) + "\n")
+            filled = set(src.filled_views)
             for i in range(len(o)):
-                buf.write(f"# view {i} gantry {g[i]:.6f} deg\n")
+                mark = " FILLED from neighbours (not measured)" if i in filled else ""
+                buf.write(f"# view {i} gantry {g[i]:.6f} deg{mark}\n")
                 for r in range(3):
                     buf.write(" ".join(f"{x:.15g}" for x in m[i, r]) + "\n")
-            tmps[1].write_text(buf.getvalue())
+            tmps[1].write_text(buf.getvalue(), encoding="utf-8")
         elif fmt == "csv":
             cols, rows = csv_table(src)
             with open(tmps[0], "w", newline="") as f:
                 w = csv.writer(f)
                 w.writerow(cols)
                 for r in rows:
-                    w.writerow([str(int(x)) if c in ("view", "n_bbs", "flags") else f"{x:.10g}" for c, x in zip(cols, r)])
+                    w.writerow([str(int(x)) if c in ("view", "n_bbs", "flags", "filled") else f"{x:.10g}"
+                                for c, x in zip(cols, r)])
     return {"input": str(path), "what": src.what, "format": fmt, "outputs": [str(p) for p in targets],
-            "views": len(o), "detector": detector}
+            "views": len(o), "detector": detector, "views_filled": len(src.filled_views),
+            "filled_views": _ranges(src.filled_views)}
 
 
 def _save_npy(path: Path, a: np.ndarray) -> None:
