@@ -14,6 +14,7 @@ from cbctcal.calib.common import (BAD_FLAGS, FLAG_FALLBACK, FLAG_FILLED, FLAG_TO
                                   view_rule)
 from cbctcal.calib.orbit import cramer_rao
 from cbctcal.calibrate import calibrate
+from cbctcal.detect import DetectError
 from cbctcal.geometry import Detector, FlexModel, Orbit, circular_orbit, perturb_orbit, wrap_angle
 from cbctcal.phantom import load_phantom, phantom_from_dict
 
@@ -251,3 +252,43 @@ def test_scatter18_renders_every_bb_where_the_geometry_puts_it():
             dv, du = np.unravel_index(np.argmax(win), win.shape)
             assert abs(du - 4) <= 1 and abs(dv - 4) <= 1, (k, b)  # the BB's peak at its projection
             assert win.max() - np.median(win) > 0.3  # a steel chord of ~1-4 mm, 0.47 /mm
+
+
+# -- simulate -> detect -> calibrate ------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def helix_scan(tmp_path_factory):
+    """The helix rendered by cbctcal's simulator: 24 views, 512^2 at 0.8 mm, carm flexmap, I0 1e5."""
+    from cbctcal.simulate import SimulationSettings, simulate_scan
+
+    p = tmp_path_factory.mktemp("helix") / "scan.h5"
+    simulate_scan(p, load_phantom("example-bblist"), circular_orbit(24, DET), FlexModel.preset("carm"),
+                  SimulationSettings(i0=1e5, seed=3))
+    return p
+
+
+def _calibrate_detected(det, info):
+    r = calibrate(det.uv, det.sigma, det.labels, info.phantom.world_bbs(), info.nominal, view_ok=det.view_ok,
+                  truth_orbit=info.truth.orbit, phantom=info.phantom)
+    assert r.headline()["views_good"] >= 23 and r.details["refine_starts"]["dlt"] >= 23
+    # measured 0.025 px held-out (0.006 px BB residual) with today's detect told the count
+    assert r.accuracy["reprojection_px"]["rms"] < 0.05
+    return r
+
+
+@pytest.mark.xfail(strict=False, raises=DetectError, reason="detect keeps its own rule (12 ring BBs, 5 per ring) until it takes "
+                                        "calib.common.view_rule (issue 15, the detect rewrite)")
+def test_helix_end_to_end_with_detect_defaults(helix_scan):
+    from cbctcal.detect import detect_scan
+
+    det, info = detect_scan(helix_scan)
+    _calibrate_detected(det, info)
+
+
+def test_helix_end_to_end_with_detect_told_the_count(helix_scan):
+    """Today's detect finds and labels the helix's BBs when told the layout's count (drop this test
+    once detect takes calib.common.view_rule: the one above then covers it)."""
+    from cbctcal.detect import DetectSettings, detect_scan
+
+    det, info = detect_scan(helix_scan, settings=DetectSettings(min_found=7, min_per_ring=0))
+    _calibrate_detected(det, info)
