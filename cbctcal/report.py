@@ -620,11 +620,59 @@ def _flexmap_part(rd: ReportData, fm, flexmap) -> None:
               "central_ray_miss_rms_mm"):
         if k in fm.summary:
             rd.facts.append((k, fm.summary[k]))
-    good = facts["views"] - facts["views_flagged_bad"]
-    rd.checks.append({"source": "calibrate", "name": "usable views", "value": good, "tolerance": ">= 1",
-                      "units": "views", "passed": good >= 1, "gating": True})
+    rd.checks += calibration_checks(fm)
     if fm.accuracy and "reprojection_mm_iso" in fm.accuracy:
         rd.facts.append(("vs simulated truth: reprojection RMS (mm at isocentre)", fm.accuracy["reprojection_mm_iso"].get("rms")))
+
+
+#: The report's residual check: the RMS over the measured views of their BB residual RMS, px.
+DEFAULT_MAX_RESIDUAL_PX = 0.5
+
+
+def calibration_checks(fm, *, max_residual_px: float = DEFAULT_MAX_RESIDUAL_PX) -> list[dict]:
+    """The flexmap's part of the verdict: coverage (views filled from neighbours, the widest arc
+    without a measured view; calibrate's limits, as stored in the flexmap, else its defaults) and
+    the residuals of the measured views. A value that is not a number fails."""
+    from .calib.common import BAD_FLAGS, FLAG_FILLED, FLAG_RESIDUAL
+    from .calibrate import DEFAULT_MAX_FILLED_FRACTION, DEFAULT_MAX_GAP_DEG, coverage
+
+    flags = np.asarray(fm.flags, int)
+    lim = (fm.details or {}).get("coverage") or {}
+    cov = coverage(fm.nominal, (flags & FLAG_FILLED) == 0,
+                   max_filled_fraction=lim.get("max_filled_fraction", DEFAULT_MAX_FILLED_FRACTION),
+                   max_gap_deg=lim.get("max_gap_deg", DEFAULT_MAX_GAP_DEG))
+    good = (flags & BAD_FLAGS) == 0
+    rms = np.asarray(fm.rms_px, float)[good]
+    res = float(np.sqrt(np.mean(rms ** 2))) if rms.size else float("nan")
+    nres = int(np.sum((flags & FLAG_RESIDUAL) != 0))
+    return [
+        {"source": "calibrate", "name": "views filled from neighbours (not measured)", "value": 100 * cov["filled_fraction"],
+         "tolerance": f"<= {100 * cov['max_filled_fraction']:g} %", "units": "%",
+         "passed": bool(cov["filled_fraction"] <= cov["max_filled_fraction"] + 1e-12), "gating": True},
+        {"source": "calibrate", "name": "widest arc without a measured view", "value": cov["largest_gap_deg"],
+         "tolerance": f"<= {cov['max_gap_deg']:g} deg", "units": "deg",
+         "passed": bool(cov["largest_gap_deg"] <= cov["max_gap_deg"] + 1e-6), "gating": True},
+        {"source": "calibrate", "name": "BB residual RMS of the measured views", "value": res,
+         "tolerance": f"<= {max_residual_px:g} px", "units": "px", "passed": bool(res <= max_residual_px),
+         "gating": True},
+        {"source": "calibrate", "name": "views flagged for residuals above calibrate's threshold", "value": nres,
+         "tolerance": "", "units": "views", "passed": None, "gating": False},
+    ]
+
+
+def check_report_inputs(fm=None, flexmap="", info=None, scan="", vf=None, volume="") -> None:
+    """The flexmap, the scan and the volume of a report must come from one scan
+    (:func:`cbctcal.io.check_same_scan`). The flexmap's nominal orbit is the scan's; a volume's orbit
+    is the geometry it was reconstructed with (nominal, calibrated or true): its views, panel and
+    angles within 15 deg (the flex of a C-arm) are compared, not its lengths."""
+    from .io import check_same_scan
+
+    if fm is not None and info is not None:
+        check_same_scan(fm.nominal, info.nominal, f"the flexmap {flexmap}", f"the scan {scan}")
+    ref = fm.nominal if fm is not None else (info.nominal if info is not None else None)
+    if vf is not None and ref is not None:
+        check_same_scan(vf.orbit, ref, f"the volume {volume}", f"the {'flexmap' if fm is not None else 'scan'} "
+                        f"{flexmap if fm is not None else scan}", angle_tol_deg=15.0, length_tol_mm=None)
 
 
 def _detection_part(rd: ReportData, bf, bbs, info) -> None:
@@ -659,6 +707,7 @@ def build_report(flexmap=None, *, baseline=None, scan=None, volume=None, qa=None
     if bf is not None:
         check_same_scan(info.nominal, bf.nominal, str(scan), str(bbs))
     vf = read_volume(volume) if volume is not None else None
+    check_report_inputs(fm, flexmap, info, scan, vf, volume)
     qd = _read_qa(qa) if qa is not None else None
     c = None
     if baseline is not None:
@@ -763,11 +812,11 @@ def write_report(flexmap, output, *, baseline=None, scan=None, volume=None, qa=N
                  force: bool = False, title: str | None = None, compare_kw: dict | None = None) -> dict:
     """Build the report and write ``output`` (HTML) and the PNGs (in ``png_dir``, default
     ``<output stem>_figures/`` beside it), atomically. Returns a summary."""
-    from .io import atomic_outputs
-    from .io import check_output
+    from .io import atomic_outputs, check_outputs
 
     out = Path(output)
-    check_output(out, force)
+    inputs = [flexmap, baseline, scan, volume, qa, bbs]
+    check_outputs([out], inputs, force)
     pdir = Path(png_dir) if png_dir is not None else out.with_name(out.stem + "_figures")
     rd = build_report(flexmap, baseline=baseline, scan=scan, volume=volume, qa=qa, bbs=bbs, compare_kw=compare_kw)
     if pdir.exists() and not pdir.is_dir():
@@ -775,8 +824,9 @@ def write_report(flexmap, output, *, baseline=None, scan=None, volume=None, qa=N
     pdir.mkdir(parents=True, exist_ok=True)
     pngs = [pdir / f"{f.name}.png" for f in rd.figures]
     text = render_html(rd, title or f"cbctcal report: {Path(flexmap if flexmap is not None else bbs).name}")
+    check_outputs([out, *pngs], inputs, force)
     with atomic_outputs([out, *pngs], force) as tmps:
-        tmps[0].write_text(text)
+        tmps[0].write_text(text, encoding="utf-8")
         for tmp, f in zip(tmps[1:], rd.figures):
             tmp.write_bytes(f.png)
     gating = [c for c in rd.checks if c["gating"] and c["passed"] is not None]

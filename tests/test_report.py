@@ -108,3 +108,209 @@ def test_report_bad_inputs(inputs, tmp_path):
         assert r.exit_code == 2 and msg in r.output, (args, r.output)
         assert len(r.output.strip().splitlines()) == 1
     assert not (tmp_path / "x.html").exists()
+
+
+# --------------------------------------------------------------------------------------------
+# report --bbs: what detection found
+# --------------------------------------------------------------------------------------------
+
+DET_GEOM = ["--views", "12", "--cols", "160", "--rows", "128", "--pitch", "1.6", "--lateral-offset", "45"]
+BLANK = 5  # the view blanked (bare beam) in the scan: detect flags it
+
+
+@pytest.fixture(scope="module")
+def det_inputs(tmp_path_factory):
+    """A real small scan (half-fan panel: BBs found, merged, rejected and off the panel), one view
+    blanked, detected and calibrated."""
+    import h5py
+
+    d = tmp_path_factory.mktemp("det")
+    run = CliRunner()
+    r = run.invoke(main, ["simulate", *DET_GEOM, "--seed", "1", "-o", str(d / "scan.h5"), "-q"])
+    assert r.exit_code == 0, r.output
+    with h5py.File(d / "scan.h5", "r+") as f:
+        ds = f["projections"]
+        ds[BLANK] = np.full(ds.shape[1:], ds.attrs["i0"], np.float32)
+    r = run.invoke(main, ["detect", str(d / "scan.h5"), "-o", str(d / "bbs.h5"), "-q"])
+    assert r.exit_code == 0, r.output
+    r = run.invoke(main, ["calibrate", str(d / "bbs.h5"), "-o", str(d / "fm.h5"), "-q"])
+    assert r.exit_code == 1 and "1 of 12 views filled" in r.output  # the blank view: written, marked incomplete
+    return d
+
+
+def _drawn_views(html_text):
+    """{view: (role, caption)} of the detection figures in a report."""
+    out = {}
+    for m in re.finditer(r"<h3>Detection: view (\d+) \(gantry [0-9.]+ deg\): ([a-z ]+?)(?: - [^<]*)?</h3>.*?"
+                         r"<figcaption>(.*?)</figcaption>", html_text, re.S):
+        out[int(m.group(1))] = (m.group(2), m.group(3))
+    return out
+
+
+def test_report_bbs_draws_best_worst_and_flagged_views(det_inputs, tmp_path):
+    from cbctcal.io import BB_FOUND, read_bbs
+
+    out = tmp_path / "r.html"
+    r = CliRunner().invoke(main, ["report", str(det_inputs / "fm.h5"), "--bbs", str(det_inputs / "bbs.h5"),
+                                  "-o", str(out), "--json"])
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.output)
+    det = read_bbs(det_inputs / "bbs.h5").detections
+    assert not det.view_ok[BLANK] and det.view_ok.sum() == 11  # the blank view, and only it, is flagged
+    reason = det.notes["views_not_ok"][str(BLANK)]
+    text = out.read_text()
+    drawn = _drawn_views(text)
+    roles = {role: v for v, (role, _) in drawn.items()}
+    assert set(roles) == {"best", "worst usable", "flagged"} and len(drawn) == 3
+    found = (det.status == BB_FOUND).sum(1)
+    usable = np.flatnonzero(det.view_ok)
+    assert found[roles["best"]] == found[usable].max() and det.view_ok[roles["best"]]
+    assert found[roles["worst usable"]] == found[usable].min() and det.view_ok[roles["worst usable"]]
+    assert found[usable].max() > found[usable].min()  # the choice is not a tie
+    assert roles["flagged"] == BLANK and f": {reason}." in drawn[BLANK][1]
+    assert "most BBs found" in drawn[roles["best"]][1] and "fewest BBs found" in drawn[roles["worst usable"]][1]
+    # the PNGs: one per drawn view, named by it, in the order best, worst, flagged
+    pngs = [p for p in s["figures"] if "detect_view" in p]
+    assert [int(re.search(r"detect_view(\d+)\.png", p).group(1)) for p in pngs] == \
+        [roles["best"], roles["worst usable"], BLANK]
+    import matplotlib.image as mpimg
+
+    for p in pngs:
+        img = mpimg.imread(p)
+        assert img.ndim == 3 and img.shape[0] > 250 and img.std() > 0.05
+    # the summary table
+    assert "<td>views usable</td><td>11 of 12</td>" in text
+    assert re.search(rf"<td>not usable: {re.escape(reason)}</td><td>1 view \({BLANK}\)</td>", text)
+    n_off = int((det.status == 3).sum())
+    assert n_off > 0 and f"<td>BBs off the panel</td><td>{n_off} (" in text
+    assert "detect</td><td>usable views</td><td>11 views" in text and "cbctcal-bbs" in text
+    assert "flexmap.png" in " ".join(s["figures"])
+
+
+def test_report_bbs_only_and_where_the_scan_is(det_inputs, tmp_path):
+    """No flexmap: a detection-only report; the scan is the one the BB file names, or --scan."""
+    import shutil
+
+    import h5py
+
+    out = tmp_path / "d.html"
+    r = CliRunner().invoke(main, ["report", "--bbs", str(det_inputs / "bbs.h5"), "-o", str(out), "--json"])
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.output)
+    assert all("detect_view" in p for p in s["figures"]) and len(s["figures"]) == 3
+    assert "cbctcal report: bbs.h5" in out.read_text()
+    lost = tmp_path / "lost.h5"
+    shutil.copy(det_inputs / "bbs.h5", lost)
+    with h5py.File(lost, "r+") as f:
+        f.attrs["scan_file"] = str(tmp_path / "gone" / "scan.h5")
+    r = CliRunner().invoke(main, ["report", "--bbs", str(lost), "-o", str(tmp_path / "x.html")])
+    assert r.exit_code == 2 and "give the scan with --scan" in r.output and len(r.output.strip().splitlines()) == 1
+    r = CliRunner().invoke(main, ["report", "--bbs", str(lost), "--scan", str(det_inputs / "scan.h5"),
+                                  "-o", str(tmp_path / "x.html"), "-q"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(main, ["report", "-o", str(tmp_path / "y.html")])
+    assert r.exit_code == 2 and "give a flexmap, a BB file (--bbs) or both" in r.output
+
+
+def test_report_bbs_refuses_another_scan(det_inputs, inputs, tmp_path):
+    """A flexmap or a scan not from the BB file's scan: one error line, nothing written."""
+    from cbctcal.io import read_bbs
+
+    nom = read_bbs(det_inputs / "bbs.h5").nominal
+    turned = circular_orbit(12, nom.detector, start_deg=90.0, lateral_offset=45.0)
+    write_test_flexmap(tmp_path / "turned.h5", turned, turned)
+    r = CliRunner().invoke(main, ["simulate", "--views", "6", "--cols", "96", "--rows", "80", "--pitch", "1.6",
+                                  "-o", str(tmp_path / "other.h5"), "-q"])
+    assert r.exit_code == 0, r.output
+    bbs = str(det_inputs / "bbs.h5")
+    for args, msg in (([str(inputs / "tonight.h5"), "--bbs", bbs], "36 views against 12"),
+                      ([str(tmp_path / "turned.h5"), "--bbs", bbs], "view 0 gantry 90 deg against 0 deg"),
+                      (["--bbs", bbs, "--scan", str(tmp_path / "other.h5")], "6 views against 12")):
+        r = CliRunner().invoke(main, ["report", *args, "-o", str(tmp_path / "x.html")])
+        assert r.exit_code == 2 and "not from one scan" in r.output and msg in r.output, (args, r.output)
+        assert len(r.output.strip().splitlines()) == 1
+        assert not (tmp_path / "x.html").exists() and not (tmp_path / "x_figures").exists()
+
+
+def test_choose_views():
+    from cbctcal.report import choose_views
+
+    found = np.array([20, 22, 22, 15, 15, 0, 18, 3, 0, 0])
+    rms = np.array([0.02, 0.05, 0.03, 0.04, 0.09, np.nan, 0.01, np.nan, np.nan, np.nan])
+    ok = found >= 12
+    chosen, left = choose_views(found, rms, ok)
+    assert [(v, role) for v, role, _ in chosen] == [(2, "best"), (4, "worst usable"), (5, "flagged"), (7, "flagged"),
+                                                    (8, "flagged"), (9, "flagged")] and left == []
+    assert "of the 2 with 22, the smallest residual (0.03 px RMS)" in chosen[0][2]
+    assert "of the 2 with 15, the largest residual (0.09 px RMS)" in chosen[1][2]
+    chosen, left = choose_views(found, rms, ok, limit=4)  # room for 2 of the 4 flagged: the first and the last
+    assert [v for v, _, _ in chosen] == [2, 4, 5, 9] and left == [7, 8]
+    chosen, left = choose_views(np.zeros(3, int), np.full(3, np.nan), np.zeros(3, bool))
+    assert [role for _, role, _ in chosen] == ["flagged"] * 3
+
+
+def test_detection_view_drawing_marks_every_status_where_the_bbs_are(det_inputs):
+    """The drawing function's artists sit at the measured (found) or truly projected (others) BB
+    positions, the PNG has each status's colour there and not elsewhere, and a matrix in the BB file
+    (``view_matrix``) is used where it is finite."""
+    from matplotlib.colors import to_rgb
+
+    from cbctcal import report as rep
+    from cbctcal.io import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED, read_bbs, read_scan_info
+
+    bf = read_bbs(det_inputs / "bbs.h5")
+    det, nom, truth = bf.detections, bf.nominal, bf.truth
+    scan = read_scan_info(det_inputs / "scan.h5")
+    points = bf.phantom.world_bbs()
+    i = int(np.flatnonzero(det.view_ok & (det.status == BB_OUTSIDE).any(1) & (det.status == BB_REJECTED).any(1))[0])
+    status, uv = det.status[i].copy(), det.uv[i].copy()
+    gone = int(np.flatnonzero(status == BB_FOUND)[0])  # pretend one found BB was missed
+    status[gone], uv[gone] = BB_MISSING, np.nan
+    det.status[i], det.uv[i] = status, uv
+    proj = rep.fit_view_projections(det, points, nom.detector, nom)[i]
+    assert proj.source == "dlt" and proj.rms_px < 0.1
+    fig, ax, art = rep.draw_detection_view(rep._read_projection(scan, i), uv, status, det.labels, nom.detector,
+                                           points, proj, phantom=bf.phantom, title="test")
+    true_uv = truth.bb_uv[i]
+    for code in (BB_FOUND, BB_MERGED, BB_REJECTED, BB_MISSING, BB_OUTSIDE):
+        (line,) = art[code]
+        xy = np.c_[line.get_xdata(), line.get_ydata()]
+        sel = status == code
+        want = uv[sel] if code == BB_FOUND else true_uv[sel]
+        if code == BB_OUTSIDE:  # drawn at the margin's edge when off the image
+            n_u, n_v = nom.detector.n_u, nom.detector.n_v
+            want = np.c_[np.clip(want[:, 0], -0.5 - 0.048 * n_u, n_u - 0.5 + 0.048 * n_u),
+                         np.clip(want[:, 1], -0.5 - 0.048 * n_v, n_v - 0.5 + 0.048 * n_v)]
+        np.testing.assert_allclose(xy, want, atol=0.15, err_msg=rep.STATUS_STYLE[code][0])
+        assert to_rgb(line.get_markeredgecolor()) == to_rgb(rep.STATUS_STYLE[code][1])
+    assert len(art["fit"]) == 3  # two ring ellipses and the projected BBs
+    # sample the PNG: each status's colour near its BBs, not far from every BB
+    import io
+
+    import matplotlib.image as mpimg
+
+    img = mpimg.imread(io.BytesIO(rep._png(fig)))[..., :3]
+    h = img.shape[0]
+
+    def has_colour(u, v, colour, r=9):
+        x, y = ax.transData.transform((u, v))
+        row, col = int(round(h - y)), int(round(x))
+        patch = img[max(0, row - r):row + r + 1, max(0, col - r):col + r + 1].reshape(-1, 3)
+        return bool(np.any(np.all(np.abs(patch - np.array(to_rgb(colour))) < 0.12, axis=1)))
+
+    for code in (BB_FOUND, BB_MERGED, BB_MISSING):
+        colour = rep.STATUS_STYLE[code][1]
+        j = int(np.flatnonzero(status == code)[0])
+        where = uv[j] if code == BB_FOUND else true_uv[j]
+        assert has_colour(*where, colour), rep.STATUS_STYLE[code][0]
+    grid = np.stack(np.meshgrid(np.arange(10, 150, 5.0), np.arange(30, 100, 5.0)), -1).reshape(-1, 2)
+    clear = np.min(np.linalg.norm(grid[:, None] - true_uv[None], axis=2), axis=1)
+    far = grid[np.argmax(clear)]  # between the rings, farthest from every BB
+    assert clear.max() > 20
+    assert not any(has_colour(*far, c) for _, c, _ in rep.STATUS_STYLE.values())
+    # a matrix in the BB file is preferred; a NaN one (a failed view) falls back to the DLT
+    det.view_matrix = truth.orbit.matrices()
+    det.view_matrix[i + 1] = np.nan
+    projs = rep.fit_view_projections(det, points, nom.detector, nom)
+    assert projs[i].source == "detect" and projs[i + 1].source == "dlt" and projs[BLANK].source == "detect"
+    np.testing.assert_allclose(rep.project_matrix(projs[i].matrix, points), true_uv, atol=1e-6)
