@@ -11,7 +11,7 @@ from pathlib import Path
 import click
 
 from . import __version__
-from .errors import CbctcalError
+from .errors import CbctcalError, Terminated
 
 EXIT_USER_ERROR = 2
 
@@ -87,7 +87,36 @@ def _fmt(v) -> str:
 
 
 class _Group(click.Group):
-    """Turns user errors into one line on stderr and exit code 2; no traceback."""
+    """Turns user errors into one line on stderr and exit code 2; no traceback.
+
+    Click's own usage errors (unknown option, missing argument, bad value) print the same
+    ``cbctcal: error: ...`` line, then the usage hint. SIGTERM and SIGHUP unwind the command like
+    Ctrl-C, so the temporary files of unfinished outputs are removed, then exit 128 + signal.
+    """
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        try:
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.UsageError as e:
+            if type(e).__name__ == "NoArgsIsHelpError":  # `cbctcal` alone: the help, as click shows it
+                e.show()
+                sys.exit(EXIT_USER_ERROR)
+            click.echo(f"cbctcal: error: {e.format_message()}", err=True)
+            if e.ctx is not None:
+                click.echo(f"Try '{e.ctx.command_path} {e.ctx.help_option_names[0]}' for help.", err=True)
+            sys.exit(EXIT_USER_ERROR)
+        except click.ClickException as e:
+            click.echo(f"cbctcal: error: {e.format_message()}", err=True)
+            sys.exit(e.exit_code)
+        except click.Abort:
+            click.echo("cbctcal: interrupted", err=True)
+            sys.exit(130)
+        except BrokenPipeError:  # stdout closed early (| head): not an error of ours
+            sys.stderr.close()
+            sys.exit(1)
+        sys.exit(rv if isinstance(rv, int) else 0)
 
     def parse_args(self, ctx, args):
         from .io import set_command_line
@@ -96,18 +125,58 @@ class _Group(click.Group):
         return super().parse_args(ctx, args)
 
     def invoke(self, ctx):
-        try:
-            return super().invoke(ctx)
-        except CbctcalError as e:
-            click.echo(f"cbctcal: error: {e}", err=True)
-            ctx.exit(EXIT_USER_ERROR)
-        except OSError as e:  # a file we could not read or write
-            where = f": {e.filename}" if getattr(e, "filename", None) else ""
-            click.echo(f"cbctcal: error: {e.strerror or e}{where}", err=True)
-            ctx.exit(EXIT_USER_ERROR)
-        except KeyboardInterrupt:
-            click.echo("cbctcal: interrupted", err=True)
-            ctx.exit(130)
+        with _terminate_on_signals():
+            try:
+                return super().invoke(ctx)
+            except CbctcalError as e:
+                click.echo(f"cbctcal: error: {_printable(e)}", err=True)
+                ctx.exit(EXIT_USER_ERROR)
+            except OSError as e:  # a file we could not read or write
+                where = f": {e.filename}" if getattr(e, "filename", None) else ""
+                click.echo(f"cbctcal: error: {_printable(e.strerror or e)}{_printable(where)}", err=True)
+                ctx.exit(EXIT_USER_ERROR)
+            except KeyboardInterrupt:
+                click.echo("cbctcal: interrupted", err=True)
+                ctx.exit(130)
+            except Terminated as e:
+                import signal
+
+                click.echo(f"cbctcal: terminated by {signal.Signals(e.signum).name}", err=True)
+                ctx.exit(128 + e.signum)
+
+
+def _printable(x) -> str:
+    """Text safe to print: bytes of a file name that are not UTF-8 shown as ``\\xNN``."""
+    s = str(x)
+    try:
+        return s.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+    except UnicodeEncodeError:
+        return s.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
+@contextmanager
+def _terminate_on_signals():
+    """While a command runs, SIGTERM and SIGHUP raise :class:`Terminated` (in the main thread only;
+    elsewhere, as under a test runner's worker thread, nothing changes)."""
+    import signal
+    import threading
+
+    sigs = [s for s in (getattr(signal, "SIGTERM", None), getattr(signal, "SIGHUP", None)) if s is not None]
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        for s in sigs:  # one is enough: let the cleanup run undisturbed
+            signal.signal(s, signal.SIG_IGN)
+        raise Terminated(signum)
+
+    old = {s: signal.signal(s, handler) for s in sigs}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
@@ -177,8 +246,10 @@ def simulate(phantom, views, arc, start_deg, direction, sid, sdd, cols, rows, pi
     """
     from .geometry import Detector, circular_orbit
     from .phantom import Pose, load_phantom
+    from .io import check_outputs
     from .simulate import SimulationSettings, simulate_scan
 
+    check_outputs([output], [phantom, flexmap], force)
     ph = load_phantom(phantom)
     if phantom_offset is not None or phantom_tilt is not None:
         ph = ph.with_pose(Pose(tuple(phantom_offset or ph.pose.offset), tuple(phantom_tilt or ph.pose.tilt_deg)))
@@ -274,10 +345,10 @@ def calibrate(ctx, bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bi
       cbctcal calibrate bbs.h5 --refine-phantom -o flexmap.h5 && cbctcal phantom measure flexmap.h5 -o mine.json
     """
     from .calibrate import calibrate_file
-    from .io import check_output, read_bbs
+    from .io import check_outputs, read_bbs
     from .phantom import load_phantom
 
-    check_output(output, force)
+    check_outputs([output], [bbs, phantom], force)
     extra = {}
     if phantom:
         extra["phantom"] = load_phantom(phantom)
@@ -365,10 +436,10 @@ def detect(scan, phantom, min_found, min_per_ring, max_shift, max_offset, max_mo
       cbctcal detect scan.h5 -o bbs.h5 --json | jq .status_counts
     """
     from .detect import DetectSettings, detect_scan, summarise
-    from .io import check_output, read_scan_info, write_bbs
+    from .io import check_outputs, read_scan_info, write_bbs
     from .phantom import load_phantom
 
-    check_output(output, force)
+    check_outputs([output], [scan, phantom], force)
     info = read_scan_info(scan)
     ph = load_phantom(phantom) if phantom else None
     settings = DetectSettings(min_found=min_found, min_per_ring=min_per_ring, max_shift=max_shift,
@@ -417,13 +488,25 @@ def reconstruct(scan, geometry, size, voxel, center, window, chunk, tiff, output
       cbctcal reconstruct scan.h5 --geometry nominal -o vol_nominal.h5
       cbctcal reconstruct scan.h5 --geometry flexmap.h5 --size 256 256 256 --voxel 0.5 -o vol.h5
     """
-    from .io import read_scan_info
+    from .io import check_outputs, read_scan_info
     from .reconstruct import reconstruct_to_file
 
+    check_outputs([output, tiff], [scan, geometry], force)
     with progress_bar(read_scan_info(scan).n_views, "reconstruct", quiet or as_json) as adv:
         summary = reconstruct_to_file(scan, output, geometry=geometry, size=size, voxel=voxel, center=center,
                                       window=window, chunk=chunk, tiff=tiff, force=force, progress=adv)
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal reconstruct -> {output}")
+
+
+def _import_inputs(paths, fmt: str) -> list:
+    """The files `import` will read from FILES (folders expanded), for the output check; as given
+    when they cannot be expanded (the importer then says why)."""
+    from .importers import expand_inputs
+
+    try:
+        return expand_inputs(list(paths), fmt) if paths else []
+    except CbctcalError:
+        return list(paths)
 
 
 def _load_flex(spec: str):
@@ -505,6 +588,10 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
     if rtk_geometry is not None and (sid is not None or sdd is not None or angles_file is not None
                                      or step_deg is not None or start_deg != 0.0 or any(detector_offset)):
         raise CbctcalError("--rtk-geometry gives the whole orbit; drop --sid/--sdd/--start/--step/--angles/--detector-offset")
+    from .io import check_outputs
+
+    check_outputs([output], [*_import_inputs(files, fmt), *_import_inputs(dark, fmt), *_import_inputs(flat, fmt),
+                             rtk_geometry, angles_file, phantom], force)
     ph = load_phantom(phantom)
     if phantom_offset is not None or phantom_tilt is not None:
         ph = ph.with_pose(Pose(tuple(phantom_offset or ph.pose.offset), tuple(phantom_tilt or ph.pose.tilt_deg)))
@@ -544,8 +631,10 @@ def export_(flexmap, fmt, matrix_units, output, force, quiet, as_json):
       cbctcal export flexmap.h5 --format astra -o astra_vectors
       cbctcal export flexmap.h5 --format csv -o flexmap.csv
     """
-    from .export import export
+    from .export import export, output_paths
+    from .io import check_outputs
 
+    check_outputs(output_paths(fmt, output), [flexmap], force)
     summary = export(flexmap, fmt, output, force=force, matrix_units=matrix_units)
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal export ({fmt})")
 
@@ -584,10 +673,9 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
       cbctcal compare baseline.h5 tonight.h5 --json --table drift.csv > verdict.json
     """
     from .compare import compare_flexmaps, write_drift_table
-    from .io import check_output
+    from .io import check_outputs
 
-    if table is not None:
-        check_output(table, force)
+    check_outputs([table], [baseline, tonight], force)
     c = compare_flexmaps(baseline, tonight, tol_mm=tol_mm, tol_deg=tol_deg, smooth_deg=smooth_deg,
                          align=not no_align, strict=strict)
     if table is not None:
@@ -657,8 +745,10 @@ def report_(flexmap, bbs, baseline, scan, volume, qa_json, png_dir, tol_mm, tol_
       cbctcal report --bbs bbs.h5 -o detect.html
       cbctcal report tonight.h5 --bbs bbs.h5 --baseline baseline.h5 --volume vol.h5 --qa qa.json -o qa.html
     """
+    from .io import check_outputs
     from .report import write_report
 
+    check_outputs([output], [flexmap, bbs, baseline, scan, volume, qa_json], force)
     summary = write_report(flexmap, output, baseline=baseline, scan=scan, volume=volume, qa=qa_json, bbs=bbs,
                            png_dir=png_dir, force=force, compare_kw={"tol_mm": tol_mm, "tol_deg": tol_deg})
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal report -> {output}")
@@ -701,8 +791,10 @@ def phantom_measure(flexmaps, tol_mm, output, force, quiet, as_json):
       cbctcal calibrate bbs_next_week.h5 --phantom my-phantom.json -o flexmap2.h5
       cbctcal phantom measure night-*.h5 -o my-phantom.json   # pooled over the nightly scans
     """
+    from .io import check_outputs
     from .phantom_measure import write_measured_phantom
 
+    check_outputs([output], flexmaps, force)
     summary = write_measured_phantom(list(flexmaps), output, force=force, tol_mm=tol_mm)
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal phantom measure -> {output}")
 
@@ -802,12 +894,11 @@ def qa(ctx, volumes, tol_file, phantom, wire_index, patch_radius, noise_inner, s
       cbctcal qa vol.h5 --fwhm-max 0.8 --bb-error-max 0.5 --json > qa.json
       cbctcal qa vol.h5 --tolerances nightly.toml -o qa.json -q || echo "QA failed"
     """
-    from .io import check_output
+    from .io import check_outputs
     from .phantom import load_phantom
     from .qa import QAError, QASettings, Tolerances, qa_volume, write_report
 
-    if output is not None:
-        check_output(output, force)
+    check_outputs([output], [*volumes, tol_file, phantom], force)
     tol = Tolerances.from_file(tol_file) if tol_file is not None else Tolerances()
     tol = tol.merged(**tol_flags)
     cref = contrast_reference
@@ -915,10 +1006,9 @@ def experiment(ctx, views, cols, rows, pitch, flexmap, flex_scale, i0, blur, see
     import time
 
     from .experiment import Scenario, format_table, run_experiment
-    from .io import check_output, write_json
+    from .io import check_outputs, write_json
 
-    if output is not None:
-        check_output(output, force)
+    check_outputs([output], [flexmap], force)
     sc = Scenario(views=views, cols=cols, rows=rows, pitch=pitch, flexmap=flexmap, flex_scale=flex_scale, i0=i0,
                   blur_px=blur, seed=seed, wire_voxel=wire_voxel)
     t0 = time.perf_counter()

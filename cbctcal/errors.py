@@ -10,3 +10,13 @@ def one_line(e: BaseException) -> str:
     library's error into a one-line :class:`CbctcalError`."""
     s = str(e).strip().splitlines()
     return s[0] if s else type(e).__name__
+
+
+class Terminated(BaseException):
+    """SIGTERM or SIGHUP arrived (the CLI raises it from its signal handler). A BaseException, so
+    that no ``except Exception`` swallows it: it unwinds like KeyboardInterrupt, removing the
+    temporary files of unfinished outputs on the way; the CLI then exits 128 + the signal number."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum

@@ -7,14 +7,19 @@ name and refuse newer versions with a clear message.
 
 Writes go to a temporary file beside the target and are renamed into place only when complete,
 so a crash never leaves a half-written file; an existing output is refused unless ``force``.
+Every file a command writes, HDF5 or not, goes through :func:`atomic_outputs` after
+:func:`check_outputs` (symbolic links, devices, outputs that are inputs: docs/FORMAT.md).
 """
 
 from __future__ import annotations
 
 import datetime as _dt
+import errno
 import json
 import os
 import shlex
+import signal
+import stat
 import sys
 import tempfile
 from contextlib import contextmanager
@@ -54,71 +59,250 @@ def command_line() -> str:
     argv = list(_COMMAND_LINE) if _COMMAND_LINE is not None else list(sys.argv)
     if argv and argv[0].endswith(("cbctcal", "__main__.py")):
         argv[0] = "cbctcal"
-    return " ".join(shlex.quote(a) for a in argv)
+    return " ".join(shlex.quote(display_name(a)) for a in argv)  # text even if an argument is not UTF-8
 
 
 # --------------------------------------------------------------------------------------------
-# Atomic writes
+# Outputs: the checks every command makes, and atomic writes
 # --------------------------------------------------------------------------------------------
+
+#: errno values that mean "the file system is full" (or the file would be too large for it).
+_NO_SPACE = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
+#: Characters mkstemp adds to a temporary name (``.NAME.`` + 8 random + ``.tmp``).
+_TMP_EXTRA = 8 + len(".tmp")
+
+
+@dataclass(frozen=True)
+class _Target:
+    """Where an output goes. ``path``: as the user named it; ``real``: the file written (a symbolic
+    link's final target, absolute); ``stream``: a character device (``/dev/null``) or FIFO, which
+    is written through and never replaced."""
+
+    path: Path
+    real: Path
+    stream: bool
+
+
+def display_name(p: str | Path) -> str:
+    """A path as printable text: bytes that are not UTF-8 shown as ``\\xNN``."""
+    return os.fsencode(str(p)).decode("utf-8", "backslashreplace")
+
+
+def _name_max(folder: Path) -> int:
+    try:
+        return int(os.pathconf(folder if str(folder) else ".", "PC_NAME_MAX"))
+    except (OSError, ValueError, AttributeError):
+        return 255
+
+
+def _kind_of(mode: int) -> str:
+    for test, word in ((stat.S_ISBLK, "block device"), (stat.S_ISSOCK, "socket"), (stat.S_ISDIR, "directory")):
+        if test(mode):
+            return word
+    return "special file"
+
+
+def _target(path: str | Path, force: bool) -> _Target:
+    p = Path(path)
+    try:
+        str(p).encode("utf-8")
+    except UnicodeEncodeError:
+        raise FormatError(f"output name '{display_name(p)}' is not valid UTF-8 (cbctcal records file names "
+                          "as text); choose another name") from None
+    if not p.name:
+        raise FormatError(f"{p} is a directory")
+    try:
+        st = os.stat(p)  # follows symbolic links
+    except FileNotFoundError:
+        st = None
+    except OSError as e:  # a loop of links, a component that is not a folder, no permission
+        raise FormatError(f"{p}: {e.strerror}") from None
+    if st is not None and (stat.S_ISCHR(st.st_mode) or stat.S_ISFIFO(st.st_mode)):
+        return _Target(p, p, True)
+    real = Path(os.path.realpath(p))
+    if st is None:
+        if os.path.islink(p) and not force:
+            raise FormatError(f"{p} exists (a symbolic link to {display_name(os.readlink(p))}, which is missing); "
+                              "use --force to write its target")
+        if not real.parent.is_dir():
+            raise FormatError(f"output directory {real.parent} does not exist")
+    elif stat.S_ISDIR(st.st_mode):
+        raise FormatError(f"{p} is a directory")
+    elif not stat.S_ISREG(st.st_mode):
+        raise FormatError(f"{p} is a {_kind_of(st.st_mode)}; outputs are regular files, character devices "
+                          "(such as /dev/null) or FIFOs")
+    elif not force:
+        raise FormatError(f"{p} exists; use --force to overwrite it")
+    limit = _name_max(real.parent)
+    if len(os.fsencode(real.name)) > limit:
+        raise FormatError(f"output name {real.name} is longer than the file system allows ({limit} bytes)")
+    return _Target(p, real, False)
+
+
+def _same_file(a, b) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except (OSError, ValueError):
+        return False
+
+
+def _targets(outputs, force: bool) -> list[_Target]:
+    targets = [_target(o, force) for o in outputs if o is not None]
+    files = [t for t in targets if not t.stream]
+    for i, a in enumerate(files):
+        for b in files[:i]:
+            if a.real == b.real or _same_file(a.real, b.real):
+                raise FormatError(f"outputs {b.path} and {a.path} are the same file")
+    return targets
+
+
+def check_outputs(outputs, inputs=(), force: bool = False) -> list[Path]:
+    """The one check of a command's outputs, made before any work: every command calls it.
+
+    Each output (None entries skipped) must be writable as :func:`atomic_outputs` writes it: a new
+    file in an existing folder, an existing regular file only with ``force``, a character device
+    or FIFO (written through), a symbolic link (its target is written; a dangling link needs
+    ``force``) - never a directory, block device or socket, nor a name that is not UTF-8 or is
+    too long. No two outputs may be the same file, and no output may be the same file as one of
+    ``inputs`` (symbolic and hard links included: ``--force`` would destroy the input). Inputs
+    that do not exist are skipped (their reader reports them). Returns the outputs as paths.
+    """
+    targets = _targets(outputs, force)
+    for t in targets:
+        if t.stream:
+            continue
+        for src in inputs:
+            if src is not None and _same_file(src, t.real):
+                raise FormatError(f"output {t.path} is the input {src}; write the output to another file")
+    return [t.path for t in targets]
+
 
 def check_output(path: str | Path, force: bool) -> Path:
-    """Refuse to clobber an existing output unless ``force``; the directory must exist."""
-    p = Path(path)
-    if p.exists() and not force:
-        raise FormatError(f"{p} exists; use --force to overwrite it")
-    if p.exists() and p.is_dir():
-        raise FormatError(f"{p} is a directory")
-    if not p.parent.exists():
-        raise FormatError(f"output directory {p.parent} does not exist")
-    return p
+    """:func:`check_outputs` of one output and no inputs."""
+    return check_outputs([path], (), force)[0]
+
+
+@contextmanager
+def _signals_held():
+    """Hold SIGINT, SIGTERM and SIGHUP while temporary files are made, renamed or removed, so that a
+    signal cannot come between a temporary file and its bookkeeping; they arrive just after."""
+    sigs = {signal.SIGINT, signal.SIGTERM} | ({signal.SIGHUP} if hasattr(signal, "SIGHUP") else set())
+    if not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _mkstemp_beside(t: _Target) -> Path:
+    """A new empty temporary file: ``.NAME.XXXXXXXX.tmp`` beside a regular target (NAME shortened
+    so that the temporary name fits the file system's limit), in the temporary folder for a
+    device or FIFO."""
+    if t.stream:
+        fd, tmp = tempfile.mkstemp(prefix=".cbctcal.", suffix=".tmp")
+    else:
+        budget = _name_max(t.real.parent) - _TMP_EXTRA - 2
+        name = os.fsencode(t.real.name)[:max(budget, 1)].decode("utf-8", "ignore")
+        fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=t.real.parent)
+    os.close(fd)
+    return Path(tmp)
+
+
+def _copy_to_stream(src: Path, dst: Path) -> None:
+    """Write a finished temporary file through to a character device or FIFO (never created,
+    truncated or replaced)."""
+    fd = os.open(dst, os.O_WRONLY | getattr(os, "O_NOCTTY", 0))
+    try:
+        st = os.fstat(fd)
+        if not (stat.S_ISCHR(st.st_mode) or stat.S_ISFIFO(st.st_mode)):
+            raise FormatError(f"{dst} is no longer a device or FIFO; not written")
+        with open(src, "rb") as f:
+            while block := f.read(1 << 20):
+                view = memoryview(block)
+                while view:
+                    try:
+                        n = os.write(fd, view)
+                    except OSError as e:
+                        raise OSError(e.errno, e.strerror, str(dst)) from None
+                    view = view[n:]
+    finally:
+        os.close(fd)
+
+
+def _where(e: OSError, tmps: list[Path], targets: list[_Target]) -> str:
+    """The output an OSError (raised on a temporary file or a device) is about."""
+    for tmp, t in zip(tmps, targets):
+        if e.filename is not None and str(e.filename) in (str(tmp), str(t.path)):
+            return str(t.path)
+    return ", ".join(str(t.path) for t in targets)
 
 
 @contextmanager
 def atomic_outputs(paths: list[str | Path], force: bool) -> Iterator[list[Path]]:
-    """Temporary paths beside each target; all renamed into place only if the block succeeds.
+    """Temporary paths, one per target; all put in place only if the block succeeds.
 
-    Every target is checked first (:func:`check_output`). On any exception the temporary files are
-    removed and the targets are left as they were. Finished files get the usual mode (umask).
+    Every target is checked first (:func:`check_outputs`). A regular file's temporary file lies
+    beside it (beside a symbolic link's target, which it replaces, leaving the link) and is
+    renamed onto it; a character device or FIFO is written through once the block has finished.
+    On any exception (a signal the CLI turns into one included) the temporary files are removed
+    and the targets are left as they were; a full file system is reported as one line naming the
+    output. Finished files get the usual mode (umask).
     """
-    targets = [check_output(p, force) for p in paths]
-    if len(set(map(str, targets))) != len(targets):
-        raise FormatError(f"outputs collide: {', '.join(map(str, targets))}")
+    targets = _targets(paths, force)
     tmps: list[Path] = []
     try:
-        for p in targets:
-            fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-            os.close(fd)
-            tmps.append(Path(tmp))
+        for t in targets:
+            with _signals_held():
+                tmps.append(_mkstemp_beside(t))
         yield tmps
         umask = os.umask(0)
         os.umask(umask)
-        for tmp, p in zip(tmps, targets):
-            if p.exists() and not force:  # appeared while we were writing
-                raise FormatError(f"{p} appeared while writing; use --force to overwrite it")
-            os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600
-        for tmp, p in zip(tmps, targets):
-            os.replace(tmp, p)
-    except BaseException:
-        for tmp in tmps:
-            try:
-                tmp.unlink()
-            except FileNotFoundError:
-                pass
+        for tmp, t in zip(tmps, targets):
+            if t.stream:
+                _copy_to_stream(tmp, t.path)
+        with _signals_held():
+            for tmp, t in zip(tmps, targets):
+                if not t.stream:
+                    if os.path.lexists(t.real) and not force:  # appeared while we were writing
+                        raise FormatError(f"{t.path} appeared while writing; use --force to overwrite it")
+                    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600
+            for tmp, t in zip(tmps, targets):
+                if t.stream:
+                    tmp.unlink()
+                else:
+                    os.replace(tmp, t.real)
+    except BaseException as e:
+        with _signals_held():
+            for tmp in tmps:
+                try:
+                    tmp.unlink()
+                except FileNotFoundError:
+                    pass
+        if isinstance(e, OSError) and e.errno in _NO_SPACE:
+            raise FormatError(f"{_where(e, tmps, targets)}: no space left on device") from None
         raise
 
 
 @contextmanager
 def atomic_path(path: str | Path, force: bool) -> Iterator[Path]:
-    """One output: a temporary path beside ``path``, renamed onto it if the block succeeds."""
+    """One output: a temporary path that becomes ``path`` if the block succeeds (:func:`atomic_outputs`)."""
     with atomic_outputs([path], force) as (tmp,):
         yield tmp
 
 
+def write_text(path: str | Path, text: str, *, force: bool = False) -> Path:
+    """A text file (UTF-8) written atomically; an existing file needs ``force``."""
+    with atomic_path(path, force) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return Path(path)
+
+
 def write_json(path: str | Path, data, *, force: bool = False) -> Path:
     """JSON (indented, newline-terminated) written atomically; an existing file needs ``force``."""
-    with atomic_path(path, force) as tmp:
-        tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
-    return Path(path)
+    return write_text(path, json.dumps(data, indent=2, default=_json_default) + "\n", force=force)
 
 
 def _json_default(o):
@@ -131,22 +315,126 @@ def _json_default(o):
     raise TypeError(f"{type(o).__name__} is not JSON serialisable")
 
 
+class _H5Sink:
+    """The file object h5py's ``fileobj`` driver writes a new HDF5 file through.
+
+    A write the file system refuses (a full disk) is not passed to HDF5 as a failure: h5py cannot
+    close a file whose own close failed, and its objects then crash the interpreter when freed (a
+    segfault). The error is recorded, the bytes are kept in memory so that HDF5 reads back what it
+    wrote and closes cleanly, and :func:`atomic_h5` raises the error once the file is closed.
+    Writers that stream (:class:`ScanWriter`) check :attr:`error` and stop early.
+    """
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.fd = os.open(path, os.O_RDWR | os.O_TRUNC)
+        self.pos = 0
+        self.error: OSError | None = None
+        self._kept: list[tuple[int, bytes]] = []  # (offset, bytes) not written, in order
+        self._end = 0
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        if whence == 0:
+            self.pos = offset
+        elif whence == 1:
+            self.pos += offset
+        else:
+            self.pos = max(os.fstat(self.fd).st_size, self._end) + offset
+        return self.pos
+
+    def tell(self) -> int:
+        return self.pos
+
+    def write(self, b) -> int:
+        view = memoryview(b).cast("B")
+        n = len(view)
+        done = 0
+        if self.error is None:
+            try:
+                while done < n:
+                    done += os.pwrite(self.fd, view[done:], self.pos + done)
+            except OSError as e:
+                self.error = e
+        if done < n:
+            self._kept.append((self.pos + done, bytes(view[done:])))
+            self._end = max(self._end, self.pos + n)
+        self.pos += n
+        return n
+
+    def readinto(self, b) -> int:
+        view = memoryview(b).cast("B")
+        data = os.pread(self.fd, len(view), self.pos)
+        n = len(data)
+        view[:n] = data
+        for off, kept in self._kept:  # bytes HDF5 wrote that the disk did not take
+            lo, hi = max(off, self.pos), min(off + len(kept), self.pos + len(view))
+            if lo < hi:
+                view[lo - self.pos:hi - self.pos] = kept[lo - off:hi - off]
+                n = max(n, hi - self.pos)
+        self.pos += n
+        return n
+
+    def read(self, size: int = -1) -> bytes:
+        if size is None or size < 0:
+            size = max(os.fstat(self.fd).st_size, self._end) - self.pos
+        buf = bytearray(max(size, 0))
+        n = self.readinto(buf)
+        return bytes(buf[:n])
+
+    def truncate(self, size: int | None = None) -> int:
+        size = self.pos if size is None else size
+        if self.error is None:
+            try:
+                os.ftruncate(self.fd, size)
+            except OSError as e:
+                self.error = e
+        return size
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
+#: The sink of each HDF5 file being written, keyed by the file's HDF5 id.
+_SINKS: dict[int, _H5Sink] = {}
+
+
+def raise_if_write_failed(f: h5py.File) -> None:
+    """Raise the error a file being written by :func:`atomic_h5` met (a full disk), if any."""
+    sink = _SINKS.get(id(f.id))
+    if sink is not None and sink.error is not None:
+        raise OSError(sink.error.errno, sink.error.strerror, str(sink.path))
+
+
 @contextmanager
 def atomic_h5(path: str | Path, schema: str, *, force: bool = False, command: str | None = None) -> Iterator[h5py.File]:
     """Open a new HDF5 file for writing at a temporary name; rename it onto ``path`` on success.
 
     The root attributes (schema, versions, command, time) are written first. On any exception the
-    temporary file is removed and ``path`` is left as it was.
+    temporary file is removed and ``path`` is left as it was; a full disk is one error line, never
+    a crash (:class:`_H5Sink`).
     """
     with atomic_path(path, force) as tmp:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["schema"] = schema
-            f.attrs["schema_version"] = SCHEMA_VERSIONS[schema]
-            f.attrs["cbctcal_version"] = __version__
-            f.attrs["command"] = command if command is not None else command_line()
-            f.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-            f.attrs["creator"] = f"cbctcal {__version__}"
-            yield f
+        sink = _H5Sink(tmp)
+        try:
+            with h5py.File(sink, "w") as f:
+                _SINKS[id(f.id)] = sink
+                try:
+                    f.attrs["schema"] = schema
+                    f.attrs["schema_version"] = SCHEMA_VERSIONS[schema]
+                    f.attrs["cbctcal_version"] = __version__
+                    f.attrs["command"] = command if command is not None else command_line()
+                    f.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+                    f.attrs["creator"] = f"cbctcal {__version__}"
+                    yield f
+                finally:
+                    _SINKS.pop(id(f.id), None)
+        finally:
+            sink.close()
+        if sink.error is not None:
+            raise OSError(sink.error.errno, sink.error.strerror, str(tmp))
 
 
 def open_h5(path: str | Path, schema: str) -> h5py.File:
@@ -354,6 +642,7 @@ class ScanWriter:
         write_orbit(f.create_group("geometry"), nominal)
 
     def write(self, start: int, block: np.ndarray) -> None:
+        raise_if_write_failed(self.f)  # the disk is full: stop before rendering or reading the rest
         if not np.all(np.isfinite(block)):
             raise FormatError("projections contain NaN or infinity")
         self.ds[start:start + block.shape[0]] = block

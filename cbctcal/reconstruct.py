@@ -473,11 +473,9 @@ def reconstruct_to_file(scan_path, output, *, geometry: str = "nominal", volume:
     """
     import time
 
-    from .io import VolumeFile, check_output, read_scan_info, write_tiff_stack, write_volume
+    from .io import VolumeFile, check_outputs, read_scan_info, write_tiff_stack, write_volume
 
-    check_output(output, force)
-    if tiff is not None:
-        check_output(tiff, force)
+    check_outputs([output, tiff], [scan_path, geometry], force)
     info = read_scan_info(scan_path)
     orbit, source = resolve_geometry(geometry, info)
     check_geometry_matches(orbit, info.n_views, info.nominal.detector, f"geometry '{geometry}'")
