@@ -445,8 +445,6 @@ def draw_detection_view(image: np.ndarray, uv: np.ndarray, status: np.ndarray, l
     ax.imshow(np.ma.masked_invalid(image), cmap=cmap, vmin=lo, vmax=hi, interpolation="nearest")
     mu, mv = 0.06 * nu, 0.06 * nv
     ax.add_patch(Rectangle((-0.5, -0.5), nu, nv, fill=False, ec="#bbbbbb", lw=0.8, ls=":"))
-    ax.set_xlim(-0.5 - mu, nu - 0.5 + mu)
-    ax.set_ylim(nv - 0.5 + mv, -0.5 - mv)  # row 0 at the top
     ax.set_facecolor("#303030")
     ax.set_xlabel("u (column, px)")
     ax.set_ylabel("v (row, px)")
@@ -460,23 +458,43 @@ def draw_detection_view(image: np.ndarray, uv: np.ndarray, status: np.ndarray, l
             c = project_matrix(proj.matrix, curve)
             artists["fit"] += ax.plot(c[:, 0], c[:, 1], fit_ls if closed else ":", color=FIT_COLOUR, lw=0.8, alpha=0.8)
         artists["fit"] += ax.plot(pred[:, 0], pred[:, 1], "+", color=FIT_COLOUR, ms=6, mew=0.9, ls="none")
+    # where each BB is drawn: a measured centre where there is one, else the fitted projection;
+    # off the panel: at the border of the margin drawn
+    pos = pred.copy()
+    have = np.all(np.isfinite(uv), axis=1) & ((status == BB_FOUND) | (status == BB_REJECTED))
+    pos[have] = uv[have]
+    out = status == BB_OUTSIDE
+    pos[out, 0] = np.clip(pos[out, 0], -0.5 - 0.8 * mu, nu - 0.5 + 0.8 * mu)
+    pos[out, 1] = np.clip(pos[out, 1], -0.5 - 0.8 * mv, nv - 0.5 + 0.8 * mv)
+    # zoom on the phantom (the whole panel plus the margin at most)
+    box = np.array([[-0.5 - mu, -0.5 - mv], [nu - 0.5 + mu, nv - 0.5 + mv]])
+    fin = pos[np.all(np.isfinite(pos), axis=1)]
+    if len(fin):
+        pad = 0.12 * np.ptp(fin, axis=0) + 0.04 * np.array([nu, nv]) + 4
+        box = np.stack([np.maximum(box[0], fin.min(0) - pad), np.minimum(box[1], fin.max(0) + pad)])
+    ax.set_xlim(box[0, 0], box[1, 0])
+    ax.set_ylim(box[1, 1], box[0, 1])  # row 0 at the top
+    # labels point away from their ring's projected centre (the near and the far half apart)
+    centre = np.full_like(pos, np.nan)
+    for ring in np.unique(labels[:, 0]):
+        sel = labels[:, 0] == ring
+        if ring >= 0 and np.isfinite(pos[sel]).all(axis=1).any():
+            centre[sel] = np.nanmean(pos[sel], axis=0)
     stroke = [patheffects.withStroke(linewidth=1.6, foreground="black")]
     for code, (_, colour, marker) in STATUS_STYLE.items():
         sel = np.flatnonzero(status == code)
         if sel.size == 0:
             continue
-        pos = pred[sel].copy()
-        if code in (BB_FOUND, BB_REJECTED):  # a measured centre where there is one
-            have = np.all(np.isfinite(uv[sel]), axis=1)
-            pos[have] = uv[sel][have]
-        if code == BB_OUTSIDE:  # off the panel: at the border of the margin drawn
-            pos[:, 0] = np.clip(pos[:, 0], -0.5 - 0.8 * mu, nu - 0.5 + 0.8 * mu)
-            pos[:, 1] = np.clip(pos[:, 1], -0.5 - 0.8 * mv, nv - 0.5 + 0.8 * mv)
-        artists[code] += ax.plot(pos[:, 0], pos[:, 1], marker, ls="none", ms=9, mfc="none", mec=colour, mew=1.3)
-        for j, (x, y) in zip(sel, pos):
-            if np.isfinite(x) and np.isfinite(y):
-                ax.annotate(_bb_label(*labels[j]), (x, y), xytext=(5, 4), textcoords="offset points", fontsize=6.5,
-                            color=colour, path_effects=stroke, annotation_clip=True)
+        artists[code] += ax.plot(pos[sel, 0], pos[sel, 1], marker, ls="none", ms=9, mfc="none", mec=colour, mew=1.3)
+        for j in sel:
+            if not np.all(np.isfinite(pos[j])):
+                continue
+            d = pos[j] - centre[j]
+            d = d / np.hypot(*d) if np.all(np.isfinite(d)) and np.hypot(*d) > 1e-9 else np.array([0.6, -0.8])
+            ax.annotate(_bb_label(*labels[j]), pos[j], xytext=(7 * d[0], -7 * d[1]), textcoords="offset points",
+                        fontsize=6.5, color=colour, path_effects=stroke, annotation_clip=True,
+                        ha="left" if d[0] > 0.35 else "right" if d[0] < -0.35 else "center",
+                        va="top" if d[1] > 0 else "bottom")
     handles = [Line2D([], [], marker=mk, ls="none", ms=8, mfc="none", mec=col, mew=1.3,
                       label=f"{name} ({int(np.sum(status == code))})")
                for code, (name, col, mk) in STATUS_STYLE.items()]

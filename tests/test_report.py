@@ -303,7 +303,9 @@ def test_detection_view_drawing_marks_every_status_where_the_bbs_are(det_inputs)
         j = int(np.flatnonzero(status == code)[0])
         where = uv[j] if code == BB_FOUND else true_uv[j]
         assert has_colour(*where, colour), rep.STATUS_STYLE[code][0]
-    grid = np.stack(np.meshgrid(np.arange(10, 150, 5.0), np.arange(30, 100, 5.0)), -1).reshape(-1, 2)
+    (u0, u1), (v1, v0) = ax.get_xlim(), ax.get_ylim()  # the drawing zooms on the phantom
+    assert u0 < true_uv[:, 0].min() and u1 > true_uv[:, 0].max() and v0 < true_uv[:, 1].min() < v1
+    grid = np.stack(np.meshgrid(np.arange(u0 + 10, u1 - 10, 4.0), np.arange(v0 + 10, v1 - 10, 4.0)), -1).reshape(-1, 2)
     clear = np.min(np.linalg.norm(grid[:, None] - true_uv[None], axis=2), axis=1)
     far = grid[np.argmax(clear)]  # between the rings, farthest from every BB
     assert clear.max() > 20
