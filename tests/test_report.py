@@ -193,9 +193,13 @@ def test_report_bbs_only_and_where_the_scan_is(det_inputs, tmp_path):
 
     import h5py
 
+    import sys
+
     out = tmp_path / "d.html"
+    had_pyplot = "matplotlib.pyplot" in sys.modules
     r = CliRunner().invoke(main, ["report", "--bbs", str(det_inputs / "bbs.h5"), "-o", str(out), "--json"])
     assert r.exit_code == 0, r.output
+    assert had_pyplot or "matplotlib.pyplot" not in sys.modules  # Figure objects on Agg canvases, no pyplot
     s = json.loads(r.output)
     assert all("detect_view" in p for p in s["figures"]) and len(s["figures"]) == 3
     assert "cbctcal report: bbs.h5" in out.read_text()
