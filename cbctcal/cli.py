@@ -294,8 +294,9 @@ def info(file, as_json, quiet):
 @click.argument("bbs", type=click.Path(path_type=Path))
 @click.option("--method", type=click.Choice(["refine", "cho", "dlt", "smooth", "single-bb"]), default="refine",
               show_default=True,
-              help="refine: per-view Levenberg-Marquardt from Cho's closed form (DLT if it fails), with standard "
-                   "errors; cho: closed form only; dlt: normalised DLT; smooth: whole orbit as Fourier series "
+              help="refine: per-view Levenberg-Marquardt from Cho's closed form (from the DLT for a phantom "
+                   "without two rings, or if Cho fails), with standard errors; cho: closed form only "
+                   "(two-ring phantoms); dlt: normalised DLT; smooth: whole orbit as Fourier series "
                    "in gantry angle (order by cross-validation; steps and deviating views detected); "
                    "single-bb: detector shifts from one BB (Fahrig & Holdsworth 2000), for comparison.")
 @click.option("--bb", type=int, default=None, help="BB index for single-bb (default: nearest the isocentre).")
