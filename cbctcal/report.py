@@ -322,6 +322,7 @@ def fit_view_projections(det, points: np.ndarray, detector, nominal=None) -> lis
     from .calib.dlt import DLTFailure, dlt_matrix_mm
 
     vm = getattr(det, "view_matrix", None)
+    nominal_m = None
     out = []
     for i in range(det.status.shape[0]):
         m = (det.status[i] == BB_FOUND) & np.all(np.isfinite(det.uv[i]), axis=1)
@@ -336,7 +337,8 @@ def fit_view_projections(det, points: np.ndarray, detector, nominal=None) -> lis
                 pass
         rms = float("nan")
         if p is None and nominal is not None:
-            p, src = nominal.matrices()[i], "nominal"
+            nominal_m = nominal.matrices() if nominal_m is None else nominal_m
+            p, src = nominal_m[i], "nominal"
         elif p is not None and m.any():
             r = project_matrix(p, points[m]) - det.uv[i, m]
             rms = float(np.sqrt(np.mean(np.sum(r ** 2, axis=1))))
