@@ -601,7 +601,11 @@ class FlexModel:
         if len(raw) > 1 << 20:
             raise GeometryError(f"{p}: {len(raw)} bytes is too large for a flexmap file (at most 1 MiB)")
         try:
-            return cls.from_dict(load_json(raw, "flexmap file"))
+            d = load_json(raw, f"cannot read flexmap file {p}")
+        except ValidationError as e:
+            raise GeometryError(str(e)) from None
+        try:
+            return cls.from_dict(d)
         except (GeometryError, ValidationError) as e:
             raise GeometryError(f"{p}: {e}") from None
 

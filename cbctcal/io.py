@@ -446,17 +446,29 @@ def open_h5(path: str | Path, schema: str) -> h5py.File:
         raise FormatError(f"{p} is a directory, not a {schema} file")
     try:
         f = h5py.File(p, "r")
-    except OSError:
+    except (OSError, RuntimeError, ValueError):
         raise FormatError(f"{p} is not an HDF5 file (or it is damaged)") from None
     try:
-        got = f.attrs.get("schema")
+        try:
+            got = f.attrs.get("schema")
+            ver = f.attrs.get("schema_version", None)
+        except (OSError, RuntimeError, KeyError, ValueError, TypeError) as e:
+            raise FormatError(f"{p}: cannot read the root attributes (damaged: {one_line(e)})") from None
         if isinstance(got, bytes):
-            got = got.decode()
+            got = got.decode("utf-8", "replace")
         if got is None:
             raise FormatError(f"{p} is an HDF5 file but not a cbctcal file (no 'schema' attribute)")
+        if not isinstance(got, str):
+            raise FormatError(f"{p}: the 'schema' attribute is not text ({type(got).__name__})")
         if got != schema:
             raise FormatError(f"{p} is a {got} file; this step needs a {schema} file")
-        ver = int(f.attrs.get("schema_version", -1))
+        if isinstance(ver, np.ndarray) and ver.shape in ((), (1,)):
+            ver = ver.reshape(-1)[0]
+        if ver is None:
+            raise FormatError(f"{p}: no 'schema_version' attribute")
+        if isinstance(ver, (bool, np.bool_)) or not isinstance(ver, (int, np.integer)):
+            raise FormatError(f"{p}: the 'schema_version' attribute must be an integer, got {ver!r}")
+        ver = int(ver)
         if ver > SCHEMA_VERSIONS[schema]:
             raise FormatError(f"{p} has {schema} version {ver}, newer than this cbctcal ({__version__}) reads "
                               f"(<= {SCHEMA_VERSIONS[schema]}); upgrade cbctcal")
@@ -468,11 +480,33 @@ def open_h5(path: str | Path, schema: str) -> h5py.File:
     return f
 
 
+def _reader(fn):
+    """A reader's last line of defence: anything a damaged or hand-edited file makes h5py, numpy or
+    json raise below it becomes one :class:`FormatError` line naming the file (the specific checks
+    of :func:`_get` and friends name the dataset too)."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(path, *a, **kw):
+        try:
+            return fn(path, *a, **kw)
+        except CbctcalError:
+            raise
+        except MemoryError:
+            raise FormatError(f"{path}: a dataset is too large to read into memory") from None
+        except (KeyError, ValueError, TypeError, IndexError, AttributeError, OSError, RuntimeError, OverflowError,
+                RecursionError, UnicodeError) as e:
+            raise FormatError(f"{path}: damaged or not laid out as docs/FORMAT.md says ({type(e).__name__}: "
+                              f"{one_line(e)})") from None
+
+    return wrapper
+
+
 def provenance(f: h5py.File) -> dict:
     """The root attributes of a cbctcal file as plain Python values."""
     out = {}
     for k, v in f.attrs.items():
-        out[k] = v.decode() if isinstance(v, bytes) else (v.item() if hasattr(v, "item") else v)
+        out[k] = v.decode("utf-8", "replace") if isinstance(v, bytes) else (v.item() if hasattr(v, "item") and np.size(v) == 1 else v)
     return out
 
 
@@ -489,10 +523,100 @@ def put(group: h5py.Group, name: str, data, units: str, **attrs) -> h5py.Dataset
     return ds
 
 
-def _get(group: h5py.Group, name: str, path: str) -> np.ndarray:
+def _dsname(group: h5py.Group, name: str) -> str:
+    return f"{group.name.rstrip('/')}/{name}"
+
+
+def _group(parent: h5py.Group, name: str, path: str, *, what: str = "") -> h5py.Group:
+    """A required group (``/geometry``, ``/phantom``, ...), or one line naming the file and it."""
+    where = _dsname(parent, name)
+    if name not in parent:
+        raise FormatError(f"{path}: missing group {where}" + (f" ({what})" if what else ""))
+    g = parent[name]
+    if not isinstance(g, h5py.Group):
+        raise FormatError(f"{path}: {where} is a dataset, not a group")
+    return g
+
+
+def _opt_group(parent: h5py.Group, name: str, path: str) -> h5py.Group | None:
+    return _group(parent, name, path) if name in parent else None
+
+
+#: dtype kinds a dataset may have: numbers (bool counts as 0/1), integers, flags.
+_KINDS = {"number": "fiub", "integer": "iub", "flag": "biu"}
+
+
+def _get(group: h5py.Group, name: str, path: str, *, shape: tuple | None = None, kind: str | None = "number",
+         finite: bool = False) -> np.ndarray:
+    """A dataset's content, checked: present, a dataset, of ``kind`` (``"number"``, ``"integer"``,
+    ``"flag"``), of ``shape`` (ints, None for any length) and, with ``finite``, free of NaN and
+    infinity. Any failure is one :class:`FormatError` line naming the file and the dataset."""
+    where = _dsname(group, name)
     if name not in group:
-        raise FormatError(f"{path}: missing dataset {group.name.rstrip('/')}/{name}")
-    return group[name][()]
+        raise FormatError(f"{path}: missing dataset {where}")
+    ds = group[name]
+    if not isinstance(ds, h5py.Dataset):
+        raise FormatError(f"{path}: {where} is a group, not a dataset")
+    if kind is not None and ds.dtype.kind not in _KINDS[kind]:
+        raise FormatError(f"{path}: {where} holds {ds.dtype} values, expected {'integers' if kind == 'integer' else 'numbers'}")
+    if shape is not None:
+        if len(ds.shape) != len(shape) or any(s is not None and s != d for s, d in zip(shape, ds.shape)):
+            want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
+            raise FormatError(f"{path}: {where} has shape {ds.shape}, expected {want}")
+    if ds.size * ds.dtype.itemsize > (1 << 26):
+        from .validate import available_memory
+
+        if ds.size * ds.dtype.itemsize * 2 > available_memory():
+            raise FormatError(f"{path}: {where} ({ds.size * ds.dtype.itemsize / 2 ** 30:.3g} GiB) does not fit in memory")
+    try:
+        a = ds[()]
+    except (OSError, RuntimeError, ValueError, TypeError, KeyError) as e:
+        raise FormatError(f"{path}: cannot read {where} (file truncated or damaged: {one_line(e)})") from None
+    if finite and ds.dtype.kind == "f" and not np.all(np.isfinite(a)):
+        raise FormatError(f"{path}: {where} holds NaN or infinity")
+    return a
+
+
+def _scalar(group: h5py.Group, name: str, path: str, lo=None, hi=None, *, lo_open: bool = False,
+            integer: bool = False):
+    """A one-value dataset (shape () or (1,)), finite and in range."""
+    from .validate import ValidationError, check_number
+
+    a = _get(group, name, path, kind="integer" if integer else "number")
+    if np.size(a) != 1:
+        raise FormatError(f"{path}: {_dsname(group, name)} must hold one value, got shape {np.shape(a)}")
+    v = np.asarray(a).reshape(-1)[0]
+    try:
+        return check_number(v.item(), f"{path}: {_dsname(group, name)}", lo, hi, lo_open=lo_open, integer=integer)
+    except ValidationError as e:
+        raise FormatError(str(e)) from None
+
+
+def _attr_str(obj, key: str, path: str, default: str = "") -> str:
+    """A text attribute (bytes decoded); another type is one line naming it."""
+    if key not in obj.attrs:
+        return default
+    v = obj.attrs[key]
+    if isinstance(v, bytes):
+        return v.decode("utf-8", "replace")
+    if isinstance(v, str):
+        return v
+    raise FormatError(f"{path}: attribute {key!r} of {obj.name} must be text, got {type(v).__name__}")
+
+
+def _attr_json(obj, key: str, path: str, default=None, *, want: type = dict):
+    """A JSON attribute (``notes``, ``summary``, ``settings``, ...) parsed, of type ``want``."""
+    if key not in obj.attrs:
+        return {} if default is None else default
+    text = _attr_str(obj, key, path)
+    try:
+        v = json.loads(text)
+    except (ValueError, RecursionError) as e:
+        raise FormatError(f"{path}: attribute {key!r} of {obj.name} is not valid JSON ({one_line(e)})") from None
+    if not isinstance(v, want):
+        raise FormatError(f"{path}: attribute {key!r} of {obj.name} must be a JSON "
+                          f"{'object' if want is dict else want.__name__}, got {type(v).__name__}")
+    return v
 
 
 def write_orbit(group: h5py.Group, orbit: Orbit) -> None:
@@ -513,12 +637,36 @@ def write_orbit(group: h5py.Group, orbit: Orbit) -> None:
 
 
 def read_orbit(group: h5py.Group, path: str = "") -> Orbit:
+    """An orbit written by :func:`write_orbit`: every dataset checked (type, shape, finite, range)."""
+    from .validate import LENGTH_MAX_MM
+
     d = group.get("detector")
     if d is None:
         raise FormatError(f"{path}: {group.name} has no detector")
-    det = Detector(int(_get(d, "n_u", path)), int(_get(d, "n_v", path)), float(_get(d, "pitch_u", path)),
-                   float(_get(d, "pitch_v", path)), float(_get(d, "origin_u", path)), float(_get(d, "origin_v", path)))
-    table = {n: np.atleast_1d(_get(group, n, path)).astype(float) for n in PARAM_NAMES}
+    if not isinstance(d, h5py.Group):
+        raise FormatError(f"{path}: {group.name}/detector is a dataset, not a group")
+    det = Detector(_scalar(d, "n_u", path, 1, 1 << 20, integer=True), _scalar(d, "n_v", path, 1, 1 << 20, integer=True),
+                   _scalar(d, "pitch_u", path, 0, 1e3, lo_open=True), _scalar(d, "pitch_v", path, 0, 1e3, lo_open=True),
+                   _scalar(d, "origin_u", path, -LENGTH_MAX_MM, LENGTH_MAX_MM),
+                   _scalar(d, "origin_v", path, -LENGTH_MAX_MM, LENGTH_MAX_MM))
+    table = {}
+    for n in PARAM_NAMES:
+        a = _get(group, n, path, finite=True)
+        if a.ndim > 1:
+            raise FormatError(f"{path}: {_dsname(group, n)} has shape {a.shape}, expected (N,)")
+        table[n] = np.atleast_1d(a).astype(float)
+    lengths = {len(v) for v in table.values()}
+    if len(lengths) != 1:
+        raise FormatError(f"{path}: the datasets of {group.name} list different numbers of views "
+                          f"({', '.join(f'{k} {len(v)}' for k, v in table.items())})")
+    if lengths == {0}:
+        raise FormatError(f"{path}: {group.name} has no views")
+    for n in ("sid", "sdd"):
+        if not np.all((table[n] > 0) & (table[n] <= LENGTH_MAX_MM)):
+            raise FormatError(f"{path}: {_dsname(group, n)} must be positive distances up to {LENGTH_MAX_MM:g} mm")
+    for n, v in table.items():
+        if np.max(np.abs(v)) > LENGTH_MAX_MM:
+            raise FormatError(f"{path}: {_dsname(group, n)} holds {np.max(np.abs(v)):g}, beyond {LENGTH_MAX_MM:g}")
     return Orbit.from_rtk_degrees(table, det)
 
 
@@ -587,7 +735,11 @@ def write_phantom(group: h5py.Group, phantom: Phantom) -> None:
 def read_phantom(group: h5py.Group, path: str = "") -> Phantom:
     if "phantom_json" not in group.attrs:
         raise FormatError(f"{path}: {group.name} holds no phantom description")
-    return phantom_from_json(group.attrs["phantom_json"])
+    text = _attr_str(group, "phantom_json", path)
+    try:
+        return phantom_from_json(text)
+    except CbctcalError as e:
+        raise FormatError(f"{path}: {group.name}: {e}") from None
 
 
 # --------------------------------------------------------------------------------------------
@@ -658,29 +810,51 @@ class ScanWriter:
         g.attrs["settings"] = json.dumps(settings)
 
 
+@_reader
 def read_scan_info(path: str | Path) -> ScanInfo:
+    from .validate import I0_MAX, ValidationError, check_number
+
     with open_h5(path, SCAN_SCHEMA) as f:
         p = str(path)
-        if "projections" not in f:
-            raise FormatError(f"{p}: no /projections dataset")
-        ds = f["projections"]
-        if ds.ndim != 3:
-            raise FormatError(f"{p}: /projections must be views x rows x cols, got shape {ds.shape}")
-        kind = ds.attrs.get("kind", "intensity")
-        kind = kind.decode() if isinstance(kind, bytes) else str(kind)
-        i0 = float(ds.attrs["i0"]) if "i0" in ds.attrs else None
+        ds = _projections(f, p)
+        kind = _attr_str(ds, "kind", p, "intensity")
+        if kind not in ("intensity", "line_integral"):
+            raise FormatError(f"{p}: /projections attribute 'kind' must be 'intensity' or 'line_integral', got {kind!r}")
+        i0 = None
+        if "i0" in ds.attrs:
+            v = ds.attrs["i0"]
+            v = v.reshape(-1)[0] if isinstance(v, np.ndarray) and v.size == 1 else v
+            try:
+                i0 = check_number(v.item() if hasattr(v, "item") else v, f"{p}: /projections attribute 'i0'", 0, I0_MAX,
+                                  lo_open=True)
+            except ValidationError as e:
+                raise FormatError(str(e)) from None
         if kind == "intensity" and i0 is None:
             raise FormatError(f"{p}: intensity projections without an i0 attribute")
-        if "geometry" not in f:
-            raise FormatError(f"{p}: no /geometry (nominal orbit)")
-        nominal = read_orbit(f["geometry"], p)
+        nominal = read_orbit(_group(f, "geometry", p, what="the nominal orbit"), p)
         if ds.shape != (len(nominal), nominal.detector.n_v, nominal.detector.n_u):
             raise FormatError(f"{p}: projections {ds.shape} do not match the geometry "
                               f"({len(nominal)} views of {nominal.detector.n_v} x {nominal.detector.n_u})")
-        phantom = read_phantom(f["phantom"], p) if "phantom" in f else None
-        truth = _read_truth(f["truth"], p) if "truth" in f else None
-        sim = json.loads(f["simulation"].attrs["settings"]) if "simulation" in f else {}
+        g = _opt_group(f, "phantom", p)
+        phantom = read_phantom(g, p) if g is not None else None
+        g = _opt_group(f, "truth", p)
+        truth = _read_truth(g, p) if g is not None else None
+        g = _opt_group(f, "simulation", p)
+        sim = _attr_json(g, "settings", p) if g is not None else {}
         return ScanInfo(Path(path), kind, i0, nominal, phantom, truth, sim, provenance(f))
+
+
+def _projections(f: h5py.File, p: str) -> h5py.Dataset:
+    if "projections" not in f:
+        raise FormatError(f"{p}: no /projections dataset")
+    ds = f["projections"]
+    if not isinstance(ds, h5py.Dataset):
+        raise FormatError(f"{p}: /projections is a group, not a dataset")
+    if ds.ndim != 3:
+        raise FormatError(f"{p}: /projections must be views x rows x cols, got shape {ds.shape}")
+    if ds.dtype.kind not in "fiu":
+        raise FormatError(f"{p}: /projections holds {ds.dtype} values, expected numbers")
+    return ds
 
 
 def iter_projections(path: str | Path, chunk: int = 16, start: int = 0, stop: int | None = None, *,
@@ -692,15 +866,17 @@ def iter_projections(path: str | Path, chunk: int = 16, start: int = 0, stop: in
     :class:`FormatError`.
     """
     with open_h5(path, SCAN_SCHEMA) as f:
-        ds = f["projections"]
+        ds = _projections(f, str(path))
         stop = ds.shape[0] if stop is None else min(stop, ds.shape[0])
         for s in range(start, stop, chunk):
             e = min(stop, s + chunk)
             try:
                 block = ds[s:e]
-            except (OSError, RuntimeError, ValueError) as err:
+            except (OSError, RuntimeError, ValueError, TypeError, KeyError) as err:
                 raise FormatError(f"{path}: cannot read projections {s}..{e - 1} (file truncated or damaged: "
                                   f"{one_line(err)})") from None
+            if block.dtype != np.float32:
+                block = block.astype(np.float32)
             if not allow_nonfinite and not np.all(np.isfinite(block)):
                 bad = int(s + np.argwhere(~np.isfinite(block))[0][0])
                 raise FormatError(f"{path}: projection {bad} contains NaN or infinity")
@@ -717,10 +893,11 @@ def _write_truth(g: h5py.Group, truth: Truth) -> None:
 
 
 def _read_truth(t: h5py.Group, p: str) -> Truth:
-    fm = t.get("flexmap")
-    return Truth(read_orbit(t["geometry"], p), _get(t, "bb_uv", p),
-                 {k: fm[k][()] for k in fm} if fm is not None else {},
-                 json.loads(fm.attrs.get("model", "{}")) if fm is not None else {})
+    orbit = read_orbit(_group(t, "geometry", p, what="the true orbit"), p)
+    bb_uv = _get(t, "bb_uv", p, shape=(len(orbit), None, 2))
+    fm = _opt_group(t, "flexmap", p)
+    flex = {k: _get(fm, k, p, shape=(len(orbit),)) for k in fm} if fm is not None else {}
+    return Truth(orbit, bb_uv, flex, _attr_json(fm, "model", p) if fm is not None else {})
 
 
 # --------------------------------------------------------------------------------------------
@@ -795,22 +972,26 @@ def write_bbs(path: str | Path, det: BBDetections, scan: ScanInfo, *, force: boo
         put(g, "view_ok", det.view_ok.astype(bool), "1", description="enough BBs for calibration")
 
 
+@_reader
 def read_bbs(path: str | Path) -> BBFile:
     p = str(path)
     with open_h5(path, BBS_SCHEMA) as f:
         if "bbs" not in f:
             raise FormatError(f"{p}: no /bbs group")
-        g = f["bbs"]
-        det = BBDetections(_get(g, "uv", p), _get(g, "sigma", p), _get(g, "status", p).astype(int),
-                           _get(g, "labels", p), _get(g, "view_ok", p).astype(bool),
-                           str(g.attrs.get("labelling", "")), json.loads(g.attrs.get("notes", "{}")))
-        nominal = read_orbit(f["geometry"], p)
-        if det.uv.shape[:2] != (len(nominal), det.labels.shape[0]):
-            raise FormatError(f"{p}: /bbs/uv shape {det.uv.shape} does not match {len(nominal)} views x "
-                              f"{det.labels.shape[0]} BBs")
-        truth = _read_truth(f["truth"], p) if "truth" in f else None
-        return BBFile(det, nominal, read_phantom(f["phantom"], p), truth, provenance(f),
-                      str(f.attrs.get("scan_file", "")))
+        g = _group(f, "bbs", p)
+        nominal = read_orbit(_group(f, "geometry", p, what="the nominal orbit"), p)
+        phantom = read_phantom(_group(f, "phantom", p, what="the phantom"), p)
+        n, m = len(nominal), phantom.n_bbs
+        uv = _get(g, "uv", p, shape=(n, None, 2))
+        if uv.shape[1] != m:
+            raise FormatError(f"{p}: /bbs/uv shape {uv.shape} does not match {n} views x {m} BBs of the phantom")
+        det = BBDetections(uv, _get(g, "sigma", p, shape=(n, m)), _get(g, "status", p, shape=(n, m), kind="integer").astype(int),
+                           _get(g, "labels", p, shape=(m, 2), kind="integer"),
+                           _get(g, "view_ok", p, shape=(n,), kind="flag").astype(bool),
+                           _attr_str(g, "labelling", p), _attr_json(g, "notes", p))
+        t = _opt_group(f, "truth", p)
+        truth = _read_truth(t, p) if t is not None else None
+        return BBFile(det, nominal, phantom, truth, provenance(f), _attr_str(f, "scan_file", p))
 
 
 # --------------------------------------------------------------------------------------------
@@ -920,39 +1101,54 @@ def _write_measured_phantom(g: h5py.Group, mp: dict) -> None:
         description="1 where an observation did not fit and was excluded")
 
 
-def _read_measured_phantom(g: h5py.Group, p: str) -> dict:
-    return {"points": _get(g, "bb_positions", p), "nominal_points": _get(g, "bb_positions_nominal", p),
-            "std": _get(g, "bb_std", p), "cov": _get(g, "bb_cov", p),
-            "cov_full": _get(g, "bb_cov_full", p) if "bb_cov_full" in g else None, "labels": _get(g, "bb_labels", p).astype(int),
-            "residual_px": _get(g, "residual", p), "excluded": _get(g, "excluded", p).astype(bool),
-            "gauge": str(g.attrs.get("gauge", "")), "report": json.loads(g.attrs.get("report", "{}"))}
+def _read_measured_phantom(g: h5py.Group, p: str, n_views: int) -> dict:
+    pts = _get(g, "bb_positions", p, shape=(None, 3), finite=True)
+    m = pts.shape[0]
+    return {"points": pts, "nominal_points": _get(g, "bb_positions_nominal", p, shape=(m, 3), finite=True),
+            "std": _get(g, "bb_std", p, shape=(m, 3)), "cov": _get(g, "bb_cov", p, shape=(m, 3, 3)),
+            "cov_full": _get(g, "bb_cov_full", p, shape=(3 * m, 3 * m)) if "bb_cov_full" in g else None,
+            "labels": _get(g, "bb_labels", p, shape=(m, 2), kind="integer").astype(int),
+            "residual_px": _get(g, "residual", p), "excluded": _get(g, "excluded", p, shape=(n_views, m), kind="flag").astype(bool),
+            "gauge": _attr_str(g, "gauge", p), "report": _attr_json(g, "report", p)}
 
 
+@_reader
 def read_flexmap(path: str | Path) -> FlexmapFile:
     p = str(path)
     with open_h5(path, FLEXMAP_SCHEMA) as f:
         if "calibration" not in f or "geometry" not in f:
             raise FormatError(f"{p}: missing /calibration or /geometry")
-        c = f["calibration"]
-        orbit = read_orbit(f["geometry"], p)
-        nominal = read_orbit(f["nominal"], p)
-        std = _get(c, "std", p).astype(float)
-        for i, n in enumerate(PARAM_NAMES):
-            if n in ANGLE_PARAMS:
+        c = _group(f, "calibration", p)
+        orbit = read_orbit(_group(f, "geometry", p, what="the calibrated orbit"), p)
+        nominal = read_orbit(_group(f, "nominal", p, what="the nominal orbit"), p)
+        n = len(orbit)
+        if len(nominal) != n:
+            raise FormatError(f"{p}: /geometry has {n} views but /nominal {len(nominal)}")
+        std = _get(c, "std", p, shape=(n, 9)).astype(float)
+        for i, name in enumerate(PARAM_NAMES):
+            if name in ANGLE_PARAMS:
                 std[:, i] = np.radians(std[:, i])
-        vg = c.get("per_view")
-        per_view = {k: vg[k][()] for k in vg} if vg is not None else {}
+        vg = _opt_group(c, "per_view", p)
+        per_view = {k: _get(vg, k, p) for k in vg} if vg is not None else {}
         units = {k: str(vg[k].attrs.get("units", "")) for k in vg} if vg is not None else {}
-        acc = json.loads(c.attrs["accuracy"]) if "accuracy" in c.attrs else None
+        acc = _attr_json(c, "accuracy", p) if "accuracy" in c.attrs else None
+        flag_names = {}
+        for k, v in _attr_json(c, "flag_names", p).items():
+            try:
+                flag_names[int(k)] = v
+            except ValueError:
+                raise FormatError(f"{p}: /calibration attribute 'flag_names' has a key {k!r} that is not a bit number") from None
+        ph, tr, mp = (_opt_group(f, k, p) for k in ("phantom", "truth", "phantom_measured"))
         return FlexmapFile(
-            orbit, nominal, str(f.attrs.get("method", "")), std, _get(c, "corr", p), _get(c, "residual_rms", p),
-            _get(c, "residual_max", p), _get(c, "chi2", p), _get(c, "n_bbs", p).astype(int),
-            _get(c, "flags", p).astype(int), {int(k): v for k, v in json.loads(c.attrs.get("flag_names", "{}")).items()},
-            json.loads(c.attrs.get("summary", "{}")), per_view, units, acc, json.loads(c.attrs.get("details", "{}")),
-            read_phantom(f["phantom"], p) if "phantom" in f else None,
-            _read_truth(f["truth"], p) if "truth" in f else None,
-            str(f.attrs.get("bbs_file", "")), provenance(f),
-            _read_measured_phantom(f["phantom_measured"], p) if "phantom_measured" in f else None)
+            orbit, nominal, _attr_str(f, "method", p), std, _get(c, "corr", p, shape=(n, 9, 9)),
+            _get(c, "residual_rms", p, shape=(n,)), _get(c, "residual_max", p, shape=(n,)), _get(c, "chi2", p, shape=(n,)),
+            _get(c, "n_bbs", p, shape=(n,), kind="integer").astype(int),
+            _get(c, "flags", p, shape=(n,), kind="integer").astype(int), flag_names,
+            _attr_json(c, "summary", p), per_view, units, acc, _attr_json(c, "details", p),
+            read_phantom(ph, p) if ph is not None else None,
+            _read_truth(tr, p) if tr is not None else None,
+            _attr_str(f, "bbs_file", p), provenance(f),
+            _read_measured_phantom(mp, p, n) if mp is not None else None)
 
 
 # --------------------------------------------------------------------------------------------
@@ -999,19 +1195,25 @@ def write_volume(path: str | Path, vf: VolumeFile, *, force: bool = False, comma
             _write_truth(f.create_group("truth"), vf.truth)
 
 
+@_reader
 def read_volume(path: str | Path) -> VolumeFile:
     p = str(path)
     with open_h5(path, VOLUME_SCHEMA) as f:
         if "volume" not in f:
             raise FormatError(f"{p}: no /volume dataset")
-        data = f["volume"][()]
-        if data.ndim != 3:
-            raise FormatError(f"{p}: /volume must be 3-D, got shape {data.shape}")
-        return VolumeFile(data, _get(f, "spacing", p), _get(f, "origin", p), read_orbit(f["geometry"], p),
-                          str(f.attrs.get("geometry_source", "")), json.loads(f.attrs.get("settings", "{}")),
-                          read_phantom(f["phantom"], p) if "phantom" in f else None,
-                          _read_truth(f["truth"], p) if "truth" in f else None,
-                          str(f.attrs.get("scan_file", "")), provenance(f))
+        data = _get(f, "volume", p, shape=(None, None, None))
+        if data.dtype.kind != "f":
+            data = data.astype(np.float32)
+        spacing = _get(f, "spacing", p, shape=(3,), finite=True).astype(float)
+        origin = _get(f, "origin", p, shape=(3,), finite=True).astype(float)
+        if not np.all((spacing > 0) & (spacing <= 1e3)):
+            raise FormatError(f"{p}: /spacing must be 3 positive voxel sizes up to 1000 mm, got {spacing.tolist()}")
+        ph, tr = _opt_group(f, "phantom", p), _opt_group(f, "truth", p)
+        return VolumeFile(data, spacing, origin, read_orbit(_group(f, "geometry", p, what="the orbit"), p),
+                          _attr_str(f, "geometry_source", p), _attr_json(f, "settings", p),
+                          read_phantom(ph, p) if ph is not None else None,
+                          _read_truth(tr, p) if tr is not None else None,
+                          _attr_str(f, "scan_file", p), provenance(f))
 
 
 def write_tiff_stack(path: str | Path, data: np.ndarray, spacing, *, force: bool = False) -> None:

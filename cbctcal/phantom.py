@@ -209,7 +209,7 @@ _RINGS = Obj({
     "bb_material": _MATERIAL,
 }, required=("n_per_ring", "ring_diameter", "ring_y", "bb_diameter"))
 
-_BB = Obj({"position": Vec3(), "diameter": _DIAM, "ring": Num(0, 100000, integer=True),
+_BB = Obj({"position": Vec3(), "diameter": _DIAM, "ring": Num(-1, 100000, integer=True),
            "index": Num(0, 10 ** 9, integer=True), "std_mm": _STD},
           required=("position", "diameter"))
 
@@ -399,7 +399,11 @@ def load_phantom(name_or_path: str | Path) -> Phantom:
     if len(raw) > MAX_FILE_BYTES:
         raise PhantomError(f"{path}: {len(raw)} bytes is too large for a phantom file (at most {MAX_FILE_BYTES})")
     try:
-        return phantom_from_dict(load_json(raw, "phantom file"))
+        d = load_json(raw, f"cannot read phantom file {path}")
+    except ValidationError as e:
+        raise PhantomError(str(e)) from None
+    try:
+        return phantom_from_dict(d)
     except (PhantomError, ValidationError) as e:
         raise PhantomError(f"{path}: {e}") from None
 
