@@ -497,6 +497,8 @@ def reconstruct(scan, geometry, size, voxel, center, window, chunk, tiff, output
         summary = reconstruct_to_file(scan, output, geometry=geometry, size=size, voxel=voxel, center=center,
                                       window=window, chunk=chunk, tiff=tiff, force=force, progress=adv)
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal reconstruct -> {output}")
+    for w in summary["warnings"]:
+        click.echo(f"cbctcal: warning: {w}", err=True)
 
 
 def _import_inputs(paths, fmt: str) -> list:

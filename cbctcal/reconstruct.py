@@ -420,19 +420,89 @@ def check_geometry_matches(orbit: Orbit, n_views: int, det, what: str) -> None:
             f"the scan's is {det.n_u} x {det.n_v} at {det.pitch_u:g} mm")
 
 
+def field_of_view(orbit: Orbit, volume: Volume, n: int = 9) -> dict:
+    """How much of ``volume`` the views see: of an ``n``-per-axis grid of points spread over it, the
+    fraction that lands on the panel, between the source and the panel, in at least half the views (FDK needs
+    a point's rays from all around it: half the views for a half-fan or a short scan) and in any view."""
+    ax = [volume.origin[i] + volume.spacing[i] * np.linspace(0, volume.shape[2 - i] - 1, min(n, volume.shape[2 - i]))
+          for i in range(3)]
+    pts = np.stack(np.meshgrid(*ax, indexing="ij"), -1).reshape(-1, 3)
+    m = orbit.matrices()
+    m = m / np.linalg.norm(m[:, 2, :3], axis=1)[:, None, None]  # -w: distance from the source along the normal
+    h = np.einsum("nij,pj->npi", m[:, :, :3], pts) + m[:, None, :, 3]
+    w = h[..., 2]
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        u, v = h[..., 0] / w, h[..., 1] / w
+    d = orbit.detector
+    between = (w < 0) & (-w < orbit.param("sdd")[:, None])  # between the source and the panel
+    seen = between & (u >= -0.5) & (u <= d.n_u - 0.5) & (v >= -0.5) & (v <= d.n_v - 0.5)
+    return {"seen_by_half_the_views": float(np.mean(seen.mean(0) >= 0.5)), "seen_by_any_view": float(np.mean(seen.any(0)))}
+
+
+class _DataCheck:
+    """What the projections hold, gathered chunk by chunk: an all-zero or negated scan cannot mean
+    anything (an error), a scan with many non-positive intensities or negative-looking line integrals
+    gets a warning."""
+
+    def __init__(self, kind: str):
+        self.kind, self.n, self.nonpos, self.lo, self.hi = kind, 0, 0, np.inf, -np.inf
+
+    def add(self, block: np.ndarray) -> None:
+        self.n += block.size
+        if self.kind == "intensity":
+            self.nonpos += int(np.count_nonzero(block <= 0))
+        self.lo, self.hi = min(self.lo, float(block.min())), max(self.hi, float(block.max()))
+
+    def verdict(self, where: str) -> list[str]:
+        if self.n == 0:
+            return []
+        if self.kind == "intensity":
+            if self.nonpos == self.n:
+                what = "zero" if self.lo == self.hi == 0 else "zero or negative (negated?)"
+                raise ReconstructionError(f"{where}: every intensity is {what}: nothing to reconstruct")
+            if self.nonpos > 0.01 * self.n:
+                return [f"{where}: {100 * self.nonpos / self.n:.1f} % of the intensities are zero or negative "
+                        "(dead pixels, a wrong dark field?): read as the largest attenuation"]
+            return []
+        if self.lo == self.hi == 0:
+            return [f"{where}: every line integral is zero: nothing attenuates, the volume is empty"]
+        if self.lo < 0 and -self.lo > 2 * max(self.hi, 0.0):
+            return [f"{where}: the line integrals are mostly negative (from {self.lo:.3g} to {self.hi:.3g}): "
+                    "negated, or intensities stored as line integrals?"]
+        return []
+
+
 def reconstruct_scan(scan_path, orbit: Orbit, volume: Volume | None = None, *, window: str = "ram-lak",
-                     chunk: int = 16, progress: Callable[[int], None] | None = None) -> tuple[np.ndarray, Volume]:
-    """FDK of a scan file with the given per-view geometry; projections streamed in chunks."""
+                     chunk: int = 16, progress: Callable[[int], None] | None = None,
+                     warnings: list | None = None) -> tuple[np.ndarray, Volume]:
+    """FDK of a scan file with the given per-view geometry; projections streamed in chunks.
+
+    A volume no view sees, or projections that cannot mean anything (every intensity zero or
+    negative), are refused; ``warnings`` (a list) receives a line for a volume mostly outside the
+    field of view and for suspicious projections."""
     from .io import iter_projections, read_scan_info
 
     info = read_scan_info(scan_path)
     check_geometry_matches(orbit, info.n_views, info.nominal.detector, "the geometry")
     volume = volume or default_volume(orbit)
+    fov = field_of_view(orbit, volume)
+    desc = (f"the volume ({volume.shape[2]} x {volume.shape[1]} x {volume.shape[0]} voxels about "
+            f"({', '.join(f'{o + (n - 1) / 2 * sp:.4g}' for o, n, sp in zip(volume.origin, volume.shape[::-1], volume.spacing))}) mm)")
+    if fov["seen_by_any_view"] == 0:
+        raise ReconstructionError(f"{desc} lies outside every view's field of view: nothing would be reconstructed "
+                                  "(check --center, --size and --voxel)")
+    out = warnings if warnings is not None else []
+    if fov["seen_by_half_the_views"] < 0.25:
+        out.append(f"only {100 * fov['seen_by_half_the_views']:.0f} % of {desc} is seen by at least half the views: "
+                   "the rest is not reconstructed")
     fdk = FDK(orbit, volume, kind=info.kind, i0=info.i0, window=window)
+    check = _DataCheck(info.kind)
     for start, block in iter_projections(scan_path, chunk=chunk):
+        check.add(block)
         fdk.add(start, block)
         if progress is not None:
             progress(block.shape[0])
+    out += check.verdict(str(scan_path))
     return fdk.volume, volume
 
 
@@ -449,7 +519,7 @@ def resolve_geometry(spec: str, scan_info) -> tuple[Orbit, str]:
     """``nominal`` (the scan's own), ``true`` (a simulated scan's truth) or a flexmap file."""
     from pathlib import Path
 
-    from .io import read_flexmap
+    from .io import check_same_scan, read_flexmap
 
     if spec == "nominal":
         return scan_info.nominal, "nominal"
@@ -460,7 +530,28 @@ def resolve_geometry(spec: str, scan_info) -> tuple[Orbit, str]:
     if not Path(spec).exists():
         raise ReconstructionError(f"--geometry {spec!r}: expected 'nominal', 'true' or a flexmap file")
     fm = read_flexmap(spec)
+    check_same_scan(fm.nominal, scan_info.nominal, f"the flexmap {spec}", f"the scan {scan_info.path}")
     return fm.orbit, f"flexmap:{spec} ({fm.method})"
+
+
+def filled_views_warning(spec: str) -> str | None:
+    """A line for a flexmap with views filled from neighbours (their geometry is an estimate)."""
+    from pathlib import Path
+
+    from .calib.common import FLAG_FILLED
+    from .calibrate import coverage, view_ranges
+    from .io import read_flexmap
+
+    if spec in ("nominal", "true") or not Path(spec).exists():
+        return None
+    fm = read_flexmap(spec)
+    filled = (np.asarray(fm.flags, int) & FLAG_FILLED) != 0
+    if not filled.any():
+        return None
+    cov = coverage(fm.nominal, ~filled)
+    return (f"{spec}: {int(filled.sum())} of {len(filled)} views were filled from their neighbours (views "
+            f"{view_ranges(np.flatnonzero(filled))}; widest arc without a measured view {cov['largest_gap_deg']:.1f} "
+            "deg): their geometry is an estimate, not a measurement")
 
 
 def reconstruct_to_file(scan_path, output, *, geometry: str = "nominal", volume: Volume | None = None,
@@ -483,8 +574,10 @@ def reconstruct_to_file(scan_path, output, *, geometry: str = "nominal", volume:
         volume = default_volume(orbit, voxel, center)
         if size is not None:
             volume = Volume.centred(size, volume.spacing[0], center)
+    warnings = [w for w in (filled_views_warning(geometry),) if w]
     t = time.perf_counter()
-    data, volume = reconstruct_scan(scan_path, orbit, volume, window=window, chunk=chunk, progress=progress)
+    data, volume = reconstruct_scan(scan_path, orbit, volume, window=window, chunk=chunk, progress=progress,
+                                    warnings=warnings)
     elapsed = time.perf_counter() - t
     settings = {"window": window, "chunk": chunk, "filter": "ramp (Kak-Slaney spatial kernel, zero-padded)",
                 "weights": "full scan 1/2" if angular_gaps(orbit)[1] and half_fan_overlap(orbit) is None
@@ -498,4 +591,5 @@ def reconstruct_to_file(scan_path, output, *, geometry: str = "nominal", volume:
             "voxel_mm": list(volume.spacing), "origin_mm": list(volume.origin), "window": window,
             "weights": settings["weights"], "seconds": elapsed,
             "mvoxel_view_per_s": volume.n_voxels * len(orbit) / 1e6 / max(elapsed, 1e-9),
-            "value_range_per_mm": [float(data.min()), float(data.max())], "tiff": str(tiff) if tiff else None}
+            "value_range_per_mm": [float(data.min()), float(data.max())], "tiff": str(tiff) if tiff else None,
+            "warnings": warnings}
