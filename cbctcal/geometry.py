@@ -475,6 +475,8 @@ def circular_orbit(
         raise GeometryError("an orbit needs at least one view")
     if direction not in (1, -1):
         raise GeometryError("direction must be +1 or -1")
+    if not (0 < sid < sdd and np.isfinite(sdd)):
+        raise GeometryError(f"need 0 < SID < SDD (the detector beyond the isocentre), got SID {sid} mm, SDD {sdd} mm")
     full = abs(abs(arc_deg) - 360.0) < 1e-9
     step = arc_deg / n_views if (full or n_views == 1) else arc_deg / (n_views - 1)
     ang = np.radians(start_deg + direction * step * np.arange(n_views))

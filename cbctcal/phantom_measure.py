@@ -139,6 +139,21 @@ def pool_measurements(ms: list[Measurement], *, tol_mm: float = 0.05, k_sigma: f
     return pts, cov, devs
 
 
+def _refuse_repeats(paths) -> None:
+    """The same flexmap given twice (as a path or through a link) would pool one scan as two and
+    claim it known sqrt(2) better than it is."""
+    import os
+
+    for i, a in enumerate(paths):
+        for b in paths[:i]:
+            try:
+                same = os.path.samefile(a, b)
+            except OSError:
+                same = os.path.abspath(a) == os.path.abspath(b)
+            if same:
+                raise PhantomMeasureError(f"{a} is given twice (also as {b}): each scan may be pooled once")
+
+
 def measured_phantom_dict(flexmap_paths, *, tol_mm: float = 0.05) -> dict:
     """The phantom-file dict of the BBs measured in one flexmap, or pooled over several scans of the
     same phantom (each made with ``--refine-phantom``; see :func:`pool_measurements`)."""
@@ -149,6 +164,7 @@ def measured_phantom_dict(flexmap_paths, *, tol_mm: float = 0.05) -> dict:
         raise PhantomMeasureError("phantom measure needs at least one flexmap")
     if not tol_mm > 0:
         raise PhantomMeasureError(f"--tol must be positive, got {tol_mm}")
+    _refuse_repeats(paths)
     ms = [read_measurement(p) for p in paths]
     pos, cov, devs = pool_measurements(ms, tol_mm=tol_mm)
     first = ms[0]

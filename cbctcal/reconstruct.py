@@ -54,8 +54,10 @@ class Volume:
     def __post_init__(self):
         if len(self.shape) != 3 or min(self.shape) < 1:
             raise ReconstructionError(f"volume size must be 3 positive integers, got {self.shape}")
-        if min(self.spacing) <= 0:
-            raise ReconstructionError(f"voxel size must be positive, got {self.spacing}")
+        if not all(np.isfinite(self.spacing)) or min(self.spacing) <= 0:
+            raise ReconstructionError(f"voxel size must be positive and finite, got {self.spacing}")
+        if not all(np.isfinite(self.origin)):
+            raise ReconstructionError(f"volume origin must be finite, got {self.origin} (a centre or voxel size of inf/NaN?)")
 
     @classmethod
     def centred(cls, size_xyz, voxel_mm, center=(0.0, 0.0, 0.0)) -> "Volume":
@@ -369,7 +371,12 @@ class FDK:
         self.sdd = orbit.param("sdd")
         self.sid = orbit.param("sid")
         self.ramp, self.npad = ramp_kernel_fft(det.n_u, det.pitch_u, window)
+        check_fdk_fits(orbit, volume)
         m = orbit.matrices()
+        if not np.all(np.isfinite(m)):
+            bad = np.flatnonzero(~np.all(np.isfinite(m), axis=(1, 2)))
+            raise ReconstructionError(f"the geometry of view(s) {', '.join(map(str, bad[:5]))} is not finite "
+                                      "(NaN or infinity): nothing can be backprojected with it")
         m = m / np.linalg.norm(m[:, 2, :3], axis=1)[:, None, None]
         sign = np.where(m[:, 2, 3] < 0, 1.0, -1.0)  # w = z' - sid < 0 in front of the source
         self.mats = m * sign[:, None, None]
@@ -408,6 +415,27 @@ class FDK:
         _backproject(self.volume, np.ascontiguousarray(filtered, np.float32),
                      self.mats[start:start + filtered.shape[0]], self._origin, self._spacing)
         self.views_done += filtered.shape[0]
+
+
+#: Backprojection throughput assumed for the time estimate (voxel-views per second): optimistic,
+#: so that only jobs that surely cannot finish are refused.
+_VOXEL_VIEWS_PER_S = 2e9
+
+
+def check_fdk_fits(orbit: Orbit, volume: Volume, *, chunk: int = 16, tiff: bool = False) -> None:
+    """Refuse, before allocating, a reconstruction that cannot fit in memory or would run for days.
+
+    Memory: the float32 volume (twice with a TIFF, whose slices are a transposed copy) plus a chunk
+    of projections in its four working copies (read, log-normalised, filtered, padded spectrum).
+    Time: voxels x views at an optimistic throughput."""
+    from .validate import check_fits
+
+    det = orbit.detector
+    n_vox = float(np.prod([float(n) for n in volume.shape]))
+    nbytes = n_vox * 4 * (2 if tiff else 1) + min(chunk, len(orbit)) * det.n_u * det.n_v * 4 * 5
+    nx, ny, nz = volume.shape[2], volume.shape[1], volume.shape[0]
+    check_fits(f"a {nx} x {ny} x {nz} volume", nbytes, ops=n_vox * len(orbit), ops_per_s=_VOXEL_VIEWS_PER_S,
+               error=ReconstructionError, hint="choose a smaller --size or a larger --voxel")
 
 
 def check_geometry_matches(orbit: Orbit, n_views: int, det, what: str) -> None:
@@ -575,6 +603,7 @@ def reconstruct_to_file(scan_path, output, *, geometry: str = "nominal", volume:
         if size is not None:
             volume = Volume.centred(size, volume.spacing[0], center)
     warnings = [w for w in (filled_views_warning(geometry),) if w]
+    check_fdk_fits(orbit, volume, chunk=chunk, tiff=tiff is not None)
     t = time.perf_counter()
     data, volume = reconstruct_scan(scan_path, orbit, volume, window=window, chunk=chunk, progress=progress,
                                     warnings=warnings)

@@ -199,14 +199,43 @@ class SimulationSettings:
     ss_tube: int = 4
 
     def __post_init__(self):
+        from .validate import I0_MAX, check_number
+
         if self.kind not in ("intensity", "line_integral"):
             raise SimulationError(f"kind must be 'intensity' or 'line_integral', got {self.kind!r}")
-        if not (self.i0 > 0 and np.isfinite(self.i0)):
-            raise SimulationError(f"I0 must be a positive number of photons, got {self.i0}")
-        if self.blur_sigma_px < 0:
-            raise SimulationError("blur must be >= 0 pixels")
-        if not 1 <= self.ss_sphere <= 32:
-            raise SimulationError("sphere supersampling must be 1..32")
+        # I0 above I0_MAX: numpy's Poisson sampler refuses a mean near 9e18 (and no panel counts that)
+        check_number(self.i0, "I0 (photons per pixel)", 0, I0_MAX, lo_open=True, error=SimulationError)
+        check_number(self.blur_sigma_px, "blur (pixels)", 0, error=SimulationError)
+        check_number(self.seed, "seed", 0, 2 ** 63 - 1, integer=True, error=SimulationError)
+        check_number(self.ss_sphere, "sphere supersampling", 1, 32, integer=True, error=SimulationError)
+        check_number(self.samples_across_wire, "samples across a wire", 0, 1000, lo_open=True, error=SimulationError)
+        check_number(self.ss_tube, "tube supersampling", 1, 32, integer=True, error=SimulationError)
+
+
+#: Multiply-adds per second assumed for the blur's time estimate (optimistic: refuse only what
+#: surely cannot finish).
+_BLUR_MADDS_PER_S = 2e9
+
+
+def check_simulation_fits(orbit: Orbit, settings: SimulationSettings, *, chunk: int = 8) -> None:
+    """Refuse, before rendering, a simulation that cannot fit in memory or would run for days.
+
+    Memory: a chunk of views as float64 line integrals and float32 output, plus per worker thread
+    the float64 expected counts, blurred counts and noise draw of one view, plus the blur kernel.
+    Time: the separable Gaussian blur costs ``2 (2 floor(4 sigma + 0.5) + 1)`` multiply-adds per
+    pixel and view (scipy.ndimage truncates at 4 sigma)."""
+    from .validate import check_fits
+
+    det = orbit.detector
+    npix = float(det.n_u) * float(det.n_v)
+    threads = max(1, numba.get_num_threads())
+    radius = int(4.0 * settings.blur_sigma_px + 0.5) if settings.blur_sigma_px > 0 else 0
+    nbytes = min(chunk, len(orbit)) * npix * 12 + threads * npix * 24 + (2 * radius + 1) * 8 * threads
+    madds = len(orbit) * npix * 2 * (2 * radius + 1) if radius else 0.0
+    check_fits(f"simulating {len(orbit)} views of {det.n_u} x {det.n_v} px"
+               + (f" with a {settings.blur_sigma_px:g} px blur" if radius else ""), nbytes, ops=madds,
+               ops_per_s=_BLUR_MADDS_PER_S, error=SimulationError,
+               hint="a smaller --blur, panel or fewer --views" if radius else "a smaller panel")
 
 
 def _shadow_boxes(orbit: Orbit, corners: np.ndarray) -> np.ndarray:
@@ -352,6 +381,7 @@ def simulate_scan(
     ``/truth`` the true orbit, its matrices, the flexmap channel values and every BB's exact
     projected centre. Returns a summary (JSON-serialisable).
     """
+    check_simulation_fits(nominal, settings, chunk=chunk)
     flex = flex or FlexModel(name="none")
     flex_vals = flex.evaluate(nominal.param("gantry"), settings.seed)
     true_orbit = perturb_orbit(nominal, flex, settings.seed)
