@@ -334,6 +334,15 @@ class FrameStack:
     def __len__(self) -> int:
         return len(self.index)
 
+    @property
+    def saturation(self) -> float | None:
+        """The largest value the files' integer pixel type holds (a saturated pixel reads it), or
+        None for floating-point pixels."""
+        kinds = {s.dtype for s in self.sources}
+        if len(kinds) != 1 or next(iter(kinds)).kind not in "ui":
+            return None
+        return float(np.iinfo(next(iter(kinds))).max)
+
     def frames(self) -> Iterator[np.ndarray]:
         for s in self.sources:
             yield from s.frames()
@@ -407,6 +416,8 @@ def make_correction(kind: str, shape: tuple[int, int], *, i0: float | None, dark
     gain = bad = None
     if flat is not None:
         f = flat.mean()
+        if flat.saturation is not None:
+            notes["flat_saturated_fraction"] = float(np.mean(f >= flat.saturation))
         gain = f - d if d is not None else f
         bad = ~(gain > 0)
         if bad.all():
@@ -471,13 +482,27 @@ def orbit_from_flags(n_views: int, detector: Detector, *, sid: float, sdd: float
         if direction not in (1, -1):
             raise ImportFormatError("direction must be +1 (ccw) or -1 (cw)")
         step = 360.0 / n_views if step_deg is None else float(step_deg)
+        if not (np.isfinite(step) and np.isfinite(start_deg)):
+            raise ImportFormatError(f"--start and --step must be finite, got {start_deg} and {step}")
+        if n_views > 1 and step == 0:
+            raise ImportFormatError(f"--step 0: all {n_views} projections would be at {start_deg:g} deg; the gantry "
+                                    "angle must advance (give the step, or --angles FILE)")
         g = start_deg + direction * step * np.arange(n_views)
+    check_angles_advance(g, "the gantry angles")
     if not (sid > 0 and sdd > sid):
         raise ImportFormatError(f"need 0 < SID < SDD, got SID {sid} mm, SDD {sdd} mm")
     table = {"sid": np.full(n_views, float(sid)), "sdd": np.full(n_views, float(sdd)), "gantry": g,
              "proj_offset_x": np.full(n_views, float(detector_offset[0])),
              "proj_offset_y": np.full(n_views, float(detector_offset[1]))}
     return Orbit.from_rtk_degrees(table, detector)
+
+
+def check_angles_advance(g_deg, what: str) -> None:
+    """Refuse gantry angles (deg) that do not advance: all equal (a misspelt angle tag read as 0, a
+    zero step), which would calibrate every view against the same nominal gantry."""
+    g = np.asarray(g_deg, float)
+    if g.size > 1 and float(np.ptp(g)) < 1e-6:
+        raise ImportFormatError(f"{what}: all {g.size} projections are at {g[0]:g} deg; the gantry angle must advance")
 
 
 #: RTK XML element -> our parameter name (RTK's reader compares names case-insensitively).
@@ -493,6 +518,23 @@ RTK_XML_PARAMS = {
     "sourceoffsetx": "source_offset_x",
     "sourceoffsety": "source_offset_y",
 }
+
+
+#: The other elements RTK's reader knows (rtkThreeDCircularProjectionGeometryXMLFileReader): read
+#: and checked (the cylindrical radius), or read and not used here (the collimation).
+RTK_XML_OTHER = ("RadiusCylindricalDetector", "CollimationUInf", "CollimationUSup", "CollimationVInf",
+                 "CollimationVSup", "Matrix", "Projection")
+RTK_XML_KNOWN = ("SourceToIsocenterDistance", "SourceToDetectorDistance", "GantryAngle", "Angle", "ProjectionOffsetX",
+                 "ProjectionOffsetY", "OutOfPlaneAngle", "InPlaneAngle", "SourceOffsetX", "SourceOffsetY") + RTK_XML_OTHER
+
+
+def _unknown_tag(tag: str, where: str) -> ImportFormatError:
+    import difflib
+
+    near = difflib.get_close_matches(tag.lower(), [k.lower() for k in RTK_XML_KNOWN], n=1, cutoff=0.6)
+    hint = f" (did you mean <{next(k for k in RTK_XML_KNOWN if k.lower() == near[0])}>?)" if near else ""
+    return ImportFormatError(f"{where}: unknown element <{tag}>{hint}; RTK would ignore it and read the parameter "
+                             "as 0. Known: " + ", ".join(RTK_XML_KNOWN))
 
 
 def _xml_float(el: ET.Element, where: str) -> float:
@@ -542,8 +584,10 @@ def read_rtk_geometry(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, 
             if _xml_float(el, where) != 0.0:
                 raise ImportFormatError(f"RTK geometry {p}: cylindrical detectors (RadiusCylindricalDetector) "
                                         "are not supported; cbctcal models a flat panel")
-        elif tag != "matrix":  # collimation and anything else: noted as ignored
-            ignored.add(el.tag)
+        elif tag.startswith("collimation") and tag in {k.lower() for k in RTK_XML_OTHER}:
+            ignored.add(el.tag)  # read by RTK, not used by cbctcal: noted
+        elif tag != "matrix":
+            raise _unknown_tag(el.tag, where)
 
     for el in root:
         if el.tag.lower() != "projection":
@@ -559,6 +603,8 @@ def read_rtk_geometry(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, 
                     raise ImportFormatError(f"{where}: <Matrix> holds a non-number") from None
                 if len(vals) != 12:
                     raise ImportFormatError(f"{where}: <Matrix> has {len(vals)} numbers, expected 12")
+                if not np.all(np.isfinite(vals)):  # NaN would switch the matrix check off
+                    raise ImportFormatError(f"{where}: <Matrix> holds NaN or infinity")
                 m = np.array(vals).reshape(3, 4)
             else:
                 take(sub, where)
@@ -567,6 +613,7 @@ def read_rtk_geometry(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, 
     if not rows:
         raise ImportFormatError(f"RTK geometry {p} holds no <Projection>")
     table = np.array(rows)
+    check_angles_advance(table[:, PARAM_NAMES.index("gantry")], f"RTK geometry {p}")
     if np.any(table[:, 1] == 0):
         raise ImportFormatError(f"RTK geometry {p}: SourceToDetectorDistance 0 is RTK's parallel beam; "
                                 "cbctcal needs a cone-beam geometry")
@@ -589,10 +636,10 @@ def orbit_from_rtk_xml(path: str | Path, detector: Detector) -> tuple[Orbit, dic
     except GeometryError as e:
         raise ImportFormatError(f"RTK geometry {path}: {e}") from None
     ours = orbit.matrices_mm()
-    have = ~np.isnan(mats[:, 0, 0])
+    have = ~np.isnan(mats[:, 0, 0])  # a projection without <Matrix> (a given one is finite: read_rtk_geometry)
     if have.any():
         err = np.abs(mats[have] - ours[have]).max(axis=(1, 2))
-        if err.max() > 1e-3:
+        if not np.all(err <= 1e-3):  # NaN fails too
             i = int(np.flatnonzero(have)[np.argmax(err)])
             raise ImportFormatError(f"RTK geometry {path}: projection {i}'s <Matrix> does not match its parameters "
                                     f"(largest difference {err.max():.3g}); the file is inconsistent")
@@ -671,6 +718,8 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
                 "files": [str(p) for p in stack.files][:10000]}
     lo, hi = np.inf, -np.inf
     above = 0
+    sat_value = stack.saturation
+    saturated, zero_frames = 0, []
     if progress is not None:
         progress(0, total=len(stack))
     with atomic_h5(output, SCAN_SCHEMA, force=force, command=command) as f:
@@ -679,7 +728,15 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
         frames = stack.frames()
         for s in range(0, len(stack), chunk):
             e = min(len(stack), s + chunk)
-            block = np.stack([corr.apply(next(frames)) for _ in range(s, e)])
+            rows_ = []
+            for k in range(s, e):
+                a = next(frames)
+                if not np.any(a):
+                    zero_frames.append(k)
+                if sat_value is not None:
+                    saturated += int(np.count_nonzero(a >= sat_value))
+                rows_.append(corr.apply(a))
+            block = np.stack(rows_)
             if not np.all(np.isfinite(block)):
                 bad = s + int(np.argwhere(~np.isfinite(block))[0][0])
                 raise ImportFormatError(f"projection {bad} ({stack.index[bad][0].path.name}) contains NaN or infinity")
@@ -689,7 +746,11 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
                 above += int((block > 1.5 * corr.i0).sum())
             if progress is not None:
                 progress(e - s)
+        if len(zero_frames) == len(stack):
+            raise ImportFormatError(f"every one of the {len(stack)} projections is all zero: nothing was recorded")
         settings["pixels_clipped_negative"] = corr.clipped
+        settings["pixels_saturated"] = saturated
+        settings["frames_all_zero"] = zero_frames
         g = f.create_group("import")
         g.attrs["settings"] = json.dumps(settings, default=str)
     warnings = []
@@ -699,6 +760,18 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
         warnings.append(f"{corr.clipped} pixels were negative after dark subtraction and were set to 0")
     if notes.get("bad_pixels"):
         warnings.append(f"{notes['bad_pixels']} pixels have flat <= dark and were set to I0 (no attenuation)")
+    if saturated > 0.001 * len(stack) * rows * cols:
+        warnings.append(f"{saturated} projection pixels ({100 * saturated / (len(stack) * rows * cols):.2g} %) are at "
+                        f"the {stack.sources[0].dtype} maximum {sat_value:g}: the panel saturated, those rays read as "
+                        "less attenuation than they had")
+    if zero_frames:
+        shown = ", ".join(f"{k} ({stack.index[k][0].path.name})" for k in zero_frames[:5])
+        warnings.append(f"{len(zero_frames)} projections are all zero (dropped frames?): {shown}"
+                        + (", ..." if len(zero_frames) > 5 else ""))
+    if notes.get("flat_saturated_fraction", 0) > 0.01:
+        warnings.append(f"the flat field is saturated: {100 * notes['flat_saturated_fraction']:.2g} % of its pixels "
+                        f"are at the {flat_st.sources[0].dtype} maximum {flat_st.saturation:g}, so I0 and the gain are "
+                        "too low there: take a flat field below saturation")
     det = orbit.detector
     g = orbit.rtk_degrees()["gantry"]
     return {"output": str(output), "views": len(stack), "files": len(stack.files), "format": settings["input"]["format"],
