@@ -277,14 +277,17 @@ def simulate(phantom, views, arc, start_deg, direction, sid, sdd, cols, rows, pi
 def info(file, as_json, quiet):
     """Check a cbctcal file and summarise it: kind, provenance, orbit, phantom, true flexmap.
 
+    Any cbctcal file: a scan, a BB file, a flexmap, a volume (HDF5) or a phantom (JSON).
+
     \b
     Example:
       cbctcal info sample_data/scan_small.h5
       cbctcal info scan.h5 --json | jq .flexmap_peak
+      cbctcal info flexmap.h5 --json | jq .views_filled
     """
-    from .summary import flexmap_table, scan_summary
+    from .summary import file_summary, flexmap_table
 
-    summary = scan_summary(file)
+    summary = file_summary(file)
     report(summary, as_json=as_json, quiet=quiet, title=f"{file}")
     if not as_json and not quiet and "flexmap_peak" in summary:
         flexmap_table(summary["flexmap_peak"], title="true flexmap (peak |deviation| over the orbit)")
@@ -512,6 +515,22 @@ def _import_inputs(paths, fmt: str) -> list:
         return list(paths)
 
 
+def _check_raw_options(inputs, fmt: str, given: dict) -> None:
+    """Options of raw files given for files that are not raw (a TIFF or HIS file knows its own frame
+    size and header) are an error, not ignored."""
+    from .importers import detect_format
+
+    given = [k for k, v in given.items() if v]
+    if not given:
+        return
+    for p in inputs:
+        if Path(p).is_file():
+            kind = detect_format(Path(p), fmt)
+            if kind != "raw":
+                raise CbctcalError(f"{', '.join(given)}: for raw files only, and {p} is {kind.upper()} (its frame "
+                                   "size and header come from the file; drop the option, or give --format raw)")
+
+
 def _load_flex(spec: str):
     from .geometry import FlexModel
 
@@ -593,8 +612,11 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
         raise CbctcalError("--rtk-geometry gives the whole orbit; drop --sid/--sdd/--start/--step/--angles/--detector-offset")
     from .io import check_outputs
 
-    check_outputs([output], [*_import_inputs(files, fmt), *_import_inputs(dark, fmt), *_import_inputs(flat, fmt),
+    inputs = _import_inputs(files, fmt)
+    check_outputs([output], [*inputs, *_import_inputs(dark, fmt), *_import_inputs(flat, fmt),
                              rtk_geometry, angles_file, phantom], force)
+    _check_raw_options(inputs, fmt, {"--raw-shape": raw_shape, "--raw-header": raw_header,
+                                     "--raw-frame-header": raw_frame_header})
     ph = load_phantom(phantom)
     if phantom_offset is not None or phantom_tilt is not None:
         ph = ph.with_pose(Pose(tuple(phantom_offset or ph.pose.offset), tuple(phantom_tilt or ph.pose.tilt_deg)))

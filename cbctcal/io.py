@@ -437,6 +437,56 @@ def atomic_h5(path: str | Path, schema: str, *, force: bool = False, command: st
             raise OSError(sink.error.errno, sink.error.strerror, str(tmp))
 
 
+def open_failed(path: str | Path, e: BaseException) -> FormatError:
+    """The one line for a file h5py could not open: held by a writer (HDF5's file lock), not
+    readable, or not HDF5 at all."""
+    text = str(e)
+    if getattr(e, "errno", None) in (errno.EAGAIN, errno.EWOULDBLOCK) or "unable to lock file" in text:
+        return FormatError(f"{path} is open for writing in another process (HDF5 file lock); "
+                           "try again when it has finished")
+    if isinstance(e, PermissionError) or getattr(e, "errno", None) == errno.EACCES:
+        return FormatError(f"{path}: permission denied")
+    return FormatError(f"{path} is not an HDF5 file (or it is damaged)")
+
+
+#: A JSON file larger than this is not a cbctcal file (the largest, a phantom, is a few MB).
+_JSON_MAX_BYTES = 64 << 20
+
+
+def file_schema(path: str | Path) -> str:
+    """What kind of cbctcal file ``path`` is: the ``schema`` of an HDF5 file's root attributes
+    (``cbctcal-scan``, ...) or of a JSON file (``cbctcal-phantom``); '' when it names none."""
+    p = Path(path)
+    if not p.exists():
+        raise FormatError(f"{p}: no such file")
+    if p.is_dir():
+        raise FormatError(f"{p} is a directory, not a cbctcal file")
+    if not p.is_file():
+        raise FormatError(f"{p} is not a regular file")
+    try:
+        with open(p, "rb") as fh:
+            head = fh.read(8)
+    except OSError as e:
+        raise FormatError(f"{p}: {e.strerror or e}") from None
+    if head.lstrip()[:1] in (b"{", b"["):
+        try:
+            if p.stat().st_size > _JSON_MAX_BYTES:
+                raise ValueError("too large")
+            d = json.loads(p.read_bytes())
+        except (ValueError, RecursionError):
+            raise FormatError(f"{p} is neither HDF5 nor valid JSON") from None
+        got = d.get("schema", "") if isinstance(d, dict) else ""
+        return got if isinstance(got, str) else ""
+    try:
+        with h5py.File(p, "r") as f:
+            got = f.attrs.get("schema", "")
+    except (OSError, RuntimeError, ValueError) as e:
+        raise open_failed(p, e) from None
+    if isinstance(got, bytes):
+        got = got.decode("utf-8", "replace")
+    return got if isinstance(got, str) else ""
+
+
 def open_h5(path: str | Path, schema: str) -> h5py.File:
     """Open a cbctcal file for reading, checking that it is the expected kind and version."""
     p = Path(path)
@@ -446,8 +496,8 @@ def open_h5(path: str | Path, schema: str) -> h5py.File:
         raise FormatError(f"{p} is a directory, not a {schema} file")
     try:
         f = h5py.File(p, "r")
-    except (OSError, RuntimeError, ValueError):
-        raise FormatError(f"{p} is not an HDF5 file (or it is damaged)") from None
+    except (OSError, RuntimeError, ValueError) as e:
+        raise open_failed(p, e) from None
     try:
         try:
             got = f.attrs.get("schema")

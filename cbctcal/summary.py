@@ -7,29 +7,119 @@ from pathlib import Path
 import numpy as np
 
 from .geometry import FLEX_CHANNELS, FLEX_UNITS
-from .io import read_scan_info
+from .io import FormatError, file_schema, read_scan_info
+
+
+def file_summary(path: str | Path) -> dict:
+    """Any cbctcal file's summary (what ``cbctcal info`` prints): scan, BB file, flexmap, volume
+    or phantom JSON, told apart by their ``schema`` (docs/FORMAT.md). Reads and checks the file."""
+    schema = file_schema(path)
+    kinds = {"cbctcal-scan": scan_summary, "cbctcal-bbs": bbs_summary, "cbctcal-flexmap": flexmap_summary,
+             "cbctcal-volume": volume_summary, "cbctcal-phantom": phantom_summary}
+    if schema not in kinds:
+        raise FormatError(f"{path} is not a cbctcal file (" + (f"schema {schema!r}, known: {', '.join(kinds)})"
+                                                               if schema else "it names no schema)"))
+    return kinds[schema](path)
+
+
+def _provenance(path, prov: dict) -> dict:
+    return {"file": str(path), "schema": prov.get("schema"), "schema_version": prov.get("schema_version"),
+            "made_by": prov.get("creator"), "command": prov.get("command"), "created": prov.get("created")}
+
+
+def _orbit_facts(nom) -> dict:
+    det = nom.detector
+    g = np.degrees(nom.param("gantry"))
+    return {"views": len(nom), "gantry_deg": [float(g.min()), float(g.max())],
+            "detector": f"{det.n_u} x {det.n_v} px at {det.pitch_u:g} x {det.pitch_v:g} mm",
+            "sid_mm": float(np.mean(nom.param("sid"))), "sdd_mm": float(np.mean(nom.param("sdd")))}
+
+
+def _finite_stats(a) -> dict:
+    """Median and max of the finite values (None when there are none): no warnings on all-NaN."""
+    a = np.asarray(a, float)
+    a = a[np.isfinite(a)]
+    return {"median": float(np.median(a)) if a.size else None, "max": float(a.max()) if a.size else None}
+
+
+def bbs_summary(path: str | Path) -> dict:
+    """A BB file (``cbctcal detect``): views, BBs found, why some were not, the scan it came from."""
+    from .detect import summarise
+    from .io import read_bbs
+
+    bf = read_bbs(path)
+    d = summarise(bf.detections)
+    return {**_provenance(path, bf.provenance), "scan_file": bf.scan_file, **_orbit_facts(bf.nominal),
+            "phantom": bf.phantom.name, "bbs": bf.phantom.n_bbs,
+            **{k: d[k] for k in ("labelling", "found_per_view_min", "found_per_view_median", "views_ok",
+                                 "views_not_ok", "sigma_median_px", "status_counts")},
+            "truth": bf.truth is not None}
+
+
+def flexmap_summary(path: str | Path) -> dict:
+    """A flexmap file (``cbctcal calibrate``): method, residuals, flagged and filled views, the
+    orbit's summary and, for a simulated scan, the error against the truth."""
+    from .calib.common import BAD_FLAGS, FLAG_FILLED
+    from .io import read_flexmap
+
+    fm = read_flexmap(path)
+    flags = np.asarray(fm.flags, int)
+    filled = np.flatnonzero(flags & FLAG_FILLED)
+    res = _finite_stats(fm.rms_px)
+    out = {**_provenance(path, fm.provenance), "bbs_file": fm.bbs_file, "method": fm.method,
+           **_orbit_facts(fm.nominal), "phantom": fm.phantom.name if fm.phantom else None,
+           "residual_rms_px_median": res["median"], "residual_rms_px_max": res["max"],
+           "views_flagged_bad": int(np.sum((flags & BAD_FLAGS) != 0)), "views_filled": int(filled.size),
+           "filled_views": [int(i) for i in filled][:1000],
+           "measured_phantom": fm.measured_phantom is not None}
+    for k in ("mean_sid_mm", "mean_sdd_mm", "isocentre_mm", "detector_axis_tilt_deg", "source_deviation_rms_mm",
+              "detector_deviation_rms_mm"):
+        if k in fm.summary:
+            out[k] = fm.summary[k]
+    if fm.accuracy:
+        out["vs_truth"] = {k: v for k, v in fm.accuracy.items() if isinstance(v, dict) and "rms" in v}
+    return out
+
+
+def volume_summary(path: str | Path) -> dict:
+    """A volume file (``cbctcal reconstruct``): size, voxel, extent, the geometry it was made with."""
+    from .io import read_volume
+
+    vf = read_volume(path)
+    nz, ny, nx = vf.data.shape
+    sp, org = np.asarray(vf.spacing, float), np.asarray(vf.origin, float)
+    fin = vf.data[np.isfinite(vf.data)]
+    return {**_provenance(path, vf.provenance), "scan_file": vf.scan_file, "geometry": vf.geometry_source,
+            "size_xyz": [nx, ny, nz], "voxel_mm": sp.tolist(), "origin_mm": org.tolist(),
+            "extent_mm": [[float(org[i]), float(org[i] + (n - 1) * sp[i])] for i, n in enumerate((nx, ny, nz))],
+            "value_range_per_mm": [float(fin.min()), float(fin.max())] if fin.size else None,
+            "nonfinite_voxels": int(vf.data.size - fin.size), "views": len(vf.orbit),
+            "phantom": vf.phantom.name if vf.phantom else None, "truth": vf.truth is not None,
+            **{k: vf.settings[k] for k in ("window", "weights") if k in vf.settings}}
+
+
+def phantom_summary(path: str | Path) -> dict:
+    """A phantom file (JSON, ``cbctcal-phantom``): its BBs, rings, wires and pose."""
+    from .phantom import load_phantom
+
+    ph = load_phantom(path)
+    src = ph.source if isinstance(ph.source, dict) else {}
+    rings = sorted({int(r) for r in ph.bb_labels[:, 0] if r >= 0})
+    return {"file": str(path), "schema": src.get("schema"), "schema_version": src.get("schema_version"),
+            "name": ph.name, "kind": src.get("kind"), "description": ph.description, "bbs": ph.n_bbs,
+            "rings": len(rings), "marker_bbs": int(np.sum(ph.is_marker)), "wires": len(ph.wires),
+            "tubes": len(ph.tubes), "bb_diameter_mm": sorted({float(d) for d in ph.bb_diameters})[:10],
+            "pose_offset_mm": list(ph.pose.offset), "pose_tilt_deg": list(ph.pose.tilt_deg)}
 
 
 def scan_summary(path: str | Path) -> dict:
     """A scan file's metadata as a JSON-serialisable dict (checks the file on the way)."""
     info = read_scan_info(path)
-    nom = info.nominal
-    det = nom.detector
-    g = np.degrees(nom.param("gantry"))
     out = {
-        "file": str(path),
-        "schema": info.provenance.get("schema"),
-        "schema_version": info.provenance.get("schema_version"),
-        "made_by": info.provenance.get("creator"),
-        "command": info.provenance.get("command"),
-        "created": info.provenance.get("created"),
+        **_provenance(path, info.provenance),
         "kind": info.kind,
         "i0": info.i0,
-        "views": info.n_views,
-        "gantry_deg": [float(g.min()), float(g.max())],
-        "detector": f"{det.n_u} x {det.n_v} px at {det.pitch_u:g} x {det.pitch_v:g} mm",
-        "sid_mm": float(np.mean(nom.param("sid"))),
-        "sdd_mm": float(np.mean(nom.param("sdd"))),
+        **_orbit_facts(info.nominal),
         "phantom": info.phantom.name if info.phantom else None,
         "bbs": info.phantom.n_bbs if info.phantom else None,
         "truth": info.truth is not None,
