@@ -74,19 +74,10 @@ class ExportSource:
 
 def load_source(path: str | Path) -> ExportSource:
     """A ``cbctcal-flexmap`` file (its calibrated orbit) or a ``cbctcal-scan`` (its nominal orbit)."""
-    import h5py
-
-    from .io import FLEXMAP_SCHEMA, SCAN_SCHEMA, FormatError, read_flexmap, read_scan_info
+    from .io import FLEXMAP_SCHEMA, SCAN_SCHEMA, FormatError, file_schema, read_flexmap, read_scan_info
 
     p = Path(path)
-    if not p.exists():
-        raise FormatError(f"{p}: no such file")
-    try:
-        with h5py.File(p, "r") as f:
-            schema = f.attrs.get("schema", "")
-    except OSError:
-        raise FormatError(f"{p} is not an HDF5 file (or it is damaged)") from None
-    schema = schema.decode() if isinstance(schema, bytes) else str(schema)
+    schema = file_schema(p)  # a missing, locked or foreign file: one line
     if schema == FLEXMAP_SCHEMA:
         fm = read_flexmap(p)
         from .calib.common import FLAG_FILLED
