@@ -50,6 +50,10 @@ PHANTOM_DIR = _phantom_dir()
 #: Label ring number of a marker BB (not part of a ring).
 MARKER_RING = -1
 
+#: Fabrication tolerance of a phantom file's BB positions when the file gives none (one sigma per
+#: coordinate, mm): the prior of ``calibrate --refine-phantom`` (docs/PHANTOM.md, docs/CALIBRATE.md).
+DEFAULT_FABRICATION_TOLERANCE_MM = 0.05
+
 #: Linear attenuation near 80 keV, 1/mm (DOMAIN.md section 5).
 DEFAULT_MU = {"steel": 0.47, "pmma": 0.0214, "water": 0.0184, "air": 0.0}
 
@@ -123,6 +127,12 @@ class Phantom:
     @property
     def n_bbs(self) -> int:
         return int(self.bb_positions.shape[0])
+
+    @property
+    def fabrication_tolerance_mm(self) -> float:
+        """How far (one sigma per coordinate, mm) a BB may be from where the file puts it: the file's
+        ``fabrication_tolerance_mm``, else :data:`DEFAULT_FABRICATION_TOLERANCE_MM`."""
+        return float(self.source.get("fabrication_tolerance_mm", DEFAULT_FABRICATION_TOLERANCE_MM))
 
     @property
     def is_marker(self) -> np.ndarray:
