@@ -12,6 +12,7 @@ import click
 
 from . import __version__
 from .errors import CbctcalError, Terminated
+from .validate import ANGLE_MAX_DEG, I0_MAX, LENGTH_MAX_MM, Finite, FiniteOr
 
 EXIT_USER_ERROR = 2
 
@@ -408,36 +409,42 @@ def _calibration_table(res) -> None:
 @click.argument("scan", type=click.Path(path_type=Path))
 @click.option("--phantom", default=None,
               help="Phantom by name or .json path, overriding the one stored in the scan (e.g. for a real scan).")
-@click.option("--min-found", default=12, show_default=True, type=click.IntRange(0),
-              help="A view needs this many ring BBs to be usable for calibration (view_ok).")
-@click.option("--min-per-ring", default=5, show_default=True, type=click.IntRange(0),
-              help="... and at least this many in every ring.")
-@click.option("--max-shift", default=None, type=click.FloatRange(min=1),
-              help="Largest shift between the nominal and the actual projection searched, px "
-                   "[default: 25 % of the smaller detector side].")
-@click.option("--max-offset", default=0.6, show_default=True, type=click.FloatRange(min=0, min_open=True),
+@click.option("--min-found", default=None, type=Finite(0, 100000, integer=True),
+              help="A view needs this many BBs to be usable for calibration (view_ok) "
+                   "[default: from the phantom's layout, the rule calibrate applies].")
+@click.option("--min-per-ring", default=None, type=Finite(0, 100000, integer=True),
+              help="... and at least this many in every ring [default: from the layout].")
+@click.option("--max-tilt", default=18.0, show_default=True, type=Finite(0, 45),
+              help="Largest tilt of the phantom axis out of the panel plane searched by the pose-free start, deg.")
+@click.option("--max-offset", default=0.6, show_default=True, type=Finite(0, 1e5, lo_open=True),
               help="Reject a centre farther than this from a projection fitted to the other BBs, px. Raise it "
                    "(e.g. 2.5) with --max-moved for a phantom whose BBs are off its file (before --refine-phantom).")
-@click.option("--max-moved", default=1.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+@click.option("--max-moved", default=1.0, show_default=True, type=Finite(0, 1e5, lo_open=True),
               help="Reject a centre that moved farther than this from the matched model's prediction, px.")
 @common_options
-def detect(scan, phantom, min_found, min_per_ring, max_shift, max_offset, max_moved, output, force, quiet, as_json):
+def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_moved, output, force, quiet, as_json):
     """Find, label and localise every BB of the phantom in every projection.
 
-    For each view: the tube's and wire's background is removed (opening along the phantom
-    axis), shadows are segmented, matched to the phantom projected with the scan's nominal
-    geometry, and labelled (ring, index) as the phantom file defines them; the n-fold symmetry
-    is resolved by the marker BB if the phantom has one, else by the nominal gantry angle (the
-    summary says which). Centres are intensity-weighted centroids of the line integrals with a
-    local background, with a one-sigma uncertainty. BBs that are merged with another shadow, off
-    the panel, missing or rejected are NaN with a status code; views with too few BBs are
-    flagged (view_ok = false) with the reason. The output (cbctcal-bbs) carries the nominal
-    geometry and the phantom, so `cbctcal calibrate` needs only it. See docs/DETECT.md.
+    Detection is told only the phantom's layout (its file) and the scan's rough nominal
+    geometry: not the phantom's pose, not the panel's rotation. A few views spread over the scan
+    are aligned pose-free (any panel rotation, phantom offset, tilt, turn and magnification);
+    tracking starts from the best of them and runs both ways. For each view the tube's and the
+    wire's background is removed (opening along the phantom axis), shadows are segmented,
+    matched and labelled (ring, index) as the phantom file defines them; the phantom's symmetry
+    is resolved by the marker BB if it has one, else by the neighbouring views and the phantom
+    file's pose (the summary says which). Centres are intensity-weighted centroids of the line
+    integrals with a local background, with a one-sigma uncertainty. BBs that are merged with
+    another shadow, off the panel, missing or rejected are NaN with a status code; views with
+    too few BBs are flagged (view_ok = false) with the reason. The phantom's pose as measured
+    (offset, tilts, turn about its axis, with uncertainties) is printed and stored. A panel read
+    out mirrored is refused (re-import with --flip-cols or --flip-rows). The output
+    (cbctcal-bbs) carries the nominal geometry and the phantom, so `cbctcal calibrate` needs only
+    it. See docs/DETECT.md.
 
     \b
     Example:
       cbctcal detect scan.h5 -o bbs.h5
-      cbctcal detect scan.h5 -o bbs.h5 --json | jq .status_counts
+      cbctcal detect scan.h5 --phantom cho24 -o bbs.h5 --json | jq .phantom_pose
     """
     from .detect import DetectSettings, detect_scan, summarise
     from .io import check_outputs, read_scan_info, write_bbs
@@ -446,7 +453,7 @@ def detect(scan, phantom, min_found, min_per_ring, max_shift, max_offset, max_mo
     check_outputs([output], [scan, phantom], force)
     info = read_scan_info(scan)
     ph = load_phantom(phantom) if phantom else None
-    settings = DetectSettings(min_found=min_found, min_per_ring=min_per_ring, max_shift=max_shift,
+    settings = DetectSettings(min_found=min_found, min_per_ring=min_per_ring, max_tilt=max_tilt,
                               max_offset=max_offset, max_moved=max_moved)
     with progress_bar(info.n_views, "detect", quiet or as_json) as adv:
         det, info = detect_scan(info, phantom=ph, settings=settings, progress=adv)
@@ -458,6 +465,14 @@ def detect(scan, phantom, min_found, min_per_ring, max_shift, max_offset, max_mo
             click.echo(f"  {k}: {v}")
         for k, v in summary["rejections"].items():
             click.echo(f"  rejected/fallback - {k}: {v}")
+        pose = summary.get("phantom_pose")
+        if pose:
+            o, so = pose["offset_mm"], pose["offset_std_mm"]
+            click.echo("  phantom pose: offset " + ", ".join(f"{a:.2f}" for a in o) + " mm (+/- " +
+                       ", ".join(f"{a:.2f}" for a in so) + f"), tilt about x {pose['tilt_x_deg']:.2f} "
+                       f"+/- {pose['tilt_x_std_deg']:.2f} deg, about z {pose['tilt_z_deg']:.2f} +/- "
+                       f"{pose['tilt_z_std_deg']:.2f} deg, turned {pose['turn_deg']:.2f} +/- {pose['turn_std_deg']:.2f} deg "
+                       "about its axis")
         bad = summary["views_not_ok_reasons"]
         if bad:
             click.echo(f"  {summary['views_not_ok']} views not usable, e.g. " +

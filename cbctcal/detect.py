@@ -1,35 +1,34 @@
 """BB detection: find, label and localise every BB of the phantom in every projection.
 
-Pipeline per view (see ``docs/DETECT.md`` for the choices and the measured bias):
+Detection is told only the phantom file (its BB layout) and a rough nominal geometry (SID, SDD,
+pitch, gantry angles): not the phantom's pose, not the panel's in-plane rotation. Each view goes
+through named stages (``docs/DETECT.md`` has the choices and the measurements):
 
-1. **Line integrals.** Intensities become ``L = -ln(I / I0)`` (a pixel with no photon counts as half
-   a photon); line-integral projections are used as they are.
-2. **Background.** ``B`` = grey-level opening of ``L`` by a line segment along the projected
-   phantom axis, longer than the largest BB shadow. A BB is compact, so the opening removes it;
-   the tube's walls and the wire (parallel to the axis) are constant along it and are kept
-   exactly. ``T = L - B``. Clutter across the axis stays in ``T`` and is rejected later.
-3. **Candidates.** Connected components of ``T`` above a threshold (a fraction of the expected BB
-   peak ``mu * d`` and a multiple of the noise); oversized ones (clutter) are set aside.
-4. **Alignment and labels.** The phantom is projected with the scan's nominal geometry. A
-   translation (voted over all candidate-model pairs) and a rotation of the phantom about its own
-   axis (searched over one symmetry period, +/- 180 / n deg) align model and candidates; the
-   Hungarian algorithm (:func:`scipy.optimize.linear_sum_assignment`) matches them with a gating
-   distance; a 3x4 projection matrix (normalised DLT, robust refits) fitted to the matches then
-   predicts every BB's centre to a fraction of a pixel. The n-fold symmetry of the rings is
-   resolved by the marker BB when the phantom has one (the candidate symmetry whose predicted
-   marker position holds a shadow of the marker's size, and only one) - else the rotation
-   nearest the nominal gantry angle is taken. The labelling used is recorded per view.
-5. **Status.** A BB whose predicted shadow is not wholly on the panel is ``outside``; one whose
-   shadow touches another BB's is ``merged`` (dropped, never reported at a blended position).
-6. **Sub-pixel centre.** Intensity-weighted centroid of ``T`` minus a local background (median of
-   an annulus) in a disc of radius ``r_shadow + margin`` re-centred until it converges. Checks:
-   the integral must be that of one BB (relative to the view's other BBs, magnification
-   corrected), the annulus must be clean, and the centre must agree with a DLT refit of all the
-   other BBs; a BB failing one is ``rejected`` (reason counted in the notes).
-7. **Uncertainty.** Propagated from the pixel noise, estimated in the annulus (robust) and scaled
-   with ``exp(L - L_background)`` (Poisson statistics), plus a floor for the model bias.
+1. :func:`find_candidates` - line integrals, a background that removes the tube and the wire
+   (an opening by a line along the projected phantom axis once it is known, the maximum of
+   openings along 12 directions before), connected components above a threshold.
+2. :func:`pose_free_start` - labels without a prior: the phantom's BBs are projected for a grid of
+   3-D orientations (tilt of its axis toward the source, turn about its axis), and every pair of
+   candidates votes for the 2-D similarity (in-plane rotation, scale, shift) that maps a pair of
+   projected BBs onto it; the best-supported hypotheses are scored on a distance map of the
+   candidates. Any panel rotation, phantom offset, tilt, turn and magnification range is covered.
+3. :func:`refine_alignment` - Hungarian matching and a robust normalised DLT (3x4 projection
+   matrix) iterated to convergence; a prediction from a neighbouring view (the neighbour's matrix
+   moved by the nominal gantry step about the measured rotation axis) starts it when there is one.
+4. :func:`resolve_symmetry` - the ring set maps onto itself under the phantom's proper symmetries
+   (rotations about its axis, half-turns that swap the rings); the marker BB picks one, else the
+   neighbouring views' labels, else the nominal geometry.
+5. :func:`predict_status` - predicted shadows off the panel are *outside*, touching ones *merged*.
+6. :func:`measure_centres` - windowed centroid of the background-free line integrals with an
+   annulus-median background, re-centred to convergence, with a propagated uncertainty.
+7. :func:`check_consistency` - integral, clutter and leave-one-out DLT tests.
 
-The functions take arrays and dataclasses; :func:`detect_scan` streams a scan file.
+Over the scan (:func:`detect_projections`): a few scout views spread over the scan are started
+pose-free; tracking starts from the most confident one and runs both ways, so a bad first view
+loses nothing. Afterwards the camera centres of the labelled views give the rotation axis, the
+sense of rotation (a mirrored readout turns the wrong way: refused with the flip hint) and the
+phantom's pose (offset, tilt, turn, with bootstrap uncertainties); labels that disagree with the
+neighbouring views are flagged.
 """
 
 from __future__ import annotations
@@ -41,38 +40,52 @@ from typing import Callable, Iterable
 import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
-from scipy.spatial import cKDTree
 
+from .calib.common import ViewRule, view_rule
 from .errors import CbctcalError
-from .geometry import Orbit, rot_y
+from .geometry import Orbit, rot_x, rot_y, rot_z, rotation_from_vector, wrap_angle
 from .io import (BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED, BB_STATUS, BBDetections, ScanInfo,
                  iter_projections, read_scan_info)
 from .phantom import MARKER_RING, Phantom
 
-__all__ = ["DetectSettings", "DetectError", "PhantomModel", "to_line_integral", "background", "detect_view",
-           "detect_projections", "detect_scan", "summarise"]
+__all__ = ["DetectSettings", "DetectError", "MirroredPanelError", "PhantomModel", "to_line_integral", "background",
+           "find_candidates", "pose_free_start", "refine_alignment", "resolve_symmetry", "predict_status",
+           "measure_centres", "check_consistency", "detect_view", "detect_projections", "detect_scan",
+           "summarise"]
 
 
 class DetectError(CbctcalError, ValueError):
     """Input that detection cannot work on (no BBs at all, a phantom that does not match)."""
 
 
+class MirroredPanelError(DetectError):
+    """The projections are a mirror image of what any pose of the phantom can give."""
+
+
+FLIP_HINT = ("the panel seems to be read out mirrored (rows or columns reversed): re-import the scan with "
+             "`cbctcal import --flip-cols` (or --flip-rows; either one, a panel rotation makes up the other)")
+
+
 @dataclass(frozen=True)
 class DetectSettings:
     """Tunable thresholds (pixels unless stated).
 
-    min_found, min_per_ring : a view needs this many BBs (ring BBs) and this many in every ring
-        to be ``view_ok`` (enough for a per-view calibration).
+    min_found, min_per_ring : a view needs this many BBs (and this many in every ring) to be
+        ``view_ok``; ``None``: from the phantom's layout (:func:`cbctcal.calib.common.view_rule`,
+        the rule calibrate applies).
     window_margin : centroid disc radius = predicted shadow radius + this.
     window_taper : the disc's edge is a raised-cosine ramp this wide (px), centred on that radius
         (0: a hard disc). A hard edge on the pixel grid makes the centroid depend on the sub-pixel
         phase wherever the shadow still has signal at the edge: 0.023 px RMS noise-free with a
         1 px blur, 0.011 px with the ramp (docs/DETECT.md).
     merge_gap : two shadows closer than the sum of their radii plus this are ``merged``.
-    gate : matching gate of the coarse alignment.
-    max_shift : largest translation between the nominal and the actual projection searched;
-        ``None``: 25 % of the smaller detector side.
-    rotation_steps : phantom rotations (about its axis) tried over one symmetry period.
+    gate : matching gate of the alignment once a projection matrix is known.
+    max_tilt : largest tilt (deg) of the phantom axis out of the panel plane searched by the
+        pose-free start (phantom tilt, panel tilt and the cone angle of an off-centre phantom).
+    pose_step : step (deg) of the pose-free start's grid of tilts and turns.
+    magnification_range : magnification relative to the nominal geometry's searched by the
+        pose-free start (a rough SID/SDD, a phantom off-centre along the beam).
+    scout_views : views spread over the scan started pose-free to choose where tracking begins.
     threshold_fraction : candidate threshold as a fraction of the expected BB peak ``mu * d``.
     threshold_sigma : ... and at least this many noise standard deviations.
     integral_range : a BB's integral relative to the view's median (magnification corrected).
@@ -84,14 +97,16 @@ class DetectSettings:
         every uncertainty; it scales as ``(2 / r)^2`` (pixel sampling, measured: docs/DETECT.md).
     """
 
-    min_found: int = 12
-    min_per_ring: int = 5
+    min_found: int | None = None
+    min_per_ring: int | None = None
     window_margin: float = 1.0
     window_taper: float = 1.0
     merge_gap: float = 1.75
     gate: float = 4.0
-    max_shift: float | None = None
-    rotation_steps: int = 11
+    max_tilt: float = 18.0
+    pose_step: float = 3.0
+    magnification_range: tuple[float, float] = (0.7, 1.45)
+    scout_views: int = 8
     threshold_fraction: float = 0.15
     threshold_sigma: float = 6.0
     integral_range: tuple[float, float] = (0.7, 1.35)
@@ -102,12 +117,29 @@ class DetectSettings:
     background_length: float = 2.5
 
     def __post_init__(self):
-        if self.min_found < 0 or self.min_per_ring < 0:
+        for k, v in asdict(self).items():
+            vals = v if isinstance(v, (tuple, list)) else (v,)
+            for x in vals:
+                if x is not None and (isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x)):
+                    raise DetectError(f"detect setting {k} must be a finite number, not {v!r}")
+        if (self.min_found is not None and self.min_found < 0) or (self.min_per_ring is not None and self.min_per_ring < 0):
             raise DetectError("minimum BB counts must be >= 0")
-        if not (self.window_margin > 0.5 and self.gate > 0 and self.rotation_steps >= 1):
-            raise DetectError("window margin must be > 0.5 px, gate > 0, rotation steps >= 1")
+        if not (self.window_margin > 0.5 and self.gate > 0):
+            raise DetectError("window margin must be > 0.5 px, gate > 0")
         if not 0 <= self.window_taper <= 2 * self.window_margin:
             raise DetectError("window taper must be between 0 and twice the window margin (px)")
+        if not (0 <= self.max_tilt <= 45 and 0.5 <= self.pose_step <= 10):
+            raise DetectError("max tilt must be in [0, 45] deg and the pose step in [0.5, 10] deg")
+        lo, hi = self.magnification_range
+        if not 0.2 <= lo <= 1 <= hi <= 5:
+            raise DetectError("magnification range must be (lo, hi) with 0.2 <= lo <= 1 <= hi <= 5")
+        if not 1 <= self.scout_views <= 1000 or int(self.scout_views) != self.scout_views:
+            raise DetectError("scout views must be an integer from 1 to 1000")
+        if not (0 < self.threshold_fraction < 1 and self.threshold_sigma > 0 and self.max_offset > 0
+                and self.max_moved > 0 and self.sigma_floor >= 0 and self.background_length >= 1
+                and 0 < self.integral_range[0] < 1 < self.integral_range[1] and self.annulus_fraction > 0
+                and self.merge_gap >= 0):
+            raise DetectError("detect thresholds out of range (see DetectSettings)")
 
 
 # --------------------------------------------------------------------------------------------
@@ -115,11 +147,32 @@ class DetectSettings:
 # --------------------------------------------------------------------------------------------
 
 @dataclass
-class PhantomModel:
-    """World BB positions, sizes, labels and the symmetries of the rings (rotations about the axis).
+class Symmetry:
+    """A proper rotation of the phantom frame about ``centre`` that maps a BB set onto itself.
 
-    symmetries : list of (angle_rad, permutation) with ``X[perm[j]] = R(angle) X[j]`` for every
-        ring BB ``j`` (the marker is not part of the symmetry). Angle 0 comes first.
+    ``perm[j]`` is the BB that BB ``j`` lands on: ``X[perm[j]] = R (X[j] - c) + c``.
+    """
+
+    rotation: np.ndarray
+    perm: np.ndarray
+    flips_axis: bool
+
+    @property
+    def is_identity(self) -> bool:
+        return bool(np.array_equal(self.perm, np.arange(len(self.perm))))
+
+
+@dataclass
+class PhantomModel:
+    """World BB positions, sizes, labels and the proper symmetries of the phantom.
+
+    world : (M, 3) BB centres in the file's frame (its pose applied), mm: the frame of every fitted
+        projection matrix.
+    align : indices of the BBs used to align (the ring BBs when a marker breaks their symmetry,
+        else all BBs).
+    sym_align : proper symmetries of the alignment set (identity first); ``sym_full`` those of all
+        BBs, marker included. Labels are fixed by the images up to ``sym_full``; the marker
+        resolves ``sym_align`` down to it.
     """
 
     phantom: Phantom
@@ -128,54 +181,104 @@ class PhantomModel:
     labels: np.ndarray
     is_marker: np.ndarray
     ring_ids: np.ndarray
-    symmetries: list = field(default_factory=list)
+    align: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    centre: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    sym_align: list = field(default_factory=list)
+    sym_full: list = field(default_factory=list)
+    rule: ViewRule | None = None
 
     @classmethod
-    def from_phantom(cls, phantom: Phantom) -> "PhantomModel":
+    def from_phantom(cls, phantom: Phantom, settings: "DetectSettings | None" = None) -> "PhantomModel":
+        s = settings or DetectSettings()
         world = phantom.world_bbs()
         labels = np.asarray(phantom.bb_labels, int)
         is_marker = labels[:, 0] == MARKER_RING
         rings = np.unique(labels[~is_marker, 0])
         m = cls(phantom, world, np.asarray(phantom.bb_diameters, float), labels, is_marker, rings)
-        m.symmetries = m._find_symmetries()
+        p = phantom.bb_positions
+        ring = np.flatnonzero(~is_marker)
+        m.centre = p[ring].mean(0) if len(ring) else p.mean(0)
+        m.sym_full = _symmetries(p, m.diameters, np.arange(len(p)), m.centre)
+        sym_ring = _symmetries(p, m.diameters, ring, m.centre) if len(ring) >= 3 else m.sym_full
+        if is_marker.any() and len(sym_ring) > len(m.sym_full) and len(ring) >= 6:
+            m.align, m.sym_align = ring, sym_ring
+        else:
+            m.align, m.sym_align = np.arange(len(p)), m.sym_full
+        try:
+            m.rule = view_rule(labels, world, min_total=s.min_found, min_per_ring=s.min_per_ring)
+        except CbctcalError as e:
+            raise DetectError(str(e)) from None
+        if len(m.align) < 6:
+            raise DetectError(f"phantom '{phantom.name}' has {len(m.align)} BBs to align on; detection needs >= 6")
         return m
-
-    def rotated(self, angle: float, pts: np.ndarray | None = None) -> np.ndarray:
-        """World positions of the BBs (or of ``pts``, phantom frame) after rotating the phantom about its axis."""
-        p = self.phantom.bb_positions if pts is None else pts
-        return self.phantom.pose.apply(p @ rot_y(angle).T)
-
-    def _find_symmetries(self) -> list:
-        ring = ~self.is_marker
-        p = self.phantom.bb_positions
-        out = [(0.0, np.arange(len(p)))]
-        n_max = max(1, int(np.max(np.bincount(self.labels[ring, 0] - self.labels[ring, 0].min()))) if ring.any() else 1)
-        for k in range(1, n_max):
-            a = 2 * np.pi * k / n_max
-            q = p @ rot_y(a).T
-            perm = np.arange(len(p))
-            ok = True
-            for j in np.flatnonzero(ring):
-                d = np.linalg.norm(p - q[j], axis=1)
-                d[~ring] = np.inf
-                i = int(np.argmin(d))
-                if d[i] > 1e-6 * max(1.0, np.abs(p).max()) or self.diameters[i] != self.diameters[j]:
-                    ok = False
-                    break
-                perm[j] = i
-            if ok:
-                out.append((a if a <= np.pi else a - 2 * np.pi, perm))
-        return out
 
     @property
     def has_marker(self) -> bool:
-        return bool(self.is_marker.any()) and len(self.symmetries) > 1
+        """A marker that resolves a symmetry of the ring set."""
+        return len(self.sym_align) > len(self.sym_full)
 
     @property
     def period(self) -> float:
-        """Smallest non-zero symmetry rotation (rad); 2 pi when the rings have no symmetry."""
-        a = [abs(s[0]) for s in self.symmetries[1:]]
-        return min(a) if a else 2 * np.pi
+        """Smallest rotation (rad) about the phantom axis that maps the alignment set onto itself."""
+        best = 2 * np.pi
+        for sy in self.sym_align[1:]:
+            r = sy.rotation
+            if not sy.flips_axis and abs(r[1, 1] - 1) < 1e-9:
+                best = min(best, abs(math.atan2(r[0, 2], r[0, 0])))
+        return best
+
+    def world_transform(self, sym: Symmetry) -> np.ndarray:
+        """4x4 world (file frame) transform ``S`` with ``S(world[j]) = world[perm[j]]``."""
+        key = id(sym)
+        cache = self.__dict__.setdefault("_wt_cache", {})
+        if key not in cache:
+            cache[key] = (sym, self._world_transform(sym))
+        return cache[key][1]
+
+    def _world_transform(self, sym: Symmetry) -> np.ndarray:
+        pr = self.phantom.pose.rotation
+        rw = pr @ sym.rotation @ pr.T
+        cw = self.phantom.pose.apply(self.centre[None])[0]
+        out = np.eye(4)
+        out[:3, :3] = rw
+        out[:3, 3] = cw - rw @ cw
+        return out
+
+
+def _symmetries(p: np.ndarray, diam: np.ndarray, idx: np.ndarray, c: np.ndarray) -> list[Symmetry]:
+    """Proper rotations about ``c`` mapping the BBs ``idx`` onto themselves (equal diameters).
+
+    Candidates: rotations about the phantom axis (y) by 360 k / n, each alone and composed with
+    the half-turn about x (which swaps the ends of the axis).
+    """
+    q = p[idx] - c
+    scale = max(1.0, float(np.abs(q).max()))
+    az = np.arctan2(q[:, 0], q[:, 2])
+    rad = np.hypot(q[:, 0], q[:, 2])
+    k0 = int(np.argmax(rad))  # a BB off the axis fixes the rotation about it
+    # candidates: the turn about y that takes BB k0 onto BB j, alone or after the half-turn about x
+    # (which sends azimuth a to pi - a and y to -y)
+    cands = [(az[j] - az[k0], False) for j in range(len(idx))] + [(az[j] + az[k0] - np.pi, True) for j in range(len(idx))]
+    out: list[Symmetry] = []
+    seen = set()
+    for th, flip in cands:
+        r = rot_y(th) @ (rot_x(np.pi) if flip else np.eye(3))
+        qq = q @ r.T
+        d = np.linalg.norm(q[None] - qq[:, None], axis=-1)  # (moved j, target i)
+        i = np.argmin(d, 1)
+        if np.max(d[np.arange(len(idx)), i]) > max(1e-6 * scale, 0.02) or len(set(i.tolist())) != len(idx):
+            continue
+        if np.any(diam[idx[i]] != diam[idx]):
+            continue
+        perm = np.arange(len(p))
+        perm[idx] = idx[i]
+        key = tuple(perm.tolist())
+        if key in seen:
+            continue
+        seen.add(key)
+        out.append(Symmetry(np.array(r, float), perm, bool(flip)))
+    out.sort(key=lambda s: not s.is_identity)
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -186,8 +289,8 @@ def to_line_integral(image: np.ndarray, kind: str, i0: float | None) -> np.ndarr
     """One projection as line integrals (float64). Intensities need ``i0``; no photon = half a photon."""
     a = np.asarray(image, dtype=np.float64)
     if kind == "intensity":
-        if i0 is None or not i0 > 0:
-            raise DetectError("intensity projections need a positive I0")
+        if i0 is None or not (i0 > 0 and math.isfinite(i0)):
+            raise DetectError("intensity projections need a positive, finite I0")
         return -np.log(np.maximum(a, 0.5) / i0)
     if kind == "line_integral":
         return a.copy()
@@ -196,27 +299,36 @@ def to_line_integral(image: np.ndarray, kind: str, i0: float | None) -> np.ndarr
 
 def _line_kernel(length: int, angle: float) -> np.ndarray:
     """A flat line segment of ``length`` px at ``angle`` (rad) from the image's v axis (vertical)."""
-    if abs(angle) < np.radians(0.25):
+    a = (angle + np.pi / 2) % np.pi - np.pi / 2
+    if abs(a) < np.radians(0.25):
         return np.ones((length, 1), np.uint8)
     k = np.zeros((length, length), np.uint8)
     h = (length - 1) / 2.0
-    du, dv = h * math.sin(angle), h * math.cos(angle)
+    du, dv = h * math.sin(a), h * math.cos(a)
     c = int(round(h))
     cv2.line(k, (int(round(c - du)), int(round(c - dv))), (int(round(c + du)), int(round(c + dv))), 1, 1)
     return k
 
 
-def background(L: np.ndarray, length: int, angle: float = 0.0) -> np.ndarray:
+def background(L: np.ndarray, length: int, angle: float | None = 0.0) -> np.ndarray:
     """Grey-level opening of ``L`` by a line segment along the projected phantom axis.
 
     ``angle`` (rad) is the axis' direction in the image, measured from the v axis. A BB's shadow
     is shorter than the segment and is removed; the tube's walls and the wire, parallel to the
     axis, are kept exactly (they are constant along it), and so are ramps across it. Openings
-    along other directions are *not* used: on a ramp across the segment (the tube wall) they lift
-    the background under a BB and bias the centroid (measured: 0.02 px RMS; docs/DETECT.md).
+    along other directions bias the centroid on the tube wall's ramp (0.02 px RMS; docs/DETECT.md),
+    so they serve only the first look at a view whose axis is not known yet (``angle=None``: the
+    maximum of openings along 12 directions, which keeps a line-like structure at any angle).
     """
-    return cv2.morphologyEx(L.astype(np.float32), cv2.MORPH_OPEN, _line_kernel(length, angle),
-                            borderType=cv2.BORDER_REPLICATE).astype(np.float64)
+    L32 = L.astype(np.float32)
+    if angle is not None:
+        return cv2.morphologyEx(L32, cv2.MORPH_OPEN, _line_kernel(length, angle),
+                                borderType=cv2.BORDER_REPLICATE).astype(np.float64)
+    out = None
+    for k in range(12):
+        o = cv2.morphologyEx(L32, cv2.MORPH_OPEN, _line_kernel(length, k * np.pi / 12), borderType=cv2.BORDER_REPLICATE)
+        out = o if out is None else np.maximum(out, o)
+    return out.astype(np.float64)
 
 
 def _noise_sigma(L: np.ndarray) -> float:
@@ -224,8 +336,19 @@ def _noise_sigma(L: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(d - np.median(d))) / math.sqrt(2))
 
 
-def _candidates(T: np.ndarray, thr: float, min_area: int, max_area: float):
-    """Connected components of T > thr: centroids (K, 2), integrals, areas; oversized ones separately."""
+@dataclass
+class Candidates:
+    """Blobs of one view: centroids (K, 2) px, integrals, areas; oversized ones (clutter) apart."""
+
+    uv: np.ndarray
+    integral: np.ndarray
+    area: np.ndarray
+    clutter: np.ndarray
+    T: np.ndarray  # background-free line integrals
+    axis_angle: float | None
+
+
+def _components(T: np.ndarray, thr: float, min_area: int, max_area: float):
     mask = (T > thr).astype(np.uint8)
     n, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     cents, ints, areas, big = [], [], [], []
@@ -248,8 +371,25 @@ def _candidates(T: np.ndarray, thr: float, min_area: int, max_area: float):
     return np.array(cents, float).reshape(-1, 2), np.array(ints), np.array(areas), np.array(big).reshape(-1, 2)
 
 
+def find_candidates(L: np.ndarray, model: PhantomModel, radii: np.ndarray, settings: DetectSettings,
+                    axis_angle: float | None) -> Candidates:
+    """Stage 1: background removal and blobs. ``radii``: expected shadow radii (px) of the BBs."""
+    s = settings
+    rmax = float(radii.max()) * (s.magnification_range[1] if axis_angle is None else 1.0)
+    length = max(5, int(math.ceil(s.background_length * 2 * rmax)) | 1)
+    T = L - background(L, length, axis_angle)
+    sigma_n = _noise_sigma(L)
+    peak = model.phantom.bb_mu * float(np.min(model.diameters))
+    thr = max(s.threshold_fraction * peak, s.threshold_sigma * sigma_n)
+    lo = s.magnification_range[0] if axis_angle is None else 1.0
+    area1 = math.pi * (float(np.median(radii)) * lo) ** 2
+    area_m = math.pi * rmax ** 2
+    C, ints, areas, big = _components(T, thr, max(1, int(0.15 * area1)), 3.0 * area_m)
+    return Candidates(C, ints, areas, big, T, axis_angle)
+
+
 # --------------------------------------------------------------------------------------------
-# Geometry helpers (projection always through geometry.Orbit or a fitted 3x4 matrix)
+# Projection matrices (always through geometry.Orbit for the nominal, a fitted 3x4 otherwise)
 # --------------------------------------------------------------------------------------------
 
 def _dlt(X: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -276,15 +416,24 @@ def _dlt(X: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 def _apply(P: np.ndarray, X: np.ndarray) -> np.ndarray:
     q = np.concatenate([X, np.ones((len(X), 1))], 1) @ P.T
-    return q[:, :2] / q[:, 2:3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return q[:, :2] / q[:, 2:3]
+
+
+def _thick(X: np.ndarray) -> bool:
+    """Points off one plane (and off one line): the DLT is determined."""
+    if len(X) < 6:
+        return False
+    sv = np.linalg.svd(X - X.mean(0), compute_uv=False)
+    return bool(sv[2] > 0.05 * sv[0])
 
 
 def _robust_dlt(X, x, min_points: int, tol: float = 0.75):
     """DLT with outlier removal; returns (P, inlier mask) or (None, None)."""
     keep = np.ones(len(x), bool)
     P = None
-    for _ in range(4):
-        if keep.sum() < min_points:
+    for _ in range(5):
+        if keep.sum() < min_points or not _thick(X[keep]):
             return None, None
         P = _dlt(X[keep], x[keep])
         r = np.linalg.norm(_apply(P, X) - x, axis=1)
@@ -293,39 +442,364 @@ def _robust_dlt(X, x, min_points: int, tol: float = 0.75):
         if np.array_equal(new, keep):
             break
         keep = new
-    if keep.sum() < min_points:
+    if keep.sum() < min_points or not _thick(X[keep]):
         return None, None
     return P, keep
 
 
+def _normalise(P: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Scale ``P`` so that its third row's first three entries have unit norm and the depth of the
+    points ``X`` is positive; the depth is then in mm along the principal ray."""
+    P = P / np.linalg.norm(P[2, :3])
+    w = np.concatenate([X.mean(0), [1.0]]) @ P[2]
+    return -P if w < 0 else P
+
+
+def _handedness(P: np.ndarray, X: np.ndarray) -> int:
+    Pn = _normalise(P, X)
+    return int(np.sign(np.linalg.det(Pn[:, :3])))
+
+
+def _focal_px(P: np.ndarray) -> float:
+    from .geometry import rq3
+
+    k, _ = rq3(P[:, :3])
+    k = k / k[2, 2]
+    return float(math.sqrt(abs(k[0, 0] * k[1, 1])))
+
+
+def _camera_centre(P: np.ndarray) -> np.ndarray:
+    return -np.linalg.solve(P[:, :3], P[:, 3])
+
+
+def _radii_from_P(P: np.ndarray, world: np.ndarray, diam: np.ndarray) -> np.ndarray:
+    """Shadow radius (px) of each BB under the camera ``P``: ``d / 2 * f / depth``."""
+    Pn = _normalise(P, world)
+    depth = np.concatenate([world, np.ones((len(world), 1))], 1) @ Pn[2]
+    return 0.5 * diam * _focal_px(Pn) / np.maximum(depth, 1e-6)
+
+
 def _match(pred: np.ndarray, cand: np.ndarray, gate: float):
     """Hungarian assignment of predictions to candidates; pairs farther than ``gate`` dropped."""
-    if len(pred) == 0 or len(cand) == 0:
+    ok_p = np.all(np.isfinite(pred), 1)
+    if not ok_p.any() or len(cand) == 0:
         return np.zeros(0, int), np.zeros(0, int)
-    d = np.linalg.norm(pred[:, None] - cand[None], axis=-1)
+    pi = np.flatnonzero(ok_p)
+    d = np.linalg.norm(pred[pi][:, None] - cand[None], axis=-1)
     big = 1e6
     cost = np.where(d <= gate, d, big)
     r, c = linear_sum_assignment(cost)
     ok = cost[r, c] < big
-    return r[ok], c[ok]
+    return pi[r[ok]], c[ok]
 
 
-def _affine(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """Least-squares 2-D affine (2x3) from src to dst; a translation when too few points."""
-    if len(src) >= 6:
-        A = np.concatenate([src, np.ones((len(src), 1))], 1)
-        sol, *_ = np.linalg.lstsq(A, dst, rcond=None)
-        return sol.T
-    t = (dst - src).mean(0) if len(src) else np.zeros(2)
-    return np.array([[1, 0, t[0]], [0, 1, t[1]]], float)
+def _shadow_radii(view: Orbit, world: np.ndarray, diam: np.ndarray) -> np.ndarray:
+    """Predicted shadow radius of each BB, px (nominal magnification)."""
+    src = view.source_positions()[0]
+    _, _, n = view.detector_axes()
+    depth = (src - world) @ n[0]
+    sdd = view.param("sdd")[0]
+    pitch = 0.5 * (view.detector.pitch_u + view.detector.pitch_v)
+    return 0.5 * diam * sdd / depth / pitch
 
 
-def _aff(A: np.ndarray, p: np.ndarray) -> np.ndarray:
-    return p @ A[:, :2].T + A[:, 2]
+def _motion(axis: tuple[np.ndarray, np.ndarray], dg: float) -> np.ndarray:
+    """4x4 world (file frame) transform that brings view ``g + dg``'s camera onto view ``g``'s:
+    a rotation by ``-dg`` about the rotation axis (point, unit direction), so that
+    ``P(g + dg) = P(g) @ motion``."""
+    o, a = axis
+    r = rotation_from_vector(-dg * np.asarray(a, float))
+    out = np.eye(4)
+    out[:3, :3] = r
+    out[:3, 3] = o - r @ o
+    return out
 
 
 # --------------------------------------------------------------------------------------------
-# Sub-pixel measurement
+# Stage 2: pose-free start
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class PoseGrid:
+    """The alignment BBs projected for a grid of orientations of the phantom (phantom centred on the
+    isocentre, nominal geometry): ``Q[p]`` (Ma, 2) px about the projected centre; every ordered pair
+    of BBs (``pa``, ``pb``) with its vector's length and angle per orientation."""
+
+    Q: np.ndarray
+    pa: np.ndarray
+    pb: np.ndarray
+    length: np.ndarray
+    angle: np.ndarray
+    radius: float
+    radii: np.ndarray  # nominal shadow radii of the alignment BBs, px
+
+    def __post_init__(self):
+        self.Q32 = self.Q.astype(np.float32)
+
+
+def pose_grid(view: Orbit, model: PhantomModel, settings: DetectSettings) -> PoseGrid:
+    s = settings
+    u, v, _ = (a[0] for a in view.detector_axes())
+    # rotation taking the phantom axis (y) onto the panel's v axis
+    ey = np.array([0.0, 1.0, 0.0])
+    ax = np.cross(ey, v)
+    ang = math.atan2(np.linalg.norm(ax), float(ey @ v))
+    B = rotation_from_vector(ax / np.linalg.norm(ax) * ang) if np.linalg.norm(ax) > 1e-12 else np.eye(3)
+    p = model.phantom.bb_positions[model.align] - model.centre
+    betas = np.radians(np.arange(-s.max_tilt, s.max_tilt + 1e-9, s.pose_step))
+    period = model.period
+    n_g = max(1, int(math.ceil(math.degrees(period) / s.pose_step - 1e-9)))
+    gammas = np.arange(n_g) * (period / n_g)
+    centre = view.project(np.zeros((1, 3)))[0, 0]
+    Qs = []
+    for b in betas:
+        Rb = rotation_from_vector(u * b)
+        for g in gammas:
+            X = p @ (Rb @ B @ rot_y(g)).T
+            Qs.append(view.project(X)[0] - centre)
+    Q = np.array(Qs)
+    Ma = Q.shape[1]
+    pa, pb = np.nonzero(~np.eye(Ma, dtype=bool))
+    vec = Q[:, pb] - Q[:, pa]
+    radii = _shadow_radii(view, p + 0.0, model.diameters[model.align])
+    return PoseGrid(Q, pa, pb, np.hypot(vec[..., 0], vec[..., 1]), np.arctan2(vec[..., 1], vec[..., 0]),
+                    float(np.max(np.hypot(Q[..., 0], Q[..., 1]))), radii)
+
+
+def _basis_pairs(C: np.ndarray, quality: np.ndarray, radius: float, n: int, rng: np.random.Generator):
+    """Pairs of good candidates about a pattern radius apart (long bases fix rotation and scale best)."""
+    good = np.flatnonzero(quality)
+    if len(good) < 2:
+        return []
+    d = np.linalg.norm(C[good][:, None] - C[good][None], axis=-1)
+    i, j = np.nonzero(np.triu((d > 0.3 * radius) & (d < 1.6 * radius), 1))
+    if len(i) == 0:
+        i, j = np.nonzero(np.triu(d > 0, 1))
+    order = rng.permutation(len(i))[:n]
+    return [(int(good[i[k]]), int(good[j[k]])) for k in order]
+
+
+def pose_free_start(cands: Candidates, grid: PoseGrid, shape: tuple[int, int], settings: DetectSettings,
+                    n_basis: int = 12, n_best: int = 8) -> list[tuple[float, np.ndarray]]:
+    """Stage 2: hypotheses for the alignment BBs' image positions, best first: ``(score, (Ma, 2) px)``.
+
+    Each basis pair of candidates and each ordered pair of projected BBs (of every orientation of
+    the grid) whose length agrees within the magnification range defines a 2-D similarity; all the
+    orientation's BBs are mapped by it and scored on a distance map of the candidates
+    (``sum(max(0, 1 - (d / gate)^2))``).
+    """
+    s = settings
+    C = cands.uv
+    if len(C) < 4:
+        return []
+    n_v, n_u = shape
+    img = np.full(shape, 255, np.uint8)
+    ci = np.round(C).astype(int)
+    ok = (ci[:, 0] >= 0) & (ci[:, 0] < n_u) & (ci[:, 1] >= 0) & (ci[:, 1] < n_v)
+    img[ci[ok, 1], ci[ok, 0]] = 0
+    D = cv2.distanceTransform(img, cv2.DIST_L2, 5)
+    gate = float(np.clip(0.05 * grid.radius, 3.0, 15.0))
+    med = np.median(cands.integral) if len(cands.integral) else 0.0
+    quality = (cands.integral > 0.4 * med) & (cands.integral < 2.0 * med)
+    rng = np.random.default_rng(0)
+    lo, hi = s.magnification_range
+    found: list[tuple[float, int, float, float, np.ndarray]] = []
+    Ma = grid.Q.shape[1]
+    sub = np.unique(np.linspace(0, Ma - 1, min(Ma, 8)).round().astype(int))  # a first look with 8 BBs
+    good_enough = 0.8 * min(Ma, len(C))
+    for i, j in _basis_pairs(C, quality, grid.radius, n_basis, rng):
+        dc = C[j] - C[i]
+        lc = float(np.hypot(*dc))
+        ac = math.atan2(dc[1], dc[0])
+        sel = (grid.length * lo <= lc) & (grid.length * hi >= lc)
+        pp, kk = np.nonzero(sel)
+        if len(pp) == 0:
+            continue
+        sc = (lc / grid.length[pp, kk]).astype(np.float32)
+        th = (ac - grid.angle[pp, kk]).astype(np.float32)
+        cs, sn = sc * np.cos(th), sc * np.sin(th)
+        base = grid.Q32[pp, grid.pa[kk]]  # (H, 2)
+
+        def score_of(rows, cols):
+            rel = grid.Q32[pp[rows]][:, cols] - base[rows][:, None]
+            x = cs[rows, None] * rel[..., 0] - sn[rows, None] * rel[..., 1] + np.float32(C[i, 0])
+            y = sn[rows, None] * rel[..., 0] + cs[rows, None] * rel[..., 1] + np.float32(C[i, 1])
+            xi, yi = np.rint(x).astype(np.int32), np.rint(y).astype(np.int32)
+            inside = (xi >= 0) & (xi < n_u) & (yi >= 0) & (yi < n_v)
+            d = np.where(inside, D[np.clip(yi, 0, n_v - 1), np.clip(xi, 0, n_u - 1)], gate)
+            return np.clip(1.0 - (d / gate) ** 2, 0.0, None).sum(1), x, y
+
+        s1, _, _ = score_of(np.arange(len(pp)), sub)
+        keep = np.argsort(-s1)[:max(50, n_best * 8)]
+        score, x, y = score_of(keep, np.arange(Ma))
+        top = np.argsort(-score)[:n_best]
+        for t in top:
+            found.append((float(score[t]), int(pp[keep[t]]), 0.0, 0.0, np.stack([x[t], y[t]], 1).astype(float)))
+        if found and max(f[0] for f in found) >= good_enough:
+            break
+    found.sort(key=lambda f: -f[0])
+    out: list[tuple[float, np.ndarray]] = []
+    for f in found:
+        # distinct hypotheses only (the same pattern found from several bases)
+        if any(np.median(np.linalg.norm(f[4] - o[1], axis=1)) < gate for o in out):
+            continue
+        out.append((f[0], f[4]))
+        if len(out) >= n_best:
+            break
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Stage 3: alignment
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class Alignment:
+    P: np.ndarray
+    idx: np.ndarray  # model BB indices matched
+    cidx: np.ndarray  # candidate indices
+    rms: float
+
+    @property
+    def n(self) -> int:
+        return len(self.idx)
+
+
+def refine_alignment(model: PhantomModel, C: np.ndarray, *, pred_uv: np.ndarray | None = None,
+                     P: np.ndarray | None = None, gate0: float, settings: DetectSettings,
+                     min_points: int = 7) -> Alignment | None:
+    """Stage 3: labels and a 3x4 matrix from a starting prediction of the alignment BBs' positions
+    (``pred_uv``, (Ma, 2), from the pose-free start) or a starting matrix ``P`` (a prediction from a
+    neighbouring view). Hungarian matching within a gate, a robust DLT, re-projection, again with
+    tighter gates."""
+    s = settings
+    A = model.align
+    if P is not None:
+        pred_uv = _apply(P, model.world[A])
+    if pred_uv is None:
+        return None
+    gates = (gate0, max(s.gate, 0.5 * gate0), s.gate, 0.75 * s.gate, 0.75 * s.gate)
+    best = None
+    for g in gates:
+        r_, c_ = _match(pred_uv, C, g)
+        if len(r_) < min_points:
+            return best
+        idx = A[r_]
+        if len(model.ring_ids) and model.has_marker is False and model.rule is not None and model.rule.rings:
+            pass
+        if model.rule is not None and model.rule.rings:
+            hit = model.labels[idx, 0]
+            if any(np.sum(hit == rg) < 3 for rg in model.rule.rings):
+                return best
+        Pn, keep = _robust_dlt(model.world[idx], C[c_], min_points=min_points)
+        if Pn is None:
+            return best
+        idx, c_ = idx[keep], c_[keep]
+        res = np.linalg.norm(_apply(Pn, model.world[idx]) - C[c_], axis=1)
+        best = Alignment(Pn, idx, c_, float(np.sqrt(np.mean(res ** 2))))
+        pred_uv = _apply(Pn, model.world[A])
+    return best
+
+
+# --------------------------------------------------------------------------------------------
+# Stage 4: symmetry
+# --------------------------------------------------------------------------------------------
+
+def _relabel_P(model: PhantomModel, P: np.ndarray, sym: Symmetry) -> np.ndarray:
+    """The camera that sees BB ``perm[j]`` where ``P`` sees BB ``j``: ``P @ S^-1``."""
+    return P @ np.linalg.inv(model.world_transform(sym))
+
+
+def _marker_votes(model: PhantomModel, P: np.ndarray, cands: Candidates, L: np.ndarray, radii: np.ndarray,
+                  settings: DetectSettings, shape) -> tuple[list[int], int]:
+    """Which symmetry hypotheses hold the marker where they predict it: (hits, undecidable)."""
+    s = settings
+    n_v, n_u = shape
+    T, C = cands.T, cands.uv
+    mk = np.flatnonzero(model.is_marker)
+    ring = model.align
+    pr = _apply(P, model.world[ring])
+    rr = radii[ring]
+
+    def inside(p, r):
+        return (p[:, 0] - r >= 0) & (p[:, 0] + r <= n_u - 1) & (p[:, 1] - r >= 0) & (p[:, 1] + r <= n_v - 1)
+
+    dr = np.linalg.norm(pr[:, None] - pr[None], axis=-1) + np.eye(len(pr)) * 1e9
+    iso = np.flatnonzero(((dr - rr[:, None] - rr[None]).min(1) > s.merge_gap) & inside(pr, rr + 3.0))
+    norms = []
+    rmax = float(radii.max())
+    for j in iso[:: max(1, len(iso) // 8)]:
+        near_j = dr[j] < 12 * rmax
+        mj = _measure(T, L, pr[j], rr[j], s.window_margin, pr[near_j], rr[near_j], None, 0.0, s.window_taper)
+        if mj.ok:
+            norms.append(mj.integral / rr[j] ** 3)
+    med_norm = float(np.median(norms)) if norms else 0.0
+    # candidate marker positions, one per symmetry: under hypothesis k the marker is where P sees
+    # S_k^-1 (marker)
+    qs = np.array([[_apply(P, (np.linalg.inv(model.world_transform(sy)) @ np.r_[model.world[m_i], 1.0])[None, :3])[0]
+                    for m_i in mk] for sy in model.sym_align])  # (S, n_markers, 2)
+    hits, unknown = [], 0
+    for k in range(len(model.sym_align)):
+        ok_all = True
+        for t, m_i in enumerate(mk):
+            q = qs[k, t]
+            dqq = np.hypot(*(qs[:, t] - q).T)
+            dqq[k] = np.inf
+            dq = np.hypot(*(pr - q).T) - rr - radii[m_i]
+            if (not np.all(np.isfinite(q)) or not inside(q[None], np.array([radii[m_i] + 3.0]))[0] or med_norm <= 0
+                    or dq.min() < s.merge_gap + 1.0):
+                ok_all = False
+                unknown += 1
+                break
+            if len(C) == 0 or np.min(np.hypot(*(C - q).T)) > 2.5:  # no shadow there at all
+                ok_all = False
+                break
+            mq = _measure(T, L, q, radii[m_i], s.window_margin, pr, rr, None, 0.0, s.window_taper)
+            ratio = mq.integral / radii[m_i] ** 3 / med_norm if mq.ok else 0.0
+            if not (mq.ok and mq.moved < 1.0 and s.integral_range[0] <= ratio <= s.integral_range[1]):
+                ok_all = False
+                break
+            if dqq.min() < 2.0:  # another hypothesis puts it (almost) here too: cannot tell them apart
+                ok_all = False
+                unknown += 1
+                break
+        if ok_all:
+            hits.append(k)
+    return hits, unknown
+
+
+def resolve_symmetry(model: PhantomModel, P: np.ndarray, cands: Candidates, L: np.ndarray, radii: np.ndarray,
+                     settings: DetectSettings, shape, *, predicted: np.ndarray | None, nominal_uv: np.ndarray,
+                     rejects: dict) -> tuple[np.ndarray, str]:
+    """Stage 4: the labelling among the symmetric ones. Returns (P relabelled, how).
+
+    ``how`` is ``marker`` (the marker decided), ``tracked`` (nearest to ``predicted``, the
+    neighbouring views' prediction of this view's matrix) or ``nominal-gantry`` (nearest to the
+    nominal geometry's projection of the phantom file, ``nominal_uv``)."""
+    syms = model.sym_align
+    if len(syms) == 1:
+        return P, ("tracked" if predicted is not None else "nominal-gantry")
+    if model.has_marker:
+        hits, unknown = _marker_votes(model, P, cands, L, radii, settings, shape)
+        if len(hits) == 1:
+            return _relabel_P(model, P, syms[hits[0]]), "marker"
+        key = ("marker ambiguous" if len(hits) > 1 else
+               "marker hidden or off the panel" if unknown else "marker not found")
+        key += " (labels from the neighbouring views)" if predicted is not None else " (nominal gantry used)"
+        rejects[key] = rejects.get(key, 0) + 1
+    A = model.align
+    ref = _apply(predicted, model.world[A]) if predicted is not None else nominal_uv[A]
+    best, best_d = 0, np.inf
+    for k, sy in enumerate(syms):
+        q = _apply(_relabel_P(model, P, sy), model.world[A])
+        d = float(np.nanmedian(np.linalg.norm(q - ref, axis=1)))
+        if d < best_d:
+            best, best_d = k, d
+    return _relabel_P(model, P, syms[best]), ("tracked" if predicted is not None else "nominal-gantry")
+
+
+# --------------------------------------------------------------------------------------------
+# Stages 5-7: status, centres, consistency
 # --------------------------------------------------------------------------------------------
 
 @dataclass
@@ -358,11 +832,13 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
         x = np.clip((r_out - np.sqrt(d2)) / taper, 0.0, 1.0)
         return 0.5 - 0.5 * np.cos(np.pi * x)
 
+    bad = _Meas(np.array(p0, float), 0.0, np.nan, np.inf, np.inf, False)
+    if not np.all(np.isfinite(p0)) or not math.isfinite(r):
+        return bad
     h = int(math.ceil(ann_out + 1.5))
     n_v, n_u = T.shape
     cu, cv = int(round(p0[0])), int(round(p0[1]))
     u0, u1, v0, v1 = cu - h, cu + h + 1, cv - h, cv + h + 1
-    bad = _Meas(np.array(p0, float), 0.0, np.nan, np.inf, np.inf, False)
     if u0 < 0 or v0 < 0 or u1 > n_u or v1 > n_v:
         return bad
     t = T[v0:v1, u0:u1]
@@ -406,7 +882,7 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
     # pixel noise: Poisson from I0, or the robust spread in the annulus, times exp(L - L_bg) inside
     Lp = L[v0:v1, u0:u1]
     if i0_var is not None:
-        var = np.exp(Lp) * i0_var
+        var = np.exp(np.clip(Lp, -50, 50)) * i0_var
     else:
         s_bg = 1.4826 * float(np.median(np.abs(resid - np.median(resid))))
         lb = float(np.median(Lp[ann]))
@@ -418,225 +894,51 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
     return _Meas(p, float(sw), sig, ann_max, float(math.hypot(*(p - p0))), True)
 
 
-# --------------------------------------------------------------------------------------------
-# One view
-# --------------------------------------------------------------------------------------------
-
-@dataclass
-class ViewResult:
-    uv: np.ndarray
-    sigma: np.ndarray
-    status: np.ndarray
-    labelling: str  # "marker", "nominal-gantry" or "" (failed)
-    reason: str  # why the view failed ("" when it did not)
-    rejects: dict
-    extra_blobs: int
-    state: tuple | None  # alignment carried to the next view (rotation, affine)
+def predict_status(pred: np.ndarray, radii: np.ndarray, shape, settings: DetectSettings):
+    """Stage 5: (on the panel, merged) from the predicted centres and shadow radii."""
+    n_v, n_u = shape
+    M = len(pred)
+    fin = np.all(np.isfinite(pred), 1)
+    p = np.where(fin[:, None], pred, -1e9)
+    r = radii + 2.0
+    on = fin & (p[:, 0] - r >= 0) & (p[:, 0] + r <= n_u - 1) & (p[:, 1] - r >= 0) & (p[:, 1] + r <= n_v - 1)
+    dd = np.linalg.norm(p[:, None] - p[None], axis=-1) + np.eye(M) * 1e9
+    touch = dd < radii[:, None] + radii[None] + settings.merge_gap
+    return on, touch.any(1) & on, dd
 
 
-def _shadow_radii(view: Orbit, world: np.ndarray, diam: np.ndarray) -> np.ndarray:
-    """Predicted shadow radius of each BB, px (nominal magnification)."""
-    src = view.source_positions()[0]
-    _, _, n = view.detector_axes()
-    depth = (src - world) @ n[0]
-    sdd = view.param("sdd")[0]
-    pitch = 0.5 * (view.detector.pitch_u + view.detector.pitch_v)
-    return 0.5 * diam * sdd / depth / pitch
-
-
-def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: DetectSettings | None = None, *,
-                i0: float | None = None, state: tuple | None = None) -> ViewResult:
-    """Detect, label and localise the BBs of one projection ``L`` (line integrals, rows x cols).
-
-    ``view`` is the nominal geometry of this view (a one-view :class:`Orbit`); ``i0`` (photons)
-    gives Poisson variances, else the noise is measured. ``state`` is the previous view's
-    alignment (returned in :attr:`ViewResult.state`), a starting guess.
-    """
-    s = settings or DetectSettings()
-    det = view.detector
-    M = len(model.world)
-    uv = np.full((M, 2), np.nan)
-    sig = np.full(M, np.nan)
-    status = np.full(M, BB_MISSING, int)
-    rejects: dict[str, int] = {}
-
-    if L.shape != det.shape:
-        raise DetectError(f"projection shape {L.shape} does not match the detector {det.shape}")
-    radii = _shadow_radii(view, model.world, model.diameters)
-    nom = view.project(model.world)[0]
-    nom_off = ((nom[:, 0] + radii < 0) | (nom[:, 0] - radii > det.n_u - 1) |
-               (nom[:, 1] + radii < 0) | (nom[:, 1] - radii > det.n_v - 1))
-
-    def fail(reason, extra=0):
-        # no reliable alignment: what the nominal geometry puts off the panel is 'outside', the rest missing
-        status[nom_off] = BB_OUTSIDE
-        return ViewResult(uv, sig, status, "", reason, rejects, extra, None)
-
-    if not np.all(np.isfinite(L)):
-        return fail("non-finite pixels")
-    rmax = float(radii.max())
-    length = max(5, int(math.ceil(s.background_length * 2 * rmax)) | 1)
-    ax = view.project(model.phantom.pose.apply(np.array([[0.0, -50.0, 0.0], [0.0, 50.0, 0.0]])))[0]
-    axis_angle = math.atan2(ax[1, 0] - ax[0, 0], ax[1, 1] - ax[0, 1])
-    B = background(L, length, axis_angle)
-    T = L - B
-    sigma_n = _noise_sigma(L)
-    peak = model.phantom.bb_mu * float(np.min(model.diameters))
-    thr = max(s.threshold_fraction * peak, s.threshold_sigma * sigma_n)
-    area1 = math.pi * float(np.median(radii)) ** 2
-    area_m = math.pi * rmax ** 2
-    C, C_int, _, _ = _candidates(T, thr, max(1, int(0.15 * area1)), 3.0 * area_m)
-    if len(C) < 4:
-        if np.ptp(L) == 0:
-            return fail("blank frame")
-        return fail("no BBs found")
-
-    ring = ~model.is_marker
-    max_shift = s.max_shift if s.max_shift is not None else 0.25 * min(det.n_u, det.n_v)
-    inside = lambda p, r: ((p[:, 0] - r >= 0) & (p[:, 0] + r <= det.n_u - 1) &  # noqa: E731
-                           (p[:, 1] - r >= 0) & (p[:, 1] + r <= det.n_v - 1))
-
-    def model_at(angle):
-        return view.project(model.rotated(angle))[0]
-
-    # ---- coarse alignment: previous view's, else search rotation x translation ----------------
-    best = None
-    if state is not None:
-        ang, A = state
-        pred = _aff(A, model_at(ang))
-        r_, c_ = _match(pred[ring], C, s.gate)
-        if len(r_) >= max(8, 0.6 * int(inside(pred[ring], radii[ring]).sum())):
-            best = (ang, A)
-    if best is None:
-        tree = cKDTree(C)
-        per = model.period
-        n_steps = s.rotation_steps if per < 2 * np.pi - 1e-9 else 1
-        angles = (np.arange(n_steps) - (n_steps - 1) / 2) * (per / n_steps) if n_steps > 1 else np.zeros(1)
-        angles = angles[np.argsort(np.abs(angles), kind="stable")]
-        score_best = -np.inf
-        for ang in angles:
-            P0 = model_at(ang)[ring]
-            P0 = P0[inside(P0, 0.0)]  # model points whose centre is on the panel
-            if len(P0) == 0:
-                continue
-            D = (C[:, None] - P0[None]).reshape(-1, 2)
-            D = D[np.hypot(D[:, 0], D[:, 1]) <= max_shift]
-            if len(D) == 0:
-                continue
-            dist, _ = tree.query(P0[None] + D[:, None], distance_upper_bound=s.gate * 0.75)
-            hit = np.isfinite(dist)
-            score = hit.sum(1) - 0.01 * np.where(hit, dist, 0).sum(1)
-            k = int(np.argmax(score))
-            if score[k] > score_best + 1e-9:
-                score_best = score[k]
-                best = (float(ang), np.array([[1, 0, D[k, 0]], [0, 1, D[k, 1]]], float))
-        if best is None:
-            return fail("no alignment between the phantom model and the shadows")
-    ang, A = best
-    base = model_at(ang)
-    for gate in (s.gate, 0.75 * s.gate):
-        pred = _aff(A, base)
-        r_, c_ = _match(pred[ring], C, gate)
-        idx = np.flatnonzero(ring)[r_]
-        A = _affine(base[idx], C[c_])
-    pred = _aff(A, base)
-    r_, c_ = _match(pred[ring], C, 0.75 * s.gate)
-    idx = np.flatnonzero(ring)[r_]
-    rings_hit = model.labels[idx, 0]
-    if len(idx) < 8 or any(np.sum(rings_hit == rg) < 3 for rg in model.ring_ids):
-        return fail(f"too few shadows match the phantom model ({len(idx)})", len(C))
-    # ---- projection matrix from the matches (labels as the model at this rotation gives) -------
-    P, keep = _robust_dlt(model.world[idx], C[c_], min_points=8)
-    if P is None:
-        return fail("shadows inconsistent with one projection of the phantom", len(C))
-    labelling = "nominal-gantry"
-    # ---- marker: choose the symmetry whose predicted marker position holds the marker ----------
-    i0_var = (1.0 / i0) if i0 is not None else None
-    if model.has_marker:
-        mk = np.flatnonzero(model.is_marker)
-        pr = _apply(P, model.world[ring])
-        rr = radii[ring]
-        dr = np.linalg.norm(pr[:, None] - pr[None], axis=-1) + np.eye(len(pr)) * 1e9
-        iso = np.flatnonzero(((dr - rr[:, None] - rr[None]).min(1) > s.merge_gap) & inside(pr, rr + 3.0))
-        norms = []
-        for j in iso[:: max(1, len(iso) // 8)]:
-            near_j = dr[j] < 12 * rmax
-            mj = _measure(T, L, pr[j], rr[j], s.window_margin, pr[near_j], rr[near_j], None, 0.0, s.window_taper)
-            if mj.ok:
-                norms.append(mj.integral / rr[j] ** 3)
-        med_norm = float(np.median(norms)) if norms else 0.0
-        # candidate marker positions, one per symmetry; two that overlap cannot be told apart
-        qs = np.array([[_apply(P, model.rotated(-a_k, model.phantom.bb_positions[m_i:m_i + 1]))[0] for m_i in mk]
-                       for a_k, _ in model.symmetries])  # (S, n_markers, 2)
-        hits, unknown = [], 0
-        for k, (a_k, perm) in enumerate(model.symmetries):
-            ok_all = True
-            for t, m_i in enumerate(mk):
-                q = qs[k, t]
-                dqq = np.hypot(*(qs[:, t] - q).T)
-                dqq[k] = np.inf
-                dq = np.hypot(*(pr - q).T) - rr - radii[m_i]
-                if (not inside(q[None], np.array([radii[m_i] + 3.0]))[0] or med_norm <= 0
-                        or dq.min() < s.merge_gap + 1.0):
-                    ok_all = False
-                    unknown += 1
-                    break
-                if np.min(np.hypot(*(C - q).T)) > 2.5:  # no shadow there at all
-                    ok_all = False
-                    break
-                mq = _measure(T, L, q, radii[m_i], s.window_margin, pr, rr, None, 0.0, s.window_taper)
-                ratio = mq.integral / radii[m_i] ** 3 / med_norm if mq.ok else 0.0
-                if not (mq.ok and mq.moved < 1.0 and s.integral_range[0] <= ratio <= s.integral_range[1]):
-                    ok_all = False
-                    break
-                if dqq.min() < 2.0:  # another hypothesis puts it (almost) here too: cannot tell them apart
-                    ok_all = False
-                    unknown += 1
-                    break
-            if ok_all:
-                hits.append((a_k, perm))
-        if len(hits) == 1:
-            a_k, perm = hits[0]
-            labelling = "marker"
-            if a_k != 0.0:
-                # the shadow at model position i is BB perm[i]: refit the camera with those labels
-                P, _ = _robust_dlt(model.world[perm[idx]], C[c_], min_points=8)
-                if P is None:
-                    return fail("shadows inconsistent after marker relabelling", len(C))
-                ang = ang - a_k
-        elif len(hits) > 1:
-            rejects["marker ambiguous (nominal gantry used)"] = rejects.get("marker ambiguous (nominal gantry used)", 0) + 1
-        else:
-            key = "marker hidden or off the panel (nominal gantry used)" if unknown else \
-                "marker not found (nominal gantry used)"
-            rejects[key] = rejects.get(key, 0) + 1
-    # ---- predicted centres, statuses ----------------------------------------------------------
-    pred = _apply(P, model.world)
-    on = inside(pred, radii + 2.0)
-    status[~on] = BB_OUTSIDE
-    dd = np.linalg.norm(pred[:, None] - pred[None], axis=-1) + np.eye(M) * 1e9
-    touch = dd < radii[:, None] + radii[None] + s.merge_gap
-    merged = touch.any(1) & on
-    status[merged] = BB_MERGED
-    # ---- sub-pixel centres --------------------------------------------------------------------
+def measure_centres(T, L, pred, radii, on, merged, dd, settings: DetectSettings, i0_var):
+    """Stage 6: the sub-pixel centre of every BB predicted on the panel and not merged."""
+    s = settings
     meas: dict[int, _Meas] = {}
     for j in np.flatnonzero(on & ~merged):
         near = dd[j] < radii[j] + s.window_margin + 0.5 * s.window_taper + 2.5 + radii + 1.0
         floor = s.sigma_floor * (2.0 / radii[j]) ** 2
-        m = _measure(T, L, pred[j], radii[j], s.window_margin, pred[near], radii[near], i0_var, floor,
-                     s.window_taper)
-        meas[j] = m
-    # integral relative to the median of the view (magnification corrected: ~ r^3 for equal mu)
+        meas[j] = _measure(T, L, pred[j], radii[j], s.window_margin, pred[near], radii[near], i0_var, floor,
+                           s.window_taper)
+    return meas
+
+
+def check_consistency(model: PhantomModel, meas: dict, radii: np.ndarray, peak: float, settings: DetectSettings,
+                      status: np.ndarray, rejects: dict) -> np.ndarray:
+    """Stage 7: integral, clutter and leave-one-out DLT tests; returns the BB indices that pass
+    (``status`` updated for the others)."""
+    s = settings
+    ring = ~model.is_marker
     norm = {j: m.integral / radii[j] ** 3 for j, m in meas.items() if m.ok}
     if not norm:
-        return fail("no BBs measurable", len(C))
+        return np.zeros(0, int)
     med = float(np.median([v for j, v in norm.items() if ring[j]] or list(norm.values())))
     lo, hi = s.integral_range
     good = []
+
+    def rej(j, why):
+        status[j] = BB_REJECTED
+        rejects[why] = rejects.get(why, 0) + 1
+
     for j, m in meas.items():
         if not m.ok:
-            status[j] = BB_REJECTED
-            rejects["window off the panel or empty"] = rejects.get("window off the panel or empty", 0) + 1
+            rej(j, "window off the panel or empty")
             continue
         ratio = norm[j] / med if med > 0 else 0.0
         if ratio < 0.35:
@@ -652,127 +954,523 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
         elif m.moved > s.max_moved:
             why = "centre far from the model"
         if why:
-            status[j] = BB_REJECTED
-            rejects[why] = rejects.get(why, 0) + 1
+            rej(j, why)
             continue
         good.append(j)
-    # ---- consistency: each centre against a DLT refit of the others ---------------------------
     good = np.array(good, int)
-    if len(good) >= 9:
+    if len(good) >= 9 and _thick(model.world[good]):
         X = model.world[good]
         x = np.array([meas[j].uv for j in good])
         Pf = _dlt(X, x)
         r_all = np.linalg.norm(_apply(Pf, X) - x, axis=1)
         bad = r_all > s.max_offset
-        # leave-one-out check for the worst offenders only
-        for i in np.flatnonzero(r_all > 0.5 * s.max_offset):
+        for i in np.flatnonzero(r_all > 0.5 * s.max_offset):  # leave-one-out for the worst offenders
             keep_i = np.ones(len(good), bool)
             keep_i[i] = False
-            Pi = _dlt(X[keep_i], x[keep_i])
-            bad[i] = np.linalg.norm(_apply(Pi, X[i:i + 1])[0] - x[i]) > s.max_offset
+            if _thick(X[keep_i]):
+                Pi = _dlt(X[keep_i], x[keep_i])
+                bad[i] = np.linalg.norm(_apply(Pi, X[i:i + 1])[0] - x[i]) > s.max_offset
         for i in np.flatnonzero(bad):
-            status[good[i]] = BB_REJECTED
-            rejects["inconsistent with the other BBs"] = rejects.get("inconsistent with the other BBs", 0) + 1
+            rej(good[i], "inconsistent with the other BBs")
         good = good[~bad]
+    return good
+
+
+# --------------------------------------------------------------------------------------------
+# One view
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class ViewResult:
+    uv: np.ndarray
+    sigma: np.ndarray
+    status: np.ndarray
+    labelling: str  # "marker", "tracked", "nominal-gantry" or "" (failed)
+    reason: str  # why the view is not usable ("" when it is)
+    rejects: dict
+    extra_blobs: int
+    P: np.ndarray | None  # fitted 3x4 (world of the phantom file -> pixel), None when alignment failed
+    start: str = ""  # "predicted" or "pose-free"
+    n_candidates: int = 0
+
+    @property
+    def score(self) -> float:
+        return float(np.sum(self.status == BB_FOUND)) if self.P is not None else -1.0
+
+
+def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: DetectSettings | None = None, *,
+                i0: float | None = None, predicted: np.ndarray | None = None, grid: PoseGrid | None = None,
+                pose_free: bool = True) -> ViewResult:
+    """Detect, label and localise the BBs of one projection ``L`` (line integrals, rows x cols).
+
+    ``view`` is the nominal geometry of this view (a one-view :class:`Orbit`): only its rough
+    magnification and panel are used, never the phantom's pose. ``predicted`` is a 3x4 matrix
+    predicted from neighbouring views (it starts the alignment; labels follow it); without one, or
+    when it does not match, the pose-free start runs (``pose_free``). ``i0`` (photons) gives
+    Poisson variances, else the noise is measured.
+    """
+    s = settings or DetectSettings()
+    det = view.detector
+    shape = det.shape
+    M = len(model.world)
+    uv = np.full((M, 2), np.nan)
+    sig = np.full(M, np.nan)
+    status = np.full(M, BB_MISSING, int)
+    rejects: dict[str, int] = {}
+    if L.shape != shape:
+        raise DetectError(f"projection shape {L.shape} does not match the detector {shape}")
+
+    def fail(reason, P=None, extra=0, start=""):
+        return ViewResult(uv, sig, status, "", reason, rejects, extra, P, start)
+
+    if not np.all(np.isfinite(L)):
+        return fail("non-finite pixels")
+    if np.ptp(L) == 0:
+        return fail("blank frame")
+    nominal_radii = _shadow_radii(view, model.world, model.diameters)
+    nominal_uv = view.project(model.world)[0]
+    peak = model.phantom.bb_mu * float(np.min(model.diameters))
+    grid = grid or pose_grid(view, model, s)
+
+    def axis_angle_of(P):
+        c = model.phantom.pose.apply(model.centre[None])[0]
+        a = model.phantom.pose.apply_dir(np.array([0.0, 1.0, 0.0]))
+        ax = _apply(P, np.array([c - 50 * a, c + 50 * a]))
+        return math.atan2(ax[1, 0] - ax[0, 0], ax[1, 1] - ax[0, 1])
+
+    # ---- stages 1-3: candidates and alignment, from the prediction or pose-free --------------
+    al, cands, start = None, None, ""
+    if predicted is not None and np.all(np.isfinite(predicted)):
+        radii = _radii_from_P(predicted, model.world, model.diameters)
+        cands = find_candidates(L, model, radii, s, axis_angle_of(predicted))
+        al = refine_alignment(model, cands.uv, P=predicted, gate0=2 * s.gate, settings=s)
+        n_exp = int(predict_status(_apply(predicted, model.world[model.align]), radii[model.align], shape, s)[0].sum())
+        if al is not None and al.n < max(7, 0.6 * n_exp):
+            al = None
+        start = "predicted"
+    if al is None:
+        if not pose_free:
+            return fail("the prediction from the neighbouring views does not match", start="predicted")
+        first = find_candidates(L, model, nominal_radii, s, None)
+        if len(first.uv) < 4:
+            return fail("no BBs found", extra=len(first.uv), start="pose-free")
+        best = None
+        for score, q in pose_free_start(first, grid, shape, s):
+            a = refine_alignment(model, first.uv, pred_uv=q, gate0=float(np.clip(0.05 * grid.radius, 3.0, 15.0)),
+                                 settings=s)
+            if a is not None and (best is None or (a.n, -a.rms) > (best.n, -best.rms)):
+                best = a
+            if best is not None and best.n >= 0.9 * min(len(model.align), len(first.uv)) and best.rms < 0.5:
+                break
+        if best is None:
+            return fail("too few shadows match the phantom model in any pose", extra=len(first.uv), start="pose-free")
+        al, start = best, "pose-free"
+        radii = _radii_from_P(al.P, model.world, model.diameters)
+        cands = find_candidates(L, model, radii, s, axis_angle_of(al.P))
+        al2 = refine_alignment(model, cands.uv, P=al.P, gate0=s.gate, settings=s)
+        if al2 is not None:
+            al = al2
+    P = al.P
+    radii = _radii_from_P(P, model.world, model.diameters)
+    # ---- stage 4: symmetry --------------------------------------------------------------------
+    P, labelling = resolve_symmetry(model, P, cands, L, radii, s, shape, predicted=predicted,
+                                    nominal_uv=nominal_uv, rejects=rejects)
+    # ---- stages 5-7 ---------------------------------------------------------------------------
+    pred = _apply(P, model.world)
+    on, merged, dd = predict_status(pred, radii, shape, s)
+    status[~on] = BB_OUTSIDE
+    status[merged] = BB_MERGED
+    i0_var = (1.0 / i0) if i0 is not None else None
+    meas = measure_centres(cands.T, L, pred, radii, on, merged, dd, s, i0_var)
+    if not any(m.ok for m in meas.values()):
+        return fail("no BBs measurable", P, len(cands.uv), start)
+    good = check_consistency(model, meas, radii, peak, s, status, rejects)
     for j in good:
         uv[j] = meas[j].uv
         sig[j] = meas[j].sigma
         status[j] = BB_FOUND
-    n_ring = int(np.sum(ring[good]))
-    per_ring = [int(np.sum(model.labels[good, 0] == rg)) for rg in model.ring_ids]
-    reason = ""
-    if n_ring < s.min_found or any(c < s.min_per_ring for c in per_ring):
-        reason = f"too few BBs ({n_ring} found; per ring {per_ring})"
-    extra = max(0, len(C) - len(good))
-    return ViewResult(uv, sig, status, labelling, reason, rejects, extra, (ang, A))
+    if len(good) >= 6 and _thick(model.world[good]):
+        P = _dlt(model.world[good], uv[good])
+    reason = model.rule.why_not(status == BB_FOUND, model.labels) if model.rule is not None else ""
+    extra = max(0, len(cands.uv) - len(good))
+    return ViewResult(uv, sig, status, labelling, reason, rejects, extra, P, start, len(cands.uv))
 
 
 # --------------------------------------------------------------------------------------------
 # Many views
 # --------------------------------------------------------------------------------------------
 
-def detect_projections(blocks: Iterable[tuple[int, np.ndarray]], nominal: Orbit, phantom: Phantom, kind: str,
-                       i0: float | None, settings: DetectSettings | None = None, *,
-                       progress: Callable[[int], None] | None = None) -> BBDetections:
-    """Detect BBs in projections given as ``(first_view, block)`` chunks (e.g. from :func:`iter_projections`).
+class _Frames:
+    """Random access to a scan's projections, a chunk at a time (a scan is never held whole)."""
+
+    def __init__(self, get_block: Callable[[int, int], np.ndarray], n: int, chunk: int):
+        self.get_block, self.n, self.chunk = get_block, n, max(1, chunk)
+        self._start, self._block = -1, None
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        s = (i // self.chunk) * self.chunk
+        if s != self._start:
+            self._block = self.get_block(s, min(self.n, s + self.chunk))
+            self._start = s
+        return self._block[i - s]
+
+    @classmethod
+    def from_blocks(cls, blocks: Iterable[tuple[int, np.ndarray]], n: int) -> "_Frames":
+        frames: dict[int, np.ndarray] = {}
+        for start, block in blocks:
+            for k in range(block.shape[0]):
+                frames[start + k] = block[k]
+        if len(frames) != n or set(frames) != set(range(n)):
+            raise DetectError(f"only {len(frames)} of {n} projections were read")
+        return cls(lambda a, b: np.stack([frames[i] for i in range(a, b)]), n, 1)
+
+
+def _fit_axis(centres: np.ndarray, g: np.ndarray):
+    """Rotation axis from camera centres ``c_i = o + cos(g_i) U + sin(g_i) V`` (linear least squares).
+
+    Returns ``(o, a, U, V, rms)`` with ``a = U x V / |U x V|`` (the sources turn about ``+a`` as the
+    nominal angle grows) or None when the angles span too little or the fit is not a circle."""
+    if len(g) < 3 or np.ptp(g) < np.radians(15):
+        return None
+    A = np.stack([np.ones_like(g), np.cos(g), np.sin(g)], 1)
+    keep = np.ones(len(g), bool)
+    for _ in range(4):  # a mislabelled or misfitted view is far off the circle: drop it
+        if keep.sum() < 3 or np.ptp(g[keep]) < np.radians(15):
+            return None
+        sol, *_ = np.linalg.lstsq(A[keep], centres[keep], rcond=None)
+        res = np.linalg.norm(A @ sol - centres, axis=1)
+        new = res < max(20.0, 5.0 * float(np.median(res[keep])))
+        if np.array_equal(new, keep):
+            break
+        keep = new
+    o, U, V = sol
+    ru, rv = np.linalg.norm(U), np.linalg.norm(V)
+    if not (ru > 0 and rv > 0 and 0.7 < ru / rv < 1.4 and abs(U @ V) < 0.3 * ru * rv):
+        return None
+    a = np.cross(U, V)
+    a /= np.linalg.norm(a)
+    rms = float(np.sqrt(np.mean(np.sum((A @ sol - centres)[keep] ** 2, 1))))
+    return o, a, U, V, rms
+
+
+def _euler_zxy(r: np.ndarray) -> np.ndarray:
+    """(tx, ty, tz) radians with ``r = Ry(ty) Rx(tx) Rz(tz)`` (the phantom file's pose convention)."""
+    tx = math.asin(float(np.clip(-r[1, 2], -1, 1)))
+    tz = math.atan2(r[1, 0], r[1, 1])
+    ry = r @ (rot_x(tx) @ rot_z(tz)).T
+    ty = math.atan2(ry[0, 2], ry[2, 2])
+    return np.array([tx, ty, tz])
+
+
+def _pose_from_axis(model: PhantomModel, fit) -> tuple[np.ndarray, np.ndarray]:
+    """The phantom's pose in the fixed frame (isocentre = the source circle's centre, y = rotation
+    axis, z = the source's direction at nominal gantry 0): (offset mm, (tx, ty, tz) rad)."""
+    o, a, U, _, _ = fit
+    z = U - (U @ a) * a
+    z /= np.linalg.norm(z)
+    x = np.cross(a, z)
+    Rwm = np.stack([x, a, z])  # file frame -> fixed frame (rows: fixed axes in file coordinates)
+    pose = model.phantom.pose
+    R = Rwm @ pose.rotation
+    offset = Rwm @ (pose.apply(np.zeros((1, 3)))[0] - o)
+    return offset, _euler_zxy(R)
+
+
+def _pose_report(model: PhantomModel, centres: np.ndarray, g: np.ndarray, seed: int = 0) -> dict | None:
+    fit = _fit_axis(centres, g)
+    if fit is None:
+        return None
+    off, ang = _pose_from_axis(model, fit)
+    rng = np.random.default_rng(seed)
+    boots = []
+    for _ in range(64):
+        k = rng.integers(0, len(g), len(g))
+        f = _fit_axis(centres[k], g[k])
+        if f is not None:
+            o2, a2 = _pose_from_axis(model, f)
+            boots.append(np.r_[o2, wrap_angle(a2 - ang)])
+    b = np.array(boots) if boots else np.full((1, 6), np.nan)
+    sd = np.std(b, 0) if len(b) > 1 else np.full(6, np.nan)
+    return {"offset_mm": [float(v) for v in off], "offset_std_mm": [float(v) for v in sd[:3]],
+            "tilt_x_deg": float(np.degrees(ang[0])), "tilt_z_deg": float(np.degrees(ang[2])),
+            "turn_deg": float(np.degrees(ang[1])),
+            "tilt_x_std_deg": float(np.degrees(sd[3])), "tilt_z_std_deg": float(np.degrees(sd[5])),
+            "turn_std_deg": float(np.degrees(sd[4])),
+            "views": int(len(g)), "orbit_radius_mm": float(0.5 * (np.linalg.norm(fit[2]) + np.linalg.norm(fit[3]))),
+            "axis_fit_rms_mm": fit[4],
+            "convention": "fixed frame: isocentre at the centre of the source circle, y the rotation axis, z toward "
+                          "the source at nominal gantry 0; tilts as the phantom file's pose (R = Ry(turn) Rx(tilt_x) "
+                          "Rz(tilt_z))"}
+
+
+def _permute(r: ViewResult, perm: np.ndarray) -> None:
+    """Relabel a view's results: what was BB j is BB perm[j]."""
+    for name in ("uv", "sigma", "status"):
+        a = getattr(r, name)
+        b = a.copy()
+        b[perm] = a
+        setattr(r, name, b)
+
+
+def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int, int], np.ndarray], nominal: Orbit,
+                       phantom: Phantom, kind: str, i0: float | None, settings: DetectSettings | None = None, *,
+                       progress: Callable[[int], None] | None = None, chunk: int = 16) -> BBDetections:
+    """Detect BBs in a scan's projections: ``(first_view, block)`` chunks (all of them) or a reader
+    ``get(start, stop) -> (stop - start, rows, cols)`` for random access (e.g. from a scan file).
 
     ``kind`` is ``"intensity"`` (needs ``i0``) or ``"line_integral"``; ``i0`` on line integrals
-    means they carry Poisson noise at that dose (used for the uncertainties).
+    means they carry Poisson noise at that dose (used for the uncertainties). Raises
+    :class:`MirroredPanelError` when the views are a mirror image of the phantom.
     """
     s = settings or DetectSettings()
-    model = PhantomModel.from_phantom(phantom)
+    model = PhantomModel.from_phantom(phantom, s)
     N, M = len(nominal), len(model.world)
+    if N == 0:
+        raise DetectError("the scan has no views")
+    frames = _Frames(blocks, N, chunk) if callable(blocks) else _Frames.from_blocks(blocks, N)
+    grid = pose_grid(nominal[0], model, s)
+    g = np.unwrap(nominal.source_gantry_angles())
+    results: list[ViewResult | None] = [None] * N
+    reasons: dict[str, str] = {}
+
+    def run(i, predicted=None, pose_free=True) -> ViewResult:
+        img = frames[i]
+        if img.shape != nominal.detector.shape:
+            raise DetectError(f"projection {i} has shape {img.shape}, the geometry says {nominal.detector.shape}")
+        if not np.all(np.isfinite(img)):
+            return ViewResult(np.full((M, 2), np.nan), np.full(M, np.nan), np.full(M, BB_MISSING, int), "",
+                              "non-finite pixels (NaN or infinity)", {}, 0, None)
+        L = to_line_integral(img, kind, i0)
+        return detect_view(L, nominal[i], model, s, i0=i0, predicted=predicted, grid=grid, pose_free=pose_free)
+
+    # ---- scouts: where does tracking start ---------------------------------------------------
+    scouts = np.unique(np.round(np.linspace(0, N - 1, min(N, s.scout_views))).astype(int))
+    best = None
+    for i in scouts:
+        r = run(int(i))
+        results[int(i)] = r
+        if r.P is not None and not r.reason and (best is None or r.score > results[best].score):
+            best = int(i)
+    if best is None:  # no scout usable: take any scout that aligned at all
+        al = [int(i) for i in scouts if results[int(i)].P is not None]
+        best = max(al, key=lambda i: results[i].score) if al else None
+
+    # ---- tracking both ways from the best view -------------------------------------------------
+    default_axis = (model.phantom.pose.apply(np.zeros((1, 3)))[0], np.array([0.0, 1.0, 0.0]))
+    axis = default_axis
+    done: list[int] = []
+
+    def refit_axis():
+        nonlocal axis
+        ok = [i for i in done if results[i].P is not None and not results[i].reason]
+        if len(ok) >= 3:
+            c = np.array([_camera_centre(results[i].P) for i in ok])
+            f = _fit_axis(c, g[ok])
+            if f is not None:
+                axis = (f[0], f[1])
+
+    def sweep(order, first_prior):
+        last = first_prior
+        for n_done, i in enumerate(order):
+            pred = None
+            if last is not None:
+                pred = results[last].P @ _motion(axis, g[i] - g[last])
+            r = run(i, pred)
+            results[i] = r
+            done.append(i)
+            if r.P is not None and not r.reason:
+                last = i
+            if n_done % 10 == 9:
+                refit_axis()
+            if progress is not None:
+                progress(1)
+
+    if best is None:
+        sweep(list(range(N)), None)
+    else:
+        done.append(best)
+        if progress is not None:
+            progress(1)
+        sweep(list(range(best + 1, N)), best)
+        refit_axis()
+        sweep(list(range(best - 1, -1, -1)), best)
+    refit_axis()
+
+    # ---- over the scan: axis, sense, symmetry, consistency, pose ------------------------------
+    good = [i for i in range(N) if results[i].P is not None and not results[i].reason]
+    notes_extra: dict = {}
+    if good:
+        hand_nom = _handedness(nominal.matrices()[good[0]], model.world)
+        hands = np.array([_handedness(results[i].P, model.world) for i in good])
+        if np.mean(hands != hand_nom) > 0.5:
+            raise MirroredPanelError(f"{FLIP_HINT} ({int(np.sum(hands != hand_nom))} of {len(good)} views fit only "
+                                     "a mirrored camera)")
+    centres = np.array([_camera_centre(results[i].P) for i in good]) if good else np.zeros((0, 3))
+    fit = _fit_axis(centres, g[good]) if good else None
+    if fit is not None:
+        d_ph = model.phantom.pose.apply_dir(np.array([0.0, 1.0, 0.0]))
+        if fit[1] @ d_ph < 0:
+            flip = [sy for sy in model.sym_full if sy.flips_axis]
+            if not flip:
+                raise MirroredPanelError(
+                    f"{FLIP_HINT} (the sources turn the wrong way about the phantom's axis: with this phantom that is "
+                    "a mirror image, or the phantom lies upside down)")
+            S = model.world_transform(flip[0])
+            for r in results:
+                if r is not None:
+                    _permute(r, flip[0].perm)
+                    if r.P is not None:
+                        r.P = r.P @ np.linalg.inv(S)
+            centres = (centres @ S[:3, :3].T) + S[:3, 3]
+            fit = _fit_axis(centres, g[good])
+            notes_extra["relabelled"] = "half-turn symmetry (the phantom's axis points against the rotation axis)"
+        if not model.has_marker and fit is not None:
+            # labels about the axis cannot be seen: take the turn nearest the phantom file's pose
+            rots = [sy for sy in model.sym_full if not sy.flips_axis]
+            if len(rots) > 1:
+                target = float(np.radians(model.phantom.pose.tilt_deg[1]))
+                best_k, best_d = 0, np.inf
+                for k, sy in enumerate(rots):
+                    S = model.world_transform(sy)
+                    c2 = centres @ S[:3, :3].T + S[:3, 3]
+                    f2 = _fit_axis(c2, g[good])
+                    if f2 is None:
+                        continue
+                    d = abs(float(wrap_angle(_pose_from_axis(model, f2)[1][1] - target)))
+                    if d < best_d - 1e-9:
+                        best_k, best_d = k, d
+                if best_k:
+                    sy = rots[best_k]
+                    S = model.world_transform(sy)
+                    for r in results:
+                        if r is not None:
+                            _permute(r, sy.perm)
+                            if r.P is not None:
+                                r.P = r.P @ np.linalg.inv(S)
+                    centres = centres @ S[:3, :3].T + S[:3, 3]
+                    fit = _fit_axis(centres, g[good])
+    # consistency with the neighbours: a view labelled unlike both labelled neighbours is flagged
+    disagree = []
+    if fit is not None and len(good) >= 3:
+        ax = (fit[0], fit[1])
+        for k, i in enumerate(good):
+            nb = [good[k - 1]] if k > 0 else []
+            nb += [good[k + 1]] if k + 1 < len(good) else []
+            f = results[i].status == BB_FOUND
+            if f.sum() < 3:
+                continue
+            ds = []
+            for j in nb:
+                q = _apply(results[j].P @ _motion(ax, g[i] - g[j]), model.world[f])
+                ds.append(float(np.median(np.linalg.norm(q - results[i].uv[f], axis=1))))
+            spacing = _min_symmetric_shift(model, results[i])
+            if ds and min(ds) > 0.5 * spacing and all(d > 0.5 * spacing for d in ds):
+                disagree.append(i)
+        for i in disagree:
+            results[i].reason = ("labels disagree with the neighbouring views (a symmetric labelling; marker "
+                                 "misread or the nominal angles are wrong)")
+    pose = _pose_report(model, centres, g[good]) if fit is not None else None
+
+    # ---- mirrored panel of a chiral phantom: nothing aligns, its mirror image does -----------
+    n_ok = sum(1 for r in results if r is not None and r.P is not None and not r.reason)
+    if n_ok < 0.5 * N:
+        tried = sorted((i for i in range(N) if results[i] is not None and results[i].P is None),
+                       key=lambda i: -results[i].n_candidates)[:3]
+        hits = 0
+        for i in tried:
+            img = frames[i]
+            if not np.all(np.isfinite(img)):
+                continue
+            L = to_line_integral(img, kind, i0)[:, ::-1].copy()
+            r = detect_view(L, nominal[i], model, s, i0=i0, grid=grid)
+            if r.P is not None and not r.reason:
+                hits += 1
+        if tried and hits >= max(1, (len(tried) + 1) // 2):
+            raise MirroredPanelError(f"{FLIP_HINT} ({hits} of {len(tried)} failed views align when mirrored)")
+
     uv = np.full((N, M, 2), np.nan)
     sig = np.full((N, M), np.nan)
     status = np.full((N, M), BB_MISSING, int)
     view_ok = np.zeros(N, bool)
     methods = np.full(N, "", object)
-    reasons: dict[str, str] = {}
+    starts = np.full(N, "", object)
     rejects: dict[str, int] = {}
     extra = np.zeros(N, int)
-    state = None
-    seen = np.zeros(N, bool)
-    for start, block in blocks:
-        for k in range(block.shape[0]):
-            i = start + k
-            if block[k].shape != nominal.detector.shape:
-                raise DetectError(f"projection {i} has shape {block[k].shape}, the geometry says {nominal.detector.shape}")
-            img = block[k]
-            if not np.all(np.isfinite(img)):
-                reasons[str(i)] = "non-finite pixels (NaN or infinity)"
-                seen[i] = True
-                state = None
-                continue
-            L = to_line_integral(img, kind, i0)
-            r = detect_view(L, nominal[i], model, s, i0=i0, state=state)
-            if r.state is None:  # failed: search afresh next time
-                state = None
+    mats = np.full((N, 3, 4), np.nan)
+    aligned = [i for i in range(N) if results[i].P is not None]
+    ax = (fit[0], fit[1]) if fit is not None else axis
+    for i, r in enumerate(results):
+        if r.P is None:
+            # no alignment: what the nearest aligned view (moved by the gantry step), else the nominal
+            # geometry, puts off the panel is 'outside'; the rest stays 'not found'
+            if aligned:
+                j = min(aligned, key=lambda k: abs(g[k] - g[i]))
+                Pg = results[j].P @ _motion(ax, g[i] - g[j])
             else:
-                state = r.state
-            uv[i], sig[i], status[i] = r.uv, r.sigma, r.status
-            methods[i] = r.labelling
-            extra[i] = r.extra_blobs
-            for kk, v in r.rejects.items():
-                rejects[kk] = rejects.get(kk, 0) + v
-            if r.reason:
-                reasons[str(i)] = r.reason
-            else:
-                view_ok[i] = True
-            seen[i] = True
-        if progress is not None:
-            progress(block.shape[0])
-    if not seen.all():
-        raise DetectError(f"only {int(seen.sum())} of {N} projections were read")
-    n_marker = int(np.sum(methods == "marker"))
-    n_nom = int(np.sum(methods == "nominal-gantry"))
-    if n_marker and n_nom:
-        labelling = "marker+nominal-gantry"
-    elif n_marker:
-        labelling = "marker"
-    elif n_nom:
-        labelling = "nominal-gantry"
-    else:
-        labelling = "none"
+                Pg = nominal.matrices()[i]
+            pr = _apply(Pg, model.world)
+            rad = _radii_from_P(Pg, model.world, model.diameters)
+            on = predict_status(pr, rad, nominal.detector.shape, s)[0]
+            r.status = np.where(on, r.status, BB_OUTSIDE)
+        uv[i], sig[i], status[i] = r.uv, r.sigma, r.status
+        methods[i] = (r.labelling if model.has_marker else "nominal-gantry") if r.P is not None else ""
+        starts[i] = r.start
+        extra[i] = r.extra_blobs
+        if r.P is not None:
+            mats[i] = _normalise(r.P, model.world)
+        for kk, v in r.rejects.items():
+            rejects[kk] = rejects.get(kk, 0) + v
+        if r.reason:
+            reasons[str(i)] = r.reason
+        else:
+            view_ok[i] = True
+    counts = {k: int(np.sum(methods == k)) for k in ("marker", "tracked", "nominal-gantry")}
+    used = [k for k in ("marker", "tracked", "nominal-gantry") if counts[k]]
+    labelling = "+".join(used) if used else "none"
     notes = {
         "method": "line-integral; background = opening by a line along the projected phantom axis; connected components; "
-                  "translation vote + Hungarian + DLT alignment; windowed centroid with annulus-median background",
+                  "pose-free start (oriented model x 2-D similarity votes) or prediction from the neighbouring views; "
+                  "Hungarian + robust DLT alignment; symmetry by the marker / neighbours / nominal; windowed centroid "
+                  "with annulus-median background",
         "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(s).items()},
-        "labelling_per_view": {"marker": n_marker, "nominal-gantry": n_nom, "failed": int(N - n_marker - n_nom)},
-        "views_marker_fallback": [int(i) for i in np.flatnonzero(methods == "nominal-gantry")] if model.has_marker else [],
+        "view_rule": model.rule.describe() if model.rule is not None else "",
+        "labelling_per_view": {**counts, "failed": int(N - sum(counts.values()))},
+        "start_per_view": {"pose-free": int(np.sum(starts == "pose-free")), "predicted": int(np.sum(starts == "predicted"))},
+        "tracking_started_at_view": best,
+        "views_marker_fallback": [int(i) for i in np.flatnonzero(methods != "marker") if methods[i]] if model.has_marker else [],
+        "views_labels_disagree": [int(i) for i in disagree],
         "views_not_ok": reasons,
         "rejections": rejects,
         "unlabelled_blobs_per_view_max": int(extra.max()) if N else 0,
         "phantom_has_marker": model.has_marker,
+        "phantom_symmetries": {"alignment_set": len(model.sym_align), "all_bbs": len(model.sym_full)},
+        "phantom_pose": pose,
+        **notes_extra,
     }
-    return BBDetections(uv, sig, status, model.labels.copy(), view_ok, labelling, notes)
+    return BBDetections(uv, sig, status, model.labels.copy(), view_ok, labelling, notes, view_matrix=mats, pose=pose)
+
+
+def _min_symmetric_shift(model: PhantomModel, r: ViewResult) -> float:
+    """Smallest image distance (median over the found BBs) between this view's labelling and a
+    symmetric one: how far a wrong labelling would put the BBs."""
+    f = r.status == BB_FOUND
+    if len(model.sym_full) == 1 or r.P is None:
+        return 20.0 if len(model.sym_full) == 1 else np.inf
+    best = np.inf
+    for sy in model.sym_full[1:]:
+        q = _apply(_relabel_P(model, r.P, sy), model.world[f])
+        best = min(best, float(np.median(np.linalg.norm(q - r.uv[f], axis=1))))
+    return best
 
 
 def detect_scan(scan: ScanInfo | str, *, phantom: Phantom | None = None, settings: DetectSettings | None = None,
                 chunk: int = 16, progress: Callable[[int], None] | None = None) -> tuple[BBDetections, ScanInfo]:
-    """Detect the BBs of a scan file, streaming its projections. Returns (detections, scan info).
+    """Detect the BBs of a scan file, reading its projections a chunk at a time. Returns
+    (detections, scan info).
 
-    ``phantom`` overrides the phantom stored in the scan. Raises :class:`DetectError` when no view
-    yields the phantom's BB pattern (no BBs, or a phantom that does not match the scan).
+    ``phantom`` overrides the phantom stored in the scan (as for a real scan, whose pose nobody
+    knows: only the layout is used). Raises :class:`DetectError` when no view yields the phantom's
+    BB pattern (no BBs, or a phantom that does not match the scan).
     """
     info = scan if isinstance(scan, ScanInfo) else read_scan_info(scan)
     ph = phantom or info.phantom
@@ -781,8 +1479,13 @@ def detect_scan(scan: ScanInfo | str, *, phantom: Phantom | None = None, setting
     if phantom is not None:
         info = ScanInfo(info.path, info.kind, info.i0, info.nominal, phantom, info.truth, info.simulation,
                         info.provenance)
-    det = detect_projections(iter_projections(info.path, chunk, allow_nonfinite=True), info.nominal, ph,
-                             info.kind, info.i0, settings, progress=progress)
+
+    def get(a, b):
+        for _, block in iter_projections(info.path, b - a, a, b, allow_nonfinite=True):
+            return block
+        raise DetectError(f"{info.path}: projections {a}..{b - 1} could not be read")
+
+    det = detect_projections(get, info.nominal, ph, info.kind, info.i0, settings, progress=progress, chunk=chunk)
     if not det.view_ok.any():
         found = int(np.sum(det.status == BB_FOUND))
         why = "no BBs were found" if found == 0 else f"only {found} BBs were found and no view has enough"
@@ -792,7 +1495,7 @@ def detect_scan(scan: ScanInfo | str, *, phantom: Phantom | None = None, setting
 
 
 def summarise(det: BBDetections) -> dict:
-    """JSON-ready summary: BBs found per view (min, median), how many dropped and why, bad views."""
+    """JSON-ready summary: BBs found per view (min, median), how many dropped and why, bad views, the pose."""
     found = np.sum(det.status == BB_FOUND, axis=1)
     counts = {BB_STATUS[c]: int(np.sum(det.status == c)) for c in BB_STATUS}
     bad = det.notes.get("views_not_ok", {})
@@ -808,4 +1511,5 @@ def summarise(det: BBDetections) -> dict:
         "rejections": det.notes.get("rejections", {}),
         "views_not_ok_reasons": dict(list(bad.items())[:50]),
         "sigma_median_px": float(np.nanmedian(det.sigma)) if np.isfinite(det.sigma).any() else None,
+        "phantom_pose": det.notes.get("phantom_pose"),
     }

@@ -974,8 +974,14 @@ class BBDetections:
     status : (N, M) int codes of :data:`BB_STATUS`.
     labels : (M, 2) (ring, index) of each phantom BB, as in the phantom file.
     view_ok : (N,) the view has enough BBs for calibration.
-    labelling : how the 12-fold symmetry was resolved ("marker" or "nominal-gantry").
+    labelling : how the symmetry of the rings was resolved per view ("marker", "tracked",
+        "nominal-gantry", joined by "+" when views differ).
     notes : free-form JSON-serialisable details (method, thresholds, per-view reasons).
+    view_matrix : (N, 3, 4) the projection matrix fitted to each view's BBs (world mm of the
+        phantom file's frame -> pixel indices, third row of unit norm), NaN where the view did not
+        align; None when not known (files from before detect stored it).
+    pose : the phantom's pose as measured from the scan (offset mm, tilts and turn in degrees,
+        with standard deviations; see :func:`cbctcal.detect.summarise`), None when not measured.
     """
 
     uv: np.ndarray
@@ -985,6 +991,8 @@ class BBDetections:
     view_ok: np.ndarray
     labelling: str = ""
     notes: dict = field(default_factory=dict)
+    view_matrix: np.ndarray | None = None
+    pose: dict | None = None
 
 
 @dataclass
@@ -1020,6 +1028,18 @@ def write_bbs(path: str | Path, det: BBDetections, scan: ScanInfo, *, force: boo
         put(g, "status", det.status.astype(np.int8), "1", description="see attribute status_codes")
         put(g, "labels", det.labels, "1", columns="ring, index; ring -1 = marker")
         put(g, "view_ok", det.view_ok.astype(bool), "1", description="enough BBs for calibration")
+        if det.view_matrix is not None:
+            put(g, "view_matrix", det.view_matrix, "px/mm",
+                description="3x4 projection fitted to each view's BBs (world mm of the phantom file -> pixel), NaN: none")
+        if det.pose is not None:
+            pg = g.create_group("phantom_pose")
+            pg.attrs["convention"] = str(det.pose.get("convention", ""))
+            put(pg, "offset", np.asarray(det.pose["offset_mm"], float), "mm", description="phantom centre, fixed frame")
+            put(pg, "offset_std", np.asarray(det.pose["offset_std_mm"], float), "mm")
+            put(pg, "tilt", np.array([det.pose["tilt_x_deg"], det.pose["turn_deg"], det.pose["tilt_z_deg"]]), "deg",
+                columns="about x, about the phantom axis (turn), about z: R = Ry(turn) Rx(tilt_x) Rz(tilt_z)")
+            put(pg, "tilt_std", np.array([det.pose["tilt_x_std_deg"], det.pose["turn_std_deg"],
+                                          det.pose["tilt_z_std_deg"]]), "deg")
 
 
 @_reader
@@ -1039,6 +1059,16 @@ def read_bbs(path: str | Path) -> BBFile:
                            _get(g, "labels", p, shape=(m, 2), kind="integer"),
                            _get(g, "view_ok", p, shape=(n,), kind="flag").astype(bool),
                            _attr_str(g, "labelling", p), _attr_json(g, "notes", p))
+        if "view_matrix" in g:
+            det.view_matrix = _get(g, "view_matrix", p, shape=(n, 3, 4))
+        pg = _opt_group(g, "phantom_pose", p)
+        if pg is not None:
+            off, osd = _get(pg, "offset", p, shape=(3,)), _get(pg, "offset_std", p, shape=(3,))
+            tl, tsd = _get(pg, "tilt", p, shape=(3,)), _get(pg, "tilt_std", p, shape=(3,))
+            det.pose = {"offset_mm": off.tolist(), "offset_std_mm": osd.tolist(), "tilt_x_deg": float(tl[0]),
+                        "turn_deg": float(tl[1]), "tilt_z_deg": float(tl[2]), "tilt_x_std_deg": float(tsd[0]),
+                        "turn_std_deg": float(tsd[1]), "tilt_z_std_deg": float(tsd[2]),
+                        "convention": _attr_str(pg, "convention", p)}
         t = _opt_group(f, "truth", p)
         truth = _read_truth(t, p) if t is not None else None
         return BBFile(det, nominal, phantom, truth, provenance(f), _attr_str(f, "scan_file", p))

@@ -14,7 +14,6 @@ from cbctcal.calib.common import (BAD_FLAGS, FLAG_FALLBACK, FLAG_FILLED, FLAG_TO
                                   view_rule)
 from cbctcal.calib.orbit import cramer_rao
 from cbctcal.calibrate import calibrate
-from cbctcal.detect import DetectError
 from cbctcal.geometry import Detector, FlexModel, Orbit, circular_orbit, perturb_orbit, wrap_angle
 from cbctcal.phantom import load_phantom, phantom_from_dict
 
@@ -271,13 +270,10 @@ def _calibrate_detected(det, info):
     r = calibrate(det.uv, det.sigma, det.labels, info.phantom.world_bbs(), info.nominal, view_ok=det.view_ok,
                   truth_orbit=info.truth.orbit, phantom=info.phantom)
     assert r.headline()["views_good"] >= 23 and r.details["refine_starts"]["dlt"] >= 23
-    # measured 0.025 px held-out (0.006 px BB residual) with today's detect told the count
     assert r.accuracy["reprojection_px"]["rms"] < 0.05
     return r
 
 
-@pytest.mark.xfail(strict=False, raises=DetectError, reason="detect keeps its own rule (12 ring BBs, 5 per ring) until it takes "
-                                        "calib.common.view_rule (issue 15, the detect rewrite)")
 def test_helix_end_to_end_with_detect_defaults(helix_scan):
     from cbctcal.detect import detect_scan
 
@@ -285,10 +281,3 @@ def test_helix_end_to_end_with_detect_defaults(helix_scan):
     _calibrate_detected(det, info)
 
 
-def test_helix_end_to_end_with_detect_told_the_count(helix_scan):
-    """Today's detect finds and labels the helix's BBs when told the layout's count (drop this test
-    once detect takes calib.common.view_rule: the one above then covers it)."""
-    from cbctcal.detect import DetectSettings, detect_scan
-
-    det, info = detect_scan(helix_scan, settings=DetectSettings(min_found=7, min_per_ring=0))
-    _calibrate_detected(det, info)

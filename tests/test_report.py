@@ -271,6 +271,8 @@ def test_detection_view_drawing_marks_every_status_where_the_bbs_are(det_inputs)
     gone = int(np.flatnonzero(status == BB_FOUND)[0])  # pretend one found BB was missed
     status[gone], uv[gone] = BB_MISSING, np.nan
     det.status[i], det.uv[i] = status, uv
+    assert det.view_matrix is not None and np.all(np.isfinite(det.view_matrix[i]))  # detect stores its fit
+    det.view_matrix = None  # this test pins the DLT fallback; the next one the stored matrices
     proj = rep.fit_view_projections(det, points, nom.detector, nom)[i]
     assert proj.source == "dlt" and proj.rms_px < 0.1
     fig, ax, art = rep.draw_detection_view(rep._read_projection(scan, i), uv, status, det.labels, nom.detector,
