@@ -909,6 +909,12 @@ def _tolerance_options(f):
 @click.option("--contrast-reference", default="auto", show_default=True,
               help="Denominator of the contrast: 'auto' (the local background, or water if the wire is in air), "
                    "'local', or an attenuation in 1/mm.")
+@click.option("--min-slice-fraction", default=0.5, show_default=True, type=click.FloatRange(0, 1),
+              help="The wire's FWHM, contrast, CNR and MTF are not measured (and fail their tolerances) when "
+                   "fitted in fewer than this fraction of the slices it crosses.")
+@click.option("--min-bb-fraction", default=0.5, show_default=True, type=click.FloatRange(0, 1),
+              help="The BB errors and sizes are not measured (and fail) with fewer than this fraction of the "
+                   "phantom's BBs found.")
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the JSON report to this file (atomically).")
 @click.option("--force", is_flag=True, help="Overwrite an existing output file.")
@@ -916,7 +922,7 @@ def _tolerance_options(f):
 @click.option("--json", "as_json", is_flag=True, help="Print the JSON report on stdout (for cron).")
 @click.pass_context
 def qa(ctx, volumes, tol_file, phantom, wire_index, patch_radius, noise_inner, search_radius, bb_search_radius,
-       contrast_reference, output, force, quiet, as_json, **tol_flags):
+       contrast_reference, min_slice_fraction, min_bb_fraction, output, force, quiet, as_json, **tol_flags):
     """Image quality of a reconstructed phantom: wire FWHM, contrast, CNR, MTF; BB positions.
 
     The wire is fitted slice by slice with a 2-D Gaussian plus background (FWHM, contrast
@@ -948,7 +954,8 @@ def qa(ctx, volumes, tol_file, phantom, wire_index, patch_radius, noise_inner, s
         except ValueError:
             raise QAError(f"--contrast-reference must be 'auto', 'local' or a number (1/mm), got {cref!r}") from None
     settings = QASettings(patch_radius=patch_radius, noise_inner=noise_inner, search_radius=search_radius,
-                          bb_search_radius=bb_search_radius, contrast_reference=cref)
+                          bb_search_radius=bb_search_radius, contrast_reference=cref,
+                          min_slice_fraction=min_slice_fraction, min_bb_fraction=min_bb_fraction)
     rep = qa_volume(list(volumes), tol, phantom=load_phantom(phantom) if phantom else None, settings=settings,
                     wire_index=wire_index)
     if output is not None:
@@ -985,7 +992,7 @@ def _qa_table(rep) -> None:
         con.print(n)
     w = rep.wire
     if w is not None:
-        con.print(f"wire: {w.n_ok} slices fitted" + (", skipped: " + "; ".join(f"{k} ({v})" for k, v in w.reasons.items())
+        con.print(f"wire: {w.n_ok} of {w.n_slices} slices fitted" + (", skipped: " + "; ".join(f"{k} ({v})" for k, v in w.reasons.items())
                                                      if w.reasons else "") + "".join(f"\n  {n}" for n in w.notes))
     b = rep.bbs
     if b is not None:

@@ -59,6 +59,14 @@ class QASettings:
     contrast_reference : "auto" (the local background if it is material, else water), "local",
         or an attenuation in 1/mm used as the denominator of the contrast.
     material_background : "auto" calls a background material if it is above this, 1/mm.
+    min_slice_fraction : the wire's FWHM, contrast, CNR and MTF are "not measured" (and fail a
+        tolerance) when fewer than this fraction of the slices it can be measured on were fitted.
+    min_bb_fraction : the BB errors and sizes are "not measured" when fewer than this fraction of
+        the phantom's BBs were found.
+    bb_min_snr : a BB's peak above the background must exceed this many times the background noise
+        (robust standard deviation of its search ball's outer shell) ...
+    bb_min_contrast : ... and this fraction of the BB material's attenuation (the phantom's
+        ``bb_mu``), and of the median peak of the BBs found; else the BB is "not found".
     """
 
     patch_radius: float = 4.0
@@ -69,8 +77,17 @@ class QASettings:
     bb_exclusion: float = 2.0
     contrast_reference: str | float = "auto"
     material_background: float = 0.25 * DEFAULT_MU["water"]
+    min_slice_fraction: float = 0.5
+    min_bb_fraction: float = 0.5
+    bb_min_snr: float = 5.0
+    bb_min_contrast: float = 0.1
 
     def __post_init__(self):
+        for k in ("min_slice_fraction", "min_bb_fraction", "bb_min_contrast"):
+            if not (0 <= getattr(self, k) <= 1):
+                raise QAError(f"{k.replace('_', ' ')} must be between 0 and 1, got {getattr(self, k)}")
+        if not (self.bb_min_snr >= 0 and np.isfinite(self.bb_min_snr)):
+            raise QAError(f"bb min snr must be a finite number >= 0, got {self.bb_min_snr}")
         for k in ("patch_radius", "noise_inner", "search_radius", "bb_search_radius"):
             if not (getattr(self, k) > 0 and np.isfinite(getattr(self, k))):
                 raise QAError(f"{k.replace('_', ' ')} must be a positive number of mm, got {getattr(self, k)}")
@@ -243,11 +260,13 @@ def fit_gaussian_2d(values, x, z, *, x_start: float, z_start: float, background:
     try:
         res = least_squares(fun, p0, jac=lambda p: _gauss_jac(p, x, z, a_max), method="lm", max_nfev=400,
                             x_scale=np.array([s0, s0, abs(a0) + 1e-12, abs(a0) + 1e-12, 1.0, 1.0, 0.5]))
-    except (ValueError, np.linalg.LinAlgError) as e:
-        return GaussFit(nan, nan, nan, nan, nan, nan, nan, False, f"fit failed: {e}")
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError) as e:
+        return GaussFit(nan, nan, nan, nan, nan, nan, nan, False, f"fit failed: {one_line(e)}")
     x0, z0, a, b = res.x[:4]
     pa, pb, pc = _precision(*res.x[4:], a_max)
     lam, vec = np.linalg.eigh(np.array([[pa, pb], [pb, pc]]))  # ascending: the major axis first
+    if not (np.all(np.isfinite(res.x)) and lam[0] > 0):  # a line of infinite length along one axis
+        return GaussFit(nan, nan, nan, nan, nan, nan, nan, False, "no peak (a ridge, not a spot)")
     s1, s2 = 1 / math.sqrt(lam[0]), 1 / math.sqrt(lam[1])
     th = math.atan2(vec[1, 0], vec[0, 0])
     th = (th + math.pi / 2) % math.pi - math.pi / 2
@@ -308,10 +327,17 @@ class WireResult:
     contrast_reference_kind: str
     reasons: dict = field(default_factory=dict)
     notes: list = field(default_factory=list)
+    lobes: np.ndarray | None = None  # (slices,) bool: more than one lobe (the FWHM is the image's extent)
+    mtf_slices: int = 0  # slices the MTF was averaged over (single-lobe fits only)
 
     @property
     def n_ok(self) -> int:
         return int(np.sum(self.ok))
+
+    @property
+    def n_slices(self) -> int:
+        """Slices the wire can be measured on (its length, clear of BBs and the volume's edge)."""
+        return int(len(self.ok))
 
     def stats(self, name: str) -> dict:
         """mean, std (spread) and worst (max for widths, min otherwise) over good slices (finite values)."""
@@ -381,6 +407,7 @@ def measure_wire(data: np.ndarray, grid: Volume, wire: Cylinder, *, bb_centres=N
     out = {k: np.full(n, np.nan) for k in ("y", "x", "z", "fwhm", "fwhm_major", "fwhm_minor", "peak",
                                             "background", "noise", "contrast", "cnr")}
     ok = np.zeros(n, bool)
+    lobes = np.zeros(n, bool)
     reasons = dict(why)
     # 1. the peak in each slice, within the search radius of the model position
     R = s.patch_radius
@@ -421,6 +448,7 @@ def measure_wire(data: np.ndarray, grid: Volume, wire: Cylinder, *, bb_centres=N
         if not f.ok:
             reasons[f.reason] = reasons.get(f.reason, 0) + 1
             continue
+        extent = _half_max_extent(sl, X, Z, disc, f, min(sx, sz))
         rr = np.hypot(X - f.x0, Z - f.z0)
         ann = (rr >= s.noise_inner) & (rr <= s.patch_radius) & disc
         noise = float(np.std(sl[ann], ddof=1)) if ann.sum() > 5 else float("nan")
@@ -428,11 +456,17 @@ def measure_wire(data: np.ndarray, grid: Volume, wire: Cylinder, *, bb_centres=N
         out["fwhm"][q] = f.fwhm
         out["fwhm_major"][q] = FWHM_PER_SIGMA * f.sigma_major
         out["fwhm_minor"][q] = FWHM_PER_SIGMA * f.sigma_minor
+        if extent > 1.5 * out["fwhm_major"][q] + 2 * max(sx, sz):  # two lobes (or more): the fit saw one
+            lobes[q] = True
+            out["fwhm"][q] = out["fwhm_major"][q] = extent
+            why = "more than one lobe: the FWHM is the half-maximum region's extent"
+            reasons[why] = reasons.get(why, 0) + 1
         out["peak"][q], out["background"][q] = f.peak, f.background
         out["noise"][q] = noise
         out["cnr"][q] = f.amplitude / noise if noise > 0 else float("nan")
         ok[q] = True
-        specs.append((j, f))
+        if not lobes[q]:  # a lobe's MTF is not the image's
+            specs.append((j, f))
     # 3. contrast: (peak - bg) / reference
     bg_med = float(np.median(out["background"][ok])) if ok.any() else float("nan")
     ref_kind, ref = _contrast_reference(s, bg_med)
@@ -448,7 +482,31 @@ def measure_wire(data: np.ndarray, grid: Volume, wire: Cylinder, *, bb_centres=N
     freq, mtf, nyq = wire_mtf(data, grid, specs, s.patch_radius, wire.radius)
     m50, m10 = mtf_crossing(freq, mtf, 0.5), mtf_crossing(freq, mtf, 0.1)
     return WireResult(**out, ok=ok, mtf_freq=freq, mtf=mtf, mtf50=m50, mtf10=m10, nyquist=nyq,
-                      contrast_reference=ref, contrast_reference_kind=ref_kind, reasons=reasons, notes=notes)
+                      contrast_reference=ref, contrast_reference_kind=ref_kind, reasons=reasons, notes=notes,
+                      lobes=lobes, mtf_slices=len(specs))
+
+
+def _half_max_extent(sl: np.ndarray, X: np.ndarray, Z: np.ndarray, disc: np.ndarray, f: GaussFit,
+                     voxel: float) -> float:
+    """The extent (mm) of a slice's wire image: the largest distance across the voxels of the patch
+    above half the fitted peak over the background (in regions of >= 2 voxels), plus one voxel.
+    One Gaussian lobe gives about its FWHM along the major axis; two lobes give their distance
+    plus a lobe's width, where the Gaussian fit locks onto one of them and reads sharp."""
+    above = disc & (ndimage.gaussian_filter(sl, 0.7) > f.background + 0.5 * f.amplitude)  # smoothed: not noise
+    lab, nlab = ndimage.label(above)
+    if nlab == 0:
+        return 0.0
+    sizes = np.bincount(lab.ravel())
+    keep = above & (sizes[lab] >= 2)
+    if keep.sum() < 2:
+        return voxel
+    px, pz = X[keep], Z[keep]
+    if px.size > 400:  # a broad blob: its convex extent from the outermost voxels is enough
+        ang = np.linspace(0, np.pi, 36, endpoint=False)
+        proj = np.outer(px, np.cos(ang)) + np.outer(pz, np.sin(ang))
+        return float(np.max(proj.max(0) - proj.min(0))) + voxel
+    d = np.hypot(px[:, None] - px[None, :], pz[:, None] - pz[None, :])
+    return float(d.max()) + voxel
 
 
 def _contrast_reference(s: QASettings, bg: float) -> tuple[str, float]:
@@ -561,6 +619,7 @@ class BBResult:
     translation_mm: np.ndarray
     rotation_matrix: np.ndarray
     reasons: dict = field(default_factory=dict)
+    peak: np.ndarray | None = None  # (M,) 1/mm: the smoothed peak above the background (NaN: not measured)
 
     @property
     def n_found(self) -> int:
@@ -584,11 +643,16 @@ class BBResult:
 
 
 def measure_bb(data: np.ndarray, grid: Volume, centre_guess, diameter: float, *,
-               search_radius: float = 8.0) -> tuple[np.ndarray, float, str]:
+               search_radius: float = 8.0, min_peak: float = 0.0, min_snr: float = 0.0,
+               details: dict | None = None) -> tuple[np.ndarray, float, str]:
     """Sub-voxel centre (mm) and apparent diameter (mm) of one BB near ``centre_guess``.
 
     Returns ``(centre, apparent_diameter, reason)``; ``reason`` is empty on success, else the centre
-    is NaN. The BB is "not in the volume" unless ``guess +/- (d + 0.5 mm)`` is. Method (docs/QA.md),
+    is NaN. The BB is "not in the volume" unless ``guess +/- (d + 0.5 mm)`` is. It is not found when
+    its smoothed peak above the background is below ``min_peak`` (1/mm) or ``min_snr`` times the
+    background noise (1.4826 x the median absolute deviation of the shell), or when the centre is
+    not inside one half-maximum blob (nothing there, or a BB imaged as two). ``details`` (a dict)
+    receives ``peak`` (above the background, 1/mm) and ``noise``. Method (docs/QA.md),
     all within the search ball ``|x - guess| <= search_radius`` (clipped to the volume):
     background ``bg`` = median of its outer 1 mm shell; ``peak`` = maximum of the volume smoothed by
     a Gaussian of sigma d/4; centre = centroid of ``max(v - bg - (peak - bg) / 4, 0)``; apparent
@@ -617,10 +681,17 @@ def measure_bb(data: np.ndarray, grid: Volume, centre_guess, diameter: float, *,
     ball = r <= search_radius
     shell = ball & (r >= search_radius - max(1.0, 1.5 * sp.max()))
     bg = float(np.median(sub[shell]))
+    noise = 1.4826 * float(np.median(np.abs(sub[shell] - bg)))
     sm = ndimage.gaussian_filter(sub, np.maximum(diameter / 4 / sp[::-1], 0.5))
     peak = float(np.max(sm[ball]))
+    if details is not None:
+        details.update(peak=peak - bg, noise=noise)
     if not peak > bg:
         return nan3, float("nan"), "no BB above the background"
+    if peak - bg < min_peak:
+        return nan3, float("nan"), "too faint for a BB of this phantom (absent?)"
+    if peak - bg < min_snr * noise:
+        return nan3, float("nan"), "not above the noise"
     w = np.clip(sub - bg - 0.25 * (peak - bg), 0, None) * ball
     if w.sum() <= 0:
         return nan3, float("nan"), "no BB above the background"
@@ -635,19 +706,23 @@ def measure_bb(data: np.ndarray, grid: Volume, centre_guess, diameter: float, *,
     ci = tuple(int(np.argmin(np.abs(a - cc))) for a, cc in zip(ax, c))
     above = vals > bg + 0.5 * (vals[ci] - bg)
     lab, _ = ndimage.label(above)
-    if lab[ci] == 0:
-        return c, float("nan"), ""
+    if lab[ci] == 0:  # the centroid is not inside a blob: nothing there, or two blobs about it
+        return nan3, float("nan"), "not one blob at the centre (absent, or imaged as two)"
     vol = float((lab == lab[ci]).sum()) * float(np.prod(fine))
     return c, float((6 * vol / np.pi) ** (1 / 3)), ""
 
 
 def measure_bbs(data: np.ndarray | None, grid: Volume | None, phantom: Phantom, *, rois=None,
-                search_radius: float = 8.0, guesses=None) -> BBResult:
+                search_radius: float = 8.0, guesses=None, min_snr: float = 5.0,
+                min_contrast: float = 0.1) -> BBResult:
     """Every phantom BB found in the volume (or in ``rois``: a list of ``(data, grid)`` of which the
     first holding a BB's search region is used), compared with the model after a rigid fit.
 
     ``guesses`` (M, 3): where to search for each BB (default: its model position);
-    ``search_radius``: mm, one value or one per BB."""
+    ``search_radius``: mm, one value or one per BB. A BB is found only if its peak above the
+    background exceeds ``min_snr`` times the noise and ``min_contrast`` times both the phantom's
+    BB attenuation and the median peak of the BBs found (:func:`measure_bb`): an absent BB (a
+    phantom without its marker) is "not found" and never enters the errors."""
     model = phantom.world_bbs()
     start = model if guesses is None else np.asarray(guesses, float)
     radius = np.broadcast_to(np.asarray(search_radius, float), (len(model),))
@@ -657,16 +732,27 @@ def measure_bbs(data: np.ndarray | None, grid: Volume | None, phantom: Phantom, 
     app = np.full(m, np.nan)
     reasons: dict = {}
     sources = list(rois) if rois is not None else [(data, grid)]
+    peaks = np.full(m, np.nan)
+    min_peak = min_contrast * float(phantom.bb_mu)
     for b in range(m):
         why = "not in the volume"
         for d_arr, g in sources:
-            c, dapp, why = measure_bb(d_arr, g, start[b], diam[b], search_radius=float(radius[b]))
+            det: dict = {}
+            c, dapp, why = measure_bb(d_arr, g, start[b], diam[b], search_radius=float(radius[b]),
+                                      min_peak=min_peak, min_snr=min_snr, details=det)
             if why != "not in the volume":
                 break
         if why:
             reasons[why] = reasons.get(why, 0) + 1
             continue
-        meas[b], app[b] = c, dapp
+        meas[b], app[b], peaks[b] = c, dapp, det.get("peak", np.nan)
+    ok = np.all(np.isfinite(meas), 1)
+    if ok.sum() >= 3:  # much fainter than the other BBs: not one of them (a blob of noise or the tube)
+        faint = ok & (peaks < min_contrast * float(np.median(peaks[ok])))
+        for b in np.flatnonzero(faint):
+            meas[b], app[b] = np.nan, np.nan
+            why = "much fainter than the other BBs (absent?)"
+            reasons[why] = reasons.get(why, 0) + 1
     found = np.all(np.isfinite(meas), 1)
     err = np.full(m, np.nan)
     rot, t = np.eye(3), np.zeros(3)
@@ -676,7 +762,8 @@ def measure_bbs(data: np.ndarray | None, grid: Volume | None, phantom: Phantom, 
     elif found.any():
         reasons["(found, but fewer than 3 BBs or all on a line: no rigid fit)"] = int(found.sum())
     ang = float(np.degrees(np.arccos(np.clip((np.trace(rot) - 1) / 2, -1, 1))))
-    return BBResult(phantom.bb_labels.copy(), model, meas, found, err, app, diam, ang, t, rot, reasons)
+    return BBResult(phantom.bb_labels.copy(), model, meas, found, err, app, diam, ang, t, rot, reasons,
+                    np.where(found, peaks, np.nan))
 
 
 # --------------------------------------------------------------------------------------------
@@ -770,13 +857,33 @@ def _num(x):
 
 
 def evaluate(wire: WireResult | None, bbs: BBResult | None, tolerances: Tolerances | None = None, *,
-             input: str = "", info: dict | None = None) -> QAReport:
-    """Measurements with their verdicts. A checked measurement that could not be made fails."""
+             input: str = "", info: dict | None = None, min_slice_fraction: float = 0.5,
+             min_bb_fraction: float = 0.5) -> QAReport:
+    """Measurements with their verdicts. A checked measurement that could not be made fails; so
+    does one made on too little: the wire's in fewer than ``min_slice_fraction`` of the slices it
+    can be measured on (the MTF: of single-lobe fits), the BBs' with fewer than
+    ``min_bb_fraction`` of the phantom's BBs found. Those are reported as not measured (value
+    null), with what the few slices or BBs gave in the note."""
     tol = tolerances or Tolerances()
     ms: list[Measurement] = []
+    short = {}  # measurement-name prefix -> why it is not measured
 
     def add(name, value, units, desc, spread=None, worst=None, n=None, why=""):
+        for pre, w in short.items():
+            if name.startswith(pre):
+                got = f"{float(value):.4g}" if np.isfinite(value) else "nothing"
+                why = f"not measured: {w} (they gave {got})"
+                value, spread, worst = float("nan"), None, None
         ms.append(Measurement(name, float(value), units, desc, spread, worst, n, note=why))
+
+    if wire is not None and wire.n_ok > 0 and wire.n_ok < min_slice_fraction * wire.n_slices:
+        short["wire_"] = (f"the wire was fitted in {wire.n_ok} of {wire.n_slices} slices "
+                          f"(< {100 * min_slice_fraction:g} %)")
+    elif wire is not None and wire.n_ok > 0 and wire.mtf_slices < min_slice_fraction * wire.n_slices:
+        short["wire_mtf"] = (f"the LSF came from {wire.mtf_slices} single-lobe slices of {wire.n_slices} "
+                             f"(< {100 * min_slice_fraction:g} %)")
+    if bbs is not None and 0 < bbs.n_found < min_bb_fraction * len(bbs.found):
+        short["bb_"] = f"{bbs.n_found} of {len(bbs.found)} BBs found (< {100 * min_bb_fraction:g} %)"
 
     if wire is not None and wire.n_ok > 0:
         st = wire.stats("fwhm")
@@ -857,7 +964,8 @@ def qa_regions(regions, phantom: Phantom, tolerances: Tolerances | None = None, 
     order = sorted(range(len(regions)), key=lambda i: min(regions[i][1].spacing))
     regs = [regions[i] for i in order]
     names = [names[i] for i in order] if names is not None else [f"region {i}" for i in order]
-    bbs = measure_bbs(None, None, phantom, rois=regs, search_radius=s.bb_search_radius)
+    bbs = measure_bbs(None, None, phantom, rois=regs, search_radius=s.bb_search_radius, min_snr=s.bb_min_snr,
+                      min_contrast=s.bb_min_contrast)
     wire, wire_from, wire_grid = None, None, None
     if phantom.wires:
         w = moved_wire(world_wire(phantom, wire_index), bbs.rotation_matrix, bbs.translation_mm)
@@ -880,7 +988,8 @@ def qa_regions(regions, phantom: Phantom, tolerances: Tolerances | None = None, 
                               "for a reliable FWHM and MTF")
         if len(regs) > 1:
             wire.notes.append(f"wire measured in {wire_from}")
-    return evaluate(wire, bbs, tolerances, input=input, info=info)
+    return evaluate(wire, bbs, tolerances, input=input, info=info, min_slice_fraction=s.min_slice_fraction,
+                    min_bb_fraction=s.min_bb_fraction)
 
 
 def qa_volume(paths, tolerances: Tolerances | None = None, *, phantom: Phantom | None = None,
