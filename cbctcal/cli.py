@@ -265,6 +265,8 @@ def simulate(phantom, views, arc, start_deg, direction, sid, sdd, cols, rows, pi
     with progress_bar(views, "simulate", quiet or as_json) as adv:
         summary = simulate_scan(output, ph, nominal, flex, settings, force=force, progress=adv)
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal simulate -> {output}")
+    for w in summary["warnings"]:
+        click.echo(f"cbctcal: warning: {w}", err=True)
     if not as_json and not quiet:
         from .summary import flexmap_table
 

@@ -404,6 +404,14 @@ def simulate_scan(
                 pending.result()
     det = nominal.detector
     inside = ((bb_uv[..., 0] >= 0) & (bb_uv[..., 0] <= det.n_u - 1) & (bb_uv[..., 1] >= 0) & (bb_uv[..., 1] <= det.n_v - 1))
+    warnings = []
+    if not inside.any():
+        warnings.append("no BB of the phantom projects onto the panel in any view: the scan cannot be calibrated "
+                        "(check the phantom's pose, --sid/--sdd and the panel size)")
+    elif inside.mean() < 0.5:
+        few = int(np.sum(inside.mean(1) < 0.5))
+        warnings.append(f"only {100 * inside.mean():.0f} % of the BB projections fall on the panel ({few} of "
+                        f"{len(nominal)} views see fewer than half the BBs)")
     return {
         "output": str(output),
         "views": len(nominal),
@@ -418,4 +426,5 @@ def simulate_scan(
         "flexmap": flex.name,
         "flexmap_peak": {c: {"max_abs": float(np.max(np.abs(flex_vals[c]))), "units": FLEX_UNITS[c]} for c in FLEX_CHANNELS},
         "value_range": [lo, hi],
+        "warnings": warnings,
     }
