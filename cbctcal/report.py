@@ -762,13 +762,20 @@ def build_report(flexmap=None, *, baseline=None, scan=None, volume=None, qa=None
         rd.provenance.append(_file_info(qa, "qa results (JSON)", {"created": qd.get("date"), "command": qd.get("input")}))
         for m in qd["measurements"]:
             tol = m.get("tolerance")
+            passed = m.get("passed")
+            if passed is True and not _finite(m.get("value")):  # a measurement that is not a number never passes
+                passed = False
             rd.checks.append({"source": "qa", "name": m.get("name"), "value": m.get("value"),
                               "tolerance": tol if tol is not None else "", "units": m.get("units", ""),
-                              "passed": m.get("passed"), "gating": m.get("passed") is not None})
+                              "passed": passed, "gating": passed is not None})
         f = qa_figure(qd)
         if f is not None:
             rd.figures.append(f)
     return rd
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and bool(np.isfinite(v))
 
 
 def _fmt(v) -> str:
