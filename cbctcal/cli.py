@@ -250,7 +250,7 @@ def simulate(phantom, views, arc, start_deg, direction, sid, sdd, cols, rows, pi
     from .io import check_outputs
     from .simulate import SimulationSettings, simulate_scan
 
-    check_outputs([output], [phantom, flexmap], force)
+    check_outputs([output], [_phantom_file(phantom), flexmap], force)
     ph = load_phantom(phantom)
     if phantom_offset is not None or phantom_tilt is not None:
         ph = ph.with_pose(Pose(tuple(phantom_offset or ph.pose.offset), tuple(phantom_tilt or ph.pose.tilt_deg)))
@@ -355,7 +355,7 @@ def calibrate(ctx, bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bi
     from .io import check_outputs, read_bbs
     from .phantom import load_phantom
 
-    check_outputs([output], [bbs, phantom], force)
+    check_outputs([output], [bbs, _phantom_file(phantom)], force)
     extra = {}
     if phantom:
         extra["phantom"] = load_phantom(phantom)
@@ -452,7 +452,7 @@ def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_mov
     from .io import check_outputs, read_scan_info, write_bbs
     from .phantom import load_phantom
 
-    check_outputs([output], [scan, phantom], force)
+    check_outputs([output], [scan, _phantom_file(phantom)], force)
     info = read_scan_info(scan)
     ph = load_phantom(phantom) if phantom else None
     settings = DetectSettings(min_found=min_found, min_per_ring=min_per_ring, max_tilt=max_tilt,
@@ -519,6 +519,16 @@ def reconstruct(scan, geometry, size, voxel, center, window, chunk, tiff, output
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal reconstruct -> {output}")
     for w in summary["warnings"]:
         click.echo(f"cbctcal: warning: {w}", err=True)
+
+
+def _phantom_file(spec):
+    """The file a --phantom NAME_OR_PATH reads (a name is a file in phantoms/), for the output check."""
+    if spec is None:
+        return None
+    from .phantom import PHANTOM_DIR
+
+    p = Path(spec)
+    return p if p.suffix or p.exists() else PHANTOM_DIR / f"{spec}.json"
 
 
 def _import_inputs(paths, fmt: str) -> list:
@@ -631,7 +641,7 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
 
     inputs = _import_inputs(files, fmt)
     check_outputs([output], [*inputs, *_import_inputs(dark, fmt), *_import_inputs(flat, fmt),
-                             rtk_geometry, angles_file, phantom], force)
+                             rtk_geometry, angles_file, _phantom_file(phantom)], force)
     _check_raw_options(inputs, fmt, {"--raw-shape": raw_shape, "--raw-header": raw_header,
                                      "--raw-frame-header": raw_frame_header})
     ph = load_phantom(phantom)
@@ -946,7 +956,7 @@ def qa(ctx, volumes, tol_file, phantom, wire_index, patch_radius, noise_inner, s
     from .phantom import load_phantom
     from .qa import QAError, QASettings, Tolerances, qa_volume, write_report
 
-    check_outputs([output], [*volumes, tol_file, phantom], force)
+    check_outputs([output], [*volumes, tol_file, _phantom_file(phantom)], force)
     tol = Tolerances.from_file(tol_file) if tol_file is not None else Tolerances()
     tol = tol.merged(**tol_flags)
     cref = contrast_reference

@@ -459,3 +459,17 @@ def test_check_outputs_library(tmp_path):
     with pytest.raises(FormatError, match="does not exist"):
         check_outputs([tmp_path / "nope" / "n.h5"])
     assert errno.ENOSPC  # the module's own constant, used above by the fake pwrite
+
+
+def test_phantom_by_name_is_an_input_too(tmp_path, monkeypatch):
+    """--phantom NAME reads phantoms/NAME.json: writing over that file is refused like any input."""
+    import cbctcal.phantom as phantom
+
+    pdir = tmp_path / "phantoms"
+    pdir.mkdir()
+    shutil.copy(phantom.PHANTOM_DIR / "cho24.json", pdir / "cho24.json")
+    monkeypatch.setattr(phantom, "PHANTOM_DIR", pdir)
+    before = sha(pdir / "cho24.json")
+    r = run("simulate", *TINY, "--phantom", "cho24", "-o", pdir / "cho24.json", "--force")
+    assert_one_error(r, "is the input")
+    assert sha(pdir / "cho24.json") == before
