@@ -201,12 +201,18 @@ def _mkstemp_beside(t: _Target) -> Path:
     """A new empty temporary file: ``.NAME.XXXXXXXX.tmp`` beside a regular target (NAME shortened
     so that the temporary name fits the file system's limit), in the temporary folder for a
     device or FIFO."""
-    if t.stream:
-        fd, tmp = tempfile.mkstemp(prefix=".cbctcal.", suffix=".tmp")
-    else:
-        budget = _name_max(t.real.parent) - _TMP_EXTRA - 2
-        name = os.fsencode(t.real.name)[:max(budget, 1)].decode("utf-8", "ignore")
-        fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=t.real.parent)
+    try:
+        if t.stream:
+            fd, tmp = tempfile.mkstemp(prefix=".cbctcal.", suffix=".tmp")
+        else:
+            budget = _name_max(t.real.parent) - _TMP_EXTRA - 2
+            name = os.fsencode(t.real.name)[:max(budget, 1)].decode("utf-8", "ignore")
+            fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=t.real.parent)
+    except OSError as e:  # a read-only folder, a full disk: name the output, not the temporary
+        if e.errno in _NO_SPACE:
+            raise FormatError(f"{t.path}: no space left on device") from None
+        where = tempfile.gettempdir() if t.stream else t.real.parent
+        raise FormatError(f"{t.path}: cannot create a file in {where}: {e.strerror or e}") from None
     os.close(fd)
     return Path(tmp)
 
@@ -283,6 +289,8 @@ def atomic_outputs(paths: list[str | Path], force: bool) -> Iterator[list[Path]]
                     pass
         if isinstance(e, OSError) and e.errno in _NO_SPACE:
             raise FormatError(f"{_where(e, tmps, targets)}: no space left on device") from None
+        if isinstance(e, OSError) and e.filename is not None and str(e.filename) in map(str, tmps):
+            raise FormatError(f"{_where(e, tmps, targets)}: {e.strerror or e}") from None  # not the temporary's name
         raise
 
 

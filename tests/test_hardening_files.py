@@ -473,3 +473,17 @@ def test_phantom_by_name_is_an_input_too(tmp_path, monkeypatch):
     r = run("simulate", *TINY, "--phantom", "cho24", "-o", pdir / "cho24.json", "--force")
     assert_one_error(r, "is the input")
     assert sha(pdir / "cho24.json") == before
+
+
+def test_unwritable_folder_names_the_output_not_the_temporary(tmp_path, monkeypatch):
+    import tempfile
+
+    from cbctcal.io import FormatError, write_json
+
+    def refuse(*a, **kw):
+        raise PermissionError(errno.EACCES, "Permission denied", str(tmp_path / ".out.json.abcdefgh.tmp"))
+
+    monkeypatch.setattr(tempfile, "mkstemp", refuse)
+    with pytest.raises(FormatError, match=r"out\.json: cannot create a file in .*Permission denied") as e:
+        write_json(tmp_path / "out.json", {"a": 1})
+    assert ".tmp" not in str(e.value) and os.listdir(tmp_path) == []
