@@ -1,0 +1,445 @@
+"""The fuzz suite of issue 17: hostile and careless input, generated around valid input.
+
+JSON documents (phantom and flexmap files) and option values are generated with hypothesis;
+small valid HDF5, TIFF, HIS and RTK XML files (made by `cbctcal simulate`/`detect`/`calibrate`/
+`reconstruct`/`export` on a tiny scan) are mutated byte by byte and, for HDF5, object by object.
+Each case runs the CLI in-process and must end in success, or in exit 1/2 with exactly one
+``cbctcal: error:`` line (any other stderr line a ``cbctcal: warning:`` or click's usage hint);
+never a traceback or a signal, never a modified input, never a partial output or a stray
+temporary file. Fixed seed (``derandomize``); ``CBCTCAL_FUZZ_SCALE`` multiplies the number of
+cases (``make fuzz``), and the counts are printed at the end of the module.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import os
+import shutil
+import sys
+from collections import Counter
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from cbctcal.geometry import FlexModel
+from cbctcal.phantom import PHANTOM_DIR
+
+from .tiny_files import make_tiny_files, run
+
+SCALE = float(os.environ.get("CBCTCAL_FUZZ_SCALE", "1"))
+STATS: Counter = Counter()
+FAILURES: list[str] = []
+
+
+def n_cases(k: int) -> int:
+    return max(1, int(round(k * SCALE)))
+
+
+def fuzz(k: int):
+    return settings(max_examples=n_cases(k), derandomize=True, deadline=None, database=None,
+                    suppress_health_check=list(HealthCheck))
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    f = make_tiny_files(tmp_path_factory.mktemp("fuzz_inputs"))
+    yield f
+    line = (f"fuzz: {STATS['cases']} cases: {STATS['ok']} succeeded, {STATS['exit1']} exit 1, {STATS['exit2']} "
+            f"refused (exit 2); tracebacks {STATS['tracebacks']}, signals {STATS['signals']}, "
+            f"oracle failures {STATS['oracle']}")
+    print("\n" + line, file=sys.__stdout__)
+    out = os.environ.get("CBCTCAL_FUZZ_REPORT")
+    if out:
+        Path(out).write_text(json.dumps({**STATS, "failures": FAILURES[:50]}, indent=2) + "\n")
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    return tmp_path_factory.mktemp("fuzz_work")
+
+
+def _sha(p: Path) -> str | None:
+    return hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else None
+
+
+def check_case(args, *, inputs=(), outputs=()):
+    """Run one case and apply the oracle; returns the result."""
+    inputs = [Path(p) for p in inputs]
+    outputs = [Path(p) for p in outputs]
+    before = {p: _sha(p) for p in inputs}
+    existed = {p: p.exists() for p in outputs}
+    r = run(*args)
+    STATS["cases"] += 1
+    problems = []
+    exc = r.exception
+    if exc is not None and not isinstance(exc, SystemExit):
+        STATS["tracebacks"] += 1
+        problems.append(f"traceback: {type(exc).__name__}: {exc}")
+    code = r.exit_code
+    if code < 0 or code > 128:
+        STATS["signals"] += 1
+    if code not in (0, 1, 2):
+        problems.append(f"exit {code}")
+    STATS[{0: "ok", 1: "exit1", 2: "exit2"}.get(code, "other")] += 1
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    errors = [ln for ln in lines if ln.startswith("cbctcal: error:")]
+    stray = [ln for ln in lines if not (ln.startswith(("cbctcal: error:", "cbctcal: warning:", "Try '")))]
+    if "Traceback" in r.stderr:
+        problems.append("a traceback on stderr")
+    if stray:
+        problems.append(f"stray stderr lines: {stray[:3]}")
+    if code == 2 and len(errors) != 1:
+        problems.append(f"exit 2 with {len(errors)} error lines")
+    if code == 0 and errors:
+        problems.append(f"exit 0 with an error line: {errors[0]}")
+    if code == 1 and len(errors) > 1:
+        problems.append(f"exit 1 with {len(errors)} error lines")
+    for p, h in before.items():
+        if _sha(p) != h:
+            problems.append(f"input {p.name} modified")
+    for p in outputs:
+        if code != 0 and not existed[p] and p.exists():
+            problems.append(f"failed case left an output {p.name}")
+        tmps = [q.name for q in p.parent.glob(f".{p.name}.*")]
+        if tmps:
+            problems.append(f"temporary files left: {tmps}")
+    if problems:
+        STATS["oracle"] += 1
+        msg = f"{' '.join(map(str, args))}\n  -> exit {code}; " + "; ".join(problems) + f"\n  stderr: {r.stderr[-500:]!r}"
+        FAILURES.append(msg)
+        raise AssertionError(msg)
+    for p in outputs:
+        if p.exists():
+            p.unlink()
+    return r
+
+
+# --------------------------------------------------------------------------------------------
+# JSON documents: phantom and flexmap files
+# --------------------------------------------------------------------------------------------
+
+_LEAF = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True), st.integers(-10 ** 25, 10 ** 25), st.booleans(), st.none(),
+    st.text(max_size=6), st.lists(st.floats(-200, 200), max_size=4), st.just([]), st.just({}),
+    st.sampled_from([0, -1, 1e308, -1e308, 1e-300, 12.7, 10 ** 7, "12", "steel", [0, 0, 0], [1, 2]]),
+)
+
+
+def _paths(doc, prefix=()):
+    yield prefix
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            yield from _paths(v, prefix + (k,))
+    elif isinstance(doc, list):
+        for i, v in enumerate(doc):
+            yield from _paths(v, prefix + (i,))
+
+
+def _typo(k: str, i: int, how: int) -> str:
+    i = i % max(len(k), 1)
+    if how == 0:
+        return k[:i] + k[i + 1:]          # drop a letter
+    if how == 1:
+        return k[:i] + k[i:i + 1] * 2 + k[i + 1:]  # double one
+    if how == 2 and len(k) > 1:
+        j = min(i + 1, len(k) - 1)
+        return k[:i] + k[j] + k[i] + k[j + 1:]     # swap two
+    return k + "s"
+
+
+@st.composite
+def mutated_json(draw, bases: list[dict]) -> str:
+    """A valid document with one to three mutations, as JSON text (NaN/Infinity tokens allowed,
+    as a careless writer emits them)."""
+    doc = copy.deepcopy(draw(st.sampled_from(bases)))
+    dup = None
+    for _ in range(draw(st.integers(1, 3))):
+        paths = list(_paths(doc))
+        path = draw(st.sampled_from(paths))
+        parent = doc
+        for k in path[:-1]:
+            parent = parent[k]
+        op = draw(st.sampled_from(["replace", "replace", "delete", "typo", "unknown", "scale", "nest", "dup"]))
+        if not path:
+            if op == "nest":
+                doc = {"x": [doc]}
+            continue
+        key = path[-1]
+        if op == "replace":
+            parent[key] = draw(_LEAF)
+        elif op == "delete":
+            del parent[key]
+        elif op == "typo" and isinstance(key, str):
+            parent[_typo(key, draw(st.integers(0, 30)), draw(st.integers(0, 3)))] = parent.pop(key)
+        elif op == "unknown" and isinstance(parent, dict):
+            parent[draw(st.sampled_from(["wire", "marker", "offset", "channel", "bb_materal", "foo"]))] = draw(_LEAF)
+        elif op == "scale" and isinstance(parent[key], (int, float)) and not isinstance(parent[key], bool):
+            parent[key] = parent[key] * draw(st.sampled_from([-1, 0, 10, 1e6, 1e300, 0.5]))
+        elif op == "nest":
+            parent[key] = [[[[[[parent[key]]]]]]] if draw(st.booleans()) else json.loads("[" * 40 + "1" + "]" * 40)
+        elif op == "dup" and isinstance(key, str) and isinstance(parent, dict):
+            dup = (key, draw(_LEAF))
+    text = json.dumps(doc, allow_nan=True)
+    if dup is not None and isinstance(doc, dict) and text.startswith("{") and len(text) > 2:
+        text = "{" + json.dumps(dup[0]) + ": " + json.dumps(dup[1], allow_nan=True) + ", " + text[1:]
+    if draw(st.integers(0, 40)) == 0:
+        text = text.replace("1", "9" * 400, 1)  # a 400-digit integer
+    return text
+
+
+PHANTOM_BASES = [json.loads(p.read_text()) for p in sorted(PHANTOM_DIR.glob("*.json"))]
+FLEX_BASES = [FlexModel.preset("linac").to_dict(), FlexModel.preset("carm").to_dict(),
+              {"name": "one", "channels": {"detector_u": {"offset": 0.5, "cos": [1.0], "sin": [], "jitter": 0.0}}}]
+SIM_TINY = ["simulate", "--views", "2", "--cols", "16", "--rows", "16", "--pitch", "8", "--quiet"]
+
+
+@fuzz(150)
+@given(text=mutated_json(PHANTOM_BASES))
+def test_fuzz_phantom_json(files, work, text):
+    f = work / "phantom.json"
+    f.write_text(text)
+    r = check_case(["phantom", "diff", f, f, "--quiet"], inputs=[f])
+    if r.exit_code == 0:  # it loads: then it must simulate, or be refused in one line
+        out = work / "ph_scan.h5"
+        check_case([*SIM_TINY, "--phantom", f, "-o", out], inputs=[f], outputs=[out])
+
+
+@fuzz(100)
+@given(text=mutated_json(FLEX_BASES))
+def test_fuzz_flexmap_json(files, work, text):
+    f = work / "flex.json"
+    f.write_text(text)
+    out = work / "fx_scan.h5"
+    check_case([*SIM_TINY, "--flexmap", f, "-o", out], inputs=[f], outputs=[out])
+
+
+# --------------------------------------------------------------------------------------------
+# Option values
+# --------------------------------------------------------------------------------------------
+
+_SPECIAL = st.sampled_from(["nan", "NaN", "inf", "-inf", "+inf", "1e400", "-1e400", "", " ", "abc", "0x10",
+                            "1e20", "-1", "0", "-0", "1e-300", "4096", "10000000", "99999999999999999999999", "1,5",
+                            "true", "1_000"])
+
+
+def _around(base: float, integer: bool):
+    if integer:
+        near = st.integers(int(base) - 3, int(base) * 3 + 3).map(str)
+    else:
+        near = st.floats(-3.0, 3.0).map(lambda x: repr(base * x if base else x))
+    return st.one_of(_SPECIAL, near, near)
+
+
+#: (command builder, option, nargs, valid base value, integer?). Builders take (files, out).
+def _sim(f, out):
+    return [*SIM_TINY, "-o", out]
+
+
+def _rec(f, out):
+    return ["reconstruct", f["scan"], "--size", "8", "8", "8", "--quiet", "-o", out]
+
+
+def _det(f, out):
+    return ["detect", f["scan"], "--quiet", "-o", out]
+
+
+def _cal(f, out):
+    return ["calibrate", f["bbs"], "--method", "dlt", "--quiet", "-o", out]
+
+
+def _cmp(f, out):
+    return ["compare", f["flexmap"], f["flexmap"], "--quiet"]
+
+
+def _pdiff(f, out):
+    return ["phantom", "diff", "cho24", "cho24", "--quiet"]
+
+
+def _imp(f, out):
+    return ["import", f["tiff"], "--phantom", "cho24", "--pitch", "1.6", "--sid", "1000", "--sdd", "1536",
+            "--i0", "6000", "--quiet", "-o", out]
+
+
+def _qa(f, out):
+    return ["qa", f["volume"], "--quiet"]
+
+
+OPTIONS = [
+    (_sim, "--views", 1, 2, True), (_sim, "--arc", 1, 360.0, False), (_sim, "--start", 1, 0.0, False),
+    (_sim, "--sid", 1, 1000.0, False), (_sim, "--sdd", 1, 1536.0, False), (_sim, "--cols", 1, 16, True),
+    (_sim, "--pitch", 1, 8.0, False), (_sim, "--lateral-offset", 1, 0.0, False), (_sim, "--flex-scale", 1, 1.0, False),
+    (_sim, "--phantom-offset", 3, 1.0, False), (_sim, "--phantom-tilt", 3, 1.0, False), (_sim, "--i0", 1, 1e5, False),
+    (_sim, "--blur", 1, 1.0, False), (_sim, "--supersample", 1, 2, True), (_sim, "--seed", 1, 3, True),
+    (_rec, "--voxel", 1, 4.0, False), (_rec, "--center", 3, 1.0, False), (_rec, "--chunk", 1, 4, True),
+    (_rec, "--size", 3, 8, True),
+    (_det, "--max-offset", 1, 0.6, False), (_det, "--max-moved", 1, 1.0, False), (_det, "--min-found", 1, 12, True),
+    (_det, "--max-shift", 1, 20.0, False),
+    (_cal, "--max-rms", 1, 1.0, False), (_cal, "--max-chi2", 1, 25.0, False),
+    (_cmp, "--smooth", 1, 15.0, False), (_cmp, "--tol-mm", 1, 0.5, False), (_cmp, "--tol-deg", 1, 0.1, False),
+    (_pdiff, "--tol", 1, 0.05, False),
+    (_imp, "--i0", 1, 6000.0, False), (_imp, "--pitch", 1, 1.6, False), (_imp, "--origin", 2, 1.0, False),
+    (_imp, "--start", 1, 0.0, False), (_imp, "--step", 1, 30.0, False), (_imp, "--detector-offset", 2, 1.0, False),
+    (_qa, "--fwhm-max", 1, 1.0, False), (_qa, "--patch-radius", 1, 4.0, False),
+    (_qa, "--contrast-reference", 1, 0.02, False),
+]
+
+
+@st.composite
+def option_case(draw):
+    build, opt, nargs, base, integer = draw(st.sampled_from(OPTIONS))
+    vals = [draw(_around(base, integer)) for _ in range(nargs)]
+    return build, opt, vals
+
+
+@fuzz(200)
+@given(case=option_case())
+def test_fuzz_option_values(files, work, case):
+    build, opt, vals = case
+    out = work / "opt_out.h5"
+    args = build(files, out)
+    if opt == "--i0" and "--i0" in args:
+        k = args.index("--i0")
+        del args[k:k + 2]
+    if opt in ("--sid", "--sdd") and build is _imp:
+        k = args.index(opt)
+        del args[k:k + 2]
+    check_case([*args, opt, *vals], inputs=[files[k] for k in ("scan", "bbs", "flexmap", "volume", "tiff")],
+               outputs=[out] if "-o" in args else [])
+
+
+# --------------------------------------------------------------------------------------------
+# Byte-level (and object-level) mutations of small valid files
+# --------------------------------------------------------------------------------------------
+
+def _consumer(kind: str, f, path: Path, out: Path) -> list:
+    if kind == "scan":
+        return ["info", path, "--quiet"]
+    if kind == "bbs":
+        return ["calibrate", path, "--method", "dlt", "--quiet", "-o", out]
+    if kind == "flexmap":
+        return ["export", path, "--format", "csv", "--quiet", "-o", out]
+    if kind == "volume":
+        return ["qa", path, "--quiet"]
+    if kind in ("tiff", "his"):
+        return ["import", path, "--phantom", "cho24", "--pitch", "1.6", "--sid", "1000", "--sdd", "1536",
+                "--i0", "6000", "--quiet", "-o", out]
+    if kind == "rtk":
+        return ["import", f["tiff"], "--phantom", "cho24", "--pitch", "1.6", "--rtk-geometry", path, "--i0", "6000",
+                "--quiet", "-o", out]
+    raise KeyError(kind)
+
+
+_SUFFIX = {"scan": ".h5", "bbs": ".h5", "flexmap": ".h5", "volume": ".h5", "tiff": ".tif", "his": ".his", "rtk": ".xml"}
+
+
+@st.composite
+def byte_mutation(draw):
+    kind = draw(st.sampled_from(sorted(_SUFFIX)))
+    ops = draw(st.lists(st.tuples(st.sampled_from(["flip", "flip", "set", "truncate", "insert", "delete"]),
+                                  st.floats(0, 1), st.floats(0, 1), st.integers(0, 255)), min_size=1, max_size=6))
+    head = draw(st.booleans())  # aim at the first 4 KB (headers, superblock, tags) half the time
+    return kind, ops, head
+
+
+def _mutate(data: bytes, ops, head: bool) -> bytes:
+    b = bytearray(data)
+    for op, x, y, v in ops:
+        if not b:
+            break
+        span = min(len(b), 4096) if head else len(b)
+        i = min(int(x * span), len(b) - 1)
+        if op == "flip":
+            b[i] ^= 1 << (v % 8)
+        elif op == "set":
+            b[i] = v
+        elif op == "truncate":
+            del b[max(i, 1) if not head else max(int(y * len(b)), 1):]
+        elif op == "insert":
+            b[i:i] = bytes([v]) * (1 + int(y * 64))
+        elif op == "delete":
+            del b[i:i + 1 + int(y * 64)]
+    return bytes(b)
+
+
+@fuzz(100)
+@given(case=byte_mutation())
+def test_fuzz_file_bytes(files, work, case):
+    kind, ops, head = case
+    src = files[kind]
+    bad = work / f"bad{_SUFFIX[kind]}"
+    bad.write_bytes(_mutate(src.read_bytes(), ops, head))
+    out = work / ("bytes_out.csv" if kind == "flexmap" else "bytes_out.h5")
+    check_case(_consumer(kind, files, bad, out), inputs=[bad, src], outputs=[out])
+
+
+@st.composite
+def h5_mutation(draw):
+    kind = draw(st.sampled_from(["scan", "bbs", "flexmap", "volume"]))
+    op = draw(st.sampled_from(["delete", "string", "reshape", "nan", "dtype", "attr", "version", "empty"]))
+    return kind, op, draw(st.integers(0, 10 ** 6)), draw(st.sampled_from(["1", "abc", "-1", "99", "{", "[]", "NaN"]))
+
+
+def _objects(f: h5py.File) -> list[str]:
+    names = []
+    f.visit(names.append)
+    return sorted(names)
+
+
+def _h5_mutate(path: Path, op: str, pick: int, text: str) -> None:
+    with h5py.File(path, "r+") as f:
+        names = _objects(f)
+        name = names[pick % len(names)]
+        obj = f[name]
+        if op == "version":
+            f.attrs["schema_version"] = text
+            return
+        if op == "attr":
+            attrs = [(n, k) for n in ["/", *names] for k in f[n].attrs]
+            n, k = attrs[pick % len(attrs)]
+            f[n].attrs[k] = text
+            return
+        if op == "delete":
+            del f[name]
+            return
+        if not isinstance(obj, h5py.Dataset):
+            del f[name]
+            f.create_dataset(name, data=np.zeros(3))
+            return
+        data = obj[()]
+        del f[name]
+        if op == "string":
+            f.create_dataset(name, data=np.array([text] * max(1, int(np.size(data))), dtype=h5py.string_dtype()))
+        elif op == "reshape":
+            a = np.atleast_1d(np.asarray(data, float)).ravel()
+            f.create_dataset(name, data=np.resize(a, (max(1, a.size // 2 + 1), 3)))
+        elif op == "nan":
+            a = np.array(data, float, copy=True)
+            if a.size:
+                a.flat[pick % a.size] = np.nan
+            f.create_dataset(name, data=a)
+        elif op == "dtype":
+            f.create_dataset(name, data=np.asarray(data, float).astype(np.complex64) if np.size(data) else np.zeros(1))
+        elif op == "empty":
+            f.create_dataset(name, data=np.zeros((0,)))
+
+
+@fuzz(100)
+@given(case=h5_mutation())
+def test_fuzz_h5_objects(files, work, case):
+    kind, op, pick, text = case
+    src = files[kind]
+    bad = work / "obj.h5"
+    shutil.copyfile(src, bad)
+    _h5_mutate(bad, op, pick, text)
+    out = work / ("obj_out.csv" if kind == "flexmap" else "obj_out.h5")
+    consumers = [_consumer(kind, files, bad, out)]
+    if kind == "scan":
+        consumers.append(["reconstruct", bad, "--size", "8", "8", "8", "--quiet", "-o", out])
+    for c in consumers:
+        check_case(c, inputs=[bad, src], outputs=[out])
