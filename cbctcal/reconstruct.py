@@ -592,7 +592,7 @@ def reconstruct_to_file(scan_path, output, *, geometry: str = "nominal", volume:
     """
     import time
 
-    from .io import VolumeFile, check_outputs, read_scan_info, write_tiff_stack, write_volume
+    from .io import VolumeFile, atomic_outputs, check_outputs, read_scan_info, write_tiff_stack, write_volume
 
     check_outputs([output, tiff], [scan_path, geometry], force)
     info = read_scan_info(scan_path)
@@ -611,10 +611,12 @@ def reconstruct_to_file(scan_path, output, *, geometry: str = "nominal", volume:
     settings = {"window": window, "chunk": chunk, "filter": "ramp (Kak-Slaney spatial kernel, zero-padded)",
                 "weights": "full scan 1/2" if angular_gaps(orbit)[1] and half_fan_overlap(orbit) is None
                 else ("half-fan (Wang)" if angular_gaps(orbit)[1] else "Parker short scan")}
-    write_volume(output, VolumeFile(data, np.array(volume.spacing), np.array(volume.origin), orbit, source, settings,
-                                    info.phantom, info.truth, str(scan_path)), force=force, command=command)
-    if tiff is not None:
-        write_tiff_stack(tiff, data, volume.spacing, force=force)
+    vf = VolumeFile(data, np.array(volume.spacing), np.array(volume.origin), orbit, source, settings,
+                    info.phantom, info.truth, str(scan_path))
+    with atomic_outputs([output] + ([tiff] if tiff is not None else []), force) as tmps:  # both or neither
+        write_volume(tmps[0], vf, force=True, command=command)
+        if tiff is not None:
+            write_tiff_stack(tmps[1], data, volume.spacing, force=True)
     return {"output": str(output), "geometry": source, "views": len(orbit),
             "volume_xyz": [volume.shape[2], volume.shape[1], volume.shape[0]],
             "voxel_mm": list(volume.spacing), "origin_mm": list(volume.origin), "window": window,

@@ -487,3 +487,14 @@ def test_unwritable_folder_names_the_output_not_the_temporary(tmp_path, monkeypa
     with pytest.raises(FormatError, match=r"out\.json: cannot create a file in .*Permission denied") as e:
         write_json(tmp_path / "out.json", {"a": 1})
     assert ".tmp" not in str(e.value) and os.listdir(tmp_path) == []
+
+
+def test_reconstruct_writes_volume_and_tiff_together(tmp_path, tiny):
+    """The TIFF cannot be written (a full device): the volume is not left behind either."""
+    full = chardev(tmp_path / "full.tif", 7)
+    vol = tmp_path / "v.h5"
+    r = run("reconstruct", tiny, "--size", "8", "8", "8", "--voxel", "8", "-o", vol, "--tiff", full)
+    assert_one_error(r, "no space left on device")
+    assert not vol.exists() and not temporaries(tmp_path) and full.is_char_device()
+    r = run("reconstruct", tiny, "--size", "8", "8", "8", "--voxel", "8", "-o", vol, "--tiff", tmp_path / "v.tif", "-q")
+    assert r.exit_code == 0 and vol.exists() and (tmp_path / "v.tif").stat().st_size > 8 * 8 * 8 * 4
