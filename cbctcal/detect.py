@@ -679,14 +679,16 @@ def refine_alignment(model: PhantomModel, C: np.ndarray, *, pred_uv: np.ndarray 
     if pred_uv is None:
         return None
     gates = (gate0, max(s.gate, 0.5 * gate0), s.gate, 0.75 * s.gate, 0.75 * s.gate)
-    best = None
+    best, last = None, None
     for g in gates:
         r_, c_ = _match(pred_uv, C, g)
         if len(r_) < min_points:
             return best
+        key = (g, tuple(r_), tuple(c_))
+        if best is not None and key[1:] == last:
+            continue  # the same matches as the last round: the same fit
+        last = key[1:]
         idx = A[r_]
-        if len(model.ring_ids) and model.has_marker is False and model.rule is not None and model.rule.rings:
-            pass
         if model.rule is not None and model.rule.rings:
             hit = model.labels[idx, 0]
             if any(np.sum(hit == rg) < 3 for rg in model.rule.rings):
@@ -1297,60 +1299,88 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
     refit_axis()
 
     # ---- over the scan: axis, sense, symmetry, consistency, pose ------------------------------
-    good = [i for i in range(N) if results[i].P is not None and not results[i].reason]
     notes_extra: dict = {}
+    disagree: list[int] = []
+    good = [i for i in range(N) if results[i].P is not None and not results[i].reason]
     if good:
         hand_nom = _handedness(nominal.matrices()[good[0]], model.world)
         hands = np.array([_handedness(results[i].P, model.world) for i in good])
         if np.mean(hands != hand_nom) > 0.5:
             raise MirroredPanelError(f"{FLIP_HINT} ({int(np.sum(hands != hand_nom))} of {len(good)} views fit only "
                                      "a mirrored camera)")
-    centres = np.array([_camera_centre(results[i].P) for i in good]) if good else np.zeros((0, 3))
+    # the views whose labels were seen (the marker) are the reference, when there are enough
+    ref = [i for i in good if results[i].labelling == "marker"] if model.has_marker else []
+    if len(ref) < 3 or np.ptp(g[ref]) < np.radians(15):
+        ref = good
+
+    def centres_of(idx):
+        return np.array([_camera_centre(results[i].P) for i in idx]).reshape(-1, 3)
+
+    def relabel_all(sy):
+        S = model.world_transform(sy)
+        for r in results:
+            if r is not None:
+                _permute(r, sy.perm)
+                if r.P is not None:
+                    r.P = r.P @ np.linalg.inv(S)
+
+    fit = _fit_axis(centres_of(ref), g[ref]) if ref else None
+    if fit is not None and fit[1] @ model.phantom.pose.apply_dir(np.array([0.0, 1.0, 0.0])) < 0:
+        flip = [sy for sy in model.sym_full if sy.flips_axis]
+        if not flip:
+            raise MirroredPanelError(
+                f"{FLIP_HINT} (the sources turn the wrong way about the phantom's axis: with this phantom that is "
+                "a mirror image, or the phantom lies upside down)")
+        relabel_all(flip[0])
+        fit = _fit_axis(centres_of(ref), g[ref])
+        notes_extra["relabelled"] = "half-turn symmetry (the phantom's axis points against the rotation axis)"
+    if fit is not None and len(model.sym_align) > 1:
+        # views labelled by a fallback follow the nearest reference view, moved about the axis
+        ax = (fit[0], fit[1])
+        for i in good:
+            if i in ref and ref is not good:
+                continue
+            others = [j for j in ref if j != i]
+            if not others:
+                continue
+            j = min(others, key=lambda k: abs(g[k] - g[i]))
+            r = results[i]
+            f = np.flatnonzero(r.status == BB_FOUND)
+            if len(f) < 3:
+                continue
+            Pp = results[j].P @ _motion(ax, g[i] - g[j])
+            d = []
+            for sy in model.sym_align:
+                q = _apply(Pp, model.world[sy.perm[f]])
+                d.append(float(np.median(np.linalg.norm(q - r.uv[f], axis=1))))
+            k = int(np.argmin(d))
+            if k and d[k] < 0.5 * d[0]:
+                sy = model.sym_align[k]
+                _permute(r, sy.perm)
+                r.P = r.P @ np.linalg.inv(model.world_transform(sy))
+                if r.labelling == "marker":
+                    r.labelling = "tracked"
+                notes_extra["relabelled_by_neighbours"] = notes_extra.get("relabelled_by_neighbours", 0) + 1
+    if not model.has_marker and fit is not None:
+        # turns about the axis cannot be seen: take the one nearest the phantom file's pose
+        rots = [sy for sy in model.sym_full if not sy.flips_axis]
+        if len(rots) > 1:
+            target = float(np.radians(model.phantom.pose.tilt_deg[1]))
+            c0 = centres_of(ref)
+            best_k, best_d = 0, np.inf
+            for k, sy in enumerate(rots):
+                S = model.world_transform(sy)
+                f2 = _fit_axis(c0 @ S[:3, :3].T + S[:3, 3], g[ref])
+                if f2 is None:
+                    continue
+                d = abs(float(wrap_angle(_pose_from_axis(model, f2)[1][1] - target)))
+                if d < best_d - 1e-9:
+                    best_k, best_d = k, d
+            if best_k:
+                relabel_all(rots[best_k])
+    centres = centres_of(good)
     fit = _fit_axis(centres, g[good]) if good else None
-    if fit is not None:
-        d_ph = model.phantom.pose.apply_dir(np.array([0.0, 1.0, 0.0]))
-        if fit[1] @ d_ph < 0:
-            flip = [sy for sy in model.sym_full if sy.flips_axis]
-            if not flip:
-                raise MirroredPanelError(
-                    f"{FLIP_HINT} (the sources turn the wrong way about the phantom's axis: with this phantom that is "
-                    "a mirror image, or the phantom lies upside down)")
-            S = model.world_transform(flip[0])
-            for r in results:
-                if r is not None:
-                    _permute(r, flip[0].perm)
-                    if r.P is not None:
-                        r.P = r.P @ np.linalg.inv(S)
-            centres = (centres @ S[:3, :3].T) + S[:3, 3]
-            fit = _fit_axis(centres, g[good])
-            notes_extra["relabelled"] = "half-turn symmetry (the phantom's axis points against the rotation axis)"
-        if not model.has_marker and fit is not None:
-            # labels about the axis cannot be seen: take the turn nearest the phantom file's pose
-            rots = [sy for sy in model.sym_full if not sy.flips_axis]
-            if len(rots) > 1:
-                target = float(np.radians(model.phantom.pose.tilt_deg[1]))
-                best_k, best_d = 0, np.inf
-                for k, sy in enumerate(rots):
-                    S = model.world_transform(sy)
-                    c2 = centres @ S[:3, :3].T + S[:3, 3]
-                    f2 = _fit_axis(c2, g[good])
-                    if f2 is None:
-                        continue
-                    d = abs(float(wrap_angle(_pose_from_axis(model, f2)[1][1] - target)))
-                    if d < best_d - 1e-9:
-                        best_k, best_d = k, d
-                if best_k:
-                    sy = rots[best_k]
-                    S = model.world_transform(sy)
-                    for r in results:
-                        if r is not None:
-                            _permute(r, sy.perm)
-                            if r.P is not None:
-                                r.P = r.P @ np.linalg.inv(S)
-                    centres = centres @ S[:3, :3].T + S[:3, 3]
-                    fit = _fit_axis(centres, g[good])
     # consistency with the neighbours: a view labelled unlike both labelled neighbours is flagged
-    disagree = []
     if fit is not None and len(good) >= 3:
         ax = (fit[0], fit[1])
         for k, i in enumerate(good):
@@ -1364,7 +1394,7 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
                 q = _apply(results[j].P @ _motion(ax, g[i] - g[j]), model.world[f])
                 ds.append(float(np.median(np.linalg.norm(q - results[i].uv[f], axis=1))))
             spacing = _min_symmetric_shift(model, results[i])
-            if ds and min(ds) > 0.5 * spacing and all(d > 0.5 * spacing for d in ds):
+            if ds and all(d > 0.5 * spacing for d in ds):
                 disagree.append(i)
         for i in disagree:
             results[i].reason = ("labels disagree with the neighbouring views (a symmetric labelling; marker "

@@ -286,3 +286,158 @@ def test_settings_and_incomplete_input_raise():
         DetectSettings(window_margin=0.1)
     with pytest.raises(DetectError, match="only 0 of 1"):
         detect_projections([], circular_orbit(1, SMALL), load_phantom("cho24"), "line_integral", None)
+
+
+# ------------------------------------------------------------------------------------------
+# detection without the pose (issue 15): only the phantom file is told, as for a real scan
+# ------------------------------------------------------------------------------------------
+
+def _posed_scan(path, phantom_name, n, det, *, eta=0.0, pose=((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)), flex="linac",
+                arc=360.0, start=0.0, direction=1, i0=1e5, seed=11):
+    """A scan whose phantom lies in ``pose`` and whose panel is rotated by ``eta`` deg in-plane."""
+    ph = load_phantom(phantom_name).with_pose(Pose(*pose))
+    nominal = circular_orbit(n, det, arc_deg=arc, start_deg=start, direction=direction)
+    fm = FlexModel.preset(flex) if flex != "none" else FlexModel(name="none")
+    simulate_scan(path, ph, nominal, fm.set("eta", offset=float(eta)), SimulationSettings(i0=i0, seed=seed))
+    return path
+
+
+def _enough(view_ok, usable) -> bool:
+    """The issue's criterion: >= 98 % of the views usable from the truth are found usable."""
+    return int(np.sum(view_ok & usable)) >= int(np.floor(0.98 * np.sum(usable)))
+
+
+def _usable_from_truth(info, model):
+    """Views where enough BBs are unmerged and wholly on the panel, counted from the truth."""
+    from cbctcal.detect import predict_status
+
+    s = DetectSettings()
+    true = info.truth.orbit
+    ok = []
+    for i in range(len(true)):
+        uv = info.truth.bb_uv[i]
+        from cbctcal.detect import _shadow_radii
+
+        r = _shadow_radii(true[i], info.phantom.world_bbs(), model.diameters)
+        on, merged, _ = predict_status(uv, r, true.detector.shape, s)
+        ok.append(model.rule.usable(on & ~merged, model.labels))
+    return np.array(ok)
+
+
+@pytest.mark.parametrize("eta", [90.0, 180.0])
+def test_any_panel_rotation(tmp_path, eta):
+    p = _posed_scan(tmp_path / "rot.h5", "cho24", 24, SMALL, eta=eta, pose=((5.0, 0.0, -5.0), (0.5, 20.0, 0.0)))
+    det, info = detect_scan(p, phantom=load_phantom("cho24"))  # the pose is not told
+    truth = read_scan_info_truth(p)
+    assert wrong_labels(det.uv, det.status, truth) == 0
+    usable = _usable_from_truth(info_with_truth(p), PhantomModel.from_phantom(load_phantom("cho24")))
+    assert _enough(det.view_ok, usable) and usable.sum() >= 18
+    e = (det.uv - truth)[det.status == BB_FOUND]
+    assert np.sqrt((e ** 2).mean()) < 0.05
+    assert det.notes["start_per_view"]["pose-free"] <= 8 + 2  # the scouts, then tracking
+
+
+def read_scan_info_truth(p):
+    from cbctcal.io import read_scan_info
+
+    return read_scan_info(p).truth.bb_uv
+
+
+def info_with_truth(p):
+    from cbctcal.io import read_scan_info
+
+    return read_scan_info(p)
+
+
+def test_tilted_and_turned_phantom_and_its_pose(tmp_path):
+    """Tilted 8 deg about x and turned 13 deg about its axis, 12 mm off-centre: found, labelled and
+    the pose measured to a small fraction of a degree (the scan's truth is not read by detect)."""
+    pose = ((12.0, -6.0, 8.0), (8.0, 13.0, 0.0))
+    p = _posed_scan(tmp_path / "tilt.h5", "cho24", 36, SMALL, pose=pose, eta=0.7)
+    det, info = detect_scan(p, phantom=load_phantom("cho24"))
+    truth = read_scan_info_truth(p)
+    assert wrong_labels(det.uv, det.status, truth) == 0
+    usable = _usable_from_truth(info_with_truth(p), PhantomModel.from_phantom(load_phantom("cho24")))
+    assert _enough(det.view_ok, usable)
+    ps = det.pose
+    assert abs(ps["tilt_x_deg"] - 8.0) < 0.1 and abs(ps["turn_deg"] - 13.0) < 0.2 and abs(ps["tilt_z_deg"]) < 0.1
+    # the linac flexmap moves the orbit's centre by ~0.5 mm: the offset is the phantom's from it
+    assert np.all(np.abs(np.array(ps["offset_mm"]) - pose[0]) < 1.5)
+    assert all(0 < v < 1.0 for v in ps["offset_std_mm"])
+    # stored in the BB file and printed by the CLI
+    out = tmp_path / "bbs.h5"
+    r = CliRunner().invoke(main, ["detect", str(p), "--phantom", "cho24", "-o", str(out), "--json"])
+    assert r.exit_code == 0, r.output
+    js = json.loads(r.stdout)
+    assert abs(js["phantom_pose"]["turn_deg"] - 13.0) < 0.2
+    bf = read_bbs(out)
+    assert abs(bf.detections.pose["tilt_x_deg"] - 8.0) < 0.1
+    assert bf.detections.view_matrix.shape == (36, 3, 4)
+    i = int(np.flatnonzero(det.view_ok)[0])
+    f = det.status[i] == BB_FOUND
+    X = np.c_[load_phantom("cho24").world_bbs(), np.ones(25)] @ bf.detections.view_matrix[i].T
+    assert np.abs(X[f, :2] / X[f, 2:] - det.uv[i, f]).max() < 0.1  # the matrix reprojects the centres
+
+
+@pytest.mark.parametrize("flip", ["cols", "rows"])
+def test_mirrored_panel_is_refused_with_the_flip_hint(small_scan, tmp_path, flip):
+    bad = tmp_path / "mirror.h5"
+    bad.write_bytes(small_scan.read_bytes())
+    with h5py.File(bad, "a") as f:
+        a = f["projections"][()]
+        f["projections"][...] = a[:, :, ::-1] if flip == "cols" else a[:, ::-1, :]
+    msg = _cli_error(["detect", str(bad), "--phantom", "cho24", "-o", str(tmp_path / "o.h5")])
+    assert "mirrored" in msg and "--flip-cols" in msg and "--flip-rows" in msg
+    assert not (tmp_path / "o.h5").exists()
+
+
+def test_helix_phantom_detected_and_calibrated_end_to_end(tmp_path):
+    """The bundled helix (8 BBs + marker, no rings): any pose, panel rotated, labels right, and
+    calibrate (DLT start + refine) to the truth."""
+    from cbctcal.calibrate import calibrate
+
+    p = _posed_scan(tmp_path / "helix.h5", "example-bblist", 36, SMALL, eta=35.0, flex="carm",
+                    pose=((8.0, 5.0, -6.0), (4.0, 40.0, -3.0)))
+    det, info = detect_scan(p, phantom=load_phantom("example-bblist"))
+    info = info_with_truth(p)
+    assert wrong_labels(det.uv, det.status, info.truth.bb_uv) == 0
+    assert det.view_ok.sum() >= 34
+    r = calibrate(det.uv, det.sigma, det.labels, load_phantom("example-bblist").world_bbs(), info.nominal,
+                  view_ok=det.view_ok, truth_orbit=info.truth.orbit, phantom=info.phantom)
+    assert r.accuracy["reprojection_px"]["rms"] < 0.05
+
+
+def test_blank_first_views_lose_nothing(tmp_path):
+    """Tracking starts from the best view and runs both ways: 20 blank views at the start cost only
+    themselves."""
+    p = _posed_scan(tmp_path / "blank.h5", "cho24", 60, SMALL, pose=((3.0, 0.0, 0.0), (1.0, 7.0, 0.0)))
+    with h5py.File(p, "a") as f:
+        f["projections"][:20] = float(f.attrs.get("i0", 1e5)) if "i0" in f.attrs else 1e5
+    det, info = detect_scan(p, phantom=load_phantom("cho24"))
+    info = info_with_truth(p)
+    assert not det.view_ok[:20].any()
+    assert all("blank" in det.notes["views_not_ok"][str(i)] for i in range(20))
+    usable = _usable_from_truth(info, PhantomModel.from_phantom(load_phantom("cho24")))
+    assert _enough(det.view_ok[20:], usable[20:]) and usable[20:].sum() >= 35
+    assert wrong_labels(det.uv, det.status, info.truth.bb_uv) == 0
+    from cbctcal.calibrate import calibrate
+
+    r = calibrate(det.uv, det.sigma, det.labels, load_phantom("cho24").world_bbs(), info.nominal,
+                  view_ok=det.view_ok, truth_orbit=info.truth.orbit, phantom=info.phantom)
+    from cbctcal.calib.common import FLAG_FAILED, FLAG_FILLED, FLAG_RESIDUAL, FLAG_TOO_FEW
+
+    measured = (r.fits.flags & (FLAG_TOO_FEW | FLAG_FILLED | FLAG_FAILED | FLAG_RESIDUAL)) == 0
+    assert not measured[:20].any() and measured[20:].sum() >= 35
+    assert r.accuracy["reprojection_px"]["rms"] < 0.05
+
+
+def test_carm_short_scan_ccw_with_an_offcentre_tilted_phantom(tmp_path):
+    """A C-arm short scan: 200 deg from gantry 250, counter-clockwise, large flex, the phantom 8 mm
+    off, tilted 1.5 / -1 deg and turned 11 deg, I0 3e4."""
+    p = _posed_scan(tmp_path / "carm.h5", "cho24", 50, SMALL, flex="carm", arc=200.0, start=250.0, direction=-1,
+                    eta=0.8, pose=((8.0, 0.0, 3.0), (1.5, 11.0, -1.0)), i0=3e4)
+    det, info = detect_scan(p, phantom=load_phantom("cho24"))
+    info = info_with_truth(p)
+    assert wrong_labels(det.uv, det.status, info.truth.bb_uv) == 0
+    usable = _usable_from_truth(info, PhantomModel.from_phantom(load_phantom("cho24")))
+    assert _enough(det.view_ok, usable) and usable.sum() >= 40
