@@ -746,7 +746,7 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
                 above += int((block > 1.5 * corr.i0).sum())
             if progress is not None:
                 progress(e - s)
-        if len(zero_frames) == len(stack):
+        if kind == "intensity" and len(zero_frames) == len(stack):  # (zero line integrals: an empty beam)
             raise ImportFormatError(f"every one of the {len(stack)} projections is all zero: nothing was recorded")
         settings["pixels_clipped_negative"] = corr.clipped
         settings["pixels_saturated"] = saturated
@@ -766,7 +766,8 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
                         "less attenuation than they had")
     if zero_frames:
         shown = ", ".join(f"{k} ({stack.index[k][0].path.name})" for k in zero_frames[:5])
-        warnings.append(f"{len(zero_frames)} projections are all zero (dropped frames?): {shown}"
+        what = "" if kind == "intensity" else " line integrals (nothing attenuates)"
+        warnings.append(f"{len(zero_frames)} projections are all zero{what} (dropped frames?): {shown}"
                         + (", ..." if len(zero_frames) > 5 else ""))
     if notes.get("flat_saturated_fraction", 0) > 0.01:
         warnings.append(f"the flat field is saturated: {100 * notes['flat_saturated_fraction']:.2g} % of its pixels "
