@@ -220,6 +220,7 @@ _BLUR_MADDS_PER_S = 2e9
 def check_simulation_fits(orbit: Orbit, settings: SimulationSettings, *, chunk: int = 8) -> None:
     """Refuse, before rendering, a simulation that cannot fit in memory or would run for days.
 
+    A blur wider than the panel (sigma > its larger side) is refused: it would only flatten it.
     Memory: a chunk of views as float64 line integrals and float32 output, plus per worker thread
     the float64 expected counts, blurred counts and noise draw of one view, plus the blur kernel.
     Time: the separable Gaussian blur costs ``2 (2 floor(4 sigma + 0.5) + 1)`` multiply-adds per
@@ -227,6 +228,9 @@ def check_simulation_fits(orbit: Orbit, settings: SimulationSettings, *, chunk: 
     from .validate import check_fits
 
     det = orbit.detector
+    if settings.blur_sigma_px > max(det.n_u, det.n_v):
+        raise SimulationError(f"a blur of {settings.blur_sigma_px:g} px (sigma) is wider than the panel "
+                              f"({det.n_u} x {det.n_v} px): at most {max(det.n_u, det.n_v)} px")
     npix = float(det.n_u) * float(det.n_v)
     threads = max(1, numba.get_num_threads())
     radius = int(4.0 * settings.blur_sigma_px + 0.5) if settings.blur_sigma_px > 0 else 0

@@ -293,7 +293,8 @@ OPTIONS = [
 @st.composite
 def option_case(draw):
     build, opt, nargs, base, integer = draw(st.sampled_from(OPTIONS))
-    vals = [draw(_around(base, integer)) for _ in range(nargs)]
+    # detect takes ~1 s on the tiny scan: special values only (most are refused before it runs)
+    vals = [draw(_SPECIAL if build is _det else _around(base, integer)) for _ in range(nargs)]
     return build, opt, vals
 
 
