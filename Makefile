@@ -8,11 +8,12 @@ DEMO := demo_out
 # the cho24 wire (0.2 mm, at x = z = 14.14 mm) on a fine grid: 0.15 mm voxels
 WIRE_REGION := --size 96 160 96 --voxel 0.15 --center 14.14 0 14.14
 
-.PHONY: demo test bench sample-data experiment clean help
+.PHONY: demo test fuzz bench sample-data experiment clean help
 
 help:
 	@echo "make demo         set up, then run the pipeline on the bundled phantom and print the summary"
 	@echo "make test         set up, then run the test suite"
+	@echo "make fuzz         set up, then run the fuzz suite with 20x its cases (FUZZ_SCALE=20) and print the counts"
 	@echo "make bench        set up, then run the benchmarks (bench/bench_*.py)"
 	@echo "make sample-data  regenerate sample_data/ with cbctcal simulate"
 	@echo "make experiment   set up, then reproduce the paper's single-BB comparison in simulation (a few minutes)"
@@ -26,6 +27,18 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+FUZZ_SCALE ?= 20
+FUZZ_REPORT := $(or $(TMPDIR),/tmp)/cbctcal-fuzz-report.json
+fuzz: $(STAMP)
+	rm -f $(FUZZ_REPORT)
+	CBCTCAL_FUZZ_SCALE=$(FUZZ_SCALE) CBCTCAL_FUZZ_REPORT=$(FUZZ_REPORT) $(BIN)/python -m pytest -q -s \
+		-p no:cacheprovider tests/test_fuzz.py; rc=$$?; \
+	$(BIN)/python -c 'import json; d = json.load(open("$(FUZZ_REPORT)")); \
+		print("fuzz counts: cases %(cases)s, refused (exit 2) %(exit2)s, exit 1 %(exit1)s, ok %(ok)s, " \
+		"tracebacks %(tracebacks)s, signals %(signals)s, oracle failures %(oracle)s" % {k: d.get(k, 0) for k in \
+		("cases", "exit2", "exit1", "ok", "tracebacks", "signals", "oracle")})' || echo "fuzz: no report (the run died: a signal?)"; \
+	exit $$rc
 
 demo: $(STAMP)
 	@mkdir -p $(DEMO)
