@@ -105,7 +105,8 @@ class _Group(click.Group):
                 e.show()
                 sys.exit(EXIT_USER_ERROR)
             click.echo(f"cbctcal: error: {e.format_message()}", err=True)
-            if e.ctx is not None:
+            syntax = not isinstance(e, click.BadParameter) or isinstance(e, click.MissingParameter)
+            if e.ctx is not None and syntax:  # a bad value is the one line; a misspelt command line gets the hint
                 click.echo(f"Try '{e.ctx.command_path} {e.ctx.help_option_names[0]}' for help.", err=True)
             sys.exit(EXIT_USER_ERROR)
         except click.ClickException as e:

@@ -210,9 +210,9 @@ def _mkstemp_beside(t: _Target) -> Path:
             fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=t.real.parent)
     except OSError as e:  # a read-only folder, a full disk: name the output, not the temporary
         if e.errno in _NO_SPACE:
-            raise FormatError(f"{t.path}: no space left on device") from None
+            raise FormatError(f"{_named(t.path)}: no space left on device") from None
         where = tempfile.gettempdir() if t.stream else t.real.parent
-        raise FormatError(f"{t.path}: cannot create a file in {where}: {e.strerror or e}") from None
+        raise FormatError(f"{_named(t.path)}: cannot create a file in {where}: {e.strerror or e}") from None
     os.close(fd)
     return Path(tmp)
 
@@ -238,12 +238,24 @@ def _copy_to_stream(src: Path, dst: Path) -> None:
         os.close(fd)
 
 
+#: Temporary file -> the output it becomes, while :func:`atomic_outputs` holds it (so that a
+#: writer given a temporary, as reconstruct's volume and TIFF written together, names the output).
+_PENDING: dict[str, str] = {}
+
+
+def _named(p) -> str:
+    s = str(p)
+    while s in _PENDING:
+        s = _PENDING[s]
+    return s
+
+
 def _where(e: OSError, tmps: list[Path], targets: list[_Target]) -> str:
     """The output an OSError (raised on a temporary file or a device) is about."""
     for tmp, t in zip(tmps, targets):
         if e.filename is not None and str(e.filename) in (str(tmp), str(t.path)):
-            return str(t.path)
-    return ", ".join(str(t.path) for t in targets)
+            return _named(t.path)
+    return ", ".join(_named(t.path) for t in targets)
 
 
 @contextmanager
@@ -263,6 +275,7 @@ def atomic_outputs(paths: list[str | Path], force: bool) -> Iterator[list[Path]]
         for t in targets:
             with _signals_held():
                 tmps.append(_mkstemp_beside(t))
+                _PENDING[str(tmps[-1])] = str(t.path)
         yield tmps
         umask = os.umask(0)
         os.umask(umask)
@@ -292,6 +305,9 @@ def atomic_outputs(paths: list[str | Path], force: bool) -> Iterator[list[Path]]
         if isinstance(e, OSError) and e.filename is not None and str(e.filename) in map(str, tmps):
             raise FormatError(f"{_where(e, tmps, targets)}: {e.strerror or e}") from None  # not the temporary's name
         raise
+    finally:
+        for tmp in tmps:
+            _PENDING.pop(str(tmp), None)
 
 
 @contextmanager
