@@ -325,10 +325,10 @@ def info(file, as_json, quiet):
 @click.option("--known-distance", nargs=3, type=(int, int, float), default=None, metavar="I J MM",
               help="With --refine-phantom: the scale from the distance between BBs I and J, mm (e.g. measured "
                    "with calipers) instead of the nominal ring separation.")
-@click.option("--max-filled-fraction", default=0.05, show_default=True, type=click.FloatRange(0, 1),
+@click.option("--max-filled-fraction", default=0.05, show_default=True, type=Finite(0, 1),
               help="The calibration is incomplete (exit 1) if more than this fraction of the views had to be "
                    "filled from their neighbours.")
-@click.option("--max-gap", "max_gap_deg", default=10.0, show_default=True, type=click.FloatRange(min=0),
+@click.option("--max-gap", "max_gap_deg", default=10.0, show_default=True, type=Finite(0, 360),
               help="... or if a gantry arc wider than this (deg) has no measured view.")
 @common_options
 @click.pass_context
@@ -922,10 +922,10 @@ def _tolerance_options(f):
 @click.option("--contrast-reference", default="auto", show_default=True,
               help="Denominator of the contrast: 'auto' (the local background, or water if the wire is in air), "
                    "'local', or an attenuation in 1/mm.")
-@click.option("--min-slice-fraction", default=0.5, show_default=True, type=click.FloatRange(0, 1),
+@click.option("--min-slice-fraction", default=0.5, show_default=True, type=Finite(0, 1),
               help="The wire's FWHM, contrast, CNR and MTF are not measured (and fail their tolerances) when "
                    "fitted in fewer than this fraction of the slices it crosses.")
-@click.option("--min-bb-fraction", default=0.5, show_default=True, type=click.FloatRange(0, 1),
+@click.option("--min-bb-fraction", default=0.5, show_default=True, type=Finite(0, 1),
               help="The BB errors and sizes are not measured (and fail) with fewer than this fraction of the "
                    "phantom's BBs found.")
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), default=None,
