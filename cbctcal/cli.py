@@ -266,7 +266,7 @@ def simulate(phantom, views, arc, start_deg, direction, sid, sdd, cols, rows, pi
     with progress_bar(views, "simulate", quiet or as_json) as adv:
         summary = simulate_scan(output, ph, nominal, flex, settings, force=force, progress=adv)
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal simulate -> {output}")
-    for w in summary["warnings"]:
+    for w in ([] if as_json else summary["warnings"]):  # with --json they are in the summary
         click.echo(f"cbctcal: warning: {w}", err=True)
     if not as_json and not quiet:
         from .summary import flexmap_table
@@ -518,7 +518,7 @@ def reconstruct(scan, geometry, size, voxel, center, window, chunk, tiff, output
         summary = reconstruct_to_file(scan, output, geometry=geometry, size=size, voxel=voxel, center=center,
                                       window=window, chunk=chunk, tiff=tiff, force=force, progress=adv)
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal reconstruct -> {output}")
-    for w in summary["warnings"]:
+    for w in ([] if as_json else summary["warnings"]):  # with --json they are in the summary
         click.echo(f"cbctcal: warning: {w}", err=True)
 
 
