@@ -231,7 +231,7 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
         cov = coverage(nom, good, max_filled_fraction=max_filled_fraction, max_gap_deg=max_gap_deg)
         at = cov["largest_gap_between_deg"]
         first = float(np.degrees(nom.param("gantry")[cov["filled_views"][0]]) % 360) if cov["filled_views"] else float("nan")
-        checks.append({"name": f"views_not_measured_{who}", "value": 100 * cov["filled_fraction"],
+        checks.append({"name": f"filled_views_{who}", "value": 100 * cov["filled_fraction"],
                        "tolerance": 100 * max_filled_fraction, "units": "%",
                        "passed": bool(cov["filled_fraction"] <= max_filled_fraction + 1e-12), "gating": True,
                        "at_gantry_deg": first, "views": cov["filled_views"],
@@ -241,9 +241,10 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
                        "at_gantry_deg": float(at[0]) if at else float("nan"),
                        "statistic": f"widest gantry arc without a measured view in the {who} flexmap"})
     failed = [c["name"] for c in checks if c["gating"] and not c["passed"]]
+    coverage_only = bool(failed) and all(n.startswith(("filled_views_", "largest_gap_")) for n in failed)
     summary = {
         "passed": not failed,
-        "verdict": "pass" if not failed else "drift",
+        "verdict": "pass" if not failed else ("incomplete" if coverage_only else "drift"),
         "failed": failed,
         "tolerances": {"mm": tol_mm, "deg": tol_deg},
         "smoothing_deg": smooth_deg,

@@ -109,7 +109,8 @@ def test_3_filled_views_make_an_incomplete_calibration(tiny, tmp_path):
     # compare: a filled view is not measured, never a pass
     c = compare_flexmaps(tmp_path / "full_fm.h5", tmp_path / "fm.h5")
     assert not set(c.views) & set(filled) and not c.passed
-    assert {"views_not_measured_tonight", "largest_gap_tonight"} <= set(c.summary["failed"])
+    assert set(c.summary["failed"]) == {"filled_views_tonight", "largest_gap_tonight"}
+    assert c.summary["verdict"] == "incomplete"
     assert compare_flexmaps(tmp_path / "full_fm.h5", tmp_path / "full_fm.h5").passed
     # report: the verdict holds coverage and residuals (it said PASS on 'usable views >= 1')
     r = run(["report", tmp_path / "fm.h5", "-o", tmp_path / "r.html", "--json"])
