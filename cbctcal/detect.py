@@ -667,15 +667,18 @@ class Alignment:
 
 def refine_alignment(model: PhantomModel, C: np.ndarray, *, pred_uv: np.ndarray | None = None,
                      P: np.ndarray | None = None, gate0: float, settings: DetectSettings,
-                     min_points: int = 7) -> Alignment | None:
+                     min_points: int = 7, shift_search: float = 0.0) -> Alignment | None:
     """Stage 3: labels and a 3x4 matrix from a starting prediction of the alignment BBs' positions
     (``pred_uv``, (Ma, 2), from the pose-free start) or a starting matrix ``P`` (a prediction from a
     neighbouring view). Hungarian matching within a gate, a robust DLT, re-projection, again with
-    tighter gates."""
+    tighter gates. With ``shift_search`` (px) a shift of the prediction up to that far is voted for
+    first (a neighbour's matrix misses a flexing panel's shift more than anything else)."""
     s = settings
     A = model.align
     if P is not None:
         pred_uv = _apply(P, model.world[A])
+        if shift_search > 0:
+            pred_uv = pred_uv + _vote_shift(pred_uv, C, shift_search, gate0)
     if pred_uv is None:
         return None
     gates = (gate0, max(s.gate, 0.5 * gate0), s.gate, 0.75 * s.gate, 0.75 * s.gate)
@@ -701,6 +704,28 @@ def refine_alignment(model: PhantomModel, C: np.ndarray, *, pred_uv: np.ndarray 
         best = Alignment(Pn, idx, c_, float(np.sqrt(np.mean(res ** 2))))
         pred_uv = _apply(Pn, model.world[A])
     return best
+
+
+def _vote_shift(pred: np.ndarray, C: np.ndarray, radius: float, gate: float) -> np.ndarray:
+    """The 2-D shift (px) that brings the most predictions within ``gate`` of a candidate, among
+    the candidate-prediction differences shorter than ``radius``."""
+    ok = np.all(np.isfinite(pred), 1)
+    p = pred[ok]
+    if len(p) == 0 or len(C) == 0:
+        return np.zeros(2)
+    D = (C[None] - p[:, None]).reshape(-1, 2)
+    D = D[np.hypot(D[:, 0], D[:, 1]) <= radius]
+    if len(D) == 0:
+        return np.zeros(2)
+    D = np.vstack([np.zeros((1, 2)), D])
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(C)
+    dist, _ = tree.query(p[None] + D[:, None], distance_upper_bound=0.5 * gate)
+    hit = np.isfinite(dist)
+    score = hit.sum(1) - 0.01 * np.where(hit, dist, 0).sum(1) / max(gate, 1e-9)
+    score[0] += 0.5  # ties go to no shift
+    return D[int(np.argmax(score))]
 
 
 # --------------------------------------------------------------------------------------------
@@ -840,9 +865,10 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
     h = int(math.ceil(ann_out + 1.5))
     n_v, n_u = T.shape
     cu, cv = int(round(p0[0])), int(round(p0[1]))
-    u0, u1, v0, v1 = cu - h, cu + h + 1, cv - h, cv + h + 1
-    if u0 < 0 or v0 < 0 or u1 > n_u or v1 > n_v:
+    hw = int(math.ceil(r_out + 1.5))  # the window itself must be on the panel; the annulus may be cut
+    if cu - hw < 0 or cv - hw < 0 or cu + hw + 1 > n_u or cv + hw + 1 > n_v:
         return bad
+    u0, u1, v0, v1 = max(0, cu - h), min(n_u, cu + h + 1), max(0, cv - h), min(n_v, cv + h + 1)
     t = T[v0:v1, u0:u1]
     uu = np.arange(u0, u1, dtype=float)[None, :]
     vv = np.arange(v0, v1, dtype=float)[:, None]
@@ -1045,8 +1071,10 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
     if predicted is not None and np.all(np.isfinite(predicted)):
         radii = _radii_from_P(predicted, model.world, model.diameters)
         cands = find_candidates(L, model, radii, s, axis_angle_of(predicted))
-        al = refine_alignment(model, cands.uv, P=predicted, gate0=2 * s.gate, settings=s)
-        n_exp = int(predict_status(_apply(predicted, model.world[model.align]), radii[model.align], shape, s)[0].sum())
+        al = refine_alignment(model, cands.uv, P=predicted, gate0=2 * s.gate, settings=s,
+                              shift_search=float(np.clip(0.15 * grid.radius, 10.0, 60.0)))
+        on_p, merged_p, _ = predict_status(_apply(predicted, model.world[model.align]), radii[model.align], shape, s)
+        n_exp = int(np.sum(on_p & ~merged_p))
         if al is not None and al.n < max(7, 0.6 * n_exp):
             al = None
         start = "predicted"
@@ -1093,9 +1121,45 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
         status[j] = BB_FOUND
     if len(good) >= 6 and _thick(model.world[good]):
         P = _dlt(model.world[good], uv[good])
+    why = _not_a_camera(P, view)
+    if why:
+        # a DLT bends to fit a few wrong labels; a real panel's camera has no skew, square pixels
+        # and a focal length near the nominal SDD / pitch: these labels are not to be trusted
+        status[good] = BB_REJECTED
+        uv[good], sig[good] = np.nan, np.nan
+        rejects["view's fit is not a physical camera"] = rejects.get("view's fit is not a physical camera", 0) + len(good)
+        return fail(f"the fitted projection is not a physical camera ({why}): labels not trusted", None,
+                    len(cands.uv), start)
     reason = model.rule.why_not(status == BB_FOUND, model.labels) if model.rule is not None else ""
     extra = max(0, len(cands.uv) - len(good))
     return ViewResult(uv, sig, status, labelling, reason, rejects, extra, P, start, len(cands.uv))
+
+
+def _intrinsics(P: np.ndarray) -> tuple[float, float, float]:
+    """(mean focal length px, skew / focal length, focal-length ratio u / v) of a 3x4 matrix."""
+    from .geometry import rq3
+
+    k, _ = rq3(P[:, :3])
+    k = k / k[2, 2]
+    fu, fv = abs(k[0, 0]), abs(k[1, 1])
+    f = math.sqrt(fu * fv)
+    return f, abs(k[0, 1]) / f, fu / fv
+
+
+def _not_a_camera(P: np.ndarray, view: Orbit, tol: float = 0.03, f_range: tuple[float, float] = (0.6, 1.6)) -> str:
+    """"" when ``P`` is (nearly) a camera of the 9-parameter model with the nominal view's pixels,
+    else what is wrong: skew, unequal focal lengths or a focal length far from the nominal's."""
+    if P is None or not np.all(np.isfinite(P)):
+        return "no matrix"
+    f, skew, ratio = _intrinsics(P)
+    f0, _, ratio0 = _intrinsics(view.matrices()[0])
+    if skew > tol:
+        return f"skew {skew:.3f}"
+    if abs(ratio / ratio0 - 1) > tol:
+        return f"focal lengths u/v {ratio / ratio0:.3f}"
+    if not f_range[0] <= f / f0 <= f_range[1]:
+        return f"focal length {f / f0:.2f} x the nominal"
+    return ""
 
 
 # --------------------------------------------------------------------------------------------
@@ -1293,9 +1357,17 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
         done.append(best)
         if progress is not None:
             progress(1)
-        sweep(list(range(best + 1, N)), best)
-        refit_axis()
-        sweep(list(range(best - 1, -1, -1)), best)
+        step = abs(float(np.median(np.diff(g)))) if N > 1 else 0.0
+        closed = N > 2 and abs(abs(g[-1] - g[0]) + step - 2 * np.pi) < 0.5 * step + 1e-9
+        if closed:  # a full circle: the last view neighbours the first; each way covers half of it
+            half = (N - 1) // 2
+            sweep([(best + k) % N for k in range(1, N - half)], best)
+            refit_axis()
+            sweep([(best - k) % N for k in range(1, half + 1)], best)
+        else:
+            sweep(list(range(best + 1, N)), best)
+            refit_axis()
+            sweep(list(range(best - 1, -1, -1)), best)
     refit_axis()
 
     # ---- over the scan: axis, sense, symmetry, consistency, pose ------------------------------
@@ -1343,7 +1415,7 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
             others = [j for j in ref if j != i]
             if not others:
                 continue
-            j = min(others, key=lambda k: abs(g[k] - g[i]))
+            j = min(others, key=lambda k: abs(float(wrap_angle(g[k] - g[i]))))
             r = results[i]
             f = np.flatnonzero(r.status == BB_FOUND)
             if len(f) < 3:
@@ -1380,26 +1452,39 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
                 relabel_all(rots[best_k])
     centres = centres_of(good)
     fit = _fit_axis(centres, g[good]) if good else None
-    # consistency with the neighbours: a view labelled unlike both labelled neighbours is flagged
-    if fit is not None and len(good) >= 3:
+    # consistency with the neighbours: a view whose BBs fit a symmetric relabelling of the neighbours'
+    # prediction much better than its own labels is flagged
+    if fit is not None and len(good) >= 3 and len(model.sym_align) > 1:
         ax = (fit[0], fit[1])
         for k, i in enumerate(good):
             nb = [good[k - 1]] if k > 0 else []
             nb += [good[k + 1]] if k + 1 < len(good) else []
-            f = results[i].status == BB_FOUND
-            if f.sum() < 3:
+            f = np.flatnonzero(results[i].status == BB_FOUND)
+            if len(f) < 3 or not nb:
                 continue
-            ds = []
+            votes = []
             for j in nb:
-                q = _apply(results[j].P @ _motion(ax, g[i] - g[j]), model.world[f])
-                ds.append(float(np.median(np.linalg.norm(q - results[i].uv[f], axis=1))))
-            spacing = _min_symmetric_shift(model, results[i])
-            if ds and all(d > 0.5 * spacing for d in ds):
+                Pp = results[j].P @ _motion(ax, g[i] - g[j])
+                d = [float(np.median(np.linalg.norm(_apply(Pp, model.world[sy.perm[f]]) - results[i].uv[f], axis=1)))
+                     for sy in model.sym_align]
+                kk = int(np.argmin(d))
+                votes.append(kk != 0 and d[kk] < 0.5 * d[0])
+            if all(votes):
                 disagree.append(i)
         for i in disagree:
             results[i].reason = ("labels disagree with the neighbouring views (a symmetric labelling; marker "
                                  "misread or the nominal angles are wrong)")
     pose = _pose_report(model, centres, g[good]) if fit is not None else None
+    # a view too poor to calibrate cannot check its own labels (few BBs, a loose fit, perhaps a
+    # marker hidden): its BBs are not reported as found
+    key = "in a view too poor to calibrate (labels not verified)"
+    for r in results:
+        if r is not None and r.reason:
+            f = r.status == BB_FOUND
+            if f.any():
+                r.rejects[key] = r.rejects.get(key, 0) + int(f.sum())
+                r.status[f] = BB_REJECTED
+                r.uv[f], r.sigma[f] = np.nan, np.nan
 
     # ---- mirrored panel of a chiral phantom: nothing aligns, its mirror image does -----------
     n_ok = sum(1 for r in results if r is not None and r.P is not None and not r.reason)
@@ -1434,7 +1519,7 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
             # no alignment: what the nearest aligned view (moved by the gantry step), else the nominal
             # geometry, puts off the panel is 'outside'; the rest stays 'not found'
             if aligned:
-                j = min(aligned, key=lambda k: abs(g[k] - g[i]))
+                j = min(aligned, key=lambda k: abs(float(wrap_angle(g[k] - g[i]))))
                 Pg = results[j].P @ _motion(ax, g[i] - g[j])
             else:
                 Pg = nominal.matrices()[i]
@@ -1478,19 +1563,6 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
         **notes_extra,
     }
     return BBDetections(uv, sig, status, model.labels.copy(), view_ok, labelling, notes, view_matrix=mats, pose=pose)
-
-
-def _min_symmetric_shift(model: PhantomModel, r: ViewResult) -> float:
-    """Smallest image distance (median over the found BBs) between this view's labelling and a
-    symmetric one: how far a wrong labelling would put the BBs."""
-    f = r.status == BB_FOUND
-    if len(model.sym_full) == 1 or r.P is None:
-        return 20.0 if len(model.sym_full) == 1 else np.inf
-    best = np.inf
-    for sy in model.sym_full[1:]:
-        q = _apply(_relabel_P(model, r.P, sy), model.world[f])
-        best = min(best, float(np.median(np.linalg.norm(q - r.uv[f], axis=1))))
-    return best
 
 
 def detect_scan(scan: ScanInfo | str, *, phantom: Phantom | None = None, settings: DetectSettings | None = None,
