@@ -20,6 +20,7 @@ from .calib.common import (BAD_FLAGS, FLAG_FAILED, FLAG_FALLBACK, FLAG_FILLED, F
                            Observations, ViewFits, check_observations, fill_from_neighbours, flag_words,
                            residual_stats, unwrap_gantry)
 from .geometry import Orbit
+from .phantom import DEFAULT_FABRICATION_TOLERANCE_MM
 
 METHODS = ("refine", "cho", "dlt", "smooth", "single-bb")
 
@@ -94,9 +95,13 @@ class CalibrationResult:
                                                       "sigma_median_after_px") if k in d}
         if "phantom_refinement" in self.details:
             d = self.details["phantom_refinement"]
-            out["phantom_refinement"] = {k: d[k] for k in ("gauge", "bb_shift_rms_mm", "bb_std_median_mm",
+            out["phantom_refinement"] = {k: d[k] for k in ("decision", "why", "fabrication_tolerance_mm", "gauge",
+                                                            "bb_shift_rms_mm", "bb_std_median_mm",
                                                             "excluded_observations", "bbs_not_fitting",
-                                                            "views_not_fitting")}
+                                                            "views_not_fitting", "bbs_unseen", "warnings")
+                                         if k in d}
+            if "drawing_test" in d:
+                out["phantom_refinement"]["drawing_test"] = {k: d["drawing_test"][k] for k in ("chi2", "dof", "p_value")}
         if self.accuracy is not None:
             a = self.accuracy
             out["vs_truth"] = {k: v["rms"] for k, v in a.items() if isinstance(v, dict) and "rms" in v}
@@ -315,8 +320,9 @@ def calibrate(*args, **kwargs) -> CalibrationResult:
 def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refine", view_ok=None,
               phantom=None, truth_orbit: Orbit | None = None, bb: int | None = None, robust: bool = True,
               max_rms_px: float = 1.0, max_chi2_dof: float = 25.0, min_per_ring: int | None = None,
-              smooth_options: dict | None = None, progress=None, refine_phantom: bool = False,
-              known_distance=None, subpixel_bias: bool = True) -> CalibrationResult:
+              smooth_options: dict | None = None, progress=None, refine_phantom: bool | str = False,
+              known_distance=None, subpixel_bias: bool = True,
+              fabrication_tolerance: float | None = None) -> CalibrationResult:
     """Calibrate every view.
 
     Parameters
@@ -333,7 +339,12 @@ def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refi
     refine_phantom : (refine, smooth) also estimate the BB positions jointly with every view
         (:func:`cbctcal.calib.bundle.bundle_adjust`), the gauge fixed by the nominal phantom's
         centroid and orientation and one known distance: the ring separation, or
-        ``known_distance = (i, j, mm)``. The result's ``phantom_measured`` holds the BBs.
+        ``known_distance = (i, j, mm)``, and the drawing as a prior of the phantom's fabrication
+        tolerance. The result's ``phantom_measured`` holds the BBs. ``"auto"``: first test the
+        drawing against the data (:func:`cbctcal.calib.bundle.drawing_test`) and keep it (plain
+        refine) when they are consistent; ``details.phantom_refinement`` says which and why.
+    fabrication_tolerance : the prior's standard deviation per BB coordinate, mm (default: the
+        phantom file's ``fabrication_tolerance_mm``, else 0.05; ``inf``: no prior).
     subpixel_bias : (refine, smooth) measure the detected centres' sub-pixel phase bias from the
         fit's residuals, remove it and refit (:mod:`cbctcal.calib.phase`); ``details.subpixel_bias``
         reports it. Nothing changes where the data show no significant bias.
@@ -342,6 +353,12 @@ def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refi
 
     if method not in METHODS:
         raise CalibrationError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    if refine_phantom not in (False, True, "auto"):
+        raise CalibrationError(f"refine_phantom must be True, False or 'auto', got {refine_phantom!r}")
+    if fabrication_tolerance is not None and not (fabrication_tolerance >= 0):
+        raise CalibrationError(f"the fabrication tolerance must be >= 0 mm (or inf), got {fabrication_tolerance}")
+    if fabrication_tolerance is not None and not refine_phantom:
+        raise CalibrationError("--fabrication-tolerance is the prior of --refine-phantom; give both")
     if refine_phantom and method not in ("refine", "smooth"):
         raise CalibrationError(f"--refine-phantom works with --method refine or smooth, not {method}")
     if known_distance is not None and not refine_phantom:
@@ -368,7 +385,10 @@ def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refi
         if "refine_starts" in fits.info:
             details["refine_starts"] = fits.info["refine_starts"]
         if refine_phantom:
-            measured = _refine_phantom(obs, fits, known_distance, robust, details, subpixel_bias)
+            tol = fabrication_tolerance if fabrication_tolerance is not None else (
+                phantom.fabrication_tolerance_mm if phantom is not None else DEFAULT_FABRICATION_TOLERANCE_MM)
+            measured = _refine_phantom(obs, fits, known_distance, robust, details, subpixel_bias, tol,
+                                       auto=refine_phantom == "auto")
         elif subpixel_bias and method in ("refine", "smooth"):  # the closed forms take the centres as given
             details["subpixel_bias"] = _subpixel_bias(obs, fits, robust)
         good = _finish(obs, fits, max_rms_px, max_chi2_dof)
@@ -431,18 +451,31 @@ def _subpixel_bias(obs: Observations, fits: ViewFits, robust: bool) -> dict:
     return self_calibrate(obs, state(), refit)
 
 
+#: Significance level of the drawing test below which ``refine_phantom="auto"`` refines.
+DRAWING_TEST_ALPHA = 0.01
+
+
 def _refine_phantom(obs: Observations, fits: ViewFits, known_distance, robust: bool, details: dict,
-                    subpixel_bias: bool = True) -> dict:
-    """Joint bundle adjustment after the per-view fits (and the phase-bias self-calibration on the
-    joint fit's residuals, each correction followed by a new joint fit with the same gauge); updates
-    ``fits`` and ``obs`` in place."""
+                    subpixel_bias: bool = True, tolerance_mm: float | None = DEFAULT_FABRICATION_TOLERANCE_MM,
+                    *, auto: bool = False, alpha: float = DRAWING_TEST_ALPHA) -> dict | None:
+    """Joint bundle adjustment after the per-view fits, the drawing a prior of ``tolerance_mm`` (and
+    the phase-bias self-calibration on the joint fit's residuals, each correction followed by a new
+    joint fit with the same gauge); updates ``fits`` and ``obs`` in place.
+
+    ``auto``: when the drawing test's p-value (:func:`cbctcal.calib.bundle.drawing_test`) is at least
+    ``alpha`` the joint fit is discarded and the drawing kept: ``fits`` and ``obs`` are as plain
+    refine leaves them and None is returned. ``details["phantom_refinement"]`` says which and why.
+    """
+    import copy
+
     from .calib.bundle import bundle_adjust
     from .calib.common import FLAG_OUTLIERS
 
+    before = (copy.deepcopy(obs), copy.deepcopy(fits)) if auto else None
     ok = obs.usable & np.all(np.isfinite(fits.params), 1) & ((fits.flags & FLAG_FAILED) == 0)
     p0 = np.where(ok[:, None], fits.params, obs.nominal.params)
     nominal_points = obs.points.copy()
-    b = bundle_adjust(obs, p0, ok, known_distance=known_distance, robust=robust)
+    b = bundle_adjust(obs, p0, ok, known_distance=known_distance, robust=robust, tolerance_mm=tolerance_mm)
     if subpixel_bias:
         from .calib.phase import self_calibrate
 
@@ -452,20 +485,44 @@ def _refine_phantom(obs: Observations, fits: ViewFits, known_distance, robust: b
 
         def refit(o):
             o.points = last[0].points  # start from the measured BBs
-            last[0] = bundle_adjust(o, last[0].params, ok, gauge=gauge, robust=robust)
+            last[0] = bundle_adjust(o, last[0].params, ok, gauge=gauge, robust=robust, tolerance_mm=tolerance_mm)
             return last[0].params[views], views, last[0].points, (o.mask & ~last[0].excluded)[views]
 
         details["subpixel_bias"] = self_calibrate(obs, (b.params[views], views, b.points,
                                                         (obs.mask & ~b.excluded)[views]), refit)
         b = last[0]
+    test = b.info["drawing_test"]
+    unseen = b.report["bbs_unseen"]
+    warnings = []
+    if unseen:
+        warnings.append("BB" + ("s " if len(unseen) > 1 else " ") + ", ".join(
+            f"{u['bb']} (ring {u['label'][0]}, index {u['label'][1]}; {u['views']} views)" for u in unseen)
+            + f" not seen in {b.info['min_views_per_bb']} or more calibrated views: left at the drawing")
+    verdict = (f"drawing test chi2 {test['chi2']:.1f} on {test['dof']} degrees of freedom, p = {test['p_value']:.3g}"
+               f" ({'>=' if test['p_value'] >= alpha else '<'} {alpha:g})")
+    keep = auto and test["p_value"] >= alpha
+    rep = {"decision": "kept the drawing" if keep else "refined",
+           "why": (f"the BBs are where the drawing puts them, within the data's uncertainty: {verdict}" if keep else
+                   f"the data show BBs off the drawing: {verdict}" if auto else
+                   f"--refine-phantom asked for it ({verdict})"),
+           "mode": "auto" if auto else "always", "drawing_test": test,
+           "fabrication_tolerance_mm": b.info["prior"]["fabrication_tolerance_mm"], "gauge": b.gauge.describe(),
+           "bbs_unseen": unseen, "warnings": warnings}
+    if keep:
+        for live, saved in zip((obs, fits), before):
+            live.__dict__.update(saved.__dict__)
+        if subpixel_bias:
+            details["subpixel_bias"] = _subpixel_bias(obs, fits, robust)
+        details["phantom_refinement"] = rep
+        return None
     fits.params = np.where(ok[:, None], b.params, fits.params)
     fits.set_covariance(b.view_cov, ok)
     # later steps (residuals, smooth) see the measured phantom and not the excluded observations
     obs.points = b.points
     obs.mask = obs.mask & ~b.excluded
     fits.flags[b.excluded.any(1)] |= FLAG_OUTLIERS
-    details["phantom_refinement"] = {"gauge": b.gauge.describe(), **b.report, "optimiser": b.info,
-                                     "bb_std_median_mm": float(np.median(b.points_std)),
+    details["phantom_refinement"] = {**rep, **b.report, "optimiser": b.info,
+                                     "bb_std_median_mm": float(np.nanmedian(b.points_std)),
                                      "bb_shift_rms_mm": float(np.sqrt(np.mean(np.sum((b.points - nominal_points) ** 2, 1))))}
     return {"points": b.points, "cov": b.points_cov, "cov_full": b.points_cov_full, "std": b.points_std, "nominal_points": nominal_points,
             "gauge": b.gauge.describe(), "report": b.report, "labels": obs.labels.copy(),

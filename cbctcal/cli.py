@@ -318,10 +318,16 @@ def info(file, as_json, quiet):
 @click.option("--phantom", default=None,
               help="Phantom by name or .json path instead of the one in the BB file (e.g. one measured by "
                    "`cbctcal phantom measure`); same BBs and labels.")
-@click.option("--refine-phantom", is_flag=True,
+@click.option("--refine-phantom", type=click.Choice(["always", "auto"]), is_flag=False, flag_value="always",
+              default=None, metavar="[auto]",
               help="Also measure the phantom: joint bundle adjustment of every view and the 3-D BB positions "
                    "(gauge: the phantom's centroid and orientation, scale from the ring separation or "
-                   "--known-distance). For home-made or knocked phantoms. See docs/CALIBRATE.md.")
+                   "--known-distance), the drawing a prior of its fabrication tolerance. '--refine-phantom auto': "
+                   "test the drawing against the data first (chi-square, p-value) and keep it when they agree. "
+                   "For home-made or knocked phantoms. See docs/CALIBRATE.md.")
+@click.option("--fabrication-tolerance", type=click.FloatRange(min=0), default=None, metavar="MM",
+              help="With --refine-phantom: how far a BB may be from the drawing, one sigma per coordinate, mm "
+                   "(default: the phantom file's fabrication_tolerance_mm, else 0.05; inf: no prior).")
 @click.option("--known-distance", nargs=3, type=(int, int, float), default=None, metavar="I J MM",
               help="With --refine-phantom: the scale from the distance between BBs I and J, mm (e.g. measured "
                    "with calipers) instead of the nominal ring separation.")
@@ -333,7 +339,7 @@ def info(file, as_json, quiet):
 @common_options
 @click.pass_context
 def calibrate(ctx, bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bias, phantom, refine_phantom,
-              known_distance, max_filled_fraction, max_gap_deg, output, force, quiet, as_json):
+              fabrication_tolerance, known_distance, max_filled_fraction, max_gap_deg, output, force, quiet, as_json):
     """Turn labelled BB positions (from `cbctcal detect`) into the 9-DOF geometry of every view.
 
     Writes a cbctcal-flexmap file: the calibrated orbit (RTK parameters, physical form, 3x4
@@ -361,9 +367,12 @@ def calibrate(ctx, bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bi
     if phantom:
         extra["phantom"] = load_phantom(phantom)
     if refine_phantom:
-        extra.update(refine_phantom=True, known_distance=known_distance)
+        extra.update(refine_phantom=True if refine_phantom == "always" else "auto", known_distance=known_distance,
+                     fabrication_tolerance=fabrication_tolerance)
     elif known_distance is not None:
         raise CbctcalError("--known-distance needs --refine-phantom")
+    elif fabrication_tolerance is not None:
+        raise CbctcalError("--fabrication-tolerance is the prior of --refine-phantom; give both")
     bf = read_bbs(bbs)
     with progress_bar(bf.detections.uv.shape[0], f"calibrate ({method})", quiet or as_json) as adv:
         res, head = calibrate_file(bbs, output, bbfile=bf, method=method, force=force, bb=bb,
@@ -373,6 +382,8 @@ def calibrate(ctx, bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bi
     report(head, as_json=as_json, quiet=quiet, title=f"cbctcal calibrate ({method}) -> {output}")
     if not as_json and not quiet:
         _calibration_table(res)
+    for w in head.get("phantom_refinement", {}).get("warnings", []):  # one line each (a BB never seen)
+        click.echo(f"cbctcal: warning: {w}", err=True)
     cov = res.details["coverage"]
     if not cov["complete"]:
         click.echo(f"cbctcal: warning: calibration incomplete: {cov['why_incomplete']}; {output} is written, "

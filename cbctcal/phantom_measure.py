@@ -44,6 +44,7 @@ class Measurement:
     gauge: str
     report: dict
     correlated: bool
+    prior: np.ndarray | None = None  # (3M, 3M) 1/mm^2: the drawing's prior information in ``cov`` (None: none)
 
 
 def read_measurement(flexmap_path) -> Measurement:
@@ -75,8 +76,25 @@ def measurement(mp: dict, base: Phantom, name: str = "") -> Measurement:
         full = block_diag(*np.asarray(mp["cov"], float))
     c4 = np.asarray(full, float).reshape(m, 3, m, 3)
     cov = np.einsum("ji,ajbk,kl->aibl", rot, c4, rot).reshape(3 * m, 3 * m)
-    return Measurement(name, base, to_ph(mp["points"]), 0.5 * (cov + cov.T), to_ph(mp["nominal_points"]),
-                       str(mp.get("gauge", "")), mp.get("report", {}), correlated)
+    pts, nom = to_ph(mp["points"]), to_ph(mp["nominal_points"])
+    return Measurement(name, base, pts, 0.5 * (cov + cov.T), nom, str(mp.get("gauge", "")), mp.get("report", {}),
+                       correlated, _prior_information(mp.get("report", {}), nom, pts))
+
+
+def _prior_information(report: dict, nominal: np.ndarray, points: np.ndarray) -> np.ndarray | None:
+    """The information (3M, 3M) of the drawing's fabrication-tolerance prior that the joint fit
+    added (``report["prior"]``; :class:`cbctcal.calib.bundle.ShapePrior`), at the measured BBs;
+    None when the fit had none. Held BBs (never seen) are left out: their positions are the drawing's."""
+    from .calib.bundle import ShapePrior
+
+    pr = report.get("prior") or {}
+    tol = pr.get("fabrication_tolerance_mm")
+    if tol is None:
+        return None
+    fixed = np.zeros(len(nominal), bool)
+    fixed[[int(b) for b in pr.get("bbs_held_at_drawing", [])]] = True
+    sp = ShapePrior(nominal, float(tol), fixed)
+    return sp.information(points) - ShapePrior(nominal, None, fixed).information(points)
 
 
 def pool_measurements(ms: list[Measurement], *, tol_mm: float = 0.05, k_sigma: float = 4.0):
@@ -111,13 +129,18 @@ def pool_measurements(ms: list[Measurement], *, tol_mm: float = 0.05, k_sigma: f
             raise PhantomMeasureError(f"{mk.path} holds no joint BB covariance (a flexmap from an older cbctcal): "
                                       "calibrate its BB file again with --refine-phantom to pool it")
     m = first.base.n_bbs
-    # information form
+    # information form. Each scan's measurement carries the drawing's prior (the fabrication
+    # tolerance, ``Measurement.prior``): it is one piece of knowledge, counted once - each scan's
+    # is taken out of its information (and of its mean), the first scan's put back.
     info = np.zeros((3 * m, 3 * m))
     rhs = np.zeros(3 * m)
     for mk in ms:
         ik = scaled_pinv(mk.cov, 1e-13)
         info += ik
         rhs += ik @ mk.points.ravel()
+        if mk.prior is not None and mk is not first:
+            info -= mk.prior
+            rhs -= mk.prior @ mk.nominal.ravel()
     cov = scaled_pinv(info, 1e-13)
     cov = 0.5 * (cov + cov.T)
     pts = (cov @ rhs).reshape(m, 3)

@@ -205,10 +205,10 @@ def test_refine_phantom_bad_input():
         calibrate(uv, sig, LAB, X0, nom, method="cho", refine_phantom=True)
     with pytest.raises(CalibrationError, match="give both"):
         calibrate(uv, sig, LAB, X0, nom, known_distance=(0, 1, 50.0))
-    uv2 = uv.copy()
-    uv2[:, 7] = np.nan  # a BB never seen cannot be measured
-    with pytest.raises(CalibrationError, match="BB 7"):
-        calibrate(uv2, sig, LAB, X0, nom, refine_phantom=True)
+    with pytest.raises(CalibrationError, match="'auto'"):
+        calibrate(uv, sig, LAB, X0, nom, refine_phantom="yes")
+    with pytest.raises(CalibrationError, match=">= 0"):
+        calibrate(uv, sig, LAB, X0, nom, refine_phantom=True, fabrication_tolerance=-0.1)
 
 
 # -- files and CLI ----------------------------------------------------------------------------
@@ -246,7 +246,7 @@ def test_cli_refine_phantom_measure_and_diff(tmp_path):
     assert r.exit_code == 0, r.output
     head = json.loads(r.output)
     assert head["phantom_refinement"]["bb_shift_rms_mm"] > 0.1
-    assert head["phantom_bbs_vs_truth_rms_mm"]["similarity"] < 0.01
+    assert head["phantom_bbs_vs_truth_rms_mm"]["similarity"] < 0.012  # 36 views; the prior pulls ~5 %
     fm = read_flexmap(flex)
     assert fm.measured_phantom is not None and fm.measured_phantom["std"].shape == (25, 3)
     assert fm.phantom.name == "cho24"
@@ -255,7 +255,7 @@ def test_cli_refine_phantom_measure_and_diff(tmp_path):
     assert r.exit_code == 0, r.output
     ph = load_phantom(mine)  # a phantom file like any other
     assert ph.n_bbs == 25 and np.array_equal(ph.bb_labels, LAB)
-    assert np.sqrt(np.mean(np.sum((ph.world_bbs() - in_gauge(xt)) ** 2, 1))) < 0.01
+    assert np.sqrt(np.mean(np.sum((ph.world_bbs() - in_gauge(xt)) ** 2, 1))) < 0.012
     d = json.loads(mine.read_text())
     assert all(len(b["std_mm"]) == 3 and max(b["std_mm"]) < 0.01 for b in d["bbs"])
     # the measured phantom serves a later scan: residuals at the noise without refining again
@@ -405,3 +405,137 @@ def test_cli_end_to_end_with_a_displaced_phantom(tmp_path):
     assert run.invoke(main, ["phantom", "measure", str(flex_f), "-o", str(mine)]).exit_code == 0
     err = load_phantom(mine).bb_positions - in_gauge(xt)
     assert np.sqrt(np.mean(np.sum(err ** 2, 1))) < 0.03  # 24 views of a 320^2 panel
+
+
+# -- the fabrication-tolerance prior, the drawing test, auto, unseen BBs (issue 16) -------------
+
+def test_prior_pulls_towards_the_drawing_as_a_gaussian_prior_does():
+    """A prior of 0.02 mm on a phantom 0.2 mm off (24 views: weak modes of ~0.02 mm) pulls the fit
+    towards the drawing along those modes as a Gaussian prior does: the data-alone estimate is
+    ``d = s + C P s`` (C the data-alone covariance, P the prior's information, s the shift fitted
+    with the prior) to first order - the undoing the drawing test relies on; with an infinite
+    tolerance the fit is the data-alone one; with 0 the drawing is exact."""
+    from cbctcal.calib.bundle import GAUGE_WEIGHT, ShapePrior, _covariance, _Problem, bundle_adjust
+    from cbctcal.calib.common import check_observations
+
+    xt = displaced(seed=21)
+    nom, true, uv, sig = scan(xt, n=24, seed=4)
+    obs = check_observations(uv, sig, LAB, X0, nom)
+    ok = np.ones(24, bool)
+    free = bundle_adjust(obs, true.params, ok, tolerance_mm=np.inf, robust=False)
+    tight = bundle_adjust(obs, true.params, ok, tolerance_mm=0.02, robust=False)
+    s_free, s_tight = (free.points - X0).ravel(), (tight.points - X0).ravel()
+    pull = np.abs(s_tight - s_free).max()
+    assert pull > 0.02 and np.sqrt(np.mean(s_tight ** 2)) < np.sqrt(np.mean(s_free ** 2))  # pulled in
+    prob = _Problem(obs, np.arange(24), obs.mask, tight.gauge, GAUGE_WEIGHT)
+    c = _covariance(prob, np.concatenate([tight.params.ravel(), tight.points.ravel()])).points
+    undone = s_tight + c @ (ShapePrior(X0, 0.02, np.zeros(25, bool)).information(tight.points) @ s_tight)
+    assert np.abs(undone - s_free).max() < 0.2 * pull  # measured 0.13 (0.05 at 0.05 mm)
+    t = tight.info["drawing_test"]
+    assert abs(t["data_shift_rms_mm"] - np.sqrt(np.mean(np.sum(undone.reshape(-1, 3) ** 2, 1)))) < 1e-9
+    # the gauge holds exactly with the prior (it is blind to the similarity the gauge fixes)
+    assert np.abs(tight.info["gauge_residuals"]).max() < 1e-9
+    # tolerance 0: the drawing is exact, the BBs stay
+    exact = bundle_adjust(obs, true.params, ok, tolerance_mm=0.0, robust=False)
+    assert np.abs(exact.points - X0).max() < 1e-5
+
+
+@pytest.fixture(scope="module")
+def perfect_and_off():
+    """A perfect phantom and one 0.2 mm off, 48 views, Gaussian centre noise at the stated sigma."""
+    out = {}
+    for name, xt in (("perfect", X0), ("off", displaced(seed=23))):
+        nom, true, uv, sig = scan(xt, n=48, seed=12)
+        out[name] = (xt, nom, true, uv, sig, calibrate(uv, sig, LAB, X0, nom, refine_phantom="auto", truth_orbit=true))
+    return out
+
+
+def test_auto_keeps_a_drawing_the_data_agree_with(perfect_and_off):
+    xt, nom, true, uv, sig, r = perfect_and_off["perfect"]
+    d = r.details["phantom_refinement"]
+    assert d["decision"] == "kept the drawing" and "p = " in d["why"]
+    t = d["drawing_test"]
+    assert t["dof"] == 3 * 25 - 7 and t["p_value"] >= 0.01
+    assert r.phantom_measured is None
+    plain = calibrate(uv, sig, LAB, X0, nom, truth_orbit=true)
+    assert np.allclose(r.orbit.params, plain.orbit.params, atol=1e-9, rtol=0)  # it *is* plain refine
+    head = r.headline()["phantom_refinement"]
+    assert head["decision"] == "kept the drawing" and head["drawing_test"]["dof"] == 68
+    # over noise realisations the statistic follows its chi-square (mean = dof): the test is calibrated
+    stats = []
+    for seed in (31, 32, 33):
+        nom_, true_, uv_, sig_ = scan(X0, n=48, seed=seed)
+        rr = calibrate(uv_, sig_, LAB, X0, nom_, refine_phantom=True)
+        stats.append(rr.details["phantom_refinement"]["drawing_test"]["chi2"])
+    assert 68 - 3 * 11.7 < np.mean(stats) < 68 + 3 * 11.7 / np.sqrt(3) * 1.5, stats
+
+
+def test_auto_refines_a_phantom_off_its_drawing(perfect_and_off):
+    xt, nom, true, uv, sig, r = perfect_and_off["off"]
+    d = r.details["phantom_refinement"]
+    assert d["decision"] == "refined" and d["drawing_test"]["p_value"] < 1e-6
+    assert "off the drawing" in d["why"]
+    assert r.phantom_measured is not None
+    err = np.linalg.norm(r.phantom_measured["points"] - in_gauge(xt), axis=1)
+    assert np.sqrt(np.mean(err ** 2)) < 0.02  # (48 views: the prior's pull on the weak modes is ~6 %)
+    plain = calibrate(uv, sig, LAB, X0, nom, truth_orbit=true, max_chi2_dof=np.inf, max_rms_px=np.inf)
+    assert r.accuracy["reprojection_px"]["rms"] * 2 < plain.accuracy["reprojection_px"]["rms"]
+
+
+def test_a_bb_never_seen_is_left_at_its_drawing_with_one_warning(tmp_path):
+    from cbctcal.cli import main
+
+    xt = displaced(seed=25)
+    nom, true, uv, sig = scan(xt, n=36, seed=3)
+    uv[:, 7] = np.nan  # BB 7 hidden in every view
+    uv[:, 24] = np.nan  # and the marker
+    sig = np.where(np.isfinite(uv[..., 0]), sig, np.nan)
+    r = calibrate(uv, sig, LAB, X0, nom, refine_phantom=True, truth_orbit=true)
+    mp = r.phantom_measured
+    assert np.abs(mp["points"][[7, 24]] - X0[[7, 24]]).max() < 1e-5
+    assert np.allclose(mp["std"][[7, 24]], 0.05)  # known to its fabrication tolerance, no better
+    d = r.details["phantom_refinement"]
+    assert [u["bb"] for u in d["bbs_unseen"]] == [7, 24] and len(d["warnings"]) == 1
+    assert "BBs 7 (ring 0, index 7; 0 views), 24" in d["warnings"][0]
+    seen = np.setdiff1d(np.arange(25), [7, 24])  # the others are measured as ever
+    err = np.linalg.norm(mp["points"][seen] - in_gauge(xt)[seen], axis=1)
+    assert np.sqrt(np.mean(err ** 2)) < 0.02
+    assert d["drawing_test"]["dof"] == 3 * 23 - 7
+    # through the CLI: one warning line on stderr, exit 0
+    bbs = _bbs_file(tmp_path, xt, n=36, seed=3)
+    from cbctcal.io import read_bbs, write_bbs
+    bf = read_bbs(bbs)
+    bf.detections.uv[:, 7] = np.nan
+    bf.detections.sigma[:, 7] = np.nan
+    bbs2 = tmp_path / "hidden.h5"
+    write_bbs(bbs2, bf.detections, _scan_info(bf, tmp_path), command="test")
+    res = CliRunner().invoke(main, ["calibrate", str(bbs2), "--phantom", "cho24", "--refine-phantom",
+                                                    "-o", str(tmp_path / "f.h5"), "--json"])
+    assert res.exit_code == 0, res.output
+    warn = [ln for ln in res.stderr.splitlines() if ln.startswith("cbctcal: warning:")]
+    assert len(warn) == 1 and "BB 7" in warn[0] and "left at the drawing" in warn[0]
+    assert json.loads(res.stdout)["phantom_refinement"]["bbs_unseen"][0]["bb"] == 7
+
+
+def _scan_info(bf, tmp_path):
+    from cbctcal.io import ScanInfo
+
+    return ScanInfo(tmp_path / "scan.h5", "intensity", 1e5, bf.nominal, bf.phantom, bf.truth, {}, {})
+
+
+def test_cli_refine_phantom_auto_and_tolerance(tmp_path):
+    from cbctcal.cli import main
+
+    bbs = _bbs_file(tmp_path, X0, n=36, seed=8)  # a perfect phantom
+    run = CliRunner()
+    r = run.invoke(main, ["calibrate", str(bbs), "--refine-phantom", "auto", "-o", str(tmp_path / "a.h5"), "--json"])
+    assert r.exit_code == 0, r.output
+    pr = json.loads(r.output)["phantom_refinement"]
+    assert pr["decision"] == "kept the drawing" and pr["drawing_test"]["p_value"] >= 0.01
+    r = run.invoke(main, ["calibrate", str(bbs), "--refine-phantom", "-o", str(tmp_path / "b.h5"), "--json",
+                          "--fabrication-tolerance", "0.02"])
+    assert r.exit_code == 0, r.output
+    pr = json.loads(r.output)["phantom_refinement"]
+    assert pr["decision"] == "refined" and pr["fabrication_tolerance_mm"] == 0.02
+    r = run.invoke(main, ["calibrate", str(bbs), "--fabrication-tolerance", "0.02", "-o", str(tmp_path / "c.h5")])
+    assert r.exit_code == 2 and "cbctcal: error:" in r.output and "--refine-phantom" in r.output

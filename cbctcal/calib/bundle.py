@@ -43,6 +43,11 @@ from .fastproj import detector_vector, point_residual, view_matrices
 GAUGE_WEIGHT = 1e3
 GAUGE_WEIGHT_COV = 1e7
 
+#: Views a BB must be seen in to be measured; one seen in fewer is held at its drawing.
+MIN_VIEWS_PER_BB = 3
+#: Standard deviation (mm) of the stiff prior that holds an unmeasurable BB at its drawing.
+_HELD_MM = 1e-6
+
 
 @numba.njit(cache=True, nogil=True)
 def _bundle_eval(params, pts, vi, bi, uv, wsig, det, jac):
@@ -182,10 +187,13 @@ class BundleResult:
 class _Problem:
     """Residual and sparse Jacobian of the joint problem over the views ``views`` and observations ``use``."""
 
-    def __init__(self, obs: Observations, views: np.ndarray, use: np.ndarray, gauge: Gauge, gauge_weight: float):
+    def __init__(self, obs: Observations, views: np.ndarray, use: np.ndarray, gauge: Gauge, gauge_weight: float,
+                 prior: "ShapePrior | None" = None):
         self.obs, self.gauge, self.gw = obs, gauge, gauge_weight
         self.views = views
         self.nv, self.m = len(views), obs.points.shape[0]
+        # prior rows (ShapePrior): 3M of them, each may touch every BB coordinate
+        self.prior = prior if prior is not None and prior.active else None
         sel = use[views]
         vloc, b = np.nonzero(sel)
         self.vi, self.bi = vloc.astype(np.int64), b.astype(np.int64)
@@ -201,10 +209,12 @@ class _Problem:
         cols = np.concatenate([9 * self.vi[:, None] + np.arange(9), ncam + 3 * self.bi[:, None] + np.arange(3)], 1)
         data_cols = np.repeat(cols, 2, axis=0)  # (2K, 12)
         gauge_cols = np.tile(np.arange(ncam, self.n), (7, 1))
-        self.indices = np.concatenate([data_cols.ravel(), gauge_cols.ravel()]).astype(np.int32)
-        nnz_rows = np.concatenate([np.full(2 * k, 12), np.full(7, 3 * self.m)])
+        npr = 0 if self.prior is None else 3 * self.m  # a prior row may touch every BB coordinate
+        prior_cols = np.tile(np.arange(ncam, self.n), (npr, 1))
+        self.indices = np.concatenate([data_cols.ravel(), gauge_cols.ravel(), prior_cols.ravel()]).astype(np.int32)
+        nnz_rows = np.concatenate([np.full(2 * k, 12), np.full(7, 3 * self.m), np.full(npr, 3 * self.m)])
         self.indptr = np.concatenate([[0], np.cumsum(nnz_rows)]).astype(np.int32)
-        self.shape = (2 * k + 7, self.n)
+        self.shape = (2 * k + 7 + npr, self.n)
 
     def split(self, x):
         return x[: 9 * self.nv].reshape(self.nv, 9), x[9 * self.nv:].reshape(self.m, 3)
@@ -214,7 +224,11 @@ class _Problem:
         r, _, ok = _bundle_eval(p, pts, self.vi, self.bi, self.uv, self.wsig, self.det, False)
         if not ok:
             r = np.full_like(r, 1e6)
-        return np.concatenate([r, self.gw * self.gauge.residuals(pts)])
+        return np.concatenate([r, self.gw * self.gauge.residuals(pts), self.prior_residuals(pts)])
+
+    def prior_residuals(self, pts):
+        """The prior rows' values (none without a prior)."""
+        return np.zeros(0) if self.prior is None else self.prior.residuals(pts)
 
     # -- block-Jacobi whitening: x = x_ref + T z -------------------------------------------------
     # Within one view the 9 parameters are nearly degenerate (correlations 0.997-0.998 between SID
@@ -224,6 +238,9 @@ class _Problem:
     # coupling between blocks is left for LSMR. Same sparsity; the solution is unchanged.
     def set_whitening(self, x):
         _, _, u, v = self.information_blocks(x)
+        if self.prior is not None:  # a BB without data is held by its prior
+            ata = self.prior.information(self.split(x)[1])
+            v = v + np.stack([ata[3 * b:3 * b + 3, 3 * b:3 * b + 3] for b in range(self.m)])
         self.tc = np.stack([_inv_chol(a) for a in u])  # (nv, 9, 9)
         self.tp = np.stack([_inv_chol(a) for a in v])  # (m, 3, 3)
         self.x_ref = np.array(x, float)
@@ -244,7 +261,9 @@ class _Problem:
         jp = np.einsum("ki,kij->kj", jv[:, 9:], self.tp[self.rows_b])
         g = (self.gw * self.gauge.jacobian(pts)).reshape(7, self.m, 3)
         g = np.einsum("rbi,bij->rbj", g, self.tp).reshape(7, 3 * self.m)
-        data = np.concatenate([np.concatenate([jc, jp], 1).ravel(), g.ravel()])
+        pr = np.zeros((0, 3 * self.m)) if self.prior is None else np.einsum(
+            "rbi,bij->rbj", self.prior.jacobian(pts).reshape(-1, self.m, 3), self.tp).reshape(-1, 3 * self.m)
+        data = np.concatenate([np.concatenate([jc, jp], 1).ravel(), g.ravel(), pr.ravel()])
         return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)
 
     def blocks(self, x):
@@ -294,8 +313,9 @@ class JointCovariance:
         return np.stack([self.points[3 * b:3 * b + 3, 3 * b:3 * b + 3] for b in range(m)])
 
 
-def _covariance(prob: _Problem, x: np.ndarray) -> JointCovariance:
-    """Schur complement on the BB block of the normal matrix (camera blocks are 9x9 block-diagonal)."""
+def _covariance(prob: _Problem, x: np.ndarray, prior: "ShapePrior | None" = None) -> JointCovariance:
+    """Schur complement on the BB block of the normal matrix (camera blocks are 9x9 block-diagonal);
+    ``prior``: its information added to the BB block (none: the data alone)."""
     jc, jp, u, vmat = prob.information_blocks(x)
     nv, m = prob.nv, prob.m
     # W_v: (nv, 9, 3M)
@@ -308,6 +328,8 @@ def _covariance(prob: _Problem, x: np.ndarray) -> JointCovariance:
     _, pts = prob.split(x)
     g = GAUGE_WEIGHT_COV * prob.gauge.jacobian(pts)
     big += g.T @ g
+    if prior is not None:
+        big += prior.information(pts)
     try:
         uinv = np.linalg.inv(u)
     except np.linalg.LinAlgError:
@@ -346,22 +368,34 @@ def bundle_adjust(*args, **kwargs) -> BundleResult:
 
 def _bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gauge | None = None,
                   known_distance=None, robust: bool = True, outlier_k: float = 5.0, max_rounds: int = 3,
-                  huber: float = 3.0, polish: bool = True) -> BundleResult:
+                  huber: float = 3.0, polish: bool = True, tolerance_mm: float | None = None,
+                  min_views_per_bb: int = MIN_VIEWS_PER_BB) -> BundleResult:
     """Joint adjustment of the views ``views`` (bool (N,)) and the BB positions, from ``params0``
-    (per-view solutions) and the nominal phantom ``obs.points``. See the module docstring."""
+    (per-view solutions) and the BBs ``obs.points`` (the drawing, or an earlier round's BBs; the
+    drawing itself is ``gauge.ref``). See the module docstring.
+
+    ``tolerance_mm``: the phantom's fabrication tolerance, a Gaussian prior of that standard deviation
+    per coordinate about the drawing (``None`` or infinite: none; 0: the drawing is exact). A BB seen
+    in fewer than ``min_views_per_bb`` of the views is held at its drawing (``report["bbs_unseen"]``).
+    """
     views = np.flatnonzero(np.asarray(views, bool))
     if len(views) < 3:
         raise CalibrationError(f"phantom refinement needs at least 3 calibrated views, got {len(views)}")
     gauge = gauge or Gauge.default(obs.points, obs.labels, known_distance)
     n, m = obs.n_views, obs.points.shape[0]
     seen = obs.mask[views].sum(0)
-    if np.any(seen < 3):
-        b = int(np.argmin(seen))
-        raise CalibrationError(f"BB {b} is seen in {int(seen[b])} calibrated views; phantom refinement needs >= 3 per BB")
+    fixed = seen < min_views_per_bb
+    if fixed.all():
+        raise CalibrationError(f"no BB is seen in {min_views_per_bb} or more calibrated views; nothing to refine")
+    prior_fix, prior_all = ShapePrior(gauge.ref, None, fixed), ShapePrior(gauge.ref, tolerance_mm, fixed)
     use = obs.mask.copy()
     use[~np.isin(np.arange(n), views)] = False
-    x = np.concatenate([np.asarray(params0, float)[views].ravel(), np.asarray(obs.points, float).ravel()])
-    info = {"rounds": [], "gauge": gauge.describe()}
+    start_pts = np.where(fixed[:, None], gauge.ref, np.asarray(obs.points, float))
+    x = np.concatenate([np.asarray(params0, float)[views].ravel(), start_pts.ravel()])
+    info = {"rounds": [], "gauge": gauge.describe(),
+            "min_views_per_bb": int(min_views_per_bb),
+            "prior": {"fabrication_tolerance_mm": _finite_or_none(tolerance_mm),
+                      "bbs_held_at_drawing": [int(b) for b in np.flatnonzero(fixed)]}}
     excluded = np.zeros((n, m), bool)
     moved: dict = {}
     # Residual scale at the start (per-view solutions, nominal BBs), in units of the stated sigmas.
@@ -372,14 +406,15 @@ def _bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gaug
     if robust:
         excluded[views] = np.nan_to_num(norm0, nan=0.0) > 10 * outlier_k * max(scale, 1.0)
     for rnd in range(max_rounds):
-        prob = _Problem(obs, views, use & ~excluded, gauge, GAUGE_WEIGHT)
+        prob = _Problem(obs, views, use & ~excluded, gauge, GAUGE_WEIGHT, prior_all)
         # Huber loss at ``huber`` times the residual scale of the round before (the first round's
         # scale is that of the drawing's misfit, so the phantom's error is not taken for outliers)
         loss = "huber" if robust else "linear"
         prob.set_whitening(x)
+        rho = _huber_on_data(2 * prob.k) if robust else "linear"  # the gauge and prior rows stay Gaussian
         lsmr_tol = 1e-12  # looser inner solves in the first round were tried: more outer iterations, slower
         res = least_squares(prob.fun_z, np.zeros_like(x), jac=prob.jac_z, method="trf", tr_solver="lsmr",
-                            loss=loss, f_scale=huber * max(scale, 1.0), xtol=1e-10, ftol=1e-10, gtol=1e-10,
+                            loss=rho, f_scale=huber * max(scale, 1.0), xtol=1e-10, ftol=1e-10, gtol=1e-10,
                             max_nfev=200, tr_options={"atol": lsmr_tol, "btol": lsmr_tol})
         x = prob.x_of(res.x)
         p, pts = prob.split(x)
@@ -395,7 +430,7 @@ def _bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gaug
         if np.array_equal(new, excluded):
             break
         excluded = new
-    prob = _Problem(obs, views, use & ~excluded, gauge, GAUGE_WEIGHT)
+    prob = _Problem(obs, views, use & ~excluded, gauge, GAUGE_WEIGHT, prior_all)
     p, pts = prob.split(x)
     if polish:
         # The inexact (LSMR) trust-region steps get the BB positions right but stop early along the
@@ -414,7 +449,8 @@ def _bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gaug
             if ok:
                 p[k] = pv
         x = np.concatenate([p.ravel(), pts.ravel()])
-    cov = _covariance(prob, x)
+    cov = _covariance(prob, x, prior_all)
+    cov_data = cov if prior_all.tolerance is None else _covariance(prob, x, prior_fix)
     params = np.array(params0, float).copy()
     params[views] = p
     view_cov = np.full((n, 9, 9), np.nan)
@@ -434,7 +470,161 @@ def _bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gaug
             d["does_not_fit"] = True
     report["bbs_not_fitting"] = [d["bb"] for d in report["bbs"] if d["does_not_fit"]]
     report["bbs_moved"] = {str(b): v for b, v in moved.items()}
-    return BundleResult(params, pts, cov.point_blocks(), cov.points, view_cov, excluded, resid, chi2, n_used, gauge, report, info)
+    report["prior"] = info["prior"]
+    report["bbs_unseen"] = [{"bb": int(b), "label": [int(v) for v in obs.labels[b]], "views": int(seen[b])}
+                            for b in np.flatnonzero(fixed)]
+    info["drawing_test"] = drawing_test(pts - gauge.ref, cov_data.points,
+                                        prior_all.information(pts) - prior_fix.information(pts), fixed,
+                                        max(info["chi2_per_dof"], 1.0))
+    points_cov_full = _unseen_covariance(cov.points, fixed, tolerance_mm)
+    points_cov = np.stack([points_cov_full[3 * b:3 * b + 3, 3 * b:3 * b + 3] for b in range(m)])
+    return BundleResult(params, pts, points_cov, points_cov_full, view_cov, excluded, resid, chi2, n_used, gauge,
+                        report, info)
+
+
+def _huber_on_data(n_data: int):
+    """scipy's Huber loss ``rho(z)`` on the first ``n_data`` residuals (the observations), linear on
+    the rest (the gauge and prior rows), as a ``least_squares`` loss callable."""
+    def rho(z):
+        out = np.empty((3, z.size))
+        out[0], out[1], out[2] = z, 1.0, 0.0
+        zd = z[:n_data]
+        big = zd > 1
+        sq = np.sqrt(np.where(big, zd, 1.0))
+        out[0, :n_data] = np.where(big, 2 * sq - 1, zd)
+        out[1, :n_data] = np.where(big, 1 / sq, 1.0)
+        out[2, :n_data] = np.where(big, -0.5 / sq ** 3, 0.0)
+        return out
+    return rho
+
+
+def _finite_or_none(v):
+    return float(v) if v is not None and np.isfinite(v) else None
+
+
+class ShapePrior:
+    """The prior rows of the joint fit: the drawing ``X0`` and what is known of it.
+
+    * BBs in ``fixed`` (held at the drawing): ``(X_b - X0_b) / _HELD_MM``, a stiff prior.
+    * The other BBs, with a fabrication tolerance ``tol`` (mm, one sigma per coordinate): their
+      *shape* is the drawing's within ``tol``: ``(S(X) - X0) / tol`` over those BBs, ``S`` the
+      similarity (rotation, translation, scale) that best fits ``X`` onto the drawing. The images
+      cannot tell a similarity (the gauge fixes it), so neither may the prior, and this one is
+      invariant under any similarity of ``X``: a plain ``(X - X0) / tol`` pulls along those 7
+      directions against the gauge rows and bends the gauge (measured: the ring separation 1.3e-4 mm
+      off at 0.05 mm; 3e-6 mm with the fit the other way round, ``X - S(X0)``, whose size scales
+      with ``X``). Its Jacobian is taken as ``k Q Pi / tol`` (``k, Q`` the fit's scale and rotation,
+      ``Pi`` the projection off the similarity directions at ``X``): exact to first order in the
+      deformation and exactly blind to the gauge, so the gauge rows hold to rounding.
+
+    ``tolerance_mm`` None or infinite: no fabrication prior (only the held BBs).
+    """
+
+    def __init__(self, ref: np.ndarray, tolerance_mm: float | None, fixed: np.ndarray):
+        self.ref = np.asarray(ref, float)
+        self.fixed = np.asarray(fixed, bool)
+        m = len(self.ref)
+        if tolerance_mm is not None and np.isfinite(tolerance_mm) and tolerance_mm < 0:
+            raise CalibrationError(f"the fabrication tolerance must be >= 0 mm, got {tolerance_mm}")
+        finite = tolerance_mm is not None and np.isfinite(tolerance_mm) and np.sum(~self.fixed) >= 3
+        self.tolerance = max(float(tolerance_mm), _HELD_MM) if finite else None
+        self.free3 = np.repeat(~self.fixed, 3)
+        self.held3 = np.repeat(self.fixed, 3)
+        self.active = bool(self.fixed.any() or self.tolerance is not None)
+        self.m = m
+
+    def _similarity(self, x: np.ndarray):
+        """``x``'s free BBs moved onto the drawing's by the best similarity (Umeyama): (moved, k, Q)."""
+        a, b = x[~self.fixed], self.ref[~self.fixed]
+        ca, cb = a.mean(0), b.mean(0)
+        u, sv, vt = np.linalg.svd((a - ca).T @ (b - cb))
+        dd = np.array([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
+        q = vt.T @ np.diag(dd) @ u.T
+        k = float((sv * dd).sum() / np.sum((a - ca) ** 2))
+        return k * (a - ca) @ q.T + cb, k, q
+
+    def residuals(self, x: np.ndarray) -> np.ndarray:
+        """(3M,) row values: held BBs' coordinates, then the free BBs' shape rows (in BB order)."""
+        out = np.zeros(3 * self.m)
+        d = (x - self.ref).ravel()
+        out[self.held3] = d[self.held3] / _HELD_MM
+        if self.tolerance is not None:
+            out[self.free3] = (self._similarity(x)[0] - self.ref[~self.fixed]).ravel() / self.tolerance
+        return out
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        """(3M, 3M) d rows / d X (mm^-1)."""
+        j = np.zeros((3 * self.m, 3 * self.m))
+        h = np.flatnonzero(self.held3)
+        j[h, h] = 1.0 / _HELD_MM
+        if self.tolerance is not None:
+            _, scale, rot = self._similarity(x)
+            y = x[~self.fixed]
+            k = len(y)
+            basis = np.zeros((k, 3, 7))
+            for a in range(3):
+                e = np.zeros(3)
+                e[a] = 1.0
+                basis[:, a, a] = 1.0  # translations
+                basis[:, :, 3 + a] = np.cross(e, y)  # rotations about the origin
+            basis[:, :, 6] = y  # scale about the origin
+            q, _ = np.linalg.qr(basis.reshape(3 * k, 7))
+            kq = np.kron(np.eye(k), scale * rot)
+            j[np.ix_(self.free3, self.free3)] = kq @ (np.eye(3 * k) - q @ q.T) / self.tolerance
+        return j
+
+    def information(self, x: np.ndarray) -> np.ndarray:
+        """(3M, 3M) ``J^T J``, mm^-2."""
+        j = self.jacobian(x)
+        return j.T @ j
+
+
+def _unseen_covariance(cov: np.ndarray, fixed: np.ndarray, tolerance_mm) -> np.ndarray:
+    """The joint BB covariance with each BB held at its drawing given what is known of it: its
+    fabrication tolerance (uncorrelated with the others), NaN without one."""
+    if not fixed.any():
+        return cov
+    out = cov.copy()
+    idx = np.flatnonzero(np.repeat(fixed, 3))
+    out[idx, :] = 0.0
+    out[:, idx] = 0.0
+    t = _finite_or_none(tolerance_mm)
+    out[idx, idx] = t ** 2 if t is not None else np.nan
+    return out
+
+
+def drawing_test(shift: np.ndarray, cov_data: np.ndarray, prior_info: np.ndarray, fixed: np.ndarray,
+                 scale2: float = 1.0, *, rel_cut: float = 1e-7) -> dict:
+    """Is the drawing consistent with the data? A chi-square test of the BB displacements.
+
+    ``shift`` (M, 3): the fitted BBs minus the drawing (gauge frame), estimated with the prior of
+    information ``prior_info`` (3M, 3M) (1/mm^2; zero: none); ``cov_data`` (3M, 3M): their
+    covariance from the data alone (gauge fixed). The data-alone estimate is
+    ``d = shift + C P shift`` (the prior's pull undone, to first order), and under the hypothesis
+    "the BBs are where the drawing puts them" ``d' C^+ d`` is chi-square with as many degrees of
+    freedom as ``C`` has non-gauge directions over the measured BBs (``3 M_free - 7``). The
+    statistic is divided by ``scale2`` (the joint fit's reduced chi-square when above 1: the
+    centres' sigmas are too small by that much) - the likelihood-ratio test of the drawing against
+    free BBs, in its Wald form. Returns the statistic, its degrees of freedom, the p-value and the
+    largest standardised modes.
+    """
+    from scipy.stats import chi2 as chi2_dist
+
+    free = np.repeat(~np.asarray(fixed, bool), 3)
+    c = np.asarray(cov_data, float)[np.ix_(free, free)]
+    s = np.asarray(shift, float).ravel()[free]
+    pinfo = np.asarray(prior_info, float)[np.ix_(free, free)]
+    d = s + c @ (pinfo @ s)
+    lam, vec = np.linalg.eigh(0.5 * (c + c.T))
+    keep = lam > rel_cut * lam.max()
+    z = (vec[:, keep].T @ d) / np.sqrt(lam[keep])
+    stat = float(np.sum(z ** 2) / scale2)
+    dof = int(keep.sum())
+    order = np.argsort(-np.abs(z))[:3]
+    return {"chi2": stat, "dof": dof, "p_value": float(chi2_dist.sf(stat, dof)), "residual_scale2": float(scale2),
+            "data_shift_rms_mm": float(np.sqrt(np.mean(d.reshape(-1, 3) ** 2) * 3)),
+            "largest_modes": [{"z": float(z[k] / np.sqrt(scale2)), "std_mm": float(np.sqrt(lam[keep][k]))}
+                              for k in order]}
 
 
 def _exclusions(obs, views, p, pts, use, norm, thr, scale, det, *, min_seg: int = 3):
