@@ -865,8 +865,8 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
     h = int(math.ceil(ann_out + 1.5))
     n_v, n_u = T.shape
     cu, cv = int(round(p0[0])), int(round(p0[1]))
-    hw = int(math.ceil(r_out + 1.5))  # the window itself must be on the panel; the annulus may be cut
-    if cu - hw < 0 or cv - hw < 0 or cu + hw + 1 > n_u or cv + hw + 1 > n_v:
+    # the window itself must be on the panel (checked again as it is re-centred); the annulus may be cut
+    if min(p0[0] - r_out, p0[1] - r_out) < -0.5 or p0[0] + r_out > n_u - 0.5 or p0[1] + r_out > n_v - 0.5:
         return bad
     u0, u1, v0, v1 = max(0, cu - h), min(n_u, cu + h + 1), max(0, cv - h), min(n_v, cv + h + 1)
     t = T[v0:v1, u0:u1]
@@ -898,6 +898,8 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
         new = np.array([(w * uu).sum() / sw, (w * vv).sum() / sw])
         step = math.hypot(*(new - p))
         p = new
+        if min(p[0] - r_out, p[1] - r_out) < -0.5 or p[0] + r_out > n_u - 0.5 or p[1] + r_out > n_v - 0.5:
+            return bad  # the window would be cut by the panel's edge
         if math.hypot(*(p - p0)) > 1.5:  # drifting away: not this BB's shadow
             return _Meas(p, float(sw), np.nan, np.inf, float(math.hypot(*(p - p0))), True)
         if step < 1e-4 and it >= 2:
@@ -1066,6 +1068,13 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
         ax = _apply(P, np.array([c - 50 * a, c + 50 * a]))
         return math.atan2(ax[1, 0] - ax[0, 0], ax[1, 1] - ax[0, 1])
 
+    # an achiral phantom (cho24 is: a mirror plane through its axis and the marker) fits a mirrored
+    # camera exactly with mirrored labels; only the nominal camera's handedness is physical
+    hand0 = _handedness(view.matrices()[0], model.world)
+
+    def proper(a):
+        return _handedness(a.P, model.world) == hand0
+
     # ---- stages 1-3: candidates and alignment, from the prediction or pose-free --------------
     al, cands, start = None, None, ""
     if predicted is not None and np.all(np.isfinite(predicted)):
@@ -1075,7 +1084,7 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
                               shift_search=float(np.clip(0.15 * grid.radius, 10.0, 60.0)))
         on_p, merged_p, _ = predict_status(_apply(predicted, model.world[model.align]), radii[model.align], shape, s)
         n_exp = int(np.sum(on_p & ~merged_p))
-        if al is not None and al.n < max(7, 0.6 * n_exp):
+        if al is not None and (al.n < max(7, 0.6 * n_exp) or not proper(al)):
             al = None
         start = "predicted"
     if al is None:
@@ -1088,7 +1097,7 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
         for score, q in pose_free_start(first, grid, shape, s):
             a = refine_alignment(model, first.uv, pred_uv=q, gate0=float(np.clip(0.05 * grid.radius, 3.0, 15.0)),
                                  settings=s)
-            if a is not None and (best is None or (a.n, -a.rms) > (best.n, -best.rms)):
+            if a is not None and proper(a) and (best is None or (a.n, -a.rms) > (best.n, -best.rms)):
                 best = a
             if best is not None and best.n >= 0.9 * min(len(model.align), len(first.uv)) and best.rms < 0.5:
                 break
@@ -1098,30 +1107,43 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
         radii = _radii_from_P(al.P, model.world, model.diameters)
         cands = find_candidates(L, model, radii, s, axis_angle_of(al.P))
         al2 = refine_alignment(model, cands.uv, P=al.P, gate0=s.gate, settings=s)
-        if al2 is not None:
+        if al2 is not None and proper(al2):
             al = al2
     P = al.P
     radii = _radii_from_P(P, model.world, model.diameters)
     # ---- stage 4: symmetry --------------------------------------------------------------------
     P, labelling = resolve_symmetry(model, P, cands, L, radii, s, shape, predicted=predicted,
                                     nominal_uv=nominal_uv, rejects=rejects)
-    # ---- stages 5-7 ---------------------------------------------------------------------------
-    pred = _apply(P, model.world)
-    on, merged, dd = predict_status(pred, radii, shape, s)
-    status[~on] = BB_OUTSIDE
-    status[merged] = BB_MERGED
+    # ---- stages 5-7 (twice when the measured centres move the prediction: blob centroids of
+    # merged shadows bias the alignment's matrix, the measured centres do not) -------------------
     i0_var = (1.0 / i0) if i0 is not None else None
-    meas = measure_centres(cands.T, L, pred, radii, on, merged, dd, s, i0_var)
-    if not any(m.ok for m in meas.values()):
-        return fail("no BBs measurable", P, len(cands.uv), start)
-    good = check_consistency(model, meas, radii, peak, s, status, rejects)
-    for j in good:
-        uv[j] = meas[j].uv
-        sig[j] = meas[j].sigma
-        status[j] = BB_FOUND
-    if len(good) >= 6 and _thick(model.world[good]):
-        P = _dlt(model.world[good], uv[good])
-    why = _not_a_camera(P, view)
+    for attempt in range(2):
+        status[:] = BB_MISSING
+        uv[:], sig[:] = np.nan, np.nan
+        pred = _apply(P, model.world)
+        on, merged, dd = predict_status(pred, radii, shape, s)
+        status[~on] = BB_OUTSIDE
+        status[merged] = BB_MERGED
+        meas = measure_centres(cands.T, L, pred, radii, on, merged, dd, s, i0_var)
+        if not any(m.ok for m in meas.values()):
+            return fail("no BBs measurable", P, len(cands.uv), start)
+        rej_pass: dict[str, int] = {}
+        good = check_consistency(model, meas, radii, peak, s, status, rej_pass)
+        for j in good:
+            uv[j] = meas[j].uv
+            sig[j] = meas[j].sigma
+            status[j] = BB_FOUND
+        if len(good) >= 6 and _thick(model.world[good]):
+            P_new = _dlt(model.world[good], uv[good])
+            moved = np.nanmax(np.linalg.norm(_apply(P_new, model.world) - pred, axis=1))
+            P = P_new
+            if attempt == 0 and moved > 0.3:
+                radii = _radii_from_P(P, model.world, model.diameters)
+                continue
+        break
+    for k, v in rej_pass.items():
+        rejects[k] = rejects.get(k, 0) + v
+    why = _not_a_camera(P, view, model.world[good], uv[good], sig[good]) if len(good) >= 6 else ""
     if why:
         # a DLT bends to fit a few wrong labels; a real panel's camera has no skew, square pixels
         # and a focal length near the nominal SDD / pitch: these labels are not to be trusted
@@ -1135,30 +1157,34 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
     return ViewResult(uv, sig, status, labelling, reason, rejects, extra, P, start, len(cands.uv))
 
 
-def _intrinsics(P: np.ndarray) -> tuple[float, float, float]:
-    """(mean focal length px, skew / focal length, focal-length ratio u / v) of a 3x4 matrix."""
-    from .geometry import rq3
+def _not_a_camera(P: np.ndarray, view: Orbit, X: np.ndarray, uv: np.ndarray, sig: np.ndarray,
+                  sdd_range: tuple[float, float] = (0.6, 1.6)) -> str:
+    """"" when the found BBs (world ``X``, centres ``uv`` px, ``sig``) fit a camera of the
+    9-parameter model (no skew, the panel's pixels) as well as they fit the DLT ``P``, with an SDD
+    near the nominal's; else what is wrong. A DLT has two more degrees of freedom than a panel and
+    bends them to fit a few wrong labels; the physical model cannot."""
+    from .calib.refine import refine_view
+    from .geometry import GeometryError, params_from_general_matrix_mm
 
-    k, _ = rq3(P[:, :3])
-    k = k / k[2, 2]
-    fu, fv = abs(k[0, 0]), abs(k[1, 1])
-    f = math.sqrt(fu * fv)
-    return f, abs(k[0, 1]) / f, fu / fv
-
-
-def _not_a_camera(P: np.ndarray, view: Orbit, tol: float = 0.03, f_range: tuple[float, float] = (0.6, 1.6)) -> str:
-    """"" when ``P`` is (nearly) a camera of the 9-parameter model with the nominal view's pixels,
-    else what is wrong: skew, unequal focal lengths or a focal length far from the nominal's."""
     if P is None or not np.all(np.isfinite(P)):
         return "no matrix"
-    f, skew, ratio = _intrinsics(P)
-    f0, _, ratio0 = _intrinsics(view.matrices()[0])
-    if skew > tol:
-        return f"skew {skew:.3f}"
-    if abs(ratio / ratio0 - 1) > tol:
-        return f"focal lengths u/v {ratio / ratio0:.3f}"
-    if not f_range[0] <= f / f0 <= f_range[1]:
-        return f"focal length {f / f0:.2f} x the nominal"
+    det = view.detector
+    try:
+        p0 = params_from_general_matrix_mm(det.index_to_mm @ P)[0]
+    except (GeometryError, np.linalg.LinAlgError) as e:
+        return str(e).split(": ", 1)[-1]
+    sdd0 = float(view.param("sdd")[0])
+    if not sdd_range[0] <= p0[1] / sdd0 <= sdd_range[1]:
+        return f"source-detector distance {p0[1] / sdd0:.2f} x the nominal"
+    try:
+        p, _, _, _, ok = refine_view(p0, uv, np.maximum(sig, 1e-3), X, det, robust=False, max_nfev=100)
+        res = Orbit(p[None], det).project(X)[0] - uv
+    except (GeometryError, ValueError, np.linalg.LinAlgError):
+        return "the 9-parameter fit failed"
+    rms = float(np.sqrt(np.mean(np.sum(res ** 2, 1))))
+    rms_dlt = float(np.sqrt(np.mean(np.sum((_apply(P, X) - uv) ** 2, 1))))
+    if not ok or rms > max(0.3, 4.0 * rms_dlt):
+        return f"a panel's camera leaves {rms:.2f} px RMS where the DLT leaves {rms_dlt:.2f}"
     return ""
 
 
@@ -1370,8 +1396,37 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
             sweep(list(range(best - 1, -1, -1)), best)
     refit_axis()
 
+    # ---- repair: a view that failed is tried again from the nearest usable view on either side
+    # (moved about the measured axis), nearest first, so that repaired views help their neighbours
+    def usable(i):
+        return results[i] is not None and results[i].P is not None and not results[i].reason
+
+    blank = ("blank", "non-finite")
+    todo = [i for i in range(N) if not usable(i) and not results[i].reason.startswith(blank)]
+    n_repaired = 0
+    for _ in range(3):
+        ok = [i for i in range(N) if usable(i)]
+        if not ok or not todo:
+            break
+        dist = {i: min(abs(float(wrap_angle(g[i] - g[j]))) for j in ok) for i in todo}
+        changed = False
+        for i in sorted(todo, key=lambda i: dist[i]):
+            if dist[i] > np.radians(30):
+                break  # too far for a prediction to hold
+            ok = [j for j in range(N) if usable(j)]
+            j = min(ok, key=lambda k: (abs(float(wrap_angle(g[k] - g[i]))), results[k].labelling != "marker"))
+            r = run(i, results[j].P @ _motion(axis, g[i] - g[j]), pose_free=False)
+            if r.P is not None and not r.reason:
+                results[i] = r
+                n_repaired += 1
+                changed = True
+        todo = [i for i in todo if not usable(i)]
+        if not changed:
+            break
+        refit_axis()
+
     # ---- over the scan: axis, sense, symmetry, consistency, pose ------------------------------
-    notes_extra: dict = {}
+    notes_extra: dict = {"views_repaired_from_neighbours": n_repaired}
     disagree: list[int] = []
     good = [i for i in range(N) if results[i].P is not None and not results[i].reason]
     if good:
