@@ -16,6 +16,15 @@ scanned: `simulate` (linac flexmap, 360 views, I0 1e5, Poisson noise) -> `detect
 Errors are RMS over views after the 6-DOF alignment of each orbit to the truth (as bench_calibrate).
 BB errors: 3-D RMS over BBs, in the frame of the orbit's alignment ("orbit frame"; the phantom moves
 with its orbit) and after a rigid fit of the BBs alone.
+
+Section "drawing" (issue 16): a perfect phantom and the two displaced ones, each scanned twice - by
+cbctcal's simulator and by itk-rtk's analytic projector (3 x 3 rays per pixel, intensity-averaged,
+the tube, Poisson counts at I0 1e5; ``tests/rtk_render.py``) brought in through ``cbctcal import``
+with only the drawing's name, as a user's scan arrives - then `--refine-phantom auto` (the drawing
+test decides), forced refinement with the fabrication-tolerance prior, and plain refine with the
+drawing and with the true BBs. RTK renders are cached in ``--cache`` (about 5 min each).
+
+Run: .venv/bin/python bench/bench_phantom.py [--views 360] [--sections sim,drawing,pool] [--cache DIR]
 """
 
 from __future__ import annotations
@@ -26,6 +35,8 @@ import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.rtk_render (the RTK-rendered scans)
+
 import numpy as np
 
 from cbctcal.calib.bundle import Gauge, joint_bound
@@ -34,7 +45,7 @@ from cbctcal.calib.orbit import PHYS_NAMES, physical_std
 from cbctcal.calibrate import calibrate, phantom_accuracy
 from cbctcal.phantom_measure import measurement, pool_measurements
 from cbctcal.detect import DetectSettings, detect_scan
-from cbctcal.geometry import FlexModel, circular_orbit
+from cbctcal.geometry import FlexModel, circular_orbit, perturb_orbit
 from cbctcal.phantom import Pose, load_phantom, phantom_from_dict
 from cbctcal.simulate import SimulationSettings, simulate_scan
 
@@ -96,12 +107,18 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--views", type=int, default=360)
     ap.add_argument("--pool", type=int, default=10, help="scans to pool for the measured phantom (0: skip)")
+    ap.add_argument("--sections", default="sim,drawing,pool",
+                    help="comma-separated: sim (self-calibration), drawing (issue 16: auto, prior, RTK), pool")
+    ap.add_argument("--cache", default=None, help="folder for the RTK-rendered scans (kept between runs)")
     a = ap.parse_args()
     n = a.views
+    sections = set(a.sections.split(","))
     t_all = time.perf_counter()
     drawing = load_phantom("cho24")
     with tempfile.TemporaryDirectory() as tmp:
-        for rms, seed in ((0.2, 31), (0.5, 32)):
+        if "drawing" in sections:
+            drawing_section(Path(a.cache) if a.cache else Path(tmp) / "rtk", drawing, n)
+        for rms, seed in ((0.2, 31), (0.5, 32)) if sections & {"sim", "pool"} else ():
             truth_ph = displaced_phantom(rms, seed)
             path = Path(tmp) / f"scan_{rms:g}.h5"
             t0 = time.perf_counter()
@@ -176,9 +193,89 @@ def main():
                   f"{rep['bbs_not_fitting']}, views not fitting {rep['views_not_fitting'][:10]}; "
                   f"time {dt:.1f} s for {n} views x 25 BBs (target < 60 s) -> {check(f'speed ({rms:g} mm)', dt < 60)}")
             print()
-        if a.pool:
+        if a.pool and "pool" in sections:
             pooled(tmp, drawing, n, a.pool, *pool_case)
     return finish("bench_phantom", t_all)
+
+
+def rtk_scan(cache: Path, truth_ph, n: int, seed: int):
+    """The RTK-rendered scan of ``truth_ph`` placed at POSE (linac flexmap, I0 1e5, 3 x 3 rays,
+    tube) imported with the drawing's name only; (scan path, truth). Cached in ``cache``."""
+    from tests.rtk_render import read_truth, render_rtk_scan
+
+    work = cache / f"{truth_ph.name}_{n}v_s{seed}"
+    scan = work / "scan.h5"
+    if not (scan.exists() and (work / "scan.truth.h5").exists()):
+        nom = circular_orbit(n, DET)
+        true = perturb_orbit(nom, FlexModel.preset("linac"), seed)
+        render_rtk_scan(work, true, nom, truth_ph.with_pose(POSE), rays=3, i0=1e5, seed=seed, phantom_arg="cho24")
+        (work / "scan.tif").unlink()
+    return scan, read_truth(scan)
+
+
+def drawing_section(cache: Path, drawing, n: int):
+    """Issue 16: the drawing test and the prior, on cbctcal-simulated and RTK-rendered scans."""
+    cache.mkdir(parents=True, exist_ok=True)
+    print("== the drawing test and the fabrication-tolerance prior (issue 16): perfect phantom and BBs displaced "
+          f"0.2 / 0.5 mm, {n} views, I0 1e5, phantom at POSE; sim = cbctcal simulate, rtk = itk-rtk 3 x 3 rays "
+          "through cbctcal import")
+    print(f"{'case':<14} {'decision':<16} {'chi2/dof':>12} {'p':>9} {'rep_auto':>8} {'rep_forc':>8} {'rep_ref':>8} "
+          f"{'rep_true':>8} {'bb_forc':>8} {'moved':>8} {'bb_noprior':>10} {'t_auto':>6}")
+    for label, rms, seed in (("perfect", 0.0, 41), ("0.2 mm", 0.2, 31), ("0.5 mm", 0.5, 32)):
+        truth_ph = drawing if rms == 0 else displaced_phantom(rms, seed)
+        true_world = truth_ph.with_pose(POSE).world_bbs()
+        for kind in ("sim", "rtk"):
+            t0 = time.perf_counter()
+            if kind == "sim":
+                path = cache / f"sim_{label.replace(' ', '')}_{n}.h5"
+                simulate_scan(path, truth_ph.with_pose(POSE), circular_orbit(n, DET), FlexModel.preset("linac"),
+                              SimulationSettings(i0=1e5, seed=seed), force=True)
+                det, info = detect_scan(path, phantom=drawing, settings=DetectSettings(max_offset=2.5, max_moved=2.5))
+                truth = info.truth.orbit
+                path.unlink()
+            else:
+                path, tr = rtk_scan(cache, truth_ph, n, seed)
+                det, info = detect_scan(path, settings=DetectSettings(max_offset=2.5, max_moved=2.5))
+                truth = tr.orbit
+            t_scan = time.perf_counter() - t0
+            kw = dict(view_ok=det.view_ok, truth_orbit=truth)
+            pts = drawing.world_bbs()  # the scan's calibration frame: the phantom file as given (no pose)
+            t = time.perf_counter()
+            auto = calibrate(det.uv, det.sigma, det.labels, pts, info.nominal, phantom=drawing, refine_phantom="auto", **kw)
+            t_auto = time.perf_counter() - t
+            forced = calibrate(det.uv, det.sigma, det.labels, pts, info.nominal, phantom=drawing, refine_phantom=True, **kw)
+            loose = calibrate(det.uv, det.sigma, det.labels, pts, info.nominal, phantom=drawing, refine_phantom=True,
+                              fabrication_tolerance=np.inf, **kw)
+            plain = calibrate(det.uv, det.sigma, det.labels, pts, info.nominal, phantom=drawing,
+                              max_rms_px=np.inf, max_chi2_dof=np.inf, **kw)
+            perfect = calibrate(det.uv, det.sigma, det.labels, truth_ph.world_bbs(), info.nominal, phantom=truth_ph, **kw)
+            d = auto.details["phantom_refinement"]
+            tst = d["drawing_test"]
+
+            def bb_err(r):
+                al = r.accuracy["alignment"]
+                return phantom_accuracy(r.phantom_measured["points"], true_world, al["matrix"],
+                                        al["translation_mm"])["orbit_frame"]["rms"]
+
+            rp = lambda r: r.accuracy["reprojection_px"]["rms"]  # noqa: E731
+            moved = forced.details["phantom_refinement"]["bb_shift_rms_mm"]
+            print(f"{kind + ' ' + label:<14} {d['decision']:<16} {tst['chi2']:>7.1f}/{tst['dof']:<4} {tst['p_value']:>9.2g} "
+                  f"{rp(auto):>8.4f} {rp(forced):>8.4f} {rp(plain):>8.4f} {rp(perfect):>8.4f} {bb_err(forced):>8.4f} "
+                  f"{moved:>8.4f} {bb_err(loose):>10.4f} {t_auto:>6.1f}   (scan + detect {t_scan:.0f} s)")
+            tag = f"{kind} {label}"
+            if rms == 0:
+                check(f"{tag}: auto keeps the drawing", d["decision"] == "kept the drawing")
+                check(f"{tag}: auto equals refine", abs(rp(auto) - rp(plain)) <= 1e-9)
+                check(f"{tag}: forced within 1.3x of refine", rp(forced) <= 1.3 * rp(plain))
+                check(f"{tag}: forced moves BBs <= 0.005 mm RMS", moved <= 0.005)
+            else:
+                check(f"{tag}: auto refines", d["decision"] == "refined")
+                check(f"{tag}: BBs within 0.02 mm", bb_err(auto) <= 0.02)
+                check(f"{tag}: within 1.2x of the true BBs' refine", rp(auto) <= 1.2 * rp(perfect))
+    print(f"{'':<14} rep_*: held-out reprojection RMS (px) of auto, forced refinement (prior 0.05 mm), refine with the "
+          "drawing, refine with the true BBs; bb_forc / bb_noprior: forced refinement's BBs vs the truth (orbit frame, "
+          "mm) with / without the prior; moved: forced refinement's BBs vs the drawing (mm RMS)")
+    print()
 
 
 def pooled(tmp, drawing, n, k_max, truth_ph, det, info, ref, d018, excess, weak):

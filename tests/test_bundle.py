@@ -466,7 +466,7 @@ def test_auto_keeps_a_drawing_the_data_agree_with(perfect_and_off):
     for seed in (31, 32, 33):
         nom_, true_, uv_, sig_ = scan(X0, n=48, seed=seed)
         rr = calibrate(uv_, sig_, LAB, X0, nom_, refine_phantom=True)
-        stats.append(rr.details["phantom_refinement"]["drawing_test"]["chi2"])
+        stats.append(rr.details["phantom_refinement"]["drawing_test"]["chi2_no_floor"])
     assert 68 - 3 * 11.7 < np.mean(stats) < 68 + 3 * 11.7 / np.sqrt(3) * 1.5, stats
 
 

@@ -47,6 +47,12 @@ GAUGE_WEIGHT_COV = 1e7
 MIN_VIEWS_PER_BB = 3
 #: Standard deviation (mm) of the stiff prior that holds an unmeasurable BB at its drawing.
 _HELD_MM = 1e-6
+#: Systematic floor of a measured BB position in the drawing test (mm, per coordinate, on every
+#: non-gauge mode): detection's deterministic centre error does not average over the views as noise
+#: does. Measured on an RTK-rendered scan of a perfect phantom (360 views, docs/CALIBRATE.md): the
+#: marker's mean centre error of -0.0013 px in v moves its axial position by 0.0006 mm, 5 standard
+#: deviations of that mode's noise-only 0.0001 mm.
+SYSTEMATIC_FLOOR_MM = 0.001
 
 
 @numba.njit(cache=True, nogil=True)
@@ -594,7 +600,7 @@ def _unseen_covariance(cov: np.ndarray, fixed: np.ndarray, tolerance_mm) -> np.n
 
 
 def drawing_test(shift: np.ndarray, cov_data: np.ndarray, prior_info: np.ndarray, fixed: np.ndarray,
-                 scale2: float = 1.0, *, rel_cut: float = 1e-7) -> dict:
+                 scale2: float = 1.0, *, floor_mm: float = SYSTEMATIC_FLOOR_MM, rel_cut: float = 1e-7) -> dict:
     """Is the drawing consistent with the data? A chi-square test of the BB displacements.
 
     ``shift`` (M, 3): the fitted BBs minus the drawing (gauge frame), estimated with the prior of
@@ -602,11 +608,12 @@ def drawing_test(shift: np.ndarray, cov_data: np.ndarray, prior_info: np.ndarray
     covariance from the data alone (gauge fixed). The data-alone estimate is
     ``d = shift + C P shift`` (the prior's pull undone, to first order), and under the hypothesis
     "the BBs are where the drawing puts them" ``d' C^+ d`` is chi-square with as many degrees of
-    freedom as ``C`` has non-gauge directions over the measured BBs (``3 M_free - 7``). The
-    statistic is divided by ``scale2`` (the joint fit's reduced chi-square when above 1: the
-    centres' sigmas are too small by that much) - the likelihood-ratio test of the drawing against
-    free BBs, in its Wald form. Returns the statistic, its degrees of freedom, the p-value and the
-    largest standardised modes.
+    freedom as ``C`` has non-gauge directions over the measured BBs (``3 M_free - 7``) - the
+    likelihood-ratio test of the drawing against free BBs, in its Wald form. Each mode's variance is
+    ``scale2 * lambda + floor_mm^2``: ``scale2`` is the joint fit's reduced chi-square when above 1
+    (the centres' sigmas too small by that much), ``floor_mm`` the systematic floor
+    (:data:`SYSTEMATIC_FLOOR_MM`). Returns the statistic (and ``chi2_no_floor``, the same with
+    neither), its degrees of freedom, the p-value and the largest standardised modes.
     """
     from scipy.stats import chi2 as chi2_dist
 
@@ -617,13 +624,16 @@ def drawing_test(shift: np.ndarray, cov_data: np.ndarray, prior_info: np.ndarray
     d = s + c @ (pinfo @ s)
     lam, vec = np.linalg.eigh(0.5 * (c + c.T))
     keep = lam > rel_cut * lam.max()
-    z = (vec[:, keep].T @ d) / np.sqrt(lam[keep])
-    stat = float(np.sum(z ** 2) / scale2)
+    proj = vec[:, keep].T @ d
+    lk = lam[keep]
+    z = proj / np.sqrt(scale2 * lk + floor_mm ** 2)
+    stat = float(np.sum(z ** 2))
     dof = int(keep.sum())
     order = np.argsort(-np.abs(z))[:3]
     return {"chi2": stat, "dof": dof, "p_value": float(chi2_dist.sf(stat, dof)), "residual_scale2": float(scale2),
+            "systematic_floor_mm": float(floor_mm), "chi2_no_floor": float(np.sum(proj ** 2 / lk)),
             "data_shift_rms_mm": float(np.sqrt(np.mean(d.reshape(-1, 3) ** 2) * 3)),
-            "largest_modes": [{"z": float(z[k] / np.sqrt(scale2)), "std_mm": float(np.sqrt(lam[keep][k]))}
+            "largest_modes": [{"z": float(z[k]), "shift_mm": float(proj[k]), "std_mm": float(np.sqrt(lk[k]))}
                               for k in order]}
 
 
