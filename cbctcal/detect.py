@@ -755,7 +755,7 @@ def _marker_votes(model: PhantomModel, P: np.ndarray, cands: Candidates, L: np.n
     iso = np.flatnonzero(((dr - rr[:, None] - rr[None]).min(1) > s.merge_gap) & inside(pr, rr + 3.0))
     norms = []
     rmax = float(radii.max())
-    for j in iso[:: max(1, len(iso) // 8)]:
+    for j in iso[:: max(1, len(iso) // 5)][:5]:
         near_j = dr[j] < 12 * rmax
         mj = _measure(T, L, pr[j], rr[j], s.window_margin, pr[near_j], rr[near_j], None, 0.0, s.window_taper)
         if mj.ok:
@@ -937,11 +937,18 @@ def predict_status(pred: np.ndarray, radii: np.ndarray, shape, settings: DetectS
     return on, touch.any(1) & on, dd
 
 
-def measure_centres(T, L, pred, radii, on, merged, dd, settings: DetectSettings, i0_var):
-    """Stage 6: the sub-pixel centre of every BB predicted on the panel and not merged."""
+def measure_centres(T, L, pred, radii, on, merged, dd, settings: DetectSettings, i0_var,
+                    previous: tuple[dict, np.ndarray] | None = None):
+    """Stage 6: the sub-pixel centre of every BB predicted on the panel and not merged.
+
+    ``previous`` = (measurements, predictions) of an earlier pass: a BB predicted within 0.2 px of
+    where it was measured from keeps that measurement (the window re-centres to the same point)."""
     s = settings
     meas: dict[int, _Meas] = {}
     for j in np.flatnonzero(on & ~merged):
+        if previous is not None and j in previous[0] and np.hypot(*(pred[j] - previous[1][j])) < 0.2:
+            meas[j] = previous[0][j]
+            continue
         near = dd[j] < radii[j] + s.window_margin + 0.5 * s.window_taper + 2.5 + radii + 1.0
         floor = s.sigma_floor * (2.0 / radii[j]) ** 2
         meas[j] = _measure(T, L, pred[j], radii[j], s.window_margin, pred[near], radii[near], i0_var, floor,
@@ -1117,6 +1124,7 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
     # ---- stages 5-7 (twice when the measured centres move the prediction: blob centroids of
     # merged shadows bias the alignment's matrix, the measured centres do not) -------------------
     i0_var = (1.0 / i0) if i0 is not None else None
+    previous = None
     for attempt in range(2):
         status[:] = BB_MISSING
         uv[:], sig[:] = np.nan, np.nan
@@ -1124,7 +1132,8 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
         on, merged, dd = predict_status(pred, radii, shape, s)
         status[~on] = BB_OUTSIDE
         status[merged] = BB_MERGED
-        meas = measure_centres(cands.T, L, pred, radii, on, merged, dd, s, i0_var)
+        meas = measure_centres(cands.T, L, pred, radii, on, merged, dd, s, i0_var, previous)
+        previous = (meas, pred)
         if not any(m.ok for m in meas.values()):
             return fail("no BBs measurable", P, len(cands.uv), start)
         rej_pass: dict[str, int] = {}
@@ -1135,7 +1144,7 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
             status[j] = BB_FOUND
         if len(good) >= 6 and _thick(model.world[good]):
             P_new = _dlt(model.world[good], uv[good])
-            moved = np.nanmax(np.linalg.norm(_apply(P_new, model.world) - pred, axis=1))
+            moved = float(np.max(np.linalg.norm(_apply(P_new, model.world[on]) - pred[on], axis=1), initial=0.0))
             P = P_new
             if attempt == 0 and moved > 0.3:
                 radii = _radii_from_P(P, model.world, model.diameters)
