@@ -279,7 +279,7 @@ OPTIONS = [
     (_rec, "--voxel", 1, 4.0, False), (_rec, "--center", 3, 1.0, False), (_rec, "--chunk", 1, 4, True),
     (_rec, "--size", 3, 8, True),
     (_det, "--max-offset", 1, 0.6, False), (_det, "--max-moved", 1, 1.0, False), (_det, "--min-found", 1, 12, True),
-    (_det, "--max-shift", 1, 20.0, False),
+    (_det, "--max-tilt", 1, 18.0, False),
     (_cal, "--max-rms", 1, 1.0, False), (_cal, "--max-chi2", 1, 25.0, False),
     (_cmp, "--smooth", 1, 15.0, False), (_cmp, "--tol-mm", 1, 0.5, False), (_cmp, "--tol-deg", 1, 0.1, False),
     (_pdiff, "--tol", 1, 0.05, False),
