@@ -325,7 +325,7 @@ def info(file, as_json, quiet):
                    "--known-distance), the drawing a prior of its fabrication tolerance. '--refine-phantom auto': "
                    "test the drawing against the data first (chi-square, p-value) and keep it when they agree. "
                    "For home-made or knocked phantoms. See docs/CALIBRATE.md.")
-@click.option("--fabrication-tolerance", type=click.FloatRange(min=0), default=None, metavar="MM",
+@click.option("--fabrication-tolerance", type=Finite(0, 1000), default=None, metavar="MM",
               help="With --refine-phantom: how far a BB may be from the drawing, one sigma per coordinate, mm "
                    "(default: the phantom file's fabrication_tolerance_mm, else 0.05; inf: no prior).")
 @click.option("--known-distance", nargs=3, type=(int, int, float), default=None, metavar="I J MM",
