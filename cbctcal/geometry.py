@@ -570,7 +570,7 @@ class FlexModel:
     def from_dict(cls, d: dict) -> "FlexModel":
         """From the dict of a flexmap JSON file (or :meth:`to_dict`), checked strictly: unknown keys
         (``"chanels"``, a misspelt channel) and values that are not finite numbers in range are
-        errors, and ``"channels"`` must be present (docs/GEOMETRY.md, "Flexmap files")."""
+        errors, and ``"channels"`` must be present (docs/PHANTOM.md, "Schema (strict)")."""
         from .validate import ValidationError, check_schema
 
         try:

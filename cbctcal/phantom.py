@@ -196,7 +196,7 @@ def _mu(materials: dict, name: str) -> float:
 
 
 # --------------------------------------------------------------------------------------------
-# The schema (docs/PHANTOM.md, "Schema"): every key known, every value typed and in range
+# The schema (docs/PHANTOM.md, "Schema (strict)"): every key known, every value typed and in range
 # --------------------------------------------------------------------------------------------
 
 #: Most BBs per ring, and in a phantom (the overlap check and every BB loop scale with it).
@@ -394,7 +394,7 @@ def _unit(v, what):
 
 
 def load_phantom(name_or_path: str | Path) -> Phantom:
-    """Load a phantom by name (a file in ``phantoms/``) or by path, strictly (docs/PHANTOM.md, "Schema")."""
+    """Load a phantom by name (a file in ``phantoms/``) or by path, strictly (docs/PHANTOM.md, "Schema (strict)")."""
     s = str(name_or_path)
     path = Path(s)
     if not path.suffix and not path.exists():
