@@ -348,7 +348,8 @@ def _covariance(prob: _Problem, x: np.ndarray, prior: "ShapePrior | None" = None
     return JointCovariance(s_inv, cov_v, uinv)
 
 
-def joint_bound(obs: Observations, params: np.ndarray, points: np.ndarray, views, gauge: Gauge) -> JointCovariance:
+def joint_bound(obs: Observations, params: np.ndarray, points: np.ndarray, views, gauge: Gauge, *,
+                tolerance_mm: float | None = None) -> JointCovariance:
     """The Cramer-Rao bound of phantom self-calibration at a given geometry, independent of any estimator.
 
     ``params`` (N, 9) and ``points`` (M, 3) are the geometry at which the Fisher information is
@@ -356,14 +357,16 @@ def joint_bound(obs: Observations, params: np.ndarray, points: np.ndarray, views
     their sigmas (its ``uv`` are not used), ``views`` (bool (N,)) the views in the problem. Returns
     the covariances with the BBs unknown (joint) and known (a perfect phantom file); the ratio of
     the two per-view bounds is the least price any unbiased estimator pays for not knowing the
-    phantom.
+    phantom. ``tolerance_mm``: with the fabrication-tolerance prior (:class:`ShapePrior` about
+    ``gauge.ref``): the Bayesian bound of the regularised fit.
     """
     views = np.flatnonzero(np.asarray(views, bool))
     use = obs.mask.copy()
     use[~np.isin(np.arange(obs.n_views), views)] = False
     prob = _Problem(obs, views, use, gauge, GAUGE_WEIGHT)
     x = np.concatenate([np.asarray(params, float)[views].ravel(), np.asarray(points, float).ravel()])
-    return _covariance(prob, x)
+    prior = None if tolerance_mm is None else ShapePrior(gauge.ref, tolerance_mm, np.zeros(len(gauge.ref), bool))
+    return _covariance(prob, x, prior)
 
 
 def bundle_adjust(*args, **kwargs) -> BundleResult:
