@@ -19,8 +19,10 @@
    beside a named baseline measured in the same run.
 
 Run: .venv/bin/python bench/bench_detect.py [--views-labels 360] [--views-accuracy 36] [--no-stress]
-     .venv/bin/python bench/bench_detect.py --stress [--cells 60] [--rtk-cells 6] [--no-speed]
-Exit status 1 if a requirement is not met.
+     .venv/bin/python bench/bench_detect.py --stress [--cells 60] [--rtk-cells 6] [--only 0,12] [--no-speed]
+Section 3 with its defaults (60 cells, 6 by RTK) took 11 min of cells plus 1 min for the speed line on
+the shared 2-core machine (load average 5-7), 17 min at load 10. Exit status 1 if a requirement is
+not met.
 """
 
 from __future__ import annotations
@@ -310,6 +312,23 @@ def speed_line(tmp: Path) -> bool:
     return ok
 
 
+def _source_version() -> str:
+    """The package version and, in a git checkout, the commit (and whether cbctcal/ has local edits)."""
+    import subprocess
+
+    import cbctcal
+
+    root = Path(cbctcal.__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--", "cbctcal"],
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        head, dirty = "", ""
+    return f"{cbctcal.__version__}" + (f" at {head}{' + local edits' if dirty else ''}" if head else f" from {root}")
+
+
 def stress_section(n_cells: int, n_rtk: int, *, only: str | None = None, speed: bool = True,
                    keep: Path | None = None) -> int:
     if str(REPO) not in sys.path:
@@ -320,7 +339,7 @@ def stress_section(n_cells: int, n_rtk: int, *, only: str | None = None, speed: 
         cells = [c for c in cells if c.index in pick]
     missing = {k: [v for v in lev if not any(c.level(k) == v for c in cells)] for k, lev in LEVELS.items()}
     missing = {k: v for k, v in missing.items() if v}
-    print(f"3. Stress (issue 15): {len(cells)} cells of a sampled design over {n_cells}; "
+    print(f"3. Stress (issue 15), cbctcal {_source_version()}: {len(cells)} cells of a sampled design over {n_cells}; "
           f"{sum(c.rtk for c in cells)} rendered by itk-rtk (3 x 3 rays per pixel, tube as quadrics) and imported "
           f"from TIFF with `cbctcal import`, the rest by `cbctcal simulate`.\n"
           f"   Views: {VIEWS[360.0]} over 360 deg, {VIEWS[200.0]} over 200 deg; square panels "
