@@ -509,8 +509,19 @@ def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_mov
               help="Views read from the file and backprojected at a time.")
 @click.option("--tiff", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the axial slices as a float32 TIFF stack.")
+@click.option("--slab", type=Finite(1, 4096, integer=True), default=None, metavar="N",
+              help="Build the volume N voxels of y (the rotation axis) at a time, each slab written straight into "
+                   "the output: memory of one slab, not the volume (projections filtered once into a temporary "
+                   "file, see --scratch).")
+@click.option("--scheduler", default=None, metavar="local:N|tcp://HOST:PORT",
+              help="Backproject the slabs as Dask tasks: N local worker processes, or a running Dask scheduler "
+                   "(its workers must read --scratch). Needs pip install 'cbctcal[dask]'. Slabs of 32 unless --slab.")
+@click.option("--scratch", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="With --slab/--scheduler: folder for the filtered projections (views x rows x cols float32, "
+                   "removed at the end). Default: beside the output.")
 @common_options
-def reconstruct(scan, geometry, size, voxel, center, window, chunk, tiff, output, force, quiet, as_json):
+def reconstruct(scan, geometry, size, voxel, center, window, chunk, tiff, slab, scheduler, scratch, output, force,
+                quiet, as_json):
     """FDK reconstruction of a scan with the geometry of every view as given.
 
     The result is attenuation per mm in a cbctcal-volume file (array z, y, x; rotation axis y, so
@@ -520,14 +531,22 @@ def reconstruct(scan, geometry, size, voxel, center, window, chunk, tiff, output
     Example:
       cbctcal reconstruct scan.h5 --geometry nominal -o vol_nominal.h5
       cbctcal reconstruct scan.h5 --geometry flexmap.h5 --size 256 256 256 --voxel 0.5 -o vol.h5
+      cbctcal reconstruct scan.h5 --size 1024 1024 1024 --slab 32 --scheduler local:2 -o vol.h5
     """
     from .io import check_outputs, read_scan_info
     from .reconstruct import reconstruct_to_file
 
     check_outputs([output, tiff], [scan, geometry], force)
-    with progress_bar(read_scan_info(scan).n_views, "reconstruct", quiet or as_json) as adv:
+    if scheduler is not None:
+        from .distributed import parse_scheduler
+
+        parse_scheduler(scheduler)  # a malformed address: one line before any work
+    slabs = slab is not None or scheduler is not None
+    total = None if slabs else read_scan_info(scan).n_views  # slabs: the library gives their number
+    with progress_bar(total, "reconstruct (slabs)" if slabs else "reconstruct", quiet or as_json) as adv:
         summary = reconstruct_to_file(scan, output, geometry=geometry, size=size, voxel=voxel, center=center,
-                                      window=window, chunk=chunk, tiff=tiff, force=force, progress=adv)
+                                      window=window, chunk=chunk, tiff=tiff, force=force, progress=adv,
+                                      slab=slab, scheduler=scheduler, scratch=scratch)
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal reconstruct -> {output}")
     for w in ([] if as_json else summary["warnings"]):  # with --json they are in the summary
         click.echo(f"cbctcal: warning: {w}", err=True)

@@ -353,7 +353,10 @@ def backproject_reference(vol: np.ndarray, proj: np.ndarray, mats: np.ndarray, v
 class FDK:
     """Accumulating FDK: feed chunks of projections (any order), read ``volume`` at the end."""
 
-    def __init__(self, orbit: Orbit, volume: Volume, *, kind: str, i0: float | None, window: str = "ram-lak"):
+    def __init__(self, orbit: Orbit, volume: Volume, *, kind: str, i0: float | None, window: str = "ram-lak",
+                 slab: int | None = None):
+        """``slab``: the volume is built ``slab`` rows of y at a time elsewhere (:func:`backproject_slab`):
+        this object only weights and filters, and allocates no volume."""
         if kind not in ("intensity", "line_integral"):
             raise ReconstructionError(f"unknown projection kind {kind!r}")
         if kind == "intensity" and not (i0 and i0 > 0):
@@ -371,7 +374,7 @@ class FDK:
         self.sdd = orbit.param("sdd")
         self.sid = orbit.param("sid")
         self.ramp, self.npad = ramp_kernel_fft(det.n_u, det.pitch_u, window)
-        check_fdk_fits(orbit, volume)
+        check_fdk_fits(orbit, volume, slab=slab)
         m = orbit.matrices()
         if not np.all(np.isfinite(m)):
             bad = np.flatnonzero(~np.all(np.isfinite(m), axis=(1, 2)))
@@ -380,7 +383,7 @@ class FDK:
         m = m / np.linalg.norm(m[:, 2, :3], axis=1)[:, None, None]
         sign = np.where(m[:, 2, 3] < 0, 1.0, -1.0)  # w = z' - sid < 0 in front of the source
         self.mats = m * sign[:, None, None]
-        self.volume = np.zeros(volume.shape, np.float32)
+        self.volume = np.zeros(volume.shape, np.float32) if slab is None else None
         self._origin = np.array(volume.origin, float)
         self._spacing = np.array(volume.spacing, float)
         self.views_done = 0
@@ -422,17 +425,22 @@ class FDK:
 _VOXEL_VIEWS_PER_S = 2e9
 
 
-def check_fdk_fits(orbit: Orbit, volume: Volume, *, chunk: int = 16, tiff: bool = False) -> None:
+def check_fdk_fits(orbit: Orbit, volume: Volume, *, chunk: int = 16, tiff: bool = False,
+                   slab: int | None = None) -> None:
     """Refuse, before allocating, a reconstruction that cannot fit in memory or would run for days.
 
     Memory: the float32 volume (twice with a TIFF, whose slices are a transposed copy) plus a chunk
-    of projections in its four working copies (read, log-normalised, filtered, padded spectrum).
-    Time: voxels x views at an optimistic throughput."""
+    of projections in its four working copies (read, log-normalised, filtered, padded spectrum);
+    built ``slab`` rows of y at a time, one slab instead of the volume (the TIFF is then written
+    slab by slab). Time: voxels x views at an optimistic throughput."""
     from .validate import check_fits
 
     det = orbit.detector
     n_vox = float(np.prod([float(n) for n in volume.shape]))
-    nbytes = n_vox * 4 * (2 if tiff else 1) + min(chunk, len(orbit)) * det.n_u * det.n_v * 4 * 5
+    if slab is None:
+        nbytes = n_vox * 4 * (2 if tiff else 1) + min(chunk, len(orbit)) * det.n_u * det.n_v * 4 * 5
+    else:
+        nbytes = n_vox * min(slab, volume.shape[1]) / volume.shape[1] * 4 + min(chunk, len(orbit)) * det.n_u * det.n_v * 4 * 5
     nx, ny, nz = volume.shape[2], volume.shape[1], volume.shape[0]
     check_fits(f"a {nx} x {ny} x {nz} volume", nbytes, ops=n_vox * len(orbit), ops_per_s=_VOXEL_VIEWS_PER_S,
                error=ReconstructionError, hint="choose a smaller --size or a larger --voxel")
@@ -513,16 +521,8 @@ def reconstruct_scan(scan_path, orbit: Orbit, volume: Volume | None = None, *, w
     info = read_scan_info(scan_path)
     check_geometry_matches(orbit, info.n_views, info.nominal.detector, "the geometry")
     volume = volume or default_volume(orbit)
-    fov = field_of_view(orbit, volume)
-    desc = (f"the volume ({volume.shape[2]} x {volume.shape[1]} x {volume.shape[0]} voxels about "
-            f"({', '.join(f'{o + (n - 1) / 2 * sp:.4g}' for o, n, sp in zip(volume.origin, volume.shape[::-1], volume.spacing))}) mm)")
-    if fov["seen_by_any_view"] == 0:
-        raise ReconstructionError(f"{desc} lies outside every view's field of view: nothing would be reconstructed "
-                                  "(check --center, --size and --voxel)")
     out = warnings if warnings is not None else []
-    if fov["seen_by_half_the_views"] < 0.25:
-        out.append(f"only {100 * fov['seen_by_half_the_views']:.0f} % of {desc} is seen by at least half the views: "
-                   "the rest is not reconstructed")
+    _check_field_of_view(orbit, volume, out)
     fdk = FDK(orbit, volume, kind=info.kind, i0=info.i0, window=window)
     check = _DataCheck(info.kind)
     for start, block in iter_projections(scan_path, chunk=chunk):
@@ -534,6 +534,19 @@ def reconstruct_scan(scan_path, orbit: Orbit, volume: Volume | None = None, *, w
     return fdk.volume, volume
 
 
+def _check_field_of_view(orbit: Orbit, volume: Volume, out: list) -> None:
+    """A volume no view sees is refused; one mostly outside the field of view gets a line in ``out``."""
+    fov = field_of_view(orbit, volume)
+    desc = (f"the volume ({volume.shape[2]} x {volume.shape[1]} x {volume.shape[0]} voxels about "
+            f"({', '.join(f'{o + (n - 1) / 2 * sp:.4g}' for o, n, sp in zip(volume.origin, volume.shape[::-1], volume.spacing))}) mm)")
+    if fov["seen_by_any_view"] == 0:
+        raise ReconstructionError(f"{desc} lies outside every view's field of view: nothing would be reconstructed "
+                                  "(check --center, --size and --voxel)")
+    if fov["seen_by_half_the_views"] < 0.25:
+        out.append(f"only {100 * fov['seen_by_half_the_views']:.0f} % of {desc} is seen by at least half the views: "
+                   "the rest is not reconstructed")
+
+
 def fdk_arrays(projections: np.ndarray, orbit: Orbit, volume: Volume, *, kind: str = "line_integral",
                i0: float | None = None, window: str = "ram-lak", chunk: int = 16) -> np.ndarray:
     """FDK of in-memory projections (views x rows x cols)."""
@@ -541,6 +554,260 @@ def fdk_arrays(projections: np.ndarray, orbit: Orbit, volume: Volume, *, kind: s
     for s in range(0, projections.shape[0], chunk):
         fdk.add(s, projections[s:s + chunk])
     return fdk.volume
+
+
+# --------------------------------------------------------------------------------------------
+# Slab by slab (out of core, in-process or on Dask)
+# --------------------------------------------------------------------------------------------
+
+#: Rows of y per slab when a Dask scheduler is given without --slab.
+DEFAULT_SLAB = 32
+
+#: Detector rows per HDF5 chunk of the filtered projections (a slab reads the rows it needs).
+FILTERED_ROWS_PER_CHUNK = 16
+
+
+def slab_ranges(ny: int, slab: int) -> list[tuple[int, int]]:
+    """The slabs ``[j0, j1)`` of ``slab`` rows of y (the rotation axis) covering ``ny``."""
+    if slab < 1:
+        raise ReconstructionError(f"--slab must be at least 1 voxel, got {slab}")
+    return [(j, min(j + slab, ny)) for j in range(0, ny, slab)]
+
+
+def slab_volume(volume: Volume, j0: int, j1: int) -> Volume:
+    """The rows ``j0 <= j < j1`` of ``volume`` as a volume of their own."""
+    nz, _, nx = volume.shape
+    o = volume.origin
+    return Volume((nz, j1 - j0, nx), volume.spacing, (o[0], o[1] + j0 * volume.spacing[1], o[2]))
+
+
+def rows_needed(mats: np.ndarray, sub: Volume, n_v: int) -> np.ndarray:
+    """(N, 2) the first and last detector rows each view's projection of ``sub`` can touch.
+
+    ``v = (m1 . X) / (m2 . X)`` is linear-fractional, so over a box in front of the source (w < 0 at
+    all 8 corners, hence everywhere in it) its extremes are at the corners. One row of margin each side
+    (bilinear interpolation reads row floor(v) + 1, and no voxel meets the subset's edge clamp); a box
+    reaching the source plane needs every row; a view that misses it gets first > last."""
+    ax = [(sub.axis(i)[0], sub.axis(i)[-1]) for i in range(3)]
+    corners = np.array([[x, y, z, 1.0] for x in ax[0] for y in ax[1] for z in ax[2]])
+    h = np.einsum("nij,cj->nci", mats, corners)
+    w = h[..., 2]
+    out = np.empty((len(mats), 2), np.int64)
+    out[:, 0], out[:, 1] = 0, n_v - 1
+    front = np.all(w < 0, axis=1)
+    v = h[front, :, 1] / w[front]
+    out[front, 0] = np.maximum(np.floor(v.min(1)) - 1, 0)
+    out[front, 1] = np.minimum(np.ceil(v.max(1)) + 1, n_v - 1)
+    return out
+
+
+def backproject_slab(filtered_path: str, mats: np.ndarray, shape, spacing, origin, j0: int, j1: int,
+                     chunk: int = 16, threads: int | None = None) -> tuple[int, np.ndarray]:
+    """Backproject the rows ``j0 <= j < j1`` of a volume from a file of filtered projections
+    (:func:`filter_to_file`): ``(j0, slab)``. Per chunk of views only the detector rows the slab
+    needs are read; the matrices are shifted to them (``v - r0 = (m1 - r0 m2) . X / (m2 . X)``).
+    A Dask task (module-level, picklable); ``threads`` sets numba's threads in a worker."""
+    import h5py
+
+    if threads:
+        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+    volume = Volume(tuple(shape), tuple(spacing), tuple(origin))
+    sub = slab_volume(volume, j0, j1)
+    out = np.zeros(sub.shape, np.float32)
+    try:
+        f = h5py.File(filtered_path, "r")
+    except (OSError, FileNotFoundError) as e:
+        import socket
+
+        raise ReconstructionError(f"{socket.gethostname()} cannot read the filtered projections {filtered_path} "
+                                  f"({e.__class__.__name__}): every worker needs a path it can read "
+                                  "(--scratch on a shared file system)") from None
+    with f:
+        ds = f["filtered"]
+        n, n_v, _ = ds.shape
+        rows = rows_needed(mats, sub, n_v)
+        o, sp = np.array(sub.origin, float), np.array(sub.spacing, float)
+        for s in range(0, n, chunk):
+            e = min(n, s + chunk)
+            seen = rows[s:e, 0] <= rows[s:e, 1]
+            if not seen.any():
+                continue
+            r0, r1 = int(rows[s:e, 0][seen].min()), int(rows[s:e, 1][seen].max())
+            block = np.ascontiguousarray(ds[s:e, r0:r1 + 1, :], np.float32)
+            m = np.array(mats[s:e], float)
+            m[:, 1, :] -= r0 * m[:, 2, :]
+            _backproject(out, block, m, o, sp)
+    return j0, out
+
+
+def filter_to_file(scan_path, fdk: "FDK", path, *, chunk: int = 16, check: "_DataCheck | None" = None) -> None:
+    """Weight and filter every projection once (:meth:`FDK.weighted_filtered`), streamed in chunks
+    of views, into ``path``: dataset ``filtered`` (views x rows x cols, float32, HDF5 chunks of one view
+    and :data:`FILTERED_ROWS_PER_CHUNK` rows, so that a slab reads only its rows)."""
+    import h5py
+
+    from .io import iter_projections
+
+    det = fdk.orbit.detector
+    n = len(fdk.orbit)
+    with h5py.File(path, "w") as f:
+        ds = f.create_dataset("filtered", shape=(n, det.n_v, det.n_u), dtype=np.float32,
+                              chunks=(1, min(det.n_v, FILTERED_ROWS_PER_CHUNK), det.n_u))
+        ds.attrs["units"] = "mm"
+        ds.attrs["description"] = ("cosine-, redundancy-weighted, ramp-filtered projections times dbeta SID SDD "
+                                   "(backprojected with 1/U^2 they give 1/mm); temporary")
+        for start, block in iter_projections(scan_path, chunk=chunk):
+            if check is not None:
+                check.add(block)
+            ds[start:start + block.shape[0]] = fdk.weighted_filtered(start, block)
+
+
+def _scratch_file(output, scratch) -> "Path":
+    """A new empty temporary file for the filtered projections: in ``scratch`` if given, else beside
+    ``output`` (the temporary folder for a device or FIFO)."""
+    import os
+    import stat
+    import tempfile
+    from pathlib import Path
+
+    out = Path(output)
+    if scratch is not None:
+        folder = Path(scratch)
+        if not folder.is_dir():
+            raise ReconstructionError(f"--scratch {scratch}: not a folder")
+    else:
+        try:
+            regular = not stat.S_ISCHR(os.stat(out).st_mode) and not stat.S_ISFIFO(os.stat(out).st_mode)
+        except OSError:
+            regular = True
+        folder = out.resolve().parent if regular else Path(tempfile.gettempdir())
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{out.name[:100]}.filtered.", suffix=".h5", dir=folder)
+    except OSError as e:
+        raise ReconstructionError(f"cannot create the filtered projections' temporary file in {folder}: "
+                                  f"{e.strerror or e} (choose another --scratch)") from None
+    os.close(fd)
+    return Path(tmp)
+
+
+def _check_scratch_space(path, orbit: Orbit) -> None:
+    import shutil
+
+    det = orbit.detector
+    need = float(len(orbit)) * det.n_u * det.n_v * 4 * 1.02
+    free = shutil.disk_usage(path.parent).free
+    if need > free:
+        raise ReconstructionError(f"the filtered projections need {need / 1e9:.3g} GB in {path.parent}, "
+                                  f"only {free / 1e9:.3g} GB free (choose another --scratch)")
+
+
+def _volume_header(f, vf, shape, chunks):
+    """The groups and attributes of a ``cbctcal-volume`` file (as :func:`cbctcal.io.write_volume`
+    writes them) and an empty ``volume`` dataset to fill slab by slab."""
+    import json
+
+    from .io import VOLUME_AXES, _write_truth, put, write_orbit, write_phantom
+
+    f.attrs["scan_file"] = vf.scan_file
+    f.attrs["geometry_source"] = vf.geometry_source
+    f.attrs["settings"] = json.dumps(vf.settings, default=float)
+    ds = f.create_dataset("volume", shape=shape, dtype=np.float32, chunks=chunks, compression="gzip",
+                          compression_opts=1, shuffle=True)
+    ds.attrs["units"] = "1/mm"
+    ds.attrs["axes"] = VOLUME_AXES
+    put(f, "spacing", np.asarray(vf.spacing, float), "mm", axes="x, y, z")
+    put(f, "origin", np.asarray(vf.origin, float), "mm", axes="x, y, z",
+        description="world position of the centre of voxel [0, 0, 0]")
+    write_orbit(f.create_group("geometry"), vf.orbit)
+    if vf.phantom is not None:
+        write_phantom(f.create_group("phantom"), vf.phantom)
+    if vf.truth is not None:
+        _write_truth(f.create_group("truth"), vf.truth)
+    return ds
+
+
+def _volume_chunks(shape, slab: int) -> tuple[int, int, int]:
+    """HDF5 chunks of the volume that never straddle two slabs: y the largest divisor of ``slab``
+    up to 16, x and z up to 64."""
+    nz, ny, nx = shape
+    cy = max(d for d in range(1, min(slab, ny, 16) + 1) if slab % d == 0)
+    return min(nz, 64), cy, min(nx, 64)
+
+
+def _tiff_pages(ds, slabs):
+    """The axial slices ``volume[:, j, :]`` of a dataset, read one slab at a time."""
+    for j0, j1 in slabs:
+        block = ds[:, j0:j1, :]
+        for j in range(j1 - j0):
+            yield np.ascontiguousarray(block[:, j, :])
+
+
+def _write_tiff_pages(path, ds, slabs, spacing) -> None:
+    """The same ImageJ stack as :func:`cbctcal.io.write_tiff_stack`, written page by page."""
+    import tifffile
+
+    nz, ny, nx = ds.shape
+    sx, sy, sz = (float(x) for x in spacing)
+    tifffile.imwrite(path, _tiff_pages(ds, slabs), shape=(ny, nz, nx), dtype=np.float32, imagej=True,
+                     resolution=(1.0 / sx, 1.0 / sz), metadata={"spacing": sy, "unit": "mm", "axes": "ZYX"})
+
+
+def _reconstruct_slabs(scan_path, output, tiff, info, orbit, volume, vf, *, slab, window, chunk, scratch, scheduler,
+                       force, command, progress, warnings) -> tuple[float, list[float]]:
+    """Filter once into a temporary file, then backproject slab by slab (in-process, or as Dask tasks
+    with ``scheduler``), each slab written into the output as it comes back. (seconds, [min, max])."""
+    import time
+
+    from .io import VOLUME_SCHEMA, atomic_h5, atomic_outputs, raise_if_write_failed
+
+    slabs = slab_ranges(volume.shape[1], slab)
+    fdk = FDK(orbit, volume, kind=info.kind, i0=info.i0, window=window, slab=slab)
+    cluster = None
+    if scheduler is not None:
+        from .distributed import DaskSlabs
+
+        cluster = DaskSlabs(scheduler)  # a missing dask or an unreachable scheduler: before any work
+    t = time.perf_counter()
+    lo, hi = np.inf, -np.inf
+    try:
+        filtered = _scratch_file(output, scratch)
+    except BaseException:
+        if cluster is not None:
+            cluster.close()
+        raise
+    try:
+        _check_scratch_space(filtered, orbit)
+        check = _DataCheck(info.kind)
+        filter_to_file(scan_path, fdk, filtered, chunk=chunk, check=check)
+        warnings += check.verdict(str(scan_path))
+        if progress is not None:
+            progress(0, total=len(slabs))
+        args = (str(filtered), fdk.mats, volume.shape, volume.spacing, volume.origin)
+        with atomic_outputs([output] + ([tiff] if tiff is not None else []), force) as tmps:  # both or neither
+            with atomic_h5(tmps[0], VOLUME_SCHEMA, force=True, command=command) as f:
+                ds = _volume_header(f, vf, volume.shape, _volume_chunks(volume.shape, slab))
+
+                def put_slab(j0, data):
+                    nonlocal lo, hi
+                    ds[:, j0:j0 + data.shape[1], :] = data
+                    raise_if_write_failed(f)
+                    lo, hi = min(lo, float(data.min())), max(hi, float(data.max()))
+                    if progress is not None:
+                        progress(1)
+
+                if cluster is None:
+                    for j0, j1 in slabs:
+                        put_slab(*backproject_slab(*args, j0, j1, chunk))
+                else:
+                    cluster.map(backproject_slab, [args + (j0, j1, chunk, cluster.threads) for j0, j1 in slabs],
+                                put_slab)
+                if tiff is not None:
+                    _write_tiff_pages(tmps[1], ds, slabs, volume.spacing)
+    finally:
+        filtered.unlink(missing_ok=True)
+        if cluster is not None:
+            cluster.close()
+    return time.perf_counter() - t, [lo, hi]
 
 
 def resolve_geometry(spec: str, scan_info) -> tuple[Orbit, str]:
@@ -584,11 +851,19 @@ def filled_views_warning(spec: str) -> str | None:
 
 def reconstruct_to_file(scan_path, output, *, geometry: str = "nominal", volume: Volume | None = None,
                         size=None, voxel: float | None = None, center=(0.0, 0.0, 0.0), window: str = "ram-lak", chunk: int = 16, tiff=None, force: bool = False,
-                        command: str | None = None, progress: Callable[[int], None] | None = None) -> dict:
+                        command: str | None = None, progress: Callable[[int], None] | None = None,
+                        slab: int | None = None, scheduler: str | None = None, scratch=None) -> dict:
     """Reconstruct a scan file with the chosen geometry and write a ``cbctcal-volume`` file.
 
     The volume is ``volume`` if given, else ``size`` (nx, ny, nz) voxels of ``voxel`` mm about
     ``center``, each defaulting to the orbit's field of view (:func:`default_volume`).
+
+    With ``slab`` (rows of y) or ``scheduler`` (``local:N`` or ``tcp://HOST:PORT``, Dask; slabs of
+    :data:`DEFAULT_SLAB` unless ``slab``) the volume is never held whole: the projections are
+    filtered once into a temporary file in ``scratch`` (default: beside the output) and the volume is
+    backprojected slab by slab into the output (docs/RECONSTRUCT.md). ``progress`` is then called
+    ``progress(0, total=number of slabs)`` once, then ``progress(1)`` per slab written; in core,
+    ``progress(views)`` per chunk of views.
     """
     import time
 
@@ -603,24 +878,42 @@ def reconstruct_to_file(scan_path, output, *, geometry: str = "nominal", volume:
         if size is not None:
             volume = Volume.centred(size, volume.spacing[0], center)
     warnings = [w for w in (filled_views_warning(geometry),) if w]
-    check_fdk_fits(orbit, volume, chunk=chunk, tiff=tiff is not None)
-    t = time.perf_counter()
-    data, volume = reconstruct_scan(scan_path, orbit, volume, window=window, chunk=chunk, progress=progress,
-                                    warnings=warnings)
-    elapsed = time.perf_counter() - t
+    if scheduler is not None and slab is None:
+        slab = DEFAULT_SLAB
+    if slab is not None:
+        slab = min(int(slab), volume.shape[1])
+        slab_ranges(volume.shape[1], slab)  # a slab below 1 is refused here
+    check_fdk_fits(orbit, volume, chunk=chunk, tiff=tiff is not None, slab=slab)
     settings = {"window": window, "chunk": chunk, "filter": "ramp (Kak-Slaney spatial kernel, zero-padded)",
                 "weights": "full scan 1/2" if angular_gaps(orbit)[1] and half_fan_overlap(orbit) is None
                 else ("half-fan (Wang)" if angular_gaps(orbit)[1] else "Parker short scan")}
-    vf = VolumeFile(data, np.array(volume.spacing), np.array(volume.origin), orbit, source, settings,
-                    info.phantom, info.truth, str(scan_path))
-    with atomic_outputs([output] + ([tiff] if tiff is not None else []), force) as tmps:  # both or neither
-        write_volume(tmps[0], vf, force=True, command=command)
-        if tiff is not None:
-            write_tiff_stack(tmps[1], data, volume.spacing, force=True)
+    if slab is not None:
+        _check_field_of_view(orbit, volume, warnings)
+        settings["slab"] = slab
+        if scheduler is not None:
+            settings["scheduler"] = scheduler
+        vf = VolumeFile(None, np.array(volume.spacing), np.array(volume.origin), orbit, source, settings,
+                        info.phantom, info.truth, str(scan_path))
+        elapsed, value_range = _reconstruct_slabs(
+            scan_path, output, tiff, info, orbit, volume, vf, slab=slab, window=window, chunk=chunk,
+            scratch=scratch, scheduler=scheduler, force=force, command=command, progress=progress,
+            warnings=warnings)
+    else:
+        t = time.perf_counter()
+        data, volume = reconstruct_scan(scan_path, orbit, volume, window=window, chunk=chunk, progress=progress,
+                                        warnings=warnings)
+        elapsed = time.perf_counter() - t
+        vf = VolumeFile(data, np.array(volume.spacing), np.array(volume.origin), orbit, source, settings,
+                        info.phantom, info.truth, str(scan_path))
+        with atomic_outputs([output] + ([tiff] if tiff is not None else []), force) as tmps:  # both or neither
+            write_volume(tmps[0], vf, force=True, command=command)
+            if tiff is not None:
+                write_tiff_stack(tmps[1], data, volume.spacing, force=True)
+        value_range = [float(data.min()), float(data.max())]
     return {"output": str(output), "geometry": source, "views": len(orbit),
             "volume_xyz": [volume.shape[2], volume.shape[1], volume.shape[0]],
             "voxel_mm": list(volume.spacing), "origin_mm": list(volume.origin), "window": window,
             "weights": settings["weights"], "seconds": elapsed,
             "mvoxel_view_per_s": volume.n_voxels * len(orbit) / 1e6 / max(elapsed, 1e-9),
-            "value_range_per_mm": [float(data.min()), float(data.max())], "tiff": str(tiff) if tiff else None,
-            "warnings": warnings}
+            "value_range_per_mm": value_range, "tiff": str(tiff) if tiff else None,
+            "slab": slab, "scheduler": scheduler, "warnings": warnings}
