@@ -266,10 +266,14 @@ def test_detection_view_drawing_marks_every_status_where_the_bbs_are(det_inputs)
     det, nom, truth = bf.detections, bf.nominal, bf.truth
     scan = read_scan_info(det_inputs / "scan.h5")
     points = bf.phantom.world_bbs()
-    i = int(np.flatnonzero(det.view_ok & (det.status == BB_OUTSIDE).any(1) & (det.status == BB_REJECTED).any(1))[0])
+    both = det.view_ok & (det.status == BB_OUTSIDE).any(1) & (det.status == BB_MERGED).any(1)
+    i = int(np.flatnonzero(both)[0])
     status, uv = det.status[i].copy(), det.uv[i].copy()
-    gone = int(np.flatnonzero(status == BB_FOUND)[0])  # pretend one found BB was missed
+    found = np.flatnonzero(status == BB_FOUND)
+    gone = int(found[0])  # pretend one found BB was missed
     status[gone], uv[gone] = BB_MISSING, np.nan
+    if not (status == BB_REJECTED).any():  # and one rejected, when detect rejected none here
+        status[found[1]], uv[found[1]] = BB_REJECTED, np.nan
     det.status[i], det.uv[i] = status, uv
     assert det.view_matrix is not None and np.all(np.isfinite(det.view_matrix[i]))  # detect stores its fit
     det.view_matrix = None  # this test pins the DLT fallback; the next one the stored matrices
