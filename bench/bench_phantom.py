@@ -219,8 +219,8 @@ def drawing_section(cache: Path, drawing, n: int):
     print("== the drawing test and the fabrication-tolerance prior (issue 16): perfect phantom and BBs displaced "
           f"0.2 / 0.5 mm, {n} views, I0 1e5, phantom at POSE; sim = cbctcal simulate, rtk = itk-rtk 3 x 3 rays "
           "through cbctcal import")
-    print(f"{'case':<14} {'decision':<16} {'chi2/dof':>12} {'p':>9} {'rep_auto':>8} {'rep_forc':>8} {'rep_ref':>8} "
-          f"{'rep_true':>8} {'bb_forc':>8} {'moved':>8} {'bb_noprior':>10} {'t_auto':>6}")
+    print(f"{'case':<14} {'decision':<16} {'chi2/dof':>12} {'p':>9} {'rep_auto':>8} {'rep_kd':>8} {'rep_forc':>8} "
+          f"{'rep_ref':>8} {'rep_true':>8} {'bb_auto':>8} {'bb_forc':>8} {'moved':>8} {'bb_noprior':>10} {'t_auto':>6}")
     for label, rms, seed in (("perfect", 0.0, 41), ("0.2 mm", 0.2, 31), ("0.5 mm", 0.5, 32)):
         truth_ph = drawing if rms == 0 else displaced_phantom(rms, seed)
         true_world = truth_ph.with_pose(POSE).world_bbs()
@@ -249,6 +249,10 @@ def drawing_section(cache: Path, drawing, n: int):
             plain = calibrate(det.uv, det.sigma, det.labels, pts, info.nominal, phantom=drawing,
                               max_rms_px=np.inf, max_chi2_dof=np.inf, **kw)
             perfect = calibrate(det.uv, det.sigma, det.labels, truth_ph.world_bbs(), info.nominal, phantom=truth_ph, **kw)
+            # the scale from a measured distance (BBs 0 and 18, the true one): what the default gauge cannot know
+            d018 = float(np.linalg.norm(truth_ph.bb_positions[0] - truth_ph.bb_positions[18]))
+            kd = calibrate(det.uv, det.sigma, det.labels, pts, info.nominal, phantom=drawing, refine_phantom="auto",
+                           known_distance=(0, 18, d018), **kw)
             d = auto.details["phantom_refinement"]
             tst = d["drawing_test"]
 
@@ -259,9 +263,11 @@ def drawing_section(cache: Path, drawing, n: int):
 
             rp = lambda r: r.accuracy["reprojection_px"]["rms"]  # noqa: E731
             moved = forced.details["phantom_refinement"]["bb_shift_rms_mm"]
+            bb_auto = bb_err(auto) if auto.phantom_measured is not None else float("nan")
             print(f"{kind + ' ' + label:<14} {d['decision']:<16} {tst['chi2']:>7.1f}/{tst['dof']:<4} {tst['p_value']:>9.2g} "
-                  f"{rp(auto):>8.4f} {rp(forced):>8.4f} {rp(plain):>8.4f} {rp(perfect):>8.4f} {bb_err(forced):>8.4f} "
-                  f"{moved:>8.4f} {bb_err(loose):>10.4f} {t_auto:>6.1f}   (scan + detect {t_scan:.0f} s)")
+                  f"{rp(auto):>8.4f} {rp(kd):>8.4f} {rp(forced):>8.4f} {rp(plain):>8.4f} {rp(perfect):>8.4f} "
+                  f"{bb_auto:>8.4f} {bb_err(forced):>8.4f} {moved:>8.4f} {bb_err(loose):>10.4f} {t_auto:>6.1f}   "
+                  f"(scan + detect {t_scan:.0f} s)")
             tag = f"{kind} {label}"
             if rms == 0:
                 check(f"{tag}: auto keeps the drawing", d["decision"] == "kept the drawing")
@@ -271,10 +277,11 @@ def drawing_section(cache: Path, drawing, n: int):
             else:
                 check(f"{tag}: auto refines", d["decision"] == "refined")
                 check(f"{tag}: BBs within 0.02 mm", bb_err(auto) <= 0.02)
-                check(f"{tag}: within 1.2x of the true BBs' refine", rp(auto) <= 1.2 * rp(perfect))
-    print(f"{'':<14} rep_*: held-out reprojection RMS (px) of auto, forced refinement (prior 0.05 mm), refine with the "
-          "drawing, refine with the true BBs; bb_forc / bb_noprior: forced refinement's BBs vs the truth (orbit frame, "
-          "mm) with / without the prior; moved: forced refinement's BBs vs the drawing (mm RMS)")
+                check(f"{tag}: with a known distance, within 1.2x of the true BBs' refine", rp(kd) <= 1.2 * rp(perfect))
+    print(f"{'':<14} rep_*: held-out reprojection RMS (px) of auto (default gauge: the drawing's ring separation), "
+          "auto with --known-distance 0 18 (true), forced refinement (prior 0.05 mm), refine with the drawing, refine "
+          "with the true BBs; bb_auto / bb_forc / bb_noprior: BBs vs the truth (orbit frame, mm RMS) of auto, forced "
+          "refinement, forced without the prior; moved: forced refinement's BBs vs the drawing (mm RMS)")
     print()
 
 
