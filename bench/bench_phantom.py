@@ -276,7 +276,7 @@ def drawing_section(cache: Path, drawing, n: int):
                 check(f"{tag}: forced moves BBs <= 0.005 mm RMS", moved <= 0.005)
             else:
                 check(f"{tag}: auto refines", d["decision"] == "refined")
-                check(f"{tag}: BBs within 0.02 mm", bb_err(auto) <= 0.02)
+                check(f"{tag}: BBs within 0.02 mm", bb_auto <= 0.02)
                 check(f"{tag}: with a known distance, within 1.2x of the true BBs' refine", rp(kd) <= 1.2 * rp(perfect))
     print(f"{'':<14} rep_*: held-out reprojection RMS (px) of auto (default gauge: the drawing's ring separation), "
           "auto with --known-distance 0 18 (true), forced refinement (prior 0.05 mm), refine with the drawing, refine "
