@@ -4,6 +4,15 @@
 ideal orbit), 2 threads. RTK is run with its best threader on this machine: the platform threader
 and the TBB threader are both timed and the faster is the baseline. Prints the ratio, the
 voxel-view update rate, the agreement and the peak memory of our streamed run.
+
+Slab section (issue 14; ``--slabs`` runs it alone): 512^3 voxels from 360 x 1024^2 projections, each
+run a fresh ``cbctcal reconstruct`` child process: peak RSS (VmHWM) in core and with ``--slab 32``
+(target: the slab run under a quarter of the in-core peak), and the wall time in-process against
+``--scheduler local:2`` (target: within 15 %: the overhead, with no more cores to gain here).
+``--big`` (alone; a few GB of disk, minutes): 1024^3 voxels (4 GB of float32) from 36 views of 1024^2
+with ``--slab 64``: peak RSS under 2 GB, and its centre slab against an in-core 1024 x 64 x 1024
+reconstruction of the same region. ``BENCH_SLAB_VOXELS`` / ``BENCH_SLAB_PANEL`` / ``BENCH_SLAB_VIEWS``
+shrink the slab section for a busy machine.
 """
 
 from __future__ import annotations
@@ -88,5 +97,117 @@ def main() -> int:
     return 0
 
 
+# ------------------------------------------------------------------------------------------------
+# Slabs, out of core, on Dask (issue 14)
+# ------------------------------------------------------------------------------------------------
+
+#: A child process: run the cbctcal CLI, then print its peak resident memory (VmHWM, kB) and wall time.
+_CHILD = """
+import sys, time
+t = time.perf_counter()
+from cbctcal.cli import main
+try:
+    main(sys.argv[1:], standalone_mode=False)
+finally:
+    hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1]
+    print('BENCH', hwm, time.perf_counter() - t, flush=True)
+"""
+
+
+def run_child(args: list[str]) -> tuple[float, float]:
+    """``cbctcal ARGS`` in a fresh process: (peak RSS in MB, wall seconds, imports included)."""
+    import subprocess
+
+    r = subprocess.run([sys.executable, "-c", _CHILD, *args], capture_output=True, text=True)
+    line = [x for x in r.stdout.splitlines() if x.startswith("BENCH ")]
+    if r.returncode != 0 or not line:
+        raise RuntimeError(f"cbctcal {' '.join(args)} failed ({r.returncode}): {r.stderr[-2000:]}")
+    _, hwm_kb, wall = line[-1].split()
+    return float(hwm_kb) / 1024, float(wall)
+
+
+def _simulate(path: Path, n_views: int, n_panel: int, pitch: float) -> None:
+    simulate_scan(path, load_phantom("cho24"), circular_orbit(n_views, Detector(n_panel, n_panel, pitch, pitch)),
+                  FlexModel(name="none"), SimulationSettings(noise=False, kind="line_integral"), command="bench")
+
+
+def _rel(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+
+
+def slabs() -> int:
+    """512^3 from 360 x 1024^2: peak RSS in core vs --slab 32; wall time in-process vs local:2."""
+    from cbctcal.io import read_volume
+
+    n = int(os.environ.get("BENCH_SLAB_VOXELS", "512"))
+    panel = int(os.environ.get("BENCH_SLAB_PANEL", "1024"))
+    views = int(os.environ.get("BENCH_SLAB_VIEWS", "360"))
+    pitch = 0.4 * 1024 / panel
+    voxel = 0.26 * 512 / n  # the grid spans 133 mm, half the panel at the isocentre
+    size = ["--size", str(n), str(n), str(n), "--voxel", f"{voxel:g}", "--quiet", "--force"]
+    with tempfile.TemporaryDirectory(dir=os.environ.get("BENCH_DIR")) as d:
+        d = Path(d)
+        scan = d / "scan.h5"
+        t = time.perf_counter()
+        _simulate(scan, views, panel, pitch)
+        print(f"slabs: {n}^3 voxels from {views} x {panel}^2 projections (simulated in {time.perf_counter() - t:.0f} s), "
+              f"{os.cpu_count()} cores")
+        runs = {
+            "in core": ["reconstruct", str(scan), *size, "-o", str(d / "incore.h5")],
+            "--slab 32": ["reconstruct", str(scan), *size, "--slab", "32", "-o", str(d / "slab.h5")],
+            "--slab 32 --scheduler local:2": ["reconstruct", str(scan), *size, "--slab", "32", "--scheduler", "local:2",
+                                              "-o", str(d / "dask.h5")],
+        }
+        res = {k: run_child(a) for k, a in runs.items()}
+        ref = read_volume(d / "incore.h5").data
+        rel = {k: _rel(read_volume(d / f).data, ref) for k, f in (("--slab 32", "slab.h5"),
+                                                                   ("--slab 32 --scheduler local:2", "dask.h5"))}
+    for k, (rss, wall) in res.items():
+        extra = f"   rel. RMS vs in core {rel[k]:.1e}" if k in rel else ""
+        print(f"  {k:32s} peak RSS {rss:7.0f} MB   wall {wall:7.1f} s{extra}")
+    rss_ratio = res["--slab 32"][0] / res["in core"][0]
+    overhead = res["--slab 32 --scheduler local:2"][1] / res["--slab 32"][1] - 1
+    slab_vs_core = res["--slab 32"][1] / res["in core"][1] - 1
+    print(f"  slab peak / in-core peak: {rss_ratio:.2f}   target < 0.25")
+    print(f"  local:2 vs in-process (both --slab 32): {100 * overhead:+.0f} %   target <= +15 %; "
+          f"--slab 32 vs in core {100 * slab_vs_core:+.0f} %")
+    ok = rss_ratio < 0.25 and overhead <= 0.15 and max(rel.values()) < 1e-6
+    return 0 if ok else 1
+
+
+def big() -> int:
+    """1024^3 (4 GB of float32) from 36 views of 1024^2 with --slab 64: peak RSS < 2 GB; its centre
+    slab against an in-core 1024 x 64 x 1024 reconstruction of the same region."""
+    import h5py
+
+    from cbctcal.io import read_volume
+
+    n, slab, voxel = 1024, 64, 0.13
+    with tempfile.TemporaryDirectory(dir=os.environ.get("BENCH_DIR")) as d:
+        d = Path(d)
+        scan = d / "scan.h5"
+        _simulate(scan, 36, 1024, 0.4)
+        rss, wall = run_child(["reconstruct", str(scan), "--size", str(n), str(n), str(n), "--voxel", str(voxel),
+                               "--slab", str(slab), "--quiet", "--force", "-o", str(d / "big.h5")])
+        j0 = (n // slab // 2) * slab  # the slab holding the centre
+        yc = (j0 + (slab - 1) / 2 - (n - 1) / 2) * voxel
+        rss_c, wall_c = run_child(["reconstruct", str(scan), "--size", str(n), str(slab), str(n), "--voxel", str(voxel),
+                                   "--center", "0", f"{yc!r}", "0", "--quiet", "--force", "-o", str(d / "centre.h5")])
+        with h5py.File(d / "big.h5") as f:
+            part = f["volume"][:, j0:j0 + slab, :]
+        rel = _rel(part, read_volume(d / "centre.h5").data)
+        size_gb = (d / "big.h5").stat().st_size / 1e9
+    print(f"big: {n}^3 voxels ({n ** 3 * 4 / 1e9:.1f} GB float32) from 36 x 1024^2, --slab {slab}: "
+          f"peak RSS {rss:.0f} MB (target < 2048), {wall:.0f} s, file {size_gb:.2f} GB")
+    print(f"  centre slab (rows {j0}..{j0 + slab - 1}) vs in-core {n} x {slab} x {n} of the same region "
+          f"({rss_c:.0f} MB, {wall_c:.0f} s): rel. RMS {rel:.1e}")
+    return 0 if rss < 2048 and rel < 1e-6 else 1
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    if "--big" in sys.argv[1:]:
+        sys.exit(big())
+    if "--slabs" in sys.argv[1:]:
+        sys.exit(slabs())
+    rc = main()
+    sys.exit(max(rc, slabs()))

@@ -259,11 +259,15 @@ def _valid_interval(bu, bv, bw, du, dv, dw, umax, vmax, nx):
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True, nogil=True, error_model="numpy", boundscheck=False)
-def _backproject(vol, proj, mats, origin, spacing):
+def _backproject(vol, proj, mats, origin, spacing, row0=0, n_v=-1):
     """vol[k, j, i] += sum_views proj(u, v) / w^2, bilinear, (u, v, w) = M (x, y, z, 1).
 
     ``mats`` rows are pixel-index matrices whose third row has a unit-norm rotation part, so that
     ``-w`` is the distance from the source along the detector normal (w < 0 in front of the source).
+
+    ``proj`` may hold only the detector rows ``row0 .. row0 + proj.shape[1] - 1`` of a panel of
+    ``n_v`` rows (a slab's rows, :func:`rows_needed`): u, v and w are computed exactly as for the whole
+    panel (the same float32 arithmetic, so the same result), v is kept within the rows held.
 
     Per voxel row (fixed z, y, view) the range of x that projects onto the detector is found
     analytically, so the inner loops have no branches: the first computes (pixel index, fractions,
@@ -271,10 +275,13 @@ def _backproject(vol, proj, mats, origin, spacing):
     """
     nz, ny, nx = vol.shape
     nviews, nv, nu = proj.shape
+    if n_v < 0:
+        n_v = nv
     umax = nu - 1.0
-    vmax = nv - 1.0
+    vmax = n_v - 1.0
     uclamp = np.float32(umax - 1e-3)
-    vclamp = np.float32(vmax - 1e-3)
+    vclamp = np.float32(min(vmax, row0 + nv - 1.0) - 1e-3)
+    vlow = np.float32(row0)
     zero = np.float32(0.0)
     one = np.float32(1.0)
     flat = proj.reshape(nviews, nv * nu)
@@ -307,12 +314,12 @@ def _backproject(vol, proj, mats, origin, spacing):
                     x = np.float32(j)
                     iw = one / (bw32 + x * dw32)
                     u = min(max((bu32 + x * du32) * iw, zero), uclamp)
-                    v = min(max((bv32 + x * dv32) * iw, zero), vclamp)
+                    v = min(max((bv32 + x * dv32) * iw, vlow), vclamp)
                     iu = np.int32(u)
                     jv = np.int32(v)
                     fu_a[j] = u - iu
                     fv_a[j] = v - jv
-                    id_a[j] = jv * nu + iu
+                    id_a[j] = (jv - row0) * nu + iu
                     ww_a[j] = iw * iw
                 row = vol[iz, iy]
                 for j in range(n):
@@ -416,7 +423,7 @@ class FDK:
         """Backproject views already weighted and filtered by :meth:`weighted_filtered` (of an FDK
         with the same geometry), e.g. to fill several regions from one filtering."""
         _backproject(self.volume, np.ascontiguousarray(filtered, np.float32),
-                     self.mats[start:start + filtered.shape[0]], self._origin, self._spacing)
+                     self.mats[start:start + filtered.shape[0]], self._origin, self._spacing, 0, filtered.shape[1])
         self.views_done += filtered.shape[0]
 
 
@@ -605,7 +612,7 @@ def backproject_slab(filtered_path: str, mats: np.ndarray, shape, spacing, origi
                      chunk: int = 16, threads: int | None = None) -> tuple[int, np.ndarray]:
     """Backproject the rows ``j0 <= j < j1`` of a volume from a file of filtered projections
     (:func:`filter_to_file`): ``(j0, slab)``. Per chunk of views only the detector rows the slab
-    needs are read; the matrices are shifted to them (``v - r0 = (m1 - r0 m2) . X / (m2 . X)``).
+    needs are read (:func:`rows_needed`), backprojected as rows of the whole panel.
     A Dask task (module-level, picklable); ``threads`` sets numba's threads in a worker."""
     import h5py
 
@@ -634,9 +641,7 @@ def backproject_slab(filtered_path: str, mats: np.ndarray, shape, spacing, origi
                 continue
             r0, r1 = int(rows[s:e, 0][seen].min()), int(rows[s:e, 1][seen].max())
             block = np.ascontiguousarray(ds[s:e, r0:r1 + 1, :], np.float32)
-            m = np.array(mats[s:e], float)
-            m[:, 1, :] -= r0 * m[:, 2, :]
-            _backproject(out, block, m, o, sp)
+            _backproject(out, block, np.ascontiguousarray(mats[s:e], float), o, sp, r0, n_v)
     return j0, out
 
 
