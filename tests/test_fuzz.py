@@ -69,11 +69,13 @@ def _sha(p: Path) -> str | None:
 
 
 def check_case(args, *, inputs=(), outputs=()):
-    """Run one case and apply the oracle; returns the result."""
+    """Run one case and apply the oracle; returns the result. An output that exists beforehand
+    (overwritten with --force) must be left as it was when the case fails."""
     inputs = [Path(p) for p in inputs]
     outputs = [Path(p) for p in outputs]
     before = {p: _sha(p) for p in inputs}
     existed = {p: p.exists() for p in outputs}
+    kept = {p: _sha(p) for p in outputs if p.exists()}
     r = run(*args)
     STATS["cases"] += 1
     problems = []
@@ -106,6 +108,8 @@ def check_case(args, *, inputs=(), outputs=()):
     for p in outputs:
         if code != 0 and not existed[p] and p.exists():
             problems.append(f"failed case left an output {p.name}")
+        if code != 0 and p in kept and _sha(p) != kept[p]:
+            problems.append(f"failed case replaced the existing output {p.name}")
         tmps = [q.name for q in p.parent.glob(f".{p.name}.*")]
         if tmps:
             problems.append(f"temporary files left: {tmps}")
@@ -295,15 +299,18 @@ def option_case(draw):
     build, opt, nargs, base, integer = draw(st.sampled_from(OPTIONS))
     # detect takes ~1 s on the tiny scan: special values only (most are refused before it runs)
     vals = [draw(_SPECIAL if build is _det else _around(base, integer)) for _ in range(nargs)]
-    return build, opt, vals
+    return build, opt, vals, draw(st.booleans())
 
 
 @fuzz(200)
 @given(case=option_case())
 def test_fuzz_option_values(files, work, case):
-    build, opt, vals = case
+    build, opt, vals, existing = case
     out = work / "opt_out.h5"
     args = build(files, out)
+    if existing and "-o" in args:  # an earlier result, overwritten with --force: kept if the case fails
+        out.write_bytes(b"an earlier output\n")
+        args.append("--force")
     if opt == "--i0" and "--i0" in args:
         k = args.index("--i0")
         del args[k:k + 2]
