@@ -279,3 +279,12 @@ def test_item13_the_limit_is_the_available_memory(files, tmp_path, monkeypatch):
               "1 MiB available")
     monkeypatch.setenv("CBCTCAL_MEMORY_LIMIT", str(1 << 34))
     assert run("reconstruct", files["scan"], "--size", "8", "8", "8", "-o", tmp_path / "v.h5", "--quiet").exit_code == 0
+
+
+def test_item12_smooth_on_two_views_is_one_line(tmp_path):
+    scan, bbs = tmp_path / "s2.h5", tmp_path / "b2.h5"
+    assert run("simulate", "--views", "2", "--cols", "128", "--rows", "128", "--pitch", "1.6", "-o", scan,
+               "--quiet").exit_code == 0
+    assert run("detect", scan, "-o", bbs, "--quiet").exit_code == 0
+    one_error(run("calibrate", bbs, "--method", "smooth", "-o", tmp_path / "f.h5"), "--method smooth", "at least 6")
+    assert not (tmp_path / "f.h5").exists()

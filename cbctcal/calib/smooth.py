@@ -121,11 +121,20 @@ def find_step(phi, a, d, w, order_idx, min_seg=3):
     return best, chi0
 
 
+#: Fewest calibrated views a smooth fit takes (a constant and first harmonics per parameter, with
+#: views left over for the cross-validation that chooses the order).
+MIN_SMOOTH_VIEWS = 6
+
+
 def smooth_orbit(params, info, good, nominal_params, *, max_order: int = 8, folds: int = 10,
                  step_threshold: float = 80.0, view_threshold: float = 45.0, max_steps: int = 3):
     """Smooth orbit. Returns (params (N, 9), cov (N, 9, 9), details dict, deviating (N,), steps list)."""
-    from .common import unwrap_gantry
+    from .common import CalibrationError, unwrap_gantry
 
+    if int(np.sum(good)) < MIN_SMOOTH_VIEWS:
+        raise CalibrationError(f"--method smooth fits a Fourier series over the orbit: it needs at least "
+                               f"{MIN_SMOOTH_VIEWS} calibrated views, this scan has {int(np.sum(good))}; "
+                               "use --method refine")
     nom = nominal_params
     g = nom[:, 2]
     d = np.where(good[:, None], unwrap_gantry(np.where(good[:, None], params, nom), nom) - nom, 0.0)
