@@ -783,7 +783,7 @@ def _reconstruct_slabs(scan_path, output, tiff, info, orbit, volume, vf, *, slab
     try:
         _check_scratch_space(filtered, orbit)
         check = _DataCheck(info.kind)
-        filter_to_file(scan_path, fdk, filtered, chunk=chunk, check=check)
+        filter_to_file(scan_path, fdk, filtered, chunk=1, check=check)  # one view at a time: memory of one
         warnings += check.verdict(str(scan_path))
         if progress is not None:
             progress(0, total=len(slabs))

@@ -139,3 +139,14 @@ def test_scheduler_errors_are_one_line(scan, tmp_path, monkeypatch):
     assert _leftovers(tmp_path, set()) == []
     with pytest.raises(ReconstructionError):
         reconstruct_to_file(path, out, size=(40, 30, 36), voxel=3.0, slab=0)
+
+
+def test_a_running_scheduler_by_its_tcp_address(scan, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    path, ref = scan
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, protocol="tcp",
+                                   dashboard_address=None) as c:
+        assert c.scheduler_address.startswith("tcp://")
+        s = reconstruct_to_file(path, tmp_path / "vol.h5", size=(40, 30, 36), voxel=3.0, scheduler=c.scheduler_address)
+    assert s["slab"] == 30  # the default slab (32) capped at the volume's 30 rows
+    assert _rel_rms(read_volume(tmp_path / "vol.h5").data, ref) < 1e-6
