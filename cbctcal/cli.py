@@ -604,8 +604,10 @@ def _load_flex(spec: str):
               help="Phantom centre in the fixed frame, mm (overrides the phantom file's pose).")
 @click.option("--phantom-tilt", nargs=3, type=float, default=None, metavar="TX TY TZ",
               help="Phantom tilt about the fixed x, y, z axes, degrees (overrides the file's pose).")
-@click.option("--format", "fmt", type=click.Choice(["auto", "tiff", "raw", "his"]), default="auto", show_default=True,
-              help="Input format; auto: by extension (.tif/.tiff, .his), else by content, else raw.")
+@click.option("--format", "fmt", type=click.Choice(["auto", "tiff", "raw", "his", "hnd", "hnc", "xim"]), default="auto",
+              show_default=True,
+              help="Input format; auto: by extension (.tif/.tiff, .his, .hnd, .hnc, .xim), else by content (TIFF, HIS "
+                   "and XIM magic numbers), else raw.")
 @click.option("--raw-shape", nargs=2, type=click.IntRange(1), default=None, metavar="ROWS COLS",
               help="Raw files: frame size (rows x columns).")
 @click.option("--raw-dtype", type=click.Choice(["uint8", "uint16", "int16", "uint32", "int32", "float32", "float64"]),
@@ -626,13 +628,23 @@ def _load_flex(spec: str):
               help="Flat (bare-beam) field file(s) or folder, same format; frames are averaged. Repeatable.")
 @click.option("--flip-rows", is_flag=True, help="Reverse the row order (so that row 0 is at the top, world +y down).")
 @click.option("--flip-cols", is_flag=True, help="Reverse the column order.")
-@click.option("--pitch", type=click.FloatRange(min=1e-4), required=True,
-              help="Pixel pitch (RTK projection spacing), mm.")
+@click.option("--pitch", type=click.FloatRange(min=1e-4), default=None,
+              help="Pixel pitch (RTK projection spacing), mm. Required, except with --varian-xml / --scan-xml (from "
+                   "the frames' headers) and --elekta-frames (409.6 mm / size, as RTK reads HIS).")
 @click.option("--pitch-v", type=click.FloatRange(min=1e-4), default=None, help="Row pitch if it differs, mm.")
 @click.option("--origin", nargs=2, type=float, default=None, metavar="U V",
               help="RTK projection origin: detector coordinate of pixel (0, 0), mm. Default: panel centred on (0, 0).")
 @click.option("--rtk-geometry", type=click.Path(path_type=Path), default=None,
               help="Nominal geometry from an RTK ThreeDCircularProjectionGeometry XML file (instead of the flags below).")
+@click.option("--varian-xml", type=click.Path(path_type=Path), default=None,
+              help="Varian OBI (.hnd/.hnc): the acquisition's XML information file; the geometry comes from it and the "
+                   "frames' headers (RTK's VarianObiGeometryReader).")
+@click.option("--scan-xml", type=click.Path(path_type=Path), default=None,
+              help="Varian TrueBeam/ProBeam (.xim): Scan.xml; the geometry comes from it and the frames' properties "
+                   "(RTK's VarianProBeamGeometryReader).")
+@click.option("--elekta-frames", type=click.Path(path_type=Path), default=None,
+              help="Elekta XVI (.his): _Frames.xml; per-frame gantry angle and U/V centre "
+                   "(RTK's ElektaXVI5GeometryXMLFileReader). Flags given with a vendor file override single values.")
 @click.option("--sid", type=click.FloatRange(min=1), default=None, help="Source to isocentre, mm.")
 @click.option("--sdd", type=click.FloatRange(min=1), default=None, help="Source to detector, mm.")
 @click.option("--start", "start_deg", type=float, default=0.0, show_default=True, help="First gantry angle, degrees.")
@@ -647,11 +659,13 @@ def _load_flex(spec: str):
 def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dtype, raw_endian, raw_header,
             raw_frame_header, kind,
             i0, dark, flat, flip_rows, flip_cols, pitch, pitch_v, origin, rtk_geometry, sid, sdd, start_deg, step_deg,
-            angles_file, direction, detector_offset, output, force, quiet, as_json):
-    """Make a scan file from a real imager's projections: TIFF, raw or HIS files.
+            angles_file, direction, detector_offset, varian_xml, scan_xml, elekta_frames, output, force, quiet,
+            as_json):
+    """Make a scan file from a real imager's projections: TIFF, raw, HIS, Varian HND/HNC/XIM files.
 
-    FILES are files or folders (a folder's TIFF or HIS files are taken in natural order). The
-    nominal geometry comes from flags (a circular orbit) or from an RTK geometry XML file. The
+    FILES are files or folders (a folder's TIFF, else HIS, HND, HNC or XIM files are taken in
+    natural order). The nominal geometry comes from flags (a circular orbit), from an RTK geometry
+    XML file, or from the machine's own files (--varian-xml, --scan-xml, --elekta-frames). The
     scan file works with detect, calibrate and reconstruct like a simulated one. See docs/INTEROP.md.
 
     \b
@@ -661,6 +675,8 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
           --pitch 0.8 --rtk-geometry geometry.xml --phantom cho24 -o scan.h5
       cbctcal import frames/*.his --dark dark.his --flat flat.his --pitch 0.8 --sid 1000 --sdd 1536 \\
           --angles angles.txt --phantom cho24 -o scan.h5
+      cbctcal import Acquisitions/ --scan-xml Scan.xml --flat Calibrations/Air/Filter.xim \\
+          --phantom cho24 -o scan.h5
     """
     from .importers import GeometrySpec, RawSpec, import_scan
     from .phantom import Pose, load_phantom
@@ -668,11 +684,21 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
     if rtk_geometry is not None and (sid is not None or sdd is not None or angles_file is not None
                                      or step_deg is not None or start_deg != 0.0 or any(detector_offset)):
         raise CbctcalError("--rtk-geometry gives the whole orbit; drop --sid/--sdd/--start/--step/--angles/--detector-offset")
+    vendor = [(name, path) for name, opt, path in (("varian-obi", "--varian-xml", varian_xml),
+                                                    ("varian-probeam", "--scan-xml", scan_xml),
+                                                    ("elekta-xvi", "--elekta-frames", elekta_frames)) if path is not None]
+    if len(vendor) > 1 or (vendor and rtk_geometry is not None):
+        raise CbctcalError("give one geometry file: --rtk-geometry, --varian-xml, --scan-xml or --elekta-frames")
+    if vendor and (step_deg is not None or start_deg != 0.0):
+        raise CbctcalError("--start/--step: the vendor's files give each frame's angle; override them with --angles FILE")
+    offset_given = click.get_current_context().get_parameter_source("detector_offset") == \
+        click.core.ParameterSource.COMMANDLINE
     from .io import check_outputs
 
     inputs = _import_inputs(files, fmt)
     check_outputs([output], [*inputs, *_import_inputs(dark, fmt), *_import_inputs(flat, fmt),
-                             rtk_geometry, angles_file, _phantom_file(phantom)], force)
+                             rtk_geometry, angles_file, varian_xml, scan_xml, elekta_frames, _phantom_file(phantom)],
+                  force)
     _check_raw_options(inputs, fmt, {"--raw-shape": raw_shape, "--raw-header": raw_header,
                                      "--raw-frame-header": raw_frame_header})
     ph = load_phantom(phantom)
@@ -680,7 +706,8 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
         ph = ph.with_pose(Pose(tuple(phantom_offset or ph.pose.offset), tuple(phantom_tilt or ph.pose.tilt_deg)))
     geo = GeometrySpec(pitch, pitch_v or pitch, tuple(origin) if origin else None,
                        str(rtk_geometry) if rtk_geometry else None, sid, sdd, start_deg, step_deg,
-                       str(angles_file) if angles_file else None, 1 if direction == "ccw" else -1, tuple(detector_offset))
+                       str(angles_file) if angles_file else None, 1 if direction == "ccw" else -1, tuple(detector_offset),
+                       vendor[0][0] if vendor else None, str(vendor[0][1]) if vendor else None, offset_given)
     raw = (RawSpec(raw_shape[0], raw_shape[1], raw_dtype, raw_endian, raw_header, raw_frame_header)
            if raw_shape else None)
     with progress_bar(None, "import", quiet or as_json) as adv:

@@ -42,7 +42,9 @@ from .geometry import PARAM_NAMES, Detector, GeometryError, Orbit
 
 TIFF_SUFFIXES = (".tif", ".tiff")
 HIS_SUFFIXES = (".his",)
-FORMATS = ("auto", "tiff", "raw", "his")
+VARIAN_SUFFIXES = {".hnd": "hnd", ".hnc": "hnc", ".xim": "xim"}
+FORMATS = ("auto", "tiff", "raw", "his", "hnd", "hnc", "xim")
+VENDOR_FORMATS = ("hnd", "hnc", "xim")
 DTYPES = ("uint8", "uint16", "int16", "uint32", "int32", "float32", "float64")
 
 HIS_FILE_ID = 0x7000
@@ -90,6 +92,9 @@ class FrameSource:
     offset: int = 0  # raw / HIS: byte offset of frame 0 (after its own header, if any)
     meta: dict = field(default_factory=dict)
     gap: int = 0  # raw: bytes between two frames (each frame's own header)
+    decode: Callable[[Path], np.ndarray] | None = None  # Varian files: the one frame, decoded
+    angle_deg: float | None = None  # Varian files: the frame's angle as its header gives it
+    pitch: tuple[float, float] | None = None  # Varian files: pixel pitch (u, v) from the header, mm
 
     def frames(self) -> Iterator[np.ndarray]:
         """Every frame in order, as float64 (rows, cols); the file stays open while iterating."""
@@ -108,6 +113,12 @@ class FrameSource:
                 raise
             except Exception as e:  # tifffile raises many kinds on damaged files
                 raise ImportFormatError(f"{self.path}: cannot read TIFF page {k}: {one_line(e)}") from None
+            return
+        if self.decode is not None:
+            a = self.decode(self.path)
+            if a.shape != self.shape:
+                raise ImportFormatError(f"{self.path}: decoded frame is {a.shape}, its header said {self.shape}")
+            yield a.astype(np.float64)
             return
         n = self.shape[0] * self.shape[1]
         try:
@@ -140,14 +151,18 @@ def expand_inputs(paths: Sequence[str | Path], fmt: str = "auto") -> list[Path]:
                 sfx = TIFF_SUFFIXES
             elif fmt == "his":
                 sfx = HIS_SUFFIXES
+            elif fmt in VENDOR_FORMATS:
+                sfx = (f".{fmt}",)
             else:
                 sfx = None
             files = [q for q in p.iterdir() if q.is_file() and not q.name.startswith(".")
                      and (sfx is None or q.suffix.lower() in sfx)]
-            if fmt == "auto" and not files:
-                files = [q for q in p.iterdir() if q.is_file() and q.suffix.lower() in HIS_SUFFIXES]
+            for vendor_sfx in (HIS_SUFFIXES, *((s,) for s in VARIAN_SUFFIXES)):
+                if fmt == "auto" and not files:
+                    files = [q for q in p.iterdir() if q.is_file() and q.suffix.lower() in vendor_sfx]
             if not files:
-                raise ImportFormatError(f"{p}: folder holds no {'TIFF or HIS' if fmt == 'auto' else fmt} files")
+                raise ImportFormatError(f"{p}: folder holds no "
+                                        f"{'TIFF, HIS, HND, HNC or XIM' if fmt == 'auto' else fmt.upper()} files")
             out.extend(sorted(files, key=_natural_key))
         elif p.is_file():
             out.append(p)
@@ -166,10 +181,14 @@ def detect_format(path: Path, fmt: str) -> str:
         return "tiff"
     if sfx in HIS_SUFFIXES:
         return "his"
+    if sfx in VARIAN_SUFFIXES:
+        return VARIAN_SUFFIXES[sfx]
     with open(path, "rb") as f:
-        head = f.read(4)
+        head = f.read(8)
     if head[:4] in (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"):
         return "tiff"
+    if head.startswith(b"VMS.XI"):
+        return "xim"
     if len(head) >= 4 and int.from_bytes(head[:2], "little") == HIS_FILE_ID:
         return "his"
     return "raw"
@@ -305,6 +324,17 @@ def open_his(path: Path) -> FrameSource:
     return FrameSource(path, "his", n, (rows, cols), np.dtype("<u2"), offset, meta)
 
 
+def open_varian(path: Path, fmt: str) -> FrameSource:
+    """A Varian ``.hnd``, ``.hnc`` or ``.xim`` file: one frame (none for an empty XIM frame)."""
+    from .vendor import varian
+
+    opener, reader = {"hnd": (varian.open_hnd, varian.read_hnd), "hnc": (varian.open_hnc, varian.read_hnc),
+                      "xim": (varian.open_xim, varian.read_xim)}[fmt]
+    info = opener(path)
+    return FrameSource(path, fmt, 0 if info.empty else 1, info.shape, info.dtype, meta=info.meta, decode=reader,
+                       angle_deg=info.angle_deg, pitch=info.pitch)
+
+
 def open_source(path: Path, fmt: str = "auto", raw: RawSpec | None = None) -> FrameSource:
     f = detect_format(path, fmt)
     if f == "tiff":
@@ -313,6 +343,8 @@ def open_source(path: Path, fmt: str = "auto", raw: RawSpec | None = None) -> Fr
         return open_his(path)
     if f == "raw":
         return open_raw(path, raw)
+    if f in VENDOR_FORMATS:
+        return open_varian(path, f)
     raise ImportFormatError(f"unknown input format {fmt!r}; choose from {', '.join(FORMATS)}")
 
 
@@ -321,7 +353,12 @@ class FrameStack:
 
     def __init__(self, paths: Sequence[str | Path], fmt: str = "auto", raw: RawSpec | None = None, what: str = "input"):
         self.files = expand_inputs(paths, fmt)
-        self.sources = [open_source(p, fmt, raw) for p in self.files]
+        sources = [open_source(p, fmt, raw) for p in self.files]
+        self.skipped = [s.path for s in sources if s.n_frames == 0]  # empty XIM frames (RTK skips them too)
+        self.sources = [s for s in sources if s.n_frames > 0]
+        if not self.sources:
+            raise ImportFormatError(f"{what}: every one of the {len(sources)} files is an empty frame")
+        self.files = [s.path for s in self.sources]
         shapes = {s.shape for s in self.sources}
         if len(shapes) != 1:
             first = self.sources[0]
@@ -361,6 +398,8 @@ class FrameStack:
         metas = [s.meta for s in self.sources if s.meta]
         if metas:
             d["header"] = metas[0]
+        if getattr(self, "skipped", None):
+            d["skipped_empty_frames"] = [str(p) for p in self.skipped][:1000]
         return d
 
 
@@ -654,10 +693,12 @@ def orbit_from_rtk_xml(path: str | Path, detector: Detector) -> tuple[Orbit, dic
 
 @dataclass
 class GeometrySpec:
-    """Where the nominal geometry comes from: flags (circular orbit) or an RTK XML file."""
+    """Where the nominal geometry comes from: flags (circular orbit), an RTK XML file, or the
+    machine's own metadata (``vendor``: one of :data:`cbctcal.vendor.geometry.VENDORS`, with its
+    XML file; flags given then override single values: SID, SDD, panel offsets, angles, pitch)."""
 
-    pitch_u: float
-    pitch_v: float
+    pitch_u: float | None
+    pitch_v: float | None
     origin: tuple[float, float] | None = None  # RTK projection-image origin (mm); None: centred
     rtk_xml: str | None = None
     sid: float | None = None
@@ -667,8 +708,16 @@ class GeometrySpec:
     angles_file: str | None = None
     direction: int = 1
     detector_offset: tuple[float, float] = (0.0, 0.0)
+    vendor: str | None = None
+    vendor_xml: str | None = None
+    override_offset: bool = False  # vendor geometry: detector_offset replaces the per-frame offsets
 
-    def build(self, n_views: int, rows: int, cols: int) -> tuple[Orbit, dict]:
+    def build(self, n_views: int, rows: int, cols: int, stack: "FrameStack | None" = None) -> tuple[Orbit, dict]:
+        if self.vendor is not None:
+            return self._build_vendor(n_views, rows, cols, stack)
+        if self.pitch_u is None:
+            raise ImportFormatError("give the pixel pitch: --pitch MM (with --sid and --sdd, or --rtk-geometry); "
+                                    "or the vendor's geometry file: --varian-xml, --scan-xml or --elekta-frames")
         o = self.origin or (None, None)
         try:
             det = Detector(cols, rows, self.pitch_u, self.pitch_v, o[0], o[1])
@@ -688,6 +737,77 @@ class GeometrySpec:
                                  detector_offset=self.detector_offset)
         src = "flags" + (f" + angles file {self.angles_file}" if self.angles_file else "")
         return orbit, {"source": src}
+
+    def _build_vendor(self, n_views: int, rows: int, cols: int, stack: "FrameStack | None") -> tuple[Orbit, dict]:
+        from .vendor import geometry as vg
+
+        if self.vendor not in vg.VENDORS:
+            raise ImportFormatError(f"unknown vendor geometry {self.vendor!r}; choose from {', '.join(vg.VENDORS)}")
+        if stack is None:
+            raise ImportFormatError("vendor geometry needs the frames it describes")
+        fmts = {s.fmt for s in stack.sources}
+        want = {"varian-obi": {"hnd", "hnc"}, "varian-probeam": {"xim"}, "elekta-xvi": {"his"}}[self.vendor]
+        if not fmts <= want:
+            raise ImportFormatError(f"{self.vendor} geometry describes {' or '.join(sorted(want)).upper()} frames, "
+                                    f"the input is {', '.join(sorted(fmts)).upper()}")
+        files = [str(p) for s in stack.sources for p in [s.path] * s.n_frames]
+        if self.vendor == "varian-obi":
+            table, notes = vg.obi_geometry(self.vendor_xml, [s.angle_deg for s in stack.sources])
+        elif self.vendor == "varian-probeam":
+            table, notes = vg.probeam_geometry(self.vendor_xml, [s.meta.get("properties", {}) for s in stack.sources],
+                                               files)
+        else:
+            table, notes = vg.elekta_geometry(self.vendor_xml)
+            if len(table["gantry"]) != n_views:
+                raise ImportFormatError(f"Elekta _Frames.xml {self.vendor_xml} has {len(table['gantry'])} frames, the "
+                                        f"input has {n_views} projections")
+        notes["vendor_offsets_mm"] = {"u": table["proj_offset_x"].tolist(), "v": table["proj_offset_y"].tolist()}
+        overridden = []
+        for key, val in (("sid", self.sid), ("sdd", self.sdd)):
+            if val is not None:
+                table[key] = np.full(n_views, float(val))
+                overridden.append(key)
+        if self.override_offset:
+            table["proj_offset_x"] = np.full(n_views, float(self.detector_offset[0]))
+            table["proj_offset_y"] = np.full(n_views, float(self.detector_offset[1]))
+            overridden.append("detector_offset")
+        if self.angles_file:
+            g = read_angles_file(self.angles_file)
+            if g.size != n_views:
+                raise ImportFormatError(f"the angles file gives {g.size} angles for {n_views} projections")
+            table["gantry"] = g
+            overridden.append("angles")
+        what = f"{self.vendor} geometry ({self.vendor_xml})"
+        check_angles_advance(table["gantry"], what)
+        vg.check_monotonic(table["gantry"], files, what)
+        sid, sdd = table["sid"], table["sdd"]
+        if not np.all((sid > 0) & (sdd > sid)):
+            raise ImportFormatError(f"{what}: need 0 < SID < SDD, got SID {sid[0]:g} mm, SDD {sdd[0]:g} mm")
+        pu, pv = self.pitch_u, self.pitch_v
+        if pu is None:
+            if self.vendor == "elekta-xvi":
+                pu, pv = vg.ELEKTA_PANEL_MM / cols, vg.ELEKTA_PANEL_MM / rows
+            else:
+                pitches = {tuple(s.pitch or (0.0, 0.0)) for s in stack.sources}
+                if len(pitches) != 1:
+                    raise ImportFormatError(f"the {', '.join(sorted(fmts)).upper()} headers disagree on the pixel pitch "
+                                            f"({sorted(pitches)[:2]} mm): give --pitch")
+                pu, pv = next(iter(pitches))
+                if not (pu > 0 and pv > 0):
+                    raise ImportFormatError(f"the {', '.join(sorted(fmts)).upper()} headers give no pixel pitch "
+                                            f"({pu:g} x {pv:g} mm): give --pitch")
+            notes["pitch_from"] = "rtk-his-convention" if self.vendor == "elekta-xvi" else "headers"
+        else:
+            pv = pu if pv is None else pv
+            overridden.append("pitch")
+        o = self.origin or (None, None)
+        try:
+            det = Detector(cols, rows, pu, pv, o[0], o[1])
+            orbit = Orbit.from_rtk_degrees(table, det)
+        except GeometryError as e:
+            raise ImportFormatError(f"{what}: {e}") from None
+        notes["overridden_by_flags"] = overridden
+        return orbit, {"source": f"{self.vendor}:{self.vendor_xml}", **notes}
 
 
 def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geometry: GeometrySpec, *,
@@ -711,7 +831,7 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
     flat_st = FrameStack(flat, fmt, raw, "flat") if flat else None
     corr, notes = make_correction(kind, stack.shape, i0=i0, dark=dark_st, flat=flat_st,
                                   flip_rows=flip_rows, flip_cols=flip_cols)
-    orbit, gnotes = geometry.build(len(stack), rows, cols)
+    orbit, gnotes = geometry.build(len(stack), rows, cols, stack=stack)
     settings = {"input": stack.describe(), "kind": kind, "i0": corr.i0,
                 "dark": dark_st.describe() if dark_st else None, "flat": flat_st.describe() if flat_st else None,
                 "flip_rows": flip_rows, "flip_cols": flip_cols, "geometry": gnotes, "corrections": notes,
@@ -754,6 +874,9 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
         g = f.create_group("import")
         g.attrs["settings"] = json.dumps(settings, default=str)
     warnings = []
+    if stack.skipped:
+        warnings.append(f"{len(stack.skipped)} empty frames (0 x 0 XIM) skipped, as RTK's geometry reader skips them: "
+                        f"{stack.skipped[0].name}" + (", ..." if len(stack.skipped) > 1 else ""))
     if kind == "intensity" and above > 0.01 * len(stack) * rows * cols:
         warnings.append(f"{above} pixels exceed 1.5 x I0 ({corr.i0:g}): is I0 (or the flat field) right?")
     if corr.clipped:

@@ -1,0 +1,269 @@
+"""cbctcal import of what the machines write (issue 12): Varian .hnd / .hnc / .xim pixels equal
+RTK's readers (HndImageIO, HncImageIO, XimImageIO) bit for bit; the nominal geometry from Varian
+OBI XML + .hnd headers, TrueBeam/ProBeam Scan.xml + .xim properties and Elekta XVI _Frames.xml
+equals RTK's geometry readers' projection matrices to 1e-9; bad files refused in one line.
+
+Test files are written from the formats' published layouts (tests/vendor_files.py)."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from cbctcal.cli import main
+from cbctcal.errors import CbctcalError
+from cbctcal.importers import detect_format, expand_inputs
+from cbctcal.io import iter_projections, read_scan_info
+from cbctcal.vendor import varian
+
+from .vendor_files import sample_counts, write_hnc, write_hnd, write_xim
+
+OBI_XML = """<?xml version="1.0" encoding="utf-8"?>
+<Acquisition><Geometry>
+  <CalibratedSAD>1000.5</CalibratedSAD><CalibratedSID>1498.2</CalibratedSID>
+  <CalibratedDetectorOffsetX>-2.25</CalibratedDetectorOffsetX><CalibratedDetectorOffsetY>1.5</CalibratedDetectorOffsetY>
+  <DetectorPosLat>160.0</DetectorPosLat><FanType>{fan}</FanType>
+</Geometry></Acquisition>"""
+SCAN_XML = """<?xml version="1.0"?>
+<Scan><Acquisitions><Acquisition><SAD>1000</SAD><SID>1540.5</SID><Fan>HalfFan</Fan></Acquisition></Acquisitions></Scan>"""
+FRAMES_XML = """<?xml version="1.0"?><ProjectionImages><Frames>
+<Frame><Seq>1</Seq><GantryAngle>-170.5</GantryAngle><UCentre>1.25</UCentre><VCentre>-0.5</VCentre></Frame>
+<Frame><Seq>2</Seq><GantryAngle>-171.75</GantryAngle><UCentre>1.5</UCentre></Frame>
+<Frame><Seq>3</Seq><GantryAngle>-173.0</GantryAngle><UCentre>1.0</UCentre><VCentre>0.25</VCentre></Frame>
+<Frame><Seq>4</Seq><GantryAngle>-174.25</GantryAngle></Frame></Frames></ProjectionImages>"""
+
+
+def run(args):
+    return CliRunner().invoke(main, args, catch_exceptions=False)
+
+
+def rtk_read(itk_mod, path) -> tuple[np.ndarray, object]:
+    im = itk_mod.imread(str(path))
+    return itk_mod.array_from_image(im), im
+
+
+def rtk_matrices(itk_mod, g) -> np.ndarray:
+    return np.array([np.array(itk_mod.array_from_matrix(g.GetMatrix(i))) for i in range(len(g.GetGantryAngles()))])
+
+
+def projections(path):
+    return np.concatenate([b for _, b in iter_projections(path)])
+
+
+# -- pixels ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("shape", [(24, 40), (9, 8), (2, 4), (3, 6)])
+def test_varian_pixels_equal_rtk_bit_for_bit(tmp_path, itk_mod, shape):
+    img = sample_counts(*shape, seed=shape[0])
+    cases = {"a.hnd": (write_hnd, img, varian.read_hnd, varian.open_hnd),
+             "a.hnc": (write_hnc, img & 0xFFFF, varian.read_hnc, varian.open_hnc),
+             "a.xim": (write_xim, img, varian.read_xim, varian.open_xim)}
+    for name, (write, truth, read, open_) in cases.items():
+        kw = ({"properties": {"KVSourceRtn": 33.25, "PixelWidth": 0.0392, "PixelHeight": 0.0391}} if name == "a.xim"
+              else {"angle": 12.5, "pitch": (0.392, 0.391)})
+        p = write(tmp_path / name, truth, **kw)
+        ours = read(p)
+        theirs, im = rtk_read(itk_mod, p)
+        assert ours.shape == theirs.shape == shape
+        assert ours.dtype.kind == "u" and np.array_equal(ours.astype(np.int64), theirs.astype(np.int64)), name
+        assert np.array_equal(ours.astype(np.int64), truth & 0xFFFFFFFF)
+        info = open_(p)
+        assert info.pitch == tuple(im.GetSpacing())
+        assert info.angle_deg == im["dCTProjectionAngle"]
+
+
+def test_xim_odd_size_and_every_difference_width(tmp_path, itk_mod):
+    """A size whose differences fill the lookup table exactly (no unused code), and a frame with
+    1-, 2- and 4-byte differences and wrap-around modulo 2^32."""
+    for shape in [(2, 5), (7, 13)]:
+        img = sample_counts(*shape, seed=7, hi=1 << 31)
+        p = write_xim(tmp_path / f"o{shape[1]}.xim", img)
+        assert np.array_equal(varian.read_xim(p).astype(np.int64), rtk_read(itk_mod, p)[0].astype(np.int64))
+
+
+def test_uncompressed_xim(tmp_path, itk_mod):
+    """Uncompressed XIM (2 or 4 bytes per pixel): equal to the image, and to RTK's read of the same
+    image compressed (RTK 2.7's XimImageIO decodes every XIM as compressed, so it cannot read these)."""
+    img = sample_counts(12, 16, seed=3)
+    ref = rtk_read(itk_mod, write_xim(tmp_path / "c.xim", img & 0xFFFF))[0]
+    for bpp in (2, 4):
+        p = write_xim(tmp_path / f"u{bpp}.xim", img & 0xFFFF, compressed=False, bpp=bpp)
+        a = varian.read_xim(p)
+        assert a.dtype == np.dtype(f"<u{bpp}") and np.array_equal(a.astype(np.int64), ref.astype(np.int64))
+
+
+def test_format_auto_by_extension_and_magic(tmp_path):
+    img = sample_counts(4, 8)
+    write_hnd(tmp_path / "f1.hnd", img)
+    write_hnc(tmp_path / "f2.HNC", img & 0xFFFF)
+    x = write_xim(tmp_path / "noext", img)
+    assert detect_format(tmp_path / "f1.hnd", "auto") == "hnd"
+    assert detect_format(tmp_path / "f2.HNC", "auto") == "hnc"
+    assert detect_format(x, "auto") == "xim"
+    d = tmp_path / "hnd"
+    d.mkdir()
+    for k in (10, 2, 1):
+        write_hnd(d / f"Proj_{k:d}.hnd", img)
+    assert [p.name for p in expand_inputs([d])] == ["Proj_1.hnd", "Proj_2.hnd", "Proj_10.hnd"]
+
+
+# -- import and geometry -------------------------------------------------------------------------
+
+def _hnd_scan(tmp_path, angles, fan="FullFan"):
+    d = tmp_path / "obi"
+    d.mkdir()
+    for k, a in enumerate(angles):
+        write_hnd(d / f"Proj_{k:05d}.hnd", sample_counts(24, 40, seed=k, hi=60000) % (1 << 20), angle=a)
+    xml = tmp_path / "ImgParameters.xml"
+    xml.write_text(OBI_XML.format(fan=fan))
+    return d, xml
+
+
+@pytest.mark.parametrize("fan", ["FullFan", "HalfFan"])
+def test_varian_obi_import_equals_rtk(tmp_path, rtk, itk_mod, fan):
+    angles = [178.5, 179.75, -179.0, -177.75, -176.5]  # ccw across +-180
+    d, xml = _hnd_scan(tmp_path, angles, fan)
+    out = tmp_path / "s.h5"
+    r = run(["import", str(d), "--phantom", "cho24", "--varian-xml", str(xml), "--i0", "1e6", "-o", str(out), "-q"])
+    assert r.exit_code == 0, r.output
+    files = sorted(str(p) for p in d.iterdir())
+    g = rtk.VarianObiGeometryReader.New()
+    g.SetXMLFileName(str(xml))
+    g.SetProjectionsFileNames(files)
+    g.UpdateOutputData()
+    info = read_scan_info(out)
+    np.testing.assert_allclose(info.nominal.matrices_mm(), rtk_matrices(itk_mod, g.GetGeometry()), rtol=0, atol=1e-9)
+    det = info.nominal.detector
+    first = rtk_read(itk_mod, files[0])[1]
+    assert (det.pitch_u, det.pitch_v) == tuple(first.GetSpacing())
+    assert (det.origin_u, det.origin_v) == pytest.approx(tuple(first.GetOrigin()), abs=1e-12)
+    rtk_pix = np.stack([rtk_read(itk_mod, f)[0] for f in files]).astype(np.float32)
+    np.testing.assert_array_equal(projections(out), rtk_pix)  # intensities as read (no dark/flat)
+    with h5py.File(out) as f:
+        st = json.loads(f["import"].attrs["settings"])
+    assert st["input"]["format"] == "hnd" and st["geometry"]["source"].startswith("varian-obi:")
+    off = -2.25 + (160.0 if fan == "HalfFan" else 0.0)
+    assert st["geometry"]["vendor_offsets_mm"]["u"] == [off] * 5
+
+
+def test_varian_probeam_import_equals_rtk(tmp_path, rtk, itk_mod):
+    d = tmp_path / "Acquisitions"
+    d.mkdir()
+    files = []
+    for k in range(5):
+        props = {"KVSourceRtn": 30.0 - 1.5 * k, "KVDetectorLat": -16.0 + 0.01 * k, "KVDetectorLng": 0.02 * k - 0.03,
+                 "KVDetectorVrt": -50.0, "PixelWidth": 0.0388, "PixelHeight": 0.0388}
+        files.append(str(write_xim(d / f"Proj_{k:05d}.xim", sample_counts(16, 20, seed=k) % (1 << 20),
+                                   properties=props)))
+    write_xim(d / "Proj_00009.xim", None)  # an empty frame: skipped (RTK's CanReadFile refuses it)
+    xml = tmp_path / "Scan.xml"
+    xml.write_text(SCAN_XML)
+    out = tmp_path / "s.h5"
+    r = CliRunner().invoke(main, ["import", str(d), "--phantom", "cho24", "--scan-xml", str(xml), "--i0", "1e6",
+                                  "-o", str(out), "-q"])
+    assert r.exit_code == 0 and "1 empty frames (0 x 0 XIM) skipped" in r.output, r.output
+    g = rtk.VarianProBeamGeometryReader.New()
+    g.SetXMLFileName(str(xml))
+    g.SetProjectionsFileNames(files)
+    g.UpdateOutputData()
+    info = read_scan_info(out)
+    assert len(info.nominal) == 5
+    np.testing.assert_allclose(info.nominal.matrices_mm(), rtk_matrices(itk_mod, g.GetGeometry()), rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(projections(out), np.stack([rtk_read(itk_mod, f)[0] for f in files]))
+    # flags override single values: SDD and the panel offsets
+    out2 = tmp_path / "s2.h5"
+    r = run(["import", str(d), "--phantom", "cho24", "--scan-xml", str(xml), "--i0", "1e6", "--sdd", "1500",
+             "--detector-offset", "-160", "0", "-o", str(out2), "-q"])
+    assert r.exit_code == 0, r.output
+    t = read_scan_info(out2).nominal.rtk_degrees()
+    assert np.all(t["sdd"] == 1500) and np.all(t["sid"] == 1000) and np.all(t["proj_offset_x"] == -160)
+    np.testing.assert_allclose(t["gantry"], info.nominal.rtk_degrees()["gantry"], atol=1e-12)
+
+
+def _his(path, img):
+    ny, nx = img.shape
+    h = bytearray(100)
+    h[0:2], h[2:4], h[10:12] = (0x7000).to_bytes(2, "little"), (68).to_bytes(2, "little"), (32).to_bytes(2, "little")
+    h[16:18], h[18:20], h[20:22] = (ny - 1).to_bytes(2, "little"), (nx - 1).to_bytes(2, "little"), (1).to_bytes(2, "little")
+    h[32:34] = (4).to_bytes(2, "little")
+    path.write_bytes(bytes(h) + np.asarray(img, "<u2").tobytes())
+    return path
+
+
+def test_elekta_xvi_frames_equal_rtk(tmp_path, rtk, itk_mod):
+    d = tmp_path / "his"
+    d.mkdir()
+    for k in range(4):
+        _his(d / f"{k + 1:05d}.his", sample_counts(16, 20, seed=k) & 0xFFFF)
+    fx = tmp_path / "_Frames.xml"
+    fx.write_text(FRAMES_XML)
+    out = tmp_path / "s.h5"
+    r = run(["import", str(d), "--phantom", "cho24", "--elekta-frames", str(fx), "--i0", "1e5", "-o", str(out), "-q"])
+    assert r.exit_code == 0, r.output
+    g = rtk.ElektaXVI5GeometryXMLFileReader.New()
+    g.SetFilename(str(fx))
+    g.GenerateOutputInformation()
+    info = read_scan_info(out)
+    np.testing.assert_allclose(info.nominal.matrices_mm(), rtk_matrices(itk_mod, g.GetGeometry()), rtol=0, atol=1e-9)
+    first = rtk_read(itk_mod, d / "00001.his")[1]
+    assert (info.nominal.detector.pitch_u, info.nominal.detector.pitch_v) == pytest.approx(tuple(first.GetSpacing()))
+    with h5py.File(out) as f:
+        st = json.loads(f["import"].attrs["settings"])
+    assert st["geometry"]["vendor_offsets_mm"] == {"u": [-1.25, -1.5, -1.0, -1.0], "v": [0.5, 0.5, -0.25, -0.25]}
+    # a frame count that differs from the input: one line, exit 2
+    (d / "00005.his").write_bytes((d / "00001.his").read_bytes())
+    r = run(["import", str(d), "--phantom", "cho24", "--elekta-frames", str(fx), "--i0", "1e5", "-o",
+             str(tmp_path / "bad.h5")])
+    assert r.exit_code == 2 and "has 4 frames, the input has 5" in r.output and len(r.output.strip().splitlines()) == 1
+
+
+def test_angles_going_back_are_refused_naming_the_file(tmp_path):
+    d, xml = _hnd_scan(tmp_path, [10.0, 11.0, 12.0, 11.5, 14.0])
+    r = run(["import", str(d), "--phantom", "cho24", "--varian-xml", str(xml), "--i0", "1e6", "-o",
+             str(tmp_path / "bad.h5")])
+    assert r.exit_code == 2 and "goes back at frame 3" in r.output and "Proj_00003.hnd" in r.output
+    assert r.output.startswith("cbctcal: error:") and len(r.output.strip().splitlines()) == 1
+
+
+# -- bad files ---------------------------------------------------------------------------------------
+
+def test_bad_varian_files_refused_in_one_line(tmp_path):
+    img = sample_counts(24, 40)
+    good = {k: f(tmp_path / f"good.{k}", im) for k, f, im in
+            (("hnd", write_hnd, img), ("hnc", write_hnc, img & 0xFFFF), ("xim", write_xim, img))}
+    cases = []
+
+    def damaged(name, data, msg):
+        p = tmp_path / name
+        p.write_bytes(data)
+        cases.append((p, msg))
+
+    for k in ("hnd", "hnc"):
+        b = good[k].read_bytes()
+        damaged(f"trunc.{k}", b[:-200], "truncated")
+        h = bytearray(b)
+        h[124:128] = (30).to_bytes(4, "little")  # SizeY larger than the file holds
+        damaged(f"big.{k}", bytes(h), "truncated or header damaged")
+        damaged(f"short.{k}", b[:300], "too short")
+    x = good["xim"].read_bytes()
+    damaged("magic.xim", b"VMS.XX\0\0" + x[8:], "not a XIM file")
+    damaged("trunc.xim", x[:len(x) // 2], "XIM file ends inside")
+    h = bytearray(x)
+    h[32:36] = (10).to_bytes(4, "little")  # lookup table size
+    damaged("lut.xim", bytes(h), "lookup table has 10 bytes")
+    base = ["--phantom", "cho24", "--pitch", "0.4", "--sid", "1000", "--sdd", "1500", "--i0", "1e5"]
+    for p, msg in cases:
+        out = tmp_path / "o.h5"
+        r = CliRunner().invoke(main, ["import", str(good[p.suffix[1:]]), str(p), *base, "-o", str(out)])
+        assert r.exit_code == 2, (p, r.output)
+        assert r.output.startswith("cbctcal: error:") and msg in r.output and p.name in r.output, (p, r.output)
+        assert len(r.output.strip().splitlines()) == 1 and not out.exists()
+    with pytest.raises(CbctcalError, match="compression code 3"):
+        b = bytearray(good["hnd"].read_bytes())
+        b[1024] = 0xFF
+        (tmp_path / "code3.hnd").write_bytes(bytes(b))
+        varian.read_hnd(tmp_path / "code3.hnd")

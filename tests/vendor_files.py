@@ -1,0 +1,109 @@
+"""Writers of Varian .hnd / .hnc / .xim files and of the vendors' geometry files, from the
+published layouts (cbctcal/vendor/varian.py's docstring, docs/INTEROP.md): test inputs only.
+RTK's readers are the independent check of what these write."""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import numpy as np
+
+HEADER_FMT = struct.Struct("<32sI4sI8s8s16sI16sI16sIIId16sIII4s40d")
+DOUBLES = ("gantry_rtn", "sad", "sfd", "coll_x1", "coll_x2", "coll_y1", "coll_y2", "coll_rtn", "field_x", "field_y",
+           "blade_x1", "blade_x2", "blade_y1", "blade_y2", "idu_pos_lng", "idu_pos_lat", "idu_pos_vrt", "idu_pos_rtn",
+           "patient_support_angle", "table_top_eccentric_angle", "couch_vrt", "couch_lng", "couch_lat",
+           "idu_resolution_x", "idu_resolution_y", "image_resolution_x", "image_resolution_y", "energy", "dose_rate",
+           "xray_kv", "xray_ma", "meterset_exposure", "acq_adjustment", "ct_projection_angle", "ct_norm_chamber",
+           "gating_time_tag", "gating_4d_x", "gating_4d_y", "gating_4d_z", "gating_4d_time")
+
+
+def varian_header(nx: int, ny: int, *, angle: float = 0.0, pitch=(0.388, 0.388), file_length: int = 0,
+                  file_type: bytes = b"VARIAN_TEST", **doubles) -> bytes:
+    vals = dict.fromkeys(DOUBLES, 0.0)
+    vals.update(ct_projection_angle=angle, idu_resolution_x=pitch[0], idu_resolution_y=pitch[1], sad=1000.0,
+                sfd=1500.0, **doubles)
+    return HEADER_FMT.pack(file_type, file_length, b"", 0, b"20260101", b"120000", b"PHANTOM", 1, b"S", 2, b"L", 3,
+                           nx, ny, 0.0, b"CBCT", 0, 0, 0, b"", *[float(vals[k]) for k in DOUBLES])
+
+
+def compress(img: np.ndarray) -> tuple[bytes, bytes, bytes]:
+    """(lookup table, first row + 1 as uint32, differences): Varian's predictive coding, each
+    difference in the fewest of 1, 2, 4 bytes; the lookup table has one code per four pixels
+    after the first row + 1, the last unused code padded with a 1-byte 0."""
+    a = np.asarray(img, np.int64) & 0xFFFFFFFF
+    ny, nx = a.shape
+    p = a.ravel()
+    k = np.arange(nx + 1, p.size)
+    pred = (p[k - 1] + p[k - nx] - p[k - nx - 1])
+    d = ((p[k] - pred + (1 << 31)) % (1 << 32)) - (1 << 31)  # signed, modulo 2^32
+    nlut = -(-d.size // 4)
+    codes = np.zeros(4 * nlut, np.uint8)
+    codes[:d.size] = np.where(np.abs(d) < 128, 0, np.where((d >= -32768) & (d < 32768), 1, 2))
+    parts = []
+    for c, v in zip(codes, list(d) + [0] * (4 * nlut - d.size)):
+        parts.append(struct.pack({0: "<b", 1: "<h", 2: "<i"}[int(c)], int(v)))
+    c4 = codes.reshape(-1, 4).astype(np.uint8)
+    lut = (c4[:, 0] | (c4[:, 1] << 2) | (c4[:, 2] << 4) | (c4[:, 3] << 6)).astype(np.uint8)
+    return lut.tobytes(), p[:nx + 1].astype("<u4").tobytes(), b"".join(parts)
+
+
+def write_hnd(path: Path, img: np.ndarray, **header) -> Path:
+    ny, nx = img.shape
+    lut, seed, body = compress(img)
+    h = varian_header(nx, ny, **header)
+    Path(path).write_bytes(h + bytes(1024 - len(h)) + lut + seed + body)
+    return Path(path)
+
+
+def write_hnc(path: Path, img: np.ndarray, **header) -> Path:
+    ny, nx = img.shape
+    h = varian_header(nx, ny, **header)
+    Path(path).write_bytes(h + bytes(512 - len(h)) + np.asarray(img, "<u2").tobytes())
+    return Path(path)
+
+
+def xim_property(name: str, value) -> bytes:
+    nb = name.encode()
+    head = struct.pack("<i", len(nb)) + nb
+    if isinstance(value, str):
+        v = value.encode()
+        return head + struct.pack("<ii", 2, len(v)) + v
+    if isinstance(value, (list, tuple)):
+        return head + struct.pack("<ii", 4, 8 * len(value)) + struct.pack(f"<{len(value)}d", *value)
+    if isinstance(value, int):
+        return head + struct.pack("<ii", 0, value)
+    return head + struct.pack("<id", 1, float(value))
+
+
+def write_xim(path: Path, img: np.ndarray | None, *, compressed: bool = True, bpp: int = 4,
+              properties: dict | None = None, histogram=(3, 1, 4)) -> Path:
+    """A XIM file; ``img`` None writes an empty (0 x 0) frame."""
+    ny, nx = (0, 0) if img is None else img.shape
+    out = b"VMS.XI\0\0" + struct.pack("<6i", 1, nx, ny, 8 * bpp, bpp, int(compressed))
+    if compressed:
+        if img is None:
+            lut, seed, body = b"", b"", b""
+        else:
+            lut, seed, body = compress(img)
+        out += struct.pack("<i", len(lut)) + lut + struct.pack("<i", len(seed) + len(body)) + seed + body
+        out += struct.pack("<i", 4 * nx * ny)
+    else:
+        pix = b"" if img is None else np.asarray(img, f"<u{bpp}").tobytes()
+        out += struct.pack("<i", len(pix)) + pix
+    out += struct.pack("<i", len(histogram)) + struct.pack(f"<{len(histogram)}i", *histogram)
+    props = {"PixelWidth": 0.0388, "PixelHeight": 0.0388, **(properties or {})}
+    out += struct.pack("<i", len(props)) + b"".join(xim_property(k, v) for k, v in props.items())
+    Path(path).write_bytes(out)
+    return Path(path)
+
+
+def sample_counts(ny: int, nx: int, seed: int = 0, hi: int = 70000) -> np.ndarray:
+    """Counts with every difference width: smooth ramps, noise, and jumps of 2^16 and more."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[:ny, :nx]
+    img = 20000 + 30 * x + 50 * y + rng.integers(0, 40, (ny, nx))
+    img[ny // 3, :] += 200  # 2-byte differences
+    img[:, nx // 2] = rng.integers(0, hi, ny)  # 4-byte differences
+    img[0, 0] = 4_000_000_000  # near the top of uint32: wraps modulo 2^32 in the prediction
+    return img.astype(np.int64)
