@@ -4,9 +4,10 @@ JSON documents (phantom and flexmap files) and option values are generated with 
 small valid HDF5, TIFF, HIS and RTK XML files (made by `cbctcal simulate`/`detect`/`calibrate`/
 `reconstruct`/`export` on a tiny scan) are mutated byte by byte and, for HDF5, object by object.
 Each case runs the CLI in-process and must end in success, or in exit 1/2 with exactly one
-``cbctcal: error:`` line (any other stderr line a ``cbctcal: warning:`` or click's usage hint);
-never a traceback or a signal, never a modified input, never a partial output or a stray
-temporary file. Fixed seed (``derandomize``); ``CBCTCAL_FUZZ_SCALE`` multiplies the number of
+``cbctcal: error:`` line for exit 2 (any other stderr line a ``cbctcal: warning:`` or click's
+usage hint); never a traceback or a signal, never a modified input, never a stray temporary file;
+a refused case (exit 2) writes nothing and leaves an earlier output intact, a failed check (exit 1)
+writes its output whole or not at all. Fixed seed (``derandomize``); ``CBCTCAL_FUZZ_SCALE`` multiplies the number of
 cases (``make fuzz``), and the counts are printed at the end of the module.
 """
 
@@ -68,6 +69,17 @@ def _sha(p: Path) -> str | None:
     return hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else None
 
 
+def _complete(p: Path) -> bool:
+    """An output that is whole: an HDF5 file with its schema attribute, or a non-empty file."""
+    if p.suffix != ".h5":
+        return p.stat().st_size > 0
+    try:
+        with h5py.File(p, "r") as f:
+            return "schema" in f.attrs
+    except OSError:
+        return False
+
+
 def check_case(args, *, inputs=(), outputs=()):
     """Run one case and apply the oracle; returns the result. An output that exists beforehand
     (overwritten with --force) must be left as it was when the case fails."""
@@ -106,10 +118,14 @@ def check_case(args, *, inputs=(), outputs=()):
         if _sha(p) != h:
             problems.append(f"input {p.name} modified")
     for p in outputs:
-        if code != 0 and not existed[p] and p.exists():
-            problems.append(f"failed case left an output {p.name}")
-        if code != 0 and p in kept and _sha(p) != kept[p]:
-            problems.append(f"failed case replaced the existing output {p.name}")
+        # exit 2 (refused): nothing written, an earlier output intact; exit 1 (a check failed, as
+        # `calibrate`'s "calibration incomplete"): an output may be written, but whole
+        if code == 2 and not existed[p] and p.exists():
+            problems.append(f"refused case left an output {p.name}")
+        if code == 2 and p in kept and _sha(p) != kept[p]:
+            problems.append(f"refused case replaced the existing output {p.name}")
+        if code == 1 and p.exists() and _sha(p) != kept.get(p) and not _complete(p):
+            problems.append(f"exit 1 left a partial output {p.name}")
         tmps = [q.name for q in p.parent.glob(f".{p.name}.*")]
         if tmps:
             problems.append(f"temporary files left: {tmps}")
