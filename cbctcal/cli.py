@@ -203,35 +203,36 @@ def main():
 @main.command()
 @click.option("--phantom", default="cho24", show_default=True,
               help="Phantom by name (a file in phantoms/) or path to a phantom .json file.")
-@click.option("--views", default=360, show_default=True, type=click.IntRange(1, 100000), help="Number of projections.")
-@click.option("--arc", default=360.0, show_default=True, type=float, help="Scan arc, degrees.")
-@click.option("--start", "start_deg", default=0.0, show_default=True, type=float, help="First gantry angle, degrees.")
+@click.option("--views", default=360, show_default=True, type=Finite(1, 100000, integer=True), help="Number of projections.")
+@click.option("--arc", default=360.0, show_default=True, type=Finite(0, 720, lo_open=True), help="Scan arc, degrees.")
+@click.option("--start", "start_deg", default=0.0, show_default=True, type=Finite(-ANGLE_MAX_DEG, ANGLE_MAX_DEG),
+              help="First gantry angle, degrees.")
 @click.option("--direction", type=click.Choice(["cw", "ccw"]), default="ccw", show_default=True,
               help="ccw: gantry angle increasing (RTK sense); cw: decreasing.")
-@click.option("--sid", default=1000.0, show_default=True, type=click.FloatRange(min=1), help="Source to isocentre, mm.")
-@click.option("--sdd", default=1536.0, show_default=True, type=click.FloatRange(min=1), help="Source to detector, mm.")
-@click.option("--cols", default=512, show_default=True, type=click.IntRange(8, 8192), help="Detector columns (u).")
-@click.option("--rows", default=512, show_default=True, type=click.IntRange(8, 8192), help="Detector rows (v).")
-@click.option("--pitch", default=0.8, show_default=True, type=click.FloatRange(min=1e-3), help="Pixel pitch, mm.")
-@click.option("--lateral-offset", default=0.0, show_default=True, type=float,
+@click.option("--sid", default=1000.0, show_default=True, type=Finite(1, LENGTH_MAX_MM), help="Source to isocentre, mm.")
+@click.option("--sdd", default=1536.0, show_default=True, type=Finite(1, LENGTH_MAX_MM), help="Source to detector, mm.")
+@click.option("--cols", default=512, show_default=True, type=Finite(8, 8192, integer=True), help="Detector columns (u).")
+@click.option("--rows", default=512, show_default=True, type=Finite(8, 8192, integer=True), help="Detector rows (v).")
+@click.option("--pitch", default=0.8, show_default=True, type=Finite(1e-3, 100), help="Pixel pitch, mm.")
+@click.option("--lateral-offset", default=0.0, show_default=True, type=Finite(-1e4, 1e4),
               help="Panel shift along u for a half-fan scan, mm (RTK ProjectionOffsetX).")
 @click.option("--flexmap", default="linac", show_default=True,
               help="Flexmap preset ('linac', 'carm', 'none') or a JSON file of channel terms (docs/GEOMETRY.md).")
-@click.option("--flex-scale", default=1.0, show_default=True, type=float, help="Scale every flexmap amplitude.")
-@click.option("--phantom-offset", nargs=3, type=float, default=None, metavar="X Y Z",
+@click.option("--flex-scale", default=1.0, show_default=True, type=Finite(0, 100), help="Scale every flexmap amplitude.")
+@click.option("--phantom-offset", nargs=3, type=Finite(-1e4, 1e4), default=None, metavar="X Y Z",
               help="Phantom centre in the fixed frame, mm (overrides the phantom file's pose).")
-@click.option("--phantom-tilt", nargs=3, type=float, default=None, metavar="TX TY TZ",
+@click.option("--phantom-tilt", nargs=3, type=Finite(-360, 360), default=None, metavar="TX TY TZ",
               help="Phantom tilt about the fixed x, y, z axes, degrees (overrides the file's pose).")
-@click.option("--i0", default=1e5, show_default=True, type=click.FloatRange(min=1.0),
+@click.option("--i0", default=1e5, show_default=True, type=Finite(1.0, I0_MAX),
               help="Bare-beam photons per pixel: intensity scale and dose.")
 @click.option("--no-noise", is_flag=True, help="Write expected values (no Poisson noise).")
 @click.option("--kind", type=click.Choice(["intensity", "line-integral"]), default="intensity", show_default=True,
               help="Write intensities (counts) or line integrals -ln(I/I0).")
-@click.option("--blur", default=0.0, show_default=True, type=click.FloatRange(min=0),
+@click.option("--blur", default=0.0, show_default=True, type=Finite(0),
               help="Gaussian detector blur, standard deviation in pixels.")
-@click.option("--supersample", default=8, show_default=True, type=click.IntRange(1, 32),
+@click.option("--supersample", default=8, show_default=True, type=Finite(1, 32, integer=True),
               help="Rays per pixel side over BB shadows.")
-@click.option("--seed", default=0, show_default=True, type=int, help="Seed for noise and jitter.")
+@click.option("--seed", default=0, show_default=True, type=Finite(0, 2 ** 63 - 1, integer=True), help="Seed for noise and jitter.")
 @common_options
 def simulate(phantom, views, arc, start_deg, direction, sid, sdd, cols, rows, pitch, lateral_offset, flexmap,
              flex_scale, phantom_offset, phantom_tilt, i0, no_noise, kind, blur, supersample, seed,
@@ -306,10 +307,10 @@ def info(file, as_json, quiet):
                    "(two-ring phantoms); dlt: normalised DLT; smooth: whole orbit as Fourier series "
                    "in gantry angle (order by cross-validation; steps and deviating views detected); "
                    "single-bb: detector shifts from one BB (Fahrig & Holdsworth 2000), for comparison.")
-@click.option("--bb", type=int, default=None, help="BB index for single-bb (default: nearest the isocentre).")
-@click.option("--max-rms", default=1.0, show_default=True, type=click.FloatRange(min=0),
+@click.option("--bb", type=Finite(0, 100000, integer=True), default=None, help="BB index for single-bb (default: nearest the isocentre).")
+@click.option("--max-rms", default=1.0, show_default=True, type=Finite(0, 1e6),
               help="Flag a view whose BB residual RMS exceeds this, px.")
-@click.option("--max-chi2", default=25.0, show_default=True, type=click.FloatRange(min=0),
+@click.option("--max-chi2", default=25.0, show_default=True, type=Finite(0, 1e12),
               help="Flag a view whose reduced chi-square (residual/sigma) exceeds this.")
 @click.option("--no-robust", is_flag=True, help="Plain least squares (no Huber down-weighting of outlier BBs).")
 @click.option("--no-subpixel-bias", is_flag=True,
@@ -328,7 +329,9 @@ def info(file, as_json, quiet):
 @click.option("--fabrication-tolerance", type=Finite(0, 1000), default=None, metavar="MM",
               help="With --refine-phantom: how far a BB may be from the drawing, one sigma per coordinate, mm "
                    "(default: the phantom file's fabrication_tolerance_mm, else 0.05; inf: no prior).")
-@click.option("--known-distance", nargs=3, type=(int, int, float), default=None, metavar="I J MM",
+@click.option("--known-distance", nargs=3, default=None, metavar="I J MM",
+              type=(Finite(0, 100000, integer=True), Finite(0, 100000, integer=True),
+                    Finite(0, LENGTH_MAX_MM, lo_open=True)),
               help="With --refine-phantom: the scale from the distance between BBs I and J, mm (e.g. measured "
                    "with calipers) instead of the nominal ring separation.")
 @click.option("--max-filled-fraction", default=0.05, show_default=True, type=Finite(0, 1),
@@ -497,15 +500,16 @@ def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_mov
 @click.argument("scan", type=click.Path(path_type=Path))
 @click.option("--geometry", default="nominal", show_default=True,
               help="'nominal' (the scan's own orbit), 'true' (a simulated scan's truth) or a FLEXMAP.h5 from calibrate.")
-@click.option("--size", nargs=3, type=click.IntRange(1, 4096), default=None, metavar="NX NY NZ",
+@click.option("--size", nargs=3, type=Finite(1, 4096, integer=True), default=None, metavar="NX NY NZ",
               help="Volume size in voxels along x, y (rotation axis), z. Default: the field of view.")
-@click.option("--voxel", type=click.FloatRange(min=1e-3), default=None,
+@click.option("--voxel", type=Finite(1e-3, 1000), default=None,
               help="Voxel size, mm. Default: detector pitch at the isocentre.")
-@click.option("--center", nargs=3, type=float, default=(0.0, 0.0, 0.0), show_default=True, metavar="X Y Z",
+@click.option("--center", nargs=3, type=Finite(-1e10, 1e10), default=(0.0, 0.0, 0.0), show_default=True,
+              metavar="X Y Z",
               help="Volume centre, mm.")
 @click.option("--window", type=click.Choice(["ram-lak", "shepp-logan", "cosine", "hann"]), default="ram-lak",
               show_default=True, help="Apodisation window of the ramp filter.")
-@click.option("--chunk", type=click.IntRange(1, 1024), default=16, show_default=True,
+@click.option("--chunk", type=Finite(1, 1024, integer=True), default=16, show_default=True,
               help="Views read from the file and backprojected at a time.")
 @click.option("--tiff", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the axial slices as a float32 TIFF stack.")
@@ -600,27 +604,27 @@ def _load_flex(spec: str):
 @main.command(name="import")
 @click.argument("files", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--phantom", required=True, help="The phantom scanned: a name (file in phantoms/) or a .json path.")
-@click.option("--phantom-offset", nargs=3, type=float, default=None, metavar="X Y Z",
+@click.option("--phantom-offset", nargs=3, type=Finite(-1e4, 1e4), default=None, metavar="X Y Z",
               help="Phantom centre in the fixed frame, mm (overrides the phantom file's pose).")
-@click.option("--phantom-tilt", nargs=3, type=float, default=None, metavar="TX TY TZ",
+@click.option("--phantom-tilt", nargs=3, type=Finite(-360, 360), default=None, metavar="TX TY TZ",
               help="Phantom tilt about the fixed x, y, z axes, degrees (overrides the file's pose).")
 @click.option("--format", "fmt", type=click.Choice(["auto", "tiff", "raw", "his", "hnd", "hnc", "xim"]), default="auto",
               show_default=True,
               help="Input format; auto: by extension (.tif/.tiff, .his, .hnd, .hnc, .xim), else by content (TIFF, HIS "
                    "and XIM magic numbers), else raw.")
-@click.option("--raw-shape", nargs=2, type=click.IntRange(1), default=None, metavar="ROWS COLS",
+@click.option("--raw-shape", nargs=2, type=Finite(1, 1 << 20, integer=True), default=None, metavar="ROWS COLS",
               help="Raw files: frame size (rows x columns).")
 @click.option("--raw-dtype", type=click.Choice(["uint8", "uint16", "int16", "uint32", "int32", "float32", "float64"]),
               default="uint16", show_default=True, help="Raw files: pixel type.")
 @click.option("--raw-endian", type=click.Choice(["little", "big"]), default="little", show_default=True,
               help="Raw files: byte order.")
-@click.option("--raw-header", type=click.IntRange(0), default=0, show_default=True,
+@click.option("--raw-header", type=Finite(0, 1 << 62, integer=True), default=0, show_default=True,
               help="Raw files: bytes to skip at the start of each file.")
-@click.option("--raw-frame-header", type=click.IntRange(0), default=0, show_default=True,
+@click.option("--raw-frame-header", type=Finite(0, 1 << 62, integer=True), default=0, show_default=True,
               help="Raw files: bytes to skip before every frame (a per-frame header).")
 @click.option("--kind", type=click.Choice(["intensity", "line-integral"]), default="intensity", show_default=True,
               help="What the files hold: detector counts, or line integrals -ln(I/I0).")
-@click.option("--i0", type=float, default=None,
+@click.option("--i0", type=Finite(0, I0_MAX, lo_open=True), default=None,
               help="Bare-beam counts per pixel (intensity). Default with --flat: median(flat - dark).")
 @click.option("--dark", multiple=True, type=click.Path(path_type=Path),
               help="Dark field file(s) or folder, same format; frames are averaged. Repeatable.")
@@ -628,11 +632,11 @@ def _load_flex(spec: str):
               help="Flat (bare-beam) field file(s) or folder, same format; frames are averaged. Repeatable.")
 @click.option("--flip-rows", is_flag=True, help="Reverse the row order (so that row 0 is at the top, world +y down).")
 @click.option("--flip-cols", is_flag=True, help="Reverse the column order.")
-@click.option("--pitch", type=click.FloatRange(min=1e-4), default=None,
+@click.option("--pitch", type=Finite(1e-4, 100), default=None,
               help="Pixel pitch (RTK projection spacing), mm. Required, except with --varian-xml / --scan-xml (from "
                    "the frames' headers) and --elekta-frames (409.6 mm / size, as RTK reads HIS).")
-@click.option("--pitch-v", type=click.FloatRange(min=1e-4), default=None, help="Row pitch if it differs, mm.")
-@click.option("--origin", nargs=2, type=float, default=None, metavar="U V",
+@click.option("--pitch-v", type=Finite(1e-4, 100), default=None, help="Row pitch if it differs, mm.")
+@click.option("--origin", nargs=2, type=Finite(-LENGTH_MAX_MM, LENGTH_MAX_MM), default=None, metavar="U V",
               help="RTK projection origin: detector coordinate of pixel (0, 0), mm. Default: panel centred on (0, 0).")
 @click.option("--rtk-geometry", type=click.Path(path_type=Path), default=None,
               help="Nominal geometry from an RTK ThreeDCircularProjectionGeometry XML file (instead of the flags below).")
@@ -645,15 +649,17 @@ def _load_flex(spec: str):
 @click.option("--elekta-frames", type=click.Path(path_type=Path), default=None,
               help="Elekta XVI (.his): _Frames.xml; per-frame gantry angle and U/V centre "
                    "(RTK's ElektaXVI5GeometryXMLFileReader). Flags given with a vendor file override single values.")
-@click.option("--sid", type=click.FloatRange(min=1), default=None, help="Source to isocentre, mm.")
-@click.option("--sdd", type=click.FloatRange(min=1), default=None, help="Source to detector, mm.")
-@click.option("--start", "start_deg", type=float, default=0.0, show_default=True, help="First gantry angle, degrees.")
-@click.option("--step", "step_deg", type=float, default=None, help="Gantry step per projection, degrees [default: 360/N].")
+@click.option("--sid", type=Finite(1, LENGTH_MAX_MM), default=None, help="Source to isocentre, mm.")
+@click.option("--sdd", type=Finite(1, LENGTH_MAX_MM), default=None, help="Source to detector, mm.")
+@click.option("--start", "start_deg", type=Finite(-ANGLE_MAX_DEG, ANGLE_MAX_DEG), default=0.0, show_default=True,
+              help="First gantry angle, degrees.")
+@click.option("--step", "step_deg", type=Finite(-360, 360), default=None, help="Gantry step per projection, degrees [default: 360/N].")
 @click.option("--angles", "angles_file", type=click.Path(path_type=Path), default=None,
               help="Text file of gantry angles, degrees, one per projection (overrides --start/--step).")
 @click.option("--direction", type=click.Choice(["ccw", "cw"]), default="ccw", show_default=True,
               help="ccw: gantry angle increasing (RTK sense); cw: decreasing.")
-@click.option("--detector-offset", nargs=2, type=float, default=(0.0, 0.0), show_default=True, metavar="DX DY",
+@click.option("--detector-offset", nargs=2, type=Finite(-1e4, 1e4), default=(0.0, 0.0), show_default=True,
+              metavar="DX DY",
               help="Panel offset, mm (RTK ProjectionOffsetX/Y; DX for a half-fan scan).")
 @common_options
 def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dtype, raw_endian, raw_header,
@@ -752,11 +758,11 @@ def export_(flexmap, fmt, matrix_units, output, force, quiet, as_json):
 @main.command(name="compare")
 @click.argument("baseline", type=click.Path(path_type=Path))
 @click.argument("tonight", type=click.Path(path_type=Path))
-@click.option("--tol-mm", default=0.5, show_default=True, type=click.FloatRange(min=0, min_open=True),
+@click.option("--tol-mm", default=0.5, show_default=True, type=Finite(0, 1e4, lo_open=True),
               help="Tolerance for positions and the reprojection shift at the isocentre, mm.")
-@click.option("--tol-deg", default=0.1, show_default=True, type=click.FloatRange(min=0, min_open=True),
+@click.option("--tol-deg", default=0.1, show_default=True, type=Finite(0, 360, lo_open=True),
               help="Tolerance for angles, degrees.")
-@click.option("--smooth", "smooth_deg", default=15.0, show_default=True, type=click.FloatRange(min=0),
+@click.option("--smooth", "smooth_deg", default=15.0, show_default=True, type=Finite(0, 360),
               help="Moving-average window over gantry angle for the per-quantity drift, degrees (0: none).")
 @click.option("--no-align", is_flag=True,
               help="Do not align tonight's orbit rigidly to the baseline (only if the phantom sits in a fixed mount).")
@@ -829,9 +835,9 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
               help="The JSON written by cbctcal qa: its measurements and MTF.")
 @click.option("--png-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Folder for the PNG figures [default: <output stem>_figures beside the HTML].")
-@click.option("--tol-mm", default=0.5, show_default=True, type=click.FloatRange(min=0, min_open=True),
+@click.option("--tol-mm", default=0.5, show_default=True, type=Finite(0, 1e4, lo_open=True),
               help="Drift tolerance for positions, mm (with --baseline).")
-@click.option("--tol-deg", default=0.1, show_default=True, type=click.FloatRange(min=0, min_open=True),
+@click.option("--tol-deg", default=0.1, show_default=True, type=Finite(0, 360, lo_open=True),
               help="Drift tolerance for angles, degrees (with --baseline).")
 @common_options
 def report_(flexmap, bbs, baseline, scan, volume, qa_json, png_dir, tol_mm, tol_deg, output, force, quiet, as_json):
@@ -878,7 +884,7 @@ def phantom_group():
 
 @phantom_group.command(name="measure")
 @click.argument("flexmaps", nargs=-1, required=True, type=click.Path(path_type=Path), metavar="FLEXMAP...")
-@click.option("--tol", "tol_mm", default=0.05, show_default=True, type=float,
+@click.option("--tol", "tol_mm", default=0.05, show_default=True, type=Finite(0, 1000, lo_open=True),
               help="With several FLEXMAPs: refuse if a BB of one scan is further than this (mm, and 4 sigma) "
                    "from the pooled position (the phantom changed between the scans).")
 @common_options
@@ -912,7 +918,7 @@ def phantom_measure(flexmaps, tol_mm, output, force, quiet, as_json):
 @phantom_group.command(name="diff")
 @click.argument("a")
 @click.argument("b")
-@click.option("--tol", "tol_mm", default=0.05, show_default=True, type=float,
+@click.option("--tol", "tol_mm", default=0.05, show_default=True, type=Finite(0, 1000, lo_open=True),
               help="A BB moved if its displacement exceeds this (mm) and 3 sigma of the files' uncertainties.")
 @click.option("--json", "as_json", is_flag=True, help="Print a machine-readable summary on stdout.")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing; the exit status says (1 if a BB moved).")
@@ -954,7 +960,7 @@ def _tolerance_options(f):
     from .tolerances import TOLERANCES
 
     for name, (_, kind, units, what) in reversed(list(TOLERANCES.items())):
-        f = click.option(f"--{name.replace('_', '-')}", name, type=click.FloatRange(min=0), default=None,
+        f = click.option(f"--{name.replace('_', '-')}", name, type=Finite(0, 1e6), default=None,
                          help=f"Fail if the {what} is {'above' if kind == 'max' else 'below'} this"
                               f"{'' if units == '1' else ', ' + units}.")(f)
     return f
@@ -966,17 +972,18 @@ def _tolerance_options(f):
               help="JSON or TOML file of tolerances named as the flags (fwhm_max = 0.8, ...); flags override it.")
 @_tolerance_options
 @click.option("--phantom", default=None, help="Phantom by name or .json path, instead of the one stored in the volume.")
-@click.option("--wire", "wire_index", default=0, show_default=True, type=click.IntRange(0),
+@click.option("--wire", "wire_index", default=0, show_default=True, type=Finite(0, 1000, integer=True),
               help="Which wire of the phantom to measure.")
-@click.option("--patch-radius", default=4.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+@click.option("--patch-radius", default=4.0, show_default=True, type=Finite(0, 1000, lo_open=True),
               help="Radius of the disc the wire's 2-D Gaussian is fitted on, mm.")
-@click.option("--noise-inner", default=2.5, show_default=True, type=click.FloatRange(min=0, min_open=True),
+@click.option("--noise-inner", default=2.5, show_default=True, type=Finite(0, 1000, lo_open=True),
               help="Background noise (CNR) from the annulus between this radius and the patch radius, mm.")
-@click.option("--search-radius", default=8.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+@click.option("--search-radius", default=8.0, show_default=True, type=Finite(0, 1000, lo_open=True),
               help="Look for the wire this far from where the phantom (after the BBs' rigid fit) puts it, mm.")
-@click.option("--bb-search-radius", default=8.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+@click.option("--bb-search-radius", default=8.0, show_default=True, type=Finite(0, 1000, lo_open=True),
               help="Look for each BB this far from its model position, mm.")
 @click.option("--contrast-reference", default="auto", show_default=True,
+              type=FiniteOr(("auto", "local"), Finite(0, 100, lo_open=True)),
               help="Denominator of the contrast: 'auto' (the local background, or water if the wire is in air), "
                    "'local', or an attenuation in 1/mm.")
 @click.option("--min-slice-fraction", default=0.5, show_default=True, type=Finite(0, 1),
@@ -1082,19 +1089,19 @@ def _fmt_opt(v) -> str:
 
 
 @main.command(name="experiment")
-@click.option("--views", default=360, show_default=True, type=click.IntRange(8, 100000), help="Number of projections.")
-@click.option("--cols", default=512, show_default=True, type=click.IntRange(8, 8192), help="Detector columns.")
-@click.option("--rows", default=512, show_default=True, type=click.IntRange(8, 8192), help="Detector rows.")
-@click.option("--pitch", default=0.8, show_default=True, type=click.FloatRange(min=1e-3), help="Pixel pitch, mm.")
+@click.option("--views", default=360, show_default=True, type=Finite(8, 100000, integer=True), help="Number of projections.")
+@click.option("--cols", default=512, show_default=True, type=Finite(8, 8192, integer=True), help="Detector columns.")
+@click.option("--rows", default=512, show_default=True, type=Finite(8, 8192, integer=True), help="Detector rows.")
+@click.option("--pitch", default=0.8, show_default=True, type=Finite(1e-3, 100), help="Pixel pitch, mm.")
 @click.option("--flexmap", default="linac", show_default=True,
               help="How source and detector are perturbed during the rotation: a preset ('linac', 'carm') or a "
                    "JSON file of channel terms.")
-@click.option("--flex-scale", default=1.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+@click.option("--flex-scale", default=1.0, show_default=True, type=Finite(0, 100, lo_open=True),
               help="Scale every flexmap amplitude.")
-@click.option("--i0", default=1e5, show_default=True, type=click.FloatRange(min=1.0), help="Bare-beam photons per pixel.")
-@click.option("--blur", default=0.0, show_default=True, type=click.FloatRange(min=0), help="Detector blur, px (sigma).")
-@click.option("--seed", default=0, show_default=True, type=int, help="Seed of the scan (noise and flexmap jitter).")
-@click.option("--wire-voxel", default=0.15, show_default=True, type=click.FloatRange(min=0.01),
+@click.option("--i0", default=1e5, show_default=True, type=Finite(1.0, I0_MAX), help="Bare-beam photons per pixel.")
+@click.option("--blur", default=0.0, show_default=True, type=Finite(0), help="Detector blur, px (sigma).")
+@click.option("--seed", default=0, show_default=True, type=Finite(0, 2 ** 63 - 1, integer=True), help="Seed of the scan (noise and flexmap jitter).")
+@click.option("--wire-voxel", default=0.15, show_default=True, type=Finite(0.01, 100),
               help="Voxel (x, z) of the wire's region, mm.")
 @click.option("--workdir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Keep the scan, BB file, flexmaps and wire volumes here (default: a temporary folder).")
