@@ -667,7 +667,8 @@ class Alignment:
 
 def refine_alignment(model: PhantomModel, C: np.ndarray, *, pred_uv: np.ndarray | None = None,
                      P: np.ndarray | None = None, gate0: float, settings: DetectSettings,
-                     min_points: int = 7, shift_search: float = 0.0) -> Alignment | None:
+                     min_points: int = 7, shift_search: float = 0.0,
+                     radii: np.ndarray | None = None) -> Alignment | None:
     """Stage 3: labels and a 3x4 matrix from a starting prediction of the alignment BBs' positions
     (``pred_uv``, (Ma, 2), from the pose-free start) or a starting matrix ``P`` (a prediction from a
     neighbouring view). Hungarian matching within a gate, a robust DLT, re-projection, again with
@@ -696,11 +697,22 @@ def refine_alignment(model: PhantomModel, C: np.ndarray, *, pred_uv: np.ndarray 
             hit = model.labels[idx, 0]
             if any(np.sum(hit == rg) < 3 for rg in model.rule.rings):
                 return best
-        Pn, keep = _robust_dlt(model.world[idx], C[c_], min_points=min_points)
+        # a blob of two merged shadows sits between them: fit without the pairs predicted to touch
+        clean = np.ones(len(idx), bool)
+        if radii is not None:
+            pr = pred_uv[r_]
+            d = np.linalg.norm(pred_uv[None] - pr[:, None], axis=-1)
+            d[np.arange(len(r_)), r_] = np.inf
+            clean = (d - radii[A][None] - radii[idx][:, None]).min(1) > s.merge_gap
+        fit_on = clean if clean.sum() >= min_points and _thick(model.world[idx[clean]]) else np.ones(len(idx), bool)
+        Pn, keep = _robust_dlt(model.world[idx[fit_on]], C[c_[fit_on]], min_points=min_points)
         if Pn is None:
             return best
-        idx, c_ = idx[keep], c_[keep]
-        res = np.linalg.norm(_apply(Pn, model.world[idx]) - C[c_], axis=1)
+        res_all = np.linalg.norm(_apply(Pn, model.world[idx]) - C[c_], axis=1)
+        keep_all = np.ones(len(idx), bool)
+        keep_all[np.flatnonzero(fit_on)[~keep]] = False
+        idx, c_ = idx[keep_all], c_[keep_all]
+        res = res_all[keep_all][fit_on[keep_all]] if fit_on[keep_all].any() else res_all[keep_all]
         best = Alignment(Pn, idx, c_, float(np.sqrt(np.mean(res ** 2))))
         pred_uv = _apply(Pn, model.world[A])
     return best
@@ -848,7 +860,11 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
     annulus (from 0.5 px beyond the window to 1.5 px further) gives the local background (median) and
     the noise, pixels near ``others`` (other BBs) excluded.
     """
+    n_v, n_u = T.shape
     R = r + margin
+    if np.all(np.isfinite(p0)):  # near the panel's edge the window shrinks (to r + 0.5 px at least)
+        edge = min(p0[0] + 0.5, p0[1] + 0.5, n_u - 0.5 - p0[0], n_v - 0.5 - p0[1]) - 0.25
+        R = min(R, edge - 0.5 * taper)
     r_out = R + 0.5 * taper  # weight 1 inside R - taper / 2, 0 beyond r_out
     ann_in = r_out + 0.5
     ann_out = ann_in + 1.5
@@ -860,10 +876,9 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
         return 0.5 - 0.5 * np.cos(np.pi * x)
 
     bad = _Meas(np.array(p0, float), 0.0, np.nan, np.inf, np.inf, False)
-    if not np.all(np.isfinite(p0)) or not math.isfinite(r):
+    if not np.all(np.isfinite(p0)) or not math.isfinite(r) or R < r + 0.5:
         return bad
     h = int(math.ceil(ann_out + 1.5))
-    n_v, n_u = T.shape
     cu, cv = int(round(p0[0])), int(round(p0[1]))
     # the window itself must be on the panel (checked again as it is re-centred); the annulus may be cut
     if min(p0[0] - r_out, p0[1] - r_out) < -0.5 or p0[0] + r_out > n_u - 0.5 or p0[1] + r_out > n_v - 0.5:
@@ -930,8 +945,8 @@ def predict_status(pred: np.ndarray, radii: np.ndarray, shape, settings: DetectS
     M = len(pred)
     fin = np.all(np.isfinite(pred), 1)
     p = np.where(fin[:, None], pred, -1e9)
-    r = radii + 2.0
-    on = fin & (p[:, 0] - r >= 0) & (p[:, 0] + r <= n_u - 1) & (p[:, 1] - r >= 0) & (p[:, 1] + r <= n_v - 1)
+    r = radii + 1.0  # the shadow's disc and a pixel wholly on the panel (pixel edges at -0.5, n - 0.5)
+    on = fin & (p[:, 0] - r >= -0.5) & (p[:, 0] + r <= n_u - 0.5) & (p[:, 1] - r >= -0.5) & (p[:, 1] + r <= n_v - 0.5)
     dd = np.linalg.norm(p[:, None] - p[None], axis=-1) + np.eye(M) * 1e9
     touch = dd < radii[:, None] + radii[None] + settings.merge_gap
     return on, touch.any(1) & on, dd
@@ -1088,7 +1103,7 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
         radii = _radii_from_P(predicted, model.world, model.diameters)
         cands = find_candidates(L, model, radii, s, axis_angle_of(predicted))
         al = refine_alignment(model, cands.uv, P=predicted, gate0=2 * s.gate, settings=s,
-                              shift_search=float(np.clip(0.15 * grid.radius, 10.0, 60.0)))
+                              shift_search=float(np.clip(0.15 * grid.radius, 10.0, 60.0)), radii=radii)
         on_p, merged_p, _ = predict_status(_apply(predicted, model.world[model.align]), radii[model.align], shape, s)
         n_exp = int(np.sum(on_p & ~merged_p))
         if al is not None and (al.n < max(7, 0.6 * n_exp) or not proper(al)):
@@ -1113,7 +1128,7 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
         al, start = best, "pose-free"
         radii = _radii_from_P(al.P, model.world, model.diameters)
         cands = find_candidates(L, model, radii, s, axis_angle_of(al.P))
-        al2 = refine_alignment(model, cands.uv, P=al.P, gate0=s.gate, settings=s)
+        al2 = refine_alignment(model, cands.uv, P=al.P, gate0=s.gate, settings=s, radii=radii)
         if al2 is not None and proper(al2):
             al = al2
     P = al.P
@@ -1121,11 +1136,11 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
     # ---- stage 4: symmetry --------------------------------------------------------------------
     P, labelling = resolve_symmetry(model, P, cands, L, radii, s, shape, predicted=predicted,
                                     nominal_uv=nominal_uv, rejects=rejects)
-    # ---- stages 5-7 (twice when the measured centres move the prediction: blob centroids of
+    # ---- stages 5-7 (again when the measured centres move the prediction: blob centroids of
     # merged shadows bias the alignment's matrix, the measured centres do not) -------------------
     i0_var = (1.0 / i0) if i0 is not None else None
     previous = None
-    for attempt in range(2):
+    for attempt in range(3):
         status[:] = BB_MISSING
         uv[:], sig[:] = np.nan, np.nan
         pred = _apply(P, model.world)
@@ -1146,7 +1161,7 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
             P_new = _dlt(model.world[good], uv[good])
             moved = float(np.max(np.linalg.norm(_apply(P_new, model.world[on]) - pred[on], axis=1), initial=0.0))
             P = P_new
-            if attempt == 0 and moved > 0.3:
+            if attempt < 2 and moved > (0.3 if attempt == 0 else 0.05):
                 radii = _radii_from_P(P, model.world, model.diameters)
                 continue
         break

@@ -114,7 +114,7 @@ def test_report_bad_inputs(inputs, tmp_path):
 # report --bbs: what detection found
 # --------------------------------------------------------------------------------------------
 
-DET_GEOM = ["--views", "12", "--cols", "160", "--rows", "128", "--pitch", "1.6", "--lateral-offset", "45"]
+DET_GEOM = ["--views", "12", "--cols", "160", "--rows", "128", "--pitch", "1.6", "--lateral-offset", "52"]
 BLANK = 5  # the view blanked (bare beam) in the scan: detect flags it
 
 
