@@ -267,3 +267,37 @@ def test_bad_varian_files_refused_in_one_line(tmp_path):
         b[1024] = 0xFF
         (tmp_path / "code3.hnd").write_bytes(bytes(b))
         varian.read_hnd(tmp_path / "code3.hnd")
+
+
+# -- the vendor's correction against cbctcal's ---------------------------------------------------
+
+def test_compare_with_the_vendors_correction(tmp_path):
+    """A flexmap whose nominal orbit holds the vendor's 2-DOF panel offsets: a calibration equal to
+    it passes; one that also finds a panel tilt and a source shift the vendor does not model is
+    far from it, and a nominal orbit without offsets (not a vendor import) is refused."""
+    from cbctcal.geometry import Detector, FlexModel, Orbit, circular_orbit, perturb_orbit
+    from cbctcal.vendor.correction import compare_with_vendor
+
+    from .interop_util import write_test_flexmap
+
+    det = Detector(64, 48, 0.8, 0.8)
+    base = circular_orbit(90, det)
+    t = base.rtk_degrees()
+    g = np.radians(t["gantry"])
+    t["proj_offset_x"] = 1.5 + 0.8 * np.sin(g)  # the vendor's flexmap: panel sag with gantry angle
+    t["proj_offset_y"] = -0.4 + 0.6 * np.cos(g)
+    vendor = Orbit.from_rtk_degrees(t, det)
+    write_test_flexmap(tmp_path / "same.h5", vendor, vendor)
+    c = compare_with_vendor(tmp_path / "same.h5")
+    assert c.summary["passed"], c.summary["failed"]
+    assert c.summary["vendor_correction"]["u_range_mm"] == pytest.approx(1.6, abs=1e-3)
+    more = FlexModel({}).set("theta", offset=0.0, sin=[0.8]).set("source_u", offset=0.0, cos=[0, 1.5])
+    write_test_flexmap(tmp_path / "more.h5", perturb_orbit(vendor, more, seed=0), vendor)
+    c = compare_with_vendor(tmp_path / "more.h5")
+    assert not c.summary["passed"] and c.summary["verdict"] == "drift"
+    found = {ch["name"]: ch["value"] for ch in c.summary["checks"]}
+    assert found["theta"] == pytest.approx(0.8, abs=0.02) and found["source_u"] == pytest.approx(1.5, abs=0.05)
+    assert found["detector_u"] < 0.01 and found["detector_v"] < 0.01  # the vendor's 2 DOF: equal
+    write_test_flexmap(tmp_path / "plain.h5", base, base)
+    with pytest.raises(CbctcalError, match="holds no panel offsets"):
+        compare_with_vendor(tmp_path / "plain.h5")
