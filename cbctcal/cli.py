@@ -608,10 +608,10 @@ def _load_flex(spec: str):
               help="Phantom centre in the fixed frame, mm (overrides the phantom file's pose).")
 @click.option("--phantom-tilt", nargs=3, type=Finite(-360, 360), default=None, metavar="TX TY TZ",
               help="Phantom tilt about the fixed x, y, z axes, degrees (overrides the file's pose).")
-@click.option("--format", "fmt", type=click.Choice(["auto", "tiff", "raw", "his", "hnd", "hnc", "xim"]), default="auto",
-              show_default=True,
-              help="Input format; auto: by extension (.tif/.tiff, .his, .hnd, .hnc, .xim), else by content (TIFF, HIS "
-                   "and XIM magic numbers), else raw.")
+@click.option("--format", "fmt", type=click.Choice(["auto", "tiff", "raw", "his", "hnd", "hnc", "xim", "dicom"]),
+              default="auto", show_default=True,
+              help="Input format; auto: by extension (.tif/.tiff, .his, .hnd, .hnc, .xim, .dcm), else by content "
+                   "(TIFF, HIS, XIM and DICOM magic numbers), else raw. DICOM needs pydicom (cbctcal[dicom]).")
 @click.option("--raw-shape", nargs=2, type=Finite(1, 1 << 20, integer=True), default=None, metavar="ROWS COLS",
               help="Raw files: frame size (rows x columns).")
 @click.option("--raw-dtype", type=click.Choice(["uint8", "uint16", "int16", "uint32", "int32", "float32", "float64"]),
@@ -633,8 +633,8 @@ def _load_flex(spec: str):
 @click.option("--flip-rows", is_flag=True, help="Reverse the row order (so that row 0 is at the top, world +y down).")
 @click.option("--flip-cols", is_flag=True, help="Reverse the column order.")
 @click.option("--pitch", type=Finite(1e-4, 100), default=None,
-              help="Pixel pitch (RTK projection spacing), mm. Required, except with --varian-xml / --scan-xml (from "
-                   "the frames' headers) and --elekta-frames (409.6 mm / size, as RTK reads HIS).")
+              help="Pixel pitch (RTK projection spacing), mm. Default: the frames' headers (Varian, DICOM), or "
+                   "409.6 mm / size with --elekta-frames (as RTK reads HIS); required for the others.")
 @click.option("--pitch-v", type=Finite(1e-4, 100), default=None, help="Row pitch if it differs, mm.")
 @click.option("--origin", nargs=2, type=Finite(-LENGTH_MAX_MM, LENGTH_MAX_MM), default=None, metavar="U V",
               help="RTK projection origin: detector coordinate of pixel (0, 0), mm. Default: panel centred on (0, 0).")
@@ -667,9 +667,9 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
             i0, dark, flat, flip_rows, flip_cols, pitch, pitch_v, origin, rtk_geometry, sid, sdd, start_deg, step_deg,
             angles_file, direction, detector_offset, varian_xml, scan_xml, elekta_frames, output, force, quiet,
             as_json):
-    """Make a scan file from a real imager's projections: TIFF, raw, HIS, Varian HND/HNC/XIM files.
+    """Make a scan file from a real imager's projections: TIFF, raw, HIS, Varian HND/HNC/XIM, DICOM.
 
-    FILES are files or folders (a folder's TIFF, else HIS, HND, HNC or XIM files are taken in
+    FILES are files or folders (a folder's TIFF, else HIS, HND, HNC, XIM or DICOM files are taken in
     natural order). The nominal geometry comes from flags (a circular orbit), from an RTK geometry
     XML file, or from the machine's own files (--varian-xml, --scan-xml, --elekta-frames). The
     scan file works with detect, calibrate and reconstruct like a simulated one. See docs/INTEROP.md.

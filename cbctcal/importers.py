@@ -43,7 +43,8 @@ from .geometry import PARAM_NAMES, Detector, GeometryError, Orbit
 TIFF_SUFFIXES = (".tif", ".tiff")
 HIS_SUFFIXES = (".his",)
 VARIAN_SUFFIXES = {".hnd": "hnd", ".hnc": "hnc", ".xim": "xim"}
-FORMATS = ("auto", "tiff", "raw", "his", "hnd", "hnc", "xim")
+FORMATS = ("auto", "tiff", "raw", "his", "hnd", "hnc", "xim", "dicom")
+DICOM_SUFFIXES = (".dcm", ".dicom")
 VENDOR_FORMATS = ("hnd", "hnc", "xim")
 DTYPES = ("uint8", "uint16", "int16", "uint32", "int32", "float32", "float64")
 
@@ -92,9 +93,9 @@ class FrameSource:
     offset: int = 0  # raw / HIS: byte offset of frame 0 (after its own header, if any)
     meta: dict = field(default_factory=dict)
     gap: int = 0  # raw: bytes between two frames (each frame's own header)
-    decode: Callable[[Path], np.ndarray] | None = None  # Varian files: the one frame, decoded
+    decode: Callable[[Path], Iterator[np.ndarray]] | None = None  # Varian, DICOM: the file's frames, decoded
     angle_deg: float | None = None  # Varian files: the frame's angle as its header gives it
-    pitch: tuple[float, float] | None = None  # Varian files: pixel pitch (u, v) from the header, mm
+    pitch: tuple[float, float] | None = None  # Varian, DICOM: pixel pitch (u, v) from the header, mm
 
     def frames(self) -> Iterator[np.ndarray]:
         """Every frame in order, as float64 (rows, cols); the file stays open while iterating."""
@@ -115,10 +116,10 @@ class FrameSource:
                 raise ImportFormatError(f"{self.path}: cannot read TIFF page {k}: {one_line(e)}") from None
             return
         if self.decode is not None:
-            a = self.decode(self.path)
-            if a.shape != self.shape:
-                raise ImportFormatError(f"{self.path}: decoded frame is {a.shape}, its header said {self.shape}")
-            yield a.astype(np.float64)
+            for k, a in enumerate(self.decode(self.path)):
+                if a.shape != self.shape:
+                    raise ImportFormatError(f"{self.path}: decoded frame {k} is {a.shape}, its header said {self.shape}")
+                yield a.astype(np.float64)
             return
         n = self.shape[0] * self.shape[1]
         try:
@@ -153,16 +154,18 @@ def expand_inputs(paths: Sequence[str | Path], fmt: str = "auto") -> list[Path]:
                 sfx = HIS_SUFFIXES
             elif fmt in VENDOR_FORMATS:
                 sfx = (f".{fmt}",)
+            elif fmt == "dicom":
+                sfx = DICOM_SUFFIXES
             else:
                 sfx = None
             files = [q for q in p.iterdir() if q.is_file() and not q.name.startswith(".")
                      and (sfx is None or q.suffix.lower() in sfx)]
-            for vendor_sfx in (HIS_SUFFIXES, *((s,) for s in VARIAN_SUFFIXES)):
+            for vendor_sfx in (HIS_SUFFIXES, *((s,) for s in VARIAN_SUFFIXES), DICOM_SUFFIXES):
                 if fmt == "auto" and not files:
                     files = [q for q in p.iterdir() if q.is_file() and q.suffix.lower() in vendor_sfx]
             if not files:
                 raise ImportFormatError(f"{p}: folder holds no "
-                                        f"{'TIFF, HIS, HND, HNC or XIM' if fmt == 'auto' else fmt.upper()} files")
+                                        f"{'TIFF, HIS, HND, HNC, XIM or DICOM' if fmt == 'auto' else fmt.upper()} files")
             out.extend(sorted(files, key=_natural_key))
         elif p.is_file():
             out.append(p)
@@ -183,12 +186,16 @@ def detect_format(path: Path, fmt: str) -> str:
         return "his"
     if sfx in VARIAN_SUFFIXES:
         return VARIAN_SUFFIXES[sfx]
+    if sfx in DICOM_SUFFIXES:
+        return "dicom"
     with open(path, "rb") as f:
-        head = f.read(8)
+        head = f.read(132)
     if head[:4] in (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"):
         return "tiff"
     if head.startswith(b"VMS.XI"):
         return "xim"
+    if head[128:132] == b"DICM":
+        return "dicom"
     if len(head) >= 4 and int.from_bytes(head[:2], "little") == HIS_FILE_ID:
         return "his"
     return "raw"
@@ -331,8 +338,17 @@ def open_varian(path: Path, fmt: str) -> FrameSource:
     opener, reader = {"hnd": (varian.open_hnd, varian.read_hnd), "hnc": (varian.open_hnc, varian.read_hnc),
                       "xim": (varian.open_xim, varian.read_xim)}[fmt]
     info = opener(path)
-    return FrameSource(path, fmt, 0 if info.empty else 1, info.shape, info.dtype, meta=info.meta, decode=reader,
-                       angle_deg=info.angle_deg, pitch=info.pitch)
+    return FrameSource(path, fmt, 0 if info.empty else 1, info.shape, info.dtype, meta=info.meta,
+                       decode=lambda p: iter((reader(p),)), angle_deg=info.angle_deg, pitch=info.pitch)
+
+
+def open_dicom(path: Path) -> FrameSource:
+    """A DICOM file (pydicom): one frame or several."""
+    from .vendor import dicom
+
+    info, n = dicom.open_dicom(path)
+    return FrameSource(path, "dicom", n, info.shape, info.dtype, meta=info.meta, decode=dicom.iter_dicom_frames,
+                       pitch=info.pitch)
 
 
 def open_source(path: Path, fmt: str = "auto", raw: RawSpec | None = None) -> FrameSource:
@@ -345,6 +361,8 @@ def open_source(path: Path, fmt: str = "auto", raw: RawSpec | None = None) -> Fr
         return open_raw(path, raw)
     if f in VENDOR_FORMATS:
         return open_varian(path, f)
+    if f == "dicom":
+        return open_dicom(path)
     raise ImportFormatError(f"unknown input format {fmt!r}; choose from {', '.join(FORMATS)}")
 
 
@@ -715,12 +733,16 @@ class GeometrySpec:
     def build(self, n_views: int, rows: int, cols: int, stack: "FrameStack | None" = None) -> tuple[Orbit, dict]:
         if self.vendor is not None:
             return self._build_vendor(n_views, rows, cols, stack)
-        if self.pitch_u is None:
-            raise ImportFormatError("give the pixel pitch: --pitch MM (with --sid and --sdd, or --rtk-geometry); "
-                                    "or the vendor's geometry file: --varian-xml, --scan-xml or --elekta-frames")
+        pu, pv = self.pitch_u, self.pitch_v
+        if pu is None:
+            pitches = {tuple(s.pitch) if s.pitch else None for s in stack.sources} if stack is not None else {None}
+            if len(pitches) != 1 or None in pitches or not min(next(iter(pitches))) > 0:
+                raise ImportFormatError("give the pixel pitch: --pitch MM (with --sid and --sdd, or --rtk-geometry); "
+                                        "or the vendor's geometry file: --varian-xml, --scan-xml or --elekta-frames")
+            pu, pv = next(iter(pitches))  # the headers' (Varian, DICOM), all alike
         o = self.origin or (None, None)
         try:
-            det = Detector(cols, rows, self.pitch_u, self.pitch_v, o[0], o[1])
+            det = Detector(cols, rows, pu, pv, o[0], o[1])
         except GeometryError as e:
             raise ImportFormatError(str(e)) from None
         if self.rtk_xml is not None:

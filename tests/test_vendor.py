@@ -301,3 +301,76 @@ def test_compare_with_the_vendors_correction(tmp_path):
     write_test_flexmap(tmp_path / "plain.h5", base, base)
     with pytest.raises(CbctcalError, match="holds no panel offsets"):
         compare_with_vendor(tmp_path / "plain.h5")
+
+
+# -- DICOM ---------------------------------------------------------------------------------------
+
+def _dicom(path, frames: np.ndarray, *, spacing=(0.4, 0.39), gantry=None, truncate=0, **extra):
+    pytest.importorskip("pydicom")
+    from pydicom.dataset import FileDataset, FileMetaDataset
+    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.481.1"  # RT Image Storage
+    meta.MediaStorageSOPInstanceUID = generate_uid()
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds = FileDataset(str(path), {}, file_meta=meta, preamble=b"\0" * 128)
+    ds.SOPClassUID, ds.SOPInstanceUID, ds.Modality = meta.MediaStorageSOPClassUID, meta.MediaStorageSOPInstanceUID, "RTIMAGE"
+    a = np.asarray(frames, np.uint16)
+    nf, ds.Rows, ds.Columns = (a.shape if a.ndim == 3 else (1, *a.shape))
+    if a.ndim == 3:
+        ds.NumberOfFrames = nf
+    ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
+    ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 0
+    ds.ImagePlanePixelSpacing = [spacing[1], spacing[0]]  # (row, column) spacing
+    if gantry is not None:
+        ds.GantryAngle = gantry
+    for k, v in extra.items():
+        setattr(ds, k, v)
+    ds.PixelData = a.tobytes()
+    ds.save_as(path, enforce_file_format=True)
+    if truncate:
+        b = path.read_bytes()
+        path.write_bytes(b[:-truncate])
+    return path
+
+
+def test_dicom_single_and_multi_frame(tmp_path):
+    pydicom = pytest.importorskip("pydicom")
+    stack = np.stack([sample_counts(12, 16, seed=k) & 0xFFFF for k in range(4)])
+    d = tmp_path / "dcm"
+    d.mkdir()
+    for k in range(4):
+        _dicom(d / f"RI.{k + 1}.dcm", stack[k], gantry=10.0 * k)
+    multi = _dicom(tmp_path / "multi", stack)  # no extension: found by its DICM magic
+    assert detect_format(multi, "auto") == "dicom"
+    for src, n_files in ((d, 4), (multi, 1)):
+        out = tmp_path / f"s{n_files}.h5"
+        r = run(["import", str(src), "--phantom", "cho24", "--i0", "1e5", "--sid", "1000", "--sdd", "1500", "-o",
+                 str(out), "-q"])
+        assert r.exit_code == 0, r.output
+        got = projections(out)
+        assert np.array_equal(got, stack.astype(np.float32))
+        ref = pydicom.dcmread(multi).pixel_array  # pydicom's own reading, the reference
+        assert np.array_equal(got, ref.astype(np.float32))
+        det = read_scan_info(out).nominal.detector
+        assert (det.pitch_u, det.pitch_v) == (0.4, 0.39)  # from ImagePlanePixelSpacing
+    # rescale slope / intercept are applied
+    _dicom(tmp_path / "r.dcm", stack[0], RescaleSlope=2.0, RescaleIntercept=-5.0)
+    out = tmp_path / "r.h5"
+    assert run(["import", str(tmp_path / "r.dcm"), "--phantom", "cho24", "--i0", "1e6", "--sid", "1000", "--sdd",
+                "1500", "-o", str(out), "-q"]).exit_code == 0
+    assert np.array_equal(projections(out)[0], (2.0 * stack[0] - 5.0).astype(np.float32))
+
+
+def test_bad_dicom_refused_in_one_line(tmp_path):
+    pytest.importorskip("pydicom")
+    img = sample_counts(12, 16) & 0xFFFF
+    bad = [(_dicom(tmp_path / "trunc.dcm", img, truncate=40), "truncated"),
+           (tmp_path / "nodicm.dcm", "not a DICOM file")]
+    (tmp_path / "nodicm.dcm").write_bytes(b"\0" * 200)
+    for p, msg in bad:
+        r = run(["import", str(p), "--phantom", "cho24", "--i0", "1e5", "--sid", "1000", "--sdd", "1500", "-o",
+                 str(tmp_path / "o.h5")])
+        assert r.exit_code == 2 and r.output.startswith("cbctcal: error:") and msg in r.output, r.output
+        assert p.name in r.output and len(r.output.strip().splitlines()) == 1
