@@ -113,20 +113,21 @@ def test_format_auto_by_extension_and_magic(tmp_path):
 
 # -- import and geometry -------------------------------------------------------------------------
 
-def _hnd_scan(tmp_path, angles, fan="FullFan"):
+def _hnd_scan(tmp_path, angles, fan="FullFan", ext="hnd"):
     d = tmp_path / "obi"
     d.mkdir()
+    write, mod = (write_hnd, 1 << 20) if ext == "hnd" else (write_hnc, 1 << 16)
     for k, a in enumerate(angles):
-        write_hnd(d / f"Proj_{k:05d}.hnd", sample_counts(24, 40, seed=k, hi=60000) % (1 << 20), angle=a)
+        write(d / f"Proj_{k:05d}.{ext}", sample_counts(24, 40, seed=k, hi=60000) % mod, angle=a)
     xml = tmp_path / "ImgParameters.xml"
     xml.write_text(OBI_XML.format(fan=fan))
     return d, xml
 
 
-@pytest.mark.parametrize("fan", ["FullFan", "HalfFan"])
-def test_varian_obi_import_equals_rtk(tmp_path, rtk, itk_mod, fan):
+@pytest.mark.parametrize("fan, ext", [("FullFan", "hnd"), ("HalfFan", "hnc")])
+def test_varian_obi_import_equals_rtk(tmp_path, rtk, itk_mod, fan, ext):
     angles = [178.5, 179.75, -179.0, -177.75, -176.5]  # ccw across +-180
-    d, xml = _hnd_scan(tmp_path, angles, fan)
+    d, xml = _hnd_scan(tmp_path, angles, fan, ext)
     out = tmp_path / "s.h5"
     r = run(["import", str(d), "--phantom", "cho24", "--varian-xml", str(xml), "--i0", "1e6", "-o", str(out), "-q"])
     assert r.exit_code == 0, r.output
@@ -145,7 +146,7 @@ def test_varian_obi_import_equals_rtk(tmp_path, rtk, itk_mod, fan):
     np.testing.assert_array_equal(projections(out), rtk_pix)  # intensities as read (no dark/flat)
     with h5py.File(out) as f:
         st = json.loads(f["import"].attrs["settings"])
-    assert st["input"]["format"] == "hnd" and st["geometry"]["source"].startswith("varian-obi:")
+    assert st["input"]["format"] == ext and st["geometry"]["source"].startswith("varian-obi:")
     off = -2.25 + (160.0 if fan == "HalfFan" else 0.0)
     assert st["geometry"]["vendor_offsets_mm"]["u"] == [off] * 5
 
@@ -211,6 +212,8 @@ def test_elekta_xvi_frames_equal_rtk(tmp_path, rtk, itk_mod):
     np.testing.assert_allclose(info.nominal.matrices_mm(), rtk_matrices(itk_mod, g.GetGeometry()), rtol=0, atol=1e-9)
     first = rtk_read(itk_mod, d / "00001.his")[1]
     assert (info.nominal.detector.pitch_u, info.nominal.detector.pitch_v) == pytest.approx(tuple(first.GetSpacing()))
+    his = np.stack([rtk_read(itk_mod, p)[0] for p in sorted(d.iterdir())])  # RTK's HisImageIO, bit for bit
+    np.testing.assert_array_equal(projections(out), his.astype(np.float32))
     with h5py.File(out) as f:
         st = json.loads(f["import"].attrs["settings"])
     assert st["geometry"]["vendor_offsets_mm"] == {"u": [-1.25, -1.5, -1.0, -1.0], "v": [0.5, 0.5, -0.25, -0.25]}
