@@ -326,7 +326,7 @@ def info(file, as_json, quiet):
                    "--known-distance), the drawing a prior of its fabrication tolerance. '--refine-phantom auto': "
                    "test the drawing against the data first (chi-square, p-value) and keep it when they agree. "
                    "For home-made or knocked phantoms. See docs/CALIBRATE.md.")
-@click.option("--fabrication-tolerance", type=Finite(0, 1000), default=None, metavar="MM",
+@click.option("--fabrication-tolerance", type=FiniteOr(("inf",), Finite(0, 1000)), default=None, metavar="MM",
               help="With --refine-phantom: how far a BB may be from the drawing, one sigma per coordinate, mm "
                    "(default: the phantom file's fabrication_tolerance_mm, else 0.05; inf: no prior).")
 @click.option("--known-distance", nargs=3, default=None, metavar="I J MM",
@@ -371,7 +371,7 @@ def calibrate(ctx, bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bi
         extra["phantom"] = load_phantom(phantom)
     if refine_phantom:
         extra.update(refine_phantom=True if refine_phantom == "always" else "auto", known_distance=known_distance,
-                     fabrication_tolerance=fabrication_tolerance)
+                     fabrication_tolerance=float(fabrication_tolerance) if fabrication_tolerance is not None else None)
     elif known_distance is not None:
         raise CbctcalError("--known-distance needs --refine-phantom")
     elif fabrication_tolerance is not None:

@@ -539,3 +539,17 @@ def test_cli_refine_phantom_auto_and_tolerance(tmp_path):
     assert pr["decision"] == "refined" and pr["fabrication_tolerance_mm"] == 0.02
     r = run.invoke(main, ["calibrate", str(bbs), "--fabrication-tolerance", "0.02", "-o", str(tmp_path / "c.h5")])
     assert r.exit_code == 2 and "cbctcal: error:" in r.output and "--refine-phantom" in r.output
+
+
+def test_cli_fabrication_tolerance_inf_and_bad_values(tmp_path):
+    from cbctcal.cli import main
+
+    bbs = _bbs_file(tmp_path, displaced(seed=26), n=24, seed=9)
+    r = CliRunner().invoke(main, ["calibrate", str(bbs), "--phantom", "cho24", "--refine-phantom", "--fabrication-tolerance",
+                                  "inf", "-o", str(tmp_path / "f.h5"), "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output)["phantom_refinement"]["fabrication_tolerance_mm"] is None  # no prior
+    for bad in ("-1", "nan"):
+        r = CliRunner().invoke(main, ["calibrate", str(bbs), "--refine-phantom", "--fabrication-tolerance", bad,
+                                      "-o", str(tmp_path / "g.h5")])
+        assert r.exit_code == 2 and "--fabrication-tolerance" in r.output, r.output
