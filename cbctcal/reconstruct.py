@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 import numba
@@ -395,24 +396,31 @@ class FDK:
         self._spacing = np.array(volume.spacing, float)
         self.views_done = 0
 
-    def weighted_filtered(self, start: int, block: np.ndarray) -> np.ndarray:
-        """Log-normalised, cosine- and redundancy-weighted, ramp-filtered, scaled projections."""
+    def weighted_filtered(self, start: int, block: np.ndarray, rows: int | None = None) -> np.ndarray:
+        """Log-normalised, cosine- and redundancy-weighted, ramp-filtered, scaled projections.
+
+        ``rows``: filter that many detector rows at a time (the same result: the filter runs along
+        rows), so that the working copies are of ``rows`` rows, not of a whole view."""
         block = np.asarray(block, np.float32)
         if self.kind == "intensity":
             li = -np.log(np.maximum(block, np.float32(1e-3)) / np.float32(self.i0))
         else:
             li = block.copy()
         out = np.empty_like(li)
+        n_v = li.shape[1]
+        step = n_v if rows is None else max(1, int(rows))
         for k in range(li.shape[0]):
             i = start + k
             du = self.u_mm - self.u0[i]
-            dv = self.v_mm - self.v0[i]
-            cosw = self.sdd[i] / np.sqrt(self.sdd[i] ** 2 + du[None, :] ** 2 + dv[:, None] ** 2)
             scale = self.gaps[i] * self.sid[i] * self.sdd[i]
-            row = (li[k] * cosw * self.redundancy[i][None, :]).astype(np.float32)
-            spec = scipy.fft.rfft(row, n=self.npad, axis=1, workers=-1)
-            spec *= self.ramp[None, :]
-            out[k] = scipy.fft.irfft(spec, n=self.npad, axis=1, workers=-1)[:, :li.shape[2]] * np.float32(scale)
+            for r in range(0, n_v, step):
+                dv = self.v_mm[r:r + step] - self.v0[i]
+                cosw = self.sdd[i] / np.sqrt(self.sdd[i] ** 2 + du[None, :] ** 2 + dv[:, None] ** 2)
+                row = (li[k, r:r + step] * cosw * self.redundancy[i][None, :]).astype(np.float32)
+                spec = scipy.fft.rfft(row, n=self.npad, axis=1, workers=-1)
+                spec *= self.ramp[None, :]
+                out[k, r:r + step] = (scipy.fft.irfft(spec, n=self.npad, axis=1, workers=-1)[:, :li.shape[2]]
+                                      * np.float32(scale))
         return out
 
     def add(self, start: int, block: np.ndarray) -> None:
@@ -570,6 +578,9 @@ def fdk_arrays(projections: np.ndarray, orbit: Orbit, volume: Volume, *, kind: s
 #: Rows of y per slab when a Dask scheduler is given without --slab.
 DEFAULT_SLAB = 32
 
+#: Detector rows filtered at a time in the slab path's filtering pass (its working copies' size).
+FILTER_ROWS = 64
+
 #: Detector rows per HDF5 chunk of the filtered projections (a slab reads the rows it needs).
 FILTERED_ROWS_PER_CHUNK = 16
 
@@ -664,16 +675,15 @@ def filter_to_file(scan_path, fdk: "FDK", path, *, chunk: int = 16, check: "_Dat
         for start, block in iter_projections(scan_path, chunk=chunk):
             if check is not None:
                 check.add(block)
-            ds[start:start + block.shape[0]] = fdk.weighted_filtered(start, block)
+            ds[start:start + block.shape[0]] = fdk.weighted_filtered(start, block, rows=FILTER_ROWS)
 
 
-def _scratch_file(output, scratch) -> "Path":
+def _scratch_file(output, scratch) -> Path:
     """A new empty temporary file for the filtered projections: in ``scratch`` if given, else beside
     ``output`` (the temporary folder for a device or FIFO)."""
     import os
     import stat
     import tempfile
-    from pathlib import Path
 
     out = Path(output)
     if scratch is not None:
