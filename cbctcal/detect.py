@@ -346,6 +346,7 @@ class Candidates:
     clutter: np.ndarray
     T: np.ndarray  # background-free line integrals
     axis_angle: float | None
+    length: int = 0  # the opening's segment, px
 
 
 def _components(T: np.ndarray, thr: float, min_area: int, max_area: float):
@@ -385,7 +386,7 @@ def find_candidates(L: np.ndarray, model: PhantomModel, radii: np.ndarray, setti
     area1 = math.pi * (float(np.median(radii)) * lo) ** 2
     area_m = math.pi * rmax ** 2
     C, ints, areas, big = _components(T, thr, max(1, int(0.15 * area1)), 3.0 * area_m)
-    return Candidates(C, ints, areas, big, T, axis_angle)
+    return Candidates(C, ints, areas, big, T, axis_angle, length)
 
 
 # --------------------------------------------------------------------------------------------
@@ -849,6 +850,7 @@ class _Meas:
     annulus_max: float
     moved: float
     ok: bool
+    annulus_rms: float = np.inf
 
 
 def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: float, others: np.ndarray,
@@ -864,7 +866,9 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
     R = r + margin
     if np.all(np.isfinite(p0)):  # near the panel's edge the window shrinks (to r + 0.5 px at least)
         edge = min(p0[0] + 0.5, p0[1] + 0.5, n_u - 0.5 - p0[0], n_v - 0.5 - p0[1]) - 0.25
-        R = min(R, edge - 0.5 * taper)
+        if R + 0.5 * taper > edge:
+            taper = min(taper, max(0.0, 2.0 * (edge - (r + 0.5))))
+            R = min(R, edge - 0.5 * taper)
     r_out = R + 0.5 * taper  # weight 1 inside R - taper / 2, 0 beyond r_out
     ann_in = r_out + 0.5
     ann_out = ann_in + 1.5
@@ -936,7 +940,8 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
     su = math.sqrt(float((var * du * du).sum())) / sw
     sv = math.sqrt(float((var * dv * dv).sum())) / sw
     sig = math.sqrt(0.5 * (su * su + sv * sv) + floor * floor)
-    return _Meas(p, float(sw), sig, ann_max, float(math.hypot(*(p - p0))), True)
+    ann_rms = float(np.sqrt(np.mean(resid ** 2))) if resid.size else np.inf
+    return _Meas(p, float(sw), sig, ann_max, float(math.hypot(*(p - p0))), True, ann_rms)
 
 
 def predict_status(pred: np.ndarray, radii: np.ndarray, shape, settings: DetectSettings):
@@ -953,11 +958,15 @@ def predict_status(pred: np.ndarray, radii: np.ndarray, shape, settings: DetectS
 
 
 def measure_centres(T, L, pred, radii, on, merged, dd, settings: DetectSettings, i0_var,
-                    previous: tuple[dict, np.ndarray] | None = None):
+                    previous: tuple[dict, np.ndarray] | None = None, local=None,
+                    expected: np.ndarray | None = None):
     """Stage 6: the sub-pixel centre of every BB predicted on the panel and not merged.
 
     ``previous`` = (measurements, predictions) of an earlier pass: a BB predicted within 0.2 px of
-    where it was measured from keeps that measurement (the window re-centres to the same point)."""
+    where it was measured from keeps that measurement (the window re-centres to the same point).
+    ``local`` = (per-BB direction of the projected axis through it, the direction ``T``'s opening
+    used, the segment length px): where they differ the BB's background is opened locally.
+    ``expected``: each BB's shadow integral (``mu 4/3 pi a r^2``, px units) to choose between the two."""
     s = settings
     meas: dict[int, _Meas] = {}
     for j in np.flatnonzero(on & ~merged):
@@ -966,9 +975,74 @@ def measure_centres(T, L, pred, radii, on, merged, dd, settings: DetectSettings,
             continue
         near = dd[j] < radii[j] + s.window_margin + 0.5 * s.window_taper + 2.5 + radii + 1.0
         floor = s.sigma_floor * (2.0 / radii[j]) ** 2
-        meas[j] = _measure(T, L, pred[j], radii[j], s.window_margin, pred[near], radii[near], i0_var, floor,
-                           s.window_taper)
+        Tj, o = T, np.zeros(2)
+        if local is not None:
+            # the opening keeps what is constant along its segment: the tube's walls along the axis'
+            # image, but not the ramp of the tube's end (its rim) across it, which lifts the background
+            # under a BB sitting on it. Where the background's gradient around the BB is not across
+            # the axis, the BB's background is opened along the local iso-line of the background.
+            ang = _iso_direction(L, pred[j], radii[j], s.window_margin + 0.5 * s.window_taper, local[1],
+                                 pred[near], radii[near])
+            if ang is not None:
+                Tj, o = _local_background(L, pred[j], local[2], ang)
+        m = _measure(T, L, pred[j], radii[j], s.window_margin, pred[near], radii[near], i0_var, floor, s.window_taper)
+        if Tj is not T:
+            # the background that leaves the BB its own integral wins (an opening lifted by a ramp eats
+            # part of the shadow; a ridge across the window adds to it)
+            ml = _measure(Tj, L[int(o[1]):int(o[1]) + Tj.shape[0], int(o[0]):int(o[0]) + Tj.shape[1]], pred[j] - o,
+                          radii[j], s.window_margin, pred[near] - o, radii[near], i0_var, floor, s.window_taper)
+            better = (abs(math.log(max(ml.integral, 1e-12) / expected[j])) < abs(math.log(max(m.integral, 1e-12) / expected[j]))
+                      if expected is not None else ml.annulus_rms < m.annulus_rms)
+            if ml.ok and (not m.ok or better):
+                ml.uv = ml.uv + o
+                m = ml
+        meas[j] = m
     return meas
+
+
+def _iso_direction(L: np.ndarray, p: np.ndarray, r: float, margin: float, axis_angle: float | None,
+                   others: np.ndarray = np.zeros((0, 2)), other_r: np.ndarray = np.zeros(0),
+                   min_step: float = 0.02, min_turn: float = np.radians(5.0)) -> float | None:
+    """Direction (rad from the v axis) along which the background around a BB is constant, from a
+    plane fitted to ``L`` in a ring beyond the BB's window (other BBs masked); None when the
+    background changes by less than ``min_step`` across the ring *along* ``axis_angle`` (the
+    opening along the axis keeps it) or its iso-line is within ``min_turn`` of the axis."""
+    if axis_angle is None:
+        return None
+    n_v, n_u = L.shape
+    r1, r2 = r + margin + 1.5, r + margin + 5.0
+    h = int(math.ceil(r2)) + 1
+    cu, cv = int(round(p[0])), int(round(p[1]))
+    u0, u1, v0, v1 = max(0, cu - h), min(n_u, cu + h + 1), max(0, cv - h), min(n_v, cv + h + 1)
+    vv, uu = np.mgrid[v0:v1, u0:u1]
+    du, dv = uu - p[0], vv - p[1]
+    d2 = du * du + dv * dv
+    ring = (d2 >= r1 * r1) & (d2 < r2 * r2)
+    for (ou, ov), rr in zip(np.asarray(others, float).reshape(-1, 2), np.asarray(other_r, float).reshape(-1)):
+        if abs(ou - p[0]) > 1e-9 or abs(ov - p[1]) > 1e-9:
+            ring &= (uu - ou) ** 2 + (vv - ov) ** 2 >= (rr + 2.0) ** 2
+    if ring.sum() < 20:
+        return None
+    A = np.stack([np.ones(ring.sum()), du[ring], dv[ring]], 1)
+    (_, gu, gv), *_ = np.linalg.lstsq(A, L[v0:v1, u0:u1][ring], rcond=None)
+    along = abs(gu * math.sin(axis_angle) + gv * math.cos(axis_angle))  # the gradient along the axis' image
+    if along * 2 * r2 < min_step:
+        return None
+    iso = math.atan2(-gv, gu)  # (du, dv) = (-gv, gu) is perpendicular to the gradient
+    if abs(float(wrap_angle(2 * (iso - axis_angle)))) < 2 * min_turn:
+        return None
+    return iso
+
+
+def _local_background(L: np.ndarray, p: np.ndarray, length: int, angle: float):
+    """``L`` minus its opening along ``angle`` in a patch around ``p`` that holds the centroid's window,
+    its annulus and half the segment on every side: (patch of T, (u, v) of the patch's first pixel)."""
+    n_v, n_u = L.shape
+    h = 12 + length // 2 + 2
+    cu, cv = int(round(p[0])), int(round(p[1]))
+    u0, u1, v0, v1 = max(0, cu - h), min(n_u, cu + h + 1), max(0, cv - h), min(n_v, cv + h + 1)
+    patch = L[v0:v1, u0:u1]
+    return patch - background(patch, length, angle), np.array([u0, v0], float)
 
 
 def check_consistency(model: PhantomModel, meas: dict, radii: np.ndarray, peak: float, settings: DetectSettings,
@@ -1084,11 +1158,17 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
     peak = model.phantom.bb_mu * float(np.min(model.diameters))
     grid = grid or pose_grid(view, model, s)
 
+    axis_dir = model.phantom.pose.apply_dir(np.array([0.0, 1.0, 0.0]))
+
     def axis_angle_of(P):
         c = model.phantom.pose.apply(model.centre[None])[0]
-        a = model.phantom.pose.apply_dir(np.array([0.0, 1.0, 0.0]))
-        ax = _apply(P, np.array([c - 50 * a, c + 50 * a]))
+        ax = _apply(P, np.array([c - 50 * axis_dir, c + 50 * axis_dir]))
         return math.atan2(ax[1, 0] - ax[0, 0], ax[1, 1] - ax[0, 1])
+
+    def local_axis_angles(P):
+        a = _apply(P, model.world - 10 * axis_dir)
+        b = _apply(P, model.world + 10 * axis_dir)
+        return np.arctan2(b[:, 0] - a[:, 0], b[:, 1] - a[:, 1])
 
     # an achiral phantom (cho24 is: a mirror plane through its axis and the marker) fits a mirrored
     # camera exactly with mirrored labels; only the nominal camera's handedness is physical
@@ -1147,7 +1227,9 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
         on, merged, dd = predict_status(pred, radii, shape, s)
         status[~on] = BB_OUTSIDE
         status[merged] = BB_MERGED
-        meas = measure_centres(cands.T, L, pred, radii, on, merged, dd, s, i0_var, previous)
+        meas = measure_centres(cands.T, L, pred, radii, on, merged, dd, s, i0_var, previous,
+                               local=(local_axis_angles(P), cands.axis_angle, cands.length),
+                               expected=model.phantom.bb_mu * 4.0 / 3.0 * np.pi * 0.5 * model.diameters * radii ** 2)
         previous = (meas, pred)
         if not any(m.ok for m in meas.values()):
             return fail("no BBs measurable", P, len(cands.uv), start)
