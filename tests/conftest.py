@@ -55,11 +55,10 @@ def rtk_fdk(rtk, itk, projections, detector, volume, geometry, *, hann: float = 
     return itk.array_from_image(f.GetOutput())
 
 
-def rtk_bb_projections(rtk, itk, orbit, phantom, geometry=None) -> np.ndarray:
-    """RTK's analytic projector (RayEllipsoidIntersectionImageFilter, one ray per pixel centre) of
-    the phantom's BBs as spheres: line integrals (views, rows, cols), the independent reference."""
+def rtk_zero_projections(rtk, itk, orbit):
+    """An RTK projection stack of zeros on the orbit's detector (RTK's origin and spacing), one
+    slice per view: what RTK's projectors add their line integrals to."""
     det = orbit.detector
-    g = rtk_geometry(rtk, orbit) if geometry is None else geometry
     it = itk.Image[itk.F, 3]
     src = rtk.ConstantImageSource[it].New()
     src.SetOrigin([det.origin_u, det.origin_v, 0.0])
@@ -67,7 +66,15 @@ def rtk_bb_projections(rtk, itk, orbit, phantom, geometry=None) -> np.ndarray:
     src.SetSize([det.n_u, det.n_v, len(orbit)])
     src.SetConstant(0.0)
     src.Update()
-    img = src.GetOutput()
+    return src.GetOutput()
+
+
+def rtk_bb_projections(rtk, itk, orbit, phantom, geometry=None) -> np.ndarray:
+    """RTK's analytic projector (RayEllipsoidIntersectionImageFilter, one ray per pixel centre) of
+    the phantom's BBs as spheres: line integrals (views, rows, cols), the independent reference."""
+    g = rtk_geometry(rtk, orbit) if geometry is None else geometry
+    it = itk.Image[itk.F, 3]
+    img = rtk_zero_projections(rtk, itk, orbit)
     for c, r in zip(phantom.world_bbs(), phantom.bb_diameters / 2):
         f = rtk.RayEllipsoidIntersectionImageFilter[it, it].New()
         f.SetInput(img)

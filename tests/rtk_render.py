@@ -36,7 +36,7 @@ from cbctcal.geometry import Detector, Orbit, rot_x, rot_y, rot_z
 from cbctcal.io import Truth, put, read_orbit, write_orbit
 from cbctcal.phantom import Phantom, Pose
 
-from .conftest import rtk_bb_projections, rtk_geometry
+from .conftest import rtk_bb_projections, rtk_geometry, rtk_zero_projections
 
 _RTK: tuple | None = None
 
@@ -77,15 +77,8 @@ def fine_detector(det: Detector, rays: int) -> Detector:
 
 def _cylinder_projections(itk, rtk, orbit: Orbit, cylinders) -> np.ndarray:
     """Line integrals (views, rows, cols) of finite cylinders, each a clipped quadric in RTK."""
-    det = orbit.detector
     it = itk.Image[itk.F, 3]
-    src = rtk.ConstantImageSource[it].New()
-    src.SetOrigin([det.origin_u, det.origin_v, 0.0])
-    src.SetSpacing([det.pitch_u, det.pitch_v, 1.0])
-    src.SetSize([det.n_u, det.n_v, len(orbit)])
-    src.SetConstant(0.0)
-    src.Update()
-    img = src.GetOutput()
+    img = rtk_zero_projections(rtk, itk, orbit)
     g = rtk_geometry(rtk, orbit)
     for c in cylinders:
         a = np.asarray(c.axis, float)
