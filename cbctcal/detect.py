@@ -1243,9 +1243,13 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
             P_new = _dlt(model.world[good], uv[good])
             moved = float(np.max(np.linalg.norm(_apply(P_new, model.world[on]) - pred[on], axis=1), initial=0.0))
             P = P_new
-            if attempt < 2 and moved > (0.3 if attempt == 0 else 0.05):
-                radii = _radii_from_P(P, model.world, model.diameters)
-                continue
+            if attempt < 2:
+                radii_new = _radii_from_P(P, model.world, model.diameters)
+                on2, merged2, _ = predict_status(_apply(P, model.world), radii_new, shape, s)
+                # again if the prediction moved, or if it changes what is on the panel or merged
+                if moved > 0.3 or not (np.array_equal(on2, on) and np.array_equal(merged2, merged)):
+                    radii = radii_new
+                    continue
         break
     for k, v in rej_pass.items():
         rejects[k] = rejects.get(k, 0) + v
