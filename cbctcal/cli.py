@@ -733,8 +733,11 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
                    "matrices: 3x4 per view (.npy + .txt); csv: the 9 parameters and physical quantities per view.")
 @click.option("--matrix-units", type=click.Choice(["px", "mm"]), default="px", show_default=True,
               help="matrices: to pixel indices (as in cbctcal files) or to detector mm (RTK's GetMatrix).")
+@click.option("--allow-filled", is_flag=True,
+              help="Export a flexmap with views filled from their neighbours (estimates, not measurements); "
+                   "CSV, matrices and ASTRA text, the RTK comment and TIGRE's meta then name them.")
 @common_options
-def export_(flexmap, fmt, matrix_units, output, force, quiet, as_json):
+def export_(flexmap, fmt, matrix_units, allow_filled, output, force, quiet, as_json):
     """Write a calibrated geometry (a flexmap file, or a scan's nominal one) for other software.
 
     Two-file formats write OUT's stem with both suffixes (-o geo gives geo.npy and geo.txt).
@@ -751,8 +754,11 @@ def export_(flexmap, fmt, matrix_units, output, force, quiet, as_json):
     from .io import check_outputs
 
     check_outputs(output_paths(fmt, output), [flexmap], force)
-    summary = export(flexmap, fmt, output, force=force, matrix_units=matrix_units)
+    summary = export(flexmap, fmt, output, force=force, matrix_units=matrix_units, allow_filled=allow_filled)
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal export ({fmt})")
+    if summary["views_filled"] and not as_json:
+        click.echo(f"cbctcal: warning: {summary['views_filled']} views filled from neighbours exported "
+                   f"(views {summary['filled_views']}): estimates, not measurements", err=True)
 
 
 @main.command(name="compare")
@@ -768,20 +774,29 @@ def export_(flexmap, fmt, matrix_units, output, force, quiet, as_json):
               help="Do not align tonight's orbit rigidly to the baseline (only if the phantom sits in a fixed mount).")
 @click.option("--strict", is_flag=True,
               help="Let every quantity decide the verdict, the poorly determined along-beam ones and RTK parameters too.")
+@click.option("--max-filled-fraction", default=0.05, show_default=True, type=Finite(0, 1),
+              help="Fail if more than this fraction of either flexmap's views was filled from neighbours "
+                   "(not measured: never compared).")
+@click.option("--max-gap", "max_gap_deg", default=10.0, show_default=True, type=Finite(0, 360),
+              help="Fail if either flexmap has a gantry arc wider than this (deg) without a measured view.")
 @click.option("--table", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the per-view drift (raw and smoothed) as CSV.")
 @click.option("--force", is_flag=True, help="Overwrite an existing --table file.")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing; the exit code says it.")
 @click.option("--json", "as_json", is_flag=True, help="Print the verdict and every check as JSON on stdout.")
 @click.pass_context
-def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, strict, table, force, quiet, as_json):
+def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, strict, max_filled_fraction, max_gap_deg,
+             table, force, quiet, as_json):
     """Has the machine drifted? Compare tonight's flexmap with a baseline flexmap.
 
     The baseline is interpolated at tonight's gantry angles, tonight's orbit is aligned rigidly
     to it (phantom placement), then held-out points are reprojected with both (shift in mm at the
     isocentre) and every quantity's drift is checked per gantry angle against the tolerances.
+    Views filled from neighbours are not measured: never compared, and their share and largest
+    gap are checks of their own. Flexmaps from different panels (pitch, size) are compared in mm.
 
-    Exit status: 0 within tolerance, 1 drift, 2 error (unreadable or incomparable input).
+    Exit status: 0 within tolerance, 1 drift (or too few views measured), 2 error (unreadable or
+    incomparable input).
 
     \b
     Example:
@@ -793,7 +808,8 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
 
     check_outputs([table], [baseline, tonight], force)
     c = compare_flexmaps(baseline, tonight, tol_mm=tol_mm, tol_deg=tol_deg, smooth_deg=smooth_deg,
-                         align=not no_align, strict=strict)
+                         align=not no_align, strict=strict, max_filled_fraction=max_filled_fraction,
+                         max_gap_deg=max_gap_deg)
     if table is not None:
         write_drift_table(table, c, force=force)
     s = c.summary
@@ -808,8 +824,9 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
             t.add_column(col)
         for ch in s["checks"]:
             verdict = ("PASS" if ch["passed"] else "FAIL") if ch["gating"] else ("ok" if ch["passed"] else "over (info)")
+            at = ch["at_gantry_deg"]
             t.add_row(ch["name"], f"{ch['value']:.3g} {ch['units']}", f"{ch['tolerance']:g} {ch['units']}",
-                      f"{ch['at_gantry_deg']:.1f} deg", verdict)
+                      f"{at:.1f} deg" if at is not None and at == at else "-", verdict)
         Console().print(t)
         al = s["alignment"]
         if al.get("applied"):
