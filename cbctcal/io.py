@@ -1282,21 +1282,32 @@ class VolumeFile:
 
 def write_volume(path: str | Path, vf: VolumeFile, *, force: bool = False, command: str | None = None) -> None:
     with atomic_h5(path, VOLUME_SCHEMA, force=force, command=command) as f:
-        f.attrs["scan_file"] = vf.scan_file
-        f.attrs["geometry_source"] = vf.geometry_source
-        f.attrs["settings"] = json.dumps(vf.settings, default=float)
-        ds = f.create_dataset("volume", data=np.asarray(vf.data, np.float32), chunks=True, compression="gzip",
+        volume_layout(f, vf, data=vf.data)
+
+
+def volume_layout(f: h5py.File, vf: VolumeFile, *, data=None, shape=None, chunks=True) -> h5py.Dataset:
+    """The groups and attributes of a ``cbctcal-volume`` file and its ``/volume`` dataset: ``data``
+    written at once, or (``shape``, ``chunks``) an empty one that a caller fills slab by slab."""
+    f.attrs["scan_file"] = vf.scan_file
+    f.attrs["geometry_source"] = vf.geometry_source
+    f.attrs["settings"] = json.dumps(vf.settings, default=float)
+    if data is not None:
+        ds = f.create_dataset("volume", data=np.asarray(data, np.float32), chunks=True, compression="gzip",
                               compression_opts=1, shuffle=True)
-        ds.attrs["units"] = "1/mm"
-        ds.attrs["axes"] = VOLUME_AXES
-        put(f, "spacing", np.asarray(vf.spacing, float), "mm", axes="x, y, z")
-        put(f, "origin", np.asarray(vf.origin, float), "mm", axes="x, y, z",
-            description="world position of the centre of voxel [0, 0, 0]")
-        write_orbit(f.create_group("geometry"), vf.orbit)
-        if vf.phantom is not None:
-            write_phantom(f.create_group("phantom"), vf.phantom)
-        if vf.truth is not None:
-            _write_truth(f.create_group("truth"), vf.truth)
+    else:
+        ds = f.create_dataset("volume", shape=shape, dtype=np.float32, chunks=chunks, compression="gzip",
+                              compression_opts=1, shuffle=True)
+    ds.attrs["units"] = "1/mm"
+    ds.attrs["axes"] = VOLUME_AXES
+    put(f, "spacing", np.asarray(vf.spacing, float), "mm", axes="x, y, z")
+    put(f, "origin", np.asarray(vf.origin, float), "mm", axes="x, y, z",
+        description="world position of the centre of voxel [0, 0, 0]")
+    write_orbit(f.create_group("geometry"), vf.orbit)
+    if vf.phantom is not None:
+        write_phantom(f.create_group("phantom"), vf.phantom)
+    if vf.truth is not None:
+        _write_truth(f.create_group("truth"), vf.truth)
+    return ds
 
 
 @_reader

@@ -717,28 +717,11 @@ def _check_scratch_space(path, orbit: Orbit) -> None:
 
 
 def _volume_header(f, vf, shape, chunks):
-    """The groups and attributes of a ``cbctcal-volume`` file (as :func:`cbctcal.io.write_volume`
-    writes them) and an empty ``volume`` dataset to fill slab by slab."""
-    import json
+    """An empty ``volume`` dataset of a ``cbctcal-volume`` file, with the file's groups and
+    attributes (io owns the layout), to fill slab by slab."""
+    from .io import volume_layout
 
-    from .io import VOLUME_AXES, _write_truth, put, write_orbit, write_phantom
-
-    f.attrs["scan_file"] = vf.scan_file
-    f.attrs["geometry_source"] = vf.geometry_source
-    f.attrs["settings"] = json.dumps(vf.settings, default=float)
-    ds = f.create_dataset("volume", shape=shape, dtype=np.float32, chunks=chunks, compression="gzip",
-                          compression_opts=1, shuffle=True)
-    ds.attrs["units"] = "1/mm"
-    ds.attrs["axes"] = VOLUME_AXES
-    put(f, "spacing", np.asarray(vf.spacing, float), "mm", axes="x, y, z")
-    put(f, "origin", np.asarray(vf.origin, float), "mm", axes="x, y, z",
-        description="world position of the centre of voxel [0, 0, 0]")
-    write_orbit(f.create_group("geometry"), vf.orbit)
-    if vf.phantom is not None:
-        write_phantom(f.create_group("phantom"), vf.phantom)
-    if vf.truth is not None:
-        _write_truth(f.create_group("truth"), vf.truth)
-    return ds
+    return volume_layout(f, vf, shape=shape, chunks=chunks)
 
 
 def _volume_chunks(shape, slab: int) -> tuple[int, int, int]:
