@@ -1571,28 +1571,36 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
         relabel_all(flip[0])
         fit = _fit_axis(centres_of(ref), g[ref])
         notes_extra["relabelled"] = "half-turn symmetry (the phantom's axis points against the rotation axis)"
+    def side_refs(i, pool):
+        """The nearest view of ``pool`` before and after view ``i`` in gantry angle (either may be missing)."""
+        d = {j: float(wrap_angle(g[j] - g[i])) for j in pool if j != i}
+        before = [j for j in d if d[j] < 0]
+        after = [j for j in d if d[j] > 0]
+        return ([max(before, key=lambda j: d[j])] if before else []) + ([min(after, key=lambda j: d[j])] if after else [])
+
+    def sym_distances(i, j, ax):
+        """Median image distance of view ``i``'s found BBs from view ``j``'s prediction of them under
+        every symmetric relabelling (identity first)."""
+        r = results[i]
+        f = np.flatnonzero(r.status == BB_FOUND)
+        Pp = results[j].P @ _motion(ax, g[i] - g[j])
+        return [float(np.median(np.linalg.norm(_apply(Pp, model.world[sy.perm[f]]) - r.uv[f], axis=1)))
+                for sy in model.sym_align]
+
     if fit is not None and len(model.sym_align) > 1:
-        # views labelled by a fallback follow the nearest reference view, moved about the axis
+        # views labelled by a fallback follow the reference views on either side, moved about the axis
         ax = (fit[0], fit[1])
         for i in good:
-            if i in ref and ref is not good:
+            if (i in ref and ref is not good) or np.sum(results[i].status == BB_FOUND) < 3:
                 continue
-            others = [j for j in ref if j != i]
-            if not others:
+            ds = [sym_distances(i, j, ax) for j in side_refs(i, ref)]
+            if not ds:
                 continue
-            j = min(others, key=lambda k: abs(float(wrap_angle(g[k] - g[i]))))
-            r = results[i]
-            f = np.flatnonzero(r.status == BB_FOUND)
-            if len(f) < 3:
-                continue
-            Pp = results[j].P @ _motion(ax, g[i] - g[j])
-            d = []
-            for sy in model.sym_align:
-                q = _apply(Pp, model.world[sy.perm[f]])
-                d.append(float(np.median(np.linalg.norm(q - r.uv[f], axis=1))))
+            d = np.min(np.array(ds), 0)  # the nearer-fitting side decides each hypothesis
             k = int(np.argmin(d))
             if k and d[k] < 0.5 * d[0]:
                 sy = model.sym_align[k]
+                r = results[i]
                 _permute(r, sy.perm)
                 r.P = r.P @ np.linalg.inv(model.world_transform(sy))
                 if r.labelling == "marker":
@@ -1617,21 +1625,20 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
                 relabel_all(rots[best_k])
     centres = centres_of(good)
     fit = _fit_axis(centres, g[good]) if good else None
-    # consistency with the neighbours: a view whose BBs fit a symmetric relabelling of the neighbours'
-    # prediction much better than its own labels is flagged
+    # consistency with the neighbours: a view whose BBs fit a symmetric relabelling of the reference
+    # views' predictions on both sides much better than its own labels is flagged
     if fit is not None and len(good) >= 3 and len(model.sym_align) > 1:
         ax = (fit[0], fit[1])
-        for k, i in enumerate(good):
-            nb = [good[k - 1]] if k > 0 else []
-            nb += [good[k + 1]] if k + 1 < len(good) else []
-            f = np.flatnonzero(results[i].status == BB_FOUND)
-            if len(f) < 3 or not nb:
+        pool = ref if len(ref) >= 3 else good
+        for i in good:
+            if np.sum(results[i].status == BB_FOUND) < 3:
+                continue
+            nb = side_refs(i, pool)
+            if not nb:
                 continue
             votes = []
             for j in nb:
-                Pp = results[j].P @ _motion(ax, g[i] - g[j])
-                d = [float(np.median(np.linalg.norm(_apply(Pp, model.world[sy.perm[f]]) - results[i].uv[f], axis=1)))
-                     for sy in model.sym_align]
+                d = sym_distances(i, j, ax)
                 kk = int(np.argmin(d))
                 votes.append(kk != 0 and d[kk] < 0.5 * d[0])
             if all(votes):

@@ -441,3 +441,19 @@ def test_carm_short_scan_ccw_with_an_offcentre_tilted_phantom(tmp_path):
     assert wrong_labels(det.uv, det.status, info.truth.bb_uv) == 0
     usable = _usable_from_truth(info, PhantomModel.from_phantom(load_phantom("cho24")))
     assert _enough(det.view_ok, usable) and usable.sum() >= 40
+
+
+def test_a_view_labelled_against_its_neighbours_is_flagged():
+    """Issue 17 item 5, detect's side: a view whose marker says one labelling while both neighbours
+    (moved about the measured axis) say a symmetric other is flagged, never passed on."""
+    ph = load_phantom("cho24")
+    true = circular_orbit(24, SMALL)
+    li = line_integrals(true, ph)
+    turned = ph.with_pose(Pose((0.0, 0.0, 0.0), (0.0, 30.0, 0.0)))  # the rings map onto themselves, the marker moves
+    li[12] = line_integrals(true[12:13], turned)[0]
+    det = detect_projections([(0, li)], true, ph, "line_integral", None)
+    assert not det.view_ok[12]
+    assert 12 in det.notes["views_labels_disagree"] and "disagree" in det.notes["views_not_ok"]["12"]
+    assert not np.any(det.status[12] == BB_FOUND)  # its labels are not passed on
+    assert det.view_ok[[11, 13]].all() and det.view_ok.sum() >= 22
+    assert wrong_labels(det.uv, det.status, true.project(ph.world_bbs())) == 0  # nor copied to its neighbours
