@@ -73,8 +73,8 @@ def report(summary: dict, *, as_json: bool, quiet: bool, title: str) -> None:
 
     t = Table(title=title, show_header=False, box=None)
     for k, v in summary.items():
-        if isinstance(v, dict):
-            continue
+        if isinstance(v, dict) or v is None or (isinstance(v, (list, tuple)) and not v):
+            continue  # nested details and empty entries are for --json
         t.add_row(str(k), _fmt(v))
     Console().print(t)
 
