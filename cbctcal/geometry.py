@@ -594,22 +594,9 @@ class FlexModel:
         p = Path(spec)
         if not p.is_file():
             raise GeometryError(f"flexmap {spec!r} is neither a preset ({', '.join(FLEX_PRESETS)}, none) nor a file")
-        from .validate import ValidationError, load_json
+        from .validate import load_json_file
 
-        try:
-            raw = p.read_bytes()
-        except OSError as e:
-            raise GeometryError(f"cannot read flexmap file {p}: {e.strerror or e}") from None
-        if len(raw) > 1 << 20:
-            raise GeometryError(f"{p}: {len(raw)} bytes is too large for a flexmap file (at most 1 MiB)")
-        try:
-            d = load_json(raw, f"cannot read flexmap file {p}")
-        except ValidationError as e:
-            raise GeometryError(str(e)) from None
-        try:
-            return cls.from_dict(d)
-        except (GeometryError, ValidationError) as e:
-            raise GeometryError(f"{p}: {e}") from None
+        return load_json_file(p, "flexmap", cls.from_dict, GeometryError, 1 << 20, "1 MiB")
 
 
 def _flex_json_spec():

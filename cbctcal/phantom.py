@@ -28,7 +28,7 @@ from .errors import CbctcalError
 from .geometry import rot_x, rot_y, rot_z
 from .validate import (
     ANGLE_MAX_DEG, LENGTH_MAX_MM, AnyJSON, Const, List, Map, Num, Obj, Str, ValidationError, Vec3, check_schema,
-    load_json,
+    load_json, load_json_file,
 )
 
 SCHEMA = "cbctcal-phantom"
@@ -402,20 +402,7 @@ def load_phantom(name_or_path: str | Path) -> Phantom:
     if not path.is_file():
         known = ", ".join(sorted(p.stem for p in PHANTOM_DIR.glob("*.json")))
         raise PhantomError(f"phantom {s!r} not found (a path to a .json file, or one of: {known})")
-    try:
-        raw = path.read_bytes()
-    except OSError as e:
-        raise PhantomError(f"cannot read phantom file {path}: {e.strerror or e}") from None
-    if len(raw) > MAX_FILE_BYTES:
-        raise PhantomError(f"{path}: {len(raw)} bytes is too large for a phantom file (at most {MAX_FILE_BYTES})")
-    try:
-        d = load_json(raw, f"cannot read phantom file {path}")
-    except ValidationError as e:
-        raise PhantomError(str(e)) from None
-    try:
-        return phantom_from_dict(d)
-    except (PhantomError, ValidationError) as e:
-        raise PhantomError(f"{path}: {e}") from None
+    return load_json_file(path, "phantom", phantom_from_dict, PhantomError, MAX_FILE_BYTES, str(MAX_FILE_BYTES))
 
 
 #: A phantom file larger than this is not one (MAX_BBS BBs take ~2 MB).

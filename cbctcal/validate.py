@@ -194,6 +194,26 @@ def _depth(x, d: int = 0) -> int:
     return d
 
 
+def load_json_file(path, what: str, build, error: type[Exception], max_bytes: int, limit_text: str):
+    """``build`` (e.g. a ``from_dict``) of a strictly parsed JSON file (:func:`load_json`): an
+    unreadable file, one over ``max_bytes``, invalid JSON or a document ``build`` refuses (with
+    ``error`` or :class:`ValidationError`) is one ``error`` line naming the file and the ``what``."""
+    try:
+        raw = path.read_bytes()
+    except OSError as e:
+        raise error(f"cannot read {what} file {path}: {e.strerror or e}") from None
+    if len(raw) > max_bytes:
+        raise error(f"{path}: {len(raw)} bytes is too large for a {what} file (at most {limit_text})")
+    try:
+        d = load_json(raw, f"cannot read {what} file {path}")
+    except ValidationError as e:
+        raise error(str(e)) from None
+    try:
+        return build(d)
+    except (error, ValidationError) as e:
+        raise error(f"{path}: {e}") from None
+
+
 def load_json(text: str | bytes, what: str):
     """Parse ``text`` strictly: duplicate keys, NaN/Infinity, integers of more than 18 digits and
     nesting deeper than 32 are refused with one line starting with ``what``."""
