@@ -43,10 +43,10 @@ from scipy.optimize import linear_sum_assignment
 
 from .calib.common import ViewRule, view_rule
 from .errors import CbctcalError
-from .geometry import Orbit, rot_x, rot_y, rot_z, rotation_from_vector, wrap_angle
+from .geometry import Orbit, rot_x, rot_y, rotation_from_vector, wrap_angle
 from .io import (BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED, BB_STATUS, BBDetections, ScanInfo,
                  iter_projections, read_scan_info)
-from .phantom import MARKER_RING, Phantom
+from .phantom import MARKER_RING, Phantom, Pose
 
 __all__ = ["DetectSettings", "DetectError", "MirroredPanelError", "PhantomModel", "to_line_integral", "background",
            "find_candidates", "pose_free_start", "refine_alignment", "resolve_symmetry", "predict_status",
@@ -689,10 +689,10 @@ def refine_alignment(model: PhantomModel, C: np.ndarray, *, pred_uv: np.ndarray 
         r_, c_ = _match(pred_uv, C, g)
         if len(r_) < min_points:
             return best
-        key = (g, tuple(r_), tuple(c_))
-        if best is not None and key[1:] == last:
+        key = (tuple(r_), tuple(c_))
+        if best is not None and key == last:
             continue  # the same matches as the last round: the same fit
-        last = key[1:]
+        last = key
         idx = A[r_]
         if model.rule is not None and model.rule.rings:
             hit = model.labels[idx, 0]
@@ -1305,16 +1305,19 @@ def _not_a_camera(P: np.ndarray, view: Orbit, X: np.ndarray, uv: np.ndarray, sig
 class _Frames:
     """Random access to a scan's projections, a chunk at a time (a scan is never held whole)."""
 
-    def __init__(self, get_block: Callable[[int, int], np.ndarray], n: int, chunk: int):
-        self.get_block, self.n, self.chunk = get_block, n, max(1, chunk)
-        self._start, self._block = -1, None
+    def __init__(self, get_block: Callable[[int, int], np.ndarray], n: int, chunk: int, keep: int = 4):
+        self.get_block, self.n, self.chunk, self.keep = get_block, n, max(1, chunk), keep
+        self._blocks: dict[int, np.ndarray] = {}  # the last chunks read, oldest first
 
     def __getitem__(self, i: int) -> np.ndarray:
         s = (i // self.chunk) * self.chunk
-        if s != self._start:
-            self._block = self.get_block(s, min(self.n, s + self.chunk))
-            self._start = s
-        return self._block[i - s]
+        block = self._blocks.pop(s, None)
+        if block is None:  # the sweeps go chunk by chunk; the repair pass hops between a few
+            block = self.get_block(s, min(self.n, s + self.chunk))
+            while len(self._blocks) >= self.keep:
+                self._blocks.pop(next(iter(self._blocks)))
+        self._blocks[s] = block
+        return block[i - s]
 
     @classmethod
     def from_blocks(cls, blocks: Iterable[tuple[int, np.ndarray]], n: int) -> "_Frames":
@@ -1355,15 +1358,6 @@ def _fit_axis(centres: np.ndarray, g: np.ndarray):
     return o, a, U, V, rms
 
 
-def _euler_zxy(r: np.ndarray) -> np.ndarray:
-    """(tx, ty, tz) radians with ``r = Ry(ty) Rx(tx) Rz(tz)`` (the phantom file's pose convention)."""
-    tx = math.asin(float(np.clip(-r[1, 2], -1, 1)))
-    tz = math.atan2(r[1, 0], r[1, 1])
-    ry = r @ (rot_x(tx) @ rot_z(tz)).T
-    ty = math.atan2(ry[0, 2], ry[2, 2])
-    return np.array([tx, ty, tz])
-
-
 def _pose_from_axis(model: PhantomModel, fit) -> tuple[np.ndarray, np.ndarray]:
     """The phantom's pose in the fixed frame (isocentre = the source circle's centre, y = rotation
     axis, z = the source's direction at nominal gantry 0): (offset mm, (tx, ty, tz) rad)."""
@@ -1375,7 +1369,7 @@ def _pose_from_axis(model: PhantomModel, fit) -> tuple[np.ndarray, np.ndarray]:
     pose = model.phantom.pose
     R = Rwm @ pose.rotation
     offset = Rwm @ (pose.apply(np.zeros((1, 3)))[0] - o)
-    return offset, _euler_zxy(R)
+    return offset, Pose.angles_of(R)
 
 
 def _pose_report(model: PhantomModel, centres: np.ndarray, g: np.ndarray, seed: int = 0) -> dict | None:

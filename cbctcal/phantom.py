@@ -19,6 +19,7 @@ Both may carry an acrylic tube and any number of wires.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -77,6 +78,15 @@ class Pose:
     def rotation(self) -> np.ndarray:
         tx, ty, tz = np.radians(self.tilt_deg)
         return rot_y(ty) @ rot_x(tx) @ rot_z(tz)
+
+    @staticmethod
+    def angles_of(r) -> np.ndarray:
+        """(tx, ty, tz), radians, of a rotation ``r = Ry(ty) Rx(tx) Rz(tz)``: :attr:`rotation`'s inverse."""
+        r = np.asarray(r, float)
+        tx = math.asin(float(np.clip(-r[1, 2], -1, 1)))
+        tz = math.atan2(r[1, 0], r[1, 1])
+        ry = r @ (rot_x(tx) @ rot_z(tz)).T
+        return np.array([tx, math.atan2(ry[0, 2], ry[2, 2]), tz])
 
     def apply(self, pts) -> np.ndarray:
         return np.asarray(pts, float) @ self.rotation.T + np.asarray(self.offset, float)

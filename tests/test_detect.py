@@ -12,7 +12,7 @@ from click.testing import CliRunner
 from cbctcal.cli import main
 from cbctcal.detect import DetectSettings, PhantomModel, detect_projections, detect_scan
 from cbctcal.geometry import Detector, FlexModel, circular_orbit
-from cbctcal.io import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, read_bbs
+from cbctcal.io import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, read_bbs, read_scan_info
 from cbctcal.phantom import Pose, load_phantom, phantom_from_dict
 from cbctcal.simulate import SimulationSettings, line_integrals, simulate_scan
 
@@ -309,15 +309,13 @@ def _enough(view_ok, usable) -> bool:
 
 def _usable_from_truth(info, model):
     """Views where enough BBs are unmerged and wholly on the panel, counted from the truth."""
-    from cbctcal.detect import predict_status
+    from cbctcal.detect import _shadow_radii, predict_status
 
     s = DetectSettings()
     true = info.truth.orbit
     ok = []
     for i in range(len(true)):
         uv = info.truth.bb_uv[i]
-        from cbctcal.detect import _shadow_radii
-
         r = _shadow_radii(true[i], info.phantom.world_bbs(), model.diameters)
         on, merged, _ = predict_status(uv, r, true.detector.shape, s)
         ok.append(model.rule.usable(on & ~merged, model.labels))
@@ -328,25 +326,13 @@ def _usable_from_truth(info, model):
 def test_any_panel_rotation(tmp_path, eta):
     p = _posed_scan(tmp_path / "rot.h5", "cho24", 24, SMALL, eta=eta, pose=((5.0, 0.0, -5.0), (0.5, 20.0, 0.0)))
     det, info = detect_scan(p, phantom=load_phantom("cho24"))  # the pose is not told
-    truth = read_scan_info_truth(p)
+    truth = read_scan_info(p).truth.bb_uv
     assert wrong_labels(det.uv, det.status, truth) == 0
-    usable = _usable_from_truth(info_with_truth(p), PhantomModel.from_phantom(load_phantom("cho24")))
+    usable = _usable_from_truth(read_scan_info(p), PhantomModel.from_phantom(load_phantom("cho24")))
     assert _enough(det.view_ok, usable) and usable.sum() >= 18
     e = (det.uv - truth)[det.status == BB_FOUND]
     assert np.sqrt((e ** 2).mean()) < 0.05
     assert det.notes["start_per_view"]["pose-free"] <= 8 + 2  # the scouts, then tracking
-
-
-def read_scan_info_truth(p):
-    from cbctcal.io import read_scan_info
-
-    return read_scan_info(p).truth.bb_uv
-
-
-def info_with_truth(p):
-    from cbctcal.io import read_scan_info
-
-    return read_scan_info(p)
 
 
 def test_tilted_and_turned_phantom_and_its_pose(tmp_path):
@@ -355,9 +341,9 @@ def test_tilted_and_turned_phantom_and_its_pose(tmp_path):
     pose = ((12.0, -6.0, 8.0), (8.0, 13.0, 0.0))
     p = _posed_scan(tmp_path / "tilt.h5", "cho24", 36, SMALL, pose=pose, eta=0.7)
     det, info = detect_scan(p, phantom=load_phantom("cho24"))
-    truth = read_scan_info_truth(p)
+    truth = read_scan_info(p).truth.bb_uv
     assert wrong_labels(det.uv, det.status, truth) == 0
-    usable = _usable_from_truth(info_with_truth(p), PhantomModel.from_phantom(load_phantom("cho24")))
+    usable = _usable_from_truth(read_scan_info(p), PhantomModel.from_phantom(load_phantom("cho24")))
     assert _enough(det.view_ok, usable)
     ps = det.pose
     assert abs(ps["tilt_x_deg"] - 8.0) < 0.1 and abs(ps["turn_deg"] - 13.0) < 0.2 and abs(ps["tilt_z_deg"]) < 0.1
@@ -399,7 +385,7 @@ def test_helix_phantom_detected_and_calibrated_end_to_end(tmp_path):
     p = _posed_scan(tmp_path / "helix.h5", "example-bblist", 36, SMALL, eta=35.0, flex="carm",
                     pose=((8.0, 5.0, -6.0), (4.0, 40.0, -3.0)))
     det, info = detect_scan(p, phantom=load_phantom("example-bblist"))
-    info = info_with_truth(p)
+    info = read_scan_info(p)
     assert wrong_labels(det.uv, det.status, info.truth.bb_uv) == 0
     assert det.view_ok.sum() >= 34
     r = calibrate(det.uv, det.sigma, det.labels, load_phantom("example-bblist").world_bbs(), info.nominal,
@@ -414,7 +400,7 @@ def test_blank_first_views_lose_nothing(tmp_path):
     with h5py.File(p, "a") as f:
         f["projections"][:20] = float(f.attrs.get("i0", 1e5)) if "i0" in f.attrs else 1e5
     det, info = detect_scan(p, phantom=load_phantom("cho24"))
-    info = info_with_truth(p)
+    info = read_scan_info(p)
     assert not det.view_ok[:20].any()
     assert all("blank" in det.notes["views_not_ok"][str(i)] for i in range(20))
     usable = _usable_from_truth(info, PhantomModel.from_phantom(load_phantom("cho24")))
@@ -437,7 +423,7 @@ def test_carm_short_scan_ccw_with_an_offcentre_tilted_phantom(tmp_path):
     p = _posed_scan(tmp_path / "carm.h5", "cho24", 50, SMALL, flex="carm", arc=200.0, start=250.0, direction=-1,
                     eta=0.8, pose=((8.0, 0.0, 3.0), (1.5, 11.0, -1.0)), i0=3e4)
     det, info = detect_scan(p, phantom=load_phantom("cho24"))
-    info = info_with_truth(p)
+    info = read_scan_info(p)
     assert wrong_labels(det.uv, det.status, info.truth.bb_uv) == 0
     usable = _usable_from_truth(info, PhantomModel.from_phantom(load_phantom("cho24")))
     assert _enough(det.view_ok, usable) and usable.sum() >= 40
