@@ -302,7 +302,6 @@ class Orbit:
 
     params: np.ndarray
     detector: Detector
-    _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self):
         self.params = _as_params(self.params).copy()

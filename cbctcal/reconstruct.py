@@ -369,7 +369,7 @@ class FDK:
             raise ReconstructionError(f"unknown projection kind {kind!r}")
         if kind == "intensity" and not (i0 and i0 > 0):
             raise ReconstructionError("intensity projections need I0 to be log-normalised")
-        self.orbit, self.vol_spec, self.kind, self.i0 = orbit, volume, kind, i0
+        self.orbit, self.kind, self.i0 = orbit, kind, i0
         det = orbit.detector
         self.gaps, self.full = angular_gaps(orbit)
         self.u_mm = det.origin_u + det.pitch_u * np.arange(det.n_u)
@@ -394,7 +394,6 @@ class FDK:
         self.volume = np.zeros(volume.shape, np.float32) if slab is None else None
         self._origin = np.array(volume.origin, float)
         self._spacing = np.array(volume.spacing, float)
-        self.views_done = 0
 
     def weighted_filtered(self, start: int, block: np.ndarray, rows: int | None = None) -> np.ndarray:
         """Log-normalised, cosine- and redundancy-weighted, ramp-filtered, scaled projections.
@@ -432,7 +431,6 @@ class FDK:
         with the same geometry), e.g. to fill several regions from one filtering."""
         _backproject(self.volume, np.ascontiguousarray(filtered, np.float32),
                      self.mats[start:start + filtered.shape[0]], self._origin, self._spacing, 0, filtered.shape[1])
-        self.views_done += filtered.shape[0]
 
 
 #: Backprojection throughput assumed for the time estimate (voxel-views per second): optimistic,
