@@ -37,9 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cbctcal.detect import detect_scan
+from cbctcal.detect import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED, detect_scan
 from cbctcal.geometry import Detector, FlexModel, circular_orbit
-from cbctcal.io import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED
 from cbctcal.phantom import Pose, load_phantom
 from cbctcal.simulate import SimulationSettings, simulate_scan
 

@@ -44,11 +44,11 @@ from scipy.optimize import linear_sum_assignment
 from .calib.common import ViewRule, view_rule
 from .errors import CbctcalError
 from .geometry import Orbit, rot_x, rot_y, rotation_from_vector, wrap_angle
-from .io import (BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED, BB_STATUS, BBDetections, ScanInfo,
-                 iter_projections, read_scan_info)
+from .io import ScanInfo, iter_projections, read_scan_info
 from .phantom import MARKER_RING, Phantom, Pose
 
-__all__ = ["DetectSettings", "DetectError", "MirroredPanelError", "PhantomModel", "to_line_integral", "background",
+__all__ = ["BB_STATUS", "BBDetections", "DetectSettings", "DetectError", "MirroredPanelError", "PhantomModel",
+           "to_line_integral", "background",
            "find_candidates", "pose_free_start", "refine_alignment", "resolve_symmetry", "predict_status",
            "measure_centres", "check_consistency", "detect_view", "detect_projections", "detect_scan",
            "summarise"]
@@ -60,6 +60,47 @@ class DetectError(CbctcalError, ValueError):
 
 class MirroredPanelError(DetectError):
     """The projections are a mirror image of what any pose of the phantom can give."""
+
+
+#: Status codes of one BB in one view (``/bbs/status`` of a ``cbctcal-bbs`` file, docs/FORMAT.md).
+BB_STATUS = {
+    0: "found",
+    1: "not found",
+    2: "merged with another shadow (dropped)",
+    3: "outside the detector",
+    4: "rejected (shape or outlier)",
+}
+BB_FOUND, BB_MISSING, BB_MERGED, BB_OUTSIDE, BB_REJECTED = range(5)
+
+
+@dataclass
+class BBDetections:
+    """Labelled BB centres of every view (stored by :func:`cbctcal.io.write_bbs`, docs/FORMAT.md).
+
+    uv : (N, M, 2) pixel indices (u = column, v = row), NaN where not found.
+    sigma : (N, M) one-sigma uncertainty of each coordinate, px (NaN where not found).
+    status : (N, M) int codes of :data:`BB_STATUS`.
+    labels : (M, 2) (ring, index) of each phantom BB, as in the phantom file.
+    view_ok : (N,) the view has enough BBs for calibration.
+    labelling : how the symmetry of the rings was resolved per view ("marker", "tracked",
+        "nominal-gantry", joined by "+" when views differ).
+    notes : free-form JSON-serialisable details (method, thresholds, per-view reasons).
+    view_matrix : (N, 3, 4) the projection matrix fitted to each view's BBs (world mm of the
+        phantom file's frame -> pixel indices, third row of unit norm), NaN where the view did not
+        align; None when not known (files from before detect stored it).
+    pose : the phantom's pose as measured from the scan (offset mm, tilts and turn in degrees,
+        with standard deviations; see :func:`summarise`), None when not measured.
+    """
+
+    uv: np.ndarray
+    sigma: np.ndarray
+    status: np.ndarray
+    labels: np.ndarray
+    view_ok: np.ndarray
+    labelling: str = ""
+    notes: dict = field(default_factory=dict)
+    view_matrix: np.ndarray | None = None
+    pose: dict | None = None
 
 
 FLIP_HINT = ("the panel seems to be read out mirrored (rows or columns reversed): re-import the scan with "

@@ -25,7 +25,7 @@ import tempfile
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
+from typing import TYPE_CHECKING, Iterator
 
 import h5py
 import numpy as np
@@ -34,6 +34,9 @@ from . import __version__
 from .errors import CbctcalError, one_line
 from .geometry import ANGLE_PARAMS, PARAM_NAMES, Detector, Orbit
 from .phantom import Phantom, phantom_from_json
+
+if TYPE_CHECKING:
+    from .detect import BBDetections
 
 SCAN_SCHEMA = "cbctcal-scan"
 BBS_SCHEMA = "cbctcal-bbs"
@@ -978,52 +981,11 @@ def _read_truth(t: h5py.Group, p: str) -> Truth:
 # BB detection files (detect -> calibrate)
 # --------------------------------------------------------------------------------------------
 
-#: Status codes of one BB in one view (``/bbs/status``).
-BB_STATUS = {
-    0: "found",
-    1: "not found",
-    2: "merged with another shadow (dropped)",
-    3: "outside the detector",
-    4: "rejected (shape or outlier)",
-}
-BB_FOUND, BB_MISSING, BB_MERGED, BB_OUTSIDE, BB_REJECTED = range(5)
-
-
-@dataclass
-class BBDetections:
-    """Labelled BB centres of every view.
-
-    uv : (N, M, 2) pixel indices (u = column, v = row), NaN where not found.
-    sigma : (N, M) one-sigma uncertainty of each coordinate, px (NaN where not found).
-    status : (N, M) int codes of :data:`BB_STATUS`.
-    labels : (M, 2) (ring, index) of each phantom BB, as in the phantom file.
-    view_ok : (N,) the view has enough BBs for calibration.
-    labelling : how the symmetry of the rings was resolved per view ("marker", "tracked",
-        "nominal-gantry", joined by "+" when views differ).
-    notes : free-form JSON-serialisable details (method, thresholds, per-view reasons).
-    view_matrix : (N, 3, 4) the projection matrix fitted to each view's BBs (world mm of the
-        phantom file's frame -> pixel indices, third row of unit norm), NaN where the view did not
-        align; None when not known (files from before detect stored it).
-    pose : the phantom's pose as measured from the scan (offset mm, tilts and turn in degrees,
-        with standard deviations; see :func:`cbctcal.detect.summarise`), None when not measured.
-    """
-
-    uv: np.ndarray
-    sigma: np.ndarray
-    status: np.ndarray
-    labels: np.ndarray
-    view_ok: np.ndarray
-    labelling: str = ""
-    notes: dict = field(default_factory=dict)
-    view_matrix: np.ndarray | None = None
-    pose: dict | None = None
-
-
 @dataclass
 class BBFile:
     """A BB file's content: the detections and what they were measured on."""
 
-    detections: BBDetections
+    detections: BBDetections  # cbctcal.detect.BBDetections
     nominal: Orbit
     phantom: Phantom
     truth: Truth | None
@@ -1033,7 +995,10 @@ class BBFile:
 
 def write_bbs(path: str | Path, det: BBDetections, scan: ScanInfo, *, force: bool = False,
               command: str | None = None) -> None:
-    """Write a ``cbctcal-bbs`` file: detections plus the scan's nominal orbit, phantom and truth."""
+    """Write a ``cbctcal-bbs`` file: detections (a :class:`cbctcal.detect.BBDetections`) plus the
+    scan's nominal orbit, phantom and truth."""
+    from .detect import BB_STATUS  # detect owns the codes; io stores them (no import at module level)
+
     if scan.phantom is None:
         raise FormatError(f"{scan.path}: the scan names no phantom")
     with atomic_h5(path, BBS_SCHEMA, force=force, command=command) as f:
@@ -1068,6 +1033,9 @@ def write_bbs(path: str | Path, det: BBDetections, scan: ScanInfo, *, force: boo
 
 @_reader
 def read_bbs(path: str | Path) -> BBFile:
+    """A ``cbctcal-bbs`` file: its detections as a :class:`cbctcal.detect.BBDetections`."""
+    from .detect import BBDetections
+
     p = str(path)
     with open_h5(path, BBS_SCHEMA) as f:
         if "bbs" not in f:

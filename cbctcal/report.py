@@ -32,7 +32,8 @@ import numpy as np
 
 from . import __version__
 from .errors import CbctcalError, one_line
-from .io import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED, ScanInfo
+from .detect import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED
+from .io import ScanInfo
 
 
 PNG_DPI = 80

@@ -214,7 +214,8 @@ def test_refine_phantom_bad_input():
 # -- files and CLI ----------------------------------------------------------------------------
 
 def _bbs_file(tmp_path, xt, n=36, seed=6, name="bbs.h5"):
-    from cbctcal.io import BBDetections, ScanInfo, Truth, write_bbs
+    from cbctcal.detect import BBDetections
+    from cbctcal.io import ScanInfo, Truth, write_bbs
     from cbctcal.phantom import phantom_from_dict
 
     nom, true, uv, sig = scan(xt, n=n, seed=seed)

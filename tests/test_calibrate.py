@@ -326,7 +326,8 @@ def read_orbit_of(path):
 
 
 def _bbs_file(tmp_path, n=24):
-    from cbctcal.io import BBDetections, ScanInfo, Truth, write_bbs
+    from cbctcal.detect import BBDetections
+    from cbctcal.io import ScanInfo, Truth, write_bbs
 
     nom, true, uv, sig = scan(n, noise=0.05, seed=8)
     sig = np.full(sig.shape, 0.05)

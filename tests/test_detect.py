@@ -10,9 +10,10 @@ import pytest
 from click.testing import CliRunner
 
 from cbctcal.cli import main
-from cbctcal.detect import DetectSettings, PhantomModel, detect_projections, detect_scan
+from cbctcal.detect import (BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, DetectSettings, PhantomModel,
+                            detect_projections, detect_scan)
 from cbctcal.geometry import Detector, FlexModel, circular_orbit
-from cbctcal.io import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, read_bbs, read_scan_info
+from cbctcal.io import read_bbs, read_scan_info
 from cbctcal.phantom import Pose, load_phantom, phantom_from_dict
 from cbctcal.simulate import SimulationSettings, line_integrals, simulate_scan
 

@@ -202,7 +202,8 @@ def test_cho_is_refused_without_two_rings():
 
 
 def _bbs_file(tmp_path, ph, n=24, noise=0.05, seed=4):
-    from cbctcal.io import BBDetections, ScanInfo, Truth, write_bbs
+    from cbctcal.detect import BBDetections
+    from cbctcal.io import ScanInfo, Truth, write_bbs
 
     nom = circular_orbit(n, DET)
     true = perturb_orbit(nom, FlexModel.preset("linac"), seed)

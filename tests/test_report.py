@@ -148,7 +148,8 @@ def _drawn_views(html_text):
 
 
 def test_report_bbs_draws_best_worst_and_flagged_views(det_inputs, tmp_path):
-    from cbctcal.io import BB_FOUND, read_bbs
+    from cbctcal.detect import BB_FOUND
+    from cbctcal.io import read_bbs
 
     out = tmp_path / "r.html"
     r = CliRunner().invoke(main, ["report", str(det_inputs / "fm.h5"), "--bbs", str(det_inputs / "bbs.h5"),
@@ -260,7 +261,8 @@ def test_detection_view_drawing_marks_every_status_where_the_bbs_are(det_inputs)
     from matplotlib.colors import to_rgb
 
     from cbctcal import report as rep
-    from cbctcal.io import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED, read_bbs, read_scan_info
+    from cbctcal.detect import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED
+    from cbctcal.io import read_bbs, read_scan_info
 
     bf = read_bbs(det_inputs / "bbs.h5")
     det, nom, truth = bf.detections, bf.nominal, bf.truth
