@@ -28,7 +28,6 @@ spacing given as flags as RTK needs them. All conventions are :mod:`cbctcal.geom
 
 from __future__ import annotations
 
-import json
 import re
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -844,7 +843,7 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
     is called with ``total`` (the number of projections) once the inputs are opened, then with the
     number written after each chunk. Returns a summary.
     """
-    from .io import SCAN_SCHEMA, ScanWriter, atomic_h5, check_output
+    from .io import check_output, write_scan
 
     check_output(output, force)
     stack = FrameStack(inputs, fmt, raw, "projection")
@@ -864,8 +863,7 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
     saturated, zero_frames = 0, []
     if progress is not None:
         progress(0, total=len(stack))
-    with atomic_h5(output, SCAN_SCHEMA, force=force, command=command) as f:
-        w = ScanWriter(f, orbit, kind, corr.i0)
+    with write_scan(output, orbit, kind, corr.i0, force=force, command=command) as w:
         w.phantom(phantom)
         frames = stack.frames()
         for s in range(0, len(stack), chunk):
@@ -893,8 +891,7 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
         settings["pixels_clipped_negative"] = corr.clipped
         settings["pixels_saturated"] = saturated
         settings["frames_all_zero"] = zero_frames
-        g = f.create_group("import")
-        g.attrs["settings"] = json.dumps(settings, default=str)
+        w.import_settings(settings)
     warnings = []
     if stack.skipped:
         warnings.append(f"{len(stack.skipped)} empty frames (0 x 0 XIM) skipped, as RTK's geometry reader skips them: "

@@ -886,6 +886,20 @@ class ScanWriter:
         g = self.f.create_group("simulation")
         g.attrs["settings"] = json.dumps(settings)
 
+    def import_settings(self, settings: dict) -> None:
+        """The ``/import`` group of a scan made by ``cbctcal import`` (docs/FORMAT.md, docs/INTEROP.md)."""
+        g = self.f.create_group("import")
+        g.attrs["settings"] = json.dumps(settings, default=str)
+
+
+@contextmanager
+def write_scan(path: str | Path, nominal: Orbit, kind: str, i0: float | None, *, force: bool = False,
+               command: str | None = None) -> Iterator[ScanWriter]:
+    """A new ``cbctcal-scan`` file, written through a :class:`ScanWriter` view-chunk by view-chunk
+    (atomically, as :func:`atomic_h5`: the file appears at ``path`` only if the block succeeds)."""
+    with atomic_h5(path, SCAN_SCHEMA, force=force, command=command) as f:
+        yield ScanWriter(f, nominal, kind, i0)
+
 
 @_reader
 def read_scan_info(path: str | Path) -> ScanInfo:

@@ -129,6 +129,33 @@ def test_refuses_to_clobber_without_force(tmp_path):
         assert f.attrs["schema"] == SCAN_SCHEMA
 
 
+def test_write_scan_is_atomic_refuses_to_clobber_and_lays_out_the_import_group(tmp_path):
+    from cbctcal.io import write_scan
+
+    nominal = circular_orbit(3, Detector(8, 6, 1.0, 1.0))
+    target = tmp_path / "imp.h5"
+    with pytest.raises(RuntimeError):
+        with write_scan(target, nominal, "intensity", 100.0) as w:
+            w.write(0, np.ones((2, 6, 8), np.float32))
+            raise RuntimeError("crash mid-write")
+    assert list(tmp_path.iterdir()) == []
+    target.write_bytes(b"precious")
+    with pytest.raises(FormatError, match="--force"):
+        with write_scan(target, nominal, "intensity", 100.0):
+            pass
+    assert target.read_bytes() == b"precious"
+    with write_scan(target, nominal, "intensity", 100.0, force=True, command="test") as w:
+        w.phantom(load_phantom("cho24"))
+        w.write(0, np.full((3, 6, 8), 50.0, np.float32))
+        w.import_settings({"kind": "intensity", "files": [tmp_path / "a.his"]})
+    info = read_scan_info(target)
+    assert info.kind == "intensity" and info.i0 == 100.0 and info.n_views == 3 and info.phantom is not None
+    with h5py.File(target) as f:
+        assert json.loads(f["import"].attrs["settings"]) == {"kind": "intensity", "files": [str(tmp_path / "a.his")]}
+        assert f.attrs["command"] == "test" and f["projections"].attrs["units"] == "counts"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["imp.h5"]
+
+
 # ---- CLI ----------------------------------------------------------------------------------
 
 def test_cli_simulate_then_info_json(tmp_path):
