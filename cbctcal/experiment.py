@@ -47,7 +47,7 @@ class ExperimentError(CbctcalError, ValueError):
 
 @dataclass(frozen=True)
 class Scenario:
-    """The simulated scan and how it is measured (defaults: DOMAIN.md's linac geometry)."""
+    """The simulated scan and how it is measured (defaults: `cbctcal simulate`'s linac geometry)."""
 
     views: int = 360
     cols: int = 512

@@ -611,7 +611,7 @@ def _flex_json_spec():
                 "channels": Map(channel, keys=FLEX_CHANNELS)}, required=("channels",))
 
 
-#: Presets (DOMAIN.md section 5). "linac": an Elekta XVI-like kV arm, flex up to ~2 mm, in-plane
+#: Presets (docs/GEOMETRY.md). "linac": an Elekta XVI-like kV arm, flex up to ~2 mm, in-plane
 #: rotation ~0.3 deg, tilts ~0.5 deg. "carm": a mobile C-arm with Daly et al. 2008's magnitudes
 #: (piercing point up to ~16 mm in u and ~10 mm in v, source/detector 6-8 mm, angles 2.9/1.9/0.8 deg).
 FLEX_PRESETS: dict[str, dict[str, dict]] = {

@@ -55,7 +55,8 @@ MARKER_RING = -1
 #: coordinate, mm): the prior of ``calibrate --refine-phantom`` (docs/PHANTOM.md, docs/CALIBRATE.md).
 DEFAULT_FABRICATION_TOLERANCE_MM = 0.05
 
-#: Linear attenuation near 80 keV, 1/mm (DOMAIN.md section 5).
+#: Linear attenuation near 80 keV, 1/mm: the NIST mass attenuation coefficients (Hubbell & Seltzer,
+#: NISTIR 5632) times density, iron 0.595 cm2/g x 7.87 g/cm3, PMMA 0.180 x 1.19, water 0.184 x 1.00.
 DEFAULT_MU = {"steel": 0.47, "pmma": 0.0214, "water": 0.0184, "air": 0.0}
 
 

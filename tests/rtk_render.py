@@ -3,7 +3,7 @@ user's data would arrive (issues 15 and 16).
 
 cbctcal's own simulator (``cbctcal.simulate``) writes its truth into the scan; a user's scan has
 none, comes as TIFF frames and a geometry file, and was drawn by somebody else's projector. This
-module renders with RTK (an independent reference, DOMAIN.md section 4):
+module renders with RTK (an independent reference; docs/INTEROP.md):
 
 * BBs are spheres, projected by ``rtk.RayEllipsoidIntersectionImageFilter`` (through
   :func:`tests.conftest.rtk_bb_projections`); the acrylic tube is the difference of two finite

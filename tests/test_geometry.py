@@ -149,7 +149,7 @@ def test_rtk_source_detector_constructor_agrees(rtk, itk_mod):
     del rng
 
 
-# ---- pinned conventions (DOMAIN.md section 4) ----------------------------------------------
+# ---- pinned conventions (docs/GEOMETRY.md) -------------------------------------------------
 
 def test_gantry_zero_and_ninety():
     o = circular_orbit(4, DET)  # 0, 90, 180, 270 deg
