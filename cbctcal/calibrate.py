@@ -11,7 +11,7 @@ isocentre in that frame and the phantom's pose relative to them.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -373,7 +373,7 @@ def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refi
         fits = ViewFits.empty(len(nominal))
         fits.params = np.where(ok[:, None], p, np.nan)
         fits.flags[~ok] |= FLAG_TOO_FEW
-        obs.usable = ok
+        obs = replace(obs, usable=ok)
         details["bb"] = b
         # residuals of single-bb are those of all BBs under its geometry (it fits only one)
         good = _finish(obs, fits, np.inf, np.inf)
@@ -387,10 +387,10 @@ def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refi
         if refine_phantom:
             tol = fabrication_tolerance if fabrication_tolerance is not None else (
                 phantom.fabrication_tolerance_mm if phantom is not None else DEFAULT_FABRICATION_TOLERANCE_MM)
-            measured = _refine_phantom(obs, fits, known_distance, robust, details, subpixel_bias, tol,
-                                       auto=refine_phantom == "auto")
+            obs, measured = _refine_phantom(obs, fits, known_distance, robust, details, subpixel_bias, tol,
+                                            auto=refine_phantom == "auto")
         elif subpixel_bias and method in ("refine", "smooth"):  # the closed forms take the centres as given
-            details["subpixel_bias"] = _subpixel_bias(obs, fits, robust)
+            obs, details["subpixel_bias"] = _subpixel_bias(obs, fits, robust)
         good = _finish(obs, fits, max_rms_px, max_chi2_dof)
         if method == "smooth":
             from .calib.refine import information
@@ -424,15 +424,16 @@ def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refi
     return res
 
 
-def _subpixel_bias(obs: Observations, fits: ViewFits, robust: bool) -> dict:
+def _subpixel_bias(obs: Observations, fits: ViewFits, robust: bool) -> tuple[Observations, dict]:
     """Phase-bias self-calibration on the per-view fits (:mod:`cbctcal.calib.phase`); each view is
-    refitted from its current solution after each correction. Updates ``obs`` and ``fits``."""
+    refitted from its current solution after each correction. Updates ``fits``; returns the
+    corrected observations (a new :class:`Observations`, ``obs`` is not changed) and the report."""
     from .calib.phase import self_calibrate
     from .calib.refine import refine_view
 
-    def state():
-        views = np.flatnonzero(obs.usable & np.all(np.isfinite(fits.params), 1))
-        return fits.params[views], views, obs.points, obs.mask[views]
+    def state(o=obs):
+        views = np.flatnonzero(o.usable & np.all(np.isfinite(fits.params), 1))
+        return fits.params[views], views, o.points, o.mask[views]
 
     def refit(o):
         covs = np.full((o.n_views, 9, 9), np.nan)
@@ -446,7 +447,7 @@ def _subpixel_bias(obs: Observations, fits: ViewFits, robust: bool) -> dict:
             if ok and _physical(p, cov, o.points[m]):
                 fits.params[i], covs[i] = p, cov
         fits.set_covariance(covs, np.all(np.isfinite(covs.reshape(o.n_views, -1)), 1))
-        return state()
+        return state(o)
 
     return self_calibrate(obs, state(), refit)
 
@@ -457,21 +458,22 @@ DRAWING_TEST_ALPHA = 0.01
 
 def _refine_phantom(obs: Observations, fits: ViewFits, known_distance, robust: bool, details: dict,
                     subpixel_bias: bool = True, tolerance_mm: float | None = DEFAULT_FABRICATION_TOLERANCE_MM,
-                    *, auto: bool = False, alpha: float = DRAWING_TEST_ALPHA) -> dict | None:
+                    *, auto: bool = False, alpha: float = DRAWING_TEST_ALPHA) -> tuple[Observations, dict | None]:
     """Joint bundle adjustment after the per-view fits, the drawing a prior of ``tolerance_mm`` (and
     the phase-bias self-calibration on the joint fit's residuals, each correction followed by a new
-    joint fit with the same gauge); updates ``fits`` and ``obs`` in place.
+    joint fit with the same gauge); updates ``fits`` in place. Returns the observations later steps
+    see (a new :class:`Observations`: the measured phantom, corrected centres, excluded
+    observations masked; ``obs`` is not changed) and the measured phantom.
 
     ``auto``: when the drawing test's p-value (:func:`cbctcal.calib.bundle.drawing_test`) is at least
-    ``alpha`` the joint fit is discarded and the drawing kept: ``fits`` and ``obs`` are as plain
-    refine leaves them and None is returned. ``details["phantom_refinement"]`` says which and why.
+    ``alpha`` the joint fit is discarded and the drawing kept: ``fits`` and the observations are as
+    plain refine leaves them and the measured phantom is None. ``details["phantom_refinement"]``
+    says which and why.
     """
-    import copy
-
     from .calib.bundle import bundle_adjust
     from .calib.common import FLAG_OUTLIERS
 
-    before = (copy.deepcopy(obs), copy.deepcopy(fits)) if auto else None
+    given = obs
     ok = obs.usable & np.all(np.isfinite(fits.params), 1) & ((fits.flags & FLAG_FAILED) == 0)
     p0 = np.where(ok[:, None], fits.params, obs.nominal.params)
     nominal_points = obs.points.copy()
@@ -484,12 +486,12 @@ def _refine_phantom(obs: Observations, fits: ViewFits, known_distance, robust: b
         last = [b]
 
         def refit(o):
-            o.points = last[0].points  # start from the measured BBs
+            o = replace(o, points=last[0].points)  # start from the measured BBs
             last[0] = bundle_adjust(o, last[0].params, ok, gauge=gauge, robust=robust, tolerance_mm=tolerance_mm)
             return last[0].params[views], views, last[0].points, (o.mask & ~last[0].excluded)[views]
 
-        details["subpixel_bias"] = self_calibrate(obs, (b.params[views], views, b.points,
-                                                        (obs.mask & ~b.excluded)[views]), refit)
+        obs, details["subpixel_bias"] = self_calibrate(obs, (b.params[views], views, b.points,
+                                                             (obs.mask & ~b.excluded)[views]), refit)
         b = last[0]
     test = b.info["drawing_test"]
     unseen = b.report["bbs_unseen"]
@@ -508,23 +510,21 @@ def _refine_phantom(obs: Observations, fits: ViewFits, known_distance, robust: b
            "mode": "auto" if auto else "always", "drawing_test": test,
            "fabrication_tolerance_mm": b.info["prior"]["fabrication_tolerance_mm"], "gauge": b.gauge.describe(),
            "bbs_unseen": unseen, "warnings": warnings}
-    if keep:
-        for live, saved in zip((obs, fits), before):
-            live.__dict__.update(saved.__dict__)
+    if keep:  # the joint fit changed neither the per-view fits nor the observations given
+        obs = given
         if subpixel_bias:
-            details["subpixel_bias"] = _subpixel_bias(obs, fits, robust)
+            obs, details["subpixel_bias"] = _subpixel_bias(obs, fits, robust)
         details["phantom_refinement"] = rep
-        return None
+        return obs, None
     fits.params = np.where(ok[:, None], b.params, fits.params)
     fits.set_covariance(b.view_cov, ok)
     # later steps (residuals, smooth) see the measured phantom and not the excluded observations
-    obs.points = b.points
-    obs.mask = obs.mask & ~b.excluded
+    obs = replace(obs, points=b.points, mask=obs.mask & ~b.excluded)
     fits.flags[b.excluded.any(1)] |= FLAG_OUTLIERS
     details["phantom_refinement"] = {**rep, **b.report, "optimiser": b.info,
                                      "bb_std_median_mm": float(np.nanmedian(b.points_std)),
                                      "bb_shift_rms_mm": float(np.sqrt(np.mean(np.sum((b.points - nominal_points) ** 2, 1))))}
-    return {"points": b.points, "cov": b.points_cov, "cov_full": b.points_cov_full, "std": b.points_std, "nominal_points": nominal_points,
+    return obs, {"points": b.points, "cov": b.points_cov, "cov_full": b.points_cov_full, "std": b.points_std, "nominal_points": nominal_points,
             "gauge": b.gauge.describe(), "report": b.report, "labels": obs.labels.copy(),
             "residual_px": b.residual_px, "excluded": b.excluded}
 
@@ -567,13 +567,11 @@ def _is_true_phantom(bbfile) -> bool:
 
 
 def _procrustes(a: np.ndarray, b: np.ndarray, scale: bool = False) -> np.ndarray:
-    """``a`` moved onto ``b`` by the best rigid (or similarity) motion."""
-    ca, cb = a.mean(0), b.mean(0)
-    u, s, vt = np.linalg.svd((a - ca).T @ (b - cb))
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    q = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    k = float((s * [1.0, 1.0, d]).sum() / np.sum((a - ca) ** 2)) if scale else 1.0
-    return k * (a - ca) @ q.T + cb
+    """``a`` moved onto ``b`` by the best rigid (or similarity) motion (:func:`cbctcal.geometry.similarity_fit`)."""
+    from .geometry import similarity_fit
+
+    k, q, t = similarity_fit(a, b, scale=scale)
+    return k * a @ q.T + t
 
 
 def phantom_accuracy(measured: np.ndarray, true: np.ndarray, q=None, t=None) -> dict:

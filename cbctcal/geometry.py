@@ -795,13 +795,54 @@ def rotation_from_vector(w) -> np.ndarray:
     return np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * (kx @ kx)
 
 
-def rigid_fit(model: np.ndarray, measured: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares rotation R and translation t with ``measured ~ R model + t`` (Kabsch)."""
+def similarity_fit(model: np.ndarray, measured: np.ndarray, *,
+                   scale: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
+    """Least-squares scale k, rotation R and translation t with ``measured ~ k R model + t``.
+
+    Kabsch's SVD of the centred point sets' cross-covariance gives R (a reflection is turned into
+    the nearest proper rotation); Umeyama's closed form gives k from the same singular values.
+
+    Parameters
+    ----------
+    model, measured : (N, 3) array_like
+        Corresponding points (mm), N >= 3 and not on one line.
+    scale : bool
+        Fit the scale too; otherwise k = 1 (a rigid motion, :func:`rigid_fit`).
+
+    Returns
+    -------
+    k : float
+        Scale (1.0 when ``scale`` is False).
+    r : (3, 3) ndarray
+        Proper rotation.
+    t : (3,) ndarray
+        Translation (mm).
+    """
     a = np.asarray(model, float)
     b = np.asarray(measured, float)
     ca, cb = a.mean(0), b.mean(0)
     h = (a - ca).T @ (b - cb)
-    u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    return r, cb - r @ ca
+    u, sv, vt = np.linalg.svd(h)
+    dd = np.array([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
+    r = vt.T @ np.diag(dd) @ u.T
+    k = float((sv * dd).sum() / np.sum((a - ca) ** 2)) if scale else 1.0
+    return k, r, cb - k * (r @ ca)
+
+
+def rigid_fit(model: np.ndarray, measured: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares rotation R and translation t with ``measured ~ R model + t`` (Kabsch).
+
+    Parameters
+    ----------
+    model, measured : (N, 3) array_like
+        Corresponding points (mm), N >= 3 and not on one line.
+
+    Returns
+    -------
+    r : (3, 3) ndarray
+        Proper rotation.
+    t : (3,) ndarray
+        Translation (mm).
+    """
+    _, r, t = similarity_fit(model, measured, scale=False)
+    return r, t

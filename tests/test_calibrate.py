@@ -364,3 +364,38 @@ def test_cli_calibrate_writes_a_readable_flexmap(tmp_path):
     assert r.exit_code == 2 and "cbctcal-flexmap" in r.output
     r = CliRunner().invoke(main, ["calibrate", "--help"])
     assert r.exit_code == 0 and "Example" in r.output
+
+
+def test_calibration_runs_numpys_blas_on_one_thread_and_restores_it(monkeypatch):
+    """calibrate limits numpy's BLAS to one thread (threadpoolctl), only while it runs."""
+    import os
+
+    import threadpoolctl
+
+    from cbctcal.calib import common
+
+    libdir = os.path.realpath(os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs"))
+
+    def numpy_blas_threads():
+        return [i["num_threads"] for i in threadpoolctl.threadpool_info()
+                if i["user_api"] == "blas" and os.path.realpath(i["filepath"]).startswith(libdir)]
+
+    before = numpy_blas_threads()
+    if not before:
+        pytest.skip("numpy's BLAS is not one threadpoolctl knows (nothing to limit)")
+    with threadpoolctl.threadpool_limits(limits=2, user_api="blas"):
+        assert numpy_blas_threads() == [2] * len(before)
+        seen = []
+        real = common.check_observations
+
+        def spy(*a, **kw):
+            seen.append(numpy_blas_threads())
+            return real(*a, **kw)
+
+        import cbctcal.calibrate as cal
+
+        monkeypatch.setattr(cal, "check_observations", spy)
+        nom, _, uv, sig = scan(n=12)
+        calibrate(uv, sig, LAB, X, nom, method="dlt")
+        assert seen == [[1] * len(before)]
+        assert numpy_blas_threads() == [2] * len(before)

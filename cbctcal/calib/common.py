@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 
@@ -145,9 +144,11 @@ def view_rule(labels, points, *, min_total: int | None = None, min_per_ring: int
     return ViewRule(mt, mpr if rings else 0, rings, pts)
 
 
-@dataclass
+@dataclass(frozen=True)
 class Observations:
-    """Checked per-view BB observations.
+    """Checked per-view BB observations; never changed in place: a calibration stage that changes
+    them (the phase-bias correction, the measured phantom) makes new ones with
+    :func:`dataclasses.replace`.
 
     points : (M, 3) BB centres in the calibration frame (the phantom as placed by its pose), mm.
     uv : (N, M, 2) measured pixel indices, NaN where missing.
@@ -326,41 +327,26 @@ def residual_stats(params: np.ndarray, obs: Observations, views=None):
 
 @contextmanager
 def single_threaded_blas():
-    """Run the block with numpy's OpenBLAS on one thread (restored afterwards).
+    """Run the block with numpy's BLAS on one thread (restored afterwards), via ``threadpoolctl``.
 
     Calibration makes many small BLAS calls (LSMR's ~4e4 vector norms in the joint adjustment,
     9x9 and ~160x160 solves elsewhere). On a shared, oversubscribed machine OpenBLAS's worker
     threads wait for a core on every call: measured here at load average ~3 on 2 cores, the norm
-    of a 15000-vector took 8 ms on 2 threads and 8 us on 1. Does nothing where numpy's BLAS is not
-    a recognisable OpenBLAS.
+    of a 15000-vector took 8 ms on 2 threads and 8 us on 1. Only the BLAS that numpy itself ships
+    (``numpy.libs``) is limited; scipy's own BLAS keeps its threads. Does nothing where numpy's
+    BLAS is not one threadpoolctl knows.
     """
-    fns = _openblas_thread_fns()
-    if fns is None:
+    from threadpoolctl import ThreadpoolController
+
+    ctl = ThreadpoolController()
+    with ctl.select(filepath=_numpy_blas_paths(ctl)).limit(limits=1):
         yield
-        return
-    get, set_ = fns
-    old = int(get())
-    set_(1)
-    try:
-        yield
-    finally:
-        set_(old)
 
 
-@functools.lru_cache(maxsize=1)
-def _openblas_thread_fns():
-    try:
-        import ctypes
-        import glob
-        import os
+def _numpy_blas_paths(ctl) -> list[str]:
+    """The file paths of the BLAS libraries loaded from numpy's own ``numpy.libs`` folder."""
+    import os
 
-        libdir = os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs")
-        for path in sorted(glob.glob(os.path.join(libdir, "*openblas*"))):
-            lib = ctypes.CDLL(path)
-            for get, set_ in (("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
-                              ("openblas_get_num_threads", "openblas_set_num_threads")):
-                if hasattr(lib, get) and hasattr(lib, set_):
-                    return getattr(lib, get), getattr(lib, set_)
-    except OSError:
-        pass
-    return None
+    libdir = os.path.realpath(os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs")) + os.sep
+    return [c.filepath for c in ctl.lib_controllers
+            if c.user_api == "blas" and os.path.realpath(c.filepath).startswith(libdir)]

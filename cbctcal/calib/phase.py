@@ -22,7 +22,7 @@ half of the original sigma.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -120,13 +120,24 @@ def corrected(uv0: np.ndarray, sigma0: np.ndarray, mask: np.ndarray, labels: np.
     return uv, sigma
 
 
-def self_calibrate(obs: Observations, current, refit, *, max_rounds: int = 3) -> dict:
-    """Measure and remove the phase bias of ``obs`` (in place: ``uv`` and ``sigma``).
+def self_calibrate(obs: Observations, current, refit, *, max_rounds: int = 3) -> tuple[Observations, dict]:
+    """Measure and remove the phase bias of ``obs``.
 
-    ``current`` is the fit to start from and ``refit(obs)`` makes a new one after each correction,
-    both as ``(params (n, 9), views (n,) indices, points (M, 3), use (n, M))``. Returns the report.
+    Parameters
+    ----------
+    obs : the observations; not changed (the corrected ones are a new :class:`Observations`).
+    current : the fit to start from, ``(params (n, 9), views (n,) indices, points (M, 3), use (n, M))``.
+    refit : ``refit(obs)`` makes a new fit to the corrected observations after each correction,
+        returned as ``current`` is.
+    max_rounds : rounds of fit -> correct -> refit at most.
+
+    Returns
+    -------
+    (Observations, dict)
+        The observations with corrected ``uv`` and ``sigma`` (``obs`` itself when nothing was
+        corrected) and the report (``details["subpixel_bias"]``).
     """
-    uv0, sigma0 = obs.uv.copy(), obs.sigma.copy()
+    uv0, sigma0 = obs.uv, obs.sigma
     model = PhaseBias()
     params, views, points, use = current
     for _ in range(max_rounds):
@@ -136,7 +147,8 @@ def self_calibrate(obs: Observations, current, refit, *, max_rounds: int = 3) ->
         if n_sig == 0:
             break
         model.coef += inc
-        obs.uv, obs.sigma = corrected(uv0, sigma0, obs.mask, obs.labels, model)
+        uv, sigma = corrected(uv0, sigma0, obs.mask, obs.labels, model)
+        obs = replace(obs, uv=uv, sigma=sigma)
         params, views, points, use = refit(obs)
     applied = bool(np.any(model.coef != 0))
     out = {"applied": applied, **model.to_dict()}
@@ -145,4 +157,4 @@ def self_calibrate(obs: Observations, current, refit, *, max_rounds: int = 3) ->
         out["correction_rms_px"] = float(np.sqrt(np.mean((obs.uv - uv0)[f] ** 2)))
         out["sigma_median_before_px"] = float(np.median(sigma0[f]))
         out["sigma_median_after_px"] = float(np.median(obs.sigma[f]))
-    return out
+    return obs, out
