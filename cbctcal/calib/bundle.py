@@ -36,6 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import least_squares
 
+from ..geometry import similarity_fit
 from .common import CalibrationError, Observations, scaled_pinv, single_threaded_blas
 from .fastproj import detector_vector, point_residual, view_matrices
 
@@ -369,24 +370,58 @@ def joint_bound(obs: Observations, params: np.ndarray, points: np.ndarray, views
     return _covariance(prob, x, prior)
 
 
-def bundle_adjust(*args, **kwargs) -> BundleResult:
-    """See :func:`_bundle_adjust` (run with numpy's BLAS on one thread: LSMR makes ~4e4 BLAS-1 calls)."""
-    with single_threaded_blas():
-        return _bundle_adjust(*args, **kwargs)
-
-
-def _bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gauge | None = None,
+def bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gauge | None = None,
                   known_distance=None, robust: bool = True, outlier_k: float = 5.0, max_rounds: int = 3,
                   huber: float = 3.0, polish: bool = True, tolerance_mm: float | None = None,
                   min_views_per_bb: int = MIN_VIEWS_PER_BB) -> BundleResult:
-    """Joint adjustment of the views ``views`` (bool (N,)) and the BB positions, from ``params0``
-    (per-view solutions) and the BBs ``obs.points`` (the drawing, or an earlier round's BBs; the
-    drawing itself is ``gauge.ref``). See the module docstring.
+    """Joint adjustment of the views ``views`` and the BB positions (see the module docstring).
 
-    ``tolerance_mm``: the phantom's fabrication tolerance, a Gaussian prior of that standard deviation
-    per coordinate about the drawing (``None`` or infinite: none; 0: the drawing is exact). A BB seen
-    in fewer than ``min_views_per_bb`` of the views is held at its drawing (``report["bbs_unseen"]``).
+    Runs with numpy's BLAS on one thread (LSMR makes ~4e4 BLAS-1 calls).
+
+    Parameters
+    ----------
+    obs : Observations
+        The BB observations; ``obs.points`` are the BBs the fit starts from (the drawing, or an
+        earlier round's BBs).
+    params0 : (N, 9) ndarray
+        Per-view RTK parameters to start from (mm, rad).
+    views : (N,) bool array_like
+        The views to adjust (at least 3); the others keep ``params0``.
+    gauge : Gauge, optional
+        The gauge (its ``ref`` is the drawing); default :meth:`Gauge.default` of ``obs.points``.
+    known_distance : (int, int, float), optional
+        ``(i, j, mm)``: the scale from the distance of BBs i and j instead of the ring separation.
+    robust : bool
+        Huber loss and the exclusion of observations that do not fit.
+    outlier_k : float
+        Exclusion threshold, in robust residual scales.
+    max_rounds : int
+        Fit / exclusion rounds at most.
+    huber : float
+        Huber threshold, in residual scales of the round before.
+    polish : bool
+        Finish each view with an exact per-view fit at the adjusted BBs.
+    tolerance_mm : float, optional
+        The phantom's fabrication tolerance (mm): a Gaussian prior of that standard deviation per
+        coordinate about the drawing (None or infinite: none; 0: the drawing is exact).
+    min_views_per_bb : int
+        A BB seen in fewer of ``views`` is held at its drawing (``report["bbs_unseen"]``).
+
+    Returns
+    -------
+    BundleResult
+        Parameters, BB positions and their covariances, exclusions, residuals and reports.
     """
+    with single_threaded_blas():
+        return _bundle_adjust(obs, params0, views, gauge=gauge, known_distance=known_distance, robust=robust,
+                              outlier_k=outlier_k, max_rounds=max_rounds, huber=huber, polish=polish,
+                              tolerance_mm=tolerance_mm, min_views_per_bb=min_views_per_bb)
+
+
+def _bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gauge | None, known_distance,
+                   robust: bool, outlier_k: float, max_rounds: int, huber: float, polish: bool,
+                   tolerance_mm: float | None, min_views_per_bb: int) -> BundleResult:
+    """:func:`bundle_adjust`'s work (on however many BLAS threads the caller left)."""
     views = np.flatnonzero(np.asarray(views, bool))
     if len(views) < 3:
         raise CalibrationError(f"phantom refinement needs at least 3 calibrated views, got {len(views)}")
@@ -544,13 +579,9 @@ class ShapePrior:
 
     def _similarity(self, x: np.ndarray):
         """``x``'s free BBs moved onto the drawing's by the best similarity (Umeyama): (moved, k, Q)."""
-        a, b = x[~self.fixed], self.ref[~self.fixed]
-        ca, cb = a.mean(0), b.mean(0)
-        u, sv, vt = np.linalg.svd((a - ca).T @ (b - cb))
-        dd = np.array([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
-        q = vt.T @ np.diag(dd) @ u.T
-        k = float((sv * dd).sum() / np.sum((a - ca) ** 2))
-        return k * (a - ca) @ q.T + cb, k, q
+        a = x[~self.fixed]
+        k, q, t = similarity_fit(a, self.ref[~self.fixed])
+        return k * a @ q.T + t, k, q
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
         """(3M,) row values: held BBs' coordinates, then the free BBs' shape rows (in BB order)."""
