@@ -296,6 +296,36 @@ def _check_policy(max_filled_fraction: float, max_gap_deg: float) -> None:
         raise CalibrationError(f"the largest gap must be a finite number of degrees >= 0, got {max_gap_deg}")
 
 
+def phantom_refinement(refine_phantom: bool | str | None = False, known_distance=None,
+                       fabrication_tolerance: float | None = None) -> dict:
+    """The keywords of :func:`calibrate` that measure the phantom, checked before any work.
+
+    The scale (``known_distance``) and the drawing's prior (``fabrication_tolerance``) belong to a
+    refinement of the phantom (docs/CALIBRATE.md): either without ``refine_phantom`` is an error.
+
+    Parameters
+    ----------
+    refine_phantom : False or None (no refinement), True or ``"always"``, or ``"auto"``.
+    known_distance : ``(i, j, mm)``, the distance between BBs i and j, or None.
+    fabrication_tolerance : the prior's standard deviation per BB coordinate, mm, or None.
+
+    Returns
+    -------
+    dict
+        ``refine_phantom``, ``known_distance`` and ``fabrication_tolerance`` for :func:`calibrate`;
+        empty without a refinement.
+    """
+    if not refine_phantom:
+        if known_distance is not None:
+            raise CalibrationError("--known-distance needs --refine-phantom")
+        if fabrication_tolerance is not None:
+            raise CalibrationError("--fabrication-tolerance is the prior of --refine-phantom; give both")
+        return {}
+    return {"refine_phantom": True if refine_phantom in (True, "always") else refine_phantom,
+            "known_distance": known_distance,
+            "fabrication_tolerance": float(fabrication_tolerance) if fabrication_tolerance is not None else None}
+
+
 def view_ranges(views) -> str:
     """View indices as ranges, e.g. ``"3-7, 12"`` (``"none"`` if empty)."""
     v = sorted(int(x) for x in views)
@@ -592,13 +622,15 @@ def phantom_accuracy(measured: np.ndarray, true: np.ndarray, q=None, t=None) -> 
 
 def calibrate_file(bbs_path, output, *, method: str = "refine", force: bool = False, progress=None,
                    bbfile=None, max_filled_fraction: float = DEFAULT_MAX_FILLED_FRACTION,
-                   max_gap_deg: float = DEFAULT_MAX_GAP_DEG, **kw) -> tuple[CalibrationResult, dict]:
+                   max_gap_deg: float = DEFAULT_MAX_GAP_DEG, command: str | None = None,
+                   **kw) -> tuple[CalibrationResult, dict]:
     """Read a ``cbctcal-bbs`` file, calibrate, write a ``cbctcal-flexmap`` file; returns (result, headline).
 
     ``bbfile``: the file's content when the caller has already read it (:func:`cbctcal.io.read_bbs`).
     ``max_filled_fraction``, ``max_gap_deg``: the policy on filled views (:func:`coverage`); the
     verdict is stored in the flexmap (``details.coverage``) and in the headline (``complete``). An
-    incomplete calibration is still written: it is the answer, marked incomplete.
+    incomplete calibration is still written: it is the answer, marked incomplete. ``command``: the
+    provenance the flexmap records (:func:`cbctcal.io.atomic_h5`).
     """
     from .calib.common import FLAG_NAMES
     from .io import FlexmapFile, read_bbs, write_flexmap
@@ -615,6 +647,6 @@ def calibrate_file(bbs_path, output, *, method: str = "refine", force: bool = Fa
                      str(bbs_path))
     if res.phantom_measured is not None:
         fm.measured_phantom = res.phantom_measured
-    write_flexmap(output, fm, force=force)
+    write_flexmap(output, fm, force=force, command=command)
     head = {"input": str(bbs_path), "output": str(output), **res.headline()}
     return res, head

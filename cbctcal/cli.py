@@ -15,6 +15,7 @@ from .errors import CbctcalError, Terminated
 from .validate import ANGLE_MAX_DEG, I0_MAX, LENGTH_MAX_MM, Finite, FiniteOr
 
 EXIT_USER_ERROR = 2
+_COMMAND_KEY = "cbctcal.command"  # the command line in click's context (Context.meta), see command_provenance
 
 
 def _stderr_console():
@@ -46,25 +47,98 @@ def progress_bar(total: int | None, label: str, quiet: bool):
         yield advance
 
 
-def common_options(f):
-    """-o/--output, --force, --quiet and --json, the same on every subcommand."""
+def common_options(f=None, *, output: tuple[str, ...] | None = ("-o", "--output"), required: bool = True,
+                   output_help: str = "Output file (written to a temporary name, then renamed into place).",
+                   force_help: str = "Overwrite an existing output file.",
+                   quiet_help: str = "No progress bar and no summary on a terminal.",
+                   json_help: str = "Print a machine-readable summary on stdout."):
+    """-o/--output, --force, --quiet and --json, the same on every subcommand.
 
-    @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
-                  help="Output file (written to a temporary name, then renamed into place).")
-    @click.option("--force", is_flag=True, help="Overwrite an existing output file.")
-    @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no summary on a terminal.")
-    @click.option("--json", "as_json", is_flag=True, help="Print a machine-readable summary on stdout.")
-    @functools.wraps(f)
-    def wrapper(*a, **kw):
-        return f(*a, **kw)
+    ``@common_options`` as it stands; ``@common_options(...)`` for a command whose output is
+    optional (``required=False``), named otherwise (``output=("--table",)``) or absent
+    (``output=None``: no --force either, and --json is listed before --quiet), or whose help words
+    them for what it prints.
+    """
+    if f is None:
+        return functools.partial(common_options, output=output, required=required, output_help=output_help,
+                                 force_help=force_help, quiet_help=quiet_help, json_help=json_help)
+    quiet = click.option("--quiet", "-q", is_flag=True, help=quiet_help)
+    as_json = click.option("--json", "as_json", is_flag=True, help=json_help)
+    if output is None:
+        opts = [as_json, quiet]
+    else:
+        opts = [click.option(*output, type=click.Path(dir_okay=False, path_type=Path), help=output_help,
+                             **({"required": True} if required else {"default": None})),
+                click.option("--force", is_flag=True, help=force_help), quiet, as_json]
+    for o in reversed(opts):  # as if stacked in that order above the function
+        f = o(f)
+    return f
 
-    return wrapper
+
+class _LibraryDefault(click.Option):
+    """An option whose default is the library's own (a settings dataclass's field or a module's
+    constant), written once there: read when the command runs or shows its help, so that
+    ``cbctcal --help`` imports no numpy."""
+
+    def __init__(self, *decls, library_default: str, **kw):
+        self.library_default = library_default
+        super().__init__(*decls, **kw)
+
+    def get_default(self, ctx, call=True):
+        return library_default(self.library_default)
+
+
+def library_default(spec: str):
+    """The default named ``"module:Class.field"`` (a dataclass field) or ``"module:NAME"``."""
+    import dataclasses
+    import importlib
+
+    module, _, name = spec.partition(":")
+    owner, _, attr = name.rpartition(".")
+    obj = importlib.import_module(module, __package__)
+    if not owner:
+        return getattr(obj, attr)
+    return {f.name: f.default for f in dataclasses.fields(getattr(obj, owner))}[attr]
+
+
+def library_option(*decls, default: str, **kw):
+    """``click.option`` with the library's default (:class:`_LibraryDefault`), e.g.
+    ``library_option("--max-tilt", default=".detect:DetectSettings.max_tilt", ...)``."""
+    return click.option(*decls, cls=_LibraryDefault, library_default=default, **kw)
+
+
+def phantom_pose_options(f):
+    """--phantom-offset and --phantom-tilt: the phantom's pose instead of its file's (see :func:`_posed`)."""
+    f = click.option("--phantom-tilt", nargs=3, type=Finite(-360, 360), default=None, metavar="TX TY TZ",
+                     help="Phantom tilt about the fixed x, y, z axes, degrees (overrides the file's pose).")(f)
+    return click.option("--phantom-offset", nargs=3, type=Finite(-1e4, 1e4), default=None, metavar="X Y Z",
+                        help="Phantom centre in the fixed frame, mm (overrides the phantom file's pose).")(f)
+
+
+def _posed(ph, offset, tilt):
+    """The phantom with --phantom-offset/--phantom-tilt applied (each alone keeps the file's other half)."""
+    if offset is None and tilt is None:
+        return ph
+    from .phantom import Pose
+
+    return ph.with_pose(Pose(tuple(offset or ph.pose.offset), tuple(tilt or ph.pose.tilt_deg)))
+
+
+def emit_json(doc: dict, *, versioned: bool = True) -> None:
+    """The one --json emitter: ``doc`` on stdout, led by ``cbctcal_version`` (``versioned=False``: a
+    document that names its own version and schema, printed as it is)."""
+    click.echo(json.dumps({"cbctcal_version": __version__, **doc} if versioned else doc, indent=2, default=float))
+
+
+def command_provenance() -> str:
+    """The command line being run, as the files it writes record it (``command=`` of the library calls)."""
+    return click.get_current_context().meta[_COMMAND_KEY]
 
 
 def report(summary: dict, *, as_json: bool, quiet: bool, title: str) -> None:
     """Print a summary: JSON on stdout with --json, else a short table unless --quiet."""
     if as_json:
-        click.echo(json.dumps({"cbctcal_version": __version__, **summary}, indent=2, default=float))
+        emit_json(summary)
         return
     if quiet:
         return
@@ -121,9 +195,9 @@ class _Group(click.Group):
         sys.exit(rv if isinstance(rv, int) else 0)
 
     def parse_args(self, ctx, args):
-        from .io import set_command_line
+        from .io import command_line
 
-        set_command_line(["cbctcal", *args])
+        ctx.meta[_COMMAND_KEY] = command_line(["cbctcal", *args])  # shared with the subcommand's context
         return super().parse_args(ctx, args)
 
     def invoke(self, ctx):
@@ -219,10 +293,7 @@ def main():
 @click.option("--flexmap", default="linac", show_default=True,
               help="Flexmap preset ('linac', 'carm', 'none') or a JSON file of channel terms (docs/GEOMETRY.md).")
 @click.option("--flex-scale", default=1.0, show_default=True, type=Finite(0, 100), help="Scale every flexmap amplitude.")
-@click.option("--phantom-offset", nargs=3, type=Finite(-1e4, 1e4), default=None, metavar="X Y Z",
-              help="Phantom centre in the fixed frame, mm (overrides the phantom file's pose).")
-@click.option("--phantom-tilt", nargs=3, type=Finite(-360, 360), default=None, metavar="TX TY TZ",
-              help="Phantom tilt about the fixed x, y, z axes, degrees (overrides the file's pose).")
+@phantom_pose_options
 @click.option("--i0", default=1e5, show_default=True, type=Finite(1.0, I0_MAX),
               help="Bare-beam photons per pixel: intensity scale and dose.")
 @click.option("--no-noise", is_flag=True, help="Write expected values (no Poisson noise).")
@@ -248,14 +319,12 @@ def simulate(phantom, views, arc, start_deg, direction, sid, sdd, cols, rows, pi
       cbctcal simulate --views 90 --cols 256 --rows 256 --pitch 1.6 --flexmap carm -o small.h5
     """
     from .geometry import Detector, circular_orbit
-    from .phantom import Pose, load_phantom
+    from .phantom import load_phantom
     from .io import check_outputs
     from .simulate import SimulationSettings, simulate_scan
 
     check_outputs([output], [_phantom_file(phantom), flexmap], force)
-    ph = load_phantom(phantom)
-    if phantom_offset is not None or phantom_tilt is not None:
-        ph = ph.with_pose(Pose(tuple(phantom_offset or ph.pose.offset), tuple(phantom_tilt or ph.pose.tilt_deg)))
+    ph = _posed(load_phantom(phantom), phantom_offset, phantom_tilt)
     det = Detector(cols, rows, pitch, pitch)
     nominal = circular_orbit(views, det, sid=sid, sdd=sdd, arc_deg=arc, start_deg=start_deg,
                              lateral_offset=lateral_offset, direction=1 if direction == "ccw" else -1)
@@ -265,7 +334,8 @@ def simulate(phantom, views, arc, start_deg, direction, sid, sdd, cols, rows, pi
     settings = SimulationSettings(i0=i0, noise=not no_noise, kind=kind.replace("-", "_"), blur_sigma_px=blur,
                                   seed=seed, ss_sphere=supersample)
     with progress_bar(views, "simulate", quiet or as_json) as adv:
-        summary = simulate_scan(output, ph, nominal, flex, settings, force=force, progress=adv)
+        summary = simulate_scan(output, ph, nominal, flex, settings, force=force, progress=adv,
+                                command=command_provenance())
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal simulate -> {output}")
     for w in ([] if as_json else summary["warnings"]):  # with --json they are in the summary
         click.echo(f"cbctcal: warning: {w}", err=True)
@@ -277,8 +347,7 @@ def simulate(phantom, views, arc, start_deg, direction, sid, sdd, cols, rows, pi
 
 @main.command()
 @click.argument("file", type=click.Path(path_type=Path))
-@click.option("--json", "as_json", is_flag=True, help="Print a machine-readable summary on stdout.")
-@click.option("--quiet", "-q", is_flag=True, help="Check the file only; print nothing.")
+@common_options(output=None, quiet_help="Check the file only; print nothing.")
 def info(file, as_json, quiet):
     """Check a cbctcal file and summarise it: kind, provenance, orbit, phantom, true flexmap.
 
@@ -334,11 +403,12 @@ def info(file, as_json, quiet):
                     Finite(0, LENGTH_MAX_MM, lo_open=True)),
               help="With --refine-phantom: the scale from the distance between BBs I and J, mm (e.g. measured "
                    "with calipers) instead of the nominal ring separation.")
-@click.option("--max-filled-fraction", default=0.05, show_default=True, type=Finite(0, 1),
-              help="The calibration is incomplete (exit 1) if more than this fraction of the views had to be "
-                   "filled from their neighbours.")
-@click.option("--max-gap", "max_gap_deg", default=10.0, show_default=True, type=Finite(0, 360),
-              help="... or if a gantry arc wider than this (deg) has no measured view.")
+@library_option("--max-filled-fraction", default=".calibrate:DEFAULT_MAX_FILLED_FRACTION", show_default=True,
+                type=Finite(0, 1),
+                help="The calibration is incomplete (exit 1) if more than this fraction of the views had to be "
+                     "filled from their neighbours.")
+@library_option("--max-gap", "max_gap_deg", default=".calibrate:DEFAULT_MAX_GAP_DEG", show_default=True,
+                type=Finite(0, 360), help="... or if a gantry arc wider than this (deg) has no measured view.")
 @common_options
 @click.pass_context
 def calibrate(ctx, bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bias, phantom, refine_phantom,
@@ -361,7 +431,7 @@ def calibrate(ctx, bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bi
       cbctcal calibrate bbs.h5 --method smooth -o flexmap_smooth.h5 --json | jq .vs_truth
       cbctcal calibrate bbs.h5 --refine-phantom -o flexmap.h5 && cbctcal phantom measure flexmap.h5 -o mine.json
     """
-    from .calibrate import calibrate_file
+    from .calibrate import calibrate_file, phantom_refinement
     from .io import check_outputs, read_bbs
     from .phantom import load_phantom
 
@@ -369,19 +439,14 @@ def calibrate(ctx, bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bi
     extra = {}
     if phantom:
         extra["phantom"] = load_phantom(phantom)
-    if refine_phantom:
-        extra.update(refine_phantom=True if refine_phantom == "always" else "auto", known_distance=known_distance,
-                     fabrication_tolerance=float(fabrication_tolerance) if fabrication_tolerance is not None else None)
-    elif known_distance is not None:
-        raise CbctcalError("--known-distance needs --refine-phantom")
-    elif fabrication_tolerance is not None:
-        raise CbctcalError("--fabrication-tolerance is the prior of --refine-phantom; give both")
+    extra.update(phantom_refinement(refine_phantom, known_distance, fabrication_tolerance))
     bf = read_bbs(bbs)
     with progress_bar(bf.detections.uv.shape[0], f"calibrate ({method})", quiet or as_json) as adv:
         res, head = calibrate_file(bbs, output, bbfile=bf, method=method, force=force, bb=bb,
                                    max_rms_px=max_rms, max_chi2_dof=max_chi2, robust=not no_robust,
                                    subpixel_bias=not no_subpixel_bias, progress=adv,
-                                   max_filled_fraction=max_filled_fraction, max_gap_deg=max_gap_deg, **extra)
+                                   max_filled_fraction=max_filled_fraction, max_gap_deg=max_gap_deg,
+                                   command=command_provenance(), **extra)
     report(head, as_json=as_json, quiet=quiet, title=f"cbctcal calibrate ({method}) -> {output}")
     if not as_json and not quiet:
         _calibration_table(res)
@@ -396,21 +461,16 @@ def calibrate(ctx, bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bi
 
 def _calibration_table(res) -> None:
     """Per-parameter range over views of the calibrated flexmap (deviation from nominal)."""
-    import numpy as np
     from rich.console import Console
     from rich.table import Table
 
-    from .geometry import ANGLE_PARAMS, PARAM_NAMES
+    from .summary import calibration_ranges
 
-    d = res.orbit.params - res.nominal.params
     t = Table(title="flexmap: calibrated - nominal over views (and median standard error)")
     for c in ("parameter", "min", "max", "median std err", "units"):
         t.add_column(c)
-    for i, n in enumerate(PARAM_NAMES):
-        k = np.degrees(1) if n in ANGLE_PARAMS else 1.0
-        dd = d[:, i] if n not in ANGLE_PARAMS else (d[:, i] + np.pi) % (2 * np.pi) - np.pi
-        se = np.nanmedian(res.fits.std[:, i]) * k if np.any(np.isfinite(res.fits.std[:, i])) else float("nan")
-        t.add_row(n, f"{dd.min() * k:.4g}", f"{dd.max() * k:.4g}", f"{se:.3g}", "deg" if n in ANGLE_PARAMS else "mm")
+    for r in calibration_ranges(res.orbit, res.nominal, res.fits.std):
+        t.add_row(r["parameter"], f"{r['min']:.4g}", f"{r['max']:.4g}", f"{r['median_std_err']:.3g}", r["units"])
     Console().print(t)
     if res.accuracy is not None:
         t2 = Table(title="against the simulated truth (after 6-DOF alignment)")
@@ -426,18 +486,20 @@ def _calibration_table(res) -> None:
 @click.argument("scan", type=click.Path(path_type=Path))
 @click.option("--phantom", default=None,
               help="Phantom by name or .json path, overriding the one stored in the scan (e.g. for a real scan).")
-@click.option("--min-found", default=None, type=Finite(0, 100000, integer=True),
-              help="A view needs this many BBs to be usable for calibration (view_ok) "
-                   "[default: from the phantom's layout, the rule calibrate applies].")
-@click.option("--min-per-ring", default=None, type=Finite(0, 100000, integer=True),
-              help="... and at least this many in every ring [default: from the layout].")
-@click.option("--max-tilt", default=18.0, show_default=True, type=Finite(0, 45),
-              help="Largest tilt of the phantom axis out of the panel plane searched by the pose-free start, deg.")
-@click.option("--max-offset", default=0.6, show_default=True, type=Finite(0, 1e5, lo_open=True),
-              help="Reject a centre farther than this from a projection fitted to the other BBs, px. Raise it "
-                   "(e.g. 2.5) with --max-moved for a phantom whose BBs are off its file (before --refine-phantom).")
-@click.option("--max-moved", default=1.0, show_default=True, type=Finite(0, 1e5, lo_open=True),
-              help="Reject a centre that moved farther than this from the matched model's prediction, px.")
+@library_option("--min-found", default=".detect:DetectSettings.min_found", type=Finite(0, 100000, integer=True),
+                help="A view needs this many BBs to be usable for calibration (view_ok) "
+                     "[default: from the phantom's layout, the rule calibrate applies].")
+@library_option("--min-per-ring", default=".detect:DetectSettings.min_per_ring", type=Finite(0, 100000, integer=True),
+                help="... and at least this many in every ring [default: from the layout].")
+@library_option("--max-tilt", default=".detect:DetectSettings.max_tilt", show_default=True, type=Finite(0, 45),
+                help="Largest tilt of the phantom axis out of the panel plane searched by the pose-free start, deg.")
+@library_option("--max-offset", default=".detect:DetectSettings.max_offset", show_default=True,
+                type=Finite(0, 1e5, lo_open=True),
+                help="Reject a centre farther than this from a projection fitted to the other BBs, px. Raise it "
+                     "(e.g. 2.5) with --max-moved for a phantom whose BBs are off its file (before --refine-phantom).")
+@library_option("--max-moved", default=".detect:DetectSettings.max_moved", show_default=True,
+                type=Finite(0, 1e5, lo_open=True),
+                help="Reject a centre that moved farther than this from the matched model's prediction, px.")
 @common_options
 def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_moved, output, force, quiet, as_json):
     """Find, label and localise every BB of the phantom in every projection.
@@ -463,8 +525,8 @@ def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_mov
       cbctcal detect scan.h5 -o bbs.h5
       cbctcal detect scan.h5 --phantom cho24 -o bbs.h5 --json | jq .phantom_pose
     """
-    from .detect import DetectSettings, detect_scan, summarise
-    from .io import check_outputs, read_scan_info, write_bbs
+    from .detect import DetectSettings, detect_file
+    from .io import check_outputs, read_scan_info
     from .phantom import load_phantom
 
     check_outputs([output], [scan, _phantom_file(phantom)], force)
@@ -473,9 +535,8 @@ def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_mov
     settings = DetectSettings(min_found=min_found, min_per_ring=min_per_ring, max_tilt=max_tilt,
                               max_offset=max_offset, max_moved=max_moved)
     with progress_bar(info.n_views, "detect", quiet or as_json) as adv:
-        det, info = detect_scan(info, phantom=ph, settings=settings, progress=adv)
-    write_bbs(output, det, info, force=force)
-    summary = {"output": str(output), **summarise(det)}
+        summary = detect_file(info, output, phantom=ph, settings=settings, force=force, progress=adv,
+                              command=command_provenance())
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal detect -> {output}")
     if not as_json and not quiet:
         for k, v in summary["status_counts"].items():
@@ -550,7 +611,7 @@ def reconstruct(scan, geometry, size, voxel, center, window, chunk, tiff, slab, 
     with progress_bar(total, "reconstruct (slabs)" if slabs else "reconstruct", quiet or as_json) as adv:
         summary = reconstruct_to_file(scan, output, geometry=geometry, size=size, voxel=voxel, center=center,
                                       window=window, chunk=chunk, tiff=tiff, force=force, progress=adv,
-                                      slab=slab, scheduler=scheduler, scratch=scratch)
+                                      slab=slab, scheduler=scheduler, scratch=scratch, command=command_provenance())
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal reconstruct -> {output}")
     for w in ([] if as_json else summary["warnings"]):  # with --json they are in the summary
         click.echo(f"cbctcal: warning: {w}", err=True)
@@ -604,10 +665,7 @@ def _load_flex(spec: str):
 @main.command(name="import")
 @click.argument("files", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--phantom", required=True, help="The phantom scanned: a name (file in phantoms/) or a .json path.")
-@click.option("--phantom-offset", nargs=3, type=Finite(-1e4, 1e4), default=None, metavar="X Y Z",
-              help="Phantom centre in the fixed frame, mm (overrides the phantom file's pose).")
-@click.option("--phantom-tilt", nargs=3, type=Finite(-360, 360), default=None, metavar="TX TY TZ",
-              help="Phantom tilt about the fixed x, y, z axes, degrees (overrides the file's pose).")
+@phantom_pose_options
 @click.option("--format", "fmt", type=click.Choice(["auto", "tiff", "raw", "his", "hnd", "hnc", "xim", "dicom"]),
               default="auto", show_default=True,
               help="Input format; auto: by extension (.tif/.tiff, .his, .hnd, .hnc, .xim, .dcm), else by content "
@@ -685,7 +743,7 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
           --phantom cho24 -o scan.h5
     """
     from .importers import GeometrySpec, RawSpec, import_scan
-    from .phantom import Pose, load_phantom
+    from .phantom import load_phantom
 
     if rtk_geometry is not None and (sid is not None or sdd is not None or angles_file is not None
                                      or step_deg is not None or start_deg != 0.0 or any(detector_offset)):
@@ -707,9 +765,7 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
                   force)
     _check_raw_options(inputs, fmt, {"--raw-shape": raw_shape, "--raw-header": raw_header,
                                      "--raw-frame-header": raw_frame_header})
-    ph = load_phantom(phantom)
-    if phantom_offset is not None or phantom_tilt is not None:
-        ph = ph.with_pose(Pose(tuple(phantom_offset or ph.pose.offset), tuple(phantom_tilt or ph.pose.tilt_deg)))
+    ph = _posed(load_phantom(phantom), phantom_offset, phantom_tilt)
     geo = GeometrySpec(pitch, pitch_v or pitch, tuple(origin) if origin else None,
                        str(rtk_geometry) if rtk_geometry else None, sid, sdd, start_deg, step_deg,
                        str(angles_file) if angles_file else None, 1 if direction == "ccw" else -1, tuple(detector_offset),
@@ -719,7 +775,7 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
     with progress_bar(None, "import", quiet or as_json) as adv:
         summary = import_scan(files, output, ph, geo, fmt=fmt, raw=raw, kind=kind.replace("-", "_"), i0=i0,
                               dark=list(dark) or None, flat=list(flat) or None, flip_rows=flip_rows,
-                              flip_cols=flip_cols, force=force, progress=adv)
+                              flip_cols=flip_cols, force=force, progress=adv, command=command_provenance())
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal import -> {output}")
     if not as_json:
         for w in summary["warnings"]:
@@ -764,26 +820,27 @@ def export_(flexmap, fmt, matrix_units, allow_filled, output, force, quiet, as_j
 @main.command(name="compare")
 @click.argument("baseline", type=click.Path(path_type=Path))
 @click.argument("tonight", type=click.Path(path_type=Path))
-@click.option("--tol-mm", default=0.5, show_default=True, type=Finite(0, 1e4, lo_open=True),
-              help="Tolerance for positions and the reprojection shift at the isocentre, mm.")
-@click.option("--tol-deg", default=0.1, show_default=True, type=Finite(0, 360, lo_open=True),
-              help="Tolerance for angles, degrees.")
-@click.option("--smooth", "smooth_deg", default=15.0, show_default=True, type=Finite(0, 360),
-              help="Moving-average window over gantry angle for the per-quantity drift, degrees (0: none).")
+@library_option("--tol-mm", default=".compare:DEFAULT_TOL_MM", show_default=True, type=Finite(0, 1e4, lo_open=True),
+                help="Tolerance for positions and the reprojection shift at the isocentre, mm.")
+@library_option("--tol-deg", default=".compare:DEFAULT_TOL_DEG", show_default=True, type=Finite(0, 360, lo_open=True),
+                help="Tolerance for angles, degrees.")
+@library_option("--smooth", "smooth_deg", default=".compare:DEFAULT_SMOOTH_DEG", show_default=True,
+                type=Finite(0, 360),
+                help="Moving-average window over gantry angle for the per-quantity drift, degrees (0: none).")
 @click.option("--no-align", is_flag=True,
               help="Do not align tonight's orbit rigidly to the baseline (only if the phantom sits in a fixed mount).")
 @click.option("--strict", is_flag=True,
               help="Let every quantity decide the verdict, the poorly determined along-beam ones and RTK parameters too.")
-@click.option("--max-filled-fraction", default=0.05, show_default=True, type=Finite(0, 1),
-              help="Fail if more than this fraction of either flexmap's views was filled from neighbours "
-                   "(not measured: never compared).")
-@click.option("--max-gap", "max_gap_deg", default=10.0, show_default=True, type=Finite(0, 360),
-              help="Fail if either flexmap has a gantry arc wider than this (deg) without a measured view.")
-@click.option("--table", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Also write the per-view drift (raw and smoothed) as CSV.")
-@click.option("--force", is_flag=True, help="Overwrite an existing --table file.")
-@click.option("--quiet", "-q", is_flag=True, help="Print nothing; the exit code says it.")
-@click.option("--json", "as_json", is_flag=True, help="Print the verdict and every check as JSON on stdout.")
+@library_option("--max-filled-fraction", default=".calibrate:DEFAULT_MAX_FILLED_FRACTION", show_default=True,
+                type=Finite(0, 1),
+                help="Fail if more than this fraction of either flexmap's views was filled from neighbours "
+                     "(not measured: never compared).")
+@library_option("--max-gap", "max_gap_deg", default=".calibrate:DEFAULT_MAX_GAP_DEG", show_default=True,
+                type=Finite(0, 360),
+                help="Fail if either flexmap has a gantry arc wider than this (deg) without a measured view.")
+@common_options(output=("--table",), required=False, output_help="Also write the per-view drift (raw and smoothed) as CSV.",
+                force_help="Overwrite an existing --table file.", quiet_help="Print nothing; the exit code says it.",
+                json_help="Print the verdict and every check as JSON on stdout.")
 @click.pass_context
 def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, strict, max_filled_fraction, max_gap_deg,
              table, force, quiet, as_json):
@@ -814,7 +871,7 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
         write_drift_table(table, c, force=force)
     s = c.summary
     if as_json:
-        click.echo(json.dumps({"cbctcal_version": __version__, **s}, indent=2, default=float))
+        emit_json(s)
     elif not quiet:
         from rich.console import Console
         from rich.table import Table
@@ -852,10 +909,10 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
               help="The JSON written by cbctcal qa: its measurements and MTF.")
 @click.option("--png-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Folder for the PNG figures [default: <output stem>_figures beside the HTML].")
-@click.option("--tol-mm", default=0.5, show_default=True, type=Finite(0, 1e4, lo_open=True),
-              help="Drift tolerance for positions, mm (with --baseline).")
-@click.option("--tol-deg", default=0.1, show_default=True, type=Finite(0, 360, lo_open=True),
-              help="Drift tolerance for angles, degrees (with --baseline).")
+@library_option("--tol-mm", default=".compare:DEFAULT_TOL_MM", show_default=True, type=Finite(0, 1e4, lo_open=True),
+                help="Drift tolerance for positions, mm (with --baseline).")
+@library_option("--tol-deg", default=".compare:DEFAULT_TOL_DEG", show_default=True, type=Finite(0, 360, lo_open=True),
+                help="Drift tolerance for angles, degrees (with --baseline).")
 @common_options
 def report_(flexmap, bbs, baseline, scan, volume, qa_json, png_dir, tol_mm, tol_deg, output, force, quiet, as_json):
     """Write a self-contained HTML report (figures embedded) and its PNG figures.
@@ -937,8 +994,7 @@ def phantom_measure(flexmaps, tol_mm, output, force, quiet, as_json):
 @click.argument("b")
 @click.option("--tol", "tol_mm", default=0.05, show_default=True, type=Finite(0, 1000, lo_open=True),
               help="A BB moved if its displacement exceeds this (mm) and 3 sigma of the files' uncertainties.")
-@click.option("--json", "as_json", is_flag=True, help="Print a machine-readable summary on stdout.")
-@click.option("--quiet", "-q", is_flag=True, help="Print nothing; the exit status says (1 if a BB moved).")
+@common_options(output=None, quiet_help="Print nothing; the exit status says (1 if a BB moved).")
 def phantom_diff(a, b, tol_mm, as_json, quiet):
     """Show which BBs moved between phantom files A and B (after a robust rigid alignment).
 
@@ -954,7 +1010,7 @@ def phantom_diff(a, b, tol_mm, as_json, quiet):
 
     d = diff(load_phantom(a), load_phantom(b), tol_mm=tol_mm)
     if as_json:
-        click.echo(json.dumps({"cbctcal_version": __version__, **d}, indent=2, default=float))
+        emit_json(d)
     elif not quiet:
         click.echo(f"{d['a']} -> {d['b']}: aligned on {d['alignment']['reference_bbs']} BBs "
                    f"(rotation {d['alignment']['rotation_deg']:.4f} deg); RMS of the others "
@@ -991,29 +1047,30 @@ def _tolerance_options(f):
 @click.option("--phantom", default=None, help="Phantom by name or .json path, instead of the one stored in the volume.")
 @click.option("--wire", "wire_index", default=0, show_default=True, type=Finite(0, 1000, integer=True),
               help="Which wire of the phantom to measure.")
-@click.option("--patch-radius", default=4.0, show_default=True, type=Finite(0, 1000, lo_open=True),
-              help="Radius of the disc the wire's 2-D Gaussian is fitted on, mm.")
-@click.option("--noise-inner", default=2.5, show_default=True, type=Finite(0, 1000, lo_open=True),
-              help="Background noise (CNR) from the annulus between this radius and the patch radius, mm.")
-@click.option("--search-radius", default=8.0, show_default=True, type=Finite(0, 1000, lo_open=True),
-              help="Look for the wire this far from where the phantom (after the BBs' rigid fit) puts it, mm.")
-@click.option("--bb-search-radius", default=8.0, show_default=True, type=Finite(0, 1000, lo_open=True),
-              help="Look for each BB this far from its model position, mm.")
-@click.option("--contrast-reference", default="auto", show_default=True,
-              type=FiniteOr(("auto", "local"), Finite(0, 100, lo_open=True)),
-              help="Denominator of the contrast: 'auto' (the local background, or water if the wire is in air), "
-                   "'local', or an attenuation in 1/mm.")
-@click.option("--min-slice-fraction", default=0.5, show_default=True, type=Finite(0, 1),
-              help="The wire's FWHM, contrast, CNR and MTF are not measured (and fail their tolerances) when "
-                   "fitted in fewer than this fraction of the slices it crosses.")
-@click.option("--min-bb-fraction", default=0.5, show_default=True, type=Finite(0, 1),
-              help="The BB errors and sizes are not measured (and fail) with fewer than this fraction of the "
-                   "phantom's BBs found.")
-@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Also write the JSON report to this file (atomically).")
-@click.option("--force", is_flag=True, help="Overwrite an existing output file.")
-@click.option("--quiet", "-q", is_flag=True, help="Print nothing; the exit status says.")
-@click.option("--json", "as_json", is_flag=True, help="Print the JSON report on stdout (for cron).")
+@library_option("--patch-radius", default=".qa:QASettings.patch_radius", show_default=True,
+                type=Finite(0, 1000, lo_open=True), help="Radius of the disc the wire's 2-D Gaussian is fitted on, mm.")
+@library_option("--noise-inner", default=".qa:QASettings.noise_inner", show_default=True,
+                type=Finite(0, 1000, lo_open=True),
+                help="Background noise (CNR) from the annulus between this radius and the patch radius, mm.")
+@library_option("--search-radius", default=".qa:QASettings.search_radius", show_default=True,
+                type=Finite(0, 1000, lo_open=True),
+                help="Look for the wire this far from where the phantom (after the BBs' rigid fit) puts it, mm.")
+@library_option("--bb-search-radius", default=".qa:QASettings.bb_search_radius", show_default=True,
+                type=Finite(0, 1000, lo_open=True), help="Look for each BB this far from its model position, mm.")
+@library_option("--contrast-reference", default=".qa:QASettings.contrast_reference", show_default=True,
+                type=FiniteOr(("auto", "local"), Finite(0, 100, lo_open=True)),
+                help="Denominator of the contrast: 'auto' (the local background, or water if the wire is in air), "
+                     "'local', or an attenuation in 1/mm.")
+@library_option("--min-slice-fraction", default=".qa:QASettings.min_slice_fraction", show_default=True,
+                type=Finite(0, 1),
+                help="The wire's FWHM, contrast, CNR and MTF are not measured (and fail their tolerances) when "
+                     "fitted in fewer than this fraction of the slices it crosses.")
+@library_option("--min-bb-fraction", default=".qa:QASettings.min_bb_fraction", show_default=True,
+                type=Finite(0, 1),
+                help="The BB errors and sizes are not measured (and fail) with fewer than this fraction of the "
+                     "phantom's BBs found.")
+@common_options(required=False, output_help="Also write the JSON report to this file (atomically).",
+                quiet_help="Print nothing; the exit status says.", json_help="Print the JSON report on stdout (for cron).")
 @click.pass_context
 def qa(ctx, volumes, tol_file, phantom, wire_index, patch_radius, noise_inner, search_radius, bb_search_radius,
        contrast_reference, min_slice_fraction, min_bb_fraction, output, force, quiet, as_json, **tol_flags):
@@ -1036,26 +1093,21 @@ def qa(ctx, volumes, tol_file, phantom, wire_index, patch_radius, noise_inner, s
     """
     from .io import check_outputs
     from .phantom import load_phantom
-    from .qa import QAError, QASettings, Tolerances, qa_volume, write_report
+    from .qa import QASettings, Tolerances, parse_contrast_reference, qa_volume, write_report
 
     check_outputs([output], [*volumes, tol_file, _phantom_file(phantom)], force)
     tol = Tolerances.from_file(tol_file) if tol_file is not None else Tolerances()
     tol = tol.merged(**tol_flags)
-    cref = contrast_reference
-    if cref not in ("auto", "local"):
-        try:
-            cref = float(cref)
-        except ValueError:
-            raise QAError(f"--contrast-reference must be 'auto', 'local' or a number (1/mm), got {cref!r}") from None
     settings = QASettings(patch_radius=patch_radius, noise_inner=noise_inner, search_radius=search_radius,
-                          bb_search_radius=bb_search_radius, contrast_reference=cref,
+                          bb_search_radius=bb_search_radius,
+                          contrast_reference=parse_contrast_reference(contrast_reference),
                           min_slice_fraction=min_slice_fraction, min_bb_fraction=min_bb_fraction)
     rep = qa_volume(list(volumes), tol, phantom=load_phantom(phantom) if phantom else None, settings=settings,
                     wire_index=wire_index)
     if output is not None:
         write_report(output, rep, force=force)
     if as_json:
-        click.echo(json.dumps(rep.to_dict(), indent=2))
+        emit_json(rep.to_dict(), versioned=False)
     elif not quiet:
         _qa_table(rep)
     ctx.exit(0 if rep.passed else 1)
@@ -1073,11 +1125,12 @@ def _qa_table(rep) -> None:
     notes = []
     for m in rep.measurements:
         val = "-" if not np.isfinite(m.value) else f"{m.value:.4g} {'' if m.units == '1' else m.units}".strip()
-        tol = "" if not m.tolerance else ", ".join(f"{'<=' if k == 'max' else '>='} {v:g}" for k, v in m.tolerance.items())
+        tol = "" if m.tolerance is None else f"{'<=' if m.bound == 'max' else '>='} {m.tolerance:g}"
         res = {True: "[green]PASS[/green]", False: "[red]FAIL[/red]", None: "[dim]-[/dim]"}[m.passed]
         if m.note:
             notes.append(f"  {m.name}: {m.note}")
-        t.add_row(m.name, val, _fmt_opt(m.spread), _fmt_opt(m.worst), "" if m.n is None else str(m.n), tol, res)
+        spread, worst, n = (m.details.get(k) for k in ("spread", "worst", "n"))
+        t.add_row(m.name, val, _fmt_opt(spread), _fmt_opt(worst), "" if n is None else str(n), tol, res)
     con = Console()
     if not con.is_terminal:
         con = Console(width=max(con.width, 110))  # a pipe or a log: no need to squeeze the table
@@ -1122,11 +1175,10 @@ def _fmt_opt(v) -> str:
               help="Voxel (x, z) of the wire's region, mm.")
 @click.option("--workdir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Keep the scan, BB file, flexmaps and wire volumes here (default: a temporary folder).")
-@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Also write the results as JSON to this file (atomically).")
-@click.option("--force", is_flag=True, help="Overwrite an existing output file (and the work directory's files).")
-@click.option("--quiet", "-q", is_flag=True, help="No progress and no table; the exit status says.")
-@click.option("--json", "as_json", is_flag=True, help="Print the results as JSON on stdout.")
+@common_options(required=False, output_help="Also write the results as JSON to this file (atomically).",
+                force_help="Overwrite an existing output file (and the work directory's files).",
+                quiet_help="No progress and no table; the exit status says.",
+                json_help="Print the results as JSON on stdout.")
 @click.pass_context
 def experiment(ctx, views, cols, rows, pitch, flexmap, flex_scale, i0, blur, seed, wire_voxel, workdir, output, force,
                quiet, as_json):
@@ -1159,7 +1211,7 @@ def experiment(ctx, views, cols, rows, pitch, flexmap, flex_scale, i0, blur, see
     if output is not None:
         write_json(output, d, force=force)
     if as_json:
-        click.echo(json.dumps(d, indent=2))
+        emit_json(d, versioned=False)
     elif not quiet:
         click.echo(format_table(res))
         click.echo(f"\ncontrast relative to {res.reports['true'].wire.contrast_reference_kind}; "

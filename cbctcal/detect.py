@@ -1822,3 +1822,29 @@ def summarise(det: BBDetections) -> dict:
         "sigma_median_px": float(np.nanmedian(det.sigma)) if np.isfinite(det.sigma).any() else None,
         "phantom_pose": det.notes.get("phantom_pose"),
     }
+
+
+def detect_file(scan: ScanInfo | str, output, *, phantom: Phantom | None = None,
+                settings: DetectSettings | None = None, force: bool = False,
+                progress: Callable[[int], None] | None = None, command: str | None = None) -> dict:
+    """Detect the BBs of a scan file and write them as a ``cbctcal-bbs`` file (docs/FORMAT.md).
+
+    Parameters
+    ----------
+    scan : a scan file's path, or its :class:`~cbctcal.io.ScanInfo` when the caller has read it.
+    output : the BB file to write (atomically; an existing one only with ``force``).
+    phantom : overrides the phantom stored in the scan (only its layout is used, see :func:`detect_scan`).
+    settings : the thresholds (:class:`DetectSettings`; default: its defaults).
+    progress : called with the number of views done since the last call.
+    command : the provenance the file records (the CLI passes its command line).
+
+    Returns
+    -------
+    dict
+        ``output`` and :func:`summarise` of the detections (what ``cbctcal detect`` prints).
+    """
+    from .io import write_bbs
+
+    det, info = detect_scan(scan, phantom=phantom, settings=settings, progress=progress)
+    write_bbs(output, det, info, force=force, command=command)
+    return {"output": str(output), **summarise(det)}

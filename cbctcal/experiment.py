@@ -290,7 +290,7 @@ def _run(sc: Scenario, wd: Path, settings: QASettings, say, keep: bool) -> Exper
         t0 = time.perf_counter()
         say(f"calibrate --method {m}")
         out = wd / f"flexmap_{m}.h5"
-        res, head = calibrate_file(bbs, out, method=m, force=True)
+        res, head = calibrate_file(bbs, out, method=m, force=True, command="cbctcal experiment")
         orbits[m] = read_flexmap(out).orbit
         calib[m] = {"views_good": head["views_good"], "residual_rms_px": head["residual_rms_px"],
                     "reprojection_vs_truth_px": (head.get("vs_truth") or {}).get("reprojection_px")}

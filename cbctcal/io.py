@@ -20,7 +20,6 @@ import os
 import shlex
 import signal
 import stat
-import sys
 import tempfile
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -48,18 +47,15 @@ class FormatError(CbctcalError):
     """A file that is missing, not HDF5, of the wrong kind or of an unsupported version."""
 
 
-_COMMAND_LINE: list[str] | None = None
+#: The ``command`` a file records when its writer is given none (a call from Python).
+LIBRARY_COMMAND = "(library)"
 
 
-def set_command_line(argv: list[str]) -> None:
-    """Record the command line that files made in this process will carry (set by the CLI)."""
-    global _COMMAND_LINE
-    _COMMAND_LINE = list(argv)
-
-
-def command_line() -> str:
-    """The command line of this process, as recorded in every file."""
-    argv = list(_COMMAND_LINE) if _COMMAND_LINE is not None else list(sys.argv)
+def command_line(argv: list[str]) -> str:
+    """A command line as files record it (root attribute ``command``, docs/FORMAT.md): the program
+    shown as ``cbctcal``, every argument shell-quoted. The CLI passes it as provenance (``command=``)
+    to the library calls that write files; a writer given none records :data:`LIBRARY_COMMAND`."""
+    argv = list(argv)
     if argv and argv[0].endswith(("cbctcal", "__main__.py")):
         argv[0] = "cbctcal"
     return " ".join(shlex.quote(display_name(a)) for a in argv)  # text even if an argument is not UTF-8
@@ -439,9 +435,10 @@ def raise_if_write_failed(f: h5py.File) -> None:
 def atomic_h5(path: str | Path, schema: str, *, force: bool = False, command: str | None = None) -> Iterator[h5py.File]:
     """Open a new HDF5 file for writing at a temporary name; rename it onto ``path`` on success.
 
-    The root attributes (schema, versions, command, time) are written first. On any exception the
-    temporary file is removed and ``path`` is left as it was; a full disk is one error line, never
-    a crash (:class:`_H5Sink`).
+    The root attributes (schema, versions, command, time) are written first: ``command`` is the
+    provenance the caller passes (the CLI: its :func:`command_line`), else :data:`LIBRARY_COMMAND`.
+    On any exception the temporary file is removed and ``path`` is left as it was; a full disk is one
+    error line, never a crash (:class:`_H5Sink`).
     """
     with atomic_path(path, force) as tmp:
         sink = _H5Sink(tmp)
@@ -452,7 +449,7 @@ def atomic_h5(path: str | Path, schema: str, *, force: bool = False, command: st
                     f.attrs["schema"] = schema
                     f.attrs["schema_version"] = SCHEMA_VERSIONS[schema]
                     f.attrs["cbctcal_version"] = __version__
-                    f.attrs["command"] = command if command is not None else command_line()
+                    f.attrs["command"] = command if command is not None else LIBRARY_COMMAND
                     f.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
                     f.attrs["creator"] = f"cbctcal {__version__}"
                     yield f

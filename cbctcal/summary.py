@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .geometry import FLEX_CHANNELS, FLEX_UNITS
+from .geometry import ANGLE_PARAMS, FLEX_CHANNELS, FLEX_UNITS, PARAM_NAMES, wrap_angle
 from .io import FormatError, file_schema, read_scan_info
 
 
@@ -144,6 +144,34 @@ def deviation_from_nominal(nominal, actual) -> dict:
     return {"source_mm": float(src.max()), "detector_mm": float(det.max()),
             "piercing_u_mm": float(np.abs(du).max()), "piercing_v_mm": float(np.abs(dv).max()),
             **{f"{k}_deg": v for k, v in ang.items()}}
+
+
+def calibration_ranges(orbit, nominal, std) -> list[dict]:
+    """Per parameter, the range over views of calibrated - nominal and the median standard error
+    (what ``cbctcal calibrate`` tabulates): mm, angles wrapped into [-180, 180) degrees.
+
+    Parameters
+    ----------
+    orbit, nominal : the calibrated and the nominal :class:`~cbctcal.geometry.Orbit` (same views).
+    std : (views, 9) standard errors of the parameters, radians for angles (NaN: not estimated).
+
+    Returns
+    -------
+    list of dict
+        One per parameter of :data:`~cbctcal.geometry.PARAM_NAMES`: ``parameter``, ``min``, ``max``,
+        ``median_std_err`` (NaN when no view has one) and ``units``.
+    """
+    d = orbit.params - nominal.params
+    std = np.asarray(std, float)
+    rows = []
+    for i, n in enumerate(PARAM_NAMES):
+        angle = n in ANGLE_PARAMS
+        k = np.degrees(1) if angle else 1.0
+        dd = wrap_angle(d[:, i]) if angle else d[:, i]
+        se = np.nanmedian(std[:, i]) * k if np.any(np.isfinite(std[:, i])) else float("nan")
+        rows.append({"parameter": n, "min": dd.min() * k, "max": dd.max() * k, "median_std_err": se,
+                     "units": "deg" if angle else "mm"})
+    return rows
 
 
 def flexmap_table(peaks: dict, title: str) -> None:
