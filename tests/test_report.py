@@ -197,10 +197,14 @@ def test_report_bbs_only_and_where_the_scan_is(det_inputs, tmp_path):
     import sys
 
     out = tmp_path / "d.html"
+    import matplotlib
+
     had_pyplot = "matplotlib.pyplot" in sys.modules
+    backend = matplotlib.rcParams._get("backend")  # unresolved (matplotlib.get_backend() would import pyplot)
     r = CliRunner().invoke(main, ["report", "--bbs", str(det_inputs / "bbs.h5"), "-o", str(out), "--json"])
     assert r.exit_code == 0, r.output
     assert had_pyplot or "matplotlib.pyplot" not in sys.modules  # Figure objects on Agg canvases, no pyplot
+    assert matplotlib.rcParams._get("backend") == backend  # and the global backend is neither set nor resolved
     s = json.loads(r.output)
     assert all("detect_view" in p for p in s["figures"]) and len(s["figures"]) == 3
     assert "cbctcal report: bbs.h5" in out.read_text()
