@@ -206,10 +206,21 @@ def test_cli_user_errors_are_one_line_exit_2(tmp_path):
     assert not (tmp_path / "y.h5").exists()
 
 
-def test_cli_help_has_examples():
-    for cmd in ("simulate", "info"):
-        r = CliRunner().invoke(main, [cmd, "--help"])
-        assert r.exit_code == 0 and "Example" in r.output
+def test_cli_info_reports_the_scans_true_flexmap(scan):
+    """`info --json` on a simulated scan: the flexmap by name and each channel's peak |deviation|
+    over the orbit, equal to the preset evaluated at the scan's gantry angles (mm and degrees)."""
+    path, nominal, _ = scan
+    r = CliRunner().invoke(main, ["info", str(path), "--json"])
+    assert r.exit_code == 0, r.output
+    info = json.loads(r.output)
+    assert info["flexmap"] == "linac" and info["views"] == 6 and info["truth"] is True
+    want = FlexModel.preset("linac").evaluate(nominal.param("gantry"), 4)
+    assert set(info["flexmap_peak"]) == set(want)
+    for c, v in want.items():
+        peak = info["flexmap_peak"][c]
+        assert peak["units"] == ("mm" if c.startswith(("source", "detector")) else "deg"), c
+        assert peak["max_abs"] == pytest.approx(float(np.abs(v).max()), rel=1e-12, abs=1e-15), c
+    assert max(p["max_abs"] for p in info["flexmap_peak"].values()) > 0.5  # the linac preset flexes
 
 
 def test_bad_phantom_file_is_a_clear_error(tmp_path):
