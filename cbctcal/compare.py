@@ -34,11 +34,13 @@ positions, piercing points and reprojection shifts then refer to one detector fr
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
 from .calib.common import BAD_FLAGS
+from .checks import Check
 from .calib.orbit import align_rigid, fov_grid, phys_difference, physical_local
 from .errors import CbctcalError
 from .geometry import ANGLE_PARAMS, PARAM_NAMES, Orbit, transform_orbit, wrap_angle
@@ -61,10 +63,69 @@ class CompareError(CbctcalError):
 
 
 @dataclass
-class Comparison:
-    """Everything :func:`compare_flexmaps` measured; ``summary`` is the JSON-serialisable verdict."""
+class CompareSummary(Mapping):
+    """The verdict of a comparison, as ``cbctcal compare --json`` prints it (:meth:`to_dict`).
 
-    summary: dict
+    ``checks``: the reprojection shift, the drift of every quantity (:data:`QUANTITIES`) and the
+    coverage of each file, as :class:`cbctcal.checks.Check`; ``failed``: the names of the checks
+    that decide the verdict and failed. ``baseline`` / ``tonight``: the files compared (when read
+    from files); ``extra``: what a caller adds (e.g. ``vendor_correction``). It is also a read-only
+    mapping of :meth:`to_dict` (``summary["failed"]``) that a caller extends by key.
+    """
+
+    passed: bool
+    verdict: str
+    failed: list
+    tolerances: dict
+    smoothing_deg: float
+    strict: bool
+    views_compared: int
+    views_not_covered: int
+    views_flagged_tonight: int
+    views_flagged_baseline: int
+    views_not_measured_tonight: list
+    compared_on: str
+    alignment: dict
+    reprojection_shift_mm: dict
+    checks: list
+    baseline: dict | None = None
+    tonight: dict | None = None
+    note: str | None = None
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "checks":
+                out["checks"] = [c.to_dict() for c in v]
+            elif f.name == "extra":
+                out.update(v)
+            elif v is not None or f.name not in ("baseline", "tonight", "note"):
+                out[f.name] = v
+        return out
+
+    def __getitem__(self, key: str):
+        return self.to_dict()[key]
+
+    def __iter__(self):
+        return iter(self.to_dict())
+
+    def __len__(self) -> int:
+        return len(self.to_dict())
+
+    def __setitem__(self, key: str, value) -> None:
+        if key in {f.name for f in fields(self)} - {"extra"}:
+            setattr(self, key, value)
+        else:
+            self.extra[key] = value
+
+
+@dataclass
+class Comparison:
+    """Everything :func:`compare_flexmaps` measured; ``summary`` is the verdict (:class:`CompareSummary`)."""
+
+    summary: CompareSummary
     gantry_deg: np.ndarray  # (M,) tonight's nominal gantry angles of the compared views
     views: np.ndarray  # (M,) their indices in tonight's file
     drift: dict  # name -> (M,) raw drift (mm / deg)
@@ -73,7 +134,7 @@ class Comparison:
 
     @property
     def passed(self) -> bool:
-        return bool(self.summary["passed"])
+        return bool(self.summary.passed)
 
 
 # --------------------------------------------------------------------------------------------
@@ -217,50 +278,50 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
     shift = np.sqrt(np.mean(s_pts ** 2, axis=1))
     checks = []
     iw = int(np.argmax(shift))
-    checks.append({"name": "reprojection_shift", "value": float(shift[iw]), "tolerance": tol_mm, "units": "mm",
-                   "passed": bool(shift[iw] <= tol_mm), "gating": True, "at_gantry_deg": float(gdeg[iw]),
-                   "statistic": "max over views of the RMS over FOV points, at the isocentre"})
+    checks.append(Check("compare", "reprojection_shift", float(shift[iw]), "mm", tol_mm, bool(shift[iw] <= tol_mm),
+                        details={"at_gantry_deg": float(gdeg[iw]),
+                                 "statistic": "max over views of the RMS over FOV points, at the isocentre"}))
     for name, units, gate in QUANTITIES:
         tol = tol_deg if units == "deg" else tol_mm
         a = np.abs(smoothed[name])
         i = int(np.argmax(a))
-        checks.append({"name": name, "value": float(a[i]), "tolerance": tol, "units": units,
-                       "passed": bool(a[i] <= tol), "gating": bool(gate or strict), "at_gantry_deg": float(gdeg[i]),
-                       "raw_max": float(np.max(np.abs(drift[name]))), "mean": float(np.mean(drift[name]))})
+        checks.append(Check("compare", name, float(a[i]), units, tol, bool(a[i] <= tol), bool(gate or strict),
+                            details={"at_gantry_deg": float(gdeg[i]), "raw_max": float(np.max(np.abs(drift[name]))),
+                                     "mean": float(np.mean(drift[name]))}))
     for who, nom, good in (("tonight", tonight_nominal, tg), ("baseline", base_nominal, bg)):
         cov = coverage(nom, good, max_filled_fraction=max_filled_fraction, max_gap_deg=max_gap_deg)
         at = cov["largest_gap_between_deg"]
         first = float(np.degrees(nom.param("gantry")[cov["filled_views"][0]]) % 360) if cov["filled_views"] else float("nan")
-        checks.append({"name": f"filled_views_{who}", "value": 100 * cov["filled_fraction"],
-                       "tolerance": 100 * max_filled_fraction, "units": "%",
-                       "passed": bool(cov["filled_fraction"] <= max_filled_fraction + 1e-12), "gating": True,
-                       "at_gantry_deg": first, "views": cov["filled_views"],
-                       "statistic": f"views filled from neighbours (not measured, not compared) in the {who} flexmap"})
-        checks.append({"name": f"largest_gap_{who}", "value": cov["largest_gap_deg"], "tolerance": max_gap_deg,
-                       "units": "deg", "passed": bool(cov["largest_gap_deg"] <= max_gap_deg + 1e-6), "gating": True,
-                       "at_gantry_deg": float(at[0]) if at else float("nan"),
-                       "statistic": f"widest gantry arc without a measured view in the {who} flexmap"})
-    failed = [c["name"] for c in checks if c["gating"] and not c["passed"]]
+        checks.append(Check("compare", f"filled_views_{who}", 100 * cov["filled_fraction"], "%",
+                            100 * max_filled_fraction, bool(cov["filled_fraction"] <= max_filled_fraction + 1e-12),
+                            details={"at_gantry_deg": first, "views": cov["filled_views"],
+                                     "statistic": f"views filled from neighbours (not measured, not compared) in the "
+                                                  f"{who} flexmap"}))
+        checks.append(Check("compare", f"largest_gap_{who}", cov["largest_gap_deg"], "deg", max_gap_deg,
+                            bool(cov["largest_gap_deg"] <= max_gap_deg + 1e-6),
+                            details={"at_gantry_deg": float(at[0]) if at else float("nan"),
+                                     "statistic": f"widest gantry arc without a measured view in the {who} flexmap"}))
+    failed = [c.name for c in checks if c.decides_verdict and not c.passed]
     coverage_only = bool(failed) and all(n.startswith(("filled_views_", "largest_gap_")) for n in failed)
-    summary = {
-        "passed": not failed,
-        "verdict": "pass" if not failed else ("incomplete" if coverage_only else "drift"),
-        "failed": failed,
-        "tolerances": {"mm": tol_mm, "deg": tol_deg},
-        "smoothing_deg": smooth_deg,
-        "strict": strict,
-        "views_compared": int(len(views)),
-        "views_not_covered": int((~covered).sum()),
-        "views_flagged_tonight": int((covered & ~tg).sum()),
-        "views_flagged_baseline": int((~bg).sum()),
-        "views_not_measured_tonight": [int(i) for i in np.flatnonzero(~tg)],
-        "compared_on": "the baseline's panel (tonight's is another)" if rebased else "the common panel",
-        "alignment": alignment,
-        "reprojection_shift_mm": {"max": float(shift.max()), "rms": float(np.sqrt(np.mean(shift ** 2))),
-                                  "worst_point_max": float(s_pts.max()), "at_gantry_deg": float(gdeg[iw]),
-                                  "points": int(grid.shape[0])},
-        "checks": checks,
-    }
+    summary = CompareSummary(
+        passed=not failed,
+        verdict="pass" if not failed else ("incomplete" if coverage_only else "drift"),
+        failed=failed,
+        tolerances={"mm": tol_mm, "deg": tol_deg},
+        smoothing_deg=smooth_deg,
+        strict=strict,
+        views_compared=int(len(views)),
+        views_not_covered=int((~covered).sum()),
+        views_flagged_tonight=int((covered & ~tg).sum()),
+        views_flagged_baseline=int((~bg).sum()),
+        views_not_measured_tonight=[int(i) for i in np.flatnonzero(~tg)],
+        compared_on="the baseline's panel (tonight's is another)" if rebased else "the common panel",
+        alignment=alignment,
+        reprojection_shift_mm={"max": float(shift.max()), "rms": float(np.sqrt(np.mean(shift ** 2))),
+                               "worst_point_max": float(s_pts.max()), "at_gantry_deg": float(gdeg[iw]),
+                               "points": int(grid.shape[0])},
+        checks=checks,
+    )
     return Comparison(summary, gdeg, views, drift, smoothed, shift)
 
 
@@ -281,12 +342,13 @@ def compare_flexmap_files(b, t, baseline, tonight, **kw) -> Comparison:
     else:
         note = None
     c = compare_orbits(b.orbit, b.nominal, t.orbit, t.nominal, base_good=_good(b), tonight_good=_good(t), **kw)
-    for key, fm, path in (("baseline", b, baseline), ("tonight", t, tonight)):
-        c.summary[key] = {"file": str(path), "created": fm.provenance.get("created"), "method": fm.method,
-                          "views": len(fm.orbit), "command": fm.provenance.get("command"),
-                          "cbctcal_version": fm.provenance.get("cbctcal_version")}
+    c.summary.baseline, c.summary.tonight = ({"file": str(path), "created": fm.provenance.get("created"),
+                                              "method": fm.method, "views": len(fm.orbit),
+                                              "command": fm.provenance.get("command"),
+                                              "cbctcal_version": fm.provenance.get("cbctcal_version")}
+                                             for fm, path in ((b, baseline), (t, tonight)))
     if note:
-        c.summary["note"] = note
+        c.summary.note = note
     return c
 
 

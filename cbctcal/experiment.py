@@ -25,11 +25,13 @@ from typing import Callable
 
 import numpy as np
 
+from .checks import Check
 from .errors import CbctcalError
 from .geometry import Detector, FlexModel, circular_orbit, rigid_fit
 from .phantom import Cylinder, load_phantom
 from .qa import QASettings, evaluate, measure_bbs, measure_wire, moved_wire, world_wire
-from .reconstruct import FDK, Volume
+from .grid import Volume
+from .reconstruct import FDK
 
 #: Cho et al. 2005 (abstract): improvement of the full calibration over a single-BB correction.
 PAPER_FWHM_IMPROVEMENT_PCT = 27.5
@@ -96,21 +98,27 @@ class ExperimentResult:
         return {"fwhm_improvement_pct": 100 * (f_sb - f_full) / f_sb,
                 "contrast_increase_pct": 100 * (c_full - c_sb) / c_sb}
 
-    def checks(self) -> dict:
-        """The issue's requirements: full within 3 % of true in FWHM and contrast; FWHM ordering."""
-        out = {}
+    def check_list(self) -> list[Check]:
+        """The requirements (docs/QA.md, `cbctcal experiment`): full within 3 % of true in FWHM
+        and contrast (value: the difference, %); the FWHM ordering true <= full < single-BB < nominal."""
+        out = []
         f = {c: self.value(c, "wire_fwhm_mm") for c in CASES}
         k = {c: self.value(c, "wire_contrast") for c in CASES}
         for full in FULL:
-            out[f"{full}_fwhm_within_3pct_of_true"] = bool(abs(f[full] / f["true"] - 1) <= 0.03)
-            out[f"{full}_contrast_within_3pct_of_true"] = bool(abs(k[full] / k["true"] - 1) <= 0.03)
-            out[f"fwhm_order_true<={full}<single-bb<nominal"] = bool(
-                f["true"] <= f[full] * 1.01 and f[full] < f["single-bb"] < f["nominal"])
+            for what, v in (("fwhm", f), ("contrast", k)):
+                out.append(Check("experiment", f"{full}_{what}_within_3pct_of_true", 100 * abs(v[full] / v["true"] - 1),
+                                 "%", 3.0, bool(abs(v[full] / v["true"] - 1) <= 0.03)))
+            out.append(Check("experiment", f"fwhm_order_true<={full}<single-bb<nominal", None, "", None,
+                             bool(f["true"] <= f[full] * 1.01 and f[full] < f["single-bb"] < f["nominal"])))
         return out
+
+    def checks(self) -> dict:
+        """Check name -> passed, as the JSON writes them (:meth:`check_list`)."""
+        return {c.name: c.passed for c in self.check_list()}
 
     @property
     def passed(self) -> bool:
-        return all(self.checks().values())
+        return all(c.passed for c in self.check_list())
 
     def rows(self) -> list[dict]:
         out = []
@@ -119,7 +127,8 @@ class ExperimentResult:
             r = self.reports[c]
             fw = r.measurement("wire_fwhm_mm")
             out.append({"case": c, "label": CASE_LABELS[c],
-                        "fwhm_mm": fw.value, "fwhm_sd_mm": float(fw.spread) if fw.spread is not None else float("nan"),
+                        "fwhm_mm": fw.value,
+                        "fwhm_sd_mm": float(fw.details["spread"]) if fw.details.get("spread") is not None else float("nan"),
                         "fwhm_vs_true_pct": 100 * (fw.value / f_true - 1),
                         "contrast": r.value("wire_contrast"), "cnr": r.value("wire_cnr"),
                         "mtf50_lp_mm": r.value("wire_mtf50_lp_mm"),

@@ -19,7 +19,6 @@ Volume layout follows ITK/RTK: the array is indexed ``[k, j, i]`` for world
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -27,58 +26,10 @@ import numba
 import numpy as np
 import scipy.fft
 
-from .errors import CbctcalError
 from .geometry import Orbit
+from .grid import ReconstructionError, Volume
 
 WINDOWS = ("ram-lak", "shepp-logan", "cosine", "hann")
-
-
-class ReconstructionError(CbctcalError):
-    """A reconstruction request that cannot be honoured (geometry/scan mismatch, bad volume)."""
-
-
-# --------------------------------------------------------------------------------------------
-# Volume
-# --------------------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class Volume:
-    """A voxel grid: ``shape`` (nz, ny, nx) array order, ``spacing`` and ``origin`` (x, y, z) mm.
-
-    ``origin`` is the world position of the centre of voxel [0, 0, 0].
-    """
-
-    shape: tuple[int, int, int]
-    spacing: tuple[float, float, float]
-    origin: tuple[float, float, float]
-
-    def __post_init__(self):
-        if len(self.shape) != 3 or min(self.shape) < 1:
-            raise ReconstructionError(f"volume size must be 3 positive integers, got {self.shape}")
-        if not all(np.isfinite(self.spacing)) or min(self.spacing) <= 0:
-            raise ReconstructionError(f"voxel size must be positive and finite, got {self.spacing}")
-        if not all(np.isfinite(self.origin)):
-            raise ReconstructionError(f"volume origin must be finite, got {self.origin} (a centre or voxel size of inf/NaN?)")
-
-    @classmethod
-    def centred(cls, size_xyz, voxel_mm, center=(0.0, 0.0, 0.0)) -> "Volume":
-        nx, ny, nz = (int(s) for s in size_xyz)
-        vs = tuple(float(v) for v in (voxel_mm if np.ndim(voxel_mm) else (voxel_mm,) * 3))
-        origin = tuple(float(c) - (n - 1) / 2.0 * v for c, n, v in zip(center, (nx, ny, nz), vs))
-        return cls((nz, ny, nx), vs, origin)
-
-    @property
-    def n_voxels(self) -> int:
-        return int(np.prod(self.shape))
-
-    def axis(self, i: int) -> np.ndarray:
-        """World coordinates (mm) along x (0), y (1) or z (2)."""
-        n = self.shape[2 - i]
-        return self.origin[i] + self.spacing[i] * np.arange(n)
-
-    def world_to_index(self, pts) -> np.ndarray:
-        """(M, 3) world mm -> (M, 3) fractional indices (i, j, k) along (x, y, z)."""
-        return (np.asarray(pts, float) - np.asarray(self.origin)) / np.asarray(self.spacing)
 
 
 def default_volume(orbit: Orbit, voxel: float | None = None, center=(0.0, 0.0, 0.0)) -> Volume:
@@ -402,7 +353,7 @@ class FDK:
         rows), so that the working copies are of ``rows`` rows, not of a whole view."""
         block = np.asarray(block, np.float32)
         if self.kind == "intensity":
-            li = -np.log(np.maximum(block, np.float32(1e-3)) / np.float32(self.i0))
+            li = log_normalise(block, self.i0, np.float32)
         else:
             li = block.copy()
         out = np.empty_like(li)

@@ -24,14 +24,14 @@ import base64
 import datetime as _dt
 import hashlib
 import html
-import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from . import __version__
-from .errors import CbctcalError, one_line
+from .checks import Check
+from .errors import CbctcalError
 from .detect import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED
 from .io import ScanInfo
 
@@ -54,7 +54,7 @@ class Figure:
 @dataclass
 class ReportData:
     figures: list = field(default_factory=list)
-    checks: list = field(default_factory=list)  # dicts: source, name, value, tolerance, units, passed, gating
+    checks: list = field(default_factory=list)  # Check: every step's part of the verdict
     provenance: list = field(default_factory=list)  # dicts per input
     facts: list = field(default_factory=list)  # (label, value) rows
     tables: list = field(default_factory=list)  # dicts: title, header, rows, caption (e.g. the detection summary)
@@ -253,9 +253,9 @@ def volume_figures(vf, phantom) -> list[Figure]:
     return out
 
 
-def qa_figure(qa: dict) -> Figure | None:
-    mtf = (qa.get("wire") or {}).get("mtf") or {}
-    f, m = mtf.get("freq_lp_mm"), mtf.get("mtf")
+def qa_figure(qa) -> Figure | None:
+    """The wire's MTF of a qa file read back (:func:`cbctcal.qa.read_report`), if it has one."""
+    f, m = qa.mtf_freq_lp_mm, qa.mtf
     if not f or not m:
         return None
     fig, ax = _subplots(figsize=(6, 3.6), layout="constrained")
@@ -596,8 +596,7 @@ def detection_section(bf, scan: ScanInfo, *, limit: int = MAX_DETECTION_VIEWS) -
     fitted = rms[np.isfinite(rms) & det.view_ok]
     if fitted.size:
         facts.append(("detection: fitted-projection residual of usable views, median (px RMS)", float(np.median(fitted))))
-    checks = [{"source": "detect", "name": "usable views", "value": s["views_ok"], "tolerance": ">= 1",
-               "units": "views", "passed": s["views_ok"] >= 1, "gating": True}]
+    checks = [Check("detect", "usable views", s["views_ok"], "views", 1, s["views_ok"] >= 1, bound="min")]
     return DetectionSection(figs, table, facts, checks, chosen, left_out)
 
 
@@ -620,18 +619,6 @@ def _scan_of_bbs(bf, bbs_path, scan) -> Path:
 # Assembly
 # --------------------------------------------------------------------------------------------
 
-def _read_qa(qa) -> dict:
-    try:
-        qd = json.loads(Path(qa).read_text())
-    except FileNotFoundError:
-        raise ReportError(f"{qa}: no such file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ReportError(f"{qa}: not a cbctcal qa JSON file ({one_line(e)})") from None
-    if not isinstance(qd, dict) or not isinstance(qd.get("measurements"), list):
-        raise ReportError(f"{qa}: not a cbctcal qa JSON file (no 'measurements' list)")
-    return qd
-
-
 def _flexmap_part(rd: ReportData, fm, flexmap) -> None:
     rd.provenance.append(_file_info(flexmap, "flexmap (calibration)", fm.provenance))
     figs, facts = flexmap_figures(fm)
@@ -650,7 +637,7 @@ def _flexmap_part(rd: ReportData, fm, flexmap) -> None:
 DEFAULT_MAX_RESIDUAL_PX = 0.5
 
 
-def calibration_checks(fm, *, max_residual_px: float = DEFAULT_MAX_RESIDUAL_PX) -> list[dict]:
+def calibration_checks(fm, *, max_residual_px: float = DEFAULT_MAX_RESIDUAL_PX) -> list[Check]:
     """The flexmap's part of the verdict: coverage (views filled from neighbours, the widest arc
     without a measured view; calibrate's limits, as stored in the flexmap, else its defaults) and
     the residuals of the measured views. A value that is not a number fails."""
@@ -667,17 +654,14 @@ def calibration_checks(fm, *, max_residual_px: float = DEFAULT_MAX_RESIDUAL_PX) 
     res = float(np.sqrt(np.mean(rms ** 2))) if rms.size else float("nan")
     nres = int(np.sum((flags & FLAG_RESIDUAL) != 0))
     return [
-        {"source": "calibrate", "name": "views filled from neighbours (not measured)", "value": 100 * cov["filled_fraction"],
-         "tolerance": f"<= {100 * cov['max_filled_fraction']:g} %", "units": "%",
-         "passed": bool(cov["filled_fraction"] <= cov["max_filled_fraction"] + 1e-12), "gating": True},
-        {"source": "calibrate", "name": "widest arc without a measured view", "value": cov["largest_gap_deg"],
-         "tolerance": f"<= {cov['max_gap_deg']:g} deg", "units": "deg",
-         "passed": bool(cov["largest_gap_deg"] <= cov["max_gap_deg"] + 1e-6), "gating": True},
-        {"source": "calibrate", "name": "BB residual RMS of the measured views", "value": res,
-         "tolerance": f"<= {max_residual_px:g} px", "units": "px", "passed": bool(res <= max_residual_px),
-         "gating": True},
-        {"source": "calibrate", "name": "views flagged for residuals above calibrate's threshold", "value": nres,
-         "tolerance": "", "units": "views", "passed": None, "gating": False},
+        Check("calibrate", "views filled from neighbours (not measured)", 100 * cov["filled_fraction"], "%",
+              100 * cov["max_filled_fraction"], bool(cov["filled_fraction"] <= cov["max_filled_fraction"] + 1e-12)),
+        Check("calibrate", "widest arc without a measured view", cov["largest_gap_deg"], "deg", cov["max_gap_deg"],
+              bool(cov["largest_gap_deg"] <= cov["max_gap_deg"] + 1e-6)),
+        Check("calibrate", "BB residual RMS of the measured views", res, "px", max_residual_px,
+              bool(res <= max_residual_px)),
+        Check("calibrate", "views flagged for residuals above calibrate's threshold", nres, "views", None, None,
+              decides_verdict=False),
     ]
 
 
@@ -712,6 +696,7 @@ def build_report(flexmap=None, *, baseline=None, scan=None, volume=None, qa=None
     ``flexmap`` or ``bbs`` (a cbctcal-bbs file; its scan is ``scan`` or the one it names) or both;
     a BB file and a flexmap must describe one scan (:func:`cbctcal.io.check_same_scan`)."""
     from .io import check_same_scan, read_bbs, read_flexmap, read_scan_info, read_volume
+    from .qa import read_report
 
     if flexmap is None and bbs is None:
         raise ReportError("nothing to report: give a flexmap, a BB file (--bbs) or both")
@@ -729,7 +714,7 @@ def build_report(flexmap=None, *, baseline=None, scan=None, volume=None, qa=None
         check_same_scan(info.nominal, bf.nominal, str(scan), str(bbs))
     vf = read_volume(volume) if volume is not None else None
     check_report_inputs(fm, flexmap, info, scan, vf, volume)
-    qd = _read_qa(qa) if qa is not None else None
+    qd = read_report(qa) if qa is not None else None
     c = None
     if baseline is not None:
         from .compare import compare_flexmap_files
@@ -744,10 +729,8 @@ def build_report(flexmap=None, *, baseline=None, scan=None, volume=None, qa=None
     if c is not None:
         rd.provenance.append(_file_info(baseline, "baseline flexmap", base_fm.provenance))
         rd.figures.append(compare_figure(c))
-        for ch in c.summary["checks"]:
-            rd.checks.append({"source": "compare", **{k: ch[k] for k in ("name", "value", "tolerance", "units",
-                                                                           "passed", "gating")}})
-        al = c.summary["alignment"]
+        rd.checks += c.summary.checks
+        al = c.summary.alignment
         if al.get("applied"):
             rd.facts.append(("phantom placement vs baseline", f"{al['rotation_deg']:.3f} deg, "
                              + ", ".join(f"{x:.2f}" for x in al["translation_mm"]) + " mm"))
@@ -760,15 +743,12 @@ def build_report(flexmap=None, *, baseline=None, scan=None, volume=None, qa=None
         rd.figures += volume_figures(vf, vf.phantom or (fm.phantom if fm is not None else None)
                                      or (bf.phantom if bf is not None else None))
     if qd is not None:
-        rd.provenance.append(_file_info(qa, "qa results (JSON)", {"created": qd.get("date"), "command": qd.get("input")}))
-        for m in qd["measurements"]:
-            tol = m.get("tolerance")
-            passed = m.get("passed")
-            if passed is True and not _finite(m.get("value")):  # a measurement that is not a number never passes
+        rd.provenance.append(_file_info(qa, "qa results (JSON)", {"created": qd.date, "command": qd.input}))
+        for m in qd.checks:
+            passed = m.passed
+            if passed is True and not _finite(m.value):  # a measurement that is not a number never passes
                 passed = False
-            rd.checks.append({"source": "qa", "name": m.get("name"), "value": m.get("value"),
-                              "tolerance": tol if tol is not None else "", "units": m.get("units", ""),
-                              "passed": passed, "gating": passed is not None})
+            rd.checks.append(replace(m, passed=passed, decides_verdict=passed is not None))
         f = qa_figure(qd)
         if f is not None:
             rd.figures.append(f)
@@ -793,8 +773,8 @@ def _fmt(v) -> str:
 
 def render_html(rd: ReportData, title: str) -> str:
     e = html.escape
-    gating = [c for c in rd.checks if c["gating"] and c["passed"] is not None]
-    passed = all(c["passed"] for c in gating)
+    gating = [c for c in rd.checks if c.decides_verdict and c.passed is not None]
+    passed = all(c.passed for c in gating)
     now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
     out = ["<!DOCTYPE html>", "<html lang='en'><head><meta charset='utf-8'>", f"<title>{e(title)}</title>",
            "<style>body{font-family:sans-serif;margin:2em;max-width:1400px}table{border-collapse:collapse;margin:1em 0}"
@@ -807,14 +787,14 @@ def render_html(rd: ReportData, title: str) -> str:
            f"({len(gating)} checks decide it). Made {e(now)} by cbctcal {e(__version__)}.</p>",
            "<h2>Checks</h2><table><tr><th>step</th><th>check</th><th>value</th><th>tolerance</th><th>verdict</th></tr>"]
     for c in rd.checks:
-        if c["passed"] is None:
+        if c.passed is None:
             cls, word = "info", "not checked"
-        elif not c["gating"]:
-            cls, word = "info", "ok (info)" if c["passed"] else "over (info)"
+        elif not c.decides_verdict:
+            cls, word = "info", "ok (info)" if c.passed else "over (info)"
         else:
-            cls, word = ("pass", "PASS") if c["passed"] else ("fail", "FAIL")
-        out.append(f"<tr><td>{e(str(c['source']))}</td><td>{e(str(c['name']))}</td><td>{e(_fmt(c['value']))} "
-                   f"{e(str(c['units']))}</td><td>{e(_fmt(c['tolerance']))}</td><td class='{cls}'>{word}</td></tr>")
+            cls, word = ("pass", "PASS") if c.passed else ("fail", "FAIL")
+        out.append(f"<tr><td>{e(str(c.source))}</td><td>{e(str(c.name))}</td><td>{e(_fmt(c.value))} "
+                   f"{e(str(c.units))}</td><td>{e(c.limit_text)}</td><td class='{cls}'>{word}</td></tr>")
     out.append("</table><h2>Summary</h2><table>")
     for k, v in rd.facts:
         out.append(f"<tr><th>{e(str(k))}</th><td>{e(_fmt(v))}</td></tr>")
@@ -857,7 +837,7 @@ def write_report(flexmap, output, *, baseline=None, scan=None, volume=None, qa=N
         tmps[0].write_text(text, encoding="utf-8")
         for tmp, f in zip(tmps[1:], rd.figures):
             tmp.write_bytes(f.png)
-    gating = [c for c in rd.checks if c["gating"] and c["passed"] is not None]
+    gating = [c for c in rd.checks if c.decides_verdict and c.passed is not None]
     return {"output": str(out), "figures": [str(p) for p in pngs], "checks": len(rd.checks),
-            "passed": all(c["passed"] for c in gating),
-            "failed": [f"{c['source']}:{c['name']}" for c in gating if not c["passed"]]}
+            "passed": all(c.passed for c in gating),
+            "failed": [f"{c.source}:{c.name}" for c in gating if not c.passed]}

@@ -20,7 +20,8 @@ from cbctcal.phantom import DEFAULT_MU, load_phantom
 from cbctcal.qa import (FWHM_PER_SIGMA, QAError, QASettings, Tolerances, evaluate, measure_bbs, measure_wire,
                         mtf_crossing, predict_wire_measurement, predicted_transfer, world_wire)
 from cbctcal.geometry import rigid_fit
-from cbctcal.reconstruct import Volume, fdk_arrays
+from cbctcal.grid import Volume
+from cbctcal.reconstruct import fdk_arrays
 from cbctcal.simulate import SimulationSettings, render_chunks
 
 PH = load_phantom("cho24")
@@ -97,6 +98,7 @@ def test_mtf_of_a_gaussian_line():
         assert abs(got / want - 1) < 0.01, (level, got, want)
 
 
+@pytest.mark.slow
 def test_ideal_orbit_wire_fwhm_matches_prediction():
     """Noise-free scan on an ideal orbit: FWHM and MTF50 as the pixel aperture, the detector blur,
     the ramp filter, the interpolation and the voxel sampling predict (qa.predict_wire_psf)."""

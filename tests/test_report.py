@@ -54,6 +54,7 @@ def inputs(tmp_path_factory):
     return d
 
 
+@pytest.mark.slow
 def test_report_html_with_embedded_plots_and_pngs(inputs, tmp_path):
     out = tmp_path / "report.html"
     r = CliRunner().invoke(main, ["report", str(inputs / "tonight.h5"), "--baseline", str(inputs / "baseline.h5"),
@@ -78,7 +79,7 @@ def test_report_html_with_embedded_plots_and_pngs(inputs, tmp_path):
     assert "http://" not in text and "https://" not in text and "<script" not in text
     # the pass/fail table: the failed qa measurement fails the report
     assert not s["passed"] and "qa:wire_contrast" in s["failed"]
-    assert re.search(r"wire_contrast</td><td>0\.2 1</td><td>min: 0\.5</td><td class='fail'>FAIL", text)
+    assert re.search(r"wire_contrast</td><td>0\.2 1</td><td>&gt;= 0\.5</td><td class='fail'>FAIL", text)
     assert "reprojection_shift" in text and "not checked" in text
     # provenance: every input with its SHA-256
     for f in ("tonight.h5", "baseline.h5", "vol.h5", "qa.json"):
@@ -87,6 +88,7 @@ def test_report_html_with_embedded_plots_and_pngs(inputs, tmp_path):
     assert "cbctcal-flexmap" in text and "cbctcal-volume" in text
 
 
+@pytest.mark.slow
 def test_report_flexmap_only_and_no_clobbering(inputs, tmp_path):
     out = tmp_path / "r.html"
     r = CliRunner().invoke(main, ["report", str(inputs / "tonight.h5"), "-o", str(out), "-q",
@@ -147,6 +149,7 @@ def _drawn_views(html_text):
     return out
 
 
+@pytest.mark.slow
 def test_report_bbs_draws_best_worst_and_flagged_views(det_inputs, tmp_path):
     from cbctcal.detect import BB_FOUND
     from cbctcal.io import read_bbs
@@ -188,6 +191,7 @@ def test_report_bbs_draws_best_worst_and_flagged_views(det_inputs, tmp_path):
     assert "flexmap.png" in " ".join(s["figures"])
 
 
+@pytest.mark.slow
 def test_report_bbs_only_and_where_the_scan_is(det_inputs, tmp_path):
     """No flexmap: a detection-only report; the scan is the one the BB file names, or --scan."""
     import shutil
