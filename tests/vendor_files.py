@@ -40,12 +40,14 @@ def compress(img: np.ndarray) -> tuple[bytes, bytes, bytes]:
     nlut = -(-d.size // 4)
     codes = np.zeros(4 * nlut, np.uint8)
     codes[:d.size] = np.where(np.abs(d) < 128, 0, np.where((d >= -32768) & (d < 32768), 1, 2))
-    parts = []
-    for c, v in zip(codes, list(d) + [0] * (4 * nlut - d.size)):
-        parts.append(struct.pack({0: "<b", 1: "<h", 2: "<i"}[int(c)], int(v)))
+    vals = np.zeros(4 * nlut, np.int64)
+    vals[:d.size] = d
+    width = np.array([1, 2, 4], np.int64)[codes]  # each difference's bytes, little-endian, two's complement
+    b4 = (vals.astype("<i8") & 0xFFFFFFFF).astype("<u4").view(np.uint8).reshape(-1, 4)
+    body = b4[np.arange(4)[None, :] < width[:, None]].tobytes()
     c4 = codes.reshape(-1, 4).astype(np.uint8)
     lut = (c4[:, 0] | (c4[:, 1] << 2) | (c4[:, 2] << 4) | (c4[:, 3] << 6)).astype(np.uint8)
-    return lut.tobytes(), p[:nx + 1].astype("<u4").tobytes(), b"".join(parts)
+    return lut.tobytes(), p[:nx + 1].astype("<u4").tobytes(), body
 
 
 def write_hnd(path: Path, img: np.ndarray, **header) -> Path:
