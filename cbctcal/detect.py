@@ -46,6 +46,7 @@ from .errors import CbctcalError
 from .geometry import Orbit, rot_x, rot_y, rotation_from_vector, wrap_angle
 from .io import ScanInfo, iter_projections, read_scan_info
 from .phantom import MARKER_RING, Phantom, Pose
+from .projections import log_normalise
 
 __all__ = ["BB_STATUS", "BBDetections", "DetectSettings", "DetectError", "MirroredPanelError", "PhantomModel",
            "to_line_integral", "background",
@@ -327,12 +328,13 @@ def _symmetries(p: np.ndarray, diam: np.ndarray, idx: np.ndarray, c: np.ndarray)
 # --------------------------------------------------------------------------------------------
 
 def to_line_integral(image: np.ndarray, kind: str, i0: float | None) -> np.ndarray:
-    """One projection as line integrals (float64). Intensities need ``i0``; no photon = half a photon."""
+    """One projection as line integrals (float64). Intensities need ``i0``
+    (:func:`cbctcal.projections.log_normalise`: no photon = half a photon)."""
     a = np.asarray(image, dtype=np.float64)
     if kind == "intensity":
         if i0 is None or not (i0 > 0 and math.isfinite(i0)):
             raise DetectError("intensity projections need a positive, finite I0")
-        return -np.log(np.maximum(a, 0.5) / i0)
+        return log_normalise(a, i0)
     if kind == "line_integral":
         return a.copy()
     raise DetectError(f"unknown projection kind {kind!r}")

@@ -28,6 +28,7 @@ import scipy.fft
 
 from .geometry import Orbit
 from .grid import ReconstructionError, Volume
+from .projections import log_normalise
 
 WINDOWS = ("ram-lak", "shepp-logan", "cosine", "hann")
 

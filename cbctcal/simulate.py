@@ -27,6 +27,7 @@ from .errors import CbctcalError
 from .geometry import FLEX_CHANNELS, FLEX_UNITS, FlexModel, Orbit, perturb_orbit
 from .io import ScanWriter, Truth, atomic_h5, SCAN_SCHEMA
 from .phantom import Phantom
+from .projections import log_normalise
 
 
 class SimulationError(CbctcalError, ValueError):
@@ -363,8 +364,7 @@ def _detector_response(li: np.ndarray, s: SimulationSettings, rng: np.random.Gen
     counts = rng.poisson(expected).astype(np.float64) if s.noise else expected
     if s.kind == "intensity":
         return counts.astype(np.float32)
-    # a pixel that counted no photon is kept finite: half a photon
-    return (-np.log(np.maximum(counts, 0.5) / s.i0)).astype(np.float32)
+    return log_normalise(counts, s.i0).astype(np.float32)  # no photon: half a photon
 
 
 def simulate_scan(

@@ -362,8 +362,13 @@ def test_cli_calibrate_writes_a_readable_flexmap(tmp_path):
     assert r.exit_code == 2 and "exists" in r.output
     r = CliRunner().invoke(main, ["calibrate", str(out), "-o", str(tmp_path / "x.h5")])
     assert r.exit_code == 2 and "cbctcal-flexmap" in r.output
-    r = CliRunner().invoke(main, ["calibrate", "--help"])
-    assert r.exit_code == 0 and "Example" in r.output
+    # --force replaces it (a new file, written atomically), and the same input gives the same calibration
+    inode = out.stat().st_ino
+    r = CliRunner().invoke(main, ["calibrate", str(p), "-o", str(out), "--force", "--json"])
+    assert r.exit_code == 0, r.output
+    assert out.stat().st_ino != inode
+    assert json.loads(r.output)["vs_truth"] == head["vs_truth"]
+    np.testing.assert_array_equal(read_flexmap(out).orbit.params, fm.orbit.params)
 
 
 def test_calibration_runs_numpys_blas_on_one_thread_and_restores_it(monkeypatch):
