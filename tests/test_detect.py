@@ -112,8 +112,13 @@ def test_bbs_file_round_trip_and_json(default_scan, tmp_path):
     assert bf.detections.uv.shape == (24, 25, 2)
     assert bf.truth is not None and bf.phantom.name == "cho24" and len(bf.nominal) == 24
     assert np.array_equal(bf.detections.labels, load_phantom("cho24").bb_labels)
-    r = CliRunner().invoke(main, ["detect", "--help"])
-    assert "Example" in r.output
+    # the summary counts what the file holds: a found BB has a centre near its true projection,
+    # every other one is NaN (with its status); the views the summary calls ok are the file's
+    d, found = bf.detections, bf.detections.status == BB_FOUND
+    assert js["status_counts"]["found"] == int(found.sum()) and sum(js["status_counts"].values()) == 24 * 25
+    assert js["views_ok"] == int(d.view_ok.sum())
+    assert np.all(np.isfinite(d.uv[found])) and np.all(np.isnan(d.uv[~found]))
+    assert np.abs(d.uv[found] - bf.truth.bb_uv[found]).max() < 0.5  # px
 
 
 def test_low_dose_and_line_integral_input(tmp_path):
