@@ -89,13 +89,18 @@ class _LibraryDefault(click.Option):
 
 
 def library_default(spec: str):
-    """The default named ``"module:Class.field"`` (a dataclass field) or ``"module:NAME"``."""
+    """The default named ``"module:Class.field"`` (a dataclass field), ``"module:function(param)"``
+    (a keyword's default) or ``"module:NAME"`` (a constant); ``module`` relative to ``cbctcal``."""
     import dataclasses
     import importlib
+    import inspect
 
     module, _, name = spec.partition(":")
-    owner, _, attr = name.rpartition(".")
     obj = importlib.import_module(module, __package__)
+    if name.endswith(")"):
+        func, _, param = name[:-1].partition("(")
+        return inspect.signature(getattr(obj, func)).parameters[param].default
+    owner, _, attr = name.rpartition(".")
     if not owner:
         return getattr(obj, attr)
     return {f.name: f.default for f in dataclasses.fields(getattr(obj, owner))}[attr]
@@ -294,16 +299,17 @@ def main():
               help="Flexmap preset ('linac', 'carm', 'none') or a JSON file of channel terms (docs/GEOMETRY.md).")
 @click.option("--flex-scale", default=1.0, show_default=True, type=Finite(0, 100), help="Scale every flexmap amplitude.")
 @phantom_pose_options
-@click.option("--i0", default=1e5, show_default=True, type=Finite(1.0, I0_MAX),
-              help="Bare-beam photons per pixel: intensity scale and dose.")
+@library_option("--i0", default=".simulate:SimulationSettings.i0", show_default=True, type=Finite(1.0, I0_MAX),
+                help="Bare-beam photons per pixel: intensity scale and dose.")
 @click.option("--no-noise", is_flag=True, help="Write expected values (no Poisson noise).")
 @click.option("--kind", type=click.Choice(["intensity", "line-integral"]), default="intensity", show_default=True,
               help="Write intensities (counts) or line integrals -ln(I/I0).")
-@click.option("--blur", default=0.0, show_default=True, type=Finite(0),
-              help="Gaussian detector blur, standard deviation in pixels.")
-@click.option("--supersample", default=8, show_default=True, type=Finite(1, 32, integer=True),
-              help="Rays per pixel side over BB shadows.")
-@click.option("--seed", default=0, show_default=True, type=Finite(0, 2 ** 63 - 1, integer=True), help="Seed for noise and jitter.")
+@library_option("--blur", default=".simulate:SimulationSettings.blur_sigma_px", show_default=True, type=Finite(0),
+                help="Gaussian detector blur, standard deviation in pixels.")
+@library_option("--supersample", default=".simulate:SimulationSettings.ss_sphere", show_default=True,
+                type=Finite(1, 32, integer=True), help="Rays per pixel side over BB shadows.")
+@library_option("--seed", default=".simulate:SimulationSettings.seed", show_default=True,
+                type=Finite(0, 2 ** 63 - 1, integer=True), help="Seed for noise and jitter.")
 @common_options
 def simulate(phantom, views, arc, start_deg, direction, sid, sdd, cols, rows, pitch, lateral_offset, flexmap,
              flex_scale, phantom_offset, phantom_tilt, i0, no_noise, kind, blur, supersample, seed,
@@ -565,13 +571,13 @@ def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_mov
               help="Volume size in voxels along x, y (rotation axis), z. Default: the field of view.")
 @click.option("--voxel", type=Finite(1e-3, 1000), default=None,
               help="Voxel size, mm. Default: detector pitch at the isocentre.")
-@click.option("--center", nargs=3, type=Finite(-1e10, 1e10), default=(0.0, 0.0, 0.0), show_default=True,
-              metavar="X Y Z",
-              help="Volume centre, mm.")
-@click.option("--window", type=click.Choice(["ram-lak", "shepp-logan", "cosine", "hann"]), default="ram-lak",
-              show_default=True, help="Apodisation window of the ramp filter.")
-@click.option("--chunk", type=Finite(1, 1024, integer=True), default=16, show_default=True,
-              help="Views read from the file and backprojected at a time.")
+@library_option("--center", nargs=3, type=Finite(-1e10, 1e10), default=".reconstruct:reconstruct_to_file(center)",
+                show_default=True, metavar="X Y Z", help="Volume centre, mm.")
+@library_option("--window", type=click.Choice(["ram-lak", "shepp-logan", "cosine", "hann"]),
+                default=".reconstruct:reconstruct_to_file(window)", show_default=True,
+                help="Apodisation window of the ramp filter.")
+@library_option("--chunk", type=Finite(1, 1024, integer=True), default=".reconstruct:reconstruct_to_file(chunk)",
+                show_default=True, help="Views read from the file and backprojected at a time.")
 @click.option("--tiff", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the axial slices as a float32 TIFF stack.")
 @click.option("--slab", type=Finite(1, 4096, integer=True), default=None, metavar="N",
@@ -958,8 +964,9 @@ def phantom_group():
 
 @phantom_group.command(name="measure")
 @click.argument("flexmaps", nargs=-1, required=True, type=click.Path(path_type=Path), metavar="FLEXMAP...")
-@click.option("--tol", "tol_mm", default=0.05, show_default=True, type=Finite(0, 1000, lo_open=True),
-              help="With several FLEXMAPs: refuse if a BB of one scan is further than this (mm, and 4 sigma) "
+@library_option("--tol", "tol_mm", default=".phantom_measure:write_measured_phantom(tol_mm)", show_default=True,
+                type=Finite(0, 1000, lo_open=True),
+                help="With several FLEXMAPs: refuse if a BB of one scan is further than this (mm, and 4 sigma) "
                    "from the pooled position (the phantom changed between the scans).")
 @common_options
 def phantom_measure(flexmaps, tol_mm, output, force, quiet, as_json):
@@ -992,8 +999,9 @@ def phantom_measure(flexmaps, tol_mm, output, force, quiet, as_json):
 @phantom_group.command(name="diff")
 @click.argument("a")
 @click.argument("b")
-@click.option("--tol", "tol_mm", default=0.05, show_default=True, type=Finite(0, 1000, lo_open=True),
-              help="A BB moved if its displacement exceeds this (mm) and 3 sigma of the files' uncertainties.")
+@library_option("--tol", "tol_mm", default=".phantom_measure:phantom_diff(tol_mm)", show_default=True,
+                type=Finite(0, 1000, lo_open=True),
+                help="A BB moved if its displacement exceeds this (mm) and 3 sigma of the files' uncertainties.")
 @common_options(output=None, quiet_help="Print nothing; the exit status says (1 if a BB moved).")
 def phantom_diff(a, b, tol_mm, as_json, quiet):
     """Show which BBs moved between phantom files A and B (after a robust rigid alignment).
@@ -1159,20 +1167,27 @@ def _fmt_opt(v) -> str:
 
 
 @main.command(name="experiment")
-@click.option("--views", default=360, show_default=True, type=Finite(8, 100000, integer=True), help="Number of projections.")
-@click.option("--cols", default=512, show_default=True, type=Finite(8, 8192, integer=True), help="Detector columns.")
-@click.option("--rows", default=512, show_default=True, type=Finite(8, 8192, integer=True), help="Detector rows.")
-@click.option("--pitch", default=0.8, show_default=True, type=Finite(1e-3, 100), help="Pixel pitch, mm.")
-@click.option("--flexmap", default="linac", show_default=True,
-              help="How source and detector are perturbed during the rotation: a preset ('linac', 'carm') or a "
-                   "JSON file of channel terms.")
-@click.option("--flex-scale", default=1.0, show_default=True, type=Finite(0, 100, lo_open=True),
-              help="Scale every flexmap amplitude.")
-@click.option("--i0", default=1e5, show_default=True, type=Finite(1.0, I0_MAX), help="Bare-beam photons per pixel.")
-@click.option("--blur", default=0.0, show_default=True, type=Finite(0), help="Detector blur, px (sigma).")
-@click.option("--seed", default=0, show_default=True, type=Finite(0, 2 ** 63 - 1, integer=True), help="Seed of the scan (noise and flexmap jitter).")
-@click.option("--wire-voxel", default=0.15, show_default=True, type=Finite(0.01, 100),
-              help="Voxel (x, z) of the wire's region, mm.")
+@library_option("--views", default=".experiment:Scenario.views", show_default=True, type=Finite(8, 100000, integer=True),
+                help="Number of projections.")
+@library_option("--cols", default=".experiment:Scenario.cols", show_default=True, type=Finite(8, 8192, integer=True),
+                help="Detector columns.")
+@library_option("--rows", default=".experiment:Scenario.rows", show_default=True, type=Finite(8, 8192, integer=True),
+                help="Detector rows.")
+@library_option("--pitch", default=".experiment:Scenario.pitch", show_default=True, type=Finite(1e-3, 100),
+                help="Pixel pitch, mm.")
+@library_option("--flexmap", default=".experiment:Scenario.flexmap", show_default=True,
+                help="How source and detector are perturbed during the rotation: a preset ('linac', 'carm') or a "
+                     "JSON file of channel terms.")
+@library_option("--flex-scale", default=".experiment:Scenario.flex_scale", show_default=True,
+                type=Finite(0, 100, lo_open=True), help="Scale every flexmap amplitude.")
+@library_option("--i0", default=".experiment:Scenario.i0", show_default=True, type=Finite(1.0, I0_MAX),
+                help="Bare-beam photons per pixel.")
+@library_option("--blur", default=".experiment:Scenario.blur_px", show_default=True, type=Finite(0),
+                help="Detector blur, px (sigma).")
+@library_option("--seed", default=".experiment:Scenario.seed", show_default=True,
+                type=Finite(0, 2 ** 63 - 1, integer=True), help="Seed of the scan (noise and flexmap jitter).")
+@library_option("--wire-voxel", default=".experiment:Scenario.wire_voxel", show_default=True, type=Finite(0.01, 100),
+                help="Voxel (x, z) of the wire's region, mm.")
 @click.option("--workdir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Keep the scan, BB file, flexmaps and wire volumes here (default: a temporary folder).")
 @common_options(required=False, output_help="Also write the results as JSON to this file (atomically).",
