@@ -5,6 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+#: Fixtures whose users are slow: importing itk-rtk costs ~20 s (the tiers: pyproject.toml's markers).
+RTK_FIXTURES = {"rtk", "itk_mod"}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Every test that uses itk-rtk (the fixtures above, directly or through another fixture) is
+    marked ``slow``, so ``pytest -m "not slow"`` never imports it; plain ``pytest`` runs them all."""
+    for item in items:
+        if RTK_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+
 
 @pytest.fixture(scope="session")
 def rtk():

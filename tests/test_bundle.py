@@ -59,6 +59,7 @@ def refined():
     return xt, nom, true, uv, sig, r
 
 
+@pytest.mark.slow
 def test_recovers_known_displacements(refined):
     xt, nom, true, uv, sig, r = refined
     mp = r.phantom_measured
@@ -119,6 +120,7 @@ def test_known_distance_sets_the_scale():
         calibrate(uv, sig, LAB, X0, nom, refine_phantom=True, known_distance=(0, 1, -1.0))
 
 
+@pytest.mark.slow
 def test_a_loose_bb_and_a_wrong_label_are_reported_not_absorbed():
     xt = displaced(seed=9)
     n = 48
@@ -288,6 +290,7 @@ def _similarity_rms(a, b):
     return phantom_accuracy(a, b)["similarity"]["rms"]
 
 
+@pytest.mark.slow
 def test_phantom_measure_pools_scans(tmp_path):
     """Four scans of one phantom, each self-calibrated: the pooled measurement (joint covariances
     combined) is about half as wrong as one scan's and says so; a BB knocked between scans is refused."""
@@ -372,6 +375,7 @@ def test_cli_phantom_bad_input(tmp_path):
     assert r.exit_code == 2 and "same BBs" in r.output
 
 
+@pytest.mark.slow
 def test_cli_end_to_end_with_a_displaced_phantom(tmp_path):
     """simulate a 0.5 mm-off phantom -> detect with the drawing (wider checks) -> --refine-phantom."""
     from cbctcal.cli import main
@@ -451,6 +455,7 @@ def perfect_and_off():
     return out
 
 
+@pytest.mark.slow
 def test_auto_keeps_a_drawing_the_data_agree_with(perfect_and_off):
     xt, nom, true, uv, sig, r = perfect_and_off["perfect"]
     d = r.details["phantom_refinement"]

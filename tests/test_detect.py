@@ -50,6 +50,7 @@ def default_scan(tmp_path_factory):
     return p, det, info
 
 
+@pytest.mark.slow
 def test_accuracy_default_dose(default_scan):
     _, det, info = default_scan
     e, s = errors(det, info.truth.bb_uv)
@@ -64,6 +65,7 @@ def test_accuracy_default_dose(default_scan):
     assert det.view_ok.all()
 
 
+@pytest.mark.slow
 def test_a_blurred_panel_is_measured_with_a_soft_window(tmp_path):
     """A 1 px (sigma) blur spreads each shadow past the centroid window's edge. With a hard disc the
     noise-free centre error is ~0.023 px (it depends on where the edge cuts the pixel grid); the
@@ -130,6 +132,7 @@ def test_low_dose_and_line_integral_input(tmp_path):
     assert wrong_labels(det.uv, det.status, info.truth.bb_uv) == 0
 
 
+@pytest.mark.slow
 def test_carm_and_offset_tilted_no_marker(tmp_path):
     """Small geometry, large flex, the phantom off-centre and tilted, labels from the nominal gantry."""
     ph = load_phantom("cho24-nomarker").with_pose(Pose((10.0, 0.0, 0.0), (2.0, 0.0, 0.0)))
@@ -170,6 +173,7 @@ def _cho24_dict():
     return json.loads(load_phantom("cho24").to_json())
 
 
+@pytest.mark.slow
 def test_clutter_is_never_labelled(tmp_path):
     d = _cho24_dict()
     d["wires"].append({"center": [-30.0, 0.0, 5.0], "axis": [0, 1, 0], "diameter": 0.5, "length": 140.0})
@@ -328,6 +332,7 @@ def _usable_from_truth(info, model):
     return np.array(ok)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("eta", [90.0, 180.0])
 def test_any_panel_rotation(tmp_path, eta):
     p = _posed_scan(tmp_path / "rot.h5", "cho24", 24, SMALL, eta=eta, pose=((5.0, 0.0, -5.0), (0.5, 20.0, 0.0)))
@@ -341,6 +346,7 @@ def test_any_panel_rotation(tmp_path, eta):
     assert det.notes["start_per_view"]["pose-free"] <= 8 + 2  # the scouts, then tracking
 
 
+@pytest.mark.slow
 def test_tilted_and_turned_phantom_and_its_pose(tmp_path):
     """Tilted 8 deg about x and turned 13 deg about its axis, 12 mm off-centre: found, labelled and
     the pose measured to a small fraction of a degree (the scan's truth is not read by detect)."""
@@ -383,6 +389,7 @@ def test_mirrored_panel_is_refused_with_the_flip_hint(small_scan, tmp_path, flip
     assert not (tmp_path / "o.h5").exists()
 
 
+@pytest.mark.slow
 def test_helix_phantom_detected_and_calibrated_end_to_end(tmp_path):
     """The bundled helix (8 BBs + marker, no rings): any pose, panel rotated, labels right, and
     calibrate (DLT start + refine) to the truth."""
@@ -399,6 +406,7 @@ def test_helix_phantom_detected_and_calibrated_end_to_end(tmp_path):
     assert r.accuracy["reprojection_px"]["rms"] < 0.05
 
 
+@pytest.mark.slow
 def test_blank_first_views_lose_nothing(tmp_path):
     """Tracking starts from the best view and runs both ways: 20 blank views at the start cost only
     themselves."""
@@ -423,6 +431,7 @@ def test_blank_first_views_lose_nothing(tmp_path):
     assert r.accuracy["reprojection_px"]["rms"] < 0.05
 
 
+@pytest.mark.slow
 def test_carm_short_scan_ccw_with_an_offcentre_tilted_phantom(tmp_path):
     """A C-arm short scan: 200 deg from gantry 250, counter-clockwise, large flex, the phantom 8 mm
     off, tilted 1.5 / -1 deg and turned 11 deg, I0 3e4."""
@@ -435,6 +444,7 @@ def test_carm_short_scan_ccw_with_an_offcentre_tilted_phantom(tmp_path):
     assert _enough(det.view_ok, usable) and usable.sum() >= 40
 
 
+@pytest.mark.slow
 def test_a_view_labelled_against_its_neighbours_is_flagged():
     """Issue 17 item 5, detect's side: a view whose marker says one labelling while both neighbours
     (moved about the measured axis) say a symmetric other is flagged, never passed on."""

@@ -25,6 +25,7 @@ def small(tmp_path_factory):
     return r, wd, out
 
 
+@pytest.mark.slow
 def test_small_experiment_ordering_and_full_within_3_percent_of_true(small):
     r, wd, out = small
     assert r.exit_code == 0, r.output
@@ -47,6 +48,7 @@ def test_small_experiment_ordering_and_full_within_3_percent_of_true(small):
     assert rows["refine"]["bb_max_mm"] < 0.05 and rows["nominal"]["bb_rms_mm"] > 3 * rows["refine"]["bb_rms_mm"]
 
 
+@pytest.mark.slow
 def test_kept_files_are_usable_by_qa(small):
     r, wd, out = small
     for name in ("scan.h5", "bbs.h5", "flexmap_refine.h5", "flexmap_smooth.h5", "flexmap_single-bb.h5"):

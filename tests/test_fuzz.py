@@ -33,6 +33,8 @@ from cbctcal.phantom import PHANTOM_DIR
 
 from .tiny_files import make_tiny_files, run
 
+pytestmark = pytest.mark.slow  # the fuzz suite: the CLI on many generated inputs (`make fuzz`)
+
 SCALE = float(os.environ.get("CBCTCAL_FUZZ_SCALE", "1"))
 STATS: Counter = Counter()
 FAILURES: list[str] = []

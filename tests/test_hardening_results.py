@@ -67,6 +67,7 @@ def bbs_file(path, info, drop=(), noise=0.02, seed=0):
 
 # -- 3: filled views ------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_3_filled_views_make_an_incomplete_calibration(tiny, tmp_path):
     d, info = tiny
     bbs_file(tmp_path / "holes.h5", info, drop=range(10, 15))  # 5 of 36 views, 50 deg of arc

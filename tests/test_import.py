@@ -434,6 +434,7 @@ def test_existing_output_is_not_clobbered(tmp_path, li):
 
 # -- the imported scan works downstream --------------------------------------------------------
 
+@pytest.mark.slow
 def test_imported_scan_runs_detect_calibrate_reconstruct(tmp_path):
     """A simulated scan exported to TIFF and imported again gives the same detections, a calibration
     close to the truth and a reconstruction: detect, calibrate and reconstruct are unchanged."""

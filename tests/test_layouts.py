@@ -275,6 +275,7 @@ def _calibrate_detected(det, info):
     return r
 
 
+@pytest.mark.slow
 def test_helix_end_to_end_with_detect_defaults(helix_scan):
     from cbctcal.detect import detect_scan
 

@@ -68,6 +68,7 @@ def test_closed_forms_do_not_touch_the_centres(method):
     assert "subpixel_bias" not in r.details
 
 
+@pytest.mark.slow
 def test_rendered_scan_centres_move_toward_the_truth():
     """The bundled sample scan (36 views of 320^2, rendered, Poisson noise at I0 1e5): detect, then
     calibrate; the measured bias brings the detected centres closer to the exact projections."""

@@ -23,6 +23,8 @@ from click.testing import CliRunner
 
 from cbctcal.cli import main
 
+pytestmark = pytest.mark.slow  # the demo pipeline and an experiment, end to end
+
 PINS = Path(__file__).parent / "pinned"
 REPO = Path(__file__).resolve().parents[1]
 UPDATE = os.environ.get("CBCTCAL_UPDATE_PINS") == "1"

@@ -156,6 +156,7 @@ def _ring_mask(vol, r0, r1):
     return (np.hypot(X, Z) > r0) & (np.hypot(X, Z) < r1)
 
 
+@pytest.mark.slow
 def test_ideal_orbit_acrylic_within_1_percent_and_bbs_within_0_1_voxel(ideal):
     orbit, ph, li, vol, rec = ideal
     j = int(np.argmin(np.abs(vol.axis(1))))  # central axial slice (y = 0)

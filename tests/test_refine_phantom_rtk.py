@@ -15,6 +15,8 @@ from cbctcal.phantom import Pose, load_phantom
 
 from .rtk_render import read_truth, render_rtk_scan
 
+pytestmark = pytest.mark.slow  # RTK-rendered scans (itk-rtk), end to end
+
 DET = Detector(256, 256, 0.8, 0.8)  # the rings' shadows (+-94 px) on a small panel
 POSE = Pose((1.5, -2.0, 3.0), (0.4, 0.0, -0.3))
 N = 12

@@ -14,6 +14,8 @@ from cbctcal.phantom import load_phantom
 from .conftest import rtk_bb_projections
 from .rtk_render import _bb_projections_boxed, pose_about_axis, read_truth, render_rtk_scan, render_settings
 
+pytestmark = pytest.mark.slow  # RTK-rendered scans (itk-rtk)
+
 # A 100 x 50 mm panel at 0.5 mm, moved up so that ring 1's BB 0 (azimuth 0: toward the source at
 # gantry 0) lies on it, isolated; and a 10 x 10 mm one at 0.1 mm around that BB's shadow (80.8 mm up),
 # fine enough for one ray per pixel to integrate its 1.6 mm radius to 0.1 %.

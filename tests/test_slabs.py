@@ -93,6 +93,7 @@ def test_a_failed_slab_run_leaves_no_output_and_no_temporary(scan, tmp_path):
     assert _leftovers(tmp_path, set()) == []
 
 
+@pytest.mark.slow
 def test_dask_local_cluster_with_a_killed_worker_gives_the_same_volume(scan, tmp_path):
     pytest.importorskip("distributed")
     psutil = pytest.importorskip("psutil")
