@@ -8,11 +8,12 @@ DEMO := demo_out
 # the cho24 wire (0.2 mm, at x = z = 14.14 mm) on a fine grid: 0.15 mm voxels
 WIRE_REGION := --size 96 160 96 --voxel 0.15 --center 14.14 0 14.14
 
-.PHONY: demo test fuzz bench sample-data experiment clean help
+.PHONY: demo test test-fast fuzz bench sample-data experiment clean help
 
 help:
 	@echo "make demo         set up, then run the pipeline on the bundled phantom and print the summary"
 	@echo "make test         set up, then run the test suite"
+	@echo "make test-fast    set up, then run the unit tests only (pytest -m 'not slow', under a minute)"
 	@echo "make fuzz         set up, then run the fuzz suite with 20x its cases (FUZZ_SCALE=20) and print the counts"
 	@echo "make bench        set up, then run the benchmarks (bench/bench_*.py)"
 	@echo "make sample-data  regenerate sample_data/ with cbctcal simulate"
@@ -27,6 +28,10 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# the unit tests only (no RTK, no end-to-end runs, no fuzz: the tests marked slow), under a minute
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow"
 
 FUZZ_SCALE ?= 20
 FUZZ_REPORT := $(or $(TMPDIR),/tmp)/cbctcal-fuzz-report.json
