@@ -844,12 +844,16 @@ def export_(flexmap, fmt, matrix_units, allow_filled, output, force, quiet, as_j
 @library_option("--max-gap", "max_gap_deg", default=".calibrate:DEFAULT_MAX_GAP_DEG", show_default=True,
                 type=Finite(0, 360),
                 help="Fail if either flexmap has a gantry arc wider than this (deg) without a measured view.")
+@click.option("--vendor", is_flag=True,
+              help="BASELINE is the vendor's own correction (2 DOF: panel offsets per view): a scan file imported "
+                   "with --varian-xml, --scan-xml or --elekta-frames, or a flexmap (its /nominal); TONIGHT is the "
+                   "cbctcal flexmap calibrated from that scan.")
 @common_options(output=("--table",), required=False, output_help="Also write the per-view drift (raw and smoothed) as CSV.",
                 force_help="Overwrite an existing --table file.", quiet_help="Print nothing; the exit code says it.",
                 json_help="Print the verdict and every check as JSON on stdout.")
 @click.pass_context
 def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, strict, max_filled_fraction, max_gap_deg,
-             table, force, quiet, as_json):
+             table, force, quiet, as_json, vendor=False):
     """Has the machine drifted? Compare tonight's flexmap with a baseline flexmap.
 
     The baseline is interpolated at tonight's gantry angles, tonight's orbit is aligned rigidly
@@ -865,14 +869,20 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
     Example:
       cbctcal compare baseline.h5 tonight.h5 || echo "machine drifted"
       cbctcal compare baseline.h5 tonight.h5 --json --table drift.csv > verdict.json
+      cbctcal compare scan.h5 flexmap.h5 --vendor     # the vendor's own correction against cbctcal's
     """
     from .compare import compare_flexmaps, write_drift_table
     from .io import check_outputs
 
     check_outputs([table], [baseline, tonight], force)
-    c = compare_flexmaps(baseline, tonight, tol_mm=tol_mm, tol_deg=tol_deg, smooth_deg=smooth_deg,
-                         align=not no_align, strict=strict, max_filled_fraction=max_filled_fraction,
-                         max_gap_deg=max_gap_deg)
+    kw = dict(tol_mm=tol_mm, tol_deg=tol_deg, smooth_deg=smooth_deg, align=not no_align, strict=strict,
+              max_filled_fraction=max_filled_fraction, max_gap_deg=max_gap_deg)
+    if vendor:
+        from .vendor.correction import compare_with_vendor
+
+        c = compare_with_vendor(tonight, baseline, **kw)
+    else:
+        c = compare_flexmaps(baseline, tonight, **kw)
     if table is not None:
         write_drift_table(table, c, force=force)
     s = c.summary
@@ -895,6 +905,11 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
         if al.get("applied"):
             click.echo(f"  phantom placement (rigid alignment): {al['rotation_deg']:.3f} deg, translation "
                        + ", ".join(f"{x:.2f}" for x in al["translation_mm"]) + " mm")
+        if vendor:
+            from .vendor.correction import vendor_lines
+
+            for line in vendor_lines(s):
+                click.echo(line)
         click.echo(f"  verdict: {s['verdict'].upper()}" + (f" ({', '.join(s['failed'])})" if s["failed"] else ""))
     ctx.exit(0 if c.passed else 1)
 

@@ -377,3 +377,64 @@ def test_bad_dicom_refused_in_one_line(tmp_path):
                  str(tmp_path / "o.h5")])
         assert r.exit_code == 2 and r.output.startswith("cbctcal: error:") and msg in r.output, r.output
         assert p.name in r.output and len(r.output.strip().splitlines()) == 1
+
+
+def _elekta_scan(tmp_path, n=72, name="xvi"):
+    """An Elekta XVI import with the vendor's U/V centre offsets (panel sag with gantry angle)."""
+    d = tmp_path / name
+    d.mkdir()
+    for k in range(n):
+        _his(d / f"{k + 1:05d}.his", sample_counts(16, 20, seed=k) & 0xFFFF)
+    g = -180.0 + 360.0 * np.arange(n) / n
+    frames = "".join(f"<Frame><Seq>{k + 1}</Seq><GantryAngle>{g[k]:.6f}</GantryAngle><UCentre>"
+                     f"{1.5 + 0.8 * np.sin(np.radians(g[k])):.6f}</UCentre><VCentre>"
+                     f"{-0.4 + 0.6 * np.cos(np.radians(g[k])):.6f}</VCentre></Frame>" for k in range(n))
+    fx = tmp_path / f"{name}_Frames.xml"
+    fx.write_text(f'<?xml version="1.0"?><ProjectionImages><Frames>{frames}</Frames></ProjectionImages>')
+    out = tmp_path / f"{name}.h5"
+    r = run(["import", str(d), "--phantom", "cho24", "--elekta-frames", str(fx), "--i0", "1e5", "-o", str(out), "-q"])
+    assert r.exit_code == 0, r.output
+    return out, d
+
+
+def test_compare_vendor_cli(tmp_path):
+    """`cbctcal compare SCAN.h5 FLEXMAP.h5 --vendor`: the Elekta U/V offsets kept in the scan file
+    against cbctcal's calibration: the table and --json as compare's, exit 0 / 1 / 2 as compare's."""
+    from cbctcal.geometry import FlexModel, perturb_orbit
+
+    from .interop_util import write_test_flexmap
+
+    scan, _ = _elekta_scan(tmp_path)
+    nominal = read_scan_info(scan).nominal
+    assert np.ptp(nominal.rtk_degrees()["proj_offset_x"]) == pytest.approx(1.6, abs=1e-3)  # the vendor's correction
+    write_test_flexmap(tmp_path / "same.h5", nominal, nominal)
+    r = run(["compare", str(scan), str(tmp_path / "same.h5"), "--vendor"])
+    assert r.exit_code == 0, r.output
+    assert "reprojection_shift" in r.output and "detector_u" in r.output and "verdict: PASS" in r.output
+    assert "the vendor's correction: panel offsets" in r.output and "kept in the scan file" in r.output
+    more = FlexModel({}).set("theta", offset=0.0, sin=[0.8]).set("source_u", offset=0.0, cos=[0, 1.5])
+    write_test_flexmap(tmp_path / "more.h5", perturb_orbit(nominal, more, seed=0), nominal)
+    r = run(["compare", str(scan), str(tmp_path / "more.h5"), "--vendor", "--json"])
+    assert r.exit_code == 1, r.output
+    s = json.loads(r.output)
+    assert s["verdict"] == "drift" and s["baseline"]["file"] == str(scan) and s["tonight"]["file"].endswith("more.h5")
+    found = {ch["name"]: ch["value"] for ch in s["checks"]}
+    assert found["theta"] == pytest.approx(0.8, abs=0.02) and found["source_u"] == pytest.approx(1.5, abs=0.05)
+    assert found["detector_u"] < 0.01 and found["detector_v"] < 0.01  # the vendor's 2 DOF: equal
+    assert s["vendor_correction"]["v_range_mm"] == pytest.approx(1.2, abs=1e-3)
+    # the flexmap's own /nominal as the vendor's correction: the same verdict
+    r2 = run(["compare", str(tmp_path / "more.h5"), str(tmp_path / "more.h5"), "--vendor", "--json"])
+    assert r2.exit_code == 1 and json.loads(r2.output)["checks"] == s["checks"]
+    # refused in one line, exit 2: a scan without the vendor's geometry, a flexmap of another scan
+    plain = tmp_path / "plain.h5"
+    d = tmp_path / "xvi"
+    assert run(["import", str(d), "--phantom", "cho24", "--pitch", "0.4", "--sid", "1000", "--sdd", "1536", "--i0",
+                "1e5", "-o", str(plain), "-q"]).exit_code == 0
+    other, _ = _elekta_scan(tmp_path, n=60, name="other")
+    other_nom = read_scan_info(other).nominal
+    write_test_flexmap(tmp_path / "other_fm.h5", other_nom, other_nom)
+    for base, fm, msg in ((plain, tmp_path / "same.h5", "not imported with the vendor's geometry"),
+                          (scan, tmp_path / "other_fm.h5", "not from one scan")):
+        r = CliRunner().invoke(main, ["compare", str(base), str(fm), "--vendor"])
+        assert r.exit_code == 2 and r.output.startswith("cbctcal: error:") and msg in r.output, r.output
+        assert len(r.output.strip().splitlines()) == 1
