@@ -106,6 +106,23 @@ def library_default(spec: str):
     return {f.name: f.default for f in dataclasses.fields(getattr(obj, owner))}[attr]
 
 
+class _LibraryHelp(click.Option):
+    """An option whose help quotes library defaults: ``{name:g}`` in the help, ``help_values`` naming
+    each as :func:`library_default` does, read when the help is shown."""
+
+    def __init__(self, *decls, help_values: dict[str, str], **kw):
+        self.help_values = help_values
+        super().__init__(*decls, **kw)
+
+    def get_help_record(self, ctx):
+        text = self.help
+        self.help = text.format(**{k: library_default(v) for k, v in self.help_values.items()})
+        try:
+            return super().get_help_record(ctx)
+        finally:
+            self.help = text
+
+
 def library_option(*decls, default: str, **kw):
     """``click.option`` with the library's default (:class:`_LibraryDefault`), e.g.
     ``library_option("--max-tilt", default=".detect:DetectSettings.max_tilt", ...)``."""
@@ -402,8 +419,9 @@ def info(file, as_json, quiet):
                    "test the drawing against the data first (chi-square, p-value) and keep it when they agree. "
                    "For home-made or knocked phantoms. See docs/CALIBRATE.md.")
 @click.option("--fabrication-tolerance", type=FiniteOr(("inf",), Finite(0, 1000)), default=None, metavar="MM",
+              cls=_LibraryHelp, help_values={"fab": ".phantom:DEFAULT_FABRICATION_TOLERANCE_MM"},
               help="With --refine-phantom: how far a BB may be from the drawing, one sigma per coordinate, mm "
-                   "(default: the phantom file's fabrication_tolerance_mm, else 0.05; inf: no prior).")
+                   "(default: the phantom file's fabrication_tolerance_mm, else {fab:g}; inf: no prior).")
 @click.option("--known-distance", nargs=3, default=None, metavar="I J MM",
               type=(Finite(0, 100000, integer=True), Finite(0, 100000, integer=True),
                     Finite(0, LENGTH_MAX_MM, lo_open=True)),
@@ -585,8 +603,9 @@ def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_mov
                    "the output: memory of one slab, not the volume (projections filtered once into a temporary "
                    "file, see --scratch).")
 @click.option("--scheduler", default=None, metavar="local:N|tcp://HOST:PORT",
+              cls=_LibraryHelp, help_values={"slab": ".reconstruct:DEFAULT_SLAB"},
               help="Backproject the slabs as Dask tasks: N local worker processes, or a running Dask scheduler "
-                   "(its workers must read --scratch). Needs pip install 'cbctcal[dask]'. Slabs of 32 unless --slab.")
+                   "(its workers must read --scratch). Needs pip install 'cbctcal[dask]'. Slabs of {slab} unless --slab.")
 @click.option("--scratch", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="With --slab/--scheduler: folder for the filtered projections (views x rows x cols float32, "
                    "removed at the end). Default: beside the output.")

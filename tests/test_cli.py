@@ -160,3 +160,21 @@ def test_json_output_leads_with_the_version():
     assert next(iter(d)) == "cbctcal_version" and d["cbctcal_version"] == __version__ and d["moved"] == []
     r = CliRunner().invoke(main, ["phantom", "diff", "cho24", "cho24", "-q"])
     assert r.exit_code == 0 and r.stdout == ""
+
+
+def test_help_and_defaults_follow_the_library(monkeypatch):
+    """Change a library default and the CLI's help and parsed value follow it (it is written once)."""
+    import cbctcal.compare
+    import cbctcal.phantom
+    import cbctcal.reconstruct
+
+    monkeypatch.setattr(cbctcal.compare, "DEFAULT_TOL_MM", 0.375)
+    monkeypatch.setattr(cbctcal.phantom, "DEFAULT_FABRICATION_TOLERANCE_MM", 0.0625)
+    monkeypatch.setattr(cbctcal.reconstruct, "DEFAULT_SLAB", 48)
+    assert _params("compare", ["a.h5", "b.h5"])["tol_mm"] == 0.375
+    r = CliRunner().invoke(main, ["compare", "--help"], terminal_width=200)
+    assert "[default: 0.375]" in r.output
+    r = CliRunner().invoke(main, ["calibrate", "--help"], terminal_width=200)
+    assert "else 0.0625; inf: no prior" in " ".join(r.output.split())
+    r = CliRunner().invoke(main, ["reconstruct", "--help"], terminal_width=200)
+    assert "Slabs of 48 unless --slab" in " ".join(r.output.split())
