@@ -69,8 +69,9 @@ class CompareSummary(Mapping):
     ``checks``: the reprojection shift, the drift of every quantity (:data:`QUANTITIES`) and the
     coverage of each file, as :class:`cbctcal.checks.Check`; ``failed``: the names of the checks
     that decide the verdict and failed. ``baseline`` / ``tonight``: the files compared (when read
-    from files); ``extra``: what a caller adds (e.g. ``vendor_correction``). It is also a read-only
-    mapping of :meth:`to_dict` (``summary["failed"]``) that a caller extends by key.
+    from files); ``extra``: what a caller adds (e.g. ``vendor_correction``). It also reads as the
+    mapping :meth:`to_dict` returns (``summary["failed"]``, ``**summary``), and a caller adds to it
+    by key (``summary["vendor_correction"] = ...``: a field if there is one, else ``extra``).
     """
 
     passed: bool

@@ -11,7 +11,9 @@ import pytest
 from click.testing import CliRunner
 
 from cbctcal.cli import main
-from cbctcal.compare import CompareError, compare_flexmaps, compare_orbits, interpolate_over_gantry, moving_average
+from cbctcal.checks import Check
+from cbctcal.compare import (CompareError, CompareSummary, compare_flexmaps, compare_orbits, interpolate_over_gantry,
+                             moving_average)
 from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit, rotation_from_vector, transform_orbit
 
 from .interop_util import write_test_flexmap
@@ -87,6 +89,17 @@ def test_tilt_drift_fails_on_theta_only():
     assert th["value"] == pytest.approx(0.3, abs=0.03) and not th["passed"]
     assert set(c.summary["failed"]) <= {"theta", "reprojection_shift"}
     assert check(c.summary, "eta")["passed"] and check(c.summary, "source_u")["passed"]
+    # typed: the summary's checks are Check objects; the failed list is the deciding ones that failed
+    s = c.summary
+    assert isinstance(s, CompareSummary) and all(isinstance(x, Check) and x.source == "compare" for x in s.checks)
+    assert s.failed == [x.name for x in s.checks if x.decides_verdict and not x.passed] and "theta" in s.failed
+    assert {x.name: x.decides_verdict for x in s.checks}["source_w"] is False  # along the beam: reported only
+    d = s.to_dict()
+    assert list(d)[:3] == ["passed", "verdict", "failed"] and list(d)[-1] == "checks" and "baseline" not in d
+    assert d["checks"][0] == {**{k: d["checks"][0][k] for k in ("name", "value", "tolerance", "units", "passed")},
+                              "gating": True, "at_gantry_deg": d["checks"][0]["at_gantry_deg"],
+                              "statistic": "max over views of the RMS over FOV points, at the isocentre"}
+    assert json.dumps(d) and dict(s) == d  # JSON-serialisable; the mapping view is to_dict()
 
 
 def test_phantom_placement_is_not_drift():

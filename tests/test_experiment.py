@@ -87,3 +87,24 @@ def test_bad_settings_are_one_line_errors(tmp_path):
     assert r.exit_code == 2 and r.output.strip().startswith("cbctcal: error:") and len(r.output.strip().splitlines()) == 1
     r = CliRunner().invoke(main, ["experiment", "--workdir", str(tmp_path / "nowhere"), *SMALL])
     assert r.exit_code == 2 and "does not exist" in r.output
+
+
+def test_requirements_are_checks():
+    """The experiment's requirements are Check objects; the JSON's checks are their verdicts by name."""
+    from types import SimpleNamespace
+
+    from cbctcal.checks import Check
+    from cbctcal.experiment import ExperimentResult
+
+    fwhm = {"nominal": 1.2, "single-bb": 1.0, "refine": 0.81, "smooth": 0.8, "true": 0.8}
+    contrast = {"nominal": 1.0, "single-bb": 1.5, "refine": 2.0, "smooth": 2.08, "true": 2.0}  # smooth: 4 % over
+    reports = {c: SimpleNamespace(value=lambda name, c=c: fwhm[c] if name == "wire_fwhm_mm" else contrast[c])
+               for c in CASES}
+    res = ExperimentResult(Scenario(), reports, {})
+    checks = res.check_list()
+    assert all(isinstance(c, Check) and c.source == "experiment" for c in checks)
+    assert res.checks() == {c.name: c.passed for c in checks} and len(checks) == 6
+    bad = [c for c in checks if not c.passed]
+    assert [c.name for c in bad] == ["smooth_contrast_within_3pct_of_true"] and not res.passed
+    assert bad[0].value == pytest.approx(4.0) and bad[0].tolerance == 3.0 and bad[0].units == "%"
+    assert res.checks()["refine_fwhm_within_3pct_of_true"] and res.checks()["fwhm_order_true<=smooth<single-bb<nominal"]

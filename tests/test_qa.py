@@ -302,3 +302,30 @@ def test_mtf_not_measured_is_said_when_the_volume_is_narrower_than_the_lsf_patch
     assert abs(m["wire_fwhm_mm"].value / 0.7 - 1) < 0.02
     assert not np.isfinite(m["wire_mtf50_lp_mm"].value)
     assert "not measured" in m["wire_mtf50_lp_mm"].note
+
+
+def test_qa_json_round_trip_through_the_typed_reader(wire_file, tmp_path):
+    """The JSON qa writes names its schema, and read_report gives back the very checks it holds."""
+    from cbctcal.qa import QA_SCHEMA, QA_SCHEMA_VERSION, qa_volume, read_report, write_report
+
+    rep = qa_volume(wire_file, Tolerances(fwhm_max=0.8, contrast_min=1000.0, bb_error_max=0.5))
+    out = tmp_path / "qa.json"
+    write_report(out, rep)
+    d = json.loads(out.read_text())
+    assert (d["schema"], d["schema_version"]) == (QA_SCHEMA, QA_SCHEMA_VERSION) == ("cbctcal-qa", 1)
+    back = read_report(out)
+    assert back.schema_version == 1 and back.input == str(wire_file) and back.passed is False
+    assert [c.to_dict() for c in back.checks] == d["measurements"] == [m.to_dict() for m in rep.measurements]
+    verdict = {c.name: c.passed for c in back.checks}
+    assert verdict["wire_fwhm_mm"] is True and verdict["wire_contrast"] is False
+    assert verdict["bb_error_max_mm"] is False and verdict["wire_cnr"] is None  # asked for, not there; not asked
+    assert len(back.mtf) == len(back.mtf_freq_lp_mm) > 5
+    d.pop("schema"), d.pop("schema_version")  # a file written before the keys: read as version 0
+    out.write_text(json.dumps(d))
+    assert read_report(out).schema_version == 0
+    for bad, msg in (({**d, "schema": "cbctcal-volume"}, "its schema is 'cbctcal-volume'"),
+                     ({**d, "schema": "cbctcal-qa", "schema_version": "1"}, "schema_version '1'"),
+                     ({**d, "measurements": [{"name": "x", "tolerance": {"below": 1}}]}, "tolerance")):
+        out.write_text(json.dumps(bad))
+        with pytest.raises(QAError, match=msg):
+            read_report(out)

@@ -18,6 +18,7 @@ from cbctcal.io import VolumeFile, write_volume
 from cbctcal.phantom import load_phantom
 
 from .interop_util import write_test_flexmap
+from .test_qa import line_volume
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -41,16 +42,14 @@ def inputs(tmp_path_factory):
         if 0 <= i < n and 0 <= j < n and 0 <= k < n:
             data[k, j, i] = 0.4
     write_volume(d / "vol.h5", VolumeFile(data, sp, org, nominal, "test", {}, ph), command="test")
-    qa = {"cbctcal_version": "0.1.0", "date": "2026-01-01T00:00:00+00:00", "input": "vol.h5", "passed": False,
-          "measurements": [
-              {"name": "wire_fwhm", "value": 0.81, "units": "mm", "description": "", "tolerance": {"max": 1.0},
-               "passed": True},
-              {"name": "wire_contrast", "value": 0.2, "units": "1", "description": "", "tolerance": {"min": 0.5},
-               "passed": False},
-              {"name": "bb_rms_error", "value": 0.05, "units": "mm", "description": "", "tolerance": None,
-               "passed": None}],
-          "wire": {"mtf": {"freq_lp_mm": [0.0, 0.2, 0.4, 0.6], "mtf": [1.0, 0.8, 0.4, None]}}}
-    (d / "qa.json").write_text(json.dumps(qa))
+    # the qa file is real `cbctcal qa` output: the BBs of vol.h5 and a wire region (FWHM 0.75 mm, in air);
+    # the FWHM and BB tolerances pass, the contrast's fails, the BB RMS is reported unchecked
+    wd, wg = line_volume(0.75, 0.15, background=0.0, noise=5e-4, n_y=5)
+    write_volume(d / "wire.h5", VolumeFile(wd, np.array(wg.spacing), np.array(wg.origin), nominal, "test", {}, ph),
+                 command="test")
+    r = CliRunner().invoke(main, ["qa", str(d / "wire.h5"), str(d / "vol.h5"), "--fwhm-max", "1.0",
+                                  "--contrast-min", "1000", "--bb-error-max", "3.0", "-o", str(d / "qa.json"), "-q"])
+    assert r.exit_code == 1, r.output  # failed: the contrast
     return d
 
 
@@ -77,9 +76,14 @@ def test_report_html_with_embedded_plots_and_pngs(inputs, tmp_path):
         assert img.ndim == 3 and img.shape[0] > 200 and img.std() > 0.01  # a picture, not a blank
     # nothing fetched from elsewhere: self-contained
     assert "http://" not in text and "https://" not in text and "<script" not in text
-    # the pass/fail table: the failed qa measurement fails the report
-    assert not s["passed"] and "qa:wire_contrast" in s["failed"]
-    assert re.search(r"wire_contrast</td><td>0\.2 1</td><td>&gt;= 0\.5</td><td class='fail'>FAIL", text)
+    # the pass/fail table: qa's verdicts, read from its own JSON: the failed measurement fails the report
+    qa = json.loads((inputs / "qa.json").read_text())
+    assert qa["schema"] == "cbctcal-qa" and qa["failed"] == ["wire_contrast"]
+    assert not s["passed"] and [f for f in s["failed"] if f.startswith("qa:")] == ["qa:wire_contrast"]
+    assert re.search(r"qa</td><td>wire_contrast</td><td>[0-9.]+ 1</td><td>&gt;= 1000</td><td class='fail'>FAIL", text)
+    assert re.search(r"qa</td><td>wire_fwhm_mm</td><td>0\.7[0-9]* mm</td><td>&lt;= 1 mm</td><td class='pass'>PASS", text)
+    assert re.search(r"qa</td><td>bb_error_max_mm</td><td>[0-9.]+ mm</td><td>&lt;= 3 mm</td><td class='pass'>PASS", text)
+    assert re.search(r"qa</td><td>bb_error_rms_mm</td><td>[0-9.]+ mm</td><td></td><td class='info'>not checked", text)
     assert "reprojection_shift" in text and "not checked" in text
     # provenance: every input with its SHA-256
     for f in ("tonight.h5", "baseline.h5", "vol.h5", "qa.json"):
@@ -103,8 +107,14 @@ def test_report_flexmap_only_and_no_clobbering(inputs, tmp_path):
 def test_report_bad_inputs(inputs, tmp_path):
     bad = tmp_path / "qa.json"
     bad.write_text("{not json")
+    real = json.loads((inputs / "qa.json").read_text())
+    other, newer = tmp_path / "other.json", tmp_path / "newer.json"
+    other.write_text(json.dumps({**real, "schema": "cbctcal-flexmap"}))
+    newer.write_text(json.dumps({**real, "schema_version": 2}))
     for args, msg in (([str(tmp_path / "none.h5")], "no such file"),
                       ([str(inputs / "tonight.h5"), "--qa", str(bad)], "not a cbctcal qa JSON file"),
+                      ([str(inputs / "tonight.h5"), "--qa", str(other)], "its schema is 'cbctcal-flexmap', not 'cbctcal-qa'"),
+                      ([str(inputs / "tonight.h5"), "--qa", str(newer)], "schema_version 2; this cbctcal reads up to 1"),
                       ([str(inputs / "tonight.h5"), "--volume", str(inputs / "tonight.h5")], "cbctcal-flexmap file")):
         r = CliRunner().invoke(main, ["report", *args, "-o", str(tmp_path / "x.html")])
         assert r.exit_code == 2 and msg in r.output, (args, r.output)
