@@ -19,7 +19,8 @@ import numpy as np
 from cbctcal import qa
 from cbctcal.geometry import Detector, circular_orbit
 from cbctcal.phantom import load_phantom
-from cbctcal.reconstruct import Volume, fdk_arrays
+from cbctcal.grid import Volume
+from cbctcal.reconstruct import fdk_arrays
 from cbctcal.simulate import SimulationSettings, render_chunks
 
 

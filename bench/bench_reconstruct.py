@@ -29,7 +29,8 @@ import numpy as np
 
 from cbctcal.geometry import Detector, FlexModel, circular_orbit
 from cbctcal.phantom import load_phantom
-from cbctcal.reconstruct import Volume, _backproject, reconstruct_scan
+from cbctcal.grid import Volume
+from cbctcal.reconstruct import _backproject, reconstruct_scan
 from cbctcal.simulate import SimulationSettings, simulate_scan
 from cbctcal.io import iter_projections
 

@@ -78,7 +78,8 @@ def test_rtk_xml_read_back_by_itk_rtk_equal_matrices(tmp_path, rtk, itk_mod, orb
 def test_rtk_fdk_with_exported_geometry_is_as_sharp_as_ours(tmp_path, rtk, itk_mod):
     """A wire scanned on a C-arm-like flexing orbit: RTK's FDK with the exported geometry resolves it
     like our FDK with the same geometry, and far better than RTK with the nominal geometry."""
-    from cbctcal.reconstruct import Volume, fdk_arrays
+    from cbctcal.grid import Volume
+    from cbctcal.reconstruct import fdk_arrays
     from cbctcal.simulate import line_integrals
 
     det = Detector(256, 96, 0.8, 0.8)

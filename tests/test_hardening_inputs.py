@@ -20,7 +20,8 @@ from cbctcal.cli import main
 from cbctcal.geometry import Detector, FlexModel, GeometryError, circular_orbit
 from cbctcal.io import FormatError, read_bbs, read_flexmap, read_scan_info, read_volume
 from cbctcal.phantom import PHANTOM_DIR, PhantomError, load_phantom, phantom_from_dict
-from cbctcal.reconstruct import FDK, ReconstructionError, Volume
+from cbctcal.grid import Volume
+from cbctcal.reconstruct import FDK, ReconstructionError
 from cbctcal.simulate import SimulationError, SimulationSettings
 from cbctcal.validate import Finite, FiniteOr
 

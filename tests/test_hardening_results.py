@@ -23,7 +23,7 @@ from cbctcal.io import check_same_scan, read_flexmap, read_scan_info, write_bbs
 from cbctcal.phantom import load_phantom
 from cbctcal.qa import (FWHM_PER_SIGMA, Tolerances, evaluate, fit_gaussian_2d, measure_bbs, measure_wire,
                         world_wire)
-from cbctcal.reconstruct import Volume
+from cbctcal.grid import Volume
 
 from .interop_util import write_test_flexmap
 from .test_qa import bb_volume, line_volume

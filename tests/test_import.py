@@ -441,7 +441,8 @@ def test_imported_scan_runs_detect_calibrate_reconstruct(tmp_path):
     from cbctcal.calibrate import calibrate_file
     from cbctcal.detect import detect_scan
     from cbctcal.io import write_bbs
-    from cbctcal.reconstruct import Volume, reconstruct_to_file
+    from cbctcal.grid import Volume
+    from cbctcal.reconstruct import reconstruct_to_file
     from cbctcal.simulate import SimulationSettings, simulate_scan
 
     det = Detector(160, 160, 1.6, 1.6)

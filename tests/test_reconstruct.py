@@ -16,8 +16,9 @@ from cbctcal.cli import main
 from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit
 from cbctcal.io import read_volume
 from cbctcal.phantom import load_phantom
+from cbctcal.grid import Volume
 from cbctcal.reconstruct import (
-    ReconstructionError, Volume, _backproject, backproject_reference, check_geometry_matches, fdk_arrays,
+    ReconstructionError, _backproject, backproject_reference, check_geometry_matches, fdk_arrays,
     parker_weight, redundancy_weights,
 )
 from cbctcal.simulate import SimulationSettings, line_integrals, simulate_scan

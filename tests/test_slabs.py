@@ -16,7 +16,8 @@ from cbctcal.cli import main
 from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit
 from cbctcal.io import read_volume
 from cbctcal.phantom import load_phantom
-from cbctcal.reconstruct import ReconstructionError, Volume, reconstruct_to_file, rows_needed, slab_volume
+from cbctcal.grid import Volume
+from cbctcal.reconstruct import ReconstructionError, reconstruct_to_file, rows_needed, slab_volume
 from cbctcal.simulate import SimulationSettings, simulate_scan
 
 DET = Detector(64, 48, 3.2, 3.2)
