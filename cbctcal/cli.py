@@ -691,20 +691,20 @@ def _load_flex(spec: str):
 @click.argument("files", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--phantom", required=True, help="The phantom scanned: a name (file in phantoms/) or a .json path.")
 @phantom_pose_options
-@click.option("--format", "fmt", type=click.Choice(["auto", "tiff", "raw", "his", "hnd", "hnc", "xim", "dicom"]),
-              default="auto", show_default=True,
-              help="Input format; auto: by extension (.tif/.tiff, .his, .hnd, .hnc, .xim, .dcm), else by content "
+@library_option("--format", "fmt", type=click.Choice(["auto", "tiff", "raw", "his", "hnd", "hnc", "xim", "dicom"]),
+                default=".importers:import_scan(fmt)", show_default=True,
+                help="Input format; auto: by extension (.tif/.tiff, .his, .hnd, .hnc, .xim, .dcm), else by content "
                    "(TIFF, HIS, XIM and DICOM magic numbers), else raw. DICOM needs pydicom (cbctcal[dicom]).")
 @click.option("--raw-shape", nargs=2, type=Finite(1, 1 << 20, integer=True), default=None, metavar="ROWS COLS",
               help="Raw files: frame size (rows x columns).")
-@click.option("--raw-dtype", type=click.Choice(["uint8", "uint16", "int16", "uint32", "int32", "float32", "float64"]),
-              default="uint16", show_default=True, help="Raw files: pixel type.")
-@click.option("--raw-endian", type=click.Choice(["little", "big"]), default="little", show_default=True,
-              help="Raw files: byte order.")
-@click.option("--raw-header", type=Finite(0, 1 << 62, integer=True), default=0, show_default=True,
-              help="Raw files: bytes to skip at the start of each file.")
-@click.option("--raw-frame-header", type=Finite(0, 1 << 62, integer=True), default=0, show_default=True,
-              help="Raw files: bytes to skip before every frame (a per-frame header).")
+@library_option("--raw-dtype", type=click.Choice(["uint8", "uint16", "int16", "uint32", "int32", "float32", "float64"]),
+                default=".importers:RawSpec.dtype", show_default=True, help="Raw files: pixel type.")
+@library_option("--raw-endian", type=click.Choice(["little", "big"]), default=".importers:RawSpec.endian",
+                show_default=True, help="Raw files: byte order.")
+@library_option("--raw-header", type=Finite(0, 1 << 62, integer=True), default=".importers:RawSpec.header",
+                show_default=True, help="Raw files: bytes to skip at the start of each file.")
+@library_option("--raw-frame-header", type=Finite(0, 1 << 62, integer=True), default=".importers:RawSpec.frame_header",
+                show_default=True, help="Raw files: bytes to skip before every frame (a per-frame header).")
 @click.option("--kind", type=click.Choice(["intensity", "line-integral"]), default="intensity", show_default=True,
               help="What the files hold: detector counts, or line integrals -ln(I/I0).")
 @click.option("--i0", type=Finite(0, I0_MAX, lo_open=True), default=None,
@@ -812,8 +812,8 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
 @click.option("--format", "fmt", type=click.Choice(["rtk", "astra", "tigre", "matrices", "csv"]), required=True,
               help="rtk: RTK geometry XML v3; astra: cone_vec vectors (.npy + .txt); tigre: per-angle arrays (.npz); "
                    "matrices: 3x4 per view (.npy + .txt); csv: the 9 parameters and physical quantities per view.")
-@click.option("--matrix-units", type=click.Choice(["px", "mm"]), default="px", show_default=True,
-              help="matrices: to pixel indices (as in cbctcal files) or to detector mm (RTK's GetMatrix).")
+@library_option("--matrix-units", type=click.Choice(["px", "mm"]), default=".export:export(matrix_units)",
+                show_default=True, help="matrices: to pixel indices (as in cbctcal files) or to detector mm (RTK's GetMatrix).")
 @click.option("--allow-filled", is_flag=True,
               help="Export a flexmap with views filled from their neighbours (estimates, not measurements); "
                    "CSV, matrices and ASTRA text, the RTK comment and TIGRE's meta then name them.")
