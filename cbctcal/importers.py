@@ -776,7 +776,7 @@ class GeometrySpec:
             table, notes = vg.obi_geometry(self.vendor_xml, [s.angle_deg for s in stack.sources])
         elif self.vendor == "varian-probeam":
             table, notes = vg.probeam_geometry(self.vendor_xml, [s.meta.get("properties", {}) for s in stack.sources],
-                                               files)
+                                               files, n_files=len(stack.sources) + len(stack.skipped))
         else:
             table, notes = vg.elekta_geometry(self.vendor_xml)
             if len(table["gantry"]) != n_views:

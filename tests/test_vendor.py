@@ -438,3 +438,43 @@ def test_compare_vendor_cli(tmp_path):
         r = CliRunner().invoke(main, ["compare", str(base), str(fm), "--vendor"])
         assert r.exit_code == 2 and r.output.startswith("cbctcal: error:") and msg in r.output, r.output
         assert len(r.output.strip().splitlines()) == 1
+
+
+def test_bad_scans_refused_naming_the_file(tmp_path):
+    """Issue 12 item 4 for the machines' geometry files: a Scan.xml whose scan (arc, velocity,
+    frame rate) makes another number of frames than the .xim files hold, and .xim or Elekta
+    angles that step back against the scan's direction: one line, exit 2, the file named."""
+    d = tmp_path / "Acquisitions"
+    d.mkdir()
+    for k in range(5):
+        props = {"KVSourceRtn": 30.0 - 1.5 * k if k != 3 else 40.0, "KVDetectorLat": -16.0, "KVDetectorLng": 0.0}
+        write_xim(d / f"Proj_{k:05d}.xim", sample_counts(16, 20, seed=k) % (1 << 20), properties=props)
+    xml = tmp_path / "Scan.xml"
+    base = ["import", str(d), "--phantom", "cho24", "--scan-xml", str(xml), "--i0", "1e6", "-o", str(tmp_path / "o.h5")]
+
+    def refused(msg, *names):
+        r = run(base)
+        assert r.exit_code == 2 and r.output.startswith("cbctcal: error:") and msg in r.output, r.output
+        assert len(r.output.strip().splitlines()) == 1 and all(n in r.output for n in names), r.output
+        assert not (tmp_path / "o.h5").exists()
+
+    scan = SCAN_XML.replace("<Fan>", "<StartAngle>{a}</StartAngle><StopAngle>{b}</StopAngle><Velocity>6</Velocity>"
+                                     "<FrameRate>{r}</FrameRate><Fan>")
+    xml.write_text(scan.format(a=180, b=-180, r=1))  # 60 frames
+    refused("its scan makes about 60 frames", "Scan.xml", "the input has 5 .xim frames")
+    xml.write_text(scan.format(a=0, b=6, r=5))  # 5 frames, as many as the files: on to the angles
+    refused("goes back at frame 3", "Proj_00003.xim")
+    write_xim(d / "Proj_00003.xim", sample_counts(16, 20, seed=3) % (1 << 20),
+              properties={"KVSourceRtn": 25.5, "KVDetectorLat": -16.0, "KVDetectorLng": 0.0})
+    assert run(base[:-2] + ["-o", str(tmp_path / "ok.h5"), "-q"]).exit_code == 0
+    # Elekta: a _Frames.xml angle stepping back names the frame's file
+    h = tmp_path / "his"
+    h.mkdir()
+    for k in range(4):
+        _his(h / f"{k + 1:05d}.his", sample_counts(16, 20, seed=k) & 0xFFFF)
+    fx = tmp_path / "_Frames.xml"
+    fx.write_text(FRAMES_XML.replace("-173.0", "-170.0"))
+    r = run(["import", str(h), "--phantom", "cho24", "--elekta-frames", str(fx), "--i0", "1e5", "-o",
+             str(tmp_path / "e.h5")])
+    assert r.exit_code == 2 and "goes back at frame 2" in r.output and "00003.his" in r.output, r.output
+    assert len(r.output.strip().splitlines()) == 1
