@@ -251,7 +251,7 @@ def section_e2e():
             print(" ".join([f"{'ref max':<10}"] + [f"{r.accuracy[c]['max']:>8.4g}" for c in COLS[:-1]]))
             miss = [c for c, lim in TARGETS.items() if not r.accuracy[c]["rms"] <= lim]
             print(f"{'':<10} refine vs targets (RMS): {'all met' if not miss else 'missed ' + ', '.join(miss)} -> "
-                  f"{check(f'e2e targets ({preset})', not miss)}; flags {r.headline()['flag_counts']}, "
+                  f"{check(f'e2e targets ({preset})', not miss)}; flags {r.headline().flag_counts}, "
                   f"starts {r.details['refine_starts']}, median chi2/dof {np.median(r.fits.chi2 / r.fits.dof):.2f}")
             rp = r.accuracy["recovered_pose"]
             print(f"{'':<10} recovered phantom offset {np.round(rp['offset_mm'], 3).tolist()} mm (simulated "

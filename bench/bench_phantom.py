@@ -151,7 +151,7 @@ def main():
                 bb = None
                 if r.phantom_measured is not None:
                     al = r.accuracy["alignment"]
-                    bb = phantom_accuracy(r.phantom_measured["points"], true_world, al["matrix"], al["translation_mm"])
+                    bb = phantom_accuracy(r.phantom_measured.points, true_world, al["matrix"], al["translation_mm"])
                 res[name] = (r, bb, dt)
                 print(row(name, r, dt, bb))
             ref = res["perfect"][0].accuracy
@@ -258,7 +258,7 @@ def drawing_section(cache: Path, drawing, n: int):
 
             def bb_err(r):
                 al = r.accuracy["alignment"]
-                return phantom_accuracy(r.phantom_measured["points"], true_world, al["matrix"],
+                return phantom_accuracy(r.phantom_measured.points, true_world, al["matrix"],
                                         al["translation_mm"])["orbit_frame"]["rms"]
 
             rp = lambda r: r.accuracy["reprojection_px"]["rms"]  # noqa: E731

@@ -11,7 +11,7 @@ isocentre in that frame and the phantom's pose relative to them.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -29,6 +29,83 @@ METHODS = ("refine", "cho", "dlt", "smooth", "single-bb")
 DEFAULT_MAX_FILLED_FRACTION = 0.05
 #: ... or a gantry arc wider than this (deg) without a measured view, was filled.
 DEFAULT_MAX_GAP_DEG = 10.0
+
+
+@dataclass
+class MeasuredPhantom:
+    """The BBs measured by ``calibrate --refine-phantom`` (:func:`cbctcal.calib.bundle.bundle_adjust`):
+    ``CalibrationResult.phantom_measured``, stored in a flexmap's ``/phantom_measured``
+    (docs/FORMAT.md) and read by ``cbctcal phantom measure`` (:func:`cbctcal.phantom_measure.measurement`).
+
+    points : (M, 3) measured BB centres, calibration frame (the input phantom as placed), mm.
+    cov : (M, 3, 3) covariance of each BB, mm^2.
+    cov_full : (3M, 3M) joint covariance of all BB coordinates (x, y, z of BB 0, then BB 1, ...),
+        mm^2; None in flexmaps written before it was kept.
+    std : (M, 3) one-sigma per coordinate, mm.
+    nominal_points : (M, 3) the input phantom's BB centres, same frame, mm.
+    gauge : how the gauge was fixed (text).
+    report : excluded observations per BB as view runs, ``bbs_not_fitting``, ``bbs_moved``,
+        ``views_not_fitting`` (JSON-serialisable).
+    labels : (M, 2) (ring, index) of each BB.
+    residual_px : (N, M) 2-D reprojection residual of every observation, px (NaN where not observed).
+    excluded : (N, M) bool, observations that did not fit and were excluded.
+    """
+
+    points: np.ndarray
+    cov: np.ndarray
+    cov_full: np.ndarray | None
+    std: np.ndarray
+    nominal_points: np.ndarray
+    gauge: str
+    report: dict
+    labels: np.ndarray
+    residual_px: np.ndarray
+    excluded: np.ndarray
+
+    def to_dict(self) -> dict:
+        """The fields by name (arrays as they are, not copied)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass
+class Headline:
+    """What ``cbctcal calibrate`` reports of a calibration (:meth:`CalibrationResult.headline`;
+    ``--json`` prints :meth:`to_dict`). Residuals over the good views, px; distances mm."""
+
+    method: str
+    views: int
+    views_good: int
+    views_flagged: int
+    complete: bool
+    views_filled: int
+    filled_views: str
+    largest_gap_deg: float
+    residual_rms_px: float
+    residual_max_px: float
+    mean_sid_mm: float
+    mean_sdd_mm: float
+    isocentre_mm: list
+    rotation_axis_direction: list
+    #: method-specific details the method reported (``order``, ``steps_at_views``,
+    #: ``deviating_views``, ``bb``, ``refine_starts``), by name
+    method_details: dict = field(default_factory=dict)
+    flag_counts: dict = field(default_factory=dict)
+    subpixel_bias: dict | None = None
+    phantom_refinement: dict | None = None
+    vs_truth: dict | None = None
+    phantom_bbs_vs_truth_rms_mm: dict | None = None
+
+    def to_dict(self) -> dict:
+        """The headline as JSON-serialisable data: the method details in place of ``method_details``,
+        the optional parts only when present."""
+        names = [f.name for f in fields(self)]
+        out = {k: getattr(self, k) for k in names[:names.index("method_details")]}
+        out.update(self.method_details)
+        out["flag_counts"] = self.flag_counts
+        for k in ("subpixel_bias", "phantom_refinement", "vs_truth", "phantom_bbs_vs_truth_rms_mm"):
+            if getattr(self, k) is not None:
+                out[k] = getattr(self, k)
+        return out
 
 
 @dataclass
@@ -51,7 +128,7 @@ class CalibrationResult:
     per_view: dict
     accuracy: dict | None = None
     details: dict = field(default_factory=dict)
-    phantom_measured: dict | None = None
+    phantom_measured: MeasuredPhantom | None = None
 
     def coverage(self, max_filled_fraction: float = DEFAULT_MAX_FILLED_FRACTION,
                  max_gap_deg: float = DEFAULT_MAX_GAP_DEG) -> dict:
@@ -68,46 +145,44 @@ class CalibrationResult:
         """False when too many views, or too wide an arc, were filled from neighbours (:meth:`coverage`)."""
         return bool(self.coverage()["complete"])
 
-    def headline(self) -> dict:
+    def headline(self) -> Headline:
+        """The summary ``cbctcal calibrate`` prints (:class:`Headline`)."""
         f = self.fits
         good = (f.flags & BAD_FLAGS) == 0
         cov = self.coverage()
-        out = {"method": self.method, "views": int(len(self.orbit)), "views_good": int(good.sum()),
-               "views_flagged": int((~good).sum()), "complete": cov["complete"],
-               "views_filled": cov["views_filled"], "filled_views": view_ranges(cov["filled_views"]),
-               "largest_gap_deg": cov["largest_gap_deg"],
-               "residual_rms_px": float(np.sqrt(np.nanmean(f.rms_px[good] ** 2))) if good.any() else float("nan"),
-               "residual_max_px": float(np.nanmax(f.max_px[good])) if good.any() else float("nan"),
-               "mean_sid_mm": self.summary["mean_sid_mm"], "mean_sdd_mm": self.summary["mean_sdd_mm"],
-               "isocentre_mm": self.summary["isocentre_mm"],
-               "rotation_axis_direction": self.summary["rotation_axis_direction"]}
-        for k in ("order", "steps_at_views", "deviating_views", "bb", "refine_starts"):
-            if k in self.details:
-                out[k] = self.details[k]
         counts = {}
         for b in f.flags:
             for w in flag_words(int(b)):
                 counts[w] = counts.get(w, 0) + 1
-        out["flag_counts"] = counts
+        sub = prf = vs = bbs = None
         if "subpixel_bias" in self.details:
             d = self.details["subpixel_bias"]
-            out["subpixel_bias"] = {k: d[k] for k in ("applied", "correction_rms_px", "sigma_median_before_px",
-                                                      "sigma_median_after_px") if k in d}
+            sub = {k: d[k] for k in ("applied", "correction_rms_px", "sigma_median_before_px",
+                                     "sigma_median_after_px") if k in d}
         if "phantom_refinement" in self.details:
             d = self.details["phantom_refinement"]
-            out["phantom_refinement"] = {k: d[k] for k in ("decision", "why", "fabrication_tolerance_mm", "gauge",
-                                                            "bb_shift_rms_mm", "bb_std_median_mm",
-                                                            "excluded_observations", "bbs_not_fitting",
-                                                            "views_not_fitting", "bbs_unseen", "warnings")
-                                         if k in d}
+            prf = {k: d[k] for k in ("decision", "why", "fabrication_tolerance_mm", "gauge", "bb_shift_rms_mm",
+                                     "bb_std_median_mm", "excluded_observations", "bbs_not_fitting",
+                                     "views_not_fitting", "bbs_unseen", "warnings") if k in d}
             if "drawing_test" in d:
-                out["phantom_refinement"]["drawing_test"] = {k: d["drawing_test"][k] for k in ("chi2", "dof", "p_value")}
+                prf["drawing_test"] = {k: d["drawing_test"][k] for k in ("chi2", "dof", "p_value")}
         if self.accuracy is not None:
             a = self.accuracy
-            out["vs_truth"] = {k: v["rms"] for k, v in a.items() if isinstance(v, dict) and "rms" in v}
+            vs = {k: v["rms"] for k, v in a.items() if isinstance(v, dict) and "rms" in v}
             if "phantom_bbs" in a:
-                out["phantom_bbs_vs_truth_rms_mm"] = {k: v["rms"] for k, v in a["phantom_bbs"].items()}
-        return out
+                bbs = {k: v["rms"] for k, v in a["phantom_bbs"].items()}
+        return Headline(
+            method=self.method, views=int(len(self.orbit)), views_good=int(good.sum()),
+            views_flagged=int((~good).sum()), complete=cov["complete"], views_filled=cov["views_filled"],
+            filled_views=view_ranges(cov["filled_views"]), largest_gap_deg=cov["largest_gap_deg"],
+            residual_rms_px=float(np.sqrt(np.nanmean(f.rms_px[good] ** 2))) if good.any() else float("nan"),
+            residual_max_px=float(np.nanmax(f.max_px[good])) if good.any() else float("nan"),
+            mean_sid_mm=self.summary["mean_sid_mm"], mean_sdd_mm=self.summary["mean_sdd_mm"],
+            isocentre_mm=self.summary["isocentre_mm"], rotation_axis_direction=self.summary["rotation_axis_direction"],
+            method_details={k: self.details[k] for k in ("order", "steps_at_views", "deviating_views", "bb",
+                                                         "refine_starts") if k in self.details},
+            flag_counts=counts, subpixel_bias=sub, phantom_refinement=prf, vs_truth=vs,
+            phantom_bbs_vs_truth_rms_mm=bbs)
 
 
 def per_view_start(obs: Observations) -> str:
@@ -339,46 +414,72 @@ def view_ranges(views) -> str:
     return ", ".join(out)
 
 
-def calibrate(*args, **kwargs) -> CalibrationResult:
-    """Calibrate every view: see :func:`_calibrate` (run with numpy's BLAS on one thread)."""
-    from .calib.common import single_threaded_blas
-
-    with single_threaded_blas():
-        return _calibrate(*args, **kwargs)
-
-
-def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refine", view_ok=None,
+def calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refine", view_ok=None,
               phantom=None, truth_orbit: Orbit | None = None, bb: int | None = None, robust: bool = True,
               max_rms_px: float = 1.0, max_chi2_dof: float = 25.0, min_per_ring: int | None = None,
               smooth_options: dict | None = None, progress=None, refine_phantom: bool | str = False,
               known_distance=None, subpixel_bias: bool = True,
               fabrication_tolerance: float | None = None) -> CalibrationResult:
-    """Calibrate every view.
+    """Calibrate every view (with numpy's BLAS on one thread: :func:`cbctcal.calib.common.single_threaded_blas`).
+
+    The methods are described, with their derivations and sources (Cho et al., Med. Phys. 32:968,
+    2005, for the closed form), in docs/CALIBRATE.md.
 
     Parameters
     ----------
-    uv : (N, M, 2) measured BB centres, px (NaN where missing); sigma : (N, M) px or None (0.1 px).
-    labels : (M, 2) (ring, index); points : (M, 3) BB centres in the calibration frame, mm.
+    uv : (N, M, 2) measured BB centres, px (NaN where missing).
+    sigma : (N, M) one-sigma per coordinate, px, or None (0.1 px).
+    labels : (M, 2) (ring, index) of each BB.
+    points : (M, 3) BB centres in the calibration frame, mm.
     nominal : the nominal orbit (its detector gives the pixel pitch).
     method : one of :data:`METHODS`.
+    view_ok : (N,) bool, views detect found usable, or None (all).
+    phantom : the :class:`cbctcal.phantom.Phantom` of ``points`` (its pose for the orbit summary,
+        its fabrication tolerance for ``refine_phantom``), or None.
     truth_orbit : if given, the result carries :func:`cbctcal.calib.orbit.accuracy` against it.
     bb : the BB index for ``single-bb`` (default: the one nearest the isocentre).
+    robust : down-weight outlying BBs (robust loss) in the per-view and joint fits.
+    max_rms_px, max_chi2_dof : a view whose residual RMS or reduced chi2 exceeds these is flagged.
     min_per_ring : BBs a view needs in each ring (two-ring phantoms; default from the layout,
         :func:`cbctcal.calib.common.view_rule`).
-    max_rms_px, max_chi2_dof : a view whose residual RMS or reduced chi2 exceeds these is flagged.
+    smooth_options : keywords of :func:`cbctcal.calib.smooth.smooth_orbit` (``smooth`` only).
+    progress : ``progress(n)`` called as views are done, or None.
     refine_phantom : (refine, smooth) also estimate the BB positions jointly with every view
         (:func:`cbctcal.calib.bundle.bundle_adjust`), the gauge fixed by the nominal phantom's
         centroid and orientation and one known distance: the ring separation, or
-        ``known_distance = (i, j, mm)``, and the drawing as a prior of the phantom's fabrication
+        ``known_distance``, and the drawing as a prior of the phantom's fabrication
         tolerance. The result's ``phantom_measured`` holds the BBs. ``"auto"``: first test the
         drawing against the data (:func:`cbctcal.calib.bundle.drawing_test`) and keep it (plain
         refine) when they are consistent; ``details.phantom_refinement`` says which and why.
-    fabrication_tolerance : the prior's standard deviation per BB coordinate, mm (default: the
-        phantom file's ``fabrication_tolerance_mm``, else 0.05; ``inf``: no prior).
+    known_distance : ``(i, j, mm)``, the distance between BBs i and j that sets the scale of
+        ``refine_phantom``, or None.
     subpixel_bias : (refine, smooth) measure the detected centres' sub-pixel phase bias from the
         fit's residuals, remove it and refit (:mod:`cbctcal.calib.phase`); ``details.subpixel_bias``
         reports it. Nothing changes where the data show no significant bias.
+    fabrication_tolerance : the prior's standard deviation per BB coordinate, mm (default: the
+        phantom file's ``fabrication_tolerance_mm``, else 0.05; ``inf``: no prior).
+
+    Returns
+    -------
+    CalibrationResult
+        The calibrated orbit (every view; flagged views filled from neighbours), the per-view fits,
+        the orbit summary, the accuracy against ``truth_orbit`` and the measured phantom.
     """
+    from .calib.common import single_threaded_blas
+
+    with single_threaded_blas():
+        return _calibrate(uv, sigma, labels, points, nominal, method=method, view_ok=view_ok, phantom=phantom,
+                          truth_orbit=truth_orbit, bb=bb, robust=robust, max_rms_px=max_rms_px,
+                          max_chi2_dof=max_chi2_dof, min_per_ring=min_per_ring, smooth_options=smooth_options,
+                          progress=progress, refine_phantom=refine_phantom, known_distance=known_distance,
+                          subpixel_bias=subpixel_bias, fabrication_tolerance=fabrication_tolerance)
+
+
+def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str, view_ok, phantom,
+               truth_orbit: Orbit | None, bb: int | None, robust: bool, max_rms_px: float, max_chi2_dof: float,
+               min_per_ring: int | None, smooth_options: dict | None, progress, refine_phantom: bool | str,
+               known_distance, subpixel_bias: bool, fabrication_tolerance: float | None) -> CalibrationResult:
+    """:func:`calibrate`'s work (on however many BLAS threads the caller left)."""
     from .calib.orbit import accuracy, orbit_summary
 
     if method not in METHODS:
@@ -488,7 +589,8 @@ DRAWING_TEST_ALPHA = 0.01
 
 def _refine_phantom(obs: Observations, fits: ViewFits, known_distance, robust: bool, details: dict,
                     subpixel_bias: bool = True, tolerance_mm: float | None = DEFAULT_FABRICATION_TOLERANCE_MM,
-                    *, auto: bool = False, alpha: float = DRAWING_TEST_ALPHA) -> tuple[Observations, dict | None]:
+                    *, auto: bool = False,
+                    alpha: float = DRAWING_TEST_ALPHA) -> tuple[Observations, MeasuredPhantom | None]:
     """Joint bundle adjustment after the per-view fits, the drawing a prior of ``tolerance_mm`` (and
     the phase-bias self-calibration on the joint fit's residuals, each correction followed by a new
     joint fit with the same gauge); updates ``fits`` in place. Returns the observations later steps
@@ -554,9 +656,9 @@ def _refine_phantom(obs: Observations, fits: ViewFits, known_distance, robust: b
     details["phantom_refinement"] = {**rep, **b.report, "optimiser": b.info,
                                      "bb_std_median_mm": float(np.nanmedian(b.points_std)),
                                      "bb_shift_rms_mm": float(np.sqrt(np.mean(np.sum((b.points - nominal_points) ** 2, 1))))}
-    return obs, {"points": b.points, "cov": b.points_cov, "cov_full": b.points_cov_full, "std": b.points_std, "nominal_points": nominal_points,
-            "gauge": b.gauge.describe(), "report": b.report, "labels": obs.labels.copy(),
-            "residual_px": b.residual_px, "excluded": b.excluded}
+    return obs, MeasuredPhantom(points=b.points, cov=b.points_cov, cov_full=b.points_cov_full, std=b.points_std,
+                                nominal_points=nominal_points, gauge=b.gauge.describe(), report=b.report,
+                                labels=obs.labels.copy(), residual_px=b.residual_px, excluded=b.excluded)
 
 
 def calibrate_detections(bbfile, method: str = "refine", phantom=None, **kw) -> CalibrationResult:
@@ -581,7 +683,7 @@ def calibrate_detections(bbfile, method: str = "refine", phantom=None, **kw) -> 
         res.accuracy["recovered_pose"].pop("true_offset_mm", None)
     if (res.accuracy is not None and res.phantom_measured is not None and bbfile.phantom is not None
             and _is_true_phantom(bbfile)):
-        res.accuracy["phantom_bbs"] = phantom_accuracy(res.phantom_measured["points"], bbfile.phantom.world_bbs(),
+        res.accuracy["phantom_bbs"] = phantom_accuracy(res.phantom_measured.points, bbfile.phantom.world_bbs(),
                                                        res.accuracy["alignment"].get("matrix"),
                                                        res.accuracy["alignment"]["translation_mm"])
     return res
@@ -641,12 +743,12 @@ def calibrate_file(bbs_path, output, *, method: str = "refine", force: bool = Fa
     res.details["coverage"] = coverage(res.nominal, (res.fits.flags & FLAG_FILLED) == 0,
                                        max_filled_fraction=max_filled_fraction, max_gap_deg=max_gap_deg)
     units = {k: ("px" if k.startswith("piercing") else "mm") for k in res.per_view}
-    fm = FlexmapFile(res.orbit, res.nominal, method, res.fits.std, res.fits.corr, res.fits.rms_px,
-                     res.fits.max_px, res.fits.chi2, res.fits.n_bbs, res.fits.flags, FLAG_NAMES, res.summary,
-                     res.per_view, units, res.accuracy, res.details, kw.get("phantom") or bf.phantom, bf.truth,
-                     str(bbs_path))
-    if res.phantom_measured is not None:
-        fm.measured_phantom = res.phantom_measured
+    fm = FlexmapFile(orbit=res.orbit, nominal=res.nominal, method=method, std=res.fits.std, corr=res.fits.corr,
+                     rms_px=res.fits.rms_px, max_px=res.fits.max_px, chi2=res.fits.chi2, n_bbs=res.fits.n_bbs,
+                     flags=res.fits.flags, flag_names=FLAG_NAMES, summary=res.summary, per_view=res.per_view,
+                     per_view_units=units, accuracy=res.accuracy, details=res.details,
+                     phantom=kw.get("phantom") or bf.phantom, truth=bf.truth, bbs_file=str(bbs_path),
+                     measured_phantom=res.phantom_measured)
     write_flexmap(output, fm, force=force, command=command)
-    head = {"input": str(bbs_path), "output": str(output), **res.headline()}
+    head = {"input": str(bbs_path), "output": str(output), **res.headline().to_dict()}
     return res, head

@@ -35,6 +35,7 @@ from .geometry import ANGLE_PARAMS, PARAM_NAMES, Detector, Orbit
 from .phantom import Phantom, phantom_from_json
 
 if TYPE_CHECKING:
+    from .calibrate import MeasuredPhantom
     from .detect import BBDetections
 
 SCAN_SCHEMA = "cbctcal-scan"
@@ -1084,9 +1085,9 @@ def read_bbs(path: str | Path) -> BBFile:
 FLEXMAP_SCHEMA = "cbctcal-flexmap"
 
 
-@dataclass
+@dataclass(kw_only=True)
 class FlexmapFile:
-    """A calibration result: the calibrated orbit and how well each view is known.
+    """A calibration result: the calibrated orbit and how well each view is known (built with keywords).
 
     orbit : calibrated orbit (/geometry, readable by :func:`read_orbit` like any orbit).
     nominal : the nominal orbit it was calibrated against (/nominal).
@@ -1117,10 +1118,9 @@ class FlexmapFile:
     truth: Truth | None = None
     bbs_file: str = ""
     provenance: dict = field(default_factory=dict)
-    #: ``calibrate --refine-phantom``: the measured BBs (keys ``points`` (M, 3) calibration frame,
-    #: ``cov`` (M, 3, 3), ``std`` (M, 3), ``nominal_points``, ``labels``, ``gauge``, ``report``,
-    #: ``residual_px`` and ``excluded`` (N, M)); None otherwise.
-    measured_phantom: dict | None = None
+    #: ``calibrate --refine-phantom``: the measured BBs (a :class:`cbctcal.calibrate.MeasuredPhantom`);
+    #: None otherwise.
+    measured_phantom: MeasuredPhantom | None = None
 
 
 def write_flexmap(path: str | Path, fm: FlexmapFile, *, force: bool = False, command: str | None = None) -> None:
@@ -1165,34 +1165,37 @@ def write_flexmap(path: str | Path, fm: FlexmapFile, *, force: bool = False, com
             _write_measured_phantom(f.create_group("phantom_measured"), fm.measured_phantom)
 
 
-def _write_measured_phantom(g: h5py.Group, mp: dict) -> None:
-    g.attrs["gauge"] = str(mp["gauge"])
-    g.attrs["report"] = json.dumps(mp["report"], default=float)
-    put(g, "bb_positions", np.asarray(mp["points"], float), "mm",
+def _write_measured_phantom(g: h5py.Group, mp: MeasuredPhantom) -> None:
+    g.attrs["gauge"] = str(mp.gauge)
+    g.attrs["report"] = json.dumps(mp.report, default=float)
+    put(g, "bb_positions", np.asarray(mp.points, float), "mm",
         description="measured BB centres, calibration frame (the input phantom as placed)")
-    put(g, "bb_positions_nominal", np.asarray(mp["nominal_points"], float), "mm",
+    put(g, "bb_positions_nominal", np.asarray(mp.nominal_points, float), "mm",
         description="the input phantom's BB centres, same frame")
-    put(g, "bb_std", np.asarray(mp["std"], float), "mm", description="one-sigma per coordinate")
-    put(g, "bb_cov", np.asarray(mp["cov"], float), "mm^2", description="3x3 covariance per BB")
-    if mp.get("cov_full") is not None:
-        put(g, "bb_cov_full", np.asarray(mp["cov_full"], float), "mm^2",
+    put(g, "bb_std", np.asarray(mp.std, float), "mm", description="one-sigma per coordinate")
+    put(g, "bb_cov", np.asarray(mp.cov, float), "mm^2", description="3x3 covariance per BB")
+    if mp.cov_full is not None:
+        put(g, "bb_cov_full", np.asarray(mp.cov_full, float), "mm^2",
             description="joint covariance of all BB coordinates (3M x 3M: x, y, z of BB 0, then BB 1, ...)")
-    put(g, "bb_labels", np.asarray(mp["labels"], np.int32), "1")
-    put(g, "residual", np.asarray(mp["residual_px"], float), "px",
+    put(g, "bb_labels", np.asarray(mp.labels, np.int32), "1")
+    put(g, "residual", np.asarray(mp.residual_px, float), "px",
         description="2-D reprojection residual of every observation (views x BBs), NaN where not observed")
-    put(g, "excluded", np.asarray(mp["excluded"], np.int8), "1",
+    put(g, "excluded", np.asarray(mp.excluded, np.int8), "1",
         description="1 where an observation did not fit and was excluded")
 
 
-def _read_measured_phantom(g: h5py.Group, p: str, n_views: int) -> dict:
+def _read_measured_phantom(g: h5py.Group, p: str, n_views: int) -> MeasuredPhantom:
+    from .calibrate import MeasuredPhantom  # calibrate owns the type; io stores it (no import at module level)
+
     pts = _get(g, "bb_positions", p, shape=(None, 3), finite=True)
     m = pts.shape[0]
-    return {"points": pts, "nominal_points": _get(g, "bb_positions_nominal", p, shape=(m, 3), finite=True),
-            "std": _get(g, "bb_std", p, shape=(m, 3)), "cov": _get(g, "bb_cov", p, shape=(m, 3, 3)),
-            "cov_full": _get(g, "bb_cov_full", p, shape=(3 * m, 3 * m)) if "bb_cov_full" in g else None,
-            "labels": _get(g, "bb_labels", p, shape=(m, 2), kind="integer").astype(int),
-            "residual_px": _get(g, "residual", p), "excluded": _get(g, "excluded", p, shape=(n_views, m), kind="flag").astype(bool),
-            "gauge": _attr_str(g, "gauge", p), "report": _attr_json(g, "report", p)}
+    return MeasuredPhantom(
+        points=pts, nominal_points=_get(g, "bb_positions_nominal", p, shape=(m, 3), finite=True),
+        std=_get(g, "bb_std", p, shape=(m, 3)), cov=_get(g, "bb_cov", p, shape=(m, 3, 3)),
+        cov_full=_get(g, "bb_cov_full", p, shape=(3 * m, 3 * m)) if "bb_cov_full" in g else None,
+        labels=_get(g, "bb_labels", p, shape=(m, 2), kind="integer").astype(int),
+        residual_px=_get(g, "residual", p), excluded=_get(g, "excluded", p, shape=(n_views, m), kind="flag").astype(bool),
+        gauge=_attr_str(g, "gauge", p), report=_attr_json(g, "report", p))
 
 
 @_reader
@@ -1223,15 +1226,15 @@ def read_flexmap(path: str | Path) -> FlexmapFile:
                 raise FormatError(f"{p}: /calibration attribute 'flag_names' has a key {k!r} that is not a bit number") from None
         ph, tr, mp = (_opt_group(f, k, p) for k in ("phantom", "truth", "phantom_measured"))
         return FlexmapFile(
-            orbit, nominal, _attr_str(f, "method", p), std, _get(c, "corr", p, shape=(n, 9, 9)),
-            _get(c, "residual_rms", p, shape=(n,)), _get(c, "residual_max", p, shape=(n,)), _get(c, "chi2", p, shape=(n,)),
-            _get(c, "n_bbs", p, shape=(n,), kind="integer").astype(int),
-            _get(c, "flags", p, shape=(n,), kind="integer").astype(int), flag_names,
-            _attr_json(c, "summary", p), per_view, units, acc, _attr_json(c, "details", p),
-            read_phantom(ph, p) if ph is not None else None,
-            _read_truth(tr, p) if tr is not None else None,
-            _attr_str(f, "bbs_file", p), provenance(f),
-            _read_measured_phantom(mp, p, n) if mp is not None else None)
+            orbit=orbit, nominal=nominal, method=_attr_str(f, "method", p), std=std,
+            corr=_get(c, "corr", p, shape=(n, 9, 9)), rms_px=_get(c, "residual_rms", p, shape=(n,)),
+            max_px=_get(c, "residual_max", p, shape=(n,)), chi2=_get(c, "chi2", p, shape=(n,)),
+            n_bbs=_get(c, "n_bbs", p, shape=(n,), kind="integer").astype(int),
+            flags=_get(c, "flags", p, shape=(n,), kind="integer").astype(int), flag_names=flag_names,
+            summary=_attr_json(c, "summary", p), per_view=per_view, per_view_units=units, accuracy=acc,
+            details=_attr_json(c, "details", p), phantom=read_phantom(ph, p) if ph is not None else None,
+            truth=_read_truth(tr, p) if tr is not None else None, bbs_file=_attr_str(f, "bbs_file", p),
+            provenance=provenance(f), measured_phantom=_read_measured_phantom(mp, p, n) if mp is not None else None)
 
 
 # --------------------------------------------------------------------------------------------

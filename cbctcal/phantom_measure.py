@@ -18,6 +18,7 @@ import copy
 import datetime as _dt
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.linalg import block_diag
@@ -26,6 +27,9 @@ from .calib.common import scaled_pinv
 from .errors import CbctcalError
 from .geometry import rigid_fit
 from .phantom import MARKER_RING, Phantom, phantom_from_dict
+
+if TYPE_CHECKING:
+    from .calibrate import MeasuredPhantom
 
 
 class PhantomMeasureError(CbctcalError, ValueError):
@@ -60,25 +64,25 @@ def read_measurement(flexmap_path) -> Measurement:
     return measurement(fm.measured_phantom, fm.phantom, str(flexmap_path))
 
 
-def measurement(mp: dict, base: Phantom, name: str = "") -> Measurement:
-    """A :class:`Measurement` from a calibration's ``phantom_measured`` (calibration frame, the
-    phantom ``base`` as placed by its pose) - as stored in a flexmap or held by a
-    :class:`cbctcal.calibrate.CalibrationResult`."""
-    if base.n_bbs != len(mp["points"]) or not np.array_equal(base.bb_labels, mp["labels"]):
+def measurement(mp: MeasuredPhantom, base: Phantom, name: str = "") -> Measurement:
+    """A :class:`Measurement` from a calibration's ``phantom_measured`` (a
+    :class:`cbctcal.calibrate.MeasuredPhantom`, calibration frame, the phantom ``base`` as placed by
+    its pose) - as stored in a flexmap or held by a :class:`cbctcal.calibrate.CalibrationResult`."""
+    if base.n_bbs != len(mp.points) or not np.array_equal(base.bb_labels, mp.labels):
         raise PhantomMeasureError(f"{name}: the measured BBs do not match the stored phantom's labels")
     m = base.n_bbs
     rot = base.pose.rotation
     off = np.asarray(base.pose.offset, float)
     to_ph = lambda x: (np.asarray(x, float) - off) @ rot  # noqa: E731  R^T (x - offset)
-    full = mp.get("cov_full")
+    full = mp.cov_full
     correlated = full is not None
     if not correlated:  # a flexmap written before the joint covariance was kept: measured alone only
-        full = block_diag(*np.asarray(mp["cov"], float))
+        full = block_diag(*np.asarray(mp.cov, float))
     c4 = np.asarray(full, float).reshape(m, 3, m, 3)
     cov = np.einsum("ji,ajbk,kl->aibl", rot, c4, rot).reshape(3 * m, 3 * m)
-    pts, nom = to_ph(mp["points"]), to_ph(mp["nominal_points"])
-    return Measurement(name, base, pts, 0.5 * (cov + cov.T), nom, str(mp.get("gauge", "")), mp.get("report", {}),
-                       correlated, _prior_information(mp.get("report", {}), nom, pts))
+    pts, nom = to_ph(mp.points), to_ph(mp.nominal_points)
+    return Measurement(name, base, pts, 0.5 * (cov + cov.T), nom, str(mp.gauge), mp.report, correlated,
+                       _prior_information(mp.report, nom, pts))
 
 
 def _prior_information(report: dict, nominal: np.ndarray, points: np.ndarray) -> np.ndarray | None:

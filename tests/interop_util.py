@@ -16,8 +16,8 @@ def write_test_flexmap(path, orbit: Orbit, nominal: Orbit, *, method: str = "ref
     n = len(orbit)
     rms = np.full(n, 0.05) if rms_px is None else np.asarray(rms_px, float)
     fm = FlexmapFile(
-        orbit, nominal, method,
-        np.full((n, 9), 0.01) if std is None else std, np.tile(np.eye(9), (n, 1, 1)), rms, 2 * rms,
-        np.ones(n), np.full(n, 24), np.zeros(n, int) if flags is None else np.asarray(flags, int), FLAG_NAMES,
-        {"mean_sid_mm": float(orbit.param("sid").mean())}, phantom=load_phantom("cho24"))
+        orbit=orbit, nominal=nominal, method=method, std=np.full((n, 9), 0.01) if std is None else std,
+        corr=np.tile(np.eye(9), (n, 1, 1)), rms_px=rms, max_px=2 * rms, chi2=np.ones(n), n_bbs=np.full(n, 24),
+        flags=np.zeros(n, int) if flags is None else np.asarray(flags, int), flag_names=FLAG_NAMES,
+        summary={"mean_sid_mm": float(orbit.param("sid").mean())}, phantom=load_phantom("cho24"))
     write_flexmap(path, fm, command="test")

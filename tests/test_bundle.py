@@ -63,10 +63,10 @@ def refined():
 def test_recovers_known_displacements(refined):
     xt, nom, true, uv, sig, r = refined
     mp = r.phantom_measured
-    err = np.linalg.norm(mp["points"] - in_gauge(xt), axis=1)
+    err = np.linalg.norm(mp.points - in_gauge(xt), axis=1)
     assert np.linalg.norm(X0 - in_gauge(xt), axis=1).mean() > 0.1  # the drawing is 0.2 mm off
     assert np.sqrt(np.mean(err ** 2)) < 0.01
-    z = (mp["points"] - in_gauge(xt)) / mp["std"]  # stated uncertainties are honest
+    z = (mp.points - in_gauge(xt)) / mp.std  # stated uncertainties are honest
     assert 0.4 < z.std() < 1.8  # one realisation of 75 correlated values (5 runs: 1.15)
     assert not np.any(r.fits.flags & BAD_FLAGS)
     assert np.median(r.fits.chi2 / r.fits.dof) < 1.5  # residuals at the noise, not at 0.2 mm
@@ -83,7 +83,7 @@ def test_recovers_known_displacements(refined):
 
 def test_gauge_is_explicit_and_follows_a_rigid_motion_of_the_nominal(refined):
     xt, nom, true, uv, sig, r = refined
-    pts = r.phantom_measured["points"]
+    pts = r.phantom_measured.points
     # the constraints hold: centroid, orientation (sum of (X0 - c0) x X = 0) and the ring separation
     assert np.allclose(pts.mean(0), X0.mean(0), atol=1e-6)
     assert np.allclose(np.sum(np.cross(X0 - X0.mean(0), pts), 0), 0, atol=1e-4)
@@ -94,7 +94,7 @@ def test_gauge_is_explicit_and_follows_a_rigid_motion_of_the_nominal(refined):
     t = np.array([2.0, -1.0, 3.0])
     moved = X0 @ q.T + t
     r2 = calibrate(uv, sig, LAB, moved, nom, refine_phantom=True)
-    assert np.abs(r2.phantom_measured["points"] - (pts @ q.T + t)).max() < 2e-4
+    assert np.abs(r2.phantom_measured.points - (pts @ q.T + t)).max() < 2e-4
 
 
 def test_known_distance_sets_the_scale():
@@ -102,7 +102,7 @@ def test_known_distance_sets_the_scale():
     nom, true, uv, sig = scan(xt, n=36, seed=2)
     d_true = float(np.linalg.norm(xt[0] - xt[18]))
     r = calibrate(uv, sig, LAB, X0, nom, refine_phantom=True, known_distance=(0, 18, d_true), truth_orbit=true)
-    pts = r.phantom_measured["points"]
+    pts = r.phantom_measured.points
     assert abs(np.linalg.norm(pts[0] - pts[18]) - d_true) < 1e-6
     assert np.sqrt(np.mean(np.sum((pts - in_gauge(xt, pair=(0, 18))) ** 2, 1))) < 0.01
     # the default gauge assumes the drawing's ring separation; this phantom's differs, so its scale
@@ -141,7 +141,7 @@ def test_a_loose_bb_and_a_wrong_label_are_reported_not_absorbed():
     assert rep["bbs_not_fitting"] == [5]
     assert 12 in rep["views_not_fitting"]
     # not absorbed: BB 5 is measured where it was first, the others as if nothing happened
-    err = np.linalg.norm(r.phantom_measured["points"] - in_gauge(xt), axis=1)
+    err = np.linalg.norm(r.phantom_measured.points - in_gauge(xt), axis=1)
     assert err[5] < 0.02 and np.sqrt(np.mean(np.delete(err, 5) ** 2)) < 0.01
     assert np.median(r.fits.chi2 / r.fits.dof) < 1.5
 
@@ -196,7 +196,7 @@ def test_smooth_on_top_of_the_refined_phantom():
     ref = calibrate(uv, sig, LAB, X0, nom, refine_phantom=True, known_distance=(0, 18, d), truth_orbit=true)
     sm = calibrate(uv, sig, LAB, X0, nom, method="smooth", refine_phantom=True, known_distance=(0, 18, d),
                    truth_orbit=true)
-    assert np.allclose(sm.phantom_measured["points"], ref.phantom_measured["points"])
+    assert np.allclose(sm.phantom_measured.points, ref.phantom_measured.points)
     assert sm.accuracy["source_w"]["rms"] < ref.accuracy["source_w"]["rms"]
     assert sm.accuracy["reprojection_px"]["rms"] < ref.accuracy["reprojection_px"]["rms"]
 
@@ -251,7 +251,7 @@ def test_cli_refine_phantom_measure_and_diff(tmp_path):
     assert head["phantom_refinement"]["bb_shift_rms_mm"] > 0.1
     assert head["phantom_bbs_vs_truth_rms_mm"]["similarity"] < 0.012  # 36 views; the prior pulls ~5 %
     fm = read_flexmap(flex)
-    assert fm.measured_phantom is not None and fm.measured_phantom["std"].shape == (25, 3)
+    assert fm.measured_phantom is not None and fm.measured_phantom.std.shape == (25, 3)
     assert fm.phantom.name == "cho24"
     mine = tmp_path / "mine.json"
     r = run.invoke(main, ["phantom", "measure", str(flex), "-o", str(mine), "--json"])

@@ -404,3 +404,22 @@ def test_calibration_runs_numpys_blas_on_one_thread_and_restores_it(monkeypatch)
         calibrate(uv, sig, LAB, X, nom, method="dlt")
         assert seen == [[1] * len(before)]
         assert numpy_blas_threads() == [2] * len(before)
+
+
+def test_headline_is_typed_and_its_dict_keeps_the_printed_order():
+    from cbctcal.calibrate import Headline
+
+    nom, true, uv, sig = scan(n=24, noise=0.05)
+    r = calibrate(uv, sig, LAB, X, nom, truth_orbit=true)
+    h = r.headline()
+    assert isinstance(h, Headline) and h.views == 24 and h.views_good == 24 and h.phantom_refinement is None
+    assert h.method_details == {"refine_starts": r.details["refine_starts"]}
+    d = h.to_dict()
+    assert list(d) == ["method", "views", "views_good", "views_flagged", "complete", "views_filled", "filled_views",
+                       "largest_gap_deg", "residual_rms_px", "residual_max_px", "mean_sid_mm", "mean_sdd_mm",
+                       "isocentre_mm", "rotation_axis_direction", "refine_starts", "flag_counts", "subpixel_bias",
+                       "vs_truth"]
+    assert d["vs_truth"]["reprojection_px"] == r.accuracy["reprojection_px"]["rms"] and d["filled_views"] == "none"
+    json.dumps(d)  # what `calibrate --json` prints
+    s = calibrate(uv, sig, LAB, X, nom, method="single-bb").headline().to_dict()
+    assert list(s)[-3:] == ["rotation_axis_direction", "bb", "flag_counts"] and "vs_truth" not in s

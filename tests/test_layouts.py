@@ -270,7 +270,7 @@ def helix_scan(tmp_path_factory):
 def _calibrate_detected(det, info):
     r = calibrate(det.uv, det.sigma, det.labels, info.phantom.world_bbs(), info.nominal, view_ok=det.view_ok,
                   truth_orbit=info.truth.orbit, phantom=info.phantom)
-    assert r.headline()["views_good"] >= 23 and r.details["refine_starts"]["dlt"] >= 23
+    assert r.headline().views_good >= 23 and r.details["refine_starts"]["dlt"] >= 23
     assert r.accuracy["reprojection_px"]["rms"] < 0.05
     return r
 
