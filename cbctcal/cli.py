@@ -392,18 +392,18 @@ def info(file, as_json, quiet):
 
 @main.command()
 @click.argument("bbs", type=click.Path(path_type=Path))
-@click.option("--method", type=click.Choice(["refine", "cho", "dlt", "smooth", "single-bb"]), default="refine",
-              show_default=True,
-              help="refine: per-view Levenberg-Marquardt from Cho's closed form (from the DLT for a phantom "
-                   "without two rings, or if Cho fails), with standard errors; cho: closed form only "
-                   "(two-ring phantoms); dlt: normalised DLT; smooth: whole orbit as Fourier series "
-                   "in gantry angle (order by cross-validation; steps and deviating views detected); "
-                   "single-bb: detector shifts from one BB (Fahrig & Holdsworth 2000), for comparison.")
+@library_option("--method", type=click.Choice(["refine", "cho", "dlt", "smooth", "single-bb"]),
+                default=".calibrate:calibrate_file(method)", show_default=True,
+                help="refine: per-view Levenberg-Marquardt from Cho's closed form (from the DLT for a phantom "
+                     "without two rings, or if Cho fails), with standard errors; cho: closed form only "
+                     "(two-ring phantoms); dlt: normalised DLT; smooth: whole orbit as Fourier series "
+                     "in gantry angle (order by cross-validation; steps and deviating views detected); "
+                     "single-bb: detector shifts from one BB (Fahrig & Holdsworth 2000), for comparison.")
 @click.option("--bb", type=Finite(0, 100000, integer=True), default=None, help="BB index for single-bb (default: nearest the isocentre).")
-@click.option("--max-rms", default=1.0, show_default=True, type=Finite(0, 1e6),
-              help="Flag a view whose BB residual RMS exceeds this, px.")
-@click.option("--max-chi2", default=25.0, show_default=True, type=Finite(0, 1e12),
-              help="Flag a view whose reduced chi-square (residual/sigma) exceeds this.")
+@library_option("--max-rms", default=".calibrate:calibrate(max_rms_px)", show_default=True, type=Finite(0, 1e6),
+                help="Flag a view whose BB residual RMS exceeds this, px.")
+@library_option("--max-chi2", default=".calibrate:calibrate(max_chi2_dof)", show_default=True, type=Finite(0, 1e12),
+                help="Flag a view whose reduced chi-square (residual/sigma) exceeds this.")
 @click.option("--no-robust", is_flag=True, help="Plain least squares (no Huber down-weighting of outlier BBs).")
 @click.option("--no-subpixel-bias", is_flag=True,
               help="refine/smooth: do not measure and remove the BB centres' sub-pixel phase bias from the fit's "

@@ -79,6 +79,11 @@ def test_compare_report_and_calibrate_run_with_the_library_defaults():
     assert (got["tol_mm"], got["tol_deg"]) == (sig["tol_mm"].default, sig["tol_deg"].default)
     got = _params("calibrate", ["bbs.h5", "-o", "f.h5"])
     assert (got["max_filled_fraction"], got["max_gap_deg"]) == (DEFAULT_MAX_FILLED_FRACTION, DEFAULT_MAX_GAP_DEG)
+    from cbctcal.calibrate import calibrate, calibrate_file
+
+    cal = inspect.signature(calibrate).parameters
+    assert (got["max_rms"], got["max_chi2"]) == (cal["max_rms_px"].default, cal["max_chi2_dof"].default)
+    assert got["method"] == inspect.signature(calibrate_file).parameters["method"].default == cal["method"].default
 
 
 def test_the_command_line_is_provenance_not_state(tmp_path):
