@@ -376,7 +376,8 @@ def phantom_refinement(refine_phantom: bool | str | None = False, known_distance
     """The keywords of :func:`calibrate` that measure the phantom, checked before any work.
 
     The scale (``known_distance``) and the drawing's prior (``fabrication_tolerance``) belong to a
-    refinement of the phantom (docs/CALIBRATE.md): either without ``refine_phantom`` is an error.
+    refinement of the phantom (docs/CALIBRATE.md): either without ``refine_phantom`` is an error
+    (:func:`calibrate` makes the same check; the CLI makes it before reading the BB file).
 
     Parameters
     ----------
@@ -391,10 +392,10 @@ def phantom_refinement(refine_phantom: bool | str | None = False, known_distance
         empty without a refinement.
     """
     if not refine_phantom:
-        if known_distance is not None:
-            raise CalibrationError("--known-distance needs --refine-phantom")
         if fabrication_tolerance is not None:
             raise CalibrationError("--fabrication-tolerance is the prior of --refine-phantom; give both")
+        if known_distance is not None:
+            raise CalibrationError("--known-distance sets the scale of --refine-phantom; give both")
         return {}
     return {"refine_phantom": True if refine_phantom in (True, "always") else refine_phantom,
             "known_distance": known_distance,
@@ -488,12 +489,9 @@ def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str, view_o
         raise CalibrationError(f"refine_phantom must be True, False or 'auto', got {refine_phantom!r}")
     if fabrication_tolerance is not None and not (fabrication_tolerance >= 0):
         raise CalibrationError(f"the fabrication tolerance must be >= 0 mm (or inf), got {fabrication_tolerance}")
-    if fabrication_tolerance is not None and not refine_phantom:
-        raise CalibrationError("--fabrication-tolerance is the prior of --refine-phantom; give both")
+    phantom_refinement(refine_phantom, known_distance, fabrication_tolerance)  # the scale and the prior need it
     if refine_phantom and method not in ("refine", "smooth"):
         raise CalibrationError(f"--refine-phantom works with --method refine or smooth, not {method}")
-    if known_distance is not None and not refine_phantom:
-        raise CalibrationError("--known-distance sets the scale of --refine-phantom; give both")
     obs = check_observations(uv, sigma, labels, points, nominal, view_ok, min_per_ring=min_per_ring)
     details: dict = {}
     if method == "single-bb":

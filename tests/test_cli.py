@@ -115,7 +115,7 @@ def test_phantom_refinement_keywords_and_refusals():
     assert phantom_refinement("always", (0, 18, 100.0), 0.1) == {
         "refine_phantom": True, "known_distance": (0, 18, 100.0), "fabrication_tolerance": 0.1}
     assert phantom_refinement("auto")["refine_phantom"] == "auto"
-    with pytest.raises(CalibrationError, match="--known-distance needs --refine-phantom"):
+    with pytest.raises(CalibrationError, match="--known-distance sets the scale of --refine-phantom"):
         phantom_refinement(False, (0, 1, 50.0))
     with pytest.raises(CalibrationError, match="prior of --refine-phantom"):
         phantom_refinement(False, None, 0.05)
@@ -125,7 +125,7 @@ def test_known_distance_without_refinement_is_refused_before_reading(tmp_path):
     """The check comes before any work: the BB file is not even read (it does not exist)."""
     r = CliRunner().invoke(main, ["calibrate", str(tmp_path / "none.h5"), "--known-distance", "0", "1", "50",
                                   "-o", str(tmp_path / "f.h5")])
-    assert r.exit_code == 2 and "--known-distance needs --refine-phantom" in r.output
+    assert r.exit_code == 2 and "--known-distance sets the scale of --refine-phantom; give both" in r.output
 
 
 def test_calibration_ranges_wrap_angles():
