@@ -76,9 +76,9 @@ def common_options(f=None, *, output: tuple[str, ...] | None = ("-o", "--output"
 
 
 class _LibraryDefault(click.Option):
-    """An option whose default is the library's own (a settings dataclass's field or a module's
-    constant), written once there: read when the command runs or shows its help, so that
-    ``cbctcal --help`` imports no numpy."""
+    """An option whose default is the library's own (a settings dataclass's field, a function's
+    keyword or a module's constant; :func:`library_default`), written once there. It is read when
+    the command runs or shows its help, so a module is imported only by the command that uses it."""
 
     def __init__(self, *decls, library_default: str, **kw):
         self.library_default = library_default
@@ -152,9 +152,10 @@ def emit_json(doc: dict, *, versioned: bool = True) -> None:
     click.echo(json.dumps({"cbctcal_version": __version__, **doc} if versioned else doc, indent=2, default=float))
 
 
-def command_provenance() -> str:
-    """The command line being run, as the files it writes record it (``command=`` of the library calls)."""
-    return click.get_current_context().meta[_COMMAND_KEY]
+def command_provenance() -> str | None:
+    """The command line being run, as the files it writes record it (``command=`` of the library
+    calls); None for a subcommand invoked without the ``cbctcal`` group (the library's mark then)."""
+    return click.get_current_context().meta.get(_COMMAND_KEY)
 
 
 def report(summary: dict, *, as_json: bool, quiet: bool, title: str) -> None:
