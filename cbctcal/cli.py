@@ -733,6 +733,10 @@ def _load_flex(spec: str):
 @click.option("--elekta-frames", type=click.Path(path_type=Path), default=None,
               help="Elekta XVI (.his): _Frames.xml; per-frame gantry angle and U/V centre "
                    "(RTK's ElektaXVI5GeometryXMLFileReader). Flags given with a vendor file override single values.")
+@click.option("--dicom-increments", type=click.Choice(["relative", "steps"]), default="relative", show_default=True,
+              help="DICOM frames whose positioner gives the angles (used when no --rtk-geometry/--start/--step): "
+                   "PositionerPrimary/SecondaryAngleIncrement holds each frame's angle from the first (relative) or "
+                   "the change from frame to frame (steps). See docs/INTEROP.md.")
 @click.option("--sid", type=Finite(1, LENGTH_MAX_MM), default=None, help="Source to isocentre, mm.")
 @click.option("--sdd", type=Finite(1, LENGTH_MAX_MM), default=None, help="Source to detector, mm.")
 @click.option("--start", "start_deg", type=Finite(-ANGLE_MAX_DEG, ANGLE_MAX_DEG), default=0.0, show_default=True,
@@ -750,7 +754,7 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
             raw_frame_header, kind,
             i0, dark, flat, flip_rows, flip_cols, pitch, pitch_v, origin, rtk_geometry, sid, sdd, start_deg, step_deg,
             angles_file, direction, detector_offset, varian_xml, scan_xml, elekta_frames, output, force, quiet,
-            as_json):
+            as_json, dicom_increments):
     """Make a scan file from a real imager's projections: TIFF, raw, HIS, Varian HND/HNC/XIM, DICOM.
 
     FILES are files or folders (a folder's TIFF, else HIS, HND, HNC, XIM or DICOM files are taken in
@@ -795,7 +799,8 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
     geo = GeometrySpec(pitch, pitch_v or pitch, tuple(origin) if origin else None,
                        str(rtk_geometry) if rtk_geometry else None, sid, sdd, start_deg, step_deg,
                        str(angles_file) if angles_file else None, 1 if direction == "ccw" else -1, tuple(detector_offset),
-                       vendor[0][0] if vendor else None, str(vendor[0][1]) if vendor else None, offset_given)
+                       vendor[0][0] if vendor else None, str(vendor[0][1]) if vendor else None, offset_given,
+                       dicom_increments=dicom_increments)
     raw = (RawSpec(raw_shape[0], raw_shape[1], raw_dtype, raw_endian, raw_header, raw_frame_header)
            if raw_shape else None)
     with progress_bar(None, "import", quiet or as_json) as adv:

@@ -728,10 +728,20 @@ class GeometrySpec:
     vendor: str | None = None
     vendor_xml: str | None = None
     override_offset: bool = False  # vendor geometry: detector_offset replaces the per-frame offsets
+    dicom_increments: str = "relative"  # DICOM positioner angle increments: cbctcal.vendor.dicom.INCREMENTS
 
     def build(self, n_views: int, rows: int, cols: int, stack: "FrameStack | None" = None) -> tuple[Orbit, dict]:
         if self.vendor is not None:
             return self._build_vendor(n_views, rows, cols, stack)
+        if (self.rtk_xml is None and self.step_deg is None and self.start_deg == 0.0 and stack is not None
+                and all(s.fmt == "dicom" for s in stack.sources)):
+            import dataclasses
+
+            from .vendor import dicom
+
+            if dicom.has_positioner(stack.sources[0].path):  # the frames' own positioner (docs/INTEROP.md)
+                return dataclasses.replace(self, vendor="dicom", vendor_xml=str(stack.sources[0].path))._build_vendor(
+                    n_views, rows, cols, stack)
         pu, pv = self.pitch_u, self.pitch_v
         if pu is None:
             pitches = {tuple(s.pitch) if s.pitch else None for s in stack.sources} if stack is not None else {None}
@@ -767,7 +777,8 @@ class GeometrySpec:
         if stack is None:
             raise ImportFormatError("vendor geometry needs the frames it describes")
         fmts = {s.fmt for s in stack.sources}
-        want = {"varian-obi": {"hnd", "hnc"}, "varian-probeam": {"xim"}, "elekta-xvi": {"his"}}[self.vendor]
+        want = {"varian-obi": {"hnd", "hnc"}, "varian-probeam": {"xim"}, "elekta-xvi": {"his"},
+                "dicom": {"dicom"}}[self.vendor]
         if not fmts <= want:
             raise ImportFormatError(f"{self.vendor} geometry describes {' or '.join(sorted(want)).upper()} frames, "
                                     f"the input is {', '.join(sorted(fmts)).upper()}")
@@ -777,12 +788,18 @@ class GeometrySpec:
         elif self.vendor == "varian-probeam":
             table, notes = vg.probeam_geometry(self.vendor_xml, [s.meta.get("properties", {}) for s in stack.sources],
                                                files, n_files=len(stack.sources) + len(stack.skipped))
+        elif self.vendor == "dicom":
+            from .vendor import dicom
+
+            table, notes = dicom.positioner_geometry([s.path for s in stack.sources],
+                                                     [s.n_frames for s in stack.sources], files, self.dicom_increments)
         else:
             table, notes = vg.elekta_geometry(self.vendor_xml)
             if len(table["gantry"]) != n_views:
                 raise ImportFormatError(f"Elekta _Frames.xml {self.vendor_xml} has {len(table['gantry'])} frames, the "
                                         f"input has {n_views} projections")
-        notes["vendor_offsets_mm"] = {"u": table["proj_offset_x"].tolist(), "v": table["proj_offset_y"].tolist()}
+        if self.vendor != "dicom":  # (DICOM's positioner carries no correction of the panel)
+            notes["vendor_offsets_mm"] = {"u": table["proj_offset_x"].tolist(), "v": table["proj_offset_y"].tolist()}
         overridden = []
         for key, val in (("sid", self.sid), ("sdd", self.sdd)):
             if val is not None:
@@ -799,6 +816,11 @@ class GeometrySpec:
             table["gantry"] = g
             overridden.append("angles")
         what = f"{self.vendor} geometry ({self.vendor_xml})"
+        for key, flag in (("sid", "--sid"), ("sdd", "--sdd")):
+            if not np.all(np.isfinite(table[key])):
+                k = int(np.flatnonzero(~np.isfinite(table[key]))[0])
+                raise ImportFormatError(f"{files[k]}: the {self.vendor} frame {k} gives no {key.upper()} (DICOM: "
+                                        "DistanceSourceToPatient / DistanceSourceToDetector): give " + flag)
         check_angles_advance(table["gantry"], what)
         vg.check_monotonic(table["gantry"], files, what)
         sid, sdd = table["sid"], table["sdd"]

@@ -478,3 +478,101 @@ def test_bad_scans_refused_naming_the_file(tmp_path):
              str(tmp_path / "e.h5")])
     assert r.exit_code == 2 and "goes back at frame 2" in r.output and "00003.his" in r.output, r.output
     assert len(r.output.strip().splitlines()) == 1
+
+
+# -- DICOM geometry: the positioner of each frame ----------------------------------------------------
+
+def dicom_standard_positions(primary_deg, secondary_deg, sid, sdd):
+    """Source and detector centre of each frame from the DICOM standard's words (PS3.3 C.8.7.5, XA
+    Positioner): the primary angle is in the transaxial plane, 0 perpendicular to the patient's
+    chest (anterior), +90 at the patient's left (LAO), -90 at the right (RAO); the secondary angle
+    tilts the beam out of that plane, +90 toward the head (cranial); the angles give the direction
+    of the X-ray beam, source to detector, through the isocentre (the source at SID on the other
+    side, the detector centre at SDD - SID). Patient directions in DICOM's LPS frame, then in
+    cbctcal's (x, y, z) = (LPS x, LPS z, -LPS y): x left, y head, z anterior (docs/INTEROP.md)."""
+    a, b = np.radians(primary_deg), np.radians(secondary_deg)
+    anterior, left, head = np.array([0.0, -1, 0]), np.array([1.0, 0, 0]), np.array([0.0, 0, 1])
+    d = (np.cos(b)[:, None] * (np.cos(a)[:, None] * anterior + np.sin(a)[:, None] * left)
+         + np.sin(b)[:, None] * head)
+    lps_to_cbctcal = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
+    d = d @ lps_to_cbctcal.T
+    return -np.asarray(sid, float)[:, None] * d, (np.asarray(sdd, float) - sid)[:, None] * d
+
+
+def _xa(path, frames, **attrs):
+    return _dicom(path, frames, Modality="XA", **attrs)
+
+
+def test_dicom_positioner_geometry(tmp_path):
+    """DICOM XA / XRF frames give their own orbit (no geometry flags): classic multi-frame with
+    angle increments (relative, or steps with --dicom-increments steps), enhanced per-frame
+    functional groups, one file per frame; each frame's source and panel where the standard's
+    definitions put them (1e-9 mm)."""
+    pytest.importorskip("pydicom")
+    from pydicom.dataset import Dataset
+    from pydicom.sequence import Sequence
+
+    n = 8
+    stack = np.stack([sample_counts(12, 16, seed=k) & 0xFFFF for k in range(n)])
+    prim = -100.0 + 25.0 * np.arange(n)  # a rotational run, RAO 100 -> LAO 75
+    sec = np.full(n, 10.0)
+    base = ["--phantom", "cho24", "--i0", "1e5", "-q"]
+
+    def check(src, out, primary, secondary, sid, sdd, *extra):
+        r = run(["import", str(src), *base, "-o", str(out), *extra])
+        assert r.exit_code == 0, r.output
+        info = read_scan_info(out)
+        ph = info.nominal.physical()
+        s_ref, d_ref = dicom_standard_positions(primary, secondary, np.full(n, sid), np.full(n, sdd))
+        np.testing.assert_allclose(ph["source_position"], s_ref, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(ph["detector_center"], d_ref, rtol=0, atol=1e-9)
+        assert (info.nominal.detector.pitch_u, info.nominal.detector.pitch_v) == (0.4, 0.39)
+        with h5py.File(out) as f:
+            st = json.loads(f["import"].attrs["settings"])["geometry"]
+        assert st["source"].startswith("dicom:") and "vendor_offsets_mm" not in st
+        return st
+
+    # classic XA multi-frame: the increments relative to the positioner angle (the default)
+    kw = dict(PositionerMotion="DYNAMIC", PositionerPrimaryAngle=prim[0], PositionerSecondaryAngle=sec[0],
+              DistanceSourceToPatient=785.0, DistanceSourceToDetector=1195.0, ImagerPixelSpacing=[0.39, 0.4])
+    _xa(tmp_path / "rot.dcm", stack, PositionerPrimaryAngleIncrement=list(prim - prim[0]),
+        PositionerSecondaryAngleIncrement=[0.0] * n, **kw)
+    st = check(tmp_path / "rot.dcm", tmp_path / "rot.h5", prim, sec, 785.0, 1195.0)
+    assert st["increments"] == "relative" and st["primary_angle_deg_range"] == [-100.0, 75.0]
+    # the same run written as steps from frame to frame; read relative, it is refused with the hint
+    steps = [0.0] + [25.0] * (n - 1)
+    _xa(tmp_path / "steps.dcm", stack, PositionerPrimaryAngleIncrement=steps, **kw)
+    check(tmp_path / "steps.dcm", tmp_path / "steps.h5", prim, np.full(n, 10.0), 785.0, 1195.0,
+          "--dicom-increments", "steps")
+    r = run(["import", str(tmp_path / "steps.dcm"), *base, "-o", str(tmp_path / "bad.h5")])
+    assert r.exit_code == 2 and "try --dicom-increments steps" in r.output and "steps.dcm" in r.output, r.output
+    # enhanced: per-frame Positioner Position Sequence, X-Ray Geometry in the shared groups
+    per = []
+    sec2 = np.linspace(-20.0, 25.0, n)
+    for a, b in zip(prim, sec2):
+        pp = Dataset()
+        pp.PositionerPrimaryAngle, pp.PositionerSecondaryAngle = float(a), float(b)
+        item = Dataset()
+        item.PositionerPositionSequence = Sequence([pp])
+        per.append(item)
+    xg = Dataset()
+    xg.DistanceSourceToIsocenter, xg.DistanceSourceToDetector = 750.0, 1200.0
+    shared = Dataset()
+    shared.XRayGeometrySequence = Sequence([xg])
+    _xa(tmp_path / "enh.dcm", stack, PerFrameFunctionalGroupsSequence=Sequence(per),
+        SharedFunctionalGroupsSequence=Sequence([shared]), ImagerPixelSpacing=[0.39, 0.4])
+    st = check(tmp_path / "enh.dcm", tmp_path / "enh.h5", prim, sec2, 750.0, 1200.0)
+    assert st["positioner_from"] == ["per-frame functional groups"]
+    # one file per frame; a flag overrides one value (SDD) for every frame
+    d = tmp_path / "frames"
+    d.mkdir()
+    for k in range(n):
+        _xa(d / f"XA.{k + 1}.dcm", stack[k], PositionerPrimaryAngle=prim[k], PositionerSecondaryAngle=-5.0,
+            DistanceSourceToPatient=800.0, DistanceSourceToDetector=1100.0, ImagerPixelSpacing=[0.39, 0.4])
+    check(d, tmp_path / "files.h5", prim, np.full(n, -5.0), 800.0, 1300.0, "--sdd", "1300")
+    # no distances in the files and no flag: one line naming the file and the flag
+    _xa(tmp_path / "nodist.dcm", stack, PositionerPrimaryAngleIncrement=list(prim - prim[0]),
+        PositionerPrimaryAngle=prim[0], ImagerPixelSpacing=[0.39, 0.4])
+    r = run(["import", str(tmp_path / "nodist.dcm"), *base, "-o", str(tmp_path / "bad.h5")])
+    assert r.exit_code == 2 and "give --sid" in r.output and "nodist.dcm" in r.output, r.output
+    assert len(r.output.strip().splitlines()) == 1
