@@ -270,6 +270,7 @@ main(sys.argv[2:])
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cmd", ["simulate", "reconstruct"])
 def test_full_disk_is_one_line_and_no_crash(tmp_path, tiny, cmd):
     """The file system fills up mid-write (os.pwrite raising ENOSPC under HDF5): one line naming
@@ -284,6 +285,7 @@ def test_full_disk_is_one_line_and_no_crash(tmp_path, tiny, cmd):
     assert not out.exists() and not temporaries(tmp_path)
 
 
+@pytest.mark.slow
 def test_full_tmpfs(tmp_path, tiny):
     """A real full file system (a 256 KiB tmpfs, where this runs as root and may mount one)."""
     mnt = tmp_path / "small"
@@ -325,6 +327,7 @@ def test_full_tmpfs(tmp_path, tiny):
     (["frobnicate"], "frobnicate"),
     (["export", "x.h5", "--format", "png", "-o", "y"], "--format"),
 ])
+@pytest.mark.slow
 def test_usage_errors_are_one_line(args, words):
     r = subprocess.run([sys.executable, "-m", "cbctcal", *args], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert r.returncode == 2
@@ -341,6 +344,7 @@ def errors_of(lines):
 
 # -- 14. SIGTERM and SIGHUP remove the temporary files --------------------------------------------
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
 def test_signal_removes_temporary_files(tmp_path, sig):
     out = tmp_path / "scan.h5"
@@ -425,6 +429,7 @@ def test_long_output_names(tmp_path, tiny):
     assert os.listdir(tmp_path) == [name]
 
 
+@pytest.mark.slow
 def test_non_utf8_output_name(tmp_path, tiny):
     bad = os.fsdecode(bytes(tmp_path / "x") + b"\xff.xml")
     r = subprocess.run([sys.executable, "-m", "cbctcal", "export", str(tiny), "--format", "rtk", "-o", bad],

@@ -182,6 +182,7 @@ def test_item10_flexmap_schema(tmp_path, doc, needle):
 
 # -- item 11: no segfault on infinite or NaN volume geometry ---------------------------------
 
+@pytest.mark.slow
 def test_item11_inf_and_nan_volume_geometry(files, tmp_path):
     out = tmp_path / "v.h5"
     for extra in (["--voxel", "inf"], ["--center", "nan", "0", "0"], ["--center", "inf", "0", "0"]):

@@ -185,6 +185,7 @@ def _run(*args):
     return subprocess.run([sys.executable, "-m", "cbctcal", *args], capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow
 def test_cli_user_errors_are_one_line_exit_2(tmp_path):
     existing = tmp_path / "x.h5"
     existing.write_bytes(b"precious")
@@ -223,6 +224,7 @@ def test_cli_info_reports_the_scans_true_flexmap(scan):
     assert max(p["max_abs"] for p in info["flexmap_peak"].values()) > 0.5  # the linac preset flexes
 
 
+@pytest.mark.slow
 def test_bad_phantom_file_is_a_clear_error(tmp_path):
     p = tmp_path / "p.json"
     p.write_text(json.dumps({"schema": "cbctcal-phantom", "schema_version": 1, "kind": "two-ring",
