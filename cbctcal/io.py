@@ -901,6 +901,19 @@ def write_scan(path: str | Path, nominal: Orbit, kind: str, i0: float | None, *,
 
 @_reader
 def read_scan_info(path: str | Path) -> ScanInfo:
+    """A ``cbctcal-scan`` file's metadata, checked, without its projections (docs/FORMAT.md).
+
+    Parameters
+    ----------
+    path : str or Path
+        The scan file.
+
+    Returns
+    -------
+    ScanInfo
+        Kind, I0, nominal orbit, phantom, and the truth of a simulated scan (None otherwise);
+        :func:`iter_projections` reads the projections.
+    """
     from .validate import I0_MAX, ValidationError, check_number
 
     with open_h5(path, SCAN_SCHEMA) as f:
@@ -1200,6 +1213,18 @@ def _read_measured_phantom(g: h5py.Group, p: str, n_views: int) -> MeasuredPhant
 
 @_reader
 def read_flexmap(path: str | Path) -> FlexmapFile:
+    """A ``cbctcal-flexmap`` file, checked (docs/FORMAT.md).
+
+    Parameters
+    ----------
+    path : str or Path
+        The flexmap file (``cbctcal calibrate``'s output).
+
+    Returns
+    -------
+    FlexmapFile
+        The calibrated and nominal orbits, per-view standard errors, residuals and flags.
+    """
     p = str(path)
     with open_h5(path, FLEXMAP_SCHEMA) as f:
         if "calibration" not in f or "geometry" not in f:
@@ -1294,6 +1319,18 @@ def volume_layout(f: h5py.File, vf: VolumeFile, *, data=None, shape=None, chunks
 
 @_reader
 def read_volume(path: str | Path) -> VolumeFile:
+    """A ``cbctcal-volume`` file, checked, its data read into memory (docs/FORMAT.md).
+
+    Parameters
+    ----------
+    path : str or Path
+        The volume file (``cbctcal reconstruct``'s output).
+
+    Returns
+    -------
+    VolumeFile
+        The volume (nz, ny, nx) in 1/mm on its grid, and the orbit it was reconstructed with.
+    """
     p = str(path)
     with open_h5(path, VOLUME_SCHEMA) as f:
         if "volume" not in f:
