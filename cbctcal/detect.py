@@ -41,7 +41,8 @@ import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from .calib.common import ViewRule, view_rule
+from .calib.common import ViewRule, off_one_plane, view_rule
+from .calib.dlt import DLTFailure, dlt_matrix
 from .errors import CbctcalError
 from .geometry import Orbit, rot_x, rot_y, rotation_from_vector, wrap_angle
 from .io import ScanInfo, iter_projections, read_scan_info
@@ -436,40 +437,10 @@ def find_candidates(L: np.ndarray, model: PhantomModel, radii: np.ndarray, setti
 # Projection matrices (always through geometry.Orbit for the nominal, a fitted 3x4 otherwise)
 # --------------------------------------------------------------------------------------------
 
-def _dlt(X: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Normalised DLT: 3x4 matrix P with x ~ P [X, 1]."""
-    cx, cX = x.mean(0), X.mean(0)
-    sx = math.sqrt(2) / max(np.mean(np.linalg.norm(x - cx, axis=1)), 1e-12)
-    sX = math.sqrt(3) / max(np.mean(np.linalg.norm(X - cX, axis=1)), 1e-12)
-    xn, Xn = (x - cx) * sx, (X - cX) * sX
-    n = len(x)
-    Xh = np.concatenate([Xn, np.ones((n, 1))], 1)
-    A = np.zeros((2 * n, 12))
-    A[0::2, 0:4] = Xh
-    A[0::2, 8:12] = -xn[:, :1] * Xh
-    A[1::2, 4:8] = Xh
-    A[1::2, 8:12] = -xn[:, 1:2] * Xh
-    _, _, vt = np.linalg.svd(A)
-    Pn = vt[-1].reshape(3, 4)
-    T2 = np.array([[sx, 0, -sx * cx[0]], [0, sx, -sx * cx[1]], [0, 0, 1]])
-    U3 = np.eye(4)
-    U3[:3, :3] *= sX
-    U3[:3, 3] = -sX * cX
-    return np.linalg.inv(T2) @ Pn @ U3
-
-
 def _apply(P: np.ndarray, X: np.ndarray) -> np.ndarray:
     q = np.concatenate([X, np.ones((len(X), 1))], 1) @ P.T
     with np.errstate(divide="ignore", invalid="ignore"):
         return q[:, :2] / q[:, 2:3]
-
-
-def _thick(X: np.ndarray) -> bool:
-    """Points off one plane (and off one line): the DLT is determined."""
-    if len(X) < 6:
-        return False
-    sv = np.linalg.svd(X - X.mean(0), compute_uv=False)
-    return bool(sv[2] > 0.05 * sv[0])
 
 
 def _robust_dlt(X, x, min_points: int, tol: float = 0.75):
@@ -477,16 +448,19 @@ def _robust_dlt(X, x, min_points: int, tol: float = 0.75):
     keep = np.ones(len(x), bool)
     P = None
     for _ in range(5):
-        if keep.sum() < min_points or not _thick(X[keep]):
+        if keep.sum() < min_points or not off_one_plane(X[keep]):
             return None, None
-        P = _dlt(X[keep], x[keep])
+        try:
+            P = dlt_matrix(x[keep], X[keep])
+        except DLTFailure:
+            return None, None
         r = np.linalg.norm(_apply(P, X) - x, axis=1)
         lim = max(tol, 4.0 * float(np.median(r[keep])))
         new = r < lim
         if np.array_equal(new, keep):
             break
         keep = new
-    if keep.sum() < min_points or not _thick(X[keep]):
+    if keep.sum() < min_points or not off_one_plane(X[keep]):
         return None, None
     return P, keep
 
@@ -748,7 +722,7 @@ def refine_alignment(model: PhantomModel, C: np.ndarray, *, pred_uv: np.ndarray 
             d = np.linalg.norm(pred_uv[None] - pr[:, None], axis=-1)
             d[np.arange(len(r_)), r_] = np.inf
             clean = (d - radii[A][None] - radii[idx][:, None]).min(1) > s.merge_gap
-        fit_on = clean if clean.sum() >= min_points and _thick(model.world[idx[clean]]) else np.ones(len(idx), bool)
+        fit_on = clean if clean.sum() >= min_points and off_one_plane(model.world[idx[clean]]) else np.ones(len(idx), bool)
         Pn, keep = _robust_dlt(model.world[idx[fit_on]], C[c_[fit_on]], min_points=min_points)
         if Pn is None:
             return best
@@ -1127,17 +1101,17 @@ def check_consistency(model: PhantomModel, meas: dict, radii: np.ndarray, peak: 
             continue
         good.append(j)
     good = np.array(good, int)
-    if len(good) >= 9 and _thick(model.world[good]):
+    if len(good) >= 9 and off_one_plane(model.world[good]):
         X = model.world[good]
         x = np.array([meas[j].uv for j in good])
-        Pf = _dlt(X, x)
+        Pf = dlt_matrix(x, X)
         r_all = np.linalg.norm(_apply(Pf, X) - x, axis=1)
         bad = r_all > s.max_offset
         for i in np.flatnonzero(r_all > 0.5 * s.max_offset):  # leave-one-out for the worst offenders
             keep_i = np.ones(len(good), bool)
             keep_i[i] = False
-            if _thick(X[keep_i]):
-                Pi = _dlt(X[keep_i], x[keep_i])
+            if off_one_plane(X[keep_i]):
+                Pi = dlt_matrix(x[keep_i], X[keep_i])
                 bad[i] = np.linalg.norm(_apply(Pi, X[i:i + 1])[0] - x[i]) > s.max_offset
         for i in np.flatnonzero(bad):
             rej(good[i], "inconsistent with the other BBs")
@@ -1282,8 +1256,8 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
             uv[j] = meas[j].uv
             sig[j] = meas[j].sigma
             status[j] = BB_FOUND
-        if len(good) >= 6 and _thick(model.world[good]):
-            P_new = _dlt(model.world[good], uv[good])
+        if len(good) >= 6 and off_one_plane(model.world[good]):
+            P_new = dlt_matrix(uv[good], model.world[good])
             moved = float(np.max(np.linalg.norm(_apply(P_new, model.world[on]) - pred[on], axis=1), initial=0.0))
             P = P_new
             if attempt < 2:

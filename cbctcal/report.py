@@ -297,7 +297,7 @@ class ViewProjection:
 
     matrix : (3, 4) world mm -> pixel indices (u, v, 1), or None where none could be had.
     source : "detect" (the BB file's ``/bbs/view_matrix``), "dlt" (a normalised DLT fitted here to
-        the found BBs, :func:`cbctcal.calib.dlt.dlt_matrix_mm`), "nominal" (no fit: the nominal
+        the found BBs, :func:`cbctcal.calib.dlt.dlt_matrix`), "nominal" (no fit: the nominal
         orbit's matrix, where detection expected the phantom) or "".
     rms_px : RMS distance of the found BBs from their fitted projection, px (NaN without a fit).
     n_found : found BBs (the residual's sample).
@@ -320,7 +320,7 @@ def project_matrix(p: np.ndarray, points: np.ndarray) -> np.ndarray:
 def fit_view_projections(det, points: np.ndarray, detector, nominal=None) -> list[ViewProjection]:
     """Every view's fitted projection: the BB file's matrix where it has one, else a DLT to the found
     BBs (at least 6), else the ``nominal`` orbit's matrix (not a fit: no residual), else none."""
-    from .calib.dlt import DLTFailure, dlt_matrix_mm
+    from .calib.dlt import DLTFailure, dlt_matrix
 
     vm = getattr(det, "view_matrix", None)
     nominal_m = None
@@ -333,7 +333,7 @@ def fit_view_projections(det, points: np.ndarray, detector, nominal=None) -> lis
         elif m.sum() >= 6:
             xmm = det.uv[i, m] @ detector.index_to_mm[:2, :2].T + detector.index_to_mm[:2, 2]
             try:
-                p, src = detector.mm_to_index @ dlt_matrix_mm(xmm, points[m]), "dlt"
+                p, src = detector.mm_to_index @ dlt_matrix(xmm, points[m]), "dlt"
             except (DLTFailure, np.linalg.LinAlgError):
                 pass
         rms = float("nan")

@@ -47,6 +47,17 @@ MIN_TOTAL_FLOOR = 6
 MIN_THICKNESS = 0.05
 
 
+def off_one_plane(points: np.ndarray) -> bool:
+    """Whether at least :data:`MIN_TOTAL_FLOOR` points are off one plane (and off one line): their
+    smallest principal extent is at least :data:`MIN_THICKNESS` of the largest, so a DLT through
+    them is determined (:meth:`ViewRule.usable` asks the same of a view's found BBs)."""
+    x = np.asarray(points, float)
+    if len(x) < MIN_TOTAL_FLOOR:
+        return False
+    sv = np.linalg.svd(x - x.mean(0), compute_uv=False)
+    return bool(sv[2] >= MIN_THICKNESS * sv[0])
+
+
 @dataclass(frozen=True)
 class ViewRule:
     """How many BBs a view needs to be calibrated: the one home of that rule (detect and calibrate).

@@ -1,4 +1,7 @@
-"""Normalised DLT (Hartley & Zisserman, Alg. 7.1) and its projection onto the 9-parameter model."""
+"""Normalised DLT (Hartley & Zisserman, Alg. 7.1) and its projection onto the 9-parameter model.
+
+The one DLT: detect's camera fits (pixel indices), calibrate's starts and report's drawing (detector mm).
+"""
 
 from __future__ import annotations
 
@@ -11,40 +14,49 @@ class DLTFailure(Exception):
     pass
 
 
-def _similarity(x: np.ndarray) -> np.ndarray:
-    d = x.shape[1]
-    c = x.mean(0)
-    s = np.sqrt(d) / np.mean(np.linalg.norm(x - c, axis=1))
-    t = np.eye(d + 1)
-    t[:d, :d] *= s
-    t[:d, d] = -s * c
-    return t
+def dlt_matrix(xy: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """3x4 matrix P with ``xy ~ P [pts, 1]`` from >= 6 non-coplanar correspondences.
 
+    Parameters
+    ----------
+    xy : (N, 2) ndarray
+        Image positions, in the units the matrix is to map into (detector mm, or pixel indices).
+    pts : (N, 3) ndarray
+        World positions (mm).
 
-def dlt_matrix_mm(xmm: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """3x4 matrix (world mm -> detector mm) from >= 6 non-coplanar correspondences."""
-    n = xmm.shape[0]
+    Returns
+    -------
+    (3, 4) ndarray
+        The matrix, up to scale and sign. Raises :class:`DLTFailure` for fewer than 6 points or a
+        degenerate configuration.
+    """
+    x, X = np.asarray(xy, float), np.asarray(pts, float)
+    n = len(x)
     if n < 6:
         raise DLTFailure(f"{n} points; the DLT needs 6")
-    t2, t3 = _similarity(xmm), _similarity(pts)
-    x = np.c_[xmm, np.ones(n)] @ t2.T
-    xw = np.c_[pts, np.ones(n)] @ t3.T
+    cx, cX = x.mean(0), X.mean(0)
+    sx = np.sqrt(2) / max(np.mean(np.linalg.norm(x - cx, axis=1)), 1e-12)
+    sX = np.sqrt(3) / max(np.mean(np.linalg.norm(X - cX, axis=1)), 1e-12)
+    xn, Xh = (x - cx) * sx, np.concatenate([(X - cX) * sX, np.ones((n, 1))], 1)
     a = np.zeros((2 * n, 12))
-    a[0::2, 4:8] = -x[:, 2:3] * xw
-    a[0::2, 8:12] = x[:, 1:2] * xw
-    a[1::2, 0:4] = x[:, 2:3] * xw
-    a[1::2, 8:12] = -x[:, 0:1] * xw
+    a[0::2, 0:4] = Xh
+    a[0::2, 8:12] = -xn[:, :1] * Xh
+    a[1::2, 4:8] = Xh
+    a[1::2, 8:12] = -xn[:, 1:2] * Xh
     _, sv, vt = np.linalg.svd(a)
     if sv[-2] < 1e-9 * sv[0]:
         raise DLTFailure("degenerate configuration (coplanar or collinear BBs)")
-    p = vt[-1].reshape(3, 4)
-    return np.linalg.solve(t2, p @ t3)
+    t2 = np.array([[sx, 0, -sx * cx[0]], [0, sx, -sx * cx[1]], [0, 0, 1]])
+    t3 = np.eye(4)
+    t3[:3, :3] *= sX
+    t3[:3, 3] = -sX * cX
+    return np.linalg.inv(t2) @ vt[-1].reshape(3, 4) @ t3
 
 
 def dlt_view(uv_px: np.ndarray, mask: np.ndarray, points: np.ndarray, detector: Detector) -> np.ndarray:
     xmm = np.stack([detector.origin_u + uv_px[mask, 0] * detector.pitch_u,
                     detector.origin_v + uv_px[mask, 1] * detector.pitch_v], 1)
-    m = dlt_matrix_mm(xmm, points[mask])
+    m = dlt_matrix(xmm, points[mask])
     try:
         return params_from_general_matrix_mm(m)[0]
     except GeometryError as e:
