@@ -183,7 +183,7 @@ def compare_figure(c) -> Figure:
     s = c.summary
     fig, (a1, a2, a3) = _subplots(3, 1, figsize=(13, 7.5), sharex=True)
     fig.subplots_adjust(left=0.08, right=0.99, bottom=0.07, top=0.94, hspace=0.1)
-    tol_mm, tol_deg = s["tolerances"]["mm"], s["tolerances"]["deg"]
+    tol_mm, tol_deg = s.tolerances["mm"], s.tolerances["deg"]
     a1.plot(c.gantry_deg, c.shift_mm, ".-", ms=3, lw=0.8)
     a1.axhline(tol_mm, color="red", ls="--", lw=1, label=f"tolerance {tol_mm:g} mm")
     a1.set_ylabel("reprojection shift\nat isocentre (mm)")
