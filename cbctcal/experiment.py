@@ -31,7 +31,7 @@ from .geometry import Detector, FlexModel, circular_orbit, rigid_fit
 from .phantom import Cylinder, load_phantom
 from .qa import QASettings, evaluate, measure_bbs, measure_wire, moved_wire, world_wire
 from .grid import Volume
-from .reconstruct import FDK
+from .reconstruct import reconstruct_regions
 
 #: Cho et al. 2005 (abstract): improvement of the full calibration over a single-BB correction.
 PAPER_FWHM_IMPROVEMENT_PCT = 27.5
@@ -205,32 +205,6 @@ def triangulate(orbit, uv: np.ndarray) -> np.ndarray:
     return out, spread
 
 
-def reconstruct_rois(scan_path, cases: dict, *, window: str = "ram-lak", chunk: int = 16,
-                     progress: Callable[[int], None] | None = None) -> dict:
-    """FDK of one scan with several geometries into several regions, in one pass over the file.
-
-    ``cases``: ``{name: (orbit, [Volume, ...])}``. Each view is weighted and filtered once per
-    geometry (:meth:`FDK.weighted_filtered`) and backprojected into every region of that geometry.
-    Returns ``{name: [array per region]}``.
-    """
-    from . import reconstruct as rec
-    from .io import iter_projections, read_scan_info
-
-    info = read_scan_info(scan_path)
-    fdks = {}
-    for name, (orbit, rois) in cases.items():
-        rec.check_geometry_matches(orbit, info.n_views, info.nominal.detector, f"geometry '{name}'")
-        fdks[name] = [FDK(orbit, v, kind=info.kind, i0=info.i0, window=window) for v in rois]
-    for start, block in iter_projections(scan_path, chunk=chunk):
-        for name, group in fdks.items():
-            filt = group[0].weighted_filtered(start, block)
-            for f in group:  # the same filtered views into every region
-                f.add_filtered(start, filt)
-        if progress is not None:
-            progress(block.shape[0])
-    return {name: [f.volume for f in group] for name, group in fdks.items()}
-
-
 # --------------------------------------------------------------------------------------------
 # The experiment
 # --------------------------------------------------------------------------------------------
@@ -324,7 +298,7 @@ def _run(sc: Scenario, wd: Path, settings: QASettings, say, keep: bool) -> Exper
     nvox = sum(v.n_voxels for v in cases["true"][1])
     say(f"reconstruct: {len(orbits)} geometries x (wire {wroi.shape[2]} x {wroi.shape[1]} x {wroi.shape[0]} at "
         f"{sc.wire_voxel} mm + {ph.n_bbs} BB cubes at {sc.bb_voxel} mm), {nvox / 1e6:.1f} Mvoxel each")
-    vols = reconstruct_rois(scan, cases, window=sc.window)
+    vols = reconstruct_regions(scan, cases, window=sc.window)
     t["reconstruct"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     reports = {}

@@ -481,7 +481,7 @@ def reconstruct_scan(scan_path, orbit: Orbit, volume: Volume | None = None, *, w
     A volume no view sees, or projections that cannot mean anything (every intensity zero or
     negative), are refused; ``warnings`` (a list) receives a line for a volume mostly outside the
     field of view and for suspicious projections."""
-    from .io import iter_projections, read_scan_info
+    from .io import read_scan_info
 
     info = read_scan_info(scan_path)
     check_geometry_matches(orbit, info.n_views, info.nominal.detector, "the geometry")
@@ -490,13 +490,62 @@ def reconstruct_scan(scan_path, orbit: Orbit, volume: Volume | None = None, *, w
     _check_field_of_view(orbit, volume, out)
     fdk = FDK(orbit, volume, kind=info.kind, i0=info.i0, window=window)
     check = _DataCheck(info.kind)
-    for start, block in iter_projections(scan_path, chunk=chunk):
-        check.add(block)
-        fdk.add(start, block)
-        if progress is not None:
-            progress(block.shape[0])
+    _stream_fdk(scan_path, [[fdk]], chunk=chunk, progress=progress, check=check)
     out += check.verdict(str(scan_path))
     return fdk.volume, volume
+
+
+def reconstruct_regions(scan_path, cases: dict, *, window: str = "ram-lak", chunk: int = 16,
+                        progress: Callable[[int], None] | None = None) -> dict:
+    """FDK of one scan with several geometries into several regions, in one pass over the file.
+
+    Each view is weighted and filtered once per geometry (:meth:`FDK.weighted_filtered`) and
+    backprojected into every region of that geometry.
+
+    Parameters
+    ----------
+    scan_path : path
+        A ``cbctcal-scan`` file.
+    cases : dict
+        ``{name: (orbit, [Volume, ...])}``: each geometry and the regions to fill with it.
+    window : str
+        The ramp filter's window (:data:`WINDOWS`).
+    chunk : int
+        Views read at a time.
+    progress : callable, optional
+        Called with the number of views done after each chunk.
+
+    Returns
+    -------
+    dict
+        ``{name: [array per region]}``, float32 (1/mm), each of its region's shape.
+    """
+    from .io import read_scan_info
+
+    info = read_scan_info(scan_path)
+    groups = {}
+    for name, (orbit, rois) in cases.items():
+        check_geometry_matches(orbit, info.n_views, info.nominal.detector, f"geometry '{name}'")
+        groups[name] = [FDK(orbit, v, kind=info.kind, i0=info.i0, window=window) for v in rois]
+    _stream_fdk(scan_path, list(groups.values()), chunk=chunk, progress=progress)
+    return {name: [f.volume for f in group] for name, group in groups.items()}
+
+
+def _stream_fdk(scan_path, groups: list, *, chunk: int, progress=None, check: "_DataCheck | None" = None) -> None:
+    """The streamed loop: the scan's projections, ``chunk`` views at a time, into ``groups`` (lists of
+    FDKs of one geometry each: a view is weighted and filtered once per group, backprojected into each
+    FDK of it); ``check`` sees every chunk."""
+    from .io import iter_projections
+
+    for start, block in iter_projections(scan_path, chunk=chunk):
+        if check is not None:
+            check.add(block)
+        for group in groups:
+            filtered = group[0].weighted_filtered(start, block)
+            for fdk in group:
+                fdk.add_filtered(start, filtered)
+        if progress is not None:
+            progress(block.shape[0])
 
 
 def _check_field_of_view(orbit: Orbit, volume: Volume, out: list) -> None:

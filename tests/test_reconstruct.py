@@ -271,3 +271,26 @@ def test_windows_trade_noise_for_resolution(ideal):
     sd = {w: fdk_arrays(noisy, orbit, small, window=w)[:, 1, :][_ring_mask(small, 0, 20)].std()
           for w in ("ram-lak", "shepp-logan", "cosine", "hann")}
     assert sd["ram-lak"] > sd["shepp-logan"] > sd["cosine"] > sd["hann"]
+
+
+def test_regions_in_one_pass_equal_one_reconstruction_each(tmp_path):
+    """reconstruct_regions (the experiment's single pass: two geometries, two regions each) gives each
+    region what reconstruct_scan gives it alone."""
+    from cbctcal.io import read_scan_info
+    from cbctcal.reconstruct import reconstruct_regions, reconstruct_scan
+
+    scan = tmp_path / "scan.h5"
+    simulate_scan(scan, load_phantom("cho24"), circular_orbit(24, Detector(48, 40, 3.2, 3.2)), FlexModel.preset("linac"),
+                  SimulationSettings(i0=1e4, seed=2))
+    info = read_scan_info(scan)
+    rois = [Volume.centred((8, 8, 8), 2.0), Volume.centred((6, 10, 6), 1.5, (20.0, 0.0, -10.0))]
+    cases = {"nominal": (info.nominal, rois), "true": (info.truth.orbit, rois)}
+    done = []
+    together = reconstruct_regions(scan, cases, chunk=5, progress=done.append)
+    assert sum(done) == 24 and set(together) == set(cases)  # one pass over the 24 views
+    for name, (orbit, regions) in cases.items():
+        for roi, vol in zip(regions, together[name]):
+            alone, _ = reconstruct_scan(scan, orbit, roi, chunk=5)
+            assert vol.shape == roi.shape and np.abs(alone).max() > 0
+            np.testing.assert_array_equal(vol, alone)
+    assert np.abs(together["true"][0] - together["nominal"][0]).max() > 0  # the geometry matters
