@@ -83,6 +83,7 @@ def test_a_blurred_panel_is_measured_with_a_soft_window(tmp_path):
         DetectSettings(window_taper=-1)
 
 
+@pytest.mark.slow
 def test_merged_shadows_are_dropped_never_blended(default_scan):
     _, det, info = default_scan
     truth = info.truth.bb_uv
@@ -102,6 +103,7 @@ def test_merged_shadows_are_dropped_never_blended(default_scan):
     assert np.abs(e).max() < 0.1
 
 
+@pytest.mark.slow
 def test_bbs_file_round_trip_and_json(default_scan, tmp_path):
     p, _, _ = default_scan
     out = tmp_path / "bbs.h5"
@@ -123,6 +125,7 @@ def test_bbs_file_round_trip_and_json(default_scan, tmp_path):
     assert np.abs(d.uv[found] - bf.truth.bb_uv[found]).max() < 0.5  # px
 
 
+@pytest.mark.slow
 def test_low_dose_and_line_integral_input(tmp_path):
     p = _sim(tmp_path / "lo.h5", load_phantom("cho24"), 8, DEFAULT, i0=1e4, seed=2, kind="line_integral")
     det, info = detect_scan(p)

@@ -263,6 +263,7 @@ def test_cli_reconstruct_intensity_scan_and_outputs(tmp_path):
     assert not (tmp_path / "x.h5").exists() and not (tmp_path / "y.h5").exists()
 
 
+@pytest.mark.slow
 def test_windows_trade_noise_for_resolution(ideal):
     orbit, ph, li, vol, rec = ideal
     rng = np.random.default_rng(0)
