@@ -132,6 +132,14 @@ def _simulate(path: Path, n_views: int, n_panel: int, pitch: float) -> None:
                   FlexModel(name="none"), SimulationSettings(noise=False, kind="line_integral"), command="bench")
 
 
+def _warm_kernel() -> None:
+    """Compile (or load) the backprojection kernel with the signature both paths call, here, so
+    that no measured child pays numba's compilation (its cache is stale after an edit of
+    cbctcal/reconstruct.py): every child then loads it from the cache, as an installed cbctcal does."""
+    _backproject(np.zeros((2, 2, 2), np.float32), np.zeros((1, 2, 2), np.float32), np.tile(np.eye(3, 4), (1, 1, 1)),
+                 np.zeros(3), np.ones(3), 0, 2)
+
+
 def _rel(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(a - b) / np.linalg.norm(b))
 
@@ -152,20 +160,23 @@ def slabs() -> int:
         t = time.perf_counter()
         _simulate(scan, views, panel, pitch)
         print(f"slabs: {n}^3 voxels from {views} x {panel}^2 projections (simulated in {time.perf_counter() - t:.0f} s), "
-              f"{os.cpu_count()} cores")
+              f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}")
+        _warm_kernel()
         runs = {
             "in core": ["reconstruct", str(scan), *size, "-o", str(d / "incore.h5")],
             "--slab 32": ["reconstruct", str(scan), *size, "--slab", "32", "-o", str(d / "slab.h5")],
             "--slab 32 --scheduler local:2": ["reconstruct", str(scan), *size, "--slab", "32", "--scheduler", "local:2",
                                               "-o", str(d / "dask.h5")],
         }
-        res = {k: run_child(a) for k, a in runs.items()}
+        res, load = {}, {}
+        for k, a in runs.items():
+            res[k], load[k] = run_child(a), os.getloadavg()[0]  # the machine is shared: the load after each run
         ref = read_volume(d / "incore.h5").data
         rel = {k: _rel(read_volume(d / f).data, ref) for k, f in (("--slab 32", "slab.h5"),
                                                                    ("--slab 32 --scheduler local:2", "dask.h5"))}
     for k, (rss, wall) in res.items():
         extra = f"   rel. RMS vs in core {rel[k]:.1e}" if k in rel else ""
-        print(f"  {k:32s} peak RSS {rss:7.0f} MB   wall {wall:7.1f} s{extra}")
+        print(f"  {k:32s} peak RSS {rss:7.0f} MB   wall {wall:7.1f} s (load {load[k]:.1f}){extra}")
     rss_ratio = res["--slab 32"][0] / res["in core"][0]
     overhead = res["--slab 32 --scheduler local:2"][1] / res["--slab 32"][1] - 1
     slab_vs_core = res["--slab 32"][1] / res["in core"][1] - 1
@@ -188,6 +199,7 @@ def big() -> int:
         d = Path(d)
         scan = d / "scan.h5"
         _simulate(scan, 36, 1024, 0.4)
+        _warm_kernel()
         rss, wall = run_child(["reconstruct", str(scan), "--size", str(n), str(n), str(n), "--voxel", str(voxel),
                                "--slab", str(slab), "--quiet", "--force", "-o", str(d / "big.h5")])
         j0 = (n // slab // 2) * slab  # the slab holding the centre
@@ -199,7 +211,8 @@ def big() -> int:
         rel = _rel(part, read_volume(d / "centre.h5").data)
         size_gb = (d / "big.h5").stat().st_size / 1e9
     print(f"big: {n}^3 voxels ({n ** 3 * 4 / 1e9:.1f} GB float32) from 36 x 1024^2, --slab {slab}: "
-          f"peak RSS {rss:.0f} MB (target < 2048), {wall:.0f} s, file {size_gb:.2f} GB")
+          f"peak RSS {rss:.0f} MB (target < 2048), {wall:.0f} s, file {size_gb:.2f} GB, "
+          f"load average {os.getloadavg()[0]:.1f}")
     print(f"  centre slab (rows {j0}..{j0 + slab - 1}) vs in-core {n} x {slab} x {n} of the same region "
           f"({rss_c:.0f} MB, {wall_c:.0f} s): rel. RMS {rel:.1e}")
     return 0 if rss < 2048 and rel < 1e-6 else 1

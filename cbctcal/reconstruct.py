@@ -580,9 +580,6 @@ DEFAULT_SLAB = 32
 #: Detector rows filtered at a time in the slab path's filtering pass (its working copies' size).
 FILTER_ROWS = 64
 
-#: Detector rows per HDF5 chunk of the filtered projections (a slab reads the rows it needs).
-FILTERED_ROWS_PER_CHUNK = 16
-
 
 def slab_ranges(ny: int, slab: int) -> list[tuple[int, int]]:
     """The slabs ``[j0, j1)`` of ``slab`` rows of y (the rotation axis) covering ``ny``."""
@@ -618,11 +615,26 @@ def rows_needed(mats: np.ndarray, sub: Volume, n_v: int) -> np.ndarray:
     return out
 
 
+def release_free_memory() -> None:
+    """Hand the C heap's free pages back to the system (glibc's ``malloc_trim(0)``; nothing where there is
+    none). Between the slab path's passes: the filtering pass leaves tens of MB freed but held by the
+    allocator (its buffers of a few MB live on the heap and in the FFT threads' arenas), which would
+    otherwise count in the peak of the backprojection pass (docs/RECONSTRUCT.md, "Peak memory")."""
+    import ctypes
+
+    try:
+        trim = ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError):
+        return
+    trim(0)
+
+
 def backproject_slab(filtered_path: str, mats: np.ndarray, shape, spacing, origin, j0: int, j1: int,
                      chunk: int = 16, threads: int | None = None) -> tuple[int, np.ndarray]:
     """Backproject the rows ``j0 <= j < j1`` of a volume from a file of filtered projections
     (:func:`filter_to_file`): ``(j0, slab)``. Per chunk of views only the detector rows the slab
-    needs are read (:func:`rows_needed`), backprojected as rows of the whole panel.
+    needs are read (:func:`rows_needed`), into one buffer allocated once for the slab, and
+    backprojected as rows of the whole panel.
     A Dask task (module-level, picklable); ``threads`` sets numba's threads in a worker."""
     import h5py
 
@@ -644,21 +656,25 @@ def backproject_slab(filtered_path: str, mats: np.ndarray, shape, spacing, origi
         n, n_v, _ = ds.shape
         rows = rows_needed(mats, sub, n_v)
         o, sp = np.array(sub.origin, float), np.array(sub.spacing, float)
+        blocks = []  # (first view, last view + 1, first row, last row) of each chunk of views
         for s in range(0, n, chunk):
             e = min(n, s + chunk)
             seen = rows[s:e, 0] <= rows[s:e, 1]
-            if not seen.any():
-                continue
-            r0, r1 = int(rows[s:e, 0][seen].min()), int(rows[s:e, 1][seen].max())
-            block = np.ascontiguousarray(ds[s:e, r0:r1 + 1, :], np.float32)
+            if seen.any():
+                blocks.append((s, e, int(rows[s:e, 0][seen].min()), int(rows[s:e, 1][seen].max())))
+        buf = np.empty(max([(e - s) * (r1 + 1 - r0) * ds.shape[2] for s, e, r0, r1 in blocks], default=0), np.float32)
+        for s, e, r0, r1 in blocks:
+            block = buf[:(e - s) * (r1 + 1 - r0) * ds.shape[2]].reshape(e - s, r1 + 1 - r0, ds.shape[2])
+            ds.read_direct(block, np.s_[s:e, r0:r1 + 1, :])
             _backproject(out, block, np.ascontiguousarray(mats[s:e], float), o, sp, r0, n_v)
     return j0, out
 
 
 def filter_to_file(scan_path, fdk: "FDK", path, *, chunk: int = 16, check: "_DataCheck | None" = None) -> None:
     """Weight and filter every projection once (:meth:`FDK.weighted_filtered`), streamed in chunks
-    of views, into ``path``: dataset ``filtered`` (views x rows x cols, float32, HDF5 chunks of one view
-    and :data:`FILTERED_ROWS_PER_CHUNK` rows, so that a slab reads only its rows)."""
+    of views, into ``path``: dataset ``filtered`` (views x rows x cols, float32, contiguous: a slab's
+    rows of a view are one run of the file, read with no chunk index, chunk cache or B-tree to hold;
+    docs/RECONSTRUCT.md)."""
     import h5py
 
     from .io import iter_projections
@@ -666,8 +682,7 @@ def filter_to_file(scan_path, fdk: "FDK", path, *, chunk: int = 16, check: "_Dat
     det = fdk.orbit.detector
     n = len(fdk.orbit)
     with h5py.File(path, "w") as f:
-        ds = f.create_dataset("filtered", shape=(n, det.n_v, det.n_u), dtype=np.float32,
-                              chunks=(1, min(det.n_v, FILTERED_ROWS_PER_CHUNK), det.n_u))
+        ds = f.create_dataset("filtered", shape=(n, det.n_v, det.n_u), dtype=np.float32)
         ds.attrs["units"] = "mm"
         ds.attrs["description"] = ("cosine-, redundancy-weighted, ramp-filtered projections times dbeta SID SDD "
                                    "(backprojected with 1/U^2 they give 1/mm); temporary")
@@ -717,10 +732,17 @@ def _check_scratch_space(path, orbit: Orbit) -> None:
 
 def _volume_header(f, vf, shape, chunks):
     """An empty ``volume`` dataset of a ``cbctcal-volume`` file, with the file's groups and
-    attributes (io owns the layout), to fill slab by slab."""
+    attributes (io owns the layout), to fill slab by slab. Reopened without a chunk cache: a slab
+    covers whole chunks (:func:`_volume_chunks`), each compressed and written once, and HDF5's cache
+    would only hold (and fragment) some 10 MB the slab path's peak does not need."""
+    import h5py
+
     from .io import volume_layout
 
-    return volume_layout(f, vf, shape=shape, chunks=chunks)
+    name = volume_layout(f, vf, shape=shape, chunks=chunks).name
+    dapl = h5py.h5p.create(h5py.h5p.DATASET_ACCESS)
+    dapl.set_chunk_cache(0, 0, 1.0)
+    return h5py.Dataset(h5py.h5d.open(f.id, name.encode(), dapl))
 
 
 def _volume_chunks(shape, slab: int) -> tuple[int, int, int]:
@@ -776,6 +798,7 @@ def _reconstruct_slabs(scan_path, output, tiff, info, orbit, volume, vf, *, slab
         _check_scratch_space(filtered, orbit)
         check = _DataCheck(info.kind)
         filter_to_file(scan_path, fdk, filtered, chunk=1, check=check)  # one view at a time: memory of one
+        release_free_memory()  # what the filtering freed, before the slabs' peak
         warnings += check.verdict(str(scan_path))
         if progress is not None:
             progress(0, total=len(slabs))
