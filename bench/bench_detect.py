@@ -186,34 +186,15 @@ def cell_scene(cell: Cell):
 
 
 def truth_usable(orbit, placed, drawing, merge_gap: float | None = None):
-    """From the truth: (N,) views that can be used and (N, M) BBs unmerged and wholly on the panel.
-
-    A BB's shadow radius is its radius times its magnification over the pitch, widened by the
-    obliquity (1 / cos of the ray angle); it is wholly on the panel when its disc plus a pixel is,
-    unmerged when no other shadow comes within ``merge_gap`` px (detect's own gap). The count is
-    ``calib.common.view_rule`` of the phantom's layout, the rule calibrate applies.
-    """
+    """From the truth: (N,) views that can be used and (N, M) BBs unmerged and wholly on the panel
+    (:func:`cbctcal.detect.usable_from_truth`), counted by ``calib.common.view_rule`` of the drawing's
+    layout, the rule calibrate applies; ``merge_gap`` px (default detect's own)."""
     from cbctcal.calib.common import view_rule
-    from cbctcal.detect import DetectSettings
+    from cbctcal.detect import DetectSettings, usable_from_truth
 
-    merge_gap = DetectSettings().merge_gap if merge_gap is None else merge_gap
-    det = orbit.detector
-    x = placed.world_bbs()
-    uv = orbit.project(x)
-    xr = np.einsum("nij,mj->nmi", orbit.rotations(), x)
-    p = orbit.params
-    src = np.stack([p[:, 7], p[:, 8], p[:, 0]], -1)[:, None]
-    depth = p[:, 0, None] - xr[..., 2]
-    cos = depth / np.linalg.norm(xr - src, axis=-1)
-    r = placed.bb_diameters[None] / 2 * p[:, 1, None] / depth / cos / (0.5 * (det.pitch_u + det.pitch_v))
-    m = r + 1.0
-    on = ((uv[..., 0] - m >= -0.5) & (uv[..., 0] + m <= det.n_u - 0.5)
-          & (uv[..., 1] - m >= -0.5) & (uv[..., 1] + m <= det.n_v - 0.5))
-    d = np.linalg.norm(uv[:, :, None] - uv[:, None], axis=-1)
-    touch = d < r[:, :, None] + r[:, None] + merge_gap
-    touch[:, np.arange(x.shape[0]), np.arange(x.shape[0])] = False
-    good = on & ~touch.any(2)
-    return view_rule(drawing.bb_labels, drawing.bb_positions).usable(good, drawing.bb_labels), good
+    s = DetectSettings() if merge_gap is None else DetectSettings(merge_gap=merge_gap)
+    rule = view_rule(drawing.bb_labels, drawing.bb_positions)
+    return usable_from_truth(orbit, placed.world_bbs(), placed.bb_diameters, rule, drawing.bb_labels, s)
 
 
 def run_cell(cell: Cell, tmp: Path) -> dict:

@@ -974,6 +974,54 @@ def predict_status(pred: np.ndarray, radii: np.ndarray, shape, settings: DetectS
     return on, touch.any(1) & on, dd
 
 
+def usable_from_truth(orbit: Orbit, world: np.ndarray, diameters: np.ndarray, rule: ViewRule, labels: np.ndarray,
+                      settings: DetectSettings | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """What a detection could find, from the true geometry: the yardstick of the tests and benches.
+
+    A BB's shadow radius is its radius times its magnification over the pitch, widened by the
+    obliquity (1 / cos of the ray's angle to the principal ray); it can be measured when
+    :func:`predict_status` puts it on the panel (its disc and a pixel) and unmerged (no other shadow
+    within ``merge_gap`` px) at its exact projection.
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The true geometry (N views).
+    world : (M, 3) ndarray
+        The BBs as placed in the scan (mm).
+    diameters : (M,) ndarray
+        The BBs' diameters (mm).
+    rule : ViewRule
+        The BBs a view needs (:func:`cbctcal.calib.common.view_rule`).
+    labels : (M, 2) ndarray
+        The BBs' (ring, index) labels.
+    settings : DetectSettings, optional
+        Its ``merge_gap`` (default :class:`DetectSettings`).
+
+    Returns
+    -------
+    usable : (N,) bool ndarray
+        The views ``rule`` accepts with the BBs that can be measured.
+    good : (N, M) bool ndarray
+        The BBs that can be measured in each view.
+    """
+    s = settings or DetectSettings()
+    det = orbit.detector
+    x = np.asarray(world, float)
+    uv = orbit.project(x)
+    xr = np.einsum("nij,mj->nmi", orbit.rotations(), x)
+    p = orbit.params
+    src = np.stack([p[:, 7], p[:, 8], p[:, 0]], -1)[:, None]
+    depth = p[:, 0, None] - xr[..., 2]
+    cos = depth / np.linalg.norm(xr - src, axis=-1)
+    radii = np.asarray(diameters, float)[None] / 2 * p[:, 1, None] / depth / cos / (0.5 * (det.pitch_u + det.pitch_v))
+    good = np.zeros(uv.shape[:2], bool)
+    for i in range(len(orbit)):
+        on, merged, _ = predict_status(uv[i], radii[i], det.shape, s)
+        good[i] = on & ~merged
+    return rule.usable(good, labels), good
+
+
 def measure_centres(T, L, pred, radii, on, merged, dd, settings: DetectSettings, i0_var,
                     previous: tuple[dict, np.ndarray] | None = None, local=None,
                     expected: np.ndarray | None = None):

@@ -322,17 +322,9 @@ def _enough(view_ok, usable) -> bool:
 
 def _usable_from_truth(info, model):
     """Views where enough BBs are unmerged and wholly on the panel, counted from the truth."""
-    from cbctcal.detect import _shadow_radii, predict_status
+    from cbctcal.detect import usable_from_truth
 
-    s = DetectSettings()
-    true = info.truth.orbit
-    ok = []
-    for i in range(len(true)):
-        uv = info.truth.bb_uv[i]
-        r = _shadow_radii(true[i], info.phantom.world_bbs(), model.diameters)
-        on, merged, _ = predict_status(uv, r, true.detector.shape, s)
-        ok.append(model.rule.usable(on & ~merged, model.labels))
-    return np.array(ok)
+    return usable_from_truth(info.truth.orbit, info.phantom.world_bbs(), model.diameters, model.rule, model.labels)[0]
 
 
 @pytest.mark.slow
