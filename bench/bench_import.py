@@ -28,6 +28,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import tests.vendor_files as vendor_files  # noqa: E402
 from tests.vendor_files import write_xim  # noqa: E402
 
 TARGET_S = 30.0
@@ -54,12 +55,22 @@ def write_scan(folder: Path, n: int, distinct: int = 12) -> list[Path]:
     images = [np.clip(base + rng.normal(0, 40, base.shape), 0, 65535).astype(np.int64) for _ in range(distinct)]
     acq = folder / "Acquisitions"
     acq.mkdir(parents=True)
+    coded = {}
+    compress = vendor_files.compress
+
+    def compress_once(img):  # the writer's own coding, once per distinct image
+        if id(img) not in coded:
+            coded[id(img)] = compress(img)
+        return coded[id(img)]
+
+    vendor_files.compress = compress_once
     files = []
     for k in range(n):
         g = -180.0 + 360.0 * k / n  # gantry angle (ccw); KVSourceRtn = 180 - gantry (RTK's reader)
         props = {"KVSourceRtn": 180.0 - g, "KVDetectorLat": 0.0, "KVDetectorLng": 0.0, "KVDetectorVrt": -50.0,
                  "PixelWidth": 0.0388, "PixelHeight": 0.0388, "KVNormChamber": 1000.0}
         files.append(write_xim(acq / f"Proj_{k:05d}.xim", images[k % distinct], properties=props))
+    vendor_files.compress = compress
     (folder / "Scan.xml").write_text(SCAN_XML.format(start=-180, stop=180, rate=6.0 * n / 360.0))
     return files
 
