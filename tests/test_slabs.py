@@ -152,3 +152,29 @@ def test_a_running_scheduler_by_its_tcp_address(scan, tmp_path):
         s = reconstruct_to_file(path, tmp_path / "vol.h5", size=(40, 30, 36), voxel=3.0, scheduler=c.scheduler_address)
     assert s["slab"] == 30  # the default slab (32) capped at the volume's 30 rows
     assert _rel_rms(read_volume(tmp_path / "vol.h5").data, ref) < 1e-6
+
+
+def test_a_slab_is_the_same_whatever_the_chunk_of_views_it_reads(scan, tmp_path):
+    """backproject_slab reads each chunk of views into one buffer sized for the largest (views x the rows
+    they need differ from chunk to chunk): chunks of 1, 7 (a short last one) and every view agree, and
+    equal the in-core volume's rows; the filtered projections are one contiguous float32 dataset."""
+    from cbctcal.io import read_scan_info
+    from cbctcal.reconstruct import FDK, backproject_slab, filter_to_file, release_free_memory
+
+    path, ref = scan
+    info = read_scan_info(path)
+    volume = Volume.centred((40, 30, 36), 3.0)
+    fdk = FDK(info.nominal, volume, kind=info.kind, i0=info.i0, slab=8)
+    filtered = tmp_path / "filtered.h5"
+    filter_to_file(path, fdk, filtered, chunk=3)
+    release_free_memory()  # harmless wherever it runs
+    with h5py.File(filtered) as f:
+        ds = f["filtered"]
+        assert ds.shape == (40, DET.n_v, DET.n_u) and ds.dtype == np.float32 and ds.chunks is None
+        assert ds.attrs["units"] == "mm"
+    args = (str(filtered), fdk.mats, volume.shape, volume.spacing, volume.origin, 11, 19)
+    slabs = [backproject_slab(*args, chunk=c) for c in (1, 7, 40)]
+    assert all(j0 == 11 and s.shape == (36, 8, 40) for j0, s in slabs)
+    np.testing.assert_array_equal(slabs[0][1], slabs[1][1])
+    np.testing.assert_array_equal(slabs[0][1], slabs[2][1])
+    assert _rel_rms(slabs[0][1], ref[:, 11:19, :]) < 1e-6
