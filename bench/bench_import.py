@@ -87,7 +87,7 @@ def time_rtk(files) -> float:
     return time.perf_counter() - t
 
 
-def time_h5_write(scan: Path, n: int) -> tuple[float, str]:
+def time_h5_write(scan: Path, n: int) -> tuple[float, float, str]:
     """Writing ``n`` frames of the scan's projections again with the scan file's own dataset
     settings (chunks, filters): the share of the import that is the HDF5 writer's."""
     import h5py
@@ -98,15 +98,16 @@ def time_h5_write(scan: Path, n: int) -> tuple[float, str]:
         kw = {"chunks": ds.chunks, "compression": ds.compression, "compression_opts": ds.compression_opts,
               "shuffle": ds.shuffle}
     path = scan.with_name("rewrite.h5")
+    c = time.process_time()
     t = time.perf_counter()
     with h5py.File(path, "w") as f:
         out = f.create_dataset("p", shape=(n, *block.shape[1:]), dtype=block.dtype, **kw)
         for s in range(0, n, 8):
             e = min(n, s + 8)
             out[s:e] = block[:e - s]
-    dt = time.perf_counter() - t
+    dt, cpu = time.perf_counter() - t, time.process_time() - c
     path.unlink()
-    return dt, f"{kw['compression']} {kw['compression_opts']}" + (" + shuffle" if kw["shuffle"] else "")
+    return dt, cpu, f"{kw['compression']} {kw['compression_opts']}" + (" + shuffle" if kw["shuffle"] else "")
 
 
 def time_decode(files) -> float:
@@ -148,14 +149,14 @@ def main() -> int:
         load_import = load()
         t_rtk = time_rtk(files)
         t_dec = time_decode(files)
-        t_h5, filters = time_h5_write(out, len(files))
+        t_h5, cpu_h5, filters = time_h5_write(out, len(files))
         print(f"cbctcal import ({len(files)} x {COLS} x {ROWS} .xim, --scan-xml, scan file "
               f"{out.stat().st_size / 1e6:.0f} MB): {t_import:.1f} s (target < {TARGET_S:g} s); load average after "
               f"it: {load_import}")
         print(f"  its CPU time (user + sys): {cpu:.1f} s")
         print(f"RTK XimImageIO reading the same files: {t_rtk:.1f} s; cbctcal's decoder alone: {t_dec:.1f} s")
         print(f"writing the {len(files)} float32 frames again with the scan file's filters ({filters}) alone: "
-              f"{t_h5:.1f} s")
+              f"{t_h5:.1f} s ({cpu_h5:.1f} s CPU)")
         print(f"ratio import / RTK read: {t_import / t_rtk:.2f}; decoder / RTK read: {t_dec / t_rtk:.2f}")
         ok = t_import < TARGET_S
         print("import speed: " + ("PASS" if ok else f"FAIL ({t_import:.1f} s >= {TARGET_S:g} s)"))
