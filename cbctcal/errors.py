@@ -7,7 +7,18 @@ class CbctcalError(Exception):
 
 def one_line(e: BaseException) -> str:
     """The first line of an exception's message (its type name when it has none), for wrapping a
-    library's error into a one-line :class:`CbctcalError`."""
+    library's error into a one-line :class:`CbctcalError`.
+
+    Parameters
+    ----------
+    e : BaseException
+        The exception (any kind: h5py's, numpy's, the OS's).
+
+    Returns
+    -------
+    str
+        Its message's first non-blank line, stripped; ``type(e).__name__`` for an empty message.
+    """
     s = str(e).strip().splitlines()
     return s[0] if s else type(e).__name__
 

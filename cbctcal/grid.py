@@ -40,6 +40,29 @@ class Volume:
 
     @classmethod
     def centred(cls, size_xyz, voxel_mm, center=(0.0, 0.0, 0.0)) -> "Volume":
+        """The grid of ``size_xyz`` voxels centred on ``center``.
+
+        Parameters
+        ----------
+        size_xyz : sequence of 3 int
+            Voxels along x, y, z (note: the reverse of ``shape``'s array order).
+        voxel_mm : float or sequence of 3 float
+            Voxel size in mm: one value for cubic voxels, or (x, y, z).
+        center : sequence of 3 float
+            World position (mm) of the grid's centre; default the isocentre (0, 0, 0).
+
+        Returns
+        -------
+        Volume
+            ``shape`` (nz, ny, nx), ``spacing`` (x, y, z) mm and the ``origin`` that puts the
+            middle of the grid on ``center``.
+
+        Raises
+        ------
+        ReconstructionError
+            A size that is not positive, a voxel size that is not positive and finite, or a
+            non-finite centre.
+        """
         nx, ny, nz = (int(s) for s in size_xyz)
         vs = tuple(float(v) for v in (voxel_mm if np.ndim(voxel_mm) else (voxel_mm,) * 3))
         origin = tuple(float(c) - (n - 1) / 2.0 * v for c, n, v in zip(center, (nx, ny, nz), vs))
@@ -50,10 +73,32 @@ class Volume:
         return int(np.prod(self.shape))
 
     def axis(self, i: int) -> np.ndarray:
-        """World coordinates (mm) along x (0), y (1) or z (2)."""
+        """World coordinates (mm) along x (0), y (1) or z (2).
+
+        Parameters
+        ----------
+        i : int
+            The axis: 0 for x, 1 for y, 2 for z.
+
+        Returns
+        -------
+        ndarray
+            The voxel centres' world coordinate (mm) along that axis, ``shape[2 - i]`` values.
+        """
         n = self.shape[2 - i]
         return self.origin[i] + self.spacing[i] * np.arange(n)
 
     def world_to_index(self, pts) -> np.ndarray:
-        """(M, 3) world mm -> (M, 3) fractional indices (i, j, k) along (x, y, z)."""
+        """(M, 3) world mm -> (M, 3) fractional indices (i, j, k) along (x, y, z).
+
+        Parameters
+        ----------
+        pts : array_like, (M, 3)
+            World points (x, y, z), mm.
+
+        Returns
+        -------
+        ndarray, (M, 3)
+            Fractional voxel indices (i, j, k); integers are voxel centres.
+        """
         return (np.asarray(pts, float) - np.asarray(self.origin)) / np.asarray(self.spacing)
