@@ -23,6 +23,12 @@ MODULES = [
     "grid.py",
     "projections.py",
     "calib/__init__.py",
+    "calib/common.py",
+    "calib/smooth.py",
+    "calib/refine.py",
+    "calib/phase.py",
+    "calib/singlebb.py",
+    "calib/fastproj.py",
 ]
 
 
@@ -36,8 +42,8 @@ def _returns_value(fn: ast.FunctionDef | ast.AsyncFunctionDef) -> bool:
         if isinstance(node, ast.Return) and node.value is not None:
             if not (isinstance(node.value, ast.Constant) and node.value.value is None):
                 return True
-        if isinstance(node, (ast.Yield, ast.YieldFrom)):
-            return True
+        if isinstance(node, ast.YieldFrom) or (isinstance(node, ast.Yield) and node.value is not None):
+            return True  # a bare ``yield`` (a context manager's) gives nothing
         stack.extend(ast.iter_child_nodes(node))
     return False
 

@@ -31,6 +31,18 @@ BAD_FLAGS = FLAG_TOO_FEW | FLAG_FILLED | FLAG_FAILED | FLAG_RESIDUAL
 
 
 def flag_words(bits: int) -> list[str]:
+    """The names of the flags set in ``bits``.
+
+    Parameters
+    ----------
+    bits : int
+        A view's flag bit mask (``FLAG_*``).
+
+    Returns
+    -------
+    list of str
+        :data:`FLAG_NAMES` of the bits set, in bit order.
+    """
     return [name for b, name in FLAG_NAMES.items() if bits & b]
 
 
@@ -50,7 +62,19 @@ MIN_THICKNESS = 0.05
 def off_one_plane(points: np.ndarray) -> bool:
     """Whether at least :data:`MIN_TOTAL_FLOOR` points are off one plane (and off one line): their
     smallest principal extent is at least :data:`MIN_THICKNESS` of the largest, so a DLT through
-    them is determined (:meth:`ViewRule.usable` asks the same of a view's found BBs)."""
+    them is determined (:meth:`ViewRule.usable` asks the same of a view's found BBs).
+
+    Parameters
+    ----------
+    points : array_like, (K, 3)
+        Positions, mm (any units: the test is a ratio).
+
+    Returns
+    -------
+    bool
+        At least :data:`MIN_TOTAL_FLOOR` points whose smallest singular value about their mean is
+        at least :data:`MIN_THICKNESS` of the largest.
+    """
     x = np.asarray(points, float)
     if len(x) < MIN_TOTAL_FLOOR:
         return False
@@ -98,13 +122,44 @@ class ViewRule:
             return np.sqrt(np.maximum(ev[:, 0], 0) / ev[:, 2]) >= MIN_THICKNESS
 
     def usable(self, found: np.ndarray, labels: np.ndarray) -> np.ndarray:
-        """found : (N, M) or (M,) bool, the BBs found in each view. Returns (N,) or scalar bool."""
+        """found : (N, M) or (M,) bool, the BBs found in each view. Returns (N,) or scalar bool.
+
+        Parameters
+        ----------
+        found : ndarray, (N, M) or (M,) bool
+            The BBs found in each view (or in one view).
+        labels : ndarray, (M, 2)
+            (ring, index) of each BB; ring -1 = marker.
+
+        Returns
+        -------
+        ndarray (N,) of bool, or bool
+            Whether each view (the one view) meets the rule.
+
+        Raises
+        ------
+        CalibrationError
+            ``found`` and ``labels`` disagree on the number of BBs.
+        """
         f, total, per_ring = self._counts(found, labels)
         ok = (total >= self.min_total) & np.all(per_ring >= self.min_per_ring, 1) & self._thick(f)
         return ok if np.ndim(found) == 2 else bool(ok[0])
 
     def why_not(self, found_row: np.ndarray, labels: np.ndarray) -> str:
-        """"" when the view is usable, else one readable reason."""
+        """"" when the view is usable, else one readable reason.
+
+        Parameters
+        ----------
+        found_row : ndarray, (M,) bool
+            The BBs found in the view.
+        labels : ndarray, (M, 2)
+            (ring, index) of each BB.
+
+        Returns
+        -------
+        str
+            ``""``, or e.g. "too few BBs (5 found, need 9; per ring [3, 2], need 4)".
+        """
         f, total, per_ring = self._counts(found_row, labels)
         t, pr = int(total[0]), [int(c) for c in per_ring[0]]
         if t < self.min_total or any(c < self.min_per_ring for c in pr):
@@ -116,7 +171,13 @@ class ViewRule:
         return ""
 
     def describe(self) -> str:
-        """The rule in words, e.g. ">= 4 BBs in each of rings (0, 1) and >= 9 in all"."""
+        """The rule in words, e.g. ">= 4 BBs in each of rings (0, 1) and >= 9 in all".
+
+        Returns
+        -------
+        str
+            The rule, for messages.
+        """
         ring = f">= {self.min_per_ring} BBs in each of rings {self.rings} and " if self.rings else ""
         plane = ", not all in one plane" if self.points is not None else ""
         return f"{ring}>= {self.min_total} BBs in all (markers included){plane}"
@@ -136,6 +197,27 @@ def view_rule(labels, points, *, min_total: int | None = None, min_per_ring: int
 
     ``min_total`` / ``min_per_ring`` override the defaults; ``min_total`` below 6 (the DLT's
     minimum) is refused.
+
+    Parameters
+    ----------
+    labels : array_like, (M, 2)
+        (ring, index) of each BB; ring -1 = marker.
+    points : array_like, (M, 3)
+        BB positions, mm.
+    min_total : int, optional
+        BBs per view in all (default: 9 for two rings, :data:`MIN_TOTAL_GENERAL` otherwise).
+    min_per_ring : int, optional
+        BBs per ring (default: 4 for two rings; no ring is counted for another layout).
+
+    Returns
+    -------
+    ViewRule
+        The rule, holding a read-only copy of ``points`` for the off-one-plane test.
+
+    Raises
+    ------
+    CalibrationError
+        ``min_total`` below :data:`MIN_TOTAL_FLOOR` or ``min_per_ring`` negative.
     """
     from .cho import two_ring_layout
 
@@ -190,7 +272,40 @@ def check_observations(uv, sigma, labels, points, nominal: Orbit, view_ok=None, 
                        default_sigma: float = 0.1) -> Observations:
     """Validate arrays and decide which views can be calibrated (:func:`view_rule`, its defaults
     from the phantom's layout unless ``min_per_ring`` / ``min_total`` are given); raises
-    :class:`CalibrationError`."""
+    :class:`CalibrationError`.
+
+    Parameters
+    ----------
+    uv : array_like, (N, M, 2)
+        Measured BB centres, px (pixel indices), NaN where not found.
+    sigma : array_like (N, M), or None
+        Their one-sigma per coordinate, px; None: ``default_sigma`` everywhere.
+    labels : array_like, (M, 2)
+        (ring, index) of each BB; ring -1 = marker.
+    points : array_like, (M, 3)
+        BB positions in the calibration frame, mm.
+    nominal : Orbit
+        The nominal geometry, one view per row of ``uv``.
+    view_ok : array_like (N,) of bool, optional
+        Views detect marked usable; the others are not calibrated.
+    min_per_ring, min_total : int, optional
+        Override :func:`view_rule`'s defaults.
+    default_sigma : float
+        The sigma (px) used when ``sigma`` is None.
+
+    Returns
+    -------
+    Observations
+        The checked arrays (missing entries NaN in ``uv`` and ``sigma``), the mask, the usable
+        views and the rule.
+
+    Raises
+    ------
+    CalibrationError
+        Malformed or non-finite BB positions, a coplanar phantom or two BBs at one place, shapes
+        that disagree with each other or with the orbit, a found BB without a positive finite
+        sigma, absurd pixel values, or no view that can be calibrated (with the best view's reason).
+    """
     uv = np.array(uv, dtype=float)
     pts = np.asarray(points, float)
     labels = np.asarray(labels)
@@ -247,7 +362,21 @@ def check_observations(uv, sigma, labels, points, nominal: Orbit, view_ok=None, 
 
 
 def unwrap_gantry(params: np.ndarray, nominal_params: np.ndarray) -> np.ndarray:
-    """Put each angle within pi of the nominal one (angles come back wrapped from decompositions)."""
+    """Put each angle within pi of the nominal one (angles come back wrapped from decompositions).
+
+    Parameters
+    ----------
+    params : ndarray, (N, 9)
+        RTK parameters, mm and rad.
+    nominal_params : ndarray, (N, 9)
+        The nominal ones.
+
+    Returns
+    -------
+    ndarray, (N, 9)
+        A copy with gantry, out-of-plane and in-plane angles (columns 2, 5, 6) within pi of the
+        nominal ones.
+    """
     p = np.array(params, float)
     for k in (2, 5, 6):
         p[:, k] = nominal_params[:, k] + wrap_angle(p[:, k] - nominal_params[:, k])
@@ -255,7 +384,23 @@ def unwrap_gantry(params: np.ndarray, nominal_params: np.ndarray) -> np.ndarray:
 
 
 def fill_from_neighbours(params: np.ndarray, good: np.ndarray, nominal_params: np.ndarray) -> np.ndarray:
-    """Replace rows not ``good`` by interpolating the deviation from nominal in gantry angle (periodic)."""
+    """Replace rows not ``good`` by interpolating the deviation from nominal in gantry angle (periodic).
+
+    Parameters
+    ----------
+    params : ndarray, (N, 9)
+        RTK parameters, mm and rad.
+    good : ndarray, (N,) bool
+        The rows kept; at least one.
+    nominal_params : ndarray, (N, 9)
+        The nominal parameters (column 2, the gantry angle, is the interpolation's abscissa).
+
+    Returns
+    -------
+    ndarray, (N, 9)
+        A copy with the other rows filled; the interpolation is periodic when the orbit spans
+        more than 1.5 pi.
+    """
     p = np.array(params, float)
     if np.all(good):
         return p
@@ -299,12 +444,32 @@ class ViewFits:
 
     @classmethod
     def empty(cls, n: int) -> "ViewFits":
+        """Results for ``n`` views before any fit.
+
+        Parameters
+        ----------
+        n : int
+            The number of views.
+
+        Returns
+        -------
+        ViewFits
+            NaN parameters, errors and residuals; zero BBs, degrees of freedom and flags.
+        """
         nan = np.full(n, np.nan)
         return cls(np.full((n, 9), np.nan), np.full((n, 9), np.nan), np.full((n, 9, 9), np.nan), nan.copy(),
                    nan.copy(), nan.copy(), np.zeros(n, int), np.zeros(n, int), np.zeros(n, int))
 
     def set_covariance(self, cov: np.ndarray, take: np.ndarray) -> None:
-        """``std`` and ``corr`` of the views where ``take`` (N,) from the covariances ``cov`` (N, 9, 9)."""
+        """``std`` and ``corr`` of the views where ``take`` (N,) from the covariances ``cov`` (N, 9, 9).
+
+        Parameters
+        ----------
+        cov : ndarray, (N, 9, 9)
+            Covariances, (mm, rad) squared.
+        take : ndarray, (N,) bool
+            The views updated; the others keep their values.
+        """
         sd = np.sqrt(np.abs(np.diagonal(cov, axis1=1, axis2=2)))
         self.std = np.where(take[:, None], sd, self.std)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -314,14 +479,46 @@ class ViewFits:
 def scaled_pinv(a: np.ndarray, rcond: float) -> np.ndarray:
     """Pseudo-inverse of a symmetric matrix whose diagonal spans many decades (a normal matrix in
     mixed units, a covariance with near-gauge directions): inverted at unit diagonal, ``rcond``
-    relative to that scaled matrix's largest eigenvalue, then scaled back."""
+    relative to that scaled matrix's largest eigenvalue, then scaled back.
+
+    Parameters
+    ----------
+    a : ndarray, (P, P)
+        A symmetric matrix.
+    rcond : float
+        Singular values below ``rcond`` times the largest of the scaled matrix are cut.
+
+    Returns
+    -------
+    ndarray, (P, P)
+        The pseudo-inverse, in the inverse units of ``a``.
+    """
     sc = np.sqrt(np.abs(np.diag(a)))
     sc[sc == 0] = 1.0
     return np.linalg.pinv(a / np.outer(sc, sc), rcond=rcond, hermitian=True) / np.outer(sc, sc)
 
 
 def residual_stats(params: np.ndarray, obs: Observations, views=None):
-    """Reprojection residual RMS and max (px) and chi2 per view at ``params`` (all views or ``views``)."""
+    """Reprojection residual RMS and max (px) and chi2 per view at ``params`` (all views or ``views``).
+
+    Parameters
+    ----------
+    params : ndarray, (N, 9)
+        RTK parameters of every view, mm and rad.
+    obs : Observations
+        The observations.
+    views : array_like of int, optional
+        The views to evaluate; default all.
+
+    Returns
+    -------
+    rms, max : ndarray
+        Per view, the RMS and the largest 2-D residual of the usable BBs, px.
+    chi2 : ndarray
+        Per view, the sum of squared sigma-normalised residuals.
+    n_bbs : ndarray of int
+        Per view, the usable BBs counted.
+    """
     from ..geometry import project_with_jacobian
 
     idx = np.arange(obs.n_views) if views is None else np.asarray(views)

@@ -32,7 +32,19 @@ _GX = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 
 @numba.njit(cache=True, nogil=True)
 def view_matrices(p):
-    """(R, dR/dgantry, dR/dout_of_plane) of one view's parameters."""
+    """(R, dR/dgantry, dR/dout_of_plane) of one view's parameters.
+
+    Parameters
+    ----------
+    p : ndarray, (9,)
+        One view's RTK parameters (mm, rad); only the angles ``p[2]``, ``p[5]``, ``p[6]`` are used.
+
+    Returns
+    -------
+    r, dr_dgantry, dr_dout : ndarray, (3, 3)
+        The world-to-source-frame rotation and its derivatives by gantry and out-of-plane angle
+        (per rad).
+    """
     rz, rx, ry = _rotations(p[2], p[5], p[6])
     r = rz @ rx @ ry
     return r, r @ _GY, rz @ _GX @ rx @ ry
@@ -42,7 +54,38 @@ def view_matrices(p):
 def point_residual(p, r, dg, dout, x0, x1, x2, uvk, w, det, res, jm, k, jac, point_cols):
     """Weighted residual of one point into ``res[2k:2k+2]`` and, if ``jac``, its derivatives by the
     view's 9 parameters into ``jm[2k:2k+2, :9]`` (and by the point's 3 coordinates into columns
-    9-11 if ``point_cols``). Returns False when the point lies at or behind the source."""
+    9-11 if ``point_cols``). Returns False when the point lies at or behind the source.
+
+    Parameters
+    ----------
+    p : ndarray, (9,)
+        The view's RTK parameters, mm and rad.
+    r, dg, dout : ndarray, (3, 3)
+        :func:`view_matrices` of ``p``.
+    x0, x1, x2 : float
+        The point's world coordinates, mm.
+    uvk : ndarray, (2,)
+        Its measured centre, px.
+    w : float
+        Its weight (1 / sigma, 1/px, times any robust weight).
+    det : ndarray, (4,)
+        :func:`detector_vector` of the panel.
+    res : ndarray, (2M,)
+        Written: the weighted residuals (``project - uv``), rows ``2k`` and ``2k + 1``.
+    jm : ndarray, (2M, 9) or (2M, 12)
+        Written when ``jac``: the residuals' derivatives (per mm, per rad; per mm of the point).
+    k : int
+        The point's row in ``res`` / ``jm``.
+    jac : bool
+        Compute derivatives.
+    point_cols : bool
+        Also the derivatives by the point's coordinates (columns 9-11 of ``jm``).
+
+    Returns
+    -------
+    bool
+        False when the point lies at or behind the source (its rows are then not meaningful).
+    """
     sid, sdd, px, py, sx, sy = p[0], p[1], p[3], p[4], p[7], p[8]
     ou, ov, pu, pv = det[0], det[1], det[2], det[3]
     xr0 = r[0, 0] * x0 + r[0, 1] * x1 + r[0, 2] * x2
@@ -93,6 +136,30 @@ def view_residuals(p, pts, uv, wsig, det, jac):
 
     ``det`` = (origin_u, origin_v, pitch_u, pitch_v). Returns (res, J, ok): ``ok`` is False when a
     point lies at or behind the source (then res and J are not meaningful).
+
+    Parameters
+    ----------
+    p : ndarray, (9,)
+        The view's RTK parameters, mm and rad.
+    pts : ndarray, (M, 3)
+        World points, mm (C-contiguous float64).
+    uv : ndarray, (M, 2)
+        Their measured centres, px.
+    wsig : ndarray, (M,)
+        Per-point weights, 1/px (1 / sigma times any robust weight).
+    det : ndarray, (4,)
+        :func:`detector_vector` of the panel.
+    jac : bool
+        Compute the Jacobian too (else ``J`` is a (1, 9) placeholder).
+
+    Returns
+    -------
+    res : ndarray, (2M,)
+        Weighted residuals, interleaved (u0, v0, u1, v1, ...).
+    J : ndarray, (2M, 9)
+        Their derivatives by ``p`` (per mm, per rad), when ``jac``.
+    ok : bool
+        Every point lies in front of the source.
     """
     m = pts.shape[0]
     res = np.empty(2 * m)
@@ -107,4 +174,16 @@ def view_residuals(p, pts, uv, wsig, det, jac):
 
 
 def detector_vector(detector) -> np.ndarray:
+    """The panel as the compiled functions take it.
+
+    Parameters
+    ----------
+    detector : Detector
+        The panel.
+
+    Returns
+    -------
+    ndarray, (4,)
+        ``(origin_u, origin_v, pitch_u, pitch_v)``, mm.
+    """
     return np.array([detector.origin_u, detector.origin_v, detector.pitch_u, detector.pitch_v], float)

@@ -49,7 +49,20 @@ class PhaseBias:
     rounds: list = field(default_factory=list)
 
     def bias(self, uv: np.ndarray, labels: np.ndarray) -> np.ndarray:
-        """(N, M, 2) bias at detected centres ``uv`` (NaN where missing)."""
+        """(N, M, 2) bias at detected centres ``uv`` (NaN where missing).
+
+        Parameters
+        ----------
+        uv : ndarray, (N, M, 2)
+            Detected centres, px (pixel indices), NaN where missing.
+        labels : ndarray, (M, 2)
+            (ring, index) of each BB; ring -1 = marker (its own class of coefficients).
+
+        Returns
+        -------
+        ndarray, (N, M, 2)
+            The modelled bias, px: what to subtract from ``uv``.
+        """
         cls = (np.asarray(labels)[:, 0] < 0).astype(int)  # (M,)
         phase = uv - np.round(uv)
         out = np.zeros_like(uv)
@@ -59,11 +72,30 @@ class PhaseBias:
 
     @classmethod
     def from_report(cls, d: dict) -> "PhaseBias":
-        """The model from a calibration's ``details["subpixel_bias"]`` (as :meth:`to_dict` wrote it)."""
+        """The model from a calibration's ``details["subpixel_bias"]`` (as :meth:`to_dict` wrote it).
+
+        Parameters
+        ----------
+        d : dict
+            The report; its ``coef_px`` (``ring_bbs``, ``markers``: (2, H) px each) is read.
+
+        Returns
+        -------
+        PhaseBias
+            The coefficients (``rounds`` empty).
+        """
         c = d["coef_px"]
         return cls(np.array([c["ring_bbs"], c["markers"]], float))
 
     def to_dict(self) -> dict:
+        """The model as JSON-ready data (what :meth:`from_report` reads).
+
+        Returns
+        -------
+        dict
+            ``model`` (in words), ``harmonics``, ``coef_px`` (``ring_bbs``, ``markers``), ``units``
+            and the ``rounds`` of the fit.
+        """
         return {"model": "sum_k a_k sin(2 pi k phase), phase = uv - round(uv), per class and coordinate",
                 "harmonics": list(HARMONICS), "coef_px": {"ring_bbs": self.coef[0].tolist(),
                                                           "markers": self.coef[1].tolist()},
@@ -75,7 +107,37 @@ def fit_round(uv0: np.ndarray, uv: np.ndarray, sigma: np.ndarray, use: np.ndarra
     """One regression of the residuals of ``uv`` (the centres as corrected so far) on the phase of the
     detected centres ``uv0``, for the views ``params`` (rows of ``use`` / ``uv``). Returns the
     coefficient increments (2, 2, H) px (0 where not significant), their standard errors and the
-    number of significant coefficients."""
+    number of significant coefficients.
+
+    Parameters
+    ----------
+    uv0 : ndarray, (n, M, 2)
+        The detected centres of the fitted views, px: their phase is the regressor.
+    uv : ndarray, (n, M, 2)
+        The same centres as corrected so far, px: their residuals are regressed.
+    sigma : ndarray, (n, M)
+        One-sigma per coordinate, px.
+    use : ndarray, (n, M) bool
+        The observations the fit used.
+    labels : ndarray, (M, 2)
+        (ring, index); ring -1 = marker.
+    params : ndarray, (n, 9)
+        The fitted views' RTK parameters, mm and rad.
+    points : ndarray, (M, 3)
+        The BB positions of the fit, mm.
+    detector : Detector
+        The panel.
+
+    Returns
+    -------
+    inc : ndarray, (2, 2, H)
+        Coefficient increments [class, coordinate, harmonic], px; 0 where below :data:`MIN_Z`
+        standard errors or where a class has fewer than :data:`MIN_OBS` observations.
+    se : ndarray, (2, 2, H)
+        Their standard errors, px (NaN where not estimated).
+    n_sig : int
+        The number of significant coefficients.
+    """
     pred = project_with_jacobian(params, detector, points, jacobian=False)
     res = uv - pred
     phase = uv0 - np.round(uv0)
@@ -106,7 +168,28 @@ def fit_round(uv0: np.ndarray, uv: np.ndarray, sigma: np.ndarray, use: np.ndarra
 
 def corrected(uv0: np.ndarray, sigma0: np.ndarray, mask: np.ndarray, labels: np.ndarray,
               model: PhaseBias) -> tuple[np.ndarray, np.ndarray]:
-    """Centres ``uv0 - bias`` and their sigmas less the variance removed (see the module docstring)."""
+    """Centres ``uv0 - bias`` and their sigmas less the variance removed (see the module docstring).
+
+    Parameters
+    ----------
+    uv0 : ndarray, (N, M, 2)
+        Detected centres, px.
+    sigma0 : ndarray, (N, M)
+        Their one-sigma per coordinate, px.
+    mask : ndarray, (N, M) bool
+        The usable observations.
+    labels : ndarray, (M, 2)
+        (ring, index); ring -1 = marker.
+    model : PhaseBias
+        The bias model.
+
+    Returns
+    -------
+    uv : ndarray, (N, M, 2)
+        Corrected centres, px.
+    sigma : ndarray, (N, M)
+        Their sigmas, px: ``sqrt(sigma0^2 - mean(c^2))`` per class, never below ``sigma0 / 2``.
+    """
     c = model.bias(uv0, labels)
     uv = uv0 - c
     sigma = np.array(sigma0, float)

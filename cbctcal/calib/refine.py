@@ -38,7 +38,40 @@ def _view_problem(params0, uv, sig, pts, detector, weights):
 
 def refine_view(params0: np.ndarray, uv: np.ndarray, sig: np.ndarray, pts: np.ndarray, detector,
                 *, robust: bool = True, max_nfev: int = 200):
-    """LM from ``params0`` for one view's valid BBs. Returns (params, cov (9, 9), chi2, flags, ok)."""
+    """LM from ``params0`` for one view's valid BBs. Returns (params, cov (9, 9), chi2, flags, ok).
+
+    Parameters
+    ----------
+    params0 : ndarray, (9,)
+        The start, RTK parameters (mm, rad).
+    uv : ndarray, (K, 2)
+        The view's measured BB centres, px.
+    sig : ndarray, (K,)
+        Their one-sigma per coordinate, px.
+    pts : ndarray, (K, 3)
+        The BBs' positions, mm.
+    detector : Detector
+        The panel (origin and pitch, mm).
+    robust : bool
+        Reweight by Huber (k = :data:`HUBER_K` sigma) until the weights settle (at most 4 fits);
+        False: one plain least-squares fit.
+    max_nfev : int
+        Function evaluations per fit, at most.
+
+    Returns
+    -------
+    params : ndarray, (9,)
+        The fitted parameters, mm and rad.
+    cov : ndarray, (9, 9)
+        Their covariance ``(J^T W J)^-1`` with the stated sigmas (NaN when undetermined,
+        :func:`covariance`).
+    chi2 : float
+        Sum of squared weighted, sigma-normalised residuals.
+    flags : int
+        :data:`~cbctcal.calib.common.FLAG_OUTLIERS` when a BB was down-weighted, else 0.
+    ok : bool
+        The optimiser converged to finite parameters.
+    """
     w = np.ones(len(pts))
     flags = 0
     p = np.asarray(params0, float)
@@ -69,7 +102,20 @@ def refine_view(params0: np.ndarray, uv: np.ndarray, sig: np.ndarray, pts: np.nd
 
 def covariance(j: np.ndarray, max_cond: float = 1e13) -> np.ndarray:
     """``(J^T J)^-1``, or NaN when the data do not determine every parameter (the column-scaled
-    normal matrix is singular or its condition number exceeds ``max_cond``)."""
+    normal matrix is singular or its condition number exceeds ``max_cond``).
+
+    Parameters
+    ----------
+    j : ndarray, (2K, P)
+        The (weighted) Jacobian of the residuals.
+    max_cond : float
+        The largest condition number of the column-scaled normal matrix that is inverted.
+
+    Returns
+    -------
+    ndarray, (P, P)
+        The covariance, in the parameters' units squared; all NaN when undetermined.
+    """
     a = j.T @ j
     s = np.sqrt(np.diag(a))
     if not np.all(np.isfinite(a)) or np.any(s <= 0):
@@ -84,7 +130,20 @@ def covariance(j: np.ndarray, max_cond: float = 1e13) -> np.ndarray:
 
 
 def information(params: np.ndarray, obs: Observations) -> np.ndarray:
-    """Fisher information J^T W J of every view at ``params`` (N, 9, 9), with the BB sigmas."""
+    """Fisher information J^T W J of every view at ``params`` (N, 9, 9), with the BB sigmas.
+
+    Parameters
+    ----------
+    params : ndarray, (N, 9)
+        RTK parameters of every view, mm and rad.
+    obs : Observations
+        The observations (``mask`` and ``sigma``, px, weight each BB).
+
+    Returns
+    -------
+    ndarray, (N, 9, 9)
+        Per-view information matrices, in 1 / (parameter units)^2.
+    """
     _, j = project_with_jacobian(params, obs.detector, obs.points)
     w = np.where(obs.mask, 1.0 / np.where(obs.mask, obs.sigma, 1.0) ** 2, 0.0)
     return np.einsum("nmai,nm,nmaj->nij", j, w, j)

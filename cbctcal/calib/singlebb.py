@@ -14,6 +14,30 @@ from .common import CalibrationError
 
 
 def pick_bb(points: np.ndarray, labels: np.ndarray, mask: np.ndarray, bb: int | None) -> int:
+    """The BB the comparator follows: ``bb`` if given, else the one nearest the isocentre among
+    those found in more than half of the views.
+
+    Parameters
+    ----------
+    points : ndarray, (M, 3)
+        BB positions in the calibration frame, mm.
+    labels : ndarray, (M, 2)
+        (ring, index) of each BB (not used in the choice; kept for the callers' symmetry).
+    mask : ndarray, (N, M) bool
+        The usable observations.
+    bb : int or None
+        The user's choice (``--bb``), or None to choose.
+
+    Returns
+    -------
+    int
+        The BB's index into ``points``.
+
+    Raises
+    ------
+    CalibrationError
+        ``bb`` out of range, or no BB found in at least half of the views.
+    """
     if bb is not None:
         if not 0 <= bb < len(points):
             raise CalibrationError(f"--bb {bb} is out of range (the phantom has {len(points)} BBs)")
@@ -26,7 +50,29 @@ def pick_bb(points: np.ndarray, labels: np.ndarray, mask: np.ndarray, bb: int | 
 
 
 def single_bb(uv: np.ndarray, mask: np.ndarray, points: np.ndarray, nominal: Orbit, bb: int):
-    """(params (N, 9), ok (N,)): nominal geometry with detector shifts from BB ``bb``."""
+    """(params (N, 9), ok (N,)): nominal geometry with detector shifts from BB ``bb``.
+
+    Parameters
+    ----------
+    uv : ndarray, (N, M, 2)
+        Measured BB centres, px (pixel indices), NaN where missing.
+    mask : ndarray, (N, M) bool
+        The usable observations.
+    points : ndarray, (M, 3)
+        BB positions in the calibration frame, mm.
+    nominal : Orbit
+        The nominal geometry; everything but the detector offsets is kept from it.
+    bb : int
+        The BB followed (:func:`pick_bb`).
+
+    Returns
+    -------
+    params : ndarray, (N, 9)
+        RTK parameters (mm, rad): the nominal ones with ProjectionOffsetX/Y moved so that BB
+        ``bb`` projects onto its measured centre; nominal where it was not seen.
+    ok : ndarray, (N,) bool
+        The views where BB ``bb`` was seen.
+    """
     det = nominal.detector
     pred = nominal.project(points[bb:bb + 1])[:, 0]
     ok = mask[:, bb]

@@ -17,6 +17,20 @@ import numpy as np
 
 
 def fourier_basis(g: np.ndarray, order: int) -> np.ndarray:
+    """The design matrix of a Fourier series in gantry angle: 1, cos g, sin g, ..., cos kg, sin kg.
+
+    Parameters
+    ----------
+    g : ndarray, (N,)
+        Gantry angles, rad.
+    order : int
+        The highest harmonic (0: the constant only).
+
+    Returns
+    -------
+    ndarray, (N, 2 * order + 1)
+        The basis columns.
+    """
     cols = [np.ones_like(g)]
     for k in range(1, order + 1):
         cols += [np.cos(k * g), np.sin(k * g)]
@@ -52,12 +66,58 @@ def _chi2_per_view(phi, c, a, d):
 
 
 def gls_fit(phi, a, d, w):
+    """Coefficients ``c`` minimising ``sum_v (d_v - phi_v c)^T A_v (d_v - phi_v c)`` over the views ``w``.
+
+    Parameters
+    ----------
+    phi : ndarray, (N, B)
+        Basis columns per view (:func:`fourier_basis`, plus any step indicators).
+    a : ndarray, (N, 9, 9)
+        Per-view information matrices, 1 / (mm, rad)^2.
+    d : ndarray, (N, 9)
+        Per-view deviations from nominal, mm and rad.
+    w : ndarray, (N,) bool
+        The views fitted.
+
+    Returns
+    -------
+    c : ndarray, (B, 9)
+        The coefficients of each parameter, mm and rad.
+    g : ndarray, (9B, 9B)
+        The normal matrix (its inverse is the coefficients' covariance).
+    """
     g, b = _normal(phi[w], a[w], d[w])
     c = _solve(g, b).reshape(phi.shape[1], 9)
     return c, g
 
 
 def choose_order(g, a, d, w, extra, max_order, folds):
+    """The Fourier order with the least held-out Mahalanobis error (K-fold over views, interleaved).
+
+    Parameters
+    ----------
+    g : ndarray, (N,)
+        Gantry angles, rad.
+    a : ndarray, (N, 9, 9)
+        Per-view information matrices.
+    d : ndarray, (N, 9)
+        Per-view deviations from nominal, mm and rad.
+    w : ndarray, (N,) bool
+        The views fitted.
+    extra : ndarray, (N, E)
+        Further columns (step indicators) in every model.
+    max_order : int
+        The highest order tried (lowered so that each training fold stays determined).
+    folds : int
+        The number of cross-validation folds.
+
+    Returns
+    -------
+    order : int
+        The chosen order.
+    scores : dict
+        Held-out chi2 per view, by order.
+    """
     idx = np.flatnonzero(w)
     n_ok = len(idx)
     max_order = int(min(max_order, (n_ok // folds * (folds - 1) - 1) // 2 - 1)) if folds > 1 else max_order
@@ -83,6 +143,28 @@ def find_step(phi, a, d, w, order_idx, min_seg=3):
     on); the drop in chi2 is the Schur-complement form ``s^T S^-1 s`` with ``S = D - C^T G0^-1 C``,
     ``s = e - C^T G0^-1 b0`` (``G0``, ``b0``: the normal equations without the step; ``C``, ``D``,
     ``e``: its cross terms), so one factorisation of ``G0`` serves all candidates at once.
+
+    Parameters
+    ----------
+    phi : ndarray, (N, B)
+        The current model's basis columns.
+    a : ndarray, (N, 9, 9)
+        Per-view information matrices.
+    d : ndarray, (N, 9)
+        Per-view deviations from nominal, mm and rad.
+    w : ndarray, (N,) bool
+        The views fitted.
+    order_idx : ndarray, (N,) int
+        The views in gantry-angle order.
+    min_seg : int
+        Views on either side of a step, at least.
+
+    Returns
+    -------
+    (dchi, at) : (float, int or None)
+        The largest drop in chi2 and the view where that step starts; ``(0.0, None)`` without one.
+    chi0 : float
+        The chi2 without a step (0.0 when too few views for one).
     """
     g0, b0 = _normal(phi[w], a[w], d[w])
     nb = phi.shape[1]
@@ -128,7 +210,48 @@ MIN_SMOOTH_VIEWS = 6
 
 def smooth_orbit(params, info, good, nominal_params, *, max_order: int = 8, folds: int = 10,
                  step_threshold: float = 80.0, view_threshold: float = 45.0, max_steps: int = 3):
-    """Smooth orbit. Returns (params (N, 9), cov (N, 9, 9), details dict, deviating (N,), steps list)."""
+    """Smooth orbit. Returns (params (N, 9), cov (N, 9, 9), details dict, deviating (N,), steps list).
+
+    Parameters
+    ----------
+    params : ndarray, (N, 9)
+        Per-view estimates, RTK parameters (mm, rad); rows not ``good`` are ignored.
+    info : ndarray, (N, 9, 9)
+        Their Fisher information (:func:`cbctcal.calib.refine.information`).
+    good : ndarray, (N,) bool
+        The views with a trusted per-view estimate.
+    nominal_params : ndarray, (N, 9)
+        The nominal geometry; the series models the deviation from it.
+    max_order : int
+        The highest Fourier order the cross-validation tries.
+    folds : int
+        Cross-validation folds over views.
+    step_threshold : float
+        The chi2 drop a step must exceed (scaled by the over-dispersion) to be accepted.
+    view_threshold : float
+        A view's chi2 (9 degrees of freedom) above which it deviates and keeps its own estimate.
+    max_steps : int
+        Steps looked for, at most.
+
+    Returns
+    -------
+    params : ndarray, (N, 9)
+        The smooth orbit plus the jitter each view's own data resolve, mm and rad.
+    cov : ndarray, (N, 9, 9)
+        Their covariance (NaN if the normal matrix cannot be inverted).
+    details : dict
+        ``order``, ``cv_scores``, ``steps_at_views``, ``deviating_views``,
+        ``chi2_per_view_median``, ``n_coefficients``, ``overdispersion``, ``jitter_rms``.
+    deviating : ndarray, (N,) bool
+        Views that deviate from the smooth orbit.
+    steps : list of int
+        The views where a step starts.
+
+    Raises
+    ------
+    CalibrationError
+        Fewer than :data:`MIN_SMOOTH_VIEWS` good views.
+    """
     from .common import CalibrationError, unwrap_gantry
 
     if int(np.sum(good)) < MIN_SMOOTH_VIEWS:
