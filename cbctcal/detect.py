@@ -1492,7 +1492,6 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
     grid = pose_grid(nominal[0], model, s)
     g = np.unwrap(nominal.source_gantry_angles())
     results: list[ViewResult | None] = [None] * N
-    reasons: dict[str, str] = {}
 
     def run(i, predicted=None, pose_free=True) -> ViewResult:
         img = frames[i]
@@ -1596,6 +1595,20 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
 
     # ---- over the scan: axis, sense, symmetry, consistency, pose ------------------------------
     notes_extra: dict = {"views_repaired_from_neighbours": n_repaired}
+    fit, disagree, pose = _labels_over_scan(results, model, nominal, g, notes_extra)
+    _withdraw_unverified(results)
+    _mirrored_failures(results, frames, nominal, model, s, kind, i0, grid)
+    return _assemble(results, model, nominal, s, g, fit, axis, best, disagree, pose, notes_extra)
+
+
+def _labels_over_scan(results: list, model: PhantomModel, nominal: Orbit, g: np.ndarray, notes_extra: dict):
+    """:func:`detect_projections` over the whole scan, once every view is tracked: the panel's sense,
+    the rotation axis, the labels of the views a fallback labelled (by their reference neighbours),
+    turns about the axis a phantom without a marker cannot show (nearest its file's pose), views whose
+    labels disagree with both neighbours (flagged), and the phantom's pose. Relabels ``results`` in
+    place and notes what it did in ``notes_extra``; returns (axis fit or None, the flagged views, the
+    pose report or None). Raises :class:`MirroredPanelError`."""
+    N = len(results)
     disagree: list[int] = []
     good = [i for i in range(N) if results[i].P is not None and not results[i].reason]
     if good:
@@ -1706,8 +1719,12 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
             results[i].reason = ("labels disagree with the neighbouring views (a symmetric labelling; marker "
                                  "misread or the nominal angles are wrong)")
     pose = _pose_report(model, centres, g[good]) if fit is not None else None
-    # a view too poor to calibrate cannot check its own labels (few BBs, a loose fit, perhaps a
-    # marker hidden): its BBs are not reported as found
+    return fit, disagree, pose
+
+
+def _withdraw_unverified(results: list) -> None:
+    """A view too poor to calibrate cannot check its own labels (few BBs, a loose fit, perhaps a
+    marker hidden): its BBs are not reported as found."""
     key = "in a view too poor to calibrate (labels not verified)"
     for r in results:
         if r is not None and r.reason:
@@ -1717,7 +1734,13 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
                 r.status[f] = BB_REJECTED
                 r.uv[f], r.sigma[f] = np.nan, np.nan
 
-    # ---- mirrored panel of a chiral phantom: nothing aligns, its mirror image does -----------
+
+def _mirrored_failures(results: list, frames, nominal: Orbit, model: PhantomModel, s: DetectSettings, kind: str,
+                       i0: float | None, grid) -> None:
+    """A mirrored panel of a chiral phantom: nothing aligns, its mirror image does. When fewer than
+    half the views aligned, the three failed views with the most candidates are tried mirrored;
+    raises :class:`MirroredPanelError` when most of them then align."""
+    N = len(results)
     n_ok = sum(1 for r in results if r is not None and r.P is not None and not r.reason)
     if n_ok < 0.5 * N:
         tried = sorted((i for i in range(N) if results[i] is not None and results[i].P is None),
@@ -1734,6 +1757,14 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
         if tried and hits >= max(1, (len(tried) + 1) // 2):
             raise MirroredPanelError(f"{FLIP_HINT} ({hits} of {len(tried)} failed views align when mirrored)")
 
+
+def _assemble(results: list, model: PhantomModel, nominal: Orbit, s: DetectSettings, g: np.ndarray, fit, axis,
+              best, disagree: list, pose, notes_extra: dict) -> BBDetections:
+    """The scan's :class:`BBDetections` from the views' results: a view that did not align has its
+    BBs the nearest aligned view (moved about the axis), else the nominal geometry, puts off the
+    panel marked outside; the notes say how each view was labelled and started, and why views failed."""
+    N, M = len(results), len(model.world)
+    reasons: dict[str, str] = {}
     uv = np.full((N, M, 2), np.nan)
     sig = np.full((N, M), np.nan)
     status = np.full((N, M), BB_MISSING, int)
