@@ -25,7 +25,9 @@ def log_normalise(counts, i0: float, dtype=np.float64) -> np.ndarray:
     counts : array_like
         Detector counts (any shape).
     i0 : float
-        Counts per pixel of the bare beam (positive; the caller checks it).
+        Counts per pixel of the bare beam (positive; the caller checks it). ``counts`` and ``i0``
+        are photon counts (docs/FORMAT.md): projections normalised to I0 = 1 are not, and would be
+        read as at least half of the bare beam here; they are line integrals once logged.
     dtype : numpy dtype
         The precision of the computation and of the result (float32 for the reconstructor's
         working copies, float64 otherwise).
