@@ -11,6 +11,7 @@ from scipy import ndimage
 from ..geometry import rigid_fit
 from ..grid import Volume
 from ..phantom import Phantom
+from .settings import QASettings
 
 
 @dataclass
@@ -58,7 +59,7 @@ class BBResult:
 
 
 def measure_bb(data: np.ndarray, grid: Volume, centre_guess, diameter: float, *,
-               search_radius: float = 8.0, min_peak: float = 0.0, min_snr: float = 0.0,
+               search_radius: float = QASettings.bb_search_radius, min_peak: float = 0.0, min_snr: float = 0.0,
                details: dict | None = None) -> tuple[np.ndarray, float, str]:
     """Sub-voxel centre (mm) and apparent diameter (mm) of one BB near ``centre_guess``.
 
@@ -128,8 +129,9 @@ def measure_bb(data: np.ndarray, grid: Volume, centre_guess, diameter: float, *,
 
 
 def measure_bbs(data: np.ndarray | None, grid: Volume | None, phantom: Phantom, *, rois=None,
-                search_radius: float = 8.0, guesses=None, min_snr: float = 5.0,
-                min_contrast: float = 0.1) -> BBResult:
+                search_radius: float = QASettings.bb_search_radius, guesses=None,
+                min_snr: float = QASettings.bb_min_snr,
+                min_contrast: float = QASettings.bb_min_contrast) -> BBResult:
     """Every phantom BB found in the volume (or in ``rois``: a list of ``(data, grid)`` of which the
     first holding a BB's search region is used), compared with the model after a rigid fit.
 

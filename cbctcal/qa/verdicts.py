@@ -15,7 +15,7 @@ from ..checks import Check
 from ..errors import one_line
 from ..tolerances import TOLERANCES
 from .bbs import BBResult
-from .settings import QAError
+from .settings import QAError, QASettings
 from .wire import WireResult
 
 #: The ``schema`` and ``schema_version`` of the qa JSON (docs/FORMAT.md).
@@ -143,8 +143,9 @@ def _num(x):
 
 
 def evaluate(wire: WireResult | None, bbs: BBResult | None, tolerances: Tolerances | None = None, *,
-             input: str = "", info: dict | None = None, min_slice_fraction: float = 0.5,
-             min_bb_fraction: float = 0.5) -> QAReport:
+             input: str = "", info: dict | None = None,
+             min_slice_fraction: float = QASettings.min_slice_fraction,
+             min_bb_fraction: float = QASettings.min_bb_fraction) -> QAReport:
     """Measurements with their verdicts. A checked measurement that could not be made fails; so
     does one made on too little: the wire's in fewer than ``min_slice_fraction`` of the slices it
     can be measured on (the MTF: of single-lobe fits), the BBs' with fewer than
