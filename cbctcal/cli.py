@@ -1087,6 +1087,21 @@ def _tolerance_options(f):
     return f
 
 
+class _ContrastReference(click.ParamType):
+    """``--contrast-reference``: parsed by :func:`cbctcal.qa.parse_contrast_reference` (one parser),
+    its error as click's one line naming the option."""
+
+    name = "choice or number"
+
+    def convert(self, value, param, ctx):
+        from .qa import QAError, parse_contrast_reference
+
+        try:
+            return parse_contrast_reference(value, name="")
+        except QAError as e:
+            self.fail(str(e).strip(), param, ctx)
+
+
 @main.command(name="qa")
 @click.argument("volumes", nargs=-1, required=True, type=click.Path(path_type=Path), metavar="VOLUME...")
 @click.option("--tolerances", "tol_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
@@ -1106,7 +1121,7 @@ def _tolerance_options(f):
 @library_option("--bb-search-radius", default=".qa:QASettings.bb_search_radius", show_default=True,
                 type=Finite(0, 1000, lo_open=True), help="Look for each BB this far from its model position, mm.")
 @library_option("--contrast-reference", default=".qa:QASettings.contrast_reference", show_default=True,
-                type=FiniteOr(("auto", "local"), Finite(0, 100, lo_open=True)),
+                type=_ContrastReference(),
                 help="Denominator of the contrast: 'auto' (the local background, or water if the wire is in air), "
                      "'local', or an attenuation in 1/mm.")
 @library_option("--min-slice-fraction", default=".qa:QASettings.min_slice_fraction", show_default=True,
@@ -1141,14 +1156,14 @@ def qa(ctx, volumes, tol_file, phantom, wire_index, patch_radius, noise_inner, s
     """
     from .io import check_outputs
     from .phantom import load_phantom
-    from .qa import QASettings, Tolerances, parse_contrast_reference, qa_volume, write_report
+    from .qa import QASettings, Tolerances, qa_volume, write_report
 
     check_outputs([output], [*volumes, tol_file, _phantom_file(phantom)], force)
     tol = Tolerances.from_file(tol_file) if tol_file is not None else Tolerances()
     tol = tol.merged(**tol_flags)
     settings = QASettings(patch_radius=patch_radius, noise_inner=noise_inner, search_radius=search_radius,
                           bb_search_radius=bb_search_radius,
-                          contrast_reference=parse_contrast_reference(contrast_reference),
+                          contrast_reference=contrast_reference,
                           min_slice_fraction=min_slice_fraction, min_bb_fraction=min_bb_fraction)
     rep = qa_volume(list(volumes), tol, phantom=load_phantom(phantom) if phantom else None, settings=settings,
                     wire_index=wire_index)

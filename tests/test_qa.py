@@ -293,6 +293,24 @@ def test_cli_errors_are_one_line_exit_2(wire_file, tmp_path):
         assert len(lines) == 1 and lines[0].startswith("cbctcal: error:") and msg in lines[0], (args, r.output)
 
 
+@pytest.mark.parametrize("text, want", [("auto", "auto"), ("local", "local"), ("0.02", 0.02), (0.02, 0.02),
+                                        (" 100 ", 100.0), ("sky", None), ("inf", None), ("nan", None), ("0", None),
+                                        ("-1", None), ("100.5", None), (True, None)])
+def test_contrast_reference_has_one_parser(text, want):
+    """The library's parser decides; the CLI's --contrast-reference takes what it takes and refuses
+    the rest with its message (one line, exit 2)."""
+    from cbctcal.qa import parse_contrast_reference
+
+    if want is None:
+        with pytest.raises(QAError, match="contrast reference must be 'auto' or 'local' or a positive") as e:
+            parse_contrast_reference(text)
+        if isinstance(text, str):
+            r = CliRunner().invoke(main, ["qa", "missing.h5", "--contrast-reference", text])
+            assert r.exit_code == 2 and str(e.value).removeprefix("contrast reference ") in r.output, r.output
+    else:
+        assert parse_contrast_reference(text) == want
+
+
 def test_mtf_not_measured_is_said_when_the_volume_is_narrower_than_the_lsf_patch():
     """A wire region no wider than the fit's disc (the LSF patch does not fit) gives a FWHM but no MTF, and says why."""
     data, grid = line_volume(0.7, 0.1, half=4.0)

@@ -8,6 +8,7 @@ import numpy as np
 
 from ..errors import CbctcalError
 from ..phantom import DEFAULT_MU
+from ..validate import describe_range
 
 
 class QAError(CbctcalError, ValueError):
@@ -66,14 +67,43 @@ class QASettings:
             raise QAError(f"contrast reference must be 'auto', 'local' or a positive attenuation (1/mm), got {cr!r}")
 
 
-def parse_contrast_reference(text: str | float) -> str | float:
+#: The words ``contrast_reference`` takes besides an attenuation, and the largest attenuation (1/mm)
+#: :func:`parse_contrast_reference` takes (far above any material's: a typo, not a reference).
+CONTRAST_REFERENCE_WORDS = ("auto", "local")
+CONTRAST_REFERENCE_MAX = 100.0
+
+
+def parse_contrast_reference(text: str | float, *, name: str = "contrast reference") -> str | float:
     """A contrast reference as given on the command line: ``"auto"``, ``"local"`` or an attenuation
-    (1/mm, a number or its text); :class:`QASettings` checks that a number is positive."""
-    if isinstance(text, (int, float)) and not isinstance(text, bool):
-        return float(text)
-    if text in ("auto", "local"):
+    (1/mm, a number or its text), positive, finite and at most :data:`CONTRAST_REFERENCE_MAX`.
+    The one parser of it: the CLI's ``--contrast-reference`` type calls it.
+
+    Parameters
+    ----------
+    text : str or float
+        ``"auto"``, ``"local"``, a number or its text (1/mm).
+    name : str
+        What the error message calls it (``"contrast reference"``).
+
+    Returns
+    -------
+    str or float
+        The word, or the attenuation as a float (1/mm).
+
+    Raises
+    ------
+    QAError
+        Neither one of the words nor a number in (0, :data:`CONTRAST_REFERENCE_MAX`].
+    """
+    if isinstance(text, str) and text in CONTRAST_REFERENCE_WORDS:
         return text
-    try:
-        return float(text)
-    except (TypeError, ValueError):
-        raise QAError(f"--contrast-reference must be 'auto', 'local' or a number (1/mm), got {text!r}") from None
+    v = float("nan")
+    if not isinstance(text, bool):
+        try:
+            v = float(text.strip() if isinstance(text, str) else text)
+        except (TypeError, ValueError, OverflowError):
+            pass
+    if not (np.isfinite(v) and 0 < v <= CONTRAST_REFERENCE_MAX):
+        raise QAError(f"{name} must be {' or '.join(map(repr, CONTRAST_REFERENCE_WORDS))} or "
+                      f"{describe_range(0, CONTRAST_REFERENCE_MAX, lo_open=True)}, got {text!r}")
+    return v
