@@ -22,7 +22,9 @@ from .calib.common import (BAD_FLAGS, FLAG_FAILED, FLAG_FALLBACK, FLAG_FILLED, F
 from .geometry import Orbit
 from .phantom import DEFAULT_FABRICATION_TOLERANCE_MM
 
+#: The calibration methods (docs/CALIBRATE.md); the first, ``refine``, is the default.
 METHODS = ("refine", "cho", "dlt", "smooth", "single-bb")
+DEFAULT_METHOD = METHODS[0]
 
 #: Policy on views filled from neighbours (docs/CALIBRATE.md, "Filled views"): a calibration is
 #: incomplete (``calibrate`` exits 1) when more than this fraction of its views ...
@@ -415,7 +417,7 @@ def view_ranges(views) -> str:
     return ", ".join(out)
 
 
-def calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refine", view_ok=None,
+def calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = DEFAULT_METHOD, view_ok=None,
               phantom=None, truth_orbit: Orbit | None = None, bb: int | None = None, robust: bool = True,
               max_rms_px: float = 1.0, max_chi2_dof: float = 25.0, min_per_ring: int | None = None,
               smooth_options: dict | None = None, progress=None, refine_phantom: bool | str = False,
@@ -458,7 +460,8 @@ def calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = "refin
         fit's residuals, remove it and refit (:mod:`cbctcal.calib.phase`); ``details.subpixel_bias``
         reports it. Nothing changes where the data show no significant bias.
     fabrication_tolerance : the prior's standard deviation per BB coordinate, mm (default: the
-        phantom file's ``fabrication_tolerance_mm``, else 0.05; ``inf``: no prior).
+        phantom file's ``fabrication_tolerance_mm``, else
+        :data:`cbctcal.phantom.DEFAULT_FABRICATION_TOLERANCE_MM`; ``inf``: no prior).
 
     Returns
     -------
@@ -659,7 +662,7 @@ def _refine_phantom(obs: Observations, fits: ViewFits, known_distance, robust: b
                                 labels=obs.labels.copy(), residual_px=b.residual_px, excluded=b.excluded)
 
 
-def calibrate_detections(bbfile, method: str = "refine", phantom=None, **kw) -> CalibrationResult:
+def calibrate_detections(bbfile, method: str = DEFAULT_METHOD, phantom=None, **kw) -> CalibrationResult:
     """:func:`calibrate` on a :class:`cbctcal.io.BBFile` (uses its truth, if any, for accuracy).
 
     ``phantom`` (a :class:`cbctcal.phantom.Phantom`) replaces the BB file's phantom, e.g. a
@@ -720,7 +723,7 @@ def phantom_accuracy(measured: np.ndarray, true: np.ndarray, q=None, t=None) -> 
     return out
 
 
-def calibrate_file(bbs_path, output, *, method: str = "refine", force: bool = False, progress=None,
+def calibrate_file(bbs_path, output, *, method: str = DEFAULT_METHOD, force: bool = False, progress=None,
                    bbfile=None, max_filled_fraction: float = DEFAULT_MAX_FILLED_FRACTION,
                    max_gap_deg: float = DEFAULT_MAX_GAP_DEG, command: str | None = None,
                    **kw) -> tuple[CalibrationResult, dict]:

@@ -32,6 +32,11 @@ if TYPE_CHECKING:
     from .calibrate import MeasuredPhantom
 
 
+#: A BB moved (between the scans pooled by ``measure``, or between the two files of ``diff``) when
+#: its displacement exceeds this, mm, and k standard deviations (docs/PHANTOM.md, ``--tol``).
+DEFAULT_MOVED_TOL_MM = 0.05
+
+
 class PhantomMeasureError(CbctcalError, ValueError):
     pass
 
@@ -101,7 +106,7 @@ def _prior_information(report: dict, nominal: np.ndarray, points: np.ndarray) ->
     return sp.information(points) - ShapePrior(nominal, None, fixed).information(points)
 
 
-def pool_measurements(ms: list[Measurement], *, tol_mm: float = 0.05, k_sigma: float = 4.0):
+def pool_measurements(ms: list[Measurement], *, tol_mm: float = DEFAULT_MOVED_TOL_MM, k_sigma: float = 4.0):
     """Combine several scans' measurements of one phantom: generalised least squares with their joint
     covariances, ``X = (sum C_k^-1)^-1 sum C_k^-1 X_k``.
 
@@ -181,7 +186,7 @@ def _refuse_repeats(paths) -> None:
                 raise PhantomMeasureError(f"{a} is given twice (also as {b}): each scan may be pooled once")
 
 
-def measured_phantom_dict(flexmap_paths, *, tol_mm: float = 0.05) -> dict:
+def measured_phantom_dict(flexmap_paths, *, tol_mm: float = DEFAULT_MOVED_TOL_MM) -> dict:
     """The phantom-file dict of the BBs measured in one flexmap, or pooled over several scans of the
     same phantom (each made with ``--refine-phantom``; see :func:`pool_measurements`)."""
     from . import __version__
@@ -231,7 +236,7 @@ def measured_phantom_dict(flexmap_paths, *, tol_mm: float = 0.05) -> dict:
     return d
 
 
-def write_measured_phantom(flexmap_paths, output, *, force: bool = False, tol_mm: float = 0.05) -> dict:
+def write_measured_phantom(flexmap_paths, output, *, force: bool = False, tol_mm: float = DEFAULT_MOVED_TOL_MM) -> dict:
     from .io import check_output, write_json
 
     out = check_output(output, force)
@@ -264,7 +269,7 @@ def _stds(ph: Phantom) -> np.ndarray:
     return out
 
 
-def phantom_diff(a: Phantom, b: Phantom, *, tol_mm: float = 0.05, k_sigma: float = 3.0) -> dict:
+def phantom_diff(a: Phantom, b: Phantom, *, tol_mm: float = DEFAULT_MOVED_TOL_MM, k_sigma: float = 3.0) -> dict:
     """Per-BB displacement from ``a`` to ``b`` (phantom frames) after a robust rigid alignment."""
     if a.n_bbs != b.n_bbs or not np.array_equal(a.bb_labels, b.bb_labels):
         raise PhantomMeasureError(f"phantoms {a.name!r} and {b.name!r} do not have the same BBs and labels")
