@@ -1286,8 +1286,8 @@ def experiment(ctx, views, cols, rows, pitch, flexmap, flex_scale, i0, blur, see
         click.echo(format_table(res))
         click.echo(f"\ncontrast relative to {res.reports['true'].wire.contrast_reference_kind}; "
                    f"{res.timings['total']:.0f} s in all")
-        for k, v in res.checks().items():
-            click.echo(f"  {'ok  ' if v else 'FAIL'} {k}")
+        for c in res.check_list():
+            click.echo(f"  {'ok  ' if c.passed else 'FAIL'} {c.name}")
     ctx.exit(0 if res.passed else 1)
 
 

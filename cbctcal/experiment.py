@@ -112,10 +112,6 @@ class ExperimentResult:
                              bool(f["true"] <= f[full] * 1.01 and f[full] < f["single-bb"] < f["nominal"])))
         return out
 
-    def checks(self) -> dict:
-        """Check name -> passed, as the JSON writes them (:meth:`check_list`)."""
-        return {c.name: c.passed for c in self.check_list()}
-
     @property
     def passed(self) -> bool:
         return all(c.passed for c in self.check_list())
@@ -144,7 +140,7 @@ class ExperimentResult:
                 "paper": {"fwhm_improvement_pct": PAPER_FWHM_IMPROVEMENT_PCT,
                           "contrast_increase_pct": PAPER_CONTRAST_INCREASE_PCT},
                 "contrast_reference": self.reports["true"].wire.contrast_reference_kind,
-                "checks": self.checks(), "passed": self.passed, "calibration": self.calibration,
+                "checks": {c.name: c.passed for c in self.check_list()}, "passed": self.passed, "calibration": self.calibration,
                 "timings_s": {k: round(v, 2) for k, v in self.timings.items()}, "workdir": self.workdir}
 
 

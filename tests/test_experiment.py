@@ -103,8 +103,9 @@ def test_requirements_are_checks():
     res = ExperimentResult(Scenario(), reports, {})
     checks = res.check_list()
     assert all(isinstance(c, Check) and c.source == "experiment" for c in checks)
-    assert res.checks() == {c.name: c.passed for c in checks} and len(checks) == 6
+    passed = {c.name: c.passed for c in checks}
+    assert len(passed) == len(checks) == 6
     bad = [c for c in checks if not c.passed]
     assert [c.name for c in bad] == ["smooth_contrast_within_3pct_of_true"] and not res.passed
     assert bad[0].value == pytest.approx(4.0) and bad[0].tolerance == 3.0 and bad[0].units == "%"
-    assert res.checks()["refine_fwhm_within_3pct_of_true"] and res.checks()["fwhm_order_true<=smooth<single-bb<nominal"]
+    assert passed["refine_fwhm_within_3pct_of_true"] and passed["fwhm_order_true<=smooth<single-bb<nominal"]
