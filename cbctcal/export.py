@@ -73,7 +73,24 @@ class ExportSource:
 
 
 def load_source(path: str | Path) -> ExportSource:
-    """A ``cbctcal-flexmap`` file (its calibrated orbit) or a ``cbctcal-scan`` (its nominal orbit)."""
+    """A ``cbctcal-flexmap`` file (its calibrated orbit) or a ``cbctcal-scan`` (its nominal orbit).
+
+    Parameters
+    ----------
+    path : str or Path
+        The file (docs/FORMAT.md).
+
+    Returns
+    -------
+    ExportSource
+        The orbit, what it is, the file's provenance, the nominal orbit and, for a flexmap, the
+        per-view residuals, BB counts, flags and filled views.
+
+    Raises
+    ------
+    FormatError
+        A missing or unreadable file, or one that is neither a flexmap nor a scan.
+    """
     from .io import FLEXMAP_SCHEMA, SCAN_SCHEMA, FormatError, file_schema, read_flexmap, read_scan_info
 
     p = Path(path)
@@ -103,7 +120,20 @@ def _num(v: float) -> str:
 
 
 def rtk_xml(orbit: Orbit, comment: str = "") -> str:
-    """RTK ThreeDCircularProjectionGeometry XML v3 text, laid out as RTK's writer does."""
+    """RTK ThreeDCircularProjectionGeometry XML v3 text, laid out as RTK's writer does.
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The geometry; angles are written in degrees (gantry in [0, 360)), distances in mm.
+    comment : str
+        Text of an XML comment after the header (``--`` escaped); none when empty.
+
+    Returns
+    -------
+    str
+        The XML document, ending in a newline.
+    """
     table = orbit.rtk_degrees()
     table["gantry"] = np.mod(table["gantry"], 360.0)  # RTK keeps gantry angles in [0, 360)
     mats = orbit.matrices_mm()
@@ -164,6 +194,17 @@ def astra_vectors(orbit: Orbit) -> np.ndarray:
     ``u`` is the step from detector pixel (0, 0) to (0, 1) (one column: our u), ``v`` from (0, 0)
     to (1, 0) (one row: our v); the detector centre is the panel's physical centre. ASTRA's
     projection array is (rows, views, cols): ``np.transpose(our_projections, (1, 0, 2))``.
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The geometry.
+
+    Returns
+    -------
+    ndarray, (N, 12)
+        ``srcX srcY srcZ dX dY dZ uX uY uZ vX vY vZ`` per view, mm, in ASTRA's axes
+        (:data:`ASTRA_FROM_OURS`).
     """
     a = ASTRA_FROM_OURS
     u, v, _ = orbit.detector_axes()
@@ -177,7 +218,19 @@ def astra_vectors(orbit: Orbit) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 def euler_zyz(r: np.ndarray) -> np.ndarray:
-    """(N, 3) angles (alpha, theta, psi) with ``R = Rz(alpha) Ry(theta) Rz(psi)``, radians."""
+    """(N, 3) angles (alpha, theta, psi) with ``R = Rz(alpha) Ry(theta) Rz(psi)``, radians.
+
+    Parameters
+    ----------
+    r : array_like, (N, 3, 3) or (3, 3)
+        Rotation matrices.
+
+    Returns
+    -------
+    ndarray, (N, 3)
+        (alpha, theta, psi), rad; theta in [0, pi]; at theta = 0 (gimbal lock) psi is 0 and
+        alpha carries the whole rotation about z.
+    """
     r = np.asarray(r, float).reshape(-1, 3, 3)
     theta = np.arccos(np.clip(r[:, 2, 2], -1.0, 1.0))
     st = np.sin(theta)
@@ -197,6 +250,17 @@ def tigre_geometry(orbit: Orbit) -> dict:
     from the source's foot into ``offDetector``. Python TIGRE orders the vectors (z, y, x) for
     ``offOrigin``, (v, u) for ``offDetector`` and the detector sizes, (yaw, pitch, roll) for
     ``rotDetector``; these arrays follow it.
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The geometry.
+
+    Returns
+    -------
+    dict
+        ``DSO``, ``DSD``, ``angles``, ``offOrigin``, ``offDetector``, ``rotDetector``, ``COR``
+        (per view), ``nDetector``, ``dDetector``, ``sDetector``; units in :data:`TIGRE_UNITS`.
     """
     p = orbit.params
     n = len(orbit)
@@ -233,7 +297,20 @@ TIGRE_UNITS = {"DSO": "mm", "DSD": "mm", "angles": "rad (alpha, theta, psi: ZYZ 
 # --------------------------------------------------------------------------------------------
 
 def csv_table(src: ExportSource) -> tuple[list[str], np.ndarray]:
-    """Columns (name_unit) and rows: view, nominal gantry, the 9 RTK parameters, physical quantities."""
+    """Columns (name_unit) and rows: view, nominal gantry, the 9 RTK parameters, physical quantities.
+
+    Parameters
+    ----------
+    src : ExportSource
+        The orbit and its per-view extras (appended as columns, their units in the names).
+
+    Returns
+    -------
+    columns : list of str
+        Column names, each ending in its unit (``_mm``, ``_deg``, ``_px``) where it has one.
+    rows : ndarray, (N, len(columns))
+        One row per view.
+    """
     o = src.orbit
     cols, data = ["view"], [np.arange(len(o))]
     if src.nominal is not None:
@@ -274,7 +351,25 @@ _SUFFIXES = {"rtk": [".xml"], "astra": [".npy", ".txt"], "tigre": [".npz"], "mat
 
 def output_paths(fmt: str, out: str | Path) -> list[Path]:
     """The files a format writes for ``-o OUT``: OUT itself for one-file formats (a default suffix
-    added if it has none); for two-file formats OUT's stem with each suffix."""
+    added if it has none); for two-file formats OUT's stem with each suffix.
+
+    Parameters
+    ----------
+    fmt : str
+        One of :data:`FORMATS`.
+    out : str or Path
+        The ``-o`` path.
+
+    Returns
+    -------
+    list of Path
+        The files the format writes, in the order it writes them.
+
+    Raises
+    ------
+    ExportError
+        An unknown format.
+    """
     if fmt not in _SUFFIXES:
         raise ExportError(f"unknown export format {fmt!r}; choose from {', '.join(FORMATS)}")
     p = Path(out)
@@ -297,7 +392,38 @@ def export(path: str | Path, fmt: str, out: str | Path, *, force: bool = False, 
     """Export the orbit of a flexmap (or scan) file in format ``fmt``; returns a summary.
 
     A flexmap with views filled from neighbours is refused unless ``allow_filled`` (then the
-    formats that can say so mark them)."""
+    formats that can say so mark them).
+
+    Parameters
+    ----------
+    path : str or Path
+        A ``cbctcal-flexmap`` or ``cbctcal-scan`` file.
+    fmt : str
+        One of :data:`FORMATS` (``rtk``, ``astra``, ``tigre``, ``matrices``, ``csv``).
+    out : str or Path
+        The output path (:func:`output_paths` gives the files written).
+    force : bool
+        Replace existing outputs.
+    matrix_units : str
+        For ``matrices``: ``"px"`` (world mm to pixel indices, the default) or ``"mm"`` (to
+        detector mm, RTK's GetMatrix).
+    allow_filled : bool
+        Export a flexmap with views filled from their neighbours (they are marked).
+
+    Returns
+    -------
+    dict
+        ``input``, ``what``, ``format``, ``outputs``, ``views``, ``detector`` (cols, rows,
+        pitch_mm, origin_mm), ``views_filled`` and ``filled_views`` (as ranges).
+
+    Raises
+    ------
+    ExportError
+        Filled views without ``allow_filled``, an unknown format or matrix unit.
+    FormatError
+        An input that is not a flexmap or scan; an output that exists (without ``force``), is the
+        input, or cannot be written there.
+    """
     src = load_source(path)
     if src.filled_views and not allow_filled:
         n = len(src.filled_views)

@@ -40,7 +40,22 @@ def _g(x: float) -> str:
 
 
 def describe_range(lo=None, hi=None, *, lo_open: bool = False, hi_open: bool = False, integer: bool = False) -> str:
-    """``'a finite number > 0'``, ``'an integer in [1, 4096]'``, ..."""
+    """``'a finite number > 0'``, ``'an integer in [1, 4096]'``, ...
+
+    Parameters
+    ----------
+    lo, hi : float, optional
+        The bounds; None: unbounded on that side.
+    lo_open, hi_open : bool
+        Whether a bound itself is excluded.
+    integer : bool
+        Whether an integer is asked for.
+
+    Returns
+    -------
+    str
+        The range in words, for messages (``lo = 0`` open reads "a positive ...").
+    """
     what = "an integer" if integer else "a finite number"
     if lo == 0 and lo_open:
         what, lo = ("a positive integer" if integer else "a positive finite number"), None
@@ -64,7 +79,33 @@ def _range_ok(v: float, lo, hi, lo_open: bool, hi_open: bool) -> bool:
 def check_number(value, name: str, lo=None, hi=None, *, lo_open: bool = False, hi_open: bool = False,
                  integer: bool = False, error: type[Exception] = ValidationError):
     """``value`` as a float (an int with ``integer``), finite and in range, else ``error`` with one
-    line: ``"<name> must be a finite number > 0, got nan"``. A bool is not a number."""
+    line: ``"<name> must be a finite number > 0, got nan"``. A bool is not a number.
+
+    Parameters
+    ----------
+    value : object
+        The value to check (a real number; an integral float passes ``integer``).
+    name : str
+        What it is, as the message names it (an option or a settings field).
+    lo, hi : float, optional
+        The bounds; None: unbounded on that side.
+    lo_open, hi_open : bool
+        Whether a bound itself is excluded.
+    integer : bool
+        Ask for an integer.
+    error : type of Exception
+        The exception raised (default :class:`ValidationError`).
+
+    Returns
+    -------
+    float or int
+        ``value`` as a float, or as an int with ``integer``.
+
+    Raises
+    ------
+    ValidationError
+        (or ``error``) Not a number, not finite, not an integer when asked, or out of range.
+    """
     desc = describe_range(lo, hi, lo_open=lo_open, hi_open=hi_open, integer=integer)
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise error(f"{name} must be {desc}, got {value!r}")
@@ -99,9 +140,45 @@ class Finite(click.ParamType):
         self.name = "integer" if integer else "number"
 
     def get_metavar(self, param, *args, **kwargs):  # click >= 8.2 passes ctx
+        """The help text's placeholder.
+
+        Parameters
+        ----------
+        param : click.Parameter
+            The option (unused).
+        *args, **kwargs
+            What click passes besides (``ctx`` from click 8.2), unused.
+
+        Returns
+        -------
+        str
+            ``"INTEGER"`` or ``"FLOAT"``.
+        """
         return "INTEGER" if self.integer else "FLOAT"
 
     def convert(self, value, param, ctx):
+        """The option's value as a checked number (click calls it).
+
+        Parameters
+        ----------
+        value : str or number
+            The text from the command line (or a default).
+        param : click.Parameter
+            The option, named in the message.
+        ctx : click.Context
+            Click's context.
+
+        Returns
+        -------
+        float or int
+            The number, finite and in range.
+
+        Raises
+        ------
+        click.BadParameter
+            Not a number, NaN or infinite, not an integer when asked, or out of range (click
+            prints it as one line naming the option and exits 2).
+        """
         desc = describe_range(self.lo, self.hi, lo_open=self.lo_open, hi_open=self.hi_open, integer=self.integer)
         if isinstance(value, bool):
             self.fail(f"must be {desc}, got {value!r}", param, ctx)
@@ -141,6 +218,27 @@ class FiniteOr(click.ParamType):
         self.words, self.number = tuple(words), number
 
     def convert(self, value, param, ctx):
+        """One of the words as given, else :meth:`Finite.convert` of the number.
+
+        Parameters
+        ----------
+        value : str or number
+            The text from the command line (or a default).
+        param : click.Parameter
+            The option, named in the message.
+        ctx : click.Context
+            Click's context.
+
+        Returns
+        -------
+        str, float or int
+            The word, or the checked number.
+
+        Raises
+        ------
+        click.BadParameter
+            Neither a word nor a number in range; the message lists both.
+        """
         if isinstance(value, str) and value in self.words:
             return value
         try:
@@ -197,7 +295,33 @@ def _depth(x, d: int = 0) -> int:
 def load_json_file(path, what: str, build, error: type[Exception], max_bytes: int, limit_text: str):
     """``build`` (e.g. a ``from_dict``) of a strictly parsed JSON file (:func:`load_json`): an
     unreadable file, one over ``max_bytes``, invalid JSON or a document ``build`` refuses (with
-    ``error`` or :class:`ValidationError`) is one ``error`` line naming the file and the ``what``."""
+    ``error`` or :class:`ValidationError`) is one ``error`` line naming the file and the ``what``.
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+    what : str
+        What the file is, for messages (e.g. ``"phantom"``).
+    build : callable
+        Makes the result from the parsed document; raises ``error`` or :class:`ValidationError`.
+    error : type of Exception
+        The exception raised.
+    max_bytes : int
+        The largest file read.
+    limit_text : str
+        ``max_bytes`` in words, for the message.
+
+    Returns
+    -------
+    object
+        What ``build`` returns.
+
+    Raises
+    ------
+    error
+        An unreadable file, one too large, invalid JSON, or a document ``build`` refuses.
+    """
     try:
         raw = path.read_bytes()
     except OSError as e:
@@ -216,7 +340,25 @@ def load_json_file(path, what: str, build, error: type[Exception], max_bytes: in
 
 def load_json(text: str | bytes, what: str):
     """Parse ``text`` strictly: duplicate keys, NaN/Infinity, integers of more than 18 digits and
-    nesting deeper than 32 are refused with one line starting with ``what``."""
+    nesting deeper than 32 are refused with one line starting with ``what``.
+
+    Parameters
+    ----------
+    text : str or bytes
+        The document (bytes are decoded as UTF-8).
+    what : str
+        The message's beginning, e.g. ``"cannot read phantom file p.json"``.
+
+    Returns
+    -------
+    object
+        The parsed document (dicts, lists, str, int, float, bool, None).
+
+    Raises
+    ------
+    ValidationError
+        Not UTF-8, not JSON, a duplicate key, NaN/Infinity, a huge integer or deep nesting.
+    """
     try:
         if isinstance(text, bytes):
             text = text.decode("utf-8")
@@ -242,6 +384,25 @@ class Spec:
     """One node of a schema; :func:`check_schema` walks it."""
 
     def check(self, x, where: str):  # pragma: no cover - abstract
+        """Check ``x`` against this node; each kind of node defines it.
+
+        Parameters
+        ----------
+        x : object
+            The parsed JSON value.
+        where : str
+            Its path in the document (``"bbs[3].position"``), for messages.
+
+        Returns
+        -------
+        object
+            The value as checked (numbers converted, containers rebuilt).
+
+        Raises
+        ------
+        ValidationError
+            ``x`` is not what the node describes; one line naming ``where``.
+        """
         raise NotImplementedError
 
 
@@ -263,6 +424,8 @@ def _tname(x) -> str:
 
 @dataclass
 class Num(Spec):
+    """A number: ``lo``/``hi`` bounds (open with ``lo_open``/``hi_open``), an integer with ``integer``."""
+
     lo: float | None = None
     hi: float | None = None
     lo_open: bool = False
@@ -270,6 +433,25 @@ class Num(Spec):
     integer: bool = False
 
     def check(self, x, where):
+        """A number in range (:func:`check_number`).
+
+        Parameters
+        ----------
+        x : object
+            The parsed JSON value.
+        where : str
+            Its path in the document, for messages.
+
+        Returns
+        -------
+        float or int
+            The number.
+
+        Raises
+        ------
+        ValidationError
+            Not a number (a bool is not one), not finite, or out of range.
+        """
         if isinstance(x, bool) or not isinstance(x, numbers.Real):
             what = "an integer" if self.integer else "a number"
             raise ValidationError(f"{where} must be {what}, got {_tname(x)}")
@@ -279,10 +461,31 @@ class Num(Spec):
 
 @dataclass
 class Str(Spec):
+    """A string: one of ``choices`` (None: any), at most ``max_len`` characters."""
+
     choices: tuple[str, ...] | None = None
     max_len: int = 10000
 
     def check(self, x, where):
+        """A string, one of ``choices`` if given, at most ``max_len`` characters.
+
+        Parameters
+        ----------
+        x : object
+            The parsed JSON value.
+        where : str
+            Its path in the document, for messages.
+
+        Returns
+        -------
+        str
+            ``x``.
+
+        Raises
+        ------
+        ValidationError
+            Not a string, not one of the choices (the near one suggested), or too long.
+        """
         if not isinstance(x, str):
             raise ValidationError(f"{where} must be a string, got {_tname(x)}")
         if self.choices is not None and x not in self.choices:
@@ -296,9 +499,30 @@ class Str(Spec):
 
 @dataclass
 class Const(Spec):
+    """Exactly ``value`` (a schema tag such as ``"cbctcal-phantom"``)."""
+
     value: Any
 
     def check(self, x, where):
+        """Exactly ``value`` (same type).
+
+        Parameters
+        ----------
+        x : object
+            The parsed JSON value.
+        where : str
+            Its path in the document, for messages.
+
+        Returns
+        -------
+        object
+            ``x``.
+
+        Raises
+        ------
+        ValidationError
+            Anything else.
+        """
         if type(x) is not type(self.value) or x != self.value:
             raise ValidationError(f"{where} must be {self.value!r}, got {x!r}")
         return x
@@ -306,12 +530,33 @@ class Const(Spec):
 
 @dataclass
 class List(Spec):
+    """A list of ``item``: exactly ``length`` long if given, else ``min_len`` to ``max_len``."""
+
     item: Spec
     min_len: int = 0
     max_len: int = 10000
     length: int | None = None
 
     def check(self, x, where):
+        """A list of ``item``, ``length`` long or ``min_len`` to ``max_len``.
+
+        Parameters
+        ----------
+        x : object
+            The parsed JSON value.
+        where : str
+            Its path in the document, for messages.
+
+        Returns
+        -------
+        list
+            The items as ``item`` checks them.
+
+        Raises
+        ------
+        ValidationError
+            Not a list, the wrong length, or an item refused (named by index).
+        """
         if not isinstance(x, list):
             raise ValidationError(f"{where} must be a list, got {_tname(x)}")
         if self.length is not None and len(x) != self.length:
@@ -322,7 +567,18 @@ class List(Spec):
 
 
 def Vec3(lo=-LENGTH_MAX_MM, hi=LENGTH_MAX_MM) -> List:
-    """Three finite numbers."""
+    """Three finite numbers.
+
+    Parameters
+    ----------
+    lo, hi : float
+        Bounds of each number (default +-:data:`LENGTH_MAX_MM`, for positions in mm).
+
+    Returns
+    -------
+    List
+        The schema node of a list of three numbers in [lo, hi].
+    """
     return List(Num(lo, hi), length=3)
 
 
@@ -334,6 +590,25 @@ class Obj(Spec):
     required: tuple[str, ...] = ()
 
     def check(self, x, where):
+        """An object of the known ``fields``, the ``required`` ones present.
+
+        Parameters
+        ----------
+        x : object
+            The parsed JSON value.
+        where : str
+            Its path in the document, for messages.
+
+        Returns
+        -------
+        dict
+            The values as their fields check them.
+
+        Raises
+        ------
+        ValidationError
+            Not an object, an unknown key (the near miss suggested), a missing key, or a value refused.
+        """
         if not isinstance(x, dict):
             raise ValidationError(f"{where} must be an object {{...}}, got {_tname(x)}")
         for k in x:
@@ -356,6 +631,25 @@ class Map(Spec):
     max_len: int = 1000
 
     def check(self, x, where):
+        """An object of at most ``max_len`` values of one kind, keys in ``keys`` if given.
+
+        Parameters
+        ----------
+        x : object
+            The parsed JSON value.
+        where : str
+            Its path in the document, for messages.
+
+        Returns
+        -------
+        dict
+            The values as ``value`` checks them.
+
+        Raises
+        ------
+        ValidationError
+            Not an object, too many entries, an unknown key, or a value refused.
+        """
         if not isinstance(x, dict):
             raise ValidationError(f"{where} must be an object {{...}}, got {_tname(x)}")
         if len(x) > self.max_len:
@@ -373,6 +667,20 @@ class AnyJSON(Spec):
     """Free-form content (a provenance block): anything JSON holds."""
 
     def check(self, x, where):
+        """Anything: ``x`` as it is.
+
+        Parameters
+        ----------
+        x : object
+            The parsed JSON value.
+        where : str
+            Its path in the document, for messages.
+
+        Returns
+        -------
+        object
+            ``x``.
+        """
         return x
 
 
@@ -383,6 +691,25 @@ class OneOf(Spec):
     options: list[Spec] = field(default_factory=list)
 
     def check(self, x, where):
+        """The first of ``options`` that accepts ``x``.
+
+        Parameters
+        ----------
+        x : object
+            The parsed JSON value.
+        where : str
+            Its path in the document, for messages.
+
+        Returns
+        -------
+        object
+            That option's result.
+
+        Raises
+        ------
+        ValidationError
+            No option accepts ``x`` (the first option's error).
+        """
         err = None
         for o in self.options:
             try:
@@ -393,7 +720,27 @@ class OneOf(Spec):
 
 
 def check_schema(doc, spec: Spec, where: str = ""):
-    """Validate ``doc`` against ``spec``; raises :class:`ValidationError` with one line."""
+    """Validate ``doc`` against ``spec``; raises :class:`ValidationError` with one line.
+
+    Parameters
+    ----------
+    doc : object
+        The parsed document (:func:`load_json`).
+    spec : Spec
+        The schema.
+    where : str
+        The path of ``doc`` itself in messages (``""``: the document's root).
+
+    Returns
+    -------
+    object
+        The document as checked (numbers converted, containers rebuilt).
+
+    Raises
+    ------
+    ValidationError
+        The first value that does not match, named by its path.
+    """
     return spec.check(doc, where)
 
 
@@ -412,7 +759,13 @@ def _fmt_bytes(n: float) -> str:
 def available_memory() -> int:
     """Bytes this process may still allocate: MemAvailable of /proc/meminfo (else the free pages of
     ``os.sysconf``), and no more than a cgroup's limit (``memory.max``) leaves.
-    ``CBCTCAL_MEMORY_LIMIT`` (bytes) overrides it."""
+    ``CBCTCAL_MEMORY_LIMIT`` (bytes) overrides it.
+
+    Returns
+    -------
+    int
+        Bytes.
+    """
     env = os.environ.get("CBCTCAL_MEMORY_LIMIT")
     if env:
         try:
@@ -452,7 +805,29 @@ WORK_LIMIT_S = 24 * 3600.0
 def check_fits(what: str, nbytes: float, *, ops: float = 0.0, ops_per_s: float = 1e9,
                error: type[Exception] = ValidationError, hint: str = "") -> None:
     """Refuse ``what`` if it needs more than the available memory, or if ``ops`` operations at
-    ``ops_per_s`` would take longer than :data:`WORK_LIMIT_S`; one line with the figure and the limit."""
+    ``ops_per_s`` would take longer than :data:`WORK_LIMIT_S`; one line with the figure and the limit.
+
+    Parameters
+    ----------
+    what : str
+        The job, as the message names it (e.g. ``"reconstructing 512^3 voxels"``).
+    nbytes : float
+        Its estimated peak memory, bytes.
+    ops : float
+        Its estimated operations (0: no time check).
+    ops_per_s : float
+        An optimistic rate for them.
+    error : type of Exception
+        The exception raised (default :class:`ValidationError`).
+    hint : str
+        Appended to the message (what to do instead), if given.
+
+    Raises
+    ------
+    ValidationError
+        (or ``error``) More memory than :func:`available_memory`, or more time than
+        :data:`WORK_LIMIT_S`.
+    """
     avail = available_memory()
     hint = f"; {hint}" if hint else ""
     if nbytes > avail:

@@ -29,6 +29,8 @@ MODULES = [
     "calib/phase.py",
     "calib/singlebb.py",
     "calib/fastproj.py",
+    "export.py",
+    "validate.py",
 ]
 
 
