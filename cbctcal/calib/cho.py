@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import Detector, euler_from_rotation
+from .common import fit_usable_views
 
 
 class ChoFailure(Exception):
@@ -307,14 +308,5 @@ def cho_fit(obs, progress=None, n_linear: int = 3):
     ``n_linear`` passes of step 9 (0: the pure projective closed form, steps 1-8).
     """
     rs = ring_structure(obs.points, obs.labels)
-    out = np.full((obs.n_views, 9), np.nan)
-    why = {}
-    for i in range(obs.n_views):
-        if obs.usable[i]:
-            try:
-                out[i] = cho_view(obs.uv[i], obs.mask[i], obs.points, rs, obs.detector, n_linear)
-            except (ChoFailure, np.linalg.LinAlgError) as e:
-                why[i] = str(e)
-        if progress:
-            progress(1)
-    return out, why
+    return fit_usable_views(obs, lambda i: cho_view(obs.uv[i], obs.mask[i], obs.points, rs, obs.detector, n_linear),
+                            (ChoFailure, np.linalg.LinAlgError), progress)

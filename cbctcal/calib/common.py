@@ -267,6 +267,30 @@ class Observations:
         return self.uv.shape[0]
 
 
+def fit_usable_views(obs: Observations, fit_view, failures: tuple, progress=None) -> tuple[np.ndarray, dict]:
+    """One closed-form start per usable view (the DLT's and Cho's): ``fit_view(i)`` gives view i's
+    9 parameters or raises one of ``failures``.
+
+    Returns
+    -------
+    params : (N, 9) ndarray
+        NaN rows where the view is not usable or its fit failed.
+    why : dict
+        ``{view: reason}`` of the failed fits.
+    """
+    out = np.full((obs.n_views, 9), np.nan)
+    why = {}
+    for i in range(obs.n_views):
+        if obs.usable[i]:
+            try:
+                out[i] = fit_view(i)
+            except failures as e:
+                why[i] = str(e)
+        if progress:
+            progress(1)
+    return out, why
+
+
 def check_observations(uv, sigma, labels, points, nominal: Orbit, view_ok=None, *,
                        min_per_ring: int | None = None, min_total: int | None = None,
                        default_sigma: float = 0.1) -> Observations:

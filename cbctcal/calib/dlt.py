@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..geometry import Detector, GeometryError, params_from_general_matrix_mm
+from .common import fit_usable_views
 
 
 class DLTFailure(Exception):
@@ -64,14 +65,6 @@ def dlt_view(uv_px: np.ndarray, mask: np.ndarray, points: np.ndarray, detector: 
 
 
 def dlt_fit(obs, progress=None):
-    out = np.full((obs.n_views, 9), np.nan)
-    why = {}
-    for i in range(obs.n_views):
-        if obs.usable[i]:
-            try:
-                out[i] = dlt_view(obs.uv[i], obs.mask[i], obs.points, obs.detector)
-            except (DLTFailure, np.linalg.LinAlgError) as e:
-                why[i] = str(e)
-        if progress:
-            progress(1)
-    return out, why
+    """The DLT for every usable view: (params (N, 9) with NaN rows where it failed, reasons)."""
+    return fit_usable_views(obs, lambda i: dlt_view(obs.uv[i], obs.mask[i], obs.points, obs.detector),
+                            (DLTFailure, np.linalg.LinAlgError), progress)
