@@ -252,11 +252,18 @@ def cho_view(uv_px: np.ndarray, mask: np.ndarray, points: np.ndarray, rs: RingSt
     return np.array([sid, sdd, g, sx - u0, sy - v0, out_, in_, sx, sy])
 
 
+def _rays(x: np.ndarray, u0, v0, sdd) -> np.ndarray:
+    """Unit directions, in the rotated frame, of the rays to homogeneous detector points ``x`` (mm),
+    back-projected with the piercing point (u0, v0) and ``sdd``."""
+    mback = np.array([[1.0, 0, -u0], [0, 1.0, -v0], [0, 0, -sdd]])
+    d = x @ mback.T
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return d
+
+
 def _rotation(vps, dirs_world, wts, u0, v0, sdd):
     """Step 7: back-project the vanishing points with (u0, v0, sdd); Procrustes onto the 3-D directions."""
-    mback = np.array([[1.0, 0, -u0], [0, 1.0, -v0], [0, 0, -sdd]])
-    d_img = vps @ mback.T
-    d_img /= np.linalg.norm(d_img, axis=1, keepdims=True)
+    d_img = _rays(vps, u0, v0, sdd)
     h = np.einsum("k,ki,kj->ij", wts, d_img, dirs_world)
     uu, _, vvt = np.linalg.svd(h)
     return uu @ np.diag([1, 1, np.linalg.det(uu @ vvt)]) @ vvt  # world -> rotated frame
@@ -264,9 +271,7 @@ def _rotation(vps, dirs_world, wts, u0, v0, sdd):
 
 def _source(xmm, pts, rot, u0, v0, sdd):
     """Step 8: each ray (R X - S) is parallel to m = M x: ``[m]_x S = m x (R X)``, least squares in S."""
-    mback = np.array([[1.0, 0, -u0], [0, 1.0, -v0], [0, 0, -sdd]])
-    m = xmm @ mback.T
-    m /= np.linalg.norm(m, axis=1, keepdims=True)
+    m = _rays(xmm, u0, v0, sdd)
     z = np.zeros(len(m))
     a = np.stack([np.stack([z, -m[:, 2], m[:, 1]], -1), np.stack([m[:, 2], z, -m[:, 0]], -1),
                   np.stack([-m[:, 1], m[:, 0], z], -1)], 1).reshape(-1, 3)
