@@ -55,7 +55,18 @@ LIBRARY_COMMAND = "(library)"
 def command_line(argv: list[str]) -> str:
     """A command line as files record it (root attribute ``command``, docs/FORMAT.md): the program
     shown as ``cbctcal``, every argument shell-quoted. The CLI passes it as provenance (``command=``)
-    to the library calls that write files; a writer given none records :data:`LIBRARY_COMMAND`."""
+    to the library calls that write files; a writer given none records :data:`LIBRARY_COMMAND`.
+
+    Parameters
+    ----------
+    argv : list of str
+        The program and its arguments (``sys.argv``).
+
+    Returns
+    -------
+    str
+        The command line, shell-quoted, non-UTF-8 bytes shown as ``\\xNN``.
+    """
     argv = list(argv)
     if argv and argv[0].endswith(("cbctcal", "__main__.py")):
         argv[0] = "cbctcal"
@@ -84,7 +95,18 @@ class _Target:
 
 
 def display_name(p: str | Path) -> str:
-    """A path as printable text: bytes that are not UTF-8 shown as ``\\xNN``."""
+    """A path as printable text: bytes that are not UTF-8 shown as ``\\xNN``.
+
+    Parameters
+    ----------
+    p : str or Path
+        A file name (from the command line, possibly with undecodable bytes).
+
+    Returns
+    -------
+    str
+        Text that prints and encodes as UTF-8.
+    """
     return os.fsencode(str(p)).decode("utf-8", "backslashreplace")
 
 
@@ -166,6 +188,27 @@ def check_outputs(outputs, inputs=(), force: bool = False) -> list[Path]:
     too long. No two outputs may be the same file, and no output may be the same file as one of
     ``inputs`` (symbolic and hard links included: ``--force`` would destroy the input). Inputs
     that do not exist are skipped (their reader reports them). Returns the outputs as paths.
+
+    Parameters
+    ----------
+    outputs : iterable of str, Path or None
+        The command's outputs.
+    inputs : iterable of str, Path or None
+        The files it reads.
+    force : bool
+        Whether existing outputs may be replaced (``--force``).
+
+    Returns
+    -------
+    list of Path
+        The outputs that are not None.
+
+    Raises
+    ------
+    FormatError
+        An output that exists (without ``force``), is a directory or another kind of file that is
+        not written, has a name that is not UTF-8 or is too long, is in a missing folder, is the
+        same file as another output or as an input.
     """
     targets = _targets(outputs, force)
     for t in targets:
@@ -178,7 +221,25 @@ def check_outputs(outputs, inputs=(), force: bool = False) -> list[Path]:
 
 
 def check_output(path: str | Path, force: bool) -> Path:
-    """:func:`check_outputs` of one output and no inputs."""
+    """:func:`check_outputs` of one output and no inputs.
+
+    Parameters
+    ----------
+    path : str or Path
+        The output.
+    force : bool
+        Whether an existing file may be replaced.
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Raises
+    ------
+    FormatError
+        As :func:`check_outputs`.
+    """
     return check_outputs([path], (), force)[0]
 
 
@@ -268,6 +329,24 @@ def atomic_outputs(paths: list[str | Path], force: bool) -> Iterator[list[Path]]
     On any exception (a signal the CLI turns into one included) the temporary files are removed
     and the targets are left as they were; a full file system is reported as one line naming the
     output. Finished files get the usual mode (umask).
+
+    Parameters
+    ----------
+    paths : list of str or Path
+        The outputs (None entries skipped).
+    force : bool
+        Whether existing outputs may be replaced.
+
+    Yields
+    ------
+    list of Path
+        One temporary path per output, in order, for the block to write.
+
+    Raises
+    ------
+    FormatError
+        As :func:`check_outputs`; also a full file system, a folder where no file can be made, or
+        an output that appeared during the block (without ``force``).
     """
     targets = _targets(paths, force)
     tmps: list[Path] = []
@@ -312,20 +391,73 @@ def atomic_outputs(paths: list[str | Path], force: bool) -> Iterator[list[Path]]
 
 @contextmanager
 def atomic_path(path: str | Path, force: bool) -> Iterator[Path]:
-    """One output: a temporary path that becomes ``path`` if the block succeeds (:func:`atomic_outputs`)."""
+    """One output: a temporary path that becomes ``path`` if the block succeeds (:func:`atomic_outputs`).
+
+    Parameters
+    ----------
+    path : str or Path
+        The output.
+    force : bool
+        Whether an existing file may be replaced.
+
+    Yields
+    ------
+    Path
+        The temporary path to write.
+    """
     with atomic_outputs([path], force) as (tmp,):
         yield tmp
 
 
 def write_text(path: str | Path, text: str, *, force: bool = False) -> Path:
-    """A text file (UTF-8) written atomically; an existing file needs ``force``."""
+    """A text file (UTF-8) written atomically; an existing file needs ``force``.
+
+    Parameters
+    ----------
+    path : str or Path
+        The output.
+    text : str
+        Its content.
+    force : bool
+        Whether an existing file may be replaced.
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Raises
+    ------
+    FormatError
+        As :func:`atomic_outputs`.
+    """
     with atomic_path(path, force) as tmp:
         tmp.write_text(text, encoding="utf-8")
     return Path(path)
 
 
 def write_json(path: str | Path, data, *, force: bool = False) -> Path:
-    """JSON (indented, newline-terminated) written atomically; an existing file needs ``force``."""
+    """JSON (indented, newline-terminated) written atomically; an existing file needs ``force``.
+
+    Parameters
+    ----------
+    path : str or Path
+        The output.
+    data : object
+        JSON data; numpy scalars and arrays and paths are converted.
+    force : bool
+        Whether an existing file may be replaced.
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Raises
+    ------
+    FormatError
+        As :func:`atomic_outputs`.
+    """
     return write_text(path, json.dumps(data, indent=2, default=_json_default) + "\n", force=force)
 
 
@@ -426,7 +558,19 @@ _SINKS: dict[int, _H5Sink] = {}
 
 
 def raise_if_write_failed(f: h5py.File) -> None:
-    """Raise the error a file being written by :func:`atomic_h5` met (a full disk), if any."""
+    """Raise the error a file being written by :func:`atomic_h5` met (a full disk), if any.
+
+    Parameters
+    ----------
+    f : h5py.File
+        A file :func:`atomic_h5` opened (any other file: nothing to raise).
+
+    Raises
+    ------
+    OSError
+        The write error, naming the temporary file (:func:`atomic_outputs` turns it into a
+        :class:`FormatError` naming the output).
+    """
     sink = _SINKS.get(id(f.id))
     if sink is not None and sink.error is not None:
         raise OSError(sink.error.errno, sink.error.strerror, str(sink.path))
@@ -440,6 +584,27 @@ def atomic_h5(path: str | Path, schema: str, *, force: bool = False, command: st
     provenance the caller passes (the CLI: its :func:`command_line`), else :data:`LIBRARY_COMMAND`.
     On any exception the temporary file is removed and ``path`` is left as it was; a full disk is one
     error line, never a crash (:class:`_H5Sink`).
+
+    Parameters
+    ----------
+    path : str or Path
+        The output.
+    schema : str
+        The file's kind, a key of :data:`SCHEMA_VERSIONS` (e.g. ``"cbctcal-scan"``).
+    force : bool
+        Whether an existing file may be replaced.
+    command : str, optional
+        The root attribute ``command``; default :data:`LIBRARY_COMMAND`.
+
+    Yields
+    ------
+    h5py.File
+        The new file, its root attributes written, open for writing.
+
+    Raises
+    ------
+    FormatError
+        As :func:`atomic_outputs` (an output refused, a full disk).
     """
     with atomic_path(path, force) as tmp:
         sink = _H5Sink(tmp)
@@ -464,7 +629,20 @@ def atomic_h5(path: str | Path, schema: str, *, force: bool = False, command: st
 
 def open_failed(path: str | Path, e: BaseException) -> FormatError:
     """The one line for a file h5py could not open: held by a writer (HDF5's file lock), not
-    readable, or not HDF5 at all."""
+    readable, or not HDF5 at all.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+    e : BaseException
+        What h5py raised.
+
+    Returns
+    -------
+    FormatError
+        The error to raise (not raised here).
+    """
     text = str(e)
     if getattr(e, "errno", None) in (errno.EAGAIN, errno.EWOULDBLOCK) or "unable to lock file" in text:
         return FormatError(f"{path} is open for writing in another process (HDF5 file lock); "
@@ -480,7 +658,24 @@ _JSON_MAX_BYTES = 64 << 20
 
 def file_schema(path: str | Path) -> str:
     """What kind of cbctcal file ``path`` is: the ``schema`` of an HDF5 file's root attributes
-    (``cbctcal-scan``, ...) or of a JSON file (``cbctcal-phantom``); '' when it names none."""
+    (``cbctcal-scan``, ...) or of a JSON file (``cbctcal-phantom``); '' when it names none.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+
+    Returns
+    -------
+    str
+        The schema name, or ``""``.
+
+    Raises
+    ------
+    FormatError
+        A missing file, a directory or other non-regular file, an unreadable one, one that is
+        neither HDF5 nor valid JSON, or one held by a writer.
+    """
     p = Path(path)
     if not p.exists():
         raise FormatError(f"{p}: no such file")
@@ -513,7 +708,26 @@ def file_schema(path: str | Path) -> str:
 
 
 def open_h5(path: str | Path, schema: str) -> h5py.File:
-    """Open a cbctcal file for reading, checking that it is the expected kind and version."""
+    """Open a cbctcal file for reading, checking that it is the expected kind and version.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+    schema : str
+        The kind expected (a key of :data:`SCHEMA_VERSIONS`).
+
+    Returns
+    -------
+    h5py.File
+        The file, open read-only; the caller closes it.
+
+    Raises
+    ------
+    FormatError
+        A missing file, a directory, not HDF5 or held by a writer, not a cbctcal file, another
+        kind of file, or a schema version missing, invalid or newer than this cbctcal reads.
+    """
     p = Path(path)
     if not p.exists():
         raise FormatError(f"{p}: no such file")
@@ -578,7 +792,18 @@ def _reader(fn):
 
 
 def provenance(f: h5py.File) -> dict:
-    """The root attributes of a cbctcal file as plain Python values."""
+    """The root attributes of a cbctcal file as plain Python values.
+
+    Parameters
+    ----------
+    f : h5py.File
+        An open cbctcal file.
+
+    Returns
+    -------
+    dict
+        Attribute name -> value (text decoded, one-element arrays as scalars).
+    """
     out = {}
     for k, v in f.attrs.items():
         out[k] = v.decode("utf-8", "replace") if isinstance(v, bytes) else (v.item() if hasattr(v, "item") and np.size(v) == 1 else v)
@@ -590,7 +815,26 @@ def provenance(f: h5py.File) -> dict:
 # --------------------------------------------------------------------------------------------
 
 def put(group: h5py.Group, name: str, data, units: str, **attrs) -> h5py.Dataset:
-    """Write a dataset with its ``units`` attribute (and any other attributes)."""
+    """Write a dataset with its ``units`` attribute (and any other attributes).
+
+    Parameters
+    ----------
+    group : h5py.Group
+        Where the dataset goes.
+    name : str
+        Its name.
+    data : array_like
+        Its content.
+    units : str
+        The ``units`` attribute (``"mm"``, ``"deg"``, ``"px"``, ``"1"`` for dimensionless, ...).
+    **attrs
+        Further attributes (``description``, ``frame``, ``columns``, ...).
+
+    Returns
+    -------
+    h5py.Dataset
+        The new dataset.
+    """
     ds = group.create_dataset(name, data=data)
     ds.attrs["units"] = units
     for k, v in attrs.items():
@@ -695,7 +939,15 @@ def _attr_json(obj, key: str, path: str, default=None, *, want: type = dict):
 
 
 def write_orbit(group: h5py.Group, orbit: Orbit) -> None:
-    """An orbit: the 9 RTK parameters per view (mm, degrees), the detector and the pixel matrices."""
+    """An orbit: the 9 RTK parameters per view (mm, degrees), the detector and the pixel matrices.
+
+    Parameters
+    ----------
+    group : h5py.Group
+        An empty group (``/geometry``, ``/truth/geometry``, ...), laid out as docs/FORMAT.md says.
+    orbit : Orbit
+        The geometry.
+    """
     group.attrs["convention"] = "RTK ThreeDCircularProjectionGeometry; IEC 61217 fixed frame; see docs/GEOMETRY.md"
     table = orbit.rtk_degrees()
     for n in PARAM_NAMES:
@@ -712,7 +964,27 @@ def write_orbit(group: h5py.Group, orbit: Orbit) -> None:
 
 
 def read_orbit(group: h5py.Group, path: str = "") -> Orbit:
-    """An orbit written by :func:`write_orbit`: every dataset checked (type, shape, finite, range)."""
+    """An orbit written by :func:`write_orbit`: every dataset checked (type, shape, finite, range).
+
+    Parameters
+    ----------
+    group : h5py.Group
+        The orbit's group.
+    path : str
+        The file's name, for messages.
+
+    Returns
+    -------
+    Orbit
+        The geometry (angles converted to radians inside).
+
+    Raises
+    ------
+    FormatError
+        A missing detector or parameter, a wrong type or shape, NaN or infinity, views of
+        unequal number or none, or values out of range (SID/SDD not positive, beyond
+        :data:`~cbctcal.validate.LENGTH_MAX_MM`).
+    """
     from .validate import LENGTH_MAX_MM
 
     d = group.get("detector")
@@ -763,6 +1035,22 @@ def check_same_scan(a: Orbit, b: Orbit, what_a: str, what_b: str, *, angle_tol_d
     tolerance: it differs from its nominal orbit by the flex.
 
     Raises :class:`ScanMismatchError` naming ``what_a`` and ``what_b`` and the first difference.
+
+    Parameters
+    ----------
+    a, b : Orbit
+        The two orbits.
+    what_a, what_b : str
+        What each is, for the message (e.g. ``"flexmap f.h5"``, ``"scan s.h5"``).
+    angle_tol_deg : float, optional
+        Angle tolerance, deg; default 0.5 deg or a quarter of ``b``'s gantry step if smaller.
+    length_tol_mm : float or None
+        Distance and offset tolerance, mm; None: lengths not compared.
+
+    Raises
+    ------
+    ScanMismatchError
+        The first difference found.
     """
     from .geometry import wrap_angle
 
@@ -799,6 +1087,15 @@ def check_same_scan(a: Orbit, b: Orbit, what_a: str, what_b: str, *, angle_tol_d
 
 
 def write_phantom(group: h5py.Group, phantom: Phantom) -> None:
+    """A phantom: its JSON description (docs/PHANTOM.md) and its BBs, as placed and in its own frame.
+
+    Parameters
+    ----------
+    group : h5py.Group
+        An empty group (``/phantom``).
+    phantom : Phantom
+        The phantom, with its pose.
+    """
     group.attrs["phantom_json"] = phantom.to_json()
     group.attrs["name"] = phantom.name
     put(group, "bb_positions", phantom.world_bbs(), "mm", frame="fixed (world) frame, after the pose")
@@ -808,6 +1105,25 @@ def write_phantom(group: h5py.Group, phantom: Phantom) -> None:
 
 
 def read_phantom(group: h5py.Group, path: str = "") -> Phantom:
+    """The phantom :func:`write_phantom` wrote, from its JSON description (checked as a phantom file is).
+
+    Parameters
+    ----------
+    group : h5py.Group
+        The phantom's group.
+    path : str
+        The file's name, for messages.
+
+    Returns
+    -------
+    Phantom
+        The phantom, with its pose.
+
+    Raises
+    ------
+    FormatError
+        No description, or one that is not a valid phantom.
+    """
     if "phantom_json" not in group.attrs:
         raise FormatError(f"{path}: {group.name} holds no phantom description")
     text = _attr_str(group, "phantom_json", path)
@@ -869,23 +1185,66 @@ class ScanWriter:
         write_orbit(f.create_group("geometry"), nominal)
 
     def write(self, start: int, block: np.ndarray) -> None:
+        """Projections of views ``start`` onwards.
+
+        Parameters
+        ----------
+        start : int
+            The first view of the block.
+        block : ndarray, (n, rows, cols)
+            The projections (counts or line integrals, as the file's ``kind``).
+
+        Raises
+        ------
+        FormatError
+            NaN or infinity in ``block``.
+        OSError
+            The disk filled while writing (:func:`raise_if_write_failed`).
+        """
         raise_if_write_failed(self.f)  # the disk is full: stop before rendering or reading the rest
         if not np.all(np.isfinite(block)):
             raise FormatError("projections contain NaN or infinity")
         self.ds[start:start + block.shape[0]] = block
 
     def phantom(self, phantom: Phantom) -> None:
+        """The ``/phantom`` group (:func:`write_phantom`).
+
+        Parameters
+        ----------
+        phantom : Phantom
+            The phantom scanned, with its pose.
+        """
         write_phantom(self.f.create_group("phantom"), phantom)
 
     def truth(self, truth: Truth) -> None:
+        """The ``/truth`` group of a simulated scan.
+
+        Parameters
+        ----------
+        truth : Truth
+            The true orbit, the BBs' true centres and the flex.
+        """
         _write_truth(self.f.create_group("truth"), truth)
 
     def simulation(self, settings: dict) -> None:
+        """The ``/simulation`` group: the simulator's settings as a JSON attribute.
+
+        Parameters
+        ----------
+        settings : dict
+            JSON-ready settings.
+        """
         g = self.f.create_group("simulation")
         g.attrs["settings"] = json.dumps(settings)
 
     def import_settings(self, settings: dict) -> None:
-        """The ``/import`` group of a scan made by ``cbctcal import`` (docs/FORMAT.md, docs/INTEROP.md)."""
+        """The ``/import`` group of a scan made by ``cbctcal import`` (docs/FORMAT.md, docs/INTEROP.md).
+
+        Parameters
+        ----------
+        settings : dict
+            The import's settings and what it read (values JSON cannot hold are written as text).
+        """
         g = self.f.create_group("import")
         g.attrs["settings"] = json.dumps(settings, default=str)
 
@@ -894,7 +1253,33 @@ class ScanWriter:
 def write_scan(path: str | Path, nominal: Orbit, kind: str, i0: float | None, *, force: bool = False,
                command: str | None = None) -> Iterator[ScanWriter]:
     """A new ``cbctcal-scan`` file, written through a :class:`ScanWriter` view-chunk by view-chunk
-    (atomically, as :func:`atomic_h5`: the file appears at ``path`` only if the block succeeds)."""
+    (atomically, as :func:`atomic_h5`: the file appears at ``path`` only if the block succeeds).
+
+    Parameters
+    ----------
+    path : str or Path
+        The output.
+    nominal : Orbit
+        The nominal geometry (``/geometry``); it sets the projections' shape.
+    kind : str
+        ``"intensity"`` (counts) or ``"line_integral"``.
+    i0 : float or None
+        Counts per pixel of the bare beam (needed for ``intensity``).
+    force : bool
+        Whether an existing file may be replaced.
+    command : str, optional
+        The provenance (root attribute ``command``).
+
+    Yields
+    ------
+    ScanWriter
+        The writer of the open file.
+
+    Raises
+    ------
+    FormatError
+        As :func:`atomic_h5`.
+    """
     with atomic_h5(path, SCAN_SCHEMA, force=force, command=command) as f:
         yield ScanWriter(f, nominal, kind, i0)
 
@@ -966,6 +1351,30 @@ def iter_projections(path: str | Path, chunk: int = 16, start: int = 0, stop: in
     With ``allow_nonfinite`` a block holding NaN or infinity is passed on (the caller flags the
     view) instead of raising. A block that cannot be read (a truncated or damaged file) raises
     :class:`FormatError`.
+
+    Parameters
+    ----------
+    path : str or Path
+        A ``cbctcal-scan`` file.
+    chunk : int
+        Views per block.
+    start : int
+        The first view read.
+    stop : int or None
+        The view after the last read (None: to the last).
+    allow_nonfinite : bool
+        Pass blocks with NaN or infinity on instead of raising.
+
+    Yields
+    ------
+    (int, ndarray)
+        The block's first view and its projections, float32 (n, rows, cols).
+
+    Raises
+    ------
+    FormatError
+        The file is not a scan, a block cannot be read, or (without ``allow_nonfinite``) holds
+        NaN or infinity.
     """
     with open_h5(path, SCAN_SCHEMA) as f:
         ds = _projections(f, str(path))
@@ -1021,7 +1430,27 @@ class BBFile:
 def write_bbs(path: str | Path, det: BBDetections, scan: ScanInfo, *, force: bool = False,
               command: str | None = None) -> None:
     """Write a ``cbctcal-bbs`` file: detections (a :class:`cbctcal.detect.BBDetections`) plus the
-    scan's nominal orbit, phantom and truth."""
+    scan's nominal orbit, phantom and truth.
+
+    Parameters
+    ----------
+    path : str or Path
+        The output.
+    det : BBDetections
+        The detections: centres and sigmas (px), status codes, labels, usable views, and where
+        present the per-view matrices and the phantom's pose (mm, deg).
+    scan : ScanInfo
+        The scan they were measured on (its orbit, phantom and truth are copied).
+    force : bool
+        Whether an existing file may be replaced.
+    command : str, optional
+        The provenance (root attribute ``command``).
+
+    Raises
+    ------
+    FormatError
+        A scan that names no phantom, or an output refused (:func:`atomic_h5`).
+    """
     from .detect import BB_STATUS  # detect owns the codes; io stores them (no import at module level)
 
     if scan.phantom is None:
@@ -1058,7 +1487,25 @@ def write_bbs(path: str | Path, det: BBDetections, scan: ScanInfo, *, force: boo
 
 @_reader
 def read_bbs(path: str | Path) -> BBFile:
-    """A ``cbctcal-bbs`` file: its detections as a :class:`cbctcal.detect.BBDetections`."""
+    """A ``cbctcal-bbs`` file: its detections as a :class:`cbctcal.detect.BBDetections`.
+
+    Parameters
+    ----------
+    path : str or Path
+        The BB file (``cbctcal detect``'s output).
+
+    Returns
+    -------
+    BBFile
+        The detections, the nominal orbit, the phantom, the truth of a simulated scan (or None),
+        the provenance and the scan file's name.
+
+    Raises
+    ------
+    FormatError
+        Not a BB file, or damaged / not laid out as docs/FORMAT.md says (shapes that disagree
+        with the orbit and the phantom included).
+    """
     from .detect import BBDetections
 
     p = str(path)
@@ -1137,7 +1584,24 @@ class FlexmapFile:
 
 
 def write_flexmap(path: str | Path, fm: FlexmapFile, *, force: bool = False, command: str | None = None) -> None:
-    """Write a ``cbctcal-flexmap`` file (layout in docs/FORMAT.md)."""
+    """Write a ``cbctcal-flexmap`` file (layout in docs/FORMAT.md).
+
+    Parameters
+    ----------
+    path : str or Path
+        The output.
+    fm : FlexmapFile
+        The calibration result (standard errors of angles in radians: written in degrees).
+    force : bool
+        Whether an existing file may be replaced.
+    command : str, optional
+        The provenance (root attribute ``command``).
+
+    Raises
+    ------
+    FormatError
+        An output refused (:func:`atomic_h5`).
+    """
     with atomic_h5(path, FLEXMAP_SCHEMA, force=force, command=command) as f:
         f.attrs["method"] = fm.method
         f.attrs["bbs_file"] = fm.bbs_file
@@ -1288,13 +1752,50 @@ class VolumeFile:
 
 
 def write_volume(path: str | Path, vf: VolumeFile, *, force: bool = False, command: str | None = None) -> None:
+    """Write a ``cbctcal-volume`` file (layout in docs/FORMAT.md, :func:`volume_layout`), atomically.
+
+    Parameters
+    ----------
+    path : str or Path
+        The output.
+    vf : VolumeFile
+        The volume (1/mm, written as float32), its grid (mm) and orbit.
+    force : bool
+        Whether an existing file may be replaced.
+    command : str, optional
+        The provenance (root attribute ``command``).
+
+    Raises
+    ------
+    FormatError
+        An output refused (:func:`atomic_h5`).
+    """
     with atomic_h5(path, VOLUME_SCHEMA, force=force, command=command) as f:
         volume_layout(f, vf, data=vf.data)
 
 
 def volume_layout(f: h5py.File, vf: VolumeFile, *, data=None, shape=None, chunks=True) -> h5py.Dataset:
     """The groups and attributes of a ``cbctcal-volume`` file and its ``/volume`` dataset: ``data``
-    written at once, or (``shape``, ``chunks``) an empty one that a caller fills slab by slab."""
+    written at once, or (``shape``, ``chunks``) an empty one that a caller fills slab by slab.
+
+    Parameters
+    ----------
+    f : h5py.File
+        A new ``cbctcal-volume`` file (:func:`atomic_h5`).
+    vf : VolumeFile
+        Its grid, orbit, settings and provenance (``vf.data`` is not read here).
+    data : array_like, optional
+        The volume (nz, ny, nx), 1/mm; written at once.
+    shape : tuple of 3 int, optional
+        Without ``data``: the shape of the empty dataset.
+    chunks : bool or tuple
+        Without ``data``: its HDF5 chunks (True: h5py chooses).
+
+    Returns
+    -------
+    h5py.Dataset
+        ``/volume``, float32, gzip-compressed.
+    """
     f.attrs["scan_file"] = vf.scan_file
     f.attrs["geometry_source"] = vf.geometry_source
     f.attrs["settings"] = json.dumps(vf.settings, default=float)
@@ -1354,6 +1855,22 @@ def write_tiff_stack(path: str | Path, data: np.ndarray, spacing, *, force: bool
     """Axial slices (constant y) as a float32 multi-page TIFF with ImageJ spacing metadata, atomically.
 
     Page j is ``data[:, j, :]`` (rows z, columns x); resolution in pixels per mm.
+
+    Parameters
+    ----------
+    path : str or Path
+        The output.
+    data : ndarray, (nz, ny, nx)
+        The volume, 1/mm.
+    spacing : sequence of 3 float
+        Voxel size (x, y, z), mm.
+    force : bool
+        Whether an existing file may be replaced.
+
+    Raises
+    ------
+    FormatError
+        An output refused (:func:`atomic_path`).
     """
     import tifffile
 

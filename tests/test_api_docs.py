@@ -31,6 +31,7 @@ MODULES = [
     "calib/fastproj.py",
     "export.py",
     "validate.py",
+    "io.py",
 ]
 
 

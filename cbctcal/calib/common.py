@@ -271,6 +271,17 @@ def fit_usable_views(obs: Observations, fit_view, failures: tuple, progress=None
     """One closed-form start per usable view (the DLT's and Cho's): ``fit_view(i)`` gives view i's
     9 parameters or raises one of ``failures``.
 
+    Parameters
+    ----------
+    obs : Observations
+        The checked observations (``usable`` decides which views are fitted).
+    fit_view : callable
+        ``fit_view(i)`` -> (9,) RTK parameters of view ``i``, mm and rad.
+    failures : tuple of exception types
+        The exceptions that mean "this view's fit failed" (recorded, not raised).
+    progress : callable, optional
+        ``progress(1)`` after each view, usable or not.
+
     Returns
     -------
     params : (N, 9) ndarray
