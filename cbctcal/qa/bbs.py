@@ -74,6 +74,34 @@ def measure_bb(data: np.ndarray, grid: Volume, centre_guess, diameter: float, *,
     a Gaussian of sigma d/4; centre = centroid of ``max(v - bg - (peak - bg) / 4, 0)``; apparent
     diameter = diameter of the sphere with the volume of the connected region about the centre where
     the trilinear interpolant exceeds half its value at the centre above ``bg``.
+
+    Parameters
+    ----------
+    data : numpy.ndarray
+        The volume, (nz, ny, nx), 1/mm (an h5py dataset also serves: only the search ball is read).
+    grid : Volume
+        Its grid (origin and spacing, mm).
+    centre_guess : array_like
+        (3,) where to search, mm (fixed frame).
+    diameter : float
+        The BB's nominal diameter, mm.
+    search_radius : float
+        The radius of the search ball, mm (default :attr:`QASettings.bb_search_radius`).
+    min_peak : float
+        The smallest peak above the background that counts as a BB, 1/mm.
+    min_snr : float
+        The smallest peak above the background, in units of the background noise.
+    details : dict or None
+        If given, receives ``peak`` (1/mm, above the background) and ``noise``.
+
+    Returns
+    -------
+    centre : numpy.ndarray
+        (3,) mm, NaN when not found.
+    apparent_diameter : float
+        mm, NaN when not found.
+    reason : str
+        Empty when found, else why not.
     """
     nan3 = np.full(3, np.nan)
     sp = np.asarray(grid.spacing, float)
@@ -139,7 +167,35 @@ def measure_bbs(data: np.ndarray | None, grid: Volume | None, phantom: Phantom, 
     ``search_radius``: mm, one value or one per BB. A BB is found only if its peak above the
     background exceeds ``min_snr`` times the noise and ``min_contrast`` times both the phantom's
     BB attenuation and the median peak of the BBs found (:func:`measure_bb`): an absent BB (a
-    phantom without its marker) is "not found" and never enters the errors."""
+    phantom without its marker) is "not found" and never enters the errors.
+
+    Parameters
+    ----------
+    data : numpy.ndarray or None
+        The volume, (nz, ny, nx), 1/mm; None with ``rois``.
+    grid : Volume or None
+        Its grid; None with ``rois``.
+    phantom : Phantom
+        The phantom whose BBs (in its pose) are searched for.
+    rois : list of (data, Volume) or None
+        Regions of one reconstruction, instead of ``data`` and ``grid``.
+    search_radius : float or array_like
+        mm, one value or (M,) one per BB (default :attr:`QASettings.bb_search_radius`).
+    guesses : array_like or None
+        (M, 3) where to search for each BB, mm (default: the model positions).
+    min_snr : float
+        A BB's peak must exceed this many times the background noise (default
+        :attr:`QASettings.bb_min_snr`).
+    min_contrast : float
+        ... and this fraction of the phantom's ``bb_mu`` and of the median peak of the BBs found
+        (default :attr:`QASettings.bb_min_contrast`).
+
+    Returns
+    -------
+    BBResult
+        The measured centres, which were found and why the others were not, the errors after the
+        rigid fit and the apparent sizes.
+    """
     model = phantom.world_bbs()
     start = model if guesses is None else np.asarray(guesses, float)
     radius = np.broadcast_to(np.asarray(search_radius, float), (len(model),))

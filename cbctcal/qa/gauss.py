@@ -51,7 +51,23 @@ def gaussian_2d(p, x, z, a_max: float = 1e12):
     """Model values at (x, z) for ``p = (x0, z0, A, B, ua, uc, t)``: ``B + A exp(-q/2)`` with
     ``q = a dx^2 + 2 b dx dz + c dz^2``, ``a = a_max expit(ua)``, ``c = a_max expit(uc)``,
     ``b = tanh(t) sqrt(a c)``: positive definite for every ``p``, smooth through the isotropic
-    case, and no narrower than ``sigma = 1 / sqrt(a_max)`` along x and z."""
+    case, and no narrower than ``sigma = 1 / sqrt(a_max)`` along x and z.
+
+    Parameters
+    ----------
+    p : sequence of 7 floats
+        ``(x0, z0, A, B, ua, uc, t)``: centre (mm), amplitude and background (the values' units),
+        and the unconstrained shape parameters above.
+    x, z : numpy.ndarray
+        Where to evaluate the model, mm.
+    a_max : float
+        The bound on the precisions ``a`` and ``c`` (1/mm^2).
+
+    Returns
+    -------
+    numpy.ndarray
+        The model at each ``(x, z)``.
+    """
     x0, z0, amp, bg, ua, uc, t = p
     a, b, c = _precision(ua, uc, t, a_max)
     dx, dz = x - x0, z - z0
@@ -85,6 +101,29 @@ def fit_gaussian_2d(values, x, z, *, x_start: float, z_start: float, background:
     the width at the second moment of what stands above it. The fit fails (``ok`` False, with a
     reason) if it does not converge, the amplitude is not positive, the centre moved more than
     ``max_shift`` or the larger sigma exceeds ``max_sigma``.
+
+    Parameters
+    ----------
+    values : array_like
+        The samples (any units; 1/mm for a reconstruction).
+    x, z : array_like
+        Their positions, mm, same length as ``values``.
+    x_start, z_start : float
+        The starting centre, mm.
+    background : float or None
+        The starting background (default: the median of the outer third of the samples).
+    sigma_start : float or None
+        The starting width, mm (default: the second moment of what stands above the background).
+    max_shift : float or None
+        The fit fails if its centre is further than this from the start, mm (None: no limit).
+    max_sigma : float or None
+        The fit fails if its larger sigma exceeds this, mm (None: no limit).
+
+    Returns
+    -------
+    GaussFit
+        The centre, amplitude, background, sigmas (mm) and orientation (rad) of the fit; ``ok``
+        False with a ``reason`` when it failed (the numbers are then NaN or not to be used).
     """
     v = np.asarray(values, float).ravel()
     x = np.asarray(x, float).ravel()

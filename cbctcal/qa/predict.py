@@ -14,7 +14,20 @@ from .wire import WireResult, _slice_coords, _wire_axis, measure_wire, wire_tran
 
 def discrete_gaussian_response(nu, sigma_px: float) -> np.ndarray:
     """Frequency response (``nu`` in cycles per pixel) of :func:`scipy.ndimage.gaussian_filter`'s
-    sampled kernel (truncated at 4 sigma, normalised): periodic in ``nu``, unlike a continuous blur."""
+    sampled kernel (truncated at 4 sigma, normalised): periodic in ``nu``, unlike a continuous blur.
+
+    Parameters
+    ----------
+    nu : array_like
+        Frequencies, cycles per pixel.
+    sigma_px : float
+        The kernel's standard deviation, px (<= 0: no blur).
+
+    Returns
+    -------
+    numpy.ndarray
+        The response at each ``nu`` (1 at 0).
+    """
     nu = np.asarray(nu, float)
     if sigma_px <= 0:
         return np.ones_like(nu)
@@ -38,6 +51,31 @@ def predicted_transfer(orbit, point, freq, *, wire_radius: float = 0.0, blur_px:
     periodic) with its window, and the linear interpolation of the backprojection. Averaging over
     the views' sub-pixel phases removes the aliased terms; what is above the detector's Nyquist
     frequency is the interpolated periodic spectrum.
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The ideal orbit (its detector pitch and SDD, and its views' matrices).
+    point : array_like
+        (3,) the point, mm (fixed frame).
+    freq : array_like
+        Frequencies, lp/mm (object space).
+    wire_radius : float
+        The wire's radius, mm (0: a line).
+    blur_px : float
+        The projections' Gaussian blur, sigma in px.
+    window : str
+        The ramp filter's window: ``ram-lak``, ``shepp-logan``, ``cosine`` or ``hann``.
+
+    Returns
+    -------
+    numpy.ndarray
+        The transfer function at ``freq``.
+
+    Raises
+    ------
+    QAError
+        An unknown ``window``.
     """
     f = np.asarray(freq, float)
     m = orbit.matrices()
@@ -61,7 +99,30 @@ def predict_wire_psf(orbit, wire: Cylinder, grid: Volume, y: float, *, blur_px: 
                      window: str = "ram-lak", amplitude: float | None = None) -> np.ndarray:
     """The axial slice (rows z, columns x of ``grid``) an ideal reconstruction of the wire should give:
     the radial PSF ``2 pi int H(f) J0(2 pi f rho) f df`` of :func:`predicted_transfer`, scaled to the
-    wire's cross-section integral ``mu pi r^2`` (or ``amplitude``), sampled at the voxel centres."""
+    wire's cross-section integral ``mu pi r^2`` (or ``amplitude``), sampled at the voxel centres.
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The ideal orbit.
+    wire : Cylinder
+        The wire (fixed frame).
+    grid : Volume
+        The reconstruction grid whose slice is sampled.
+    y : float
+        The slice's position along y, mm.
+    blur_px : float
+        The projections' Gaussian blur, sigma in px.
+    window : str
+        The ramp filter's window (:func:`predicted_transfer`).
+    amplitude : float or None
+        The cross-section integral to scale to, 1/mm x mm^2 (default: ``mu pi r^2`` of the wire).
+
+    Returns
+    -------
+    numpy.ndarray
+        (nz, nx) the predicted slice, 1/mm.
+    """
     c, a = _wire_axis(wire)
     p = c + (y - c[1]) / a[1] * a
     fmax = 4.0 / (orbit.detector.pitch_u * 0.9 * float(np.min(orbit.param("sid") / orbit.param("sdd"))))
@@ -81,7 +142,28 @@ def predict_wire_psf(orbit, wire: Cylinder, grid: Volume, y: float, *, blur_px: 
 def predict_wire_measurement(orbit, wire: Cylinder, grid: Volume, *, blur_px: float = 0.0, window: str = "ram-lak",
                              settings: QASettings | None = None) -> WireResult:
     """:func:`measure_wire` on the predicted (noise-free, ideal-orbit) image of the wire on ``grid``:
-    what the measurement should give on a reconstruction of that grid, scan and blur."""
+    what the measurement should give on a reconstruction of that grid, scan and blur.
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The ideal orbit.
+    wire : Cylinder
+        The wire (fixed frame).
+    grid : Volume
+        The grid of the predicted reconstruction.
+    blur_px : float
+        The projections' Gaussian blur, sigma in px.
+    window : str
+        The ramp filter's window (:func:`predicted_transfer`).
+    settings : QASettings or None
+        How the wire is measured (default: :class:`QASettings`).
+
+    Returns
+    -------
+    WireResult
+        What :func:`measure_wire` gives on the predicted image.
+    """
     data = np.empty(grid.shape, np.float32)
     for j, y in enumerate(grid.axis(1)):
         data[:, j, :] = predict_wire_psf(orbit, wire, grid, float(y), blur_px=blur_px, window=window)

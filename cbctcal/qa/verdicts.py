@@ -46,6 +46,24 @@ class Tolerances:
 
     @classmethod
     def from_mapping(cls, d: dict, where: str = "tolerances") -> "Tolerances":
+        """Tolerances from a mapping of names (as in :data:`TOLERANCES`, ``-`` or ``_``) to limits.
+
+        Parameters
+        ----------
+        d : dict
+            Tolerance name -> limit (the measurement's units).
+        where : str
+            What the error message calls the mapping (a file's name).
+
+        Returns
+        -------
+        Tolerances
+
+        Raises
+        ------
+        QAError
+            Not a mapping, an unknown name, or a limit that is not a non-negative number.
+        """
         if not isinstance(d, dict):
             raise QAError(f"{where}: expected a mapping of tolerance names to numbers")
         d = {str(k).replace("-", "_"): v for k, v in d.items()}
@@ -56,7 +74,22 @@ class Tolerances:
 
     @classmethod
     def from_file(cls, path: str | Path) -> "Tolerances":
-        """A JSON or TOML file of ``name = value`` (names as in :data:`TOLERANCES`, ``-`` or ``_``)."""
+        """A JSON or TOML file of ``name = value`` (names as in :data:`TOLERANCES`, ``-`` or ``_``).
+
+        Parameters
+        ----------
+        path : str or Path
+            The ``.toml`` or JSON file; a ``tolerances`` table in it is read if there is one.
+
+        Returns
+        -------
+        Tolerances
+
+        Raises
+        ------
+        QAError
+            No such file, not readable as JSON/TOML, or a bad tolerance (:meth:`from_mapping`).
+        """
         p = Path(path)
         if not p.is_file():
             raise QAError(f"tolerance file {p}: no such file")
@@ -75,7 +108,17 @@ class Tolerances:
         return cls.from_mapping(d, str(p))
 
     def merged(self, **overrides) -> "Tolerances":
-        """A copy with every override that is not None."""
+        """A copy with every override that is not None.
+
+        Parameters
+        ----------
+        **overrides : float or None
+            Tolerance name -> limit (None: keep this one's).
+
+        Returns
+        -------
+        Tolerances
+        """
         return Tolerances(**{**asdict(self), **{k: v for k, v in overrides.items() if v is not None}})
 
 
@@ -100,15 +143,49 @@ class QAReport:
         return sum(m.passed is not None for m in self.measurements)
 
     def measurement(self, name: str) -> Check:
+        """The measurement (a :class:`cbctcal.checks.Check`) of that name.
+
+        Parameters
+        ----------
+        name : str
+            Its name, e.g. ``"wire_fwhm_mm"``.
+
+        Returns
+        -------
+        Check
+
+        Raises
+        ------
+        KeyError
+            No measurement of that name.
+        """
         for m in self.measurements:
             if m.name == name:
                 return m
         raise KeyError(name)
 
     def value(self, name: str) -> float:
+        """The value of the measurement of that name (NaN if it was not measured).
+
+        Parameters
+        ----------
+        name : str
+            Its name, e.g. ``"wire_fwhm_mm"``.
+
+        Returns
+        -------
+        float
+        """
         return self.measurement(name).value
 
     def to_dict(self) -> dict:
+        """The ``cbctcal-qa`` JSON document (docs/FORMAT.md, "qa JSON").
+
+        Returns
+        -------
+        dict
+            Schema and provenance, the verdict, the measurements and the wire's and BBs' details.
+        """
         out = {"schema": QA_SCHEMA, "schema_version": QA_SCHEMA_VERSION, "cbctcal_version": __version__, "date": self.date, "input": self.input, **self.info,
                "passed": self.passed, "checked": self.n_checked,
                "failed": [m.name for m in self.measurements if m.passed is False],
@@ -150,7 +227,29 @@ def evaluate(wire: WireResult | None, bbs: BBResult | None, tolerances: Toleranc
     does one made on too little: the wire's in fewer than ``min_slice_fraction`` of the slices it
     can be measured on (the MTF: of single-lobe fits), the BBs' with fewer than
     ``min_bb_fraction`` of the phantom's BBs found. Those are reported as not measured (value
-    null), with what the few slices or BBs gave in the note."""
+    null), with what the few slices or BBs gave in the note.
+
+    Parameters
+    ----------
+    wire : WireResult or None
+        The wire's measurement (:func:`measure_wire`), or None.
+    bbs : BBResult or None
+        The BBs' measurement (:func:`measure_bbs`), or None.
+    tolerances : Tolerances or None
+        The limits (None: nothing checked).
+    input : str
+        What was measured, as the report names it.
+    info : dict or None
+        More keys for the report's top level.
+    min_slice_fraction : float
+        Default :attr:`QASettings.min_slice_fraction`.
+    min_bb_fraction : float
+        Default :attr:`QASettings.min_bb_fraction`.
+
+    Returns
+    -------
+    QAReport
+    """
     tol = tolerances or Tolerances()
     ms: list[Check] = []
     short = {}  # measurement-name prefix -> why it is not measured
@@ -220,7 +319,22 @@ def evaluate(wire: WireResult | None, bbs: BBResult | None, tolerances: Toleranc
 
 
 def write_report(path: str | Path, report: QAReport, *, force: bool = False) -> None:
-    """The JSON report (:meth:`QAReport.to_dict`), written atomically."""
+    """The JSON report (:meth:`QAReport.to_dict`), written atomically.
+
+    Parameters
+    ----------
+    path : str or Path
+        The JSON file.
+    report : QAReport
+        The report.
+    force : bool
+        Whether an existing file may be replaced.
+
+    Raises
+    ------
+    FormatError
+        The file exists and ``force`` is not given, or it cannot be written (:func:`cbctcal.io.write_json`).
+    """
     from ..io import write_json
 
     write_json(path, report.to_dict(), force=force)
@@ -245,7 +359,22 @@ class QAFile:
 def read_report(path: str | Path) -> QAFile:
     """Read a qa JSON file (:func:`write_report`; docs/FORMAT.md, "qa JSON"). A file that is not
     JSON, names another schema or a newer version, or has no list of measurements raises
-    :class:`QAError` (one line)."""
+    :class:`QAError` (one line).
+
+    Parameters
+    ----------
+    path : str or Path
+        The qa JSON file.
+
+    Returns
+    -------
+    QAFile
+
+    Raises
+    ------
+    QAError
+        No such file, or not a qa JSON file this version reads.
+    """
     p = Path(path)
     what = f"{p}: not a cbctcal qa JSON file"
     try:

@@ -23,6 +23,34 @@ def qa_regions(regions, phantom: Phantom, tolerances: Tolerances | None = None, 
     ``regions``: list of ``(data, grid)``. Each BB, and the wire, is measured in the region of the
     finest voxel that holds it. The wire is looked for where the BBs' rigid fit puts it (the model
     position if there is no fit).
+
+    Parameters
+    ----------
+    regions : list of (numpy.ndarray, Volume)
+        The volumes (nz, ny, nx), 1/mm, with their grids.
+    phantom : Phantom
+        The phantom imaged (its BBs and wires, in its pose).
+    tolerances : Tolerances or None
+        The limits (None: nothing checked).
+    settings : QASettings or None
+        How the measurements are made (default: :class:`QASettings`).
+    wire_index : int
+        Which of the phantom's wires to measure.
+    input : str
+        What was measured, as the report names it.
+    info : dict or None
+        More keys for the report's top level.
+    names : list of str or None
+        A name for each region (default ``"region i"``), for the notes.
+
+    Returns
+    -------
+    QAReport
+
+    Raises
+    ------
+    QAError
+        Neither the wire nor any BB found, or the wire is not along the rotation axis.
     """
     s = settings or QASettings()
     order = sorted(range(len(regions)), key=lambda i: min(regions[i][1].spacing))
@@ -59,7 +87,34 @@ def qa_regions(regions, phantom: Phantom, tolerances: Tolerances | None = None, 
 def qa_volume(paths, tolerances: Tolerances | None = None, *, phantom: Phantom | None = None,
               settings: QASettings | None = None, wire_index: int = 0) -> QAReport:
     """QA of one or more ``cbctcal-volume`` files of one reconstruction (e.g. a fine region about the
-    wire and a coarser one holding the BBs); the phantom stored in the first, unless given."""
+    wire and a coarser one holding the BBs); the phantom stored in the first, unless given.
+
+    Parameters
+    ----------
+    paths : str, Path or list of them
+        The ``cbctcal-volume`` files.
+    tolerances : Tolerances or None
+        The limits (None: nothing checked).
+    phantom : Phantom or None
+        The phantom, instead of the one the volumes store.
+    settings : QASettings or None
+        How the measurements are made (default: :class:`QASettings`).
+    wire_index : int
+        Which of the phantom's wires to measure.
+
+    Returns
+    -------
+    QAReport
+        As :func:`qa_regions`, with the volumes' provenance in its ``info``.
+
+    Raises
+    ------
+    QAError
+        No volume, a volume with NaN or infinity or a bad grid, no phantom, volumes of different
+        geometries, or nothing found (:func:`qa_regions`).
+    FormatError
+        A file that is not a readable ``cbctcal-volume`` file (:func:`cbctcal.io.read_volume`).
+    """
     from ..io import read_volume
 
     paths = [paths] if isinstance(paths, (str, Path)) else list(paths)

@@ -61,7 +61,18 @@ class WireResult:
         return int(len(self.ok))
 
     def stats(self, name: str) -> dict:
-        """mean, std (spread) and worst (max for widths, min otherwise) over good slices (finite values)."""
+        """mean, std (spread) and worst (max for widths, min otherwise) over good slices (finite values).
+
+        Parameters
+        ----------
+        name : str
+            A per-slice field: ``fwhm``, ``fwhm_major``, ``fwhm_minor``, ``peak``, ``contrast``, ``cnr``, ...
+
+        Returns
+        -------
+        dict
+            ``mean``, ``std``, ``worst`` (the field's units; NaN with no value) and ``n``.
+        """
         v = getattr(self, name)[self.ok]
         v = v[np.isfinite(v)]  # a CNR without noise (a noise-free image) is undefined
         if v.size == 0:
@@ -82,7 +93,34 @@ def _wire_axis(wire: Cylinder):
 
 def wire_slices(grid: Volume, wire: Cylinder, bb_centres=None, bb_radii=None,
                 settings: QASettings | None = None) -> tuple[list[int], dict]:
-    """Axial slices ``j`` on which the wire can be measured, and why the others cannot (counts)."""
+    """Axial slices ``j`` on which the wire can be measured, and why the others cannot (counts).
+
+    Parameters
+    ----------
+    grid : Volume
+        The volume's grid.
+    wire : Cylinder
+        The wire (fixed frame), roughly along y.
+    bb_centres : array_like or None
+        (M, 3) BB centres, mm: slices within a BB's radius plus :attr:`QASettings.bb_exclusion`
+        of one are not used.
+    bb_radii : array_like or None
+        (M,) their radii, mm.
+    settings : QASettings or None
+        Default: :class:`QASettings`.
+
+    Returns
+    -------
+    slices : list of int
+        The usable slice indices ``j`` (along y).
+    why : dict
+        Reason -> number of slices not used for it.
+
+    Raises
+    ------
+    QAError
+        The wire is not roughly parallel to y.
+    """
     s = settings or QASettings()
     c, a = _wire_axis(wire)
     ys = grid.axis(1)
@@ -114,7 +152,32 @@ def _slice_coords(grid: Volume):
 
 def measure_wire(data: np.ndarray, grid: Volume, wire: Cylinder, *, bb_centres=None, bb_radii=None,
                  settings: QASettings | None = None) -> WireResult:
-    """Find and fit the wire in every usable axial slice; contrast, CNR and MTF (docs/QA.md)."""
+    """Find and fit the wire in every usable axial slice; contrast, CNR and MTF (docs/QA.md).
+
+    Parameters
+    ----------
+    data : numpy.ndarray
+        The volume, (nz, ny, nx), 1/mm.
+    grid : Volume
+        Its grid.
+    wire : Cylinder
+        The wire where it is expected (fixed frame), roughly along y.
+    bb_centres : array_like or None
+        (M, 3) BB centres, mm, whose slices are not used (:func:`wire_slices`).
+    bb_radii : array_like or None
+        (M,) their radii, mm.
+    settings : QASettings or None
+        How the wire is measured (default: :class:`QASettings`).
+
+    Returns
+    -------
+    WireResult
+
+    Raises
+    ------
+    QAError
+        ``data`` does not match ``grid``, or the wire is not roughly parallel to y.
+    """
     s = settings or QASettings()
     data = np.asarray(data)
     if data.shape != tuple(grid.shape):
@@ -248,7 +311,20 @@ def _empty_wire(reasons, s, sx, sz, out, ok) -> WireResult:
 
 def wire_transfer(freq, radius: float) -> np.ndarray:
     """Transfer function of the wire's own cross-section (a disc of ``radius`` mm): ``2 J1(x) / x``,
-    ``x = 2 pi f r``; along any direction it is the Fourier transform of the disc's projection."""
+    ``x = 2 pi f r``; along any direction it is the Fourier transform of the disc's projection.
+
+    Parameters
+    ----------
+    freq : array_like
+        Frequencies, lp/mm.
+    radius : float
+        The wire's radius, mm.
+
+    Returns
+    -------
+    numpy.ndarray
+        The transfer at each frequency (1 at 0).
+    """
     x = 2 * np.pi * np.asarray(freq, float) * radius
     with np.errstate(invalid="ignore", divide="ignore"):
         t = np.where(x > 1e-8, 2 * special.j1(x) / np.where(x > 1e-8, x, 1.0), 1.0)
@@ -264,6 +340,30 @@ def wire_mtf(data, grid: Volume, specs, half_width: float, wire_radius: float, n
     by the fitted sub-voxel centre, averaged (complex) over slices, normalised at zero frequency; the
     x and z MTFs are averaged on a common grid up to the lower Nyquist frequency and divided by the
     wire's own transfer (:func:`wire_transfer`, kept to where it is >= 0.2).
+
+    Parameters
+    ----------
+    data : numpy.ndarray
+        The volume, (nz, ny, nx), 1/mm.
+    grid : Volume
+        Its grid.
+    specs : list of (int, GaussFit)
+        The fitted slices: index ``j`` and the slice's fit.
+    half_width : float
+        Half the side of the square patch, mm.
+    wire_radius : float
+        The wire's radius, mm.
+    n_fft : int
+        Length of the spectra.
+
+    Returns
+    -------
+    freq : numpy.ndarray
+        lp/mm (empty if no slice could be used).
+    mtf : numpy.ndarray
+        The MTF at ``freq``.
+    nyquist : float
+        The lower of the x and z Nyquist frequencies, lp/mm.
     """
     sx, sz = grid.spacing[0], grid.spacing[2]
     nyq = 0.5 / max(sx, sz)
@@ -305,7 +405,22 @@ def wire_mtf(data, grid: Volume, specs, half_width: float, wire_radius: float, n
 
 
 def mtf_crossing(freq, mtf, level: float) -> float:
-    """First frequency (linear interpolation) at which the MTF falls to ``level``; NaN if it does not."""
+    """First frequency (linear interpolation) at which the MTF falls to ``level``; NaN if it does not.
+
+    Parameters
+    ----------
+    freq : array_like
+        Frequencies, lp/mm, ascending.
+    mtf : array_like
+        The MTF at them.
+    level : float
+        The level, e.g. 0.5 for MTF50.
+
+    Returns
+    -------
+    float
+        lp/mm, or NaN.
+    """
     freq, mtf = np.asarray(freq, float), np.asarray(mtf, float)
     below = np.flatnonzero(mtf <= level)
     if below.size == 0 or below[0] == 0:
@@ -316,14 +431,45 @@ def mtf_crossing(freq, mtf, level: float) -> float:
 
 
 def world_wire(phantom: Phantom, index: int = 0) -> Cylinder:
-    """Wire ``index`` of the phantom placed in the fixed frame (after the pose)."""
+    """Wire ``index`` of the phantom placed in the fixed frame (after the pose).
+
+    Parameters
+    ----------
+    phantom : Phantom
+        The phantom (in its pose).
+    index : int
+        Which of its wires.
+
+    Returns
+    -------
+    Cylinder
+
+    Raises
+    ------
+    QAError
+        The phantom has no wire ``index``.
+    """
     if not 0 <= index < len(phantom.wires):
         raise QAError(f"wire {index} does not exist (phantom '{phantom.name}' has {len(phantom.wires)})")
     return phantom.world_cylinders()[2 * len(phantom.tubes) + index]
 
 
 def moved_wire(wire: Cylinder, rotation, translation) -> Cylinder:
-    """The wire moved by a rigid motion ``x -> R x + t`` (e.g. the BBs' rigid fit, model -> image)."""
+    """The wire moved by a rigid motion ``x -> R x + t`` (e.g. the BBs' rigid fit, model -> image).
+
+    Parameters
+    ----------
+    wire : Cylinder
+        The wire.
+    rotation : array_like
+        (3, 3) ``R``.
+    translation : array_like
+        (3,) ``t``, mm.
+
+    Returns
+    -------
+    Cylinder
+    """
     r = np.asarray(rotation, float)
     c = r @ np.asarray(wire.center, float) + np.asarray(translation, float)
     return Cylinder(tuple(float(x) for x in c), tuple(float(x) for x in r @ np.asarray(wire.axis, float)),
