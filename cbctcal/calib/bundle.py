@@ -477,21 +477,7 @@ def _bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gaug
     prob = _Problem(obs, views, use & ~excluded, gauge, GAUGE_WEIGHT, prior_all)
     p, pts = prob.split(x)
     if polish:
-        # The inexact (LSMR) trust-region steps get the BB positions right but stop early along the
-        # views' near-null directions (along-beam positions, tilts: flat cost, ftol). With the BBs
-        # fixed, each view is an independent 9-parameter problem: finish it exactly (per-view LM).
-        from .refine import refine_view
-
-        keep = use & ~excluded
-        for k, v in enumerate(views):
-            mk = keep[v]
-            try:
-                pv, _, _, _, ok = refine_view(p[k], obs.uv[v, mk], obs.sigma[v, mk], pts[mk], obs.detector,
-                                              robust=robust)
-            except (ValueError, ArithmeticError, np.linalg.LinAlgError):  # a start the solver cannot use
-                ok = False
-            if ok:
-                p[k] = pv
+        _polish_views(obs, views, p, pts, use & ~excluded, robust)
         x = np.concatenate([p.ravel(), pts.ravel()])
     cov = _covariance(prob, x, prior_all)
     cov_data = cov if prior_all.tolerance is None else _covariance(prob, x, prior_fix)
@@ -507,16 +493,7 @@ def _bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gaug
     n_used = (use & ~excluded).sum(1)
     info["gauge_residuals"] = [float(v) for v in gauge.residuals(pts)]
     info["chi2_per_dof"] = float(np.nansum(z2) / max(2 * n_used.sum() - 9 * len(views) - 3 * m + 7, 1))
-    report = outlier_report(excluded, views, obs.labels)
-    for d in report["bbs"]:
-        if d["bb"] in moved:
-            d.update(moved[d["bb"]])
-            d["does_not_fit"] = True
-    report["bbs_not_fitting"] = [d["bb"] for d in report["bbs"] if d["does_not_fit"]]
-    report["bbs_moved"] = {str(b): v for b, v in moved.items()}
-    report["prior"] = info["prior"]
-    report["bbs_unseen"] = [{"bb": int(b), "label": [int(v) for v in obs.labels[b]], "views": int(seen[b])}
-                            for b in np.flatnonzero(fixed)]
+    report = _bb_report(obs, views, excluded, moved, info["prior"], seen, fixed)
     info["drawing_test"] = drawing_test(pts - gauge.ref, cov_data.points,
                                         prior_all.information(pts) - prior_fix.information(pts), fixed,
                                         max(info["chi2_per_dof"], 1.0))
@@ -525,6 +502,41 @@ def _bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gaug
     return BundleResult(params, pts, points_cov, points_cov_full, view_cov, excluded, resid, chi2, n_used, gauge,
                         report, info)
 
+
+def _polish_views(obs: Observations, views: np.ndarray, p: np.ndarray, pts: np.ndarray, keep: np.ndarray,
+                  robust: bool) -> None:
+    """Finish each view exactly at the adjusted BBs ``pts``: ``p`` (one row per view of ``views``) in
+    place. The inexact (LSMR) trust-region steps get the BB positions right but stop early along the
+    views' near-null directions (along-beam positions, tilts: flat cost, ftol). With the BBs fixed,
+    each view is an independent 9-parameter problem: per-view LM on its ``keep`` observations."""
+    from .refine import refine_view
+
+    for k, v in enumerate(views):
+        mk = keep[v]
+        try:
+            pv, _, _, _, ok = refine_view(p[k], obs.uv[v, mk], obs.sigma[v, mk], pts[mk], obs.detector,
+                                          robust=robust)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError):  # a start the solver cannot use
+            ok = False
+        if ok:
+            p[k] = pv
+
+
+def _bb_report(obs: Observations, views: np.ndarray, excluded: np.ndarray, moved: dict, prior: dict,
+               seen: np.ndarray, fixed: np.ndarray) -> dict:
+    """:class:`BundleResult`'s ``report``: the outliers per BB and per view (:func:`outlier_report`),
+    the BBs that moved part-way (``moved``) or do not fit, the prior, the BBs held unseen."""
+    report = outlier_report(excluded, views, obs.labels)
+    for d in report["bbs"]:
+        if d["bb"] in moved:
+            d.update(moved[d["bb"]])
+            d["does_not_fit"] = True
+    report["bbs_not_fitting"] = [d["bb"] for d in report["bbs"] if d["does_not_fit"]]
+    report["bbs_moved"] = {str(b): v for b, v in moved.items()}
+    report["prior"] = prior
+    report["bbs_unseen"] = [{"bb": int(b), "label": [int(v) for v in obs.labels[b]], "views": int(seen[b])}
+                            for b in np.flatnonzero(fixed)]
+    return report
 
 def _huber_on_data(n_data: int):
     """scipy's Huber loss ``rho(z)`` on the first ``n_data`` residuals (the observations), linear on
