@@ -63,7 +63,15 @@ class Check:
         return f"{'<=' if self.bound == 'max' else '>='} {self.tolerance:g} {units}".rstrip()
 
     def to_dict(self) -> dict:
-        """The JSON layout of the step that made the check (docs/QA.md; docs/FORMAT.md)."""
+        """The JSON layout of the step that made the check (docs/QA.md; docs/FORMAT.md).
+
+        Returns
+        -------
+        dict
+            qa: name, value, units, description, spread, worst, n, tolerance ``{bound: limit}``, passed,
+            note; compare: name, value, tolerance, units, passed, gating and its details; any other
+            source: the fields by name, then the details.
+        """
         if self.source == "qa":
             d = self.details
             return {"name": self.name, "value": _finite_or_none(self.value), "units": self.units,
@@ -81,7 +89,23 @@ class Check:
     @classmethod
     def from_qa_dict(cls, m: dict) -> "Check":
         """A measurement of a ``cbctcal qa`` JSON file (:meth:`to_dict`'s qa layout) read back; a
-        tolerance is ``{"max": x}`` or ``{"min": x}``. A malformed entry raises ValueError."""
+        tolerance is ``{"max": x}`` or ``{"min": x}``. A malformed entry raises ValueError.
+
+        Parameters
+        ----------
+        m : dict
+            One entry of the qa JSON's ``measurements``.
+
+        Returns
+        -------
+        Check
+            ``source`` "qa".
+
+        Raises
+        ------
+        ValueError
+            ``m`` is not a mapping, or its tolerance is not ``{"max" or "min": number}``.
+        """
         if not isinstance(m, dict):
             raise ValueError("a measurement is not a mapping")
         tol = m.get("tolerance")

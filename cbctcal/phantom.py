@@ -82,7 +82,18 @@ class Pose:
 
     @staticmethod
     def angles_of(r) -> np.ndarray:
-        """(tx, ty, tz), radians, of a rotation ``r = Ry(ty) Rx(tx) Rz(tz)``: :attr:`rotation`'s inverse."""
+        """(tx, ty, tz), radians, of a rotation ``r = Ry(ty) Rx(tx) Rz(tz)``: :attr:`rotation`'s inverse.
+
+        Parameters
+        ----------
+        r : array_like
+            (3, 3) a rotation matrix.
+
+        Returns
+        -------
+        numpy.ndarray
+            (3,) ``(tx, ty, tz)``, rad.
+        """
         r = np.asarray(r, float)
         tx = math.asin(float(np.clip(-r[1, 2], -1, 1)))
         tz = math.atan2(r[1, 0], r[1, 1])
@@ -90,12 +101,43 @@ class Pose:
         return np.array([tx, math.atan2(ry[0, 2], ry[2, 2]), tz])
 
     def apply(self, pts) -> np.ndarray:
+        """Points of the phantom frame in the fixed frame: ``R @ x + offset``.
+
+        Parameters
+        ----------
+        pts : array_like
+            (..., 3) points, mm (phantom frame).
+
+        Returns
+        -------
+        numpy.ndarray
+            (..., 3) mm (fixed frame).
+        """
         return np.asarray(pts, float) @ self.rotation.T + np.asarray(self.offset, float)
 
     def apply_dir(self, d) -> np.ndarray:
+        """Directions of the phantom frame in the fixed frame: ``R @ d``.
+
+        Parameters
+        ----------
+        d : array_like
+            (..., 3) directions (phantom frame).
+
+        Returns
+        -------
+        numpy.ndarray
+            (..., 3) the rotated directions.
+        """
         return np.asarray(d, float) @ self.rotation.T
 
     def to_dict(self) -> dict:
+        """The pose as a phantom file writes it (docs/PHANTOM.md, ``pose``).
+
+        Returns
+        -------
+        dict
+            ``offset_mm`` and ``tilt_deg``, lists of 3 floats.
+        """
         return {"offset_mm": [float(x) for x in self.offset], "tilt_deg": [float(x) for x in self.tilt_deg]}
 
 
@@ -150,11 +192,23 @@ class Phantom:
         return self.bb_labels[:, 0] == MARKER_RING
 
     def world_bbs(self) -> np.ndarray:
-        """(N, 3) BB centres in the fixed frame, mm."""
+        """(N, 3) BB centres in the fixed frame, mm.
+
+        Returns
+        -------
+        numpy.ndarray
+            (N, 3) mm, in the order of :attr:`bb_labels`.
+        """
         return self.pose.apply(self.bb_positions)
 
     def world_cylinders(self) -> list[Cylinder]:
-        """Every solid cylinder in the fixed frame; a tube's inner wall has negative attenuation."""
+        """Every solid cylinder in the fixed frame; a tube's inner wall has negative attenuation.
+
+        Returns
+        -------
+        list of Cylinder
+            Each tube's outer then inner wall, then the wires (fixed frame, mm).
+        """
         out = []
         for outer, inner in self.tubes:
             out.append(self._place(outer))
@@ -167,12 +221,29 @@ class Phantom:
                         c.radius, c.length, sign * c.mu)
 
     def with_pose(self, pose: Pose) -> "Phantom":
+        """The same phantom placed by ``pose`` (its file's ``pose`` replaced).
+
+        Parameters
+        ----------
+        pose : Pose
+            The new placement.
+
+        Returns
+        -------
+        Phantom
+        """
         src = dict(self.source)
         src["pose"] = pose.to_dict()
         return Phantom(self.name, self.bb_positions, self.bb_diameters, self.bb_labels, self.bb_mu,
                        self.tubes, self.wires, pose, self.description, src)
 
     def to_json(self) -> str:
+        """The phantom file's JSON text (as cbctcal files store it; :func:`phantom_from_json` reads it).
+
+        Returns
+        -------
+        str
+        """
         return json.dumps(self.source, indent=2)
 
 
@@ -264,7 +335,18 @@ PHANTOM_SPEC = Obj({
 def check_phantom_dict(d) -> None:
     """Validate a parsed phantom file against :data:`PHANTOM_SPEC` and its cross-field rules
     (the kind's own block, one azimuth offset per ring, a marker's position or its azimuth, radius
-    and y, unique labels); raises :class:`PhantomError` with one line."""
+    and y, unique labels); raises :class:`PhantomError` with one line.
+
+    Parameters
+    ----------
+    d : object
+        The parsed JSON document.
+
+    Raises
+    ------
+    PhantomError
+        Not a valid phantom file (docs/PHANTOM.md).
+    """
     if isinstance(d, dict) and d.get("schema") != SCHEMA:
         raise PhantomError(f"not a cbctcal phantom file (expected \"schema\": \"{SCHEMA}\")")
     if isinstance(d, dict) and isinstance(d.get("schema_version"), int) and not isinstance(d["schema_version"], bool) \
@@ -310,7 +392,22 @@ def check_phantom_dict(d) -> None:
 
 
 def phantom_from_dict(d: dict) -> Phantom:
-    """Build a :class:`Phantom` from a parsed phantom file, checking it (:func:`check_phantom_dict`)."""
+    """Build a :class:`Phantom` from a parsed phantom file, checking it (:func:`check_phantom_dict`).
+
+    Parameters
+    ----------
+    d : dict
+        The parsed phantom file (docs/PHANTOM.md).
+
+    Returns
+    -------
+    Phantom
+
+    Raises
+    ------
+    PhantomError
+        Not a valid phantom file.
+    """
     if not isinstance(d, dict):
         raise PhantomError(f"not a cbctcal phantom file: the document is {type(d).__name__}, not an object")
     check_phantom_dict(d)
@@ -405,7 +502,22 @@ def _unit(v, what):
 
 
 def load_phantom(name_or_path: str | Path) -> Phantom:
-    """Load a phantom by name (a file in ``phantoms/``) or by path, strictly (docs/PHANTOM.md, "Schema (strict)")."""
+    """Load a phantom by name (a file in ``phantoms/``) or by path, strictly (docs/PHANTOM.md, "Schema (strict)").
+
+    Parameters
+    ----------
+    name_or_path : str or Path
+        A bundled phantom's name (``cho24``, ...) or a phantom JSON file.
+
+    Returns
+    -------
+    Phantom
+
+    Raises
+    ------
+    PhantomError
+        No such phantom or file, or not a valid phantom file.
+    """
     s = str(name_or_path)
     path = Path(s)
     if not path.suffix and not path.exists():
@@ -421,7 +533,22 @@ MAX_FILE_BYTES = 16 * 1024 * 1024
 
 
 def phantom_from_json(text: str) -> Phantom:
-    """A phantom from its JSON text (as stored in cbctcal files), checked as a phantom file is."""
+    """A phantom from its JSON text (as stored in cbctcal files), checked as a phantom file is.
+
+    Parameters
+    ----------
+    text : str
+        The phantom file's JSON text.
+
+    Returns
+    -------
+    Phantom
+
+    Raises
+    ------
+    PhantomError
+        Not JSON, or not a valid phantom file.
+    """
     try:
         return phantom_from_dict(load_json(text, "stored phantom"))
     except ValidationError as e:

@@ -57,7 +57,24 @@ class Measurement:
 
 
 def read_measurement(flexmap_path) -> Measurement:
-    """The BBs measured in ``flexmap_path`` (made with ``--refine-phantom``), in the phantom's own frame."""
+    """The BBs measured in ``flexmap_path`` (made with ``--refine-phantom``), in the phantom's own frame.
+
+    Parameters
+    ----------
+    flexmap_path : str or Path
+        A ``cbctcal-flexmap`` file written by ``calibrate --refine-phantom``.
+
+    Returns
+    -------
+    Measurement
+
+    Raises
+    ------
+    PhantomMeasureError
+        The flexmap holds no measured phantom, or no phantom, or BBs that do not match its phantom's.
+    FormatError
+        Not a readable flexmap file (:func:`cbctcal.io.read_flexmap`).
+    """
     from .io import read_flexmap
 
     fm = read_flexmap(flexmap_path)
@@ -72,7 +89,27 @@ def read_measurement(flexmap_path) -> Measurement:
 def measurement(mp: MeasuredPhantom, base: Phantom, name: str = "") -> Measurement:
     """A :class:`Measurement` from a calibration's ``phantom_measured`` (a
     :class:`cbctcal.calibrate.MeasuredPhantom`, calibration frame, the phantom ``base`` as placed by
-    its pose) - as stored in a flexmap or held by a :class:`cbctcal.calibrate.CalibrationResult`."""
+    its pose) - as stored in a flexmap or held by a :class:`cbctcal.calibrate.CalibrationResult`.
+
+    Parameters
+    ----------
+    mp : MeasuredPhantom
+        The measured BBs and their covariance (calibration frame, mm).
+    base : Phantom
+        The phantom they were measured from (its pose maps the phantom frame to the calibration frame).
+    name : str
+        What the measurement is called (a flexmap's path), in messages.
+
+    Returns
+    -------
+    Measurement
+        In the phantom's own frame.
+
+    Raises
+    ------
+    PhantomMeasureError
+        The measured BBs do not match ``base``'s labels.
+    """
     if base.n_bbs != len(mp.points) or not np.array_equal(base.bb_labels, mp.labels):
         raise PhantomMeasureError(f"{name}: the measured BBs do not match the stored phantom's labels")
     m = base.n_bbs
@@ -117,6 +154,30 @@ def pool_measurements(ms: list[Measurement], *, tol_mm: float = DEFAULT_MOVED_TO
     ``tol_mm`` and ``k_sigma`` standard deviations (the phantom changed between scans) is an error,
     not averaged.
     Returns (points (M, 3), covariance (3M, 3M), per-scan deviations).
+
+    Parameters
+    ----------
+    ms : list of Measurement
+        One or more scans' measurements of one phantom.
+    tol_mm : float
+        mm (default :data:`DEFAULT_MOVED_TOL_MM`).
+    k_sigma : float
+        Standard deviations of a scan's difference from the pool.
+
+    Returns
+    -------
+    points : numpy.ndarray
+        (M, 3) the pooled BB positions, mm (phantom frame).
+    cov : numpy.ndarray
+        (3M, 3M) their covariance, mm^2.
+    deviations : list of dict
+        Per scan (none for one scan): ``flexmap``, ``rms_deviation_mm``, ``max_deviation_mm`` from the pool.
+
+    Raises
+    ------
+    PhantomMeasureError
+        Scans of different phantoms or gauges, a scan without a joint covariance, or a BB that moved
+        between scans.
     """
     first = ms[0]
     for mk in ms[1:]:
@@ -188,7 +249,28 @@ def _refuse_repeats(paths) -> None:
 
 def measured_phantom_dict(flexmap_paths, *, tol_mm: float = DEFAULT_MOVED_TOL_MM) -> dict:
     """The phantom-file dict of the BBs measured in one flexmap, or pooled over several scans of the
-    same phantom (each made with ``--refine-phantom``; see :func:`pool_measurements`)."""
+    same phantom (each made with ``--refine-phantom``; see :func:`pool_measurements`).
+
+    Parameters
+    ----------
+    flexmap_paths : str, Path or list of them
+        The flexmap files (each scan once).
+    tol_mm : float
+        A BB that moved more than this (mm, and 4 sigma) between the scans is an error
+        (:func:`pool_measurements`; default :data:`DEFAULT_MOVED_TOL_MM`).
+
+    Returns
+    -------
+    dict
+        A ``cbctcal-phantom`` file of kind ``bb-list`` (docs/PHANTOM.md), each BB with its ``std_mm``,
+        and a ``measured`` block saying where it came from.
+
+    Raises
+    ------
+    PhantomMeasureError
+        No flexmap, a flexmap given twice, ``tol_mm`` not positive, or what :func:`read_measurement`
+        and :func:`pool_measurements` refuse.
+    """
     from . import __version__
 
     paths = [flexmap_paths] if isinstance(flexmap_paths, (str, Path)) else list(flexmap_paths)
@@ -237,6 +319,33 @@ def measured_phantom_dict(flexmap_paths, *, tol_mm: float = DEFAULT_MOVED_TOL_MM
 
 
 def write_measured_phantom(flexmap_paths, output, *, force: bool = False, tol_mm: float = DEFAULT_MOVED_TOL_MM) -> dict:
+    """Write :func:`measured_phantom_dict` as a phantom JSON file (atomically); returns its summary.
+
+    Parameters
+    ----------
+    flexmap_paths : str, Path or list of them
+        The flexmap files (each scan once).
+    output : str or Path
+        The phantom file to write.
+    force : bool
+        Whether an existing file may be replaced.
+    tol_mm : float
+        As :func:`measured_phantom_dict` (default :data:`DEFAULT_MOVED_TOL_MM`).
+
+    Returns
+    -------
+    dict
+        ``output``, ``phantom``, ``scans``, ``bbs``, ``bb_std_median_mm``, ``bb_std_max_mm``,
+        ``bb_shift_from_input_rms_mm``, ``bbs_not_fitting`` and, for several scans,
+        ``max_scan_deviation_mm``.
+
+    Raises
+    ------
+    PhantomMeasureError
+        As :func:`measured_phantom_dict`.
+    FormatError
+        ``output`` exists without ``force``, or cannot be written.
+    """
     from .io import check_output, write_json
 
     out = check_output(output, force)
@@ -270,7 +379,29 @@ def _stds(ph: Phantom) -> np.ndarray:
 
 
 def phantom_diff(a: Phantom, b: Phantom, *, tol_mm: float = DEFAULT_MOVED_TOL_MM, k_sigma: float = 3.0) -> dict:
-    """Per-BB displacement from ``a`` to ``b`` (phantom frames) after a robust rigid alignment."""
+    """Per-BB displacement from ``a`` to ``b`` (phantom frames) after a robust rigid alignment.
+
+    Parameters
+    ----------
+    a, b : Phantom
+        The two phantoms (same BBs and labels, at least 4).
+    tol_mm : float
+        A BB moved when its displacement exceeds this, mm (default :data:`DEFAULT_MOVED_TOL_MM`) ...
+    k_sigma : float
+        ... and this many standard deviations (from the files' ``std_mm``, if any).
+
+    Returns
+    -------
+    dict
+        ``a``, ``b``, ``tolerance_mm``, ``k_sigma``, the ``alignment`` (rotation deg, translation mm,
+        reference BBs), ``rms_distance_mm`` over the BBs that did not move, ``moved`` (indices) and
+        ``bbs`` (per BB: label, displacement and distance mm, sigma mm, z, moved).
+
+    Raises
+    ------
+    PhantomMeasureError
+        Different BBs or labels, fewer than 4 BBs, ``tol_mm`` not positive, or an unreadable ``std_mm``.
+    """
     if a.n_bbs != b.n_bbs or not np.array_equal(a.bb_labels, b.bb_labels):
         raise PhantomMeasureError(f"phantoms {a.name!r} and {b.name!r} do not have the same BBs and labels")
     if a.n_bbs < 4:

@@ -12,7 +12,24 @@ from .io import FormatError, file_schema, read_scan_info
 
 def file_summary(path: str | Path) -> dict:
     """Any cbctcal file's summary (what ``cbctcal info`` prints): scan, BB file, flexmap, volume
-    or phantom JSON, told apart by their ``schema`` (docs/FORMAT.md). Reads and checks the file."""
+    or phantom JSON, told apart by their ``schema`` (docs/FORMAT.md). Reads and checks the file.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+
+    Returns
+    -------
+    dict
+        The summary of its kind (:func:`scan_summary`, :func:`bbs_summary`, :func:`flexmap_summary`,
+        :func:`volume_summary` or :func:`phantom_summary`).
+
+    Raises
+    ------
+    FormatError
+        Not a cbctcal file, or not a valid one of its schema.
+    """
     schema = file_schema(path)
     kinds = {"cbctcal-scan": scan_summary, "cbctcal-bbs": bbs_summary, "cbctcal-flexmap": flexmap_summary,
              "cbctcal-volume": volume_summary, "cbctcal-phantom": phantom_summary}
@@ -43,7 +60,24 @@ def _finite_stats(a) -> dict:
 
 
 def bbs_summary(path: str | Path) -> dict:
-    """A BB file (``cbctcal detect``): views, BBs found, why some were not, the scan it came from."""
+    """A BB file (``cbctcal detect``): views, BBs found, why some were not, the scan it came from.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+
+    Returns
+    -------
+    dict
+        JSON-serialisable: the file's provenance (file, schema, schema_version, made_by, command,
+        created) and the orbit's, the phantom's and the detections' facts.
+
+    Raises
+    ------
+    FormatError
+        Not a readable, valid file of that kind (docs/FORMAT.md).
+    """
     from .detect import summarise
     from .io import read_bbs
 
@@ -58,7 +92,24 @@ def bbs_summary(path: str | Path) -> dict:
 
 def flexmap_summary(path: str | Path) -> dict:
     """A flexmap file (``cbctcal calibrate``): method, residuals, flagged and filled views, the
-    orbit's summary and, for a simulated scan, the error against the truth."""
+    orbit's summary and, for a simulated scan, the error against the truth.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+
+    Returns
+    -------
+    dict
+        JSON-serialisable: the file's provenance (file, schema, schema_version, made_by, command,
+        created) and the method, residuals (px), flagged and filled views, the orbit's summary and ``vs_truth``.
+
+    Raises
+    ------
+    FormatError
+        Not a readable, valid file of that kind (docs/FORMAT.md).
+    """
     from .calib.common import BAD_FLAGS, FLAG_FILLED
     from .io import read_flexmap
 
@@ -82,7 +133,24 @@ def flexmap_summary(path: str | Path) -> dict:
 
 
 def volume_summary(path: str | Path) -> dict:
-    """A volume file (``cbctcal reconstruct``): size, voxel, extent, the geometry it was made with."""
+    """A volume file (``cbctcal reconstruct``): size, voxel, extent, the geometry it was made with.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+
+    Returns
+    -------
+    dict
+        JSON-serialisable: the file's provenance (file, schema, schema_version, made_by, command,
+        created) and size, voxel (mm), extent (mm), value range (1/mm) and the geometry.
+
+    Raises
+    ------
+    FormatError
+        Not a readable, valid file of that kind (docs/FORMAT.md).
+    """
     from .io import read_volume
 
     vf = read_volume(path)
@@ -99,7 +167,23 @@ def volume_summary(path: str | Path) -> dict:
 
 
 def phantom_summary(path: str | Path) -> dict:
-    """A phantom file (JSON, ``cbctcal-phantom``): its BBs, rings, wires and pose."""
+    """A phantom file (JSON, ``cbctcal-phantom``): its BBs, rings, wires and pose.
+
+    Parameters
+    ----------
+    path : str or Path
+        A phantom JSON file, or a built-in phantom's name.
+
+    Returns
+    -------
+    dict
+        Its schema, name, kind, BBs, rings, wires, tubes, BB diameters (mm) and pose (mm, deg).
+
+    Raises
+    ------
+    PhantomError
+        No such phantom, or not a valid phantom file (docs/PHANTOM.md).
+    """
     from .phantom import load_phantom
 
     ph = load_phantom(path)
@@ -113,7 +197,24 @@ def phantom_summary(path: str | Path) -> dict:
 
 
 def scan_summary(path: str | Path) -> dict:
-    """A scan file's metadata as a JSON-serialisable dict (checks the file on the way)."""
+    """A scan file's metadata as a JSON-serialisable dict (checks the file on the way).
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+
+    Returns
+    -------
+    dict
+        JSON-serialisable: the file's provenance (file, schema, schema_version, made_by, command,
+        created) and the scan's kind, I0, orbit, phantom and, for a simulated scan, its flexmap's peaks and ``true_vs_nominal`` (:func:`deviation_from_nominal`).
+
+    Raises
+    ------
+    FormatError
+        Not a readable, valid file of that kind (docs/FORMAT.md).
+    """
     info = read_scan_info(path)
     out = {
         **_provenance(path, info.provenance),
@@ -134,7 +235,21 @@ def scan_summary(path: str | Path) -> dict:
 
 
 def deviation_from_nominal(nominal, actual) -> dict:
-    """Peak per-view deviation of an orbit from the nominal one in physical terms (mm, deg)."""
+    """Peak per-view deviation of an orbit from the nominal one in physical terms (mm, deg).
+
+    Parameters
+    ----------
+    nominal : Orbit
+        The nominal orbit.
+    actual : Orbit
+        The orbit compared with it (same views).
+
+    Returns
+    -------
+    dict
+        ``source_mm``, ``detector_mm``, ``piercing_u_mm``, ``piercing_v_mm`` and ``eta_deg``,
+        ``theta_deg``, ``phi_deg``: the largest deviation over the views.
+    """
     pn, pa = nominal.physical(), actual.physical()
     src = np.linalg.norm(pa["source_position"] - pn["source_position"], axis=1)
     det = np.linalg.norm(pa["detector_center"] - pn["detector_center"], axis=1)
@@ -175,6 +290,15 @@ def calibration_ranges(orbit, nominal, std) -> list[dict]:
 
 
 def flexmap_table(peaks: dict, title: str) -> None:
+    """Print a flexmap's peak values, one row per channel (a rich table on stdout).
+
+    Parameters
+    ----------
+    peaks : dict
+        Channel -> ``{"max_abs": float, "units": str}`` (:func:`scan_summary`'s ``flexmap_peak``).
+    title : str
+        The table's title.
+    """
     from rich.console import Console
     from rich.table import Table
 
