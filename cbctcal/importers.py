@@ -73,6 +73,18 @@ class RawSpec:
     frame_header: int = 0
 
     def numpy_dtype(self) -> np.dtype:
+        """The frames' numpy dtype, byte order included.
+
+        Returns
+        -------
+        numpy.dtype
+            ``dtype`` with ``endian``'s byte order.
+
+        Raises
+        ------
+        ImportFormatError
+            A dtype not in :data:`DTYPES` or an endianness other than little or big.
+        """
         if self.dtype not in DTYPES:
             raise ImportFormatError(f"unsupported raw dtype {self.dtype!r}; choose from {', '.join(DTYPES)}")
         if self.endian not in ("little", "big"):
@@ -97,7 +109,19 @@ class FrameSource:
     pitch: tuple[float, float] | None = None  # Varian, DICOM: pixel pitch (u, v) from the header, mm
 
     def frames(self) -> Iterator[np.ndarray]:
-        """Every frame in order, as float64 (rows, cols); the file stays open while iterating."""
+        """Every frame in order, as float64 (rows, cols); the file stays open while iterating.
+
+        Yields
+        ------
+        ndarray, (rows, cols)
+            One frame, float64, as stored (raw detector values).
+
+        Raises
+        ------
+        ImportFormatError
+            A page or decoded frame of another shape, a truncated frame, or a file that cannot
+            be read.
+        """
         if self.fmt == "tiff":
             import tifffile
 
@@ -140,7 +164,27 @@ def _natural_key(p: Path):
 
 
 def expand_inputs(paths: Sequence[str | Path], fmt: str = "auto") -> list[Path]:
-    """Files in order: explicit files as given, a folder's files of the format in natural order."""
+    """Files in order: explicit files as given, a folder's files of the format in natural order.
+
+    Parameters
+    ----------
+    paths : sequence of str or Path
+        Files and folders, as the command line gives them.
+    fmt : str
+        One of :data:`FORMATS`; it picks a folder's files by suffix (``auto``: TIFF, else the
+        first vendor suffix found; ``raw``: every file not hidden).
+
+    Returns
+    -------
+    list of Path
+        The files, each folder's in natural order (``p2`` before ``p10``).
+
+    Raises
+    ------
+    ImportFormatError
+        No inputs, a folder without files of the format, a path that is missing or not a
+        regular file.
+    """
     out: list[Path] = []
     if not paths:
         raise ImportFormatError("no input files given")
@@ -176,6 +220,21 @@ def expand_inputs(paths: Sequence[str | Path], fmt: str = "auto") -> list[Path]:
 
 
 def detect_format(path: Path, fmt: str) -> str:
+    """The format of one input: ``fmt`` unless ``"auto"``, else from the suffix, else the magic bytes.
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+    fmt : str
+        One of :data:`FORMATS`.
+
+    Returns
+    -------
+    str
+        ``tiff``, ``his``, ``hnd``, ``hnc``, ``xim``, ``dicom`` or ``raw`` (what nothing else
+        claims).
+    """
     if fmt != "auto":
         return fmt
     sfx = path.suffix.lower()
@@ -201,6 +260,25 @@ def detect_format(path: Path, fmt: str) -> str:
 
 
 def open_tiff(path: Path) -> FrameSource:
+    """A TIFF file: one frame per page, its pages checked against the file's size (a truncated file
+    is refused here, not part-way through the import).
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+
+    Returns
+    -------
+    FrameSource
+        Its pages' count, shape and pixel type.
+
+    Raises
+    ------
+    ImportFormatError
+        Not a readable TIFF, no pages, a damaged or truncated file, pages that are not 2-D
+        greyscale, or an unsupported pixel type.
+    """
     import tifffile
 
     import logging
@@ -252,6 +330,26 @@ def open_tiff(path: Path) -> FrameSource:
 
 
 def open_raw(path: Path, spec: RawSpec | None) -> FrameSource:
+    """A raw file read as ``spec`` says: the number of frames follows from its size.
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+    spec : RawSpec or None
+        Frame shape, dtype, byte order and header sizes (None: refused, a raw file needs them).
+
+    Returns
+    -------
+    FrameSource
+        The frames' count, shape, dtype and offsets.
+
+    Raises
+    ------
+    ImportFormatError
+        No ``spec``, a shape or header size out of range, or a size that is not the header plus
+        whole frames.
+    """
     if spec is None:
         raise ImportFormatError(f"{path}: a raw file needs --raw-shape ROWS COLS (and --raw-dtype, --raw-endian, "
                                 "--raw-header if not uint16, little-endian, no header)")
@@ -276,7 +374,25 @@ def open_raw(path: Path, spec: RawSpec | None) -> FrameSource:
 
 
 def read_his_header(path: Path) -> dict:
-    """The fields of a HIS file header that locate the frames (little-endian)."""
+    """The fields of a HIS file header that locate the frames (little-endian).
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+
+    Returns
+    -------
+    dict
+        ``file_type``, ``header_size``, ``header_version``, ``file_size``, ``image_header_size``,
+        ``ulx``, ``uly``, ``brx``, ``bry`` (the bounding rectangle, px), ``n_frames``,
+        ``correction``, ``integration_time_us``, ``type_of_numbers``.
+
+    Raises
+    ------
+    ImportFormatError
+        A file too short, without the HIS marker, or with another header size.
+    """
     with open(path, "rb") as f:
         h = f.read(HIS_HEADER_INFO_SIZE)
     if len(h) < HIS_HEADER_INFO_SIZE:
@@ -305,6 +421,24 @@ def read_his_header(path: Path) -> dict:
 
 
 def open_his(path: Path) -> FrameSource:
+    """A HIS file: ``NrOfFrames`` uint16 frames after the headers (the module docstring has the layout).
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+
+    Returns
+    -------
+    FrameSource
+        The frames' count, shape (rows = ``BRX - ULX + 1``, columns = ``BRY - ULY + 1``) and offset.
+
+    Raises
+    ------
+    ImportFormatError
+        A header that is not HIS's, an empty rectangle, a pixel type other than uint16, no
+        frames, or a file size that disagrees with the header.
+    """
     hd = read_his_header(path)
     cols = hd["bry"] - hd["uly"] + 1
     rows = hd["brx"] - hd["ulx"] + 1
@@ -331,7 +465,25 @@ def open_his(path: Path) -> FrameSource:
 
 
 def open_varian(path: Path, fmt: str) -> FrameSource:
-    """A Varian ``.hnd``, ``.hnc`` or ``.xim`` file: one frame (none for an empty XIM frame)."""
+    """A Varian ``.hnd``, ``.hnc`` or ``.xim`` file: one frame (none for an empty XIM frame).
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+    fmt : str
+        ``"hnd"``, ``"hnc"`` or ``"xim"``.
+
+    Returns
+    -------
+    FrameSource
+        Its frame, decoded on reading, with the header's gantry angle (deg) and pixel pitch (mm).
+
+    Raises
+    ------
+    ImportFormatError
+        A header :mod:`cbctcal.vendor.varian` cannot read.
+    """
     from .vendor import varian
 
     opener, reader = {"hnd": (varian.open_hnd, varian.read_hnd), "hnc": (varian.open_hnc, varian.read_hnc),
@@ -342,7 +494,23 @@ def open_varian(path: Path, fmt: str) -> FrameSource:
 
 
 def open_dicom(path: Path) -> FrameSource:
-    """A DICOM file (pydicom): one frame or several."""
+    """A DICOM file (pydicom): one frame or several.
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+
+    Returns
+    -------
+    FrameSource
+        Its frames, decoded on reading, with the pixel pitch (mm) where the file gives one.
+
+    Raises
+    ------
+    ImportFormatError
+        A file :mod:`cbctcal.vendor.dicom` cannot read as projections.
+    """
     from .vendor import dicom
 
     info, n = dicom.open_dicom(path)
@@ -351,6 +519,27 @@ def open_dicom(path: Path) -> FrameSource:
 
 
 def open_source(path: Path, fmt: str = "auto", raw: RawSpec | None = None) -> FrameSource:
+    """One input file, opened by the reader of its format (:func:`detect_format`).
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+    fmt : str
+        One of :data:`FORMATS` (``"auto"``: from the suffix or the content).
+    raw : RawSpec, optional
+        How to read a raw file.
+
+    Returns
+    -------
+    FrameSource
+        The file's frames, not yet read.
+
+    Raises
+    ------
+    ImportFormatError
+        An unknown format, or what the format's reader refuses.
+    """
     f = detect_format(path, fmt)
     if f == "tiff":
         return open_tiff(path)
@@ -398,16 +587,39 @@ class FrameStack:
         return float(np.iinfo(next(iter(kinds))).max)
 
     def frames(self) -> Iterator[np.ndarray]:
+        """Every frame of every file, in order (:meth:`FrameSource.frames`).
+
+        Yields
+        ------
+        ndarray, (rows, cols)
+            One frame, float64, as stored.
+        """
         for s in self.sources:
             yield from s.frames()
 
     def mean(self) -> np.ndarray:
+        """The mean frame (a dark or flat field from its repeated frames).
+
+        Returns
+        -------
+        ndarray, (rows, cols)
+            float64, in the files' units (counts).
+        """
         acc = np.zeros(self.shape)
         for a in self.frames():
             acc += a
         return acc / len(self)
 
     def describe(self) -> dict:
+        """What was read, for the scan's ``/import`` settings and the summary.
+
+        Returns
+        -------
+        dict
+            ``format``, ``files``, ``frames``, ``rows``, ``cols``, ``dtype``, ``first_file``,
+            ``last_file``; the first file's ``header`` fields and ``skipped_empty_frames`` where
+            there are any.
+        """
         fmts = sorted({s.fmt for s in self.sources})
         d = {"format": fmts[0] if len(fmts) == 1 else fmts, "files": len(self.files), "frames": len(self),
              "rows": self.shape[0], "cols": self.shape[1], "dtype": str(self.sources[0].dtype),
@@ -438,6 +650,19 @@ class Correction:
     clipped: int = 0
 
     def apply(self, a: np.ndarray) -> np.ndarray:
+        """One frame corrected: ``(a - dark) / (flat - dark) * i0`` for intensities (bad pixels set to
+        ``i0``, negative values to 0 and counted in ``clipped``), then flipped as asked.
+
+        Parameters
+        ----------
+        a : ndarray, (rows, cols)
+            A raw frame, counts (or line integrals, which are only flipped).
+
+        Returns
+        -------
+        ndarray, (rows, cols)
+            The corrected frame, float32, C-contiguous.
+        """
         if self.kind == "intensity":
             if self.dark is not None:
                 a = a - self.dark
@@ -457,6 +682,37 @@ class Correction:
 
 def make_correction(kind: str, shape: tuple[int, int], *, i0: float | None, dark: FrameStack | None,
                     flat: FrameStack | None, flip_rows: bool, flip_cols: bool) -> tuple[Correction, dict]:
+    """The dark/flat correction of the projections (module docstring: ``I0 = median(flat - dark)``
+    unless ``i0`` is given).
+
+    Parameters
+    ----------
+    kind : str
+        ``"intensity"`` or ``"line_integral"`` (no dark or flat field then).
+    shape : (int, int)
+        The projections' (rows, cols); the fields must match it.
+    i0 : float or None
+        Bare-beam counts per pixel; None: from the flat field.
+    dark, flat : FrameStack or None
+        The dark and flat fields (their mean frames are used).
+    flip_rows, flip_cols : bool
+        Reverse the rows (columns) of every frame after the correction.
+
+    Returns
+    -------
+    correction : Correction
+        What :meth:`Correction.apply` does to each frame.
+    notes : dict
+        What was measured: the flat field's median and saturated fraction, bad pixels, the dark
+        field's mean (counts).
+
+    Raises
+    ------
+    ImportFormatError
+        An unknown kind, fields given for line integrals, fields of another shape, a flat field
+        nowhere brighter than the dark, or intensities without ``i0`` or a flat field, or ``i0``
+        not positive.
+    """
     notes: dict = {}
     if kind not in ("intensity", "line_integral"):
         raise ImportFormatError(f"unknown projection kind {kind!r}")
@@ -498,7 +754,23 @@ def make_correction(kind: str, shape: tuple[int, int], *, i0: float | None, dark
 # --------------------------------------------------------------------------------------------
 
 def read_angles_file(path: str | Path) -> np.ndarray:
-    """Gantry angles in degrees, one per projection: whitespace/comma separated, '#' comments."""
+    """Gantry angles in degrees, one per projection: whitespace/comma separated, '#' comments.
+
+    Parameters
+    ----------
+    path : str or Path
+        The text file (``--angles``).
+
+    Returns
+    -------
+    ndarray, (N,)
+        The angles, deg.
+
+    Raises
+    ------
+    ImportFormatError
+        A missing or unreadable file, a value that is not a finite number, or no angles.
+    """
     p = Path(path)
     if not p.is_file():
         raise ImportFormatError(f"angles file {p}: no such file")
@@ -529,7 +801,38 @@ def read_angles_file(path: str | Path) -> np.ndarray:
 def orbit_from_flags(n_views: int, detector: Detector, *, sid: float, sdd: float, start_deg: float = 0.0,
                      step_deg: float | None = None, angles_deg=None, direction: int = 1,
                      detector_offset=(0.0, 0.0)) -> Orbit:
-    """A circular nominal orbit: RTK parameters with the given gantry angles (degrees)."""
+    """A circular nominal orbit: RTK parameters with the given gantry angles (degrees).
+
+    Parameters
+    ----------
+    n_views : int
+        The number of projections.
+    detector : Detector
+        The panel.
+    sid, sdd : float
+        Source-isocentre and source-detector distances, mm (``0 < sid < sdd``).
+    start_deg : float
+        The first gantry angle, deg.
+    step_deg : float, optional
+        The step between views, deg; default 360 / ``n_views``.
+    angles_deg : array_like, optional
+        Every view's gantry angle, deg (``--angles``); replaces start, step and direction.
+    direction : int
+        +1 (counter-clockwise) or -1 (clockwise).
+    detector_offset : (float, float)
+        RTK ProjectionOffsetX/Y of every view, mm.
+
+    Returns
+    -------
+    Orbit
+        The nominal orbit (no out-of-plane or in-plane angle, no source offset).
+
+    Raises
+    ------
+    ImportFormatError
+        Angles that do not number ``n_views`` or do not advance, a bad direction, a step or start
+        not finite, or not ``0 < sid < sdd``.
+    """
     if angles_deg is not None:
         g = np.asarray(angles_deg, float)
         if g.size != n_views:
@@ -555,7 +858,20 @@ def orbit_from_flags(n_views: int, detector: Detector, *, sid: float, sdd: float
 
 def check_angles_advance(g_deg, what: str) -> None:
     """Refuse gantry angles (deg) that do not advance: all equal (a misspelt angle tag read as 0, a
-    zero step), which would calibrate every view against the same nominal gantry."""
+    zero step), which would calibrate every view against the same nominal gantry.
+
+    Parameters
+    ----------
+    g_deg : array_like
+        Gantry angles, deg.
+    what : str
+        Where they come from, for the message.
+
+    Raises
+    ------
+    ImportFormatError
+        More than one angle, all within 1e-6 deg of each other.
+    """
     g = np.asarray(g_deg, float)
     if g.size > 1 and float(np.ptp(g)) < 1e-6:
         raise ImportFormatError(f"{what}: all {g.size} projections are at {g[0]:g} deg; the gantry angle must advance")
@@ -611,6 +927,28 @@ def read_rtk_geometry(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, 
     projection has none) and notes on what was ignored. As RTK's reader does, a parameter given at
     the top applies to every projection and one given in a projection stays in force for the
     following ones; parameters never given are 0.
+
+    Parameters
+    ----------
+    path : str or Path
+        The XML file.
+
+    Returns
+    -------
+    table : ndarray, (N, 9)
+        RTK parameters per projection, mm and deg.
+    matrices : ndarray, (N, 3, 4)
+        The file's ``<Matrix>`` per projection (NaN where none).
+    notes : dict
+        ``version``, ``projections`` and any ``ignored_elements``.
+
+    Raises
+    ------
+    ImportFormatError
+        A missing, unreadable or malformed file, another root element or version, an unknown
+        element (the near miss suggested), a value that is not a finite number, a malformed
+        matrix, a cylindrical detector, no projection, angles that do not advance, or a parallel
+        beam (SDD 0).
     """
     p = Path(path)
     if not p.is_file():
@@ -684,6 +1022,27 @@ def orbit_from_rtk_xml(path: str | Path, detector: Detector) -> tuple[Orbit, dic
 
     RTK's own reader refuses a file whose matrix differs from the one its parameters give by more
     than 0.001 in any entry; so does this.
+
+    Parameters
+    ----------
+    path : str or Path
+        The XML file.
+    detector : Detector
+        The panel (the XML holds no image origin or spacing).
+
+    Returns
+    -------
+    orbit : Orbit
+        The nominal orbit.
+    notes : dict
+        :func:`read_rtk_geometry`'s notes, with ``matrix_max_difference`` and
+        ``projections_with_matrix``.
+
+    Raises
+    ------
+    ImportFormatError
+        What :func:`read_rtk_geometry` refuses, parameters that are not a valid geometry, or a
+        matrix that disagrees with its parameters.
     """
     table, mats, notes = read_rtk_geometry(path)
     deg = {n: table[:, i] for i, n in enumerate(PARAM_NAMES)}
@@ -731,6 +1090,32 @@ class GeometrySpec:
     dicom_increments: str = "relative"  # DICOM positioner angle increments: cbctcal.vendor.dicom.INCREMENTS
 
     def build(self, n_views: int, rows: int, cols: int, stack: "FrameStack | None" = None) -> tuple[Orbit, dict]:
+        """The nominal orbit of ``n_views`` frames of ``rows x cols`` px, from what this spec names
+        (a DICOM positioner is read when no other geometry is given: docs/INTEROP.md).
+
+        Parameters
+        ----------
+        n_views : int
+            The number of projections.
+        rows, cols : int
+            The frame size, px.
+        stack : FrameStack, optional
+            The frames: their headers give pitch, angles and vendor metadata.
+
+        Returns
+        -------
+        orbit : Orbit
+            The nominal orbit.
+        notes : dict
+            ``source`` (e.g. ``"flags"``, ``"rtk-xml:G.xml"``, ``"varian-obi:Scan.xml"``) and what
+            the reader noted.
+
+        Raises
+        ------
+        ImportFormatError
+            No pitch, no SID/SDD, an orbit whose number of views differs from the frames', or what
+            the geometry's reader refuses.
+        """
         if self.vendor is not None:
             return self._build_vendor(n_views, rows, cols, stack)
         if (self.rtk_xml is None and self.step_deg is None and self.start_deg == 0.0 and stack is not None
@@ -864,6 +1249,52 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
     Frames are streamed: at most ``chunk`` projections are held at a time. ``progress(n, total=None)``
     is called with ``total`` (the number of projections) once the inputs are opened, then with the
     number written after each chunk. Returns a summary.
+
+    Parameters
+    ----------
+    inputs : sequence of str or Path
+        Projection files and folders (:func:`expand_inputs`).
+    output : str or Path
+        The scan file written (docs/FORMAT.md).
+    phantom : Phantom
+        The phantom scanned, with its pose.
+    geometry : GeometrySpec
+        Where the nominal geometry comes from.
+    fmt : str
+        One of :data:`FORMATS`.
+    raw : RawSpec, optional
+        How to read raw files.
+    kind : str
+        ``"intensity"`` (counts) or ``"line_integral"``.
+    i0 : float, optional
+        Bare-beam counts per pixel; default the flat field's median.
+    dark, flat : sequence of str or Path, optional
+        Dark and flat field files.
+    flip_rows, flip_cols : bool
+        Reverse every frame's rows (columns).
+    force : bool
+        Whether an existing output may be replaced.
+    command : str, optional
+        The provenance (root attribute ``command``).
+    chunk : int
+        Projections held at a time.
+    progress : callable, optional
+        ``progress(n, total=None)``, as above.
+
+    Returns
+    -------
+    dict
+        ``output``, ``views``, ``files``, ``format``, ``detector`` (cols, rows, pitch_mm,
+        origin_mm), ``kind``, ``i0``, ``gantry_deg`` (first, last), ``geometry``, ``phantom``,
+        ``value_range`` and ``warnings`` (saturation, clipped or bad pixels, empty frames, ...).
+
+    Raises
+    ------
+    ImportFormatError
+        Inputs that cannot be read as claimed, a geometry that cannot be built, NaN or infinity
+        in a corrected projection, or intensities that are all zero.
+    FormatError
+        An output refused (:func:`cbctcal.io.check_output`).
     """
     from .io import check_output, write_scan
 

@@ -45,6 +45,7 @@ MODULES = [
     "export.py",
     "validate.py",
     "io.py",
+    "importers.py",
 ]
 
 
