@@ -337,9 +337,10 @@ def check_observations(uv, sigma, labels, points, nominal: Orbit, view_ok=None, 
     Raises
     ------
     CalibrationError
-        Malformed or non-finite BB positions, a coplanar phantom or two BBs at one place, shapes
-        that disagree with each other or with the orbit, a found BB without a positive finite
-        sigma, absurd pixel values, or no view that can be calibrated (with the best view's reason).
+        Malformed or non-finite BB positions, a phantom of too few BBs for the rule, coplanar or
+        with two BBs at one place, shapes that disagree with each other or with the orbit, a found
+        BB without a positive finite sigma, absurd pixel values, or no view that can be calibrated
+        (with the best view's reason).
     """
     uv = np.array(uv, dtype=float)
     pts = np.asarray(points, float)
