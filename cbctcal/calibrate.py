@@ -65,7 +65,13 @@ class MeasuredPhantom:
     excluded: np.ndarray
 
     def to_dict(self) -> dict:
-        """The fields by name (arrays as they are, not copied)."""
+        """The fields by name (arrays as they are, not copied).
+
+        Returns
+        -------
+        dict
+            Field name -> value.
+        """
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
@@ -99,7 +105,14 @@ class Headline:
 
     def to_dict(self) -> dict:
         """The headline as JSON-serialisable data: the method details in place of ``method_details``,
-        the optional parts only when present."""
+        the optional parts only when present.
+
+        Returns
+        -------
+        dict
+            What ``cbctcal calibrate --json`` prints (with the input and output files added by
+            :func:`calibrate_file`).
+        """
         names = [f.name for f in fields(self)]
         out = {k: getattr(self, k) for k in names[:names.index("method_details")]}
         out.update(self.method_details)
@@ -135,7 +148,20 @@ class CalibrationResult:
     def coverage(self, max_filled_fraction: float = DEFAULT_MAX_FILLED_FRACTION,
                  max_gap_deg: float = DEFAULT_MAX_GAP_DEG) -> dict:
         """Which views were filled from neighbours and whether that leaves the calibration complete
-        (:func:`coverage`); ``details["coverage"]`` when :func:`calibrate_file` set it."""
+        (:func:`coverage`); ``details["coverage"]`` when :func:`calibrate_file` set it.
+
+        Parameters
+        ----------
+        max_filled_fraction : float
+            Fraction of the views that may be filled (:data:`DEFAULT_MAX_FILLED_FRACTION`).
+        max_gap_deg : float
+            Widest gantry arc without a measured view, deg (:data:`DEFAULT_MAX_GAP_DEG`).
+
+        Returns
+        -------
+        dict
+            As :func:`coverage`.
+        """
         c = self.details.get("coverage")
         if c is not None and c["max_filled_fraction"] == max_filled_fraction and c["max_gap_deg"] == max_gap_deg:
             return c
@@ -148,7 +174,12 @@ class CalibrationResult:
         return bool(self.coverage()["complete"])
 
     def headline(self) -> Headline:
-        """The summary ``cbctcal calibrate`` prints (:class:`Headline`)."""
+        """The summary ``cbctcal calibrate`` prints (:class:`Headline`).
+
+        Returns
+        -------
+        Headline
+        """
         f = self.fits
         good = (f.flags & BAD_FLAGS) == 0
         cov = self.coverage()
@@ -190,7 +221,18 @@ class CalibrationResult:
 def per_view_start(obs: Observations) -> str:
     """The closed-form start of each view's refine: ``"cho"`` (Cho's closed form) for a two-ring
     phantom (:func:`cbctcal.calib.cho.two_ring_layout`), else ``"dlt"`` (normalised DLT, projected
-    onto the 9 parameters by :func:`cbctcal.geometry.params_from_general_matrix_mm`)."""
+    onto the 9 parameters by :func:`cbctcal.geometry.params_from_general_matrix_mm`).
+
+    Parameters
+    ----------
+    obs : Observations
+        The calibration's observations (its BB positions and labels decide).
+
+    Returns
+    -------
+    str
+        ``"cho"`` or ``"dlt"``.
+    """
     from .calib.cho import two_ring_layout
 
     return "cho" if two_ring_layout(obs.points, obs.labels) else "dlt"
@@ -324,6 +366,29 @@ def coverage(nominal: Orbit, measured, *, max_filled_fraction: float = DEFAULT_M
     missing view of a 10 deg-step scan is a 10 deg gap); at the ends of a short scan, the distance
     from the end to the nearest measured view. Incomplete when the filled fraction exceeds
     ``max_filled_fraction`` or the largest gap ``max_gap_deg``. JSON-serialisable.
+
+    Parameters
+    ----------
+    nominal : Orbit
+        The nominal orbit (its gantry angles).
+    measured : array_like
+        (N,) bool, the views measured.
+    max_filled_fraction : float
+        Fraction of the views that may be filled (:data:`DEFAULT_MAX_FILLED_FRACTION`).
+    max_gap_deg : float
+        Widest gantry arc without a measured view, deg (:data:`DEFAULT_MAX_GAP_DEG`).
+
+    Returns
+    -------
+    dict
+        ``complete``, ``why_incomplete``, ``views``, ``views_filled``, ``filled_views``,
+        ``filled_fraction``, ``largest_gap_deg``, ``largest_gap_between_deg`` (deg in [0, 360), or
+        None), ``max_filled_fraction`` and ``max_gap_deg``.
+
+    Raises
+    ------
+    CalibrationError
+        A fraction outside [0, 1] or a gap that is negative or not finite.
     """
     _check_policy(max_filled_fraction, max_gap_deg)
     ok = np.asarray(measured, bool)
@@ -392,6 +457,11 @@ def phantom_refinement(refine_phantom: bool | str | None = False, known_distance
     dict
         ``refine_phantom``, ``known_distance`` and ``fabrication_tolerance`` for :func:`calibrate`;
         empty without a refinement.
+
+    Raises
+    ------
+    CalibrationError
+        ``known_distance`` or ``fabrication_tolerance`` without ``refine_phantom``.
     """
     if not refine_phantom:
         if fabrication_tolerance is not None:
@@ -405,7 +475,17 @@ def phantom_refinement(refine_phantom: bool | str | None = False, known_distance
 
 
 def view_ranges(views) -> str:
-    """View indices as ranges, e.g. ``"3-7, 12"`` (``"none"`` if empty)."""
+    """View indices as ranges, e.g. ``"3-7, 12"`` (``"none"`` if empty).
+
+    Parameters
+    ----------
+    views : iterable of int
+        View indices.
+
+    Returns
+    -------
+    str
+    """
     v = sorted(int(x) for x in views)
     if not v:
         return "none"
@@ -468,6 +548,12 @@ def calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = DEFAUL
     CalibrationResult
         The calibrated orbit (every view; flagged views filled from neighbours), the per-view fits,
         the orbit summary, the accuracy against ``truth_orbit`` and the measured phantom.
+
+    Raises
+    ------
+    CalibrationError
+        A method the phantom or the data cannot serve (e.g. ``cho`` without a two-ring phantom), no
+        view that could be calibrated, or phantom-refinement keywords without ``refine_phantom``.
     """
     from .calib.common import single_threaded_blas
 
@@ -668,6 +754,28 @@ def calibrate_detections(bbfile, method: str = DEFAULT_METHOD, phantom=None, **k
     ``phantom`` (a :class:`cbctcal.phantom.Phantom`) replaces the BB file's phantom, e.g. a
     drawing to be refined with ``refine_phantom=True`` or a phantom measured earlier by
     ``cbctcal phantom measure``; it must have the same BBs and labels.
+
+    Parameters
+    ----------
+    bbfile : BBFile
+        The detections, their nominal orbit and phantom (:func:`cbctcal.io.read_bbs`).
+    method : str
+        One of :data:`METHODS` (default :data:`DEFAULT_METHOD`).
+    phantom : Phantom or None
+        The phantom to calibrate with instead of the BB file's.
+    **kw
+        Keywords of :func:`calibrate`.
+
+    Returns
+    -------
+    CalibrationResult
+        With ``accuracy["phantom_bbs"]`` (:func:`phantom_accuracy`) when the phantom was measured
+        and the BB file's truth is the scanned phantom.
+
+    Raises
+    ------
+    CalibrationError
+        ``phantom`` does not have the detections' BBs and labels, or as :func:`calibrate`.
     """
     d = bbfile.detections
     truth = bbfile.truth.orbit if bbfile.truth is not None else None
@@ -712,7 +820,25 @@ def phantom_accuracy(measured: np.ndarray, true: np.ndarray, q=None, t=None) -> 
 
     ``orbit_frame``: with the rigid motion (q, t) that aligned the calibrated orbit to the true one
     (the phantom and the orbit move together); ``rigid`` / ``similarity``: the BBs alone, best
-    rigid / similarity fit (shape error without / also without the scale)."""
+    rigid / similarity fit (shape error without / also without the scale).
+
+    Parameters
+    ----------
+    measured : numpy.ndarray
+        (M, 3) measured BB positions, mm.
+    true : numpy.ndarray
+        (M, 3) the true positions, mm.
+    q : array_like or None
+        (3, 3) the orbit alignment's rotation (None: no ``orbit_frame`` entry).
+    t : array_like or None
+        (3,) its translation, mm.
+
+    Returns
+    -------
+    dict
+        ``orbit_frame`` (with ``q`` and ``t``), ``rigid`` and ``similarity``, each ``{"rms", "max",
+        "units": "mm"}``.
+    """
     out = {}
     cases = [("rigid", _procrustes(measured, true)), ("similarity", _procrustes(measured, true, True))]
     if q is not None and t is not None:
@@ -734,6 +860,43 @@ def calibrate_file(bbs_path, output, *, method: str = DEFAULT_METHOD, force: boo
     verdict is stored in the flexmap (``details.coverage``) and in the headline (``complete``). An
     incomplete calibration is still written: it is the answer, marked incomplete. ``command``: the
     provenance the flexmap records (:func:`cbctcal.io.atomic_h5`).
+
+    Parameters
+    ----------
+    bbs_path : str or Path
+        The ``cbctcal-bbs`` file.
+    output : str or Path
+        The ``cbctcal-flexmap`` file to write.
+    method : str
+        One of :data:`METHODS` (default :data:`DEFAULT_METHOD`).
+    force : bool
+        Whether an existing output may be replaced.
+    progress : callable or None
+        ``progress(n)`` as views are done.
+    bbfile : BBFile or None
+        The BB file already read, or None.
+    max_filled_fraction : float
+        :data:`DEFAULT_MAX_FILLED_FRACTION` by default.
+    max_gap_deg : float
+        deg, :data:`DEFAULT_MAX_GAP_DEG` by default.
+    command : str or None
+        The provenance to record.
+    **kw
+        Keywords of :func:`calibrate_detections` and :func:`calibrate`.
+
+    Returns
+    -------
+    result : CalibrationResult
+        The calibration.
+    headline : dict
+        ``input``, ``output`` and :meth:`Headline.to_dict`.
+
+    Raises
+    ------
+    CalibrationError
+        A bad policy, or as :func:`calibrate_detections`.
+    FormatError
+        An unreadable BB file, or an output that exists without ``force`` or cannot be written.
     """
     from .calib.common import FLAG_NAMES
     from .io import FlexmapFile, read_bbs, write_flexmap

@@ -95,6 +95,14 @@ class CompareSummary(Mapping):
     extra: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
+        """The summary as the compare JSON writes it (docs/FORMAT.md).
+
+        Returns
+        -------
+        dict
+            The fields in order, the checks as their dicts, ``extra``'s keys at the top level;
+            ``baseline``, ``tonight`` and ``note`` only when set.
+        """
         out = {}
         for f in fields(self):
             v = getattr(self, f.name)
@@ -161,6 +169,22 @@ def interpolate_over_gantry(g_src: np.ndarray, values: np.ndarray, g_dst: np.nda
 
     Periodic if the source angles cover the circle; otherwise angles outside the source arc are
     not covered. Returns ``(out (M, K), covered (M,) bool)``.
+
+    Parameters
+    ----------
+    g_src : numpy.ndarray
+        (N,) the source angles, rad.
+    values : numpy.ndarray
+        (N, K) the values at them.
+    g_dst : numpy.ndarray
+        (M,) the angles to interpolate at, rad.
+
+    Returns
+    -------
+    out : numpy.ndarray
+        (M, K) the interpolated values.
+    covered : numpy.ndarray
+        (M,) bool, whether each angle lies within the source arc (all True for a full circle).
     """
     full, start, arc = _coverage(g_src)
     x = np.mod(np.asarray(g_src, float) - start, 2 * np.pi)
@@ -180,7 +204,24 @@ def interpolate_over_gantry(g_src: np.ndarray, values: np.ndarray, g_dst: np.nda
 
 
 def moving_average(g: np.ndarray, values: np.ndarray, window_deg: float, periodic: bool) -> np.ndarray:
-    """Mean of ``values`` (M, K) over the views within +/- window/2 of each view's gantry angle."""
+    """Mean of ``values`` (M, K) over the views within +/- window/2 of each view's gantry angle.
+
+    Parameters
+    ----------
+    g : numpy.ndarray
+        (M,) gantry angles, rad.
+    values : numpy.ndarray
+        (M, K) the values per view.
+    window_deg : float
+        The window's full width, deg (<= 0: no smoothing).
+    periodic : bool
+        Whether the angles wrap (a full circle).
+
+    Returns
+    -------
+    numpy.ndarray
+        (M, K) the averages.
+    """
     if window_deg <= 0 or len(g) < 2:
         return np.asarray(values, float).copy()
     d = g[:, None] - g[None, :]
@@ -206,7 +247,43 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
 
     ``base_good`` / ``tonight_good``: the measured views (the others are not compared, and their
     share and largest gap are gating checks against ``max_filled_fraction`` and ``max_gap_deg``,
-    default calibrate's). Orbits on different panels are compared on the baseline's panel."""
+    default calibrate's). Orbits on different panels are compared on the baseline's panel.
+
+    Parameters
+    ----------
+    base, base_nominal : Orbit
+        The baseline's calibrated and nominal orbits (view for view).
+    tonight, tonight_nominal : Orbit
+        Tonight's calibrated and nominal orbits (view for view).
+    base_good, tonight_good : array_like or None
+        (N,) bool, the measured (not filled) views of each (None: all).
+    tol_mm : float
+        Tolerance of the lengths and the reprojection shift, mm (:data:`DEFAULT_TOL_MM`).
+    tol_deg : float
+        Tolerance of the angles, deg (:data:`DEFAULT_TOL_DEG`).
+    smooth_deg : float
+        Width of the moving average over gantry angle, deg (:data:`DEFAULT_SMOOTH_DEG`).
+    align : bool
+        Rigidly align tonight's orbit to the baseline first (a placement is not drift).
+    strict : bool
+        Every quantity decides the verdict, not only the well-determined ones.
+    max_filled_fraction : float or None
+        Coverage policy, a fraction of the views (None: calibrate's
+        :data:`cbctcal.calibrate.DEFAULT_MAX_FILLED_FRACTION`).
+    max_gap_deg : float or None
+        Coverage policy, deg (None: :data:`cbctcal.calibrate.DEFAULT_MAX_GAP_DEG`).
+
+    Returns
+    -------
+    Comparison
+        The verdict (:class:`CompareSummary`) and the per-view drift, smoothed drift and shifts.
+
+    Raises
+    ------
+    CompareError
+        A tolerance not positive, orbits without their nominal view for view, fewer than 2 usable
+        baseline views, or no view of tonight's to compare.
+    """
     from .calibrate import DEFAULT_MAX_FILLED_FRACTION, DEFAULT_MAX_GAP_DEG, coverage
 
     max_filled_fraction = DEFAULT_MAX_FILLED_FRACTION if max_filled_fraction is None else max_filled_fraction
@@ -327,7 +404,26 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
 
 
 def compare_flexmaps(baseline, tonight, **kw) -> Comparison:
-    """Read two ``cbctcal-flexmap`` files and compare them (see :func:`compare_orbits`)."""
+    """Read two ``cbctcal-flexmap`` files and compare them (see :func:`compare_orbits`).
+
+    Parameters
+    ----------
+    baseline, tonight : str or Path
+        The two flexmap files.
+    **kw
+        Keywords of :func:`compare_orbits` (``tol_mm``, ``tol_deg``, ``smooth_deg``, ...).
+
+    Returns
+    -------
+    Comparison
+
+    Raises
+    ------
+    FormatError
+        A file that is not a readable flexmap (:func:`cbctcal.io.read_flexmap`).
+    CompareError
+        As :func:`compare_orbits`.
+    """
     from .io import read_flexmap
 
     return compare_flexmap_files(read_flexmap(baseline), read_flexmap(tonight), baseline, tonight, **kw)
@@ -335,7 +431,28 @@ def compare_flexmaps(baseline, tonight, **kw) -> Comparison:
 
 def compare_flexmap_files(b, t, baseline, tonight, **kw) -> Comparison:
     """Compare two flexmaps already read (:class:`cbctcal.io.FlexmapFile`), ``baseline`` and
-    ``tonight`` being their paths (for the summary); see :func:`compare_flexmaps`."""
+    ``tonight`` being their paths (for the summary); see :func:`compare_flexmaps`.
+
+    Parameters
+    ----------
+    b, t : FlexmapFile
+        The baseline's and tonight's flexmaps, read.
+    baseline, tonight : str or Path
+        Their paths.
+    **kw
+        Keywords of :func:`compare_orbits`.
+
+    Returns
+    -------
+    Comparison
+        With the files' provenance in its summary (``baseline``, ``tonight``) and a ``note`` when
+        their panels differ.
+
+    Raises
+    ------
+    CompareError
+        As :func:`compare_orbits`.
+    """
     bd, td = b.orbit.detector, t.orbit.detector
     if not _same_panel(bd, td):
         note = (f"detectors differ ({bd.n_u} x {bd.n_v} at {bd.pitch_u:g} mm vs {td.n_u} x {td.n_v} at {td.pitch_u:g} mm): "
@@ -360,7 +477,22 @@ def _same_panel(a, b) -> bool:
 
 
 def write_drift_table(path, c: Comparison, *, force: bool = False) -> None:
-    """Per-view drift as CSV: view, gantry, reprojection shift, then raw and smoothed drift per quantity."""
+    """Per-view drift as CSV: view, gantry, reprojection shift, then raw and smoothed drift per quantity.
+
+    Parameters
+    ----------
+    path : str or Path
+        The CSV file, written atomically.
+    c : Comparison
+        The comparison.
+    force : bool
+        Whether an existing file may be replaced.
+
+    Raises
+    ------
+    FormatError
+        The file exists without ``force``, or cannot be written (:func:`cbctcal.io.atomic_outputs`).
+    """
     import csv
 
     from .io import atomic_outputs

@@ -30,6 +30,8 @@ MODULES = [
     "qa/verdicts.py",
     "qa/volume.py",
     "qa/wire.py",
+    "calibrate.py",
+    "compare.py",
     "checks.py",
     "phantom.py",
     "phantom_measure.py",
