@@ -45,6 +45,8 @@ class ReportError(CbctcalError):
 
 @dataclass
 class Figure:
+    """One figure of the report: ``name`` (the PNG's file stem), ``title``, ``caption`` and the PNG's bytes."""
+
     name: str  # file stem
     title: str
     caption: str
@@ -53,6 +55,9 @@ class Figure:
 
 @dataclass
 class ReportData:
+    """What :func:`build_report` gathered for :func:`render_html`: figures (:class:`Figure`), checks
+    (:class:`cbctcal.checks.Check`), the provenance of each input, ``(label, value)`` facts and tables."""
+
     figures: list = field(default_factory=list)
     checks: list = field(default_factory=list)  # Check: every step's part of the verdict
     provenance: list = field(default_factory=list)  # dicts per input
@@ -105,6 +110,22 @@ def _file_info(path: str | Path, role: str, provenance: dict | None = None, hash
 # --------------------------------------------------------------------------------------------
 
 def flexmap_figures(fm) -> tuple[list[Figure], dict]:
+    """The flexmap's figures: the deviation of the calibrated orbit from the nominal one against
+    gantry angle (after the rigid alignment that takes out the phantom's placement), and the per-view
+    residuals and flags.
+
+    Parameters
+    ----------
+    fm : FlexmapFile
+        The flexmap, read (:func:`cbctcal.io.read_flexmap`).
+
+    Returns
+    -------
+    figures : list of Figure
+        ``flexmap`` and ``residuals``.
+    facts : dict
+        Views, flagged views, the residual RMS of the good views (px), flag counts, mean SID and SDD (mm).
+    """
     from .calib.common import BAD_FLAGS, flag_words
     from .calib.orbit import align_rigid, fov_grid, phys_difference, physical_local
     from .geometry import transform_orbit
@@ -180,6 +201,18 @@ def flexmap_figures(fm) -> tuple[list[Figure], dict]:
 
 
 def compare_figure(c) -> Figure:
+    """The drift figure: reprojection shift at the isocentre and the smoothed drift of the gating
+    quantities against gantry angle, with compare's tolerances.
+
+    Parameters
+    ----------
+    c : Comparison
+        The comparison (:func:`cbctcal.compare.compare_flexmap_files`).
+
+    Returns
+    -------
+    Figure
+    """
     s = c.summary
     fig, (a1, a2, a3) = _subplots(3, 1, figsize=(13, 7.5), sharex=True)
     fig.subplots_adjust(left=0.08, right=0.99, bottom=0.07, top=0.94, hspace=0.1)
@@ -207,7 +240,20 @@ def compare_figure(c) -> Figure:
 
 
 def volume_figures(vf, phantom) -> list[Figure]:
-    """Axial slices (constant y) through the wire's middle and through each BB ring, BBs overlaid."""
+    """Axial slices (constant y) through the wire's middle and through each BB ring, BBs overlaid.
+
+    Parameters
+    ----------
+    vf : VolumeFile
+        The volume, read (:func:`cbctcal.io.read_volume`).
+    phantom : Phantom or None
+        The phantom whose BBs and wire are overlaid (None: the central slice, nothing overlaid).
+
+    Returns
+    -------
+    list of Figure
+        One figure (``slices``), a panel per slice.
+    """
     data, sp, org = vf.data, np.asarray(vf.spacing, float), np.asarray(vf.origin, float)
     ny = data.shape[1]
     ys = org[1] + sp[1] * np.arange(ny)
@@ -254,7 +300,18 @@ def volume_figures(vf, phantom) -> list[Figure]:
 
 
 def qa_figure(qa) -> Figure | None:
-    """The wire's MTF of a qa file read back (:func:`cbctcal.qa.read_report`), if it has one."""
+    """The wire's MTF of a qa file read back (:func:`cbctcal.qa.read_report`), if it has one.
+
+    Parameters
+    ----------
+    qa : QAFile
+        The qa file read back.
+
+    Returns
+    -------
+    Figure or None
+        None when the file has no MTF.
+    """
     f, m = qa.mtf_freq_lp_mm, qa.mtf
     if not f or not m:
         return None
@@ -310,7 +367,20 @@ class ViewProjection:
 
 
 def project_matrix(p: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(M, 2) pixel positions of world points (M, 3) mm under a 3x4 matrix; NaN on the source plane."""
+    """(M, 2) pixel positions of world points (M, 3) mm under a 3x4 matrix; NaN on the source plane.
+
+    Parameters
+    ----------
+    p : numpy.ndarray
+        (3, 4) world mm -> pixel indices (u, v, 1).
+    points : numpy.ndarray
+        (M, 3) world points, mm.
+
+    Returns
+    -------
+    numpy.ndarray
+        (M, 2) px.
+    """
     h = np.asarray(points, float) @ p[:, :3].T + p[:, 3]
     w = h[:, 2:3]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -319,7 +389,24 @@ def project_matrix(p: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 def fit_view_projections(det, points: np.ndarray, detector, nominal=None) -> list[ViewProjection]:
     """Every view's fitted projection: the BB file's matrix where it has one, else a DLT to the found
-    BBs (at least 6), else the ``nominal`` orbit's matrix (not a fit: no residual), else none."""
+    BBs (at least 6), else the ``nominal`` orbit's matrix (not a fit: no residual), else none.
+
+    Parameters
+    ----------
+    det : BBDetections
+        The detections (``uv`` px, ``status``, optional ``view_matrix``).
+    points : numpy.ndarray
+        (M, 3) the phantom's BBs in the fixed frame, mm.
+    detector : Detector
+        The panel (pixel indices <-> detector mm).
+    nominal : Orbit or None
+        The nominal orbit, for views without a fit.
+
+    Returns
+    -------
+    list of ViewProjection
+        One per view.
+    """
     from .calib.dlt import DLTFailure, dlt_matrix
 
     vm = getattr(det, "view_matrix", None)
@@ -355,6 +442,24 @@ def choose_views(found: np.ndarray, rms: np.ndarray, view_ok: np.ndarray,
 
     Returns ``[(view, role, why), ...]`` (best, worst, then the flagged in view order) and the
     flagged views left out.
+
+    Parameters
+    ----------
+    found : numpy.ndarray
+        (N,) BBs found per view.
+    rms : numpy.ndarray
+        (N,) residual of each view's fitted projection, px (NaN: none).
+    view_ok : numpy.ndarray
+        (N,) bool, the views usable for calibration.
+    limit : int
+        Most views drawn (:data:`MAX_DETECTION_VIEWS`).
+
+    Returns
+    -------
+    chosen : list of (int, str, str)
+        ``(view, role, why)``.
+    left_out : list of int
+        The flagged views not drawn.
     """
     found = np.asarray(found, int)
     r = np.where(np.isfinite(rms), rms, np.inf)
@@ -431,6 +536,36 @@ def draw_detection_view(image: np.ndarray, uv: np.ndarray, status: np.ndarray, l
     Returns ``(figure, axes, artists)``: ``artists`` maps each status code and ``"fit"`` to the
     :class:`matplotlib.lines.Line2D` objects drawn (data coordinates = pixel indices u, v), and
     ``"window"`` to the grey window (line-integral values of black and white).
+
+    Parameters
+    ----------
+    image : numpy.ndarray
+        (rows, cols) the projection's line integrals.
+    uv : numpy.ndarray
+        (M, 2) the BBs' measured centres, px (NaN where none).
+    status : numpy.ndarray
+        (M,) their status codes (:mod:`cbctcal.detect`).
+    labels : numpy.ndarray
+        (M, 2) (ring, index) of each BB.
+    detector : Detector
+        The panel.
+    points : numpy.ndarray
+        (M, 3) the BBs in the fixed frame, mm.
+    proj : ViewProjection
+        The view's fitted projection.
+    phantom : Phantom or None
+        The phantom, for its rings' curves.
+    title : str
+        The figure's title.
+
+    Returns
+    -------
+    figure : matplotlib.figure.Figure
+        The figure.
+    axes : matplotlib.axes.Axes
+        Its axes.
+    artists : dict
+        Status code or ``"fit"`` -> list of Line2D; ``"window"`` -> (black, white).
     """
     from matplotlib import colormaps
     from matplotlib import patheffects
@@ -521,6 +656,9 @@ def _read_projection(scan: ScanInfo, i: int) -> np.ndarray:
 
 @dataclass
 class DetectionSection:
+    """The report's part on detection (:func:`detection_section`): figures, the detection table,
+    facts, checks, the views drawn ``(view, role, why)`` and the flagged views left out."""
+
     figures: list
     table: dict  # title, header, rows, caption
     facts: list
@@ -530,7 +668,22 @@ class DetectionSection:
 
 
 def detection_section(bf, scan: ScanInfo, *, limit: int = MAX_DETECTION_VIEWS) -> DetectionSection:
-    """What detection found (a :class:`cbctcal.io.BBFile`) over the projections of its scan."""
+    """What detection found (a :class:`cbctcal.io.BBFile`) over the projections of its scan.
+
+    Parameters
+    ----------
+    bf : BBFile
+        The BB file, read (:func:`cbctcal.io.read_bbs`).
+    scan : ScanInfo
+        Its scan (:func:`cbctcal.io.read_scan_info`): the projections drawn are read from it.
+    limit : int
+        Most views drawn (:data:`MAX_DETECTION_VIEWS`).
+
+    Returns
+    -------
+    DetectionSection
+        Figures, the detection table, facts, checks and which views were drawn.
+    """
     from .detect import summarise
 
     det, nom = bf.detections, bf.nominal
@@ -640,7 +793,20 @@ DEFAULT_MAX_RESIDUAL_PX = 0.5
 def calibration_checks(fm, *, max_residual_px: float = DEFAULT_MAX_RESIDUAL_PX) -> list[Check]:
     """The flexmap's part of the verdict: coverage (views filled from neighbours, the widest arc
     without a measured view; calibrate's limits, as stored in the flexmap, else its defaults) and
-    the residuals of the measured views. A value that is not a number fails."""
+    the residuals of the measured views. A value that is not a number fails.
+
+    Parameters
+    ----------
+    fm : FlexmapFile
+        The flexmap, read.
+    max_residual_px : float
+        Limit of the measured views' residual RMS, px (:data:`DEFAULT_MAX_RESIDUAL_PX`).
+
+    Returns
+    -------
+    list of Check
+        Source "calibrate".
+    """
     from .calib.common import BAD_FLAGS, FLAG_FILLED, FLAG_RESIDUAL
     from .calibrate import DEFAULT_MAX_FILLED_FRACTION, DEFAULT_MAX_GAP_DEG, coverage
 
@@ -669,7 +835,28 @@ def check_report_inputs(fm=None, flexmap="", info=None, scan="", vf=None, volume
     """The flexmap, the scan and the volume of a report must come from one scan
     (:func:`cbctcal.io.check_same_scan`). The flexmap's nominal orbit is the scan's; a volume's orbit
     is the geometry it was reconstructed with (nominal, calibrated or true): its views, panel and
-    angles within 15 deg (the flex of a C-arm) are compared, not its lengths."""
+    angles within 15 deg (the flex of a C-arm) are compared, not its lengths.
+
+    Parameters
+    ----------
+    fm : FlexmapFile or None
+        The flexmap, read.
+    flexmap : str or Path
+        Its path (for messages).
+    info : ScanInfo or None
+        The scan, read.
+    scan : str or Path
+        Its path.
+    vf : VolumeFile or None
+        The volume, read.
+    volume : str or Path
+        Its path.
+
+    Raises
+    ------
+    ScanMismatchError
+        Inputs from different scans (:func:`cbctcal.io.check_same_scan`).
+    """
     from .io import check_same_scan
 
     if fm is not None and info is not None:
@@ -694,7 +881,38 @@ def build_report(flexmap=None, *, baseline=None, scan=None, volume=None, qa=None
     """Read every input first (so that a bad one fails before any plotting), then draw.
 
     ``flexmap`` or ``bbs`` (a cbctcal-bbs file; its scan is ``scan`` or the one it names) or both;
-    a BB file and a flexmap must describe one scan (:func:`cbctcal.io.check_same_scan`)."""
+    a BB file and a flexmap must describe one scan (:func:`cbctcal.io.check_same_scan`).
+
+    Parameters
+    ----------
+    flexmap : str, Path or None
+        The ``cbctcal-flexmap`` file.
+    baseline : str, Path or None
+        A baseline flexmap: the drift check (needs ``flexmap``).
+    scan : str, Path or None
+        The scan file.
+    volume : str, Path or None
+        A ``cbctcal-volume`` file.
+    qa : str, Path or None
+        A qa JSON file (:func:`cbctcal.qa.read_report`).
+    bbs : str, Path or None
+        A ``cbctcal-bbs`` file.
+    compare_kw : dict or None
+        Keywords of :func:`cbctcal.compare.compare_orbits` (``tol_mm``, ``tol_deg``, ...).
+
+    Returns
+    -------
+    ReportData
+
+    Raises
+    ------
+    ReportError
+        Neither a flexmap nor a BB file, or a baseline without a flexmap.
+    FormatError
+        An input that cannot be read, or inputs from different scans.
+    QAError
+        A qa file that is not one.
+    """
     from .io import check_same_scan, read_bbs, read_flexmap, read_scan_info, read_volume
     from .qa import read_report
 
@@ -772,6 +990,21 @@ def _fmt(v) -> str:
 
 
 def render_html(rd: ReportData, title: str) -> str:
+    """The self-contained HTML page of a report: verdict, checks, facts, tables, figures (PNG
+    embedded) and the inputs' provenance.
+
+    Parameters
+    ----------
+    rd : ReportData
+        What :func:`build_report` gathered.
+    title : str
+        The page's title.
+
+    Returns
+    -------
+    str
+        The HTML text.
+    """
     e = html.escape
     gating = [c for c in rd.checks if c.decides_verdict and c.passed is not None]
     passed = all(c.passed for c in gating)
@@ -819,7 +1052,38 @@ def render_html(rd: ReportData, title: str) -> str:
 def write_report(flexmap, output, *, baseline=None, scan=None, volume=None, qa=None, bbs=None, png_dir=None,
                  force: bool = False, title: str | None = None, compare_kw: dict | None = None) -> dict:
     """Build the report and write ``output`` (HTML) and the PNGs (in ``png_dir``, default
-    ``<output stem>_figures/`` beside it), atomically. Returns a summary."""
+    ``<output stem>_figures/`` beside it), atomically. Returns a summary.
+
+    Parameters
+    ----------
+    flexmap : str, Path or None
+        The flexmap file (see :func:`build_report` for the inputs).
+    output : str or Path
+        The HTML file.
+    baseline, scan, volume, qa, bbs : str, Path or None
+        The other inputs (:func:`build_report`).
+    png_dir : str, Path or None
+        Where the PNGs go.
+    force : bool
+        Whether existing outputs may be replaced.
+    title : str or None
+        The page's title (default ``cbctcal report: <input name>``).
+    compare_kw : dict or None
+        Keywords of :func:`cbctcal.compare.compare_orbits`.
+
+    Returns
+    -------
+    dict
+        ``output``, ``figures`` (PNG paths), ``checks`` (their number), ``passed`` and ``failed``
+        (``source:name`` of the failed gating checks).
+
+    Raises
+    ------
+    ReportError
+        As :func:`build_report`, or ``png_dir`` is a file.
+    FormatError
+        An output that exists without ``force`` or cannot be written, or as :func:`build_report`.
+    """
     from .io import atomic_outputs, check_outputs
 
     out = Path(output)

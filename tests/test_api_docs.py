@@ -35,6 +35,7 @@ MODULES = [
     "checks.py",
     "phantom.py",
     "phantom_measure.py",
+    "report.py",
     "summary.py",
     "tolerances.py",
     "calib/__init__.py",
