@@ -38,7 +38,7 @@ DEFAULT_MOVED_TOL_MM = 0.05
 
 
 class PhantomMeasureError(CbctcalError, ValueError):
-    pass
+    """Flexmaps or phantom files that ``phantom measure`` or ``phantom diff`` cannot use."""
 
 
 @dataclass
