@@ -1165,6 +1165,21 @@ class ScanInfo:
         return len(self.nominal)
 
 
+#: gzip level of the scan file's projections (level 1: most of the gain at a fraction of the time)
+_SCAN_GZIP_LEVEL = 1
+
+
+def _shuffle_deflate(view: np.ndarray, level: int) -> bytes | None:
+    """One chunk through HDF5's shuffle and deflate filters, in their order (the bytes HDF5 would
+    store); None when deflate does not make it smaller (h5py's deflate is optional: HDF5 skips it then)."""
+    import zlib
+
+    raw = np.ascontiguousarray(view, dtype=np.float32)
+    shuffled = raw.view(np.uint8).reshape(-1, raw.dtype.itemsize).T.tobytes()
+    out = zlib.compress(shuffled, level)
+    return out if len(out) < raw.nbytes else None
+
+
 class ScanWriter:
     """Writes a scan file view-chunk by view-chunk (projections are never held whole)."""
 
@@ -1175,7 +1190,9 @@ class ScanWriter:
         det = nominal.detector
         self.ds = f.create_dataset(
             "projections", shape=(len(nominal), det.n_v, det.n_u), dtype="float32",
-            chunks=(1, det.n_v, det.n_u), compression="gzip", compression_opts=1, shuffle=True)
+            chunks=(1, det.n_v, det.n_u), compression="gzip", compression_opts=_SCAN_GZIP_LEVEL, shuffle=True)
+        self._level = _SCAN_GZIP_LEVEL
+        self._workers = min(4, os.cpu_count() or 1)
         self.ds.attrs["units"] = "counts" if kind == "intensity" else "1"
         self.ds.attrs["kind"] = kind
         self.ds.attrs["axes"] = "view, row (v), column (u)"
@@ -1204,7 +1221,20 @@ class ScanWriter:
         raise_if_write_failed(self.f)  # the disk is full: stop before rendering or reading the rest
         if not np.all(np.isfinite(block)):
             raise FormatError("projections contain NaN or infinity")
-        self.ds[start:start + block.shape[0]] = block
+        block = np.asarray(block, dtype=np.float32)
+        if block.shape[0] < 2 or self._workers < 2:
+            self.ds[start:start + block.shape[0]] = block
+            return
+        # HDF5 runs its filters on one thread; the views' chunks are filtered here on a few
+        # (zlib releases the GIL) with the dataset's own pipeline, then written as they are
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(min(self._workers, block.shape[0])) as pool:
+            for k, chunk in enumerate(pool.map(_shuffle_deflate, block, [self._level] * block.shape[0])):
+                if chunk is None:  # deflate would not shrink it: HDF5's own write decides how it is stored
+                    self.ds[start + k] = block[k]
+                else:
+                    self.ds.id.write_direct_chunk((start + k, 0, 0), chunk)
 
     def phantom(self, phantom: Phantom) -> None:
         """The ``/phantom`` group (:func:`write_phantom`).

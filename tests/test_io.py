@@ -156,6 +156,40 @@ def test_write_scan_is_atomic_refuses_to_clobber_and_lays_out_the_import_group(t
     assert sorted(p.name for p in tmp_path.iterdir()) == ["imp.h5"]
 
 
+def test_scan_writer_filters_chunks_as_hdf5_does(tmp_path):
+    """ScanWriter compresses the views of a block on threads and writes the chunks directly: the file
+    reads back exactly, every chunk went through both filters (mask 0) and decompresses to the same
+    bytes as HDF5's own pipeline makes of the view; an incompressible view is left to HDF5."""
+    from cbctcal.io import write_scan
+
+    rng = np.random.default_rng(3)
+    nominal = circular_orbit(5, Detector(40, 30, 1.0, 1.0))
+    block = np.round(rng.normal(1000, 30, (4, 30, 40))).astype(np.float32)  # compressible (integer counts)
+    noise = rng.random((1, 30, 40)).astype(np.float32)  # random mantissas: deflate does not shrink them
+    path = tmp_path / "s.h5"
+    with write_scan(path, nominal, "intensity", 1e3) as w:
+        assert w._workers >= 1
+        w._workers = 2  # the threaded path, whatever this machine's cores
+        w.write(0, block)
+        w.write(4, noise)
+    ref = tmp_path / "ref.h5"
+    with h5py.File(ref, "w") as f:  # HDF5's own pipeline, the same filters
+        f.create_dataset("p", data=block, chunks=(1, 30, 40), compression="gzip", compression_opts=1, shuffle=True)
+    with h5py.File(path) as f, h5py.File(ref) as g:
+        ds = f["projections"]
+        np.testing.assert_array_equal(ds[:4], block)
+        np.testing.assert_array_equal(ds[4:], noise)
+        plist = ds.id.get_create_plist()
+        assert [plist.get_filter(k)[0] for k in range(plist.get_nfilters())] == \
+            [h5py.h5z.FILTER_SHUFFLE, h5py.h5z.FILTER_DEFLATE]
+        import zlib
+        for k in range(4):
+            mask, mine = ds.id.read_direct_chunk((k, 0, 0))
+            gmask, theirs = g["p"].id.read_direct_chunk((k, 0, 0))
+            assert mask == 0 and gmask == 0
+            assert zlib.decompress(mine) == zlib.decompress(theirs)
+
+
 # ---- CLI ----------------------------------------------------------------------------------
 
 def test_cli_simulate_then_info_json(tmp_path):
