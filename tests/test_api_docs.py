@@ -49,6 +49,11 @@ MODULES = [
     "validate.py",
     "io.py",
     "importers.py",
+    "vendor/__init__.py",
+    "vendor/correction.py",
+    "vendor/dicom.py",
+    "vendor/geometry.py",
+    "vendor/varian.py",
 ]
 
 
