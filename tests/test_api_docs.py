@@ -54,6 +54,8 @@ MODULES = [
     "vendor/dicom.py",
     "vendor/geometry.py",
     "vendor/varian.py",
+    "calib/dlt.py",
+    "calib/orbit.py",
 ]
 
 

@@ -12,7 +12,7 @@ from .common import fit_usable_views
 
 
 class DLTFailure(Exception):
-    pass
+    """The DLT of one view failed: too few points, or a degenerate configuration."""
 
 
 def dlt_matrix(xy: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -55,6 +55,31 @@ def dlt_matrix(xy: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 
 def dlt_view(uv_px: np.ndarray, mask: np.ndarray, points: np.ndarray, detector: Detector) -> np.ndarray:
+    """One view's 9 parameters: the DLT of its BBs in detector mm, projected onto the 9-parameter
+    model (:func:`cbctcal.geometry.params_from_general_matrix_mm`).
+
+    Parameters
+    ----------
+    uv_px : (M, 2) ndarray
+        Measured BB positions, pixel indices (u, v).
+    mask : (M,) ndarray of bool
+        The observations to use.
+    points : (M, 3) ndarray
+        BB centres, mm (the calibration frame).
+    detector : Detector
+        The panel (pitch and origin turn pixel indices into detector mm).
+
+    Returns
+    -------
+    (9,) ndarray
+        RTK parameters (:data:`cbctcal.geometry.PARAM_NAMES`), mm and rad.
+
+    Raises
+    ------
+    DLTFailure
+        Fewer than 6 points, a degenerate configuration, or a matrix that is no camera of the
+        model (a :class:`cbctcal.geometry.GeometryError`, reworded).
+    """
     xmm = np.stack([detector.origin_u + uv_px[mask, 0] * detector.pitch_u,
                     detector.origin_v + uv_px[mask, 1] * detector.pitch_v], 1)
     m = dlt_matrix(xmm, points[mask])
@@ -65,6 +90,22 @@ def dlt_view(uv_px: np.ndarray, mask: np.ndarray, points: np.ndarray, detector: 
 
 
 def dlt_fit(obs, progress=None):
-    """The DLT for every usable view: (params (N, 9) with NaN rows where it failed, reasons)."""
+    """The DLT for every usable view: (params (N, 9) with NaN rows where it failed, reasons).
+
+    Parameters
+    ----------
+    obs : Observations
+        The checked observations (:class:`cbctcal.calib.common.Observations`).
+    progress : callable, optional
+        ``progress(1)`` after each view.
+
+    Returns
+    -------
+    params : (N, 9) ndarray
+        RTK parameters per view, mm and rad; NaN rows where the view is not usable or its DLT
+        failed.
+    why : dict
+        ``{view: reason}`` of the failed fits.
+    """
     return fit_usable_views(obs, lambda i: dlt_view(obs.uv[i], obs.mask[i], obs.points, obs.detector),
                             (DLTFailure, np.linalg.LinAlgError), progress)

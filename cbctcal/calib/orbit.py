@@ -15,7 +15,21 @@ PHYS_UNITS = ("mm",) * 6 + ("rad",) * 4
 
 
 def physical_local(orbit: Orbit, nominal: Orbit) -> np.ndarray:
-    """(N, 10) :data:`PHYS_NAMES`: positions in the nominal view's (u, v, w) frame, angles."""
+    """(N, 10) :data:`PHYS_NAMES`: positions in the nominal view's (u, v, w) frame, angles.
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The orbit to describe.
+    nominal : Orbit
+        The nominal orbit, view for view: its rotations give each view's (u, v, w) frame.
+
+    Returns
+    -------
+    (N, 10) ndarray
+        Source and detector centre (u, v, w; mm), ``eta``, ``theta``, ``phi`` and the source's
+        gantry angle (rad).
+    """
     rot = nominal.rotations()
     s = np.einsum("nij,nj->ni", rot, orbit.source_positions())
     d = np.einsum("nij,nj->ni", rot, orbit.detector_centers())
@@ -24,13 +38,40 @@ def physical_local(orbit: Orbit, nominal: Orbit) -> np.ndarray:
 
 
 def phys_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a - b`` of two :func:`physical_local` arrays, the angles' differences wrapped into [-pi, pi).
+
+    Parameters
+    ----------
+    a, b : (N, 10) ndarray
+        :data:`PHYS_NAMES` per view, mm and rad.
+
+    Returns
+    -------
+    (N, 10) ndarray
+        The differences, mm and rad.
+    """
     d = a - b
     d[:, 6:] = wrap_angle(d[:, 6:])
     return d
 
 
 def physical_jacobian(params: np.ndarray, nominal: Orbit, eps: float = 1e-6) -> np.ndarray:
-    """(N, 10, 9) d(physical_local)/d(params) by central differences."""
+    """(N, 10, 9) d(physical_local)/d(params) by central differences.
+
+    Parameters
+    ----------
+    params : (N, 9) ndarray
+        RTK parameters per view, mm and rad.
+    nominal : Orbit
+        The nominal orbit (its detector and the views' frames).
+    eps : float
+        The step, mm (angles: ``eps * 1e-3`` rad).
+
+    Returns
+    -------
+    (N, 10, 9) ndarray
+        The Jacobian of :data:`PHYS_NAMES` (mm, rad) by the parameters.
+    """
     det = nominal.detector
     out = np.empty((params.shape[0], 10, 9))
     for k in range(9):
@@ -44,7 +85,20 @@ def physical_jacobian(params: np.ndarray, nominal: Orbit, eps: float = 1e-6) -> 
 
 
 def fov_grid(nominal: Orbit, n: int = 5) -> np.ndarray:
-    """Held-out points filling the reconstruction FOV: a grid in the cylinder seen by every view."""
+    """Held-out points filling the reconstruction FOV: a grid in the cylinder seen by every view.
+
+    Parameters
+    ----------
+    nominal : Orbit
+        The nominal orbit (the panel's size and the magnification set the radius).
+    n : int
+        Points per axis before the cylinder's cut (default 5).
+
+    Returns
+    -------
+    (K, 3) ndarray
+        The points, mm.
+    """
     det = nominal.detector
     mag = float(np.mean(nominal.param("sid") / nominal.param("sdd")))
     r = 0.45 * min(det.n_u * det.pitch_u, det.n_v * det.pitch_v) * mag
@@ -59,6 +113,26 @@ def align_rigid(cal: Orbit, ref: Orbit, grid: np.ndarray, views=None):
 
     A phantom-based calibration lives in the phantom's frame; this finds the frame change over
     all (selected) views. Returns (Q, t, rms_px).
+
+    Parameters
+    ----------
+    cal : Orbit
+        The calibrated orbit (in the phantom's frame).
+    ref : Orbit
+        The reference orbit, view for view.
+    grid : (K, 3) ndarray
+        The points whose reprojections are compared, mm (:func:`fov_grid`).
+    views : (N,) array_like of bool, optional
+        The views to use (None: all).
+
+    Returns
+    -------
+    Q : (3, 3) ndarray
+        The rotation.
+    t : (3,) ndarray
+        The translation, mm.
+    rms_px : float
+        The RMS reprojection difference left, px.
     """
     idx = np.arange(len(cal)) if views is None else np.flatnonzero(views)
     target = ref.project(grid)[idx]
@@ -80,6 +154,28 @@ def accuracy(cal: Orbit, truth: Orbit, nominal: Orbit, *, views=None, grid=None,
     RMS and max over ``views`` of the physical quantities (mm, deg) and of the reprojection of a
     held-out FOV grid (px, and mm at the isocentre). ``pose`` (the phantom's placement used by the
     calibration) is turned into the recovered pose.
+
+    Parameters
+    ----------
+    cal : Orbit
+        The calibrated orbit.
+    truth : Orbit
+        The true orbit, view for view.
+    nominal : Orbit
+        The nominal orbit (the views' frames and the panel).
+    views : (N,) array_like of bool, optional
+        The views scored (None: all).
+    grid : (K, 3) ndarray, optional
+        The held-out points, mm (None: :func:`fov_grid`).
+    pose : Pose, optional
+        The phantom's placement the calibration assumed.
+
+    Returns
+    -------
+    dict
+        Per :data:`PHYS_NAMES` ``{rms, max, units}`` (mm, deg); ``reprojection_px`` (rms, max),
+        ``reprojection_mm_iso`` (rms, mm), ``alignment`` (``rotation_deg``, ``translation_mm``,
+        ``matrix``) and, with ``pose``, ``recovered_pose`` (``offset_mm``, ``axis``).
     """
     grid = fov_grid(nominal) if grid is None else grid
     sel = np.ones(len(cal), bool) if views is None else np.asarray(views, bool)
@@ -107,7 +203,26 @@ def accuracy(cal: Orbit, truth: Orbit, nominal: Orbit, *, views=None, grid=None,
 
 
 def cramer_rao(truth: Orbit, points: np.ndarray, sigma, nominal: Orbit, mask=None) -> dict:
-    """Per-view Cramer-Rao standard deviations (RMS over views) of :data:`PHYS_NAMES`, mm/deg."""
+    """Per-view Cramer-Rao standard deviations (RMS over views) of :data:`PHYS_NAMES`, mm/deg.
+
+    Parameters
+    ----------
+    truth : Orbit
+        The orbit at which the bound is taken.
+    points : (M, 3) ndarray
+        BB centres, mm.
+    sigma : float or (N, M) array_like
+        One-sigma of each image coordinate, px.
+    nominal : Orbit
+        The nominal orbit (the views' frames).
+    mask : (N, M) ndarray of bool, optional
+        The observations that count (None: all).
+
+    Returns
+    -------
+    dict
+        As :func:`physical_std`: ``{name: standard deviation}``, mm or deg.
+    """
     _, j = project_with_jacobian(truth.params, truth.detector, points)
     s = np.broadcast_to(np.asarray(sigma, float), j.shape[:2])
     m = np.ones(j.shape[:2], bool) if mask is None else mask
@@ -119,7 +234,22 @@ def cramer_rao(truth: Orbit, points: np.ndarray, sigma, nominal: Orbit, mask=Non
 def physical_std(cov: np.ndarray, params: np.ndarray, nominal: Orbit) -> dict:
     """RMS over views of the standard deviation of each of :data:`PHYS_NAMES` (mm, deg), from per-view
     covariances ``cov`` (N, 9, 9) of the RTK parameters at ``params``; views with a non-finite
-    covariance are left out."""
+    covariance are left out.
+
+    Parameters
+    ----------
+    cov : (N, 9, 9) ndarray
+        Per-view covariances of the RTK parameters (mm, rad).
+    params : (N, 9) ndarray
+        The parameters at which they hold, mm and rad.
+    nominal : Orbit
+        The nominal orbit (the views' frames).
+
+    Returns
+    -------
+    dict
+        ``{name: standard deviation}`` for each of :data:`PHYS_NAMES`, mm or deg.
+    """
     g = physical_jacobian(params, nominal)
     cp = np.einsum("nai,nij,nbj->nab", g, cov, g)
     ok = np.all(np.isfinite(cp.reshape(len(cp), -1)), 1)
@@ -144,6 +274,29 @@ def orbit_summary(orbit: Orbit, nominal: Orbit, phantom=None, good=None) -> dict
     """Rotation axis, isocentre, mean SID/SDD, trajectories' deviation from circles, piercing points, pose.
 
     Vector quantities are in the calibration frame (the phantom as placed by its pose), mm.
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The calibrated orbit.
+    nominal : Orbit
+        The nominal orbit (its gantry angles give the axis its sign).
+    phantom : Phantom, optional
+        The phantom as placed; gives ``phantom_pose`` (its axis' tilt and its centre from the
+        isocentre).
+    good : (N,) array_like of bool, optional
+        The views summarised (None: all).
+
+    Returns
+    -------
+    summary : dict
+        Rotation axis (direction, point mm), isocentre (mm), central-ray miss, mean SID/SDD,
+        source and detector circle radii, detector axis tilt (deg), the trajectories' RMS radial
+        and axial deviations, the mean piercing point (px) and, with ``phantom``,
+        ``phantom_pose``.
+    per_view : dict
+        (N,) arrays: the source's and detector's radial and axial deviations (mm), the piercing
+        point (px) and the central-ray miss (mm).
     """
     good = np.ones(len(orbit), bool) if good is None else np.asarray(good, bool)
     src, dc = orbit.source_positions(), orbit.detector_centers()
