@@ -56,6 +56,7 @@ MODULES = [
     "vendor/varian.py",
     "calib/dlt.py",
     "calib/orbit.py",
+    "calib/cho.py",
 ]
 
 

@@ -44,6 +44,26 @@ class RingStructure:
 
 
 def ring_structure(points: np.ndarray, labels: np.ndarray) -> RingStructure:
+    """The two rings' BBs and the index pairs the closed form uses (opposite BBs in a ring,
+    same-azimuth BBs across the rings), from the phantom's BB positions.
+
+    Parameters
+    ----------
+    points : (M, 3) ndarray
+        BB centres, mm (the calibration frame).
+    labels : (M, 2) ndarray
+        (ring, index) per BB; rings 0 and 1 are used.
+
+    Returns
+    -------
+    RingStructure
+        The rings, their opposite pairs, the pairs across and the phantom axis.
+
+    Raises
+    ------
+    ChoFailure
+        A ring of fewer than 5 BBs.
+    """
     rings = [np.flatnonzero(labels[:, 0] == r) for r in (0, 1)]
     if min(len(r) for r in rings) < 5:
         raise ChoFailure("the phantom needs two rings of >= 5 BBs")
@@ -73,7 +93,20 @@ def ring_structure(points: np.ndarray, labels: np.ndarray) -> RingStructure:
 def two_ring_layout(points: np.ndarray, labels: np.ndarray) -> bool:
     """Whether Cho's closed form applies to the phantom: rings 0 and 1 of >= 5 BBs each, each ring
     (nearly) planar, and at least two BBs of ring 0 at the azimuth of one of ring 1 (step 5 needs
-    two such lines). A measured phantom whose BBs are a little off still qualifies."""
+    two such lines). A measured phantom whose BBs are a little off still qualifies.
+
+    Parameters
+    ----------
+    points : (M, 3) array_like
+        BB centres, mm.
+    labels : (M, 2) array_like
+        (ring, index) per BB.
+
+    Returns
+    -------
+    bool
+        Whether :func:`cho_fit` can be used.
+    """
     points, labels = np.asarray(points, float), np.asarray(labels)
     try:
         rs = ring_structure(points, labels)
@@ -147,7 +180,36 @@ def _circular_point_rows(c: np.ndarray, l: np.ndarray) -> list[np.ndarray]:
 
 def cho_view(uv_px: np.ndarray, mask: np.ndarray, points: np.ndarray, rs: RingStructure,
              detector: Detector, n_linear: int = 3) -> np.ndarray:
-    """The 9 RTK parameters (mm, rad) of one view from its labelled BB images; raises :class:`ChoFailure`."""
+    """The 9 RTK parameters (mm, rad) of one view from its labelled BB images; raises :class:`ChoFailure`.
+
+    Parameters
+    ----------
+    uv_px : (M, 2) ndarray
+        Measured BB positions, pixel indices (u, v).
+    mask : (M,) ndarray of bool
+        The observations to use.
+    points : (M, 3) ndarray
+        BB centres, mm (the calibration frame).
+    rs : RingStructure
+        The phantom's rings and pairs (:func:`ring_structure`).
+    detector : Detector
+        The panel (pitch and origin turn pixel indices into detector mm).
+    n_linear : int
+        Passes of the linear re-estimation of (sid, sdd, u0, v0, source) given the rotation, each
+        followed by the rotation again (0: steps 1-8 only; default 3).
+
+    Returns
+    -------
+    (9,) ndarray
+        RTK parameters (:data:`cbctcal.geometry.PARAM_NAMES`), mm and rad.
+
+    Raises
+    ------
+    ChoFailure
+        A step undefined for this view: a ring of fewer than 5 BBs seen, no vanishing line, fewer
+        than 2 same-azimuth pairs, a degenerate or not positive definite image of the absolute
+        conic, or a source behind the isocentre or the detector.
+    """
     xmm = np.empty((uv_px.shape[0], 3))
     xmm[:, 0] = detector.origin_u + uv_px[:, 0] * detector.pitch_u
     xmm[:, 1] = detector.origin_v + uv_px[:, 1] * detector.pitch_v
@@ -311,6 +373,28 @@ def cho_fit(obs, progress=None, n_linear: int = 3):
     """Closed form for every usable view: (params (N, 9) with NaN rows where it failed, reasons).
 
     ``n_linear`` passes of step 9 (0: the pure projective closed form, steps 1-8).
+
+    Parameters
+    ----------
+    obs : Observations
+        The checked observations (:class:`cbctcal.calib.common.Observations`).
+    progress : callable, optional
+        ``progress(1)`` after each view.
+    n_linear : int
+        As :func:`cho_view` (default 3).
+
+    Returns
+    -------
+    params : (N, 9) ndarray
+        RTK parameters per view, mm and rad; NaN rows where the view is not usable or the closed
+        form failed.
+    why : dict
+        ``{view: reason}`` of the failed fits.
+
+    Raises
+    ------
+    ChoFailure
+        The phantom has no two rings of 5 BBs or more (:func:`ring_structure`).
     """
     rs = ring_structure(obs.points, obs.labels)
     return fit_usable_views(obs, lambda i: cho_view(obs.uv[i], obs.mask[i], obs.points, rs, obs.detector, n_linear),
