@@ -1225,57 +1225,15 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
 
     axis_dir = model.phantom.pose.apply_dir(np.array([0.0, 1.0, 0.0]))
 
-    def axis_angle_of(P):
-        c = model.phantom.pose.apply(model.centre[None])[0]
-        ax = _apply(P, np.array([c - 50 * axis_dir, c + 50 * axis_dir]))
-        return math.atan2(ax[1, 0] - ax[0, 0], ax[1, 1] - ax[0, 1])
-
     def local_axis_angles(P):
         a = _apply(P, model.world - 10 * axis_dir)
         b = _apply(P, model.world + 10 * axis_dir)
         return np.arctan2(b[:, 0] - a[:, 0], b[:, 1] - a[:, 1])
 
-    # an achiral phantom (cho24 is: a mirror plane through its axis and the marker) fits a mirrored
-    # camera exactly with mirrored labels; only the nominal camera's handedness is physical
-    hand0 = _handedness(view.matrices()[0], model.world)
-
-    def proper(a):
-        return _handedness(a.P, model.world) == hand0
-
     # ---- stages 1-3: candidates and alignment, from the prediction or pose-free --------------
-    al, cands, start = None, None, ""
-    if predicted is not None and np.all(np.isfinite(predicted)):
-        radii = _radii_from_P(predicted, model.world, model.diameters)
-        cands = find_candidates(L, model, radii, s, axis_angle_of(predicted))
-        al = refine_alignment(model, cands.uv, P=predicted, gate0=2 * s.gate, settings=s,
-                              shift_search=float(np.clip(0.15 * grid.radius, 10.0, 60.0)), radii=radii)
-        on_p, merged_p, _ = predict_status(_apply(predicted, model.world[model.align]), radii[model.align], shape, s)
-        n_exp = int(np.sum(on_p & ~merged_p))
-        if al is not None and (al.n < max(7, 0.6 * n_exp) or not proper(al)):
-            al = None
-        start = "predicted"
+    al, cands, start, why, extra = _align(L, view, model, s, grid, predicted, pose_free, nominal_radii)
     if al is None:
-        if not pose_free:
-            return fail("the prediction from the neighbouring views does not match", start="predicted")
-        first = find_candidates(L, model, nominal_radii, s, None)
-        if len(first.uv) < 4:
-            return fail("no BBs found", extra=len(first.uv), start="pose-free")
-        best = None
-        for score, q in pose_free_start(first, grid, shape, s):
-            a = refine_alignment(model, first.uv, pred_uv=q, gate0=float(np.clip(0.05 * grid.radius, 3.0, 15.0)),
-                                 settings=s)
-            if a is not None and proper(a) and (best is None or (a.n, -a.rms) > (best.n, -best.rms)):
-                best = a
-            if best is not None and best.n >= 0.9 * min(len(model.align), len(first.uv)) and best.rms < 0.5:
-                break
-        if best is None:
-            return fail("too few shadows match the phantom model in any pose", extra=len(first.uv), start="pose-free")
-        al, start = best, "pose-free"
-        radii = _radii_from_P(al.P, model.world, model.diameters)
-        cands = find_candidates(L, model, radii, s, axis_angle_of(al.P))
-        al2 = refine_alignment(model, cands.uv, P=al.P, gate0=s.gate, settings=s, radii=radii)
-        if al2 is not None and proper(al2):
-            al = al2
+        return fail(why, extra=extra, start=start)
     P = al.P
     radii = _radii_from_P(P, model.world, model.diameters)
     # ---- stage 4: symmetry --------------------------------------------------------------------
@@ -1330,6 +1288,62 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
     reason = model.rule.why_not(status == BB_FOUND, model.labels) if model.rule is not None else ""
     extra = max(0, len(cands.uv) - len(good))
     return ViewResult(uv, sig, status, labelling, reason, rejects, extra, P, start, len(cands.uv))
+
+
+def _align(L: np.ndarray, view: Orbit, model: PhantomModel, s: DetectSettings, grid: PoseGrid,
+           predicted: np.ndarray | None, pose_free: bool, nominal_radii: np.ndarray):
+    """Stages 1-3 of :func:`detect_view`: candidates and alignment, from the prediction when it
+    matches, else pose-free (``pose_free``). Returns (alignment or None, candidates, start, why it
+    failed, blobs found when it failed)."""
+    shape = view.detector.shape
+    axis_dir = model.phantom.pose.apply_dir(np.array([0.0, 1.0, 0.0]))
+
+    def axis_angle_of(P):
+        c = model.phantom.pose.apply(model.centre[None])[0]
+        ax = _apply(P, np.array([c - 50 * axis_dir, c + 50 * axis_dir]))
+        return math.atan2(ax[1, 0] - ax[0, 0], ax[1, 1] - ax[0, 1])
+
+    # an achiral phantom (cho24 is: a mirror plane through its axis and the marker) fits a mirrored
+    # camera exactly with mirrored labels; only the nominal camera's handedness is physical
+    hand0 = _handedness(view.matrices()[0], model.world)
+
+    def proper(a):
+        return _handedness(a.P, model.world) == hand0
+
+    al, cands, start = None, None, ""
+    if predicted is not None and np.all(np.isfinite(predicted)):
+        radii = _radii_from_P(predicted, model.world, model.diameters)
+        cands = find_candidates(L, model, radii, s, axis_angle_of(predicted))
+        al = refine_alignment(model, cands.uv, P=predicted, gate0=2 * s.gate, settings=s,
+                              shift_search=float(np.clip(0.15 * grid.radius, 10.0, 60.0)), radii=radii)
+        on_p, merged_p, _ = predict_status(_apply(predicted, model.world[model.align]), radii[model.align], shape, s)
+        n_exp = int(np.sum(on_p & ~merged_p))
+        if al is not None and (al.n < max(7, 0.6 * n_exp) or not proper(al)):
+            al = None
+        start = "predicted"
+    if al is None:
+        if not pose_free:
+            return None, None, "predicted", "the prediction from the neighbouring views does not match", 0
+        first = find_candidates(L, model, nominal_radii, s, None)
+        if len(first.uv) < 4:
+            return None, None, "pose-free", "no BBs found", len(first.uv)
+        best = None
+        for score, q in pose_free_start(first, grid, shape, s):
+            a = refine_alignment(model, first.uv, pred_uv=q, gate0=float(np.clip(0.05 * grid.radius, 3.0, 15.0)),
+                                 settings=s)
+            if a is not None and proper(a) and (best is None or (a.n, -a.rms) > (best.n, -best.rms)):
+                best = a
+            if best is not None and best.n >= 0.9 * min(len(model.align), len(first.uv)) and best.rms < 0.5:
+                break
+        if best is None:
+            return None, None, "pose-free", "too few shadows match the phantom model in any pose", len(first.uv)
+        al, start = best, "pose-free"
+        radii = _radii_from_P(al.P, model.world, model.diameters)
+        cands = find_candidates(L, model, radii, s, axis_angle_of(al.P))
+        al2 = refine_alignment(model, cands.uv, P=al.P, gate0=s.gate, settings=s, radii=radii)
+        if al2 is not None and proper(al2):
+            al = al2
+    return al, cands, start, "", 0
 
 
 def _not_a_camera(P: np.ndarray, view: Orbit, X: np.ndarray, uv: np.ndarray, sig: np.ndarray,
