@@ -57,6 +57,7 @@ MODULES = [
     "calib/dlt.py",
     "calib/orbit.py",
     "calib/cho.py",
+    "calib/bundle.py",
 ]
 
 

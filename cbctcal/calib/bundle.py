@@ -93,6 +93,29 @@ class Gauge:
 
     @classmethod
     def default(cls, ref: np.ndarray, labels: np.ndarray, known_distance=None) -> "Gauge":
+        """The gauge of a phantom: its nominal BBs, and the scale from ``known_distance`` or else
+        the separation of the ring centroids.
+
+        Parameters
+        ----------
+        ref : (M, 3) ndarray
+            The nominal BB positions, mm.
+        labels : (M, 2) ndarray
+            (ring, index) per BB.
+        known_distance : tuple (int, int, float), optional
+            ``(i, j, d)``: BBs ``i`` and ``j`` are ``d`` mm apart (``--known-distance I J MM``).
+
+        Returns
+        -------
+        Gauge
+            The gauge.
+
+        Raises
+        ------
+        CalibrationError
+            A known distance whose BBs are not two different BBs of the phantom or whose distance
+            is not positive; without one, a phantom without two rings of 2 BBs or more.
+        """
         ref = np.asarray(ref, float)
         m = len(ref)
         if known_distance is not None:
@@ -110,13 +133,31 @@ class Gauge:
         return cls(ref, sep, None, (r0, r1))
 
     def describe(self) -> str:
+        """What fixes the gauge, in one line.
+
+        Returns
+        -------
+        str
+            The centroid and orientation, and the scale (ring separation or the BB pair), mm.
+        """
         if self.pair is None:
             return f"centroid and orientation of the nominal BBs; scale: ring separation {self.distance:.4f} mm"
         return (f"centroid and orientation of the nominal BBs; scale: |BB {self.pair[0]} - BB {self.pair[1]}| = "
                 f"{self.distance:.4f} mm")
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
-        """The 7 constraint values (mm, mm^2 / mm-scaled) at BB positions ``x`` (M, 3)."""
+        """The 7 constraint values (mm, mm^2 / mm-scaled) at BB positions ``x`` (M, 3).
+
+        Parameters
+        ----------
+        x : (M, 3) ndarray
+            BB positions, mm.
+
+        Returns
+        -------
+        (7,) ndarray
+            Centroid (3), orientation (3) and distance (1) rows; 0 where the gauge holds.
+        """
         m = len(self.ref)
         c0 = self.ref.mean(0)
         cen = x.mean(0) - c0
@@ -124,7 +165,18 @@ class Gauge:
         return np.concatenate([cen, rot, [self._distance(x) - self.distance]])
 
     def jacobian(self, x: np.ndarray) -> np.ndarray:
-        """(7, 3M) derivatives of :meth:`residuals`."""
+        """(7, 3M) derivatives of :meth:`residuals`.
+
+        Parameters
+        ----------
+        x : (M, 3) ndarray
+            BB positions, mm.
+
+        Returns
+        -------
+        (7, 3M) ndarray
+            d rows / d X, the BB coordinates in order (x, y, z per BB).
+        """
         m = len(self.ref)
         g = np.zeros((7, m, 3))
         for a in range(3):
@@ -316,6 +368,13 @@ class JointCovariance:
     views_known: np.ndarray
 
     def point_blocks(self) -> np.ndarray:
+        """Each BB's own 3x3 block of :attr:`points`.
+
+        Returns
+        -------
+        (M, 3, 3) ndarray
+            The BBs' position covariances, mm^2.
+        """
         m = self.points.shape[0] // 3
         return np.stack([self.points[3 * b:3 * b + 3, 3 * b:3 * b + 3] for b in range(m)])
 
@@ -360,6 +419,27 @@ def joint_bound(obs: Observations, params: np.ndarray, points: np.ndarray, views
     the two per-view bounds is the least price any unbiased estimator pays for not knowing the
     phantom. ``tolerance_mm``: with the fabrication-tolerance prior (:class:`ShapePrior` about
     ``gauge.ref``): the Bayesian bound of the regularised fit.
+
+    Parameters
+    ----------
+    obs : Observations
+        Which BBs are observed in which view (``mask``) and their sigmas, px.
+    params : (N, 9) ndarray
+        RTK parameters per view at which the information is taken, mm and rad.
+    points : (M, 3) ndarray
+        BB positions at which it is taken, mm.
+    views : (N,) array_like of bool
+        The views in the problem.
+    gauge : Gauge
+        The gauge (:meth:`Gauge.default`).
+    tolerance_mm : float, optional
+        The fabrication tolerance, mm, one sigma per coordinate (None: no prior).
+
+    Returns
+    -------
+    JointCovariance
+        ``points`` (3M, 3M) mm^2; ``views`` (joint) and ``views_known`` (BBs known), each
+        (nv, 9, 9) in mm and rad, for the views in ``views``.
     """
     views = np.flatnonzero(np.asarray(views, bool))
     use = obs.mask.copy()
@@ -596,7 +676,19 @@ class ShapePrior:
         return k * a @ q.T + t, k, q
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
-        """(3M,) row values: held BBs' coordinates, then the free BBs' shape rows (in BB order)."""
+        """(3M,) row values: held BBs' coordinates, then the free BBs' shape rows (in BB order).
+
+        Parameters
+        ----------
+        x : (M, 3) ndarray
+            BB positions, mm.
+
+        Returns
+        -------
+        (3M,) ndarray
+            The rows, each a displacement over its sigma (``_HELD_MM`` or the tolerance);
+            dimensionless.
+        """
         out = np.zeros(3 * self.m)
         d = (x - self.ref).ravel()
         out[self.held3] = d[self.held3] / _HELD_MM
@@ -605,7 +697,18 @@ class ShapePrior:
         return out
 
     def jacobian(self, x: np.ndarray) -> np.ndarray:
-        """(3M, 3M) d rows / d X (mm^-1)."""
+        """(3M, 3M) d rows / d X (mm^-1).
+
+        Parameters
+        ----------
+        x : (M, 3) ndarray
+            BB positions, mm.
+
+        Returns
+        -------
+        (3M, 3M) ndarray
+            The Jacobian of :meth:`residuals`, mm^-1.
+        """
         j = np.zeros((3 * self.m, 3 * self.m))
         h = np.flatnonzero(self.held3)
         j[h, h] = 1.0 / _HELD_MM
@@ -626,7 +729,18 @@ class ShapePrior:
         return j
 
     def information(self, x: np.ndarray) -> np.ndarray:
-        """(3M, 3M) ``J^T J``, mm^-2."""
+        """(3M, 3M) ``J^T J``, mm^-2.
+
+        Parameters
+        ----------
+        x : (M, 3) ndarray
+            BB positions, mm.
+
+        Returns
+        -------
+        (3M, 3M) ndarray
+            The prior's information, mm^-2.
+        """
         j = self.jacobian(x)
         return j.T @ j
 
@@ -660,6 +774,31 @@ def drawing_test(shift: np.ndarray, cov_data: np.ndarray, prior_info: np.ndarray
     (the centres' sigmas too small by that much), ``floor_mm`` the systematic floor
     (:data:`SYSTEMATIC_FLOOR_MM`). Returns the statistic (and ``chi2_no_floor``, the same with
     neither), its degrees of freedom, the p-value and the largest standardised modes.
+
+    Parameters
+    ----------
+    shift : (M, 3) ndarray
+        Fitted BBs minus the drawing, mm (gauge frame).
+    cov_data : (3M, 3M) ndarray
+        Their covariance from the data alone, mm^2.
+    prior_info : (3M, 3M) ndarray
+        The information of the prior they were estimated with, mm^-2 (zero: none).
+    fixed : (M,) array_like of bool
+        BBs held at the drawing (left out of the test).
+    scale2 : float
+        The residual variance factor (the joint fit's reduced chi-square when above 1; default 1).
+    floor_mm : float
+        The systematic floor per mode, mm (:data:`SYSTEMATIC_FLOOR_MM`).
+    rel_cut : float
+        Modes of variance below ``rel_cut`` times the largest are gauge modes, left out (default
+        1e-7).
+
+    Returns
+    -------
+    dict
+        ``chi2``, ``dof``, ``p_value``, ``residual_scale2``, ``systematic_floor_mm``,
+        ``chi2_no_floor``, ``data_shift_rms_mm`` (mm) and ``largest_modes`` (up to 3, each ``z``,
+        ``shift_mm``, ``std_mm``).
     """
     from scipy.stats import chi2 as chi2_dist
 
@@ -794,6 +933,26 @@ def outlier_report(excluded: np.ndarray, views: np.ndarray, labels: np.ndarray, 
     A BB with more than ``bb_fraction`` of its observations excluded is reported as not fitting
     (it moved during the scan, or is mislabelled often); a view with ``min_view`` or more excluded
     BBs is reported (a wrong label swaps two BBs; a shaken view moves all).
+
+    Parameters
+    ----------
+    excluded : (V, M) ndarray of bool
+        The excluded observations, one row per view (the row is the view reported).
+    views : ndarray
+        The views of the fit (their number is the denominator of a BB's fraction).
+    labels : (M, 2) ndarray
+        (ring, index) per BB.
+    bb_fraction : float
+        Above this fraction of its observations excluded a BB does not fit (default 0.05).
+    min_view : int
+        A view with this many excluded BBs or more is reported (default 2).
+
+    Returns
+    -------
+    dict
+        ``excluded_observations`` (count), ``bbs`` (per BB with exclusions: ``bb``, ``label``,
+        ``excluded_views``, ``fraction``, ``view_runs``, ``does_not_fit``), ``views`` (``view``,
+        ``excluded_bbs``), ``bbs_not_fitting`` and ``views_not_fitting``.
     """
     n_obs = max(len(views), 1)
     bbs = []
