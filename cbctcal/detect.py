@@ -1657,41 +1657,8 @@ def _labels_over_scan(results: list, model: PhantomModel, nominal: Orbit, g: np.
         relabel_all(flip[0])
         fit = _fit_axis(centres_of(ref), g[ref])
         notes_extra["relabelled"] = "half-turn symmetry (the phantom's axis points against the rotation axis)"
-    def side_refs(i, pool):
-        """The nearest view of ``pool`` before and after view ``i`` in gantry angle (either may be missing)."""
-        d = {j: float(wrap_angle(g[j] - g[i])) for j in pool if j != i}
-        before = [j for j in d if d[j] < 0]
-        after = [j for j in d if d[j] > 0]
-        return ([max(before, key=lambda j: d[j])] if before else []) + ([min(after, key=lambda j: d[j])] if after else [])
-
-    def sym_distances(i, j, ax):
-        """Median image distance of view ``i``'s found BBs from view ``j``'s prediction of them under
-        every symmetric relabelling (identity first)."""
-        r = results[i]
-        f = np.flatnonzero(r.status == BB_FOUND)
-        Pp = results[j].P @ _motion(ax, g[i] - g[j])
-        return [float(np.median(np.linalg.norm(_apply(Pp, model.world[sy.perm[f]]) - r.uv[f], axis=1)))
-                for sy in model.sym_align]
-
     if fit is not None and len(model.sym_align) > 1:
-        # views labelled by a fallback follow the reference views on either side, moved about the axis
-        ax = (fit[0], fit[1])
-        for i in good:
-            if (i in ref and ref is not good) or np.sum(results[i].status == BB_FOUND) < 3:
-                continue
-            ds = [sym_distances(i, j, ax) for j in side_refs(i, ref)]
-            if not ds:
-                continue
-            d = np.min(np.array(ds), 0)  # the nearer-fitting side decides each hypothesis
-            k = int(np.argmin(d))
-            if k and d[k] < 0.5 * d[0]:
-                sy = model.sym_align[k]
-                r = results[i]
-                _permute(r, sy.perm)
-                r.P = r.P @ np.linalg.inv(model.world_transform(sy))
-                if r.labelling == "marker":
-                    r.labelling = "tracked"
-                notes_extra["relabelled_by_neighbours"] = notes_extra.get("relabelled_by_neighbours", 0) + 1
+        _relabel_by_neighbours(results, model, g, good, ref, (fit[0], fit[1]), notes_extra)
     if not model.has_marker and fit is not None:
         # turns about the axis cannot be seen: take the one nearest the phantom file's pose
         rots = [sy for sy in model.sym_full if not sy.flips_axis]
@@ -1714,27 +1681,72 @@ def _labels_over_scan(results: list, model: PhantomModel, nominal: Orbit, g: np.
     # consistency with the neighbours: a view whose BBs fit a symmetric relabelling of the reference
     # views' predictions on both sides much better than its own labels is flagged
     if fit is not None and len(good) >= 3 and len(model.sym_align) > 1:
-        ax = (fit[0], fit[1])
-        pool = ref if len(ref) >= 3 else good
-        for i in good:
-            if np.sum(results[i].status == BB_FOUND) < 3:
-                continue
-            nb = side_refs(i, pool)
-            if not nb:
-                continue
-            votes = []
-            for j in nb:
-                d = sym_distances(i, j, ax)
-                kk = int(np.argmin(d))
-                votes.append(kk != 0 and d[kk] < 0.5 * d[0])
-            if all(votes):
-                disagree.append(i)
+        disagree = _disagreeing(results, model, g, good, ref if len(ref) >= 3 else good, (fit[0], fit[1]))
         for i in disagree:
             results[i].reason = ("labels disagree with the neighbouring views (a symmetric labelling; marker "
                                  "misread or the nominal angles are wrong)")
     pose = _pose_report(model, centres, g[good]) if fit is not None else None
     return fit, disagree, pose
 
+
+def _side_refs(g: np.ndarray, i: int, pool) -> list[int]:
+    """The nearest view of ``pool`` before and after view ``i`` in gantry angle ``g`` (either may be missing)."""
+    d = {j: float(wrap_angle(g[j] - g[i])) for j in pool if j != i}
+    before = [j for j in d if d[j] < 0]
+    after = [j for j in d if d[j] > 0]
+    return ([max(before, key=lambda j: d[j])] if before else []) + ([min(after, key=lambda j: d[j])] if after else [])
+
+
+def _sym_distances(results: list, model: PhantomModel, g: np.ndarray, i: int, j: int, ax) -> list[float]:
+    """Median image distance of view ``i``'s found BBs from view ``j``'s prediction of them (moved about
+    the axis ``ax``) under every symmetric relabelling (identity first)."""
+    r = results[i]
+    f = np.flatnonzero(r.status == BB_FOUND)
+    Pp = results[j].P @ _motion(ax, g[i] - g[j])
+    return [float(np.median(np.linalg.norm(_apply(Pp, model.world[sy.perm[f]]) - r.uv[f], axis=1)))
+            for sy in model.sym_align]
+
+
+def _relabel_by_neighbours(results: list, model: PhantomModel, g: np.ndarray, good: list, ref: list, ax,
+                           notes_extra: dict) -> None:
+    """Views labelled by a fallback follow the reference views ``ref`` on either side, moved about the
+    axis ``ax``: the symmetric relabelling the nearer-fitting side prefers by half is taken (in place)."""
+    for i in good:
+        if (i in ref and ref is not good) or np.sum(results[i].status == BB_FOUND) < 3:
+            continue
+        ds = [_sym_distances(results, model, g, i, j, ax) for j in _side_refs(g, i, ref)]
+        if not ds:
+            continue
+        d = np.min(np.array(ds), 0)  # the nearer-fitting side decides each hypothesis
+        k = int(np.argmin(d))
+        if k and d[k] < 0.5 * d[0]:
+            sy = model.sym_align[k]
+            r = results[i]
+            _permute(r, sy.perm)
+            r.P = r.P @ np.linalg.inv(model.world_transform(sy))
+            if r.labelling == "marker":
+                r.labelling = "tracked"
+            notes_extra["relabelled_by_neighbours"] = notes_extra.get("relabelled_by_neighbours", 0) + 1
+
+
+def _disagreeing(results: list, model: PhantomModel, g: np.ndarray, good: list, pool: list, ax) -> list[int]:
+    """The views of ``good`` whose BBs fit a symmetric relabelling of the predictions of ``pool``'s
+    views on both sides (moved about the axis ``ax``) much better than their own labels."""
+    out = []
+    for i in good:
+        if np.sum(results[i].status == BB_FOUND) < 3:
+            continue
+        nb = _side_refs(g, i, pool)
+        if not nb:
+            continue
+        votes = []
+        for j in nb:
+            d = _sym_distances(results, model, g, i, j, ax)
+            kk = int(np.argmin(d))
+            votes.append(kk != 0 and d[kk] < 0.5 * d[0])
+        if all(votes):
+            out.append(i)
+    return out
 
 def _withdraw_unverified(results: list) -> None:
     """A view too poor to calibrate cannot check its own labels (few BBs, a loose fit, perhaps a
