@@ -62,6 +62,18 @@ class GeometryError(CbctcalError, ValueError):
 # --------------------------------------------------------------------------------------------
 
 def rot_x(a) -> np.ndarray:
+    """Rotation about ``x`` by ``a`` (right-handed).
+
+    Parameters
+    ----------
+    a : float or array_like
+        Angle(s), rad; shape (N,) gives N matrices.
+
+    Returns
+    -------
+    ndarray
+        (3, 3), or (N, 3, 3) for N angles.
+    """
     a = np.asarray(a, dtype=float)
     c, s = np.cos(a), np.sin(a)
     o, z = np.ones_like(a), np.zeros_like(a)
@@ -69,6 +81,18 @@ def rot_x(a) -> np.ndarray:
 
 
 def rot_y(a) -> np.ndarray:
+    """Rotation about ``y`` (the gantry axis) by ``a`` (right-handed).
+
+    Parameters
+    ----------
+    a : float or array_like
+        Angle(s), rad; shape (N,) gives N matrices.
+
+    Returns
+    -------
+    ndarray
+        (3, 3), or (N, 3, 3) for N angles.
+    """
     a = np.asarray(a, dtype=float)
     c, s = np.cos(a), np.sin(a)
     o, z = np.ones_like(a), np.zeros_like(a)
@@ -76,6 +100,18 @@ def rot_y(a) -> np.ndarray:
 
 
 def rot_z(a) -> np.ndarray:
+    """Rotation about ``z`` by ``a`` (right-handed).
+
+    Parameters
+    ----------
+    a : float or array_like
+        Angle(s), rad; shape (N,) gives N matrices.
+
+    Returns
+    -------
+    ndarray
+        (3, 3), or (N, 3, 3) for N angles.
+    """
     a = np.asarray(a, dtype=float)
     c, s = np.cos(a), np.sin(a)
     o, z = np.ones_like(a), np.zeros_like(a)
@@ -83,7 +119,18 @@ def rot_z(a) -> np.ndarray:
 
 
 def wrap_angle(a):
-    """Wrap radians into [-pi, pi)."""
+    """Wrap radians into [-pi, pi).
+
+    Parameters
+    ----------
+    a : float or array_like
+        Angle(s), rad.
+
+    Returns
+    -------
+    ndarray
+        The angles wrapped, rad, of ``a``'s shape.
+    """
     return (np.asarray(a, dtype=float) + np.pi) % (2 * np.pi) - np.pi
 
 
@@ -153,6 +200,13 @@ class Detector:
                          self.origin_v + (self.n_v - 1) / 2.0 * self.pitch_v])
 
     def to_dict(self) -> dict:
+        """The panel as a dict of its fields (the form :class:`Detector` takes as keywords).
+
+        Returns
+        -------
+        dict
+            ``n_u``, ``n_v``, ``pitch_u``, ``pitch_v`` (mm), ``origin_u``, ``origin_v`` (mm).
+        """
         return dict(n_u=self.n_u, n_v=self.n_v, pitch_u=self.pitch_u, pitch_v=self.pitch_v,
                     origin_u=self.origin_u, origin_v=self.origin_v)
 
@@ -171,7 +225,23 @@ def _as_params(params) -> np.ndarray:
 
 
 def rotation_matrices(params) -> np.ndarray:
-    """RTK's rotation ``Rz(-in) Rx(-out) Ry(-gantry)`` per view, (N, 3, 3): world -> rotated frame."""
+    """RTK's rotation ``Rz(-in) Rx(-out) Ry(-gantry)`` per view, (N, 3, 3): world -> rotated frame.
+
+    Parameters
+    ----------
+    params : (N, 9) or (9,) array_like
+        RTK parameters (:data:`PARAM_NAMES`), mm and rad.
+
+    Returns
+    -------
+    (N, 3, 3) ndarray
+        The rotations; rows are the detector's u, v and normal (toward the source) in world.
+
+    Raises
+    ------
+    GeometryError
+        Parameters not of shape (N, 9).
+    """
     p = _as_params(params)
     return rot_z(-p[:, 6]) @ rot_x(-p[:, 5]) @ rot_y(-p[:, 2])
 
@@ -182,6 +252,21 @@ def matrices_mm(params) -> np.ndarray:
     Equal to ``ThreeDCircularProjectionGeometry.GetMatrix(i)``: the third row is the rotated
     frame's ``z - sid`` (negative in front of the source), the first two rows give
     ``-sdd * (x - sx)`` and ``-sdd * (y - sy)`` plus the offset of the source over the panel.
+
+    Parameters
+    ----------
+    params : (N, 9) or (9,) array_like
+        RTK parameters (:data:`PARAM_NAMES`), mm and rad.
+
+    Returns
+    -------
+    (N, 3, 4) ndarray
+        The matrices, world mm (homogeneous) -> detector mm (homogeneous).
+
+    Raises
+    ------
+    GeometryError
+        Parameters not of shape (N, 9).
     """
     p = _as_params(params)
     r = rotation_matrices(p)
@@ -198,7 +283,20 @@ def matrices_mm(params) -> np.ndarray:
 
 
 def matrices_pixel(params, detector: Detector) -> np.ndarray:
-    """3x4 projection matrices from world mm (homogeneous) to pixel indices (u = column, v = row)."""
+    """3x4 projection matrices from world mm (homogeneous) to pixel indices (u = column, v = row).
+
+    Parameters
+    ----------
+    params : (N, 9) or (9,) array_like
+        RTK parameters (:data:`PARAM_NAMES`), mm and rad.
+    detector : Detector
+        The panel (pitch and origin).
+
+    Returns
+    -------
+    (N, 3, 4) ndarray
+        The matrices.
+    """
     return detector.mm_to_index @ matrices_mm(params)
 
 
@@ -206,6 +304,16 @@ def euler_from_rotation(r) -> np.ndarray:
     """Invert ``R = Rz(-in) Rx(-out) Ry(-gantry)``: returns (N, 3) ``gantry, out_of_plane, in_plane``.
 
     Angles are wrapped to [-pi, pi); ``out_of_plane`` lies in [-pi/2, pi/2].
+
+    Parameters
+    ----------
+    r : (N, 3, 3) or (3, 3) array_like
+        Rotations, world -> rotated frame.
+
+    Returns
+    -------
+    (N, 3) ndarray
+        ``gantry``, ``out_of_plane``, ``in_plane``, rad.
     """
     r = np.asarray(r, dtype=float).reshape(-1, 3, 3)
     b = np.arcsin(np.clip(r[:, 2, 1], -1.0, 1.0))  # -out
@@ -220,6 +328,23 @@ def params_from_matrices_mm(m, *, tol: float = 1e-6) -> np.ndarray:
     The matrix may carry any non-zero scale. It must be a pinhole camera with square, unskewed
     pixels in mm (equal focal lengths and no skew to within ``tol`` relative), as every
     parameter set of the 9-parameter model gives; otherwise :class:`GeometryError` is raised.
+
+    Parameters
+    ----------
+    m : (N, 3, 4) or (3, 4) array_like
+        Matrices, world mm -> detector mm (homogeneous), any non-zero scale.
+    tol : float
+        Relative tolerance of unequal focal lengths and skew (default 1e-6).
+
+    Returns
+    -------
+    (N, 9) ndarray
+        RTK parameters (:data:`PARAM_NAMES`), mm and rad.
+
+    Raises
+    ------
+    GeometryError
+        A degenerate matrix, unequal focal lengths or skew beyond ``tol``, or a mirrored detector.
     """
     m = np.asarray(m, dtype=float).reshape(-1, 3, 4)
     out = np.empty((m.shape[0], 9))
@@ -257,7 +382,27 @@ def params_from_matrices_mm(m, *, tol: float = 1e-6) -> np.ndarray:
 
 
 def params_from_matrices_pixel(m, detector: Detector, **kw) -> np.ndarray:
-    """Decompose pixel-index 3x4 matrices into the 9 parameters under the detector's known pitch."""
+    """Decompose pixel-index 3x4 matrices into the 9 parameters under the detector's known pitch.
+
+    Parameters
+    ----------
+    m : (N, 3, 4) or (3, 4) array_like
+        Matrices, world mm -> pixel indices (homogeneous), any non-zero scale.
+    detector : Detector
+        The panel (pitch and origin).
+    **kw
+        ``tol``, as :func:`params_from_matrices_mm`.
+
+    Returns
+    -------
+    (N, 9) ndarray
+        RTK parameters (:data:`PARAM_NAMES`), mm and rad.
+
+    Raises
+    ------
+    GeometryError
+        As :func:`params_from_matrices_mm`.
+    """
     return params_from_matrices_mm(detector.index_to_mm @ np.asarray(m, dtype=float).reshape(-1, 3, 4), **kw)
 
 
@@ -269,6 +414,19 @@ def params_from_source_detector(source, det_origin, u_axis, v_axis, *, tol: floa
     source : (N, 3) source positions, mm.
     det_origin : (N, 3) world position of detector coordinate (0, 0) mm.
     u_axis, v_axis : (N, 3) unit vectors of the detector's u (column) and v (row) directions.
+    tol : float
+        Tolerance of the axes' unit length and orthogonality (default 1e-6).
+
+    Returns
+    -------
+    (N, 9) ndarray
+        RTK parameters (:data:`PARAM_NAMES`), mm and rad.
+
+    Raises
+    ------
+    GeometryError
+        Axes not orthonormal within ``tol``, or the source not on the +normal side of the
+        isocentre and of the detector.
     """
     s = np.asarray(source, float).reshape(-1, 3)
     d = np.asarray(det_origin, float).reshape(-1, 3)
@@ -313,16 +471,76 @@ class Orbit:
     # -- construction -------------------------------------------------------------------------
     @classmethod
     def from_matrices(cls, matrices, detector: Detector) -> "Orbit":
-        """From pixel-index 3x4 matrices (any scale), decomposed under the detector's pitch."""
+        """From pixel-index 3x4 matrices (any scale), decomposed under the detector's pitch.
+
+        Parameters
+        ----------
+        matrices : (N, 3, 4) array_like
+            World mm -> pixel indices (homogeneous).
+        detector : Detector
+            The panel.
+
+        Returns
+        -------
+        Orbit
+            The orbit.
+
+        Raises
+        ------
+        GeometryError
+            As :func:`params_from_matrices_mm`.
+        """
         return cls(params_from_matrices_pixel(matrices, detector), detector)
 
     @classmethod
     def from_source_detector(cls, source, det_origin, u_axis, v_axis, detector: Detector) -> "Orbit":
+        """From world vectors per view, as RTK's ``AddProjection`` (:func:`params_from_source_detector`).
+
+        Parameters
+        ----------
+        source : (N, 3) array_like
+            Source positions, mm.
+        det_origin : (N, 3) array_like
+            World position of detector coordinate (0, 0), mm.
+        u_axis, v_axis : (N, 3) array_like
+            Unit vectors of the detector's u (column) and v (row) directions.
+        detector : Detector
+            The panel.
+
+        Returns
+        -------
+        Orbit
+            The orbit.
+
+        Raises
+        ------
+        GeometryError
+            As :func:`params_from_source_detector`.
+        """
         return cls(params_from_source_detector(source, det_origin, u_axis, v_axis), detector)
 
     @classmethod
     def from_rtk_degrees(cls, table: dict, detector: Detector) -> "Orbit":
-        """From a dict of RTK parameter arrays with angles in degrees (keys: :data:`PARAM_NAMES`)."""
+        """From a dict of RTK parameter arrays with angles in degrees (keys: :data:`PARAM_NAMES`).
+
+        Parameters
+        ----------
+        table : dict
+            ``{name: (N,) array or scalar}``, mm and deg; a parameter not given is 0.
+        detector : Detector
+            The panel.
+
+        Returns
+        -------
+        Orbit
+            The orbit (angles in rad).
+
+        Raises
+        ------
+        GeometryError
+            An unknown parameter name, or parameters the orbit refuses (non-finite, SID or SDD not
+            positive).
+        """
         n = max(np.size(v) for v in table.values())
         p = np.zeros((n, 9))
         for k, v in table.items():
@@ -344,26 +562,75 @@ class Orbit:
             yield self[i]
 
     def param(self, name: str) -> np.ndarray:
+        """One parameter's column.
+
+        Parameters
+        ----------
+        name : str
+            One of :data:`PARAM_NAMES`.
+
+        Returns
+        -------
+        (N,) ndarray
+            Its values per view (a view of ``params``), mm or rad.
+        """
         return self.params[:, _IDX[name]]
 
     def rtk_degrees(self) -> dict[str, np.ndarray]:
-        """The 9 parameters as a dict with angles in degrees, RTK's file convention (mod 360 not applied)."""
+        """The 9 parameters as a dict with angles in degrees, RTK's file convention (mod 360 not applied).
+
+        Returns
+        -------
+        dict
+            ``{name: (N,) ndarray}`` for :data:`PARAM_NAMES`, mm and deg.
+        """
         return {n: (np.degrees(self.params[:, i]) if n in ANGLE_PARAMS else self.params[:, i].copy())
                 for i, n in enumerate(PARAM_NAMES)}
 
     # -- matrices -----------------------------------------------------------------------------
     def rotations(self) -> np.ndarray:
+        """Each view's rotation, world -> rotated frame (:func:`rotation_matrices`).
+
+        Returns
+        -------
+        (N, 3, 3) ndarray
+            Rows: the detector's u, v and normal (toward the source) in world.
+        """
         return rotation_matrices(self.params)
 
     def matrices_mm(self) -> np.ndarray:
+        """RTK's projection matrices, world mm -> detector mm (:func:`matrices_mm`).
+
+        Returns
+        -------
+        (N, 3, 4) ndarray
+            The matrices.
+        """
         return matrices_mm(self.params)
 
     def matrices(self) -> np.ndarray:
-        """(N, 3, 4) world mm -> pixel indices."""
+        """(N, 3, 4) world mm -> pixel indices.
+
+        Returns
+        -------
+        (N, 3, 4) ndarray
+            The matrices (:func:`matrices_pixel`).
+        """
         return matrices_pixel(self.params, self.detector)
 
     def project(self, points) -> np.ndarray:
-        """Project world points (M, 3) in every view: (N, M, 2) pixel indices (u, v)."""
+        """Project world points (M, 3) in every view: (N, M, 2) pixel indices (u, v).
+
+        Parameters
+        ----------
+        points : (M, 3) array_like
+            World points, mm.
+
+        Returns
+        -------
+        (N, M, 2) ndarray
+            Pixel indices (u = column, v = row).
+        """
         pts = np.asarray(points, float).reshape(-1, 3)
         h = np.concatenate([pts, np.ones((pts.shape[0], 1))], 1)
         q = np.einsum("nij,mj->nmi", self.matrices(), h)
@@ -371,24 +638,53 @@ class Orbit:
 
     # -- physical form ------------------------------------------------------------------------
     def source_positions(self) -> np.ndarray:
-        """(N, 3) world source positions, mm."""
+        """(N, 3) world source positions, mm.
+
+        Returns
+        -------
+        (N, 3) ndarray
+            The positions, mm.
+        """
         p = self.params
         s_r = np.stack([p[:, 7], p[:, 8], p[:, 0]], -1)
         return np.einsum("nji,nj->ni", self.rotations(), s_r)
 
     def detector_axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """World unit vectors (u, v, normal toward the source), each (N, 3)."""
+        """World unit vectors (u, v, normal toward the source), each (N, 3).
+
+        Returns
+        -------
+        u, v, normal : (N, 3) ndarray
+            The detector's axes in world.
+        """
         r = self.rotations()
         return r[:, 0, :], r[:, 1, :], r[:, 2, :]
 
     def detector_origins(self) -> np.ndarray:
-        """(N, 3) world position of detector coordinate (0, 0) mm."""
+        """(N, 3) world position of detector coordinate (0, 0) mm.
+
+        Returns
+        -------
+        (N, 3) ndarray
+            The positions, mm.
+        """
         p = self.params
         d_r = np.stack([p[:, 3], p[:, 4], p[:, 0] - p[:, 1]], -1)
         return np.einsum("nji,nj->ni", self.rotations(), d_r)
 
     def pixel_to_world(self, u, v) -> np.ndarray:
-        """World position of pixel indices (u, v) on each view's panel: (N, ..., 3)."""
+        """World position of pixel indices (u, v) on each view's panel: (N, ..., 3).
+
+        Parameters
+        ----------
+        u, v : float or array_like
+            Pixel indices (column, row), of one shape.
+
+        Returns
+        -------
+        (N, ..., 3) ndarray
+            World positions, mm, per view and per pixel.
+        """
         u = np.asarray(u, float)
         v = np.asarray(v, float)
         du, dv, _ = self.detector_axes()
@@ -400,19 +696,37 @@ class Orbit:
         return o[ex] + um[None, ..., None] * du[ex] + vm[None, ..., None] * dv[ex]
 
     def detector_centers(self) -> np.ndarray:
-        """(N, 3) world position of the panel's physical centre."""
+        """(N, 3) world position of the panel's physical centre.
+
+        Returns
+        -------
+        (N, 3) ndarray
+            The positions, mm.
+        """
         c = self.detector.center_mm
         du, dv, _ = self.detector_axes()
         return self.detector_origins() + c[0] * du + c[1] * dv
 
     def piercing_points(self) -> np.ndarray:
-        """(N, 2) pixel indices (u0, v0) of the foot of the perpendicular from the source on the panel."""
+        """(N, 2) pixel indices (u0, v0) of the foot of the perpendicular from the source on the panel.
+
+        Returns
+        -------
+        (N, 2) ndarray
+            Pixel indices.
+        """
         p = self.params
         mm = np.stack([p[:, 7] - p[:, 3], p[:, 8] - p[:, 4], np.ones(len(self))], -1)
         return (mm @ self.detector.mm_to_index.T)[:, :2]
 
     def source_gantry_angles(self) -> np.ndarray:
-        """(N,) azimuth of the source about the rotation axis (y), radians: ``atan2(x_s, z_s)``."""
+        """(N,) azimuth of the source about the rotation axis (y), radians: ``atan2(x_s, z_s)``.
+
+        Returns
+        -------
+        (N,) ndarray
+            The azimuths, rad.
+        """
         s = self.source_positions()
         return np.arctan2(s[:, 0], s[:, 2])
 
@@ -424,13 +738,26 @@ class Orbit:
         in-plane rotation about the detector normal, ``theta`` the tilt about the u (lateral)
         axis and ``phi`` the tilt about the v (axial) axis. In RTK terms ``eta = in_plane``,
         ``theta = out_of_plane`` and ``phi = gantry - source azimuth``.
+
+        Returns
+        -------
+        (N, 3) ndarray
+            ``eta``, ``theta``, ``phi``, rad.
         """
         p = self.params
         phi = wrap_angle(p[:, 2] - self.source_gantry_angles())
         return np.stack([p[:, 6], p[:, 5], phi], -1)
 
     def physical(self) -> dict[str, np.ndarray]:
-        """Physical quantities per view, mm and radians (see :meth:`detector_rotations`)."""
+        """Physical quantities per view, mm and radians (see :meth:`detector_rotations`).
+
+        Returns
+        -------
+        dict
+            ``source_position``, ``detector_center`` ((N, 3) mm), ``eta``, ``theta``, ``phi`` (rad),
+            ``piercing_u``, ``piercing_v`` (px), ``sid``, ``sdd``, ``source_isocentre_distance``
+            (mm) and ``gantry_angle`` (rad, the source's azimuth), each per view.
+        """
         src = self.source_positions()
         det = self.detector_centers()
         pp = self.piercing_points()
@@ -469,6 +796,33 @@ def circular_orbit(
 
     ``lateral_offset`` (mm) shifts the panel along u for a half-fan scan (RTK's ProjectionOffsetX).
     ``direction`` is +1 (gantry angle increasing) or -1.
+
+    Parameters
+    ----------
+    n_views : int
+        Number of views (>= 1).
+    detector : Detector
+        The panel.
+    sid, sdd : float
+        Source to isocentre and source to detector, mm (default 1000, 1536; 0 < SID < SDD).
+    arc_deg : float
+        The arc, deg (default 360: the last view one step short of the first).
+    start_deg : float
+        Gantry angle of the first view, deg (default 0).
+    lateral_offset : float
+        RTK's ProjectionOffsetX of every view, mm (default 0).
+    direction : int
+        +1 or -1 (default +1).
+
+    Returns
+    -------
+    Orbit
+        The orbit.
+
+    Raises
+    ------
+    GeometryError
+        No views, a direction other than +1 / -1, or not 0 < SID < SDD.
     """
     if n_views < 1:
         raise GeometryError("an orbit needs at least one view")
@@ -503,6 +857,20 @@ class FlexChannel:
     jitter: float = 0.0
 
     def evaluate(self, gantry: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+        """The channel's values at the given gantry angles.
+
+        Parameters
+        ----------
+        gantry : array_like
+            Gantry angles, rad.
+        rng : numpy.random.Generator or None
+            Draws the jitter (None: no jitter).
+
+        Returns
+        -------
+        ndarray
+            Values of ``gantry``'s shape, in the channel's units (:data:`FLEX_UNITS`: mm or deg).
+        """
         g = np.asarray(gantry, float)
         out = np.full(g.shape, float(self.offset))
         for k, a in enumerate(self.cos, start=1):
@@ -514,6 +882,13 @@ class FlexChannel:
         return out
 
     def to_dict(self) -> dict:
+        """The channel's terms, as a flexmap JSON file holds them (docs/GEOMETRY.md).
+
+        Returns
+        -------
+        dict
+            ``offset``, ``cos``, ``sin`` (lists), ``jitter``; mm or deg.
+        """
         return dict(offset=float(self.offset), cos=[float(x) for x in self.cos],
                     sin=[float(x) for x in self.sin], jitter=float(self.jitter))
 
@@ -537,17 +912,64 @@ class FlexModel:
 
     @classmethod
     def preset(cls, name: str) -> "FlexModel":
+        """One of the presets (:data:`FLEX_PRESETS`, docs/GEOMETRY.md).
+
+        Parameters
+        ----------
+        name : str
+            ``linac`` or ``carm``.
+
+        Returns
+        -------
+        FlexModel
+            The model, named ``name``.
+
+        Raises
+        ------
+        GeometryError
+            An unknown preset.
+        """
         if name not in FLEX_PRESETS:
             raise GeometryError(f"unknown flexmap preset {name!r}; choose from {', '.join(FLEX_PRESETS)}")
         return cls({k: FlexChannel(**v) for k, v in FLEX_PRESETS[name].items()}, name=name)
 
     def scaled(self, factor: float) -> "FlexModel":
+        """A copy with every term (offsets, harmonics, jitter) multiplied by ``factor``.
+
+        Parameters
+        ----------
+        factor : float
+            The scale.
+
+        Returns
+        -------
+        FlexModel
+            The scaled model, named ``<name>x<factor>``.
+        """
         ch = {k: FlexChannel(c.offset * factor, [a * factor for a in c.cos], [b * factor for b in c.sin],
                              c.jitter * factor) for k, c in self.channels.items()}
         return FlexModel(ch, name=f"{self.name}x{factor:g}")
 
     def set(self, channel: str, **kw) -> "FlexModel":
-        """Return a copy with one channel's terms replaced (``offset``, ``cos``, ``sin``, ``jitter``)."""
+        """Return a copy with one channel's terms replaced (``offset``, ``cos``, ``sin``, ``jitter``).
+
+        Parameters
+        ----------
+        channel : str
+            One of :data:`FLEX_CHANNELS`.
+        **kw
+            The terms to replace, mm or deg (the others stay).
+
+        Returns
+        -------
+        FlexModel
+            The copy.
+
+        Raises
+        ------
+        GeometryError
+            An unknown channel.
+        """
         if channel not in FLEX_CHANNELS:
             raise GeometryError(f"unknown flexmap channel {channel!r}")
         ch = dict(self.channels)
@@ -556,20 +978,57 @@ class FlexModel:
         return FlexModel(ch, name=self.name)
 
     def evaluate(self, gantry: np.ndarray, seed: int | None = 0) -> dict[str, np.ndarray]:
-        """Channel values at the given gantry angles (radians): mm and degrees."""
+        """Channel values at the given gantry angles (radians): mm and degrees.
+
+        Parameters
+        ----------
+        gantry : array_like
+            Gantry angles, rad.
+        seed : int or None
+            Seed of the jitter's generator (default 0: the same jitter each call).
+
+        Returns
+        -------
+        dict
+            ``{channel: ndarray}`` for every one of :data:`FLEX_CHANNELS` (0 where the model has
+            none), mm or deg.
+        """
         rng = np.random.default_rng(seed)
         g = np.asarray(gantry, float)
         return {c: (self.channels[c].evaluate(g, rng) if c in self.channels else np.zeros(g.shape))
                 for c in FLEX_CHANNELS}
 
     def to_dict(self) -> dict:
+        """The model as a flexmap JSON file holds it (docs/GEOMETRY.md); :meth:`from_dict` reads it.
+
+        Returns
+        -------
+        dict
+            ``name``, ``units`` (:data:`FLEX_UNITS`) and ``channels`` (:meth:`FlexChannel.to_dict`).
+        """
         return {"name": self.name, "units": FLEX_UNITS, "channels": {k: c.to_dict() for k, c in self.channels.items()}}
 
     @classmethod
     def from_dict(cls, d: dict) -> "FlexModel":
         """From the dict of a flexmap JSON file (or :meth:`to_dict`), checked strictly: unknown keys
         (``"chanels"``, a misspelt channel) and values that are not finite numbers in range are
-        errors, and ``"channels"`` must be present (docs/PHANTOM.md, "Schema (strict)")."""
+        errors, and ``"channels"`` must be present (docs/PHANTOM.md, "Schema (strict)").
+
+        Parameters
+        ----------
+        d : dict
+            The parsed JSON.
+
+        Returns
+        -------
+        FlexModel
+            The model.
+
+        Raises
+        ------
+        GeometryError
+            A key or value the schema refuses, or a channel's units not its own.
+        """
         from .validate import ValidationError, check_schema
 
         try:
@@ -583,7 +1042,24 @@ class FlexModel:
 
     @classmethod
     def from_spec(cls, spec: str) -> "FlexModel":
-        """A preset name, ``none``, or the path of a JSON file of channel terms (docs/GEOMETRY.md)."""
+        """A preset name, ``none``, or the path of a JSON file of channel terms (docs/GEOMETRY.md).
+
+        Parameters
+        ----------
+        spec : str
+            ``none``, a preset name (:data:`FLEX_PRESETS`) or a file's path.
+
+        Returns
+        -------
+        FlexModel
+            The model (``none``: no channels).
+
+        Raises
+        ------
+        GeometryError
+            Neither a preset nor a file, or a file that cannot be read or that :meth:`from_dict`
+            refuses (over 1 MiB, not JSON).
+        """
         from pathlib import Path
 
         if spec == "none":
@@ -647,6 +1123,20 @@ def perturb_orbit(nominal: Orbit, model: FlexModel, seed: int | None = 0) -> Orb
     moves by ``(source_u, source_v, source_w)``; the panel moves by ``(detector_u, detector_v,
     detector_w)`` and turns about its own centre by ``Ry(phi) Rx(theta) Rz(eta)``. The gantry angle
     (the source's azimuth) is the nominal one plus the source's lateral shift.
+
+    Parameters
+    ----------
+    nominal : Orbit
+        The ideal orbit.
+    model : FlexModel
+        The perturbation (mm, deg).
+    seed : int or None
+        Seed of the jitter (default 0).
+
+    Returns
+    -------
+    Orbit
+        The true orbit, on the nominal's detector.
     """
     vals = model.evaluate(nominal.param("gantry"), seed)
     rot = nominal.rotations()  # rows: u, v, w of each view in world
@@ -681,6 +1171,29 @@ def project_with_jacobian(params, detector: Detector, points, *, jacobian: bool 
     ``jacobian``, ``J`` (N, M, 2, 9): d(u, v) / d(params) in px per mm and px per radian, in
     :data:`PARAM_NAMES` order. With ``X_r = R X``, ``D = X_r - (sx, sy, sid)`` and
     ``depth = sid - z_r``, detector mm are ``u = sdd D_x / depth + sx - px`` (v alike).
+
+    Parameters
+    ----------
+    params : (N, 9) or (9,) array_like
+        RTK parameters (:data:`PARAM_NAMES`), mm and rad.
+    detector : Detector
+        The panel.
+    points : (M, 3) array_like
+        World points, mm.
+    jacobian : bool
+        Also return the Jacobian (default True).
+
+    Returns
+    -------
+    uv : (N, M, 2) ndarray
+        Pixel indices.
+    J : (N, M, 2, 9) ndarray
+        Only when ``jacobian``: px per mm and px per rad.
+
+    Raises
+    ------
+    GeometryError
+        A point behind the source, or parameters not of shape (N, 9).
     """
     p = _as_params(params)
     pts = np.asarray(points, float).reshape(-1, 3)
@@ -726,7 +1239,20 @@ def project_with_jacobian(params, detector: Detector, points, *, jacobian: bool 
 
 
 def rq3(a) -> tuple[np.ndarray, np.ndarray]:
-    """RQ decomposition of a 3x3 matrix: ``a = k @ q`` with ``k`` upper triangular, ``q`` orthogonal."""
+    """RQ decomposition of a 3x3 matrix: ``a = k @ q`` with ``k`` upper triangular, ``q`` orthogonal.
+
+    Parameters
+    ----------
+    a : (3, 3) array_like
+        The matrix.
+
+    Returns
+    -------
+    k : (3, 3) ndarray
+        Upper triangular (its diagonal's signs not normalised).
+    q : (3, 3) ndarray
+        Orthogonal.
+    """
     a = np.asarray(a, float)
     flip = np.eye(3)[::-1]
     q_, r_ = np.linalg.qr((flip @ a).T)
@@ -744,6 +1270,22 @@ def params_from_general_matrix_mm(m) -> np.ndarray:
     mean of the two focal lengths and the piercing point from ``K``'s last column; skew is dropped.
     Exact for a matrix of the model. Raises :class:`GeometryError` for a degenerate or mirrored
     camera.
+
+    Parameters
+    ----------
+    m : (N, 3, 4) or (3, 4) array_like
+        Matrices, world mm -> detector mm (homogeneous), any scale and sign.
+
+    Returns
+    -------
+    (N, 9) ndarray
+        RTK parameters (:data:`PARAM_NAMES`), mm and rad.
+
+    Raises
+    ------
+    GeometryError
+        A degenerate matrix, a negative source-detector distance, or a mirrored detector or an
+        isocentre behind the source.
     """
     m = np.asarray(m, dtype=float).reshape(-1, 3, 4)
     out = np.empty((m.shape[0], 9))
@@ -775,7 +1317,22 @@ def params_from_general_matrix_mm(m) -> np.ndarray:
 
 
 def transform_orbit(orbit: Orbit, rotation, translation) -> Orbit:
-    """The same physical orbit expressed in a new frame with ``x_new = rotation @ x_old + translation``."""
+    """The same physical orbit expressed in a new frame with ``x_new = rotation @ x_old + translation``.
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The orbit.
+    rotation : (3, 3) array_like
+        The rotation.
+    translation : (3,) array_like
+        The translation, mm.
+
+    Returns
+    -------
+    Orbit
+        The orbit in the new frame, on the same detector.
+    """
     q = np.asarray(rotation, float).reshape(3, 3)
     t = np.asarray(translation, float).reshape(3)
     src = orbit.source_positions() @ q.T + t
@@ -785,7 +1342,18 @@ def transform_orbit(orbit: Orbit, rotation, translation) -> Orbit:
 
 
 def rotation_from_vector(w) -> np.ndarray:
-    """Rotation matrix of a rotation vector (axis * angle, radians), Rodrigues' formula."""
+    """Rotation matrix of a rotation vector (axis * angle, radians), Rodrigues' formula.
+
+    Parameters
+    ----------
+    w : (3,) array_like
+        The rotation vector, rad.
+
+    Returns
+    -------
+    (3, 3) ndarray
+        The rotation (first order below an angle of 1e-15 rad).
+    """
     w = np.asarray(w, float).reshape(3)
     th = np.linalg.norm(w)
     if th < 1e-15:

@@ -58,6 +58,7 @@ MODULES = [
     "calib/orbit.py",
     "calib/cho.py",
     "calib/bundle.py",
+    "geometry.py",
 ]
 
 
