@@ -188,6 +188,8 @@ class SimulationSettings:
     blur_sigma_px : Gaussian detector blur (standard deviation, pixels), applied to the intensity.
     ss_sphere : rays per pixel side over BB shadows. samples_across_wire : rays across the
     thinnest cylinder's diameter where it is supersampled (sets that cylinder's ss, capped at 16).
+    seed : the noise generator's seed (view k draws from ``(seed, k)``) and the flexmap jitter's.
+    ss_tube : rays per pixel side near the edges of a thick cylinder (diameter 5 mm or more).
     """
 
     i0: float = 1e5
@@ -225,7 +227,23 @@ def check_simulation_fits(orbit: Orbit, settings: SimulationSettings, *, chunk: 
     Memory: a chunk of views as float64 line integrals and float32 output, plus per worker thread
     the float64 expected counts, blurred counts and noise draw of one view, plus the blur kernel.
     Time: the separable Gaussian blur costs ``2 (2 floor(4 sigma + 0.5) + 1)`` multiply-adds per
-    pixel and view (scipy.ndimage truncates at 4 sigma)."""
+    pixel and view (scipy.ndimage truncates at 4 sigma).
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The views to render (their number and the panel).
+    settings : SimulationSettings
+        The rendering (the blur's width).
+    chunk : int
+        Views rendered at a time (default 8).
+
+    Raises
+    ------
+    SimulationError
+        A blur wider than the panel, or a simulation that would not fit in memory or would run
+        too long.
+    """
     from .validate import check_fits
 
     det = orbit.detector
@@ -311,7 +329,22 @@ def _cylinder_table(orbit: Orbit, phantom: Phantom, settings: SimulationSettings
 
 
 def line_integrals(orbit: Orbit, phantom: Phantom, settings: SimulationSettings | None = None) -> np.ndarray:
-    """Noise-free, blur-free line integrals (dimensionless), (N, n_v, n_u) float64."""
+    """Noise-free, blur-free line integrals (dimensionless), (N, n_v, n_u) float64.
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The (true) orbit to render.
+    phantom : Phantom
+        The phantom as placed (its BBs and cylinders, mm; attenuation per mm).
+    settings : SimulationSettings, optional
+        The supersampling (None: the defaults, no noise, line integrals).
+
+    Returns
+    -------
+    (N, n_v, n_u) ndarray
+        float64 line integrals, one image per view.
+    """
     settings = settings or SimulationSettings(noise=False, kind="line_integral")
     det = orbit.detector
     src = orbit.source_positions()
@@ -332,7 +365,33 @@ def line_integrals(orbit: Orbit, phantom: Phantom, settings: SimulationSettings 
 
 def render_chunks(orbit: Orbit, phantom: Phantom, settings: SimulationSettings, *, chunk: int = 8,
                   progress: Callable[[int], None] | None = None) -> Iterator[tuple[int, np.ndarray]]:
-    """Yield ``(first_view, projections)`` chunks, float32 (views, rows, cols), in the settings' kind."""
+    """Yield ``(first_view, projections)`` chunks, float32 (views, rows, cols), in the settings' kind.
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The (true) orbit to render.
+    phantom : Phantom
+        The phantom as placed.
+    settings : SimulationSettings
+        Intensity or line integrals, I0, noise, blur, seed, supersampling.
+    chunk : int
+        Views per chunk (default 8; the output does not depend on it).
+    progress : callable, optional
+        ``progress(k)`` after each chunk of ``k`` views.
+
+    Yields
+    ------
+    first_view : int
+        The chunk's first view.
+    projections : (k, n_v, n_u) ndarray
+        float32, counts or line integrals (``settings.kind``).
+
+    Raises
+    ------
+    SimulationError
+        A negative seed.
+    """
     if settings.seed < 0:
         raise SimulationError("the seed must be >= 0")
     with ThreadPoolExecutor(max(1, numba.get_num_threads())) as pool:
@@ -384,6 +443,43 @@ def simulate_scan(
     The file holds the projections, the nominal orbit (what the machine believes), and under
     ``/truth`` the true orbit, its matrices, the flexmap channel values and every BB's exact
     projected centre. Returns a summary (JSON-serialisable).
+
+    Parameters
+    ----------
+    output : str or pathlib.Path
+        The ``cbctcal-scan`` HDF5 file to write (docs/FORMAT.md).
+    phantom : Phantom
+        The phantom as placed.
+    nominal : Orbit
+        The orbit the machine believes.
+    flex : FlexModel or None
+        The perturbation of ``nominal`` that gives the true orbit (None: none).
+    settings : SimulationSettings
+        How the projections are rendered.
+    force : bool
+        Overwrite an existing ``output`` (default False).
+    command : str, optional
+        The command line, kept as provenance in the file.
+    progress : callable, optional
+        ``progress(k)`` after each chunk of ``k`` views.
+    chunk : int
+        Views rendered at a time (default 8; the output does not depend on it).
+
+    Returns
+    -------
+    dict
+        ``output``, ``views``, ``detector`` (cols, rows, pitch mm), ``phantom``, ``bbs``,
+        ``bbs_in_field_fraction``, ``kind``, ``i0``, ``noise``, ``seed``, ``flexmap``,
+        ``flexmap_peak`` (per channel ``max_abs``, mm or deg), ``value_range`` and ``warnings``
+        (BBs off the panel).
+
+    Raises
+    ------
+    SimulationError
+        As :func:`check_simulation_fits` and :func:`render_chunks`.
+    FormatError
+        ``output`` refused (it exists without ``force``, or cannot be written), as
+        :func:`cbctcal.io.atomic_h5`.
     """
     check_simulation_fits(nominal, settings, chunk=chunk)
     flex = flex or FlexModel(name="none")

@@ -59,6 +59,7 @@ MODULES = [
     "calib/cho.py",
     "calib/bundle.py",
     "geometry.py",
+    "simulate.py",
 ]
 
 
