@@ -5,7 +5,7 @@ import numpy as np
 from cbctcal.detect import to_line_integral
 from cbctcal.geometry import Detector, circular_orbit
 from cbctcal.grid import Volume
-from cbctcal.projections import PHOTON_FLOOR, log_normalise
+from cbctcal.projections import MIN_TRANSMISSION, PHOTON_FLOOR, log_normalise
 from cbctcal.reconstruct import FDK
 
 
@@ -15,6 +15,18 @@ def test_no_photon_is_half_a_photon():
     floor = -np.log(PHOTON_FLOOR / i0)
     np.testing.assert_array_equal(li, [floor, floor, floor, -np.log(1.0 / i0), 0.0])
     assert log_normalise(np.ones(3, np.float32), i0, np.float32).dtype == np.float32
+    strong = 1e7  # a beam of 1e7 counts: the floor is still half a photon
+    assert log_normalise(0.0, strong) == -np.log(PHOTON_FLOOR / strong)
+
+
+def test_normalised_projections_are_not_floored_at_half_the_beam():
+    """Projections normalised to I0 = 1 (a flat-field ratio): a 2 mm steel BB's transmission reads as
+    its attenuation, not as half a photon of a one-photon beam; a dead pixel stays finite."""
+    t_bb = np.exp(-0.47 * 2.0)  # steel, 2 mm chord
+    li = log_normalise([1.0, t_bb, 0.0], 1.0)
+    np.testing.assert_allclose(li[:2], [0.0, 0.94], rtol=1e-12)
+    assert li[2] == -np.log(MIN_TRANSMISSION)
+    np.testing.assert_allclose(log_normalise([t_bb * 1000.0], 1000.0), [0.94], rtol=1e-12)  # weak beam in counts
 
 
 def test_detect_and_reconstruct_use_the_same_floor():
