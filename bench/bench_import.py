@@ -87,10 +87,14 @@ def time_rtk(files) -> float:
     return time.perf_counter() - t
 
 
-def time_h5_write(scan: Path, n: int) -> tuple[float, float, str]:
+def time_h5_write(scan: Path, n: int) -> tuple[float, float, str, float, float]:
     """Writing ``n`` frames of the scan's projections again with the scan file's own dataset
-    settings (chunks, filters): the share of the import that is the HDF5 writer's."""
+    settings (chunks, filters): the share of the import that is the HDF5 writer's. Twice: through
+    HDF5's own filter pipeline (one thread), and through cbctcal's ``io.ScanWriter`` (the import's
+    writer: the views of a block filtered on threads, written as chunks)."""
     import h5py
+
+    from cbctcal.io import read_scan_info, write_scan
 
     with h5py.File(scan) as f:
         ds = f["projections"]
@@ -107,7 +111,17 @@ def time_h5_write(scan: Path, n: int) -> tuple[float, float, str]:
             out[s:e] = block[:e - s]
     dt, cpu = time.perf_counter() - t, time.process_time() - c
     path.unlink()
-    return dt, cpu, f"{kw['compression']} {kw['compression_opts']}" + (" + shuffle" if kw["shuffle"] else "")
+    info = read_scan_info(scan)
+    nominal = info.nominal
+    c = time.process_time()
+    t = time.perf_counter()
+    with write_scan(path, nominal, info.kind, info.i0) as w:
+        for s in range(0, n, 8):
+            e = min(n, s + 8)
+            w.write(s, block[:e - s])
+    dt_w, cpu_w = time.perf_counter() - t, time.process_time() - c
+    path.unlink()
+    return dt, cpu, f"{kw['compression']} {kw['compression_opts']}" + (" + shuffle" if kw["shuffle"] else ""), dt_w, cpu_w
 
 
 def time_decode(files) -> float:
@@ -149,14 +163,15 @@ def main() -> int:
         load_import = load()
         t_rtk = time_rtk(files)
         t_dec = time_decode(files)
-        t_h5, cpu_h5, filters = time_h5_write(out, len(files))
+        t_h5, cpu_h5, filters, t_w, cpu_w = time_h5_write(out, len(files))
         print(f"cbctcal import ({len(files)} x {COLS} x {ROWS} .xim, --scan-xml, scan file "
               f"{out.stat().st_size / 1e6:.0f} MB): {t_import:.1f} s (target < {TARGET_S:g} s); load average after "
               f"it: {load_import}")
         print(f"  its CPU time (user + sys): {cpu:.1f} s")
         print(f"RTK XimImageIO reading the same files: {t_rtk:.1f} s; cbctcal's decoder alone: {t_dec:.1f} s")
         print(f"writing the {len(files)} float32 frames again with the scan file's filters ({filters}) alone: "
-              f"{t_h5:.1f} s ({cpu_h5:.1f} s CPU)")
+              f"{t_h5:.1f} s ({cpu_h5:.1f} s CPU) through HDF5's own pipeline (one thread), {t_w:.1f} s "
+              f"({cpu_w:.1f} s CPU) through cbctcal's writer (io.ScanWriter: {t_h5 / t_w:.2f}x)")
         print(f"ratio import / RTK read: {t_import / t_rtk:.2f}; decoder / RTK read: {t_dec / t_rtk:.2f}")
         ok = t_import < TARGET_S
         print("import speed: " + ("PASS" if ok else f"FAIL ({t_import:.1f} s >= {TARGET_S:g} s)"))
