@@ -138,6 +138,10 @@ class DetectSettings:
         ``calibrate --refine-phantom`` measures it).
     sigma_floor : model error of the centroid for a shadow of radius 2 px, added in quadrature to
         every uncertainty; it scales as ``(2 / r)^2`` (pixel sampling, measured: docs/DETECT.md).
+    annulus_fraction : a BB is rejected as clutter when the background-free line integral in the
+        annulus around its window reaches this fraction of the expected BB peak ``mu * d``.
+    background_length : the background opening's line segment is this many times the largest
+        expected shadow diameter long (at least 5 px).
     """
 
     min_found: int | None = None
@@ -232,6 +236,25 @@ class PhantomModel:
 
     @classmethod
     def from_phantom(cls, phantom: Phantom, settings: "DetectSettings | None" = None) -> "PhantomModel":
+        """The model of ``phantom`` that detection aligns on: its BBs, labels and symmetries.
+
+        Parameters
+        ----------
+        phantom : Phantom
+            The phantom file's phantom (BB layout, diameters and labels; its pose places ``world``).
+        settings : DetectSettings, optional
+            Its ``min_found`` and ``min_per_ring`` set the view rule (default :class:`DetectSettings`).
+
+        Returns
+        -------
+        PhantomModel
+            ``world``, the alignment set and the symmetries of the alignment set and of all BBs.
+
+        Raises
+        ------
+        DetectError
+            A phantom with fewer than 6 BBs to align on, or BB counts its layout cannot meet.
+        """
         s = settings or DetectSettings()
         world = phantom.world_bbs()
         labels = np.asarray(phantom.bb_labels, int)
@@ -271,7 +294,18 @@ class PhantomModel:
         return best
 
     def world_transform(self, sym: Symmetry) -> np.ndarray:
-        """4x4 world (file frame) transform ``S`` with ``S(world[j]) = world[perm[j]]``."""
+        """4x4 world (file frame) transform ``S`` with ``S(world[j]) = world[perm[j]]``.
+
+        Parameters
+        ----------
+        sym : Symmetry
+            One of ``sym_align`` or ``sym_full`` (a rotation about ``centre`` in the phantom frame).
+
+        Returns
+        -------
+        (4, 4) ndarray
+            The homogeneous transform in the world frame (mm), cached per symmetry.
+        """
         key = id(sym)
         cache = self.__dict__.setdefault("_wt_cache", {})
         if key not in cache:
@@ -330,7 +364,27 @@ def _symmetries(p: np.ndarray, diam: np.ndarray, idx: np.ndarray, c: np.ndarray)
 
 def to_line_integral(image: np.ndarray, kind: str, i0: float | None) -> np.ndarray:
     """One projection as line integrals (float64). Intensities need ``i0``
-    (:func:`cbctcal.projections.log_normalise`: no photon = half a photon)."""
+    (:func:`cbctcal.projections.log_normalise`: no photon = half a photon).
+
+    Parameters
+    ----------
+    image : (rows, cols) ndarray
+        The projection.
+    kind : str
+        ``"intensity"`` or ``"line_integral"`` (the scan's kind).
+    i0 : float or None
+        The unattenuated intensity, in the image's units; needed for intensities.
+
+    Returns
+    -------
+    (rows, cols) ndarray
+        Line integrals (a copy for ``"line_integral"``).
+
+    Raises
+    ------
+    DetectError
+        An unknown ``kind``, or intensities without a positive, finite ``i0``.
+    """
     a = np.asarray(image, dtype=np.float64)
     if kind == "intensity":
         if i0 is None or not (i0 > 0 and math.isfinite(i0)):
@@ -363,6 +417,21 @@ def background(L: np.ndarray, length: int, angle: float | None = 0.0) -> np.ndar
     along other directions bias the centroid on the tube wall's ramp (0.02 px RMS; docs/DETECT.md),
     so they serve only the first look at a view whose axis is not known yet (``angle=None``: the
     maximum of openings along 12 directions, which keeps a line-like structure at any angle).
+
+    Parameters
+    ----------
+    L : (rows, cols) ndarray
+        Line integrals of one view.
+    length : int
+        The segment's length, px.
+    angle : float or None, optional
+        The projected phantom axis' direction, rad from the v axis (default 0: along the columns);
+        None when it is not known.
+
+    Returns
+    -------
+    (rows, cols) ndarray
+        The background (float64); ``L`` minus it holds the BBs' shadows.
     """
     L32 = L.astype(np.float32)
     if angle is not None:
@@ -418,7 +487,29 @@ def _components(T: np.ndarray, thr: float, min_area: int, max_area: float):
 
 def find_candidates(L: np.ndarray, model: PhantomModel, radii: np.ndarray, settings: DetectSettings,
                     axis_angle: float | None) -> Candidates:
-    """Stage 1: background removal and blobs. ``radii``: expected shadow radii (px) of the BBs."""
+    """Stage 1: background removal and blobs. ``radii``: expected shadow radii (px) of the BBs.
+
+    Parameters
+    ----------
+    L : (rows, cols) ndarray
+        Line integrals of one view.
+    model : PhantomModel
+        The phantom (its BB attenuation and diameters set the expected peak ``mu * d``).
+    radii : (M,) ndarray
+        Expected shadow radii of the BBs, px.
+    settings : DetectSettings
+        Its ``background_length``, ``threshold_fraction``, ``threshold_sigma`` and
+        ``magnification_range``.
+    axis_angle : float or None
+        The projected phantom axis' direction, rad from the v axis; None when not known yet (the
+        opening of :func:`background` along 12 directions, sizes widened by the magnification range).
+
+    Returns
+    -------
+    Candidates
+        The blobs' centroids (px), integrals and areas, the oversized ones apart, and the
+        background-free line integrals ``T``.
+    """
     s = settings
     rmax = float(radii.max()) * (s.magnification_range[1] if axis_angle is None else 1.0)
     length = max(5, int(math.ceil(s.background_length * 2 * rmax)) | 1)
@@ -556,6 +647,26 @@ class PoseGrid:
 
 
 def pose_grid(view: Orbit, model: PhantomModel, settings: DetectSettings) -> PoseGrid:
+    """The alignment BBs projected for the pose-free start's grid of phantom orientations.
+
+    The phantom axis is turned onto the panel's v axis, tilted about the panel's u axis up to
+    ``max_tilt`` either way and turned about itself over one period of the alignment set, in steps
+    of ``pose_step`` (see :func:`pose_free_start`).
+
+    Parameters
+    ----------
+    view : Orbit
+        The nominal geometry of one view.
+    model : PhantomModel
+        The phantom (its alignment BBs and their period).
+    settings : DetectSettings
+        Its ``max_tilt`` and ``pose_step`` (deg).
+
+    Returns
+    -------
+    PoseGrid
+        The projected BBs (px about the projected centre) and their ordered pairs per orientation.
+    """
     s = settings
     u, v, _ = (a[0] for a in view.detector_axes())
     # rotation taking the phantom axis (y) onto the panel's v axis
@@ -605,6 +716,26 @@ def pose_free_start(cands: Candidates, grid: PoseGrid, shape: tuple[int, int], s
     the grid) whose length agrees within the magnification range defines a 2-D similarity; all the
     orientation's BBs are mapped by it and scored on a distance map of the candidates
     (``sum(max(0, 1 - (d / gate)^2))``).
+
+    Parameters
+    ----------
+    cands : Candidates
+        The view's blobs (:func:`find_candidates`).
+    grid : PoseGrid
+        The projected orientations (:func:`pose_grid`).
+    shape : tuple of int
+        The panel's (rows, cols).
+    settings : DetectSettings
+        Its ``magnification_range``.
+    n_basis : int, optional
+        How many pairs of candidates are tried as a basis (drawn with a fixed seed; default 12).
+    n_best : int, optional
+        How many distinct hypotheses are kept (default 8).
+
+    Returns
+    -------
+    list of (float, (Ma, 2) ndarray)
+        The hypotheses, best first; empty with fewer than 4 candidates.
     """
     s = settings
     C = cands.uv
@@ -691,7 +822,36 @@ def refine_alignment(model: PhantomModel, C: np.ndarray, *, pred_uv: np.ndarray 
     (``pred_uv``, (Ma, 2), from the pose-free start) or a starting matrix ``P`` (a prediction from a
     neighbouring view). Hungarian matching within a gate, a robust DLT, re-projection, again with
     tighter gates. With ``shift_search`` (px) a shift of the prediction up to that far is voted for
-    first (a neighbour's matrix misses a flexing panel's shift more than anything else)."""
+    first (a neighbour's matrix misses a flexing panel's shift more than anything else).
+
+    Parameters
+    ----------
+    model : PhantomModel
+        The phantom (its alignment BBs and view rule).
+    C : (K, 2) ndarray
+        The candidates' centroids, px.
+    pred_uv : (Ma, 2) ndarray, optional
+        A starting prediction of the alignment BBs' positions, px.
+    P : (3, 4) ndarray, optional
+        A starting matrix; when given it replaces ``pred_uv``.
+    gate0 : float
+        The first round's matching gate, px.
+    settings : DetectSettings
+        Its ``gate`` (the later rounds') and ``merge_gap``.
+    min_points : int, optional
+        The fewest matches a fit is made from (default 7).
+    shift_search : float, optional
+        How far (px) a shift of the prediction is searched for first (default 0: none).
+    radii : (M,) ndarray, optional
+        Predicted shadow radii, px: BBs predicted to touch another are left out of the fit.
+
+    Returns
+    -------
+    Alignment or None
+        The last round's fit (matrix, matched BBs and candidates, RMS px); None when there is no
+        starting prediction or the first round fails (too few matches, fewer than 3 in a ring of
+        the view rule, a failed DLT).
+    """
     s = settings
     A = model.align
     if P is not None:
@@ -832,7 +992,38 @@ def resolve_symmetry(model: PhantomModel, P: np.ndarray, cands: Candidates, L: n
 
     ``how`` is ``marker`` (the marker decided), ``tracked`` (nearest to ``predicted``, the
     neighbouring views' prediction of this view's matrix) or ``nominal-gantry`` (nearest to the
-    nominal geometry's projection of the phantom file, ``nominal_uv``)."""
+    nominal geometry's projection of the phantom file, ``nominal_uv``).
+
+    Parameters
+    ----------
+    model : PhantomModel
+        The phantom (its symmetries and marker).
+    P : (3, 4) ndarray
+        The aligned matrix (:func:`refine_alignment`).
+    cands : Candidates
+        The view's blobs.
+    L : (rows, cols) ndarray
+        Line integrals of the view (where the marker is looked for).
+    radii : (M,) ndarray
+        Shadow radii, px.
+    settings : DetectSettings
+        The thresholds.
+    shape : tuple of int
+        The panel's (rows, cols).
+    predicted : (3, 4) ndarray or None
+        The neighbouring views' prediction of this view's matrix.
+    nominal_uv : (M, 2) ndarray
+        The nominal geometry's projection of the phantom file's BBs, px.
+    rejects : dict
+        Counts of reasons, updated in place (a marker not found, ambiguous or hidden).
+
+    Returns
+    -------
+    P : (3, 4) ndarray
+        The matrix relabelled by the chosen symmetry.
+    how : str
+        ``"marker"``, ``"tracked"`` or ``"nominal-gantry"``.
+    """
     syms = model.sym_align
     if len(syms) == 1:
         return P, ("tracked" if predicted is not None else "nominal-gantry")
@@ -962,7 +1153,28 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
 
 
 def predict_status(pred: np.ndarray, radii: np.ndarray, shape, settings: DetectSettings):
-    """Stage 5: (on the panel, merged) from the predicted centres and shadow radii."""
+    """Stage 5: (on the panel, merged) from the predicted centres and shadow radii.
+
+    Parameters
+    ----------
+    pred : (M, 2) ndarray
+        Predicted centres, px (NaN where not known).
+    radii : (M,) ndarray
+        Predicted shadow radii, px.
+    shape : tuple of int
+        The panel's (rows, cols).
+    settings : DetectSettings
+        Its ``merge_gap`` (px).
+
+    Returns
+    -------
+    on : (M,) bool ndarray
+        The shadow's disc and a pixel lie wholly on the panel.
+    merged : (M,) bool ndarray
+        On the panel and closer to another shadow than the sum of their radii plus ``merge_gap``.
+    dd : (M, M) ndarray
+        Distances between the predicted centres, px (1e9 on the diagonal).
+    """
     n_v, n_u = shape
     M = len(pred)
     fin = np.all(np.isfinite(pred), 1)
@@ -1031,7 +1243,40 @@ def measure_centres(T, L, pred, radii, on, merged, dd, settings: DetectSettings,
     where it was measured from keeps that measurement (the window re-centres to the same point).
     ``local`` = (per-BB direction of the projected axis through it, the direction ``T``'s opening
     used, the segment length px): where they differ the BB's background is opened locally.
-    ``expected``: each BB's shadow integral (``mu 4/3 pi a r^2``, px units) to choose between the two."""
+    ``expected``: each BB's shadow integral (``mu 4/3 pi a r^2``, px units) to choose between the two.
+
+    Parameters
+    ----------
+    T : (rows, cols) ndarray
+        Background-free line integrals (``L`` minus :func:`background`).
+    L : (rows, cols) ndarray
+        Line integrals of the view.
+    pred : (M, 2) ndarray
+        Predicted centres, px.
+    radii : (M,) ndarray
+        Predicted shadow radii, px.
+    on, merged : (M,) bool ndarray
+        From :func:`predict_status`.
+    dd : (M, M) ndarray
+        Distances between the predicted centres, px (:func:`predict_status`).
+    settings : DetectSettings
+        Its ``window_margin``, ``window_taper`` and ``sigma_floor``.
+    i0_var : float or None
+        ``1 / i0`` (photons): the variance of a line integral at full transmission, for Poisson
+        uncertainties; None: the noise is measured.
+    previous : tuple of (dict, (M, 2) ndarray), optional
+        An earlier pass' measurements and predictions.
+    local : tuple, optional
+        (per-BB axis directions rad, the opening's direction rad, the segment length px).
+    expected : (M,) ndarray, optional
+        The BBs' expected shadow integrals; without them the flatter annulus decides.
+
+    Returns
+    -------
+    dict
+        BB index -> its measurement (centre px, integral, one-sigma uncertainty px, annulus
+        figures, distance moved from the prediction px, whether the window was usable).
+    """
     s = settings
     meas: dict[int, _Meas] = {}
     for j in np.flatnonzero(on & ~merged):
@@ -1113,7 +1358,30 @@ def _local_background(L: np.ndarray, p: np.ndarray, length: int, angle: float):
 def check_consistency(model: PhantomModel, meas: dict, radii: np.ndarray, peak: float, settings: DetectSettings,
                       status: np.ndarray, rejects: dict) -> np.ndarray:
     """Stage 7: integral, clutter and leave-one-out DLT tests; returns the BB indices that pass
-    (``status`` updated for the others)."""
+    (``status`` updated for the others).
+
+    Parameters
+    ----------
+    model : PhantomModel
+        The phantom (its BBs, and which of them are ring BBs).
+    meas : dict
+        BB index -> measurement (:func:`measure_centres`).
+    radii : (M,) ndarray
+        Predicted shadow radii, px (integrals are compared as ``integral / r^3``).
+    peak : float
+        The expected BB peak line integral ``mu * d`` (smallest BB).
+    settings : DetectSettings
+        Its ``integral_range``, ``annulus_fraction``, ``max_moved`` and ``max_offset``.
+    status : (M,) int ndarray
+        The view's status codes, updated in place (:data:`BB_STATUS`).
+    rejects : dict
+        Counts of rejection reasons, updated in place.
+
+    Returns
+    -------
+    (K,) int ndarray
+        The indices of the BBs that pass.
+    """
     s = settings
     ring = ~model.is_marker
     norm = {j: m.integral / radii[j] ** 3 for j, m in meas.items() if m.ok}
@@ -1199,6 +1467,36 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
     predicted from neighbouring views (it starts the alignment; labels follow it); without one, or
     when it does not match, the pose-free start runs (``pose_free``). ``i0`` (photons) gives
     Poisson variances, else the noise is measured.
+
+    Parameters
+    ----------
+    L : (rows, cols) ndarray
+        Line integrals of the projection.
+    view : Orbit
+        The view's nominal geometry (one view).
+    model : PhantomModel
+        The phantom (:meth:`PhantomModel.from_phantom`).
+    settings : DetectSettings, optional
+        The thresholds (default :class:`DetectSettings`).
+    i0 : float, optional
+        Unattenuated photons per pixel, for Poisson uncertainties.
+    predicted : (3, 4) ndarray, optional
+        The neighbouring views' prediction of this view's matrix.
+    grid : PoseGrid, optional
+        The pose-free start's grid (default :func:`pose_grid` of ``view``; a scan passes one).
+    pose_free : bool, optional
+        Run the pose-free start when there is no prediction or it does not match (default True).
+
+    Returns
+    -------
+    ViewResult
+        The BBs' centres (px), uncertainties (px) and status, the labelling, the fitted matrix
+        (None when the view did not align) and why the view is not usable ("" when it is).
+
+    Raises
+    ------
+    DetectError
+        ``L`` of another shape than the view's detector.
     """
     s = settings or DetectSettings()
     det = view.detector
@@ -1496,6 +1794,39 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
     ``kind`` is ``"intensity"`` (needs ``i0``) or ``"line_integral"``; ``i0`` on line integrals
     means they carry Poisson noise at that dose (used for the uncertainties). Raises
     :class:`MirroredPanelError` when the views are a mirror image of the phantom.
+
+    Parameters
+    ----------
+    blocks : iterable of (int, ndarray) or callable
+        The projections: ``(first_view, (n, rows, cols) block)`` pairs covering every view, or a
+        reader ``get(start, stop)``.
+    nominal : Orbit
+        The scan's nominal geometry (N views).
+    phantom : Phantom
+        The phantom file (its BB layout; the fitted matrices are in its frame).
+    kind : str
+        ``"intensity"`` or ``"line_integral"``.
+    i0 : float or None
+        Unattenuated intensity (photons for Poisson uncertainties).
+    settings : DetectSettings, optional
+        The thresholds (default :class:`DetectSettings`).
+    progress : callable, optional
+        Called with the number of views done since the last call.
+    chunk : int, optional
+        Views a reader is asked for at a time (default 16).
+
+    Returns
+    -------
+    BBDetections
+        The labelled centres of every view, with the fitted matrices and the measured pose.
+
+    Raises
+    ------
+    DetectError
+        A scan without views, a projection of another shape than the geometry's detector, or a
+        phantom that detection cannot align on.
+    MirroredPanelError
+        Views that fit only a mirror image of the phantom.
     """
     s = settings or DetectSettings()
     model = PhantomModel.from_phantom(phantom, s)
@@ -1861,6 +2192,34 @@ def detect_scan(scan: ScanInfo | str, *, phantom: Phantom | None = None, setting
     ``phantom`` overrides the phantom stored in the scan (as for a real scan, whose pose nobody
     knows: only the layout is used). Raises :class:`DetectError` when no view yields the phantom's
     BB pattern (no BBs, or a phantom that does not match the scan).
+
+    Parameters
+    ----------
+    scan : ScanInfo or str
+        A scan file's path, or its :class:`~cbctcal.io.ScanInfo` when the caller has read it.
+    phantom : Phantom, optional
+        Overrides the scan's phantom.
+    settings : DetectSettings, optional
+        The thresholds (default :class:`DetectSettings`).
+    chunk : int, optional
+        Views read at a time (default 16).
+    progress : callable, optional
+        Called with the number of views done since the last call.
+
+    Returns
+    -------
+    detections : BBDetections
+        The labelled BB centres of every view.
+    info : ScanInfo
+        The scan's info (with ``phantom`` in place of the stored one when given).
+
+    Raises
+    ------
+    DetectError
+        A scan that names no phantom (and none given), projections that cannot be read, or no
+        usable view.
+    MirroredPanelError
+        A mirrored readout (:func:`detect_projections`).
     """
     info = scan if isinstance(scan, ScanInfo) else read_scan_info(scan)
     ph = phantom or info.phantom
@@ -1885,7 +2244,21 @@ def detect_scan(scan: ScanInfo | str, *, phantom: Phantom | None = None, setting
 
 
 def summarise(det: BBDetections) -> dict:
-    """JSON-ready summary: BBs found per view (min, median), how many dropped and why, bad views, the pose."""
+    """JSON-ready summary: BBs found per view (min, median), how many dropped and why, bad views, the pose.
+
+    Parameters
+    ----------
+    det : BBDetections
+        The detections of a scan.
+
+    Returns
+    -------
+    dict
+        ``views``, ``bbs_per_view``, ``labelling``, ``found_per_view_min``/``_median``,
+        ``views_ok``/``views_not_ok``, ``status_counts``, ``rejections``, the first 50
+        ``views_not_ok_reasons``, ``sigma_median_px`` (None without a found BB) and
+        ``phantom_pose``.
+    """
     found = np.sum(det.status == BB_FOUND, axis=1)
     counts = {BB_STATUS[c]: int(np.sum(det.status == c)) for c in BB_STATUS}
     bad = det.notes.get("views_not_ok", {})
@@ -1912,17 +2285,33 @@ def detect_file(scan: ScanInfo | str, output, *, phantom: Phantom | None = None,
 
     Parameters
     ----------
-    scan : a scan file's path, or its :class:`~cbctcal.io.ScanInfo` when the caller has read it.
-    output : the BB file to write (atomically; an existing one only with ``force``).
-    phantom : overrides the phantom stored in the scan (only its layout is used, see :func:`detect_scan`).
-    settings : the thresholds (:class:`DetectSettings`; default: its defaults).
-    progress : called with the number of views done since the last call.
-    command : the provenance the file records (the CLI passes its command line).
+    scan : ScanInfo or str
+        A scan file's path, or its :class:`~cbctcal.io.ScanInfo` when the caller has read it.
+    output : str or path
+        The BB file to write (atomically; an existing one only with ``force``).
+    phantom : Phantom, optional
+        Overrides the phantom stored in the scan (only its layout is used, see :func:`detect_scan`).
+    settings : DetectSettings, optional
+        The thresholds (default: its defaults).
+    force : bool, optional
+        Overwrite an existing ``output`` (default False).
+    progress : callable, optional
+        Called with the number of views done since the last call.
+    command : str, optional
+        The provenance the file records (the CLI passes its command line).
 
     Returns
     -------
     dict
         ``output`` and :func:`summarise` of the detections (what ``cbctcal detect`` prints).
+
+    Raises
+    ------
+    DetectError
+        As :func:`detect_scan` (no phantom, no usable view; :class:`MirroredPanelError` a mirrored
+        readout).
+    cbctcal.io.FormatError
+        An output refused (one that exists, without ``force``).
     """
     from .io import write_bbs
 

@@ -60,6 +60,7 @@ MODULES = [
     "calib/bundle.py",
     "geometry.py",
     "simulate.py",
+    "detect.py",
 ]
 
 
