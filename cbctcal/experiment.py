@@ -49,7 +49,21 @@ class ExperimentError(CbctcalError, ValueError):
 
 @dataclass(frozen=True)
 class Scenario:
-    """The simulated scan and how it is measured (defaults: `cbctcal simulate`'s linac geometry)."""
+    """The simulated scan and how it is measured (defaults: `cbctcal simulate`'s linac geometry).
+
+    views, cols, rows : the scan's views and the panel's columns and rows.
+    pitch : the panel's pixel pitch, mm; ``sid``, ``sdd`` : source-isocentre and source-detector
+        distances, mm.
+    flexmap, flex_scale : the simulated perturbation (a :meth:`cbctcal.geometry.FlexModel.from_spec`
+        spec) and a factor on it.
+    i0, noise, blur_px, seed : unattenuated photons per pixel, Poisson noise, the Gaussian blur
+        (sigma, px) and the simulation's seed.
+    phantom : the phantom's name (it needs a wire).
+    wire_voxel, wire_slice_step : the wire region's voxel across the wire and its slice step along
+        it, mm; ``wire_search`` : the qa search radius about the wire, mm.
+    bb_voxel : the BB cubes' voxel, mm (coarser where a smeared BB needs a larger cube).
+    window : the reconstruction's filter window.
+    """
 
     views: int = 360
     cols: int = 512
@@ -80,7 +94,14 @@ class Scenario:
 
 @dataclass
 class ExperimentResult:
-    """Per case a :class:`cbctcal.qa.QAReport`; the improvements and checks; timings (s)."""
+    """Per case a :class:`cbctcal.qa.QAReport`; the improvements and checks; timings (s).
+
+    scenario : the :class:`Scenario` run.
+    reports : case (:data:`CASES`) -> its :class:`cbctcal.qa.QAReport`.
+    timings : step -> seconds.
+    calibration : method -> ``views_good``, ``residual_rms_px`` and ``reprojection_vs_truth_px``.
+    workdir : where the intermediate files were kept, None when they were not.
+    """
 
     scenario: Scenario
     reports: dict
@@ -89,10 +110,36 @@ class ExperimentResult:
     workdir: str | None = None
 
     def value(self, case: str, name: str) -> float:
+        """One measurement of one case.
+
+        Parameters
+        ----------
+        case : str
+            One of :data:`CASES`.
+        name : str
+            A qa measurement's name (e.g. ``"wire_fwhm_mm"``).
+
+        Returns
+        -------
+        float
+            Its value, in the measurement's units.
+        """
         return self.reports[case].value(name)
 
     def improvement(self, full: str) -> dict:
-        """In the paper's terms: FWHM improvement and contrast increase of ``full`` over single-BB, %."""
+        """In the paper's terms: FWHM improvement and contrast increase of ``full`` over single-BB, %.
+
+        Parameters
+        ----------
+        full : str
+            A full calibration's case, ``"refine"`` or ``"smooth"`` (:data:`FULL`).
+
+        Returns
+        -------
+        dict
+            ``fwhm_improvement_pct`` (``100 (single-bb - full) / single-bb``) and
+            ``contrast_increase_pct`` (``100 (full - single-bb) / single-bb``).
+        """
         f_sb, f_full = self.value("single-bb", "wire_fwhm_mm"), self.value(full, "wire_fwhm_mm")
         c_sb, c_full = self.value("single-bb", "wire_contrast"), self.value(full, "wire_contrast")
         return {"fwhm_improvement_pct": 100 * (f_sb - f_full) / f_sb,
@@ -100,7 +147,14 @@ class ExperimentResult:
 
     def check_list(self) -> list[Check]:
         """The requirements (docs/QA.md, `cbctcal experiment`): full within 3 % of true in FWHM
-        and contrast (value: the difference, %); the FWHM ordering true <= full < single-BB < nominal."""
+        and contrast (value: the difference, %); the FWHM ordering true <= full < single-BB < nominal.
+
+        Returns
+        -------
+        list of Check
+            Three per full calibration (:data:`FULL`): FWHM and contrast within 3 % of true, and the
+            ordering (true within 1 % above full allowed).
+        """
         out = []
         f = {c: self.value(c, "wire_fwhm_mm") for c in CASES}
         k = {c: self.value(c, "wire_contrast") for c in CASES}
@@ -117,6 +171,15 @@ class ExperimentResult:
         return all(c.passed for c in self.check_list())
 
     def rows(self) -> list[dict]:
+        """The experiment's table, one row per case.
+
+        Returns
+        -------
+        list of dict
+            Per case of :data:`CASES`: ``case``, ``label``, ``fwhm_mm`` (and its spread
+            ``fwhm_sd_mm``, NaN when not measured), ``fwhm_vs_true_pct``, ``contrast``, ``cnr``,
+            ``mtf50_lp_mm``, ``bb_rms_mm``, ``bb_max_mm`` and ``bb_size_ratio``.
+        """
         out = []
         f_true = self.value("true", "wire_fwhm_mm")
         for c in CASES:
@@ -133,6 +196,15 @@ class ExperimentResult:
         return out
 
     def to_dict(self) -> dict:
+        """JSON-ready (what ``cbctcal experiment --json`` prints after ``cbctcal_version``; non-finite
+        values as None).
+
+        Returns
+        -------
+        dict
+            ``scenario``, ``rows``, ``improvement_over_single_bb``, ``paper``, ``contrast_reference``,
+            ``checks`` (name -> passed), ``passed``, ``calibration``, ``timings_s``, ``workdir``.
+        """
         from dataclasses import asdict
 
         return {"scenario": asdict(self.scenario), "rows": [{k: _js(v) for k, v in r.items()} for r in self.rows()],
@@ -156,7 +228,22 @@ def _js(v):
 
 def wire_roi(w: Cylinder, sc: Scenario, settings: QASettings) -> Volume:
     """The wire's neighbourhood at ``wire_voxel`` (x, z) and ``wire_slice_step`` (y), over its length
-    and within the axial field of view (the slab every view sees at the wire's distance from the axis)."""
+    and within the axial field of view (the slab every view sees at the wire's distance from the axis).
+
+    Parameters
+    ----------
+    w : Cylinder
+        The wire as placed in the scan (mm).
+    sc : Scenario
+        The scan's panel and distances, the voxel and the slice step.
+    settings : QASettings
+        Its ``search_radius``, ``patch_radius`` and ``end_margin`` (mm) size the region.
+
+    Returns
+    -------
+    Volume
+        The region's grid (mm).
+    """
     c = np.asarray(w.center, float)
     half = settings.search_radius + settings.patch_radius + 1.0
     n_xz = int(math.ceil(2 * half / sc.wire_voxel)) + 1
@@ -168,7 +255,22 @@ def wire_roi(w: Cylinder, sc: Scenario, settings: QASettings) -> Volume:
 
 
 def bb_rois(centres: np.ndarray, search_radius: np.ndarray, voxel: float) -> list[Volume]:
-    """A cube about every BB centre holding :func:`cbctcal.qa.measure_bb`'s search ball."""
+    """A cube about every BB centre holding :func:`cbctcal.qa.measure_bb`'s search ball.
+
+    Parameters
+    ----------
+    centres : (M, 3) ndarray
+        Where each BB is expected, mm.
+    search_radius : float or (M,) ndarray
+        The search ball's radius, mm.
+    voxel : float
+        The cubes' voxel, mm.
+
+    Returns
+    -------
+    list of Volume
+        One grid per BB.
+    """
     out = []
     for x, s in zip(centres, np.broadcast_to(search_radius, (len(centres),))):
         n = int(math.ceil(2 * (s + 2 * voxel) / voxel)) + 1
@@ -180,7 +282,22 @@ def triangulate(orbit, uv: np.ndarray) -> np.ndarray:
     """Where each BB lands in a reconstruction with ``orbit``: the point nearest (least squares) to
     the rays from each view's source through the BB's detected centre. ``uv`` (N, M, 2) px, NaN
     where not detected. Returns (M, 3) mm and (M,) the rays' RMS distance from it, mm (how far
-    the BB is smeared by this geometry); NaN for a BB seen in fewer than 2 views."""
+    the BB is smeared by this geometry); NaN for a BB seen in fewer than 2 views.
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The geometry (N views).
+    uv : (N, M, 2) ndarray
+        The BBs' detected centres, px (NaN where not detected).
+
+    Returns
+    -------
+    points : (M, 3) ndarray
+        The rays' meeting point per BB, mm.
+    spread : (M,) ndarray
+        The rays' RMS distance from it, mm.
+    """
     det = orbit.detector
     src = orbit.source_positions()
     du, dv, _ = orbit.detector_axes()
@@ -218,6 +335,31 @@ def run_experiment(sc: Scenario | None = None, *, workdir: str | Path | None = N
     ``workdir``: keep the intermediate files there (:data:`WORK_FILES`: scan, BBs, flexmaps, wire
     volumes; existing ones are refused unless ``force``); default a temporary directory, removed
     afterwards.
+
+    Parameters
+    ----------
+    sc : Scenario, optional
+        The scan and its measurement (default :class:`Scenario`).
+    workdir : str or Path, optional
+        An existing directory that keeps the intermediate files.
+    settings : QASettings, optional
+        The wire and BB measurement (default: :class:`~cbctcal.qa.QASettings` with
+        ``search_radius = sc.wire_search``).
+    force : bool, optional
+        Overwrite experiment files already in ``workdir`` (default False).
+    log : callable, optional
+        Called with one line per step.
+
+    Returns
+    -------
+    ExperimentResult
+        The five cases' qa reports, the calibrations' figures and the timings.
+
+    Raises
+    ------
+    ExperimentError
+        A ``workdir`` that does not exist or already holds experiment files (without ``force``),
+        or a phantom without a wire.
     """
     sc = sc or Scenario()
     settings = settings or QASettings(search_radius=sc.wire_search)
@@ -322,7 +464,18 @@ def _save_wire_volume(path, data, grid: Volume, orbit, case: str, info, sc: Scen
 
 
 def format_table(res: ExperimentResult) -> str:
-    """The experiment's table as Markdown (for the README and a terminal)."""
+    """The experiment's table as Markdown (for the README and a terminal).
+
+    Parameters
+    ----------
+    res : ExperimentResult
+        A run of :func:`run_experiment`.
+
+    Returns
+    -------
+    str
+        The per-case table and the improvements of the full calibrations beside the paper's.
+    """
     lines = ["| case | wire FWHM (mm) | vs true | contrast | CNR | MTF50 (lp/mm) | BB error RMS / max (mm) |",
              "|---|---|---|---|---|---|---|"]
     for r in res.rows():

@@ -61,6 +61,7 @@ MODULES = [
     "geometry.py",
     "simulate.py",
     "detect.py",
+    "experiment.py",
 ]
 
 
