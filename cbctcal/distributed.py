@@ -22,7 +22,25 @@ class SchedulerError(CbctcalError):
 
 
 def parse_scheduler(spec: str) -> tuple[str, int | str]:
-    """``local:N`` -> ("local", N); ``tcp://HOST:PORT`` -> ("tcp", the address)."""
+    """``local:N`` -> ("local", N); ``tcp://HOST:PORT`` -> ("tcp", the address).
+
+    Parameters
+    ----------
+    spec : str
+        The ``--scheduler`` value (surrounding blanks ignored).
+
+    Returns
+    -------
+    kind : str
+        ``"local"`` or ``"tcp"``.
+    arg : int or str
+        The number of local workers (1 to 1024), or the scheduler's address.
+
+    Raises
+    ------
+    SchedulerError
+        Another form, or a number of local workers outside 1 to 1024.
+    """
     m = re.fullmatch(r"local:(\d{1,4})", spec.strip())
     if m:
         n = int(m.group(1))
@@ -65,7 +83,22 @@ class DaskSlabs:
             raise SchedulerError(f"--scheduler {spec}: cannot reach the Dask scheduler ({e})") from None
 
     def map(self, fn: Callable, args_list: list[tuple], on_result: Callable) -> None:
-        """Submit ``fn(*args)`` for each args; ``on_result(*result)`` in the order they finish."""
+        """Submit ``fn(*args)`` for each args; ``on_result(*result)`` in the order they finish.
+
+        Parameters
+        ----------
+        fn : callable
+            The task (picklable: it runs in the workers); it returns a tuple.
+        args_list : list of tuple
+            One task's arguments each.
+        on_result : callable
+            Called here with each task's result unpacked, as the tasks finish.
+
+        Raises
+        ------
+        SchedulerError
+            A task cancelled by the scheduler, or one that killed every worker it was given.
+        """
         distributed = _import_distributed()
         futures = [self.client.submit(fn, *args, pure=False) for args in args_list]
         try:

@@ -62,6 +62,7 @@ MODULES = [
     "simulate.py",
     "detect.py",
     "experiment.py",
+    "distributed.py",
 ]
 
 
