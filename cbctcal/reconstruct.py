@@ -35,7 +35,22 @@ WINDOWS = ("ram-lak", "shepp-logan", "cosine", "hann")
 
 def default_volume(orbit: Orbit, voxel: float | None = None, center=(0.0, 0.0, 0.0)) -> Volume:
     """The field of view of the orbit: a cylinder about y seen by every view, at the detector's
-    resolution at the isocentre (pitch x SID / SDD) unless ``voxel`` is given."""
+    resolution at the isocentre (pitch x SID / SDD) unless ``voxel`` is given.
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The scan's geometry (its mean SID and SDD, its piercing points).
+    voxel : float, optional
+        The voxel, mm (default: the smaller pitch over the magnification).
+    center : tuple of float, optional
+        The volume's centre (x, y, z), mm (default the isocentre).
+
+    Returns
+    -------
+    Volume
+        A grid of at least 8 voxels a side (mm).
+    """
     det = orbit.detector
     sid = float(np.mean(orbit.param("sid")))
     sdd = float(np.mean(orbit.param("sdd")))
@@ -60,6 +75,23 @@ def angular_gaps(orbit: Orbit) -> tuple[np.ndarray, bool]:
     """Per-view angular weight (rad) from the source azimuths, and whether the scan covers 360 deg.
 
     Interior views get half the distance between their neighbours; on a full circle the gaps wrap.
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The scan's geometry (N views).
+
+    Returns
+    -------
+    gaps : (N,) ndarray
+        The views' angular weights, rad.
+    full : bool
+        The views cover a full circle.
+
+    Raises
+    ------
+    ReconstructionError
+        Fewer than two views.
     """
     beta = np.unwrap(orbit.source_gantry_angles())
     n = len(beta)
@@ -90,7 +122,21 @@ def half_fan_overlap(orbit: Orbit, tol: float = 0.75) -> tuple[np.ndarray, int] 
     A panel counts as offset when, over the views' median, its short side (piercing point to the
     nearer edge) is less than ``tol`` of its long side: a few mm of flex or a calibrated piercing
     point off centre do not turn a centred scan into a half-fan one (the few unpaired columns at the
-    long edge lie outside the fully sampled field of view)."""
+    long edge lie outside the fully sampled field of view).
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The scan's geometry (N views).
+    tol : float, optional
+        The short side's largest fraction of the long side for an offset panel (default 0.75).
+
+    Returns
+    -------
+    tuple of ((N,) ndarray, int) or None
+        The overlap half-width per view (mm on the detector, at least one pitch) and the side
+        (+1 or -1); None for a centred panel.
+    """
     det = orbit.detector
     pp = orbit.piercing_points()
     u0 = det.origin_u + pp[:, 0] * det.pitch_u
@@ -110,6 +156,25 @@ def redundancy_weights(orbit: Orbit, u_mm: np.ndarray, full: bool) -> np.ndarray
     panel: Wang's smooth weight across the overlap. Short scan: Parker's weights with the
     effective half-fan ``delta = (arc - pi) / 2``; the conjugate of ray (beta, gamma) is
     (beta + pi - 2 gamma, -gamma) with gamma = atan(u / SDD) toward +u.
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The scan's geometry (N views).
+    u_mm : (n_u,) ndarray
+        The detector u coordinate of each column, mm.
+    full : bool
+        The scan covers a full circle (:func:`angular_gaps`).
+
+    Returns
+    -------
+    (N, n_u) ndarray
+        The weights.
+
+    Raises
+    ------
+    ReconstructionError
+        A short scan with an offset panel, or an arc shorter than 180 deg plus the fan angle.
     """
     det = orbit.detector
     pp = orbit.piercing_points()
@@ -142,7 +207,22 @@ def redundancy_weights(orbit: Orbit, u_mm: np.ndarray, full: bool) -> np.ndarray
 
 def parker_weight(beta, g, delta):
     """Parker's short-scan weight for a scan over [0, pi + 2 delta] (Kak & Slaney's convention:
-    the ray (beta, g) is the ray (beta + pi + 2 g, -g)). Weights of conjugate rays sum to one."""
+    the ray (beta, g) is the ray (beta + pi + 2 g, -g)). Weights of conjugate rays sum to one.
+
+    Parameters
+    ----------
+    beta : float or array_like
+        The source angle from the scan's start, rad.
+    g : float or array_like
+        The ray's fan angle (Kak & Slaney's sign), rad; broadcast against ``beta``.
+    delta : float
+        The half-fan of the short scan, rad.
+
+    Returns
+    -------
+    ndarray
+        The weights (0 outside [0, pi + 2 delta]), of the broadcast shape.
+    """
     beta, g = np.broadcast_arrays(np.asarray(beta, float), np.asarray(g, float))
     w = np.ones(beta.shape)
     r1 = beta < 2 * (delta - g)
@@ -155,7 +235,29 @@ def parker_weight(beta, g, delta):
 
 def ramp_kernel_fft(n_u: int, pitch: float, window: str) -> tuple[np.ndarray, int]:
     """Frequency response of the band-limited ramp (Kak & Slaney's spatial kernel, zero-padded to
-    a power of two >= 2 n_u) times the window; returns (rfft of the kernel x pitch, padded length)."""
+    a power of two >= 2 n_u) times the window; returns (rfft of the kernel x pitch, padded length).
+
+    Parameters
+    ----------
+    n_u : int
+        Detector columns.
+    pitch : float
+        The detector column pitch, mm.
+    window : str
+        One of :data:`WINDOWS`.
+
+    Returns
+    -------
+    response : (npad // 2 + 1,) float32 ndarray
+        The filter's frequency response.
+    npad : int
+        The padded length.
+
+    Raises
+    ------
+    ReconstructionError
+        An unknown window.
+    """
     if window not in WINDOWS:
         raise ReconstructionError(f"unknown window {window!r}; choose from {', '.join(WINDOWS)}")
     npad = 1 << int(math.ceil(math.log2(2 * n_u)))
