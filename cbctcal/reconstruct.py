@@ -388,7 +388,25 @@ def _backproject(vol, proj, mats, origin, spacing, row0=0, n_v=-1):
 
 
 def backproject_reference(vol: np.ndarray, proj: np.ndarray, mats: np.ndarray, volume: Volume) -> np.ndarray:
-    """Slow, plain-numpy reference of :func:`_backproject` (for tests on tiny volumes)."""
+    """Slow, plain-numpy reference of :func:`_backproject` (for tests on tiny volumes).
+
+    Parameters
+    ----------
+    vol : (nz, ny, nx) ndarray
+        The volume to add to (not changed).
+    proj : (N, rows, cols) ndarray
+        Weighted and filtered projections.
+    mats : (N, 3, 4) ndarray
+        The views' matrices as :class:`FDK` holds them (third row of unit-norm rotation part,
+        ``w < 0`` in front of the source).
+    volume : Volume
+        The volume's grid (mm).
+
+    Returns
+    -------
+    (nz, ny, nx) float64 ndarray
+        ``vol`` plus the backprojection (bilinear, ``1 / w^2`` weighted).
+    """
     out = vol.astype(np.float64).copy()
     nz, ny, nx = vol.shape
     xs, ys, zs = volume.axis(0), volume.axis(1), volume.axis(2)
@@ -453,7 +471,22 @@ class FDK:
         """Log-normalised, cosine- and redundancy-weighted, ramp-filtered, scaled projections.
 
         ``rows``: filter that many detector rows at a time (the same result: the filter runs along
-        rows), so that the working copies are of ``rows`` rows, not of a whole view."""
+        rows), so that the working copies are of ``rows`` rows, not of a whole view.
+
+        Parameters
+        ----------
+        start : int
+            The scan index of the block's first view.
+        block : (n, rows, cols) ndarray
+            The views' projections (intensities or line integrals, as ``kind``).
+        rows : int, optional
+            Detector rows filtered at a time (default: a whole view).
+
+        Returns
+        -------
+        (n, rows, cols) float32 ndarray
+            The projections ready to backproject (:meth:`add_filtered`, :func:`backproject_slab`).
+        """
         block = np.asarray(block, np.float32)
         if self.kind == "intensity":
             li = log_normalise(block, self.i0, np.float32)
@@ -477,12 +510,28 @@ class FDK:
         return out
 
     def add(self, start: int, block: np.ndarray) -> None:
-        """Weight, filter and backproject the views ``start, start + 1, ...`` of ``block``."""
+        """Weight, filter and backproject the views ``start, start + 1, ...`` of ``block``.
+
+        Parameters
+        ----------
+        start : int
+            The scan index of the block's first view.
+        block : (n, rows, cols) ndarray
+            The views' projections (intensities or line integrals, as ``kind``).
+        """
         self.add_filtered(start, self.weighted_filtered(start, block))
 
     def add_filtered(self, start: int, filtered: np.ndarray) -> None:
         """Backproject views already weighted and filtered by :meth:`weighted_filtered` (of an FDK
-        with the same geometry), e.g. to fill several regions from one filtering."""
+        with the same geometry), e.g. to fill several regions from one filtering.
+
+        Parameters
+        ----------
+        start : int
+            The scan index of the first view.
+        filtered : (n, rows, cols) ndarray
+            :meth:`weighted_filtered` of those views.
+        """
         _backproject(self.volume, np.ascontiguousarray(filtered, np.float32),
                      self.mats[start:start + filtered.shape[0]], self._origin, self._spacing, 0, filtered.shape[1])
 
@@ -499,7 +548,27 @@ def check_fdk_fits(orbit: Orbit, volume: Volume, *, chunk: int = 16, tiff: bool 
     Memory: the float32 volume (twice with a TIFF, whose slices are a transposed copy) plus a chunk
     of projections in its four working copies (read, log-normalised, filtered, padded spectrum);
     built ``slab`` rows of y at a time, one slab instead of the volume (the TIFF is then written
-    slab by slab). Time: voxels x views at an optimistic throughput."""
+    slab by slab). Time: voxels x views at an optimistic throughput.
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The scan's geometry (its views and panel).
+    volume : Volume
+        The volume's grid.
+    chunk : int, optional
+        Views read at a time (default 16).
+    tiff : bool, optional
+        The volume is also written as a TIFF (default False).
+    slab : int, optional
+        The volume is built this many rows of y at a time.
+
+    Raises
+    ------
+    ReconstructionError
+        A volume that does not fit in memory or would take too long
+        (:func:`cbctcal.validate.check_fits`).
+    """
     from .validate import check_fits
 
     det = orbit.detector
@@ -514,6 +583,24 @@ def check_fdk_fits(orbit: Orbit, volume: Volume, *, chunk: int = 16, tiff: bool 
 
 
 def check_geometry_matches(orbit: Orbit, n_views: int, det, what: str) -> None:
+    """Refuse a geometry of another number of views or another panel than the scan's.
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The geometry to reconstruct with.
+    n_views : int
+        The scan's views.
+    det : Detector
+        The scan's panel (columns, rows and pitches compared).
+    what : str
+        The geometry's name in the message (e.g. the flexmap file).
+
+    Raises
+    ------
+    ReconstructionError
+        A different number of views, panel size or pitch.
+    """
     if len(orbit) != n_views:
         raise ReconstructionError(f"{what} has {len(orbit)} views but the scan has {n_views}")
     if (orbit.detector.n_u, orbit.detector.n_v) != (det.n_u, det.n_v) or \
@@ -526,7 +613,22 @@ def check_geometry_matches(orbit: Orbit, n_views: int, det, what: str) -> None:
 def field_of_view(orbit: Orbit, volume: Volume, n: int = 9) -> dict:
     """How much of ``volume`` the views see: of an ``n``-per-axis grid of points spread over it, the
     fraction that lands on the panel, between the source and the panel, in at least half the views (FDK needs
-    a point's rays from all around it: half the views for a half-fan or a short scan) and in any view."""
+    a point's rays from all around it: half the views for a half-fan or a short scan) and in any view.
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The geometry.
+    volume : Volume
+        The volume's grid (mm).
+    n : int, optional
+        Points per axis (default 9; fewer on an axis of fewer voxels).
+
+    Returns
+    -------
+    dict
+        ``seen_by_half_the_views`` and ``seen_by_any_view``: fractions of the points, 0 to 1.
+    """
     ax = [volume.origin[i] + volume.spacing[i] * np.linspace(0, volume.shape[2 - i] - 1, min(n, volume.shape[2 - i]))
           for i in range(3)]
     pts = np.stack(np.meshgrid(*ax, indexing="ij"), -1).reshape(-1, 3)
