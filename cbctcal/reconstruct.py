@@ -684,7 +684,38 @@ def reconstruct_scan(scan_path, orbit: Orbit, volume: Volume | None = None, *, w
 
     A volume no view sees, or projections that cannot mean anything (every intensity zero or
     negative), are refused; ``warnings`` (a list) receives a line for a volume mostly outside the
-    field of view and for suspicious projections."""
+    field of view and for suspicious projections.
+
+    Parameters
+    ----------
+    scan_path : str or path
+        A ``cbctcal-scan`` file.
+    orbit : Orbit
+        The geometry (the scan's views and panel).
+    volume : Volume, optional
+        The volume's grid (default :func:`default_volume` of ``orbit``).
+    window : str, optional
+        The ramp filter's window (:data:`WINDOWS`; default ``"ram-lak"``).
+    chunk : int, optional
+        Views read at a time (default 16).
+    progress : callable, optional
+        Called with the number of views done after each chunk.
+    warnings : list, optional
+        Receives the warning lines.
+
+    Returns
+    -------
+    data : (nz, ny, nx) float32 ndarray
+        The attenuation, 1/mm (indexed ``[k, j, i]``).
+    volume : Volume
+        Its grid.
+
+    Raises
+    ------
+    ReconstructionError
+        A geometry of another number of views or panel than the scan's, a volume no view sees, one
+        that does not fit, or projections that cannot mean anything.
+    """
     from .io import read_scan_info
 
     info = read_scan_info(scan_path)
@@ -767,7 +798,36 @@ def _check_field_of_view(orbit: Orbit, volume: Volume, out: list) -> None:
 
 def fdk_arrays(projections: np.ndarray, orbit: Orbit, volume: Volume, *, kind: str = "line_integral",
                i0: float | None = None, window: str = "ram-lak", chunk: int = 16) -> np.ndarray:
-    """FDK of in-memory projections (views x rows x cols)."""
+    """FDK of in-memory projections (views x rows x cols).
+
+    Parameters
+    ----------
+    projections : (N, rows, cols) ndarray
+        The projections of every view of ``orbit``.
+    orbit : Orbit
+        The geometry.
+    volume : Volume
+        The volume's grid (mm).
+    kind : str, optional
+        ``"line_integral"`` (default) or ``"intensity"`` (needs ``i0``).
+    i0 : float, optional
+        The unattenuated intensity, for intensities.
+    window : str, optional
+        The ramp filter's window (:data:`WINDOWS`; default ``"ram-lak"``).
+    chunk : int, optional
+        Views filtered at a time (default 16).
+
+    Returns
+    -------
+    (nz, ny, nx) float32 ndarray
+        The attenuation, 1/mm.
+
+    Raises
+    ------
+    ReconstructionError
+        An unknown kind or window, intensities without ``i0``, a geometry that is not finite or a
+        volume that does not fit.
+    """
     fdk = FDK(orbit, volume, kind=kind, i0=i0, window=window)
     for s in range(0, projections.shape[0], chunk):
         fdk.add(s, projections[s:s + chunk])
@@ -786,14 +846,45 @@ FILTER_ROWS = 64
 
 
 def slab_ranges(ny: int, slab: int) -> list[tuple[int, int]]:
-    """The slabs ``[j0, j1)`` of ``slab`` rows of y (the rotation axis) covering ``ny``."""
+    """The slabs ``[j0, j1)`` of ``slab`` rows of y (the rotation axis) covering ``ny``.
+
+    Parameters
+    ----------
+    ny : int
+        The volume's rows of y.
+    slab : int
+        Rows per slab (the last one may be shorter).
+
+    Returns
+    -------
+    list of (int, int)
+        The slabs' ``(j0, j1)``.
+
+    Raises
+    ------
+    ReconstructionError
+        ``slab`` below 1.
+    """
     if slab < 1:
         raise ReconstructionError(f"--slab must be at least 1 voxel, got {slab}")
     return [(j, min(j + slab, ny)) for j in range(0, ny, slab)]
 
 
 def slab_volume(volume: Volume, j0: int, j1: int) -> Volume:
-    """The rows ``j0 <= j < j1`` of ``volume`` as a volume of their own."""
+    """The rows ``j0 <= j < j1`` of ``volume`` as a volume of their own.
+
+    Parameters
+    ----------
+    volume : Volume
+        The whole volume's grid.
+    j0, j1 : int
+        The slab's first row and the row after its last.
+
+    Returns
+    -------
+    Volume
+        The slab's grid (same spacing, origin moved along y).
+    """
     nz, _, nx = volume.shape
     o = volume.origin
     return Volume((nz, j1 - j0, nx), volume.spacing, (o[0], o[1] + j0 * volume.spacing[1], o[2]))
@@ -805,7 +896,22 @@ def rows_needed(mats: np.ndarray, sub: Volume, n_v: int) -> np.ndarray:
     ``v = (m1 . X) / (m2 . X)`` is linear-fractional, so over a box in front of the source (w < 0 at
     all 8 corners, hence everywhere in it) its extremes are at the corners. One row of margin each side
     (bilinear interpolation reads row floor(v) + 1, and no voxel meets the subset's edge clamp); a box
-    reaching the source plane needs every row; a view that misses it gets first > last."""
+    reaching the source plane needs every row; a view that misses it gets first > last.
+
+    Parameters
+    ----------
+    mats : (N, 3, 4) ndarray
+        The views' matrices as :class:`FDK` holds them (``w < 0`` in front of the source).
+    sub : Volume
+        The box (a slab, :func:`slab_volume`).
+    n_v : int
+        The panel's rows.
+
+    Returns
+    -------
+    (N, 2) int64 ndarray
+        Per view the first and last row, clipped to ``0 .. n_v - 1``.
+    """
     ax = [(sub.axis(i)[0], sub.axis(i)[-1]) for i in range(3)]
     corners = np.array([[x, y, z, 1.0] for x in ax[0] for y in ax[1] for z in ax[2]])
     h = np.einsum("nij,cj->nci", mats, corners)
@@ -839,7 +945,37 @@ def backproject_slab(filtered_path: str, mats: np.ndarray, shape, spacing, origi
     (:func:`filter_to_file`): ``(j0, slab)``. Per chunk of views only the detector rows the slab
     needs are read (:func:`rows_needed`), into one buffer allocated once for the slab, and
     backprojected as rows of the whole panel.
-    A Dask task (module-level, picklable); ``threads`` sets numba's threads in a worker."""
+    A Dask task (module-level, picklable); ``threads`` sets numba's threads in a worker.
+
+    Parameters
+    ----------
+    filtered_path : str
+        The file of filtered projections (readable where the task runs).
+    mats : (N, 3, 4) ndarray
+        The views' matrices as :class:`FDK` holds them.
+    shape : tuple of int
+        The whole volume's (nz, ny, nx).
+    spacing, origin : tuple of float
+        The whole volume's voxel and origin, mm.
+    j0, j1 : int
+        The slab's first row of y and the row after its last.
+    chunk : int, optional
+        Views read at a time (default 16).
+    threads : int, optional
+        Numba threads (default: as they are).
+
+    Returns
+    -------
+    j0 : int
+        The slab's first row.
+    slab : (nz, j1 - j0, nx) float32 ndarray
+        Its attenuation, 1/mm.
+
+    Raises
+    ------
+    ReconstructionError
+        A ``filtered_path`` this machine cannot read (the message names the host).
+    """
     import h5py
 
     if threads:
@@ -878,7 +1014,21 @@ def filter_to_file(scan_path, fdk: "FDK", path, *, chunk: int = 16, check: "_Dat
     """Weight and filter every projection once (:meth:`FDK.weighted_filtered`), streamed in chunks
     of views, into ``path``: dataset ``filtered`` (views x rows x cols, float32, contiguous: a slab's
     rows of a view are one run of the file, read with no chunk index, chunk cache or B-tree to hold;
-    docs/RECONSTRUCT.md)."""
+    docs/RECONSTRUCT.md).
+
+    Parameters
+    ----------
+    scan_path : str or path
+        A ``cbctcal-scan`` file.
+    fdk : FDK
+        The weighting and filter (built with ``slab``, it holds no volume).
+    path : str or path
+        The file to write (created or truncated).
+    chunk : int, optional
+        Views read at a time (default 16).
+    check : _DataCheck, optional
+        Sees every chunk of raw projections.
+    """
     import h5py
 
     from .io import iter_projections
@@ -1035,7 +1185,30 @@ def _reconstruct_slabs(scan_path, output, tiff, info, orbit, volume, vf, *, slab
 
 
 def resolve_geometry(spec: str, scan_info) -> tuple[Orbit, str]:
-    """``nominal`` (the scan's own), ``true`` (a simulated scan's truth) or a flexmap file."""
+    """``nominal`` (the scan's own), ``true`` (a simulated scan's truth) or a flexmap file.
+
+    Parameters
+    ----------
+    spec : str
+        ``"nominal"``, ``"true"`` or a flexmap file's path.
+    scan_info : ScanInfo
+        The scan's info (:func:`cbctcal.io.read_scan_info`).
+
+    Returns
+    -------
+    orbit : Orbit
+        The geometry.
+    source : str
+        Its description in the volume file: ``"nominal"``, ``"true"`` or
+        ``"flexmap:PATH (method)"``.
+
+    Raises
+    ------
+    ReconstructionError
+        ``true`` for a scan that is not simulated, or a ``spec`` that is none of the three.
+    cbctcal.io.ScanMismatchError
+        A flexmap of another scan's nominal geometry.
+    """
     from pathlib import Path
 
     from .io import check_same_scan, read_flexmap
@@ -1054,7 +1227,18 @@ def resolve_geometry(spec: str, scan_info) -> tuple[Orbit, str]:
 
 
 def filled_views_warning(spec: str) -> str | None:
-    """A line for a flexmap with views filled from neighbours (their geometry is an estimate)."""
+    """A line for a flexmap with views filled from neighbours (their geometry is an estimate).
+
+    Parameters
+    ----------
+    spec : str
+        The ``--geometry`` value (``"nominal"``, ``"true"`` or a flexmap file's path).
+
+    Returns
+    -------
+    str or None
+        The warning; None for ``nominal``, ``true``, a missing file or a flexmap without filled views.
+    """
     from pathlib import Path
 
     from .calib.common import FLAG_FILLED
@@ -1088,6 +1272,58 @@ def reconstruct_to_file(scan_path, output, *, geometry: str = "nominal", volume:
     backprojected slab by slab into the output (docs/RECONSTRUCT.md). ``progress`` is then called
     ``progress(0, total=number of slabs)`` once, then ``progress(1)`` per slab written; in core,
     ``progress(views)`` per chunk of views.
+
+    Parameters
+    ----------
+    scan_path : str or path
+        A ``cbctcal-scan`` file.
+    output : str or path
+        The ``cbctcal-volume`` file to write (atomically; an existing one only with ``force``).
+    geometry : str, optional
+        ``"nominal"`` (default), ``"true"`` or a flexmap file (:func:`resolve_geometry`).
+    volume : Volume, optional
+        The volume's grid; overrides ``size``, ``voxel`` and ``center``.
+    size : tuple of int, optional
+        (nx, ny, nz) voxels.
+    voxel : float, optional
+        The voxel, mm.
+    center : tuple of float, optional
+        The volume's centre, mm (default the isocentre).
+    window : str, optional
+        The ramp filter's window (:data:`WINDOWS`; default ``"ram-lak"``).
+    chunk : int, optional
+        Views read at a time (default 16).
+    tiff : str or path, optional
+        Also write the axial slices as an ImageJ TIFF stack here (both outputs or neither).
+    force : bool, optional
+        Overwrite existing outputs (default False).
+    command : str, optional
+        The provenance the file records (the CLI passes its command line).
+    progress : callable, optional
+        As above.
+    slab : int, optional
+        Rows of y built at a time (out of core).
+    scheduler : str, optional
+        A Dask scheduler for the slabs (:func:`cbctcal.distributed.parse_scheduler`).
+    scratch : str or path, optional
+        The folder of the filtered projections' temporary file.
+
+    Returns
+    -------
+    dict
+        ``output``, ``geometry``, ``views``, ``volume_xyz``, ``voxel_mm``, ``origin_mm``, ``window``,
+        ``weights``, ``seconds``, ``mvoxel_view_per_s``, ``value_range_per_mm``, ``tiff``, ``slab``,
+        ``scheduler`` and ``warnings`` (what ``cbctcal reconstruct`` prints).
+
+    Raises
+    ------
+    ReconstructionError
+        A geometry that does not match the scan, a volume no view sees or that does not fit, a bad
+        ``slab`` or ``scratch``, unusable projections.
+    cbctcal.io.FormatError
+        An output refused (:func:`cbctcal.io.check_outputs`) or a geometry of another scan.
+    cbctcal.distributed.SchedulerError
+        A scheduler that cannot be used.
     """
     import time
 

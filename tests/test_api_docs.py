@@ -63,6 +63,7 @@ MODULES = [
     "detect.py",
     "experiment.py",
     "distributed.py",
+    "reconstruct.py",
 ]
 
 
