@@ -278,7 +278,7 @@ def bb_rois(centres: np.ndarray, search_radius: np.ndarray, voxel: float) -> lis
     return out
 
 
-def triangulate(orbit, uv: np.ndarray) -> np.ndarray:
+def triangulate(orbit, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Where each BB lands in a reconstruction with ``orbit``: the point nearest (least squares) to
     the rays from each view's source through the BB's detected centre. ``uv`` (N, M, 2) px, NaN
     where not detected. Returns (M, 3) mm and (M,) the rays' RMS distance from it, mm (how far
