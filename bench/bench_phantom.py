@@ -10,7 +10,8 @@ scanned: `simulate` (linac flexmap, 360 views, I0 1e5, Poisson noise) -> `detect
 (as a user would) -> `calibrate` given
   * perfect:  the true (displaced) phantom file - the reference;
   * drawing:  the drawing, per-view refine (what a user without self-calibration gets);
-  * refined:  the drawing with --refine-phantom (default gauge: the drawing's ring separation);
+  * refined:  the drawing with --refine-phantom (default gauge: the drawing's scale, the least-squares
+    similarity of all BBs);
   * refined+d: the same with --known-distance 0 18 D, D the true distance of BBs 0 and 18 (as
     measured with calipers).
 Errors are RMS over views after the 6-DOF alignment of each orbit to the truth (as bench_calibrate).
@@ -69,6 +70,19 @@ def displaced_phantom(rms: float, seed: int):
                markers=[{"position": [float(x) for x in p], "diameter": float(d)}
                         for p, d in zip(pos[~ring], ph.bb_diameters[~ring])])
     return phantom_from_dict(src)
+
+
+def drawing_scale(truth_ph, drawing) -> str:
+    """How far the drawing's scale is from the scanned phantom's, which no image shows: the
+    default gauge's (least-squares similarity of all BBs) and the ring separation's (the default
+    before), as relative errors."""
+    x0, xt = drawing.bb_positions, truth_ph.bb_positions
+    c0 = x0 - x0.mean(0)
+    k = float(np.sum(c0 * (xt - xt.mean(0))) / np.sum(c0 ** 2))
+    ring = drawing.bb_labels[:, 0]
+    sep = lambda x: np.linalg.norm(x[ring == 1].mean(0) - x[ring == 0].mean(0))  # noqa: E731
+    return (f"the drawing's scale is off the phantom's by {k - 1:+.2e} (similarity of all BBs; "
+            f"ring separation: {sep(xt) / sep(x0) - 1:+.2e})")
 
 
 def stated(r, nominal) -> dict:
@@ -184,9 +198,8 @@ def main():
             print(f"{'':<10} flexmap vs perfect phantom (refined+d), worst ratio {worst:.2f} (target <= 1.10) -> "
                   f"{check(f'flexmap within 10 % ({rms:g} mm)', worst <= 1.10)}")
             rr = res["refined"][1]
-            print(f"{'':<10} default gauge (ring separation as drawn): BBs {rr['orbit_frame']['rms']:.4f} mm orbit frame, "
-                  f"{rr['similarity']['rms']:.4f} similarity; the true ring separation is "
-                  f"{np.linalg.norm(truth_ph.bb_positions[12:24].mean(0) - truth_ph.bb_positions[:12].mean(0)):.4f} mm")
+            print(f"{'':<10} default gauge (the drawing's scale, similarity of all BBs): BBs {rr['orbit_frame']['rms']:.4f} mm "
+                  f"orbit frame, {rr['similarity']['rms']:.4f} similarity; {drawing_scale(truth_ph, drawing)}")
             if rms == 0.2:
                 pool_case = (truth_ph, det, info, ref, d018, (bt[-1][weak] ** 2 - 1), weak)
             print(f"{'':<10} refine-phantom: excluded {rep['excluded_observations']} observations, BBs not fitting "
@@ -268,6 +281,8 @@ def drawing_section(cache: Path, drawing, n: int):
                   f"{rp(auto):>8.4f} {rp(kd):>8.4f} {rp(forced):>8.4f} {rp(plain):>8.4f} {rp(perfect):>8.4f} "
                   f"{bb_auto:>8.4f} {bb_err(forced):>8.4f} {moved:>8.4f} {bb_err(loose):>10.4f} {t_auto:>6.1f}   "
                   f"(scan + detect {t_scan:.0f} s)")
+            if rms and kind == "rtk":
+                print(f"{'':<14} {drawing_scale(truth_ph, drawing)}")
             tag = f"{kind} {label}"
             if rms == 0:
                 check(f"{tag}: auto keeps the drawing", d["decision"] == "kept the drawing")
@@ -278,7 +293,7 @@ def drawing_section(cache: Path, drawing, n: int):
                 check(f"{tag}: auto refines", d["decision"] == "refined")
                 check(f"{tag}: BBs within 0.02 mm", bb_auto <= 0.02)
                 check(f"{tag}: with a known distance, within 1.2x of the true BBs' refine", rp(kd) <= 1.2 * rp(perfect))
-    print(f"{'':<14} rep_*: held-out reprojection RMS (px) of auto (default gauge: the drawing's ring separation), "
+    print(f"{'':<14} rep_*: held-out reprojection RMS (px) of auto (default gauge: the drawing's scale), "
           "auto with --known-distance 0 18 (true), forced refinement (prior 0.05 mm), refine with the drawing, refine "
           "with the true BBs; bb_auto / bb_forc / bb_noprior: BBs vs the truth (orbit frame, mm RMS) of auto, forced "
           "refinement, forced without the prior; moved: forced refinement's BBs vs the drawing (mm RMS)")

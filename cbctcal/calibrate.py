@@ -529,9 +529,9 @@ def calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = DEFAUL
     progress : ``progress(n)`` called as views are done, or None.
     refine_phantom : (refine, smooth) also estimate the BB positions jointly with every view
         (:func:`cbctcal.calib.bundle.bundle_adjust`), the gauge fixed by the nominal phantom's
-        centroid and orientation and one known distance: the ring separation, or
-        ``known_distance``, and the drawing as a prior of the phantom's fabrication
-        tolerance. The result's ``phantom_measured`` holds the BBs. ``"auto"``: first test the
+        centroid, orientation and scale (the least-squares similarity of all BBs to the drawing),
+        or the scale from ``known_distance``, and the drawing as a prior of the phantom's
+        fabrication tolerance. The result's ``phantom_measured`` holds the BBs. ``"auto"``: first test the
         drawing against the data (:func:`cbctcal.calib.bundle.drawing_test`) and keep it (plain
         refine) when they are consistent; ``details.phantom_refinement`` says which and why.
     known_distance : ``(i, j, mm)``, the distance between BBs i and j that sets the scale of

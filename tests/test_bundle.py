@@ -15,7 +15,8 @@ from click.testing import CliRunner
 
 from cbctcal.calib.common import BAD_FLAGS, CalibrationError
 from cbctcal.calibrate import calibrate
-from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit, rotation_from_vector
+from cbctcal.geometry import (Detector, FlexModel, circular_orbit, perturb_orbit, rigid_fit, rotation_from_vector,
+                              similarity_fit)
 from cbctcal.phantom import load_phantom
 
 DET = Detector(512, 512, 0.8, 0.8)
@@ -39,16 +40,14 @@ def scan(xt, n=48, seed=1, noise=NOISE, preset="linac"):
 
 def in_gauge(xt, ref=X0, pair=None):
     """The true BBs expressed in the gauge: centroid and Procrustes orientation of ``ref``; and the
-    scale of the known distance (ring separation of ``ref`` by default, or the pair's true one)."""
+    scale: by default the one at which the least-squares scale from ``ref`` to them is 1 (``sum (X0 -
+    c0) . X = sum |X0 - c0|^2``), or the pair's true one."""
     c0, ct = ref.mean(0), xt.mean(0)
     u, _, vt = np.linalg.svd((xt - ct).T @ (ref - c0))
     q = vt.T @ u.T
-    if pair is None:
-        sep = lambda x: np.linalg.norm(x[12:24].mean(0) - x[:12].mean(0))  # noqa: E731
-        k = sep(ref) / sep(xt)
-    else:
-        k = 1.0
-    return k * (xt - ct) @ q.T + c0
+    x = (xt - ct) @ q.T
+    k = np.sum((ref - c0) ** 2) / np.sum((ref - c0) * x) if pair is None else 1.0
+    return k * x + c0
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +73,7 @@ def test_recovers_known_displacements(refined):
     plain = calibrate(uv, sig, LAB, X0, nom, truth_orbit=true, max_chi2_dof=np.inf, max_rms_px=np.inf)
     for k in ("theta", "phi", "source_u", "detector_u"):
         assert r.accuracy[k]["rms"] * 3 < plain.accuracy[k]["rms"], k
-    # (the default gauge takes the drawing's ring separation, which this phantom does not have:
+    # (the default gauge takes the drawing's scale, which this phantom does not have:
     # the scale error limits the held-out reprojection; see test_known_distance_sets_the_scale)
     assert r.accuracy["reprojection_px"]["rms"] * 2 < plain.accuracy["reprojection_px"]["rms"]
     rep = r.details["phantom_refinement"]
@@ -84,11 +83,14 @@ def test_recovers_known_displacements(refined):
 def test_gauge_is_explicit_and_follows_a_rigid_motion_of_the_nominal(refined):
     xt, nom, true, uv, sig, r = refined
     pts = r.phantom_measured.points
-    # the constraints hold: centroid, orientation (sum of (X0 - c0) x X = 0) and the ring separation
+    # the constraints hold: centroid, orientation (sum of (X0 - c0) x X = 0) and the scale (the
+    # least-squares similarity from the drawing to the measured BBs is the identity)
     assert np.allclose(pts.mean(0), X0.mean(0), atol=1e-6)
     assert np.allclose(np.sum(np.cross(X0 - X0.mean(0), pts), 0), 0, atol=1e-4)
-    sep = np.linalg.norm(pts[12:24].mean(0) - pts[:12].mean(0))
-    assert abs(sep - 100.0) < 1e-6
+    c0 = X0 - X0.mean(0)
+    assert abs(np.sum(c0 * pts) / np.sum(c0 ** 2) - 1) < 1e-8
+    k, rot, _ = similarity_fit(X0, pts)
+    assert abs(k - 1) < 1e-8 and np.abs(rot - np.eye(3)).max() < 1e-8
     # the nominal phantom moved rigidly: the same measured phantom, moved the same way
     q = rotation_from_vector([0.02, -0.01, 0.015])
     t = np.array([2.0, -1.0, 3.0])
@@ -105,13 +107,16 @@ def test_known_distance_sets_the_scale():
     pts = r.phantom_measured.points
     assert abs(np.linalg.norm(pts[0] - pts[18]) - d_true) < 1e-6
     assert np.sqrt(np.mean(np.sum((pts - in_gauge(xt, pair=(0, 18))) ** 2, 1))) < 0.01
-    # the default gauge assumes the drawing's ring separation; this phantom's differs, so its scale
-    # (and the along-beam positions of the orbit) are off by that ratio, the known distance is not
-    r_ring = calibrate(uv, sig, LAB, X0, nom, refine_phantom=True, truth_orbit=true)
-    sep_true = np.linalg.norm(xt[12:24].mean(0) - xt[:12].mean(0))
-    assert abs(sep_true - 100.0) > 0.01
-    assert r.accuracy["source_w"]["rms"] < r_ring.accuracy["source_w"]["rms"]
-    assert r.accuracy["reprojection_px"]["rms"] * 3 < r_ring.accuracy["reprojection_px"]["rms"]
+    # the default gauge assumes the drawing's scale (the least-squares similarity of all BBs); this
+    # phantom's differs by 1.4e-4, so the measured phantom (and the along-beam positions of the
+    # orbit) are off by that ratio, which no image shows; with the known distance they are not
+    r_sim = calibrate(uv, sig, LAB, X0, nom, refine_phantom=True, truth_orbit=true)
+    c0 = X0 - X0.mean(0)
+    k_drawing = np.sum(c0 ** 2) / np.sum(c0 * (xt - xt.mean(0)))  # truth -> the default gauge
+    assert abs(k_drawing - 1) > 1e-4
+    k_sim, k_kd = similarity_fit(xt, r_sim.phantom_measured.points)[0], similarity_fit(xt, pts)[0]
+    assert abs(k_sim - k_drawing) < 0.2 * abs(k_drawing - 1) and abs(k_kd - 1) < 0.2 * abs(k_drawing - 1)
+    assert r.accuracy["reprojection_px"]["rms"] < r_sim.accuracy["reprojection_px"]["rms"]  # 0.030 vs 0.038
     perfect = calibrate(uv, sig, LAB, xt, nom, truth_orbit=true)
     assert r.accuracy["reprojection_px"]["rms"] < 4 * perfect.accuracy["reprojection_px"]["rms"]  # 36 views
     with pytest.raises(CalibrationError, match="known-distance"):
@@ -279,7 +284,11 @@ def test_cli_refine_phantom_measure_and_diff(tmp_path):
     # the drawing against the measured phantom: BBs a few tenths off (as simulated)
     r = run.invoke(main, ["phantom", "diff", "cho24", str(mine), "--json", "--tol", "0.1"])
     out = json.loads(r.output)
-    true_moved = np.flatnonzero(np.linalg.norm(X0 - in_gauge(xt), axis=1) > 0.15)
+    # (in diff's own frame: with most BBs moved it aligns on the few that did not, here 5)
+    ref = np.setdiff1d(np.arange(25), out["moved"])
+    q, t = rigid_fit(X0[ref], in_gauge(xt)[ref])
+    true_moved = np.flatnonzero(np.linalg.norm(in_gauge(xt) - (X0 @ q.T + t), axis=1) > 0.15)
+    assert len(true_moved) >= 10
     assert set(true_moved) <= set(out["moved"])
 
 
@@ -504,7 +513,7 @@ def test_a_bb_never_seen_is_left_at_its_drawing_with_one_warning(tmp_path):
     assert [u["bb"] for u in d["bbs_unseen"]] == [7, 24] and len(d["warnings"]) == 1
     assert "BBs 7 (ring 0, index 7; 0 views), 24" in d["warnings"][0]
     seen = np.setdiff1d(np.arange(25), [7, 24])  # the others are measured as ever
-    err = np.linalg.norm(mp["points"][seen] - in_gauge(xt)[seen], axis=1)
+    err = np.linalg.norm(mp["points"][seen] - in_gauge(xt[seen], X0[seen]), axis=1)  # (the seen BBs fix the gauge)
     assert np.sqrt(np.mean(err ** 2)) < 0.02
     assert d["drawing_test"]["dof"] == 3 * 23 - 7
     # through the CLI: one warning line on stderr, exit 0

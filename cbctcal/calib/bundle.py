@@ -11,8 +11,12 @@ exactly satisfied at the optimum because the data have no gradient along the gau
 * centroid: the mean of the measured BBs equals the mean of the nominal BBs (3 rows);
 * orientation: the best-fit (Procrustes) rotation from the nominal to the measured BBs is the
   identity, i.e. ``sum_b (X0_b - c0) x X_b = 0`` (3 rows, linear once the centroid is fixed);
-* scale: one known distance - by default the distance between the two ring centroids (the nominal
-  ring separation), or ``|X_I - X_J| = D`` for a pair of BBs measured by the user (1 row).
+* scale: by default the least-squares (Umeyama) scale of the measured BBs to the nominal ones is
+  1, ``sum_b (X0_b - c0) . X_b = sum_b |X0_b - c0|^2`` (1 row, linear; with the orientation rows,
+  the best similarity from the drawing to the measured BBs is the identity) - the maximum-likelihood
+  scale when the BBs scatter about the drawing independently and isotropically (the fabrication
+  tolerance of :class:`ShapePrior`), using every BB; or ``|X_I - X_J| = D`` for a pair of BBs
+  measured by the user (1 row).
 
 The Jacobian is sparse (each observation touches its view's 9 parameters and its BB's 3
 coordinates); the optimiser is ``scipy.optimize.least_squares`` (trust region reflective, LSMR
@@ -80,21 +84,21 @@ def _bundle_eval(params, pts, vi, bi, uv, wsig, det, jac):
 
 @dataclass
 class Gauge:
-    """The explicit gauge: nominal BB positions (centroid, orientation) and one known distance.
+    """The explicit gauge: nominal BB positions (centroid, orientation) and the scale.
 
-    ``pair`` is ``None`` for the ring-centroid separation (``rings``: BB indices of ring 0 and
-    ring 1), else ``(i, j)``; ``distance`` in mm.
+    ``pair`` is ``None`` for the similarity scale of all BBs to ``ref`` (``distance``: the nominal
+    BBs' RMS distance from their centroid, which the measured BBs' projection on the nominal
+    shape must equal), else ``(i, j)`` with ``distance`` their known separation; mm.
     """
 
     ref: np.ndarray
     distance: float
     pair: tuple[int, int] | None = None
-    rings: tuple[np.ndarray, np.ndarray] | None = None
 
     @classmethod
     def default(cls, ref: np.ndarray, labels: np.ndarray, known_distance=None) -> "Gauge":
         """The gauge of a phantom: its nominal BBs, and the scale from ``known_distance`` or else
-        the separation of the ring centroids.
+        the least-squares similarity of all BBs to the nominal ones.
 
         Parameters
         ----------
@@ -114,7 +118,7 @@ class Gauge:
         ------
         CalibrationError
             A known distance whose BBs are not two different BBs of the phantom or whose distance
-            is not positive; without one, a phantom without two rings of 2 BBs or more.
+            is not positive; without one, nominal BBs that all coincide.
         """
         ref = np.asarray(ref, float)
         m = len(ref)
@@ -126,11 +130,11 @@ class Gauge:
             if not (np.isfinite(d) and d > 0):
                 raise CalibrationError(f"--known-distance: the distance must be positive, got {d}")
             return cls(ref, float(d), (i, j))
-        r0, r1 = np.flatnonzero(labels[:, 0] == 0), np.flatnonzero(labels[:, 0] == 1)
-        if len(r0) < 2 or len(r1) < 2:
-            raise CalibrationError("the phantom has no two rings to take the scale from; give --known-distance I J MM")
-        sep = float(np.linalg.norm(ref[r1].mean(0) - ref[r0].mean(0)))
-        return cls(ref, sep, None, (r0, r1))
+        g = cls(ref, 0.0, None)
+        g.distance = g._spread()
+        if not g.distance > 0:
+            raise CalibrationError("the phantom's BBs all coincide: nothing to take the scale from")
+        return g
 
     def describe(self) -> str:
         """What fixes the gauge, in one line.
@@ -138,10 +142,11 @@ class Gauge:
         Returns
         -------
         str
-            The centroid and orientation, and the scale (ring separation or the BB pair), mm.
+            The centroid and orientation, and the scale (the similarity of all BBs, or the BB pair), mm.
         """
         if self.pair is None:
-            return f"centroid and orientation of the nominal BBs; scale: ring separation {self.distance:.4f} mm"
+            return (f"centroid, orientation and scale of the nominal BBs (least-squares similarity; RMS radius "
+                    f"{self.distance:.4f} mm)")
         return (f"centroid and orientation of the nominal BBs; scale: |BB {self.pair[0]} - BB {self.pair[1]}| = "
                 f"{self.distance:.4f} mm")
 
@@ -187,11 +192,7 @@ class Gauge:
             dx = np.array([[0, -d[b, 2], d[b, 1]], [d[b, 2], 0, -d[b, 0]], [-d[b, 1], d[b, 0], 0]])
             g[3:6, b, :] = dx
         if self.pair is None:
-            r0, r1 = self.rings
-            e = x[r1].mean(0) - x[r0].mean(0)
-            e /= np.linalg.norm(e)
-            g[6, r1, :] += e / len(r1)
-            g[6, r0, :] -= e / len(r0)
+            g[6] = d  # (X0_b - c0) / (M spread): linear
         else:
             i, j = self.pair
             e = x[i] - x[j]
@@ -204,9 +205,9 @@ class Gauge:
         return float(np.sqrt(np.mean(np.sum((self.ref - self.ref.mean(0)) ** 2, 1))))
 
     def _distance(self, x: np.ndarray) -> float:
-        if self.pair is None:
-            r0, r1 = self.rings
-            return float(np.linalg.norm(x[r1].mean(0) - x[r0].mean(0)))
+        if self.pair is None:  # spread x the Umeyama scale at the identity rotation
+            c0 = self.ref - self.ref.mean(0)
+            return float(np.sum(c0 * (x - x.mean(0))) / (len(x) * self._spread()))
         i, j = self.pair
         return float(np.linalg.norm(x[i] - x[j]))
 
@@ -470,7 +471,7 @@ def bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gauge
     gauge : Gauge, optional
         The gauge (its ``ref`` is the drawing); default :meth:`Gauge.default` of ``obs.points``.
     known_distance : (int, int, float), optional
-        ``(i, j, mm)``: the scale from the distance of BBs i and j instead of the ring separation.
+        ``(i, j, mm)``: the scale from the distance of BBs i and j instead of the similarity to the drawing.
     robust : bool
         Huber loss and the exclusion of observations that do not fit.
     outlier_k : float
