@@ -115,16 +115,20 @@ finally:
 """
 
 
-def run_child(args: list[str]) -> tuple[float, float]:
-    """``cbctcal ARGS`` in a fresh process: (peak RSS in MB, wall seconds, imports included)."""
+def run_child(args: list[str]) -> tuple[float, float, float]:
+    """``cbctcal ARGS`` in a fresh process: (peak RSS in MB, wall seconds, imports included, CPU seconds
+    of it and its children: a local cluster's workers too; steadier than wall time on a shared machine)."""
     import subprocess
 
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     r = subprocess.run([sys.executable, "-c", _CHILD, *args], capture_output=True, text=True)
     line = [x for x in r.stdout.splitlines() if x.startswith("BENCH ")]
     if r.returncode != 0 or not line:
         raise RuntimeError(f"cbctcal {' '.join(args)} failed ({r.returncode}): {r.stderr[-2000:]}")
     _, hwm_kb, wall = line[-1].split()
-    return float(hwm_kb) / 1024, float(wall)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return float(hwm_kb) / 1024, float(wall), cpu
 
 
 def _simulate(path: Path, n_views: int, n_panel: int, pitch: float) -> None:
@@ -174,15 +178,16 @@ def slabs() -> int:
         ref = read_volume(d / "incore.h5").data
         rel = {k: _rel(read_volume(d / f).data, ref) for k, f in (("--slab 32", "slab.h5"),
                                                                    ("--slab 32 --scheduler local:2", "dask.h5"))}
-    for k, (rss, wall) in res.items():
+    for k, (rss, wall, cpu) in res.items():
         extra = f"   rel. RMS vs in core {rel[k]:.1e}" if k in rel else ""
-        print(f"  {k:32s} peak RSS {rss:7.0f} MB   wall {wall:7.1f} s (load {load[k]:.1f}){extra}")
+        print(f"  {k:32s} peak RSS {rss:7.0f} MB   wall {wall:7.1f} s   CPU {cpu:7.1f} s (load {load[k]:.1f}){extra}")
     rss_ratio = res["--slab 32"][0] / res["in core"][0]
     overhead = res["--slab 32 --scheduler local:2"][1] / res["--slab 32"][1] - 1
     slab_vs_core = res["--slab 32"][1] / res["in core"][1] - 1
+    cpu_overhead = res["--slab 32 --scheduler local:2"][2] / res["--slab 32"][2] - 1
     print(f"  slab peak / in-core peak: {rss_ratio:.2f}   target < 0.25")
     print(f"  local:2 vs in-process (both --slab 32): {100 * overhead:+.0f} %   target <= +15 %; "
-          f"--slab 32 vs in core {100 * slab_vs_core:+.0f} %")
+          f"--slab 32 vs in core {100 * slab_vs_core:+.0f} %; CPU seconds local:2 vs in-process {100 * cpu_overhead:+.0f} %")
     ok = rss_ratio < 0.25 and overhead <= 0.15 and max(rel.values()) < 1e-6
     return 0 if ok else 1
 
@@ -200,11 +205,11 @@ def big() -> int:
         scan = d / "scan.h5"
         _simulate(scan, 36, 1024, 0.4)
         _warm_kernel()
-        rss, wall = run_child(["reconstruct", str(scan), "--size", str(n), str(n), str(n), "--voxel", str(voxel),
+        rss, wall, _ = run_child(["reconstruct", str(scan), "--size", str(n), str(n), str(n), "--voxel", str(voxel),
                                "--slab", str(slab), "--quiet", "--force", "-o", str(d / "big.h5")])
         j0 = (n // slab // 2) * slab  # the slab holding the centre
         yc = (j0 + (slab - 1) / 2 - (n - 1) / 2) * voxel
-        rss_c, wall_c = run_child(["reconstruct", str(scan), "--size", str(n), str(slab), str(n), "--voxel", str(voxel),
+        rss_c, wall_c, _ = run_child(["reconstruct", str(scan), "--size", str(n), str(slab), str(n), "--voxel", str(voxel),
                                    "--center", "0", f"{yc!r}", "0", "--quiet", "--force", "-o", str(d / "centre.h5")])
         with h5py.File(d / "big.h5") as f:
             part = f["volume"][:, j0:j0 + slab, :]
