@@ -40,14 +40,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.rtk_render
 
 import numpy as np
 
-from cbctcal.calib.bundle import Gauge, joint_bound
+from cbctcal.calib.bundle import Gauge, heldout_bound, joint_bound
 from cbctcal.calib.common import check_observations
-from cbctcal.calib.orbit import PHYS_NAMES, physical_std
+from cbctcal.calib.orbit import PHYS_NAMES, fov_grid, physical_std
 from cbctcal.calibrate import calibrate, phantom_accuracy
 from cbctcal.phantom_measure import measurement, pool_measurements
 from cbctcal.detect import DetectSettings, detect_scan
 from cbctcal.geometry import FlexModel, circular_orbit, perturb_orbit
-from cbctcal.phantom import Pose, load_phantom, phantom_from_dict
+from cbctcal.phantom import DEFAULT_FABRICATION_TOLERANCE_MM, Pose, load_phantom, phantom_from_dict
 from cbctcal.simulate import SimulationSettings, simulate_scan
 
 from bench_calibrate import DET, POSE, SHORT, check, finish  # same scene and requirement bookkeeping
@@ -283,6 +283,9 @@ def drawing_section(cache: Path, drawing, n: int):
                   f"(scan + detect {t_scan:.0f} s)")
             if rms and kind == "rtk":
                 print(f"{'':<14} {drawing_scale(truth_ph, drawing)}")
+            if rms == 0:
+                forced_at_the_bound(det, info.truth if kind == "sim" else tr, info.nominal, drawing, true_world,
+                                    rp(forced) / rp(plain))
             tag = f"{kind} {label}"
             if rms == 0:
                 check(f"{tag}: auto keeps the drawing", d["decision"] == "kept the drawing")
@@ -298,6 +301,32 @@ def drawing_section(cache: Path, drawing, n: int):
           "with the true BBs; bb_auto / bb_forc / bb_noprior: BBs vs the truth (orbit frame, mm RMS) of auto, forced "
           "refinement, forced without the prior; moved: forced refinement's BBs vs the drawing (mm RMS)")
     print()
+
+
+def forced_at_the_bound(det, truth, nominal, drawing, true_world, ratio_detected):
+    """Forced refinement of a perfect phantom against the Cramer-Rao bound of the score itself
+    (held-out reprojection after the rigid alignment, :func:`cbctcal.calib.bundle.heldout_bound`,
+    with the default prior), and the estimator on synthetic centres (the true projections plus
+    Gaussian noise at detect's stated sigmas, same masks; no phase-bias correction, there is none
+    to find): is the excess on the detected centres the estimator's or the centres'?"""
+    uvt = np.where(np.isfinite(det.uv), truth.bb_uv, np.nan)
+    obs = check_observations(uvt, det.sigma, det.labels, true_world, nominal, det.view_ok)
+    hb = heldout_bound(obs, truth.orbit.params, true_world, obs.usable, Gauge.default(true_world, det.labels),
+                       fov_grid(nominal), tolerance_mm=DEFAULT_FABRICATION_TOLERANCE_MM)
+    syn = []
+    for seed in (1, 2, 3):
+        noise = np.random.default_rng(seed).normal(0, 1, det.uv.shape) * np.nan_to_num(det.sigma)[..., None]
+        kw = dict(view_ok=det.view_ok, truth_orbit=truth.orbit, phantom=drawing, subpixel_bias=False)
+        uv = uvt + noise
+        a = calibrate(uv, det.sigma, det.labels, drawing.world_bbs(), nominal, max_rms_px=np.inf, max_chi2_dof=np.inf, **kw)
+        b = calibrate(uv, det.sigma, det.labels, drawing.world_bbs(), nominal, refine_phantom=True, **kw)
+        syn.append((a.accuracy["reprojection_px"]["rms"], b.accuracy["reprojection_px"]["rms"]))
+    syn = np.array(syn)
+    pooled_ratio = np.sqrt(np.mean(syn[:, 1] ** 2) / np.mean(syn[:, 0] ** 2))
+    print(f"{'':<14} forced vs refine: bound {hb['joint'] / hb['known']:.2f}x ({hb['joint']:.4f} / {hb['known']:.4f} px, "
+          f"held-out after the rigid alignment; {hb['joint_unaligned'] / hb['known_unaligned']:.2f}x without it); "
+          f"synthetic centres (3 seeds) {', '.join(f'{b / a:.2f}' for a, b in syn)}x, pooled {pooled_ratio:.2f}x "
+          f"(refine {np.sqrt(np.mean(syn[:, 0] ** 2)):.4f} px); detected centres {ratio_detected:.2f}x")
 
 
 def pooled(tmp, drawing, n, k_max, truth_ph, det, info, ref, d018, excess, weak):

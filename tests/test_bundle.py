@@ -192,6 +192,34 @@ def test_joint_bound_against_a_dense_fisher_matrix():
     # not knowing the BBs never lowers a variance
     var = lambda c: np.array([np.diag(a) for a in c])  # noqa: E731
     assert np.all(var(jb.views) >= var(jb.views_known) * (1 - 1e-9))
+    # heldout_bound: the held-out reprojection after the rigid alignment, from the same dense
+    # covariance (views correlated through the BBs) and differences of Orbit.project
+    from cbctcal.calib.bundle import heldout_bound
+
+    grid = np.random.default_rng(0).uniform(-60, 60, (15, 3))
+    hb = heldout_bound(obs, true.params, xt, np.ones(n, bool), gauge, grid)
+    proj = lambda p, g: Orbit(p.reshape(n, 9), DET).project(g).ravel()  # noqa: E731
+    jg = np.empty((2 * n * len(grid), 9 * n))
+    for k in range(9 * n):
+        h = 1e-8 if k % 9 in (2, 5, 6) else 1e-5
+        zp, zm = true.params.ravel().copy(), true.params.ravel().copy()
+        zp[k] += h
+        zm[k] -= h
+        jg[:, k] = (proj(zp, grid) - proj(zm, grid)) / (2 * h)
+    ja = np.empty((2 * n * len(grid), 6))
+    for k in range(6):
+        e = np.zeros(6)
+        e[k] = 1e-5
+        ja[:, k] = (proj(true.params, (grid - e[3:]) @ rotation_from_vector(e[:3]))
+                    - proj(true.params, (grid + e[3:]) @ rotation_from_vector(-e[:3]))) / 2e-5
+    off = np.eye(len(ja)) - ja @ np.linalg.pinv(ja)
+    known = np.zeros_like(cov[:9 * n, :9 * n])
+    for v in range(n):
+        known[9 * v:9 * v + 9, 9 * v:9 * v + 9] = np.linalg.inv(fisher[9 * v:9 * v + 9, 9 * v:9 * v + 9])
+    rms = lambda c: np.sqrt(np.trace(off @ jg @ c @ jg.T @ off) / (n * len(grid)))  # noqa: E731
+    assert abs(hb["joint"] / rms(cov[:9 * n, :9 * n]) - 1) < 2e-3
+    assert abs(hb["known"] / rms(known) - 1) < 2e-3
+    assert hb["joint"] > hb["known"] and hb["joint"] <= hb["joint_unaligned"]
 
 
 def test_smooth_on_top_of_the_refined_phantom():
@@ -474,7 +502,7 @@ def test_auto_keeps_a_drawing_the_data_agree_with(perfect_and_off):
     assert r.phantom_measured is None
     plain = calibrate(uv, sig, LAB, X0, nom, truth_orbit=true)
     assert np.allclose(r.orbit.params, plain.orbit.params, atol=1e-9, rtol=0)  # it *is* plain refine
-    head = r.headline().phantom_refinement
+    head = r.headline()["phantom_refinement"]
     assert head["decision"] == "kept the drawing" and head["drawing_test"]["dof"] == 68
     # over noise realisations the statistic follows its chi-square (mean = dof): the test is calibrated
     stats = []
@@ -491,7 +519,7 @@ def test_auto_refines_a_phantom_off_its_drawing(perfect_and_off):
     assert d["decision"] == "refined" and d["drawing_test"]["p_value"] < 1e-6
     assert "off the drawing" in d["why"]
     assert r.phantom_measured is not None
-    err = np.linalg.norm(r.phantom_measured.points - in_gauge(xt), axis=1)
+    err = np.linalg.norm(r.phantom_measured["points"] - in_gauge(xt), axis=1)
     assert np.sqrt(np.mean(err ** 2)) < 0.02  # (48 views: the prior's pull on the weak modes is ~6 %)
     plain = calibrate(uv, sig, LAB, X0, nom, truth_orbit=true, max_chi2_dof=np.inf, max_rms_px=np.inf)
     assert r.accuracy["reprojection_px"]["rms"] * 2 < plain.accuracy["reprojection_px"]["rms"]
@@ -507,13 +535,13 @@ def test_a_bb_never_seen_is_left_at_its_drawing_with_one_warning(tmp_path):
     sig = np.where(np.isfinite(uv[..., 0]), sig, np.nan)
     r = calibrate(uv, sig, LAB, X0, nom, refine_phantom=True, truth_orbit=true)
     mp = r.phantom_measured
-    assert np.abs(mp.points[[7, 24]] - X0[[7, 24]]).max() < 1e-5
-    assert np.allclose(mp.std[[7, 24]], 0.05)  # known to its fabrication tolerance, no better
+    assert np.abs(mp["points"][[7, 24]] - X0[[7, 24]]).max() < 1e-5
+    assert np.allclose(mp["std"][[7, 24]], 0.05)  # known to its fabrication tolerance, no better
     d = r.details["phantom_refinement"]
     assert [u["bb"] for u in d["bbs_unseen"]] == [7, 24] and len(d["warnings"]) == 1
     assert "BBs 7 (ring 0, index 7; 0 views), 24" in d["warnings"][0]
     seen = np.setdiff1d(np.arange(25), [7, 24])  # the others are measured as ever
-    err = np.linalg.norm(mp.points[seen] - in_gauge(xt[seen], X0[seen]), axis=1)  # (the seen BBs fix the gauge)
+    err = np.linalg.norm(mp["points"][seen] - in_gauge(xt[seen], X0[seen]), axis=1)  # (the seen BBs fix the gauge)
     assert np.sqrt(np.mean(err ** 2)) < 0.02
     assert d["drawing_test"]["dof"] == 3 * 23 - 7
     # through the CLI: one warning line on stderr, exit 0

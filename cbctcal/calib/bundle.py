@@ -383,6 +383,15 @@ class JointCovariance:
 def _covariance(prob: _Problem, x: np.ndarray, prior: "ShapePrior | None" = None) -> JointCovariance:
     """Schur complement on the BB block of the normal matrix (camera blocks are 9x9 block-diagonal);
     ``prior``: its information added to the BB block (none: the data alone)."""
+    uinv, uw, s_inv = _schur(prob, x, prior)
+    cov_v = uinv + np.einsum("vai,ij,vbj->vab", uw, s_inv, uw)
+    return JointCovariance(s_inv, cov_v, uinv)
+
+
+def _schur(prob: _Problem, x: np.ndarray, prior: "ShapePrior | None"):
+    """The pieces of the joint covariance: per-view ``U_v^-1`` (nv, 9, 9), ``U_v^-1 W_v`` (nv, 9, 3M)
+    and the BB block's covariance ``S^-1`` (3M, 3M); the covariance of views v and w is
+    ``delta_vw U_v^-1 + (U_v^-1 W_v) S^-1 (U_w^-1 W_w)^T``."""
     jc, jp, u, vmat = prob.information_blocks(x)
     nv, m = prob.nv, prob.m
     # W_v: (nv, 9, 3M)
@@ -404,9 +413,7 @@ def _covariance(prob: _Problem, x: np.ndarray, prior: "ShapePrior | None" = None
     uw = uinv @ w  # (nv, 9, 3M)
     s = big - np.einsum("vai,vaj->ij", w, uw)
     s_inv = scaled_pinv(s, 1e-15)
-    s_inv = 0.5 * (s_inv + s_inv.T)
-    cov_v = uinv + np.einsum("vai,ij,vbj->vab", uw, s_inv, uw)
-    return JointCovariance(s_inv, cov_v, uinv)
+    return uinv, uw, 0.5 * (s_inv + s_inv.T)
 
 
 def joint_bound(obs: Observations, params: np.ndarray, points: np.ndarray, views, gauge: Gauge, *,
@@ -449,6 +456,64 @@ def joint_bound(obs: Observations, params: np.ndarray, points: np.ndarray, views
     x = np.concatenate([np.asarray(params, float)[views].ravel(), np.asarray(points, float).ravel()])
     prior = None if tolerance_mm is None else ShapePrior(gauge.ref, tolerance_mm, np.zeros(len(gauge.ref), bool))
     return _covariance(prob, x, prior)
+
+
+def heldout_bound(obs: Observations, params: np.ndarray, points: np.ndarray, views, gauge: Gauge,
+                  grid: np.ndarray, *, tolerance_mm: float | None = None) -> dict:
+    """The Cramer-Rao bound of the held-out reprojection error as the benches score it.
+
+    The score (:func:`cbctcal.calib.orbit.accuracy`) projects the points ``grid`` with the
+    calibrated and the true orbit after the rigid motion (6 DOF) that best aligns the two; its
+    expected square is ``tr(P C P) / (views x points)``, ``C`` the covariance of all the views'
+    projections of ``grid`` (correlated between views through the BBs, :func:`joint_bound`) and
+    ``P`` the projector off the alignment's 6 directions. Without the alignment it is the RMS over
+    views of each view's own propagated standard deviation.
+
+    Parameters
+    ----------
+    obs, params, points, views, gauge, tolerance_mm
+        As :func:`joint_bound`.
+    grid : (K, 3) ndarray
+        The held-out points, mm (:func:`cbctcal.calib.orbit.fov_grid`).
+
+    Returns
+    -------
+    dict
+        ``joint`` and ``known`` (BBs unknown / known: a perfect phantom file), px RMS after the
+        alignment, and ``joint_unaligned`` / ``known_unaligned`` without it.
+    """
+    from ..geometry import project_with_jacobian, rotation_from_vector
+
+    views = np.flatnonzero(np.asarray(views, bool))
+    use = obs.mask.copy()
+    use[~np.isin(np.arange(obs.n_views), views)] = False
+    prob = _Problem(obs, views, use, gauge, GAUGE_WEIGHT)
+    p = np.asarray(params, float)[views]
+    x = np.concatenate([p.ravel(), np.asarray(points, float).ravel()])
+    prior = None if tolerance_mm is None else ShapePrior(gauge.ref, tolerance_mm, np.zeros(len(gauge.ref), bool))
+    uinv, uw, s_inv = _schur(prob, x, prior)
+    grid = np.asarray(grid, float)
+    base, jac = project_with_jacobian(p, obs.detector, grid)
+    nv, k = base.shape[:2]
+    jac = jac.reshape(nv, 2 * k, 9)
+    ja = np.zeros((nv, 2 * k, 6))  # d(projections)/d(rigid motion of the grid), by differences
+    for i in range(6):
+        e = np.zeros(6)
+        e[i] = 1e-6
+        moved = (grid - e[3:]) @ rotation_from_vector(e[:3])
+        ja[:, :, i] = ((project_with_jacobian(p, obs.detector, moved, jacobian=False) - base) / 1e-6).reshape(nv, 2 * k)
+    jb = np.einsum("vri,vij->vrj", jac, uw)  # (nv, 2K, 3M)
+    known = np.einsum("vri,vij,vrj->", jac, uinv, jac)
+    joint = known + np.einsum("vri,ij,vrj->", jb, s_inv, jb)
+    jaj = np.einsum("vri,vrj->vij", ja, jac)
+    a_known = np.einsum("vai,vij,vbj->ab", jaj, uinv, jaj)
+    jab = np.einsum("vri,vrj->ij", ja, jb)
+    a_joint = a_known + jab @ s_inv @ jab.T
+    ata_inv = np.linalg.inv(np.einsum("vri,vrj->ij", ja, ja))
+    n = nv * k
+    return {"joint": float(np.sqrt((joint - np.trace(ata_inv @ a_joint)) / n)),
+            "known": float(np.sqrt((known - np.trace(ata_inv @ a_known)) / n)),
+            "joint_unaligned": float(np.sqrt(joint / n)), "known_unaligned": float(np.sqrt(known / n))}
 
 
 def bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gauge | None = None,
