@@ -284,7 +284,7 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
         A tolerance not positive, orbits without their nominal view for view, fewer than 2 usable
         baseline views, or no view of tonight's to compare.
     """
-    from .calibrate import DEFAULT_MAX_FILLED_FRACTION, DEFAULT_MAX_GAP_DEG, coverage
+    from .calibrate import DEFAULT_MAX_FILLED_FRACTION, DEFAULT_MAX_GAP_DEG
 
     max_filled_fraction = DEFAULT_MAX_FILLED_FRACTION if max_filled_fraction is None else max_filled_fraction
     max_gap_deg = DEFAULT_MAX_GAP_DEG if max_gap_deg is None else max_gap_deg
@@ -299,29 +299,68 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
     tg = np.ones(len(tonight), bool) if tonight_good is None else np.asarray(tonight_good, bool)
     if bg.sum() < 2:
         raise CompareError(f"the baseline has {int(bg.sum())} usable (unflagged) views; at least 2 are needed")
-    # baseline parameters at tonight's nominal angles: interpolate the deviation from nominal
+    gt_all = tonight_nominal.param("gantry")
+    p_base, covered = _baseline_at(base, base_nominal, bg, gt_all)
+    sel = covered & tg
+    if sel.sum() < 1:
+        raise CompareError("no view of tonight's calibration lies within the baseline's gantry arc"
+                           if not covered.any() else "every overlapping view of tonight's calibration is flagged")
+    views = np.flatnonzero(sel)
+    b_orbit = Orbit(p_base[sel], base.detector)
+    t_orbit = tonight[views]
+    t_nom = tonight_nominal[views]
+    grid = fov_grid(t_nom)
+    t_orbit, alignment = _align(t_orbit, b_orbit, grid, align)
+    drift = _drift(t_orbit, b_orbit, t_nom)
+    gdeg = np.degrees(gt_all[views])
+    smoothed = _smoothed(gt_all[views], drift, smooth_deg)
+    shift, s_pts = _reprojection_shift(t_orbit, b_orbit, grid)
+    checks = _drift_checks(shift, drift, smoothed, gdeg, tol_mm=tol_mm, tol_deg=tol_deg, strict=strict)
+    for who, nom, good in (("tonight", tonight_nominal, tg), ("baseline", base_nominal, bg)):
+        checks.extend(_coverage_checks(who, nom, good, max_filled_fraction, max_gap_deg))
+    failed, verdict = _verdict(checks)
+    summary = CompareSummary(
+        passed=not failed,
+        verdict=verdict,
+        failed=failed,
+        tolerances={"mm": tol_mm, "deg": tol_deg},
+        smoothing_deg=smooth_deg,
+        strict=strict,
+        views_compared=int(len(views)),
+        views_not_covered=int((~covered).sum()),
+        views_flagged_tonight=int((covered & ~tg).sum()),
+        views_flagged_baseline=int((~bg).sum()),
+        views_not_measured_tonight=[int(i) for i in np.flatnonzero(~tg)],
+        compared_on="the baseline's panel (tonight's is another)" if rebased else "the common panel",
+        alignment=alignment,
+        reprojection_shift_mm=_shift_summary(shift, s_pts, gdeg, grid),
+        checks=checks,
+    )
+    return Comparison(summary, gdeg, views, drift, smoothed, shift)
+
+
+def _baseline_at(base: Orbit, base_nominal: Orbit, bg: np.ndarray, gt_all: np.ndarray):
+    """The baseline's parameters at tonight's nominal angles ``gt_all`` (rad): its measured views'
+    (``bg``) deviation from nominal and their nominal parameters, interpolated over gantry angle.
+    Returns ``(params (M, 9), covered (M,) bool)``."""
     gb = base_nominal.param("gantry")[bg]
     dev = base.params[bg] - base_nominal.params[bg]
     for n in ANGLE_PARAMS:
         k = PARAM_NAMES.index(n)
         dev[:, k] = wrap_angle(dev[:, k])
     nom_b = base_nominal.params[bg].copy()
-    gt_all = tonight_nominal.param("gantry")
     vals, covered = interpolate_over_gantry(gb, np.concatenate([dev, nom_b], 1), gt_all)
-    sel = covered & tg
-    if sel.sum() < 1:
-        raise CompareError("no view of tonight's calibration lies within the baseline's gantry arc"
-                           if not covered.any() else "every overlapping view of tonight's calibration is flagged")
     gidx = PARAM_NAMES.index("gantry")
     p_base = vals[:, 9:] + vals[:, :9]
     p_base[:, gidx] = gt_all + vals[:, gidx]
-    views = np.flatnonzero(sel)
-    b_orbit = Orbit(p_base[sel], base.detector)
-    t_orbit = tonight[views]
-    t_nom = tonight_nominal[views]
-    grid = fov_grid(t_nom)
+    return p_base, covered
+
+
+def _align(t_orbit: Orbit, b_orbit: Orbit, grid: np.ndarray, align: bool) -> tuple[Orbit, dict]:
+    """Tonight's orbit rigidly aligned to the baseline on the FOV points ``grid`` (if ``align`` and
+    at least 2 views), and the summary's ``alignment`` entry."""
     alignment = {"applied": bool(align)}
-    if align and len(views) >= 2:
+    if align and len(t_orbit) >= 2:
         q, t, rms = align_rigid(t_orbit, b_orbit, grid)
         t_orbit = transform_orbit(t_orbit, q, t)
         alignment.update(rotation_deg=float(np.degrees(np.arccos(np.clip((np.trace(q) - 1) / 2, -1, 1)))),
@@ -329,7 +368,13 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
     elif align:
         alignment["applied"] = False
         alignment["note"] = "one view only: no alignment"
-    # drift of each quantity
+    return t_orbit, alignment
+
+
+def _drift(t_orbit: Orbit, b_orbit: Orbit, t_nom: Orbit) -> dict[str, np.ndarray]:
+    """Tonight minus baseline per view for every name of :data:`QUANTITIES` (mm / deg): the
+    positions and rotations in the view's own frame, the piercing points in detector mm and the
+    RTK parameters."""
     drift: dict[str, np.ndarray] = {}
     ph = phys_difference(physical_local(t_orbit, t_nom), physical_local(b_orbit, t_nom))
     for i, name in enumerate(("source_u", "source_v", "source_w", "detector_u", "detector_v", "detector_w",
@@ -342,18 +387,33 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
     dp = t_orbit.params - b_orbit.params
     for i, n in enumerate(PARAM_NAMES):
         drift[f"rtk_{n}"] = np.degrees(wrap_angle(dp[:, i])) if n in ANGLE_PARAMS else dp[:, i]
-    gdeg = np.degrees(gt_all[views])
-    full_t = _coverage(gt_all[views])[0] if len(views) > 2 else False
+    return drift
+
+
+def _smoothed(g: np.ndarray, drift: dict, smooth_deg: float) -> dict[str, np.ndarray]:
+    """Each drift's moving average over the compared views' gantry angles ``g`` (rad), periodic
+    when they cover the circle."""
+    full_t = _coverage(g)[0] if len(g) > 2 else False
     names = [q[0] for q in QUANTITIES]
     stacked = np.stack([drift[n] for n in names], 1)
-    sm = moving_average(gt_all[views], stacked, smooth_deg, full_t)
-    smoothed = {n: sm[:, i] for i, n in enumerate(names)}
-    # reprojection shift of held-out FOV points, mm at the isocentre
+    sm = moving_average(g, stacked, smooth_deg, full_t)
+    return {n: sm[:, i] for i, n in enumerate(names)}
+
+
+def _reprojection_shift(t_orbit: Orbit, b_orbit: Orbit, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Reprojection shift of the held-out FOV points, mm at the isocentre: ``(shift (M,), s_pts (M, P))``,
+    the per-view RMS over the points and each point's shift."""
     d = t_orbit.project(grid) - b_orbit.project(grid)
     d_mm = np.stack([d[..., 0] * b_orbit.detector.pitch_u, d[..., 1] * b_orbit.detector.pitch_v], -1)
     mag = (b_orbit.param("sid") / b_orbit.param("sdd"))[:, None]
     s_pts = np.linalg.norm(d_mm, axis=-1) * mag  # (M, P)
     shift = np.sqrt(np.mean(s_pts ** 2, axis=1))
+    return shift, s_pts
+
+
+def _drift_checks(shift: np.ndarray, drift: dict, smoothed: dict, gdeg: np.ndarray, *, tol_mm: float,
+                  tol_deg: float, strict: bool) -> list[Check]:
+    """The reprojection-shift check, then one check per quantity on its smoothed drift's maximum."""
     checks = []
     iw = int(np.argmax(shift))
     checks.append(Check("compare", "reprojection_shift", float(shift[iw]), "mm", tol_mm, bool(shift[iw] <= tol_mm),
@@ -366,41 +426,42 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
         checks.append(Check("compare", name, float(a[i]), units, tol, bool(a[i] <= tol), bool(gate or strict),
                             details={"at_gantry_deg": float(gdeg[i]), "raw_max": float(np.max(np.abs(drift[name]))),
                                      "mean": float(np.mean(drift[name]))}))
-    for who, nom, good in (("tonight", tonight_nominal, tg), ("baseline", base_nominal, bg)):
-        cov = coverage(nom, good, max_filled_fraction=max_filled_fraction, max_gap_deg=max_gap_deg)
-        at = cov["largest_gap_between_deg"]
-        first = float(np.degrees(nom.param("gantry")[cov["filled_views"][0]]) % 360) if cov["filled_views"] else float("nan")
-        checks.append(Check("compare", f"filled_views_{who}", 100 * cov["filled_fraction"], "%",
-                            100 * max_filled_fraction, bool(cov["filled_fraction"] <= max_filled_fraction + 1e-12),
-                            details={"at_gantry_deg": first, "views": cov["filled_views"],
-                                     "statistic": f"views filled from neighbours (not measured, not compared) in the "
-                                                  f"{who} flexmap"}))
-        checks.append(Check("compare", f"largest_gap_{who}", cov["largest_gap_deg"], "deg", max_gap_deg,
-                            bool(cov["largest_gap_deg"] <= max_gap_deg + 1e-6),
-                            details={"at_gantry_deg": float(at[0]) if at else float("nan"),
-                                     "statistic": f"widest gantry arc without a measured view in the {who} flexmap"}))
+    return checks
+
+
+def _coverage_checks(who: str, nom: Orbit, good: np.ndarray, max_filled_fraction: float,
+                     max_gap_deg: float) -> list[Check]:
+    """The two gating coverage checks of one flexmap (``who``: tonight / baseline): the share of
+    views filled from neighbours and the widest arc without a measured view."""
+    from .calibrate import coverage
+
+    cov = coverage(nom, good, max_filled_fraction=max_filled_fraction, max_gap_deg=max_gap_deg)
+    at = cov["largest_gap_between_deg"]
+    first = float(np.degrees(nom.param("gantry")[cov["filled_views"][0]]) % 360) if cov["filled_views"] else float("nan")
+    return [Check("compare", f"filled_views_{who}", 100 * cov["filled_fraction"], "%",
+                  100 * max_filled_fraction, bool(cov["filled_fraction"] <= max_filled_fraction + 1e-12),
+                  details={"at_gantry_deg": first, "views": cov["filled_views"],
+                           "statistic": f"views filled from neighbours (not measured, not compared) in the "
+                                        f"{who} flexmap"}),
+            Check("compare", f"largest_gap_{who}", cov["largest_gap_deg"], "deg", max_gap_deg,
+                  bool(cov["largest_gap_deg"] <= max_gap_deg + 1e-6),
+                  details={"at_gantry_deg": float(at[0]) if at else float("nan"),
+                           "statistic": f"widest gantry arc without a measured view in the {who} flexmap"})]
+
+
+def _verdict(checks: list[Check]) -> tuple[list[str], str]:
+    """The failed deciding checks' names and the verdict: pass, incomplete (only coverage failed) or drift."""
     failed = [c.name for c in checks if c.decides_verdict and not c.passed]
     coverage_only = bool(failed) and all(n.startswith(("filled_views_", "largest_gap_")) for n in failed)
-    summary = CompareSummary(
-        passed=not failed,
-        verdict="pass" if not failed else ("incomplete" if coverage_only else "drift"),
-        failed=failed,
-        tolerances={"mm": tol_mm, "deg": tol_deg},
-        smoothing_deg=smooth_deg,
-        strict=strict,
-        views_compared=int(len(views)),
-        views_not_covered=int((~covered).sum()),
-        views_flagged_tonight=int((covered & ~tg).sum()),
-        views_flagged_baseline=int((~bg).sum()),
-        views_not_measured_tonight=[int(i) for i in np.flatnonzero(~tg)],
-        compared_on="the baseline's panel (tonight's is another)" if rebased else "the common panel",
-        alignment=alignment,
-        reprojection_shift_mm={"max": float(shift.max()), "rms": float(np.sqrt(np.mean(shift ** 2))),
-                               "worst_point_max": float(s_pts.max()), "at_gantry_deg": float(gdeg[iw]),
-                               "points": int(grid.shape[0])},
-        checks=checks,
-    )
-    return Comparison(summary, gdeg, views, drift, smoothed, shift)
+    return failed, "pass" if not failed else ("incomplete" if coverage_only else "drift")
+
+
+def _shift_summary(shift: np.ndarray, s_pts: np.ndarray, gdeg: np.ndarray, grid: np.ndarray) -> dict:
+    """The summary's ``reprojection_shift_mm`` entry."""
+    iw = int(np.argmax(shift))
+    return {"max": float(shift.max()), "rms": float(np.sqrt(np.mean(shift ** 2))),
+            "worst_point_max": float(s_pts.max()), "at_gantry_deg": float(gdeg[iw]),
+            "points": int(grid.shape[0])}
 
 
 def compare_flexmaps(baseline, tonight, **kw) -> Comparison:
