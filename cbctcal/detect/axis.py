@@ -1,0 +1,79 @@
+"""The rotation axis from the camera centres of the labelled views, and the phantom's pose (offset,
+tilts, turn, bootstrap uncertainties) in the fixed frame it defines (docs/DETECT.md)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry import wrap_angle
+from ..phantom import Pose
+from .model import PhantomModel
+
+
+def _fit_axis(centres: np.ndarray, g: np.ndarray):
+    """Rotation axis from camera centres ``c_i = o + cos(g_i) U + sin(g_i) V`` (linear least squares).
+
+    Returns ``(o, a, U, V, rms)`` with ``a = U x V / |U x V|`` (the sources turn about ``+a`` as the
+    nominal angle grows) or None when the angles span too little or the fit is not a circle."""
+    if len(g) < 3 or np.ptp(g) < np.radians(15):
+        return None
+    A = np.stack([np.ones_like(g), np.cos(g), np.sin(g)], 1)
+    keep = np.ones(len(g), bool)
+    for _ in range(4):  # a mislabelled or misfitted view is far off the circle: drop it
+        if keep.sum() < 3 or np.ptp(g[keep]) < np.radians(15):
+            return None
+        sol, *_ = np.linalg.lstsq(A[keep], centres[keep], rcond=None)
+        res = np.linalg.norm(A @ sol - centres, axis=1)
+        new = res < max(20.0, 5.0 * float(np.median(res[keep])))
+        if np.array_equal(new, keep):
+            break
+        keep = new
+    o, U, V = sol
+    ru, rv = np.linalg.norm(U), np.linalg.norm(V)
+    if not (ru > 0 and rv > 0 and 0.7 < ru / rv < 1.4 and abs(U @ V) < 0.3 * ru * rv):
+        return None
+    a = np.cross(U, V)
+    a /= np.linalg.norm(a)
+    rms = float(np.sqrt(np.mean(np.sum((A @ sol - centres)[keep] ** 2, 1))))
+    return o, a, U, V, rms
+
+
+def _pose_from_axis(model: PhantomModel, fit) -> tuple[np.ndarray, np.ndarray]:
+    """The phantom's pose in the fixed frame (isocentre = the source circle's centre, y = rotation
+    axis, z = the source's direction at nominal gantry 0): (offset mm, (tx, ty, tz) rad)."""
+    o, a, U, _, _ = fit
+    z = U - (U @ a) * a
+    z /= np.linalg.norm(z)
+    x = np.cross(a, z)
+    Rwm = np.stack([x, a, z])  # file frame -> fixed frame (rows: fixed axes in file coordinates)
+    pose = model.phantom.pose
+    R = Rwm @ pose.rotation
+    offset = Rwm @ (pose.apply(np.zeros((1, 3)))[0] - o)
+    return offset, Pose.angles_of(R)
+
+
+def _pose_report(model: PhantomModel, centres: np.ndarray, g: np.ndarray, seed: int = 0) -> dict | None:
+    fit = _fit_axis(centres, g)
+    if fit is None:
+        return None
+    off, ang = _pose_from_axis(model, fit)
+    rng = np.random.default_rng(seed)
+    boots = []
+    for _ in range(64):
+        k = rng.integers(0, len(g), len(g))
+        f = _fit_axis(centres[k], g[k])
+        if f is not None:
+            o2, a2 = _pose_from_axis(model, f)
+            boots.append(np.r_[o2, wrap_angle(a2 - ang)])
+    b = np.array(boots) if boots else np.full((1, 6), np.nan)
+    sd = np.std(b, 0) if len(b) > 1 else np.full(6, np.nan)
+    return {"offset_mm": [float(v) for v in off], "offset_std_mm": [float(v) for v in sd[:3]],
+            "tilt_x_deg": float(np.degrees(ang[0])), "tilt_z_deg": float(np.degrees(ang[2])),
+            "turn_deg": float(np.degrees(ang[1])),
+            "tilt_x_std_deg": float(np.degrees(sd[3])), "tilt_z_std_deg": float(np.degrees(sd[5])),
+            "turn_std_deg": float(np.degrees(sd[4])),
+            "views": int(len(g)), "orbit_radius_mm": float(0.5 * (np.linalg.norm(fit[2]) + np.linalg.norm(fit[3]))),
+            "axis_fit_rms_mm": fit[4],
+            "convention": "fixed frame: isocentre at the centre of the source circle, y the rotation axis, z toward "
+                          "the source at nominal gantry 0; tilts as the phantom file's pose (R = Ry(turn) Rx(tilt_x) "
+                          "Rz(tilt_z))"}

@@ -1,0 +1,150 @@
+"""The file entry points: :func:`detect_scan` (a ``cbctcal-scan`` file or its
+:class:`~cbctcal.io.ScanInfo`), :func:`summarise` and :func:`detect_file` (writes the
+``cbctcal-bbs`` file; docs/DETECT.md)."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from ..io import ScanInfo, iter_projections, read_scan_info
+from ..phantom import Phantom
+from .scan import detect_projections
+from .settings import BBDetections, BB_FOUND, BB_STATUS, DetectError, DetectSettings
+
+
+def detect_scan(scan: ScanInfo | str, *, phantom: Phantom | None = None, settings: DetectSettings | None = None,
+                chunk: int = 16, progress: Callable[[int], None] | None = None) -> tuple[BBDetections, ScanInfo]:
+    """Detect the BBs of a scan file, reading its projections a chunk at a time. Returns
+    (detections, scan info).
+
+    ``phantom`` overrides the phantom stored in the scan (as for a real scan, whose pose nobody
+    knows: only the layout is used). Raises :class:`DetectError` when no view yields the phantom's
+    BB pattern (no BBs, or a phantom that does not match the scan).
+
+    Parameters
+    ----------
+    scan : ScanInfo or str
+        A scan file's path, or its :class:`~cbctcal.io.ScanInfo` when the caller has read it.
+    phantom : Phantom, optional
+        Overrides the scan's phantom.
+    settings : DetectSettings, optional
+        The thresholds (default :class:`DetectSettings`).
+    chunk : int, optional
+        Views read at a time (default 16).
+    progress : callable, optional
+        Called with the number of views done since the last call.
+
+    Returns
+    -------
+    detections : BBDetections
+        The labelled BB centres of every view.
+    info : ScanInfo
+        The scan's info (with ``phantom`` in place of the stored one when given).
+
+    Raises
+    ------
+    DetectError
+        A scan that names no phantom (and none given), projections that cannot be read, or no
+        usable view.
+    MirroredPanelError
+        A mirrored readout (:func:`detect_projections`).
+    """
+    info = scan if isinstance(scan, ScanInfo) else read_scan_info(scan)
+    ph = phantom or info.phantom
+    if ph is None:
+        raise DetectError(f"{info.path}: the scan names no phantom; give one with --phantom")
+    if phantom is not None:
+        info = ScanInfo(info.path, info.kind, info.i0, info.nominal, phantom, info.truth, info.simulation,
+                        info.provenance)
+
+    def get(a, b):
+        for _, block in iter_projections(info.path, b - a, a, b, allow_nonfinite=True):
+            return block
+        raise DetectError(f"{info.path}: projections {a}..{b - 1} could not be read")
+
+    det = detect_projections(get, info.nominal, ph, info.kind, info.i0, settings, progress=progress, chunk=chunk)
+    if not det.view_ok.any():
+        found = int(np.sum(det.status == BB_FOUND))
+        why = "no BBs were found" if found == 0 else f"only {found} BBs were found and no view has enough"
+        raise DetectError(f"{info.path}: {why}; is this a scan of phantom '{ph.name}'? "
+                          f"(first reason: {next(iter(det.notes['views_not_ok'].values()), '?')})")
+    return det, info
+
+
+def summarise(det: BBDetections) -> dict:
+    """JSON-ready summary: BBs found per view (min, median), how many dropped and why, bad views, the pose.
+
+    Parameters
+    ----------
+    det : BBDetections
+        The detections of a scan.
+
+    Returns
+    -------
+    dict
+        ``views``, ``bbs_per_view``, ``labelling``, ``found_per_view_min``/``_median``,
+        ``views_ok``/``views_not_ok``, ``status_counts``, ``rejections``, the first 50
+        ``views_not_ok_reasons``, ``sigma_median_px`` (None without a found BB) and
+        ``phantom_pose``.
+    """
+    found = np.sum(det.status == BB_FOUND, axis=1)
+    counts = {BB_STATUS[c]: int(np.sum(det.status == c)) for c in BB_STATUS}
+    bad = det.notes.get("views_not_ok", {})
+    return {
+        "views": int(det.status.shape[0]),
+        "bbs_per_view": int(det.status.shape[1]),
+        "labelling": det.labelling,
+        "found_per_view_min": int(found.min()) if found.size else 0,
+        "found_per_view_median": float(np.median(found)) if found.size else 0.0,
+        "views_ok": int(det.view_ok.sum()),
+        "views_not_ok": int((~det.view_ok).sum()),
+        "status_counts": counts,
+        "rejections": det.notes.get("rejections", {}),
+        "views_not_ok_reasons": dict(list(bad.items())[:50]),
+        "sigma_median_px": float(np.nanmedian(det.sigma)) if np.isfinite(det.sigma).any() else None,
+        "phantom_pose": det.notes.get("phantom_pose"),
+    }
+
+
+def detect_file(scan: ScanInfo | str, output, *, phantom: Phantom | None = None,
+                settings: DetectSettings | None = None, force: bool = False,
+                progress: Callable[[int], None] | None = None, command: str | None = None) -> dict:
+    """Detect the BBs of a scan file and write them as a ``cbctcal-bbs`` file (docs/FORMAT.md).
+
+    Parameters
+    ----------
+    scan : ScanInfo or str
+        A scan file's path, or its :class:`~cbctcal.io.ScanInfo` when the caller has read it.
+    output : str or path
+        The BB file to write (atomically; an existing one only with ``force``).
+    phantom : Phantom, optional
+        Overrides the phantom stored in the scan (only its layout is used, see :func:`detect_scan`).
+    settings : DetectSettings, optional
+        The thresholds (default: its defaults).
+    force : bool, optional
+        Overwrite an existing ``output`` (default False).
+    progress : callable, optional
+        Called with the number of views done since the last call.
+    command : str, optional
+        The provenance the file records (the CLI passes its command line).
+
+    Returns
+    -------
+    dict
+        ``output`` and :func:`summarise` of the detections (what ``cbctcal detect`` prints).
+
+    Raises
+    ------
+    DetectError
+        As :func:`detect_scan` (no phantom, no usable view; :class:`MirroredPanelError` a mirrored
+        readout).
+    cbctcal.io.FormatError
+        An output refused (one that exists, without ``force``).
+    """
+    from ..io import write_bbs
+
+    det, info = detect_scan(scan, phantom=phantom, settings=settings, progress=progress)
+    write_bbs(output, det, info, force=force, command=command)
+    return {"output": str(output), **summarise(det)}

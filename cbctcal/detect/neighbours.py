@@ -1,0 +1,93 @@
+"""Labels against the neighbouring views: relabelling a view by the symmetry its neighbours agree on,
+flagging the views that disagree, withdrawing the ones nothing verifies (docs/DETECT.md)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry import wrap_angle
+from .matrices import _apply, _motion
+from .model import PhantomModel
+from .settings import BB_FOUND, BB_REJECTED
+from .view import ViewResult
+
+
+def _permute(r: ViewResult, perm: np.ndarray) -> None:
+    """Relabel a view's results: what was BB j is BB perm[j]."""
+    for name in ("uv", "sigma", "status"):
+        a = getattr(r, name)
+        b = a.copy()
+        b[perm] = a
+        setattr(r, name, b)
+
+
+def _side_refs(g: np.ndarray, i: int, pool) -> list[int]:
+    """The nearest view of ``pool`` before and after view ``i`` in gantry angle ``g`` (either may be missing)."""
+    d = {j: float(wrap_angle(g[j] - g[i])) for j in pool if j != i}
+    before = [j for j in d if d[j] < 0]
+    after = [j for j in d if d[j] > 0]
+    return ([max(before, key=lambda j: d[j])] if before else []) + ([min(after, key=lambda j: d[j])] if after else [])
+
+
+def _sym_distances(results: list, model: PhantomModel, g: np.ndarray, i: int, j: int, ax) -> list[float]:
+    """Median image distance of view ``i``'s found BBs from view ``j``'s prediction of them (moved about
+    the axis ``ax``) under every symmetric relabelling (identity first)."""
+    r = results[i]
+    f = np.flatnonzero(r.status == BB_FOUND)
+    Pp = results[j].P @ _motion(ax, g[i] - g[j])
+    return [float(np.median(np.linalg.norm(_apply(Pp, model.world[sy.perm[f]]) - r.uv[f], axis=1)))
+            for sy in model.sym_align]
+
+
+def _relabel_by_neighbours(results: list, model: PhantomModel, g: np.ndarray, good: list, ref: list, ax,
+                           notes_extra: dict) -> None:
+    """Views labelled by a fallback follow the reference views ``ref`` on either side, moved about the
+    axis ``ax``: the symmetric relabelling the nearer-fitting side prefers by half is taken (in place)."""
+    for i in good:
+        if (i in ref and ref is not good) or np.sum(results[i].status == BB_FOUND) < 3:
+            continue
+        ds = [_sym_distances(results, model, g, i, j, ax) for j in _side_refs(g, i, ref)]
+        if not ds:
+            continue
+        d = np.min(np.array(ds), 0)  # the nearer-fitting side decides each hypothesis
+        k = int(np.argmin(d))
+        if k and d[k] < 0.5 * d[0]:
+            sy = model.sym_align[k]
+            r = results[i]
+            _permute(r, sy.perm)
+            r.P = r.P @ np.linalg.inv(model.world_transform(sy))
+            if r.labelling == "marker":
+                r.labelling = "tracked"
+            notes_extra["relabelled_by_neighbours"] = notes_extra.get("relabelled_by_neighbours", 0) + 1
+
+
+def _disagreeing(results: list, model: PhantomModel, g: np.ndarray, good: list, pool: list, ax) -> list[int]:
+    """The views of ``good`` whose BBs fit a symmetric relabelling of the predictions of ``pool``'s
+    views on both sides (moved about the axis ``ax``) much better than their own labels."""
+    out = []
+    for i in good:
+        if np.sum(results[i].status == BB_FOUND) < 3:
+            continue
+        nb = _side_refs(g, i, pool)
+        if not nb:
+            continue
+        votes = []
+        for j in nb:
+            d = _sym_distances(results, model, g, i, j, ax)
+            kk = int(np.argmin(d))
+            votes.append(kk != 0 and d[kk] < 0.5 * d[0])
+        if all(votes):
+            out.append(i)
+    return out
+
+def _withdraw_unverified(results: list) -> None:
+    """A view too poor to calibrate cannot check its own labels (few BBs, a loose fit, perhaps a
+    marker hidden): its BBs are not reported as found."""
+    key = "in a view too poor to calibrate (labels not verified)"
+    for r in results:
+        if r is not None and r.reason:
+            f = r.status == BB_FOUND
+            if f.any():
+                r.rejects[key] = r.rejects.get(key, 0) + int(f.sum())
+                r.status[f] = BB_REJECTED
+                r.uv[f], r.sigma[f] = np.nan, np.nan

@@ -1,0 +1,377 @@
+"""Many views (:func:`detect_projections`): scouts started pose-free, tracking both ways from the most
+confident one, the repair pass, the sense of rotation (a mirrored readout is refused with the flip
+hint) and the assembled :class:`~cbctcal.detect.settings.BBDetections` (docs/DETECT.md)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from typing import Callable, Iterable
+
+import numpy as np
+
+from ..geometry import Orbit, wrap_angle
+from ..phantom import Phantom
+from .axis import _fit_axis, _pose_from_axis, _pose_report
+from .candidates import to_line_integral
+from .centres import predict_status
+from .matrices import _apply, _camera_centre, _handedness, _motion, _normalise, _radii_from_P
+from .model import PhantomModel
+from .neighbours import _disagreeing, _permute, _relabel_by_neighbours, _withdraw_unverified
+from .settings import BBDetections, BB_MISSING, BB_OUTSIDE, DetectError, DetectSettings, FLIP_HINT, MirroredPanelError
+from .start import pose_grid
+from .view import ViewResult, detect_view
+
+
+class _Frames:
+    """Random access to a scan's projections, a chunk at a time (a scan is never held whole)."""
+
+    def __init__(self, get_block: Callable[[int, int], np.ndarray], n: int, chunk: int, keep: int = 4):
+        self.get_block, self.n, self.chunk, self.keep = get_block, n, max(1, chunk), keep
+        self._blocks: dict[int, np.ndarray] = {}  # the last chunks read, oldest first
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        s = (i // self.chunk) * self.chunk
+        block = self._blocks.pop(s, None)
+        if block is None:  # the sweeps go chunk by chunk; the repair pass hops between a few
+            block = self.get_block(s, min(self.n, s + self.chunk))
+            while len(self._blocks) >= self.keep:
+                self._blocks.pop(next(iter(self._blocks)))
+        self._blocks[s] = block
+        return block[i - s]
+
+    @classmethod
+    def from_blocks(cls, blocks: Iterable[tuple[int, np.ndarray]], n: int) -> "_Frames":
+        frames: dict[int, np.ndarray] = {}
+        for start, block in blocks:
+            for k in range(block.shape[0]):
+                frames[start + k] = block[k]
+        if len(frames) != n or set(frames) != set(range(n)):
+            raise DetectError(f"only {len(frames)} of {n} projections were read")
+        return cls(lambda a, b: np.stack([frames[i] for i in range(a, b)]), n, 1)
+
+
+def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int, int], np.ndarray], nominal: Orbit,
+                       phantom: Phantom, kind: str, i0: float | None, settings: DetectSettings | None = None, *,
+                       progress: Callable[[int], None] | None = None, chunk: int = 16) -> BBDetections:
+    """Detect BBs in a scan's projections: ``(first_view, block)`` chunks (all of them) or a reader
+    ``get(start, stop) -> (stop - start, rows, cols)`` for random access (e.g. from a scan file).
+
+    ``kind`` is ``"intensity"`` (needs ``i0``) or ``"line_integral"``; ``i0`` on line integrals
+    means they carry Poisson noise at that dose (used for the uncertainties). Raises
+    :class:`MirroredPanelError` when the views are a mirror image of the phantom.
+
+    Parameters
+    ----------
+    blocks : iterable of (int, ndarray) or callable
+        The projections: ``(first_view, (n, rows, cols) block)`` pairs covering every view, or a
+        reader ``get(start, stop)``.
+    nominal : Orbit
+        The scan's nominal geometry (N views).
+    phantom : Phantom
+        The phantom file (its BB layout; the fitted matrices are in its frame).
+    kind : str
+        ``"intensity"`` or ``"line_integral"``.
+    i0 : float or None
+        Unattenuated intensity (photons for Poisson uncertainties).
+    settings : DetectSettings, optional
+        The thresholds (default :class:`DetectSettings`).
+    progress : callable, optional
+        Called with the number of views done since the last call.
+    chunk : int, optional
+        Views a reader is asked for at a time (default 16).
+
+    Returns
+    -------
+    BBDetections
+        The labelled centres of every view, with the fitted matrices and the measured pose.
+
+    Raises
+    ------
+    DetectError
+        A scan without views, a projection of another shape than the geometry's detector, or a
+        phantom that detection cannot align on.
+    MirroredPanelError
+        Views that fit only a mirror image of the phantom.
+    """
+    s = settings or DetectSettings()
+    model = PhantomModel.from_phantom(phantom, s)
+    N, M = len(nominal), len(model.world)
+    if N == 0:
+        raise DetectError("the scan has no views")
+    frames = _Frames(blocks, N, chunk) if callable(blocks) else _Frames.from_blocks(blocks, N)
+    grid = pose_grid(nominal[0], model, s)
+    g = np.unwrap(nominal.source_gantry_angles())
+    results: list[ViewResult | None] = [None] * N
+
+    def run(i, predicted=None, pose_free=True) -> ViewResult:
+        img = frames[i]
+        if img.shape != nominal.detector.shape:
+            raise DetectError(f"projection {i} has shape {img.shape}, the geometry says {nominal.detector.shape}")
+        if not np.all(np.isfinite(img)):
+            return ViewResult(np.full((M, 2), np.nan), np.full(M, np.nan), np.full(M, BB_MISSING, int), "",
+                              "non-finite pixels (NaN or infinity)", {}, 0, None)
+        L = to_line_integral(img, kind, i0)
+        return detect_view(L, nominal[i], model, s, i0=i0, predicted=predicted, grid=grid, pose_free=pose_free)
+
+    # ---- scouts: where does tracking start ---------------------------------------------------
+    scouts = np.unique(np.round(np.linspace(0, N - 1, min(N, s.scout_views))).astype(int))
+    best = None
+    for i in scouts:
+        r = run(int(i))
+        results[int(i)] = r
+        if r.P is not None and not r.reason and (best is None or r.score > results[best].score):
+            best = int(i)
+    if best is None:  # no scout usable: take any scout that aligned at all
+        al = [int(i) for i in scouts if results[int(i)].P is not None]
+        best = max(al, key=lambda i: results[i].score) if al else None
+
+    # ---- tracking both ways from the best view -------------------------------------------------
+    default_axis = (model.phantom.pose.apply(np.zeros((1, 3)))[0], np.array([0.0, 1.0, 0.0]))
+    axis = default_axis
+    done: list[int] = []
+
+    def refit_axis():
+        nonlocal axis
+        ok = [i for i in done if results[i].P is not None and not results[i].reason]
+        if len(ok) >= 3:
+            c = np.array([_camera_centre(results[i].P) for i in ok])
+            f = _fit_axis(c, g[ok])
+            if f is not None:
+                axis = (f[0], f[1])
+
+    def sweep(order, first_prior):
+        last = first_prior
+        for n_done, i in enumerate(order):
+            pred = None
+            if last is not None:
+                pred = results[last].P @ _motion(axis, g[i] - g[last])
+            r = run(i, pred)
+            results[i] = r
+            done.append(i)
+            if r.P is not None and not r.reason:
+                last = i
+            if n_done % 10 == 9:
+                refit_axis()
+            if progress is not None:
+                progress(1)
+
+    if best is None:
+        sweep(list(range(N)), None)
+    else:
+        done.append(best)
+        if progress is not None:
+            progress(1)
+        step = abs(float(np.median(np.diff(g)))) if N > 1 else 0.0
+        closed = N > 2 and abs(abs(g[-1] - g[0]) + step - 2 * np.pi) < 0.5 * step + 1e-9
+        if closed:  # a full circle: the last view neighbours the first; each way covers half of it
+            half = (N - 1) // 2
+            sweep([(best + k) % N for k in range(1, N - half)], best)
+            refit_axis()
+            sweep([(best - k) % N for k in range(1, half + 1)], best)
+        else:
+            sweep(list(range(best + 1, N)), best)
+            refit_axis()
+            sweep(list(range(best - 1, -1, -1)), best)
+    refit_axis()
+
+    # ---- repair: a view that failed is tried again from the nearest usable view on either side
+    # (moved about the measured axis), nearest first, so that repaired views help their neighbours
+    def usable(i):
+        return results[i] is not None and results[i].P is not None and not results[i].reason
+
+    blank = ("blank", "non-finite")
+    todo = [i for i in range(N) if not usable(i) and not results[i].reason.startswith(blank)]
+    n_repaired = 0
+    for _ in range(3):
+        ok = [i for i in range(N) if usable(i)]
+        if not ok or not todo:
+            break
+        dist = {i: min(abs(float(wrap_angle(g[i] - g[j]))) for j in ok) for i in todo}
+        changed = False
+        for i in sorted(todo, key=lambda i: dist[i]):
+            if dist[i] > np.radians(30):
+                break  # too far for a prediction to hold
+            ok = [j for j in range(N) if usable(j)]
+            j = min(ok, key=lambda k: (abs(float(wrap_angle(g[k] - g[i]))), results[k].labelling != "marker"))
+            r = run(i, results[j].P @ _motion(axis, g[i] - g[j]), pose_free=False)
+            if r.P is not None and not r.reason:
+                results[i] = r
+                n_repaired += 1
+                changed = True
+        todo = [i for i in todo if not usable(i)]
+        if not changed:
+            break
+        refit_axis()
+
+    # ---- over the scan: axis, sense, symmetry, consistency, pose ------------------------------
+    notes_extra: dict = {"views_repaired_from_neighbours": n_repaired}
+    fit, disagree, pose = _labels_over_scan(results, model, nominal, g, notes_extra)
+    _withdraw_unverified(results)
+    _mirrored_failures(results, frames, nominal, model, s, kind, i0, grid)
+    return _assemble(results, model, nominal, s, g, fit, axis, best, disagree, pose, notes_extra)
+
+
+def _labels_over_scan(results: list, model: PhantomModel, nominal: Orbit, g: np.ndarray, notes_extra: dict):
+    """:func:`detect_projections` over the whole scan, once every view is tracked: the panel's sense,
+    the rotation axis, the labels of the views a fallback labelled (by their reference neighbours),
+    turns about the axis a phantom without a marker cannot show (nearest its file's pose), views whose
+    labels disagree with both neighbours (flagged), and the phantom's pose. Relabels ``results`` in
+    place and notes what it did in ``notes_extra``; returns (axis fit or None, the flagged views, the
+    pose report or None). Raises :class:`MirroredPanelError`."""
+    N = len(results)
+    disagree: list[int] = []
+    good = [i for i in range(N) if results[i].P is not None and not results[i].reason]
+    if good:
+        hand_nom = _handedness(nominal.matrices()[good[0]], model.world)
+        hands = np.array([_handedness(results[i].P, model.world) for i in good])
+        if np.mean(hands != hand_nom) > 0.5:
+            raise MirroredPanelError(f"{FLIP_HINT} ({int(np.sum(hands != hand_nom))} of {len(good)} views fit only "
+                                     "a mirrored camera)")
+    # the views whose labels were seen (the marker) are the reference, when there are enough
+    ref = [i for i in good if results[i].labelling == "marker"] if model.has_marker else []
+    if len(ref) < 3 or np.ptp(g[ref]) < np.radians(15):
+        ref = good
+
+    def centres_of(idx):
+        return np.array([_camera_centre(results[i].P) for i in idx]).reshape(-1, 3)
+
+    def relabel_all(sy):
+        S = model.world_transform(sy)
+        for r in results:
+            if r is not None:
+                _permute(r, sy.perm)
+                if r.P is not None:
+                    r.P = r.P @ np.linalg.inv(S)
+
+    fit = _fit_axis(centres_of(ref), g[ref]) if ref else None
+    if fit is not None and fit[1] @ model.phantom.pose.apply_dir(np.array([0.0, 1.0, 0.0])) < 0:
+        flip = [sy for sy in model.sym_full if sy.flips_axis]
+        if not flip:
+            raise MirroredPanelError(
+                f"{FLIP_HINT} (the sources turn the wrong way about the phantom's axis: with this phantom that is "
+                "a mirror image, or the phantom lies upside down)")
+        relabel_all(flip[0])
+        fit = _fit_axis(centres_of(ref), g[ref])
+        notes_extra["relabelled"] = "half-turn symmetry (the phantom's axis points against the rotation axis)"
+    if fit is not None and len(model.sym_align) > 1:
+        _relabel_by_neighbours(results, model, g, good, ref, (fit[0], fit[1]), notes_extra)
+    if not model.has_marker and fit is not None:
+        # turns about the axis cannot be seen: take the one nearest the phantom file's pose
+        rots = [sy for sy in model.sym_full if not sy.flips_axis]
+        if len(rots) > 1:
+            target = float(np.radians(model.phantom.pose.tilt_deg[1]))
+            c0 = centres_of(ref)
+            best_k, best_d = 0, np.inf
+            for k, sy in enumerate(rots):
+                S = model.world_transform(sy)
+                f2 = _fit_axis(c0 @ S[:3, :3].T + S[:3, 3], g[ref])
+                if f2 is None:
+                    continue
+                d = abs(float(wrap_angle(_pose_from_axis(model, f2)[1][1] - target)))
+                if d < best_d - 1e-9:
+                    best_k, best_d = k, d
+            if best_k:
+                relabel_all(rots[best_k])
+    centres = centres_of(good)
+    fit = _fit_axis(centres, g[good]) if good else None
+    # consistency with the neighbours: a view whose BBs fit a symmetric relabelling of the reference
+    # views' predictions on both sides much better than its own labels is flagged
+    if fit is not None and len(good) >= 3 and len(model.sym_align) > 1:
+        disagree = _disagreeing(results, model, g, good, ref if len(ref) >= 3 else good, (fit[0], fit[1]))
+        for i in disagree:
+            results[i].reason = ("labels disagree with the neighbouring views (a symmetric labelling; marker "
+                                 "misread or the nominal angles are wrong)")
+    pose = _pose_report(model, centres, g[good]) if fit is not None else None
+    return fit, disagree, pose
+
+
+def _mirrored_failures(results: list, frames, nominal: Orbit, model: PhantomModel, s: DetectSettings, kind: str,
+                       i0: float | None, grid) -> None:
+    """A mirrored panel of a chiral phantom: nothing aligns, its mirror image does. When fewer than
+    half the views aligned, the three failed views with the most candidates are tried mirrored;
+    raises :class:`MirroredPanelError` when most of them then align."""
+    N = len(results)
+    n_ok = sum(1 for r in results if r is not None and r.P is not None and not r.reason)
+    if n_ok < 0.5 * N:
+        tried = sorted((i for i in range(N) if results[i] is not None and results[i].P is None),
+                       key=lambda i: -results[i].n_candidates)[:3]
+        hits = 0
+        for i in tried:
+            img = frames[i]
+            if not np.all(np.isfinite(img)):
+                continue
+            L = to_line_integral(img, kind, i0)[:, ::-1].copy()
+            r = detect_view(L, nominal[i], model, s, i0=i0, grid=grid)
+            if r.P is not None and not r.reason:
+                hits += 1
+        if tried and hits >= max(1, (len(tried) + 1) // 2):
+            raise MirroredPanelError(f"{FLIP_HINT} ({hits} of {len(tried)} failed views align when mirrored)")
+
+
+def _assemble(results: list, model: PhantomModel, nominal: Orbit, s: DetectSettings, g: np.ndarray, fit, axis,
+              best, disagree: list, pose, notes_extra: dict) -> BBDetections:
+    """The scan's :class:`BBDetections` from the views' results: a view that did not align has its
+    BBs the nearest aligned view (moved about the axis), else the nominal geometry, puts off the
+    panel marked outside; the notes say how each view was labelled and started, and why views failed."""
+    N, M = len(results), len(model.world)
+    reasons: dict[str, str] = {}
+    uv = np.full((N, M, 2), np.nan)
+    sig = np.full((N, M), np.nan)
+    status = np.full((N, M), BB_MISSING, int)
+    view_ok = np.zeros(N, bool)
+    methods = np.full(N, "", object)
+    starts = np.full(N, "", object)
+    rejects: dict[str, int] = {}
+    extra = np.zeros(N, int)
+    mats = np.full((N, 3, 4), np.nan)
+    aligned = [i for i in range(N) if results[i].P is not None]
+    ax = (fit[0], fit[1]) if fit is not None else axis
+    for i, r in enumerate(results):
+        if r.P is None:
+            # no alignment: what the nearest aligned view (moved by the gantry step), else the nominal
+            # geometry, puts off the panel is 'outside'; the rest stays 'not found'
+            if aligned:
+                j = min(aligned, key=lambda k: abs(float(wrap_angle(g[k] - g[i]))))
+                Pg = results[j].P @ _motion(ax, g[i] - g[j])
+            else:
+                Pg = nominal.matrices()[i]
+            pr = _apply(Pg, model.world)
+            rad = _radii_from_P(Pg, model.world, model.diameters)
+            on = predict_status(pr, rad, nominal.detector.shape, s)[0]
+            r.status = np.where(on, r.status, BB_OUTSIDE)
+        uv[i], sig[i], status[i] = r.uv, r.sigma, r.status
+        methods[i] = (r.labelling if model.has_marker else "nominal-gantry") if r.P is not None else ""
+        starts[i] = r.start
+        extra[i] = r.extra_blobs
+        if r.P is not None:
+            mats[i] = _normalise(r.P, model.world)
+        for kk, v in r.rejects.items():
+            rejects[kk] = rejects.get(kk, 0) + v
+        if r.reason:
+            reasons[str(i)] = r.reason
+        else:
+            view_ok[i] = True
+    counts = {k: int(np.sum(methods == k)) for k in ("marker", "tracked", "nominal-gantry")}
+    used = [k for k in ("marker", "tracked", "nominal-gantry") if counts[k]]
+    labelling = "+".join(used) if used else "none"
+    notes = {
+        "method": "line-integral; background = opening by a line along the projected phantom axis; connected components; "
+                  "pose-free start (oriented model x 2-D similarity votes) or prediction from the neighbouring views; "
+                  "Hungarian + robust DLT alignment; symmetry by the marker / neighbours / nominal; windowed centroid "
+                  "with annulus-median background",
+        "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(s).items()},
+        "view_rule": model.rule.describe() if model.rule is not None else "",
+        "labelling_per_view": {**counts, "failed": int(N - sum(counts.values()))},
+        "start_per_view": {"pose-free": int(np.sum(starts == "pose-free")), "predicted": int(np.sum(starts == "predicted"))},
+        "tracking_started_at_view": best,
+        "views_marker_fallback": [int(i) for i in np.flatnonzero(methods != "marker") if methods[i]] if model.has_marker else [],
+        "views_labels_disagree": [int(i) for i in disagree],
+        "views_not_ok": reasons,
+        "rejections": rejects,
+        "unlabelled_blobs_per_view_max": int(extra.max()) if N else 0,
+        "phantom_has_marker": model.has_marker,
+        "phantom_symmetries": {"alignment_set": len(model.sym_align), "all_bbs": len(model.sym_full)},
+        "phantom_pose": pose,
+        **notes_extra,
+    }
+    return BBDetections(uv, sig, status, model.labels.copy(), view_ok, labelling, notes, view_matrix=mats, pose=pose)
