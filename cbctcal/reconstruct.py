@@ -934,7 +934,7 @@ def release_free_memory() -> None:
 
     try:
         trim = ctypes.CDLL(None).malloc_trim
-    except (OSError, AttributeError):
+    except (OSError, AttributeError, TypeError):  # not glibc (macOS: no malloc_trim; Windows: no CDLL(None))
         return
     trim(0)
 
