@@ -284,6 +284,8 @@ def _mu(materials: dict, name: str) -> float:
 #: Most BBs per ring, and in a phantom (the overlap check and every BB loop scale with it).
 MAX_PER_RING = 1000
 MAX_BBS = 10000
+#: Phantoms up to this many BBs are checked for overlaps with a dense distance matrix.
+_DENSE_OVERLAP_CHECK = 512
 _POS = Num(-LENGTH_MAX_MM, LENGTH_MAX_MM)
 _ANG = Num(-ANGLE_MAX_DEG, ANGLE_MAX_DEG)
 _DIAM = Num(0, 1000.0, lo_open=True)        # a BB or a wire, mm
@@ -475,11 +477,17 @@ def phantom_from_dict(d: dict) -> Phantom:
                 _vec3(pd.get("tilt_deg", (0, 0, 0)), "pose.tilt_deg"))
     p = np.array(pos, float)
     dd = np.array(dia, float)
-    # Overlapping BBs in 3-D would make the chord model (a sum of spheres) wrong. A k-d tree keeps
-    # this O(N log N) in memory and time (a dense N x N distance matrix is not, at MAX_BBS).
-    from scipy.spatial import cKDTree
+    # Overlapping BBs in 3-D would make the chord model (a sum of spheres) wrong. A phantom of a few
+    # hundred BBs is checked with its dense distance matrix (every command reads a phantom: no
+    # scipy.spatial import, ~11 MB, for it); a larger one with a k-d tree, O(N log N) in memory and
+    # time (the dense matrix is not, at MAX_BBS).
+    if len(p) <= _DENSE_OVERLAP_CHECK:
+        dist = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
+        pairs = zip(*np.nonzero(np.triu(dist <= float(dd.max()), 1)))
+    else:
+        from scipy.spatial import cKDTree
 
-    pairs = cKDTree(p).query_pairs(float(dd.max()))
+        pairs = cKDTree(p).query_pairs(float(dd.max()))
     for i, j in sorted(pairs):
         if np.linalg.norm(p[i] - p[j]) < (dd[i] + dd[j]) / 2:
             raise PhantomError(f"BBs {i} and {j} of the phantom overlap in space")

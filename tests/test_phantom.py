@@ -77,3 +77,20 @@ def test_invalid_phantoms_are_refused_clearly(mutate, msg):
 def test_unknown_phantom_name_lists_known():
     with pytest.raises(PhantomError, match="cho24"):
         load_phantom("nonexistent")
+
+
+@pytest.mark.parametrize("n", [30, 700])  # the dense check (<= 512 BBs) and the k-d tree above it
+def test_overlapping_bbs_are_found_by_either_check(n):
+    """BBs on a grid 2.5 mm apart (2 mm BBs: no overlap), then one moved onto its neighbour: refused,
+    naming the pair, whichever of the two checks the phantom's size picks; touching is not overlap."""
+    g = np.arange(n)
+    pos = np.stack([(g % 10) * 2.5, (g // 10 % 10) * 2.5, (g // 100) * 2.5], 1).astype(float)
+    d = {"schema": "cbctcal-phantom", "schema_version": 1, "name": "grid", "units": "mm", "kind": "bb-list",
+         "bb_material": "steel",
+         "bbs": [{"position": list(p), "diameter": 2.0, "ring": 0, "index": i} for i, p in enumerate(pos)]}
+    assert len(phantom_from_dict(d).bb_positions) == n
+    d["bbs"][n - 1]["position"] = list(pos[n - 2] + [1.9, 0, 0])  # 1.9 mm from BB n-2: overlap
+    with pytest.raises(PhantomError, match=f"BBs {n - 2} and {n - 1} of the phantom overlap"):
+        phantom_from_dict(d)
+    d["bbs"][n - 1]["position"] = list(pos[n - 2] + [2.0, 0, 0])  # just touching
+    phantom_from_dict(d)
