@@ -114,16 +114,7 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
         return detect_view(L, nominal[i], model, s, i0=i0, predicted=predicted, grid=grid, pose_free=pose_free)
 
     # ---- scouts: where does tracking start ---------------------------------------------------
-    scouts = np.unique(np.round(np.linspace(0, N - 1, min(N, s.scout_views))).astype(int))
-    best = None
-    for i in scouts:
-        r = run(int(i))
-        results[int(i)] = r
-        if r.P is not None and not r.reason and (best is None or r.score > results[best].score):
-            best = int(i)
-    if best is None:  # no scout usable: take any scout that aligned at all
-        al = [int(i) for i in scouts if results[int(i)].P is not None]
-        best = max(al, key=lambda i: results[i].score) if al else None
+    best = _scout(run, results, N, s.scout_views)
 
     # ---- tracking both ways from the best view -------------------------------------------------
     default_axis = (model.phantom.pose.apply(np.zeros((1, 3)))[0], np.array([0.0, 1.0, 0.0]))
@@ -138,6 +129,7 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
             f = _fit_axis(c, g[ok])
             if f is not None:
                 axis = (f[0], f[1])
+        return axis
 
     def sweep(order, first_prior):
         last = first_prior
@@ -174,8 +166,40 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
             sweep(list(range(best - 1, -1, -1)), best)
     refit_axis()
 
-    # ---- repair: a view that failed is tried again from the nearest usable view on either side
-    # (moved about the measured axis), nearest first, so that repaired views help their neighbours
+    # ---- repair: a view that failed is tried again from the nearest usable view -----------------
+    n_repaired = _repair(results, run, g, axis, refit_axis)
+
+    # ---- over the scan: axis, sense, symmetry, consistency, pose ------------------------------
+    notes_extra: dict = {"views_repaired_from_neighbours": n_repaired}
+    fit, disagree, pose = _labels_over_scan(results, model, nominal, g, notes_extra)
+    _withdraw_unverified(results)
+    _mirrored_failures(results, frames, nominal, model, s, kind, i0, grid)
+    return _assemble(results, model, nominal, s, g, fit, axis, best, disagree, pose, notes_extra)
+
+
+def _scout(run: Callable[..., ViewResult], results: list, n: int, scout_views: int) -> int | None:
+    """The view tracking starts from: the most confident of a few scouts spread over the scan,
+    started pose-free (their results go into ``results``); None when no scout aligned at all."""
+    scouts = np.unique(np.round(np.linspace(0, n - 1, min(n, scout_views))).astype(int))
+    best = None
+    for i in scouts:
+        r = run(int(i))
+        results[int(i)] = r
+        if r.P is not None and not r.reason and (best is None or r.score > results[best].score):
+            best = int(i)
+    if best is None:  # no scout usable: take any scout that aligned at all
+        al = [int(i) for i in scouts if results[int(i)].P is not None]
+        best = max(al, key=lambda i: results[i].score) if al else None
+    return best
+
+
+def _repair(results: list, run: Callable[..., ViewResult], g: np.ndarray, axis: tuple,
+            refit_axis: Callable[[], tuple]) -> int:
+    """A view that failed is tried again from the nearest usable view on either side (moved about
+    the measured ``axis``), nearest first, so that repaired views help their neighbours; the axis is
+    refitted (``refit_axis()``) after each round that repaired one. Returns the views repaired."""
+    N = len(results)
+
     def usable(i):
         return results[i] is not None and results[i].P is not None and not results[i].reason
 
@@ -201,14 +225,8 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
         todo = [i for i in todo if not usable(i)]
         if not changed:
             break
-        refit_axis()
-
-    # ---- over the scan: axis, sense, symmetry, consistency, pose ------------------------------
-    notes_extra: dict = {"views_repaired_from_neighbours": n_repaired}
-    fit, disagree, pose = _labels_over_scan(results, model, nominal, g, notes_extra)
-    _withdraw_unverified(results)
-    _mirrored_failures(results, frames, nominal, model, s, kind, i0, grid)
-    return _assemble(results, model, nominal, s, g, fit, axis, best, disagree, pose, notes_extra)
+        axis = refit_axis()
+    return n_repaired
 
 
 def _labels_over_scan(results: list, model: PhantomModel, nominal: Orbit, g: np.ndarray, notes_extra: dict):
