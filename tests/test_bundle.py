@@ -502,7 +502,7 @@ def test_auto_keeps_a_drawing_the_data_agree_with(perfect_and_off):
     assert r.phantom_measured is None
     plain = calibrate(uv, sig, LAB, X0, nom, truth_orbit=true)
     assert np.allclose(r.orbit.params, plain.orbit.params, atol=1e-9, rtol=0)  # it *is* plain refine
-    head = r.headline()["phantom_refinement"]
+    head = r.headline().phantom_refinement
     assert head["decision"] == "kept the drawing" and head["drawing_test"]["dof"] == 68
     # over noise realisations the statistic follows its chi-square (mean = dof): the test is calibrated
     stats = []
@@ -519,7 +519,7 @@ def test_auto_refines_a_phantom_off_its_drawing(perfect_and_off):
     assert d["decision"] == "refined" and d["drawing_test"]["p_value"] < 1e-6
     assert "off the drawing" in d["why"]
     assert r.phantom_measured is not None
-    err = np.linalg.norm(r.phantom_measured["points"] - in_gauge(xt), axis=1)
+    err = np.linalg.norm(r.phantom_measured.points - in_gauge(xt), axis=1)
     assert np.sqrt(np.mean(err ** 2)) < 0.02  # (48 views: the prior's pull on the weak modes is ~6 %)
     plain = calibrate(uv, sig, LAB, X0, nom, truth_orbit=true, max_chi2_dof=np.inf, max_rms_px=np.inf)
     assert r.accuracy["reprojection_px"]["rms"] * 2 < plain.accuracy["reprojection_px"]["rms"]
@@ -535,13 +535,13 @@ def test_a_bb_never_seen_is_left_at_its_drawing_with_one_warning(tmp_path):
     sig = np.where(np.isfinite(uv[..., 0]), sig, np.nan)
     r = calibrate(uv, sig, LAB, X0, nom, refine_phantom=True, truth_orbit=true)
     mp = r.phantom_measured
-    assert np.abs(mp["points"][[7, 24]] - X0[[7, 24]]).max() < 1e-5
-    assert np.allclose(mp["std"][[7, 24]], 0.05)  # known to its fabrication tolerance, no better
+    assert np.abs(mp.points[[7, 24]] - X0[[7, 24]]).max() < 1e-5
+    assert np.allclose(mp.std[[7, 24]], 0.05)  # known to its fabrication tolerance, no better
     d = r.details["phantom_refinement"]
     assert [u["bb"] for u in d["bbs_unseen"]] == [7, 24] and len(d["warnings"]) == 1
     assert "BBs 7 (ring 0, index 7; 0 views), 24" in d["warnings"][0]
     seen = np.setdiff1d(np.arange(25), [7, 24])  # the others are measured as ever
-    err = np.linalg.norm(mp["points"][seen] - in_gauge(xt[seen], X0[seen]), axis=1)  # (the seen BBs fix the gauge)
+    err = np.linalg.norm(mp.points[seen] - in_gauge(xt[seen], X0[seen]), axis=1)  # (the seen BBs fix the gauge)
     assert np.sqrt(np.mean(err ** 2)) < 0.02
     assert d["drawing_test"]["dof"] == 3 * 23 - 7
     # through the CLI: one warning line on stderr, exit 0
