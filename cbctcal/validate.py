@@ -435,12 +435,6 @@ class Num(Spec):
     def check(self, x, where):
         """A number in range (:func:`check_number`).
 
-        Parameters
-        ----------
-        x : object
-            The parsed JSON value.
-        where : str
-            Its path in the document, for messages.
 
         Returns
         -------
@@ -469,12 +463,6 @@ class Str(Spec):
     def check(self, x, where):
         """A string, one of ``choices`` if given, at most ``max_len`` characters.
 
-        Parameters
-        ----------
-        x : object
-            The parsed JSON value.
-        where : str
-            Its path in the document, for messages.
 
         Returns
         -------
@@ -506,12 +494,6 @@ class Const(Spec):
     def check(self, x, where):
         """Exactly ``value`` (same type).
 
-        Parameters
-        ----------
-        x : object
-            The parsed JSON value.
-        where : str
-            Its path in the document, for messages.
 
         Returns
         -------
@@ -540,12 +522,6 @@ class List(Spec):
     def check(self, x, where):
         """A list of ``item``, ``length`` long or ``min_len`` to ``max_len``.
 
-        Parameters
-        ----------
-        x : object
-            The parsed JSON value.
-        where : str
-            Its path in the document, for messages.
 
         Returns
         -------
@@ -592,12 +568,6 @@ class Obj(Spec):
     def check(self, x, where):
         """An object of the known ``fields``, the ``required`` ones present.
 
-        Parameters
-        ----------
-        x : object
-            The parsed JSON value.
-        where : str
-            Its path in the document, for messages.
 
         Returns
         -------
@@ -633,12 +603,6 @@ class Map(Spec):
     def check(self, x, where):
         """An object of at most ``max_len`` values of one kind, keys in ``keys`` if given.
 
-        Parameters
-        ----------
-        x : object
-            The parsed JSON value.
-        where : str
-            Its path in the document, for messages.
 
         Returns
         -------
@@ -669,12 +633,6 @@ class AnyJSON(Spec):
     def check(self, x, where):
         """Anything: ``x`` as it is.
 
-        Parameters
-        ----------
-        x : object
-            The parsed JSON value.
-        where : str
-            Its path in the document, for messages.
 
         Returns
         -------
@@ -693,12 +651,6 @@ class OneOf(Spec):
     def check(self, x, where):
         """The first of ``options`` that accepts ``x``.
 
-        Parameters
-        ----------
-        x : object
-            The parsed JSON value.
-        where : str
-            Its path in the document, for messages.
 
         Returns
         -------

@@ -135,12 +135,15 @@ def _section(doc: str, title: str) -> str | None:
     return m.group(1) if m else None
 
 
-def _problems(fn, where: str) -> list[str]:
+def _problems(fn, where: str, inherited: str | None = None) -> list[str]:
+    """What ``fn``'s docstring lacks; ``inherited``: the Parameters section of the base-class method it
+    overrides with the same parameters (documented once, as ``inspect.getdoc`` and Sphinx inherit it)."""
     out = []
     doc = ast.get_docstring(fn) or ""
     names = _params(fn)
     if names:
         sec = _section(doc, "Parameters")
+        sec = inherited if sec is None else sec
         if sec is None:
             out.append(f"{where}: no Parameters section")
         else:
@@ -153,23 +156,42 @@ def _problems(fn, where: str) -> list[str]:
     return out
 
 
+def _inherited_parameters(classes: dict, cls: ast.ClassDef, fn) -> str | None:
+    """The Parameters section of the method ``fn`` overrides in a base class of the same module
+    (same parameter names), if that one has it."""
+    for base in cls.bases:
+        b = classes.get(ast.unparse(base))
+        if b is None:
+            continue
+        for sub in b.body:
+            if isinstance(sub, (ast.FunctionDef, ast.AsyncFunctionDef)) and sub.name == fn.name:
+                if _params(sub) == _params(fn):
+                    return _section(ast.get_docstring(sub) or "", "Parameters")
+        found = _inherited_parameters(classes, b, fn)
+        if found is not None:
+            return found
+    return None
+
+
 def _public_functions(tree: ast.Module):
+    """(name, function, inherited Parameters section or None) of the module's public API."""
+    classes = {n.name: n for n in tree.body if isinstance(n, ast.ClassDef)}
     for node in tree.body:
         if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
             if not node.name.startswith("_") and not _is_click_command(node):
-                yield node.name, node
+                yield node.name, node, None
         elif isinstance(node, ast.ClassDef) and not node.name.startswith("_"):
             for sub in node.body:
                 if (isinstance(sub, (ast.FunctionDef, ast.AsyncFunctionDef)) and not sub.name.startswith("_")
                         and not _is_property(sub)):
-                    yield f"{node.name}.{sub.name}", sub
+                    yield f"{node.name}.{sub.name}", sub, _inherited_parameters(classes, node, sub)
 
 
 def problems(relpath: str) -> list[str]:
     tree = ast.parse((ROOT / relpath).read_text(encoding="utf-8"))
     out = []
-    for name, fn in _public_functions(tree):
-        out += _problems(fn, f"cbctcal/{relpath}:{fn.lineno} {name}")
+    for name, fn, inherited in _public_functions(tree):
+        out += _problems(fn, f"cbctcal/{relpath}:{fn.lineno} {name}", inherited)
     return out
 
 
@@ -190,8 +212,8 @@ def test_the_checker_can_fail():
         "    @property\n    def p(self):\n        return 1\n"
         "    def _private(self, y):\n        return y\n")
     found = []
-    for name, fn in _public_functions(bad):
-        found += _problems(fn, name)
+    for name, fn, inherited in _public_functions(bad):
+        found += _problems(fn, name, inherited)
     assert found == ["f: parameter 'b' not in Parameters", "f: returns a value but has no Returns section",
                      "C.m: no Parameters section"]
     good = ast.parse(
@@ -199,4 +221,17 @@ def test_the_checker_can_fail():
         "    '''Summary.\n\n    Parameters\n    ----------\n    a : int\n        A.\n    *rest : str\n        More.\n\n"
         "    Returns\n    -------\n    int\n        ``a``.\n    '''\n"
         "    return a\n")
-    assert [p for name, fn in _public_functions(good) for p in _problems(fn, name)] == []
+    assert [p for name, fn, inh in _public_functions(good) for p in _problems(fn, name, inh)] == []
+
+
+def test_an_override_is_documented_by_its_base():
+    """A method overriding a base-class method of the module with the same parameters takes the base's
+    Parameters section (as ``inspect.getdoc`` does); with other parameters it needs its own."""
+    base_doc = '"""B.\n\n        Parameters\n        ----------\n        x : int\n            X.\n        """'
+    tree = ast.parse(
+        "class B:\n"
+        f"    def m(self, x):\n        {base_doc}\n"
+        "class C(B):\n    def m(self, x):\n        '''C.'''\n"
+        "class D(B):\n    def m(self, y):\n        '''D.'''\n")
+    found = [p for name, fn, inh in _public_functions(tree) for p in _problems(fn, name, inh)]
+    assert found == ["D.m: no Parameters section"]
