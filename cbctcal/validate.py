@@ -435,7 +435,6 @@ class Num(Spec):
     def check(self, x, where):
         """A number in range (:func:`check_number`).
 
-
         Returns
         -------
         float or int
@@ -462,7 +461,6 @@ class Str(Spec):
 
     def check(self, x, where):
         """A string, one of ``choices`` if given, at most ``max_len`` characters.
-
 
         Returns
         -------
@@ -494,7 +492,6 @@ class Const(Spec):
     def check(self, x, where):
         """Exactly ``value`` (same type).
 
-
         Returns
         -------
         object
@@ -521,7 +518,6 @@ class List(Spec):
 
     def check(self, x, where):
         """A list of ``item``, ``length`` long or ``min_len`` to ``max_len``.
-
 
         Returns
         -------
@@ -568,7 +564,6 @@ class Obj(Spec):
     def check(self, x, where):
         """An object of the known ``fields``, the ``required`` ones present.
 
-
         Returns
         -------
         dict
@@ -603,7 +598,6 @@ class Map(Spec):
     def check(self, x, where):
         """An object of at most ``max_len`` values of one kind, keys in ``keys`` if given.
 
-
         Returns
         -------
         dict
@@ -633,7 +627,6 @@ class AnyJSON(Spec):
     def check(self, x, where):
         """Anything: ``x`` as it is.
 
-
         Returns
         -------
         object
@@ -650,7 +643,6 @@ class OneOf(Spec):
 
     def check(self, x, where):
         """The first of ``options`` that accepts ``x``.
-
 
         Returns
         -------
