@@ -415,8 +415,8 @@ def info(file, as_json, quiet):
 @click.option("--refine-phantom", type=click.Choice(["always", "auto"]), is_flag=False, flag_value="always",
               default=None, metavar="[auto]",
               help="Also measure the phantom: joint bundle adjustment of every view and the 3-D BB positions "
-                   "(gauge: the phantom's centroid and orientation, scale from the ring separation or "
-                   "--known-distance), the drawing a prior of its fabrication tolerance. '--refine-phantom auto': "
+                   "(gauge: the phantom's centroid and orientation, scale from the best similarity of all BBs to "
+                   "the drawing or --known-distance), the drawing a prior of its fabrication tolerance. '--refine-phantom auto': "
                    "test the drawing against the data first (chi-square, p-value) and keep it when they agree. "
                    "For home-made or knocked phantoms. See docs/CALIBRATE.md.")
 @click.option("--fabrication-tolerance", type=FiniteOr(("inf",), Finite(0, 1000)), default=None, metavar="MM",
@@ -427,7 +427,7 @@ def info(file, as_json, quiet):
               type=(Finite(0, 100000, integer=True), Finite(0, 100000, integer=True),
                     Finite(0, LENGTH_MAX_MM, lo_open=True)),
               help="With --refine-phantom: the scale from the distance between BBs I and J, mm (e.g. measured "
-                   "with calipers) instead of the nominal ring separation.")
+                   "with calipers) instead of the drawing's scale.")
 @library_option("--max-filled-fraction", default=".calibrate:DEFAULT_MAX_FILLED_FRACTION", show_default=True,
                 type=Finite(0, 1),
                 help="The calibration is incomplete (exit 1) if more than this fraction of the views had to be "
