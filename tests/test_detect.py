@@ -88,7 +88,7 @@ def test_merged_shadows_are_dropped_never_blended(default_scan):
     _, det, info = default_scan
     truth = info.truth.bb_uv
     model = PhantomModel.from_phantom(info.phantom)
-    from cbctcal.detect import _shadow_radii
+    from cbctcal.detect.matrices import _shadow_radii
 
     n_overlap = 0
     for i in range(len(truth)):

@@ -45,7 +45,6 @@ from .candidates import Candidates, background, find_candidates, to_line_integra
 from .centres import measure_centres, predict_status, usable_from_truth
 from .consistency import check_consistency
 from .files import detect_file, detect_scan, summarise
-from .matrices import _shadow_radii  # noqa: F401  (tests use it)
 from .model import PhantomModel, Symmetry
 from .scan import detect_projections
 from .settings import (BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED, BB_STATUS, FLIP_HINT, BBDetections,

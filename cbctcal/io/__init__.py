@@ -30,10 +30,6 @@ from .scan import ScanInfo, ScanWriter, Truth, iter_projections, read_scan_info,
 from .sink import atomic_h5, raise_if_write_failed
 from .volume import VOLUME_AXES, VOLUME_SCHEMA, VolumeFile, read_volume, volume_layout, write_tiff_stack, write_volume
 
-# the helpers the file modules share, still importable from cbctcal.io as before the split
-from .common import _reader  # noqa: F401
-from .datasets import _attr_json, _attr_str, _dsname, _get, _group, _opt_group, _scalar  # noqa: F401
-
 __all__ = ["BBFile", "BBS_SCHEMA", "FLEXMAP_SCHEMA", "FlexmapFile", "FormatError", "LIBRARY_COMMAND", "SCAN_SCHEMA",
            "SCHEMA_VERSIONS", "ScanInfo", "ScanMismatchError", "ScanWriter", "Truth", "VOLUME_AXES", "VOLUME_SCHEMA",
            "VolumeFile", "atomic_h5", "atomic_outputs", "atomic_path", "check_output", "check_outputs",
