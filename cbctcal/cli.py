@@ -733,7 +733,8 @@ def _load_flex(spec: str):
 @click.option("--elekta-frames", type=click.Path(path_type=Path), default=None,
               help="Elekta XVI (.his): _Frames.xml; per-frame gantry angle and U/V centre "
                    "(RTK's ElektaXVI5GeometryXMLFileReader). Flags given with a vendor file override single values.")
-@click.option("--dicom-increments", type=click.Choice(["relative", "steps"]), default="relative", show_default=True,
+@library_option("--dicom-increments", type=click.Choice(["relative", "steps"]),
+                default=".importers:GeometrySpec.dicom_increments", show_default=True,
               help="DICOM frames whose positioner gives the angles (used when no --rtk-geometry/--start/--step): "
                    "PositionerPrimary/SecondaryAngleIncrement holds each frame's angle from the first (relative) or "
                    "the change from frame to frame (steps). See docs/INTEROP.md.")
