@@ -224,9 +224,17 @@ def big() -> int:
 
 
 if __name__ == "__main__":
-    if "--big" in sys.argv[1:]:
+    import argparse
+
+    ap = argparse.ArgumentParser(description="FDK speed and agreement against RTK, then the slab/Dask "
+                                 "section (issue 14); see the module docstring.")
+    only = ap.add_mutually_exclusive_group()
+    only.add_argument("--slabs", action="store_true", help="the slab and Dask section alone")
+    only.add_argument("--big", action="store_true", help="the 1024^3 slab run alone (a few GB of disk)")
+    a = ap.parse_args()
+    if a.big:
         sys.exit(big())
-    if "--slabs" in sys.argv[1:]:
+    if a.slabs:
         sys.exit(slabs())
     rc = main()
     sys.exit(max(rc, slabs()))
