@@ -67,9 +67,7 @@ def main() -> int:
         simulate_scan(scan, load_phantom("cho24"), orbit, FlexModel(name="none"),
                       SimulationSettings(noise=False, kind="line_integral"), command="bench")
         projections = np.concatenate([b for _, b in iter_projections(scan, chunk=32)])
-        # compile (or load) the kernel outside the timing
-        _backproject(np.zeros((2, 2, 2), np.float32), projections[:1], np.tile(np.eye(3, 4), (1, 1, 1)),
-                     np.zeros(3), np.ones(3))
+        _warm_kernel()  # compile (or load) the kernel outside the timing
         base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         tracemalloc.start()
         t = time.perf_counter()
