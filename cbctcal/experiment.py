@@ -25,7 +25,7 @@ from typing import Callable
 
 import numpy as np
 
-from .checks import Check
+from .checks import Check, _finite_or_none
 from .errors import CbctcalError
 from .geometry import Detector, FlexModel, circular_orbit, rigid_fit
 from .phantom import Cylinder, load_phantom
@@ -207,19 +207,15 @@ class ExperimentResult:
         """
         from dataclasses import asdict
 
-        return {"scenario": asdict(self.scenario), "rows": [{k: _js(v) for k, v in r.items()} for r in self.rows()],
-                "improvement_over_single_bb": {m: {k: _js(v) for k, v in self.improvement(m).items()} for m in FULL},
+        return {"scenario": asdict(self.scenario),
+                "rows": [{k: _finite_or_none(v) for k, v in r.items()} for r in self.rows()],
+                "improvement_over_single_bb": {m: {k: _finite_or_none(v) for k, v in self.improvement(m).items()}
+                                               for m in FULL},
                 "paper": {"fwhm_improvement_pct": PAPER_FWHM_IMPROVEMENT_PCT,
                           "contrast_increase_pct": PAPER_CONTRAST_INCREASE_PCT},
                 "contrast_reference": self.reports["true"].wire.contrast_reference_kind,
                 "checks": {c.name: c.passed for c in self.check_list()}, "passed": self.passed, "calibration": self.calibration,
                 "timings_s": {k: round(v, 2) for k, v in self.timings.items()}, "workdir": self.workdir}
-
-
-def _js(v):
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v
 
 
 # --------------------------------------------------------------------------------------------
