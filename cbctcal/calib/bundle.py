@@ -300,7 +300,7 @@ class _Problem:
         _, _, u, v = self.information_blocks(x)
         if self.prior is not None:  # a BB without data is held by its prior
             ata = self.prior.information(self.split(x)[1])
-            v = v + np.stack([ata[3 * b:3 * b + 3, 3 * b:3 * b + 3] for b in range(self.m)])
+            v = v + _bb_blocks(ata)
         self.tc = np.stack([_inv_chol(a) for a in u])  # (nv, 9, 9)
         self.tp = np.stack([_inv_chol(a) for a in v])  # (m, 3, 3)
         self.x_ref = np.array(x, float)
@@ -376,8 +376,12 @@ class JointCovariance:
         (M, 3, 3) ndarray
             The BBs' position covariances, mm^2.
         """
-        m = self.points.shape[0] // 3
-        return np.stack([self.points[3 * b:3 * b + 3, 3 * b:3 * b + 3] for b in range(m)])
+        return _bb_blocks(self.points)
+
+
+def _bb_blocks(a: np.ndarray) -> np.ndarray:
+    """The (M, 3, 3) diagonal blocks of a (3M, 3M) matrix over BB coordinates: each BB's own."""
+    return np.stack([a[3 * b:3 * b + 3, 3 * b:3 * b + 3] for b in range(a.shape[0] // 3)])
 
 
 def _covariance(prob: _Problem, x: np.ndarray, prior: "ShapePrior | None" = None) -> JointCovariance:
@@ -644,9 +648,8 @@ def _bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gaug
                                         prior_all.information(pts) - prior_fix.information(pts), fixed,
                                         max(info["chi2_per_dof"], 1.0))
     points_cov_full = _unseen_covariance(cov.points, fixed, tolerance_mm)
-    points_cov = np.stack([points_cov_full[3 * b:3 * b + 3, 3 * b:3 * b + 3] for b in range(m)])
-    return BundleResult(params, pts, points_cov, points_cov_full, view_cov, excluded, resid, chi2, n_used, gauge,
-                        report, info)
+    return BundleResult(params, pts, _bb_blocks(points_cov_full), points_cov_full, view_cov, excluded, resid, chi2,
+                        n_used, gauge, report, info)
 
 
 def _polish_views(obs: Observations, views: np.ndarray, p: np.ndarray, pts: np.ndarray, keep: np.ndarray,
