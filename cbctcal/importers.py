@@ -909,6 +909,19 @@ def _unknown_tag(tag: str, where: str) -> ImportFormatError:
                              "as 0. Known: " + ", ".join(RTK_XML_KNOWN))
 
 
+def _xml_root(path: str | Path, what: str) -> ET.Element:
+    """The root element of an XML file (``what``: the file's kind, for messages), read or refused in one line."""
+    p = Path(path)
+    if not p.is_file():
+        raise ImportFormatError(f"{what} {p}: no such file")
+    try:
+        return ET.parse(p).getroot()
+    except ET.ParseError as e:
+        raise ImportFormatError(f"{what} {p}: not well-formed XML ({e})") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ImportFormatError(f"{what} {p}: cannot read it ({one_line(e)})") from None
+
+
 def _xml_float(el: ET.Element, where: str) -> float:
     try:
         v = float((el.text or "").strip())
@@ -951,14 +964,7 @@ def read_rtk_geometry(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, 
         beam (SDD 0).
     """
     p = Path(path)
-    if not p.is_file():
-        raise ImportFormatError(f"RTK geometry {p}: no such file")
-    try:
-        root = ET.parse(p).getroot()
-    except ET.ParseError as e:
-        raise ImportFormatError(f"RTK geometry {p}: not well-formed XML ({e})") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ImportFormatError(f"RTK geometry {p}: cannot read it ({one_line(e)})") from None
+    root = _xml_root(p, "RTK geometry")
     if root.tag != "RTKThreeDCircularGeometry":
         raise ImportFormatError(f"RTK geometry {p}: root element is <{root.tag}>, expected <RTKThreeDCircularGeometry>")
     try:
