@@ -123,7 +123,7 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
 
     def refit_axis():
         nonlocal axis
-        ok = [i for i in done if results[i].P is not None and not results[i].reason]
+        ok = [i for i in done if results[i].usable]
         if len(ok) >= 3:
             c = np.array([_camera_centre(results[i].P) for i in ok])
             f = _fit_axis(c, g[ok])
@@ -140,7 +140,7 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
             r = run(i, pred)
             results[i] = r
             done.append(i)
-            if r.P is not None and not r.reason:
+            if r.usable:
                 last = i
             if n_done % 10 == 9:
                 refit_axis()
@@ -185,7 +185,7 @@ def _scout(run: Callable[..., ViewResult], results: list, n: int, scout_views: i
     for i in scouts:
         r = run(int(i))
         results[int(i)] = r
-        if r.P is not None and not r.reason and (best is None or r.score > results[best].score):
+        if r.usable and (best is None or r.score > results[best].score):
             best = int(i)
     if best is None:  # no scout usable: take any scout that aligned at all
         al = [int(i) for i in scouts if results[int(i)].P is not None]
@@ -201,7 +201,7 @@ def _repair(results: list, run: Callable[..., ViewResult], g: np.ndarray, axis: 
     N = len(results)
 
     def usable(i):
-        return results[i] is not None and results[i].P is not None and not results[i].reason
+        return results[i] is not None and results[i].usable
 
     blank = ("blank", "non-finite")
     todo = [i for i in range(N) if not usable(i) and not results[i].reason.startswith(blank)]
@@ -218,7 +218,7 @@ def _repair(results: list, run: Callable[..., ViewResult], g: np.ndarray, axis: 
             ok = [j for j in range(N) if usable(j)]
             j = min(ok, key=lambda k: (abs(float(wrap_angle(g[k] - g[i]))), results[k].labelling != "marker"))
             r = run(i, results[j].P @ _motion(axis, g[i] - g[j]), pose_free=False)
-            if r.P is not None and not r.reason:
+            if r.usable:
                 results[i] = r
                 n_repaired += 1
                 changed = True
@@ -238,7 +238,7 @@ def _labels_over_scan(results: list, model: PhantomModel, nominal: Orbit, g: np.
     pose report or None). Raises :class:`MirroredPanelError`."""
     N = len(results)
     disagree: list[int] = []
-    good = [i for i in range(N) if results[i].P is not None and not results[i].reason]
+    good = [i for i in range(N) if results[i].usable]
     if good:
         hand_nom = _handedness(nominal.matrices()[good[0]], model.world)
         hands = np.array([_handedness(results[i].P, model.world) for i in good])
@@ -309,7 +309,7 @@ def _mirrored_failures(results: list, frames, nominal: Orbit, model: PhantomMode
     half the views aligned, the three failed views with the most candidates are tried mirrored;
     raises :class:`MirroredPanelError` when most of them then align."""
     N = len(results)
-    n_ok = sum(1 for r in results if r is not None and r.P is not None and not r.reason)
+    n_ok = sum(1 for r in results if r is not None and r.usable)
     if n_ok < 0.5 * N:
         tried = sorted((i for i in range(N) if results[i] is not None and results[i].P is None),
                        key=lambda i: -results[i].n_candidates)[:3]
@@ -320,7 +320,7 @@ def _mirrored_failures(results: list, frames, nominal: Orbit, model: PhantomMode
                 continue
             L = to_line_integral(img, kind, i0)[:, ::-1].copy()
             r = detect_view(L, nominal[i], model, s, i0=i0, grid=grid)
-            if r.P is not None and not r.reason:
+            if r.usable:
                 hits += 1
         if tried and hits >= max(1, (len(tried) + 1) // 2):
             raise MirroredPanelError(f"{FLIP_HINT} ({hits} of {len(tried)} failed views align when mirrored)")

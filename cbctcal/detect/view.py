@@ -37,6 +37,11 @@ class ViewResult:
     def score(self) -> float:
         return float(np.sum(self.status == BB_FOUND)) if self.P is not None else -1.0
 
+    @property
+    def usable(self) -> bool:
+        """The view aligned and nothing makes it unusable (``reason`` empty)."""
+        return self.P is not None and not self.reason
+
 
 def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: DetectSettings | None = None, *,
                 i0: float | None = None, predicted: np.ndarray | None = None, grid: PoseGrid | None = None,
