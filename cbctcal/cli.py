@@ -176,6 +176,12 @@ def report(summary: dict, *, as_json: bool, quiet: bool, title: str) -> None:
     Console().print(t)
 
 
+def warn(lines, *, as_json: bool) -> None:
+    """Each line on stderr as ``cbctcal: warning: ...``; nothing with --json (the summary carries them)."""
+    for w in ([] if as_json else lines):
+        click.echo(f"cbctcal: warning: {w}", err=True)
+
+
 def _fmt(v) -> str:
     if isinstance(v, float):
         return f"{v:.6g}"
@@ -361,8 +367,7 @@ def simulate(phantom, views, arc, start_deg, direction, sid, sdd, cols, rows, pi
         summary = simulate_scan(output, ph, nominal, flex, settings, force=force, progress=adv,
                                 command=command_provenance())
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal simulate -> {output}")
-    for w in ([] if as_json else summary["warnings"]):  # with --json they are in the summary
-        click.echo(f"cbctcal: warning: {w}", err=True)
+    warn(summary["warnings"], as_json=as_json)
     if not as_json and not quiet:
         from .summary import flexmap_table
 
@@ -639,8 +644,7 @@ def reconstruct(scan, geometry, size, voxel, center, window, chunk, tiff, slab, 
                                       window=window, chunk=chunk, tiff=tiff, force=force, progress=adv,
                                       slab=slab, scheduler=scheduler, scratch=scratch, command=command_provenance())
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal reconstruct -> {output}")
-    for w in ([] if as_json else summary["warnings"]):  # with --json they are in the summary
-        click.echo(f"cbctcal: warning: {w}", err=True)
+    warn(summary["warnings"], as_json=as_json)
 
 
 def _phantom_file(spec):
@@ -809,9 +813,7 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
                               dark=list(dark) or None, flat=list(flat) or None, flip_rows=flip_rows,
                               flip_cols=flip_cols, force=force, progress=adv, command=command_provenance())
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal import -> {output}")
-    if not as_json:
-        for w in summary["warnings"]:
-            click.echo(f"cbctcal: warning: {w}", err=True)
+    warn(summary["warnings"], as_json=as_json)
 
 
 @main.command(name="export")
