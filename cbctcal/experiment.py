@@ -160,8 +160,8 @@ class ExperimentResult:
         k = {c: self.value(c, "wire_contrast") for c in CASES}
         for full in FULL:
             for what, v in (("fwhm", f), ("contrast", k)):
-                out.append(Check("experiment", f"{full}_{what}_within_3pct_of_true", 100 * abs(v[full] / v["true"] - 1),
-                                 "%", 3.0, bool(abs(v[full] / v["true"] - 1) <= 0.03)))
+                r = abs(v[full] / v["true"] - 1)
+                out.append(Check("experiment", f"{full}_{what}_within_3pct_of_true", 100 * r, "%", 3.0, bool(r <= 0.03)))
             out.append(Check("experiment", f"fwhm_order_true<={full}<single-bb<nominal", None, "", None,
                              bool(f["true"] <= f[full] * 1.01 and f[full] < f["single-bb"] < f["nominal"])))
         return out
