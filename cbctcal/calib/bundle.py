@@ -453,13 +453,23 @@ def joint_bound(obs: Observations, params: np.ndarray, points: np.ndarray, views
         ``points`` (3M, 3M) mm^2; ``views`` (joint) and ``views_known`` (BBs known), each
         (nv, 9, 9) in mm and rad, for the views in ``views``.
     """
+    prob, _, x, prior = _bound_problem(obs, params, points, views, gauge, tolerance_mm)
+    return _covariance(prob, x, prior)
+
+
+def _bound_problem(obs: Observations, params: np.ndarray, points: np.ndarray, views, gauge: Gauge,
+                   tolerance_mm: float | None):
+    """The joint problem of :func:`joint_bound` and :func:`heldout_bound` (their arguments): the
+    problem over every observation of ``views``, those views' parameters (nv, 9), the point ``x``
+    and the prior (None without ``tolerance_mm``)."""
     views = np.flatnonzero(np.asarray(views, bool))
     use = obs.mask.copy()
     use[~np.isin(np.arange(obs.n_views), views)] = False
     prob = _Problem(obs, views, use, gauge, GAUGE_WEIGHT)
-    x = np.concatenate([np.asarray(params, float)[views].ravel(), np.asarray(points, float).ravel()])
+    p = np.asarray(params, float)[views]
+    x = np.concatenate([p.ravel(), np.asarray(points, float).ravel()])
     prior = None if tolerance_mm is None else ShapePrior(gauge.ref, tolerance_mm, np.zeros(len(gauge.ref), bool))
-    return _covariance(prob, x, prior)
+    return prob, p, x, prior
 
 
 def heldout_bound(obs: Observations, params: np.ndarray, points: np.ndarray, views, gauge: Gauge,
@@ -488,13 +498,7 @@ def heldout_bound(obs: Observations, params: np.ndarray, points: np.ndarray, vie
     """
     from ..geometry import project_with_jacobian, rotation_from_vector
 
-    views = np.flatnonzero(np.asarray(views, bool))
-    use = obs.mask.copy()
-    use[~np.isin(np.arange(obs.n_views), views)] = False
-    prob = _Problem(obs, views, use, gauge, GAUGE_WEIGHT)
-    p = np.asarray(params, float)[views]
-    x = np.concatenate([p.ravel(), np.asarray(points, float).ravel()])
-    prior = None if tolerance_mm is None else ShapePrior(gauge.ref, tolerance_mm, np.zeros(len(gauge.ref), bool))
+    prob, p, x, prior = _bound_problem(obs, params, points, views, gauge, tolerance_mm)
     uinv, uw, s_inv = _schur(prob, x, prior)
     grid = np.asarray(grid, float)
     base, jac = project_with_jacobian(p, obs.detector, grid)
