@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..geometry import wrap_angle
+from .align import _relabel_P
 from .matrices import _apply, _motion
-from .model import PhantomModel
+from .model import PhantomModel, Symmetry
 from .settings import BB_FOUND, BB_REJECTED
 from .view import ViewResult
 
@@ -19,6 +20,13 @@ def _permute(r: ViewResult, perm: np.ndarray) -> None:
         b = a.copy()
         b[perm] = a
         setattr(r, name, b)
+
+
+def _relabel(r: ViewResult, model: PhantomModel, sym: Symmetry) -> None:
+    """Relabel a view by a symmetry (in place): its results permuted, its matrix ``P @ S^-1``."""
+    _permute(r, sym.perm)
+    if r.P is not None:
+        r.P = _relabel_P(model, r.P, sym)
 
 
 def _side_refs(g: np.ndarray, i: int, pool) -> list[int]:
@@ -52,10 +60,8 @@ def _relabel_by_neighbours(results: list, model: PhantomModel, g: np.ndarray, go
         d = np.min(np.array(ds), 0)  # the nearer-fitting side decides each hypothesis
         k = int(np.argmin(d))
         if k and d[k] < 0.5 * d[0]:
-            sy = model.sym_align[k]
             r = results[i]
-            _permute(r, sy.perm)
-            r.P = r.P @ np.linalg.inv(model.world_transform(sy))
+            _relabel(r, model, model.sym_align[k])
             if r.labelling == "marker":
                 r.labelling = "tracked"
             notes_extra["relabelled_by_neighbours"] = notes_extra.get("relabelled_by_neighbours", 0) + 1

@@ -16,7 +16,7 @@ from .candidates import to_line_integral
 from .centres import predict_status
 from .matrices import _apply, _camera_centre, _handedness, _motion, _normalise, _radii_from_P
 from .model import PhantomModel
-from .neighbours import _disagreeing, _permute, _relabel_by_neighbours, _withdraw_unverified
+from .neighbours import _disagreeing, _relabel, _relabel_by_neighbours, _withdraw_unverified
 from .settings import BBDetections, BB_MISSING, BB_OUTSIDE, DetectError, DetectSettings, FLIP_HINT, MirroredPanelError
 from .start import pose_grid
 from .view import ViewResult, detect_view
@@ -254,12 +254,9 @@ def _labels_over_scan(results: list, model: PhantomModel, nominal: Orbit, g: np.
         return np.array([_camera_centre(results[i].P) for i in idx]).reshape(-1, 3)
 
     def relabel_all(sy):
-        S = model.world_transform(sy)
         for r in results:
             if r is not None:
-                _permute(r, sy.perm)
-                if r.P is not None:
-                    r.P = r.P @ np.linalg.inv(S)
+                _relabel(r, model, sy)
 
     fit = _fit_axis(centres_of(ref), g[ref]) if ref else None
     if fit is not None and fit[1] @ model.phantom.pose.apply_dir(np.array([0.0, 1.0, 0.0])) < 0:
