@@ -1184,7 +1184,7 @@ def _reconstruct_slabs(scan_path, output, tiff, info, orbit, volume, vf, *, slab
     return time.perf_counter() - t, [lo, hi]
 
 
-def resolve_geometry(spec: str, scan_info) -> tuple[Orbit, str]:
+def resolve_geometry(spec: str, scan_info) -> tuple[Orbit, str, "FlexmapFile | None"]:
     """``nominal`` (the scan's own), ``true`` (a simulated scan's truth) or a flexmap file.
 
     Parameters
@@ -1201,6 +1201,8 @@ def resolve_geometry(spec: str, scan_info) -> tuple[Orbit, str]:
     source : str
         Its description in the volume file: ``"nominal"``, ``"true"`` or
         ``"flexmap:PATH (method)"``.
+    flexmap : FlexmapFile or None
+        The flexmap file as read (:func:`cbctcal.io.read_flexmap`); None for ``nominal`` and ``true``.
 
     Raises
     ------
@@ -1214,40 +1216,38 @@ def resolve_geometry(spec: str, scan_info) -> tuple[Orbit, str]:
     from .io import check_same_scan, read_flexmap
 
     if spec == "nominal":
-        return scan_info.nominal, "nominal"
+        return scan_info.nominal, "nominal", None
     if spec == "true":
         if scan_info.truth is None:
             raise ReconstructionError(f"{scan_info.path} is not a simulated scan: it has no /truth geometry")
-        return scan_info.truth.orbit, "true"
+        return scan_info.truth.orbit, "true", None
     if not Path(spec).exists():
         raise ReconstructionError(f"--geometry {spec!r}: expected 'nominal', 'true' or a flexmap file")
     fm = read_flexmap(spec)
     check_same_scan(fm.nominal, scan_info.nominal, f"the flexmap {spec}", f"the scan {scan_info.path}")
-    return fm.orbit, f"flexmap:{spec} ({fm.method})"
+    return fm.orbit, f"flexmap:{spec} ({fm.method})", fm
 
 
-def filled_views_warning(spec: str) -> str | None:
+def filled_views_warning(fm, spec: str) -> str | None:
     """A line for a flexmap with views filled from neighbours (their geometry is an estimate).
 
     Parameters
     ----------
+    fm : FlexmapFile or None
+        The flexmap as :func:`resolve_geometry` read it (None: ``nominal`` or ``true``).
     spec : str
-        The ``--geometry`` value (``"nominal"``, ``"true"`` or a flexmap file's path).
+        The ``--geometry`` value (the flexmap file's path), as the line names it.
 
     Returns
     -------
     str or None
-        The warning; None for ``nominal``, ``true``, a missing file or a flexmap without filled views.
+        The warning; None without a flexmap or for a flexmap without filled views.
     """
-    from pathlib import Path
-
     from .calib.common import FLAG_FILLED
     from .calibrate import coverage, view_ranges
-    from .io import read_flexmap
 
-    if spec in ("nominal", "true") or not Path(spec).exists():
+    if fm is None:
         return None
-    fm = read_flexmap(spec)
     filled = (np.asarray(fm.flags, int) & FLAG_FILLED) != 0
     if not filled.any():
         return None
@@ -1331,13 +1331,13 @@ def reconstruct_to_file(scan_path, output, *, geometry: str = "nominal", volume:
 
     check_outputs([output, tiff], [scan_path, geometry], force)
     info = read_scan_info(scan_path)
-    orbit, source = resolve_geometry(geometry, info)
+    orbit, source, flexmap = resolve_geometry(geometry, info)
     check_geometry_matches(orbit, info.n_views, info.nominal.detector, f"geometry '{geometry}'")
     if volume is None:
         volume = default_volume(orbit, voxel, center)
         if size is not None:
             volume = Volume.centred(size, volume.spacing[0], center)
-    warnings = [w for w in (filled_views_warning(geometry),) if w]
+    warnings = [w for w in (filled_views_warning(flexmap, geometry),) if w]
     if scheduler is not None and slab is None:
         slab = DEFAULT_SLAB
     if slab is not None:
