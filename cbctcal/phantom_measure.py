@@ -139,8 +139,7 @@ def _prior_information(report: dict, nominal: np.ndarray, points: np.ndarray) ->
         return None
     fixed = np.zeros(len(nominal), bool)
     fixed[[int(b) for b in pr.get("bbs_held_at_drawing", [])]] = True
-    sp = ShapePrior(nominal, float(tol), fixed)
-    return sp.information(points) - ShapePrior(nominal, None, fixed).information(points)
+    return ShapePrior(nominal, float(tol), fixed).tolerance_information(points)
 
 
 def pool_measurements(ms: list[Measurement], *, tol_mm: float = DEFAULT_MOVED_TOL_MM, k_sigma: float = 4.0):

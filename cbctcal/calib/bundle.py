@@ -649,7 +649,7 @@ def _bundle_adjust(obs: Observations, params0: np.ndarray, views, *, gauge: Gaug
     info["chi2_per_dof"] = float(np.nansum(z2) / max(2 * n_used.sum() - 9 * len(views) - 3 * m + 7, 1))
     report = _bb_report(obs, views, excluded, moved, info["prior"], seen, fixed)
     info["drawing_test"] = drawing_test(pts - gauge.ref, cov_data.points,
-                                        prior_all.information(pts) - prior_fix.information(pts), fixed,
+                                        prior_all.tolerance_information(pts), fixed,
                                         max(info["chi2_per_dof"], 1.0))
     points_cov_full = _unseen_covariance(cov.points, fixed, tolerance_mm)
     return BundleResult(params, pts, _bb_blocks(points_cov_full), points_cov_full, view_cov, excluded, resid, chi2,
@@ -815,6 +815,24 @@ class ShapePrior:
             The prior's information, mm^-2.
         """
         j = self.jacobian(x)
+        return j.T @ j
+
+    def tolerance_information(self, x: np.ndarray) -> np.ndarray:
+        """(3M, 3M) the information of the fabrication-tolerance rows alone: :meth:`information`
+        less the held BBs' stiff rows (zero without a tolerance), mm^-2.
+
+        Parameters
+        ----------
+        x : (M, 3) ndarray
+            BB positions, mm.
+
+        Returns
+        -------
+        (3M, 3M) ndarray
+            The drawing's prior information on the free BBs' shape, mm^-2.
+        """
+        j = self.jacobian(x)
+        j[self.held3] = 0.0  # the held rows touch only held coordinates
         return j.T @ j
 
 
