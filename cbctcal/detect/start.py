@@ -141,7 +141,7 @@ def pose_free_start(cands: Candidates, grid: PoseGrid, shape: tuple[int, int], s
     quality = (cands.integral > 0.4 * med) & (cands.integral < 2.0 * med)
     rng = np.random.default_rng(0)
     lo, hi = s.magnification_range
-    found: list[tuple[float, int, float, float, np.ndarray]] = []
+    found: list[tuple[float, np.ndarray]] = []
     Ma = grid.Q.shape[1]
     sub = np.unique(np.linspace(0, Ma - 1, min(Ma, 8)).round().astype(int))  # a first look with 8 BBs
     good_enough = 0.8 * min(Ma, len(C))
@@ -172,16 +172,16 @@ def pose_free_start(cands: Candidates, grid: PoseGrid, shape: tuple[int, int], s
         score, x, y = score_of(keep, np.arange(Ma))
         top = np.argsort(-score)[:n_best]
         for t in top:
-            found.append((float(score[t]), int(pp[keep[t]]), 0.0, 0.0, np.stack([x[t], y[t]], 1).astype(float)))
+            found.append((float(score[t]), np.stack([x[t], y[t]], 1).astype(float)))
         if found and max(f[0] for f in found) >= good_enough:
             break
     found.sort(key=lambda f: -f[0])
     out: list[tuple[float, np.ndarray]] = []
     for f in found:
         # distinct hypotheses only (the same pattern found from several bases)
-        if any(np.median(np.linalg.norm(f[4] - o[1], axis=1)) < gate for o in out):
+        if any(np.median(np.linalg.norm(f[1] - o[1], axis=1)) < gate for o in out):
             continue
-        out.append((f[0], f[4]))
+        out.append(f)
         if len(out) >= n_best:
             break
     return out
