@@ -1142,13 +1142,9 @@ def _reconstruct_slabs(scan_path, output, tiff, info, orbit, volume, vf, *, slab
         cluster = DaskSlabs(scheduler)  # a missing dask or an unreachable scheduler: before any work
     t = time.perf_counter()
     lo, hi = np.inf, -np.inf
+    filtered = None
     try:
         filtered = _scratch_file(output, scratch)
-    except BaseException:
-        if cluster is not None:
-            cluster.close()
-        raise
-    try:
         _check_scratch_space(filtered, orbit)
         check = _DataCheck(info.kind)
         filter_to_file(scan_path, fdk, filtered, chunk=1, check=check)  # one view at a time: memory of one
@@ -1178,7 +1174,8 @@ def _reconstruct_slabs(scan_path, output, tiff, info, orbit, volume, vf, *, slab
                 if tiff is not None:
                     _write_tiff_pages(tmps[1], ds, slabs, volume.spacing)
     finally:
-        filtered.unlink(missing_ok=True)
+        if filtered is not None:
+            filtered.unlink(missing_ok=True)
         if cluster is not None:
             cluster.close()
     return time.perf_counter() - t, [lo, hi]
