@@ -558,8 +558,7 @@ class FrameStack:
     """Frames of several files, in order, all of one shape."""
 
     def __init__(self, paths: Sequence[str | Path], fmt: str = "auto", raw: RawSpec | None = None, what: str = "input"):
-        self.files = expand_inputs(paths, fmt)
-        sources = [open_source(p, fmt, raw) for p in self.files]
+        sources = [open_source(p, fmt, raw) for p in expand_inputs(paths, fmt)]
         self.skipped = [s.path for s in sources if s.n_frames == 0]  # empty XIM frames (RTK skips them too)
         self.sources = [s for s in sources if s.n_frames > 0]
         if not self.sources:
@@ -627,7 +626,7 @@ class FrameStack:
         metas = [s.meta for s in self.sources if s.meta]
         if metas:
             d["header"] = metas[0]
-        if getattr(self, "skipped", None):
+        if self.skipped:
             d["skipped_empty_frames"] = [str(p) for p in self.skipped][:1000]
         return d
 
