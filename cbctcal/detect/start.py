@@ -34,6 +34,12 @@ class PoseGrid:
     def __post_init__(self):
         self.Q32 = self.Q.astype(np.float32)
 
+    @property
+    def gate(self) -> float:
+        """The pose-free start's matching gate, px: 5 % of the pattern's radius, 3 to 15 px (its
+        hypotheses are scored, told apart and first matched within it)."""
+        return float(np.clip(0.05 * self.radius, 3.0, 15.0))
+
 
 def pose_grid(view: Orbit, model: PhantomModel, settings: DetectSettings) -> PoseGrid:
     """The alignment BBs projected for the pose-free start's grid of phantom orientations.
@@ -136,7 +142,7 @@ def pose_free_start(cands: Candidates, grid: PoseGrid, shape: tuple[int, int], s
     ok = (ci[:, 0] >= 0) & (ci[:, 0] < n_u) & (ci[:, 1] >= 0) & (ci[:, 1] < n_v)
     img[ci[ok, 1], ci[ok, 0]] = 0
     D = cv2.distanceTransform(img, cv2.DIST_L2, 5)
-    gate = float(np.clip(0.05 * grid.radius, 3.0, 15.0))
+    gate = grid.gate
     med = np.median(cands.integral) if len(cands.integral) else 0.0
     quality = (cands.integral > 0.4 * med) & (cands.integral < 2.0 * med)
     rng = np.random.default_rng(0)

@@ -213,8 +213,7 @@ def _align(L: np.ndarray, view: Orbit, model: PhantomModel, s: DetectSettings, g
             return None, None, "pose-free", "no BBs found", len(first.uv)
         best = None
         for score, q in pose_free_start(first, grid, shape, s):
-            a = refine_alignment(model, first.uv, pred_uv=q, gate0=float(np.clip(0.05 * grid.radius, 3.0, 15.0)),
-                                 settings=s)
+            a = refine_alignment(model, first.uv, pred_uv=q, gate0=grid.gate, settings=s)
             if a is not None and proper(a) and (best is None or (a.n, -a.rms) > (best.n, -best.rms)):
                 best = a
             if best is not None and best.n >= 0.9 * min(len(model.align), len(first.uv)) and best.rms < 0.5:
