@@ -573,11 +573,9 @@ def check_fdk_fits(orbit: Orbit, volume: Volume, *, chunk: int = 16, tiff: bool 
 
     det = orbit.detector
     n_vox = float(np.prod([float(n) for n in volume.shape]))
-    if slab is None:
-        nbytes = n_vox * 4 * (2 if tiff else 1) + min(chunk, len(orbit)) * det.n_u * det.n_v * 4 * 5
-    else:
-        nbytes = n_vox * min(slab, volume.shape[1]) / volume.shape[1] * 4 + min(chunk, len(orbit)) * det.n_u * det.n_v * 4 * 5
-    nx, ny, nz = volume.shape[2], volume.shape[1], volume.shape[0]
+    nz, ny, nx = volume.shape
+    held = n_vox * 4 * (2 if tiff else 1) if slab is None else n_vox * min(slab, ny) / ny * 4  # volume or one slab
+    nbytes = held + min(chunk, len(orbit)) * det.n_u * det.n_v * 4 * 5
     check_fits(f"a {nx} x {ny} x {nz} volume", nbytes, ops=n_vox * len(orbit), ops_per_s=_VOXEL_VIEWS_PER_S,
                error=ReconstructionError, hint="choose a smaller --size or a larger --voxel")
 
