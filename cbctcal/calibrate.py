@@ -419,16 +419,38 @@ def coverage(nominal: Orbit, measured, *, max_filled_fraction: float = DEFAULT_M
             gap, at = max(cands, key=lambda c: c[0])
     gap_deg = max(float(np.degrees(gap)), 0.0)
     frac = filled.size / n if n else 0.0
+    cov = {"views": int(n), "views_filled": int(filled.size), "filled_views": [int(i) for i in filled],
+           "filled_fraction": float(frac), "largest_gap_deg": gap_deg,
+           "largest_gap_between_deg": None if at is None else [float(np.degrees(x)) % 360 for x in at],
+           "max_filled_fraction": float(max_filled_fraction), "max_gap_deg": float(max_gap_deg)}
+    filled_ok, gap_ok = coverage_within(cov)
     why = []
-    if frac > max_filled_fraction + 1e-12:
+    if not filled_ok:
         why.append(f"{filled.size} of {n} views filled from neighbours ({100 * frac:.1f} % > "
                    f"{100 * max_filled_fraction:g} %)")
-    if gap_deg > max_gap_deg + 1e-6:
+    if not gap_ok:
         why.append(f"{gap_deg:.1f} deg of gantry arc without a measured view (> {max_gap_deg:g} deg)")
-    return {"complete": not why, "why_incomplete": "; ".join(why), "views": int(n), "views_filled": int(filled.size),
-            "filled_views": [int(i) for i in filled], "filled_fraction": float(frac), "largest_gap_deg": gap_deg,
-            "largest_gap_between_deg": None if at is None else [float(np.degrees(x)) % 360 for x in at],
-            "max_filled_fraction": float(max_filled_fraction), "max_gap_deg": float(max_gap_deg)}
+    return {"complete": not why, "why_incomplete": "; ".join(why), **cov}
+
+
+def coverage_within(cov: dict) -> tuple[bool, bool]:
+    """Whether a :func:`coverage` result's filled share and widest gap are within its limits: the
+    rule :func:`coverage` decides ``complete`` by (compare and report check the same two).
+
+    Parameters
+    ----------
+    cov : dict
+        A :func:`coverage` result (``filled_fraction``, ``largest_gap_deg`` and their limits
+        ``max_filled_fraction``, ``max_gap_deg``).
+
+    Returns
+    -------
+    tuple of bool
+        (filled fraction within its limit, widest gap within its limit); the limits are inclusive, to
+        1e-12 of a fraction and 1e-6 deg.
+    """
+    return (bool(cov["filled_fraction"] <= cov["max_filled_fraction"] + 1e-12),
+            bool(cov["largest_gap_deg"] <= cov["max_gap_deg"] + 1e-6))
 
 
 def _check_policy(max_filled_fraction: float, max_gap_deg: float) -> None:

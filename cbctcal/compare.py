@@ -433,18 +433,19 @@ def _coverage_checks(who: str, nom: Orbit, good: np.ndarray, max_filled_fraction
                      max_gap_deg: float) -> list[Check]:
     """The two gating coverage checks of one flexmap (``who``: tonight / baseline): the share of
     views filled from neighbours and the widest arc without a measured view."""
-    from .calibrate import coverage
+    from .calibrate import coverage, coverage_within
 
     cov = coverage(nom, good, max_filled_fraction=max_filled_fraction, max_gap_deg=max_gap_deg)
+    filled_ok, gap_ok = coverage_within(cov)
     at = cov["largest_gap_between_deg"]
     first = float(np.degrees(nom.param("gantry")[cov["filled_views"][0]]) % 360) if cov["filled_views"] else float("nan")
     return [Check("compare", f"filled_views_{who}", 100 * cov["filled_fraction"], "%",
-                  100 * max_filled_fraction, bool(cov["filled_fraction"] <= max_filled_fraction + 1e-12),
+                  100 * max_filled_fraction, filled_ok,
                   details={"at_gantry_deg": first, "views": cov["filled_views"],
                            "statistic": f"views filled from neighbours (not measured, not compared) in the "
                                         f"{who} flexmap"}),
             Check("compare", f"largest_gap_{who}", cov["largest_gap_deg"], "deg", max_gap_deg,
-                  bool(cov["largest_gap_deg"] <= max_gap_deg + 1e-6),
+                  gap_ok,
                   details={"at_gantry_deg": float(at[0]) if at else float("nan"),
                            "statistic": f"widest gantry arc without a measured view in the {who} flexmap"})]
 

@@ -808,22 +808,23 @@ def calibration_checks(fm, *, max_residual_px: float = DEFAULT_MAX_RESIDUAL_PX) 
         Source "calibrate".
     """
     from .calib.common import BAD_FLAGS, FLAG_FILLED, FLAG_RESIDUAL
-    from .calibrate import DEFAULT_MAX_FILLED_FRACTION, DEFAULT_MAX_GAP_DEG, coverage
+    from .calibrate import DEFAULT_MAX_FILLED_FRACTION, DEFAULT_MAX_GAP_DEG, coverage, coverage_within
 
     flags = np.asarray(fm.flags, int)
     lim = (fm.details or {}).get("coverage") or {}
     cov = coverage(fm.nominal, (flags & FLAG_FILLED) == 0,
                    max_filled_fraction=lim.get("max_filled_fraction", DEFAULT_MAX_FILLED_FRACTION),
                    max_gap_deg=lim.get("max_gap_deg", DEFAULT_MAX_GAP_DEG))
+    filled_ok, gap_ok = coverage_within(cov)
     good = (flags & BAD_FLAGS) == 0
     rms = np.asarray(fm.rms_px, float)[good]
     res = float(np.sqrt(np.mean(rms ** 2))) if rms.size else float("nan")
     nres = int(np.sum((flags & FLAG_RESIDUAL) != 0))
     return [
         Check("calibrate", "views filled from neighbours (not measured)", 100 * cov["filled_fraction"], "%",
-              100 * cov["max_filled_fraction"], bool(cov["filled_fraction"] <= cov["max_filled_fraction"] + 1e-12)),
+              100 * cov["max_filled_fraction"], filled_ok),
         Check("calibrate", "widest arc without a measured view", cov["largest_gap_deg"], "deg", cov["max_gap_deg"],
-              bool(cov["largest_gap_deg"] <= cov["max_gap_deg"] + 1e-6)),
+              gap_ok),
         Check("calibrate", "BB residual RMS of the measured views", res, "px", max_residual_px,
               bool(res <= max_residual_px)),
         Check("calibrate", "views flagged for residuals above calibrate's threshold", nres, "views", None, None,
