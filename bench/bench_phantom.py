@@ -117,6 +117,9 @@ def row(name, r, t, bb=None):
     return " ".join(cells) + f" {t:>6.1f}"
 
 
+SECTIONS = {"sim", "drawing", "pool"}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--views", type=int, default=360)
@@ -127,6 +130,8 @@ def main():
     a = ap.parse_args()
     n = a.views
     sections = set(a.sections.split(","))
+    if sections - SECTIONS:
+        ap.error(f"unknown section(s) {', '.join(sorted(sections - SECTIONS))}; choose from {', '.join(sorted(SECTIONS))}")
     t_all = time.perf_counter()
     drawing = load_phantom("cho24")
     with tempfile.TemporaryDirectory() as tmp:
