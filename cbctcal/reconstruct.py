@@ -983,7 +983,7 @@ def backproject_slab(filtered_path: str, mats: np.ndarray, shape, spacing, origi
     out = np.zeros(sub.shape, np.float32)
     try:
         f = h5py.File(filtered_path, "r")
-    except (OSError, FileNotFoundError) as e:
+    except OSError as e:  # FileNotFoundError among them
         import socket
 
         raise ReconstructionError(f"{socket.gethostname()} cannot read the filtered projections {filtered_path} "
