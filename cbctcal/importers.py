@@ -41,10 +41,12 @@ from .geometry import PARAM_NAMES, Detector, GeometryError, Orbit
 
 TIFF_SUFFIXES = (".tif", ".tiff")
 HIS_SUFFIXES = (".his",)
-VARIAN_SUFFIXES = {".hnd": "hnd", ".hnc": "hnc", ".xim": "xim"}
 FORMATS = ("auto", "tiff", "raw", "his", "hnd", "hnc", "xim", "dicom")
 DICOM_SUFFIXES = (".dcm", ".dicom")
 VENDOR_FORMATS = ("hnd", "hnc", "xim")
+#: Each format's file suffixes, in the order ``auto`` tries them (a raw file has none).
+SUFFIXES = {"tiff": TIFF_SUFFIXES, "his": HIS_SUFFIXES, **{f: (f".{f}",) for f in VENDOR_FORMATS},
+            "dicom": DICOM_SUFFIXES}
 DTYPES = ("uint8", "uint16", "int16", "uint32", "int32", "float32", "float64")
 
 HIS_FILE_ID = 0x7000
@@ -191,20 +193,11 @@ def expand_inputs(paths: Sequence[str | Path], fmt: str = "auto") -> list[Path]:
     for s in paths:
         p = Path(s)
         if p.is_dir():
-            if fmt in ("auto", "tiff"):
-                sfx = TIFF_SUFFIXES
-            elif fmt == "his":
-                sfx = HIS_SUFFIXES
-            elif fmt in VENDOR_FORMATS:
-                sfx = (f".{fmt}",)
-            elif fmt == "dicom":
-                sfx = DICOM_SUFFIXES
-            else:
-                sfx = None
+            sfx = SUFFIXES.get("tiff" if fmt == "auto" else fmt)  # None (raw): every file
             files = [q for q in p.iterdir() if q.is_file() and not q.name.startswith(".")
                      and (sfx is None or q.suffix.lower() in sfx)]
-            for vendor_sfx in (HIS_SUFFIXES, *((s,) for s in VARIAN_SUFFIXES), DICOM_SUFFIXES):
-                if fmt == "auto" and not files:
+            for f, vendor_sfx in SUFFIXES.items():  # auto without TIFF files: the first other format's
+                if fmt == "auto" and f != "tiff" and not files:
                     files = [q for q in p.iterdir() if q.is_file() and q.suffix.lower() in vendor_sfx]
             if not files:
                 raise ImportFormatError(f"{p}: folder holds no "
@@ -238,14 +231,9 @@ def detect_format(path: Path, fmt: str) -> str:
     if fmt != "auto":
         return fmt
     sfx = path.suffix.lower()
-    if sfx in TIFF_SUFFIXES:
-        return "tiff"
-    if sfx in HIS_SUFFIXES:
-        return "his"
-    if sfx in VARIAN_SUFFIXES:
-        return VARIAN_SUFFIXES[sfx]
-    if sfx in DICOM_SUFFIXES:
-        return "dicom"
+    for name, suffixes in SUFFIXES.items():
+        if sfx in suffixes:
+            return name
     with open(path, "rb") as f:
         head = f.read(132)
     if head[:4] in (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"):
