@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Callable
 
 import numpy as np
@@ -56,8 +57,7 @@ def detect_scan(scan: ScanInfo | str, *, phantom: Phantom | None = None, setting
     if ph is None:
         raise DetectError(f"{info.path}: the scan names no phantom; give one with --phantom")
     if phantom is not None:
-        info = ScanInfo(info.path, info.kind, info.i0, info.nominal, phantom, info.truth, info.simulation,
-                        info.provenance)
+        info = replace(info, phantom=phantom)
 
     def get(a, b):
         for _, block in iter_projections(info.path, b - a, a, b, allow_nonfinite=True):
