@@ -633,10 +633,6 @@ def reconstruct(scan, geometry, size, voxel, center, window, chunk, tiff, slab, 
     from .reconstruct import reconstruct_to_file
 
     check_outputs([output, tiff], [scan, geometry], force)
-    if scheduler is not None:
-        from .distributed import parse_scheduler
-
-        parse_scheduler(scheduler)  # a malformed address: one line before any work
     slabs = slab is not None or scheduler is not None
     total = None if slabs else read_scan_info(scan).n_views  # slabs: the library gives their number
     with progress_bar(total, "reconstruct (slabs)" if slabs else "reconstruct", quiet or as_json) as adv:

@@ -1325,6 +1325,10 @@ def reconstruct_to_file(scan_path, output, *, geometry: str = "nominal", volume:
     from .io import VolumeFile, atomic_outputs, check_outputs, read_scan_info, write_tiff_stack, write_volume
 
     check_outputs([output, tiff], [scan_path, geometry], force)
+    if scheduler is not None:
+        from .distributed import parse_scheduler
+
+        parse_scheduler(scheduler)  # a malformed address: one line before any work
     info = read_scan_info(scan_path)
     orbit, source, flexmap = resolve_geometry(geometry, info)
     check_geometry_matches(orbit, info.n_views, info.nominal.detector, f"geometry '{geometry}'")
