@@ -46,6 +46,9 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
     ann_in = r_out + 0.5
     ann_out = ann_in + 1.5
 
+    def cut(q):  # the window about q would be cut by the panel's edge
+        return min(q[0] - r_out, q[1] - r_out) < -0.5 or q[0] + r_out > n_u - 0.5 or q[1] + r_out > n_v - 0.5
+
     def window(d2):
         if taper <= 0:
             return (d2 < R * R).astype(float)
@@ -58,7 +61,7 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
     h = int(math.ceil(ann_out + 1.5))
     cu, cv = int(round(p0[0])), int(round(p0[1]))
     # the window itself must be on the panel (checked again as it is re-centred); the annulus may be cut
-    if min(p0[0] - r_out, p0[1] - r_out) < -0.5 or p0[0] + r_out > n_u - 0.5 or p0[1] + r_out > n_v - 0.5:
+    if cut(p0):
         return bad
     u0, u1, v0, v1 = max(0, cu - h), min(n_u, cu + h + 1), max(0, cv - h), min(n_v, cv + h + 1)
     t = T[v0:v1, u0:u1]
@@ -90,8 +93,8 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
         new = np.array([(w * uu).sum() / sw, (w * vv).sum() / sw])
         step = math.hypot(*(new - p))
         p = new
-        if min(p[0] - r_out, p[1] - r_out) < -0.5 or p[0] + r_out > n_u - 0.5 or p[1] + r_out > n_v - 0.5:
-            return bad  # the window would be cut by the panel's edge
+        if cut(p):
+            return bad
         if math.hypot(*(p - p0)) > 1.5:  # drifting away: not this BB's shadow
             return _Meas(p, float(sw), np.nan, np.inf, float(math.hypot(*(p - p0))), True)
         if step < 1e-4 and it >= 2:
