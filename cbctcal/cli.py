@@ -647,10 +647,9 @@ def _phantom_file(spec):
     """The file a --phantom NAME_OR_PATH reads (a name is a file in phantoms/), for the output check."""
     if spec is None:
         return None
-    from .phantom import PHANTOM_DIR
+    from .phantom import phantom_path
 
-    p = Path(spec)
-    return p if p.suffix or p.exists() else PHANTOM_DIR / f"{spec}.json"
+    return phantom_path(spec)
 
 
 def _import_inputs(paths, fmt: str) -> list:

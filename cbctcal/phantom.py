@@ -527,13 +527,29 @@ def load_phantom(name_or_path: str | Path) -> Phantom:
         No such phantom or file, or not a valid phantom file.
     """
     s = str(name_or_path)
-    path = Path(s)
-    if not path.suffix and not path.exists():
-        path = PHANTOM_DIR / f"{s}.json"
+    path = phantom_path(s)
     if not path.is_file():
         known = ", ".join(sorted(p.stem for p in PHANTOM_DIR.glob("*.json")))
         raise PhantomError(f"phantom {s!r} not found (a path to a .json file, or one of: {known})")
     return load_json_file(path, "phantom", phantom_from_dict, PhantomError, MAX_FILE_BYTES, str(MAX_FILE_BYTES))
+
+
+def phantom_path(name_or_path: str | Path) -> Path:
+    """The file a phantom name or path names: a path with a suffix, or one that exists, as it is;
+    else the bundled ``phantoms/NAME.json`` (it may not exist: :func:`load_phantom` says so).
+
+    Parameters
+    ----------
+    name_or_path : str or Path
+        A bundled phantom's name or a phantom JSON file.
+
+    Returns
+    -------
+    Path
+        The file to read.
+    """
+    path = Path(name_or_path)
+    return path if path.suffix or path.exists() else PHANTOM_DIR / f"{name_or_path}.json"
 
 
 #: A phantom file larger than this is not one (MAX_BBS BBs take ~2 MB).
