@@ -194,7 +194,8 @@ class CalibrationResult:
                                      "sigma_median_after_px") if k in d}
         if "phantom_refinement" in self.details:
             d = self.details["phantom_refinement"]
-            prf = {k: d[k] for k in ("decision", "why", "fabrication_tolerance_mm", "gauge", "bb_shift_rms_mm",
+            prf = {k: d[k] for k in ("decision", "why", "fabrication_tolerance_mm", "prior_width_mm", "scatter_mm",
+                                     "gauge", "bb_shift_rms_mm",
                                      "bb_std_median_mm", "excluded_observations", "bbs_not_fitting",
                                      "views_not_fitting", "bbs_unseen", "warnings") if k in d}
             if "drawing_test" in d:
@@ -711,7 +712,7 @@ def _refine_phantom(obs: Observations, fits: ViewFits, known_distance, robust: b
     plain refine leaves them and the measured phantom is None. ``details["phantom_refinement"]``
     says which and why.
     """
-    from .calib.bundle import bundle_adjust
+    from .calib.bundle import SYSTEMATIC_FLOOR_MM, bundle_adjust
     from .calib.common import FLAG_OUTLIERS
 
     given = obs
@@ -744,12 +745,28 @@ def _refine_phantom(obs: Observations, fits: ViewFits, known_distance, robust: b
     verdict = (f"drawing test chi2 {test['chi2']:.1f} on {test['dof']} degrees of freedom, p = {test['p_value']:.3g}"
                f" ({'>=' if test['p_value'] >= alpha else '<'} {alpha:g})")
     keep = auto and test["p_value"] >= alpha
+    tol = b.info["prior"]["fabrication_tolerance_mm"]
+    width = None
+    if not keep and tol is not None:
+        # the prior's width follows the data: the BBs' scatter about the drawing that the test's
+        # modes show (type-II maximum likelihood), never wider than the file's tolerance nor below
+        # the systematic floor; a phantom made as drawn then keeps the drawing's shape where the
+        # data cannot tell it (the weak modes), a phantom off it is refitted as before
+        width = max(test["scatter_mm"], SYSTEMATIC_FLOOR_MM)
+        if width < tol:
+            b = bundle_adjust(replace(obs, points=b.points), b.params, ok, gauge=b.gauge, robust=robust,
+                              tolerance_mm=width)
+        else:
+            width = tol
     rep = {"decision": "kept the drawing" if keep else "refined",
            "why": (f"the BBs are where the drawing puts them, within the data's uncertainty: {verdict}" if keep else
                    f"the data show BBs off the drawing: {verdict}" if auto else
-                   f"--refine-phantom asked for it ({verdict})"),
+                   f"--refine-phantom asked for it ({verdict})")
+           + (f"; the BBs scatter about the drawing by {test['scatter_mm']:.2g} mm per coordinate (from the data), so "
+              f"the prior's width is {width:.2g} mm, not the file's {tol:g} mm" if width is not None and width < tol else ""),
            "mode": "auto" if auto else "always", "drawing_test": test,
-           "fabrication_tolerance_mm": b.info["prior"]["fabrication_tolerance_mm"], "gauge": b.gauge.describe(),
+           "fabrication_tolerance_mm": tol, "prior_width_mm": width, "scatter_mm": test["scatter_mm"],
+           "gauge": b.gauge.describe(),
            "bbs_unseen": unseen, "warnings": warnings}
     if keep:  # the joint fit changed neither the per-view fits nor the observations given
         obs = given

@@ -482,6 +482,52 @@ def test_prior_pulls_towards_the_drawing_as_a_gaussian_prior_does():
     assert np.abs(exact.points - X0).max() < 1e-5
 
 
+def test_scatter_estimate_recovers_the_scatter_of_the_bbs():
+    """The BBs' scatter about the drawing from the data-alone modes (type-II maximum likelihood):
+    over draws ``shift_k ~ N(0, var_k + tau^2)`` it is unbiased to a few per cent, and 0 in most
+    draws of a phantom made as drawn (tau = 0)."""
+    from cbctcal.calib.bundle import scatter_estimate
+
+    rng = np.random.default_rng(3)
+    var = np.exp(rng.uniform(np.log(1e-8), np.log(4e-5), 68))  # mode variances as in a 360-view scan (mm^2)
+    for tau in (0.002, 0.02, 0.1):
+        est = [scatter_estimate(rng.normal(0, 1, 68) * np.sqrt(var + tau ** 2), var) for _ in range(100)]
+        assert abs(np.mean(est) / tau - 1) < 0.05, (tau, np.mean(est))
+    est = np.array([scatter_estimate(rng.normal(0, 1, 68) * np.sqrt(var), var) for _ in range(100)])
+    assert np.mean(est == 0) > 0.3 and np.max(est) < 5e-4
+    assert scatter_estimate(np.zeros(0), np.zeros(0)) == 0.0
+
+
+def test_forced_refinement_moves_bbs_only_as_far_as_the_data_say():
+    """``refine_phantom=True`` on a phantom made as drawn: the data show no scatter, the prior's width
+    falls to the systematic floor, the BBs stay at the drawing and the orbit is plain refine's; with
+    one BB 0.05 mm off, the width follows the data and that BB is recovered."""
+    from cbctcal.calib.bundle import SYSTEMATIC_FLOOR_MM, bundle_adjust
+    from cbctcal.calib.common import check_observations
+
+    nom, true, uv, sig = scan(X0, n=48, seed=14)
+    forced = calibrate(uv, sig, LAB, X0, nom, refine_phantom=True, truth_orbit=true, subpixel_bias=False)
+    d = forced.details["phantom_refinement"]
+    assert d["scatter_mm"] < SYSTEMATIC_FLOOR_MM and d["prior_width_mm"] == SYSTEMATIC_FLOOR_MM
+    assert d["fabrication_tolerance_mm"] == 0.05 and "prior's width is 0.001 mm" in d["why"]
+    plain = calibrate(uv, sig, LAB, X0, nom, truth_orbit=true, subpixel_bias=False)
+    loose = bundle_adjust(check_observations(uv, sig, LAB, X0, nom), plain.orbit.params, np.ones(48, bool),
+                          tolerance_mm=0.05)  # the file's width alone
+    moved = np.sqrt(np.mean(np.sum((forced.phantom_measured.points - X0) ** 2, 1)))
+    assert moved < 0.5 * np.sqrt(np.mean(np.sum((loose.points - X0) ** 2, 1)))  # measured 0.21
+    rep = lambda r: r.accuracy["reprojection_px"]["rms"]  # noqa: E731
+    assert rep(forced) < 1.1 * rep(plain)
+    xt = X0.copy()
+    xt[5] += (0.05, 0.0, 0.0)
+    nom, true, uv, sig = scan(xt, n=48, seed=15)
+    r = calibrate(uv, sig, LAB, X0, nom, refine_phantom="auto", truth_orbit=true, subpixel_bias=False)
+    d = r.details["phantom_refinement"]
+    assert d["decision"] == "refined" and SYSTEMATIC_FLOOR_MM < d["scatter_mm"] < 0.05
+    assert d["prior_width_mm"] == pytest.approx(d["scatter_mm"])
+    err = r.phantom_measured.points - in_gauge(xt)
+    assert np.linalg.norm(err[5]) < 0.005 and np.sqrt(np.mean(np.sum(err ** 2, 1))) < 0.003
+
+
 @pytest.fixture(scope="module")
 def perfect_and_off():
     """A perfect phantom and one 0.2 mm off, 48 views, Gaussian centre noise at the stated sigma."""

@@ -864,7 +864,8 @@ def drawing_test(shift: np.ndarray, cov_data: np.ndarray, prior_info: np.ndarray
     ``scale2 * lambda + floor_mm^2``: ``scale2`` is the joint fit's reduced chi-square when above 1
     (the centres' sigmas too small by that much), ``floor_mm`` the systematic floor
     (:data:`SYSTEMATIC_FLOOR_MM`). Returns the statistic (and ``chi2_no_floor``, the same with
-    neither), its degrees of freedom, the p-value and the largest standardised modes.
+    neither), its degrees of freedom, the p-value, the largest standardised modes and the BBs'
+    scatter about the drawing that the data show (:func:`scatter_estimate` over the same modes).
 
     Parameters
     ----------
@@ -888,8 +889,8 @@ def drawing_test(shift: np.ndarray, cov_data: np.ndarray, prior_info: np.ndarray
     -------
     dict
         ``chi2``, ``dof``, ``p_value``, ``residual_scale2``, ``systematic_floor_mm``,
-        ``chi2_no_floor``, ``data_shift_rms_mm`` (mm) and ``largest_modes`` (up to 3, each ``z``,
-        ``shift_mm``, ``std_mm``).
+        ``chi2_no_floor``, ``data_shift_rms_mm`` (mm), ``scatter_mm`` (mm) and ``largest_modes``
+        (up to 3, each ``z``, ``shift_mm``, ``std_mm``).
     """
     from scipy.stats import chi2 as chi2_dist
 
@@ -902,15 +903,59 @@ def drawing_test(shift: np.ndarray, cov_data: np.ndarray, prior_info: np.ndarray
     keep = lam > rel_cut * lam.max()
     proj = vec[:, keep].T @ d
     lk = lam[keep]
-    z = proj / np.sqrt(scale2 * lk + floor_mm ** 2)
+    var = scale2 * lk + floor_mm ** 2
+    z = proj / np.sqrt(var)
     stat = float(np.sum(z ** 2))
     dof = int(keep.sum())
     order = np.argsort(-np.abs(z))[:3]
     return {"chi2": stat, "dof": dof, "p_value": float(chi2_dist.sf(stat, dof)), "residual_scale2": float(scale2),
             "systematic_floor_mm": float(floor_mm), "chi2_no_floor": float(np.sum(proj ** 2 / lk)),
             "data_shift_rms_mm": float(np.sqrt(np.mean(d.reshape(-1, 3) ** 2) * 3)),
+            "scatter_mm": scatter_estimate(proj, var),
             "largest_modes": [{"z": float(z[k]), "shift_mm": float(proj[k]), "std_mm": float(np.sqrt(lk[k]))}
                               for k in order]}
+
+
+def scatter_estimate(shift: np.ndarray, var: np.ndarray) -> float:
+    """How far the BBs scatter about the drawing, from the data: the maximum-likelihood (type-II,
+    empirical-Bayes) standard deviation ``tau`` of the model ``shift_k ~ N(0, var_k + tau^2)``.
+
+    ``shift`` are the data-alone displacements along the non-gauge modes and ``var`` their
+    variances under the drawing (noise and the systematic floor): a phantom made as drawn has
+    ``tau = 0``; one whose BBs scatter by ``t`` mm per coordinate has ``tau ~ t``. The prior's width
+    of the joint fit follows it (:func:`cbctcal.calibrate.calibrate`, ``refine_phantom``), so BBs
+    move only as far as the data say they are off.
+
+    Parameters
+    ----------
+    shift : (K,) ndarray
+        Displacements along the modes, mm.
+    var : (K,) ndarray
+        Their variances with the BBs at the drawing, mm^2.
+
+    Returns
+    -------
+    float
+        ``tau``, mm (0 when the likelihood is largest at 0).
+    """
+    from scipy.optimize import minimize_scalar
+
+    p2, v = np.asarray(shift, float) ** 2, np.asarray(var, float)
+    if not len(p2):
+        return 0.0
+
+    def nll(log_t):  # -2 log L in log(tau^2), up to a constant
+        t = np.exp(log_t)
+        return float(np.sum(np.log(v + t) + p2 / (v + t)))
+
+    at_zero = float(np.sum(np.log(v) + p2 / v))
+    if np.sum(p2 / v ** 2 - 1.0 / v) <= 0:  # dL/dt at t = 0: not rising, the maximum is at tau = 0
+        return 0.0
+    grid = np.linspace(np.log(max(v.min() * 1e-6, 1e-30)), np.log(max(p2.max(), v.max()) * 10), 200)
+    k = int(np.argmin([nll(g) for g in grid]))  # the likelihood can have more than one maximum
+    r = minimize_scalar(nll, bounds=(grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]), method="bounded",
+                        options={"xatol": 1e-6})
+    return float(np.sqrt(np.exp(r.x))) if nll(r.x) < at_zero else 0.0
 
 
 def _exclusions(obs, views, p, pts, use, norm, thr, scale, det, *, min_seg: int = 3):
