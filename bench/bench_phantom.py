@@ -238,14 +238,19 @@ def drawing_section(cache: Path, drawing, n: int):
           f"0.2 / 0.5 mm, {n} views, I0 1e5, phantom at POSE; sim = cbctcal simulate, rtk = itk-rtk 3 x 3 rays "
           "through cbctcal import")
     print(f"{'case':<14} {'decision':<16} {'chi2/dof':>12} {'p':>9} {'rep_auto':>8} {'rep_kd':>8} {'rep_forc':>8} "
-          f"{'rep_ref':>8} {'rep_true':>8} {'bb_auto':>8} {'bb_forc':>8} {'moved':>8} {'bb_noprior':>10} {'t_auto':>6}")
-    for label, rms, seed in (("perfect", 0.0, 41), ("0.2 mm", 0.2, 31), ("0.5 mm", 0.5, 32)):
+          f"{'rep_nopr':>8} {'rep_ref':>8} {'rep_true':>8} {'width':>7} {'bb_auto':>8} {'bb_forc':>8} {'moved':>8} "
+          f"{'bb_noprior':>10} {'t_auto':>6}")
+    forced_ratios = {"sim": [], "rtk": []}
+    # the perfect phantom in three noise realisations (forced refinement's price varies with the
+    # noise along the few weak modes), each displaced phantom in one
+    for label, rms, seed in (("perfect", 0.0, 41), ("perfect", 0.0, 42), ("perfect", 0.0, 43), ("0.2 mm", 0.2, 31),
+                             ("0.5 mm", 0.5, 32)):
         truth_ph = drawing if rms == 0 else displaced_phantom(rms, seed)
         true_world = truth_ph.with_pose(POSE).world_bbs()
         for kind in ("sim", "rtk"):
             t0 = time.perf_counter()
             if kind == "sim":
-                path = cache / f"sim_{label.replace(' ', '')}_{n}.h5"
+                path = cache / f"sim_{label.replace(' ', '')}_{n}_s{seed}.h5"
                 simulate_scan(path, truth_ph.with_pose(POSE), circular_orbit(n, DET), FlexModel.preset("linac"),
                               SimulationSettings(i0=1e5, seed=seed), force=True)
                 det, info = detect_scan(path, phantom=drawing, settings=DetectSettings(max_offset=2.5, max_moved=2.5))
@@ -280,18 +285,27 @@ def drawing_section(cache: Path, drawing, n: int):
                                         al["translation_mm"])["orbit_frame"]["rms"]
 
             rp = lambda r: r.accuracy["reprojection_px"]["rms"]  # noqa: E731
-            moved = forced.details["phantom_refinement"]["bb_shift_rms_mm"]
+            fd = forced.details["phantom_refinement"]
+            moved = fd["bb_shift_rms_mm"]
             bb_auto = bb_err(auto) if auto.phantom_measured is not None else float("nan")
             print(f"{kind + ' ' + label:<14} {d['decision']:<16} {tst['chi2']:>7.1f}/{tst['dof']:<4} {tst['p_value']:>9.2g} "
-                  f"{rp(auto):>8.4f} {rp(kd):>8.4f} {rp(forced):>8.4f} {rp(plain):>8.4f} {rp(perfect):>8.4f} "
-                  f"{bb_auto:>8.4f} {bb_err(forced):>8.4f} {moved:>8.4f} {bb_err(loose):>10.4f} {t_auto:>6.1f}   "
-                  f"(scan + detect {t_scan:.0f} s)")
+                  f"{rp(auto):>8.4f} {rp(kd):>8.4f} {rp(forced):>8.4f} {rp(loose):>8.4f} {rp(plain):>8.4f} "
+                  f"{rp(perfect):>8.4f} {fd['prior_width_mm']:>7.4f} {bb_auto:>8.4f} {bb_err(forced):>8.4f} {moved:>8.4f} "
+                  f"{bb_err(loose):>10.4f} {t_auto:>6.1f}   (scan + detect {t_scan:.0f} s; seed {seed})")
+            truth_k = info.truth if kind == "sim" else tr
             if rms and kind == "rtk":
                 print(f"{'':<14} {drawing_scale(truth_ph, drawing)}")
-            if rms == 0:
-                forced_at_the_bound(det, info.truth if kind == "sim" else tr, info.nominal, drawing, true_world,
-                                    rp(forced) / rp(plain))
-            tag = f"{kind} {label}"
+            if rms:
+                hb = heldout_bound(*_bound_inputs(det, truth_k, info.nominal, true_world),
+                                   Gauge(true_world, d018, (0, 18)), fov_grid(info.nominal),
+                                   tolerance_mm=DEFAULT_FABRICATION_TOLERANCE_MM)
+                print(f"{'':<14} kd vs the true BBs' refine: {rp(kd) / rp(perfect):.2f}x; the bound of that ratio "
+                      f"{hb['joint'] / hb['known']:.2f}x ({hb['joint']:.4f} / {hb['known']:.4f} px)")
+            else:
+                forced_ratios[kind].append((rp(plain), rp(forced), rp(loose)))
+            if rms == 0 and seed == 41:
+                forced_at_the_bound(det, truth_k, info.nominal, drawing, true_world, rp(loose) / rp(plain))
+            tag = f"{kind} {label} (seed {seed})"
             if rms == 0:
                 check(f"{tag}: auto keeps the drawing", d["decision"] == "kept the drawing")
                 check(f"{tag}: auto equals refine", abs(rp(auto) - rp(plain)) <= 1e-9)
@@ -301,34 +315,51 @@ def drawing_section(cache: Path, drawing, n: int):
                 check(f"{tag}: auto refines", d["decision"] == "refined")
                 check(f"{tag}: BBs within 0.02 mm", bb_auto <= 0.02)
                 check(f"{tag}: with a known distance, within 1.2x of the true BBs' refine", rp(kd) <= 1.2 * rp(perfect))
+    for kind, v in forced_ratios.items():
+        v = np.array(v)
+        pooled = lambda k: np.sqrt(np.mean(v[:, k] ** 2) / np.mean(v[:, 0] ** 2))  # noqa: E731
+        print(f"{'':<14} {kind} perfect, {len(v)} realisations: forced / refine {', '.join(f'{b / a:.3f}' for a, b, _ in v)}"
+              f" (pooled {pooled(1):.3f}x); without the prior {', '.join(f'{c / a:.2f}' for a, _, c in v)} "
+              f"(pooled {pooled(2):.2f}x)")
+        check(f"{kind} perfect: forced within 1.3x of refine, pooled over {len(v)} realisations", pooled(1) <= 1.3)
     print(f"{'':<14} rep_*: held-out reprojection RMS (px) of auto (default gauge: the drawing's scale), "
-          "auto with --known-distance 0 18 (true), forced refinement (prior 0.05 mm), refine with the drawing, refine "
-          "with the true BBs; bb_auto / bb_forc / bb_noprior: BBs vs the truth (orbit frame, mm RMS) of auto, forced "
-          "refinement, forced without the prior; moved: forced refinement's BBs vs the drawing (mm RMS)")
+          "auto with --known-distance 0 18 (true), forced refinement (the prior's width from the data, at most the "
+          "file's 0.05 mm), forced without any prior, refine with the drawing, refine with the true BBs; width: the "
+          "prior's width forced refinement used (mm); bb_auto / bb_forc / bb_noprior: BBs vs the truth (orbit frame, "
+          "mm RMS) of auto, forced refinement, forced without the prior; moved: forced refinement's BBs vs the drawing "
+          "(mm RMS)")
     print()
 
 
-def forced_at_the_bound(det, truth, nominal, drawing, true_world, ratio_detected):
-    """Forced refinement of a perfect phantom against the Cramer-Rao bound of the score itself
-    (held-out reprojection after the rigid alignment, :func:`cbctcal.calib.bundle.heldout_bound`,
-    with the default prior), and the estimator on synthetic centres (the true projections plus
-    Gaussian noise at detect's stated sigmas, same masks; no phase-bias correction, there is none
-    to find): is the excess on the detected centres the estimator's or the centres'?"""
+def _bound_inputs(det, truth, nominal, true_world):
+    """(observations at the true projections with the scan's masks and sigmas, true parameters, true
+    BBs, usable views): the first arguments of the bounds."""
     uvt = np.where(np.isfinite(det.uv), truth.bb_uv, np.nan)
     obs = check_observations(uvt, det.sigma, det.labels, true_world, nominal, det.view_ok)
-    hb = heldout_bound(obs, truth.orbit.params, true_world, obs.usable, Gauge.default(true_world, det.labels),
-                       fov_grid(nominal), tolerance_mm=DEFAULT_FABRICATION_TOLERANCE_MM)
+    return obs, truth.orbit.params, true_world, obs.usable
+
+
+def forced_at_the_bound(det, truth, nominal, drawing, true_world, ratio_detected):
+    """The joint fit *without* a prior on a perfect phantom against the Cramer-Rao bound of the score
+    itself (held-out reprojection after the rigid alignment, :func:`cbctcal.calib.bundle.heldout_bound`),
+    and that estimator on synthetic centres (the true projections plus Gaussian noise at detect's
+    stated sigmas, same masks; no phase-bias correction, there is none to find): the price that the
+    prior's width from the data avoids, and whether the estimator reaches its bound."""
+    obs, params, _, usable = _bound_inputs(det, truth, nominal, true_world)
+    hb = heldout_bound(obs, params, true_world, usable, Gauge.default(true_world, det.labels), fov_grid(nominal))
+    uvt = np.where(np.isfinite(det.uv), truth.bb_uv, np.nan)
     syn = []
     for seed in (1, 2, 3):
         noise = np.random.default_rng(seed).normal(0, 1, det.uv.shape) * np.nan_to_num(det.sigma)[..., None]
         kw = dict(view_ok=det.view_ok, truth_orbit=truth.orbit, phantom=drawing, subpixel_bias=False)
         uv = uvt + noise
         a = calibrate(uv, det.sigma, det.labels, drawing.world_bbs(), nominal, max_rms_px=np.inf, max_chi2_dof=np.inf, **kw)
-        b = calibrate(uv, det.sigma, det.labels, drawing.world_bbs(), nominal, refine_phantom=True, **kw)
+        b = calibrate(uv, det.sigma, det.labels, drawing.world_bbs(), nominal, refine_phantom=True,
+                      fabrication_tolerance=np.inf, **kw)
         syn.append((a.accuracy["reprojection_px"]["rms"], b.accuracy["reprojection_px"]["rms"]))
     syn = np.array(syn)
     pooled_ratio = np.sqrt(np.mean(syn[:, 1] ** 2) / np.mean(syn[:, 0] ** 2))
-    print(f"{'':<14} forced vs refine: bound {hb['joint'] / hb['known']:.2f}x ({hb['joint']:.4f} / {hb['known']:.4f} px, "
+    print(f"{'':<14} joint fit without a prior vs refine: bound {hb['joint'] / hb['known']:.2f}x ({hb['joint']:.4f} / {hb['known']:.4f} px, "
           f"held-out after the rigid alignment; {hb['joint_unaligned'] / hb['known_unaligned']:.2f}x without it); "
           f"synthetic centres (3 seeds) {', '.join(f'{b / a:.2f}' for a, b in syn)}x, pooled {pooled_ratio:.2f}x "
           f"(refine {np.sqrt(np.mean(syn[:, 0] ** 2)):.4f} px); detected centres {ratio_detected:.2f}x")

@@ -421,7 +421,8 @@ def info(file, as_json, quiet):
               default=None, metavar="[auto]",
               help="Also measure the phantom: joint bundle adjustment of every view and the 3-D BB positions "
                    "(gauge: the phantom's centroid and orientation, scale from the best similarity of all BBs to "
-                   "the drawing or --known-distance), the drawing a prior of its fabrication tolerance. '--refine-phantom auto': "
+                   "the drawing or --known-distance), the drawing a prior of its fabrication tolerance, narrowed to the "
+                   "BBs' scatter about the drawing that the data show. '--refine-phantom auto': "
                    "test the drawing against the data first (chi-square, p-value) and keep it when they agree. "
                    "For home-made or knocked phantoms. See docs/CALIBRATE.md.")
 @click.option("--fabrication-tolerance", type=FiniteOr(("inf",), Finite(0, 1000)), default=None, metavar="MM",
