@@ -481,6 +481,9 @@ def calibrate(ctx, bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bi
     report(head, as_json=as_json, quiet=quiet, title=f"cbctcal calibrate ({method}) -> {output}")
     if not as_json and not quiet:
         _calibration_table(res)
+        if "phantom_refinement" in head:  # which it did and why (the drawing test, the prior's width)
+            pr = head["phantom_refinement"]
+            click.echo(f"phantom: {pr['decision']}: {pr['why']}")
     for w in head.get("phantom_refinement", {}).get("warnings", []):  # one line each (a BB never seen)
         click.echo(f"cbctcal: warning: {w}", err=True)
     cov = res.details["coverage"]

@@ -626,6 +626,11 @@ def test_cli_refine_phantom_auto_and_tolerance(tmp_path):
     assert r.exit_code == 0, r.output
     pr = json.loads(r.output)["phantom_refinement"]
     assert pr["decision"] == "refined" and pr["fabrication_tolerance_mm"] == 0.02
+    assert pr["prior_width_mm"] == 0.001 and pr["scatter_mm"] < 0.001  # a perfect phantom: the width from the data
+    r = run.invoke(main, ["calibrate", str(bbs), "--refine-phantom", "auto", "-o", str(tmp_path / "d.h5")])
+    assert r.exit_code == 0, r.output
+    line = [x for x in r.output.splitlines() if x.startswith("phantom: ")]  # the terminal says which and why
+    assert len(line) == 1 and line[0].startswith("phantom: kept the drawing: ") and "p = " in line[0]
     r = run.invoke(main, ["calibrate", str(bbs), "--fabrication-tolerance", "0.02", "-o", str(tmp_path / "c.h5")])
     assert r.exit_code == 2 and "cbctcal: error:" in r.output and "--refine-phantom" in r.output
 
