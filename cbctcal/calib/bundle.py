@@ -949,8 +949,6 @@ def scatter_estimate(shift: np.ndarray, var: np.ndarray) -> float:
         return float(np.sum(np.log(v + t) + p2 / (v + t)))
 
     at_zero = float(np.sum(np.log(v) + p2 / v))
-    if np.sum(p2 / v ** 2 - 1.0 / v) <= 0:  # dL/dt at t = 0: not rising, the maximum is at tau = 0
-        return 0.0
     grid = np.linspace(np.log(max(v.min() * 1e-6, 1e-30)), np.log(max(p2.max(), v.max()) * 10), 200)
     k = int(np.argmin([nll(g) for g in grid]))  # the likelihood can have more than one maximum
     r = minimize_scalar(nll, bounds=(grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]), method="bounded",
