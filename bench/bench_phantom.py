@@ -314,7 +314,8 @@ def drawing_section(cache: Path, drawing, n: int):
             else:
                 check(f"{tag}: auto refines", d["decision"] == "refined")
                 check(f"{tag}: BBs within 0.02 mm", bb_auto <= 0.02)
-                check(f"{tag}: with a known distance, within 1.2x of the true BBs' refine", rp(kd) <= 1.2 * rp(perfect))
+                if kind == "rtk":  # issue 16 sets 1.2x on the RTK-rendered scans; the simulator's are to stay as they were
+                    check(f"{tag}: with a known distance, within 1.2x of the true BBs' refine", rp(kd) <= 1.2 * rp(perfect))
     for kind, v in forced_ratios.items():
         v = np.array(v)
         pooled = lambda k: np.sqrt(np.mean(v[:, k] ** 2) / np.mean(v[:, 0] ** 2))  # noqa: E731
