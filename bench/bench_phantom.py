@@ -25,7 +25,11 @@ with only the drawing's name, as a user's scan arrives - then `--refine-phantom 
 test decides), forced refinement with the fabrication-tolerance prior, and plain refine with the
 drawing and with the true BBs. RTK renders are cached in ``--cache`` (about 5 min each).
 
-Run: .venv/bin/python bench/bench_phantom.py [--views 360] [--sections sim,drawing,pool] [--cache DIR]
+Section "amplify" (issue 16): which part of the detected centres' error the joint fit amplifies (the
+centres replaced by the truth plus parts of their error: the noise, permuted, less or only each BB's
+mean; see docs/CALIBRATE.md).
+
+Run: .venv/bin/python bench/bench_phantom.py [--views 360] [--sections sim,drawing,amplify,pool] [--cache DIR]
 """
 
 from __future__ import annotations
@@ -117,15 +121,16 @@ def row(name, r, t, bb=None):
     return " ".join(cells) + f" {t:>6.1f}"
 
 
-SECTIONS = {"sim", "drawing", "pool"}
+SECTIONS = {"sim", "drawing", "pool", "amplify"}
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--views", type=int, default=360)
     ap.add_argument("--pool", type=int, default=10, help="scans to pool for the measured phantom (0: skip)")
-    ap.add_argument("--sections", default="sim,drawing,pool",
-                    help="comma-separated: sim (self-calibration), drawing (issue 16: auto, prior, RTK), pool")
+    ap.add_argument("--sections", default="sim,drawing,amplify,pool",
+                    help="comma-separated: sim (self-calibration), drawing (issue 16: auto, prior, RTK), amplify "
+                         "(which part of the centres' error the joint fit amplifies), pool")
     ap.add_argument("--cache", default=None, help="folder for the RTK-rendered scans (kept between runs)")
     a = ap.parse_args()
     n = a.views
@@ -137,6 +142,8 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         if "drawing" in sections:
             drawing_section(Path(a.cache) if a.cache else Path(tmp) / "rtk", drawing, n)
+        if "amplify" in sections:
+            amplify_section(Path(tmp), drawing, n)
         for rms, seed in ((0.2, 31), (0.5, 32)) if sections & {"sim", "pool"} else ():
             truth_ph = displaced_phantom(rms, seed)
             path = Path(tmp) / f"scan_{rms:g}.h5"
@@ -329,6 +336,66 @@ def drawing_section(cache: Path, drawing, n: int):
           "prior's width forced refinement used (mm); bb_auto / bb_forc / bb_noprior: BBs vs the truth (orbit frame, "
           "mm RMS) of auto, forced refinement, forced without the prior; moved: forced refinement's BBs vs the drawing "
           "(mm RMS)")
+    print()
+
+
+def amplify_section(tmp: Path, drawing, n: int, seed: int = 41):
+    """Which part of the detected centres' error the joint fit (without a prior) amplifies: the
+    perfect phantom scanned by the simulator twice with the same orbit and seed, with Poisson noise
+    and noise-free; the centres replaced by the truth plus parts of their error ("noise": the noisy
+    detection less the noise-free one, i.e. the detection's response to the noise with its
+    deterministic error removed). Held-out reprojection RMS of refine and of the joint fit."""
+    print(f"== which part of the centres' error the joint fit amplifies: perfect phantom, sim, {n} views, I0 1e5, "
+          f"seed {seed}; refine and the joint fit without a prior (held-out reprojection RMS, px)")
+    scans = {}
+    for noise in (True, False):
+        path = tmp / f"amplify_{noise}.h5"
+        simulate_scan(path, drawing.with_pose(POSE), circular_orbit(n, DET), FlexModel.preset("linac"),
+                      SimulationSettings(i0=1e5, seed=seed, noise=noise), force=True)
+        scans[noise] = detect_scan(path, phantom=drawing, settings=DetectSettings(max_offset=2.5, max_moved=2.5))
+        path.unlink()
+    (det, info), (det0, _) = scans[True], scans[False]
+    truth = info.truth
+    noise = det.uv - det0.uv
+    found = np.isfinite(noise[..., 0])
+    uvt = np.where(found[..., None], truth.bb_uv, np.nan)
+    means = np.nanmean(noise, axis=0)  # each BB's mean over the orbit (M, 2)
+    rng = np.random.default_rng(5)
+
+    def permuted(groups):
+        p = noise.copy()
+        for idx in groups:
+            p[idx] = noise[idx][rng.permutation(len(idx[0]))]
+        return p
+
+    every = [np.nonzero(found)]
+    per_bb = [(np.flatnonzero(found[:, b]), np.full(found[:, b].sum(), b)) for b in range(found.shape[1])]
+    per_view = [(np.full(found[v].sum(), v), np.flatnonzero(found[v])) for v in range(found.shape[0])]
+    only_u, only_v = means * [1, 0], means * [0, 1]
+    gauss = np.random.default_rng(1).normal(0, 1, noise.shape) * np.nan_to_num(det.sigma)[..., None]
+    cases = [("detected (phase correction on)", det.uv, True),
+             ("truth + noise", uvt + noise, False),
+             ("  permuted over all observations", uvt + permuted(every), False),
+             ("  permuted within each BB over the views", uvt + permuted(per_bb), False),
+             ("  permuted within each view over the BBs", uvt + permuted(per_view), False),
+             ("  each observation's sign at random", uvt + noise * rng.choice([-1.0, 1.0], noise.shape), False),
+             ("  less each BB's mean u", uvt + noise - only_u[None], False),
+             ("  less each BB's mean v", uvt + noise - only_v[None], False),
+             ("truth + each BB's mean u alone", uvt + only_u[None], False),
+             ("truth + each BB's mean v alone", uvt + only_v[None], False),
+             ("truth + Gaussian noise at the stated sigmas", uvt + gauss, False)]
+    print(f"{'centres':<46} {'refine':>8} {'joint':>8} {'ratio':>7}")
+    for label, uv, bias in cases:
+        kw = dict(view_ok=det.view_ok, truth_orbit=truth.orbit, phantom=drawing, subpixel_bias=bias)
+        a = calibrate(uv, det.sigma, det.labels, drawing.world_bbs(), info.nominal, max_rms_px=np.inf,
+                      max_chi2_dof=np.inf, **kw)
+        b = calibrate(uv, det.sigma, det.labels, drawing.world_bbs(), info.nominal, refine_phantom=True,
+                      fabrication_tolerance=np.inf, **kw)
+        ra, rb = a.accuracy["reprojection_px"]["rms"], b.accuracy["reprojection_px"]["rms"]
+        print(f"{label:<46} {ra:>8.5f} {rb:>8.5f} {rb / ra:>7.2f}", flush=True)
+    sem = np.sqrt(np.nanmean(noise ** 2, axis=(0, 1)) / found.sum(0).mean())
+    print(f"{'':<46} each BB's mean noise over the orbit: {np.sqrt(np.mean(means ** 2, 0)).round(6).tolist()} px RMS "
+          f"(u, v; from the noise's spread alone {sem.round(6).tolist()})")
     print()
 
 
