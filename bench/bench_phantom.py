@@ -223,17 +223,19 @@ def main():
     return finish("bench_phantom", t_all)
 
 
-def rtk_scan(cache: Path, truth_ph, n: int, seed: int):
+def rtk_scan(cache: Path, truth_ph, n: int, seed: int, blur_px: float = 0.0):
     """The RTK-rendered scan of ``truth_ph`` placed at POSE (linac flexmap, I0 1e5, 3 x 3 rays,
-    tube) imported with the drawing's name only; (scan path, truth). Cached in ``cache``."""
+    tube; the intensity blurred by ``blur_px``) imported with the drawing's name only; (scan path,
+    truth). Cached in ``cache``."""
     from tests.rtk_render import read_truth, render_rtk_scan
 
-    work = cache / f"{truth_ph.name}_{n}v_s{seed}"
+    work = cache / (f"{truth_ph.name}_{n}v_s{seed}" + (f"_blur{blur_px:g}" if blur_px else ""))
     scan = work / "scan.h5"
     if not (scan.exists() and (work / "scan.truth.h5").exists()):
         nom = circular_orbit(n, DET)
         true = perturb_orbit(nom, FlexModel.preset("linac"), seed)
-        render_rtk_scan(work, true, nom, truth_ph.with_pose(POSE), rays=3, i0=1e5, seed=seed, phantom_arg="cho24")
+        render_rtk_scan(work, true, nom, truth_ph.with_pose(POSE), rays=3, i0=1e5, seed=seed, blur_px=blur_px,
+                        phantom_arg="cho24")
         (work / "scan.tif").unlink()
     return scan, read_truth(scan)
 
@@ -323,6 +325,7 @@ def drawing_section(cache: Path, drawing, n: int):
                 check(f"{tag}: BBs within 0.02 mm", bb_auto <= 0.02)
                 if kind == "rtk":  # issue 16 sets 1.2x on the RTK-rendered scans; the simulator's are to stay as they were
                     check(f"{tag}: with a known distance, within 1.2x of the true BBs' refine", rp(kd) <= 1.2 * rp(perfect))
+    blurred_panel(cache, drawing, n)
     for kind, v in forced_ratios.items():
         v = np.array(v)
         pooled = lambda k: np.sqrt(np.mean(v[:, k] ** 2) / np.mean(v[:, 0] ** 2))  # noqa: E731
@@ -337,6 +340,31 @@ def drawing_section(cache: Path, drawing, n: int):
           "mm RMS) of auto, forced refinement, forced without the prior; moved: forced refinement's BBs vs the drawing "
           "(mm RMS)")
     print()
+
+
+def blurred_panel(cache: Path, drawing, n: int, seed: int = 41):
+    """The perfect phantom's RTK scan with the intensity blurred (0.5 and 1 px, Gaussian): detection's
+    systematic error grows (docs/DETECT.md, "Blur and the window's edge") beyond the drawing test's
+    floor; what auto decides and what forced refinement costs."""
+    for blur in (0.5, 1.0):
+        path, tr = rtk_scan(cache, drawing, n, seed, blur)
+        det, info = detect_scan(path, settings=DetectSettings(max_offset=2.5, max_moved=2.5))
+        kw = dict(view_ok=det.view_ok, truth_orbit=tr.orbit, phantom=drawing)
+        pts = drawing.world_bbs()
+        plain = calibrate(det.uv, det.sigma, det.labels, pts, info.nominal, max_rms_px=np.inf, max_chi2_dof=np.inf, **kw)
+        auto = calibrate(det.uv, det.sigma, det.labels, pts, info.nominal, refine_phantom="auto", **kw)
+        forced = calibrate(det.uv, det.sigma, det.labels, pts, info.nominal, refine_phantom=True, **kw)
+        loose = calibrate(det.uv, det.sigma, det.labels, pts, info.nominal, refine_phantom=True,
+                          fabrication_tolerance=np.inf, **kw)
+        rp = lambda r: r.accuracy["reprojection_px"]["rms"]  # noqa: E731
+        da, dfo = auto.details["phantom_refinement"], forced.details["phantom_refinement"]
+        err = np.sqrt(np.nanmean((det.uv - tr.bb_uv) ** 2, axis=(0, 1)))
+        print(f"{'rtk blur ' + format(blur, 'g') + ' px':<14} {da['decision']:<16} {da['drawing_test']['chi2']:>7.1f}/"
+              f"{da['drawing_test']['dof']:<4} {da['drawing_test']['p_value']:>9.2g} {rp(auto):>8.4f} {'':>8} "
+              f"{rp(forced):>8.4f} {rp(loose):>8.4f} {rp(plain):>8.4f} {'':>8} {dfo['prior_width_mm']:>7.4f} {'':>8} "
+              f"{'':>8} {dfo['bb_shift_rms_mm']:>8.4f} {'':>10} {'':>6}   (centres {err[0]:.4f} / {err[1]:.4f} px "
+              f"from the truth; no prior: BBs moved {loose.details['phantom_refinement']['bb_shift_rms_mm']:.4f} mm)")
+        check(f"rtk blur {blur:g} px: forced within 1.3x of refine", rp(forced) <= 1.3 * rp(plain))
 
 
 def amplify_section(tmp: Path, drawing, n: int, seed: int = 41):
