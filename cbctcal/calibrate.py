@@ -746,24 +746,20 @@ def _refine_phantom(obs: Observations, fits: ViewFits, known_distance, robust: b
                f" ({'>=' if test['p_value'] >= alpha else '<'} {alpha:g})")
     keep = auto and test["p_value"] >= alpha
     tol = b.info["prior"]["fabrication_tolerance_mm"]
-    width = None
-    if not keep and tol is not None:
-        # the prior's width follows the data: the BBs' scatter about the drawing that the test's
-        # modes show (type-II maximum likelihood), never wider than the file's tolerance nor below
-        # the systematic floor; a phantom made as drawn then keeps the drawing's shape where the
-        # data cannot tell it (the weak modes), a phantom off it is refitted as before
-        width = max(test["scatter_mm"], SYSTEMATIC_FLOOR_MM)
-        if width < tol:
-            b = bundle_adjust(replace(obs, points=b.points), b.params, ok, gauge=b.gauge, robust=robust,
-                              tolerance_mm=width)
-        else:
-            width = tol
+    # the prior's width follows the data: the BBs' scatter about the drawing that the test's modes
+    # show (type-II maximum likelihood), never wider than the file's tolerance nor below the
+    # systematic floor; a phantom made as drawn then keeps the drawing's shape where the data cannot
+    # tell it (the weak modes), a phantom off it is fitted as before
+    width = None if keep or tol is None else min(tol, max(test["scatter_mm"], SYSTEMATIC_FLOOR_MM))
+    narrowed = width is not None and width < tol
+    if narrowed:
+        b = bundle_adjust(replace(obs, points=b.points), b.params, ok, gauge=b.gauge, robust=robust, tolerance_mm=width)
     rep = {"decision": "kept the drawing" if keep else "refined",
            "why": (f"the BBs are where the drawing puts them, within the data's uncertainty: {verdict}" if keep else
                    f"the data show BBs off the drawing: {verdict}" if auto else
                    f"--refine-phantom asked for it ({verdict})")
            + (f"; the BBs scatter about the drawing by {test['scatter_mm']:.2g} mm per coordinate (from the data), so "
-              f"the prior's width is {width:.2g} mm, not the file's {tol:g} mm" if width is not None and width < tol else ""),
+              f"the prior's width is {width:.2g} mm, not the file's {tol:g} mm" if narrowed else ""),
            "mode": "auto" if auto else "always", "drawing_test": test,
            "fabrication_tolerance_mm": tol, "prior_width_mm": width, "scatter_mm": test["scatter_mm"],
            "gauge": b.gauge.describe(),
