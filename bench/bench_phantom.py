@@ -272,14 +272,7 @@ def drawing_section(cache: Path, drawing, n: int):
             t_scan = time.perf_counter() - t0
             kw = dict(view_ok=det.view_ok, truth_orbit=truth)
             pts = drawing.world_bbs()  # the scan's calibration frame: the phantom file as given (no pose)
-            t = time.perf_counter()
-            auto = calibrate(det.uv, det.sigma, det.labels, pts, info.nominal, phantom=drawing, refine_phantom="auto", **kw)
-            t_auto = time.perf_counter() - t
-            forced = calibrate(det.uv, det.sigma, det.labels, pts, info.nominal, phantom=drawing, refine_phantom=True, **kw)
-            loose = calibrate(det.uv, det.sigma, det.labels, pts, info.nominal, phantom=drawing, refine_phantom=True,
-                              fabrication_tolerance=np.inf, **kw)
-            plain = calibrate(det.uv, det.sigma, det.labels, pts, info.nominal, phantom=drawing,
-                              max_rms_px=np.inf, max_chi2_dof=np.inf, **kw)
+            auto, t_auto, forced, loose, plain = drawing_fits(det, info.nominal, drawing, truth)
             perfect = calibrate(det.uv, det.sigma, det.labels, truth_ph.world_bbs(), info.nominal, phantom=truth_ph, **kw)
             # the scale from a measured distance (BBs 0 and 18, the true one): what the default gauge cannot know
             d018 = float(np.linalg.norm(truth_ph.bb_positions[0] - truth_ph.bb_positions[18]))
@@ -342,6 +335,30 @@ def drawing_section(cache: Path, drawing, n: int):
     print()
 
 
+def drawing_fits(det, nominal, drawing, truth_orbit):
+    """The scan calibrated with the drawing four ways: ``--refine-phantom auto`` (and its time, s),
+    forced refinement, forced refinement without any prior, and plain refine (whatever its chi2)."""
+    kw = dict(view_ok=det.view_ok, truth_orbit=truth_orbit, phantom=drawing)
+    args = (det.uv, det.sigma, det.labels, drawing.world_bbs(), nominal)
+    t = time.perf_counter()
+    auto = calibrate(*args, refine_phantom="auto", **kw)
+    t_auto = time.perf_counter() - t
+    forced = calibrate(*args, refine_phantom=True, **kw)
+    loose = calibrate(*args, refine_phantom=True, fabrication_tolerance=np.inf, **kw)
+    plain = calibrate(*args, max_rms_px=np.inf, max_chi2_dof=np.inf, **kw)
+    return auto, t_auto, forced, loose, plain
+
+
+def refine_and_joint(uv, det, nominal, drawing, truth_orbit, subpixel_bias: bool) -> tuple[float, float]:
+    """Held-out reprojection RMS (px) of plain refine and of the joint fit without a prior on the
+    centres ``uv`` (the scan's sigmas, labels and usable views)."""
+    kw = dict(view_ok=det.view_ok, truth_orbit=truth_orbit, phantom=drawing, subpixel_bias=subpixel_bias)
+    args = (uv, det.sigma, det.labels, drawing.world_bbs(), nominal)
+    a = calibrate(*args, max_rms_px=np.inf, max_chi2_dof=np.inf, **kw)
+    b = calibrate(*args, refine_phantom=True, fabrication_tolerance=np.inf, **kw)
+    return a.accuracy["reprojection_px"]["rms"], b.accuracy["reprojection_px"]["rms"]
+
+
 def blurred_panel(cache: Path, drawing, n: int, seed: int = 41):
     """The perfect phantom's RTK scan with the intensity blurred (0.5 and 1 px, Gaussian): detection's
     systematic error grows (docs/DETECT.md, "Blur and the window's edge") beyond the drawing test's
@@ -349,13 +366,7 @@ def blurred_panel(cache: Path, drawing, n: int, seed: int = 41):
     for blur in (0.5, 1.0):
         path, tr = rtk_scan(cache, drawing, n, seed, blur)
         det, info = detect_scan(path, settings=DetectSettings(max_offset=2.5, max_moved=2.5))
-        kw = dict(view_ok=det.view_ok, truth_orbit=tr.orbit, phantom=drawing)
-        pts = drawing.world_bbs()
-        plain = calibrate(det.uv, det.sigma, det.labels, pts, info.nominal, max_rms_px=np.inf, max_chi2_dof=np.inf, **kw)
-        auto = calibrate(det.uv, det.sigma, det.labels, pts, info.nominal, refine_phantom="auto", **kw)
-        forced = calibrate(det.uv, det.sigma, det.labels, pts, info.nominal, refine_phantom=True, **kw)
-        loose = calibrate(det.uv, det.sigma, det.labels, pts, info.nominal, refine_phantom=True,
-                          fabrication_tolerance=np.inf, **kw)
+        auto, _, forced, loose, plain = drawing_fits(det, info.nominal, drawing, tr.orbit)
         rp = lambda r: r.accuracy["reprojection_px"]["rms"]  # noqa: E731
         da, dfo = auto.details["phantom_refinement"], forced.details["phantom_refinement"]
         err = np.sqrt(np.nanmean((det.uv - tr.bb_uv) ** 2, axis=(0, 1)))
@@ -414,12 +425,7 @@ def amplify_section(tmp: Path, drawing, n: int, seed: int = 41):
              ("truth + Gaussian noise at the stated sigmas", uvt + gauss, False)]
     print(f"{'centres':<46} {'refine':>8} {'joint':>8} {'ratio':>7}")
     for label, uv, bias in cases:
-        kw = dict(view_ok=det.view_ok, truth_orbit=truth.orbit, phantom=drawing, subpixel_bias=bias)
-        a = calibrate(uv, det.sigma, det.labels, drawing.world_bbs(), info.nominal, max_rms_px=np.inf,
-                      max_chi2_dof=np.inf, **kw)
-        b = calibrate(uv, det.sigma, det.labels, drawing.world_bbs(), info.nominal, refine_phantom=True,
-                      fabrication_tolerance=np.inf, **kw)
-        ra, rb = a.accuracy["reprojection_px"]["rms"], b.accuracy["reprojection_px"]["rms"]
+        ra, rb = refine_and_joint(uv, det, info.nominal, drawing, truth.orbit, bias)
         print(f"{label:<46} {ra:>8.5f} {rb:>8.5f} {rb / ra:>7.2f}", flush=True)
     sem = np.sqrt(np.nanmean(noise ** 2, axis=(0, 1)) / found.sum(0).mean())
     print(f"{'':<46} each BB's mean noise over the orbit: {np.sqrt(np.mean(means ** 2, 0)).round(6).tolist()} px RMS "
@@ -447,12 +453,7 @@ def forced_at_the_bound(det, truth, nominal, drawing, true_world, ratio_detected
     syn = []
     for seed in (1, 2, 3):
         noise = np.random.default_rng(seed).normal(0, 1, det.uv.shape) * np.nan_to_num(det.sigma)[..., None]
-        kw = dict(view_ok=det.view_ok, truth_orbit=truth.orbit, phantom=drawing, subpixel_bias=False)
-        uv = uvt + noise
-        a = calibrate(uv, det.sigma, det.labels, drawing.world_bbs(), nominal, max_rms_px=np.inf, max_chi2_dof=np.inf, **kw)
-        b = calibrate(uv, det.sigma, det.labels, drawing.world_bbs(), nominal, refine_phantom=True,
-                      fabrication_tolerance=np.inf, **kw)
-        syn.append((a.accuracy["reprojection_px"]["rms"], b.accuracy["reprojection_px"]["rms"]))
+        syn.append(refine_and_joint(uvt + noise, det, nominal, drawing, truth.orbit, False))
     syn = np.array(syn)
     pooled_ratio = np.sqrt(np.mean(syn[:, 1] ** 2) / np.mean(syn[:, 0] ** 2))
     print(f"{'':<14} joint fit without a prior vs refine: bound {hb['joint'] / hb['known']:.2f}x ({hb['joint']:.4f} / {hb['known']:.4f} px, "
