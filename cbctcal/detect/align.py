@@ -139,7 +139,8 @@ def _relabel_P(model: PhantomModel, P: np.ndarray, sym: Symmetry) -> np.ndarray:
 
 def _marker_votes(model: PhantomModel, P: np.ndarray, cands: Candidates, L: np.ndarray, radii: np.ndarray,
                   settings: DetectSettings, shape) -> tuple[list[int], int]:
-    """Which symmetry hypotheses hold the marker where they predict it: (hits, undecidable)."""
+    """Which symmetry hypotheses hold the marker where they predict it: (hits, undecidable). The
+    hypotheses of one class of ``model.sym_class`` predict the same marker and hit or miss together."""
     s = settings
     n_v, n_u = shape
     T, C = cands.T, cands.uv
@@ -166,12 +167,14 @@ def _marker_votes(model: PhantomModel, P: np.ndarray, cands: Candidates, L: np.n
     qs = np.array([[_apply(P, (np.linalg.inv(model.world_transform(sy)) @ np.r_[model.world[m_i], 1.0])[None, :3])[0]
                     for m_i in mk] for sy in model.sym_align])  # (S, n_markers, 2)
     hits, unknown = [], 0
+    cls = model.sym_class
     for k in range(len(model.sym_align)):
         ok_all = True
         for t, m_i in enumerate(mk):
             q = qs[k, t]
-            dqq = np.hypot(*(qs[:, t] - q).T)
-            dqq[k] = np.inf
+            # hypotheses of another class (one that differs by a symmetry of all BBs puts the marker
+            # exactly here too: the marker tells classes apart, nothing tells class-mates apart)
+            dqq = np.where(cls != cls[k], np.hypot(*(qs[:, t] - q).T), np.inf)
             dq = np.hypot(*(pr - q).T) - rr - radii[m_i]
             if (not np.all(np.isfinite(q)) or not inside(q[None], np.array([radii[m_i] + 3.0]))[0] or med_norm <= 0
                     or dq.min() < s.merge_gap + 1.0):
@@ -186,7 +189,7 @@ def _marker_votes(model: PhantomModel, P: np.ndarray, cands: Candidates, L: np.n
             if not (mq.ok and mq.moved < 1.0 and s.integral_range[0] <= ratio <= s.integral_range[1]):
                 ok_all = False
                 break
-            if dqq.min() < 2.0:  # another hypothesis puts it (almost) here too: cannot tell them apart
+            if dqq.min() < 2.0:  # another class puts it (almost) here too: cannot tell them apart
                 ok_all = False
                 unknown += 1
                 break
@@ -237,20 +240,28 @@ def resolve_symmetry(model: PhantomModel, P: np.ndarray, cands: Candidates, L: n
     syms = model.sym_align
     if len(syms) == 1:
         return P, ("tracked" if predicted is not None else "nominal-gantry")
+    A = model.align
+    ref = _apply(predicted, model.world[A]) if predicted is not None else nominal_uv[A]
+
+    def nearest(ks):
+        best, best_d = ks[0], np.inf
+        for k in ks:
+            q = _apply(_relabel_P(model, P, syms[k]), model.world[A])
+            d = float(np.nanmedian(np.linalg.norm(q - ref, axis=1)))
+            if d < best_d:
+                best, best_d = k, d
+        return best
+
     if model.has_marker:
         hits, unknown = _marker_votes(model, P, cands, L, radii, settings, shape)
-        if len(hits) == 1:
-            return _relabel_P(model, P, syms[hits[0]]), "marker"
-        key = ("marker ambiguous" if len(hits) > 1 else
+        classes = sorted({int(model.sym_class[k]) for k in hits})
+        if len(classes) == 1:
+            # the marker decides the class; within it (a symmetry of all BBs) the neighbours or the
+            # nominal geometry pick one, and the scan's sense of rotation settles it (detect.scan)
+            return _relabel_P(model, P, syms[nearest(hits)]), "marker"
+        key = ("marker ambiguous" if len(classes) > 1 else
                "marker hidden or off the panel" if unknown else "marker not found")
         key += " (labels from the neighbouring views)" if predicted is not None else " (nominal gantry used)"
         rejects[key] = rejects.get(key, 0) + 1
-    A = model.align
-    ref = _apply(predicted, model.world[A]) if predicted is not None else nominal_uv[A]
-    best, best_d = 0, np.inf
-    for k, sy in enumerate(syms):
-        q = _apply(_relabel_P(model, P, sy), model.world[A])
-        d = float(np.nanmedian(np.linalg.norm(q - ref, axis=1)))
-        if d < best_d:
-            best, best_d = k, d
-    return _relabel_P(model, P, syms[best]), ("tracked" if predicted is not None else "nominal-gantry")
+    return (_relabel_P(model, P, syms[nearest(list(range(len(syms))))]),
+            "tracked" if predicted is not None else "nominal-gantry")

@@ -55,6 +55,7 @@ class PhantomModel:
     sym_align: list = field(default_factory=list)
     sym_full: list = field(default_factory=list)
     rule: ViewRule | None = None
+    sym_class: np.ndarray = field(default_factory=lambda: np.zeros(1, int))
 
     @classmethod
     def from_phantom(cls, phantom: Phantom, settings: "DetectSettings | None" = None) -> "PhantomModel":
@@ -92,6 +93,7 @@ class PhantomModel:
             m.align, m.sym_align = ring, sym_ring
         else:
             m.align, m.sym_align = np.arange(len(p)), m.sym_full
+        m.sym_class = _classes(p, m.sym_align, np.flatnonzero(is_marker), m.centre)
         try:
             m.rule = view_rule(labels, world, min_total=s.min_found, min_per_ring=s.min_per_ring)
         except CbctcalError as e:
@@ -104,6 +106,12 @@ class PhantomModel:
     def has_marker(self) -> bool:
         """A marker that resolves a symmetry of the ring set."""
         return len(self.sym_align) > len(self.sym_full)
+
+    @property
+    def ambiguity(self) -> str:
+        """What no image of this phantom can tell apart ("" when every labelling is decided): the
+        proper symmetries of all its BBs, marker included, in words."""
+        return describe_symmetries(self.sym_full, self.phantom.bb_positions[self.is_marker] - self.centre)
 
     @property
     def period(self) -> float:
@@ -178,3 +186,52 @@ def _symmetries(p: np.ndarray, diam: np.ndarray, idx: np.ndarray, c: np.ndarray)
         out.append(Symmetry(np.array(r, float), perm, bool(flip)))
     out.sort(key=lambda s: not s.is_identity)
     return out
+
+
+def _classes(p: np.ndarray, syms: list, markers: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Class index of each symmetry of ``syms``: symmetries under which the markers ``markers``
+    start from the same places (as a set) are one class (without a marker: one class each)."""
+    if len(markers) == 0:
+        return np.arange(len(syms))
+    q = p[markers] - c
+    scale = max(1.0, float(np.abs(p - c).max()))
+    keys: list[np.ndarray] = []
+    out = np.zeros(len(syms), int)
+    for k, sy in enumerate(syms):
+        pre = q @ sy.rotation  # R^-1 (x - c), rows: where each marker comes from under this hypothesis
+        for n, ref in enumerate(keys):
+            d = np.linalg.norm(pre[:, None] - ref[None], axis=-1)
+            if np.all(d.min(1) <= 1e-6 * scale) and np.all(d.min(0) <= 1e-6 * scale):
+                out[k] = n
+                break
+        else:
+            out[k] = len(keys)
+            keys.append(pre)
+    return out
+
+
+def describe_symmetries(syms: list, markers: np.ndarray | None = None) -> str:
+    """The non-identity symmetries of ``syms`` in words: turns about the phantom's axis (their
+    period) and half-turns that swap its ends (about which radius: the marker's when one lies on it).
+    "" for the identity alone."""
+    rest = [sy for sy in syms if not sy.is_identity]
+    if not rest:
+        return ""
+    turns = [sy for sy in rest if not sy.flips_axis]
+    flips = [sy for sy in rest if sy.flips_axis]
+    parts = []
+    if turns:
+        step = min(abs(math.degrees(math.atan2(sy.rotation[0, 2], sy.rotation[0, 0]))) for sy in turns)
+        parts.append(f"turns by {step:.4g} deg about the phantom's axis ({len(turns) + 1} labellings) cannot be told apart")
+    if flips:
+        where = []
+        for sy in flips:
+            w, v = np.linalg.eigh(0.5 * (sy.rotation + sy.rotation.T))
+            ax = v[:, int(np.argmax(w))]  # the half-turn's axis (eigenvalue 1), in the ring plane
+            az = round(math.degrees(math.atan2(ax[0], ax[2])), 6) % 180.0 + 0.0
+            on_marker = markers is not None and any(
+                np.linalg.norm(np.cross(m, ax)) < 1e-6 * max(1.0, np.linalg.norm(m)) for m in markers)
+            where.append(f"the marker's radius (azimuth {az:.4g} deg)" if on_marker else f"the radius at azimuth {az:.4g} deg")
+        parts.append("the two ends cannot be told apart: a half-turn about " + (where[0] if len(where) == 1 else
+                     f"{len(where)} radii, e.g. " + where[0]))
+    return "; ".join(parts)

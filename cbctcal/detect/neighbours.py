@@ -50,19 +50,24 @@ def _sym_distances(results: list, model: PhantomModel, g: np.ndarray, i: int, j:
 def _relabel_by_neighbours(results: list, model: PhantomModel, g: np.ndarray, good: list, ref: list, ax,
                            notes_extra: dict) -> None:
     """Views labelled by a fallback follow the reference views ``ref`` on either side, moved about the
-    axis ``ax``: the symmetric relabelling the nearer-fitting side prefers by half is taken (in place)."""
+    axis ``ax``: the symmetric relabelling the nearer-fitting side prefers by half is taken (in place).
+    A reference view (its marker seen) may only move within its class (``model.sym_class``: the
+    labellings its marker cannot tell apart), so that every view takes the same one of them."""
+    mates = np.flatnonzero(model.sym_class == model.sym_class[0])
+    is_ref = set(ref) if ref is not good else set()
     for i in good:
-        if (i in ref and ref is not good) or np.sum(results[i].status == BB_FOUND) < 3:
+        if np.sum(results[i].status == BB_FOUND) < 3 or (i in is_ref and len(mates) < 2):
             continue
         ds = [_sym_distances(results, model, g, i, j, ax) for j in _side_refs(g, i, ref)]
         if not ds:
             continue
         d = np.min(np.array(ds), 0)  # the nearer-fitting side decides each hypothesis
-        k = int(np.argmin(d))
+        allowed = mates if i in is_ref else np.arange(len(d))
+        k = int(allowed[int(np.argmin(d[allowed]))])
         if k and d[k] < 0.5 * d[0]:
             r = results[i]
             _relabel(r, model, model.sym_align[k])
-            if r.labelling == "marker":
+            if r.labelling == "marker" and i not in is_ref:
                 r.labelling = "tracked"
             notes_extra["relabelled_by_neighbours"] = notes_extra.get("relabelled_by_neighbours", 0) + 1
 
