@@ -18,7 +18,7 @@ import numpy as np
 from .calib.common import (BAD_FLAGS, FLAG_FAILED, FLAG_FALLBACK, FLAG_FILLED, FLAG_MISSING_BBS,
                            FLAG_RESIDUAL, FLAG_STEP, FLAG_TOO_FEW, FLAG_DEVIATES, CalibrationError,
                            Observations, ViewFits, check_observations, fill_from_neighbours, flag_words,
-                           residual_stats, unwrap_gantry)
+                           residual_stats, unwrap_gantry, view_ranges)
 from .geometry import Orbit
 from .phantom import DEFAULT_FABRICATION_TOLERANCE_MM
 
@@ -495,29 +495,6 @@ def phantom_refinement(refine_phantom: bool | str | None = False, known_distance
     return {"refine_phantom": True if refine_phantom in (True, "always") else refine_phantom,
             "known_distance": known_distance,
             "fabrication_tolerance": float(fabrication_tolerance) if fabrication_tolerance is not None else None}
-
-
-def view_ranges(views) -> str:
-    """View indices as ranges, e.g. ``"3-7, 12"`` (``"none"`` if empty).
-
-    Parameters
-    ----------
-    views : iterable of int
-        View indices.
-
-    Returns
-    -------
-    str
-    """
-    v = sorted(int(x) for x in views)
-    if not v:
-        return "none"
-    out, start = [], v[0]
-    for a, b in zip(v, v[1:] + [None]):
-        if b != a + 1:
-            out.append(f"{start}-{a}" if a > start else f"{a}")
-            start = b
-    return ", ".join(out)
 
 
 def calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = DEFAULT_METHOD, view_ok=None,

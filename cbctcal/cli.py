@@ -584,11 +584,16 @@ def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_mov
                        ", ".join(f"{a:.2f}" for a in so) + f"), tilt about x {pose['tilt_x_deg']:.2f} "
                        f"+/- {pose['tilt_x_std_deg']:.2f} deg, about z {pose['tilt_z_deg']:.2f} +/- "
                        f"{pose['tilt_z_std_deg']:.2f} deg, turned {pose['turn_deg']:.2f} +/- {pose['turn_std_deg']:.2f} deg "
-                       "about its axis")
+                       "about its axis" + (f" (not decided by the marker: only modulo {pose['turn_undecided_modulo_deg']:g} "
+                                           "deg)" if "turn_undecided_modulo_deg" in pose else ""))
+        if summary["labels"]["ambiguity"]:
+            click.echo(f"  labels: {summary['labels']['ambiguity']} "
+                       f"({summary['labels']['reported_as'] or 'no pose measured'})")
         bad = summary["views_not_ok_reasons"]
         if bad:
             click.echo(f"  {summary['views_not_ok']} views not usable, e.g. " +
                        "; ".join(f"view {k}: {v}" for k, v in list(bad.items())[:3]), err=True)
+    warn(summary["warnings"], as_json=as_json)
 
 
 @main.command()

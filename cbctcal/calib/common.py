@@ -594,3 +594,26 @@ def _numpy_blas_paths(ctl) -> list[str]:
     libdir = os.path.realpath(os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs")) + os.sep
     return [c.filepath for c in ctl.lib_controllers
             if c.user_api == "blas" and os.path.realpath(c.filepath).startswith(libdir)]
+
+
+def view_ranges(views) -> str:
+    """View indices as ranges, e.g. ``"3-7, 12"`` (``"none"`` if empty).
+
+    Parameters
+    ----------
+    views : iterable of int
+        View indices.
+
+    Returns
+    -------
+    str
+    """
+    v = sorted(int(x) for x in views)
+    if not v:
+        return "none"
+    out, start = [], v[0]
+    for a, b in zip(v, v[1:] + [None]):
+        if b != a + 1:
+            out.append(f"{start}-{a}" if a > start else f"{a}")
+            start = b
+    return ", ".join(out)

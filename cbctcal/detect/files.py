@@ -86,8 +86,11 @@ def summarise(det: BBDetections) -> dict:
     dict
         ``views``, ``bbs_per_view``, ``labelling``, ``found_per_view_min``/``_median``,
         ``views_ok``/``views_not_ok``, ``status_counts``, ``rejections``, the first 50
-        ``views_not_ok_reasons``, ``sigma_median_px`` (None without a found BB) and
-        ``phantom_pose``.
+        ``views_not_ok_reasons``, ``sigma_median_px`` (None without a found BB),
+        ``phantom_pose``, ``labels`` (``ambiguity``: what no image of the phantom can tell apart, in
+        words, "" when nothing; ``reported_as``: which of those labellings is given;
+        ``undecided_views``: usable views whose labels no marker decided) and ``warnings`` (lines
+        for ``cbctcal: warning:``).
     """
     found = np.sum(det.status == BB_FOUND, axis=1)
     counts = {BB_STATUS[c]: int(np.sum(det.status == c)) for c in BB_STATUS}
@@ -105,6 +108,10 @@ def summarise(det: BBDetections) -> dict:
         "views_not_ok_reasons": dict(list(bad.items())[:50]),
         "sigma_median_px": float(np.nanmedian(det.sigma)) if np.isfinite(det.sigma).any() else None,
         "phantom_pose": det.notes.get("phantom_pose"),
+        "labels": {"ambiguity": det.notes.get("labelling_ambiguity", ""),
+                   "reported_as": (det.notes.get("phantom_pose") or {}).get("reported_as", ""),
+                   "undecided_views": det.notes.get("views_labels_undecided", [])},
+        "warnings": det.notes.get("warnings", []),
     }
 
 

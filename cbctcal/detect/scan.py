@@ -366,6 +366,13 @@ def _assemble(results: list, model: PhantomModel, nominal: Orbit, s: DetectSetti
             reasons[str(i)] = r.reason
         else:
             view_ok[i] = True
+    undecided, warnings = _undecided_labels(results, model, g, methods)
+    ambiguity = model.ambiguity
+    if pose is not None and ambiguity:
+        pose = {**pose, "ambiguity": ambiguity, "reported_as": _reported_as(model)}
+    if pose is not None and model.has_marker and warnings:
+        # the marker decided too few views: the turn is known only up to the rings' symmetry
+        pose = {**pose, "turn_undecided_modulo_deg": float(np.degrees(model.period))}
     counts = {k: int(np.sum(methods == k)) for k in ("marker", "tracked", "nominal-gantry")}
     used = [k for k in ("marker", "tracked", "nominal-gantry") if counts[k]]
     labelling = "+".join(used) if used else "none"
@@ -387,6 +394,60 @@ def _assemble(results: list, model: PhantomModel, nominal: Orbit, s: DetectSetti
         "phantom_has_marker": model.has_marker,
         "phantom_symmetries": {"alignment_set": len(model.sym_align), "all_bbs": len(model.sym_full)},
         "phantom_pose": pose,
+        "labelling_ambiguity": ambiguity,
+        "views_labels_undecided": undecided,
+        "warnings": warnings,
         **notes_extra,
     }
     return BBDetections(uv, sig, status, model.labels.copy(), view_ok, labelling, notes, view_matrix=mats, pose=pose)
+
+
+#: A view's labels are decided by the marker when a marker-labelled view lies this close (deg of
+#: nominal gantry): tracking carries labels that far without a slip (a 30 deg step is the rings'
+#: symmetry, and the prediction moves the matrix by the measured rotation).
+DECIDED_WITHIN_DEG = 30.0
+#: More than this share of the usable views with labels the marker did not decide gives a warning.
+UNDECIDED_WARN_FRACTION = 0.05
+
+
+def _undecided_labels(results: list, model: PhantomModel, g: np.ndarray, methods: np.ndarray) -> tuple[list, list]:
+    """The usable views whose labels no marker decided (a phantom with a marker: no marker-labelled
+    view within :data:`DECIDED_WITHIN_DEG`), and the warning when they are more than
+    :data:`UNDECIDED_WARN_FRACTION` of the usable views: (views, [warning line] or [])."""
+    from ..calib.common import view_ranges
+
+    usable = [i for i, r in enumerate(results) if r is not None and r.usable]
+    if not model.has_marker or not usable:
+        return [], []
+    marker = np.array([i for i in usable if methods[i] == "marker"], int)
+    reach = np.radians(DECIDED_WITHIN_DEG)
+    out = []
+    for i in usable:
+        if methods[i] == "marker":
+            continue
+        if marker.size == 0 or np.min(np.abs(wrap_angle(g[marker] - g[i]))) > reach:
+            out.append(int(i))
+    if len(out) <= UNDECIDED_WARN_FRACTION * len(usable):
+        return out, []
+    why: dict[str, int] = {}
+    for i in out:
+        for k, v in results[i].rejects.items():
+            if k.startswith("marker"):
+                k = k.split(" (")[0]
+                why[k] = why.get(k, 0) + v
+    reason = max(why, key=why.get) if why else "marker not used"
+    line = (f"labels of {len(out)} of {len(usable)} usable views were not decided by the marker "
+            f"({reason}; no marker-labelled view within {DECIDED_WITHIN_DEG:g} deg): they follow "
+            f"{'the neighbouring views' if marker.size else 'the nominal gantry angle'} and may be a symmetry "
+            f"step off; views {view_ranges(out)}")
+    return out, [line]
+
+
+def _reported_as(model: PhantomModel) -> str:
+    """How labels and the pose are given when the layout leaves a symmetry (``model.ambiguity``)."""
+    parts = []
+    if any(sy.flips_axis for sy in model.sym_full if not sy.is_identity):
+        parts.append("the phantom's +y end along the rotation axis (the sense of the nominal gantry angles)")
+    if any(not sy.flips_axis for sy in model.sym_full if not sy.is_identity):
+        parts.append("the turn nearest the phantom file's pose")
+    return "labels and pose with " + " and ".join(parts)
