@@ -861,6 +861,30 @@ def phantom_accuracy(measured: np.ndarray, true: np.ndarray, q=None, t=None) -> 
     return out
 
 
+def _filled_why(reasons: dict, filled) -> str:
+    """Why detect could not measure the ``filled`` views, from its ``views_not_ok`` reasons grouped
+    by their head (the text before " (") and the ring it found edge-on, the three largest groups
+    first: e.g. "too few BBs; ring 1 edge-on at gantry 88.5-91.5 deg (views 14-16)"."""
+    import re
+
+    groups: dict[tuple, list[tuple[int, float | None]]] = {}
+    for v in filled:
+        r = reasons.get(str(int(v)))
+        if not r:
+            continue
+        m = re.search(r"; (ring [\d, ]+) edge-on at gantry ([-\d.]+) deg", r)
+        head = r.split(" (")[0].split(";")[0]
+        groups.setdefault((head, m.group(1) if m else ""), []).append((int(v), float(m.group(2)) if m else None))
+    parts = []
+    for (head, ring), items in sorted(groups.items(), key=lambda kv: -len(kv[1]))[:3]:
+        text = head
+        if ring:
+            g = [x for _, x in items]
+            text += f"; {ring} edge-on at gantry " + (f"{min(g):.1f}-{max(g):.1f}" if max(g) > min(g) else f"{g[0]:.1f}") + " deg"
+        parts.append(f"{text} (views {view_ranges([v for v, _ in items])})")
+    return "; ".join(parts)
+
+
 def calibrate_file(bbs_path, output, *, method: str = DEFAULT_METHOD, force: bool = False, progress=None,
                    bbfile=None, max_filled_fraction: float = DEFAULT_MAX_FILLED_FRACTION,
                    max_gap_deg: float = DEFAULT_MAX_GAP_DEG, command: str | None = None,
@@ -918,6 +942,11 @@ def calibrate_file(bbs_path, output, *, method: str = DEFAULT_METHOD, force: boo
     res = calibrate_detections(bf, method, progress=progress, **kw)
     res.details["coverage"] = coverage(res.nominal, (res.fits.flags & FLAG_FILLED) == 0,
                                        max_filled_fraction=max_filled_fraction, max_gap_deg=max_gap_deg)
+    cov = res.details["coverage"]
+    if not cov["complete"]:
+        why = _filled_why(bf.detections.notes.get("views_not_ok", {}), cov["filled_views"])
+        if why:
+            cov["why_incomplete"] += f"; not measured: {why}"
     units = {k: ("px" if k.startswith("piercing") else "mm") for k in res.per_view}
     fm = FlexmapFile(orbit=res.orbit, nominal=res.nominal, method=method, std=res.fits.std, corr=res.fits.corr,
                      rms_px=res.fits.rms_px, max_px=res.fits.max_px, chi2=res.fits.chi2, n_bbs=res.fits.n_bbs,

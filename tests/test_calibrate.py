@@ -231,8 +231,11 @@ def test_missing_bbs_and_unusable_views():
     nom, true, uv, sig = scan(36, noise=0.1, seed=4)
     uv = uv.copy()
     uv[5, [0, 2, 4, 6, 13, 15, 17, 24]] = np.nan  # 8 missing, >= 5 per ring: still calibrates
-    uv[9, :10] = np.nan  # ring 0 has 2 left: cannot
+    uv[9, :11] = np.nan  # ring 0 has 1 left: cannot
+    uv[13, 12:22] = np.nan  # ring 1 has 2 left, ring 0 whole (a ring seen edge-on): measured
     r = calibrate(uv, sig, LAB, X, nom, method="refine")
+    assert not r.fits.flags[13] & BAD_FLAGS and np.all(np.isfinite(r.fits.std[13]))
+    assert np.median(r.fits.std[13] / np.nanmedian(r.fits.std, 0)) > 1.05
     assert not r.fits.flags[5] & BAD_FLAGS
     assert np.all(np.isfinite(r.fits.std[5]))
     assert np.median(r.fits.std[5] / np.nanmedian(r.fits.std, 0)) > 1.05  # its larger uncertainty is stated

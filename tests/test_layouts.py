@@ -69,7 +69,8 @@ def test_two_ring_rule_decides_both_ways():
     assert r.usable(found, lab).tolist() == [True, False, False, True]
     assert r.usable(found[0], lab) is True and r.usable(found[1], lab) is False
     assert r.why_not(found[0], lab) == "" and r.why_not(found[3], lab) == ""
-    assert r.why_not(found[1], lab) == "too few BBs (10 found, need 9; per ring [3, 6], need 4)"
+    assert r.why_not(found[1], lab) == ("too few BBs (10 found, need 9; per ring [3, 6], need 4 (or 10 in one "
+                                        "and 2 in the other))")
     assert r.why_not(found[2], lab) == "too few BBs (8 found, need 9; per ring [4, 4], need 4)"
 
 

@@ -57,6 +57,11 @@ MIN_TOTAL_FLOOR = 6
 #: Found BBs are "off one plane" when the smallest principal extent of their positions is at least
 #: this fraction of the largest (the DLT and the 9 parameters are undetermined for a plane).
 MIN_THICKNESS = 0.05
+#: The edge-on alternative of a two-ring view rule (:func:`view_rule`): one ring with this many
+#: BBs ...
+EDGE_ON_FULL = 10
+#: ... and every other ring with at least this many (an edge-on ring's two ends).
+EDGE_ON_MIN = 2
 
 
 def off_one_plane(points: np.ndarray) -> bool:
@@ -91,12 +96,43 @@ class ViewRule:
     rings : ring ids that must each hold ``min_per_ring`` (``()`` for a general layout).
     points : (M, 3) BB positions, mm, or None; when given, a view's found BBs must also be off
         one plane (smallest principal extent >= :data:`MIN_THICKNESS` of the largest).
+    edge_full, edge_min : the edge-on alternative (0: none): a view whose ring falls short of
+        ``min_per_ring`` is still usable when another ring holds ``edge_full`` BBs and every ring at
+        least ``edge_min`` (a ring seen edge-on merges its near and far BBs and keeps only its ends;
+        the open ring's homography and the other ring's BBs off its plane fix the view).
     """
 
     min_total: int
     min_per_ring: int
     rings: tuple[int, ...]
     points: np.ndarray | None = field(default=None, repr=False, compare=False)
+    edge_full: int = 0
+    edge_min: int = 0
+
+    def _rings_ok(self, per_ring: np.ndarray) -> np.ndarray:
+        """(N,) whether each view's ring counts meet the rule (or its edge-on alternative)."""
+        ok = np.all(per_ring >= self.min_per_ring, 1)
+        if self.edge_full and per_ring.shape[1]:
+            ok |= (per_ring.max(1) >= self.edge_full) & np.all(per_ring >= self.edge_min, 1)
+        return ok
+
+    def edge_on(self, found_row: np.ndarray, labels: np.ndarray) -> bool:
+        """Whether a usable view is usable by the edge-on alternative only (a ring short of
+        ``min_per_ring``).
+
+        Parameters
+        ----------
+        found_row : ndarray, (M,) bool
+            The BBs found in the view.
+        labels : ndarray, (M, 2)
+            (ring, index) of each BB.
+
+        Returns
+        -------
+        bool
+        """
+        _, _, per_ring = self._counts(found_row, labels)
+        return bool(self.usable(found_row, labels) and np.any(per_ring[0] < self.min_per_ring))
 
     def _counts(self, found: np.ndarray, labels: np.ndarray):
         f = np.atleast_2d(np.asarray(found, bool))
@@ -142,7 +178,7 @@ class ViewRule:
             ``found`` and ``labels`` disagree on the number of BBs.
         """
         f, total, per_ring = self._counts(found, labels)
-        ok = (total >= self.min_total) & np.all(per_ring >= self.min_per_ring, 1) & self._thick(f)
+        ok = (total >= self.min_total) & self._rings_ok(per_ring) & self._thick(f)
         return ok if np.ndim(found) == 2 else bool(ok[0])
 
     def why_not(self, found_row: np.ndarray, labels: np.ndarray) -> str:
@@ -162,8 +198,10 @@ class ViewRule:
         """
         f, total, per_ring = self._counts(found_row, labels)
         t, pr = int(total[0]), [int(c) for c in per_ring[0]]
-        if t < self.min_total or any(c < self.min_per_ring for c in pr):
+        if t < self.min_total or not self._rings_ok(per_ring)[0]:
             ring = f"; per ring {pr}, need {self.min_per_ring}" if self.rings else ""
+            if self.rings and self.edge_full and not self._rings_ok(per_ring)[0]:
+                ring += f" (or {self.edge_full} in one and {self.edge_min} in the other)"
             return f"too few BBs ({t} found, need {self.min_total}{ring})"
         if not self._thick(f)[0]:
             return (f"the {t} BBs found lie (nearly) in one plane; a view's 9 parameters need BBs off it "
@@ -179,6 +217,9 @@ class ViewRule:
             The rule, for messages.
         """
         ring = f">= {self.min_per_ring} BBs in each of rings {self.rings} and " if self.rings else ""
+        if self.rings and self.edge_full:
+            ring = (f">= {self.min_per_ring} BBs in each of rings {self.rings} (or, a ring edge-on, >= {self.edge_full} "
+                    f"in one and >= {self.edge_min} in every other) and ")
         plane = ", not all in one plane" if self.points is not None else ""
         return f"{ring}>= {self.min_total} BBs in all (markers included){plane}"
 
@@ -188,7 +229,12 @@ def view_rule(labels, points, *, min_total: int | None = None, min_per_ring: int
 
     * Two-ring (Cho's closed form applies, :func:`cbctcal.calib.cho.two_ring_layout`): >= 4 in
       each of rings 0 and 1 and >= 9 in all. Cho needs 5 per ring for its conics; a view with 4
-      starts from the DLT instead (flagged as a fallback).
+      starts from the DLT instead (flagged as a fallback). A ring seen edge-on (the phantom's tilt
+      cancels the cone angle: its near and far BBs merge, its two ends stay apart) leaves a view
+      with one ring whole: >= :data:`EDGE_ON_FULL` in one ring and >= :data:`EDGE_ON_MIN` in the
+      other also passes (the open ring's 12 coplanar BBs fix a homography, 8 of the DLT's 11
+      unknowns; the other ring's BBs, off that plane, the other 3 with redundancy; the thickness
+      test still applies). Overriding ``min_per_ring`` drops this alternative.
     * Any other layout (a ``bb-list`` helix or scattered BBs): >= 7 BBs off one plane, no ring
       counted. The start is a normalised DLT: 11 unknowns, 2 equations per BB, so 6 non-coplanar
       BBs determine it and leave 1 redundant equation; 7 leave 3 for the DLT and 2 * 7 - 9 = 5
@@ -224,8 +270,12 @@ def view_rule(labels, points, *, min_total: int | None = None, min_per_ring: int
     lab = np.asarray(labels)
     pts = np.array(points, float)
     pts.setflags(write=False)
+    edge = (0, 0)
     if two_ring_layout(pts, lab):
         rings, mt, mpr = (0, 1), 9, 4
+        n_ring = min(int(np.sum(lab[:, 0] == r)) for r in rings)
+        if min_per_ring is None and n_ring >= EDGE_ON_FULL:
+            edge = (EDGE_ON_FULL, EDGE_ON_MIN)
     else:
         rings, mt, mpr = (), MIN_TOTAL_GENERAL, 0
     mt = mt if min_total is None else int(min_total)
@@ -234,7 +284,7 @@ def view_rule(labels, points, *, min_total: int | None = None, min_per_ring: int
         raise CalibrationError(f"a view needs at least {MIN_TOTAL_FLOOR} BBs (the DLT start), not {mt}")
     if mpr < 0:
         raise CalibrationError(f"BBs per ring must be >= 0, not {mpr}")
-    return ViewRule(mt, mpr if rings else 0, rings, pts)
+    return ViewRule(mt, mpr if rings else 0, rings, pts, *edge)
 
 
 @dataclass(frozen=True)

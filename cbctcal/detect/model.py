@@ -213,7 +213,20 @@ def _classes(p: np.ndarray, syms: list, markers: np.ndarray, c: np.ndarray) -> n
 def describe_symmetries(syms: list, markers: np.ndarray | None = None) -> str:
     """The non-identity symmetries of ``syms`` in words: turns about the phantom's axis (their
     period) and half-turns that swap its ends (about which radius: the marker's when one lies on it).
-    "" for the identity alone."""
+
+    Parameters
+    ----------
+    syms : list of Symmetry
+        Proper symmetries of a BB set (``PhantomModel.sym_full``), identity included or not.
+    markers : (K, 3) ndarray, optional
+        Marker positions relative to the symmetry centre, mm (a half-turn about a marker's radius is
+        named so).
+
+    Returns
+    -------
+    str
+        The symmetries in words; "" for the identity alone.
+    """
     rest = [sy for sy in syms if not sy.is_identity]
     if not rest:
         return ""

@@ -363,7 +363,7 @@ def _assemble(results: list, model: PhantomModel, nominal: Orbit, s: DetectSetti
         for kk, v in r.rejects.items():
             rejects[kk] = rejects.get(kk, 0) + v
         if r.reason:
-            reasons[str(i)] = r.reason
+            reasons[str(i)] = r.reason + _edge_on_note(r.status, model, nominal, i)
         else:
             view_ok[i] = True
     undecided, warnings = _undecided_labels(results, model, g, methods)
@@ -403,8 +403,9 @@ def _assemble(results: list, model: PhantomModel, nominal: Orbit, s: DetectSetti
 
 
 #: A view's labels are decided by the marker when a marker-labelled view lies this close (deg of
-#: nominal gantry): tracking carries labels that far without a slip (a 30 deg step is the rings'
-#: symmetry, and the prediction moves the matrix by the measured rotation).
+#: nominal gantry, or the next view of a sparser scan): tracking carries labels that far without a
+#: slip (a 30 deg step is the rings' symmetry, and the prediction moves the matrix by the measured
+#: rotation).
 DECIDED_WITHIN_DEG = 30.0
 #: More than this share of the usable views with labels the marker did not decide gives a warning.
 UNDECIDED_WARN_FRACTION = 0.05
@@ -420,7 +421,8 @@ def _undecided_labels(results: list, model: PhantomModel, g: np.ndarray, methods
     if not model.has_marker or not usable:
         return [], []
     marker = np.array([i for i in usable if methods[i] == "marker"], int)
-    reach = np.radians(DECIDED_WITHIN_DEG)
+    step = float(np.median(np.abs(np.diff(g)))) if len(g) > 1 else 0.0
+    reach = max(np.radians(DECIDED_WITHIN_DEG), 1.01 * step)  # a sparse scan: the next view
     out = []
     for i in usable:
         if methods[i] == "marker":
@@ -451,3 +453,21 @@ def _reported_as(model: PhantomModel) -> str:
     if any(not sy.flips_axis for sy in model.sym_full if not sy.is_identity):
         parts.append("the turn nearest the phantom file's pose")
     return "labels and pose with " + " and ".join(parts)
+
+
+def _edge_on_note(status: np.ndarray, model: PhantomModel, nominal: Orbit, i: int) -> str:
+    """"; ring R edge-on at gantry G deg (...)" when most of a ring's BBs are merged in view ``i``
+    (the phantom's tilt cancels the cone angle there), else ""."""
+    from .settings import BB_MERGED
+
+    rings = model.rule.rings if model.rule is not None else ()
+    out = []
+    for rg in rings:
+        sel = model.labels[:, 0] == rg
+        if np.sum(status[sel] == BB_MERGED) >= 0.5 * np.sum(sel):
+            out.append(int(rg))
+    if not out:
+        return ""
+    gdeg = float(np.degrees(nominal.param("gantry")[i])) % 360.0
+    return (f"; ring {', '.join(map(str, out))} edge-on at gantry {gdeg:.1f} deg (its near and far BBs merge: "
+            "the phantom's tilt cancels the cone angle there)")
