@@ -87,6 +87,7 @@ def bbs_summary(path: str | Path) -> dict:
             "phantom": bf.phantom.name, "bbs": bf.phantom.n_bbs,
             **{k: d[k] for k in ("labelling", "found_per_view_min", "found_per_view_median", "views_ok",
                                  "views_not_ok", "sigma_median_px", "status_counts")},
+            "labels_ambiguity": d["labels"]["ambiguity"], "warnings": d["warnings"],
             "truth": bf.truth is not None}
 
 
