@@ -766,8 +766,9 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
             as_json, dicom_increments):
     """Make a scan file from a real imager's projections: TIFF, raw, HIS, Varian HND/HNC/XIM, DICOM.
 
-    FILES are files or folders (a folder's TIFF, else HIS, HND, HNC, XIM or DICOM files are taken in
-    natural order). The nominal geometry comes from flags (a circular orbit), from an RTK geometry
+    FILES are files or folders (a folder's files of its one format, TIFF, HIS, HND, HNC, XIM or DICOM,
+    are taken in natural order; a folder of several formats needs --format). The nominal geometry
+    comes from flags (a circular orbit), from an RTK geometry
     XML file, or from the machine's own files (--varian-xml, --scan-xml, --elekta-frames). The
     scan file works with detect, calibrate and reconstruct like a simulated one. See docs/INTEROP.md.
 

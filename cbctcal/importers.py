@@ -109,6 +109,9 @@ class FrameSource:
     decode: Callable[[Path], Iterator[np.ndarray]] | None = None  # Varian, DICOM: the file's frames, decoded
     angle_deg: float | None = None  # Varian files: the frame's angle as its header gives it
     pitch: tuple[float, float] | None = None  # Varian, DICOM: pixel pitch (u, v) from the header, mm
+    #: What the reader noticed and the import warns of: (kind, line) pairs; lines of one kind from
+    #: several files are said once (:meth:`FrameStack.notes`). DICOM decoding adds pydicom's warnings.
+    notes: list = field(default_factory=list)
 
     def frames(self) -> Iterator[np.ndarray]:
         """Every frame in order, as float64 (rows, cols); the file stays open while iterating.
@@ -173,8 +176,8 @@ def expand_inputs(paths: Sequence[str | Path], fmt: str = "auto") -> list[Path]:
     paths : sequence of str or Path
         Files and folders, as the command line gives them.
     fmt : str
-        One of :data:`FORMATS`; it picks a folder's files by suffix (``auto``: TIFF, else the
-        first vendor suffix found; ``raw``: every file not hidden).
+        One of :data:`FORMATS`; it picks a folder's files by suffix (``auto``: the one format whose
+        suffixes the folder's files have; ``raw``: every file not hidden).
 
     Returns
     -------
@@ -184,8 +187,9 @@ def expand_inputs(paths: Sequence[str | Path], fmt: str = "auto") -> list[Path]:
     Raises
     ------
     ImportFormatError
-        No inputs, a folder without files of the format, a path that is missing or not a
-        regular file.
+        No inputs, a folder without files of the format, a folder (``auto``) that holds files of
+        several formats (their counts named: which are the scan's?), a path that is missing or not
+        a regular file.
     """
     out: list[Path] = []
     if not paths:
@@ -193,12 +197,19 @@ def expand_inputs(paths: Sequence[str | Path], fmt: str = "auto") -> list[Path]:
     for s in paths:
         p = Path(s)
         if p.is_dir():
-            sfx = SUFFIXES.get("tiff" if fmt == "auto" else fmt)  # None (raw): every file
-            files = [q for q in p.iterdir() if q.is_file() and not q.name.startswith(".")
-                     and (sfx is None or q.suffix.lower() in sfx)]
-            for f, vendor_sfx in SUFFIXES.items():  # auto without TIFF files: the first other format's
-                if fmt == "auto" and f != "tiff" and not files:
-                    files = [q for q in p.iterdir() if q.is_file() and q.suffix.lower() in vendor_sfx]
+            entries = [q for q in p.iterdir() if q.is_file() and not q.name.startswith(".")]
+            if fmt == "auto":
+                by_format = {f: [q for q in entries if q.suffix.lower() in sfx] for f, sfx in SUFFIXES.items()}
+                present = sorted(((f, q) for f, q in by_format.items() if q), key=lambda t: -len(t[1]))
+                if len(present) > 1:
+                    raise ImportFormatError(
+                        f"{p}: the folder holds projections of {len(present)} formats ("
+                        + ", ".join(f"{len(q)} {f.upper()}" for f, q in present) + "): which are the scan's? give "
+                        f"--format (e.g. --format {present[0][0]}: the other files are left out) or move the others out")
+                files = present[0][1] if present else []
+            else:
+                sfx = SUFFIXES.get(fmt)  # None (raw): every file
+                files = [q for q in entries if sfx is None or q.suffix.lower() in sfx]
             if not files:
                 raise ImportFormatError(f"{p}: folder holds no "
                                         f"{'TIFF, HIS, HND, HNC, XIM or DICOM' if fmt == 'auto' else fmt.upper()} files")
@@ -419,13 +430,15 @@ def open_his(path: Path) -> FrameSource:
     Returns
     -------
     FrameSource
-        The frames' count, shape (rows = ``BRX - ULX + 1``, columns = ``BRY - ULY + 1``) and offset.
+        The frames' count, shape (rows = ``BRX - ULX + 1``, columns = ``BRY - ULY + 1``) and offset;
+        bytes after the last frame are read past, as RTK's ``HisImageIO`` does, recorded
+        (``trailing_bytes``) and noted for a warning.
 
     Raises
     ------
     ImportFormatError
         A header that is not HIS's, an empty rectangle, a pixel type other than uint16, no
-        frames, or a file size that disagrees with the header.
+        frames, or a file shorter than the header's frames (truncated).
     """
     hd = read_his_header(path)
     cols = hd["bry"] - hd["uly"] + 1
@@ -442,14 +455,23 @@ def open_his(path: Path) -> FrameSource:
     offset = HIS_HEADER_INFO_SIZE + hd["image_header_size"]
     size = path.stat().st_size
     need = offset + n * rows * cols * 2
-    if size != need:
+    if size < need:
         raise ImportFormatError(f"{path}: HIS file is {size} bytes, its header ({n} frame(s) of {rows} x {cols} "
                                 f"uint16 after {offset} header bytes) needs {need}: file truncated or damaged")
     meta = {k: hd[k] for k in ("header_version", "image_header_size", "n_frames", "correction",
                                "integration_time_us")}
     if hd["file_size"] not in (0, size):
         meta["file_size_field_mismatch"] = hd["file_size"]
-    return FrameSource(path, "his", n, (rows, cols), np.dtype("<u2"), offset, meta)
+    notes = []
+    if size > need:  # RTK's HisImageIO reads the header's frames and stops: so do we, and say it
+        extra = size - need
+        meta["trailing_bytes"] = extra
+        whole = extra // (rows * cols * 2)
+        more = (f"; that is {whole} more whole frame(s) of {rows} x {cols}: is its frame count ({n}) right?"
+                if whole and extra % (rows * cols * 2) == 0 else "")
+        notes.append(("his-trailing", f"{path.name} has {extra} bytes after its {n} frame(s), read as its header "
+                                      f"says (as RTK's HisImageIO reads it){more}"))
+    return FrameSource(path, "his", n, (rows, cols), np.dtype("<u2"), offset, meta, notes=notes)
 
 
 def open_varian(path: Path, fmt: str) -> FrameSource:
@@ -502,8 +524,10 @@ def open_dicom(path: Path) -> FrameSource:
     from .vendor import dicom
 
     info, n = dicom.open_dicom(path)
-    return FrameSource(path, "dicom", n, info.shape, info.dtype, meta=info.meta, decode=dicom.iter_dicom_frames,
-                       pitch=info.pitch)
+    src = FrameSource(path, "dicom", n, info.shape, info.dtype, meta=info.meta, pitch=info.pitch,
+                      notes=list(info.meta.pop("notes", [])))
+    src.decode = lambda p: dicom.iter_dicom_frames(p, notes=src.notes)  # pydicom's warnings: notes, not stderr
+    return src
 
 
 def open_source(path: Path, fmt: str = "auto", raw: RawSpec | None = None) -> FrameSource:
@@ -546,8 +570,17 @@ class FrameStack:
     """Frames of several files, in order, all of one shape."""
 
     def __init__(self, paths: Sequence[str | Path], fmt: str = "auto", raw: RawSpec | None = None, what: str = "input"):
-        sources = [open_source(p, fmt, raw) for p in expand_inputs(paths, fmt)]
-        self.skipped = [s.path for s in sources if s.n_frames == 0]  # empty XIM frames (RTK skips them too)
+        files = expand_inputs(paths, fmt)
+        kinds: dict[str, list[Path]] = {}
+        for f in files:
+            kinds.setdefault(detect_format(f, fmt), []).append(f)
+        if len(kinds) > 1:  # (a folder's are refused by expand_inputs; these are files given one by one)
+            counts = sorted(kinds.items(), key=lambda t: -len(t[1]))
+            raise ImportFormatError(f"{what} files of {len(kinds)} formats (" + ", ".join(
+                f"{len(v)} {k.upper()} ({v[0].name}{', ...' if len(v) > 1 else ''})" for k, v in counts)
+                + "): one scan is one format; give the files of one")
+        sources = [open_source(p, fmt, raw) for p in files]
+        self.skipped = [s.path for s in sources if s.n_frames == 0]  # empty XIM frames (RTK 2.7 cannot read them)
         self.sources = [s for s in sources if s.n_frames > 0]
         if not self.sources:
             raise ImportFormatError(f"{what}: every one of the {len(sources)} files is an empty frame")
@@ -593,9 +626,28 @@ class FrameStack:
             float64, in the files' units (counts).
         """
         acc = np.zeros(self.shape)
-        for a in self.frames():
-            acc += a
+        with np.errstate(over="ignore", invalid="ignore"):  # NaN / infinity: refused by the caller
+            for a in self.frames():
+                acc += a
         return acc / len(self)
+
+    def notes(self) -> list[str]:
+        """What the readers noticed, one line per kind of note (a kind several files share is said
+        once, for the first file, with the number of the others).
+
+        Returns
+        -------
+        list of str
+            The lines, for the import's warnings.
+        """
+        first: dict[str, str] = {}
+        count: dict[str, int] = {}
+        for s in self.sources:
+            for kind, line in s.notes:
+                first.setdefault(kind, line)
+                count[kind] = count.get(kind, 0) + 1
+        return [line + (f" (and {count[k] - 1} more file(s) alike)" if count[k] > 1 else "")
+                for k, line in first.items()]
 
     def describe(self) -> dict:
         """What was read, for the scan's ``/import`` settings and the summary.
@@ -696,10 +748,13 @@ def make_correction(kind: str, shape: tuple[int, int], *, i0: float | None, dark
     Raises
     ------
     ImportFormatError
-        An unknown kind, fields given for line integrals, fields of another shape, a flat field
-        nowhere brighter than the dark, or intensities without ``i0`` or a flat field, or ``i0``
-        not positive.
+        An unknown kind, fields given for line integrals, fields of another shape, a field with
+        NaN or infinity, a flat field nowhere brighter than the dark, intensities without ``i0`` or
+        a flat field, or ``i0`` outside (0, :data:`cbctcal.validate.I0_MAX`] (what a scan file
+        may hold).
     """
+    from .validate import I0_MAX, ValidationError, check_number
+
     notes: dict = {}
     if kind not in ("intensity", "line_integral"):
         raise ImportFormatError(f"unknown projection kind {kind!r}")
@@ -712,9 +767,13 @@ def make_correction(kind: str, shape: tuple[int, int], *, i0: float | None, dark
             raise ImportFormatError(f"{name} field is {st.shape[0]} x {st.shape[1]}, projections are "
                                     f"{shape[0]} x {shape[1]} (rows x cols)")
     d = dark.mean() if dark is not None else None
+    if d is not None and not np.all(np.isfinite(d)):
+        raise ImportFormatError(f"dark field holds NaN or infinity ({int(np.sum(~np.isfinite(d)))} pixels)")
     gain = bad = None
     if flat is not None:
         f = flat.mean()
+        if not np.all(np.isfinite(f)):
+            raise ImportFormatError(f"flat field holds NaN or infinity ({int(np.sum(~np.isfinite(f)))} pixels)")
         if flat.saturation is not None:
             notes["flat_saturated_fraction"] = float(np.mean(f >= flat.saturation))
         gain = f - d if d is not None else f
@@ -729,8 +788,11 @@ def make_correction(kind: str, shape: tuple[int, int], *, i0: float | None, dark
             i0 = med
     if i0 is None:
         raise ImportFormatError("intensity projections need the bare-beam counts: give --i0 or a --flat field")
-    if not i0 > 0:
-        raise ImportFormatError(f"--i0 must be positive, got {i0}")
+    try:
+        i0 = check_number(float(i0), "--i0" if flat is None else "I0 (the flat field's median counts, or --i0)", 0,
+                          I0_MAX, lo_open=True)
+    except ValidationError as e:
+        raise ImportFormatError(str(e)) from None
     if d is not None:
         notes["dark_mean_counts"] = float(d.mean())
     return Correction(kind, float(i0), d, gain, bad, flip_rows, flip_cols), notes
@@ -897,16 +959,11 @@ def _unknown_tag(tag: str, where: str) -> ImportFormatError:
 
 
 def _xml_root(path: str | Path, what: str) -> ET.Element:
-    """The root element of an XML file (``what``: the file's kind, for messages), read or refused in one line."""
-    p = Path(path)
-    if not p.is_file():
-        raise ImportFormatError(f"{what} {p}: no such file")
-    try:
-        return ET.parse(p).getroot()
-    except ET.ParseError as e:
-        raise ImportFormatError(f"{what} {p}: not well-formed XML ({e})") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ImportFormatError(f"{what} {p}: cannot read it ({one_line(e)})") from None
+    """The root element of an XML file (``what``: the file's kind, for messages), read or refused in
+    one line; size, depth and element count bounded (:func:`cbctcal.validate.load_xml`)."""
+    from .validate import load_xml
+
+    return load_xml(path, what, error=ImportFormatError)
 
 
 def _xml_float(el: ET.Element, where: str) -> float:
@@ -1034,11 +1091,16 @@ def orbit_from_rtk_xml(path: str | Path, detector: Detector) -> tuple[Orbit, dic
     Raises
     ------
     ImportFormatError
-        What :func:`read_rtk_geometry` refuses, parameters that are not a valid geometry, or a
-        matrix that disagrees with its parameters.
+        What :func:`read_rtk_geometry` refuses, parameters beyond what a cbctcal file holds or
+        with SDD <= SID (:func:`cbctcal.validate.check_orbit_values`), parameters that are not a
+        valid geometry, or a matrix that disagrees with its parameters.
     """
+    from .validate import check_orbit_values
+
     table, mats, notes = read_rtk_geometry(path)
     deg = {n: table[:, i] for i, n in enumerate(PARAM_NAMES)}
+    check_orbit_values(deg, f"RTK geometry {path}", view=lambda k: f"projection {k}", sdd_beyond_sid=True,
+                       error=ImportFormatError)
     try:
         orbit = Orbit.from_rtk_degrees(deg, detector)
     except GeometryError as e:
@@ -1106,9 +1168,28 @@ class GeometrySpec:
         Raises
         ------
         ImportFormatError
-            No pitch, no SID/SDD, an orbit whose number of views differs from the frames', or what
-            the geometry's reader refuses.
+            No pitch, no SID/SDD, an orbit whose number of views differs from the frames', what
+            the geometry's reader refuses, or a geometry beyond what a cbctcal file holds (the
+            readers' limits, :func:`cbctcal.validate.check_orbit_values` and
+            :func:`~cbctcal.validate.check_detector_values`: later commands would refuse the scan).
         """
+        from .validate import check_detector_values, check_orbit_values
+
+        orbit, notes = self._build(n_views, rows, cols, stack)
+        src = notes["source"]
+        where = (f"{self.vendor} geometry ({self.vendor_xml})" if self.vendor is not None else
+                 f"RTK geometry {self.rtk_xml}" if self.rtk_xml is not None else f"the nominal geometry ({src})")
+        names = [s.path.name for s, _ in stack.index] if stack is not None and len(stack) == len(orbit) else None
+        det = orbit.detector
+        headers = self.pitch_u is None and notes.get("pitch_from") != "rtk-his-convention"
+        check_detector_values(det.n_u, det.n_v, det.pitch_u, det.pitch_v, det.origin_u, det.origin_v,
+                              where + (" (the pitch of the frames' headers; --pitch overrides it)" if headers else ""),
+                              error=ImportFormatError)
+        check_orbit_values(orbit.rtk_degrees(), where, sdd_beyond_sid=True, error=ImportFormatError,
+                           view=(lambda k: f"frame {k} ({names[k]})") if names else None)
+        return orbit, notes
+
+    def _build(self, n_views: int, rows: int, cols: int, stack: "FrameStack | None") -> tuple[Orbit, dict]:
         if self.vendor is not None:
             return self._build_vendor(n_views, rows, cols, stack)
         if (self.rtk_xml is None and self.step_deg is None and self.start_deg == 0.0 and stack is not None
@@ -1199,6 +1280,10 @@ class GeometrySpec:
                 k = int(np.flatnonzero(~np.isfinite(table[key]))[0])
                 raise ImportFormatError(f"{files[k]}: the {self.vendor} frame {k} gives no {key.upper()} (DICOM: "
                                         "DistanceSourceToPatient / DistanceSourceToDetector): give " + flag)
+        from .validate import check_orbit_values
+
+        check_orbit_values(table, what, view=lambda k: f"frame {k} ({Path(files[k]).name})", sdd_beyond_sid=True,
+                           error=ImportFormatError)  # before the angle checks: an infinite angle is named here
         check_angles_advance(table["gantry"], what)
         vg.check_monotonic(table["gantry"], files, what)
         sid, sdd = table["sid"], table["sdd"]
@@ -1229,6 +1314,27 @@ class GeometrySpec:
             raise ImportFormatError(f"{what}: {e}") from None
         notes["overridden_by_flags"] = overridden
         return orbit, {"source": f"{self.vendor}:{self.vendor_xml}", **notes}
+
+
+def _check_line_integrals(block: np.ndarray, start: int, stack: "FrameStack") -> None:
+    """Refuse projections (``--kind line-integral``) whose median is no line integral: above
+    :data:`cbctcal.validate.LINE_INTEGRAL_MAX` (detector counts, not -ln(I/I0)) or below
+    :data:`~cbctcal.validate.LINE_INTEGRAL_MIN` (brighter than the bare beam: ln(I/I0), or
+    I0 wrong)."""
+    from .validate import I0_MAX, LINE_INTEGRAL_MAX, LINE_INTEGRAL_MIN
+
+    med = np.median(block.reshape(len(block), -1), axis=1)
+    for j in np.flatnonzero((med > LINE_INTEGRAL_MAX) | (med < LINE_INTEGRAL_MIN)):
+        k = start + int(j)
+        name = stack.index[k][0].path.name
+        if med[j] > LINE_INTEGRAL_MAX:
+            raise ImportFormatError(
+                f"projection {k} ({name}): its median value {med[j]:.6g} is no line integral (-ln(I/I0) stays below "
+                f"ln({I0_MAX:g}) = {LINE_INTEGRAL_MAX:.3g} for any beam cbctcal takes that left a count): these look "
+                "like detector counts: import them with --kind intensity (and --i0 or --flat)")
+        raise ImportFormatError(
+            f"projection {k} ({name}): its median value {med[j]:.6g} is no line integral -ln(I/I0) (below "
+            f"{LINE_INTEGRAL_MIN:g}: most of the panel brighter than e x the bare beam): is the sign or I0 wrong?")
 
 
 def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geometry: GeometrySpec, *,
@@ -1285,11 +1391,14 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
     ------
     ImportFormatError
         Inputs that cannot be read as claimed, a geometry that cannot be built, NaN or infinity
-        in a corrected projection, or intensities that are all zero.
+        in a corrected projection, intensities that are all zero, or line integrals whose median
+        in a projection is no line integral (outside :data:`cbctcal.validate.LINE_INTEGRAL_MIN` ..
+        :data:`~cbctcal.validate.LINE_INTEGRAL_MAX`: detector counts imported as line integrals).
     FormatError
         An output refused (:func:`cbctcal.io.check_output`).
     """
     from .io import check_output, write_scan
+    from .validate import LINE_INTEGRAL_MAX, LINE_INTEGRAL_MIN
 
     check_output(output, force)
     stack = FrameStack(inputs, fmt, raw, "projection")
@@ -1304,7 +1413,7 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
                 "flip_rows": flip_rows, "flip_cols": flip_cols, "geometry": gnotes, "corrections": notes,
                 "files": [str(p) for p in stack.files][:10000]}
     lo, hi = np.inf, -np.inf
-    above = 0
+    above = outside = 0
     sat_value = stack.saturation
     saturated, zero_frames = 0, []
     if progress is not None:
@@ -1315,17 +1424,21 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
         for s in range(0, len(stack), chunk):
             e = min(len(stack), s + chunk)
             rows_ = []
-            for k in range(s, e):
-                a = next(frames)
-                if not np.any(a):
-                    zero_frames.append(k)
-                if sat_value is not None:
-                    saturated += int(np.count_nonzero(a >= sat_value))
-                rows_.append(corr.apply(a))
+            with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # NaN / infinity: refused below
+                for k in range(s, e):
+                    a = next(frames)
+                    if not np.any(a):
+                        zero_frames.append(k)
+                    if sat_value is not None:
+                        saturated += int(np.count_nonzero(a >= sat_value))
+                    rows_.append(corr.apply(a))
             block = np.stack(rows_)
             if not np.all(np.isfinite(block)):
                 bad = s + int(np.argwhere(~np.isfinite(block))[0][0])
                 raise ImportFormatError(f"projection {bad} ({stack.index[bad][0].path.name}) contains NaN or infinity")
+            if kind == "line_integral":
+                _check_line_integrals(block, s, stack)
+                outside += int(np.count_nonzero((block < LINE_INTEGRAL_MIN) | (block > LINE_INTEGRAL_MAX)))
             w.write(s, block)
             lo, hi = min(lo, float(block.min())), max(hi, float(block.max()))
             if kind == "intensity":
@@ -1338,10 +1451,19 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
         settings["pixels_saturated"] = saturated
         settings["frames_all_zero"] = zero_frames
         w.import_settings(settings)
-    warnings = []
+    warnings = list(gnotes.get("warnings", []))
+    for st in (stack, dark_st, flat_st):
+        if st is not None:
+            warnings.extend(st.notes())
     if stack.skipped:
-        warnings.append(f"{len(stack.skipped)} empty frames (0 x 0 XIM) skipped, as RTK's geometry reader skips them: "
-                        f"{stack.skipped[0].name}" + (", ..." if len(stack.skipped) > 1 else ""))
+        warnings.append(f"{len(stack.skipped)} empty frames (0 x 0 XIM) skipped: {stack.skipped[0].name}"
+                        + (", ..." if len(stack.skipped) > 1 else "") + "; RTK 2.7 cannot read such a file at all "
+                        "(its XimImageIO refuses a 0 x 0 image, and its ProBeam geometry reader then fails on the whole "
+                        "list): leave them out of the file list to read the scan with RTK")
+    if outside > 0.001 * len(stack) * rows * cols:
+        warnings.append(f"{outside} line-integral pixels ({100 * outside / (len(stack) * rows * cols):.2g} %) lie outside "
+                        f"[{LINE_INTEGRAL_MIN:g}, {LINE_INTEGRAL_MAX:.3g}], values no -ln(I/I0) takes: dead or hot "
+                        "pixels, or are these line integrals?")
     if kind == "intensity" and above > 0.01 * len(stack) * rows * cols:
         warnings.append(f"{above} pixels exceed 1.5 x I0 ({corr.i0:g}): is I0 (or the flat field) right?")
     if corr.clipped:

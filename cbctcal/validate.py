@@ -8,6 +8,11 @@
   deep nesting are errors) and :func:`check_schema` validates it against a small declarative
   schema (:class:`Obj`, :class:`Num`, ...): unknown keys are errors that name the key and suggest
   the near miss. The phantom (docs/PHANTOM.md) and flexmap (docs/GEOMETRY.md) files use them.
+* :func:`check_orbit_values` and :func:`check_detector_values` hold the limits of a geometry that
+  every cbctcal file must keep (the readers' limits): ``import`` applies them to what the imager's
+  headers and geometry files say, ``cbctcal.io`` to what a file holds (issue 24).
+* :func:`load_xml` parses an XML file with bounded size, depth and element count, without entity
+  declarations: every XML file cbctcal reads goes through it.
 * :func:`available_memory` and :func:`check_fits` refuse a job that cannot fit in memory (or would
   run for days) before anything is allocated, naming the estimate and the limit.
 """
@@ -253,6 +258,196 @@ class FiniteOr(click.ParamType):
 LENGTH_MAX_MM = 1e5       # 100 m: any position or distance in a file or an option
 ANGLE_MAX_DEG = 3600.0    # ten turns: any angle
 I0_MAX = 1e15             # photons per pixel; numpy's Poisson sampler stops near 9e18
+PITCH_MAX_MM = 1e3        # a pixel pitch: no panel has metre-sized pixels
+PANEL_MAX_PX = 1 << 20    # columns or rows of a panel
+#: What a line integral -ln(I/I0) can be: at most ln(I0_MAX) (one count left of the brightest beam
+#: cbctcal accepts), and not below -1 (I = e x I0: brighter than the bare beam beyond any noise).
+LINE_INTEGRAL_MAX = math.log(I0_MAX)
+LINE_INTEGRAL_MIN = -1.0
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry: the limits every file keeps
+# --------------------------------------------------------------------------------------------
+
+#: How :func:`check_orbit_values` names an RTK parameter (mm, deg).
+PARAM_WORDS = {"sid": "SID", "sdd": "SDD", "gantry": "gantry angle", "proj_offset_x": "panel offset x",
+               "proj_offset_y": "panel offset y", "out_of_plane": "out-of-plane angle", "in_plane": "in-plane angle",
+               "source_offset_x": "source offset x", "source_offset_y": "source offset y"}
+
+
+def check_orbit_values(table, where: str, *, view=None, name=None, sdd_beyond_sid: bool = False,
+                       error: type[Exception] = ValidationError) -> None:
+    """Refuse RTK parameters (mm, deg) that no cbctcal file may hold: NaN or infinity, SID or SDD
+    not in (0, :data:`LENGTH_MAX_MM`], any value beyond +-:data:`LENGTH_MAX_MM` (angles included);
+    with ``sdd_beyond_sid``, an SDD not beyond the SID. One line names the first offender.
+
+    Parameters
+    ----------
+    table : mapping of str to array_like
+        RTK parameter name -> (N,) values, mm and deg (names of ``cbctcal.geometry.PARAM_NAMES``).
+    where : str
+        What the parameters come from, the message's start.
+    view : callable, optional
+        ``view(k)``: how the message names view ``k`` (default ``"view k"``).
+    name : callable, optional
+        ``name(param)``: how the message names a parameter (default "the " and its
+        :data:`PARAM_WORDS`).
+    sdd_beyond_sid : bool
+        Also refuse ``SDD <= SID`` (a panel between the source and the isocentre).
+    error : type of Exception
+        The exception raised (default :class:`ValidationError`).
+
+    Raises
+    ------
+    ValidationError
+        (or ``error``) A value out of these limits.
+    """
+    import numpy as np
+
+    view = view or (lambda k: f"view {k}")
+    name = name or (lambda n: "the " + PARAM_WORDS.get(n, n))
+    arrays = {n: np.atleast_1d(np.asarray(v, float)) for n, v in table.items()}
+    for n, a in arrays.items():
+        unit = "deg" if n in ("gantry", "out_of_plane", "in_plane") else "mm"
+        bad = np.flatnonzero(~np.isfinite(a))
+        if bad.size:
+            k = int(bad[0])
+            raise error(f"{where}: {view(k)}: {name(n)} is {a[k]}, not a finite number")
+        if n in ("sid", "sdd"):
+            bad = np.flatnonzero(~((a > 0) & (a <= LENGTH_MAX_MM)))
+            if bad.size:
+                k = int(bad[0])
+                raise error(f"{where}: {view(k)}: {name(n)} is {a[k]:g} mm, outside (0, {LENGTH_MAX_MM:g}] mm "
+                            "(what any cbctcal file holds)")
+        bad = np.flatnonzero(np.abs(a) > LENGTH_MAX_MM)
+        if bad.size:
+            k = int(bad[0])
+            raise error(f"{where}: {view(k)}: {name(n)} is {a[k]:g} {unit}, beyond the +-{LENGTH_MAX_MM:g} {unit} "
+                        "any cbctcal file holds")
+    if sdd_beyond_sid and "sid" in arrays and "sdd" in arrays:
+        sid, sdd = np.broadcast_arrays(arrays["sid"], arrays["sdd"])
+        bad = np.flatnonzero(~(sdd > sid))
+        if bad.size:
+            k = int(bad[0])
+            raise error(f"{where}: {view(k)}: need 0 < SID < SDD (the panel beyond the isocentre), got SID "
+                        f"{sid[k]:g} mm, SDD {sdd[k]:g} mm")
+
+
+def check_detector_values(n_u, n_v, pitch_u, pitch_v, origin_u, origin_v, where: str, *,
+                          error: type[Exception] = ValidationError) -> None:
+    """Refuse a panel no cbctcal file may hold: a size outside 1 .. :data:`PANEL_MAX_PX`, a pitch
+    outside (0, :data:`PITCH_MAX_MM`], an origin beyond +-:data:`LENGTH_MAX_MM` (NaN and infinity
+    included).
+
+    Parameters
+    ----------
+    n_u, n_v : int
+        Columns and rows.
+    pitch_u, pitch_v : float
+        Pixel pitch, mm.
+    origin_u, origin_v : float
+        Detector coordinate of pixel (0, 0), mm.
+    where : str
+        What the panel comes from, the message's start.
+    error : type of Exception
+        The exception raised (default :class:`ValidationError`).
+
+    Raises
+    ------
+    ValidationError
+        (or ``error``) A value out of these limits.
+    """
+    for label, v in (("columns", n_u), ("rows", n_v)):
+        check_number(v, f"{where}: the panel's {label}", 1, PANEL_MAX_PX, integer=True, error=error)
+    for label, v in (("pixel pitch u", pitch_u), ("pixel pitch v", pitch_v)):
+        check_number(v, f"{where}: the {label} (mm)", 0, PITCH_MAX_MM, lo_open=True, error=error)
+    for label, v in (("origin u", origin_u), ("origin v", origin_v)):
+        check_number(v, f"{where}: the panel {label} (mm)", -LENGTH_MAX_MM, LENGTH_MAX_MM, error=error)
+
+
+# --------------------------------------------------------------------------------------------
+# XML files
+# --------------------------------------------------------------------------------------------
+
+MAX_XML_BYTES = 32 << 20      # 32 MiB: an RTK geometry of 50 000 projections with their matrices
+MAX_XML_DEPTH = 64            # the machines' files nest 3 to 6 deep
+MAX_XML_ELEMENTS = 1_000_000  # 50 000 RTK projections hold ~600 000
+
+
+def load_xml(path, what: str, *, error: type[Exception] = ValidationError, max_bytes: int = MAX_XML_BYTES,
+             max_depth: int = MAX_XML_DEPTH, max_elements: int = MAX_XML_ELEMENTS):
+    """The root element of an XML file, parsed with bounds: a file over ``max_bytes``, elements
+    nested deeper than ``max_depth`` or more than ``max_elements`` of them, an entity declaration
+    (``<!ENTITY``: the billion-laughs expansion), a file that is missing, unreadable or not
+    well-formed XML: one ``error`` line naming the file and ``what`` it is.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+    what : str
+        What the file is, the message's start (``"Elekta _Frames.xml"``).
+    error : type of Exception
+        The exception raised (default :class:`ValidationError`).
+    max_bytes, max_depth, max_elements : int
+        The bounds (defaults :data:`MAX_XML_BYTES`, :data:`MAX_XML_DEPTH`, :data:`MAX_XML_ELEMENTS`).
+
+    Returns
+    -------
+    xml.etree.ElementTree.Element
+        The document's root element, with its whole tree.
+
+    Raises
+    ------
+    ValidationError
+        (or ``error``) As above.
+    """
+    import xml.etree.ElementTree as ET
+    from pathlib import Path
+
+    from .errors import one_line
+
+    p = Path(path)
+    if not p.is_file():
+        raise error(f"{what} {p}: no such file")
+    try:
+        size = p.stat().st_size
+        if size > max_bytes:
+            raise error(f"{what} {p}: {size} bytes, larger than any {what} (at most {_fmt_bytes(max_bytes)})")
+        data = p.read_bytes()[:max_bytes + 1]
+    except OSError as e:
+        raise error(f"{what} {p}: cannot read it ({one_line(e)})") from None
+    if len(data) > max_bytes:
+        raise error(f"{what} {p}: larger than any {what} (at most {_fmt_bytes(max_bytes)})")
+    if b"<!ENTITY" in data:
+        raise error(f"{what} {p}: declares XML entities (<!ENTITY ...>), which no {what} does; refused (their "
+                    "expansion can be made to fill any memory)")
+    parser = ET.XMLPullParser(events=("start", "end"))
+    depth = count = 0
+    root = None
+    try:
+        for i in range(0, max(len(data), 1), 1 << 16):
+            parser.feed(data[i:i + (1 << 16)])
+            for ev, el in parser.read_events():
+                if ev == "end":
+                    depth -= 1
+                    continue
+                depth += 1
+                count += 1
+                if root is None:
+                    root = el
+                if depth > max_depth:
+                    raise error(f"{what} {p}: elements nested deeper than {max_depth} levels (<{el.tag}> at level "
+                                f"{depth}): no {what} nests so deep")
+                if count > max_elements:
+                    raise error(f"{what} {p}: more than {max_elements} elements: no {what} holds so many")
+        parser.close()
+    except ET.ParseError as e:
+        raise error(f"{what} {p}: not well-formed XML ({e})") from None
+    if root is None:  # pragma: no cover - close() raises on an empty document
+        raise error(f"{what} {p}: no XML element in it")
+    return root
 
 
 # --------------------------------------------------------------------------------------------

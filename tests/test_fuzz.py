@@ -469,3 +469,234 @@ def test_fuzz_h5_objects(files, work, case):
         consumers.append(["reconstruct", bad, "--size", "8", "8", "8", "--quiet", "-o", out])
     for c in consumers:
         check_case(c, inputs=[bad, src], outputs=[out])
+
+
+# ============================================================================================
+# Issue 24: vendor folders (several formats, renamed, damaged, empty frames, trailing bytes) and
+# the machines' XML files (nested to any depth, entities, misspelt or doubled elements)
+# ============================================================================================
+
+#: Python warnings a user sees on stderr (the default filters hide the deprecation kinds).
+_HIDDEN_WARNINGS = (DeprecationWarning, PendingDeprecationWarning, ImportWarning, ResourceWarning)
+
+
+def check_quiet(args, **kw):
+    """:func:`check_case`, and no Python warning on the way (under pytest they never reach stderr,
+    so the oracle records them: a user would see each as a stray stderr line)."""
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        r = check_case(args, **kw)
+    stray = [f"{w.category.__name__}: {w.message}" for w in caught if not issubclass(w.category, _HIDDEN_WARNINGS)]
+    if stray:
+        STATS["oracle"] += 1
+        msg = f"{' '.join(map(str, args))}\n  -> Python warnings: {stray[:3]}"
+        FAILURES.append(msg)
+        raise AssertionError(msg)
+    return r
+
+
+_VENDOR_KINDS = ["hnd", "hnd", "hnc", "xim", "xim", "xim-empty", "his", "his", "his-trailing", "tif", "dcm",
+                 "hnd-named-hnc", "hnc-named-hnd", "hnd-odd", "damaged-hnd", "damaged-xim", "damaged-his", "junk"]
+
+
+def _vendor_file(d: Path, k: int, kind: str, damage) -> Path:
+    """One small file of ``kind`` (12 x 16 frames, angle 10 k deg) in ``d``."""
+    from .vendor_files import sample_counts, write_dicom, write_his, write_hnc, write_hnd, write_xim
+
+    img = sample_counts(12, 16, seed=k, hi=60000) % (1 << 20)
+    name = d / f"Proj_{k:05d}"
+    if kind in ("hnd", "damaged-hnd"):
+        p = write_hnd(name.with_suffix(".hnd"), img, angle=10.0 * k)
+    elif kind == "hnd-odd":  # (rows - 1) x cols 1 more than a multiple of 4: read; 2 or 3: refused
+        p = write_hnd(name.with_suffix(".hnd"), img[:3 + k % 3, :5], angle=10.0 * k)
+    elif kind == "hnc":
+        p = write_hnc(name.with_suffix(".hnc"), img & 0xFFFF, angle=10.0 * k)
+    elif kind == "hnd-named-hnc":
+        p = name.with_suffix(".hnc")
+        p.write_bytes(write_hnd(d / f".tmp{k}.hnd", np.random.default_rng(k).integers(0, 1 << 30, (12, 16))).read_bytes())
+        (d / f".tmp{k}.hnd").unlink()
+    elif kind == "hnc-named-hnd":
+        p = name.with_suffix(".hnd")
+        p.write_bytes(write_hnc(d / f".tmp{k}.hnc", img & 0xFFFF).read_bytes())
+        (d / f".tmp{k}.hnc").unlink()
+    elif kind in ("xim", "damaged-xim"):
+        p = write_xim(name.with_suffix(".xim"), img, properties={"KVSourceRtn": 30.0 - 10.0 * k, "KVDetectorLat": -16.0,
+                                                                 "KVDetectorLng": 0.0})
+    elif kind == "xim-empty":
+        p = write_xim(name.with_suffix(".xim"), None)
+    elif kind in ("his", "damaged-his", "his-trailing"):
+        p = write_his(name.with_suffix(".his"), img & 0xFFFF, extra=b"\0" * (7 + 384 * (k % 2)) if kind == "his-trailing"
+                      else b"")
+    elif kind == "tif":
+        p = name.with_suffix(".tif")
+        _write_tiff(p, (img & 0xFFFF).astype(np.uint16))
+    elif kind == "dcm":
+        p = write_dicom(name.with_suffix(".dcm"), img & 0xFFFF, **damage["dicom"])
+    else:
+        p = name.with_suffix(".raw")
+        p.write_bytes(bytes(range(256)) * 3)
+    if kind.startswith("damaged"):
+        p.write_bytes(_mutate(p.read_bytes(), damage["ops"], True))
+    return p
+
+
+def _write_tiff(path, a):
+    import tifffile
+
+    tifffile.imwrite(path, a, photometric="minisblack")  # (a stack of 3 or 4: pages, not colour planes)
+
+
+_OBI_FUZZ = ('<?xml version="1.0"?><Acquisition><CalibratedSAD>{sad}</CalibratedSAD><CalibratedSID>1500</CalibratedSID>'
+             '<CalibratedDetectorOffsetX>{off}</CalibratedDetectorOffsetX><CalibratedDetectorOffsetY>0</CalibratedDetectorOffsetY>'
+             '<DetectorPosLat>148</DetectorPosLat><FanType>{fan}</FanType></Acquisition>')
+_SCAN_FUZZ = '<?xml version="1.0"?><Scan><Acquisitions><SAD>{sad}</SAD><SID>1540</SID><Fan>{fan}</Fan></Acquisitions></Scan>'
+
+
+@st.composite
+def vendor_folder(draw):
+    kinds = draw(st.lists(st.sampled_from(_VENDOR_KINDS), min_size=1, max_size=6))
+    geometry = draw(st.sampled_from(["flags", "obi", "scan", "elekta", "flags"]))
+    fmt = draw(st.sampled_from([None, None, None, "hnd", "hnc", "xim", "his", "tiff", "dicom", "raw"]))
+    damage = {"ops": draw(st.lists(st.tuples(st.sampled_from(["flip", "set", "truncate", "insert", "delete"]),
+                                             st.floats(0, 1), st.floats(0, 1), st.integers(0, 255)), min_size=1,
+                                   max_size=3)),
+              "dicom": draw(st.sampled_from([{}, {}, {"NumberOfFrames": 0}, {"RescaleSlope": 1e300},
+                                             {"RescaleSlope": 0.0}, {"RescaleSlope": 2.0, "RescaleIntercept": -5.0}]))}
+    values = {"fan": draw(st.sampled_from(["FullFan", "HalfFan", " HalfFan\n", "QuarterFan", "Wide", ""])),
+              "sad": draw(st.sampled_from(["1000", "1e300", "-5", "nan", "abc"])),
+              "off": draw(st.sampled_from(["0", "-2.5", "1e9", "inf"])),
+              "angle_tag": draw(st.sampled_from(["GantryAngle", "GantryAngle", "GantryAngel", "Angle", "antryAngle"])),
+              "u": draw(st.sampled_from(["1.5", "1e9", "", "x"]))}
+    return kinds, geometry, fmt, damage, values
+
+
+@fuzz(80)
+@given(case=vendor_folder())
+def test_fuzz_vendor_folders(files, work, case):
+    """A folder of vendor files (formats mixed or not, renamed, damaged, empty XIM frames, HIS with
+    trailing bytes, DICOM with odd headers) with a vendor geometry file or flags: import succeeds
+    or refuses in one line, no traceback, no Python warning."""
+    kinds, geometry, fmt, damage, values = case
+    if "dcm" in kinds:
+        pytest.importorskip("pydicom")
+    d = work / "vendor_folder"
+    shutil.rmtree(d, ignore_errors=True)
+    d.mkdir()
+    made = [_vendor_file(d, k, kind, damage) for k, kind in enumerate(kinds)]
+    out = work / "vendor_out.h5"
+    args = ["import", d, "--phantom", "cho24", "--i0", "1e5", "--quiet", "-o", out]
+    if fmt:
+        args += ["--format", fmt] + (["--raw-shape", "12", "16"] if fmt == "raw" else [])
+    x = work / "vendor_geometry.xml"
+    if geometry == "flags":
+        args += ["--pitch", "0.4", "--sid", "1000", "--sdd", "1500"]
+    elif geometry == "obi":
+        x.write_text(_OBI_FUZZ.format(**values))
+        args += ["--varian-xml", x]
+    elif geometry == "scan":
+        x.write_text(_SCAN_FUZZ.format(**values))
+        args += ["--scan-xml", x]
+    else:
+        tag = values["angle_tag"]
+        x.write_text('<?xml version="1.0"?><ProjectionImages><Frames>' + "".join(
+            f"<Frame><Seq>{k + 1}</Seq><{tag}>{-170 + 10 * k}</{tag}><UCentre>{values['u']}</UCentre>"
+            f"<VCentre>0.5</VCentre></Frame>" for k in range(len(kinds))) + "</Frames></ProjectionImages>")
+        args += ["--elekta-frames", x]
+    r = check_quiet(args, inputs=[*made, *([x] if geometry != "flags" else [])], outputs=[out])
+    formats = {_SUFFIX_FORMAT.get(p.suffix) for p in made} - {None}
+    if fmt is None and len(formats) > 1 and not (r.exit_code == 2 and "formats (" in r.stderr):  # a silent subset
+        STATS["oracle"] += 1
+        msg = f"{' '.join(map(str, args))}\n  -> a folder of {sorted(formats)} not refused: exit {r.exit_code}"
+        FAILURES.append(msg)
+        raise AssertionError(msg)
+
+
+#: The format ``--format auto`` takes a folder's file of a suffix for (``.raw``: none, not picked).
+_SUFFIX_FORMAT = {".hnd": "hnd", ".hnc": "hnc", ".xim": "xim", ".his": "his", ".tif": "tiff", ".dcm": "dicom"}
+
+
+@st.composite
+def xml_case(draw):
+    kind = draw(st.sampled_from(["elekta", "obi", "scan", "rtk"]))
+    depth = draw(st.sampled_from([0, 1, 8, 63, 64, 65, 300, 5000, 40000]))
+    where = draw(st.sampled_from(["outside", "inside", "text"]))
+    extra = draw(st.sampled_from(["none", "none", "entity", "doctype", "misspell", "double", "bom", "truncate",
+                                  "comment", "cdata"]))
+    return kind, depth, where, extra
+
+
+def _xml_inputs(work: Path) -> dict:
+    """The frames the XML cases describe (made once): 4 HIS, 4 HND, 4 XIM files, a 4-page TIFF."""
+    from .vendor_files import sample_counts, write_his, write_hnd, write_xim
+
+    d = work / "xml_inputs"
+    if d.is_dir():
+        return {k: d / k for k in ("his", "hnd", "xim")} | {"tif": d / "p.tif"}
+    for k in ("his", "hnd", "xim"):
+        (d / k).mkdir(parents=True)
+    for k in range(4):
+        img = sample_counts(12, 16, seed=k) % (1 << 16)
+        write_his(d / "his" / f"{k + 1:05d}.his", img)
+        write_hnd(d / "hnd" / f"Proj_{k:05d}.hnd", img, angle=10.0 * k)
+        write_xim(d / "xim" / f"Proj_{k:05d}.xim", img, properties={"KVSourceRtn": 30.0 - 10 * k, "KVDetectorLat": 0.0,
+                                                                    "KVDetectorLng": 0.0})
+    _write_tiff(d / "p.tif", np.stack([sample_counts(12, 16, seed=k) & 0xFFFF for k in range(4)]).astype(np.uint16))
+    return _xml_inputs(work)
+
+
+@fuzz(60)
+@given(case=xml_case())
+def test_fuzz_xml_depth(files, work, case):
+    """The four XML files the import reads (_Frames.xml, OBI XML, Scan.xml, RTK geometry), nested
+    to any depth outside or inside their elements, with entities, a DOCTYPE, misspelt or doubled
+    elements, a BOM, truncation: one line or a right answer, never a RecursionError."""
+    kind, depth, where, extra = case
+    inp = _xml_inputs(work)
+    deep = "<a>" * depth + ("x" if where == "text" else "") + "</a>" * depth
+    if kind == "elekta":
+        body = "".join(f"<Frame><Seq>{k + 1}</Seq><GantryAngle>{-170 + 10 * k}</GantryAngle><UCentre>1</UCentre>"
+                       f"<VCentre>0</VCentre>{deep if where == 'inside' and k == 1 else ''}</Frame>" for k in range(4))
+        root, frames_arg = f"<ProjectionImages><Frames>{body}</Frames></ProjectionImages>", ["--elekta-frames"]
+        src, tag = inp["his"], "GantryAngle"
+    elif kind == "obi":
+        root = _OBI_FUZZ.format(sad=1000, off=0, fan="FullFan").split("?>", 1)[1]
+        root = root.replace("</Acquisition>", (deep if where != "outside" else "") + "</Acquisition>")
+        frames_arg, src, tag = ["--varian-xml"], inp["hnd"], "CalibratedSAD"
+    elif kind == "scan":
+        root = _SCAN_FUZZ.format(sad=1000, fan="HalfFan").split("?>", 1)[1]
+        root = root.replace("</Acquisitions>", (deep if where != "outside" else "") + "</Acquisitions>")
+        frames_arg, src, tag = ["--scan-xml"], inp["xim"], "SAD"
+    else:
+        proj = "".join(f"<Projection><GantryAngle>{10 * k}</GantryAngle>{deep if where == 'inside' and k == 2 else ''}"
+                       "</Projection>" for k in range(4))
+        root = ('<RTKThreeDCircularGeometry version="3"><SourceToIsocenterDistance>1000</SourceToIsocenterDistance>'
+                f"<SourceToDetectorDistance>1500</SourceToDetectorDistance>{proj}</RTKThreeDCircularGeometry>")
+        frames_arg, src, tag = ["--rtk-geometry"], inp["tif"], "GantryAngle"
+    if where == "outside":
+        root = "<a>" * depth + root + "</a>" * depth
+    head = '<?xml version="1.0"?>'
+    if extra == "entity":
+        head += '<!DOCTYPE r [<!ENTITY e "1">' + "".join(f'<!ENTITY e{k} "&e;&e;&e;&e;&e;&e;&e;&e;">' for k in range(3)) + "]>"
+    elif extra == "doctype":
+        head += "<!DOCTYPE RTKGEOMETRY>"
+    elif extra == "misspell":
+        root = root.replace(f"<{tag}>", f"<{tag[:-2]}{tag[-1]}{tag[-2]}>", 1).replace(f"</{tag}>", f"</{tag[:-2]}{tag[-1]}{tag[-2]}>", 1)
+    elif extra == "double":
+        root = root.replace(f"</{tag}>", f"</{tag}><{tag}>7</{tag}>", 1)
+    elif extra == "comment":
+        root = root.replace(f"<{tag}>", f"<!-- {tag} --><{tag}>", 1)
+    elif extra == "cdata":
+        root = root.replace(f"<{tag}>", f"<{tag}><![CDATA[ ]]>", 1)
+    text = head + root
+    data = ("\ufeff" + text).encode() if extra == "bom" else text.encode()
+    if extra == "truncate":
+        data = data[: len(data) // 2]
+    x = work / "depth.xml"
+    x.write_bytes(data)
+    out = work / "depth_out.h5"
+    args = ["import", src, "--phantom", "cho24", "--i0", "1e5", "--quiet", "-o", out, *frames_arg, x]
+    if kind == "rtk":
+        args += ["--pitch", "0.4"]
+    check_quiet(args, inputs=[x], outputs=[out])

@@ -32,9 +32,10 @@ SCAN_XML = """<?xml version="1.0"?>
 <Scan><Acquisitions><Acquisition><SAD>1000</SAD><SID>1540.5</SID><Fan>HalfFan</Fan></Acquisition></Acquisitions></Scan>"""
 FRAMES_XML = """<?xml version="1.0"?><ProjectionImages><Frames>
 <Frame><Seq>1</Seq><GantryAngle>-170.5</GantryAngle><UCentre>1.25</UCentre><VCentre>-0.5</VCentre></Frame>
-<Frame><Seq>2</Seq><GantryAngle>-171.75</GantryAngle><UCentre>1.5</UCentre></Frame>
+<Frame><Seq>2</Seq><GantryAngle>-171.75</GantryAngle><UCentre>1.5</UCentre><VCentre>-0.5</VCentre></Frame>
 <Frame><Seq>3</Seq><GantryAngle>-173.0</GantryAngle><UCentre>1.0</UCentre><VCentre>0.25</VCentre></Frame>
-<Frame><Seq>4</Seq><GantryAngle>-174.25</GantryAngle></Frame></Frames></ProjectionImages>"""
+<Frame><Seq>4</Seq><GantryAngle>-174.25</GantryAngle><UCentre>1.0</UCentre><VCentre>0.25</VCentre></Frame>
+</Frames></ProjectionImages>"""  # every frame gives its three values (issue 24: a missing one is refused)
 
 
 def run(args):

@@ -109,3 +109,43 @@ def sample_counts(ny: int, nx: int, seed: int = 0, hi: int = 70000) -> np.ndarra
     img[:, nx // 2] = rng.integers(0, hi, ny)  # 4-byte differences
     img[0, 0] = 4_000_000_000  # near the top of uint32: wraps modulo 2^32 in the prediction
     return img.astype(np.int64)
+
+
+def write_his(path: Path, frames: np.ndarray, *, extra: bytes = b"") -> Path:
+    """A HIS file (docs/INTEROP.md): 68-byte file header, a 32-byte image header, then the uint16
+    frames ((rows, cols) or (n, rows, cols)) and ``extra`` bytes after the last one."""
+    a = np.asarray(frames)
+    a = a[None] if a.ndim == 2 else a
+    n, ny, nx = a.shape
+    h = bytearray(100)
+    for off, v in ((0, 0x7000), (2, 68), (10, 32), (16, ny - 1), (18, nx - 1), (20, n), (32, 4)):
+        h[off:off + 2] = int(v).to_bytes(2, "little")
+    Path(path).write_bytes(bytes(h) + a.astype("<u2").tobytes() + extra)
+    return Path(path)
+
+
+def write_dicom(path: Path, frames: np.ndarray, *, spacing=(0.4, 0.39), **attrs) -> Path:
+    """A DICOM RT Image (explicit VR little endian) of uint16 frames ((rows, cols) or (n, rows,
+    cols): NumberOfFrames then), pitch ``spacing`` (u, v) mm; ``attrs`` set as given (they may
+    override NumberOfFrames). Needs pydicom."""
+    from pydicom.dataset import FileDataset, FileMetaDataset
+    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.481.1"  # RT Image Storage
+    meta.MediaStorageSOPInstanceUID = generate_uid()
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds = FileDataset(str(path), {}, file_meta=meta, preamble=b"\0" * 128)
+    ds.SOPClassUID, ds.SOPInstanceUID, ds.Modality = meta.MediaStorageSOPClassUID, meta.MediaStorageSOPInstanceUID, "RTIMAGE"
+    a = np.asarray(frames, np.uint16)
+    nf, ds.Rows, ds.Columns = (a.shape if a.ndim == 3 else (1, *a.shape))
+    if a.ndim == 3:
+        ds.NumberOfFrames = nf
+    ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
+    ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 0
+    ds.ImagePlanePixelSpacing = [spacing[1], spacing[0]]  # (row, column) spacing
+    for k, v in attrs.items():
+        setattr(ds, k, v)
+    ds.PixelData = a.tobytes()
+    ds.save_as(path, enforce_file_format=True)
+    return Path(path)

@@ -58,18 +58,21 @@ def read_orbit(group: h5py.Group, path: str = "") -> Orbit:
     ------
     FormatError
         A missing detector or parameter, a wrong type or shape, NaN or infinity, views of
-        unequal number or none, or values out of range (SID/SDD not positive, beyond
-        :data:`~cbctcal.validate.LENGTH_MAX_MM`).
+        unequal number or none, or values out of range (the limits ``cbctcal import`` applies
+        too: :func:`cbctcal.validate.check_orbit_values`, :data:`~cbctcal.validate.PITCH_MAX_MM`,
+        :data:`~cbctcal.validate.PANEL_MAX_PX`, :data:`~cbctcal.validate.LENGTH_MAX_MM`).
     """
-    from ..validate import LENGTH_MAX_MM
+    from ..validate import LENGTH_MAX_MM, PANEL_MAX_PX, PITCH_MAX_MM, check_orbit_values
 
     d = group.get("detector")
     if d is None:
         raise FormatError(f"{path}: {group.name} has no detector")
     if not isinstance(d, h5py.Group):
         raise FormatError(f"{path}: {group.name}/detector is a dataset, not a group")
-    det = Detector(_scalar(d, "n_u", path, 1, 1 << 20, integer=True), _scalar(d, "n_v", path, 1, 1 << 20, integer=True),
-                   _scalar(d, "pitch_u", path, 0, 1e3, lo_open=True), _scalar(d, "pitch_v", path, 0, 1e3, lo_open=True),
+    det = Detector(_scalar(d, "n_u", path, 1, PANEL_MAX_PX, integer=True),
+                   _scalar(d, "n_v", path, 1, PANEL_MAX_PX, integer=True),
+                   _scalar(d, "pitch_u", path, 0, PITCH_MAX_MM, lo_open=True),
+                   _scalar(d, "pitch_v", path, 0, PITCH_MAX_MM, lo_open=True),
                    _scalar(d, "origin_u", path, -LENGTH_MAX_MM, LENGTH_MAX_MM),
                    _scalar(d, "origin_v", path, -LENGTH_MAX_MM, LENGTH_MAX_MM))
     table = {}
@@ -84,12 +87,7 @@ def read_orbit(group: h5py.Group, path: str = "") -> Orbit:
                           f"({', '.join(f'{k} {len(v)}' for k, v in table.items())})")
     if lengths == {0}:
         raise FormatError(f"{path}: {group.name} has no views")
-    for n in ("sid", "sdd"):
-        if not np.all((table[n] > 0) & (table[n] <= LENGTH_MAX_MM)):
-            raise FormatError(f"{path}: {_dsname(group, n)} must be positive distances up to {LENGTH_MAX_MM:g} mm")
-    for n, v in table.items():
-        if np.max(np.abs(v)) > LENGTH_MAX_MM:
-            raise FormatError(f"{path}: {_dsname(group, n)} holds {np.max(np.abs(v)):g}, beyond {LENGTH_MAX_MM:g}")
+    check_orbit_values(table, path, name=lambda n: _dsname(group, n), error=FormatError)
     return Orbit.from_rtk_degrees(table, det)
 
 
