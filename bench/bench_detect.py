@@ -16,11 +16,12 @@
    wholly on the panel), wrong labels, centre error against the true projection, and end to end
    (detect -> calibrate refine) the held-out FOV-grid reprojection against the true orbit
    (``calib.orbit.accuracy``, as bench_calibrate). Then the speed line: detect on 360 x 512^2
-   beside a named baseline measured in the same run.
+   beside a named baseline measured in the same run (issue 22: <= 10 s wall), and a mirrored helix
+   (360 x 512^2, columns flipped) refused within 2 x the unflipped scan's detect, same run.
 
 Run: .venv/bin/python bench/bench_detect.py [--views-labels 360] [--views-accuracy 36] [--no-stress]
      .venv/bin/python bench/bench_detect.py --stress [--cells 60] [--rtk-cells 6] [--only 0,12] [--no-speed]
-Section 3 with its defaults (60 cells, 6 by RTK) took 11 min of cells plus 1 min for the speed line on
+Section 3 with its defaults (60 cells, 6 by RTK) took 11 min of cells plus 1-1.5 min for the speed and mirrored lines on
 the shared 2-core machine (load average 5-7), 17 min at load 10. Exit status 1 if a requirement is
 not met.
 """
@@ -267,9 +268,15 @@ def _f(x, fmt):
     return "-" if x is None else format(x, fmt)
 
 
+#: The speed line's targets (issue 22): detect of 360 x 512^2 in at most this many seconds wall, and a
+#: mirrored helix refused in at most this many times the unflipped scan's detect.
+SPEED_TARGET_S, MIRROR_TARGET_X = 10.0, 2.0
+
+
 def speed_line(tmp: Path) -> bool:
     """detect on 360 x 512^2 (linac, I0 1e5, the phantom file only) against a named baseline
-    measured in the same run: reading every frame and one 2-D Gaussian filter (sigma 2 px) of it."""
+    measured in the same run: reading every frame and one 2-D Gaussian filter (sigma 2 px) of it.
+    Then :func:`mirror_line`. True when both meet their targets."""
     from scipy import ndimage
 
     from cbctcal.io import iter_projections
@@ -280,15 +287,60 @@ def speed_line(tmp: Path) -> bool:
         for frame in block:
             ndimage.gaussian_filter(frame, 2.0)
     base = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     det_, _ = detect_scan(p, phantom=load_phantom("cho24"))
-    dt = time.perf_counter() - t0
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    ok = dt < 20.0
-    print(f"speed: detect of 360 x 512^2 (linac, I0 1e5): {dt:.1f} s wall, {int(det_.view_ok.sum())}/360 views ok; "
-          f"baseline 'read + gaussian_filter(sigma 2) of every frame' {base:.1f} s (detect = {dt / base:.1f} x "
-          f"baseline); load average {load:.1f}, {os.cpu_count()} CPUs -> {'ok' if ok else 'SLOW'} (target < 20 s)")
+    ok = dt <= SPEED_TARGET_S
+    print(f"speed: detect of 360 x 512^2 (linac, I0 1e5): {dt:.1f} s wall ({dc:.1f} s CPU), "
+          f"{int(det_.view_ok.sum())}/360 views ok; baseline 'read + gaussian_filter(sigma 2) of every frame' "
+          f"{base:.1f} s (detect = {dt / base:.1f} x baseline); load average {load:.1f}, {os.cpu_count()} CPUs -> "
+          f"{'ok' if ok else 'SLOW'} (target <= {SPEED_TARGET_S:g} s)", flush=True)
     p.unlink()
+    return mirror_line(tmp) and ok
+
+
+def mirror_line(tmp: Path) -> bool:
+    """A chiral phantom read out mirrored (the helix, example-bblist; 360 x 512^2, linac, I0 1e5,
+    columns flipped) aligns in no view and is refused with the flip hint: the refusal's time against
+    the unflipped scan's detect, measured in the same run (target <= ``MIRROR_TARGET_X`` x)."""
+    import shutil
+
+    import h5py
+
+    from cbctcal.detect import MirroredPanelError
+
+    ph = load_phantom("example-bblist")
+    p = tmp / "helix.h5"
+    simulate_scan(p, ph, circular_orbit(360, DET), FlexModel.preset("linac"), SimulationSettings(i0=1e5, seed=14))
+    m = tmp / "helix_mirrored.h5"
+    shutil.copyfile(p, m)
+    with h5py.File(m, "a") as f:
+        d = f["projections"]
+        for a in range(0, d.shape[0], 16):
+            d[a:a + 16] = d[a:a + 16][:, :, ::-1]
+    t0, c0 = time.perf_counter(), time.process_time()
+    det_, _ = detect_scan(p, phantom=ph)
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
+    t0, c0 = time.perf_counter(), time.process_time()
+    why = "not refused"
+    try:
+        detect_scan(m, phantom=ph)
+    except MirroredPanelError as e:
+        why = "refused: " + str(e).split("(")[-1].rstrip(")")
+    except Exception as e:  # noqa: BLE001 - any other outcome is a failure of the line, said as it is
+        why = f"{type(e).__name__}: {e}"
+    dm, dmc = time.perf_counter() - t0, time.process_time() - c0
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    ratio = dm / dt
+    ok = why.startswith("refused") and ratio <= MIRROR_TARGET_X
+    print(f"mirrored: the helix (chiral) on 360 x 512^2 with its columns flipped: {why}, in {dm:.1f} s wall "
+          f"({dmc:.1f} s CPU) against {dt:.1f} s wall ({dc:.1f} s CPU; {int(det_.view_ok.sum())}/360 views ok) for the "
+          f"unflipped scan's detect = {ratio:.2f} x; load average {load:.1f} -> "
+          f"{'ok' if ok else 'SLOW' if why.startswith('refused') else 'FAIL'} (target <= {MIRROR_TARGET_X:g} x)",
+          flush=True)
+    p.unlink()
+    m.unlink()
     return ok
 
 

@@ -37,7 +37,7 @@ def _view_problem(params0, uv, sig, pts, detector, weights):
 
 
 def refine_view(params0: np.ndarray, uv: np.ndarray, sig: np.ndarray, pts: np.ndarray, detector,
-                *, robust: bool = True, max_nfev: int = 200):
+                *, robust: bool = True, max_nfev: int = 200, statistics: bool = True):
     """LM from ``params0`` for one view's valid BBs. Returns (params, cov (9, 9), chi2, flags, ok).
 
     Parameters
@@ -57,6 +57,9 @@ def refine_view(params0: np.ndarray, uv: np.ndarray, sig: np.ndarray, pts: np.nd
         False: one plain least-squares fit.
     max_nfev : int
         Function evaluations per fit, at most.
+    statistics : bool
+        Compute the covariance and chi2 (False: returned as None and NaN, for a caller that needs
+        only the fit).
 
     Returns
     -------
@@ -91,12 +94,14 @@ def refine_view(params0: np.ndarray, uv: np.ndarray, sig: np.ndarray, pts: np.nd
         w = w_new
     if np.any(w < 1):
         flags |= FLAG_OUTLIERS
+    ok = bool(res is not None and res.status > 0 and np.all(np.isfinite(p)))
+    if not statistics:
+        return p, None, float("nan"), flags, ok
     _, jac = _view_problem(p, uv, sig, pts, detector, w)
     j = jac(p)
     fun1, _ = _view_problem(p, uv, sig, pts, detector, w)
     chi2 = float(np.sum(fun1(p) ** 2))
     cov = covariance(j)
-    ok = bool(res is not None and res.status > 0 and np.all(np.isfinite(p)))
     return p, cov, chi2, flags, ok
 
 

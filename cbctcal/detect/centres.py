@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from ..calib.common import ViewRule
@@ -33,12 +34,15 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
     The window has radius ``r + margin``, its edge a raised-cosine ramp ``taper`` px wide centred
     there (weight 1 inside ``r + margin - taper/2``, 0 beyond ``r + margin + taper/2``); the
     annulus (from 0.5 px beyond the window to 1.5 px further) gives the local background (median) and
-    the noise, pixels near ``others`` (other BBs) excluded.
+    the noise, pixels near ``others`` (other BBs) excluded. The iterations run in :func:`_centroid`
+    (compiled; the same arithmetic as numpy's, its sums in numpy's pairwise order).
     """
     n_v, n_u = T.shape
     R = r + margin
-    if np.all(np.isfinite(p0)):  # near the panel's edge the window shrinks (to r + 0.5 px at least)
-        edge = min(p0[0] + 0.5, p0[1] + 0.5, n_u - 0.5 - p0[0], n_v - 0.5 - p0[1]) - 0.25
+    pu0, pv0 = float(p0[0]), float(p0[1])
+    finite = math.isfinite(pu0) and math.isfinite(pv0)
+    if finite:  # near the panel's edge the window shrinks (to r + 0.5 px at least)
+        edge = min(pu0 + 0.5, pv0 + 0.5, n_u - 0.5 - pu0, n_v - 0.5 - pv0) - 0.25
         if R + 0.5 * taper > edge:
             taper = min(taper, max(0.0, 2.0 * (edge - (r + 0.5))))
             R = min(R, edge - 0.5 * taper)
@@ -46,78 +50,229 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
     ann_in = r_out + 0.5
     ann_out = ann_in + 1.5
 
-    def cut(q):  # the window about q would be cut by the panel's edge
-        return min(q[0] - r_out, q[1] - r_out) < -0.5 or q[0] + r_out > n_u - 0.5 or q[1] + r_out > n_v - 0.5
-
-    def window(d2):
-        if taper <= 0:
-            return (d2 < R * R).astype(float)
-        x = np.clip((r_out - np.sqrt(d2)) / taper, 0.0, 1.0)
-        return 0.5 - 0.5 * np.cos(np.pi * x)
-
-    bad = _Meas(np.array(p0, float), 0.0, np.nan, np.inf, np.inf, False)
-    if not np.all(np.isfinite(p0)) or not math.isfinite(r) or R < r + 0.5:
-        return bad
+    if not finite or not math.isfinite(r) or R < r + 0.5:
+        return _Meas(np.array(p0, float), 0.0, np.nan, np.inf, np.inf, False)
     h = int(math.ceil(ann_out + 1.5))
-    cu, cv = int(round(p0[0])), int(round(p0[1]))
+    cu, cv = int(round(pu0)), int(round(pv0))
     # the window itself must be on the panel (checked again as it is re-centred); the annulus may be cut
-    if cut(p0):
-        return bad
+    if min(pu0 - r_out, pv0 - r_out) < -0.5 or pu0 + r_out > n_u - 0.5 or pv0 + r_out > n_v - 0.5:
+        return _Meas(np.array(p0, float), 0.0, np.nan, np.inf, np.inf, False)
     u0, u1, v0, v1 = max(0, cu - h), min(n_u, cu + h + 1), max(0, cv - h), min(n_v, cv + h + 1)
-    t = T[v0:v1, u0:u1]
-    uu = np.arange(u0, u1, dtype=float)[None, :]
-    vv = np.arange(v0, v1, dtype=float)[:, None]
-    if len(others):
-        o = np.asarray(others, float)
-        keep = (np.abs(o[:, 0] - cu) < h + other_r + 2) & (np.abs(o[:, 1] - cv) < h + other_r + 2)
-        o, ro = o[keep], np.asarray(other_r, float)[keep]
-        excl = np.zeros(t.shape, bool)
-        for (ou, ov), rr in zip(o, ro):
-            excl |= (uu - ou) ** 2 + (vv - ov) ** 2 < (rr + 1.0) ** 2
-    else:
-        excl = np.zeros(t.shape, bool)
-    p = np.array(p0, float)
-    bg = None
+    f64 = np.float64  # the patches copied, so that one compiled signature serves every caller
+    code, pu, pv, sw, sig, ann_max, moved, ann_rms = _centroid(
+        np.ascontiguousarray(T[v0:v1, u0:u1], dtype=f64), np.ascontiguousarray(L[v0:v1, u0:u1], dtype=f64),
+        u0, v0, cu, cv, h, pu0, pv0, float(R), float(r_out), float(taper), float(ann_in), float(ann_out), n_u, n_v,
+        np.ascontiguousarray(others, dtype=f64).reshape(-1, 2), np.ascontiguousarray(other_r, dtype=f64).reshape(-1),
+        i0_var is not None, float(i0_var) if i0_var is not None else 0.0, float(floor))
+    if code == 0:
+        return _Meas(np.array(p0, float), 0.0, np.nan, np.inf, np.inf, False)
+    if code == 1:  # drifting away: not this BB's shadow
+        return _Meas(np.array([pu, pv]), sw, np.nan, np.inf, moved, True)
+    return _Meas(np.array([pu, pv]), sw, sig, ann_max, moved, True, ann_rms)
+
+
+@numba.njit(cache=True, nogil=True)
+def _psum_block(a: np.ndarray, lo: int, n: int) -> float:  # pragma: no cover - compiled
+    """numpy's pairwise summation of ``a[lo:lo + n]`` for ``n <= 128`` (8 accumulators)."""
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[lo + i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    m = n - n % 8
+    i = 8
+    while i < m:
+        r0 += a[lo + i]
+        r1 += a[lo + i + 1]
+        r2 += a[lo + i + 2]
+        r3 += a[lo + i + 3]
+        r4 += a[lo + i + 4]
+        r5 += a[lo + i + 5]
+        r6 += a[lo + i + 6]
+        r7 += a[lo + i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@numba.njit(cache=True, nogil=True)
+def _psum(a: np.ndarray, lo: int, n: int) -> float:  # pragma: no cover - compiled
+    """``a[lo:lo + n].sum()`` in numpy's pairwise order (the same rounding as ``ndarray.sum`` of a
+    contiguous array): halves (the first a multiple of 8 long) down to blocks of 128, summed in the
+    same tree, without recursion (a compiled recursive function cannot be cached)."""
+    if n <= 128:
+        return _psum_block(a, lo, n)
+    s_lo = np.empty(128, np.int64)
+    s_n = np.empty(128, np.int64)  # -1: add the two values on top of the value stack
+    vals = np.empty(128)
+    top, nv = 0, 0
+    s_lo[0], s_n[0] = lo, n
+    top = 1
+    while top:
+        top -= 1
+        lo_k, n_k = s_lo[top], s_n[top]
+        if n_k < 0:
+            nv -= 1
+            vals[nv - 1] = vals[nv - 1] + vals[nv]
+        elif n_k <= 128:
+            vals[nv] = _psum_block(a, lo_k, n_k)
+            nv += 1
+        else:
+            n2 = n_k // 2
+            n2 -= n2 % 8
+            s_lo[top], s_n[top] = 0, -1
+            s_lo[top + 1], s_n[top + 1] = lo_k + n2, n_k - n2
+            s_lo[top + 2], s_n[top + 2] = lo_k, n2
+            top += 3
+    return vals[0]
+
+
+@numba.njit(cache=True, nogil=True)
+def _median(a: np.ndarray) -> float:  # pragma: no cover - compiled
+    """``np.median`` of a 1-D array (NaN when empty)."""
+    n = a.size
+    if n == 0:
+        return np.nan
+    b = np.sort(a)
+    if n % 2:
+        return b[n // 2]
+    return (b[n // 2 - 1] + b[n // 2]) / 2.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _centroid(t, Lp, u0, v0, cu, cv, h, p0u, p0v, R, r_out, taper, ann_in, ann_out, n_u, n_v, others, other_r,
+              poisson, i0_var, floor):  # pragma: no cover - compiled
+    """The iterations of :func:`_measure` on the patch ``t`` (of T) / ``Lp`` (of L) whose first pixel is
+    (``u0``, ``v0``). Returns (code, u, v, integral, sigma, annulus max, moved, annulus rms): code 0 the
+    window failed, 1 it drifted more than 1.5 px (u, v, integral and moved set), 2 measured."""
+    nr, nc = t.shape
+    n = nr * nc
+    excl = np.zeros(n, np.bool_)
+    for k in range(others.shape[0]):
+        ou, ov, rr = others[k, 0], others[k, 1], other_r[k]
+        if abs(ou - cu) < h + rr + 2 and abs(ov - cv) < h + rr + 2:
+            lim = (rr + 1.0) ** 2
+            for a in range(nr):
+                dv = float(v0 + a) - ov
+                for b in range(nc):
+                    du = float(u0 + b) - ou
+                    if du * du + dv * dv < lim:
+                        excl[a * nc + b] = True
+    a_in2, a_out2, R2 = ann_in * ann_in, ann_out * ann_out, R * R
+    win = np.empty(n)
+    w = np.empty(n)
+    wu = np.empty(n)
+    wv = np.empty(n)
+    ann = np.empty(n)
+    pu, pv = p0u, p0v
+    bg, sw = 0.0, 0.0
     for it in range(8):
-        d2 = (uu - p[0]) ** 2 + (vv - p[1]) ** 2
-        win = window(d2)
-        ann = (d2 >= ann_in * ann_in) & (d2 < ann_out * ann_out) & ~excl
-        if ann.sum() < 8 or (win > 0).sum() < 4:
-            return bad
-        if bg is None or it >= 2:
-            bg = float(np.median(t[ann]))
-        w = (t - bg) * win
-        sw = w.sum()
+        na, nw = 0, 0
+        for a in range(nr):
+            dv = float(v0 + a) - pv
+            for b in range(nc):
+                du = float(u0 + b) - pu
+                d2 = du * du + dv * dv
+                k = a * nc + b
+                if taper <= 0:
+                    wk = 1.0 if d2 < R2 else 0.0
+                else:
+                    x = (r_out - math.sqrt(d2)) / taper
+                    x = 0.0 if x < 0.0 else (1.0 if x > 1.0 else x)
+                    wk = 0.5 - 0.5 * math.cos(np.pi * x)
+                win[k] = wk
+                if wk > 0:
+                    nw += 1
+                if d2 >= a_in2 and d2 < a_out2 and not excl[k]:
+                    ann[na] = t[a, b]
+                    na += 1
+        if na < 8 or nw < 4:
+            return 0, pu, pv, 0.0, np.nan, np.inf, np.inf, np.inf
+        if it == 0 or it >= 2:
+            bg = _median(ann[:na])
+        for a in range(nr):
+            for b in range(nc):
+                k = a * nc + b
+                w[k] = (t[a, b] - bg) * win[k]
+        sw = _psum(w, 0, n)
         if not sw > 0:
-            return bad
-        new = np.array([(w * uu).sum() / sw, (w * vv).sum() / sw])
-        step = math.hypot(*(new - p))
-        p = new
-        if cut(p):
-            return bad
-        if math.hypot(*(p - p0)) > 1.5:  # drifting away: not this BB's shadow
-            return _Meas(p, float(sw), np.nan, np.inf, float(math.hypot(*(p - p0))), True)
+            return 0, pu, pv, 0.0, np.nan, np.inf, np.inf, np.inf
+        for a in range(nr):
+            for b in range(nc):
+                k = a * nc + b
+                wu[k] = w[k] * float(u0 + b)
+                wv[k] = w[k] * float(v0 + a)
+        nu, nv = _psum(wu, 0, n) / sw, _psum(wv, 0, n) / sw
+        step = math.hypot(nu - pu, nv - pv)
+        pu, pv = nu, nv
+        if min(pu - r_out, pv - r_out) < -0.5 or pu + r_out > n_u - 0.5 or pv + r_out > n_v - 0.5:
+            return 0, pu, pv, 0.0, np.nan, np.inf, np.inf, np.inf
+        moved = math.hypot(pu - p0u, pv - p0v)
+        if moved > 1.5:
+            return 1, pu, pv, sw, np.nan, np.inf, moved, np.inf
         if step < 1e-4 and it >= 2:
             break
-    d2 = (uu - p[0]) ** 2 + (vv - p[1]) ** 2
-    win = window(d2)
-    ann = (d2 >= ann_in * ann_in) & (d2 < ann_out * ann_out) & ~excl
-    resid = t[ann] - bg
-    ann_max = float(resid.max()) if resid.size else np.inf
+    # the final window and annulus
+    na = 0
+    lsel = np.empty(n)
+    for a in range(nr):
+        dv = float(v0 + a) - pv
+        for b in range(nc):
+            du = float(u0 + b) - pu
+            d2 = du * du + dv * dv
+            k = a * nc + b
+            if taper <= 0:
+                wk = 1.0 if d2 < R2 else 0.0
+            else:
+                x = (r_out - math.sqrt(d2)) / taper
+                x = 0.0 if x < 0.0 else (1.0 if x > 1.0 else x)
+                wk = 0.5 - 0.5 * math.cos(np.pi * x)
+            win[k] = wk
+            if d2 >= a_in2 and d2 < a_out2 and not excl[k]:
+                ann[na] = t[a, b] - bg
+                lsel[na] = Lp[a, b]
+                na += 1
+    resid = ann[:na]
+    ann_max = np.inf
+    if na:
+        ann_max = resid.max()
     # pixel noise: Poisson from I0, or the robust spread in the annulus, times exp(L - L_bg) inside
-    Lp = L[v0:v1, u0:u1]
-    if i0_var is not None:
-        var = np.exp(np.clip(Lp, -50, 50)) * i0_var
+    var = np.empty(n)
+    if poisson:
+        for a in range(nr):
+            for b in range(nc):
+                x = Lp[a, b]
+                x = -50.0 if x < -50.0 else (50.0 if x > 50.0 else x)
+                var[a * nc + b] = math.exp(x) * i0_var
     else:
-        s_bg = 1.4826 * float(np.median(np.abs(resid - np.median(resid))))
-        lb = float(np.median(Lp[ann]))
-        var = s_bg ** 2 * np.exp(np.clip(Lp - lb, 0, 20))
-    du, dv = (uu - p[0]) * win, (vv - p[1]) * win
-    su = math.sqrt(float((var * du * du).sum())) / sw
-    sv = math.sqrt(float((var * dv * dv).sum())) / sw
+        s_bg = 1.4826 * _median(np.abs(resid - _median(resid)))
+        lb = _median(lsel[:na])
+        for a in range(nr):
+            for b in range(nc):
+                x = Lp[a, b] - lb
+                x = 0.0 if x < 0.0 else (20.0 if x > 20.0 else x)
+                var[a * nc + b] = s_bg ** 2 * math.exp(x)
+    for a in range(nr):
+        for b in range(nc):
+            k = a * nc + b
+            du = (float(u0 + b) - pu) * win[k]
+            dv = (float(v0 + a) - pv) * win[k]
+            wu[k] = var[k] * du * du
+            wv[k] = var[k] * dv * dv
+    su = math.sqrt(_psum(wu, 0, n)) / sw
+    sv = math.sqrt(_psum(wv, 0, n)) / sw
     sig = math.sqrt(0.5 * (su * su + sv * sv) + floor * floor)
-    ann_rms = float(np.sqrt(np.mean(resid ** 2))) if resid.size else np.inf
-    return _Meas(p, float(sw), sig, ann_max, float(math.hypot(*(p - p0))), True, ann_rms)
+    ann_rms = np.inf
+    if na:
+        for k in range(na):
+            w[k] = resid[k] * resid[k]
+        ann_rms = math.sqrt(_psum(w, 0, na) / na)
+    return 2, pu, pv, sw, sig, ann_max, math.hypot(pu - p0u, pv - p0v), ann_rms
 
 
 def predict_status(pred: np.ndarray, radii: np.ndarray, shape, settings: DetectSettings):
@@ -292,17 +447,12 @@ def _iso_direction(L: np.ndarray, p: np.ndarray, r: float, margin: float, axis_a
     h = int(math.ceil(r2)) + 1
     cu, cv = int(round(p[0])), int(round(p[1]))
     u0, u1, v0, v1 = max(0, cu - h), min(n_u, cu + h + 1), max(0, cv - h), min(n_v, cv + h + 1)
-    vv, uu = np.mgrid[v0:v1, u0:u1]
-    du, dv = uu - p[0], vv - p[1]
-    d2 = du * du + dv * dv
-    ring = (d2 >= r1 * r1) & (d2 < r2 * r2)
-    for (ou, ov), rr in zip(np.asarray(others, float).reshape(-1, 2), np.asarray(other_r, float).reshape(-1)):
-        if abs(ou - p[0]) > 1e-9 or abs(ov - p[1]) > 1e-9:
-            ring &= (uu - ou) ** 2 + (vv - ov) ** 2 >= (rr + 2.0) ** 2
-    if ring.sum() < 20:
+    A, y = _ring_samples(np.ascontiguousarray(L[v0:v1, u0:u1], dtype=np.float64), u0, v0, float(p[0]), float(p[1]),
+                         float(r1), float(r2), np.ascontiguousarray(others, dtype=np.float64).reshape(-1, 2),
+                         np.ascontiguousarray(other_r, dtype=np.float64).reshape(-1))
+    if len(y) < 20:
         return None
-    A = np.stack([np.ones(ring.sum()), du[ring], dv[ring]], 1)
-    (_, gu, gv), *_ = np.linalg.lstsq(A, L[v0:v1, u0:u1][ring], rcond=None)
+    (_, gu, gv), *_ = np.linalg.lstsq(A, y, rcond=None)
     along = abs(gu * math.sin(axis_angle) + gv * math.cos(axis_angle))  # the gradient along the axis' image
     if along * 2 * r2 < min_step:
         return None
@@ -310,6 +460,38 @@ def _iso_direction(L: np.ndarray, p: np.ndarray, r: float, margin: float, axis_a
     if abs(float(wrap_angle(2 * (iso - axis_angle)))) < 2 * min_turn:
         return None
     return iso
+
+
+@numba.njit(cache=True, nogil=True)
+def _ring_samples(Lp, u0, v0, pu, pv, r1, r2, others, other_r):  # pragma: no cover - compiled
+    """The plane fit's samples of :func:`_iso_direction`: rows (1, du, dv) and the values of the patch
+    ``Lp`` (first pixel (``u0``, ``v0``)) in the ring ``r1 <= d < r2`` about (``pu``, ``pv``), pixels
+    within ``other_r + 2`` of another BB left out; in row-major order."""
+    nr, nc = Lp.shape
+    A = np.empty((nr * nc, 3))
+    y = np.empty(nr * nc)
+    lo2, hi2 = r1 * r1, r2 * r2
+    k = 0
+    for a in range(nr):
+        dv = float(v0 + a) - pv
+        for b in range(nc):
+            du = float(u0 + b) - pu
+            d2 = du * du + dv * dv
+            if not (d2 >= lo2 and d2 < hi2):
+                continue
+            keep = True
+            for m in range(others.shape[0]):
+                ou, ov = others[m, 0], others[m, 1]
+                if abs(ou - pu) > 1e-9 or abs(ov - pv) > 1e-9:
+                    eu, ev = float(u0 + b) - ou, float(v0 + a) - ov
+                    if not (eu * eu + ev * ev >= (other_r[m] + 2.0) ** 2):
+                        keep = False
+                        break
+            if keep:
+                A[k, 0], A[k, 1], A[k, 2] = 1.0, du, dv
+                y[k] = Lp[a, b]
+                k += 1
+    return A[:k].copy(), y[:k].copy()
 
 
 def _local_background(L: np.ndarray, p: np.ndarray, length: int, angle: float):

@@ -103,8 +103,11 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
     g = np.unwrap(nominal.source_gantry_angles())
     results: list[ViewResult | None] = [None] * N
 
-    def run(i, predicted=None, pose_free=True) -> ViewResult:
-        img = frames[i]
+    # the scouts read their view alone (the sweep reads each chunk once anyway)
+    single = _Frames(blocks, N, 1, keep=1) if callable(blocks) else frames
+
+    def run(i, predicted=None, pose_free=True, alone=False) -> ViewResult:
+        img = (single if alone else frames)[i]
         if img.shape != nominal.detector.shape:
             raise DetectError(f"projection {i} has shape {img.shape}, the geometry says {nominal.detector.shape}")
         if not np.all(np.isfinite(img)):
@@ -114,18 +117,34 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
         return detect_view(L, nominal[i], model, s, i0=i0, predicted=predicted, grid=grid, pose_free=pose_free)
 
     # ---- scouts: where does tracking start ---------------------------------------------------
-    best = _scout(run, results, N, s.scout_views)
+    mirrored: dict[int, bool] = {}  # views tried mirrored -> usable so
+
+    def scouts_mirrored(views):
+        # no scout usable: a chiral phantom seen mirrored is usable in no view, and the sweep would start
+        # every view pose-free for nothing (the costliest start: it tries every hypothesis); the scouts
+        # are tried mirrored first (raises MirroredPanelError)
+        _mirrored_failures(results, single, nominal, model, s, kind, i0, grid, views=views, tried=mirrored)
+
+    best = _scout(run, results, N, s.scout_views, scouts_mirrored)
 
     # ---- tracking both ways from the best view -------------------------------------------------
     default_axis = (model.phantom.pose.apply(np.zeros((1, 3)))[0], np.array([0.0, 1.0, 0.0]))
     axis = default_axis
     done: list[int] = []
 
+    centres: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # view -> (its matrix, its camera centre)
+
+    def centre(i):
+        P = results[i].P
+        if i not in centres or centres[i][0] is not P:
+            centres[i] = (P, _camera_centre(P))
+        return centres[i][1]
+
     def refit_axis():
         nonlocal axis
         ok = [i for i in done if results[i].usable]
         if len(ok) >= 3:
-            c = np.array([_camera_centre(results[i].P) for i in ok])
+            c = np.array([centre(i) for i in ok])
             f = _fit_axis(c, g[ok])
             if f is not None:
                 axis = (f[0], f[1])
@@ -173,20 +192,25 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
     notes_extra: dict = {"views_repaired_from_neighbours": n_repaired}
     fit, disagree, pose = _labels_over_scan(results, model, nominal, g, notes_extra)
     _withdraw_unverified(results)
-    _mirrored_failures(results, frames, nominal, model, s, kind, i0, grid)
+    _mirrored_failures(results, frames, nominal, model, s, kind, i0, grid, tried=mirrored)
     return _assemble(results, model, nominal, s, g, fit, axis, best, disagree, pose, notes_extra)
 
 
-def _scout(run: Callable[..., ViewResult], results: list, n: int, scout_views: int) -> int | None:
+def _scout(run: Callable[..., ViewResult], results: list, n: int, scout_views: int,
+           mirrored: Callable[[list[int]], None] | None = None) -> int | None:
     """The view tracking starts from: the most confident of a few scouts spread over the scan,
-    started pose-free (their results go into ``results``); None when no scout aligned at all."""
+    started pose-free (their results go into ``results``); None when no scout aligned at all.
+    ``mirrored(views)`` is called with the scouts so far when none of them is usable, after the first
+    three and after all (:func:`_mirrored_failures`: it raises when they are usable mirrored)."""
     scouts = np.unique(np.round(np.linspace(0, n - 1, min(n, scout_views))).astype(int))
     best = None
-    for i in scouts:
-        r = run(int(i))
+    for k, i in enumerate(scouts):
+        r = run(int(i), alone=True)
         results[int(i)] = r
         if r.usable and (best is None or r.score > results[best].score):
             best = int(i)
+        if mirrored is not None and best is None and k + 1 in (min(3, len(scouts)), len(scouts)):
+            mirrored([int(j) for j in scouts[:k + 1]])
     if best is None:  # no scout usable: take any scout that aligned at all
         al = [int(i) for i in scouts if results[int(i)].P is not None]
         best = max(al, key=lambda i: results[i].score) if al else None
@@ -301,26 +325,31 @@ def _labels_over_scan(results: list, model: PhantomModel, nominal: Orbit, g: np.
 
 
 def _mirrored_failures(results: list, frames, nominal: Orbit, model: PhantomModel, s: DetectSettings, kind: str,
-                       i0: float | None, grid) -> None:
+                       i0: float | None, grid, views: list[int] | None = None, tried: dict | None = None) -> None:
     """A mirrored panel of a chiral phantom: nothing aligns, its mirror image does. When fewer than
-    half the views aligned, the three failed views with the most candidates are tried mirrored;
-    raises :class:`MirroredPanelError` when most of them then align."""
-    N = len(results)
-    n_ok = sum(1 for r in results if r is not None and r.usable)
-    if n_ok < 0.5 * N:
-        tried = sorted((i for i in range(N) if results[i] is not None and results[i].P is None),
-                       key=lambda i: -results[i].n_candidates)[:3]
+    half of ``views`` (default: all) are usable, the three that failed with the most blobs are tried
+    mirrored; raises :class:`MirroredPanelError` when most of them then are usable. Over the whole
+    scan (``views`` None) a view failed when it did not align; among the scouts (``views`` given,
+    started pose-free) when it is not usable: a chiral layout seen mirrored may fit a DLT to a few blobs
+    and then measure none. ``tried`` (view -> usable mirrored) keeps the views already tried."""
+    idx = list(range(len(results)) if views is None else views)
+    n_ok = sum(1 for i in idx if results[i] is not None and results[i].usable)
+    if n_ok < 0.5 * len(idx):
+        tried = {} if tried is None else tried
+        failed = sorted((i for i in idx if results[i] is not None and not results[i].usable
+                         and (views is not None or results[i].P is None)),
+                        key=lambda i: -max(results[i].n_candidates, results[i].extra_blobs))[:3]
         hits = 0
-        for i in tried:
-            img = frames[i]
-            if not np.all(np.isfinite(img)):
-                continue
-            L = to_line_integral(img, kind, i0)[:, ::-1].copy()
-            r = detect_view(L, nominal[i], model, s, i0=i0, grid=grid)
-            if r.usable:
-                hits += 1
-        if tried and hits >= max(1, (len(tried) + 1) // 2):
-            raise MirroredPanelError(f"{FLIP_HINT} ({hits} of {len(tried)} failed views align when mirrored)")
+        for i in failed:
+            if i not in tried:
+                img = frames[i]
+                if not np.all(np.isfinite(img)):
+                    continue
+                L = to_line_integral(img, kind, i0)[:, ::-1].copy()
+                tried[i] = detect_view(L, nominal[i], model, s, i0=i0, grid=grid).usable
+            hits += tried[i]
+        if failed and hits >= max(1, (len(failed) + 1) // 2):
+            raise MirroredPanelError(f"{FLIP_HINT} ({hits} of {len(failed)} failed views align when mirrored)")
 
 
 def _assemble(results: list, model: PhantomModel, nominal: Orbit, s: DetectSettings, g: np.ndarray, fit, axis,

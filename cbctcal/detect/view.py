@@ -249,7 +249,8 @@ def _not_a_camera(P: np.ndarray, view: Orbit, X: np.ndarray, uv: np.ndarray, sig
     if not sdd_range[0] <= p0[1] / sdd0 <= sdd_range[1]:
         return f"source-detector distance {p0[1] / sdd0:.2f} x the nominal"
     try:
-        p, _, _, _, ok = refine_view(p0, uv, np.maximum(sig, 1e-3), X, det, robust=False, max_nfev=100)
+        p, _, _, _, ok = refine_view(p0, uv, np.maximum(sig, 1e-3), X, det, robust=False, max_nfev=100,
+                                     statistics=False)
         res = Orbit(p[None], det).project(X)[0] - uv
     except (GeometryError, ValueError, np.linalg.LinAlgError):
         return "the 9-parameter fit failed"
