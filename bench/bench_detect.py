@@ -5,7 +5,7 @@
    linac flexmap, 36 views.
 2. Labels over full 360-view scans: "linac", "carm", and the phantom 10 mm off the isocentre and
    tilted 2 deg; wrong labels must be 0. Also merged/dropped counts and the detection time
-   (issue: 360 projections of 512^2 in under 20 s).
+   (issue 22: 360 projections of 512^2 in at most 10 s).
 3. Stress (issue 15, "How it is measured"): a sampled design over panel in-plane rotation, phantom
    tilt about x and z, offset, turn about its axis, magnification, flexmap, full and 200 deg scans
    (any start, cw and ccw), I0 and blur, every level of every factor present. Detection is told
@@ -498,10 +498,10 @@ def main() -> int:
             if det.notes["rejections"]:
                 print(f"{'':>22} rejections/fallbacks: {det.notes['rejections']}")
             if a.views_labels >= 300 and flex == "linac" and pose is None:
-                speed_ok = dt < 20.0
+                speed_ok = dt <= 10.0
                 load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
                 print(f"{'':>22} speed: {len(st)} projections of 512^2 in {dt:.1f} s wall, {dc:.1f} s CPU "
-                      f"(one thread; load average {load:.1f}) - {'ok' if speed_ok else 'SLOW'} (limit 20 s wall)")
+                      f"(one thread; load average {load:.1f}) - {'ok' if speed_ok else 'SLOW'} (limit 10 s wall)")
     if not a.no_stress:
         print()
         ok &= stress_section(a.cells, a.rtk_cells, keep=a.keep) == 0
