@@ -11,6 +11,8 @@ import numpy as np
 
 from ..io import ScanInfo, iter_projections, read_scan_info
 from ..phantom import Phantom
+from .candidates import describe_noise, noise_report
+from .model import PhantomModel
 from .scan import detect_projections
 from .settings import BBDetections, BB_FOUND, BB_STATUS, DetectError, DetectSettings
 
@@ -68,8 +70,19 @@ def detect_scan(scan: ScanInfo | str, *, phantom: Phantom | None = None, setting
     if not det.view_ok.any():
         found = int(np.sum(det.status == BB_FOUND))
         why = "no BBs were found" if found == 0 else f"only {found} BBs were found and no view has enough"
-        raise DetectError(f"{info.path}: {why}; is this a scan of phantom '{ph.name}'? "
-                          f"(first reason: {next(iter(det.notes['views_not_ok'].values()), '?')})")
+        first = f"(first reason: {next(iter(det.notes['views_not_ok'].values()), '?')})"
+        # what the frames hold: their noise against the BB's expected contrast
+        s = settings or DetectSettings()
+        n = len(info.nominal)
+        look = np.unique(np.round(np.linspace(0, n - 1, min(n, 6))).astype(int))
+        rep = noise_report((get(int(i), int(i) + 1)[0] for i in look), (info.nominal[int(i)] for i in look),
+                           PhantomModel.from_phantom(ph, s), s, info.kind, info.i0)
+        if rep is None:
+            raise DetectError(f"{info.path}: {why}; is this a scan of phantom '{ph.name}'? {first}")
+        aligned = int(np.sum(np.all(np.isfinite(det.view_matrix), axis=(1, 2)))) if det.view_matrix is not None else 0
+        tail = "" if rep["cause"] == "too noisy" or aligned else f"; is this a scan of phantom '{ph.name}'?"
+        note = describe_noise(rep, ph.name, aligned, n, det.notes.get("rejections"))
+        raise DetectError(f"{info.path}: {why}: {note}{tail} {first}")
     return det, info
 
 

@@ -84,8 +84,11 @@ class DetectSettings:
     magnification_range : magnification relative to the nominal geometry's searched by the
         pose-free start (a rough SID/SDD, a phantom off-centre along the beam).
     scout_views : views spread over the scan started pose-free to choose where tracking begins.
-    threshold_fraction : candidate threshold as a fraction of the expected BB peak ``mu * d``.
-    threshold_sigma : ... and at least this many noise standard deviations.
+    threshold_fraction : a candidate's matched-filter response must reach this fraction of an
+        expected BB's (a shadow of central line integral ``mu * d``) ...
+    false_candidates : ... and a significance above the noise such that noise alone gives this
+        many candidates a view on average (the threshold follows from the panel's size and the
+        filter's resolution, ~4.3 standard deviations on 512^2; docs/DETECT.md, "Candidates").
     integral_range : a BB's integral relative to the view's median (magnification corrected).
     max_offset : largest distance (px) between a centroid and the DLT refit of the other BBs.
     max_moved : largest distance (px) a centroid may move from the matched model's prediction
@@ -110,7 +113,7 @@ class DetectSettings:
     magnification_range: tuple[float, float] = (0.7, 1.45)
     scout_views: int = 8
     threshold_fraction: float = 0.15
-    threshold_sigma: float = 6.0
+    false_candidates: float = 2.0
     integral_range: tuple[float, float] = (0.7, 1.35)
     annulus_fraction: float = 0.25
     max_offset: float = 0.6
@@ -137,7 +140,7 @@ class DetectSettings:
             raise DetectError("magnification range must be (lo, hi) with 0.2 <= lo <= 1 <= hi <= 5")
         if not 1 <= self.scout_views <= 1000 or int(self.scout_views) != self.scout_views:
             raise DetectError("scout views must be an integer from 1 to 1000")
-        if not (0 < self.threshold_fraction < 1 and self.threshold_sigma > 0 and self.max_offset > 0
+        if not (0 < self.threshold_fraction < 1 and 0 < self.false_candidates <= 1000 and self.max_offset > 0
                 and self.max_moved > 0 and self.sigma_floor >= 0 and self.background_length >= 1
                 and 0 < self.integral_range[0] < 1 < self.integral_range[1] and self.annulus_fraction > 0
                 and self.merge_gap >= 0):
