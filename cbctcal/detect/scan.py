@@ -191,9 +191,11 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
     # ---- over the scan: axis, sense, symmetry, consistency, pose ------------------------------
     notes_extra: dict = {"views_repaired_from_neighbours": n_repaired}
     fit, disagree, pose = _labels_over_scan(results, model, nominal, g, notes_extra)
+    # a ring edge-on is told from the BBs the view found, before a view too poor is withdrawn
+    edge = {i: _edge_on_note(r.status, model, nominal, i) for i, r in enumerate(results) if r.reason}
     _withdraw_unverified(results)
     _mirrored_failures(results, frames, nominal, model, s, kind, i0, grid, tried=mirrored)
-    return _assemble(results, model, nominal, s, g, fit, axis, best, disagree, pose, notes_extra)
+    return _assemble(results, model, nominal, s, g, fit, axis, best, disagree, pose, notes_extra, edge)
 
 
 def _scout(run: Callable[..., ViewResult], results: list, n: int, scout_views: int,
@@ -353,7 +355,7 @@ def _mirrored_failures(results: list, frames, nominal: Orbit, model: PhantomMode
 
 
 def _assemble(results: list, model: PhantomModel, nominal: Orbit, s: DetectSettings, g: np.ndarray, fit, axis,
-              best, disagree: list, pose, notes_extra: dict) -> BBDetections:
+              best, disagree: list, pose, notes_extra: dict, edge_notes: dict | None = None) -> BBDetections:
     """The scan's :class:`BBDetections` from the views' results: a view that did not align has its
     BBs the nearest aligned view (moved about the axis), else the nominal geometry, puts off the
     panel marked outside; the notes say how each view was labelled and started, and why views failed."""
@@ -392,7 +394,7 @@ def _assemble(results: list, model: PhantomModel, nominal: Orbit, s: DetectSetti
         for kk, v in r.rejects.items():
             rejects[kk] = rejects.get(kk, 0) + v
         if r.reason:
-            reasons[str(i)] = r.reason + _edge_on_note(r.status, model, nominal, i)
+            reasons[str(i)] = r.reason + (edge_notes or {}).get(i, "")
         else:
             view_ok[i] = True
     undecided, warnings = _undecided_labels(results, model, g, methods)
@@ -486,14 +488,16 @@ def _reported_as(model: PhantomModel) -> str:
 
 def _edge_on_note(status: np.ndarray, model: PhantomModel, nominal: Orbit, i: int) -> str:
     """"; ring R edge-on at gantry G deg (...)" when most of a ring's BBs are merged in view ``i``
-    (the phantom's tilt cancels the cone angle there), else ""."""
-    from .settings import BB_MERGED
+    and the other ring's were found (the phantom's tilt cancels the cone angle there), else ""."""
+    from .settings import BB_FOUND, BB_MERGED
 
     rings = model.rule.rings if model.rule is not None else ()
     out = []
     for rg in rings:
         sel = model.labels[:, 0] == rg
-        if np.sum(status[sel] == BB_MERGED) >= 0.5 * np.sum(sel):
+        # the other ring was seen (its BBs found): not an alignment to noise whose prediction merges
+        seen = int(np.sum(status[~sel & (model.labels[:, 0] >= 0)] == BB_FOUND))
+        if np.sum(status[sel] == BB_MERGED) >= 0.5 * np.sum(sel) and seen >= 6:
             out.append(int(rg))
     if not out:
         return ""
