@@ -145,6 +145,17 @@ def _median(a: np.ndarray) -> float:  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def _window_weight(d2, R2, r_out, taper):  # pragma: no cover - compiled
+    """The window's weight at squared distance ``d2`` from its centre: a hard disc of radius^2 ``R2``
+    when ``taper`` <= 0, else the raised-cosine ramp ``taper`` px wide ending at ``r_out``."""
+    if taper <= 0:
+        return 1.0 if d2 < R2 else 0.0
+    x = (r_out - math.sqrt(d2)) / taper
+    x = 0.0 if x < 0.0 else (1.0 if x > 1.0 else x)
+    return 0.5 - 0.5 * math.cos(np.pi * x)
+
+
+@numba.njit(cache=True, nogil=True)
 def _centroid(t, Lp, u0, v0, cu, cv, h, p0u, p0v, R, r_out, taper, ann_in, ann_out, n_u, n_v, others, other_r,
               poisson, i0_var, floor):  # pragma: no cover - compiled
     """The iterations of :func:`_measure` on the patch ``t`` (of T) / ``Lp`` (of L) whose first pixel is
@@ -179,12 +190,7 @@ def _centroid(t, Lp, u0, v0, cu, cv, h, p0u, p0v, R, r_out, taper, ann_in, ann_o
                 du = float(u0 + b) - pu
                 d2 = du * du + dv * dv
                 k = a * nc + b
-                if taper <= 0:
-                    wk = 1.0 if d2 < R2 else 0.0
-                else:
-                    x = (r_out - math.sqrt(d2)) / taper
-                    x = 0.0 if x < 0.0 else (1.0 if x > 1.0 else x)
-                    wk = 0.5 - 0.5 * math.cos(np.pi * x)
+                wk = _window_weight(d2, R2, r_out, taper)
                 win[k] = wk
                 if wk > 0:
                     nw += 1
@@ -226,13 +232,7 @@ def _centroid(t, Lp, u0, v0, cu, cv, h, p0u, p0v, R, r_out, taper, ann_in, ann_o
             du = float(u0 + b) - pu
             d2 = du * du + dv * dv
             k = a * nc + b
-            if taper <= 0:
-                wk = 1.0 if d2 < R2 else 0.0
-            else:
-                x = (r_out - math.sqrt(d2)) / taper
-                x = 0.0 if x < 0.0 else (1.0 if x > 1.0 else x)
-                wk = 0.5 - 0.5 * math.cos(np.pi * x)
-            win[k] = wk
+            win[k] = _window_weight(d2, R2, r_out, taper)
             if d2 >= a_in2 and d2 < a_out2 and not excl[k]:
                 ann[na] = t[a, b] - bg
                 lsel[na] = Lp[a, b]
