@@ -32,6 +32,16 @@ DEFAULT_MAX_FILLED_FRACTION = 0.05
 #: ... or a gantry arc wider than this (deg) without a measured view, was filled.
 DEFAULT_MAX_GAP_DEG = 10.0
 
+#: Physical bounds of the measured orbit against the nominal one (:func:`orbit_agreement`): how far
+#: the turn between two measured views may differ from the nominal turn, deg. A flexing C-arm tilts
+#: its panel up to ~3 deg (Daly et al. 2008), so two views up to ~6 deg plus calibration noise.
+ORBIT_GANTRY_TOL_DEG = 10.0
+#: ... and the source's and the panel's distances from the nominal ones: this many mm or this
+#: fraction of the nominal distance, whichever is larger (flex moves them by up to ~16 mm, Daly et
+#: al. 2008; a 12-view calibration's along-beam noise is a few mm).
+ORBIT_DISTANCE_TOL_MM = 50.0
+ORBIT_DISTANCE_TOL_FRACTION = 0.05
+
 
 @dataclass
 class MeasuredPhantom:
@@ -102,6 +112,9 @@ class Headline:
     phantom_refinement: dict | None = None
     vs_truth: dict | None = None
     phantom_bbs_vs_truth_rms_mm: dict | None = None
+    #: the measured orbit against the nominal one (:func:`orbit_agreement`), when
+    #: :func:`calibrate_file` checked it: ``agrees``, ``why``, ``views`` and the largest differences
+    orbit_check: dict | None = None
 
     def to_dict(self) -> dict:
         """The headline as JSON-serialisable data: the method details in place of ``method_details``,
@@ -117,7 +130,7 @@ class Headline:
         out = {k: getattr(self, k) for k in names[:names.index("method_details")]}
         out.update(self.method_details)
         out["flag_counts"] = self.flag_counts
-        for k in ("subpixel_bias", "phantom_refinement", "vs_truth", "phantom_bbs_vs_truth_rms_mm"):
+        for k in ("subpixel_bias", "phantom_refinement", "vs_truth", "phantom_bbs_vs_truth_rms_mm", "orbit_check"):
             if getattr(self, k) is not None:
                 out[k] = getattr(self, k)
         return out
@@ -170,8 +183,11 @@ class CalibrationResult:
 
     @property
     def complete(self) -> bool:
-        """False when too many views, or too wide an arc, were filled from neighbours (:meth:`coverage`)."""
-        return bool(self.coverage()["complete"])
+        """False when too many views, or too wide an arc, were filled from neighbours (:meth:`coverage`),
+        or when the measured orbit disagrees with the nominal one (``details["orbit_check"]``, set by
+        :func:`calibrate_file`)."""
+        oc = self.details.get("orbit_check")
+        return bool(self.coverage()["complete"]) and (oc is None or bool(oc["agrees"]))
 
     def headline(self) -> Headline:
         """The summary ``cbctcal calibrate`` prints (:class:`Headline`).
@@ -205,9 +221,14 @@ class CalibrationResult:
             vs = {k: v["rms"] for k, v in a.items() if isinstance(v, dict) and "rms" in v}
             if "phantom_bbs" in a:
                 bbs = {k: v["rms"] for k, v in a["phantom_bbs"].items()}
+        oc = self.details.get("orbit_check")
+        orbit = None if oc is None else {k: oc[k] for k in ("agrees", "why", "views", "max_gantry_deg",
+                                                             "max_sdd_mm", "max_source_distance_mm",
+                                                             "max_panel_distance_mm") if k in oc}
         return Headline(
             method=self.method, views=int(len(self.orbit)), views_good=int(good.sum()),
-            views_flagged=int((~good).sum()), complete=cov["complete"], views_filled=cov["views_filled"],
+            views_flagged=int((~good).sum()), complete=bool(cov["complete"]) and (oc is None or bool(oc["agrees"])),
+            views_filled=cov["views_filled"],
             filled_views=view_ranges(cov["filled_views"]), largest_gap_deg=cov["largest_gap_deg"],
             residual_rms_px=float(np.sqrt(np.nanmean(f.rms_px[good] ** 2))) if good.any() else float("nan"),
             residual_max_px=float(np.nanmax(f.max_px[good])) if good.any() else float("nan"),
@@ -216,7 +237,7 @@ class CalibrationResult:
             method_details={k: self.details[k] for k in ("order", "steps_at_views", "deviating_views", "bb",
                                                          "refine_starts") if k in self.details},
             flag_counts=counts, subpixel_bias=sub, phantom_refinement=prf, vs_truth=vs,
-            phantom_bbs_vs_truth_rms_mm=bbs)
+            phantom_bbs_vs_truth_rms_mm=bbs, orbit_check=orbit)
 
 
 def per_view_start(obs: Observations) -> str:
@@ -454,6 +475,153 @@ def coverage_within(cov: dict) -> tuple[bool, bool]:
             bool(cov["largest_gap_deg"] <= cov["max_gap_deg"] + 1e-6))
 
 
+def _rotation_angle_deg(m: np.ndarray) -> np.ndarray:
+    """The angle of each rotation matrix of ``m`` (..., 3, 3), deg."""
+    return np.degrees(np.arccos(np.clip((np.trace(m, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)))
+
+
+def _axis_distances(orbit: Orbit, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per view of ``idx``: the source's distance from the rotation axis (the axis of the circle fitted
+    to the sources) and the panel plane's distance from that circle's centre, mm."""
+    from .calib.orbit import _fit_circle
+
+    src = orbit.source_positions()[idx]
+    n, c, _ = _fit_circle(src)
+    rel = src - c
+    radial = np.linalg.norm(rel - np.outer(rel @ n, n), axis=1)
+    w = orbit.rotations()[idx][:, 2]
+    panel = np.abs(np.einsum("ij,ij->i", c - orbit.detector_origins()[idx], w))
+    return radial, panel
+
+
+def orbit_agreement(orbit: Orbit, nominal: Orbit, measured, std=None, *,
+                    gantry_tol_deg: float = ORBIT_GANTRY_TOL_DEG, distance_tol_mm: float = ORBIT_DISTANCE_TOL_MM,
+                    distance_tol_fraction: float = ORBIT_DISTANCE_TOL_FRACTION) -> dict:
+    """Whether a calibrated orbit is, within physical bounds, the orbit the nominal one says was run.
+
+    Only quantities that do not depend on the calibration frame (the phantom's placement) are compared,
+    over the ``measured`` views with finite parameters:
+
+    * the gantry's turns: for each view, the rotation from a reference view to it (``R_k R_ref^T``
+      of the two views' rotations, the panel's orientation) against the nominal rotation between the
+      same views; the angle of their difference must stay within ``gantry_tol_deg`` (the reference is
+      the first of up to 16 views spread over the scan whose median difference is within a quarter of
+      the tolerance of the smallest, so never a view that is itself off). A gantry that never moved,
+      views out of order or turning the other way, or angles of another scan fail it;
+    * the source-to-panel distance (SDD) of each view;
+    * with the turns in agreement and an arc of 30 deg or more: each source's distance from the
+      rotation axis (the axis of the circle through the sources) and each panel's distance from that
+      circle's centre, against the nominal orbit's own.
+
+    A distance differs when its median over the views is off by more than ``distance_tol_mm`` or
+    ``distance_tol_fraction`` of the nominal distance, whichever is larger (a nominal SID or SDD that
+    is not the machine's), or when one view is off by more than that and by more than 5 of its standard
+    errors (``std``; along the beam a view's distances are known to a few mm only, Claus 2006). A
+    view's turn may also differ by 5 standard errors of the two views' angles; where ``std`` is not
+    known (the closed forms) only the median distances are checked, and the turns against 1.5 times
+    ``gantry_tol_deg``. JSON-serialisable.
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The calibrated orbit (any frame).
+    nominal : Orbit
+        The nominal orbit, view for view.
+    measured : array_like
+        (N,) bool, the views with a geometry of their own (not filled, not failed).
+    std : array_like, optional
+        (N, 9) the calibrated parameters' standard errors (mm, rad; NaN where not known).
+    gantry_tol_deg : float
+        :data:`ORBIT_GANTRY_TOL_DEG` by default.
+    distance_tol_mm : float
+        :data:`ORBIT_DISTANCE_TOL_MM` by default.
+    distance_tol_fraction : float
+        :data:`ORBIT_DISTANCE_TOL_FRACTION` by default.
+
+    Returns
+    -------
+    dict
+        ``agrees``, ``why`` (what disagrees, naming the views; empty when it agrees), ``views`` (those
+        that disagree), ``checked_views``, ``reference_view``, ``max_gantry_deg``, ``max_sdd_mm``,
+        ``max_source_distance_mm`` and ``max_panel_distance_mm`` (None where not checked), ``checked``
+        (the names of the checks made) and the tolerances.
+    """
+    p = np.asarray(orbit.params, float)
+    ok = np.asarray(measured, bool) & np.all(np.isfinite(p), axis=1)
+    idx = np.flatnonzero(ok)
+    sd = np.full(p.shape, np.nan) if std is None else np.array(std, float).reshape(p.shape)
+    sd = sd[idx]
+    out = {"agrees": True, "why": "", "views": [], "checked_views": int(idx.size), "reference_view": None,
+           "max_gantry_deg": None, "max_sdd_mm": None, "max_source_distance_mm": None,
+           "max_panel_distance_mm": None, "checked": [], "gantry_tol_deg": float(gantry_tol_deg),
+           "distance_tol_mm": float(distance_tol_mm), "distance_tol_fraction": float(distance_tol_fraction)}
+    if idx.size < 1:
+        return out
+    why, bad = [], np.zeros(len(p), bool)
+
+    def distance(name, label, meas, nom, sig):
+        diff = meas - nom
+        adiff = np.abs(diff)
+        tol = np.maximum(distance_tol_mm, distance_tol_fraction * np.abs(nom))
+        out[name] = float(adiff.max())
+        out["checked"].append(label)
+        known = np.isfinite(sig)
+        med = float(np.median(diff))
+        med_tol = float(np.median(tol))
+        if known.any():
+            med_tol = max(med_tol, 5.0 * 1.25 * float(np.median(sig[known])) / np.sqrt(idx.size))
+        if abs(med) > med_tol:
+            off = adiff > tol
+            how = f"{med:+.1f} mm in the median, more than {med_tol:.3g} mm"
+        else:
+            off = known & (adiff > np.maximum(tol, 5.0 * np.where(known, sig, 0.0)))
+            how = f"up to {adiff[off].max() if off.any() else 0:.1f} mm, more than {distance_tol_mm:g} mm and 5 standard errors"
+        if off.any():
+            bad[idx[off]] = True
+            why.append(f"views {view_ranges(idx[off])}: {label} {meas[off].min():.1f}-{meas[off].max():.1f} mm where "
+                       f"the nominal orbit has {nom[off].min():.1f}-{nom[off].max():.1f} mm ({how})")
+
+    turns_agree = True
+    if idx.size >= 2:
+        r_m, r_n = orbit.rotations()[idx], nominal.rotations()[idx]
+        s_ang = np.degrees(np.sqrt(np.sum(sd[:, [2, 5, 6]] ** 2, axis=1)))  # NaN where not known
+        cands = []
+        for j in np.unique(np.linspace(0, idx.size - 1, min(16, idx.size)).round().astype(int)):
+            a = r_m @ np.swapaxes(r_m[j], -1, -2)
+            b = r_n @ np.swapaxes(r_n[j], -1, -2)
+            d = _rotation_angle_deg(a @ np.swapaxes(b, -1, -2))
+            cands.append((d, _rotation_angle_deg(a), _rotation_angle_deg(b), j))
+        low = min(float(np.median(c[0])) for c in cands)
+        # the first candidate about as good as the best (not a view that is itself off)
+        d, am, an, j = next(c for c in cands if np.median(c[0]) <= low + 0.25 * gantry_tol_deg)
+        noise = 5.0 * np.sqrt(s_ang ** 2 + s_ang[j] ** 2)
+        # without standard errors (the closed forms) the noise is not known: half as much again
+        tol = np.where(np.isfinite(noise), np.maximum(gantry_tol_deg, noise), 1.5 * gantry_tol_deg)
+        out["reference_view"] = int(idx[j])
+        out["max_gantry_deg"] = float(d.max())
+        out["checked"].append("gantry turns")
+        off = d > tol
+        if off.any():
+            turns_agree = False
+            bad[idx[off]] = True
+            why.append(f"views {view_ranges(idx[off])} turned {am[off].min():.1f}-{am[off].max():.1f} deg from view "
+                       f"{idx[j]} where the nominal gantry turns {an[off].min():.1f}-{an[off].max():.1f} deg (up to "
+                       f"{d[off].max():.1f} deg apart, more than the {gantry_tol_deg:g} deg a flexing gantry allows)")
+    pn = np.asarray(nominal.params, float)[idx]
+    distance("max_sdd_mm", "source-to-panel distance", p[idx, 1], pn[:, 1], sd[:, 1])
+    g = pn[:, 2]
+    if turns_agree and idx.size >= 3 and np.degrees(g.max() - g.min()) >= 30.0:
+        (src_m, pan_m), (src_n, pan_n) = _axis_distances(orbit, idx), _axis_distances(nominal, idx)
+        if np.all(np.isfinite(src_m)) and np.all(np.isfinite(pan_m)):
+            distance("max_source_distance_mm", "source-to-axis distance", src_m, src_n, sd[:, 0])
+            distance("max_panel_distance_mm", "axis-to-panel distance", pan_m, pan_n,
+                     np.sqrt(sd[:, 0] ** 2 + sd[:, 1] ** 2))
+    if why:
+        out.update(agrees=False, views=[int(i) for i in np.flatnonzero(bad)],
+                   why="the measured orbit disagrees with the nominal orbit: " + "; ".join(why))
+    return out
+
+
 def _check_policy(max_filled_fraction: float, max_gap_deg: float) -> None:
     if not (0 <= max_filled_fraction <= 1):
         raise CalibrationError(f"the largest filled fraction must be between 0 and 1, got {max_filled_fraction}")
@@ -634,12 +802,23 @@ def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str, view_o
     acc = None
     if truth_orbit is not None:
         acc = accuracy(orbit, truth_orbit, nominal, views=good, pose=phantom.pose if phantom is not None else None)
+        _reprojection_mm_max(acc)
         if phantom is not None and "recovered_pose" in acc:
             acc["recovered_pose"]["true_offset_mm"] = None  # filled by the caller who knows the truth pose
     res = CalibrationResult(method, orbit, nominal, fits, summary, per_view, acc, details)
     if refine_phantom:
         res.phantom_measured = measured
     return res
+
+
+def _reprojection_mm_max(acc: dict) -> None:
+    """``reprojection_mm_iso`` gets its ``max`` (the calibrate table printed ``nan`` for it): the
+    reprojection's max in px at the scale of its RMS (px times pitch times magnification, one factor)."""
+    px, mm = acc.get("reprojection_px"), acc.get("reprojection_mm_iso")
+    if not (isinstance(px, dict) and isinstance(mm, dict)) or "max" in mm:
+        return
+    scale = mm["rms"] / px["rms"] if px["rms"] > 0 else 0.0
+    mm["max"] = float(px["max"] * scale)
 
 
 def _subpixel_bias(obs: Observations, fits: ViewFits, robust: bool) -> tuple[Observations, dict]:
@@ -758,6 +937,33 @@ def _refine_phantom(obs: Observations, fits: ViewFits, known_distance, robust: b
     return obs, MeasuredPhantom(points=b.points, cov=b.points_cov, cov_full=b.points_cov_full, std=b.points_std,
                                 nominal_points=nominal_points, gauge=b.gauge.describe(), report=b.report,
                                 labels=obs.labels.copy(), residual_px=b.residual_px, excluded=b.excluded)
+
+
+def check_detections(bbfile, phantom=None) -> Observations:
+    """The checks :func:`calibrate_detections` makes of a BB file before any fit (the arrays, the
+    uncertainties, the views that can be calibrated: :func:`cbctcal.calib.common.check_observations`),
+    for a caller that reads the file without calibrating (``cbctcal report --bbs``).
+
+    Parameters
+    ----------
+    bbfile : BBFile
+        The detections, their nominal orbit and phantom (:func:`cbctcal.io.read_bbs`).
+    phantom : Phantom or None
+        The phantom to calibrate with instead of the BB file's.
+
+    Returns
+    -------
+    Observations
+        The checked observations.
+
+    Raises
+    ------
+    CalibrationError
+        What ``cbctcal calibrate`` refuses the file for (e.g. every position NaN, a sigma of -1).
+    """
+    d = bbfile.detections
+    ph = bbfile.phantom if phantom is None else phantom
+    return check_observations(d.uv, d.sigma, d.labels, ph.world_bbs(), bbfile.nominal, d.view_ok)
 
 
 def calibrate_detections(bbfile, method: str = DEFAULT_METHOD, phantom=None, **kw) -> CalibrationResult:
@@ -894,7 +1100,9 @@ def calibrate_file(bbs_path, output, *, method: str = DEFAULT_METHOD, force: boo
     ``bbfile``: the file's content when the caller has already read it (:func:`cbctcal.io.read_bbs`).
     ``max_filled_fraction``, ``max_gap_deg``: the policy on filled views (:func:`coverage`); the
     verdict is stored in the flexmap (``details.coverage``) and in the headline (``complete``). An
-    incomplete calibration is still written: it is the answer, marked incomplete. ``command``: the
+    incomplete calibration is still written: it is the answer, marked incomplete. The measured orbit
+    is checked against the nominal one (:func:`orbit_agreement`, ``details.orbit_check`` and the
+    headline's ``orbit_check``; a disagreement makes the headline not ``complete``). ``command``: the
     provenance the flexmap records (:func:`cbctcal.io.atomic_h5`).
 
     Parameters
@@ -947,6 +1155,8 @@ def calibrate_file(bbs_path, output, *, method: str = DEFAULT_METHOD, force: boo
         why = _filled_why(bf.detections.notes.get("views_not_ok", {}), cov["filled_views"])
         if why:
             cov["why_incomplete"] += f"; not measured: {why}"
+    res.details["orbit_check"] = orbit_agreement(res.orbit, res.nominal, (res.fits.flags & BAD_FLAGS) == 0,
+                                                 res.fits.std)
     units = {k: ("px" if k.startswith("piercing") else "mm") for k in res.per_view}
     fm = FlexmapFile(orbit=res.orbit, nominal=res.nominal, method=method, std=res.fits.std, corr=res.fits.corr,
                      rms_px=res.fits.rms_px, max_px=res.fits.max_px, chi2=res.fits.chi2, n_bbs=res.fits.n_bbs,

@@ -232,8 +232,8 @@ def pool_measurements(ms: list[Measurement], *, tol_mm: float = DEFAULT_MOVED_TO
 
 
 def _refuse_repeats(paths) -> None:
-    """The same flexmap given twice (as a path or through a link) would pool one scan as two and
-    claim it known sqrt(2) better than it is."""
+    """The same flexmap given twice (as a path, through a link, or as a copy: the same content
+    hash) would pool one scan as two and claim it known sqrt(2) better than it is."""
     import os
 
     for i, a in enumerate(paths):
@@ -244,6 +244,29 @@ def _refuse_repeats(paths) -> None:
                 same = os.path.abspath(a) == os.path.abspath(b)
             if same:
                 raise PhantomMeasureError(f"{a} is given twice (also as {b}): each scan may be pooled once")
+    digests: dict[str, str] = {}
+    for a in paths:
+        h = _content_digest(a)
+        if h is None:
+            continue  # unreadable: read_measurement says why
+        if h in digests:
+            raise PhantomMeasureError(f"{a} has the same content as {digests[h]} (SHA-256 {h[:12]}...): a copy of "
+                                      "one scan; each scan may be pooled once")
+        digests[h] = str(a)
+
+
+def _content_digest(path) -> str | None:
+    """SHA-256 of a file's bytes (None if it cannot be read)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    except OSError:
+        return None
+    return h.hexdigest()
 
 
 def measured_phantom_dict(flexmap_paths, *, tol_mm: float = DEFAULT_MOVED_TOL_MM) -> dict:
@@ -267,7 +290,7 @@ def measured_phantom_dict(flexmap_paths, *, tol_mm: float = DEFAULT_MOVED_TOL_MM
     Raises
     ------
     PhantomMeasureError
-        No flexmap, a flexmap given twice, ``tol_mm`` not positive, or what :func:`read_measurement`
+        No flexmap, a flexmap given twice (or a copy of one), ``tol_mm`` not positive, or what :func:`read_measurement`
         and :func:`pool_measurements` refuse.
     """
     from . import __version__
@@ -279,6 +302,11 @@ def measured_phantom_dict(flexmap_paths, *, tol_mm: float = DEFAULT_MOVED_TOL_MM
         raise PhantomMeasureError(f"--tol must be positive, got {tol_mm}")
     _refuse_repeats(paths)
     ms = [read_measurement(p) for p in paths]
+    for i, a in enumerate(ms):  # a copy rewritten (another file, the same measurement to the last bit)
+        for b in ms[:i]:
+            if a.points.shape == b.points.shape and np.array_equal(a.points, b.points):
+                raise PhantomMeasureError(f"{a.path} holds the same measured BBs as {b.path}, to the last bit: one "
+                                          "scan; each scan may be pooled once")
     pos, cov, devs = pool_measurements(ms, tol_mm=tol_mm)
     first = ms[0]
     base = first.base

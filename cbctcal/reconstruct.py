@@ -643,17 +643,24 @@ def field_of_view(orbit: Orbit, volume: Volume, n: int = 9) -> dict:
 
 
 class _DataCheck:
-    """What the projections hold, gathered chunk by chunk: an all-zero or negated scan cannot mean
-    anything (an error), a scan with many non-positive intensities or negative-looking line integrals
-    gets a warning."""
+    """What the projections hold, gathered chunk by chunk: an all-zero or negated scan, intensities
+    that are all above I0 or line integrals that are all negative cannot mean anything (an error); a
+    scan with many non-positive intensities, most intensities above I0 (a wrong I0) or
+    negative-looking line integrals gets a warning."""
 
-    def __init__(self, kind: str):
-        self.kind, self.n, self.nonpos, self.lo, self.hi = kind, 0, 0, np.inf, -np.inf
+    #: Intensities above I0 beyond this fraction mean a wrong I0 (with Poisson noise about half of the
+    #: bare-beam pixels are above it, and the object's are below).
+    ABOVE_I0_WARN = 0.6
+
+    def __init__(self, kind: str, i0: float | None = None):
+        self.kind, self.i0, self.n, self.nonpos, self.above, self.lo, self.hi = kind, i0, 0, 0, 0, np.inf, -np.inf
 
     def add(self, block: np.ndarray) -> None:
         self.n += block.size
         if self.kind == "intensity":
             self.nonpos += int(np.count_nonzero(block <= 0))
+            if self.i0:
+                self.above += int(np.count_nonzero(block > self.i0))
         self.lo, self.hi = min(self.lo, float(block.min())), max(self.hi, float(block.max()))
 
     def verdict(self, where: str) -> list[str]:
@@ -663,12 +670,23 @@ class _DataCheck:
             if self.nonpos == self.n:
                 what = "zero" if self.lo == self.hi == 0 else "zero or negative (negated?)"
                 raise ReconstructionError(f"{where}: every intensity is {what}: nothing to reconstruct")
+            if self.i0 and self.above == self.n:
+                raise ReconstructionError(f"{where}: every intensity is above I0 ({self.lo:.3g} to {self.hi:.3g}, I0 "
+                                          f"{self.i0:g}): every line integral would be negative; a wrong I0, or "
+                                          "intensities scaled?")
+            out = []
             if self.nonpos > 0.01 * self.n:
-                return [f"{where}: {100 * self.nonpos / self.n:.1f} % of the intensities are zero or negative "
-                        "(dead pixels, a wrong dark field?): read as the largest attenuation"]
-            return []
+                out.append(f"{where}: {100 * self.nonpos / self.n:.1f} % of the intensities are zero or negative "
+                           "(dead pixels, a wrong dark field?): read as the largest attenuation")
+            if self.i0 and self.above > self.ABOVE_I0_WARN * self.n:
+                out.append(f"{where}: {100 * self.above / self.n:.1f} % of the intensities are above I0 ({self.i0:g}; up "
+                           f"to {self.hi:.3g}): their line integrals are negative; a wrong I0?")
+            return out
         if self.lo == self.hi == 0:
             return [f"{where}: every line integral is zero: nothing attenuates, the volume is empty"]
+        if self.hi < 0:
+            raise ReconstructionError(f"{where}: every line integral is negative (from {self.lo:.3g} to {self.hi:.3g}): "
+                                      "negated, or not line integrals?")
         if self.lo < 0 and -self.lo > 2 * max(self.hi, 0.0):
             return [f"{where}: the line integrals are mostly negative (from {self.lo:.3g} to {self.hi:.3g}): "
                     "negated, or intensities stored as line integrals?"]
@@ -722,7 +740,7 @@ def reconstruct_scan(scan_path, orbit: Orbit, volume: Volume | None = None, *, w
     out = warnings if warnings is not None else []
     _check_field_of_view(orbit, volume, out)
     fdk = FDK(orbit, volume, kind=info.kind, i0=info.i0, window=window)
-    check = _DataCheck(info.kind)
+    check = _DataCheck(info.kind, info.i0)
     _stream_fdk(scan_path, [[fdk]], chunk=chunk, progress=progress, check=check)
     out += check.verdict(str(scan_path))
     return fdk.volume, volume
@@ -1144,7 +1162,7 @@ def _reconstruct_slabs(scan_path, output, tiff, info, orbit, volume, vf, *, slab
     try:
         filtered = _scratch_file(output, scratch)
         _check_scratch_space(filtered, orbit)
-        check = _DataCheck(info.kind)
+        check = _DataCheck(info.kind, info.i0)
         filter_to_file(scan_path, fdk, filtered, chunk=1, check=check)  # one view at a time: memory of one
         release_free_memory()  # what the filtering freed, before the slabs' peak
         warnings += check.verdict(str(scan_path))
@@ -1261,8 +1279,9 @@ def reconstruct_to_file(scan_path, output, *, geometry: str = "nominal", volume:
     The volume is ``volume`` if given, else ``size`` (nx, ny, nz) voxels of ``voxel`` mm about
     ``center``, each defaulting to the orbit's field of view (:func:`default_volume`).
 
-    With ``slab`` (rows of y) or ``scheduler`` (``local:N`` or ``tcp://HOST:PORT``, Dask; slabs of
-    :data:`DEFAULT_SLAB` unless ``slab``) the volume is never held whole: the projections are
+    With ``slab`` (rows of y), ``scheduler`` (``local:N`` or ``tcp://HOST:PORT``, Dask) or
+    ``scratch`` (the last two: slabs of :data:`DEFAULT_SLAB` unless ``slab``) the volume is never
+    held whole: the projections are
     filtered once into a temporary file in ``scratch`` (default: beside the output) and the volume is
     backprojected slab by slab into the output (docs/RECONSTRUCT.md). ``progress`` is then called
     ``progress(0, total=number of slabs)`` once, then ``progress(1)`` per slab written; in core,
@@ -1301,7 +1320,7 @@ def reconstruct_to_file(scan_path, output, *, geometry: str = "nominal", volume:
     scheduler : str, optional
         A Dask scheduler for the slabs (:func:`cbctcal.distributed.parse_scheduler`).
     scratch : str or path, optional
-        The folder of the filtered projections' temporary file.
+        The folder of the filtered projections' temporary file (implies the slab path).
 
     Returns
     -------
@@ -1337,8 +1356,8 @@ def reconstruct_to_file(scan_path, output, *, geometry: str = "nominal", volume:
         if size is not None:
             volume = Volume.centred(size, volume.spacing[0], center)
     warnings = [w for w in (filled_views_warning(flexmap, geometry),) if w]
-    if scheduler is not None and slab is None:
-        slab = DEFAULT_SLAB
+    if (scheduler is not None or scratch is not None) and slab is None:
+        slab = DEFAULT_SLAB  # a scheduler or a scratch folder is the slab path's: never ignored
     if slab is not None:
         slab = min(int(slab), volume.shape[1])
         slab_ranges(volume.shape[1], slab)  # a slab below 1 is refused here

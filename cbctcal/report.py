@@ -428,8 +428,9 @@ def fit_view_projections(det, points: np.ndarray, detector, nominal=None) -> lis
             nominal_m = nominal.matrices() if nominal_m is None else nominal_m
             p, src = nominal_m[i], "nominal"
         elif p is not None and m.any():
-            r = project_matrix(p, points[m]) - det.uv[i, m]
-            rms = float(np.sqrt(np.mean(np.sum(r ** 2, axis=1))))
+            with np.errstate(over="ignore", invalid="ignore"):  # absurd centres: an infinite residual, no warning
+                r = project_matrix(p, points[m]) - det.uv[i, m]
+                rms = float(np.sqrt(np.mean(np.sum(r ** 2, axis=1))))
         out.append(ViewProjection(p, src, rms, int(m.sum())))
     return out
 
@@ -791,9 +792,10 @@ DEFAULT_MAX_RESIDUAL_PX = 0.5
 
 
 def calibration_checks(fm, *, max_residual_px: float = DEFAULT_MAX_RESIDUAL_PX) -> list[Check]:
-    """The flexmap's part of the verdict: coverage (views filled from neighbours, the widest arc
-    without a measured view; calibrate's limits, as stored in the flexmap, else its defaults) and
-    the residuals of the measured views. A value that is not a number fails.
+    """The flexmap's part of the verdict: the measured orbit against the nominal one (calibrate's
+    ``details.orbit_check``, where the flexmap has it), coverage (views filled from neighbours, the
+    widest arc without a measured view; calibrate's limits, as stored in the flexmap, else its
+    defaults) and the residuals of the measured views. A value that is not a number fails.
 
     Parameters
     ----------
@@ -820,7 +822,13 @@ def calibration_checks(fm, *, max_residual_px: float = DEFAULT_MAX_RESIDUAL_PX) 
     rms = np.asarray(fm.rms_px, float)[good]
     res = float(np.sqrt(np.mean(rms ** 2))) if rms.size else float("nan")
     nres = int(np.sum((flags & FLAG_RESIDUAL) != 0))
-    return [
+    checks = []
+    oc = (fm.details or {}).get("orbit_check")
+    if isinstance(oc, dict) and "agrees" in oc:  # calibrate's check of the measured orbit against the nominal
+        checks.append(Check("calibrate", "measured orbit against the nominal one",
+                            "agrees" if oc["agrees"] else str(oc.get("why", "disagrees")), "", None,
+                            bool(oc["agrees"])))
+    return checks + [
         Check("calibrate", "views filled from neighbours (not measured)", 100 * cov["filled_fraction"], "%",
               100 * cov["max_filled_fraction"], filled_ok),
         Check("calibrate", "widest arc without a measured view", cov["largest_gap_deg"], "deg", cov["max_gap_deg"],
@@ -868,13 +876,42 @@ def check_report_inputs(fm=None, flexmap="", info=None, scan="", vf=None, volume
                         f"{flexmap if fm is not None else scan}", angle_tol_deg=15.0, length_tol_mm=None)
 
 
+def read_check(source: str, what: str, fn) -> Check:
+    """A check that passes when ``fn()`` accepts an input as the command that reads it does
+    (``calibrate`` a BB file, ``qa`` a volume), and fails with that command's refusal as its value:
+    a failed read is a failed verdict, never a PASS on what the command would refuse.
+
+    Parameters
+    ----------
+    source : str
+        The command whose checks these are (``"calibrate"``, ``"qa"``).
+    what : str
+        The check's name.
+    fn : callable
+        Raises :class:`cbctcal.errors.CbctcalError` where the command refuses the input.
+
+    Returns
+    -------
+    Check
+        Value ``"accepted"`` or the refusal's text.
+    """
+    try:
+        fn()
+    except CbctcalError as e:
+        return Check(source, what, str(e), "", None, False, note=f"{source} refuses it")
+    return Check(source, what, "accepted", "", None, True)
+
+
 def _detection_part(rd: ReportData, bf, bbs, info) -> None:
+    from .calibrate import check_detections
+
     sec = detection_section(bf, info)
     rd.provenance.append(_file_info(bbs, "BB detections (cbctcal-bbs)", {**bf.provenance, "scan_file": bf.scan_file}))
     rd.figures += sec.figures
     rd.tables.append(sec.table)
     rd.facts += sec.facts
     rd.checks += sec.checks
+    rd.checks.append(read_check("calibrate", "BB file as calibrate reads it", lambda: check_detections(bf)))
 
 
 def build_report(flexmap=None, *, baseline=None, scan=None, volume=None, qa=None, bbs=None,
@@ -958,7 +995,10 @@ def build_report(flexmap=None, *, baseline=None, scan=None, volume=None, qa=None
         rd.facts.append(("scan", f"{info.n_views} views, {info.nominal.detector.n_u} x {info.nominal.detector.n_v} px, "
                                  f"{info.kind}"))
     if vf is not None:
+        from .qa.volume import check_volume
+
         rd.provenance.append(_file_info(volume, "reconstructed volume", vf.provenance))
+        rd.checks.append(read_check("qa", "volume", lambda: check_volume(vf, volume)))
         rd.figures += volume_figures(vf, vf.phantom or (fm.phantom if fm is not None else None)
                                      or (bf.phantom if bf is not None else None))
     if qd is not None:

@@ -220,14 +220,101 @@ class SimulationSettings:
 _BLUR_MADDS_PER_S = 2e9
 
 
-def check_simulation_fits(orbit: Orbit, settings: SimulationSettings, *, chunk: int = 8) -> None:
-    """Refuse, before rendering, a simulation that cannot fit in memory or would run for days.
+#: The least fraction of its float32 size a scan's projections were seen to compress to (gzip with
+#: shuffle, :class:`cbctcal.io.ScanWriter`): 14-19 % with Poisson noise at I0 1e5 or 10 (intensities),
+#: 3.6-16 % without noise (1024 px and 256 px panels). The disk check assumes these floors, halved or
+#: more: a scan is refused only when even that could not fit.
+COMPRESSION_FLOOR = {"noise": 0.05, "noise_free": 0.01}
+
+#: Address space a worker thread reserves besides the arrays (a malloc arena and a stack), bytes.
+_THREAD_RESERVE = 72 << 20
+
+
+def address_space_left() -> int | None:
+    """Bytes of address space this process may still map under its ``RLIMIT_AS`` (``ulimit -v``):
+    the soft limit less the current virtual size (``/proc/self/statm``); None without a limit (or
+    where it cannot be read). A job past it dies of MemoryError however much RAM is free.
+
+    Returns
+    -------
+    int or None
+        Bytes, or None.
+    """
+    try:
+        import resource
+
+        soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    except (ImportError, OSError, ValueError):
+        return None
+    if soft == resource.RLIM_INFINITY or soft < 0:
+        return None
+    used = 0
+    try:
+        import os
+
+        with open("/proc/self/statm") as f:
+            used = int(f.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        pass
+    return max(int(soft) - used, 0)
+
+
+def _fmt_bytes(n: float) -> str:
+    """Bytes in powers of 1024 (as the memory check words them), 3 significant digits."""
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if abs(n) < 1024 or unit == "PiB":
+            return f"{n:.3g} {unit}"
+        n /= 1024
+    return f"{n:.3g} PiB"  # pragma: no cover
+
+
+def _fmt_si(n: float) -> str:
+    """Bytes as disks count them (powers of 1000, as ``df -H``), 3 significant digits."""
+    for unit in ("B", "kB", "MB", "GB", "TB", "PB"):
+        if abs(n) < 1000 or unit == "PB":
+            return f"{n:.3g} {unit}"
+        n /= 1000
+    return f"{n:.3g} PB"  # pragma: no cover
+
+
+def _check_disk(output, orbit: Orbit, settings: SimulationSettings) -> None:
+    """Refuse a scan whose projections cannot fit on ``output``'s disk even compressed as well as
+    :data:`COMPRESSION_FLOOR` allows; nothing for a device, a FIFO or a folder that is not there (the
+    output check says so)."""
+    import os
+    import shutil
+    import stat
+    from pathlib import Path
+
+    out = Path(output)
+    try:
+        if out.exists() and not stat.S_ISREG(os.stat(out).st_mode):
+            return
+        folder = out.resolve().parent
+        free = shutil.disk_usage(folder).free
+    except (OSError, ValueError):
+        return
+    det = orbit.detector
+    raw = float(len(orbit)) * det.n_u * det.n_v * 4
+    floor = COMPRESSION_FLOOR["noise" if settings.noise and settings.i0 >= 100 else "noise_free"]
+    if raw * floor > free:
+        raise SimulationError(
+            f"simulating {len(orbit)} views of {det.n_u} x {det.n_v} px writes {_fmt_si(raw)} of float32 "
+            f"projections, at least {_fmt_si(raw * floor)} on disk even compressed {1 / floor:g}-fold, more than "
+            f"the {_fmt_si(free)} free in {folder}; fewer --views, a smaller panel or another output folder")
+
+
+def check_simulation_fits(orbit: Orbit, settings: SimulationSettings, *, chunk: int = 8, output=None) -> None:
+    """Refuse, before rendering, a simulation that cannot fit in memory or on disk, or would run for days.
 
     A blur wider than the panel (sigma > its larger side) is refused: it would only flatten it.
     Memory: a chunk of views as float64 line integrals and float32 output, plus per worker thread
-    the float64 expected counts, blurred counts and noise draw of one view, plus the blur kernel.
-    Time: the separable Gaussian blur costs ``2 (2 floor(4 sigma + 0.5) + 1)`` multiply-adds per
-    pixel and view (scipy.ndimage truncates at 4 sigma).
+    the float64 expected counts, blurred counts and noise draw of one view, plus the blur kernel;
+    against the available memory and against the address space an ``RLIMIT_AS`` (``ulimit -v``)
+    leaves (:func:`address_space_left`, with each thread's arena and stack). Disk: with ``output``,
+    the projections compressed as well as :data:`COMPRESSION_FLOOR` allows against the free space of
+    its folder. Time: the separable Gaussian blur costs ``2 (2 floor(4 sigma + 0.5) + 1)``
+    multiply-adds per pixel and view (scipy.ndimage truncates at 4 sigma).
 
     Parameters
     ----------
@@ -237,12 +324,14 @@ def check_simulation_fits(orbit: Orbit, settings: SimulationSettings, *, chunk: 
         The rendering (the blur's width).
     chunk : int
         Views rendered at a time (default 8).
+    output : str or path, optional
+        The scan file to be written (its folder's free space is checked).
 
     Raises
     ------
     SimulationError
-        A blur wider than the panel, or a simulation that would not fit in memory or would run
-        too long.
+        A blur wider than the panel, or a simulation that would not fit in memory, in the address
+        space or on the disk, or would run too long.
     """
     from .validate import check_fits
 
@@ -255,10 +344,21 @@ def check_simulation_fits(orbit: Orbit, settings: SimulationSettings, *, chunk: 
     radius = int(4.0 * settings.blur_sigma_px + 0.5) if settings.blur_sigma_px > 0 else 0
     nbytes = min(chunk, len(orbit)) * npix * 12 + threads * npix * 24 + (2 * radius + 1) * 8 * threads
     madds = len(orbit) * npix * 2 * (2 * radius + 1) if radius else 0.0
-    check_fits(f"simulating {len(orbit)} views of {det.n_u} x {det.n_v} px"
-               + (f" with a {settings.blur_sigma_px:g} px blur" if radius else ""), nbytes, ops=madds,
-               ops_per_s=_BLUR_MADDS_PER_S, error=SimulationError,
-               hint="a smaller --blur, panel or fewer --views" if radius else "a smaller panel")
+    what = (f"simulating {len(orbit)} views of {det.n_u} x {det.n_v} px"
+            + (f" with a {settings.blur_sigma_px:g} px blur" if radius else ""))
+    hint = "a smaller --blur, panel or fewer --views" if radius else "a smaller panel"
+    check_fits(what, nbytes, ops=madds, ops_per_s=_BLUR_MADDS_PER_S, error=SimulationError, hint=hint)
+    left = address_space_left()
+    need = nbytes + (threads + 1) * _THREAD_RESERVE
+    if left is not None and need > left:
+        import resource
+
+        limit = resource.getrlimit(resource.RLIMIT_AS)[0]
+        raise SimulationError(f"{what} needs about {_fmt_bytes(need)} of address space, more than the "
+                              f"{_fmt_bytes(left)} this process's address-space limit leaves (ulimit -v "
+                              f"{limit // 1024}); {hint}, or raise the limit")
+    if output is not None:
+        _check_disk(output, orbit, settings)
 
 
 def _shadow_boxes(orbit: Orbit, corners: np.ndarray) -> np.ndarray:
@@ -476,12 +576,12 @@ def simulate_scan(
     Raises
     ------
     SimulationError
-        As :func:`check_simulation_fits` and :func:`render_chunks`.
+        As :func:`check_simulation_fits` (with the output's disk) and :func:`render_chunks`.
     FormatError
         ``output`` refused (it exists without ``force``, or cannot be written), as
         :func:`cbctcal.io.atomic_h5`.
     """
-    check_simulation_fits(nominal, settings, chunk=chunk)
+    check_simulation_fits(nominal, settings, chunk=chunk, output=output)
     flex = flex or FlexModel(name="none")
     flex_vals = flex.evaluate(nominal.param("gantry"), settings.seed)
     true_orbit = perturb_orbit(nominal, flex, settings.seed)

@@ -384,10 +384,11 @@ def test_phantom_measure_pools_scans(tmp_path):
     np.testing.assert_allclose(load_phantom(tmp_path / "old.json").bb_positions, load_phantom(tmp_path / "one0.json").bb_positions)
     r = run.invoke(main, ["phantom", "measure", str(old), *flex[1:], "-o", str(bad)])
     assert r.exit_code == 2 and "no joint BB covariance" in r.output and not bad.exists()
-    # different gauges are not pooled
+    # different gauges are not pooled (a known distance near the true 141.42 mm: one far from it
+    # scales the whole orbit, which calibrate's orbit check refuses as a wrong answer)
     fd = tmp_path / "flex_d.h5"
     r = run.invoke(main, ["calibrate", str(tmp_path / "bbs0.h5"), "--phantom", "cho24", "--refine-phantom",
-                          "--known-distance", "0", "18", "101.0", "-o", str(fd)])
+                          "--known-distance", "0", "18", "141.0", "-o", str(fd)])
     assert r.exit_code == 0, r.output
     r = run.invoke(main, ["phantom", "measure", flex[1], str(fd), "-o", str(bad)])
     assert r.exit_code == 2 and "gauge" in r.output

@@ -88,19 +88,30 @@ class Tolerances:
         Raises
         ------
         QAError
-            No such file, not readable as JSON/TOML, or a bad tolerance (:meth:`from_mapping`).
+            No such file, a file over 1 MiB, not readable as JSON/TOML (JSON parsed strictly:
+            :func:`cbctcal.validate.load_json`), or a bad tolerance (:meth:`from_mapping`).
         """
+        from ..validate import ValidationError, load_json
+
         p = Path(path)
         if not p.is_file():
             raise QAError(f"tolerance file {p}: no such file")
+        try:
+            big = p.stat().st_size > 1 << 20
+        except OSError:
+            big = False
+        if big:
+            raise QAError(f"tolerance file {p}: larger than any tolerance file (at most 1 MiB)")
         try:
             text = p.read_text()
             if p.suffix.lower() == ".toml":
                 import tomllib
 
                 d = tomllib.loads(text)
-            else:
-                d = json.loads(text)
+            else:  # strictly, as every JSON file cbctcal reads: a duplicate key, NaN or Infinity refused
+                d = load_json(text, f"cannot read tolerance file {p}")
+        except ValidationError as e:
+            raise QAError(str(e)) from None
         except (OSError, UnicodeDecodeError, ValueError) as e:
             raise QAError(f"cannot read tolerance file {p}: {one_line(e)}") from None
         if isinstance(d, dict) and "tolerances" in d and isinstance(d["tolerances"], dict):

@@ -84,6 +84,36 @@ def qa_regions(regions, phantom: Phantom, tolerances: Tolerances | None = None, 
                     min_bb_fraction=s.min_bb_fraction)
 
 
+def check_volume(vf, path) -> Volume:
+    """The checks :func:`qa_volume` makes of a volume before measuring it: finite values and a grid
+    of positive finite voxels (``cbctcal report --volume`` applies the same).
+
+    Parameters
+    ----------
+    vf : VolumeFile
+        The volume, read (:func:`cbctcal.io.read_volume`).
+    path : str or Path
+        Its file, for messages.
+
+    Returns
+    -------
+    Volume
+        Its grid.
+
+    Raises
+    ------
+    QAError
+        NaN or infinity in the volume, or a bad grid.
+    """
+    if not np.all(np.isfinite(vf.data)):
+        raise QAError(f"{path}: the volume contains NaN or infinity")
+    try:
+        return Volume(tuple(int(x) for x in vf.data.shape), tuple(float(x) for x in vf.spacing),
+                      tuple(float(x) for x in vf.origin))
+    except CbctcalError as e:
+        raise QAError(f"{path}: {e}") from None
+
+
 def qa_volume(paths, tolerances: Tolerances | None = None, *, phantom: Phantom | None = None,
               settings: QASettings | None = None, wire_index: int = 0) -> QAReport:
     """QA of one or more ``cbctcal-volume`` files of one reconstruction (e.g. a fine region about the
@@ -123,14 +153,7 @@ def qa_volume(paths, tolerances: Tolerances | None = None, *, phantom: Phantom |
     regions, vols = [], []
     for path in paths:
         vf = read_volume(path)
-        if not np.all(np.isfinite(vf.data)):
-            raise QAError(f"{path}: the volume contains NaN or infinity")
-        try:
-            grid = Volume(tuple(int(x) for x in vf.data.shape), tuple(float(x) for x in vf.spacing),
-                          tuple(float(x) for x in vf.origin))
-        except CbctcalError as e:
-            raise QAError(f"{path}: {e}") from None
-        regions.append((vf.data, grid))
+        regions.append((vf.data, check_volume(vf, path)))
         vols.append(vf)
     ph = phantom or next((v.phantom for v in vols if v.phantom is not None), None)
     if ph is None:
