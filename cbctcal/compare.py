@@ -13,6 +13,15 @@ tonight's orbit is rigidly aligned to it (the phantom is never put back exactly 
   point, and the 9 RTK parameters. Per-view calibration noise is reduced by a moving average over
   gantry angle (``smooth_deg``) before the maximum is taken.
 
+Every difference is a measurement with an error (issue 23): each check's standard error comes from
+both flexmaps' per-view covariances (``std``, ``corr``) propagated through numerical Jacobians of the
+quantity, the baseline's interpolation and the smoothing (views of ``smooth`` or of a jointly refined
+phantom are correlated: their errors are then not averaged down), or from the data's own scatter
+about the smoothed curve, whichever is larger. A check is ``drift`` when its lower confidence bound
+exceeds the tolerance, ``pass`` when its upper bound is within it, else ``inconclusive``; the
+confidence (one-sided 99 %) holds for all the gating quantities and independent gantry positions
+together (Sidak). docs/INTEROP.md gives the formulas and the measured rates.
+
 Tolerances: ``tol_mm`` for lengths, ``tol_deg`` for angles (0.5 mm and 0.1 deg by default). Along
 the beam (source_w, detector_w, SID, SDD), at the piercing point (it moves by SDD x the tilt error,
 correlation ~0.997) and in the RTK parameters (strongly correlated with each other) a per-view
@@ -48,6 +57,10 @@ from .geometry import ANGLE_PARAMS, PARAM_NAMES, Orbit, transform_orbit, wrap_an
 DEFAULT_TOL_MM = 0.5
 DEFAULT_TOL_DEG = 0.1
 DEFAULT_SMOOTH_DEG = 15.0
+#: One-sided confidence of a verdict, for all the quantities and gantry positions looked at together.
+DEFAULT_CONFIDENCE = 0.99
+#: Half-widths of the central differences of the numerical Jacobians (mm, rad).
+_STEP_MM, _STEP_RAD = 1e-3, 1e-6
 
 #: (name, units, decides the verdict by default)
 QUANTITIES: tuple[tuple[str, str, bool], ...] = (
@@ -67,8 +80,13 @@ class CompareSummary(Mapping):
     """The verdict of a comparison, as ``cbctcal compare --json`` prints it (:meth:`to_dict`).
 
     ``checks``: the reprojection shift, the drift of every quantity (:data:`QUANTITIES`) and the
-    coverage of each file, as :class:`cbctcal.checks.Check`; ``failed``: the names of the checks
-    that decide the verdict and failed. ``baseline`` / ``tonight``: the files compared (when read
+    coverage of each file, as :class:`cbctcal.checks.Check`, each with its standard error and
+    confidence bounds in its details; ``verdict``: ``pass`` (every gating check within its
+    tolerance with confidence), ``drift`` (one over it with confidence), ``inconclusive`` (neither:
+    the calibrations' noise is too large, ``inconclusive_reason`` says what to do) or
+    ``incomplete`` (only the coverage failed); ``failed``: the gating checks found over their
+    tolerance (drift) or failing coverage; ``inconclusive``: the gating checks that could not be
+    judged; ``confidence``: the level, the number of looks it is corrected for and the z used. ``baseline`` / ``tonight``: the files compared (when read
     from files); ``extra``: what a caller adds (e.g. ``vendor_correction``). It also reads as the
     mapping :meth:`to_dict` returns (``summary["failed"]``, ``**summary``), and a caller adds to it
     by key (``summary["vendor_correction"] = ...``: a field if there is one, else ``extra``).
@@ -77,6 +95,9 @@ class CompareSummary(Mapping):
     passed: bool
     verdict: str
     failed: list
+    inconclusive: list
+    inconclusive_reason: str | None
+    confidence: dict
     tolerances: dict
     smoothing_deg: float
     strict: bool
@@ -140,6 +161,8 @@ class Comparison:
     drift: dict  # name -> (M,) raw drift (mm / deg)
     smoothed: dict  # name -> (M,) moving average over gantry angle
     shift_mm: np.ndarray  # (M,) RMS reprojection shift at the isocentre
+    smoothed_err: dict = field(default_factory=dict)  # name -> (M,) standard error of ``smoothed``
+    shift_err: np.ndarray | None = None  # (M,) standard error of ``shift_mm``
 
     @property
     def passed(self) -> bool:
@@ -224,10 +247,18 @@ def moving_average(g: np.ndarray, values: np.ndarray, window_deg: float, periodi
     """
     if window_deg <= 0 or len(g) < 2:
         return np.asarray(values, float).copy()
+    return _smoother(g, window_deg, periodic) @ np.asarray(values, float)
+
+
+def _smoother(g: np.ndarray, window_deg: float, periodic: bool) -> np.ndarray:
+    """The (M, M) matrix of :func:`moving_average`: row m averages the views within +/- window/2
+    of view m (the identity for no window)."""
+    if window_deg <= 0 or len(g) < 2:
+        return np.eye(len(g))
     d = g[:, None] - g[None, :]
     d = np.abs(wrap_angle(d)) if periodic else np.abs(d)
     w = (d <= np.radians(window_deg) / 2 + 1e-12).astype(float)
-    return (w @ values) / w.sum(1, keepdims=True)
+    return w / w.sum(1, keepdims=True)
 
 
 # --------------------------------------------------------------------------------------------
@@ -242,7 +273,9 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
                    base_good=None, tonight_good=None, tol_mm: float = DEFAULT_TOL_MM,
                    tol_deg: float = DEFAULT_TOL_DEG, smooth_deg: float = DEFAULT_SMOOTH_DEG,
                    align: bool = True, strict: bool = False, max_filled_fraction: float | None = None,
-                   max_gap_deg: float | None = None) -> Comparison:
+                   max_gap_deg: float | None = None, base_cov=None, tonight_cov=None,
+                   base_correlated: bool = False, tonight_correlated: bool = False,
+                   confidence: float = DEFAULT_CONFIDENCE) -> Comparison:
     """Compare two calibrated orbits view by view at tonight's nominal gantry angles.
 
     ``base_good`` / ``tonight_good``: the measured views (the others are not compared, and their
@@ -272,11 +305,22 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
         :data:`cbctcal.calibrate.DEFAULT_MAX_FILLED_FRACTION`).
     max_gap_deg : float or None
         Coverage policy, deg (None: :data:`cbctcal.calibrate.DEFAULT_MAX_GAP_DEG`).
+    base_cov, tonight_cov : array_like or None
+        (N, 9, 9) each calibration's per-view covariance of the RTK parameters, (mm, rad) squared
+        (:func:`covariances` from a flexmap's ``std`` and ``corr``); None: unknown, the noise is
+        then estimated from the data alone.
+    base_correlated, tonight_correlated : bool
+        Whether that calibration's views are correlated with each other (``smooth``, a refined
+        phantom): their errors are then not averaged down by the smoothing (an upper bound).
+    confidence : float
+        One-sided confidence of the verdict over every gating quantity and gantry position
+        (:data:`DEFAULT_CONFIDENCE`), Sidak-corrected per look.
 
     Returns
     -------
     Comparison
-        The verdict (:class:`CompareSummary`) and the per-view drift, smoothed drift and shifts.
+        The verdict (:class:`CompareSummary`), the per-view drift, smoothed drift and shifts and
+        the smoothed drift's standard errors.
 
     Raises
     ------
@@ -290,6 +334,8 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
     max_gap_deg = DEFAULT_MAX_GAP_DEG if max_gap_deg is None else max_gap_deg
     if not (tol_mm > 0 and tol_deg > 0):
         raise CompareError("tolerances must be positive")
+    if not 0.5 <= confidence < 1:
+        raise CompareError(f"the confidence must lie in [0.5, 1), got {confidence}")
     if len(base) != len(base_nominal) or len(tonight) != len(tonight_nominal):
         raise CompareError("each orbit needs its nominal orbit, view for view")
     rebased = not _same_panel(base.detector, tonight.detector)
@@ -301,6 +347,10 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
         raise CompareError(f"the baseline has {int(bg.sum())} usable (unflagged) views; at least 2 are needed")
     gt_all = tonight_nominal.param("gantry")
     p_base, covered = _baseline_at(base, base_nominal, bg, gt_all)
+    t_cov = _fill_cov(tonight_cov, len(tonight))
+    b_cov = _fill_cov(base_cov, len(base))
+    if _same_calibration(base, base_nominal, tonight, tonight_nominal):
+        t_cov = b_cov = None  # one measurement twice: its errors cancel in the difference
     sel = covered & tg
     if sel.sum() < 1:
         raise CompareError("no view of tonight's calibration lies within the baseline's gantry arc"
@@ -310,19 +360,33 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
     t_orbit = tonight[views]
     t_nom = tonight_nominal[views]
     grid = fov_grid(t_nom)
-    t_orbit, alignment = _align(t_orbit, b_orbit, grid, align)
+    t_raw = t_orbit
+    t_orbit, alignment, qt = _align(t_orbit, b_orbit, grid, align)
     drift = _drift(t_orbit, b_orbit, t_nom)
     gdeg = np.degrees(gt_all[views])
-    smoothed = _smoothed(gt_all[views], drift, smooth_deg)
+    g = gt_all[views]
+    smoothed = _smoothed(g, drift, smooth_deg)
     shift, s_pts = _reprojection_shift(t_orbit, b_orbit, grid)
-    checks = _drift_checks(shift, drift, smoothed, gdeg, tol_mm=tol_mm, tol_deg=tol_deg, strict=strict)
+    wb = interpolate_over_gantry(base_nominal.param("gantry")[bg], np.eye(int(bg.sum())), g)[0]
+    err = _errors(t_raw, b_orbit, t_nom, grid, qt, g, smooth_deg, drift, wb,
+                  None if t_cov is None else t_cov[views], None if b_cov is None else b_cov[bg],
+                  tonight_correlated, base_correlated)
+    names_gating = [q[0] for q in QUANTITIES if q[2] or strict]
+    looks = _looks(g, smooth_deg, len(names_gating))
+    z = _z(confidence, looks)
+    checks = _drift_checks(shift, drift, smoothed, gdeg, err, z, tol_mm=tol_mm, tol_deg=tol_deg, strict=strict)
     for who, nom, good in (("tonight", tonight_nominal, tg), ("baseline", base_nominal, bg)):
         checks.extend(_coverage_checks(who, nom, good, max_filled_fraction, max_gap_deg))
-    failed, verdict = _verdict(checks)
+    failed, verdict, inconclusive = _verdict(checks)
     summary = CompareSummary(
-        passed=not failed,
+        passed=verdict == "pass",
         verdict=verdict,
         failed=failed,
+        inconclusive=inconclusive,
+        inconclusive_reason=_inconclusive_reason(checks, inconclusive) if verdict == "inconclusive" else None,
+        confidence={"level": confidence, "looks": looks, "z": z, "correction": "Sidak",
+                    "errors_from": err["source"], "views_correlated": {"baseline": bool(base_correlated),
+                                                                       "tonight": bool(tonight_correlated)}},
         tolerances={"mm": tol_mm, "deg": tol_deg},
         smoothing_deg=smooth_deg,
         strict=strict,
@@ -336,7 +400,190 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
         reprojection_shift_mm=_shift_summary(shift, s_pts, gdeg, grid),
         checks=checks,
     )
-    return Comparison(summary, gdeg, views, drift, smoothed, shift)
+    return Comparison(summary, gdeg, views, drift, smoothed, shift, err["smoothed"], err["shift"])
+
+
+# --------------------------------------------------------------------------------------------
+# Uncertainty: standard errors of the drift, confidence bounds, verdicts
+# --------------------------------------------------------------------------------------------
+
+def covariances(std, corr) -> np.ndarray | None:
+    """Per-view covariances of the RTK parameters from a flexmap's ``std`` and ``corr``.
+
+    Parameters
+    ----------
+    std : array_like or None
+        (N, 9) standard errors, mm and rad (:class:`cbctcal.io.FlexmapFile` in memory).
+    corr : array_like or None
+        (N, 9, 9) correlation matrices (None: uncorrelated).
+
+    Returns
+    -------
+    numpy.ndarray or None
+        (N, 9, 9) covariances, (mm, rad) squared, NaN where a view's were not computed; None when
+        ``std`` is None.
+    """
+    if std is None:
+        return None
+    sd = np.asarray(std, float)
+    c = np.tile(np.eye(9), (len(sd), 1, 1)) if corr is None else np.asarray(corr, float)
+    return c * sd[:, :, None] * sd[:, None, :]
+
+
+def _fill_cov(cov, n: int) -> np.ndarray | None:
+    """``cov`` (N, 9, 9) with each view whose covariance is not finite replaced by the element-wise
+    largest of the finite ones' diagonals (uncorrelated); None if none is finite."""
+    if cov is None:
+        return None
+    cov = np.array(cov, float)
+    if cov.shape != (n, 9, 9):
+        raise CompareError(f"a covariance per view is (N, 9, 9) with N = {n}; got {cov.shape}")
+    ok = np.isfinite(cov).all((1, 2))
+    if not ok.any():
+        return None
+    if not ok.all():
+        cov[~ok] = np.diag(np.max(np.diagonal(cov[ok], axis1=1, axis2=2), 0))
+    return cov
+
+
+def _evaluate(tp: np.ndarray, bp: np.ndarray, t_det, b_det, t_nom: Orbit, grid: np.ndarray, qt):
+    """The per-view drift (M, Q) of :data:`QUANTITIES` and the FOV points' displacement (M, P, 2), mm at
+    the isocentre, of tonight's raw parameters ``tp`` (aligned by ``qt``) against the baseline's ``bp``."""
+    to = Orbit(tp, t_det)
+    if qt is not None:
+        to = transform_orbit(to, *qt)
+    bo = Orbit(bp, b_det)
+    dr = _drift(to, bo, t_nom)
+    d = to.project(grid) - bo.project(grid)
+    mag = (bo.param("sid") / bo.param("sdd"))[:, None, None]
+    d = d * np.array([b_det.pitch_u, b_det.pitch_v]) * mag
+    return np.stack([dr[q[0]] for q in QUANTITIES], 1), d
+
+
+def _jacobians(tp, bp, t_det, b_det, t_nom: Orbit, grid, qt) -> dict:
+    """Central-difference Jacobians of :func:`_evaluate` with respect to each view's own 9 RTK
+    parameters, tonight's (``"t"``) and the baseline's (``"b"``): ``{which: (J (M, Q, 9), Jd (M, P, 2, 9))}``.
+    All 36 perturbed orbits are evaluated at once, as one orbit of 36 M views."""
+    m = len(tp)
+    h = np.array([_STEP_RAD if n in ANGLE_PARAMS else _STEP_MM for n in PARAM_NAMES])
+    steps = np.concatenate([np.diag(h), -np.diag(h)])  # (18, 9): +h_k, then -h_k
+    z = np.zeros_like(steps)
+    dt = np.concatenate([steps, z])[:, None, :]  # (36, 1, 9)
+    db = np.concatenate([z, steps])[:, None, :]
+    tp_all = (tp[None] + dt).reshape(-1, 9)
+    bp_all = (bp[None] + db).reshape(-1, 9)
+    nom_all = Orbit(np.tile(t_nom.params, (36, 1)), t_nom.detector)
+    q, d = _evaluate(tp_all, bp_all, t_det, b_det, nom_all, grid, qt)
+    q = q.reshape(36, m, -1)
+    d = d.reshape(36, m, *d.shape[1:])
+    out = {}
+    for i, which in enumerate(("t", "b")):
+        o = 18 * i
+        jq = (q[o:o + 9] - q[o + 9:o + 18]) / (2 * h[:, None, None])
+        jd = (d[o:o + 9] - d[o + 9:o + 18]) / (2 * h[:, None, None, None])
+        out[which] = (np.moveaxis(jq, 0, -1), np.moveaxis(jd, 0, -1))
+    return out
+
+
+def _propagate(smooth: np.ndarray, w, jac: np.ndarray, cov: np.ndarray, correlated: bool) -> np.ndarray:
+    """Standard error (M,) of ``smooth @ (jac . (w @ x))``: the views' errors ``x`` (N, 9) with
+    covariances ``cov`` (N, 9, 9), mapped to the compared views by ``w`` (M, N; None: the
+    identity, N = M), through each view's gradient ``jac`` (M, 9) and the smoothing ``smooth`` (M, M). Independent views: the variances
+    add; correlated ones (``correlated``): the standard errors add (the bound for any correlation)."""
+    if w is None:  # tonight's own views: a[k, m, i] = smooth[m, i] jac[i, k]
+        a = smooth[None] * jac.T[:, None, :]
+    else:
+        from scipy.sparse import csr_matrix
+
+        sp = csr_matrix(smooth)  # a moving average: a band of the views in the window
+        a = np.stack([sp @ (jac[:, k, None] * w) for k in range(9)])  # (9, M, N)
+    qf = np.maximum(np.einsum("kmi,ikl,lmi->mi", a, cov, a, optimize=True), 0.0)
+    return np.sqrt(qf).sum(1) if correlated else np.sqrt(qf.sum(1))
+
+
+def _errors(t_raw: Orbit, b_orbit: Orbit, t_nom: Orbit, grid: np.ndarray, qt, g: np.ndarray, smooth_deg: float,
+            drift: dict, wb: np.ndarray, t_cov, b_cov, t_corr: bool, b_corr: bool) -> dict:
+    """The standard errors of the smoothed drift (``smoothed``: name -> (M,)) and of the per-view
+    reprojection shift (``shift`` (M,)), and where they came from (``source``).
+
+    Propagated: both calibrations' covariances through numerical Jacobians of every quantity and
+    the smoothing (:func:`_propagate`; the baseline's views through the interpolation ``wb``).
+    Empirical: each quantity's scatter about a moving average at least 3 views wide, scaled to the
+    per-view noise of the difference (``sum r^2 / ||I - S_e||_F^2``), then through the smoothing as
+    independent views. The larger of the two is taken, view by view."""
+    m = len(g)
+    names = [q[0] for q in QUANTITIES]
+    full = _coverage(g)[0] if m > 2 else False
+    smooth = _smoother(g, smooth_deg, full)
+    prop = np.zeros((m, len(names)))
+    shift_var = np.zeros((m, grid.shape[0], 2))
+    sources = []
+    jac = None
+    for which, cov, w, corr in (("t", t_cov, None, t_corr), ("b", b_cov, wb, b_corr)):
+        if cov is None:
+            continue
+        sources.append("tonight's covariances" if which == "t" else "the baseline's covariances")
+        if jac is None:
+            jac = _jacobians(t_raw.params, b_orbit.params, t_raw.detector, b_orbit.detector, t_nom, grid, qt)
+        jq, jd = jac[which]
+        for i in range(len(names)):
+            sd = _propagate(smooth, w, jq[:, i, :], cov, corr)
+            prop[:, i] = np.sqrt(prop[:, i] ** 2 + sd ** 2)
+        # the shift per view (not smoothed): each view's interpolated covariance (an upper bound
+        # by Jensen's inequality where the baseline's views are correlated)
+        cm = cov if w is None else np.einsum("mi,ikl->mkl", w if corr else w ** 2, cov)
+        shift_var += np.maximum(np.einsum("mpck,mkl,mpcl->mpc", jd, cm, jd, optimize=True), 0.0)
+    # the shift's error: |RMS(d + e) - RMS(d)| <= RMS(e), whose mean square is the points' mean variance
+    shift_err = np.sqrt(shift_var.sum(2).mean(1))
+    emp = np.zeros((m, len(names)))
+    if m >= 3:
+        step = np.degrees(np.median(np.abs(np.diff(np.sort(g))))) if m > 1 else 0.0
+        s_e = _smoother(g, max(smooth_deg, 3.0 * step), full)
+        r_op = np.eye(m) - s_e
+        dof = float(np.sum(r_op ** 2))
+        if dof > 0.5:
+            x = np.stack([drift[n] for n in names], 1)
+            sig2 = np.sum((r_op @ x) ** 2, 0) / dof  # (Q,) per-view noise variance of the difference
+            emp = np.sqrt(np.sum(smooth ** 2, 1))[:, None] * np.sqrt(sig2)[None, :]
+            sources.append("the scatter about the smoothed curve")
+    sd = np.maximum(prop, emp)
+    return {"smoothed": {n: sd[:, i] for i, n in enumerate(names)}, "shift": shift_err,
+            "propagated": {n: prop[:, i] for i, n in enumerate(names)},
+            "empirical": {n: emp[:, i] for i, n in enumerate(names)},
+            "source": sources}
+
+
+def _looks(g: np.ndarray, smooth_deg: float, n_quantities: int) -> int:
+    """How many independent looks a verdict takes: per gating quantity the arc over the smoothing
+    window (the independent gantry positions after smoothing, at most the views), plus every
+    view's reprojection shift (not smoothed)."""
+    m = len(g)
+    if m < 2:
+        return n_quantities + 1
+    full, _, arc = _coverage(g)
+    arc_deg = 360.0 if full else np.degrees(arc)
+    step = np.degrees(np.median(np.abs(np.diff(np.sort(g)))))
+    n_eff = int(min(m, max(1, np.ceil(arc_deg / max(smooth_deg, step, 1e-9)))))
+    return int(n_quantities * n_eff + m)
+
+
+def _z(confidence: float, looks: int) -> float:
+    """The one-sided normal quantile of each look for ``confidence`` over ``looks`` (Sidak)."""
+    from scipy.stats import norm
+
+    alpha = -np.expm1(np.log(confidence) / max(looks, 1))  # 1 - confidence ** (1 / looks)
+    return float(norm.isf(alpha))
+
+
+def _judge(a: np.ndarray, sd: np.ndarray, tol: float, z: float) -> tuple[str, float, float, int]:
+    """Per view |drift| ``a`` with standard errors ``sd``: the state (pass / drift / inconclusive),
+    the largest lower and upper confidence bounds, and the view that decides."""
+    lo, hi = a - z * sd, a + z * sd
+    if lo.max() > tol:
+        return "drift", float(lo.max()), float(hi.max()), int(np.argmax(lo))
+    if hi.max() <= tol:
+        return "pass", float(lo.max()), float(hi.max()), int(np.argmax(hi))
+    return "inconclusive", float(lo.max()), float(hi.max()), int(np.argmax(hi))
 
 
 def _baseline_at(base: Orbit, base_nominal: Orbit, bg: np.ndarray, gt_all: np.ndarray):
@@ -358,17 +605,19 @@ def _baseline_at(base: Orbit, base_nominal: Orbit, bg: np.ndarray, gt_all: np.nd
 
 def _align(t_orbit: Orbit, b_orbit: Orbit, grid: np.ndarray, align: bool) -> tuple[Orbit, dict]:
     """Tonight's orbit rigidly aligned to the baseline on the FOV points ``grid`` (if ``align`` and
-    at least 2 views), and the summary's ``alignment`` entry."""
+    at least 2 views), the summary's ``alignment`` entry and the transform ``(q, t)`` (None if none)."""
     alignment = {"applied": bool(align)}
+    qt = None
     if align and len(t_orbit) >= 2:
         q, t, rms = align_rigid(t_orbit, b_orbit, grid)
         t_orbit = transform_orbit(t_orbit, q, t)
+        qt = (q, t)
         alignment.update(rotation_deg=float(np.degrees(np.arccos(np.clip((np.trace(q) - 1) / 2, -1, 1)))),
                          translation_mm=[float(x) for x in t], residual_rms_px=rms)
     elif align:
         alignment["applied"] = False
         alignment["note"] = "one view only: no alignment"
-    return t_orbit, alignment
+    return t_orbit, alignment, qt
 
 
 def _drift(t_orbit: Orbit, b_orbit: Orbit, t_nom: Orbit) -> dict[str, np.ndarray]:
@@ -411,21 +660,33 @@ def _reprojection_shift(t_orbit: Orbit, b_orbit: Orbit, grid: np.ndarray) -> tup
     return shift, s_pts
 
 
-def _drift_checks(shift: np.ndarray, drift: dict, smoothed: dict, gdeg: np.ndarray, *, tol_mm: float,
-                  tol_deg: float, strict: bool) -> list[Check]:
-    """The reprojection-shift check, then one check per quantity on its smoothed drift's maximum."""
+def _drift_checks(shift: np.ndarray, drift: dict, smoothed: dict, gdeg: np.ndarray, err: dict, z: float, *,
+                  tol_mm: float, tol_deg: float, strict: bool) -> list[Check]:
+    """The reprojection-shift check, then one check per quantity on its smoothed drift, each judged
+    with its standard error (``err``, :func:`_errors`) at ``z`` standard errors (:func:`_judge`):
+    ``value`` the largest |drift| (as before), ``error`` its standard error, ``lower`` / ``upper``
+    the largest confidence bounds over views, ``verdict`` pass / drift / inconclusive, ``passed``
+    True only for a pass."""
     checks = []
+    state, lo, hi, iv = _judge(shift, err["shift"], tol_mm, z)
     iw = int(np.argmax(shift))
-    checks.append(Check("compare", "reprojection_shift", float(shift[iw]), "mm", tol_mm, bool(shift[iw] <= tol_mm),
+    checks.append(Check("compare", "reprojection_shift", float(shift[iw]), "mm", tol_mm, state == "pass",
                         details={"at_gantry_deg": float(gdeg[iw]),
-                                 "statistic": "max over views of the RMS over FOV points, at the isocentre"}))
+                                 "statistic": "max over views of the RMS over FOV points, at the isocentre",
+                                 "error": float(err["shift"][iw]), "verdict": state, "lower": lo, "upper": hi,
+                                 "decided_at_gantry_deg": float(gdeg[iv])}))
     for name, units, gate in QUANTITIES:
         tol = tol_deg if units == "deg" else tol_mm
         a = np.abs(smoothed[name])
+        sd = err["smoothed"][name]
         i = int(np.argmax(a))
-        checks.append(Check("compare", name, float(a[i]), units, tol, bool(a[i] <= tol), bool(gate or strict),
+        state, lo, hi, iv = _judge(a, sd, tol, z)
+        checks.append(Check("compare", name, float(a[i]), units, tol, state == "pass", bool(gate or strict),
                             details={"at_gantry_deg": float(gdeg[i]), "raw_max": float(np.max(np.abs(drift[name]))),
-                                     "mean": float(np.mean(drift[name]))}))
+                                     "mean": float(np.mean(drift[name])), "error": float(sd[i]), "verdict": state,
+                                     "lower": lo, "upper": hi, "decided_at_gantry_deg": float(gdeg[iv]),
+                                     "error_propagated": float(err["propagated"][name][i]),
+                                     "error_empirical": float(err["empirical"][name][i])}))
     return checks
 
 
@@ -450,11 +711,27 @@ def _coverage_checks(who: str, nom: Orbit, good: np.ndarray, max_filled_fraction
                            "statistic": f"widest gantry arc without a measured view in the {who} flexmap"})]
 
 
-def _verdict(checks: list[Check]) -> tuple[list[str], str]:
-    """The failed deciding checks' names and the verdict: pass, incomplete (only coverage failed) or drift."""
-    failed = [c.name for c in checks if c.decides_verdict and not c.passed]
-    coverage_only = bool(failed) and all(n.startswith(("filled_views_", "largest_gap_")) for n in failed)
-    return failed, "pass" if not failed else ("incomplete" if coverage_only else "drift")
+def _verdict(checks: list[Check]) -> tuple[list[str], str, list[str]]:
+    """The gating checks found over their tolerance (drift) or failing coverage, the verdict (drift,
+    incomplete when only coverage failed, inconclusive, pass) and the gating checks not judged."""
+    drift = [c.name for c in checks if c.decides_verdict and c.details.get("verdict") == "drift"]
+    cover = [c.name for c in checks if c.decides_verdict and "verdict" not in c.details and not c.passed]
+    unsure = [c.name for c in checks if c.decides_verdict and c.details.get("verdict") == "inconclusive"]
+    failed = drift + cover
+    verdict = "drift" if drift else "incomplete" if cover else "inconclusive" if unsure else "pass"
+    return failed, verdict, unsure
+
+
+def _inconclusive_reason(checks: list[Check], names: list[str]) -> str:
+    """The line an inconclusive verdict prints: the noisiest undecided check against its tolerance,
+    and what to do."""
+    by = {c.name: c for c in checks}
+    worst = max(names, key=lambda n: (by[n].details["upper"] - by[n].details["lower"]) / by[n].tolerance)
+    c = by[worst]
+    half = (c.details["upper"] - c.details["lower"]) / 2
+    return (f"inconclusive: the calibrations' noise ({worst} +/- {half:.3g} {c.units} at the stated confidence) "
+            f"is too large to judge a tolerance of {c.tolerance:g} {c.units}; scan with more dose (I0), "
+            "calibrate both with --method smooth, or use more views")
 
 
 def _shift_summary(shift: np.ndarray, s_pts: np.ndarray, gdeg: np.ndarray, grid: np.ndarray) -> dict:
@@ -521,6 +798,10 @@ def compare_flexmap_files(b, t, baseline, tonight, **kw) -> Comparison:
                 "compared in mm, tonight's geometry expressed on the baseline's panel")
     else:
         note = None
+    kw.setdefault("base_cov", covariances(b.std, b.corr))
+    kw.setdefault("tonight_cov", covariances(t.std, t.corr))
+    kw.setdefault("base_correlated", _views_correlated(b))
+    kw.setdefault("tonight_correlated", _views_correlated(t))
     c = compare_orbits(b.orbit, b.nominal, t.orbit, t.nominal, base_good=_good(b), tonight_good=_good(t), **kw)
     c.summary.baseline, c.summary.tonight = ({"file": str(path), "created": fm.provenance.get("created"),
                                               "method": fm.method, "views": len(fm.orbit),
@@ -532,6 +813,19 @@ def compare_flexmap_files(b, t, baseline, tonight, **kw) -> Comparison:
     return c
 
 
+def _same_calibration(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nominal: Orbit) -> bool:
+    """Whether the two orbits are one calibration twice (the same parameters and nominal, view for
+    view, on one panel's mm): then the difference carries no noise at all."""
+    return (len(base) == len(tonight) and np.array_equal(base.params, tonight.params)
+            and np.array_equal(base_nominal.params, tonight_nominal.params))
+
+
+def _views_correlated(fm) -> bool:
+    """Whether a flexmap's views share their errors: ``smooth`` (a Fourier fit over all views) or a
+    phantom refined jointly with the views; per-view fits (refine, dlt, cho, single-bb) are independent."""
+    return fm.method == "smooth" or getattr(fm, "measured_phantom", None) is not None
+
+
 def _same_panel(a, b) -> bool:
     """Whether two detectors have the same pixel grid (size, pitch and origin)."""
     return ((a.n_u, a.n_v) == (b.n_u, b.n_v) and np.allclose([a.pitch_u, a.pitch_v], [b.pitch_u, b.pitch_v], rtol=1e-9)
@@ -539,7 +833,8 @@ def _same_panel(a, b) -> bool:
 
 
 def write_drift_table(path, c: Comparison, *, force: bool = False) -> None:
-    """Per-view drift as CSV: view, gantry, reprojection shift, then raw and smoothed drift per quantity.
+    """Per-view drift as CSV: view, gantry, reprojection shift, then raw and smoothed drift per quantity
+    and the smoothed drift's standard errors.
 
     Parameters
     ----------
@@ -565,7 +860,9 @@ def write_drift_table(path, c: Comparison, *, force: bool = False) -> None:
         with open(tmp, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["view", "nominal_gantry_deg", "reprojection_shift_mm"]
-                       + [f"{n}_{units[n]}" for n in names] + [f"{n}_smoothed_{units[n]}" for n in names])
+                       + [f"{n}_{units[n]}" for n in names] + [f"{n}_smoothed_{units[n]}" for n in names]
+                       + ([f"{n}_smoothed_error_{units[n]}" for n in names] if c.smoothed_err else []))
             for i in range(len(c.views)):
                 w.writerow([int(c.views[i]), f"{c.gantry_deg[i]:.6f}", f"{c.shift_mm[i]:.6g}"]
-                           + [f"{c.drift[n][i]:.6g}" for n in names] + [f"{c.smoothed[n][i]:.6g}" for n in names])
+                           + [f"{c.drift[n][i]:.6g}" for n in names] + [f"{c.smoothed[n][i]:.6g}" for n in names]
+                           + ([f"{c.smoothed_err[n][i]:.6g}" for n in names] if c.smoothed_err else []))

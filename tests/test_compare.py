@@ -92,13 +92,16 @@ def test_tilt_drift_fails_on_theta_only():
     # typed: the summary's checks are Check objects; the failed list is the deciding ones that failed
     s = c.summary
     assert isinstance(s, CompareSummary) and all(isinstance(x, Check) and x.source == "compare" for x in s.checks)
-    assert s.failed == [x.name for x in s.checks if x.decides_verdict and not x.passed] and "theta" in s.failed
+    assert s.failed == [x.name for x in s.checks if x.decides_verdict and x.details.get("verdict") == "drift"]
+    assert "theta" in s.failed and s.verdict == "drift"
     assert {x.name: x.decides_verdict for x in s.checks}["source_w"] is False  # along the beam: reported only
     d = s.to_dict()
     assert list(d)[:3] == ["passed", "verdict", "failed"] and list(d)[-1] == "checks" and "baseline" not in d
-    assert d["checks"][0] == {**{k: d["checks"][0][k] for k in ("name", "value", "tolerance", "units", "passed")},
-                              "gating": True, "at_gantry_deg": d["checks"][0]["at_gantry_deg"],
-                              "statistic": "max over views of the RMS over FOV points, at the isocentre"}
+    c0 = d["checks"][0]
+    assert list(c0) == ["name", "value", "tolerance", "units", "passed", "gating", "at_gantry_deg", "statistic",
+                        "error", "verdict", "lower", "upper", "decided_at_gantry_deg"]
+    assert c0["gating"] is True and c0["statistic"] == "max over views of the RMS over FOV points, at the isocentre"
+    assert c0["verdict"] in ("pass", "drift", "inconclusive") and c0["lower"] <= c0["value"] <= c0["upper"]
     assert json.dumps(d) and dict(s) == d  # JSON-serialisable; the mapping view is to_dict()
 
 
