@@ -137,6 +137,48 @@ def phantom_pose_options(f):
                         help="Phantom centre in the fixed frame, mm (overrides the phantom file's pose).")(f)
 
 
+_HISTORY_KEY = "cbctcal.history"  # (--history, --machine) of the command being run, see history_options
+
+
+def history_options(f):
+    """--history DB and --machine NAME (together): after the command's own work its output is added
+    to that history (:func:`add_to_history`, docs/HISTORY.md), for a cron job's one line."""
+
+    @functools.wraps(f)
+    def wrapper(*args, history=None, machine=None, **kw):
+        if (history is None) != (machine is None):
+            raise click.UsageError("--history and --machine go together")
+        click.get_current_context().meta[_HISTORY_KEY] = (history, machine)
+        return f(*args, **kw)
+
+    wrapper = click.option("--machine", default=None, metavar="NAME",
+                           help="With --history: the machine this run measured.")(wrapper)
+    return click.option("--history", default=None, metavar="DB",
+                        help="Also add the result to this history (an SQLite file or a postgresql:// URL; "
+                             "docs/HISTORY.md).")(wrapper)
+
+
+def add_to_history(*, path=None, doc: dict | None = None, kind: str = "", quiet: bool = False) -> None:
+    """With --history (:func:`history_options`): add the command's output to the history: the file
+    ``path`` if given, else the document ``doc`` (of ``kind`` "qa" or "compare"); one line on
+    stderr unless ``quiet``. Nothing without --history."""
+    history, machine = click.get_current_context().meta.get(_HISTORY_KEY, (None, None))
+    if history is None:
+        return
+    from .history import add_records, compare_record, open_history, qa_record, record_from_file
+
+    if path is not None:
+        rec = record_from_file(path)
+    else:
+        rec = (qa_record if kind == "qa" else compare_record)({"cbctcal_version": __version__, **doc})
+    with open_history(history, create=True) as db:
+        res = add_records(db, machine, [rec])
+    if not quiet:
+        what = path if path is not None else f"the {kind} result"
+        click.echo(f"cbctcal: history: {what} " + (f"added to {db.name} as a record of {machine}" if res.added
+                                                   else f"is already in {db.name}"), err=True)
+
+
 def _posed(ph, offset, tilt):
     """The phantom with --phantom-offset/--phantom-tilt applied (each alone keeps the file's other half)."""
     if offset is None and tilt is None:
@@ -441,6 +483,7 @@ def info(file, as_json, quiet):
 @library_option("--max-gap", "max_gap_deg", default=".calibrate:DEFAULT_MAX_GAP_DEG", show_default=True,
                 type=Finite(0, 360), help="... or if a gantry arc wider than this (deg) has no measured view.")
 @common_options
+@history_options
 @click.pass_context
 def calibrate(ctx, bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bias, phantom, refine_phantom,
               fabrication_tolerance, known_distance, max_filled_fraction, max_gap_deg, output, force, quiet, as_json):
@@ -454,7 +497,10 @@ def calibrate(ctx, bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bi
 
     Exit status: 0 calibrated; 1 incomplete (more than --max-filled-fraction of the views, or an
     arc wider than --max-gap, filled from neighbours: the flexmap is written, marked incomplete,
-    and `export` refuses it without --allow-filled); 2 an error. See docs/CALIBRATE.md.
+    and `export` refuses it without --allow-filled) or a measured orbit that disagrees with the
+    nominal one beyond what a flexing gantry does (its turns between views by more than 10 deg, its
+    distances by more than 50 mm or 5 %: the flexmap is written, the disagreement in its details);
+    2 an error. See docs/CALIBRATE.md.
 
     \b
     Example:
@@ -486,10 +532,16 @@ def calibrate(ctx, bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bi
             click.echo(f"phantom: {pr['decision']}: {pr['why']}")
     for w in head.get("phantom_refinement", {}).get("warnings", []):  # one line each (a BB never seen)
         click.echo(f"cbctcal: warning: {w}", err=True)
+    add_to_history(path=output, quiet=quiet)
     cov = res.details["coverage"]
     if not cov["complete"]:
         click.echo(f"cbctcal: warning: calibration incomplete: {cov['why_incomplete']}; {output} is written, "
                    "marked incomplete (export needs --allow-filled)", err=True)
+    oc = res.details.get("orbit_check") or {}
+    if not oc.get("agrees", True):
+        click.echo(f"cbctcal: warning: {oc['why']}; {output} is written: check the scan's views and its nominal "
+                   "geometry (angles, SID, SDD)", err=True)
+    if not cov["complete"] or not oc.get("agrees", True):
         ctx.exit(1)
 
 
@@ -512,7 +564,7 @@ def _calibration_table(res) -> None:
             t2.add_column(c)
         for k, v in res.accuracy.items():
             if isinstance(v, dict) and "rms" in v:
-                t2.add_row(k, f"{v['rms']:.4g}", f"{v.get('max', float('nan')):.4g}", v.get("units", ""))
+                t2.add_row(k, f"{v['rms']:.4g}", f"{v['max']:.4g}" if "max" in v else "-", v.get("units", ""))
         Console().print(t2)
 
 
@@ -622,8 +674,9 @@ def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_mov
               help="Backproject the slabs as Dask tasks: N local worker processes, or a running Dask scheduler "
                    "(its workers must read --scratch). Needs pip install 'cbctcal[dask]'. Slabs of {slab} unless --slab.")
 @click.option("--scratch", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="With --slab/--scheduler: folder for the filtered projections (views x rows x cols float32, "
-                   "removed at the end). Default: beside the output.")
+              cls=_LibraryHelp, help_values={"slab": ".reconstruct:DEFAULT_SLAB"},
+              help="Folder for the slab path's filtered projections (views x rows x cols float32, removed at "
+                   "the end). Default: beside the output. Implies slabs (of {slab} unless --slab).")
 @common_options
 def reconstruct(scan, geometry, size, voxel, center, window, chunk, tiff, slab, scheduler, scratch, output, force,
                 quiet, as_json):
@@ -642,7 +695,7 @@ def reconstruct(scan, geometry, size, voxel, center, window, chunk, tiff, slab, 
     from .reconstruct import reconstruct_to_file
 
     check_outputs([output, tiff], [scan, geometry], force)
-    slabs = slab is not None or scheduler is not None
+    slabs = slab is not None or scheduler is not None or scratch is not None
     total = None if slabs else read_scan_info(scan).n_views  # slabs: the library gives their number
     with progress_bar(total, "reconstruct (slabs)" if slabs else "reconstruct", quiet or as_json) as adv:
         summary = reconstruct_to_file(scan, output, geometry=geometry, size=size, voxel=voxel, center=center,
@@ -884,6 +937,7 @@ def export_(flexmap, fmt, matrix_units, allow_filled, output, force, quiet, as_j
 @common_options(output=("--table",), required=False, output_help="Also write the per-view drift (raw and smoothed) as CSV.",
                 force_help="Overwrite an existing --table file.", quiet_help="Print nothing; the exit code says it.",
                 json_help="Print the verdict and every check as JSON on stdout.")
+@history_options
 @click.pass_context
 def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, strict, max_filled_fraction, max_gap_deg,
              table, force, quiet, as_json, vendor=False):
@@ -891,12 +945,15 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
 
     The baseline is interpolated at tonight's gantry angles, tonight's orbit is aligned rigidly
     to it (phantom placement), then held-out points are reprojected with both (shift in mm at the
-    isocentre) and every quantity's drift is checked per gantry angle against the tolerances.
-    Views filled from neighbours are not measured: never compared, and their share and largest
-    gap are checks of their own. Flexmaps from different panels (pitch, size) are compared in mm.
+    isocentre) and every quantity's drift is checked per gantry angle against the tolerances,
+    with its standard error from both flexmaps' covariances (and the data's own scatter): DRIFT
+    only when over the tolerance with 99 % confidence (corrected for the quantities and gantry
+    positions looked at), PASS when within it with that confidence, otherwise INCONCLUSIVE (the
+    calibrations are too noisy to judge the tolerance). Views filled from neighbours are not
+    measured: never compared, and their share and largest gap are checks of their own. Flexmaps from different panels (pitch, size) are compared in mm.
 
-    Exit status: 0 within tolerance, 1 drift (or too few views measured), 2 error (unreadable or
-    incomparable input).
+    Exit status: 0 within tolerance, 1 drift, inconclusive (or too few views measured), 2 error
+    (unreadable or incomparable input).
 
     \b
     Example:
@@ -926,13 +983,20 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
         from rich.table import Table
 
         t = Table(title=f"cbctcal compare: {baseline} -> {tonight} ({s['views_compared']} views)")
-        for col in ("check", "value", "tolerance", "at gantry", "verdict"):
+        for col in ("check", "value +/- error", "tolerance", "at gantry", "verdict"):
             t.add_column(col)
+        words = {"pass": ("PASS", "ok"), "drift": ("DRIFT", "over (info)"), "inconclusive": ("INCONCLUSIVE", "? (info)")}
         for ch in s["checks"]:
-            verdict = ("PASS" if ch["passed"] else "FAIL") if ch["gating"] else ("ok" if ch["passed"] else "over (info)")
+            state = ch.get("verdict")
+            if state in words:
+                verdict = words[state][0 if ch["gating"] else 1]
+            else:
+                verdict = ("PASS" if ch["passed"] else "FAIL") if ch["gating"] else ("ok" if ch["passed"] else "over (info)")
             at = ch["at_gantry_deg"]
-            t.add_row(ch["name"], f"{ch['value']:.3g} {ch['units']}", f"{ch['tolerance']:g} {ch['units']}",
-                      f"{at:.1f} deg" if at is not None and at == at else "-", verdict)
+            err = ch.get("error")
+            t.add_row(ch["name"], f"{ch['value']:.3g}" + (f" +/- {err:.2g}" if err is not None else "") + f" {ch['units']}",
+                      f"{ch['tolerance']:g} {ch['units']}", f"{at:.1f} deg" if at is not None and at == at else "-",
+                      verdict)
         Console().print(t)
         al = s["alignment"]
         if al.get("applied"):
@@ -943,7 +1007,11 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
 
             for line in vendor_lines(s):
                 click.echo(line)
-        click.echo(f"  verdict: {s['verdict'].upper()}" + (f" ({', '.join(s['failed'])})" if s["failed"] else ""))
+        named = s["failed"] or (s["inconclusive"] if s["verdict"] == "inconclusive" else [])
+        click.echo(f"  verdict: {s['verdict'].upper()}" + (f" ({', '.join(named)})" if named else ""))
+        if s.get("inconclusive_reason"):
+            click.echo(f"  {s['inconclusive_reason']}")
+    add_to_history(doc=c.summary.to_dict(), kind="compare", quiet=quiet)
     ctx.exit(0 if c.passed else 1)
 
 
@@ -1142,6 +1210,7 @@ class _ContrastReference(click.ParamType):
                      "phantom's BBs found.")
 @common_options(required=False, output_help="Also write the JSON report to this file (atomically).",
                 quiet_help="Print nothing; the exit status says.", json_help="Print the JSON report on stdout (for cron).")
+@history_options
 @click.pass_context
 def qa(ctx, volumes, tol_file, phantom, wire_index, patch_radius, noise_inner, search_radius, bb_search_radius,
        contrast_reference, min_slice_fraction, min_bb_fraction, output, force, quiet, as_json, **tol_flags):
@@ -1181,6 +1250,7 @@ def qa(ctx, volumes, tol_file, phantom, wire_index, patch_radius, noise_inner, s
         emit_json(rep.to_dict(), versioned=False)
     elif not quiet:
         _qa_table(rep)
+    add_to_history(path=output, doc=rep.to_dict(), kind="qa", quiet=quiet)
     ctx.exit(0 if rep.passed else 1)
 
 
@@ -1301,3 +1371,6 @@ def experiment(ctx, views, cols, rows, pitch, flexmap, flex_scale, i0, blur, see
 
 if __name__ == "__main__":  # pragma: no cover
     main()
+
+
+from . import cli_history as _cli_history  # noqa: E402,F401 - registers `history` and `trend`

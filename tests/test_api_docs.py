@@ -86,6 +86,13 @@ MODULES = [
     "experiment.py",
     "distributed.py",
     "reconstruct.py",
+    "history/__init__.py",
+    "history/db.py",
+    "history/records.py",
+    "history/store.py",
+    "history/control.py",
+    "history/synthetic.py",
+    "cli_history.py",
 ]
 
 

@@ -700,3 +700,133 @@ def test_fuzz_xml_depth(files, work, case):
     if kind == "rtk":
         args += ["--pitch", "0.4"]
     check_quiet(args, inputs=[x], outputs=[out])
+
+
+# ============================================================================================
+# Issue 24 (hardening round 2): the Dask --scheduler address forms (malformed, and loopback
+# listeners that answer garbage, stay silent or hang up, started and ended by the test) and the
+# inputs of `report` (a BB file or a volume the reading command refuses must never read PASS)
+# ============================================================================================
+
+_MALFORMED_SCHEDULERS = ["", " ", "local", "local:", "local:0", "local:-1", "local:1025", "local:99999", "local:abc",
+                         "local:1.5", "local:\uff11", "LOCAL:1", "tcp://", "tcp://:8786", "tcp://127.0.0.1",
+                         "tcp://127.0.0.1:", "tcp://127.0.0.1:99999", "tcp://127.0.0.1:0", "tcp://a b:8786",
+                         "udp://127.0.0.1:8786", "tls://127.0.0.1:8786", "inproc://x", "tcp://[::1]:8786",
+                         "tcp://127.0.0.1:8786/x", "tcp://nohost.invalid:8786", "TCP://127.0.0.1:1",
+                         "tcp://127.0.0.1:1", "tcp://999.1.1.1:8786", "tcp://" + "a" * 300 + ":1"]
+#: What a loopback listener does with each connection (:func:`tests.test_hardening_round2.listener`).
+_LISTENERS = ["frames", "http", "noise", "silent", "close"]
+
+
+@st.composite
+def scheduler_case(draw):
+    if draw(st.booleans()):
+        return "listener", draw(st.sampled_from(_LISTENERS)), draw(st.booleans())
+    if draw(st.integers(0, 3)) == 0:  # anything typed (never a valid local:N: that would start workers)
+        text = draw(st.text(max_size=40))
+        return "text", ("x" + text if text.startswith("local:") else text), draw(st.booleans())
+    return "malformed", draw(st.sampled_from(_MALFORMED_SCHEDULERS)), draw(st.booleans())
+
+
+@fuzz(30)
+@given(case=scheduler_case())
+def test_fuzz_scheduler_addresses(files, work, case):
+    """No Dask scheduler is reachable: every case is refused (exit 2) in one line within the (here
+    1 s) deadline, an earlier output kept; a listener is stopped at the end of its case."""
+    import contextlib
+    import time
+
+    import cbctcal.distributed as cd
+
+    from .test_hardening_round2 import listener
+
+    kind, what, existing = case
+    out = work / "sched_out.h5"
+    if existing:
+        out.write_bytes(b"an earlier output\n")
+    with pytest.MonkeyPatch.context() as mp, contextlib.ExitStack() as stack:
+        mp.setattr(cd, "CONNECT_TIMEOUT_S", 1.0)
+        addr = stack.enter_context(listener(what, lifetime=30.0)) if kind == "listener" else what
+        args = ["reconstruct", files["scan"], "--size", "8", "8", "8", "--quiet", "--scheduler", addr, "-o", out]
+        t = time.monotonic()
+        r = check_quiet([*args, *(["--force"] if existing else [])], inputs=[files["scan"]], outputs=[out])
+        took = time.monotonic() - t
+    if r.exit_code != 2 or took > 15:
+        STATS["oracle"] += 1
+        msg = f"--scheduler {addr!r} ({kind}): exit {r.exit_code} after {took:.1f} s; stderr {r.stderr[-300:]!r}"
+        FAILURES.append(msg)
+        raise AssertionError(msg)
+
+
+@st.composite
+def report_input_case(draw):
+    kind = draw(st.sampled_from(["bbs", "bbs", "volume"]))
+    if kind == "bbs":
+        op = draw(st.sampled_from(["uv_nan", "uv_inf", "uv_huge", "sigma_neg", "sigma_zero", "sigma_nan",
+                                   "view_ok_false", "status_junk", "labels_dup"]))
+    else:
+        op = draw(st.sampled_from(["nan", "inf", "-inf", "zeros", "huge", "negative"]))
+    frac = draw(st.sampled_from([1.0, 1.0, 0.5, 0.01]))  # all of it, half, or a few values
+    return kind, op, frac, draw(st.integers(0, 2 ** 31 - 1))
+
+
+def _report_mutate(path: Path, kind: str, op: str, frac: float, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    name = {"uv": "bbs/uv", "sigma": "bbs/sigma", "view": "bbs/view_ok", "status": "bbs/status",
+            "labels": "bbs/labels"}.get(op.split("_")[0], "volume")
+    with h5py.File(path, "r+") as f:
+        a = np.array(f[name][()])
+        sel = rng.random(a.shape) < frac if frac < 1 else np.ones(a.shape, bool)
+        if kind == "bbs":
+            val = {"uv_nan": np.nan, "uv_inf": np.inf, "uv_huge": 1e300, "sigma_neg": -1.0, "sigma_zero": 0.0,
+                   "sigma_nan": np.nan, "view_ok_false": False, "status_junk": 99, "labels_dup": 0}[op]
+            a = a.astype(float) if isinstance(val, float) else a
+            a[sel] = val
+        else:
+            a = a.astype(np.float32)
+            a[sel] = {"nan": np.nan, "inf": np.inf, "-inf": -np.inf, "zeros": 0.0, "huge": 3e38,
+                      "negative": -1.0}[op]
+        del f[name]
+        f.create_dataset(name, data=a)
+
+
+@fuzz(12)
+@given(case=report_input_case())
+def test_fuzz_report_inputs(files, work, case):
+    """A report of a damaged BB file or volume: the oracle of every case, and a failed read is a
+    failed verdict: what calibrate refuses (its checks of a BB file) or qa refuses (NaN or infinity in
+    a volume) never reads PASS."""
+    from cbctcal.calibrate import check_detections
+    from cbctcal.errors import CbctcalError
+    from cbctcal.io import read_bbs, read_volume
+
+    kind, op, frac, seed = case
+    shutil.rmtree(work / "rep_out_figures", ignore_errors=True)
+    bad = work / f"rep_{kind}.h5"
+    shutil.copyfile(files[kind], bad)
+    _report_mutate(bad, kind, op, frac, seed)
+    out = work / "rep_out.html"
+    if kind == "bbs":
+        args = ["report", "--bbs", bad, "--scan", files["scan"], "--json", "-o", out]
+    else:
+        args = ["report", files["flexmap"], "--volume", bad, "--json", "-o", out]
+    r = check_quiet(args, inputs=[bad, files[kind], files["scan"], files["flexmap"]], outputs=[out])
+    if r.exit_code != 0:
+        return
+    try:
+        if kind == "bbs":
+            check_detections(read_bbs(bad))
+        else:
+            data = read_volume(bad).data
+            if not np.all(np.isfinite(data)):
+                raise CbctcalError("non-finite volume")
+        refused = False
+    except CbctcalError:
+        refused = True
+    passed = json.loads(r.stdout)["passed"]
+    shutil.rmtree(work / "rep_out_figures", ignore_errors=True)
+    if refused and passed:
+        STATS["oracle"] += 1
+        msg = f"report of a {kind} ({op}, {frac:g}) the reading command refuses says PASS"
+        FAILURES.append(msg)
+        raise AssertionError(msg)
