@@ -24,6 +24,7 @@ import numpy as np
 from scipy import ndimage
 
 from .errors import CbctcalError
+from .validate import format_bytes
 from .geometry import FLEX_CHANNELS, FLEX_UNITS, FlexModel, Orbit, perturb_orbit
 from .io import ScanWriter, Truth, atomic_h5, SCAN_SCHEMA
 from .phantom import Phantom
@@ -259,24 +260,6 @@ def address_space_left() -> int | None:
     return max(int(soft) - used, 0)
 
 
-def _fmt_bytes(n: float) -> str:
-    """Bytes in powers of 1024 (as the memory check words them), 3 significant digits."""
-    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
-        if abs(n) < 1024 or unit == "PiB":
-            return f"{n:.3g} {unit}"
-        n /= 1024
-    return f"{n:.3g} PiB"  # pragma: no cover
-
-
-def _fmt_si(n: float) -> str:
-    """Bytes as disks count them (powers of 1000, as ``df -H``), 3 significant digits."""
-    for unit in ("B", "kB", "MB", "GB", "TB", "PB"):
-        if abs(n) < 1000 or unit == "PB":
-            return f"{n:.3g} {unit}"
-        n /= 1000
-    return f"{n:.3g} PB"  # pragma: no cover
-
-
 def _check_disk(output, orbit: Orbit, settings: SimulationSettings) -> None:
     """Refuse a scan whose projections cannot fit on ``output``'s disk even compressed as well as
     :data:`COMPRESSION_FLOOR` allows; nothing for a device, a FIFO or a folder that is not there (the
@@ -299,9 +282,10 @@ def _check_disk(output, orbit: Orbit, settings: SimulationSettings) -> None:
     floor = COMPRESSION_FLOOR["noise" if settings.noise and settings.i0 >= 100 else "noise_free"]
     if raw * floor > free:
         raise SimulationError(
-            f"simulating {len(orbit)} views of {det.n_u} x {det.n_v} px writes {_fmt_si(raw)} of float32 "
-            f"projections, at least {_fmt_si(raw * floor)} on disk even compressed {1 / floor:g}-fold, more than "
-            f"the {_fmt_si(free)} free in {folder}; fewer --views, a smaller panel or another output folder")
+            f"simulating {len(orbit)} views of {det.n_u} x {det.n_v} px writes {format_bytes(raw, si=True)} of "
+            f"float32 projections, at least {format_bytes(raw * floor, si=True)} on disk even compressed "
+            f"{1 / floor:g}-fold, more than the {format_bytes(free, si=True)} free in {folder}; fewer --views, a "
+            "smaller panel or another output folder")
 
 
 def check_simulation_fits(orbit: Orbit, settings: SimulationSettings, *, chunk: int = 8, output=None) -> None:
@@ -354,8 +338,8 @@ def check_simulation_fits(orbit: Orbit, settings: SimulationSettings, *, chunk: 
         import resource
 
         limit = resource.getrlimit(resource.RLIMIT_AS)[0]
-        raise SimulationError(f"{what} needs about {_fmt_bytes(need)} of address space, more than the "
-                              f"{_fmt_bytes(left)} this process's address-space limit leaves (ulimit -v "
+        raise SimulationError(f"{what} needs about {format_bytes(need)} of address space, more than the "
+                              f"{format_bytes(left)} this process's address-space limit leaves (ulimit -v "
                               f"{limit // 1024}); {hint}, or raise the limit")
     if output is not None:
         _check_disk(output, orbit, settings)

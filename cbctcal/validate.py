@@ -414,12 +414,12 @@ def load_xml(path, what: str, *, error: type[Exception] = ValidationError, max_b
     try:
         size = p.stat().st_size
         if size > max_bytes:
-            raise error(f"{what} {p}: {size} bytes, larger than any {what} (at most {_fmt_bytes(max_bytes)})")
+            raise error(f"{what} {p}: {size} bytes, larger than any {what} (at most {format_bytes(max_bytes)})")
         data = p.read_bytes()[:max_bytes + 1]
     except OSError as e:
         raise error(f"{what} {p}: cannot read it ({one_line(e)})") from None
     if len(data) > max_bytes:
-        raise error(f"{what} {p}: larger than any {what} (at most {_fmt_bytes(max_bytes)})")
+        raise error(f"{what} {p}: larger than any {what} (at most {format_bytes(max_bytes)})")
     if b"<!ENTITY" in data:
         raise error(f"{what} {p}: declares XML entities (<!ENTITY ...>), which no {what} does; refused (their "
                     "expansion can be made to fill any memory)")
@@ -887,12 +887,29 @@ def check_schema(doc, spec: Spec, where: str = ""):
 # Memory and time, before allocating
 # --------------------------------------------------------------------------------------------
 
-def _fmt_bytes(n: float) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB", "EiB"):
-        if abs(n) < 1024 or unit == "EiB":
+def format_bytes(n: float, si: bool = False) -> str:
+    """Bytes in words for messages, to 3 significant digits.
+
+    Parameters
+    ----------
+    n : float
+        A number of bytes.
+    si : bool, optional
+        Powers of 1000 (kB, MB, ..., as ``df -H`` counts disks) instead of 1024 (KiB, MiB, ...,
+        as memory is counted; the default).
+
+    Returns
+    -------
+    str
+        E.g. ``"9.21 GiB"`` or ``"26.8 TB"``.
+    """
+    base, units = (1000, ("B", "kB", "MB", "GB", "TB", "PB", "EB")) if si else \
+        (1024, ("B", "KiB", "MiB", "GiB", "TiB", "PiB", "EiB"))
+    for unit in units:
+        if abs(n) < base or unit == units[-1]:
             return f"{n:.3g} {unit}"
-        n /= 1024
-    return f"{n:.3g} EiB"  # pragma: no cover
+        n /= base
+    return f"{n:.3g} {units[-1]}"  # pragma: no cover
 
 
 def available_memory() -> int:
@@ -970,7 +987,7 @@ def check_fits(what: str, nbytes: float, *, ops: float = 0.0, ops_per_s: float =
     avail = available_memory()
     hint = f"; {hint}" if hint else ""
     if nbytes > avail:
-        raise error(f"{what} needs about {_fmt_bytes(nbytes)} of memory, more than the {_fmt_bytes(avail)} "
+        raise error(f"{what} needs about {format_bytes(nbytes)} of memory, more than the {format_bytes(avail)} "
                     f"available{hint}")
     if ops and ops / ops_per_s > WORK_LIMIT_S:
         hours = ops / ops_per_s / 3600
