@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-import json
 import sys
 from contextlib import contextmanager
 from pathlib import Path
@@ -12,6 +11,7 @@ import click
 
 from . import __version__
 from .errors import CbctcalError, Terminated
+from .cli_options import common_options, emit_json
 from .validate import ANGLE_MAX_DEG, I0_MAX, LENGTH_MAX_MM, Finite, FiniteOr
 
 EXIT_USER_ERROR = 2
@@ -45,34 +45,6 @@ def progress_bar(total: int | None, label: str, quiet: bool):
             prog.advance(task, n)
 
         yield advance
-
-
-def common_options(f=None, *, output: tuple[str, ...] | None = ("-o", "--output"), required: bool = True,
-                   output_help: str = "Output file (written to a temporary name, then renamed into place).",
-                   force_help: str = "Overwrite an existing output file.",
-                   quiet_help: str = "No progress bar and no summary on a terminal.",
-                   json_help: str = "Print a machine-readable summary on stdout."):
-    """-o/--output, --force, --quiet and --json, the same on every subcommand.
-
-    ``@common_options`` as it stands; ``@common_options(...)`` for a command whose output is
-    optional (``required=False``), named otherwise (``output=("--table",)``) or absent
-    (``output=None``: no --force either, and --json is listed before --quiet), or whose help words
-    them for what it prints.
-    """
-    if f is None:
-        return functools.partial(common_options, output=output, required=required, output_help=output_help,
-                                 force_help=force_help, quiet_help=quiet_help, json_help=json_help)
-    quiet = click.option("--quiet", "-q", is_flag=True, help=quiet_help)
-    as_json = click.option("--json", "as_json", is_flag=True, help=json_help)
-    if output is None:
-        opts = [as_json, quiet]
-    else:
-        opts = [click.option(*output, type=click.Path(dir_okay=False, path_type=Path), help=output_help,
-                             **({"required": True} if required else {"default": None})),
-                click.option("--force", is_flag=True, help=force_help), quiet, as_json]
-    for o in reversed(opts):  # as if stacked in that order above the function
-        f = o(f)
-    return f
 
 
 class _LibraryDefault(click.Option):
@@ -186,12 +158,6 @@ def _posed(ph, offset, tilt):
     from .phantom import Pose
 
     return ph.with_pose(Pose(tuple(offset or ph.pose.offset), tuple(tilt or ph.pose.tilt_deg)))
-
-
-def emit_json(doc: dict, *, versioned: bool = True) -> None:
-    """The one --json emitter: ``doc`` on stdout, led by ``cbctcal_version`` (``versioned=False``: a
-    document that names its own version and schema, printed as it is)."""
-    click.echo(json.dumps({"cbctcal_version": __version__, **doc} if versioned else doc, indent=2, default=float))
 
 
 def command_provenance() -> str | None:
@@ -1373,4 +1339,7 @@ if __name__ == "__main__":  # pragma: no cover
     main()
 
 
-from . import cli_history as _cli_history  # noqa: E402,F401 - registers `history` and `trend`
+from .cli_history import history_group as _history, trend as _trend  # noqa: E402
+
+main.add_command(_history)
+main.add_command(_trend)

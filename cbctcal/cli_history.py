@@ -1,5 +1,5 @@
 """The ``cbctcal history`` and ``cbctcal trend`` commands (docs/HISTORY.md): parse, call
-:mod:`cbctcal.history`, print. Registered on :func:`cbctcal.cli.main` when the CLI is imported."""
+:mod:`cbctcal.history`, print. Registered on :func:`cbctcal.cli.main` by cli.py."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from .cli import common_options, emit_json, main
+from .cli_options import common_options, emit_json
 from .validate import Finite
 
 
@@ -17,7 +17,7 @@ def _db_option(f):
                              "else ~/.local/share/cbctcal/history.sqlite].")(f)
 
 
-@main.group(name="history")
+@click.group(name="history")
 def history_group():
     """A machine's history: calibrations, qa and compare results in one database (docs/HISTORY.md).
 
@@ -155,7 +155,7 @@ def _table(title: str, header: list, rows: list) -> None:
     con.print(t)
 
 
-@main.command(name="trend")
+@click.command(name="trend")
 @_db_option
 @click.option("--machine", required=True, metavar="NAME", help="The machine.")
 @click.option("--since", default=None, metavar="DATE", help="Only the records measured since this ISO 8601 date.")

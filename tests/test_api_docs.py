@@ -93,6 +93,7 @@ MODULES = [
     "history/control.py",
     "history/synthetic.py",
     "cli_history.py",
+    "cli_options.py",
 ]
 
 
