@@ -106,3 +106,31 @@ def test_a_marker_never_seen_is_a_warning(tmp_path):
                                   "--json"])
     assert r.exit_code == 0 and "cbctcal: warning" not in r.stderr
     assert json.loads(r.stdout)["warnings"] == s["warnings"]
+
+
+def test_views_follow_the_few_marker_views(tmp_path):
+    """A C-arm short scan with the phantom 30 mm off at magnification 1.2: most views lose the rings
+    off the panel, the marker is seen in two of the 16 usable views, and the scouts' labels came
+    from the nominal geometry, which the offset phantom fools (an end swap). Before, tracking carried
+    that labelling to 14 views (232 wrong labels, the views no circle: nothing checked them); now
+    the views follow the marker views, nearest first, and the ones far from them are warned about."""
+    from cbctcal.geometry import perturb_orbit
+
+    from .rtk_render import pose_about_axis
+
+    mag, panel = 1.2, 448
+    det = Detector(panel, panel, mag * 150.0 / panel, mag * 150.0 / panel)
+    nominal = circular_orbit(60, det, sid=1536.0 / mag, sdd=1536.0, arc_deg=200.0, start_deg=133.0, direction=1)
+    fm = FlexModel.preset("carm").scaled(3.0)
+    fm = fm.set("eta", offset=fm.channels["eta"].offset + 180.0)
+    placed = load_phantom("cho24").with_pose(pose_about_axis((30.0, 30.0, 0.0), 0.0, 10.0, 15.0))
+    p = tmp_path / "carm.h5"
+    simulate_scan(p, placed, nominal, fm, SimulationSettings(i0=1e5, blur_sigma_px=1.0, seed=1028))
+    det_, _ = detect_scan(p, phantom=load_phantom("cho24"))
+    truth = perturb_orbit(nominal, fm, 1028).project(placed.world_bbs())
+    assert np.allclose(truth, read_scan_info(p).truth.bb_uv)
+    assert det_.view_ok.sum() >= 14
+    assert wrong(det_, truth) == 0
+    assert det_.notes["labelling_per_view"]["marker"] <= 4  # the case: few marker views
+    # the views far from the marker views are said to be undecided
+    assert summarise(det_)["warnings"] and "not decided by the marker" in summarise(det_)["warnings"][0]

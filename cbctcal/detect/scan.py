@@ -17,7 +17,7 @@ from .centres import predict_status
 from .matrices import _apply, _camera_centre, _handedness, _motion, _normalise, _radii_from_P
 from .model import PhantomModel
 from .neighbours import _disagreeing, _relabel, _relabel_by_neighbours, _withdraw_unverified
-from .settings import BBDetections, BB_MISSING, BB_OUTSIDE, DetectError, DetectSettings, FLIP_HINT, MirroredPanelError
+from .settings import BBDetections, BB_FOUND, BB_MISSING, BB_OUTSIDE, DetectError, DetectSettings, FLIP_HINT, MirroredPanelError
 from .start import pose_grid
 from .view import ViewResult, detect_view
 
@@ -190,7 +190,7 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
 
     # ---- over the scan: axis, sense, symmetry, consistency, pose ------------------------------
     notes_extra: dict = {"views_repaired_from_neighbours": n_repaired}
-    fit, disagree, pose = _labels_over_scan(results, model, nominal, g, notes_extra)
+    fit, disagree, pose = _labels_over_scan(results, model, nominal, g, notes_extra, axis)
     # a ring edge-on is told from the BBs the view found, before a view too poor is withdrawn
     edge = {i: _edge_on_note(r.status, model, nominal, i) for i, r in enumerate(results) if r.reason}
     _withdraw_unverified(results)
@@ -255,7 +255,8 @@ def _repair(results: list, run: Callable[..., ViewResult], g: np.ndarray, axis: 
     return n_repaired
 
 
-def _labels_over_scan(results: list, model: PhantomModel, nominal: Orbit, g: np.ndarray, notes_extra: dict):
+def _labels_over_scan(results: list, model: PhantomModel, nominal: Orbit, g: np.ndarray, notes_extra: dict,
+                      axis_guess: tuple | None = None):
     """:func:`detect_projections` over the whole scan, once every view is tracked: the panel's sense,
     the rotation axis, the labels of the views a fallback labelled (by their reference neighbours),
     turns about the axis a phantom without a marker cannot show (nearest its file's pose), views whose
@@ -285,6 +286,13 @@ def _labels_over_scan(results: list, model: PhantomModel, nominal: Orbit, g: np.
                 _relabel(r, model, sy)
 
     fit = _fit_axis(centres_of(ref), g[ref]) if ref else None
+    marker_views = [i for i in good if results[i].labelling == "marker"] if model.has_marker else []
+    if marker_views and (fit is None or len(marker_views) < 3) and axis_guess is not None:
+        # too few marker views to be the reference of the axis fit, or views whose labels do not
+        # make one circle (tracking carried a scout's symmetric labelling that the nominal geometry
+        # chose): the other views follow the marker views, nearest first, view by view
+        if _follow_marker_views(results, model, g, good, marker_views, axis_guess, notes_extra):
+            fit = _fit_axis(centres_of(ref), g[ref])
     if fit is not None and fit[1] @ model.phantom.pose.apply_dir(np.array([0.0, 1.0, 0.0])) < 0:
         flip = [sy for sy in model.sym_full if sy.flips_axis]
         if not flip:
@@ -324,6 +332,33 @@ def _labels_over_scan(results: list, model: PhantomModel, nominal: Orbit, g: np.
                                  "misread or the nominal angles are wrong)")
     pose = _pose_report(model, centres, g[good]) if fit is not None else None
     return fit, disagree, pose
+
+
+def _follow_marker_views(results: list, model: PhantomModel, g: np.ndarray, good: list, marker_views: list, ax,
+                         notes_extra: dict) -> int:
+    """The usable views follow the marker-labelled ones in a chain: the view nearest in gantry to
+    one already settled takes the symmetric labelling that fits that view's prediction (moved about
+    the axis ``ax``) best, when it fits twice as well as its own. Relabels in place; returns how many
+    views it relabelled."""
+    from .neighbours import _sym_distances
+
+    settled = list(marker_views)
+    todo = [i for i in good if i not in set(marker_views) and np.sum(results[i].status == BB_FOUND) >= 3]
+    n = 0
+    while todo:
+        dist = {i: min((abs(float(wrap_angle(g[i] - g[j]))), j) for j in settled) for i in todo}
+        i = min(todo, key=lambda v: dist[v][0])
+        j = dist[i][1]
+        d = np.array(_sym_distances(results, model, g, i, j, ax))
+        k = int(np.argmin(d))
+        if k and d[k] < 0.5 * d[0]:
+            _relabel(results[i], model, model.sym_align[k])
+            n += 1
+        todo.remove(i)
+        settled.append(i)
+    if n:
+        notes_extra["relabelled_to_follow_the_marker"] = n
+    return n
 
 
 def _mirrored_failures(results: list, frames, nominal: Orbit, model: PhantomModel, s: DetectSettings, kind: str,
