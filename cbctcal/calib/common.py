@@ -116,6 +116,10 @@ class ViewRule:
             ok |= (per_ring.max(1) >= self.edge_full) & np.all(per_ring >= self.edge_min, 1)
         return ok
 
+    def _ok(self, f: np.ndarray, total: np.ndarray, per_ring: np.ndarray) -> np.ndarray:
+        """(N,) the rule on :meth:`_counts`' results: enough BBs, in the rings, off one plane."""
+        return (total >= self.min_total) & self._rings_ok(per_ring) & self._thick(f)
+
     def edge_on(self, found_row: np.ndarray, labels: np.ndarray) -> bool:
         """Whether a usable view is usable by the edge-on alternative only (a ring short of
         ``min_per_ring``).
@@ -131,8 +135,8 @@ class ViewRule:
         -------
         bool
         """
-        _, _, per_ring = self._counts(found_row, labels)
-        return bool(self.usable(found_row, labels) and np.any(per_ring[0] < self.min_per_ring))
+        f, total, per_ring = self._counts(found_row, labels)
+        return bool(self._ok(f, total, per_ring)[0] and np.any(per_ring[0] < self.min_per_ring))
 
     def _counts(self, found: np.ndarray, labels: np.ndarray):
         f = np.atleast_2d(np.asarray(found, bool))
@@ -177,8 +181,7 @@ class ViewRule:
         CalibrationError
             ``found`` and ``labels`` disagree on the number of BBs.
         """
-        f, total, per_ring = self._counts(found, labels)
-        ok = (total >= self.min_total) & self._rings_ok(per_ring) & self._thick(f)
+        ok = self._ok(*self._counts(found, labels))
         return ok if np.ndim(found) == 2 else bool(ok[0])
 
     def why_not(self, found_row: np.ndarray, labels: np.ndarray) -> str:

@@ -222,6 +222,12 @@ def _components(T: np.ndarray, idx: np.ndarray, score: np.ndarray, min_area: int
     return c[ok], s[ok], area[ok].astype(float), top[ok], c[big].reshape(-1, 2)
 
 
+def _noise_scale(B: np.ndarray) -> np.ndarray:
+    """How Poisson noise in line integrals grows with the background ``B``: its standard deviation
+    is ``c * exp(B / 2)`` (fewer photons arrive), clipped to stay finite."""
+    return np.exp(0.5 * np.clip(B, -60.0, 60.0))
+
+
 def _quantiles(x: np.ndarray, qs) -> np.ndarray:
     x = x[np.isfinite(x)].ravel()
     if x.size < 16:
@@ -252,7 +258,7 @@ def _line_offsets(G: np.ndarray, B: np.ndarray, at: np.ndarray, r_in: float, r_o
     u0, v0 = (at % n_u).astype(float), (at // n_u).astype(float)
     uu = np.clip(np.rint(u0[:, None, None] + du[None]), 0, n_u - 1).astype(np.intp)
     vv = np.clip(np.rint(v0[:, None, None] + dv[None]), 0, n_v - 1).astype(np.intp)
-    w = G[vv, uu] / np.exp(0.5 * np.clip(B[vv, uu], -60.0, 60.0))
+    w = G[vv, uu] / _noise_scale(B[vv, uu])
     return w.mean(2).max(1)
 
 
@@ -324,7 +330,7 @@ def find_candidates(L: np.ndarray, model: PhantomModel, radii: np.ndarray, setti
     # the statistics, from every step-th pixel: the noise under the null hypothesis (no BB here) is
     # Poisson's on the background's photons, standard deviation c exp(B / 2)
     step = max(1, int(round(math.sqrt(L.size / 16000.0))))
-    es = np.exp(0.5 * np.clip(B32[::step, ::step], -60.0, 60.0))
+    es = _noise_scale(B32[::step, ::step])
     Ws = G[::step, ::step] / es
     # T = L - opening >= 0: in noise its mean is a multiple of the local noise, taken off pixel by
     # pixel (a box mean would leave part of it on a ridge narrower than the box, whose noise is
@@ -341,10 +347,10 @@ def find_candidates(L: np.ndarray, model: PhantomModel, radii: np.ndarray, setti
     # shadow as it is, nearby shadows kept apart), else that of the filtered T
     if c * e_hi <= s.threshold_fraction * peak / 3.0:
         idx = np.flatnonzero(T32 > s.threshold_fraction * peak)
-        ei = np.exp(0.5 * np.clip(B32.ravel()[idx], -60.0, 60.0))
+        ei = _noise_scale(B32.ravel()[idx])
         Fi = G.ravel()[idx] / ei - off
     else:
-        e = np.exp(0.5 * np.clip(B32, -60.0, 60.0))
+        e = _noise_scale(B32)
         Ff = G / e - off
         idx = np.flatnonzero(Ff * e > s.threshold_fraction * peak * resp)
         ei, Fi = e.ravel()[idx], Ff.ravel()[idx]
@@ -357,7 +363,7 @@ def find_candidates(L: np.ndarray, model: PhantomModel, radii: np.ndarray, setti
     if axis_angle is None and len(top):
         # the first look's offset along a ridge of the background, where one is, at each blob's peak
         o = _line_offsets(G, B32, top, r0 + 1.5, 0.5 * length)
-        w_top = G.ravel()[top] / np.exp(0.5 * np.clip(B32.ravel()[top], -60.0, 60.0))
+        w_top = G.ravel()[top] / _noise_scale(B32.ravel()[top])
         keep = w_top - np.maximum(o, off) > z_thr * c * norm
         C, ints, areas = C[keep], ints[keep], areas[keep]
     cn = max(c, cl)  # the pixel noise (the filtered T's is a little less: the opening takes some)
@@ -399,7 +405,7 @@ def noise_report(frames, views, model: PhantomModel, settings: DetectSettings, k
         contrast"`` (nothing stands out of the noise although a BB would), ``"wrong size"``
         (blobs, but of another integral than the phantom's BBs give) or ``"no pattern"``.
     """
-    from .matrices import _shadow_radii
+    from .matrices import _shadow_integral, _shadow_radii
 
     rows = []
     for img, view in zip(frames, views):
@@ -409,7 +415,7 @@ def noise_report(frames, views, model: PhantomModel, settings: DetectSettings, k
         radii = _shadow_radii(view, model.world, model.diameters)
         c = find_candidates(L, model, radii, settings, None, i0=i0)
         r0 = float(np.median(radii[np.isclose(model.diameters, np.min(model.diameters))]))
-        expected = c.peak * 2.0 / 3.0 * math.pi * r0 * r0  # sum over the shadow of mu * chord, px
+        expected = float(_shadow_integral(model.phantom.bb_mu, float(np.min(model.diameters)), r0))
         pois = c.noise_poisson * c.noise_median / c.noise if c.noise > 0 else float("nan")  # on the same background
         rows.append((c.peak, c.noise_median, pois, c.snr, c.z_threshold, len(c.uv),
                      float(np.median(c.integral)) / expected if len(c.integral) else float("nan")))

@@ -98,6 +98,12 @@ def _shadow_radii(view: Orbit, world: np.ndarray, diam: np.ndarray) -> np.ndarra
     return 0.5 * diam * sdd / depth / pitch
 
 
+def _shadow_integral(mu: float, diam, radii):
+    """A BB's expected shadow integral, px: the sum over its shadow of ``mu`` times the sphere's
+    chord, ``mu d (2/3) pi r^2`` for a BB of diameter ``d`` (mm) whose shadow has radius ``r`` px."""
+    return mu * 4.0 / 3.0 * np.pi * 0.5 * diam * radii ** 2
+
+
 def _motion(axis: tuple[np.ndarray, np.ndarray], dg: float) -> np.ndarray:
     """4x4 world (file frame) transform that brings view ``g + dg``'s camera onto view ``g``'s:
     a rotation by ``-dg`` about the rotation axis (point, unit direction), so that

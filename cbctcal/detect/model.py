@@ -27,6 +27,11 @@ class Symmetry:
     flips_axis: bool
 
     @property
+    def turn(self) -> float:
+        """The rotation's angle about the phantom axis (rad, >= 0; of a turn about y alone)."""
+        return abs(math.atan2(self.rotation[0, 2], self.rotation[0, 0]))
+
+    @property
     def is_identity(self) -> bool:
         return bool(np.array_equal(self.perm, np.arange(len(self.perm))))
 
@@ -118,9 +123,8 @@ class PhantomModel:
         """Smallest rotation (rad) about the phantom axis that maps the alignment set onto itself."""
         best = 2 * np.pi
         for sy in self.sym_align[1:]:
-            r = sy.rotation
-            if not sy.flips_axis and abs(r[1, 1] - 1) < 1e-9:
-                best = min(best, abs(math.atan2(r[0, 2], r[0, 0])))
+            if not sy.flips_axis and abs(sy.rotation[1, 1] - 1) < 1e-9:
+                best = min(best, sy.turn)
         return best
 
     def world_transform(self, sym: Symmetry) -> np.ndarray:
@@ -234,7 +238,7 @@ def describe_symmetries(syms: list, markers: np.ndarray | None = None) -> str:
     flips = [sy for sy in rest if sy.flips_axis]
     parts = []
     if turns:
-        step = min(abs(math.degrees(math.atan2(sy.rotation[0, 2], sy.rotation[0, 0]))) for sy in turns)
+        step = min(math.degrees(sy.turn) for sy in turns)
         parts.append(f"turns by {step:.4g} deg about the phantom's axis ({len(turns) + 1} labellings) cannot be told apart")
     if flips:
         where = []

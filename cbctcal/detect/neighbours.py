@@ -47,6 +47,15 @@ def _sym_distances(results: list, model: PhantomModel, g: np.ndarray, i: int, j:
             for sy in model.sym_align]
 
 
+def _preferred(d, allowed=None) -> int:
+    """The symmetric relabelling a view takes from its distances ``d`` to a neighbour's prediction
+    (:func:`_sym_distances`, identity first): the nearest of ``allowed`` (default: all) when it fits
+    twice as well as the view's own labels, else 0 (keep them)."""
+    idx = np.arange(len(d)) if allowed is None else np.asarray(allowed)
+    k = int(idx[int(np.argmin(np.asarray(d)[idx]))])
+    return k if k and d[k] < 0.5 * d[0] else 0
+
+
 def _relabel_by_neighbours(results: list, model: PhantomModel, g: np.ndarray, good: list, ref: list, ax,
                            notes_extra: dict) -> None:
     """Views labelled by a fallback follow the reference views ``ref`` on either side, moved about the
@@ -62,9 +71,8 @@ def _relabel_by_neighbours(results: list, model: PhantomModel, g: np.ndarray, go
         if not ds:
             continue
         d = np.min(np.array(ds), 0)  # the nearer-fitting side decides each hypothesis
-        allowed = mates if i in is_ref else np.arange(len(d))
-        k = int(allowed[int(np.argmin(d[allowed]))])
-        if k and d[k] < 0.5 * d[0]:
+        k = _preferred(d, mates if i in is_ref else None)
+        if k:
             r = results[i]
             _relabel(r, model, model.sym_align[k])
             if r.labelling == "marker" and i not in is_ref:
@@ -84,9 +92,7 @@ def _disagreeing(results: list, model: PhantomModel, g: np.ndarray, good: list, 
             continue
         votes = []
         for j in nb:
-            d = _sym_distances(results, model, g, i, j, ax)
-            kk = int(np.argmin(d))
-            votes.append(kk != 0 and d[kk] < 0.5 * d[0])
+            votes.append(_preferred(_sym_distances(results, model, g, i, j, ax)) != 0)
         if all(votes):
             out.append(i)
     return out

@@ -9,6 +9,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
+from ..calib.common import view_ranges
 from ..geometry import Orbit, wrap_angle
 from ..phantom import Phantom
 from .axis import _fit_axis, _pose_from_axis, _pose_report
@@ -16,8 +17,8 @@ from .candidates import to_line_integral
 from .centres import predict_status
 from .matrices import _apply, _camera_centre, _handedness, _motion, _normalise, _radii_from_P
 from .model import PhantomModel
-from .neighbours import _disagreeing, _relabel, _relabel_by_neighbours, _withdraw_unverified
-from .settings import BBDetections, BB_FOUND, BB_MISSING, BB_OUTSIDE, DetectError, DetectSettings, FLIP_HINT, MirroredPanelError
+from .neighbours import _disagreeing, _preferred, _relabel, _relabel_by_neighbours, _sym_distances, _withdraw_unverified
+from .settings import BBDetections, BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, DetectError, DetectSettings, FLIP_HINT, MirroredPanelError
 from .start import pose_grid
 from .view import ViewResult, detect_view
 
@@ -273,9 +274,8 @@ def _labels_over_scan(results: list, model: PhantomModel, nominal: Orbit, g: np.
             raise MirroredPanelError(f"{FLIP_HINT} ({int(np.sum(hands != hand_nom))} of {len(good)} views fit only "
                                      "a mirrored camera)")
     # the views whose labels were seen (the marker) are the reference, when there are enough
-    ref = [i for i in good if results[i].labelling == "marker"] if model.has_marker else []
-    if len(ref) < 3 or np.ptp(g[ref]) < np.radians(15):
-        ref = good
+    marker_views = [i for i in good if results[i].labelling == "marker"] if model.has_marker else []
+    ref = marker_views if len(marker_views) >= 3 and np.ptp(g[marker_views]) >= np.radians(15) else good
 
     def centres_of(idx):
         return np.array([_camera_centre(results[i].P) for i in idx]).reshape(-1, 3)
@@ -286,7 +286,6 @@ def _labels_over_scan(results: list, model: PhantomModel, nominal: Orbit, g: np.
                 _relabel(r, model, sy)
 
     fit = _fit_axis(centres_of(ref), g[ref]) if ref else None
-    marker_views = [i for i in good if results[i].labelling == "marker"] if model.has_marker else []
     if marker_views and (fit is None or len(marker_views) < 3) and axis_guess is not None:
         # too few marker views to be the reference of the axis fit, or views whose labels do not
         # make one circle (tracking carried a scout's symmetric labelling that the nominal geometry
@@ -340,8 +339,6 @@ def _follow_marker_views(results: list, model: PhantomModel, g: np.ndarray, good
     one already settled takes the symmetric labelling that fits that view's prediction (moved about
     the axis ``ax``) best, when it fits twice as well as its own. Relabels in place; returns how many
     views it relabelled."""
-    from .neighbours import _sym_distances
-
     settled = list(marker_views)
     todo = [i for i in good if i not in set(marker_views) and np.sum(results[i].status == BB_FOUND) >= 3]
     n = 0
@@ -349,9 +346,8 @@ def _follow_marker_views(results: list, model: PhantomModel, g: np.ndarray, good
         dist = {i: min((abs(float(wrap_angle(g[i] - g[j]))), j) for j in settled) for i in todo}
         i = min(todo, key=lambda v: dist[v][0])
         j = dist[i][1]
-        d = np.array(_sym_distances(results, model, g, i, j, ax))
-        k = int(np.argmin(d))
-        if k and d[k] < 0.5 * d[0]:
+        k = _preferred(_sym_distances(results, model, g, i, j, ax))
+        if k:
             _relabel(results[i], model, model.sym_align[k])
             n += 1
         todo.remove(i)
@@ -481,8 +477,6 @@ def _undecided_labels(results: list, model: PhantomModel, g: np.ndarray, methods
     """The usable views whose labels no marker decided (a phantom with a marker: no marker-labelled
     view within :data:`DECIDED_WITHIN_DEG`), and the warning when they are more than
     :data:`UNDECIDED_WARN_FRACTION` of the usable views: (views, [warning line] or [])."""
-    from ..calib.common import view_ranges
-
     usable = [i for i, r in enumerate(results) if r is not None and r.usable]
     if not model.has_marker or not usable:
         return [], []
@@ -524,8 +518,6 @@ def _reported_as(model: PhantomModel) -> str:
 def _edge_on_note(status: np.ndarray, model: PhantomModel, nominal: Orbit, i: int) -> str:
     """"; ring R edge-on at gantry G deg (...)" when most of a ring's BBs are merged in view ``i``
     and the other ring's were found (the phantom's tilt cancels the cone angle there), else ""."""
-    from .settings import BB_FOUND, BB_MERGED
-
     rings = model.rule.rings if model.rule is not None else ()
     out = []
     for rg in rings:

@@ -14,7 +14,7 @@ from .align import refine_alignment, resolve_symmetry
 from .candidates import find_candidates
 from .centres import measure_centres, predict_status
 from .consistency import check_consistency
-from .matrices import _apply, _handedness, _radii_from_P, _shadow_radii
+from .matrices import _apply, _handedness, _radii_from_P, _shadow_integral, _shadow_radii
 from .model import PhantomModel
 from .settings import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED, DetectError, DetectSettings
 from .start import PoseGrid, pose_free_start, pose_grid
@@ -136,7 +136,7 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
         status[merged] = BB_MERGED
         meas = measure_centres(cands.T, L, pred, radii, on, merged, dd, s, i0_var, previous,
                                local=(local_axis_angles(P), cands.axis_angle, cands.length),
-                               expected=model.phantom.bb_mu * 4.0 / 3.0 * np.pi * 0.5 * model.diameters * radii ** 2)
+                               expected=_shadow_integral(model.phantom.bb_mu, model.diameters, radii))
         previous = (meas, pred)
         if not any(m.ok for m in meas.values()):
             return fail("no BBs measurable", P, len(cands.uv), start)
