@@ -201,7 +201,6 @@ def truth_usable(orbit, placed, drawing, merge_gap: float | None = None):
 def run_cell(cell: Cell, tmp: Path) -> dict:
     """Render (cbctcal simulate, or RTK + ``cbctcal import``), detect with the phantom file only,
     calibrate (refine), score against the truth. Returns the row."""
-    from cbctcal.calibrate import calibrate
     from cbctcal.errors import CbctcalError
     from tests.rtk_render import read_truth, render_rtk_scan
 
@@ -238,14 +237,24 @@ def run_cell(cell: Cell, tmp: Path) -> dict:
     if e.size:
         row["rms"] = float(np.sqrt(np.mean(e ** 2)))
         row["bias"] = float(np.abs(e.mean(0)).max())
+    held_out(row, det_, info, drawing, true)
+    row["calibrate_s"] = time.perf_counter() - t2
+    return row
+
+
+def held_out(row: dict, det, info, drawing, true) -> None:
+    """calibrate refine of the detections (the phantom as drawn) and its held-out FOV-grid
+    reprojection RMS against the true orbit into ``row["held"]`` (px), or the error into
+    ``row["error"]``."""
+    from cbctcal.calibrate import calibrate
+    from cbctcal.errors import CbctcalError
+
     try:
-        res = calibrate(det_.uv, det_.sigma, det_.labels, drawing.world_bbs(), info.nominal, method="refine",
-                        view_ok=det_.view_ok, phantom=drawing, truth_orbit=true)
+        res = calibrate(det.uv, det.sigma, det.labels, drawing.world_bbs(), info.nominal, method="refine",
+                        view_ok=det.view_ok, phantom=drawing, truth_orbit=true)
         row["held"] = float(res.accuracy["reprojection_px"]["rms"])
     except CbctcalError as e:
         row["error"] = f"calibrate: {e}"
-    row["calibrate_s"] = time.perf_counter() - t2
-    return row
 
 
 def judge(cell: Cell, row: dict) -> list[str]:

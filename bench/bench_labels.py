@@ -43,7 +43,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # tests/rtk_render.py
 sys.path.insert(0, str(REPO / "bench"))
 
-from bench_detect import truth_usable, wrong_label_mask  # noqa: E402
+from bench_detect import held_out, truth_usable, wrong_label_mask  # noqa: E402
 
 from cbctcal.detect import BB_FOUND, PhantomModel, detect_scan, summarise  # noqa: E402
 from cbctcal.errors import CbctcalError  # noqa: E402
@@ -111,7 +111,6 @@ def true_poses(model: PhantomModel, true, placed_pose, g) -> list[tuple]:
 
 
 def run_cell(cell: Cell, n_views: int, tmp: Path) -> dict:
-    from cbctcal.calibrate import calibrate
     from tests.rtk_render import pose_about_axis, read_truth, render_rtk_scan
 
     drawing = midplane_phantom() if cell.layout == "midplane" else load_phantom(cell.layout)
@@ -158,12 +157,7 @@ def run_cell(cell: Cell, n_views: int, tmp: Path) -> dict:
                 best = (da, dm)
         if best is not None:
             row["pose_deg"], row["pose_mm"] = best
-    try:
-        res = calibrate(det.uv, det.sigma, det.labels, drawing.world_bbs(), info.nominal, method="refine",
-                        view_ok=det.view_ok, phantom=drawing, truth_orbit=true)
-        row["held"] = float(res.accuracy["reprojection_px"]["rms"])
-    except CbctcalError as e:
-        row["error"] = f"calibrate: {e}"
+    held_out(row, det, info, drawing, true)
     return row
 
 
