@@ -28,6 +28,7 @@ spacing given as flags as RTK needs them. All conventions are :mod:`cbctcal.geom
 
 from __future__ import annotations
 
+import functools
 import re
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -524,10 +525,9 @@ def open_dicom(path: Path) -> FrameSource:
     from .vendor import dicom
 
     info, n = dicom.open_dicom(path)
-    src = FrameSource(path, "dicom", n, info.shape, info.dtype, meta=info.meta, pitch=info.pitch,
-                      notes=list(info.meta.pop("notes", [])))
-    src.decode = lambda p: dicom.iter_dicom_frames(p, notes=src.notes)  # pydicom's warnings: notes, not stderr
-    return src
+    notes = list(info.meta.pop("notes", []))
+    return FrameSource(path, "dicom", n, info.shape, info.dtype, meta=info.meta, pitch=info.pitch, notes=notes,
+                       decode=functools.partial(dicom.iter_dicom_frames, notes=notes))  # pydicom's warnings: notes
 
 
 def open_source(path: Path, fmt: str = "auto", raw: RawSpec | None = None) -> FrameSource:
@@ -571,15 +571,16 @@ class FrameStack:
 
     def __init__(self, paths: Sequence[str | Path], fmt: str = "auto", raw: RawSpec | None = None, what: str = "input"):
         files = expand_inputs(paths, fmt)
+        fmts = [detect_format(f, fmt) for f in files]  # each file sniffed once: open_source is given its format
         kinds: dict[str, list[Path]] = {}
-        for f in files:
-            kinds.setdefault(detect_format(f, fmt), []).append(f)
+        for f, k in zip(files, fmts):
+            kinds.setdefault(k, []).append(f)
         if len(kinds) > 1:  # (a folder's are refused by expand_inputs; these are files given one by one)
             counts = sorted(kinds.items(), key=lambda t: -len(t[1]))
             raise ImportFormatError(f"{what} files of {len(kinds)} formats (" + ", ".join(
                 f"{len(v)} {k.upper()} ({v[0].name}{', ...' if len(v) > 1 else ''})" for k, v in counts)
                 + "): one scan is one format; give the files of one")
-        sources = [open_source(p, fmt, raw) for p in files]
+        sources = [open_source(p, k, raw) for p, k in zip(files, fmts)]
         self.skipped = [s.path for s in sources if s.n_frames == 0]  # empty XIM frames (RTK 2.7 cannot read them)
         self.sources = [s for s in sources if s.n_frames > 0]
         if not self.sources:
@@ -1286,9 +1287,6 @@ class GeometrySpec:
                            error=ImportFormatError)  # before the angle checks: an infinite angle is named here
         check_angles_advance(table["gantry"], what)
         vg.check_monotonic(table["gantry"], files, what)
-        sid, sdd = table["sid"], table["sdd"]
-        if not np.all((sid > 0) & (sdd > sid)):
-            raise ImportFormatError(f"{what}: need 0 < SID < SDD, got SID {sid[0]:g} mm, SDD {sdd[0]:g} mm")
         pu, pv = self.pitch_u, self.pitch_v
         if pu is None:
             if self.vendor == "elekta-xvi":

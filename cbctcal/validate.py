@@ -305,31 +305,26 @@ def check_orbit_values(table, where: str, *, view=None, name=None, sdd_beyond_si
     """
     import numpy as np
 
+    def first(bad) -> int | None:  # the first view where ``bad`` holds, None if none
+        k = np.flatnonzero(bad)
+        return int(k[0]) if k.size else None
+
     view = view or (lambda k: f"view {k}")
     name = name or (lambda n: "the " + PARAM_WORDS.get(n, n))
     arrays = {n: np.atleast_1d(np.asarray(v, float)) for n, v in table.items()}
     for n, a in arrays.items():
         unit = "deg" if n in ("gantry", "out_of_plane", "in_plane") else "mm"
-        bad = np.flatnonzero(~np.isfinite(a))
-        if bad.size:
-            k = int(bad[0])
+        if (k := first(~np.isfinite(a))) is not None:
             raise error(f"{where}: {view(k)}: {name(n)} is {a[k]}, not a finite number")
-        if n in ("sid", "sdd"):
-            bad = np.flatnonzero(~((a > 0) & (a <= LENGTH_MAX_MM)))
-            if bad.size:
-                k = int(bad[0])
-                raise error(f"{where}: {view(k)}: {name(n)} is {a[k]:g} mm, outside (0, {LENGTH_MAX_MM:g}] mm "
-                            "(what any cbctcal file holds)")
-        bad = np.flatnonzero(np.abs(a) > LENGTH_MAX_MM)
-        if bad.size:
-            k = int(bad[0])
+        if n in ("sid", "sdd") and (k := first(~((a > 0) & (a <= LENGTH_MAX_MM)))) is not None:
+            raise error(f"{where}: {view(k)}: {name(n)} is {a[k]:g} mm, outside (0, {LENGTH_MAX_MM:g}] mm "
+                        "(what any cbctcal file holds)")
+        if (k := first(np.abs(a) > LENGTH_MAX_MM)) is not None:
             raise error(f"{where}: {view(k)}: {name(n)} is {a[k]:g} {unit}, beyond the +-{LENGTH_MAX_MM:g} {unit} "
                         "any cbctcal file holds")
     if sdd_beyond_sid and "sid" in arrays and "sdd" in arrays:
         sid, sdd = np.broadcast_arrays(arrays["sid"], arrays["sdd"])
-        bad = np.flatnonzero(~(sdd > sid))
-        if bad.size:
-            k = int(bad[0])
+        if (k := first(~(sdd > sid))) is not None:
             raise error(f"{where}: {view(k)}: need 0 < SID < SDD (the panel beyond the isocentre), got SID "
                         f"{sid[k]:g} mm, SDD {sdd[k]:g} mm")
 
@@ -415,7 +410,8 @@ def load_xml(path, what: str, *, error: type[Exception] = ValidationError, max_b
         size = p.stat().st_size
         if size > max_bytes:
             raise error(f"{what} {p}: {size} bytes, larger than any {what} (at most {format_bytes(max_bytes)})")
-        data = p.read_bytes()[:max_bytes + 1]
+        with open(p, "rb") as f:  # at most one byte past the bound: a file grown since stat() is refused below
+            data = f.read(max_bytes + 1)
     except OSError as e:
         raise error(f"{what} {p}: cannot read it ({one_line(e)})") from None
     if len(data) > max_bytes:

@@ -20,7 +20,7 @@ from cbctcal.importers import detect_format, expand_inputs
 from cbctcal.io import iter_projections, read_scan_info
 from cbctcal.vendor import varian
 
-from .vendor_files import sample_counts, write_hnc, write_hnd, write_xim
+from .vendor_files import sample_counts, write_dicom, write_his, write_hnc, write_hnd, write_xim
 
 OBI_XML = """<?xml version="1.0" encoding="utf-8"?>
 <Acquisition><Geometry>
@@ -186,21 +186,11 @@ def test_varian_probeam_import_equals_rtk(tmp_path, rtk, itk_mod):
     np.testing.assert_allclose(t["gantry"], info.nominal.rtk_degrees()["gantry"], atol=1e-12)
 
 
-def _his(path, img):
-    ny, nx = img.shape
-    h = bytearray(100)
-    h[0:2], h[2:4], h[10:12] = (0x7000).to_bytes(2, "little"), (68).to_bytes(2, "little"), (32).to_bytes(2, "little")
-    h[16:18], h[18:20], h[20:22] = (ny - 1).to_bytes(2, "little"), (nx - 1).to_bytes(2, "little"), (1).to_bytes(2, "little")
-    h[32:34] = (4).to_bytes(2, "little")
-    path.write_bytes(bytes(h) + np.asarray(img, "<u2").tobytes())
-    return path
-
-
 def test_elekta_xvi_frames_equal_rtk(tmp_path, rtk, itk_mod):
     d = tmp_path / "his"
     d.mkdir()
     for k in range(4):
-        _his(d / f"{k + 1:05d}.his", sample_counts(16, 20, seed=k) & 0xFFFF)
+        write_his(d / f"{k + 1:05d}.his", sample_counts(16, 20, seed=k) & 0xFFFF)
     fx = tmp_path / "_Frames.xml"
     fx.write_text(FRAMES_XML)
     out = tmp_path / "s.h5"
@@ -311,28 +301,9 @@ def test_compare_with_the_vendors_correction(tmp_path):
 
 def _dicom(path, frames: np.ndarray, *, spacing=(0.4, 0.39), gantry=None, truncate=0, **extra):
     pytest.importorskip("pydicom")
-    from pydicom.dataset import FileDataset, FileMetaDataset
-    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
-
-    meta = FileMetaDataset()
-    meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.481.1"  # RT Image Storage
-    meta.MediaStorageSOPInstanceUID = generate_uid()
-    meta.TransferSyntaxUID = ExplicitVRLittleEndian
-    ds = FileDataset(str(path), {}, file_meta=meta, preamble=b"\0" * 128)
-    ds.SOPClassUID, ds.SOPInstanceUID, ds.Modality = meta.MediaStorageSOPClassUID, meta.MediaStorageSOPInstanceUID, "RTIMAGE"
-    a = np.asarray(frames, np.uint16)
-    nf, ds.Rows, ds.Columns = (a.shape if a.ndim == 3 else (1, *a.shape))
-    if a.ndim == 3:
-        ds.NumberOfFrames = nf
-    ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
-    ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 0
-    ds.ImagePlanePixelSpacing = [spacing[1], spacing[0]]  # (row, column) spacing
     if gantry is not None:
-        ds.GantryAngle = gantry
-    for k, v in extra.items():
-        setattr(ds, k, v)
-    ds.PixelData = a.tobytes()
-    ds.save_as(path, enforce_file_format=True)
+        extra = {"GantryAngle": gantry, **extra}
+    write_dicom(path, frames, spacing=spacing, **extra)
     if truncate:
         b = path.read_bytes()
         path.write_bytes(b[:-truncate])
@@ -385,7 +356,7 @@ def _elekta_scan(tmp_path, n=72, name="xvi"):
     d = tmp_path / name
     d.mkdir()
     for k in range(n):
-        _his(d / f"{k + 1:05d}.his", sample_counts(16, 20, seed=k) & 0xFFFF)
+        write_his(d / f"{k + 1:05d}.his", sample_counts(16, 20, seed=k) & 0xFFFF)
     g = -180.0 + 360.0 * np.arange(n) / n
     frames = "".join(f"<Frame><Seq>{k + 1}</Seq><GantryAngle>{g[k]:.6f}</GantryAngle><UCentre>"
                      f"{1.5 + 0.8 * np.sin(np.radians(g[k])):.6f}</UCentre><VCentre>"
@@ -472,7 +443,7 @@ def test_bad_scans_refused_naming_the_file(tmp_path):
     h = tmp_path / "his"
     h.mkdir()
     for k in range(4):
-        _his(h / f"{k + 1:05d}.his", sample_counts(16, 20, seed=k) & 0xFFFF)
+        write_his(h / f"{k + 1:05d}.his", sample_counts(16, 20, seed=k) & 0xFFFF)
     fx = tmp_path / "_Frames.xml"
     fx.write_text(FRAMES_XML.replace("-173.0", "-170.0"))
     r = run(["import", str(h), "--phantom", "cho24", "--elekta-frames", str(fx), "--i0", "1e5", "-o",
