@@ -130,10 +130,10 @@ def history_options(f):
                              "docs/HISTORY.md).")(wrapper)
 
 
-def add_to_history(*, path=None, doc: dict | None = None, kind: str = "", quiet: bool = False) -> None:
+def add_to_history(*, path=None, to_doc=None, kind: str = "", quiet: bool = False) -> None:
     """With --history (:func:`history_options`): add the command's output to the history: the file
-    ``path`` if given, else the document ``doc`` (of ``kind`` "qa" or "compare"); one line on
-    stderr unless ``quiet``. Nothing without --history."""
+    ``path`` if given, else the document ``to_doc()`` returns (of ``kind`` "qa" or "compare"; made
+    only then); one line on stderr unless ``quiet``. Nothing without --history."""
     history, machine = click.get_current_context().meta.get(_HISTORY_KEY, (None, None))
     if history is None:
         return
@@ -142,7 +142,7 @@ def add_to_history(*, path=None, doc: dict | None = None, kind: str = "", quiet:
     if path is not None:
         rec = record_from_file(path)
     else:
-        rec = (qa_record if kind == "qa" else compare_record)({"cbctcal_version": __version__, **doc})
+        rec = (qa_record if kind == "qa" else compare_record)({"cbctcal_version": __version__, **to_doc()})
     with open_history(history, create=True) as db:
         res = add_records(db, machine, [rec])
     if not quiet:
@@ -977,7 +977,7 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
         click.echo(f"  verdict: {s['verdict'].upper()}" + (f" ({', '.join(named)})" if named else ""))
         if s.get("inconclusive_reason"):
             click.echo(f"  {s['inconclusive_reason']}")
-    add_to_history(doc=c.summary.to_dict(), kind="compare", quiet=quiet)
+    add_to_history(to_doc=c.summary.to_dict, kind="compare", quiet=quiet)
     ctx.exit(0 if c.passed else 1)
 
 
@@ -1216,7 +1216,7 @@ def qa(ctx, volumes, tol_file, phantom, wire_index, patch_radius, noise_inner, s
         emit_json(rep.to_dict(), versioned=False)
     elif not quiet:
         _qa_table(rep)
-    add_to_history(path=output, doc=rep.to_dict(), kind="qa", quiet=quiet)
+    add_to_history(path=output, to_doc=rep.to_dict, kind="qa", quiet=quiet)
     ctx.exit(0 if rep.passed else 1)
 
 

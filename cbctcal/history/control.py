@@ -367,11 +367,10 @@ def trend_of(machine: str, data: dict, *, since: str | None = None, baseline: in
     charts = [chart(q, s, baseline=baseline, baseline_from=baseline_from, baseline_to=baseline_to)
               for q, s in sorted(data.items(), key=lambda kv: _order(kv[0]))]
     judged = [c for c in charts if c.judged]
-    nb = min((int(np.isfinite(c.value[c.baseline]).sum()) for c in judged), default=0)
-    k, L = limit_multipliers(nb, len(judged), false_alarm) if judged else (None, None)  # the widest
-    for c in judged:
-        kc, Lc = limit_multipliers(int(np.isfinite(c.value[c.baseline]).sum()), len(judged), false_alarm)
-        judge(c, kc, Lc)
+    nbs = [int(np.isfinite(c.value[c.baseline]).sum()) for c in judged]
+    for c, nb in zip(judged, nbs):
+        judge(c, *limit_multipliers(nb, len(judged), false_alarm))
+    k, L = limit_multipliers(min(nbs), len(judged), false_alarm) if judged else (None, None)  # the widest
     alarms = [c.alarm for c in judged if c.alarm is not None]
     alarms.sort(key=lambda a: a["since"])
     times = sorted({t for c in charts for t in c.taken_at})

@@ -346,12 +346,12 @@ def record_from_file(path: str | Path) -> Record:
 
     p = Path(path)
     schema = file_schema(p)
-    sha = sha256_file(p)
     if schema == "cbctcal-flexmap":
-        return flexmap_record(p, sha)
+        return flexmap_record(p)
     if schema in ("cbctcal-qa", "cbctcal-compare", ""):
+        data = p.read_bytes()  # once: parsed and hashed (a file the history refuses is never hashed)
         try:
-            doc = json.loads(p.read_bytes())
+            doc = json.loads(data)
         except (ValueError, RecursionError):
             doc = None
         if isinstance(doc, dict):  # keyed by the document's content, not its formatting
@@ -364,7 +364,7 @@ def record_from_file(path: str | Path) -> Record:
             elif schema == "cbctcal-compare" or {"checks", "verdict", "views_compared"} <= set(doc):
                 rec = compare_record(doc, path=str(p))
             if rec is not None:
-                rec.details["file_sha256"] = sha
+                rec.details["file_sha256"] = hashlib.sha256(data).hexdigest()
                 return rec
     what = f"a {schema} file" if schema else "not a cbctcal file of a kind the history keeps"
     raise HistoryError(f"{p} is {what}; the history takes flexmaps (calibrate), qa JSON (qa -o) and "

@@ -18,6 +18,8 @@ from .records import Record
 
 #: How far in the future a record may claim to be (clocks of several machines differ), seconds.
 CLOCK_SLACK_S = 300
+#: A measurement's columns, as a record's rows are written and shown (:class:`.records.Measurement`'s fields).
+_MEASUREMENT_COLUMNS = ("quantity", "value", "error", "units", "tolerance", "passed")
 
 
 @dataclass
@@ -75,7 +77,6 @@ def add_records(db: HistoryDB, machine: str, records: list[Record], *, when: str
         A record from the future (beyond now + :data:`CLOCK_SLACK_S`), a flexmap whose fingerprint
         differs from the machine's, a record already kept under another machine, or a database error.
     """
-    import sqlalchemy as sa
     import sqlalchemy.exc as sx
 
     name = _check_machine_name(machine)
@@ -88,11 +89,9 @@ def add_records(db: HistoryDB, machine: str, records: list[Record], *, when: str
         if taken > limit:
             raise HistoryError(f"{r.path or r.sha256[:12]}: taken {taken}, in the future (now {format_time(now)}); "
                                "check the clock or --when")
-    t = db.tables
-    mt, rt, qt = t["machines"], t["records"], t["measurements"]
     for attempt in range(3):
         try:
-            return _add(db, name, records, when, mt, rt, qt, sa)
+            return _add(db, name, records, when)
         except sx.IntegrityError:  # another writer added the same machine or file meanwhile: look again
             if attempt == 2:
                 raise HistoryError(f"{db.name}: could not add the records (another writer keeps adding the same)") from None
@@ -100,7 +99,10 @@ def add_records(db: HistoryDB, machine: str, records: list[Record], *, when: str
             raise HistoryError(f"{db.name}: {one_line(getattr(e, 'orig', e))}") from None
 
 
-def _add(db, name, records, when, mt, rt, qt, sa) -> AddResult:
+def _add(db, name, records, when) -> AddResult:
+    import sqlalchemy as sa
+
+    mt, rt, qt = db.tables["machines"], db.tables["records"], db.tables["measurements"]
     added, skipped = [], []
     with write_transaction(db.engine) as conn:
         row = conn.execute(sa.select(mt.c.id, mt.c.fingerprint).where(mt.c.name == name)).first()
@@ -140,8 +142,7 @@ def _add(db, name, records, when, mt, rt, qt, sa) -> AddResult:
                 command=r.command, cbctcal_version=r.cbctcal_version, n_measurements=len(r.measurements),
                 details=json.dumps(r.details, default=str))).inserted_primary_key[0]
             added.append((label, rid))
-            rows_m += [{"record_id": rid, "quantity": m.quantity, "value": m.value, "error": m.error,
-                        "units": m.units, "tolerance": m.tolerance, "passed": m.passed} for m in r.measurements]
+            rows_m += [{"record_id": rid, **_measurement_dict(m)} for m in r.measurements]
         if rows_m:
             conn.execute(qt.insert(), rows_m)
     return AddResult(added, skipped)
@@ -184,6 +185,22 @@ def _machine_id(conn, db, machine: str) -> int:
     return mid
 
 
+def _measurement_dict(m) -> dict:
+    """A :class:`.records.Measurement` or a measurements row as the dict of its columns."""
+    return {k: getattr(m, k) for k in _MEASUREMENT_COLUMNS}
+
+
+def _records_query(conn, db, machine: str | None):
+    """The records with their machine's name (of ``machine`` only, when given)."""
+    import sqlalchemy as sa
+
+    mt, rt = db.tables["machines"], db.tables["records"]
+    q = sa.select(rt, mt.c.name.label("machine")).select_from(rt.join(mt, rt.c.machine_id == mt.c.id))
+    if machine is not None:
+        q = q.where(rt.c.machine_id == _machine_id(conn, db, machine))
+    return q
+
+
 def _record_dict(r) -> dict:
     return {"id": r.id, "machine": r.machine, "kind": r.kind, "taken_at": r.taken_at, "added_at": r.added_at,
             "verdict": r.verdict, "passed": r.passed, "method": r.method, "measurements": r.n_measurements,
@@ -216,13 +233,9 @@ def list_records(db: HistoryDB, machine: str | None = None, *, since: str | None
     HistoryError
         No such machine.
     """
-    import sqlalchemy as sa
-
-    mt, rt = db.tables["machines"], db.tables["records"]
-    q = (sa.select(rt, mt.c.name.label("machine")).select_from(rt.join(mt, rt.c.machine_id == mt.c.id)))
+    rt = db.tables["records"]
     with db.engine.connect() as conn:
-        if machine is not None:
-            q = q.where(rt.c.machine_id == _machine_id(conn, db, machine))
+        q = _records_query(conn, db, machine)
         if since is not None:
             q = q.where(rt.c.taken_at >= format_time(parse_time(since, what="--since")))
         q = q.order_by(rt.c.taken_at.desc(), rt.c.id.desc())
@@ -258,12 +271,10 @@ def show_record(db: HistoryDB, record: str, machine: str | None = None) -> dict:
     """
     import sqlalchemy as sa
 
-    mt, rt, qt = db.tables["machines"], db.tables["records"], db.tables["measurements"]
-    q = sa.select(rt, mt.c.name.label("machine")).select_from(rt.join(mt, rt.c.machine_id == mt.c.id))
+    rt, qt = db.tables["records"], db.tables["measurements"]
     key = str(record).strip()
     with db.engine.connect() as conn:
-        if machine is not None:
-            q = q.where(rt.c.machine_id == _machine_id(conn, db, machine))
+        q = _records_query(conn, db, machine)
         if key == "latest":
             q = q.order_by(rt.c.taken_at.desc(), rt.c.id.desc()).limit(1)
         elif key.isdigit() and len(key) < 12:
@@ -285,8 +296,7 @@ def show_record(db: HistoryDB, record: str, machine: str | None = None) -> dict:
     except ValueError:
         details = {}
     out.update(fingerprint=r.fingerprint, command=r.command, cbctcal_version=r.cbctcal_version, details=details)
-    out["measurements"] = [{"quantity": m.quantity, "value": m.value, "error": m.error, "units": m.units,
-                            "tolerance": m.tolerance, "passed": m.passed} for m in ms]
+    out["measurements"] = [_measurement_dict(m) for m in ms]
     return out
 
 
