@@ -186,8 +186,12 @@ class CalibrationResult:
         """False when too many views, or too wide an arc, were filled from neighbours (:meth:`coverage`),
         or when the measured orbit disagrees with the nominal one (``details["orbit_check"]``, set by
         :func:`calibrate_file`)."""
+        return self._complete(self.coverage())
+
+    def _complete(self, cov: dict) -> bool:
+        """:attr:`complete` from the coverage ``cov`` already at hand."""
         oc = self.details.get("orbit_check")
-        return bool(self.coverage()["complete"]) and (oc is None or bool(oc["agrees"]))
+        return bool(cov["complete"]) and (oc is None or bool(oc["agrees"]))
 
     def headline(self) -> Headline:
         """The summary ``cbctcal calibrate`` prints (:class:`Headline`).
@@ -227,8 +231,7 @@ class CalibrationResult:
                                                              "max_panel_distance_mm") if k in oc}
         return Headline(
             method=self.method, views=int(len(self.orbit)), views_good=int(good.sum()),
-            views_flagged=int((~good).sum()), complete=bool(cov["complete"]) and (oc is None or bool(oc["agrees"])),
-            views_filled=cov["views_filled"],
+            views_flagged=int((~good).sum()), complete=self._complete(cov), views_filled=cov["views_filled"],
             filled_views=view_ranges(cov["filled_views"]), largest_gap_deg=cov["largest_gap_deg"],
             residual_rms_px=float(np.sqrt(np.nanmean(f.rms_px[good] ** 2))) if good.any() else float("nan"),
             residual_max_px=float(np.nanmax(f.max_px[good])) if good.any() else float("nan"),
@@ -590,10 +593,11 @@ def orbit_agreement(orbit: Orbit, nominal: Orbit, measured, std=None, *,
             a = r_m @ np.swapaxes(r_m[j], -1, -2)
             b = r_n @ np.swapaxes(r_n[j], -1, -2)
             d = _rotation_angle_deg(a @ np.swapaxes(b, -1, -2))
-            cands.append((d, _rotation_angle_deg(a), _rotation_angle_deg(b), j))
+            cands.append((d, a, b, j))
         low = min(float(np.median(c[0])) for c in cands)
         # the first candidate about as good as the best (not a view that is itself off)
-        d, am, an, j = next(c for c in cands if np.median(c[0]) <= low + 0.25 * gantry_tol_deg)
+        d, a, b, j = next(c for c in cands if np.median(c[0]) <= low + 0.25 * gantry_tol_deg)
+        am, an = _rotation_angle_deg(a), _rotation_angle_deg(b)  # the turns from the chosen reference
         noise = 5.0 * np.sqrt(s_ang ** 2 + s_ang[j] ** 2)
         # without standard errors (the closed forms) the noise is not known: half as much again
         tol = np.where(np.isfinite(noise), np.maximum(gantry_tol_deg, noise), 1.5 * gantry_tol_deg)

@@ -454,10 +454,8 @@ def _evaluate(tp: np.ndarray, bp: np.ndarray, t_det, b_det, t_nom: Orbit, grid: 
         to = transform_orbit(to, *qt)
     bo = Orbit(bp, b_det)
     dr = _drift(to, bo, t_nom)
-    d = to.project(grid) - bo.project(grid)
-    mag = (bo.param("sid") / bo.param("sdd"))[:, None, None]
-    d = d * np.array([b_det.pitch_u, b_det.pitch_v]) * mag
-    return np.stack([dr[q[0]] for q in QUANTITIES], 1), d
+    d_mm, mag = _displacement_mm(to, bo, grid)
+    return np.stack([dr[q[0]] for q in QUANTITIES], 1), d_mm * mag[:, None, None]
 
 
 def _jacobians(tp, bp, t_det, b_det, t_nom: Orbit, grid, qt) -> dict:
@@ -485,18 +483,17 @@ def _jacobians(tp, bp, t_det, b_det, t_nom: Orbit, grid, qt) -> dict:
     return out
 
 
-def _propagate(smooth: np.ndarray, w, jac: np.ndarray, cov: np.ndarray, correlated: bool) -> np.ndarray:
+def _propagate(smooth, w, jac: np.ndarray, cov: np.ndarray, correlated: bool) -> np.ndarray:
     """Standard error (M,) of ``smooth @ (jac . (w @ x))``: the views' errors ``x`` (N, 9) with
     covariances ``cov`` (N, 9, 9), mapped to the compared views by ``w`` (M, N; None: the
-    identity, N = M), through each view's gradient ``jac`` (M, 9) and the smoothing ``smooth`` (M, M). Independent views: the variances
-    add; correlated ones (``correlated``): the standard errors add (the bound for any correlation)."""
+    identity, N = M), through each view's gradient ``jac`` (M, 9) and the smoothing ``smooth`` (M, M;
+    dense without ``w``, a scipy sparse matrix with it: the caller builds it once for every quantity).
+    Independent views: the variances add; correlated ones (``correlated``): the standard errors add
+    (the bound for any correlation)."""
     if w is None:  # tonight's own views: a[k, m, i] = smooth[m, i] jac[i, k]
         a = smooth[None] * jac.T[:, None, :]
     else:
-        from scipy.sparse import csr_matrix
-
-        sp = csr_matrix(smooth)  # a moving average: a band of the views in the window
-        a = np.stack([sp @ (jac[:, k, None] * w) for k in range(9)])  # (9, M, N)
+        a = np.stack([smooth @ (jac[:, k, None] * w) for k in range(9)])  # (9, M, N)
     qf = np.maximum(np.einsum("kmi,ikl,lmi->mi", a, cov, a, optimize=True), 0.0)
     return np.sqrt(qf).sum(1) if correlated else np.sqrt(qf.sum(1))
 
@@ -513,9 +510,10 @@ def _errors(t_raw: Orbit, b_orbit: Orbit, t_nom: Orbit, grid: np.ndarray, qt, g:
     independent views. The larger of the two is taken, view by view."""
     m = len(g)
     names = [q[0] for q in QUANTITIES]
-    full = _coverage(g)[0] if m > 2 else False
+    full = _periodic(g)
     smooth = _smoother(g, smooth_deg, full)
-    prop = np.zeros((m, len(names)))
+    smooth_sp = None
+    prop_var = np.zeros((m, len(names)))
     shift_var = np.zeros((m, grid.shape[0], 2))
     sources = []
     jac = None
@@ -526,19 +524,22 @@ def _errors(t_raw: Orbit, b_orbit: Orbit, t_nom: Orbit, grid: np.ndarray, qt, g:
         if jac is None:
             jac = _jacobians(t_raw.params, b_orbit.params, t_raw.detector, b_orbit.detector, t_nom, grid, qt)
         jq, jd = jac[which]
+        if w is not None and smooth_sp is None:
+            from scipy.sparse import csr_matrix
+
+            smooth_sp = csr_matrix(smooth)  # a moving average: a band of the views in the window
         for i in range(len(names)):
-            sd = _propagate(smooth, w, jq[:, i, :], cov, corr)
-            prop[:, i] = np.sqrt(prop[:, i] ** 2 + sd ** 2)
+            prop_var[:, i] += _propagate(smooth if w is None else smooth_sp, w, jq[:, i, :], cov, corr) ** 2
         # the shift per view (not smoothed): each view's interpolated covariance (an upper bound
         # by Jensen's inequality where the baseline's views are correlated)
         cm = cov if w is None else np.einsum("mi,ikl->mkl", w if corr else w ** 2, cov)
         shift_var += np.maximum(np.einsum("mpck,mkl,mpcl->mpc", jd, cm, jd, optimize=True), 0.0)
     # the shift's error: |RMS(d + e) - RMS(d)| <= RMS(e), whose mean square is the points' mean variance
     shift_err = np.sqrt(shift_var.sum(2).mean(1))
+    prop = np.sqrt(prop_var)
     emp = np.zeros((m, len(names)))
     if m >= 3:
-        step = np.degrees(np.median(np.abs(np.diff(np.sort(g))))) if m > 1 else 0.0
-        s_e = _smoother(g, max(smooth_deg, 3.0 * step), full)
+        s_e = _smoother(g, max(smooth_deg, 3.0 * _step_deg(g)), full)
         r_op = np.eye(m) - s_e
         dof = float(np.sum(r_op ** 2))
         if dof > 0.5:
@@ -562,8 +563,7 @@ def _looks(g: np.ndarray, smooth_deg: float, n_quantities: int) -> int:
         return n_quantities + 1
     full, _, arc = _coverage(g)
     arc_deg = 360.0 if full else np.degrees(arc)
-    step = np.degrees(np.median(np.abs(np.diff(np.sort(g)))))
-    n_eff = int(min(m, max(1, np.ceil(arc_deg / max(smooth_deg, step, 1e-9)))))
+    n_eff = int(min(m, max(1, np.ceil(arc_deg / max(smooth_deg, _step_deg(g), 1e-9)))))
     return int(n_quantities * n_eff + m)
 
 
@@ -639,23 +639,38 @@ def _drift(t_orbit: Orbit, b_orbit: Orbit, t_nom: Orbit) -> dict[str, np.ndarray
     return drift
 
 
+def _periodic(g: np.ndarray) -> bool:
+    """Whether the compared views' smoothing wraps around: more than 2 views covering the circle."""
+    return _coverage(g)[0] if len(g) > 2 else False
+
+
+def _step_deg(g: np.ndarray) -> float:
+    """The compared views' median gantry step, deg (at least 2 views)."""
+    return np.degrees(np.median(np.abs(np.diff(np.sort(g)))))
+
+
 def _smoothed(g: np.ndarray, drift: dict, smooth_deg: float) -> dict[str, np.ndarray]:
     """Each drift's moving average over the compared views' gantry angles ``g`` (rad), periodic
     when they cover the circle."""
-    full_t = _coverage(g)[0] if len(g) > 2 else False
     names = [q[0] for q in QUANTITIES]
     stacked = np.stack([drift[n] for n in names], 1)
-    sm = moving_average(g, stacked, smooth_deg, full_t)
+    sm = moving_average(g, stacked, smooth_deg, _periodic(g))
     return {n: sm[:, i] for i, n in enumerate(names)}
+
+
+def _displacement_mm(t_orbit: Orbit, b_orbit: Orbit, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The FOV points' displacement tonight against the baseline on the baseline's panel, mm
+    (M, P, 2), and the baseline's magnification to the isocentre (M,) (SID / SDD)."""
+    d = t_orbit.project(grid) - b_orbit.project(grid)
+    d_mm = np.stack([d[..., 0] * b_orbit.detector.pitch_u, d[..., 1] * b_orbit.detector.pitch_v], -1)
+    return d_mm, b_orbit.param("sid") / b_orbit.param("sdd")
 
 
 def _reprojection_shift(t_orbit: Orbit, b_orbit: Orbit, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Reprojection shift of the held-out FOV points, mm at the isocentre: ``(shift (M,), s_pts (M, P))``,
     the per-view RMS over the points and each point's shift."""
-    d = t_orbit.project(grid) - b_orbit.project(grid)
-    d_mm = np.stack([d[..., 0] * b_orbit.detector.pitch_u, d[..., 1] * b_orbit.detector.pitch_v], -1)
-    mag = (b_orbit.param("sid") / b_orbit.param("sdd"))[:, None]
-    s_pts = np.linalg.norm(d_mm, axis=-1) * mag  # (M, P)
+    d_mm, mag = _displacement_mm(t_orbit, b_orbit, grid)
+    s_pts = np.linalg.norm(d_mm, axis=-1) * mag[:, None]  # (M, P)
     shift = np.sqrt(np.mean(s_pts ** 2, axis=1))
     return shift, s_pts
 

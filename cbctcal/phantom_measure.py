@@ -256,17 +256,13 @@ def _refuse_repeats(paths) -> None:
 
 
 def _content_digest(path) -> str | None:
-    """SHA-256 of a file's bytes (None if it cannot be read)."""
-    import hashlib
+    """SHA-256 of a file's bytes (:func:`cbctcal.history.records.sha256_file`; None if it cannot be read)."""
+    from .history.records import sha256_file
 
-    h = hashlib.sha256()
     try:
-        with open(path, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
+        return sha256_file(path)
     except OSError:
         return None
-    return h.hexdigest()
 
 
 def measured_phantom_dict(flexmap_paths, *, tol_mm: float = DEFAULT_MOVED_TOL_MM) -> dict:
@@ -304,7 +300,7 @@ def measured_phantom_dict(flexmap_paths, *, tol_mm: float = DEFAULT_MOVED_TOL_MM
     ms = [read_measurement(p) for p in paths]
     for i, a in enumerate(ms):  # a copy rewritten (another file, the same measurement to the last bit)
         for b in ms[:i]:
-            if a.points.shape == b.points.shape and np.array_equal(a.points, b.points):
+            if np.array_equal(a.points, b.points):  # False for other shapes
                 raise PhantomMeasureError(f"{a.path} holds the same measured BBs as {b.path}, to the last bit: one "
                                           "scan; each scan may be pooled once")
     pos, cov, devs = pool_measurements(ms, tol_mm=tol_mm)

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import base64
 import datetime as _dt
-import hashlib
 import html
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -85,6 +84,8 @@ def _png(fig) -> bytes:
 
 
 def _file_info(path: str | Path, role: str, provenance: dict | None = None, hash_limit: int = 512 << 20) -> dict:
+    from .history.records import sha256_file
+
     p = Path(path)
     d = {"role": role, "path": str(p)}
     try:
@@ -92,11 +93,7 @@ def _file_info(path: str | Path, role: str, provenance: dict | None = None, hash
         d["size_bytes"] = st.st_size
         d["modified"] = _dt.datetime.fromtimestamp(st.st_mtime, _dt.timezone.utc).isoformat(timespec="seconds")
         if st.st_size <= hash_limit:
-            h = hashlib.sha256()
-            with open(p, "rb") as f:
-                for chunk in iter(lambda: f.read(1 << 20), b""):
-                    h.update(chunk)
-            d["sha256"] = h.hexdigest()
+            d["sha256"] = sha256_file(p)
     except OSError:
         d["note"] = "not readable now"
     for k in ("schema", "schema_version", "created", "creator", "command", "method", "bbs_file", "scan_file"):
