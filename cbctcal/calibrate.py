@@ -806,23 +806,12 @@ def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str, view_o
     acc = None
     if truth_orbit is not None:
         acc = accuracy(orbit, truth_orbit, nominal, views=good, pose=phantom.pose if phantom is not None else None)
-        _reprojection_mm_max(acc)
         if phantom is not None and "recovered_pose" in acc:
             acc["recovered_pose"]["true_offset_mm"] = None  # filled by the caller who knows the truth pose
     res = CalibrationResult(method, orbit, nominal, fits, summary, per_view, acc, details)
     if refine_phantom:
         res.phantom_measured = measured
     return res
-
-
-def _reprojection_mm_max(acc: dict) -> None:
-    """``reprojection_mm_iso`` gets its ``max`` (the calibrate table printed ``nan`` for it): the
-    reprojection's max in px at the scale of its RMS (px times pitch times magnification, one factor)."""
-    px, mm = acc.get("reprojection_px"), acc.get("reprojection_mm_iso")
-    if not (isinstance(px, dict) and isinstance(mm, dict)) or "max" in mm:
-        return
-    scale = mm["rms"] / px["rms"] if px["rms"] > 0 else 0.0
-    mm["max"] = float(px["max"] * scale)
 
 
 def _subpixel_bias(obs: Observations, fits: ViewFits, robust: bool) -> tuple[Observations, dict]:

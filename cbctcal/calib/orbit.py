@@ -174,7 +174,7 @@ def accuracy(cal: Orbit, truth: Orbit, nominal: Orbit, *, views=None, grid=None,
     -------
     dict
         Per :data:`PHYS_NAMES` ``{rms, max, units}`` (mm, deg); ``reprojection_px`` (rms, max),
-        ``reprojection_mm_iso`` (rms, mm), ``alignment`` (``rotation_deg``, ``translation_mm``,
+        ``reprojection_mm_iso`` (rms, max, mm), ``alignment`` (``rotation_deg``, ``translation_mm``,
         ``matrix``) and, with ``pose``, ``recovered_pose`` (``offset_mm``, ``axis``).
     """
     grid = fov_grid(nominal) if grid is None else grid
@@ -191,8 +191,9 @@ def accuracy(cal: Orbit, truth: Orbit, nominal: Orbit, *, views=None, grid=None,
     px = np.sqrt(np.mean(np.sum(d ** 2, -1)))
     mag = float(np.mean(truth.param("sid") / truth.param("sdd")))
     pitch = 0.5 * (nominal.detector.pitch_u + nominal.detector.pitch_v)
-    out["reprojection_px"] = {"rms": float(px), "max": float(np.sqrt(np.max(np.sum(d ** 2, -1)))), "units": "px"}
-    out["reprojection_mm_iso"] = {"rms": float(px * pitch * mag), "units": "mm"}
+    px_max = float(np.sqrt(np.max(np.sum(d ** 2, -1))))
+    out["reprojection_px"] = {"rms": float(px), "max": px_max, "units": "px"}
+    out["reprojection_mm_iso"] = {"rms": float(px * pitch * mag), "max": float(px_max * pitch * mag), "units": "mm"}
     out["alignment"] = {"rotation_deg": float(np.degrees(np.arccos(np.clip((np.trace(q) - 1) / 2, -1, 1)))),
                         "translation_mm": [float(x) for x in t], "matrix": q.tolist()}
     if pose is not None:
