@@ -231,35 +231,6 @@ COMPRESSION_FLOOR = {"noise": 0.05, "noise_free": 0.01}
 _THREAD_RESERVE = 72 << 20
 
 
-def address_space_left() -> int | None:
-    """Bytes of address space this process may still map under its ``RLIMIT_AS`` (``ulimit -v``):
-    the soft limit less the current virtual size (``/proc/self/statm``); None without a limit (or
-    where it cannot be read). A job past it dies of MemoryError however much RAM is free.
-
-    Returns
-    -------
-    int or None
-        Bytes, or None.
-    """
-    try:
-        import resource
-
-        soft, _ = resource.getrlimit(resource.RLIMIT_AS)
-    except (ImportError, OSError, ValueError):
-        return None
-    if soft == resource.RLIM_INFINITY or soft < 0:
-        return None
-    used = 0
-    try:
-        import os
-
-        with open("/proc/self/statm") as f:
-            used = int(f.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
-    except (OSError, ValueError, IndexError):
-        pass
-    return max(int(soft) - used, 0)
-
-
 def _check_disk(output, orbit: Orbit, settings: SimulationSettings) -> None:
     """Refuse a scan whose projections cannot fit on ``output``'s disk even compressed as well as
     :data:`COMPRESSION_FLOOR` allows; nothing for a device, a FIFO or a folder that is not there (the
@@ -295,8 +266,8 @@ def check_simulation_fits(orbit: Orbit, settings: SimulationSettings, *, chunk: 
     Memory: a chunk of views as float64 line integrals and float32 output, plus per worker thread
     the float64 expected counts, blurred counts and noise draw of one view, plus the blur kernel;
     against the available memory and against the address space an ``RLIMIT_AS`` (``ulimit -v``)
-    leaves (:func:`address_space_left`, with each thread's arena and stack). Disk: with ``output``,
-    the projections compressed as well as :data:`COMPRESSION_FLOOR` allows against the free space of
+    leaves (:func:`cbctcal.validate.address_space_left`, with each thread's arena and stack). Disk:
+    with ``output``, the projections compressed as well as :data:`COMPRESSION_FLOOR` allows against the free space of
     its folder. Time: the separable Gaussian blur costs ``2 (2 floor(4 sigma + 0.5) + 1)``
     multiply-adds per pixel and view (scipy.ndimage truncates at 4 sigma).
 
@@ -331,16 +302,8 @@ def check_simulation_fits(orbit: Orbit, settings: SimulationSettings, *, chunk: 
     what = (f"simulating {len(orbit)} views of {det.n_u} x {det.n_v} px"
             + (f" with a {settings.blur_sigma_px:g} px blur" if radius else ""))
     hint = "a smaller --blur, panel or fewer --views" if radius else "a smaller panel"
-    check_fits(what, nbytes, ops=madds, ops_per_s=_BLUR_MADDS_PER_S, error=SimulationError, hint=hint)
-    left = address_space_left()
-    need = nbytes + (threads + 1) * _THREAD_RESERVE
-    if left is not None and need > left:
-        import resource
-
-        limit = resource.getrlimit(resource.RLIMIT_AS)[0]
-        raise SimulationError(f"{what} needs about {format_bytes(need)} of address space, more than the "
-                              f"{format_bytes(left)} this process's address-space limit leaves (ulimit -v "
-                              f"{limit // 1024}); {hint}, or raise the limit")
+    check_fits(what, nbytes, ops=madds, ops_per_s=_BLUR_MADDS_PER_S, error=SimulationError, hint=hint,
+               address_reserve=(threads + 1) * _THREAD_RESERVE)
     if output is not None:
         _check_disk(output, orbit, settings)
 

@@ -954,8 +954,35 @@ def available_memory() -> int:
 WORK_LIMIT_S = 24 * 3600.0
 
 
+def address_space_left() -> int | None:
+    """Bytes of address space this process may still map under its ``RLIMIT_AS`` (``ulimit -v``):
+    the soft limit less the current virtual size (``/proc/self/statm``); None without a limit (or
+    where it cannot be read). A job past it dies of MemoryError however much RAM is free.
+
+    Returns
+    -------
+    int or None
+        Bytes, or None.
+    """
+    try:
+        import resource
+
+        soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    except (ImportError, OSError, ValueError):
+        return None
+    if soft == resource.RLIM_INFINITY or soft < 0:
+        return None
+    used = 0
+    try:
+        with open("/proc/self/statm") as f:
+            used = int(f.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        pass
+    return max(int(soft) - used, 0)
+
+
 def check_fits(what: str, nbytes: float, *, ops: float = 0.0, ops_per_s: float = 1e9,
-               error: type[Exception] = ValidationError, hint: str = "") -> None:
+               error: type[Exception] = ValidationError, hint: str = "", address_reserve: float | None = None) -> None:
     """Refuse ``what`` if it needs more than the available memory, or if ``ops`` operations at
     ``ops_per_s`` would take longer than :data:`WORK_LIMIT_S`; one line with the figure and the limit.
 
@@ -973,12 +1000,15 @@ def check_fits(what: str, nbytes: float, *, ops: float = 0.0, ops_per_s: float =
         The exception raised (default :class:`ValidationError`).
     hint : str
         Appended to the message (what to do instead), if given.
+    address_reserve : float, optional
+        Also refuse ``what`` when ``nbytes`` plus this many bytes (threads' arenas and stacks) exceed
+        the address space :func:`address_space_left` leaves under ``ulimit -v`` (None: not checked).
 
     Raises
     ------
     ValidationError
-        (or ``error``) More memory than :func:`available_memory`, or more time than
-        :data:`WORK_LIMIT_S`.
+        (or ``error``) More memory than :func:`available_memory`, more time than
+        :data:`WORK_LIMIT_S`, or more address space than :func:`address_space_left`.
     """
     avail = available_memory()
     hint = f"; {hint}" if hint else ""
@@ -989,3 +1019,11 @@ def check_fits(what: str, nbytes: float, *, ops: float = 0.0, ops_per_s: float =
         hours = ops / ops_per_s / 3600
         raise error(f"{what} would take about {hours:.3g} h ({ops:.3g} operations at {ops_per_s:.0e}/s), "
                     f"more than the {WORK_LIMIT_S / 3600:g} h limit{hint}")
+    left = address_space_left() if address_reserve is not None else None
+    if left is not None and nbytes + address_reserve > left:
+        import resource
+
+        limit = resource.getrlimit(resource.RLIMIT_AS)[0]
+        raise error(f"{what} needs about {format_bytes(nbytes + address_reserve)} of address space, more than the "
+                    f"{format_bytes(left)} this process's address-space limit leaves (ulimit -v {limit // 1024})"
+                    f"{hint}, or raise the limit")
