@@ -787,8 +787,8 @@ def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str, view_o
             from .calib.smooth import smooth_orbit
 
             info = information(fits.params, obs)
-            ps, cov, det_, deviating, steps = smooth_orbit(fits.params, info, good, nominal.params,
-                                                           **(smooth_options or {}))
+            ps, cov, det_, deviating, steps, shared = smooth_orbit(fits.params, info, good, nominal.params,
+                                                                   **(smooth_options or {}))
             keep_own = good & deviating
             p = np.where(keep_own[:, None], fits.params, ps)
             fits.flags[keep_own] |= FLAG_DEVIATES
@@ -796,6 +796,7 @@ def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str, view_o
                 fits.flags[s] |= FLAG_STEP
             # filled views now come from the smooth model (still flagged as filled)
             fits.set_covariance(cov, ~keep_own)
+            fits.shared = np.where(keep_own[:, None, None], 0.0, shared)  # a deviating view keeps its own
             fits.params = p
             idx = np.flatnonzero(obs.usable)
             rms, mx, chi2, nb = residual_stats(p, obs, idx)
@@ -1156,7 +1157,7 @@ def calibrate_file(bbs_path, output, *, method: str = DEFAULT_METHOD, force: boo
                      flags=res.fits.flags, flag_names=FLAG_NAMES, summary=res.summary, per_view=res.per_view,
                      per_view_units=units, accuracy=res.accuracy, details=res.details,
                      phantom=kw.get("phantom") or bf.phantom, truth=bf.truth, bbs_file=str(bbs_path),
-                     measured_phantom=res.phantom_measured)
+                     measured_phantom=res.phantom_measured, shared_error=res.fits.shared)
     write_flexmap(output, fm, force=force, command=command)
     head = {"input": str(bbs_path), "output": str(output), **res.headline().to_dict()}
     return res, head

@@ -949,19 +949,23 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
         from rich.table import Table
 
         t = Table(title=f"cbctcal compare: {baseline} -> {tonight} ({s['views_compared']} views)")
-        for col in ("check", "value +/- error", "tolerance", "at gantry", "verdict"):
+        for col in ("check", "value +/- error", "orbit mean +/- error", "tolerance", "at gantry", "verdict"):
             t.add_column(col)
         words = {"pass": ("PASS", "ok"), "drift": ("DRIFT", "over (info)"), "inconclusive": ("INCONCLUSIVE", "? (info)")}
         for ch in s["checks"]:
             state = ch.get("verdict")
             if state in words:
-                verdict = words[state][0 if ch["gating"] else 1]
+                decides = ch["gating"] or (ch.get("judged_for_drift") and state == "drift")
+                verdict = words[state][0 if decides else 1] + (" (mean)" if ch.get("decided_by") == "orbit mean"
+                                                               and state == "drift" else "")
             else:
                 verdict = ("PASS" if ch["passed"] else "FAIL") if ch["gating"] else ("ok" if ch["passed"] else "over (info)")
             at = ch["at_gantry_deg"]
             err = ch.get("error")
+            mean = (f"{ch['orbit_mean']:+.3g} +/- {ch['orbit_mean_error']:.2g} {ch['units']}"
+                    if ch.get("orbit_mean") is not None else "-")
             t.add_row(ch["name"], f"{ch['value']:.3g}" + (f" +/- {err:.2g}" if err is not None else "") + f" {ch['units']}",
-                      f"{ch['tolerance']:g} {ch['units']}", f"{at:.1f} deg" if at is not None and at == at else "-",
+                      mean, f"{ch['tolerance']:g} {ch['units']}", f"{at:.1f} deg" if at is not None and at == at else "-",
                       verdict)
         Console().print(t)
         al = s["alignment"]

@@ -2,33 +2,45 @@
 
 For every view of tonight's calibration the baseline is interpolated at tonight's nominal gantry
 angle (periodically for a full-circle baseline; views outside a short baseline arc are left out),
-tonight's orbit is rigidly aligned to it (the phantom is never put back exactly where it was: a
-6-DOF frame change is not drift) and then compared:
+and tonight's orbit is rigidly moved onto it (the phantom is never put back exactly where it was:
+a 6-DOF frame change is not drift). Which rigid motion is a choice of frame, made twice:
 
-* **reprojection shift**: held-out points filling the field of view (not the BBs) are projected
-  with both geometries; the per-view RMS shift, in mm at the isocentre (detector mm x SID/SDD),
-  is what a reconstruction would smear by. This is the headline check.
-* **drift per quantity and gantry angle**: source and detector positions in the view's own frame
-  (u lateral, v axial, w along the beam), the detector rotations eta / theta / phi, the piercing
-  point, and the 9 RTK parameters. Per-view calibration noise is reduced by a moving average over
-  gantry angle (``smooth_deg``) before the maximum is taken.
+* **reprojection shift**: after the motion that best explains the reprojection of held-out
+  points filling the field of view (:func:`cbctcal.calib.orbit.align_rigid`), the per-view RMS
+  shift of those points, in mm at the isocentre (detector mm x SID/SDD): what a reconstruction
+  would smear by. This is the headline check.
+* **drift per quantity and gantry angle**: the machine's parts in the source orbit's own frame
+  (:func:`source_frame`: the motion that makes the source positions, lateral and axial, agree;
+  its centre, axis and the gantry angle's zero, as Cho et al. define the geometry). Source and
+  detector positions in the view's own frame (u lateral, v axial, w along the beam), the detector
+  rotations eta / theta / phi, the piercing point, and the 9 RTK parameters. The image's frame
+  would take most of a constant axial shift of the panel for the phantom's (it moves every
+  projection alike); this one keeps it on the panel. A constant lateral or axial offset of the
+  source itself is this frame: between two scans of a placed phantom it cannot be told from the
+  panel moving the other way (it reads as detector_v, or as ODD / SID of it in detector_u with a
+  rotation phi). Per-view calibration noise is reduced by a moving average over gantry angle
+  (``smooth_deg``) before the maximum is taken.
 
 Every difference is a measurement with an error (issue 23): each check's standard error comes from
 both flexmaps' per-view covariances (``std``, ``corr``) propagated through numerical Jacobians of the
-quantity, the baseline's interpolation and the smoothing (views of ``smooth`` or of a jointly refined
-phantom are correlated: their errors are then not averaged down), or from the data's own scatter
-about the smoothed curve, whichever is larger. A check is ``drift`` when its lower confidence bound
-exceeds the tolerance, ``pass`` when its upper bound is within it, else ``inconclusive``; the
-confidence (one-sided 99 %) holds for all the gating quantities and independent gantry positions
+quantity, the baseline's interpolation, the frame fitted to the sources and the smoothing; views
+that share errors (``smooth``: the Fourier series' coefficients) through the factor the flexmap
+stores (``shared_error``), exactly, else (a jointly refined phantom) by the bound of perfectly
+correlated views; or from the data's own scatter about the smoothed curve, whichever is larger. A
+check is ``drift`` when its lower confidence bound exceeds the tolerance, per view or for the
+orbit's mean (never larger than the largest value: a constant offset is found with all the views'
+weight), ``pass`` when every view's upper bound is within it, else ``inconclusive``; the
+confidence (one-sided 99 %) holds for all the quantities, gantry positions and means looked at
 together (Sidak). docs/INTEROP.md gives the formulas and the measured rates.
 
 Tolerances: ``tol_mm`` for lengths, ``tol_deg`` for angles (0.5 mm and 0.1 deg by default). Along
-the beam (source_w, detector_w, SID, SDD), at the piercing point (it moves by SDD x the tilt error,
-correlation ~0.997) and in the RTK parameters (strongly correlated with each other) a per-view
-calibration is poorly determined, so those are reported but do not decide the verdict unless
-``strict``: two calibrations of the same scan by different methods differ there by up to ~1 mm. A rigid motion of the whole orbit (a constant gantry-angle offset, the
-isocentre moving as a whole) is indistinguishable from phantom placement and is reported as the
-alignment, not as drift (``align=False`` to judge it too).
+the beam (source_w, detector_w) a per-view calibration is poorly determined: those are judged for
+a drift only (:data:`ALONG_BEAM`: DRIFT when it is certain, never a reason for an inconclusive
+verdict), and only between calibrations of one method (two methods' biases along the beam differ
+by up to ~1 mm). The piercing point (it moves by SDD x the tilt error, correlation ~0.997) and the
+RTK parameters (strongly correlated with each other) are reported but do not decide the verdict
+unless ``strict``. A rigid motion of the whole orbit is indistinguishable from phantom placement
+and is reported as the alignment, not as drift (``align=False`` to judge it too).
 
 A view filled from its neighbours (flagged, not measured) is never compared and never passes:
 each file's coverage is a gating check, with the policy of ``calibrate`` (at most 5 % of the views
@@ -52,7 +64,7 @@ from .calib.common import BAD_FLAGS
 from .checks import Check
 from .calib.orbit import align_rigid, fov_grid, phys_difference, physical_local
 from .errors import CbctcalError
-from .geometry import ANGLE_PARAMS, PARAM_NAMES, Orbit, transform_orbit, wrap_angle
+from .geometry import ANGLE_PARAMS, PARAM_NAMES, Orbit, rotation_from_vector, transform_orbit, wrap_angle
 
 DEFAULT_TOL_MM = 0.5
 DEFAULT_TOL_DEG = 0.1
@@ -69,6 +81,11 @@ QUANTITIES: tuple[tuple[str, str, bool], ...] = (
     ("eta", "deg", True), ("theta", "deg", True), ("phi", "deg", True), ("gantry", "deg", False),
     ("piercing_u", "mm", False), ("piercing_v", "mm", False),
 ) + tuple((f"rtk_{n}", "deg" if n in ANGLE_PARAMS else "mm", False) for n in PARAM_NAMES)
+
+
+#: Along the beam: poorly determined per view, judged for a drift only (a confident drift is
+#: DRIFT; their noise does not hold a pass back), when both calibrations are of one method.
+ALONG_BEAM = ("source_w", "detector_w")
 
 
 class CompareError(CbctcalError):
@@ -275,6 +292,7 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
                    align: bool = True, strict: bool = False, max_filled_fraction: float | None = None,
                    max_gap_deg: float | None = None, base_cov=None, tonight_cov=None,
                    base_correlated: bool = False, tonight_correlated: bool = False,
+                   base_shared=None, tonight_shared=None, along_beam: bool = True,
                    confidence: float = DEFAULT_CONFIDENCE) -> Comparison:
     """Compare two calibrated orbits view by view at tonight's nominal gantry angles.
 
@@ -311,7 +329,18 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
         then estimated from the data alone.
     base_correlated, tonight_correlated : bool
         Whether that calibration's views are correlated with each other (``smooth``, a refined
-        phantom): their errors are then not averaged down by the smoothing (an upper bound).
+        phantom): their errors are then not averaged down by the smoothing (an upper bound),
+        unless the correlation itself is given (``base_shared``, ``tonight_shared``).
+    base_shared, tonight_shared : array_like or None
+        (N, 9, R) the errors that calibration's views share, as a factor (a flexmap's
+        ``shared_error``, ``smooth``): views v and w covary by ``F[v] @ F[w].T`` and the rest of
+        each view's covariance is its own. With it the correlated views' errors are propagated
+        exactly; None: independent views, or the bound of ``*_correlated``.
+    along_beam : bool
+        Judge the positions along the beam (:data:`ALONG_BEAM`) for a drift: a drift beyond the
+        tolerance with confidence is DRIFT, their noise never makes the verdict inconclusive
+        (False: reported only, as for two calibrations by different methods, whose biases along
+        the beam differ). ``strict`` makes them gate fully.
     confidence : float
         One-sided confidence of the verdict over every gating quantity and gantry position
         (:data:`DEFAULT_CONFIDENCE`), Sidak-corrected per look.
@@ -361,20 +390,30 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
     t_nom = tonight_nominal[views]
     grid = fov_grid(t_nom)
     t_raw = t_orbit
-    t_orbit, alignment, qt = _align(t_orbit, b_orbit, grid, align)
+    t_img, alignment, qt_img = _align(t_orbit, b_orbit, grid, align)
+    t_orbit, gauge = _align_parts(t_raw, t_img, qt_img, b_orbit, t_nom)
+    if gauge is not None:
+        alignment["parts"] = gauge["summary"]
     drift = _drift(t_orbit, b_orbit, t_nom)
     gdeg = np.degrees(gt_all[views])
     g = gt_all[views]
     smoothed = _smoothed(g, drift, smooth_deg)
-    shift, s_pts = _reprojection_shift(t_orbit, b_orbit, grid)
+    shift, s_pts = _reprojection_shift(t_img, b_orbit, grid)
     wb = interpolate_over_gantry(base_nominal.param("gantry")[bg], np.eye(int(bg.sum())), g)[0]
-    err = _errors(t_raw, b_orbit, t_nom, grid, qt, g, smooth_deg, drift, wb,
-                  None if t_cov is None else t_cov[views], None if b_cov is None else b_cov[bg],
-                  tonight_correlated, base_correlated)
+    t_sh, b_sh = _shared(tonight_shared, len(tonight), t_cov), _shared(base_shared, len(base), b_cov)
+    err = _errors(t_raw, b_orbit, t_nom, grid, (qt_img, None if gauge is None else gauge["qt"]), gauge, g,
+                  smooth_deg, drift, wb, None if t_cov is None else t_cov[views], None if b_cov is None else b_cov[bg],
+                  tonight_correlated, base_correlated, None if t_sh is None else t_sh[views],
+                  None if b_sh is None else b_sh[bg])
     names_gating = [q[0] for q in QUANTITIES if q[2] or strict]
+    drift_only = () if strict or not along_beam else ALONG_BEAM
     looks = _looks(g, smooth_deg, len(names_gating))
     z = _z(confidence, looks)
-    checks = _drift_checks(shift, drift, smoothed, gdeg, err, z, tol_mm=tol_mm, tol_deg=tol_deg, strict=strict)
+    # a drift is also looked for in each gating quantity's orbit mean, and along the beam
+    looks_drift = looks + len(names_gating) + _looks(g, smooth_deg, len(drift_only)) - len(g) + len(drift_only)
+    z_drift = _z(confidence, looks_drift)
+    checks = _drift_checks(shift, drift, smoothed, gdeg, err, z, z_drift, tol_mm=tol_mm, tol_deg=tol_deg,
+                           strict=strict, drift_only=drift_only)
     for who, nom, good in (("tonight", tonight_nominal, tg), ("baseline", base_nominal, bg)):
         checks.extend(_coverage_checks(who, nom, good, max_filled_fraction, max_gap_deg))
     failed, verdict, inconclusive = _verdict(checks)
@@ -385,6 +424,9 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
         inconclusive=inconclusive,
         inconclusive_reason=_inconclusive_reason(checks, inconclusive) if verdict == "inconclusive" else None,
         confidence={"level": confidence, "looks": looks, "z": z, "correction": "Sidak",
+                    "shared_errors": {"baseline": b_sh is not None, "tonight": t_sh is not None},
+                    "looks_drift": looks_drift, "z_drift": z_drift,
+                    "scales": [f"{smooth_deg:g} deg moving average", "the orbit's mean"],
                     "errors_from": err["source"], "views_correlated": {"baseline": bool(base_correlated),
                                                                        "tonight": bool(tonight_correlated)}},
         tolerances={"mm": tol_mm, "deg": tol_deg},
@@ -446,22 +488,38 @@ def _fill_cov(cov, n: int) -> np.ndarray | None:
     return cov
 
 
-def _evaluate(tp: np.ndarray, bp: np.ndarray, t_det, b_det, t_nom: Orbit, grid: np.ndarray, qt):
+def _shared(shared, n: int, cov) -> np.ndarray | None:
+    """A calibration's shared-error factor (N, 9, R) checked, NaN rows (views without a covariance)
+    set to zero (their filled covariance is then their own); None without it or without ``cov``."""
+    if shared is None or cov is None:
+        return None
+    f = np.array(shared, float)
+    if f.ndim != 3 or f.shape[:2] != (n, 9):
+        raise CompareError(f"a shared-error factor is (N, 9, R) with N = {n}; got {f.shape}")
+    f[~np.isfinite(f).all((1, 2))] = 0.0
+    return f
+
+
+def _evaluate(tp: np.ndarray, bp: np.ndarray, t_det, b_det, t_nom: Orbit, grid: np.ndarray, qts):
     """The per-view drift (M, Q) of :data:`QUANTITIES` and the FOV points' displacement (M, P, 2), mm at
-    the isocentre, of tonight's raw parameters ``tp`` (aligned by ``qt``) against the baseline's ``bp``."""
+    the isocentre, of tonight's raw parameters ``tp`` against the baseline's ``bp``; ``qts``: the
+    frame changes ``(image, parts)`` applied to tonight's first (the displacement's, the drift's;
+    None: none; parts None: the image's)."""
+    qt_img, qt_parts = qts
     to = Orbit(tp, t_det)
-    if qt is not None:
-        to = transform_orbit(to, *qt)
+    ti = to if qt_img is None else transform_orbit(to, *qt_img)
+    tq = ti if qt_parts is None else transform_orbit(to, *qt_parts)
     bo = Orbit(bp, b_det)
-    dr = _drift(to, bo, t_nom)
-    d_mm, mag = _displacement_mm(to, bo, grid)
+    dr = _drift(tq, bo, t_nom)
+    d_mm, mag = _displacement_mm(ti, bo, grid)
     return np.stack([dr[q[0]] for q in QUANTITIES], 1), d_mm * mag[:, None, None]
 
 
-def _jacobians(tp, bp, t_det, b_det, t_nom: Orbit, grid, qt) -> dict:
+def _jacobians(tp, bp, t_det, b_det, t_nom: Orbit, grid, qts) -> dict:
     """Central-difference Jacobians of :func:`_evaluate` with respect to each view's own 9 RTK
-    parameters, tonight's (``"t"``) and the baseline's (``"b"``): ``{which: (J (M, Q, 9), Jd (M, P, 2, 9))}``.
-    All 36 perturbed orbits are evaluated at once, as one orbit of 36 M views."""
+    parameters, tonight's (``"t"``) and the baseline's (``"b"``), the frame changes held fixed:
+    ``{which: (J (M, Q, 9), Jd (M, P, 2, 9))}``. All 36 perturbed orbits are evaluated at once, as
+    one orbit of 36 M views."""
     m = len(tp)
     h = np.array([_STEP_RAD if n in ANGLE_PARAMS else _STEP_MM for n in PARAM_NAMES])
     steps = np.concatenate([np.diag(h), -np.diag(h)])  # (18, 9): +h_k, then -h_k
@@ -471,7 +529,7 @@ def _jacobians(tp, bp, t_det, b_det, t_nom: Orbit, grid, qt) -> dict:
     tp_all = (tp[None] + dt).reshape(-1, 9)
     bp_all = (bp[None] + db).reshape(-1, 9)
     nom_all = Orbit(np.tile(t_nom.params, (36, 1)), t_nom.detector)
-    q, d = _evaluate(tp_all, bp_all, t_det, b_det, nom_all, grid, qt)
+    q, d = _evaluate(tp_all, bp_all, t_det, b_det, nom_all, grid, qts)
     q = q.reshape(36, m, -1)
     d = d.reshape(36, m, *d.shape[1:])
     out = {}
@@ -483,61 +541,99 @@ def _jacobians(tp, bp, t_det, b_det, t_nom: Orbit, grid, qt) -> dict:
     return out
 
 
-def _propagate(smooth, w, jac: np.ndarray, cov: np.ndarray, correlated: bool) -> np.ndarray:
-    """Standard error (M,) of ``smooth @ (jac . (w @ x))``: the views' errors ``x`` (N, 9) with
-    covariances ``cov`` (N, 9, 9), mapped to the compared views by ``w`` (M, N; None: the
-    identity, N = M), through each view's gradient ``jac`` (M, 9) and the smoothing ``smooth`` (M, M;
-    dense without ``w``, a scipy sparse matrix with it: the caller builds it once for every quantity).
-    Independent views: the variances add; correlated ones (``correlated``): the standard errors add
-    (the bound for any correlation)."""
-    if w is None:  # tonight's own views: a[k, m, i] = smooth[m, i] jac[i, k]
-        a = smooth[None] * jac.T[:, None, :]
-    else:
-        a = np.stack([smooth @ (jac[:, k, None] * w) for k in range(9)])  # (9, M, N)
+def _variance(a: np.ndarray, cov: np.ndarray, correlated: bool) -> np.ndarray:
+    """Variance (K,) of ``y_m = sum_i a[:, m, i] . x_i``: the views' errors ``x_i`` (9,) with
+    covariances ``cov`` (N, 9, 9), ``a`` (9, K, N). Independent views: the variances add; correlated
+    ones (``correlated``): the standard errors add (the bound for any correlation)."""
     qf = np.maximum(np.einsum("kmi,ikl,lmi->mi", a, cov, a, optimize=True), 0.0)
-    return np.sqrt(qf).sum(1) if correlated else np.sqrt(qf.sum(1))
+    return np.sqrt(qf).sum(1) ** 2 if correlated else qf.sum(1)
 
 
-def _errors(t_raw: Orbit, b_orbit: Orbit, t_nom: Orbit, grid: np.ndarray, qt, g: np.ndarray, smooth_deg: float,
-            drift: dict, wb: np.ndarray, t_cov, b_cov, t_corr: bool, b_corr: bool) -> dict:
-    """The standard errors of the smoothed drift (``smoothed``: name -> (M,)) and of the per-view
-    reprojection shift (``shift`` (M,)), and where they came from (``source``).
+def _sensitivity(smooth, w, jac: np.ndarray, coupling=None) -> np.ndarray:
+    """``a`` (9, K, N) of :func:`_variance` for ``smooth @ (jac . (w @ x))``: the views' errors
+    ``x`` (N, 9), mapped to the compared views by ``w`` (M, N; None: the identity, N = M), through
+    each view's gradient ``jac`` (M, 9) and the smoothing ``smooth`` (K, M; dense without ``w``, a
+    scipy sparse matrix or dense with it). ``coupling``: ``(B (K, 6), C (N, 6, 9))``, the part that
+    reaches every view through the frame fitted to the data (:func:`_align_parts`): ``- B @ C x``."""
+    if w is None:  # tonight's own views: a[k, m, i] = smooth[m, i] jac[i, k]
+        a = np.asarray(smooth)[None] * jac.T[:, None, :]
+    else:
+        a = np.stack([np.asarray(smooth @ (jac[:, k, None] * w)) for k in range(9)])  # (9, K, N)
+    if coupling is not None:
+        b, c = coupling
+        a = a - np.einsum("mj,njk->kmn", b, c, optimize=True)
+    return a
+
+
+def _errors(t_raw: Orbit, b_orbit: Orbit, t_nom: Orbit, grid: np.ndarray, qts, gauge, g: np.ndarray,
+            smooth_deg: float, drift: dict, wb: np.ndarray, t_cov, b_cov, t_corr: bool, b_corr: bool,
+            t_shared=None, b_shared=None) -> dict:
+    """The standard errors of the smoothed drift (``smoothed``: name -> (M,)), of its orbit mean
+    (``mean``: name -> float) and of the per-view reprojection shift (``shift`` (M,)), and where
+    they came from (``source``).
 
     Propagated: both calibrations' covariances through numerical Jacobians of every quantity and
-    the smoothing (:func:`_propagate`; the baseline's views through the interpolation ``wb``).
-    Empirical: each quantity's scatter about a moving average at least 3 views wide, scaled to the
-    per-view noise of the difference (``sum r^2 / ||I - S_e||_F^2``), then through the smoothing as
-    independent views. The larger of the two is taken, view by view."""
+    the smoothing (the baseline's views through the interpolation ``wb``; views that share errors
+    through their factor ``*_shared``, exactly, else by the bound of ``*_corr``), including what reaches
+    every view through the parts' frame fitted to the source positions (``gauge``,
+    :func:`_align_parts`). Empirical: each quantity's scatter about a moving average at least 3
+    views wide, scaled to the per-view noise of the difference (``sum r^2 / ||I - S_e||_F^2``),
+    then through the smoothing as independent views. The larger of the two is taken, view by view."""
     m = len(g)
     names = [q[0] for q in QUANTITIES]
     full = _periodic(g)
     smooth = _smoother(g, smooth_deg, full)
+    mean_op = smooth.mean(0, keepdims=True)  # (1, M): the orbit mean of the smoothed curve
     smooth_sp = None
     prop_var = np.zeros((m, len(names)))
+    mean_var = np.zeros(len(names))
     shift_var = np.zeros((m, grid.shape[0], 2))
     sources = []
     jac = None
-    for which, cov, w, corr in (("t", t_cov, None, t_corr), ("b", b_cov, wb, b_corr)):
+    iu, iv = names.index("source_u"), names.index("source_v")
+    for which, cov, w, corr, sh in (("t", t_cov, None, t_corr, t_shared), ("b", b_cov, wb, b_corr, b_shared)):
         if cov is None:
             continue
+        own = cov if sh is None else cov - np.einsum("ikr,ilr->ikl", sh, sh)  # each view's own part
+
+        def var(a, own=own, corr=corr, sh=sh):
+            if sh is None:
+                return _variance(a, cov, corr)
+            return _variance(a, own, False) + np.sum(np.einsum("kmi,ikr->mr", a, sh, optimize=True) ** 2, 1)
+
         sources.append("tonight's covariances" if which == "t" else "the baseline's covariances")
         if jac is None:
-            jac = _jacobians(t_raw.params, b_orbit.params, t_raw.detector, b_orbit.detector, t_nom, grid, qt)
+            jac = _jacobians(t_raw.params, b_orbit.params, t_raw.detector, b_orbit.detector, t_nom, grid, qts)
         jq, jd = jac[which]
         if w is not None and smooth_sp is None:
             from scipy.sparse import csr_matrix
 
             smooth_sp = csr_matrix(smooth)  # a moving average: a band of the views in the window
+        c = None
+        if gauge is not None:  # d(frame) = -L (d source_u, d source_v) of each view: C (N, 6, 9)
+            lu, lv = gauge["L"][:, :m], gauge["L"][:, m:]
+            if w is None:
+                c = lu.T[:, :, None] * jq[:, iu, None, :] + lv.T[:, :, None] * jq[:, iv, None, :]
+            else:
+                c = (np.einsum("jm,mk,mn->njk", lu, jq[:, iu, :], w, optimize=True)
+                     + np.einsum("jm,mk,mn->njk", lv, jq[:, iv, :], w, optimize=True))
         for i in range(len(names)):
-            prop_var[:, i] += _propagate(smooth if w is None else smooth_sp, w, jq[:, i, :], cov, corr) ** 2
+            cs = cm = None
+            if c is not None:
+                jg = gauge["Jg"][:, i, :]  # (M, 6): the quantity's response to the frame
+                cs, cm = (smooth @ jg, c), (mean_op @ jg, c)
+            prop_var[:, i] += var(_sensitivity(smooth if w is None else smooth_sp, w, jq[:, i, :], cs))
+            mean_var[i] += var(_sensitivity(mean_op, w, jq[:, i, :], cm))[0]
         # the shift per view (not smoothed): each view's interpolated covariance (an upper bound
         # by Jensen's inequality where the baseline's views are correlated)
-        cm = cov if w is None else np.einsum("mi,ikl->mkl", w if corr else w ** 2, cov)
-        shift_var += np.maximum(np.einsum("mpck,mkl,mpcl->mpc", jd, cm, jd, optimize=True), 0.0)
+        cmv = cov if w is None else np.einsum("mi,ikl->mkl", w if corr else w ** 2, cov)
+        shift_var += np.maximum(np.einsum("mpck,mkl,mpcl->mpc", jd, cmv, jd, optimize=True), 0.0)
     # the shift's error: |RMS(d + e) - RMS(d)| <= RMS(e), whose mean square is the points' mean variance
     shift_err = np.sqrt(shift_var.sum(2).mean(1))
     prop = np.sqrt(prop_var)
+    prop_mean = np.sqrt(mean_var)
     emp = np.zeros((m, len(names)))
+    emp_mean = np.zeros(len(names))
     if m >= 3:
         s_e = _smoother(g, max(smooth_deg, 3.0 * _step_deg(g)), full)
         r_op = np.eye(m) - s_e
@@ -546,9 +642,12 @@ def _errors(t_raw: Orbit, b_orbit: Orbit, t_nom: Orbit, grid: np.ndarray, qt, g:
             x = np.stack([drift[n] for n in names], 1)
             sig2 = np.sum((r_op @ x) ** 2, 0) / dof  # (Q,) per-view noise variance of the difference
             emp = np.sqrt(np.sum(smooth ** 2, 1))[:, None] * np.sqrt(sig2)[None, :]
+            emp_mean = np.sqrt(np.sum(mean_op ** 2)) * np.sqrt(sig2)
             sources.append("the scatter about the smoothed curve")
     sd = np.maximum(prop, emp)
+    sd_mean = np.maximum(prop_mean, emp_mean)
     return {"smoothed": {n: sd[:, i] for i, n in enumerate(names)}, "shift": shift_err,
+            "mean": {n: float(sd_mean[i]) for i, n in enumerate(names)},
             "propagated": {n: prop[:, i] for i, n in enumerate(names)},
             "empirical": {n: emp[:, i] for i, n in enumerate(names)},
             "source": sources}
@@ -575,15 +674,26 @@ def _z(confidence: float, looks: int) -> float:
     return float(norm.isf(alpha))
 
 
-def _judge(a: np.ndarray, sd: np.ndarray, tol: float, z: float) -> tuple[str, float, float, int]:
+def _judge(a: np.ndarray, sd: np.ndarray, tol: float, z: float, z_drift: float | None = None,
+           mean: tuple[float, float] | None = None) -> tuple[str, float, float, int, str]:
     """Per view |drift| ``a`` with standard errors ``sd``: the state (pass / drift / inconclusive),
-    the largest lower and upper confidence bounds, and the view that decides."""
-    lo, hi = a - z * sd, a + z * sd
+    the largest lower and upper confidence bounds, the view that decides and the scale that does.
+
+    PASS: every view's upper bound (``z``) within ``tol``. DRIFT: a lower bound over it, at
+    ``z_drift`` (default ``z``), of a view or of the orbit's mean ``mean`` = (|mean|, its error):
+    the mean of the smoothed curve is never larger than its largest value, so a mean beyond the
+    tolerance with confidence is a drift beyond it somewhere."""
+    zd = z if z_drift is None else z_drift
+    lo, hi = a - zd * sd, a + z * sd
+    lo_m = -np.inf if mean is None else mean[0] - zd * mean[1]
+    if lo_m > max(lo.max(), tol):
+        return "drift", float(lo_m), float(hi.max()), int(np.argmax(a)), "orbit mean"
     if lo.max() > tol:
-        return "drift", float(lo.max()), float(hi.max()), int(np.argmax(lo))
+        return "drift", float(lo.max()), float(hi.max()), int(np.argmax(lo)), "per view"
+    low = float(max(lo.max(), lo_m))
     if hi.max() <= tol:
-        return "pass", float(lo.max()), float(hi.max()), int(np.argmax(hi))
-    return "inconclusive", float(lo.max()), float(hi.max()), int(np.argmax(hi))
+        return "pass", low, float(hi.max()), int(np.argmax(hi)), "per view"
+    return "inconclusive", low, float(hi.max()), int(np.argmax(hi)), "per view"
 
 
 def _baseline_at(base: Orbit, base_nominal: Orbit, bg: np.ndarray, gt_all: np.ndarray):
@@ -618,6 +728,105 @@ def _align(t_orbit: Orbit, b_orbit: Orbit, grid: np.ndarray, align: bool) -> tup
         alignment["applied"] = False
         alignment["note"] = "one view only: no alignment"
     return t_orbit, alignment, qt
+
+
+def _rigid_steps(orbit: Orbit, h_rad: float = 1e-6, h_mm: float = 1e-3):
+    """The 12 orbits of a small rigid motion about ``orbit`` (rotation vector x, y, z then
+    translation x, y, z, each +h then -h), as one orbit of 12 M views, and the steps (6,)."""
+    h = np.array([h_rad] * 3 + [h_mm] * 3)
+    out = []
+    for sign in (1.0, -1.0):
+        for j in range(6):
+            x = np.zeros(6)
+            x[j] = sign * h[j]
+            out.append(transform_orbit(orbit, rotation_from_vector(x[:3]), x[3:]).params)
+    return Orbit(np.concatenate(out), orbit.detector), h
+
+
+def source_frame(orbit: Orbit, reference: Orbit, nominal: Orbit) -> tuple[Orbit, tuple | None]:
+    """An orbit expressed in the frame in which its source positions, lateral and axial, best match
+    a reference's (least squares over the views): the frame compare judges the machine's parts in
+    (:func:`_align_parts`); against its own nominal orbit, a calibration's geometry with the
+    phantom's placement taken out (the history's per-orbit summaries).
+
+    Parameters
+    ----------
+    orbit : Orbit
+        The calibrated orbit (the phantom's frame).
+    reference : Orbit
+        The orbit its sources are matched to, view for view (e.g. its nominal orbit).
+    nominal : Orbit
+        The nominal orbit, view for view (each view's frame: u lateral, v axial).
+
+    Returns
+    -------
+    Orbit
+        ``orbit`` in that frame (``orbit`` itself when the sources do not fix the frame: fewer
+        than 3 views, an arc too short).
+    tuple or None
+        The frame change ``(Q, t)`` with ``x_new = Q x + t`` (None: not fixed).
+    """
+    aligned, gauge = _align_parts(orbit, orbit, (np.eye(3), np.zeros(3)), reference, nominal)
+    return aligned, None if gauge is None else gauge["qt"]
+
+
+def _align_parts(t_raw: Orbit, t_img: Orbit, qt_img, b_orbit: Orbit, t_nom: Orbit):
+    """The machine's parts compared in the source orbit's own frame: the rigid motion (from
+    tonight's raw orbit) that makes tonight's source positions, lateral and axial, agree with the
+    baseline's in the least-squares sense (Gauss-Newton from the image alignment ``qt_img``).
+
+    A rigid motion of the phantom is not drift; which rigid motion is a choice of frame. The image
+    alignment (:func:`_align`) takes the one that best explains the FOV points' reprojection: a
+    constant axial shift of the panel is then mostly taken for the phantom's (it moves every
+    projection alike), and split between source and panel. Fixing the frame on the source's orbit
+    (its centre, axis and the gantry angle's zero, as Cho et al. define the geometry) keeps the
+    panel's constant offsets on the panel. A constant lateral or axial offset of the source itself
+    is, between two scans of a placed phantom, that frame: it reads as the panel's offset relative
+    to the source (axial: the same size; lateral: ODD / SID of it and a rotation about the axis).
+
+    Returns ``(tonight in that frame, gauge)``: gauge None without the image alignment (``align``
+    False, one view) or when the source positions do not fix the frame (fewer than 3 views, an arc
+    too short); else ``{"qt": (Q, t) from the raw orbit, "Jg": (M, Q, 6) the quantities' response
+    to a further rigid motion, "L": (6, 2M) the frame's response to the sources' (u then v)
+    differences, "summary": the summary's entry}``."""
+    if qt_img is None or len(t_raw) < 3:
+        return t_img, None
+    names = [q[0] for q in QUANTITIES]
+    iu, iv = names.index("source_u"), names.index("source_v")
+    m = len(t_raw)
+    q_tot, t_tot = qt_img
+    cur = t_img
+    nom12 = Orbit(np.tile(t_nom.params, (12, 1)), t_nom.detector)
+    b12 = Orbit(np.tile(b_orbit.params, (12, 1)), b_orbit.detector)
+
+    def quantities(o, bo, nom):
+        d = _drift(o, bo, nom)
+        return np.stack([d[n] for n in names], 1)
+
+    for _ in range(4):
+        steps, h = _rigid_steps(cur)
+        qq = quantities(steps, b12, nom12).reshape(12, m, -1)
+        jg = np.moveaxis((qq[:6] - qq[6:]) / (2 * h[:, None, None]), 0, -1)  # (M, Q, 6)
+        a = np.concatenate([jg[:, iu, :], jg[:, iv, :]])  # (2M, 6)
+        q0 = quantities(cur, b_orbit, t_nom)
+        r = np.concatenate([q0[:, iu], q0[:, iv]])
+        sv = np.linalg.svd(a * np.array([1e-3] * 3 + [1.0] * 3), compute_uv=False)  # 1 mrad ~ 1 mm
+        if sv[-1] <= 1e-6 * sv[0]:
+            return t_img, None  # the sources do not fix every direction of the frame
+        x = -np.linalg.lstsq(a, r, rcond=None)[0]
+        dq = rotation_from_vector(x[:3])
+        q_tot, t_tot = dq @ q_tot, dq @ t_tot + x[3:]
+        cur = transform_orbit(t_raw, q_tot, t_tot)
+        if np.all(np.abs(x) < np.array([1e-9] * 3 + [1e-6] * 3)):
+            break
+    steps, h = _rigid_steps(cur)
+    qq = quantities(steps, b12, nom12).reshape(12, m, -1)
+    jg = np.moveaxis((qq[:6] - qq[6:]) / (2 * h[:, None, None]), 0, -1)
+    a = np.concatenate([jg[:, iu, :], jg[:, iv, :]])
+    rot = float(np.degrees(np.arccos(np.clip((np.trace(q_tot) - 1) / 2, -1, 1))))
+    summary = {"by": "the source's positions, lateral and axial (the source orbit's frame)", "rotation_deg": rot,
+               "translation_mm": [float(v) for v in t_tot]}
+    return cur, {"qt": (q_tot, t_tot), "Jg": jg, "L": np.linalg.pinv(a), "summary": summary}
 
 
 def _drift(t_orbit: Orbit, b_orbit: Orbit, t_nom: Orbit) -> dict[str, np.ndarray]:
@@ -675,15 +884,19 @@ def _reprojection_shift(t_orbit: Orbit, b_orbit: Orbit, grid: np.ndarray) -> tup
     return shift, s_pts
 
 
-def _drift_checks(shift: np.ndarray, drift: dict, smoothed: dict, gdeg: np.ndarray, err: dict, z: float, *,
-                  tol_mm: float, tol_deg: float, strict: bool) -> list[Check]:
+def _drift_checks(shift: np.ndarray, drift: dict, smoothed: dict, gdeg: np.ndarray, err: dict, z: float,
+                  z_drift: float, *, tol_mm: float, tol_deg: float, strict: bool,
+                  drift_only: tuple = ()) -> list[Check]:
     """The reprojection-shift check, then one check per quantity on its smoothed drift, each judged
-    with its standard error (``err``, :func:`_errors`) at ``z`` standard errors (:func:`_judge`):
+    with its standard error (``err``, :func:`_errors`) at ``z`` standard errors for a pass and
+    ``z_drift`` for a drift (:func:`_judge`; a quantity's orbit mean is a second look for a drift):
     ``value`` the largest |drift| (as before), ``error`` its standard error, ``lower`` / ``upper``
-    the largest confidence bounds over views, ``verdict`` pass / drift / inconclusive, ``passed``
-    True only for a pass."""
+    the largest confidence bounds, ``verdict`` pass / drift / inconclusive, ``decided_by`` per view
+    or orbit mean, ``orbit_mean`` / ``orbit_mean_error`` the orbit mean of the smoothed drift,
+    ``judged_for_drift`` on the quantities ``drift_only`` (not gating, but a drift of theirs is
+    DRIFT), ``passed`` True only for a pass."""
     checks = []
-    state, lo, hi, iv = _judge(shift, err["shift"], tol_mm, z)
+    state, lo, hi, iv, _ = _judge(shift, err["shift"], tol_mm, z, z_drift)
     iw = int(np.argmax(shift))
     checks.append(Check("compare", "reprojection_shift", float(shift[iw]), "mm", tol_mm, state == "pass",
                         details={"at_gantry_deg": float(gdeg[iw]),
@@ -695,13 +908,16 @@ def _drift_checks(shift: np.ndarray, drift: dict, smoothed: dict, gdeg: np.ndarr
         a = np.abs(smoothed[name])
         sd = err["smoothed"][name]
         i = int(np.argmax(a))
-        state, lo, hi, iv = _judge(a, sd, tol, z)
+        mean, mean_err = float(np.mean(smoothed[name])), err["mean"][name]
+        state, lo, hi, iv, by = _judge(a, sd, tol, z, z_drift, (abs(mean), mean_err))
         checks.append(Check("compare", name, float(a[i]), units, tol, state == "pass", bool(gate or strict),
                             details={"at_gantry_deg": float(gdeg[i]), "raw_max": float(np.max(np.abs(drift[name]))),
                                      "mean": float(np.mean(drift[name])), "error": float(sd[i]), "verdict": state,
                                      "lower": lo, "upper": hi, "decided_at_gantry_deg": float(gdeg[iv]),
+                                     "decided_by": by, "orbit_mean": mean, "orbit_mean_error": mean_err,
                                      "error_propagated": float(err["propagated"][name][i]),
-                                     "error_empirical": float(err["empirical"][name][i])}))
+                                     "error_empirical": float(err["empirical"][name][i]),
+                                     **({"judged_for_drift": True} if name in drift_only else {})}))
     return checks
 
 
@@ -729,7 +945,8 @@ def _coverage_checks(who: str, nom: Orbit, good: np.ndarray, max_filled_fraction
 def _verdict(checks: list[Check]) -> tuple[list[str], str, list[str]]:
     """The gating checks found over their tolerance (drift) or failing coverage, the verdict (drift,
     incomplete when only coverage failed, inconclusive, pass) and the gating checks not judged."""
-    drift = [c.name for c in checks if c.decides_verdict and c.details.get("verdict") == "drift"]
+    drift = [c.name for c in checks if (c.decides_verdict or c.details.get("judged_for_drift"))
+             and c.details.get("verdict") == "drift"]
     cover = [c.name for c in checks if c.decides_verdict and "verdict" not in c.details and not c.passed]
     unsure = [c.name for c in checks if c.decides_verdict and c.details.get("verdict") == "inconclusive"]
     failed = drift + cover
@@ -817,6 +1034,13 @@ def compare_flexmap_files(b, t, baseline, tonight, **kw) -> Comparison:
     kw.setdefault("tonight_cov", covariances(t.std, t.corr))
     kw.setdefault("base_correlated", _views_correlated(b))
     kw.setdefault("tonight_correlated", _views_correlated(t))
+    kw.setdefault("base_shared", b.shared_error)
+    kw.setdefault("tonight_shared", t.shared_error)
+    if b.method != t.method and kw.get("along_beam", True):
+        kw["along_beam"] = False
+        extra = (f"calibrated by different methods ({b.method}, {t.method}): the positions along the beam "
+                 "(whose biases differ by method) are reported, not judged")
+        note = f"{note}; {extra}" if note else extra
     c = compare_orbits(b.orbit, b.nominal, t.orbit, t.nominal, base_good=_good(b), tonight_good=_good(t), **kw)
     c.summary.baseline, c.summary.tonight = ({"file": str(path), "created": fm.provenance.get("created"),
                                               "method": fm.method, "views": len(fm.orbit),

@@ -17,7 +17,7 @@ from cbctcal.calib.common import FLAG_NAMES
 from cbctcal.calibrate import calibrate
 from cbctcal.cli import main
 from cbctcal.compare import DEFAULT_TOL_MM, compare_flexmaps, compare_orbits, covariances
-from cbctcal.geometry import ANGLE_PARAMS, PARAM_NAMES, Detector, FlexModel, Orbit, circular_orbit
+from cbctcal.geometry import ANGLE_PARAMS, PARAM_NAMES, Detector, FlexModel, Orbit, circular_orbit, transform_orbit
 from cbctcal.io import FlexmapFile, write_flexmap
 from cbctcal.phantom import Pose, load_phantom
 
@@ -136,6 +136,53 @@ def test_propagated_errors_match_monte_carlo():
     mc = np.std(np.array(vals), axis=0).mean(1)
     stated = np.mean(np.array(errs), axis=0).mean(1)
     np.testing.assert_allclose(stated / mc, 1.0, atol=0.25)
+
+
+def test_errors_through_the_source_frame_and_of_the_orbit_mean_match_monte_carlo():
+    """With the alignment on, the parts are compared in the frame fitted to the source positions:
+    that frame's own noise reaches every view (all of them alike), and the orbit mean, which the
+    per-view smoothing alone would average down as if independent, carries it. The stated errors of
+    the smoothed drift and of its orbit mean equal the scatter over realisations (within 25 %); a
+    placement of the phantom (a rigid motion of tonight's orbit) changes no quantity."""
+    rng = np.random.default_rng(5)
+    nom = circular_orbit(72, DET)
+    sd = np.array([2e-5 if n in ANGLE_PARAMS else 0.02 for n in PARAM_NAMES])
+    cov = np.tile(np.diag(sd ** 2), (72, 1, 1))
+    names = ("detector_u", "detector_v", "theta", "phi")
+    rot = np.array([[np.cos(0.01), -np.sin(0.01), 0], [np.sin(0.01), np.cos(0.01), 0], [0, 0, 1]])
+    vals, errs, means, mean_errs = [], [], [], []
+    for _ in range(40):
+        t = transform_orbit(_noisy(nom, sd, rng), rot, np.array([1.0, -2.0, 0.5]))  # placed elsewhere
+        c = compare_orbits(_noisy(nom, sd, rng), nom, t, nom, base_cov=cov, tonight_cov=cov)
+        assert "parts" in c.summary.alignment
+        by = {ch.name: ch for ch in c.summary.checks}
+        vals.append([c.smoothed[n] for n in names])
+        errs.append([c.smoothed_err[n] for n in names])
+        means.append([by[n].details["orbit_mean"] for n in names])
+        mean_errs.append([by[n].details["orbit_mean_error"] for n in names])
+    np.testing.assert_allclose(np.mean(errs, 0).mean(1) / np.std(vals, 0).mean(1), 1.0, atol=0.25)
+    np.testing.assert_allclose(np.mean(mean_errs, 0) / np.std(means, 0), 1.0, atol=0.3)
+    # the placement is taken out: the means scatter about zero, within a few of their errors
+    assert np.all(np.abs(np.mean(means, 0)) < 4 * np.mean(mean_errs, 0) / np.sqrt(40) + 1e-9)
+
+
+def test_a_constant_panel_offset_is_drift_of_the_panel_and_the_orbit_mean_decides():
+    """A constant axial shift of the panel moves every projection alike: the image alignment would
+    take most of it for the phantom's placement. In the source orbit's frame it stays on the panel,
+    whole; the per-view errors are too large to show 0.8 mm against 0.5 mm, the orbit mean is not."""
+    rng = np.random.default_rng(6)
+    nom = circular_orbit(72, DET)
+    sd = np.array([2e-5 if n in ANGLE_PARAMS else 0.1 for n in PARAM_NAMES])
+    cov = np.tile(np.diag(sd ** 2), (72, 1, 1))
+    slipped = nom.params.copy()
+    slipped[:, PARAM_NAMES.index("proj_offset_y")] += 0.8  # the panel 0.8 mm along the axis
+    c = compare_orbits(_noisy(nom, sd, rng), nom, _noisy(Orbit(slipped, DET), sd, rng), nom, base_cov=cov,
+                       tonight_cov=cov)
+    by = {ch.name: ch for ch in c.summary.checks}
+    assert c.summary.verdict == "drift" and set(c.summary.failed) == {"detector_v"}
+    assert by["detector_v"].details["decided_by"] == "orbit mean"
+    assert abs(by["detector_v"].details["orbit_mean"]) == pytest.approx(0.8, abs=0.1)
+    assert abs(by["source_v"].details["orbit_mean"]) < 0.1
 
 
 def test_correlated_views_are_not_averaged_down_and_no_errors_keep_old_verdict():

@@ -518,6 +518,9 @@ class ViewFits:
     chi2 : (N,) sum of squared sigma-normalised residuals; ``dof`` (N,) its degrees of freedom.
     n_bbs : (N,) BBs used.
     flags : (N,) bit mask of ``FLAG_*``.
+    shared : (N, 9, R) or None: the errors the views share (``smooth``: the series' coefficients),
+    as a factor, same units: views v and w covary by ``shared[v] @ shared[w].T``; None: the views'
+    errors are independent (per-view fits).
     """
 
     params: np.ndarray
@@ -530,6 +533,7 @@ class ViewFits:
     n_bbs: np.ndarray
     flags: np.ndarray
     info: dict = field(default_factory=dict)
+    shared: np.ndarray | None = None
 
     @classmethod
     def empty(cls, n: int) -> "ViewFits":

@@ -210,7 +210,8 @@ MIN_SMOOTH_VIEWS = 6
 
 def smooth_orbit(params, info, good, nominal_params, *, max_order: int = 8, folds: int = 10,
                  step_threshold: float = 80.0, view_threshold: float = 45.0, max_steps: int = 3):
-    """Smooth orbit. Returns (params (N, 9), cov (N, 9, 9), details dict, deviating (N,), steps list).
+    """Smooth orbit. Returns (params (N, 9), cov (N, 9, 9), details dict, deviating (N,), steps list,
+    shared (N, 9, R)).
 
     Parameters
     ----------
@@ -246,6 +247,11 @@ def smooth_orbit(params, info, good, nominal_params, *, max_order: int = 8, fold
         Views that deviate from the smooth orbit.
     steps : list of int
         The views where a step starts.
+    shared : ndarray, (N, 9, R)
+        The part of the errors the views share, as a factor: the covariance of views v and w is
+        ``shared[v] @ shared[w].T`` (the series' coefficients' covariance through its basis) plus,
+        for v = w, the rest of ``cov[v]`` (the jitter each view resolves alone: independent); mm
+        and rad (NaN where ``cov`` is).
 
     Raises
     ------
@@ -317,16 +323,23 @@ def smooth_orbit(params, info, good, nominal_params, *, max_order: int = 8, fold
     gain = q @ np.linalg.inv(q + cv_)
     jit = np.einsum("vab,vb->va", gain, d - phi @ c)
     pred = nom + phi @ c + np.where(good[:, None], jit, 0.0)
+    nb = phi.shape[1]
     try:
-        cc = np.linalg.pinv(gm, rcond=1e-14, hermitian=True).reshape(phi.shape[1], 9, phi.shape[1], 9)
+        ccf = np.linalg.pinv(gm, rcond=1e-14, hermitian=True)
+        cc = ccf.reshape(nb, 9, nb, 9)
         cov = np.einsum("vi,vj,iajb->vab", phi, phi, cc)
         cov = cov + np.where(good[:, None, None], q - gain @ q, q)
+        ev, evec = np.linalg.eigh(0.5 * (ccf + ccf.T))
+        keep = ev > ev.max() * 1e-12
+        factor = (evec[:, keep] * np.sqrt(ev[keep])).reshape(nb, 9, -1)  # cc = F F^T
+        shared = np.einsum("vi,iar->var", phi, factor)
     except np.linalg.LinAlgError:
         cov = np.full((len(g), 9, 9), np.nan)
+        shared = np.full((len(g), 9, 1), np.nan)
     chi = _chi2_per_view(phi, c, a, d)
     details = {"order": int(k), "cv_scores": {int(kk): float(v) for kk, v in scores.items()},
                "steps_at_views": steps, "deviating_views": [int(i) for i in np.flatnonzero(deviating)],
                "chi2_per_view_median": float(np.median(chi[good])) if np.any(good) else float("nan"),
                "n_coefficients": int(phi.shape[1] * 9), "overdispersion": overdisp,
                "jitter_rms": [float(x) for x in np.sqrt(np.maximum(np.diag(q), 0))]}
-    return pred, cov, details, deviating, steps
+    return pred, cov, details, deviating, steps, shared

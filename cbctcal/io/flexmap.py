@@ -35,7 +35,9 @@ class FlexmapFile:
     radians in memory like the orbit); corr : (N, 9, 9); rms_px, max_px, chi2 : (N,);
     n_bbs, flags : (N,) int; flag_names : bit -> meaning; summary : orbit summary (JSON);
     per_view : extra per-view arrays (name -> (N,) array, units in ``per_view_units``);
-    accuracy : errors vs truth (JSON) or None.
+    accuracy : errors vs truth (JSON) or None; shared_error : (N, 9, R) or None, the errors the
+    views share (``smooth``), as a factor (same units as ``std``): views v and w covary by
+    ``shared_error[v] @ shared_error[w].T`` (docs/FORMAT.md).
     """
 
     orbit: Orbit
@@ -61,6 +63,7 @@ class FlexmapFile:
     #: ``calibrate --refine-phantom``: the measured BBs (a :class:`cbctcal.calibrate.MeasuredPhantom`);
     #: None otherwise.
     measured_phantom: MeasuredPhantom | None = None
+    shared_error: np.ndarray | None = None
 
 
 def write_flexmap(path: str | Path, fm: FlexmapFile, *, force: bool = False, command: str | None = None) -> None:
@@ -104,6 +107,13 @@ def write_flexmap(path: str | Path, fm: FlexmapFile, *, force: bool = False, com
         put(c, "std", std, "mm or deg", columns=",".join(PARAM_NAMES),
             description="one-sigma standard error of each RTK parameter (angles in deg)")
         put(c, "corr", fm.corr, "1", description="parameter correlation matrix per view")
+        if fm.shared_error is not None:
+            sh = np.array(fm.shared_error, float)
+            for i, n in enumerate(PARAM_NAMES):
+                if n in ANGLE_PARAMS:
+                    sh[:, i] = np.degrees(sh[:, i])
+            put(c, "shared_error", sh, "mm or deg", columns=",".join(PARAM_NAMES),
+                description="factor of the errors the views share: cov(v, w) = F[v] F[w]^T (angles in deg)")
         put(c, "residual_rms", fm.rms_px, "px", description="RMS BB reprojection residual")
         put(c, "residual_max", fm.max_px, "px", description="largest BB reprojection residual")
         put(c, "chi2", fm.chi2, "1", description="sum of squared sigma-normalised residuals")
@@ -183,6 +193,12 @@ def read_flexmap(path: str | Path) -> FlexmapFile:
         for i, name in enumerate(PARAM_NAMES):
             if name in ANGLE_PARAMS:
                 std[:, i] = np.radians(std[:, i])
+        shared = None
+        if "shared_error" in c:
+            shared = _get(c, "shared_error", p, shape=(n, 9, None)).astype(float)
+            for i, name in enumerate(PARAM_NAMES):
+                if name in ANGLE_PARAMS:
+                    shared[:, i] = np.radians(shared[:, i])
         vg = _opt_group(c, "per_view", p)
         per_view = {k: _get(vg, k, p) for k in vg} if vg is not None else {}
         units = {k: str(vg[k].attrs.get("units", "")) for k in vg} if vg is not None else {}
@@ -203,4 +219,5 @@ def read_flexmap(path: str | Path) -> FlexmapFile:
             summary=_attr_json(c, "summary", p), per_view=per_view, per_view_units=units, accuracy=acc,
             details=_attr_json(c, "details", p), phantom=read_phantom(ph, p) if ph is not None else None,
             truth=_read_truth(tr, p) if tr is not None else None, bbs_file=_attr_str(f, "bbs_file", p),
-            provenance=provenance(f), measured_phantom=_read_measured_phantom(mp, p, n) if mp is not None else None)
+            provenance=provenance(f), measured_phantom=_read_measured_phantom(mp, p, n) if mp is not None else None,
+            shared_error=shared)
