@@ -6,9 +6,18 @@
 2. Trend: a history of 5 machines x 5 years of nights (9000 records); the trend of one machine
    (read, charts, verdict) and its HTML page (target: both < 3 s); baseline: reading the same rows
    with sqlite3 alone.
-3. Detection: 60 simulated nights, detector u drifting 0.02 mm a night from night 40; over 200
-   histories per noise level (detector u sigma 0.02, 0.03, 0.05 mm): the nights to the first flag
-   and the histories flagged before night 40 (targets at 0.03 mm: within 12 nights, <= 5 %).
+3. Detection: 60 simulated nights, detector u drifting 0.02 mm a night from night 40, baseline the
+   first 20 nights; per noise level (detector u sigma 0.02, 0.03, 0.05 mm) and per rule set
+   (Shewhart + EWMA, the budget split over 2 rules; Shewhart + EWMA + CUSUM, split over 3):
+   a) over 200 histories: the nights to the first flag and the histories flagged before night 40
+      (targets at 0.03 mm, the default rule set, Shewhart + EWMA: every drift flagged within 12
+      nights, <= 5 %; the CUSUM's rule set (opt-in, --cusum) is held to them in the report only);
+   b) the issue's own measure, over the first 20 of those seeds: every drift flagged within 12
+      nights and at most 1 of the 20 histories flagged before night 40 (targets at 0.02 and
+      0.03 mm, each rule set; at 0.05 mm reported, no target: see docs/HISTORY.md).
+   The constants are the textbook ones, not fitted to these figures: EWMA lambda 0.2, CUSUM
+   k = 0.5 sigma (half of a 1-sigma sustained shift, the smallest worth finding fast); the limits
+   (k, L, h) follow from the false-alarm budget 0.001 per night.
 
 With ``CBCTCAL_BENCH_POSTGRES=postgresql://...`` (an empty database) the insert runs there too.
 Exit status 1 if a target is missed.
@@ -94,35 +103,81 @@ def bench_trend(d: Path) -> bool:
           f"verdict, + HTML page with {len(tr.charts)} charts {t_html:.2f} s: total {t_trend + t_html:.2f} s (target "
           f"< {TREND_TARGET_S:g} s); baseline raw sqlite3 read {t_raw:.3f} s; ratio (verdict) {t_trend / t_raw:.1f}x; "
           f"verdict {'in control' if tr.passed else 'OUT: ' + ', '.join(a['quantity'] for a in tr.alarms)}")
+    with open_history(path) as db:
+        tc = trend(db, "linac2", cusum=True)
+    print(f"  the same history with the CUSUM too (k 0.5, h up to {tc.settings['h_cusum']:.1f} sigma): verdict "
+          f"{'in control' if tc.passed else 'OUT: ' + ', '.join(a['series'] for a in tc.alarms)}; in-control "
+          "points flagged, of the 1780 after the baseline, per chart: "
+          + ", ".join(f"{c.name} {int(c.out[20:].sum())}" for c in tc.charts if c.judged and c.out[20:].any()))
     return t_trend + t_html < TREND_TARGET_S
+
+
+RULE_SETS = (("Shewhart + EWMA", False), ("Shewhart + EWMA + CUSUM", True))
+ISSUE_SEEDS = 20
+ISSUE_FALSE = 1
+ISSUE_TARGET_LEVELS = (0.02, 0.03)
+
+
+def _flags(recs, cusum: bool) -> np.ndarray:
+    """The nights a nightly cron run would flag (any rule, any chart; the baseline's own nights not)."""
+    t = trend_of("m", records_series(recs), cusum=cusum)
+    flag = np.zeros(len(recs), bool)
+    for c in t.charts:
+        if c.judged:
+            flag |= c.out
+    flag[:DEFAULT_BASELINE] = False
+    return flag
 
 
 def bench_detection(seeds: int = 200) -> bool:
     ok = True
-    print("| detector u sigma (mm) | histories | flagged before night 40 | nights to the first flag: median / 95 % / max | never flagged |")
-    print("|---|---|---|---|---|")
+    issue = []
+    cusum_note = ""
+    print("| detector u sigma (mm) | rules | histories | flagged before night 40 | nights to the first flag: "
+          "median / 95 % / max | never flagged |")
+    print("|---|---|---|---|---|---|")
     for sd in (0.02, 0.03, 0.05):
-        false, delays, never = 0, [], 0
-        for seed in range(seeds):
-            recs = night_records(60, seed=seed, drift={"detector_u.mean": 0.02}, drift_from=40, noise_scale=sd / 0.03)
-            t = trend_of("m", records_series(recs))
-            flag = np.zeros(60, bool)
-            for c in t.charts:
-                if c.judged:
-                    flag |= c.out_shewhart | c.out_ewma
-            flag[:DEFAULT_BASELINE] = False
-            false += bool(flag[:40].any())
-            after = np.flatnonzero(flag[40:])
-            if after.size:
-                delays.append(after[0] + 1)
-            else:
-                never += 1
-        q = np.percentile(delays, [50, 95, 100]) if delays else [np.nan] * 3
-        print(f"| {sd:g} | {seeds} | {false} ({100 * false / seeds:.1f} %) | {q[0]:.0f} / {q[1]:.0f} / {q[2]:.0f} | {never} |")
-        if sd == 0.03:
-            ok = q[2] <= DELAY_TARGET and never == 0 and false / seeds <= FALSE_TARGET
-    print(f"targets at 0.03 mm: every drift flagged within {DELAY_TARGET} nights, <= {100 * FALSE_TARGET:g} % of the "
-          f"histories flagged before it (baseline: the first {DEFAULT_BASELINE} nights)")
+        for label, cus in RULE_SETS:
+            false, first = [], []
+            for seed in range(seeds):
+                recs = night_records(60, seed=seed, drift={"detector_u.mean": 0.02}, drift_from=40,
+                                     noise_scale=sd / 0.03)
+                flag = _flags(recs, cus)
+                false.append(bool(flag[:40].any()))
+                after = np.flatnonzero(flag[40:])
+                first.append(after[0] + 1 if after.size else None)
+            delays = [d for d in first if d is not None]
+            never = len(first) - len(delays)
+            nf = sum(false)
+            q = np.percentile(delays, [50, 95, 100]) if delays else [np.nan] * 3
+            print(f"| {sd:g} | {label} | {seeds} | {nf} ({100 * nf / seeds:.1f} %) | {q[0]:.0f} / {q[1]:.0f} / "
+                  f"{q[2]:.0f} | {never} |")
+            if sd == 0.03:
+                met = bool(q[2] <= DELAY_TARGET and never == 0 and nf / seeds <= FALSE_TARGET)
+                if not cus:
+                    ok &= met
+                else:
+                    cusum_note = "met" if met else f"missed (max {q[2]:.0f} nights, {nf} flagged before night 40)"
+            f20 = sum(false[:ISSUE_SEEDS])
+            d20 = [d for d in first[:ISSUE_SEEDS] if d is not None]
+            worst = max(d20) if len(d20) == ISSUE_SEEDS else None
+            met = f20 <= ISSUE_FALSE and worst is not None and worst <= DELAY_TARGET
+            issue.append((sd, label, f20, worst, ISSUE_SEEDS - len(d20), met))
+            if sd in ISSUE_TARGET_LEVELS:
+                ok &= met
+    print(f"targets at 0.03 mm (200 histories, Shewhart + EWMA, the default): every drift flagged within "
+          f"{DELAY_TARGET} nights, <= {100 * FALSE_TARGET:g} % of the histories flagged before it (baseline: the "
+          f"first {DEFAULT_BASELINE} nights); with the CUSUM (not a target): {cusum_note}")
+    print()
+    print(f"The issue's measure (seeds 0-{ISSUE_SEEDS - 1}): flagged within {DELAY_TARGET} nights, false flags "
+          f"<= {ISSUE_FALSE} in {ISSUE_SEEDS} histories")
+    print("| detector u sigma (mm) | rules | histories flagged before night 40 | latest first flag (nights) | "
+          "never flagged | met | target? |")
+    print("|---|---|---|---|---|---|---|")
+    for sd, label, f20, worst, never, met in issue:
+        print(f"| {sd:g} | {label} | {f20} / {ISSUE_SEEDS} | {worst if worst is not None else '-'} | {never} | "
+              f"{'yes' if met else 'NO'} | {'target' if sd in ISSUE_TARGET_LEVELS else 'reported'} |")
+    print(f"targets: the issue's measure at {', '.join(f'{x:g}' for x in ISSUE_TARGET_LEVELS)} mm, each rule set")
     return ok
 
 

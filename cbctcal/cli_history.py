@@ -165,22 +165,28 @@ def _table(title: str, header: list, rows: list) -> None:
               help="... or from the records measured between --baseline-from and --baseline-to (ISO 8601).")
 @click.option("--baseline-to", default=None, metavar="DATE", help="See --baseline-from.")
 @click.option("--quantity", "quantities", multiple=True, metavar="NAME",
-              help="Chart only this quantity (repeatable; e.g. detector_u.mean, qa.wire_fwhm_mm).")
+              help="Chart only this quantity (repeatable; e.g. detector_u.mean, qa.wire_fwhm_mm; one calibration "
+                   "method's series: detector_u.mean@smooth).")
+@click.option("--cusum/--no-cusum", default=False,
+              help="Judge with a tabular CUSUM (k 0.5 sigma) too, the false-alarm budget then split over three "
+                   "rules; meant for a long baseline (100+ records) [default: --no-cusum].")
 @click.option("--false-alarm", default=None, type=Finite(0, 1, lo_open=True, hi_open=True),
               help="The machine's false-alarm probability per record, all charts together [default: 0.001].")
 @common_options(required=False, output_help="Write the charts as a self-contained HTML page.",
                 quiet_help="Print nothing; the exit status says.",
                 json_help="Print the charts and the verdict as JSON on stdout.")
 @click.pass_context
-def trend(ctx, db, machine, since, baseline, baseline_from, baseline_to, quantities, false_alarm, output, force, quiet,
-          as_json):
+def trend(ctx, db, machine, since, baseline, baseline_from, baseline_to, quantities, cusum, false_alarm, output, force,
+          quiet, as_json):
     """Control charts of a machine's history: is it still as it was in the baseline?
 
     Per quantity (a flexmap's orbit means and harmonics, qa's measurements, compare's checks), an
     individuals chart (centre and sigma from the baseline: mean, mean moving range / 1.128) and an
-    EWMA (lambda 0.2) for slow drifts; the limits widen with the number of charts and for a short
-    baseline, so the machine as a whole gets a false alarm about once in 1000 records
-    (--false-alarm). Out-of-control points are marked.
+    EWMA (lambda 0.2) for slow drifts, and with --cusum a tabular CUSUM (k 0.5 sigma); the limits widen with the
+    number of charts and for a short baseline, so the machine as a whole gets a false alarm about
+    once in 1000 records (--false-alarm). Out-of-control points are marked. A flexmap quantity is
+    charted per calibration method (detector_u.mean@refine, detector_u.mean@smooth), each with
+    its own baseline and limits.
 
     Exit status: 0 in control; 1 a quantity's latest record is out of control (named, with the date
     its run began); 2 an error.
@@ -202,7 +208,7 @@ def trend(ctx, db, machine, since, baseline, baseline_from, baseline_to, quantit
     with open_history(db) as h:
         t = trend_fn(h, machine, since=since, baseline=baseline or DEFAULT_BASELINE, baseline_from=baseline_from,
                      baseline_to=baseline_to, false_alarm=false_alarm or DEFAULT_FALSE_ALARM,
-                     quantities=list(quantities) or None)
+                     quantities=list(quantities) or None, cusum=cusum)
     if output is not None:
         write_trend(t, output, force=force)
     if as_json:
@@ -212,7 +218,9 @@ def trend(ctx, db, machine, since, baseline, baseline_from, baseline_to, quantit
         click.echo(f"{machine}: {t.records} records {t.first[:10] if t.first else ''} to "
                    f"{t.last[:10] if t.last else ''}, {len(t.charts)} quantities ({judged} judged)"
                    + (f", limits up to +/- {t.settings['k_shewhart']:.2f} sigma (individuals), "
-                      f"{t.settings['L_ewma']:.2f} (EWMA)" if judged else ""))
+                      f"{t.settings['L_ewma']:.2f} (EWMA)"
+                      + (f", CUSUM h {t.settings['h_cusum']:.1f}" if t.settings.get("h_cusum") is not None else "")
+                      if judged else ""))
         for n in t.notes:
             click.echo(f"  note: {n}")
         for a in t.alarms:

@@ -211,6 +211,33 @@ def test_flexmap_record_summarises_the_orbit(files):
     assert qa.kind == "qa" and any(m.quantity == "qa.wire_fwhm_mm" and m.tolerance == 1.0 for m in qa.measurements)
 
 
+def test_flexmap_record_takes_the_phantoms_placement_out(tmp_path):
+    """One machine scanned twice with the phantom placed 2 mm and 0.5 deg apart: in the phantom's
+    frame every offset and the isocentre move with the placement; the record keeps the machine's
+    geometry (the source orbit's frame) and reads the same twice, while a panel shifted 0.3 mm
+    along the axis reads as that."""
+    from cbctcal.geometry import (PARAM_NAMES, Detector, FlexModel, Orbit, circular_orbit, perturb_orbit,
+                                  rotation_from_vector, transform_orbit)
+    from .interop_util import write_test_flexmap
+
+    nom = circular_orbit(90, Detector(256, 256, 1.6, 1.6))
+    orbit = perturb_orbit(nom, FlexModel.preset("linac"), seed=0)
+    placed = transform_orbit(orbit, rotation_from_vector(np.radians([0.5, -0.3, 0.4])), np.array([2.0, -1.5, 1.0]))
+    slipped = orbit.params.copy()
+    slipped[:, PARAM_NAMES.index("proj_offset_y")] += 0.3
+    values = {}
+    for name, o in (("a", orbit), ("b", placed), ("slip", transform_orbit(Orbit(slipped, nom.detector),
+                                                                        np.eye(3), np.array([0.0, 1.0, 0.0])))):
+        write_test_flexmap(tmp_path / f"{name}.h5", o, nom)
+        r = record_from_file(tmp_path / f"{name}.h5")
+        assert r.details["frame"] == "the source orbit's"
+        values[name] = {m.quantity: m.value for m in r.measurements}
+    for q in ("detector_u.mean", "detector_v.mean", "source_u.mean", "source_v.mean", "in_plane.mean",
+              "out_of_plane.mean", "detector_u.cos1", "detector_v.sin1", "gantry.mean", "isocentre_x", "isocentre_z"):
+        assert values["b"][q] == pytest.approx(values["a"][q], abs=2e-3), q
+    assert values["slip"]["detector_v.mean"] - values["a"]["detector_v.mean"] == pytest.approx(0.3, abs=0.01)
+
+
 # --------------------------------------------------------------------------------------------
 # The database, both back ends
 # --------------------------------------------------------------------------------------------
@@ -467,3 +494,124 @@ def test_times_and_the_default_history(monkeypatch, tmp_path):
     assert default_history() == str(tmp_path / "xdg" / "cbctcal" / "history.sqlite")
     monkeypatch.delenv("XDG_DATA_HOME")
     assert default_history().endswith(os.path.join(".local", "share", "cbctcal", "history.sqlite"))
+
+
+# --------------------------------------------------------------------------------------------
+# CUSUM, and one series per calibration method
+# --------------------------------------------------------------------------------------------
+
+def _series(values, start="2026-01-01T02:00:00Z", **extra):
+    from cbctcal.history.db import format_time, parse_time
+
+    t0 = parse_time(start)
+    import datetime as dt
+
+    return {"units": "mm", "taken_at": [format_time(t0 + dt.timedelta(days=i)) for i in range(len(values))],
+            "value": list(map(float, values)), "error": [None] * len(values), "record": list(range(len(values))),
+            **extra}
+
+
+def test_cusum_catches_a_slow_drift_that_shewhart_misses():
+    """One quantity, sigma 1, a 100-record baseline, then 80 records drifting 0.02 sigma a record (1.6
+    sigma at the end): the individuals chart, at its limit for this budget (about 3.9 sigma), never
+    sees it; the CUSUM (h about 7.5) does, and dates the shift to around its start."""
+    from cbctcal.history.control import chart, cusum_interval, judge, limit_multipliers
+
+    rng = np.random.default_rng(11)
+    n0, n1 = 100, 80
+    x = np.concatenate([rng.normal(0, 1, n0), 0.02 * np.arange(1, n1 + 1) + rng.normal(0, 1, n1)])
+    c = chart("q", _series(x), baseline=n0)
+    k, L = limit_multipliers(n0, 1, 0.001, 3)
+    h = cusum_interval(n0, 1, 0.001, 3)
+    assert 3.5 < k < 4.5 and 6 < h < 10, (k, h)
+    judge(c, k, L, h)
+    assert not c.out_shewhart.any()
+    assert c.out_cusum[n0:].any() and not c.out_cusum[:n0].any()
+    assert c.alarm is not None and "cusum" in c.alarm["rules_broken"] and "shewhart" not in c.alarm["rules_broken"]
+    since = c.taken_at.index(c.alarm["cusum_since"])
+    assert n0 - 5 <= since <= n0 + 40, since  # the CUSUM left zero near where the drift began (mean 0.5 at +25)
+    assert c.alarm["since"] <= c.alarm["out_since"]
+    d = c.to_dict()
+    assert d["h"] == h and d["points"][-1]["cusum_out"] and d["points"][-1]["cusum_pos"] > h
+
+
+def test_cusum_in_control_false_alarm_rate_is_its_design_value():
+    """Known centre and sigma, h for a two-sided in-control ARL of 200 (Siegmund): the run lengths of
+    3000 in-control series give 1 / 200 a record within 8 % (the estimate's own standard error is about
+    2 %, Siegmund's approximation about 1 %; a one-sided h, or no overshoot correction, is off by a
+    factor of 2 or more)."""
+    from cbctcal.history.control import cusum, cusum_arl, cusum_false_alarm, cusum_interval
+
+    p = 1 / 200
+    h = cusum_interval(None, 1, p, 1)
+    assert abs(cusum_arl(h) - 200) < 0.5 and abs(cusum_false_alarm(h, None) - p) < 1e-6
+    assert abs(cusum_arl(4.0) - 168) < 3 and abs(cusum_arl(5.0) - 465) < 6  # the tables (Montgomery 9.1)
+    rng = np.random.default_rng(2026)
+    m, t = 3000, 3000
+    u = rng.normal(0, 1, (t, m))
+    cp, cm = np.zeros(m), np.zeros(m)
+    rl = np.full(m, t)
+    alive = np.ones(m, bool)
+    for i in range(t):
+        cp = np.maximum(0, cp + u[i] - 0.5)
+        cm = np.maximum(0, cm - u[i] - 0.5)
+        hit = alive & ((cp > h) | (cm > h))
+        rl[hit] = i + 1
+        alive &= ~hit
+    signals = int((~alive).sum())
+    rate = signals / rl.sum()  # signals per record of exposure (censored run lengths)
+    assert abs(rate / p - 1) < 0.08, (rate, p, signals)
+    for j in range(5):  # the chart's CUSUM is the same recursion
+        a, b = cusum(u[:, j], 0.0, 1.0)
+        first = np.flatnonzero((a > h) | (b > h))
+        assert (first[0] + 1 if first.size else t) == rl[j]
+    # a sigma estimated from 20 records needs a wider h for the same rate; a long baseline nearly none
+    assert cusum_interval(20, 1, p, 1) > 1.3 * h and cusum_interval(10 ** 5, 1, p, 1) < 1.01 * h
+
+
+def test_refine_and_smooth_series_are_kept_apart(tmp_path):
+    """A machine calibrated with refine (detector u sd 0.03 mm) at 02:00 and smooth (3 times the noise)
+    at 03:00 each night, and a qa record a night: separate charts per method, each with its own limits
+    from its own baseline; qa unaffected; --quantity picks a quantity's series or one of them."""
+    from cbctcal.history import Measurement, Record, alarm_line
+
+    ref = night_records(30, seed=7, machine_tag="mix")
+    smo = night_records(30, seed=8, machine_tag="mix", start="2026-01-01T03:00:00Z", method="smooth", noise_scale=3)
+    qa = [Record("qa", f"{i:064x}", None, r.taken_at.replace("T02", "T04"), verdict="pass", passed=True,
+                 measurements=[Measurement("qa.wire_fwhm_mm", 0.6 + 0.01 * np.sin(i), "mm")])
+          for i, r in enumerate(ref)]
+    db = tmp_path / "mix.sqlite"
+    with open_history(db, create=True) as h:
+        add_records(h, "linac1", ref + smo + qa)
+        assert {r["method"] for r in list_records(h, "linac1") if r["kind"] == "flexmap"} == {"refine", "smooth"}
+        t = trend(h, "linac1")
+        one = trend(h, "linac1", quantities=["detector_u.mean@smooth"], cusum=True)
+        both = trend(h, "linac1", quantities=["detector_u.mean"])
+    by = {c.name: c for c in t.charts}
+    assert len(t.charts) == 2 * 30 + 1 and t.passed
+    r, s = by["detector_u.mean@refine"], by["detector_u.mean@smooth"]
+    assert r.method == "refine" and s.method == "smooth" and r.quantity == s.quantity == "detector_u.mean"
+    assert len(r.value) == len(s.value) == 30 and set(r.record).isdisjoint(s.record)
+    assert 0.015 < r.sigma < 0.05 and 0.05 < s.sigma < 0.15 and s.sigma > 1.8 * r.sigma
+    assert s.k * s.sigma > 1.8 * r.k * r.sigma  # its own limits
+    assert by["qa.wire_fwhm_mm"].method is None and len(by["qa.wire_fwhm_mm"].value) == 30
+    assert any("2 calibration methods" in n for n in t.notes)
+    assert [c.name for c in one.charts] == ["detector_u.mean@smooth"] and one.charts[0].h is not None
+    assert sorted(c.name for c in both.charts) == ["detector_u.mean@refine", "detector_u.mean@smooth"]
+    # a refine night 6 smooth sigmas off is out of the refine series' control, the smooth series untouched
+    from cbctcal.history.synthetic import records_series
+
+    bad = night_records(1, seed=9, machine_tag="mix", start="2026-01-31T02:00:00Z")[0]
+    for m in bad.measurements:
+        if m.quantity == "detector_u.mean":
+            m.value = r.centre + 6 * s.sigma
+    data = records_series(ref + smo + [bad])
+    t2 = trend_of("m", data)
+    assert [a["series"] for a in t2.alarms] == ["detector_u.mean@refine"] and t2.alarms[0]["method"] == "refine"
+    assert "refine flexmaps" in alarm_line(t2.alarms[0])
+    res = run("trend", "--db", db, "--machine", "linac1", "--cusum", "--json")
+    assert res.exit_code == 0, res.output
+    d = json.loads(res.stdout)
+    assert d["settings"]["cusum"] and d["settings"]["h_cusum"] > 0 and d["settings"]["methods"] == ["refine", "smooth"]
+    c = next(x for x in d["charts"] if x["series"] == "detector_u.mean@smooth")
+    assert c["method"] == "smooth" and "cusum_pos" in c["points"][0] and "ewma" in c["points"][0]

@@ -4,7 +4,8 @@
 * a flexmap (``cbctcal-flexmap``): per RTK parameter, the orbit's mean and first harmonic over the
   gantry angle (``value = mean + cos1 cos(g) + sin1 sin(g)``), weighted least squares over the
   measured views with the per-view standard errors, and their errors from that fit
-  (:func:`harmonic_fit`); the isocentre of the orbit summary;
+  (:func:`harmonic_fit`); the isocentre of the orbit summary; both in the source orbit's frame
+  (:func:`cbctcal.compare.source_frame`: the phantom's nightly placement taken out);
 * a qa JSON (``cbctcal-qa``): every measurement, its tolerance and verdict;
 * a compare JSON (``cbctcal compare --json``): every check's value, tolerance and verdict.
 """
@@ -179,16 +180,29 @@ def flexmap_record(path: str | Path, sha: str | None = None) -> Record:
         Not a readable flexmap.
     """
     from ..calib.common import BAD_FLAGS
+    from ..calib.orbit import orbit_summary
+    from ..compare import source_frame
     from ..geometry import ANGLE_PARAMS, PARAM_NAMES, wrap_angle
     from ..io import read_flexmap
 
     fm = read_flexmap(path)
     measured = (np.asarray(fm.flags, int) & BAD_FLAGS) == 0
     g = fm.nominal.param("gantry")
+    # the phantom is placed anew each night: its placement is taken out (the source orbit's frame,
+    # as compare judges the parts in), else it reads as a change of the offsets and the isocentre
+    params = np.array(fm.orbit.params, float)
+    iso = fm.summary.get("isocentre_mm")
+    frame = "the phantom's"
+    if measured.sum() >= 3:
+        aligned, qt = source_frame(fm.orbit[measured], fm.nominal[measured], fm.nominal[measured])
+        if qt is not None:
+            params[measured] = aligned.params
+            iso = [float(x) for x in orbit_summary(aligned, fm.nominal[measured])[0]["isocentre_mm"]]
+            frame = "the source orbit's"
     ms = []
     for i, n in enumerate(PARAM_NAMES):
         angle = n in ANGLE_PARAMS
-        v = fm.orbit.params[:, i].astype(float)
+        v = params[:, i].astype(float)
         if n == "gantry":
             v = wrap_angle(v - fm.nominal.params[:, i])
         k = math.degrees(1) if angle else 1.0
@@ -197,7 +211,6 @@ def flexmap_record(path: str | Path, sha: str | None = None) -> Record:
         units = "deg" if angle else "mm"
         for h in ("mean", "cos1", "sin1"):
             ms.append(Measurement(f"{PARAM_QUANTITIES[n]}.{h}", _num(fit[h]), units, _num(fit[f"{h}_err"])))
-    iso = fm.summary.get("isocentre_mm")
     if isinstance(iso, list) and len(iso) == 3:
         ms += [Measurement(f"isocentre_{a}", _num(x), "mm") for a, x in zip("xyz", iso)]
     cov = fm.details.get("coverage", {}) if isinstance(fm.details, dict) else {}
@@ -208,7 +221,7 @@ def flexmap_record(path: str | Path, sha: str | None = None) -> Record:
                   verdict=None if complete is None else ("complete" if complete else "incomplete"),
                   passed=None if complete is None else bool(complete), command=prov.get("command"),
                   cbctcal_version=prov.get("cbctcal_version"),
-                  details={"views": len(fm.orbit), "views_measured": int(measured.sum()),
+                  details={"views": len(fm.orbit), "views_measured": int(measured.sum()), "frame": frame,
                            "phantom": fm.phantom.name if fm.phantom else None}, measurements=ms)
 
 

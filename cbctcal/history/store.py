@@ -300,6 +300,24 @@ def show_record(db: HistoryDB, record: str, machine: str | None = None) -> dict:
     return out
 
 
+def series_name(quantity: str, method: str | None) -> str:
+    """The name of a quantity's series: ``quantity@method`` for a flexmap's, else the quantity.
+
+    Parameters
+    ----------
+    quantity : str
+        The measurement's quantity (``detector_u.mean``).
+    method : str or None
+        The flexmap's calibration method (None: qa, compare, a flexmap without one).
+
+    Returns
+    -------
+    str
+        E.g. ``detector_u.mean@refine``, ``qa.wire_fwhm_mm``.
+    """
+    return quantity if not method else f"{quantity}@{method}"
+
+
 def series(db: HistoryDB, machine: str, *, since: str | None = None) -> dict:
     """Every quantity of one machine over time, for :func:`cbctcal.history.trend`.
 
@@ -315,8 +333,11 @@ def series(db: HistoryDB, machine: str, *, since: str | None = None) -> dict:
     Returns
     -------
     dict
-        quantity -> ``{"units", "taken_at": [...], "value": [...], "error": [...], "record": [...]}``,
-        oldest first (records without a value left out).
+        series name -> ``{"quantity", "method", "units", "taken_at": [...], "value": [...],
+        "error": [...], "record": [...]}``, oldest first (records without a value left out). A
+        flexmap's quantities are kept per calibration method (the records' ``method``: refine and
+        smooth flexmaps have different noise), named ``quantity@method``; qa and compare
+        quantities (and flexmaps without a method) by the quantity alone, ``method`` None.
 
     Raises
     ------
@@ -328,17 +349,21 @@ def series(db: HistoryDB, machine: str, *, since: str | None = None) -> dict:
     rt, qt = db.tables["records"], db.tables["measurements"]
     with db.engine.connect() as conn:
         mid = _machine_id(conn, db, machine)
-        q = (sa.select(qt.c.quantity, qt.c.value, qt.c.error, qt.c.units, rt.c.taken_at, rt.c.id)
+        q = (sa.select(qt.c.quantity, qt.c.value, qt.c.error, qt.c.units, rt.c.taken_at, rt.c.id, rt.c.kind,
+                       rt.c.method)
              .select_from(qt.join(rt, qt.c.record_id == rt.c.id))
              .where(rt.c.machine_id == mid, qt.c.value.is_not(None)))
         if since is not None:
             q = q.where(rt.c.taken_at >= format_time(parse_time(since, what="--since")))
         q = q.order_by(rt.c.taken_at, rt.c.id)
         out: dict = {}
-        for quantity, value, error, units, taken, rid in conn.execute(q):
-            s = out.get(quantity)
+        for quantity, value, error, units, taken, rid, kind, method in conn.execute(q):
+            method = method if kind == "flexmap" and method else None
+            key = series_name(quantity, method)
+            s = out.get(key)
             if s is None:
-                s = out[quantity] = {"units": units, "taken_at": [], "value": [], "error": [], "record": []}
+                s = out[key] = {"quantity": quantity, "method": method, "units": units, "taken_at": [], "value": [],
+                                "error": [], "record": []}
             s["taken_at"].append(taken)
             s["value"].append(value)
             s["error"].append(error)

@@ -25,7 +25,8 @@ FINGERPRINT = "panel 512x512 px at 0.8x0.8 mm, nominal SID 1000 SDD 1536 mm"
 
 
 def night_records(nights: int, *, seed: int = 0, start: str = "2026-01-01T02:00:00Z", drift: dict | None = None,
-                  drift_from: int = 0, noise_scale: float = 1.0, machine_tag: str = "") -> list[Record]:
+                  drift_from: int = 0, noise_scale: float = 1.0, machine_tag: str = "",
+                  method: str = "refine") -> list[Record]:
     """Simulated nightly flexmap records, one a night at the same hour.
 
     Parameters
@@ -45,6 +46,8 @@ def night_records(nights: int, *, seed: int = 0, start: str = "2026-01-01T02:00:
         Scales every sigma of :data:`NIGHT_NOISE`.
     machine_tag : str
         Mixed into the records' hashes (records of several machines stay distinct).
+    method : str
+        The records' calibration method (mixed into the hashes too).
 
     Returns
     -------
@@ -70,8 +73,9 @@ def night_records(nights: int, *, seed: int = 0, start: str = "2026-01-01T02:00:
         for a in "xyz":
             ms.append(Measurement(f"isocentre_{a}", float(rng.normal(0, 0.05 * noise_scale)), "mm"))
         when = format_time(t0 + _dt.timedelta(days=i))
-        sha = hashlib.sha256(f"{machine_tag}/{seed}/{i}/{when}".encode()).hexdigest()
-        out.append(Record("flexmap", sha, None, when, fingerprint=FINGERPRINT, method="refine", verdict="complete",
+        tag = f"{machine_tag}/{seed}/{i}/{when}" + ("" if method == "refine" else f"/{method}")
+        sha = hashlib.sha256(tag.encode()).hexdigest()
+        out.append(Record("flexmap", sha, None, when, fingerprint=FINGERPRINT, method=method, verdict="complete",
                           passed=True, command="(simulated)", details={"night": i}, measurements=ms))
     return out
 
@@ -87,14 +91,20 @@ def records_series(records: list[Record]) -> dict:
     Returns
     -------
     dict
-        quantity -> ``{"units", "taken_at", "value", "error", "record"}``.
+        series name (``quantity@method`` for a flexmap's) -> ``{"quantity", "method", "units",
+        "taken_at", "value", "error", "record"}``.
     """
+    from .store import series_name
+
     out: dict = {}
     for j, r in enumerate(records):
+        method = r.method if r.kind == "flexmap" and r.method else None
         for m in r.measurements:
             if m.value is None:
                 continue
-            s = out.setdefault(m.quantity, {"units": m.units, "taken_at": [], "value": [], "error": [], "record": []})
+            s = out.setdefault(series_name(m.quantity, method),
+                               {"quantity": m.quantity, "method": method, "units": m.units, "taken_at": [],
+                                "value": [], "error": [], "record": []})
             s["taken_at"].append(r.taken_at)
             s["value"].append(m.value)
             s["error"].append(m.error)
