@@ -949,7 +949,7 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
         from rich.table import Table
 
         t = Table(title=f"cbctcal compare: {baseline} -> {tonight} ({s['views_compared']} views)")
-        for col in ("check", "value +/- error", "orbit mean +/- error", "tolerance", "at gantry", "verdict"):
+        for col in ("check", "value +/- error", "tolerance", "at gantry", "verdict"):
             t.add_column(col)
         words = {"pass": ("PASS", "ok"), "drift": ("DRIFT", "over (info)"), "inconclusive": ("INCONCLUSIVE", "? (info)")}
         for ch in s["checks"]:
@@ -962,12 +962,14 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
                 verdict = ("PASS" if ch["passed"] else "FAIL") if ch["gating"] else ("ok" if ch["passed"] else "over (info)")
             at = ch["at_gantry_deg"]
             err = ch.get("error")
-            mean = (f"{ch['orbit_mean']:+.3g} +/- {ch['orbit_mean_error']:.2g} {ch['units']}"
-                    if ch.get("orbit_mean") is not None else "-")
             t.add_row(ch["name"], f"{ch['value']:.3g}" + (f" +/- {err:.2g}" if err is not None else "") + f" {ch['units']}",
-                      mean, f"{ch['tolerance']:g} {ch['units']}", f"{at:.1f} deg" if at is not None and at == at else "-",
+                      f"{ch['tolerance']:g} {ch['units']}", f"{at:.1f} deg" if at is not None and at == at else "-",
                       verdict)
         Console().print(t)
+        for ch in s["checks"]:
+            if ch.get("decided_by") == "orbit mean" and ch.get("verdict") == "drift":
+                click.echo(f"  {ch['name']}: its orbit mean {ch['orbit_mean']:+.3g} +/- {ch['orbit_mean_error']:.2g} "
+                           f"{ch['units']} is over the tolerance with confidence (a constant offset)")
         al = s["alignment"]
         if al.get("applied"):
             click.echo(f"  phantom placement (rigid alignment): {al['rotation_deg']:.3f} deg, translation "
