@@ -382,6 +382,21 @@ def simulate(phantom, views, arc, start_deg, direction, sid, sdd, cols, rows, pi
         flexmap_table(summary["flexmap_peak"], title=f"true flexmap '{summary['flexmap']}' (peak |deviation|)")
 
 
+def _defect_summary(path) -> dict:
+    """A scan's defect map for `info`: ``defect_pixels`` (total), ``defects_by_cause`` (a line) and
+    ``defects`` (the counts per cause); nothing when the scan has no map."""
+    from .io import read_scan_info
+
+    info = read_scan_info(path)
+    if info.defects is None:
+        return {}
+    counts = {"total": int(info.defects.sum()), **{k: int(v) for k, v in info.defect_counts.items() if k != "total"}}
+    causes = ", ".join(f"{v} {k}" for k, v in counts.items() if k != "total" and v) or "none"
+    return {"defect_pixels": counts["total"],
+            "defect_fraction": counts["total"] / info.defects.size,
+            "defects_by_cause": causes, "defects": counts}
+
+
 @main.command()
 @click.argument("file", type=click.Path(path_type=Path))
 @common_options(output=None, quiet_help="Check the file only; print nothing.")
@@ -399,6 +414,8 @@ def info(file, as_json, quiet):
     from .summary import file_summary, flexmap_table
 
     summary = file_summary(file)
+    if summary.get("schema") == "cbctcal-scan":
+        summary = {**summary, **_defect_summary(file)}
     report(summary, as_json=as_json, quiet=quiet, title=f"{file}")
     if not as_json and not quiet and "flexmap_peak" in summary:
         flexmap_table(summary["flexmap_peak"], title="true flexmap (peak |deviation| over the orbit)")
@@ -707,6 +724,20 @@ def _check_raw_options(inputs, fmt: str, given: dict) -> None:
                                    "size and header come from the file; drop the option, or give --format raw)")
 
 
+def _parse_lag(text):
+    """``--lag a1[,a2...]``: the coefficients (checked by :func:`cbctcal.importers.check_lag`), None
+    when not given."""
+    if text is None:
+        return None
+    from .importers import ImportFormatError, check_lag
+
+    try:
+        vals = [float(t) for t in str(text).replace(" ", "").split(",")]
+    except ValueError:
+        raise ImportFormatError(f"--lag {text!r}: give the coefficients as numbers a1[,a2...], e.g. 0.03,0.01") from None
+    return check_lag(vals)
+
+
 def _load_flex(spec: str):
     from .geometry import FlexModel
 
@@ -741,6 +772,14 @@ def _load_flex(spec: str):
               help="Dark field file(s) or folder, same format; frames are averaged. Repeatable.")
 @click.option("--flat", multiple=True, type=click.Path(path_type=Path),
               help="Flat (bare-beam) field file(s) or folder, same format; frames are averaged. Repeatable.")
+@click.option("--defect-map", "defect_map", type=click.Path(path_type=Path), default=None, metavar="FILE",
+              help="Defective pixels: a TIFF or .npy mask the size of a frame as read (before --flip-rows/--flip-cols), "
+                   "nonzero = defective; OR-ed with the map measured from --dark/--flat (dead, bright, hot, noisy). "
+                   "Defects are interpolated in the stored projections and left out of the BB fits.")
+@click.option("--lag", "lag", default=None, metavar="A1[,A2...]",
+              help="Panel lag: frame n reads a_k of frame n-k's signal (y_n = (1 - sum a) x_n + sum a_k x_(n-k)); "
+                   "removed recursively in the order the frames are given, after the dark and before the gain. "
+                   "Each a_k >= 0, sum < 1. See docs/INTEROP.md.")
 @click.option("--flip-rows", is_flag=True, help="Reverse the row order (so that row 0 is at the top, world +y down).")
 @click.option("--flip-cols", is_flag=True, help="Reverse the column order.")
 @click.option("--pitch", type=Finite(1e-4, 100), default=None,
@@ -782,7 +821,7 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
             raw_frame_header, kind,
             i0, dark, flat, flip_rows, flip_cols, pitch, pitch_v, origin, rtk_geometry, sid, sdd, start_deg, step_deg,
             angles_file, direction, detector_offset, varian_xml, scan_xml, elekta_frames, output, force, quiet,
-            as_json, dicom_increments):
+            as_json, dicom_increments, defect_map, lag):
     """Make a scan file from a real imager's projections: TIFF, raw, HIS, Varian HND/HNC/XIM, DICOM.
 
     FILES are files or folders (a folder's files of its one format, TIFF, HIS, HND, HNC, XIM or DICOM,
@@ -818,9 +857,11 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
         click.core.ParameterSource.COMMANDLINE
     from .io import check_outputs
 
+    lag_coefficients = _parse_lag(lag)
     inputs = _import_inputs(files, fmt)
     check_outputs([output], [*inputs, *_import_inputs(dark, fmt), *_import_inputs(flat, fmt),
-                             rtk_geometry, angles_file, varian_xml, scan_xml, elekta_frames, _phantom_file(phantom)],
+                             rtk_geometry, angles_file, varian_xml, scan_xml, elekta_frames, _phantom_file(phantom),
+                             defect_map],
                   force)
     _check_raw_options(inputs, fmt, {"--raw-shape": raw_shape, "--raw-header": raw_header,
                                      "--raw-frame-header": raw_frame_header})
@@ -835,7 +876,8 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
     with progress_bar(None, "import", quiet or as_json) as adv:
         summary = import_scan(files, output, ph, geo, fmt=fmt, raw=raw, kind=kind.replace("-", "_"), i0=i0,
                               dark=list(dark) or None, flat=list(flat) or None, flip_rows=flip_rows,
-                              flip_cols=flip_cols, force=force, progress=adv, command=command_provenance())
+                              flip_cols=flip_cols, force=force, progress=adv, command=command_provenance(),
+                              defect_file=defect_map, lag=lag_coefficients)
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal import -> {output}")
     warn(summary["warnings"], as_json=as_json)
 

@@ -28,7 +28,8 @@ class _Meas:
 
 
 def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: float, others: np.ndarray,
-             other_r: np.ndarray, i0_var: float | None, floor: float, taper: float = 0.0) -> _Meas:
+             other_r: np.ndarray, i0_var: float | None, floor: float, taper: float = 0.0,
+             defects: np.ndarray | None = None) -> _Meas:
     """Windowed centroid of T around p0 with an annulus-median background, re-centred to convergence.
 
     The window has radius ``r + margin``, its edge a raised-cosine ramp ``taper`` px wide centred
@@ -36,6 +37,12 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
     annulus (from 0.5 px beyond the window to 1.5 px further) gives the local background (median) and
     the noise, pixels near ``others`` (other BBs) excluded. The iterations run in :func:`_centroid`
     (compiled; the same arithmetic as numpy's, its sums in numpy's pairwise order).
+
+    ``defects`` (bool, ``T``'s shape; None: none): defective pixels have zero weight in the centroid,
+    and each pixel whose mirror image through the current centre covers a defect loses that share of
+    its weight (:func:`_kept`: a symmetric shadow then keeps its centre, the window's missing mass
+    being symmetric about it); they are left out of the annulus. The integral (for the consistency tests) stays that of the whole window, over
+    the interpolated values.
     """
     n_v, n_u = T.shape
     R = r + margin
@@ -59,11 +66,14 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
         return _Meas(np.array(p0, float), 0.0, np.nan, np.inf, np.inf, False)
     u0, u1, v0, v1 = max(0, cu - h), min(n_u, cu + h + 1), max(0, cv - h), min(n_v, cv + h + 1)
     f64 = np.float64  # the patches copied, so that one compiled signature serves every caller
+    has_mask = defects is not None and bool(defects[v0:v1, u0:u1].any())
+    mask = (np.ascontiguousarray(defects[v0:v1, u0:u1], dtype=np.bool_).reshape(-1) if has_mask
+            else np.zeros(0, np.bool_))
     code, pu, pv, sw, sig, ann_max, moved, ann_rms = _centroid(
         np.ascontiguousarray(T[v0:v1, u0:u1], dtype=f64), np.ascontiguousarray(L[v0:v1, u0:u1], dtype=f64),
         u0, v0, cu, cv, h, pu0, pv0, float(R), float(r_out), float(taper), float(ann_in), float(ann_out), n_u, n_v,
         np.ascontiguousarray(others, dtype=f64).reshape(-1, 2), np.ascontiguousarray(other_r, dtype=f64).reshape(-1),
-        i0_var is not None, float(i0_var) if i0_var is not None else 0.0, float(floor))
+        i0_var is not None, float(i0_var) if i0_var is not None else 0.0, float(floor), has_mask, mask)
     if code == 0:
         return _Meas(np.array(p0, float), 0.0, np.nan, np.inf, np.inf, False)
     if code == 1:  # drifting away: not this BB's shadow
@@ -156,14 +166,41 @@ def _window_weight(d2, R2, r_out, taper):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def _kept(mask, nr, nc, a, b, u0, v0, pu, pv):  # pragma: no cover - compiled
+    """The share of pixel (row ``a``, column ``b``) of the patch the centroid keeps: 0 when it is
+    defective, else 1 minus the defects' bilinear coverage of its mirror image through (``pu``, ``pv``)
+    (what is left out on one side of the centre is left out on the other: a symmetric shadow keeps
+    its centre, to first order in the pixel grid)."""
+    if mask[a * nc + b]:
+        return 0.0
+    mu = 2.0 * pu - float(u0 + b) - u0
+    mv = 2.0 * pv - float(v0 + a) - v0
+    b0, a0 = int(math.floor(mu)), int(math.floor(mv))
+    fu, fv = mu - b0, mv - a0
+    cover = 0.0
+    for da in range(2):
+        for db in range(2):
+            aa, bb = a0 + da, b0 + db
+            if 0 <= aa < nr and 0 <= bb < nc and mask[aa * nc + bb]:
+                cover += (fv if da else 1.0 - fv) * (fu if db else 1.0 - fu)
+    return 1.0 - cover if cover < 1.0 else 0.0
+
+
+@numba.njit(cache=True, nogil=True)
 def _centroid(t, Lp, u0, v0, cu, cv, h, p0u, p0v, R, r_out, taper, ann_in, ann_out, n_u, n_v, others, other_r,
-              poisson, i0_var, floor):  # pragma: no cover - compiled
+              poisson, i0_var, floor, has_mask, mask):  # pragma: no cover - compiled
     """The iterations of :func:`_measure` on the patch ``t`` (of T) / ``Lp`` (of L) whose first pixel is
     (``u0``, ``v0``). Returns (code, u, v, integral, sigma, annulus max, moved, annulus rms): code 0 the
-    window failed, 1 it drifted more than 1.5 px (u, v, integral and moved set), 2 measured."""
+    window failed, 1 it drifted more than 1.5 px (u, v, integral and moved set), 2 measured.
+    ``has_mask``: ``mask`` (the patch's defects, flattened) gives zero weight in the window to a defect
+    and a share to the mirror of one (:func:`_kept`) and leaves defects out of the annulus."""
     nr, nc = t.shape
     n = nr * nc
     excl = np.zeros(n, np.bool_)
+    if has_mask:
+        for k in range(n):
+            if mask[k]:
+                excl[k] = True
     for k in range(others.shape[0]):
         ou, ov, rr = others[k, 0], others[k, 1], other_r[k]
         if abs(ou - cu) < h + rr + 2 and abs(ov - cv) < h + rr + 2:
@@ -191,6 +228,8 @@ def _centroid(t, Lp, u0, v0, cu, cv, h, p0u, p0v, R, r_out, taper, ann_in, ann_o
                 d2 = du * du + dv * dv
                 k = a * nc + b
                 wk = _window_weight(d2, R2, r_out, taper)
+                if has_mask and wk > 0:
+                    wk *= _kept(mask, nr, nc, a, b, u0, v0, pu, pv)
                 win[k] = wk
                 if wk > 0:
                     nw += 1
@@ -233,6 +272,8 @@ def _centroid(t, Lp, u0, v0, cu, cv, h, p0u, p0v, R, r_out, taper, ann_in, ann_o
             d2 = du * du + dv * dv
             k = a * nc + b
             win[k] = _window_weight(d2, R2, r_out, taper)
+            if has_mask and win[k] > 0:
+                win[k] *= _kept(mask, nr, nc, a, b, u0, v0, pu, pv)
             if d2 >= a_in2 and d2 < a_out2 and not excl[k]:
                 ann[na] = t[a, b] - bg
                 lsel[na] = Lp[a, b]
@@ -272,6 +313,14 @@ def _centroid(t, Lp, u0, v0, cu, cv, h, p0u, p0v, R, r_out, taper, ann_in, ann_o
         for k in range(na):
             w[k] = resid[k] * resid[k]
         ann_rms = math.sqrt(_psum(w, 0, na) / na)
+    if has_mask:  # the integral of the whole window (interpolated values), for the consistency tests
+        for a in range(nr):
+            dv = float(v0 + a) - pv
+            for b in range(nc):
+                du = float(u0 + b) - pu
+                k = a * nc + b
+                w[k] = (t[a, b] - bg) * _window_weight(du * du + dv * dv, R2, r_out, taper)
+        sw = _psum(w, 0, n)
     return 2, pu, pv, sw, sig, ann_max, math.hypot(pu - p0u, pv - p0v), ann_rms
 
 
@@ -359,7 +408,7 @@ def usable_from_truth(orbit: Orbit, world: np.ndarray, diameters: np.ndarray, ru
 
 def measure_centres(T, L, pred, radii, on, merged, dd, settings: DetectSettings, i0_var,
                     previous: tuple[dict, np.ndarray] | None = None, local=None,
-                    expected: np.ndarray | None = None):
+                    expected: np.ndarray | None = None, defects: np.ndarray | None = None):
     """Stage 6: the sub-pixel centre of every BB predicted on the panel and not merged.
 
     ``previous`` = (measurements, predictions) of an earlier pass: a BB predicted within 0.2 px of
@@ -393,6 +442,9 @@ def measure_centres(T, L, pred, radii, on, merged, dd, settings: DetectSettings,
         (per-BB axis directions rad, the opening's direction rad, the segment length px).
     expected : (M,) ndarray, optional
         The BBs' expected shadow integrals; without them the flatter annulus decides.
+    defects : (rows, cols) bool ndarray, optional
+        Defective pixels (True): zero weight in the centroids, left out of the annulus backgrounds
+        (:func:`_measure`). None: no defects (the measurement is then exactly as without the argument).
 
     Returns
     -------
@@ -418,12 +470,15 @@ def measure_centres(T, L, pred, radii, on, merged, dd, settings: DetectSettings,
                                  pred[near], radii[near])
             if ang is not None:
                 Tj, o = _local_background(L, pred[j], local[2], ang)
-        m = _measure(T, L, pred[j], radii[j], s.window_margin, pred[near], radii[near], i0_var, floor, s.window_taper)
+        m = _measure(T, L, pred[j], radii[j], s.window_margin, pred[near], radii[near], i0_var, floor, s.window_taper,
+                     defects)
         if Tj is not T:
             # the background that leaves the BB its own integral wins (an opening lifted by a ramp eats
             # part of the shadow; a ridge across the window adds to it)
             ml = _measure(Tj, L[int(o[1]):int(o[1]) + Tj.shape[0], int(o[0]):int(o[0]) + Tj.shape[1]], pred[j] - o,
-                          radii[j], s.window_margin, pred[near] - o, radii[near], i0_var, floor, s.window_taper)
+                          radii[j], s.window_margin, pred[near] - o, radii[near], i0_var, floor, s.window_taper,
+                          None if defects is None else
+                          defects[int(o[1]):int(o[1]) + Tj.shape[0], int(o[0]):int(o[0]) + Tj.shape[1]])
             better = (abs(math.log(max(ml.integral, 1e-12) / expected[j])) < abs(math.log(max(m.integral, 1e-12) / expected[j]))
                       if expected is not None else ml.annulus_rms < m.annulus_rms)
             if ml.ok and (not m.ok or better):

@@ -23,7 +23,8 @@ def detect_scan(scan: ScanInfo | str, *, phantom: Phantom | None = None, setting
     (detections, scan info).
 
     ``phantom`` overrides the phantom stored in the scan (as for a real scan, whose pose nobody
-    knows: only the layout is used). Raises :class:`DetectError` when no view yields the phantom's
+    knows: only the layout is used). The scan's defect map (``/defects``) gives its pixels zero
+    weight in the BB centres. Raises :class:`DetectError` when no view yields the phantom's
     BB pattern (no BBs, or a phantom that does not match the scan).
 
     Parameters
@@ -66,7 +67,8 @@ def detect_scan(scan: ScanInfo | str, *, phantom: Phantom | None = None, setting
             return block
         raise DetectError(f"{info.path}: projections {a}..{b - 1} could not be read")
 
-    det = detect_projections(get, info.nominal, ph, info.kind, info.i0, settings, progress=progress, chunk=chunk)
+    det = detect_projections(get, info.nominal, ph, info.kind, info.i0, settings, progress=progress, chunk=chunk,
+                             defects=info.defects)
     if not det.view_ok.any():
         found = int(np.sum(det.status == BB_FOUND))
         why = "no BBs were found" if found == 0 else f"only {found} BBs were found and no view has enough"

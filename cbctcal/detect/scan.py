@@ -53,7 +53,8 @@ class _Frames:
 
 def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int, int], np.ndarray], nominal: Orbit,
                        phantom: Phantom, kind: str, i0: float | None, settings: DetectSettings | None = None, *,
-                       progress: Callable[[int], None] | None = None, chunk: int = 16) -> BBDetections:
+                       progress: Callable[[int], None] | None = None, chunk: int = 16,
+                       defects: np.ndarray | None = None) -> BBDetections:
     """Detect BBs in a scan's projections: ``(first_view, block)`` chunks (all of them) or a reader
     ``get(start, stop) -> (stop - start, rows, cols)`` for random access (e.g. from a scan file).
 
@@ -80,6 +81,9 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
         Called with the number of views done since the last call.
     chunk : int, optional
         Views a reader is asked for at a time (default 16).
+    defects : (rows, cols) bool ndarray, optional
+        The panel's defective pixels (a scan's ``/defects``, :attr:`cbctcal.io.ScanInfo.defects`):
+        zero weight in the BB centres (:func:`~cbctcal.detect.detect_view`). None: no defects.
 
     Returns
     -------
@@ -115,7 +119,8 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
             return ViewResult(np.full((M, 2), np.nan), np.full(M, np.nan), np.full(M, BB_MISSING, int), "",
                               "non-finite pixels (NaN or infinity)", {}, 0, None)
         L = to_line_integral(img, kind, i0)
-        return detect_view(L, nominal[i], model, s, i0=i0, predicted=predicted, grid=grid, pose_free=pose_free)
+        return detect_view(L, nominal[i], model, s, i0=i0, predicted=predicted, grid=grid, pose_free=pose_free,
+                           defects=defects)
 
     # ---- scouts: where does tracking start ---------------------------------------------------
     mirrored: dict[int, bool] = {}  # views tried mirrored -> usable so
@@ -124,7 +129,8 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
         # no scout usable: a chiral phantom seen mirrored is usable in no view, and the sweep would start
         # every view pose-free for nothing (the costliest start: it tries every hypothesis); the scouts
         # are tried mirrored first (raises MirroredPanelError)
-        _mirrored_failures(results, single, nominal, model, s, kind, i0, grid, views=views, tried=mirrored)
+        _mirrored_failures(results, single, nominal, model, s, kind, i0, grid, views=views, tried=mirrored,
+                           defects=defects)
 
     best = _scout(run, results, N, s.scout_views, scouts_mirrored)
 
@@ -195,7 +201,7 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
     # a ring edge-on is told from the BBs the view found, before a view too poor is withdrawn
     edge = {i: _edge_on_note(r.status, model, nominal, i) for i, r in enumerate(results) if r.reason}
     _withdraw_unverified(results)
-    _mirrored_failures(results, frames, nominal, model, s, kind, i0, grid, tried=mirrored)
+    _mirrored_failures(results, frames, nominal, model, s, kind, i0, grid, tried=mirrored, defects=defects)
     return _assemble(results, model, nominal, s, g, fit, axis, best, disagree, pose, notes_extra, edge)
 
 
@@ -358,7 +364,8 @@ def _follow_marker_views(results: list, model: PhantomModel, g: np.ndarray, good
 
 
 def _mirrored_failures(results: list, frames, nominal: Orbit, model: PhantomModel, s: DetectSettings, kind: str,
-                       i0: float | None, grid, views: list[int] | None = None, tried: dict | None = None) -> None:
+                       i0: float | None, grid, views: list[int] | None = None, tried: dict | None = None,
+                       defects: np.ndarray | None = None) -> None:
     """A mirrored panel of a chiral phantom: nothing aligns, its mirror image does. When fewer than
     half of ``views`` (default: all) are usable, the three that failed with the most blobs are tried
     mirrored; raises :class:`MirroredPanelError` when most of them then are usable. Over the whole
@@ -379,7 +386,8 @@ def _mirrored_failures(results: list, frames, nominal: Orbit, model: PhantomMode
                 if not np.all(np.isfinite(img)):
                     continue
                 L = to_line_integral(img, kind, i0)[:, ::-1].copy()
-                tried[i] = detect_view(L, nominal[i], model, s, i0=i0, grid=grid).usable
+                tried[i] = detect_view(L, nominal[i], model, s, i0=i0, grid=grid,
+                                       defects=None if defects is None else defects[:, ::-1].copy()).usable
             hits += tried[i]
         if failed and hits >= max(1, (len(failed) + 1) // 2):
             raise MirroredPanelError(f"{FLIP_HINT} ({hits} of {len(failed)} failed views align when mirrored)")

@@ -45,7 +45,7 @@ class ViewResult:
 
 def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: DetectSettings | None = None, *,
                 i0: float | None = None, predicted: np.ndarray | None = None, grid: PoseGrid | None = None,
-                pose_free: bool = True) -> ViewResult:
+                pose_free: bool = True, defects: np.ndarray | None = None) -> ViewResult:
     """Detect, label and localise the BBs of one projection ``L`` (line integrals, rows x cols).
 
     ``view`` is the nominal geometry of this view (a one-view :class:`Orbit`): only its rough
@@ -72,6 +72,10 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
         The pose-free start's grid (default :func:`pose_grid` of ``view``; a scan passes one).
     pose_free : bool, optional
         Run the pose-free start when there is no prediction or it does not match (default True).
+    defects : (rows, cols) bool ndarray, optional
+        The panel's defective pixels (True; ``L`` holds interpolated values there): candidates are
+        found on ``L`` as it is, the centres give them zero weight (:func:`measure_centres`).
+        None (or no pixel True): no defects.
 
     Returns
     -------
@@ -94,6 +98,10 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
     rejects: dict[str, int] = {}
     if L.shape != shape:
         raise DetectError(f"projection shape {L.shape} does not match the detector {shape}")
+    if defects is not None and (defects.shape != shape or not defects.any()):
+        if defects.shape != shape:
+            raise DetectError(f"defect map shape {defects.shape} does not match the detector {shape}")
+        defects = None
 
     def fail(reason, P=None, extra=0, start=""):
         return ViewResult(uv, sig, status, "", reason, rejects, extra, P, start)
@@ -136,7 +144,8 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
         status[merged] = BB_MERGED
         meas = measure_centres(cands.T, L, pred, radii, on, merged, dd, s, i0_var, previous,
                                local=(local_axis_angles(P), cands.axis_angle, cands.length),
-                               expected=_shadow_integral(model.phantom.bb_mu, model.diameters, radii))
+                               expected=_shadow_integral(model.phantom.bb_mu, model.diameters, radii),
+                               defects=defects)
         previous = (meas, pred)
         if not any(m.ok for m in meas.values()):
             return fail("no BBs measurable", P, len(cands.uv), start)

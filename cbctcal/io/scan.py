@@ -45,6 +45,12 @@ class ScanInfo:
     truth: Truth | None
     simulation: dict
     provenance: dict
+    #: The panel's defective pixels (rows, cols), True = defective (``/defects``, made by ``cbctcal
+    #: import``); None: the file has no map (no pixel known defective).
+    defects: np.ndarray | None = None
+    #: The pixels of each cause of ``defects`` (``total``, ``dead``, ``bright``, ``hot``, ``noisy``,
+    #: ``file``: cbctcal.importers.defect_map); empty without a map.
+    defect_counts: dict = field(default_factory=dict)
 
     @property
     def n_views(self) -> int:
@@ -132,6 +138,28 @@ class ScanWriter:
         """
         write_phantom(self.f.create_group("phantom"), phantom)
 
+    def defects(self, mask: np.ndarray, counts: dict) -> None:
+        """The ``/defects`` dataset: the panel's defective pixels (docs/FORMAT.md).
+
+        Parameters
+        ----------
+        mask : ndarray (rows, cols) of bool
+            True where a pixel is defective, in the stored projections' orientation.
+        counts : dict
+            The pixels of each cause (``total``, ``dead``, ...), kept as the JSON attribute ``counts``.
+        """
+        det_shape = self.ds.shape[1:]
+        mask = np.asarray(mask, bool)
+        if mask.shape != det_shape:
+            raise ValueError(f"defect map {mask.shape} does not match the projections' {det_shape}")
+        ds = self.f.create_dataset("defects", data=mask.astype(np.uint8), compression="gzip",
+                                   compression_opts=_SCAN_GZIP_LEVEL, shuffle=True)
+        ds.attrs["units"] = "1"
+        ds.attrs["axes"] = "row (v), column (u)"
+        ds.attrs["description"] = ("1 = defective pixel: interpolated from its neighbours in /projections, "
+                                   "given zero weight in the BB fits")
+        ds.attrs["counts"] = json.dumps({k: int(v) for k, v in counts.items()})
+
     def truth(self, truth: Truth) -> None:
         """The ``/truth`` group of a simulated scan.
 
@@ -212,8 +240,8 @@ def read_scan_info(path: str | Path) -> ScanInfo:
     Returns
     -------
     ScanInfo
-        Kind, I0, nominal orbit, phantom, and the truth of a simulated scan (None otherwise);
-        :func:`iter_projections` reads the projections.
+        Kind, I0, nominal orbit, phantom, the truth of a simulated scan (None otherwise) and the
+        defect map (``defects``, None without one); :func:`iter_projections` reads the projections.
     """
     from ..validate import I0_MAX, ValidationError, check_number
 
@@ -244,7 +272,15 @@ def read_scan_info(path: str | Path) -> ScanInfo:
         truth = _read_truth(g, p) if g is not None else None
         g = _opt_group(f, "simulation", p)
         sim = _attr_json(g, "settings", p) if g is not None else {}
-        return ScanInfo(Path(path), kind, i0, nominal, phantom, truth, sim, provenance(f))
+        defects, counts = None, {}
+        if "defects" in f:
+            m = _get(f, "defects", p, shape=(nominal.detector.n_v, nominal.detector.n_u), kind="flag")
+            defects = np.asarray(m) != 0
+            counts = _attr_json(f["defects"], "counts", p) if "counts" in f["defects"].attrs else {}
+            if not isinstance(counts, dict):
+                raise FormatError(f"{p}: /defects attribute 'counts' must be a JSON object")
+            counts.setdefault("total", int(defects.sum()))
+        return ScanInfo(Path(path), kind, i0, nominal, phantom, truth, sim, provenance(f), defects, counts)
 
 
 def _projections(f: h5py.File, p: str) -> h5py.Dataset:
