@@ -569,8 +569,17 @@ def _calibration_table(res) -> None:
 @library_option("--max-moved", default=".detect:DetectSettings.max_moved", show_default=True,
                 type=Finite(0, 1e5, lo_open=True),
                 help="Reject a centre that moved farther than this from the matched model's prediction, px.")
+@library_option("--centres", default=".detect:DetectSettings.centres", show_default=True,
+                type=type("_CentreModes", (click.Choice,), {
+                    # the choices are the library's (cbctcal.detect.settings.CENTRE_MODES), read when used
+                    "choices": property(lambda self: library_default(".detect.settings:CENTRE_MODES"),
+                                        lambda self, v: None)})(()),
+                help="How BB centres are measured: 'centroid' (windowed centroid) or 'model' (the panel's "
+                     "blur estimated from the scan, each shadow fitted with the sphere's blurred projection; "
+                     "docs/DETECT.md).")
 @common_options
-def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_moved, output, force, quiet, as_json):
+def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_moved, centres, output, force, quiet,
+           as_json):
     """Find, label and localise every BB of the phantom in every projection.
 
     Detection is told only the phantom's layout (its file) and the scan's rough nominal
@@ -602,7 +611,7 @@ def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_mov
     info = read_scan_info(scan)
     ph = load_phantom(phantom) if phantom else None
     settings = DetectSettings(min_found=min_found, min_per_ring=min_per_ring, max_tilt=max_tilt,
-                              max_offset=max_offset, max_moved=max_moved)
+                              max_offset=max_offset, max_moved=max_moved, centres=centres)
     with progress_bar(info.n_views, "detect", quiet or as_json) as adv:
         summary = detect_file(info, output, phantom=ph, settings=settings, force=force, progress=adv,
                               command=command_provenance())

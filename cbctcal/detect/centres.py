@@ -558,3 +558,75 @@ def _local_background(L: np.ndarray, p: np.ndarray, length: int, angle: float):
     u0, u1, v0, v1 = max(0, cu - h), min(n_u, cu + h + 1), max(0, cv - h), min(n_v, cv + h + 1)
     patch = L[v0:v1, u0:u1]
     return patch - background(patch, length, angle), np.array([u0, v0], float)
+
+
+def refit_centres(L: np.ndarray, uv: np.ndarray, found: np.ndarray, pred: np.ndarray, radii: np.ndarray,
+                  psf_sigma: float, i0_var: float | None = None, defects: np.ndarray | None = None,
+                  margin: float = 3.0, blurred_background: bool = True, base: np.ndarray | None = None):
+    """The ``"model"`` centres of one view (:attr:`DetectSettings.centres`): every found BB's shadow
+    refitted by :func:`cbctcal.detect.psf.fit_shadow` from its centroid, jointly with every other
+    shadow (found: from its centroid; else from its prediction) whose fit window overlaps its own.
+    A fit that fails keeps the centroid (counted).
+
+    Parameters
+    ----------
+    L : (rows, cols) ndarray
+        Line integrals of the view.
+    uv : (M, 2) ndarray
+        The centroid pass' centres, px (NaN where not found).
+    found : (M,) bool ndarray
+        The BBs to refit (the centroid pass' found ones).
+    pred : (M, 2) ndarray
+        Every BB's predicted centre, px (NaN where not known): the neighbours' starts.
+    radii : (M,) ndarray
+        Predicted shadow radii, px.
+    psf_sigma : float
+        The panel's PSF, px (:func:`cbctcal.detect.psf.estimate_psf`).
+    i0_var : float or None
+        ``1 / I0`` for Poisson weights; None: the noise's scale is measured.
+    defects : (rows, cols) bool ndarray, optional
+        Defective pixels (zero weight).
+    margin : float, optional
+        The fit's window margin beyond the shadow's radius, px (default 3).
+    blurred_background : bool, optional
+        As :func:`cbctcal.detect.psf.fit_shadow`.
+    base : (rows, cols) ndarray, optional
+        The known background (``L - T``: the opening along the phantom's axis), as
+        :func:`cbctcal.detect.psf.fit_shadow`.
+
+    Returns
+    -------
+    uv : (M, 2) ndarray
+        The centres (the model's where its fit succeeded, else the centroid's).
+    sigma : (M,) ndarray
+        Their one-sigma uncertainties per coordinate, px (NaN where not given).
+    fitted : (M,) bool ndarray
+        The BBs whose model fit succeeded.
+    chi2_red : (M,) ndarray
+        Each fit's chi-square per degree of freedom (NaN where none).
+    """
+    from .psf import PIXEL_VAR, fit_shadow
+
+    M = len(uv)
+    out_uv = np.array(uv, float)
+    out_sig = np.full(M, np.nan)
+    fitted = np.zeros(M, bool)
+    chi = np.full(M, np.nan)
+    start = np.where(np.asarray(found, bool)[:, None], uv, pred)
+    fin = np.all(np.isfinite(start), 1) & np.isfinite(radii)
+    reach = margin + 1.5 * math.sqrt(psf_sigma ** 2 + PIXEL_VAR)
+    for j in np.flatnonzero(found):
+        if not fin[j]:
+            continue
+        d = np.hypot(*(start - start[j]).T)
+        grp = [j] + [k for k in np.flatnonzero(fin & (d < radii[j] + radii + 2 * reach)) if k != j]
+        free = np.zeros(len(grp), bool)
+        free[0] = True
+        ft = fit_shadow(L, start[grp], radii[grp], psf_sigma, i0_var=i0_var, defects=defects, margin=margin,
+                        free_radius=free, blurred_background=blurred_background, base=base)
+        if ft.ok:
+            out_uv[j] = ft.uv[0]
+            out_sig[j] = ft.sigma[0]
+            fitted[j] = True
+            chi[j] = ft.chi2_red
+    return out_uv, out_sig, fitted, chi

@@ -202,7 +202,79 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
     edge = {i: _edge_on_note(r.status, model, nominal, i) for i, r in enumerate(results) if r.reason}
     _withdraw_unverified(results)
     _mirrored_failures(results, frames, nominal, model, s, kind, i0, grid, tried=mirrored, defects=defects)
+    if s.centres == "model":
+        notes_extra["centres"] = _model_centres(results, frames, model, s, kind, i0, defects)
     return _assemble(results, model, nominal, s, g, fit, axis, best, disagree, pose, notes_extra, edge)
+
+
+#: Views (spread over the scan) and isolated shadows from which ``centres="model"`` estimates the PSF.
+PSF_VIEWS, PSF_SHADOWS = 24, 200
+
+
+def _model_centres(results: list, frames, model: PhantomModel, s: DetectSettings, kind: str, i0: float | None,
+                   defects: np.ndarray | None) -> dict:
+    """``centres="model"``: the panel's PSF estimated from the found, isolated shadows of up to
+    :data:`PSF_VIEWS` usable views (:func:`~cbctcal.detect.psf.estimate_psf`), then every found BB of
+    every usable view refitted (:func:`~cbctcal.detect.centres.refit_centres`, on ``L`` with the
+    opening along the phantom's axis as the known background); ``results`` updated in place. Returns
+    the notes (the PSF, its standard error, the fits and the fall-backs to the centroid)."""
+    import math
+
+    from .candidates import find_candidates
+    from .centres import refit_centres
+    from .psf import estimate_psf
+
+    usable = [i for i, r in enumerate(results) if r is not None and r.usable]
+    out: dict = {"mode": "model", "psf": None, "fitted": 0, "kept_centroid": 0}
+    if not usable:
+        out["reason"] = "no usable view"
+        return out
+    i0_var = (1.0 / i0) if i0 is not None else None
+    axis_dir = model.phantom.pose.apply_dir(np.array([0.0, 1.0, 0.0]))
+    c_ax = model.phantom.pose.apply(model.centre[None])[0]
+
+    def prepare(i):
+        r = results[i]
+        L = to_line_integral(frames[i], kind, i0)
+        radii = _radii_from_P(r.P, model.world, model.diameters)
+        ax = _apply(r.P, np.array([c_ax - 50 * axis_dir, c_ax + 50 * axis_dir]))
+        ang = math.atan2(ax[1, 0] - ax[0, 0], ax[1, 1] - ax[0, 1])
+        base = L - find_candidates(L, model, radii, s, ang).T
+        return L, radii, base
+
+    pick = sorted({usable[int(k)] for k in np.round(np.linspace(0, len(usable) - 1, min(PSF_VIEWS, len(usable))))})
+    imgs, cs, rs, bs = [], [], [], []
+    for i in pick:
+        L, radii, base = prepare(i)
+        r = results[i]
+        imgs.append(L)
+        cs.append(np.where((r.status == BB_FOUND)[:, None], r.uv, np.nan))
+        rs.append(radii)
+        bs.append(base)
+    est = estimate_psf(imgs, cs, rs, i0_var=i0_var, defects=defects, max_shadows=PSF_SHADOWS, bases=bs)
+    del imgs, bs
+    out["psf"] = est.as_dict()
+    if not est.ok:
+        out["reason"] = f"no PSF estimate ({est.reason}): the centroids are kept"
+        out["kept_centroid"] = int(sum(np.sum(results[i].status == BB_FOUND) for i in usable))
+        return out
+    chis = []
+    for i in usable:
+        r = results[i]
+        L, radii, base = prepare(i)
+        found = r.status == BB_FOUND
+        pred = _apply(r.P, model.world)
+        uv, sig, fitted, chi = refit_centres(L, r.uv, found, pred, radii, est.sigma, i0_var, defects, base=base)
+        r.uv = np.where(fitted[:, None], uv, r.uv)
+        # the model's own error (sampling, the round-shadow model) in quadrature, as the centroid's floor
+        floor = s.sigma_floor * (2.0 / np.maximum(radii, 0.5)) ** 2
+        r.sigma = np.where(fitted, np.sqrt(sig ** 2 + floor ** 2), r.sigma)
+        out["fitted"] += int(fitted.sum())
+        out["kept_centroid"] += int(np.sum(found & ~fitted))
+        chis.append(chi[fitted])
+    c = np.concatenate(chis) if chis else np.zeros(0)
+    out["chi2_red_median"] = float(np.median(c)) if c.size else None
+    return out
 
 
 def _scout(run: Callable[..., ViewResult], results: list, n: int, scout_views: int,
@@ -451,7 +523,9 @@ def _assemble(results: list, model: PhantomModel, nominal: Orbit, s: DetectSetti
                   "pose-free start (oriented model x 2-D similarity votes) or prediction from the neighbouring views; "
                   "Hungarian + robust DLT alignment; symmetry by the marker / neighbours / nominal; windowed centroid "
                   "with annulus-median background",
-        "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(s).items()},
+        # (the default centroid mode is not written: its files are as they were)
+        "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(s).items()
+                     if not (k == "centres" and v == "centroid")},
         "view_rule": model.rule.describe() if model.rule is not None else "",
         "labelling_per_view": {**counts, "failed": int(N - sum(counts.values()))},
         "start_per_view": {"pose-free": int(np.sum(starts == "pose-free")), "predicted": int(np.sum(starts == "predicted"))},

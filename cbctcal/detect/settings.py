@@ -60,6 +60,11 @@ class BBDetections:
     pose: dict | None = None
 
 
+#: The ways :class:`DetectSettings` ``centres`` measures a BB's centre: ``"centroid"`` (the windowed
+#: centroid, the default) or ``"model"`` (the panel's PSF estimated from the scan and every shadow
+#: fitted with the sphere's blurred chord projection, :mod:`cbctcal.detect.psf`).
+CENTRE_MODES = ("centroid", "model")
+
 FLIP_HINT = ("the panel seems to be read out mirrored (rows or columns reversed): re-import the scan with "
              "`cbctcal import --flip-cols` (or --flip-rows; either one, a panel rotation makes up the other)")
 
@@ -100,6 +105,10 @@ class DetectSettings:
         annulus around its window reaches this fraction of the expected BB peak ``mu * d``.
     background_length : the background opening's line segment is this many times the largest
         expected shadow diameter long (at least 5 px).
+    centres : how centres are measured (:data:`CENTRE_MODES`): ``"centroid"`` (default) or
+        ``"model"``: the centroids start a fit of every found shadow (neighbours jointly) with the
+        sphere's chord projection blurred by the panel's PSF, estimated once per scan from the
+        isolated shadows (docs/DETECT.md, "Centres that model the panel").
     """
 
     min_found: int | None = None
@@ -120,9 +129,14 @@ class DetectSettings:
     max_moved: float = 1.0
     sigma_floor: float = 0.004
     background_length: float = 2.5
+    centres: str = "centroid"
 
     def __post_init__(self):
+        if self.centres not in CENTRE_MODES:
+            raise DetectError(f"detect setting centres must be one of {', '.join(CENTRE_MODES)}, not {self.centres!r}")
         for k, v in asdict(self).items():
+            if k == "centres":
+                continue
             vals = v if isinstance(v, (tuple, list)) else (v,)
             for x in vals:
                 if x is not None and (isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x)):

@@ -1,0 +1,550 @@
+"""Centres that model the panel: the BB shadow's forward model blurred by the panel's PSF
+(:func:`shadow_profile`), the PSF estimated from the scan's own shadows (:func:`estimate_psf`) and
+the weighted least-squares fit of one shadow or a group of overlapping ones (:func:`fit_shadow`);
+docs/DETECT.md, "Centres that model the panel".
+
+The model of the line integrals ``L`` around a group of shadows ``k``::
+
+    L(x) = a + b . (x - x0) - ln(1 - sum_k D(|x - c_k - kappa b|; A_k, R_k, s))
+
+``D`` is the BB's *attenuated fraction* ``1 - exp(-A chord(r) / (2 R))`` (``chord(r) = 2 sqrt(R^2 -
+r^2)``, ``A`` the central line integral ``mu d``) convolved with a round Gaussian of variance
+``s^2 = sigma^2 + 1/12`` (the panel's PSF ``sigma`` and the pixel's aperture): the panel blurs the
+light (intensities), not the line integrals. A sloped background ``exp(-b . x)`` blurred with the
+shadow moves the blurred shadow by ``kappa b`` with ``kappa = s^2`` (exact for a Gaussian); the
+fitted centre ``c_k`` is the sphere's. The radial convolution is a Hankel-type integral, computed
+with Gauss-Legendre nodes in ``theta`` (``r = R sin theta``, smooth at the shadow's edge) and the
+scaled Bessel functions, with analytic derivatives for the Gauss-Newton steps.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import i0e, i1e
+
+#: Gauss-Legendre nodes of the radial convolution (theta in [0, pi/2]).
+_N_NODES = 64
+_X, _W = np.polynomial.legendre.leggauss(_N_NODES)
+_THETA = 0.25 * np.pi * (_X + 1.0)
+_WT = 0.25 * np.pi * _W
+_SIN, _COS = np.sin(_THETA), np.cos(_THETA)
+
+#: The variance (px^2) of a pixel's aperture, added to the PSF's.
+PIXEL_VAR = 1.0 / 12.0
+
+
+def shadow_profile(rho: np.ndarray, A: float, R: float, sigma: float, derivatives: bool = False):
+    """The blurred attenuated fraction ``D(rho)`` of a round BB shadow, with its derivatives.
+
+    Parameters
+    ----------
+    rho : ndarray
+        Distances from the shadow's centre, px.
+    A : float
+        The shadow's central line integral (``mu d``).
+    R : float
+        The shadow's radius, px.
+    sigma : float
+        The Gaussian's standard deviation, px, aperture included (``sqrt(psf^2 + 1/12)``).
+    derivatives : bool, optional
+        Also return ``dD/drho``, ``dD/dA``, ``dD/dR`` (default False).
+
+    Returns
+    -------
+    D : ndarray
+        ``(G_sigma * (1 - exp(-A sqrt(1 - r^2 / R^2))))(rho)``, ``rho``'s shape.
+    dD_drho, dD_dA, dD_dR : ndarray
+        Only with ``derivatives``.
+    """
+    rho = np.asarray(rho, float)
+    s2 = sigma * sigma
+    r = R * _SIN  # nodes
+    e = np.exp(-A * _COS)
+    f = 1.0 - e
+    z = rho[..., None] * r / s2
+    E = np.exp(-0.5 * (rho[..., None] - r) ** 2 / s2)
+    I0 = i0e(z)
+    g = (r / s2) * E * I0
+    wj = _WT * R * _COS  # dr = R cos(theta) dtheta
+    D = (g * (wj * f)).sum(-1)
+    if not derivatives:
+        return D
+    I1 = i1e(z)
+    dg_drho = (r / s2) * E * (-(rho[..., None] / s2) * I0 + (r / s2) * I1)
+    dg_dr = (E / s2) * (I0 - (r * r / s2) * I0 + (rho[..., None] * r / s2) * I1)
+    dD_drho = (dg_drho * (wj * f)).sum(-1)
+    dD_dA = (g * (wj * _COS * e)).sum(-1)
+    # D = sum w R cos f g(R sin): d/dR = sum w cos f (g + R sin g')
+    dD_dR = ((g + r * dg_dr) * (_WT * _COS * f)).sum(-1)
+    return D, dD_drho, dD_dA, dD_dR
+
+
+@dataclass
+class ShadowFit:
+    """:func:`fit_shadow`'s result for a group of K shadows.
+
+    uv : (K, 2) fitted centres, px. sigma : (K,) one-sigma uncertainty of each coordinate, px
+    (the mean of the two variances, scaled by the reduced chi-square when it exceeds 1, or always
+    without a Poisson noise level). cov : (K, 2, 2) the centres' covariances (scaled).
+    amplitude, radius : (K,) ``A`` and ``R``. background : (a, b_u, b_v) at the first centre.
+    chi2_red : chi-square per degree of freedom (unit weights' scale without ``i0_var``).
+    n_pix : pixels with weight. iterations : Gauss-Newton steps. ok : converged and plausible.
+    reason : why not (empty when ``ok``).
+    """
+
+    uv: np.ndarray
+    sigma: np.ndarray
+    cov: np.ndarray
+    amplitude: np.ndarray
+    radius: np.ndarray
+    background: np.ndarray
+    chi2_red: float
+    n_pix: int
+    iterations: int
+    ok: bool
+    reason: str = ""
+    chi2: float = np.nan
+
+
+def _group_patch(shape, centres, radii, margin):
+    """The pixels (u, v) of the union of the discs ``|x - c_k| < R_k + margin`` on the panel."""
+    n_v, n_u = shape
+    lo = np.floor(np.min(centres - (radii + margin)[:, None], 0)).astype(int)
+    hi = np.ceil(np.max(centres + (radii + margin)[:, None], 0)).astype(int)
+    u0, v0 = max(0, lo[0]), max(0, lo[1])
+    u1, v1 = min(n_u - 1, hi[0]), min(n_v - 1, hi[1])
+    if u1 < u0 or v1 < v0:
+        return None
+    vv, uu = np.mgrid[v0:v1 + 1, u0:u1 + 1]
+    uu, vv = uu.ravel().astype(float), vv.ravel().astype(float)
+    d = np.hypot(uu[:, None] - centres[:, 0], vv[:, None] - centres[:, 1]) - radii
+    keep = np.any(d < margin, axis=1)
+    return uu[keep], vv[keep], (vv[keep].astype(int), uu[keep].astype(int))
+
+
+def fit_shadow(L: np.ndarray, centres: np.ndarray, radii: np.ndarray, psf_sigma: float, *,
+               i0_var: float | None = None, defects: np.ndarray | None = None, margin: float = 3.0,
+               free_radius: np.ndarray | bool = True, blurred_background: bool = True,
+               max_iter: int = 40, max_move: float = 1.0, amplitudes: np.ndarray | None = None,
+               base: np.ndarray | None = None, quadratic: bool = True) -> ShadowFit:
+    """Fit one BB shadow, or a group of overlapping ones jointly, with the panel's forward model.
+
+    The model (module docstring): a sloped background ``a + b . (x - x0)`` plus, per shadow, the
+    sphere's chord projection (centre ``c_k``, central line integral ``A_k``, radius ``R_k``) whose
+    transmission is blurred by a Gaussian PSF of ``psf_sigma`` px and the pixel's aperture. Weighted
+    least squares (Levenberg-Marquardt steps on analytic derivatives) over the pixels within
+    ``R_k + margin`` of a shadow, each weighted by its Poisson variance ``exp(L) i0_var`` (the
+    model's ``L``; without ``i0_var`` the same shape with its scale measured from the residuals),
+    defective pixels with zero weight.
+
+    Parameters
+    ----------
+    L : (rows, cols) ndarray
+        Line integrals of the view.
+    centres : (K, 2) ndarray
+        Starting centres (u, v), px (e.g. the centroids).
+    radii : (K,) ndarray
+        Predicted shadow radii, px (the start, and the value of a radius not fitted).
+    psf_sigma : float
+        The panel's Gaussian PSF, px (without the pixel's aperture; :func:`estimate_psf`).
+    i0_var : float, optional
+        ``1 / I0``: the variance of a line integral at full transmission. None: the noise's scale
+        is measured from the residuals.
+    defects : (rows, cols) bool ndarray, optional
+        Defective pixels (zero weight).
+    margin : float, optional
+        The fit's window extends this far beyond each shadow's radius, px (default 3).
+    free_radius : bool or (K,) bool ndarray, optional
+        Fit the radius (default True); else it stays at ``radii``.
+    blurred_background : bool, optional
+        The background's slope was blurred with the shadow (a phantom's body; default True): the
+        blurred shadow is displaced by ``s^2 b`` from the sphere's centre and the fit says where the
+        sphere is. False: a slope added after the panel (no displacement).
+    max_iter : int, optional
+        Largest number of Gauss-Newton steps (default 40).
+    max_move : float, optional
+        A centre that moves farther than this from its start fails the fit, px (default 1).
+    amplitudes : (K,) ndarray, optional
+        Starting central line integrals (default: from the data's peak).
+    base : (rows, cols) ndarray, optional
+        A known part of the background (e.g. detect's opening of ``L`` along the phantom's axis:
+        the tube's walls, the wire), added to the model's plane; its local slope (a plane fitted
+        over the window) counts in the blurred shadow's displacement. None: none.
+
+    Returns
+    -------
+    ShadowFit
+        Centres, uncertainties, amplitudes, radii, background, chi-square; ``ok`` False with the
+        ``reason`` when the fit failed (the caller keeps its own centre then).
+    """
+    c0 = np.array(centres, float).reshape(-1, 2)
+    r0 = np.array(radii, float).reshape(-1)
+    K = len(c0)
+    free_r = np.broadcast_to(np.asarray(free_radius, bool), (K,)).copy()
+    s2 = float(psf_sigma) ** 2 + PIXEL_VAR
+    s = math.sqrt(s2)
+    kappa = s2 if blurred_background else 0.0
+
+    def fail(reason, n_pix=0, it=0):
+        return ShadowFit(c0.copy(), np.full(K, np.nan), np.full((K, 2, 2), np.nan), np.full(K, np.nan), r0.copy(),
+                         np.full(6 if quadratic else 3, np.nan), np.nan, n_pix, it, False, reason)
+
+    if K == 0 or not (np.all(np.isfinite(c0)) and np.all(np.isfinite(r0)) and np.all(r0 > 0)):
+        return fail("no start")
+    patch = _group_patch(L.shape, c0, r0, margin + 1.5 * s)
+    if patch is None:
+        return fail("off the panel")
+    uu, vv, idx = patch
+    y = np.asarray(L, float)[idx]
+    yb = np.zeros(len(y)) if base is None else np.asarray(base, float)[idx]
+    yb = np.where(np.isfinite(yb), yb, 0.0)
+    w_mask = np.ones(len(y)) if defects is None else (~np.asarray(defects, bool)[idx]).astype(float)
+    w_mask[~np.isfinite(y)] = 0.0
+    y = np.where(np.isfinite(y), y, 0.0)
+    n_pix = int(np.sum(w_mask > 0))
+    x0u, x0v = c0[0]
+    du_all, dv_all = uu - x0u, vv - x0v
+    gb = np.zeros(2)
+    if base is not None:
+        gb = np.linalg.lstsq(np.stack([np.ones(len(uu)), du_all, dv_all], 1), yb, rcond=None)[0][1:]
+    y = y - yb
+    cols = [np.ones(len(uu)), du_all, dv_all] + ([du_all ** 2, du_all * dv_all, dv_all ** 2] if quadratic else [])
+    Bm = np.stack(cols, 1)
+    nb = Bm.shape[1]
+
+    # starting background: a plane through the pixels outside every shadow (+1 px)
+    dist = np.min(np.hypot(uu[:, None] - c0[:, 0], vv[:, None] - c0[:, 1]) - r0 - 1.0 - s, axis=1)
+    out = (dist > 0) & (w_mask > 0)
+    if np.sum(out) < 8:
+        return fail("too few background pixels", n_pix)
+    bg0 = np.zeros(nb)
+    bg0[:3] = np.linalg.lstsq(Bm[out, :3], y[out], rcond=None)[0]
+    if amplitudes is None:
+        amp = np.empty(K)
+        for k in range(K):
+            near = np.hypot(uu - c0[k, 0], vv - c0[k, 1]) < max(0.75, 0.4 * r0[k])
+            near &= w_mask > 0
+            pk = float(np.max(y[near] - (bg0[0] + bg0[1] * du_all[near] + bg0[2] * dv_all[near]))) if near.any() else 0.1
+            amp[k] = max(1e-3, 1.3 * pk)
+    else:
+        amp = np.maximum(np.asarray(amplitudes, float).reshape(-1), 1e-3)
+
+    # parameters: a, bu, bv, then per shadow u, v, A, (R if free)
+    def pack(bg, c, A, R):
+        p = list(bg)
+        for k in range(K):
+            p += [c[k, 0], c[k, 1], A[k]] + ([R[k]] if free_r[k] else [])
+        return np.array(p, float)
+
+    def unpack(p):
+        bg = p[:nb]
+        c, A, R = np.empty((K, 2)), np.empty(K), r0.copy()
+        i = nb
+        for k in range(K):
+            c[k] = p[i:i + 2]
+            A[k] = p[i + 2]
+            i += 3
+            if free_r[k]:
+                R[k] = p[i]
+                i += 1
+        return bg, c, A, R
+
+    def model(p, jac=True):
+        bg, c, A, R = unpack(p)
+        bu, bv = bg[1], bg[2]
+        eu = uu - (c[:, 0, None] + kappa * (bu + gb[0]))  # (K, n)
+        ev = vv - (c[:, 1, None] + kappa * (bv + gb[1]))
+        rho = np.hypot(eu, ev)
+        Dsum = np.zeros(len(uu))
+        parts = []
+        for k in range(K):
+            if jac:
+                D, Dr, DA, DR = shadow_profile(rho[k], A[k], R[k], s, True)
+                parts.append((Dr, DA, DR))
+            else:
+                D = shadow_profile(rho[k], A[k], R[k], s)
+            Dsum += D
+        T = 1.0 - Dsum
+        if np.any(T <= 1e-9):
+            return None, None
+        f = Bm @ bg - np.log(T)
+        if not jac:
+            return f, None
+        J = np.zeros((len(uu), len(p)))
+        J[:, :nb] = Bm
+        inv = 1.0 / T
+        i = nb
+        safe = np.maximum(rho, 1e-12)
+        for k in range(K):
+            Dr, DA, DR = parts[k]
+            gu = inv * Dr * (-eu[k] / safe[k])  # dL/d(centre_u) = dL/drho * drho/dc
+            gv = inv * Dr * (-ev[k] / safe[k])
+            J[:, i] = gu
+            J[:, i + 1] = gv
+            J[:, 1] += kappa * gu
+            J[:, 2] += kappa * gv
+            J[:, i + 2] = inv * DA
+            i += 3
+            if free_r[k]:
+                J[:, i] = inv * DR
+                i += 1
+        return f, J
+
+    p = pack(bg0, c0, amp, r0)
+
+    def weights(f):
+        if f is None:
+            return None
+        var = np.exp(np.clip(f + yb, -50, 50)) * (i0_var if i0_var is not None else 1.0)
+        return w_mask / var
+
+    f, J = model(p)
+    if f is None:
+        return fail("no transmission left in the model", n_pix)
+    w = weights(f)
+    chi2 = float(np.sum(w * (y - f) ** 2))
+    lam = 1e-3
+    it = 0
+    converged = False
+    for it in range(1, max_iter + 1):
+        r = y - f
+        JW = J * w[:, None]
+        H = JW.T @ J
+        g = JW.T @ r
+        dH = np.diag(H).copy()
+        dH[dH <= 0] = 1.0
+        accepted = False
+        for _ in range(12):
+            try:
+                step = np.linalg.solve(H + lam * np.diag(dH), g)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            pn = p + step
+            _, cn, An, Rn = unpack(pn)
+            if np.any(An <= 0) or np.any(Rn <= 0.2 * r0) or np.any(Rn > 3 * r0 + 2):
+                lam *= 10
+                continue
+            fn, Jn = model(pn)
+            if fn is None:
+                lam *= 10
+                continue
+            wn = weights(fn)
+            chi2n = float(np.sum(wn * (y - fn) ** 2))
+            if chi2n <= chi2 * (1 + 1e-12):
+                accepted = True
+                break
+            lam *= 10
+        if not accepted:
+            converged = True  # no step improves: at the minimum (to the arithmetic's precision)
+            break
+        dc = np.max(np.abs(unpack(pn)[1] - unpack(p)[1]))
+        rel = (chi2 - chi2n) / max(chi2, 1e-300)
+        p, f, J, w, chi2 = pn, fn, Jn, wn, chi2n
+        lam = max(lam / 10, 1e-9)
+        if dc < 1e-6 and rel < 1e-9:
+            converged = True
+            break
+    bg, c, A, R = unpack(p)
+    dof = max(1, n_pix - len(p))
+    chi2_red = chi2 / dof
+    if not converged:
+        return ShadowFit(c, np.full(K, np.nan), np.full((K, 2, 2), np.nan), A, R, bg, chi2_red, n_pix, it, False,
+                         "did not converge", chi2)
+    try:
+        cov = np.linalg.inv((J * w[:, None]).T @ J)
+    except np.linalg.LinAlgError:
+        return ShadowFit(c, np.full(K, np.nan), np.full((K, 2, 2), np.nan), A, R, bg, chi2_red, n_pix, it, False,
+                         "singular normal equations", chi2)
+    scale = chi2_red if i0_var is None else max(1.0, chi2_red)
+    cov = cov * scale
+    cc = np.empty((K, 2, 2))
+    i = nb
+    for k in range(K):
+        cc[k] = cov[i:i + 2, i:i + 2]
+        i += 3 + int(free_r[k])
+    sig = np.sqrt(np.maximum(0.5 * (cc[:, 0, 0] + cc[:, 1, 1]), 0.0))
+    moved = np.hypot(*(c - c0).T)
+    ok, reason = True, ""
+    if not np.all(np.isfinite(c)) or not np.all(np.isfinite(sig)):
+        ok, reason = False, "non-finite result"
+    elif np.any(moved > max_move):
+        ok, reason = False, f"moved {float(moved.max()):.2f} px from its start"
+    return ShadowFit(c, sig, cc, A, R, bg, chi2_red, n_pix, it, ok, reason, chi2)
+
+
+@dataclass
+class PSFEstimate:
+    """:func:`estimate_psf`'s result: ``sigma`` (px, the panel's Gaussian PSF without the pixel's
+    aperture) and its standard error ``sigma_std``; ``n_shadows`` fitted; ``chi2_red`` per degree of
+    freedom at the minimum; ``ok`` False (with ``reason``) when too few shadows or no minimum."""
+
+    sigma: float
+    sigma_std: float
+    n_shadows: int
+    chi2_red: float
+    ok: bool = True
+    reason: str = ""
+
+    def as_dict(self) -> dict:
+        """JSON-ready (the notes of a ``cbctcal-bbs`` file).
+
+        Returns
+        -------
+        dict
+            ``sigma_px``, ``sigma_std_px``, ``n_shadows``, ``chi2_red``, ``ok``, ``reason``.
+        """
+        return {"sigma_px": float(self.sigma), "sigma_std_px": float(self.sigma_std), "n_shadows": int(self.n_shadows),
+                "chi2_red": float(self.chi2_red), "ok": bool(self.ok), "reason": self.reason}
+
+
+def isolated(centres: np.ndarray, radii: np.ndarray, shape, margin: float = 3.0, gap: float = 4.0) -> np.ndarray:
+    """The shadows (finite centres) with no other within ``R_j + R_k + 2 margin + gap`` px and whose
+    window (``R + margin + gap`` px) is well inside the panel: the ones :func:`estimate_psf` takes.
+
+    Parameters
+    ----------
+    centres : (M, 2) ndarray
+        Centres (u, v), px; NaN for a BB not there (it is then ignored, and no one's neighbour).
+    radii : (M,) ndarray
+        Shadow radii, px.
+    shape : tuple of int
+        The panel's (rows, cols).
+    margin, gap : float, optional
+        The fit's window margin and the extra clearance, px.
+
+    Returns
+    -------
+    (M,) bool ndarray
+        Isolated shadows.
+    """
+    c = np.asarray(centres, float)
+    r = np.asarray(radii, float)
+    fin = np.all(np.isfinite(c), 1) & np.isfinite(r)
+    p = np.where(fin[:, None], c, 1e9)
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1) + np.eye(len(c)) * 1e12
+    clear = np.all(d > r[:, None] + r[None] + 2 * margin + gap, axis=1)
+    n_v, n_u = shape
+    e = r + margin + gap
+    inside = (p[:, 0] - e >= 0) & (p[:, 1] - e >= 0) & (p[:, 0] + e <= n_u - 1) & (p[:, 1] + e <= n_v - 1)
+    return fin & clear & inside
+
+
+def estimate_psf(images, centres, radii, *, i0_var: float | None = None, defects: np.ndarray | None = None,
+                 max_shadows: int = 200, bounds: tuple[float, float] = (0.0, 3.0), margin: float = 3.0,
+                 free_radius: bool = True, blurred_background: bool = True, seed: int = 0,
+                 bases=None) -> PSFEstimate:
+    """The panel's Gaussian PSF from the scan's own BB shadows.
+
+    Isolated shadows (:func:`isolated`) of all ``images`` (a random sample of ``max_shadows`` of
+    them) are fitted with :func:`fit_shadow` for a trial ``sigma``; the total chi-square, each
+    shadow's own parameters fitted again at every trial (the profile likelihood), is minimised over
+    ``sigma`` (golden-section search on the edges' width, then a parabola). The standard error is
+    ``sqrt(2 / chi2'')``, scaled by the reduced chi-square when above 1 (always without ``i0_var``).
+
+    Parameters
+    ----------
+    images : sequence of (rows, cols) ndarray
+        Line-integral images (views).
+    centres : sequence of (M_i, 2) ndarray
+        Each image's shadow centres (starting values, e.g. the centroids), NaN where none.
+    radii : sequence of (M_i,) ndarray
+        Each image's predicted shadow radii, px.
+    i0_var : float, optional
+        ``1 / I0`` (Poisson weights); None: the noise's scale is measured.
+    defects : (rows, cols) bool ndarray, optional
+        Defective pixels (zero weight).
+    max_shadows : int, optional
+        At most this many shadows (default 200), drawn at random (``seed``).
+    bounds : (float, float), optional
+        The search interval of ``sigma``, px (default 0-3).
+    margin : float, optional
+        :func:`fit_shadow`'s window margin, px.
+    free_radius : bool, optional
+        Fit each shadow's radius (default True); else the predicted one is used.
+    blurred_background : bool, optional
+        As :func:`fit_shadow`.
+    seed : int, optional
+        The sample's seed.
+    bases : sequence of (rows, cols) ndarray, optional
+        Each image's known background (:func:`fit_shadow`'s ``base``); None: none.
+
+    Returns
+    -------
+    PSFEstimate
+        ``sigma`` px with its standard error; ``ok`` False (``sigma`` NaN) with fewer than 3 shadows.
+    """
+    samples = []
+    images = list(images)
+    bases = [None] * len(images) if bases is None else list(bases)
+    for img, c, r, bs in zip(images, centres, radii, bases):
+        c = np.asarray(c, float).reshape(-1, 2)
+        r = np.asarray(r, float).reshape(-1)
+        for j in np.flatnonzero(isolated(c, r, img.shape, margin, gap=1.0)):
+            samples.append((img, c[j], r[j], bs))
+    rng = np.random.default_rng(seed)
+    if len(samples) > max_shadows:
+        samples = [samples[k] for k in np.sort(rng.choice(len(samples), max_shadows, replace=False))]
+    if len(samples) < 3:
+        return PSFEstimate(np.nan, np.nan, len(samples), np.nan, False, f"only {len(samples)} isolated shadows")
+    starts = [(c.copy(), None) for _, c, _, _ in samples]
+    n_used = [0]
+
+    def total(sig):
+        chi, npx, npar, n = 0.0, 0, 0, 0
+        for k, (img, c, r, bs) in enumerate(samples):
+            c_start, a_start = starts[k]
+            ft = fit_shadow(img, c_start[None], np.array([r]), sig, i0_var=i0_var, defects=defects, margin=margin,
+                            free_radius=free_radius, blurred_background=blurred_background, max_iter=25,
+                            amplitudes=a_start, base=bs)
+            if not np.isfinite(ft.chi2):
+                continue
+            if ft.ok:
+                starts[k] = (ft.uv[0].copy(), ft.amplitude.copy())
+            chi += ft.chi2
+            npx += ft.n_pix
+            npar += 9 + int(free_radius)
+            n += 1
+        n_used[0] = n
+        return chi, max(1, npx - npar - 1)
+
+    lo, hi = bounds
+    gr = (math.sqrt(5) - 1) / 2
+    cache: dict[float, float] = {}
+
+    def F(x):
+        if x not in cache:
+            cache[x] = total(x)[0]
+        return cache[x]
+
+    a, b = lo, hi
+    x1, x2 = b - gr * (b - a), a + gr * (b - a)
+    while b - a > 0.01:
+        if F(x1) < F(x2):
+            b, x2 = x2, x1
+            x1 = b - gr * (b - a)
+        else:
+            a, x1 = x1, x2
+            x2 = a + gr * (b - a)
+    xm = 0.5 * (a + b)
+    chi_m, dof = total(xm)
+    n_ok = n_used[0]
+    h = 0.03
+    if xm - h < lo:
+        xs = [xm, xm + h, xm + 2 * h]
+    else:
+        xs = [xm - h, xm, xm + h]
+    ys = [total(x)[0] for x in xs]
+    c2, c1, _ = np.polyfit(xs, ys, 2)
+    red = chi_m / dof
+    if c2 > 0:
+        x_min = float(np.clip(-c1 / (2 * c2), lo, hi))
+        if abs(x_min - xm) > 2 * h:
+            x_min = xm
+        se = math.sqrt(2.0 / (2.0 * c2)) * math.sqrt(red if i0_var is None else max(1.0, red))
+    else:
+        x_min, se = xm, np.nan
+    return PSFEstimate(x_min, se, n_ok, red, bool(np.isfinite(se)), "" if np.isfinite(se) else "no curvature")
