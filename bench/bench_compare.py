@@ -147,6 +147,8 @@ def main(argv=None) -> int:
     ap.add_argument("--i0", type=float, nargs="+", default=[5e3, 1e4, 3e4, 1e5])
     ap.add_argument("--power-i0", type=float, nargs="+", default=[1e4, 1e5])
     ap.add_argument("--no-power", action="store_true", help="the false alarms only")
+    ap.add_argument("--no-false-alarms", action="store_true", help="the power only")
+    ap.add_argument("--only", nargs="+", choices=sorted(POWER), help="these changes only (power)")
     ap.add_argument("--jobs", type=int, default=2, help="worker processes")
     args = ap.parse_args(argv)
     from concurrent.futures import ProcessPoolExecutor
@@ -163,7 +165,7 @@ def main(argv=None) -> int:
         print(f"{'I0':>8} {'method':<7} {'pairs':>5} {'DRIFT':>6} {'rate':>6} {'INCONCL':>7} {'rate':>6} {'PASS':>5} "
               f"{'other':>5} {'old DRIFT':>9} {'z-RMS':>6} {'>2.58':>6} {'mean z-RMS':>10} {'>2.58':>6}   "
               "noisiest (median error / tol)")
-        for i0 in args.i0:
+        for i0 in [] if args.no_false_alarms else args.i0:
             t0 = time.perf_counter()
             base[i0] = list(pool.map(scan, [(*geo, None, i0, 1000 + k) for k in range(args.scans)]))
             t_scan = time.perf_counter() - t0
@@ -201,6 +203,8 @@ def main(argv=None) -> int:
             if i0 not in base:
                 base[i0] = list(pool.map(scan, [(*geo, None, i0, 1000 + k) for k in range(args.against)]))
             for ch, (label, names, strict, target) in POWER.items():
+                if args.only and ch not in args.only:
+                    continue
                 tonight = list(pool.map(scan, [(*geo, ch, i0, 5000 + k) for k in range(args.changed)]))
                 for m in METHODS:
                     jobs = [(b[m], t[m], strict, names) for b in base[i0][:args.against] for t in tonight]
