@@ -427,25 +427,11 @@ def import_panel_scan(workdir: Path, primaries: Iterable[np.ndarray], panel: Pan
 
 
 def write_truth(scan: Path, true_orbit, phantom, settings: dict) -> Path:
-    """The truth beside ``scan`` in rtk_render's layout (true orbit, BB projections, pose, settings)."""
-    import h5py
+    """The truth beside ``scan`` in rtk_render's layout (:func:`tests.rtk_render.write_truth`)."""
+    from .rtk_render import write_truth as _write
 
-    from cbctcal.io import put, write_orbit
-
-    from .rtk_render import truth_path
-
-    bb_uv = true_orbit.project(phantom.world_bbs())
-    tp = truth_path(scan)
-    with h5py.File(tp, "w") as f:
-        f.attrs["render"] = json.dumps({"renderer": "itk-rtk through tests/rtk_render.py + tests/flatpanel.py",
-                                        "phantom": phantom.name, "pose": phantom.pose.to_dict(), **settings},
-                                       default=float)
-        write_orbit(f.create_group("geometry"), true_orbit)
-        put(f, "bb_uv", bb_uv, "px", description="exact projection of each BB centre (u, v), view x BB x 2")
-        put(f, "pose_offset", np.asarray(phantom.pose.offset, float), "mm")
-        put(f, "pose_tilt", np.asarray(phantom.pose.tilt_deg, float), "deg",
-            description="Pose.tilt_deg: R = Ry(ty) Rx(tx) Rz(tz)")
-    return tp
+    return _write(scan, true_orbit, phantom, {"renderer": "itk-rtk through tests/rtk_render.py + tests/flatpanel.py",
+                                              "phantom": phantom.name, "pose": phantom.pose.to_dict(), **settings})
 
 
 def render_panel_scan(workdir: Path, true_orbit, nominal, phantom, panel: Panel, *, rays: int = 3,

@@ -241,18 +241,26 @@ def render_rtk_scan(workdir: Path, true_orbit: Orbit, nominal: Orbit, phantom: P
     if r.exit_code != 0:
         raise RuntimeError(f"cbctcal import failed ({r.exit_code}): {r.output}"
                            + (f" {r.exception!r}" if r.exception else ""))
-    bb_uv = true_orbit.project(phantom.world_bbs())
     settings = {"renderer": "itk-rtk RayEllipsoidIntersectionImageFilter + RayQuadricIntersectionImageFilter",
                 "itk_version": str(itk.Version.GetITKVersion()), "rays_per_pixel_side": rays,
                 "i0": i0, "noise": not line_integral_out, "seed": seed, "blur_sigma_px": blur_px,
                 "tube": tube, "wires": wires, "tiff_dtype": np.dtype(dtype).name,
                 "phantom": phantom.name, "phantom_arg": phantom_arg or phantom.name,
                 "pose": phantom.pose.to_dict()}
-    with h5py.File(truth_path(scan), "w") as f:
-        f.attrs["render"] = json.dumps(settings)
+    write_truth(scan, true_orbit, phantom, settings)
+    return scan
+
+
+def write_truth(scan: Path, true_orbit: Orbit, phantom: Phantom, settings: dict) -> Path:
+    """The truth beside ``scan`` (:func:`truth_path`): the true orbit, the exact BB projections, the
+    phantom's pose and how the scan was drawn (``settings``, JSON); :func:`read_truth` reads it."""
+    bb_uv = true_orbit.project(phantom.world_bbs())
+    tp = truth_path(scan)
+    with h5py.File(tp, "w") as f:
+        f.attrs["render"] = json.dumps(settings, default=float)
         write_orbit(f.create_group("geometry"), true_orbit)
         put(f, "bb_uv", bb_uv, "px", description="exact projection of each BB centre (u, v), view x BB x 2")
         put(f, "pose_offset", np.asarray(phantom.pose.offset, float), "mm")
         put(f, "pose_tilt", np.asarray(phantom.pose.tilt_deg, float), "deg",
             description="Pose.tilt_deg: R = Ry(ty) Rx(tx) Rz(tz)")
-    return scan
+    return tp
