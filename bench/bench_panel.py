@@ -52,6 +52,7 @@ from bench_detect import wrong_label_mask  # noqa: E402
 
 from cbctcal.calibrate import calibrate  # noqa: E402
 from cbctcal.detect import BB_FOUND, detect_scan  # noqa: E402
+from cbctcal.detect.settings import CENTRE_MODES, DetectSettings  # noqa: E402
 from cbctcal.errors import CbctcalError  # noqa: E402
 from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit  # noqa: E402
 from cbctcal.phantom import load_phantom  # noqa: E402
@@ -120,7 +121,7 @@ def scene(n_views: int, seed: int = 3, jitter: bool = True):
     return nominal, true, placed, drawing
 
 
-def run_row(row: Row, prim: np.ndarray, nominal, true, placed, drawing, tmp: Path) -> dict:
+def run_row(row: Row, prim: np.ndarray, nominal, true, placed, drawing, tmp: Path, centres: str = "centroid") -> dict:
     from tests.flatpanel import Panel, import_panel_scan
     from cbctcal.io import read_scan_info
     from tests.rtk_render import read_truth
@@ -142,7 +143,8 @@ def run_row(row: Row, prim: np.ndarray, nominal, true, placed, drawing, tmp: Pat
     bb_uv = read_truth(ps.scan).bb_uv
     t1 = time.perf_counter()
     try:
-        det, info = detect_scan(ps.scan, phantom=load_phantom("cho24"))  # the layout only
+        det, info = detect_scan(ps.scan, phantom=load_phantom("cho24"),  # the layout only
+                                settings=DetectSettings(centres=centres))
     except CbctcalError as e:
         out["error"] = f"detect: {e}"[:300]
         return out
@@ -203,6 +205,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="write the rows as JSON here")
     ap.add_argument("--jitter", action="store_true",
                     help="keep the linac preset's per-view jitter (smooth cannot follow it: it caps the gain at ~1.5)")
+    ap.add_argument("--centres", choices=CENTRE_MODES, default="centroid",
+                    help="detect's BB centres (model: the panel's PSF and a sloped background, slower)")
     a = ap.parse_args(argv)
     from tests.flatpanel import import_options, render_primary
 
@@ -215,7 +219,7 @@ def main(argv=None) -> int:
     print(f"flat panel artefacts: {a.views} views of 512^2 at 0.8 mm, SID 1000, SDD 1536, linac flexmap "
           f"({'with its per-view jitter' if a.jitter else 'without its per-view jitter'}), cho24 at "
           f"{OFFSET} mm turned {TURN:g} deg; itk-rtk ({a.rays} x {a.rays} rays per pixel) through tests/flatpanel.py, "
-          f"uint16 TIFFs (16 darks, 16 flats) imported with `cbctcal import --dark --flat`; detect told the layout "
+          f"uint16 TIFFs (16 darks, 16 flats) imported with `cbctcal import --dark --flat`; detect ({a.centres} centres) told the layout "
           f"only; calibrate refine and smooth; I0 {I0:g} Poisson in every row, seed 1.\n"
           f"targets: smooth's gain >= {GAIN_NOISE} (noise), >= {GAIN_FAMILY} (each family), >= {GAIN_ALL} (all); "
           f"dead lines: refine <= {1 + DEAD_COST:.2f} x noise-only, 0 filled views; |bias| <= {BIAS_PX} px per axis.\n"
@@ -238,7 +242,7 @@ def main(argv=None) -> int:
                 print(f"{row.name:<18} | skipped: `cbctcal import` has no --defect-map yet")
                 continue
             t0 = time.perf_counter()
-            r = run_row(row, prim, nominal, true, placed, drawing, tmp)
+            r = run_row(row, prim, nominal, true, placed, drawing, tmp, a.centres)
             if row.group == "noise":
                 noise_refine = r["refine"]
             if r["refine"] is not None and noise_refine:
