@@ -13,7 +13,7 @@ import tifffile
 from click.testing import CliRunner
 
 from cbctcal.cli import main
-from cbctcal.detect import BB_FOUND, detect_scan
+from cbctcal.detect import BB_FOUND, BB_REJECTED, detect_scan
 from cbctcal.geometry import Detector, FlexModel, circular_orbit
 from cbctcal.importers import DefectFill, GeometrySpec, ImportFormatError, defect_map, import_scan
 from cbctcal.io import iter_projections, read_scan_info
@@ -247,16 +247,25 @@ def test_a_dead_column_through_bb_shadows_is_left_out_of_the_centres(dead_column
         e = np.where(d.status == BB_FOUND, e, np.inf)  # a BB lost counts as worst
         err[k] = e
     clean, new, old = (err[k][hit] for k in ("clean", "new", "old"))
-    assert np.all(np.isfinite(new[np.isfinite(clean)])), "a BB the clean scan found was lost with the map"
-    both = np.isfinite(clean)
-    assert np.max(new[both]) < 0.15, np.max(new[both])  # px: the map keeps the centres
-    assert np.max(new[both] - clean[both]) < 0.1
-    # the old behaviour (the column at I0: a bright line through the shadow) is worse
-    worst_old = np.max(old[both])
-    assert worst_old > 3 * np.max(new[both]) and worst_old > 0.2, (worst_old, np.max(new[both]))
+    # a BB whose shadow the column takes more than DEFECT_SHARE_MAX of is left out (its centroid, blind
+    # there, would be off beyond its stated error), rejected; the others near the column keep their centres
+    lost = np.isfinite(clean) & ~np.isfinite(new)
+    assert lost.sum() > 0 and np.all(dets["new"].status[hit][lost] == BB_REJECTED)
+    kept = np.isfinite(clean) & np.isfinite(new)
+    assert not kept.any() or np.max(new[kept]) < 0.05, np.max(new[kept])  # px
+    # beside the column (its edge 1-5 px from the shadow's): kept, and as good as in the clean scan
+    beside = (np.abs(truth[..., 0] - col) >= 4.0) & (np.abs(truth[..., 0] - col) < 8.0) & np.isfinite(err["clean"])
+    assert beside.sum() >= 3 and np.all(np.isfinite(err["new"][beside]))
+    assert np.max(err["new"][beside]) < 0.05 and np.max(err["new"][beside] - err["clean"][beside]) < 0.02
+    # the old behaviour (the column at I0: a bright line through the shadow) is far worse
+    worst_old = np.max(old[np.isfinite(clean)])
+    assert worst_old > 0.2, worst_old
     # BBs the column does not cross: as in the clean scan
     far = ~hit & np.isfinite(err["clean"]) & (np.abs(truth[..., 0] - col) > 12)
-    np.testing.assert_allclose(dets["new"].uv[far], dets["clean"].uv[far], atol=2e-3)
+    # (the view's refitted projection, from a BB fewer, moves their windows a little: within the noise)
+    rms = {k: float(np.sqrt(np.mean((dets[k].uv[far] - truth[far]) ** 2))) for k in ("new", "clean")}
+    assert rms["new"] < 1.1 * rms["clean"], rms
+    assert np.max(np.abs(dets["new"].uv[far] - dets["clean"].uv[far])) < 0.02
 
 
 def test_detect_without_a_map_is_unchanged(dead_column_scans):

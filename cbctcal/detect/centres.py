@@ -25,6 +25,7 @@ class _Meas:
     moved: float
     ok: bool
     annulus_rms: float = np.inf
+    defect_share: float = 0.0  # the share of the shadow's signal (within its radius) on defective pixels
 
 
 def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: float, others: np.ndarray,
@@ -39,9 +40,12 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
     (compiled; the same arithmetic as numpy's, its sums in numpy's pairwise order).
 
     ``defects`` (bool, ``T``'s shape; None: none): defective pixels have zero weight in the centroid,
-    and each pixel whose mirror image through the current centre covers a defect loses that share of
-    its weight (:func:`_kept`: a symmetric shadow then keeps its centre, the window's missing mass
-    being symmetric about it); they are left out of the annulus. The integral (for the consistency tests) stays that of the whole window, over
+    and what lies at each one's mirror image through the current centre is left out too, as the
+    signal there (bilinear over the good pixels, :func:`_mirror_removed`): a symmetric shadow then
+    keeps its centre to second order, a dead line 1 px from the centre included (leaving out the
+    mirror's neighbouring pixels by their bilinear shares instead biased such a centre by up to
+    0.2 px on a shadow's edge). The centre's error counts the pixels around each mirror image as
+    lost by those shares (:func:`_kept`). Defects are left out of the annulus. The integral (for the consistency tests) stays that of the whole window, over
     the interpolated values.
     """
     n_v, n_u = T.shape
@@ -78,7 +82,18 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
         return _Meas(np.array(p0, float), 0.0, np.nan, np.inf, np.inf, False)
     if code == 1:  # drifting away: not this BB's shadow
         return _Meas(np.array([pu, pv]), sw, np.nan, np.inf, moved, True)
-    return _Meas(np.array([pu, pv]), sw, sig, ann_max, moved, True, ann_rms)
+    share = _defect_share(T[v0:v1, u0:u1], defects[v0:v1, u0:u1], u0, v0, pu, pv, r + 0.5) if has_mask else 0.0
+    return _Meas(np.array([pu, pv]), sw, sig, ann_max, moved, True, ann_rms, share)
+
+
+def _defect_share(t: np.ndarray, mask: np.ndarray, u0: int, v0: int, pu: float, pv: float, r: float) -> float:
+    """The share of a shadow's signal (``t`` > 0 within ``r`` of (``pu``, ``pv``); interpolated values
+    on the defects) that lies on defective pixels: what the centroid could not see of it."""
+    v, u = np.mgrid[v0:v0 + t.shape[0], u0:u0 + t.shape[1]]
+    inside = (u - pu) ** 2 + (v - pv) ** 2 <= r * r
+    sig = np.where(inside, np.clip(t, 0.0, None), 0.0)
+    total = float(sig.sum())
+    return float(sig[mask].sum()) / total if total > 0 else 0.0
 
 
 @numba.njit(cache=True, nogil=True)
@@ -187,6 +202,48 @@ def _kept(mask, nr, nc, a, b, u0, v0, pu, pv):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def _good_at(t, mask, nr, nc, mu, mv):  # pragma: no cover - compiled
+    """The patch's signal at (column ``mu``, row ``mv``), patch pixel units: bilinear over the four
+    pixels around it that are not defective, their weights renormalised. Returns (value, ok); ok False
+    when none of the four is a good pixel of the patch."""
+    b0, a0 = int(math.floor(mu)), int(math.floor(mv))
+    fu, fv = mu - b0, mv - a0
+    acc, wsum = 0.0, 0.0
+    for da in range(2):
+        for db in range(2):
+            aa, bb = a0 + da, b0 + db
+            if 0 <= aa < nr and 0 <= bb < nc and not mask[aa * nc + bb]:
+                wgt = (fv if da else 1.0 - fv) * (fu if db else 1.0 - fu)
+                acc += wgt * t[aa, bb]
+                wsum += wgt
+    if wsum < 1e-9:
+        return 0.0, False
+    return acc / wsum, True
+
+
+@numba.njit(cache=True, nogil=True)
+def _mirror_removed(t, mask, nr, nc, u0, v0, pu, pv, raw, bg):  # pragma: no cover - compiled
+    """What a centroid about (``pu``, ``pv``) must also leave out so that the defects it cannot see
+    are left out symmetrically: for each defect in the window (window weight ``raw``), the signal at
+    its mirror image through the centre (:func:`_good_at`) with the same weight. Returns the sums
+    (weight, weight x u, weight x v) to subtract; a symmetric shadow then keeps its centre to second
+    order (the bilinear signal), whatever the defect's offset from the centre."""
+    s0, s1, s2 = 0.0, 0.0, 0.0
+    for k in range(nr * nc):
+        if mask[k] and raw[k] > 0:
+            a, b = k // nc, k % nc
+            mu = 2.0 * pu - float(u0 + b) - u0
+            mv = 2.0 * pv - float(v0 + a) - v0
+            tm, ok = _good_at(t, mask, nr, nc, mu, mv)
+            if ok:
+                c = raw[k] * (tm - bg)
+                s0 += c
+                s1 += c * (mu + u0)
+                s2 += c * (mv + v0)
+    return s0, s1, s2
+
+
+@numba.njit(cache=True, nogil=True)
 def _centroid(t, Lp, u0, v0, cu, cv, h, p0u, p0v, R, r_out, taper, ann_in, ann_out, n_u, n_v, others, other_r,
               poisson, i0_var, floor, has_mask, mask):  # pragma: no cover - compiled
     """The iterations of :func:`_measure` on the patch ``t`` (of T) / ``Lp`` (of L) whose first pixel is
@@ -213,6 +270,7 @@ def _centroid(t, Lp, u0, v0, cu, cv, h, p0u, p0v, R, r_out, taper, ann_in, ann_o
                         excl[a * nc + b] = True
     a_in2, a_out2, R2 = ann_in * ann_in, ann_out * ann_out, R * R
     win = np.empty(n)
+    raw = np.zeros(n)
     w = np.empty(n)
     wu = np.empty(n)
     wv = np.empty(n)
@@ -228,8 +286,10 @@ def _centroid(t, Lp, u0, v0, cu, cv, h, p0u, p0v, R, r_out, taper, ann_in, ann_o
                 d2 = du * du + dv * dv
                 k = a * nc + b
                 wk = _window_weight(d2, R2, r_out, taper)
-                if has_mask and wk > 0:
-                    wk *= _kept(mask, nr, nc, a, b, u0, v0, pu, pv)
+                if has_mask:
+                    raw[k] = wk
+                    if mask[k]:
+                        wk = 0.0
                 win[k] = wk
                 if wk > 0:
                     nw += 1
@@ -245,14 +305,18 @@ def _centroid(t, Lp, u0, v0, cu, cv, h, p0u, p0v, R, r_out, taper, ann_in, ann_o
                 k = a * nc + b
                 w[k] = (t[a, b] - bg) * win[k]
         sw = _psum(w, 0, n)
-        if not sw > 0:
-            return 0, pu, pv, 0.0, np.nan, np.inf, np.inf, np.inf
         for a in range(nr):
             for b in range(nc):
                 k = a * nc + b
                 wu[k] = w[k] * float(u0 + b)
                 wv[k] = w[k] * float(v0 + a)
-        nu, nv = _psum(wu, 0, n) / sw, _psum(wv, 0, n) / sw
+        s_u, s_v = _psum(wu, 0, n), _psum(wv, 0, n)
+        if has_mask:
+            m0, m1, m2 = _mirror_removed(t, mask, nr, nc, u0, v0, pu, pv, raw, bg)
+            sw, s_u, s_v = sw - m0, s_u - m1, s_v - m2
+        if not sw > 0:
+            return 0, pu, pv, 0.0, np.nan, np.inf, np.inf, np.inf
+        nu, nv = s_u / sw, s_v / sw
         step = math.hypot(nu - pu, nv - pv)
         pu, pv = nu, nv
         if min(pu - r_out, pv - r_out) < -0.5 or pu + r_out > n_u - 0.5 or pv + r_out > n_v - 0.5:

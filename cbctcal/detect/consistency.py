@@ -11,6 +11,14 @@ from .model import PhantomModel
 from .settings import BB_MISSING, BB_REJECTED, DetectSettings
 
 
+#: A BB whose shadow has more than this share of its signal on defective pixels (a dead line through
+#: or beside it) is not measured: the centroid, blind there, cannot be made symmetric to better than
+#: its stated error on a shadow 2 px in radius. Measured on itk-rtk renders with 3 dead columns and 2
+#: dead rows (tests/flatpanel.py, 90 views of 512^2): at 10 % 14 of the 113 BBs near a line were off
+#: by more than 5 stated errors (up to 0.12 px) and views were filled; at 3 % none, and those left near
+#: a line are as good as the rest (0.0101 against 0.0094 px RMS), 4.5 % of the BBs left out.
+DEFECT_SHARE_MAX = 0.03
+
 def check_consistency(model: PhantomModel, meas: dict, radii: np.ndarray, peak: float, settings: DetectSettings,
                       status: np.ndarray, rejects: dict) -> np.ndarray:
     """Stage 7: integral, clutter and leave-one-out DLT tests; returns the BB indices that pass
@@ -54,6 +62,9 @@ def check_consistency(model: PhantomModel, meas: dict, radii: np.ndarray, peak: 
     for j, m in meas.items():
         if not m.ok:
             rej(j, "window off the panel or empty")
+            continue
+        if m.defect_share > DEFECT_SHARE_MAX:
+            rej(j, "shadow crossed by a panel defect")
             continue
         ratio = norm[j] / med if med > 0 else 0.0
         if ratio < 0.35:
