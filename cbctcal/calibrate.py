@@ -19,7 +19,7 @@ from .calib.common import (BAD_FLAGS, FLAG_FAILED, FLAG_FALLBACK, FLAG_FILLED, F
                            FLAG_RESIDUAL, FLAG_STEP, FLAG_TOO_FEW, FLAG_DEVIATES, CalibrationError,
                            Observations, ViewFits, check_observations, fill_from_neighbours, flag_words,
                            residual_stats, unwrap_gantry, view_ranges)
-from .geometry import Orbit
+from .geometry import Orbit, rotation_angle_deg
 from .phantom import DEFAULT_FABRICATION_TOLERANCE_MM
 
 #: The calibration methods (docs/CALIBRATE.md); the first, ``refine``, is the default.
@@ -478,11 +478,6 @@ def coverage_within(cov: dict) -> tuple[bool, bool]:
             bool(cov["largest_gap_deg"] <= cov["max_gap_deg"] + 1e-6))
 
 
-def _rotation_angle_deg(m: np.ndarray) -> np.ndarray:
-    """The angle of each rotation matrix of ``m`` (..., 3, 3), deg."""
-    return np.degrees(np.arccos(np.clip((np.trace(m, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)))
-
-
 def _axis_distances(orbit: Orbit, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per view of ``idx``: the source's distance from the rotation axis (the axis of the circle fitted
     to the sources) and the panel plane's distance from that circle's centre, mm."""
@@ -592,12 +587,12 @@ def orbit_agreement(orbit: Orbit, nominal: Orbit, measured, std=None, *,
         for j in np.unique(np.linspace(0, idx.size - 1, min(16, idx.size)).round().astype(int)):
             a = r_m @ np.swapaxes(r_m[j], -1, -2)
             b = r_n @ np.swapaxes(r_n[j], -1, -2)
-            d = _rotation_angle_deg(a @ np.swapaxes(b, -1, -2))
+            d = rotation_angle_deg(a @ np.swapaxes(b, -1, -2))
             cands.append((d, a, b, j))
         low = min(float(np.median(c[0])) for c in cands)
         # the first candidate about as good as the best (not a view that is itself off)
         d, a, b, j = next(c for c in cands if np.median(c[0]) <= low + 0.25 * gantry_tol_deg)
-        am, an = _rotation_angle_deg(a), _rotation_angle_deg(b)  # the turns from the chosen reference
+        am, an = rotation_angle_deg(a), rotation_angle_deg(b)  # the turns from the chosen reference
         noise = 5.0 * np.sqrt(s_ang ** 2 + s_ang[j] ** 2)
         # without standard errors (the closed forms) the noise is not known: half as much again
         tol = np.where(np.isfinite(noise), np.maximum(gantry_tol_deg, noise), 1.5 * gantry_tol_deg)

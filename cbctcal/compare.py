@@ -64,7 +64,8 @@ from .calib.common import BAD_FLAGS
 from .checks import Check
 from .calib.orbit import align_rigid, fov_grid, phys_difference, physical_local
 from .errors import CbctcalError
-from .geometry import ANGLE_PARAMS, PARAM_NAMES, Orbit, rotation_from_vector, transform_orbit, wrap_angle
+from .geometry import (ANGLE_PARAMS, PARAM_NAMES, Orbit, rotation_angle_deg, rotation_from_vector, transform_orbit,
+                       wrap_angle)
 
 DEFAULT_TOL_MM = 0.5
 DEFAULT_TOL_DEG = 0.1
@@ -722,7 +723,7 @@ def _align(t_orbit: Orbit, b_orbit: Orbit, grid: np.ndarray, align: bool) -> tup
         q, t, rms = align_rigid(t_orbit, b_orbit, grid)
         t_orbit = transform_orbit(t_orbit, q, t)
         qt = (q, t)
-        alignment.update(rotation_deg=float(np.degrees(np.arccos(np.clip((np.trace(q) - 1) / 2, -1, 1)))),
+        alignment.update(rotation_deg=float(rotation_angle_deg(q)),
                          translation_mm=[float(x) for x in t], residual_rms_px=rms)
     elif align:
         alignment["applied"] = False
@@ -823,7 +824,7 @@ def _align_parts(t_raw: Orbit, t_img: Orbit, qt_img, b_orbit: Orbit, t_nom: Orbi
     qq = quantities(steps, b12, nom12).reshape(12, m, -1)
     jg = np.moveaxis((qq[:6] - qq[6:]) / (2 * h[:, None, None]), 0, -1)
     a = np.concatenate([jg[:, iu, :], jg[:, iv, :]])
-    rot = float(np.degrees(np.arccos(np.clip((np.trace(q_tot) - 1) / 2, -1, 1))))
+    rot = float(rotation_angle_deg(q_tot))
     summary = {"by": "the source's positions, lateral and axial (the source orbit's frame)", "rotation_deg": rot,
                "translation_mm": [float(v) for v in t_tot]}
     return cur, {"qt": (q_tot, t_tot), "Jg": jg, "L": np.linalg.pinv(a), "summary": summary}

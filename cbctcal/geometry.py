@@ -1341,6 +1341,23 @@ def transform_orbit(orbit: Orbit, rotation, translation) -> Orbit:
     return Orbit.from_source_detector(src, org, u @ q.T, v @ q.T, orbit.detector)
 
 
+def rotation_angle_deg(m) -> np.ndarray:
+    """The angle of a rotation matrix (or of each of a stack), ``arccos((trace - 1) / 2)``, deg.
+
+    Parameters
+    ----------
+    m : (..., 3, 3) array_like
+        Rotation matrices.
+
+    Returns
+    -------
+    ndarray
+        Their angles, deg, in [0, 180] (a 0-d array for one matrix).
+    """
+    m = np.asarray(m, float)
+    return np.degrees(np.arccos(np.clip((np.trace(m, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)))
+
+
 def rotation_from_vector(w) -> np.ndarray:
     """Rotation matrix of a rotation vector (axis * angle, radians), Rodrigues' formula.
 

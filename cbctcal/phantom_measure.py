@@ -25,7 +25,7 @@ from scipy.linalg import block_diag
 
 from .calib.common import scaled_pinv
 from .errors import CbctcalError
-from .geometry import rigid_fit
+from .geometry import rigid_fit, rotation_angle_deg
 from .phantom import MARKER_RING, Phantom, phantom_from_dict
 
 if TYPE_CHECKING:
@@ -454,7 +454,7 @@ def phantom_diff(a: Phantom, b: Phantom, *, tol_mm: float = DEFAULT_MOVED_TOL_MM
                      "displacement_mm": [float(x) for x in d[i]], "distance_mm": float(dn[i]),
                      "sigma_mm": float(sig_n[i]), "z": float(dn[i] / sig_n[i]) if sig_n[i] > 0 else None,
                      "moved": bool(moved[i])})
-    ang = float(np.degrees(np.arccos(np.clip((np.trace(q) - 1) / 2, -1, 1))))
+    ang = float(rotation_angle_deg(q))
     return {"a": a.name, "b": b.name, "tolerance_mm": tol_mm, "k_sigma": k_sigma,
             "alignment": {"rotation_deg": ang, "translation_mm": [float(x) for x in t],
                           "reference_bbs": int(inlier.sum())},

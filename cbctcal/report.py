@@ -125,7 +125,7 @@ def flexmap_figures(fm) -> tuple[list[Figure], dict]:
     """
     from .calib.common import BAD_FLAGS, flag_words
     from .calib.orbit import align_rigid, fov_grid, phys_difference, physical_local
-    from .geometry import transform_orbit
+    from .geometry import rotation_angle_deg, transform_orbit
 
     nom = fm.nominal
     g = np.degrees(np.unwrap(nom.param("gantry")))
@@ -165,7 +165,7 @@ def flexmap_figures(fm) -> tuple[list[Figure], dict]:
                 "Deviation of the calibrated orbit from the nominal one, after the rigid alignment that takes out the "
                 "phantom's placement (rotation {:.3f} deg, translation {} mm). Positions in each view's own frame; "
                 "SID/SDD about their means. Red crosses: flagged views.".format(
-                    float(np.degrees(np.arccos(np.clip((np.trace(q) - 1) / 2, -1, 1)))),
+                    float(rotation_angle_deg(q)),
                     ", ".join(f"{x:.2f}" for x in t)), _png(fig))
     # residuals and flags
     fig, (a1, a2) = _subplots(2, 1, figsize=(13, 5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})

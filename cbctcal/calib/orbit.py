@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import least_squares
 
-from ..geometry import Orbit, project_with_jacobian, rotation_from_vector, transform_orbit, wrap_angle
+from ..geometry import (Orbit, project_with_jacobian, rotation_angle_deg, rotation_from_vector, transform_orbit,
+                        wrap_angle)
 
 #: Physical quantities scored per view, in the nominal view's frame (u lateral, v axial, w toward
 #: the source): mm and radians.
@@ -194,7 +195,7 @@ def accuracy(cal: Orbit, truth: Orbit, nominal: Orbit, *, views=None, grid=None,
     px_max = float(np.sqrt(np.max(np.sum(d ** 2, -1))))
     out["reprojection_px"] = {"rms": float(px), "max": px_max, "units": "px"}
     out["reprojection_mm_iso"] = {"rms": float(px * pitch * mag), "max": float(px_max * pitch * mag), "units": "mm"}
-    out["alignment"] = {"rotation_deg": float(np.degrees(np.arccos(np.clip((np.trace(q) - 1) / 2, -1, 1)))),
+    out["alignment"] = {"rotation_deg": float(rotation_angle_deg(q)),
                         "translation_mm": [float(x) for x in t], "matrix": q.tolist()}
     if pose is not None:
         rp = q @ pose.rotation

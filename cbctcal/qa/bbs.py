@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from ..geometry import rigid_fit
+from ..geometry import rigid_fit, rotation_angle_deg
 from ..grid import Volume
 from ..phantom import Phantom
 from .settings import QASettings
@@ -234,6 +234,6 @@ def measure_bbs(data: np.ndarray | None, grid: Volume | None, phantom: Phantom, 
         err[found] = np.linalg.norm(model[found] @ rot.T + t - meas[found], axis=1)
     elif found.any():
         reasons["(found, but fewer than 3 BBs or all on a line: no rigid fit)"] = int(found.sum())
-    ang = float(np.degrees(np.arccos(np.clip((np.trace(rot) - 1) / 2, -1, 1))))
+    ang = float(rotation_angle_deg(rot))
     return BBResult(phantom.bb_labels.copy(), model, meas, found, err, app, diam, ang, t, rot, reasons,
                     np.where(found, peaks, np.nan))
