@@ -767,11 +767,11 @@ def source_frame(orbit: Orbit, reference: Orbit, nominal: Orbit) -> tuple[Orbit,
     tuple or None
         The frame change ``(Q, t)`` with ``x_new = Q x + t`` (None: not fixed).
     """
-    aligned, gauge = _align_parts(orbit, orbit, (np.eye(3), np.zeros(3)), reference, nominal)
+    aligned, gauge = _align_parts(orbit, orbit, (np.eye(3), np.zeros(3)), reference, nominal, linearise=False)
     return aligned, None if gauge is None else gauge["qt"]
 
 
-def _align_parts(t_raw: Orbit, t_img: Orbit, qt_img, b_orbit: Orbit, t_nom: Orbit):
+def _align_parts(t_raw: Orbit, t_img: Orbit, qt_img, b_orbit: Orbit, t_nom: Orbit, *, linearise: bool = True):
     """The machine's parts compared in the source orbit's own frame: the rigid motion (from
     tonight's raw orbit) that makes tonight's source positions, lateral and axial, agree with the
     baseline's in the least-squares sense (Gauss-Newton from the image alignment ``qt_img``).
@@ -789,7 +789,8 @@ def _align_parts(t_raw: Orbit, t_img: Orbit, qt_img, b_orbit: Orbit, t_nom: Orbi
     False, one view) or when the source positions do not fix the frame (fewer than 3 views, an arc
     too short); else ``{"qt": (Q, t) from the raw orbit, "Jg": (M, Q, 6) the quantities' response
     to a further rigid motion, "L": (6, 2M) the frame's response to the sources' (u then v)
-    differences, "summary": the summary's entry}``."""
+    differences, "summary": the summary's entry}`` (``Jg`` and ``L`` only with ``linearise``: what
+    the errors need)."""
     if qt_img is None or len(t_raw) < 3:
         return t_img, None
     names = [q[0] for q in QUANTITIES]
@@ -804,11 +805,14 @@ def _align_parts(t_raw: Orbit, t_img: Orbit, qt_img, b_orbit: Orbit, t_nom: Orbi
         d = _drift(o, bo, nom)
         return np.stack([d[n] for n in names], 1)
 
-    for _ in range(4):
-        steps, h = _rigid_steps(cur)
+    def frame_jacobian(o):  # the quantities' response to a further rigid motion (M, Q, 6), the sources' (2M, 6)
+        steps, h = _rigid_steps(o)
         qq = quantities(steps, b12, nom12).reshape(12, m, -1)
-        jg = np.moveaxis((qq[:6] - qq[6:]) / (2 * h[:, None, None]), 0, -1)  # (M, Q, 6)
-        a = np.concatenate([jg[:, iu, :], jg[:, iv, :]])  # (2M, 6)
+        jg = np.moveaxis((qq[:6] - qq[6:]) / (2 * h[:, None, None]), 0, -1)
+        return jg, np.concatenate([jg[:, iu, :], jg[:, iv, :]])
+
+    for _ in range(4):
+        _, a = frame_jacobian(cur)
         q0 = quantities(cur, b_orbit, t_nom)
         r = np.concatenate([q0[:, iu], q0[:, iv]])
         sv = np.linalg.svd(a * np.array([1e-3] * 3 + [1.0] * 3), compute_uv=False)  # 1 mrad ~ 1 mm
@@ -820,13 +824,12 @@ def _align_parts(t_raw: Orbit, t_img: Orbit, qt_img, b_orbit: Orbit, t_nom: Orbi
         cur = transform_orbit(t_raw, q_tot, t_tot)
         if np.all(np.abs(x) < np.array([1e-9] * 3 + [1e-6] * 3)):
             break
-    steps, h = _rigid_steps(cur)
-    qq = quantities(steps, b12, nom12).reshape(12, m, -1)
-    jg = np.moveaxis((qq[:6] - qq[6:]) / (2 * h[:, None, None]), 0, -1)
-    a = np.concatenate([jg[:, iu, :], jg[:, iv, :]])
     rot = float(rotation_angle_deg(q_tot))
     summary = {"by": "the source's positions, lateral and axial (the source orbit's frame)", "rotation_deg": rot,
                "translation_mm": [float(v) for v in t_tot]}
+    if not linearise:
+        return cur, {"qt": (q_tot, t_tot), "summary": summary}
+    jg, a = frame_jacobian(cur)
     return cur, {"qt": (q_tot, t_tot), "Jg": jg, "L": np.linalg.pinv(a), "summary": summary}
 
 
