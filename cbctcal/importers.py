@@ -1060,31 +1060,42 @@ def add_lag(frames: np.ndarray, coefficients: Sequence[float]) -> np.ndarray:
 
 def _flat_stats(stack: FrameStack) -> tuple[np.ndarray, np.ndarray | None]:
     """The flat frames' mean (as :meth:`FrameStack.mean`) and, with at least :data:`NOISY_MIN_FLATS`
-    frames, their temporal variance per pixel with each frame scaled to the frames' mean median first."""
+    frames, their temporal variance per pixel with each frame scaled to the frames' mean median first,
+    in one pass over the frames: frame k scaled is ``ref * (a_k / med_k)``, so the variance is ``ref^2``
+    times that of ``a_k / med_k`` (Welford); a frame whose median is not positive is kept unscaled, its
+    ``a_k / ref`` taken once ``ref`` is known."""
     acc = np.zeros(stack.shape)
     want_var = len(stack) >= NOISY_MIN_FLATS
-    n, mean_s, m2 = 0, None, None
-    meds = []
-    with np.errstate(over="ignore", invalid="ignore"):
+    n, mean_y, m2 = 0, None, None
+    meds, unscaled = [], []
+
+    def add(y):
+        nonlocal n, mean_y, m2
+        n += 1
+        if mean_y is None:
+            mean_y, m2 = y.copy(), np.zeros_like(y)
+        else:
+            d = y - mean_y
+            mean_y += d / n
+            m2 += d * (y - mean_y)
+
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         for a in stack.frames():
             acc += a
             if want_var:
-                meds.append(float(np.median(a)))
-    mean = acc / len(stack)
-    if not want_var:
-        return mean, None
-    ref = float(np.mean(meds))
-    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        for k, a in enumerate(stack.frames()):  # Welford, each frame scaled to the common median
-            x = a * (ref / meds[k]) if meds[k] > 0 else a
-            n += 1
-            if mean_s is None:
-                mean_s, m2 = x.copy(), np.zeros_like(x)
-            else:
-                d = x - mean_s
-                mean_s += d / n
-                m2 += d * (x - mean_s)
-    return mean, m2 / (n - 1)
+                med = float(np.median(a))
+                meds.append(med)
+                if med > 0:
+                    add(a / med)
+                else:
+                    unscaled.append(a)
+        mean = acc / len(stack)
+        if not want_var:
+            return mean, None
+        ref = float(np.mean(meds))
+        for a in unscaled:
+            add(a / ref)
+        return mean, ref * ref * m2 / (n - 1)
 
 
 # --------------------------------------------------------------------------------------------
