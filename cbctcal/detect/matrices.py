@@ -20,6 +20,13 @@ def _apply(P: np.ndarray, X: np.ndarray) -> np.ndarray:
         return q[:, :2] / q[:, 2:3]
 
 
+def _axis_angle(P: np.ndarray, centre: np.ndarray, axis_dir: np.ndarray) -> float:
+    """The angle (rad) of the phantom axis' image under the 3x4 matrix ``P``: the axis through
+    ``centre`` along ``axis_dir`` (world), 100 mm of it projected, ``atan2(du, dv)``."""
+    ax = _apply(P, np.array([centre - 50 * axis_dir, centre + 50 * axis_dir]))
+    return math.atan2(ax[1, 0] - ax[0, 0], ax[1, 1] - ax[0, 1])
+
+
 def _robust_dlt(X, x, min_points: int, tol: float = 0.75):
     """DLT with outlier removal; returns (P, inlier mask) or (None, None)."""
     keep = np.ones(len(x), bool)

@@ -15,7 +15,7 @@ from ..phantom import Phantom
 from .axis import _fit_axis, _pose_from_axis, _pose_report
 from .candidates import to_line_integral
 from .centres import predict_status
-from .matrices import _apply, _camera_centre, _handedness, _motion, _normalise, _radii_from_P
+from .matrices import _apply, _axis_angle, _camera_centre, _handedness, _motion, _normalise, _radii_from_P
 from .model import PhantomModel
 from .neighbours import _disagreeing, _preferred, _relabel, _relabel_by_neighbours, _sym_distances, _withdraw_unverified
 from .settings import BBDetections, BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, DetectError, DetectSettings, FLIP_HINT, MirroredPanelError
@@ -218,8 +218,6 @@ def _model_centres(results: list, frames, model: PhantomModel, s: DetectSettings
     every usable view refitted (:func:`~cbctcal.detect.centres.refit_centres`, on ``L`` with the
     opening along the phantom's axis as the known background); ``results`` updated in place. Returns
     the notes (the PSF, its standard error, the fits and the fall-backs to the centroid)."""
-    import math
-
     from .candidates import find_candidates
     from .centres import refit_centres
     from .psf import estimate_psf
@@ -237,9 +235,7 @@ def _model_centres(results: list, frames, model: PhantomModel, s: DetectSettings
         r = results[i]
         L = to_line_integral(frames[i], kind, i0)
         radii = _radii_from_P(r.P, model.world, model.diameters)
-        ax = _apply(r.P, np.array([c_ax - 50 * axis_dir, c_ax + 50 * axis_dir]))
-        ang = math.atan2(ax[1, 0] - ax[0, 0], ax[1, 1] - ax[0, 1])
-        base = L - find_candidates(L, model, radii, s, ang).T
+        base = L - find_candidates(L, model, radii, s, _axis_angle(r.P, c_ax, axis_dir)).T
         return L, radii, base
 
     pick = sorted({usable[int(k)] for k in np.round(np.linspace(0, len(usable) - 1, min(PSF_VIEWS, len(usable))))})

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,7 +13,7 @@ from .align import refine_alignment, resolve_symmetry
 from .candidates import find_candidates
 from .centres import measure_centres, predict_status
 from .consistency import check_consistency
-from .matrices import _apply, _handedness, _radii_from_P, _shadow_integral, _shadow_radii
+from .matrices import _apply, _axis_angle, _handedness, _radii_from_P, _shadow_integral, _shadow_radii
 from .model import PhantomModel
 from .settings import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED, DetectError, DetectSettings
 from .start import PoseGrid, pose_free_start, pose_grid
@@ -192,9 +191,7 @@ def _align(L: np.ndarray, view: Orbit, model: PhantomModel, s: DetectSettings, g
     axis_dir = model.phantom.pose.apply_dir(np.array([0.0, 1.0, 0.0]))
 
     def axis_angle_of(P):
-        c = model.phantom.pose.apply(model.centre[None])[0]
-        ax = _apply(P, np.array([c - 50 * axis_dir, c + 50 * axis_dir]))
-        return math.atan2(ax[1, 0] - ax[0, 0], ax[1, 1] - ax[0, 1])
+        return _axis_angle(P, model.phantom.pose.apply(model.centre[None])[0], axis_dir)
 
     # an achiral phantom (cho24 is: a mirror plane through its axis and the marker) fits a mirrored
     # camera exactly with mirrored labels; only the nominal camera's handedness is physical
