@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .db import HistoryDB, HistoryError, format_time, parse_time
+from .store import series_name
 
 #: EWMA weight of the newest point.
 EWMA_LAMBDA = 0.2
@@ -109,7 +110,7 @@ class Chart:
     @property
     def name(self) -> str:
         """The series' name: the quantity, with ``@method`` for a flexmap quantity of one method."""
-        return self.quantity if self.method is None else f"{self.quantity}@{self.method}"
+        return series_name(self.quantity, self.method)
 
     @property
     def out(self) -> np.ndarray:
@@ -693,7 +694,7 @@ def trend_figures(t: Trend) -> list:
     fams: dict = {}
     for c in t.charts:
         fam = _family(c.quantity)
-        fams.setdefault(fam if c.method is None else f"{fam}@{c.method}", []).append(c)
+        fams.setdefault(series_name(fam, c.method), []).append(c)
     figs = []
     for fam, cs in fams.items():
         height = 1.9 * len(cs) + 0.6
