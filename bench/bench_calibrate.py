@@ -25,7 +25,8 @@ import numpy as np
 
 from cbctcal.calib.orbit import PHYS_NAMES, cramer_rao
 from cbctcal.calibrate import calibrate
-from cbctcal.geometry import Detector, FlexModel, Orbit, circular_orbit, perturb_orbit
+from cbctcal.geometry import Detector, Orbit, circular_orbit
+from cbctcal.flex import FlexModel, perturb_orbit
 from cbctcal.phantom import Pose, load_phantom
 
 N = 360

@@ -48,7 +48,8 @@ from cbctcal.calib.common import BAD_FLAGS
 from cbctcal.calibrate import calibrate
 from cbctcal.compare import DEFAULT_TOL_DEG, DEFAULT_TOL_MM, compare_orbits, covariances
 from cbctcal.detect import detect_scan
-from cbctcal.geometry import Detector, FlexModel, circular_orbit
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.flex import FlexModel
 from cbctcal.phantom import Pose, load_phantom
 from cbctcal.simulate import SimulationSettings, simulate_scan
 

@@ -12,7 +12,7 @@
    only the phantom file (``detect --phantom cho24``), never the pose. Some cells are rendered by
    itk-rtk's analytic projector (``tests/rtk_render.py``, 3 x 3 rays per pixel) and brought in
    through ``cbctcal import`` from TIFF, as a user's scan. Per cell: views usable against the views
-   that can be used (from the truth: ``calib.common.view_rule`` on the BBs that are unmerged and
+   that can be used (from the truth: ``camera.rule.view_rule`` on the BBs that are unmerged and
    wholly on the panel), wrong labels, centre error against the true projection, and end to end
    (detect -> calibrate refine) the held-out FOV-grid reprojection against the true orbit
    (``calib.orbit.accuracy``, as bench_calibrate). Then the speed line: detect on 360 x 512^2
@@ -38,8 +38,10 @@ from pathlib import Path
 
 import numpy as np
 
-from cbctcal.detect import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED, detect_scan
-from cbctcal.geometry import Detector, FlexModel, circular_orbit
+from cbctcal.detect import detect_scan
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.flex import FlexModel
+from cbctcal.measured import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED
 from cbctcal.phantom import Pose, load_phantom
 from cbctcal.simulate import SimulationSettings, simulate_scan
 
@@ -173,7 +175,7 @@ def stress_design(n: int, n_rtk: int, seed: int = 15) -> list[Cell]:
 
 def cell_scene(cell: Cell):
     """(nominal orbit, flexmap, true orbit, phantom as placed, phantom as drawn) of a cell."""
-    from cbctcal.geometry import perturb_orbit
+    from cbctcal.flex import perturb_orbit
     from tests.rtk_render import pose_about_axis
 
     pitch = cell.mag * FIELD_MM / cell.panel
@@ -188,9 +190,9 @@ def cell_scene(cell: Cell):
 
 def truth_usable(orbit, placed, drawing, merge_gap: float | None = None):
     """From the truth: (N,) views that can be used and (N, M) BBs unmerged and wholly on the panel
-    (:func:`cbctcal.detect.usable_from_truth`), counted by ``calib.common.view_rule`` of the drawing's
+    (:func:`cbctcal.detect.usable_from_truth`), counted by ``camera.rule.view_rule`` of the drawing's
     layout, the rule calibrate applies; ``merge_gap`` px (default detect's own)."""
-    from cbctcal.calib.common import view_rule
+    from cbctcal.camera.rule import view_rule
     from cbctcal.detect import DetectSettings, usable_from_truth
 
     s = DetectSettings() if merge_gap is None else DetectSettings(merge_gap=merge_gap)

@@ -1,11 +1,11 @@
 """Benchmark of `cbctcal import` on what a Varian TrueBeam writes (issue 12, item 5).
 
-360 compressed ``.xim`` frames of 1024 x 768 (written by tests/vendor_files.py's writer from the
+360 compressed ``.xim`` frames of 1024 x 768 (written by tests/imager_files.py's writer from the
 published layout: counts around 20000 with noise, so the differences take 1 and 2 bytes, as a
 panel's do) and their ``Scan.xml`` go through ``cbctcal import --scan-xml`` (the command line, in a
 subprocess: start-up, decoding, geometry, the scan file written). Beside it, on the same files:
 RTK's ``XimImageIO`` reading every frame (``itk.imread``), and cbctcal's decoder alone
-(``cbctcal.vendor.varian.read_xim``). Target: the import in under 30 s on the 2-core machine.
+(``cbctcal.importers.varian.read_xim``). Target: the import in under 30 s on the 2-core machine.
 
 Run: .venv/bin/python bench/bench_import.py [--frames 360] [--keep DIR]
 Exit status 1 if the import misses the target.
@@ -28,8 +28,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import tests.vendor_files as vendor_files  # noqa: E402
-from tests.vendor_files import write_xim  # noqa: E402
+import tests.imager_files as imager_files  # noqa: E402
+from tests.imager_files import write_xim  # noqa: E402
 
 TARGET_S = 30.0
 ROWS, COLS = 768, 1024
@@ -56,21 +56,21 @@ def write_scan(folder: Path, n: int, distinct: int = 12) -> list[Path]:
     acq = folder / "Acquisitions"
     acq.mkdir(parents=True)
     coded = {}
-    compress = vendor_files.compress
+    compress = imager_files.compress
 
     def compress_once(img):  # the writer's own coding, once per distinct image
         if id(img) not in coded:
             coded[id(img)] = compress(img)
         return coded[id(img)]
 
-    vendor_files.compress = compress_once
+    imager_files.compress = compress_once
     files = []
     for k in range(n):
         g = -180.0 + 360.0 * k / n  # gantry angle (ccw); KVSourceRtn = 180 - gantry (RTK's reader)
         props = {"KVSourceRtn": 180.0 - g, "KVDetectorLat": 0.0, "KVDetectorLng": 0.0, "KVDetectorVrt": -50.0,
                  "PixelWidth": 0.0388, "PixelHeight": 0.0388, "KVNormChamber": 1000.0}
         files.append(write_xim(acq / f"Proj_{k:05d}.xim", images[k % distinct], properties=props))
-    vendor_files.compress = compress
+    imager_files.compress = compress
     (folder / "Scan.xml").write_text(SCAN_XML.format(start=-180, stop=180, rate=6.0 * n / 360.0))
     return files
 
@@ -125,7 +125,7 @@ def time_h5_write(scan: Path, n: int) -> tuple[float, float, str, float, float]:
 
 
 def time_decode(files) -> float:
-    from cbctcal.vendor.varian import read_xim
+    from cbctcal.importers.varian import read_xim
 
     read_xim(files[0])  # numba's compiled loop from its cache
     t = time.perf_counter()

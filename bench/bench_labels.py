@@ -14,7 +14,7 @@ itk-rtk's ray-ellipsoid and quadric projectors with 3 x 3 rays per pixel, Poisso
   angles);
 * ``cho24``: today's layout, panel 5 deg, turned 17 deg (the control).
 
-Per cell: views usable against the views the truth says can be used (``calib.common.view_rule`` on the
+Per cell: views usable against the views the truth says can be used (``camera.rule.view_rule`` on the
 BBs unmerged and wholly on the panel), wrong labels (a found BB nearer another BB's true projection
 than its own or > 2 px from it) modulo the layout's true symmetries (one relabelling for the whole
 scan), the reported pose against the truth's (the true sources' circle, read in the same frame
@@ -45,9 +45,11 @@ sys.path.insert(0, str(REPO / "bench"))
 
 from bench_detect import held_out, truth_usable, wrong_label_mask  # noqa: E402
 
-from cbctcal.detect import BB_FOUND, PhantomModel, detect_scan, summarise  # noqa: E402
+from cbctcal.detect import PhantomModel, detect_scan, summarise  # noqa: E402
 from cbctcal.errors import CbctcalError  # noqa: E402
-from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit, wrap_angle  # noqa: E402
+from cbctcal.geometry import Detector, circular_orbit, wrap_angle
+from cbctcal.flex import FlexModel, perturb_orbit
+from cbctcal.measured import BB_FOUND  # noqa: E402
 from cbctcal.phantom import load_phantom, phantom_from_dict  # noqa: E402
 
 DET = Detector(512, 512, 0.8, 0.8)

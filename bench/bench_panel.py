@@ -51,10 +51,12 @@ sys.path.insert(0, str(REPO / "bench"))
 from bench_detect import wrong_label_mask  # noqa: E402
 
 from cbctcal.calibrate import calibrate  # noqa: E402
-from cbctcal.detect import BB_FOUND, detect_scan  # noqa: E402
+from cbctcal.detect import detect_scan  # noqa: E402
 from cbctcal.detect.settings import CENTRE_MODES, DetectSettings  # noqa: E402
 from cbctcal.errors import CbctcalError  # noqa: E402
-from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit  # noqa: E402
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.flex import FlexModel, perturb_orbit
+from cbctcal.measured import BB_FOUND  # noqa: E402
 from cbctcal.phantom import load_phantom  # noqa: E402
 
 DET = Detector(512, 512, 0.8, 0.8)

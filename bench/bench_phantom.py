@@ -50,7 +50,8 @@ from cbctcal.calib.orbit import PHYS_NAMES, fov_grid, physical_std
 from cbctcal.calibrate import calibrate, phantom_accuracy
 from cbctcal.phantom_measure import measurement, pool_measurements
 from cbctcal.detect import DetectSettings, detect_scan
-from cbctcal.geometry import FlexModel, circular_orbit, perturb_orbit
+from cbctcal.geometry import circular_orbit
+from cbctcal.flex import FlexModel, perturb_orbit
 from cbctcal.phantom import DEFAULT_FABRICATION_TOLERANCE_MM, Pose, load_phantom, phantom_from_dict
 from cbctcal.simulate import SimulationSettings, simulate_scan
 

@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cbctcal.geometry import Detector, FlexModel, circular_orbit
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.flex import FlexModel
 from cbctcal.phantom import load_phantom
 from cbctcal.grid import Volume
 from cbctcal.reconstruct import _backproject, reconstruct_scan

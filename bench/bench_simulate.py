@@ -15,7 +15,8 @@ import time
 from pathlib import Path
 
 
-from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.flex import FlexModel, perturb_orbit
 from cbctcal.phantom import load_phantom
 from cbctcal.simulate import SimulationSettings, line_integrals, simulate_scan
 

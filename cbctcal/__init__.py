@@ -57,7 +57,7 @@ _EXPORTS: dict[str, str | None] = {
     "Orbit": "geometry",
     "Detector": "geometry",
     "circular_orbit": "geometry",
-    "FlexModel": "geometry",
+    "FlexModel": "flex",
     "CbctcalError": "errors",
     "calibrate": None,
     "reconstruct": None,

@@ -15,16 +15,22 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
-from .calib.common import (BAD_FLAGS, FLAG_FAILED, FLAG_FALLBACK, FLAG_FILLED, FLAG_MISSING_BBS,
-                           FLAG_RESIDUAL, FLAG_STEP, FLAG_TOO_FEW, FLAG_DEVIATES, CalibrationError,
-                           Observations, ViewFits, check_observations, fill_from_neighbours, flag_words,
-                           residual_stats, unwrap_gantry, view_ranges)
-from .geometry import Orbit, rotation_angle_deg
+from .calib.common import (BAD_FLAGS, FLAG_FAILED, FLAG_FALLBACK, FLAG_FILLED, FLAG_MISSING_BBS, FLAG_RESIDUAL,
+                           FLAG_STEP, FLAG_TOO_FEW, FLAG_DEVIATES, Observations, ViewFits, check_observations,
+                           fill_from_neighbours, flag_words, residual_stats, unwrap_gantry)
+from .views import view_ranges
+from .camera.rule import CalibrationError
+from .geometry import Orbit
+from .rotations import rotation_angle_deg
+from .measured import MeasuredPhantom
 from .phantom import DEFAULT_FABRICATION_TOLERANCE_MM
 
 #: The calibration methods (docs/CALIBRATE.md); the first, ``refine``, is the default.
 METHODS = ("refine", "cho", "dlt", "smooth", "single-bb")
 DEFAULT_METHOD = METHODS[0]
+#: ``--refine-phantom``'s modes (:func:`phantom_refinement`): measure the phantom always, or only
+#: when the data refute its drawing.
+PHANTOM_REFINEMENTS = ("always", "auto")
 
 #: Policy on views filled from neighbours (docs/CALIBRATE.md, "Filled views"): a calibration is
 #: incomplete (``calibrate`` exits 1) when more than this fraction of its views ...
@@ -41,48 +47,6 @@ ORBIT_GANTRY_TOL_DEG = 10.0
 #: al. 2008; a 12-view calibration's along-beam noise is a few mm).
 ORBIT_DISTANCE_TOL_MM = 50.0
 ORBIT_DISTANCE_TOL_FRACTION = 0.05
-
-
-@dataclass
-class MeasuredPhantom:
-    """The BBs measured by ``calibrate --refine-phantom`` (:func:`cbctcal.calib.bundle.bundle_adjust`):
-    ``CalibrationResult.phantom_measured``, stored in a flexmap's ``/phantom_measured``
-    (docs/FORMAT.md) and read by ``cbctcal phantom measure`` (:func:`cbctcal.phantom_measure.measurement`).
-
-    points : (M, 3) measured BB centres, calibration frame (the input phantom as placed), mm.
-    cov : (M, 3, 3) covariance of each BB, mm^2.
-    cov_full : (3M, 3M) joint covariance of all BB coordinates (x, y, z of BB 0, then BB 1, ...),
-        mm^2; None in flexmaps written before it was kept.
-    std : (M, 3) one-sigma per coordinate, mm.
-    nominal_points : (M, 3) the input phantom's BB centres, same frame, mm.
-    gauge : how the gauge was fixed (text).
-    report : excluded observations per BB as view runs, ``bbs_not_fitting``, ``bbs_moved``,
-        ``views_not_fitting`` (JSON-serialisable).
-    labels : (M, 2) (ring, index) of each BB.
-    residual_px : (N, M) 2-D reprojection residual of every observation, px (NaN where not observed).
-    excluded : (N, M) bool, observations that did not fit and were excluded.
-    """
-
-    points: np.ndarray
-    cov: np.ndarray
-    cov_full: np.ndarray | None
-    std: np.ndarray
-    nominal_points: np.ndarray
-    gauge: str
-    report: dict
-    labels: np.ndarray
-    residual_px: np.ndarray
-    excluded: np.ndarray
-
-    def to_dict(self) -> dict:
-        """The fields by name (arrays as they are, not copied).
-
-        Returns
-        -------
-        dict
-            Field name -> value.
-        """
-        return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
 @dataclass
@@ -181,15 +145,11 @@ class CalibrationResult:
         return coverage(self.nominal, (self.fits.flags & FLAG_FILLED) == 0, max_filled_fraction=max_filled_fraction,
                         max_gap_deg=max_gap_deg)
 
-    @property
-    def complete(self) -> bool:
-        """False when too many views, or too wide an arc, were filled from neighbours (:meth:`coverage`),
-        or when the measured orbit disagrees with the nominal one (``details["orbit_check"]``, set by
-        :func:`calibrate_file`)."""
-        return self._complete(self.coverage())
-
     def _complete(self, cov: dict) -> bool:
-        """:attr:`complete` from the coverage ``cov`` already at hand."""
+        """Whether the calibration is complete, from the coverage ``cov`` already at hand: False when too
+        many views, or too wide an arc, were filled from neighbours (:meth:`coverage`), or when the
+        measured orbit disagrees with the nominal one (``details["orbit_check"]``, set by
+        :func:`calibrate_file`)."""
         oc = self.details.get("orbit_check")
         return bool(cov["complete"]) and (oc is None or bool(oc["agrees"]))
 
@@ -245,8 +205,8 @@ class CalibrationResult:
 
 def per_view_start(obs: Observations) -> str:
     """The closed-form start of each view's refine: ``"cho"`` (Cho's closed form) for a two-ring
-    phantom (:func:`cbctcal.calib.cho.two_ring_layout`), else ``"dlt"`` (normalised DLT, projected
-    onto the 9 parameters by :func:`cbctcal.geometry.params_from_general_matrix_mm`).
+    phantom (:func:`cbctcal.camera.rings.two_ring_layout`), else ``"dlt"`` (normalised DLT, projected
+    onto the 9 parameters by :func:`cbctcal.camera.decompose.params_from_general_matrix_mm`).
 
     Parameters
     ----------
@@ -258,7 +218,7 @@ def per_view_start(obs: Observations) -> str:
     str
         ``"cho"`` or ``"dlt"``.
     """
-    from .calib.cho import two_ring_layout
+    from .camera.rings import two_ring_layout
 
     return "cho" if two_ring_layout(obs.points, obs.labels) else "dlt"
 
@@ -267,7 +227,7 @@ def _per_view(obs: Observations, method: str, progress=None, robust: bool = True
               accept_chi2_dof: float = 10.0) -> ViewFits:
     from .calib.cho import cho_fit
     from .calib.dlt import dlt_fit
-    from .calib.refine import refine_view
+    from .camera.refine import refine_view
 
     n = obs.n_views
     fits = ViewFits.empty(n)
@@ -691,7 +651,7 @@ def calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = DEFAUL
     robust : down-weight outlying BBs (robust loss) in the per-view and joint fits.
     max_rms_px, max_chi2_dof : a view whose residual RMS or reduced chi2 exceeds these is flagged.
     min_per_ring : BBs a view needs in each ring (two-ring phantoms; default from the layout,
-        :func:`cbctcal.calib.common.view_rule`).
+        :func:`cbctcal.camera.rule.view_rule`).
     smooth_options : keywords of :func:`cbctcal.calib.smooth.smooth_orbit` (``smooth`` only).
     progress : ``progress(n)`` called as views are done, or None.
     refine_phantom : (refine, smooth) also estimate the BB positions jointly with every view
@@ -815,7 +775,7 @@ def _subpixel_bias(obs: Observations, fits: ViewFits, robust: bool) -> tuple[Obs
     refitted from its current solution after each correction. Updates ``fits``; returns the
     corrected observations (a new :class:`Observations`, ``obs`` is not changed) and the report."""
     from .calib.phase import self_calibrate
-    from .calib.refine import refine_view
+    from .camera.refine import refine_view
 
     def state(o=obs):
         views = np.flatnonzero(o.usable & np.all(np.isfinite(fits.params), 1))
@@ -858,7 +818,7 @@ def _refine_phantom(obs: Observations, fits: ViewFits, known_distance, robust: b
     says which and why.
     """
     from .calib.bundle import SYSTEMATIC_FLOOR_MM, bundle_adjust
-    from .calib.common import FLAG_OUTLIERS
+    from .camera.refine import FLAG_OUTLIERS
 
     given = obs
     ok = obs.usable & np.all(np.isfinite(fits.params), 1) & ((fits.flags & FLAG_FAILED) == 0)
@@ -1015,8 +975,8 @@ def _is_true_phantom(bbfile) -> bool:
 
 
 def _procrustes(a: np.ndarray, b: np.ndarray, scale: bool = False) -> np.ndarray:
-    """``a`` moved onto ``b`` by the best rigid (or similarity) motion (:func:`cbctcal.geometry.similarity_fit`)."""
-    from .geometry import similarity_fit
+    """``a`` moved onto ``b`` by the best rigid (or similarity) motion (:func:`cbctcal.rotations.similarity_fit`)."""
+    from .rotations import similarity_fit
 
     k, q, t = similarity_fit(a, b, scale=scale)
     return k * a @ q.T + t

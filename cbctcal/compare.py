@@ -64,8 +64,8 @@ from .calib.common import BAD_FLAGS
 from .checks import Check
 from .calib.orbit import align_rigid, fov_grid, phys_difference, physical_local
 from .errors import CbctcalError
-from .geometry import (ANGLE_PARAMS, PARAM_NAMES, Orbit, rotation_angle_deg, rotation_from_vector, transform_orbit,
-                       wrap_angle)
+from .geometry import ANGLE_PARAMS, PARAM_NAMES, Orbit, transform_orbit, wrap_angle
+from .rotations import rotation_angle_deg, rotation_from_vector
 
 DEFAULT_TOL_MM = 0.5
 DEFAULT_TOL_DEG = 0.1

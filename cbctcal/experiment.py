@@ -27,7 +27,9 @@ import numpy as np
 
 from .checks import Check, _finite_or_none
 from .errors import CbctcalError
-from .geometry import Detector, FlexModel, circular_orbit, rigid_fit
+from .geometry import Detector, circular_orbit
+from .flex import FlexModel
+from .rotations import rigid_fit
 from .phantom import Cylinder, load_phantom
 from .qa import QASettings, evaluate, measure_bbs, measure_wire, moved_wire, world_wire
 from .grid import Volume
@@ -54,7 +56,7 @@ class Scenario:
     views, cols, rows : the scan's views and the panel's columns and rows.
     pitch : the panel's pixel pitch, mm; ``sid``, ``sdd`` : source-isocentre and source-detector
         distances, mm.
-    flexmap, flex_scale : the simulated perturbation (a :meth:`cbctcal.geometry.FlexModel.from_spec`
+    flexmap, flex_scale : the simulated perturbation (a :meth:`cbctcal.flex.FlexModel.from_spec`
         spec) and a factor on it.
     i0, noise, blur_px, seed : unattenuated photons per pixel, Poisson noise, the Gaussian blur
         (sigma, px) and the simulation's seed.

@@ -36,6 +36,8 @@ from .geometry import ANGLE_PARAMS, PARAM_NAMES, Orbit, wrap_angle
 from .io import atomic_outputs, check_outputs
 
 FORMATS = ("rtk", "astra", "tigre", "matrices", "csv")
+#: The units the ``matrices`` format maps to: pixel indices, or detector mm (RTK's GetMatrix).
+MATRIX_UNITS = ("px", "mm")
 
 #: ASTRA world axes in terms of ours: (X, Y, Z)_astra = (x, -z, y). Rotation axis y -> Z; at gantry
 #: 0 the source (our +z) is at ASTRA -Y, as in ASTRA's own ``cone`` geometry at angle 0.
@@ -179,7 +181,7 @@ def _detector_comment(orbit: Orbit, src: ExportSource | None) -> str:
 
 
 def _ranges(views) -> str:
-    from .calibrate import view_ranges
+    from .views import view_ranges
 
     return view_ranges(views)
 
@@ -463,7 +465,7 @@ def export(path: str | Path, fmt: str, out: str | Path, *, force: bool = False, 
                 np.savez(f, **g, mode=np.array("cone"), units=np.array(json.dumps(TIGRE_UNITS)),
                          meta=np.array(json.dumps(meta)))
         elif fmt == "matrices":
-            if matrix_units not in ("px", "mm"):
+            if matrix_units not in MATRIX_UNITS:
                 raise ExportError(f"matrix units must be 'px' or 'mm', got {matrix_units!r}")
             m = o.matrices() if matrix_units == "px" else o.matrices_mm()
             _save_npy(tmps[0], m)

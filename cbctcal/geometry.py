@@ -24,12 +24,16 @@ The physical form that users read (source position, detector centre, detector ro
 ``docs/GEOMETRY.md`` for the definitions.
 
 All per-view functions are vectorised over views: parameters are an ``(N, 9)`` array.
+
+The simulator's flex model lives in :mod:`cbctcal.flex`, generic rotation maths in
+:mod:`cbctcal.rotations`, and the camera maths that detection and calibration share (projecting
+through 3x4 matrices, the DLT, the Jacobian, single-view refinement) in :mod:`cbctcal.camera`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Iterator, Sequence
+from dataclasses import dataclass
+from typing import Iterator
 
 import numpy as np
 
@@ -215,7 +219,24 @@ class Detector:
 # Parameters <-> matrices (vectorised core)
 # --------------------------------------------------------------------------------------------
 
-def _as_params(params) -> np.ndarray:
+def as_params(params) -> np.ndarray:
+    """Per-view parameters checked and shaped (N, 9) (one view's (9,) becomes (1, 9)).
+
+    Parameters
+    ----------
+    params : (N, 9) or (9,) array_like
+        RTK parameters (:data:`PARAM_NAMES`), mm and rad.
+
+    Returns
+    -------
+    (N, 9) ndarray
+        The parameters, float.
+
+    Raises
+    ------
+    GeometryError
+        Parameters not of shape (N, 9).
+    """
     p = np.asarray(params, dtype=float)
     if p.ndim == 1:
         p = p[None, :]
@@ -242,7 +263,7 @@ def rotation_matrices(params) -> np.ndarray:
     GeometryError
         Parameters not of shape (N, 9).
     """
-    p = _as_params(params)
+    p = as_params(params)
     return rot_z(-p[:, 6]) @ rot_x(-p[:, 5]) @ rot_y(-p[:, 2])
 
 
@@ -268,7 +289,7 @@ def matrices_mm(params) -> np.ndarray:
     GeometryError
         Parameters not of shape (N, 9).
     """
-    p = _as_params(params)
+    p = as_params(params)
     r = rotation_matrices(p)
     sid, sdd = p[:, 0], p[:, 1]
     px, py, sx, sy = p[:, 3], p[:, 4], p[:, 7], p[:, 8]
@@ -447,6 +468,41 @@ def params_from_source_detector(source, det_origin, u_axis, v_axis, *, tol: floa
     return np.stack([sid, sdd, ang[:, 0], d_r[:, 0], d_r[:, 1], ang[:, 1], ang[:, 2], s_r[:, 0], s_r[:, 1]], -1)
 
 
+def project_points(matrices, points, *, min_w: float | None = None) -> np.ndarray:
+    """Pixel (or detector) positions of world points under one 3x4 matrix or a stack of them.
+
+    Parameters
+    ----------
+    matrices : (3, 4) or (N, 3, 4) array_like
+        Homogeneous projection matrices (world -> (u, v, 1)).
+    points : (M, 3) array_like
+        World points.
+    min_w : float, optional
+        Where given, points whose third homogeneous coordinate is at most this in magnitude (on the
+        source plane) are NaN; otherwise the division is done as is (inf or NaN there, no warning).
+
+    Returns
+    -------
+    (M, 2) or (N, M, 2) ndarray
+        The projected positions (u, v), one row per point (per matrix, for a stack).
+
+    Notes
+    -----
+    The one copy of this arithmetic: :meth:`Orbit.project`, detection's camera fits and the
+    report's drawing all project through it.
+    """
+    m = np.asarray(matrices, float)
+    x = np.asarray(points, float).reshape(-1, 3)
+    h = np.concatenate([x, np.ones((x.shape[0], 1))], 1)
+    q = h @ m.T if m.ndim == 2 else np.einsum("nij,mj->nmi", m, h)
+    w = q[..., 2:3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = q[..., :2] / w
+    if min_w is not None:
+        uv = np.where(np.abs(w) > min_w, uv, np.nan)
+    return uv
+
+
 # --------------------------------------------------------------------------------------------
 # Orbit: N views sharing one detector
 # --------------------------------------------------------------------------------------------
@@ -462,7 +518,7 @@ class Orbit:
     detector: Detector
 
     def __post_init__(self):
-        self.params = _as_params(self.params).copy()
+        self.params = as_params(self.params).copy()
         if not np.all(np.isfinite(self.params)):
             raise GeometryError("geometry parameters contain NaN or infinity")
         if np.any(self.params[:, 0] <= 0) or np.any(self.params[:, 1] <= 0):
@@ -631,10 +687,7 @@ class Orbit:
         (N, M, 2) ndarray
             Pixel indices (u = column, v = row).
         """
-        pts = np.asarray(points, float).reshape(-1, 3)
-        h = np.concatenate([pts, np.ones((pts.shape[0], 1))], 1)
-        q = np.einsum("nij,mj->nmi", self.matrices(), h)
-        return q[..., :2] / q[..., 2:3]
+        return project_points(self.matrices(), points)
 
     # -- physical form ------------------------------------------------------------------------
     def source_positions(self) -> np.ndarray:
@@ -838,484 +891,6 @@ def circular_orbit(
     return Orbit(p, detector)
 
 
-#: Physical perturbation channels of the flexmap model, in the frame that rotates with the gantry:
-#: source and detector displacements along u (lateral), v (axial) and w (along the beam, toward the
-#: source), mm; detector rotations eta, theta, phi (degrees in presets and files).
-FLEX_CHANNELS: tuple[str, ...] = (
-    "source_u", "source_v", "source_w", "detector_u", "detector_v", "detector_w", "eta", "theta", "phi",
-)
-FLEX_UNITS: dict[str, str] = {c: ("deg" if c in ("eta", "theta", "phi") else "mm") for c in FLEX_CHANNELS}
-
-
-@dataclass
-class FlexChannel:
-    """One channel: ``offset + sum_k (cos[k-1] cos(k g) + sin[k-1] sin(k g)) + N(0, jitter)``."""
-
-    offset: float = 0.0
-    cos: Sequence[float] = ()
-    sin: Sequence[float] = ()
-    jitter: float = 0.0
-
-    def evaluate(self, gantry: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
-        """The channel's values at the given gantry angles.
-
-        Parameters
-        ----------
-        gantry : array_like
-            Gantry angles, rad.
-        rng : numpy.random.Generator or None
-            Draws the jitter (None: no jitter).
-
-        Returns
-        -------
-        ndarray
-            Values of ``gantry``'s shape, in the channel's units (:data:`FLEX_UNITS`: mm or deg).
-        """
-        g = np.asarray(gantry, float)
-        out = np.full(g.shape, float(self.offset))
-        for k, a in enumerate(self.cos, start=1):
-            out += a * np.cos(k * g)
-        for k, b in enumerate(self.sin, start=1):
-            out += b * np.sin(k * g)
-        if self.jitter and rng is not None:
-            out += rng.normal(0.0, self.jitter, g.shape)
-        return out
-
-    def to_dict(self) -> dict:
-        """The channel's terms, as a flexmap JSON file holds them (docs/GEOMETRY.md).
-
-        Returns
-        -------
-        dict
-            ``offset``, ``cos``, ``sin`` (lists), ``jitter``; mm or deg.
-        """
-        return dict(offset=float(self.offset), cos=[float(x) for x in self.cos],
-                    sin=[float(x) for x in self.sin], jitter=float(self.jitter))
-
-
-@dataclass
-class FlexModel:
-    """A smooth, gantry-angle-dependent perturbation of the ideal orbit (the flexmap), plus jitter.
-
-    Gravity acts along world -z; in the rotating frame its lateral component goes as sin(g) and
-    its along-beam component as cos(g), so sag appears as first harmonics, with second harmonics
-    for arm torsion and bearing run-out. Amplitudes in mm and degrees.
-    """
-
-    channels: dict[str, FlexChannel] = field(default_factory=dict)
-    name: str = "custom"
-
-    def __post_init__(self):
-        for k in self.channels:
-            if k not in FLEX_CHANNELS:
-                raise GeometryError(f"unknown flexmap channel {k!r}; expected one of {', '.join(FLEX_CHANNELS)}")
-
-    @classmethod
-    def preset(cls, name: str) -> "FlexModel":
-        """One of the presets (:data:`FLEX_PRESETS`, docs/GEOMETRY.md).
-
-        Parameters
-        ----------
-        name : str
-            ``linac`` or ``carm``.
-
-        Returns
-        -------
-        FlexModel
-            The model, named ``name``.
-
-        Raises
-        ------
-        GeometryError
-            An unknown preset.
-        """
-        if name not in FLEX_PRESETS:
-            raise GeometryError(f"unknown flexmap preset {name!r}; choose from {', '.join(FLEX_PRESETS)}")
-        return cls({k: FlexChannel(**v) for k, v in FLEX_PRESETS[name].items()}, name=name)
-
-    def scaled(self, factor: float) -> "FlexModel":
-        """A copy with every term (offsets, harmonics, jitter) multiplied by ``factor``.
-
-        Parameters
-        ----------
-        factor : float
-            The scale.
-
-        Returns
-        -------
-        FlexModel
-            The scaled model, named ``<name>x<factor>``.
-        """
-        ch = {k: FlexChannel(c.offset * factor, [a * factor for a in c.cos], [b * factor for b in c.sin],
-                             c.jitter * factor) for k, c in self.channels.items()}
-        return FlexModel(ch, name=f"{self.name}x{factor:g}")
-
-    def set(self, channel: str, **kw) -> "FlexModel":
-        """Return a copy with one channel's terms replaced (``offset``, ``cos``, ``sin``, ``jitter``).
-
-        Parameters
-        ----------
-        channel : str
-            One of :data:`FLEX_CHANNELS`.
-        **kw
-            The terms to replace, mm or deg (the others stay).
-
-        Returns
-        -------
-        FlexModel
-            The copy.
-
-        Raises
-        ------
-        GeometryError
-            An unknown channel.
-        """
-        if channel not in FLEX_CHANNELS:
-            raise GeometryError(f"unknown flexmap channel {channel!r}")
-        ch = dict(self.channels)
-        base = ch.get(channel, FlexChannel())
-        ch[channel] = FlexChannel(**{**base.to_dict(), **kw})
-        return FlexModel(ch, name=self.name)
-
-    def evaluate(self, gantry: np.ndarray, seed: int | None = 0) -> dict[str, np.ndarray]:
-        """Channel values at the given gantry angles (radians): mm and degrees.
-
-        Parameters
-        ----------
-        gantry : array_like
-            Gantry angles, rad.
-        seed : int or None
-            Seed of the jitter's generator (default 0: the same jitter each call).
-
-        Returns
-        -------
-        dict
-            ``{channel: ndarray}`` for every one of :data:`FLEX_CHANNELS` (0 where the model has
-            none), mm or deg.
-        """
-        rng = np.random.default_rng(seed)
-        g = np.asarray(gantry, float)
-        return {c: (self.channels[c].evaluate(g, rng) if c in self.channels else np.zeros(g.shape))
-                for c in FLEX_CHANNELS}
-
-    def to_dict(self) -> dict:
-        """The model as a flexmap JSON file holds it (docs/GEOMETRY.md); :meth:`from_dict` reads it.
-
-        Returns
-        -------
-        dict
-            ``name``, ``units`` (:data:`FLEX_UNITS`) and ``channels`` (:meth:`FlexChannel.to_dict`).
-        """
-        return {"name": self.name, "units": FLEX_UNITS, "channels": {k: c.to_dict() for k, c in self.channels.items()}}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "FlexModel":
-        """From the dict of a flexmap JSON file (or :meth:`to_dict`), checked strictly: unknown keys
-        (``"chanels"``, a misspelt channel) and values that are not finite numbers in range are
-        errors, and ``"channels"`` must be present (docs/PHANTOM.md, "Schema (strict)").
-
-        Parameters
-        ----------
-        d : dict
-            The parsed JSON.
-
-        Returns
-        -------
-        FlexModel
-            The model.
-
-        Raises
-        ------
-        GeometryError
-            A key or value the schema refuses, or a channel's units not its own.
-        """
-        from .validate import ValidationError, check_schema
-
-        try:
-            check_schema(d, _flex_json_spec(), "flexmap")
-        except ValidationError as e:
-            raise GeometryError(str(e)) from None
-        for k, u in d.get("units", {}).items():
-            if k in FLEX_UNITS and u != FLEX_UNITS[k]:
-                raise GeometryError(f"flexmap.units.{k}: channel {k} is in {FLEX_UNITS[k]}, not {u!r}")
-        return cls({k: FlexChannel(**v) for k, v in d["channels"].items()}, name=d.get("name", "custom"))
-
-    @classmethod
-    def from_spec(cls, spec: str) -> "FlexModel":
-        """A preset name, ``none``, or the path of a JSON file of channel terms (docs/GEOMETRY.md).
-
-        Parameters
-        ----------
-        spec : str
-            ``none``, a preset name (:data:`FLEX_PRESETS`) or a file's path.
-
-        Returns
-        -------
-        FlexModel
-            The model (``none``: no channels).
-
-        Raises
-        ------
-        GeometryError
-            Neither a preset nor a file, or a file that cannot be read or that :meth:`from_dict`
-            refuses (over 1 MiB, not JSON).
-        """
-        from pathlib import Path
-
-        if spec == "none":
-            return cls(name="none")
-        if spec in FLEX_PRESETS:
-            return cls.preset(spec)
-        p = Path(spec)
-        if not p.is_file():
-            raise GeometryError(f"flexmap {spec!r} is neither a preset ({', '.join(FLEX_PRESETS)}, none) nor a file")
-        from .validate import load_json_file
-
-        return load_json_file(p, "flexmap", cls.from_dict, GeometryError, 1 << 20, "1 MiB")
-
-
-def _flex_json_spec():
-    """The schema of a flexmap JSON file: ``name``, ``units`` (as :data:`FLEX_UNITS`) and
-    ``channels``, each channel's ``offset`` and ``jitter`` and up to 32 ``cos``/``sin`` harmonics,
-    mm or degrees, at most 1000 in magnitude (jitter >= 0)."""
-    from .validate import List, Map, Num, Obj, Str
-
-    amp = Num(-1000.0, 1000.0)
-    channel = Obj({"offset": amp, "cos": List(amp, max_len=32), "sin": List(amp, max_len=32),
-                   "jitter": Num(0.0, 1000.0)})
-    return Obj({"name": Str(max_len=500), "units": Map(Str(("mm", "deg")), keys=FLEX_CHANNELS),
-                "channels": Map(channel, keys=FLEX_CHANNELS)}, required=("channels",))
-
-
-#: Presets (docs/GEOMETRY.md). "linac": an Elekta XVI-like kV arm, flex up to ~2 mm, in-plane
-#: rotation ~0.3 deg, tilts ~0.5 deg. "carm": a mobile C-arm with Daly et al. 2008's magnitudes
-#: (piercing point up to ~16 mm in u and ~10 mm in v, source/detector 6-8 mm, angles 2.9/1.9/0.8 deg).
-FLEX_PRESETS: dict[str, dict[str, dict]] = {
-    "linac": {
-        "source_u": dict(offset=0.2, sin=[0.8, 0.1], jitter=0.02),
-        "source_v": dict(offset=0.1, cos=[0.5, 0.1], jitter=0.02),
-        "source_w": dict(cos=[0.8, 0.2], jitter=0.05),
-        "detector_u": dict(offset=0.3, sin=[1.6, 0.2], cos=[0.0, 0.15], jitter=0.02),
-        "detector_v": dict(offset=-0.4, cos=[1.2, 0.2], sin=[0.2], jitter=0.02),
-        "detector_w": dict(cos=[1.5, 0.3], jitter=0.05),
-        "eta": dict(offset=0.1, cos=[0.2], sin=[0.1], jitter=0.005),
-        "theta": dict(offset=0.2, cos=[0.3, 0.05], jitter=0.01),
-        "phi": dict(offset=-0.1, sin=[0.4, 0.05], jitter=0.01),
-    },
-    "carm": {
-        "source_u": dict(offset=1.0, sin=[6.0, 0.8], jitter=0.1),
-        "source_v": dict(offset=0.5, cos=[4.0, 0.6], jitter=0.1),
-        "source_w": dict(cos=[5.0, 1.0], jitter=0.2),
-        "detector_u": dict(offset=1.0, sin=[7.0, 1.0], jitter=0.1),
-        "detector_v": dict(offset=-0.8, cos=[5.0, 0.8], jitter=0.1),
-        "detector_w": dict(cos=[6.0, 1.0], jitter=0.2),
-        "eta": dict(offset=0.1, cos=[0.6], sin=[0.2], jitter=0.02),
-        "theta": dict(offset=0.3, cos=[1.6, 0.2], jitter=0.05),
-        "phi": dict(offset=-0.2, sin=[2.5, 0.3], jitter=0.05),
-    },
-}
-
-
-def perturb_orbit(nominal: Orbit, model: FlexModel, seed: int | None = 0) -> Orbit:
-    """Apply a flexmap model to an orbit and return the true orbit.
-
-    The channels act in each view's own frame (u lateral, v axial, w toward the source): the source
-    moves by ``(source_u, source_v, source_w)``; the panel moves by ``(detector_u, detector_v,
-    detector_w)`` and turns about its own centre by ``Ry(phi) Rx(theta) Rz(eta)``. The gantry angle
-    (the source's azimuth) is the nominal one plus the source's lateral shift.
-
-    Parameters
-    ----------
-    nominal : Orbit
-        The ideal orbit.
-    model : FlexModel
-        The perturbation (mm, deg).
-    seed : int or None
-        Seed of the jitter (default 0).
-
-    Returns
-    -------
-    Orbit
-        The true orbit, on the nominal's detector.
-    """
-    vals = model.evaluate(nominal.param("gantry"), seed)
-    rot = nominal.rotations()  # rows: u, v, w of each view in world
-    u_ax, v_ax, w_ax = rot[:, 0], rot[:, 1], rot[:, 2]
-    frame = np.stack([u_ax, v_ax, w_ax], -1)  # columns: local -> world
-    src = nominal.source_positions() + np.einsum("nij,nj->ni", frame, np.stack(
-        [vals["source_u"], vals["source_v"], vals["source_w"]], -1))
-    centre = nominal.detector_centers() + np.einsum("nij,nj->ni", frame, np.stack(
-        [vals["detector_u"], vals["detector_v"], vals["detector_w"]], -1))
-    q = rot_y(np.radians(vals["phi"])) @ rot_x(np.radians(vals["theta"])) @ rot_z(np.radians(vals["eta"]))
-    new_frame = frame @ q  # columns: new u, v, w in world
-    nu, nv = new_frame[:, :, 0], new_frame[:, :, 1]
-    c = nominal.detector.center_mm
-    origin = centre - c[0] * nu - c[1] * nv
-    return Orbit.from_source_detector(src, origin, nu, nv, nominal.detector)
-
-
-# --------------------------------------------------------------------------------------------
-# Calibration helpers: analytic Jacobian, projection of a general 3x4 onto the 9-parameter
-# model, rigid change of frame. (Appended for ``cbctcal.calib``; existing semantics unchanged.)
-# --------------------------------------------------------------------------------------------
-
-_GX = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
-_GY = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
-_GZ = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
-
-
-def project_with_jacobian(params, detector: Detector, points, *, jacobian: bool = True):
-    """Project world points (M, 3) with per-view parameters (N, 9): pixels and their Jacobian.
-
-    Returns ``uv`` (N, M, 2) pixel indices (identical to :meth:`Orbit.project`) and, if
-    ``jacobian``, ``J`` (N, M, 2, 9): d(u, v) / d(params) in px per mm and px per radian, in
-    :data:`PARAM_NAMES` order. With ``X_r = R X``, ``D = X_r - (sx, sy, sid)`` and
-    ``depth = sid - z_r``, detector mm are ``u = sdd D_x / depth + sx - px`` (v alike).
-
-    Parameters
-    ----------
-    params : (N, 9) or (9,) array_like
-        RTK parameters (:data:`PARAM_NAMES`), mm and rad.
-    detector : Detector
-        The panel.
-    points : (M, 3) array_like
-        World points, mm.
-    jacobian : bool
-        Also return the Jacobian (default True).
-
-    Returns
-    -------
-    uv : (N, M, 2) ndarray
-        Pixel indices.
-    J : (N, M, 2, 9) ndarray
-        Only when ``jacobian``: px per mm and px per rad.
-
-    Raises
-    ------
-    GeometryError
-        A point behind the source, or parameters not of shape (N, 9).
-    """
-    p = _as_params(params)
-    pts = np.asarray(points, float).reshape(-1, 3)
-    rz, rx, ry = rot_z(-p[:, 6]), rot_x(-p[:, 5]), rot_y(-p[:, 2])
-    r = rz @ rx @ ry
-    xr = np.einsum("nij,mj->nmi", r, pts)
-    sid, sdd = p[:, 0, None], p[:, 1, None]
-    px, py, sx, sy = (p[:, k, None] for k in (3, 4, 7, 8))
-    dx, dy = xr[..., 0] - sx, xr[..., 1] - sy
-    depth = sid - xr[..., 2]
-    if np.any(depth <= 0):
-        raise GeometryError("a point lies behind the source")
-    inv = 1.0 / depth
-    um = sdd * dx * inv + sx - px
-    vm = sdd * dy * inv + sy - py
-    uv = np.stack([(um - detector.origin_u) / detector.pitch_u, (vm - detector.origin_v) / detector.pitch_v], -1)
-    if not jacobian:
-        return uv
-    n, m = um.shape
-    j = np.zeros((n, m, 2, 9))
-    # d(u_mm, v_mm)/d X_r : [[sdd/depth, 0, sdd dx/depth^2], [0, sdd/depth, sdd dy/depth^2]]
-    a = sdd * inv
-    du_dxr = np.stack([a, np.zeros_like(a), a * dx * inv], -1)
-    dv_dxr = np.stack([np.zeros_like(a), a, a * dy * inv], -1)
-    # dX_r / d angle
-    d_in = -np.einsum("ij,nmj->nmi", _GZ, xr)
-    d_out = np.einsum("nij,mj->nmi", rz @ (-_GX) @ rx @ ry, pts)
-    d_g = np.einsum("nij,mj->nmi", r @ (-_GY), pts)
-    for k, dxr in ((2, d_g), (5, d_out), (6, d_in)):
-        j[..., 0, k] = np.sum(du_dxr * dxr, -1)
-        j[..., 1, k] = np.sum(dv_dxr * dxr, -1)
-    j[..., 0, 0] = -a * dx * inv
-    j[..., 1, 0] = -a * dy * inv
-    j[..., 0, 1] = dx * inv
-    j[..., 1, 1] = dy * inv
-    j[..., 0, 3] = -1.0
-    j[..., 1, 4] = -1.0
-    j[..., 0, 7] = 1.0 - a
-    j[..., 1, 8] = 1.0 - a
-    j[..., 0, :] /= detector.pitch_u
-    j[..., 1, :] /= detector.pitch_v
-    return uv, j
-
-
-def rq3(a) -> tuple[np.ndarray, np.ndarray]:
-    """RQ decomposition of a 3x3 matrix: ``a = k @ q`` with ``k`` upper triangular, ``q`` orthogonal.
-
-    Parameters
-    ----------
-    a : (3, 3) array_like
-        The matrix.
-
-    Returns
-    -------
-    k : (3, 3) ndarray
-        Upper triangular (its diagonal's signs not normalised).
-    q : (3, 3) ndarray
-        Orthogonal.
-    """
-    a = np.asarray(a, float)
-    flip = np.eye(3)[::-1]
-    q_, r_ = np.linalg.qr((flip @ a).T)
-    k = flip @ r_.T @ flip
-    q = flip @ q_.T
-    return k, q
-
-
-def params_from_general_matrix_mm(m) -> np.ndarray:
-    """Nearest 9-parameter geometry to general 3x4 matrices (world mm -> detector mm), (N, 9).
-
-    A DLT matrix has 11 degrees of freedom (skew and unequal focal lengths included); the
-    9-parameter model has none of these. RQ-decompose ``M[:, :3] = K Q``, keep the rotation ``Q``
-    and the camera centre (the matrix's null vector, exact for any ``K``), and take ``sdd`` as the
-    mean of the two focal lengths and the piercing point from ``K``'s last column; skew is dropped.
-    Exact for a matrix of the model. Raises :class:`GeometryError` for a degenerate or mirrored
-    camera.
-
-    Parameters
-    ----------
-    m : (N, 3, 4) or (3, 4) array_like
-        Matrices, world mm -> detector mm (homogeneous), any scale and sign.
-
-    Returns
-    -------
-    (N, 9) ndarray
-        RTK parameters (:data:`PARAM_NAMES`), mm and rad.
-
-    Raises
-    ------
-    GeometryError
-        A degenerate matrix, a negative source-detector distance, or a mirrored detector or an
-        isocentre behind the source.
-    """
-    m = np.asarray(m, dtype=float).reshape(-1, 3, 4)
-    out = np.empty((m.shape[0], 9))
-    for i, mi in enumerate(m):
-        a = mi[:, :3]
-        if not np.all(np.isfinite(mi)) or abs(np.linalg.det(a)) < 1e-300:
-            raise GeometryError(f"view {i}: degenerate projection matrix")
-        c = -np.linalg.solve(a, mi[:, 3])  # camera centre, world
-        k, q = rq3(a)
-        # normalise: K[2,2] = 1 with q's third row = unit normal (toward the source: RTK's r2)
-        s = np.diag(np.sign(np.diag(k)))
-        k, q = k @ s, s @ q  # now diag(k) > 0
-        k = k / k[2, 2]
-        # RTK: M[:, :3] ~ [[-sdd, 0, u0], [0, -sdd, v0], [0, 0, 1]] R, so flip rows 0, 1 of q.
-        f2 = np.diag([-1.0, -1.0, 1.0])
-        k, q = k @ f2, f2 @ q
-        if np.linalg.det(q) < 0:  # M's overall sign is arbitrary: -M = K (-Q)
-            q = -q
-        sdd = -0.5 * (k[0, 0] + k[1, 1])
-        if sdd <= 0:
-            raise GeometryError(f"view {i}: matrix implies a negative source-detector distance")
-        s_r = q @ c
-        if s_r[2] <= 0:
-            raise GeometryError(f"view {i}: matrix implies a mirrored detector or an isocentre behind the source")
-        u0, v0 = k[0, 2], k[1, 2]
-        g, out_, in_ = euler_from_rotation(q)[0]
-        out[i] = (s_r[2], sdd, g, s_r[0] - u0, s_r[1] - v0, out_, in_, s_r[0], s_r[1])
-    return out
-
-
 def transform_orbit(orbit: Orbit, rotation, translation) -> Orbit:
     """The same physical orbit expressed in a new frame with ``x_new = rotation @ x_old + translation``.
 
@@ -1339,95 +914,3 @@ def transform_orbit(orbit: Orbit, rotation, translation) -> Orbit:
     org = orbit.detector_origins() @ q.T + t
     u, v, _ = orbit.detector_axes()
     return Orbit.from_source_detector(src, org, u @ q.T, v @ q.T, orbit.detector)
-
-
-def rotation_angle_deg(m) -> np.ndarray:
-    """The angle of a rotation matrix (or of each of a stack), ``arccos((trace - 1) / 2)``, deg.
-
-    Parameters
-    ----------
-    m : (..., 3, 3) array_like
-        Rotation matrices.
-
-    Returns
-    -------
-    ndarray
-        Their angles, deg, in [0, 180] (a 0-d array for one matrix).
-    """
-    m = np.asarray(m, float)
-    return np.degrees(np.arccos(np.clip((np.trace(m, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)))
-
-
-def rotation_from_vector(w) -> np.ndarray:
-    """Rotation matrix of a rotation vector (axis * angle, radians), Rodrigues' formula.
-
-    Parameters
-    ----------
-    w : (3,) array_like
-        The rotation vector, rad.
-
-    Returns
-    -------
-    (3, 3) ndarray
-        The rotation (first order below an angle of 1e-15 rad).
-    """
-    w = np.asarray(w, float).reshape(3)
-    th = np.linalg.norm(w)
-    if th < 1e-15:
-        return np.eye(3) + np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
-    k = w / th
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * (kx @ kx)
-
-
-def similarity_fit(model: np.ndarray, measured: np.ndarray, *,
-                   scale: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
-    """Least-squares scale k, rotation R and translation t with ``measured ~ k R model + t``.
-
-    Kabsch's SVD of the centred point sets' cross-covariance gives R (a reflection is turned into
-    the nearest proper rotation); Umeyama's closed form gives k from the same singular values.
-
-    Parameters
-    ----------
-    model, measured : (N, 3) array_like
-        Corresponding points (mm), N >= 3 and not on one line.
-    scale : bool
-        Fit the scale too; otherwise k = 1 (a rigid motion, :func:`rigid_fit`).
-
-    Returns
-    -------
-    k : float
-        Scale (1.0 when ``scale`` is False).
-    r : (3, 3) ndarray
-        Proper rotation.
-    t : (3,) ndarray
-        Translation (mm).
-    """
-    a = np.asarray(model, float)
-    b = np.asarray(measured, float)
-    ca, cb = a.mean(0), b.mean(0)
-    h = (a - ca).T @ (b - cb)
-    u, sv, vt = np.linalg.svd(h)
-    dd = np.array([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
-    r = vt.T @ np.diag(dd) @ u.T
-    k = float((sv * dd).sum() / np.sum((a - ca) ** 2)) if scale else 1.0
-    return k, r, cb - k * (r @ ca)
-
-
-def rigid_fit(model: np.ndarray, measured: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares rotation R and translation t with ``measured ~ R model + t`` (Kabsch).
-
-    Parameters
-    ----------
-    model, measured : (N, 3) array_like
-        Corresponding points (mm), N >= 3 and not on one line.
-
-    Returns
-    -------
-    r : (3, 3) ndarray
-        Proper rotation.
-    t : (3,) ndarray
-        Translation (mm).
-    """
-    _, r, t = similarity_fit(model, measured, scale=False)
-    return r, t

@@ -25,11 +25,11 @@ from scipy.linalg import block_diag
 
 from .calib.common import scaled_pinv
 from .errors import CbctcalError
-from .geometry import rigid_fit, rotation_angle_deg
+from .rotations import rigid_fit, rotation_angle_deg
 from .phantom import MARKER_RING, Phantom, phantom_from_dict
 
 if TYPE_CHECKING:
-    from .calibrate import MeasuredPhantom
+    from .measured import MeasuredPhantom
 
 
 #: A BB moved (between the scans pooled by ``measure``, or between the two files of ``diff``) when
@@ -88,7 +88,7 @@ def read_measurement(flexmap_path) -> Measurement:
 
 def measurement(mp: MeasuredPhantom, base: Phantom, name: str = "") -> Measurement:
     """A :class:`Measurement` from a calibration's ``phantom_measured`` (a
-    :class:`cbctcal.calibrate.MeasuredPhantom`, calibration frame, the phantom ``base`` as placed by
+    :class:`cbctcal.measured.MeasuredPhantom`, calibration frame, the phantom ``base`` as placed by
     its pose) - as stored in a flexmap or held by a :class:`cbctcal.calibrate.CalibrationResult`.
 
     Parameters
@@ -256,8 +256,8 @@ def _refuse_repeats(paths) -> None:
 
 
 def _content_digest(path) -> str | None:
-    """SHA-256 of a file's bytes (:func:`cbctcal.history.records.sha256_file`; None if it cannot be read)."""
-    from .history.records import sha256_file
+    """SHA-256 of a file's bytes (:func:`cbctcal.io.common.sha256_file`; None if it cannot be read)."""
+    from .io.common import sha256_file
 
     try:
         return sha256_file(path)

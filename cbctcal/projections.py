@@ -22,6 +22,10 @@ PHOTON_FLOOR = 0.5
 #: beyond anything a panel measures (2 mm of steel is 0.94, 40 cm of water about 8).
 MIN_TRANSMISSION = 1e-5
 
+#: What a projection holds: detector counts, or line integrals -ln(I/I0) (the CLI's --kind writes
+#: ``line-integral``).
+KINDS = ("intensity", "line_integral")
+
 
 def floor_counts(i0: float) -> float:
     """The count a pixel without photons is read as: ``min(PHOTON_FLOOR, MIN_TRANSMISSION * i0)``.

@@ -13,7 +13,9 @@ source to the voxel along the detector normal; see docs/RECONSTRUCT.md.
 
 Volume layout follows ITK/RTK: the array is indexed ``[k, j, i]`` for world
 ``(x, y, z) = origin + (i, j, k) * spacing`` (mm); the rotation axis is y, so an axial slice is
-``volume[:, j, :]``.
+``volume[:, j, :]``. The files it writes and reads are :mod:`cbctcal.io`'s: the volume file, its
+ImageJ TIFF stack (:func:`cbctcal.io.write_tiff_stack`) and the slab path's scratch file of filtered
+projections (:mod:`cbctcal.io.scratch`).
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import scipy.fft
 
 from .geometry import Orbit
 from .grid import ReconstructionError, Volume
-from .projections import log_normalise
+from .projections import KINDS, log_normalise
 
 WINDOWS = ("ram-lak", "shepp-logan", "cosine", "hann")
 
@@ -437,7 +439,7 @@ class FDK:
                  slab: int | None = None):
         """``slab``: the volume is built ``slab`` rows of y at a time elsewhere (:func:`backproject_slab`):
         this object only weights and filters, and allocates no volume."""
-        if kind not in ("intensity", "line_integral"):
+        if kind not in KINDS:
             raise ReconstructionError(f"unknown projection kind {kind!r}")
         if kind == "intensity" and not (i0 and i0 > 0):
             raise ReconstructionError("intensity projections need I0 to be log-normalised")
@@ -992,23 +994,14 @@ def backproject_slab(filtered_path: str, mats: np.ndarray, shape, spacing, origi
     ReconstructionError
         A ``filtered_path`` this machine cannot read (the message names the host).
     """
-    import h5py
+    from .io import open_filtered
 
     if threads:
         numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
     volume = Volume(tuple(shape), tuple(spacing), tuple(origin))
     sub = slab_volume(volume, j0, j1)
     out = np.zeros(sub.shape, np.float32)
-    try:
-        f = h5py.File(filtered_path, "r")
-    except OSError as e:  # FileNotFoundError among them
-        import socket
-
-        raise ReconstructionError(f"{socket.gethostname()} cannot read the filtered projections {filtered_path} "
-                                  f"({e.__class__.__name__}): every worker needs a path it can read "
-                                  "(--scratch on a shared file system)") from None
-    with f:
-        ds = f["filtered"]
+    with open_filtered(filtered_path) as ds:
         n, n_v, _ = ds.shape
         rows = rows_needed(mats, sub, n_v)
         o, sp = np.array(sub.origin, float), np.array(sub.spacing, float)
@@ -1045,74 +1038,14 @@ def filter_to_file(scan_path, fdk: "FDK", path, *, chunk: int = 16, check: "_Dat
     check : _DataCheck, optional
         Sees every chunk of raw projections.
     """
-    import h5py
-
-    from .io import iter_projections
+    from .io import create_filtered, iter_projections
 
     det = fdk.orbit.detector
-    n = len(fdk.orbit)
-    with h5py.File(path, "w") as f:
-        ds = f.create_dataset("filtered", shape=(n, det.n_v, det.n_u), dtype=np.float32)
-        ds.attrs["units"] = "mm"
-        ds.attrs["description"] = ("cosine-, redundancy-weighted, ramp-filtered projections times dbeta SID SDD "
-                                   "(backprojected with 1/U^2 they give 1/mm); temporary")
+    with create_filtered(path, (len(fdk.orbit), det.n_v, det.n_u)) as ds:
         for start, block in iter_projections(scan_path, chunk=chunk):
             if check is not None:
                 check.add(block)
             ds[start:start + block.shape[0]] = fdk.weighted_filtered(start, block, rows=FILTER_ROWS)
-
-
-def _scratch_file(output, scratch) -> Path:
-    """A new empty temporary file for the filtered projections: in ``scratch`` if given, else beside
-    ``output`` (the temporary folder for a device or FIFO)."""
-    import os
-    import stat
-    import tempfile
-
-    out = Path(output)
-    if scratch is not None:
-        folder = Path(scratch)
-        if not folder.is_dir():
-            raise ReconstructionError(f"--scratch {scratch}: not a folder")
-    else:
-        try:
-            regular = not stat.S_ISCHR(os.stat(out).st_mode) and not stat.S_ISFIFO(os.stat(out).st_mode)
-        except OSError:
-            regular = True
-        folder = out.resolve().parent if regular else Path(tempfile.gettempdir())
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{out.name[:100]}.filtered.", suffix=".h5", dir=folder)
-    except OSError as e:
-        raise ReconstructionError(f"cannot create the filtered projections' temporary file in {folder}: "
-                                  f"{e.strerror or e} (choose another --scratch)") from None
-    os.close(fd)
-    return Path(tmp)
-
-
-def _check_scratch_space(path, orbit: Orbit) -> None:
-    import shutil
-
-    det = orbit.detector
-    need = float(len(orbit)) * det.n_u * det.n_v * 4 * 1.02
-    free = shutil.disk_usage(path.parent).free
-    if need > free:
-        raise ReconstructionError(f"the filtered projections need {need / 1e9:.3g} GB in {path.parent}, "
-                                  f"only {free / 1e9:.3g} GB free (choose another --scratch)")
-
-
-def _volume_header(f, vf, shape, chunks):
-    """An empty ``volume`` dataset of a ``cbctcal-volume`` file, with the file's groups and
-    attributes (io owns the layout), to fill slab by slab. Reopened without a chunk cache: a slab
-    covers whole chunks (:func:`_volume_chunks`), each compressed and written once, and HDF5's cache
-    would only hold (and fragment) some 10 MB the slab path's peak does not need."""
-    import h5py
-
-    from .io import volume_layout
-
-    name = volume_layout(f, vf, shape=shape, chunks=chunks).name
-    dapl = h5py.h5p.create(h5py.h5p.DATASET_ACCESS)
-    dapl.set_chunk_cache(0, 0, 1.0)
-    return h5py.Dataset(h5py.h5d.open(f.id, name.encode(), dapl))
 
 
 def _volume_chunks(shape, slab: int) -> tuple[int, int, int]:
@@ -1123,31 +1056,14 @@ def _volume_chunks(shape, slab: int) -> tuple[int, int, int]:
     return min(nz, 64), cy, min(nx, 64)
 
 
-def _tiff_pages(ds, slabs):
-    """The axial slices ``volume[:, j, :]`` of a dataset, read one slab at a time."""
-    for j0, j1 in slabs:
-        block = ds[:, j0:j1, :]
-        for j in range(j1 - j0):
-            yield np.ascontiguousarray(block[:, j, :])
-
-
-def _write_tiff_pages(path, ds, slabs, spacing) -> None:
-    """The same ImageJ stack as :func:`cbctcal.io.write_tiff_stack`, written page by page."""
-    import tifffile
-
-    nz, ny, nx = ds.shape
-    sx, sy, sz = (float(x) for x in spacing)
-    tifffile.imwrite(path, _tiff_pages(ds, slabs), shape=(ny, nz, nx), dtype=np.float32, imagej=True,
-                     resolution=(1.0 / sx, 1.0 / sz), metadata={"spacing": sy, "unit": "mm", "axes": "ZYX"})
-
-
 def _reconstruct_slabs(scan_path, output, tiff, info, orbit, volume, vf, *, slab, window, chunk, scratch, scheduler,
                        force, command, progress, warnings) -> tuple[float, list[float]]:
     """Filter once into a temporary file, then backproject slab by slab (in-process, or as Dask tasks
     with ``scheduler``), each slab written into the output as it comes back. (seconds, [min, max])."""
     import time
 
-    from .io import VOLUME_SCHEMA, atomic_h5, atomic_outputs, raise_if_write_failed
+    from .io import (VOLUME_SCHEMA, atomic_h5, atomic_outputs, check_scratch_space, empty_volume, raise_if_write_failed,
+                     scratch_file, write_tiff_stack)
 
     slabs = slab_ranges(volume.shape[1], slab)
     fdk = FDK(orbit, volume, kind=info.kind, i0=info.i0, window=window, slab=slab)
@@ -1160,8 +1076,8 @@ def _reconstruct_slabs(scan_path, output, tiff, info, orbit, volume, vf, *, slab
     lo, hi = np.inf, -np.inf
     filtered = None
     try:
-        filtered = _scratch_file(output, scratch)
-        _check_scratch_space(filtered, orbit)
+        filtered = scratch_file(output, scratch)
+        check_scratch_space(filtered, orbit)
         check = _DataCheck(info.kind, info.i0)
         filter_to_file(scan_path, fdk, filtered, chunk=1, check=check)  # one view at a time: memory of one
         release_free_memory()  # what the filtering freed, before the slabs' peak
@@ -1171,7 +1087,7 @@ def _reconstruct_slabs(scan_path, output, tiff, info, orbit, volume, vf, *, slab
         args = (str(filtered), fdk.mats, volume.shape, volume.spacing, volume.origin)
         with atomic_outputs([output] + ([tiff] if tiff is not None else []), force) as tmps:  # both or neither
             with atomic_h5(tmps[0], VOLUME_SCHEMA, force=True, command=command) as f:
-                ds = _volume_header(f, vf, volume.shape, _volume_chunks(volume.shape, slab))
+                ds = empty_volume(f, vf, volume.shape, _volume_chunks(volume.shape, slab))
 
                 def put_slab(j0, data):
                     nonlocal lo, hi
@@ -1188,7 +1104,7 @@ def _reconstruct_slabs(scan_path, output, tiff, info, orbit, volume, vf, *, slab
                     cluster.map(backproject_slab, [args + (j0, j1, chunk, cluster.threads) for j0, j1 in slabs],
                                 put_slab)
                 if tiff is not None:
-                    _write_tiff_pages(tmps[1], ds, slabs, volume.spacing)
+                    write_tiff_stack(tmps[1], ds, volume.spacing, force=True, slabs=slabs)
     finally:
         if filtered is not None:
             filtered.unlink(missing_ok=True)
@@ -1257,7 +1173,8 @@ def filled_views_warning(fm, spec: str) -> str | None:
         The warning; None without a flexmap or for a flexmap without filled views.
     """
     from .calib.common import FLAG_FILLED
-    from .calibrate import coverage, view_ranges
+    from .calibrate import coverage
+    from .views import view_ranges
 
     if fm is None:
         return None

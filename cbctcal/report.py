@@ -29,10 +29,12 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
+from .calibrate_checks import calibration_checks
+from .geometry import project_points
 from .checks import Check
 from .errors import CbctcalError
-from .detect import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED
 from .io import ScanInfo
+from .measured import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED
 
 
 PNG_DPI = 80
@@ -84,7 +86,7 @@ def _png(fig) -> bytes:
 
 
 def _file_info(path: str | Path, role: str, provenance: dict | None = None, hash_limit: int = 512 << 20) -> dict:
-    from .history.records import sha256_file
+    from .io.common import sha256_file
 
     p = Path(path)
     d = {"role": role, "path": str(p)}
@@ -125,7 +127,8 @@ def flexmap_figures(fm) -> tuple[list[Figure], dict]:
     """
     from .calib.common import BAD_FLAGS, flag_words
     from .calib.orbit import align_rigid, fov_grid, phys_difference, physical_local
-    from .geometry import rotation_angle_deg, transform_orbit
+    from .geometry import transform_orbit
+    from .rotations import rotation_angle_deg
 
     nom = fm.nominal
     g = np.degrees(np.unwrap(nom.param("gantry")))
@@ -351,7 +354,7 @@ class ViewProjection:
 
     matrix : (3, 4) world mm -> pixel indices (u, v, 1), or None where none could be had.
     source : "detect" (the BB file's ``/bbs/view_matrix``), "dlt" (a normalised DLT fitted here to
-        the found BBs, :func:`cbctcal.calib.dlt.dlt_matrix`), "nominal" (no fit: the nominal
+        the found BBs, :func:`cbctcal.camera.dlt.dlt_matrix`), "nominal" (no fit: the nominal
         orbit's matrix, where detection expected the phantom) or "".
     rms_px : RMS distance of the found BBs from their fitted projection, px (NaN without a fit).
     n_found : found BBs (the residual's sample).
@@ -364,7 +367,8 @@ class ViewProjection:
 
 
 def project_matrix(p: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(M, 2) pixel positions of world points (M, 3) mm under a 3x4 matrix; NaN on the source plane.
+    """(M, 2) pixel positions of world points (M, 3) mm under a 3x4 matrix; NaN on the source plane
+    (:func:`cbctcal.geometry.project_points`).
 
     Parameters
     ----------
@@ -378,10 +382,7 @@ def project_matrix(p: np.ndarray, points: np.ndarray) -> np.ndarray:
     numpy.ndarray
         (M, 2) px.
     """
-    h = np.asarray(points, float) @ p[:, :3].T + p[:, 3]
-    w = h[:, 2:3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(np.abs(w) > 1e-12, h[:, :2] / w, np.nan)
+    return project_points(p, points, min_w=1e-12)
 
 
 def fit_view_projections(det, points: np.ndarray, detector, nominal=None) -> list[ViewProjection]:
@@ -404,7 +405,7 @@ def fit_view_projections(det, points: np.ndarray, detector, nominal=None) -> lis
     list of ViewProjection
         One per view.
     """
-    from .calib.dlt import DLTFailure, dlt_matrix
+    from .camera.dlt import DLTFailure, dlt_matrix
 
     vm = getattr(det, "view_matrix", None)
     nominal_m = None
@@ -782,59 +783,6 @@ def _flexmap_part(rd: ReportData, fm, flexmap) -> None:
     rd.checks += calibration_checks(fm)
     if fm.accuracy and "reprojection_mm_iso" in fm.accuracy:
         rd.facts.append(("vs simulated truth: reprojection RMS (mm at isocentre)", fm.accuracy["reprojection_mm_iso"].get("rms")))
-
-
-#: The report's residual check: the RMS over the measured views of their BB residual RMS, px.
-DEFAULT_MAX_RESIDUAL_PX = 0.5
-
-
-def calibration_checks(fm, *, max_residual_px: float = DEFAULT_MAX_RESIDUAL_PX) -> list[Check]:
-    """The flexmap's part of the verdict: the measured orbit against the nominal one (calibrate's
-    ``details.orbit_check``, where the flexmap has it), coverage (views filled from neighbours, the
-    widest arc without a measured view; calibrate's limits, as stored in the flexmap, else its
-    defaults) and the residuals of the measured views. A value that is not a number fails.
-
-    Parameters
-    ----------
-    fm : FlexmapFile
-        The flexmap, read.
-    max_residual_px : float
-        Limit of the measured views' residual RMS, px (:data:`DEFAULT_MAX_RESIDUAL_PX`).
-
-    Returns
-    -------
-    list of Check
-        Source "calibrate".
-    """
-    from .calib.common import BAD_FLAGS, FLAG_FILLED, FLAG_RESIDUAL
-    from .calibrate import DEFAULT_MAX_FILLED_FRACTION, DEFAULT_MAX_GAP_DEG, coverage, coverage_within
-
-    flags = np.asarray(fm.flags, int)
-    lim = (fm.details or {}).get("coverage") or {}
-    cov = coverage(fm.nominal, (flags & FLAG_FILLED) == 0,
-                   max_filled_fraction=lim.get("max_filled_fraction", DEFAULT_MAX_FILLED_FRACTION),
-                   max_gap_deg=lim.get("max_gap_deg", DEFAULT_MAX_GAP_DEG))
-    filled_ok, gap_ok = coverage_within(cov)
-    good = (flags & BAD_FLAGS) == 0
-    rms = np.asarray(fm.rms_px, float)[good]
-    res = float(np.sqrt(np.mean(rms ** 2))) if rms.size else float("nan")
-    nres = int(np.sum((flags & FLAG_RESIDUAL) != 0))
-    checks = []
-    oc = (fm.details or {}).get("orbit_check")
-    if isinstance(oc, dict) and "agrees" in oc:  # calibrate's check of the measured orbit against the nominal
-        checks.append(Check("calibrate", "measured orbit against the nominal one",
-                            "agrees" if oc["agrees"] else str(oc.get("why", "disagrees")), "", None,
-                            bool(oc["agrees"])))
-    return checks + [
-        Check("calibrate", "views filled from neighbours (not measured)", 100 * cov["filled_fraction"], "%",
-              100 * cov["max_filled_fraction"], filled_ok),
-        Check("calibrate", "widest arc without a measured view", cov["largest_gap_deg"], "deg", cov["max_gap_deg"],
-              gap_ok),
-        Check("calibrate", "BB residual RMS of the measured views", res, "px", max_residual_px,
-              bool(res <= max_residual_px)),
-        Check("calibrate", "views flagged for residuals above calibrate's threshold", nres, "views", None, None,
-              decides_verdict=False),
-    ]
 
 
 def check_report_inputs(fm=None, flexmap="", info=None, scan="", vf=None, volume="") -> None:

@@ -25,10 +25,11 @@ from scipy import ndimage
 
 from .errors import CbctcalError
 from .validate import format_bytes
-from .geometry import FLEX_CHANNELS, FLEX_UNITS, FlexModel, Orbit, perturb_orbit
+from .geometry import Orbit
+from .flex import FLEX_CHANNELS, FLEX_UNITS, FlexModel, perturb_orbit
 from .io import ScanWriter, Truth, atomic_h5, SCAN_SCHEMA
 from .phantom import Phantom
-from .projections import log_normalise
+from .projections import KINDS, log_normalise
 
 
 class SimulationError(CbctcalError, ValueError):
@@ -178,6 +179,10 @@ def _render_views(src, pix0, du, dv, n_u, n_v, spheres, sphere_boxes, cyls, cyl_
 # Python driver
 # --------------------------------------------------------------------------------------------
 
+#: The gantry's directions of rotation, as `simulate --direction` words them: cw (gantry angle
+#: decreasing) and ccw (increasing, RTK's sense: ``circular_orbit(direction=1)``).
+DIRECTIONS = ("cw", "ccw")
+
 
 @dataclass(frozen=True)
 class SimulationSettings:
@@ -205,7 +210,7 @@ class SimulationSettings:
     def __post_init__(self):
         from .validate import I0_MAX, check_number
 
-        if self.kind not in ("intensity", "line_integral"):
+        if self.kind not in KINDS:
             raise SimulationError(f"kind must be 'intensity' or 'line_integral', got {self.kind!r}")
         # I0 above I0_MAX: numpy's Poisson sampler refuses a mean near 9e18 (and no panel counts that)
         check_number(self.i0, "I0 (photons per pixel)", 0, I0_MAX, lo_open=True, error=SimulationError)

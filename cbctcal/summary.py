@@ -6,7 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .geometry import ANGLE_PARAMS, FLEX_CHANNELS, FLEX_UNITS, PARAM_NAMES, wrap_angle
+from .geometry import ANGLE_PARAMS, PARAM_NAMES, wrap_angle
+from .flex import FLEX_CHANNELS, FLEX_UNITS
 from .io import FormatError, file_schema, read_scan_info
 
 

@@ -1,9 +1,8 @@
 """Every number and every file a user gives, checked in one place (issue 17).
 
-* :class:`Finite` is the click parameter type of every numeric option: NaN and infinity are refused,
-  and so is a value outside the option's range, with one line naming the option.
-* :func:`check_number` is the same check for the settings dataclasses (library users), in the same
-  words.
+* :func:`check_number` refuses NaN, infinity and a value outside a range, with one line naming the
+  number: the check of the settings dataclasses (library users), in the words of the CLI's numeric
+  options (:class:`cbctcal.cli.types.Finite`, which uses :func:`describe_range`).
 * :func:`load_json` parses a JSON document strictly (duplicate keys, NaN/Infinity, huge integers,
   deep nesting are errors) and :func:`check_schema` validates it against a small declarative
   schema (:class:`Obj`, :class:`Num`, ...): unknown keys are errors that name the key and suggest
@@ -24,10 +23,8 @@ import json
 import math
 import numbers
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
-
-import click
 
 from .errors import CbctcalError
 
@@ -131,127 +128,6 @@ def check_number(value, name: str, lo=None, hi=None, *, lo_open: bool = False, h
     if not _range_ok(v, lo, hi, lo_open, hi_open):
         raise error(f"{name} must be {desc}, got {_g(v) if not integer else v}")
     return v
-
-
-class Finite(click.ParamType):
-    """A finite number (or an integer) in a range: the type of every numeric CLI option.
-
-    ``click.FloatRange`` lets NaN through (every comparison with NaN is false) and infinity
-    through a one-sided range; this refuses both, with click's one-line message naming the option.
-    """
-
-    def __init__(self, lo=None, hi=None, *, lo_open: bool = False, hi_open: bool = False, integer: bool = False):
-        self.lo, self.hi, self.lo_open, self.hi_open, self.integer = lo, hi, lo_open, hi_open, integer
-        self.name = "integer" if integer else "number"
-
-    def get_metavar(self, param, *args, **kwargs):  # click >= 8.2 passes ctx
-        """The help text's placeholder.
-
-        Parameters
-        ----------
-        param : click.Parameter
-            The option (unused).
-        *args, **kwargs
-            What click passes besides (``ctx`` from click 8.2), unused.
-
-        Returns
-        -------
-        str
-            ``"INTEGER"`` or ``"FLOAT"``.
-        """
-        return "INTEGER" if self.integer else "FLOAT"
-
-    def convert(self, value, param, ctx):
-        """The option's value as a checked number (click calls it).
-
-        Parameters
-        ----------
-        value : str or number
-            The text from the command line (or a default).
-        param : click.Parameter
-            The option, named in the message.
-        ctx : click.Context
-            Click's context.
-
-        Returns
-        -------
-        float or int
-            The number, finite and in range.
-
-        Raises
-        ------
-        click.BadParameter
-            Not a number, NaN or infinite, not an integer when asked, or out of range (click
-            prints it as one line naming the option and exits 2).
-        """
-        desc = describe_range(self.lo, self.hi, lo_open=self.lo_open, hi_open=self.hi_open, integer=self.integer)
-        if isinstance(value, bool):
-            self.fail(f"must be {desc}, got {value!r}", param, ctx)
-        if isinstance(value, numbers.Real):
-            v = value
-        else:
-            s = str(value).strip()
-            try:
-                v = int(s, 10) if self.integer else float(s)
-            except ValueError:
-                self.fail(f"must be {desc}, got {value!r}", param, ctx)
-        if self.integer:
-            if not isinstance(v, numbers.Integral):
-                self.fail(f"must be {desc}, got {value!r}", param, ctx)
-            v = int(v)
-        else:
-            try:
-                v = float(v)
-            except OverflowError:
-                self.fail(f"must be {desc}, got a number too large", param, ctx)
-            if not math.isfinite(v):
-                self.fail(f"must be {desc}, got {value!r}", param, ctx)
-        if not _range_ok(v, self.lo, self.hi, self.lo_open, self.hi_open):
-            self.fail(f"must be {desc}, got {value!r}", param, ctx)
-        return v
-
-    def __repr__(self) -> str:
-        return f"Finite({self.lo}, {self.hi})"
-
-
-class FiniteOr(click.ParamType):
-    """One of a few words, or a number of type :class:`Finite` (``--contrast-reference auto|local|MU``)."""
-
-    name = "choice or number"
-
-    def __init__(self, words: tuple[str, ...], number: Finite):
-        self.words, self.number = tuple(words), number
-
-    def convert(self, value, param, ctx):
-        """One of the words as given, else :meth:`Finite.convert` of the number.
-
-        Parameters
-        ----------
-        value : str or number
-            The text from the command line (or a default).
-        param : click.Parameter
-            The option, named in the message.
-        ctx : click.Context
-            Click's context.
-
-        Returns
-        -------
-        str, float or int
-            The word, or the checked number.
-
-        Raises
-        ------
-        click.BadParameter
-            Neither a word nor a number in range; the message lists both.
-        """
-        if isinstance(value, str) and value in self.words:
-            return value
-        try:
-            return self.number.convert(value, param, ctx)
-        except click.BadParameter:
-            self.fail(f"must be {' or '.join(map(repr, self.words))} or "
-                      f"{describe_range(self.number.lo, self.number.hi, lo_open=self.number.lo_open, hi_open=self.number.hi_open)}, "
-                      f"got {value!r}", param, ctx)
 
 
 #: Ranges shared by the CLI options and the file schemas (mm, degrees).
@@ -824,34 +700,6 @@ class AnyJSON(Spec):
             ``x``.
         """
         return x
-
-
-@dataclass
-class OneOf(Spec):
-    """The first alternative that accepts the value; the error of the first otherwise."""
-
-    options: list[Spec] = field(default_factory=list)
-
-    def check(self, x, where):
-        """The first of ``options`` that accepts ``x``.
-
-        Returns
-        -------
-        object
-            That option's result.
-
-        Raises
-        ------
-        ValidationError
-            No option accepts ``x`` (the first option's error).
-        """
-        err = None
-        for o in self.options:
-            try:
-                return o.check(x, where)
-            except ValidationError as e:
-                err = err or e
-        raise err  # type: ignore[misc]
 
 
 def check_schema(doc, spec: Spec, where: str = ""):

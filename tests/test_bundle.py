@@ -13,10 +13,12 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from cbctcal.calib.common import BAD_FLAGS, CalibrationError
+from cbctcal.calib.common import BAD_FLAGS
+from cbctcal.camera.rule import CalibrationError
 from cbctcal.calibrate import calibrate
-from cbctcal.geometry import (Detector, FlexModel, circular_orbit, perturb_orbit, rigid_fit, rotation_from_vector,
-                              similarity_fit)
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.flex import FlexModel, perturb_orbit
+from cbctcal.rotations import rigid_fit, rotation_from_vector, similarity_fit
 from cbctcal.phantom import load_phantom
 
 DET = Detector(512, 512, 0.8, 0.8)
@@ -249,8 +251,8 @@ def test_refine_phantom_bad_input():
 # -- files and CLI ----------------------------------------------------------------------------
 
 def _bbs_file(tmp_path, xt, n=36, seed=6, name="bbs.h5"):
-    from cbctcal.detect import BBDetections
     from cbctcal.io import ScanInfo, Truth, write_bbs
+    from cbctcal.measured import BBDetections
     from cbctcal.phantom import phantom_from_dict
 
     nom, true, uv, sig = scan(xt, n=n, seed=seed)

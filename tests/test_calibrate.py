@@ -8,11 +8,14 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from cbctcal.calib.common import FLAG_DEVIATES, FLAG_FILLED, FLAG_TOO_FEW, BAD_FLAGS, CalibrationError
+from cbctcal.calib.common import FLAG_DEVIATES, FLAG_FILLED, FLAG_TOO_FEW, BAD_FLAGS
+from cbctcal.camera.rule import CalibrationError
 from cbctcal.calib.orbit import cramer_rao, physical_local, phys_difference
 from cbctcal.calibrate import calibrate
-from cbctcal.geometry import (Detector, FlexModel, Orbit, circular_orbit, params_from_general_matrix_mm,
-                              perturb_orbit, project_with_jacobian, wrap_angle)
+from cbctcal.geometry import Detector, Orbit, circular_orbit, wrap_angle
+from cbctcal.flex import FlexModel, perturb_orbit
+from cbctcal.camera.decompose import params_from_general_matrix_mm
+from cbctcal.camera.jacobian import project_with_jacobian
 from cbctcal.phantom import load_phantom
 
 DET = Detector(512, 512, 0.8, 0.8)
@@ -52,7 +55,7 @@ def test_jacobian_matches_finite_differences():
 
 
 def test_compiled_projection_matches_reference():
-    from cbctcal.calib.fastproj import detector_vector, view_residuals
+    from cbctcal.camera.fastproj import detector_vector, view_residuals
 
     _, true, _, _ = scan(5, "carm")
     uv, j = project_with_jacobian(true.params, DET, X)
@@ -329,8 +332,8 @@ def read_orbit_of(path):
 
 
 def _bbs_file(tmp_path, n=24):
-    from cbctcal.detect import BBDetections
     from cbctcal.io import ScanInfo, Truth, write_bbs
+    from cbctcal.measured import BBDetections
 
     nom, true, uv, sig = scan(n, noise=0.05, seed=8)
     sig = np.full(sig.shape, 0.05)

@@ -15,9 +15,10 @@ import pytest
 from click.testing import CliRunner
 
 from cbctcal import __version__
-from cbctcal.calib.common import CalibrationError
+from cbctcal.camera.rule import CalibrationError
 from cbctcal.calibrate import DEFAULT_MAX_FILLED_FRACTION, DEFAULT_MAX_GAP_DEG, phantom_refinement
-from cbctcal.cli import _LibraryDefault, library_default, main
+from cbctcal.cli import main
+from cbctcal.cli.common import _LibraryDefault, library_default
 from cbctcal.geometry import ANGLE_PARAMS, PARAM_NAMES
 from cbctcal.io import LIBRARY_COMMAND, SCAN_SCHEMA, atomic_h5, command_line
 from cbctcal.summary import calibration_ranges

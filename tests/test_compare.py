@@ -14,7 +14,9 @@ from cbctcal.cli import main
 from cbctcal.checks import Check
 from cbctcal.compare import (CompareError, CompareSummary, compare_flexmaps, compare_orbits, interpolate_over_gantry,
                              moving_average)
-from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit, rotation_from_vector, transform_orbit
+from cbctcal.geometry import Detector, circular_orbit, transform_orbit
+from cbctcal.flex import FlexModel, perturb_orbit
+from cbctcal.rotations import rotation_from_vector
 
 from .interop_util import write_test_flexmap
 

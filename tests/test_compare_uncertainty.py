@@ -17,7 +17,8 @@ from cbctcal.calib.common import FLAG_NAMES
 from cbctcal.calibrate import calibrate
 from cbctcal.cli import main
 from cbctcal.compare import DEFAULT_TOL_MM, compare_flexmaps, compare_orbits, covariances
-from cbctcal.geometry import ANGLE_PARAMS, PARAM_NAMES, Detector, FlexModel, Orbit, circular_orbit, transform_orbit
+from cbctcal.geometry import ANGLE_PARAMS, PARAM_NAMES, Detector, Orbit, circular_orbit, transform_orbit
+from cbctcal.flex import FlexModel
 from cbctcal.io import FlexmapFile, write_flexmap
 from cbctcal.phantom import Pose, load_phantom
 

@@ -10,10 +10,11 @@ import pytest
 from click.testing import CliRunner
 
 from cbctcal.cli import main
-from cbctcal.detect import (BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, DetectSettings, PhantomModel,
-                            detect_projections, detect_scan)
-from cbctcal.geometry import Detector, FlexModel, circular_orbit
+from cbctcal.detect import DetectSettings, PhantomModel, detect_projections, detect_scan
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.flex import FlexModel
 from cbctcal.io import read_bbs, read_scan_info
+from cbctcal.measured import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE
 from cbctcal.phantom import Pose, load_phantom, phantom_from_dict
 from cbctcal.simulate import SimulationSettings, line_integrals, simulate_scan
 

@@ -12,7 +12,8 @@ import pytest
 
 from cbctcal.detect import MirroredPanelError, detect_scan
 from cbctcal.detect.centres import _iso_direction, _measure, _psum
-from cbctcal.geometry import Detector, FlexModel, circular_orbit, wrap_angle
+from cbctcal.geometry import Detector, circular_orbit, wrap_angle
+from cbctcal.flex import FlexModel
 from cbctcal.phantom import load_phantom
 from cbctcal.simulate import SimulationSettings, simulate_scan
 

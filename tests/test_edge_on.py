@@ -9,13 +9,15 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from cbctcal.calib.common import EDGE_ON_FULL, EDGE_ON_MIN, view_rule
+from cbctcal.camera.rule import EDGE_ON_FULL, EDGE_ON_MIN, view_rule
 from cbctcal.calib.orbit import align_rigid, fov_grid, transform_orbit
 from cbctcal.calibrate import calibrate
 from cbctcal.cli import main
-from cbctcal.detect import BB_FOUND, BB_MERGED, DetectSettings, detect_scan
-from cbctcal.geometry import Detector, FlexModel, circular_orbit
+from cbctcal.detect import DetectSettings, detect_scan
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.flex import FlexModel
 from cbctcal.io import read_scan_info, write_bbs
+from cbctcal.measured import BB_FOUND, BB_MERGED
 from cbctcal.phantom import Pose, load_phantom
 from cbctcal.simulate import SimulationSettings, simulate_scan
 

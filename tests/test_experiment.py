@@ -12,7 +12,8 @@ from click.testing import CliRunner
 from cbctcal.cli import main
 from cbctcal.errors import CbctcalError
 from cbctcal.experiment import CASES, Scenario, ExperimentError, triangulate
-from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.flex import FlexModel, perturb_orbit
 
 SMALL = ["--views", "60", "--cols", "256", "--rows", "256"]
 

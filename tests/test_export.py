@@ -13,7 +13,8 @@ from click.testing import CliRunner
 
 from cbctcal.cli import main
 from cbctcal.export import astra_vectors, euler_zyz, output_paths, rtk_xml, tigre_geometry
-from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit, rot_y, rot_z, wrap_angle
+from cbctcal.geometry import Detector, circular_orbit, rot_y, rot_z, wrap_angle
+from cbctcal.flex import FlexModel, perturb_orbit
 from cbctcal.importers import read_rtk_geometry
 from cbctcal.phantom import load_phantom
 

@@ -260,7 +260,7 @@ def rtk_ok():
 
 @pytest.mark.slow
 def test_rtk_render_through_panel_and_import(tmp_path, rtk_ok):
-    from cbctcal.geometry import FlexModel, perturb_orbit
+    from cbctcal.flex import FlexModel, perturb_orbit
     from cbctcal.phantom import load_phantom
 
     from .flatpanel import render_panel_scan, render_primary

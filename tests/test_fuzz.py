@@ -28,7 +28,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cbctcal.geometry import FlexModel
+from cbctcal.flex import FlexModel
 from cbctcal.phantom import PHANTOM_DIR
 
 from .tiny_files import make_tiny_files, run
@@ -503,7 +503,7 @@ _VENDOR_KINDS = ["hnd", "hnd", "hnc", "xim", "xim", "xim-empty", "his", "his", "
 
 def _vendor_file(d: Path, k: int, kind: str, damage) -> Path:
     """One small file of ``kind`` (12 x 16 frames, angle 10 k deg) in ``d``."""
-    from .vendor_files import sample_counts, write_dicom, write_his, write_hnc, write_hnd, write_xim
+    from .imager_files import sample_counts, write_dicom, write_his, write_hnc, write_hnd, write_xim
 
     img = sample_counts(12, 16, seed=k, hi=60000) % (1 << 20)
     name = d / f"Proj_{k:05d}"
@@ -629,7 +629,7 @@ def xml_case(draw):
 
 def _xml_inputs(work: Path) -> dict:
     """The frames the XML cases describe (made once): 4 HIS, 4 HND, 4 XIM files, a 4-page TIFF."""
-    from .vendor_files import sample_counts, write_his, write_hnd, write_xim
+    from .imager_files import sample_counts, write_his, write_hnd, write_xim
 
     d = work / "xml_inputs"
     if d.is_dir():

@@ -7,10 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cbctcal.geometry import (
-    Detector, FlexModel, GeometryError, Orbit, circular_orbit, matrices_mm, params_from_matrices_mm,
-    params_from_matrices_pixel, perturb_orbit, wrap_angle,
-)
+from cbctcal.geometry import (Detector, GeometryError, Orbit, circular_orbit, matrices_mm, params_from_matrices_mm,
+                              params_from_matrices_pixel, wrap_angle)
+from cbctcal.flex import FlexModel, perturb_orbit
 
 from .conftest import rtk_geometry
 

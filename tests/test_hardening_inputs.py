@@ -17,13 +17,14 @@ import numpy as np
 import pytest
 
 from cbctcal.cli import main
-from cbctcal.geometry import Detector, FlexModel, GeometryError, circular_orbit
+from cbctcal.geometry import Detector, GeometryError, circular_orbit
+from cbctcal.flex import FlexModel
 from cbctcal.io import FormatError, read_bbs, read_flexmap, read_scan_info, read_volume
 from cbctcal.phantom import PHANTOM_DIR, PhantomError, load_phantom, phantom_from_dict
 from cbctcal.grid import Volume
 from cbctcal.reconstruct import FDK, ReconstructionError
 from cbctcal.simulate import SimulationError, SimulationSettings
-from cbctcal.validate import Finite, FiniteOr
+from cbctcal.cli.types import Finite, FiniteOr
 
 from .tiny_files import make_tiny_files, run
 
@@ -62,7 +63,7 @@ def _numeric_params():
             yield " ".join(path), p, t
 
 
-def test_item8_every_numeric_option_is_finite():
+def test_every_numeric_option_is_finite():
     numeric = [(c, p.name, t) for c, p, t in _numeric_params()
                if isinstance(t, (click.types.FloatParamType, click.types.IntParamType, Finite, FiniteOr))]
     assert len(numeric) > 60
@@ -83,13 +84,13 @@ def test_item8_every_numeric_option_is_finite():
     (["qa", "S", "--fwhm-max", "nan"], "--fwhm-max"),
     (["qa", "S", "--contrast-reference", "inf"], "--contrast-reference"),
 ])
-def test_item8_nan_and_inf_options_are_refused(files, tmp_path, args, needle):
+def test_nan_and_inf_options_are_refused(files, tmp_path, args, needle):
     args = [str(files["scan"]) if a == "S" else str(tmp_path / "o.h5") if a == "O" else a for a in args]
     one_error(run(*args), needle)
     assert not (tmp_path / "o.h5").exists()
 
 
-def test_item8_the_same_flexmap_twice_is_not_pooled(files, tmp_path):
+def test_the_same_flexmap_twice_is_not_pooled(files, tmp_path):
     out = tmp_path / "p.json"
     one_error(run("phantom", "measure", files["flexmap"], files["flexmap"], "-o", out), "given twice")
     link = tmp_path / "link.h5"
@@ -98,7 +99,7 @@ def test_item8_the_same_flexmap_twice_is_not_pooled(files, tmp_path):
     assert not out.exists()
 
 
-def test_item8_library_settings_refuse_nan():
+def test_library_settings_refuse_nan():
     for kw, needle in [({"i0": float("nan")}, "I0"), ({"i0": float("inf")}, "I0"), ({"blur_sigma_px": np.nan}, "blur"),
                        ({"seed": -1}, "seed"), ({"i0": 1e20}, "I0"), ({"ss_sphere": 2.5}, "supersampling")]:
         with pytest.raises(SimulationError, match=needle):
@@ -129,7 +130,7 @@ def _cho24():
     (lambda d: d.update(rings=[d["rings"]]), "rings must be an object"),
     (lambda d: d["rings"].update(ring_diameter="100"), "must be a number, got a string"),
 ])
-def test_item10_phantom_schema(mutate, needle):
+def test_phantom_schema_mistakes_are_one_line_naming_the_key(mutate, needle):
     d = copy.deepcopy(_cho24())
     mutate(d)
     with pytest.raises(PhantomError) as e:
@@ -138,7 +139,7 @@ def test_item10_phantom_schema(mutate, needle):
     assert "\n" not in str(e.value)
 
 
-def test_item10_phantom_files_duplicates_labels_and_bundled(tmp_path, files):
+def test_phantom_files_refuse_duplicate_keys_and_labels_and_bundled_ones_load(tmp_path, files):
     p = tmp_path / "dup.json"
     p.write_text('{"schema": "cbctcal-phantom", ' + (PHANTOM_DIR / "cho24.json").read_text().strip()[1:])
     with pytest.raises(PhantomError, match="duplicate key 'schema'"):
@@ -168,7 +169,7 @@ def test_item10_phantom_files_duplicates_labels_and_bundled(tmp_path, files):
     ({"channels": {"detector_u": {"jitter": -1}}}, "jitter"),
     ({"channels": []}, "must be an object"),
 ])
-def test_item10_flexmap_schema(tmp_path, doc, needle):
+def test_flexmap_spec_mistakes_are_one_line_naming_the_file(tmp_path, doc, needle):
     p = tmp_path / "f.json"
     p.write_text(json.dumps(doc, allow_nan=True))
     with pytest.raises(GeometryError) as e:
@@ -183,7 +184,7 @@ def test_item10_flexmap_schema(tmp_path, doc, needle):
 # -- item 11: no segfault on infinite or NaN volume geometry ---------------------------------
 
 @pytest.mark.slow
-def test_item11_inf_and_nan_volume_geometry(files, tmp_path):
+def test_inf_and_nan_volume_geometry_is_refused_without_a_crash(files, tmp_path):
     out = tmp_path / "v.h5"
     for extra in (["--voxel", "inf"], ["--center", "nan", "0", "0"], ["--center", "inf", "0", "0"]):
         # in a subprocess: a segfault would show as a negative return code, not kill the test run
@@ -239,7 +240,7 @@ def _replace(f, name, data):
     ("bbs", lambda f: f["bbs"].attrs.__setitem__("notes", "{oops"), read_bbs, "notes"),
     ("bbs", lambda f: f["phantom"].attrs.__setitem__("phantom_json", "[1, 2]"), read_bbs, "/phantom"),
 ])
-def test_item12_malformed_files(files, tmp_path, kind, edit, reader, needle):
+def test_malformed_files_are_one_line_naming_the_file_and_the_dataset(files, tmp_path, kind, edit, reader, needle):
     bad = _edit(files[kind], tmp_path / f"bad_{kind}.h5", edit)
     with pytest.raises(FormatError) as e:
         reader(bad)
@@ -247,7 +248,7 @@ def test_item12_malformed_files(files, tmp_path, kind, edit, reader, needle):
     assert str(bad) in msg and needle in msg and "\n" not in msg, msg
 
 
-def test_item12_cli_options_and_files(files, tmp_path):
+def test_bad_cli_options_and_files_are_one_error_line(files, tmp_path):
     sim = ["simulate", "--views", "2", "--cols", "16", "--rows", "16", "--pitch", "8", "-o", tmp_path / "s.h5"]
     for extra, needle in [(["--i0", "1e20"], "--i0"), (["--seed", "-1"], "--seed"), (["--blur", "inf"], "--blur"),
                           (["--flex-scale", "-1"], "--flex-scale")]:
@@ -261,7 +262,7 @@ def test_item12_cli_options_and_files(files, tmp_path):
 
 # -- item 13: memory and time estimated before allocating --------------------------------------
 
-def test_item13_size_checks(files, tmp_path):
+def test_jobs_too_large_for_memory_or_time_are_refused_before_allocating(files, tmp_path):
     out = tmp_path / "v.h5"
     e = one_error(run("reconstruct", files["scan"], "--size", "4096", "4096", "4096", "-o", out), "256 GiB", "available")
     assert "--size" in e
@@ -275,7 +276,7 @@ def test_item13_size_checks(files, tmp_path):
         phantom_from_dict(d)
 
 
-def test_item13_the_limit_is_the_available_memory(files, tmp_path, monkeypatch):
+def test_the_memory_limit_is_the_available_memory(files, tmp_path, monkeypatch):
     monkeypatch.setenv("CBCTCAL_MEMORY_LIMIT", str(1 << 20))  # 1 MiB left
     one_error(run("reconstruct", files["scan"], "--size", "64", "64", "64", "-o", tmp_path / "v.h5"),
               "1 MiB available")
@@ -283,7 +284,7 @@ def test_item13_the_limit_is_the_available_memory(files, tmp_path, monkeypatch):
     assert run("reconstruct", files["scan"], "--size", "8", "8", "8", "-o", tmp_path / "v.h5", "--quiet").exit_code == 0
 
 
-def test_item12_smooth_on_two_views_is_one_line(tmp_path):
+def test_smooth_on_two_views_is_one_line(tmp_path):
     scan, bbs = tmp_path / "s2.h5", tmp_path / "b2.h5"
     assert run("simulate", "--views", "2", "--cols", "128", "--rows", "128", "--pitch", "1.6", "-o", scan,
                "--quiet").exit_code == 0

@@ -17,9 +17,10 @@ from click.testing import CliRunner
 from cbctcal.calib.common import FLAG_FILLED
 from cbctcal.cli import main
 from cbctcal.compare import compare_flexmaps
-from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit
-from cbctcal.detect import BBDetections
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.flex import FlexModel, perturb_orbit
 from cbctcal.io import check_same_scan, read_flexmap, read_scan_info, write_bbs
+from cbctcal.measured import BBDetections
 from cbctcal.phantom import load_phantom
 from cbctcal.qa import (FWHM_PER_SIGMA, Tolerances, evaluate, fit_gaussian_2d, measure_bbs, measure_wire,
                         world_wire)

@@ -273,7 +273,8 @@ def test_8_normal_short_and_flexing_orbits_agree():
     off: the standard errors, and the median over views, keep that from reading as a disagreement)."""
     from cbctcal.calib.common import BAD_FLAGS
     from cbctcal.calibrate import calibrate, orbit_agreement
-    from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit
+    from cbctcal.geometry import Detector, circular_orbit
+    from cbctcal.flex import FlexModel, perturb_orbit
     from cbctcal.phantom import load_phantom
 
     ph = load_phantom("cho24")

@@ -1,6 +1,6 @@
 """Issue 24 (hardening, round 2), the import side: items 1, 5, 6, 7, 10, 11 (import), 14, 15, 16.
 
-Each test writes the vendor files itself (tests/vendor_files.py) and asserts what ``cbctcal import``
+Each test writes the vendor files itself (tests/imager_files.py) and asserts what ``cbctcal import``
 now does: exit 2 with exactly one ``cbctcal: error:`` line (nothing written), or exit 0 with the
 right answer and only ``cbctcal: warning:`` lines. Where a message says what RTK does, a slow test
 checks it with itk-rtk itself. Item 14 runs the command in a subprocess: Python's own warnings only
@@ -27,9 +27,9 @@ from cbctcal.io import FormatError, iter_projections, read_scan_info
 from cbctcal.validate import (
     LENGTH_MAX_MM, LINE_INTEGRAL_MAX, MAX_XML_BYTES, MAX_XML_DEPTH, ValidationError, check_orbit_values, load_xml,
 )
-from cbctcal.vendor import varian
+from cbctcal.importers import varian
 
-from .vendor_files import sample_counts, write_dicom, write_his, write_hnc, write_hnd, write_xim
+from .imager_files import sample_counts, write_dicom, write_his, write_hnc, write_hnd, write_xim
 
 ROOT = Path(__file__).resolve().parents[1]
 PHANTOM = ["--phantom", "cho24", "-q"]
@@ -150,7 +150,7 @@ def _deep_case(tmp_path: Path, kind: str, depth: int):
 
 
 @pytest.mark.parametrize("kind", ["elekta", "obi", "scan", "rtk"])
-def test_item1_xml_nested_5000_deep_is_one_line(tmp_path, kind):
+def test_xml_nested_5000_deep_is_one_line(tmp_path, kind):
     """_Frames.xml nested 5 000 deep was a RecursionError traceback (the recursive end-order walk);
     every XML file cbctcal reads is now parsed with bounded depth: one line naming the file."""
     args, x = _deep_case(tmp_path, kind, 5000)
@@ -166,7 +166,7 @@ def test_item1_xml_nested_5000_deep_is_one_line(tmp_path, kind):
         ok(run("import", *args, *PHANTOM, "-o", out))
 
 
-def test_item1_xml_size_entities_and_element_count(tmp_path):
+def test_xml_size_entities_and_element_count_are_bounded(tmp_path):
     """Bounded size (a file larger than any geometry file), no entity declarations (the billion
     laughs), bounded element count; the library's limits, and the CLI's one line for each."""
     his = his_scan(tmp_path / "his")
@@ -223,7 +223,7 @@ def _mixed_folder(d: Path, kinds) -> Path:
 
 
 @pytest.mark.parametrize("counts", list(MIXES))
-def test_item5_folder_of_several_formats_is_refused_naming_the_counts(tmp_path, counts):
+def test_folder_of_several_formats_is_refused_naming_the_counts(tmp_path, counts):
     """6 .hnd + 1 .tif (and hnd + xim, his + dcm, xim + dcm, hnd + hnc) imported one format's
     subset without a word; now refused, the counts per format named; --format takes one."""
     d = _mixed_folder(tmp_path / "mix", MIXES[counts])
@@ -236,7 +236,7 @@ def test_item5_folder_of_several_formats_is_refused_naming_the_counts(tmp_path, 
     assert len(read_scan_info(out).nominal) == int(counts.split()[0])
 
 
-def test_item5_files_of_several_formats_given_one_by_one(tmp_path):
+def test_files_of_several_formats_given_one_by_one_are_refused(tmp_path):
     d = _mixed_folder(tmp_path / "mix", ["hnd", "hnd", "tif"])
     with pytest.raises(CbctcalError, match=r"holds projections of 2 formats \(2 HND, 1 TIFF\)"):
         expand_inputs([d])
@@ -247,7 +247,7 @@ def test_item5_files_of_several_formats_given_one_by_one(tmp_path):
 
 # -- item 6: a compressed .hnd renamed .hnc ---------------------------------------------------------
 
-def test_item6_compressed_hnd_named_hnc_is_refused(tmp_path):
+def test_compressed_hnd_named_hnc_is_refused(tmp_path):
     """Read as uncompressed pixels (a garbage frame) before; the layout says which it is."""
     img = np.random.default_rng(0).integers(0, 1 << 30, (24, 40))  # 4-byte differences: larger than the .hnc
     hnd = write_hnd(tmp_path / "a.hnd", img)
@@ -274,7 +274,7 @@ def test_item6_compressed_hnd_named_hnc_is_refused(tmp_path):
 
 # -- item 7: a misspelt or missing frame element, unknown fan values ----------------------------------
 
-def test_item7_elekta_frame_with_a_misspelt_or_missing_element_is_refused(tmp_path):
+def test_elekta_frame_with_a_misspelt_or_missing_element_is_refused(tmp_path):
     """<GantryAngel> in one frame gave it the previous frame's angle (150 -> 120 deg read as 150);
     a frame must now give GantryAngle, UCentre and VCentre, and a near miss is named."""
     his = his_scan(tmp_path / "his")
@@ -294,7 +294,7 @@ def test_item7_elekta_frame_with_a_misspelt_or_missing_element_is_refused(tmp_pa
     np.testing.assert_allclose(g, [150, 120, 90, 60])
 
 
-def test_item7_unknown_fan_values_are_refused(tmp_path):
+def test_unknown_fan_values_are_refused(tmp_path):
     """OBI FanType 'QuarterFan' and Scan.xml Fan 'Wide' were read as full fan: refused."""
     d, x = obi_scan(tmp_path / "obi", fan="QuarterFan")
     one_error(run("import", d, "--varian-xml", x, "--i0", "1e6", *PHANTOM, "-o", tmp_path / "o.h5"),
@@ -309,7 +309,7 @@ def test_item7_unknown_fan_values_are_refused(tmp_path):
         ok(run("import", acq, "--scan-xml", sx, "--i0", "1e6", *PHANTOM, "-o", tmp_path / f"{fan}.h5"))
 
 
-def test_item7_half_fan_with_white_space_is_read_as_half_fan_with_a_warning(tmp_path):
+def test_half_fan_with_white_space_is_read_as_half_fan_with_a_warning(tmp_path):
     """<FanType> HalfFan\\n</FanType>: cbctcal read a half fan (148 mm from RTK's full fan) without
     a word; it still reads a half fan (the file means it) and says that RTK reads a full fan."""
     d, x = obi_scan(tmp_path / "obi", fan=" HalfFan\n")
@@ -321,7 +321,7 @@ def test_item7_half_fan_with_white_space_is_read_as_half_fan_with_a_warning(tmp_
     np.testing.assert_allclose(t["proj_offset_x"], -2.0 + 148.0)
 
 
-def test_item7_rtk_reads_a_white_space_fan_as_full_fan(tmp_path, rtk):
+def test_rtk_reads_a_white_space_fan_as_full_fan(tmp_path, rtk):
     """What the warning says RTK does, checked with RTK's reader (and the plain HalfFan agrees)."""
     for fan, want in ((" HalfFan\n", -2.0), ("HalfFan", 146.0), ("QuarterFan", -2.0)):
         d, x = obi_scan(tmp_path / f"obi{len(fan)}{fan.strip()}", fan=fan)
@@ -332,7 +332,7 @@ def test_item7_rtk_reads_a_white_space_fan_as_full_fan(tmp_path, rtk):
         assert list(g.GetGeometry().GetProjectionOffsetsX()) == [want] * 4, fan
 
 
-def test_item7_rtk_keeps_the_previous_angle_of_a_misspelt_frame(tmp_path, rtk):
+def test_rtk_keeps_the_previous_angle_of_a_misspelt_frame(tmp_path, rtk):
     x = frames_xml(tmp_path / "_Frames.xml", frame(1, 150) + frame(2, 120, angle_tag="GantryAngel"))
     g = rtk.ElektaXVI5GeometryXMLFileReader.New()
     g.SetFilename(str(x))
@@ -376,7 +376,7 @@ CASES10 = {"pitch inf": ["pixel pitch u", "got inf", "frames' headers"],
 
 
 @pytest.mark.parametrize("case", list(CASES10))
-def test_item10_import_refuses_what_every_later_command_refuses(tmp_path, case):
+def test_import_refuses_what_every_later_command_refuses(tmp_path, case):
     """Header and geometry-file values the readers of a scan refuse (pitch inf or 1e30, SID 1e300,
     panel offset 1e9, angles 1e12, UCentre 1e9) and RTK XML with SDD < SID were imported (exit 0)
     into a scan no later command reads; import now applies the readers' own limits."""
@@ -385,7 +385,7 @@ def test_item10_import_refuses_what_every_later_command_refuses(tmp_path, case):
     assert not out.exists()
 
 
-def test_item10_one_validation_shared_with_the_readers(tmp_path):
+def test_import_and_the_readers_share_one_validation(tmp_path):
     """The limits import applies are the ones a scan's reader applies (one function): a scan file
     edited past them is refused in the same words."""
     d, x = obi_scan(tmp_path / "obi")
@@ -400,7 +400,7 @@ def test_item10_one_validation_shared_with_the_readers(tmp_path):
     check_orbit_values({"sid": [LENGTH_MAX_MM - 1], "sdd": [LENGTH_MAX_MM]}, "t", sdd_beyond_sid=True)
 
 
-def test_item10_flat_field_i0_beyond_what_a_scan_holds(tmp_path):
+def test_flat_field_i0_beyond_what_a_scan_holds_is_refused(tmp_path):
     """I0 from a flat field whose values pass any panel's (DICOM RescaleSlope 1e20): refused at
     import as the scan's reader would refuse its i0."""
     pytest.importorskip("pydicom")
@@ -413,7 +413,7 @@ def test_item10_flat_field_i0_beyond_what_a_scan_holds(tmp_path):
 
 # -- item 11: line integrals no line integral can be ------------------------------------------------
 
-def test_item11_counts_imported_as_line_integrals_are_refused(tmp_path):
+def test_counts_imported_as_line_integrals_are_refused(tmp_path):
     """Raw counts (values in the thousands) were imported with --kind line-integral at exit 0."""
     li = ["--kind", "line-integral", *FLAGS, *PHANTOM]
     counts = tiff_stack(tmp_path / "counts.tif")
@@ -432,7 +432,7 @@ def test_item11_counts_imported_as_line_integrals_are_refused(tmp_path):
 
 # -- item 14: nothing on stderr but cbctcal's own lines ------------------------------------------------
 
-def test_item14_no_python_warnings_before_the_error_line(tmp_path):
+def test_no_python_warnings_before_the_error_line(tmp_path):
     """An .hnd angle of inf (a RuntimeWarning from the angle checks), a DICOM RescaleSlope of 1e300
     (an overflow in the correction), pydicom's warning for NumberOfFrames 0 (at exit 0): stderr
     now holds cbctcal's lines only (a real process: Python's warnings included)."""
@@ -457,7 +457,7 @@ def test_item14_no_python_warnings_before_the_error_line(tmp_path):
     assert np.array_equal(projections(tmp_path / "c.h5")[0], img.astype(np.float32))
 
 
-def test_item14_dicom_frame_count_zero_with_more_data_is_refused(tmp_path):
+def test_dicom_frame_count_zero_with_more_data_is_refused(tmp_path):
     pytest.importorskip("pydicom")
     stack = np.stack([sample_counts(12, 16, seed=k) & 0xFFFF for k in range(3)])
     write_dicom(tmp_path / "nf0.dcm", stack, NumberOfFrames=0)
@@ -465,7 +465,7 @@ def test_item14_dicom_frame_count_zero_with_more_data_is_refused(tmp_path):
                   "-o", tmp_path / "o.h5"), "NumberOfFrames 0", "1152 bytes of pixel data, not one 12 x 16 frame")
 
 
-def test_item14_readers_raise_no_python_warnings(tmp_path):
+def test_readers_raise_no_python_warnings(tmp_path):
     """In-process (the library): the same inputs raise no Python warning at all."""
     pytest.importorskip("pydicom")
     d, x = obi_scan(tmp_path / "obi", angles=[0.0, 10.0, float("inf"), 30.0])
@@ -484,7 +484,7 @@ def test_item14_readers_raise_no_python_warnings(tmp_path):
 
 # -- item 15: what is true of RTK and an empty .xim -----------------------------------------------------
 
-def test_item15_empty_xim_warning_says_what_rtk_does(tmp_path):
+def test_empty_xim_warning_says_what_rtk_does(tmp_path):
     """The warning said 'as RTK's geometry reader skips them'; RTK 2.7 cannot read such a file."""
     acq = xim_scan(tmp_path / "acq")
     write_xim(acq / "Proj_00009.xim", None)
@@ -497,7 +497,7 @@ def test_item15_empty_xim_warning_says_what_rtk_does(tmp_path):
     assert len(read_scan_info(tmp_path / "o.h5").nominal) == 4
 
 
-def test_item15_rtk_cannot_read_an_empty_xim(tmp_path, rtk, itk_mod):
+def test_rtk_cannot_read_an_empty_xim(tmp_path, rtk, itk_mod):
     """The warning's claim, checked: RTK's XimImageIO refuses the file, and its ProBeam geometry
     reader fails on a list that holds it (and reads the list without it)."""
     acq = xim_scan(tmp_path / "acq")
@@ -523,7 +523,7 @@ def test_item15_rtk_cannot_read_an_empty_xim(tmp_path, rtk, itk_mod):
 
 # -- item 16: .hnd sizes RTK decodes whole; .his bytes after the frames ---------------------------------
 
-def test_item16_hnd_one_more_than_a_multiple_of_four_is_read(tmp_path):
+def test_hnd_one_more_than_a_multiple_of_four_is_read(tmp_path):
     """397 x 302 ((rows - 1) x cols = 119 497 = 4 x 29 874 + 1) was refused as 'RTK leaves the last
     pixels undefined'; its lookup table codes every difference: read, every pixel right."""
     img = sample_counts(302, 397, seed=3)
@@ -545,7 +545,7 @@ def test_item16_hnd_one_more_than_a_multiple_of_four_is_read(tmp_path):
         varian.open_hnd(tmp_path / "short.hnd")
 
 
-def test_item16_rtk_decodes_remainder_one_whole_and_not_two(tmp_path, itk_mod):
+def test_rtk_decodes_remainder_one_whole_and_not_two(tmp_path, itk_mod):
     for nx, ny, whole in ((397, 302, True), (9, 2, True), (5, 3, False), (7, 3, False)):
         img = sample_counts(ny, nx, seed=1)
         p = write_hnd(tmp_path / f"{nx}x{ny}.hnd", img)
@@ -555,7 +555,7 @@ def test_item16_rtk_decodes_remainder_one_whole_and_not_two(tmp_path, itk_mod):
             assert np.array_equal(varian.read_hnd(p).astype(np.int64), theirs)
 
 
-def test_item16_his_with_bytes_after_its_frames_is_read_with_a_warning(tmp_path):
+def test_his_with_bytes_after_its_frames_is_read_with_a_warning(tmp_path):
     """Refused as 'truncated or damaged' before; RTK reads the header's frames: so does cbctcal,
     and says so (and when the bytes are whole frames, that the frame count may be short)."""
     img = sample_counts(16, 20) & 0xFFFF
@@ -581,7 +581,7 @@ def test_item16_his_with_bytes_after_its_frames_is_read_with_a_warning(tmp_path)
         assert json.loads(f["import"].attrs["settings"])["input"]["header"]["trailing_bytes"] == 7
 
 
-def test_item16_rtk_reads_the_frames_of_a_his_with_bytes_after_them(tmp_path, itk_mod):
+def test_rtk_reads_the_frames_of_a_his_with_bytes_after_them(tmp_path, itk_mod):
     img = sample_counts(16, 20, seed=2) & 0xFFFF
     for extra in (b"\1" * 7, bytes(2 * img.size)):
         p = write_his(tmp_path / f"t{len(extra)}.his", img, extra=extra)

@@ -216,8 +216,9 @@ def test_flexmap_record_takes_the_phantoms_placement_out(tmp_path):
     frame every offset and the isocentre move with the placement; the record keeps the machine's
     geometry (the source orbit's frame) and reads the same twice, while a panel shifted 0.3 mm
     along the axis reads as that."""
-    from cbctcal.geometry import (PARAM_NAMES, Detector, FlexModel, Orbit, circular_orbit, perturb_orbit,
-                                  rotation_from_vector, transform_orbit)
+    from cbctcal.geometry import PARAM_NAMES, Detector, Orbit, circular_orbit, transform_orbit
+    from cbctcal.flex import FlexModel, perturb_orbit
+    from cbctcal.rotations import rotation_from_vector
     from .interop_util import write_test_flexmap
 
     nom = circular_orbit(90, Detector(256, 256, 1.6, 1.6))

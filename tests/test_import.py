@@ -13,7 +13,8 @@ from click.testing import CliRunner
 
 from cbctcal.cli import main
 from cbctcal.export import rtk_xml
-from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.flex import FlexModel, perturb_orbit
 from cbctcal.importers import (
     GeometrySpec, ImportFormatError, RawSpec, import_scan, orbit_from_rtk_xml, read_angles_file, read_rtk_geometry,
 )
@@ -160,7 +161,7 @@ def test_import_reports_progress(tmp_path, li, monkeypatch):
     on a terminal (and nothing in a pipe, as every other test here runs)."""
     import io
 
-    from cbctcal.cli import progress_bar
+    from cbctcal.cli.common import progress_bar
 
     data, _ = li
     tif = tmp_path / "p.tif"

@@ -13,7 +13,8 @@ from click.testing import CliRunner
 
 from cbctcal import __version__
 from cbctcal.cli import main
-from cbctcal.geometry import Detector, FlexModel, circular_orbit
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.flex import FlexModel
 from cbctcal.io import (
     SCAN_SCHEMA, FormatError, atomic_h5, iter_projections, read_scan_info,
 )
@@ -268,3 +269,70 @@ def test_bad_phantom_file_is_a_clear_error(tmp_path):
     p.write_text("{not json")
     r = _run("simulate", *SMALL, "--phantom", str(p), "-o", str(tmp_path / "o.h5"))
     assert r.returncode == 2 and "cannot read phantom file" in r.stderr
+
+
+def test_one_tiff_writer_gives_the_same_bytes_in_memory_and_slab_by_slab(tmp_path):
+    """``write_tiff_stack``: an array written at once, the same read slab by slab from an HDF5
+    dataset (``reconstruct --slab --tiff``) and the plain ``tifffile`` stack it always wrote are one file."""
+    import tifffile
+
+    from cbctcal.io import write_tiff_stack
+
+    vol = np.random.default_rng(3).normal(size=(5, 7, 9)).astype(np.float32)
+    spacing = (0.5, 0.7, 0.9)
+    write_tiff_stack(tmp_path / "a.tif", vol, spacing)
+    with h5py.File(tmp_path / "v.h5", "w") as f:
+        ds = f.create_dataset("volume", data=vol, chunks=(5, 2, 9))
+        write_tiff_stack(tmp_path / "b.tif", ds, spacing, slabs=[(0, 3), (3, 6), (6, 7)])
+    tifffile.imwrite(tmp_path / "c.tif", np.ascontiguousarray(np.transpose(vol, (1, 0, 2))), imagej=True,
+                     resolution=(1 / 0.5, 1 / 0.9), metadata={"spacing": 0.7, "unit": "mm", "axes": "ZYX"})
+    a = (tmp_path / "a.tif").read_bytes()
+    assert a == (tmp_path / "b.tif").read_bytes() == (tmp_path / "c.tif").read_bytes()
+    np.testing.assert_array_equal(tifffile.imread(tmp_path / "a.tif"), np.transpose(vol, (1, 0, 2)))
+    with pytest.raises(FormatError, match="exists"):
+        write_tiff_stack(tmp_path / "a.tif", vol, spacing)
+
+
+def test_scratch_file_of_filtered_projections(tmp_path):
+    """The slab path's scratch file: made beside the output (or in ``--scratch``), written and read
+    back as ``filtered``; a folder that is not one, and a file no worker can read, are one line."""
+    from cbctcal.grid import ReconstructionError
+    from cbctcal.io import create_filtered, open_filtered, scratch_file
+
+    out = tmp_path / "vol.h5"
+    path = scratch_file(out, None)
+    assert path.parent == tmp_path and path.name.startswith(".vol.h5.filtered.") and path.stat().st_size == 0
+    data = np.arange(2 * 3 * 4, dtype=np.float32).reshape(2, 3, 4)
+    with create_filtered(path, data.shape) as ds:
+        ds[:] = data
+    with open_filtered(str(path)) as ds:
+        assert ds.attrs["units"] == "mm" and ds.dtype == np.float32 and ds.chunks is None
+        np.testing.assert_array_equal(ds[...], data)
+    (tmp_path / "s").mkdir()
+    assert scratch_file(out, tmp_path / "s").parent == tmp_path / "s"
+    with pytest.raises(ReconstructionError, match="not a folder"):
+        scratch_file(out, tmp_path / "nope")
+    with pytest.raises(ReconstructionError, match="cannot read the filtered projections"):
+        with open_filtered(tmp_path / "gone.h5"):
+            pass
+
+
+def test_io_imports_only_what_sits_below_it():
+    """io stores the records of :mod:`cbctcal.measured`; it imports no step (no detect, calibrate,
+    reconstruct ...), not even for type hints, so no step's import can come back to it."""
+    import ast
+    from pathlib import Path
+
+    import cbctcal.io
+
+    steps = {"calib", "calibrate", "cli", "compare", "detect", "experiment", "export", "history", "importers",
+             "phantom_measure", "qa", "reconstruct", "report", "simulate", "summary"}
+    seen = set()
+    for path in Path(cbctcal.io.__file__).parent.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level >= 2:
+                seen.add((node.module or "").split(".")[0])
+            elif isinstance(node, (ast.Import, ast.ImportFrom)) and not getattr(node, "level", 0):
+                names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""]
+                assert not any(n.startswith("cbctcal") for n in names), (path.name, names)
+    assert "measured" in seen and not seen & steps, seen & steps

@@ -14,10 +14,12 @@ import tifffile
 from click.testing import CliRunner
 
 from cbctcal.cli import main
-from cbctcal.detect import BB_FOUND, detect_scan
-from cbctcal.geometry import Detector, FlexModel, circular_orbit
+from cbctcal.detect import detect_scan
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.flex import FlexModel
 from cbctcal.importers import GeometrySpec, ImportFormatError, LagCorrection, add_lag, check_lag, import_scan
 from cbctcal.io import iter_projections, read_scan_info
+from cbctcal.measured import BB_FOUND
 from cbctcal.phantom import load_phantom
 from cbctcal.simulate import SimulationSettings, simulate_scan
 

@@ -1,4 +1,4 @@
-"""Calibration of any BB layout: the view rule (calib.common.view_rule) and the DLT start for
+"""Calibration of any BB layout: the view rule (camera.rule.view_rule) and the DLT start for
 phantoms without two rings (the helix example-bblist, the scattered-BB phantom scatter18), against
 known truth (BB centres projected by the true orbit, plus Gaussian noise)."""
 
@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from cbctcal.calib.common import (BAD_FLAGS, FLAG_FALLBACK, FLAG_FILLED, FLAG_TOO_FEW, CalibrationError, ViewRule,
-                                  view_rule)
+from cbctcal.calib.common import BAD_FLAGS, FLAG_FALLBACK, FLAG_FILLED, FLAG_TOO_FEW
+from cbctcal.camera.rule import CalibrationError, ViewRule, view_rule
 from cbctcal.calib.orbit import cramer_rao
 from cbctcal.calibrate import calibrate
-from cbctcal.geometry import Detector, FlexModel, Orbit, circular_orbit, perturb_orbit, wrap_angle
+from cbctcal.geometry import Detector, Orbit, circular_orbit, wrap_angle
+from cbctcal.flex import FlexModel, perturb_orbit
 from cbctcal.phantom import load_phantom, phantom_from_dict
 
 DET = Detector(512, 512, 0.8, 0.8)
@@ -203,8 +204,8 @@ def test_cho_is_refused_without_two_rings():
 
 
 def _bbs_file(tmp_path, ph, n=24, noise=0.05, seed=4):
-    from cbctcal.detect import BBDetections
     from cbctcal.io import ScanInfo, Truth, write_bbs
+    from cbctcal.measured import BBDetections
 
     nom = circular_orbit(n, DET)
     true = perturb_orbit(nom, FlexModel.preset("linac"), seed)

@@ -10,13 +10,15 @@ import math
 import numpy as np
 import pytest
 
-from cbctcal.calib.common import view_rule
-from cbctcal.detect import (BB_FOUND, DetectError, DetectSettings, PhantomModel, detect_scan, find_candidates,
-                            to_line_integral, usable_from_truth)
+from cbctcal.camera.rule import view_rule
+from cbctcal.detect import (DetectError, DetectSettings, PhantomModel, detect_scan, find_candidates, to_line_integral,
+                            usable_from_truth)
 from cbctcal.detect.candidates import false_peak_threshold
 from cbctcal.detect.matrices import _shadow_radii
-from cbctcal.geometry import Detector, FlexModel, circular_orbit
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.flex import FlexModel
 from cbctcal.io import iter_projections, read_scan_info
+from cbctcal.measured import BB_FOUND
 from cbctcal.phantom import load_phantom, phantom_from_dict
 from cbctcal.simulate import SimulationSettings, simulate_scan
 

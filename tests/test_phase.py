@@ -8,7 +8,8 @@ import pytest
 
 from cbctcal.calib.phase import PhaseBias
 from cbctcal.calibrate import calibrate
-from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.flex import FlexModel, perturb_orbit
 from cbctcal.phantom import load_phantom
 
 DET = Detector(512, 512, 0.8, 0.8)

@@ -9,11 +9,13 @@ from click.testing import CliRunner
 from scipy.ndimage import gaussian_filter
 
 from cbctcal.cli import main
-from cbctcal.detect import BB_FOUND, DetectSettings, PhantomModel, detect_projections
+from cbctcal.detect import DetectSettings, PhantomModel, detect_projections
 from cbctcal.detect.matrices import _radii_from_P
 from cbctcal.detect.psf import estimate_psf, fit_shadow, shadow_profile
-from cbctcal.geometry import Detector, FlexModel, circular_orbit
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.flex import FlexModel
 from cbctcal.io import iter_projections, read_bbs, read_scan_info
+from cbctcal.measured import BB_FOUND
 from cbctcal.phantom import load_phantom
 from cbctcal.simulate import SimulationSettings, simulate_scan
 

@@ -14,12 +14,13 @@ from scipy.special import erfc
 
 from cbctcal import __version__
 from cbctcal.cli import main
-from cbctcal.geometry import Detector, circular_orbit, rotation_from_vector
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.rotations import rotation_from_vector
 from cbctcal.io import VolumeFile, write_volume
 from cbctcal.phantom import DEFAULT_MU, load_phantom
 from cbctcal.qa import (FWHM_PER_SIGMA, QAError, QASettings, Tolerances, evaluate, measure_bbs, measure_wire,
                         mtf_crossing, predict_wire_measurement, predicted_transfer, world_wire)
-from cbctcal.geometry import rigid_fit
+from cbctcal.rotations import rigid_fit
 from cbctcal.grid import Volume
 from cbctcal.reconstruct import fdk_arrays
 from cbctcal.simulate import SimulationSettings, render_chunks
@@ -270,7 +271,7 @@ def test_cli_errors_are_one_line_exit_2(wire_file, tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text('{"fwhm_maximum": 1}')
     scan = tmp_path / "scan.h5"
-    from cbctcal.geometry import FlexModel
+    from cbctcal.flex import FlexModel
     from cbctcal.simulate import simulate_scan
 
     simulate_scan(scan, PH, circular_orbit(2, Detector(16, 16, 1.0, 1.0)), FlexModel(name="none"),

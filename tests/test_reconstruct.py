@@ -13,7 +13,8 @@ import tifffile
 from click.testing import CliRunner
 
 from cbctcal.cli import main
-from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.flex import FlexModel, perturb_orbit
 from cbctcal.io import read_volume
 from cbctcal.phantom import load_phantom
 from cbctcal.grid import Volume

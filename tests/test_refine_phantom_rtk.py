@@ -11,7 +11,8 @@ import pytest
 
 from cbctcal.calibrate import calibrate
 from cbctcal.detect import DetectSettings, detect_scan
-from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.flex import FlexModel, perturb_orbit
 from cbctcal.phantom import Pose, load_phantom
 
 from .rtk_render import read_truth, render_rtk_scan

@@ -13,7 +13,8 @@ import pytest
 from click.testing import CliRunner
 
 from cbctcal.cli import main
-from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.flex import FlexModel, perturb_orbit
 from cbctcal.io import VolumeFile, write_volume
 from cbctcal.phantom import load_phantom
 
@@ -161,8 +162,8 @@ def _drawn_views(html_text):
 
 @pytest.mark.slow
 def test_report_bbs_draws_best_worst_and_flagged_views(det_inputs, tmp_path):
-    from cbctcal.detect import BB_FOUND
     from cbctcal.io import read_bbs
+    from cbctcal.measured import BB_FOUND
 
     out = tmp_path / "r.html"
     r = CliRunner().invoke(main, ["report", str(det_inputs / "fm.h5"), "--bbs", str(det_inputs / "bbs.h5"),
@@ -279,8 +280,8 @@ def test_detection_view_drawing_marks_every_status_where_the_bbs_are(det_inputs)
     from matplotlib.colors import to_rgb
 
     from cbctcal import report as rep
-    from cbctcal.detect import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED
     from cbctcal.io import read_bbs, read_scan_info
+    from cbctcal.measured import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED
 
     bf = read_bbs(det_inputs / "bbs.h5")
     det, nom, truth = bf.detections, bf.nominal, bf.truth

@@ -7,7 +7,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from cbctcal.geometry import Detector, FlexModel, circular_orbit, perturb_orbit
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.flex import FlexModel, perturb_orbit
 from cbctcal.phantom import load_phantom, phantom_from_dict
 from cbctcal.simulate import SimulationError, SimulationSettings, line_integrals, render_chunks
 

@@ -11,10 +11,12 @@ import pytest
 from click.testing import CliRunner
 
 from cbctcal.cli import main
-from cbctcal.detect import BB_FOUND, PhantomModel, detect_scan, summarise
+from cbctcal.detect import PhantomModel, detect_scan, summarise
 from cbctcal.detect.model import describe_symmetries
-from cbctcal.geometry import Detector, FlexModel, circular_orbit
+from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.flex import FlexModel
 from cbctcal.io import read_scan_info
+from cbctcal.measured import BB_FOUND
 from cbctcal.phantom import Pose, load_phantom, phantom_from_dict
 from cbctcal.simulate import SimulationSettings, simulate_scan
 
@@ -114,7 +116,7 @@ def test_views_follow_the_few_marker_views(tmp_path):
     from the nominal geometry, which the offset phantom fools (an end swap). Before, tracking carried
     that labelling to 14 views (232 wrong labels, the views no circle: nothing checked them); now
     the views follow the marker views, nearest first, and the ones far from them are warned about."""
-    from cbctcal.geometry import perturb_orbit
+    from cbctcal.flex import perturb_orbit
 
     from .rtk_render import pose_about_axis
 

@@ -3,7 +3,7 @@ RTK's readers (HndImageIO, HncImageIO, XimImageIO) bit for bit; the nominal geom
 OBI XML + .hnd headers, TrueBeam/ProBeam Scan.xml + .xim properties and Elekta XVI _Frames.xml
 equals RTK's geometry readers' projection matrices to 1e-9; bad files refused in one line.
 
-Test files are written from the formats' published layouts (tests/vendor_files.py)."""
+Test files are written from the formats' published layouts (tests/imager_files.py)."""
 
 from __future__ import annotations
 
@@ -18,9 +18,9 @@ from cbctcal.cli import main
 from cbctcal.errors import CbctcalError
 from cbctcal.importers import detect_format, expand_inputs
 from cbctcal.io import iter_projections, read_scan_info
-from cbctcal.vendor import varian
+from cbctcal.importers import varian
 
-from .vendor_files import sample_counts, write_dicom, write_his, write_hnc, write_hnd, write_xim
+from .imager_files import sample_counts, write_dicom, write_his, write_hnc, write_hnd, write_xim
 
 OBI_XML = """<?xml version="1.0" encoding="utf-8"?>
 <Acquisition><Geometry>
@@ -269,8 +269,9 @@ def test_compare_with_the_vendors_correction(tmp_path):
     """A flexmap whose nominal orbit holds the vendor's 2-DOF panel offsets: a calibration equal to
     it passes; one that also finds a panel tilt and a source shift the vendor does not model is
     far from it, and a nominal orbit without offsets (not a vendor import) is refused."""
-    from cbctcal.geometry import Detector, FlexModel, Orbit, circular_orbit, perturb_orbit
-    from cbctcal.vendor.correction import compare_with_vendor
+    from cbctcal.geometry import Detector, Orbit, circular_orbit
+    from cbctcal.flex import FlexModel, perturb_orbit
+    from cbctcal.compare_vendor import compare_with_vendor
 
     from .interop_util import write_test_flexmap
 
@@ -372,7 +373,7 @@ def _elekta_scan(tmp_path, n=72, name="xvi"):
 def test_compare_vendor_cli(tmp_path):
     """`cbctcal compare SCAN.h5 FLEXMAP.h5 --vendor`: the Elekta U/V offsets kept in the scan file
     against cbctcal's calibration: the table and --json as compare's, exit 0 / 1 / 2 as compare's."""
-    from cbctcal.geometry import FlexModel, perturb_orbit
+    from cbctcal.flex import FlexModel, perturb_orbit
 
     from .interop_util import write_test_flexmap
 

@@ -1,9 +1,10 @@
-"""Calibration methods (``cbctcal calibrate``): see ``docs/CALIBRATE.md``.
+"""Calibration methods (``cbctcal calibrate``): see ``docs/CALIBRATE.md``. The camera maths they share
+with detection (the DLT, the view rule, single-view refinement, the Jacobian) is :mod:`cbctcal.camera`'s.
 
 * :mod:`.common` - checked inputs, per-view result containers, flags.
 * :mod:`.cho` - closed-form two-ring solution (Cho et al. 2005, projective route).
-* :mod:`.dlt` - normalised DLT and projection onto the 9-parameter model.
-* :mod:`.refine` - per-view Levenberg-Marquardt with robust reweighting and standard errors.
+* :mod:`.dlt` - the DLT start: each view's normalised DLT projected onto the 9-parameter model.
+* :mod:`.refine` - per-view Fisher information.
 * :mod:`.smooth` - joint orbit: Fourier series in gantry angle, order by cross-validation, steps.
 * :mod:`.singlebb` - Fahrig & Holdsworth 2000 comparator (detector shifts from one BB).
 * :mod:`.orbit` - orbit summary, rigid alignment, accuracy against truth, Cramer-Rao bound.

@@ -40,9 +40,10 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import least_squares
 
-from ..geometry import similarity_fit
-from .common import CalibrationError, Observations, scaled_pinv, single_threaded_blas
-from .fastproj import detector_vector, point_residual, view_matrices
+from ..rotations import similarity_fit
+from .common import Observations, scaled_pinv, single_threaded_blas
+from ..camera.rule import CalibrationError
+from ..camera.fastproj import detector_vector, point_residual, view_matrices
 
 #: Weight of the gauge rows during the optimisation (per mm) and for the covariance.
 GAUGE_WEIGHT = 1e3
@@ -368,16 +369,6 @@ class JointCovariance:
     views: np.ndarray
     views_known: np.ndarray
 
-    def point_blocks(self) -> np.ndarray:
-        """Each BB's own 3x3 block of :attr:`points`.
-
-        Returns
-        -------
-        (M, 3, 3) ndarray
-            The BBs' position covariances, mm^2.
-        """
-        return _bb_blocks(self.points)
-
 
 def _bb_blocks(a: np.ndarray) -> np.ndarray:
     """The (M, 3, 3) diagonal blocks of a (3M, 3M) matrix over BB coordinates: each BB's own."""
@@ -496,7 +487,8 @@ def heldout_bound(obs: Observations, params: np.ndarray, points: np.ndarray, vie
         ``joint`` and ``known`` (BBs unknown / known: a perfect phantom file), px RMS after the
         alignment, and ``joint_unaligned`` / ``known_unaligned`` without it.
     """
-    from ..geometry import project_with_jacobian, rotation_from_vector
+    from ..camera.jacobian import project_with_jacobian
+    from ..rotations import rotation_from_vector
 
     prob, p, x, prior = _bound_problem(obs, params, points, views, gauge, tolerance_mm)
     uinv, uw, s_inv = _schur(prob, x, prior)
@@ -662,7 +654,7 @@ def _polish_views(obs: Observations, views: np.ndarray, p: np.ndarray, pts: np.n
     place. The inexact (LSMR) trust-region steps get the BB positions right but stop early along the
     views' near-null directions (along-beam positions, tilts: flat cost, ftol). With the BBs fixed,
     each view is an independent 9-parameter problem: per-view LM on its ``keep`` observations."""
-    from .refine import refine_view
+    from ..camera.refine import refine_view
 
     for k, v in enumerate(views):
         mk = keep[v]
@@ -1044,7 +1036,7 @@ def _robust_scale(norm: np.ndarray) -> float:
 
 
 def _residuals_2d(obs: Observations, views: np.ndarray, p: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    from ..geometry import project_with_jacobian
+    from ..camera.jacobian import project_with_jacobian
 
     pred = project_with_jacobian(p, obs.detector, pts, jacobian=False)
     return pred - obs.uv[views]

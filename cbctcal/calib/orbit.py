@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import least_squares
 
-from ..geometry import (Orbit, project_with_jacobian, rotation_angle_deg, rotation_from_vector, transform_orbit,
-                        wrap_angle)
+from ..geometry import Orbit, transform_orbit, wrap_angle
+from ..camera.jacobian import project_with_jacobian
+from ..rotations import rotation_angle_deg, rotation_from_vector
 
 #: Physical quantities scored per view, in the nominal view's frame (u lateral, v axial, w toward
 #: the source): mm and radians.

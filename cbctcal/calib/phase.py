@@ -26,7 +26,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..geometry import project_with_jacobian
+from ..camera.jacobian import project_with_jacobian
 from .common import Observations
 
 #: Harmonics of the sub-pixel phase in the model.

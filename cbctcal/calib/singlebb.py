@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..geometry import Orbit
-from .common import CalibrationError
+from ..camera.rule import CalibrationError
 
 
 def pick_bb(points: np.ndarray, labels: np.ndarray, mask: np.ndarray, bb: int | None) -> int:

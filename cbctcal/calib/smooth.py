@@ -258,7 +258,8 @@ def smooth_orbit(params, info, good, nominal_params, *, max_order: int = 8, fold
     CalibrationError
         Fewer than :data:`MIN_SMOOTH_VIEWS` good views.
     """
-    from .common import CalibrationError, unwrap_gantry
+    from .common import unwrap_gantry
+    from ..camera.rule import CalibrationError
 
     if int(np.sum(good)) < MIN_SMOOTH_VIEWS:
         raise CalibrationError(f"--method smooth fits a Fourier series over the orbit: it needs at least "

@@ -30,7 +30,8 @@ sense of rotation (a mirrored readout turns the wrong way: refused with the flip
 phantom's pose (offset, tilt, turn, with bootstrap uncertainties); labels that disagree with the
 neighbouring views are flagged.
 
-The parts: :mod:`.settings` (settings, errors, BB status codes, :class:`BBDetections`), :mod:`.model`
+What it returns, :class:`~cbctcal.measured.BBDetections` with the BB status codes, is a record of
+:mod:`cbctcal.measured` (what the files hold). The parts: :mod:`.settings` (settings, errors), :mod:`.model`
 (the phantom as the detector needs it), :mod:`.candidates` (line integrals, background, stage 1),
 :mod:`.matrices` (projection-matrix helpers), :mod:`.start` (stage 2), :mod:`.align` (stages 3-4),
 :mod:`.centres` (stages 5-6), :mod:`.consistency` (stage 7), :mod:`.view` (one view), :mod:`.axis`
@@ -47,16 +48,15 @@ from .consistency import check_consistency
 from .files import detect_file, detect_scan, summarise
 from .model import PhantomModel, Symmetry
 from .scan import detect_projections
-from .settings import (BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED, BB_STATUS, FLIP_HINT, BBDetections,
-                       DetectError, DetectSettings, MirroredPanelError)
+from .settings import FLIP_HINT, DetectError, DetectSettings, MirroredPanelError
 from .start import PoseGrid, pose_free_start, pose_grid
 from .view import ViewResult, detect_view
 
-__all__ = ["BB_STATUS", "BBDetections", "DetectSettings", "DetectError", "MirroredPanelError", "PhantomModel",
+__all__ = ["DetectSettings", "DetectError", "MirroredPanelError", "PhantomModel",
            "to_line_integral", "background",
            "find_candidates", "pose_free_start", "refine_alignment", "resolve_symmetry", "predict_status",
            "measure_centres", "check_consistency", "detect_view", "detect_projections", "detect_scan",
            "summarise",
-           # also imported from here (tests, bench, cli, report, io)
-           "Alignment", "BB_FOUND", "BB_MERGED", "BB_MISSING", "BB_OUTSIDE", "BB_REJECTED", "Candidates", "FLIP_HINT",
+           # also imported from here (tests, bench, cli)
+           "Alignment", "Candidates", "FLIP_HINT",
            "PoseGrid", "Symmetry", "ViewResult", "detect_file", "pose_grid", "usable_from_truth"]

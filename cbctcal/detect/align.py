@@ -8,10 +8,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..calib.common import off_one_plane
+from ..camera.rule import off_one_plane
 from .candidates import Candidates
 from .centres import _measure
-from .matrices import _apply, _match, _robust_dlt
+from .matrices import _match
+from ..geometry import project_points
+from ..camera.dlt import robust_dlt
 from .model import PhantomModel, Symmetry
 from .settings import DetectSettings
 
@@ -69,7 +71,7 @@ def refine_alignment(model: PhantomModel, C: np.ndarray, *, pred_uv: np.ndarray 
     s = settings
     A = model.align
     if P is not None:
-        pred_uv = _apply(P, model.world[A])
+        pred_uv = project_points(P, model.world[A])
         if shift_search > 0:
             pred_uv = pred_uv + _vote_shift(pred_uv, C, shift_search, gate0)
     if pred_uv is None:
@@ -97,16 +99,16 @@ def refine_alignment(model: PhantomModel, C: np.ndarray, *, pred_uv: np.ndarray 
             d[np.arange(len(r_)), r_] = np.inf
             clean = (d - radii[A][None] - radii[idx][:, None]).min(1) > s.merge_gap
         fit_on = clean if clean.sum() >= min_points and off_one_plane(model.world[idx[clean]]) else np.ones(len(idx), bool)
-        Pn, keep = _robust_dlt(model.world[idx[fit_on]], C[c_[fit_on]], min_points=min_points)
+        Pn, keep = robust_dlt(model.world[idx[fit_on]], C[c_[fit_on]], min_points=min_points)
         if Pn is None:
             return best
-        res_all = np.linalg.norm(_apply(Pn, model.world[idx]) - C[c_], axis=1)
+        res_all = np.linalg.norm(project_points(Pn, model.world[idx]) - C[c_], axis=1)
         keep_all = np.ones(len(idx), bool)
         keep_all[np.flatnonzero(fit_on)[~keep]] = False
         idx, c_ = idx[keep_all], c_[keep_all]
         res = res_all[keep_all][fit_on[keep_all]] if fit_on[keep_all].any() else res_all[keep_all]
         best = Alignment(Pn, idx, c_, float(np.sqrt(np.mean(res ** 2))))
-        pred_uv = _apply(Pn, model.world[A])
+        pred_uv = project_points(Pn, model.world[A])
     return best
 
 
@@ -146,7 +148,7 @@ def _marker_votes(model: PhantomModel, P: np.ndarray, cands: Candidates, L: np.n
     T, C = cands.T, cands.uv
     mk = np.flatnonzero(model.is_marker)
     ring = model.align
-    pr = _apply(P, model.world[ring])
+    pr = project_points(P, model.world[ring])
     rr = radii[ring]
 
     def inside(p, r):
@@ -164,7 +166,7 @@ def _marker_votes(model: PhantomModel, P: np.ndarray, cands: Candidates, L: np.n
     med_norm = float(np.median(norms)) if norms else 0.0
     # candidate marker positions, one per symmetry: under hypothesis k the marker is where P sees
     # S_k^-1 (marker)
-    qs = np.array([[_apply(P, (np.linalg.inv(model.world_transform(sy)) @ np.r_[model.world[m_i], 1.0])[None, :3])[0]
+    qs = np.array([[project_points(P, (np.linalg.inv(model.world_transform(sy)) @ np.r_[model.world[m_i], 1.0])[None, :3])[0]
                     for m_i in mk] for sy in model.sym_align])  # (S, n_markers, 2)
     hits, unknown = [], 0
     cls = model.sym_class
@@ -241,12 +243,12 @@ def resolve_symmetry(model: PhantomModel, P: np.ndarray, cands: Candidates, L: n
     if len(syms) == 1:
         return P, ("tracked" if predicted is not None else "nominal-gantry")
     A = model.align
-    ref = _apply(predicted, model.world[A]) if predicted is not None else nominal_uv[A]
+    ref = project_points(predicted, model.world[A]) if predicted is not None else nominal_uv[A]
 
     def nearest(ks):
         best, best_d = ks[0], np.inf
         for k in ks:
-            q = _apply(_relabel_P(model, P, syms[k]), model.world[A])
+            q = project_points(_relabel_P(model, P, syms[k]), model.world[A])
             d = float(np.nanmedian(np.linalg.norm(q - ref, axis=1)))
             if d < best_d:
                 best, best_d = k, d

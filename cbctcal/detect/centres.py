@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from ..calib.common import ViewRule
+from ..camera.rule import ViewRule
 from ..geometry import Orbit, wrap_angle
 from .candidates import background
 from .settings import DetectSettings
@@ -440,7 +440,7 @@ def usable_from_truth(orbit: Orbit, world: np.ndarray, diameters: np.ndarray, ru
     diameters : (M,) ndarray
         The BBs' diameters (mm).
     rule : ViewRule
-        The BBs a view needs (:func:`cbctcal.calib.common.view_rule`).
+        The BBs a view needs (:func:`cbctcal.camera.rule.view_rule`).
     labels : (M, 2) ndarray
         The BBs' (ring, index) labels.
     settings : DetectSettings, optional

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..calib.common import off_one_plane
-from ..calib.dlt import dlt_matrix
-from .matrices import _apply
+from ..camera.rule import off_one_plane
+from ..camera.dlt import dlt_matrix
+from ..measured import BB_MISSING, BB_REJECTED
+from ..geometry import project_points
 from .model import PhantomModel
-from .settings import BB_MISSING, BB_REJECTED, DetectSettings
+from .settings import DetectSettings
 
 
 #: A BB whose shadow has more than this share of its signal on defective pixels (a dead line through
@@ -88,14 +89,14 @@ def check_consistency(model: PhantomModel, meas: dict, radii: np.ndarray, peak: 
         X = model.world[good]
         x = np.array([meas[j].uv for j in good])
         Pf = dlt_matrix(x, X)
-        r_all = np.linalg.norm(_apply(Pf, X) - x, axis=1)
+        r_all = np.linalg.norm(project_points(Pf, X) - x, axis=1)
         bad = r_all > s.max_offset
         for i in np.flatnonzero(r_all > 0.5 * s.max_offset):  # leave-one-out for the worst offenders
             keep_i = np.ones(len(good), bool)
             keep_i[i] = False
             if off_one_plane(X[keep_i]):
                 Pi = dlt_matrix(x[keep_i], X[keep_i])
-                bad[i] = np.linalg.norm(_apply(Pi, X[i:i + 1])[0] - x[i]) > s.max_offset
+                bad[i] = np.linalg.norm(project_points(Pi, X[i:i + 1])[0] - x[i]) > s.max_offset
         for i in np.flatnonzero(bad):
             rej(good[i], "inconsistent with the other BBs")
         good = good[~bad]

@@ -10,11 +10,12 @@ from typing import Callable
 import numpy as np
 
 from ..io import ScanInfo, iter_projections, read_scan_info
+from ..measured import BB_FOUND, BB_STATUS, BBDetections
 from ..phantom import Phantom
 from .candidates import describe_noise, noise_report
 from .model import PhantomModel
 from .scan import detect_projections
-from .settings import BBDetections, BB_FOUND, BB_STATUS, DetectError, DetectSettings
+from .settings import DetectError, DetectSettings
 
 
 def detect_scan(scan: ScanInfo | str, *, phantom: Phantom | None = None, settings: DetectSettings | None = None,

@@ -1,6 +1,7 @@
-"""Projection matrices: applying a 3x4 matrix, the robust normalised DLT, its camera centre, focal
+"""Detection's use of projection matrices: a matrix's axis angle, handedness, camera centre, focal
 length and shadow radii, Hungarian matching, and the nominal ones (always through
-:class:`cbctcal.geometry.Orbit`; docs/DETECT.md)."""
+:class:`cbctcal.geometry.Orbit`; docs/DETECT.md). Projecting through a matrix and the DLT are
+:mod:`cbctcal.camera`'s."""
 
 from __future__ import annotations
 
@@ -9,44 +10,16 @@ import math
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from ..calib.common import off_one_plane
-from ..calib.dlt import DLTFailure, dlt_matrix
-from ..geometry import Orbit, rotation_from_vector
-
-
-def _apply(P: np.ndarray, X: np.ndarray) -> np.ndarray:
-    q = np.concatenate([X, np.ones((len(X), 1))], 1) @ P.T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return q[:, :2] / q[:, 2:3]
+from ..camera.decompose import rq3
+from ..geometry import Orbit, project_points
+from ..rotations import rotation_from_vector
 
 
 def _axis_angle(P: np.ndarray, centre: np.ndarray, axis_dir: np.ndarray) -> float:
     """The angle (rad) of the phantom axis' image under the 3x4 matrix ``P``: the axis through
     ``centre`` along ``axis_dir`` (world), 100 mm of it projected, ``atan2(du, dv)``."""
-    ax = _apply(P, np.array([centre - 50 * axis_dir, centre + 50 * axis_dir]))
+    ax = project_points(P, np.array([centre - 50 * axis_dir, centre + 50 * axis_dir]))
     return math.atan2(ax[1, 0] - ax[0, 0], ax[1, 1] - ax[0, 1])
-
-
-def _robust_dlt(X, x, min_points: int, tol: float = 0.75):
-    """DLT with outlier removal; returns (P, inlier mask) or (None, None)."""
-    keep = np.ones(len(x), bool)
-    P = None
-    for _ in range(5):
-        if keep.sum() < min_points or not off_one_plane(X[keep]):
-            return None, None
-        try:
-            P = dlt_matrix(x[keep], X[keep])
-        except DLTFailure:
-            return None, None
-        r = np.linalg.norm(_apply(P, X) - x, axis=1)
-        lim = max(tol, 4.0 * float(np.median(r[keep])))
-        new = r < lim
-        if np.array_equal(new, keep):
-            break
-        keep = new
-    if keep.sum() < min_points or not off_one_plane(X[keep]):
-        return None, None
-    return P, keep
 
 
 def _normalise(P: np.ndarray, X: np.ndarray) -> np.ndarray:
@@ -63,8 +36,6 @@ def _handedness(P: np.ndarray, X: np.ndarray) -> int:
 
 
 def _focal_px(P: np.ndarray) -> float:
-    from ..geometry import rq3
-
     k, _ = rq3(P[:, :3])
     k = k / k[2, 2]
     return float(math.sqrt(abs(k[0, 0] * k[1, 1])))

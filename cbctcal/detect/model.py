@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..calib.common import ViewRule, view_rule
+from ..camera.rule import ViewRule, view_rule
 from ..errors import CbctcalError
 from ..geometry import rot_x, rot_y
 from ..phantom import MARKER_RING, Phantom

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import wrap_angle
+from ..geometry import project_points, wrap_angle
+from ..measured import BB_FOUND, BB_REJECTED
 from .align import _relabel_P
-from .matrices import _apply, _motion
+from .matrices import _motion
 from .model import PhantomModel, Symmetry
-from .settings import BB_FOUND, BB_REJECTED
 from .view import ViewResult
 
 
@@ -43,7 +43,7 @@ def _sym_distances(results: list, model: PhantomModel, g: np.ndarray, i: int, j:
     r = results[i]
     f = np.flatnonzero(r.status == BB_FOUND)
     Pp = results[j].P @ _motion(ax, g[i] - g[j])
-    return [float(np.median(np.linalg.norm(_apply(Pp, model.world[sy.perm[f]]) - r.uv[f], axis=1)))
+    return [float(np.median(np.linalg.norm(project_points(Pp, model.world[sy.perm[f]]) - r.uv[f], axis=1)))
             for sy in model.sym_align]
 
 

@@ -1,6 +1,6 @@
 """Many views (:func:`detect_projections`): scouts started pose-free, tracking both ways from the most
 confident one, the repair pass, the sense of rotation (a mirrored readout is refused with the flip
-hint) and the assembled :class:`~cbctcal.detect.settings.BBDetections` (docs/DETECT.md)."""
+hint) and the assembled :class:`~cbctcal.measured.BBDetections` (docs/DETECT.md)."""
 
 from __future__ import annotations
 
@@ -9,16 +9,17 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from ..calib.common import view_ranges
-from ..geometry import Orbit, wrap_angle
+from ..views import view_ranges
+from ..geometry import Orbit, project_points, wrap_angle
+from ..measured import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BBDetections
 from ..phantom import Phantom
 from .axis import _fit_axis, _pose_from_axis, _pose_report
 from .candidates import to_line_integral
 from .centres import predict_status
-from .matrices import _apply, _axis_angle, _camera_centre, _handedness, _motion, _normalise, _radii_from_P
+from .matrices import _axis_angle, _camera_centre, _handedness, _motion, _normalise, _radii_from_P
 from .model import PhantomModel
 from .neighbours import _disagreeing, _preferred, _relabel, _relabel_by_neighbours, _sym_distances, _withdraw_unverified
-from .settings import BBDetections, BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, DetectError, DetectSettings, FLIP_HINT, MirroredPanelError
+from .settings import DetectError, DetectSettings, FLIP_HINT, MirroredPanelError
 from .start import pose_grid
 from .view import ViewResult, detect_view
 
@@ -259,7 +260,7 @@ def _model_centres(results: list, frames, model: PhantomModel, s: DetectSettings
         r = results[i]
         L, radii, base = prepare(i)
         found = r.status == BB_FOUND
-        pred = _apply(r.P, model.world)
+        pred = project_points(r.P, model.world)
         uv, sig, fitted, chi = refit_centres(L, r.uv, found, pred, radii, est.sigma, i0_var, defects, base=base)
         r.uv = np.where(fitted[:, None], uv, r.uv)
         # the model's own error (sampling, the round-shadow model) in quadrature, as the centroid's floor
@@ -488,7 +489,7 @@ def _assemble(results: list, model: PhantomModel, nominal: Orbit, s: DetectSetti
                 Pg = results[j].P @ _motion(ax, g[i] - g[j])
             else:
                 Pg = nominal.matrices()[i]
-            pr = _apply(Pg, model.world)
+            pr = project_points(Pg, model.world)
             rad = _radii_from_P(Pg, model.world, model.diameters)
             on = predict_status(pr, rad, nominal.detector.shape, s)[0]
             r.status = np.where(on, r.status, BB_OUTSIDE)

@@ -1,12 +1,11 @@
-"""What detection is told and what it gives: :class:`DetectSettings`, the errors it raises, the BB
-status codes and :class:`BBDetections` (the detections a ``cbctcal-bbs`` file stores, docs/FORMAT.md)."""
+"""What detection is told: :class:`DetectSettings` (with :data:`CENTRE_MODES` and the mirrored-panel
+hint) and the errors it raises. What it gives, :class:`~cbctcal.measured.BBDetections` and the BB
+status codes, lives in :mod:`cbctcal.measured` (the records the files hold)."""
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
-
-import numpy as np
+from dataclasses import asdict, dataclass
 
 from ..errors import CbctcalError
 
@@ -17,47 +16,6 @@ class DetectError(CbctcalError, ValueError):
 
 class MirroredPanelError(DetectError):
     """The projections are a mirror image of what any pose of the phantom can give."""
-
-
-#: Status codes of one BB in one view (``/bbs/status`` of a ``cbctcal-bbs`` file, docs/FORMAT.md).
-BB_STATUS = {
-    0: "found",
-    1: "not found",
-    2: "merged with another shadow (dropped)",
-    3: "outside the detector",
-    4: "rejected (shape or outlier)",
-}
-BB_FOUND, BB_MISSING, BB_MERGED, BB_OUTSIDE, BB_REJECTED = range(5)
-
-
-@dataclass
-class BBDetections:
-    """Labelled BB centres of every view (stored by :func:`cbctcal.io.write_bbs`, docs/FORMAT.md).
-
-    uv : (N, M, 2) pixel indices (u = column, v = row), NaN where not found.
-    sigma : (N, M) one-sigma uncertainty of each coordinate, px (NaN where not found).
-    status : (N, M) int codes of :data:`BB_STATUS`.
-    labels : (M, 2) (ring, index) of each phantom BB, as in the phantom file.
-    view_ok : (N,) the view has enough BBs for calibration.
-    labelling : how the symmetry of the rings was resolved per view ("marker", "tracked",
-        "nominal-gantry", joined by "+" when views differ).
-    notes : free-form JSON-serialisable details (method, thresholds, per-view reasons).
-    view_matrix : (N, 3, 4) the projection matrix fitted to each view's BBs (world mm of the
-        phantom file's frame -> pixel indices, third row of unit norm), NaN where the view did not
-        align; None when not known (files from before detect stored it).
-    pose : the phantom's pose as measured from the scan (offset mm, tilts and turn in degrees,
-        with standard deviations; see :func:`summarise`), None when not measured.
-    """
-
-    uv: np.ndarray
-    sigma: np.ndarray
-    status: np.ndarray
-    labels: np.ndarray
-    view_ok: np.ndarray
-    labelling: str = ""
-    notes: dict = field(default_factory=dict)
-    view_matrix: np.ndarray | None = None
-    pose: dict | None = None
 
 
 #: The ways :class:`DetectSettings` ``centres`` measures a BB's centre: ``"centroid"`` (the windowed
@@ -74,7 +32,7 @@ class DetectSettings:
     """Tunable thresholds (pixels unless stated).
 
     min_found, min_per_ring : a view needs this many BBs (and this many in every ring) to be
-        ``view_ok``; ``None``: from the phantom's layout (:func:`cbctcal.calib.common.view_rule`,
+        ``view_ok``; ``None``: from the phantom's layout (:func:`cbctcal.camera.rule.view_rule`,
         the rule calibrate applies).
     window_margin : centroid disc radius = predicted shadow radius + this.
     window_taper : the disc's edge is a raised-cosine ramp this wide (px), centred on that radius

@@ -10,7 +10,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..geometry import Orbit, rot_y, rotation_from_vector
+from ..geometry import Orbit, rot_y
+from ..rotations import rotation_from_vector
 from .candidates import Candidates
 from .matrices import _shadow_radii
 from .model import PhantomModel

@@ -6,16 +6,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..calib.common import off_one_plane
-from ..calib.dlt import dlt_matrix
-from ..geometry import Orbit
+from ..camera.rule import off_one_plane
+from ..camera.dlt import dlt_matrix
+from ..geometry import Orbit, project_points
+from ..measured import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED
 from .align import refine_alignment, resolve_symmetry
 from .candidates import find_candidates
 from .centres import measure_centres, predict_status
 from .consistency import check_consistency
-from .matrices import _apply, _axis_angle, _handedness, _radii_from_P, _shadow_integral, _shadow_radii
+from .matrices import _axis_angle, _handedness, _radii_from_P, _shadow_integral, _shadow_radii
 from .model import PhantomModel
-from .settings import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED, DetectError, DetectSettings
+from .settings import DetectError, DetectSettings
 from .start import PoseGrid, pose_free_start, pose_grid
 
 
@@ -117,8 +118,8 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
     axis_dir = model.phantom.pose.apply_dir(np.array([0.0, 1.0, 0.0]))
 
     def local_axis_angles(P):
-        a = _apply(P, model.world - 10 * axis_dir)
-        b = _apply(P, model.world + 10 * axis_dir)
+        a = project_points(P, model.world - 10 * axis_dir)
+        b = project_points(P, model.world + 10 * axis_dir)
         return np.arctan2(b[:, 0] - a[:, 0], b[:, 1] - a[:, 1])
 
     # ---- stages 1-3: candidates and alignment, from the prediction or pose-free --------------
@@ -137,7 +138,7 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
     for attempt in range(3):
         status[:] = BB_MISSING
         uv[:], sig[:] = np.nan, np.nan
-        pred = _apply(P, model.world)
+        pred = project_points(P, model.world)
         on, merged, dd = predict_status(pred, radii, shape, s)
         status[~on] = BB_OUTSIDE
         status[merged] = BB_MERGED
@@ -156,11 +157,11 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
             status[j] = BB_FOUND
         if len(good) >= 6 and off_one_plane(model.world[good]):
             P_new = dlt_matrix(uv[good], model.world[good])
-            moved = float(np.max(np.linalg.norm(_apply(P_new, model.world[on]) - pred[on], axis=1), initial=0.0))
+            moved = float(np.max(np.linalg.norm(project_points(P_new, model.world[on]) - pred[on], axis=1), initial=0.0))
             P = P_new
             if attempt < 2:
                 radii_new = _radii_from_P(P, model.world, model.diameters)
-                on2, merged2, _ = predict_status(_apply(P, model.world), radii_new, shape, s)
+                on2, merged2, _ = predict_status(project_points(P, model.world), radii_new, shape, s)
                 # again if the prediction moved, or if it changes what is on the panel or merged
                 if moved > 0.3 or not (np.array_equal(on2, on) and np.array_equal(merged2, merged)):
                     radii = radii_new
@@ -206,7 +207,7 @@ def _align(L: np.ndarray, view: Orbit, model: PhantomModel, s: DetectSettings, g
         cands = find_candidates(L, model, radii, s, axis_angle_of(predicted))
         al = refine_alignment(model, cands.uv, P=predicted, gate0=2 * s.gate, settings=s,
                               shift_search=float(np.clip(0.15 * grid.radius, 10.0, 60.0)), radii=radii)
-        on_p, merged_p, _ = predict_status(_apply(predicted, model.world[model.align]), radii[model.align], shape, s)
+        on_p, merged_p, _ = predict_status(project_points(predicted, model.world[model.align]), radii[model.align], shape, s)
         n_exp = int(np.sum(on_p & ~merged_p))
         if al is not None and (al.n < max(7, 0.6 * n_exp) or not proper(al)):
             al = None
@@ -241,8 +242,9 @@ def _not_a_camera(P: np.ndarray, view: Orbit, X: np.ndarray, uv: np.ndarray, sig
     9-parameter model (no skew, the panel's pixels) as well as they fit the DLT ``P``, with an SDD
     near the nominal's; else what is wrong. A DLT has two more degrees of freedom than a panel and
     bends them to fit a few wrong labels; the physical model cannot."""
-    from ..calib.refine import refine_view
-    from ..geometry import GeometryError, params_from_general_matrix_mm
+    from ..camera.refine import refine_view
+    from ..geometry import GeometryError
+    from ..camera.decompose import params_from_general_matrix_mm
 
     if P is None or not np.all(np.isfinite(P)):
         return "no matrix"
@@ -261,7 +263,7 @@ def _not_a_camera(P: np.ndarray, view: Orbit, X: np.ndarray, uv: np.ndarray, sig
     except (GeometryError, ValueError, np.linalg.LinAlgError):
         return "the 9-parameter fit failed"
     rms = float(np.sqrt(np.mean(np.sum(res ** 2, 1))))
-    rms_dlt = float(np.sqrt(np.mean(np.sum((_apply(P, X) - uv) ** 2, 1))))
+    rms_dlt = float(np.sqrt(np.mean(np.sum((project_points(P, X) - uv) ** 2, 1))))
     if not ok or rms > max(0.3, 4.0 * rms_dlt):
         return f"a panel's camera leaves {rms:.2f} px RMS where the DLT leaves {rms_dlt:.2f}"
     return ""

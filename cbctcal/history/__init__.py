@@ -11,12 +11,11 @@ from __future__ import annotations
 
 from .db import (MIGRATIONS, SCHEMA_VERSION, HistoryDB, HistoryError, default_history, format_time, now_utc,
                  open_history, parse_time, write_transaction)
-from .records import (Measurement, Record, compare_record, flexmap_record, harmonic_fit, qa_record, record_from_file,
-                      sha256_file)
+from .records import Measurement, Record, compare_record, flexmap_record, harmonic_fit, qa_record, record_from_file
 from .store import AddResult, add_records, list_records, machines, series, show_record
 from .control import Chart, Trend, alarm_line, limit_multipliers, trend, write_trend
 
 __all__ = ["AddResult", "Chart", "HistoryDB", "HistoryError", "MIGRATIONS", "Measurement", "Record", "SCHEMA_VERSION",
            "Trend", "add_records", "alarm_line", "compare_record", "default_history", "flexmap_record", "format_time",
            "harmonic_fit", "limit_multipliers", "list_records", "machines", "now_utc", "open_history", "parse_time",
-           "qa_record", "record_from_file", "series", "sha256_file", "show_record", "trend", "write_trend"]
+           "qa_record", "record_from_file", "series", "show_record", "trend", "write_trend"]

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import one_line
+from ..io.common import sha256_file
 from .db import HistoryError, format_time, parse_time
 
 #: RTK parameter -> the name its quantities carry in the history (detector u = ProjectionOffsetX ...).
@@ -70,26 +71,6 @@ class Record:
     cbctcal_version: str | None = None
     details: dict = field(default_factory=dict)
     measurements: list = field(default_factory=list)
-
-
-def sha256_file(path: str | Path) -> str:
-    """The SHA-256 of a file's bytes.
-
-    Parameters
-    ----------
-    path : str or Path
-        The file.
-
-    Returns
-    -------
-    str
-        Hex digest.
-    """
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def harmonic_fit(gantry_rad, values, std) -> dict:
@@ -385,4 +366,4 @@ def record_from_file(path: str | Path) -> Record:
 
 
 __all__ = ["KINDS", "Measurement", "PARAM_QUANTITIES", "Record", "compare_record", "flexmap_record",
-           "harmonic_fit", "qa_record", "record_from_file", "sha256_file"]
+           "harmonic_fit", "qa_record", "record_from_file"]

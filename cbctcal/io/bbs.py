@@ -6,11 +6,11 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..geometry import Orbit
+from ..measured import BB_STATUS, BBDetections
 from ..phantom import Phantom
 from .common import BBS_SCHEMA, FormatError, _reader, open_h5, provenance
 from .datasets import _attr_json, _attr_str, _get, _group, _opt_group, put
@@ -18,15 +18,12 @@ from .groups import read_orbit, read_phantom, write_orbit, write_phantom
 from .scan import ScanInfo, Truth, _read_truth, _write_truth
 from .sink import atomic_h5
 
-if TYPE_CHECKING:
-    from ..detect import BBDetections
-
 
 @dataclass
 class BBFile:
     """A BB file's content: the detections and what they were measured on."""
 
-    detections: BBDetections  # cbctcal.detect.BBDetections
+    detections: BBDetections
     nominal: Orbit
     phantom: Phantom
     truth: Truth | None
@@ -36,7 +33,7 @@ class BBFile:
 
 def write_bbs(path: str | Path, det: BBDetections, scan: ScanInfo, *, force: bool = False,
               command: str | None = None) -> None:
-    """Write a ``cbctcal-bbs`` file: detections (a :class:`cbctcal.detect.BBDetections`) plus the
+    """Write a ``cbctcal-bbs`` file: detections (a :class:`cbctcal.measured.BBDetections`) plus the
     scan's nominal orbit, phantom and truth.
 
     Parameters
@@ -58,8 +55,6 @@ def write_bbs(path: str | Path, det: BBDetections, scan: ScanInfo, *, force: boo
     FormatError
         A scan that names no phantom, or an output refused (:func:`atomic_h5`).
     """
-    from ..detect import BB_STATUS  # detect owns the codes; io stores them (no import at module level)
-
     if scan.phantom is None:
         raise FormatError(f"{scan.path}: the scan names no phantom")
     with atomic_h5(path, BBS_SCHEMA, force=force, command=command) as f:
@@ -94,7 +89,7 @@ def write_bbs(path: str | Path, det: BBDetections, scan: ScanInfo, *, force: boo
 
 @_reader
 def read_bbs(path: str | Path) -> BBFile:
-    """A ``cbctcal-bbs`` file: its detections as a :class:`cbctcal.detect.BBDetections`.
+    """A ``cbctcal-bbs`` file: its detections as a :class:`cbctcal.measured.BBDetections`.
 
     Parameters
     ----------
@@ -113,8 +108,6 @@ def read_bbs(path: str | Path) -> BBFile:
         Not a BB file, or damaged / not laid out as docs/FORMAT.md says (shapes that disagree
         with the orbit and the phantom included).
     """
-    from ..detect import BBDetections
-
     p = str(path)
     with open_h5(path, BBS_SCHEMA) as f:
         if "bbs" not in f:

@@ -5,6 +5,7 @@ provenance a file records (:func:`command_line`, :func:`provenance`) and opening
 from __future__ import annotations
 
 import errno
+import hashlib
 import json
 import os
 import shlex
@@ -248,3 +249,23 @@ def provenance(f: h5py.File) -> dict:
     for k, v in f.attrs.items():
         out[k] = v.decode("utf-8", "replace") if isinstance(v, bytes) else (v.item() if hasattr(v, "item") and np.size(v) == 1 else v)
     return out
+
+
+def sha256_file(path: str | Path) -> str:
+    """The SHA-256 of a file's bytes.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+
+    Returns
+    -------
+    str
+        Hex digest.
+    """
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()

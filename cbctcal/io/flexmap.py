@@ -6,21 +6,18 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import h5py
 import numpy as np
 
 from ..geometry import ANGLE_PARAMS, PARAM_NAMES, Orbit
+from ..measured import MeasuredPhantom
 from ..phantom import Phantom
 from .common import FormatError, _reader, open_h5, provenance
 from .datasets import _attr_json, _attr_str, _get, _group, _opt_group, put
 from .groups import read_orbit, read_phantom, write_orbit, write_phantom
 from .scan import Truth, _read_truth, _write_truth
 from .sink import atomic_h5
-
-if TYPE_CHECKING:
-    from ..calibrate import MeasuredPhantom
 
 FLEXMAP_SCHEMA = "cbctcal-flexmap"
 
@@ -60,7 +57,7 @@ class FlexmapFile:
     truth: Truth | None = None
     bbs_file: str = ""
     provenance: dict = field(default_factory=dict)
-    #: ``calibrate --refine-phantom``: the measured BBs (a :class:`cbctcal.calibrate.MeasuredPhantom`);
+    #: ``calibrate --refine-phantom``: the measured BBs (a :class:`cbctcal.measured.MeasuredPhantom`);
     #: None otherwise.
     measured_phantom: MeasuredPhantom | None = None
     shared_error: np.ndarray | None = None
@@ -152,8 +149,6 @@ def _write_measured_phantom(g: h5py.Group, mp: MeasuredPhantom) -> None:
 
 
 def _read_measured_phantom(g: h5py.Group, p: str, n_views: int) -> MeasuredPhantom:
-    from ..calibrate import MeasuredPhantom  # calibrate owns the type; io stores it (no import at module level)
-
     pts = _get(g, "bb_positions", p, shape=(None, 3), finite=True)
     m = pts.shape[0]
     return MeasuredPhantom(

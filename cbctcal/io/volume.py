@@ -1,6 +1,6 @@
 """Volume files (``cbctcal-volume``, reconstruct -> qa; ``docs/FORMAT.md``): :class:`VolumeFile`,
-:func:`write_volume`, :func:`volume_layout`, :func:`read_volume`, and the ImageJ TIFF stack
-(:func:`write_tiff_stack`)."""
+:func:`write_volume`, :func:`volume_layout` (and :func:`empty_volume` for the slab path),
+:func:`read_volume`, and the ImageJ TIFF stack (:func:`write_tiff_stack`)."""
 
 from __future__ import annotations
 
@@ -108,6 +108,35 @@ def volume_layout(f: h5py.File, vf: VolumeFile, *, data=None, shape=None, chunks
     return ds
 
 
+def empty_volume(f: h5py.File, vf: VolumeFile, shape: tuple[int, int, int],
+                 chunks: tuple[int, int, int]) -> h5py.Dataset:
+    """An empty ``/volume`` of a new ``cbctcal-volume`` file, with the file's groups and attributes
+    (:func:`volume_layout`), to fill slab by slab (``reconstruct --slab``). Reopened without a chunk
+    cache: a slab covers whole chunks, each compressed and written once, and HDF5's cache would only
+    hold (and fragment) some 10 MB the slab path's peak does not need.
+
+    Parameters
+    ----------
+    f : h5py.File
+        A new ``cbctcal-volume`` file (:func:`atomic_h5`).
+    vf : VolumeFile
+        Its grid, orbit, settings and provenance (``vf.data`` is not read here).
+    shape : tuple of 3 int
+        The volume's (nz, ny, nx).
+    chunks : tuple of 3 int
+        Its HDF5 chunks (chunks that never straddle two slabs).
+
+    Returns
+    -------
+    h5py.Dataset
+        ``/volume``, float32, gzip-compressed, without a chunk cache.
+    """
+    name = volume_layout(f, vf, shape=shape, chunks=chunks).name
+    dapl = h5py.h5p.create(h5py.h5p.DATASET_ACCESS)
+    dapl.set_chunk_cache(0, 0, 1.0)
+    return h5py.Dataset(h5py.h5d.open(f.id, name.encode(), dapl))
+
+
 @_reader
 def read_volume(path: str | Path) -> VolumeFile:
     """A ``cbctcal-volume`` file, checked, its data read into memory (docs/FORMAT.md).
@@ -141,21 +170,26 @@ def read_volume(path: str | Path) -> VolumeFile:
                           _attr_str(f, "scan_file", p), provenance(f))
 
 
-def write_tiff_stack(path: str | Path, data: np.ndarray, spacing, *, force: bool = False) -> None:
-    """Axial slices (constant y) as a float32 multi-page TIFF with ImageJ spacing metadata, atomically.
+def write_tiff_stack(path: str | Path, data, spacing, *, force: bool = False,
+                     slabs: list[tuple[int, int]] | None = None) -> None:
+    """Axial slices (constant y) as a float32 multi-page TIFF with ImageJ spacing metadata, atomically:
+    the package's one TIFF writer (``reconstruct --tiff``, in memory or slab by slab).
 
-    Page j is ``data[:, j, :]`` (rows z, columns x); resolution in pixels per mm.
+    Page j is ``data[:, j, :]`` (rows z, columns x); resolution in pixels per mm. The pages are
+    written one at a time, read from ``data`` one slab of y at a time.
 
     Parameters
     ----------
     path : str or Path
         The output.
-    data : ndarray, (nz, ny, nx)
-        The volume, 1/mm.
+    data : ndarray or h5py.Dataset, (nz, ny, nx)
+        The volume, 1/mm (an array, or a volume file's ``/volume`` being written slab by slab).
     spacing : sequence of 3 float
         Voxel size (x, y, z), mm.
     force : bool
         Whether an existing file may be replaced.
+    slabs : list of (int, int), optional
+        The ranges ``j0 <= j < j1`` of y read at a time (default: all of it at once).
 
     Raises
     ------
@@ -164,8 +198,19 @@ def write_tiff_stack(path: str | Path, data: np.ndarray, spacing, *, force: bool
     """
     import tifffile
 
+    if not isinstance(data, h5py.Dataset):
+        data = np.asarray(data, np.float32)
+    nz, ny, nx = data.shape
+    sx, sy, sz = (float(x) for x in spacing)
     with atomic_path(path, force) as tmp:
-        stack = np.ascontiguousarray(np.transpose(np.asarray(data, np.float32), (1, 0, 2)))
-        sx, sy, sz = (float(x) for x in spacing)
-        tifffile.imwrite(tmp, stack, imagej=True, resolution=(1.0 / sx, 1.0 / sz),
+        tifffile.imwrite(tmp, _tiff_pages(data, [(0, ny)] if slabs is None else slabs), shape=(ny, nz, nx),
+                         dtype=np.float32, imagej=True, resolution=(1.0 / sx, 1.0 / sz),
                          metadata={"spacing": sy, "unit": "mm", "axes": "ZYX"})
+
+
+def _tiff_pages(data, slabs):
+    """The axial slices ``data[:, j, :]`` as float32, read one slab at a time."""
+    for j0, j1 in slabs:
+        block = data[:, j0:j1, :]
+        for j in range(j1 - j0):
+            yield np.ascontiguousarray(block[:, j, :], dtype=np.float32)

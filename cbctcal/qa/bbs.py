@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from ..geometry import rigid_fit, rotation_angle_deg
+from ..rotations import rigid_fit, rotation_angle_deg
 from ..grid import Volume
 from ..phantom import Phantom
 from .settings import QASettings

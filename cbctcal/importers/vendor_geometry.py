@@ -31,9 +31,9 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 
-from ..importers import ImportFormatError, _xml_float, _xml_root
+from .common import ImportFormatError, xml_float, xml_root
 
-VENDORS = ("varian-obi", "varian-probeam", "elekta-xvi", "dicom")  # dicom: the frames' positioner (vendor/dicom.py)
+VENDORS = ("varian-obi", "varian-probeam", "elekta-xvi", "dicom")  # dicom: the frames' positioner (dicom.py)
 ELEKTA_SID, ELEKTA_SDD = 1000.0, 1536.0  # RTK's ElektaXVI5GeometryXMLFileReader: not in _Frames.xml
 ELEKTA_PANEL_MM = 409.6  # RTK's HisImageIO: spacing = 409.6 / size
 
@@ -51,14 +51,14 @@ def _tag(el: ET.Element) -> str:
 def _elements(path, what: str, names: dict[str, str]) -> dict:
     """Values of the named elements anywhere in an XML file (case-insensitive; the last wins).
     ``names`` maps an element name to 'number' or 'text'."""
-    root = _xml_root(path, what)
+    root = xml_root(path, what)
     low = {k.lower(): (k, t) for k, t in names.items()}
     out: dict = {}
     for el in root.iter():
         tag = _tag(el).lower()
         if tag in low:
             k, t = low[tag]
-            out[k] = _xml_float(el, f"{what} {path}") if t == "number" else (el.text or "")  # text as RTK reads it
+            out[k] = xml_float(el, f"{what} {path}") if t == "number" else (el.text or "")  # text as RTK reads it
     return out
 
 
@@ -324,7 +324,7 @@ def elekta_geometry(frames_xml) -> tuple[dict, dict]:
         finite number, no ``<Frame>``, or a frame that does not give its ``GantryAngle``,
         ``UCentre`` and ``VCentre`` (:func:`check_elekta_frame`).
     """
-    root = _xml_root(frames_xml, "Elekta _Frames.xml")
+    root = xml_root(frames_xml, "Elekta _Frames.xml")
     where = f"Elekta _Frames.xml {frames_xml}"
     for k, fr in enumerate(el for el in root.iter() if _tag(el).lower() == "frame"):
         check_elekta_frame(fr, k, where)
@@ -333,13 +333,13 @@ def elekta_geometry(frames_xml) -> tuple[dict, dict]:
     for el in _end_order(root):
         tag = _tag(el).lower()
         if tag in ELEKTA_ANGLE:
-            g = _xml_float(el, where)
+            g = xml_float(el, where)
             if g < 0:
                 g += 360.0
         elif tag in ELEKTA_U:
-            u = -_xml_float(el, where)
+            u = -xml_float(el, where)
         elif tag in ELEKTA_V:
-            v = -_xml_float(el, where)
+            v = -xml_float(el, where)
         elif tag == "frame":
             rows.append((g, u, v))
     if not rows:

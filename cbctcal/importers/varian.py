@@ -51,8 +51,7 @@ import numba
 import numpy as np
 
 from ..errors import one_line
-from ..importers import ImportFormatError
-from . import VarianFrameInfo
+from .common import ImportFormatError, VarianFrameInfo
 
 VARIAN_HEADER = struct.Struct("<32sI4sI8s8s16sI16sI16sIIId16sIII4s40d")
 VARIAN_FIELDS = (

@@ -24,8 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import one_line
-from ..importers import ImportFormatError
-from . import VarianFrameInfo
+from .common import ImportFormatError, VarianFrameInfo
 
 
 def _pydicom():

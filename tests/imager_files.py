@@ -1,5 +1,5 @@
 """Writers of Varian .hnd / .hnc / .xim files and of the vendors' geometry files, from the
-published layouts (cbctcal/vendor/varian.py's docstring, docs/INTEROP.md): test inputs only.
+published layouts (cbctcal/importers/varian.py's docstring, docs/INTEROP.md): test inputs only.
 RTK's readers are the independent check of what these write."""
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
-"""The ``cbctcal history`` and ``cbctcal trend`` commands (docs/HISTORY.md): parse, call
-:mod:`cbctcal.history`, print. Registered on :func:`cbctcal.cli.main` by cli.py."""
+"""``cbctcal history`` (add, list, show) and ``cbctcal trend``: a machine's history of calibrations,
+qa and compare results, and its control charts (:mod:`cbctcal.history`; docs/HISTORY.md)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ from pathlib import Path
 
 import click
 
-from .cli_options import common_options, emit_json
-from .validate import Finite
+from .common import _LibraryHelp, common_options, emit_json
+from .types import Finite
 
 
 def _db_option(f):
@@ -54,7 +54,7 @@ def history_add(files, db, machine, when, as_json, quiet):
       cbctcal history add night-*.h5 --machine linac1 --db qa.sqlite
       cbctcal history add verdict.json --machine linac1 --when 2026-01-31T02:00
     """
-    from .history import add_records, open_history, record_from_file
+    from ..history import add_records, open_history, record_from_file
 
     records = [record_from_file(f) for f in files]
     with open_history(db, create=True) as h:
@@ -82,7 +82,7 @@ def history_list(db, machine, since, limit, as_json, quiet):
       cbctcal history list
       cbctcal history list --machine linac1 --since 2026-01-01 --json
     """
-    from .history import list_records, machines, open_history
+    from ..history import list_records, machines, open_history
 
     with open_history(db) as h:
         if machine is None and since is None and limit is None:
@@ -116,7 +116,7 @@ def history_show(record, db, machine, as_json, quiet):
       cbctcal history show latest --machine linac1
       cbctcal history show 42 --json | jq '.measurements[] | select(.quantity == "detector_u.mean")'
     """
-    from .history import HistoryError, open_history, show_record
+    from ..history import HistoryError, open_history, show_record
 
     if record == "latest" and machine is None:
         raise HistoryError("'latest' needs --machine")
@@ -160,7 +160,8 @@ def _table(title: str, header: list, rows: list) -> None:
 @click.option("--machine", required=True, metavar="NAME", help="The machine.")
 @click.option("--since", default=None, metavar="DATE", help="Only the records measured since this ISO 8601 date.")
 @click.option("--baseline", default=None, type=Finite(2, 10 ** 6, integer=True),
-              help="The limits come from the first N records [default: 20].")
+              cls=_LibraryHelp, help_values={"n": ".history.control:DEFAULT_BASELINE"},
+              help="The limits come from the first N records [default: {n}].")
 @click.option("--baseline-from", default=None, metavar="DATE",
               help="... or from the records measured between --baseline-from and --baseline-to (ISO 8601).")
 @click.option("--baseline-to", default=None, metavar="DATE", help="See --baseline-from.")
@@ -171,7 +172,8 @@ def _table(title: str, header: list, rows: list) -> None:
               help="Judge with a tabular CUSUM (k 0.5 sigma) too, the false-alarm budget then split over three "
                    "rules; meant for a long baseline (100+ records) [default: --no-cusum].")
 @click.option("--false-alarm", default=None, type=Finite(0, 1, lo_open=True, hi_open=True),
-              help="The machine's false-alarm probability per record, all charts together [default: 0.001].")
+              cls=_LibraryHelp, help_values={"p": ".history.control:DEFAULT_FALSE_ALARM"},
+              help="The machine's false-alarm probability per record, all charts together [default: {p:g}].")
 @common_options(required=False, output_help="Write the charts as a self-contained HTML page.",
                 quiet_help="Print nothing; the exit status says.",
                 json_help="Print the charts and the verdict as JSON on stdout.")
@@ -197,10 +199,10 @@ def trend(ctx, db, machine, since, baseline, baseline_from, baseline_to, quantit
       cbctcal trend --machine linac1 --baseline-from 2026-01-01 --baseline-to 2026-01-31 --json
       cbctcal trend --machine linac1 -q || echo "linac1 drifts"
     """
-    from .history import HistoryError, alarm_line, open_history, write_trend
-    from .history import trend as trend_fn
-    from .history.control import DEFAULT_BASELINE, DEFAULT_FALSE_ALARM
-    from .io import check_outputs
+    from ..history import HistoryError, alarm_line, open_history, write_trend
+    from ..history import trend as trend_fn
+    from ..history.control import DEFAULT_BASELINE, DEFAULT_FALSE_ALARM
+    from ..io import check_outputs
 
     if baseline is not None and (baseline_from or baseline_to):
         raise HistoryError("give --baseline or --baseline-from/--baseline-to, not both")

@@ -1,6 +1,6 @@
 """Compiled single-view projection with its Jacobian, for the per-view and joint least squares.
 
-Same model and the same formulas as :func:`cbctcal.geometry.project_with_jacobian` (which stays the
+Same model and the same formulas as :func:`cbctcal.camera.jacobian.project_with_jacobian` (which stays the
 reference; ``tests/test_calibrate.py`` checks the two agree), written for one view with scalar
 trigonometry so that one call costs microseconds instead of the ~0.5 ms of the vectorised numpy
 version on 25 points (the optimiser calls it thousands of times).

@@ -16,8 +16,8 @@ import json
 
 import numpy as np
 
-from ..compare import Comparison, compare_orbits
-from ..importers import ImportFormatError
+from .compare import Comparison, compare_orbits
+from .importers import ImportFormatError
 
 
 def vendor_offsets(nominal) -> dict:
@@ -65,7 +65,7 @@ def read_vendor_correction(path) -> tuple:
         A scan not imported with the vendor's geometry, a file of another kind, or a flexmap whose
         nominal orbit holds no panel offsets.
     """
-    from ..io import FLEXMAP_SCHEMA, SCAN_SCHEMA, file_schema, open_h5, read_flexmap, read_scan_info
+    from .io import FLEXMAP_SCHEMA, SCAN_SCHEMA, file_schema, open_h5, read_flexmap, read_scan_info
 
     schema = file_schema(path)
     if schema == SCAN_SCHEMA:
@@ -128,8 +128,8 @@ def compare_with_vendor(flexmap, vendor=None, **kw) -> Comparison:
     CompareError
         As :func:`cbctcal.compare.compare_orbits` raises it.
     """
-    from ..compare import _good
-    from ..io import check_same_scan, read_flexmap
+    from .compare import _good
+    from .io import check_same_scan, read_flexmap
 
     fm = flexmap if hasattr(flexmap, "orbit") else read_flexmap(flexmap)
     if vendor is None:
