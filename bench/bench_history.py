@@ -34,9 +34,12 @@ from pathlib import Path
 
 import numpy as np
 
-from cbctcal.history import add_records, open_history, trend, write_trend
-from cbctcal.history.control import DEFAULT_BASELINE, trend_of
-from cbctcal.history.synthetic import night_records, records_series
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # tests/synthetic_history.py: the simulated nights
+
+from cbctcal.history import add_records, open_history, trend, write_trend  # noqa: E402
+from cbctcal.history.control import DEFAULT_BASELINE, trend_of  # noqa: E402
+from tests.synthetic_history import night_records, records_series  # noqa: E402
 
 INSERT_TARGET_S = 2.0
 TREND_TARGET_S = 3.0

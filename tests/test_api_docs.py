@@ -109,7 +109,6 @@ MODULES = [
     "history/records.py",
     "history/store.py",
     "history/control.py",
-    "history/synthetic.py",
     "cli/__init__.py",
     "cli/common.py",
     "cli/types.py",

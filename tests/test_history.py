@@ -24,7 +24,7 @@ from cbctcal.cli import main
 from cbctcal.history import (HistoryError, SCHEMA_VERSION, add_records, harmonic_fit, list_records, open_history,
                              record_from_file, show_record, trend)
 from cbctcal.history.control import DEFAULT_BASELINE, trend_of
-from cbctcal.history.synthetic import night_records, records_series
+from tests.synthetic_history import night_records, records_series
 
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
@@ -348,7 +348,7 @@ def test_bad_input_is_one_line_exit_2(tmp_path, files):
 _WRITER = """
 import sys
 from cbctcal.history import open_history, add_records
-from cbctcal.history.synthetic import night_records
+from tests.synthetic_history import night_records
 spec, tag, n, batch = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 recs = night_records(n, seed=sum(map(ord, tag)), machine_tag=tag, start="1980-01-01T02:00:00Z")
 with open_history(spec, create=True) as db:
@@ -600,7 +600,7 @@ def test_refine_and_smooth_series_are_kept_apart(tmp_path):
     assert [c.name for c in one.charts] == ["detector_u.mean@smooth"] and one.charts[0].h is not None
     assert sorted(c.name for c in both.charts) == ["detector_u.mean@refine", "detector_u.mean@smooth"]
     # a refine night 6 smooth sigmas off is out of the refine series' control, the smooth series untouched
-    from cbctcal.history.synthetic import records_series
+    from tests.synthetic_history import records_series
 
     bad = night_records(1, seed=9, machine_tag="mix", start="2026-01-31T02:00:00Z")[0]
     for m in bad.measurements:

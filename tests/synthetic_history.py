@@ -1,5 +1,6 @@
 """Simulated nights for the history: per-night flexmap summary records with the night-to-night
-noise that real calibrations show, and an optional drift (the trend's tests and bench).
+noise that real calibrations show, and an optional drift: test and bench data for the trend (not part of the
+library; bench/bench_history.py imports it from here).
 
 The noise levels (one sigma per night, :data:`NIGHT_NOISE`) are those of refine calibrations of a
 linac kV imager at clinical dose: detector offsets 0.03 mm, source offsets 0.1 mm, SID / SDD
@@ -13,8 +14,8 @@ import hashlib
 
 import numpy as np
 
-from .db import format_time
-from .records import PARAM_QUANTITIES, Measurement, Record
+from cbctcal.history.db import format_time
+from cbctcal.history.records import PARAM_QUANTITIES, Measurement, Record
 
 #: Quantity family -> (units, typical value, night-to-night sigma).
 NIGHT_NOISE = {"sid": ("mm", 1000.0, 0.3), "sdd": ("mm", 1536.0, 0.3), "gantry": ("deg", 0.0, 0.01),
@@ -54,7 +55,7 @@ def night_records(nights: int, *, seed: int = 0, start: str = "2026-01-01T02:00:
     list of Record
         kind "flexmap", each with the 27 harmonic quantities and the isocentre.
     """
-    from .db import parse_time
+    from cbctcal.history.db import parse_time
 
     rng = np.random.default_rng(seed)
     t0 = parse_time(start)
@@ -94,7 +95,7 @@ def records_series(records: list[Record]) -> dict:
         series name (``quantity@method`` for a flexmap's) -> ``{"quantity", "method", "units",
         "taken_at", "value", "error", "record"}``.
     """
-    from .store import series_name
+    from cbctcal.history.store import series_name
 
     out: dict = {}
     for j, r in enumerate(records):
