@@ -98,16 +98,16 @@ def midplane_phantom():
 def true_poses(model: PhantomModel, true, placed_pose, g) -> list[tuple]:
     """The pose a perfect detection reports, one per symmetry of all BBs: the true sources put in the
     layout's frame (``R^T (s - t)``), moved by the symmetry, through detect's own axis fit."""
-    from cbctcal.detect.axis import _fit_axis, _pose_from_axis
+    from cbctcal.detect.axis import fit_axis, pose_from_axis
 
     R, t = placed_pose.rotation, np.asarray(placed_pose.offset, float)
     c = (true.source_positions() - t) @ R  # rows: R^T (s - t)
     out = []
     for sy in model.sym_full:
         S = model.world_transform(sy)
-        fit = _fit_axis(c @ S[:3, :3].T + S[:3, 3], g)
+        fit = fit_axis(c @ S[:3, :3].T + S[:3, 3], g)
         if fit is not None:
-            off, ang = _pose_from_axis(model, fit)
+            off, ang = pose_from_axis(model, fit)
             out.append((sy, off, np.degrees(ang)))
     return out
 
@@ -146,7 +146,7 @@ def run_cell(cell: Cell, n_views: int, tmp: Path) -> dict:
         tr[:, sy.perm] = bb_uv
         wrongs.append(int(wrong_label_mask(det.uv, det.status, tr, WRONG_TOL_PX).sum()))
     row.update(ok=int((det.view_ok & can).sum()), ok_all=int(det.view_ok.sum()), wrong=min(wrongs),
-               found=int((det.status == BB_FOUND).sum()), warnings=summarise(det)["warnings"],
+               found=int((det.status == BB_FOUND).sum()), warnings=summarise(det).warnings,
                labelling=det.labelling, ambiguity=model.ambiguity)
     if det.pose is not None:
         g = np.unwrap(nominal.source_gantry_angles())

@@ -117,7 +117,7 @@ def header():
 
 
 def row(name, r, t, bb=None):
-    cells = [f"{name:<10}"] + [f"{r.accuracy[c]['rms']:>8.4g}" for c in COLS]
+    cells = [f"{name:<10}"] + [f"{r.accuracy.error(c)['rms']:>8.4g}" for c in COLS]
     cells += [f"{bb['orbit_frame']['rms']:>8.4f}" if bb else f"{'':>8}", f"{bb['rigid']['rms']:>8.4f}" if bb else f"{'':>8}"]
     return " ".join(cells) + f" {t:>6.1f}"
 
@@ -177,14 +177,14 @@ def main():
                 dt = time.perf_counter() - t
                 bb = None
                 if r.phantom_measured is not None:
-                    al = r.accuracy["alignment"]
+                    al = r.accuracy.alignment
                     bb = phantom_accuracy(r.phantom_measured.points, true_world, al["matrix"], al["translation_mm"])
                 res[name] = (r, bb, dt)
                 print(row(name, r, dt, bb))
-            ref = res["perfect"][0].accuracy
+            ref = res["perfect"][0].accuracy.to_dict()
             for name in ("refined", "refined+d"):
                 r, bb, dt = res[name]
-                q = {c: r.accuracy[c]["rms"] / ref[c]["rms"] for c in COLS}
+                q = {c: r.accuracy.error(c)["rms"] / ref[c]["rms"] for c in COLS}
                 print(" ".join([f"{name + '/p':<10}"] + [f"{q[c]:>8.3f}" for c in COLS]))
             sb_p, sb_r = stated(res["perfect"][0], info.nominal), stated(res["refined+d"][0], info.nominal)
             print(" ".join([f"{'bound r/p':<10}"] + [f"{sb_r[c] / sb_p[c]:>8.3f}" for c in PHYS_NAMES])
@@ -202,8 +202,8 @@ def main():
                   f"{', '.join(str(b['views']) for b in bt)} views (constant: 1/views), so 10 % needs ~{need:.0f} views "
                   f"(~{need / bt[-1]['views']:.1f} scans like this one pooled)")
             r, bb, dt = res["refined+d"]
-            rep = r.details["phantom_refinement"]
-            worst = max(res["refined+d"][0].accuracy[c]["rms"] / ref[c]["rms"] for c in COLS)
+            rep = r.details.phantom_refinement
+            worst = max(res["refined+d"][0].accuracy.error(c)["rms"] / ref[c]["rms"] for c in COLS)
             print(f"{'':<10} BB positions (refined+d): {bb['orbit_frame']['rms']:.4f} mm RMS in the orbit frame, "
                   f"{bb['rigid']['rms']:.4f} rigid, {bb['similarity']['rms']:.4f} similarity (target 0.02) -> "
                   f"{check(f'BBs 0.02 mm ({rms:g} mm)', bb['orbit_frame']['rms'] <= 0.02)}; stated std median "
@@ -279,16 +279,16 @@ def drawing_section(cache: Path, drawing, n: int):
             d018 = float(np.linalg.norm(truth_ph.bb_positions[0] - truth_ph.bb_positions[18]))
             kd = calibrate(det.uv, det.sigma, det.labels, pts, info.nominal, phantom=drawing, refine_phantom="auto",
                            known_distance=(0, 18, d018), **kw)
-            d = auto.details["phantom_refinement"]
+            d = auto.details.phantom_refinement
             tst = d["drawing_test"]
 
             def bb_err(r):
-                al = r.accuracy["alignment"]
+                al = r.accuracy.alignment
                 return phantom_accuracy(r.phantom_measured.points, true_world, al["matrix"],
                                         al["translation_mm"])["orbit_frame"]["rms"]
 
-            rp = lambda r: r.accuracy["reprojection_px"]["rms"]  # noqa: E731
-            fd = forced.details["phantom_refinement"]
+            rp = lambda r: r.accuracy.reprojection_px["rms"]  # noqa: E731
+            fd = forced.details.phantom_refinement
             moved = fd["bb_shift_rms_mm"]
             bb_auto = bb_err(auto) if auto.phantom_measured is not None else float("nan")
             print(f"{kind + ' ' + label:<14} {d['decision']:<16} {tst['chi2']:>7.1f}/{tst['dof']:<4} {tst['p_value']:>9.2g} "
@@ -357,7 +357,7 @@ def refine_and_joint(uv, det, nominal, drawing, truth_orbit, subpixel_bias: bool
     args = (uv, det.sigma, det.labels, drawing.world_bbs(), nominal)
     a = calibrate(*args, max_rms_px=np.inf, max_chi2_dof=np.inf, **kw)
     b = calibrate(*args, refine_phantom=True, fabrication_tolerance=np.inf, **kw)
-    return a.accuracy["reprojection_px"]["rms"], b.accuracy["reprojection_px"]["rms"]
+    return a.accuracy.reprojection_px["rms"], b.accuracy.reprojection_px["rms"]
 
 
 def blurred_panel(cache: Path, drawing, n: int, seed: int = 41):
@@ -368,14 +368,14 @@ def blurred_panel(cache: Path, drawing, n: int, seed: int = 41):
         path, tr = rtk_scan(cache, drawing, n, seed, blur)
         det, info = detect_scan(path, settings=DetectSettings(max_offset=2.5, max_moved=2.5))
         auto, _, forced, loose, plain = drawing_fits(det, info.nominal, drawing, tr.orbit)
-        rp = lambda r: r.accuracy["reprojection_px"]["rms"]  # noqa: E731
-        da, dfo = auto.details["phantom_refinement"], forced.details["phantom_refinement"]
+        rp = lambda r: r.accuracy.reprojection_px["rms"]  # noqa: E731
+        da, dfo = auto.details.phantom_refinement, forced.details.phantom_refinement
         err = np.sqrt(np.nanmean((det.uv - tr.bb_uv) ** 2, axis=(0, 1)))
         print(f"{'rtk blur ' + format(blur, 'g') + ' px':<14} {da['decision']:<16} {da['drawing_test']['chi2']:>7.1f}/"
               f"{da['drawing_test']['dof']:<4} {da['drawing_test']['p_value']:>9.2g} {rp(auto):>8.4f} {'':>8} "
               f"{rp(forced):>8.4f} {rp(loose):>8.4f} {rp(plain):>8.4f} {'':>8} {dfo['prior_width_mm']:>7.4f} {'':>8} "
               f"{'':>8} {dfo['bb_shift_rms_mm']:>8.4f} {'':>10} {'':>6}   (centres {err[0]:.4f} / {err[1]:.4f} px "
-              f"from the truth; no prior: BBs moved {loose.details['phantom_refinement']['bb_shift_rms_mm']:.4f} mm)")
+              f"from the truth; no prior: BBs moved {loose.details.phantom_refinement['bb_shift_rms_mm']:.4f} mm)")
         check(f"rtk blur {blur:g} px: forced within 1.3x of refine", rp(forced) <= 1.3 * rp(plain))
 
 
@@ -502,14 +502,14 @@ def pooled(tmp, drawing, n, k_max, truth_ph, det, info, ref, d018, excess, weak)
           f"in {time.perf_counter() - t0:.1f} s")
     uv_syn = synthetic(det, info, 499)
     ref_syn = calibrate(uv_syn, det.sigma, det.labels, truth_ph.world_bbs(), info.nominal, view_ok=det.view_ok,
-                        phantom=truth_ph, truth_orbit=info.truth.orbit).accuracy
+                        phantom=truth_ph, truth_orbit=info.truth.orbit).accuracy.to_dict()
     print(" ".join([f"{'K':<10}"] + [f"{SHORT.get(c, c):>8}" for c in COLS] + [f"{'bb_sim':>8} {'predict':>8}"]))
     for label, meas, uv, rf in (("detected", ms, det.uv, ref), ("synthetic", ms_syn, uv_syn, ref_syn)):
         for k in sorted({1, 2, 4, k_max} & set(range(1, k_max + 1))):
             pts, _, _ = pool_measurements(meas[:k])
             r = calibrate(uv, det.sigma, det.labels, pts, info.nominal, view_ok=det.view_ok, phantom=drawing,
                           truth_orbit=info.truth.orbit)
-            q = [r.accuracy[c]["rms"] / rf[c]["rms"] for c in COLS]
+            q = [r.accuracy.error(c)["rms"] / rf[c]["rms"] for c in COLS]
             bb = phantom_accuracy(pts, truth_ph.bb_positions)["similarity"]["rms"]
             print(" ".join([f"{label[:3] + ' K=' + str(k):<10}"] + [f"{x:>8.3f}" for x in q] + [f"{bb:>8.4f}",
                            f"{np.sqrt(1 + excess / k):>8.3f}"]))

@@ -11,22 +11,27 @@ isocentre in that frame and the phantom's pose relative to them.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from .calib.common import (BAD_FLAGS, FLAG_FAILED, FLAG_FALLBACK, FLAG_FILLED, FLAG_MISSING_BBS, FLAG_RESIDUAL,
                            FLAG_STEP, FLAG_TOO_FEW, FLAG_DEVIATES, Observations, ViewFits, check_observations,
+                           physical_solution,
                            fill_from_neighbours, flag_words, residual_stats, unwrap_gantry)
+from .calib.methods import METHOD_RECORDS, METHODS_BY_NAME
 from .views import view_ranges
 from .camera.rule import CalibrationError
 from .geometry import Orbit
 from .rotations import rotation_angle_deg
+from .io.flexmap import Accuracy, CalibrationDetails, OrbitSummary
 from .measured import MeasuredPhantom
+from .results import Result, rfield
 from .phantom import DEFAULT_FABRICATION_TOLERANCE_MM
 
-#: The calibration methods (docs/CALIBRATE.md); the first, ``refine``, is the default.
-METHODS = ("refine", "cho", "dlt", "smooth", "single-bb")
+#: The calibration methods (docs/CALIBRATE.md; their records: :data:`cbctcal.calib.methods.METHOD_RECORDS`);
+#: the first, ``refine``, is the default.
+METHODS = tuple(m.name for m in METHOD_RECORDS)
 DEFAULT_METHOD = METHODS[0]
 #: ``--refine-phantom``'s modes (:func:`phantom_refinement`): measure the phantom always, or only
 #: when the data refute its drawing.
@@ -50,9 +55,10 @@ ORBIT_DISTANCE_TOL_FRACTION = 0.05
 
 
 @dataclass
-class Headline:
+class Headline(Result):
     """What ``cbctcal calibrate`` reports of a calibration (:meth:`CalibrationResult.headline`;
-    ``--json`` prints :meth:`to_dict`). Residuals over the good views, px; distances mm."""
+    ``--json`` prints :meth:`to_dict`: the method details in place of ``method_details``, the
+    optional parts only when present). Residuals over the good views, px; distances mm."""
 
     method: str
     views: int
@@ -70,34 +76,29 @@ class Headline:
     rotation_axis_direction: list
     #: method-specific details the method reported (``order``, ``steps_at_views``,
     #: ``deviating_views``, ``bb``, ``refine_starts``), by name
-    method_details: dict = field(default_factory=dict)
+    method_details: dict = rfield(default_factory=dict, flatten=True)
     flag_counts: dict = field(default_factory=dict)
-    subpixel_bias: dict | None = None
-    phantom_refinement: dict | None = None
-    vs_truth: dict | None = None
-    phantom_bbs_vs_truth_rms_mm: dict | None = None
+    subpixel_bias: dict | None = rfield(None, omit="none")
+    phantom_refinement: dict | None = rfield(None, omit="none")
+    vs_truth: dict | None = rfield(None, omit="none")
+    phantom_bbs_vs_truth_rms_mm: dict | None = rfield(None, omit="none")
     #: the measured orbit against the nominal one (:func:`orbit_agreement`), when
     #: :func:`calibrate_file` checked it: ``agrees``, ``why``, ``views`` and the largest differences
-    orbit_check: dict | None = None
+    orbit_check: dict | None = rfield(None, omit="none")
 
-    def to_dict(self) -> dict:
-        """The headline as JSON-serialisable data: the method details in place of ``method_details``,
-        the optional parts only when present.
 
-        Returns
-        -------
-        dict
-            What ``cbctcal calibrate --json`` prints (with the input and output files added by
-            :func:`calibrate_file`).
-        """
-        names = [f.name for f in fields(self)]
-        out = {k: getattr(self, k) for k in names[:names.index("method_details")]}
-        out.update(self.method_details)
-        out["flag_counts"] = self.flag_counts
-        for k in ("subpixel_bias", "phantom_refinement", "vs_truth", "phantom_bbs_vs_truth_rms_mm", "orbit_check"):
-            if getattr(self, k) is not None:
-                out[k] = getattr(self, k)
-        return out
+def _pick(d: dict | None, keys: tuple) -> dict | None:
+    """``d``'s items among ``keys`` (in their order), None for no ``d``."""
+    return None if d is None else {k: d[k] for k in keys if k in d}
+
+
+#: What the headline shows of each part of the details (:meth:`CalibrationResult.headline`).
+HEADLINE_SUBPIXEL = ("applied", "correction_rms_px", "sigma_median_before_px", "sigma_median_after_px")
+HEADLINE_REFINEMENT = ("decision", "why", "fabrication_tolerance_mm", "prior_width_mm", "scatter_mm", "gauge",
+                       "bb_shift_rms_mm", "bb_std_median_mm", "excluded_observations", "bbs_not_fitting",
+                       "views_not_fitting", "bbs_unseen", "warnings")
+HEADLINE_ORBIT_CHECK = ("agrees", "why", "views", "max_gantry_deg", "max_sdd_mm", "max_source_distance_mm",
+                        "max_panel_distance_mm")
 
 
 @dataclass
@@ -107,25 +108,27 @@ class CalibrationResult:
     orbit : the calibrated orbit (every view; flagged views filled from neighbours: an estimate,
         never a measurement; :meth:`coverage` says how much of the orbit that is).
     fits : per-view parameters, standard errors (mm, rad), correlations, residuals (px), flags.
-    summary : orbit summary (see :func:`cbctcal.calib.orbit.orbit_summary`), JSON-serialisable.
+    summary : orbit summary (:class:`cbctcal.io.flexmap.OrbitSummary`, from
+        :func:`cbctcal.calib.orbit.orbit_summary`).
     per_view : per-view orbit-summary arrays (deviations from the fitted circles, piercing points).
-    accuracy : errors against the truth when the input carried one (else None).
+    accuracy : errors against the truth when the input carried one (:class:`cbctcal.io.flexmap.Accuracy`; else None).
+    details : what the method reported beside the orbit (:class:`cbctcal.io.flexmap.CalibrationDetails`).
     """
 
     method: str
     orbit: Orbit
     nominal: Orbit
     fits: ViewFits
-    summary: dict
+    summary: OrbitSummary
     per_view: dict
-    accuracy: dict | None = None
-    details: dict = field(default_factory=dict)
+    accuracy: Accuracy | None = None
+    details: CalibrationDetails = field(default_factory=CalibrationDetails)
     phantom_measured: MeasuredPhantom | None = None
 
     def coverage(self, max_filled_fraction: float = DEFAULT_MAX_FILLED_FRACTION,
                  max_gap_deg: float = DEFAULT_MAX_GAP_DEG) -> dict:
         """Which views were filled from neighbours and whether that leaves the calibration complete
-        (:func:`coverage`); ``details["coverage"]`` when :func:`calibrate_file` set it.
+        (:func:`coverage`); ``details.coverage`` when :func:`calibrate_file` set it.
 
         Parameters
         ----------
@@ -139,7 +142,7 @@ class CalibrationResult:
         dict
             As :func:`coverage`.
         """
-        c = self.details.get("coverage")
+        c = self.details.coverage
         if c is not None and c["max_filled_fraction"] == max_filled_fraction and c["max_gap_deg"] == max_gap_deg:
             return c
         return coverage(self.nominal, (self.fits.flags & FLAG_FILLED) == 0, max_filled_fraction=max_filled_fraction,
@@ -148,9 +151,9 @@ class CalibrationResult:
     def _complete(self, cov: dict) -> bool:
         """Whether the calibration is complete, from the coverage ``cov`` already at hand: False when too
         many views, or too wide an arc, were filled from neighbours (:meth:`coverage`), or when the
-        measured orbit disagrees with the nominal one (``details["orbit_check"]``, set by
+        measured orbit disagrees with the nominal one (``details.orbit_check``, set by
         :func:`calibrate_file`)."""
-        oc = self.details.get("orbit_check")
+        oc = self.details.orbit_check
         return bool(cov["complete"]) and (oc is None or bool(oc["agrees"]))
 
     def headline(self) -> Headline:
@@ -160,47 +163,35 @@ class CalibrationResult:
         -------
         Headline
         """
-        f = self.fits
+        f, d, s = self.fits, self.details, self.summary
         good = (f.flags & BAD_FLAGS) == 0
         cov = self.coverage()
         counts = {}
         for b in f.flags:
             for w in flag_words(int(b)):
                 counts[w] = counts.get(w, 0) + 1
-        sub = prf = vs = bbs = None
-        if "subpixel_bias" in self.details:
-            d = self.details["subpixel_bias"]
-            sub = {k: d[k] for k in ("applied", "correction_rms_px", "sigma_median_before_px",
-                                     "sigma_median_after_px") if k in d}
-        if "phantom_refinement" in self.details:
-            d = self.details["phantom_refinement"]
-            prf = {k: d[k] for k in ("decision", "why", "fabrication_tolerance_mm", "prior_width_mm", "scatter_mm",
-                                     "gauge", "bb_shift_rms_mm",
-                                     "bb_std_median_mm", "excluded_observations", "bbs_not_fitting",
-                                     "views_not_fitting", "bbs_unseen", "warnings") if k in d}
-            if "drawing_test" in d:
-                prf["drawing_test"] = {k: d["drawing_test"][k] for k in ("chi2", "dof", "p_value")}
+        prf = _pick(d.phantom_refinement, HEADLINE_REFINEMENT)
+        if prf is not None and "drawing_test" in d.phantom_refinement:
+            prf["drawing_test"] = _pick(d.phantom_refinement["drawing_test"], ("chi2", "dof", "p_value"))
+        vs = bbs = None
         if self.accuracy is not None:
             a = self.accuracy
-            vs = {k: v["rms"] for k, v in a.items() if isinstance(v, dict) and "rms" in v}
-            if "phantom_bbs" in a:
-                bbs = {k: v["rms"] for k, v in a["phantom_bbs"].items()}
-        oc = self.details.get("orbit_check")
-        orbit = None if oc is None else {k: oc[k] for k in ("agrees", "why", "views", "max_gantry_deg",
-                                                             "max_sdd_mm", "max_source_distance_mm",
-                                                             "max_panel_distance_mm") if k in oc}
+            vs = a.rms()
+            if a.phantom_bbs is not None:
+                bbs = {k: v["rms"] for k, v in a.phantom_bbs.items()}
+        method = {"order": d.smooth.get("order"), "steps_at_views": d.smooth.get("steps_at_views"),
+                  "deviating_views": d.smooth.get("deviating_views"), "bb": d.bb, "refine_starts": d.refine_starts}
         return Headline(
             method=self.method, views=int(len(self.orbit)), views_good=int(good.sum()),
             views_flagged=int((~good).sum()), complete=self._complete(cov), views_filled=cov["views_filled"],
             filled_views=view_ranges(cov["filled_views"]), largest_gap_deg=cov["largest_gap_deg"],
             residual_rms_px=float(np.sqrt(np.nanmean(f.rms_px[good] ** 2))) if good.any() else float("nan"),
             residual_max_px=float(np.nanmax(f.max_px[good])) if good.any() else float("nan"),
-            mean_sid_mm=self.summary["mean_sid_mm"], mean_sdd_mm=self.summary["mean_sdd_mm"],
-            isocentre_mm=self.summary["isocentre_mm"], rotation_axis_direction=self.summary["rotation_axis_direction"],
-            method_details={k: self.details[k] for k in ("order", "steps_at_views", "deviating_views", "bb",
-                                                         "refine_starts") if k in self.details},
-            flag_counts=counts, subpixel_bias=sub, phantom_refinement=prf, vs_truth=vs,
-            phantom_bbs_vs_truth_rms_mm=bbs, orbit_check=orbit)
+            mean_sid_mm=s.mean_sid_mm, mean_sdd_mm=s.mean_sdd_mm, isocentre_mm=s.isocentre_mm,
+            rotation_axis_direction=s.rotation_axis_direction,
+            method_details={k: v for k, v in method.items() if v is not None},
+            flag_counts=counts, subpixel_bias=_pick(d.subpixel_bias, HEADLINE_SUBPIXEL), phantom_refinement=prf,
+            vs_truth=vs, phantom_bbs_vs_truth_rms_mm=bbs, orbit_check=_pick(d.orbit_check, HEADLINE_ORBIT_CHECK))
 
 
 def per_view_start(obs: Observations) -> str:
@@ -225,33 +216,31 @@ def per_view_start(obs: Observations) -> str:
 
 def _per_view(obs: Observations, method: str, progress=None, robust: bool = True,
               accept_chi2_dof: float = 10.0) -> ViewFits:
-    from .calib.cho import cho_fit
-    from .calib.dlt import dlt_fit
+    """Each usable view fitted on its own by the per-view fit ``method`` (a record's ``per_view``:
+    ``"cho"``, ``"dlt"``, ``"refine"``)."""
+    from .calib.methods import METHODS_BY_NAME, closed_form_fit
     from .camera.refine import refine_view
 
+    rec = METHODS_BY_NAME[method]
     n = obs.n_views
     fits = ViewFits.empty(n)
     fits.flags[~obs.usable] |= FLAG_TOO_FEW
     fits.flags[obs.usable & ~np.all(obs.mask, 1)] |= FLAG_MISSING_BBS
     first = per_view_start(obs)
-    if method == "cho" and first != "cho":
+    if rec.two_ring and first != "cho":
         raise CalibrationError("--method cho (Cho's closed form) needs a two-ring phantom (rings 0 and 1 of >= 5 "
                                "BBs with same-azimuth pairs); this phantom is not one: use refine (DLT start) or dlt")
-    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):  # degenerate views fail, flagged
-        if method == "cho" or (method == "refine" and first == "cho"):
-            pc, why_c = cho_fit(obs, progress if method == "cho" else None)
-        else:
-            pc, why_c = np.full((n, 9), np.nan), {}
-        cho_raw = pc
-        if method in ("dlt", "refine"):
-            pd, why_d = dlt_fit(obs, progress if method == "dlt" else None)
-    if method == "cho":
-        fits.params = pc
-        fits.info["failures"] = why_c
-    elif method == "dlt":
-        fits.params = pd
-        fits.info["failures"] = why_d
+    if rec.closed_form:  # the closed form is the answer
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):  # degenerate views fail, flagged
+            fits.params, fits.info["failures"] = closed_form_fit(rec.per_view, obs, progress)
     else:
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):  # degenerate views fail, flagged
+            if first == "cho":
+                pc, why_c = closed_form_fit("cho", obs)
+            else:
+                pc, why_c = np.full((n, 9), np.nan), {}
+            cho_raw = pc
+            pd, why_d = closed_form_fit("dlt", obs)
         nomp = obs.nominal.params
         pc = unwrap_gantry(np.where(np.isfinite(pc), pc, nomp), nomp)
         pd = unwrap_gantry(np.where(np.isfinite(pd), pd, nomp), nomp)
@@ -271,7 +260,7 @@ def _per_view(obs: Observations, method: str, progress=None, robust: bool = True
                                                        obs.detector, robust=robust)
                 except (ValueError, ArithmeticError, np.linalg.LinAlgError):  # a start the solver cannot use
                     continue
-                ok = ok and _physical(p, cov, obs.points[m])
+                ok = ok and physical_solution(p, cov, obs.points[m])
                 if ok and (best is None or chi2 < best[2] * (1 - 1e-6) - 1e-6):
                     best = (p, cov, chi2, fl, name)
                 if ok and chi2 < accept_chi2_dof * dof:
@@ -298,20 +287,6 @@ def _per_view(obs: Observations, method: str, progress=None, robust: bool = True
     failed = obs.usable & ~np.all(np.isfinite(fits.params), 1)
     fits.flags[failed] |= FLAG_FAILED
     return fits
-
-
-def _physical(p: np.ndarray, cov: np.ndarray, pts: np.ndarray) -> bool:
-    """A usable solution: positive SID and SDD, every BB in front of the source and of the panel,
-    and a finite, non-singular covariance (the data determine all 9 parameters)."""
-    if not (np.all(np.isfinite(p)) and p[0] > 0 and p[1] > 0):
-        return False
-    from .geometry import rotation_matrices
-
-    z = pts @ rotation_matrices(p)[0][2]
-    if np.any(z >= p[0]) or np.any(z <= p[0] - p[1]):
-        return False
-    d = np.diag(cov)
-    return bool(np.all(np.isfinite(cov)) and np.all(d > 0))
 
 
 def _finish(obs: Observations, fits: ViewFits, max_rms_px: float, max_chi2_dof: float) -> np.ndarray:
@@ -699,193 +674,96 @@ def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str, view_o
     """:func:`calibrate`'s work (on however many BLAS threads the caller left)."""
     from .calib.orbit import accuracy, orbit_summary
 
-    if method not in METHODS:
+    rec = METHODS_BY_NAME.get(method)
+    if rec is None:
         raise CalibrationError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
     if refine_phantom not in (False, True, "auto"):
         raise CalibrationError(f"refine_phantom must be True, False or 'auto', got {refine_phantom!r}")
     if fabrication_tolerance is not None and not (fabrication_tolerance >= 0):
         raise CalibrationError(f"the fabrication tolerance must be >= 0 mm (or inf), got {fabrication_tolerance}")
     phantom_refinement(refine_phantom, known_distance, fabrication_tolerance)  # the scale and the prior need it
-    if refine_phantom and method not in ("refine", "smooth"):
-        raise CalibrationError(f"--refine-phantom works with --method refine or smooth, not {method}")
+    if refine_phantom and not rec.refine_phantom:
+        raise CalibrationError(f"--refine-phantom works with --method "
+                               f"{' or '.join(m.name for m in METHOD_RECORDS if m.refine_phantom)}, not {method}")
     obs = check_observations(uv, sigma, labels, points, nominal, view_ok, min_per_ring=min_per_ring)
-    details: dict = {}
-    if method == "single-bb":
-        from .calib.singlebb import pick_bb, single_bb
-
-        b = pick_bb(obs.points, obs.labels, obs.mask, bb)
-        p, ok = single_bb(obs.uv, obs.mask, obs.points, nominal, b)
-        fits = ViewFits.empty(len(nominal))
-        fits.params = np.where(ok[:, None], p, np.nan)
-        fits.flags[~ok] |= FLAG_TOO_FEW
-        obs = replace(obs, usable=ok)
-        details["bb"] = b
-        # residuals of single-bb are those of all BBs under its geometry (it fits only one)
-        good = _finish(obs, fits, np.inf, np.inf)
+    details = CalibrationDetails()
+    measured = None
+    if rec.per_view is None:  # an orbit-level fit of its own (single-bb)
+        obs, fits, good = _single_bb(obs, nominal, bb, details)
     else:
-        base = "refine" if method == "smooth" else method
         # with --refine-phantom the drawing is expected to be off: take each view's first good
         # minimum whatever its chi2 (the residual thresholds apply after the joint fit)
-        fits = _per_view(obs, base, progress, robust=robust, accept_chi2_dof=np.inf if refine_phantom else 10.0)
-        if "refine_starts" in fits.info:
-            details["refine_starts"] = fits.info["refine_starts"]
+        fits = _per_view(obs, rec.per_view, progress, robust=robust,
+                         accept_chi2_dof=np.inf if refine_phantom else 10.0)
+        details.refine_starts = fits.info.get("refine_starts")
         if refine_phantom:
+            from .calib.refinement import refine_phantom as joint_fit
+
             tol = fabrication_tolerance if fabrication_tolerance is not None else (
                 phantom.fabrication_tolerance_mm if phantom is not None else DEFAULT_FABRICATION_TOLERANCE_MM)
-            obs, measured = _refine_phantom(obs, fits, known_distance, robust, details, subpixel_bias, tol,
-                                            auto=refine_phantom == "auto")
-        elif subpixel_bias and method in ("refine", "smooth"):  # the closed forms take the centres as given
-            obs, details["subpixel_bias"] = _subpixel_bias(obs, fits, robust)
-        good = _finish(obs, fits, max_rms_px, max_chi2_dof)
-        if method == "smooth":
-            from .calib.refine import information
-            from .calib.smooth import smooth_orbit
+            obs, measured, details.subpixel_bias, details.phantom_refinement = joint_fit(
+                obs, fits, known_distance, robust, subpixel_bias, tol, auto=refine_phantom == "auto")
+        elif subpixel_bias and rec.subpixel_bias:  # the closed forms take the centres as given
+            from .calib.phase import per_view_phase_bias
 
-            info = information(fits.params, obs)
-            ps, cov, det_, deviating, steps, shared = smooth_orbit(fits.params, info, good, nominal.params,
-                                                                   **(smooth_options or {}))
-            keep_own = good & deviating
-            p = np.where(keep_own[:, None], fits.params, ps)
-            fits.flags[keep_own] |= FLAG_DEVIATES
-            for s in steps:
-                fits.flags[s] |= FLAG_STEP
-            # filled views now come from the smooth model (still flagged as filled)
-            fits.set_covariance(cov, ~keep_own)
-            fits.shared = np.where(keep_own[:, None, None], 0.0, shared)  # a deviating view keeps its own
-            fits.params = p
-            idx = np.flatnonzero(obs.usable)
-            rms, mx, chi2, nb = residual_stats(p, obs, idx)
-            fits.rms_px[idx], fits.max_px[idx], fits.chi2[idx] = rms, mx, chi2
-            details.update(det_)
+            obs, details.subpixel_bias = per_view_phase_bias(obs, fits, robust)
+        good = _finish(obs, fits, max_rms_px, max_chi2_dof)
+        if rec.smoothing:
+            details.smooth = _smooth(obs, fits, good, nominal, smooth_options)
     orbit = Orbit(fits.params, nominal.detector)
     summary, per_view = orbit_summary(orbit, nominal, phantom, good)
     acc = None
     if truth_orbit is not None:
-        acc = accuracy(orbit, truth_orbit, nominal, views=good, pose=phantom.pose if phantom is not None else None)
-        if phantom is not None and "recovered_pose" in acc:
-            acc["recovered_pose"]["true_offset_mm"] = None  # filled by the caller who knows the truth pose
-    res = CalibrationResult(method, orbit, nominal, fits, summary, per_view, acc, details)
+        acc = Accuracy.from_dict(accuracy(orbit, truth_orbit, nominal, views=good,
+                                          pose=phantom.pose if phantom is not None else None))
+        if phantom is not None and acc.recovered_pose is not None:
+            acc.recovered_pose["true_offset_mm"] = None  # filled by the caller who knows the truth pose
+    res = CalibrationResult(method, orbit, nominal, fits, OrbitSummary.from_dict(summary), per_view, acc, details)
     if refine_phantom:
         res.phantom_measured = measured
     return res
 
 
-def _subpixel_bias(obs: Observations, fits: ViewFits, robust: bool) -> tuple[Observations, dict]:
-    """Phase-bias self-calibration on the per-view fits (:mod:`cbctcal.calib.phase`); each view is
-    refitted from its current solution after each correction. Updates ``fits``; returns the
-    corrected observations (a new :class:`Observations`, ``obs`` is not changed) and the report."""
-    from .calib.phase import self_calibrate
-    from .camera.refine import refine_view
+def _single_bb(obs: Observations, nominal: Orbit, bb: int | None, details: CalibrationDetails):
+    """single-bb's orbit-level fit (:mod:`cbctcal.calib.singlebb`): the detector shifts from one BB's
+    shadow; its residuals are those of all BBs under its geometry (it fits only one). Returns the
+    observations (the views it fitted usable), the fits and the good views; ``details.bb``: the BB."""
+    from .calib.singlebb import pick_bb, single_bb
 
-    def state(o=obs):
-        views = np.flatnonzero(o.usable & np.all(np.isfinite(fits.params), 1))
-        return fits.params[views], views, o.points, o.mask[views]
-
-    def refit(o):
-        covs = np.full((o.n_views, 9, 9), np.nan)
-        for i in state()[1]:
-            m = o.mask[i]
-            try:
-                p, cov, _, fl, ok = refine_view(fits.params[i], o.uv[i, m], o.sigma[i, m], o.points[m], o.detector,
-                                                robust=robust)
-            except (ValueError, ArithmeticError, np.linalg.LinAlgError):
-                continue
-            if ok and _physical(p, cov, o.points[m]):
-                fits.params[i], covs[i] = p, cov
-        fits.set_covariance(covs, np.all(np.isfinite(covs.reshape(o.n_views, -1)), 1))
-        return state(o)
-
-    return self_calibrate(obs, state(), refit)
+    b = pick_bb(obs.points, obs.labels, obs.mask, bb)
+    p, ok = single_bb(obs.uv, obs.mask, obs.points, nominal, b)
+    fits = ViewFits.empty(len(nominal))
+    fits.params = np.where(ok[:, None], p, np.nan)
+    fits.flags[~ok] |= FLAG_TOO_FEW
+    obs = replace(obs, usable=ok)
+    details.bb = b
+    good = _finish(obs, fits, np.inf, np.inf)
+    return obs, fits, good
 
 
-#: Significance level of the drawing test below which ``refine_phantom="auto"`` refines.
-DRAWING_TEST_ALPHA = 0.01
+def _smooth(obs: Observations, fits: ViewFits, good: np.ndarray, nominal: Orbit, smooth_options: dict | None) -> dict:
+    """smooth's orbit-level step after the per-view fits (:func:`cbctcal.calib.smooth.smooth_orbit`):
+    the whole orbit as Fourier series in gantry angle, a deviating view keeping its own fit; updates
+    ``fits`` in place and returns the model's details (order, steps, deviating views)."""
+    from .calib.refine import information
+    from .calib.smooth import smooth_orbit
 
-
-def _refine_phantom(obs: Observations, fits: ViewFits, known_distance, robust: bool, details: dict,
-                    subpixel_bias: bool = True, tolerance_mm: float | None = DEFAULT_FABRICATION_TOLERANCE_MM,
-                    *, auto: bool = False,
-                    alpha: float = DRAWING_TEST_ALPHA) -> tuple[Observations, MeasuredPhantom | None]:
-    """Joint bundle adjustment after the per-view fits, the drawing a prior of ``tolerance_mm`` (and
-    the phase-bias self-calibration on the joint fit's residuals, each correction followed by a new
-    joint fit with the same gauge); updates ``fits`` in place. Returns the observations later steps
-    see (a new :class:`Observations`: the measured phantom, corrected centres, excluded
-    observations masked; ``obs`` is not changed) and the measured phantom.
-
-    ``auto``: when the drawing test's p-value (:func:`cbctcal.calib.bundle.drawing_test`) is at least
-    ``alpha`` the joint fit is discarded and the drawing kept: ``fits`` and the observations are as
-    plain refine leaves them and the measured phantom is None. ``details["phantom_refinement"]``
-    says which and why.
-    """
-    from .calib.bundle import SYSTEMATIC_FLOOR_MM, bundle_adjust
-    from .camera.refine import FLAG_OUTLIERS
-
-    given = obs
-    ok = obs.usable & np.all(np.isfinite(fits.params), 1) & ((fits.flags & FLAG_FAILED) == 0)
-    p0 = np.where(ok[:, None], fits.params, obs.nominal.params)
-    nominal_points = obs.points.copy()
-    b = bundle_adjust(obs, p0, ok, known_distance=known_distance, robust=robust, tolerance_mm=tolerance_mm)
-    if subpixel_bias:
-        from .calib.phase import self_calibrate
-
-        views = np.flatnonzero(ok)
-        gauge = b.gauge  # the nominal phantom's, kept through the refits
-        last = [b]
-
-        def refit(o):
-            o = replace(o, points=last[0].points)  # start from the measured BBs
-            last[0] = bundle_adjust(o, last[0].params, ok, gauge=gauge, robust=robust, tolerance_mm=tolerance_mm)
-            return last[0].params[views], views, last[0].points, (o.mask & ~last[0].excluded)[views]
-
-        obs, details["subpixel_bias"] = self_calibrate(obs, (b.params[views], views, b.points,
-                                                             (obs.mask & ~b.excluded)[views]), refit)
-        b = last[0]
-    test = b.info["drawing_test"]
-    unseen = b.report["bbs_unseen"]
-    warnings = []
-    if unseen:
-        warnings.append("BB" + ("s " if len(unseen) > 1 else " ") + ", ".join(
-            f"{u['bb']} (ring {u['label'][0]}, index {u['label'][1]}; {u['views']} views)" for u in unseen)
-            + f" not seen in {b.info['min_views_per_bb']} or more calibrated views: left at the drawing")
-    verdict = (f"drawing test chi2 {test['chi2']:.1f} on {test['dof']} degrees of freedom, p = {test['p_value']:.3g}"
-               f" ({'>=' if test['p_value'] >= alpha else '<'} {alpha:g})")
-    keep = auto and test["p_value"] >= alpha
-    tol = b.info["prior"]["fabrication_tolerance_mm"]
-    # the prior's width follows the data: the BBs' scatter about the drawing that the test's modes
-    # show (type-II maximum likelihood), never wider than the file's tolerance nor below the
-    # systematic floor; a phantom made as drawn then keeps the drawing's shape where the data cannot
-    # tell it (the weak modes), a phantom off it is fitted as before
-    width = None if keep or tol is None else min(tol, max(test["scatter_mm"], SYSTEMATIC_FLOOR_MM))
-    narrowed = width is not None and width < tol
-    if narrowed:
-        b = bundle_adjust(replace(obs, points=b.points), b.params, ok, gauge=b.gauge, robust=robust, tolerance_mm=width)
-    rep = {"decision": "kept the drawing" if keep else "refined",
-           "why": (f"the BBs are where the drawing puts them, within the data's uncertainty: {verdict}" if keep else
-                   f"the data show BBs off the drawing: {verdict}" if auto else
-                   f"--refine-phantom asked for it ({verdict})")
-           + (f"; the BBs scatter about the drawing by {test['scatter_mm']:.2g} mm per coordinate (from the data), so "
-              f"the prior's width is {width:.2g} mm, not the file's {tol:g} mm" if narrowed else ""),
-           "mode": "auto" if auto else "always", "drawing_test": test,
-           "fabrication_tolerance_mm": tol, "prior_width_mm": width, "scatter_mm": test["scatter_mm"],
-           "gauge": b.gauge.describe(),
-           "bbs_unseen": unseen, "warnings": warnings}
-    if keep:  # the joint fit changed neither the per-view fits nor the observations given
-        obs = given
-        if subpixel_bias:
-            obs, details["subpixel_bias"] = _subpixel_bias(obs, fits, robust)
-        details["phantom_refinement"] = rep
-        return obs, None
-    fits.params = np.where(ok[:, None], b.params, fits.params)
-    fits.set_covariance(b.view_cov, ok)
-    # later steps (residuals, smooth) see the measured phantom and not the excluded observations
-    obs = replace(obs, points=b.points, mask=obs.mask & ~b.excluded)
-    fits.flags[b.excluded.any(1)] |= FLAG_OUTLIERS
-    details["phantom_refinement"] = {**rep, **b.report, "optimiser": b.info,
-                                     "bb_std_median_mm": float(np.nanmedian(b.points_std)),
-                                     "bb_shift_rms_mm": float(np.sqrt(np.mean(np.sum((b.points - nominal_points) ** 2, 1))))}
-    return obs, MeasuredPhantom(points=b.points, cov=b.points_cov, cov_full=b.points_cov_full, std=b.points_std,
-                                nominal_points=nominal_points, gauge=b.gauge.describe(), report=b.report,
-                                labels=obs.labels.copy(), residual_px=b.residual_px, excluded=b.excluded)
+    info = information(fits.params, obs)
+    ps, cov, det_, deviating, steps, shared = smooth_orbit(fits.params, info, good, nominal.params,
+                                                           **(smooth_options or {}))
+    keep_own = good & deviating
+    p = np.where(keep_own[:, None], fits.params, ps)
+    fits.flags[keep_own] |= FLAG_DEVIATES
+    for s in steps:
+        fits.flags[s] |= FLAG_STEP
+    # filled views now come from the smooth model (still flagged as filled)
+    fits.set_covariance(cov, ~keep_own)
+    fits.shared = np.where(keep_own[:, None, None], 0.0, shared)  # a deviating view keeps its own
+    fits.params = p
+    idx = np.flatnonzero(obs.usable)
+    rms, mx, chi2, nb = residual_stats(p, obs, idx)
+    fits.rms_px[idx], fits.max_px[idx], fits.chi2[idx] = rms, mx, chi2
+    return det_
 
 
 def check_detections(bbfile, phantom=None) -> Observations:
@@ -936,7 +814,7 @@ def calibrate_detections(bbfile, method: str = DEFAULT_METHOD, phantom=None, **k
     Returns
     -------
     CalibrationResult
-        With ``accuracy["phantom_bbs"]`` (:func:`phantom_accuracy`) when the phantom was measured
+        With ``accuracy.phantom_bbs`` (:func:`phantom_accuracy`) when the phantom was measured
         and the BB file's truth is the scanned phantom.
 
     Raises
@@ -954,14 +832,14 @@ def calibrate_detections(bbfile, method: str = DEFAULT_METHOD, phantom=None, **k
                                    f"{lab.shape[0]} BBs of the detections; it must be the scanned phantom")
     res = calibrate(d.uv, d.sigma, d.labels, ph.world_bbs(), bbfile.nominal, method=method,
                     view_ok=d.view_ok, phantom=ph, truth_orbit=truth, **kw)
-    if res.accuracy is not None and "recovered_pose" in res.accuracy:
-        res.accuracy["recovered_pose"]["simulated_offset_mm"] = [float(x) for x in bbfile.phantom.pose.offset]
-        res.accuracy["recovered_pose"].pop("true_offset_mm", None)
+    if res.accuracy is not None and res.accuracy.recovered_pose is not None:
+        res.accuracy.recovered_pose["simulated_offset_mm"] = [float(x) for x in bbfile.phantom.pose.offset]
+        res.accuracy.recovered_pose.pop("true_offset_mm", None)
     if (res.accuracy is not None and res.phantom_measured is not None and bbfile.phantom is not None
             and _is_true_phantom(bbfile)):
-        res.accuracy["phantom_bbs"] = phantom_accuracy(res.phantom_measured.points, bbfile.phantom.world_bbs(),
-                                                       res.accuracy["alignment"].get("matrix"),
-                                                       res.accuracy["alignment"]["translation_mm"])
+        res.accuracy.phantom_bbs = phantom_accuracy(res.phantom_measured.points, bbfile.phantom.world_bbs(),
+                                                    res.accuracy.alignment.get("matrix"),
+                                                    res.accuracy.alignment["translation_mm"])
     return res
 
 
@@ -1097,20 +975,20 @@ def calibrate_file(bbs_path, output, *, method: str = DEFAULT_METHOD, force: boo
     _check_policy(max_filled_fraction, max_gap_deg)  # bad limits are refused before the work
     bf = read_bbs(bbs_path) if bbfile is None else bbfile
     res = calibrate_detections(bf, method, progress=progress, **kw)
-    res.details["coverage"] = coverage(res.nominal, (res.fits.flags & FLAG_FILLED) == 0,
-                                       max_filled_fraction=max_filled_fraction, max_gap_deg=max_gap_deg)
-    cov = res.details["coverage"]
+    res.details.coverage = cov = coverage(res.nominal, (res.fits.flags & FLAG_FILLED) == 0,
+                                          max_filled_fraction=max_filled_fraction, max_gap_deg=max_gap_deg)
     if not cov["complete"]:
         why = _filled_why(bf.detections.notes.get("views_not_ok", {}), cov["filled_views"])
         if why:
             cov["why_incomplete"] += f"; not measured: {why}"
-    res.details["orbit_check"] = orbit_agreement(res.orbit, res.nominal, (res.fits.flags & BAD_FLAGS) == 0,
+    res.details.orbit_check = orbit_agreement(res.orbit, res.nominal, (res.fits.flags & BAD_FLAGS) == 0,
                                                  res.fits.std)
     units = {k: ("px" if k.startswith("piercing") else "mm") for k in res.per_view}
     fm = FlexmapFile(orbit=res.orbit, nominal=res.nominal, method=method, std=res.fits.std, corr=res.fits.corr,
                      rms_px=res.fits.rms_px, max_px=res.fits.max_px, chi2=res.fits.chi2, n_bbs=res.fits.n_bbs,
-                     flags=res.fits.flags, flag_names=FLAG_NAMES, summary=res.summary, per_view=res.per_view,
-                     per_view_units=units, accuracy=res.accuracy, details=res.details,
+                     flags=res.fits.flags, flag_names=FLAG_NAMES, summary=res.summary.to_dict(),
+                     per_view=res.per_view, per_view_units=units,
+                     accuracy=None if res.accuracy is None else res.accuracy.to_dict(), details=res.details,
                      phantom=kw.get("phantom") or bf.phantom, truth=bf.truth, bbs_file=str(bbs_path),
                      measured_phantom=res.phantom_measured, shared_error=res.fits.shared)
     write_flexmap(output, fm, force=force, command=command)

@@ -36,7 +36,7 @@ def calibration_checks(fm, *, max_residual_px: float = DEFAULT_MAX_RESIDUAL_PX) 
     from .calibrate import DEFAULT_MAX_FILLED_FRACTION, DEFAULT_MAX_GAP_DEG, coverage, coverage_within
 
     flags = np.asarray(fm.flags, int)
-    lim = (fm.details or {}).get("coverage") or {}
+    lim = fm.details.coverage or {}
     cov = coverage(fm.nominal, (flags & FLAG_FILLED) == 0,
                    max_filled_fraction=lim.get("max_filled_fraction", DEFAULT_MAX_FILLED_FRACTION),
                    max_gap_deg=lim.get("max_gap_deg", DEFAULT_MAX_GAP_DEG))
@@ -46,7 +46,7 @@ def calibration_checks(fm, *, max_residual_px: float = DEFAULT_MAX_RESIDUAL_PX) 
     res = float(np.sqrt(np.mean(rms ** 2))) if rms.size else float("nan")
     nres = int(np.sum((flags & FLAG_RESIDUAL) != 0))
     checks = []
-    oc = (fm.details or {}).get("orbit_check")
+    oc = fm.details.orbit_check
     if isinstance(oc, dict) and "agrees" in oc:  # calibrate's check of the measured orbit against the nominal
         checks.append(Check("calibrate", "measured orbit against the nominal one",
                             "agrees" if oc["agrees"] else str(oc.get("why", "disagrees")), "", None,

@@ -13,7 +13,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-__all__ = ["Check"]
+from .results import Result
+
+__all__ = ["Check", "LAYOUTS"]
 
 
 def _finite_or_none(v):
@@ -24,7 +26,7 @@ def _finite_or_none(v):
 
 
 @dataclass
-class Check:
+class Check(Result):
     """One checked (or reported) quantity.
 
     source : the step that made it ("qa", "compare", "calibrate", "detect", "experiment").
@@ -63,7 +65,8 @@ class Check:
         return f"{'<=' if self.bound == 'max' else '>='} {self.tolerance:g} {units}".rstrip()
 
     def to_dict(self) -> dict:
-        """The JSON layout of the step that made the check (docs/QA.md; docs/FORMAT.md).
+        """The JSON layout of the step that made the check (docs/QA.md; docs/FORMAT.md): the writer
+        :data:`LAYOUTS` holds for its ``source``, else the generic one.
 
         Returns
         -------
@@ -72,19 +75,7 @@ class Check:
             note; compare: name, value, tolerance, units, passed, gating and its details; any other
             source: the fields by name, then the details.
         """
-        if self.source == "qa":
-            d = self.details
-            return {"name": self.name, "value": _finite_or_none(self.value), "units": self.units,
-                    "description": self.description, "spread": _finite_or_none(d.get("spread")),
-                    "worst": _finite_or_none(d.get("worst")), "n": d.get("n"),
-                    "tolerance": None if self.tolerance is None else {self.bound: self.tolerance},
-                    "passed": self.passed, "note": self.note}
-        if self.source == "compare":
-            return {"name": self.name, "value": self.value, "tolerance": self.tolerance, "units": self.units,
-                    "passed": self.passed, "gating": self.decides_verdict, **self.details}
-        return {"source": self.source, "name": self.name, "value": _finite_or_none(self.value), "units": self.units,
-                "tolerance": self.tolerance, "bound": self.bound, "passed": self.passed,
-                "decides_verdict": self.decides_verdict, **({"note": self.note} if self.note else {}), **self.details}
+        return LAYOUTS.get(self.source, _generic_layout)(self)
 
     @classmethod
     def from_qa_dict(cls, m: dict) -> "Check":
@@ -121,3 +112,31 @@ class Check:
                    decides_verdict=True, bound=bound, description=str(m.get("description", "")),
                    note=str(m.get("note", "") or ""),
                    details={k: m.get(k) for k in ("spread", "worst", "n")})
+
+
+def _qa_layout(c: Check) -> dict:
+    """qa's layout (docs/QA.md): the spread, worst and count of its details, the tolerance as ``{bound: limit}``."""
+    d = c.details
+    return {"name": c.name, "value": _finite_or_none(c.value), "units": c.units,
+            "description": c.description, "spread": _finite_or_none(d.get("spread")),
+            "worst": _finite_or_none(d.get("worst")), "n": d.get("n"),
+            "tolerance": None if c.tolerance is None else {c.bound: c.tolerance},
+            "passed": c.passed, "note": c.note}
+
+
+def _compare_layout(c: Check) -> dict:
+    """compare's layout (docs/FORMAT.md): ``gating`` for whether it decides, then its details."""
+    return {"name": c.name, "value": c.value, "tolerance": c.tolerance, "units": c.units,
+            "passed": c.passed, "gating": c.decides_verdict, **c.details}
+
+
+def _generic_layout(c: Check) -> dict:
+    """Any other step's layout: the fields by name (the note only when set), then the details."""
+    return {"source": c.source, "name": c.name, "value": _finite_or_none(c.value), "units": c.units,
+            "tolerance": c.tolerance, "bound": c.bound, "passed": c.passed,
+            "decides_verdict": c.decides_verdict, **({"note": c.note} if c.note else {}), **c.details}
+
+
+#: The JSON layout of each step that writes its checks in its own form, by ``source``; the other
+#: sources are written by the generic layout (the fields by name, then the details).
+LAYOUTS = {"qa": _qa_layout, "compare": _compare_layout}

@@ -55,8 +55,7 @@ positions, piercing points and reprojection shifts then refer to one detector fr
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -64,6 +63,7 @@ from .calib.common import BAD_FLAGS
 from .checks import Check
 from .calib.orbit import align_rigid, fov_grid, phys_difference, physical_local
 from .errors import CbctcalError
+from .results import Result, rfield
 from .geometry import ANGLE_PARAMS, PARAM_NAMES, Orbit, transform_orbit, wrap_angle
 from .rotations import rotation_angle_deg, rotation_from_vector
 
@@ -94,7 +94,7 @@ class CompareError(CbctcalError):
 
 
 @dataclass
-class CompareSummary(Mapping):
+class CompareSummary(Result):
     """The verdict of a comparison, as ``cbctcal compare --json`` prints it (:meth:`to_dict`).
 
     ``checks``: the reprojection shift, the drift of every quantity (:data:`QUANTITIES`) and the
@@ -105,9 +105,9 @@ class CompareSummary(Mapping):
     ``incomplete`` (only the coverage failed); ``failed``: the gating checks found over their
     tolerance (drift) or failing coverage; ``inconclusive``: the gating checks that could not be
     judged; ``confidence``: the level, the number of looks it is corrected for and the z used. ``baseline`` / ``tonight``: the files compared (when read
-    from files); ``extra``: what a caller adds (e.g. ``vendor_correction``). It also reads as the
-    mapping :meth:`to_dict` returns (``summary["failed"]``, ``**summary``), and a caller adds to it
-    by key (``summary["vendor_correction"] = ...``: a field if there is one, else ``extra``).
+    from files); ``note``: what the reader should know (e.g. flexmaps of different panels);
+    ``vendor_correction``: the vendor's offsets per view (``compare --vendor``,
+    :func:`cbctcal.compare_vendor.compare_with_vendor`). The last four are written only when set.
     """
 
     passed: bool
@@ -128,45 +128,10 @@ class CompareSummary(Mapping):
     alignment: dict
     reprojection_shift_mm: dict
     checks: list
-    baseline: dict | None = None
-    tonight: dict | None = None
-    note: str | None = None
-    extra: dict = field(default_factory=dict)
-
-    def to_dict(self) -> dict:
-        """The summary as the compare JSON writes it (docs/FORMAT.md).
-
-        Returns
-        -------
-        dict
-            The fields in order, the checks as their dicts, ``extra``'s keys at the top level;
-            ``baseline``, ``tonight`` and ``note`` only when set.
-        """
-        out = {}
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if f.name == "checks":
-                out["checks"] = [c.to_dict() for c in v]
-            elif f.name == "extra":
-                out.update(v)
-            elif v is not None or f.name not in ("baseline", "tonight", "note"):
-                out[f.name] = v
-        return out
-
-    def __getitem__(self, key: str):
-        return self.to_dict()[key]
-
-    def __iter__(self):
-        return iter(self.to_dict())
-
-    def __len__(self) -> int:
-        return len(self.to_dict())
-
-    def __setitem__(self, key: str, value) -> None:
-        if key in {f.name for f in fields(self)} - {"extra"}:
-            setattr(self, key, value)
-        else:
-            self.extra[key] = value
+    baseline: dict | None = rfield(None, omit="none")
+    tonight: dict | None = rfield(None, omit="none")
+    note: str | None = rfield(None, omit="none")
+    vendor_correction: dict | None = rfield(None, omit="none")
 
 
 @dataclass
@@ -1065,8 +1030,12 @@ def _same_calibration(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_
 
 def _views_correlated(fm) -> bool:
     """Whether a flexmap's views share their errors: ``smooth`` (a Fourier fit over all views) or a
-    phantom refined jointly with the views; per-view fits (refine, dlt, cho, single-bb) are independent."""
-    return fm.method == "smooth" or getattr(fm, "measured_phantom", None) is not None
+    phantom refined jointly with the views; per-view fits (refine, dlt, cho, single-bb) are independent
+    (the method's record, :data:`cbctcal.calib.methods.METHODS_BY_NAME`, says whether it smooths)."""
+    from .calib.methods import METHODS_BY_NAME
+
+    rec = METHODS_BY_NAME.get(fm.method)
+    return (rec is not None and rec.smoothing) or getattr(fm, "measured_phantom", None) is not None
 
 
 def _same_panel(a, b) -> bool:

@@ -144,18 +144,18 @@ def compare_with_vendor(flexmap, vendor=None, **kw) -> Comparison:
         check_same_scan(nominal, fm.nominal, str(vendor), str(flexmap))
     kw.setdefault("along_beam", False)  # two methods: their biases along the beam differ (compare's docstring)
     c = compare_orbits(nominal, nominal, fm.orbit, fm.nominal, base_good=None, tonight_good=_good(fm), **kw)
-    c.summary["baseline"] = {"file": str(flexmap if vendor is None else vendor), "what": what}
-    c.summary["tonight"] = {"file": str(flexmap), "what": "cbctcal's calibration (/geometry)", "method": fm.method}
-    c.summary["vendor_correction"] = off
+    c.summary.baseline = {"file": str(flexmap if vendor is None else vendor), "what": what}
+    c.summary.tonight = {"file": str(flexmap), "what": "cbctcal's calibration (/geometry)", "method": fm.method}
+    c.summary.vendor_correction = off
     return c
 
 
-def vendor_lines(summary: dict) -> list[str]:
+def vendor_lines(summary) -> list[str]:
     """What ``cbctcal compare --vendor`` prints under the checks table (the table is compare's).
 
     Parameters
     ----------
-    summary : dict
+    summary : CompareSummary
         The comparison's summary as :func:`compare_with_vendor` makes it (its ``baseline`` and
         ``vendor_correction``).
 
@@ -164,8 +164,8 @@ def vendor_lines(summary: dict) -> list[str]:
     list of str
         The lines, without newlines.
     """
-    off = summary.get("vendor_correction") or {}
-    lines = [f"  baseline: {summary.get('baseline', {}).get('what', 'the vendor correction')}"]
+    off = summary.vendor_correction or {}
+    lines = [f"  baseline: {(summary.baseline or {}).get('what', 'the vendor correction')}"]
     if off:
         lines.append(f"  the vendor's correction: panel offsets over the views u {min(off['u_mm']):.3g} .. "
                      f"{max(off['u_mm']):.3g} mm, v {min(off['v_mm']):.3g} .. {max(off['v_mm']):.3g} mm "

@@ -34,6 +34,7 @@ from . import __version__
 from .errors import CbctcalError
 from .geometry import ANGLE_PARAMS, PARAM_NAMES, Orbit, wrap_angle
 from .io import atomic_outputs, check_outputs
+from .results import Result
 
 FORMATS = ("rtk", "astra", "tigre", "matrices", "csv")
 #: The units the ``matrices`` format maps to: pixel indices, or detector mm (RTK's GetMatrix).
@@ -389,9 +390,43 @@ def _text_header(src: ExportSource, lines: list[str]) -> str:
     return "\n".join(head)
 
 
+@dataclass
+class ExportResult(Result):
+    """What :func:`export` wrote (``to_dict()``: what ``cbctcal export --json`` prints).
+
+    Attributes
+    ----------
+    input : str
+        The flexmap (or scan) file exported.
+    what : str
+        Its orbit's description (e.g. ``"flexmap (refine)"``, ``"scan nominal geometry"``).
+    format : str
+        One of :data:`FORMATS`.
+    outputs : list of str
+        The files written (:func:`output_paths`).
+    views : int
+        Views exported.
+    detector : dict
+        ``cols``, ``rows``, ``pitch_mm`` and ``origin_mm`` (u, v) of the panel.
+    views_filled : int
+        Views filled from their neighbours that were exported (with ``allow_filled``).
+    filled_views : str
+        Those views as ranges (``"3-5, 9"``; "" when none).
+    """
+
+    input: str
+    what: str
+    format: str
+    outputs: list
+    views: int
+    detector: dict
+    views_filled: int
+    filled_views: str
+
+
 def export(path: str | Path, fmt: str, out: str | Path, *, force: bool = False, matrix_units: str = "px",
-           allow_filled: bool = False) -> dict:
-    """Export the orbit of a flexmap (or scan) file in format ``fmt``; returns a summary.
+           allow_filled: bool = False) -> ExportResult:
+    """Export the orbit of a flexmap (or scan) file in format ``fmt``; returns its summary.
 
     A flexmap with views filled from neighbours is refused unless ``allow_filled`` (then the
     formats that can say so mark them).
@@ -414,9 +449,8 @@ def export(path: str | Path, fmt: str, out: str | Path, *, force: bool = False, 
 
     Returns
     -------
-    dict
-        ``input``, ``what``, ``format``, ``outputs``, ``views``, ``detector`` (cols, rows,
-        pitch_mm, origin_mm), ``views_filled`` and ``filled_views`` (as ranges).
+    ExportResult
+        What ``cbctcal export`` prints.
 
     Raises
     ------
@@ -495,9 +529,8 @@ def export(path: str | Path, fmt: str, out: str | Path, *, force: bool = False, 
                 for r in rows:
                     w.writerow([str(int(x)) if c in ("view", "n_bbs", "flags", "filled") else f"{x:.10g}"
                                 for c, x in zip(cols, r)])
-    return {"input": str(path), "what": src.what, "format": fmt, "outputs": [str(p) for p in targets],
-            "views": len(o), "detector": detector, "views_filled": len(src.filled_views),
-            "filled_views": _ranges(src.filled_views)}
+    return ExportResult(str(path), src.what, fmt, [str(p) for p in targets], len(o), detector,
+                        len(src.filled_views), _ranges(src.filled_views))
 
 
 def _save_npy(path: Path, a: np.ndarray) -> None:

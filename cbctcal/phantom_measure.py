@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import copy
 import datetime as _dt
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -27,6 +27,7 @@ from .calib.common import scaled_pinv
 from .errors import CbctcalError
 from .rotations import rigid_fit, rotation_angle_deg
 from .phantom import MARKER_RING, Phantom, phantom_from_dict
+from .results import Result, rfield
 
 if TYPE_CHECKING:
     from .measured import MeasuredPhantom
@@ -341,7 +342,44 @@ def measured_phantom_dict(flexmap_paths, *, tol_mm: float = DEFAULT_MOVED_TOL_MM
     return d
 
 
-def write_measured_phantom(flexmap_paths, output, *, force: bool = False, tol_mm: float = DEFAULT_MOVED_TOL_MM) -> dict:
+@dataclass
+class MeasureResult(Result):
+    """What :func:`write_measured_phantom` wrote (``to_dict()``: what ``cbctcal phantom measure --json`` prints).
+
+    Attributes
+    ----------
+    output : str
+        The phantom file written.
+    phantom : str
+        Its name.
+    scans : int
+        The scans (flexmap files) pooled.
+    bbs : int
+        Its BBs, markers included.
+    bb_std_median_mm, bb_std_max_mm : float
+        The median and the largest of the BBs' one-sigma uncertainties, mm.
+    bb_shift_from_input_rms_mm : float
+        RMS distance of the measured BBs from the phantom file's, mm.
+    bbs_not_fitting : list of int
+        BBs whose observations did not fit the measurement.
+    max_scan_deviation_mm : float or None
+        With several scans: the largest deviation of a scan's BB from the pooled position, mm (None,
+        and not written, for one scan).
+    """
+
+    output: str
+    phantom: str
+    scans: int
+    bbs: int
+    bb_std_median_mm: float
+    bb_std_max_mm: float
+    bb_shift_from_input_rms_mm: float
+    bbs_not_fitting: list
+    max_scan_deviation_mm: float | None = rfield(None, omit="none")
+
+
+def write_measured_phantom(flexmap_paths, output, *, force: bool = False,
+                           tol_mm: float = DEFAULT_MOVED_TOL_MM) -> MeasureResult:
     """Write :func:`measured_phantom_dict` as a phantom JSON file (atomically); returns its summary.
 
     Parameters
@@ -357,10 +395,8 @@ def write_measured_phantom(flexmap_paths, output, *, force: bool = False, tol_mm
 
     Returns
     -------
-    dict
-        ``output``, ``phantom``, ``scans``, ``bbs``, ``bb_std_median_mm``, ``bb_std_max_mm``,
-        ``bb_shift_from_input_rms_mm``, ``bbs_not_fitting`` and, for several scans,
-        ``max_scan_deviation_mm``.
+    MeasureResult
+        What ``cbctcal phantom measure`` prints.
 
     Raises
     ------
@@ -376,12 +412,10 @@ def write_measured_phantom(flexmap_paths, output, *, force: bool = False, tol_mm
     write_json(out, d, force=force)
     std = np.array([b["std_mm"] for b in d["bbs"] + d["markers"]])
     meas = d["measured"]
-    return {"output": str(out), "phantom": d["name"], "scans": meas["scans"], "bbs": len(d["bbs"]) + len(d["markers"]),
-            "bb_std_median_mm": float(np.median(std)), "bb_std_max_mm": float(std.max()),
-            "bb_shift_from_input_rms_mm": meas["bb_shift_from_input_rms_mm"],
-            "bbs_not_fitting": meas["bbs_not_fitting"],
-            **({"max_scan_deviation_mm": max(x["max_deviation_mm"] for x in meas["scan_deviations"])}
-               if "scan_deviations" in meas else {})}
+    return MeasureResult(
+        str(out), d["name"], meas["scans"], len(d["bbs"]) + len(d["markers"]), float(np.median(std)),
+        float(std.max()), meas["bb_shift_from_input_rms_mm"], meas["bbs_not_fitting"],
+        max(x["max_deviation_mm"] for x in meas["scan_deviations"]) if "scan_deviations" in meas else None)
 
 
 def _stds(ph: Phantom) -> np.ndarray:
@@ -401,7 +435,91 @@ def _stds(ph: Phantom) -> np.ndarray:
     return out
 
 
-def phantom_diff(a: Phantom, b: Phantom, *, tol_mm: float = DEFAULT_MOVED_TOL_MM, k_sigma: float = 3.0) -> dict:
+@dataclass
+class DiffAlignment(Result):
+    """The rigid alignment of :func:`phantom_diff` (from ``a``'s frame to ``b``'s).
+
+    Attributes
+    ----------
+    rotation_deg : float
+        Its rotation's angle.
+    translation_mm : list of float
+        Its translation.
+    reference_bbs : int
+        The BBs it was fitted to (those that did not move).
+    """
+
+    rotation_deg: float
+    translation_mm: list
+    reference_bbs: int
+
+
+@dataclass
+class BBDisplacement(Result):
+    """One BB in :func:`phantom_diff`: how far it moved from ``a`` to ``b``, after the alignment.
+
+    Attributes
+    ----------
+    bb : int
+        The BB's index.
+    label : list of int
+        Its (ring, index).
+    displacement_mm : list of float
+        Its displacement (x, y, z).
+    distance_mm : float
+        Its length.
+    sigma_mm : float
+        The displacement's uncertainty from the files' ``std_mm`` (0 without).
+    z : float or None
+        ``distance_mm / sigma_mm`` (None without an uncertainty).
+    moved : bool
+        Over the tolerance and ``k_sigma``.
+    """
+
+    bb: int
+    label: list
+    displacement_mm: list
+    distance_mm: float
+    sigma_mm: float
+    z: float | None
+    moved: bool
+
+
+@dataclass
+class PhantomDiffResult(Result):
+    """Which BBs moved between two phantoms (:func:`phantom_diff`; ``to_dict()``: what
+    ``cbctcal phantom diff --json`` prints).
+
+    Attributes
+    ----------
+    a, b : str
+        The phantoms' names.
+    tolerance_mm : float
+        A BB moved when its displacement exceeds this ...
+    k_sigma : float
+        ... and this many standard deviations.
+    alignment : DiffAlignment
+        The robust rigid alignment.
+    rms_distance_mm : float
+        RMS distance of the BBs that did not move (NaN when all did).
+    moved : list of int
+        The BBs that moved.
+    bbs : list of BBDisplacement
+        Every BB.
+    """
+
+    a: str
+    b: str
+    tolerance_mm: float
+    k_sigma: float
+    alignment: DiffAlignment
+    rms_distance_mm: float
+    moved: list
+    bbs: list = field(default_factory=list)
+
+
+def phantom_diff(a: Phantom, b: Phantom, *, tol_mm: float = DEFAULT_MOVED_TOL_MM,
+                 k_sigma: float = 3.0) -> PhantomDiffResult:
     """Per-BB displacement from ``a`` to ``b`` (phantom frames) after a robust rigid alignment.
 
     Parameters
@@ -415,9 +533,8 @@ def phantom_diff(a: Phantom, b: Phantom, *, tol_mm: float = DEFAULT_MOVED_TOL_MM
 
     Returns
     -------
-    dict
-        ``a``, ``b``, ``tolerance_mm``, ``k_sigma``, the ``alignment`` (rotation deg, translation mm,
-        reference BBs), ``rms_distance_mm`` over the BBs that did not move, ``moved`` (indices) and
+    PhantomDiffResult
+        The alignment, ``rms_distance_mm`` over the BBs that did not move, ``moved`` (indices) and
         ``bbs`` (per BB: label, displacement and distance mm, sigma mm, z, moved).
 
     Raises
@@ -450,13 +567,11 @@ def phantom_diff(a: Phantom, b: Phantom, *, tol_mm: float = DEFAULT_MOVED_TOL_MM
         inlier = new
     rows = []
     for i in range(a.n_bbs):
-        rows.append({"bb": i, "label": [int(x) for x in a.bb_labels[i]],
-                     "displacement_mm": [float(x) for x in d[i]], "distance_mm": float(dn[i]),
-                     "sigma_mm": float(sig_n[i]), "z": float(dn[i] / sig_n[i]) if sig_n[i] > 0 else None,
-                     "moved": bool(moved[i])})
+        rows.append(BBDisplacement(i, [int(x) for x in a.bb_labels[i]], [float(x) for x in d[i]], float(dn[i]),
+                                   float(sig_n[i]), float(dn[i] / sig_n[i]) if sig_n[i] > 0 else None,
+                                   bool(moved[i])))
     ang = float(rotation_angle_deg(q))
-    return {"a": a.name, "b": b.name, "tolerance_mm": tol_mm, "k_sigma": k_sigma,
-            "alignment": {"rotation_deg": ang, "translation_mm": [float(x) for x in t],
-                          "reference_bbs": int(inlier.sum())},
-            "rms_distance_mm": float(np.sqrt(np.mean(dn[~moved] ** 2))) if np.any(~moved) else float("nan"),
-            "moved": [int(i) for i in np.flatnonzero(moved)], "bbs": rows}
+    return PhantomDiffResult(
+        a.name, b.name, tol_mm, k_sigma, DiffAlignment(ang, [float(x) for x in t], int(inlier.sum())),
+        float(np.sqrt(np.mean(dn[~moved] ** 2))) if np.any(~moved) else float("nan"),
+        [int(i) for i in np.flatnonzero(moved)], rows)

@@ -21,6 +21,7 @@ projections (:mod:`cbctcal.io.scratch`).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -31,6 +32,7 @@ import scipy.fft
 from .geometry import Orbit
 from .grid import ReconstructionError, Volume
 from .projections import KINDS, log_normalise
+from .results import Result
 
 WINDOWS = ("ram-lak", "shepp-logan", "cosine", "hann")
 
@@ -1187,10 +1189,65 @@ def filled_views_warning(fm, spec: str) -> str | None:
             "deg): their geometry is an estimate, not a measurement")
 
 
+@dataclass
+class ReconstructResult(Result):
+    """What :func:`reconstruct_to_file` wrote (``to_dict()``: what ``cbctcal reconstruct --json`` prints).
+
+    Attributes
+    ----------
+    output : str
+        The ``cbctcal-volume`` file.
+    geometry : str
+        The geometry used (:func:`resolve_geometry`'s description of it).
+    views : int
+        Views backprojected.
+    volume_xyz : list of int
+        Voxels along x, y, z.
+    voxel_mm : list of float
+        The voxel's size along x, y, z, mm.
+    origin_mm : list of float
+        The centre of the first voxel, mm.
+    window : str
+        The ramp filter's window.
+    weights : str
+        The redundancy weights (full scan, half-fan or short scan).
+    seconds : float
+        The reconstruction's wall time.
+    mvoxel_view_per_s : float
+        Its speed: million voxel-views per second.
+    value_range_per_mm : list of float
+        The smallest and largest attenuation written, 1/mm.
+    tiff : str or None
+        The TIFF stack also written (None: none).
+    slab : int or None
+        Rows of y built at a time (None: in core).
+    scheduler : str or None
+        The Dask scheduler of the slabs (None: none).
+    warnings : list of str
+        Lines for ``cbctcal: warning:``.
+    """
+
+    output: str
+    geometry: str
+    views: int
+    volume_xyz: list
+    voxel_mm: list
+    origin_mm: list
+    window: str
+    weights: str
+    seconds: float
+    mvoxel_view_per_s: float
+    value_range_per_mm: list
+    tiff: str | None = None
+    slab: int | None = None
+    scheduler: str | None = None
+    warnings: list = field(default_factory=list)
+
+
 def reconstruct_to_file(scan_path, output, *, geometry: str = "nominal", volume: Volume | None = None,
                         size=None, voxel: float | None = None, center=(0.0, 0.0, 0.0), window: str = "ram-lak", chunk: int = 16, tiff=None, force: bool = False,
                         command: str | None = None, progress: Callable[[int], None] | None = None,
-                        slab: int | None = None, scheduler: str | None = None, scratch=None) -> dict:
+                        slab: int | None = None, scheduler: str | None = None, scratch=None) -> ReconstructResult:
     """Reconstruct a scan file with the chosen geometry and write a ``cbctcal-volume`` file.
 
     The volume is ``volume`` if given, else ``size`` (nx, ny, nz) voxels of ``voxel`` mm about
@@ -1241,10 +1298,8 @@ def reconstruct_to_file(scan_path, output, *, geometry: str = "nominal", volume:
 
     Returns
     -------
-    dict
-        ``output``, ``geometry``, ``views``, ``volume_xyz``, ``voxel_mm``, ``origin_mm``, ``window``,
-        ``weights``, ``seconds``, ``mvoxel_view_per_s``, ``value_range_per_mm``, ``tiff``, ``slab``,
-        ``scheduler`` and ``warnings`` (what ``cbctcal reconstruct`` prints).
+    ReconstructResult
+        What ``cbctcal reconstruct`` prints.
 
     Raises
     ------
@@ -1305,10 +1360,11 @@ def reconstruct_to_file(scan_path, output, *, geometry: str = "nominal", volume:
             if tiff is not None:
                 write_tiff_stack(tmps[1], data, volume.spacing, force=True)
         value_range = [float(data.min()), float(data.max())]
-    return {"output": str(output), "geometry": source, "views": len(orbit),
-            "volume_xyz": [volume.shape[2], volume.shape[1], volume.shape[0]],
-            "voxel_mm": list(volume.spacing), "origin_mm": list(volume.origin), "window": window,
-            "weights": settings["weights"], "seconds": elapsed,
-            "mvoxel_view_per_s": volume.n_voxels * len(orbit) / 1e6 / max(elapsed, 1e-9),
-            "value_range_per_mm": value_range, "tiff": str(tiff) if tiff else None,
-            "slab": slab, "scheduler": scheduler, "warnings": warnings}
+    return ReconstructResult(
+        output=str(output), geometry=source, views=len(orbit),
+        volume_xyz=[volume.shape[2], volume.shape[1], volume.shape[0]],
+        voxel_mm=list(volume.spacing), origin_mm=list(volume.origin), window=window,
+        weights=settings["weights"], seconds=elapsed,
+        mvoxel_view_per_s=volume.n_voxels * len(orbit) / 1e6 / max(elapsed, 1e-9),
+        value_range_per_mm=value_range, tiff=str(tiff) if tiff else None,
+        slab=slab, scheduler=scheduler, warnings=warnings)

@@ -35,6 +35,7 @@ from .checks import Check
 from .errors import CbctcalError
 from .io import ScanInfo
 from .measured import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED
+from .results import Result
 
 
 PNG_DPI = 80
@@ -232,10 +233,10 @@ def compare_figure(c) -> Figure:
     for ax in (a1, a2, a3):
         ax.grid(alpha=0.3)
     a3.set_xlabel("nominal gantry angle (deg)")
-    fig.suptitle(f"drift against the baseline: {s['verdict'].upper()}", fontsize=11)
+    fig.suptitle(f"drift against the baseline: {s.verdict.upper()}", fontsize=11)
     return Figure("drift", "Drift against the baseline",
-                  f"Tonight against {s.get('baseline', {}).get('file', 'the baseline')}: reprojection shift of held-out "
-                  f"points at the isocentre and drift (moving average over {s['smoothing_deg']:g} deg) of the quantities "
+                  f"Tonight against {(s.baseline or {}).get('file', 'the baseline')}: reprojection shift of held-out "
+                  f"points at the isocentre and drift (moving average over {s.smoothing_deg:g} deg) of the quantities "
                   "that decide the verdict; dashed: tolerances.", _png(fig))
 
 
@@ -722,13 +723,13 @@ def detection_section(bf, scan: ScanInfo, *, limit: int = MAX_DETECTION_VIEWS) -
                 "off-panel ones at the edge of the margin.")
         figs.append(Figure(f"detect_view{i:0{width}d}", f"Detection: {title}", cap, _png(fig)))
     s = summarise(det)
-    n = s["views"]
-    rows = [("views usable", f"{s['views_ok']} of {n}")]
+    n = s.views
+    rows = [("views usable", f"{s.views_ok} of {n}")]
     total = det.status.size
     for c in STATUS_STYLE:
         k = int(np.sum(det.status == c))
         rows.append((f"BBs {STATUS_STYLE[c][0]}", f"{k} ({100.0 * k / total:.1f} % of {total} BB-views)" if total else "0"))
-    for k, v in (s["rejections"] or {}).items():
+    for k, v in (s.rejections or {}).items():
         rows.append((f"rejected or fallback: {k}", str(v)))
     by_reason: dict[str, list[int]] = {}
     for k, v in reasons.items():
@@ -742,13 +743,13 @@ def detection_section(bf, scan: ScanInfo, *, limit: int = MAX_DETECTION_VIEWS) -
         caption += (f" {len(left_out)} more flagged views not drawn (at most {limit} in all): "
                     + ", ".join(str(v) for v in left_out[:30]) + (", ..." if len(left_out) > 30 else "") + ".")
     table = {"title": "Detection", "header": ("quantity", "value"), "rows": rows, "caption": caption}
-    facts = [("detection: labelling", s["labelling"]),
-             ("detection: BBs found per view (min, median)", f"{s['found_per_view_min']}, {s['found_per_view_median']:g}"),
-             ("detection: centre uncertainty, median (px)", s["sigma_median_px"])]
+    facts = [("detection: labelling", s.labelling),
+             ("detection: BBs found per view (min, median)", f"{s.found_per_view_min}, {s.found_per_view_median:g}"),
+             ("detection: centre uncertainty, median (px)", s.sigma_median_px)]
     fitted = rms[np.isfinite(rms) & det.view_ok]
     if fitted.size:
         facts.append(("detection: fitted-projection residual of usable views, median (px RMS)", float(np.median(fitted))))
-    checks = [Check("detect", "usable views", s["views_ok"], "views", 1, s["views_ok"] >= 1, bound="min")]
+    checks = [Check("detect", "usable views", s.views_ok, "views", 1, s.views_ok >= 1, bound="min")]
     return DetectionSection(figs, table, facts, checks, chosen, left_out)
 
 
@@ -1035,10 +1036,35 @@ def render_html(rd: ReportData, title: str) -> str:
     return "\n".join(out) + "\n"
 
 
+@dataclass
+class ReportResult(Result):
+    """What :func:`write_report` wrote (``to_dict()``: what ``cbctcal report --json`` prints).
+
+    Attributes
+    ----------
+    output : str
+        The HTML file.
+    figures : list of str
+        The PNG files.
+    checks : int
+        The checks in the report's table.
+    passed : bool
+        Whether every check that decides the verdict passed.
+    failed : list of str
+        ``source:name`` of the gating checks that failed.
+    """
+
+    output: str
+    figures: list
+    checks: int
+    passed: bool
+    failed: list
+
+
 def write_report(flexmap, output, *, baseline=None, scan=None, volume=None, qa=None, bbs=None, png_dir=None,
-                 force: bool = False, title: str | None = None, compare_kw: dict | None = None) -> dict:
+                 force: bool = False, title: str | None = None, compare_kw: dict | None = None) -> ReportResult:
     """Build the report and write ``output`` (HTML) and the PNGs (in ``png_dir``, default
-    ``<output stem>_figures/`` beside it), atomically. Returns a summary.
+    ``<output stem>_figures/`` beside it), atomically. Returns its summary (:class:`ReportResult`).
 
     Parameters
     ----------
@@ -1059,9 +1085,8 @@ def write_report(flexmap, output, *, baseline=None, scan=None, volume=None, qa=N
 
     Returns
     -------
-    dict
-        ``output``, ``figures`` (PNG paths), ``checks`` (their number), ``passed`` and ``failed``
-        (``source:name`` of the failed gating checks).
+    ReportResult
+        What ``cbctcal report`` prints.
 
     Raises
     ------
@@ -1088,6 +1113,5 @@ def write_report(flexmap, output, *, baseline=None, scan=None, volume=None, qa=N
         for tmp, f in zip(tmps[1:], rd.figures):
             tmp.write_bytes(f.png)
     gating = [c for c in rd.checks if c.decides_verdict and c.passed is not None]
-    return {"output": str(out), "figures": [str(p) for p in pngs], "checks": len(rd.checks),
-            "passed": all(c.passed for c in gating),
-            "failed": [f"{c.source}:{c.name}" for c in gating if not c.passed]}
+    return ReportResult(str(out), [str(p) for p in pngs], len(rd.checks), all(c.passed for c in gating),
+                        [f"{c.source}:{c.name}" for c in gating if not c.passed])

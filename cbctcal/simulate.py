@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Callable, Iterator
 
 import numba
@@ -30,6 +30,7 @@ from .flex import FLEX_CHANNELS, FLEX_UNITS, FlexModel, perturb_orbit
 from .io import ScanWriter, Truth, atomic_h5, SCAN_SCHEMA
 from .phantom import Phantom
 from .projections import KINDS, log_normalise
+from .results import Result
 
 
 class SimulationError(CbctcalError, ValueError):
@@ -478,6 +479,58 @@ def _detector_response(li: np.ndarray, s: SimulationSettings, rng: np.random.Gen
     return log_normalise(counts, s.i0).astype(np.float32)  # no photon: half a photon
 
 
+@dataclass
+class SimulateResult(Result):
+    """What :func:`simulate_scan` wrote, as ``cbctcal simulate`` prints it (``to_dict()``: its ``--json``).
+
+    Attributes
+    ----------
+    output : str
+        The scan file written.
+    views : int
+        Projections rendered.
+    detector : dict
+        ``cols``, ``rows`` and ``pitch_mm`` (u, v) of the panel.
+    phantom : str
+        The phantom's name.
+    bbs : int
+        Its BBs.
+    bbs_in_field_fraction : float
+        The fraction of the (view, BB) projections that fall on the panel.
+    kind : str
+        ``"intensity"`` or ``"line_integral"``.
+    i0 : float
+        Bare-beam photons per pixel.
+    noise : bool
+        Whether Poisson noise was drawn.
+    seed : int
+        The seed of the noise and the flexmap's jitter.
+    flexmap : str
+        The true flexmap's name (``"none"``: the nominal orbit).
+    flexmap_peak : dict
+        Channel -> ``{"max_abs": float, "units": "mm" or "deg"}``: the flexmap's largest deviation.
+    value_range : list of float
+        The smallest and largest projection value written.
+    warnings : list of str
+        BBs off the panel (lines for ``cbctcal: warning:``).
+    """
+
+    output: str
+    views: int
+    detector: dict
+    phantom: str
+    bbs: int
+    bbs_in_field_fraction: float
+    kind: str
+    i0: float
+    noise: bool
+    seed: int
+    flexmap: str
+    flexmap_peak: dict
+    value_range: list
+    warnings: list = field(default_factory=list)
+
+
 def simulate_scan(
     output,
     phantom: Phantom,
@@ -489,12 +542,12 @@ def simulate_scan(
     command: str | None = None,
     progress: Callable[[int], None] | None = None,
     chunk: int = 8,
-) -> dict:
+) -> SimulateResult:
     """Render a scan of ``phantom`` on ``nominal`` perturbed by ``flex`` and write it to ``output``.
 
     The file holds the projections, the nominal orbit (what the machine believes), and under
     ``/truth`` the true orbit, its matrices, the flexmap channel values and every BB's exact
-    projected centre. Returns a summary (JSON-serialisable).
+    projected centre. Returns its summary (:class:`SimulateResult`).
 
     Parameters
     ----------
@@ -519,11 +572,8 @@ def simulate_scan(
 
     Returns
     -------
-    dict
-        ``output``, ``views``, ``detector`` (cols, rows, pitch mm), ``phantom``, ``bbs``,
-        ``bbs_in_field_fraction``, ``kind``, ``i0``, ``noise``, ``seed``, ``flexmap``,
-        ``flexmap_peak`` (per channel ``max_abs``, mm or deg), ``value_range`` and ``warnings``
-        (BBs off the panel).
+    SimulateResult
+        What ``cbctcal simulate`` prints (its :meth:`~SimulateResult.to_dict` is the ``--json``).
 
     Raises
     ------
@@ -564,19 +614,19 @@ def simulate_scan(
         few = int(np.sum(inside.mean(1) < 0.5))
         warnings.append(f"only {100 * inside.mean():.0f} % of the BB projections fall on the panel ({few} of "
                         f"{len(nominal)} views see fewer than half the BBs)")
-    return {
-        "output": str(output),
-        "views": len(nominal),
-        "detector": {"cols": det.n_u, "rows": det.n_v, "pitch_mm": [det.pitch_u, det.pitch_v]},
-        "phantom": phantom.name,
-        "bbs": phantom.n_bbs,
-        "bbs_in_field_fraction": float(inside.mean()),
-        "kind": settings.kind,
-        "i0": settings.i0,
-        "noise": settings.noise,
-        "seed": settings.seed,
-        "flexmap": flex.name,
-        "flexmap_peak": {c: {"max_abs": float(np.max(np.abs(flex_vals[c]))), "units": FLEX_UNITS[c]} for c in FLEX_CHANNELS},
-        "value_range": [lo, hi],
-        "warnings": warnings,
-    }
+    return SimulateResult(
+        output=str(output),
+        views=len(nominal),
+        detector={"cols": det.n_u, "rows": det.n_v, "pitch_mm": [det.pitch_u, det.pitch_v]},
+        phantom=phantom.name,
+        bbs=phantom.n_bbs,
+        bbs_in_field_fraction=float(inside.mean()),
+        kind=settings.kind,
+        i0=settings.i0,
+        noise=settings.noise,
+        seed=settings.seed,
+        flexmap=flex.name,
+        flexmap_peak={c: {"max_abs": float(np.max(np.abs(flex_vals[c]))), "units": FLEX_UNITS[c]} for c in FLEX_CHANNELS},
+        value_range=[lo, hi],
+        warnings=warnings,
+    )

@@ -129,7 +129,7 @@ def test_refine_starts_from_cho_without_fallback(noisy):
     from cbctcal.calib.common import FLAG_FALLBACK
 
     r = noisy[4]["refine"]
-    assert r.details["refine_starts"]["cho"] == 120
+    assert r.details.refine_starts["cho"] == 120
     assert not np.any(r.fits.flags & FLAG_FALLBACK)
 
 
@@ -141,14 +141,14 @@ def test_refine_falls_back_when_cho_fails():
     uv[2, [0, 1, 2, 3, 4, 5, 6, 7]] = np.nan  # ring 0 keeps 4: no conic, Cho is undefined
     r = calibrate(uv, sig, LAB, X, nom, method="refine", min_per_ring=4)
     assert r.fits.flags[2] & FLAG_FALLBACK and not r.fits.flags[2] & BAD_FLAGS
-    assert r.details["refine_starts"]["cho"] == 5
+    assert r.details.refine_starts["cho"] == 5
     z = param_err(r.orbit, true)[2] / r.fits.std[2]  # a real estimate, within its stated error
     assert np.abs(z).max() < 4 and r.fits.rms_px[2] < 0.1
 
 
 def test_refine_beats_dlt_and_reaches_cramer_rao(noisy):
     nom, true, uv, sig, res = noisy
-    ref, dlt = res["refine"].accuracy, res["dlt"].accuracy
+    ref, dlt = res["refine"].accuracy.to_dict(), res["dlt"].accuracy.to_dict()
     assert ref["reprojection_px"]["rms"] <= dlt["reprojection_px"]["rms"]
     crb = cramer_rao(true, X, 0.1, nom)
     for k, bound in crb.items():
@@ -174,11 +174,11 @@ def test_refine_standard_errors_are_consistent(noisy):
 
 def test_smooth_beats_refine_on_along_beam_and_tilts(noisy):
     _, _, _, _, res = noisy
-    sm, ref = res["smooth"].accuracy, res["refine"].accuracy
+    sm, ref = res["smooth"].accuracy.to_dict(), res["refine"].accuracy.to_dict()
     for k in ("source_w", "detector_w", "theta", "phi"):
         assert sm[k]["rms"] * 3 < ref[k]["rms"], (k, sm[k]["rms"], ref[k]["rms"])
     assert sm["reprojection_px"]["rms"] < ref["reprojection_px"]["rms"]
-    assert 1 <= res["smooth"].details["order"] <= 6
+    assert 1 <= res["smooth"].details.smooth["order"] <= 6
 
 
 def test_smooth_keeps_a_step():
@@ -193,9 +193,9 @@ def test_smooth_keeps_a_step():
     sig = np.full(uv.shape[:2], 0.1)
     ref = calibrate(uv, sig, LAB, X, nom, method="refine", truth_orbit=true)
     sm = calibrate(uv, sig, LAB, X, nom, method="smooth", truth_orbit=true)
-    assert 60 in sm.details["steps_at_views"]
-    assert sm.accuracy["reprojection_px"]["rms"] <= ref.accuracy["reprojection_px"]["rms"]
-    assert sm.accuracy["detector_u"]["rms"] <= ref.accuracy["detector_u"]["rms"]
+    assert 60 in sm.details.smooth["steps_at_views"]
+    assert sm.accuracy.reprojection_px["rms"] <= ref.accuracy.reprojection_px["rms"]
+    assert sm.accuracy.error("detector_u")["rms"] <= ref.accuracy.error("detector_u")["rms"]
 
 
 def test_smooth_keeps_a_deviating_view():
@@ -222,7 +222,7 @@ def test_single_bb_recovers_pure_detector_shifts():
     p[:, 4] += rng.normal(0, 2, 30)
     true = Orbit(p, DET)
     r = calibrate(true.project(X), None, LAB, X, nom, method="single-bb")
-    assert r.details["bb"] == 24  # the marker is nearest the isocentre
+    assert r.details.bb == 24  # the marker is nearest the isocentre
     assert np.abs(r.orbit.params - p).max() < 1e-9
     r2 = calibrate(true.project(X), None, LAB, X, nom, method="single-bb", bb=3)
     assert np.abs(r2.orbit.params - p).max() < 1e-9
@@ -357,7 +357,7 @@ def test_cli_calibrate_writes_a_readable_flexmap(tmp_path):
     assert head["vs_truth"]["reprojection_px"] < 0.1
     assert head["subpixel_bias"] == {"applied": False}  # Gaussian noise: no phase bias to remove
     fm = read_flexmap(out)
-    assert fm.details["subpixel_bias"]["applied"] is False and fm.details["subpixel_bias"]["rounds"]
+    assert fm.details.subpixel_bias["applied"] is False and fm.details.subpixel_bias["rounds"]
     assert fm.method == "refine" and len(fm.orbit) == 24
     e = phys_difference(physical_local(fm.orbit, fm.nominal), physical_local(true, fm.nominal))
     assert np.abs(e[:, [0, 1, 3, 4]]).max() < 1.0  # transverse source/panel positions, mm
@@ -419,13 +419,13 @@ def test_headline_is_typed_and_its_dict_keeps_the_printed_order():
     r = calibrate(uv, sig, LAB, X, nom, truth_orbit=true)
     h = r.headline()
     assert isinstance(h, Headline) and h.views == 24 and h.views_good == 24 and h.phantom_refinement is None
-    assert h.method_details == {"refine_starts": r.details["refine_starts"]}
+    assert h.method_details == {"refine_starts": r.details.refine_starts}
     d = h.to_dict()
     assert list(d) == ["method", "views", "views_good", "views_flagged", "complete", "views_filled", "filled_views",
                        "largest_gap_deg", "residual_rms_px", "residual_max_px", "mean_sid_mm", "mean_sdd_mm",
                        "isocentre_mm", "rotation_axis_direction", "refine_starts", "flag_counts", "subpixel_bias",
                        "vs_truth"]
-    assert d["vs_truth"]["reprojection_px"] == r.accuracy["reprojection_px"]["rms"] and d["filled_views"] == "none"
+    assert d["vs_truth"]["reprojection_px"] == r.accuracy.reprojection_px["rms"] and d["filled_views"] == "none"
     json.dumps(d)  # what `calibrate --json` prints
     s = calibrate(uv, sig, LAB, X, nom, method="single-bb").headline().to_dict()
     assert list(s)[-3:] == ["rotation_axis_direction", "bb", "flag_counts"] and "vs_truth" not in s

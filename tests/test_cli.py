@@ -153,10 +153,23 @@ def test_detect_file_writes_the_bbs_with_its_provenance(tmp_path):
 
     out = tmp_path / "bbs.h5"
     s = detect_file(REPO / "sample_data" / "scan_small.h5", out)
-    assert s["output"] == str(out) and s["views_ok"] == s["views"] > 0
+    assert s.output == str(out) and s.summary.views_ok == s.summary.views > 0
     bf = read_bbs(out)
     assert bf.provenance["command"] == LIBRARY_COMMAND
-    assert int(bf.detections.view_ok.sum()) == s["views_ok"]
+    assert int(bf.detections.view_ok.sum()) == s.summary.views_ok
+    d = s.to_dict()  # what --json prints: the output, then the summary's keys in place
+    assert list(d)[:3] == ["output", "views", "bbs_per_view"] and d["labels"] == s.summary.labels.to_dict()
+
+
+def test_phantom_diff_returns_a_typed_result_written_as_its_json():
+    from cbctcal.phantom import load_phantom
+    from cbctcal.phantom_measure import phantom_diff
+
+    d = phantom_diff(load_phantom("cho24"), load_phantom("cho24"))
+    assert d.moved == [] and d.alignment.reference_bbs == d.bbs[-1].bb + 1 and not d.bbs[0].moved
+    j = d.to_dict()
+    assert list(j) == ["a", "b", "tolerance_mm", "k_sigma", "alignment", "rms_distance_mm", "moved", "bbs"]
+    assert list(j["bbs"][0]) == ["bb", "label", "displacement_mm", "distance_mm", "sigma_mm", "z", "moved"]
 
 
 def test_json_output_leads_with_the_version():

@@ -12,6 +12,7 @@ from click.testing import CliRunner
 
 from cbctcal.cli import main
 from cbctcal.checks import Check
+from cbctcal.results import Result
 from cbctcal.compare import (CompareError, CompareSummary, compare_flexmaps, compare_orbits, interpolate_over_gantry,
                              moving_average)
 from cbctcal.geometry import Detector, circular_orbit, transform_orbit
@@ -87,10 +88,10 @@ def test_tilt_drift_fails_on_theta_only():
                                           cos=LINAC.channels["theta"].cos), seed=5)
     c = compare_orbits(base, nom, tilted, nom2)
     assert not c.passed
-    th = check(c.summary, "theta")
+    th = check(c.summary.to_dict(), "theta")
     assert th["value"] == pytest.approx(0.3, abs=0.03) and not th["passed"]
-    assert set(c.summary["failed"]) <= {"theta", "reprojection_shift"}
-    assert check(c.summary, "eta")["passed"] and check(c.summary, "source_u")["passed"]
+    assert set(c.summary.failed) <= {"theta", "reprojection_shift"}
+    assert check(c.summary.to_dict(), "eta")["passed"] and check(c.summary.to_dict(), "source_u")["passed"]
     # typed: the summary's checks are Check objects; the failed list is the deciding ones that failed
     s = c.summary
     assert isinstance(s, CompareSummary) and all(isinstance(x, Check) and x.source == "compare" for x in s.checks)
@@ -104,7 +105,8 @@ def test_tilt_drift_fails_on_theta_only():
                         "error", "verdict", "lower", "upper", "decided_at_gantry_deg"]
     assert c0["gating"] is True and c0["statistic"] == "max over views of the RMS over FOV points, at the isocentre"
     assert c0["verdict"] in ("pass", "drift", "inconclusive") and c0["lower"] <= c0["value"] <= c0["upper"]
-    assert json.dumps(d) and dict(s) == d  # JSON-serialisable; the mapping view is to_dict()
+    assert json.dumps(d)  # JSON-serialisable
+    assert isinstance(s, Result) and not hasattr(s, "__getitem__")  # a result read by attribute, not a mapping
 
 
 def test_phantom_placement_is_not_drift():
@@ -112,11 +114,11 @@ def test_phantom_placement_is_not_drift():
     q = rotation_from_vector(np.radians([0.5, -0.3, 0.8]))
     moved = transform_orbit(base, q, [3.0, -2.0, 1.5])  # the same orbit seen from a phantom placed elsewhere
     c = compare_orbits(base, nom, moved, nom)
-    assert c.passed and c.summary["reprojection_shift_mm"]["max"] < 1e-3
-    assert np.linalg.norm(c.summary["alignment"]["translation_mm"]) == pytest.approx(np.linalg.norm([3, -2, 1.5]),
+    assert c.passed and c.summary.reprojection_shift_mm["max"] < 1e-3
+    assert np.linalg.norm(c.summary.alignment["translation_mm"]) == pytest.approx(np.linalg.norm([3, -2, 1.5]),
                                                                                       rel=1e-3)
     c2 = compare_orbits(base, nom, moved, nom, align=False)
-    assert not c2.passed and "reprojection_shift" in c2.summary["failed"]
+    assert not c2.passed and "reprojection_shift" in c2.summary.failed
 
 
 def test_short_baseline_arc_leaves_views_uncovered():
@@ -124,7 +126,7 @@ def test_short_baseline_arc_leaves_views_uncovered():
     ton, nom2 = machine(90, seed=2)
     c = compare_orbits(base, nom, ton, nom2)
     n_in = int(np.sum(np.degrees(nom2.param("gantry")) <= 200.0 + 1e-9))
-    assert c.summary["views_compared"] == n_in and c.summary["views_not_covered"] == 90 - n_in
+    assert c.summary.views_compared == n_in and c.summary.views_not_covered == 90 - n_in
     assert c.passed
     far, nom3 = machine(10, arc_deg=40.0, start_deg=250.0)
     with pytest.raises(CompareError, match="within the baseline's gantry arc"):
@@ -137,7 +139,7 @@ def test_flagged_views_are_left_out(tmp_path, files):
     flags[:10] = 2  # filled from neighbours
     write_test_flexmap(tmp_path / "t.h5", t, nom, flags=flags)
     c = compare_flexmaps(files["baseline"], tmp_path / "t.h5")
-    assert c.summary["views_compared"] == 80 and c.summary["views_flagged_tonight"] == 10
+    assert c.summary.views_compared == 80 and c.summary.views_flagged_tonight == 10
     assert 0 not in c.views
 
 

@@ -218,7 +218,7 @@ def dead_column_scans(tmp_path_factory):
     # the column: 1.5 px beside the centre of a BB of view 0 near the middle of the panel
     j = int(np.argmin(np.abs(uv[0, :, 0] - 176) + np.abs(uv[0, :, 1] - 176)))
     col = int(np.floor(uv[0, j, 0] + 1.5))
-    geo = GeometrySpec(0.5, 0.5, sid=1000.0, sdd=1536.0)
+    geo = GeometrySpec(pitch_u=0.5, pitch_v=0.5, sid=1000.0, sdd=1536.0)
     tifffile.imwrite(tmp / "p.tif", counts, photometric="minisblack")
     import_scan([tmp / "p.tif"], tmp / "clean.h5", PH, geo, i0=1e5)
     flat = np.full(counts.shape[1:], 1e5, np.float32)

@@ -89,11 +89,11 @@ def test_merged_shadows_are_dropped_never_blended(default_scan):
     _, det, info = default_scan
     truth = info.truth.bb_uv
     model = PhantomModel.from_phantom(info.phantom)
-    from cbctcal.detect.matrices import _shadow_radii
+    from cbctcal.detect.matrices import shadow_radii
 
     n_overlap = 0
     for i in range(len(truth)):
-        r = _shadow_radii(info.nominal[i], model.world, model.diameters)
+        r = shadow_radii(info.nominal[i], model.world, model.diameters)
         d = np.linalg.norm(truth[i][:, None] - truth[i][None], axis=-1) + np.eye(len(r)) * 1e9
         overlapping = (d < r[:, None] + r[None]).any(1)  # shadows that really overlap
         n_overlap += overlapping.sum()
@@ -399,7 +399,7 @@ def test_helix_phantom_detected_and_calibrated_end_to_end(tmp_path):
     assert det.view_ok.sum() >= 34
     r = calibrate(det.uv, det.sigma, det.labels, load_phantom("example-bblist").world_bbs(), info.nominal,
                   view_ok=det.view_ok, truth_orbit=info.truth.orbit, phantom=info.phantom)
-    assert r.accuracy["reprojection_px"]["rms"] < 0.05
+    assert r.accuracy.reprojection_px["rms"] < 0.05
 
 
 @pytest.mark.slow
@@ -424,7 +424,7 @@ def test_blank_first_views_lose_nothing(tmp_path):
 
     measured = (r.fits.flags & (FLAG_TOO_FEW | FLAG_FILLED | FLAG_FAILED | FLAG_RESIDUAL)) == 0
     assert not measured[:20].any() and measured[20:].sum() >= 35
-    assert r.accuracy["reprojection_px"]["rms"] < 0.05
+    assert r.accuracy.reprojection_px["rms"] < 0.05
 
 
 @pytest.mark.slow

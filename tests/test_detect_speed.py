@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 
 from cbctcal.detect import MirroredPanelError, detect_scan
-from cbctcal.detect.centres import _iso_direction, _measure, _psum
+from cbctcal.detect.centres import _iso_direction, _psum, measure_shadow
 from cbctcal.geometry import Detector, circular_orbit, wrap_angle
 from cbctcal.flex import FlexModel
 from cbctcal.phantom import load_phantom
 from cbctcal.simulate import SimulationSettings, simulate_scan
 
 
-# -- the numpy statement of detect.centres._measure and _iso_direction (before they were compiled) ----
+# -- the numpy statement of detect.centres.measure_shadow and _iso_direction (before they were compiled) ----
 
 def _measure_numpy(T, L, p0, r, margin, others, other_r, i0_var, floor, taper=0.0):
     n_v, n_u = T.shape
@@ -159,7 +159,7 @@ def test_compiled_centroid_is_the_numpy_one(taper, i0_var):
             others, other_r = np.delete(c, j, 0), np.delete(rad, j)
             p0 = c[j] + rng.normal(0, 0.4, 2)
             a = _measure_numpy(T, L, p0, rad[j], 1.0, others, other_r, i0_var, 0.004, taper)
-            b = _measure(T, L, p0, rad[j], 1.0, others, other_r, i0_var, 0.004, taper)
+            b = measure_shadow(T, L, p0, rad[j], 1.0, others, other_r, i0_var, 0.004, taper)
             assert b.ok == a[5]
             assert np.array_equal(b.uv, a[0]) and b.integral == a[1]
             assert b.annulus_max == a[3] and b.annulus_rms == a[6]

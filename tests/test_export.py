@@ -283,8 +283,8 @@ def test_a_scan_exports_its_nominal_geometry(tmp_path):
 
     tif = tmp_path / "p.tif"
     tifffile.imwrite(tif, np.zeros((5, 16, 20), np.float32))
-    import_scan([tif], tmp_path / "scan.h5", load_phantom("cho24"), GeometrySpec(1.0, 1.0, sid=900.0, sdd=1400.0),
-                kind="line_integral")
+    import_scan([tif], tmp_path / "scan.h5", load_phantom("cho24"),
+                GeometrySpec(pitch_u=1.0, pitch_v=1.0, sid=900.0, sdd=1400.0), kind="line_integral")
     r = run(["export", str(tmp_path / "scan.h5"), "--format", "matrices", "-o", str(tmp_path / "m"), "--json"])
     assert r.exit_code == 0 and json.loads(r.output)["what"] == "scan nominal geometry"
     nominal = circular_orbit(5, Detector(20, 16, 1.0, 1.0), sid=900.0, sdd=1400.0)

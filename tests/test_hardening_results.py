@@ -88,7 +88,7 @@ def test_3_filled_views_make_an_incomplete_calibration(tiny, tmp_path):
     head = json.loads(r.stdout)
     assert head["complete"] is False and head["filled_views"] == "10-14"
     assert head["largest_gap_deg"] == pytest.approx(50.0, abs=1e-6)
-    assert fm.details["coverage"]["complete"] is False
+    assert fm.details.coverage["complete"] is False
     # settable: the same file passes looser limits; a complete calibration exits 0
     r = run(["calibrate", tmp_path / "holes.h5", "-o", tmp_path / "fm2.h5", "--max-filled-fraction", 0.2,
              "--max-gap", 60, "-q"])
@@ -112,8 +112,8 @@ def test_3_filled_views_make_an_incomplete_calibration(tiny, tmp_path):
     # compare: a filled view is not measured, never a pass
     c = compare_flexmaps(tmp_path / "full_fm.h5", tmp_path / "fm.h5")
     assert not set(c.views) & set(filled) and not c.passed
-    assert set(c.summary["failed"]) == {"filled_views_tonight", "largest_gap_tonight"}
-    assert c.summary["verdict"] == "incomplete"
+    assert set(c.summary.failed) == {"filled_views_tonight", "largest_gap_tonight"}
+    assert c.summary.verdict == "incomplete"
     assert compare_flexmaps(tmp_path / "full_fm.h5", tmp_path / "full_fm.h5").passed
     # report: the verdict holds coverage and residuals (it said PASS on 'usable views >= 1')
     r = run(["report", tmp_path / "fm.h5", "-o", tmp_path / "r.html", "--json"])
@@ -143,11 +143,11 @@ def test_4_compare_flexmaps_of_two_panels_in_mm(tmp_path):
     assert np.abs(orbits["coarse", "same"].project(pts) - orbits["fine", "same"].project(pts)).max() > 50
     # now: the same orbit on the two panels passes with no shift at all ...
     c = compare_flexmaps(tmp_path / "coarse_same.h5", tmp_path / "fine_same.h5")
-    assert c.passed and c.summary["reprojection_shift_mm"]["max"] < 1e-6, c.summary["failed"]
-    assert "compared in mm" in c.summary["note"]
+    assert c.passed and c.summary.reprojection_shift_mm["max"] < 1e-6, c.summary.failed
+    assert "compared in mm" in c.summary.note
     # ... and a 1 mm panel slip reads the same whichever panel tonight's calibration used
-    a = compare_flexmaps(tmp_path / "coarse_same.h5", tmp_path / "fine_slipped.h5").summary
-    b = compare_flexmaps(tmp_path / "coarse_same.h5", tmp_path / "coarse_slipped.h5").summary
+    a = compare_flexmaps(tmp_path / "coarse_same.h5", tmp_path / "fine_slipped.h5").summary.to_dict()
+    b = compare_flexmaps(tmp_path / "coarse_same.h5", tmp_path / "coarse_slipped.h5").summary.to_dict()
     assert a["verdict"] == b["verdict"] == "drift"
     for ca, cb in zip(a["checks"], b["checks"]):
         assert ca["name"] == cb["name"] and ca["value"] == pytest.approx(cb["value"], abs=1e-6), ca["name"]

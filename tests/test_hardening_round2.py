@@ -253,7 +253,7 @@ def test_8_a_gantry_that_never_moved_is_not_a_complete_calibration(files, tmp_pa
     assert r.exit_code == 1, r.output
     assert "disagrees with the nominal orbit" in line and "views 1-11" in line and "gantry" in line, line
     fm = read_flexmap(out)
-    oc = fm.details["orbit_check"]
+    oc = fm.details.orbit_check
     assert oc["agrees"] is False and oc["views"] == list(range(1, 12)) and oc["max_gantry_deg"] > 170
     r = run("calibrate", bbs, "-o", out, "--force", "--json")
     head = json.loads(r.stdout)

@@ -15,8 +15,10 @@ from cbctcal.cli import main
 from cbctcal.export import rtk_xml
 from cbctcal.geometry import Detector, circular_orbit
 from cbctcal.flex import FlexModel, perturb_orbit
+from cbctcal.errors import CbctcalError
 from cbctcal.importers import (
-    GeometrySpec, ImportFormatError, RawSpec, import_scan, orbit_from_rtk_xml, read_angles_file, read_rtk_geometry,
+    GeometrySpec, ImportFormatError, ImportOptions, ImportResult, PhantomSpec, RawSpec, import_scan, orbit_from_rtk_xml,
+    read_angles_file, read_rtk_geometry,
 )
 from cbctcal.io import iter_projections, read_scan_info
 from cbctcal.phantom import load_phantom
@@ -55,7 +57,7 @@ def test_multipage_tiff_line_integrals_round_trip(tmp_path, li):
     tifffile.imwrite(tif, data)
     out = tmp_path / "scan.h5"
     s = import_scan([tif], out, PH, geo(), kind="line_integral")
-    assert s["views"] == N and s["format"] == "tiff"
+    assert s.views == N and s.format == "tiff"
     info = read_scan_info(out)
     assert info.kind == "line_integral" and info.i0 is None and info.truth is None
     np.testing.assert_array_equal(projections(out), data)
@@ -131,7 +133,7 @@ def test_raw_big_endian_float32_with_header_two_files(tmp_path, li):
         files.append(p)
     out = tmp_path / "scan.h5"
     s = import_scan(files, out, PH, geo(), raw=RawSpec(DET.n_v, DET.n_u, "float32", "big", 512), kind="line_integral")
-    assert s["files"] == 2 and s["views"] == N
+    assert s.files == 2 and s.views == N
     np.testing.assert_array_equal(projections(out), data)
 
 
@@ -249,7 +251,7 @@ def test_his_multiframe_and_single_frame_files(tmp_path, li):
     out = tmp_path / "scan.h5"
     s = import_scan([tmp_path / "a.his", tmp_path / "b.his", tmp_path / "c.his"], out, PH, geo(),
                     flat=[tmp_path / "flat.his"])
-    assert s["format"] == "his" and s["views"] == N and s["i0"] == 3e4
+    assert s.format == "his" and s.views == N and s.i0 == 3e4
     assert (read_scan_info(out).nominal.detector.n_u, read_scan_info(out).nominal.detector.n_v) == (DET.n_u, DET.n_v)
     np.testing.assert_allclose(projections(out), counts.astype(np.float32), rtol=1e-6)
     with h5py.File(out) as f:
@@ -287,8 +289,9 @@ def test_rtk_xml_geometry_with_origin_and_spacing(tmp_path, li):
     tif = tmp_path / "p.tif"
     tifffile.imwrite(tif, data)
     out = tmp_path / "scan.h5"
-    s = import_scan([tif], out, PH, GeometrySpec(2.0, 2.0, (-41.0, -22.0), rtk_xml=str(xml)), kind="line_integral")
-    assert s["geometry"].startswith("rtk-xml:")
+    s = import_scan([tif], out, PH, GeometrySpec(pitch_u=2.0, pitch_v=2.0, origin=(-41.0, -22.0), rtk_xml=str(xml)),
+                    kind="line_integral")
+    assert s.geometry.startswith("rtk-xml:")
     nom = read_scan_info(out).nominal
     np.testing.assert_allclose(nom.matrices(), true.matrices(), rtol=1e-12, atol=1e-9)
     # without --origin the detector is centred on detector coordinate (0, 0)
@@ -433,6 +436,118 @@ def test_existing_output_is_not_clobbered(tmp_path, li):
     assert read_scan_info(out).n_views == N
 
 
+# -- the options' rules, in the library (cbctcal.importers.ImportOptions) ----------------------
+
+def opts(tmp_path, **kw):
+    """ImportOptions.from_options of a TIFF in tmp_path with flags geometry, ``kw`` overriding."""
+    tif = tmp_path / "p.tif"
+    if not tif.exists():
+        tifffile.imwrite(tif, np.zeros((3, 8, 8), np.float32), photometric="minisblack")
+    base = dict(files=[tif], output=tmp_path / "o.h5", phantom="cho24", pitch=2.0, sid=1000.0, sdd=1536.0)
+    return ImportOptions.from_options(**{**base, **kw})
+
+
+def refused(tmp_path, error, text, **kw):
+    with pytest.raises(CbctcalError) as e:
+        opts(tmp_path, **kw)
+    assert type(e.value) is error and str(e.value) == text, (type(e.value), str(e.value))
+
+
+RTK_WHOLE = "--rtk-geometry gives the whole orbit; drop --sid/--sdd/--start/--step/--angles/--detector-offset"
+ONE_FILE = "give one geometry file: --rtk-geometry, --varian-xml, --scan-xml or --elekta-frames"
+VENDOR_ANGLES = "--start/--step: the vendor's files give each frame's angle; override them with --angles FILE"
+
+
+@pytest.mark.parametrize("extra", [dict(sid=1000.0), dict(sdd=1536.0), dict(angles_file="a.txt"), dict(step_deg=1.0),
+                                   dict(start_deg=5.0), dict(detector_offset=(1.0, 0.0))])
+def test_rtk_geometry_gives_the_whole_orbit(tmp_path, extra):
+    refused(tmp_path, CbctcalError, RTK_WHOLE, **{"sid": None, "sdd": None, **extra, "rtk_geometry": "g.xml"})
+
+
+def test_rtk_geometry_takes_a_zero_detector_offset_and_start(tmp_path):
+    o = opts(tmp_path, sid=None, sdd=None, rtk_geometry="g.xml", detector_offset=(0.0, 0.0), start_deg=0.0)
+    assert o.geometry.rtk_xml == "g.xml" and o.geometry.override_offset
+
+
+@pytest.mark.parametrize("files", [dict(varian_xml="v.xml", scan_xml="s.xml"), dict(scan_xml="s.xml",
+                                   elekta_frames="f.xml"), dict(rtk_geometry="g.xml", elekta_frames="f.xml")])
+def test_one_geometry_file(tmp_path, files):
+    refused(tmp_path, CbctcalError, ONE_FILE, sid=None, sdd=None, **files)
+
+
+@pytest.mark.parametrize("extra", [dict(start_deg=10.0), dict(step_deg=1.0)])
+def test_vendor_files_give_the_angles(tmp_path, extra):
+    refused(tmp_path, CbctcalError, VENDOR_ANGLES, scan_xml="s.xml", **extra)
+    o = opts(tmp_path, scan_xml="s.xml", angles_file="a.txt")  # --angles overrides them
+    assert (o.geometry.vendor, o.geometry.vendor_xml, o.geometry.angles_file) == ("varian-probeam", "s.xml", "a.txt")
+
+
+@pytest.mark.parametrize("lag, error, text", [
+    ("abc", ImportFormatError, "--lag 'abc': give the coefficients as numbers a1[,a2...], e.g. 0.03,0.01"),
+    ("0.5,0.6", ImportFormatError, None),
+    ("-0.01", ImportFormatError, "--lag coefficients must be finite and >= 0, got -0.01"),
+    ([0.001] * 65, ImportFormatError, "--lag takes 1 to 64 coefficients a1,a2,..., got 65"),
+])
+def test_lag_is_parsed_and_checked(tmp_path, lag, error, text):
+    with pytest.raises(error) as e:
+        opts(tmp_path, lag=lag)
+    assert text is None or str(e.value) == text
+    assert opts(tmp_path, lag="0.05, 0.02").corrections.lag == (0.05, 0.02)
+    assert opts(tmp_path, lag=[0.05]).corrections.lag == (0.05,) and opts(tmp_path).corrections.lag is None
+
+
+def test_raw_options_are_for_raw_files_only(tmp_path):
+    tif = tmp_path / "p.tif"
+    text = (f"--raw-shape, --raw-header: for raw files only, and {tif} is TIFF (its frame size and header come from "
+            "the file; drop the option, or give --format raw)")
+    refused(tmp_path, CbctcalError, text, raw_shape=(8, 8), raw_header=16)
+    refused(tmp_path, CbctcalError, text.replace("--raw-shape, --raw-header", "--raw-frame-header"),
+            raw_frame_header=4)
+    o = opts(tmp_path, fmt="raw", raw_shape=(8, 8), raw_dtype="float32", raw_endian="big", raw_header=16)
+    assert o.raw == RawSpec(8, 8, "float32", "big", 16, 0) and opts(tmp_path).raw is None
+
+
+def test_the_output_is_checked_before_any_work(tmp_path):
+    from cbctcal.io import FormatError
+
+    (tmp_path / "o.h5").write_text("keep")
+    refused(tmp_path, FormatError, f"{tmp_path / 'o.h5'} exists; use --force to overwrite it")
+    assert opts(tmp_path, force=True).force
+    with pytest.raises(FormatError, match="is the input"):
+        opts(tmp_path, output=tmp_path / "p.tif", force=True)
+
+
+def test_the_options_build_the_import(tmp_path):
+    o = opts(tmp_path, kind="line-integral", direction="cw", origin=[-3.0, 4.0], phantom_tilt=(0.0, 0.0, 5.0),
+             dark=[tmp_path / "d.tif"], lag=None, flip_cols=True)
+    g = o.geometry
+    assert (g.pitch_u, g.pitch_v, g.origin, g.sid, g.sdd, g.direction) == (2.0, 2.0, (-3.0, 4.0), 1000.0, 1536.0, -1)
+    assert g.detector_offset == (0.0, 0.0) and not g.override_offset and g.vendor is None
+    assert opts(tmp_path, pitch_v=1.5).geometry.pitch_v == 1.5
+    c = o.corrections
+    assert (c.kind, c.dark, c.flat, c.flip_rows, c.flip_cols) == ("line_integral", (tmp_path / "d.tif",), (), False, True)
+    assert o.phantom == PhantomSpec(name="cho24", tilt_deg=(0.0, 0.0, 5.0))
+    ph = o.phantom.load()
+    assert ph.pose.tilt_deg == (0.0, 0.0, 5.0) and ph.pose.offset == PH.pose.offset
+    with pytest.raises(TypeError):
+        GeometrySpec(2.0, 2.0)  # keywords only
+
+
+def test_run_returns_the_result_the_json_prints(tmp_path, li):
+    data, _ = li
+    tifffile.imwrite(tmp_path / "p.tif", data)
+    res = opts(tmp_path, kind="line-integral").run()
+    assert isinstance(res, ImportResult) and res.views == N and res.detector.cols == DET.n_u
+    d = res.to_dict()
+    assert list(d) == ["output", "views", "files", "format", "detector", "kind", "i0", "gantry_deg", "geometry",
+                       "phantom", "value_range", "warnings"]
+    assert d["detector"] == {"cols": 40, "rows": 24, "pitch_mm": [2.0, 2.0], "origin_mm": [-39.0, -23.0]}
+    r = run(["import", str(tmp_path / "p.tif"), "--phantom", "cho24", "--kind", "line-integral", "--pitch", "2",
+             "--sid", "1000", "--sdd", "1536", "-o", str(tmp_path / "o.h5"), "--force", "--json"])
+    js = json.loads(r.output)
+    assert js.pop("cbctcal_version") and js == d
+
+
 # -- the imported scan works downstream --------------------------------------------------------
 
 @pytest.mark.slow
@@ -455,7 +570,7 @@ def test_imported_scan_runs_detect_calibrate_reconstruct(tmp_path):
     tif = tmp_path / "proj.tif"
     tifffile.imwrite(tif, counts)
     scan = tmp_path / "scan.h5"
-    import_scan([tif], scan, PH, GeometrySpec(1.6, 1.6, sid=1000.0, sdd=1536.0), i0=1e5)
+    import_scan([tif], scan, PH, GeometrySpec(pitch_u=1.6, pitch_v=1.6, sid=1000.0, sdd=1536.0), i0=1e5)
     det_sim, _ = detect_scan(read_scan_info(sim))
     det_imp, info = detect_scan(read_scan_info(scan))
     np.testing.assert_array_equal(det_imp.status, det_sim.status)
@@ -467,4 +582,4 @@ def test_imported_scan_runs_detect_calibrate_reconstruct(tmp_path):
     assert np.sqrt(np.nanmean(err ** 2)) < 0.3  # px: the imported scan calibrates
     s = reconstruct_to_file(scan, tmp_path / "vol.h5", geometry=str(tmp_path / "fm.h5"),
                             volume=Volume.centred((24, 24, 24), 5.0))
-    assert s["views"] == 16 and s["value_range_per_mm"][1] > 0.01
+    assert s.views == 16 and s.value_range_per_mm[1] > 0.01

@@ -61,7 +61,8 @@ def test_import_with_lag_recovers_the_frames(tmp_path):
     assert json.loads(r.output)["lag"] == [0.05, 0.02]
     np.testing.assert_allclose(projections(out), x.astype(np.float32), rtol=1e-6)
     # without --lag the frames keep it
-    import_scan([tmp_path / "y.tif"], tmp_path / "n.h5", PH, GeometrySpec(2.0, 2.0, sid=1000.0, sdd=1536.0), i0=3000)
+    import_scan([tmp_path / "y.tif"], tmp_path / "n.h5", PH,
+                GeometrySpec(pitch_u=2.0, pitch_v=2.0, sid=1000.0, sdd=1536.0), i0=3000)
     assert np.abs(projections(tmp_path / "n.h5") / x - 1).max() > 0.01
 
 
@@ -123,7 +124,7 @@ def test_lag_left_in_shifts_centres_against_the_motion_and_the_correction_remove
     a = 0.1
     tifffile.imwrite(tmp_path / "lag.tif", add_lag(projections(sim), (a,)).astype(np.float32),
                      photometric="minisblack")
-    geo = GeometrySpec(0.5, 0.5, sid=1000.0, sdd=1536.0, step_deg=0.6)
+    geo = GeometrySpec(pitch_u=0.5, pitch_v=0.5, sid=1000.0, sdd=1536.0, step_deg=0.6)
     import_scan([tmp_path / "lag.tif"], tmp_path / "left.h5", PH, geo, i0=1e5)
     import_scan([tmp_path / "lag.tif"], tmp_path / "fixed.h5", PH, geo, i0=1e5, lag=(a,))
     clean, _ = detect_scan(sim)

@@ -14,7 +14,7 @@ from cbctcal.camera.rule import view_rule
 from cbctcal.detect import (DetectError, DetectSettings, PhantomModel, detect_scan, find_candidates, to_line_integral,
                             usable_from_truth)
 from cbctcal.detect.candidates import false_peak_threshold
-from cbctcal.detect.matrices import _shadow_radii
+from cbctcal.detect.matrices import shadow_radii
 from cbctcal.geometry import Detector, circular_orbit
 from cbctcal.flex import FlexModel
 from cbctcal.io import iter_projections, read_scan_info
@@ -71,7 +71,7 @@ def test_first_look_at_low_dose(tmp_path):
     hits, false = [], []
     for k in range(4):
         info, L = _frame(p, k)
-        c = find_candidates(L, model, _shadow_radii(info.nominal[k], model.world, model.diameters), s, None,
+        c = find_candidates(L, model, shadow_radii(info.nominal[k], model.world, model.diameters), s, None,
                             i0=info.i0)
         truth = info.truth.bb_uv[k]
         d = np.linalg.norm(c.uv[:, None] - truth[None], axis=-1)

@@ -33,7 +33,7 @@ def test_an_injected_s_curve_is_measured_and_removed():
     nom, true, t, uv, sig = scan(a)
     on = calibrate(uv, sig, LAB, X, nom, truth_orbit=true)
     off = calibrate(uv, sig, LAB, X, nom, truth_orbit=true, subpixel_bias=False)
-    d = on.details["subpixel_bias"]
+    d = on.details.subpixel_bias
     assert d["applied"]
     coef = np.array(d["coef_px"]["ring_bbs"])  # (coordinate, harmonic)
     assert np.all(np.abs(coef[:, 0] / a - 1) < 0.05)  # the first harmonic, both coordinates
@@ -45,9 +45,9 @@ def test_an_injected_s_curve_is_measured_and_removed():
     # (the noise falls from 0.0087 to 0.005 px; the along-beam and phi errors fall less, since the
     # S-curve of a BB sweeping across pixels is smooth over views and partly looks like geometry)
     for c in ("source_u", "source_v", "eta", "theta", "reprojection_px"):
-        assert on.accuracy[c]["rms"] < 0.75 * off.accuracy[c]["rms"], c
+        assert on.accuracy.error(c)["rms"] < 0.75 * off.accuracy.error(c)["rms"], c
     for c in ("source_w", "detector_w", "phi"):
-        assert on.accuracy[c]["rms"] < 0.95 * off.accuracy[c]["rms"], c
+        assert on.accuracy.error(c)["rms"] < 0.95 * off.accuracy.error(c)["rms"], c
     # the sigmas lose the variance that was removed (here a / sqrt(2) of the stated 0.0087 px)
     assert d["sigma_median_after_px"] < 0.7 * d["sigma_median_before_px"]
     assert d["sigma_median_after_px"] >= 0.5 * d["sigma_median_before_px"]
@@ -57,7 +57,7 @@ def test_data_without_the_bias_are_left_alone():
     nom, true, t, uv, sig = scan(0.0)
     on = calibrate(uv, sig, LAB, X, nom)
     off = calibrate(uv, sig, LAB, X, nom, subpixel_bias=False)
-    assert not on.details["subpixel_bias"]["applied"]
+    assert not on.details.subpixel_bias["applied"]
     np.testing.assert_array_equal(on.orbit.params, off.orbit.params)
     np.testing.assert_array_equal(on.fits.std, off.fits.std)
 
@@ -66,7 +66,7 @@ def test_data_without_the_bias_are_left_alone():
 def test_closed_forms_do_not_touch_the_centres(method):
     nom, true, t, uv, sig = scan(0.01, n=12)
     r = calibrate(uv, sig, LAB, X, nom, method=method)
-    assert "subpixel_bias" not in r.details
+    assert r.details.subpixel_bias is None
 
 
 @pytest.mark.slow
@@ -81,7 +81,7 @@ def test_rendered_scan_centres_move_toward_the_truth():
     ph = info.phantom
     r = calibrate(det.uv, det.sigma, det.labels, ph.world_bbs(), info.nominal, view_ok=det.view_ok, phantom=ph,
                   truth_orbit=info.truth.orbit)
-    d = r.details["subpixel_bias"]
+    d = r.details.subpixel_bias
     assert d["applied"]
     model = PhaseBias.from_report(d)
     f = np.all(np.isfinite(det.uv), -1)

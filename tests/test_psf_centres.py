@@ -10,7 +10,7 @@ from scipy.ndimage import gaussian_filter
 
 from cbctcal.cli import main
 from cbctcal.detect import DetectSettings, PhantomModel, detect_projections
-from cbctcal.detect.matrices import _radii_from_P
+from cbctcal.detect.matrices import radii_from_P
 from cbctcal.detect.psf import estimate_psf, fit_shadow, shadow_profile
 from cbctcal.geometry import Detector, circular_orbit
 from cbctcal.flex import FlexModel
@@ -78,7 +78,7 @@ def _psf_of(info, I, det):
     model = PhantomModel.from_phantom(info.phantom)
     L = -np.log(np.maximum(I, 0.5) / info.i0)
     f = det.status == BB_FOUND
-    rs = [_radii_from_P(det.view_matrix[i], model.world, model.diameters) for i in range(len(L))]
+    rs = [radii_from_P(det.view_matrix[i], model.world, model.diameters) for i in range(len(L))]
     cs = [np.where(f[i][:, None], det.uv[i], np.nan) for i in range(len(L))]
     return estimate_psf(list(L), cs, rs, i0_var=1 / info.i0, max_shadows=60)
 

@@ -122,7 +122,7 @@ def test_dask_local_cluster_with_a_killed_worker_gives_the_same_volume(scan, tmp
     data = read_volume(tmp_path / "dask.h5").data
     np.testing.assert_array_equal(data, inproc)  # the same slabs, wherever they ran
     assert _rel_rms(data, ref) < 1e-6
-    assert s["scheduler"] == "local:2" and s["slab"] == 2
+    assert s.scheduler == "local:2" and s.slab == 2
     assert _leftovers(tmp_path, {"inproc.h5", "dask.h5"}) == []
 
 
@@ -151,7 +151,7 @@ def test_a_running_scheduler_by_its_tcp_address(scan, tmp_path):
                                    dashboard_address=None) as c:
         assert c.scheduler_address.startswith("tcp://")
         s = reconstruct_to_file(path, tmp_path / "vol.h5", size=(40, 30, 36), voxel=3.0, scheduler=c.scheduler_address)
-    assert s["slab"] == 30  # the default slab (32) capped at the volume's 30 rows
+    assert s.slab == 30  # the default slab (32) capped at the volume's 30 rows
     assert _rel_rms(read_volume(tmp_path / "vol.h5").data, ref) < 1e-6
 
 

@@ -81,9 +81,9 @@ def test_midplane_marker_labels_and_pose(tmp_path, eta, turn):
     # most views are labelled by the marker itself; the others follow marker views nearby
     assert det.notes["labelling_per_view"]["marker"] >= 0.6 * 36
     s = summarise(det)
-    assert "half-turn about the marker's radius" in s["labels"]["ambiguity"]
-    assert "+y end along the rotation axis" in s["labels"]["reported_as"]
-    assert s["warnings"] == [] and s["labels"]["undecided_views"] == []
+    assert "half-turn about the marker's radius" in s.labels.ambiguity
+    assert "+y end along the rotation axis" in s.labels.reported_as
+    assert s.warnings == [] and s.labels.undecided_views == []
 
 
 def test_a_marker_never_seen_is_a_warning(tmp_path):
@@ -94,9 +94,9 @@ def test_a_marker_never_seen_is_a_warning(tmp_path):
                   SimulationSettings(i0=1e5, seed=2))
     det, _ = detect_scan(p, phantom=load_phantom("cho24"))
     s = summarise(det)
-    assert len(s["labels"]["undecided_views"]) == int(det.view_ok.sum()) > 20
-    assert len(s["warnings"]) == 1 and "not decided by the marker (marker not found" in s["warnings"][0]
-    assert "views 0-23" in s["warnings"][0]
+    assert len(s.labels.undecided_views) == int(det.view_ok.sum()) > 20
+    assert len(s.warnings) == 1 and "not decided by the marker (marker not found" in s.warnings[0]
+    assert "views 0-23" in s.warnings[0]
     assert det.pose["turn_undecided_modulo_deg"] == pytest.approx(30.0)
     r = CliRunner().invoke(main, ["detect", str(p), "--phantom", "cho24", "-o", str(tmp_path / "b.h5")])
     assert r.exit_code == 0, r.output
@@ -107,7 +107,7 @@ def test_a_marker_never_seen_is_a_warning(tmp_path):
     r = CliRunner().invoke(main, ["detect", str(p), "--phantom", "cho24", "-o", str(tmp_path / "b.h5"), "--force",
                                   "--json"])
     assert r.exit_code == 0 and "cbctcal: warning" not in r.stderr
-    assert json.loads(r.stdout)["warnings"] == s["warnings"]
+    assert json.loads(r.stdout)["warnings"] == s.warnings
 
 
 def test_views_follow_the_few_marker_views(tmp_path):
@@ -135,4 +135,4 @@ def test_views_follow_the_few_marker_views(tmp_path):
     assert wrong(det_, truth) == 0
     assert det_.notes["labelling_per_view"]["marker"] <= 4  # the case: few marker views
     # the views far from the marker views are said to be undecided
-    assert summarise(det_)["warnings"] and "not decided by the marker" in summarise(det_)["warnings"][0]
+    assert summarise(det_).warnings and "not decided by the marker" in summarise(det_).warnings[0]

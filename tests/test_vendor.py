@@ -284,13 +284,13 @@ def test_compare_with_the_vendors_correction(tmp_path):
     vendor = Orbit.from_rtk_degrees(t, det)
     write_test_flexmap(tmp_path / "same.h5", vendor, vendor)
     c = compare_with_vendor(tmp_path / "same.h5")
-    assert c.summary["passed"], c.summary["failed"]
-    assert c.summary["vendor_correction"]["u_range_mm"] == pytest.approx(1.6, abs=1e-3)
+    assert c.summary.passed, c.summary.failed
+    assert c.summary.vendor_correction["u_range_mm"] == pytest.approx(1.6, abs=1e-3)
     more = FlexModel({}).set("theta", offset=0.0, sin=[0.8]).set("source_u", offset=0.0, cos=[0, 1.5])
     write_test_flexmap(tmp_path / "more.h5", perturb_orbit(vendor, more, seed=0), vendor)
     c = compare_with_vendor(tmp_path / "more.h5")
-    assert not c.summary["passed"] and c.summary["verdict"] == "drift"
-    found = {ch["name"]: ch["value"] for ch in c.summary["checks"]}
+    assert not c.summary.passed and c.summary.verdict == "drift"
+    found = {ch.name: ch.value for ch in c.summary.checks}
     assert found["theta"] == pytest.approx(0.8, abs=0.02) and found["source_u"] == pytest.approx(1.5, abs=0.05)
     assert found["detector_u"] < 0.01 and found["detector_v"] < 0.01  # the vendor's 2 DOF: equal
     write_test_flexmap(tmp_path / "plain.h5", base, base)

@@ -229,6 +229,35 @@ def unwrap_gantry(params: np.ndarray, nominal_params: np.ndarray) -> np.ndarray:
     return p
 
 
+def physical_solution(p: np.ndarray, cov: np.ndarray, pts: np.ndarray) -> bool:
+    """A usable solution of one view: positive SID and SDD, every BB in front of the source and of the
+    panel, and a finite, non-singular covariance (the data determine all 9 parameters).
+
+    Parameters
+    ----------
+    p : numpy.ndarray
+        (9,) the view's RTK parameters, mm and rad.
+    cov : numpy.ndarray
+        (9, 9) their covariance.
+    pts : numpy.ndarray
+        (M, 3) the BBs the view saw, mm.
+
+    Returns
+    -------
+    bool
+        Whether the solution is usable.
+    """
+    if not (np.all(np.isfinite(p)) and p[0] > 0 and p[1] > 0):
+        return False
+    from ..geometry import rotation_matrices
+
+    z = pts @ rotation_matrices(p)[0][2]
+    if np.any(z >= p[0]) or np.any(z <= p[0] - p[1]):
+        return False
+    d = np.diag(cov)
+    return bool(np.all(np.isfinite(cov)) and np.all(d > 0))
+
+
 def fill_from_neighbours(params: np.ndarray, good: np.ndarray, nominal_params: np.ndarray) -> np.ndarray:
     """Replace rows not ``good`` by interpolating the deviation from nominal in gantry angle (periodic).
 

@@ -23,11 +23,12 @@ half of the original sigma.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import Protocol
 
 import numpy as np
 
 from ..camera.jacobian import project_with_jacobian
-from .common import Observations
+from .common import Observations, ViewFits, physical_solution
 
 #: Harmonics of the sub-pixel phase in the model.
 HARMONICS = (1, 2)
@@ -72,7 +73,7 @@ class PhaseBias:
 
     @classmethod
     def from_report(cls, d: dict) -> "PhaseBias":
-        """The model from a calibration's ``details["subpixel_bias"]`` (as :meth:`to_dict` wrote it).
+        """The model from a calibration's ``details.subpixel_bias`` (as :meth:`to_dict` wrote it).
 
         Parameters
         ----------
@@ -203,26 +204,149 @@ def corrected(uv0: np.ndarray, sigma0: np.ndarray, mask: np.ndarray, labels: np.
     return uv, sigma
 
 
-def self_calibrate(obs: Observations, current, refit, *, max_rounds: int = 3) -> tuple[Observations, dict]:
+class Refit(Protocol):
+    """The fit :func:`self_calibrate` corrects: its state, and a new fit after each correction.
+
+    ``current(obs)`` and ``refit(obs)`` return the fit as ``(params (n, 9), views (n,) indices,
+    points (M, 3), use (n, M))``: the fitted views' parameters, their indices, the BB positions of
+    the fit and the observations it used.
+    """
+
+    def current(self, obs: Observations) -> tuple:
+        """The fit as it stands.
+
+        Parameters
+        ----------
+        obs : Observations
+            The observations.
+
+        Returns
+        -------
+        tuple
+            ``(params, views, points, use)``.
+        """
+
+    def refit(self, obs: Observations) -> tuple:
+        """A new fit to the corrected observations.
+
+        Parameters
+        ----------
+        obs : Observations
+            The corrected observations.
+
+        Returns
+        -------
+        tuple
+            ``(params, views, points, use)``.
+        """
+
+
+class PerViewRefit:
+    """The per-view fits refitted, each view from its current solution (:func:`cbctcal.camera.refine.refine_view`),
+    after each correction; a refit the solver cannot use or that is not physical
+    (:func:`cbctcal.calib.common.physical_solution`) keeps the view's solution. Updates ``fits`` in place.
+
+    Parameters
+    ----------
+    fits : ViewFits
+        The per-view fits (their parameters and covariances are updated).
+    robust : bool
+        Down-weight outlying BBs (robust loss).
+    """
+
+    def __init__(self, fits: ViewFits, robust: bool):
+        self.fits, self.robust = fits, robust
+
+    def current(self, obs: Observations) -> tuple:
+        """The views with a finite solution, their parameters, the BBs and the observations used.
+
+        Parameters
+        ----------
+        obs : Observations
+            The observations.
+
+        Returns
+        -------
+        tuple
+            ``(params, views, points, use)`` (see :class:`Refit`).
+        """
+        views = np.flatnonzero(obs.usable & np.all(np.isfinite(self.fits.params), 1))
+        return self.fits.params[views], views, obs.points, obs.mask[views]
+
+    def refit(self, obs: Observations) -> tuple:
+        """Each fitted view refitted to the corrected observations.
+
+        Parameters
+        ----------
+        obs : Observations
+            The corrected observations.
+
+        Returns
+        -------
+        tuple
+            The new fit, as :meth:`current`.
+        """
+        from ..camera.refine import refine_view
+
+        fits = self.fits
+        covs = np.full((obs.n_views, 9, 9), np.nan)
+        for i in self.current(obs)[1]:
+            m = obs.mask[i]
+            try:
+                p, cov, _, fl, ok = refine_view(fits.params[i], obs.uv[i, m], obs.sigma[i, m], obs.points[m],
+                                                obs.detector, robust=self.robust)
+            except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+                continue
+            if ok and physical_solution(p, cov, obs.points[m]):
+                fits.params[i], covs[i] = p, cov
+        fits.set_covariance(covs, np.all(np.isfinite(covs.reshape(obs.n_views, -1)), 1))
+        return self.current(obs)
+
+
+def per_view_phase_bias(obs: Observations, fits: ViewFits, robust: bool) -> tuple[Observations, dict]:
+    """Phase-bias self-calibration on the per-view fits (:func:`self_calibrate` with :class:`PerViewRefit`):
+    each view is refitted from its current solution after each correction.
+
+    Parameters
+    ----------
+    obs : Observations
+        The observations; not changed.
+    fits : ViewFits
+        The per-view fits; updated in place.
+    robust : bool
+        Down-weight outlying BBs (robust loss).
+
+    Returns
+    -------
+    (Observations, dict)
+        The corrected observations (a new :class:`Observations`, or ``obs`` when nothing was
+        corrected) and the report (``details.subpixel_bias``).
+    """
+    return self_calibrate(obs, PerViewRefit(fits, robust))
+
+
+def self_calibrate(obs: Observations, fit: Refit, *, max_rounds: int = 3) -> tuple[Observations, dict]:
     """Measure and remove the phase bias of ``obs``.
 
     Parameters
     ----------
-    obs : the observations; not changed (the corrected ones are a new :class:`Observations`).
-    current : the fit to start from, ``(params (n, 9), views (n,) indices, points (M, 3), use (n, M))``.
-    refit : ``refit(obs)`` makes a new fit to the corrected observations after each correction,
-        returned as ``current`` is.
-    max_rounds : rounds of fit -> correct -> refit at most.
+    obs : Observations
+        The observations; not changed (the corrected ones are a new :class:`Observations`).
+    fit : Refit
+        The fit to start from (``fit.current(obs)``), refitted to the corrected observations after
+        each correction (``fit.refit(obs)``).
+    max_rounds : int
+        Rounds of fit -> correct -> refit at most.
 
     Returns
     -------
     (Observations, dict)
         The observations with corrected ``uv`` and ``sigma`` (``obs`` itself when nothing was
-        corrected) and the report (``details["subpixel_bias"]``).
+        corrected) and the report (``details.subpixel_bias``).
     """
     uv0, sigma0 = obs.uv, obs.sigma
     model = PhaseBias()
-    params, views, points, use = current
+    params, views, points, use = fit.current(obs)
     for _ in range(max_rounds):
         inc, se, n_sig = fit_round(uv0[views], obs.uv[views], obs.sigma[views], use, obs.labels, params, points,
                                    obs.detector)
@@ -232,7 +356,7 @@ def self_calibrate(obs: Observations, current, refit, *, max_rounds: int = 3) ->
         model.coef += inc
         uv, sigma = corrected(uv0, sigma0, obs.mask, obs.labels, model)
         obs = replace(obs, uv=uv, sigma=sigma)
-        params, views, points, use = refit(obs)
+        params, views, points, use = fit.refit(obs)
     applied = bool(np.any(model.coef != 0))
     out = {"applied": applied, **model.to_dict()}
     if applied:

@@ -8,20 +8,24 @@ from pathlib import Path
 import click
 
 from ..validate import LENGTH_MAX_MM
-from .common import (_LibraryHelp, _phantom_file, LibraryChoice, add_to_history, command_provenance, common_options,
-                     history_options, library_option, progress_bar, report)
+from .common import (_LibraryDefault, _LibraryHelp, _phantom_file, LibraryChoice, add_to_history, command_provenance,
+                     common_options, history_options, library_default, library_option, progress_bar, report)
 from .types import Finite, FiniteOr
+
+
+class _MethodOption(_LibraryDefault):
+    """``--method``: its help is each method's line of the registry (:data:`cbctcal.calib.methods.METHODS_HELP`),
+    read when the help is shown."""
+
+    def get_help_record(self, ctx):
+        self.help = library_default(".calib.methods:METHODS_HELP")
+        return super().get_help_record(ctx)
 
 
 @click.command()
 @click.argument("bbs", type=click.Path(path_type=Path))
-@library_option("--method", type=LibraryChoice(".calibrate:METHODS"),
-                default=".calibrate:calibrate_file(method)", show_default=True,
-                help="refine: per-view Levenberg-Marquardt from Cho's closed form (from the DLT for a phantom "
-                     "without two rings, or if Cho fails), with standard errors; cho: closed form only "
-                     "(two-ring phantoms); dlt: normalised DLT; smooth: whole orbit as Fourier series "
-                     "in gantry angle (order by cross-validation; steps and deviating views detected); "
-                     "single-bb: detector shifts from one BB (Fahrig & Holdsworth 2000), for comparison.")
+@click.option("--method", type=LibraryChoice(".calibrate:METHODS"), cls=_MethodOption,
+              library_default=".calibrate:calibrate_file(method)", show_default=True)
 @click.option("--bb", type=Finite(0, 100000, integer=True), default=None, help="BB index for single-bb (default: nearest the isocentre).")
 @library_option("--max-rms", default=".calibrate:calibrate(max_rms_px)", show_default=True, type=Finite(0, 1e6),
                 help="Flag a view whose BB residual RMS exceeds this, px.")
@@ -108,11 +112,11 @@ def calibrate(ctx, bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bi
     for w in head.get("phantom_refinement", {}).get("warnings", []):  # one line each (a BB never seen)
         click.echo(f"cbctcal: warning: {w}", err=True)
     add_to_history(path=output, quiet=quiet)
-    cov = res.details["coverage"]
+    cov = res.details.coverage
     if not cov["complete"]:
         click.echo(f"cbctcal: warning: calibration incomplete: {cov['why_incomplete']}; {output} is written, "
                    "marked incomplete (export needs --allow-filled)", err=True)
-    oc = res.details.get("orbit_check") or {}
+    oc = res.details.orbit_check or {}
     if not oc.get("agrees", True):
         click.echo(f"cbctcal: warning: {oc['why']}; {output} is written: check the scan's views and its nominal "
                    "geometry (angles, SID, SDD)", err=True)
@@ -137,7 +141,7 @@ def _calibration_table(res) -> None:
         t2 = Table(title="against the simulated truth (after 6-DOF alignment)")
         for c in ("quantity", "RMS", "max", "units"):
             t2.add_column(c)
-        for k, v in res.accuracy.items():
-            if isinstance(v, dict) and "rms" in v:
-                t2.add_row(k, f"{v['rms']:.4g}", f"{v['max']:.4g}" if "max" in v else "-", v.get("units", ""))
+        for k in res.accuracy.rms():
+            v = res.accuracy.error(k)
+            t2.add_row(k, f"{v['rms']:.4g}", f"{v['max']:.4g}" if "max" in v else "-", v.get("units", ""))
         Console().print(t2)

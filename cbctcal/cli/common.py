@@ -356,13 +356,14 @@ def emit_json(doc: dict, *, versioned: bool = True) -> None:
     click.echo(json.dumps({"cbctcal_version": __version__, **doc} if versioned else doc, indent=2, default=float))
 
 
-def report(summary: dict, *, as_json: bool, quiet: bool, title: str) -> None:
+def report(summary, *, as_json: bool, quiet: bool, title: str) -> None:
     """Print a summary: JSON on stdout with --json, else a short table unless --quiet.
 
     Parameters
     ----------
-    summary : dict
-        The library's summary (nested details and empty entries are for --json only).
+    summary : Result or dict
+        The library's result (:class:`cbctcal.results.Result`, written by its ``to_dict()``) or a
+        summary dict (nested details and empty entries are for --json only).
     as_json : bool
         Print it with :func:`emit_json`.
     quiet : bool
@@ -370,16 +371,19 @@ def report(summary: dict, *, as_json: bool, quiet: bool, title: str) -> None:
     title : str
         The table's title.
     """
-    if as_json:
-        emit_json(summary)
+    if quiet and not as_json:
         return
-    if quiet:
+    from ..results import Result
+
+    doc = summary.to_dict() if isinstance(summary, Result) else summary  # the one place a result is written
+    if as_json:
+        emit_json(doc)
         return
     from rich.console import Console
     from rich.table import Table
 
     t = Table(title=title, show_header=False, box=None)
-    for k, v in summary.items():
+    for k, v in doc.items():
         if isinstance(v, dict) or v is None or (isinstance(v, (list, tuple)) and not v):
             continue  # nested details and empty entries are for --json
         t.add_row(str(k), _fmt(v))

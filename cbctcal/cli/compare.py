@@ -79,34 +79,37 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
         write_drift_table(table, c, force=force)
     s = c.summary
     if as_json:
-        emit_json(s)
+        emit_json(s.to_dict())
     elif not quiet:
         from rich.console import Console
         from rich.table import Table
 
-        t = Table(title=f"cbctcal compare: {baseline} -> {tonight} ({s['views_compared']} views)")
+        t = Table(title=f"cbctcal compare: {baseline} -> {tonight} ({s.views_compared} views)")
         for col in ("check", "value +/- error", "tolerance", "at gantry", "verdict"):
             t.add_column(col)
         words = {"pass": ("PASS", "ok"), "drift": ("DRIFT", "over (info)"), "inconclusive": ("INCONCLUSIVE", "? (info)")}
-        for ch in s["checks"]:
-            state = ch.get("verdict")
+        for ch in s.checks:
+            d = ch.details
+            state = d.get("verdict")
             if state in words:
-                decides = ch["gating"] or (ch.get("judged_for_drift") and state == "drift")
-                verdict = words[state][0 if decides else 1] + (" (mean)" if ch.get("decided_by") == "orbit mean"
+                decides = ch.decides_verdict or (d.get("judged_for_drift") and state == "drift")
+                verdict = words[state][0 if decides else 1] + (" (mean)" if d.get("decided_by") == "orbit mean"
                                                                and state == "drift" else "")
             else:
-                verdict = ("PASS" if ch["passed"] else "FAIL") if ch["gating"] else ("ok" if ch["passed"] else "over (info)")
-            at = ch["at_gantry_deg"]
-            err = ch.get("error")
-            t.add_row(ch["name"], f"{ch['value']:.3g}" + (f" +/- {err:.2g}" if err is not None else "") + f" {ch['units']}",
-                      f"{ch['tolerance']:g} {ch['units']}", f"{at:.1f} deg" if at is not None and at == at else "-",
+                verdict = (("PASS" if ch.passed else "FAIL") if ch.decides_verdict
+                           else ("ok" if ch.passed else "over (info)"))
+            at = d["at_gantry_deg"]
+            err = d.get("error")
+            t.add_row(ch.name, f"{ch.value:.3g}" + (f" +/- {err:.2g}" if err is not None else "") + f" {ch.units}",
+                      f"{ch.tolerance:g} {ch.units}", f"{at:.1f} deg" if at is not None and at == at else "-",
                       verdict)
         Console().print(t)
-        for ch in s["checks"]:
-            if ch.get("decided_by") == "orbit mean" and ch.get("verdict") == "drift":
-                click.echo(f"  {ch['name']}: its orbit mean {ch['orbit_mean']:+.3g} +/- {ch['orbit_mean_error']:.2g} "
-                           f"{ch['units']} is over the tolerance with confidence (a constant offset)")
-        al = s["alignment"]
+        for ch in s.checks:
+            d = ch.details
+            if d.get("decided_by") == "orbit mean" and d.get("verdict") == "drift":
+                click.echo(f"  {ch.name}: its orbit mean {d['orbit_mean']:+.3g} +/- {d['orbit_mean_error']:.2g} "
+                           f"{ch.units} is over the tolerance with confidence (a constant offset)")
+        al = s.alignment
         if al.get("applied"):
             click.echo(f"  phantom placement (rigid alignment): {al['rotation_deg']:.3f} deg, translation "
                        + ", ".join(f"{x:.2f}" for x in al["translation_mm"]) + " mm")
@@ -115,9 +118,9 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
 
             for line in vendor_lines(s):
                 click.echo(line)
-        named = s["failed"] or (s["inconclusive"] if s["verdict"] == "inconclusive" else [])
-        click.echo(f"  verdict: {s['verdict'].upper()}" + (f" ({', '.join(named)})" if named else ""))
-        if s.get("inconclusive_reason"):
-            click.echo(f"  {s['inconclusive_reason']}")
+        named = s.failed or (s.inconclusive if s.verdict == "inconclusive" else [])
+        click.echo(f"  verdict: {s.verdict.upper()}" + (f" ({', '.join(named)})" if named else ""))
+        if s.inconclusive_reason:
+            click.echo(f"  {s.inconclusive_reason}")
     add_to_history(to_doc=c.summary.to_dict, kind="compare", quiet=quiet)
     ctx.exit(0 if c.passed else 1)

@@ -74,12 +74,13 @@ def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_mov
         summary = detect_file(info, output, phantom=ph, settings=settings, force=force, progress=adv,
                               command=command_provenance())
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal detect -> {output}")
+    s = summary.summary
     if not as_json and not quiet:
-        for k, v in summary["status_counts"].items():
+        for k, v in s.status_counts.items():
             click.echo(f"  {k}: {v}")
-        for k, v in summary["rejections"].items():
+        for k, v in s.rejections.items():
             click.echo(f"  rejected/fallback - {k}: {v}")
-        pose = summary.get("phantom_pose")
+        pose = s.phantom_pose
         if pose:
             o, so = pose["offset_mm"], pose["offset_std_mm"]
             click.echo("  phantom pose: offset " + ", ".join(f"{a:.2f}" for a in o) + " mm (+/- " +
@@ -88,11 +89,11 @@ def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_mov
                        f"{pose['tilt_z_std_deg']:.2f} deg, turned {pose['turn_deg']:.2f} +/- {pose['turn_std_deg']:.2f} deg "
                        "about its axis" + (f" (not decided by the marker: only modulo {pose['turn_undecided_modulo_deg']:g} "
                                            "deg)" if "turn_undecided_modulo_deg" in pose else ""))
-        if summary["labels"]["ambiguity"]:
-            click.echo(f"  labels: {summary['labels']['ambiguity']} "
-                       f"({summary['labels']['reported_as'] or 'no pose measured'})")
-        bad = summary["views_not_ok_reasons"]
+        if s.labels.ambiguity:
+            click.echo(f"  labels: {s.labels.ambiguity} "
+                       f"({s.labels.reported_as or 'no pose measured'})")
+        bad = s.views_not_ok_reasons
         if bad:
-            click.echo(f"  {summary['views_not_ok']} views not usable, e.g. " +
+            click.echo(f"  {s.views_not_ok} views not usable, e.g. " +
                        "; ".join(f"view {k}: {v}" for k, v in list(bad.items())[:3]), err=True)
-    warn(summary["warnings"], as_json=as_json)
+    warn(s.warnings, as_json=as_json)

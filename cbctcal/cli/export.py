@@ -40,6 +40,6 @@ def export_(flexmap, fmt, matrix_units, allow_filled, output, force, quiet, as_j
     check_outputs(output_paths(fmt, output), [flexmap], force)
     summary = export(flexmap, fmt, output, force=force, matrix_units=matrix_units, allow_filled=allow_filled)
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal export ({fmt})")
-    if summary["views_filled"] and not as_json:
-        click.echo(f"cbctcal: warning: {summary['views_filled']} views filled from neighbours exported "
-                   f"(views {summary['filled_views']}): estimates, not measurements", err=True)
+    if summary.views_filled and not as_json:
+        click.echo(f"cbctcal: warning: {summary.views_filled} views filled from neighbours exported "
+                   f"(views {summary.filled_views}): estimates, not measurements", err=True)

@@ -1,5 +1,6 @@
 """``cbctcal import``: a scan file from a real imager's projections and geometry files
-(:mod:`cbctcal.importers`; docs/INTEROP.md)."""
+(:mod:`cbctcal.importers`; docs/INTEROP.md). The options' rules are the library's
+(:meth:`cbctcal.importers.ImportOptions.from_options`); the command parses them and runs the import."""
 
 from __future__ import annotations
 
@@ -7,10 +8,9 @@ from pathlib import Path
 
 import click
 
-from ..errors import CbctcalError
 from ..validate import ANGLE_MAX_DEG, I0_MAX, LENGTH_MAX_MM
-from .common import (_phantom_file, _posed, LibraryChoice, command_provenance, common_options, library_option,
-                     phantom_pose_options, progress_bar, report, warn)
+from .common import (LibraryChoice, command_provenance, common_options, library_option, phantom_pose_options,
+                     progress_bar, report, warn)
 from .types import Finite
 
 
@@ -85,11 +85,7 @@ from .types import Finite
                 show_default=True, metavar="DX DY",
                 help="Panel offset, mm (RTK ProjectionOffsetX/Y; DX for a half-fan scan).")
 @common_options
-def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dtype, raw_endian, raw_header,
-            raw_frame_header, kind,
-            i0, dark, flat, flip_rows, flip_cols, pitch, pitch_v, origin, rtk_geometry, sid, sdd, start_deg, step_deg,
-            angles_file, direction, detector_offset, varian_xml, scan_xml, elekta_frames, output, force, quiet,
-            as_json, dicom_increments, defect_map, lag):
+def import_(quiet, as_json, **options):
     """Make a scan file from a real imager's projections: TIFF, raw, HIS, Varian HND/HNC/XIM, DICOM.
 
     FILES are files or folders (a folder's files of its one format, TIFF, HIS, HND, HNC, XIM or DICOM,
@@ -108,84 +104,12 @@ def import_(files, phantom, phantom_offset, phantom_tilt, fmt, raw_shape, raw_dt
       cbctcal import Acquisitions/ --scan-xml Scan.xml --flat Calibrations/Air/Filter.xim \\
           --phantom cho24 -o scan.h5
     """
-    from ..importers import GeometrySpec, RawSpec, import_scan
-    from ..phantom import load_phantom
+    from ..importers import ImportOptions
 
-    if rtk_geometry is not None and (sid is not None or sdd is not None or angles_file is not None
-                                     or step_deg is not None or start_deg != 0.0 or any(detector_offset)):
-        raise CbctcalError("--rtk-geometry gives the whole orbit; drop --sid/--sdd/--start/--step/--angles/--detector-offset")
-    vendor = [(name, path) for name, opt, path in (("varian-obi", "--varian-xml", varian_xml),
-                                                    ("varian-probeam", "--scan-xml", scan_xml),
-                                                    ("elekta-xvi", "--elekta-frames", elekta_frames)) if path is not None]
-    if len(vendor) > 1 or (vendor and rtk_geometry is not None):
-        raise CbctcalError("give one geometry file: --rtk-geometry, --varian-xml, --scan-xml or --elekta-frames")
-    if vendor and (step_deg is not None or start_deg != 0.0):
-        raise CbctcalError("--start/--step: the vendor's files give each frame's angle; override them with --angles FILE")
-    offset_given = click.get_current_context().get_parameter_source("detector_offset") == \
-        click.core.ParameterSource.COMMANDLINE
-    from ..io import check_outputs
-
-    lag_coefficients = _parse_lag(lag)
-    inputs = _import_inputs(files, fmt)
-    check_outputs([output], [*inputs, *_import_inputs(dark, fmt), *_import_inputs(flat, fmt),
-                             rtk_geometry, angles_file, varian_xml, scan_xml, elekta_frames, _phantom_file(phantom),
-                             defect_map],
-                  force)
-    _check_raw_options(inputs, fmt, {"--raw-shape": raw_shape, "--raw-header": raw_header,
-                                     "--raw-frame-header": raw_frame_header})
-    ph = _posed(load_phantom(phantom), phantom_offset, phantom_tilt)
-    geo = GeometrySpec(pitch, pitch_v or pitch, tuple(origin) if origin else None,
-                       str(rtk_geometry) if rtk_geometry else None, sid, sdd, start_deg, step_deg,
-                       str(angles_file) if angles_file else None, 1 if direction == "ccw" else -1, tuple(detector_offset),
-                       vendor[0][0] if vendor else None, str(vendor[0][1]) if vendor else None, offset_given,
-                       dicom_increments=dicom_increments)
-    raw = (RawSpec(raw_shape[0], raw_shape[1], raw_dtype, raw_endian, raw_header, raw_frame_header)
-           if raw_shape else None)
+    if click.get_current_context().get_parameter_source("detector_offset") != click.core.ParameterSource.COMMANDLINE:
+        options["detector_offset"] = None  # not given: a vendor's per-frame offsets are kept
+    opts = ImportOptions.from_options(**options)
     with progress_bar(None, "import", quiet or as_json) as adv:
-        summary = import_scan(files, output, ph, geo, fmt=fmt, raw=raw, kind=kind.replace("-", "_"), i0=i0,
-                              dark=list(dark) or None, flat=list(flat) or None, flip_rows=flip_rows,
-                              flip_cols=flip_cols, force=force, progress=adv, command=command_provenance(),
-                              defect_file=defect_map, lag=lag_coefficients)
-    report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal import -> {output}")
-    warn(summary["warnings"], as_json=as_json)
-
-
-def _import_inputs(paths, fmt: str) -> list:
-    """The files `import` will read from FILES (folders expanded), for the output check; as given
-    when they cannot be expanded (the importer then says why)."""
-    from ..importers import expand_inputs
-
-    try:
-        return expand_inputs(list(paths), fmt) if paths else []
-    except CbctcalError:
-        return list(paths)
-
-
-def _check_raw_options(inputs, fmt: str, given: dict) -> None:
-    """Options of raw files given for files that are not raw (a TIFF or HIS file knows its own frame
-    size and header) are an error, not ignored."""
-    from ..importers import detect_format
-
-    given = [k for k, v in given.items() if v]
-    if not given:
-        return
-    for p in inputs:
-        if Path(p).is_file():
-            kind = detect_format(Path(p), fmt)
-            if kind != "raw":
-                raise CbctcalError(f"{', '.join(given)}: for raw files only, and {p} is {kind.upper()} (its frame "
-                                   "size and header come from the file; drop the option, or give --format raw)")
-
-
-def _parse_lag(text):
-    """``--lag a1[,a2...]``: the coefficients (checked by :func:`cbctcal.importers.check_lag`), None
-    when not given."""
-    if text is None:
-        return None
-    from ..importers import ImportFormatError, check_lag
-
-    try:
-        vals = [float(t) for t in str(text).replace(" ", "").split(",")]
-    except ValueError:
-        raise ImportFormatError(f"--lag {text!r}: give the coefficients as numbers a1[,a2...], e.g. 0.03,0.01") from None
-    return check_lag(vals)
+        result = opts.run(progress=adv, command=command_provenance())
+    report(result, as_json=as_json, quiet=quiet, title=f"cbctcal import -> {opts.output}")
+    warn(result.warnings, as_json=as_json)

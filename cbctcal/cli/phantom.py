@@ -81,15 +81,15 @@ def phantom_diff(a, b, tol_mm, as_json, quiet):
 
     d = diff(load_phantom(a), load_phantom(b), tol_mm=tol_mm)
     if as_json:
-        emit_json(d)
+        emit_json(d.to_dict())
     elif not quiet:
-        click.echo(f"{d['a']} -> {d['b']}: aligned on {d['alignment']['reference_bbs']} BBs "
-                   f"(rotation {d['alignment']['rotation_deg']:.4f} deg); RMS of the others "
-                   f"{d['rms_distance_mm']:.4f} mm; tolerance {tol_mm:g} mm and 3 sigma")
+        click.echo(f"{d.a} -> {d.b}: aligned on {d.alignment.reference_bbs} BBs "
+                   f"(rotation {d.alignment.rotation_deg:.4f} deg); RMS of the others "
+                   f"{d.rms_distance_mm:.4f} mm; tolerance {tol_mm:g} mm and 3 sigma")
         click.echo(f"{'BB':>3} {'label':>7} {'dx':>8} {'dy':>8} {'dz':>8} {'|d| mm':>8} {'sigma':>7} {'moved':>6}")
-        for r in d["bbs"]:
-            dx, dy, dz = r["displacement_mm"]
-            click.echo(f"{r['bb']:>3} {str(tuple(r['label'])):>7} {dx:>8.4f} {dy:>8.4f} {dz:>8.4f} "
-                       f"{r['distance_mm']:>8.4f} {r['sigma_mm']:>7.4f} {'MOVED' if r['moved'] else '':>6}")
-        click.echo(f"moved: {', '.join(map(str, d['moved'])) or 'none'}")
-    sys.exit(1 if d["moved"] else 0)
+        for r in d.bbs:
+            dx, dy, dz = r.displacement_mm
+            click.echo(f"{r.bb:>3} {str(tuple(r.label)):>7} {dx:>8.4f} {dy:>8.4f} {dz:>8.4f} "
+                       f"{r.distance_mm:>8.4f} {r.sigma_mm:>7.4f} {'MOVED' if r.moved else '':>6}")
+        click.echo(f"moved: {', '.join(map(str, d.moved)) or 'none'}")
+    sys.exit(1 if d.moved else 0)

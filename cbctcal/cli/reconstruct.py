@@ -66,4 +66,4 @@ def reconstruct(scan, geometry, size, voxel, center, window, chunk, tiff, slab, 
                                       window=window, chunk=chunk, tiff=tiff, force=force, progress=adv,
                                       slab=slab, scheduler=scheduler, scratch=scratch, command=command_provenance())
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal reconstruct -> {output}")
-    warn(summary["warnings"], as_json=as_json)
+    warn(summary.warnings, as_json=as_json)

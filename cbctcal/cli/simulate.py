@@ -83,11 +83,11 @@ def simulate(phantom, views, arc, start_deg, direction, sid, sdd, cols, rows, pi
         summary = simulate_scan(output, ph, nominal, flex, settings, force=force, progress=adv,
                                 command=command_provenance())
     report(summary, as_json=as_json, quiet=quiet, title=f"cbctcal simulate -> {output}")
-    warn(summary["warnings"], as_json=as_json)
+    warn(summary.warnings, as_json=as_json)
     if not as_json and not quiet:
         from ..summary import flexmap_table
 
-        flexmap_table(summary["flexmap_peak"], title=f"true flexmap '{summary['flexmap']}' (peak |deviation|)")
+        flexmap_table(summary.flexmap_peak, title=f"true flexmap '{summary.flexmap}' (peak |deviation|)")
 
 
 def _load_flex(spec: str):

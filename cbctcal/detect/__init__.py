@@ -45,7 +45,7 @@ from .align import Alignment, refine_alignment, resolve_symmetry
 from .candidates import Candidates, background, find_candidates, to_line_integral
 from .centres import measure_centres, predict_status, usable_from_truth
 from .consistency import check_consistency
-from .files import detect_file, detect_scan, summarise
+from .files import DetectResult, DetectSummary, LabelsSummary, detect_file, detect_scan, summarise
 from .model import PhantomModel, Symmetry
 from .scan import detect_projections
 from .settings import FLIP_HINT, DetectError, DetectSettings, MirroredPanelError
@@ -56,7 +56,7 @@ __all__ = ["DetectSettings", "DetectError", "MirroredPanelError", "PhantomModel"
            "to_line_integral", "background",
            "find_candidates", "pose_free_start", "refine_alignment", "resolve_symmetry", "predict_status",
            "measure_centres", "check_consistency", "detect_view", "detect_projections", "detect_scan",
-           "summarise",
+           "summarise", "DetectResult", "DetectSummary", "LabelsSummary",
            # also imported from here (tests, bench, cli)
            "Alignment", "Candidates", "FLIP_HINT",
            "PoseGrid", "Symmetry", "ViewResult", "detect_file", "pose_grid", "usable_from_truth"]

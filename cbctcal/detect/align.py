@@ -7,11 +7,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from ..camera.rule import off_one_plane
 from .candidates import Candidates
-from .centres import _measure
-from .matrices import _match
+from .centres import measure_shadow
 from ..geometry import project_points
 from ..camera.dlt import robust_dlt
 from .model import PhantomModel, Symmetry
@@ -112,6 +112,20 @@ def refine_alignment(model: PhantomModel, C: np.ndarray, *, pred_uv: np.ndarray 
     return best
 
 
+def _match(pred: np.ndarray, cand: np.ndarray, gate: float):
+    """Hungarian assignment of predictions to candidates; pairs farther than ``gate`` dropped."""
+    ok_p = np.all(np.isfinite(pred), 1)
+    if not ok_p.any() or len(cand) == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    pi = np.flatnonzero(ok_p)
+    d = np.linalg.norm(pred[pi][:, None] - cand[None], axis=-1)
+    big = 1e6
+    cost = np.where(d <= gate, d, big)
+    r, c = linear_sum_assignment(cost)
+    ok = cost[r, c] < big
+    return pi[r[ok]], c[ok]
+
+
 def _vote_shift(pred: np.ndarray, C: np.ndarray, radius: float, gate: float) -> np.ndarray:
     """The 2-D shift (px) that brings the most predictions within ``gate`` of a candidate, among
     the candidate-prediction differences shorter than ``radius``."""
@@ -134,8 +148,23 @@ def _vote_shift(pred: np.ndarray, C: np.ndarray, radius: float, gate: float) -> 
     return D[int(np.argmax(score))]
 
 
-def _relabel_P(model: PhantomModel, P: np.ndarray, sym: Symmetry) -> np.ndarray:
-    """The camera that sees BB ``perm[j]`` where ``P`` sees BB ``j``: ``P @ S^-1``."""
+def relabel_P(model: PhantomModel, P: np.ndarray, sym: Symmetry) -> np.ndarray:
+    """The camera that sees BB ``perm[j]`` where ``P`` sees BB ``j``: ``P @ S^-1``.
+
+    Parameters
+    ----------
+    model : PhantomModel
+        The phantom (its :meth:`~PhantomModel.world_transform` of a symmetry).
+    P : numpy.ndarray
+        The 3x4 projection matrix.
+    sym : Symmetry
+        The symmetry relabelling the BBs.
+
+    Returns
+    -------
+    numpy.ndarray
+        The relabelled 3x4 matrix.
+    """
     return P @ np.linalg.inv(model.world_transform(sym))
 
 
@@ -160,7 +189,7 @@ def _marker_votes(model: PhantomModel, P: np.ndarray, cands: Candidates, L: np.n
     rmax = float(radii.max())
     for j in iso[:: max(1, len(iso) // 5)][:5]:
         near_j = dr[j] < 12 * rmax
-        mj = _measure(T, L, pr[j], rr[j], s.window_margin, pr[near_j], rr[near_j], None, 0.0, s.window_taper)
+        mj = measure_shadow(T, L, pr[j], rr[j], s.window_margin, pr[near_j], rr[near_j], None, 0.0, s.window_taper)
         if mj.ok:
             norms.append(mj.integral / rr[j] ** 3)
     med_norm = float(np.median(norms)) if norms else 0.0
@@ -186,7 +215,7 @@ def _marker_votes(model: PhantomModel, P: np.ndarray, cands: Candidates, L: np.n
             if len(C) == 0 or np.min(np.hypot(*(C - q).T)) > 2.5:  # no shadow there at all
                 ok_all = False
                 break
-            mq = _measure(T, L, q, radii[m_i], s.window_margin, pr, rr, None, 0.0, s.window_taper)
+            mq = measure_shadow(T, L, q, radii[m_i], s.window_margin, pr, rr, None, 0.0, s.window_taper)
             ratio = mq.integral / radii[m_i] ** 3 / med_norm if mq.ok else 0.0
             if not (mq.ok and mq.moved < 1.0 and s.integral_range[0] <= ratio <= s.integral_range[1]):
                 ok_all = False
@@ -248,7 +277,7 @@ def resolve_symmetry(model: PhantomModel, P: np.ndarray, cands: Candidates, L: n
     def nearest(ks):
         best, best_d = ks[0], np.inf
         for k in ks:
-            q = project_points(_relabel_P(model, P, syms[k]), model.world[A])
+            q = project_points(relabel_P(model, P, syms[k]), model.world[A])
             d = float(np.nanmedian(np.linalg.norm(q - ref, axis=1)))
             if d < best_d:
                 best, best_d = k, d
@@ -260,10 +289,10 @@ def resolve_symmetry(model: PhantomModel, P: np.ndarray, cands: Candidates, L: n
         if len(classes) == 1:
             # the marker decides the class; within it (a symmetry of all BBs) the neighbours or the
             # nominal geometry pick one, and the scan's sense of rotation settles it (detect.scan)
-            return _relabel_P(model, P, syms[nearest(hits)]), "marker"
+            return relabel_P(model, P, syms[nearest(hits)]), "marker"
         key = ("marker ambiguous" if len(classes) > 1 else
                "marker hidden or off the panel" if unknown else "marker not found")
         key += " (labels from the neighbouring views)" if predicted is not None else " (nominal gantry used)"
         rejects[key] = rejects.get(key, 0) + 1
-    return (_relabel_P(model, P, syms[nearest(list(range(len(syms))))]),
+    return (relabel_P(model, P, syms[nearest(list(range(len(syms))))]),
             "tracked" if predicted is not None else "nominal-gantry")

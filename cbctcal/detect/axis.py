@@ -10,11 +10,22 @@ from ..phantom import Pose
 from .model import PhantomModel
 
 
-def _fit_axis(centres: np.ndarray, g: np.ndarray):
+def fit_axis(centres: np.ndarray, g: np.ndarray):
     """Rotation axis from camera centres ``c_i = o + cos(g_i) U + sin(g_i) V`` (linear least squares).
 
-    Returns ``(o, a, U, V, rms)`` with ``a = U x V / |U x V|`` (the sources turn about ``+a`` as the
-    nominal angle grows) or None when the angles span too little or the fit is not a circle."""
+    Parameters
+    ----------
+    centres : numpy.ndarray
+        The camera centres of the labelled views (world, mm), (N, 3).
+    g : numpy.ndarray
+        Their nominal gantry angles, rad, (N,).
+
+    Returns
+    -------
+    tuple or None
+        ``(o, a, U, V, rms)`` with ``a = U x V / |U x V|`` (the sources turn about ``+a`` as the
+        nominal angle grows) or None when the angles span too little or the fit is not a circle.
+    """
     if len(g) < 3 or np.ptp(g) < np.radians(15):
         return None
     A = np.stack([np.ones_like(g), np.cos(g), np.sin(g)], 1)
@@ -38,9 +49,22 @@ def _fit_axis(centres: np.ndarray, g: np.ndarray):
     return o, a, U, V, rms
 
 
-def _pose_from_axis(model: PhantomModel, fit) -> tuple[np.ndarray, np.ndarray]:
+def pose_from_axis(model: PhantomModel, fit) -> tuple[np.ndarray, np.ndarray]:
     """The phantom's pose in the fixed frame (isocentre = the source circle's centre, y = rotation
-    axis, z = the source's direction at nominal gantry 0): (offset mm, (tx, ty, tz) rad)."""
+    axis, z = the source's direction at nominal gantry 0).
+
+    Parameters
+    ----------
+    model : PhantomModel
+        The phantom (its pose in the file frame).
+    fit : tuple
+        The axis, as :func:`fit_axis` returns it.
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        (offset mm, (tx, ty, tz) rad).
+    """
     o, a, U, _, _ = fit
     z = U - (U @ a) * a
     z /= np.linalg.norm(z)
@@ -52,18 +76,38 @@ def _pose_from_axis(model: PhantomModel, fit) -> tuple[np.ndarray, np.ndarray]:
     return offset, Pose.angles_of(R)
 
 
-def _pose_report(model: PhantomModel, centres: np.ndarray, g: np.ndarray, seed: int = 0) -> dict | None:
-    fit = _fit_axis(centres, g)
+def pose_report(model: PhantomModel, centres: np.ndarray, g: np.ndarray, seed: int = 0) -> dict | None:
+    """The phantom's pose from the axis the camera centres define (:func:`fit_axis`,
+    :func:`pose_from_axis`), with bootstrap uncertainties (64 resamplings of the views).
+
+    Parameters
+    ----------
+    model : PhantomModel
+        The phantom.
+    centres : numpy.ndarray
+        The camera centres of the labelled views (world, mm), (N, 3).
+    g : numpy.ndarray
+        Their nominal gantry angles, rad, (N,).
+    seed : int
+        The bootstrap's random seed.
+
+    Returns
+    -------
+    dict or None
+        Offset, tilts and turn with their standard deviations, the orbit radius, the axis fit's rms
+        and the frame's convention; None when the axis cannot be fitted.
+    """
+    fit = fit_axis(centres, g)
     if fit is None:
         return None
-    off, ang = _pose_from_axis(model, fit)
+    off, ang = pose_from_axis(model, fit)
     rng = np.random.default_rng(seed)
     boots = []
     for _ in range(64):
         k = rng.integers(0, len(g), len(g))
-        f = _fit_axis(centres[k], g[k])
+        f = fit_axis(centres[k], g[k])
         if f is not None:
-            o2, a2 = _pose_from_axis(model, f)
+            o2, a2 = pose_from_axis(model, f)
             boots.append(np.r_[o2, wrap_angle(a2 - ang)])
     b = np.array(boots) if boots else np.full((1, 6), np.nan)
     sd = np.std(b, 0) if len(b) > 1 else np.full(6, np.nan)

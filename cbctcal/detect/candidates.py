@@ -405,17 +405,17 @@ def noise_report(frames, views, model: PhantomModel, settings: DetectSettings, k
         contrast"`` (nothing stands out of the noise although a BB would), ``"wrong size"``
         (blobs, but of another integral than the phantom's BBs give) or ``"no pattern"``.
     """
-    from .matrices import _shadow_integral, _shadow_radii
+    from .matrices import shadow_integral, shadow_radii
 
     rows = []
     for img, view in zip(frames, views):
         if not np.all(np.isfinite(img)) or np.ptp(img) == 0:
             continue
         L = to_line_integral(img, kind, i0)
-        radii = _shadow_radii(view, model.world, model.diameters)
+        radii = shadow_radii(view, model.world, model.diameters)
         c = find_candidates(L, model, radii, settings, None, i0=i0)
         r0 = float(np.median(radii[np.isclose(model.diameters, np.min(model.diameters))]))
-        expected = float(_shadow_integral(model.phantom.bb_mu, float(np.min(model.diameters)), r0))
+        expected = float(shadow_integral(model.phantom.bb_mu, float(np.min(model.diameters)), r0))
         pois = c.noise_poisson * c.noise_median / c.noise if c.noise > 0 else float("nan")  # on the same background
         rows.append((c.peak, c.noise_median, pois, c.snr, c.z_threshold, len(c.uv),
                      float(np.median(c.integral)) / expected if len(c.integral) else float("nan")))

@@ -28,9 +28,9 @@ class _Meas:
     defect_share: float = 0.0  # the share of the shadow's signal (within its radius) on defective pixels
 
 
-def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: float, others: np.ndarray,
-             other_r: np.ndarray, i0_var: float | None, floor: float, taper: float = 0.0,
-             defects: np.ndarray | None = None) -> _Meas:
+def measure_shadow(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: float, others: np.ndarray,
+                   other_r: np.ndarray, i0_var: float | None, floor: float, taper: float = 0.0,
+                   defects: np.ndarray | None = None) -> _Meas:
     """Windowed centroid of T around p0 with an annulus-median background, re-centred to convergence.
 
     The window has radius ``r + margin``, its edge a raised-cosine ramp ``taper`` px wide centred
@@ -47,6 +47,38 @@ def _measure(T: np.ndarray, L: np.ndarray, p0: np.ndarray, r: float, margin: flo
     0.2 px on a shadow's edge). The centre's error counts the pixels around each mirror image as
     lost by those shares (:func:`_kept`). Defects are left out of the annulus. The integral (for the consistency tests) stays that of the whole window, over
     the interpolated values.
+
+    Parameters
+    ----------
+    T : (rows, cols) ndarray
+        Background-free line integrals (``L`` minus :func:`background`).
+    L : (rows, cols) ndarray
+        Line integrals of the view.
+    p0 : (2,) ndarray
+        The starting centre, px.
+    r : float
+        The predicted shadow radius, px.
+    margin : float
+        The window's margin beyond ``r``, px.
+    others : (K, 2) ndarray
+        The other BBs' predicted centres, px (left out of the annulus).
+    other_r : (K,) ndarray
+        Their shadow radii, px.
+    i0_var : float or None
+        ``1 / i0``: the variance of a line integral at full transmission, for Poisson uncertainties;
+        None: the noise is measured.
+    floor : float
+        The floor added (in quadrature) to the centre's uncertainty, px.
+    taper : float
+        The width of the window's raised-cosine edge, px.
+    defects : (rows, cols) bool ndarray, optional
+        Defective pixels (True); None: none.
+
+    Returns
+    -------
+    _Meas
+        The centre, its integral and uncertainty, the annulus' statistics, how far it moved and
+        whether it converged.
     """
     n_v, n_u = T.shape
     R = r + margin
@@ -246,7 +278,7 @@ def _mirror_removed(t, mask, nr, nc, u0, v0, pu, pv, raw, bg):  # pragma: no cov
 @numba.njit(cache=True, nogil=True)
 def _centroid(t, Lp, u0, v0, cu, cv, h, p0u, p0v, R, r_out, taper, ann_in, ann_out, n_u, n_v, others, other_r,
               poisson, i0_var, floor, has_mask, mask):  # pragma: no cover - compiled
-    """The iterations of :func:`_measure` on the patch ``t`` (of T) / ``Lp`` (of L) whose first pixel is
+    """The iterations of :func:`measure_shadow` on the patch ``t`` (of T) / ``Lp`` (of L) whose first pixel is
     (``u0``, ``v0``). Returns (code, u, v, integral, sigma, annulus max, moved, annulus rms): code 0 the
     window failed, 1 it drifted more than 1.5 px (u, v, integral and moved set), 2 measured.
     ``has_mask``: ``mask`` (the patch's defects, flattened) gives zero weight in the window to a defect
@@ -508,7 +540,7 @@ def measure_centres(T, L, pred, radii, on, merged, dd, settings: DetectSettings,
         The BBs' expected shadow integrals; without them the flatter annulus decides.
     defects : (rows, cols) bool ndarray, optional
         Defective pixels (True): zero weight in the centroids, left out of the annulus backgrounds
-        (:func:`_measure`). None: no defects (the measurement is then exactly as without the argument).
+        (:func:`measure_shadow`). None: no defects (the measurement is then exactly as without the argument).
 
     Returns
     -------
@@ -534,15 +566,15 @@ def measure_centres(T, L, pred, radii, on, merged, dd, settings: DetectSettings,
                                  pred[near], radii[near])
             if ang is not None:
                 Tj, o = _local_background(L, pred[j], local[2], ang)
-        m = _measure(T, L, pred[j], radii[j], s.window_margin, pred[near], radii[near], i0_var, floor, s.window_taper,
-                     defects)
+        m = measure_shadow(T, L, pred[j], radii[j], s.window_margin, pred[near], radii[near], i0_var, floor,
+                           s.window_taper, defects)
         if Tj is not T:
             # the background that leaves the BB its own integral wins (an opening lifted by a ramp eats
             # part of the shadow; a ridge across the window adds to it)
-            ml = _measure(Tj, L[int(o[1]):int(o[1]) + Tj.shape[0], int(o[0]):int(o[0]) + Tj.shape[1]], pred[j] - o,
-                          radii[j], s.window_margin, pred[near] - o, radii[near], i0_var, floor, s.window_taper,
-                          None if defects is None else
-                          defects[int(o[1]):int(o[1]) + Tj.shape[0], int(o[0]):int(o[0]) + Tj.shape[1]])
+            ml = measure_shadow(Tj, L[int(o[1]):int(o[1]) + Tj.shape[0], int(o[0]):int(o[0]) + Tj.shape[1]],
+                                pred[j] - o, radii[j], s.window_margin, pred[near] - o, radii[near], i0_var, floor,
+                                s.window_taper, None if defects is None else
+                                defects[int(o[1]):int(o[1]) + Tj.shape[0], int(o[0]):int(o[0]) + Tj.shape[1]])
             better = (abs(math.log(max(ml.integral, 1e-12) / expected[j])) < abs(math.log(max(m.integral, 1e-12) / expected[j]))
                       if expected is not None else ml.annulus_rms < m.annulus_rms)
             if ml.ok and (not m.ok or better):

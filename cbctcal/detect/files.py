@@ -1,10 +1,10 @@
 """The file entry points: :func:`detect_scan` (a ``cbctcal-scan`` file or its
-:class:`~cbctcal.io.ScanInfo`), :func:`summarise` and :func:`detect_file` (writes the
-``cbctcal-bbs`` file; docs/DETECT.md)."""
+:class:`~cbctcal.io.ScanInfo`), :func:`summarise` (a :class:`DetectSummary`) and :func:`detect_file`
+(writes the ``cbctcal-bbs`` file, returns a :class:`DetectResult`; docs/DETECT.md)."""
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -12,6 +12,7 @@ import numpy as np
 from ..io import ScanInfo, iter_projections, read_scan_info
 from ..measured import BB_FOUND, BB_STATUS, BBDetections
 from ..phantom import Phantom
+from ..results import Result, rfield
 from .candidates import describe_noise, noise_report
 from .model import PhantomModel
 from .scan import detect_projections
@@ -89,8 +90,96 @@ def detect_scan(scan: ScanInfo | str, *, phantom: Phantom | None = None, setting
     return det, info
 
 
-def summarise(det: BBDetections) -> dict:
-    """JSON-ready summary: BBs found per view (min, median), how many dropped and why, bad views, the pose.
+@dataclass
+class LabelsSummary(Result):
+    """What the labels of a scan's detections can and cannot tell (:attr:`DetectSummary.labels`).
+
+    Attributes
+    ----------
+    ambiguity : str
+        What no image of the phantom can tell apart, in words ("" when nothing).
+    reported_as : str
+        Which of those labellings is given ("" when no pose was measured).
+    undecided_views : list of int
+        Usable views whose labels no marker decided.
+    """
+
+    ambiguity: str = ""
+    reported_as: str = ""
+    undecided_views: list = field(default_factory=list)
+
+
+@dataclass
+class DetectSummary(Result):
+    """A scan's detections in numbers (:func:`summarise`; ``to_dict()`` as ``cbctcal detect --json`` writes them).
+
+    Attributes
+    ----------
+    views : int
+        Views detected.
+    bbs_per_view : int
+        The phantom's BBs.
+    labelling : str
+        How the labels were decided (marker, neighbours, pose).
+    found_per_view_min : int
+        The fewest BBs found in a view.
+    found_per_view_median : float
+        The median of the BBs found per view.
+    views_ok : int
+        Views usable for calibration.
+    views_not_ok : int
+        Views that are not.
+    status_counts : dict
+        BB status name -> (view, BB) count.
+    rejections : dict
+        Why centres were rejected or fell back -> count.
+    views_not_ok_reasons : dict
+        View (a string) -> why it is not usable (the first 50).
+    sigma_median_px : float or None
+        The median centre uncertainty (None without a found BB).
+    phantom_pose : dict or None
+        The phantom's pose as measured (offset, tilts, turn and their standard deviations, as the BB
+        file stores it; None when not measured).
+    labels : LabelsSummary
+        The labels' ambiguity.
+    warnings : list of str
+        Lines for ``cbctcal: warning:``.
+    """
+
+    views: int
+    bbs_per_view: int
+    labelling: str
+    found_per_view_min: int
+    found_per_view_median: float
+    views_ok: int
+    views_not_ok: int
+    status_counts: dict
+    rejections: dict
+    views_not_ok_reasons: dict
+    sigma_median_px: float | None
+    phantom_pose: dict | None
+    labels: LabelsSummary
+    warnings: list = field(default_factory=list)
+
+
+@dataclass
+class DetectResult(Result):
+    """What :func:`detect_file` wrote and found (``to_dict()``: what ``cbctcal detect --json`` prints).
+
+    Attributes
+    ----------
+    output : str
+        The BB file written.
+    summary : DetectSummary
+        The detections in numbers (written in place: its keys follow ``output``).
+    """
+
+    output: str
+    summary: DetectSummary = rfield(flatten=True)
+
+
+def summarise(det: BBDetections) -> DetectSummary:
+    """The detections in numbers: BBs found per view (min, median), how many dropped and why, bad views, the pose.
 
     Parameters
     ----------
@@ -99,41 +188,35 @@ def summarise(det: BBDetections) -> dict:
 
     Returns
     -------
-    dict
-        ``views``, ``bbs_per_view``, ``labelling``, ``found_per_view_min``/``_median``,
-        ``views_ok``/``views_not_ok``, ``status_counts``, ``rejections``, the first 50
-        ``views_not_ok_reasons``, ``sigma_median_px`` (None without a found BB),
-        ``phantom_pose``, ``labels`` (``ambiguity``: what no image of the phantom can tell apart, in
-        words, "" when nothing; ``reported_as``: which of those labellings is given;
-        ``undecided_views``: usable views whose labels no marker decided) and ``warnings`` (lines
-        for ``cbctcal: warning:``).
+    DetectSummary
+        Its fields (``to_dict()``: JSON-ready).
     """
     found = np.sum(det.status == BB_FOUND, axis=1)
     counts = {BB_STATUS[c]: int(np.sum(det.status == c)) for c in BB_STATUS}
     bad = det.notes.get("views_not_ok", {})
-    return {
-        "views": int(det.status.shape[0]),
-        "bbs_per_view": int(det.status.shape[1]),
-        "labelling": det.labelling,
-        "found_per_view_min": int(found.min()) if found.size else 0,
-        "found_per_view_median": float(np.median(found)) if found.size else 0.0,
-        "views_ok": int(det.view_ok.sum()),
-        "views_not_ok": int((~det.view_ok).sum()),
-        "status_counts": counts,
-        "rejections": det.notes.get("rejections", {}),
-        "views_not_ok_reasons": dict(list(bad.items())[:50]),
-        "sigma_median_px": float(np.nanmedian(det.sigma)) if np.isfinite(det.sigma).any() else None,
-        "phantom_pose": det.notes.get("phantom_pose"),
-        "labels": {"ambiguity": det.notes.get("labelling_ambiguity", ""),
-                   "reported_as": (det.notes.get("phantom_pose") or {}).get("reported_as", ""),
-                   "undecided_views": det.notes.get("views_labels_undecided", [])},
-        "warnings": det.notes.get("warnings", []),
-    }
+    return DetectSummary(
+        views=int(det.status.shape[0]),
+        bbs_per_view=int(det.status.shape[1]),
+        labelling=det.labelling,
+        found_per_view_min=int(found.min()) if found.size else 0,
+        found_per_view_median=float(np.median(found)) if found.size else 0.0,
+        views_ok=int(det.view_ok.sum()),
+        views_not_ok=int((~det.view_ok).sum()),
+        status_counts=counts,
+        rejections=det.notes.get("rejections", {}),
+        views_not_ok_reasons=dict(list(bad.items())[:50]),
+        sigma_median_px=float(np.nanmedian(det.sigma)) if np.isfinite(det.sigma).any() else None,
+        phantom_pose=det.notes.get("phantom_pose"),
+        labels=LabelsSummary(ambiguity=det.notes.get("labelling_ambiguity", ""),
+                             reported_as=(det.notes.get("phantom_pose") or {}).get("reported_as", ""),
+                             undecided_views=det.notes.get("views_labels_undecided", [])),
+        warnings=det.notes.get("warnings", []),
+    )
 
 
 def detect_file(scan: ScanInfo | str, output, *, phantom: Phantom | None = None,
                 settings: DetectSettings | None = None, force: bool = False,
-                progress: Callable[[int], None] | None = None, command: str | None = None) -> dict:
+                progress: Callable[[int], None] | None = None, command: str | None = None) -> DetectResult:
     """Detect the BBs of a scan file and write them as a ``cbctcal-bbs`` file (docs/FORMAT.md).
 
     Parameters
@@ -155,7 +238,7 @@ def detect_file(scan: ScanInfo | str, output, *, phantom: Phantom | None = None,
 
     Returns
     -------
-    dict
+    DetectResult
         ``output`` and :func:`summarise` of the detections (what ``cbctcal detect`` prints).
 
     Raises
@@ -170,4 +253,4 @@ def detect_file(scan: ScanInfo | str, output, *, phantom: Phantom | None = None,
 
     det, info = detect_scan(scan, phantom=phantom, settings=settings, progress=progress)
     write_bbs(output, det, info, force=force, command=command)
-    return {"output": str(output), **summarise(det)}
+    return DetectResult(str(output), summarise(det))

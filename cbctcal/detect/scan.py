@@ -13,12 +13,12 @@ from ..views import view_ranges
 from ..geometry import Orbit, project_points, wrap_angle
 from ..measured import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BBDetections
 from ..phantom import Phantom
-from .axis import _fit_axis, _pose_from_axis, _pose_report
+from .axis import fit_axis, pose_from_axis, pose_report
 from .candidates import to_line_integral
 from .centres import predict_status
-from .matrices import _axis_angle, _camera_centre, _handedness, _motion, _normalise, _radii_from_P
+from .matrices import axis_angle, handedness, motion, normalise, radii_from_P
 from .model import PhantomModel
-from .neighbours import _disagreeing, _preferred, _relabel, _relabel_by_neighbours, _sym_distances, _withdraw_unverified
+from .neighbours import disagreeing, preferred, relabel, relabel_by_neighbours, sym_distances, withdraw_unverified
 from .settings import DetectError, DetectSettings, FLIP_HINT, MirroredPanelError
 from .start import pose_grid
 from .view import ViewResult, detect_view
@@ -153,7 +153,7 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
         ok = [i for i in done if results[i].usable]
         if len(ok) >= 3:
             c = np.array([centre(i) for i in ok])
-            f = _fit_axis(c, g[ok])
+            f = fit_axis(c, g[ok])
             if f is not None:
                 axis = (f[0], f[1])
         return axis
@@ -163,7 +163,7 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
         for n_done, i in enumerate(order):
             pred = None
             if last is not None:
-                pred = results[last].P @ _motion(axis, g[i] - g[last])
+                pred = results[last].P @ motion(axis, g[i] - g[last])
             r = run(i, pred)
             results[i] = r
             done.append(i)
@@ -201,11 +201,16 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
     fit, disagree, pose = _labels_over_scan(results, model, nominal, g, notes_extra, axis)
     # a ring edge-on is told from the BBs the view found, before a view too poor is withdrawn
     edge = {i: _edge_on_note(r.status, model, nominal, i) for i, r in enumerate(results) if r.reason}
-    _withdraw_unverified(results)
+    withdraw_unverified(results)
     _mirrored_failures(results, frames, nominal, model, s, kind, i0, grid, tried=mirrored, defects=defects)
     if s.centres == "model":
         notes_extra["centres"] = _model_centres(results, frames, model, s, kind, i0, defects)
     return _assemble(results, model, nominal, s, g, fit, axis, best, disagree, pose, notes_extra, edge)
+
+
+def _camera_centre(P: np.ndarray) -> np.ndarray:
+    """The camera centre (world, mm) of the 3x4 matrix ``P``: the point it projects to nothing."""
+    return -np.linalg.solve(P[:, :3], P[:, 3])
 
 
 #: Views (spread over the scan) and isolated shadows from which ``centres="model"`` estimates the PSF.
@@ -235,8 +240,8 @@ def _model_centres(results: list, frames, model: PhantomModel, s: DetectSettings
     def prepare(i):
         r = results[i]
         L = to_line_integral(frames[i], kind, i0)
-        radii = _radii_from_P(r.P, model.world, model.diameters)
-        base = L - find_candidates(L, model, radii, s, _axis_angle(r.P, c_ax, axis_dir)).T
+        radii = radii_from_P(r.P, model.world, model.diameters)
+        base = L - find_candidates(L, model, radii, s, axis_angle(r.P, c_ax, axis_dir)).T
         return L, radii, base
 
     pick = sorted({usable[int(k)] for k in np.round(np.linspace(0, len(usable) - 1, min(PSF_VIEWS, len(usable))))})
@@ -319,7 +324,7 @@ def _repair(results: list, run: Callable[..., ViewResult], g: np.ndarray, axis: 
                 break  # too far for a prediction to hold
             ok = [j for j in range(N) if usable(j)]
             j = min(ok, key=lambda k: (abs(float(wrap_angle(g[k] - g[i]))), results[k].labelling != "marker"))
-            r = run(i, results[j].P @ _motion(axis, g[i] - g[j]), pose_free=False)
+            r = run(i, results[j].P @ motion(axis, g[i] - g[j]), pose_free=False)
             if r.usable:
                 results[i] = r
                 n_repaired += 1
@@ -343,8 +348,8 @@ def _labels_over_scan(results: list, model: PhantomModel, nominal: Orbit, g: np.
     disagree: list[int] = []
     good = [i for i in range(N) if results[i].usable]
     if good:
-        hand_nom = _handedness(nominal.matrices()[good[0]], model.world)
-        hands = np.array([_handedness(results[i].P, model.world) for i in good])
+        hand_nom = handedness(nominal.matrices()[good[0]], model.world)
+        hands = np.array([handedness(results[i].P, model.world) for i in good])
         if np.mean(hands != hand_nom) > 0.5:
             raise MirroredPanelError(f"{FLIP_HINT} ({int(np.sum(hands != hand_nom))} of {len(good)} views fit only "
                                      "a mirrored camera)")
@@ -358,15 +363,15 @@ def _labels_over_scan(results: list, model: PhantomModel, nominal: Orbit, g: np.
     def relabel_all(sy):
         for r in results:
             if r is not None:
-                _relabel(r, model, sy)
+                relabel(r, model, sy)
 
-    fit = _fit_axis(centres_of(ref), g[ref]) if ref else None
+    fit = fit_axis(centres_of(ref), g[ref]) if ref else None
     if marker_views and (fit is None or len(marker_views) < 3) and axis_guess is not None:
         # too few marker views to be the reference of the axis fit, or views whose labels do not
         # make one circle (tracking carried a scout's symmetric labelling that the nominal geometry
         # chose): the other views follow the marker views, nearest first, view by view
         if _follow_marker_views(results, model, g, good, marker_views, axis_guess, notes_extra):
-            fit = _fit_axis(centres_of(ref), g[ref])
+            fit = fit_axis(centres_of(ref), g[ref])
     if fit is not None and fit[1] @ model.phantom.pose.apply_dir(np.array([0.0, 1.0, 0.0])) < 0:
         flip = [sy for sy in model.sym_full if sy.flips_axis]
         if not flip:
@@ -374,10 +379,10 @@ def _labels_over_scan(results: list, model: PhantomModel, nominal: Orbit, g: np.
                 f"{FLIP_HINT} (the sources turn the wrong way about the phantom's axis: with this phantom that is "
                 "a mirror image, or the phantom lies upside down)")
         relabel_all(flip[0])
-        fit = _fit_axis(centres_of(ref), g[ref])
+        fit = fit_axis(centres_of(ref), g[ref])
         notes_extra["relabelled"] = "half-turn symmetry (the phantom's axis points against the rotation axis)"
     if fit is not None and len(model.sym_align) > 1:
-        _relabel_by_neighbours(results, model, g, good, ref, (fit[0], fit[1]), notes_extra)
+        relabel_by_neighbours(results, model, g, good, ref, (fit[0], fit[1]), notes_extra)
     if not model.has_marker and fit is not None:
         # turns about the axis cannot be seen: take the one nearest the phantom file's pose
         rots = [sy for sy in model.sym_full if not sy.flips_axis]
@@ -387,24 +392,24 @@ def _labels_over_scan(results: list, model: PhantomModel, nominal: Orbit, g: np.
             best_k, best_d = 0, np.inf
             for k, sy in enumerate(rots):
                 S = model.world_transform(sy)
-                f2 = _fit_axis(c0 @ S[:3, :3].T + S[:3, 3], g[ref])
+                f2 = fit_axis(c0 @ S[:3, :3].T + S[:3, 3], g[ref])
                 if f2 is None:
                     continue
-                d = abs(float(wrap_angle(_pose_from_axis(model, f2)[1][1] - target)))
+                d = abs(float(wrap_angle(pose_from_axis(model, f2)[1][1] - target)))
                 if d < best_d - 1e-9:
                     best_k, best_d = k, d
             if best_k:
                 relabel_all(rots[best_k])
     centres = centres_of(good)
-    fit = _fit_axis(centres, g[good]) if good else None
+    fit = fit_axis(centres, g[good]) if good else None
     # consistency with the neighbours: a view whose BBs fit a symmetric relabelling of the reference
     # views' predictions on both sides much better than its own labels is flagged
     if fit is not None and len(good) >= 3 and len(model.sym_align) > 1:
-        disagree = _disagreeing(results, model, g, good, ref if len(ref) >= 3 else good, (fit[0], fit[1]))
+        disagree = disagreeing(results, model, g, good, ref if len(ref) >= 3 else good, (fit[0], fit[1]))
         for i in disagree:
             results[i].reason = ("labels disagree with the neighbouring views (a symmetric labelling; marker "
                                  "misread or the nominal angles are wrong)")
-    pose = _pose_report(model, centres, g[good]) if fit is not None else None
+    pose = pose_report(model, centres, g[good]) if fit is not None else None
     return fit, disagree, pose
 
 
@@ -421,9 +426,9 @@ def _follow_marker_views(results: list, model: PhantomModel, g: np.ndarray, good
         dist = {i: min((abs(float(wrap_angle(g[i] - g[j]))), j) for j in settled) for i in todo}
         i = min(todo, key=lambda v: dist[v][0])
         j = dist[i][1]
-        k = _preferred(_sym_distances(results, model, g, i, j, ax))
+        k = preferred(sym_distances(results, model, g, i, j, ax))
         if k:
-            _relabel(results[i], model, model.sym_align[k])
+            relabel(results[i], model, model.sym_align[k])
             n += 1
         todo.remove(i)
         settled.append(i)
@@ -486,11 +491,11 @@ def _assemble(results: list, model: PhantomModel, nominal: Orbit, s: DetectSetti
             # geometry, puts off the panel is 'outside'; the rest stays 'not found'
             if aligned:
                 j = min(aligned, key=lambda k: abs(float(wrap_angle(g[k] - g[i]))))
-                Pg = results[j].P @ _motion(ax, g[i] - g[j])
+                Pg = results[j].P @ motion(ax, g[i] - g[j])
             else:
                 Pg = nominal.matrices()[i]
             pr = project_points(Pg, model.world)
-            rad = _radii_from_P(Pg, model.world, model.diameters)
+            rad = radii_from_P(Pg, model.world, model.diameters)
             on = predict_status(pr, rad, nominal.detector.shape, s)[0]
             r.status = np.where(on, r.status, BB_OUTSIDE)
         uv[i], sig[i], status[i] = r.uv, r.sigma, r.status
@@ -498,7 +503,7 @@ def _assemble(results: list, model: PhantomModel, nominal: Orbit, s: DetectSetti
         starts[i] = r.start
         extra[i] = r.extra_blobs
         if r.P is not None:
-            mats[i] = _normalise(r.P, model.world)
+            mats[i] = normalise(r.P, model.world)
         for kk, v in r.rejects.items():
             rejects[kk] = rejects.get(kk, 0) + v
         if r.reason:

@@ -13,7 +13,7 @@ import numpy as np
 from ..geometry import Orbit, rot_y
 from ..rotations import rotation_from_vector
 from .candidates import Candidates
-from .matrices import _shadow_radii
+from .matrices import shadow_radii
 from .model import PhantomModel
 from .settings import DetectSettings
 
@@ -86,7 +86,7 @@ def pose_grid(view: Orbit, model: PhantomModel, settings: DetectSettings) -> Pos
     Ma = Q.shape[1]
     pa, pb = np.nonzero(~np.eye(Ma, dtype=bool))
     vec = Q[:, pb] - Q[:, pa]
-    radii = _shadow_radii(view, p + 0.0, model.diameters[model.align])
+    radii = shadow_radii(view, p + 0.0, model.diameters[model.align])
     return PoseGrid(Q, pa, pb, np.hypot(vec[..., 0], vec[..., 1]), np.arctan2(vec[..., 1], vec[..., 0]),
                     float(np.max(np.hypot(Q[..., 0], Q[..., 1]))), radii)
 

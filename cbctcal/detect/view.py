@@ -14,7 +14,7 @@ from .align import refine_alignment, resolve_symmetry
 from .candidates import find_candidates
 from .centres import measure_centres, predict_status
 from .consistency import check_consistency
-from .matrices import _axis_angle, _handedness, _radii_from_P, _shadow_integral, _shadow_radii
+from .matrices import axis_angle, handedness, radii_from_P, shadow_integral, shadow_radii
 from .model import PhantomModel
 from .settings import DetectError, DetectSettings
 from .start import PoseGrid, pose_free_start, pose_grid
@@ -110,7 +110,7 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
         return fail("non-finite pixels")
     if np.ptp(L) == 0:
         return fail("blank frame")
-    nominal_radii = _shadow_radii(view, model.world, model.diameters)
+    nominal_radii = shadow_radii(view, model.world, model.diameters)
     nominal_uv = view.project(model.world)[0]
     peak = model.phantom.bb_mu * float(np.min(model.diameters))
     grid = grid or pose_grid(view, model, s)
@@ -127,7 +127,7 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
     if al is None:
         return fail(why, extra=extra, start=start)
     P = al.P
-    radii = _radii_from_P(P, model.world, model.diameters)
+    radii = radii_from_P(P, model.world, model.diameters)
     # ---- stage 4: symmetry --------------------------------------------------------------------
     P, labelling = resolve_symmetry(model, P, cands, L, radii, s, shape, predicted=predicted,
                                     nominal_uv=nominal_uv, rejects=rejects)
@@ -144,7 +144,7 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
         status[merged] = BB_MERGED
         meas = measure_centres(cands.T, L, pred, radii, on, merged, dd, s, i0_var, previous,
                                local=(local_axis_angles(P), cands.axis_angle, cands.length),
-                               expected=_shadow_integral(model.phantom.bb_mu, model.diameters, radii),
+                               expected=shadow_integral(model.phantom.bb_mu, model.diameters, radii),
                                defects=defects)
         previous = (meas, pred)
         if not any(m.ok for m in meas.values()):
@@ -160,7 +160,7 @@ def detect_view(L: np.ndarray, view: Orbit, model: PhantomModel, settings: Detec
             moved = float(np.max(np.linalg.norm(project_points(P_new, model.world[on]) - pred[on], axis=1), initial=0.0))
             P = P_new
             if attempt < 2:
-                radii_new = _radii_from_P(P, model.world, model.diameters)
+                radii_new = radii_from_P(P, model.world, model.diameters)
                 on2, merged2, _ = predict_status(project_points(P, model.world), radii_new, shape, s)
                 # again if the prediction moved, or if it changes what is on the panel or merged
                 if moved > 0.3 or not (np.array_equal(on2, on) and np.array_equal(merged2, merged)):
@@ -192,18 +192,18 @@ def _align(L: np.ndarray, view: Orbit, model: PhantomModel, s: DetectSettings, g
     axis_dir = model.phantom.pose.apply_dir(np.array([0.0, 1.0, 0.0]))
 
     def axis_angle_of(P):
-        return _axis_angle(P, model.phantom.pose.apply(model.centre[None])[0], axis_dir)
+        return axis_angle(P, model.phantom.pose.apply(model.centre[None])[0], axis_dir)
 
     # an achiral phantom (cho24 is: a mirror plane through its axis and the marker) fits a mirrored
     # camera exactly with mirrored labels; only the nominal camera's handedness is physical
-    hand0 = _handedness(view.matrices()[0], model.world)
+    hand0 = handedness(view.matrices()[0], model.world)
 
     def proper(a):
-        return _handedness(a.P, model.world) == hand0
+        return handedness(a.P, model.world) == hand0
 
     al, cands, start = None, None, ""
     if predicted is not None and np.all(np.isfinite(predicted)):
-        radii = _radii_from_P(predicted, model.world, model.diameters)
+        radii = radii_from_P(predicted, model.world, model.diameters)
         cands = find_candidates(L, model, radii, s, axis_angle_of(predicted))
         al = refine_alignment(model, cands.uv, P=predicted, gate0=2 * s.gate, settings=s,
                               shift_search=float(np.clip(0.15 * grid.radius, 10.0, 60.0)), radii=radii)
@@ -228,7 +228,7 @@ def _align(L: np.ndarray, view: Orbit, model: PhantomModel, s: DetectSettings, g
         if best is None:
             return None, None, "pose-free", "too few shadows match the phantom model in any pose", len(first.uv)
         al, start = best, "pose-free"
-        radii = _radii_from_P(al.P, model.world, model.diameters)
+        radii = radii_from_P(al.P, model.world, model.diameters)
         cands = find_candidates(L, model, radii, s, axis_angle_of(al.P))
         al2 = refine_alignment(model, cands.uv, P=al.P, gate0=s.gate, settings=s, radii=radii)
         if al2 is not None and proper(al2):

@@ -194,7 +194,7 @@ def flexmap_record(path: str | Path, sha: str | None = None) -> Record:
             ms.append(Measurement(f"{PARAM_QUANTITIES[n]}.{h}", _num(fit[h]), units, _num(fit[f"{h}_err"])))
     if isinstance(iso, list) and len(iso) == 3:
         ms += [Measurement(f"isocentre_{a}", _num(x), "mm") for a, x in zip("xyz", iso)]
-    cov = fm.details.get("coverage", {}) if isinstance(fm.details, dict) else {}
+    cov = fm.details.coverage or {}
     complete = cov.get("complete") if isinstance(cov, dict) else None
     prov = fm.provenance
     return Record("flexmap", sha or sha256_file(path), str(path), _created(prov.get("created"), path),

@@ -18,8 +18,10 @@ in a module of its own, and a module only imports the ones listed before it:
   XML file.
 * :mod:`~cbctcal.importers.vendor_geometry`: the nominal geometry the machines write (Varian OBI,
   TrueBeam / ProBeam, Elekta XVI), as RTK's readers read it.
-* :mod:`~cbctcal.importers.pipeline`: :class:`GeometrySpec` (where the nominal geometry comes from)
-  and :func:`import_scan`, the import itself.
+* :mod:`~cbctcal.importers.pipeline`: :class:`GeometrySpec` (where the nominal geometry comes from),
+  :func:`import_scan`, the import itself, and its result (:class:`ImportResult`).
+* :mod:`~cbctcal.importers.options`: the command's options and their rules (:class:`ImportOptions`,
+  built by :meth:`ImportOptions.from_options`; :class:`CorrectionSpec`, :class:`PhantomSpec`).
 
 Intensities are dark- and flat-corrected, ``I = (raw - dark) / (flat - dark) * I0`` with
 ``I0 = median(flat - dark)`` (bare-beam counts per pixel) unless ``--i0`` is given; without a flat
@@ -44,7 +46,8 @@ from .frames import (
     open_dicom, open_his, open_raw, open_source, open_tiff, open_varian, read_his_header,
 )
 from .nominal import DIRECTIONS, check_angles_advance, orbit_from_flags, read_angles_file
-from .pipeline import GeometrySpec, import_scan
+from .options import CorrectionSpec, ImportOptions, PhantomSpec
+from .pipeline import GeometrySpec, ImportedDetector, ImportResult, import_scan
 from .rtk import orbit_from_rtk_xml, read_rtk_geometry
 
 __all__ = [
@@ -60,5 +63,7 @@ __all__ = [
     "DIRECTIONS", "read_angles_file", "orbit_from_flags", "check_angles_advance", "read_rtk_geometry",
     "orbit_from_rtk_xml",
     # the import
-    "GeometrySpec", "import_scan",
+    "GeometrySpec", "import_scan", "ImportResult", "ImportedDetector",
+    # the command's options
+    "ImportOptions", "CorrectionSpec", "PhantomSpec",
 ]

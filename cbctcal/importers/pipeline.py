@@ -1,7 +1,8 @@
 """``cbctcal import`` itself: where the nominal geometry comes from (:class:`GeometrySpec`: flags, an
 RTK XML file, the machine's own files or the frames' DICOM positioner) and the import
 (:func:`import_scan`): the frames read (:mod:`cbctcal.importers.frames`), corrected
-(:mod:`cbctcal.importers.corrections`) and streamed into a ``cbctcal-scan`` file with the orbit.
+(:mod:`cbctcal.importers.corrections`) and streamed into a ``cbctcal-scan`` file with the orbit; what
+it wrote is its :class:`ImportResult`.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ..geometry import Detector, GeometryError, Orbit
+from ..results import Result, rfield
 from .common import ImportFormatError
 from .corrections import cause_text, make_correction
 from .frames import FrameStack, RawSpec
@@ -20,11 +22,13 @@ from .nominal import check_angles_advance, orbit_from_flags, read_angles_file
 from .rtk import orbit_from_rtk_xml
 
 
-@dataclass
+@dataclass(kw_only=True)
 class GeometrySpec:
     """Where the nominal geometry comes from: flags (circular orbit), an RTK XML file, or the
     machine's own metadata (``vendor``: one of :data:`cbctcal.importers.vendor_geometry.VENDORS`, with its
-    XML file; flags given then override single values: SID, SDD, panel offsets, angles, pitch)."""
+    XML file; flags given then override single values: SID, SDD, panel offsets, angles, pitch).
+    Built with keywords only; :meth:`cbctcal.importers.ImportOptions.from_options` builds it from the
+    command's options, with their rules."""
 
     pitch_u: float | None
     pitch_v: float | None
@@ -211,6 +215,82 @@ class GeometrySpec:
         return orbit, {"source": f"{self.vendor}:{self.vendor_xml}", **notes}
 
 
+@dataclass(kw_only=True)
+class ImportedDetector(Result):
+    """The panel of an imported scan, as its summary gives it.
+
+    Attributes
+    ----------
+    cols, rows : int
+        The frame size, px.
+    pitch_mm : (float, float)
+        The pixel pitch along u and v, mm.
+    origin_mm : (float, float)
+        The detector coordinate (u, v) of pixel (0, 0), mm.
+    """
+
+    cols: int
+    rows: int
+    pitch_mm: tuple[float, float]
+    origin_mm: tuple[float, float]
+
+
+@dataclass(kw_only=True)
+class ImportResult(Result):
+    """What :func:`import_scan` wrote (``to_dict()``: what ``cbctcal import --json`` prints).
+
+    Attributes
+    ----------
+    output : str
+        The ``cbctcal-scan`` file.
+    views : int
+        Projections stored.
+    files : int
+        Input files read.
+    format : str
+        The input format (:data:`cbctcal.importers.FORMATS`, ``auto`` resolved).
+    detector : ImportedDetector
+        The panel.
+    kind : str
+        ``"intensity"`` or ``"line_integral"``.
+    i0 : float or None
+        Bare-beam counts per pixel (None: line integrals).
+    gantry_deg : (float, float)
+        The first and last gantry angle, degrees (RTK's).
+    geometry : str
+        Where the nominal geometry came from (``"flags"``, ``"rtk-xml:G.xml"``, ``"varian-obi:Scan.xml"``, ...).
+    phantom : str
+        The phantom's name.
+    value_range : (float, float)
+        The smallest and largest value stored.
+    defect_pixels : int or None
+        Defective pixels interpolated (None, and not written: no defect map was made).
+    defects : dict or None
+        Their counts per cause (:data:`cbctcal.importers.DEFECT_CAUSES`) and ``total``; written with
+        ``defect_pixels``.
+    lag : tuple of float or None
+        The lag coefficients removed (None, and not written: no ``lag``).
+    warnings : list of str
+        Lines for ``cbctcal: warning:`` (saturation, clipped or defective pixels, empty frames, ...).
+    """
+
+    output: str
+    views: int
+    files: int
+    format: str
+    detector: ImportedDetector
+    kind: str
+    i0: float | None
+    gantry_deg: tuple[float, float]
+    geometry: str
+    phantom: str
+    value_range: tuple[float, float]
+    defect_pixels: int | None = rfield(None, omit="none")
+    defects: dict | None = rfield(None, omit="none")
+    lag: tuple[float, ...] | None = rfield(None, omit="none")
+    warnings: list[str] = rfield(default_factory=list)
+
+
 def _check_line_integrals(block: np.ndarray, start: int, stack: "FrameStack") -> None:
     """Refuse projections (``--kind line-integral``) whose median is no line integral: above
     :data:`cbctcal.validate.LINE_INTEGRAL_MAX` (detector counts, not -ln(I/I0)) or below
@@ -238,12 +318,12 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
                 flip_rows: bool = False, flip_cols: bool = False, force: bool = False,
                 command: str | None = None, chunk: int = 8,
                 progress: Callable[..., None] | None = None, defect_file: str | Path | None = None,
-                lag: Sequence[float] | None = None) -> dict:
+                lag: Sequence[float] | None = None) -> ImportResult:
     """Read projections (and dark/flat fields), build the nominal orbit, write a ``cbctcal-scan``.
 
     Frames are streamed: at most ``chunk`` projections are held at a time. ``progress(n, total=None)``
     is called with ``total`` (the number of projections) once the inputs are opened, then with the
-    number written after each chunk. Returns a summary.
+    number written after each chunk. Returns what was written.
 
     Parameters
     ----------
@@ -284,7 +364,7 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
 
     Returns
     -------
-    dict
+    ImportResult
         ``output``, ``views``, ``files``, ``format``, ``detector`` (cols, rows, pitch_mm,
         origin_mm), ``kind``, ``i0``, ``gantry_deg`` (first, last), ``geometry``, ``phantom``,
         ``value_range``, ``defect_pixels`` and ``defects`` (the counts per cause; only where a
@@ -395,12 +475,14 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
                         "too low there: take a flat field below saturation")
     det = orbit.detector
     g = orbit.rtk_degrees()["gantry"]
-    return {"output": str(output), "views": len(stack), "files": len(stack.files), "format": settings["input"]["format"],
-            "detector": {"cols": det.n_u, "rows": det.n_v, "pitch_mm": [det.pitch_u, det.pitch_v],
-                         "origin_mm": [det.origin_u, det.origin_v]},
-            "kind": kind, "i0": corr.i0, "gantry_deg": [float(g[0]), float(g[-1])],
-            "geometry": gnotes["source"], "phantom": phantom.name, "value_range": [lo, hi],
-            **({"defect_pixels": corr.defect_counts["total"], "defects": corr.defect_counts}
-               if corr.defects is not None else {}),
-            **({"lag": list(corr.lag.a)} if corr.lag is not None else {}),
-            "warnings": warnings}
+    defects = corr.defects is not None
+    return ImportResult(output=str(output), views=len(stack), files=len(stack.files),
+                        format=settings["input"]["format"],
+                        detector=ImportedDetector(cols=det.n_u, rows=det.n_v, pitch_mm=(det.pitch_u, det.pitch_v),
+                                                  origin_mm=(det.origin_u, det.origin_v)),
+                        kind=kind, i0=corr.i0, gantry_deg=(float(g[0]), float(g[-1])),
+                        geometry=gnotes["source"], phantom=phantom.name, value_range=(lo, hi),
+                        defect_pixels=corr.defect_counts["total"] if defects else None,
+                        defects=corr.defect_counts if defects else None,
+                        lag=tuple(corr.lag.a) if corr.lag is not None else None,
+                        warnings=warnings)

@@ -12,10 +12,10 @@ import numpy as np
 from ..geometry import Orbit
 from ..measured import BB_STATUS, BBDetections
 from ..phantom import Phantom
-from .common import BBS_SCHEMA, FormatError, _reader, open_h5, provenance
-from .datasets import _attr_json, _attr_str, _get, _group, _opt_group, put
+from .common import BBS_SCHEMA, FormatError, file_reader, open_h5, provenance
+from .datasets import attr_json, attr_str, optional_group, put, read_dataset, require_group
 from .groups import read_orbit, read_phantom, write_orbit, write_phantom
-from .scan import ScanInfo, Truth, _read_truth, _write_truth
+from .scan import ScanInfo, Truth, read_truth, write_truth
 from .sink import atomic_h5
 
 
@@ -63,7 +63,7 @@ def write_bbs(path: str | Path, det: BBDetections, scan: ScanInfo, *, force: boo
         write_orbit(f.create_group("geometry"), scan.nominal)
         write_phantom(f.create_group("phantom"), scan.phantom)
         if scan.truth is not None:
-            _write_truth(f.create_group("truth"), scan.truth)
+            write_truth(f.create_group("truth"), scan.truth)
         g = f.create_group("bbs")
         g.attrs["labelling"] = det.labelling
         g.attrs["notes"] = json.dumps(det.notes, default=float)
@@ -87,7 +87,7 @@ def write_bbs(path: str | Path, det: BBDetections, scan: ScanInfo, *, force: boo
                                           det.pose["tilt_z_std_deg"]]), "deg")
 
 
-@_reader
+@file_reader
 def read_bbs(path: str | Path) -> BBFile:
     """A ``cbctcal-bbs`` file: its detections as a :class:`cbctcal.measured.BBDetections`.
 
@@ -112,27 +112,28 @@ def read_bbs(path: str | Path) -> BBFile:
     with open_h5(path, BBS_SCHEMA) as f:
         if "bbs" not in f:
             raise FormatError(f"{p}: no /bbs group")
-        g = _group(f, "bbs", p)
-        nominal = read_orbit(_group(f, "geometry", p, what="the nominal orbit"), p)
-        phantom = read_phantom(_group(f, "phantom", p, what="the phantom"), p)
+        g = require_group(f, "bbs", p)
+        nominal = read_orbit(require_group(f, "geometry", p, what="the nominal orbit"), p)
+        phantom = read_phantom(require_group(f, "phantom", p, what="the phantom"), p)
         n, m = len(nominal), phantom.n_bbs
-        uv = _get(g, "uv", p, shape=(n, None, 2))
+        uv = read_dataset(g, "uv", p, shape=(n, None, 2))
         if uv.shape[1] != m:
             raise FormatError(f"{p}: /bbs/uv shape {uv.shape} does not match {n} views x {m} BBs of the phantom")
-        det = BBDetections(uv, _get(g, "sigma", p, shape=(n, m)), _get(g, "status", p, shape=(n, m), kind="integer").astype(int),
-                           _get(g, "labels", p, shape=(m, 2), kind="integer"),
-                           _get(g, "view_ok", p, shape=(n,), kind="flag").astype(bool),
-                           _attr_str(g, "labelling", p), _attr_json(g, "notes", p))
+        det = BBDetections(uv, read_dataset(g, "sigma", p, shape=(n, m)),
+                           read_dataset(g, "status", p, shape=(n, m), kind="integer").astype(int),
+                           read_dataset(g, "labels", p, shape=(m, 2), kind="integer"),
+                           read_dataset(g, "view_ok", p, shape=(n,), kind="flag").astype(bool),
+                           attr_str(g, "labelling", p), attr_json(g, "notes", p))
         if "view_matrix" in g:
-            det.view_matrix = _get(g, "view_matrix", p, shape=(n, 3, 4))
-        pg = _opt_group(g, "phantom_pose", p)
+            det.view_matrix = read_dataset(g, "view_matrix", p, shape=(n, 3, 4))
+        pg = optional_group(g, "phantom_pose", p)
         if pg is not None:
-            off, osd = _get(pg, "offset", p, shape=(3,)), _get(pg, "offset_std", p, shape=(3,))
-            tl, tsd = _get(pg, "tilt", p, shape=(3,)), _get(pg, "tilt_std", p, shape=(3,))
+            off, osd = read_dataset(pg, "offset", p, shape=(3,)), read_dataset(pg, "offset_std", p, shape=(3,))
+            tl, tsd = read_dataset(pg, "tilt", p, shape=(3,)), read_dataset(pg, "tilt_std", p, shape=(3,))
             det.pose = {"offset_mm": off.tolist(), "offset_std_mm": osd.tolist(), "tilt_x_deg": float(tl[0]),
                         "turn_deg": float(tl[1]), "tilt_z_deg": float(tl[2]), "tilt_x_std_deg": float(tsd[0]),
                         "turn_std_deg": float(tsd[1]), "tilt_z_std_deg": float(tsd[2]),
-                        "convention": _attr_str(pg, "convention", p)}
-        t = _opt_group(f, "truth", p)
-        truth = _read_truth(t, p) if t is not None else None
-        return BBFile(det, nominal, phantom, truth, provenance(f), _attr_str(f, "scan_file", p))
+                        "convention": attr_str(pg, "convention", p)}
+        t = optional_group(f, "truth", p)
+        truth = read_truth(t, p) if t is not None else None
+        return BBFile(det, nominal, phantom, truth, provenance(f), attr_str(f, "scan_file", p))

@@ -1,6 +1,6 @@
 """What every cbctcal file shares: the schemas and their versions, :class:`FormatError`, the
 provenance a file records (:func:`command_line`, :func:`provenance`) and opening a file for reading
-(:func:`file_schema`, :func:`open_h5`, :func:`_reader`). Layout: ``docs/FORMAT.md``."""
+(:func:`file_schema`, :func:`open_h5`, :func:`file_reader`). Layout: ``docs/FORMAT.md``."""
 
 from __future__ import annotations
 
@@ -210,10 +210,21 @@ def open_h5(path: str | Path, schema: str) -> h5py.File:
     return f
 
 
-def _reader(fn):
+def file_reader(fn):
     """A reader's last line of defence: anything a damaged or hand-edited file makes h5py, numpy or
     json raise below it becomes one :class:`FormatError` line naming the file (the specific checks
-    of :func:`_get` and friends name the dataset too)."""
+    of :func:`read_dataset` and friends name the dataset too).
+
+    Parameters
+    ----------
+    fn : callable
+        A reader whose first argument is the file's path.
+
+    Returns
+    -------
+    callable
+        ``fn`` wrapped: the same arguments and result, its unexpected errors one :class:`FormatError`.
+    """
     import functools
 
     @functools.wraps(fn)

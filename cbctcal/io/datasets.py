@@ -1,6 +1,6 @@
 """Datasets with units (:func:`put`) and the checked readers of datasets, groups and attributes
-(:func:`_get`, :func:`_scalar`, :func:`_attr_str`, :func:`_attr_json`) that name what is wrong in a
-damaged file (``docs/FORMAT.md``)."""
+(:func:`read_dataset`, :func:`read_scalar`, :func:`require_group`, :func:`attr_str`,
+:func:`attr_json`, ...) that name what is wrong in a damaged file (``docs/FORMAT.md``)."""
 
 from __future__ import annotations
 
@@ -41,13 +41,49 @@ def put(group: h5py.Group, name: str, data, units: str, **attrs) -> h5py.Dataset
     return ds
 
 
-def _dsname(group: h5py.Group, name: str) -> str:
+def dataset_name(group: h5py.Group, name: str) -> str:
+    """The full name of ``name`` in ``group``, as messages name it (``/geometry/sdd``).
+
+    Parameters
+    ----------
+    group : h5py.Group
+        The parent group.
+    name : str
+        The member's name.
+
+    Returns
+    -------
+    str
+        The member's path in the file.
+    """
     return f"{group.name.rstrip('/')}/{name}"
 
 
-def _group(parent: h5py.Group, name: str, path: str, *, what: str = "") -> h5py.Group:
-    """A required group (``/geometry``, ``/phantom``, ...), or one line naming the file and it."""
-    where = _dsname(parent, name)
+def require_group(parent: h5py.Group, name: str, path: str, *, what: str = "") -> h5py.Group:
+    """A required group (``/geometry``, ``/phantom``, ...), or one line naming the file and it.
+
+    Parameters
+    ----------
+    parent : h5py.Group
+        Where it lies.
+    name : str
+        Its name.
+    path : str
+        The file, as messages name it.
+    what : str
+        What the group holds, for the message (``"the true orbit"``); empty: nothing said.
+
+    Returns
+    -------
+    h5py.Group
+        The group.
+
+    Raises
+    ------
+    FormatError
+        It is missing or a dataset.
+    """
+    where = dataset_name(parent, name)
     if name not in parent:
         raise FormatError(f"{path}: missing group {where}" + (f" ({what})" if what else ""))
     g = parent[name]
@@ -56,20 +92,57 @@ def _group(parent: h5py.Group, name: str, path: str, *, what: str = "") -> h5py.
     return g
 
 
-def _opt_group(parent: h5py.Group, name: str, path: str) -> h5py.Group | None:
-    return _group(parent, name, path) if name in parent else None
+def optional_group(parent: h5py.Group, name: str, path: str) -> h5py.Group | None:
+    """An optional group: :func:`require_group`'s when present, else None.
+
+    Parameters
+    ----------
+    parent : h5py.Group
+        Where it lies.
+    name : str
+        Its name.
+    path : str
+        The file, as messages name it.
+
+    Returns
+    -------
+    h5py.Group or None
+        The group, None when absent.
+    """
+    return require_group(parent, name, path) if name in parent else None
 
 
 #: dtype kinds a dataset may have: numbers (bool counts as 0/1), integers, flags.
 _KINDS = {"number": "fiub", "integer": "iub", "flag": "biu"}
 
 
-def _get(group: h5py.Group, name: str, path: str, *, shape: tuple | None = None, kind: str | None = "number",
-         finite: bool = False) -> np.ndarray:
+def read_dataset(group: h5py.Group, name: str, path: str, *, shape: tuple | None = None,
+                 kind: str | None = "number", finite: bool = False) -> np.ndarray:
     """A dataset's content, checked: present, a dataset, of ``kind`` (``"number"``, ``"integer"``,
     ``"flag"``), of ``shape`` (ints, None for any length) and, with ``finite``, free of NaN and
-    infinity. Any failure is one :class:`FormatError` line naming the file and the dataset."""
-    where = _dsname(group, name)
+    infinity. Any failure is one :class:`FormatError` line naming the file and the dataset.
+
+    Parameters
+    ----------
+    group : h5py.Group
+        Where it lies.
+    name : str
+        Its name.
+    path : str
+        The file, as messages name it.
+    shape : tuple, optional
+        The shape it must have (None entries: any length); None: any.
+    kind : str or None
+        ``"number"``, ``"integer"`` or ``"flag"``; None: any dtype.
+    finite : bool
+        Refuse NaN and infinity.
+
+    Returns
+    -------
+    numpy.ndarray
+        Its content.
+    """
+    where = dataset_name(group, name)
     if name not in group:
         raise FormatError(f"{path}: missing dataset {where}")
     ds = group[name]
@@ -95,23 +168,62 @@ def _get(group: h5py.Group, name: str, path: str, *, shape: tuple | None = None,
     return a
 
 
-def _scalar(group: h5py.Group, name: str, path: str, lo=None, hi=None, *, lo_open: bool = False,
-            integer: bool = False):
-    """A one-value dataset (shape () or (1,)), finite and in range."""
+def read_scalar(group: h5py.Group, name: str, path: str, lo=None, hi=None, *, lo_open: bool = False,
+                integer: bool = False):
+    """A one-value dataset (shape () or (1,)), finite and in range.
+
+    Parameters
+    ----------
+    group : h5py.Group
+        Where it lies.
+    name : str
+        Its name.
+    path : str
+        The file, as messages name it.
+    lo, hi : float, optional
+        The range (None: unbounded on that side).
+    lo_open : bool
+        ``lo`` itself is out of range.
+    integer : bool
+        The value must be an integer.
+
+    Returns
+    -------
+    int or float
+        The value.
+    """
     from ..validate import ValidationError, check_number
 
-    a = _get(group, name, path, kind="integer" if integer else "number")
+    a = read_dataset(group, name, path, kind="integer" if integer else "number")
     if np.size(a) != 1:
-        raise FormatError(f"{path}: {_dsname(group, name)} must hold one value, got shape {np.shape(a)}")
+        raise FormatError(f"{path}: {dataset_name(group, name)} must hold one value, got shape {np.shape(a)}")
     v = np.asarray(a).reshape(-1)[0]
     try:
-        return check_number(v.item(), f"{path}: {_dsname(group, name)}", lo, hi, lo_open=lo_open, integer=integer)
+        return check_number(v.item(), f"{path}: {dataset_name(group, name)}", lo, hi, lo_open=lo_open,
+                            integer=integer)
     except ValidationError as e:
         raise FormatError(str(e)) from None
 
 
-def _attr_str(obj, key: str, path: str, default: str = "") -> str:
-    """A text attribute (bytes decoded); another type is one line naming it."""
+def attr_str(obj, key: str, path: str, default: str = "") -> str:
+    """A text attribute (bytes decoded); another type is one line naming it.
+
+    Parameters
+    ----------
+    obj : h5py.Group or h5py.Dataset
+        What carries the attribute.
+    key : str
+        The attribute's name.
+    path : str
+        The file, as messages name it.
+    default : str
+        The value when the attribute is absent.
+
+    Returns
+    -------
+    str
+        The text.
+    """
     if key not in obj.attrs:
         return default
     v = obj.attrs[key]
@@ -122,11 +234,30 @@ def _attr_str(obj, key: str, path: str, default: str = "") -> str:
     raise FormatError(f"{path}: attribute {key!r} of {obj.name} must be text, got {type(v).__name__}")
 
 
-def _attr_json(obj, key: str, path: str, default=None, *, want: type = dict):
-    """A JSON attribute (``notes``, ``summary``, ``settings``, ...) parsed, of type ``want``."""
+def attr_json(obj, key: str, path: str, default=None, *, want: type = dict):
+    """A JSON attribute (``notes``, ``summary``, ``settings``, ...) parsed, of type ``want``.
+
+    Parameters
+    ----------
+    obj : h5py.Group or h5py.Dataset
+        What carries the attribute.
+    key : str
+        The attribute's name.
+    path : str
+        The file, as messages name it.
+    default : object, optional
+        The value when the attribute is absent (None: an empty dict).
+    want : type
+        The type the parsed value must have.
+
+    Returns
+    -------
+    object
+        The parsed value.
+    """
     if key not in obj.attrs:
         return {} if default is None else default
-    text = _attr_str(obj, key, path)
+    text = attr_str(obj, key, path)
     try:
         v = json.loads(text)
     except (ValueError, RecursionError) as e:

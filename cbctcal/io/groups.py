@@ -11,7 +11,7 @@ from ..errors import CbctcalError
 from ..geometry import ANGLE_PARAMS, PARAM_NAMES, Detector, Orbit
 from ..phantom import Phantom, phantom_from_json
 from .common import FormatError
-from .datasets import _attr_str, _dsname, _get, _scalar, put
+from .datasets import attr_str, dataset_name, read_dataset, read_scalar, put
 
 
 def write_orbit(group: h5py.Group, orbit: Orbit) -> None:
@@ -69,17 +69,17 @@ def read_orbit(group: h5py.Group, path: str = "") -> Orbit:
         raise FormatError(f"{path}: {group.name} has no detector")
     if not isinstance(d, h5py.Group):
         raise FormatError(f"{path}: {group.name}/detector is a dataset, not a group")
-    det = Detector(_scalar(d, "n_u", path, 1, PANEL_MAX_PX, integer=True),
-                   _scalar(d, "n_v", path, 1, PANEL_MAX_PX, integer=True),
-                   _scalar(d, "pitch_u", path, 0, PITCH_MAX_MM, lo_open=True),
-                   _scalar(d, "pitch_v", path, 0, PITCH_MAX_MM, lo_open=True),
-                   _scalar(d, "origin_u", path, -LENGTH_MAX_MM, LENGTH_MAX_MM),
-                   _scalar(d, "origin_v", path, -LENGTH_MAX_MM, LENGTH_MAX_MM))
+    det = Detector(read_scalar(d, "n_u", path, 1, PANEL_MAX_PX, integer=True),
+                   read_scalar(d, "n_v", path, 1, PANEL_MAX_PX, integer=True),
+                   read_scalar(d, "pitch_u", path, 0, PITCH_MAX_MM, lo_open=True),
+                   read_scalar(d, "pitch_v", path, 0, PITCH_MAX_MM, lo_open=True),
+                   read_scalar(d, "origin_u", path, -LENGTH_MAX_MM, LENGTH_MAX_MM),
+                   read_scalar(d, "origin_v", path, -LENGTH_MAX_MM, LENGTH_MAX_MM))
     table = {}
     for n in PARAM_NAMES:
-        a = _get(group, n, path, finite=True)
+        a = read_dataset(group, n, path, finite=True)
         if a.ndim > 1:
-            raise FormatError(f"{path}: {_dsname(group, n)} has shape {a.shape}, expected (N,)")
+            raise FormatError(f"{path}: {dataset_name(group, n)} has shape {a.shape}, expected (N,)")
         table[n] = np.atleast_1d(a).astype(float)
     lengths = {len(v) for v in table.values()}
     if len(lengths) != 1:
@@ -87,7 +87,7 @@ def read_orbit(group: h5py.Group, path: str = "") -> Orbit:
                           f"({', '.join(f'{k} {len(v)}' for k, v in table.items())})")
     if lengths == {0}:
         raise FormatError(f"{path}: {group.name} has no views")
-    check_orbit_values(table, path, name=lambda n: _dsname(group, n), error=FormatError)
+    check_orbit_values(table, path, name=lambda n: dataset_name(group, n), error=FormatError)
     return Orbit.from_rtk_degrees(table, det)
 
 
@@ -200,7 +200,7 @@ def read_phantom(group: h5py.Group, path: str = "") -> Phantom:
     """
     if "phantom_json" not in group.attrs:
         raise FormatError(f"{path}: {group.name} holds no phantom description")
-    text = _attr_str(group, "phantom_json", path)
+    text = attr_str(group, "phantom_json", path)
     try:
         return phantom_from_json(text)
     except CbctcalError as e:

@@ -17,8 +17,8 @@ import numpy as np
 from ..errors import one_line
 from ..geometry import Orbit
 from ..phantom import Phantom
-from .common import SCAN_SCHEMA, FormatError, _reader, open_h5, provenance
-from .datasets import _attr_json, _attr_str, _get, _group, _opt_group, put
+from .common import SCAN_SCHEMA, FormatError, file_reader, open_h5, provenance
+from .datasets import attr_json, attr_str, optional_group, put, read_dataset, require_group
 from .groups import read_orbit, read_phantom, write_orbit, write_phantom
 from .sink import atomic_h5, raise_if_write_failed
 
@@ -168,7 +168,7 @@ class ScanWriter:
         truth : Truth
             The true orbit, the BBs' true centres and the flex.
         """
-        _write_truth(self.f.create_group("truth"), truth)
+        write_truth(self.f.create_group("truth"), truth)
 
     def simulation(self, settings: dict) -> None:
         """The ``/simulation`` group: the simulator's settings as a JSON attribute.
@@ -228,7 +228,7 @@ def write_scan(path: str | Path, nominal: Orbit, kind: str, i0: float | None, *,
         yield ScanWriter(f, nominal, kind, i0)
 
 
-@_reader
+@file_reader
 def read_scan_info(path: str | Path) -> ScanInfo:
     """A ``cbctcal-scan`` file's metadata, checked, without its projections (docs/FORMAT.md).
 
@@ -248,7 +248,7 @@ def read_scan_info(path: str | Path) -> ScanInfo:
     with open_h5(path, SCAN_SCHEMA) as f:
         p = str(path)
         ds = _projections(f, p)
-        kind = _attr_str(ds, "kind", p, "intensity")
+        kind = attr_str(ds, "kind", p, "intensity")
         if kind not in ("intensity", "line_integral"):
             raise FormatError(f"{p}: /projections attribute 'kind' must be 'intensity' or 'line_integral', got {kind!r}")
         i0 = None
@@ -262,21 +262,21 @@ def read_scan_info(path: str | Path) -> ScanInfo:
                 raise FormatError(str(e)) from None
         if kind == "intensity" and i0 is None:
             raise FormatError(f"{p}: intensity projections without an i0 attribute")
-        nominal = read_orbit(_group(f, "geometry", p, what="the nominal orbit"), p)
+        nominal = read_orbit(require_group(f, "geometry", p, what="the nominal orbit"), p)
         if ds.shape != (len(nominal), nominal.detector.n_v, nominal.detector.n_u):
             raise FormatError(f"{p}: projections {ds.shape} do not match the geometry "
                               f"({len(nominal)} views of {nominal.detector.n_v} x {nominal.detector.n_u})")
-        g = _opt_group(f, "phantom", p)
+        g = optional_group(f, "phantom", p)
         phantom = read_phantom(g, p) if g is not None else None
-        g = _opt_group(f, "truth", p)
-        truth = _read_truth(g, p) if g is not None else None
-        g = _opt_group(f, "simulation", p)
-        sim = _attr_json(g, "settings", p) if g is not None else {}
+        g = optional_group(f, "truth", p)
+        truth = read_truth(g, p) if g is not None else None
+        g = optional_group(f, "simulation", p)
+        sim = attr_json(g, "settings", p) if g is not None else {}
         defects, counts = None, {}
         if "defects" in f:
-            m = _get(f, "defects", p, shape=(nominal.detector.n_v, nominal.detector.n_u), kind="flag")
+            m = read_dataset(f, "defects", p, shape=(nominal.detector.n_v, nominal.detector.n_u), kind="flag")
             defects = np.asarray(m) != 0
-            counts = _attr_json(f["defects"], "counts", p) if "counts" in f["defects"].attrs else {}
+            counts = attr_json(f["defects"], "counts", p) if "counts" in f["defects"].attrs else {}
             if not isinstance(counts, dict):
                 raise FormatError(f"{p}: /defects attribute 'counts' must be a JSON object")
             counts.setdefault("total", int(defects.sum()))
@@ -346,7 +346,16 @@ def iter_projections(path: str | Path, chunk: int = 16, start: int = 0, stop: in
             yield s, block
 
 
-def _write_truth(g: h5py.Group, truth: Truth) -> None:
+def write_truth(g: h5py.Group, truth: Truth) -> None:
+    """Write a simulation's truth (true orbit, exact BB projections, flex map) into a group.
+
+    Parameters
+    ----------
+    g : h5py.Group
+        The (new, empty) ``/truth`` group.
+    truth : Truth
+        What to write.
+    """
     write_orbit(g.create_group("geometry"), truth.orbit)
     put(g, "bb_uv", truth.bb_uv, "px", description="exact projection of each BB centre (u, v), view x BB x 2")
     fm = g.create_group("flexmap")
@@ -355,9 +364,23 @@ def _write_truth(g: h5py.Group, truth: Truth) -> None:
         put(fm, k, v, "deg" if k in ("eta", "theta", "phi") else "mm")
 
 
-def _read_truth(t: h5py.Group, p: str) -> Truth:
-    orbit = read_orbit(_group(t, "geometry", p, what="the true orbit"), p)
-    bb_uv = _get(t, "bb_uv", p, shape=(len(orbit), None, 2))
-    fm = _opt_group(t, "flexmap", p)
-    flex = {k: _get(fm, k, p, shape=(len(orbit),)) for k in fm} if fm is not None else {}
-    return Truth(orbit, bb_uv, flex, _attr_json(fm, "model", p) if fm is not None else {})
+def read_truth(t: h5py.Group, p: str) -> Truth:
+    """Read a simulation's truth written by :func:`write_truth`.
+
+    Parameters
+    ----------
+    t : h5py.Group
+        The ``/truth`` group.
+    p : str
+        The file, as messages name it.
+
+    Returns
+    -------
+    Truth
+        The true orbit, the exact BB projections and the flex map.
+    """
+    orbit = read_orbit(require_group(t, "geometry", p, what="the true orbit"), p)
+    bb_uv = read_dataset(t, "bb_uv", p, shape=(len(orbit), None, 2))
+    fm = optional_group(t, "flexmap", p)
+    flex = {k: read_dataset(fm, k, p, shape=(len(orbit),)) for k in fm} if fm is not None else {}
+    return Truth(orbit, bb_uv, flex, attr_json(fm, "model", p) if fm is not None else {})

@@ -13,11 +13,11 @@ import numpy as np
 
 from ..geometry import Orbit
 from ..phantom import Phantom
-from .common import FormatError, _reader, open_h5, provenance
-from .datasets import _attr_json, _attr_str, _get, _group, _opt_group, put
+from .common import FormatError, file_reader, open_h5, provenance
+from .datasets import attr_json, attr_str, optional_group, put, read_dataset, require_group
 from .groups import read_orbit, read_phantom, write_orbit, write_phantom
 from .outputs import atomic_path
-from .scan import Truth, _read_truth, _write_truth
+from .scan import Truth, read_truth, write_truth
 from .sink import atomic_h5
 
 VOLUME_SCHEMA = "cbctcal-volume"
@@ -104,7 +104,7 @@ def volume_layout(f: h5py.File, vf: VolumeFile, *, data=None, shape=None, chunks
     if vf.phantom is not None:
         write_phantom(f.create_group("phantom"), vf.phantom)
     if vf.truth is not None:
-        _write_truth(f.create_group("truth"), vf.truth)
+        write_truth(f.create_group("truth"), vf.truth)
     return ds
 
 
@@ -137,7 +137,7 @@ def empty_volume(f: h5py.File, vf: VolumeFile, shape: tuple[int, int, int],
     return h5py.Dataset(h5py.h5d.open(f.id, name.encode(), dapl))
 
 
-@_reader
+@file_reader
 def read_volume(path: str | Path) -> VolumeFile:
     """A ``cbctcal-volume`` file, checked, its data read into memory (docs/FORMAT.md).
 
@@ -155,19 +155,19 @@ def read_volume(path: str | Path) -> VolumeFile:
     with open_h5(path, VOLUME_SCHEMA) as f:
         if "volume" not in f:
             raise FormatError(f"{p}: no /volume dataset")
-        data = _get(f, "volume", p, shape=(None, None, None))
+        data = read_dataset(f, "volume", p, shape=(None, None, None))
         if data.dtype.kind != "f":
             data = data.astype(np.float32)
-        spacing = _get(f, "spacing", p, shape=(3,), finite=True).astype(float)
-        origin = _get(f, "origin", p, shape=(3,), finite=True).astype(float)
+        spacing = read_dataset(f, "spacing", p, shape=(3,), finite=True).astype(float)
+        origin = read_dataset(f, "origin", p, shape=(3,), finite=True).astype(float)
         if not np.all((spacing > 0) & (spacing <= 1e3)):
             raise FormatError(f"{p}: /spacing must be 3 positive voxel sizes up to 1000 mm, got {spacing.tolist()}")
-        ph, tr = _opt_group(f, "phantom", p), _opt_group(f, "truth", p)
-        return VolumeFile(data, spacing, origin, read_orbit(_group(f, "geometry", p, what="the orbit"), p),
-                          _attr_str(f, "geometry_source", p), _attr_json(f, "settings", p),
+        ph, tr = optional_group(f, "phantom", p), optional_group(f, "truth", p)
+        return VolumeFile(data, spacing, origin, read_orbit(require_group(f, "geometry", p, what="the orbit"), p),
+                          attr_str(f, "geometry_source", p), attr_json(f, "settings", p),
                           read_phantom(ph, p) if ph is not None else None,
-                          _read_truth(tr, p) if tr is not None else None,
-                          _attr_str(f, "scan_file", p), provenance(f))
+                          read_truth(tr, p) if tr is not None else None,
+                          attr_str(f, "scan_file", p), provenance(f))
 
 
 def write_tiff_stack(path: str | Path, data, spacing, *, force: bool = False,

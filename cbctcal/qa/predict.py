@@ -9,7 +9,7 @@ from scipy import special
 from ..grid import Volume
 from ..phantom import Cylinder
 from .settings import QAError, QASettings
-from .wire import WireResult, _slice_coords, _wire_axis, measure_wire, wire_transfer
+from .wire import WireResult, measure_wire, slice_coords, wire_axis, wire_transfer
 
 
 def discrete_gaussian_response(nu, sigma_px: float) -> np.ndarray:
@@ -123,12 +123,12 @@ def predict_wire_psf(orbit, wire: Cylinder, grid: Volume, y: float, *, blur_px: 
     numpy.ndarray
         (nz, nx) the predicted slice, 1/mm.
     """
-    c, a = _wire_axis(wire)
+    c, a = wire_axis(wire)
     p = c + (y - c[1]) / a[1] * a
     fmax = 4.0 / (orbit.detector.pitch_u * 0.9 * float(np.min(orbit.param("sid") / orbit.param("sdd"))))
     f = np.linspace(0, fmax, 3001)  # up to 4 cycles per detector pixel: sinc^3 has decayed
     h = predicted_transfer(orbit, p, f, wire_radius=wire.radius, blur_px=blur_px, window=window)
-    X, Z = _slice_coords(grid)
+    X, Z = slice_coords(grid)
     rho = np.hypot(X - p[0], Z - p[2])
     wts = np.full(f.size, f[1] - f[0])
     wts[[0, -1]] *= 0.5

@@ -82,7 +82,25 @@ class WireResult:
                 "worst": worst, "n": int(v.size)}
 
 
-def _wire_axis(wire: Cylinder):
+def wire_axis(wire: Cylinder):
+    """The wire's axis, checked to be roughly parallel to the rotation axis (y) so that axial slices
+    cut it.
+
+    Parameters
+    ----------
+    wire : Cylinder
+        The wire.
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        (a point on the axis, mm; its unit direction).
+
+    Raises
+    ------
+    QAError
+        The wire is more than about 45 deg from the y axis.
+    """
     c = np.asarray(wire.center, float)
     a = np.asarray(wire.axis, float)
     a = a / np.linalg.norm(a)
@@ -122,7 +140,7 @@ def wire_slices(grid: Volume, wire: Cylinder, bb_centres=None, bb_radii=None,
         The wire is not roughly parallel to y.
     """
     s = settings or QASettings()
-    c, a = _wire_axis(wire)
+    c, a = wire_axis(wire)
     ys = grid.axis(1)
     xs, zs = grid.axis(0), grid.axis(2)
     reach = s.patch_radius  # the search is clipped to the part of the volume where a patch fits
@@ -144,7 +162,19 @@ def wire_slices(grid: Volume, wire: Cylinder, bb_centres=None, bb_radii=None,
     return use, why
 
 
-def _slice_coords(grid: Volume):
+def slice_coords(grid: Volume):
+    """The x and z coordinates of every voxel of an axial slice.
+
+    Parameters
+    ----------
+    grid : Volume
+        The volume's grid.
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        (X, Z), mm, each (nz, nx): ``slice[k, i]`` lies at ``(X[k, i], Z[k, i])``.
+    """
     xs, zs = grid.axis(0), grid.axis(2)
     X, Z = np.meshgrid(xs, zs)  # slice[k, i]
     return X, Z
@@ -182,9 +212,9 @@ def measure_wire(data: np.ndarray, grid: Volume, wire: Cylinder, *, bb_centres=N
     data = np.asarray(data)
     if data.shape != tuple(grid.shape):
         raise QAError(f"volume array {data.shape} does not match its grid {grid.shape}")
-    c, a = _wire_axis(wire)
+    c, a = wire_axis(wire)
     use, why = wire_slices(grid, wire, bb_centres, bb_radii, s)
-    X, Z = _slice_coords(grid)
+    X, Z = slice_coords(grid)
     sx, sz = grid.spacing[0], grid.spacing[2]
     ys = grid.axis(1)
     n = len(use)
