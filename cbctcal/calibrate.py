@@ -416,10 +416,10 @@ def coverage_within(cov: dict) -> tuple[bool, bool]:
 def _axis_distances(orbit: Orbit, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per view of ``idx``: the source's distance from the rotation axis (the axis of the circle fitted
     to the sources) and the panel plane's distance from that circle's centre, mm."""
-    from .calib.orbit import _fit_circle
+    from .calib.orbit import fit_circle
 
     src = orbit.source_positions()[idx]
-    n, c, _ = _fit_circle(src)
+    n, c, _ = fit_circle(src)
     rel = src - c
     radial = np.linalg.norm(rel - np.outer(rel @ n, n), axis=1)
     w = orbit.rotations()[idx][:, 2]

@@ -18,8 +18,19 @@ from .results import Result
 __all__ = ["Check", "LAYOUTS"]
 
 
-def _finite_or_none(v):
-    """A float that is not finite becomes None (JSON has no NaN); anything else is kept."""
+def finite_or_none(v):
+    """A float that is not finite becomes None (JSON has no NaN); anything else is kept.
+
+    Parameters
+    ----------
+    v : object
+        The value.
+
+    Returns
+    -------
+    object
+        ``v``, or None for a NaN or infinite float.
+    """
     if isinstance(v, float) and not math.isfinite(v):
         return None
     return v
@@ -117,9 +128,9 @@ class Check(Result):
 def _qa_layout(c: Check) -> dict:
     """qa's layout (docs/QA.md): the spread, worst and count of its details, the tolerance as ``{bound: limit}``."""
     d = c.details
-    return {"name": c.name, "value": _finite_or_none(c.value), "units": c.units,
-            "description": c.description, "spread": _finite_or_none(d.get("spread")),
-            "worst": _finite_or_none(d.get("worst")), "n": d.get("n"),
+    return {"name": c.name, "value": finite_or_none(c.value), "units": c.units,
+            "description": c.description, "spread": finite_or_none(d.get("spread")),
+            "worst": finite_or_none(d.get("worst")), "n": d.get("n"),
             "tolerance": None if c.tolerance is None else {c.bound: c.tolerance},
             "passed": c.passed, "note": c.note}
 
@@ -132,7 +143,7 @@ def _compare_layout(c: Check) -> dict:
 
 def _generic_layout(c: Check) -> dict:
     """Any other step's layout: the fields by name (the note only when set), then the details."""
-    return {"source": c.source, "name": c.name, "value": _finite_or_none(c.value), "units": c.units,
+    return {"source": c.source, "name": c.name, "value": finite_or_none(c.value), "units": c.units,
             "tolerance": c.tolerance, "bound": c.bound, "passed": c.passed,
             "decides_verdict": c.decides_verdict, **({"note": c.note} if c.note else {}), **c.details}
 

@@ -248,7 +248,18 @@ def _smoother(g: np.ndarray, window_deg: float, periodic: bool) -> np.ndarray:
 # The comparison
 # --------------------------------------------------------------------------------------------
 
-def _good(fm) -> np.ndarray:
+def measured_views(fm) -> np.ndarray:
+    """The flexmap's views that are good measurements (no flag of :data:`cbctcal.calib.common.BAD_FLAGS`).
+
+    Parameters
+    ----------
+    fm : FlexmapFile
+        The flexmap.
+
+    Returns
+    -------
+    (N,) bool ndarray
+    """
     return (np.asarray(fm.flags, int) & BAD_FLAGS) == 0
 
 
@@ -1010,7 +1021,8 @@ def compare_flexmap_files(b, t, baseline, tonight, **kw) -> Comparison:
         extra = (f"calibrated by different methods ({b.method}, {t.method}): the positions along the beam "
                  "(whose biases differ by method) are reported, not judged")
         note = f"{note}; {extra}" if note else extra
-    c = compare_orbits(b.orbit, b.nominal, t.orbit, t.nominal, base_good=_good(b), tonight_good=_good(t), **kw)
+    c = compare_orbits(b.orbit, b.nominal, t.orbit, t.nominal, base_good=measured_views(b),
+                       tonight_good=measured_views(t), **kw)
     c.summary.baseline, c.summary.tonight = ({"file": str(path), "created": fm.provenance.get("created"),
                                               "method": fm.method, "views": len(fm.orbit),
                                               "command": fm.provenance.get("command"),

@@ -128,7 +128,7 @@ def compare_with_vendor(flexmap, vendor=None, **kw) -> Comparison:
     CompareError
         As :func:`cbctcal.compare.compare_orbits` raises it.
     """
-    from .compare import _good
+    from .compare import measured_views
     from .io import check_same_scan, read_flexmap
 
     fm = flexmap if hasattr(flexmap, "orbit") else read_flexmap(flexmap)
@@ -143,7 +143,7 @@ def compare_with_vendor(flexmap, vendor=None, **kw) -> Comparison:
         nominal, off, what = read_vendor_correction(vendor)
         check_same_scan(nominal, fm.nominal, str(vendor), str(flexmap))
     kw.setdefault("along_beam", False)  # two methods: their biases along the beam differ (compare's docstring)
-    c = compare_orbits(nominal, nominal, fm.orbit, fm.nominal, base_good=None, tonight_good=_good(fm), **kw)
+    c = compare_orbits(nominal, nominal, fm.orbit, fm.nominal, base_good=None, tonight_good=measured_views(fm), **kw)
     c.summary.baseline = {"file": str(flexmap if vendor is None else vendor), "what": what}
     c.summary.tonight = {"file": str(flexmap), "what": "cbctcal's calibration (/geometry)", "method": fm.method}
     c.summary.vendor_correction = off

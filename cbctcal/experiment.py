@@ -25,7 +25,7 @@ from typing import Callable
 
 import numpy as np
 
-from .checks import Check, _finite_or_none
+from .checks import Check, finite_or_none
 from .errors import CbctcalError
 from .geometry import Detector, circular_orbit
 from .flex import FlexModel
@@ -210,8 +210,8 @@ class ExperimentResult:
         from dataclasses import asdict
 
         return {"scenario": asdict(self.scenario),
-                "rows": [{k: _finite_or_none(v) for k, v in r.items()} for r in self.rows()],
-                "improvement_over_single_bb": {m: {k: _finite_or_none(v) for k, v in self.improvement(m).items()}
+                "rows": [{k: finite_or_none(v) for k, v in r.items()} for r in self.rows()],
+                "improvement_over_single_bb": {m: {k: finite_or_none(v) for k, v in self.improvement(m).items()}
                                                for m in FULL},
                 "paper": {"fwhm_improvement_pct": PAPER_FWHM_IMPROVEMENT_PCT,
                           "contrast_increase_pct": PAPER_CONTRAST_INCREASE_PCT},

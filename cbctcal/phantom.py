@@ -237,6 +237,25 @@ class Phantom:
         return Phantom(self.name, self.bb_positions, self.bb_diameters, self.bb_labels, self.bb_mu,
                        self.tubes, self.wires, pose, self.description, src)
 
+    def posed(self, offset=None, tilt_deg=None) -> "Phantom":
+        """The phantom with its pose's offset and/or tilt replaced (each alone keeps the file's other
+        half), as ``--phantom-offset`` / ``--phantom-tilt`` place it; itself when neither is given.
+
+        Parameters
+        ----------
+        offset : (3,) sequence of float, optional
+            The phantom centre in the fixed frame, mm.
+        tilt_deg : (3,) sequence of float, optional
+            The tilt about the fixed x, y, z axes, degrees.
+
+        Returns
+        -------
+        Phantom
+        """
+        if offset is None and tilt_deg is None:
+            return self
+        return self.with_pose(Pose(tuple(offset or self.pose.offset), tuple(tilt_deg or self.pose.tilt_deg)))
+
     def to_json(self) -> str:
         """The phantom file's JSON text (as cbctcal files store it; :func:`phantom_from_json` reads it).
 

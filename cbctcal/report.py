@@ -33,26 +33,16 @@ from .calibrate_checks import calibration_checks
 from .geometry import project_points
 from .checks import Check
 from .errors import CbctcalError
+from .figures import Figure, png_bytes, subplots
 from .io import ScanInfo
 from .measured import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BB_REJECTED
 from .results import Result
 
 
-PNG_DPI = 80
 
 
 class ReportError(CbctcalError):
     """An input the report cannot use."""
-
-
-@dataclass
-class Figure:
-    """One figure of the report: ``name`` (the PNG's file stem), ``title``, ``caption`` and the PNG's bytes."""
-
-    name: str  # file stem
-    title: str
-    caption: str
-    png: bytes
 
 
 @dataclass
@@ -65,25 +55,6 @@ class ReportData:
     provenance: list = field(default_factory=list)  # dicts per input
     facts: list = field(default_factory=list)  # (label, value) rows
     tables: list = field(default_factory=list)  # dicts: title, header, rows, caption (e.g. the detection summary)
-
-
-def _subplots(nrows: int = 1, ncols: int = 1, *, figsize, layout=None, **kw):
-    """``pyplot.subplots`` without pyplot: a :class:`matplotlib.figure.Figure` on its own Agg canvas
-    (no global backend is set, so the report can run inside any program)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure as MplFigure
-
-    fig = MplFigure(figsize=figsize, dpi=PNG_DPI, layout=layout)
-    FigureCanvasAgg(fig)
-    return fig, fig.subplots(nrows, ncols, **kw)
-
-
-def _png(fig) -> bytes:
-    import io
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=PNG_DPI)
-    return buf.getvalue()
 
 
 def _file_info(path: str | Path, role: str, provenance: dict | None = None, hash_limit: int = 512 << 20) -> dict:
@@ -150,7 +121,7 @@ def flexmap_figures(fm) -> tuple[list[Figure], dict]:
         ("SID and SDD", [("SID - mean", sid - sid.mean()), ("SDD - mean", sdd - sdd.mean())], "mm"),
         ("source azimuth", [("gantry angle - nominal", np.degrees(dev[:, 9]))], "deg"),
     ]
-    fig, axes = _subplots(2, 3, figsize=(13, 6.5), sharex=True)
+    fig, axes = subplots(2, 3, figsize=(13, 6.5), sharex=True)
     fig.subplots_adjust(left=0.06, right=0.99, bottom=0.08, top=0.9, wspace=0.25, hspace=0.2)
     for ax, (title, series, unit) in zip(axes.ravel(), panels):
         for lab, y in series:
@@ -170,9 +141,9 @@ def flexmap_figures(fm) -> tuple[list[Figure], dict]:
                 "phantom's placement (rotation {:.3f} deg, translation {} mm). Positions in each view's own frame; "
                 "SID/SDD about their means. Red crosses: flagged views.".format(
                     float(rotation_angle_deg(q)),
-                    ", ".join(f"{x:.2f}" for x in t)), _png(fig))
+                    ", ".join(f"{x:.2f}" for x in t)), png_bytes(fig))
     # residuals and flags
-    fig, (a1, a2) = _subplots(2, 1, figsize=(13, 5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    fig, (a1, a2) = subplots(2, 1, figsize=(13, 5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
     fig.subplots_adjust(left=0.16, right=0.99, bottom=0.1, top=0.97, hspace=0.08)
     a1.plot(g, fm.rms_px, ".-", ms=3, lw=0.8, label="RMS")
     a1.plot(g, fm.max_px, ".", ms=3, label="max")
@@ -194,7 +165,7 @@ def flexmap_figures(fm) -> tuple[list[Figure], dict]:
             counts[w] = counts.get(w, 0) + 1
     f2 = Figure("residuals", "Per-view residuals and flags",
                 "BB reprojection residual of each view's fit; below, which flags each view carries "
-                "(red: the view's geometry is not a good measurement).", _png(fig))
+                "(red: the view's geometry is not a good measurement).", png_bytes(fig))
     facts = {"views": len(fm.orbit), "views_flagged_bad": int(bad.sum()),
              "residual_rms_px (good views)": float(np.sqrt(np.nanmean(fm.rms_px[good] ** 2))) if good.any() else None,
              "flag_counts": counts, "mean_sid_mm": float(sid.mean()), "mean_sdd_mm": float(sdd.mean())}
@@ -215,7 +186,7 @@ def compare_figure(c) -> Figure:
     Figure
     """
     s = c.summary
-    fig, (a1, a2, a3) = _subplots(3, 1, figsize=(13, 7.5), sharex=True)
+    fig, (a1, a2, a3) = subplots(3, 1, figsize=(13, 7.5), sharex=True)
     fig.subplots_adjust(left=0.08, right=0.99, bottom=0.07, top=0.94, hspace=0.1)
     tol_mm, tol_deg = s.tolerances["mm"], s.tolerances["deg"]
     a1.plot(c.gantry_deg, c.shift_mm, ".-", ms=3, lw=0.8)
@@ -237,7 +208,7 @@ def compare_figure(c) -> Figure:
     return Figure("drift", "Drift against the baseline",
                   f"Tonight against {(s.baseline or {}).get('file', 'the baseline')}: reprojection shift of held-out "
                   f"points at the isocentre and drift (moving average over {s.smoothing_deg:g} deg) of the quantities "
-                  "that decide the verdict; dashed: tolerances.", _png(fig))
+                  "that decide the verdict; dashed: tolerances.", png_bytes(fig))
 
 
 def volume_figures(vf, phantom) -> list[Figure]:
@@ -280,7 +251,7 @@ def volume_figures(vf, phantom) -> list[Figure]:
     ok = [(n, t, y) for n, t, y in targets if ys[0] - sp[1] / 2 <= y <= ys[-1] + sp[1] / 2]
     if not ok:
         ok = [("centre", "central slice (the phantom lies outside the volume)", float(ys[ny // 2]))]
-    fig, axes = _subplots(1, len(ok), figsize=(5.0 * len(ok), 4.6), squeeze=False, layout="constrained")
+    fig, axes = subplots(1, len(ok), figsize=(5.0 * len(ok), 4.6), squeeze=False, layout="constrained")
     for ax, (name, title, y) in zip(axes[0], ok):
         j = int(np.clip(np.rint((y - org[1]) / sp[1]), 0, ny - 1))
         im = ax.imshow(data[:, j, :], extent=extent, cmap="gray", origin="upper")
@@ -296,7 +267,7 @@ def volume_figures(vf, phantom) -> list[Figure]:
     out.append(Figure("slices", "Slices through the wire and the BB rings",
                       f"Axial slices of {vf.provenance.get('command', 'the reconstruction')!s} (geometry: "
                       f"{vf.geometry_source}); red circles: the phantom's model BB centres, cyan cross: the wire.",
-                      _png(fig)))
+                      png_bytes(fig)))
     return out
 
 
@@ -316,7 +287,7 @@ def qa_figure(qa) -> Figure | None:
     f, m = qa.mtf_freq_lp_mm, qa.mtf
     if not f or not m:
         return None
-    fig, ax = _subplots(figsize=(6, 3.6), layout="constrained")
+    fig, ax = subplots(figsize=(6, 3.6), layout="constrained")
     fv = np.array([np.nan if x is None else x for x in f], float)
     mv = np.array([np.nan if x is None else x for x in m], float)
     ax.plot(fv, mv, "-")
@@ -326,7 +297,7 @@ def qa_figure(qa) -> Figure | None:
     ax.set_ylabel("MTF")
     ax.set_ylim(0, 1.05)
     ax.grid(alpha=0.3)
-    return Figure("mtf", "Wire MTF", "Modulation transfer function of the wire (from cbctcal qa).", _png(fig))
+    return Figure("mtf", "Wire MTF", "Modulation transfer function of the wire (from cbctcal qa).", png_bytes(fig))
 
 
 # --------------------------------------------------------------------------------------------
@@ -576,7 +547,7 @@ def draw_detection_view(image: np.ndarray, uv: np.ndarray, status: np.ndarray, l
     aspect = nv / nu
     import textwrap
 
-    fig, ax = _subplots(figsize=(8.6, max(3.8, 6.0 * aspect + 1.1)))
+    fig, ax = subplots(figsize=(8.6, max(3.8, 6.0 * aspect + 1.1)))
     fig.subplots_adjust(left=0.08, right=0.71, bottom=0.1, top=0.9)
     lo, hi = _grey_window(image)
     cmap = colormaps["gray"].with_extremes(bad="#600000")
@@ -721,7 +692,7 @@ def detection_section(bf, scan: ScanInfo, *, limit: int = MAX_DETECTION_VIEWS) -
                 f"{WINDOW_PERCENTILES[0]:g}-{WINDOW_PERCENTILES[1]:g} percentiles; dark red: non-finite pixels. "
                 "Found BBs at their measured centres, the others where the fitted projection puts them; "
                 "off-panel ones at the edge of the margin.")
-        figs.append(Figure(f"detect_view{i:0{width}d}", f"Detection: {title}", cap, _png(fig)))
+        figs.append(Figure(f"detect_view{i:0{width}d}", f"Detection: {title}", cap, png_bytes(fig)))
     s = summarise(det)
     n = s.views
     rows = [("views usable", f"{s.views_ok} of {n}")]

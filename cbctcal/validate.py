@@ -70,7 +70,22 @@ def describe_range(lo=None, hi=None, *, lo_open: bool = False, hi_open: bool = F
     return what
 
 
-def _range_ok(v: float, lo, hi, lo_open: bool, hi_open: bool) -> bool:
+def in_range(v: float, lo, hi, lo_open: bool, hi_open: bool) -> bool:
+    """Whether ``v`` lies in the range (``lo``/``hi`` None: unbounded on that side).
+
+    Parameters
+    ----------
+    v : float
+        The value.
+    lo, hi : float or None
+        The bounds.
+    lo_open, hi_open : bool
+        Whether each bound is excluded.
+
+    Returns
+    -------
+    bool
+    """
     if lo is not None and (v <= lo if lo_open else v < lo):
         return False
     if hi is not None and (v >= hi if hi_open else v > hi):
@@ -125,7 +140,7 @@ def check_number(value, name: str, lo=None, hi=None, *, lo_open: bool = False, h
             raise error(f"{name} must be {desc}, got a number too large") from None
         if not math.isfinite(v):
             raise error(f"{name} must be {desc}, got {v}")
-    if not _range_ok(v, lo, hi, lo_open, hi_open):
+    if not in_range(v, lo, hi, lo_open, hi_open):
         raise error(f"{name} must be {desc}, got {_g(v) if not integer else v}")
     return v
 

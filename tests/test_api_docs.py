@@ -37,6 +37,7 @@ MODULES = [
     "phantom_measure.py",
     "measured.py",
     "report.py",
+    "figures.py",
     "summary.py",
     "tolerances.py",
     "calib/__init__.py",

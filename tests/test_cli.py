@@ -18,7 +18,7 @@ from cbctcal import __version__
 from cbctcal.camera.rule import CalibrationError
 from cbctcal.calibrate import DEFAULT_MAX_FILLED_FRACTION, DEFAULT_MAX_GAP_DEG, phantom_refinement
 from cbctcal.cli import main
-from cbctcal.cli.common import _LibraryDefault, library_default
+from cbctcal.cli.common import LibraryDefault, library_default
 from cbctcal.geometry import ANGLE_PARAMS, PARAM_NAMES
 from cbctcal.io import LIBRARY_COMMAND, SCAN_SCHEMA, atomic_h5, command_line
 from cbctcal.summary import calibration_ranges
@@ -49,7 +49,7 @@ def test_every_library_default_resolves():
     n = 0
     for name, cmd in _commands():
         for p in cmd.params:
-            if isinstance(p, _LibraryDefault):
+            if isinstance(p, LibraryDefault):
                 library_default(p.library_default)  # raises if the name has moved
                 n += 1
     assert n >= 30

@@ -85,14 +85,14 @@ def test_the_choices_are_read_when_used():
 
 
 def test_every_help_that_quotes_the_library_resolves():
-    """An option whose help quotes a library default (``cbctcal.cli.common._LibraryHelp``) names
+    """An option whose help quotes a library default (``cbctcal.cli.common.LibraryHelp``) names
     values that exist, and its help shows them (no ``{name}`` left)."""
-    from cbctcal.cli.common import _LibraryHelp, library_default
+    from cbctcal.cli.common import LibraryHelp, library_default
 
     n = 0
     for name, cmd in _commands():
         for p in cmd.params:
-            if isinstance(p, _LibraryHelp):
+            if isinstance(p, LibraryHelp):
                 for spec in p.help_values.values():
                     library_default(spec)  # raises if the name has moved
                 with click.Context(cmd, info_name=name) as ctx:

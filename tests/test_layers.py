@@ -27,7 +27,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("steps", ("cbctcal.calibrate", "cbctcal.calibrate_checks", "cbctcal.reconstruct")),
     ("judgements", ("cbctcal.compare", "cbctcal.export", "cbctcal.summary", "cbctcal.phantom_measure",
                     "cbctcal.compare_vendor")),
-    ("reports and history", ("cbctcal.history", "cbctcal.report", "cbctcal.experiment")),
+    ("reports and history", ("cbctcal.figures", "cbctcal.history", "cbctcal.report", "cbctcal.experiment")),
     ("command line", ("cbctcal.cli", "cbctcal.__main__")),
 ]
 

@@ -14,6 +14,7 @@ from click.testing import CliRunner
 
 from cbctcal.cli import main
 from cbctcal.geometry import Detector, circular_orbit
+from cbctcal.figures import png_bytes
 from cbctcal.flex import FlexModel, perturb_orbit
 from cbctcal.io import VolumeFile, write_volume
 from cbctcal.phantom import load_phantom
@@ -320,7 +321,7 @@ def test_detection_view_drawing_marks_every_status_where_the_bbs_are(det_inputs)
 
     import matplotlib.image as mpimg
 
-    img = mpimg.imread(io.BytesIO(rep._png(fig)))[..., :3]
+    img = mpimg.imread(io.BytesIO(png_bytes(fig)))[..., :3]
     h = img.shape[0]
 
     def has_colour(u, v, colour, r=9):

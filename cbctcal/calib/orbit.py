@@ -260,8 +260,19 @@ def physical_std(cov: np.ndarray, params: np.ndarray, nominal: Orbit) -> dict:
     return {n: float(sd[i] * (180 / np.pi if PHYS_UNITS[i] == "rad" else 1.0)) for i, n in enumerate(PHYS_NAMES)}
 
 
-def _fit_circle(pts: np.ndarray):
-    """Plane normal, centre and radius of points on a circle (SVD plane, algebraic in-plane fit)."""
+def fit_circle(pts: np.ndarray):
+    """Plane normal, centre and radius of points on a circle (SVD plane, algebraic in-plane fit).
+
+    Parameters
+    ----------
+    pts : (K, 3) ndarray
+        The points, K >= 3.
+
+    Returns
+    -------
+    tuple
+        The unit normal (3,), the centre (3,) and the radius.
+    """
     c0 = pts.mean(0)
     _, _, vt = np.linalg.svd(pts - c0)
     e1, e2, n = vt
@@ -303,14 +314,14 @@ def orbit_summary(orbit: Orbit, nominal: Orbit, phantom=None, good=None) -> dict
     """
     good = np.ones(len(orbit), bool) if good is None else np.asarray(good, bool)
     src, dc = orbit.source_positions(), orbit.detector_centers()
-    n, cs, rs = _fit_circle(src[good]) if good.sum() >= 3 else (np.array([0, 1.0, 0]), np.zeros(3), np.nan)
+    n, cs, rs = fit_circle(src[good]) if good.sum() >= 3 else (np.array([0, 1.0, 0]), np.zeros(3), np.nan)
     # axis sign: the source must turn positively about it when the gantry angle increases
     g = nominal.param("gantry")
     i0, i1 = np.flatnonzero(good)[[0, -1]] if good.sum() >= 2 else (0, 0)
     turn = np.cross(src[i0], src[min(i0 + 1, len(src) - 1)]) @ n
     if turn * np.sign(g[min(i0 + 1, len(g) - 1)] - g[i0] or 1) < 0:
         n = -n
-    nd, cd, rd = _fit_circle(dc[good]) if good.sum() >= 3 else (n, np.zeros(3), np.nan)
+    nd, cd, rd = fit_circle(dc[good]) if good.sum() >= 3 else (n, np.zeros(3), np.nan)
     # isocentre: point closest to every central ray (source -> piercing point)
     pp = orbit.piercing_points()
     dirs = -orbit.detector_axes()[2]  # the central ray runs along the panel's normal

@@ -16,7 +16,7 @@ import click
 
 from .. import __version__
 from ..errors import CbctcalError, Terminated
-from .common import _COMMAND_KEY
+from .common import COMMAND_KEY
 
 EXIT_USER_ERROR = 2
 
@@ -57,7 +57,7 @@ class _Group(click.Group):
     def parse_args(self, ctx, args):
         from ..io import command_line
 
-        ctx.meta[_COMMAND_KEY] = command_line(["cbctcal", *args])  # shared with the subcommand's context
+        ctx.meta[COMMAND_KEY] = command_line(["cbctcal", *args])  # shared with the subcommand's context
         return super().parse_args(ctx, args)
 
     def invoke(self, ctx):

@@ -8,12 +8,12 @@ from pathlib import Path
 import click
 
 from ..validate import LENGTH_MAX_MM
-from .common import (_LibraryDefault, _LibraryHelp, _phantom_file, LibraryChoice, add_to_history, command_provenance,
+from .common import (LibraryDefault, LibraryHelp, phantom_file, LibraryChoice, add_to_history, command_provenance,
                      common_options, history_options, library_default, library_option, progress_bar, report)
 from .types import Finite, FiniteOr
 
 
-class _MethodOption(_LibraryDefault):
+class _MethodOption(LibraryDefault):
     """``--method``: its help is each method's line of the registry (:data:`cbctcal.calib.methods.METHODS_HELP`),
     read when the help is shown."""
 
@@ -47,7 +47,7 @@ class _MethodOption(_LibraryDefault):
                    "test the drawing against the data first (chi-square, p-value) and keep it when they agree. "
                    "For home-made or knocked phantoms. See docs/CALIBRATE.md.")
 @click.option("--fabrication-tolerance", type=FiniteOr(("inf",), Finite(0, 1000)), default=None, metavar="MM",
-              cls=_LibraryHelp, help_values={"fab": ".phantom:DEFAULT_FABRICATION_TOLERANCE_MM"},
+              cls=LibraryHelp, help_values={"fab": ".phantom:DEFAULT_FABRICATION_TOLERANCE_MM"},
               help="With --refine-phantom: how far a BB may be from the drawing, one sigma per coordinate, mm "
                    "(default: the phantom file's fabrication_tolerance_mm, else {fab:g}; inf: no prior).")
 @click.option("--known-distance", nargs=3, default=None, metavar="I J MM",
@@ -91,7 +91,7 @@ def calibrate(ctx, bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bi
     from ..io import check_outputs, read_bbs
     from ..phantom import load_phantom
 
-    check_outputs([output], [bbs, _phantom_file(phantom)], force)
+    check_outputs([output], [bbs, phantom_file(phantom)], force)
     extra = {}
     if phantom:
         extra["phantom"] = load_phantom(phantom)

@@ -27,7 +27,7 @@ import click
 from .. import __version__
 from .types import Finite
 
-_COMMAND_KEY = "cbctcal.command"  # the command line in click's context (Context.meta), see command_provenance
+COMMAND_KEY = "cbctcal.command"  # the command line in click's context (Context.meta), see command_provenance
 _HISTORY_KEY = "cbctcal.history"  # (--history, --machine) of the command being run, see history_options
 
 
@@ -74,7 +74,7 @@ def progress_bar(total: int | None, label: str, quiet: bool):
 
 # -- defaults from the library -------------------------------------------------------------
 
-class _LibraryDefault(click.Option):
+class LibraryDefault(click.Option):
     """An option whose default is the library's own (a settings dataclass's field, a function's
     keyword or a module's constant; :func:`library_default`), written once there. It is read when
     the command runs or shows its help, so a module is imported only by the command that uses it."""
@@ -84,6 +84,20 @@ class _LibraryDefault(click.Option):
         super().__init__(*decls, **kw)
 
     def get_default(self, ctx, call=True):
+        """The library's default, read now (:func:`library_default`).
+
+        Parameters
+        ----------
+        ctx : click.Context
+            The command's context (unused).
+        call : bool
+            As :meth:`click.Option.get_default` (the value is never a callable).
+
+        Returns
+        -------
+        object
+            The default.
+        """
         return library_default(self.library_default)
 
 
@@ -116,7 +130,7 @@ def library_default(spec: str):
     return {f.name: f.default for f in dataclasses.fields(getattr(obj, owner))}[attr]
 
 
-class _LibraryHelp(click.Option):
+class LibraryHelp(click.Option):
     """An option whose help quotes library defaults: ``{name:g}`` in the help, ``help_values`` naming
     each as :func:`library_default` does, read when the help is shown."""
 
@@ -125,6 +139,18 @@ class _LibraryHelp(click.Option):
         super().__init__(*decls, **kw)
 
     def get_help_record(self, ctx):
+        """The option's help line with the library's values filled in.
+
+        Parameters
+        ----------
+        ctx : click.Context
+            The command's context.
+
+        Returns
+        -------
+        tuple of str or None
+            As :meth:`click.Option.get_help_record`.
+        """
         text = self.help
         self.help = text.format(**{k: library_default(v) for k, v in self.help_values.items()})
         try:
@@ -151,7 +177,7 @@ def library_option(*decls, default: str, **kw):
     callable
         The decorator.
     """
-    return click.option(*decls, cls=_LibraryDefault, library_default=default, **kw)
+    return click.option(*decls, cls=LibraryDefault, library_default=default, **kw)
 
 
 class LibraryChoice(click.Choice):
@@ -230,7 +256,7 @@ def common_options(f=None, *, output: tuple[str, ...] | None = ("-o", "--output"
 
 
 def phantom_pose_options(f):
-    """--phantom-offset and --phantom-tilt: the phantom's pose instead of its file's (see :func:`_posed`).
+    """--phantom-offset and --phantom-tilt: the phantom's pose instead of its file's (see :meth:`cbctcal.phantom.Phantom.posed`).
 
     Parameters
     ----------
@@ -248,17 +274,19 @@ def phantom_pose_options(f):
                         help="Phantom centre in the fixed frame, mm (overrides the phantom file's pose).")(f)
 
 
-def _posed(ph, offset, tilt):
-    """The phantom with --phantom-offset/--phantom-tilt applied (each alone keeps the file's other half)."""
-    if offset is None and tilt is None:
-        return ph
-    from ..phantom import Pose
+def phantom_file(spec):
+    """The file a --phantom NAME_OR_PATH reads (a name is a file in phantoms/), for the output check.
 
-    return ph.with_pose(Pose(tuple(offset or ph.pose.offset), tuple(tilt or ph.pose.tilt_deg)))
+    Parameters
+    ----------
+    spec : str or None
+        The --phantom value.
 
-
-def _phantom_file(spec):
-    """The file a --phantom NAME_OR_PATH reads (a name is a file in phantoms/), for the output check."""
+    Returns
+    -------
+    Path or None
+        The file (None without a phantom).
+    """
     if spec is None:
         return None
     from ..phantom import phantom_path
@@ -338,7 +366,7 @@ def command_provenance() -> str | None:
         The command line; None for a subcommand invoked without the ``cbctcal`` group (the
         library's mark then).
     """
-    return click.get_current_context().meta.get(_COMMAND_KEY)
+    return click.get_current_context().meta.get(COMMAND_KEY)
 
 
 # -- printing ------------------------------------------------------------------------------

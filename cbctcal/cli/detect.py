@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from .common import (_phantom_file, LibraryChoice, command_provenance, common_options, library_option, progress_bar,
+from .common import (phantom_file, LibraryChoice, command_provenance, common_options, library_option, progress_bar,
                      report, warn)
 from .types import Finite
 
@@ -65,7 +65,7 @@ def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_mov
     from ..io import check_outputs, read_scan_info
     from ..phantom import load_phantom
 
-    check_outputs([output], [scan, _phantom_file(phantom)], force)
+    check_outputs([output], [scan, phantom_file(phantom)], force)
     info = read_scan_info(scan)
     ph = load_phantom(phantom) if phantom else None
     settings = DetectSettings(min_found=min_found, min_per_ring=min_per_ring, max_tilt=max_tilt,

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from .common import _LibraryHelp, common_options, emit_json
+from .common import LibraryHelp, common_options, emit_json
 from .types import Finite
 
 
@@ -160,7 +160,7 @@ def _table(title: str, header: list, rows: list) -> None:
 @click.option("--machine", required=True, metavar="NAME", help="The machine.")
 @click.option("--since", default=None, metavar="DATE", help="Only the records measured since this ISO 8601 date.")
 @click.option("--baseline", default=None, type=Finite(2, 10 ** 6, integer=True),
-              cls=_LibraryHelp, help_values={"n": ".history.control:DEFAULT_BASELINE"},
+              cls=LibraryHelp, help_values={"n": ".history.control:DEFAULT_BASELINE"},
               help="The limits come from the first N records [default: {n}].")
 @click.option("--baseline-from", default=None, metavar="DATE",
               help="... or from the records measured between --baseline-from and --baseline-to (ISO 8601).")
@@ -172,7 +172,7 @@ def _table(title: str, header: list, rows: list) -> None:
               help="Judge with a tabular CUSUM (k 0.5 sigma) too, the false-alarm budget then split over three "
                    "rules; meant for a long baseline (100+ records) [default: --no-cusum].")
 @click.option("--false-alarm", default=None, type=Finite(0, 1, lo_open=True, hi_open=True),
-              cls=_LibraryHelp, help_values={"p": ".history.control:DEFAULT_FALSE_ALARM"},
+              cls=LibraryHelp, help_values={"p": ".history.control:DEFAULT_FALSE_ALARM"},
               help="The machine's false-alarm probability per record, all charts together [default: {p:g}].")
 @common_options(required=False, output_help="Write the charts as a self-contained HTML page.",
                 quiet_help="Print nothing; the exit status says.",

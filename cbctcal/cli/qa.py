@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from .common import _phantom_file, add_to_history, common_options, emit_json, history_options, library_option
+from .common import phantom_file, add_to_history, common_options, emit_json, history_options, library_option
 from .types import Finite
 
 
@@ -94,7 +94,7 @@ def qa(ctx, volumes, tol_file, phantom, wire_index, patch_radius, noise_inner, s
     from ..phantom import load_phantom
     from ..qa import QASettings, Tolerances, qa_volume, write_report
 
-    check_outputs([output], [*volumes, tol_file, _phantom_file(phantom)], force)
+    check_outputs([output], [*volumes, tol_file, phantom_file(phantom)], force)
     tol = Tolerances.from_file(tol_file) if tol_file is not None else Tolerances()
     tol = tol.merged(**tol_flags)
     settings = QASettings(patch_radius=patch_radius, noise_inner=noise_inner, search_radius=search_radius,

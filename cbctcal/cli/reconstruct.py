@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from .common import (_LibraryHelp, LibraryChoice, command_provenance, common_options, library_option, progress_bar,
+from .common import (LibraryHelp, LibraryChoice, command_provenance, common_options, library_option, progress_bar,
                      report, warn)
 from .types import Finite
 
@@ -34,11 +34,11 @@ from .types import Finite
                    "the output: memory of one slab, not the volume (projections filtered once into a temporary "
                    "file, see --scratch).")
 @click.option("--scheduler", default=None, metavar="local:N|tcp://HOST:PORT",
-              cls=_LibraryHelp, help_values={"slab": ".reconstruct:DEFAULT_SLAB"},
+              cls=LibraryHelp, help_values={"slab": ".reconstruct:DEFAULT_SLAB"},
               help="Backproject the slabs as Dask tasks: N local worker processes, or a running Dask scheduler "
                    "(its workers must read --scratch). Needs pip install 'cbctcal[dask]'. Slabs of {slab} unless --slab.")
 @click.option("--scratch", type=click.Path(file_okay=False, path_type=Path), default=None,
-              cls=_LibraryHelp, help_values={"slab": ".reconstruct:DEFAULT_SLAB"},
+              cls=LibraryHelp, help_values={"slab": ".reconstruct:DEFAULT_SLAB"},
               help="Folder for the slab path's filtered projections (views x rows x cols float32, removed at "
                    "the end). Default: beside the output. Implies slabs (of {slab} unless --slab).")
 @common_options

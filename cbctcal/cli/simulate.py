@@ -6,7 +6,7 @@ from __future__ import annotations
 import click
 
 from ..validate import ANGLE_MAX_DEG, I0_MAX, LENGTH_MAX_MM
-from .common import (_phantom_file, _posed, LibraryChoice, command_provenance, common_options, library_option,
+from .common import (phantom_file, LibraryChoice, command_provenance, common_options, library_option,
                      phantom_pose_options, progress_bar, report, warn)
 from .types import Finite
 
@@ -69,8 +69,8 @@ def simulate(phantom, views, arc, start_deg, direction, sid, sdd, cols, rows, pi
     from ..io import check_outputs
     from ..simulate import SimulationSettings, simulate_scan
 
-    check_outputs([output], [_phantom_file(phantom), flexmap], force)
-    ph = _posed(load_phantom(phantom), phantom_offset, phantom_tilt)
+    check_outputs([output], [phantom_file(phantom), flexmap], force)
+    ph = load_phantom(phantom).posed(phantom_offset, phantom_tilt)
     det = Detector(cols, rows, pitch, pitch)
     nominal = circular_orbit(views, det, sid=sid, sdd=sdd, arc_deg=arc, start_deg=start_deg,
                              lateral_offset=lateral_offset, direction=1 if direction == "ccw" else -1)

@@ -15,7 +15,7 @@ import numbers
 
 import click
 
-from ..validate import _range_ok, describe_range
+from ..validate import in_range, describe_range
 
 
 class Finite(click.ParamType):
@@ -91,7 +91,7 @@ class Finite(click.ParamType):
                 self.fail(f"must be {desc}, got a number too large", param, ctx)
             if not math.isfinite(v):
                 self.fail(f"must be {desc}, got {value!r}", param, ctx)
-        if not _range_ok(v, self.lo, self.hi, self.lo_open, self.hi_open):
+        if not in_range(v, self.lo, self.hi, self.lo_open, self.hi_open):
             self.fail(f"must be {desc}, got {value!r}", param, ctx)
         return v
 

@@ -671,7 +671,7 @@ def _date_nums(taken: list) -> np.ndarray:
 
 
 def trend_figures(t: Trend) -> list:
-    """The charts as PNG figures (:class:`cbctcal.report.Figure`): per parameter (and calibration
+    """The charts as PNG figures (:class:`cbctcal.figures.Figure`): per parameter (and calibration
     method) its mean and harmonics, one chart each: the points with the individuals limits (dashed),
     the EWMA (line) with its limits (thin), the CUSUM's C+ and -C- on the right-hand axis (sigma)
     with +/- h, the baseline shaded, out-of-control points red.
@@ -689,7 +689,7 @@ def trend_figures(t: Trend) -> list:
     import matplotlib.dates as mdates
     from matplotlib.ticker import MaxNLocator
 
-    from ..report import Figure, _png, _subplots
+    from ..figures import Figure, png_bytes, subplots
 
     fams: dict = {}
     for c in t.charts:
@@ -698,7 +698,7 @@ def trend_figures(t: Trend) -> list:
     figs = []
     for fam, cs in fams.items():
         height = 1.9 * len(cs) + 0.6
-        fig, axes = _subplots(len(cs), 1, figsize=(10, height), squeeze=False, sharex=True)
+        fig, axes = subplots(len(cs), 1, figsize=(10, height), squeeze=False, sharex=True)
         cus = any(c.h is not None for c in cs)
         fig.subplots_adjust(left=0.1, right=0.92 if cus else 0.99, bottom=0.4 / height, top=1 - 0.3 / height,
                             hspace=0.15)
@@ -753,7 +753,7 @@ def trend_figures(t: Trend) -> list:
         caption = (f"{fam}: " + ("OUT OF CONTROL: " + ", ".join(bad) if bad else "in control")
                    + ". Red circles: points beyond the individuals limits; red squares: EWMA beyond its limits"
                    + ("; red triangles: CUSUM beyond its decision interval." if cus else "."))
-        figs.append(Figure(name=fam.replace(".", "_").replace("@", "_"), title=fam, caption=caption, png=_png(fig)))
+        figs.append(Figure(name=fam.replace(".", "_").replace("@", "_"), title=fam, caption=caption, png=png_bytes(fig)))
     return figs
 
 

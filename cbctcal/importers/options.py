@@ -69,12 +69,9 @@ class PhantomSpec:
         PhantomError
             No such phantom, or a file that is not one.
         """
-        from ..phantom import Pose, load_phantom
+        from ..phantom import load_phantom
 
-        ph = load_phantom(self.name)
-        if self.offset is None and self.tilt_deg is None:
-            return ph
-        return ph.with_pose(Pose(tuple(self.offset or ph.pose.offset), tuple(self.tilt_deg or ph.pose.tilt_deg)))
+        return load_phantom(self.name).posed(self.offset, self.tilt_deg)
 
 
 @dataclass(frozen=True, kw_only=True)
