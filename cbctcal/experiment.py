@@ -34,6 +34,7 @@ from .phantom import Cylinder, load_phantom
 from .qa import QASettings, evaluate, measure_bbs, measure_wire, moved_wire, world_wire
 from .grid import Volume
 from .reconstruct import reconstruct_regions
+from .simulate import SCAN_DEFAULTS
 
 #: Cho et al. 2005 (abstract): improvement of the full calibration over a single-BB correction.
 PAPER_FWHM_IMPROVEMENT_PCT = 27.5
@@ -67,19 +68,19 @@ class Scenario:
     window : the reconstruction's filter window.
     """
 
-    views: int = 360
-    cols: int = 512
-    rows: int = 512
-    pitch: float = 0.8
+    views: int = SCAN_DEFAULTS.views
+    cols: int = SCAN_DEFAULTS.cols
+    rows: int = SCAN_DEFAULTS.rows
+    pitch: float = SCAN_DEFAULTS.pitch
     sid: float = 1000.0
     sdd: float = 1536.0
-    flexmap: str = "linac"
-    flex_scale: float = 1.0
+    flexmap: str = SCAN_DEFAULTS.flexmap
+    flex_scale: float = SCAN_DEFAULTS.flex_scale
     i0: float = 1e5
     noise: bool = True
     blur_px: float = 0.0
     seed: int = 0
-    phantom: str = "cho24"
+    phantom: str = SCAN_DEFAULTS.phantom
     wire_voxel: float = 0.15
     wire_slice_step: float = 2.5
     wire_search: float = 4.0

@@ -186,6 +186,26 @@ DIRECTIONS = ("cw", "ccw")
 
 
 @dataclass(frozen=True)
+class ScanDefaults:
+    """The scan ``cbctcal simulate`` renders unless told otherwise (and the experiment's,
+    :class:`cbctcal.experiment.Scenario`): a linac kV imager's 360 views of a 512 x 512 panel at
+    0.8 mm, its usual flex, the Cho phantom. The orbit's own defaults (arc, SID, SDD) are
+    :func:`cbctcal.geometry.circular_orbit`'s."""
+
+    views: int = 360
+    cols: int = 512
+    rows: int = 512
+    pitch: float = 0.8
+    flexmap: str = "linac"
+    flex_scale: float = 1.0
+    phantom: str = "cho24"
+
+
+#: The defaults themselves (:class:`ScanDefaults`).
+SCAN_DEFAULTS = ScanDefaults()
+
+
+@dataclass(frozen=True)
 class SimulationSettings:
     """How projections are rendered.
 

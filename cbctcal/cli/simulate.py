@@ -12,9 +12,9 @@ from .types import Finite
 
 
 @click.command()
-@library_option("--phantom", default=".experiment:Scenario.phantom", show_default=True,
+@library_option("--phantom", default=".simulate:ScanDefaults.phantom", show_default=True,
                 help="Phantom by name (a file in phantoms/) or path to a phantom .json file.")
-@library_option("--views", default=".experiment:Scenario.views", show_default=True,
+@library_option("--views", default=".simulate:ScanDefaults.views", show_default=True,
                 type=Finite(1, 100000, integer=True), help="Number of projections.")
 @library_option("--arc", default=".geometry:circular_orbit(arc_deg)", show_default=True,
                 type=Finite(0, 720, lo_open=True), help="Scan arc, degrees.")
@@ -26,17 +26,17 @@ from .types import Finite
                 help="Source to isocentre, mm.")
 @library_option("--sdd", default=".geometry:circular_orbit(sdd)", show_default=True, type=Finite(1, LENGTH_MAX_MM),
                 help="Source to detector, mm.")
-@library_option("--cols", default=".experiment:Scenario.cols", show_default=True, type=Finite(8, 8192, integer=True),
+@library_option("--cols", default=".simulate:ScanDefaults.cols", show_default=True, type=Finite(8, 8192, integer=True),
                 help="Detector columns (u).")
-@library_option("--rows", default=".experiment:Scenario.rows", show_default=True, type=Finite(8, 8192, integer=True),
+@library_option("--rows", default=".simulate:ScanDefaults.rows", show_default=True, type=Finite(8, 8192, integer=True),
                 help="Detector rows (v).")
-@library_option("--pitch", default=".experiment:Scenario.pitch", show_default=True, type=Finite(1e-3, 100),
+@library_option("--pitch", default=".simulate:ScanDefaults.pitch", show_default=True, type=Finite(1e-3, 100),
                 help="Pixel pitch, mm.")
 @library_option("--lateral-offset", default=".geometry:circular_orbit(lateral_offset)", show_default=True,
                 type=Finite(-1e4, 1e4), help="Panel shift along u for a half-fan scan, mm (RTK ProjectionOffsetX).")
-@library_option("--flexmap", default=".experiment:Scenario.flexmap", show_default=True,
+@library_option("--flexmap", default=".simulate:ScanDefaults.flexmap", show_default=True,
                 help="Flexmap preset ('linac', 'carm', 'none') or a JSON file of channel terms (docs/GEOMETRY.md).")
-@library_option("--flex-scale", default=".experiment:Scenario.flex_scale", show_default=True, type=Finite(0, 100),
+@library_option("--flex-scale", default=".simulate:ScanDefaults.flex_scale", show_default=True, type=Finite(0, 100),
                 help="Scale every flexmap amplitude.")
 @phantom_pose_options
 @library_option("--i0", default=".simulate:SimulationSettings.i0", show_default=True, type=Finite(1.0, I0_MAX),
