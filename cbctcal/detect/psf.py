@@ -186,74 +186,105 @@ def fit_shadow(L: np.ndarray, centres: np.ndarray, radii: np.ndarray, psf_sigma:
     free_r = np.broadcast_to(np.asarray(free_radius, bool), (K,)).copy()
     s2 = float(psf_sigma) ** 2 + PIXEL_VAR
     s = math.sqrt(s2)
-    kappa = s2 if blurred_background else 0.0
+    nbg = 6 if quadratic else 3
 
     def fail(reason, n_pix=0, it=0):
         return ShadowFit(c0.copy(), np.full(K, np.nan), np.full((K, 2, 2), np.nan), np.full(K, np.nan), r0.copy(),
-                         np.full(6 if quadratic else 3, np.nan), np.nan, n_pix, it, False, reason)
+                         np.full(nbg, np.nan), np.nan, n_pix, it, False, reason)
 
     if K == 0 or not (np.all(np.isfinite(c0)) and np.all(np.isfinite(r0)) and np.all(r0 > 0)):
         return fail("no start")
     patch = _group_patch(L.shape, c0, r0, margin + 1.5 * s)
     if patch is None:
         return fail("off the panel")
-    uu, vv, idx = patch
-    y = np.asarray(L, float)[idx]
-    yb = np.zeros(len(y)) if base is None else np.asarray(base, float)[idx]
-    yb = np.where(np.isfinite(yb), yb, 0.0)
-    w_mask = np.ones(len(y)) if defects is None else (~np.asarray(defects, bool)[idx]).astype(float)
-    w_mask[~np.isfinite(y)] = 0.0
-    y = np.where(np.isfinite(y), y, 0.0)
-    n_pix = int(np.sum(w_mask > 0))
-    x0u, x0v = c0[0]
-    du_all, dv_all = uu - x0u, vv - x0v
-    gb = np.zeros(2)
-    if base is not None:
-        gb = np.linalg.lstsq(np.stack([np.ones(len(uu)), du_all, dv_all], 1), yb, rcond=None)[0][1:]
-    y = y - yb
-    cols = [np.ones(len(uu)), du_all, dv_all] + ([du_all ** 2, du_all * dv_all, dv_all ** 2] if quadratic else [])
-    Bm = np.stack(cols, 1)
-    nb = Bm.shape[1]
+    m = _ShadowModel(L, patch, c0, r0, free_r, s, s2 if blurred_background else 0.0, i0_var, defects, base, quadratic)
+    bg0 = m.start_background()
+    if bg0 is None:
+        return fail("too few background pixels", m.n_pix)
+    amp = m.start_amplitudes(bg0) if amplitudes is None else np.maximum(np.asarray(amplitudes, float).reshape(-1), 1e-3)
+    p = m.pack(bg0, c0, amp, r0)
+    f, J = m.model(p)
+    if f is None:
+        return fail("no transmission left in the model", m.n_pix)
+    p, f, J, w, chi2, it, converged = m.fit(p, f, J, max_iter)
+    return m.result(p, J, w, chi2, it, converged, max_move)
 
-    # starting background: a plane through the pixels outside every shadow (+1 px)
-    dist = np.min(np.hypot(uu[:, None] - c0[:, 0], vv[:, None] - c0[:, 1]) - r0 - 1.0 - s, axis=1)
-    out = (dist > 0) & (w_mask > 0)
-    if np.sum(out) < 8:
-        return fail("too few background pixels", n_pix)
-    bg0 = np.zeros(nb)
-    bg0[:3] = np.linalg.lstsq(Bm[out, :3], y[out], rcond=None)[0]
-    if amplitudes is None:
-        amp = np.empty(K)
-        for k in range(K):
+
+class _ShadowModel:
+    """:func:`fit_shadow`'s window and forward model: the pixels near the shadows, their data and
+    weights, the background's basis, and the parameters' packing (the background, then per shadow
+    u, v, A and R if it is free)."""
+
+    def __init__(self, L, patch, c0, r0, free_r, s, kappa, i0_var, defects, base, quadratic):
+        uu, vv, idx = patch
+        self.uu, self.vv, self.c0, self.r0, self.free_r = uu, vv, c0, r0, free_r
+        self.K, self.s, self.kappa, self.i0_var = len(c0), s, kappa, i0_var
+        y = np.asarray(L, float)[idx]
+        yb = np.zeros(len(y)) if base is None else np.asarray(base, float)[idx]
+        self.yb = np.where(np.isfinite(yb), yb, 0.0)
+        w_mask = np.ones(len(y)) if defects is None else (~np.asarray(defects, bool)[idx]).astype(float)
+        w_mask[~np.isfinite(y)] = 0.0
+        self.w_mask = w_mask
+        y = np.where(np.isfinite(y), y, 0.0)
+        self.n_pix = int(np.sum(w_mask > 0))
+        x0u, x0v = c0[0]
+        self.du, self.dv = du_all, dv_all = uu - x0u, vv - x0v
+        self.gb = np.zeros(2)
+        if base is not None:
+            self.gb = np.linalg.lstsq(np.stack([np.ones(len(uu)), du_all, dv_all], 1), self.yb, rcond=None)[0][1:]
+        self.y = y - self.yb
+        cols = [np.ones(len(uu)), du_all, dv_all] + ([du_all ** 2, du_all * dv_all, dv_all ** 2] if quadratic else [])
+        self.Bm = np.stack(cols, 1)
+        self.nb = self.Bm.shape[1]
+
+    def start_background(self):
+        """A plane through the pixels outside every shadow (+1 px); None with fewer than 8 of them."""
+        uu, vv, c0, r0 = self.uu, self.vv, self.c0, self.r0
+        dist = np.min(np.hypot(uu[:, None] - c0[:, 0], vv[:, None] - c0[:, 1]) - r0 - 1.0 - self.s, axis=1)
+        out = (dist > 0) & (self.w_mask > 0)
+        if np.sum(out) < 8:
+            return None
+        bg0 = np.zeros(self.nb)
+        bg0[:3] = np.linalg.lstsq(self.Bm[out, :3], self.y[out], rcond=None)[0]
+        return bg0
+
+    def start_amplitudes(self, bg0):
+        """Each shadow's central line integral from the data's peak over the starting background."""
+        uu, vv, c0, r0, y = self.uu, self.vv, self.c0, self.r0, self.y
+        amp = np.empty(self.K)
+        for k in range(self.K):
             near = np.hypot(uu - c0[k, 0], vv - c0[k, 1]) < max(0.75, 0.4 * r0[k])
-            near &= w_mask > 0
-            pk = float(np.max(y[near] - (bg0[0] + bg0[1] * du_all[near] + bg0[2] * dv_all[near]))) if near.any() else 0.1
+            near &= self.w_mask > 0
+            pk = (float(np.max(y[near] - (bg0[0] + bg0[1] * self.du[near] + bg0[2] * self.dv[near])))
+                  if near.any() else 0.1)
             amp[k] = max(1e-3, 1.3 * pk)
-    else:
-        amp = np.maximum(np.asarray(amplitudes, float).reshape(-1), 1e-3)
+        return amp
 
-    # parameters: a, bu, bv, then per shadow u, v, A, (R if free)
-    def pack(bg, c, A, R):
+    def pack(self, bg, c, A, R):
+        """The parameter vector."""
         p = list(bg)
-        for k in range(K):
-            p += [c[k, 0], c[k, 1], A[k]] + ([R[k]] if free_r[k] else [])
+        for k in range(self.K):
+            p += [c[k, 0], c[k, 1], A[k]] + ([R[k]] if self.free_r[k] else [])
         return np.array(p, float)
 
-    def unpack(p):
-        bg = p[:nb]
-        c, A, R = np.empty((K, 2)), np.empty(K), r0.copy()
-        i = nb
-        for k in range(K):
+    def unpack(self, p):
+        """Background, centres, amplitudes and radii from the parameter vector."""
+        bg = p[:self.nb]
+        c, A, R = np.empty((self.K, 2)), np.empty(self.K), self.r0.copy()
+        i = self.nb
+        for k in range(self.K):
             c[k] = p[i:i + 2]
             A[k] = p[i + 2]
             i += 3
-            if free_r[k]:
+            if self.free_r[k]:
                 R[k] = p[i]
                 i += 1
         return bg, c, A, R
 
-    def model(p, jac=True):
-        bg, c, A, R = unpack(p)
+    def model(self, p, jac=True):
+        """The model's line integrals over the window and their Jacobian (None, None: no transmission left)."""
+        uu, vv, K, kappa, gb, nb = self.uu, self.vv, self.K, self.kappa, self.gb, self.nb
+        bg, c, A, R = self.unpack(p)
         bu, bv = bg[1], bg[2]
         eu = uu - (c[:, 0, None] + kappa * (bu + gb[0]))  # (K, n)
         ev = vv - (c[:, 1, None] + kappa * (bv + gb[1]))
@@ -262,19 +293,19 @@ def fit_shadow(L: np.ndarray, centres: np.ndarray, radii: np.ndarray, psf_sigma:
         parts = []
         for k in range(K):
             if jac:
-                D, Dr, DA, DR = shadow_profile(rho[k], A[k], R[k], s, True)
+                D, Dr, DA, DR = shadow_profile(rho[k], A[k], R[k], self.s, True)
                 parts.append((Dr, DA, DR))
             else:
-                D = shadow_profile(rho[k], A[k], R[k], s)
+                D = shadow_profile(rho[k], A[k], R[k], self.s)
             Dsum += D
         T = 1.0 - Dsum
         if np.any(T <= 1e-9):
             return None, None
-        f = Bm @ bg - np.log(T)
+        f = self.Bm @ bg - np.log(T)
         if not jac:
             return f, None
         J = np.zeros((len(uu), len(p)))
-        J[:, :nb] = Bm
+        J[:, :nb] = self.Bm
         inv = 1.0 / T
         i = nb
         safe = np.maximum(rho, 1e-12)
@@ -288,92 +319,98 @@ def fit_shadow(L: np.ndarray, centres: np.ndarray, radii: np.ndarray, psf_sigma:
             J[:, 2] += kappa * gv
             J[:, i + 2] = inv * DA
             i += 3
-            if free_r[k]:
+            if self.free_r[k]:
                 J[:, i] = inv * DR
                 i += 1
         return f, J
 
-    p = pack(bg0, c0, amp, r0)
-
-    def weights(f):
+    def weights(self, f):
+        """Each pixel's weight: the inverse of its Poisson variance at the model's line integral."""
         if f is None:
             return None
-        var = np.exp(np.clip(f + yb, -50, 50)) * (i0_var if i0_var is not None else 1.0)
-        return w_mask / var
+        var = np.exp(np.clip(f + self.yb, -50, 50)) * (self.i0_var if self.i0_var is not None else 1.0)
+        return self.w_mask / var
 
-    f, J = model(p)
-    if f is None:
-        return fail("no transmission left in the model", n_pix)
-    w = weights(f)
-    chi2 = float(np.sum(w * (y - f) ** 2))
-    lam = 1e-3
-    it = 0
-    converged = False
-    for it in range(1, max_iter + 1):
-        r = y - f
-        JW = J * w[:, None]
-        H = JW.T @ J
-        g = JW.T @ r
-        dH = np.diag(H).copy()
-        dH[dH <= 0] = 1.0
-        accepted = False
-        for _ in range(12):
-            try:
-                step = np.linalg.solve(H + lam * np.diag(dH), g)
-            except np.linalg.LinAlgError:
+    def fit(self, p, f, J, max_iter):
+        """Levenberg-Marquardt from ``p``: the parameters, model, Jacobian, weights and chi-square at the
+        end, the steps taken and whether it converged."""
+        y, r0 = self.y, self.r0
+        w = self.weights(f)
+        chi2 = float(np.sum(w * (y - f) ** 2))
+        lam = 1e-3
+        it = 0
+        converged = False
+        for it in range(1, max_iter + 1):
+            r = y - f
+            JW = J * w[:, None]
+            H = JW.T @ J
+            g = JW.T @ r
+            dH = np.diag(H).copy()
+            dH[dH <= 0] = 1.0
+            accepted = False
+            for _ in range(12):
+                try:
+                    step = np.linalg.solve(H + lam * np.diag(dH), g)
+                except np.linalg.LinAlgError:
+                    lam *= 10
+                    continue
+                pn = p + step
+                _, cn, An, Rn = self.unpack(pn)
+                if np.any(An <= 0) or np.any(Rn <= 0.2 * r0) or np.any(Rn > 3 * r0 + 2):
+                    lam *= 10
+                    continue
+                fn, Jn = self.model(pn)
+                if fn is None:
+                    lam *= 10
+                    continue
+                wn = self.weights(fn)
+                chi2n = float(np.sum(wn * (y - fn) ** 2))
+                if chi2n <= chi2 * (1 + 1e-12):
+                    accepted = True
+                    break
                 lam *= 10
-                continue
-            pn = p + step
-            _, cn, An, Rn = unpack(pn)
-            if np.any(An <= 0) or np.any(Rn <= 0.2 * r0) or np.any(Rn > 3 * r0 + 2):
-                lam *= 10
-                continue
-            fn, Jn = model(pn)
-            if fn is None:
-                lam *= 10
-                continue
-            wn = weights(fn)
-            chi2n = float(np.sum(wn * (y - fn) ** 2))
-            if chi2n <= chi2 * (1 + 1e-12):
-                accepted = True
+            if not accepted:
+                converged = True  # no step improves: at the minimum (to the arithmetic's precision)
                 break
-            lam *= 10
-        if not accepted:
-            converged = True  # no step improves: at the minimum (to the arithmetic's precision)
-            break
-        dc = np.max(np.abs(unpack(pn)[1] - unpack(p)[1]))
-        rel = (chi2 - chi2n) / max(chi2, 1e-300)
-        p, f, J, w, chi2 = pn, fn, Jn, wn, chi2n
-        lam = max(lam / 10, 1e-9)
-        if dc < 1e-6 and rel < 1e-9:
-            converged = True
-            break
-    bg, c, A, R = unpack(p)
-    dof = max(1, n_pix - len(p))
-    chi2_red = chi2 / dof
-    if not converged:
-        return ShadowFit(c, np.full(K, np.nan), np.full((K, 2, 2), np.nan), A, R, bg, chi2_red, n_pix, it, False,
-                         "did not converge", chi2)
-    try:
-        cov = np.linalg.inv((J * w[:, None]).T @ J)
-    except np.linalg.LinAlgError:
-        return ShadowFit(c, np.full(K, np.nan), np.full((K, 2, 2), np.nan), A, R, bg, chi2_red, n_pix, it, False,
-                         "singular normal equations", chi2)
-    scale = chi2_red if i0_var is None else max(1.0, chi2_red)
-    cov = cov * scale
-    cc = np.empty((K, 2, 2))
-    i = nb
-    for k in range(K):
-        cc[k] = cov[i:i + 2, i:i + 2]
-        i += 3 + int(free_r[k])
-    sig = np.sqrt(np.maximum(0.5 * (cc[:, 0, 0] + cc[:, 1, 1]), 0.0))
-    moved = np.hypot(*(c - c0).T)
-    ok, reason = True, ""
-    if not np.all(np.isfinite(c)) or not np.all(np.isfinite(sig)):
-        ok, reason = False, "non-finite result"
-    elif np.any(moved > max_move):
-        ok, reason = False, f"moved {float(moved.max()):.2f} px from its start"
-    return ShadowFit(c, sig, cc, A, R, bg, chi2_red, n_pix, it, ok, reason, chi2)
+            dc = np.max(np.abs(self.unpack(pn)[1] - self.unpack(p)[1]))
+            rel = (chi2 - chi2n) / max(chi2, 1e-300)
+            p, f, J, w, chi2 = pn, fn, Jn, wn, chi2n
+            lam = max(lam / 10, 1e-9)
+            if dc < 1e-6 and rel < 1e-9:
+                converged = True
+                break
+        return p, f, J, w, chi2, it, converged
+
+    def result(self, p, J, w, chi2, it, converged, max_move) -> ShadowFit:
+        """The fit's :class:`ShadowFit`: centres, their covariances (scaled by the reduced chi-square
+        when the noise's scale is measured, or when it exceeds 1), and whether it is usable."""
+        K, n_pix, c0 = self.K, self.n_pix, self.c0
+        bg, c, A, R = self.unpack(p)
+        dof = max(1, n_pix - len(p))
+        chi2_red = chi2 / dof
+        if not converged:
+            return ShadowFit(c, np.full(K, np.nan), np.full((K, 2, 2), np.nan), A, R, bg, chi2_red, n_pix, it, False,
+                             "did not converge", chi2)
+        try:
+            cov = np.linalg.inv((J * w[:, None]).T @ J)
+        except np.linalg.LinAlgError:
+            return ShadowFit(c, np.full(K, np.nan), np.full((K, 2, 2), np.nan), A, R, bg, chi2_red, n_pix, it, False,
+                             "singular normal equations", chi2)
+        scale = chi2_red if self.i0_var is None else max(1.0, chi2_red)
+        cov = cov * scale
+        cc = np.empty((K, 2, 2))
+        i = self.nb
+        for k in range(K):
+            cc[k] = cov[i:i + 2, i:i + 2]
+            i += 3 + int(self.free_r[k])
+        sig = np.sqrt(np.maximum(0.5 * (cc[:, 0, 0] + cc[:, 1, 1]), 0.0))
+        moved = np.hypot(*(c - c0).T)
+        ok, reason = True, ""
+        if not np.all(np.isfinite(c)) or not np.all(np.isfinite(sig)):
+            ok, reason = False, "non-finite result"
+        elif np.any(moved > max_move):
+            ok, reason = False, f"moved {float(moved.max()):.2f} px from its start"
+        return ShadowFit(c, sig, cc, A, R, bg, chi2_red, n_pix, it, ok, reason, chi2)
 
 
 @dataclass
