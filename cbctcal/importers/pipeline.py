@@ -7,7 +7,7 @@ it wrote is its :class:`ImportResult`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -382,7 +382,6 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
         An output refused (:func:`cbctcal.io.check_output`).
     """
     from ..io import check_output, write_scan
-    from ..validate import LINE_INTEGRAL_MAX, LINE_INTEGRAL_MIN
 
     check_output(output, force)
     stack = FrameStack(inputs, fmt, raw, "projection")
@@ -398,81 +397,18 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
                 "files": [str(p) for p in stack.files][:10000]}
     if defect_file is not None:
         settings["defect_map_file"] = str(defect_file)
-    lo, hi = np.inf, -np.inf
-    above = outside = 0
-    sat_value = stack.saturation
-    saturated, zero_frames = 0, []
     if progress is not None:
         progress(0, total=len(stack))
     with write_scan(output, orbit, kind, corr.i0, force=force, command=command) as w:
         w.phantom(phantom)
         if corr.defects is not None:
             w.defects(corr.stored_defects, corr.defect_counts)
-        frames = stack.frames()
-        for s in range(0, len(stack), chunk):
-            e = min(len(stack), s + chunk)
-            rows_ = []
-            with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # NaN / infinity: refused below
-                for k in range(s, e):
-                    a = next(frames)
-                    if not np.any(a):
-                        zero_frames.append(k)
-                    if sat_value is not None:
-                        saturated += int(np.count_nonzero(a >= sat_value))
-                    rows_.append(corr.apply(a))
-            block = np.stack(rows_)
-            if not np.all(np.isfinite(block)):
-                bad = s + int(np.argwhere(~np.isfinite(block))[0][0])
-                raise ImportFormatError(f"projection {bad} ({stack.index[bad][0].path.name}) contains NaN or infinity")
-            if kind == "line_integral":
-                _check_line_integrals(block, s, stack)
-                outside += int(np.count_nonzero((block < LINE_INTEGRAL_MIN) | (block > LINE_INTEGRAL_MAX)))
-            w.write(s, block)
-            lo, hi = min(lo, float(block.min())), max(hi, float(block.max()))
-            if kind == "intensity":
-                above += int((block > 1.5 * corr.i0).sum())
-            if progress is not None:
-                progress(e - s)
-        if kind == "intensity" and len(zero_frames) == len(stack):  # (zero line integrals: an empty beam)
-            raise ImportFormatError(f"every one of the {len(stack)} projections is all zero: nothing was recorded")
+        st = _write_frames(w, stack, corr, kind, chunk, progress)
         settings["pixels_clipped_negative"] = corr.clipped
-        settings["pixels_saturated"] = saturated
-        settings["frames_all_zero"] = zero_frames
+        settings["pixels_saturated"] = st.saturated
+        settings["frames_all_zero"] = st.zero_frames
         w.import_settings(settings)
-    warnings = list(gnotes.get("warnings", []))
-    for st in (stack, dark_st, flat_st):
-        if st is not None:
-            warnings.extend(st.notes())
-    if stack.skipped:
-        warnings.append(f"{len(stack.skipped)} empty frames (0 x 0 XIM) skipped: {stack.skipped[0].name}"
-                        + (", ..." if len(stack.skipped) > 1 else "") + "; RTK 2.7 cannot read such a file at all "
-                        "(its XimImageIO refuses a 0 x 0 image, and its ProBeam geometry reader then fails on the whole "
-                        "list): leave them out of the file list to read the scan with RTK")
-    if outside > 0.001 * len(stack) * rows * cols:
-        warnings.append(f"{outside} line-integral pixels ({100 * outside / (len(stack) * rows * cols):.2g} %) lie outside "
-                        f"[{LINE_INTEGRAL_MIN:g}, {LINE_INTEGRAL_MAX:.3g}], values no -ln(I/I0) takes: dead or hot "
-                        "pixels, or are these line integrals?")
-    if kind == "intensity" and above > 0.01 * len(stack) * rows * cols:
-        warnings.append(f"{above} pixels exceed 1.5 x I0 ({corr.i0:g}): is I0 (or the flat field) right?")
-    if corr.clipped:
-        warnings.append(f"{corr.clipped} pixels were negative after dark subtraction and were set to 0")
-    if corr.defect_counts.get("total"):
-        warnings.append(f"{corr.defect_counts['total']} pixels are defective ({cause_text(corr.defect_counts)}): "
-                        "interpolated from their neighbours in the stored projections and left out of the BB fits "
-                        "(the scan's /defects)")
-    if saturated > 0.001 * len(stack) * rows * cols:
-        warnings.append(f"{saturated} projection pixels ({100 * saturated / (len(stack) * rows * cols):.2g} %) are at "
-                        f"the {stack.sources[0].dtype} maximum {sat_value:g}: the panel saturated, those rays read as "
-                        "less attenuation than they had")
-    if zero_frames:
-        shown = ", ".join(f"{k} ({stack.index[k][0].path.name})" for k in zero_frames[:5])
-        what = "" if kind == "intensity" else " line integrals (nothing attenuates)"
-        warnings.append(f"{len(zero_frames)} projections are all zero{what} (dropped frames?): {shown}"
-                        + (", ..." if len(zero_frames) > 5 else ""))
-    if notes.get("flat_saturated_fraction", 0) > 0.01:
-        warnings.append(f"the flat field is saturated: {100 * notes['flat_saturated_fraction']:.2g} % of its pixels "
-                        f"are at the {flat_st.sources[0].dtype} maximum {flat_st.saturation:g}, so I0 and the gain are "
-                        "too low there: take a flat field below saturation")
+    warnings = _import_warnings(stack, dark_st, flat_st, gnotes, notes, corr, kind, st)
     det = orbit.detector
     g = orbit.rtk_degrees()["gantry"]
     defects = corr.defects is not None
@@ -481,8 +417,101 @@ def import_scan(inputs: Sequence[str | Path], output: str | Path, phantom, geome
                         detector=ImportedDetector(cols=det.n_u, rows=det.n_v, pitch_mm=(det.pitch_u, det.pitch_v),
                                                   origin_mm=(det.origin_u, det.origin_v)),
                         kind=kind, i0=corr.i0, gantry_deg=(float(g[0]), float(g[-1])),
-                        geometry=gnotes["source"], phantom=phantom.name, value_range=(lo, hi),
+                        geometry=gnotes["source"], phantom=phantom.name, value_range=(st.lo, st.hi),
                         defect_pixels=corr.defect_counts["total"] if defects else None,
                         defects=corr.defect_counts if defects else None,
                         lag=tuple(corr.lag.a) if corr.lag is not None else None,
                         warnings=warnings)
+
+
+@dataclass
+class _FrameStats:
+    """What :func:`_write_frames` saw of the corrected frames: their range, the pixels above 1.5 I0
+    and outside the line integrals' range, the saturated pixels of the raw frames, the all-zero frames."""
+
+    lo: float = np.inf
+    hi: float = -np.inf
+    above: int = 0
+    outside: int = 0
+    saturated: int = 0
+    zero_frames: list = field(default_factory=list)
+
+
+def _write_frames(w, stack: "FrameStack", corr, kind: str, chunk: int, progress) -> _FrameStats:
+    """Correct and write the projections, ``chunk`` at a time; refuse NaN, infinity, an all-zero scan
+    of intensities and counts imported as line integrals."""
+    from ..validate import LINE_INTEGRAL_MAX, LINE_INTEGRAL_MIN
+
+    st = _FrameStats()
+    sat_value = stack.saturation
+    frames = stack.frames()
+    for s in range(0, len(stack), chunk):
+        e = min(len(stack), s + chunk)
+        rows_ = []
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # NaN / infinity: refused below
+            for k in range(s, e):
+                a = next(frames)
+                if not np.any(a):
+                    st.zero_frames.append(k)
+                if sat_value is not None:
+                    st.saturated += int(np.count_nonzero(a >= sat_value))
+                rows_.append(corr.apply(a))
+        block = np.stack(rows_)
+        if not np.all(np.isfinite(block)):
+            bad = s + int(np.argwhere(~np.isfinite(block))[0][0])
+            raise ImportFormatError(f"projection {bad} ({stack.index[bad][0].path.name}) contains NaN or infinity")
+        if kind == "line_integral":
+            _check_line_integrals(block, s, stack)
+            st.outside += int(np.count_nonzero((block < LINE_INTEGRAL_MIN) | (block > LINE_INTEGRAL_MAX)))
+        w.write(s, block)
+        st.lo, st.hi = min(st.lo, float(block.min())), max(st.hi, float(block.max()))
+        if kind == "intensity":
+            st.above += int((block > 1.5 * corr.i0).sum())
+        if progress is not None:
+            progress(e - s)
+    if kind == "intensity" and len(st.zero_frames) == len(stack):  # (zero line integrals: an empty beam)
+        raise ImportFormatError(f"every one of the {len(stack)} projections is all zero: nothing was recorded")
+    return st
+
+
+def _import_warnings(stack, dark_st, flat_st, gnotes: dict, notes: dict, corr, kind: str, st: _FrameStats) -> list:
+    """The import's warnings: the geometry's and the readers' notes, then what the frames showed."""
+    from ..validate import LINE_INTEGRAL_MAX, LINE_INTEGRAL_MIN
+
+    rows, cols = stack.shape
+    n_pix = len(stack) * rows * cols
+    warnings = list(gnotes.get("warnings", []))
+    for fs in (stack, dark_st, flat_st):
+        if fs is not None:
+            warnings.extend(fs.notes())
+    if stack.skipped:
+        warnings.append(f"{len(stack.skipped)} empty frames (0 x 0 XIM) skipped: {stack.skipped[0].name}"
+                        + (", ..." if len(stack.skipped) > 1 else "") + "; RTK 2.7 cannot read such a file at all "
+                        "(its XimImageIO refuses a 0 x 0 image, and its ProBeam geometry reader then fails on the whole "
+                        "list): leave them out of the file list to read the scan with RTK")
+    if st.outside > 0.001 * n_pix:
+        warnings.append(f"{st.outside} line-integral pixels ({100 * st.outside / n_pix:.2g} %) lie outside "
+                        f"[{LINE_INTEGRAL_MIN:g}, {LINE_INTEGRAL_MAX:.3g}], values no -ln(I/I0) takes: dead or hot "
+                        "pixels, or are these line integrals?")
+    if kind == "intensity" and st.above > 0.01 * n_pix:
+        warnings.append(f"{st.above} pixels exceed 1.5 x I0 ({corr.i0:g}): is I0 (or the flat field) right?")
+    if corr.clipped:
+        warnings.append(f"{corr.clipped} pixels were negative after dark subtraction and were set to 0")
+    if corr.defect_counts.get("total"):
+        warnings.append(f"{corr.defect_counts['total']} pixels are defective ({cause_text(corr.defect_counts)}): "
+                        "interpolated from their neighbours in the stored projections and left out of the BB fits "
+                        "(the scan's /defects)")
+    if st.saturated > 0.001 * n_pix:
+        warnings.append(f"{st.saturated} projection pixels ({100 * st.saturated / n_pix:.2g} %) are at "
+                        f"the {stack.sources[0].dtype} maximum {stack.saturation:g}: the panel saturated, those rays "
+                        "read as less attenuation than they had")
+    if st.zero_frames:
+        shown = ", ".join(f"{k} ({stack.index[k][0].path.name})" for k in st.zero_frames[:5])
+        what = "" if kind == "intensity" else " line integrals (nothing attenuates)"
+        warnings.append(f"{len(st.zero_frames)} projections are all zero{what} (dropped frames?): {shown}"
+                        + (", ..." if len(st.zero_frames) > 5 else ""))
+    if notes.get("flat_saturated_fraction", 0) > 0.01:
+        warnings.append(f"the flat field is saturated: {100 * notes['flat_saturated_fraction']:.2g} % of its pixels "
+                        f"are at the {flat_st.sources[0].dtype} maximum {flat_st.saturation:g}, so I0 and the gain are "
+                        "too low there: take a flat field below saturation")
+    return warnings
