@@ -605,7 +605,7 @@ def calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = DEFAUL
               smooth_options: dict | None = None, progress=None, refine_phantom: bool | str = False,
               known_distance=None, subpixel_bias: bool = True,
               fabrication_tolerance: float | None = None) -> CalibrationResult:
-    """Calibrate every view (with numpy's BLAS on one thread: :func:`cbctcal.calib.common.single_threaded_blas`).
+    """Calibrate every view (with numpy's BLAS on one thread: :func:`cbctcal.threads.single_threaded_blas`).
 
     The methods are described, with their derivations and sources (Cho et al., Med. Phys. 32:968,
     2005, for the closed form), in docs/CALIBRATE.md.
@@ -657,7 +657,7 @@ def calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str = DEFAUL
         A method the phantom or the data cannot serve (e.g. ``cho`` without a two-ring phantom), no
         view that could be calibrated, or phantom-refinement keywords without ``refine_phantom``.
     """
-    from .calib.common import single_threaded_blas
+    from .threads import single_threaded_blas
 
     with single_threaded_blas():
         return _calibrate(uv, sigma, labels, points, nominal, method=method, view_ok=view_ok, phantom=phantom,

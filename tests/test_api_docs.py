@@ -38,6 +38,7 @@ MODULES = [
     "measured.py",
     "report.py",
     "figures.py",
+    "threads.py",
     "summary.py",
     "tolerances.py",
     "calib/__init__.py",

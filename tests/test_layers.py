@@ -18,7 +18,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "cbctcal"
 # Lowest first. A module belongs to the first entry whose name is it or a package above it.
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("foundation", ("cbctcal", "cbctcal.errors", "cbctcal.tolerances", "cbctcal.validate", "cbctcal.views")),
-    ("conventions", ("cbctcal.geometry", "cbctcal.rotations", "cbctcal.grid", "cbctcal.distributed")),
+    ("conventions", ("cbctcal.geometry", "cbctcal.rotations", "cbctcal.grid", "cbctcal.distributed", "cbctcal.threads")),
     ("camera and phantom", ("cbctcal.camera", "cbctcal.phantom", "cbctcal.flex")),
     ("records", ("cbctcal.measured", "cbctcal.checks", "cbctcal.results")),
     ("files", ("cbctcal.io",)),

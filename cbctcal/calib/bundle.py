@@ -41,7 +41,8 @@ import scipy.sparse as sp
 from scipy.optimize import least_squares
 
 from ..rotations import similarity_fit
-from .common import Observations, scaled_pinv, single_threaded_blas
+from ..threads import single_threaded_blas
+from .common import Observations, scaled_pinv
 from ..camera.rule import CalibrationError
 from ..camera.fastproj import detector_vector, point_residual, view_matrices
 
