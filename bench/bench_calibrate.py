@@ -54,7 +54,7 @@ def setup(preset, sigma, seed=0, flex=None, true_params_edit=None):
 def row(name, acc, t=None):
     cells = [f"{name:<10}"]
     for c in COLS:
-        cells.append(f"{acc.error(c)['rms']:>8.4g}")
+        cells.append(f"{acc.error(c).rms:>8.4g}")
     if t is not None:
         cells.append(f"{t:>6.2f}")
     return " ".join(cells)
@@ -92,7 +92,7 @@ def no_jitter(model: FlexModel) -> FlexModel:
 def smooth_gain(res) -> tuple[float, str]:
     """RMS error ratio refine / smooth (``res`` by method) of the quantities smoothing should improve:
     (the smallest ratio, the ratios as text)."""
-    ratio = {k: res["refine"].accuracy.error(k)["rms"] / res["smooth"].accuracy.error(k)["rms"]
+    ratio = {k: res["refine"].accuracy.error(k).rms / res["smooth"].accuracy.error(k).rms
              for k in ("source_w", "detector_w", "theta", "phi")}
     return min(ratio.values()), ", ".join(f"{k} {v:.1f}" for k, v in ratio.items())
 
@@ -121,8 +121,8 @@ def section_methods():
             print(row(m, r.accuracy, dt) + extra)
             if m == "refine":
                 rp = r.accuracy.recovered_pose
-                print(f"{'':<10} recovered phantom offset {np.round(rp['offset_mm'], 3).tolist()} mm "
-                      f"(simulated {list(POSE.offset)}), axis {np.round(rp['axis'], 5).tolist()} "
+                print(f"{'':<10} recovered phantom offset {np.round(rp.offset_mm, 3).tolist()} mm "
+                      f"(simulated {list(POSE.offset)}), axis {np.round(rp.axis, 5).tolist()} "
                       f"(simulated {np.round(POSE.apply_dir([0, 1, 0]), 5).tolist()})")
                 s = r.summary
                 print(f"{'':<10} orbit: isocentre {np.round(s['isocentre_mm'], 3).tolist()} mm, axis "
@@ -144,16 +144,16 @@ def section_crb():
         ph, placed, nom, true, uv, sig = setup("linac", s)
         r = calibrate(uv, sig, ph.bb_labels, ph.world_bbs(), nom, method="refine", phantom=ph, truth_orbit=true)
         if s == 0:
-            worst = max(r.accuracy.error(c)["max"] for c in PHYS_NAMES)
-            print(" ".join([f"{'0 (abs)':<10}"] + [f"{r.accuracy.error(c)['max']:>8.1e}" for c in PHYS_NAMES]
-                           + [f"{r.accuracy.reprojection_px['rms']:>8.1e}"])
+            worst = max(r.accuracy.error(c).max for c in PHYS_NAMES)
+            print(" ".join([f"{'0 (abs)':<10}"] + [f"{r.accuracy.error(c).max:>8.1e}" for c in PHYS_NAMES]
+                           + [f"{r.accuracy.reprojection_px.rms:>8.1e}"])
                   + f"   max abs error mm/deg -> {check('exact at sigma 0', worst < 1e-6)}")
             continue
         crb = cramer_rao(true, placed.world_bbs(), s, nom)
-        q = [r.accuracy.error(c)["rms"] / crb[c] for c in PHYS_NAMES]
+        q = [r.accuracy.error(c).rms / crb[c] for c in PHYS_NAMES]
         ok = all(0.85 <= x <= 1.15 for x in q)
         print(" ".join([f"{s:<10g}"] + [f"{x:>8.3f}" for x in q]
-                       + [f"{r.accuracy.reprojection_px['rms']:>8.4f}"]) + f"   {check(f'CRB 15 % at {s} px', ok)}")
+                       + [f"{r.accuracy.reprojection_px.rms:>8.4f}"]) + f"   {check(f'CRB 15 % at {s} px', ok)}")
     print()
 
 
@@ -190,7 +190,7 @@ def section_step():
         res[m] = r
         extra = f"   (steps found at views {r.details.smooth['steps_at_views']})" if m == "smooth" else ""
         print(row(m, r.accuracy, dt) + extra)
-    worse = [c for c in COLS if res["smooth"].accuracy.error(c)["rms"] > 1.02 * res["refine"].accuracy.error(c)["rms"]]
+    worse = [c for c in COLS if res["smooth"].accuracy.error(c).rms > 1.02 * res["refine"].accuracy.error(c).rms]
     print(f"{'':<10} smooth no worse than refine on every column (2 % slack): "
           f"{'yes' if not worse else 'worse on ' + ', '.join(worse)} -> {check('step: smooth <= refine', not worse)}")
     print()
@@ -238,25 +238,25 @@ def section_e2e():
                 print(row(m, r.accuracy, time.perf_counter() - t)
                       + (f"   (order {r.details.smooth['order']})" if m == "smooth" else ""))
             r = res["refine"]
-            sb = (r.details.subpixel_bias or {})
-            if sb.get("applied"):
+            sb = r.details.subpixel_bias
+            if sb is not None and sb.applied:
                 # the bound for the centres refine actually fits: phase bias removed, sigmas reduced by it
                 from cbctcal.calib.phase import PhaseBias, corrected
 
                 _, sig_c = corrected(det.uv, det.sigma, f, det.labels, PhaseBias.from_report(sb))
                 crb = cramer_rao(truth.orbit, info.phantom.world_bbs(), np.where(f, sig_c, 1.0), info.nominal, mask=f)
-                print(crb_row(crb, "CRB corr") + f"   (sub-pixel bias removed: {sb['correction_rms_px']:.4f} px RMS; "
-                      f"median sigma {sb['sigma_median_before_px']:.4f} -> {sb['sigma_median_after_px']:.4f} px)")
-            q = {c: r.accuracy.error(c)["rms"] / crb[c] for c in PHYS_NAMES}
+                print(crb_row(crb, "CRB corr") + f"   (sub-pixel bias removed: {sb.correction_rms_px:.4f} px RMS; "
+                      f"median sigma {sb.sigma_median_before_px:.4f} -> {sb.sigma_median_after_px:.4f} px)")
+            q = {c: r.accuracy.error(c).rms / crb[c] for c in PHYS_NAMES}
             print(" ".join([f"{'ref/CRB':<10}"] + [f"{q[c]:>8.3f}" for c in PHYS_NAMES]))
-            print(" ".join([f"{'ref max':<10}"] + [f"{r.accuracy.error(c)['max']:>8.4g}" for c in COLS[:-1]]))
-            miss = [c for c, lim in TARGETS.items() if not r.accuracy.error(c)["rms"] <= lim]
+            print(" ".join([f"{'ref max':<10}"] + [f"{r.accuracy.error(c).max:>8.4g}" for c in COLS[:-1]]))
+            miss = [c for c, lim in TARGETS.items() if not r.accuracy.error(c).rms <= lim]
             print(f"{'':<10} refine vs targets (RMS): {'all met' if not miss else 'missed ' + ', '.join(miss)} -> "
                   f"{check(f'e2e targets ({preset})', not miss)}; flags {r.headline().flag_counts}, "
                   f"starts {r.details.refine_starts}, median chi2/dof {np.median(r.fits.chi2 / r.fits.dof):.2f}")
             rp = r.accuracy.recovered_pose
-            print(f"{'':<10} recovered phantom offset {np.round(rp['offset_mm'], 3).tolist()} mm (simulated "
-                  f"{list(POSE.offset)}), axis {np.round(rp['axis'], 5).tolist()} "
+            print(f"{'':<10} recovered phantom offset {np.round(rp.offset_mm, 3).tolist()} mm (simulated "
+                  f"{list(POSE.offset)}), axis {np.round(rp.axis, 5).tolist()} "
                   f"(simulated {np.round(POSE.apply_dir([0, 1, 0]), 5).tolist()})")
             print(f"{'':<10} refine/smooth RMS ratio (the flexmap has per-view jitter, which smoothing must keep): "
                   + smooth_gain(res)[1])

@@ -46,7 +46,7 @@ import numpy as np
 
 from cbctcal.calib.common import BAD_FLAGS
 from cbctcal.calibrate import calibrate
-from cbctcal.compare import DEFAULT_TOL_DEG, DEFAULT_TOL_MM, compare_orbits, covariances
+from cbctcal.compare import DEFAULT_TOL_DEG, DEFAULT_TOL_MM, DriftDetails, compare_orbits, covariances
 from cbctcal.detect import detect_scan
 from cbctcal.geometry import Detector, circular_orbit
 from cbctcal.flex import FlexModel
@@ -123,16 +123,17 @@ def _pair(job) -> dict:
     s = c.summary
     gating = [ch for ch in s.checks if ch.decides_verdict and ch.name in c.smoothed]
     out = {"verdict": s.verdict, "failed": set(s.failed) - {"reprojection_shift"},
-           "old": any(ch.decides_verdict and "verdict" in ch.details and ch.value > ch.tolerance for ch in s.checks),
+           "old": any(ch.decides_verdict and isinstance(ch.details, DriftDetails) and ch.value > ch.tolerance
+                      for ch in s.checks),
            "z": np.concatenate([c.smoothed[ch.name] / np.maximum(c.smoothed_err[ch.name], 1e-12) for ch in gating]),
-           "zm": np.array([ch.details["orbit_mean"] / max(ch.details["orbit_mean_error"], 1e-12) for ch in gating]),
-           "ratio": {ch.name: ch.details["error"] / ch.tolerance for ch in gating}}
+           "zm": np.array([ch.details.orbit_mean / max(ch.details.orbit_mean_error, 1e-12) for ch in gating]),
+           "ratio": {ch.name: ch.details.error / ch.tolerance for ch in gating}}
     if names:
         by = {ch.name: ch for ch in s.checks}
         q = by[sorted(names)[-1 if strict else 0]]
-        out["value"], out["error"] = q.details["orbit_mean"], q.details["orbit_mean_error"]
-        out["by"] = q.details.get("decided_by")
-        mean = {k: by[k].details["orbit_mean"] for k in ("detector_u", "detector_v", "phi", "theta")}
+        out["value"], out["error"] = q.details.orbit_mean, q.details.orbit_mean_error
+        out["by"] = q.details.decided_by
+        mean = {k: by[k].details.orbit_mean for k in ("detector_u", "detector_v", "phi", "theta")}
         out["reads"] = mean
     return out
 

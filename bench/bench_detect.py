@@ -254,7 +254,7 @@ def held_out(row: dict, det, info, drawing, true) -> None:
     try:
         res = calibrate(det.uv, det.sigma, det.labels, drawing.world_bbs(), info.nominal, method="refine",
                         view_ok=det.view_ok, phantom=drawing, truth_orbit=true)
-        row["held"] = float(res.accuracy.reprojection_px["rms"])
+        row["held"] = float(res.accuracy.reprojection_px.rms)
     except CbctcalError as e:
         row["error"] = f"calibrate: {e}"
 

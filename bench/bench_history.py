@@ -108,7 +108,7 @@ def bench_trend(d: Path) -> bool:
           f"verdict {'in control' if tr.passed else 'OUT: ' + ', '.join(a['quantity'] for a in tr.alarms)}")
     with open_history(path) as db:
         tc = trend(db, "linac2", cusum=True)
-    print(f"  the same history with the CUSUM too (k 0.5, h up to {tc.settings['h_cusum']:.1f} sigma): verdict "
+    print(f"  the same history with the CUSUM too (k 0.5, h up to {tc.settings.h_cusum:.1f} sigma): verdict "
           f"{'in control' if tc.passed else 'OUT: ' + ', '.join(a['series'] for a in tc.alarms)}; in-control "
           "points flagged, of the 1780 after the baseline, per chart: "
           + ", ".join(f"{c.name} {int(c.out[20:].sum())}" for c in tc.charts if c.judged and c.out[20:].any()))

@@ -166,8 +166,8 @@ def run_row(row: Row, prim: np.ndarray, nominal, true, placed, drawing, tmp: Pat
         except CbctcalError as ex:
             out["error"] = f"calibrate {m}: {ex}"[:300]
             continue
-        out[m] = float(r.accuracy.reprojection_px["rms"])
-        out["filled" if m == "smooth" else "filled_refine"] = int(r.coverage()["views_filled"])
+        out[m] = float(r.accuracy.reprojection_px.rms)
+        out["filled" if m == "smooth" else "filled_refine"] = int(r.coverage().views_filled)
     out["calibrate_s"] = time.perf_counter() - t2
     if out["refine"] is not None and out["smooth"]:
         out["gain"] = out["refine"] / out["smooth"]

@@ -117,7 +117,7 @@ def header():
 
 
 def row(name, r, t, bb=None):
-    cells = [f"{name:<10}"] + [f"{r.accuracy.error(c)['rms']:>8.4g}" for c in COLS]
+    cells = [f"{name:<10}"] + [f"{r.accuracy.error(c).rms:>8.4g}" for c in COLS]
     cells += [f"{bb['orbit_frame']['rms']:>8.4f}" if bb else f"{'':>8}", f"{bb['rigid']['rms']:>8.4f}" if bb else f"{'':>8}"]
     return " ".join(cells) + f" {t:>6.1f}"
 
@@ -184,7 +184,7 @@ def main():
             ref = res["perfect"][0].accuracy.to_dict()
             for name in ("refined", "refined+d"):
                 r, bb, dt = res[name]
-                q = {c: r.accuracy.error(c)["rms"] / ref[c]["rms"] for c in COLS}
+                q = {c: r.accuracy.error(c).rms / ref[c]["rms"] for c in COLS}
                 print(" ".join([f"{name + '/p':<10}"] + [f"{q[c]:>8.3f}" for c in COLS]))
             sb_p, sb_r = stated(res["perfect"][0], info.nominal), stated(res["refined+d"][0], info.nominal)
             print(" ".join([f"{'bound r/p':<10}"] + [f"{sb_r[c] / sb_p[c]:>8.3f}" for c in PHYS_NAMES])
@@ -203,11 +203,11 @@ def main():
                   f"(~{need / bt[-1]['views']:.1f} scans like this one pooled)")
             r, bb, dt = res["refined+d"]
             rep = r.details.phantom_refinement
-            worst = max(res["refined+d"][0].accuracy.error(c)["rms"] / ref[c]["rms"] for c in COLS)
+            worst = max(res["refined+d"][0].accuracy.error(c).rms / ref[c]["rms"] for c in COLS)
             print(f"{'':<10} BB positions (refined+d): {bb['orbit_frame']['rms']:.4f} mm RMS in the orbit frame, "
                   f"{bb['rigid']['rms']:.4f} rigid, {bb['similarity']['rms']:.4f} similarity (target 0.02) -> "
                   f"{check(f'BBs 0.02 mm ({rms:g} mm)', bb['orbit_frame']['rms'] <= 0.02)}; stated std median "
-                  f"{rep['bb_std_median_mm']:.4f} mm")
+                  f"{rep.bb_std_median_mm:.4f} mm")
             print(f"{'':<10} flexmap vs perfect phantom (refined+d), worst ratio {worst:.2f} (target <= 1.10) -> "
                   f"{check(f'flexmap within 10 % ({rms:g} mm)', worst <= 1.10)}")
             rr = res["refined"][1]
@@ -215,8 +215,8 @@ def main():
                   f"orbit frame, {rr['similarity']['rms']:.4f} similarity; {drawing_scale(truth_ph, drawing)}")
             if rms == 0.2:
                 pool_case = (truth_ph, det, info, ref, d018, (bt[-1][weak] ** 2 - 1), weak)
-            print(f"{'':<10} refine-phantom: excluded {rep['excluded_observations']} observations, BBs not fitting "
-                  f"{rep['bbs_not_fitting']}, views not fitting {rep['views_not_fitting'][:10]}; "
+            print(f"{'':<10} refine-phantom: excluded {rep.excluded_observations} observations, BBs not fitting "
+                  f"{rep.bbs_not_fitting}, views not fitting {rep.views_not_fitting[:10]}; "
                   f"time {dt:.1f} s for {n} views x 25 BBs (target < 60 s) -> {check(f'speed ({rms:g} mm)', dt < 60)}")
             print()
         if a.pool and "pool" in sections:
@@ -280,20 +280,20 @@ def drawing_section(cache: Path, drawing, n: int):
             kd = calibrate(det.uv, det.sigma, det.labels, pts, info.nominal, phantom=drawing, refine_phantom="auto",
                            known_distance=(0, 18, d018), **kw)
             d = auto.details.phantom_refinement
-            tst = d["drawing_test"]
+            tst = d.drawing_test
 
             def bb_err(r):
                 al = r.accuracy.alignment
                 return phantom_accuracy(r.phantom_measured.points, true_world, al["matrix"],
                                         al["translation_mm"])["orbit_frame"]["rms"]
 
-            rp = lambda r: r.accuracy.reprojection_px["rms"]  # noqa: E731
+            rp = lambda r: r.accuracy.reprojection_px.rms  # noqa: E731
             fd = forced.details.phantom_refinement
-            moved = fd["bb_shift_rms_mm"]
+            moved = fd.bb_shift_rms_mm
             bb_auto = bb_err(auto) if auto.phantom_measured is not None else float("nan")
-            print(f"{kind + ' ' + label:<14} {d['decision']:<16} {tst['chi2']:>7.1f}/{tst['dof']:<4} {tst['p_value']:>9.2g} "
+            print(f"{kind + ' ' + label:<14} {d.decision:<16} {tst.chi2:>7.1f}/{tst.dof:<4} {tst.p_value:>9.2g} "
                   f"{rp(auto):>8.4f} {rp(kd):>8.4f} {rp(forced):>8.4f} {rp(loose):>8.4f} {rp(plain):>8.4f} "
-                  f"{rp(perfect):>8.4f} {fd['prior_width_mm']:>7.4f} {bb_auto:>8.4f} {bb_err(forced):>8.4f} {moved:>8.4f} "
+                  f"{rp(perfect):>8.4f} {fd.prior_width_mm:>7.4f} {bb_auto:>8.4f} {bb_err(forced):>8.4f} {moved:>8.4f} "
                   f"{bb_err(loose):>10.4f} {t_auto:>6.1f}   (scan + detect {t_scan:.0f} s; seed {seed})")
             truth_k = info.truth if kind == "sim" else tr
             if rms and kind == "rtk":
@@ -310,12 +310,12 @@ def drawing_section(cache: Path, drawing, n: int):
                 forced_at_the_bound(det, truth_k, info.nominal, drawing, true_world, rp(loose) / rp(plain))
             tag = f"{kind} {label} (seed {seed})"
             if rms == 0:
-                check(f"{tag}: auto keeps the drawing", d["decision"] == "kept the drawing")
+                check(f"{tag}: auto keeps the drawing", d.decision == "kept the drawing")
                 check(f"{tag}: auto equals refine", abs(rp(auto) - rp(plain)) <= 1e-9)
                 check(f"{tag}: forced within 1.3x of refine", rp(forced) <= 1.3 * rp(plain))
                 check(f"{tag}: forced moves BBs <= 0.005 mm RMS", moved <= 0.005)
             else:
-                check(f"{tag}: auto refines", d["decision"] == "refined")
+                check(f"{tag}: auto refines", d.decision == "refined")
                 check(f"{tag}: BBs within 0.02 mm", bb_auto <= 0.02)
                 if kind == "rtk":  # issue 16 sets 1.2x on the RTK-rendered scans; the simulator's are to stay as they were
                     check(f"{tag}: with a known distance, within 1.2x of the true BBs' refine", rp(kd) <= 1.2 * rp(perfect))
@@ -357,7 +357,7 @@ def refine_and_joint(uv, det, nominal, drawing, truth_orbit, subpixel_bias: bool
     args = (uv, det.sigma, det.labels, drawing.world_bbs(), nominal)
     a = calibrate(*args, max_rms_px=np.inf, max_chi2_dof=np.inf, **kw)
     b = calibrate(*args, refine_phantom=True, fabrication_tolerance=np.inf, **kw)
-    return a.accuracy.reprojection_px["rms"], b.accuracy.reprojection_px["rms"]
+    return a.accuracy.reprojection_px.rms, b.accuracy.reprojection_px.rms
 
 
 def blurred_panel(cache: Path, drawing, n: int, seed: int = 41):
@@ -368,14 +368,14 @@ def blurred_panel(cache: Path, drawing, n: int, seed: int = 41):
         path, tr = rtk_scan(cache, drawing, n, seed, blur)
         det, info = detect_scan(path, settings=DetectSettings(max_offset=2.5, max_moved=2.5))
         auto, _, forced, loose, plain = drawing_fits(det, info.nominal, drawing, tr.orbit)
-        rp = lambda r: r.accuracy.reprojection_px["rms"]  # noqa: E731
+        rp = lambda r: r.accuracy.reprojection_px.rms  # noqa: E731
         da, dfo = auto.details.phantom_refinement, forced.details.phantom_refinement
         err = np.sqrt(np.nanmean((det.uv - tr.bb_uv) ** 2, axis=(0, 1)))
-        print(f"{'rtk blur ' + format(blur, 'g') + ' px':<14} {da['decision']:<16} {da['drawing_test']['chi2']:>7.1f}/"
-              f"{da['drawing_test']['dof']:<4} {da['drawing_test']['p_value']:>9.2g} {rp(auto):>8.4f} {'':>8} "
-              f"{rp(forced):>8.4f} {rp(loose):>8.4f} {rp(plain):>8.4f} {'':>8} {dfo['prior_width_mm']:>7.4f} {'':>8} "
-              f"{'':>8} {dfo['bb_shift_rms_mm']:>8.4f} {'':>10} {'':>6}   (centres {err[0]:.4f} / {err[1]:.4f} px "
-              f"from the truth; no prior: BBs moved {loose.details.phantom_refinement['bb_shift_rms_mm']:.4f} mm)")
+        print(f"{'rtk blur ' + format(blur, 'g') + ' px':<14} {da.decision:<16} {da.drawing_test.chi2:>7.1f}/"
+              f"{da.drawing_test.dof:<4} {da.drawing_test.p_value:>9.2g} {rp(auto):>8.4f} {'':>8} "
+              f"{rp(forced):>8.4f} {rp(loose):>8.4f} {rp(plain):>8.4f} {'':>8} {dfo.prior_width_mm:>7.4f} {'':>8} "
+              f"{'':>8} {dfo.bb_shift_rms_mm:>8.4f} {'':>10} {'':>6}   (centres {err[0]:.4f} / {err[1]:.4f} px "
+              f"from the truth; no prior: BBs moved {loose.details.phantom_refinement.bb_shift_rms_mm:.4f} mm)")
         check(f"rtk blur {blur:g} px: forced within 1.3x of refine", rp(forced) <= 1.3 * rp(plain))
 
 
@@ -509,7 +509,7 @@ def pooled(tmp, drawing, n, k_max, truth_ph, det, info, ref, d018, excess, weak)
             pts, _, _ = pool_measurements(meas[:k])
             r = calibrate(uv, det.sigma, det.labels, pts, info.nominal, view_ok=det.view_ok, phantom=drawing,
                           truth_orbit=info.truth.orbit)
-            q = [r.accuracy.error(c)["rms"] / rf[c]["rms"] for c in COLS]
+            q = [r.accuracy.error(c).rms / rf[c]["rms"] for c in COLS]
             bb = phantom_accuracy(pts, truth_ph.bb_positions)["similarity"]["rms"]
             print(" ".join([f"{label[:3] + ' K=' + str(k):<10}"] + [f"{x:>8.3f}" for x in q] + [f"{bb:>8.4f}",
                            f"{np.sqrt(1 + excess / k):>8.3f}"]))

@@ -24,7 +24,8 @@ from .views import view_ranges
 from .camera.rule import CalibrationError
 from .geometry import Orbit
 from .rotations import rotation_angle_deg
-from .io.flexmap import Accuracy, CalibrationDetails, OrbitSummary
+from .io.flexmap import (Accuracy, CalibrationDetails, Coverage, OrbitCheck, OrbitSummary, PhantomBBs,
+                         PhantomRefinement, SubpixelBias)
 from .measured import MeasuredPhantom
 from .results import Result, rfield
 from .phantom import DEFAULT_FABRICATION_TOLERANCE_MM
@@ -55,6 +56,122 @@ ORBIT_DISTANCE_TOL_FRACTION = 0.05
 
 
 @dataclass
+class HeadlineSubpixel(Result):
+    """What the headline shows of the sub-pixel phase bias (:class:`cbctcal.io.flexmap.SubpixelBias`):
+    whether it was applied and, when so, the correction's RMS and the median sigma before and after, px."""
+
+    applied: bool | None = rfield(None, omit="none")
+    correction_rms_px: float | None = rfield(None, omit="none")
+    sigma_median_before_px: float | None = rfield(None, omit="none")
+    sigma_median_after_px: float | None = rfield(None, omit="none")
+
+    @classmethod
+    def of(cls, b: SubpixelBias | None) -> "HeadlineSubpixel | None":
+        """The headline's part of ``b``.
+
+        Parameters
+        ----------
+        b : SubpixelBias or None
+            The details' ``subpixel_bias``.
+
+        Returns
+        -------
+        HeadlineSubpixel or None
+            None for no ``b``.
+        """
+        if b is None:
+            return None
+        return cls(b.applied, b.correction_rms_px, b.sigma_median_before_px, b.sigma_median_after_px)
+
+
+@dataclass
+class HeadlineDrawingTest(Result):
+    """What the headline shows of the drawing test (:class:`cbctcal.io.flexmap.DrawingTest`)."""
+
+    chi2: float | None = rfield(None, omit="none")
+    dof: int | None = rfield(None, omit="none")
+    p_value: float | None = rfield(None, omit="none")
+
+
+@dataclass
+class HeadlineRefinement(Result):
+    """What the headline shows of ``--refine-phantom``'s report (:class:`cbctcal.io.flexmap.PhantomRefinement`):
+    the decision and why, the prior, the gauge, the measured BBs' shift and standard error, the
+    observations, BBs and views that do not fit, the BBs unseen, the warnings and the drawing test."""
+
+    decision: str | None = rfield(None, omit="none")
+    why: str | None = rfield(None, omit="none")
+    fabrication_tolerance_mm: float | None = None
+    prior_width_mm: float | None = None
+    scatter_mm: float | None = rfield(None, omit="none")
+    gauge: dict | None = rfield(None, omit="none")
+    bb_shift_rms_mm: float | None = rfield(None, omit="none")
+    bb_std_median_mm: float | None = rfield(None, omit="none")
+    excluded_observations: int | None = rfield(None, omit="none")
+    bbs_not_fitting: list | None = rfield(None, omit="none")
+    views_not_fitting: list | None = rfield(None, omit="none")
+    bbs_unseen: list | None = rfield(None, omit="none")
+    warnings: list | None = rfield(None, omit="none")
+    drawing_test: HeadlineDrawingTest | None = rfield(None, omit="none")
+
+    @classmethod
+    def of(cls, r: PhantomRefinement | None) -> "HeadlineRefinement | None":
+        """The headline's part of ``r``.
+
+        Parameters
+        ----------
+        r : PhantomRefinement or None
+            The details' ``phantom_refinement``.
+
+        Returns
+        -------
+        HeadlineRefinement or None
+            None for no ``r``.
+        """
+        if r is None:
+            return None
+        t = r.drawing_test
+        return cls(r.decision, r.why, r.fabrication_tolerance_mm, r.prior_width_mm, r.scatter_mm, r.gauge,
+                   r.bb_shift_rms_mm, r.bb_std_median_mm, r.excluded_observations, r.bbs_not_fitting,
+                   r.views_not_fitting, r.bbs_unseen, r.warnings,
+                   None if t is None else HeadlineDrawingTest(t.chi2, t.dof, t.p_value))
+
+
+@dataclass
+class HeadlineOrbitCheck(Result):
+    """What the headline shows of the orbit check (:class:`cbctcal.io.flexmap.OrbitCheck`): whether the
+    measured orbit agrees with the nominal one, why not, the views that disagree and the largest
+    differences (null where not checked)."""
+
+    agrees: bool | None = rfield(None, omit="none")
+    why: str | None = rfield(None, omit="none")
+    views: list | None = rfield(None, omit="none")
+    max_gantry_deg: float | None = None
+    max_sdd_mm: float | None = None
+    max_source_distance_mm: float | None = None
+    max_panel_distance_mm: float | None = None
+
+    @classmethod
+    def of(cls, c: OrbitCheck | None) -> "HeadlineOrbitCheck | None":
+        """The headline's part of ``c``.
+
+        Parameters
+        ----------
+        c : OrbitCheck or None
+            The details' ``orbit_check``.
+
+        Returns
+        -------
+        HeadlineOrbitCheck or None
+            None for no ``c``.
+        """
+        if c is None:
+            return None
+        return cls(c.agrees, c.why, c.views, c.max_gantry_deg, c.max_sdd_mm, c.max_source_distance_mm,
+                   c.max_panel_distance_mm)
+
+
+@dataclass
 class Headline(Result):
     """What ``cbctcal calibrate`` reports of a calibration (:meth:`CalibrationResult.headline`;
     ``--json`` prints :meth:`to_dict`: the method details in place of ``method_details``, the
@@ -78,27 +195,13 @@ class Headline(Result):
     #: ``deviating_views``, ``bb``, ``refine_starts``), by name
     method_details: dict = rfield(default_factory=dict, flatten=True)
     flag_counts: dict = field(default_factory=dict)
-    subpixel_bias: dict | None = rfield(None, omit="none")
-    phantom_refinement: dict | None = rfield(None, omit="none")
+    subpixel_bias: HeadlineSubpixel | None = rfield(None, omit="none")
+    phantom_refinement: HeadlineRefinement | None = rfield(None, omit="none")
     vs_truth: dict | None = rfield(None, omit="none")
     phantom_bbs_vs_truth_rms_mm: dict | None = rfield(None, omit="none")
     #: the measured orbit against the nominal one (:func:`orbit_agreement`), when
     #: :func:`calibrate_file` checked it: ``agrees``, ``why``, ``views`` and the largest differences
-    orbit_check: dict | None = rfield(None, omit="none")
-
-
-def _pick(d: dict | None, keys: tuple) -> dict | None:
-    """``d``'s items among ``keys`` (in their order), None for no ``d``."""
-    return None if d is None else {k: d[k] for k in keys if k in d}
-
-
-#: What the headline shows of each part of the details (:meth:`CalibrationResult.headline`).
-HEADLINE_SUBPIXEL = ("applied", "correction_rms_px", "sigma_median_before_px", "sigma_median_after_px")
-HEADLINE_REFINEMENT = ("decision", "why", "fabrication_tolerance_mm", "prior_width_mm", "scatter_mm", "gauge",
-                       "bb_shift_rms_mm", "bb_std_median_mm", "excluded_observations", "bbs_not_fitting",
-                       "views_not_fitting", "bbs_unseen", "warnings")
-HEADLINE_ORBIT_CHECK = ("agrees", "why", "views", "max_gantry_deg", "max_sdd_mm", "max_source_distance_mm",
-                        "max_panel_distance_mm")
+    orbit_check: HeadlineOrbitCheck | None = rfield(None, omit="none")
 
 
 @dataclass
@@ -126,7 +229,7 @@ class CalibrationResult:
     phantom_measured: MeasuredPhantom | None = None
 
     def coverage(self, max_filled_fraction: float = DEFAULT_MAX_FILLED_FRACTION,
-                 max_gap_deg: float = DEFAULT_MAX_GAP_DEG) -> dict:
+                 max_gap_deg: float = DEFAULT_MAX_GAP_DEG) -> Coverage:
         """Which views were filled from neighbours and whether that leaves the calibration complete
         (:func:`coverage`); ``details.coverage`` when :func:`calibrate_file` set it.
 
@@ -139,22 +242,22 @@ class CalibrationResult:
 
         Returns
         -------
-        dict
-            As :func:`coverage`.
+        Coverage
+            :func:`coverage`'s result, typed.
         """
         c = self.details.coverage
-        if c is not None and c["max_filled_fraction"] == max_filled_fraction and c["max_gap_deg"] == max_gap_deg:
+        if c is not None and c.max_filled_fraction == max_filled_fraction and c.max_gap_deg == max_gap_deg:
             return c
-        return coverage(self.nominal, (self.fits.flags & FLAG_FILLED) == 0, max_filled_fraction=max_filled_fraction,
-                        max_gap_deg=max_gap_deg)
+        return Coverage.from_dict(coverage(self.nominal, (self.fits.flags & FLAG_FILLED) == 0,
+                                           max_filled_fraction=max_filled_fraction, max_gap_deg=max_gap_deg))
 
-    def _complete(self, cov: dict) -> bool:
+    def _complete(self, cov: Coverage) -> bool:
         """Whether the calibration is complete, from the coverage ``cov`` already at hand: False when too
         many views, or too wide an arc, were filled from neighbours (:meth:`coverage`), or when the
         measured orbit disagrees with the nominal one (``details.orbit_check``, set by
         :func:`calibrate_file`)."""
         oc = self.details.orbit_check
-        return bool(cov["complete"]) and (oc is None or bool(oc["agrees"]))
+        return bool(cov.complete) and (oc is None or bool(oc.agrees))
 
     def headline(self) -> Headline:
         """The summary ``cbctcal calibrate`` prints (:class:`Headline`).
@@ -170,28 +273,26 @@ class CalibrationResult:
         for b in f.flags:
             for w in flag_words(int(b)):
                 counts[w] = counts.get(w, 0) + 1
-        prf = _pick(d.phantom_refinement, HEADLINE_REFINEMENT)
-        if prf is not None and "drawing_test" in d.phantom_refinement:
-            prf["drawing_test"] = _pick(d.phantom_refinement["drawing_test"], ("chi2", "dof", "p_value"))
         vs = bbs = None
         if self.accuracy is not None:
             a = self.accuracy
             vs = a.rms()
             if a.phantom_bbs is not None:
-                bbs = {k: v["rms"] for k, v in a.phantom_bbs.items()}
+                bbs = a.phantom_bbs.rms()
         method = {"order": d.smooth.get("order"), "steps_at_views": d.smooth.get("steps_at_views"),
                   "deviating_views": d.smooth.get("deviating_views"), "bb": d.bb, "refine_starts": d.refine_starts}
         return Headline(
             method=self.method, views=int(len(self.orbit)), views_good=int(good.sum()),
-            views_flagged=int((~good).sum()), complete=self._complete(cov), views_filled=cov["views_filled"],
-            filled_views=view_ranges(cov["filled_views"]), largest_gap_deg=cov["largest_gap_deg"],
+            views_flagged=int((~good).sum()), complete=self._complete(cov), views_filled=cov.views_filled,
+            filled_views=view_ranges(cov.filled_views), largest_gap_deg=cov.largest_gap_deg,
             residual_rms_px=float(np.sqrt(np.nanmean(f.rms_px[good] ** 2))) if good.any() else float("nan"),
             residual_max_px=float(np.nanmax(f.max_px[good])) if good.any() else float("nan"),
             mean_sid_mm=s.mean_sid_mm, mean_sdd_mm=s.mean_sdd_mm, isocentre_mm=s.isocentre_mm,
             rotation_axis_direction=s.rotation_axis_direction,
             method_details={k: v for k, v in method.items() if v is not None},
-            flag_counts=counts, subpixel_bias=_pick(d.subpixel_bias, HEADLINE_SUBPIXEL), phantom_refinement=prf,
-            vs_truth=vs, phantom_bbs_vs_truth_rms_mm=bbs, orbit_check=_pick(d.orbit_check, HEADLINE_ORBIT_CHECK))
+            flag_counts=counts, subpixel_bias=HeadlineSubpixel.of(d.subpixel_bias),
+            phantom_refinement=HeadlineRefinement.of(d.phantom_refinement), vs_truth=vs,
+            phantom_bbs_vs_truth_rms_mm=bbs, orbit_check=HeadlineOrbitCheck.of(d.orbit_check))
 
 
 def per_view_start(obs: Observations) -> str:
@@ -701,12 +802,15 @@ def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str, view_o
 
             tol = fabrication_tolerance if fabrication_tolerance is not None else (
                 phantom.fabrication_tolerance_mm if phantom is not None else DEFAULT_FABRICATION_TOLERANCE_MM)
-            obs, measured, details.subpixel_bias, details.phantom_refinement = joint_fit(
-                obs, fits, known_distance, robust, subpixel_bias, tol, auto=refine_phantom == "auto")
+            obs, measured, sub, refinement = joint_fit(obs, fits, known_distance, robust, subpixel_bias, tol,
+                                                       auto=refine_phantom == "auto")
+            details.subpixel_bias = None if sub is None else SubpixelBias.from_dict(sub)
+            details.phantom_refinement = PhantomRefinement.from_dict(refinement)
         elif subpixel_bias and rec.subpixel_bias:  # the closed forms take the centres as given
             from .calib.phase import per_view_phase_bias
 
-            obs, details.subpixel_bias = per_view_phase_bias(obs, fits, robust)
+            obs, sub = per_view_phase_bias(obs, fits, robust)
+            details.subpixel_bias = SubpixelBias.from_dict(sub)
         good = _finish(obs, fits, max_rms_px, max_chi2_dof)
         if rec.smoothing:
             details.smooth = _smooth(obs, fits, good, nominal, smooth_options)
@@ -716,8 +820,6 @@ def _calibrate(uv, sigma, labels, points, nominal: Orbit, *, method: str, view_o
     if truth_orbit is not None:
         acc = Accuracy.from_dict(accuracy(orbit, truth_orbit, nominal, views=good,
                                           pose=phantom.pose if phantom is not None else None))
-        if phantom is not None and acc.recovered_pose is not None:
-            acc.recovered_pose["true_offset_mm"] = None  # filled by the caller who knows the truth pose
     res = CalibrationResult(method, orbit, nominal, fits, OrbitSummary.from_dict(summary), per_view, acc, details)
     if refine_phantom:
         res.phantom_measured = measured
@@ -832,14 +934,13 @@ def calibrate_detections(bbfile, method: str = DEFAULT_METHOD, phantom=None, **k
                                    f"{lab.shape[0]} BBs of the detections; it must be the scanned phantom")
     res = calibrate(d.uv, d.sigma, d.labels, ph.world_bbs(), bbfile.nominal, method=method,
                     view_ok=d.view_ok, phantom=ph, truth_orbit=truth, **kw)
-    if res.accuracy is not None and res.accuracy.recovered_pose is not None:
-        res.accuracy.recovered_pose["simulated_offset_mm"] = [float(x) for x in bbfile.phantom.pose.offset]
-        res.accuracy.recovered_pose.pop("true_offset_mm", None)
+    if res.accuracy is not None and res.accuracy.recovered_pose is not None:  # the pose it should be
+        res.accuracy.recovered_pose.simulated_offset_mm = [float(x) for x in bbfile.phantom.pose.offset]
     if (res.accuracy is not None and res.phantom_measured is not None and bbfile.phantom is not None
             and _is_true_phantom(bbfile)):
-        res.accuracy.phantom_bbs = phantom_accuracy(res.phantom_measured.points, bbfile.phantom.world_bbs(),
-                                                    res.accuracy.alignment.get("matrix"),
-                                                    res.accuracy.alignment["translation_mm"])
+        al = res.accuracy.alignment
+        res.accuracy.phantom_bbs = PhantomBBs.from_dict(phantom_accuracy(
+            res.phantom_measured.points, bbfile.phantom.world_bbs(), al.get("matrix"), al["translation_mm"]))
     return res
 
 
@@ -975,20 +1076,20 @@ def calibrate_file(bbs_path, output, *, method: str = DEFAULT_METHOD, force: boo
     _check_policy(max_filled_fraction, max_gap_deg)  # bad limits are refused before the work
     bf = read_bbs(bbs_path) if bbfile is None else bbfile
     res = calibrate_detections(bf, method, progress=progress, **kw)
-    res.details.coverage = cov = coverage(res.nominal, (res.fits.flags & FLAG_FILLED) == 0,
-                                          max_filled_fraction=max_filled_fraction, max_gap_deg=max_gap_deg)
-    if not cov["complete"]:
-        why = _filled_why(bf.detections.notes.get("views_not_ok", {}), cov["filled_views"])
+    res.details.coverage = cov = Coverage.from_dict(coverage(res.nominal, (res.fits.flags & FLAG_FILLED) == 0,
+                                                             max_filled_fraction=max_filled_fraction,
+                                                             max_gap_deg=max_gap_deg))
+    if not cov.complete:
+        why = _filled_why(bf.detections.notes.get("views_not_ok", {}), cov.filled_views)
         if why:
-            cov["why_incomplete"] += f"; not measured: {why}"
-    res.details.orbit_check = orbit_agreement(res.orbit, res.nominal, (res.fits.flags & BAD_FLAGS) == 0,
-                                                 res.fits.std)
+            cov.why_incomplete += f"; not measured: {why}"
+    res.details.orbit_check = OrbitCheck.from_dict(orbit_agreement(res.orbit, res.nominal,
+                                                                   (res.fits.flags & BAD_FLAGS) == 0, res.fits.std))
     units = {k: ("px" if k.startswith("piercing") else "mm") for k in res.per_view}
     fm = FlexmapFile(orbit=res.orbit, nominal=res.nominal, method=method, std=res.fits.std, corr=res.fits.corr,
                      rms_px=res.fits.rms_px, max_px=res.fits.max_px, chi2=res.fits.chi2, n_bbs=res.fits.n_bbs,
-                     flags=res.fits.flags, flag_names=FLAG_NAMES, summary=res.summary.to_dict(),
-                     per_view=res.per_view, per_view_units=units,
-                     accuracy=None if res.accuracy is None else res.accuracy.to_dict(), details=res.details,
+                     flags=res.fits.flags, flag_names=FLAG_NAMES, summary=res.summary,
+                     per_view=res.per_view, per_view_units=units, accuracy=res.accuracy, details=res.details,
                      phantom=kw.get("phantom") or bf.phantom, truth=bf.truth, bbs_file=str(bbs_path),
                      measured_phantom=res.phantom_measured, shared_error=res.fits.shared)
     write_flexmap(output, fm, force=force, command=command)

@@ -36,10 +36,12 @@ def calibration_checks(fm, *, max_residual_px: float = DEFAULT_MAX_RESIDUAL_PX) 
     from .calibrate import DEFAULT_MAX_FILLED_FRACTION, DEFAULT_MAX_GAP_DEG, coverage, coverage_within
 
     flags = np.asarray(fm.flags, int)
-    lim = fm.details.coverage or {}
+    lim = fm.details.coverage
+    fraction = lim.max_filled_fraction if lim is not None else None
+    gap = lim.max_gap_deg if lim is not None else None
     cov = coverage(fm.nominal, (flags & FLAG_FILLED) == 0,
-                   max_filled_fraction=lim.get("max_filled_fraction", DEFAULT_MAX_FILLED_FRACTION),
-                   max_gap_deg=lim.get("max_gap_deg", DEFAULT_MAX_GAP_DEG))
+                   max_filled_fraction=DEFAULT_MAX_FILLED_FRACTION if fraction is None else fraction,
+                   max_gap_deg=DEFAULT_MAX_GAP_DEG if gap is None else gap)
     filled_ok, gap_ok = coverage_within(cov)
     good = (flags & BAD_FLAGS) == 0
     rms = np.asarray(fm.rms_px, float)[good]
@@ -47,10 +49,10 @@ def calibration_checks(fm, *, max_residual_px: float = DEFAULT_MAX_RESIDUAL_PX) 
     nres = int(np.sum((flags & FLAG_RESIDUAL) != 0))
     checks = []
     oc = fm.details.orbit_check
-    if isinstance(oc, dict) and "agrees" in oc:  # calibrate's check of the measured orbit against the nominal
+    if oc is not None and oc.agrees is not None:  # calibrate's check of the measured orbit against the nominal
         checks.append(Check("calibrate", "measured orbit against the nominal one",
-                            "agrees" if oc["agrees"] else str(oc.get("why", "disagrees")), "", None,
-                            bool(oc["agrees"])))
+                            "agrees" if oc.agrees else str("disagrees" if oc.why is None else oc.why), "", None,
+                            bool(oc.agrees)))
     return checks + [
         Check("calibrate", "views filled from neighbours (not measured)", 100 * cov["filled_fraction"], "%",
               100 * cov["max_filled_fraction"], filled_ok),

@@ -47,8 +47,9 @@ class Check(Result):
     passed : the verdict, None when not checked.
     decides_verdict : whether a failure fails the step (else it is reported for information).
     description, note : what it is; why it is not measured or what it is based on.
-    details : what the step reports beside it, in its JSON's order (qa: spread, worst, n;
-        compare: at_gantry_deg, statistic, raw_max, mean, views).
+    details : what the step reports beside it, in its JSON's order: a dict (qa: spread, worst, n;
+        the other steps' own), or a :class:`~cbctcal.results.Result` written in place (compare's
+        :class:`~cbctcal.compare.DriftDetails` and :class:`~cbctcal.compare.CoverageDetails`).
     """
 
     source: str
@@ -61,7 +62,7 @@ class Check(Result):
     bound: str = "max"
     description: str = ""
     note: str = ""
-    details: dict = field(default_factory=dict)
+    details: dict | Result = field(default_factory=dict)
 
     def __post_init__(self):
         if self.bound not in ("max", "min"):
@@ -135,17 +136,22 @@ def _qa_layout(c: Check) -> dict:
             "passed": c.passed, "note": c.note}
 
 
+def _details(c: Check) -> dict:
+    """A check's details as its JSON writes them in place: a result's ``to_dict()``, or the dict."""
+    return c.details.to_dict() if isinstance(c.details, Result) else c.details
+
+
 def _compare_layout(c: Check) -> dict:
     """compare's layout (docs/FORMAT.md): ``gating`` for whether it decides, then its details."""
     return {"name": c.name, "value": c.value, "tolerance": c.tolerance, "units": c.units,
-            "passed": c.passed, "gating": c.decides_verdict, **c.details}
+            "passed": c.passed, "gating": c.decides_verdict, **_details(c)}
 
 
 def _generic_layout(c: Check) -> dict:
     """Any other step's layout: the fields by name (the note only when set), then the details."""
     return {"source": c.source, "name": c.name, "value": finite_or_none(c.value), "units": c.units,
             "tolerance": c.tolerance, "bound": c.bound, "passed": c.passed,
-            "decides_verdict": c.decides_verdict, **({"note": c.note} if c.note else {}), **c.details}
+            "decides_verdict": c.decides_verdict, **({"note": c.note} if c.note else {}), **_details(c)}
 
 
 #: The JSON layout of each step that writes its checks in its own form, by ``source``; the other

@@ -93,6 +93,61 @@ class CompareError(CbctcalError):
     """Two flexmaps that cannot be compared."""
 
 
+@dataclass(kw_only=True)
+class DriftDetails(Result):
+    """What a drift check (the reprojection shift, each quantity of :data:`QUANTITIES`) reports beside
+    its value, as compare's JSON writes it in the check: where the largest value lies
+    (``at_gantry_deg``), for the shift what it is (``statistic``), for a quantity its largest and
+    mean raw drift (``raw_max``, ``mean``), the standard error there (``error``), the ``verdict``
+    (pass / drift / inconclusive) with its largest confidence bounds (``lower``, ``upper``) and where
+    it was decided (``decided_at_gantry_deg``); for a quantity also how (``decided_by``: per view or
+    orbit mean), the orbit mean of the smoothed drift and its error, the error's propagated and
+    empirical parts, and ``judged_for_drift`` (True: not gating, but a drift of it is DRIFT; None
+    otherwise). The keys a check does not have are not written."""
+
+    at_gantry_deg: float
+    statistic: str | None = rfield(None, omit="none")
+    raw_max: float | None = rfield(None, omit="none")
+    mean: float | None = rfield(None, omit="none")
+    error: float
+    verdict: str
+    lower: float
+    upper: float
+    decided_at_gantry_deg: float
+    decided_by: str | None = rfield(None, omit="none")
+    orbit_mean: float | None = rfield(None, omit="none")
+    orbit_mean_error: float | None = rfield(None, omit="none")
+    error_propagated: float | None = rfield(None, omit="none")
+    error_empirical: float | None = rfield(None, omit="none")
+    judged_for_drift: bool | None = rfield(None, omit="none")
+
+
+@dataclass
+class CoverageDetails(Result):
+    """What a coverage check (views filled from neighbours, the widest gap) reports beside its value:
+    where (``at_gantry_deg``: the first filled view, the gap's start; NaN: none), the filled views
+    (``views``; the gap check has none) and what the value is (``statistic``)."""
+
+    at_gantry_deg: float
+    views: list | None = rfield(None, omit="none")
+    statistic: str = ""
+
+
+@dataclass
+class CompareAlignment(Result):
+    """The rigid alignment of tonight's orbit to the baseline's that takes out the phantom's
+    placement (the summary's ``alignment``): whether it was ``applied``, its rotation (deg),
+    translation (mm) and residual (RMS, px) when it was, a ``note`` when it could not be (one view),
+    and the per-part alignment's summary (``parts``) when the parts were aligned too."""
+
+    applied: bool
+    rotation_deg: float | None = rfield(None, omit="none")
+    translation_mm: list | None = rfield(None, omit="none")
+    residual_rms_px: float | None = rfield(None, omit="none")
+    note: str | None = rfield(None, omit="none")
+    parts: dict | None = rfield(None, omit="none")
+
+
 @dataclass
 class CompareSummary(Result):
     """The verdict of a comparison, as ``cbctcal compare --json`` prints it (:meth:`to_dict`).
@@ -125,7 +180,7 @@ class CompareSummary(Result):
     views_flagged_baseline: int
     views_not_measured_tonight: list
     compared_on: str
-    alignment: dict
+    alignment: CompareAlignment
     reprojection_shift_mm: dict
     checks: list
     baseline: dict | None = rfield(None, omit="none")
@@ -370,7 +425,7 @@ def compare_orbits(base: Orbit, base_nominal: Orbit, tonight: Orbit, tonight_nom
     t_img, alignment, qt_img = _align(t_orbit, b_orbit, grid, align)
     t_orbit, gauge = _align_parts(t_raw, t_img, qt_img, b_orbit, t_nom)
     if gauge is not None:
-        alignment["parts"] = gauge["summary"]
+        alignment.parts = gauge["summary"]
     drift = _drift(t_orbit, b_orbit, t_nom)
     gdeg = np.degrees(gt_all[views])
     g = gt_all[views]
@@ -690,20 +745,21 @@ def _baseline_at(base: Orbit, base_nominal: Orbit, bg: np.ndarray, gt_all: np.nd
     return p_base, covered
 
 
-def _align(t_orbit: Orbit, b_orbit: Orbit, grid: np.ndarray, align: bool) -> tuple[Orbit, dict]:
+def _align(t_orbit: Orbit, b_orbit: Orbit, grid: np.ndarray, align: bool) -> tuple[Orbit, CompareAlignment]:
     """Tonight's orbit rigidly aligned to the baseline on the FOV points ``grid`` (if ``align`` and
     at least 2 views), the summary's ``alignment`` entry and the transform ``(q, t)`` (None if none)."""
-    alignment = {"applied": bool(align)}
+    alignment = CompareAlignment(applied=bool(align))
     qt = None
     if align and len(t_orbit) >= 2:
         q, t, rms = align_rigid(t_orbit, b_orbit, grid)
         t_orbit = transform_orbit(t_orbit, q, t)
         qt = (q, t)
-        alignment.update(rotation_deg=float(rotation_angle_deg(q)),
-                         translation_mm=[float(x) for x in t], residual_rms_px=rms)
+        alignment.rotation_deg = float(rotation_angle_deg(q))
+        alignment.translation_mm = [float(x) for x in t]
+        alignment.residual_rms_px = rms
     elif align:
-        alignment["applied"] = False
-        alignment["note"] = "one view only: no alignment"
+        alignment.applied = False
+        alignment.note = "one view only: no alignment"
     return t_orbit, alignment, qt
 
 
@@ -879,10 +935,10 @@ def _drift_checks(shift: np.ndarray, drift: dict, smoothed: dict, gdeg: np.ndarr
     state, lo, hi, iv, _ = _judge(shift, err["shift"], tol_mm, z, z_drift)
     iw = int(np.argmax(shift))
     checks.append(Check("compare", "reprojection_shift", float(shift[iw]), "mm", tol_mm, state == "pass",
-                        details={"at_gantry_deg": float(gdeg[iw]),
-                                 "statistic": "max over views of the RMS over FOV points, at the isocentre",
-                                 "error": float(err["shift"][iw]), "verdict": state, "lower": lo, "upper": hi,
-                                 "decided_at_gantry_deg": float(gdeg[iv])}))
+                        details=DriftDetails(at_gantry_deg=float(gdeg[iw]),
+                                             statistic="max over views of the RMS over FOV points, at the isocentre",
+                                             error=float(err["shift"][iw]), verdict=state, lower=lo, upper=hi,
+                                             decided_at_gantry_deg=float(gdeg[iv]))))
     for name, units, gate in QUANTITIES:
         tol = tol_deg if units == "deg" else tol_mm
         a = np.abs(smoothed[name])
@@ -891,13 +947,14 @@ def _drift_checks(shift: np.ndarray, drift: dict, smoothed: dict, gdeg: np.ndarr
         mean, mean_err = float(np.mean(smoothed[name])), err["mean"][name]
         state, lo, hi, iv, by = _judge(a, sd, tol, z, z_drift, (abs(mean), mean_err))
         checks.append(Check("compare", name, float(a[i]), units, tol, state == "pass", bool(gate or strict),
-                            details={"at_gantry_deg": float(gdeg[i]), "raw_max": float(np.max(np.abs(drift[name]))),
-                                     "mean": float(np.mean(drift[name])), "error": float(sd[i]), "verdict": state,
-                                     "lower": lo, "upper": hi, "decided_at_gantry_deg": float(gdeg[iv]),
-                                     "decided_by": by, "orbit_mean": mean, "orbit_mean_error": mean_err,
-                                     "error_propagated": float(err["propagated"][name][i]),
-                                     "error_empirical": float(err["empirical"][name][i]),
-                                     **({"judged_for_drift": True} if name in drift_only else {})}))
+                            details=DriftDetails(at_gantry_deg=float(gdeg[i]),
+                                                 raw_max=float(np.max(np.abs(drift[name]))),
+                                                 mean=float(np.mean(drift[name])), error=float(sd[i]), verdict=state,
+                                                 lower=lo, upper=hi, decided_at_gantry_deg=float(gdeg[iv]),
+                                                 decided_by=by, orbit_mean=mean, orbit_mean_error=mean_err,
+                                                 error_propagated=float(err["propagated"][name][i]),
+                                                 error_empirical=float(err["empirical"][name][i]),
+                                                 judged_for_drift=True if name in drift_only else None)))
     return checks
 
 
@@ -913,22 +970,24 @@ def _coverage_checks(who: str, nom: Orbit, good: np.ndarray, max_filled_fraction
     first = float(np.degrees(nom.param("gantry")[cov["filled_views"][0]]) % 360) if cov["filled_views"] else float("nan")
     return [Check("compare", f"filled_views_{who}", 100 * cov["filled_fraction"], "%",
                   100 * max_filled_fraction, filled_ok,
-                  details={"at_gantry_deg": first, "views": cov["filled_views"],
-                           "statistic": f"views filled from neighbours (not measured, not compared) in the "
-                                        f"{who} flexmap"}),
+                  details=CoverageDetails(first, cov["filled_views"],
+                                          f"views filled from neighbours (not measured, not compared) in the "
+                                          f"{who} flexmap")),
             Check("compare", f"largest_gap_{who}", cov["largest_gap_deg"], "deg", max_gap_deg,
                   gap_ok,
-                  details={"at_gantry_deg": float(at[0]) if at else float("nan"),
-                           "statistic": f"widest gantry arc without a measured view in the {who} flexmap"})]
+                  details=CoverageDetails(float(at[0]) if at else float("nan"),
+                                          statistic=f"widest gantry arc without a measured view in the {who} "
+                                                    "flexmap"))]
 
 
 def _verdict(checks: list[Check]) -> tuple[list[str], str, list[str]]:
     """The gating checks found over their tolerance (drift) or failing coverage, the verdict (drift,
     incomplete when only coverage failed, inconclusive, pass) and the gating checks not judged."""
-    drift = [c.name for c in checks if (c.decides_verdict or c.details.get("judged_for_drift"))
-             and c.details.get("verdict") == "drift"]
-    cover = [c.name for c in checks if c.decides_verdict and "verdict" not in c.details and not c.passed]
-    unsure = [c.name for c in checks if c.decides_verdict and c.details.get("verdict") == "inconclusive"]
+    judged = [c for c in checks if isinstance(c.details, DriftDetails)]
+    drift = [c.name for c in judged
+             if (c.decides_verdict or c.details.judged_for_drift) and c.details.verdict == "drift"]
+    cover = [c.name for c in checks if c.decides_verdict and not isinstance(c.details, DriftDetails) and not c.passed]
+    unsure = [c.name for c in judged if c.decides_verdict and c.details.verdict == "inconclusive"]
     failed = drift + cover
     verdict = "drift" if drift else "incomplete" if cover else "inconclusive" if unsure else "pass"
     return failed, verdict, unsure
@@ -938,9 +997,9 @@ def _inconclusive_reason(checks: list[Check], names: list[str]) -> str:
     """The line an inconclusive verdict prints: the noisiest undecided check against its tolerance,
     and what to do."""
     by = {c.name: c for c in checks}
-    worst = max(names, key=lambda n: (by[n].details["upper"] - by[n].details["lower"]) / by[n].tolerance)
+    worst = max(names, key=lambda n: (by[n].details.upper - by[n].details.lower) / by[n].tolerance)
     c = by[worst]
-    half = (c.details["upper"] - c.details["lower"]) / 2
+    half = (c.details.upper - c.details.lower) / 2
     return (f"inconclusive: the calibrations' noise ({worst} +/- {half:.3g} {c.units} at the stated confidence) "
             f"is too large to judge a tolerance of {c.tolerance:g} {c.units}; scan with more dose (I0), "
             "calibrate both with --method smooth, or use more views")

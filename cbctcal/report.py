@@ -750,11 +750,11 @@ def _flexmap_part(rd: ReportData, fm, flexmap) -> None:
     rd.facts += [("calibration method", fm.method), *[(k, v) for k, v in facts.items()]]
     for k in ("isocentre_mm", "rotation_axis_direction", "source_circle_radius_mm", "detector_circle_radius_mm",
               "central_ray_miss_rms_mm"):
-        if k in fm.summary:
-            rd.facts.append((k, fm.summary[k]))
+        if getattr(fm.summary, k) is not None:
+            rd.facts.append((k, getattr(fm.summary, k)))
     rd.checks += calibration_checks(fm)
-    if fm.accuracy and "reprojection_mm_iso" in fm.accuracy:
-        rd.facts.append(("vs simulated truth: reprojection RMS (mm at isocentre)", fm.accuracy["reprojection_mm_iso"].get("rms")))
+    if fm.accuracy is not None and fm.accuracy.reprojection_mm_iso is not None:
+        rd.facts.append(("vs simulated truth: reprojection RMS (mm at isocentre)", fm.accuracy.reprojection_mm_iso.rms))
 
 
 def check_report_inputs(fm=None, flexmap="", info=None, scan="", vf=None, volume="") -> None:
@@ -904,9 +904,9 @@ def build_report(flexmap=None, *, baseline=None, scan=None, volume=None, qa=None
         rd.figures.append(compare_figure(c))
         rd.checks += c.summary.checks
         al = c.summary.alignment
-        if al.get("applied"):
-            rd.facts.append(("phantom placement vs baseline", f"{al['rotation_deg']:.3f} deg, "
-                             + ", ".join(f"{x:.2f}" for x in al["translation_mm"]) + " mm"))
+        if al.applied:
+            rd.facts.append(("phantom placement vs baseline", f"{al.rotation_deg:.3f} deg, "
+                             + ", ".join(f"{x:.2f}" for x in al.translation_mm) + " mm"))
     if info is not None:
         rd.provenance.append(_file_info(scan, "scan", info.provenance))
         rd.facts.append(("scan", f"{info.n_views} views, {info.nominal.detector.n_u} x {info.nominal.detector.n_v} px, "

@@ -11,6 +11,11 @@ made JSON-ready by :func:`jsonable`. A field's metadata (:func:`rfield`) says ho
   (keys that a step writes only in some cases);
 - ``flatten``: a mapping (or a :class:`Result`) whose items are written in place of the field;
 - ``internal``: kept for the caller (an object, a large array), never written.
+
+A result read back from a file's JSON may be written back as read (:func:`as_read`): that JSON's keys
+in its order, each written even where a rule would leave it out (a key stored as null stays null), so
+that a file written by another version, with its keys in another order or a null where this one writes
+none, round-trips.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Result", "rfield", "jsonable"]
+__all__ = ["Result", "rfield", "jsonable", "as_read"]
 
 _OMIT = (None, "none", "empty")
 
@@ -110,17 +115,43 @@ class Result:
             JSON-ready (:func:`jsonable`).
         """
         out: dict = {}
+        read = self.__dict__.get("_read_keys") or ()
         for f in dataclasses.fields(self):
             meta = f.metadata.get("result", {})
             if meta.get("internal"):
                 continue
             v = getattr(self, f.name)
             omit = meta.get("omit")
-            if (omit == "none" and v is None) or (omit == "empty" and _empty(v)):
+            if ((omit == "none" and v is None) or (omit == "empty" and _empty(v))) and \
+                    (meta.get("key") or f.name) not in read:
                 continue
             if meta.get("flatten"):
                 if v is not None:
                     out.update(jsonable(v))
                 continue
             out[meta.get("key") or f.name] = jsonable(v)
+        if read:  # as read (as_read): those keys first in their order, then any others as declared
+            first = {k: out[k] for k in read if k in out}
+            out = {**first, **{k: v for k, v in out.items() if k not in first}}
         return out
+
+
+def as_read(result: Result, keys) -> Result:
+    """Make ``result``'s :meth:`Result.to_dict` write ``keys`` (the keys of the JSON it was read from)
+    first, in their order, each even where its ``omit`` rule would leave it out; any other key after
+    them, in declared order: a result read from JSON is written back as read.
+
+    Parameters
+    ----------
+    result : Result
+        The result, read.
+    keys : iterable of str
+        The JSON's keys, in its order.
+
+    Returns
+    -------
+    Result
+        ``result`` itself.
+    """
+    result.__dict__["_read_keys"] = tuple(keys)
+    return result

@@ -428,10 +428,10 @@ def flexmap_summary(path: str | Path) -> FlexmapSummary:
         filled_views=[int(i) for i in filled][:1000], measured_phantom=fm.measured_phantom is not None)
     for k in ("mean_sid_mm", "mean_sdd_mm", "isocentre_mm", "detector_axis_tilt_deg", "source_deviation_rms_mm",
               "detector_deviation_rms_mm"):
-        if k in fm.summary:
-            out.orbit_summary[k] = fm.summary[k]
-    if fm.accuracy:
-        out.vs_truth = {k: v for k, v in fm.accuracy.items() if isinstance(v, dict) and "rms" in v}
+        if getattr(fm.summary, k) is not None:
+            out.orbit_summary[k] = getattr(fm.summary, k)
+    if fm.accuracy is not None and fm.accuracy.to_dict():  # the errors that have an RMS
+        out.vs_truth = {k: fm.accuracy.error(k).to_dict() for k in fm.accuracy.rms()}
     return out
 
 
@@ -571,7 +571,19 @@ def deviation_from_nominal(nominal, actual) -> dict:
             **{f"{k}_deg": v for k, v in ang.items()}}
 
 
-def calibration_ranges(orbit, nominal, std) -> list[dict]:
+@dataclass
+class ParameterRange(Result):
+    """One parameter's range over views of calibrated - nominal (:func:`calibration_ranges`): ``min``,
+    ``max``, the median standard error (NaN when no view has one) and the units (mm, or deg for angles)."""
+
+    parameter: str
+    min: float
+    max: float
+    median_std_err: float
+    units: str
+
+
+def calibration_ranges(orbit, nominal, std) -> list[ParameterRange]:
     """Per parameter, the range over views of calibrated - nominal and the median standard error
     (what ``cbctcal calibrate`` tabulates): mm, angles wrapped into [-180, 180) degrees.
 
@@ -582,9 +594,8 @@ def calibration_ranges(orbit, nominal, std) -> list[dict]:
 
     Returns
     -------
-    list of dict
-        One per parameter of :data:`~cbctcal.geometry.PARAM_NAMES`: ``parameter``, ``min``, ``max``,
-        ``median_std_err`` (NaN when no view has one) and ``units``.
+    list of ParameterRange
+        One per parameter of :data:`~cbctcal.geometry.PARAM_NAMES`.
     """
     d = orbit.params - nominal.params
     std = np.asarray(std, float)
@@ -594,8 +605,7 @@ def calibration_ranges(orbit, nominal, std) -> list[dict]:
         k = np.degrees(1) if angle else 1.0
         dd = wrap_angle(d[:, i]) if angle else d[:, i]
         se = np.nanmedian(std[:, i]) * k if np.any(np.isfinite(std[:, i])) else float("nan")
-        rows.append({"parameter": n, "min": dd.min() * k, "max": dd.max() * k, "median_std_err": se,
-                     "units": "deg" if angle else "mm"})
+        rows.append(ParameterRange(n, dd.min() * k, dd.max() * k, se, "deg" if angle else "mm"))
     return rows
 
 

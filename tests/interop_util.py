@@ -7,6 +7,7 @@ import numpy as np
 from cbctcal.calib.common import FLAG_NAMES
 from cbctcal.geometry import Orbit
 from cbctcal.io import FlexmapFile, write_flexmap
+from cbctcal.io.flexmap import OrbitSummary
 from cbctcal.phantom import load_phantom
 
 
@@ -26,5 +27,5 @@ def write_test_flexmap(path, orbit: Orbit, nominal: Orbit, *, method: str = "ref
         orbit=orbit, nominal=nominal, method=method, std=_default_std(n) if std is None else std,
         corr=np.tile(np.eye(9), (n, 1, 1)), rms_px=rms, max_px=2 * rms, chi2=np.ones(n), n_bbs=np.full(n, 24),
         flags=np.zeros(n, int) if flags is None else np.asarray(flags, int), flag_names=FLAG_NAMES,
-        summary={"mean_sid_mm": float(orbit.param("sid").mean())}, phantom=load_phantom("cho24"))
+        summary=OrbitSummary(mean_sid_mm=float(orbit.param("sid").mean())), phantom=load_phantom("cho24"))
     write_flexmap(path, fm, command="test")

@@ -92,10 +92,9 @@ def records_series(records: list[Record]) -> dict:
     Returns
     -------
     dict
-        series name (``quantity@method`` for a flexmap's) -> ``{"quantity", "method", "units",
-        "taken_at", "value", "error", "record"}``.
+        series name (``quantity@method`` for a flexmap's) -> :class:`cbctcal.history.store.Series`.
     """
-    from cbctcal.history.store import series_name
+    from cbctcal.history.store import Series, series_name
 
     out: dict = {}
     for j, r in enumerate(records):
@@ -103,11 +102,9 @@ def records_series(records: list[Record]) -> dict:
         for m in r.measurements:
             if m.value is None:
                 continue
-            s = out.setdefault(series_name(m.quantity, method),
-                               {"quantity": m.quantity, "method": method, "units": m.units, "taken_at": [],
-                                "value": [], "error": [], "record": []})
-            s["taken_at"].append(r.taken_at)
-            s["value"].append(m.value)
-            s["error"].append(m.error)
-            s["record"].append(j)
+            s = out.setdefault(series_name(m.quantity, method), Series(m.quantity, method, m.units))
+            s.taken_at.append(r.taken_at)
+            s.value.append(m.value)
+            s.error.append(m.error)
+            s.record.append(j)
     return out

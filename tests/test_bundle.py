@@ -74,12 +74,12 @@ def test_recovers_known_displacements(refined):
     # and the orbit is much better than with the drawing alone
     plain = calibrate(uv, sig, LAB, X0, nom, truth_orbit=true, max_chi2_dof=np.inf, max_rms_px=np.inf)
     for k in ("theta", "phi", "source_u", "detector_u"):
-        assert r.accuracy.error(k)["rms"] * 3 < plain.accuracy.error(k)["rms"], k
+        assert r.accuracy.error(k).rms * 3 < plain.accuracy.error(k).rms, k
     # (the default gauge takes the drawing's scale, which this phantom does not have:
     # the scale error limits the held-out reprojection; see test_known_distance_sets_the_scale)
-    assert r.accuracy.reprojection_px["rms"] * 2 < plain.accuracy.reprojection_px["rms"]
+    assert r.accuracy.reprojection_px.rms * 2 < plain.accuracy.reprojection_px.rms
     rep = r.details.phantom_refinement
-    assert rep["bbs_not_fitting"] == [] and rep["excluded_observations"] <= 2
+    assert rep.bbs_not_fitting == [] and rep.excluded_observations <= 2
 
 
 def test_gauge_is_explicit_and_follows_a_rigid_motion_of_the_nominal(refined):
@@ -118,9 +118,9 @@ def test_known_distance_sets_the_scale():
     assert abs(k_drawing - 1) > 1e-4
     k_sim, k_kd = similarity_fit(xt, r_sim.phantom_measured.points)[0], similarity_fit(xt, pts)[0]
     assert abs(k_sim - k_drawing) < 0.2 * abs(k_drawing - 1) and abs(k_kd - 1) < 0.2 * abs(k_drawing - 1)
-    assert r.accuracy.reprojection_px["rms"] < r_sim.accuracy.reprojection_px["rms"]  # 0.030 vs 0.038
+    assert r.accuracy.reprojection_px.rms < r_sim.accuracy.reprojection_px.rms  # 0.030 vs 0.038
     perfect = calibrate(uv, sig, LAB, xt, nom, truth_orbit=true)
-    assert r.accuracy.reprojection_px["rms"] < 4 * perfect.accuracy.reprojection_px["rms"]  # 36 views
+    assert r.accuracy.reprojection_px.rms < 4 * perfect.accuracy.reprojection_px.rms  # 36 views
     with pytest.raises(CalibrationError, match="known-distance"):
         calibrate(uv, sig, LAB, X0, nom, refine_phantom=True, known_distance=(3, 3, 10.0))
     with pytest.raises(CalibrationError, match="positive"):
@@ -141,12 +141,12 @@ def test_a_loose_bb_and_a_wrong_label_are_reported_not_absorbed():
     uv = uv + np.random.default_rng(4).normal(0, NOISE, uv.shape)
     r = calibrate(uv, np.full(uv.shape[:2], NOISE), LAB, X0, nom, refine_phantom=True)
     rep = r.details.phantom_refinement
-    assert 5 in rep["bbs_not_fitting"]
-    d5 = next(b for b in rep["bbs"] if b["bb"] == 5)
+    assert 5 in rep.bbs_not_fitting
+    d5 = next(b for b in rep.bbs if b["bb"] == 5)
     assert d5["view_runs"] == [[30, n - 1]]  # excluded from the knock on
     assert d5["moved_at_view"] == 30 and abs(d5["moved_by_mm"] - 1.0) < 0.05
-    assert rep["bbs_not_fitting"] == [5]
-    assert 12 in rep["views_not_fitting"]
+    assert rep.bbs_not_fitting == [5]
+    assert 12 in rep.views_not_fitting
     # not absorbed: BB 5 is measured where it was first, the others as if nothing happened
     err = np.linalg.norm(r.phantom_measured.points - in_gauge(xt), axis=1)
     assert err[5] < 0.02 and np.sqrt(np.mean(np.delete(err, 5) ** 2)) < 0.01
@@ -232,8 +232,8 @@ def test_smooth_on_top_of_the_refined_phantom():
     sm = calibrate(uv, sig, LAB, X0, nom, method="smooth", refine_phantom=True, known_distance=(0, 18, d),
                    truth_orbit=true)
     assert np.allclose(sm.phantom_measured.points, ref.phantom_measured.points)
-    assert sm.accuracy.error("source_w")["rms"] < ref.accuracy.error("source_w")["rms"]
-    assert sm.accuracy.reprojection_px["rms"] < ref.accuracy.reprojection_px["rms"]
+    assert sm.accuracy.error("source_w").rms < ref.accuracy.error("source_w").rms
+    assert sm.accuracy.reprojection_px.rms < ref.accuracy.reprojection_px.rms
 
 
 def test_refine_phantom_bad_input():
@@ -511,22 +511,22 @@ def test_forced_refinement_moves_bbs_only_as_far_as_the_data_say():
     nom, true, uv, sig = scan(X0, n=48, seed=14)
     forced = calibrate(uv, sig, LAB, X0, nom, refine_phantom=True, truth_orbit=true, subpixel_bias=False)
     d = forced.details.phantom_refinement
-    assert d["scatter_mm"] < SYSTEMATIC_FLOOR_MM and d["prior_width_mm"] == SYSTEMATIC_FLOOR_MM
-    assert d["fabrication_tolerance_mm"] == 0.05 and "prior's width is 0.001 mm" in d["why"]
+    assert d.scatter_mm < SYSTEMATIC_FLOOR_MM and d.prior_width_mm == SYSTEMATIC_FLOOR_MM
+    assert d.fabrication_tolerance_mm == 0.05 and "prior's width is 0.001 mm" in d.why
     plain = calibrate(uv, sig, LAB, X0, nom, truth_orbit=true, subpixel_bias=False)
     loose = bundle_adjust(check_observations(uv, sig, LAB, X0, nom), plain.orbit.params, np.ones(48, bool),
                           tolerance_mm=0.05)  # the file's width alone
     moved = np.sqrt(np.mean(np.sum((forced.phantom_measured.points - X0) ** 2, 1)))
     assert moved < 0.5 * np.sqrt(np.mean(np.sum((loose.points - X0) ** 2, 1)))  # measured 0.21
-    rep = lambda r: r.accuracy.reprojection_px["rms"]  # noqa: E731
+    rep = lambda r: r.accuracy.reprojection_px.rms  # noqa: E731
     assert rep(forced) < 1.1 * rep(plain)
     xt = X0.copy()
     xt[5] += (0.05, 0.0, 0.0)
     nom, true, uv, sig = scan(xt, n=48, seed=15)
     r = calibrate(uv, sig, LAB, X0, nom, refine_phantom="auto", truth_orbit=true, subpixel_bias=False)
     d = r.details.phantom_refinement
-    assert d["decision"] == "refined" and SYSTEMATIC_FLOOR_MM < d["scatter_mm"] < 0.05
-    assert d["prior_width_mm"] == pytest.approx(d["scatter_mm"])
+    assert d.decision == "refined" and SYSTEMATIC_FLOOR_MM < d.scatter_mm < 0.05
+    assert d.prior_width_mm == pytest.approx(d.scatter_mm)
     err = r.phantom_measured.points - in_gauge(xt)
     assert np.linalg.norm(err[5]) < 0.005 and np.sqrt(np.mean(np.sum(err ** 2, 1))) < 0.003
 
@@ -545,33 +545,33 @@ def perfect_and_off():
 def test_auto_keeps_a_drawing_the_data_agree_with(perfect_and_off):
     xt, nom, true, uv, sig, r = perfect_and_off["perfect"]
     d = r.details.phantom_refinement
-    assert d["decision"] == "kept the drawing" and "p = " in d["why"]
-    t = d["drawing_test"]
-    assert t["dof"] == 3 * 25 - 7 and t["p_value"] >= 0.01
+    assert d.decision == "kept the drawing" and "p = " in d.why
+    t = d.drawing_test
+    assert t.dof == 3 * 25 - 7 and t.p_value >= 0.01
     assert r.phantom_measured is None
     plain = calibrate(uv, sig, LAB, X0, nom, truth_orbit=true)
     assert np.allclose(r.orbit.params, plain.orbit.params, atol=1e-9, rtol=0)  # it *is* plain refine
     head = r.headline().phantom_refinement
-    assert head["decision"] == "kept the drawing" and head["drawing_test"]["dof"] == 68
+    assert head.decision == "kept the drawing" and head.drawing_test.dof == 68
     # over noise realisations the statistic follows its chi-square (mean = dof): the test is calibrated
     stats = []
     for seed in (31, 32, 33):
         nom_, true_, uv_, sig_ = scan(X0, n=48, seed=seed)
         rr = calibrate(uv_, sig_, LAB, X0, nom_, refine_phantom=True)
-        stats.append(rr.details.phantom_refinement["drawing_test"]["chi2_no_floor"])
+        stats.append(rr.details.phantom_refinement.drawing_test.chi2_no_floor)
     assert 68 - 3 * 11.7 < np.mean(stats) < 68 + 3 * 11.7 / np.sqrt(3) * 1.5, stats
 
 
 def test_auto_refines_a_phantom_off_its_drawing(perfect_and_off):
     xt, nom, true, uv, sig, r = perfect_and_off["off"]
     d = r.details.phantom_refinement
-    assert d["decision"] == "refined" and d["drawing_test"]["p_value"] < 1e-6
-    assert "off the drawing" in d["why"]
+    assert d.decision == "refined" and d.drawing_test.p_value < 1e-6
+    assert "off the drawing" in d.why
     assert r.phantom_measured is not None
     err = np.linalg.norm(r.phantom_measured.points - in_gauge(xt), axis=1)
     assert np.sqrt(np.mean(err ** 2)) < 0.02  # (48 views: the prior's pull on the weak modes is ~6 %)
     plain = calibrate(uv, sig, LAB, X0, nom, truth_orbit=true, max_chi2_dof=np.inf, max_rms_px=np.inf)
-    assert r.accuracy.reprojection_px["rms"] * 2 < plain.accuracy.reprojection_px["rms"]
+    assert r.accuracy.reprojection_px.rms * 2 < plain.accuracy.reprojection_px.rms
 
 
 def test_a_bb_never_seen_is_left_at_its_drawing_with_one_warning(tmp_path):
@@ -587,12 +587,12 @@ def test_a_bb_never_seen_is_left_at_its_drawing_with_one_warning(tmp_path):
     assert np.abs(mp.points[[7, 24]] - X0[[7, 24]]).max() < 1e-5
     assert np.allclose(mp.std[[7, 24]], 0.05)  # known to its fabrication tolerance, no better
     d = r.details.phantom_refinement
-    assert [u["bb"] for u in d["bbs_unseen"]] == [7, 24] and len(d["warnings"]) == 1
-    assert "BBs 7 (ring 0, index 7; 0 views), 24" in d["warnings"][0]
+    assert [u["bb"] for u in d.bbs_unseen] == [7, 24] and len(d.warnings) == 1
+    assert "BBs 7 (ring 0, index 7; 0 views), 24" in d.warnings[0]
     seen = np.setdiff1d(np.arange(25), [7, 24])  # the others are measured as ever
     err = np.linalg.norm(mp.points[seen] - in_gauge(xt[seen], X0[seen]), axis=1)  # (the seen BBs fix the gauge)
     assert np.sqrt(np.mean(err ** 2)) < 0.02
-    assert d["drawing_test"]["dof"] == 3 * 23 - 7
+    assert d.drawing_test.dof == 3 * 23 - 7
     # through the CLI: one warning line on stderr, exit 0
     bbs = _bbs_file(tmp_path, xt, n=36, seed=3)
     from cbctcal.io import read_bbs, write_bbs

@@ -194,8 +194,8 @@ def test_smooth_keeps_a_step():
     ref = calibrate(uv, sig, LAB, X, nom, method="refine", truth_orbit=true)
     sm = calibrate(uv, sig, LAB, X, nom, method="smooth", truth_orbit=true)
     assert 60 in sm.details.smooth["steps_at_views"]
-    assert sm.accuracy.reprojection_px["rms"] <= ref.accuracy.reprojection_px["rms"]
-    assert sm.accuracy.error("detector_u")["rms"] <= ref.accuracy.error("detector_u")["rms"]
+    assert sm.accuracy.reprojection_px.rms <= ref.accuracy.reprojection_px.rms
+    assert sm.accuracy.error("detector_u").rms <= ref.accuracy.error("detector_u").rms
 
 
 def test_smooth_keeps_a_deviating_view():
@@ -357,7 +357,7 @@ def test_cli_calibrate_writes_a_readable_flexmap(tmp_path):
     assert head["vs_truth"]["reprojection_px"] < 0.1
     assert head["subpixel_bias"] == {"applied": False}  # Gaussian noise: no phase bias to remove
     fm = read_flexmap(out)
-    assert fm.details.subpixel_bias["applied"] is False and fm.details.subpixel_bias["rounds"]
+    assert fm.details.subpixel_bias.applied is False and fm.details.subpixel_bias.rounds
     assert fm.method == "refine" and len(fm.orbit) == 24
     e = phys_difference(physical_local(fm.orbit, fm.nominal), physical_local(true, fm.nominal))
     assert np.abs(e[:, [0, 1, 3, 4]]).max() < 1.0  # transverse source/panel positions, mm
@@ -425,7 +425,7 @@ def test_headline_is_typed_and_its_dict_keeps_the_printed_order():
                        "largest_gap_deg", "residual_rms_px", "residual_max_px", "mean_sid_mm", "mean_sdd_mm",
                        "isocentre_mm", "rotation_axis_direction", "refine_starts", "flag_counts", "subpixel_bias",
                        "vs_truth"]
-    assert d["vs_truth"]["reprojection_px"] == r.accuracy.reprojection_px["rms"] and d["filled_views"] == "none"
+    assert d["vs_truth"]["reprojection_px"] == r.accuracy.reprojection_px.rms and d["filled_views"] == "none"
     json.dumps(d)  # what `calibrate --json` prints
     s = calibrate(uv, sig, LAB, X, nom, method="single-bb").headline().to_dict()
     assert list(s)[-3:] == ["rotation_axis_direction", "bb", "flag_counts"] and "vs_truth" not in s

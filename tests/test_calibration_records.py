@@ -11,7 +11,8 @@ import pytest
 from cbctcal.calib.methods import METHOD_RECORDS, METHODS_BY_NAME, METHODS_HELP
 from cbctcal.calibrate import METHODS
 from cbctcal.checks import LAYOUTS, Check
-from cbctcal.io.flexmap import Accuracy, CalibrationDetails, OrbitSummary
+from cbctcal.io.flexmap import (Accuracy, CalibrationDetails, Coverage, OrbitCheck, OrbitSummary, PhantomRefinement,
+                                SubpixelBias)
 
 
 def test_methods_come_from_the_registry_in_order():
@@ -43,8 +44,24 @@ def test_details_read_back_in_the_files_order():
     assert det.refine_starts["cho"] == 3 and det.smooth["order"] == 2 and det.bb is None
     assert det.extra == {"from_another_version": 1}
     assert json.dumps(det.to_dict()) == json.dumps(d)
+    assert isinstance(det.coverage, Coverage) and det.coverage.complete is True and det.coverage.views is None
+    assert isinstance(det.orbit_check, OrbitCheck) and det.orbit_check.agrees is True
+    assert isinstance(det.subpixel_bias, SubpixelBias) and det.subpixel_bias.applied is False
     assert CalibrationDetails.from_dict(None).to_dict() == {}
-    assert list(CalibrationDetails(bb=4, coverage={}).to_dict()) == ["bb", "coverage"]
+    assert list(CalibrationDetails(bb=4, coverage=Coverage()).to_dict()) == ["bb", "coverage"]
+
+
+def test_parts_read_back_as_read():
+    # another version's part: its keys in another order, a null this one leaves out, a key it does not know
+    r = {"why": "", "decision": "kept the drawing", "bb_shift_rms_mm": None, "new_key": [1],
+         "drawing_test": {"p_value": 0.5, "dof": 68, "chi2": 60.0}}
+    pr = PhantomRefinement.from_dict(r)
+    assert pr.decision == "kept the drawing" and pr.drawing_test.dof == 68 and pr.extra == {"new_key": [1]}
+    assert json.dumps(pr.to_dict()) == json.dumps(r)
+    c = {"agrees": False, "why": "off", "views": [1], "reference_view": None, "max_gantry_deg": None}
+    oc = OrbitCheck.from_dict(c)
+    assert oc.reference_view is None and json.dumps(oc.to_dict()) == json.dumps(c)
+    assert OrbitCheck(agrees=True).to_dict() == {"agrees": True}  # made here: the keys it has
 
 
 def test_summary_and_accuracy_read_back():
@@ -59,7 +76,7 @@ def test_summary_and_accuracy_read_back():
          "reprojection_mm_iso": {"rms": 0.05, "max": 0.1, "units": "mm"},
          "alignment": {"rotation_deg": 0.0, "translation_mm": [0, 0, 0]}}
     acc = Accuracy.from_dict(a)
-    assert acc.error("sid")["max"] == 2.0 and acc.error("reprojection_px")["rms"] == 0.1
+    assert acc.error("sid").max == 2.0 and acc.error("reprojection_px").rms == 0.1
     assert acc.rms() == {"sid": 1.0, "reprojection_px": 0.1, "reprojection_mm_iso": 0.05}
     assert json.dumps(acc.to_dict()) == json.dumps(a)
 

@@ -139,12 +139,12 @@ def test_calibration_ranges_wrap_angles():
     cal[:, il] = [1.0, 2.0, 3.0, 4.0]
     std = np.full_like(nom, np.nan)
     std[:, ia] = np.radians(0.01)
-    rows = {r["parameter"]: r for r in calibration_ranges(SimpleNamespace(params=cal), SimpleNamespace(params=nom), std)}
+    rows = {r.parameter: r for r in calibration_ranges(SimpleNamespace(params=cal), SimpleNamespace(params=nom), std)}
     a, length = rows[ANGLE_PARAMS[0]], rows[PARAM_NAMES[il]]
-    assert a["units"] == "deg" and a["min"] == pytest.approx(-0.4) and a["max"] == pytest.approx(-0.1)
-    assert a["median_std_err"] == pytest.approx(0.01)
-    assert length["units"] == "mm" and (length["min"], length["max"]) == (1.0, 4.0)
-    assert np.isnan(length["median_std_err"])
+    assert a.units == "deg" and a.min == pytest.approx(-0.4) and a.max == pytest.approx(-0.1)
+    assert a.median_std_err == pytest.approx(0.01)
+    assert length.units == "mm" and (length.min, length.max) == (1.0, 4.0)
+    assert np.isnan(length.median_std_err)
 
 
 def test_detect_file_writes_the_bbs_with_its_provenance(tmp_path):

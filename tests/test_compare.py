@@ -13,8 +13,8 @@ from click.testing import CliRunner
 from cbctcal.cli import main
 from cbctcal.checks import Check
 from cbctcal.results import Result
-from cbctcal.compare import (CompareError, CompareSummary, compare_flexmaps, compare_orbits, interpolate_over_gantry,
-                             moving_average)
+from cbctcal.compare import (CompareAlignment, CompareError, CompareSummary, CoverageDetails, DriftDetails,
+                             compare_flexmaps, compare_orbits, interpolate_over_gantry, moving_average)
 from cbctcal.geometry import Detector, circular_orbit, transform_orbit
 from cbctcal.flex import FlexModel, perturb_orbit
 from cbctcal.rotations import rotation_from_vector
@@ -95,7 +95,8 @@ def test_tilt_drift_fails_on_theta_only():
     # typed: the summary's checks are Check objects; the failed list is the deciding ones that failed
     s = c.summary
     assert isinstance(s, CompareSummary) and all(isinstance(x, Check) and x.source == "compare" for x in s.checks)
-    assert s.failed == [x.name for x in s.checks if x.decides_verdict and x.details.get("verdict") == "drift"]
+    assert s.failed == [x.name for x in s.checks if x.decides_verdict and isinstance(x.details, DriftDetails)
+                        and x.details.verdict == "drift"]
     assert "theta" in s.failed and s.verdict == "drift"
     assert {x.name: x.decides_verdict for x in s.checks}["source_w"] is False  # along the beam: reported only
     d = s.to_dict()
@@ -105,6 +106,18 @@ def test_tilt_drift_fails_on_theta_only():
                         "error", "verdict", "lower", "upper", "decided_at_gantry_deg"]
     assert c0["gating"] is True and c0["statistic"] == "max over views of the RMS over FOV points, at the isocentre"
     assert c0["verdict"] in ("pass", "drift", "inconclusive") and c0["lower"] <= c0["value"] <= c0["upper"]
+    # the typed details are written in place, only the keys each kind of check has, in their order
+    by = {x["name"]: x for x in d["checks"]}
+    drift_keys = ["at_gantry_deg", "raw_max", "mean", "error", "verdict", "lower", "upper", "decided_at_gantry_deg",
+                  "decided_by", "orbit_mean", "orbit_mean_error", "error_propagated", "error_empirical"]
+    assert list(by["theta"])[6:] == drift_keys and list(by["source_w"])[6:] == drift_keys + ["judged_for_drift"]
+    assert list(by["filled_views_tonight"])[6:] == ["at_gantry_deg", "views", "statistic"]
+    assert list(by["largest_gap_baseline"])[6:] == ["at_gantry_deg", "statistic"]
+    typed = {x.name: x.details for x in s.checks}
+    assert isinstance(typed["theta"], DriftDetails) and typed["theta"].judged_for_drift is None
+    assert typed["source_w"].judged_for_drift is True and isinstance(typed["largest_gap_tonight"], CoverageDetails)
+    assert isinstance(s.alignment, CompareAlignment)
+    assert list(d["alignment"]) == ["applied", "rotation_deg", "translation_mm", "residual_rms_px", "parts"]
     assert json.dumps(d)  # JSON-serialisable
     assert isinstance(s, Result) and not hasattr(s, "__getitem__")  # a result read by attribute, not a mapping
 
@@ -115,7 +128,7 @@ def test_phantom_placement_is_not_drift():
     moved = transform_orbit(base, q, [3.0, -2.0, 1.5])  # the same orbit seen from a phantom placed elsewhere
     c = compare_orbits(base, nom, moved, nom)
     assert c.passed and c.summary.reprojection_shift_mm["max"] < 1e-3
-    assert np.linalg.norm(c.summary.alignment["translation_mm"]) == pytest.approx(np.linalg.norm([3, -2, 1.5]),
+    assert np.linalg.norm(c.summary.alignment.translation_mm) == pytest.approx(np.linalg.norm([3, -2, 1.5]),
                                                                                       rel=1e-3)
     c2 = compare_orbits(base, nom, moved, nom, align=False)
     assert not c2.passed and "reprojection_shift" in c2.summary.failed

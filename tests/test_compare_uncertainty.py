@@ -16,7 +16,7 @@ from click.testing import CliRunner
 from cbctcal.calib.common import FLAG_NAMES
 from cbctcal.calibrate import calibrate
 from cbctcal.cli import main
-from cbctcal.compare import DEFAULT_TOL_MM, compare_flexmaps, compare_orbits, covariances
+from cbctcal.compare import DEFAULT_TOL_MM, DriftDetails, compare_flexmaps, compare_orbits, covariances
 from cbctcal.geometry import ANGLE_PARAMS, PARAM_NAMES, Detector, Orbit, circular_orbit, transform_orbit
 from cbctcal.flex import FlexModel
 from cbctcal.io import FlexmapFile, write_flexmap
@@ -75,7 +75,7 @@ def test_noise_alone_is_never_drift(scans):
     assert s.verdict in ("pass", "inconclusive") and s.failed == []
     for ch in s.checks:
         if ch.name in old_drift:
-            assert ch.details["verdict"] == "inconclusive" and ch.details["lower"] <= ch.tolerance < ch.details["upper"]
+            assert ch.details.verdict == "inconclusive" and ch.details.lower <= ch.tolerance < ch.details.upper
     r = CliRunner().invoke(main, ["compare", str(scans["low_a"]), str(scans["low_b"])], terminal_width=200)
     assert r.exit_code == (0 if s.verdict == "pass" else 1), r.output
     if s.verdict == "inconclusive":
@@ -155,12 +155,12 @@ def test_errors_through_the_source_frame_and_of_the_orbit_mean_match_monte_carlo
     for _ in range(40):
         t = transform_orbit(_noisy(nom, sd, rng), rot, np.array([1.0, -2.0, 0.5]))  # placed elsewhere
         c = compare_orbits(_noisy(nom, sd, rng), nom, t, nom, base_cov=cov, tonight_cov=cov)
-        assert "parts" in c.summary.alignment
+        assert c.summary.alignment.parts is not None
         by = {ch.name: ch for ch in c.summary.checks}
         vals.append([c.smoothed[n] for n in names])
         errs.append([c.smoothed_err[n] for n in names])
-        means.append([by[n].details["orbit_mean"] for n in names])
-        mean_errs.append([by[n].details["orbit_mean_error"] for n in names])
+        means.append([by[n].details.orbit_mean for n in names])
+        mean_errs.append([by[n].details.orbit_mean_error for n in names])
     np.testing.assert_allclose(np.mean(errs, 0).mean(1) / np.std(vals, 0).mean(1), 1.0, atol=0.25)
     np.testing.assert_allclose(np.mean(mean_errs, 0) / np.std(means, 0), 1.0, atol=0.3)
     # the placement is taken out: the means scatter about zero, within a few of their errors
@@ -181,9 +181,9 @@ def test_a_constant_panel_offset_is_drift_of_the_panel_and_the_orbit_mean_decide
                        tonight_cov=cov)
     by = {ch.name: ch for ch in c.summary.checks}
     assert c.summary.verdict == "drift" and set(c.summary.failed) == {"detector_v"}
-    assert by["detector_v"].details["decided_by"] == "orbit mean"
-    assert abs(by["detector_v"].details["orbit_mean"]) == pytest.approx(0.8, abs=0.1)
-    assert abs(by["source_v"].details["orbit_mean"]) < 0.1
+    assert by["detector_v"].details.decided_by == "orbit mean"
+    assert abs(by["detector_v"].details.orbit_mean) == pytest.approx(0.8, abs=0.1)
+    assert abs(by["source_v"].details.orbit_mean) < 0.1
 
 
 def test_correlated_views_are_not_averaged_down_and_no_errors_keep_old_verdict():
@@ -198,8 +198,10 @@ def test_correlated_views_are_not_averaged_down_and_no_errors_keep_old_verdict()
     assert np.all(eb > 1.5 * ea)  # a 15 deg window holds 3 views: sqrt(3) less where independent
     # noise-free orbits, no covariances: zero errors, the verdict the values give (as before issue 23)
     c = compare_orbits(nom, nom, other, nom)
-    assert c.summary.verdict == "pass" and all(ch.details.get("error", 0) < 1e-6 for ch in c.summary.checks)
+    assert c.summary.verdict == "pass" and all(ch.details.error < 1e-6 for ch in c.summary.checks
+                                               if isinstance(ch.details, DriftDetails))
     # one calibration compared with itself: the errors cancel, whatever the covariances say
     d = compare_orbits(nom, nom, nom, nom, base_cov=cov * 1e6, tonight_cov=cov * 1e6)
-    assert d.summary.verdict == "pass" and all(ch.details.get("error", 0) < 1e-9 for ch in d.summary.checks)
+    assert d.summary.verdict == "pass" and all(ch.details.error < 1e-9 for ch in d.summary.checks
+                                               if isinstance(ch.details, DriftDetails))
     assert covariances(None, None) is None

@@ -399,7 +399,7 @@ def test_helix_phantom_detected_and_calibrated_end_to_end(tmp_path):
     assert det.view_ok.sum() >= 34
     r = calibrate(det.uv, det.sigma, det.labels, load_phantom("example-bblist").world_bbs(), info.nominal,
                   view_ok=det.view_ok, truth_orbit=info.truth.orbit, phantom=info.phantom)
-    assert r.accuracy.reprojection_px["rms"] < 0.05
+    assert r.accuracy.reprojection_px.rms < 0.05
 
 
 @pytest.mark.slow
@@ -424,7 +424,7 @@ def test_blank_first_views_lose_nothing(tmp_path):
 
     measured = (r.fits.flags & (FLAG_TOO_FEW | FLAG_FILLED | FLAG_FAILED | FLAG_RESIDUAL)) == 0
     assert not measured[:20].any() and measured[20:].sum() >= 35
-    assert r.accuracy.reprojection_px["rms"] < 0.05
+    assert r.accuracy.reprojection_px.rms < 0.05
 
 
 @pytest.mark.slow
@@ -455,3 +455,18 @@ def test_a_view_labelled_against_its_neighbours_is_flagged():
     assert not np.any(det.status[12] == BB_FOUND)  # its labels are not passed on
     assert det.view_ok[[11, 13]].all() and det.view_ok.sum() >= 22
     assert wrong_labels(det.uv, det.status, true.project(ph.world_bbs())) == 0  # nor copied to its neighbours
+
+
+def test_phantom_pose_of_the_notes_is_written_as_they_keep_it():
+    """The detect summary's typed pose writes the notes' dict back key for key, in its order (the keys
+    a pose has only sometimes, and any unknown key last); no pose stays None."""
+    from cbctcal.detect.axis import PhantomPose
+
+    notes = {"offset_mm": [0.1, -0.2, 0.3], "offset_std_mm": [0.01, 0.02, 0.03], "tilt_x_deg": 1.0,
+             "tilt_z_deg": -0.5, "turn_deg": 13.0, "tilt_x_std_deg": 0.1, "tilt_z_std_deg": 0.1, "turn_std_deg": 0.2,
+             "views": 36, "orbit_radius_mm": 1000.0, "axis_fit_rms_mm": 0.01, "convention": "fixed frame",
+             "turn_undecided_modulo_deg": 90.0, "from_another_version": 1}
+    p = PhantomPose.from_notes(notes)
+    assert p.turn_deg == 13.0 and p.turn_undecided_modulo_deg == 90.0 and p.ambiguity is None
+    assert json.dumps(p.to_dict()) == json.dumps(notes)
+    assert PhantomPose.from_notes(None) is None

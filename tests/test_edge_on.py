@@ -72,7 +72,7 @@ def test_edge_on_views_are_measured_with_honest_errors(tilted):
     truth = read_scan_info(p).truth
     res = calibrate(det.uv, det.sigma, det.labels, ph.world_bbs(), info.nominal, method="refine",
                     view_ok=det.view_ok, phantom=ph, truth_orbit=truth.orbit)
-    assert res.accuracy.reprojection_px["rms"] < 0.05
+    assert res.accuracy.reprojection_px.rms < 0.05
     grid = fov_grid(info.nominal)
     q, t, _ = align_rigid(res.orbit, truth.orbit, grid, np.ones(60, bool))
     al = transform_orbit(res.orbit, q, t)

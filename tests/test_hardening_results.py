@@ -88,7 +88,7 @@ def test_3_filled_views_make_an_incomplete_calibration(tiny, tmp_path):
     head = json.loads(r.stdout)
     assert head["complete"] is False and head["filled_views"] == "10-14"
     assert head["largest_gap_deg"] == pytest.approx(50.0, abs=1e-6)
-    assert fm.details.coverage["complete"] is False
+    assert fm.details.coverage.complete is False
     # settable: the same file passes looser limits; a complete calibration exits 0
     r = run(["calibrate", tmp_path / "holes.h5", "-o", tmp_path / "fm2.h5", "--max-filled-fraction", 0.2,
              "--max-gap", 60, "-q"])

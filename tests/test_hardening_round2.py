@@ -254,7 +254,7 @@ def test_8_a_gantry_that_never_moved_is_not_a_complete_calibration(files, tmp_pa
     assert "disagrees with the nominal orbit" in line and "views 1-11" in line and "gantry" in line, line
     fm = read_flexmap(out)
     oc = fm.details.orbit_check
-    assert oc["agrees"] is False and oc["views"] == list(range(1, 12)) and oc["max_gantry_deg"] > 170
+    assert oc.agrees is False and oc.views == list(range(1, 12)) and oc.max_gantry_deg > 170
     r = run("calibrate", bbs, "-o", out, "--force", "--json")
     head = json.loads(r.stdout)
     assert r.exit_code == 1 and head["complete"] is False and head["orbit_check"]["agrees"] is False
@@ -459,8 +459,8 @@ def test_17_the_calibrate_table_has_no_nan(files, tmp_path):
     assert "nan" not in r.stdout, row
     px = next(ln for ln in r.stdout.splitlines() if "reprojection_px" in ln)
     acc = read_flexmap(tmp_path / "fm.h5").accuracy
-    mm, p = acc["reprojection_mm_iso"], acc["reprojection_px"]
-    assert mm["max"] == pytest.approx(p["max"] * mm["rms"] / p["rms"]) and mm["max"] >= mm["rms"], (row, px)
+    mm, p = acc.reprojection_mm_iso, acc.reprojection_px
+    assert mm.max == pytest.approx(p.max * mm.rms / p.rms) and mm.max >= mm.rms, (row, px)
 
 
 # -- 18: compare across two small calibrations of one machine -------------------------------------

@@ -21,8 +21,8 @@ import pytest
 from click.testing import CliRunner
 
 from cbctcal.cli import main
-from cbctcal.history import (HistoryError, SCHEMA_VERSION, add_records, harmonic_fit, list_records, open_history,
-                             record_from_file, show_record, trend)
+from cbctcal.history import (HistoryError, SCHEMA_VERSION, add_records, harmonic_fit, list_records, machines,
+                             open_history, record_from_file, show_record, trend)
 from cbctcal.history.control import DEFAULT_BASELINE, trend_of
 from tests.synthetic_history import night_records, records_series
 
@@ -252,11 +252,20 @@ def test_add_is_idempotent_and_reads_back(db_spec, files):
         again = add_records(db, "linac1", [record_from_file(files["flexmap"])])
         assert not again.added and len(again.skipped) == 1
         rows = list_records(db, "linac1")
-        assert [r["kind"] for r in rows].count("flexmap") == 1 and len(rows) == 3
+        assert [r.kind for r in rows].count("flexmap") == 1 and len(rows) == 3
+        assert list(rows[0].to_dict()) == ["id", "machine", "kind", "taken_at", "added_at", "verdict", "passed",
+                                           "method", "measurements", "path", "sha256"]
         s = show_record(db, "latest", "linac1")
-        assert s["measurements"] and s["machine"] == "linac1"
-        fm = show_record(db, rows[[r["kind"] for r in rows].index("flexmap")]["sha256"][:10])
-        assert any(m["quantity"] == "detector_u.mean" and m["error"] > 0 for m in fm["measurements"])
+        assert s.measurements and s.machine == "linac1"
+        assert list(s.to_dict()) == ["id", "machine", "kind", "taken_at", "added_at", "verdict", "passed", "method",
+                                     "measurements", "path", "sha256", "fingerprint", "command", "cbctcal_version",
+                                     "details"]
+        assert list(s.to_dict()["measurements"][0]) == ["quantity", "value", "error", "units", "tolerance", "passed"]
+        ms = machines(db)
+        assert [m.name for m in ms] == ["linac1"] and ms[0].records == 3 and ms[0].last == rows[-1].taken_at
+        assert list(ms[0].to_dict()) == ["name", "fingerprint", "records", "first", "last"]
+        fm = show_record(db, rows[[r.kind for r in rows].index("flexmap")].sha256[:10])
+        assert any(m.quantity == "detector_u.mean" and m.error > 0 for m in fm.measurements)
         with pytest.raises(HistoryError, match="no machine 'linac9'"):
             list_records(db, "linac9")
         # the same file named as another machine's
@@ -501,15 +510,15 @@ def test_times_and_the_default_history(monkeypatch, tmp_path):
 # CUSUM, and one series per calibration method
 # --------------------------------------------------------------------------------------------
 
-def _series(values, start="2026-01-01T02:00:00Z", **extra):
+def _series(values, start="2026-01-01T02:00:00Z", quantity="q", method=None):
     from cbctcal.history.db import format_time, parse_time
+    from cbctcal.history.store import Series
 
     t0 = parse_time(start)
     import datetime as dt
 
-    return {"units": "mm", "taken_at": [format_time(t0 + dt.timedelta(days=i)) for i in range(len(values))],
-            "value": list(map(float, values)), "error": [None] * len(values), "record": list(range(len(values))),
-            **extra}
+    return Series(quantity, method, "mm", [format_time(t0 + dt.timedelta(days=i)) for i in range(len(values))],
+                  list(map(float, values)), [None] * len(values), list(range(len(values))))
 
 
 def test_cusum_catches_a_slow_drift_that_shewhart_misses():
@@ -584,7 +593,7 @@ def test_refine_and_smooth_series_are_kept_apart(tmp_path):
     db = tmp_path / "mix.sqlite"
     with open_history(db, create=True) as h:
         add_records(h, "linac1", ref + smo + qa)
-        assert {r["method"] for r in list_records(h, "linac1") if r["kind"] == "flexmap"} == {"refine", "smooth"}
+        assert {r.method for r in list_records(h, "linac1") if r.kind == "flexmap"} == {"refine", "smooth"}
         t = trend(h, "linac1")
         one = trend(h, "linac1", quantities=["detector_u.mean@smooth"], cusum=True)
         both = trend(h, "linac1", quantities=["detector_u.mean"])

@@ -180,7 +180,7 @@ def test_refine_from_the_dlt_reaches_cramer_rao(noisy):
     for k, bound in crb.items():
         assert a[k]["rms"] < 1.3 * bound, (k, a[k]["rms"], bound)  # measured 0.83-1.07 x the bound
     assert a["reprojection_px"]["rms"] < REPROJ_MAX[name]
-    assert a["reprojection_px"]["rms"] < dlt.accuracy.reprojection_px["rms"]
+    assert a["reprojection_px"]["rms"] < dlt.accuracy.reprojection_px.rms
     # the standard errors mean what they say
     z = param_err(ref.orbit, true) / ref.fits.std
     assert np.all((z.std(0) > 0.7) & (z.std(0) < 1.35)), z.std(0)
@@ -190,11 +190,11 @@ def test_refine_from_the_dlt_reaches_cramer_rao(noisy):
 def test_smooth_and_single_bb_on_any_layout(noisy):
     name, ph, nom, true, uv, sig, res = noisy
     ref, sm, one = res["refine"], res["smooth"], res["single-bb"]
-    assert sm.accuracy.reprojection_px["rms"] < 0.8 * ref.accuracy.reprojection_px["rms"]
+    assert sm.accuracy.reprojection_px.rms < 0.8 * ref.accuracy.reprojection_px.rms
     assert np.all((sm.fits.flags & BAD_FLAGS) == 0)
     # the Fahrig & Holdsworth comparator runs (on the marker nearest the isocentre) and is worse
     assert one.details.bb == int(np.argmin(np.linalg.norm(ph.world_bbs(), axis=1)))
-    assert one.accuracy.reprojection_px["rms"] > ref.accuracy.reprojection_px["rms"]
+    assert one.accuracy.reprojection_px.rms > ref.accuracy.reprojection_px.rms
 
 
 def test_cho_is_refused_without_two_rings():
@@ -273,7 +273,7 @@ def _calibrate_detected(det, info):
     r = calibrate(det.uv, det.sigma, det.labels, info.phantom.world_bbs(), info.nominal, view_ok=det.view_ok,
                   truth_orbit=info.truth.orbit, phantom=info.phantom)
     assert r.headline().views_good >= 23 and r.details.refine_starts["dlt"] >= 23
-    assert r.accuracy.reprojection_px["rms"] < 0.05
+    assert r.accuracy.reprojection_px.rms < 0.05
     return r
 
 

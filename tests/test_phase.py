@@ -34,8 +34,8 @@ def test_an_injected_s_curve_is_measured_and_removed():
     on = calibrate(uv, sig, LAB, X, nom, truth_orbit=true)
     off = calibrate(uv, sig, LAB, X, nom, truth_orbit=true, subpixel_bias=False)
     d = on.details.subpixel_bias
-    assert d["applied"]
-    coef = np.array(d["coef_px"]["ring_bbs"])  # (coordinate, harmonic)
+    assert d.applied
+    coef = np.array(d.coef_px["ring_bbs"])  # (coordinate, harmonic)
     assert np.all(np.abs(coef[:, 0] / a - 1) < 0.05)  # the first harmonic, both coordinates
     assert np.all(np.abs(coef[:, 1]) < 0.1 * a)  # no second harmonic was put in
     # the corrected centres are at the noise, and the geometry follows
@@ -45,19 +45,19 @@ def test_an_injected_s_curve_is_measured_and_removed():
     # (the noise falls from 0.0087 to 0.005 px; the along-beam and phi errors fall less, since the
     # S-curve of a BB sweeping across pixels is smooth over views and partly looks like geometry)
     for c in ("source_u", "source_v", "eta", "theta", "reprojection_px"):
-        assert on.accuracy.error(c)["rms"] < 0.75 * off.accuracy.error(c)["rms"], c
+        assert on.accuracy.error(c).rms < 0.75 * off.accuracy.error(c).rms, c
     for c in ("source_w", "detector_w", "phi"):
-        assert on.accuracy.error(c)["rms"] < 0.95 * off.accuracy.error(c)["rms"], c
+        assert on.accuracy.error(c).rms < 0.95 * off.accuracy.error(c).rms, c
     # the sigmas lose the variance that was removed (here a / sqrt(2) of the stated 0.0087 px)
-    assert d["sigma_median_after_px"] < 0.7 * d["sigma_median_before_px"]
-    assert d["sigma_median_after_px"] >= 0.5 * d["sigma_median_before_px"]
+    assert d.sigma_median_after_px < 0.7 * d.sigma_median_before_px
+    assert d.sigma_median_after_px >= 0.5 * d.sigma_median_before_px
 
 
 def test_data_without_the_bias_are_left_alone():
     nom, true, t, uv, sig = scan(0.0)
     on = calibrate(uv, sig, LAB, X, nom)
     off = calibrate(uv, sig, LAB, X, nom, subpixel_bias=False)
-    assert not on.details.subpixel_bias["applied"]
+    assert not on.details.subpixel_bias.applied
     np.testing.assert_array_equal(on.orbit.params, off.orbit.params)
     np.testing.assert_array_equal(on.fits.std, off.fits.std)
 
@@ -82,7 +82,7 @@ def test_rendered_scan_centres_move_toward_the_truth():
     r = calibrate(det.uv, det.sigma, det.labels, ph.world_bbs(), info.nominal, view_ok=det.view_ok, phantom=ph,
                   truth_orbit=info.truth.orbit)
     d = r.details.subpixel_bias
-    assert d["applied"]
+    assert d.applied
     model = PhaseBias.from_report(d)
     f = np.all(np.isfinite(det.uv), -1)
     before = np.sqrt(np.mean((det.uv - info.truth.bb_uv)[f] ** 2))

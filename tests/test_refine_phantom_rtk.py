@@ -40,26 +40,26 @@ def test_auto_keeps_an_exact_drawing_on_an_rtk_rendered_scan(rtk_perfect):
     kw = dict(view_ok=det.view_ok, phantom=ph, truth_orbit=truth.orbit)
     auto = calibrate(det.uv, det.sigma, det.labels, ph.world_bbs(), info.nominal, refine_phantom="auto", **kw)
     d = auto.details.phantom_refinement
-    assert d["decision"] == "kept the drawing", d["why"]
+    assert d.decision == "kept the drawing", d.why
     assert auto.phantom_measured is None
     plain = calibrate(det.uv, det.sigma, det.labels, ph.world_bbs(), info.nominal, **kw)
     assert np.allclose(auto.orbit.params, plain.orbit.params, atol=1e-9, rtol=0)
-    assert plain.accuracy.reprojection_px["rms"] < 0.03  # the scan is calibrated, not just consistent
+    assert plain.accuracy.reprojection_px.rms < 0.03  # the scan is calibrated, not just consistent
     # forced refinement: the data show no scatter, the prior narrows to the floor, the BBs stay put
     forced = calibrate(det.uv, det.sigma, det.labels, ph.world_bbs(), info.nominal, refine_phantom=True, **kw)
     df = forced.details.phantom_refinement
-    assert df["decision"] == "refined" and df["prior_width_mm"] < df["fabrication_tolerance_mm"]
-    assert df["bb_shift_rms_mm"] <= 0.005
-    rep = lambda r: r.accuracy.reprojection_px["rms"]  # noqa: E731
+    assert df.decision == "refined" and df.prior_width_mm < df.fabrication_tolerance_mm
+    assert df.bb_shift_rms_mm <= 0.005
+    rep = lambda r: r.accuracy.reprojection_px.rms  # noqa: E731
     assert rep(forced) <= 1.3 * rep(plain), (rep(forced), rep(plain))  # measured 1.02x
     # without any prior the joint fit moves the BBs along the weak modes (measured 0.0055 mm, 2.2x refine)
     loose = calibrate(det.uv, det.sigma, det.labels, ph.world_bbs(), info.nominal, refine_phantom=True,
                       fabrication_tolerance=np.inf, **kw)
-    assert rep(forced) < rep(loose) and df["bb_shift_rms_mm"] < loose.details.phantom_refinement["bb_shift_rms_mm"]
+    assert rep(forced) < rep(loose) and df.bb_shift_rms_mm < loose.details.phantom_refinement.bb_shift_rms_mm
     # a phantom 0.2 mm off its drawing: the same centres against a drawing with BBs moved is refused
     rng = np.random.default_rng(7)
     off = ph.world_bbs() + rng.normal(0, 0.2 / np.sqrt(3), (ph.n_bbs, 3))
     moved = calibrate(det.uv, det.sigma, det.labels, off, info.nominal, refine_phantom="auto",
                       max_rms_px=np.inf, max_chi2_dof=np.inf, **kw)
     dm = moved.details.phantom_refinement
-    assert dm["decision"] == "refined" and dm["drawing_test"]["p_value"] < 1e-6
+    assert dm.decision == "refined" and dm.drawing_test.p_value < 1e-6

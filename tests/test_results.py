@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cbctcal.results import Result, jsonable, rfield
+from cbctcal.results import Result, jsonable, as_read, rfield
 
 
 @dataclass
@@ -50,3 +50,14 @@ def test_jsonable_leaves_plain_values_and_nan():
 def test_bad_omit_rule_refused():
     with pytest.raises(ValueError):
         rfield(None, omit="zero")
+
+
+def test_as_read_writes_the_keys_as_read_then_the_others():
+    r = _Outer(1, Path("p"), _Inner(0.5, []), details={"k": 2})
+    assert list(as_read(r, ["k", "class", "unknown", "z_first"]).to_dict()) == ["k", "class", "z_first", "path",
+                                                                                 "inner"]
+    assert r == _Outer(1, Path("p"), _Inner(0.5, []), details={"k": 2})  # the order is no field
+    r.maybe = 3.0  # set after reading: after the keys as read
+    assert list(r.to_dict()) == ["k", "class", "z_first", "path", "inner", "maybe"]
+    r = as_read(_Outer(1, Path("p"), _Inner(0.5, [])), ["maybe", "z_first"])  # read as null: written as null
+    assert list(r.to_dict()) == ["maybe", "z_first", "path", "inner", "class"] and r.to_dict()["maybe"] is None

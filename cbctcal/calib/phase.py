@@ -72,12 +72,12 @@ class PhaseBias:
         return out
 
     @classmethod
-    def from_report(cls, d: dict) -> "PhaseBias":
+    def from_report(cls, d) -> "PhaseBias":
         """The model from a calibration's ``details.subpixel_bias`` (as :meth:`to_dict` wrote it).
 
         Parameters
         ----------
-        d : dict
+        d : cbctcal.io.flexmap.SubpixelBias
             The report; its ``coef_px`` (``ring_bbs``, ``markers``: (2, H) px each) is read.
 
         Returns
@@ -85,7 +85,7 @@ class PhaseBias:
         PhaseBias
             The coefficients (``rounds`` empty).
         """
-        c = d["coef_px"]
+        c = d.coef_px
         return cls(np.array([c["ring_bbs"], c["markers"]], float))
 
     def to_dict(self) -> dict:

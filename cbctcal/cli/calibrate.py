@@ -104,23 +104,24 @@ def calibrate(ctx, bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bi
                                    max_filled_fraction=max_filled_fraction, max_gap_deg=max_gap_deg,
                                    command=command_provenance(), **extra)
     report(head, as_json=as_json, quiet=quiet, title=f"cbctcal calibrate ({method}) -> {output}")
+    pr = res.details.phantom_refinement
     if not as_json and not quiet:
         _calibration_table(res)
-        if "phantom_refinement" in head:  # which it did and why (the drawing test, the prior's width)
-            pr = head["phantom_refinement"]
-            click.echo(f"phantom: {pr['decision']}: {pr['why']}")
-    for w in head.get("phantom_refinement", {}).get("warnings", []):  # one line each (a BB never seen)
+        if pr is not None:  # which it did and why (the drawing test, the prior's width)
+            click.echo(f"phantom: {pr.decision}: {pr.why}")
+    for w in (pr.warnings or []) if pr is not None else []:  # one line each (a BB never seen)
         click.echo(f"cbctcal: warning: {w}", err=True)
     add_to_history(path=output, quiet=quiet)
     cov = res.details.coverage
-    if not cov["complete"]:
-        click.echo(f"cbctcal: warning: calibration incomplete: {cov['why_incomplete']}; {output} is written, "
+    if not cov.complete:
+        click.echo(f"cbctcal: warning: calibration incomplete: {cov.why_incomplete}; {output} is written, "
                    "marked incomplete (export needs --allow-filled)", err=True)
-    oc = res.details.orbit_check or {}
-    if not oc.get("agrees", True):
-        click.echo(f"cbctcal: warning: {oc['why']}; {output} is written: check the scan's views and its nominal "
+    oc = res.details.orbit_check
+    disagrees = oc is not None and oc.agrees is False
+    if disagrees:
+        click.echo(f"cbctcal: warning: {oc.why}; {output} is written: check the scan's views and its nominal "
                    "geometry (angles, SID, SDD)", err=True)
-    if not cov["complete"] or not oc.get("agrees", True):
+    if not cov.complete or disagrees:
         ctx.exit(1)
 
 
@@ -135,7 +136,7 @@ def _calibration_table(res) -> None:
     for c in ("parameter", "min", "max", "median std err", "units"):
         t.add_column(c)
     for r in calibration_ranges(res.orbit, res.nominal, res.fits.std):
-        t.add_row(r["parameter"], f"{r['min']:.4g}", f"{r['max']:.4g}", f"{r['median_std_err']:.3g}", r["units"])
+        t.add_row(r.parameter, f"{r.min:.4g}", f"{r.max:.4g}", f"{r.median_std_err:.3g}", r.units)
     Console().print(t)
     if res.accuracy is not None:
         t2 = Table(title="against the simulated truth (after 6-DOF alignment)")
@@ -143,5 +144,5 @@ def _calibration_table(res) -> None:
             t2.add_column(c)
         for k in res.accuracy.rms():
             v = res.accuracy.error(k)
-            t2.add_row(k, f"{v['rms']:.4g}", f"{v['max']:.4g}" if "max" in v else "-", v.get("units", ""))
+            t2.add_row(k, f"{v.rms:.4g}", f"{v.max:.4g}" if v.max is not None else "-", v.units or "")
         Console().print(t2)

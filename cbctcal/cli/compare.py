@@ -63,7 +63,7 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
       cbctcal compare baseline.h5 tonight.h5 --json --table drift.csv > verdict.json
       cbctcal compare scan.h5 flexmap.h5 --vendor     # the vendor's own correction against cbctcal's
     """
-    from ..compare import compare_flexmaps, write_drift_table
+    from ..compare import DriftDetails, compare_flexmaps, write_drift_table
     from ..io import check_outputs
 
     check_outputs([table], [baseline, tonight], force)
@@ -90,29 +90,30 @@ def compare_(ctx, baseline, tonight, tol_mm, tol_deg, smooth_deg, no_align, stri
         words = {"pass": ("PASS", "ok"), "drift": ("DRIFT", "over (info)"), "inconclusive": ("INCONCLUSIVE", "? (info)")}
         for ch in s.checks:
             d = ch.details
-            state = d.get("verdict")
+            drift = d if isinstance(d, DriftDetails) else None  # else a coverage check: no verdict of its own
+            state = drift.verdict if drift else None
             if state in words:
-                decides = ch.decides_verdict or (d.get("judged_for_drift") and state == "drift")
-                verdict = words[state][0 if decides else 1] + (" (mean)" if d.get("decided_by") == "orbit mean"
+                decides = ch.decides_verdict or (drift.judged_for_drift and state == "drift")
+                verdict = words[state][0 if decides else 1] + (" (mean)" if drift.decided_by == "orbit mean"
                                                                and state == "drift" else "")
             else:
                 verdict = (("PASS" if ch.passed else "FAIL") if ch.decides_verdict
                            else ("ok" if ch.passed else "over (info)"))
-            at = d["at_gantry_deg"]
-            err = d.get("error")
+            at = d.at_gantry_deg
+            err = drift.error if drift else None
             t.add_row(ch.name, f"{ch.value:.3g}" + (f" +/- {err:.2g}" if err is not None else "") + f" {ch.units}",
                       f"{ch.tolerance:g} {ch.units}", f"{at:.1f} deg" if at is not None and at == at else "-",
                       verdict)
         Console().print(t)
         for ch in s.checks:
             d = ch.details
-            if d.get("decided_by") == "orbit mean" and d.get("verdict") == "drift":
-                click.echo(f"  {ch.name}: its orbit mean {d['orbit_mean']:+.3g} +/- {d['orbit_mean_error']:.2g} "
+            if isinstance(d, DriftDetails) and d.decided_by == "orbit mean" and d.verdict == "drift":
+                click.echo(f"  {ch.name}: its orbit mean {d.orbit_mean:+.3g} +/- {d.orbit_mean_error:.2g} "
                            f"{ch.units} is over the tolerance with confidence (a constant offset)")
         al = s.alignment
-        if al.get("applied"):
-            click.echo(f"  phantom placement (rigid alignment): {al['rotation_deg']:.3f} deg, translation "
-                       + ", ".join(f"{x:.2f}" for x in al["translation_mm"]) + " mm")
+        if al.applied:
+            click.echo(f"  phantom placement (rigid alignment): {al.rotation_deg:.3f} deg, translation "
+                       + ", ".join(f"{x:.2f}" for x in al.translation_mm) + " mm")
         if vendor:
             from ..compare_vendor import vendor_lines
 

@@ -82,13 +82,14 @@ def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_mov
             click.echo(f"  rejected/fallback - {k}: {v}")
         pose = s.phantom_pose
         if pose:
-            o, so = pose["offset_mm"], pose["offset_std_mm"]
+            o, so = pose.offset_mm, pose.offset_std_mm
             click.echo("  phantom pose: offset " + ", ".join(f"{a:.2f}" for a in o) + " mm (+/- " +
-                       ", ".join(f"{a:.2f}" for a in so) + f"), tilt about x {pose['tilt_x_deg']:.2f} "
-                       f"+/- {pose['tilt_x_std_deg']:.2f} deg, about z {pose['tilt_z_deg']:.2f} +/- "
-                       f"{pose['tilt_z_std_deg']:.2f} deg, turned {pose['turn_deg']:.2f} +/- {pose['turn_std_deg']:.2f} deg "
-                       "about its axis" + (f" (not decided by the marker: only modulo {pose['turn_undecided_modulo_deg']:g} "
-                                           "deg)" if "turn_undecided_modulo_deg" in pose else ""))
+                       ", ".join(f"{a:.2f}" for a in so) + f"), tilt about x {pose.tilt_x_deg:.2f} "
+                       f"+/- {pose.tilt_x_std_deg:.2f} deg, about z {pose.tilt_z_deg:.2f} +/- "
+                       f"{pose.tilt_z_std_deg:.2f} deg, turned {pose.turn_deg:.2f} +/- {pose.turn_std_deg:.2f} deg "
+                       "about its axis" + (f" (not decided by the marker: only modulo "
+                                           f"{pose.turn_undecided_modulo_deg:g} deg)"
+                                           if pose.turn_undecided_modulo_deg is not None else ""))
         if s.labels.ambiguity:
             click.echo(f"  labels: {s.labels.ambiguity} "
                        f"({s.labels.reported_as or 'no pose measured'})")

@@ -88,19 +88,19 @@ def history_list(db, machine, since, limit, as_json, quiet):
         if machine is None and since is None and limit is None:
             rows = machines(h)
             if as_json:
-                emit_json({"db": h.name, "machines": rows})
+                emit_json({"db": h.name, "machines": [r.to_dict() for r in rows]})
             elif not quiet:
                 _table(f"{h.name}: machines", ["name", "records", "first", "last", "fingerprint"],
-                       [[r["name"], r["records"], r["first"], r["last"], r["fingerprint"] or "-"] for r in rows])
+                       [[r.name, r.records, r.first, r.last, r.fingerprint or "-"] for r in rows])
             return
         rows = list_records(h, machine, since=since, limit=limit)
     if as_json:
-        emit_json({"db": h.name, "machine": machine, "records": rows})
+        emit_json({"db": h.name, "machine": machine, "records": [r.to_dict() for r in rows]})
     elif not quiet:
         _table(f"{h.name}: records" + (f" of {machine}" if machine else ""),
                ["id", "machine", "kind", "taken", "verdict", "values", "file"],
-               [[r["id"], r["machine"], r["kind"], r["taken_at"], r["verdict"] or "-", r["measurements"],
-                 r["path"] or r["sha256"][:12]] for r in rows])
+               [[r.id, r.machine, r.kind, r.taken_at, r.verdict or "-", r.measurements, r.path or r.sha256[:12]]
+                for r in rows])
 
 
 @history_group.command(name="show")
@@ -123,17 +123,17 @@ def history_show(record, db, machine, as_json, quiet):
     with open_history(db) as h:
         r = show_record(h, record, machine)
     if as_json:
-        emit_json({"db": h.name, **r})
+        emit_json({"db": h.name, **r.to_dict()})
         return
     if quiet:
         return
     for k in ("id", "machine", "kind", "taken_at", "added_at", "verdict", "method", "path", "sha256", "fingerprint",
               "command"):
-        if r.get(k) is not None:
-            click.echo(f"{k:12s} {r[k]}")
+        if getattr(r, k) is not None:
+            click.echo(f"{k:12s} {getattr(r, k)}")
     _table("values", ["quantity", "value", "error", "units", "tolerance", "passed"],
-           [[m["quantity"], _g(m["value"]), _g(m["error"]), m["units"], _g(m["tolerance"]),
-             "-" if m["passed"] is None else ("PASS" if m["passed"] else "FAIL")] for m in r["measurements"]])
+           [[m.quantity, _g(m.value), _g(m.error), m.units, _g(m.tolerance),
+             "-" if m.passed is None else ("PASS" if m.passed else "FAIL")] for m in r.measurements])
 
 
 def _g(v) -> str:
@@ -219,9 +219,9 @@ def trend(ctx, db, machine, since, baseline, baseline_from, baseline_to, quantit
         judged = sum(c.judged for c in t.charts)
         click.echo(f"{machine}: {t.records} records {t.first[:10] if t.first else ''} to "
                    f"{t.last[:10] if t.last else ''}, {len(t.charts)} quantities ({judged} judged)"
-                   + (f", limits up to +/- {t.settings['k_shewhart']:.2f} sigma (individuals), "
-                      f"{t.settings['L_ewma']:.2f} (EWMA)"
-                      + (f", CUSUM h {t.settings['h_cusum']:.1f}" if t.settings.get("h_cusum") is not None else "")
+                   + (f", limits up to +/- {t.settings.k_shewhart:.2f} sigma (individuals), "
+                      f"{t.settings.L_ewma:.2f} (EWMA)"
+                      + (f", CUSUM h {t.settings.h_cusum:.1f}" if t.settings.h_cusum is not None else "")
                       if judged else ""))
         for n in t.notes:
             click.echo(f"  note: {n}")

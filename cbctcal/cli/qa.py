@@ -118,7 +118,7 @@ def _qa_table(rep) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    geo = rep.info.get("geometry", "")
+    geo = rep.geometry
     t = Table(title=f"cbctcal qa {rep.input}" + (f" (geometry: {geo})" if geo else ""))
     for c in ("measurement", "value", "spread", "worst", "n", "tolerance", "result"):
         t.add_column(c, justify="left" if c in ("measurement", "result") else "right", no_wrap=True)

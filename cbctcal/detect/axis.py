@@ -3,10 +3,13 @@ tilts, turn, bootstrap uncertainties) in the fixed frame it defines (docs/DETECT
 
 from __future__ import annotations
 
+from dataclasses import dataclass, fields
+
 import numpy as np
 
 from ..geometry import wrap_angle
 from ..phantom import Pose
+from ..results import Result, rfield
 from .model import PhantomModel
 
 
@@ -74,6 +77,55 @@ def pose_from_axis(model: PhantomModel, fit) -> tuple[np.ndarray, np.ndarray]:
     R = Rwm @ pose.rotation
     offset = Rwm @ (pose.apply(np.zeros((1, 3)))[0] - o)
     return offset, Pose.angles_of(R)
+
+
+@dataclass
+class PhantomPose(Result):
+    """The phantom's pose as measured (:func:`pose_report`, as the detections' notes keep it; the
+    detect summary's ``phantom_pose``): the offset (mm), the tilts about x and z and the turn about
+    its axis (deg), each with its bootstrap standard deviation; the views, the orbit radius and the
+    axis fit's rms they come from and the frame's convention; the labels' ``ambiguity`` and how the
+    pose is ``reported_as`` (a symmetric phantom), and ``turn_undecided_modulo_deg`` when the marker
+    did not decide the turn. The keys a pose does not have are not written; ``extra`` holds (and
+    writes last) any key of the notes not named here."""
+
+    offset_mm: list
+    offset_std_mm: list
+    tilt_x_deg: float
+    tilt_z_deg: float
+    turn_deg: float
+    tilt_x_std_deg: float
+    tilt_z_std_deg: float
+    turn_std_deg: float
+    views: int | None = rfield(None, omit="none")
+    orbit_radius_mm: float | None = rfield(None, omit="none")
+    axis_fit_rms_mm: float | None = rfield(None, omit="none")
+    convention: str | None = rfield(None, omit="none")
+    ambiguity: str | None = rfield(None, omit="none")
+    reported_as: str | None = rfield(None, omit="none")
+    turn_undecided_modulo_deg: float | None = rfield(None, omit="none")
+    extra: dict = rfield(default_factory=dict, flatten=True)
+
+    @classmethod
+    def from_notes(cls, d: dict | None) -> "PhantomPose | None":
+        """The pose of the detections' notes (``notes["phantom_pose"]``: :func:`pose_report`'s dict,
+        with the scan's ``ambiguity``, ``reported_as``, ``turn_undecided_modulo_deg``).
+
+        Parameters
+        ----------
+        d : dict or None
+            The notes' pose.
+
+        Returns
+        -------
+        PhantomPose or None
+            None when ``d`` is (no pose measured).
+        """
+        if d is None:
+            return None
+        names = {f.name for f in fields(cls)} - {"extra"}
+        return cls(**{k: v for k, v in d.items() if k in names},
+                   extra={k: v for k, v in d.items() if k not in names})
 
 
 def pose_report(model: PhantomModel, centres: np.ndarray, g: np.ndarray, seed: int = 0) -> dict | None:

@@ -13,6 +13,7 @@ from ..io import ScanInfo, iter_projections, read_scan_info
 from ..measured import BB_FOUND, BB_STATUS, BBDetections
 from ..phantom import Phantom
 from ..results import Result, rfield
+from .axis import PhantomPose
 from .candidates import describe_noise, noise_report
 from .model import PhantomModel
 from .scan import detect_projections
@@ -137,9 +138,9 @@ class DetectSummary(Result):
         View (a string) -> why it is not usable (the first 50).
     sigma_median_px : float or None
         The median centre uncertainty (None without a found BB).
-    phantom_pose : dict or None
+    phantom_pose : PhantomPose or None
         The phantom's pose as measured (offset, tilts, turn and their standard deviations, as the BB
-        file stores it; None when not measured).
+        file's notes keep it; None when not measured).
     labels : LabelsSummary
         The labels' ambiguity.
     warnings : list of str
@@ -157,7 +158,7 @@ class DetectSummary(Result):
     rejections: dict
     views_not_ok_reasons: dict
     sigma_median_px: float | None
-    phantom_pose: dict | None
+    phantom_pose: PhantomPose | None
     labels: LabelsSummary
     warnings: list = field(default_factory=list)
 
@@ -206,7 +207,7 @@ def summarise(det: BBDetections) -> DetectSummary:
         rejections=det.notes.get("rejections", {}),
         views_not_ok_reasons=dict(list(bad.items())[:50]),
         sigma_median_px=float(np.nanmedian(det.sigma)) if np.isfinite(det.sigma).any() else None,
-        phantom_pose=det.notes.get("phantom_pose"),
+        phantom_pose=PhantomPose.from_notes(det.notes.get("phantom_pose")),
         labels=LabelsSummary(ambiguity=det.notes.get("labelling_ambiguity", ""),
                              reported_as=(det.notes.get("phantom_pose") or {}).get("reported_as", ""),
                              undecided_views=det.notes.get("views_labels_undecided", [])),

@@ -36,8 +36,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..results import Result
 from .db import HistoryDB, HistoryError, format_time, parse_time
-from .store import series_name
+from .store import Series, series_name
 
 #: EWMA weight of the newest point.
 EWMA_LAMBDA = 0.2
@@ -160,14 +161,44 @@ def _f(v):
 
 
 @dataclass
+class TrendSettings(Result):
+    """What a :class:`Trend` was made with: the records' start (``since``), the baseline (its
+    record count, or its dates), the false-alarm budget, the EWMA weight, the widest limits'
+    multipliers (``k_shewhart``, ``L_ewma``; None: nothing judged), the CUSUM (whether, its k and
+    widest h; None without it) and the flexmaps' calibration methods charted."""
+
+    since: str | None
+    baseline: int | None
+    baseline_from: str | None
+    baseline_to: str | None
+    false_alarm_per_record: float
+    ewma_lambda: float
+    k_shewhart: float | None
+    L_ewma: float | None
+    cusum: bool
+    cusum_k: float | None
+    h_cusum: float | None
+    methods: list
+
+
+@dataclass
+class TrendPage(Result):
+    """What :func:`write_trend` wrote: the HTML file and its number of figures."""
+
+    output: str
+    figures: int
+
+
+@dataclass
 class Trend:
     """The charts of one machine and the verdict: ``alarms`` (one dict per quantity whose latest
-    point is out of control), ``passed`` (no alarm), ``charts`` (:class:`Chart`), ``settings``."""
+    point is out of control), ``passed`` (no alarm), ``charts`` (:class:`Chart`), ``settings``
+    (:class:`TrendSettings`)."""
 
     machine: str
     charts: list
     alarms: list
-    settings: dict
+    settings: TrendSettings
     records: int
     first: str | None
     last: str | None
@@ -193,7 +224,7 @@ class Trend:
         """
         return {"machine": self.machine, "verdict": "in control" if self.passed else "out of control",
                 "passed": self.passed, "alarms": self.alarms, "records": self.records, "first": self.first,
-                "last": self.last, "settings": self.settings, "quantities": len(self.charts),
+                "last": self.last, "settings": self.settings.to_dict(), "quantities": len(self.charts),
                 "quantities_judged": sum(c.judged for c in self.charts), "notes": self.notes,
                 "charts": [c.to_dict(points) for c in self.charts]}
 
@@ -418,7 +449,7 @@ def _baseline_mask(taken: list, n: int | None, start: str | None, end: str | Non
     return m
 
 
-def chart(quantity: str, s: dict, *, baseline: int | None = DEFAULT_BASELINE, baseline_from: str | None = None,
+def chart(quantity: str, s: Series, *, baseline: int | None = DEFAULT_BASELINE, baseline_from: str | None = None,
           baseline_to: str | None = None) -> Chart:
     """One quantity's chart without limits yet: its series and baseline, its centre and sigma
     (None, with a note, when the baseline is too short or has no spread).
@@ -426,8 +457,8 @@ def chart(quantity: str, s: dict, *, baseline: int | None = DEFAULT_BASELINE, ba
     Parameters
     ----------
     quantity : str
-        Its name (the series' key; its entry's ``quantity`` and ``method``, when given, name it).
-    s : dict
+        Its name (the series' key; the chart is named by the series' ``quantity`` and ``method``).
+    s : Series
         Its series (an entry of :func:`cbctcal.history.store.series`).
     baseline, baseline_from, baseline_to
         The baseline: its first ``baseline`` records, or those between the two dates.
@@ -437,10 +468,10 @@ def chart(quantity: str, s: dict, *, baseline: int | None = DEFAULT_BASELINE, ba
     Chart
         ``k``, ``L`` and the out-of-control masks still unset (:func:`judge`).
     """
-    v = np.asarray(s["value"], float)
-    e = np.asarray([np.nan if x is None else x for x in s["error"]], float)
-    c = Chart(s.get("quantity", quantity), s["units"], list(s["taken_at"]), v, e, list(s["record"]),
-              _baseline_mask(s["taken_at"], baseline, baseline_from, baseline_to), method=s.get("method"))
+    v = np.asarray(s.value, float)
+    e = np.asarray([np.nan if x is None else x for x in s.error], float)
+    c = Chart(s.quantity, s.units, list(s.taken_at), v, e, list(s.record),
+              _baseline_mask(s.taken_at, baseline, baseline_from, baseline_to), method=s.method)
     b = v[c.baseline]
     b = b[np.isfinite(b)]
     if b.size < MIN_BASELINE:
@@ -559,8 +590,8 @@ def trend_of(machine: str, data: dict, *, since: str | None = None, baseline: in
     machine : str
         The machine's name (for the messages).
     data : dict
-        series name -> series (a flexmap quantity per method: ``quantity@method``, its entry naming
-        ``quantity`` and ``method``).
+        series name -> :class:`~cbctcal.history.store.Series` (a flexmap quantity per method:
+        ``quantity@method``, the series naming its ``quantity`` and ``method``).
     since, baseline, baseline_from, baseline_to, false_alarm, quantities, cusum
         As :func:`trend`.
 
@@ -581,7 +612,7 @@ def trend_of(machine: str, data: dict, *, since: str | None = None, baseline: in
     if quantities:
         chosen = {}
         for q in quantities:
-            hit = {n: s for n, s in data.items() if n == q or s.get("quantity", n) == q}
+            hit = {n: s for n, s in data.items() if n == q or s.quantity == q}
             if not hit:
                 raise HistoryError(f"machine {machine!r} has no quantity {q!r}")
             chosen.update(hit)
@@ -615,11 +646,11 @@ def trend_of(machine: str, data: dict, *, since: str | None = None, baseline: in
                      "with its own baseline and limits (quantity@method)")
     if not judged:
         notes.append(f"no quantity judged yet: each needs {MIN_BASELINE} baseline records with spread")
-    settings = {"since": since, "baseline": None if (baseline_from or baseline_to) else baseline,
-                "baseline_from": baseline_from, "baseline_to": baseline_to, "false_alarm_per_record": false_alarm,
-                "ewma_lambda": EWMA_LAMBDA, "k_shewhart": k, "L_ewma": L, "cusum": cusum,
-                "cusum_k": CUSUM_K if cusum else None, "h_cusum": h,
-                "methods": sorted({c.method for c in charts if c.method is not None})}
+    settings = TrendSettings(since=since, baseline=None if (baseline_from or baseline_to) else baseline,
+                             baseline_from=baseline_from, baseline_to=baseline_to, false_alarm_per_record=false_alarm,
+                             ewma_lambda=EWMA_LAMBDA, k_shewhart=k, L_ewma=L, cusum=cusum,
+                             cusum_k=CUSUM_K if cusum else None, h_cusum=h,
+                             methods=sorted({c.method for c in charts if c.method is not None}))
     return Trend(machine, charts, alarms, settings, records, times[0] if times else None,
                  times[-1] if times else None, notes)
 
@@ -790,14 +821,14 @@ def trend_report(t: Trend):
     rd.facts += [("machine", t.machine), ("verdict", "in control" if t.passed else "OUT OF CONTROL"),
                  ("records", t.records), ("first", t.first), ("last", t.last),
                  ("quantities (judged)", f"{len(t.charts)} ({sum(c.judged for c in t.charts)})"),
-                 ("baseline", t.settings["baseline"] if t.settings["baseline"] is not None else
-                  f"{t.settings['baseline_from'] or '...'} to {t.settings['baseline_to'] or '...'}"),
-                 ("limits", f"individuals up to +/- {t.settings['k_shewhart']:.2f} sigma, EWMA lambda "
-                            f"{EWMA_LAMBDA:g} up to +/- {t.settings['L_ewma']:.2f} sigma (sigma = mean moving "
-                            f"range / {D2})" + (f", CUSUM k {CUSUM_K:g} up to h {t.settings['h_cusum']:.1f} sigma"
-                                                if t.settings.get("h_cusum") is not None else "")
-                  if t.settings["k_shewhart"] is not None else "none: nothing judged yet"),
-                 ("false-alarm rate per record (all quantities)", t.settings["false_alarm_per_record"])]
+                 ("baseline", t.settings.baseline if t.settings.baseline is not None else
+                  f"{t.settings.baseline_from or '...'} to {t.settings.baseline_to or '...'}"),
+                 ("limits", f"individuals up to +/- {t.settings.k_shewhart:.2f} sigma, EWMA lambda "
+                            f"{EWMA_LAMBDA:g} up to +/- {t.settings.L_ewma:.2f} sigma (sigma = mean moving "
+                            f"range / {D2})" + (f", CUSUM k {CUSUM_K:g} up to h {t.settings.h_cusum:.1f} sigma"
+                                                if t.settings.h_cusum is not None else "")
+                  if t.settings.k_shewhart is not None else "none: nothing judged yet"),
+                 ("false-alarm rate per record (all quantities)", t.settings.false_alarm_per_record)]
     rd.facts += [("note", n) for n in t.notes]
     if t.alarms:
         rd.tables.append({"title": "Out of control", "header": ["quantity", "method", "since", "latest", "value",
@@ -812,7 +843,7 @@ def trend_report(t: Trend):
     return rd
 
 
-def write_trend(t: Trend, output, *, force: bool = False) -> dict:
+def write_trend(t: Trend, output, *, force: bool = False) -> TrendPage:
     """Write the trend page: self-contained HTML, the charts embedded as PNG (atomically).
 
     Parameters
@@ -826,7 +857,7 @@ def write_trend(t: Trend, output, *, force: bool = False) -> dict:
 
     Returns
     -------
-    dict
+    TrendPage
         ``output``, ``figures`` (their number).
 
     Raises
@@ -839,4 +870,4 @@ def write_trend(t: Trend, output, *, force: bool = False) -> dict:
 
     rd = trend_report(t)
     write_text(output, render_html(rd, f"cbctcal trend: {t.machine}"), force=force)
-    return {"output": str(output), "figures": len(rd.figures)}
+    return TrendPage(str(output), len(rd.figures))

@@ -172,7 +172,7 @@ def flexmap_record(path: str | Path, sha: str | None = None) -> Record:
     # the phantom is placed anew each night: its placement is taken out (the source orbit's frame,
     # as compare judges the parts in), else it reads as a change of the offsets and the isocentre
     params = np.array(fm.orbit.params, float)
-    iso = fm.summary.get("isocentre_mm")
+    iso = fm.summary.isocentre_mm
     frame = "the phantom's"
     if measured.sum() >= 3:
         aligned, qt = source_frame(fm.orbit[measured], fm.nominal[measured], fm.nominal[measured])
@@ -194,8 +194,8 @@ def flexmap_record(path: str | Path, sha: str | None = None) -> Record:
             ms.append(Measurement(f"{PARAM_QUANTITIES[n]}.{h}", _num(fit[h]), units, _num(fit[f"{h}_err"])))
     if isinstance(iso, list) and len(iso) == 3:
         ms += [Measurement(f"isocentre_{a}", _num(x), "mm") for a, x in zip("xyz", iso)]
-    cov = fm.details.coverage or {}
-    complete = cov.get("complete") if isinstance(cov, dict) else None
+    cov = fm.details.coverage
+    complete = cov.complete if cov is not None else None
     prov = fm.provenance
     return Record("flexmap", sha or sha256_file(path), str(path), _created(prov.get("created"), path),
                   fingerprint=_fingerprint(fm), method=fm.method,

@@ -3,16 +3,19 @@
 :func:`add_records` writes many records in one transaction: all or none. A record whose content
 hash is already there is skipped (idempotent); one from the future, or one whose flexmap
 fingerprint (panel, nominal geometry) differs from the machine's, is refused and nothing is
-written. :func:`list_records`, :func:`show_record` and :func:`series` read.
+written. :func:`list_records`, :func:`show_record` and :func:`series` read, as typed rows
+(:class:`MachineRow`, :class:`RecordRow`, :class:`ShownRecord` with its :class:`MeasurementRow`;
+``to_dict()``: what ``cbctcal history ... --json`` prints).
 """
 
 from __future__ import annotations
 
 import datetime as _dt
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from ..errors import one_line
+from ..results import Result
 from .db import HistoryDB, HistoryError, format_time, now_utc, parse_time, write_transaction
 from .records import Record
 
@@ -40,6 +43,85 @@ class AddResult:
         """
         return {"added": [{"file": f, "id": i} for f, i in self.added],
                 "skipped": [{"file": f, "id": i} for f, i in self.skipped]}
+
+
+@dataclass
+class MachineRow(Result):
+    """One machine of a history (:func:`machines`): its name, its flexmaps' fingerprint (None:
+    none yet), its record count and the first and last record's time (None: no record)."""
+
+    name: str
+    fingerprint: str | None
+    records: int
+    first: str | None
+    last: str | None
+
+
+@dataclass
+class RecordRow(Result):
+    """One record of a history as :func:`list_records` lists it: ``measurements`` is the count of
+    its values."""
+
+    id: int
+    machine: str
+    kind: str
+    taken_at: str
+    added_at: str
+    verdict: str | None
+    passed: bool | None
+    method: str | None
+    measurements: int
+    path: str | None
+    sha256: str
+
+
+@dataclass
+class MeasurementRow(Result):
+    """One value of a record as :func:`show_record` reads it back (the measurements table's columns)."""
+
+    quantity: str
+    value: float | None
+    error: float | None
+    units: str
+    tolerance: float | None
+    passed: bool | None
+
+
+@dataclass
+class ShownRecord(Result):
+    """One record with its values (:func:`show_record`): :class:`RecordRow`'s fields, ``measurements``
+    the rows themselves (:class:`MeasurementRow`), then the provenance and the stored details."""
+
+    id: int
+    machine: str
+    kind: str
+    taken_at: str
+    added_at: str
+    verdict: str | None
+    passed: bool | None
+    method: str | None
+    measurements: list
+    path: str | None
+    sha256: str
+    fingerprint: str | None
+    command: str | None
+    cbctcal_version: str | None
+    details: dict
+
+
+@dataclass
+class Series(Result):
+    """One quantity's values over time (:func:`series`), oldest first: ``quantity``, ``method`` (a
+    flexmap's calibration method; None for qa, compare and flexmaps without one), ``units``, and per
+    record its time (``taken_at``), ``value``, ``error`` (None: unknown) and id (``record``)."""
+
+    quantity: str
+    method: str | None
+    units: str
+    taken_at: list = field(default_factory=list)
+    value: list = field(default_factory=list)
+    error: list = field(default_factory=list)
+    record: list = field(default_factory=list)
 
 
 def _check_machine_name(machine: str) -> str:
@@ -148,7 +230,7 @@ def _add(db, name, records, when) -> AddResult:
     return AddResult(added, skipped)
 
 
-def machines(db: HistoryDB) -> list[dict]:
+def machines(db: HistoryDB) -> list[MachineRow]:
     """The machines of a history with their record counts and time span.
 
     Parameters
@@ -158,7 +240,7 @@ def machines(db: HistoryDB) -> list[dict]:
 
     Returns
     -------
-    list of dict
+    list of MachineRow
         ``name``, ``fingerprint``, ``records``, ``first``, ``last``.
     """
     import sqlalchemy as sa
@@ -169,8 +251,7 @@ def machines(db: HistoryDB) -> list[dict]:
          .select_from(mt.outerjoin(rt, rt.c.machine_id == mt.c.id)).group_by(mt.c.id, mt.c.name, mt.c.fingerprint)
          .order_by(mt.c.name))
     with db.engine.connect() as conn:
-        return [{"name": r.name, "fingerprint": r.fingerprint, "records": int(r.n), "first": r.first, "last": r.last}
-                for r in conn.execute(q)]
+        return [MachineRow(r.name, r.fingerprint, int(r.n), r.first, r.last) for r in conn.execute(q)]
 
 
 def _machine_id(conn, db, machine: str) -> int:
@@ -201,14 +282,13 @@ def _records_query(conn, db, machine: str | None):
     return q
 
 
-def _record_dict(r) -> dict:
-    return {"id": r.id, "machine": r.machine, "kind": r.kind, "taken_at": r.taken_at, "added_at": r.added_at,
-            "verdict": r.verdict, "passed": r.passed, "method": r.method, "measurements": r.n_measurements,
-            "path": r.path, "sha256": r.sha256}
+def _record_row(r) -> RecordRow:
+    return RecordRow(r.id, r.machine, r.kind, r.taken_at, r.added_at, r.verdict, r.passed, r.method, r.n_measurements,
+                     r.path, r.sha256)
 
 
 def list_records(db: HistoryDB, machine: str | None = None, *, since: str | None = None,
-                 limit: int | None = None) -> list[dict]:
+                 limit: int | None = None) -> list[RecordRow]:
     """The records of a history (of one machine), oldest first.
 
     Parameters
@@ -224,7 +304,7 @@ def list_records(db: HistoryDB, machine: str | None = None, *, since: str | None
 
     Returns
     -------
-    list of dict
+    list of RecordRow
         ``id``, ``machine``, ``kind``, ``taken_at``, ``added_at``, ``verdict``, ``passed``,
         ``method``, ``measurements`` (their count), ``path``, ``sha256``.
 
@@ -241,11 +321,11 @@ def list_records(db: HistoryDB, machine: str | None = None, *, since: str | None
         q = q.order_by(rt.c.taken_at.desc(), rt.c.id.desc())
         if limit is not None:
             q = q.limit(limit)
-        rows = [_record_dict(r) for r in conn.execute(q)]
+        rows = [_record_row(r) for r in conn.execute(q)]
     return rows[::-1]
 
 
-def show_record(db: HistoryDB, record: str, machine: str | None = None) -> dict:
+def show_record(db: HistoryDB, record: str, machine: str | None = None) -> ShownRecord:
     """One record with its measurements: by id, by SHA-256 (or a prefix of 8 or more hex digits),
     or ``latest`` (of ``machine``).
 
@@ -260,9 +340,10 @@ def show_record(db: HistoryDB, record: str, machine: str | None = None) -> dict:
 
     Returns
     -------
-    dict
+    ShownRecord
         As :func:`list_records`' entries, plus ``fingerprint``, ``command``, ``cbctcal_version``,
-        ``details`` and ``measurements`` (list of dicts: quantity, value, error, units, tolerance, passed).
+        ``details`` and ``measurements`` (list of :class:`MeasurementRow`: quantity, value, error, units,
+        tolerance, passed).
 
     Raises
     ------
@@ -290,14 +371,13 @@ def show_record(db: HistoryDB, record: str, machine: str | None = None) -> dict:
             raise HistoryError(f"{db.name}: {record!r} names several records; give more of the hash")
         r = rows[0]
         ms = conn.execute(sa.select(qt).where(qt.c.record_id == r.id).order_by(qt.c.id)).all()
-    out = _record_dict(r)
     try:
         details = json.loads(r.details) if r.details else {}
     except ValueError:
         details = {}
-    out.update(fingerprint=r.fingerprint, command=r.command, cbctcal_version=r.cbctcal_version, details=details)
-    out["measurements"] = [_measurement_dict(m) for m in ms]
-    return out
+    return ShownRecord(r.id, r.machine, r.kind, r.taken_at, r.added_at, r.verdict, r.passed, r.method,
+                       [MeasurementRow(**_measurement_dict(m)) for m in ms], r.path, r.sha256, r.fingerprint,
+                       r.command, r.cbctcal_version, details)
 
 
 def series_name(quantity: str, method: str | None) -> str:
@@ -318,7 +398,7 @@ def series_name(quantity: str, method: str | None) -> str:
     return quantity if not method else f"{quantity}@{method}"
 
 
-def series(db: HistoryDB, machine: str, *, since: str | None = None) -> dict:
+def series(db: HistoryDB, machine: str, *, since: str | None = None) -> dict[str, Series]:
     """Every quantity of one machine over time, for :func:`cbctcal.history.trend`.
 
     Parameters
@@ -333,8 +413,8 @@ def series(db: HistoryDB, machine: str, *, since: str | None = None) -> dict:
     Returns
     -------
     dict
-        series name -> ``{"quantity", "method", "units", "taken_at": [...], "value": [...],
-        "error": [...], "record": [...]}``, oldest first (records without a value left out). A
+        series name -> :class:`Series` (``quantity``, ``method``, ``units``, ``taken_at``, ``value``,
+        ``error``, ``record``), oldest first (records without a value left out). A
         flexmap's quantities are kept per calibration method (the records' ``method``: refine and
         smooth flexmaps have different noise), named ``quantity@method``; qa and compare
         quantities (and flexmaps without a method) by the quantity alone, ``method`` None.
@@ -362,10 +442,9 @@ def series(db: HistoryDB, machine: str, *, since: str | None = None) -> dict:
             key = series_name(quantity, method)
             s = out.get(key)
             if s is None:
-                s = out[key] = {"quantity": quantity, "method": method, "units": units, "taken_at": [], "value": [],
-                                "error": [], "record": []}
-            s["taken_at"].append(taken)
-            s["value"].append(value)
-            s["error"].append(error)
-            s["record"].append(rid)
+                s = out[key] = Series(quantity, method, units)
+            s.taken_at.append(taken)
+            s.value.append(value)
+            s.error.append(error)
+            s.record.append(rid)
     return out

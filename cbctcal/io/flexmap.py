@@ -2,12 +2,16 @@
 :class:`FlexmapFile`, :func:`write_flexmap`, :func:`read_flexmap`, with the measured phantom's group,
 and the calibration's reports the file stores as JSON attributes, typed: :class:`CalibrationDetails`
 (``/calibration`` attribute ``details``), :class:`OrbitSummary` (attribute ``summary``) and
-:class:`Accuracy` (attribute ``accuracy``), each read back with its ``from_dict``."""
+:class:`Accuracy` (attribute ``accuracy``), each read back with its ``from_dict``, and their parts
+(:class:`Part`: :class:`SubpixelBias`, :class:`PhantomRefinement` with its :class:`DrawingTest`,
+:class:`Coverage`, :class:`OrbitCheck`; :class:`ErrorStats`, :class:`RecoveredPose`, :class:`PhantomBBs`),
+each keeping the keys of another version's file it does not know (``extra``) so that a file round-trips."""
 
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from typing import ClassVar
 from pathlib import Path
 
 import h5py
@@ -16,7 +20,7 @@ import numpy as np
 from ..geometry import ANGLE_PARAMS, PARAM_NAMES, Orbit
 from ..measured import MeasuredPhantom
 from ..phantom import Phantom
-from ..results import Result, rfield
+from ..results import Result, as_read, rfield
 from .common import FormatError, file_reader, open_h5, provenance
 from .datasets import attr_json, attr_str, optional_group, put, read_dataset, require_group
 from .groups import read_orbit, read_phantom, write_orbit, write_phantom
@@ -34,6 +38,214 @@ def _split(cls, d: dict) -> tuple[dict, dict]:
     return {k: v for k, v in d.items() if k in names}, {k: v for k, v in d.items() if k not in names}
 
 
+def _typed(cls, d: dict) -> dict:
+    """``d`` (a part's known items, or a whole dict) with the parts ``cls.NESTED`` names read as their
+    class (:meth:`Part.from_dict`); a value that is not a mapping moves to the returned ``"extra"``
+    (kept as read, written last)."""
+    out, extra = dict(d), {}
+    for name, sub in cls.NESTED.items():
+        if name in out and out[name] is not None:
+            if isinstance(out[name], dict):
+                out[name] = sub.from_dict(out[name])
+            else:
+                extra[name] = out.pop(name)
+    return {**out, "extra": extra} if extra else out
+
+
+@dataclass
+class Part(Result):
+    """A part of a calibration's report as a flexmap file stores it (JSON), read back with
+    :meth:`from_dict`. Every field has a default, so a file of another version that lacks a key still
+    reads, and is left out when None (``omit="none"``) unless the part was read with that key: a part
+    read (even one a step has just made, read from its dict) is written back as read, its keys in their
+    order, a null as a null (:func:`cbctcal.results.as_read`). Each subclass ends with ``extra``: the
+    keys of another version's file that are none of its fields, kept as read."""
+
+    #: the fields that are parts of their own: field name -> :class:`Part` subclass
+    NESTED: ClassVar[dict] = {}
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        """The part as the file stores it (what :meth:`to_dict` writes).
+
+        Parameters
+        ----------
+        d : dict
+            The part's JSON.
+
+        Returns
+        -------
+        Part
+            Of ``cls``, its nested parts typed, unknown keys in ``extra``; written back as read
+            (:func:`cbctcal.results.as_read`).
+        """
+        known, extra = _split(cls, d)
+        known = _typed(cls, known)
+        return as_read(cls(**{**known, "extra": {**extra, **known.pop("extra", {})}}), d)
+
+
+@dataclass
+class ErrorStats(Part):
+    """Errors over the views (or BBs) of one quantity: ``rms``, ``max`` and ``units``."""
+
+    rms: float | None = rfield(None, omit="none")
+    max: float | None = rfield(None, omit="none")
+    units: str | None = rfield(None, omit="none")
+    extra: dict = rfield(default_factory=dict, flatten=True)
+
+
+@dataclass
+class SubpixelBias(Part):
+    """The sub-pixel phase bias measured and removed (the details' ``subpixel_bias``;
+    :func:`cbctcal.calib.phase.self_calibrate`): whether a correction was ``applied``, the model
+    (:meth:`cbctcal.calib.phase.PhaseBias.to_dict`: ``model``, ``harmonics``, ``coef_px``, ``units``,
+    ``rounds``) and, when applied, the correction's RMS and the median sigma before and after, px."""
+
+    applied: bool | None = rfield(None, omit="none")
+    model: str | None = rfield(None, omit="none")
+    harmonics: list | None = rfield(None, omit="none")
+    coef_px: dict | None = rfield(None, omit="none")
+    units: str | None = rfield(None, omit="none")
+    rounds: list | None = rfield(None, omit="none")
+    correction_rms_px: float | None = rfield(None, omit="none")
+    sigma_median_before_px: float | None = rfield(None, omit="none")
+    sigma_median_after_px: float | None = rfield(None, omit="none")
+    extra: dict = rfield(default_factory=dict, flatten=True)
+
+
+@dataclass
+class DrawingTest(Part):
+    """The drawing tested against the data (:func:`cbctcal.calib.bundle.drawing_test`): chi-square,
+    degrees of freedom and p-value, the residual scale, the systematic floor, the BBs' scatter about the
+    drawing and the largest modes (mm)."""
+
+    chi2: float | None = rfield(None, omit="none")
+    dof: int | None = rfield(None, omit="none")
+    p_value: float | None = rfield(None, omit="none")
+    residual_scale2: float | None = rfield(None, omit="none")
+    systematic_floor_mm: float | None = rfield(None, omit="none")
+    chi2_no_floor: float | None = rfield(None, omit="none")
+    data_shift_rms_mm: float | None = rfield(None, omit="none")
+    scatter_mm: float | None = rfield(None, omit="none")
+    largest_modes: list | None = rfield(None, omit="none")
+    extra: dict = rfield(default_factory=dict, flatten=True)
+
+
+@dataclass
+class PhantomRefinement(Part):
+    """``--refine-phantom``'s report (the details' ``phantom_refinement``;
+    :func:`cbctcal.calib.refinement.refine_phantom`): the decision and why, the mode, the drawing test,
+    the prior (the file's tolerance and the width used, null without a prior), the gauge, the BBs held
+    unseen and the warnings; when the phantom was measured, the bundle adjustment's report
+    (:func:`cbctcal.calib.bundle.outlier_report`: excluded observations per BB and per view, the BBs and
+    views that do not fit, the BBs moved, the prior), the optimiser's information and the measured BBs'
+    median standard error and RMS shift from the drawing, mm."""
+
+    NESTED: ClassVar[dict] = {"drawing_test": DrawingTest}
+
+    decision: str | None = rfield(None, omit="none")
+    why: str | None = rfield(None, omit="none")
+    mode: str | None = rfield(None, omit="none")
+    drawing_test: DrawingTest | None = rfield(None, omit="none")
+    fabrication_tolerance_mm: float | None = rfield(None, omit="none")
+    prior_width_mm: float | None = rfield(None, omit="none")
+    scatter_mm: float | None = rfield(None, omit="none")
+    gauge: dict | None = rfield(None, omit="none")
+    bbs_unseen: list | None = rfield(None, omit="none")
+    warnings: list | None = rfield(None, omit="none")
+    excluded_observations: int | None = rfield(None, omit="none")
+    bbs: list | None = rfield(None, omit="none")
+    views: list | None = rfield(None, omit="none")
+    bbs_not_fitting: list | None = rfield(None, omit="none")
+    views_not_fitting: list | None = rfield(None, omit="none")
+    bbs_moved: dict | None = rfield(None, omit="none")
+    prior: dict | None = rfield(None, omit="none")
+    optimiser: dict | None = rfield(None, omit="none")
+    bb_std_median_mm: float | None = rfield(None, omit="none")
+    bb_shift_rms_mm: float | None = rfield(None, omit="none")
+    extra: dict = rfield(default_factory=dict, flatten=True)
+
+
+@dataclass
+class Coverage(Part):
+    """Which views were filled from neighbours and whether the calibration is complete (the details'
+    ``coverage``; :func:`cbctcal.calibrate.coverage`): the verdict and why not, the views, those filled
+    and their fraction, the widest arc without a measured view (deg, and the gantry angles it lies
+    between, null when none) and the limits."""
+
+    complete: bool | None = rfield(None, omit="none")
+    why_incomplete: str | None = rfield(None, omit="none")
+    views: int | None = rfield(None, omit="none")
+    views_filled: int | None = rfield(None, omit="none")
+    filled_views: list | None = rfield(None, omit="none")
+    filled_fraction: float | None = rfield(None, omit="none")
+    largest_gap_deg: float | None = rfield(None, omit="none")
+    largest_gap_between_deg: list | None = rfield(None, omit="none")
+    max_filled_fraction: float | None = rfield(None, omit="none")
+    max_gap_deg: float | None = rfield(None, omit="none")
+    extra: dict = rfield(default_factory=dict, flatten=True)
+
+
+@dataclass
+class OrbitCheck(Part):
+    """The measured orbit against the nominal one (the details' ``orbit_check``;
+    :func:`cbctcal.calibrate.orbit_agreement`): whether it agrees and why not, the views that disagree,
+    the views checked and the reference view, the largest differences (null where not checked), the
+    checks made and the tolerances."""
+
+    agrees: bool | None = rfield(None, omit="none")
+    why: str | None = rfield(None, omit="none")
+    views: list | None = rfield(None, omit="none")
+    checked_views: int | None = rfield(None, omit="none")
+    reference_view: int | None = rfield(None, omit="none")
+    max_gantry_deg: float | None = rfield(None, omit="none")
+    max_sdd_mm: float | None = rfield(None, omit="none")
+    max_source_distance_mm: float | None = rfield(None, omit="none")
+    max_panel_distance_mm: float | None = rfield(None, omit="none")
+    checked: list | None = rfield(None, omit="none")
+    gantry_tol_deg: float | None = rfield(None, omit="none")
+    distance_tol_mm: float | None = rfield(None, omit="none")
+    distance_tol_fraction: float | None = rfield(None, omit="none")
+    extra: dict = rfield(default_factory=dict, flatten=True)
+
+
+@dataclass
+class RecoveredPose(Part):
+    """The phantom's pose recovered by the calibration, in the true orbit's frame (the accuracy's
+    ``recovered_pose``; :func:`cbctcal.calib.orbit.accuracy`): its offset, mm, and axis, and the
+    simulated offset it should be (:func:`cbctcal.calibrate.calibrate_detections`), mm."""
+
+    offset_mm: list | None = rfield(None, omit="none")
+    axis: list | None = rfield(None, omit="none")
+    simulated_offset_mm: list | None = rfield(None, omit="none")
+    extra: dict = rfield(default_factory=dict, flatten=True)
+
+
+@dataclass
+class PhantomBBs(Part):
+    """The measured BBs' errors against the true ones (the accuracy's ``phantom_bbs``;
+    :func:`cbctcal.calibrate.phantom_accuracy`): with the orbit's alignment, and after the best rigid
+    and similarity fits of the BBs alone."""
+
+    NESTED: ClassVar[dict] = {"orbit_frame": ErrorStats, "rigid": ErrorStats, "similarity": ErrorStats}
+
+    orbit_frame: ErrorStats | None = rfield(None, omit="none")
+    rigid: ErrorStats | None = rfield(None, omit="none")
+    similarity: ErrorStats | None = rfield(None, omit="none")
+    extra: dict = rfield(default_factory=dict, flatten=True)
+
+    def rms(self) -> dict:
+        """The RMS error of each fit that was made.
+
+        Returns
+        -------
+        dict
+            ``orbit_frame``, ``rigid``, ``similarity`` (those present) -> RMS, mm.
+        """
+        return {k: v.rms for k, v in (("orbit_frame", self.orbit_frame), ("rigid", self.rigid),
+                                       ("similarity", self.similarity)) if v is not None}
+
+
 @dataclass
 class CalibrationDetails(Result):
     """What a calibration reports beside the orbit (the flexmap's ``details``; docs/FORMAT.md), each
@@ -41,23 +253,28 @@ class CalibrationDetails(Result):
 
     bb : single-bb's BB index.
     refine_starts : refine's per-view starts used (``cho``, ``dlt``, ``nominal``: views).
-    subpixel_bias : the sub-pixel phase bias measured and removed (:mod:`cbctcal.calib.phase`).
+    subpixel_bias : the sub-pixel phase bias measured and removed (:class:`SubpixelBias`).
     phantom_refinement : ``--refine-phantom``'s decision, drawing test and measured BBs' report
-        (:func:`cbctcal.calib.refinement.refine_phantom`).
+        (:class:`PhantomRefinement`).
     smooth : smooth's model (``order``, ``cv_scores``, ``steps_at_views``, ``deviating_views``, ...;
         :func:`cbctcal.calib.smooth.smooth_orbit`), written in place (its keys at the top level).
-    coverage : the views filled from neighbours and the verdict on them (:func:`cbctcal.calibrate.coverage`).
-    orbit_check : the measured orbit against the nominal one (:func:`cbctcal.calibrate.orbit_agreement`).
+    coverage : the views filled from neighbours and the verdict on them (:class:`Coverage`).
+    orbit_check : the measured orbit against the nominal one (:class:`OrbitCheck`).
     extra : the keys of another version's file that are none of these, kept as read (written last).
+
+    Read back (:meth:`from_dict`), it is written as read (:func:`cbctcal.results.as_read`).
     """
+
+    NESTED: ClassVar[dict] = {"subpixel_bias": SubpixelBias, "phantom_refinement": PhantomRefinement,
+                              "coverage": Coverage, "orbit_check": OrbitCheck}
 
     bb: int | None = rfield(None, omit="none")
     refine_starts: dict | None = rfield(None, omit="none")
-    subpixel_bias: dict | None = rfield(None, omit="none")
-    phantom_refinement: dict | None = rfield(None, omit="none")
+    subpixel_bias: SubpixelBias | None = rfield(None, omit="none")
+    phantom_refinement: PhantomRefinement | None = rfield(None, omit="none")
     smooth: dict = rfield(default_factory=dict, flatten=True)
-    coverage: dict | None = rfield(None, omit="none")
-    orbit_check: dict | None = rfield(None, omit="none")
+    coverage: Coverage | None = rfield(None, omit="none")
+    orbit_check: OrbitCheck | None = rfield(None, omit="none")
     extra: dict = rfield(default_factory=dict, flatten=True)
 
     #: The keys of smooth's model (:func:`cbctcal.calib.smooth.smooth_orbit`'s details).
@@ -76,14 +293,16 @@ class CalibrationDetails(Result):
         Returns
         -------
         CalibrationDetails
-            Smooth's keys in ``smooth``, unknown keys in ``extra``, in their order.
+            Its parts typed (:class:`SubpixelBias`, :class:`PhantomRefinement`, :class:`Coverage`,
+            :class:`OrbitCheck`), smooth's keys in ``smooth``, unknown keys in ``extra``, in their order.
         """
         if not isinstance(d, dict):
             return cls()
         known, rest = _split(cls, d)
+        known = _typed(cls, known)
         smooth = {k: v for k, v in rest.items() if k in cls.SMOOTH_KEYS}
         extra = {k: v for k, v in rest.items() if k not in cls.SMOOTH_KEYS}
-        return cls(**known, smooth=smooth, extra=extra)
+        return as_read(cls(**{**known, "smooth": smooth, "extra": {**extra, **known.pop("extra", {})}}), d)
 
 
 @dataclass
@@ -92,25 +311,29 @@ class Accuracy(Result):
     :func:`cbctcal.calib.orbit.accuracy`), after the rigid alignment of the calibrated orbit to the
     true one.
 
-    quantities : each physical quantity's errors over the views (``rms``, ``max``, ``units``), by
-        name (:data:`cbctcal.calib.orbit.PHYS_NAMES`), written in place (their names at the top level).
+    quantities : each physical quantity's errors over the views (:class:`ErrorStats`), by name
+        (:data:`cbctcal.calib.orbit.PHYS_NAMES`), written in place (their names at the top level).
     reprojection_px, reprojection_mm_iso : the reprojection error of points in the field of view, px
         and mm at the isocentre.
     alignment : the rigid motion that aligned the orbits (``rotation_deg``, ``translation_mm``, ``matrix``).
-    recovered_pose : the phantom's pose recovered against the simulated one, when the phantom was known.
-    phantom_bbs : the measured BBs' errors (:func:`cbctcal.calibrate.phantom_accuracy`), when measured.
+    recovered_pose : the phantom's pose recovered against the simulated one, when the phantom was known
+        (:class:`RecoveredPose`).
+    phantom_bbs : the measured BBs' errors (:class:`PhantomBBs`), when measured.
     extra : the keys of another version's file that are none of these, kept as read (written last).
     """
 
     quantities: dict = rfield(default_factory=dict, flatten=True)
-    reprojection_px: dict | None = rfield(None, omit="none")
-    reprojection_mm_iso: dict | None = rfield(None, omit="none")
+    reprojection_px: ErrorStats | None = rfield(None, omit="none")
+    reprojection_mm_iso: ErrorStats | None = rfield(None, omit="none")
     alignment: dict | None = rfield(None, omit="none")
-    recovered_pose: dict | None = rfield(None, omit="none")
-    phantom_bbs: dict | None = rfield(None, omit="none")
+    recovered_pose: RecoveredPose | None = rfield(None, omit="none")
+    phantom_bbs: PhantomBBs | None = rfield(None, omit="none")
     extra: dict = rfield(default_factory=dict, flatten=True)
 
-    def error(self, name: str) -> dict:
+    NESTED: ClassVar[dict] = {"reprojection_px": ErrorStats, "reprojection_mm_iso": ErrorStats,
+                              "recovered_pose": RecoveredPose, "phantom_bbs": PhantomBBs}
+
+    def error(self, name: str) -> ErrorStats:
         """The errors of one quantity: a physical one (``quantities``) or ``reprojection_px`` / ``reprojection_mm_iso``.
 
         Parameters
@@ -120,7 +343,7 @@ class Accuracy(Result):
 
         Returns
         -------
-        dict
+        ErrorStats
             ``rms``, ``max``, ``units``.
 
         Raises
@@ -142,7 +365,7 @@ class Accuracy(Result):
         """
         parts = {**self.quantities, "reprojection_px": self.reprojection_px,
                  "reprojection_mm_iso": self.reprojection_mm_iso}
-        return {k: v["rms"] for k, v in parts.items() if isinstance(v, dict) and "rms" in v}
+        return {k: v.rms for k, v in parts.items() if v is not None and v.rms is not None}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Accuracy":
@@ -156,12 +379,14 @@ class Accuracy(Result):
         Returns
         -------
         Accuracy
-            The physical quantities (entries with an ``rms``) in ``quantities``; unknown keys in ``extra``.
+            The physical quantities (entries with an ``rms``) in ``quantities``, its parts typed
+            (:class:`ErrorStats`, :class:`RecoveredPose`, :class:`PhantomBBs`); unknown keys in ``extra``.
         """
         known, rest = _split(cls, d)
-        quantities = {k: v for k, v in rest.items() if isinstance(v, dict) and "rms" in v}
+        known = _typed(cls, known)
+        quantities = {k: ErrorStats.from_dict(v) for k, v in rest.items() if isinstance(v, dict) and "rms" in v}
         extra = {k: v for k, v in rest.items() if k not in quantities}
-        return cls(quantities=quantities, **known, extra=extra)
+        return as_read(cls(**{"quantities": quantities, **known, "extra": {**extra, **known.pop("extra", {})}}), d)
 
 
 @dataclass
@@ -172,18 +397,19 @@ class OrbitSummary(Result):
     mm, deg and px as the names say.
     """
 
-    rotation_axis_direction: list
-    rotation_axis_point_mm: list
-    isocentre_mm: list
-    central_ray_miss_rms_mm: float
-    mean_sid_mm: float
-    mean_sdd_mm: float
-    source_circle_radius_mm: float
-    detector_circle_radius_mm: float
-    detector_axis_tilt_deg: float
-    source_deviation_rms_mm: dict
-    detector_deviation_rms_mm: dict
-    piercing_point_mean_px: list
+    #: every key may be missing from another version's file (None: left out)
+    rotation_axis_direction: list | None = rfield(None, omit="none")
+    rotation_axis_point_mm: list | None = rfield(None, omit="none")
+    isocentre_mm: list | None = rfield(None, omit="none")
+    central_ray_miss_rms_mm: float | None = rfield(None, omit="none")
+    mean_sid_mm: float | None = rfield(None, omit="none")
+    mean_sdd_mm: float | None = rfield(None, omit="none")
+    source_circle_radius_mm: float | None = rfield(None, omit="none")
+    detector_circle_radius_mm: float | None = rfield(None, omit="none")
+    detector_axis_tilt_deg: float | None = rfield(None, omit="none")
+    source_deviation_rms_mm: dict | None = rfield(None, omit="none")
+    detector_deviation_rms_mm: dict | None = rfield(None, omit="none")
+    piercing_point_mean_px: list | None = rfield(None, omit="none")
     #: the phantom's axis tilt and centre against the rotation axis, when the phantom was known
     phantom_pose: dict | None = rfield(None, omit="none")
     #: the keys of another version's file that are none of these, kept as read (written last)
@@ -201,10 +427,10 @@ class OrbitSummary(Result):
         Returns
         -------
         OrbitSummary
-            Unknown keys in ``extra``.
+            Missing keys None, unknown keys in ``extra``.
         """
         known, extra = _split(cls, d)
-        return cls(**known, extra=extra)
+        return as_read(cls(**known, extra=extra), d)
 
 
 @dataclass(kw_only=True)
@@ -215,11 +441,10 @@ class FlexmapFile:
     nominal : the nominal orbit it was calibrated against (/nominal).
     method : calibration method; std : (N, 9) standard errors (mm, deg for angles in the file,
     radians in memory like the orbit); corr : (N, 9, 9); rms_px, max_px, chi2 : (N,);
-    n_bbs, flags : (N,) int; flag_names : bit -> meaning; summary : orbit summary (JSON, as read; an
-    :class:`OrbitSummary` is written as its dict); details : what the calibration reported
-    (:class:`CalibrationDetails`);
+    n_bbs, flags : (N,) int; flag_names : bit -> meaning; summary : orbit summary
+    (:class:`OrbitSummary`); details : what the calibration reported (:class:`CalibrationDetails`);
     per_view : extra per-view arrays (name -> (N,) array, units in ``per_view_units``);
-    accuracy : errors vs truth (JSON, as read; an :class:`Accuracy` is written as its dict) or None;
+    accuracy : errors vs truth (:class:`Accuracy`) or None;
     shared_error : (N, 9, R) or None, the errors the views share (``smooth``), as a factor (same units
     as ``std``): views v and w covary by ``shared_error[v] @ shared_error[w].T`` (docs/FORMAT.md).
     """
@@ -235,10 +460,10 @@ class FlexmapFile:
     n_bbs: np.ndarray
     flags: np.ndarray
     flag_names: dict
-    summary: dict
+    summary: OrbitSummary
     per_view: dict = field(default_factory=dict)
     per_view_units: dict = field(default_factory=dict)
-    accuracy: dict | None = None
+    accuracy: Accuracy | None = None
     details: CalibrationDetails = field(default_factory=CalibrationDetails)
     phantom: Phantom | None = None
     truth: Truth | None = None
@@ -248,11 +473,6 @@ class FlexmapFile:
     #: None otherwise.
     measured_phantom: MeasuredPhantom | None = None
     shared_error: np.ndarray | None = None
-
-
-def _as_json(x):
-    """A report as the file stores it: a result as its dict, a dict (or anything else) as it is."""
-    return x.to_dict() if isinstance(x, Result) else x
 
 
 def write_flexmap(path: str | Path, fm: FlexmapFile, *, force: bool = False, command: str | None = None) -> None:
@@ -285,10 +505,10 @@ def write_flexmap(path: str | Path, fm: FlexmapFile, *, force: bool = False, com
             write_truth(f.create_group("truth"), fm.truth)
         c = f.create_group("calibration")
         c.attrs["flag_names"] = json.dumps({str(k): v for k, v in fm.flag_names.items()})
-        c.attrs["summary"] = json.dumps(_as_json(fm.summary), default=float)
-        c.attrs["details"] = json.dumps(_as_json(fm.details), default=float)
+        c.attrs["summary"] = json.dumps(fm.summary.to_dict(), default=float)
+        c.attrs["details"] = json.dumps(fm.details.to_dict(), default=float)
         if fm.accuracy is not None:
-            c.attrs["accuracy"] = json.dumps(_as_json(fm.accuracy), default=float)
+            c.attrs["accuracy"] = json.dumps(fm.accuracy.to_dict(), default=float)
         std = fm.std.copy()
         for i, n in enumerate(PARAM_NAMES):
             if n in ANGLE_PARAMS:
@@ -352,6 +572,11 @@ def _read_measured_phantom(g: h5py.Group, p: str, n_views: int) -> MeasuredPhant
         gauge=attr_str(g, "gauge", p), report=attr_json(g, "report", p))
 
 
+def _mapping(x) -> dict:
+    """A report attribute's JSON as a mapping (anything else reads as an empty report)."""
+    return x if isinstance(x, dict) else {}
+
+
 @file_reader
 def read_flexmap(path: str | Path) -> FlexmapFile:
     """A ``cbctcal-flexmap`` file, checked (docs/FORMAT.md).
@@ -364,7 +589,8 @@ def read_flexmap(path: str | Path) -> FlexmapFile:
     Returns
     -------
     FlexmapFile
-        The calibrated and nominal orbits, per-view standard errors, residuals and flags.
+        The calibrated and nominal orbits, per-view standard errors, residuals and flags, and the
+        reports typed (:class:`OrbitSummary`, :class:`CalibrationDetails`, :class:`Accuracy`).
     """
     p = str(path)
     with open_h5(path, FLEXMAP_SCHEMA) as f:
@@ -389,7 +615,7 @@ def read_flexmap(path: str | Path) -> FlexmapFile:
         vg = optional_group(c, "per_view", p)
         per_view = {k: read_dataset(vg, k, p) for k in vg} if vg is not None else {}
         units = {k: str(vg[k].attrs.get("units", "")) for k in vg} if vg is not None else {}
-        acc = attr_json(c, "accuracy", p) if "accuracy" in c.attrs else None
+        acc = Accuracy.from_dict(_mapping(attr_json(c, "accuracy", p))) if "accuracy" in c.attrs else None
         flag_names = {}
         for k, v in attr_json(c, "flag_names", p).items():
             try:
@@ -403,7 +629,7 @@ def read_flexmap(path: str | Path) -> FlexmapFile:
             max_px=read_dataset(c, "residual_max", p, shape=(n,)), chi2=read_dataset(c, "chi2", p, shape=(n,)),
             n_bbs=read_dataset(c, "n_bbs", p, shape=(n,), kind="integer").astype(int),
             flags=read_dataset(c, "flags", p, shape=(n,), kind="integer").astype(int), flag_names=flag_names,
-            summary=attr_json(c, "summary", p), per_view=per_view, per_view_units=units, accuracy=acc,
+            summary=OrbitSummary.from_dict(_mapping(attr_json(c, "summary", p))), per_view=per_view, per_view_units=units, accuracy=acc,
             details=CalibrationDetails.from_dict(attr_json(c, "details", p)), phantom=read_phantom(ph, p) if ph is not None else None,
             truth=read_truth(tr, p) if tr is not None else None, bbs_file=attr_str(f, "bbs_file", p),
             provenance=provenance(f), measured_phantom=_read_measured_phantom(mp, p, n) if mp is not None else None,

@@ -150,6 +150,11 @@ class QAReport:
         return all(m.passed is not False for m in self.measurements)
 
     @property
+    def geometry(self) -> str:
+        """The geometry the volume was reconstructed with (its ``info``' ``geometry``; "" when not known)."""
+        return str(self.info.get("geometry") or "")
+
+    @property
     def n_checked(self) -> int:
         return sum(m.passed is not None for m in self.measurements)
 
