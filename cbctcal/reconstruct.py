@@ -391,45 +391,6 @@ def _backproject(vol, proj, mats, origin, spacing, row0=0, n_v=-1):
                     row[i0 + j] += (p0 + fv_a[j] * (p1 - p0)) * ww_a[j]
 
 
-def backproject_reference(vol: np.ndarray, proj: np.ndarray, mats: np.ndarray, volume: Volume) -> np.ndarray:
-    """Slow, plain-numpy reference of :func:`_backproject` (for tests on tiny volumes).
-
-    Parameters
-    ----------
-    vol : (nz, ny, nx) ndarray
-        The volume to add to (not changed).
-    proj : (N, rows, cols) ndarray
-        Weighted and filtered projections.
-    mats : (N, 3, 4) ndarray
-        The views' matrices as :class:`FDK` holds them (third row of unit-norm rotation part,
-        ``w < 0`` in front of the source).
-    volume : Volume
-        The volume's grid (mm).
-
-    Returns
-    -------
-    (nz, ny, nx) float64 ndarray
-        ``vol`` plus the backprojection (bilinear, ``1 / w^2`` weighted).
-    """
-    out = vol.astype(np.float64).copy()
-    nz, ny, nx = vol.shape
-    xs, ys, zs = volume.axis(0), volume.axis(1), volume.axis(2)
-    for k in range(proj.shape[0]):
-        for a in range(nz):
-            for b in range(ny):
-                for c in range(nx):
-                    h = mats[k] @ np.array([xs[c], ys[b], zs[a], 1.0])
-                    u, v = h[0] / h[2], h[1] / h[2]
-                    if 0 <= u <= proj.shape[2] - 1 and 0 <= v <= proj.shape[1] - 1:
-                        i0, j0 = min(int(u), proj.shape[2] - 2), min(int(v), proj.shape[1] - 2)
-                        fu, fv = u - i0, v - j0
-                        p = proj[k]
-                        val = ((1 - fv) * ((1 - fu) * p[j0, i0] + fu * p[j0, i0 + 1])
-                               + fv * ((1 - fu) * p[j0 + 1, i0] + fu * p[j0 + 1, i0 + 1]))
-                        out[a, b, c] += val / h[2] ** 2
-    return out
-
-
 # --------------------------------------------------------------------------------------------
 # FDK
 # --------------------------------------------------------------------------------------------
