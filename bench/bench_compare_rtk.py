@@ -38,8 +38,8 @@ from click.testing import CliRunner  # noqa: E402
 
 from cbctcal.cli import main  # noqa: E402
 from cbctcal.compare import DEFAULT_TOL_DEG, DEFAULT_TOL_MM  # noqa: E402
-from cbctcal.geometry import Detector, circular_orbit
-from cbctcal.flex import FlexModel, perturb_orbit
+from cbctcal.geometry import Detector, circular_orbit  # noqa: E402
+from cbctcal.flex import FlexModel, perturb_orbit  # noqa: E402
 from cbctcal.phantom import load_phantom  # noqa: E402
 
 DET = Detector(512, 512, 0.8, 0.8)

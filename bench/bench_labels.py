@@ -47,8 +47,8 @@ from bench_detect import held_out, truth_usable, wrong_label_mask  # noqa: E402
 
 from cbctcal.detect import PhantomModel, detect_scan, summarise  # noqa: E402
 from cbctcal.errors import CbctcalError  # noqa: E402
-from cbctcal.geometry import Detector, circular_orbit, wrap_angle
-from cbctcal.flex import FlexModel, perturb_orbit
+from cbctcal.geometry import Detector, circular_orbit, wrap_angle  # noqa: E402
+from cbctcal.flex import FlexModel, perturb_orbit  # noqa: E402
 from cbctcal.measured import BB_FOUND  # noqa: E402
 from cbctcal.phantom import load_phantom, phantom_from_dict  # noqa: E402
 
