@@ -1019,11 +1019,33 @@ def _filled_why(reasons: dict, filled) -> str:
     return "; ".join(parts)
 
 
+@dataclass
+class CalibrateFileResult(Result):
+    """What :func:`calibrate_file` wrote: the BB file read, the flexmap written and the calibration's
+    :class:`Headline` (written in place: ``cbctcal calibrate --json``), with the
+    :class:`CalibrationResult` kept for the caller (not written).
+
+    Attributes
+    ----------
+    input, output : str
+        The BB file and the flexmap file.
+    headline : Headline
+        The summary.
+    calibration : CalibrationResult
+        The calibration itself.
+    """
+
+    input: str
+    output: str
+    headline: Headline = rfield(flatten=True)
+    calibration: CalibrationResult = rfield(None, internal=True)
+
+
 def calibrate_file(bbs_path, output, *, method: str = DEFAULT_METHOD, force: bool = False, progress=None,
                    bbfile=None, max_filled_fraction: float = DEFAULT_MAX_FILLED_FRACTION,
                    max_gap_deg: float = DEFAULT_MAX_GAP_DEG, command: str | None = None,
-                   **kw) -> tuple[CalibrationResult, dict]:
-    """Read a ``cbctcal-bbs`` file, calibrate, write a ``cbctcal-flexmap`` file; returns (result, headline).
+                   **kw) -> "CalibrateFileResult":
+    """Read a ``cbctcal-bbs`` file, calibrate, write a ``cbctcal-flexmap`` file; returns what was written.
 
     ``bbfile``: the file's content when the caller has already read it (:func:`cbctcal.io.read_bbs`).
     ``max_filled_fraction``, ``max_gap_deg``: the policy on filled views (:func:`coverage`); the
@@ -1058,10 +1080,9 @@ def calibrate_file(bbs_path, output, *, method: str = DEFAULT_METHOD, force: boo
 
     Returns
     -------
-    result : CalibrationResult
-        The calibration.
-    headline : dict
-        ``input``, ``output`` and :meth:`Headline.to_dict`.
+    CalibrateFileResult
+        ``input``, ``output`` and the :class:`Headline` (what ``cbctcal calibrate --json`` prints), with
+        the :class:`CalibrationResult` itself as ``calibration``.
 
     Raises
     ------
@@ -1093,5 +1114,4 @@ def calibrate_file(bbs_path, output, *, method: str = DEFAULT_METHOD, force: boo
                      phantom=kw.get("phantom") or bf.phantom, truth=bf.truth, bbs_file=str(bbs_path),
                      measured_phantom=res.phantom_measured, shared_error=res.fits.shared)
     write_flexmap(output, fm, force=force, command=command)
-    head = {"input": str(bbs_path), "output": str(output), **res.headline().to_dict()}
-    return res, head
+    return CalibrateFileResult(input=str(bbs_path), output=str(output), headline=res.headline(), calibration=res)

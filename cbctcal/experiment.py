@@ -410,10 +410,10 @@ def _run(sc: Scenario, wd: Path, settings: QASettings, say, keep: bool) -> Exper
         t0 = time.perf_counter()
         say(f"calibrate --method {m}")
         out = wd / f"flexmap_{m}.h5"
-        res, head = calibrate_file(bbs, out, method=m, force=True, command="cbctcal experiment")
+        head = calibrate_file(bbs, out, method=m, force=True, command="cbctcal experiment").headline
         orbits[m] = read_flexmap(out).orbit
-        calib[m] = {"views_good": head["views_good"], "residual_rms_px": head["residual_rms_px"],
-                    "reprojection_vs_truth_px": (head.get("vs_truth") or {}).get("reprojection_px")}
+        calib[m] = {"views_good": head.views_good, "residual_rms_px": head.residual_rms_px,
+                    "reprojection_vs_truth_px": (head.vs_truth or {}).get("reprojection_px")}
         t[f"calibrate {m}"] = time.perf_counter() - t0
     orbits["true"] = info.truth.orbit
     t0 = time.perf_counter()

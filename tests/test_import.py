@@ -576,7 +576,7 @@ def test_imported_scan_runs_detect_calibrate_reconstruct(tmp_path):
     np.testing.assert_array_equal(det_imp.status, det_sim.status)
     np.testing.assert_allclose(det_imp.uv, det_sim.uv, atol=1e-9)
     write_bbs(tmp_path / "bbs.h5", det_imp, info)
-    res, head = calibrate_file(tmp_path / "bbs.h5", tmp_path / "fm.h5")
+    res = calibrate_file(tmp_path / "bbs.h5", tmp_path / "fm.h5").calibration
     truth = read_scan_info(sim).truth
     err = res.orbit.project(PH.world_bbs()) - truth.bb_uv
     assert np.sqrt(np.nanmean(err ** 2)) < 0.3  # px: the imported scan calibrates

@@ -98,12 +98,13 @@ def calibrate(ctx, bbs, method, bb, max_rms, max_chi2, no_robust, no_subpixel_bi
     extra.update(phantom_refinement(refine_phantom, known_distance, fabrication_tolerance))
     bf = read_bbs(bbs)
     with progress_bar(bf.detections.uv.shape[0], f"calibrate ({method})", quiet or as_json) as adv:
-        res, head = calibrate_file(bbs, output, bbfile=bf, method=method, force=force, bb=bb,
+        written = calibrate_file(bbs, output, bbfile=bf, method=method, force=force, bb=bb,
                                    max_rms_px=max_rms, max_chi2_dof=max_chi2, robust=not no_robust,
                                    subpixel_bias=not no_subpixel_bias, progress=adv,
                                    max_filled_fraction=max_filled_fraction, max_gap_deg=max_gap_deg,
                                    command=command_provenance(), **extra)
-    report(head, as_json=as_json, quiet=quiet, title=f"cbctcal calibrate ({method}) -> {output}")
+    res = written.calibration
+    report(written, as_json=as_json, quiet=quiet, title=f"cbctcal calibrate ({method}) -> {output}")
     pr = res.details.phantom_refinement
     if not as_json and not quiet:
         _calibration_table(res)
