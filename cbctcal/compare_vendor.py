@@ -12,8 +12,6 @@ vendor measures) says how far the vendor's correction is from the full one.
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 
 from .compare import Comparison, compare_orbits
@@ -65,21 +63,16 @@ def read_vendor_correction(path) -> tuple:
         A scan not imported with the vendor's geometry, a file of another kind, or a flexmap whose
         nominal orbit holds no panel offsets.
     """
-    from .io import FLEXMAP_SCHEMA, SCAN_SCHEMA, file_schema, open_h5, read_flexmap, read_scan_info
+    from .io import FLEXMAP_SCHEMA, SCAN_SCHEMA, file_schema, read_flexmap, read_scan_info
 
     schema = file_schema(path)
     if schema == SCAN_SCHEMA:
-        with open_h5(path, SCAN_SCHEMA) as f:
-            raw = f["import"].attrs.get("settings") if "import" in f else None
-        try:
-            settings = json.loads(raw) if raw is not None else {}
-        except (TypeError, ValueError):
-            settings = {}
-        geo = settings.get("geometry") if isinstance(settings, dict) else None
+        info = read_scan_info(path)
+        geo = info.import_settings.get("geometry")
         if not isinstance(geo, dict) or "vendor_offsets_mm" not in geo:
             raise ImportFormatError(f"{path}: this scan was not imported with the vendor's geometry (--varian-xml, "
                                     "--scan-xml, --elekta-frames): it holds no vendor correction to compare with")
-        nominal = read_scan_info(path).nominal
+        nominal = info.nominal
         what = f"the vendor's correction ({geo.get('source', 'vendor geometry')}, kept in the scan file)"
     elif schema == FLEXMAP_SCHEMA:
         nominal = read_flexmap(path).nominal

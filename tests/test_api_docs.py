@@ -99,6 +99,7 @@ MODULES = [
     "detect/centres.py",
     "detect/consistency.py",
     "detect/files.py",
+    "detect/lag.py",
     "detect/matrices.py",
     "detect/model.py",
     "detect/neighbours.py",

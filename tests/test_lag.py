@@ -2,7 +2,10 @@
 x_n + sum a_k x_(n-k)) to float precision, at import with and without dark and flat fields; bad
 coefficients are refused in one line; and a lagged scan detected without the correction keeps its BBs,
 its centres shifted against the motion by about a x the step (docs/INTEROP.md), which the correction
-removes."""
+removes. Detect's own estimate (``DetectSettings(lag="auto")``, :mod:`cbctcal.detect.lag`): the ghost
+estimator recovers the lag of moving shadows, the corrected frames invert add_lag, and on a small scan
+through tests/flatpanel.py a 3 % lag is measured within its error and corrected to the lag-free
+centres, a lag-free scan measures ~0 and changes nothing, an imported --lag is not corrected again."""
 
 from __future__ import annotations
 
@@ -148,3 +151,99 @@ def test_lag_left_in_shifts_centres_against_the_motion_and_the_correction_remove
     e_clean = np.linalg.norm(clean.uv - truth, axis=-1)[both]
     assert np.max(np.abs(e_fixed - e_clean)) < 2e-3
     assert np.median(np.linalg.norm(e_left, axis=-1)[moving]) > 5 * np.median(e_clean)
+
+
+# ---- the lag left in the projections, measured by detect (``DetectSettings(lag="auto")``) ----------------------
+
+def _disk_deficits(n, centres, radius, a, i0, rng):
+    """Views of BB-like shadows (deficit 0.5 inside ``radius``) moving by ``centres[k]`` per view, lagged by
+    ``a`` (fir) and with Gaussian noise of a panel at ``i0``; returned as deficits ``1 - t``."""
+    vv, uu = np.mgrid[0:64, 0:64]
+    x = np.ones((n, 64, 64))
+    for k in range(n):
+        for c in centres(k):
+            x[k][(uu - c[0]) ** 2 + (vv - c[1]) ** 2 <= radius ** 2] = 0.5
+    y = add_lag(x, (a,)) if a else x
+    return 1 - (y + rng.normal(0, 1 / np.sqrt(i0), y.shape)), x
+
+
+@pytest.mark.parametrize("mirror", [False, True])
+@pytest.mark.parametrize("a", [0.0, 0.02, 0.05])
+def test_the_ghost_estimator_recovers_the_lag_of_moving_shadows(a, mirror):
+    from cbctcal.detect.lag import ghost_sums, solve_lag
+
+    rng = np.random.default_rng(1)
+    def centres(k):
+        return [(8 + (4.0 * k) % 48, 20.0), (56 - (3.2 * k) % 48, 44.0)]  # 4 and 3.2 px a view
+    d, _ = _disk_deficits(40, centres, 3.5, a, 3e4, rng)  # radius 3.5 px: a crescent beyond the 2 px margin
+    rows = []
+    for k in range(2, 40):
+        cur = np.array(centres(k))
+        rows.append(ghost_sums(d[k], d[k - 1], d[k - 2], cur, np.full(2, 3.5), np.array(centres(k - 1)),
+                               np.full(2, 3.5), np.full(2, 0.7),  # the instrument's shape need not be exact
+                               prev_index=[0, 1] if mirror else None))
+    est, s_pix, s_view = solve_lag(np.array(rows))
+    sigma = max(s_pix, s_view)
+    assert 0 < sigma < 0.01
+    assert abs(est - a) < 3 * sigma, (est, a, sigma)
+
+
+def test_the_corrected_frames_invert_add_lag_in_scan_order():
+    from cbctcal.detect.lag import LagCorrectedFrames
+
+    rng = np.random.default_rng(2)
+    x = 0.2 + rng.random((9, 5, 6))
+    y = add_lag(x, (0.04,))
+    c = LagCorrectedFrames(y, 9, (0.04,), "intensity")
+    np.testing.assert_allclose(c[5], x[5], rtol=1e-12)
+    np.testing.assert_allclose(c[2], x[2], rtol=1e-12)  # back: the recursion starts again from view 0
+    L = LagCorrectedFrames(-np.log(y), 9, (0.04,), "line_integral")
+    np.testing.assert_allclose(L[8], -np.log(x[8]), rtol=1e-10)
+
+
+@pytest.fixture(scope="module")
+def small_panel_scans(tmp_path_factory):
+    """A 40-view scan (2 deg steps, 256^2 at 1.2 mm) through tests/flatpanel.py at I0 3e4, lag-free and with a
+    3 % first-frame lag, imported with `--dark --flat` (no `--lag`), and the same imported with `--lag 0.03`."""
+    from tests.flatpanel import Panel, import_panel_scan
+
+    work = tmp_path_factory.mktemp("lagauto")
+    det = Detector(256, 256, 1.2, 1.2)
+    nominal = circular_orbit(40, det, arc_deg=80.0)
+    sim = work / "sim.h5"
+    simulate_scan(sim, PH, nominal, FlexModel(name="none"), SimulationSettings(i0=1e5, seed=4, ss_sphere=3, noise=False))
+    info = read_scan_info(sim)
+    prim = (projections(sim) / info.i0).astype(np.float32)
+    out = {"truth": info.truth.bb_uv}
+    for name, lag, corr in (("clean", 0.0, False), ("lag", 0.03, False), ("imported", 0.03, True)):
+        ps = import_panel_scan(work / name, iter(prim), Panel(i0=3e4, seed=1, lag=lag), nominal, phantom_arg="cho24",
+                               geometry="flags", lag_correct=corr)
+        out[name] = ps.scan
+    return out
+
+
+@pytest.mark.slow
+def test_detect_measures_a_lag_left_in_and_corrects_it(small_panel_scans):
+    from cbctcal.detect.settings import DetectSettings
+
+    s = small_panel_scans
+    clean_off, _ = detect_scan(s["clean"], settings=DetectSettings(lag="off"))
+    clean, _ = detect_scan(s["clean"], settings=DetectSettings(lag="auto"))
+    est = clean.notes["lag_estimated"]
+    assert abs(est["a"]) < 3 * est["sigma"] and not est["applied"]  # lag-free: ~0, nothing applied
+    np.testing.assert_array_equal(clean.uv, clean_off.uv)  # ... and the centres are those of lag="off"
+    assert "lag_estimated" not in clean_off.notes
+    left_off, _ = detect_scan(s["lag"], settings=DetectSettings(lag="off"))
+    left, _ = detect_scan(s["lag"], settings=DetectSettings(lag="auto"))
+    est = left.notes["lag_estimated"]
+    assert abs(est["a"] - 0.03) < 3 * est["sigma"] and est["sigma"] < 0.005 and est["applied"], est
+    truth = s["truth"]
+    both = (clean_off.status == BB_FOUND) & (left.status == BB_FOUND) & (left_off.status == BB_FOUND)
+    both[:2] = False
+    err = lambda d: np.sqrt(np.mean((d.uv - truth)[both] ** 2))  # noqa: E731
+    assert err(left_off) > 1.3 * err(clean_off)  # the lag left in costs the centres ...
+    assert err(left) < 1.05 * err(clean_off)  # ... and the estimate's correction takes it out
+    assert np.median(np.abs(left.uv - clean_off.uv)[both]) < 0.01
+    imported, _ = detect_scan(s["imported"], settings=DetectSettings(lag="auto"))  # the import corrected it
+    est = imported.notes["lag_estimated"]
+    assert est["imported"] == [0.03] and not est["applied"] and abs(est["a"]) < 3 * est["sigma"] + 0.003

@@ -35,8 +35,13 @@ from .types import Finite
                 help="How BB centres are measured: 'centroid' (windowed centroid) or 'model' (the panel's "
                      "blur estimated from the scan, each shadow fitted with the sphere's blurred projection; "
                      "docs/DETECT.md).")
+@library_option("--lag", "lag", default=".detect:DetectSettings.lag", show_default=True,
+                type=LibraryChoice(".detect.settings:LAG_MODES"),
+                help="The panel's lag left in the projections: 'auto' measures it from the ghosts of the previous "
+                     "view's shadows (views in acquisition order) and, when significant, corrects the projections "
+                     "and measures the centres again; 'off' leaves it (docs/DETECT.md).")
 @common_options
-def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_moved, centres, output, force, quiet,
+def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_moved, centres, lag, output, force, quiet,
            as_json):
     """Find, label and localise every BB of the phantom in every projection.
 
@@ -69,7 +74,8 @@ def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_mov
     info = read_scan_info(scan)
     ph = load_phantom(phantom) if phantom else None
     settings = DetectSettings(min_found=min_found, min_per_ring=min_per_ring, max_tilt=max_tilt,
-                              max_offset=max_offset, max_moved=max_moved, centres=centres)
+                              max_offset=max_offset, max_moved=max_moved, centres=centres,
+                              lag=lag)
     with progress_bar(info.n_views, "detect", quiet or as_json) as adv:
         summary = detect_file(info, output, phantom=ph, settings=settings, force=force, progress=adv,
                               command=command_provenance())
@@ -93,6 +99,10 @@ def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_mov
         if s.labels.ambiguity:
             click.echo(f"  labels: {s.labels.ambiguity} "
                        f"({s.labels.reported_as or 'no pose measured'})")
+        if s.lag_estimated:
+            from ..detect.lag import LagEstimate
+
+            click.echo("  " + LagEstimate.from_dict(s.lag_estimated).line())
         bad = s.views_not_ok_reasons
         if bad:
             click.echo(f"  {s.views_not_ok} views not usable, e.g. " +

@@ -71,7 +71,7 @@ def detect_scan(scan: ScanInfo | str, *, phantom: Phantom | None = None, setting
         raise DetectError(f"{info.path}: projections {a}..{b - 1} could not be read")
 
     det = detect_projections(get, info.nominal, ph, info.kind, info.i0, settings, progress=progress, chunk=chunk,
-                             defects=info.defects)
+                             defects=info.defects, lag_imported=_imported_lag(info))
     if not det.view_ok.any():
         found = int(np.sum(det.status == BB_FOUND))
         why = "no BBs were found" if found == 0 else f"only {found} BBs were found and no view has enough"
@@ -89,6 +89,14 @@ def detect_scan(scan: ScanInfo | str, *, phantom: Phantom | None = None, setting
         note = describe_noise(rep, ph.name, aligned, n, det.notes.get("rejections"))
         raise DetectError(f"{info.path}: {why}: {note}{tail} {first}")
     return det, info
+
+
+def _imported_lag(info: ScanInfo) -> tuple | None:
+    """The lag coefficients ``cbctcal import --lag`` corrected (the scan's import settings,
+    ``corrections.lag.coefficients``); None when the import corrected none (or made no such record)."""
+    lag = (info.import_settings.get("corrections") or {}).get("lag")
+    a = lag.get("coefficients") if isinstance(lag, dict) else None
+    return tuple(float(x) for x in a) if a else None
 
 
 @dataclass
@@ -143,6 +151,9 @@ class DetectSummary(Result):
         file's notes keep it; None when not measured).
     labels : LabelsSummary
         The labels' ambiguity.
+    lag_estimated : dict or None
+        ``detect --lag auto``: the lag measured from the scan and whether it was corrected
+        (:meth:`cbctcal.detect.lag.LagEstimate.as_dict`); None (not written) with ``--lag off``.
     warnings : list of str
         Lines for ``cbctcal: warning:``.
     """
@@ -161,6 +172,7 @@ class DetectSummary(Result):
     phantom_pose: PhantomPose | None
     labels: LabelsSummary
     warnings: list = field(default_factory=list)
+    lag_estimated: dict | None = rfield(None, omit="none")
 
 
 @dataclass
@@ -212,6 +224,7 @@ def summarise(det: BBDetections) -> DetectSummary:
                              reported_as=(det.notes.get("phantom_pose") or {}).get("reported_as", ""),
                              undecided_views=det.notes.get("views_labels_undecided", [])),
         warnings=det.notes.get("warnings", []),
+        lag_estimated=det.notes.get("lag_estimated"),
     )
 
 

@@ -55,7 +55,7 @@ class _Frames:
 def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int, int], np.ndarray], nominal: Orbit,
                        phantom: Phantom, kind: str, i0: float | None, settings: DetectSettings | None = None, *,
                        progress: Callable[[int], None] | None = None, chunk: int = 16,
-                       defects: np.ndarray | None = None) -> BBDetections:
+                       defects: np.ndarray | None = None, lag_imported: tuple | None = None) -> BBDetections:
     """Detect BBs in a scan's projections: ``(first_view, block)`` chunks (all of them) or a reader
     ``get(start, stop) -> (stop - start, rows, cols)`` for random access (e.g. from a scan file).
 
@@ -85,6 +85,10 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
     defects : (rows, cols) bool ndarray, optional
         The panel's defective pixels (a scan's ``/defects``, :attr:`cbctcal.io.ScanInfo.defects`):
         zero weight in the BB centres (:func:`~cbctcal.detect.detect_view`). None: no defects.
+    lag_imported : tuple of float, optional
+        The lag coefficients the import corrected (``cbctcal import --lag``): with ``settings.lag``
+        ``"auto"`` the lag left is measured and reported, not corrected again
+        (:func:`~cbctcal.detect.lag.lag_step`).
 
     Returns
     -------
@@ -203,6 +207,11 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
     edge = {i: _edge_on_note(r.status, model, nominal, i) for i, r in enumerate(results) if r.reason}
     withdraw_unverified(results)
     _mirrored_failures(results, frames, nominal, model, s, kind, i0, grid, tried=mirrored, defects=defects)
+    if s.lag == "auto":  # the lag left in the projections, measured from the ghosts (views in scan order)
+        from .lag import lag_step
+
+        est, frames = lag_step(results, frames, N, nominal, model, s, kind, i0, grid, defects, lag_imported)
+        notes_extra["lag_estimated"] = est.as_dict()
     if s.centres == "model":
         notes_extra["centres"] = _model_centres(results, frames, model, s, kind, i0, defects)
     return _assemble(results, model, nominal, s, g, fit, axis, best, disagree, pose, notes_extra, edge)
@@ -527,7 +536,7 @@ def _assemble(results: list, model: PhantomModel, nominal: Orbit, s: DetectSetti
                   "with annulus-median background",
         # (the default centroid mode is not written: its files are as they were)
         "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(s).items()
-                     if not (k == "centres" and v == "centroid")},
+                     if not (k == "centres" and v == "centroid") and not (k == "lag" and v == "off")},
         "view_rule": model.rule.describe() if model.rule is not None else "",
         "labelling_per_view": {**counts, "failed": int(N - sum(counts.values()))},
         "start_per_view": {"pose-free": int(np.sum(starts == "pose-free")), "predicted": int(np.sum(starts == "predicted"))},

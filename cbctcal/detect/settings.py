@@ -22,6 +22,11 @@ class MirroredPanelError(DetectError):
 #: centroid, the default) or ``"model"`` (the panel's PSF estimated from the scan and every shadow
 #: fitted with the sphere's blurred chord projection, :mod:`cbctcal.detect.psf`).
 CENTRE_MODES = ("centroid", "model")
+#: What :class:`DetectSettings` ``lag`` does about the panel's first-frame lag left in the projections
+#: (:mod:`cbctcal.detect.lag`): ``"off"`` (nothing, the default) or ``"auto"`` (the lag coefficient
+#: measured from the scan's BB shadows; the projections corrected and the centres measured again
+#: when it is significant).
+LAG_MODES = ("off", "auto")
 
 FLIP_HINT = ("the panel seems to be read out mirrored (rows or columns reversed): re-import the scan with "
              "`cbctcal import --flip-cols` (or --flip-rows; either one, a panel rotation makes up the other)")
@@ -67,6 +72,10 @@ class DetectSettings:
         ``"model"``: the centroids start a fit of every found shadow (neighbours jointly) with the
         sphere's chord projection blurred by the panel's PSF, estimated once per scan from the
         isolated shadows (docs/DETECT.md, "Centres that model the panel").
+    lag : the panel's lag left in the projections (:data:`LAG_MODES`): ``"off"`` (default) or
+        ``"auto"``: its coefficient measured from the ghosts of the previous view's shadows (views
+        in acquisition order), and when significant the projections corrected and the centres
+        measured again (:mod:`cbctcal.detect.lag`; docs/DETECT.md, "Lag left in the projections").
     """
 
     min_found: int | None = None
@@ -88,12 +97,15 @@ class DetectSettings:
     sigma_floor: float = 0.004
     background_length: float = 2.5
     centres: str = "centroid"
+    lag: str = "off"
 
     def __post_init__(self):
+        if self.lag not in LAG_MODES:
+            raise DetectError(f"detect setting lag must be one of {', '.join(LAG_MODES)}, not {self.lag!r}")
         if self.centres not in CENTRE_MODES:
             raise DetectError(f"detect setting centres must be one of {', '.join(CENTRE_MODES)}, not {self.centres!r}")
         for k, v in asdict(self).items():
-            if k == "centres":
+            if k in ("centres", "lag"):
                 continue
             vals = v if isinstance(v, (tuple, list)) else (v,)
             for x in vals:

@@ -51,6 +51,9 @@ class ScanInfo:
     #: The pixels of each cause of ``defects`` (``total``, ``dead``, ``bright``, ``hot``, ``noisy``,
     #: ``file``: cbctcal.importers.defect_map); empty without a map.
     defect_counts: dict = field(default_factory=dict)
+    #: What ``cbctcal import`` did (the ``/import`` group's settings: input, corrections, geometry;
+    #: docs/FORMAT.md); empty for a scan cbctcal simulated (or one whose settings cannot be read).
+    import_settings: dict = field(default_factory=dict)
 
     @property
     def n_views(self) -> int:
@@ -280,7 +283,19 @@ def read_scan_info(path: str | Path) -> ScanInfo:
             if not isinstance(counts, dict):
                 raise FormatError(f"{p}: /defects attribute 'counts' must be a JSON object")
             counts.setdefault("total", int(defects.sum()))
-        return ScanInfo(Path(path), kind, i0, nominal, phantom, truth, sim, provenance(f), defects, counts)
+        return ScanInfo(Path(path), kind, i0, nominal, phantom, truth, sim, provenance(f), defects, counts,
+                        _import_settings(f))
+
+
+def _import_settings(f: h5py.File) -> dict:
+    """The ``/import`` group's settings, parsed; empty when absent or not a JSON object (they only
+    describe what the import did: a scan without them is read all the same)."""
+    raw = f["import"].attrs.get("settings") if "import" in f else None
+    try:
+        st = json.loads(raw) if raw is not None else {}
+    except (TypeError, ValueError):
+        return {}
+    return st if isinstance(st, dict) else {}
 
 
 def _projections(f: h5py.File, p: str) -> h5py.Dataset:
