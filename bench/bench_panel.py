@@ -67,6 +67,7 @@ I0 = 3e4
 OFFSET, TURN = (10.0, 0.0, 5.0), 17.0
 GAIN_NOISE, GAIN_FAMILY, GAIN_ALL = 2.7, 2.2, 2.0
 DEAD_COST, BIAS_PX = 0.10, 0.003
+SLOW_WINDOW = 15  # views: the per-BB error's moving mean (what an orbit-smooth fit cannot average)
 WRONG_TOL_PX = 2.0
 
 
@@ -126,6 +127,28 @@ def scene(n_views: int, seed: int = 3, jitter: bool = True):
     return nominal, true, placed, drawing
 
 
+def per_bb_bias(err: np.ndarray, good: np.ndarray, window: int = SLOW_WINDOW) -> dict:
+    """The centres' error that repeats from view to view, per BB: ``bb_bias_rms`` the RMS over BBs of
+    each BB's mean error over the views (px per coordinate), and ``slow_rms`` the RMS of each BB's
+    error averaged over ``window`` consecutive views (circularly; what an orbit-smooth fit cannot
+    average away), each beside what white noise of the centres' RMS alone would give
+    (``bb_bias_noise``, ``slow_noise``)."""
+    e = np.where(good[..., None], err, np.nan)  # (N, M, 2)
+    n_ok = good.sum(0)
+    per_bb = np.nanmean(e, axis=0)[n_ok > 0]
+    rms = float(np.sqrt(np.nanmean(e ** 2)))
+    k = np.ones(window)
+    num = np.stack([np.apply_along_axis(lambda x: np.convolve(np.concatenate([x[-window:], x, x[:window]]), k,
+                                                              "same")[window:-window], 0, np.nan_to_num(e[..., c]))
+                    for c in range(2)], -1)
+    cnt = np.apply_along_axis(lambda x: np.convolve(np.concatenate([x[-window:], x, x[:window]]), k,
+                                                    "same")[window:-window], 0, good.astype(float))
+    slow = np.where(cnt[..., None] >= window // 2, num / np.maximum(cnt[..., None], 1), np.nan)
+    return {"bb_bias_rms": float(np.sqrt(np.mean(per_bb ** 2))),
+            "bb_bias_noise": float(rms / np.sqrt(np.mean(n_ok[n_ok > 0]))),
+            "slow_rms": float(np.sqrt(np.nanmean(slow ** 2))), "slow_noise": float(rms / np.sqrt(window))}
+
+
 def run_row(row: Row, prim: np.ndarray, nominal, true, placed, drawing, tmp: Path, centres: str = "centroid",
             lag: str = "off") -> dict:
     from tests.flatpanel import Panel, import_panel_scan
@@ -163,6 +186,7 @@ def run_row(row: Row, prim: np.ndarray, nominal, true, placed, drawing, tmp: Pat
     out.update(wrong=int(wrong.sum()), found=int(good.sum()))
     if len(e):
         out.update(bias_u=float(e[:, 0].mean()), bias_v=float(e[:, 1].mean()), rms=float(np.sqrt(np.mean(e ** 2))))
+        out.update(per_bb_bias(det.uv - bb_uv, good))
     t2 = time.perf_counter()
     for m in ("refine", "smooth"):
         try:
@@ -268,6 +292,10 @@ def main(argv=None) -> int:
                   f"{'ok' if not miss else 'MISS ' + ''.join(miss)} (gain >= {row.gain_target()})", flush=True)
             if r["error"]:
                 print(f"{'':<18}   {r['error'][:240]}")
+            if r.get("bb_bias_rms") is not None:
+                print(f"{'':<18}   per BB: mean error RMS {r['bb_bias_rms']:.4f} px (noise alone "
+                      f"{r['bb_bias_noise']:.4f}), over {SLOW_WINDOW} views {r['slow_rms']:.4f} px (noise alone "
+                      f"{r['slow_noise']:.4f})")
             le = r.get("lag_estimated")
             if le:
                 a_txt = "not measured" if le["a"] is None else f"a = {100 * le['a']:.3f} % +/- {100 * le['sigma']:.3f} %"
