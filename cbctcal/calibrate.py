@@ -1097,9 +1097,7 @@ def calibrate_file(bbs_path, output, *, method: str = DEFAULT_METHOD, force: boo
     _check_policy(max_filled_fraction, max_gap_deg)  # bad limits are refused before the work
     bf = read_bbs(bbs_path) if bbfile is None else bbfile
     res = calibrate_detections(bf, method, progress=progress, **kw)
-    res.details.coverage = cov = Coverage.from_dict(coverage(res.nominal, (res.fits.flags & FLAG_FILLED) == 0,
-                                                             max_filled_fraction=max_filled_fraction,
-                                                             max_gap_deg=max_gap_deg))
+    res.details.coverage = cov = res.coverage(max_filled_fraction=max_filled_fraction, max_gap_deg=max_gap_deg)
     if not cov.complete:
         why = _filled_why(bf.detections.notes.get("views_not_ok", {}), cov.filled_views)
         if why:
