@@ -99,10 +99,8 @@ def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_mov
         if s.labels.ambiguity:
             click.echo(f"  labels: {s.labels.ambiguity} "
                        f"({s.labels.reported_as or 'no pose measured'})")
-        if s.lag_estimated:
-            from ..detect.lag import LagEstimate
-
-            click.echo("  " + LagEstimate.from_dict(s.lag_estimated).line())
+        if s.lag_estimated is not None:
+            click.echo("  " + s.lag_estimated.line())
         bad = s.views_not_ok_reasons
         if bad:
             click.echo(f"  {s.views_not_ok} views not usable, e.g. " +

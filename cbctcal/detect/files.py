@@ -15,6 +15,7 @@ from ..phantom import Phantom
 from ..results import Result, rfield
 from .axis import PhantomPose
 from .candidates import describe_noise, noise_report
+from .lag import LagEstimate
 from .model import PhantomModel
 from .scan import detect_projections
 from .settings import DetectError, DetectSettings
@@ -151,9 +152,9 @@ class DetectSummary(Result):
         file's notes keep it; None when not measured).
     labels : LabelsSummary
         The labels' ambiguity.
-    lag_estimated : dict or None
+    lag_estimated : LagEstimate or None
         ``detect --lag auto``: the lag measured from the scan and whether it was corrected
-        (:meth:`cbctcal.detect.lag.LagEstimate.as_dict`); None (not written) with ``--lag off``.
+        (:class:`cbctcal.detect.lag.LagEstimate`); None (not written) with ``--lag off``.
     warnings : list of str
         Lines for ``cbctcal: warning:``.
     """
@@ -172,7 +173,7 @@ class DetectSummary(Result):
     phantom_pose: PhantomPose | None
     labels: LabelsSummary
     warnings: list = field(default_factory=list)
-    lag_estimated: dict | None = rfield(None, omit="none")
+    lag_estimated: LagEstimate | None = rfield(None, omit="none")
 
 
 @dataclass
@@ -224,7 +225,7 @@ def summarise(det: BBDetections) -> DetectSummary:
                              reported_as=(det.notes.get("phantom_pose") or {}).get("reported_as", ""),
                              undecided_views=det.notes.get("views_labels_undecided", [])),
         warnings=det.notes.get("warnings", []),
-        lag_estimated=det.notes.get("lag_estimated"),
+        lag_estimated=LagEstimate.from_dict(lag) if (lag := det.notes.get("lag_estimated")) else None,
     )
 
 

@@ -33,7 +33,7 @@ corrected again: the estimate is then of the lag left after the import's correct
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -42,6 +42,7 @@ from scipy.ndimage import map_coordinates
 from ..geometry import project_points
 from ..importers.common import ImportFormatError
 from ..measured import BB_FOUND
+from ..results import Result
 from .candidates import find_candidates, to_line_integral
 from .matrices import axis_angle, radii_from_P
 
@@ -60,7 +61,7 @@ LAG_MIN_PIXELS, LAG_MIN_PAIRS = 200, 3
 
 
 @dataclass
-class LagEstimate:
+class LagEstimate(Result):
     """The lag coefficient measured from a scan's ghosts, and what detection did with it.
 
     Attributes
@@ -86,6 +87,8 @@ class LagEstimate:
     first, residual, residual_sigma : float or None
         When applied: the first estimate, and the lag measured on the projections corrected with it
         (with its standard error); ``a`` is their sum when the residual is significant.
+    model, rule : str
+        The lag model measured and the rule that decides a correction, in words.
     """
 
     a: float | None
@@ -102,6 +105,8 @@ class LagEstimate:
     first: float | None = None
     residual: float | None = None
     residual_sigma: float | None = None
+    model: str = "y_n = (1 - a) x_n + a x_(n-1), views in scan order taken as acquisition order"
+    rule: str = f"corrected when a >= {LAG_SIGNIFICANCE:g} sigma and a >= {LAG_FLOOR:g}"
 
     @property
     def significant(self) -> bool:
@@ -109,27 +114,14 @@ class LagEstimate:
         return (self.a is not None and self.sigma is not None and self.a >= LAG_FLOOR
                 and self.a >= LAG_SIGNIFICANCE * self.sigma)
 
-    def as_dict(self) -> dict:
-        """The estimate as a JSON-ready dict (detect's notes, ``lag_estimated``).
-
-        Returns
-        -------
-        dict
-            The attributes, with the model and the thresholds.
-        """
-        d = asdict(self)
-        d["model"] = "y_n = (1 - a) x_n + a x_(n-1), views in scan order taken as acquisition order"
-        d["rule"] = f"corrected when a >= {LAG_SIGNIFICANCE:g} sigma and a >= {LAG_FLOOR:g}"
-        return d
-
     @classmethod
     def from_dict(cls, d: dict) -> "LagEstimate":
-        """The estimate from :meth:`as_dict`'s dict (the extra keys ignored).
+        """The estimate from its :meth:`~cbctcal.results.Result.to_dict` (a BB file's notes; unknown keys ignored).
 
         Parameters
         ----------
         d : dict
-            As :meth:`as_dict` wrote it.
+            As ``to_dict`` wrote it.
 
         Returns
         -------

@@ -211,7 +211,7 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
         from .lag import lag_step
 
         est, frames = lag_step(results, frames, N, nominal, model, s, kind, i0, grid, defects, lag_imported)
-        notes_extra["lag_estimated"] = est.as_dict()
+        notes_extra["lag_estimated"] = est.to_dict()
     if s.centres == "model":
         notes_extra["centres"] = _model_centres(results, frames, model, s, kind, i0, defects)
     return _assemble(results, model, nominal, s, g, fit, axis, best, disagree, pose, notes_extra, edge)
