@@ -138,11 +138,13 @@ def per_bb_bias(err: np.ndarray, good: np.ndarray, window: int = SLOW_WINDOW) ->
     per_bb = np.nanmean(e, axis=0)[n_ok > 0]
     rms = float(np.sqrt(np.nanmean(e ** 2)))
     k = np.ones(window)
-    num = np.stack([np.apply_along_axis(lambda x: np.convolve(np.concatenate([x[-window:], x, x[:window]]), k,
-                                                              "same")[window:-window], 0, np.nan_to_num(e[..., c]))
-                    for c in range(2)], -1)
-    cnt = np.apply_along_axis(lambda x: np.convolve(np.concatenate([x[-window:], x, x[:window]]), k,
-                                                    "same")[window:-window], 0, good.astype(float))
+
+    def moving_sum(a):  # over views (axis 0), circularly
+        return np.apply_along_axis(lambda x: np.convolve(np.concatenate([x[-window:], x, x[:window]]), k,
+                                                         "same")[window:-window], 0, a)
+
+    num = np.stack([moving_sum(np.nan_to_num(e[..., c])) for c in range(2)], -1)
+    cnt = moving_sum(good.astype(float))
     slow = np.where(cnt[..., None] >= window // 2, num / np.maximum(cnt[..., None], 1), np.nan)
     return {"bb_bias_rms": float(np.sqrt(np.mean(per_bb ** 2))),
             "bb_bias_noise": float(rms / np.sqrt(np.mean(n_ok[n_ok > 0]))),
