@@ -5,7 +5,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -15,10 +15,12 @@ from ..phantom import Phantom
 from ..results import Result, rfield
 from .axis import PhantomPose
 from .candidates import describe_noise, noise_report
-from .lag import LagEstimate
 from .model import PhantomModel
 from .scan import detect_projections
 from .settings import DetectError, DetectSettings
+
+if TYPE_CHECKING:  # the lag module loads only when detect measures lag (--lag auto)
+    from .lag import LagEstimate
 
 
 def detect_scan(scan: ScanInfo | str, *, phantom: Phantom | None = None, settings: DetectSettings | None = None,
@@ -98,6 +100,15 @@ def _imported_lag(info: ScanInfo) -> tuple | None:
     lag = (info.import_settings.get("corrections") or {}).get("lag")
     a = lag.get("coefficients") if isinstance(lag, dict) else None
     return tuple(float(x) for x in a) if a else None
+
+
+def _lag_estimate(d: dict | None) -> "LagEstimate | None":
+    """A BB file's ``lag_estimated`` note typed (None without one: ``--lag off``)."""
+    if not d:
+        return None
+    from .lag import LagEstimate
+
+    return LagEstimate.from_dict(d)
 
 
 @dataclass
@@ -225,7 +236,7 @@ def summarise(det: BBDetections) -> DetectSummary:
                              reported_as=(det.notes.get("phantom_pose") or {}).get("reported_as", ""),
                              undecided_views=det.notes.get("views_labels_undecided", [])),
         warnings=det.notes.get("warnings", []),
-        lag_estimated=LagEstimate.from_dict(lag) if (lag := det.notes.get("lag_estimated")) else None,
+        lag_estimated=_lag_estimate(det.notes.get("lag_estimated")),
     )
 
 
