@@ -28,7 +28,7 @@ The true orbit is the linac preset without its per-view jitter (bench/bench_comp
 smooth's gain with noise alone is ~1.5 at 180 views, without it ~2.7, the issue's reference value.
 
 Run: .venv/bin/python bench/bench_panel.py [--views 180] [--only noise,lag] [--jitter] [--keep DIR] [--json FILE]
-     [--centres centroid|model] [--lag off|auto]
+     [--centres centroid|model] [--lag off|auto] [--scatter off|auto]
 ``--lag auto``: detect measures the lag from the scan (``DetectSettings(lag="auto")``) and corrects it when
 significant; each row then prints the lag detect measured and what it did.
 Exit status 1 if a target is missed (today's detection does not model the panel: several are).
@@ -55,7 +55,7 @@ from bench_detect import wrong_label_mask  # noqa: E402
 
 from cbctcal.calibrate import calibrate  # noqa: E402
 from cbctcal.detect import detect_scan  # noqa: E402
-from cbctcal.detect.settings import CENTRE_MODES, LAG_MODES, DetectSettings  # noqa: E402
+from cbctcal.detect.settings import CENTRE_MODES, LAG_MODES, SCATTER_MODES, DetectSettings  # noqa: E402
 from cbctcal.errors import CbctcalError  # noqa: E402
 from cbctcal.geometry import Detector, circular_orbit
 from cbctcal.flex import FlexModel, perturb_orbit
@@ -152,7 +152,7 @@ def per_bb_bias(err: np.ndarray, good: np.ndarray, window: int = SLOW_WINDOW) ->
 
 
 def run_row(row: Row, prim: np.ndarray, nominal, true, placed, drawing, tmp: Path, centres: str = "centroid",
-            lag: str = "off") -> dict:
+            lag: str = "off", scatter: str = "off") -> dict:
     from tests.flatpanel import Panel, import_panel_scan
     from cbctcal.io import read_scan_info
     from tests.rtk_render import read_truth
@@ -175,12 +175,13 @@ def run_row(row: Row, prim: np.ndarray, nominal, true, placed, drawing, tmp: Pat
     t1 = time.perf_counter()
     try:
         det, info = detect_scan(ps.scan, phantom=load_phantom("cho24"),  # the layout only
-                                settings=DetectSettings(centres=centres, lag=lag))
+                                settings=DetectSettings(centres=centres, lag=lag, scatter=scatter))
     except CbctcalError as e:
         out["error"] = f"detect: {e}"[:300]
         return out
     out["detect_s"] = time.perf_counter() - t1
     out["lag_estimated"] = det.notes.get("lag_estimated")
+    out["scatter_estimated"] = det.notes.get("scatter_estimated")
     out["usable"] = int(det.view_ok.sum())
     wrong = wrong_label_mask(det.uv, det.status, bb_uv, WRONG_TOL_PX)
     good = (det.status == BB_FOUND) & ~wrong
@@ -242,6 +243,9 @@ def main(argv=None) -> int:
                     help="detect's BB centres (model: the panel's PSF and a sloped background, slower)")
     ap.add_argument("--lag", choices=LAG_MODES, default="off",
                     help="detect's lag (auto: measured from the scan's ghosts, corrected when significant)")
+    ap.add_argument("--scatter", choices=SCATTER_MODES, default="off",
+                    help="detect's scatter slope along the phantom axis (auto: measured from the tube's background, "
+                         "removed when significant)")
     a = ap.parse_args(argv)
     from tests.flatpanel import import_options, render_primary
 
@@ -254,7 +258,7 @@ def main(argv=None) -> int:
     print(f"flat panel artefacts: {a.views} views of 512^2 at 0.8 mm, SID 1000, SDD 1536, linac flexmap "
           f"({'with its per-view jitter' if a.jitter else 'without its per-view jitter'}), cho24 at "
           f"{OFFSET} mm turned {TURN:g} deg; itk-rtk ({a.rays} x {a.rays} rays per pixel) through tests/flatpanel.py, "
-          f"uint16 TIFFs (16 darks, 16 flats) imported with `cbctcal import --dark --flat`; detect ({a.centres} centres, lag {a.lag}) told the layout "
+          f"uint16 TIFFs (16 darks, 16 flats) imported with `cbctcal import --dark --flat`; detect ({a.centres} centres, lag {a.lag}, scatter {a.scatter}) told the layout "
           f"only; calibrate refine and smooth; I0 {I0:g} Poisson in every row, seed 1.\n"
           f"targets: smooth's gain >= {GAIN_NOISE} (noise), >= {GAIN_FAMILY} (each family), >= {GAIN_ALL} (all); "
           f"dead lines: refine <= {1 + DEAD_COST:.2f} x noise-only, 0 filled views; |bias| <= {BIAS_PX} px per axis.\n"
@@ -277,7 +281,7 @@ def main(argv=None) -> int:
                 print(f"{row.name:<18} | skipped: `cbctcal import` has no --defect-map yet")
                 continue
             t0 = time.perf_counter()
-            r = run_row(row, prim, nominal, true, placed, drawing, tmp, a.centres, a.lag)
+            r = run_row(row, prim, nominal, true, placed, drawing, tmp, a.centres, a.lag, a.scatter)
             if row.group == "noise":
                 noise_refine = r["refine"]
             if r["refine"] is not None and noise_refine:
@@ -303,6 +307,11 @@ def main(argv=None) -> int:
                 a_txt = "not measured" if le["a"] is None else f"a = {100 * le['a']:.3f} % +/- {100 * le['sigma']:.3f} %"
                 print(f"{'':<18}   detect's lag: {a_txt}, {'corrected' if le['applied'] else 'not corrected'} "
                       f"({le['why'][:150]})")
+            se = r.get("scatter_estimated")
+            if se:
+                sl = ", ".join(f"ring {x['ring']} {1e4 * x['slope']:+.2f} +/- {1e4 * x['sigma']:.2f}" for x in se["rings"])
+                print(f"{'':<18}   detect's scatter slope (1e-4/px): {sl or 'not measured'}, "
+                      f"{'removed' if se['applied'] else 'not removed'} ({se['why'][:150]})")
             if r["defects"].get("total"):
                 print(f"{'':<18}   import's defect map: " + ", ".join(f"{k} {v}" for k, v in r["defects"].items()))
     if a.json:

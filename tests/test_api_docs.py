@@ -100,6 +100,8 @@ MODULES = [
     "detect/consistency.py",
     "detect/files.py",
     "detect/lag.py",
+    "detect/remeasure.py",
+    "detect/scatter.py",
     "detect/matrices.py",
     "detect/model.py",
     "detect/neighbours.py",

@@ -21,6 +21,7 @@ CHOICES = {
     ("calibrate", "--refine-phantom"): ("cbctcal.calibrate", "PHANTOM_REFINEMENTS", False),
     ("detect", "--centres"): ("cbctcal.detect.settings", "CENTRE_MODES", False),
     ("detect", "--lag"): ("cbctcal.detect.settings", "LAG_MODES", False),
+    ("detect", "--scatter"): ("cbctcal.detect.settings", "SCATTER_MODES", False),
     ("reconstruct", "--window"): ("cbctcal.reconstruct", "WINDOWS", False),
     ("import", "--format"): ("cbctcal.importers", "FORMATS", False),
     ("import", "--raw-dtype"): ("cbctcal.importers", "DTYPES", False),

@@ -40,9 +40,14 @@ from .types import Finite
                 help="The panel's lag left in the projections: 'auto' measures it from the ghosts of the previous "
                      "view's shadows (views in acquisition order) and, when significant, corrects the projections "
                      "and measures the centres again; 'off' leaves it (docs/DETECT.md).")
+@library_option("--scatter", "scatter", default=".detect:DetectSettings.scatter", show_default=True,
+                type=LibraryChoice(".detect.settings:SCATTER_MODES"),
+                help="Scatter's slope along the phantom's axis: 'auto' measures it from the background of the tube's "
+                     "image about each ring and, when significant, removes it from the projections and measures "
+                     "the centres again; 'off' leaves it (docs/DETECT.md).")
 @common_options
-def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_moved, centres, lag, output, force, quiet,
-           as_json):
+def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_moved, centres, lag, scatter, output,
+           force, quiet, as_json):
     """Find, label and localise every BB of the phantom in every projection.
 
     Detection is told only the phantom's layout (its file) and the scan's rough nominal
@@ -75,7 +80,7 @@ def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_mov
     ph = load_phantom(phantom) if phantom else None
     settings = DetectSettings(min_found=min_found, min_per_ring=min_per_ring, max_tilt=max_tilt,
                               max_offset=max_offset, max_moved=max_moved, centres=centres,
-                              lag=lag)
+                              lag=lag, scatter=scatter)
     with progress_bar(info.n_views, "detect", quiet or as_json) as adv:
         summary = detect_file(info, output, phantom=ph, settings=settings, force=force, progress=adv,
                               command=command_provenance())
@@ -101,6 +106,8 @@ def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_mov
                        f"({s.labels.reported_as or 'no pose measured'})")
         if s.lag_estimated is not None:
             click.echo("  " + s.lag_estimated.line())
+        if s.scatter_estimated is not None:
+            click.echo("  " + s.scatter_estimated.line())
         bad = s.views_not_ok_reasons
         if bad:
             click.echo(f"  {s.views_not_ok} views not usable, e.g. " +

@@ -19,8 +19,9 @@ from .model import PhantomModel
 from .scan import detect_projections
 from .settings import DetectError, DetectSettings
 
-if TYPE_CHECKING:  # the lag module loads only when detect measures lag (--lag auto)
+if TYPE_CHECKING:  # the lag and scatter modules load only when detect measures them (--lag / --scatter auto)
     from .lag import LagEstimate
+    from .scatter import ScatterEstimate
 
 
 def detect_scan(scan: ScanInfo | str, *, phantom: Phantom | None = None, settings: DetectSettings | None = None,
@@ -111,6 +112,15 @@ def _lag_estimate(d: dict | None) -> "LagEstimate | None":
     return LagEstimate.from_dict(d)
 
 
+def _scatter_estimate(d: dict | None) -> "ScatterEstimate | None":
+    """A BB file's ``scatter_estimated`` note typed (None without one: ``--scatter off``)."""
+    if not d:
+        return None
+    from .scatter import ScatterEstimate
+
+    return ScatterEstimate.from_dict(d)
+
+
 @dataclass
 class LabelsSummary(Result):
     """What the labels of a scan's detections can and cannot tell (:attr:`DetectSummary.labels`).
@@ -166,6 +176,10 @@ class DetectSummary(Result):
     lag_estimated : LagEstimate or None
         ``detect --lag auto``: the lag measured from the scan and whether it was corrected
         (:class:`cbctcal.detect.lag.LagEstimate`); None (not written) with ``--lag off``.
+    scatter_estimated : ScatterEstimate or None
+        ``detect --scatter auto``: scatter's slope along the phantom's axis as measured, and whether
+        it was removed (:class:`cbctcal.detect.scatter.ScatterEstimate`); None (not written) with
+        ``--scatter off``.
     warnings : list of str
         Lines for ``cbctcal: warning:``.
     """
@@ -185,6 +199,7 @@ class DetectSummary(Result):
     labels: LabelsSummary
     warnings: list = field(default_factory=list)
     lag_estimated: LagEstimate | None = rfield(None, omit="none")
+    scatter_estimated: ScatterEstimate | None = rfield(None, omit="none")
 
 
 @dataclass
@@ -237,6 +252,7 @@ def summarise(det: BBDetections) -> DetectSummary:
                              undecided_views=det.notes.get("views_labels_undecided", [])),
         warnings=det.notes.get("warnings", []),
         lag_estimated=_lag_estimate(det.notes.get("lag_estimated")),
+        scatter_estimated=_scatter_estimate(det.notes.get("scatter_estimated")),
     )
 
 

@@ -212,6 +212,11 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
 
         est, frames = lag_step(results, frames, N, nominal, model, s, kind, i0, grid, defects, lag_imported)
         notes_extra["lag_estimated"] = est.to_dict()
+    if s.scatter == "auto":  # scatter's slope along the phantom's axis, measured from the tube's background
+        from .scatter import scatter_step
+
+        sc, frames = scatter_step(results, frames, nominal, model, s, kind, i0, grid, defects)
+        notes_extra["scatter_estimated"] = sc.to_dict()
     if s.centres == "model":
         notes_extra["centres"] = _model_centres(results, frames, model, s, kind, i0, defects)
     return _assemble(results, model, nominal, s, g, fit, axis, best, disagree, pose, notes_extra, edge)
@@ -536,7 +541,7 @@ def _assemble(results: list, model: PhantomModel, nominal: Orbit, s: DetectSetti
                   "with annulus-median background",
         # (the default centroid mode is not written: its files are as they were)
         "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(s).items()
-                     if not (k == "centres" and v == "centroid") and not (k == "lag" and v == "off")},
+                     if not (k == "centres" and v == "centroid") and not (k in ("lag", "scatter") and v == "off")},
         "view_rule": model.rule.describe() if model.rule is not None else "",
         "labelling_per_view": {**counts, "failed": int(N - sum(counts.values()))},
         "start_per_view": {"pose-free": int(np.sum(starts == "pose-free")), "predicted": int(np.sum(starts == "predicted"))},

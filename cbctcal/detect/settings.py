@@ -27,6 +27,11 @@ CENTRE_MODES = ("centroid", "model")
 #: measured from the scan's BB shadows; the projections corrected and the centres measured again
 #: when it is significant).
 LAG_MODES = ("off", "auto")
+#: What :class:`DetectSettings` ``scatter`` does about scatter's slope along the phantom's axis
+#: (:mod:`cbctcal.detect.scatter`): ``"off"`` (nothing, the default) or ``"auto"`` (measured from the
+#: background of the tube's image about each ring; the projections corrected and the centres measured
+#: again when it is significant).
+SCATTER_MODES = ("off", "auto")
 
 FLIP_HINT = ("the panel seems to be read out mirrored (rows or columns reversed): re-import the scan with "
              "`cbctcal import --flip-cols` (or --flip-rows; either one, a panel rotation makes up the other)")
@@ -76,6 +81,10 @@ class DetectSettings:
         ``"auto"``: its coefficient measured from the ghosts of the previous view's shadows (views
         in acquisition order), and when significant the projections corrected and the centres
         measured again (:mod:`cbctcal.detect.lag`; docs/DETECT.md, "Lag left in the projections").
+    scatter : scatter's slope along the phantom's axis (:data:`SCATTER_MODES`): ``"off"`` (default) or
+        ``"auto"``: measured in each view from the background of the tube's image about the rings,
+        and when significant removed from the projections and the centres measured again
+        (:mod:`cbctcal.detect.scatter`; docs/DETECT.md, "Scatter's slope under the rings").
     """
 
     min_found: int | None = None
@@ -98,14 +107,17 @@ class DetectSettings:
     background_length: float = 2.5
     centres: str = "centroid"
     lag: str = "off"
+    scatter: str = "off"
 
     def __post_init__(self):
         if self.lag not in LAG_MODES:
             raise DetectError(f"detect setting lag must be one of {', '.join(LAG_MODES)}, not {self.lag!r}")
+        if self.scatter not in SCATTER_MODES:
+            raise DetectError(f"detect setting scatter must be one of {', '.join(SCATTER_MODES)}, not {self.scatter!r}")
         if self.centres not in CENTRE_MODES:
             raise DetectError(f"detect setting centres must be one of {', '.join(CENTRE_MODES)}, not {self.centres!r}")
         for k, v in asdict(self).items():
-            if k in ("centres", "lag"):
+            if k in ("centres", "lag", "scatter"):
                 continue
             vals = v if isinstance(v, (tuple, list)) else (v,)
             for x in vals:
