@@ -309,7 +309,7 @@ def main(argv=None) -> int:
                       f"({le['why'][:150]})")
             se = r.get("scatter_estimated")
             if se:
-                sl = ", ".join(f"ring {x['ring']} {1e4 * x['slope']:+.2f} +/- {1e4 * x['sigma']:.2f}" for x in se["rings"])
+                sl = ", ".join(f"ring {x['ring']} {1e4 * x['slope']:+.3f} +/- {1e4 * x['sigma']:.3f}" for x in se["rings"])
                 print(f"{'':<18}   detect's scatter slope (1e-4/px): {sl or 'not measured'}, "
                       f"{'removed' if se['applied'] else 'not removed'} ({se['why'][:150]})")
             if r["defects"].get("total"):

@@ -96,8 +96,8 @@ class ScatterEstimate(Result):
     why: str = ""
     remeasured: int = 0
     kept: int = 0
-    model: str = ("background transmission a(x) + g(x) (w - w_ring) in a band about each ring along the "
-                  "phantom axis' image, g of degree 2 across it; the field with those slopes removed")
+    model: str = ("transmission off the BBs' shadows a(x) + g(x) (w - w_ring) in a band about each ring along "
+                  "the phantom axis' image, g of degree 2 across it; the field with those slopes removed")
     rule: str = f"corrected when a ring's mean slope >= {SCATTER_SIGNIFICANCE:g} sigma and >= {SCATTER_FLOOR:g} per px"
 
     @classmethod
@@ -129,7 +129,7 @@ class ScatterEstimate(Result):
         if not self.rings:
             return f"scatter: not measured ({self.why})"
         what = "corrected" if self.applied else "not corrected"
-        slopes = ", ".join(f"ring {r['ring']} {1e4 * r['slope']:+.2f} +/- {1e4 * r['sigma']:.2f}" for r in self.rings)
+        slopes = ", ".join(f"ring {r['ring']} {1e4 * r['slope']:+.3f} +/- {1e4 * r['sigma']:.3f}" for r in self.rings)
         return f"scatter: slope along the axis (1e-4 of the beam per px) {slopes} over {self.views} views; {what} ({self.why})"
 
 
