@@ -135,6 +135,24 @@ class Result:
             out = {**first, **{k: v for k, v in out.items() if k not in first}}
         return out
 
+    @classmethod
+    def from_fields(cls, d: dict):
+        """The result from a flat dict keyed by its fields' names (as :meth:`to_dict` writes a result
+        without keys, flattening or omissions; a BB file's notes): unknown keys are ignored, missing
+        ones take their defaults.
+
+        Parameters
+        ----------
+        d : dict
+            The fields' values by name.
+
+        Returns
+        -------
+        Result
+            An instance of ``cls``.
+        """
+        return cls(**{f.name: d[f.name] for f in dataclasses.fields(cls) if f.name in d})
+
 
 def as_read(result: Result, keys) -> Result:
     """Make ``result``'s :meth:`Result.to_dict` write ``keys`` (the keys of the JSON it was read from)

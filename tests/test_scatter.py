@@ -129,7 +129,7 @@ def test_scatter_setting_is_checked():
         DetectSettings(scatter="on")
     e = ScatterEstimate(rings=[{"ring": 0, "slope": 1.3e-3, "sigma": 1e-6, "views": 40}], views=40, applied=True,
                         why="w")
-    assert ScatterEstimate.from_dict(e.to_dict()) == e
+    assert ScatterEstimate.from_fields(e.to_dict()) == e
     assert "ring 0 +13.000 +/- 0.010" in e.line() and "corrected" in e.line()
     assert "not measured" in ScatterEstimate(why="no tube").line()
 

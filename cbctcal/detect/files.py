@@ -109,7 +109,7 @@ def _lag_estimate(d: dict | None) -> "LagEstimate | None":
         return None
     from .lag import LagEstimate
 
-    return LagEstimate.from_dict(d)
+    return LagEstimate.from_fields(d)
 
 
 def _scatter_estimate(d: dict | None) -> "ScatterEstimate | None":
@@ -118,7 +118,7 @@ def _scatter_estimate(d: dict | None) -> "ScatterEstimate | None":
         return None
     from .scatter import ScatterEstimate
 
-    return ScatterEstimate.from_dict(d)
+    return ScatterEstimate.from_fields(d)
 
 
 @dataclass

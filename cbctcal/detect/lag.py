@@ -115,24 +115,6 @@ class LagEstimate(Result):
         return (self.a is not None and self.sigma is not None and self.a >= LAG_FLOOR
                 and self.a >= LAG_SIGNIFICANCE * self.sigma)
 
-    @classmethod
-    def from_dict(cls, d: dict) -> "LagEstimate":
-        """The estimate from its :meth:`~cbctcal.results.Result.to_dict` (a BB file's notes; unknown keys ignored).
-
-        Parameters
-        ----------
-        d : dict
-            As ``to_dict`` wrote it.
-
-        Returns
-        -------
-        LagEstimate
-            The estimate.
-        """
-        from dataclasses import fields
-
-        return cls(**{f.name: d[f.name] for f in fields(cls) if f.name in d})
-
     def line(self) -> str:
         """One line for ``cbctcal detect``'s output.
 

@@ -100,24 +100,6 @@ class ScatterEstimate(Result):
                   "the phantom axis' image, g of degree 2 across it; the field with those slopes removed")
     rule: str = f"corrected when a ring's mean slope >= {SCATTER_SIGNIFICANCE:g} sigma and >= {SCATTER_FLOOR:g} per px"
 
-    @classmethod
-    def from_dict(cls, d: dict) -> "ScatterEstimate":
-        """The estimate from its :meth:`~cbctcal.results.Result.to_dict` (a BB file's notes; unknown keys ignored).
-
-        Parameters
-        ----------
-        d : dict
-            As ``to_dict`` wrote it.
-
-        Returns
-        -------
-        ScatterEstimate
-            The estimate.
-        """
-        from dataclasses import fields
-
-        return cls(**{f.name: d[f.name] for f in fields(cls) if f.name in d})
-
     def line(self) -> str:
         """One line for ``cbctcal detect``'s output.
 
