@@ -13,7 +13,9 @@ bench/bench_compare.py's ``scan()``), scored against the true orbit.
 Per row: usable views (detect's view_ok), filled views (smooth's coverage; refine's in brackets),
 the held-out FOV-grid reprojection RMS (px, ``calib.orbit.accuracy``) of refine and smooth, smooth's
 gain (refine / smooth), refine's cost over the noise-only row (refine / noise-only refine - 1), and the centres of the correctly labelled found BBs against the truth's
-projections: bias (mean of found - true, u and v, px) and RMS (px, per coordinate).
+projections: bias (mean of found - true, u and v, px) and RMS (px, per coordinate); under each row the
+per-BB error that repeats over the views and the RMS of (found - true) / the stated sigma (1 when the
+stated errors are honest).
 
 Targets (the issue): smooth's gain >= 2.7 with noise alone, >= 2.2 for each family, >= 2.0 with all
 of them; the dead lines (row "dead lines") cost refine <= 10 % over the noise-only scan and fill no view; |bias| <= 0.003
@@ -190,6 +192,7 @@ def run_row(row: Row, prim: np.ndarray, nominal, true, placed, drawing, tmp: Pat
     if len(e):
         out.update(bias_u=float(e[:, 0].mean()), bias_v=float(e[:, 1].mean()), rms=float(np.sqrt(np.mean(e ** 2))))
         out.update(per_bb_bias(det.uv - bb_uv, good))
+        out["pull"] = float(np.sqrt(np.mean((e / det.sigma[good][:, None]) ** 2)))  # residual / stated sigma
     t2 = time.perf_counter()
     for m in ("refine", "smooth"):
         try:
@@ -301,7 +304,7 @@ def main(argv=None) -> int:
             if r.get("bb_bias_rms") is not None:
                 print(f"{'':<18}   per BB: mean error RMS {r['bb_bias_rms']:.4f} px (noise alone "
                       f"{r['bb_bias_noise']:.4f}), over {SLOW_WINDOW} views {r['slow_rms']:.4f} px (noise alone "
-                      f"{r['slow_noise']:.4f})")
+                      f"{r['slow_noise']:.4f}); residual / stated sigma RMS {r['pull']:.2f}")
             le = r.get("lag_estimated")
             if le:
                 a_txt = "not measured" if le["a"] is None else f"a = {100 * le['a']:.3f} % +/- {100 * le['sigma']:.3f} %"
