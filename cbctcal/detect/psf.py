@@ -25,12 +25,22 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import i0e, i1e
 
-#: Gauss-Legendre nodes of the radial convolution (theta in [0, pi/2]).
+#: The most Gauss-Legendre nodes of the radial convolution (theta in [0, pi/2]).
 _N_NODES = 64
-_X, _W = np.polynomial.legendre.leggauss(_N_NODES)
-_THETA = 0.25 * np.pi * (_X + 1.0)
-_WT = 0.25 * np.pi * _W
-_SIN, _COS = np.sin(_THETA), np.cos(_THETA)
+_NODES: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _nodes(R: float, sigma: float):
+    """(sin, cos, weight) of the Gauss-Legendre nodes in ``theta`` for a shadow of radius ``R`` blurred
+    by ``sigma``: ``8 ceil(3 R / (8 sigma))`` of them, 16 to 64 (the integrand's width in ``theta`` is
+    about ``sigma / R``; the profile and its derivatives then agree with 128 nodes' to 1e-9 for
+    ``R / sigma`` up to 28)."""
+    n = int(min(_N_NODES, max(16, 8 * math.ceil(3.0 * R / (8.0 * sigma))))) if sigma > 0 else _N_NODES
+    if n not in _NODES:
+        x, w = np.polynomial.legendre.leggauss(n)
+        th = 0.25 * np.pi * (x + 1.0)
+        _NODES[n] = (np.sin(th), np.cos(th), 0.25 * np.pi * w)
+    return _NODES[n]
 
 #: The variance (px^2) of a pixel's aperture, added to the PSF's.
 PIXEL_VAR = 1.0 / 12.0
@@ -61,14 +71,15 @@ def shadow_profile(rho: np.ndarray, A: float, R: float, sigma: float, derivative
     """
     rho = np.asarray(rho, float)
     s2 = sigma * sigma
-    r = R * _SIN  # nodes
-    e = np.exp(-A * _COS)
+    sn, cs, wt = _nodes(R, sigma)
+    r = R * sn  # nodes
+    e = np.exp(-A * cs)
     f = 1.0 - e
     z = rho[..., None] * r / s2
     E = np.exp(-0.5 * (rho[..., None] - r) ** 2 / s2)
     I0 = i0e(z)
     g = (r / s2) * E * I0
-    wj = _WT * R * _COS  # dr = R cos(theta) dtheta
+    wj = wt * R * cs  # dr = R cos(theta) dtheta
     D = (g * (wj * f)).sum(-1)
     if not derivatives:
         return D
@@ -76,9 +87,9 @@ def shadow_profile(rho: np.ndarray, A: float, R: float, sigma: float, derivative
     dg_drho = (r / s2) * E * (-(rho[..., None] / s2) * I0 + (r / s2) * I1)
     dg_dr = (E / s2) * (I0 - (r * r / s2) * I0 + (rho[..., None] * r / s2) * I1)
     dD_drho = (dg_drho * (wj * f)).sum(-1)
-    dD_dA = (g * (wj * _COS * e)).sum(-1)
+    dD_dA = (g * (wj * cs * e)).sum(-1)
     # D = sum w R cos f g(R sin): d/dR = sum w cos f (g + R sin g')
-    dD_dR = ((g + r * dg_dr) * (_WT * _COS * f)).sum(-1)
+    dD_dR = ((g + r * dg_dr) * (wt * cs * f)).sum(-1)
     return D, dD_drho, dD_dA, dD_dR
 
 
@@ -359,7 +370,7 @@ class _ShadowModel:
                 if np.any(An <= 0) or np.any(Rn <= 0.2 * r0) or np.any(Rn > 3 * r0 + 2):
                     lam *= 10
                     continue
-                fn, Jn = self.model(pn)
+                fn, _ = self.model(pn, jac=False)  # the Jacobian only for a step taken
                 if fn is None:
                     lam *= 10
                     continue
@@ -372,6 +383,7 @@ class _ShadowModel:
             if not accepted:
                 converged = True  # no step improves: at the minimum (to the arithmetic's precision)
                 break
+            _, Jn = self.model(pn)
             dc = np.max(np.abs(self.unpack(pn)[1] - self.unpack(p)[1]))
             rel = (chi2 - chi2n) / max(chi2, 1e-300)
             p, f, J, w, chi2 = pn, fn, Jn, wn, chi2n
@@ -527,20 +539,20 @@ def estimate_psf(images, centres, radii, *, i0_var: float | None = None, defects
         samples = [samples[k] for k in np.sort(rng.choice(len(samples), max_shadows, replace=False))]
     if len(samples) < 3:
         return PSFEstimate(np.nan, np.nan, len(samples), np.nan, False, f"only {len(samples)} isolated shadows")
-    starts = [(c.copy(), None) for _, c, _, _ in samples]
     n_used = [0]
 
+    # every trial starts afresh from the centroids (and the data's peak): the profile chi-square must be
+    # a function of sigma alone for the search. Warm starts from the previous trial carried a fit at a
+    # too-wide sigma (an opaque disc, A ~ 1e6, dD/dA = 0) into the next trial, where it could not move:
+    # on a 0.5 px bench scan the curve had a false minimum at 0.85-0.9 px (chi2_red 10 instead of 1.5).
     def total(sig):
         chi, npx, npar, n = 0.0, 0, 0, 0
-        for k, (img, c, r, bs) in enumerate(samples):
-            c_start, a_start = starts[k]
-            ft = fit_shadow(img, c_start[None], np.array([r]), sig, i0_var=i0_var, defects=defects, margin=margin,
+        for img, c, r, bs in samples:
+            ft = fit_shadow(img, c[None], np.array([r]), sig, i0_var=i0_var, defects=defects, margin=margin,
                             free_radius=free_radius, blurred_background=blurred_background, max_iter=25,
-                            amplitudes=a_start, base=bs)
+                            base=bs)
             if not np.isfinite(ft.chi2):
                 continue
-            if ft.ok:
-                starts[k] = (ft.uv[0].copy(), ft.amplitude.copy())
             chi += ft.chi2
             npx += ft.n_pix
             npar += 9 + int(free_radius)
