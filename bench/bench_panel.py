@@ -184,6 +184,7 @@ def run_row(row: Row, prim: np.ndarray, nominal, true, placed, drawing, tmp: Pat
     out["detect_s"] = time.perf_counter() - t1
     out["lag_estimated"] = det.notes.get("lag_estimated")
     out["scatter_estimated"] = det.notes.get("scatter_estimated")
+    out["centres"] = det.notes.get("centres")
     out["usable"] = int(det.view_ok.sum())
     wrong = wrong_label_mask(det.uv, det.status, bb_uv, WRONG_TOL_PX)
     good = (det.status == BB_FOUND) & ~wrong
@@ -310,6 +311,13 @@ def main(argv=None) -> int:
                 a_txt = "not measured" if le["a"] is None else f"a = {100 * le['a']:.3f} % +/- {100 * le['sigma']:.3f} %"
                 print(f"{'':<18}   detect's lag: {a_txt}, {'corrected' if le['applied'] else 'not corrected'} "
                       f"({le['why'][:150]})")
+            ce = r.get("centres")
+            if ce:
+                psf = ce.get("psf") or {}
+                print(f"{'':<18}   detect's model centres: PSF sigma {psf.get('sigma_px', float('nan')):.3f} +/- "
+                      f"{psf.get('sigma_std_px', float('nan')):.3f} px from {psf.get('n_shadows', 0)} shadows (chi2_red "
+                      f"{psf.get('chi2_red', float('nan')):.2f}), {ce.get('fitted', 0)} fitted, {ce.get('kept_centroid', 0)} "
+                      f"kept their centroid{' (' + ce['reason'] + ')' if ce.get('reason') else ''}")
             se = r.get("scatter_estimated")
             if se:
                 sl = ", ".join(f"ring {x['ring']} {1e4 * x['slope']:+.3f} +/- {1e4 * x['sigma']:.3f}" for x in se["rings"])
