@@ -315,9 +315,10 @@ def main(argv=None) -> int:
             if ce:
                 psf = ce.get("psf") or {}
                 print(f"{'':<18}   detect's model centres: PSF sigma {psf.get('sigma_px', float('nan')):.3f} +/- "
-                      f"{psf.get('sigma_std_px', float('nan')):.3f} px from {psf.get('n_shadows', 0)} shadows (chi2_red "
+                      f"{psf.get('sigma_std_px') or float('nan'):.3f} px from {psf.get('n_shadows', 0)} shadows (chi2_red "
                       f"{psf.get('chi2_red', float('nan')):.2f}), {ce.get('fitted', 0)} fitted, {ce.get('kept_centroid', 0)} "
-                      f"kept their centroid{' (' + ce['reason'] + ')' if ce.get('reason') else ''}")
+                      f"kept their centroid{' (' + ce['reason'] + ')' if ce.get('reason') else ''}"
+                      f"{'; PSF ' + psf['reason'] if psf.get('reason') else ''}")
             se = r.get("scatter_estimated")
             if se:
                 sl = ", ".join(f"ring {x['ring']} {1e4 * x['slope']:+.3f} +/- {1e4 * x['sigma']:.3f}" for x in se["rings"])

@@ -42,6 +42,10 @@ def _nodes(R: float, sigma: float):
         _NODES[n] = (np.sin(th), np.cos(th), 0.25 * np.pi * w)
     return _NODES[n]
 
+#: The Levenberg-Marquardt damping's ceiling (a step that small relative to the gradient is no step;
+#: without it a fit whose trial steps kept failing overflowed).
+_LAM_MAX = 1e16
+
 #: The variance (px^2) of a pixel's aperture, added to the PSF's.
 PIXEL_VAR = 1.0 / 12.0
 
@@ -363,23 +367,23 @@ class _ShadowModel:
                 try:
                     step = np.linalg.solve(H + lam * np.diag(dH), g)
                 except np.linalg.LinAlgError:
-                    lam *= 10
+                    lam = min(lam * 10, _LAM_MAX)
                     continue
                 pn = p + step
                 _, cn, An, Rn = self.unpack(pn)
                 if np.any(An <= 0) or np.any(Rn <= 0.2 * r0) or np.any(Rn > 3 * r0 + 2):
-                    lam *= 10
+                    lam = min(lam * 10, _LAM_MAX)
                     continue
                 fn, _ = self.model(pn, jac=False)  # the Jacobian only for a step taken
                 if fn is None:
-                    lam *= 10
+                    lam = min(lam * 10, _LAM_MAX)
                     continue
                 wn = self.weights(fn)
                 chi2n = float(np.sum(wn * (y - fn) ** 2))
                 if chi2n <= chi2 * (1 + 1e-12):
                     accepted = True
                     break
-                lam *= 10
+                lam = min(lam * 10, _LAM_MAX)
             if not accepted:
                 converged = True  # no step improves: at the minimum (to the arithmetic's precision)
                 break
@@ -409,7 +413,8 @@ class _ShadowModel:
             return ShadowFit(c, np.full(K, np.nan), np.full((K, 2, 2), np.nan), A, R, bg, chi2_red, n_pix, it, False,
                              "singular normal equations", chi2)
         scale = chi2_red if self.i0_var is None else max(1.0, chi2_red)
-        cov = cov * scale
+        with np.errstate(over="ignore", invalid="ignore"):  # a degenerate fit's (dD/dA = 0) inverse: not usable
+            cov = cov * scale
         cc = np.empty((K, 2, 2))
         i = self.nb
         for k in range(K):
@@ -444,9 +449,11 @@ class PSFEstimate:
         Returns
         -------
         dict
-            ``sigma_px``, ``sigma_std_px``, ``n_shadows``, ``chi2_red``, ``ok``, ``reason``.
+            ``sigma_px``, ``sigma_std_px`` (None when not resolved), ``n_shadows``, ``chi2_red``, ``ok``,
+            ``reason``.
         """
-        return {"sigma_px": float(self.sigma), "sigma_std_px": float(self.sigma_std), "n_shadows": int(self.n_shadows),
+        std = float(self.sigma_std) if np.isfinite(self.sigma_std) else None  # None: not resolved
+        return {"sigma_px": float(self.sigma), "sigma_std_px": std, "n_shadows": int(self.n_shadows),
                 "chi2_red": float(self.chi2_red), "ok": bool(self.ok), "reason": self.reason}
 
 
@@ -596,4 +603,8 @@ def estimate_psf(images, centres, radii, *, i0_var: float | None = None, defects
         se = math.sqrt(2.0 / (2.0 * c2)) * math.sqrt(red if i0_var is None else max(1.0, red))
     else:
         x_min, se = xm, np.nan
+    if not np.isfinite(se) and xm < lo + 3 * h:
+        # at the search's lower end the chi-square depends on sigma^2 + 1/12 only, flat in sigma: no curvature
+        # to read an error from, but the minimum is there (a panel sharper than the search resolves)
+        return PSFEstimate(xm, np.nan, n_ok, red, True, f"not resolved: below {xm + 3 * h:.2f} px (no curvature)")
     return PSFEstimate(x_min, se, n_ok, red, bool(np.isfinite(se)), "" if np.isfinite(se) else "no curvature")
