@@ -186,3 +186,25 @@ def test_detect_measures_the_slope_and_removes_it(small_scatter_scans):
     before, after, base = _ring_pull(off, truth), _ring_pull(on, truth), _ring_pull(clean_off, truth)
     assert abs(before[0] - before[1]) > 0.006  # the rings pulled apart along v ...
     assert abs((after[0] - after[1]) - (base[0] - base[1])) < 0.3 * abs(before[0] - before[1])  # ... no more
+
+
+@pytest.mark.slow
+def test_detect_cli_says_what_it_measured_and_did(small_scatter_scans, tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from cbctcal.cli import main
+
+    out = tmp_path / "bbs.h5"
+    r = CliRunner().invoke(main, ["detect", str(small_scatter_scans["scatter"]), "--scatter", "auto", "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    line = next(x for x in r.output.splitlines() if x.strip().startswith("scatter:"))
+    assert "ring 0" in line and "ring 1" in line and "; corrected (" in line
+    r = CliRunner().invoke(main, ["detect", str(small_scatter_scans["clean"]), "--scatter", "auto", "-o",
+                                  str(tmp_path / "c.h5"), "--json"])
+    assert r.exit_code == 0, r.output
+    est = json.loads(r.output)["scatter_estimated"]
+    assert not est["applied"] and len(est["rings"]) == 2 and est["views"] >= 35
+    r = CliRunner().invoke(main, ["detect", str(small_scatter_scans["clean"]), "-o", str(tmp_path / "d.h5"), "--json"])
+    assert "scatter_estimated" not in json.loads(r.output)  # off: nothing said, the file as before
