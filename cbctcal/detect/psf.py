@@ -8,10 +8,13 @@ The model of the line integrals ``L`` around a group of shadows ``k``::
     L(x) = a + b . (x - x0) - ln(1 - sum_k D(|x - c_k - kappa b|; A_k, R_k, s))
 
 ``D`` is the BB's *attenuated fraction* ``1 - exp(-A chord(r) / (2 R))`` (``chord(r) = 2 sqrt(R^2 -
-r^2)``, ``A`` the central line integral ``mu d``) convolved with a round Gaussian of variance
-``s^2 = sigma^2 + 1/12`` (the panel's PSF ``sigma`` and the pixel's aperture): the panel blurs the
-light (intensities), not the line integrals. A sloped background ``exp(-b . x)`` blurred with the
-shadow moves the blurred shadow by ``kappa b`` with ``kappa = s^2`` (exact for a Gaussian); the
+r^2)``, ``A`` the central line integral ``mu d``) convolved with a round Gaussian: the panel blurs the
+light (intensities), not the line integrals. The pixel's box aperture: a pixel's transmission is the
+mean of ``1 - sum_k D_k`` over a 3x3 grid of sub-samples (:data:`SUB_OFFSETS`), each blurred by a
+Gaussian of variance ``sigma^2 + 1/108`` (the panel's PSF ``sigma`` and the sub-box's aperture), and
+its ``L`` is ``-ln`` of that mean. A sloped background ``exp(-b . x)`` blurred with the shadow moves
+the blurred shadow by ``kappa b`` with ``kappa = s^2 = sigma^2 + 1/12``, the total blur's variance
+(exact for a Gaussian, to first order in ``b`` for any kernel); the
 fitted centre ``c_k`` is the sphere's. The radial convolution is a Hankel-type integral, computed
 with Gauss-Legendre nodes in ``theta`` (``r = R sin theta``, smooth at the shadow's edge) and the
 scaled Bessel functions, with analytic derivatives for the Gauss-Newton steps.
@@ -26,15 +29,15 @@ import numpy as np
 from scipy.special import i0e, i1e
 
 #: The most Gauss-Legendre nodes of the radial convolution (theta in [0, pi/2]).
-_N_NODES = 64
+_N_NODES = 192
 _NODES: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
 
 def _nodes(R: float, sigma: float):
     """(sin, cos, weight) of the Gauss-Legendre nodes in ``theta`` for a shadow of radius ``R`` blurred
-    by ``sigma``: ``8 ceil(3 R / (8 sigma))`` of them, 16 to 64 (the integrand's width in ``theta`` is
-    about ``sigma / R``; the profile and its derivatives then agree with 128 nodes' to 1e-9 for
-    ``R / sigma`` up to 28)."""
+    by ``sigma``: ``8 ceil(3 R / (8 sigma))`` of them, 16 to 192 (the integrand's width in ``theta`` is
+    about ``sigma / R``; the profile then agrees with 400 nodes' to 1e-9 for ``R / sigma`` up to 62,
+    e.g. a 6 px shadow under the box aperture's sub-sample blur alone, ``sqrt(1/108)`` px)."""
     n = int(min(_N_NODES, max(16, 8 * math.ceil(3.0 * R / (8.0 * sigma))))) if sigma > 0 else _N_NODES
     if n not in _NODES:
         x, w = np.polynomial.legendre.leggauss(n)
@@ -46,8 +49,19 @@ def _nodes(R: float, sigma: float):
 #: without it a fit whose trial steps kept failing overflowed).
 _LAM_MAX = 1e16
 
-#: The variance (px^2) of a pixel's aperture, added to the PSF's.
+#: The variance (px^2) of a pixel's box aperture (per axis): the total blur's ``s^2 = sigma^2 + PIXEL_VAR``
+#: (the blurred background's displacement ``kappa``, the fit's window).
 PIXEL_VAR = 1.0 / 12.0
+
+#: The pixel's box aperture in the model: the mean transmission over a 3x3 grid of sub-samples (offsets
+#: -1/3, 0, +1/3 px in u and v), each sub-sample itself blurred by a Gaussian of variance
+#: ``sigma^2 + SUB_VAR`` (the PSF and the sub-box's own aperture, ``(1/3)^2 / 12``; never 0).
+SUB_OFFSETS = np.array([(a, b) for b in (-1.0 / 3.0, 0.0, 1.0 / 3.0) for a in (-1.0 / 3.0, 0.0, 1.0 / 3.0)])
+SUB_VAR = 1.0 / 108.0
+
+#: The blurred profile is computed within ``R + _REACH s`` of a shadow's centre only (beyond, ``D`` and its
+#: derivatives are below ``A exp(-_REACH^2 / 2)``, 1e-10 for 7 sigmas) and taken as 0 there.
+_REACH = 7.0
 
 
 def shadow_profile(rho: np.ndarray, A: float, R: float, sigma: float, derivatives: bool = False):
@@ -199,8 +213,9 @@ def fit_shadow(L: np.ndarray, centres: np.ndarray, radii: np.ndarray, psf_sigma:
     r0 = np.array(radii, float).reshape(-1)
     K = len(c0)
     free_r = np.broadcast_to(np.asarray(free_radius, bool), (K,)).copy()
-    s2 = float(psf_sigma) ** 2 + PIXEL_VAR
+    s2 = float(psf_sigma) ** 2 + PIXEL_VAR  # the total blur (PSF and box aperture)
     s = math.sqrt(s2)
+    s_sub = math.sqrt(float(psf_sigma) ** 2 + SUB_VAR)  # each sub-sample's Gaussian
     nbg = 6 if quadratic else 3
 
     def fail(reason, n_pix=0, it=0):
@@ -212,7 +227,8 @@ def fit_shadow(L: np.ndarray, centres: np.ndarray, radii: np.ndarray, psf_sigma:
     patch = _group_patch(L.shape, c0, r0, margin + 1.5 * s)
     if patch is None:
         return fail("off the panel")
-    m = _ShadowModel(L, patch, c0, r0, free_r, s, s2 if blurred_background else 0.0, i0_var, defects, base, quadratic)
+    m = _ShadowModel(L, patch, c0, r0, free_r, s, s_sub, s2 if blurred_background else 0.0, i0_var, defects, base,
+                     quadratic)
     bg0 = m.start_background()
     if bg0 is None:
         return fail("too few background pixels", m.n_pix)
@@ -230,10 +246,14 @@ class _ShadowModel:
     weights, the background's basis, and the parameters' packing (the background, then per shadow
     u, v, A and R if it is free)."""
 
-    def __init__(self, L, patch, c0, r0, free_r, s, kappa, i0_var, defects, base, quadratic):
+    def __init__(self, L, patch, c0, r0, free_r, s, s_sub, kappa, i0_var, defects, base, quadratic):
         uu, vv, idx = patch
         self.uu, self.vv, self.c0, self.r0, self.free_r = uu, vv, c0, r0, free_r
-        self.K, self.s, self.kappa, self.i0_var = len(c0), s, kappa, i0_var
+        self.K, self.s, self.s_sub, self.kappa, self.i0_var = len(c0), s, s_sub, kappa, i0_var
+        # the box aperture's sub-samples, (n_sub * n,): sub-sample-major
+        self.su = (uu[None, :] + SUB_OFFSETS[:, 0, None]).ravel()
+        self.sv = (vv[None, :] + SUB_OFFSETS[:, 1, None]).ravel()
+        self.n_sub = len(SUB_OFFSETS)
         y = np.asarray(L, float)[idx]
         yb = np.zeros(len(y)) if base is None else np.asarray(base, float)[idx]
         self.yb = np.where(np.isfinite(yb), yb, 0.0)
@@ -297,45 +317,55 @@ class _ShadowModel:
         return bg, c, A, R
 
     def model(self, p, jac=True):
-        """The model's line integrals over the window and their Jacobian (None, None: no transmission left)."""
-        uu, vv, K, kappa, gb, nb = self.uu, self.vv, self.K, self.kappa, self.gb, self.nb
+        """The model's line integrals over the window and their Jacobian (None, None: no transmission left).
+
+        Each pixel's transmission is the mean over its sub-samples (:data:`SUB_OFFSETS`) of
+        ``1 - sum_k D_k``, its line integral ``-ln`` of that mean; the Jacobian's shadow columns are the
+        mean's derivatives divided by it."""
+        uu, K, kappa, gb, nb, ns = self.uu, self.K, self.kappa, self.gb, self.nb, self.n_sub
+        n = len(uu)
         bg, c, A, R = self.unpack(p)
         bu, bv = bg[1], bg[2]
-        eu = uu - (c[:, 0, None] + kappa * (bu + gb[0]))  # (K, n)
-        ev = vv - (c[:, 1, None] + kappa * (bv + gb[1]))
+        eu = self.su - (c[:, 0, None] + kappa * (bu + gb[0]))  # (K, n_sub * n)
+        ev = self.sv - (c[:, 1, None] + kappa * (bv + gb[1]))
         rho = np.hypot(eu, ev)
-        Dsum = np.zeros(len(uu))
+        Dsum = np.zeros(n)
         parts = []
         for k in range(K):
+            # the profile only where it is not 0: within _REACH sub-sample sigmas of the shadow's edge
+            near = rho[k] < R[k] + _REACH * self.s_sub
+            D = np.zeros(ns * n)
             if jac:
-                D, Dr, DA, DR = shadow_profile(rho[k], A[k], R[k], self.s, True)
+                Dr, DA, DR = np.zeros(ns * n), np.zeros(ns * n), np.zeros(ns * n)
+                D[near], Dr[near], DA[near], DR[near] = shadow_profile(rho[k][near], A[k], R[k], self.s_sub, True)
                 parts.append((Dr, DA, DR))
             else:
-                D = shadow_profile(rho[k], A[k], R[k], self.s)
-            Dsum += D
-        T = 1.0 - Dsum
+                D[near] = shadow_profile(rho[k][near], A[k], R[k], self.s_sub)
+            Dsum += D.reshape(ns, n).mean(0)
+        T = 1.0 - Dsum  # the pixel's mean transmission
         if np.any(T <= 1e-9):
             return None, None
         f = self.Bm @ bg - np.log(T)
         if not jac:
             return f, None
-        J = np.zeros((len(uu), len(p)))
+        J = np.zeros((n, len(p)))
         J[:, :nb] = self.Bm
-        inv = 1.0 / T
+        inv = 1.0 / (ns * T)  # d(-ln T) = -dT / T, dT = -mean(dD)
         i = nb
         safe = np.maximum(rho, 1e-12)
         for k in range(K):
             Dr, DA, DR = parts[k]
-            gu = inv * Dr * (-eu[k] / safe[k])  # dL/d(centre_u) = dL/drho * drho/dc
-            gv = inv * Dr * (-ev[k] / safe[k])
+            w = Dr / safe[k]
+            gu = inv * (-(w * eu[k])).reshape(ns, n).sum(0)  # dL/d(centre_u): dD/drho drho/dc, averaged
+            gv = inv * (-(w * ev[k])).reshape(ns, n).sum(0)
             J[:, i] = gu
             J[:, i + 1] = gv
             J[:, 1] += kappa * gu
             J[:, 2] += kappa * gv
-            J[:, i + 2] = inv * DA
+            J[:, i + 2] = inv * DA.reshape(ns, n).sum(0)
             i += 3
             if self.free_r[k]:
-                J[:, i] = inv * DR
+                J[:, i] = inv * DR.reshape(ns, n).sum(0)
                 i += 1
         return f, J
 
