@@ -316,6 +316,26 @@ def render_primary(true_orbit, phantom, *, rays: int = 3, chunk: int = 4, tube: 
         yield from np.exp(-li).reshape(e - s, det.n_v, rays, det.n_u, rays).mean(axis=(2, 4))
 
 
+def small_primaries(workdir: Path, phantom, *, views: int = 40, arc_deg: float = 80.0, size: int = 256,
+                    pitch: float = 1.2):
+    """A small scan rendered by cbctcal's own simulator, noise-free, as transmissions for :class:`FlatPanel`
+    (the unit tests' scans: no itk-rtk needed): ``(primaries (views, size, size) float32, nominal orbit, the
+    BBs' true centres (views, BBs, 2) px)``; ``views`` over ``arc_deg`` deg, ``size^2`` px at ``pitch`` mm, no
+    flexmap, I0 1e5, 3 x 3 rays over the BB shadows."""
+    from cbctcal.flex import FlexModel
+    from cbctcal.geometry import Detector, circular_orbit
+    from cbctcal.io import iter_projections, read_scan_info
+    from cbctcal.simulate import SimulationSettings, simulate_scan
+
+    nominal = circular_orbit(views, Detector(size, size, pitch, pitch), arc_deg=arc_deg)
+    sim = Path(workdir) / "sim.h5"
+    simulate_scan(sim, phantom, nominal, FlexModel(name="none"),
+                  SimulationSettings(i0=1e5, seed=4, ss_sphere=3, noise=False))
+    info = read_scan_info(sim)
+    prim = np.concatenate([b for _, b in iter_projections(sim)]) / info.i0
+    return prim.astype(np.float32), nominal, info.truth.bb_uv
+
+
 def import_options() -> set[str]:
     """The long options ``cbctcal import --help`` lists (``--lag``, ``--defect-map`` when present)."""
     import re

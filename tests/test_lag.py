@@ -205,16 +205,11 @@ def test_the_corrected_frames_invert_add_lag_in_scan_order():
 def small_panel_scans(tmp_path_factory):
     """A 40-view scan (2 deg steps, 256^2 at 1.2 mm) through tests/flatpanel.py at I0 3e4, lag-free and with a
     3 % first-frame lag, imported with `--dark --flat` (no `--lag`), and the same imported with `--lag 0.03`."""
-    from tests.flatpanel import Panel, import_panel_scan
+    from tests.flatpanel import Panel, import_panel_scan, small_primaries
 
     work = tmp_path_factory.mktemp("lagauto")
-    det = Detector(256, 256, 1.2, 1.2)
-    nominal = circular_orbit(40, det, arc_deg=80.0)
-    sim = work / "sim.h5"
-    simulate_scan(sim, PH, nominal, FlexModel(name="none"), SimulationSettings(i0=1e5, seed=4, ss_sphere=3, noise=False))
-    info = read_scan_info(sim)
-    prim = (projections(sim) / info.i0).astype(np.float32)
-    out = {"truth": info.truth.bb_uv}
+    prim, nominal, truth = small_primaries(work, PH)
+    out = {"truth": truth}
     for name, lag, corr in (("clean", 0.0, False), ("lag", 0.03, False), ("imported", 0.03, True)):
         ps = import_panel_scan(work / name, iter(prim), Panel(i0=3e4, seed=1, lag=lag), nominal, phantom_arg="cho24",
                                geometry="flags", lag_correct=corr)

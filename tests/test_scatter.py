@@ -15,12 +15,8 @@ from cbctcal.detect import detect_scan
 from cbctcal.detect.scatter import (SCATTER_FLOOR, ScatterCorrectedFrames, ScatterEstimate, TubeGeometry,
                                     _ViewGeometry, ring_slopes, slope_field)
 from cbctcal.detect.settings import DetectError, DetectSettings
-from cbctcal.flex import FlexModel
-from cbctcal.geometry import Detector, circular_orbit
-from cbctcal.io import iter_projections, read_scan_info
 from cbctcal.measured import BB_FOUND
 from cbctcal.phantom import load_phantom
-from cbctcal.simulate import SimulationSettings, simulate_scan
 
 PH = load_phantom("cho24")
 
@@ -134,24 +130,15 @@ def test_scatter_setting_is_checked():
     assert "not measured" in ScatterEstimate(why="no tube").line()
 
 
-def projections(path):
-    return np.concatenate([b for _, b in iter_projections(path)])
-
-
 @pytest.fixture(scope="module")
 def small_scatter_scans(tmp_path_factory):
     """A 40-view scan (2 deg steps, 256^2 at 1.2 mm) through tests/flatpanel.py at I0 3e4, scatter-free
     and with SPR 0.4 (its field 30 px wide), imported with `--dark --flat`."""
-    from tests.flatpanel import Panel, import_panel_scan
+    from tests.flatpanel import Panel, import_panel_scan, small_primaries
 
     work = tmp_path_factory.mktemp("scatterauto")
-    det = Detector(256, 256, 1.2, 1.2)
-    nominal = circular_orbit(40, det, arc_deg=80.0)
-    sim = work / "sim.h5"
-    simulate_scan(sim, PH, nominal, FlexModel(name="none"), SimulationSettings(i0=1e5, seed=4, ss_sphere=3, noise=False))
-    info = read_scan_info(sim)
-    prim = (projections(sim) / info.i0).astype(np.float32)
-    out = {"truth": info.truth.bb_uv}
+    prim, nominal, truth = small_primaries(work, PH)
+    out = {"truth": truth}
     for name, spr in (("clean", 0.0), ("scatter", 0.4)):
         ps = import_panel_scan(work / name, iter(prim), Panel(i0=3e4, seed=1, spr=spr, scatter_sigma_px=30.0),
                                nominal, phantom_arg="cho24", geometry="flags")
