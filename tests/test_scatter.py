@@ -13,7 +13,7 @@ import pytest
 
 from cbctcal.detect import detect_scan
 from cbctcal.detect.scatter import (SCATTER_FLOOR, ScatterCorrectedFrames, ScatterEstimate, TubeGeometry,
-                                    _ViewGeometry, ring_slopes, slope_field)
+                                    ViewGeometry, ring_slopes, slope_field)
 from cbctcal.detect.settings import DetectError, DetectSettings
 from cbctcal.measured import BB_FOUND
 from cbctcal.phantom import load_phantom
@@ -23,7 +23,7 @@ PH = load_phantom("cho24")
 
 def _geometry(angle=0.0):
     """A tube's image: centre (100, 128), rings 60 px either side of it, ends 95 px, radius 45 px."""
-    return _ViewGeometry(angle, np.array([100.0, 128.0]), np.array([-60.0, 60.0]), (-95.0, 95.0), 45.0)
+    return ViewGeometry(angle, np.array([100.0, 128.0]), np.array([-60.0, 60.0]), (-95.0, 95.0), 45.0)
 
 
 def _bbs(geo):
@@ -70,7 +70,7 @@ def test_the_band_fit_recovers_the_slope_along_the_axis(angle, slope):
 
 
 def test_a_band_beyond_the_tube_is_not_fitted():
-    geo = _ViewGeometry(0.0, np.array([100.0, 128.0]), np.array([-60.0, 90.0]), (-95.0, 95.0), 45.0)
+    geo = ViewGeometry(0.0, np.array([100.0, 128.0]), np.array([-60.0, 90.0]), (-95.0, 95.0), 45.0)
     fits = ring_slopes(_view(geo, 1e-3), geo, shadows=_bbs(geo))
     assert fits[0] is not None and fits[1] is None  # 90 px is 5 px from the end: less than the margin
 

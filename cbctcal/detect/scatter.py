@@ -172,10 +172,22 @@ class TubeGeometry:
 
 
 @dataclass
-class _ViewGeometry:
-    """One view's image of the tube: the axis' direction (rad from v), the tube centre's image, each
-    ring centre's position along the axis' image (px from the tube centre's), the tube's ends' and
-    its projected radius."""
+class ViewGeometry:
+    """One view's image of the tube (:meth:`of` a view's matrix).
+
+    Attributes
+    ----------
+    angle : float
+        The axis' image's direction, rad from the v axis (:func:`~cbctcal.detect.matrices.axis_angle`).
+    centre : (2,) ndarray
+        The tube centre's image (u, v), px.
+    ring_w : (R,) ndarray
+        Each ring centre's position along the axis' image, px from the tube centre's.
+    ends_w : (float, float)
+        The tube's ends' positions along it, px (lower first).
+    radius_px : float
+        The tube's outer radius in the image, px.
+    """
 
     angle: float
     centre: np.ndarray
@@ -184,7 +196,20 @@ class _ViewGeometry:
     radius_px: float
 
     @classmethod
-    def of(cls, P: np.ndarray, tube: TubeGeometry) -> "_ViewGeometry":
+    def of(cls, P: np.ndarray, tube: TubeGeometry) -> "ViewGeometry":
+        """The tube's image under the 3x4 matrix ``P``.
+
+        Parameters
+        ----------
+        P : (3, 4) ndarray
+            The view's projection matrix (world mm -> px).
+        tube : TubeGeometry
+            The rings and their tube.
+
+        Returns
+        -------
+        ViewGeometry
+        """
         ang = axis_angle(P, tube.centre, tube.axis)
         su, cv = math.sin(ang), math.cos(ang)
         pts = np.vstack([tube.centre[None], tube.ring_centres,
@@ -201,13 +226,25 @@ class _ViewGeometry:
         return cls(ang, c, w[1:-2], ends, r_px)
 
     def coordinates(self, u, v):
-        """(x across, w along) the axis' image, px from the tube centre's image, of pixel (u, v)."""
+        """Pixel positions across and along the axis' image.
+
+        Parameters
+        ----------
+        u, v : ndarray or float
+            Pixel positions, px.
+
+        Returns
+        -------
+        x, w : ndarray or float
+            Across and along the axis' image, px from the tube centre's image.
+        """
         su, cv = math.sin(self.angle), math.cos(self.angle)
         du, dv = u - self.centre[0], v - self.centre[1]
         return du * cv - dv * su, du * su + dv * cv
 
     @property
     def across_half(self) -> float:
+        """The bands' half width across the axis, px: the tube's image plus :data:`ACROSS_MARGIN_PX`."""
         return self.radius_px + ACROSS_MARGIN_PX
 
 
@@ -218,7 +255,7 @@ def _centred(a: np.ndarray, m: np.ndarray) -> np.ndarray:
     return np.where(m, a - mean, 0.0)
 
 
-def ring_slopes(transmission: np.ndarray, geo: _ViewGeometry, defects: np.ndarray | None = None,
+def ring_slopes(transmission: np.ndarray, geo: ViewGeometry, defects: np.ndarray | None = None,
                 shadows: tuple | None = None) -> list:
     """The background's slope along the axis' image in each ring's band of one view.
 
@@ -226,7 +263,7 @@ def ring_slopes(transmission: np.ndarray, geo: _ViewGeometry, defects: np.ndarra
     ----------
     transmission : (rows, cols) ndarray
         The view's transmission (of the bare beam).
-    geo : _ViewGeometry
+    geo : ViewGeometry
         The view's image of the tube.
     defects : (rows, cols) bool ndarray, optional
         Defective pixels (left out).
@@ -296,7 +333,7 @@ def ring_slopes(transmission: np.ndarray, geo: _ViewGeometry, defects: np.ndarra
     return out
 
 
-def slope_field(shape: tuple, geo: _ViewGeometry, coefs: list) -> np.ndarray:
+def slope_field(shape: tuple, geo: ViewGeometry, coefs: list) -> np.ndarray:
     """The field whose slope along the axis' image is each ring's fitted slope at that ring, linear in
     between, constant beyond the outer rings, flat beyond the tube's ends; zero at the tube centre's
     image.
@@ -305,7 +342,7 @@ def slope_field(shape: tuple, geo: _ViewGeometry, coefs: list) -> np.ndarray:
     ----------
     shape : (rows, cols)
         The image's shape.
-    geo : _ViewGeometry
+    geo : ViewGeometry
         The view's image of the tube.
     coefs : list
         Per ring (as ``geo.ring_w``): the slope's polynomial across the axis, or None (left out).
@@ -419,7 +456,7 @@ def scatter_step(results: list, frames, nominal, model, s, kind: str, i0: float 
         img = frames[i]
         if not np.all(np.isfinite(img)):
             continue
-        geo = _ViewGeometry.of(r.P, tube)
+        geo = ViewGeometry.of(r.P, tube)
         world = model.world
         shadows = (project_points(r.P, world), radii_from_P(r.P, world, model.diameters))
         fits = ring_slopes(_transmission(img, kind, i0), geo, defects, shadows)
