@@ -30,10 +30,13 @@ The true orbit is the linac preset without its per-view jitter (bench/bench_comp
 smooth's gain with noise alone is ~1.5 at 180 views, without it ~2.7, the issue's reference value.
 
 Run: .venv/bin/python bench/bench_panel.py [--views 180] [--only noise,lag] [--jitter] [--keep DIR] [--json FILE]
-     [--centres centroid|model] [--lag off|auto] [--scatter off|auto]
-``--lag auto``: detect measures the lag from the scan (``DetectSettings(lag="auto")``) and corrects it when
-significant; each row then prints the lag detect measured and what it did.
-Exit status 1 if a target is missed (today's detection does not model the panel: several are).
+     [--centres centroid|model] [--lag auto|off] [--scatter auto|off]
+Detect runs as a flat panel's user is told to run it (README): ``--lag auto`` (the lag measured from the
+scan's ghosts, ``DetectSettings(lag="auto")``, corrected when significant) and ``--scatter auto`` (scatter's
+slope along the phantom axis measured and removed when significant) are the bench's defaults; each row
+prints what detect measured and did. ``--lag off --scatter off`` measures detect without them (docs/PANEL.md
+has both). ``--centres model`` (the panel's PSF, every shadow fitted) takes ~40 min for every row.
+Exit status 1 if a target is missed.
 """
 
 from __future__ import annotations
@@ -245,9 +248,9 @@ def main(argv=None) -> int:
                     help="keep the linac preset's per-view jitter (smooth cannot follow it: it caps the gain at ~1.5)")
     ap.add_argument("--centres", choices=CENTRE_MODES, default="centroid",
                     help="detect's BB centres (model: the panel's PSF and a sloped background, slower)")
-    ap.add_argument("--lag", choices=LAG_MODES, default="off",
+    ap.add_argument("--lag", choices=LAG_MODES, default="auto",
                     help="detect's lag (auto: measured from the scan's ghosts, corrected when significant)")
-    ap.add_argument("--scatter", choices=SCATTER_MODES, default="off",
+    ap.add_argument("--scatter", choices=SCATTER_MODES, default="auto",
                     help="detect's scatter slope along the phantom axis (auto: measured from the tube's background, "
                          "removed when significant)")
     a = ap.parse_args(argv)
