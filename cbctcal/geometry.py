@@ -503,6 +503,24 @@ def project_points(matrices, points, *, min_w: float | None = None) -> np.ndarra
     return uv
 
 
+def camera_centre(matrix) -> np.ndarray:
+    """The camera centre (the source, world mm) of a 3x4 projection matrix: the point it projects to
+    nothing, ``-M^-1 p4`` (exact for any intrinsics).
+
+    Parameters
+    ----------
+    matrix : (3, 4) array_like
+        A projection matrix (world -> (u, v, 1)).
+
+    Returns
+    -------
+    (3,) ndarray
+        The camera centre.
+    """
+    m = np.asarray(matrix, float)
+    return -np.linalg.solve(m[:, :3], m[:, 3])
+
+
 # --------------------------------------------------------------------------------------------
 # Orbit: N views sharing one detector
 # --------------------------------------------------------------------------------------------

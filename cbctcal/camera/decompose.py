@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import GeometryError, euler_from_rotation
+from ..geometry import GeometryError, camera_centre, euler_from_rotation
 
 
 def rq3(a) -> tuple[np.ndarray, np.ndarray]:
@@ -64,7 +64,7 @@ def params_from_general_matrix_mm(m) -> np.ndarray:
         a = mi[:, :3]
         if not np.all(np.isfinite(mi)) or abs(np.linalg.det(a)) < 1e-300:
             raise GeometryError(f"view {i}: degenerate projection matrix")
-        c = -np.linalg.solve(a, mi[:, 3])  # camera centre, world
+        c = camera_centre(mi)
         k, q = rq3(a)
         # normalise: K[2,2] = 1 with q's third row = unit normal (toward the source: RTK's r2)
         s = np.diag(np.sign(np.diag(k)))

@@ -10,7 +10,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from ..views import view_ranges
-from ..geometry import Orbit, project_points, wrap_angle
+from ..geometry import Orbit, camera_centre, project_points, wrap_angle
 from ..measured import BB_FOUND, BB_MERGED, BB_MISSING, BB_OUTSIDE, BBDetections
 from ..phantom import Phantom
 from .axis import fit_axis, pose_from_axis, pose_report
@@ -149,7 +149,7 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
     def centre(i):
         P = results[i].P
         if i not in centres or centres[i][0] is not P:
-            centres[i] = (P, _camera_centre(P))
+            centres[i] = (P, camera_centre(P))
         return centres[i][1]
 
     def refit_axis():
@@ -220,11 +220,6 @@ def detect_projections(blocks: Iterable[tuple[int, np.ndarray]] | Callable[[int,
     if s.centres == "model":
         notes_extra["centres"] = _model_centres(results, frames, model, s, kind, i0, defects)
     return _assemble(results, model, nominal, s, g, fit, axis, best, disagree, pose, notes_extra, edge)
-
-
-def _camera_centre(P: np.ndarray) -> np.ndarray:
-    """The camera centre (world, mm) of the 3x4 matrix ``P``: the point it projects to nothing."""
-    return -np.linalg.solve(P[:, :3], P[:, 3])
 
 
 #: Views (spread over the scan) and isolated shadows from which ``centres="model"`` estimates the PSF.
@@ -372,7 +367,7 @@ def _labels_over_scan(results: list, model: PhantomModel, nominal: Orbit, g: np.
     ref = marker_views if len(marker_views) >= 3 and np.ptp(g[marker_views]) >= np.radians(15) else good
 
     def centres_of(idx):
-        return np.array([_camera_centre(results[i].P) for i in idx]).reshape(-1, 3)
+        return np.array([camera_centre(results[i].P) for i in idx]).reshape(-1, 3)
 
     def relabel_all(sy):
         for r in results:

@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from ..geometry import project_points
+from ..geometry import camera_centre, project_points
 from ..results import Result
 from .candidates import to_line_integral
 from .matrices import axis_angle, radii_from_P
@@ -217,7 +217,7 @@ class ViewGeometry:
         uv = project_points(P, pts)
         c = uv[0]
         w = (uv[:, 0] - c[0]) * su + (uv[:, 1] - c[1]) * cv
-        src = -np.linalg.solve(P[:, :3], P[:, 3])
+        src = camera_centre(P)
         e = np.cross(tube.axis, tube.centre - src)
         e = e / np.linalg.norm(e)
         side = project_points(P, np.array([tube.centre - tube.radius * e, tube.centre + tube.radius * e]))
