@@ -19,7 +19,7 @@ side of the ring's centre along the axis' image, across the tube's shadow, every
 fitted as
 ``a(x) + g(x) (w - w_r)``: ``a`` free per line along the axis (the tube's walls, the wire, whatever
 is constant along it), ``g`` a polynomial of degree :data:`ACROSS_DEGREE` across it, robustly (pixels
-beyond 4 MADs out, twice). The field removed is the one whose slope along the axis is each ring's
+beyond 4 MADs out, :data:`TRIMS` times). The field removed is the one whose slope along the axis is each ring's
 ``g`` at that ring, linear between the rings and constant beyond them, its level zero at the tube's
 centre, constant beyond the tube's ends (C1: no edge for the candidates' filter to find).
 
@@ -55,6 +55,8 @@ END_MARGIN_PX = 12
 ACROSS_DEGREE = 2
 #: The band's lines reach this far (px) beyond the image of the tube's outer radius.
 ACROSS_MARGIN_PX = 10
+#: The band fit leaves out the pixels beyond 4 MADs this many times, each from a fit to those kept.
+TRIMS = 3
 #: A band needs this many pixels to be fitted.
 MIN_BAND_PIXELS = 400
 #: Pixels this far (px) beyond a BB's shadow are left out of the bands.
@@ -255,6 +257,14 @@ def _centred(a: np.ndarray, m: np.ndarray) -> np.ndarray:
     return np.where(m, a - mean, 0.0)
 
 
+def _band_fit(R: np.ndarray, m: np.ndarray, basis: list):
+    """Least squares of the band ``R`` on ``basis`` over ``m``, each line along the axis taken about its
+    own mean: ``(coefficients, design, data)``."""
+    A = np.stack([_centred(b, m)[m] for b in basis], 1)
+    y = _centred(R, m)[m]
+    return np.linalg.lstsq(A, y, rcond=None)[0], A, y
+
+
 def ring_slopes(transmission: np.ndarray, geo: ViewGeometry, defects: np.ndarray | None = None,
                 shadows: tuple | None = None) -> list:
     """The background's slope along the axis' image in each ring's band of one view.
@@ -305,14 +315,12 @@ def ring_slopes(transmission: np.ndarray, geo: ViewGeometry, defects: np.ndarray
         xn = X / xh
         basis = [(xn ** i) * W for i in range(ACROSS_DEGREE + 1)]
         m = ok & (ok.sum(0) >= 5)[None, :]
-        coef = None
-        for _ in range(3):
+        fitted = True
+        for _ in range(TRIMS):
             if m.sum() < MIN_BAND_PIXELS:
-                coef = None
+                fitted = False
                 break
-            A = np.stack([_centred(b, m)[m] for b in basis], 1)
-            y = _centred(R, m)[m]
-            coef, *_ = np.linalg.lstsq(A, y, rcond=None)
+            coef, A, y = _band_fit(R, m, basis)
             res = np.zeros_like(R)
             res[m] = y - A @ coef
             mad = 1.4826 * float(np.median(np.abs(res[m])))
@@ -320,12 +328,10 @@ def ring_slopes(transmission: np.ndarray, geo: ViewGeometry, defects: np.ndarray
                 break
             m = ok & (np.abs(res) < 4 * mad)
             m &= (m.sum(0) >= 5)[None, :]
-        if coef is None:
+        if not fitted:
             out.append(None)
             continue
-        A = np.stack([_centred(b, m)[m] for b in basis], 1)
-        y = _centred(R, m)[m]
-        coef, *_ = np.linalg.lstsq(A, y, rcond=None)
+        coef, A, y = _band_fit(R, m, basis)
         dof = max(1, int(m.sum()) - int(m.any(0).sum()) - len(basis))
         s2 = float(np.sum((y - A @ coef) ** 2)) / dof
         cov = np.linalg.pinv(A.T @ A) * s2
