@@ -658,7 +658,8 @@ def _local_background(L: np.ndarray, p: np.ndarray, length: int, angle: float):
 
 def refit_centres(L: np.ndarray, uv: np.ndarray, found: np.ndarray, pred: np.ndarray, radii: np.ndarray,
                   psf_sigma: float, i0_var: float | None = None, defects: np.ndarray | None = None,
-                  margin: float = 3.0, blurred_background: bool = True, base: np.ndarray | None = None):
+                  margin: float = 3.0, blurred_background: bool = True, base: np.ndarray | None = None,
+                  crosstalk: float = 0.0):
     """The ``"model"`` centres of one view (:attr:`DetectSettings.centres`): every found BB's shadow
     refitted by :func:`cbctcal.detect.psf.fit_shadow` from its centroid, jointly with every other
     shadow (found: from its centroid; else from its prediction) whose fit window overlaps its own.
@@ -689,6 +690,8 @@ def refit_centres(L: np.ndarray, uv: np.ndarray, found: np.ndarray, pred: np.nda
     base : (rows, cols) ndarray, optional
         The known background (``L - T``: the opening along the phantom's axis), as
         :func:`cbctcal.detect.psf.fit_shadow`.
+    crosstalk : float, optional
+        The pixel-grid part of the PSF, px (:func:`cbctcal.detect.psf.fit_shadow`; default 0).
 
     Returns
     -------
@@ -710,7 +713,7 @@ def refit_centres(L: np.ndarray, uv: np.ndarray, found: np.ndarray, pred: np.nda
     chi = np.full(M, np.nan)
     start = np.where(np.asarray(found, bool)[:, None], uv, pred)
     fin = np.all(np.isfinite(start), 1) & np.isfinite(radii)
-    reach = margin + 1.5 * math.sqrt(psf_sigma ** 2 + PIXEL_VAR)
+    reach = margin + 1.5 * math.sqrt(psf_sigma ** 2 + PIXEL_VAR + crosstalk ** 2)
     for j in np.flatnonzero(found):
         if not fin[j]:
             continue
@@ -719,7 +722,7 @@ def refit_centres(L: np.ndarray, uv: np.ndarray, found: np.ndarray, pred: np.nda
         free = np.zeros(len(grp), bool)
         free[0] = True
         ft = fit_shadow(L, start[grp], radii[grp], psf_sigma, i0_var=i0_var, defects=defects, margin=margin,
-                        free_radius=free, blurred_background=blurred_background, base=base)
+                        free_radius=free, blurred_background=blurred_background, base=base, crosstalk=crosstalk)
         if ft.ok:
             out_uv[j] = ft.uv[0]
             out_sig[j] = ft.sigma[0]

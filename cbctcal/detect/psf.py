@@ -59,6 +59,35 @@ PIXEL_VAR = 1.0 / 12.0
 SUB_OFFSETS = np.array([(a, b) for b in (-1.0 / 3.0, 0.0, 1.0 / 3.0) for a in (-1.0 / 3.0, 0.0, 1.0 / 3.0)])
 SUB_VAR = 1.0 / 108.0
 
+#: The PSF's two forms (:class:`PSFEstimate`): ``"optical"`` a continuous Gaussian before the pixel's
+#: aperture (light spread in a scintillator), ``"crosstalk"`` a discrete Gaussian on the pixel grid
+#: after it (charge and light shared between neighbouring pixels; also what a renderer's blur of its
+#: pixel image is).
+PSF_FORMS = ("optical", "crosstalk")
+
+
+def crosstalk_kernel(sigma: float) -> np.ndarray:
+    """The discrete Gaussian on the pixel grid, ``exp(-t) I_k(t)`` with ``t = sigma^2`` (Lindeberg,
+    "Scale-space for discrete signals", IEEE PAMI 12:234, 1990): the pixel-grid kernel whose variance
+    is exactly ``sigma^2``, also below 1 px where a sampled Gaussian's is not. Taps to ``6 sigma + 3``
+    (the rest dropped: below 1e-7 of the variance), normalised.
+
+    Parameters
+    ----------
+    sigma : float
+        Standard deviation, px (> 0).
+
+    Returns
+    -------
+    ndarray
+        The ``2 r + 1`` taps, ``r = ceil(6 sigma) + 3``.
+    """
+    from scipy.special import ive
+
+    r = int(math.ceil(6.0 * sigma)) + 3
+    k = ive(np.abs(np.arange(-r, r + 1)), sigma * sigma)
+    return k / k.sum()
+
 #: The blurred profile is computed within ``R + _REACH s`` of a shadow's centre only (beyond, ``D`` and its
 #: derivatives are below ``A exp(-_REACH^2 / 2)``, 1e-10 for 7 sigmas) and taken as 0 there.
 _REACH = 7.0
@@ -138,6 +167,20 @@ class ShadowFit:
     chi2: float = np.nan
 
 
+def _model_kernel(sigma: float) -> np.ndarray:
+    """:func:`crosstalk_kernel` as the model applies it: the taps of at least :data:`_TAP_MIN` (the
+    rest, far below the noise of a transmission, widen the window for nothing), renormalised."""
+    k = crosstalk_kernel(sigma)
+    h = len(k) // 2
+    r = int(np.max(np.abs(np.flatnonzero(k >= _TAP_MIN) - h)))
+    k = k[h - r:h + r + 1]
+    return k / k.sum()
+
+
+#: The smallest crosstalk tap the model applies (a transmission's noise is ~1e-2 at 1e4 photons).
+_TAP_MIN = 1e-6
+
+
 def _group_patch(shape, centres, radii, margin):
     """The pixels (u, v) of the union of the discs ``|x - c_k| < R_k + margin`` on the panel."""
     n_v, n_u = shape
@@ -158,12 +201,13 @@ def fit_shadow(L: np.ndarray, centres: np.ndarray, radii: np.ndarray, psf_sigma:
                i0_var: float | None = None, defects: np.ndarray | None = None, margin: float = 3.0,
                free_radius: np.ndarray | bool = True, blurred_background: bool = True,
                max_iter: int = 40, max_move: float = 1.0, amplitudes: np.ndarray | None = None,
-               base: np.ndarray | None = None, quadratic: bool = True) -> ShadowFit:
+               base: np.ndarray | None = None, quadratic: bool = True, crosstalk: float = 0.0) -> ShadowFit:
     """Fit one BB shadow, or a group of overlapping ones jointly, with the panel's forward model.
 
     The model (module docstring): a sloped background ``a + b . (x - x0)`` plus, per shadow, the
     sphere's chord projection (centre ``c_k``, central line integral ``A_k``, radius ``R_k``) whose
-    transmission is blurred by a Gaussian PSF of ``psf_sigma`` px and the pixel's aperture. Weighted
+    transmission is blurred by a Gaussian PSF of ``psf_sigma`` px, the pixel's aperture and the
+    pixel-grid ``crosstalk`` (:func:`crosstalk_kernel`). Weighted
     least squares (Levenberg-Marquardt steps on analytic derivatives) over the pixels within
     ``R_k + margin`` of a shadow, each weighted by its Poisson variance ``exp(L) i0_var`` (the
     model's ``L``; without ``i0_var`` the same shape with its scale measured from the residuals),
@@ -202,6 +246,10 @@ def fit_shadow(L: np.ndarray, centres: np.ndarray, radii: np.ndarray, psf_sigma:
         A known part of the background (e.g. detect's opening of ``L`` along the phantom's axis:
         the tube's walls, the wire), added to the model's plane; its local slope (a plane fitted
         over the window) counts in the blurred shadow's displacement. None: none.
+    quadratic : bool, optional
+        Curvature terms ``du^2, du dv, dv^2`` in the background (default True).
+    crosstalk : float, optional
+        The pixel-grid blur after the aperture, px (:func:`crosstalk_kernel`; default 0: none).
 
     Returns
     -------
@@ -213,7 +261,8 @@ def fit_shadow(L: np.ndarray, centres: np.ndarray, radii: np.ndarray, psf_sigma:
     r0 = np.array(radii, float).reshape(-1)
     K = len(c0)
     free_r = np.broadcast_to(np.asarray(free_radius, bool), (K,)).copy()
-    s2 = float(psf_sigma) ** 2 + PIXEL_VAR  # the total blur (PSF and box aperture)
+    xt = max(0.0, float(crosstalk))
+    s2 = float(psf_sigma) ** 2 + PIXEL_VAR + xt * xt  # the total blur (PSF, box aperture, crosstalk)
     s = math.sqrt(s2)
     s_sub = math.sqrt(float(psf_sigma) ** 2 + SUB_VAR)  # each sub-sample's Gaussian
     nbg = 6 if quadratic else 3
@@ -228,7 +277,7 @@ def fit_shadow(L: np.ndarray, centres: np.ndarray, radii: np.ndarray, psf_sigma:
     if patch is None:
         return fail("off the panel")
     m = _ShadowModel(L, patch, c0, r0, free_r, s, s_sub, s2 if blurred_background else 0.0, i0_var, defects, base,
-                     quadratic)
+                     quadratic, xt)
     bg0 = m.start_background()
     if bg0 is None:
         return fail("too few background pixels", m.n_pix)
@@ -244,15 +293,27 @@ def fit_shadow(L: np.ndarray, centres: np.ndarray, radii: np.ndarray, psf_sigma:
 class _ShadowModel:
     """:func:`fit_shadow`'s window and forward model: the pixels near the shadows, their data and
     weights, the background's basis, and the parameters' packing (the background, then per shadow
-    u, v, A and R if it is free)."""
+    u, v, A and R if it is free). With crosstalk the transmission is evaluated over the window's bounding
+    rectangle, widened by the kernel's reach, and the kernel applied there before the window's pixels
+    are taken."""
 
-    def __init__(self, L, patch, c0, r0, free_r, s, s_sub, kappa, i0_var, defects, base, quadratic):
+    def __init__(self, L, patch, c0, r0, free_r, s, s_sub, kappa, i0_var, defects, base, quadratic, xt=0.0):
         uu, vv, idx = patch
         self.uu, self.vv, self.c0, self.r0, self.free_r = uu, vv, c0, r0, free_r
         self.K, self.s, self.s_sub, self.kappa, self.i0_var = len(c0), s, s_sub, kappa, i0_var
-        # the box aperture's sub-samples, (n_sub * n,): sub-sample-major
-        self.su = (uu[None, :] + SUB_OFFSETS[:, 0, None]).ravel()
-        self.sv = (vv[None, :] + SUB_OFFSETS[:, 1, None]).ravel()
+        self.kernel = _model_kernel(xt) if xt > 0 else None
+        eu_, ev_ = uu, vv  # the pixels the transmission is evaluated at
+        if self.kernel is not None:
+            h = len(self.kernel) // 2
+            u_lo, v_lo = int(uu.min()) - h, int(vv.min()) - h
+            self.rect = (int(vv.max()) + h - v_lo + 1, int(uu.max()) + h - u_lo + 1)
+            rv, ru = np.mgrid[v_lo:v_lo + self.rect[0], u_lo:u_lo + self.rect[1]]
+            eu_, ev_ = ru.ravel().astype(float), rv.ravel().astype(float)
+            self.at = (vv.astype(int) - v_lo) * self.rect[1] + (uu.astype(int) - u_lo)
+        self.n_eval = len(eu_)
+        # the box aperture's sub-samples, (n_sub * n_eval,): sub-sample-major
+        self.su = (eu_[None, :] + SUB_OFFSETS[:, 0, None]).ravel()
+        self.sv = (ev_[None, :] + SUB_OFFSETS[:, 1, None]).ravel()
         self.n_sub = len(SUB_OFFSETS)
         y = np.asarray(L, float)[idx]
         yb = np.zeros(len(y)) if base is None else np.asarray(base, float)[idx]
@@ -320,29 +381,40 @@ class _ShadowModel:
         """The model's line integrals over the window and their Jacobian (None, None: no transmission left).
 
         Each pixel's transmission is the mean over its sub-samples (:data:`SUB_OFFSETS`) of
-        ``1 - sum_k D_k``, its line integral ``-ln`` of that mean; the Jacobian's shadow columns are the
-        mean's derivatives divided by it."""
-        uu, K, kappa, gb, nb, ns = self.uu, self.K, self.kappa, self.gb, self.nb, self.n_sub
-        n = len(uu)
+        ``1 - sum_k D_k`` (then the crosstalk kernel over the pixel grid, when there is one), its line
+        integral ``-ln`` of that; the Jacobian's shadow columns are the transmission's derivatives
+        divided by it."""
+        K, kappa, gb, nb, ns, ne = self.K, self.kappa, self.gb, self.nb, self.n_sub, self.n_eval
+        n = len(self.uu)
         bg, c, A, R = self.unpack(p)
         bu, bv = bg[1], bg[2]
-        eu = self.su - (c[:, 0, None] + kappa * (bu + gb[0]))  # (K, n_sub * n)
+        eu = self.su - (c[:, 0, None] + kappa * (bu + gb[0]))  # (K, n_sub * n_eval)
         ev = self.sv - (c[:, 1, None] + kappa * (bv + gb[1]))
         rho = np.hypot(eu, ev)
-        Dsum = np.zeros(n)
-        parts = []
+        safe = np.maximum(rho, 1e-12)
+        rows = [np.zeros(ns * ne)]  # the attenuated fraction, then per shadow its u, v, A (and R) derivatives
         for k in range(K):
             # the profile only where it is not 0: within _REACH sub-sample sigmas of the shadow's edge
             near = rho[k] < R[k] + _REACH * self.s_sub
-            D = np.zeros(ns * n)
             if jac:
-                Dr, DA, DR = np.zeros(ns * n), np.zeros(ns * n), np.zeros(ns * n)
+                D, Dr, DA, DR = np.zeros(ns * ne), np.zeros(ns * ne), np.zeros(ns * ne), np.zeros(ns * ne)
                 D[near], Dr[near], DA[near], DR[near] = shadow_profile(rho[k][near], A[k], R[k], self.s_sub, True)
-                parts.append((Dr, DA, DR))
+                w = Dr / safe[k]
+                # d(1 - D)/d(centre) = dD/drho (rho - ...)/rho: the transmission's derivative, sign as L's
+                rows += [-(w * eu[k]), -(w * ev[k]), DA] + ([DR] if self.free_r[k] else [])
             else:
+                D = np.zeros(ns * ne)
                 D[near] = shadow_profile(rho[k][near], A[k], R[k], self.s_sub)
-            Dsum += D.reshape(ns, n).mean(0)
-        T = 1.0 - Dsum  # the pixel's mean transmission
+            rows[0] += D
+        pix = np.stack(rows).reshape(len(rows), ns, ne).mean(1)  # the pixel's aperture
+        if self.kernel is not None:
+            from scipy.ndimage import correlate1d
+
+            img = pix.reshape(len(rows), *self.rect)
+            img = correlate1d(correlate1d(img, self.kernel, axis=1, mode="constant"), self.kernel, axis=2,
+                              mode="constant")
+            pix = img.reshape(len(rows), -1)[:, self.at]
+        T = 1.0 - pix[0]  # the pixel's transmission
         if np.any(T <= 1e-9):
             return None, None
         f = self.Bm @ bg - np.log(T)
@@ -350,23 +422,21 @@ class _ShadowModel:
             return f, None
         J = np.zeros((n, len(p)))
         J[:, :nb] = self.Bm
-        inv = 1.0 / (ns * T)  # d(-ln T) = -dT / T, dT = -mean(dD)
-        i = nb
-        safe = np.maximum(rho, 1e-12)
+        inv = 1.0 / T  # d(-ln T) = -dT / T, dT = -d(mean D)
+        i, j = nb, 1
         for k in range(K):
-            Dr, DA, DR = parts[k]
-            w = Dr / safe[k]
-            gu = inv * (-(w * eu[k])).reshape(ns, n).sum(0)  # dL/d(centre_u): dD/drho drho/dc, averaged
-            gv = inv * (-(w * ev[k])).reshape(ns, n).sum(0)
+            gu, gv = inv * pix[j], inv * pix[j + 1]
             J[:, i] = gu
             J[:, i + 1] = gv
             J[:, 1] += kappa * gu
             J[:, 2] += kappa * gv
-            J[:, i + 2] = inv * DA.reshape(ns, n).sum(0)
+            J[:, i + 2] = inv * pix[j + 2]
             i += 3
+            j += 3
             if self.free_r[k]:
-                J[:, i] = inv * DR.reshape(ns, n).sum(0)
+                J[:, i] = inv * pix[j]
                 i += 1
+                j += 1
         return f, J
 
     def weights(self, f):
@@ -464,7 +534,10 @@ class _ShadowModel:
 class PSFEstimate:
     """:func:`estimate_psf`'s result: ``sigma`` (px, the panel's Gaussian PSF without the pixel's
     aperture) and its standard error ``sigma_std``; ``n_shadows`` fitted; ``chi2_red`` per degree of
-    freedom at the minimum; ``ok`` False (with ``reason``) when too few shadows or no minimum."""
+    freedom at the minimum; ``ok`` False (with ``reason``) when too few shadows or no minimum;
+    ``form`` which of :data:`PSF_FORMS` the data chose (``"optical"``: ``sigma`` before the pixel's
+    aperture; ``"crosstalk"``: on the pixel grid after it) and ``chi2_other`` the other form's
+    chi-square per degree of freedom at its own minimum (NaN when only one was tried)."""
 
     sigma: float
     sigma_std: float
@@ -472,6 +545,21 @@ class PSFEstimate:
     chi2_red: float
     ok: bool = True
     reason: str = ""
+    form: str = "optical"
+    chi2_other: float = np.nan
+
+    @property
+    def fit_args(self) -> dict:
+        """:func:`fit_shadow`'s ``psf_sigma`` and ``crosstalk`` for this PSF.
+
+        Returns
+        -------
+        dict
+            ``{"psf_sigma": ..., "crosstalk": ...}`` (one of them 0).
+        """
+        if self.form == "crosstalk":
+            return {"psf_sigma": 0.0, "crosstalk": float(self.sigma)}
+        return {"psf_sigma": float(self.sigma), "crosstalk": 0.0}
 
     def as_dict(self) -> dict:
         """JSON-ready (the notes of a ``cbctcal-bbs`` file).
@@ -480,11 +568,13 @@ class PSFEstimate:
         -------
         dict
             ``sigma_px``, ``sigma_std_px`` (None when not resolved), ``n_shadows``, ``chi2_red``, ``ok``,
-            ``reason``.
+            ``reason``, ``form``, ``chi2_red_other`` (None when one form only).
         """
         std = float(self.sigma_std) if np.isfinite(self.sigma_std) else None  # None: not resolved
+        other = float(self.chi2_other) if np.isfinite(self.chi2_other) else None
         return {"sigma_px": float(self.sigma), "sigma_std_px": std, "n_shadows": int(self.n_shadows),
-                "chi2_red": float(self.chi2_red), "ok": bool(self.ok), "reason": self.reason}
+                "chi2_red": float(self.chi2_red), "ok": bool(self.ok), "reason": self.reason, "form": self.form,
+                "chi2_red_other": other}
 
 
 def isolated(centres: np.ndarray, radii: np.ndarray, shape, margin: float = 3.0, gap: float = 4.0) -> np.ndarray:
@@ -522,14 +612,16 @@ def isolated(centres: np.ndarray, radii: np.ndarray, shape, margin: float = 3.0,
 def estimate_psf(images, centres, radii, *, i0_var: float | None = None, defects: np.ndarray | None = None,
                  max_shadows: int = 200, bounds: tuple[float, float] = (0.0, 3.0), margin: float = 3.0,
                  free_radius: bool = True, blurred_background: bool = True, seed: int = 0,
-                 bases=None) -> PSFEstimate:
-    """The panel's Gaussian PSF from the scan's own BB shadows.
+                 bases=None, forms: tuple[str, ...] = PSF_FORMS) -> PSFEstimate:
+    """The panel's Gaussian PSF, and its form, from the scan's own BB shadows.
 
     Isolated shadows (:func:`isolated`) of all ``images`` (a random sample of ``max_shadows`` of
     them) are fitted with :func:`fit_shadow` for a trial ``sigma``; the total chi-square, each
     shadow's own parameters fitted again at every trial (the profile likelihood), is minimised over
     ``sigma`` (golden-section search on the edges' width, then a parabola). The standard error is
     ``sqrt(2 / chi2'')``, scaled by the reduced chi-square when above 1 (always without ``i0_var``).
+    Each of ``forms`` (:data:`PSF_FORMS`) is searched; the one with the lower chi-square at its minimum
+    is the estimate (the other's is reported).
 
     Parameters
     ----------
@@ -557,12 +649,18 @@ def estimate_psf(images, centres, radii, *, i0_var: float | None = None, defects
         The sample's seed.
     bases : sequence of (rows, cols) ndarray, optional
         Each image's known background (:func:`fit_shadow`'s ``base``); None: none.
+    forms : tuple of str, optional
+        The PSF forms to try (default both of :data:`PSF_FORMS`).
 
     Returns
     -------
     PSFEstimate
-        ``sigma`` px with its standard error; ``ok`` False (``sigma`` NaN) with fewer than 3 shadows.
+        ``sigma`` px with its standard error and its form; ``ok`` False (``sigma`` NaN) with fewer
+        than 3 shadows.
     """
+    bad = [f for f in forms if f not in PSF_FORMS]
+    if bad or not forms:
+        raise ValueError(f"unknown PSF form(s) {bad}: the forms are {', '.join(PSF_FORMS)}")
     samples = []
     images = list(images)
     bases = [None] * len(images) if bases is None else list(bases)
@@ -576,28 +674,56 @@ def estimate_psf(images, centres, radii, *, i0_var: float | None = None, defects
         samples = [samples[k] for k in np.sort(rng.choice(len(samples), max_shadows, replace=False))]
     if len(samples) < 3:
         return PSFEstimate(np.nan, np.nan, len(samples), np.nan, False, f"only {len(samples)} isolated shadows")
-    n_used = [0]
 
     # every trial starts afresh from the centroids (and the data's peak): the profile chi-square must be
     # a function of sigma alone for the search. Warm starts from the previous trial carried a fit at a
     # too-wide sigma (an opaque disc, A ~ 1e6, dD/dA = 0) into the next trial, where it could not move:
     # on a 0.5 px bench scan the curve had a false minimum at 0.85-0.9 px (chi2_red 10 instead of 1.5).
-    def total(sig):
+    def total(sig, form, shadows):
         chi, npx, npar, n = 0.0, 0, 0, 0
-        for img, c, r, bs in samples:
-            ft = fit_shadow(img, c[None], np.array([r]), sig, i0_var=i0_var, defects=defects, margin=margin,
+        kw = PSFEstimate(sig, 0.0, 0, 0.0, form=form).fit_args
+        for img, c, r, bs in shadows:
+            ft = fit_shadow(img, c[None], np.array([r]), i0_var=i0_var, defects=defects, margin=margin,
                             free_radius=free_radius, blurred_background=blurred_background, max_iter=25,
-                            base=bs)
+                            base=bs, **kw)
             if not np.isfinite(ft.chi2):
                 continue
             chi += ft.chi2
             npx += ft.n_pix
             npar += 9 + int(free_radius)
             n += 1
-        n_used[0] = n
-        return chi, max(1, npx - npar - 1)
+        return chi, max(1, npx - npar - 1), n
 
     lo, hi = bounds
+    if len(forms) == 1:
+        return _search(lambda x: total(x, forms[0], samples), lo, hi, lo, i0_var is None, forms[0])
+    # which form: each searched over the whole interval on a subset of the shadows; then the chosen one
+    # again on all of them, within FORM_BRACKET of the subset's minimum
+    sub = samples if len(samples) <= FORM_SHADOWS else [samples[k] for k in np.sort(
+        rng.choice(len(samples), FORM_SHADOWS, replace=False))]
+    coarse = [_search(lambda x, f=form: total(x, f, sub), lo, hi, lo, i0_var is None, form) for form in forms]
+    order = sorted(range(len(forms)), key=lambda k: coarse[k].chi2_red if np.isfinite(coarse[k].chi2_red) else np.inf)
+    first, other = coarse[order[0]], coarse[order[1]]
+    form = first.form
+    if sub is samples:
+        best = first
+    else:
+        best = _search(lambda x: total(x, form, samples), max(lo, first.sigma - FORM_BRACKET),
+                       min(hi, first.sigma + FORM_BRACKET), lo, i0_var is None, form)
+    best.chi2_other = float(other.chi2_red)
+    return best
+
+
+#: :func:`estimate_psf` with two forms: the shadows each form is searched on for the choice, and the
+#: half-width (px) of the chosen form's search on all the shadows around the subset's minimum.
+FORM_SHADOWS, FORM_BRACKET = 50, 0.15
+
+
+def _search(total, a: float, b: float, lo: float, scale_always: bool, form: str) -> PSFEstimate:
+    """:func:`estimate_psf`'s search of one form: ``total(sigma)`` gives (chi-square, degrees of
+    freedom, shadows fitted); the golden-section minimum over ``[a, b]`` and a parabola's error
+    (``lo``: the whole search's lower end, where a PSF is not resolved)."""
+    hi = b
     gr = (math.sqrt(5) - 1) / 2
     cache: dict[float, float] = {}
 
@@ -606,7 +732,6 @@ def estimate_psf(images, centres, radii, *, i0_var: float | None = None, defects
             cache[x] = total(x)[0]
         return cache[x]
 
-    a, b = lo, hi
     x1, x2 = b - gr * (b - a), a + gr * (b - a)
     while b - a > 0.01:
         if F(x1) < F(x2):
@@ -616,8 +741,7 @@ def estimate_psf(images, centres, radii, *, i0_var: float | None = None, defects
             a, x1 = x1, x2
             x2 = a + gr * (b - a)
     xm = 0.5 * (a + b)
-    chi_m, dof = total(xm)
-    n_ok = n_used[0]
+    chi_m, dof, n_ok = total(xm)
     h = 0.03
     if xm - h < lo:
         xs = [xm, xm + h, xm + 2 * h]
@@ -630,11 +754,12 @@ def estimate_psf(images, centres, radii, *, i0_var: float | None = None, defects
         x_min = float(np.clip(-c1 / (2 * c2), lo, hi))
         if abs(x_min - xm) > 2 * h:
             x_min = xm
-        se = math.sqrt(2.0 / (2.0 * c2)) * math.sqrt(red if i0_var is None else max(1.0, red))
+        se = math.sqrt(2.0 / (2.0 * c2)) * math.sqrt(red if scale_always else max(1.0, red))
     else:
         x_min, se = xm, np.nan
     if not np.isfinite(se) and xm < lo + 3 * h:
         # at the search's lower end the chi-square depends on sigma^2 + 1/12 only, flat in sigma: no curvature
         # to read an error from, but the minimum is there (a panel sharper than the search resolves)
-        return PSFEstimate(xm, np.nan, n_ok, red, True, f"not resolved: below {xm + 3 * h:.2f} px (no curvature)")
-    return PSFEstimate(x_min, se, n_ok, red, bool(np.isfinite(se)), "" if np.isfinite(se) else "no curvature")
+        return PSFEstimate(xm, np.nan, n_ok, red, True, f"not resolved: below {xm + 3 * h:.2f} px (no curvature)",
+                           form)
+    return PSFEstimate(x_min, se, n_ok, red, bool(np.isfinite(se)), "" if np.isfinite(se) else "no curvature", form)

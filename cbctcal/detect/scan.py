@@ -275,7 +275,9 @@ def _model_centres(results: list, frames, model: PhantomModel, s: DetectSettings
         L, radii, base = prepare(i)
         found = r.status == BB_FOUND
         pred = project_points(r.P, model.world)
-        uv, sig, fitted, chi = refit_centres(L, r.uv, found, pred, radii, est.sigma, i0_var, defects, base=base)
+        kw = est.fit_args
+        uv, sig, fitted, chi = refit_centres(L, r.uv, found, pred, radii, kw["psf_sigma"], i0_var, defects, base=base,
+                                             crosstalk=kw["crosstalk"])
         r.uv = np.where(fitted[:, None], uv, r.uv)
         # the model's own error (sampling, the round-shadow model) in quadrature, as the centroid's floor
         floor = s.sigma_floor * (2.0 / np.maximum(radii, 0.5)) ** 2
