@@ -75,6 +75,21 @@ def test_a_band_beyond_the_tube_is_not_fitted():
     assert fits[0] is not None and fits[1] is None  # 90 px is 5 px from the end: less than the margin
 
 
+def test_a_band_its_trims_leave_too_small_gives_no_slope(monkeypatch):
+    import cbctcal.detect.scatter as sc
+
+    geo = _geometry(0.0)
+    t = _view(geo, 1e-3, seed=3)
+    rng = np.random.default_rng(4)
+    spikes = rng.random(t.shape) < 0.1  # a tenth of the pixels far off: the trims take them out
+    t = np.where(spikes, t + 0.5, t)
+    monkeypatch.setattr(sc, "TRIMS", 1)  # one trim: the count is checked before it, and must be after it
+    n = [f[2] for f in ring_slopes(t, geo, shadows=_bbs(geo))]  # the pixels left after the trim
+    monkeypatch.setattr(sc, "MIN_BAND_PIXELS", int(max(n)) + 1)
+    # enough before the trim (a tenth more), too few after: no slope, rather than one from too few
+    assert all(f is None for f in ring_slopes(t, geo, shadows=_bbs(geo)))
+
+
 def test_the_field_has_the_rings_slopes_and_no_edge():
     geo = _geometry(0.1)
     coefs = [np.array([1e-3, 2e-4, 0.0]), np.array([-1.2e-3, 0.0, 1e-4])]

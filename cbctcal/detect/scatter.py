@@ -328,7 +328,7 @@ def ring_slopes(transmission: np.ndarray, geo: ViewGeometry, defects: np.ndarray
                 break
             m = ok & (np.abs(res) < 4 * mad)
             m &= (m.sum(0) >= 5)[None, :]
-        if not fitted:
+        if not fitted or m.sum() < MIN_BAND_PIXELS:  # the last trim may have left too few
             out.append(None)
             continue
         coef, A, y = _band_fit(R, m, basis)
