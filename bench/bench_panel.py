@@ -317,12 +317,12 @@ def main(argv=None) -> int:
             ce = r.get("centres")
             if ce:
                 psf = ce.get("psf") or {}
-                other = psf.get("chi2_red_other")
+                other = psf.get("form_ratio")
                 print(f"{'':<18}   detect's model centres: PSF {psf.get('form', 'optical')} sigma "
                       f"{psf.get('sigma_px', float('nan')):.3f} +/- "
                       f"{psf.get('sigma_std_px') or float('nan'):.3f} px from {psf.get('n_shadows', 0)} shadows (chi2_red "
                       f"{psf.get('chi2_red', float('nan')):.2f}"
-                      f"{'' if other is None else f', the other form {other:.2f}'}), {ce.get('fitted', 0)} fitted, "
+                      f"{'' if other is None else f', the other form x {other:.2f}'}), {ce.get('fitted', 0)} fitted, "
                       f"{ce.get('kept_centroid', 0)} "
                       f"kept their centroid{' (' + ce['reason'] + ')' if ce.get('reason') else ''}"
                       f"{'; PSF ' + psf['reason'] if psf.get('reason') else ''}")

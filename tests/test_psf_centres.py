@@ -74,22 +74,27 @@ def test_profile_matches_a_brute_force_convolution():
     assert np.allclose(DR, (shadow_profile(rho[1:], A, R + e, s) - shadow_profile(rho[1:], A, R - e, s)) / 2 / e, atol=1e-7)
 
 
-def _psf_of(info, I, det):
+def _psf_of(info, I, det, forms=("optical", "crosstalk")):
     model = PhantomModel.from_phantom(info.phantom)
     L = -np.log(np.maximum(I, 0.5) / info.i0)
     f = det.status == BB_FOUND
     rs = [radii_from_P(det.view_matrix[i], model.world, model.diameters) for i in range(len(L))]
     cs = [np.where(f[i][:, None], det.uv[i], np.nan) for i in range(len(L))]
-    return estimate_psf(list(L), cs, rs, i0_var=1 / info.i0, max_shadows=60)
+    return estimate_psf(list(L), cs, rs, i0_var=1 / info.i0, max_shadows=60, forms=forms)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("sigma", [0.7, 1.0])
 def test_psf_estimate_recovers_a_known_blur(clean_scan, sigma):
+    """The optical form's search (one form: the width alone). This simulator averages the *line
+    integrals* of a BB's sub-rays, not their intensities, so neither form is exact on its shadows (the
+    two forms' chi-squares differ by 5-30 % noise-free, and the crosstalk form reads 0.81 px for this
+    0.7 px pixel-grid blur); tests/test_psf_forms.py checks the choice of form on shadows whose aperture
+    integrates the light."""
     _, info, I = clean_scan
     Ib = _panel(I, sigma, gradient=False)
     det = _detect(info, Ib, "centroid")
-    est = _psf_of(info, Ib, det)
+    est = _psf_of(info, Ib, det, forms=("optical",))
     print(sigma, est)
     assert est.ok and est.n_shadows >= 10
     assert abs(est.sigma - sigma) < 0.1 * sigma, est

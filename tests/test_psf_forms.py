@@ -60,7 +60,7 @@ def test_the_data_decide_the_form_and_the_width(true_form):
     assert est.ok and est.form == true_form, est
     assert abs(est.sigma - sigma) < 0.05, est
     # the other form does not fit: its chi-square is clearly worse (noise-free: only the model's error)
-    assert est.chi2_other > 3 * est.chi2_red, est
+    assert est.form_ratio > 3, est
 
 
 @pytest.mark.slow

@@ -536,8 +536,10 @@ class PSFEstimate:
     aperture) and its standard error ``sigma_std``; ``n_shadows`` fitted; ``chi2_red`` per degree of
     freedom at the minimum; ``ok`` False (with ``reason``) when too few shadows or no minimum;
     ``form`` which of :data:`PSF_FORMS` the data chose (``"optical"``: ``sigma`` before the pixel's
-    aperture; ``"crosstalk"``: on the pixel grid after it) and ``chi2_other`` the other form's
-    chi-square per degree of freedom at its own minimum (NaN when only one was tried)."""
+    aperture; ``"crosstalk"``: on the pixel grid after it) and ``form_ratio`` the other form's
+    chi-square at its own minimum over the chosen one's, on the shadows the choice was made on (at
+    least 1, but where a PSF too sharp to resolve is taken as optical; NaN when only one form was
+    tried)."""
 
     sigma: float
     sigma_std: float
@@ -546,7 +548,7 @@ class PSFEstimate:
     ok: bool = True
     reason: str = ""
     form: str = "optical"
-    chi2_other: float = np.nan
+    form_ratio: float = np.nan
 
     @property
     def fit_args(self) -> dict:
@@ -568,13 +570,13 @@ class PSFEstimate:
         -------
         dict
             ``sigma_px``, ``sigma_std_px`` (None when not resolved), ``n_shadows``, ``chi2_red``, ``ok``,
-            ``reason``, ``form``, ``chi2_red_other`` (None when one form only).
+            ``reason``, ``form``, ``form_ratio`` (None when one form only).
         """
         std = float(self.sigma_std) if np.isfinite(self.sigma_std) else None  # None: not resolved
-        other = float(self.chi2_other) if np.isfinite(self.chi2_other) else None
+        other = float(self.form_ratio) if np.isfinite(self.form_ratio) else None
         return {"sigma_px": float(self.sigma), "sigma_std_px": std, "n_shadows": int(self.n_shadows),
                 "chi2_red": float(self.chi2_red), "ok": bool(self.ok), "reason": self.reason, "form": self.form,
-                "chi2_red_other": other}
+                "form_ratio": other}
 
 
 def isolated(centres: np.ndarray, radii: np.ndarray, shape, margin: float = 3.0, gap: float = 4.0) -> np.ndarray:
@@ -620,8 +622,10 @@ def estimate_psf(images, centres, radii, *, i0_var: float | None = None, defects
     shadow's own parameters fitted again at every trial (the profile likelihood), is minimised over
     ``sigma`` (golden-section search on the edges' width, then a parabola). The standard error is
     ``sqrt(2 / chi2'')``, scaled by the reduced chi-square when above 1 (always without ``i0_var``).
-    Each of ``forms`` (:data:`PSF_FORMS`) is searched; the one with the lower chi-square at its minimum
-    is the estimate (the other's is reported).
+    With two ``forms`` (:data:`PSF_FORMS`) each is searched on a subset of :data:`FORM_SHADOWS`
+    shadows; the one with the lower chi-square at its minimum is the estimate, searched again on all
+    the shadows within :data:`FORM_BRACKET` of the subset's minimum. A PSF the optical form does not
+    resolve (below ~0.1 px, where the forms are the same model) is optical.
 
     Parameters
     ----------
@@ -703,6 +707,9 @@ def estimate_psf(images, centres, radii, *, i0_var: float | None = None, defects
         rng.choice(len(samples), FORM_SHADOWS, replace=False))]
     coarse = [_search(lambda x, f=form: total(x, f, sub), lo, hi, lo, i0_var is None, form) for form in forms]
     order = sorted(range(len(forms)), key=lambda k: coarse[k].chi2_red if np.isfinite(coarse[k].chi2_red) else np.inf)
+    opt = [e for e in coarse if e.form == "optical"]
+    if opt and opt[0].reason.startswith("not resolved"):
+        order = [coarse.index(opt[0])] + [k for k in order if coarse[k] is not opt[0]]
     first, other = coarse[order[0]], coarse[order[1]]
     form = first.form
     if sub is samples:
@@ -710,7 +717,7 @@ def estimate_psf(images, centres, radii, *, i0_var: float | None = None, defects
     else:
         best = _search(lambda x: total(x, form, samples), max(lo, first.sigma - FORM_BRACKET),
                        min(hi, first.sigma + FORM_BRACKET), lo, i0_var is None, form)
-    best.chi2_other = float(other.chi2_red)
+    best.form_ratio = float(other.chi2_red / first.chi2_red) if first.chi2_red > 0 else np.nan
     return best
 
 
