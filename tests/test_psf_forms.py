@@ -81,3 +81,13 @@ def test_the_right_form_removes_the_phase_bias_the_wrong_one_leaves(true_form):
     other = [f for f in PSF_FORMS if f != true_form][0]
     assert errs[true_form] < 0.0012, errs
     assert errs[other] > 3 * errs[true_form], errs
+
+
+@pytest.mark.slow
+def test_a_sharp_panel_is_optical_and_not_resolved():
+    """No blur: the forms are the same model (their chi-squares' ratio ~1); the PSF is reported as the
+    optical form's, below the resolution."""
+    c = _grid(100, 20, np.random.default_rng(3))
+    est = estimate_psf([_image(c, 100, "optical", 0.0)], [c + 0.05], [np.full(len(c), R)], i0_var=1 / 3e4)
+    print(est)
+    assert est.ok and est.form == "optical" and est.sigma < 0.09, est

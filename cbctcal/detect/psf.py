@@ -624,8 +624,8 @@ def estimate_psf(images, centres, radii, *, i0_var: float | None = None, defects
     ``sqrt(2 / chi2'')``, scaled by the reduced chi-square when above 1 (always without ``i0_var``).
     With two ``forms`` (:data:`PSF_FORMS`) each is searched on a subset of :data:`FORM_SHADOWS`
     shadows; the one with the lower chi-square at its minimum is the estimate, searched again on all
-    the shadows within :data:`FORM_BRACKET` of the subset's minimum. A PSF the optical form does not
-    resolve (below ~0.1 px, where the forms are the same model) is optical.
+    the shadows within :data:`FORM_BRACKET` of the subset's minimum. A PSF the optical form reads
+    below :data:`RESOLVED_PX` (where the forms are the same model) is optical.
 
     Parameters
     ----------
@@ -708,7 +708,7 @@ def estimate_psf(images, centres, radii, *, i0_var: float | None = None, defects
     coarse = [_search(lambda x, f=form: total(x, f, sub), lo, hi, lo, i0_var is None, form) for form in forms]
     order = sorted(range(len(forms)), key=lambda k: coarse[k].chi2_red if np.isfinite(coarse[k].chi2_red) else np.inf)
     opt = [e for e in coarse if e.form == "optical"]
-    if opt and opt[0].reason.startswith("not resolved"):
+    if opt and opt[0].sigma < lo + RESOLVED_PX:  # too sharp to tell the forms apart: the same model
         order = [coarse.index(opt[0])] + [k for k in order if coarse[k] is not opt[0]]
     first, other = coarse[order[0]], coarse[order[1]]
     form = first.form
@@ -724,6 +724,13 @@ def estimate_psf(images, centres, radii, *, i0_var: float | None = None, defects
 #: :func:`estimate_psf` with two forms: the shadows each form is searched on for the choice, and the
 #: half-width (px) of the chosen form's search on all the shadows around the subset's minimum.
 FORM_SHADOWS, FORM_BRACKET = 50, 0.15
+
+#: The parabola's half-step (px) about the search's minimum, for the standard error.
+_STEP = 0.03
+
+#: A PSF below this (px, over the search's lower end: three parabola steps) is not resolved: no curvature
+#: to read an error from, and the two forms are then the same model (the chi-squares' ratio 1.00).
+RESOLVED_PX = 3 * _STEP
 
 
 def _search(total, a: float, b: float, lo: float, scale_always: bool, form: str) -> PSFEstimate:
@@ -749,7 +756,7 @@ def _search(total, a: float, b: float, lo: float, scale_always: bool, form: str)
             x2 = a + gr * (b - a)
     xm = 0.5 * (a + b)
     chi_m, dof, n_ok = total(xm)
-    h = 0.03
+    h = _STEP
     if xm - h < lo:
         xs = [xm, xm + h, xm + 2 * h]
     else:
@@ -764,7 +771,7 @@ def _search(total, a: float, b: float, lo: float, scale_always: bool, form: str)
         se = math.sqrt(2.0 / (2.0 * c2)) * math.sqrt(red if scale_always else max(1.0, red))
     else:
         x_min, se = xm, np.nan
-    if not np.isfinite(se) and xm < lo + 3 * h:
+    if not np.isfinite(se) and xm < lo + RESOLVED_PX:
         # at the search's lower end the chi-square depends on sigma^2 + 1/12 only, flat in sigma: no curvature
         # to read an error from, but the minimum is there (a panel sharper than the search resolves)
         return PSFEstimate(xm, np.nan, n_ok, red, True, f"not resolved: below {xm + 3 * h:.2f} px (no curvature)",
