@@ -32,10 +32,12 @@ smooth's gain with noise alone is ~1.5 at 180 views, without it ~2.7, the issue'
 Run: .venv/bin/python bench/bench_panel.py [--views 180] [--only noise,lag] [--jitter] [--keep DIR] [--json FILE]
      [--centres centroid|model] [--lag auto|off] [--scatter auto|off]
 Detect runs as a flat panel's user is told to run it (README): ``--lag auto`` (the lag measured from the
-scan's ghosts, ``DetectSettings(lag="auto")``, corrected when significant) and ``--scatter auto`` (scatter's
-slope along the phantom axis measured and removed when significant) are the bench's defaults; each row
-prints what detect measured and did. ``--lag off --scatter off`` measures detect without them (docs/PANEL.md
-has both). ``--centres model`` (the panel's PSF, every shadow fitted) takes ~40 min for every row.
+scan's ghosts, ``DetectSettings(lag="auto")``, corrected when significant), ``--scatter auto`` (scatter's
+slope along the phantom axis measured and removed when significant) and ``--centres model`` (the panel's
+PSF and its form estimated from the scan, every shadow fitted with the sphere's blurred projection) are
+the bench's defaults; each row prints what detect measured and did. The whole bench takes ~36 min on 2
+cores (~2 min a row, most of it the model's fits); ``--centres centroid`` (~4 min) and ``--lag off
+--scatter off`` measure detect without them (docs/PANEL.md has each).
 Exit status 1 if a target is missed.
 """
 
@@ -246,8 +248,9 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="write the rows as JSON here")
     ap.add_argument("--jitter", action="store_true",
                     help="keep the linac preset's per-view jitter (smooth cannot follow it: it caps the gain at ~1.5)")
-    ap.add_argument("--centres", choices=CENTRE_MODES, default="centroid",
-                    help="detect's BB centres (model: the panel's PSF and a sloped background, slower)")
+    ap.add_argument("--centres", choices=CENTRE_MODES, default="model",
+                    help="detect's BB centres (model: the panel's PSF and a sloped background, the default; "
+                         "centroid: the windowed centroid, ~9x faster)")
     ap.add_argument("--lag", choices=LAG_MODES, default="auto",
                     help="detect's lag (auto: measured from the scan's ghosts, corrected when significant)")
     ap.add_argument("--scatter", choices=SCATTER_MODES, default="auto",
