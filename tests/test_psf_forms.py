@@ -91,3 +91,10 @@ def test_a_sharp_panel_is_optical_and_not_resolved():
     est = estimate_psf([_image(c, 100, "optical", 0.0)], [c + 0.05], [np.full(len(c), R)], i0_var=1 / 3e4)
     print(est)
     assert est.ok and est.form == "optical" and est.sigma < 0.09, est
+
+
+def test_an_unknown_form_is_refused():
+    with pytest.raises(ValueError, match="unknown PSF form"):
+        estimate_psf([np.zeros((40, 40))], [np.array([[20.0, 20.0]])], [np.array([3.0])], forms=("gaussian",))
+    with pytest.raises(ValueError, match="unknown PSF form"):
+        estimate_psf([np.zeros((40, 40))], [np.array([[20.0, 20.0]])], [np.array([3.0])], forms=())

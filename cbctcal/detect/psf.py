@@ -662,6 +662,7 @@ def estimate_psf(images, centres, radii, *, i0_var: float | None = None, defects
         ``sigma`` px with its standard error and its form; ``ok`` False (``sigma`` NaN) with fewer
         than 3 shadows.
     """
+    forms = tuple(dict.fromkeys(forms))  # each once, in the order given
     bad = [f for f in forms if f not in PSF_FORMS]
     if bad or not forms:
         raise ValueError(f"unknown PSF form(s) {bad}: the forms are {', '.join(PSF_FORMS)}")
