@@ -172,5 +172,15 @@ def test_cli_detect_centres_model_end_to_end(tmp_path):
     assert notes["settings"]["centres"] == "model"
     assert notes["centres"]["mode"] == "model" and notes["centres"]["fitted"] > 100
     assert abs(notes["centres"]["psf"]["sigma_px"] - 0.8) < 0.1
+    import json
+    js = json.loads(r.output)
+    assert js["centres_model"]["fitted"] == notes["centres"]["fitted"]
+    assert js["centres_model"]["psf"]["form"] == notes["centres"]["psf"]["form"] in ("optical", "crosstalk")
+    # the plain output says which PSF was read, in what form, and how many BBs were fitted
+    r = CliRunner().invoke(main, ["detect", str(p), "-o", str(out), "--centres", "model", "--force"])
+    assert r.exit_code == 0, r.output
+    line = [x for x in r.output.splitlines() if "centres: model" in x]
+    assert len(line) == 1 and f"{notes['centres']['psf']['sigma_px']:.3f}" in line[0], r.output
+    assert f"{notes['centres']['fitted']} fitted" in line[0]
     r = CliRunner().invoke(main, ["detect", str(p), "-o", str(out), "--centres", "blob", "--force"])
     assert r.exit_code != 0

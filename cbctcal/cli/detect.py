@@ -108,6 +108,8 @@ def detect(scan, phantom, min_found, min_per_ring, max_tilt, max_offset, max_mov
             click.echo("  " + s.lag_estimated.line())
         if s.scatter_estimated is not None:
             click.echo("  " + s.scatter_estimated.line())
+        if s.centres_model is not None:
+            click.echo("  " + s.centres_model.line())
         bad = s.views_not_ok_reasons
         if bad:
             click.echo(f"  {s.views_not_ok} views not usable, e.g. " +

@@ -19,8 +19,10 @@ from .model import PhantomModel
 from .scan import detect_projections
 from .settings import DetectError, DetectSettings
 
-if TYPE_CHECKING:  # the lag and scatter modules load only when detect measures them (--lag / --scatter auto)
+if TYPE_CHECKING:  # the lag, scatter and model modules load only when detect uses them (--lag / --scatter auto,
+    # --centres model)
     from .lag import LagEstimate
+    from .psf import ModelCentres
     from .scatter import ScatterEstimate
 
 
@@ -112,6 +114,15 @@ def _lag_estimate(d: dict | None) -> "LagEstimate | None":
     return LagEstimate.from_fields(d)
 
 
+def _model_centres(d: dict | None) -> "ModelCentres | None":
+    """A BB file's ``centres`` note typed (None without one: ``--centres centroid``)."""
+    if not d:
+        return None
+    from .psf import ModelCentres
+
+    return ModelCentres.from_fields(d)
+
+
 def _scatter_estimate(d: dict | None) -> "ScatterEstimate | None":
     """A BB file's ``scatter_estimated`` note typed (None without one: ``--scatter off``)."""
     if not d:
@@ -180,6 +191,9 @@ class DetectSummary(Result):
         ``detect --scatter auto``: scatter's slope along the phantom's axis as measured, and whether
         it was removed (:class:`cbctcal.detect.scatter.ScatterEstimate`); None (not written) with
         ``--scatter off``.
+    centres_model : ModelCentres or None
+        ``detect --centres model``: the PSF read from the scan and the fits' counts
+        (:class:`cbctcal.detect.psf.ModelCentres`); None (not written) with the centroid.
     warnings : list of str
         Lines for ``cbctcal: warning:``.
     """
@@ -200,6 +214,7 @@ class DetectSummary(Result):
     warnings: list = field(default_factory=list)
     lag_estimated: LagEstimate | None = rfield(None, omit="none")
     scatter_estimated: ScatterEstimate | None = rfield(None, omit="none")
+    centres_model: ModelCentres | None = rfield(None, omit="none")
 
 
 @dataclass
@@ -253,6 +268,7 @@ def summarise(det: BBDetections) -> DetectSummary:
         warnings=det.notes.get("warnings", []),
         lag_estimated=_lag_estimate(det.notes.get("lag_estimated")),
         scatter_estimated=_scatter_estimate(det.notes.get("scatter_estimated")),
+        centres_model=_model_centres(det.notes.get("centres")),
     )
 
 

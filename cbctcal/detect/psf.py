@@ -23,10 +23,12 @@ scaled Bessel functions, with analytic derivatives for the Gauss-Newton steps.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.special import i0e, i1e
+
+from ..results import Result
 
 #: The most Gauss-Legendre nodes of the radial convolution (theta in [0, pi/2]).
 _N_NODES = 192
@@ -577,6 +579,55 @@ class PSFEstimate:
         return {"sigma_px": float(self.sigma), "sigma_std_px": std, "n_shadows": int(self.n_shadows),
                 "chi2_red": float(self.chi2_red), "ok": bool(self.ok), "reason": self.reason, "form": self.form,
                 "form_ratio": other}
+
+
+@dataclass
+class ModelCentres(Result):
+    """``detect --centres model`` over a scan (the BB file's ``centres`` note, typed): the PSF read and
+    what the fits did.
+
+    Attributes
+    ----------
+    mode : str
+        ``"model"``.
+    psf : dict or None
+        :meth:`PSFEstimate.as_dict` (None when no view was usable).
+    fitted : int
+        BBs whose centre is the model's.
+    kept_centroid : int
+        Found BBs that kept their centroid (a fit that failed, or no PSF).
+    chi2_red_median : float or None
+        The fits' median chi-square per degree of freedom.
+    reason : str
+        Why no BB was fitted (empty when they were).
+    """
+
+    mode: str = "model"
+    psf: dict | None = None
+    fitted: int = 0
+    kept_centroid: int = 0
+    chi2_red_median: float | None = None
+    reason: str = field(default="")
+
+    def line(self) -> str:
+        """One line for ``cbctcal detect``'s output.
+
+        Returns
+        -------
+        str
+            The PSF (form, width, error, how clearly the form was chosen) and the fits' counts.
+        """
+        p = self.psf or {}
+        if not p.get("ok"):
+            return f"centres: model, no PSF ({self.reason or p.get('reason', 'not estimated')})"
+        std = p.get("sigma_std_px")
+        err = f" +/- {std:.3f}" if std is not None else ""
+        ratio = p.get("form_ratio")
+        clear = f"; the other form's chi-square x {ratio:.2f}" if ratio is not None else ""
+        note = f", {p['reason']}" if p.get("reason") else ""
+        return (f"centres: model, PSF {p.get('form', 'optical')} {p['sigma_px']:.3f}{err} px from "
+                f"{p.get('n_shadows', 0)} shadows (chi2_red {p.get('chi2_red', float('nan')):.2f}{clear}{note}); "
+                f"{self.fitted} fitted, {self.kept_centroid} kept their centroid")
 
 
 def isolated(centres: np.ndarray, radii: np.ndarray, shape, margin: float = 3.0, gap: float = 4.0) -> np.ndarray:
