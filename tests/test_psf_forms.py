@@ -87,8 +87,8 @@ def test_the_right_form_removes_the_phase_bias_the_wrong_one_leaves(true_form):
 def test_a_sharp_panel_is_optical_and_not_resolved():
     """No blur: the forms are the same model (their chi-squares' ratio ~1); the PSF is reported as the
     optical form's, below the resolution."""
-    c = _grid(100, 20, np.random.default_rng(3))
-    est = estimate_psf([_image(c, 100, "optical", 0.0)], [c + 0.05], [np.full(len(c), R)], i0_var=1 / 3e4)
+    c = _grid(75, 20, np.random.default_rng(3))  # 4 shadows
+    est = estimate_psf([_image(c, 75, "optical", 0.0)], [c + 0.05], [np.full(len(c), R)], i0_var=1 / 3e4)
     print(est)
     assert est.ok and est.form == "optical" and est.sigma < 0.09, est
 
