@@ -114,7 +114,7 @@ def _lag_estimate(d: dict | None) -> "LagEstimate | None":
     return LagEstimate.from_fields(d)
 
 
-def _model_centres(d: dict | None) -> "ModelCentres | None":
+def _centres_model(d: dict | None) -> "ModelCentres | None":
     """A BB file's ``centres`` note typed (None without one: ``--centres centroid``)."""
     if not d:
         return None
@@ -268,7 +268,7 @@ def summarise(det: BBDetections) -> DetectSummary:
         warnings=det.notes.get("warnings", []),
         lag_estimated=_lag_estimate(det.notes.get("lag_estimated")),
         scatter_estimated=_scatter_estimate(det.notes.get("scatter_estimated")),
-        centres_model=_model_centres(det.notes.get("centres")),
+        centres_model=_centres_model(det.notes.get("centres")),
     )
 
 

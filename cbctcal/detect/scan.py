@@ -270,12 +270,12 @@ def _model_centres(results: list, frames, model: PhantomModel, s: DetectSettings
         out["kept_centroid"] = int(sum(np.sum(results[i].status == BB_FOUND) for i in usable))
         return out
     chis = []
+    kw = est.fit_args
     for i in usable:
         r = results[i]
         L, radii, base = prepare(i)
         found = r.status == BB_FOUND
         pred = project_points(r.P, model.world)
-        kw = est.fit_args
         uv, sig, fitted, chi = refit_centres(L, r.uv, found, pred, radii, kw["psf_sigma"], i0_var, defects, base=base,
                                              crosstalk=kw["crosstalk"])
         r.uv = np.where(fitted[:, None], uv, r.uv)
