@@ -757,7 +757,8 @@ def estimate_psf(images, centres, radii, *, i0_var: float | None = None, defects
     # again on all of them, within FORM_BRACKET of the subset's minimum
     sub = samples if len(samples) <= FORM_SHADOWS else [samples[k] for k in np.sort(
         rng.choice(len(samples), FORM_SHADOWS, replace=False))]
-    coarse = [_search(lambda x, f=form: total(x, f, sub), lo, hi, lo, i0_var is None, form) for form in forms]
+    coarse = [_search(lambda x, f=form: total(x, f, sub), lo, hi, lo, i0_var is None, form, coarse=True)
+              for form in forms]
     order = sorted(range(len(forms)), key=lambda k: coarse[k].chi2_red if np.isfinite(coarse[k].chi2_red) else np.inf)
     opt = [e for e in coarse if e.form == "optical"]
     if opt and opt[0].sigma < lo + RESOLVED_PX:  # too sharp to tell the forms apart: the same model
@@ -780,15 +781,19 @@ FORM_SHADOWS, FORM_BRACKET = 50, 0.15
 #: The parabola's half-step (px) about the search's minimum, for the standard error.
 _STEP = 0.03
 
+#: The width of the interval a coarse search (the choice of form) stops at, px.
+_COARSE_TOL = 0.02
+
 #: A PSF below this (px, over the search's lower end: three parabola steps) is not resolved: no curvature
 #: to read an error from, and the two forms are then the same model (the chi-squares' ratio 1.00).
 RESOLVED_PX = 3 * _STEP
 
 
-def _search(total, a: float, b: float, lo: float, scale_always: bool, form: str) -> PSFEstimate:
+def _search(total, a: float, b: float, lo: float, scale_always: bool, form: str, coarse: bool = False) -> PSFEstimate:
     """:func:`estimate_psf`'s search of one form: ``total(sigma)`` gives (chi-square, degrees of
     freedom, shadows fitted); the golden-section minimum over ``[a, b]`` and a parabola's error
-    (``lo``: the whole search's lower end, where a PSF is not resolved)."""
+    (``lo``: the whole search's lower end, where a PSF is not resolved). ``coarse``: the minimum to
+    :data:`_COARSE_TOL` and its chi-square only (no error: the choice of form)."""
     hi = b
     gr = (math.sqrt(5) - 1) / 2
     cache: dict[float, float] = {}
@@ -799,7 +804,7 @@ def _search(total, a: float, b: float, lo: float, scale_always: bool, form: str)
         return cache[x]
 
     x1, x2 = b - gr * (b - a), a + gr * (b - a)
-    while b - a > 0.01:
+    while b - a > (_COARSE_TOL if coarse else 0.01):
         if F(x1) < F(x2):
             b, x2 = x2, x1
             x1 = b - gr * (b - a)
@@ -808,6 +813,8 @@ def _search(total, a: float, b: float, lo: float, scale_always: bool, form: str)
             x2 = a + gr * (b - a)
     xm = 0.5 * (a + b)
     chi_m, dof, n_ok = total(xm)
+    if coarse:
+        return PSFEstimate(xm, np.nan, n_ok, chi_m / dof, True, "", form)
     h = _STEP
     if xm - h < lo:
         xs = [xm, xm + h, xm + 2 * h]
