@@ -59,6 +59,7 @@ def test_the_data_decide_the_form_and_the_width(true_form):
     print(true_form, est)
     assert est.ok and est.form == true_form, est
     assert abs(est.sigma - sigma) < 0.05, est
+    assert 0 < est.sigma_std < 0.01, est  # 16 shadows, all of them the choice's subset: the error is read
     # the other form does not fit: its chi-square is clearly worse (noise-free: only the model's error)
     assert est.form_ratio > 3, est
 

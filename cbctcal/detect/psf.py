@@ -757,7 +757,8 @@ def estimate_psf(images, centres, radii, *, i0_var: float | None = None, defects
     # again on all of them, within FORM_BRACKET of the subset's minimum
     sub = samples if len(samples) <= FORM_SHADOWS else [samples[k] for k in np.sort(
         rng.choice(len(samples), FORM_SHADOWS, replace=False))]
-    coarse = [_search(lambda x, f=form: total(x, f, sub), lo, hi, lo, i0_var is None, form, coarse=True)
+    # (a subset that is all the shadows is searched in full: its result is the estimate, error included)
+    coarse = [_search(lambda x, f=form: total(x, f, sub), lo, hi, lo, i0_var is None, form, coarse=sub is not samples)
               for form in forms]
     order = sorted(range(len(forms)), key=lambda k: coarse[k].chi2_red if np.isfinite(coarse[k].chi2_red) else np.inf)
     opt = [e for e in coarse if e.form == "optical"]
