@@ -704,7 +704,7 @@ def refit_centres(L: np.ndarray, uv: np.ndarray, found: np.ndarray, pred: np.nda
     chi2_red : (M,) ndarray
         Each fit's chi-square per degree of freedom (NaN where none).
     """
-    from .psf import PIXEL_VAR, fit_shadow
+    from .psf import blur_variance, fit_shadow
 
     M = len(uv)
     out_uv = np.array(uv, float)
@@ -713,7 +713,7 @@ def refit_centres(L: np.ndarray, uv: np.ndarray, found: np.ndarray, pred: np.nda
     chi = np.full(M, np.nan)
     start = np.where(np.asarray(found, bool)[:, None], uv, pred)
     fin = np.all(np.isfinite(start), 1) & np.isfinite(radii)
-    reach = margin + 1.5 * math.sqrt(psf_sigma ** 2 + PIXEL_VAR + crosstalk ** 2)
+    reach = margin + 1.5 * math.sqrt(blur_variance(psf_sigma, crosstalk))
     for j in np.flatnonzero(found):
         if not fin[j]:
             continue

@@ -24,9 +24,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
-from scipy.special import i0e, i1e
+from scipy.ndimage import correlate1d
+from scipy.special import i0e, i1e, ive
 
 from ..results import Result
 
@@ -84,8 +86,6 @@ def crosstalk_kernel(sigma: float) -> np.ndarray:
     ndarray
         The ``2 r + 1`` taps, ``r = ceil(6 sigma) + 3``.
     """
-    from scipy.special import ive
-
     r = int(math.ceil(6.0 * sigma)) + 3
     k = ive(np.abs(np.arange(-r, r + 1)), sigma * sigma)
     return k / k.sum()
@@ -169,9 +169,11 @@ class ShadowFit:
     chi2: float = np.nan
 
 
+@lru_cache(maxsize=64)
 def _model_kernel(sigma: float) -> np.ndarray:
     """:func:`crosstalk_kernel` as the model applies it: the taps of at least :data:`_TAP_MIN` (the
-    rest, far below the noise of a transmission, widen the window for nothing), renormalised."""
+    rest, far below the noise of a transmission, widen the window for nothing), renormalised. Cached:
+    one PSF serves every fit of a scan (the array is shared, never written)."""
     k = crosstalk_kernel(sigma)
     h = len(k) // 2
     r = int(np.max(np.abs(np.flatnonzero(k >= _TAP_MIN) - h)))
@@ -181,6 +183,25 @@ def _model_kernel(sigma: float) -> np.ndarray:
 
 #: The smallest crosstalk tap the model applies (a transmission's noise is ~1e-2 at 1e4 photons).
 _TAP_MIN = 1e-6
+
+
+def blur_variance(psf_sigma: float, crosstalk: float = 0.0) -> float:
+    """The total blur's variance, px^2: the PSF (either form) and the pixel's box aperture, ``s^2`` of
+    the blurred background's displacement and of the fit's window.
+
+    Parameters
+    ----------
+    psf_sigma : float
+        The optical PSF, px.
+    crosstalk : float, optional
+        The pixel-grid PSF, px (default 0).
+
+    Returns
+    -------
+    float
+        ``psf_sigma^2 + PIXEL_VAR + crosstalk^2``.
+    """
+    return float(psf_sigma) ** 2 + PIXEL_VAR + float(crosstalk) ** 2
 
 
 def _group_patch(shape, centres, radii, margin):
@@ -264,7 +285,7 @@ def fit_shadow(L: np.ndarray, centres: np.ndarray, radii: np.ndarray, psf_sigma:
     K = len(c0)
     free_r = np.broadcast_to(np.asarray(free_radius, bool), (K,)).copy()
     xt = max(0.0, float(crosstalk))
-    s2 = float(psf_sigma) ** 2 + PIXEL_VAR + xt * xt  # the total blur (PSF, box aperture, crosstalk)
+    s2 = blur_variance(psf_sigma, xt)  # the total blur (PSF, box aperture, crosstalk)
     s = math.sqrt(s2)
     s_sub = math.sqrt(float(psf_sigma) ** 2 + SUB_VAR)  # each sub-sample's Gaussian
     nbg = 6 if quadratic else 3
@@ -410,8 +431,6 @@ class _ShadowModel:
             rows[0] += D
         pix = np.stack(rows).reshape(len(rows), ns, ne).mean(1)  # the pixel's aperture
         if self.kernel is not None:
-            from scipy.ndimage import correlate1d
-
             img = pix.reshape(len(rows), *self.rect)
             img = correlate1d(correlate1d(img, self.kernel, axis=1, mode="constant"), self.kernel, axis=2,
                               mode="constant")
@@ -554,16 +573,14 @@ class PSFEstimate:
 
     @property
     def fit_args(self) -> dict:
-        """:func:`fit_shadow`'s ``psf_sigma`` and ``crosstalk`` for this PSF.
+        """:func:`fit_shadow`'s ``psf_sigma`` and ``crosstalk`` for this PSF (:func:`_fit_args`).
 
         Returns
         -------
         dict
             ``{"psf_sigma": ..., "crosstalk": ...}`` (one of them 0).
         """
-        if self.form == "crosstalk":
-            return {"psf_sigma": 0.0, "crosstalk": float(self.sigma)}
-        return {"psf_sigma": float(self.sigma), "crosstalk": 0.0}
+        return _fit_args(self.form, self.sigma)
 
     def as_dict(self) -> dict:
         """JSON-ready (the notes of a ``cbctcal-bbs`` file).
@@ -579,6 +596,13 @@ class PSFEstimate:
         return {"sigma_px": float(self.sigma), "sigma_std_px": std, "n_shadows": int(self.n_shadows),
                 "chi2_red": float(self.chi2_red), "ok": bool(self.ok), "reason": self.reason, "form": self.form,
                 "form_ratio": other}
+
+
+def _fit_args(form: str, sigma: float) -> dict:
+    """:func:`fit_shadow`'s ``psf_sigma`` and ``crosstalk`` for a PSF of ``sigma`` px in ``form``."""
+    if form == "crosstalk":
+        return {"psf_sigma": 0.0, "crosstalk": float(sigma)}
+    return {"psf_sigma": float(sigma), "crosstalk": 0.0}
 
 
 @dataclass
@@ -737,7 +761,7 @@ def estimate_psf(images, centres, radii, *, i0_var: float | None = None, defects
     # on a 0.5 px bench scan the curve had a false minimum at 0.85-0.9 px (chi2_red 10 instead of 1.5).
     def total(sig, form, shadows):
         chi, npx, npar, n = 0.0, 0, 0, 0
-        kw = PSFEstimate(sig, 0.0, 0, 0.0, form=form).fit_args
+        kw = _fit_args(form, sig)
         for img, c, r, bs in shadows:
             ft = fit_shadow(img, c[None], np.array([r]), i0_var=i0_var, defects=defects, margin=margin,
                             free_radius=free_radius, blurred_background=blurred_background, max_iter=25,
@@ -760,11 +784,11 @@ def estimate_psf(images, centres, radii, *, i0_var: float | None = None, defects
     # (a subset that is all the shadows is searched in full: its result is the estimate, error included)
     coarse = [_search(lambda x, f=form: total(x, f, sub), lo, hi, lo, i0_var is None, form, coarse=sub is not samples)
               for form in forms]
-    order = sorted(range(len(forms)), key=lambda k: coarse[k].chi2_red if np.isfinite(coarse[k].chi2_red) else np.inf)
-    opt = [e for e in coarse if e.form == "optical"]
-    if opt and opt[0].sigma < lo + RESOLVED_PX:  # too sharp to tell the forms apart: the same model
-        order = [coarse.index(opt[0])] + [k for k in order if coarse[k] is not opt[0]]
-    first, other = coarse[order[0]], coarse[order[1]]
+    by = {e.form: e for e in coarse}  # both forms (more than one asked, each once)
+    first = min(coarse, key=lambda e: e.chi2_red if np.isfinite(e.chi2_red) else np.inf)
+    if by["optical"].sigma < lo + RESOLVED_PX:  # too sharp to tell the forms apart: the same model
+        first = by["optical"]
+    other = by["crosstalk" if first.form == "optical" else "optical"]
     form = first.form
     if sub is samples:
         best = first
