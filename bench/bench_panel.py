@@ -62,6 +62,7 @@ from bench_detect import wrong_label_mask  # noqa: E402
 
 from cbctcal.calibrate import calibrate  # noqa: E402
 from cbctcal.detect import detect_scan  # noqa: E402
+from cbctcal.detect.psf import ModelCentres  # noqa: E402
 from cbctcal.detect.settings import CENTRE_MODES, LAG_MODES, SCATTER_MODES, DetectSettings  # noqa: E402
 from cbctcal.errors import CbctcalError  # noqa: E402
 from cbctcal.geometry import Detector, circular_orbit
@@ -319,16 +320,7 @@ def main(argv=None) -> int:
                       f"({le['why'][:150]})")
             ce = r.get("centres")
             if ce:
-                psf = ce.get("psf") or {}
-                other = psf.get("form_ratio")
-                print(f"{'':<18}   detect's model centres: PSF {psf.get('form', 'optical')} sigma "
-                      f"{psf.get('sigma_px', float('nan')):.3f} +/- "
-                      f"{psf.get('sigma_std_px') or float('nan'):.3f} px from {psf.get('n_shadows', 0)} shadows (chi2_red "
-                      f"{psf.get('chi2_red', float('nan')):.2f}"
-                      f"{'' if other is None else f', the other form x {other:.2f}'}), {ce.get('fitted', 0)} fitted, "
-                      f"{ce.get('kept_centroid', 0)} "
-                      f"kept their centroid{' (' + ce['reason'] + ')' if ce.get('reason') else ''}"
-                      f"{'; PSF ' + psf['reason'] if psf.get('reason') else ''}")
+                print(f"{'':<18}   detect's {ModelCentres.from_fields(ce).line()}")
             se = r.get("scatter_estimated")
             if se:
                 sl = ", ".join(f"ring {x['ring']} {1e4 * x['slope']:+.3f} +/- {1e4 * x['sigma']:.3f}" for x in se["rings"])
